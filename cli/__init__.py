@@ -1,0 +1,1 @@
+"""Typer front end of flowmotion (installed as the ``flowmotion`` command)."""

@@ -1,0 +1,56 @@
+"""Pure numerical core of flowmotion: no files, no I/O, numpy in and out."""
+
+from .lie import exp_so3, hat, log_so3, vee
+from .planar_fit import PlanarFit, fit_planar_flow
+from .planar_flow import (
+    FlowDecomposition,
+    PlanarFlow,
+    derotate_planar_flow,
+    equivalent_flows,
+    flow_decomposition,
+    flow_invariants,
+    flow_matrix,
+    flow_orientation,
+    infinitesimal_generators,
+    planar_flow_field,
+    planar_flow_from_matrix,
+    planar_flow_from_motion,
+    rotate_planar_flow,
+    rotation_flow,
+    rotation_representation,
+    tensor_part,
+    vector_part,
+)
+from .planar_motion import PlanarMotion, PlanarMotionSolutions, planar_motion_from_flow
+from .planar_rotation import RotationSolutions, rotation_between
+
+__all__ = [
+    "FlowDecomposition",
+    "PlanarFit",
+    "PlanarFlow",
+    "PlanarMotion",
+    "PlanarMotionSolutions",
+    "RotationSolutions",
+    "derotate_planar_flow",
+    "equivalent_flows",
+    "exp_so3",
+    "fit_planar_flow",
+    "flow_decomposition",
+    "flow_invariants",
+    "flow_matrix",
+    "flow_orientation",
+    "hat",
+    "infinitesimal_generators",
+    "log_so3",
+    "planar_flow_field",
+    "planar_flow_from_matrix",
+    "planar_flow_from_motion",
+    "planar_motion_from_flow",
+    "rotate_planar_flow",
+    "rotation_between",
+    "rotation_flow",
+    "rotation_representation",
+    "tensor_part",
+    "vector_part",
+    "vee",
+]
