@@ -224,11 +224,19 @@ def fit_planar_flow(x, y, u, v, weights=None, f: float = 1.0, robust: Optional[s
     ru, rv = planar_flow_field(params, x, y, f)
     rnorm = np.hypot(u - ru, v - rv)
     if robust is not None:
+        # The median is biased upwards by the outliers; refine the scale from the RMS of
+        # the samples within 3 sigma (a Rayleigh tail beyond 3 sigma holds only 1.1 %).
         scale = max(robust_scale_2d(rnorm, prior), min_scale)
+        for _ in range(3):
+            inliers = (prior > 0) & (rnorm <= 3.0 * scale)
+            if inliers.sum() < MIN_PLANAR_SAMPLES:
+                break
+            scale = max(float(np.sqrt(np.mean(rnorm[inliers] ** 2) / 2.0)), min_scale)
         inliers = (prior > 0) & (rnorm <= 3.0 * scale)
     else:
         dof = max(2 * int(used.sum()) - 8, 1)
-        scale = float(np.sqrt((prior * rnorm ** 2).sum() / wsum * used.sum() / dof / 2.0))
+        # sum of squared 2-D residual norms over (2N - 8) degrees of freedom
+        scale = float(np.sqrt((prior * rnorm ** 2).sum() / wsum * used.sum() / dof))
         inliers = prior > 0
     n_in = int(inliers.sum())
     residual_rms = float(np.sqrt(np.mean(rnorm[inliers] ** 2))) if n_in else np.nan
