@@ -68,7 +68,7 @@ class PlanarFlow:
     --------
     >>> import numpy as np
     >>> flow = PlanarFlow.from_array(np.arange(16.0).reshape(2, 8))
-    >>> flow.shape, flow[1].as_array()[0]
+    >>> flow.shape, float(flow[1].as_array()[0])
     ((2,), 8.0)
     """
 
