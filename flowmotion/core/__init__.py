@@ -54,3 +54,11 @@ __all__ = [
     "vector_part",
     "vee",
 ]
+
+from .egomotion import DEFAULT_FOCAL_PX, Egomotion, egomotion_linear, egomotion_vehicle, estimate_egomotion
+
+__all__ += ["DEFAULT_FOCAL_PX", "Egomotion", "egomotion_linear", "egomotion_vehicle", "estimate_egomotion"]
+
+from .baselines import egomotion_heeger_jepson, egomotion_opencv
+
+__all__ += ["egomotion_heeger_jepson", "egomotion_opencv"]
