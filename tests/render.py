@@ -80,3 +80,42 @@ def random_plane_motion(rng, tilt=0.6):
 def image_grid(n=7, half=0.4, f=1.0):
     x, y = np.meshgrid(np.linspace(-half, half, n), np.linspace(-half, half, n))
     return x.ravel() * f, y.ravel() * f
+
+
+# --------------------------------------------------------------------------- camera motion in a static scene
+def point_cloud(rng, n, depth=(2.0, 8.0), half_fov=0.5):
+    """Points (n, 3) in front of the camera, inside a square field of view."""
+    xy = rng.uniform(-np.tan(half_fov), np.tan(half_fov), (n, 2))
+    Z = rng.uniform(*depth, n)
+    return np.column_stack([xy * Z[:, None], Z])
+
+
+def camera_motion_positions(X, camera_omega, camera_velocity, t):
+    """Coordinates at time t, in the moving camera's frame, of static points X (frame at t = 0).
+
+    The camera turns with constant angular velocity camera_omega (rad/s, its own axes)
+    and moves with constant velocity camera_velocity (its axes at t = 0)."""
+    Rc = Rotation.from_rotvec(np.asarray(camera_omega) * t).as_matrix()  # camera-to-initial
+    centre = np.asarray(camera_velocity) * t
+    return (X - centre) @ Rc  # Rc^T (X - c), row-wise
+
+
+def instantaneous_flow(X, camera_omega, camera_velocity, spherical=False):
+    """Image points and flow (central differences) of static points seen by a moving camera."""
+    Xp = camera_motion_positions(X, camera_omega, camera_velocity, H)
+    Xm = camera_motion_positions(X, camera_omega, camera_velocity, -H)
+    if spherical:
+        proj = lambda P: P / np.linalg.norm(P, axis=1, keepdims=True)  # noqa: E731
+    else:
+        proj = lambda P: P[:, :2] / P[:, 2:3]  # noqa: E731
+    return proj(X), (proj(Xp) - proj(Xm)) / (2 * H)
+
+
+def frame_displacement(X, camera_rotation, camera_translation):
+    """Normalized points in frame k and their displacement to frame k+1 for a camera that
+    turns by the rotation vector camera_rotation and moves by camera_translation (frame-k axes)."""
+    Rc = Rotation.from_rotvec(camera_rotation).as_matrix()
+    X2 = (X - np.asarray(camera_translation)) @ Rc
+    x1 = X[:, :2] / X[:, 2:3]
+    x2 = X2[:, :2] / X2[:, 2:3]
+    return x1, x2 - x1

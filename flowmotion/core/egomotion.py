@@ -261,10 +261,10 @@ def egomotion_vehicle(x, u, axis=(0.0, 0.0, 1.0), projection: str = "perspective
     x_, y_, z_ = qa[:, 0], qa[:, 1], qa[:, 2]
     A = np.column_stack([ua[:, 2] * y_ - ua[:, 1] * z_, 2 * x_ * y_, 2 * x_ * z_, y_ * y_ + z_ * z_])
     w = np.ones(n) if weights is None else as_float_array(weights, "weights").ravel()
-    _, sv, Vt = np.linalg.svd(A * np.sqrt(w)[:, None], full_matrices=False)
+    _, sv, Vt = np.linalg.svd(A * np.sqrt(w)[:, None], full_matrices=n < 4)  # null vector of 3 x 4
     e = Vt[-1]
     diagnostics = {"singular_values": sv}
-    if abs(e[0]) < 1e-12 or sv[-2] <= 1e-10 * sv[0]:
+    if abs(e[0]) < 1e-12 or (len(sv) == 4 and sv[-2] <= 1e-10 * sv[0]):
         diagnostics["message"] = "no translation part along the axis, or too few independent flows"
         return Egomotion(_nan3(), _nan3(), "degenerate", np.ones(n, bool), None, (), diagnostics, method)
     e = e / e[0]
@@ -668,9 +668,8 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
         hypotheses = 0
     else:
         omega, v, hypotheses = _ransac(q, u, w, thr, perspective, rng, confidence, max_hypotheses)
-        A = essential_design(q, u) * np.sqrt(w)[:, None]
-        sv = np.linalg.svd(A, compute_uv=False)
-        lam = np.full(3, np.nan)
+        # Diagnostics of the linear system over all flows (singular values; eigenvalues of s).
+        sv, lam = _linear_solve(essential_design(q, u) * np.sqrt(w)[:, None])[2:4]
     if omega is None or not np.all(np.isfinite(omega)) or not np.all(np.isfinite(v)):
         return _failure("failed", n, method, "no usable hypothesis")
     r = epipolar_residuals(q, u, omega, v, perspective)
@@ -690,8 +689,8 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
                                       loss="mixture", outlier_span=span)
         # A start in the wrong basin puts many points behind the camera (either sign of v);
         # only then is the global search needed.
-        lam = depths_from_flow(qs, us, omega, v)
-        behind = min(np.mean(lam < 0), np.mean(lam > 0))
+        depth_s = depths_from_flow(qs, us, omega, v)
+        behind = min(np.mean(depth_s < 0), np.mean(depth_s > 0))
         if behind > 0.05:
             best = (_robust_cost(r_s, ws, sigma), omega, v)
             g = slice(0, 100)
