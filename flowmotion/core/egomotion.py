@@ -15,8 +15,8 @@ References
 ----------
 Y. Ma, J. Kosecka, S. Sastry, "Linear Differential Algorithm for Motion Recovery: A
 Geometric Approach", IJCV 36(1), 2000.
-P. H. S. Torr, "Geometric motion segmentation and model selection", Phil. Trans. R.
-Soc. A 356, 1998 (GRIC).
+K. Kanatani, "Transformation of Optical Flow by Camera Rotation", IEEE PAMI 10(2), 1988
+(the planar model).
 """
 
 from __future__ import annotations
@@ -444,10 +444,54 @@ def _planar_residuals(q, u, w):
     return theta, np.hypot(res[:, 0], res[:, 1])
 
 
-def _gric(residuals, sigma, n, d, k, r=4):
-    """Torr's GRIC: sum rho(e^2/s^2) + lambda1 d n + lambda2 k, rho capped at 2 (r - d)."""
-    e2 = (residuals / sigma) ** 2
-    return float(np.sum(np.minimum(e2, 2.0 * (r - d))) + np.log(r) * d * n + np.log(r * n) * k)
+def _select_model(rss: dict, n: int, confidence: float):
+    """Which model explains the flows: ``rotation``, ``planar`` or ``general``.
+
+    Counting each flow's depth as a parameter, rotation only (3 parameters, residual
+    dimension 2N) is nested in the planar model (8, a linear family) which is nested in
+    the general one (5 + N; with the depths eliminated its residual sum of squares is
+    that of the normalized epipolar distances (75), N - 5 degrees of freedom).
+
+    - Translation is detected when (a) rotation only is rejected against the linear
+      planar family, ``F = ((RSS_rot - RSS_pl) / 5) / (RSS_pl / (2N - 8))`` above the
+      F(5, 2N - 8) quantile (an exact test of nested linear models), or (b) it is rejected
+      against the general model, ``F = ((RSS_rot - RSS_g) / (N + 2 + d)) / (RSS_g / (N - 5 - d))``
+      above the F(N + 2 + d, N - 5 - d) quantile. Without translation the direction ``v``
+      is not identified, the general fit is not regular (Davies' problem) and absorbs
+      more noise than its parameter count says: ``d = min(N / 4, 2.5 sqrt(N))`` extra
+      parameters, calibrated by simulation (pure rotations of random clouds, 60 degree
+      field of view, N = 30 to 1000: about 1 % false detections).
+    - With translation, planar is kept unless rejected against the general model,
+      ``F = ((RSS_pl - RSS_g) / (N - 3)) / (RSS_g / (N - 5))`` (regular: ``v`` is identified).
+
+    All tests at ``confidence``. Returns the model and the statistics.
+    """
+    from scipy.stats import f as f_dist
+
+    tests: dict = {}
+    dof_g = n - 5
+    if dof_g < 3 or rss["general"] <= 0:
+        return "general", tests
+
+    def f_test(name, num, dof_num, den, dof_den):
+        F = (num / dof_num) / (den / dof_den) if den > 0 else np.inf
+        tests[name] = {"F": float(F), "critical": float(f_dist.ppf(confidence, dof_num, dof_den))}
+        return F > tests[name]["critical"]
+
+    planar = "planar" in rss
+    translation = False
+    if planar and 2 * n > 8:
+        translation |= f_test("rotation_vs_planar", rss["rotation"] - rss["planar"], 5, rss["planar"], 2 * n - 8)
+    extra = min(0.25 * n, 2.5 * np.sqrt(n))
+    if dof_g - extra > 2:
+        translation |= f_test("rotation_vs_general", rss["rotation"] - rss["general"], n + 2 + extra,
+                              rss["general"], dof_g - extra)
+    if not translation:
+        return "rotation", tests
+    if planar and n > 3 and not f_test("planar_vs_general", rss["planar"] - rss["general"], n - 3,
+                                        rss["general"], dof_g):
+        return "planar", tests
+    return "general", tests
 
 
 # --------------------------------------------------------------------------- global search over v
@@ -537,8 +581,8 @@ def _ransac(q, u, weights, threshold, perspective, rng, confidence, max_hypothes
 # --------------------------------------------------------------------------- default estimator
 def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, dt: Optional[float] = None,
                        focal_px: Optional[float] = None, threshold_px: float = 2.0, confidence: float = 0.999,
-                       max_hypotheses: int = 2000, select_model: bool = True, seed: Optional[int] = 0,
-                       rotation_iterations: int = 3) -> Egomotion:
+                       max_hypotheses: int = 2000, select_model: bool = True, model_confidence: float = 0.99,
+                       seed: Optional[int] = 0, rotation_iterations: int = 3) -> Egomotion:
     """Robust, refined, degeneracy-aware camera motion from flow: flowmotion's default.
 
     Parameters
@@ -565,7 +609,10 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         Adaptive RANSAC stopping: hypotheses until the chance of having missed an
         all-inlier sample is below ``1 - confidence``.
     select_model : bool
-        Model selection by GRIC between the general, rotation-only and planar models.
+        Model selection by nested F-tests between the general, rotation-only and planar
+        models (:func:`_select_model`).
+    model_confidence : float
+        Confidence at which a simpler model must be rejected before the general one is used.
     seed : int or None
         Random seed of the sampler (reproducible by default).
 
@@ -576,7 +623,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         (Kanatani's closed form; the second solution in ``alternatives``), ``degenerate``
         (too few flows) or ``failed``. ``diagnostics``: ``residual_rms`` (inliers,
         units of ``u``), ``sigma`` (robust noise scale of the epipolar distance),
-        ``gric`` (model scores), ``hypotheses``, ``singular_values`` and
+        ``model_tests`` (F statistics and critical values), ``hypotheses``, ``singular_values`` and
         ``eigenvalues`` of the linear start, ``model``.
 
     Notes
@@ -588,12 +635,15 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
        the depths eliminated (the residual is the distance from the measured flow to the
        line of flows the motion allows at that point) - first with Cauchy IRLS weights,
        then on the inliers. Covariance ``sigma^2 (J^T W J)^-1``.
-    3. Model selection (Torr's GRIC, data dimension 4 per flow): general motion
-       (manifold dimension 3, 5 parameters), rotation only (2, 3), planar flow (2, 8).
-       The lowest score wins; rotation only gives ``pure_rotation`` with ``omega`` from a
-       rotation fit (Theorem 6: ``v`` unobservable); planar gives ``planar`` with the
-       two solutions of Kanatani's Appendix H converted to camera motion, the one that
-       keeps every sample in front of the camera first.
+    3. Model selection by nested F-tests. Counting each flow's depth as a parameter,
+       rotation only (3 parameters) is nested in the planar model (8: rotation,
+       translation, plane) which is nested in the general one (5 + N); the general
+       model's residual sum of squares with the depths eliminated is that of (75) with
+       N - 5 degrees of freedom. A simpler model is kept unless its extra residual is
+       significant at ``model_confidence``: rotation only gives ``pure_rotation``
+       (Theorem 6: ``v`` unobservable) with ``omega`` from the rotation fit; planar gives
+       ``planar`` with the two solutions of Kanatani's Appendix H converted to camera
+       motion, the one that keeps every sample in front of the camera first.
     4. Sign of ``v`` by positive depth (Remark 2).
     """
     q, uu = to_rays(x, u, projection)
@@ -618,7 +668,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
 
     if dt is None:
         est = _estimate_velocity(q, uu, w, perspective, focal, threshold_px, confidence, max_hypotheses,
-                                 select_model, rng)
+                                 select_model, model_confidence, rng)
         return replace(est, method=method)
 
     # Finite displacements: remove the estimated inter-frame rotation exactly and
@@ -638,7 +688,8 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
             q2r = q2r / np.linalg.norm(q2r, axis=1, keepdims=True)
         flow = (q2r - q) / dt
         est = _estimate_velocity(q, flow, w, perspective, focal, threshold_px, confidence, max_hypotheses,
-                                 select_model, rng, fixed_inliers=None if it == 0 else est.inliers)
+                                 select_model, model_confidence, rng,
+                                 fixed_inliers=None if it == 0 else est.inliers)
         if not est.ok:
             break
         step = -est.omega * dt  # scene rotation vector of the remainder
@@ -655,8 +706,8 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     return replace(est, omega=omega_cam, alternatives=alternatives, diagnostics=diagnostics, method=method)
 
 
-def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, max_hypotheses, select_model, rng,
-                       fixed_inliers=None) -> Egomotion:
+def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, max_hypotheses, select_model,
+                       model_confidence, rng, fixed_inliers=None) -> Egomotion:
     """One differential estimate (flow per unit time) with robust start, refinement and selection."""
     n = len(q)
     method = "estimate_egomotion"
@@ -728,16 +779,14 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
 
     if select_model:
         n_in = int(inliers.sum())
-        s_ref = max(sigma, 1e-15)
         omega_rot, res_rot = _fit_rotation(q, u, wi, perspective)
-        scores = {"general": _gric(r[inliers], s_ref, n_in, 3, 5),
-                  "rotation": _gric(res_rot[inliers], s_ref, n_in, 2, 3)}
+        rss = {"general": float(np.sum(wi * r * r)), "rotation": float(np.sum(wi * res_rot ** 2))}
         if perspective:
             planar_theta, res_pl = _planar_residuals(q, u, wi)
             if planar_theta is not None:
-                scores["planar"] = _gric(res_pl[inliers], s_ref, n_in, 2, 8)
-        diagnostics["gric"] = scores
-        model = min(scores, key=scores.get)
+                rss["planar"] = float(np.sum(wi * res_pl ** 2))
+        model, tests = _select_model(rss, n_in, model_confidence)
+        diagnostics["model_tests"] = tests
         diagnostics["model"] = model
         if model == "rotation":
             cov = np.full((6, 6), np.nan)
