@@ -398,13 +398,28 @@ def _covariance(J, B, w, sigma):
 
 # --------------------------------------------------------------------------- models for selection
 def _fit_rotation(q, u, w, perspective):
-    """Rotation-only model (scene omega) by weighted least squares; residual norms (N,)."""
-    Brot = rotational_flow_basis(q, perspective)
-    G = Brot.reshape(-1, 3)
-    ww = np.repeat(w, 3)
-    H = (G.T * ww) @ G
-    omega = np.linalg.lstsq(H, (G.T * ww) @ u.reshape(-1), rcond=None)[0]
-    res = u - Brot @ omega
+    """Rotation-only model (scene omega) by weighted least squares; residual norms (N,).
+
+    Perspective rotational flow: ``u = -xy w1 + (1 + x^2) w2 - y w3``,
+    ``v = -(1 + y^2) w1 + xy w2 + x w3``; spherical: ``u = w x q``.
+    """
+    if perspective:
+        x, y = q[:, 0], q[:, 1]
+        G = np.empty((len(q), 2, 3))
+        G[:, 0, 0] = -x * y
+        G[:, 0, 1] = 1 + x * x
+        G[:, 0, 2] = -y
+        G[:, 1, 0] = -(1 + y * y)
+        G[:, 1, 1] = x * y
+        G[:, 1, 2] = x
+        b = u[:, :2]
+    else:
+        G = rotational_flow_basis(q, perspective)
+        b = u
+    Gw = G * w[:, None, None]
+    H = np.einsum("nki,nkj->ij", Gw, G)
+    omega = np.linalg.lstsq(H, np.einsum("nki,nk->i", Gw, b), rcond=None)[0]
+    res = b - G @ omega
     return omega, np.linalg.norm(res, axis=1)
 
 
@@ -466,7 +481,7 @@ def _select_model(rss: dict, n: int, confidence: float):
 
     All tests at ``confidence``. Returns the model and the statistics.
     """
-    from scipy.stats import f as f_dist
+    from scipy.special import fdtri  # inverse F distribution (scipy.stats' ppf is ~1000x slower)
 
     tests: dict = {}
     dof_g = n - 5
@@ -475,7 +490,7 @@ def _select_model(rss: dict, n: int, confidence: float):
 
     def f_test(name, num, dof_num, den, dof_den):
         F = (num / dof_num) / (den / dof_den) if den > 0 else np.inf
-        tests[name] = {"F": float(F), "critical": float(f_dist.ppf(confidence, dof_num, dof_den))}
+        tests[name] = {"F": float(F), "critical": float(fdtri(dof_num, dof_den, confidence))}
         return F > tests[name]["critical"]
 
     planar = "planar" in rss
@@ -719,13 +734,15 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
         hypotheses = 0
     else:
         omega, v, hypotheses = _ransac(q, u, w, thr, perspective, rng, confidence, max_hypotheses)
-        # Diagnostics of the linear system over all flows (singular values; eigenvalues of s).
-        sv, lam = _linear_solve(essential_design(q, u) * np.sqrt(w)[:, None])[2:4]
+        sv = lam = None  # filled in from the subsample below
     if omega is None or not np.all(np.isfinite(omega)) or not np.all(np.isfinite(v)):
         return _failure("failed", n, method, "no usable hypothesis")
     r = epipolar_residuals(q, u, omega, v, perspective)
     used = w > 0
     sigma = max(MAD_GAUSS * float(np.median(np.abs(r[used]))), thr / 12, 1e-12)
+    # Outliers are modelled as uniform over +-span, the flows' own magnitude scale.
+    mags = np.linalg.norm(u[used], axis=1)
+    span = float(np.partition(mags, int(0.95 * (len(mags) - 1)))[int(0.95 * (len(mags) - 1))])
     if fixed_inliers is None:
         # The cost has separate basins (the rotation/translation ambiguity of small fields
         # of view): compare the RANSAC start with the best directions of a global search,
@@ -735,8 +752,9 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
         if len(idx) > 200:
             idx = rng.choice(idx, 200, replace=False)
         qs, us, ws = q[idx], u[idx], w[idx]
-        span = float(np.percentile(np.linalg.norm(u[used], axis=1), 95))
-        omega, v, r_s, _, _ = _refine(qs, us, omega, v, ws, perspective, iterations=12, robust_scale=sigma,
+        # Diagnostics of the linear system (singular values; eigenvalues of s) on that subsample.
+        sv, lam = _linear_solve(essential_design(qs, us) * np.sqrt(ws)[:, None])[2:4]
+        omega, v, r_s, _, _ = _refine(qs, us, omega, v, ws, perspective, iterations=8, robust_scale=sigma,
                                       loss="mixture", outlier_span=span)
         # A start in the wrong basin puts many points behind the camera (either sign of v);
         # only then is the global search needed.
@@ -764,8 +782,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
     inliers = used & (np.abs(r) <= tau)
     if inliers.sum() < MIN_GENERAL_SAMPLES:
         return _failure("failed", n, method, "fewer than 8 flows agree with any motion")
-    span = float(np.percentile(np.linalg.norm(u[used], axis=1), 95))
-    omega, v, r, J, B = _refine(q, u, omega, v, w, perspective, iterations=4 if n > 200 else 12,
+    omega, v, r, J, B = _refine(q, u, omega, v, w, perspective, iterations=3 if n > 200 else 12,
                                 robust_scale=sigma, loss="mixture", outlier_span=span)
     inliers = used & (np.abs(r) <= tau)
     wi = w * inliers
