@@ -823,7 +823,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
     # random depth, half the time a negative one. Drop those and re-fit.
     front = inliers & (depth > 0)
     if MIN_GENERAL_SAMPLES <= front.sum() < inliers.sum():
-        omega, v, r, J, B = _refine(q, u, omega, v, w * (used & (depth > 0)), perspective, iterations=4,
+        omega, v, r, J, B = _refine(q, u, omega, v, w * (used & (depth > 0)), perspective, iterations=3 if n > 200 else 10,
                                     robust_scale=sigma, loss="mixture", outlier_span=span)
         inliers = front & (np.abs(r) <= tau)
         wi = w * inliers

@@ -1,0 +1,1 @@
+"""File formats and media: cameras, frame sources, output writers, Rerun recordings."""
