@@ -854,12 +854,13 @@ def _planar_solutions(q, u, w, inliers, diagnostics, method) -> Optional[Egomoti
         consistent = float(np.mean(np.sign(g) == sign))
         v_cam = sign * V_over_r
         norm = np.linalg.norm(v_cam)
-        candidates.append((consistent, omega_cam, v_cam / norm if norm > 0 else _nan3(), s))
+        candidates.append((consistent, omega_cam, v_cam / norm if norm > 0 else _nan3(), s, norm))
     candidates.sort(key=lambda c: -c[0])
     results = []
-    for consistent, omega_cam, v_cam, s in candidates:
+    for consistent, omega_cam, v_cam, s, speed_over_depth in candidates:
         diag = dict(diagnostics)
         diag.update({"plane_gradient": (s.p, s.q), "plane_normal": s.normal, "in_front": consistent,
+                     "speed_over_depth": speed_over_depth,
                      "planar_status": sols.status, "residual_rms": fit.residual_rms})
         results.append(Egomotion(omega_cam, v_cam, "planar", inliers, None, (), diag, method))
     return replace(results[0], alternatives=tuple(results[1:]))

@@ -1,0 +1,358 @@
+"""The video pipeline: source -> flow -> samples -> planar fits -> ego-motion -> trajectory -> writers.
+
+:func:`run` is what ``flowmotion run`` calls; it can be used from a notebook too. Every
+output is written as the run goes, so an interrupted or failed run leaves valid files.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from . import __version__
+from .core.egomotion import estimate_egomotion
+from .core.lie import log_so3
+from .core.trajectory import integrate_step, quaternion_xyzw, rotation_from_quaternion
+from .flow import DEFAULT_FLOW, FlowEstimator
+from .io.camera import Camera, CameraError
+from .io.video import SourceError, open_source
+from .io.writers import MOTION_COLUMNS, CsvWriter, TumWriter, read_tum, write_json_atomic
+from .regions import REGION_COLUMNS, analyse_regions, grid_regions, regions_from_masks
+
+__all__ = ["RunOptions", "RunResult", "OutputExistsError", "run", "ground_truth_rates"]
+
+
+class OutputExistsError(RuntimeError):
+    """The output directory exists and is not empty."""
+
+
+@dataclass
+class RunOptions:
+    """Settings of a run (defaults are flowmotion's; see docs/pipeline.md)."""
+
+    flow: str = DEFAULT_FLOW
+    regions: str = "4x4"
+    masks: Optional[list] = None
+    max_samples: int = 2000
+    threshold_px: float = 2.0
+    fb_threshold_px: float = 1.0
+    start: int = 0
+    end: Optional[int] = None
+    stride: int = 1
+    resize: Optional[tuple] = None
+    fps: Optional[float] = None
+    timestamps: Optional[list] = None
+    speed: Optional[float] = None  # m/s; None: unit speed (up to scale)
+    plane_distance: Optional[float] = None  # m, perpendicular distance to the dominant plane
+    gt: Optional[str] = None  # TUM ground truth, one line per input frame
+    recording: bool = True
+    image_every: Optional[int] = None  # log every n-th frame image (default: decimate long inputs)
+    overwrite: bool = False
+    rescale_camera: bool = False
+    seed: int = 0
+
+
+@dataclass
+class RunResult:
+    out_dir: Path
+    summary: dict
+    files: dict = field(default_factory=dict)
+
+
+def ground_truth_rates(path, frames: list[int], times: list[float]) -> dict:
+    """Camera angular velocity (rad/s, camera axes) and translation direction per frame pair
+    from a TUM ground truth whose line k is frame k: ``rotvec(R_k^T R_k+1) / dt`` and
+    ``R_k^T (t_k+1 - t_k)``."""
+    rows = read_tum(path)
+    out = {}
+    for a, b, ta, tb in zip(frames[:-1], frames[1:], times[:-1], times[1:]):
+        if b >= len(rows):
+            break
+        Ra, Rb = rotation_from_quaternion(rows[a, 4:8]), rotation_from_quaternion(rows[b, 4:8])
+        d = Ra.T @ (rows[b, 1:4] - rows[a, 1:4])
+        n = np.linalg.norm(d)
+        out[a] = (log_so3(Ra.T @ Rb) / (tb - ta), d / n if n > 0 else np.full(3, np.nan))
+    return out
+
+
+def _prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise OutputExistsError(f"output path {out_dir} exists and is not a directory")
+        if any(out_dir.iterdir()) and not overwrite:
+            raise OutputExistsError(f"output directory {out_dir} is not empty (use --overwrite)")
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+
+def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = None,
+        progress: Optional[Callable[[int, Optional[int]], None]] = None,
+        notice: Optional[Callable[[str], None]] = None) -> RunResult:
+    """Estimate camera motion for every frame pair of a video or image sequence.
+
+    Parameters
+    ----------
+    input_path : str or Path
+        Video file, image folder or glob.
+    out_dir : str or Path
+        Output directory (created; refused if not empty unless ``options.overwrite``).
+    camera : Camera
+        Intrinsics of the input (before ``options.resize``).
+    options : RunOptions
+    progress : callable(done, total), optional
+    notice : callable(str), optional
+        Receives warnings meant for the user (also stored in summary.json).
+
+    Returns
+    -------
+    RunResult with the summary (as in summary.json) and the written files.
+
+    Raises
+    ------
+    SourceError, CameraError, OutputExistsError, ValueError
+        Bad input; nothing but the output directory has been written.
+    """
+    opts = options or RunOptions()
+    out_dir = Path(out_dir)
+    notices: list[str] = []
+
+    def warn(msg: str) -> None:
+        notices.append(msg)
+        if notice:
+            notice(msg)
+
+    info, frames = open_source(input_path, fps=opts.fps or camera.fps, start=opts.start, end=opts.end,
+                               stride=opts.stride, resize=opts.resize, timestamps=opts.timestamps)
+    source_size = (info.width, info.height)
+    if opts.resize is None and (camera.width, camera.height) != source_size:
+        if not opts.rescale_camera:
+            raise CameraError(f"camera is {camera.width}x{camera.height} but the input is "
+                              f"{source_size[0]}x{source_size[1]} (pass --rescale-camera to scale the intrinsics)")
+        warn(f"camera intrinsics rescaled from {camera.width}x{camera.height} to {source_size[0]}x{source_size[1]}")
+        camera = camera.rescaled(*source_size)
+    elif opts.resize is not None:
+        camera = camera.rescaled(*opts.resize)
+    if camera.assumed:
+        warn(f"no camera given: {camera.source} (f = {camera.focal_px:.1f} px); angles and headings are "
+             f"only as good as that guess")
+    if opts.masks:
+        regions = regions_from_masks(opts.masks)
+    else:
+        regions = grid_regions(opts.regions, info.width, info.height)
+    flow = FlowEstimator(opts.flow, max_samples=opts.max_samples, fb_threshold=opts.fb_threshold_px, seed=opts.seed)
+    _prepare_out_dir(out_dir, opts.overwrite)
+
+    files = {"motion": out_dir / "motion.csv", "trajectory": out_dir / "trajectory.tum",
+             "regions": out_dir / "regions.csv", "summary": out_dir / "summary.json"}
+    if opts.recording:
+        files["recording"] = out_dir / "recording.rrd"
+    scale_policy = ("speed" if opts.speed else "plane_distance" if opts.plane_distance else "unit")
+    summary = {
+        "flowmotion": __version__,
+        "versions": _versions(),
+        "input": {**info.to_dict(), "start": opts.start, "end": opts.end, "stride": opts.stride},
+        "camera": camera.to_dict(),
+        "settings": {k: v for k, v in asdict(opts).items() if k not in ("masks", "timestamps")},
+        "scale": {"policy": scale_policy,
+                  "meaning": {"unit": "translation up to scale: unit speed (1 per second)",
+                              "speed": f"metres, at {opts.speed} m/s",
+                              "plane_distance": f"metres, from the dominant plane at {opts.plane_distance} m"}[scale_policy]},
+        "notices": notices,
+        "status": "running",
+        "frames_processed": 0,
+        "counts": {},
+        "timings_s": {},
+        "files": {k: str(v) for k, v in files.items()},
+    }
+    write_json_atomic(files["summary"], summary)
+    motion_w = CsvWriter(files["motion"], MOTION_COLUMNS)
+    regions_w = CsvWriter(files["regions"], REGION_COLUMNS)
+    tum_w = TumWriter(files["trajectory"], "t tx ty tz qx qy qz qw: camera-to-world, world = first camera, "
+                                           f"OpenCV axes; scale: {summary['scale']['meaning']}")
+    recorder = None
+    timings = {k: 0.0 for k in ("decode", "flow", "egomotion", "regions", "write", "recording")}
+    counts: dict = {}
+    gt = None
+    end_status = "error"
+    error_message = None
+    n_total = None
+    if info.n_frames:
+        stop = info.n_frames if opts.end is None else min(opts.end, info.n_frames)
+        n_total = max(0, (stop - opts.start + opts.stride - 1) // opts.stride)
+    try:
+        if opts.recording:
+            from .io.recording import RecordingWriter
+
+            every = opts.image_every or max(1, (n_total or 0) // 300)
+            recorder = RecordingWriter(files["recording"], camera,
+                                       video_path=str(input_path) if info.kind == "video" else None,
+                                       codec=info.codec if (opts.resize is None and opts.start == 0
+                                                             and opts.stride == 1) else None,
+                                       image_every=every)
+            for msg in notices:
+                recorder.log_text(msg, "WARN")
+        R_wc, t_wc = np.eye(3), np.zeros(3)
+        prev = None
+        speed = opts.speed if opts.speed else (1.0 if not opts.plane_distance else np.nan)
+        last_normal = None
+        position = 0
+        frame_ids, frame_times = [], []
+        t0 = time.perf_counter()
+        for frame in frames:
+            timings["decode"] += time.perf_counter() - t0
+            frame_ids.append(frame.index)
+            frame_times.append(frame.time)
+            if prev is None:
+                tum_w.write(frame.time, t_wc, quaternion_xyzw(R_wc))
+                if recorder:
+                    t1 = time.perf_counter()
+                    recorder.set_frame(frame.index, frame.time)
+                    recorder.log_image(frame.index, position, frame.gray)
+                    recorder.log_motion(np.full(3, np.nan), np.full(3, np.nan), np.nan, np.nan, "start", R_wc, t_wc)
+                    timings["recording"] += time.perf_counter() - t1
+                prev = frame
+                position += 1
+                if progress:
+                    progress(0, n_total)
+                t0 = time.perf_counter()
+                continue
+            dt = frame.time - prev.time
+            if not dt > 0:
+                raise SourceError(f"frame {frame.index}: time does not increase ({prev.time} -> {frame.time})")
+            t1 = time.perf_counter()
+            samples = flow(prev.gray, frame.gray)
+            timings["flow"] += time.perf_counter() - t1
+            t1 = time.perf_counter()
+            x1 = camera.normalize(samples.points)
+            x2 = camera.normalize(samples.points + samples.displacement)
+            u = (x2 - x1) / dt
+            if len(x1) >= 8:
+                est = estimate_egomotion(x1, u, dt=dt, weights=samples.weights, focal_px=camera.focal_px,
+                                         threshold_px=opts.threshold_px, seed=opts.seed + frame.index)
+            else:
+                from .core.egomotion import _failure
+
+                est = _failure("degenerate", len(x1), "estimate_egomotion",
+                               f"only {len(x1)} flow samples (texture? exposure?)")
+            if est.status == "planar" and est.alternatives:
+                est, last_normal = _resolve_planar(est, last_normal, dt)
+            elif est.status == "planar":
+                last_normal = est.diagnostics.get("plane_normal")
+            timings["egomotion"] += time.perf_counter() - t1
+            if opts.plane_distance and est.status == "planar":
+                p, q = est.diagnostics.get("plane_gradient", (np.nan, np.nan))
+                r = opts.plane_distance * np.sqrt(1 + p * p + q * q)
+                speed = float(est.diagnostics.get("speed_over_depth", np.nan) * r)
+            t1 = time.perf_counter()
+            region_results = analyse_regions(regions, samples.points, x1, u, samples.weights, dt, camera.focal_px)
+            timings["regions"] += time.perf_counter() - t1
+            omega = est.omega if est.ok else np.full(3, np.nan)
+            R_wc, t_wc = integrate_step(R_wc, t_wc, omega, est.v, dt, speed)
+            quat = quaternion_xyzw(R_wc)
+            n_in = int(est.inliers.sum()) if est.inliers is not None else 0
+            inlier_ratio = n_in / len(x1) if len(x1) else np.nan
+            sigma = est.covariance[:3, :3].diagonal() ** 0.5 if est.covariance is not None else np.full(3, np.nan)
+            row = {"frame": prev.index, "t": prev.time, "dt": dt, "wx": omega[0], "wy": omega[1], "wz": omega[2],
+                   "vx": est.v[0], "vy": est.v[1], "vz": est.v[2], "px": t_wc[0], "py": t_wc[1], "pz": t_wc[2],
+                   "qx": quat[0], "qy": quat[1], "qz": quat[2], "qw": quat[3], "status": est.status,
+                   "inlier_ratio": inlier_ratio, "residual_px": est.residual_rms * camera.focal_px * dt,
+                   "n_samples": len(x1), "wx_sigma": sigma[0], "wy_sigma": sigma[1], "wz_sigma": sigma[2],
+                   "model": est.diagnostics.get("model", ""), "n_inliers": n_in,
+                   "sigma_px": est.diagnostics.get("sigma", np.nan) * camera.focal_px * dt, "speed": speed,
+                   "planar_alternatives": len(est.alternatives)}
+            t1 = time.perf_counter()
+            motion_w.write(row)
+            for rr_ in region_results:
+                regions_w.write(rr_.row(prev.index, prev.time))
+            tum_w.write(frame.time, t_wc, quat)
+            timings["write"] += time.perf_counter() - t1
+            counts[est.status] = counts.get(est.status, 0) + 1
+            if recorder:
+                t1 = time.perf_counter()
+                if gt is None and opts.gt:
+                    gt = read_tum(opts.gt)
+                omega_gt = None
+                if gt is not None and frame.index < len(gt):
+                    Ra = rotation_from_quaternion(gt[prev.index, 4:8])
+                    Rb = rotation_from_quaternion(gt[frame.index, 4:8])
+                    omega_gt = log_so3(Ra.T @ Rb) / dt
+                recorder.set_frame(prev.index, prev.time)
+                recorder.log_flow(samples.points, samples.displacement, est.inliers)
+                recorder.log_regions(region_results, residual_scale_px=2.0)
+                recorder.log_motion(omega, est.v, inlier_ratio, row["residual_px"], est.status, R_wc, t_wc, omega_gt)
+                recorder.set_frame(frame.index, frame.time)
+                recorder.log_image(frame.index, position, frame.gray)
+                timings["recording"] += time.perf_counter() - t1
+            prev = frame
+            position += 1
+            summary["frames_processed"] = position - 1
+            if progress:
+                progress(position - 1, n_total)
+            t0 = time.perf_counter()
+        if position < 2:
+            raise SourceError(f"{input_path}: fewer than two frames in the selected range")
+        end_status = "completed"
+    except KeyboardInterrupt:
+        end_status = "interrupted"
+        raise
+    except Exception as exc:  # noqa: BLE001 - recorded, then re-raised
+        error_message = f"{type(exc).__name__}: {exc}"
+        raise
+    finally:
+        for w in (motion_w, regions_w, tum_w):
+            w.close()
+        if recorder is not None:
+            recorder.close()
+        summary["status"] = end_status
+        if error_message:
+            summary["error"] = error_message
+        summary["counts"] = counts
+        summary["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
+        n = summary["frames_processed"]
+        summary["fps"] = n / max(sum(timings.values()), 1e-9) if n else 0.0
+        write_json_atomic(files["summary"], summary)
+    return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})
+
+
+def _resolve_planar(est, last_normal, dt):
+    """Pick, of the two planar solutions, the one whose plane agrees with the last frame's."""
+    candidates = [est, *est.alternatives]
+    if last_normal is None:
+        chosen = candidates[0]
+    else:
+        def angle(c):
+            R = _rotation(c.omega, dt)
+            n_pred = R.T @ last_normal  # the plane's normal in the new camera frame
+            n = c.diagnostics.get("plane_normal")
+            return -abs(float(n @ n_pred)) if n is not None else 0.0
+        chosen = min(candidates, key=angle)
+    from dataclasses import replace
+
+    others = tuple(c for c in candidates if c is not chosen)
+    chosen = replace(chosen, alternatives=tuple(replace(o, alternatives=()) for o in others))
+    return chosen, chosen.diagnostics.get("plane_normal")
+
+
+def _rotation(omega, dt):
+    from .core.lie import exp_so3
+
+    return exp_so3(np.nan_to_num(omega) * dt)
+
+
+def _versions() -> dict:
+    import cv2
+    import scipy
+
+    out = {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+           "opencv": cv2.__version__}
+    try:
+        import rerun
+
+        out["rerun"] = rerun.__version__
+    except ImportError:  # pragma: no cover
+        pass
+    return out
