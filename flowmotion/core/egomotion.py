@@ -564,7 +564,7 @@ def _robust_cost(r, w, sigma):
 
 
 # --------------------------------------------------------------------------- RANSAC
-def _ransac(q, u, weights, threshold, perspective, rng, confidence, max_hypotheses, score_samples=160):
+def _ransac(q, u, weights, threshold, perspective, rng, confidence, max_hypotheses, score_samples=128):
     """MSAC over 8-flow linear hypotheses, vectorised by batches; returns the best (omega, v)."""
     n = len(q)
     p = weights / weights.sum()
@@ -749,11 +749,11 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
         # each refined on a subsample, before refining the winner on all flows.
         cand = used & (np.abs(r) <= max(3 * sigma, thr))
         idx = np.flatnonzero(cand if cand.sum() >= MIN_GENERAL_SAMPLES else used)
-        if len(idx) > 200:
-            idx = rng.choice(idx, 200, replace=False)
+        if len(idx) > 150:
+            idx = rng.choice(idx, 150, replace=False)
         qs, us, ws = q[idx], u[idx], w[idx]
         # Diagnostics of the linear system (singular values; eigenvalues of s) on that subsample.
-        sv, lam = _linear_solve(essential_design(qs, us) * np.sqrt(ws)[:, None])[2:4]
+        sv, lam = _linear_solve(essential_design(qs[:100], us[:100]) * np.sqrt(ws[:100])[:, None])[2:4]
         omega, v, r_s, _, _ = _refine(qs, us, omega, v, ws, perspective, iterations=8, robust_scale=sigma,
                                       loss="mixture", outlier_span=span)
         # A start in the wrong basin puts many points behind the camera (either sign of v);
@@ -782,7 +782,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
     inliers = used & (np.abs(r) <= tau)
     if inliers.sum() < MIN_GENERAL_SAMPLES:
         return _failure("failed", n, method, "fewer than 8 flows agree with any motion")
-    omega, v, r, J, B = _refine(q, u, omega, v, w, perspective, iterations=3 if n > 200 else 12,
+    omega, v, r, J, B = _refine(q, u, omega, v, w, perspective, iterations=3 if n > 150 else 12,
                                 robust_scale=sigma, loss="mixture", outlier_span=span)
     inliers = used & (np.abs(r) <= tau)
     wi = w * inliers
@@ -822,8 +822,11 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
     # General motion: an outlier can hide along its epipolar line, but then it implies a
     # random depth, half the time a negative one. Drop those and re-fit.
     front = inliers & (depth > 0)
-    if MIN_GENERAL_SAMPLES <= front.sum() < inliers.sum():
-        omega, v, r, J, B = _refine(q, u, omega, v, w * (used & (depth > 0)), perspective, iterations=3 if n > 200 else 10,
+    if MIN_GENERAL_SAMPLES <= front.sum() and inliers.sum() - front.sum() <= 0.01 * inliers.sum():
+        inliers = front  # a few noisy far points: drop them, the fit stands
+        diagnostics["n_inliers"] = int(inliers.sum())
+    elif MIN_GENERAL_SAMPLES <= front.sum() < inliers.sum():
+        omega, v, r, J, B = _refine(q, u, omega, v, w * (used & (depth > 0)), perspective, iterations=3 if n > 150 else 10,
                                     robust_scale=sigma, loss="mixture", outlier_span=span)
         inliers = front & (np.abs(r) <= tau)
         wi = w * inliers
