@@ -1,45 +1,273 @@
-"""The ``flowmotion`` command: a thin layer over the library API.
+"""The ``flowmotion`` command: a thin layer over the library API (flowmotion.pipeline.run).
 
-Exit codes (docs/cli.md): 0 success, 1 runtime failure, 2 bad usage or bad input.
+Exit codes (docs/cli.md):
+  0  success
+  1  unexpected failure (a bug: rerun with --verbose for the traceback)
+  2  bad usage or bad option values
+  3  input cannot be read (video, images, camera or ground-truth file)
+  4  output directory exists and is not empty (use --overwrite)
+  130 interrupted (outputs written so far are valid)
 """
 
 from __future__ import annotations
 
 import json
 import platform
-from typing import Annotated
+import re
+import sys
+import traceback
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
 
 import flowmotion
+from flowmotion.flow import DEFAULT_FLOW, FLOW_METHODS
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INPUT, EXIT_OUTPUT, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
 
 app = typer.Typer(
     name="flowmotion",
-    help="Camera motion (angular velocity and heading) from optical flow.",
+    help="Camera motion (angular velocity and heading) from optical flow. Exit codes: 0 ok, 1 failure, "
+         "2 bad usage, 3 unreadable input, 4 output not empty, 130 interrupted.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
 )
 
 
+def _err(message: str) -> None:
+    typer.echo(f"flowmotion: {message}", err=True)
+
+
+def _fail(code: int, message: str, verbose: bool = False) -> None:
+    if verbose:
+        traceback.print_exc()
+    _err(message)
+    raise typer.Exit(code=code)
+
+
+def _parse_size(text: Optional[str], name: str) -> Optional[tuple[int, int]]:
+    if text is None:
+        return None
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m or int(m.group(1)) < 8 or int(m.group(2)) < 8:
+        _fail(EXIT_USAGE, f"{name} must look like WIDTHxHEIGHT (e.g. 640x480), got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def _read_times(path: Path) -> list[float]:
+    times = []
+    for line in path.read_text().splitlines():
+        parts = line.replace(",", " ").split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        times.append(float(parts[-1] if len(parts) > 1 else parts[0]))
+    return times
+
+
+@app.command()
+def run(
+    input: Annotated[Path, typer.Argument(help="Video file, image folder or glob ('frames/*.png').")],
+    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", help="Camera JSON (K, dist, width, height, fps) or OpenCV YAML/XML.")] = None,
+    fx: Annotated[Optional[float], typer.Option(help="Focal length x, pixels (instead of --camera).")] = None,
+    fy: Annotated[Optional[float], typer.Option(help="Focal length y, pixels (default: fx).")] = None,
+    cx: Annotated[Optional[float], typer.Option(help="Principal point x, pixels (default: image centre).")] = None,
+    cy: Annotated[Optional[float], typer.Option(help="Principal point y, pixels (default: image centre).")] = None,
+    dist: Annotated[Optional[str], typer.Option(help="Distortion k1,k2,p1,p2[,k3...] (OpenCV order), with --fx.")] = None,
+    hfov: Annotated[float, typer.Option(help="Horizontal field of view (deg) assumed when no camera is given.")] = 60.0,
+    rescale_camera: Annotated[bool, typer.Option(help="Scale the intrinsics when their size differs from the input's.")] = False,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output directory (default: <input stem>.flowmotion).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Write into a non-empty output directory.")] = False,
+    fps: Annotated[Optional[float], typer.Option(help="Frame rate (required for image sequences without a camera fps).")] = None,
+    timestamps: Annotated[Optional[Path], typer.Option(help="File with one time (s) per input frame (last column).")] = None,
+    start: Annotated[int, typer.Option(min=0, help="First frame (input numbering).")] = 0,
+    end: Annotated[Optional[int], typer.Option(min=1, help="Stop before this frame.")] = None,
+    stride: Annotated[int, typer.Option(min=1, help="Use every n-th frame.")] = 1,
+    resize: Annotated[Optional[str], typer.Option(help="Process at WIDTHxHEIGHT (intrinsics are scaled).")] = None,
+    flow: Annotated[str, typer.Option(help="Flow method: " + ", ".join(FLOW_METHODS))] = DEFAULT_FLOW,
+    regions: Annotated[str, typer.Option(help="Region grid COLSxROWS for the planar analysis.")] = "4x4",
+    mask: Annotated[Optional[list[Path]], typer.Option(help="Region mask image (non-zero = inside); repeat for several.")] = None,
+    samples: Annotated[int, typer.Option(min=16, help="Flow samples per frame pair.")] = 2000,
+    threshold_px: Annotated[float, typer.Option(min=0.05, help="RANSAC inlier threshold, pixels.")] = 2.0,
+    speed: Annotated[Optional[float], typer.Option(min=0.0, help="Camera speed (m/s) for a metric trajectory.")] = None,
+    plane_distance: Annotated[Optional[float], typer.Option(min=0.0, help="Distance (m) to the dominant plane (e.g. height over ground) for metric scale.")] = None,
+    gt: Annotated[Optional[Path], typer.Option(help="Ground-truth TUM poses (line k = frame k), shown beside the estimates.")] = None,
+    no_recording: Annotated[bool, typer.Option("--no-recording", help="Skip recording.rrd.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or notices.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Tracebacks on errors.")] = False,
+) -> None:
+    """Estimate camera omega and heading for every frame pair; write motion.csv, trajectory.tum,
+    regions.csv, recording.rrd and summary.json."""
+    from flowmotion.io.camera import CameraError, assumed_camera, camera_from_flags, load_camera
+    from flowmotion.io.video import SourceError, probe_source
+    from flowmotion.pipeline import OutputExistsError, RunOptions
+    from flowmotion.pipeline import run as run_pipeline
+
+    if flow not in FLOW_METHODS:
+        _fail(EXIT_USAGE, f"unknown --flow {flow!r}; choose from {', '.join(FLOW_METHODS)}")
+    resize_wh = _parse_size(resize, "--resize")
+    if speed and plane_distance:
+        _fail(EXIT_USAGE, "give --speed or --plane-distance, not both")
+    try:
+        info = probe_source(input, fps)
+        if camera is not None:
+            if fx is not None:
+                _fail(EXIT_USAGE, "give --camera or --fx/--fy/--cx/--cy, not both")
+            cam = load_camera(camera)
+        elif fx is not None:
+            coeffs = [float(v) for v in dist.split(",")] if dist else None
+            cam = camera_from_flags(fx, fy, info.width / 2 - 0.5 if cx is None else cx,
+                                    info.height / 2 - 0.5 if cy is None else cy, coeffs, info.width, info.height)
+        else:
+            cam = assumed_camera(info.width, info.height, hfov)
+        times = _read_times(timestamps) if timestamps else None
+        masks = None
+        if mask:
+            import cv2
+
+            masks = []
+            for m in mask:
+                img = cv2.imread(str(m), cv2.IMREAD_GRAYSCALE)
+                if img is None:
+                    raise SourceError(f"cannot read mask {m}")
+                size = resize_wh or (info.width, info.height)
+                if (img.shape[1], img.shape[0]) != size:
+                    img = cv2.resize(img, size, interpolation=cv2.INTER_NEAREST)
+                masks.append(img > 0)
+        if gt is not None and not gt.is_file():
+            raise SourceError(f"ground truth not found: {gt}")
+    except (SourceError, CameraError) as exc:
+        _fail(EXIT_INPUT, str(exc), verbose)
+    except ValueError as exc:
+        _fail(EXIT_USAGE, str(exc), verbose)
+    out_dir = out or Path(f"{Path(str(input).rstrip('/*')).stem or 'input'}.flowmotion")
+    options = RunOptions(flow=flow, regions=regions, masks=masks, max_samples=samples, threshold_px=threshold_px,
+                         start=start, end=end, stride=stride, resize=resize_wh, fps=fps, timestamps=times,
+                         speed=speed, plane_distance=plane_distance, gt=str(gt) if gt else None,
+                         recording=not no_recording, overwrite=overwrite, rescale_camera=rescale_camera)
+    if cam.assumed:
+        _err(f"WARNING: no camera given; assuming a {hfov:g} deg horizontal field of view "
+             f"(f = {cam.focal_px:.1f} px). Pass --camera or --fx for meaningful angles.")
+
+    notices = (lambda msg: None) if quiet else (lambda msg: _err(f"note: {msg}"))
+    progress_cm = None
+    progress_cb = None
+    if not quiet and sys.stderr.isatty():
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        progress_cm = Progress(TextColumn("frames"), BarColumn(), MofNCompleteColumn(),
+                               TextColumn("{task.fields[fps]:.1f} fps"), TimeRemainingColumn(),
+                               console=Console(stderr=True), transient=True)
+        task = progress_cm.add_task("run", total=None, fps=0.0)
+        import time as _time
+
+        t_begin = _time.perf_counter()
+
+        def progress_cb(done, total):
+            elapsed = _time.perf_counter() - t_begin
+            progress_cm.update(task, completed=done, total=total, fps=done / elapsed if elapsed > 0 else 0.0)
+    try:
+        if progress_cm:
+            with progress_cm:
+                result = run_pipeline(input, out_dir, cam, options, progress=progress_cb, notice=notices)
+        else:
+            result = run_pipeline(input, out_dir, cam, options, notice=notices)
+    except KeyboardInterrupt:
+        _fail(EXIT_INTERRUPTED, f"interrupted; outputs so far are in {out_dir}")
+    except OutputExistsError as exc:
+        _fail(EXIT_OUTPUT, str(exc), verbose)
+    except (SourceError, CameraError) as exc:
+        _fail(EXIT_INPUT, str(exc), verbose)
+    except ValueError as exc:
+        _fail(EXIT_USAGE, str(exc), verbose)
+    except Exception as exc:  # noqa: BLE001
+        _fail(EXIT_FAILURE, f"{type(exc).__name__}: {exc} (outputs so far in {out_dir}; --verbose for details)", verbose)
+    s = result.summary
+    if not quiet:
+        counts = ", ".join(f"{k} {v}" for k, v in sorted(s["counts"].items()))
+        typer.echo(f"{s['frames_processed']} frame pairs ({counts}) at {s['fps']:.1f} fps -> {result.out_dir}")
+
+
+@app.command()
+def synth(
+    scene: Annotated[str, typer.Argument(help="Scene: corridor, pan, fast_turn, drone, moving_object.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output directory (../shared/data layout).")],
+    frames: Annotated[int, typer.Option(min=2, help="Number of frames.")] = 60,
+    size: Annotated[str, typer.Option(help="WIDTHxHEIGHT.")] = "320x240",
+    fps: Annotated[float, typer.Option(min=1.0, help="Frame rate.")] = 30.0,
+    hfov: Annotated[float, typer.Option(min=10.0, max=150.0, help="Horizontal field of view, degrees.")] = 70.0,
+    codec: Annotated[str, typer.Option(help="ffv1 (.mkv, lossless), vp9 (.mp4, small, plays in Rerun), mjpg (.avi).")] = "ffv1",
+    overwrite: Annotated[bool, typer.Option(help="Write into a non-empty directory.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+) -> None:
+    """Render a textured piecewise-planar world with a known camera path: video, groundtruth.tum, camera.json."""
+    from flowmotion.synth import SCENES, render_scene, write_scene
+
+    if scene not in SCENES:
+        _fail(EXIT_USAGE, f"unknown scene {scene!r}; choose from {', '.join(SCENES)}")
+    if codec not in ("ffv1", "vp9", "mjpg"):
+        _fail(EXIT_USAGE, "codec must be ffv1, vp9 or mjpg")
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        _fail(EXIT_OUTPUT, f"output directory {out} is not empty (use --overwrite)")
+    w, h = _parse_size(size, "--size")
+    clip = render_scene(scene, n_frames=frames, width=w, height=h, fps=fps, hfov_deg=hfov)
+    try:
+        paths = write_scene(clip, out, codec=codec)
+    except RuntimeError as exc:
+        _fail(EXIT_FAILURE, str(exc))
+    if not quiet:
+        typer.echo(f"{scene}: {frames} frames {w}x{h} -> {paths['video']}")
+
+
+@app.command()
+def info(
+    input: Annotated[Path, typer.Argument(help="Video file, image folder or glob.")],
+    fps: Annotated[Optional[float], typer.Option(help="Frame rate for image sequences.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """What flowmotion sees in a video: size, frame rate, frames, codec."""
+    from flowmotion.io.video import SourceError, probe_source
+
+    try:
+        meta = probe_source(input, fps)
+    except SourceError as exc:
+        _fail(EXIT_INPUT, str(exc))
+    data = meta.to_dict()
+    if as_json:
+        typer.echo(json.dumps(data))
+        return
+    for key in ("path", "kind", "width", "height", "fps", "n_frames", "codec", "duration"):
+        typer.echo(f"{key:9s} {data[key]}")
+
+
 @app.command()
 def version(
     as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
 ) -> None:
-    """Print flowmotion's version and the versions of its numerical dependencies."""
+    """Print flowmotion's version and the versions of its dependencies."""
     import numpy
     import scipy
 
-    info = {
-        "flowmotion": flowmotion.__version__,
-        "python": platform.python_version(),
-        "numpy": numpy.__version__,
-        "scipy": scipy.__version__,
-    }
+    data = {"flowmotion": flowmotion.__version__, "python": platform.python_version(), "numpy": numpy.__version__,
+            "scipy": scipy.__version__}
+    try:
+        import cv2
+
+        data["opencv"] = cv2.__version__
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        import rerun
+
+        data["rerun"] = rerun.__version__
+    except ImportError:  # pragma: no cover
+        pass
     if as_json:
-        typer.echo(json.dumps(info))
+        typer.echo(json.dumps(data))
     else:
-        for key, value in info.items():
+        for key, value in data.items():
             typer.echo(f"{key:11s} {value}")
 
 

@@ -9,4 +9,7 @@ from . import core
 from .core import *  # noqa: F401,F403
 
 __version__ = "0.1.0"
-__all__ = list(core.__all__)
+
+from .pipeline import RunOptions, RunResult, run  # noqa: E402  (needs __version__)
+
+__all__ = list(core.__all__) + ["RunOptions", "RunResult", "run"]

@@ -1,0 +1,170 @@
+"""End-to-end: synthetic clips through flowmotion.run, every output checked against ground truth."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+import flowmotion as fm
+from flowmotion.io.camera import CameraError, load_camera
+from flowmotion.io.writers import MOTION_COLUMNS, read_tum
+from flowmotion.pipeline import OutputExistsError, RunOptions, ground_truth_rates
+from flowmotion.regions import REGION_COLUMNS
+
+
+def read_csv(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def errors_against_gt(rows, paths, clip):
+    gt = ground_truth_rates(paths["groundtruth"], list(range(len(clip.times))), list(clip.times))
+    ew, ev = [], []
+    for r in rows:
+        k = int(r["frame"])
+        w = np.array([float(r[c]) for c in ("wx", "wy", "wz")])
+        v = np.array([float(r[c]) for c in ("vx", "vy", "vz")])
+        wg, vg = gt[k]
+        ew.append(np.degrees(np.linalg.norm(w - wg)) * float(r["dt"]))
+        if np.all(np.isfinite(v)) and np.all(np.isfinite(vg)):
+            ev.append(np.degrees(np.arccos(np.clip(v @ vg, -1, 1))))
+    return np.array(ew), np.array(ev)
+
+
+def test_corridor_end_to_end_all_outputs(synth_clips, tmp_path):
+    paths, clip = synth_clips["corridor"], synth_clips["corridor"]["clip"]
+    out = tmp_path / "run"
+    result = fm.run(paths["video"], out, load_camera(paths["camera"]), RunOptions(gt=paths["groundtruth"]))
+    n_pairs = len(clip.frames) - 1
+    # motion.csv: required columns first, in order; one row per frame pair.
+    with open(out / "motion.csv") as fh:
+        header = fh.readline().strip().split(",")
+    assert header[:20] == MOTION_COLUMNS[:20] == ["frame", "t", "dt", "wx", "wy", "wz", "vx", "vy", "vz", "px", "py",
+                                                  "pz", "qx", "qy", "qz", "qw", "status", "inlier_ratio",
+                                                  "residual_px", "n_samples"]
+    rows = read_csv(out / "motion.csv")
+    assert len(rows) == n_pairs and [int(r["frame"]) for r in rows] == list(range(n_pairs))
+    assert all(r["status"] == "ok" for r in rows)
+    ew, ev = errors_against_gt(rows, paths, clip)
+    assert np.median(ew) < 0.03 and ew.max() < 0.1  # degrees per frame
+    assert np.median(ev) < 3.0
+    for r in rows:
+        assert abs(float(r["dt"]) - 1 / 30) < 1e-9
+        q = np.array([float(r[c]) for c in ("qx", "qy", "qz", "qw")])
+        assert abs(np.linalg.norm(q) - 1) < 1e-9
+        assert 0.5 < float(r["inlier_ratio"]) <= 1.0 and float(r["residual_px"]) < 0.5
+    # trajectory.tum: first pose identity, one line per frame, matches motion.csv poses.
+    tum = read_tum(out / "trajectory.tum")
+    assert tum.shape == (len(clip.frames), 8)
+    np.testing.assert_allclose(tum[0, 1:], [0, 0, 0, 0, 0, 0, 1])
+    np.testing.assert_allclose(tum[1:, 1:4], [[float(r[c]) for c in ("px", "py", "pz")] for r in rows], atol=1e-9)
+    # The integrated orientation follows the ground truth's relative orientation.
+    gt = read_tum(paths["groundtruth"])
+    R0 = fm.core.trajectory.rotation_from_quaternion(gt[0, 4:])
+    Rn = fm.core.trajectory.rotation_from_quaternion(gt[-1, 4:])
+    Rest = fm.core.trajectory.rotation_from_quaternion(tum[-1, 4:])
+    drift = np.degrees(np.linalg.norm(fm.log_so3((R0.T @ Rn).T @ Rest)))
+    assert drift < 0.5
+    # regions.csv: 16 regions per frame pair, documented columns.
+    reg = read_csv(out / "regions.csv")
+    assert list(reg[0].keys()) == REGION_COLUMNS and len(reg) == 16 * n_pairs
+    ok = [r for r in reg if r["status"] == "ok"]
+    assert len(ok) > 0.8 * len(reg)
+    # Region vector parts contain the camera rotation (a = -omega + plane terms); tensor part is traceless.
+    for r in ok[:20]:
+        assert abs(float(r["b11"]) + float(r["b22"]) + float(r["b33"])) < 1e-9
+    # summary.json
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["counts"] == {"ok": n_pairs}
+    assert summary["frames_processed"] == n_pairs and summary["camera"]["assumed"] is False
+    assert set(summary["timings_s"]) >= {"flow", "egomotion", "regions", "write", "recording"}
+    assert result.summary["scale"]["policy"] == "unit"
+    # recording.rrd: read back, blueprint stored, series equal to motion.csv.
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(out / "recording.rrd"))
+    assert reader.recordings() and reader.blueprints()
+    entities = {}
+    for chunk in reader.stream().to_chunks():
+        entities.setdefault(str(chunk.entity_path), []).append(chunk)
+    for path in ("/camera/image/frame", "/camera/image/flow", "/camera/image/regions", "/world/trajectory",
+                 "/world/camera", "/series/omega/wx", "/series/omega/wx_gt", "/series/v/vz", "/log"):
+        assert path in entities, path
+    logged = []
+    for chunk in entities["/series/omega/wx"]:
+        batch = chunk.to_record_batch()
+        if "Scalars:scalars" in batch.schema.names:
+            frames = batch.column("frame").to_pylist()
+            values = batch.column("Scalars:scalars").to_pylist()
+            logged += [(f, v[0]) for f, v in zip(frames, values) if v]
+    logged = dict(logged)
+    for r in rows:
+        assert abs(logged[int(r["frame"])] - float(r["wx"])) < 1e-6
+
+
+def test_pure_rotation_clip(synth_clips, tmp_path):
+    paths, clip = synth_clips["pan"], synth_clips["pan"]["clip"]
+    fm.run(paths["video"], tmp_path / "pan", load_camera(paths["camera"]), RunOptions(recording=False))
+    rows = read_csv(tmp_path / "pan" / "motion.csv")
+    ew, _ = errors_against_gt(rows, paths, clip)
+    assert np.median(ew) < 0.02 and ew.max() < 0.05
+    # No translation: the trajectory stays (nearly) put only if v is unobservable or tiny.
+    assert all(r["status"] in ("ok", "pure_rotation") for r in rows)
+
+
+def test_drone_planar_scene_and_metric_scale(synth_clips, tmp_path):
+    paths, clip = synth_clips["drone"], synth_clips["drone"]["clip"]
+    fm.run(paths["video"], tmp_path / "drone", load_camera(paths["camera"]),
+           RunOptions(recording=False, plane_distance=20.0))
+    rows = read_csv(tmp_path / "drone" / "motion.csv")
+    assert sum(r["status"] == "planar" for r in rows) >= 0.8 * len(rows)
+    ew, ev = errors_against_gt(rows, paths, clip)
+    assert np.median(ew) < 0.05 and np.median(ev) < 3.0
+    # Height 20 m over the ground, 6 m/s: metric speed from Kanatani's translation over depth.
+    speeds = np.array([float(r["speed"]) for r in rows if r["status"] == "planar"])
+    assert abs(np.median(speeds) - 6.0) < 0.6
+
+
+def test_output_rules_and_interruption(synth_clips, tmp_path):
+    paths = synth_clips["corridor"]
+    cam = load_camera(paths["camera"])
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "something").write_text("x")
+    with pytest.raises(OutputExistsError):
+        fm.run(paths["video"], out, cam, RunOptions(recording=False))
+
+    def interrupt(done, total):
+        if done == 4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fm.run(paths["video"], tmp_path / "int", cam, RunOptions(recording=True), progress=interrupt)
+    summary = json.loads((tmp_path / "int" / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["frames_processed"] == 4
+    rows = read_csv(tmp_path / "int" / "motion.csv")
+    assert len(rows) == 4 and all(np.isfinite(float(r["wx"])) for r in rows)
+    assert read_tum(tmp_path / "int" / "trajectory.tum").shape == (5, 8)
+    from rerun.chunk import RrdReader
+
+    assert RrdReader(str(tmp_path / "int" / "recording.rrd")).recordings()
+
+
+def test_camera_size_mismatch_is_refused_unless_rescaled(synth_clips, tmp_path):
+    paths = synth_clips["pan"]
+    cam = load_camera(paths["camera"]).rescaled(640, 480)
+    with pytest.raises(CameraError, match="rescale"):
+        fm.run(paths["video"], tmp_path / "a", cam, RunOptions(recording=False))
+    res = fm.run(paths["video"], tmp_path / "b", cam, RunOptions(recording=False, rescale_camera=True))
+    assert res.summary["status"] == "completed" and any("rescaled" in n for n in res.summary["notices"])
+
+
+@pytest.mark.parametrize("method", ["lk", "dis-fast", "farneback"])
+def test_flow_methods(synth_clips, tmp_path, method):
+    paths, clip = synth_clips["corridor"], synth_clips["corridor"]["clip"]
+    fm.run(paths["video"], tmp_path / method, load_camera(paths["camera"]),
+           RunOptions(recording=False, flow=method, end=8))
+    rows = read_csv(tmp_path / method / "motion.csv")
+    ew, _ = errors_against_gt(rows, paths, clip)
+    assert len(rows) == 7 and np.median(ew) < 0.06
