@@ -108,7 +108,8 @@ def analyse_regions(regions: Sequence[Region], pixels: np.ndarray, x: np.ndarray
             out.append(RegionResult(region, "too_few", n, 0, np.full(8, np.nan), nan3, np.full((3, 3), np.nan),
                                     np.full(5, np.nan), np.nan, np.nan))
             continue
-        fit = fit_planar_flow(x[sel, 0], x[sel, 1], flow[sel, 0], flow[sel, 1], weights=weights[sel], robust="tukey")
+        fit = fit_planar_flow(x[sel, 0], x[sel, 1], flow[sel, 0], flow[sel, 1], weights=weights[sel], robust="tukey",
+                              max_iter=8, tol=1e-6)
         p = fit.params.as_array()
         if fit.ok:
             vec, ten, inv = vector_part(p), tensor_part(p), flow_invariants(p)

@@ -588,7 +588,9 @@ def _ransac(q, u, weights, threshold, perspective, rng, confidence, max_hypothes
             best = (cost[k], omega[k], v0[k])
             ratio = float(np.mean(r[k] ** 2 < thr2))
             ratio = min(max(ratio, 1e-3), 1 - 1e-9)
-            needed = int(np.ceil(np.log(1 - confidence) / np.log(1 - ratio ** MIN_GENERAL_SAMPLES)))
+            p_good = ratio ** MIN_GENERAL_SAMPLES
+            needed = (max_hypotheses if p_good < 1e-12
+                      else int(min(np.ceil(np.log(1 - confidence) / np.log1p(-p_good)), max_hypotheses)))
         done += batch
     return best[1], best[2], done
 

@@ -203,7 +203,7 @@ def fit_planar_flow(x, y, u, v, weights=None, f: float = 1.0, robust: Optional[s
     iterations = 0
     scale = np.nan
     if robust is not None:
-        schedule = (["huber"] * 5 if robust == "tukey" else []) + [robust] * max_iter
+        schedule = (["huber"] * 3 if robust == "tukey" else []) + [robust] * max_iter
         for kind in schedule:
             iterations += 1
             res = (G @ theta - b).reshape(n, 2)

@@ -1,0 +1,64 @@
+"""flowmotion run on the real sequences of ../shared/data (skipped where that folder is absent).
+
+Thresholds are what the current pipeline achieves with margin (docs/sequences.md); the
+accuracy targets of the accuracy issue are tracked by benchmarks/accuracy.py, not here.
+"""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+import flowmotion as fm
+from flowmotion.io.camera import load_camera
+from flowmotion.pipeline import RunOptions, ground_truth_rates
+
+
+def omega_errors(out, gt_path):
+    rows = list(csv.DictReader(open(out / "motion.csv")))
+    frames = [int(r["frame"]) for r in rows]
+    times = [float(r["t"]) for r in rows]
+    frames.append(frames[-1] + 1)
+    times.append(times[-1] + float(rows[-1]["dt"]))
+    gt = ground_truth_rates(gt_path, frames, times)
+    return np.array([np.degrees(np.linalg.norm(np.array([float(r[c]) for c in ("wx", "wy", "wz")]) - gt[int(r["frame"])][0]))
+                     * float(r["dt"]) for r in rows]), rows
+
+
+@pytest.mark.shared_data
+def test_tum_fr1_xyz(shared_data, tmp_path):
+    seq = shared_data / "tum_fr1_xyz"
+    fm.run(seq / "rgb", tmp_path / "tum", load_camera(seq / "camera.json"), RunOptions())
+    summary = json.loads((tmp_path / "tum" / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["frames_processed"] == 9
+    err, rows = omega_errors(tmp_path / "tum", seq / "groundtruth.tum")
+    assert np.median(err) < 0.4  # deg/frame; hand-held motion is 0.3-1.1 deg/frame
+    assert all(r["status"] in ("ok", "planar", "pure_rotation") for r in rows)
+
+
+@pytest.mark.shared_data
+def test_tartanair_factory_first_frames(shared_data, tmp_path):
+    seq = shared_data / "tartanair_factory"
+    fm.run(seq / "frames_000-099.mkv", tmp_path / "ta", load_camera(seq / "camera.json"),
+           RunOptions(end=25, recording=False))
+    err, rows = omega_errors(tmp_path / "ta", seq / "groundtruth.tum")
+    assert len(rows) == 24 and np.median(err) < 0.2
+
+
+@pytest.mark.shared_data
+def test_ecd_slider_with_frame_times(shared_data, tmp_path):
+    seq = shared_data / "ecd_slider_hdr_close"
+    times = [float(line.split()[-1]) for line in (seq / "frame_times.txt").read_text().splitlines()
+             if line.strip() and not line.startswith("#")]
+    fm.run(seq / "images", tmp_path / "ecd", load_camera(seq / "camera.json"),
+           RunOptions(timestamps=times, end=40, recording=False))
+    err, rows = omega_errors(tmp_path / "ecd", seq / "groundtruth.tum")
+    assert len(rows) == 39
+    # The time base is the file's: dt is the frame-time difference, not a nominal rate.
+    np.testing.assert_allclose([float(r["dt"]) for r in rows], np.diff(times[:40]), rtol=1e-9)
+    np.testing.assert_allclose([float(r["t"]) for r in rows], times[:39], rtol=1e-9)
+    assert np.all(np.isfinite(err))
+    # Accuracy on this pure-translation, nearly planar, dark sequence is the accuracy issue's
+    # planar-degeneracy test (docs/sequences.md); here: every pair gets an answer.
+    assert all(r["status"] in ("ok", "planar", "pure_rotation") for r in rows)
