@@ -242,6 +242,51 @@ def info(
         typer.echo(f"{key:9s} {data[key]}")
 
 
+@app.command("eval")
+def eval_(
+    run_dir: Annotated[Path, typer.Argument(help="A flowmotion run directory (with motion.csv).")],
+    gt: Annotated[Optional[Path], typer.Option(help="Ground-truth trajectory.")] = None,
+    gt_format: Annotated[str, typer.Option(help="tum, kitti or euroc.")] = "tum",
+    gyro: Annotated[Optional[Path], typer.Option(help="Gyroscope CSV: t, wx, wy, wz (s, rad/s).")] = None,
+    gyro_axes: Annotated[str, typer.Option(help="'auto' or camera-from-gyro axes like 'x,-y,z'.")] = "auto",
+    gyro_offset: Annotated[str, typer.Option(help="'auto' or seconds (gyro time = camera time - offset).")] = "auto",
+    match: Annotated[str, typer.Option(help="auto, index or timestamp.")] = "auto",
+    tolerance: Annotated[float, typer.Option(min=0.0, help="Timestamp matching tolerance, s.")] = 0.02,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+) -> None:
+    """Compare a run with ground truth and/or a gyroscope: eval.json, eval.md and plots in RUN_DIR."""
+    from flowmotion.evaluate import evaluate_run
+    from flowmotion.io.groundtruth import GT_FORMATS, GroundTruthError
+
+    if gt_format not in GT_FORMATS:
+        _fail(EXIT_USAGE, f"--gt-format must be one of {', '.join(GT_FORMATS)}")
+    if match not in ("auto", "index", "timestamp"):
+        _fail(EXIT_USAGE, "--match must be auto, index or timestamp")
+    offset = gyro_offset
+    if gyro_offset != "auto":
+        try:
+            offset = float(gyro_offset)
+        except ValueError:
+            _fail(EXIT_USAGE, f"--gyro-offset must be 'auto' or seconds, got {gyro_offset!r}")
+    try:
+        res = evaluate_run(run_dir, gt=str(gt) if gt else None, gt_format=gt_format, gyro=str(gyro) if gyro else None,
+                           gyro_axes=gyro_axes, gyro_offset=offset, match=match, tolerance=tolerance)
+    except GroundTruthError as exc:
+        _fail(EXIT_INPUT, str(exc), verbose)
+    except ValueError as exc:
+        _fail(EXIT_USAGE, str(exc), verbose)
+    if not quiet:
+        for ref in ("ground_truth", "gyroscope"):
+            if ref in res and "omega_error_deg_per_frame" in res[ref]:
+                st = res[ref]["omega_error_deg_per_frame"]["all"]
+                line = f"{ref.replace('_', ' ')}: omega error median {st['median']:.4f} deg/frame, RMS {st['rms']:.4f}"
+                if "direction_error_deg" in res[ref]:
+                    line += f"; heading median {res[ref]['direction_error_deg']['all']['median']:.2f} deg"
+                typer.echo(line)
+        typer.echo(f"-> {run_dir / 'eval.md'}")
+
+
 @app.command()
 def version(
     as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,

@@ -92,3 +92,19 @@ def test_image_folder_needs_a_time_base(tmp_path):
     assert json.loads(res.stdout)["n_frames"] == 3
     res = invoke("run", folder, "--fps", 10, "--out", tmp_path / "o2", "--no-recording", "-q")
     assert res.exit_code == 0, res.stderr
+
+
+def test_eval_command(tmp_path):
+    invoke("synth", "corridor", "--out", tmp_path / "sc", "--frames", 8, "--size", "160x120", "-q")
+    res = invoke("run", tmp_path / "sc" / "corridor.mkv", "--camera", tmp_path / "sc" / "camera.json",
+                 "--out", tmp_path / "r", "--no-recording", "-q")
+    assert res.exit_code == 0, res.stderr
+    res = invoke("eval", tmp_path / "r", "--gt", tmp_path / "sc" / "groundtruth.tum")
+    assert res.exit_code == 0, res.stderr
+    assert "omega error median" in res.stdout and (tmp_path / "r" / "eval.json").is_file()
+    res = invoke("eval", tmp_path / "r")
+    assert res.exit_code == 3 and "--gt" in res.stderr
+    res = invoke("eval", tmp_path / "r", "--gt", tmp_path / "missing.tum")
+    assert res.exit_code == 3 and "not found" in res.stderr
+    res = invoke("eval", tmp_path / "r", "--gt", tmp_path / "sc" / "groundtruth.tum", "--gt-format", "csv")
+    assert res.exit_code == 2

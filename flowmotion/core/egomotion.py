@@ -38,6 +38,7 @@ from .epipolar import (
     velocities_from_special_symmetric,
 )
 from .lie import exp_so3, hat, log_so3
+from .planar_fit import _design as _planar_design
 from .planar_fit import fit_planar_flow
 from .planar_motion import planar_motion_from_flow
 from .robust import MAD_GAUSS, m_estimator_weights
@@ -150,7 +151,7 @@ def _orient_by_depth(q, u, omega, v, weights=None):
     return (v, lam) if np.sum(w * np.sign(lam)) >= 0 else (-v, -lam)
 
 
-def egomotion_linear(x, u, projection: str = "perspective", weights=None, dt: Optional[float] = None) -> Egomotion:
+def egomotion_linear(x, u, projection: str = "perspective", weights=None) -> Egomotion:
     """Ma-Kosecka-Sastry four-step linear algorithm, eq. (49)-(67).
 
     Parameters
@@ -160,9 +161,6 @@ def egomotion_linear(x, u, projection: str = "perspective", weights=None, dt: Op
     projection : {"perspective", "spherical"}
     weights : array_like (N,), optional
         Row weights of the linear system (e.g. flow confidence).
-    dt : float, optional
-        If given, ``u * dt`` is a finite displacement; the rotation is still estimated to
-        first order (no correction: this is the plain algorithm).
 
     Returns
     -------
@@ -436,18 +434,7 @@ def _planar_residuals(q, u, w):
     xi, eta = xy[:, 0] / s, xy[:, 1] / s
     # The family is closed under this change of coordinates, so fit it there.
     n = len(q)
-    G = np.zeros((n, 2, 8))
-    G[:, 0, 0] = 1.0
-    G[:, 1, 1] = 1.0
-    G[:, 0, 2] = xi
-    G[:, 0, 3] = eta
-    G[:, 1, 4] = xi
-    G[:, 1, 5] = eta
-    G[:, 0, 6] = xi * xi
-    G[:, 0, 7] = xi * eta
-    G[:, 1, 6] = xi * eta
-    G[:, 1, 7] = eta * eta
-    G = G.reshape(2 * n, 8)
+    G = _planar_design(xi, eta)
     b = (u[:, :2] / s).reshape(-1)
     ww = np.repeat(w, 2)
     H = (G.T * ww) @ G

@@ -1,0 +1,242 @@
+"""Accuracy metrics against ground truth (pure numpy): per-pair rotation-rate and heading
+errors, relative pose error, absolute trajectory error after Sim(3) alignment (Umeyama),
+and gyroscope integration with axis-mapping and time-offset estimation.
+
+All angular velocities are the camera's, in camera axes, rad/s (docs/conventions.md).
+
+References
+----------
+S. Umeyama, "Least-squares estimation of transformation parameters between two point
+patterns", IEEE PAMI 13(4), 1991. J. Sturm et al., "A benchmark for the evaluation of
+RGB-D SLAM systems", IROS 2012 (RPE, ATE).
+"""
+
+from __future__ import annotations
+
+from itertools import permutations, product
+from typing import Optional
+
+import numpy as np
+
+from ._checks import as_float_array, check_last_dims
+from .lie import exp_so3, log_so3
+
+__all__ = [
+    "umeyama",
+    "absolute_trajectory_error",
+    "relative_pose_error",
+    "angle_between",
+    "error_statistics",
+    "rates_from_poses",
+    "integrate_gyro",
+    "AXIS_MAPPINGS",
+    "estimate_gyro_alignment",
+]
+
+
+def umeyama(source, target, with_scale: bool = True):
+    """Similarity ``target ~ s R source + t`` minimising the squared distances (Umeyama 1991).
+
+    Parameters
+    ----------
+    source, target : array_like (N, 3)
+    with_scale : bool
+        False gives the rigid (SE(3)) alignment, ``s = 1``.
+
+    Returns
+    -------
+    s : float, R : ndarray (3, 3) proper rotation, t : ndarray (3,)
+    """
+    X = check_last_dims(as_float_array(source, "source"), (3,), "source")
+    Y = check_last_dims(as_float_array(target, "target"), (3,), "target")
+    if X.shape != Y.shape or len(X) < 3:
+        raise ValueError("umeyama needs two (N, 3) point sets, N >= 3")
+    mx, my = X.mean(axis=0), Y.mean(axis=0)
+    Xc, Yc = X - mx, Y - my
+    cov = Yc.T @ Xc / len(X)
+    U, d, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1.0
+    R = U @ S @ Vt
+    var_x = np.mean(np.sum(Xc * Xc, axis=1))
+    s = float(np.trace(np.diag(d) @ S) / var_x) if (with_scale and var_x > 0) else 1.0
+    t = my - s * R @ mx
+    return s, R, t
+
+
+def absolute_trajectory_error(est_positions, gt_positions, with_scale: bool = True) -> dict:
+    """ATE: RMS/mean/median/max of position differences after Sim(3) (or SE(3)) alignment.
+
+    Returns a dict with the statistics (units of the ground truth), ``scale``, ``R``, ``t``
+    and ``aligned`` (N, 3), the estimate mapped into the ground truth's frame.
+    """
+    est = np.asarray(est_positions, float)
+    gt = np.asarray(gt_positions, float)
+    ok = np.all(np.isfinite(est), axis=1) & np.all(np.isfinite(gt), axis=1)
+    if ok.sum() < 3:
+        return {"rmse": np.nan, "mean": np.nan, "median": np.nan, "max": np.nan, "scale": np.nan, "n": int(ok.sum())}
+    s, R, t = umeyama(est[ok], gt[ok], with_scale)
+    aligned = (s * (R @ est.T)).T + t
+    err = np.linalg.norm(aligned[ok] - gt[ok], axis=1)
+    return {"rmse": float(np.sqrt(np.mean(err ** 2))), "mean": float(err.mean()), "median": float(np.median(err)),
+            "max": float(err.max()), "scale": s, "R": R, "t": t, "aligned": aligned, "n": int(ok.sum())}
+
+
+def angle_between(a, b) -> np.ndarray:
+    """Angle in degrees between vectors (..., 3); NaN where either is NaN or zero."""
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    na, nb = np.linalg.norm(a, axis=-1), np.linalg.norm(b, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.sum(a * b, axis=-1) / (na * nb)
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def relative_pose_error(est_R, est_t, gt_R, gt_t, delta: int = 1) -> dict:
+    """RPE over ``delta`` frames: rotation error (degrees) of ``(Rg_i^T Rg_j)^T (Re_i^T Re_j)`` and
+    the angle (degrees) between the relative translation directions (scale-free)."""
+    eR, et, gR, gt_ = (np.asarray(a, float) for a in (est_R, est_t, gt_R, gt_t))
+    n = len(eR)
+    rot, direction = [], []
+    for i in range(n - delta):
+        j = i + delta
+        dE = eR[i].T @ eR[j]
+        dG = gR[i].T @ gR[j]
+        rot.append(np.degrees(np.linalg.norm(log_so3(dG.T @ dE))))
+        direction.append(float(angle_between(eR[i].T @ (et[j] - et[i]), gR[i].T @ (gt_[j] - gt_[i]))))
+    return {"rotation_deg": np.array(rot), "direction_deg": np.array(direction)}
+
+
+def error_statistics(values, groups=None) -> dict:
+    """median / RMS / p95 / max / count of finite values, overall and per group label."""
+    v = np.asarray(values, float)
+
+    def stats(x):
+        x = x[np.isfinite(x)]
+        if not len(x):
+            return {"n": 0, "median": np.nan, "rms": np.nan, "p95": np.nan, "max": np.nan}
+        return {"n": int(len(x)), "median": float(np.median(x)), "rms": float(np.sqrt(np.mean(x * x))),
+                "p95": float(np.percentile(x, 95)), "max": float(x.max())}
+
+    out = {"all": stats(v)}
+    if groups is not None:
+        g = np.asarray(groups)
+        out["by_status"] = {str(k): stats(v[g == k]) for k in sorted(set(g.tolist()))}
+    return out
+
+
+def rates_from_poses(R, t, times) -> tuple[np.ndarray, np.ndarray]:
+    """Per consecutive pair: camera angular velocity ``rotvec(R_k^T R_k+1)/dt`` (rad/s) and the
+    unit direction of ``R_k^T (t_k+1 - t_k)`` (NaN without translation)."""
+    R = np.asarray(R, float)
+    t = np.asarray(t, float)
+    times = np.asarray(times, float)
+    dt = np.diff(times)
+    rel = np.swapaxes(R[:-1], -1, -2) @ R[1:]
+    omega = log_so3(rel) / dt[:, None]
+    d = np.einsum("nji,nj->ni", R[:-1], t[1:] - t[:-1])
+    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v = np.where(norm > 1e-12, d / norm, np.nan)
+    return omega, v
+
+
+def integrate_gyro(t_gyro, w_gyro, t0, t1, axis_map=None, offset: float = 0.0) -> np.ndarray:
+    """Rotation vector (rad, camera axes) of the gyroscope's rotation over ``[t0, t1]`` (camera time).
+
+    Parameters
+    ----------
+    t_gyro : (K,) s, w_gyro : (K, 3) rad/s in the gyroscope's axes.
+    t0, t1 : arrays (M,) interval ends in camera time; gyro time = camera time - ``offset``.
+    axis_map : (3, 3), optional
+        ``omega_camera = axis_map @ omega_gyro``.
+
+    Notes
+    -----
+    Samples are linearly interpolated at the interval ends and integrated exactly on SO(3)
+    (a product of ``exp`` steps of the trapezoidal increments).
+    """
+    tg = np.asarray(t_gyro, float)
+    wg = np.asarray(w_gyro, float)
+    M = np.eye(3) if axis_map is None else np.asarray(axis_map, float)
+    wc = wg @ M.T
+    out = np.full((len(np.atleast_1d(t0)), 3), np.nan)
+    for k, (a, b) in enumerate(zip(np.atleast_1d(t0) - offset, np.atleast_1d(t1) - offset)):
+        if a < tg[0] or b > tg[-1] or not b > a:
+            continue
+        inner = (tg > a) & (tg < b)
+        ts = np.concatenate([[a], tg[inner], [b]])
+        ws = np.column_stack([np.interp(ts, tg, wc[:, i]) for i in range(3)])
+        R = np.eye(3)
+        for i in range(len(ts) - 1):
+            R = R @ exp_so3(0.5 * (ws[i] + ws[i + 1]) * (ts[i + 1] - ts[i]))
+        out[k] = log_so3(R)
+    return out
+
+
+def _proper_signed_permutations() -> list[np.ndarray]:
+    out = []
+    for perm in permutations(range(3)):
+        for signs in product((1.0, -1.0), repeat=3):
+            M = np.zeros((3, 3))
+            for row, (col, sg) in enumerate(zip(perm, signs)):
+                M[row, col] = sg
+            if np.linalg.det(M) > 0:
+                out.append(M)
+    return out
+
+
+AXIS_MAPPINGS = _proper_signed_permutations()  # the 24 axis-aligned rotations
+
+
+def estimate_gyro_alignment(t_gyro, w_gyro, t_frames, omega_est, max_offset: float = 0.5,
+                            step: Optional[float] = None) -> dict:
+    """Axis mapping and time offset that best align a gyroscope log with estimated rates.
+
+    For each of the 24 axis-aligned rotations and each offset on a grid, the gyroscope is
+    averaged over every frame interval (a cumulative integral, interpolated at the frame
+    times) and compared with the estimated ``omega`` (rad/s, (M, 3), NaN rows ignored) by
+    the normalized cross-correlation of all three components; the offset is then refined
+    by a parabola through the best grid point and its neighbours.
+
+    Returns ``{"axis_map", "offset", "correlation"}`` with ``omega_camera = axis_map @ omega_gyro``
+    and gyro time = camera time - offset.
+    """
+    tg = np.asarray(t_gyro, float)
+    wg = np.asarray(w_gyro, float)
+    tf = np.asarray(t_frames, float)
+    est = np.asarray(omega_est, float)
+    dt = np.diff(tf)
+    if step is None:
+        step = max(float(np.median(dt)) / 10.0, float(np.median(np.diff(tg))))
+    offsets = np.arange(-max_offset, max_offset + step / 2, step)
+    cum = np.vstack([np.zeros(3), np.cumsum(0.5 * (wg[1:] + wg[:-1]) * np.diff(tg)[:, None], axis=0)])
+    ok = np.all(np.isfinite(est), axis=1)
+    e = est[ok] - est[ok].mean(axis=0)
+    best = {"correlation": -np.inf}
+    scores = np.full((len(AXIS_MAPPINGS), len(offsets)), -np.inf)
+    for j, off in enumerate(offsets):
+        a, b = tf[:-1] - off, tf[1:] - off
+        inside = (a >= tg[0]) & (b <= tg[-1])
+        use = ok & inside
+        if use.sum() < 5:
+            continue
+        mean_w = np.column_stack([(np.interp(b, tg, cum[:, i]) - np.interp(a, tg, cum[:, i])) / dt for i in range(3)])
+        g = mean_w[use] - mean_w[use].mean(axis=0)
+        ee = est[use] - est[use].mean(axis=0)
+        denom = np.sqrt(np.sum(g * g) * np.sum(ee * ee))
+        if denom <= 0:
+            continue
+        for k, M in enumerate(AXIS_MAPPINGS):
+            scores[k, j] = float(np.sum((g @ M.T) * ee) / denom)
+    del e
+    k, j = np.unravel_index(np.argmax(scores), scores.shape)
+    offset = float(offsets[j])
+    if 0 < j < len(offsets) - 1 and np.all(np.isfinite(scores[k, j - 1:j + 2])):
+        y0, y1, y2 = scores[k, j - 1:j + 2]
+        den = y0 - 2 * y1 + y2
+        if den < 0:
+            offset += float(0.5 * (y0 - y2) / den * step)
+    best = {"axis_map": AXIS_MAPPINGS[k], "offset": offset, "correlation": float(scores[k, j])}
+    return best

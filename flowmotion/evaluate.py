@@ -1,0 +1,270 @@
+"""``flowmotion eval``: compare a run directory with ground truth and/or a gyroscope log.
+
+Writes ``eval.json``, ``eval.md`` and PNG plots (``eval_omega.png``, ``eval_errors.png``,
+``eval_trajectory.png``) into the run directory.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from .core.evaluation import (
+    absolute_trajectory_error,
+    angle_between,
+    error_statistics,
+    estimate_gyro_alignment,
+    integrate_gyro,
+    relative_pose_error,
+)
+from .core.lie import log_so3
+from .core.trajectory import rotation_from_quaternion
+from .io.groundtruth import GroundTruthError, read_ground_truth, read_gyro
+from .io.writers import read_tum, write_json_atomic
+
+__all__ = ["evaluate_run", "parse_axes"]
+
+
+def parse_axes(text: str) -> np.ndarray:
+    """``"x,-y,z"``-style mapping: camera axis i is the given signed gyro axis (a rotation)."""
+    parts = [p.strip().lower() for p in text.split(",")]
+    if len(parts) != 3:
+        raise ValueError(f"axis mapping needs three entries like 'x,-y,z', got {text!r}")
+    M = np.zeros((3, 3))
+    for row, p in enumerate(parts):
+        sign = -1.0 if p.startswith("-") else 1.0
+        axis = p.lstrip("+-")
+        if axis not in ("x", "y", "z"):
+            raise ValueError(f"axis mapping entries are x, y, z with an optional sign, got {p!r}")
+        M[row, "xyz".index(axis)] = sign
+    if abs(abs(np.linalg.det(M)) - 1) > 1e-9 or np.linalg.det(M) < 0:
+        raise ValueError(f"axis mapping {text!r} is not a rotation (a permutation with det +1)")
+    return M
+
+
+def _format_axes(M: np.ndarray) -> str:
+    out = []
+    for row in M:
+        k = int(np.argmax(np.abs(row)))
+        out.append(("-" if row[k] < 0 else "") + "xyz"[k])
+    return ",".join(out)
+
+
+def _read_motion(run_dir: Path) -> dict:
+    path = run_dir / "motion.csv"
+    if not path.is_file():
+        raise GroundTruthError(f"{run_dir} has no motion.csv (is it a flowmotion run directory?)")
+    rows = list(csv.DictReader(open(path)))
+    if not rows:
+        raise GroundTruthError(f"{path} has no rows")
+    get = lambda cols: np.array([[float(r[c]) for c in cols] for r in rows])  # noqa: E731
+    return {"frame": np.array([int(r["frame"]) for r in rows]), "t": get(["t"])[:, 0], "dt": get(["dt"])[:, 0],
+            "omega": get(["wx", "wy", "wz"]), "v": get(["vx", "vy", "vz"]),
+            "status": np.array([r["status"] for r in rows])}
+
+
+def _match(gt_times, gt_len, run_frames, run_times, match, tolerance):
+    """GT index of every run frame (or -1): by index, by timestamp, or automatically."""
+    run_frames = np.asarray(run_frames)
+    if match == "auto":
+        if gt_times is not None and run_times.min() <= gt_times.max() and run_times.max() >= gt_times.min():
+            match = "timestamp"
+        else:
+            match = "index"
+    if match == "index":
+        idx = np.where(run_frames < gt_len, run_frames, -1)
+        return idx, "index"
+    if gt_times is None:
+        raise GroundTruthError("ground truth has no timestamps: use --match index")
+    pos = np.clip(np.searchsorted(gt_times, run_times), 1, len(gt_times) - 1)
+    left, right = gt_times[pos - 1], gt_times[pos]
+    nearest = np.where(np.abs(run_times - left) <= np.abs(right - run_times), pos - 1, pos)
+    ok = np.abs(gt_times[nearest] - run_times) <= tolerance
+    return np.where(ok, nearest, -1), "timestamp"
+
+
+def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro: Optional[str] = None,
+                 gyro_axes: str = "auto", gyro_offset="auto", match: str = "auto", tolerance: float = 0.02,
+                 camera_from_body=None, plots: bool = True) -> dict:
+    """Compare a run with ground-truth poses and/or a gyroscope log; write eval.json/md and plots.
+
+    Parameters
+    ----------
+    run_dir : the ``flowmotion run`` output directory
+    gt : ground-truth trajectory file; ``gt_format`` tum, kitti or euroc
+    gyro : CSV ``t, wx, wy, wz`` (s, rad/s); ``gyro_axes`` ``"auto"`` or a mapping like ``"x,-y,z"``
+        (camera axis from gyro axis); ``gyro_offset`` ``"auto"`` or seconds (gyro time =
+        camera time - offset)
+    match : ``auto`` (timestamps when the time ranges overlap, else index), ``index``, ``timestamp``
+    tolerance : s, for timestamp matching
+
+    Returns
+    -------
+    dict, as written to eval.json.
+    """
+    run_dir = Path(run_dir)
+    motion = _read_motion(run_dir)
+    frames, t, dt, omega, v, status = (motion[k] for k in ("frame", "t", "dt", "omega", "v", "status"))
+    n = len(frames)
+    result = {"run": str(run_dir), "pairs": n, "counts": {s: int((status == s).sum()) for s in sorted(set(status))}}
+    no_answer = ~np.all(np.isfinite(omega), axis=1)
+    result["no_omega_share"] = float(no_answer.mean())
+    references = {}
+    gt_traj = None
+    if gt:
+        gt_traj = read_ground_truth(gt, gt_format, camera_from_body)
+        idx0, how = _match(gt_traj.times, len(gt_traj), frames, t, match, tolerance)
+        idx1, _ = _match(gt_traj.times, len(gt_traj), frames + 1, t + dt, how, tolerance)
+        omega_gt = np.full((n, 3), np.nan)
+        v_gt = np.full((n, 3), np.nan)
+        for k in range(n):
+            a, b = idx0[k], idx1[k]
+            if a < 0 or b < 0 or a == b:
+                continue
+            Ra, Rb = gt_traj.R[a], gt_traj.R[b]
+            omega_gt[k] = log_so3(Ra.T @ Rb) / dt[k]
+            d = Ra.T @ (gt_traj.t[b] - gt_traj.t[a])
+            nd = np.linalg.norm(d)
+            if nd > 1e-12:
+                v_gt[k] = d / nd
+        references["ground truth"] = (omega_gt, v_gt)
+        result["ground_truth"] = {"path": str(gt), "format": gt_format, "match": how, "matched": int((idx0 >= 0).sum())}
+    if gyro:
+        tg, wg = read_gyro(gyro)
+        times = np.append(t, t[-1] + dt[-1])
+        info = {"path": str(gyro)}
+        if gyro_axes == "auto" or gyro_offset == "auto":
+            est = estimate_gyro_alignment(tg, wg, times, omega)
+            info["estimated"] = {"axes": _format_axes(est["axis_map"]), "offset_s": est["offset"],
+                                 "correlation": est["correlation"]}
+        M = est["axis_map"] if gyro_axes == "auto" else parse_axes(gyro_axes)
+        off = est["offset"] if gyro_offset == "auto" else float(gyro_offset)
+        rot = integrate_gyro(tg, wg, t, t + dt, axis_map=M, offset=off)
+        info.update({"axes": _format_axes(M), "offset_s": off})
+        references["gyroscope"] = (rot / dt[:, None], None)
+        result["gyroscope"] = info
+    if not references:
+        raise GroundTruthError("nothing to compare with: give --gt and/or --gyro")
+
+    per_pair = {}
+    for name, (w_ref, v_ref) in references.items():
+        err_s = np.degrees(np.linalg.norm(omega - w_ref, axis=1))
+        err_f = err_s * dt
+        entry = {"omega_error_deg_per_s": error_statistics(err_s, status),
+                 "omega_error_deg_per_frame": error_statistics(err_f, status)}
+        med = entry["omega_error_deg_per_frame"]["all"]["median"]
+        ok_status = status == "ok"
+        entry["ok_frames_above_5x_median"] = int(np.sum(ok_status & (err_f > 5 * med))) if np.isfinite(med) else 0
+        if v_ref is not None:
+            ang = angle_between(v, v_ref)
+            entry["direction_error_deg"] = error_statistics(ang, status)
+            entry["sign_flips"] = int(np.sum(ang > 90))
+            entry["direction_compared"] = int(np.sum(np.isfinite(ang)))
+        result[name.replace(" ", "_")] = {**result.get(name.replace(" ", "_"), {}), **entry}
+        per_pair[name] = (w_ref, err_f)
+
+    if gt_traj is not None and (run_dir / "trajectory.tum").is_file():
+        est = read_tum(run_dir / "trajectory.tum")
+        est_frames = np.concatenate([frames[:1], frames + 1])[: len(est)]
+        idx, _ = _match(gt_traj.times, len(gt_traj), est_frames, est[:, 0], result["ground_truth"]["match"], tolerance)
+        ok = idx >= 0
+        if ok.sum() >= 3:
+            R_est = rotation_from_quaternion(est[ok, 4:8])
+            rpe = relative_pose_error(R_est, est[ok, 1:4], gt_traj.R[idx[ok]], gt_traj.t[idx[ok]])
+            ate = absolute_trajectory_error(est[ok, 1:4], gt_traj.t[idx[ok]], with_scale=True)
+            result["rpe"] = {"rotation_deg": error_statistics(rpe["rotation_deg"])["all"],
+                             "direction_deg": error_statistics(rpe["direction_deg"])["all"]}
+            result["ate_sim3"] = {k: ate[k] for k in ("rmse", "mean", "median", "max", "scale", "n")}
+            result["_aligned"] = (ate.get("aligned"), gt_traj.t[idx[ok]], est[ok, 0])
+    aligned = result.pop("_aligned", None)
+    write_json_atomic(run_dir / "eval.json", result)
+    (run_dir / "eval.md").write_text(_markdown(result))
+    if plots:
+        _plots(run_dir, t, omega, per_pair, status, aligned)
+    return result
+
+
+def _markdown(res: dict) -> str:
+    lines = [f"# Evaluation of {res['run']}", "", f"{res['pairs']} frame pairs; statuses: "
+             + ", ".join(f"{k} {v}" for k, v in res["counts"].items())
+             + f"; without ω: {100 * res['no_omega_share']:.1f} %.", ""]
+    for ref in ("ground_truth", "gyroscope"):
+        if ref not in res or "omega_error_deg_per_frame" not in res[ref]:
+            continue
+        r = res[ref]
+        lines += [f"## Against the {ref.replace('_', ' ')}", "",
+                  "| quantity | status | n | median | RMS | p95 | max |", "|---|---|---|---|---|---|---|"]
+        for key, label in (("omega_error_deg_per_frame", "ω error °/frame"), ("omega_error_deg_per_s", "ω error °/s"),
+                           ("direction_error_deg", "direction error °")):
+            if key not in r:
+                continue
+            groups = {"all": r[key]["all"], **r[key].get("by_status", {})}
+            for g, st in groups.items():
+                lines.append(f"| {label} | {g} | {st['n']} | {st['median']:.4f} | {st['rms']:.4f} | {st['p95']:.4f} | "
+                             f"{st['max']:.4f} |")
+        if "sign_flips" in r:
+            lines.append(f"\nHeading sign flips (> 90°): {r['sign_flips']} of {r['direction_compared']}.")
+        lines.append(f"`ok` frames with ω error above 5 × the median: {r['ok_frames_above_5x_median']}.")
+        if ref == "gyroscope":
+            lines.append(f"Gyroscope axes `{r['axes']}`, offset {r['offset_s']:.4f} s"
+                         + (f" (estimated: correlation {r['estimated']['correlation']:.3f})" if "estimated" in r else "") + ".")
+        lines.append("")
+    if "rpe" in res:
+        lines += ["## Trajectory", "",
+                  f"RPE (1 frame): rotation median {res['rpe']['rotation_deg']['median']:.4f}°, RMS "
+                  f"{res['rpe']['rotation_deg']['rms']:.4f}°; translation direction median "
+                  f"{res['rpe']['direction_deg']['median']:.2f}°.",
+                  f"ATE after Sim(3) alignment (Umeyama): RMSE {res['ate_sim3']['rmse']:.4f}, median "
+                  f"{res['ate_sim3']['median']:.4f} (ground-truth units), scale {res['ate_sim3']['scale']:.4f}.", ""]
+    lines += ["Plots: `eval_omega.png`, `eval_errors.png`, `eval_trajectory.png`.", ""]
+    return "\n".join(lines)
+
+
+def _plots(run_dir, t, omega, per_pair, status, aligned):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    for k, ax in enumerate(axes):
+        for name, (w_ref, _) in per_pair.items():
+            ax.plot(t, np.degrees(w_ref[:, k]), lw=3, alpha=0.35, label=name)
+        ax.plot(t, np.degrees(omega[:, k]), "k.", ms=3, label="flowmotion")
+        bad = ~np.isin(status, ["ok", "planar", "pure_rotation"])
+        if bad.any():
+            ax.plot(t[bad], np.zeros(bad.sum()), "rx", label="no answer")
+        ax.set_ylabel(f"ω{'xyz'[k]} (°/s)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    axes[-1].set_xlabel("time (s)")
+    fig.tight_layout()
+    fig.savefig(run_dir / "eval_omega.png", dpi=80)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for name, (_, err) in per_pair.items():
+        e = err[np.isfinite(err)]
+        if len(e):
+            ax.hist(e, bins=30, alpha=0.6, label=name)
+    ax.set_xlabel("ω error (°/frame)")
+    ax.set_ylabel("frame pairs")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(run_dir / "eval_errors.png", dpi=80)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
+    if aligned is not None and aligned[0] is not None:
+        est, gt, _ = aligned
+        for ax, (i, j, lab) in zip(axes, ((0, 1, "x–y"), (0, 2, "x–z"))):
+            ax.plot(gt[:, i], gt[:, j], "-", lw=3, alpha=0.4, label="ground truth")
+            ax.plot(est[:, i], est[:, j], ".-", ms=2, label="flowmotion (Sim(3)-aligned)")
+            ax.set_title(lab)
+            ax.axis("equal")
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(run_dir / "eval_trajectory.png", dpi=80)
+    plt.close(fig)

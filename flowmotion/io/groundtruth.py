@@ -1,0 +1,112 @@
+"""Ground-truth trajectories (TUM, KITTI, EuRoC) and gyroscope logs."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from ..core.trajectory import rotation_from_quaternion
+
+__all__ = ["Trajectory", "GroundTruthError", "read_ground_truth", "read_gyro", "GT_FORMATS"]
+
+GT_FORMATS = ("tum", "kitti", "euroc")
+
+
+class GroundTruthError(ValueError):
+    """A ground-truth or gyroscope file that cannot be read."""
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Camera-to-world poses: ``R`` (N, 3, 3), ``t`` (N, 3), ``times`` (N,) s or None (index only)."""
+
+    R: np.ndarray
+    t: np.ndarray
+    times: Optional[np.ndarray]
+    format: str
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+def _numbers(path: Path, delimiter=None) -> np.ndarray:
+    rows = []
+    with open(path) as fh:
+        for line in fh:
+            s = line.strip()
+            if not s or s.startswith("#") or s[0].isalpha():
+                continue
+            parts = s.replace(",", " ").split() if delimiter is None else s.split(delimiter)
+            try:
+                rows.append([float(p) for p in parts])
+            except ValueError:
+                raise GroundTruthError(f"{path}: not a number in line {line[:60]!r}") from None
+    if not rows:
+        raise GroundTruthError(f"{path}: no data lines")
+    width = min(len(r) for r in rows)
+    return np.array([r[:width] for r in rows])
+
+
+def read_ground_truth(path, fmt: str = "tum", camera_from_body: Optional[np.ndarray] = None) -> Trajectory:
+    """Read camera-to-world poses.
+
+    Parameters
+    ----------
+    path : file
+    fmt : {"tum", "kitti", "euroc"}
+        ``tum``: ``t tx ty tz qx qy qz qw`` (camera-to-world, OpenCV camera axes, as in
+        ../shared/data). ``kitti``: 12 numbers per line, the row-major 3x4 camera-to-world
+        matrix of the left camera, frame k on line k (no times). ``euroc``: the state CSV
+        (``timestamp [ns], p_RS_R_x, p_RS_R_y, p_RS_R_z, q_RS_w, q_RS_x, q_RS_y, q_RS_z, ...``),
+        poses of the body (IMU) frame.
+    camera_from_body : (3, 3), optional
+        Rotation from the ground truth's body axes to the camera's (OpenCV) axes:
+        ``R_world_camera = R_world_body camera_from_body^T`` (e.g. EuRoC's ``T_BS`` rotation transposed).
+    """
+    path = Path(path)
+    if fmt not in GT_FORMATS:
+        raise GroundTruthError(f"ground-truth format must be one of {GT_FORMATS}, got {fmt!r}")
+    if not path.is_file():
+        raise GroundTruthError(f"ground truth not found: {path}")
+    data = _numbers(path)
+    if fmt == "tum":
+        if data.shape[1] < 8:
+            raise GroundTruthError(f"{path}: TUM lines have 8 numbers (t tx ty tz qx qy qz qw)")
+        times, t, R = data[:, 0], data[:, 1:4], rotation_from_quaternion(data[:, 4:8])
+    elif fmt == "kitti":
+        if data.shape[1] < 12:
+            raise GroundTruthError(f"{path}: KITTI lines have 12 numbers (3x4 pose)")
+        P = data[:, :12].reshape(-1, 3, 4)
+        times, t, R = None, P[:, :, 3], P[:, :, :3]
+    else:
+        if data.shape[1] < 8:
+            raise GroundTruthError(f"{path}: EuRoC state lines have at least 8 numbers")
+        times = data[:, 0] * 1e-9
+        t = data[:, 1:4]
+        q_wxyz = data[:, 4:8]
+        R = rotation_from_quaternion(np.column_stack([q_wxyz[:, 1:], q_wxyz[:, :1]]))
+    if camera_from_body is not None:
+        R = R @ np.asarray(camera_from_body, float).T
+    return Trajectory(R, t, times, fmt)
+
+
+def read_gyro(path) -> tuple[np.ndarray, np.ndarray]:
+    """Gyroscope log: CSV (or whitespace) columns ``t, wx, wy, wz`` in s and rad/s; a header
+    line is skipped. Times are sorted and must increase."""
+    path = Path(path)
+    if not path.is_file():
+        raise GroundTruthError(f"gyroscope log not found: {path}")
+    with open(path) as fh:
+        sample = fh.read(2048)
+    delimiter = "," if "," in sample else None
+    data = _numbers(path, delimiter=delimiter) if delimiter else _numbers(path)
+    if data.shape[1] < 4:
+        raise GroundTruthError(f"{path}: a gyroscope line has t, wx, wy, wz")
+    order = np.argsort(data[:, 0], kind="stable")
+    data = data[order]
+    if np.any(np.diff(data[:, 0]) <= 0):
+        raise GroundTruthError(f"{path}: gyroscope times must increase")
+    return data[:, 0], data[:, 1:4]

@@ -1,0 +1,111 @@
+"""Evaluation metrics and flowmotion eval against constructed ground truth."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import flowmotion as fm
+from flowmotion.core.evaluation import (
+    AXIS_MAPPINGS,
+    absolute_trajectory_error,
+    estimate_gyro_alignment,
+    integrate_gyro,
+    rates_from_poses,
+    relative_pose_error,
+    umeyama,
+)
+from flowmotion.evaluate import evaluate_run, parse_axes
+from flowmotion.io.camera import load_camera
+from flowmotion.io.groundtruth import GroundTruthError, read_ground_truth
+from flowmotion.pipeline import RunOptions
+
+
+def test_umeyama_recovers_a_similarity():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(50, 3))
+    R = Rotation.random(random_state=1).as_matrix()
+    Y = 2.5 * X @ R.T + [1.0, -2.0, 0.5]
+    s, R_est, t = umeyama(X, Y)
+    assert abs(s - 2.5) < 1e-12 and np.allclose(R_est, R) and np.allclose(t, [1, -2, 0.5])
+    ate = absolute_trajectory_error(X, Y)
+    assert ate["rmse"] < 1e-12
+    assert absolute_trajectory_error(X, Y, with_scale=False)["rmse"] > 0.1
+
+
+def test_rates_and_rpe_of_a_known_motion():
+    times = np.arange(20) / 10.0
+    omega = np.array([0.1, -0.2, 0.3])
+    R = np.stack([fm.exp_so3(omega * t) for t in times])
+    p = np.stack([R[k] @ [0, 0, 0.0] + [0.5 * t, 0, 0] for k, t in enumerate(times)])
+    w, v = rates_from_poses(R, p, times)
+    assert np.allclose(w, omega)
+    assert np.allclose(np.einsum("nij,nj->ni", R[:-1], v), [1, 0, 0])
+    rpe = relative_pose_error(R, p, R, p)
+    assert np.allclose(rpe["rotation_deg"], 0, atol=1e-6) and np.allclose(rpe["direction_deg"], 0, atol=1e-5)
+
+
+def test_gyro_integration_and_alignment():
+    rng = np.random.default_rng(3)
+    tg = np.arange(0, 6, 0.005)  # 200 Hz
+    w_cam = np.column_stack([np.sin(2.1 * tg), 0.5 * np.cos(1.3 * tg + 1), 0.3 * np.sin(3.7 * tg + 2)])
+    M = AXIS_MAPPINGS[7]  # camera = M gyro
+    offset = 0.084  # gyro time = camera time - offset
+    w_gyro = w_cam @ M  # = M^T w_cam
+    tg_log = tg - offset
+    frames = np.arange(0.5, 5.0, 1 / 30)
+    rot = integrate_gyro(tg_log, w_gyro, frames[:-1], frames[1:], axis_map=M, offset=offset)
+    exact = np.column_stack([np.interp(frames[:-1] + 1 / 60, tg, w_cam[:, i]) for i in range(3)]) / 30
+    assert np.abs(rot - exact).max() < 2e-4
+    est_rates = rot * 30 + rng.normal(size=rot.shape) * 0.02
+    found = estimate_gyro_alignment(tg_log, w_gyro, frames, est_rates)
+    assert np.allclose(found["axis_map"], M)
+    assert abs(found["offset"] - offset) < 0.004 and found["correlation"] > 0.95
+    assert np.allclose(parse_axes("x,-y,-z"), np.diag([1, -1, -1]))
+    with pytest.raises(ValueError, match="rotation"):
+        parse_axes("x,y,-z")
+
+
+def test_ground_truth_formats(tmp_path):
+    R = Rotation.from_rotvec([0.1, 0.2, -0.3]).as_matrix()
+    t = np.array([1.0, 2.0, 3.0])
+    q = Rotation.from_matrix(R).as_quat()
+    (tmp_path / "a.tum").write_text(f"# c\n0.5 {t[0]} {t[1]} {t[2]} {q[0]} {q[1]} {q[2]} {q[3]}\n")
+    (tmp_path / "a.kitti").write_text(" ".join(str(v) for v in np.column_stack([R, t]).ravel()) + "\n")
+    (tmp_path / "a.csv").write_text("#timestamp,p_x,p_y,p_z,q_w,q_x,q_y,q_z\n"
+                                    f"500000000,{t[0]},{t[1]},{t[2]},{q[3]},{q[0]},{q[1]},{q[2]}\n")
+    for name, fmt in (("a.tum", "tum"), ("a.kitti", "kitti"), ("a.csv", "euroc")):
+        traj = read_ground_truth(tmp_path / name, fmt)
+        assert np.allclose(traj.R[0], R) and np.allclose(traj.t[0], t)
+        assert (traj.times is None) == (fmt == "kitti")
+        if traj.times is not None:
+            assert abs(traj.times[0] - 0.5) < 1e-9
+    with pytest.raises(GroundTruthError):
+        read_ground_truth(tmp_path / "missing.tum")
+
+
+def test_eval_on_a_synthetic_run_with_gyro(synth_clips, tmp_path):
+    paths, clip = synth_clips["corridor"], synth_clips["corridor"]["clip"]
+    out = tmp_path / "run"
+    fm.run(paths["video"], out, load_camera(paths["camera"]), RunOptions(recording=False))
+    # A gyroscope at 400 Hz in other axes, 50 ms late: from the ground-truth rotation.
+    gt = read_ground_truth(paths["groundtruth"])
+    times = gt.times
+    w, _ = rates_from_poses(gt.R, gt.t, times)
+    tg = np.arange(times[0], times[-1], 1 / 400)
+    w_cam = np.column_stack([np.interp(tg, times[:-1] + np.diff(times) / 2, w[:, i]) for i in range(3)])
+    M = parse_axes("y,-x,z")
+    np.savetxt(tmp_path / "gyro.csv", np.column_stack([tg - 0.05, w_cam @ M]), delimiter=",",
+               header="t,wx,wy,wz", comments="")
+    res = evaluate_run(out, gt=paths["groundtruth"], gyro=str(tmp_path / "gyro.csv"))
+    assert res["ground_truth"]["match"] == "timestamp" and res["ground_truth"]["matched"] == len(clip.frames) - 1
+    assert res["ground_truth"]["omega_error_deg_per_frame"]["all"]["median"] < 0.03
+    assert res["ground_truth"]["sign_flips"] == 0
+    assert res["gyroscope"]["axes"] == "y,-x,z" and abs(res["gyroscope"]["offset_s"] - 0.05) < 0.005
+    assert res["gyroscope"]["omega_error_deg_per_frame"]["all"]["median"] < 0.05
+    assert res["rpe"]["rotation_deg"]["median"] < 0.03 and res["ate_sim3"]["rmse"] < 0.05
+    saved = json.loads((out / "eval.json").read_text())
+    assert saved["pairs"] == len(clip.frames) - 1
+    for name in ("eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png"):
+        assert (out / name).stat().st_size > 0
