@@ -13,7 +13,7 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["FLOW_METHODS", "DEFAULT_FLOW", "FlowSamples", "FlowEstimator"]
+__all__ = ["FLOW_METHODS", "DEFAULT_FLOW", "FlowSamples", "FlowEstimator", "stretch_contrast"]
 
 DENSE_METHODS = ("dis-ultrafast", "dis-fast", "dis-medium", "farneback", "tvl1", "deepflow", "pcaflow", "rlof")
 SPARSE_METHODS = ("lk", "lk-fast")
@@ -49,6 +49,28 @@ class FlowSamples:
         return len(self.points)
 
 
+def stretch_contrast(prev: np.ndarray, curr: np.ndarray, min_range: float = 96.0):
+    """Stretch the gray levels of a frame pair whose range is small (dark or flat footage).
+
+    One gain and offset for both frames, from the 0.5 and 99.5 percentiles of ``prev``, so
+    brightness constancy between them is kept; frames already using ``min_range`` gray
+    levels are returned unchanged. With a large gain the amplified sensor noise is
+    smoothed (Gaussian, sigma 1 px).
+    """
+    import cv2
+
+    lo, hi = np.percentile(prev, [0.5, 99.5])
+    if hi - lo >= min_range:
+        return prev, curr
+    gain = 255.0 / max(hi - lo, 1.0)
+
+    def apply(img):
+        out = cv2.convertScaleAbs(img, alpha=gain, beta=-lo * gain)
+        return cv2.GaussianBlur(out, (0, 0), 1.0) if gain > 4 else out
+
+    return apply(prev), apply(curr)
+
+
 class FlowEstimator:
     """Computes flow between consecutive frames and draws samples with confidence weights.
 
@@ -65,10 +87,12 @@ class FlowEstimator:
         Forward-backward error (pixels) beyond which a sample is dropped.
     fb_scale : float
         Scale of the confidence weight (pixels).
+    normalize : bool
+        Stretch the contrast of dark or flat frames before the flow (:func:`stretch_contrast`).
     """
 
     def __init__(self, method: str = DEFAULT_FLOW, max_samples: int = 2000, fb_threshold: float = 1.0,
-                 fb_scale: float = 0.5, seed: int = 0):
+                 fb_scale: float = 0.5, seed: int = 0, normalize: bool = True):
         if method not in FLOW_METHODS:
             raise ValueError(f"unknown flow method {method!r}; choose from {', '.join(FLOW_METHODS)}")
         self.method = method
@@ -76,6 +100,7 @@ class FlowEstimator:
         self.fb_threshold = float(fb_threshold)
         self.fb_scale = float(fb_scale)
         self.rng = np.random.default_rng(seed)
+        self.normalize = bool(normalize)
         self._dense = None
         self._create()
 
@@ -114,6 +139,8 @@ class FlowEstimator:
         """Flow samples from gray frame ``prev`` to gray frame ``curr`` (uint8, same size)."""
         if prev.shape != curr.shape:
             raise ValueError("frames must have the same size")
+        if self.normalize:
+            prev, curr = stretch_contrast(prev, curr)
         return self._dense_samples(prev, curr) if self.dense else self._sparse_samples(prev, curr)
 
     # ------------------------------------------------------------------ dense

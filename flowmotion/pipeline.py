@@ -40,6 +40,7 @@ class RunOptions:
     masks: Optional[list] = None
     max_samples: int = 2000
     threshold_px: float = 2.0
+    flow_precision_px: float = 0.05  # noise floor of the model tests, px per frame
     fb_threshold_px: float = 1.0
     start: int = 0
     end: Optional[int] = None
@@ -199,6 +200,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         prev = None
         speed = opts.speed if opts.speed else (1.0 if not opts.plane_distance else np.nan)
         last_normal = None
+        last_omega = None
         position = 0
         frame_ids, frame_times = [], []
         t0 = time.perf_counter()
@@ -232,7 +234,8 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
             u = (x2 - x1) / dt
             if len(x1) >= 8:
                 est = estimate_egomotion(x1, u, dt=dt, weights=samples.weights, focal_px=camera.focal_px,
-                                         threshold_px=opts.threshold_px, seed=opts.seed + frame.index)
+                                         threshold_px=opts.threshold_px, flow_precision_px=opts.flow_precision_px,
+                                         seed=opts.seed + frame.index)
             else:
                 from .core.egomotion import _failure
 
@@ -242,6 +245,12 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
                 est, last_normal = _resolve_planar(est, last_normal, dt)
             elif est.status == "planar":
                 last_normal = est.diagnostics.get("plane_normal")
+            elif est.status == "ok" and est.alternatives and last_omega is not None:
+                # Nearly planar scenes: several minima fit about as well; camera motion is
+                # smooth, so keep the one that continues the last frame's rotation.
+                est = _closest(est, last_omega)
+            if est.ok:
+                last_omega = est.omega
             timings["egomotion"] += time.perf_counter() - t1
             if opts.plane_distance and est.status == "planar":
                 p, q = est.diagnostics.get("plane_gradient", (np.nan, np.nan))
@@ -335,6 +344,24 @@ def _resolve_planar(est, last_normal, dt):
     others = tuple(c for c in candidates if c is not chosen)
     chosen = replace(chosen, alternatives=tuple(replace(o, alternatives=()) for o in others))
     return chosen, chosen.diagnostics.get("plane_normal")
+
+
+def _closest(est, last_omega):
+    """Of an estimate and its alternatives, the one whose omega is closest to ``last_omega``."""
+    from dataclasses import replace
+
+    candidates = [est, *est.alternatives]
+    costs = [c.diagnostics.get("robust_cost", np.nan) for c in candidates]
+    best_cost = np.nanmin(costs) if np.any(np.isfinite(costs)) else np.nan
+    # Only minima that fit about as well as the best compete (within 10 % of its cost).
+    candidates = [c for c, k in zip(candidates, costs) if not np.isfinite(best_cost) or k <= 1.1 * best_cost]
+    chosen = min(candidates, key=lambda c: float(np.linalg.norm(np.nan_to_num(c.omega - last_omega, nan=1e9))))
+    candidates = [est, *est.alternatives]
+    if chosen is est:
+        return est
+    others = tuple(replace(c, alternatives=()) for c in candidates if c is not chosen)
+    diagnostics = {**est.diagnostics, **chosen.diagnostics, "chosen_by": "continuity"}
+    return replace(chosen, covariance=est.covariance, diagnostics=diagnostics, alternatives=others)
 
 
 def _rotation(omega, dt):

@@ -446,7 +446,7 @@ def _planar_residuals(q, u, w):
     return theta, np.hypot(res[:, 0], res[:, 1])
 
 
-def _select_model(rss: dict, n: int, confidence: float):
+def _select_model(rss: dict, n: int, confidence: float, rss_floor: float = 0.0):
     """Which model explains the flows: ``rotation``, ``planar`` or ``general``.
 
     Counting each flow's depth as a parameter, rotation only (3 parameters, residual
@@ -466,14 +466,23 @@ def _select_model(rss: dict, n: int, confidence: float):
     - With translation, planar is kept unless rejected against the general model,
       ``F = ((RSS_pl - RSS_g) / (N - 3)) / (RSS_g / (N - 5))`` (regular: ``v`` is identified).
 
-    All tests at ``confidence``. Returns the model and the statistics.
+    All tests at ``confidence``. The general model's residual sum of squares in the
+    denominators is floored at ``rss_floor`` (the flow's precision: below it a better fit
+    is no evidence). Returns the model and the statistics.
     """
     from scipy.special import fdtri  # inverse F distribution (scipy.stats' ppf is ~1000x slower)
 
     tests: dict = {}
     dof_g = n - 5
-    if dof_g < 3 or rss["general"] <= 0:
+    if dof_g < 3 or max(rss["general"], rss_floor) <= 0:
         return "general", tests
+    # rss_floor = sigma_min^2 * N: per residual dimension; the general model has N - 5 of
+    # them, the planar 2N - 8 (two flow components per sample).
+    rss = dict(rss)
+    rss["general"] = max(rss["general"], rss_floor * dof_g / max(n, 1))
+    if "planar" in rss:
+        rss["planar"] = max(rss["planar"], rss["general"], rss_floor * (2 * n - 8) / max(n, 1))
+    rss["rotation"] = max(rss["rotation"], rss.get("planar", rss["general"]))
 
     def f_test(name, num, dof_num, den, dof_den):
         F = (num / dof_num) / (den / dof_den) if den > 0 else np.inf
@@ -586,7 +595,8 @@ def _ransac(q, u, weights, threshold, perspective, rng, confidence, max_hypothes
 def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, dt: Optional[float] = None,
                        focal_px: Optional[float] = None, threshold_px: float = 2.0, confidence: float = 0.999,
                        max_hypotheses: int = 2000, select_model: bool = True, model_confidence: float = 0.99,
-                       seed: Optional[int] = 0, rotation_iterations: int = 3) -> Egomotion:
+                       flow_precision_px: float = 0.05, seed: Optional[int] = 0,
+                       rotation_iterations: int = 3) -> Egomotion:
     """Robust, refined, degeneracy-aware camera motion from flow: flowmotion's default.
 
     Parameters
@@ -617,6 +627,11 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         models (:func:`_select_model`).
     model_confidence : float
         Confidence at which a simpler model must be rejected before the general one is used.
+    flow_precision_px : float
+        Floor of the noise scale in the model tests, pixels per frame (per unit time of ``u``
+        when ``dt`` is not given): real flow fields have errors that are smooth and
+        correlated over the image, so a residual below this precision is not evidence for
+        the more complex model.
     seed : int or None
         Random seed of the sampler (reproducible by default).
 
@@ -672,7 +687,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
 
     if dt is None:
         est = _estimate_velocity(q, uu, w, perspective, focal, threshold_px, confidence, max_hypotheses,
-                                 select_model, model_confidence, rng)
+                                 select_model, model_confidence, rng, precision=flow_precision_px / focal)
         return replace(est, method=method)
 
     # Finite displacements: remove the estimated inter-frame rotation exactly and
@@ -692,7 +707,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
             q2r = q2r / np.linalg.norm(q2r, axis=1, keepdims=True)
         flow = (q2r - q) / dt
         est = _estimate_velocity(q, flow, w, perspective, focal, threshold_px, confidence, max_hypotheses,
-                                 select_model, model_confidence, rng,
+                                 select_model, model_confidence, rng, precision=flow_precision_px / focal / dt,
                                  fixed_inliers=None if it == 0 else est.inliers)
         if not est.ok:
             break
@@ -711,7 +726,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
 
 
 def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, max_hypotheses, select_model,
-                       model_confidence, rng, fixed_inliers=None) -> Egomotion:
+                       model_confidence, rng, precision=0.0, fixed_inliers=None) -> Egomotion:
     """One differential estimate (flow per unit time) with robust start, refinement and selection."""
     n = len(q)
     method = "estimate_egomotion"
@@ -783,6 +798,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
                    "residual_rms": float(np.sqrt(np.mean(r[inliers] ** 2))), "model": "general"}
     covariance = _covariance(J, B, wi, sigma)
 
+    basins: list = []  # other local minima of the general cost that fit about as well
     if select_model:
         n_in = int(inliers.sum())
         omega_rot, res_rot = _fit_rotation(q, u, wi, perspective)
@@ -791,7 +807,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
             planar_theta, res_pl = _planar_residuals(q, u, wi)
             if planar_theta is not None:
                 rss["planar"] = float(np.sum(wi * res_pl ** 2))
-        model, tests = _select_model(rss, n_in, model_confidence)
+        model, tests = _select_model(rss, n_in, model_confidence, precision ** 2 * float(np.sum(wi)))
         diagnostics["model_tests"] = tests
         diagnostics["model"] = model
         if model == "rotation":
@@ -808,6 +824,28 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
             planar = _planar_solutions(q, u, wi, inliers, diagnostics, method)
             if planar is not None:
                 return planar
+        # A nearly planar scene leaves the general model's cost with the planar twin's basin
+        # beside the true one (the two interpretations of Kanatani's closed form). When the
+        # planar model is only just rejected, refine from both planar solutions as well and
+        # keep the lowest robust cost.
+        pg = tests.get("planar_vs_general")
+        if perspective and pg is not None and pg["F"] < 10 * pg["critical"]:
+            planar = _planar_solutions(q, u, wi, inliers, diagnostics, method)
+            if planar is not None:
+                base_cost = _robust_cost(r, w * used, sigma)
+                for cand in (planar, *planar.alternatives):
+                    if not (np.all(np.isfinite(cand.omega)) and np.all(np.isfinite(cand.v))):
+                        continue
+                    om_c, v_c, r_c, _, _ = _refine(q, u, -cand.omega, -cand.v, w, perspective, iterations=6,
+                                                   robust_scale=sigma, loss="mixture", outlier_span=span)
+                    cost_c = _robust_cost(r_c, w * used, sigma)
+                    distinct = np.linalg.norm(om_c - omega) > 3 * max(float(np.sqrt(np.trace(covariance[:3, :3])))
+                                                                     if covariance is not None else 0.0, 1e-9)
+                    if distinct and cost_c <= 1.5 * base_cost:
+                        inl_c = used & (np.abs(r_c) <= tau)
+                        v_c, _ = _orient_by_depth(q, u, om_c, v_c, w * inl_c)
+                        basins.append((cost_c, om_c, v_c, inl_c))
+                diagnostics["basin_costs"] = [base_cost] + [b[0] for b in basins]
     # General motion: an outlier can hide along its epipolar line, but then it implies a
     # random depth, half the time a negative one. Drop those and re-fit.
     front = inliers & (depth > 0)
@@ -825,7 +863,17 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
         covariance = _covariance(J, B, wi, sigma)
         diagnostics.update(sigma=sigma, sigma_px=sigma * focal, n_inliers=int(inliers.sum()),
                            residual_rms=float(np.sqrt(np.mean(r[inliers] ** 2))))
-    return _camera_result(omega, v, "ok", inliers, covariance, diagnostics, method)
+    alternatives = [_camera_result(om_c, v_c, "ok", inl_c, None, {"robust_cost": cost_c, "basin": "planar-seeded"},
+                                   method) for cost_c, om_c, v_c, inl_c in sorted(basins, key=lambda b: b[0])]
+    diagnostics["robust_cost"] = diagnostics.get("basin_costs", [np.nan])[0]
+    primary = _camera_result(omega, v, "ok", inliers, covariance, diagnostics, method, alternatives)
+    if alternatives and alternatives[0].diagnostics["robust_cost"] < diagnostics["robust_cost"]:
+        # The lowest cost leads; the others stay as alternatives for the caller (the pipeline
+        # chooses by continuity among those that fit about as well).
+        best = alternatives[0]
+        others = (replace(primary, alternatives=()), *alternatives[1:])
+        return replace(best, inliers=best.inliers, diagnostics={**diagnostics, **best.diagnostics}, alternatives=others)
+    return primary
 
 
 def _planar_solutions(q, u, w, inliers, diagnostics, method) -> Optional[Egomotion]:
