@@ -3,7 +3,7 @@
     python benchmarks/flow_methods.py   # writes docs/flow_methods.md
 
 Each method runs the full pipeline (default settings otherwise) on synth corridor and
-fast_turn (30 frames, 320x240) and, where ../shared/data exists, on the first 20 frames of
+fast_turn (20 frames, 320x240) and, where ../shared/data exists, on the first 12 frames of
 tartanair_factory (640x480). Reported: median omega error (deg/frame), translation-direction
 error, and frames per second of the whole run, all measured in this one run.
 """
@@ -30,12 +30,12 @@ def main():
     work = Path(tempfile.mkdtemp())
     jobs = []
     for scene in ("corridor", "fast_turn"):
-        p = write_scene(render_scene(scene, n_frames=30), work / scene)
+        p = write_scene(render_scene(scene, n_frames=20), work / scene)
         jobs.append((f"synth:{scene}", Path(p["video"]), Path(p["camera"]), Path(p["groundtruth"]), None))
     shared = ROOT.parent / "shared" / "data" / "tartanair_factory"
     if shared.is_dir():
-        jobs.append(("tartanair (20 frames)", shared / "frames_000-099.mkv", shared / "camera.json",
-                     shared / "groundtruth.tum", 20))
+        jobs.append(("tartanair (12 frames)", shared / "frames_000-099.mkv", shared / "camera.json",
+                     shared / "groundtruth.tum", 12))
     rows = []
     for method in FLOW_METHODS:
         cells = []

@@ -88,8 +88,10 @@ def main():
         res = fm.run(inp, out, cam, RunOptions(timestamps=times, recording=False, rescale_camera=True))
         elapsed = time.perf_counter() - t0
         ew, ev, series, statuses = evaluate(out, gt_path, times)
-        results.append({"name": name, "pairs": len(statuses), "omega_med": float(np.median(ew)),
-                        "omega_rms": float(np.sqrt(np.mean(ew ** 2))), "omega_p95": float(np.percentile(ew, 95)),
+        fin = ew[np.isfinite(ew)]
+        results.append({"name": name, "pairs": len(statuses), "omega_med": float(np.median(fin)),
+                        "omega_rms": float(np.sqrt(np.mean(fin ** 2))), "omega_p95": float(np.percentile(fin, 95)),
+                        "none": float(np.mean(~np.isfinite(ew))),
                         "v_med": float(np.median(ev)) if len(ev) else float("nan"),
                         "statuses": {s: statuses.count(s) for s in sorted(set(statuses))},
                         "fps": len(statuses) / elapsed, "series": series})
@@ -125,12 +127,12 @@ def main():
              "Errors per frame pair against ground truth: ω error = |ω − ω_gt|·dt in degrees per frame "
              "(ω_gt = rotvec(R_kᵀ R_k+1)/dt); translation-direction error = angle between v and R_kᵀ(t_k+1 − t_k). "
              "Synth scenes: 320×240, 70° field of view, 30 fps.", "",
-             "| sequence | pairs | ω median °/frame | ω RMS | ω p95 | v median ° | statuses | fps |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| sequence | pairs | ω median °/frame | ω RMS | ω p95 | v median ° | no ω | statuses | fps |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         st = ", ".join(f"{k} {v}" for k, v in r["statuses"].items())
         lines.append(f"| {r['name']} | {r['pairs']} | {r['omega_med']:.4f} | {r['omega_rms']:.4f} | {r['omega_p95']:.4f} | "
-                     f"{r['v_med']:.2f} | {st} | {r['fps']:.1f} |")
+                     f"{r['v_med']:.2f} | {100 * r['none']:.1f} % | {st} | {r['fps']:.1f} |")
     lines += ["", "![omega against ground truth](sequences_omega.png)", ""]
     (args.out / "sequences.md").write_text("\n".join(lines))
     (args.out / "sequences.json").write_text(json.dumps([{k: v for k, v in r.items() if k != "series"} for r in results],

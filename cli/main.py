@@ -86,7 +86,8 @@ def run(
     stride: Annotated[int, typer.Option(min=1, help="Use every n-th frame.")] = 1,
     resize: Annotated[Optional[str], typer.Option(help="Process at WIDTHxHEIGHT (intrinsics are scaled).")] = None,
     flow: Annotated[str, typer.Option(help="Flow method: " + ", ".join(FLOW_METHODS))] = DEFAULT_FLOW,
-    regions: Annotated[str, typer.Option(help="Region grid COLSxROWS for the planar analysis.")] = "4x4",
+    estimator: Annotated[str, typer.Option(help="flowmotion (default), or a baseline for comparison: linear, heeger_jepson, opencv.")] = "flowmotion",
+    regions: Annotated[str, typer.Option(help="Region grid COLSxROWS for the planar analysis, or 'none'.")] = "4x4",
     mask: Annotated[Optional[list[Path]], typer.Option(help="Region mask image (non-zero = inside); repeat for several.")] = None,
     samples: Annotated[int, typer.Option(min=16, help="Flow samples per frame pair.")] = 2000,
     threshold_px: Annotated[float, typer.Option(min=0.05, help="RANSAC inlier threshold, pixels.")] = 2.0,
@@ -142,7 +143,7 @@ def run(
     except ValueError as exc:
         _fail(EXIT_USAGE, str(exc), verbose)
     out_dir = out or Path(f"{Path(str(input).rstrip('/*')).stem or 'input'}.flowmotion")
-    options = RunOptions(flow=flow, regions=regions, masks=masks, max_samples=samples, threshold_px=threshold_px,
+    options = RunOptions(flow=flow, estimator=estimator, regions=regions, masks=masks, max_samples=samples, threshold_px=threshold_px,
                          start=start, end=end, stride=stride, resize=resize_wh, fps=fps, timestamps=times,
                          speed=speed, plane_distance=plane_distance, gt=str(gt) if gt else None,
                          recording=not no_recording, overwrite=overwrite, rescale_camera=rescale_camera)

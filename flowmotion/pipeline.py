@@ -24,7 +24,21 @@ from .io.video import SourceError, open_source
 from .io.writers import MOTION_COLUMNS, CsvWriter, TumWriter, read_tum, write_json_atomic
 from .regions import REGION_COLUMNS, analyse_regions, grid_regions, regions_from_masks
 
-__all__ = ["RunOptions", "RunResult", "OutputExistsError", "run", "ground_truth_rates"]
+__all__ = ["RunOptions", "RunResult", "OutputExistsError", "run", "ground_truth_rates", "ESTIMATORS"]
+
+ESTIMATORS = ("flowmotion", "linear", "heeger_jepson", "opencv")
+
+
+def _baseline(name, x, u, dt, focal_px, threshold_px):
+    """The comparison estimators on the same samples (camera motion, per second)."""
+    from .core.baselines import egomotion_heeger_jepson, egomotion_opencv
+    from .core.egomotion import egomotion_linear
+
+    if name == "linear":
+        return egomotion_linear(x, u)
+    if name == "heeger_jepson":
+        return egomotion_heeger_jepson(x, u)
+    return egomotion_opencv(x, u, dt=dt, focal_px=focal_px, threshold_px=threshold_px)
 
 
 class OutputExistsError(RuntimeError):
@@ -36,7 +50,8 @@ class RunOptions:
     """Settings of a run (defaults are flowmotion's; see docs/pipeline.md)."""
 
     flow: str = DEFAULT_FLOW
-    regions: str = "4x4"
+    estimator: str = "flowmotion"  # or "linear", "heeger_jepson", "opencv" (baselines, for comparison)
+    regions: str = "4x4"  # "none": no region analysis
     masks: Optional[list] = None
     max_samples: int = 2000
     threshold_px: float = 2.0
@@ -140,8 +155,12 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
     if camera.assumed:
         warn(f"no camera given: {camera.source} (f = {camera.focal_px:.1f} px); angles and headings are "
              f"only as good as that guess")
+    if opts.estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {opts.estimator!r}")
     if opts.masks:
         regions = regions_from_masks(opts.masks)
+    elif opts.regions == "none":
+        regions = []
     else:
         regions = grid_regions(opts.regions, info.width, info.height)
     flow = FlowEstimator(opts.flow, max_samples=opts.max_samples, fb_threshold=opts.fb_threshold_px, seed=opts.seed)
@@ -232,10 +251,12 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
             x1 = camera.normalize(samples.points)
             x2 = camera.normalize(samples.points + samples.displacement)
             u = (x2 - x1) / dt
-            if len(x1) >= 8:
+            if len(x1) >= 8 and opts.estimator == "flowmotion":
                 est = estimate_egomotion(x1, u, dt=dt, weights=samples.weights, focal_px=camera.focal_px,
                                          threshold_px=opts.threshold_px, flow_precision_px=opts.flow_precision_px,
                                          seed=opts.seed + frame.index)
+            elif len(x1) >= 8:
+                est = _baseline(opts.estimator, x1, u, dt, camera.focal_px, opts.threshold_px)
             else:
                 from .core.egomotion import _failure
 

@@ -168,3 +168,16 @@ def test_flow_methods(synth_clips, tmp_path, method):
     rows = read_csv(tmp_path / method / "motion.csv")
     ew, _ = errors_against_gt(rows, paths, clip)
     assert len(rows) == 7 and np.median(ew) < 0.06
+
+
+@pytest.mark.parametrize("estimator", ["linear", "heeger_jepson", "opencv"])
+def test_baseline_estimators_in_the_pipeline(synth_clips, tmp_path, estimator):
+    paths, clip = synth_clips["corridor"], synth_clips["corridor"]["clip"]
+    fm.run(paths["video"], tmp_path / estimator, load_camera(paths["camera"]),
+           RunOptions(recording=False, estimator=estimator, regions="none", end=8))
+    rows = read_csv(tmp_path / estimator / "motion.csv")
+    assert len(rows) == 7 and read_csv(tmp_path / estimator / "regions.csv") == []
+    ew, _ = errors_against_gt(rows, paths, clip)
+    assert np.median(ew) < 0.3  # first-order baselines: coarser, but the same frames and signs
+    with pytest.raises(ValueError, match="estimator"):
+        fm.run(paths["video"], tmp_path / "bad", load_camera(paths["camera"]), RunOptions(estimator="magic"))

@@ -33,9 +33,7 @@ def test_tum_fr1_xyz(shared_data, tmp_path):
     summary = json.loads((tmp_path / "tum" / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["frames_processed"] == 9
     err, rows = omega_errors(tmp_path / "tum", seq / "groundtruth.tum")
-    # deg/frame; hand-held motion is 0.3-1.1 deg/frame. This sequence is the weakest
-    # (docs/sequences.md: 0.53 median after the planar-basin search that fixed the slider).
-    assert np.median(err) < 0.6
+    assert np.median(err) < 0.4  # deg/frame; hand-held motion is 0.3-1.1 deg/frame
     assert all(r["status"] in ("ok", "planar", "pure_rotation") for r in rows)
 
 

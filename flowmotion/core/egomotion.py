@@ -826,10 +826,12 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
                 return planar
         # A nearly planar scene leaves the general model's cost with the planar twin's basin
         # beside the true one (the two interpretations of Kanatani's closed form). When the
-        # planar model is only just rejected, refine from both planar solutions as well and
-        # keep the lowest robust cost.
+        # planar model is only just rejected and the solution puts more than 5 % of the
+        # inliers behind the camera (the mark of the wrong basin), refine from both planar
+        # solutions as well; the lowest robust cost leads, close minima are alternatives.
         pg = tests.get("planar_vs_general")
-        if perspective and pg is not None and pg["F"] < 10 * pg["critical"]:
+        behind = float(np.mean(depth[inliers] < 0)) if inliers.any() else 0.0
+        if perspective and pg is not None and pg["F"] < 10 * pg["critical"] and behind > 0.05:
             planar = _planar_solutions(q, u, wi, inliers, diagnostics, method)
             if planar is not None:
                 base_cost = _robust_cost(r, w * used, sigma)
