@@ -60,12 +60,15 @@ def main():
             elapsed = time.perf_counter() - t0
             ew, ev, _, statuses = evaluate(out, gt, times)
             finite = ew[np.isfinite(ew)]
+            fin_med = float(np.median(finite)) if len(finite) else np.nan
+            ok_outliers = int(np.sum((np.array(statuses)[: len(ew)] == "ok") & (ew > 5 * fin_med)))
             row = {"sequence": name, "method": method, "pairs": len(statuses),
                    "med": float(np.median(finite)) if len(finite) else np.nan,
                    "rms": float(np.sqrt(np.mean(finite ** 2))) if len(finite) else np.nan,
                    "p95": float(np.percentile(finite, 95)) if len(finite) else np.nan,
                    "v_med": float(np.nanmedian(ev)) if len(ev) else np.nan,
-                   "none": float(np.mean(~np.isfinite(ew))), "fps": len(statuses) / elapsed}
+                   "none": float(np.mean(~np.isfinite(ew))), "fps": len(statuses) / elapsed,
+                   "ok_above_5x": ok_outliers}
             table.append(row)
             print(f"{name:24s} {method:24s} med {row['med']:.4f} rms {row['rms']:.4f} p95 {row['p95']:.4f} "
                   f"v {row['v_med']:.2f} none {100 * row['none']:.1f}% {row['fps']:.1f} fps", flush=True)
@@ -79,6 +82,28 @@ def main():
     for r in table:
         lines.append(f"| {r['sequence']} | {r['method']} | {r['med']:.4f} | {r['rms']:.4f} | {r['p95']:.4f} | "
                      f"{r['v_med']:.2f} | {100 * r['none']:.1f} % | {r['fps']:.1f} |")
+    lines += ["", "## Targets (flowmotion against the OpenCV route on the same flow and on its own tracks)", "",
+              "| sequence | median ≤ OpenCV's | RMS ≤ OpenCV's | OpenCV flips (RMS > 3× median) → ours ≤ 0.5× its RMS "
+              "| no ω ≤ 5 % | no `ok` frame > 5× median | sequence target |", "|---|---|---|---|---|---|---|"]
+    by = {}
+    for r in table:
+        by.setdefault(r["sequence"], {})[r["method"]] = r
+    for seq, rows in by.items():
+        ours = rows["flowmotion"]
+        cv = [rows["opencv (same flow)"], rows["opencv (own LK tracks)"]]
+        med_ok = all(ours["med"] <= c["med"] for c in cv)
+        rms_ok = all(ours["rms"] <= c["rms"] for c in cv)
+        flips = [c for c in cv if c["rms"] > 3 * c["med"]]
+        flip_ok = all(ours["rms"] <= 0.5 * c["rms"] for c in flips) if flips else None
+        target = ""
+        if seq == "ecd_slider_hdr_close":
+            target = f"ω ≤ 0.2: {ours['med']:.3f}, v ≤ 10°: {ours['v_med']:.1f}"
+        elif seq.startswith("synth:"):
+            lim_w, lim_v = (0.1, 5.0) if seq in ("synth:fast_turn", "synth:moving_object") else (0.02, 2.0)
+            target = f"ω ≤ {lim_w}: {ours['med']:.4f}, v ≤ {lim_v}°: {ours['v_med']:.2f}"
+        yes = lambda b: "—" if b is None else ("yes" if b else "NO")  # noqa: E731
+        lines.append(f"| {seq} | {yes(med_ok)} | {yes(rms_ok)} | {yes(flip_ok)} | {yes(ours['none'] <= 0.05)} | "
+                     f"{yes(ours['ok_above_5x'] == 0)} ({ours['ok_above_5x']}) | {target} |")
     lines.append("")
     (ROOT / "docs" / "accuracy.md").write_text("\n".join(lines))
 
