@@ -24,8 +24,38 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import flowmotion as fm  # noqa: E402
 from flowmotion.io.camera import load_camera  # noqa: E402
 from flowmotion.pipeline import RunOptions  # noqa: E402
-from flowmotion.synth import SCENES, render_scene, write_scene  # noqa: E402
-from sequences import evaluate, find_input  # noqa: E402
+from sequences import collect_jobs, evaluate  # noqa: E402
+
+
+FINDINGS = """## Findings (what moved the numbers, and what is left)
+
+- **ecd_slider_hdr_close** (the planar-degeneracy test). Three causes, each measured with
+  `flowmotion run` on the sequence: (1) the frames are 8-bit with gray levels 0-27 (median 0):
+  DIS on them gave omega 0.29 deg/frame; stretching the contrast of such frames (one gain for
+  both frames of a pair, then a 1-px blur) brought 0.17. (2) With 2000 samples the model tests
+  rejected the planar model for sub-pixel, spatially correlated flow errors: a 0.05 px precision
+  floor. (3) The general cost of a nearly planar scene keeps the basin of the plane's second
+  interpretation: a lateral translation passes for a 0.67 rad/s rotation with a forward
+  translation (v 85 deg off), and in those frames the truth has a lower robust cost than the
+  estimate (e.g. 338 vs 441 in frame 20) while 10-46 % of the inliers sit behind the camera (the
+  true basin: under 2.5 %). Restarting the refinement from both Kanatani solutions when more than
+  5 % are behind, and choosing among equally good minima by continuity of omega, gave 0.13
+  deg/frame and a 7.4 deg heading. Left: 14 `ok` frames above 5x the median; frames 100-148 are
+  mostly the sensor's static row pattern (flow 0.08 px) with a few moving objects at the bottom,
+  where the estimate is a pure rotation of about zero.
+- **tartanair_factory**: better than OpenCV in median (0.075 vs 0.18) and RMS (0.35 vs 0.59), but
+  OpenCV's same-flow RMS counts as a flip (> 3x its median) and ours is 0.58x of it, not 0.5x;
+  4 `ok` frames exceed 5x the median (fast, close passes). Not investigated further yet.
+- **tum_fr1_xyz**: only 9 pairs. The plain linear (0.20) and Heeger-Jepson (0.196) estimators beat
+  the default (0.226) here; the planar model is selected for 3 of the 9 pairs and gives the worst
+  frames (e.g. pair 8: 0.079 vs -0.545 rad/s about x). Untested hypotheses: the Kinect's rolling
+  shutter, and the nominal ground-truth timestamps. An unconditional planar-basin search made this
+  sequence worse (0.53), which is why it is gated by the behind-the-camera test.
+- **synth:fast_turn** (6 deg/frame while moving 1 cm/frame): omega 0.035 deg/frame meets its target,
+  the heading (7.9 deg) does not (<= 5): the translational flow is about 1 px against 25 px of
+  rotation, so the heading rests on sub-pixel flow accuracy. Not fixed.
+"""
+
 
 METHODS = {
     "flowmotion": dict(estimator="flowmotion"),
@@ -42,14 +72,7 @@ def main():
     ap.add_argument("--shared", type=Path, default=ROOT.parent / "shared" / "data")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="flowmotion-acc-"))
-    jobs = []
-    if args.shared.is_dir():
-        for folder in sorted(p for p in args.shared.iterdir() if p.is_dir()):
-            inp, times = find_input(folder)
-            jobs.append((folder.name, inp, folder / "camera.json", folder / "groundtruth.tum", times))
-    for scene in SCENES:
-        p = write_scene(render_scene(scene, n_frames=args.frames), work / "synth" / scene)
-        jobs.append((f"synth:{scene}", Path(p["video"]), Path(p["camera"]), Path(p["groundtruth"]), None))
+    jobs = collect_jobs(args.shared, args.frames, work)
     table = []
     for name, inp, cam, gt, times in jobs:
         for method, opts in METHODS.items():
@@ -104,7 +127,7 @@ def main():
         yes = lambda b: "—" if b is None else ("yes" if b else "NO")  # noqa: E731
         lines.append(f"| {seq} | {yes(med_ok)} | {yes(rms_ok)} | {yes(flip_ok)} | {yes(ours['none'] <= 0.05)} | "
                      f"{yes(ours['ok_above_5x'] == 0)} ({ours['ok_above_5x']}) | {target} |")
-    lines.append("")
+    lines += ["", FINDINGS]
     (ROOT / "docs" / "accuracy.md").write_text("\n".join(lines))
 
 

@@ -41,6 +41,20 @@ def find_input(folder: Path):
     raise FileNotFoundError(folder)
 
 
+def collect_jobs(shared: Path, frames: int, work: Path) -> list:
+    """(name, input, camera.json, groundtruth.tum, timestamps) for every shared sequence and synth scene."""
+    jobs = []
+    if shared.is_dir():
+        for folder in sorted(p for p in shared.iterdir() if p.is_dir()):
+            inp, times = find_input(folder)
+            jobs.append((folder.name, inp, folder / "camera.json", folder / "groundtruth.tum", times))
+    for scene in SCENES:
+        clip = render_scene(scene, n_frames=frames, width=320, height=240)
+        paths = write_scene(clip, work / "synth" / scene)
+        jobs.append((f"synth:{scene}", Path(paths["video"]), Path(paths["camera"]), Path(paths["groundtruth"]), None))
+    return jobs
+
+
 def evaluate(run_dir: Path, gt_path: Path, times_all):
     rows = list(csv.DictReader(open(run_dir / "motion.csv")))
     frames = [int(r["frame"]) for r in rows]
@@ -71,15 +85,7 @@ def main():
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="flowmotion-seq-"))
-    jobs = []
-    if args.shared.is_dir():
-        for folder in sorted(p for p in args.shared.iterdir() if p.is_dir()):
-            inp, times = find_input(folder)
-            jobs.append((folder.name, inp, folder / "camera.json", folder / "groundtruth.tum", times))
-    for scene in SCENES:
-        clip = render_scene(scene, n_frames=args.frames, width=320, height=240)
-        paths = write_scene(clip, work / "synth" / scene)
-        jobs.append((f"synth:{scene}", Path(paths["video"]), Path(paths["camera"]), Path(paths["groundtruth"]), None))
+    jobs = collect_jobs(args.shared, args.frames, work)
     results = []
     for name, inp, cam_path, gt_path, times in jobs:
         cam = load_camera(cam_path)
