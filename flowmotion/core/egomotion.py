@@ -713,7 +713,10 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
             break
         step = -est.omega * dt  # scene rotation vector of the remainder
         R = R @ exp_so3(step)
-        if np.linalg.norm(step) < 1e-10:
+        # Converged once the update is below half its own uncertainty (or 1e-7 rad).
+        cov = est.covariance
+        spread = float(np.sqrt(np.nansum(np.diag(cov)[:3]))) * dt if cov is not None else 0.0
+        if np.linalg.norm(step) < max(1e-7, 0.5 * spread):
             break
     if not est.ok:
         return replace(est, method=method)
