@@ -220,6 +220,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         speed = opts.speed if opts.speed else (1.0 if not opts.plane_distance else np.nan)
         last_normal = None
         last_omega = None
+        last_planar = False
         position = 0
         frame_ids, frame_times = [], []
         t0 = time.perf_counter()
@@ -263,7 +264,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
                 est = _failure("degenerate", len(x1), "estimate_egomotion",
                                f"only {len(x1)} flow samples (texture? exposure?)")
             if est.status == "planar" and est.alternatives:
-                est, last_normal = _resolve_planar(est, last_normal, dt)
+                est, last_normal = _resolve_planar(est, last_normal if last_planar else None, dt, last_omega)
             elif est.status == "planar":
                 last_normal = est.diagnostics.get("plane_normal")
             elif est.status == "ok" and est.alternatives and last_omega is not None:
@@ -272,6 +273,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
                 est = _closest(est, last_omega)
             if est.ok:
                 last_omega = est.omega
+            last_planar = est.status == "planar"
             timings["egomotion"] += time.perf_counter() - t1
             if opts.plane_distance and est.status == "planar":
                 p, q = est.diagnostics.get("plane_gradient", (np.nan, np.nan))
@@ -348,23 +350,27 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
     return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})
 
 
-def _resolve_planar(est, last_normal, dt):
-    """Pick, of the two planar solutions, the one whose plane agrees with the last frame's."""
-    candidates = [est, *est.alternatives]
-    if last_normal is None:
-        chosen = candidates[0]
-    else:
-        def angle(c):
-            R = _rotation(c.omega, dt)
-            n_pred = R.T @ last_normal  # the plane's normal in the new camera frame
-            n = c.diagnostics.get("plane_normal")
-            return -abs(float(n @ n_pred)) if n is not None else 0.0
-        chosen = min(candidates, key=angle)
+def _resolve_planar(est, last_normal, dt, last_omega=None):
+    """Choose among a planar estimate's solutions: the plane that continues the last frame's
+    plane when the last frame was planar too, else the rotation closest to the last frame's,
+    else the estimator's order (every sample in front of the camera first)."""
     from dataclasses import replace
 
-    others = tuple(c for c in candidates if c is not chosen)
-    chosen = replace(chosen, alternatives=tuple(replace(o, alternatives=()) for o in others))
-    return chosen, chosen.diagnostics.get("plane_normal")
+    candidates = [est, *est.alternatives]
+    planar = [c for c in candidates if c.status == "planar"]
+    if last_normal is not None:
+        def angle(c):
+            n_pred = _rotation(c.omega, dt).T @ last_normal  # the plane's normal in the new camera frame
+            n = c.diagnostics.get("plane_normal")
+            return -abs(float(n @ n_pred)) if n is not None else 0.0
+        chosen = min(planar, key=angle)
+    elif last_omega is not None:
+        chosen = min(candidates, key=lambda c: float(np.linalg.norm(np.nan_to_num(c.omega - last_omega, nan=1e9))))
+    else:
+        chosen = candidates[0]
+    others = tuple(replace(c, alternatives=()) for c in candidates if c is not chosen)
+    chosen = replace(chosen, alternatives=others)
+    return chosen, chosen.diagnostics.get("plane_normal") if chosen.status == "planar" else None
 
 
 def _closest(est, last_omega):

@@ -826,7 +826,12 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
         if model == "planar":
             planar = _planar_solutions(q, u, wi, inliers, diagnostics, method)
             if planar is not None:
-                return planar
+                # The general model's solution stays available (last alternative): where the
+                # planar model is accepted for a scene that is not quite planar, it may be the
+                # right one, and a caller with a history can tell.
+                general = _camera_result(omega, v, "ok", inliers, covariance,
+                                         {**diagnostics, "model": "general"}, method)
+                return replace(planar, alternatives=(*planar.alternatives, general))
         # A nearly planar scene leaves the general model's cost with the planar twin's basin
         # beside the true one (the two interpretations of Kanatani's closed form). When the
         # planar model is only just rejected and the solution puts more than 5 % of the
