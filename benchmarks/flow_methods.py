@@ -40,6 +40,9 @@ def main():
     for method in FLOW_METHODS:
         cells = []
         for name, video, cam, gt, end in jobs:
+            if method == "tvl1" and name != jobs[0][0]:
+                cells.append("not run (about 0.1 fps)")
+                continue
             out = work / "runs" / f"{method}-{name.split(':')[-1].split()[0]}"
             t0 = time.perf_counter()
             try:

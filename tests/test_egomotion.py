@@ -107,7 +107,9 @@ def test_planar_scene_returns_both_interpretations():
         x, u = instantaneous_flow(X, omega, V)
         u = u + rng.normal(size=u.shape) * 5e-4
         est = fm.estimate_egomotion(x, u)
-        assert est.status == "planar" and len(est.alternatives) == 1
+        assert est.status == "planar"
+        # The plane's second interpretation, then the general model's solution.
+        assert [a.status for a in est.alternatives] == ["planar", "ok"]
         candidates = [est, *est.alternatives]
         best = min(candidates, key=lambda e: np.linalg.norm(e.omega - omega))
         hits += np.linalg.norm(best.omega - omega) < 5e-3 and angle_deg(best.v, V) < 2.0

@@ -384,10 +384,11 @@ def _refine(q, u, omega, v, weights, perspective, iterations=30, robust_scale=No
 def _covariance(J, B, w, sigma):
     """Covariance (6x6) of (omega, v) from the Jacobian in (omega, tangent of v)."""
     H = (J.T * w) @ J
-    try:
-        C5 = np.linalg.inv(H) * sigma ** 2
-    except np.linalg.LinAlgError:
-        return None
+    H = 0.5 * (H + H.T)
+    lam, V = np.linalg.eigh(H)
+    if not np.all(np.isfinite(lam)) or lam[0] <= 1e-12 * max(lam[-1], 1e-300) or not np.isfinite(sigma):
+        return None  # not determined to first order (a degenerate direction)
+    C5 = (V / lam) @ V.T * sigma ** 2
     M = np.zeros((6, 5))
     M[:3, :3] = np.eye(3)
     M[3:, 3:] = B
