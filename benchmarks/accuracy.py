@@ -40,12 +40,17 @@ FINDINGS = """## Findings (what moved the numbers, and what is left)
   estimate (e.g. 338 vs 441 in frame 20) while 10-46 % of the inliers sit behind the camera (the
   true basin: under 2.5 %). Restarting the refinement from both Kanatani solutions when more than
   5 % are behind, and choosing among equally good minima by continuity of omega, gave 0.13
-  deg/frame and a 7.4 deg heading. Left: 14 `ok` frames above 5x the median; frames 100-148 are
+  deg/frame and an 8.3 deg heading. Left: 16 `ok` frames above 5x the median; frames 100-148 are
   mostly the sensor's static row pattern (flow 0.08 px) with a few moving objects at the bottom,
   where the estimate is a pure rotation of about zero.
-- **tartanair_factory**: better than OpenCV in median (0.075 vs 0.18) and RMS (0.35 vs 0.59), but
-  OpenCV's same-flow RMS counts as a flip (> 3x its median) and ours is 0.58x of it, not 0.5x;
-  4 `ok` frames exceed 5x the median (fast, close passes). Not investigated further yet.
+- **tartanair_factory**: median 0.070 and RMS 0.18 against OpenCV's 0.18 / 0.59 (same flow) and
+  0.22 / 0.40 (own tracks). The RMS came down from 0.35 when planar frames stopped trusting a
+  stale plane: the two worst pairs (65, 67: 2 deg/frame) were `planar` in a scene that is not, and
+  the plane-continuity rule compared them with a plane from 30 frames earlier; now plane continuity
+  is used only right after a planar frame, otherwise the rotation's continuity chooses among both
+  planar solutions and the general one. Left: 5 `ok` pairs above 5x the median (pairs 10-20: fewer
+  samples, 1-2.6 px residuals, a predicted 0.1 deg/frame uncertainty against 0.5-0.7 actual: the
+  flow is biased there, not noisy). Not fixed.
 - **tum_fr1_xyz**: only 9 pairs. The plain linear (0.20) and Heeger-Jepson (0.196) estimators beat
   the default (0.226) here; the planar model is selected for 3 of the 9 pairs and gives the worst
   frames (e.g. pair 8: 0.079 vs -0.545 rad/s about x). Untested hypotheses: the Kinect's rolling
