@@ -52,14 +52,18 @@ def main():
                 continue
             elapsed = time.perf_counter() - t0
             ew, ev, _, statuses = evaluate(out, gt, None)
-            cells.append(f"{np.median(ew):.4f} / {np.median(ev) if len(ev) else float('nan'):.1f}° / "
-                         f"{len(statuses) / elapsed:.1f} fps")
+            none = float(np.mean(~np.isfinite(ew)))
+            cells.append(f"{np.nanmedian(ew):.4f} / {np.median(ev) if len(ev) else float('nan'):.1f}° / "
+                         f"{len(statuses) / elapsed:.1f} fps" + (f" ({100 * none:.0f} % no ω)" if none else ""))
         rows.append((method, cells))
         print(method, cells, flush=True)
     lines = ["# Flow methods: accuracy and speed", "",
              "Command: `python benchmarks/flow_methods.py`. Each cell: median ω error (°/frame) / median "
              "translation-direction error / frames per second of the whole pipeline (flow, 2000 samples, "
-             "ego-motion, 16 region fits, writing), one run on this machine.", "",
+             "ego-motion, 16 region fits, writing), one run on this machine; TV-L1 runs at about 0.1 fps on "
+             "640×480 and was run on the first scene only. dis-medium is the default: the most accurate of "
+             "the fast methods on all three; DeepFlow and dense RLOF are more accurate on some sequences "
+             "at a tenth of the speed.", "",
              "| method | " + " | ".join(j[0] for j in jobs) + " |", "|---|" + "---|" * len(jobs)]
     for method, cells in rows:
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
