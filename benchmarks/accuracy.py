@@ -58,7 +58,8 @@ FINDINGS = """## Findings (what moved the numbers, and what is left)
   sequence worse (0.53), which is why it is gated by the behind-the-camera test.
 - **synth:fast_turn** (6 deg/frame while moving 1 cm/frame): omega 0.035 deg/frame meets its target,
   the heading (7.9 deg) does not (<= 5): the translational flow is about 1 px against 25 px of
-  rotation, so the heading rests on sub-pixel flow accuracy. Not fixed.
+  rotation, so the heading rests on sub-pixel flow accuracy. With `--flow deepflow` it is 2.8 deg
+  (docs/flow_methods.md, 20 frames) at a third of the speed; the default stays DIS medium.
 """
 
 
