@@ -15,7 +15,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import __version__
-from .core.egomotion import estimate_egomotion
+from .core.egomotion import _failure, estimate_egomotion
 from .core.lie import log_so3
 from .core.trajectory import integrate_step, quaternion_xyzw, rotation_from_quaternion
 from .flow import DEFAULT_FLOW, FlowEstimator
@@ -222,12 +222,9 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         last_omega = None
         last_planar = False
         position = 0
-        frame_ids, frame_times = [], []
         t0 = time.perf_counter()
         for frame in frames:
             timings["decode"] += time.perf_counter() - t0
-            frame_ids.append(frame.index)
-            frame_times.append(frame.time)
             if prev is None:
                 tum_w.write(frame.time, t_wc, quaternion_xyzw(R_wc))
                 if recorder:
@@ -259,8 +256,6 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
             elif len(x1) >= 8:
                 est = _baseline(opts.estimator, x1, u, dt, camera.focal_px, opts.threshold_px)
             else:
-                from .core.egomotion import _failure
-
                 est = _failure("degenerate", len(x1), "estimate_egomotion",
                                f"only {len(x1)} flow samples (texture? exposure?)")
             if est.status == "planar" and est.alternatives:
@@ -295,7 +290,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
                    "n_samples": len(x1), "wx_sigma": sigma[0], "wy_sigma": sigma[1], "wz_sigma": sigma[2],
                    "model": est.diagnostics.get("model", ""), "n_inliers": n_in,
                    "sigma_px": est.diagnostics.get("sigma", np.nan) * camera.focal_px * dt, "speed": speed,
-                   "planar_alternatives": len(est.alternatives)}
+                   "alternatives": len(est.alternatives)}
             t1 = time.perf_counter()
             motion_w.write(row)
             for rr_ in region_results:

@@ -17,7 +17,7 @@ MOTION_COLUMNS = [
     "frame", "t", "dt", "wx", "wy", "wz", "vx", "vy", "vz", "px", "py", "pz", "qx", "qy", "qz", "qw",
     "status", "inlier_ratio", "residual_px", "n_samples",
     # extras
-    "wx_sigma", "wy_sigma", "wz_sigma", "model", "n_inliers", "sigma_px", "speed", "planar_alternatives",
+    "wx_sigma", "wy_sigma", "wz_sigma", "model", "n_inliers", "sigma_px", "speed", "alternatives",
 ]
 
 
