@@ -127,9 +127,15 @@ def _linear_solve(A: np.ndarray):
     Returns scene (omega, v0) with |v0| = 1, the singular values, s's eigenvalues, |v0|
     before rescaling and v* (the translation from the special symmetric part, eq. 66).
     """
-    # With fewer than 9 rows the null vector is only in the full V.
-    _, sv, Vt = np.linalg.svd(A, full_matrices=A.shape[-2] < 9)
-    e = Vt[..., -1, :]
+    if A.shape[-2] < 9:
+        # Minimal sets (RANSAC): the null vector is the last column of the complete Q of A^T
+        # (3x cheaper than a full SVD; a thin SVD would not contain it at all).
+        Q, _ = np.linalg.qr(np.swapaxes(A, -1, -2), mode="complete")
+        e = Q[..., :, -1]
+        sv = np.full(A.shape[:-2] + (A.shape[-2],), np.nan)
+    else:
+        _, sv, Vt = np.linalg.svd(A, full_matrices=False)
+        e = Vt[..., -1, :]
     v0 = e[..., :3]
     norm = np.linalg.norm(v0, axis=-1, keepdims=True)
     e = e / np.where(norm > 0, norm, 1.0)
@@ -203,6 +209,8 @@ def egomotion_linear(x, u, projection: str = "perspective", weights=None) -> Ego
     w = np.ones(n) if weights is None else as_float_array(weights, "weights").ravel()
     A = essential_design(q, uu) * np.sqrt(w)[:, None]
     omega, v0, sv, lam, vnorm, v_star = _linear_solve(A)
+    if n < 9:
+        sv = np.linalg.svd(A, compute_uv=False)
     diagnostics = {"singular_values": sv, "eigenvalues": lam}
     if sv[-2] <= 1e-10 * sv[0] or vnorm <= 1e-12:
         diagnostics["message"] = ("the linear system has a null space of dimension > 1 (pure rotation or "
@@ -336,7 +344,7 @@ def _mixture_posterior(r, state):
 
 
 def _refine(q, u, omega, v, weights, perspective, iterations=30, robust_scale=None, tol=1e-10,
-            loss="cauchy", outlier_span=None):
+            loss="cauchy", outlier_span=None, qxu=None, q2=None):
     """Levenberg-Marquardt on the normalized epipolar cost (75) over omega and v on S^2.
 
     With ``robust_scale`` the weights are re-computed each iteration with the M-estimator
@@ -344,7 +352,8 @@ def _refine(q, u, omega, v, weights, perspective, iterations=30, robust_scale=No
     """
     mu = 1e-6
     w = weights
-    qxu, q2 = np.cross(q, u), np.sum(q * q, axis=1)
+    qxu = np.cross(q, u) if qxu is None else qxu
+    q2 = np.sum(q * q, axis=1) if q2 is None else q2
     r, J_w, J_v = _residuals_and_jacobian(q, u, omega, v, perspective, qxu, q2)
     mixture = None
     if loss == "mixture":
@@ -568,6 +577,7 @@ def _ransac(q, u, weights, threshold, perspective, rng, confidence, max_hypothes
     cumulative = np.cumsum(p)
     score_idx = np.arange(n) if n <= score_samples else rng.choice(n, score_samples, replace=False, p=p)
     qs, us = q[score_idx], u[score_idx]
+    qxu_s, q2_s = np.cross(qs, us), np.sum(qs * qs, axis=1)
     best = (np.inf, None, None)
     needed = max_hypotheses
     done = 0
@@ -578,7 +588,7 @@ def _ransac(q, u, weights, threshold, perspective, rng, confidence, max_hypothes
         idx = np.minimum(np.searchsorted(cumulative, rng.random((batch, MIN_GENERAL_SAMPLES)) * cumulative[-1]), n - 1)
         A = essential_design(q[idx].reshape(-1, 3), u[idx].reshape(-1, 3)).reshape(batch, MIN_GENERAL_SAMPLES, 9)
         omega, v0 = _linear_solve(A)[:2]
-        r = epipolar_residuals(qs, us, omega, v0, perspective)  # (batch, S)
+        r = epipolar_residuals(qs, us, omega, v0, perspective, qxu_s, q2_s)  # (batch, S)
         cost = np.sum(np.minimum(r * r, thr2), axis=1)
         k = int(np.argmin(cost))
         if cost[k] < best[0]:
@@ -735,6 +745,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
     n = len(q)
     method = "estimate_egomotion"
     thr = threshold_px / focal
+    pre = {"qxu": np.cross(q, u), "q2": np.sum(q * q, axis=1)}  # shared by every full-data evaluation
     if fixed_inliers is not None and fixed_inliers.sum() >= MIN_GENERAL_SAMPLES:
         start_w = w * fixed_inliers
         A = essential_design(q, u) * np.sqrt(start_w)[:, None]
@@ -745,7 +756,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
         sv = lam = None  # filled in from the subsample below
     if omega is None or not np.all(np.isfinite(omega)) or not np.all(np.isfinite(v)):
         return _failure("failed", n, method, "no usable hypothesis")
-    r = epipolar_residuals(q, u, omega, v, perspective)
+    r = epipolar_residuals(q, u, omega, v, perspective, **pre)
     used = w > 0
     sigma = max(MAD_GAUSS * float(np.median(np.abs(r[used]))), thr / 12, 1e-12)
     # Outliers are modelled as uniform over +-span, the flows' own magnitude scale.
@@ -779,7 +790,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
             omega, v = best[1], best[2]
     # Noise scale: MAD, then the RMS of the residuals within 3 sigma (the MAD alone is
     # inflated by outliers; a Gaussian tail beyond 3 sigma holds 0.3 %).
-    r = epipolar_residuals(q, u, omega, v, perspective)
+    r = epipolar_residuals(q, u, omega, v, perspective, **pre)
     sigma = max(MAD_GAUSS * float(np.median(np.abs(r[used]))), 1e-15)
     for _ in range(3):
         core = used & (np.abs(r) <= 3 * sigma)
@@ -791,7 +802,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
     if inliers.sum() < MIN_GENERAL_SAMPLES:
         return _failure("failed", n, method, "fewer than 8 flows agree with any motion")
     omega, v, r, J, B = _refine(q, u, omega, v, w, perspective, iterations=3 if n > 150 else 12,
-                                robust_scale=sigma, loss="mixture", outlier_span=span)
+                                robust_scale=sigma, loss="mixture", outlier_span=span, **pre)
     inliers = used & (np.abs(r) <= tau)
     wi = w * inliers
     v, depth = _orient_by_depth(q, u, omega, v, wi)
@@ -848,7 +859,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
                     if not (np.all(np.isfinite(cand.omega)) and np.all(np.isfinite(cand.v))):
                         continue
                     om_c, v_c, r_c, _, _ = _refine(q, u, -cand.omega, -cand.v, w, perspective, iterations=6,
-                                                   robust_scale=sigma, loss="mixture", outlier_span=span)
+                                                   robust_scale=sigma, loss="mixture", outlier_span=span, **pre)
                     cost_c = _robust_cost(r_c, w * used, sigma)
                     distinct = np.linalg.norm(om_c - omega) > 3 * max(float(np.sqrt(np.trace(covariance[:3, :3])))
                                                                      if covariance is not None else 0.0, 1e-9)
@@ -865,7 +876,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
         diagnostics["n_inliers"] = int(inliers.sum())
     elif MIN_GENERAL_SAMPLES <= front.sum() < inliers.sum():
         omega, v, r, J, B = _refine(q, u, omega, v, w * (used & (depth > 0)), perspective, iterations=3 if n > 150 else 10,
-                                    robust_scale=sigma, loss="mixture", outlier_span=span)
+                                    robust_scale=sigma, loss="mixture", outlier_span=span, **pre)
         inliers = front & (np.abs(r) <= tau)
         wi = w * inliers
         v, _ = _orient_by_depth(q, u, omega, v, wi)

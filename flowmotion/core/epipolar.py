@@ -165,16 +165,16 @@ def rotational_flow_basis(q: np.ndarray, perspective: bool = True) -> np.ndarray
     return Hq - q[:, :, None] * Hq[:, 2:3, :]
 
 
-def _epipolar_parts(q, u, omega, v, perspective):
+def _epipolar_parts(q, u, omega, v, perspective, qxu=None, q2=None):
     """Numerator and denominator of (75), batched over leading dims of omega/v (..., 3).
 
     ``u . (v x q) = v . (q x u)`` and ``q^T hat(w) hat(v) q = (w . q)(q . v) - |q|^2 (w . v)``,
     so both are dot products (no per-point cross products of the unknowns).
     """
-    qxu = np.cross(q, u)
+    qxu = np.cross(q, u) if qxu is None else qxu
     qv = v @ q.T  # (..., N)
     qw = omega @ q.T
-    q2 = np.sum(q * q, axis=1)
+    q2 = np.sum(q * q, axis=1) if q2 is None else q2
     num = v @ qxu.T + qw * qv - q2 * np.sum(omega * v, axis=-1)[..., None]
     if perspective:
         x, y = q[:, 0], q[:, 1]
@@ -186,7 +186,7 @@ def _epipolar_parts(q, u, omega, v, perspective):
 
 
 def epipolar_residuals(q: np.ndarray, u: np.ndarray, omega: np.ndarray, v: np.ndarray,
-                       perspective: bool = True) -> np.ndarray:
+                       perspective: bool = True, qxu=None, q2=None) -> np.ndarray:
     """Normalized epipolar residuals, eq. (75) before squaring: (..., N).
 
     ``r_i = (u_i . (v x q_i) + q_i^T hat(omega) hat(v) q_i) / |P (v x q_i)|`` with ``P``
@@ -195,10 +195,11 @@ def epipolar_residuals(q: np.ndarray, u: np.ndarray, omega: np.ndarray, v: np.nd
     from the measured flow to the line of flows that (omega, v) allow at ``q_i`` for
     some depth: summing its squares is the maximum-likelihood cost with the depths
     eliminated. ``omega`` and ``v`` may carry leading batch dimensions (..., 3).
+    ``qxu = q x u`` and ``q2 = |q|^2`` may be passed precomputed.
     """
     omega = np.asarray(omega, dtype=float)
     v = np.asarray(v, dtype=float)
-    num, den = _epipolar_parts(q, u, omega, v, perspective)
+    num, den = _epipolar_parts(q, u, omega, v, perspective, qxu, q2)
     return num / np.maximum(den, 1e-300)
 
 
