@@ -27,6 +27,8 @@ from .regions import REGION_COLUMNS, analyse_regions, grid_regions, regions_from
 __all__ = ["RunOptions", "RunResult", "OutputExistsError", "run", "ground_truth_rates", "ESTIMATORS"]
 
 ESTIMATORS = ("flowmotion", "linear", "heeger_jepson", "opencv")
+CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compete on continuity
+
 
 
 def _baseline(name, x, u, dt, focal_px, threshold_px):
@@ -375,8 +377,8 @@ def _closest(est, last_omega):
     candidates = [est, *est.alternatives]
     costs = [c.diagnostics.get("robust_cost", np.nan) for c in candidates]
     best_cost = np.nanmin(costs) if np.any(np.isfinite(costs)) else np.nan
-    # Only minima that fit about as well as the best compete (within 10 % of its cost).
-    candidates = [c for c, k in zip(candidates, costs) if not np.isfinite(best_cost) or k <= 1.1 * best_cost]
+    # Only minima that fit about as well as the best compete (CONTINUITY_COST_RATIO).
+    candidates = [c for c, k in zip(candidates, costs) if not np.isfinite(best_cost) or k <= CONTINUITY_COST_RATIO * best_cost]
     chosen = min(candidates, key=lambda c: float(np.linalg.norm(np.nan_to_num(c.omega - last_omega, nan=1e9))))
     candidates = [est, *est.alternatives]
     if chosen is est:
