@@ -39,10 +39,11 @@ FINDINGS = """## Findings (what moved the numbers, and what is left)
   translation (v 85 deg off), and in those frames the truth has a lower robust cost than the
   estimate (e.g. 338 vs 441 in frame 20) while 10-46 % of the inliers sit behind the camera (the
   true basin: under 2.5 %). Restarting the refinement from both Kanatani solutions when more than
-  5 % are behind, and choosing among equally good minima by continuity of omega, gave 0.13
-  deg/frame and an 8.3 deg heading. Left: 16 `ok` frames above 5x the median; frames 100-148 are
-  mostly the sensor's static row pattern (flow 0.08 px) with a few moving objects at the bottom,
-  where the estimate is a pure rotation of about zero.
+  5 % are behind, and choosing among the minima within 1.5x of the best cost by continuity of
+  omega, gave 0.125 deg/frame (RMS 0.36) and a 7.0 deg heading. Left: 9 `ok` frames above 5x the
+  median, all among the first 45 pairs (4-6, 10-13, 20, 43): the chain starts, or restarts, in a
+  twin basin (omega_y = -0.83 or +0.66 rad/s) before continuity holds it; frames 100-148 are
+  mostly the sensor's static row pattern (flow 0.08 px) with a few moving objects at the bottom.
 - **tartanair_factory**: median 0.070 and RMS 0.18 against OpenCV's 0.18 / 0.59 (same flow) and
   0.22 / 0.40 (own tracks). The RMS came down from 0.35 when planar frames stopped trusting a
   stale plane: the two worst pairs (65, 67: 2 deg/frame) were `planar` in a scene that is not, and
