@@ -213,8 +213,6 @@ def estimate_gyro_alignment(t_gyro, w_gyro, t_frames, omega_est, max_offset: flo
     offsets = np.arange(-max_offset, max_offset + step / 2, step)
     cum = np.vstack([np.zeros(3), np.cumsum(0.5 * (wg[1:] + wg[:-1]) * np.diff(tg)[:, None], axis=0)])
     ok = np.all(np.isfinite(est), axis=1)
-    e = est[ok] - est[ok].mean(axis=0)
-    best = {"correlation": -np.inf}
     scores = np.full((len(AXIS_MAPPINGS), len(offsets)), -np.inf)
     for j, off in enumerate(offsets):
         a, b = tf[:-1] - off, tf[1:] - off
@@ -230,7 +228,6 @@ def estimate_gyro_alignment(t_gyro, w_gyro, t_frames, omega_est, max_offset: flo
             continue
         for k, M in enumerate(AXIS_MAPPINGS):
             scores[k, j] = float(np.sum((g @ M.T) * ee) / denom)
-    del e
     k, j = np.unravel_index(np.argmax(scores), scores.shape)
     offset = float(offsets[j])
     if 0 < j < len(offsets) - 1 and np.all(np.isfinite(scores[k, j - 1:j + 2])):
@@ -238,5 +235,4 @@ def estimate_gyro_alignment(t_gyro, w_gyro, t_frames, omega_est, max_offset: flo
         den = y0 - 2 * y1 + y2
         if den < 0:
             offset += float(0.5 * (y0 - y2) / den * step)
-    best = {"axis_map": AXIS_MAPPINGS[k], "offset": offset, "correlation": float(scores[k, j])}
-    return best
+    return {"axis_map": AXIS_MAPPINGS[k], "offset": offset, "correlation": float(scores[k, j])}

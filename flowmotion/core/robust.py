@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["M_ESTIMATORS", "m_estimator_weights", "robust_scale_2d", "robust_scale_1d"]
+__all__ = ["M_ESTIMATORS", "m_estimator_weights", "robust_scale_2d"]
 
 M_ESTIMATORS = {"huber": 1.345, "cauchy": 2.385, "tukey": 4.685}
 
@@ -59,11 +59,3 @@ def robust_scale_2d(residual_norms, weights=None) -> float:
     if r.size == 0:
         return float("nan")
     return float(np.median(r) / RAYLEIGH_MEDIAN)
-
-
-def robust_scale_1d(residuals) -> float:
-    """Gaussian-consistent MAD scale of scalar residuals about zero: ``1.4826 median |r|``."""
-    r = np.abs(np.asarray(residuals, dtype=float))
-    if r.size == 0:
-        return float("nan")
-    return float(MAD_GAUSS * np.median(r))
