@@ -20,6 +20,7 @@ from .core.evaluation import (
     integrate_gyro,
     relative_pose_error,
 )
+from .core.egomotion import OMEGA_STATUSES
 from .core.lie import log_so3
 from .core.trajectory import rotation_from_quaternion
 from .io.groundtruth import GroundTruthError, read_ground_truth, read_gyro
@@ -234,7 +235,7 @@ def _plots(run_dir, t, omega, per_pair, status, aligned):
         for name, (w_ref, _) in per_pair.items():
             ax.plot(t, np.degrees(w_ref[:, k]), lw=3, alpha=0.35, label=name)
         ax.plot(t, np.degrees(omega[:, k]), "k.", ms=3, label="flowmotion")
-        bad = ~np.isin(status, ["ok", "planar", "pure_rotation"])
+        bad = ~np.isin(status, OMEGA_STATUSES)
         if bad.any():
             ax.plot(t[bad], np.zeros(bad.sum()), "rx", label="no answer")
         ax.set_ylabel(f"ω{'xyz'[k]} (°/s)")

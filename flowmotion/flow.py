@@ -135,13 +135,48 @@ class FlowEstimator:
                 return cv2.optflow.calcOpticalFlowDenseRLOF(ca, cb, None)
             self._dense = rlof
 
-    def __call__(self, prev: np.ndarray, curr: np.ndarray) -> FlowSamples:
-        """Flow samples from gray frame ``prev`` to gray frame ``curr`` (uint8, same size)."""
+    def __call__(self, prev: np.ndarray, curr: np.ndarray, prewarp: Optional[np.ndarray] = None) -> FlowSamples:
+        """Flow samples from gray frame ``prev`` to gray frame ``curr`` (uint8, same size).
+
+        ``prewarp``, a 3x3 homography ``H`` (pixels of ``prev`` to predicted pixels of
+        ``curr``, e.g. ``K R^T K^-1`` for a predicted camera rotation ``R``), makes the flow
+        method measure only what the prediction misses: ``curr`` is resampled at ``H x``,
+        the residual flow ``r`` is computed on that pair, and each sample's displacement is
+        returned in ``curr``'s pixels, ``H(x + r) - x``. Any invertible ``H`` gives the same
+        correspondences up to the flow method's error, which is smaller for small, undistorted
+        residual motion (fast turns: the rotation's tens of pixels no longer have to be found).
+        Samples whose residual flow lands where ``curr`` has no pixels are dropped.
+        """
         if prev.shape != curr.shape:
             raise ValueError("frames must have the same size")
         if self.normalize:
             prev, curr = stretch_contrast(prev, curr)
-        return self._dense_samples(prev, curr) if self.dense else self._sparse_samples(prev, curr)
+        if prewarp is None:
+            return self._dense_samples(prev, curr) if self.dense else self._sparse_samples(prev, curr)
+        return self._prewarped_samples(prev, curr, np.asarray(prewarp, dtype=np.float64))
+
+    def _prewarped_samples(self, prev, curr, H) -> FlowSamples:
+        import cv2
+
+        if H.shape != (3, 3) or not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12:
+            raise ValueError("prewarp must be a finite, invertible 3x3 homography")
+        h, w = prev.shape
+        flags = cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP  # dst(x) = curr(H x)
+        warped = cv2.warpPerspective(curr, H, (w, h), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        valid = cv2.warpPerspective(np.full((h, w), 255, np.uint8), H, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        # Keep a margin from the edge of curr's footprint: the flow there sees replicated border.
+        valid = cv2.erode(valid, np.ones((9, 9), np.uint8))
+        s = self._dense_samples(prev, warped) if self.dense else self._sparse_samples(prev, warped)
+        if len(s) == 0:
+            return s
+        end = s.points + s.displacement
+        xi = np.clip(np.rint(end[:, 0]).astype(int), 0, w - 1)
+        yi = np.clip(np.rint(end[:, 1]).astype(int), 0, h - 1)
+        keep = valid[yi, xi] > 0
+        end_h = np.column_stack([end[keep], np.ones(int(keep.sum()))]) @ H.T
+        end_curr = end_h[:, :2] / end_h[:, 2:3]
+        return FlowSamples(s.points[keep], end_curr - s.points[keep], s.weights[keep], s.fb_error[keep], None)
 
     # ------------------------------------------------------------------ dense
     def _dense_samples(self, prev, curr) -> FlowSamples:

@@ -24,10 +24,11 @@ from .io.video import SourceError, open_source
 from .io.writers import MOTION_COLUMNS, CsvWriter, TumWriter, read_tum, write_json_atomic
 from .regions import REGION_COLUMNS, analyse_regions, grid_regions, regions_from_masks
 
-__all__ = ["RunOptions", "RunResult", "OutputExistsError", "run", "ground_truth_rates", "ESTIMATORS"]
+__all__ = ["RunOptions", "RunResult", "OutputExistsError", "run", "ground_truth_rates", "rotation_prewarp", "ESTIMATORS"]
 
 ESTIMATORS = ("flowmotion", "linear", "heeger_jepson", "opencv")
 CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compete on continuity
+PREWARP_AGREEMENT_PX = 2.0  # competing minima must predict the derotation warp to within this
 
 
 
@@ -59,6 +60,8 @@ class RunOptions:
     threshold_px: float = 2.0
     flow_precision_px: float = 0.05  # noise floor of the model tests, px per frame
     fb_threshold_px: float = 1.0
+    prewarp: str = "auto"  # "auto": flow again on the derotated pair when the rotation moves the image > prewarp_min_px; "off"
+    prewarp_min_px: float = 10.0
     start: int = 0
     end: Optional[int] = None
     stride: int = 1
@@ -248,26 +251,47 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
             samples = flow(prev.gray, frame.gray)
             timings["flow"] += time.perf_counter() - t1
             t1 = time.perf_counter()
-            x1 = camera.normalize(samples.points)
-            x2 = camera.normalize(samples.points + samples.displacement)
-            u = (x2 - x1) / dt
-            if len(x1) >= 8 and opts.estimator == "flowmotion":
-                est = estimate_egomotion(x1, u, dt=dt, weights=samples.weights, focal_px=camera.focal_px,
-                                         threshold_px=opts.threshold_px, flow_precision_px=opts.flow_precision_px,
-                                         seed=opts.seed + frame.index)
-            elif len(x1) >= 8:
-                est = _baseline(opts.estimator, x1, u, dt, camera.focal_px, opts.threshold_px)
-            else:
-                est = _failure("degenerate", len(x1), "estimate_egomotion",
-                               f"only {len(x1)} flow samples (texture? exposure?)")
-            if est.status == "planar" and est.alternatives:
-                est, last_normal = _resolve_planar(est, last_normal if last_planar else None, dt, last_omega)
-            elif est.status == "planar":
-                last_normal = est.diagnostics.get("plane_normal")
-            elif est.status == "ok" and est.alternatives and last_omega is not None:
-                # Nearly planar scenes: several minima fit about as well; camera motion is
-                # smooth, so keep the one that continues the last frame's rotation.
-                est = _closest(est, last_omega)
+
+            def estimate(samples):
+                x1 = camera.normalize(samples.points)
+                x2 = camera.normalize(samples.points + samples.displacement)
+                u = (x2 - x1) / dt
+                normal = last_normal
+                if len(x1) >= 8 and opts.estimator == "flowmotion":
+                    est = estimate_egomotion(x1, u, dt=dt, weights=samples.weights, focal_px=camera.focal_px,
+                                             threshold_px=opts.threshold_px, flow_precision_px=opts.flow_precision_px,
+                                             seed=opts.seed + frame.index)
+                elif len(x1) >= 8:
+                    est = _baseline(opts.estimator, x1, u, dt, camera.focal_px, opts.threshold_px)
+                else:
+                    est = _failure("degenerate", len(x1), "estimate_egomotion",
+                                   f"only {len(x1)} flow samples (texture? exposure?)")
+                if est.status == "planar" and est.alternatives:
+                    est, normal = _resolve_planar(est, last_normal if last_planar else None, dt, last_omega)
+                elif est.status == "planar":
+                    normal = est.diagnostics.get("plane_normal")
+                elif est.status in ("ok", "ambiguous") and est.alternatives and last_omega is not None:
+                    # Nearly planar scenes: several minima fit about as well; camera motion is
+                    # smooth, so keep the one that continues the last frame's rotation.
+                    est = _closest(est, last_omega)
+                return est, normal, x1, u
+
+            est, normal, x1, u = estimate(samples)
+            H = _derotation_warp(camera, est, dt, opts.prewarp_min_px) if opts.prewarp == "auto" else None
+            if H is not None:
+                # Fast turn: measure the flow again on the pair derotated by this estimate, and
+                # keep that pass when it fits its flow at least as well.
+                timings["egomotion"] += time.perf_counter() - t1
+                t1 = time.perf_counter()
+                samples2 = flow(prev.gray, frame.gray, prewarp=H)
+                timings["flow"] += time.perf_counter() - t1
+                t1 = time.perf_counter()
+                second = estimate(samples2)
+                if second[0].ok and second[0].residual_rms <= est.residual_rms:
+                    samples = samples2
+                    est, normal, x1, u = second
+                    est.diagnostics["prewarp"] = True
+            last_normal = normal
             if est.ok:
                 last_omega = est.omega
             last_planar = est.status == "planar"
@@ -292,7 +316,8 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
                    "n_samples": len(x1), "wx_sigma": sigma[0], "wy_sigma": sigma[1], "wz_sigma": sigma[2],
                    "model": est.diagnostics.get("model", ""), "n_inliers": n_in,
                    "sigma_px": est.diagnostics.get("sigma", np.nan) * camera.focal_px * dt, "speed": speed,
-                   "alternatives": len(est.alternatives)}
+                   "alternatives": len(est.alternatives), "flow_pass": 2 if est.diagnostics.get("prewarp") else 1,
+                   "alternative_omega_gap": _alternative_gap(est)}
             t1 = time.perf_counter()
             motion_w.write(row)
             for rr_ in region_results:
@@ -385,7 +410,62 @@ def _closest(est, last_omega):
         return est
     others = tuple(replace(c, alternatives=()) for c in candidates if c is not chosen)
     diagnostics = {**est.diagnostics, **chosen.diagnostics, "chosen_by": "continuity"}
-    return replace(chosen, covariance=est.covariance, diagnostics=diagnostics, alternatives=others)
+    covariance = chosen.covariance if chosen.covariance is not None else est.covariance
+    # The frame stays as ambiguous (or not) as the estimator found it.
+    return replace(chosen, status=est.status, covariance=covariance, diagnostics=diagnostics, alternatives=others)
+
+
+def rotation_prewarp(camera: Camera, omega, dt: float, min_px: float = 10.0) -> Optional[np.ndarray]:
+    """The homography ``K R^T K^-1`` (pixels of the first frame to the second) of the camera
+    rotation ``R = exp(omega dt)`` (``omega``: camera angular velocity, rad/s), or None when
+    there is no prediction or it moves no image corner or the centre by more than ``min_px``
+    pixels (then the flow method is run on the frames as they are). Lens distortion is
+    ignored: the warp is only a prediction that the flow then corrects."""
+    if omega is None or not np.all(np.isfinite(omega)):
+        return None
+    K = camera.K
+    H = K @ _rotation(np.asarray(omega, float), dt).T @ np.linalg.inv(K)
+    w, h = camera.width, camera.height
+    pts = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1], [camera.cx, camera.cy, 1]], float)
+    moved = pts @ H.T
+    if np.any(moved[:, 2] <= 0):
+        return None
+    shift = np.linalg.norm(moved[:, :2] / moved[:, 2:3] - pts[:, :2], axis=1)
+    return H if float(shift.max()) > min_px else None
+
+
+def _derotation_warp(camera: Camera, est, dt: float, min_px: float) -> Optional[np.ndarray]:
+    """The pre-warp for a second flow pass, or None: only for a rotation that moves the image
+    by more than ``min_px`` and that every competing minimum (``est.alternatives``) predicts
+    to within PREWARP_AGREEMENT_PX (a warp by a wrong basin's rotation would bias the flow
+    towards it)."""
+    if not est.ok:
+        return None
+    H = rotation_prewarp(camera, est.omega, dt, min_px)
+    if H is None:
+        return None
+    corners = np.array([[0, 0, 1], [camera.width - 1, 0, 1], [0, camera.height - 1, 1],
+                        [camera.width - 1, camera.height - 1, 1]], float)
+
+    def moved(M):
+        p = corners @ M.T
+        return p[:, :2] / p[:, 2:3]
+
+    for alt in est.alternatives:
+        if not np.all(np.isfinite(alt.omega)):
+            continue
+        Ha = rotation_prewarp(camera, alt.omega, dt, 0.0)
+        if Ha is None or np.max(np.linalg.norm(moved(Ha) - moved(H), axis=1)) > PREWARP_AGREEMENT_PX:
+            return None
+    return H
+
+
+def _alternative_gap(est) -> float:
+    """Largest |omega_alt - omega| (rad/s) over the alternatives; 0 when there are none."""
+    if not est.ok:
+        return np.nan
+    gaps = [float(np.linalg.norm(a.omega - est.omega)) for a in est.alternatives if np.all(np.isfinite(a.omega))]
+    return max(gaps, default=0.0)
 
 
 def _rotation(omega, dt):

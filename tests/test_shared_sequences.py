@@ -12,6 +12,7 @@ import pytest
 
 import flowmotion as fm
 from flowmotion.io.camera import load_camera
+from flowmotion.core.egomotion import OMEGA_STATUSES
 from flowmotion.pipeline import RunOptions, ground_truth_rates
 
 
@@ -34,7 +35,7 @@ def test_tum_fr1_xyz(shared_data, tmp_path):
     assert summary["status"] == "completed" and summary["frames_processed"] == 9
     err, rows = omega_errors(tmp_path / "tum", seq / "groundtruth.tum")
     assert np.median(err) < 0.4  # deg/frame; hand-held motion is 0.3-1.1 deg/frame
-    assert all(r["status"] in ("ok", "planar", "pure_rotation") for r in rows)
+    assert all(r["status"] in OMEGA_STATUSES for r in rows)
 
 
 @pytest.mark.shared_data
@@ -61,4 +62,4 @@ def test_ecd_slider_with_frame_times(shared_data, tmp_path):
     assert np.all(np.isfinite(err))
     # Accuracy on this pure-translation, nearly planar, dark sequence is the accuracy issue's
     # planar-degeneracy test (docs/sequences.md); here: every pair gets an answer.
-    assert all(r["status"] in ("ok", "planar", "pure_rotation") for r in rows)
+    assert all(r["status"] in OMEGA_STATUSES for r in rows)

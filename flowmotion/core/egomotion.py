@@ -46,15 +46,18 @@ from .robust import MAD_GAUSS, m_estimator_weights
 __all__ = [
     "Egomotion",
     "STATUSES",
+    "OMEGA_STATUSES",
     "DEFAULT_FOCAL_PX",
     "egomotion_linear",
     "egomotion_vehicle",
     "estimate_egomotion",
 ]
 
-STATUSES = ("ok", "pure_rotation", "planar", "degenerate", "failed")
+STATUSES = ("ok", "ambiguous", "pure_rotation", "planar", "degenerate", "failed")
+OMEGA_STATUSES = ("ok", "ambiguous", "pure_rotation", "planar")  # statuses that come with an omega
 DEFAULT_FOCAL_PX = 500.0  # the pixel scale assumed for pixel thresholds when none is given
 MIN_GENERAL_SAMPLES = 8
+FINAL_ITERATIONS = 3  # LM iterations on all flows after the subsample refinement
 
 
 @dataclass(frozen=True)
@@ -70,7 +73,7 @@ class Egomotion:
         Unit direction of the camera's own translation in camera axes; NaN where not
         observable (``pure_rotation``, ``degenerate``, ``failed``).
     status : str
-        One of ``ok``, ``pure_rotation``, ``planar``, ``degenerate``, ``failed``.
+        One of ``ok``, ``ambiguous``, ``pure_rotation``, ``planar``, ``degenerate``, ``failed``.
     inliers : ndarray (N,) of bool or None
     covariance : ndarray (6, 6) or None
         Covariance of ``(omega, v)``; the ``v`` block has rank 2 (tangent to the sphere)
@@ -93,8 +96,8 @@ class Egomotion:
 
     @property
     def ok(self) -> bool:
-        """Whether ``omega`` is available (status ``ok``, ``pure_rotation`` or ``planar``)."""
-        return self.status in ("ok", "pure_rotation", "planar")
+        """Whether ``omega`` is available (status ``ok``, ``ambiguous``, ``pure_rotation`` or ``planar``)."""
+        return self.status in OMEGA_STATUSES
 
     @property
     def residual_rms(self) -> float:
@@ -607,7 +610,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
                        focal_px: Optional[float] = None, threshold_px: float = 2.0, confidence: float = 0.999,
                        max_hypotheses: int = 2000, select_model: bool = True, model_confidence: float = 0.99,
                        flow_precision_px: float = 0.05, seed: Optional[int] = 0,
-                       rotation_iterations: int = 3) -> Egomotion:
+                       rotation_iterations: int = 3, ambiguity_px: float = 2.0) -> Egomotion:
     """Robust, refined, degeneracy-aware camera motion from flow: flowmotion's default.
 
     Parameters
@@ -645,11 +648,19 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         the more complex model.
     seed : int or None
         Random seed of the sampler (reproducible by default).
+    ambiguity_px : float
+        A general-motion estimate is ``ambiguous`` when another local minimum of the cost
+        (in ``alternatives``, robust cost within 1.5x) has an angular velocity that differs
+        by more than ``ambiguity_px / focal_px`` rad per frame (``dt``; per unit time
+        without it) - a rotation about an axis in the image plane that moves the image
+        centre by that many pixels: the flow does not decide between them.
 
     Returns
     -------
     Egomotion
-        ``status``: ``ok`` (general motion), ``pure_rotation`` (``v`` NaN), ``planar``
+        ``status``: ``ok`` (general motion), ``ambiguous`` (general motion, but another
+        minimum with a different rotation fits about as well: the lowest cost is returned,
+        the others are in ``alternatives``), ``pure_rotation`` (``v`` NaN), ``planar``
         (Kanatani's closed form; the second solution in ``alternatives``), ``degenerate``
         (too few flows) or ``failed``. ``diagnostics``: ``residual_rms`` (inliers,
         units of ``u``), ``sigma`` (robust noise scale of the epipolar distance),
@@ -699,7 +710,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     if dt is None:
         est = _estimate_velocity(q, uu, w, perspective, focal, threshold_px, confidence, max_hypotheses,
                                  select_model, model_confidence, rng, precision=flow_precision_px / focal)
-        return replace(est, method=method)
+        return _mark_ambiguous(replace(est, method=method), ambiguity_px / focal)
 
     # Finite displacements: remove the estimated inter-frame rotation exactly and
     # re-estimate the small remainder; the rotation is accumulated on SO(3).
@@ -736,7 +747,20 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     diagnostics["rotation_iterations"] = it + 1
     alternatives = tuple(replace(a, omega=-log_so3(R @ exp_so3(-(a.omega - est.omega) * dt)) / dt)
                          for a in est.alternatives)
-    return replace(est, omega=omega_cam, alternatives=alternatives, diagnostics=diagnostics, method=method)
+    est = replace(est, omega=omega_cam, alternatives=alternatives, diagnostics=diagnostics, method=method)
+    return _mark_ambiguous(est, ambiguity_px / focal / dt)
+
+
+def _mark_ambiguous(est: Egomotion, max_gap: float) -> Egomotion:
+    """Status ``ambiguous`` for a general-motion estimate with an alternative minimum whose
+    angular velocity differs by more than ``max_gap`` (rad per unit time)."""
+    if est.status != "ok":
+        return est
+    gaps = [float(np.linalg.norm(a.omega - est.omega)) for a in est.alternatives
+            if a.status == "ok" and np.all(np.isfinite(a.omega))]
+    if max(gaps, default=0.0) <= max_gap:
+        return est
+    return replace(est, status="ambiguous", diagnostics={**est.diagnostics, "omega_gap": max(gaps)})
 
 
 def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, max_hypotheses, select_model,
@@ -801,7 +825,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
     inliers = used & (np.abs(r) <= tau)
     if inliers.sum() < MIN_GENERAL_SAMPLES:
         return _failure("failed", n, method, "fewer than 8 flows agree with any motion")
-    omega, v, r, J, B = _refine(q, u, omega, v, w, perspective, iterations=3 if n > 150 else 12,
+    omega, v, r, J, B = _refine(q, u, omega, v, w, perspective, iterations=FINAL_ITERATIONS if n > 150 else 12,
                                 robust_scale=sigma, loss="mixture", outlier_span=span, **pre)
     inliers = used & (np.abs(r) <= tau)
     wi = w * inliers
@@ -851,23 +875,31 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
         # solutions as well; the lowest robust cost leads, close minima are alternatives.
         pg = tests.get("planar_vs_general")
         behind = float(np.mean(depth[inliers] < 0)) if inliers.any() else 0.0
+        seeds = []  # (omega, v) starts of other basins, scene motion
         if perspective and pg is not None and pg["F"] < 10 * pg["critical"] and behind > 0.05:
             planar = _planar_solutions(q, u, wi, inliers, diagnostics, method)
             if planar is not None:
-                base_cost = _robust_cost(r, w * used, sigma)
-                for cand in (planar, *planar.alternatives):
-                    if not (np.all(np.isfinite(cand.omega)) and np.all(np.isfinite(cand.v))):
-                        continue
-                    om_c, v_c, r_c, _, _ = _refine(q, u, -cand.omega, -cand.v, w, perspective, iterations=6,
-                                                   robust_scale=sigma, loss="mixture", outlier_span=span, **pre)
-                    cost_c = _robust_cost(r_c, w * used, sigma)
-                    distinct = np.linalg.norm(om_c - omega) > 3 * max(float(np.sqrt(np.trace(covariance[:3, :3])))
-                                                                     if covariance is not None else 0.0, 1e-9)
-                    if distinct and cost_c <= 1.5 * base_cost:
-                        inl_c = used & (np.abs(r_c) <= tau)
-                        v_c, _ = _orient_by_depth(q, u, om_c, v_c, w * inl_c)
-                        basins.append((cost_c, om_c, v_c, inl_c))
-                diagnostics["basin_costs"] = [base_cost] + [b[0] for b in basins]
+                seeds += [(-c.omega, -c.v) for c in (planar, *planar.alternatives)]
+        base_cost = _robust_cost(r, w * used, sigma) if seeds else np.nan
+        spread = 3 * max(float(np.sqrt(np.trace(covariance[:3, :3]))) if covariance is not None else 0.0, 1e-9)
+        for om_0, v_0 in seeds:
+            if not (np.all(np.isfinite(om_0)) and np.all(np.isfinite(v_0))):
+                continue
+            om_c, v_c, r_c, J_c, B_c = _refine(q, u, om_0, v_0, w, perspective, iterations=6,
+                                               robust_scale=sigma, loss="mixture", outlier_span=span, **pre)
+            cost_c = _robust_cost(r_c, w * used, sigma)
+            distinct = np.linalg.norm(om_c - omega) > spread and all(
+                np.linalg.norm(om_c - b[1]) > spread for b in basins)
+            if distinct and cost_c <= 1.5 * base_cost:
+                inl_c = used & (np.abs(r_c) <= tau)
+                v_c, _ = _orient_by_depth(q, u, om_c, v_c, w * inl_c)
+                wi_c = w * inl_c
+                dof_c = max(int(inl_c.sum()) - 5, 1)
+                sigma_c = float(np.sqrt(np.sum(wi_c * r_c * r_c) / max(np.sum(wi_c), 1e-300)
+                                        * inl_c.sum() / dof_c))
+                basins.append((cost_c, om_c, v_c, inl_c, _covariance(J_c, B_c, wi_c, sigma_c), sigma_c))
+        if seeds:
+            diagnostics["basin_costs"] = [base_cost] + [b[0] for b in basins]
     # General motion: an outlier can hide along its epipolar line, but then it implies a
     # random depth, half the time a negative one. Drop those and re-fit.
     front = inliers & (depth > 0)
@@ -875,7 +907,7 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
         inliers = front  # a few noisy far points: drop them, the fit stands
         diagnostics["n_inliers"] = int(inliers.sum())
     elif MIN_GENERAL_SAMPLES <= front.sum() < inliers.sum():
-        omega, v, r, J, B = _refine(q, u, omega, v, w * (used & (depth > 0)), perspective, iterations=3 if n > 150 else 10,
+        omega, v, r, J, B = _refine(q, u, omega, v, w * (used & (depth > 0)), perspective, iterations=FINAL_ITERATIONS if n > 150 else 10,
                                     robust_scale=sigma, loss="mixture", outlier_span=span, **pre)
         inliers = front & (np.abs(r) <= tau)
         wi = w * inliers
@@ -885,8 +917,10 @@ def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, ma
         covariance = _covariance(J, B, wi, sigma)
         diagnostics.update(sigma=sigma, sigma_px=sigma * focal, n_inliers=int(inliers.sum()),
                            residual_rms=float(np.sqrt(np.mean(r[inliers] ** 2))))
-    alternatives = [_camera_result(om_c, v_c, "ok", inl_c, None, {"robust_cost": cost_c, "basin": "planar-seeded"},
-                                   method) for cost_c, om_c, v_c, inl_c in sorted(basins, key=lambda b: b[0])]
+    alternatives = [_camera_result(om_c, v_c, "ok", inl_c, cov_c,
+                                   {"robust_cost": cost_c, "basin": "planar-seeded", "sigma": sigma_c,
+                                    "sigma_px": sigma_c * focal, "n_inliers": int(inl_c.sum())},
+                                   method) for cost_c, om_c, v_c, inl_c, cov_c, sigma_c in sorted(basins, key=lambda b: b[0])]
     diagnostics["robust_cost"] = diagnostics.get("basin_costs", [np.nan])[0]
     primary = _camera_result(omega, v, "ok", inliers, covariance, diagnostics, method, alternatives)
     if alternatives and alternatives[0].diagnostics["robust_cost"] < diagnostics["robust_cost"]:

@@ -174,7 +174,7 @@ class RecordingWriter:
         self.positions.append(np.asarray(t_wc, float))
         self.rec.log("/world/trajectory", rr.LineStrips3D([np.array(self.positions)], colors=[[255, 200, 0]]))
         if status != self._last_status:
-            level = "INFO" if status in ("ok", "planar", "pure_rotation") else "WARN"
+            level = "INFO" if status in ("ok", "pure_rotation") else "WARN"
             self.rec.log("/log", rr.TextLog(f"status {status}", level=level))
             self._last_status = status
 

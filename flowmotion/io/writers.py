@@ -18,6 +18,7 @@ MOTION_COLUMNS = [
     "status", "inlier_ratio", "residual_px", "n_samples",
     # extras
     "wx_sigma", "wy_sigma", "wz_sigma", "model", "n_inliers", "sigma_px", "speed", "alternatives",
+    "flow_pass", "alternative_omega_gap",
 ]
 
 
