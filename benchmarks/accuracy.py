@@ -66,11 +66,19 @@ FINDINGS = """## Findings (what moved the numbers, and what is left)
 
 METHODS = {
     "flowmotion": dict(estimator="flowmotion"),
+    "flowmotion --prewarp off": dict(estimator="flowmotion", prewarp="off"),
     "linear": dict(estimator="linear"),
     "heeger_jepson": dict(estimator="heeger_jepson"),
     "opencv (same flow)": dict(estimator="opencv"),
     "opencv (own LK tracks)": dict(estimator="opencv", flow="lk"),
 }
+
+
+def _above(row) -> str:
+    """Pairs above 5x the median, by status: what the status told the user about them."""
+    if not row["above_5x"]:
+        return "none above 5x"
+    return "above 5x: " + ", ".join(f"{v} {k}" for k, v in row["above_5x"].items())
 
 
 def main():
@@ -91,14 +99,18 @@ def main():
             ew, ev, _, statuses = evaluate(out, gt, times)
             finite = ew[np.isfinite(ew)]
             fin_med = float(np.median(finite)) if len(finite) else np.nan
-            ok_outliers = int(np.sum((np.array(statuses)[: len(ew)] == "ok") & (ew > 5 * fin_med)))
+            st = np.array(statuses)[: len(ew)]
+            above = ew > 5 * fin_med
+            ok_outliers = int(np.sum((st == "ok") & above))
+            above_by_status = {k: int(np.sum((st == k) & above)) for k in sorted(set(st[above]))}
             row = {"sequence": name, "method": method, "pairs": len(statuses),
                    "med": float(np.median(finite)) if len(finite) else np.nan,
                    "rms": float(np.sqrt(np.mean(finite ** 2))) if len(finite) else np.nan,
                    "p95": float(np.percentile(finite, 95)) if len(finite) else np.nan,
                    "v_med": float(np.nanmedian(ev)) if len(ev) else np.nan,
                    "none": float(np.mean(~np.isfinite(ew))), "fps": len(statuses) / elapsed,
-                   "ok_above_5x": ok_outliers}
+                   "ok_above_5x": ok_outliers, "above_5x": above_by_status,
+                   "statuses": {k: statuses.count(k) for k in sorted(set(statuses))}}
             table.append(row)
             print(f"{name:24s} {method:24s} med {row['med']:.4f} rms {row['rms']:.4f} p95 {row['p95']:.4f} "
                   f"v {row['v_med']:.2f} none {100 * row['none']:.1f}% {row['fps']:.1f} fps", flush=True)
@@ -108,10 +120,12 @@ def main():
              "(2000 samples) for all but the last method, which tracks its own Shi-Tomasi corners with pyramidal LK. "
              "ω error per frame pair = |ω − ω_gt|·dt (°/frame); v = translation-direction error (°); "
              "none = share of pairs without an ω; fps = whole pipeline (no regions, no recording).", "",
-             "| sequence | method | ω median | ω RMS | ω p95 | v median ° | none | fps |", "|---|---|---|---|---|---|---|---|"]
+             "| sequence | method | ω median | ω RMS | ω p95 | v median ° | none | fps | statuses |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in table:
+        st = ", ".join(f"{k} {v}" for k, v in r["statuses"].items())
         lines.append(f"| {r['sequence']} | {r['method']} | {r['med']:.4f} | {r['rms']:.4f} | {r['p95']:.4f} | "
-                     f"{r['v_med']:.2f} | {100 * r['none']:.1f} % | {r['fps']:.1f} |")
+                     f"{r['v_med']:.2f} | {100 * r['none']:.1f} % | {r['fps']:.1f} | {st} |")
     lines += ["", "## Targets (flowmotion against the OpenCV route on the same flow and on its own tracks)", "",
               "| sequence | median ≤ OpenCV's | RMS ≤ OpenCV's | OpenCV flips (RMS > 3× median) → ours ≤ 0.5× its RMS "
               "| no ω ≤ 5 % | no `ok` frame > 5× median | sequence target |", "|---|---|---|---|---|---|---|"]
@@ -133,7 +147,7 @@ def main():
             target = f"ω ≤ {lim_w}: {ours['med']:.4f}, v ≤ {lim_v}°: {ours['v_med']:.2f}"
         yes = lambda b: "—" if b is None else ("yes" if b else "NO")  # noqa: E731
         lines.append(f"| {seq} | {yes(med_ok)} | {yes(rms_ok)} | {yes(flip_ok)} | {yes(ours['none'] <= 0.05)} | "
-                     f"{yes(ours['ok_above_5x'] == 0)} ({ours['ok_above_5x']}) | {target} |")
+                     f"{yes(ours['ok_above_5x'] == 0)} ({_above(ours)}) | {target} |")
     lines += ["", FINDINGS]
     (ROOT / "docs" / "accuracy.md").write_text("\n".join(lines))
 

@@ -15,7 +15,7 @@ import numpy as np
 
 __all__ = ["FLOW_METHODS", "DEFAULT_FLOW", "FlowSamples", "FlowEstimator", "stretch_contrast"]
 
-DENSE_METHODS = ("dis-ultrafast", "dis-fast", "dis-medium", "farneback", "tvl1", "deepflow", "pcaflow", "rlof")
+DENSE_METHODS = ("dis-ultrafast", "dis-fast", "dis-medium", "dis-fine", "farneback", "tvl1", "deepflow", "pcaflow", "rlof")
 SPARSE_METHODS = ("lk", "lk-fast")
 FLOW_METHODS = DENSE_METHODS + SPARSE_METHODS
 DEFAULT_FLOW = "dis-medium"
@@ -78,7 +78,7 @@ class FlowEstimator:
     ----------
     method : str
         One of :data:`FLOW_METHODS`. Dense: DIS presets (``dis-ultrafast``, ``dis-fast``,
-        ``dis-medium``), ``farneback``, ``tvl1``, ``deepflow``, ``pcaflow``, ``rlof``
+        ``dis-medium``; ``dis-fine`` is the medium preset down to full resolution), ``farneback``, ``tvl1``, ``deepflow``, ``pcaflow``, ``rlof``
         (dense RLOF). Sparse: ``lk`` (Shi-Tomasi corners + pyramidal Lucas-Kanade),
         ``lk-fast`` (FAST corners + LK).
     max_samples : int
@@ -114,8 +114,13 @@ class FlowEstimator:
         m = self.method
         if m.startswith("dis-"):
             preset = {"dis-ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "dis-fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-                      "dis-medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}[m]
+                      "dis-medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, "dis-fine": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}[m]
             dis = cv2.DISOpticalFlow_create(preset)
+            if m == "dis-fine":
+                # The medium preset stops at half resolution (finest scale 1) and upsamples;
+                # patch search and refinement at full resolution halve the omega error on
+                # textured scenes at about 4x the time (docs/flow_methods.md).
+                dis.setFinestScale(0)
             self._dense = lambda a, b: dis.calc(a, b, None)
         elif m == "farneback":
             self._dense = lambda a, b: cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 5, 21, 5, 7, 1.5, 0)

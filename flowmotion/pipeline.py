@@ -160,6 +160,8 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
     if camera.assumed:
         warn(f"no camera given: {camera.source} (f = {camera.focal_px:.1f} px); angles and headings are "
              f"only as good as that guess")
+    if opts.prewarp not in ("auto", "off"):
+        raise ValueError(f"prewarp must be 'auto' or 'off', got {opts.prewarp!r}")
     if opts.estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {opts.estimator!r}")
     if opts.masks:

@@ -61,5 +61,10 @@ def test_ecd_slider_with_frame_times(shared_data, tmp_path):
     np.testing.assert_allclose([float(r["t"]) for r in rows], times[:39], rtol=1e-9)
     assert np.all(np.isfinite(err))
     # Accuracy on this pure-translation, nearly planar, dark sequence is the accuracy issue's
-    # planar-degeneracy test (docs/sequences.md); here: every pair gets an answer.
+    # planar-degeneracy test (docs/accuracy.md); here: every pair gets an answer, and a frame
+    # whose flow fits a second, distant minimum as well says so (`ambiguous`) instead of `ok`.
     assert all(r["status"] in OMEGA_STATUSES for r in rows)
+    assert np.median(err) < 0.4  # measured 0.34 deg/frame over these first, hardest 39 pairs (all 148: 0.125)
+    status = np.array([r["status"] for r in rows])
+    assert (status == "ambiguous").any()
+    assert not np.any((status == "ok") & (err > 5 * np.median(err))), err[status == "ok"]
