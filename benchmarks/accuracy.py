@@ -29,38 +29,59 @@ from sequences import collect_jobs, evaluate  # noqa: E402
 
 FINDINGS = """## Findings (what moved the numbers, and what is left)
 
-- **ecd_slider_hdr_close** (the planar-degeneracy test). Three causes, each measured with
-  `flowmotion run` on the sequence: (1) the frames are 8-bit with gray levels 0-27 (median 0):
-  DIS on them gave omega 0.29 deg/frame; stretching the contrast of such frames (one gain for
-  both frames of a pair, then a 1-px blur) brought 0.17. (2) With 2000 samples the model tests
-  rejected the planar model for sub-pixel, spatially correlated flow errors: a 0.05 px precision
-  floor. (3) The general cost of a nearly planar scene keeps the basin of the plane's second
-  interpretation: a lateral translation passes for a 0.67 rad/s rotation with a forward
-  translation (v 85 deg off), and in those frames the truth has a lower robust cost than the
-  estimate (e.g. 338 vs 441 in frame 20) while 10-46 % of the inliers sit behind the camera (the
-  true basin: under 2.5 %). Restarting the refinement from both Kanatani solutions when more than
-  5 % are behind, and choosing among the minima within 1.5x of the best cost by continuity of
-  omega, gave 0.125 deg/frame (RMS 0.36) and a 7.0 deg heading. Left: 9 `ok` frames above 5x the
-  median, all among the first 45 pairs (4-6, 10-13, 20, 43): the chain starts, or restarts, in a
-  twin basin (omega_y = -0.83 or +0.66 rad/s) before continuity holds it; frames 100-148 are
-  mostly the sensor's static row pattern (flow 0.08 px) with a few moving objects at the bottom.
-- **tartanair_factory**: median 0.070 and RMS 0.18 against OpenCV's 0.18 / 0.59 (same flow) and
-  0.22 / 0.40 (own tracks). The RMS came down from 0.35 when planar frames stopped trusting a
-  stale plane: the two worst pairs (65, 67: 2 deg/frame) were `planar` in a scene that is not, and
-  the plane-continuity rule compared them with a plane from 30 frames earlier; now plane continuity
-  is used only right after a planar frame, otherwise the rotation's continuity chooses among both
-  planar solutions and the general one. Left: 5 `ok` pairs above 5x the median (pairs 10-20: fewer
-  samples, 1-2.6 px residuals, a predicted 0.1 deg/frame uncertainty against 0.5-0.7 actual: the
-  flow is biased there, not noisy). Not fixed.
-- **tum_fr1_xyz**: only 9 pairs. The plain linear (0.20) and Heeger-Jepson (0.196) estimators beat
-  the default (0.226) here; the planar model is selected for 3 of the 9 pairs and gives the worst
-  frames (e.g. pair 8: 0.079 vs -0.545 rad/s about x). Untested hypotheses: the Kinect's rolling
-  shutter, and the nominal ground-truth timestamps. An unconditional planar-basin search made this
-  sequence worse (0.53), which is why it is gated by the behind-the-camera test.
-- **synth:fast_turn** (6 deg/frame while moving 1 cm/frame): omega 0.035 deg/frame meets its target,
-  the heading (7.9 deg) does not (<= 5): the translational flow is about 1 px against 25 px of
-  rotation, so the heading rests on sub-pixel flow accuracy. With `--flow deepflow` it is 2.8 deg
-  (docs/flow_methods.md, 20 frames) at a third of the speed; the default stays DIS medium.
+- **synth:fast_turn** (6 deg/frame while moving 1 cm/frame: about 1 px of translational flow
+  against 30 px of rotation). The heading rests on sub-pixel flow accuracy, and DIS's error grows
+  with the displacement and with the perspective distortion of its patches. Now a second
+  flow pass runs where the first estimate's rotation moves the image by more than 10 px (and every
+  competing minimum agrees on that motion to 2 px): the second frame is resampled by the
+  rotation's homography K R^T K^-1, the flow measured again (only the translation and the
+  estimate's error are left to find), the end points mapped back, and the motion estimated again
+  (kept if it fits its flow at least as well). Same run, `--prewarp off` vs default: omega
+  0.0348 -> 0.0074 deg/frame, heading 7.85 -> 2.74 deg (target 5). The flow's end-point error on
+  a rendered 8 deg/frame rotation: median 0.081 -> 0.041 px, 95th percentile 0.33 -> 0.16 px
+  (tests/test_flow_prewarp.py). It also helps TUM (0.226 -> 0.163 deg/frame, heading 17 -> 11 deg)
+  and TartanAir's median (0.070 -> 0.063; its RMS 0.179 -> 0.183). Below 10 px it is not used: warping one frame costs
+  accuracy of its own (bicubic resampling; the corridor with the true rotation: 0.013 -> 0.018),
+  and a warp by a wrong basin's rotation biases the flow towards it (the slider, when the gate
+  was a prediction from the previous frame: heading 7 -> 72 deg).
+- **`ambiguous` status; no `ok` frame above 5x the median on the slider.** All of the slider's
+  outliers (0.66-2.1 deg/frame) were frames whose cost has a second minimum within 1.5x of the
+  best, with a rotation 0.8-3.5 deg/frame away (the planar twin, or the lateral-translation /
+  rotation ambiguity of a narrow field of view on a nearly flat scene): continuity had to choose,
+  and at the start of the sequence it had nothing to go by. Such frames now say `ambiguous`
+  (estimate_egomotion: an alternative's omega more than 2 px of image motion away) instead of
+  `ok`; omega and v are still given (the continuity choice), and `alternative_omega_gap` in
+  motion.csv gives the distance. On the slider 70 of 148 pairs are `ambiguous`; the 49 frames
+  without a competing minimum had errors below 0.2 deg/frame. The covariance cannot say this: the
+  predicted sigma was 0.01-0.12 deg/frame in the frames that were 0.66-2.1 off.
+- **ecd_slider_hdr_close** (the planar-degeneracy test), what made 0.125 deg/frame and a 7 deg
+  heading (the plain linear estimator: 1.5 and 89): (1) the frames are 8-bit with gray levels
+  0-27: DIS on them gave 0.29 deg/frame, contrast stretching (one gain for both frames of a pair,
+  then a 1-px blur) 0.17; (2) with 2000 samples the model tests rejected the planar model for
+  sub-pixel, correlated flow errors: a 0.05 px precision floor; (3) the general cost keeps the
+  basin of the plane's second interpretation (10-46 % of the inliers behind the camera there, under
+  2.5 % in the true one): refinement restarted from both Kanatani solutions, and the minima within
+  1.5x of the best cost chosen by continuity of omega.
+- **tartanair_factory: not met, 2 `ok` pairs above 5x the median** (0 and 90: 0.36 deg/frame
+  against a 0.063 median). The cause is the flow, not the estimator: (1) in frame 0 the robust cost
+  of the ground-truth motion is higher than that of the estimate (127.9 vs 105.1; refined from the
+  truth it stops 0.05 deg/frame away at 119.5), so the flow itself prefers a wrong motion; the
+  result depends on the RANSAC seed (0.14-0.36 deg/frame, several minima); (2) frames 78-88 show
+  the same error vector, about (0, +0.2, -0.15) deg/frame, with DIS medium, DIS fine and dense RLOF:
+  the view is of white, untextured panels crossed by straight lines (the aperture problem: every
+  flow method interpolates along the lines); (3) the estimates from forward and from backward flow
+  agree in such frames (frames 5, 9, 83, 87: 0.002-0.07 deg/frame apart while 0.28-0.31 off), the
+  residuals are normal and the covariance is 5-10x too optimistic: no internal signal separates
+  them. Tried and measured, not kept: a better flow (`dis-fine`: median 0.035, RMS 0.144, heading
+  1.2 deg, but 10 `ok` pairs above 5x its lower median; dense RLOF: 0.052 / 0.110 / 5 pairs, 10x
+  slower), structure-tensor sample selection (no better), more LM iterations on all flows (RMS
+  0.18 -> 0.13 here but TUM 0.16 -> 0.22, and 8.6 ms instead of 5.4 per estimate), a second,
+  linear start (median 0.056 but TUM 0.16 -> 0.20). Otherwise TartanAir meets every target:
+  median 0.063 and RMS 0.18 against OpenCV's 0.19 / 0.46 (same flow) and 0.22 / 0.40 (own tracks).
+- **tum_fr1_xyz**: 9 pairs; the default now has the lowest median (0.163 deg/frame), but a higher
+  RMS than Heeger-Jepson (0.34 vs 0.19): the planar model is selected for 2 pairs and they are the
+  worst (0.76 and 0.51 deg/frame; the desk scene is not planar). Rolling shutter and the nominal
+  ground-truth times are untested suspects.
 """
 
 

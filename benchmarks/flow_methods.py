@@ -61,9 +61,13 @@ def main():
              "Command: `python benchmarks/flow_methods.py`. Each cell: median ω error (°/frame) / median "
              "translation-direction error / frames per second of the whole pipeline (flow, 2000 samples, "
              "ego-motion, 16 region fits, writing), one run on this machine; TV-L1 runs at about 0.1 fps on "
-             "640×480 and was run on the first scene only. dis-medium is the default: the most accurate of "
-             "the fast methods on all three; DeepFlow and dense RLOF are more accurate on some sequences "
-             "at a tenth of the speed.", "",
+             "640×480 and was run on the first scene only. dis-medium is the default: of the methods as fast "
+             "as the rest of the pipeline it is the most accurate on the real sequence and close to the best "
+             "on the synthetic ones. dis-fine (the medium preset down to full resolution) is the accuracy "
+             "option: it more than halves the ω error on the corridor and cuts TartanAir's by a quarter at "
+             "1.5-2x the time per frame. DeepFlow and dense RLOF are more accurate on some sequences at a "
+             "tenth of the speed. The fast turn's numbers include the second, derotated flow pass "
+             "(`--prewarp auto`, the default).", "",
              "| method | " + " | ".join(j[0] for j in jobs) + " |", "|---|" + "---|" * len(jobs)]
     for method, cells in rows:
         lines.append(f"| {method} | " + " | ".join(cells) + " |")

@@ -181,3 +181,16 @@ def test_baseline_estimators_in_the_pipeline(synth_clips, tmp_path, estimator):
     assert np.median(ew) < 0.3  # first-order baselines: coarser, but the same frames and signs
     with pytest.raises(ValueError, match="estimator"):
         fm.run(paths["video"], tmp_path / "bad", load_camera(paths["camera"]), RunOptions(estimator="magic"))
+
+
+def test_dis_fine_is_the_accuracy_option(synth_clips, tmp_path):
+    """Full-resolution DIS against the default half-resolution preset on the same clip
+    (docs/flow_methods.md, 20 frames: 0.0045 vs 0.0106 deg/frame)."""
+    paths, clip = synth_clips["corridor"], synth_clips["corridor"]["clip"]
+    medians = {}
+    for method in ("dis-medium", "dis-fine"):
+        fm.run(paths["video"], tmp_path / method, load_camera(paths["camera"]),
+               RunOptions(recording=False, regions="none", flow=method))
+        ew, _ = errors_against_gt(read_csv(tmp_path / method / "motion.csv"), paths, clip)
+        medians[method] = float(np.median(ew))
+    assert medians["dis-fine"] < 0.7 * medians["dis-medium"], medians
