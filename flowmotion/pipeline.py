@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import platform
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -225,9 +225,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         R_wc, t_wc = np.eye(3), np.zeros(3)
         prev = None
         speed = opts.speed if opts.speed else (1.0 if not opts.plane_distance else np.nan)
-        last_normal = None
-        last_omega = None
-        last_planar = False
+        continuity = _Continuity()
         position = 0
         t0 = time.perf_counter()
         for frame in frames:
@@ -253,32 +251,8 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
             samples = flow(prev.gray, frame.gray)
             timings["flow"] += time.perf_counter() - t1
             t1 = time.perf_counter()
-
-            def estimate(samples):
-                x1 = camera.normalize(samples.points)
-                x2 = camera.normalize(samples.points + samples.displacement)
-                u = (x2 - x1) / dt
-                normal = last_normal
-                if len(x1) >= 8 and opts.estimator == "flowmotion":
-                    est = estimate_egomotion(x1, u, dt=dt, weights=samples.weights, focal_px=camera.focal_px,
-                                             threshold_px=opts.threshold_px, flow_precision_px=opts.flow_precision_px,
-                                             seed=opts.seed + frame.index)
-                elif len(x1) >= 8:
-                    est = _baseline(opts.estimator, x1, u, dt, camera.focal_px, opts.threshold_px)
-                else:
-                    est = _failure("degenerate", len(x1), "estimate_egomotion",
-                                   f"only {len(x1)} flow samples (texture? exposure?)")
-                if est.status == "planar" and est.alternatives:
-                    est, normal = _resolve_planar(est, last_normal if last_planar else None, dt, last_omega)
-                elif est.status == "planar":
-                    normal = est.diagnostics.get("plane_normal")
-                elif est.status in ("ok", "ambiguous") and est.alternatives and last_omega is not None:
-                    # Nearly planar scenes: several minima fit about as well; camera motion is
-                    # smooth, so keep the one that continues the last frame's rotation.
-                    est = _closest(est, last_omega)
-                return est, normal, x1, u
-
-            est, normal, x1, u = estimate(samples)
+            seed = opts.seed + frame.index
+            est, x1, u = _estimate_pair(samples, camera, dt, opts, seed, continuity)
             H = _derotation_warp(camera, est, dt, opts.prewarp_min_px) if opts.prewarp == "auto" else None
             if H is not None:
                 # Fast turn: measure the flow again on the pair derotated by this estimate, and
@@ -288,15 +262,11 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
                 samples2 = flow(prev.gray, frame.gray, prewarp=H)
                 timings["flow"] += time.perf_counter() - t1
                 t1 = time.perf_counter()
-                second = estimate(samples2)
-                if second[0].ok and second[0].residual_rms <= est.residual_rms:
-                    samples = samples2
-                    est, normal, x1, u = second
-                    est.diagnostics["prewarp"] = True
-            last_normal = normal
-            if est.ok:
-                last_omega = est.omega
-            last_planar = est.status == "planar"
+                est2, x1_2, u_2 = _estimate_pair(samples2, camera, dt, opts, seed, continuity)
+                if est2.ok and est2.residual_rms <= est.residual_rms:
+                    samples, x1, u = samples2, x1_2, u_2
+                    est = replace(est2, diagnostics={**est2.diagnostics, "prewarp": True})
+            continuity.update(est)
             timings["egomotion"] += time.perf_counter() - t1
             if opts.plane_distance and est.status == "planar":
                 p, q = est.diagnostics.get("plane_gradient", (np.nan, np.nan))
@@ -372,6 +342,45 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         summary["fps"] = n / max(sum(timings.values()), 1e-9) if n else 0.0
         write_json_atomic(files["summary"], summary)
     return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})
+
+
+def _estimate_pair(samples, camera: Camera, dt: float, opts: RunOptions, seed: int, continuity: "_Continuity"):
+    """Ego-motion of one frame pair from its flow samples, with the choice among equally good
+    solutions made by continuity. Returns (estimate, normalized points, flow per second)."""
+    x1 = camera.normalize(samples.points)
+    x2 = camera.normalize(samples.points + samples.displacement)
+    u = (x2 - x1) / dt
+    if len(x1) >= 8 and opts.estimator == "flowmotion":
+        est = estimate_egomotion(x1, u, dt=dt, weights=samples.weights, focal_px=camera.focal_px,
+                                 threshold_px=opts.threshold_px, flow_precision_px=opts.flow_precision_px, seed=seed)
+    elif len(x1) >= 8:
+        est = _baseline(opts.estimator, x1, u, dt, camera.focal_px, opts.threshold_px)
+    else:
+        est = _failure("degenerate", len(x1), "estimate_egomotion", f"only {len(x1)} flow samples (texture? exposure?)")
+    return continuity.resolve(est, dt), x1, u
+
+
+@dataclass
+class _Continuity:
+    """What the previous frames say about the next one: the last omega, and the last plane
+    when the last frame was planar. Camera motion is smooth, so where several solutions fit
+    about as well, the one that continues it is chosen."""
+
+    last_omega: Optional[np.ndarray] = None
+    last_normal: Optional[np.ndarray] = None  # plane normal of the last frame, if it was planar
+
+    def resolve(self, est, dt: float):
+        if est.status == "planar" and est.alternatives:
+            return _resolve_planar(est, self.last_normal, dt, self.last_omega)[0]
+        if est.status in ("ok", "ambiguous") and est.alternatives and self.last_omega is not None:
+            # Nearly planar scenes: several minima fit about as well.
+            return _closest(est, self.last_omega)
+        return est
+
+    def update(self, est) -> None:
+        if est.ok:
+            self.last_omega = est.omega
+        self.last_normal = est.diagnostics.get("plane_normal") if est.status == "planar" else None
 
 
 def _resolve_planar(est, last_normal, dt, last_omega=None):
