@@ -28,6 +28,11 @@ __all__ = ["RunOptions", "RunResult", "OutputExistsError", "run", "ground_truth_
 
 ESTIMATORS = ("flowmotion", "linear", "heeger_jepson", "opencv")
 CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compete on continuity
+# Continuity: a rotation difference that moves the image by AMBIGUITY_PX counts as much as a
+# heading change of HEADING_SCALE_DEG (measured: 3, 10, 30 deg and rotation alone on the real
+# sequences; 30 was best or equal on each, docs/accuracy.md).
+AMBIGUITY_PX = 2.0  # as estimate_egomotion's ambiguity_px
+HEADING_SCALE_DEG = 30.0
 PREWARP_AGREEMENT_PX = 2.0  # competing minima must predict the derotation warp to within this
 
 
@@ -225,7 +230,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         R_wc, t_wc = np.eye(3), np.zeros(3)
         prev = None
         speed = opts.speed if opts.speed else (1.0 if not opts.plane_distance else np.nan)
-        continuity = _Continuity()
+        continuity = _Continuity(focal_px=camera.focal_px)
         position = 0
         t0 = time.perf_counter()
         for frame in frames:
@@ -366,24 +371,41 @@ class _Continuity:
     when the last frame was planar. Camera motion is smooth, so where several solutions fit
     about as well, the one that continues it is chosen."""
 
+    focal_px: float = 500.0
     last_omega: Optional[np.ndarray] = None
+    last_v: Optional[np.ndarray] = None
     last_normal: Optional[np.ndarray] = None  # plane normal of the last frame, if it was planar
 
     def resolve(self, est, dt: float):
+        # A rotation difference that moves the image by AMBIGUITY_PX counts as one unit.
+        scale = AMBIGUITY_PX / (self.focal_px * dt)
         if est.status == "planar" and est.alternatives:
-            return _resolve_planar(est, self.last_normal, dt, self.last_omega)[0]
+            return _resolve_planar(est, self.last_normal, dt, self.last_omega, self.last_v, scale)[0]
         if est.status in ("ok", "ambiguous") and est.alternatives and self.last_omega is not None:
             # Nearly planar scenes: several minima fit about as well.
-            return _closest(est, self.last_omega)
+            return _closest(est, self.last_omega, self.last_v, scale)
         return est
 
     def update(self, est) -> None:
         if est.ok:
             self.last_omega = est.omega
+            self.last_v = est.v if np.all(np.isfinite(est.v)) else self.last_v
         self.last_normal = est.diagnostics.get("plane_normal") if est.status == "planar" else None
 
 
-def _resolve_planar(est, last_normal, dt, last_omega=None):
+def _departure(c, last_omega, last_v, omega_scale: float) -> float:
+    """How far a candidate departs from the previous frame's motion: |omega - omega_last| in
+    units of ``omega_scale`` (rad/s) plus the angle between the headings in units of
+    HEADING_SCALE_DEG (when both are known). Infinite for a candidate without an omega."""
+    if not np.all(np.isfinite(c.omega)):
+        return np.inf
+    d = float(np.linalg.norm(c.omega - last_omega)) / omega_scale
+    if last_v is not None and np.all(np.isfinite(last_v)) and np.all(np.isfinite(c.v)):
+        d += float(np.degrees(np.arccos(np.clip(c.v @ last_v, -1.0, 1.0)))) / HEADING_SCALE_DEG
+    return d
+
+
+def _resolve_planar(est, last_normal, dt, last_omega=None, last_v=None, omega_scale=1.0):
     """Choose among a planar estimate's solutions: the plane that continues the last frame's
     plane when the last frame was planar too, else the rotation closest to the last frame's,
     else the estimator's order (every sample in front of the camera first)."""
@@ -398,7 +420,7 @@ def _resolve_planar(est, last_normal, dt, last_omega=None):
             return -abs(float(n @ n_pred)) if n is not None else 0.0
         chosen = min(planar, key=angle)
     elif last_omega is not None:
-        chosen = min(candidates, key=lambda c: float(np.linalg.norm(np.nan_to_num(c.omega - last_omega, nan=1e9))))
+        chosen = min(candidates, key=lambda c: _departure(c, last_omega, last_v, omega_scale))
     else:
         chosen = candidates[0]
     others = tuple(replace(c, alternatives=()) for c in candidates if c is not chosen)
@@ -406,8 +428,9 @@ def _resolve_planar(est, last_normal, dt, last_omega=None):
     return chosen, chosen.diagnostics.get("plane_normal") if chosen.status == "planar" else None
 
 
-def _closest(est, last_omega):
-    """Of an estimate and its alternatives, the one whose omega is closest to ``last_omega``."""
+def _closest(est, last_omega, last_v=None, omega_scale=1.0):
+    """Of an estimate and its alternatives that fit about as well, the one that departs least
+    from the previous frame's motion (:func:`_departure`)."""
     from dataclasses import replace
 
     candidates = [est, *est.alternatives]
@@ -415,7 +438,7 @@ def _closest(est, last_omega):
     best_cost = np.nanmin(costs) if np.any(np.isfinite(costs)) else np.nan
     # Only minima that fit about as well as the best compete (CONTINUITY_COST_RATIO).
     candidates = [c for c, k in zip(candidates, costs) if not np.isfinite(best_cost) or k <= CONTINUITY_COST_RATIO * best_cost]
-    chosen = min(candidates, key=lambda c: float(np.linalg.norm(np.nan_to_num(c.omega - last_omega, nan=1e9))))
+    chosen = min(candidates, key=lambda c: _departure(c, last_omega, last_v, omega_scale))
     candidates = [est, *est.alternatives]
     if chosen is est:
         return est

@@ -194,3 +194,32 @@ def test_dis_fine_is_the_accuracy_option(synth_clips, tmp_path):
         ew, _ = errors_against_gt(read_csv(tmp_path / method / "motion.csv"), paths, clip)
         medians[method] = float(np.median(ew))
     assert medians["dis-fine"] < 0.7 * medians["dis-medium"], medians
+
+
+def test_continuity_weighs_rotation_and_heading():
+    """Among solutions that fit about as well, the pipeline keeps the one that continues the
+    previous frame's motion: a rotation 2 px of image motion away counts as a 30 deg heading change."""
+    from flowmotion.core.egomotion import Egomotion
+    from flowmotion.pipeline import _Continuity
+
+    f, dt = 500.0, 0.1
+    px = 1.0 / (f * dt)  # rad/s that move the image by one pixel
+    state = _Continuity(focal_px=f)
+    state.update(Egomotion(np.array([0.0, 0.1, 0.0]), np.array([1.0, 0.0, 0.0]), "ok"))
+
+    def candidate(d_omega_px, heading_deg, cost):
+        h = np.radians(heading_deg)
+        return Egomotion(np.array([0.0, 0.1 + d_omega_px * px, 0.0]), np.array([np.cos(h), 0.0, np.sin(h)]), "ok",
+                         diagnostics={"robust_cost": cost})
+
+    twin = candidate(0.5, 60.0, 100.0)  # nearly the same rotation, heading 60 deg off, lowest cost
+    for gap_px, expected in ((1.0, "consistent"), (10.0, "twin")):
+        consistent = candidate(gap_px, 2.0, 120.0)
+        est = Egomotion(twin.omega, twin.v, "ambiguous", alternatives=(consistent,), diagnostics={"robust_cost": 100.0})
+        chosen = state.resolve(est, dt)
+        assert chosen.status == "ambiguous"  # the frame stays flagged whichever solution is kept
+        assert np.allclose(chosen.omega, (consistent if expected == "consistent" else twin).omega), gap_px
+    # A minimum that fits much worse (cost beyond 1.5x the best) never competes.
+    far = candidate(0.0, 0.0, 200.0)
+    est = Egomotion(twin.omega, twin.v, "ambiguous", alternatives=(far,), diagnostics={"robust_cost": 100.0})
+    assert np.allclose(state.resolve(est, dt).omega, twin.omega)
