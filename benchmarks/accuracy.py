@@ -37,10 +37,11 @@ FINDINGS = """## Findings (what moved the numbers, and what is left)
   rotation's homography K R^T K^-1, the flow measured again (only the translation and the
   estimate's error are left to find), the end points mapped back, and the motion estimated again
   (kept if it fits its flow at least as well). Same run, `--prewarp off` vs default: omega
-  0.0348 -> 0.0074 deg/frame, heading 7.85 -> 2.74 deg (target 5). The flow's end-point error on
+  0.0348 -> 0.0060 deg/frame, heading 7.91 -> 2.35 deg (target 5). The flow's end-point error on
   a rendered 8 deg/frame rotation: median 0.081 -> 0.041 px, 95th percentile 0.33 -> 0.16 px
-  (tests/test_flow_prewarp.py). It also helps TUM (0.226 -> 0.163 deg/frame, heading 17 -> 11 deg)
-  and TartanAir's median (0.070 -> 0.063; its RMS 0.179 -> 0.183). Below 10 px it is not used: warping one frame costs
+  (tests/test_flow_prewarp.py). It also helps TUM (0.226 -> 0.161 deg/frame, heading 17.4 -> 9.5 deg)
+  and TartanAir (0.075 -> 0.057; RMS 0.181 -> 0.176). It costs time where it runs: fast turn
+  9.7 -> 5.5 fps, TartanAir 9.4 -> 5.6 fps. Below 10 px it is not used: warping one frame costs
   accuracy of its own (bicubic resampling; the corridor with the true rotation: 0.013 -> 0.018),
   and a warp by a wrong basin's rotation biases the flow towards it (the slider, when the gate
   was a prediction from the previous frame: heading 7 -> 72 deg).
@@ -51,7 +52,7 @@ FINDINGS = """## Findings (what moved the numbers, and what is left)
   and at the start of the sequence it had nothing to go by. Such frames now say `ambiguous`
   (estimate_egomotion: an alternative's omega more than 2 px of image motion away) instead of
   `ok`; omega and v are still given (the continuity choice), and `alternative_omega_gap` in
-  motion.csv gives the distance. On the slider 70 of 148 pairs are `ambiguous`; the 49 frames
+  motion.csv gives the distance. On the slider 70 of 148 pairs are `ambiguous`; the frames
   without a competing minimum had errors below 0.2 deg/frame. The covariance cannot say this: the
   predicted sigma was 0.01-0.12 deg/frame in the frames that were 0.66-2.1 off.
 - **ecd_slider_hdr_close** (the planar-degeneracy test), what made 0.125 deg/frame and a 7 deg
@@ -62,8 +63,22 @@ FINDINGS = """## Findings (what moved the numbers, and what is left)
   basin of the plane's second interpretation (10-46 % of the inliers behind the camera there, under
   2.5 % in the true one): refinement restarted from both Kanatani solutions, and the minima within
   1.5x of the best cost chosen by continuity of omega.
-- **tartanair_factory: not met, 2 `ok` pairs above 5x the median** (0 and 90: 0.36 deg/frame
-  against a 0.063 median). The cause is the flow, not the estimator: (1) in frame 0 the robust cost
+- **Continuity weighs the heading too** (|d omega| f dt / 2 px + heading change / 30 deg): the planar
+  twin's heading is typically tens of degrees off, and with omega alone a slightly wrong previous
+  omega could pick it. TUM: omega RMS 0.34 -> 0.30 deg/frame, heading 11.3 -> 9.5 deg; fast turn
+  0.0074 -> 0.0060; TartanAir median 0.063 -> 0.057 (which lowers its 5x line, see below).
+- **The slider's last 60 frames** (88-148) are nearly saturated (gray 117-125 with the sensor's row
+  pattern) while the slider still moves 7 mm/frame: the flow is 0.08 px, mostly the static
+  pattern, and the heading there flips between +z and -z (omega stays right: no rotation is the
+  answer either way). Tried: calling such frames `pure_rotation` when the inliers' translational
+  flow (flow minus the rotation's) has a median below 2 flow precisions (0.05 px). It caught
+  50 of them (heading median 6.9 -> 4.3 deg) but the fast turn's derotated passes hold true
+  translational flow of only 2-4 precisions (and give a 2.35 deg heading from it): the ranges
+  touch, a magnitude test against a fixed precision cannot separate a small true translation
+  from a flow bias, and it was not kept.
+- **tartanair_factory: not met, 4 `ok` pairs above 5x the median** (0 and 90: 0.36 deg/frame;
+  27 and 79: 0.29 and 0.30, just over the 0.283 line of a 0.057 median). The cause is the flow,
+  not the estimator: (1) in frame 0 the robust cost
   of the ground-truth motion is higher than that of the estimate (127.9 vs 105.1; refined from the
   truth it stops 0.05 deg/frame away at 119.5), so the flow itself prefers a wrong motion; the
   result depends on the RANSAC seed (0.14-0.36 deg/frame, several minima); (2) frames 78-88 show
@@ -77,10 +92,11 @@ FINDINGS = """## Findings (what moved the numbers, and what is left)
   slower), structure-tensor sample selection (no better), more LM iterations on all flows (RMS
   0.18 -> 0.13 here but TUM 0.16 -> 0.22, and 8.6 ms instead of 5.4 per estimate), a second,
   linear start (median 0.056 but TUM 0.16 -> 0.20). Otherwise TartanAir meets every target:
-  median 0.063 and RMS 0.18 against OpenCV's 0.19 / 0.46 (same flow) and 0.22 / 0.40 (own tracks).
-- **tum_fr1_xyz**: 9 pairs; the default now has the lowest median (0.163 deg/frame), but a higher
-  RMS than Heeger-Jepson (0.34 vs 0.19): the planar model is selected for 2 pairs and they are the
-  worst (0.76 and 0.51 deg/frame; the desk scene is not planar). Rolling shutter and the nominal
+  median 0.057 and RMS 0.18 against OpenCV's 0.19 / 0.46 (same flow) and 0.22 / 0.40 (own tracks).
+- **tum_fr1_xyz**: 9 pairs; the default now has the lowest median (0.161 deg/frame), but a higher
+  RMS than Heeger-Jepson (0.30 vs 0.19): the planar model is selected for the first pair and it
+  is the worst (0.76 deg/frame, heading 51 deg; the desk scene is not planar, and the first pair
+  has no previous motion for continuity to go by); the other 8 are 0.10-0.26. Rolling shutter and the nominal
   ground-truth times are untested suspects.
 """
 
