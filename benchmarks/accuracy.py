@@ -93,11 +93,13 @@ FINDINGS = """## Findings (what moved the numbers, and what is left)
   0.18 -> 0.13 here but TUM 0.16 -> 0.22, and 8.6 ms instead of 5.4 per estimate), a second,
   linear start (median 0.056 but TUM 0.16 -> 0.20). Otherwise TartanAir meets every target:
   median 0.057 and RMS 0.18 against OpenCV's 0.19 / 0.46 (same flow) and 0.22 / 0.40 (own tracks).
-- **tum_fr1_xyz**: 9 pairs; the default now has the lowest median (0.161 deg/frame), but a higher
-  RMS than Heeger-Jepson (0.30 vs 0.19): the planar model is selected for the first pair and it
-  is the worst (0.76 deg/frame, heading 51 deg; the desk scene is not planar, and the first pair
-  has no previous motion for continuity to go by); the other 8 are 0.10-0.26. Rolling shutter and the nominal
-  ground-truth times are untested suspects.
+- **tum_fr1_xyz**: 9 pairs. The first pair fits a plane about as well as the desk scene, and the
+  planar solution chosen without history was the worst pair (0.76 deg/frame, heading 51 deg). The
+  first pairs of a run are now held (at most 3) until a pair with a single solution arrives, whose
+  motion chooses for them backwards: that pair 0.76 -> 0.15, the sequence's RMS 0.30 -> 0.16 deg/frame
+  (now below Heeger-Jepson's 0.19). The slider's first pairs all have several solutions (no pair
+  decides within the limit) and are chosen forwards as before. Rolling shutter and the nominal
+  ground-truth times are untested suspects for the rest.
 """
 
 

@@ -34,6 +34,7 @@ CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compet
 AMBIGUITY_PX = 2.0  # as estimate_egomotion's ambiguity_px
 HEADING_SCALE_DEG = 30.0
 PREWARP_AGREEMENT_PX = 2.0  # competing minima must predict the derotation warp to within this
+LOOKAHEAD_PAIRS = 3  # pairs at the start of a run held until a later pair can choose among their solutions
 
 
 
@@ -233,96 +234,117 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         continuity = _Continuity(focal_px=camera.focal_px)
         position = 0
         t0 = time.perf_counter()
-        for frame in frames:
-            timings["decode"] += time.perf_counter() - t0
-            if prev is None:
-                tum_w.write(frame.time, t_wc, quaternion_xyzw(R_wc))
+        lookahead = _StartLookahead(camera.focal_px)
+        source = iter(frames)
+        while True:
+            stopped = None  # an interruption or error while reading or estimating
+            try:
+                frame = next(source, None)
+                timings["decode"] += time.perf_counter() - t0
+                if frame is None:  # end of the source: release what the look-ahead still holds
+                    ready = lookahead.push(None)
+                elif prev is None:
+                    tum_w.write(frame.time, t_wc, quaternion_xyzw(R_wc))
+                    if recorder:
+                        t1 = time.perf_counter()
+                        recorder.set_frame(frame.index, frame.time)
+                        recorder.log_image(frame.index, position, frame.gray)
+                        recorder.log_motion(np.full(3, np.nan), np.full(3, np.nan), np.nan, np.nan, "start", R_wc, t_wc)
+                        timings["recording"] += time.perf_counter() - t1
+                    prev = frame
+                    position += 1
+                    if progress:
+                        progress(0, n_total)
+                    t0 = time.perf_counter()
+                    continue
+                else:
+                    dt = frame.time - prev.time
+                    if not dt > 0:
+                        raise SourceError(f"frame {frame.index}: time does not increase ({prev.time} -> {frame.time})")
+                    t1 = time.perf_counter()
+                    samples = flow(prev.gray, frame.gray)
+                    timings["flow"] += time.perf_counter() - t1
+                    t1 = time.perf_counter()
+                    seed = opts.seed + frame.index
+                    est, x1, u = _estimate_pair(samples, camera, dt, opts, seed, continuity)
+                    H = _derotation_warp(camera, est, dt, opts.prewarp_min_px) if opts.prewarp == "auto" else None
+                    if H is not None:
+                        # Fast turn: measure the flow again on the pair derotated by this estimate, and
+                        # keep that pass when it fits its flow at least as well.
+                        timings["egomotion"] += time.perf_counter() - t1
+                        t1 = time.perf_counter()
+                        samples2 = flow(prev.gray, frame.gray, prewarp=H)
+                        timings["flow"] += time.perf_counter() - t1
+                        t1 = time.perf_counter()
+                        est2, x1_2, u_2 = _estimate_pair(samples2, camera, dt, opts, seed, continuity)
+                        if est2.ok and est2.residual_rms <= est.residual_rms:
+                            samples, x1, u = samples2, x1_2, u_2
+                            est = replace(est2, diagnostics={**est2.diagnostics, "prewarp": True})
+                    ready = lookahead.push(_Pair(prev, frame, dt, position, samples, x1, u, est))
+                    timings["egomotion"] += time.perf_counter() - t1
+                    prev = frame
+                    position += 1
+            except BaseException as exc:  # noqa: BLE001 - what is held is written first, then re-raised
+                stopped = exc
+                ready = lookahead.push(None)
+            for pair in ready:
+                pos = pair.position
+                est, samples, x1, u, dt = pair.est, pair.samples, pair.x1, pair.u, pair.dt
+                continuity.update(est)
+                if opts.plane_distance and est.status == "planar":
+                    p, q = est.diagnostics.get("plane_gradient", (np.nan, np.nan))
+                    r = opts.plane_distance * np.sqrt(1 + p * p + q * q)
+                    speed = float(est.diagnostics.get("speed_over_depth", np.nan) * r)
+                t1 = time.perf_counter()
+                region_results = analyse_regions(regions, samples.points, x1, u, samples.weights, dt, camera.focal_px)
+                timings["regions"] += time.perf_counter() - t1
+                omega = est.omega if est.ok else np.full(3, np.nan)
+                R_wc, t_wc = integrate_step(R_wc, t_wc, omega, est.v, dt, speed)
+                quat = quaternion_xyzw(R_wc)
+                n_in = int(est.inliers.sum()) if est.inliers is not None else 0
+                inlier_ratio = n_in / len(x1) if len(x1) else np.nan
+                sigma = est.covariance[:3, :3].diagonal() ** 0.5 if est.covariance is not None else np.full(3, np.nan)
+                row = {"frame": pair.prev.index, "t": pair.prev.time, "dt": dt,
+                       "wx": omega[0], "wy": omega[1], "wz": omega[2],
+                       "vx": est.v[0], "vy": est.v[1], "vz": est.v[2], "px": t_wc[0], "py": t_wc[1], "pz": t_wc[2],
+                       "qx": quat[0], "qy": quat[1], "qz": quat[2], "qw": quat[3], "status": est.status,
+                       "inlier_ratio": inlier_ratio, "residual_px": est.residual_rms * camera.focal_px * dt,
+                       "n_samples": len(x1), "wx_sigma": sigma[0], "wy_sigma": sigma[1], "wz_sigma": sigma[2],
+                       "model": est.diagnostics.get("model", ""), "n_inliers": n_in,
+                       "sigma_px": est.diagnostics.get("sigma", np.nan) * camera.focal_px * dt, "speed": speed,
+                       "alternatives": len(est.alternatives),
+                       "flow_pass": 2 if est.diagnostics.get("prewarp") else 1,
+                       "alternative_omega_gap": _alternative_gap(est)}
+                t1 = time.perf_counter()
+                motion_w.write(row)
+                for rr_ in region_results:
+                    regions_w.write(rr_.row(pair.prev.index, pair.prev.time))
+                tum_w.write(pair.frame.time, t_wc, quat)
+                timings["write"] += time.perf_counter() - t1
+                counts[est.status] = counts.get(est.status, 0) + 1
                 if recorder:
                     t1 = time.perf_counter()
-                    recorder.set_frame(frame.index, frame.time)
-                    recorder.log_image(frame.index, position, frame.gray)
-                    recorder.log_motion(np.full(3, np.nan), np.full(3, np.nan), np.nan, np.nan, "start", R_wc, t_wc)
+                    if gt is None and opts.gt:
+                        gt = read_tum(opts.gt)
+                    omega_gt = None
+                    if gt is not None and pair.frame.index < len(gt):
+                        Ra = rotation_from_quaternion(gt[pair.prev.index, 4:8])
+                        Rb = rotation_from_quaternion(gt[pair.frame.index, 4:8])
+                        omega_gt = log_so3(Ra.T @ Rb) / dt
+                    recorder.set_frame(pair.prev.index, pair.prev.time)
+                    recorder.log_flow(samples.points, samples.displacement, est.inliers)
+                    recorder.log_regions(region_results, residual_scale_px=2.0)
+                    recorder.log_motion(omega, est.v, inlier_ratio, row["residual_px"], est.status, R_wc, t_wc, omega_gt)
+                    recorder.set_frame(pair.frame.index, pair.frame.time)
+                    recorder.log_image(pair.frame.index, pos, pair.frame.gray)
                     timings["recording"] += time.perf_counter() - t1
-                prev = frame
-                position += 1
+                summary["frames_processed"] = pos
                 if progress:
-                    progress(0, n_total)
-                t0 = time.perf_counter()
-                continue
-            dt = frame.time - prev.time
-            if not dt > 0:
-                raise SourceError(f"frame {frame.index}: time does not increase ({prev.time} -> {frame.time})")
-            t1 = time.perf_counter()
-            samples = flow(prev.gray, frame.gray)
-            timings["flow"] += time.perf_counter() - t1
-            t1 = time.perf_counter()
-            seed = opts.seed + frame.index
-            est, x1, u = _estimate_pair(samples, camera, dt, opts, seed, continuity)
-            H = _derotation_warp(camera, est, dt, opts.prewarp_min_px) if opts.prewarp == "auto" else None
-            if H is not None:
-                # Fast turn: measure the flow again on the pair derotated by this estimate, and
-                # keep that pass when it fits its flow at least as well.
-                timings["egomotion"] += time.perf_counter() - t1
-                t1 = time.perf_counter()
-                samples2 = flow(prev.gray, frame.gray, prewarp=H)
-                timings["flow"] += time.perf_counter() - t1
-                t1 = time.perf_counter()
-                est2, x1_2, u_2 = _estimate_pair(samples2, camera, dt, opts, seed, continuity)
-                if est2.ok and est2.residual_rms <= est.residual_rms:
-                    samples, x1, u = samples2, x1_2, u_2
-                    est = replace(est2, diagnostics={**est2.diagnostics, "prewarp": True})
-            continuity.update(est)
-            timings["egomotion"] += time.perf_counter() - t1
-            if opts.plane_distance and est.status == "planar":
-                p, q = est.diagnostics.get("plane_gradient", (np.nan, np.nan))
-                r = opts.plane_distance * np.sqrt(1 + p * p + q * q)
-                speed = float(est.diagnostics.get("speed_over_depth", np.nan) * r)
-            t1 = time.perf_counter()
-            region_results = analyse_regions(regions, samples.points, x1, u, samples.weights, dt, camera.focal_px)
-            timings["regions"] += time.perf_counter() - t1
-            omega = est.omega if est.ok else np.full(3, np.nan)
-            R_wc, t_wc = integrate_step(R_wc, t_wc, omega, est.v, dt, speed)
-            quat = quaternion_xyzw(R_wc)
-            n_in = int(est.inliers.sum()) if est.inliers is not None else 0
-            inlier_ratio = n_in / len(x1) if len(x1) else np.nan
-            sigma = est.covariance[:3, :3].diagonal() ** 0.5 if est.covariance is not None else np.full(3, np.nan)
-            row = {"frame": prev.index, "t": prev.time, "dt": dt, "wx": omega[0], "wy": omega[1], "wz": omega[2],
-                   "vx": est.v[0], "vy": est.v[1], "vz": est.v[2], "px": t_wc[0], "py": t_wc[1], "pz": t_wc[2],
-                   "qx": quat[0], "qy": quat[1], "qz": quat[2], "qw": quat[3], "status": est.status,
-                   "inlier_ratio": inlier_ratio, "residual_px": est.residual_rms * camera.focal_px * dt,
-                   "n_samples": len(x1), "wx_sigma": sigma[0], "wy_sigma": sigma[1], "wz_sigma": sigma[2],
-                   "model": est.diagnostics.get("model", ""), "n_inliers": n_in,
-                   "sigma_px": est.diagnostics.get("sigma", np.nan) * camera.focal_px * dt, "speed": speed,
-                   "alternatives": len(est.alternatives), "flow_pass": 2 if est.diagnostics.get("prewarp") else 1,
-                   "alternative_omega_gap": _alternative_gap(est)}
-            t1 = time.perf_counter()
-            motion_w.write(row)
-            for rr_ in region_results:
-                regions_w.write(rr_.row(prev.index, prev.time))
-            tum_w.write(frame.time, t_wc, quat)
-            timings["write"] += time.perf_counter() - t1
-            counts[est.status] = counts.get(est.status, 0) + 1
-            if recorder:
-                t1 = time.perf_counter()
-                if gt is None and opts.gt:
-                    gt = read_tum(opts.gt)
-                omega_gt = None
-                if gt is not None and frame.index < len(gt):
-                    Ra = rotation_from_quaternion(gt[prev.index, 4:8])
-                    Rb = rotation_from_quaternion(gt[frame.index, 4:8])
-                    omega_gt = log_so3(Ra.T @ Rb) / dt
-                recorder.set_frame(prev.index, prev.time)
-                recorder.log_flow(samples.points, samples.displacement, est.inliers)
-                recorder.log_regions(region_results, residual_scale_px=2.0)
-                recorder.log_motion(omega, est.v, inlier_ratio, row["residual_px"], est.status, R_wc, t_wc, omega_gt)
-                recorder.set_frame(frame.index, frame.time)
-                recorder.log_image(frame.index, position, frame.gray)
-                timings["recording"] += time.perf_counter() - t1
-            prev = frame
-            position += 1
-            summary["frames_processed"] = position - 1
-            if progress:
-                progress(position - 1, n_total)
+                    progress(pos, n_total)
+            if stopped is not None:
+                raise stopped
+            if frame is None:
+                break
             t0 = time.perf_counter()
         if position < 2:
             raise SourceError(f"{input_path}: fewer than two frames in the selected range")
@@ -348,6 +370,65 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         write_json_atomic(files["summary"], summary)
     return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})
 
+
+@dataclass
+class _Pair:
+    """One estimated frame pair on its way to the writers."""
+
+    prev: object  # Frame
+    frame: object  # Frame
+    dt: float
+    position: int  # position of ``frame`` in the processed range
+    samples: object  # FlowSamples
+    x1: np.ndarray
+    u: np.ndarray
+    est: object  # Egomotion
+
+
+class _StartLookahead:
+    """The choice among equally good solutions at the start of a run, made by a later pair.
+
+    Continuity chooses between the minima of a nearly planar or ambiguous frame by the
+    previous frame's motion; the first pairs of a run have none. Such pairs (an estimate with
+    alternatives, before any pair with an omega has been written) are held - at most
+    LOOKAHEAD_PAIRS of them - until a pair arrives that has an omega and a single solution;
+    its motion then chooses for the held ones, backwards (camera motion is as smooth
+    backwards as forwards). When none comes within the limit (or the source ends), the held
+    pairs are chosen forwards from the first, as continuity does everywhere else. Everything
+    after the first released pair goes straight through: rows are written at most
+    LOOKAHEAD_PAIRS pairs late, and only at the start of a run."""
+
+    def __init__(self, focal_px: float):
+        self.focal_px = focal_px
+        self.held: list = []
+        self.started = False  # a pair with an omega has been released
+
+    def push(self, pair: Optional[_Pair]) -> list:
+        """Pairs ready to be written, in order. ``None`` (end of the source) releases all."""
+        if pair is not None and not self.started and pair.est.ok and pair.est.alternatives \
+                and len(self.held) < LOOKAHEAD_PAIRS:
+            self.held.append(pair)
+            return []
+        ready = self.held + ([pair] if pair is not None else [])
+        self.held = []
+        if not ready:
+            return ready
+        last = ready[-1].est
+        if last.ok and not last.alternatives:
+            anchor = last
+            for p in reversed(ready[:-1]):
+                later = _Continuity(focal_px=self.focal_px, last_omega=anchor.omega,
+                                    last_v=anchor.v if np.all(np.isfinite(anchor.v)) else None)
+                p.est = later.resolve(p.est, p.dt)
+                if p.est.ok:
+                    anchor = p.est
+        else:
+            forward = _Continuity(focal_px=self.focal_px)
+            for p in ready:
+                p.est = forward.resolve(p.est, p.dt)
+                forward.update(p.est)
+        self.started = self.started or any(p.est.ok for p in ready)
+        return ready
 
 def _estimate_pair(samples, camera: Camera, dt: float, opts: RunOptions, seed: int, continuity: "_Continuity"):
     """Ego-motion of one frame pair from its flow samples, with the choice among equally good

@@ -223,3 +223,67 @@ def test_continuity_weighs_rotation_and_heading():
     far = candidate(0.0, 0.0, 200.0)
     est = Egomotion(twin.omega, twin.v, "ambiguous", alternatives=(far,), diagnostics={"robust_cost": 100.0})
     assert np.allclose(state.resolve(est, dt).omega, twin.omega)
+
+
+def test_start_lookahead_chooses_the_first_pairs_by_a_later_one():
+    """The first pairs of a run have no previous motion to choose among their solutions by:
+    they are held until a pair with a single solution arrives, whose motion chooses for them
+    (backwards); without such a pair within the limit they are chosen forwards as before."""
+    from flowmotion.core.egomotion import Egomotion
+    from flowmotion.pipeline import LOOKAHEAD_PAIRS, _Pair, _StartLookahead
+
+    f, dt = 500.0, 0.1
+    truth = Egomotion(np.array([0.0, 0.2, 0.0]), np.array([1.0, 0.0, 0.0]), "ok", diagnostics={"robust_cost": 1.0})
+    wrong = Egomotion(np.array([0.1, -0.2, 0.0]), np.array([0.0, 0.0, 1.0]), "ok", diagnostics={"robust_cost": 0.9})
+    # The estimator's first choice is the wrong minimum (it fits a little better).
+    two_minima = Egomotion(wrong.omega, wrong.v, "ambiguous", alternatives=(truth,), diagnostics={"robust_cost": 0.9})
+
+    def pair(est, k):
+        return _Pair(prev=None, frame=None, dt=dt, position=k, samples=None, x1=None, u=None, est=est)
+
+    la = _StartLookahead(f)
+    assert la.push(pair(two_minima, 1)) == [] and la.push(pair(two_minima, 2)) == []
+    ready = la.push(pair(truth, 3))  # a single solution: it decides for the held pairs
+    assert [p.position for p in ready] == [1, 2, 3]
+    for p in ready:
+        assert np.allclose(p.est.omega, truth.omega) and p.est.status in ("ok", "ambiguous")
+    assert ready[0].est.status == "ambiguous"  # still flagged: the flow alone did not decide
+    # After the start everything goes straight through (continuity takes over).
+    assert [p.position for p in la.push(pair(two_minima, 4))] == [4]
+
+    # No single-solution pair within the limit: released in order, the first keeps the
+    # estimator's choice and the rest continue it (the behaviour without look-ahead).
+    la = _StartLookahead(f)
+    out = [la.push(pair(two_minima, k)) for k in range(1, LOOKAHEAD_PAIRS + 2)]
+    assert all(o == [] for o in out[:-1]) and [p.position for p in out[-1]] == list(range(1, LOOKAHEAD_PAIRS + 2))
+    assert all(np.allclose(p.est.omega, wrong.omega) for p in out[-1])
+    # End of the source releases what is held.
+    la = _StartLookahead(f)
+    la.push(pair(two_minima, 1))
+    assert [p.position for p in la.push(None)] == [1] and la.push(None) == []
+
+
+def test_pairs_held_at_the_start_are_written_when_interrupted(synth_clips, tmp_path, monkeypatch):
+    """The drone's first pairs are planar (two solutions) and wait for a later pair to choose:
+    an interruption while they wait still writes them, chosen as without look-ahead."""
+    import flowmotion.pipeline as pipeline
+
+    paths = synth_clips["drone"]
+    out = tmp_path / "held"
+    real = pipeline._estimate_pair
+    calls = []
+
+    def estimate_then_interrupt(*args, **kwargs):
+        calls.append(len(read_csv(out / "motion.csv")))  # rows written so far
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "_estimate_pair", estimate_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        fm.run(paths["video"], out, load_camera(paths["camera"]), RunOptions(recording=False, prewarp="off"))
+    assert calls == [0, 0, 0]  # two pairs were held, none written yet, when the interruption came
+    rows = read_csv(out / "motion.csv")
+    assert [r["status"] for r in rows] == ["planar", "planar"]
+    assert json.loads((out / "summary.json").read_text())["frames_processed"] == 2
+    assert read_tum(out / "trajectory.tum").shape == (3, 8)

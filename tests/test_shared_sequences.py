@@ -35,6 +35,9 @@ def test_tum_fr1_xyz(shared_data, tmp_path):
     assert summary["status"] == "completed" and summary["frames_processed"] == 9
     err, rows = omega_errors(tmp_path / "tum", seq / "groundtruth.tum")
     assert np.median(err) < 0.4  # deg/frame; hand-held motion is 0.3-1.1 deg/frame
+    # The first pair fits a plane about as well as the desk scene: its solution is chosen by
+    # the next pair's motion (start-up look-ahead). Measured 0.15; 0.76 without look-ahead.
+    assert err[0] < 0.4 and err.max() < 0.4, err
     assert all(r["status"] in OMEGA_STATUSES for r in rows)
 
 
