@@ -91,7 +91,11 @@ FINDINGS = """## Findings (what moved the numbers, and what is left)
   1.2 deg, but 10 `ok` pairs above 5x its lower median; dense RLOF: 0.052 / 0.110 / 5 pairs, 10x
   slower), structure-tensor sample selection (no better), more LM iterations on all flows (RMS
   0.18 -> 0.13 here but TUM 0.16 -> 0.22, and 8.6 ms instead of 5.4 per estimate), a second,
-  linear start (median 0.056 but TUM 0.16 -> 0.20). Otherwise TartanAir meets every target:
+  linear start (median 0.056 but TUM 0.16 -> 0.20). Nor does agreement with the neighbouring
+  frames separate them: |omega_k - mean(omega_k-1, omega_k+1)| is 0.26-0.32 deg/frame for frames 0,
+  27 and 90 but 0.07 for 79 (its neighbours share its error), and 0.27-0.64 for good frames next to
+  the ambiguous 13 and 20 (the ground truth's own is below 0.05 except in turns, up to 0.22).
+  Otherwise TartanAir meets every target:
   median 0.057 and RMS 0.18 against OpenCV's 0.19 / 0.46 (same flow) and 0.22 / 0.40 (own tracks).
 - **tum_fr1_xyz**: 9 pairs. The first pair fits a plane about as well as the desk scene, and the
   planar solution chosen without history was the worst pair (0.76 deg/frame, heading 51 deg). The

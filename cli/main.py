@@ -93,6 +93,7 @@ def run(
     threshold_px: Annotated[float, typer.Option(min=0.05, help="RANSAC inlier threshold, pixels.")] = 2.0,
     prewarp: Annotated[str, typer.Option(help="auto: flow measured again on the pair derotated by the first estimate when the rotation moves the image by more than --prewarp-min-px; off.")] = "auto",
     prewarp_min_px: Annotated[float, typer.Option(min=0.0, help="Image motion (px) of the rotation above which the second, derotated flow pass runs.")] = 10.0,
+    ambiguity_px: Annotated[float, typer.Option(min=0.01, help="Status 'ambiguous' when another minimum that fits about as well has a rotation that moves the image by more than this (px).")] = 2.0,
     speed: Annotated[Optional[float], typer.Option(min=0.0, help="Camera speed (m/s) for a metric trajectory.")] = None,
     plane_distance: Annotated[Optional[float], typer.Option(min=0.0, help="Distance (m) to the dominant plane (e.g. height over ground) for metric scale.")] = None,
     gt: Annotated[Optional[Path], typer.Option(help="Ground-truth TUM poses (line k = frame k), shown beside the estimates.")] = None,
@@ -146,7 +147,7 @@ def run(
         _fail(EXIT_USAGE, str(exc), verbose)
     out_dir = out or Path(f"{Path(str(input).rstrip('/*')).stem or 'input'}.flowmotion")
     options = RunOptions(flow=flow, estimator=estimator, regions=regions, masks=masks, max_samples=samples, threshold_px=threshold_px,
-                         prewarp=prewarp, prewarp_min_px=prewarp_min_px, start=start, end=end, stride=stride, resize=resize_wh, fps=fps, timestamps=times,
+                         prewarp=prewarp, prewarp_min_px=prewarp_min_px, ambiguity_px=ambiguity_px, start=start, end=end, stride=stride, resize=resize_wh, fps=fps, timestamps=times,
                          speed=speed, plane_distance=plane_distance, gt=str(gt) if gt else None,
                          recording=not no_recording, overwrite=overwrite, rescale_camera=rescale_camera)
     if cam.assumed:

@@ -68,6 +68,7 @@ class RunOptions:
     fb_threshold_px: float = 1.0
     prewarp: str = "auto"  # "auto": flow again on the derotated pair when the rotation moves the image > prewarp_min_px; "off"
     prewarp_min_px: float = 10.0
+    ambiguity_px: float = 2.0  # 'ambiguous': a competing minimum's rotation moves the image by more than this
     start: int = 0
     end: Optional[int] = None
     stride: int = 1
@@ -168,6 +169,8 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
              f"only as good as that guess")
     if opts.prewarp not in ("auto", "off"):
         raise ValueError(f"prewarp must be 'auto' or 'off', got {opts.prewarp!r}")
+    if not (np.isfinite(opts.ambiguity_px) and opts.ambiguity_px > 0):
+        raise ValueError(f"ambiguity_px must be positive, got {opts.ambiguity_px!r}")
     if opts.estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {opts.estimator!r}")
     if opts.masks:
@@ -438,7 +441,8 @@ def _estimate_pair(samples, camera: Camera, dt: float, opts: RunOptions, seed: i
     u = (x2 - x1) / dt
     if len(x1) >= 8 and opts.estimator == "flowmotion":
         est = estimate_egomotion(x1, u, dt=dt, weights=samples.weights, focal_px=camera.focal_px,
-                                 threshold_px=opts.threshold_px, flow_precision_px=opts.flow_precision_px, seed=seed)
+                                 threshold_px=opts.threshold_px, flow_precision_px=opts.flow_precision_px, seed=seed,
+                                 ambiguity_px=opts.ambiguity_px)
     elif len(x1) >= 8:
         est = _baseline(opts.estimator, x1, u, dt, camera.focal_px, opts.threshold_px)
     else:

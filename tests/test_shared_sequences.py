@@ -71,3 +71,15 @@ def test_ecd_slider_with_frame_times(shared_data, tmp_path):
     status = np.array([r["status"] for r in rows])
     assert (status == "ambiguous").any()
     assert not np.any((status == "ok") & (err > 5 * np.median(err))), err[status == "ok"]
+    # --ambiguity-px sets where a competing minimum makes a frame `ambiguous`: with a gap
+    # larger than any rotation here no frame is, and the rows that were keep their answer.
+    lax = tmp_path / "ecd_lax"
+    fm.run(seq / "images", lax, load_camera(seq / "camera.json"),
+           RunOptions(timestamps=times, end=16, recording=False, ambiguity_px=1e6))
+    lax_rows = list(csv.DictReader(open(lax / "motion.csv")))
+    assert "ambiguous" in status[:15] and all(r["status"] != "ambiguous" for r in lax_rows)
+    same = [r["status"] == "ambiguous" and l["status"] == "ok" for r, l in zip(rows, lax_rows)]
+    assert any(same)
+    for r, l, s in zip(rows, lax_rows, same):
+        if s:
+            assert [r[c] for c in ("wx", "wy", "wz")] == [l[c] for c in ("wx", "wy", "wz")]
