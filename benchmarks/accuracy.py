@@ -39,9 +39,9 @@ FINDINGS = """## Findings (what moved the numbers, and what is left)
   (kept if it fits its flow at least as well). Same run, `--prewarp off` vs default: omega
   0.0348 -> 0.0060 deg/frame, heading 7.91 -> 2.35 deg (target 5). The flow's end-point error on
   a rendered 8 deg/frame rotation: median 0.081 -> 0.041 px, 95th percentile 0.33 -> 0.16 px
-  (tests/test_flow_prewarp.py). It also helps TUM (0.226 -> 0.161 deg/frame, heading 17.4 -> 9.5 deg)
+  (tests/test_flow_prewarp.py). It also helps TUM (0.180 -> 0.151 deg/frame, heading 13.9 -> 9.5 deg)
   and TartanAir (0.075 -> 0.057; RMS 0.181 -> 0.176). It costs time where it runs: fast turn
-  9.7 -> 5.5 fps, TartanAir 9.4 -> 5.6 fps. Below 10 px it is not used: warping one frame costs
+  11.6 -> 6.9 fps, TartanAir 8.7 -> 6.0 fps. Below 10 px it is not used: warping one frame costs
   accuracy of its own (bicubic resampling; the corridor with the true rotation: 0.013 -> 0.018),
   and a warp by a wrong basin's rotation biases the flow towards it (the slider, when the gate
   was a prediction from the previous frame: heading 7 -> 72 deg).
