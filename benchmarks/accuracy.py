@@ -95,7 +95,10 @@ FINDINGS = """## Findings (what moved the numbers, and what is left)
   frames separate them: |omega_k - mean(omega_k-1, omega_k+1)| is 0.26-0.32 deg/frame for frames 0,
   27 and 90 but 0.07 for 79 (its neighbours share its error), and 0.27-0.64 for good frames next to
   the ambiguous 13 and 20 (the ground truth's own is below 0.05 except in turns, up to 0.22).
-  Otherwise TartanAir meets every target:
+  Weighting each sample's epipolar residual by the flow's variance across the line of allowed
+  flows (the inverse structure tensor over 7 or 15 px, the aperture problem's own model; measured
+  by re-estimating 12 pairs, the four among them, with those weights): median 0.18 -> 0.07-0.21, RMS
+  0.20 -> 0.24-0.30 (frame 79: 0.28 -> 0.76), no consistent gain. Otherwise TartanAir meets every target:
   median 0.057 and RMS 0.18 against OpenCV's 0.19 / 0.46 (same flow) and 0.22 / 0.40 (own tracks).
 - **tum_fr1_xyz**: 9 pairs. The first pair fits a plane about as well as the desk scene, and the
   planar solution chosen without history was the worst pair (0.76 deg/frame, heading 51 deg). The
