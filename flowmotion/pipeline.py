@@ -31,7 +31,7 @@ CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compet
 # Continuity: a rotation difference that moves the image by AMBIGUITY_PX counts as much as a
 # heading change of HEADING_SCALE_DEG (measured: 3, 10, 30 deg and rotation alone on the real
 # sequences; 30 was best or equal on each, docs/accuracy.md).
-AMBIGUITY_PX = 2.0  # as estimate_egomotion's ambiguity_px
+AMBIGUITY_PX = 2.0  # continuity's unit of rotation difference (the default of --ambiguity-px, but not tied to it)
 HEADING_SCALE_DEG = 30.0
 PREWARP_AGREEMENT_PX = 2.0  # competing minima must predict the derotation warp to within this
 LOOKAHEAD_PAIRS = 3  # pairs at the start of a run held until a later pair can choose among their solutions
@@ -261,30 +261,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
                     t0 = time.perf_counter()
                     continue
                 else:
-                    dt = frame.time - prev.time
-                    if not dt > 0:
-                        raise SourceError(f"frame {frame.index}: time does not increase ({prev.time} -> {frame.time})")
-                    t1 = time.perf_counter()
-                    samples = flow(prev.gray, frame.gray)
-                    timings["flow"] += time.perf_counter() - t1
-                    t1 = time.perf_counter()
-                    seed = opts.seed + frame.index
-                    est, x1, u = _estimate_pair(samples, camera, dt, opts, seed, continuity)
-                    H = _derotation_warp(camera, est, dt, opts.prewarp_min_px) if opts.prewarp == "auto" else None
-                    if H is not None:
-                        # Fast turn: measure the flow again on the pair derotated by this estimate, and
-                        # keep that pass when it fits its flow at least as well.
-                        timings["egomotion"] += time.perf_counter() - t1
-                        t1 = time.perf_counter()
-                        samples2 = flow(prev.gray, frame.gray, prewarp=H)
-                        timings["flow"] += time.perf_counter() - t1
-                        t1 = time.perf_counter()
-                        est2, x1_2, u_2 = _estimate_pair(samples2, camera, dt, opts, seed, continuity)
-                        if est2.ok and est2.residual_rms <= est.residual_rms:
-                            samples, x1, u = samples2, x1_2, u_2
-                            est = replace(est2, diagnostics={**est2.diagnostics, "prewarp": True})
-                    ready = lookahead.push(_Pair(prev, frame, dt, position, samples, x1, u, est))
-                    timings["egomotion"] += time.perf_counter() - t1
+                    ready = lookahead.push(_measure_pair(flow, prev, frame, position, camera, opts, continuity, timings))
                     prev = frame
                     position += 1
             except BaseException as exc:  # noqa: BLE001 - what is held is written first, then re-raised
@@ -423,8 +400,7 @@ class _StartLookahead:
                 later = _Continuity(focal_px=self.focal_px, last_omega=anchor.omega,
                                     last_v=anchor.v if np.all(np.isfinite(anchor.v)) else None)
                 p.est = later.resolve(p.est, p.dt)
-                if p.est.ok:
-                    anchor = p.est
+                anchor = p.est  # held pairs all have an omega
         else:
             forward = _Continuity(focal_px=self.focal_px)
             for p in ready:
@@ -432,6 +408,36 @@ class _StartLookahead:
                 forward.update(p.est)
         self.started = self.started or any(p.est.ok for p in ready)
         return ready
+
+
+def _measure_pair(flow, prev, frame, position: int, camera: Camera, opts: RunOptions, continuity: "_Continuity",
+                  timings: dict) -> "_Pair":
+    """Flow and ego-motion of one frame pair: the first pass, and on a fast turn the second
+    pass on the pair derotated by the first estimate (kept when it fits its flow at least as
+    well). Adds to ``timings["flow"]`` and ``timings["egomotion"]``."""
+    dt = frame.time - prev.time
+    if not dt > 0:
+        raise SourceError(f"frame {frame.index}: time does not increase ({prev.time} -> {frame.time})")
+    seed = opts.seed + frame.index
+    t1 = time.perf_counter()
+    samples = flow(prev.gray, frame.gray)
+    t2 = time.perf_counter()
+    est, x1, u = _estimate_pair(samples, camera, dt, opts, seed, continuity)
+    H = _derotation_warp(camera, est, dt, opts.prewarp_min_px) if opts.prewarp == "auto" else None
+    t3 = time.perf_counter()
+    timings["flow"] += t2 - t1
+    timings["egomotion"] += t3 - t2
+    if H is not None:
+        samples2 = flow(prev.gray, frame.gray, prewarp=H)
+        t4 = time.perf_counter()
+        est2, x1_2, u_2 = _estimate_pair(samples2, camera, dt, opts, seed, continuity)
+        timings["flow"] += t4 - t3
+        timings["egomotion"] += time.perf_counter() - t4
+        if est2.ok and est2.residual_rms <= est.residual_rms:
+            samples, x1, u = samples2, x1_2, u_2
+            est = replace(est2, diagnostics={**est2.diagnostics, "prewarp": True})
+    return _Pair(prev, frame, dt, position, samples, x1, u, est)
+
 
 def _estimate_pair(samples, camera: Camera, dt: float, opts: RunOptions, seed: int, continuity: "_Continuity"):
     """Ego-motion of one frame pair from its flow samples, with the choice among equally good

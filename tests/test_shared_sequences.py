@@ -78,8 +78,8 @@ def test_ecd_slider_with_frame_times(shared_data, tmp_path):
            RunOptions(timestamps=times, end=16, recording=False, ambiguity_px=1e6))
     lax_rows = list(csv.DictReader(open(lax / "motion.csv")))
     assert "ambiguous" in status[:15] and all(r["status"] != "ambiguous" for r in lax_rows)
-    same = [r["status"] == "ambiguous" and l["status"] == "ok" for r, l in zip(rows, lax_rows)]
-    assert any(same)
-    for r, l, s in zip(rows, lax_rows, same):
-        if s:
+    relabelled = [r["status"] == "ambiguous" and l["status"] == "ok" for r, l in zip(rows, lax_rows)]
+    assert any(relabelled)
+    for r, l, changed in zip(rows, lax_rows, relabelled):
+        if changed:
             assert [r[c] for c in ("wx", "wy", "wz")] == [l[c] for c in ("wx", "wy", "wz")]
