@@ -1,19 +1,28 @@
 """Accuracy on real footage: flowmotion against its other estimators and the OpenCV route.
 
-    python benchmarks/accuracy.py [--frames 60]   # writes docs/accuracy.md
+    python benchmarks/accuracy.py [--frames 60] [--seeds 5] [--baseline REV]   # writes docs/accuracy.md
 
 On every sequence in ../shared/data and each synth scene: flowmotion at default settings,
 flowmotion's linear and Heeger-Jepson estimators and OpenCV's findEssentialMat (USAC_MAGSAC) +
 recoverPose on the same flow samples, and OpenCV on its own LK tracks. Per sequence and method:
 omega median / RMS / p95 (deg/frame), translation-direction median (deg), share of frame pairs
 without an omega, frames per second (whole pipeline, one run on this machine).
+
+With ``--seeds N`` flowmotion's default is also run with seeds 0..N-1 (the seed draws the flow
+samples and the RANSAC hypotheses), and with ``--baseline REV`` so is the flowmotion of git
+revision REV (exported with ``git archive``, run from its own source beside this one): the
+seed-to-seed spread shows how much of a difference between versions is noise.
 """
 
 import argparse
+import json
+import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +129,74 @@ METHODS = {
 }
 
 
+RUNNER = r"""
+import json, sys
+args = json.loads(sys.argv[1])
+sys.path.insert(0, args["repo"])
+import flowmotion as fm
+from flowmotion.io.camera import load_camera
+from flowmotion.pipeline import RunOptions
+fm.run(args["input"], args["out"], load_camera(args["camera"]), RunOptions(**args["options"]))
+"""
+
+
+def export_revision(rev: str, work: Path) -> Path:
+    """The flowmotion package of git revision ``rev``, unpacked under ``work``."""
+    dest = work / f"rev-{rev}"
+    dest.mkdir(parents=True, exist_ok=True)
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "flowmotion"], capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive.stdout, check=True)
+    return dest
+
+
+def seed_runs(jobs: list, versions: dict, seeds: int, work: Path) -> dict:
+    """version -> sequence -> [(median, RMS, heading median) per seed], two runs at a time
+    (each single-threaded: ``jobs=1`` where the version knows it)."""
+    tasks = []
+    for version, repo in versions.items():
+        for name, inp, cam, gt, times in jobs:
+            for seed in range(seeds):
+                options = {"timestamps": times, "recording": False, "regions": "none", "rescale_camera": True,
+                           "seed": seed}
+                if version == "this version":
+                    options["jobs"] = 1
+                out = work / "seeds" / f"{version.replace(' ', '_')}-{name.replace(':', '_')}-{seed}"
+                tasks.append((version, name, seed, repo, inp, cam, gt, times, out, options))
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+
+    def one(task):
+        version, name, seed, repo, inp, cam, gt, times, out, options = task
+        args = {"repo": str(repo), "input": str(inp), "camera": str(cam), "out": str(out), "options": options}
+        subprocess.run([sys.executable, "-c", RUNNER, json.dumps(args)], check=True, env=env, capture_output=True)
+        ew, ev, _, _ = evaluate(out, gt, times)
+        fin = ew[np.isfinite(ew)]
+        return version, name, (float(np.median(fin)), float(np.sqrt(np.mean(fin ** 2))),
+                               float(np.nanmedian(ev)) if len(ev) else np.nan)
+
+    results: dict = {}
+    with ThreadPoolExecutor(2) as pool:
+        for version, name, row in pool.map(one, tasks):
+            results.setdefault(version, {}).setdefault(name, []).append(row)
+    return results
+
+
+def seed_table(results: dict, seeds: int) -> list:
+    versions = list(results)
+    lines = ["", f"## Across seeds ({seeds} seeds: mean ± standard deviation of each statistic)", "",
+             "The seed draws the flow samples and the RANSAC hypotheses; a version's number in the first table "
+             "is one draw from this spread.", "",
+             "| sequence | " + " | ".join(f"{v}: ω median | ω RMS | v median °" for v in versions) + " |",
+             "|---|" + "---|---|---|" * len(versions)]
+    for name in results[versions[0]]:
+        cells = []
+        for v in versions:
+            a = np.array(results[v][name])
+            cells += [f"{a[:, 0].mean():.4f} ± {a[:, 0].std():.4f}", f"{a[:, 1].mean():.4f} ± {a[:, 1].std():.4f}",
+                      f"{np.nanmean(a[:, 2]):.2f}" if np.any(np.isfinite(a[:, 2])) else "nan"]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _above(row) -> str:
     """Pairs above 5x the median, by status: what the status told the user about them."""
     if not row["above_5x"]:
@@ -131,6 +208,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=60, help="frames per synth scene")
     ap.add_argument("--shared", type=Path, default=ROOT.parent / "shared" / "data")
+    ap.add_argument("--seeds", type=int, default=0, help="also run flowmotion's default with this many seeds")
+    ap.add_argument("--baseline", default=None, help="git revision to compare with across seeds")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="flowmotion-acc-"))
     jobs = collect_jobs(args.shared, args.frames, work)
@@ -160,8 +239,11 @@ def main():
             table.append(row)
             print(f"{name:24s} {method:24s} med {row['med']:.4f} rms {row['rms']:.4f} p95 {row['p95']:.4f} "
                   f"v {row['v_med']:.2f} none {100 * row['none']:.1f}% {row['fps']:.1f} fps", flush=True)
+    command = f"python benchmarks/accuracy.py --frames {args.frames}"
+    command += f" --seeds {args.seeds}" if args.seeds else ""
+    command += f" --baseline {args.baseline}" if args.baseline else ""
     lines = ["# Accuracy on real and synthetic footage", "",
-             f"Command: `python benchmarks/accuracy.py --frames {args.frames}`; machine: "
+             f"Command: `{command}`; machine: "
              f"{platform.processor() or platform.machine()}, Python {platform.python_version()}. Flow: DIS medium "
              "(2000 samples) for all but the last method, which tracks its own Shi-Tomasi corners with pyramidal LK. "
              "ω error per frame pair = |ω − ω_gt|·dt (°/frame); v = translation-direction error (°); "
@@ -194,6 +276,11 @@ def main():
         yes = lambda b: "—" if b is None else ("yes" if b else "NO")  # noqa: E731
         lines.append(f"| {seq} | {yes(med_ok)} | {yes(rms_ok)} | {yes(flip_ok)} | {yes(ours['none'] <= 0.05)} | "
                      f"{yes(ours['ok_above_5x'] == 0)} ({_above(ours)}) | {target} |")
+    if args.seeds:
+        versions = {"this version": ROOT}
+        if args.baseline:
+            versions[f"{args.baseline}"] = export_revision(args.baseline, work)
+        lines += seed_table(seed_runs(jobs, versions, args.seeds, work), args.seeds)
     lines += ["", FINDINGS]
     (ROOT / "docs" / "accuracy.md").write_text("\n".join(lines))
 

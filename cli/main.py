@@ -91,9 +91,11 @@ def run(
     mask: Annotated[Optional[list[Path]], typer.Option(help="Region mask image (non-zero = inside); repeat for several.")] = None,
     samples: Annotated[int, typer.Option(min=16, help="Flow samples per frame pair.")] = 2000,
     threshold_px: Annotated[float, typer.Option(min=0.05, help="RANSAC inlier threshold, pixels.")] = 2.0,
-    prewarp: Annotated[str, typer.Option(help="auto: flow measured again on the pair derotated by the first estimate when the rotation moves the image by more than --prewarp-min-px; off.")] = "auto",
-    prewarp_min_px: Annotated[float, typer.Option(min=0.0, help="Image motion (px) of the rotation above which the second, derotated flow pass runs.")] = 10.0,
+    prewarp: Annotated[str, typer.Option(help="auto: when the first pass's rotation moves the image by more than --prewarp-min-px, a second pass on the pair derotated by it; pilot: always one pass, derotated up front by a pilot estimate (faster on fast turns, less accurate); off.")] = "auto",
+    prewarp_min_px: Annotated[float, typer.Option(min=0.0, help="Image motion (px) of the rotation above which the pair is derotated.")] = 10.0,
     ambiguity_px: Annotated[float, typer.Option(min=0.01, help="Status 'ambiguous' when another minimum that fits about as well has a rotation that moves the image by more than this (px).")] = 2.0,
+    fb_check: Annotated[str, typer.Option(help="Backward field of the forward-backward check: dis-ultrafast (default), same (the flow method itself, a second full pass), none.")] = "dis-ultrafast",
+    jobs: Annotated[Optional[int], typer.Option("--jobs", "-j", min=1, help="Frame pairs measured at once (default: every core). Results do not depend on it.")] = None,
     speed: Annotated[Optional[float], typer.Option(min=0.0, help="Camera speed (m/s) for a metric trajectory.")] = None,
     plane_distance: Annotated[Optional[float], typer.Option(min=0.0, help="Distance (m) to the dominant plane (e.g. height over ground) for metric scale.")] = None,
     gt: Annotated[Optional[Path], typer.Option(help="Ground-truth TUM poses (line k = frame k), shown beside the estimates.")] = None,
@@ -147,7 +149,8 @@ def run(
         _fail(EXIT_USAGE, str(exc), verbose)
     out_dir = out or Path(f"{Path(str(input).rstrip('/*')).stem or 'input'}.flowmotion")
     options = RunOptions(flow=flow, estimator=estimator, regions=regions, masks=masks, max_samples=samples, threshold_px=threshold_px,
-                         prewarp=prewarp, prewarp_min_px=prewarp_min_px, ambiguity_px=ambiguity_px, start=start, end=end, stride=stride, resize=resize_wh, fps=fps, timestamps=times,
+                         prewarp=prewarp, prewarp_min_px=prewarp_min_px, ambiguity_px=ambiguity_px, fb_check=fb_check,
+                         jobs=jobs, start=start, end=end, stride=stride, resize=resize_wh, fps=fps, timestamps=times,
                          speed=speed, plane_distance=plane_distance, gt=str(gt) if gt else None,
                          recording=not no_recording, overwrite=overwrite, rescale_camera=rescale_camera)
     if cam.assumed:
@@ -296,23 +299,15 @@ def version(
     as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
 ) -> None:
     """Print flowmotion's version and the versions of its dependencies."""
-    import numpy
-    import scipy
+    from importlib import metadata
 
-    data = {"flowmotion": flowmotion.__version__, "python": platform.python_version(), "numpy": numpy.__version__,
-            "scipy": scipy.__version__}
-    try:
-        import cv2
-
-        data["opencv"] = cv2.__version__
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        import rerun
-
-        data["rerun"] = rerun.__version__
-    except ImportError:  # pragma: no cover
-        pass
+    data = {"flowmotion": flowmotion.__version__, "python": platform.python_version()}
+    for key, dist in (("numpy", "numpy"), ("scipy", "scipy"), ("opencv", "opencv-contrib-python-headless"),
+                      ("rerun", "rerun-sdk"), ("typer", "typer")):
+        try:
+            data[key] = metadata.version(dist)
+        except metadata.PackageNotFoundError:  # pragma: no cover - e.g. another OpenCV wheel
+            pass
     if as_json:
         typer.echo(json.dumps(data))
     else:

@@ -1,55 +1,77 @@
-"""Optical flow between two gray frames (OpenCV) and the samples drawn from it.
+"""Optical flow between two gray frames (OpenCV): a registry of methods, name -> factory.
 
-Dense methods return a flow field; sparse ones tracked corners. Either way the stage
-ends in :class:`FlowSamples`: pixel positions in the first frame, their displacement to
-the second frame (pixels per frame), a confidence weight from forward-backward
-consistency, and (dense only) the field itself for display.
+A *dense* method returns a flow field ``(H, W, 2)`` float32 (pixels from the first frame
+to the second); a *sparse* one tracks corners and returns ``(points, end points, ok)``.
+What is drawn from them, and how each sample is weighted, is the sampler's business
+(:mod:`flowmotion.samples`), as scikit-image separates a solver from the driver around it.
+
+A method instance holds OpenCV state: create one per thread (:func:`create_flow`).
+Register your own with :func:`register_flow_method`.
+
+Examples
+--------
+>>> import numpy as np
+>>> from flowmotion.flow import FLOW_METHODS, create_flow
+>>> "dis-medium" in FLOW_METHODS and FLOW_METHODS["dis-medium"].kind
+'dense'
+>>> rng = np.random.default_rng(0)
+>>> a = (rng.random((64, 64)) * 255).astype(np.uint8)
+>>> field = create_flow("dis-fast")(a, np.roll(a, 2, axis=1))
+>>> field.shape, bool(abs(np.median(field[16:48, 16:48, 0]) - 2.0) < 0.5)
+((64, 64, 2), True)
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable
 
-import numpy as np
+__all__ = ["FlowMethod", "FLOW_METHODS", "DEFAULT_FLOW", "register_flow_method", "create_flow", "stretch_contrast",
+           "MIN_FLOW_SIZE"]
 
-__all__ = ["FLOW_METHODS", "DEFAULT_FLOW", "FlowSamples", "FlowEstimator", "stretch_contrast"]
-
-DENSE_METHODS = ("dis-ultrafast", "dis-fast", "dis-medium", "dis-fine", "farneback", "tvl1", "deepflow", "pcaflow", "rlof")
-SPARSE_METHODS = ("lk", "lk-fast")
-FLOW_METHODS = DENSE_METHODS + SPARSE_METHODS
 DEFAULT_FLOW = "dis-medium"
+MIN_FLOW_SIZE = 32  # frames smaller than this (either side) are refused: DIS needs a few patches per level
 
 
 @dataclass(frozen=True)
-class FlowSamples:
-    """Flow samples of one frame pair, in pixels of the (resized) input.
+class FlowMethod:
+    """A registered flow method.
 
     Attributes
     ----------
-    points : ndarray (N, 2) float
-        Pixel positions (column, row) in the first frame.
-    displacement : ndarray (N, 2) float
-        Displacement to the second frame, pixels per frame.
-    weights : ndarray (N,) float in (0, 1]
-        Confidence: ``exp(-(e / s)^2)`` of the forward-backward error ``e`` (pixels),
-        ``s`` = ``fb_scale``.
-    fb_error : ndarray (N,)
-    field : ndarray (H, W, 2) float32 or None
-        The dense forward flow, when the method is dense.
+    name : str
+    kind : {"dense", "sparse"}
+    factory : callable
+        ``factory()`` returns the method: dense ``f(prev, curr) -> (H, W, 2) float32``;
+        sparse ``f(prev, curr, max_points) -> (p0 (N, 2), p1 (N, 2), ok (N,))``.
+    description : str
     """
 
-    points: np.ndarray
-    displacement: np.ndarray
-    weights: np.ndarray
-    fb_error: np.ndarray
-    field: Optional[np.ndarray] = None
-
-    def __len__(self) -> int:
-        return len(self.points)
+    name: str
+    kind: str
+    factory: Callable[[], Callable]
+    description: str
 
 
-def stretch_contrast(prev: np.ndarray, curr: np.ndarray, min_range: float = 96.0):
+FLOW_METHODS: dict[str, FlowMethod] = {}
+
+
+def register_flow_method(name: str, kind: str, factory: Callable[[], Callable], description: str = "") -> None:
+    """Add (or replace) a flow method under ``name`` (``kind``: ``"dense"`` or ``"sparse"``)."""
+    if kind not in ("dense", "sparse"):
+        raise ValueError(f"kind must be 'dense' or 'sparse', got {kind!r}")
+    FLOW_METHODS[name] = FlowMethod(name, kind, factory, description)
+
+
+def create_flow(name: str) -> Callable:
+    """A new instance of the flow method ``name`` (one per thread: OpenCV objects hold state)."""
+    try:
+        return FLOW_METHODS[name].factory()
+    except KeyError:
+        raise ValueError(f"unknown flow method {name!r}; choose from {', '.join(FLOW_METHODS)}") from None
+
+
+def stretch_contrast(prev, curr, min_range: float = 96.0):
     """Stretch the gray levels of a frame pair whose range is small (dark or flat footage).
 
     One gain and offset for both frames, from the 0.5 and 99.5 percentiles of ``prev``, so
@@ -59,7 +81,7 @@ def stretch_contrast(prev: np.ndarray, curr: np.ndarray, min_range: float = 96.0
     """
     import cv2
 
-    lo, hi = np.percentile(prev, [0.5, 99.5])
+    lo, hi = _percentiles_u8(prev, (0.5, 99.5))
     if hi - lo >= min_range:
         return prev, curr
     gain = 255.0 / max(hi - lo, 1.0)
@@ -71,172 +93,103 @@ def stretch_contrast(prev: np.ndarray, curr: np.ndarray, min_range: float = 96.0
     return apply(prev), apply(curr)
 
 
-class FlowEstimator:
-    """Computes flow between consecutive frames and draws samples with confidence weights.
+def _percentiles_u8(image, q) -> list:
+    """``np.percentile(image, q)`` (linear interpolation) of a uint8 image from its histogram."""
+    import numpy as np
 
-    Parameters
-    ----------
-    method : str
-        One of :data:`FLOW_METHODS`. Dense: DIS presets (``dis-ultrafast``, ``dis-fast``,
-        ``dis-medium``; ``dis-fine`` is the medium preset down to full resolution), ``farneback``, ``tvl1``, ``deepflow``, ``pcaflow``, ``rlof``
-        (dense RLOF). Sparse: ``lk`` (Shi-Tomasi corners + pyramidal Lucas-Kanade),
-        ``lk-fast`` (FAST corners + LK).
-    max_samples : int
-        Samples drawn per frame pair.
-    fb_threshold : float
-        Forward-backward error (pixels) beyond which a sample is dropped.
-    fb_scale : float
-        Scale of the confidence weight (pixels).
-    normalize : bool
-        Stretch the contrast of dark or flat frames before the flow (:func:`stretch_contrast`).
-    """
+    if image.dtype != np.uint8:
+        return list(np.percentile(image, q))
+    import cv2
 
-    def __init__(self, method: str = DEFAULT_FLOW, max_samples: int = 2000, fb_threshold: float = 1.0,
-                 fb_scale: float = 0.5, seed: int = 0, normalize: bool = True):
-        if method not in FLOW_METHODS:
-            raise ValueError(f"unknown flow method {method!r}; choose from {', '.join(FLOW_METHODS)}")
-        self.method = method
-        self.max_samples = int(max_samples)
-        self.fb_threshold = float(fb_threshold)
-        self.fb_scale = float(fb_scale)
-        self.rng = np.random.default_rng(seed)
-        self.normalize = bool(normalize)
-        self._dense = None
-        self._create()
+    cum = np.cumsum(cv2.calcHist([image], [0], None, [256], [0, 256]).ravel())
+    n = image.size
+    out = []
+    for p in q:
+        rank = p / 100.0 * (n - 1)
+        lo_rank, frac = int(np.floor(rank)), rank - np.floor(rank)
+        value_at = [int(np.searchsorted(cum, k, side="right")) for k in (lo_rank, min(lo_rank + 1, n - 1))]
+        out.append(value_at[0] + frac * (value_at[1] - value_at[0]))
+    return out
 
-    @property
-    def dense(self) -> bool:
-        return self.method in DENSE_METHODS
 
-    def _create(self):
+# --------------------------------------------------------------------------- dense methods
+def _dis(preset_name: str, finest_scale=None):
+    def factory():
         import cv2
 
-        m = self.method
-        if m.startswith("dis-"):
-            preset = {"dis-ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "dis-fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-                      "dis-medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, "dis-fine": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}[m]
-            dis = cv2.DISOpticalFlow_create(preset)
-            if m == "dis-fine":
-                # The medium preset stops at half resolution (finest scale 1) and upsamples;
-                # patch search and refinement at full resolution halve the omega error on
-                # textured scenes at about 4x the time (docs/flow_methods.md).
-                dis.setFinestScale(0)
-            self._dense = lambda a, b: dis.calc(a, b, None)
-        elif m == "farneback":
-            self._dense = lambda a, b: cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 5, 21, 5, 7, 1.5, 0)
-        elif m == "tvl1":
-            tv = cv2.optflow.DualTVL1OpticalFlow_create()
-            self._dense = lambda a, b: tv.calc(a, b, None)
-        elif m == "deepflow":
-            df = cv2.optflow.createOptFlow_DeepFlow()
-            self._dense = lambda a, b: df.calc(a, b, None)
-        elif m == "pcaflow":
-            pf = cv2.optflow.createOptFlow_PCAFlow()
-            self._dense = lambda a, b: pf.calc(a, b, None)
-        elif m == "rlof":
-            def rlof(a, b):
-                ca = cv2.cvtColor(a, cv2.COLOR_GRAY2BGR)
-                cb = cv2.cvtColor(b, cv2.COLOR_GRAY2BGR)
-                return cv2.optflow.calcOpticalFlowDenseRLOF(ca, cb, None)
-            self._dense = rlof
+        preset = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+                  "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}[preset_name]
+        dis = cv2.DISOpticalFlow_create(preset)
+        if finest_scale is not None:
+            dis.setFinestScale(finest_scale)
+        return lambda a, b: dis.calc(a, b, None)
+    return factory
 
-    def __call__(self, prev: np.ndarray, curr: np.ndarray, prewarp: Optional[np.ndarray] = None) -> FlowSamples:
-        """Flow samples from gray frame ``prev`` to gray frame ``curr`` (uint8, same size).
 
-        ``prewarp``, a 3x3 homography ``H`` (pixels of ``prev`` to predicted pixels of
-        ``curr``, e.g. ``K R^T K^-1`` for a predicted camera rotation ``R``), makes the flow
-        method measure only what the prediction misses: ``curr`` is resampled at ``H x``,
-        the residual flow ``r`` is computed on that pair, and each sample's displacement is
-        returned in ``curr``'s pixels, ``H(x + r) - x``. Any invertible ``H`` gives the same
-        correspondences up to the flow method's error, which is smaller for small, undistorted
-        residual motion (fast turns: the rotation's tens of pixels no longer have to be found).
-        Samples whose residual flow lands where ``curr`` has no pixels are dropped.
-        """
-        if prev.shape != curr.shape:
-            raise ValueError("frames must have the same size")
-        if self.normalize:
-            prev, curr = stretch_contrast(prev, curr)
-        if prewarp is None:
-            return self._dense_samples(prev, curr) if self.dense else self._sparse_samples(prev, curr)
-        return self._prewarped_samples(prev, curr, np.asarray(prewarp, dtype=np.float64))
+def _farneback():
+    import cv2
 
-    def _prewarped_samples(self, prev, curr, H) -> FlowSamples:
+    return lambda a, b: cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 5, 21, 5, 7, 1.5, 0)
+
+
+def _optflow(creator: str):
+    def factory():
         import cv2
 
-        if H.shape != (3, 3) or not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12:
-            raise ValueError("prewarp must be a finite, invertible 3x3 homography")
-        h, w = prev.shape
-        flags = cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP  # dst(x) = curr(H x)
-        warped = cv2.warpPerspective(curr, H, (w, h), flags=flags, borderMode=cv2.BORDER_REPLICATE)
-        valid = cv2.warpPerspective(np.full((h, w), 255, np.uint8), H, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        # Keep a margin from the edge of curr's footprint: the flow there sees replicated border.
-        valid = cv2.erode(valid, np.ones((9, 9), np.uint8))
-        s = self._dense_samples(prev, warped) if self.dense else self._sparse_samples(prev, warped)
-        if len(s) == 0:
-            return s
-        end = s.points + s.displacement
-        xi = np.clip(np.rint(end[:, 0]).astype(int), 0, w - 1)
-        yi = np.clip(np.rint(end[:, 1]).astype(int), 0, h - 1)
-        keep = valid[yi, xi] > 0
-        end_h = np.column_stack([end[keep], np.ones(int(keep.sum()))]) @ H.T
-        end_curr = end_h[:, :2] / end_h[:, 2:3]
-        return FlowSamples(s.points[keep], end_curr - s.points[keep], s.weights[keep], s.fb_error[keep], None)
+        algo = getattr(cv2.optflow, creator)()
+        return lambda a, b: algo.calc(a, b, None)
+    return factory
 
-    # ------------------------------------------------------------------ dense
-    def _dense_samples(self, prev, curr) -> FlowSamples:
+
+def _rlof():
+    import cv2
+
+    def rlof(a, b):
+        return cv2.optflow.calcOpticalFlowDenseRLOF(cv2.cvtColor(a, cv2.COLOR_GRAY2BGR),
+                                                    cv2.cvtColor(b, cv2.COLOR_GRAY2BGR), None)
+    return rlof
+
+
+# --------------------------------------------------------------------------- sparse methods
+LK_WINDOW = (21, 21)
+LK_LEVELS = 4
+
+
+def _lk_tracker(detector: str):
+    def factory():
         import cv2
+        import numpy as np
 
-        fwd = self._dense(prev, curr).astype(np.float32)
-        bwd = self._dense(curr, prev).astype(np.float32)
-        h, w = prev.shape
-        # Candidate pixels: a jittered grid with about 4x the samples wanted.
-        step = max(int(np.sqrt(h * w / (4.0 * self.max_samples))), 1)
-        gy, gx = np.mgrid[step // 2:h:step, step // 2:w:step]
-        gx = gx.ravel().astype(np.float32)
-        gy = gy.ravel().astype(np.float32)
-        f = fwd[gy.astype(int), gx.astype(int)]
-        x2 = gx + f[:, 0]
-        y2 = gy + f[:, 1]
-        inside = (x2 >= 0) & (x2 <= w - 1) & (y2 >= 0) & (y2 <= h - 1)
-        b = cv2.remap(bwd, x2.reshape(1, -1), y2.reshape(1, -1), cv2.INTER_LINEAR)[0]
-        fb = np.hypot(f[:, 0] + b[:, 0], f[:, 1] + b[:, 1])
-        # Texture: flow in flat regions is interpolated, not measured.
-        gxx = cv2.Sobel(prev, cv2.CV_32F, 1, 0, ksize=3)
-        gyy = cv2.Sobel(prev, cv2.CV_32F, 0, 1, ksize=3)
-        grad = np.hypot(gxx, gyy)[gy.astype(int), gx.astype(int)]
-        textured = grad > max(4.0, 0.1 * float(np.median(grad)))
-        good = inside & (fb <= self.fb_threshold) & textured & np.all(np.isfinite(f), axis=1)
-        idx = np.flatnonzero(good)
-        weights = np.exp(-(fb[idx] / self.fb_scale) ** 2)
-        if len(idx) > self.max_samples:
-            pick = self.rng.choice(len(idx), self.max_samples, replace=False, p=weights / weights.sum())
-            idx, weights = idx[pick], weights[pick]
-        pts = np.column_stack([gx[idx], gy[idx]]).astype(np.float64)
-        return FlowSamples(pts, f[idx].astype(np.float64), weights, fb[idx], fwd)
-
-    # ------------------------------------------------------------------ sparse
-    def _sparse_samples(self, prev, curr) -> FlowSamples:
-        import cv2
-
-        if self.method == "lk-fast":
-            fast = cv2.FastFeatureDetector_create(threshold=12, nonmaxSuppression=True)
-            kps = fast.detect(prev, None)
-            kps = sorted(kps, key=lambda k: -k.response)[: self.max_samples]
-            p0 = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 1, 2)
-        else:
-            p0 = cv2.goodFeaturesToTrack(prev, maxCorners=self.max_samples, qualityLevel=0.005, minDistance=5,
-                                         blockSize=7)
-        if p0 is None or len(p0) == 0:
-            empty = np.zeros((0, 2))
-            return FlowSamples(empty, empty, np.zeros(0), np.zeros(0), None)
-        p0 = p0.astype(np.float32)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, curr, p0, None, winSize=(21, 21), maxLevel=4, criteria=crit)
-        pb, st2, _ = cv2.calcOpticalFlowPyrLK(curr, prev, p1, None, winSize=(21, 21), maxLevel=4, criteria=crit)
-        fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
-        good = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= self.fb_threshold)
-        pts = p0.reshape(-1, 2)[good].astype(np.float64)
-        disp = (p1 - p0).reshape(-1, 2)[good].astype(np.float64)
-        fbg = fb[good]
-        return FlowSamples(pts, disp, np.exp(-(fbg / self.fb_scale) ** 2), fbg, None)
+        fast = cv2.FastFeatureDetector_create(threshold=12, nonmaxSuppression=True) if detector == "fast" else None
+
+        def track(prev, curr, max_points):
+            if fast is not None:
+                kps = sorted(fast.detect(prev, None), key=lambda k: -k.response)[:max_points]
+                p0 = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 1, 2)
+            else:
+                p0 = cv2.goodFeaturesToTrack(prev, maxCorners=max_points, qualityLevel=0.005, minDistance=5,
+                                             blockSize=7)
+            if p0 is None or len(p0) == 0:
+                empty = np.zeros((0, 2), np.float32)
+                return empty, empty, np.zeros(0, bool)
+            p0 = p0.astype(np.float32).reshape(-1, 1, 2)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, curr, p0, None, winSize=LK_WINDOW, maxLevel=LK_LEVELS,
+                                                 criteria=crit)
+            return p0.reshape(-1, 2), p1.reshape(-1, 2), st.ravel() == 1
+        return track
+    return factory
+
+
+for _name, _preset in (("dis-ultrafast", "ultrafast"), ("dis-fast", "fast"), ("dis-medium", "medium")):
+    register_flow_method(_name, "dense", _dis(_preset), f"DIS, OpenCV's {_preset} preset")
+register_flow_method("dis-fine", "dense", _dis("medium", finest_scale=0),
+                     "DIS medium preset down to full resolution (finest scale 0): about half the omega error "
+                     "on textured scenes at 1.5-2x the time (docs/flow_methods.md)")
+register_flow_method("farneback", "dense", _farneback, "Farneback polynomial expansion, 5 levels")
+register_flow_method("tvl1", "dense", _optflow("DualTVL1OpticalFlow_create"), "TV-L1 (slow)")
+register_flow_method("deepflow", "dense", _optflow("createOptFlow_DeepFlow"), "DeepFlow (slow)")
+register_flow_method("pcaflow", "dense", _optflow("createOptFlow_PCAFlow"), "PCAFlow")
+register_flow_method("rlof", "dense", _rlof, "dense robust local optical flow")
+register_flow_method("lk", "sparse", _lk_tracker("gftt"), "Shi-Tomasi corners + pyramidal Lucas-Kanade")
+register_flow_method("lk-fast", "sparse", _lk_tracker("fast"), "FAST corners + pyramidal Lucas-Kanade")

@@ -1,4 +1,4 @@
-"""Image regions and the per-region Kanatani analysis of one frame pair."""
+"""Image regions and the per-region Kanatani analysis of one frame pair, all regions at once."""
 
 from __future__ import annotations
 
@@ -8,10 +8,14 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .core.planar_fit import fit_planar_flow
+from .core.planar_fit import fit_planar_flows
 from .core.planar_flow import flow_invariants, tensor_part, vector_part
 
-__all__ = ["Region", "RegionResult", "grid_regions", "regions_from_masks", "analyse_regions", "REGION_COLUMNS"]
+__all__ = ["Region", "RegionAnalysis", "grid_regions", "regions_from_masks", "analyse_regions", "REGION_COLUMNS",
+           "MIN_REGION_SAMPLES"]
+
+MIN_REGION_SAMPLES = 12  # fewer samples in a region: status "too_few", no fit
+REGION_FIT_TOL = 1e-4  # IRLS stops when the parameters change by less than this (relative): far below the flow noise
 
 
 @dataclass(frozen=True)
@@ -70,51 +74,125 @@ REGION_COLUMNS = (
 
 
 @dataclass(frozen=True)
-class RegionResult:
-    region: Region
-    status: str
-    n_samples: int
-    n_inliers: int
-    params: np.ndarray  # (8,) normalized coordinates, per second
-    vector: np.ndarray  # (3,) rad/s
-    tensor: np.ndarray  # (3, 3) 1/s
-    invariants: np.ndarray  # (5,)
-    residual: float  # RMS flow residual, normalized units per second
-    residual_px: float  # RMS flow residual, pixels per frame
+class RegionAnalysis:
+    """The planar-flow analysis of every region of one frame pair (R regions).
 
-    def row(self, frame: int, t: float) -> dict:
-        B = self.tensor
-        r = self.region
-        values = [frame, t, r.id, r.x0, r.y0, r.x1, r.y1, self.status, self.n_samples, self.n_inliers,
-                  *self.params.tolist(), *self.vector.tolist(),
-                  B[0, 0], B[1, 1], B[2, 2], B[0, 1], B[0, 2], B[1, 2], *self.invariants.tolist(),
-                  self.residual, self.residual_px]
-        return dict(zip(REGION_COLUMNS, values))
+    Attributes
+    ----------
+    regions : tuple of Region
+    status : ndarray (R,) of str
+        ``ok``, ``ill_conditioned``, ``degenerate``, ``too_few`` (of the planar fit).
+    n_samples, n_inliers : ndarray (R,) of int
+    params : ndarray (R, 8)
+        ``u0, v0, A, B, C, D, E, F``: normalized coordinates, per second.
+    vector : ndarray (R, 3)
+        Kanatani's vector part (rad/s).
+    tensor : ndarray (R, 3, 3)
+        The tensor part (1/s).
+    invariants : ndarray (R, 5)
+    residual : ndarray (R,)
+        RMS flow residual, normalized units per second.
+    residual_px : ndarray (R,)
+        RMS flow residual, pixels per frame.
+    """
+
+    regions: tuple
+    status: np.ndarray
+    n_samples: np.ndarray
+    n_inliers: np.ndarray
+    params: np.ndarray
+    vector: np.ndarray
+    tensor: np.ndarray
+    invariants: np.ndarray
+    residual: np.ndarray
+    residual_px: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.regions)
+
+    def rows(self, frame: int, t: float) -> list[dict]:
+        """One ``regions.csv`` row (:data:`REGION_COLUMNS`) per region."""
+        out = []
+        for k, r in enumerate(self.regions):
+            B = self.tensor[k]
+            values = [frame, t, r.id, r.x0, r.y0, r.x1, r.y1, str(self.status[k]), int(self.n_samples[k]),
+                      int(self.n_inliers[k]), *self.params[k].tolist(), *self.vector[k].tolist(),
+                      B[0, 0], B[1, 1], B[2, 2], B[0, 1], B[0, 2], B[1, 2], *self.invariants[k].tolist(),
+                      float(self.residual[k]), float(self.residual_px[k])]
+            out.append(dict(zip(REGION_COLUMNS, values)))
+        return out
+
+    @classmethod
+    def empty(cls) -> "RegionAnalysis":
+        return cls((), np.zeros(0, str), np.zeros(0, int), np.zeros(0, int), np.zeros((0, 8)), np.zeros((0, 3)),
+                   np.zeros((0, 3, 3)), np.zeros((0, 5)), np.zeros(0), np.zeros(0))
+
+
+def region_membership(regions: Sequence[Region], pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sample index, region index) of every sample in every region that contains it."""
+    if not regions or len(pixels) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    inside = np.stack([r.contains(pixels) for r in regions], axis=1)  # (N, R)
+    samples, region = np.nonzero(inside)
+    return samples, region
 
 
 def analyse_regions(regions: Sequence[Region], pixels: np.ndarray, x: np.ndarray, flow: np.ndarray,
-                    weights: np.ndarray, dt: float, focal_px: float, min_samples: int = 12) -> list[RegionResult]:
+                    weights: np.ndarray, dt: float, focal_px: float,
+                    min_samples: int = MIN_REGION_SAMPLES) -> RegionAnalysis:
     """Robust (Tukey) eight-parameter fit per region, in normalized coordinates, per second.
 
-    ``pixels`` (N, 2) locate the samples; ``x`` (N, 2) are their normalized coordinates and
-    ``flow`` (N, 2) the normalized flow per second.
+    Parameters
+    ----------
+    regions : sequence of Region
+    pixels : ndarray (N, 2)
+        Sample positions, pixels (locate the samples in the regions).
+    x : ndarray (N, 2)
+        Their normalized coordinates.
+    flow : ndarray (N, 2)
+        Normalized flow per second.
+    weights : ndarray (N,)
+    dt : float
+        Frame interval, s (for ``residual_px``).
+    focal_px : float
+
+    Returns
+    -------
+    RegionAnalysis
+        All regions fitted in one batched call of :func:`flowmotion.fit_planar_flows`
+        (a sample in overlapping masks counts in each).
     """
-    out = []
-    nan3 = np.full(3, np.nan)
-    for region in regions:
-        sel = region.contains(pixels)
-        n = int(sel.sum())
-        if n < min_samples:
-            out.append(RegionResult(region, "too_few", n, 0, np.full(8, np.nan), nan3, np.full((3, 3), np.nan),
-                                    np.full(5, np.nan), np.nan, np.nan))
-            continue
-        fit = fit_planar_flow(x[sel, 0], x[sel, 1], flow[sel, 0], flow[sel, 1], weights=weights[sel], robust="tukey",
-                              max_iter=8, tol=1e-6)
-        p = fit.params.as_array()
-        if fit.ok:
-            vec, ten, inv = vector_part(p), tensor_part(p), flow_invariants(p)
-        else:
-            vec, ten, inv = nan3, np.full((3, 3), np.nan), np.full(5, np.nan)
-        out.append(RegionResult(region, fit.status, n, fit.n_inliers, p, vec, ten, inv, fit.residual_rms,
-                                fit.residual_rms * focal_px * dt))
-    return out
+    R = len(regions)
+    if R == 0:
+        return RegionAnalysis.empty()
+    samples, region = region_membership(regions, pixels)
+    counts = np.bincount(region, minlength=R)
+    fitted = counts >= min_samples
+    use = fitted[region]
+    s_idx, r_idx = samples[use], region[use]
+    # Fit the regions with enough samples, renumbered 0..G-1.
+    fit_ids = np.flatnonzero(fitted)
+    renumber = np.full(R, -1)
+    renumber[fit_ids] = np.arange(len(fit_ids))
+    params = np.full((R, 8), np.nan)
+    status = np.array(["too_few"] * R, dtype=object)
+    n_inliers = np.zeros(R, int)
+    residual = np.full(R, np.nan)
+    if len(fit_ids):
+        fits = fit_planar_flows(x[s_idx, 0], x[s_idx, 1], flow[s_idx, 0], flow[s_idx, 1], renumber[r_idx],
+                                len(fit_ids), weights=weights[s_idx], robust="tukey", max_iter=8, tol=REGION_FIT_TOL)
+        params[fit_ids] = fits.params
+        status[fit_ids] = fits.status
+        n_inliers[fit_ids] = fits.n_inliers
+        residual[fit_ids] = fits.residual_rms
+    ok = np.isin(status, ("ok", "ill_conditioned"))
+    vector = np.full((R, 3), np.nan)
+    tensor = np.full((R, 3, 3), np.nan)
+    invariants = np.full((R, 5), np.nan)
+    if ok.any():
+        vector[ok] = vector_part(params[ok])
+        tensor[ok] = tensor_part(params[ok])
+        invariants[ok] = flow_invariants(params[ok])
+    residual = np.where(ok, residual, np.nan)
+    return RegionAnalysis(tuple(regions), status.astype(str), counts.astype(int), n_inliers, params, vector, tensor,
+                          invariants, residual, residual * focal_px * dt)

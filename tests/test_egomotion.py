@@ -113,7 +113,7 @@ def test_planar_scene_returns_both_interpretations():
         candidates = [est, *est.alternatives]
         best = min(candidates, key=lambda e: np.linalg.norm(e.omega - omega))
         hits += np.linalg.norm(best.omega - omega) < 5e-3 and angle_deg(best.v, V) < 2.0
-        assert "plane_normal" in est.diagnostics
+        assert est.plane is not None and abs(np.linalg.norm(est.plane.normal) - 1) < 1e-9
     assert hits == 5
 
 
@@ -160,7 +160,7 @@ def test_covariance_is_consistent_with_the_scatter():
     om = np.array([e.omega for e in ests])
     predicted = np.sqrt(np.diag(np.mean([e.covariance for e in ests], axis=0))[:3])
     np.testing.assert_allclose(om.std(axis=0), predicted, rtol=0.35)
-    assert abs(np.median([e.diagnostics["sigma"] for e in ests]) / sigma - 1) < 0.1
+    assert abs(np.median([e.sigma for e in ests]) / sigma - 1) < 0.1
 
 
 def test_bad_input():

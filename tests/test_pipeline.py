@@ -88,9 +88,25 @@ def test_corridor_end_to_end_all_outputs(synth_clips, tmp_path):
     entities = {}
     for chunk in reader.stream().to_chunks():
         entities.setdefault(str(chunk.entity_path), []).append(chunk)
-    for path in ("/camera/image/frame", "/camera/image/flow", "/camera/image/regions", "/world/trajectory",
+    for path in ("/camera/image/frame", "/camera/image/flow", "/camera/image/regions",
                  "/world/camera", "/series/omega/wx", "/series/omega/wx_gt", "/series/v/vz", "/log"):
         assert path in entities, path
+    # The trajectory comes in blocks (one growing strip each), never the whole path per frame.
+    blocks = sorted(p for p in entities if p.startswith("/world/trajectory/"))
+    assert 1 <= len(blocks) <= len(clip.frames) // 32 + 2, blocks
+    # The camera pose logged at frame k is frame k's pose (trajectory.tum line k).
+    poses = {}
+    for chunk in entities["/world/camera"]:
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        col = next((n for n in names if n.endswith(":translation")), None)
+        if col:
+            for f_, tr in zip(batch.column("frame").to_pylist(), batch.column(col).to_pylist()):
+                if tr:
+                    poses[f_] = tr[0]
+    assert sorted(poses) == list(range(len(clip.frames)))
+    for k in (0, 5, len(clip.frames) - 1):
+        np.testing.assert_allclose(poses[k], tum[k, 1:4], atol=1e-6)
     logged = []
     for chunk in entities["/series/omega/wx"]:
         batch = chunk.to_record_batch()
@@ -197,70 +213,80 @@ def test_dis_fine_is_the_accuracy_option(synth_clips, tmp_path):
 
 
 def test_continuity_weighs_rotation_and_heading():
-    """Among solutions that fit about as well, the pipeline keeps the one that continues the
-    previous frame's motion: a rotation 2 px of image motion away counts as a 30 deg heading change."""
+    """Among solutions that fit about as well, the tracker keeps the one that continues the
+    previous pair's motion: a rotation 2 px of image motion away counts as a 30 deg heading change."""
     from flowmotion.core.egomotion import Egomotion
-    from flowmotion.pipeline import _Continuity
+    from flowmotion.track import MotionHistory, choose_by_continuity
 
     f, dt = 500.0, 0.1
     px = 1.0 / (f * dt)  # rad/s that move the image by one pixel
-    state = _Continuity(focal_px=f)
-    state.update(Egomotion(np.array([0.0, 0.1, 0.0]), np.array([1.0, 0.0, 0.0]), "ok"))
+    history = MotionHistory().after(Egomotion(np.array([0.0, 0.1, 0.0]), np.array([1.0, 0.0, 0.0]), "ok"))
 
     def candidate(d_omega_px, heading_deg, cost):
         h = np.radians(heading_deg)
         return Egomotion(np.array([0.0, 0.1 + d_omega_px * px, 0.0]), np.array([np.cos(h), 0.0, np.sin(h)]), "ok",
-                         diagnostics={"robust_cost": cost})
+                         robust_cost=cost)
 
     twin = candidate(0.5, 60.0, 100.0)  # nearly the same rotation, heading 60 deg off, lowest cost
     for gap_px, expected in ((1.0, "consistent"), (10.0, "twin")):
         consistent = candidate(gap_px, 2.0, 120.0)
-        est = Egomotion(twin.omega, twin.v, "ambiguous", alternatives=(consistent,), diagnostics={"robust_cost": 100.0})
-        chosen = state.resolve(est, dt)
-        assert chosen.status == "ambiguous"  # the frame stays flagged whichever solution is kept
+        est = Egomotion(twin.omega, twin.v, "ambiguous", alternatives=(consistent,), robust_cost=100.0)
+        chosen = choose_by_continuity(est, history, dt, f)
+        assert chosen.status == "ambiguous"  # the pair stays flagged whichever solution is kept
         assert np.allclose(chosen.omega, (consistent if expected == "consistent" else twin).omega), gap_px
+        assert len(chosen.alternatives) == 1  # the other one is kept as the alternative
     # A minimum that fits much worse (cost beyond 1.5x the best) never competes.
     far = candidate(0.0, 0.0, 200.0)
-    est = Egomotion(twin.omega, twin.v, "ambiguous", alternatives=(far,), diagnostics={"robust_cost": 100.0})
-    assert np.allclose(state.resolve(est, dt).omega, twin.omega)
+    est = Egomotion(twin.omega, twin.v, "ambiguous", alternatives=(far,), robust_cost=100.0)
+    assert np.allclose(choose_by_continuity(est, history, dt, f).omega, twin.omega)
+    # Without a history there is nothing to choose by: the estimator's order stands.
+    assert choose_by_continuity(est, MotionHistory(), dt, f) is est
+
+
+def _measurement(est, k, dt=0.1):
+    from flowmotion.measure import PairMeasurement
+    from flowmotion.regions import RegionAnalysis
+    from flowmotion.samples import FlowSamples
+
+    return PairMeasurement(k - 1, k, (k - 1) * dt, dt, FlowSamples.empty(), est, RegionAnalysis.empty())
 
 
 def test_start_lookahead_chooses_the_first_pairs_by_a_later_one():
     """The first pairs of a run have no previous motion to choose among their solutions by:
     they are held until a pair with a single solution arrives, whose motion chooses for them
-    (backwards); without such a pair within the limit they are chosen forwards as before."""
+    (backwards); without such a pair within the limit they are chosen forwards."""
     from flowmotion.core.egomotion import Egomotion
-    from flowmotion.pipeline import LOOKAHEAD_PAIRS, _Pair, _StartLookahead
+    from flowmotion.track import LOOKAHEAD_PAIRS, Tracker
 
-    f, dt = 500.0, 0.1
-    truth = Egomotion(np.array([0.0, 0.2, 0.0]), np.array([1.0, 0.0, 0.0]), "ok", diagnostics={"robust_cost": 1.0})
-    wrong = Egomotion(np.array([0.1, -0.2, 0.0]), np.array([0.0, 0.0, 1.0]), "ok", diagnostics={"robust_cost": 0.9})
+    f = 500.0
+    truth = Egomotion(np.array([0.0, 0.2, 0.0]), np.array([1.0, 0.0, 0.0]), "ok", robust_cost=1.0)
+    wrong = Egomotion(np.array([0.1, -0.2, 0.0]), np.array([0.0, 0.0, 1.0]), "ok", robust_cost=0.9)
     # The estimator's first choice is the wrong minimum (it fits a little better).
-    two_minima = Egomotion(wrong.omega, wrong.v, "ambiguous", alternatives=(truth,), diagnostics={"robust_cost": 0.9})
+    two_minima = Egomotion(wrong.omega, wrong.v, "ambiguous", alternatives=(truth,), robust_cost=0.9)
 
-    def pair(est, k):
-        return _Pair(prev=None, frame=None, dt=dt, position=k, samples=None, x1=None, u=None, est=est)
-
-    la = _StartLookahead(f)
-    assert la.push(pair(two_minima, 1)) == [] and la.push(pair(two_minima, 2)) == []
-    ready = la.push(pair(truth, 3))  # a single solution: it decides for the held pairs
-    assert [p.position for p in ready] == [1, 2, 3]
+    tracker = Tracker(f)
+    assert tracker.push(_measurement(two_minima, 1)) == [] and tracker.push(_measurement(two_minima, 2)) == []
+    ready = tracker.push(_measurement(truth, 3))  # a single solution: it decides for the held pairs
+    assert [p.measurement.next_index for p in ready] == [1, 2, 3]
     for p in ready:
-        assert np.allclose(p.est.omega, truth.omega) and p.est.status in ("ok", "ambiguous")
-    assert ready[0].est.status == "ambiguous"  # still flagged: the flow alone did not decide
+        assert np.allclose(p.motion.omega, truth.omega) and p.status in ("ok", "ambiguous")
+    assert ready[0].status == "ambiguous"  # still flagged: the flow alone did not decide
+    # The trajectory integrates the chosen motions: three steps of 0.2 rad/s x 0.1 s about y.
+    np.testing.assert_allclose(fm.log_so3(ready[-1].R_wc), [0.0, 0.06, 0.0], atol=1e-12)
     # After the start everything goes straight through (continuity takes over).
-    assert [p.position for p in la.push(pair(two_minima, 4))] == [4]
+    out = tracker.push(_measurement(two_minima, 4))
+    assert [p.measurement.next_index for p in out] == [4] and np.allclose(out[0].motion.omega, truth.omega)
 
     # No single-solution pair within the limit: released in order, the first keeps the
-    # estimator's choice and the rest continue it (the behaviour without look-ahead).
-    la = _StartLookahead(f)
-    out = [la.push(pair(two_minima, k)) for k in range(1, LOOKAHEAD_PAIRS + 2)]
-    assert all(o == [] for o in out[:-1]) and [p.position for p in out[-1]] == list(range(1, LOOKAHEAD_PAIRS + 2))
-    assert all(np.allclose(p.est.omega, wrong.omega) for p in out[-1])
-    # End of the source releases what is held.
-    la = _StartLookahead(f)
-    la.push(pair(two_minima, 1))
-    assert [p.position for p in la.push(None)] == [1] and la.push(None) == []
+    # estimator's choice and the rest continue it.
+    tracker = Tracker(f)
+    out = [tracker.push(_measurement(two_minima, k)) for k in range(1, LOOKAHEAD_PAIRS + 2)]
+    assert all(o == [] for o in out[:-1]) and [p.measurement.next_index for p in out[-1]] == list(range(1, LOOKAHEAD_PAIRS + 2))
+    assert all(np.allclose(p.motion.omega, wrong.omega) for p in out[-1])
+    # The end of the input releases what is held.
+    tracker = Tracker(f)
+    tracker.push(_measurement(two_minima, 1))
+    assert [p.measurement.next_index for p in tracker.finish()] == [1] and tracker.finish() == []
 
 
 def test_pairs_held_at_the_start_are_written_when_interrupted(synth_clips, tmp_path, monkeypatch):
@@ -270,20 +296,68 @@ def test_pairs_held_at_the_start_are_written_when_interrupted(synth_clips, tmp_p
 
     paths = synth_clips["drone"]
     out = tmp_path / "held"
-    real = pipeline._estimate_pair
+    real = pipeline.measure_pair
     calls = []
 
-    def estimate_then_interrupt(*args, **kwargs):
+    def measure_then_interrupt(*args, **kwargs):
         calls.append(len(read_csv(out / "motion.csv")))  # rows written so far
         if len(calls) == 3:
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(pipeline, "_estimate_pair", estimate_then_interrupt)
+    monkeypatch.setattr(pipeline, "measure_pair", measure_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
-        fm.run(paths["video"], out, load_camera(paths["camera"]), RunOptions(recording=False, prewarp="off"))
+        fm.run(paths["video"], out, load_camera(paths["camera"]), RunOptions(recording=False, prewarp="off", jobs=1))
     assert calls == [0, 0, 0]  # two pairs were held, none written yet, when the interruption came
     rows = read_csv(out / "motion.csv")
     assert [r["status"] for r in rows] == ["planar", "planar"]
     assert json.loads((out / "summary.json").read_text())["frames_processed"] == 2
     assert read_tum(out / "trajectory.tum").shape == (3, 8)
+
+
+def test_rows_do_not_depend_on_jobs(synth_clips, tmp_path):
+    """Pair measurements are pure: motion.csv and regions.csv are byte-identical whether pairs
+    are measured one at a time or two at once (and the recording holds the same frames)."""
+    paths = synth_clips["corridor"]
+    files = {}
+    for jobs in (1, 2):
+        out = tmp_path / f"jobs{jobs}"
+        res = fm.run(paths["video"], out, load_camera(paths["camera"]), RunOptions(jobs=jobs, end=10))
+        assert res.summary["jobs"] == jobs and res.summary["status"] == "completed"
+        files[jobs] = {name: (out / name).read_bytes() for name in ("motion.csv", "regions.csv", "trajectory.tum")}
+    assert files[1] == files[2]
+
+
+def test_recording_layout_does_not_depend_on_timing(synth_clips, tmp_path):
+    """The recording is sent in fixed blocks of pairs as columns, so two identical runs - one
+    of them with the other core kept busy - write the same chunks (entity and rows of each)
+    and files of the same size to within the random row and chunk ids' compressibility."""
+    import threading
+
+    from rerun.chunk import RrdReader
+
+    paths = synth_clips["corridor"]
+    layouts, sizes = [], []
+    for k, busy in enumerate((False, True)):
+        stop = threading.Event()
+
+        def spin():
+            x = 0
+            while not stop.is_set():
+                x += 1
+
+        spinner = threading.Thread(target=spin)
+        if busy:
+            spinner.start()
+        try:
+            fm.run(paths["video"], tmp_path / f"rec{k}", load_camera(paths["camera"]), RunOptions(jobs=2))
+        finally:
+            stop.set()
+            if busy:
+                spinner.join()
+        rrd = tmp_path / f"rec{k}" / "recording.rrd"
+        chunks = RrdReader(str(rrd)).stream().to_chunks()
+        layouts.append(sorted((str(c.entity_path), c.num_rows) for c in chunks))
+        sizes.append(rrd.stat().st_size)
+    assert layouts[0] == layouts[1]
+    assert abs(sizes[0] - sizes[1]) < 1e-3 * sizes[0], sizes

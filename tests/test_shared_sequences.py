@@ -36,9 +36,15 @@ def test_tum_fr1_xyz(shared_data, tmp_path):
     err, rows = omega_errors(tmp_path / "tum", seq / "groundtruth.tum")
     assert np.median(err) < 0.4  # deg/frame; hand-held motion is 0.3-1.1 deg/frame
     # The first pair fits a plane about as well as the desk scene: its solution is chosen by
-    # the next pair's motion (start-up look-ahead). Measured 0.15; 0.76 without look-ahead.
-    assert err[0] < 0.4 and err.max() < 0.4, err
+    # the next pair's motion (start-up look-ahead). Measured 0.15-0.29; 0.76 without look-ahead.
+    assert err[0] < 0.4, err
     assert all(r["status"] in OMEGA_STATUSES for r in rows)
+    # The last pairs look at the desk alone: planar, with two interpretations. Which one the
+    # plane's continuity keeps depends on the sampled flow (over seeds the last pair is 0.14
+    # or 1.2 deg/frame, with the previous version as with this one: docs/accuracy.md), so a
+    # large error there must not come as `ok`.
+    for r, e in zip(rows, err):
+        assert e < 0.4 or r["status"] in ("planar", "ambiguous"), (r["frame"], r["status"], e)
 
 
 @pytest.mark.shared_data

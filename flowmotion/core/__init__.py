@@ -1,7 +1,7 @@
 """Pure numerical core of flowmotion: no files, no I/O, numpy in and out."""
 
 from .lie import exp_so3, hat, log_so3, vee
-from .planar_fit import PlanarFit, fit_planar_flow
+from .planar_fit import PlanarFit, PlanarFits, fit_planar_flow, fit_planar_flows
 from .planar_flow import (
     FlowDecomposition,
     PlanarFlow,
@@ -27,6 +27,7 @@ from .planar_rotation import RotationSolutions, rotation_between
 __all__ = [
     "FlowDecomposition",
     "PlanarFit",
+    "PlanarFits",
     "PlanarFlow",
     "PlanarMotion",
     "PlanarMotionSolutions",
@@ -35,6 +36,7 @@ __all__ = [
     "equivalent_flows",
     "exp_so3",
     "fit_planar_flow",
+    "fit_planar_flows",
     "flow_decomposition",
     "flow_invariants",
     "flow_matrix",
@@ -55,9 +57,19 @@ __all__ = [
     "vee",
 ]
 
-from .egomotion import DEFAULT_FOCAL_PX, Egomotion, egomotion_linear, egomotion_vehicle, estimate_egomotion
+from .egomotion import (
+    DEFAULT_FOCAL_PX,
+    Egomotion,
+    EstimatorConfig,
+    PlaneGeometry,
+    Status,
+    egomotion_linear,
+    egomotion_vehicle,
+    estimate_egomotion,
+)
 
-__all__ += ["DEFAULT_FOCAL_PX", "Egomotion", "egomotion_linear", "egomotion_vehicle", "estimate_egomotion"]
+__all__ += ["DEFAULT_FOCAL_PX", "Egomotion", "EstimatorConfig", "PlaneGeometry", "Status", "egomotion_linear",
+            "egomotion_vehicle", "estimate_egomotion"]
 
 from .baselines import egomotion_heeger_jepson, egomotion_opencv
 

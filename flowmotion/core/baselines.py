@@ -20,7 +20,7 @@ from typing import Optional
 
 import numpy as np
 
-from .egomotion import DEFAULT_FOCAL_PX, Egomotion, _camera_result, _failure, _nan3, _orient_by_depth
+from .egomotion import DEFAULT_FOCAL_PX, Egomotion, Status, egomotion_failure, from_scene_motion, orient_by_depth
 from .epipolar import epipolar_residuals, essential_design, to_rays
 from .lie import log_so3
 
@@ -44,7 +44,7 @@ def egomotion_heeger_jepson(x, u, projection: str = "perspective") -> Egomotion:
     n = len(q)
     method = "heeger_jepson"
     if n < 9:
-        return _failure("degenerate", n, method, f"{n} flows; the subspace method needs more than 6 (use >= 9)")
+        return egomotion_failure("degenerate", n, method, f"{n} flows; the subspace method needs more than 6 (use >= 9)")
     A = essential_design(q, uu)
     A1, A2 = A[:, :3], A[:, 3:]
     Q, _ = np.linalg.qr(A2)
@@ -59,14 +59,15 @@ def egomotion_heeger_jepson(x, u, projection: str = "perspective") -> Egomotion:
     d = np.maximum(d, 1e-300)
     b = -np.sum(uu * nvec, axis=1) / d
     omega = np.linalg.lstsq(mvec / d[:, None], b, rcond=None)[0]
-    v, _ = _orient_by_depth(q, uu, omega, v)
+    v, _ = orient_by_depth(q, uu, omega, v)
     r = epipolar_residuals(q, uu, omega, v, perspective)
-    diagnostics = {"singular_values": sv, "residual_rms": float(np.sqrt(np.mean(r * r)))}
-    status = "degenerate" if sv[-2] <= 1e-10 * sv[0] else "ok"
-    if status == "degenerate":
-        return Egomotion(_nan3(), _nan3(), status, np.ones(n, bool), None, (),
-                         dict(diagnostics, message="translation direction not determined"), method)
-    return _camera_result(omega, v, status, np.ones(n, bool), None, diagnostics, method)
+    residual_rms = float(np.sqrt(np.mean(r * r)))
+    if sv[-2] <= 1e-10 * sv[0]:
+        return Egomotion(np.full(3, np.nan), np.full(3, np.nan), Status.DEGENERATE, np.ones(n, bool),
+                         residual_rms=residual_rms, message="translation direction not determined",
+                         diagnostics={"singular_values": sv}, method=method)
+    return from_scene_motion(omega, v, Status.OK, inliers=np.ones(n, bool), residual_rms=residual_rms,
+                             diagnostics={"singular_values": sv}, method=method)
 
 
 def egomotion_opencv(x, u, dt: float = 1.0, focal_px: Optional[float] = None, threshold_px: float = 1.0,
@@ -99,7 +100,7 @@ def egomotion_opencv(x, u, dt: float = 1.0, focal_px: Optional[float] = None, th
     n = len(x)
     method = "opencv"
     if n < 5:
-        return _failure("degenerate", n, method, f"{n} correspondences; the five-point method needs 5")
+        return egomotion_failure("degenerate", n, method, f"{n} correspondences; the five-point method needs 5")
     p1 = np.ascontiguousarray(x)
     p2 = np.ascontiguousarray(x + u * dt)
     K = np.eye(3)
@@ -108,18 +109,17 @@ def egomotion_opencv(x, u, dt: float = 1.0, focal_px: Optional[float] = None, th
         E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.USAC_MAGSAC, prob=confidence,
                                        threshold=threshold_px / focal, maxIters=max_iters)
     except cv2.error as exc:  # pragma: no cover - OpenCV rejects the input
-        return _failure("failed", n, method, f"findEssentialMat: {exc}")
+        return egomotion_failure("failed", n, method, f"findEssentialMat: {exc}")
     if E is None or E.shape[0] < 3:
-        return _failure("failed", n, method, "findEssentialMat found no essential matrix")
+        return egomotion_failure("failed", n, method, "findEssentialMat found no essential matrix")
     n_solutions = E.shape[0] // 3
     E = E[:3]
     try:
         _, R, t, pose_mask = cv2.recoverPose(E, p1, p2, K, mask=mask.copy())
     except cv2.error as exc:  # pragma: no cover
-        return _failure("failed", n, method, f"recoverPose: {exc}")
+        return egomotion_failure("failed", n, method, f"recoverPose: {exc}")
     inliers = (pose_mask.ravel() > 0) if pose_mask is not None else mask.ravel() > 0
     omega = -log_so3(R) / dt
     v = -(R.T @ t.ravel())
     v = v / np.linalg.norm(v)
-    diagnostics = {"n_solutions": n_solutions, "n_inliers": int(inliers.sum())}
-    return Egomotion(omega, v, "ok", inliers, None, (), diagnostics, method)
+    return Egomotion(omega, v, Status.OK, inliers, diagnostics={"n_solutions": n_solutions}, method=method)

@@ -4,7 +4,7 @@ Public estimators return :class:`Egomotion` with **camera** motion in camera axe
 (docs/conventions.md): ``omega`` is what a rigidly mounted gyroscope reads, ``v`` the
 unit direction of the camera's own translation. Ma, Kosecka and Sastry's (omega, v) are
 the scene's motion relative to the camera, the negatives of ours; the maths below
-(:mod:`flowmotion.core.epipolar`) uses theirs and converts once, in ``_camera_result``.
+(:mod:`flowmotion.core.epipolar`) uses theirs and converts once, in :func:`from_scene_motion`.
 
 Inputs everywhere: ``x`` (N, 2) normalized image points (or (N, 3) unit bearings with
 ``projection="spherical"``) and ``u`` flow at those points in the same units per unit
@@ -22,13 +22,14 @@ K. Kanatani, "Transformation of Optical Flow by Camera Rotation", IEEE PAMI 10(2
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from enum import StrEnum
 from typing import Optional
 
 import numpy as np
 
 from ._checks import as_float_array
 from .epipolar import (
-    _epipolar_parts,
+    best_omega_for_directions,
     depths_from_flow,
     epipolar_residuals,
     essential_design,
@@ -37,27 +38,70 @@ from .epipolar import (
     to_rays,
     velocities_from_special_symmetric,
 )
-from .lie import exp_so3, hat, log_so3
-from .planar_fit import _design as _planar_design
-from .planar_fit import fit_planar_flow
+from .lie import exp_so3, log_so3
+from .planar_fit import fit_planar_flow, planar_flow_residuals
 from .planar_motion import planar_motion_from_flow
-from .robust import MAD_GAUSS, m_estimator_weights
+from .robust import M_ESTIMATORS, MAD_GAUSS, m_estimator_weights
 
 __all__ = [
     "Egomotion",
+    "EstimatorConfig",
+    "PlaneGeometry",
+    "Status",
     "STATUSES",
     "OMEGA_STATUSES",
     "DEFAULT_FOCAL_PX",
+    "egomotion_failure",
     "egomotion_linear",
     "egomotion_vehicle",
     "estimate_egomotion",
+    "from_scene_motion",
+    "orient_by_depth",
 ]
 
-STATUSES = ("ok", "ambiguous", "pure_rotation", "planar", "degenerate", "failed")
-OMEGA_STATUSES = ("ok", "ambiguous", "pure_rotation", "planar")  # statuses that come with an omega
+
+class Status(StrEnum):
+    """What a frame pair's estimate is (docs/conventions.md; ``str(Status.OK) == "ok"``)."""
+
+    OK = "ok"  # general motion, omega and v
+    AMBIGUOUS = "ambiguous"  # general motion, but another minimum with a different rotation fits as well
+    PURE_ROTATION = "pure_rotation"  # no translation detected: omega, v NaN
+    PLANAR = "planar"  # the flow is that of a plane: Kanatani's closed form, two solutions
+    DEGENERATE = "degenerate"  # too few usable flows
+    FAILED = "failed"  # no motion explains the flows
+
+    @property
+    def has_omega(self) -> bool:
+        """Whether an estimate of this status comes with an angular velocity."""
+        return self in (Status.OK, Status.AMBIGUOUS, Status.PURE_ROTATION, Status.PLANAR)
+
+
+STATUSES = tuple(str(s) for s in Status)
+OMEGA_STATUSES = tuple(str(s) for s in Status if s.has_omega)  # statuses that come with an omega
 DEFAULT_FOCAL_PX = 500.0  # the pixel scale assumed for pixel thresholds when none is given
 MIN_GENERAL_SAMPLES = 8
-FINAL_ITERATIONS = 3  # LM iterations on all flows after the subsample refinement
+
+
+@dataclass(frozen=True)
+class PlaneGeometry:
+    """The plane of a ``planar`` estimate (Kanatani's Appendix H), camera axes of frame k.
+
+    Attributes
+    ----------
+    normal : ndarray (3,)
+        Unit normal of the plane ``Z = r + p X + q Y`` (towards the camera's side).
+    gradient : tuple (p, q)
+        Its gradient; the plane meets the optical axis at depth ``r``.
+    speed_over_depth : float
+        ``|V| / r``: the camera's speed over the plane's depth on the optical axis (1/s).
+    in_front : float
+        Share of the inliers that this interpretation puts in front of the camera.
+    """
+
+    normal: np.ndarray
+    gradient: tuple
+    speed_over_depth: float
+    in_front: float
 
 
 @dataclass(frozen=True)
@@ -72,58 +116,231 @@ class Egomotion:
     v : ndarray (3,)
         Unit direction of the camera's own translation in camera axes; NaN where not
         observable (``pure_rotation``, ``degenerate``, ``failed``).
-    status : str
-        One of ``ok``, ``ambiguous``, ``pure_rotation``, ``planar``, ``degenerate``, ``failed``.
+    status : Status
+        ``ok``, ``ambiguous``, ``pure_rotation``, ``planar``, ``degenerate`` or ``failed``.
     inliers : ndarray (N,) of bool or None
     covariance : ndarray (6, 6) or None
         Covariance of ``(omega, v)``; the ``v`` block has rank 2 (tangent to the sphere)
         and is NaN where ``v`` is.
     alternatives : tuple of Egomotion
         Other solutions that explain the flow as well (e.g. the second planar solution).
+    model : str
+        The model the flow was explained by: ``general``, ``rotation``, ``planar`` (empty
+        for the baselines).
+    robust_cost : float
+        Cauchy cost of the epipolar residuals of this solution (comparable between a
+        solution and its alternatives; NaN where not computed).
+    sigma : float
+        Robust noise scale of the epipolar distance, units of the flow.
+    residual_rms : float
+        RMS residual over the inliers, units of the flow (per unit time).
+    plane : PlaneGeometry or None
+        The plane of a planar interpretation.
+    omega_gap : float
+        Largest ``|omega_alt - omega|`` over the competing minima that made the estimate
+        ``ambiguous`` (NaN otherwise).
+    message : str
+        Why an estimate is ``degenerate`` or ``failed``.
     diagnostics : dict
-        Method-specific numbers: singular values, eigenvalues, residuals, model scores.
+        Method-specific numbers for a reader (singular values, eigenvalues, model tests);
+        never needed to use the result.
     method : str
     """
 
     omega: np.ndarray
     v: np.ndarray
-    status: str
+    status: Status
     inliers: Optional[np.ndarray] = None
     covariance: Optional[np.ndarray] = None
     alternatives: tuple = ()
+    model: str = ""
+    robust_cost: float = float("nan")
+    sigma: float = float("nan")
+    residual_rms: float = float("nan")
+    plane: Optional[PlaneGeometry] = None
+    omega_gap: float = float("nan")
+    message: str = ""
     diagnostics: dict = field(default_factory=dict)
     method: str = ""
+
+    def __post_init__(self):
+        object.__setattr__(self, "status", Status(self.status))
 
     @property
     def ok(self) -> bool:
         """Whether ``omega`` is available (status ``ok``, ``ambiguous``, ``pure_rotation`` or ``planar``)."""
-        return self.status in OMEGA_STATUSES
+        return self.status.has_omega
 
     @property
-    def residual_rms(self) -> float:
-        """RMS residual over the inliers, in the units of the flow (per unit time)."""
-        return float(self.diagnostics.get("residual_rms", np.nan))
+    def candidates(self) -> tuple:
+        """This solution and its alternatives, in the estimator's order."""
+        return (self, *self.alternatives)
 
 
 def _nan3() -> np.ndarray:
     return np.full(3, np.nan)
 
 
-def _failure(status: str, n: int, method: str, message: str) -> Egomotion:
-    return Egomotion(_nan3(), _nan3(), status, np.zeros(n, bool), None, (), {"message": message}, method)
+def egomotion_failure(status: str, n: int, method: str, message: str) -> Egomotion:
+    """A ``degenerate`` or ``failed`` result for ``n`` flows: NaN motion, no inliers, the reason."""
+    return Egomotion(_nan3(), _nan3(), status, np.zeros(n, bool), message=message, method=method)
 
 
-def _camera_result(omega_scene, v_scene, status, inliers, covariance, diagnostics, method,
-                   alternatives=()) -> Egomotion:
-    """Convert Ma's scene motion (omega, v) to camera motion: the one sign change."""
+def from_scene_motion(omega_scene, v_scene, status, **fields) -> Egomotion:
+    """Camera motion from Ma's scene motion ``(omega, v)``: the one sign change.
+
+    ``v`` is normalized (NaN when it has no direction); ``fields`` are the other
+    :class:`Egomotion` attributes.
+    """
     v = np.asarray(v_scene, dtype=float)
     norm = np.linalg.norm(v)
     v = -v / norm if np.isfinite(norm) and norm > 0 else _nan3()
-    return Egomotion(-np.asarray(omega_scene, dtype=float), v, status, inliers, covariance,
-                     tuple(alternatives), diagnostics, method)
+    if "alternatives" in fields:
+        fields["alternatives"] = tuple(fields["alternatives"])
+    return Egomotion(-np.asarray(omega_scene, dtype=float), v, status, **fields)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """The constants of :func:`estimate_egomotion`'s phases, in one place.
+
+    Pixel quantities are per frame (per unit time of the flow when ``dt`` is not given)
+    and are converted with ``focal_px``. The defaults were set by the measurements in
+    docs/estimators.md and docs/accuracy.md.
+
+    Attributes
+    ----------
+    max_hypotheses : int
+        RANSAC hypotheses at most (the default of ``estimate_egomotion(max_hypotheses=)``).
+    ransac_batch : int
+        Minimal-sample hypotheses solved per vectorised call (phase 1).
+    ransac_score_samples : int
+        Flows (weighted draw) that score every hypothesis (phase 1).
+    basin_samples : int
+        Flows refined from the start to check its basin (phase 2).
+    basin_iterations : int
+        Levenberg-Marquardt iterations of that check.
+    behind_fraction : float
+        A solution that puts more than this share of the points behind the camera (for
+        either sign of v) is in a wrong basin of the cost (phases 2 and 6).
+    global_samples, global_directions, global_iterations : int
+        The hemisphere search that replaces a start in a wrong basin: flows, grid
+        directions and refinement iterations (phase 2).
+    noise_floor_px : float
+        Floor of the robust noise scale (phase 3).
+    inlier_floor_px : float
+        Floor of the inlier threshold ``tau = max(inlier_sigmas * sigma, inlier_floor)``.
+    inlier_sigmas : float
+        Inliers are within this many noise scales (phase 3).
+    scale_iterations : int
+        Re-estimations of the noise scale from the residuals within ``inlier_sigmas``.
+    final_iterations, small_final_iterations, small_sample : int
+        LM iterations on all flows (phase 4); ``small_final_iterations`` when there are at
+        most ``small_sample`` flows.
+    small_cleanup_iterations : int
+        LM iterations of the depth cleanup (phase 7) on at most ``small_sample`` flows.
+    cauchy_c : float
+        Cauchy constant (in noise scales) of the robust cost that compares minima.
+    basin_cost_ratio : float
+        Minima within this factor of the best robust cost are alternatives (phase 6).
+    marginal_planar_ratio : float
+        The planar model counts as only just rejected when its F statistic is below this
+        multiple of the critical value: then its two solutions seed other basins (phase 6).
+    basin_seed_iterations : int
+        LM iterations from each seed.
+    behind_drop_fraction : float
+        When at most this share of the inliers is behind the camera they are dropped
+        without re-fitting (phase 7).
+    diagnostic_samples : int
+        Flows whose 9-column linear system gives the singular-value diagnostics.
+    planar_tol : float
+        Relative convergence tolerance of the robust planar fit (planar model).
+    derotation_tol : float
+        With ``dt``: the derotation passes stop once the remaining rotation is below this
+        (rad per frame) or below half its own uncertainty.
+    derotation_noise_fraction : float
+        With ``dt``: the passes also stop once the first-order model's error from the
+        remaining rotation, ``|rho|^2 (1 + |x|^2_max)``, is below this fraction of the flow's
+        noise per frame (0: off).
+    rotation_iterations : int
+        With ``dt``: derotation passes after the first, at most (the default of
+        ``estimate_egomotion(rotation_iterations=)``).
+    light_first_pass : bool
+        With ``dt``: the first pass only finds the rotation to remove (start, basin check
+        and ``coarse_iterations`` of LM on ``coarse_samples`` flows), the model is chosen
+        on the derotated flow.
+    coarse_samples, coarse_iterations : int
+    warm_start : bool
+        The passes after the first start from the previous pass's solution or from the
+        linear solution on its inliers, whichever ``start_iterations`` of LM on
+        ``coarse_samples`` flows fit better (else always from the linear solution).
+    start_iterations : int
+    reuse_decision : bool
+        Keep the first pass's model for the later passes (False: every pass decides on its
+        own derotated flow, as measured best).
+    local_optimization : int
+        RANSAC: the best this-many hypotheses are refined by iterated linear fits on the
+        score samples within the threshold (LO-RANSAC; 0: off).
+    """
+
+    max_hypotheses: int = 256
+    ransac_batch: int = 256
+    ransac_score_samples: int = 128
+    basin_samples: int = 150
+    basin_iterations: int = 8
+    behind_fraction: float = 0.05
+    global_samples: int = 100
+    global_directions: int = 100
+    global_iterations: int = 6
+    noise_floor_px: float = 0.005
+    inlier_floor_px: float = 0.015
+    inlier_sigmas: float = 3.0
+    scale_iterations: int = 3
+    final_iterations: int = 5
+    small_final_iterations: int = 12
+    small_sample: int = 150
+    small_cleanup_iterations: int = 10
+    cauchy_c: float = M_ESTIMATORS["cauchy"]
+    basin_cost_ratio: float = 1.5
+    marginal_planar_ratio: float = 10.0
+    basin_seed_iterations: int = 6
+    behind_drop_fraction: float = 0.01
+    diagnostic_samples: int = 100
+    planar_tol: float = 1e-6
+    derotation_tol: float = 1e-7
+    derotation_noise_fraction: float = 0.01
+    rotation_iterations: int = 3
+    light_first_pass: bool = True
+    coarse_samples: int = 500
+    coarse_iterations: int = 8
+    warm_start: bool = False
+    start_iterations: int = 3
+    reuse_decision: bool = False
+    local_optimization: int = 0
+
+
+DEFAULT_CONFIG = EstimatorConfig()
 
 
 # --------------------------------------------------------------------------- linear
+def _null_vectors(A: np.ndarray) -> np.ndarray:
+    """Unit null vectors (..., n) of m x n systems A (..., m, n), m < n: the last column of
+    the complete Q of A^T, applied as Householder reflectors (``qr(mode="raw")``) to e_n
+    rather than formed (half the cost of ``mode="complete"`` for RANSAC's batches)."""
+    shape = A.shape
+    At = np.swapaxes(A.reshape(-1, shape[-2], shape[-1]), -1, -2)  # (B, n, m)
+    h, tau = np.linalg.qr(At, mode="raw")  # h: (B, m, n), reflector k is (0.., 1, h[k, k+1:])
+    b, m, n = h.shape
+    e = np.zeros((b, n))
+    e[:, -1] = 1.0
+    for k in range(m - 1, -1, -1):
+        ek = e[:, k] + np.einsum("bi,bi->b", h[:, k, k + 1:], e[:, k + 1:])  # v_k . e
+        f = tau[:, k] * ek
+        e[:, k] -= f
+        e[:, k + 1:] -= f[:, None] * h[:, k, k + 1:]
+    return e.reshape(shape[:-2] + (n,))
+
+
 def _linear_solve(A: np.ndarray):
     """Batched steps 1-3 of the four-step algorithm on designs A (..., m, 9).
 
@@ -132,9 +349,8 @@ def _linear_solve(A: np.ndarray):
     """
     if A.shape[-2] < 9:
         # Minimal sets (RANSAC): the null vector is the last column of the complete Q of A^T
-        # (3x cheaper than a full SVD; a thin SVD would not contain it at all).
-        Q, _ = np.linalg.qr(np.swapaxes(A, -1, -2), mode="complete")
-        e = Q[..., :, -1]
+        # (a thin SVD would not contain it at all), here Q e_9 from the Householder reflectors.
+        e = _null_vectors(A)
         sv = np.full(A.shape[:-2] + (A.shape[-2],), np.nan)
     else:
         _, sv, Vt = np.linalg.svd(A, full_matrices=False)
@@ -153,8 +369,18 @@ def _linear_solve(A: np.ndarray):
     return omega, v0, sv, lam, norm[..., 0], v_star
 
 
-def _orient_by_depth(q, u, omega, v, weights=None):
-    """Remark 2: choose the sign of v that puts the (weighted) majority of points in front."""
+def orient_by_depth(q, u, omega, v, weights=None):
+    """Remark 2: the sign of ``v`` (scene convention) that puts the (weighted) majority of
+    points in front of the camera; returns ``(v, depths)``.
+
+    Parameters
+    ----------
+    q, u : ndarray (N, 3)
+        Rays and flows (:func:`flowmotion.core.epipolar.to_rays`).
+    omega, v : ndarray (3,)
+        Scene motion (Ma's convention).
+    weights : ndarray (N,), optional
+    """
     lam = depths_from_flow(q, u, omega, v)
     w = np.ones(len(lam)) if weights is None else weights
     return (v, lam) if np.sum(w * np.sign(lam)) >= 0 else (-v, -lam)
@@ -201,14 +427,14 @@ def egomotion_linear(x, u, projection: str = "perspective", weights=None) -> Ego
     >>> x = X[:, :2] / X[:, 2:]
     >>> u = (Xdot[:, :2] - x * Xdot[:, 2:]) / X[:, 2:]
     >>> est = egomotion_linear(x, u)
-    >>> est.status, bool(np.allclose(est.omega, omega_cam)), bool(np.allclose(est.v, v_cam / np.linalg.norm(v_cam)))
+    >>> str(est.status), bool(np.allclose(est.omega, omega_cam)), bool(np.allclose(est.v, v_cam / np.linalg.norm(v_cam)))
     ('ok', True, True)
     """
     q, uu = to_rays(x, u, projection)
     n = len(q)
     method = "linear"
     if n < MIN_GENERAL_SAMPLES:
-        return _failure("degenerate", n, method, f"{n} flows; the linear algorithm needs at least 8")
+        return egomotion_failure("degenerate", n, method, f"{n} flows; the linear algorithm needs at least 8")
     w = np.ones(n) if weights is None else as_float_array(weights, "weights").ravel()
     A = essential_design(q, uu) * np.sqrt(w)[:, None]
     omega, v0, sv, lam, vnorm, v_star = _linear_solve(A)
@@ -216,15 +442,15 @@ def egomotion_linear(x, u, projection: str = "perspective", weights=None) -> Ego
         sv = np.linalg.svd(A, compute_uv=False)
     diagnostics = {"singular_values": sv, "eigenvalues": lam}
     if sv[-2] <= 1e-10 * sv[0] or vnorm <= 1e-12:
-        diagnostics["message"] = ("the linear system has a null space of dimension > 1 (pure rotation or "
-                                  "planar scene) or no translation part")
-        return Egomotion(_nan3(), _nan3(), "degenerate", np.ones(n, bool), None, (), diagnostics, method)
-    v0, _ = _orient_by_depth(q, uu, omega, v0, w)
+        return Egomotion(_nan3(), _nan3(), Status.DEGENERATE, np.ones(n, bool), diagnostics=diagnostics, method=method,
+                         message="the linear system has a null space of dimension > 1 (pure rotation or "
+                                 "planar scene) or no translation part")
+    v0, _ = orient_by_depth(q, uu, omega, v0, w)
     # v* of eq. (66), oriented like v0, as a camera direction (Fig. 8 of the paper).
     diagnostics["v_star"] = -v_star * (np.sign(v_star @ v0) or 1.0)
     r = epipolar_residuals(q, uu, omega, v0, projection == "perspective")
-    diagnostics["residual_rms"] = float(np.sqrt(np.mean(r * r)))
-    return _camera_result(omega, v0, "ok", np.ones(n, bool), None, diagnostics, method)
+    return from_scene_motion(omega, v0, Status.OK, inliers=np.ones(n, bool), residual_rms=float(np.sqrt(np.mean(r * r))),
+                             diagnostics=diagnostics, method=method)
 
 
 # --------------------------------------------------------------------------- vehicle
@@ -260,7 +486,7 @@ def egomotion_vehicle(x, u, axis=(0.0, 0.0, 1.0), projection: str = "perspective
         raise ValueError("axis must be a non-zero 3-vector")
     axis = axis / np.linalg.norm(axis)
     if n < 3:
-        return _failure("degenerate", n, method, f"{n} flows; the vehicle model needs at least 3")
+        return egomotion_failure("degenerate", n, method, f"{n} flows; the vehicle model needs at least 3")
     # Rotation Ra with Ra @ axis = e1; work with q' = Ra q, u' = Ra u.
     e1 = np.array([1.0, 0.0, 0.0])
     c = np.cross(axis, e1)
@@ -274,15 +500,15 @@ def egomotion_vehicle(x, u, axis=(0.0, 0.0, 1.0), projection: str = "perspective
     e = Vt[-1]
     diagnostics = {"singular_values": sv}
     if abs(e[0]) < 1e-12 or (len(sv) == 4 and sv[-2] <= 1e-10 * sv[0]):
-        diagnostics["message"] = "no translation part along the axis, or too few independent flows"
-        return Egomotion(_nan3(), _nan3(), "degenerate", np.ones(n, bool), None, (), diagnostics, method)
+        return Egomotion(_nan3(), _nan3(), Status.DEGENERATE, np.ones(n, bool), diagnostics=diagnostics, method=method,
+                         message="no translation part along the axis, or too few independent flows")
     e = e / e[0]
     omega_a = np.array([-e[3], 2 * e[1], 2 * e[2]])
     omega = Ra.T @ omega_a
-    v, _ = _orient_by_depth(q, uu, omega, Ra.T @ e1, w)
+    v, _ = orient_by_depth(q, uu, omega, Ra.T @ e1, w)
     r = epipolar_residuals(q, uu, omega, v, projection == "perspective")
-    diagnostics["residual_rms"] = float(np.sqrt(np.mean(r * r)))
-    return _camera_result(omega, v, "ok", np.ones(n, bool), None, diagnostics, method)
+    return from_scene_motion(omega, v, Status.OK, inliers=np.ones(n, bool), residual_rms=float(np.sqrt(np.mean(r * r))),
+                             diagnostics=diagnostics, method=method)
 
 
 # --------------------------------------------------------------------------- refinement
@@ -298,36 +524,82 @@ def _tangent_basis(v: np.ndarray) -> np.ndarray:
     return np.column_stack([b1, b2])
 
 
-def _residuals_and_jacobian(q, u, omega, v, perspective, qxu=None, q2=None):
-    """Normalized epipolar residuals r (N,) and d r / d(omega, v) (N, 3), (N, 3).
+class _Rays:
+    """Rays ``q`` (N, 3) and flows ``u`` (N, 3) with what every evaluation of the cost (75)
+    shares: for perspective rays the columns ``x, y, u1, u2``, ``c = x u2 - y u1`` (the
+    third component of ``q x u``) and ``|q|^2``, so that a residual and its Jacobian are a
+    few dozen operations on length-N vectors."""
 
-    With ``num = v.(q x u) + (w.q)(q.v) - |q|^2 (w.v)`` and ``d = |P (v x q)|``:
-    ``d num/d w = (q.v) q - |q|^2 v``, ``d num/d v = q x u + (w.q) q - |q|^2 w``.
-    """
-    if qxu is None:
-        qxu = np.cross(q, u)
-    if q2 is None:
-        q2 = np.sum(q * q, axis=1)
-    qv = q @ v
-    qw = q @ omega
-    num = qxu @ v + qw * qv - q2 * (omega @ v)
-    if perspective:
-        x, y = q[:, 0], q[:, 1]
-        a = v[1] - v[2] * y
-        b = v[2] * x - v[0]
-        d = np.maximum(np.hypot(a, b), 1e-300)
-        grad_d = np.empty((len(q), 3))
-        grad_d[:, 0] = -b / d
-        grad_d[:, 1] = a / d
-        grad_d[:, 2] = (b * x - a * y) / d
-    else:
+    def __init__(self, q: np.ndarray, u: np.ndarray, perspective: bool):
+        self.q, self.u, self.perspective = q, u, perspective
+        self.q2 = np.einsum("ij,ij->i", q, q)
+        if perspective:
+            self.x, self.y = np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1])
+            self.u1, self.u2 = np.ascontiguousarray(u[:, 0]), np.ascontiguousarray(u[:, 1])
+            self.c = self.x * self.u2 - self.y * self.u1
+        else:
+            self.qxu = np.cross(q, u)
+
+    def __len__(self) -> int:
+        return len(self.q)
+
+    def subset(self, idx) -> "_Rays":
+        return _Rays(self.q[idx], self.u[idx], self.perspective)
+
+    def residuals(self, omega, v) -> np.ndarray:
+        """Normalized epipolar residuals (75) of one motion (scene convention), (N,)."""
+        if not self.perspective:
+            return epipolar_residuals(self.q, self.u, omega, v, False, self.qxu, self.q2)
+        w0, w1, w2 = omega
+        v0, v1, v2 = v
+        x, y = self.x, self.y
+        num = v1 * self.u1 - v0 * self.u2 + v2 * self.c + (w0 * x + w1 * y + w2) * (v0 * x + v1 * y + v2) \
+            - self.q2 * (w0 * v0 + w1 * v1 + w2 * v2)
+        a = v1 - v2 * y
+        b = v2 * x - v0
+        return num / np.maximum(np.sqrt(a * a + b * b), 1e-300)
+
+    def residuals_and_jacobian(self, omega, v):
+        """Residuals r (N,) and their derivatives (6, N) by (omega, v), scene convention.
+
+        With ``num = v.(q x u) + (w.q)(q.v) - |q|^2 (w.v)`` and ``d = |P (v x q)|``:
+        ``d num/d w = (q.v) q - |q|^2 v``, ``d num/d v = q x u + (w.q) q - |q|^2 w``,
+        ``d r = (d num - r d d) / d``.
+        """
+        if not self.perspective:
+            return self._residuals_and_jacobian_spherical(omega, v)
+        w0, w1, w2 = omega
+        v0, v1, v2 = v
+        x, y, q2 = self.x, self.y, self.q2
+        qv = v0 * x + v1 * y + v2
+        qw = w0 * x + w1 * y + w2
+        num = v1 * self.u1 - v0 * self.u2 + v2 * self.c + qw * qv - q2 * (w0 * v0 + w1 * v1 + w2 * v2)
+        a = v1 - v2 * y
+        b = v2 * x - v0
+        inv = 1.0 / np.maximum(np.sqrt(a * a + b * b), 1e-300)
+        r = num * inv
+        J = np.empty((6, len(x)))
+        J[0] = (qv * x - q2 * v0) * inv
+        J[1] = (qv * y - q2 * v1) * inv
+        J[2] = (qv - q2 * v2) * inv
+        rd = r * inv * inv  # grad d = (-b, a, b x - a y) / d
+        J[3] = (qw * x - self.u2 - q2 * w0) * inv + rd * b
+        J[4] = (qw * y + self.u1 - q2 * w1) * inv - rd * a
+        J[5] = (self.c + qw - q2 * w2) * inv - rd * (b * x - a * y)
+        return r, J
+
+    def _residuals_and_jacobian_spherical(self, omega, v):
+        q, q2 = self.q, self.q2
+        qv = q @ v
+        qw = q @ omega
+        num = self.qxu @ v + qw * qv - q2 * (omega @ v)
         d = np.sqrt(np.maximum((v @ v) * q2 - qv * qv, 1e-300))
         grad_d = (q2[:, None] * v[None, :] - qv[:, None] * q) / d[:, None]
-    r = num / d
-    grad_num_v = qxu + qw[:, None] * q - q2[:, None] * omega[None, :]
-    J_v = (grad_num_v - r[:, None] * grad_d) / d[:, None]
-    J_w = (qv[:, None] * q - q2[:, None] * v[None, :]) / d[:, None]
-    return r, J_w, J_v
+        r = num / d
+        grad_num_v = self.qxu + qw[:, None] * q - q2[:, None] * omega[None, :]
+        J_v = (grad_num_v - r[:, None] * grad_d) / d[:, None]
+        J_w = (qv[:, None] * q - q2[:, None] * v[None, :]) / d[:, None]
+        return r, np.concatenate([J_w.T, J_v.T], axis=0)
 
 
 def _mixture_posterior(r, state):
@@ -346,56 +618,56 @@ def _mixture_posterior(r, state):
     return post
 
 
-def _refine(q, u, omega, v, weights, perspective, iterations=30, robust_scale=None, tol=1e-10,
-            loss="cauchy", outlier_span=None, qxu=None, q2=None):
+def _refine(rays: _Rays, omega, v, weights, iterations=30, robust_scale=None, tol=1e-10, loss="cauchy",
+            outlier_span=None):
     """Levenberg-Marquardt on the normalized epipolar cost (75) over omega and v on S^2.
 
     With ``robust_scale`` the weights are re-computed each iteration with the M-estimator
-    ``loss`` (IRLS); otherwise they are fixed. Returns omega, v, r, J (N, 5), B.
+    ``loss`` (IRLS, or ``"mixture"``: MLESAC posteriors); otherwise they are fixed.
+    Returns omega, v, r, J (5, N) in (omega, tangent of v), B (the tangent basis).
     """
     mu = 1e-6
     w = weights
-    qxu = np.cross(q, u) if qxu is None else qxu
-    q2 = np.sum(q * q, axis=1) if q2 is None else q2
-    r, J_w, J_v = _residuals_and_jacobian(q, u, omega, v, perspective, qxu, q2)
+    r, J6 = rays.residuals_and_jacobian(omega, v)
     mixture = None
     if loss == "mixture":
         # Outliers: uniform over +-outlier_span (the flow's own magnitude scale).
         mixture = [robust_scale, 0.9, 1.0 / (2.0 * max(outlier_span, 3 * robust_scale))]
+    eye = np.eye(5)
     for _ in range(iterations):
         if mixture is not None:
             w = weights * _mixture_posterior(r, mixture)
         elif robust_scale is not None:
             w = weights * m_estimator_weights(r / robust_scale, loss)
         B = _tangent_basis(v)
-        J = np.concatenate([J_w, J_v @ B], axis=1)
-        JtW = J.T * w
-        H = JtW @ J
-        g = JtW @ r
-        cost = float(np.sum(w * r * r))
+        J = np.concatenate([J6[:3], B.T @ J6[3:]], axis=0)
+        JW = J * w
+        H = JW @ J.T
+        g = JW @ r
+        cost = float(w @ (r * r))
         improved = False
         for _ in range(8):
-            step = -np.linalg.solve(H + mu * np.diag(np.diag(H) + 1e-30), g)
+            step = -np.linalg.solve(H + mu * (np.diag(H) + 1e-30) * eye, g)
             omega_new = omega + step[:3]
             v_new = v + B @ step[3:]
-            v_new /= np.linalg.norm(v_new)
-            r_new, Jw_new, Jv_new = _residuals_and_jacobian(q, u, omega_new, v_new, perspective, qxu, q2)
-            if np.sum(w * r_new * r_new) <= cost:
-                omega, v, r, J_w, J_v = omega_new, v_new, r_new, Jw_new, Jv_new
+            v_new /= np.sqrt(v_new @ v_new)
+            r_new, J6_new = rays.residuals_and_jacobian(omega_new, v_new)
+            if w @ (r_new * r_new) <= cost:
+                omega, v, r, J6 = omega_new, v_new, r_new, J6_new
                 mu = max(mu / 10, 1e-12)
                 improved = True
                 break
             mu *= 10
-        if not improved or np.linalg.norm(step) < tol * (1 + np.linalg.norm(omega)):
+        if not improved or np.sqrt(step @ step) < tol * (1 + np.sqrt(omega @ omega)):
             break
     B = _tangent_basis(v)
-    J = np.column_stack([J_w, J_v @ B])
+    J = np.concatenate([J6[:3], B.T @ J6[3:]], axis=0)
     return omega, v, r, J, B
 
 
 def _covariance(J, B, w, sigma):
-    """Covariance (6x6) of (omega, v) from the Jacobian in (omega, tangent of v)."""
-    H = (J.T * w) @ J
+    """Covariance (6x6) of (omega, v) from the Jacobian J (5, N) in (omega, tangent of v)."""
+    H = (J * w) @ J.T
     H = 0.5 * (H + H.T)
     lam, V = np.linalg.eigh(H)
     if not np.all(np.isfinite(lam)) or lam[0] <= 1e-12 * max(lam[-1], 1e-300) or not np.isfinite(sigma):
@@ -432,31 +704,6 @@ def _fit_rotation(q, u, w, perspective):
     omega = np.linalg.lstsq(H, np.einsum("nki,nk->i", Gw, b), rcond=None)[0]
     res = b - G @ omega
     return omega, np.linalg.norm(res, axis=1)
-
-
-def _planar_residuals(q, u, w):
-    """Eight-parameter planar flow (perspective) by weighted least squares; residual norms (N,).
-
-    Normal equations in centred, scaled coordinates: enough for model selection; the
-    planar estimate itself uses :func:`fit_planar_flow`.
-    """
-    wsum = w.sum()
-    c = (w @ q[:, :2]) / wsum
-    xy = q[:, :2] - c
-    s = np.sqrt(np.sum(w * np.sum(xy * xy, axis=1)) / wsum) or 1.0
-    xi, eta = xy[:, 0] / s, xy[:, 1] / s
-    # The family is closed under this change of coordinates, so fit it there.
-    n = len(q)
-    G = _planar_design(xi, eta)
-    b = (u[:, :2] / s).reshape(-1)
-    ww = np.repeat(w, 2)
-    H = (G.T * ww) @ G
-    try:
-        theta = np.linalg.solve(H + 1e-12 * np.trace(H) / 8 * np.eye(8), (G.T * ww) @ b)
-    except np.linalg.LinAlgError:
-        return None, None
-    res = (G @ theta - b).reshape(n, 2) * s
-    return theta, np.hypot(res[:, 0], res[:, 1])
 
 
 def _select_model(rss: dict, n: int, confidence: float, rss_floor: float = 0.0):
@@ -528,89 +775,128 @@ def _hemisphere(n: int) -> np.ndarray:
     return np.column_stack([rho * np.cos(phi), rho * np.sin(phi), z])
 
 
-_GRID = _hemisphere(100)
+_GRIDS: dict = {}
 
 
-def _best_omega(q, u, vs, w, perspective):
-    """For each direction v (K, 3): the omega minimising the weighted cost (75), and the residuals.
-
-    The normalized epipolar residual is linear in omega for fixed v (variable projection).
-    """
-    # Residual = (b + M omega) / d with b = v.(q x u), M = (q.v) q - |q|^2 v (see _residuals_and_jacobian).
-    num0, d = _epipolar_parts(q, u, np.zeros_like(vs), vs, perspective)  # (K, N)
-    d = np.maximum(d, 1e-300)
-    b = num0 / d
-    qv = vs @ q.T  # (K, N)
-    q2 = np.sum(q * q, axis=1)
-    M = (qv[..., None] * q[None] - q2[None, :, None] * vs[:, None, :]) / d[..., None]  # (K, N, 3)
-    Mw = M * w[None, :, None]
-    H = np.matmul(np.swapaxes(Mw, 1, 2), M) + 1e-18 * np.eye(3)
-    g = np.matmul(np.swapaxes(Mw, 1, 2), b[..., None])
-    omega = -np.linalg.solve(H, g)[..., 0]
-    r = b + np.matmul(M, omega[..., None])[..., 0]
-    return omega, r
-
-
-def _global_seeds(q, u, w, perspective, sigma, n_best=2, separation_deg=15.0):
+def _global_seeds(q, u, w, perspective, sigma, cfg: EstimatorConfig, n_best=1, separation_deg=15.0):
     """Directions of the lowest robust (Cauchy) cost on a hemisphere grid, well separated."""
-    omega, r = _best_omega(q, u, _GRID, w, perspective)
-    c = 2.385 * sigma
+    grid = _GRIDS.get(cfg.global_directions)
+    if grid is None:
+        grid = _GRIDS[cfg.global_directions] = _hemisphere(cfg.global_directions)
+    omega, r = best_omega_for_directions(q, u, grid, w, perspective)
+    c = cfg.cauchy_c * sigma
     cost = np.sum(w[None] * np.log1p((r / c) ** 2), axis=1)
     order = np.argsort(cost)
     seeds = []
     cos_sep = np.cos(np.deg2rad(separation_deg))
     for k in order:
-        if all(abs(_GRID[k] @ s[1]) < cos_sep for s in seeds):
-            seeds.append((omega[k], _GRID[k]))
+        if all(abs(grid[k] @ s[1]) < cos_sep for s in seeds):
+            seeds.append((omega[k], grid[k]))
         if len(seeds) == n_best:
             break
     return seeds
 
 
-def _robust_cost(r, w, sigma):
-    c = 2.385 * sigma
+def _robust_cost(r, w, sigma, cfg: EstimatorConfig):
+    c = cfg.cauchy_c * sigma
     return float(np.sum(w * np.log1p((r / c) ** 2)))
 
 
 # --------------------------------------------------------------------------- RANSAC
-def _ransac(q, u, weights, threshold, perspective, rng, confidence, max_hypotheses, score_samples=128):
-    """MSAC over 8-flow linear hypotheses, vectorised by batches; returns the best (omega, v)."""
+class _HypothesisScores:
+    """Squared residuals (75) of many hypotheses at the same flows, as two matrix products.
+
+    For perspective rays the numerator ``v.(q x u) + (w.q)(q.v) - |q|^2 (w.v)`` is linear in
+    ``(v, w v^T, w.v)`` and the squared denominator ``(v2 - v3 y)^2 + (v3 x - v1)^2`` in
+    ``(v1^2 + v2^2, -2 v1 v3, -2 v2 v3, v3^2)``; the flows' factors are computed once.
+    """
+
+    def __init__(self, q: np.ndarray, u: np.ndarray, perspective: bool):
+        self.q, self.u, self.perspective = q, u, perspective
+        s = len(q)
+        qxu, q2 = np.cross(q, u), np.sum(q * q, axis=1)
+        self.qxu, self.q2 = qxu, q2
+        if perspective:
+            x, y = q[:, 0], q[:, 1]
+            self.num_factors = np.concatenate([qxu, (q[:, :, None] * q[:, None, :]).reshape(s, 9), -q2[:, None]],
+                                              axis=1).T  # (13, S)
+            self.den_factors = np.stack([np.ones(s), x, y, x * x + y * y])  # (4, S)
+
+    def squared_residuals(self, omega: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(B, S) for hypotheses omega, v (B, 3) (scene convention)."""
+        if not self.perspective:
+            r = epipolar_residuals(self.q, self.u, omega, v, False, self.qxu, self.q2)
+            return r * r
+        b = len(omega)
+        wv = np.einsum("bi,bi->b", omega, v)
+        m = np.concatenate([v, (omega[:, :, None] * v[:, None, :]).reshape(b, 9), wv[:, None]], axis=1)
+        d = np.stack([v[:, 0] ** 2 + v[:, 1] ** 2, -2 * v[:, 0] * v[:, 2], -2 * v[:, 1] * v[:, 2], v[:, 2] ** 2], axis=1)
+        num = m @ self.num_factors
+        return num * num / np.maximum(d @ self.den_factors, 1e-300)
+
+
+def _ransac(q, u, weights, threshold, perspective, rng, confidence, max_hypotheses, cfg: EstimatorConfig):
+    """MSAC over 8-flow linear hypotheses, vectorised by batches; returns the best (omega, v).
+
+    With ``cfg.local_optimization = k`` the k best hypotheses are then refined by iterated
+    linear fits on the score samples within the threshold (LO-RANSAC, Chum et al. 2003).
+    """
     n = len(q)
     p = weights / weights.sum()
     cumulative = np.cumsum(p)
-    score_idx = np.arange(n) if n <= score_samples else rng.choice(n, score_samples, replace=False, p=p)
+    score_idx = (np.arange(n) if n <= cfg.ransac_score_samples
+                 else rng.choice(n, cfg.ransac_score_samples, replace=False, p=p))
     qs, us = q[score_idx], u[score_idx]
-    qxu_s, q2_s = np.cross(qs, us), np.sum(qs * qs, axis=1)
+    score = _HypothesisScores(qs, us, perspective)
     best = (np.inf, None, None)
+    pool: list = []  # (cost, omega, v) of the best hypotheses, for local optimization
+    keep = int(cfg.local_optimization)
     needed = max_hypotheses
     done = 0
-    batch = 32
+    batch = cfg.ransac_batch
     thr2 = threshold ** 2
     while done < min(needed, max_hypotheses):
         # Weighted sampling with replacement (a repeated flow only weakens that hypothesis).
         idx = np.minimum(np.searchsorted(cumulative, rng.random((batch, MIN_GENERAL_SAMPLES)) * cumulative[-1]), n - 1)
         A = essential_design(q[idx].reshape(-1, 3), u[idx].reshape(-1, 3)).reshape(batch, MIN_GENERAL_SAMPLES, 9)
         omega, v0 = _linear_solve(A)[:2]
-        r = epipolar_residuals(qs, us, omega, v0, perspective, qxu_s, q2_s)  # (batch, S)
-        cost = np.sum(np.minimum(r * r, thr2), axis=1)
+        r2 = score.squared_residuals(omega, v0)  # (batch, S)
+        cost = np.sum(np.minimum(r2, thr2), axis=1)
+        cost = np.where(np.isfinite(cost), cost, np.inf)
         k = int(np.argmin(cost))
+        if keep:
+            top = np.argsort(cost)[:keep]
+            pool = sorted(pool + [(float(cost[j]), omega[j], v0[j]) for j in top], key=lambda c: c[0])[:keep]
         if cost[k] < best[0]:
             best = (cost[k], omega[k], v0[k])
-            ratio = float(np.mean(r[k] ** 2 < thr2))
+            ratio = float(np.mean(r2[k] < thr2))
             ratio = min(max(ratio, 1e-3), 1 - 1e-9)
             p_good = ratio ** MIN_GENERAL_SAMPLES
             needed = (max_hypotheses if p_good < 1e-12
                       else int(min(np.ceil(np.log(1 - confidence) / np.log1p(-p_good)), max_hypotheses)))
         done += batch
+    for cost0, om, v in pool:
+        for _ in range(3):
+            inl = score.squared_residuals(om[None], v[None])[0] < thr2
+            if np.count_nonzero(inl) < MIN_GENERAL_SAMPLES + 1:
+                break
+            om_new, v_new = _linear_solve(essential_design(qs[inl], us[inl]))[:2]
+            c_new = float(np.sum(np.minimum(score.squared_residuals(om_new[None], v_new[None])[0], thr2)))
+            if not c_new < cost0:
+                break
+            cost0, om, v = c_new, om_new, v_new
+        if cost0 < best[0]:
+            best = (cost0, om, v)
     return best[1], best[2], done
 
 
 # --------------------------------------------------------------------------- default estimator
 def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, dt: Optional[float] = None,
                        focal_px: Optional[float] = None, threshold_px: float = 2.0, confidence: float = 0.999,
-                       max_hypotheses: int = 2000, select_model: bool = True, model_confidence: float = 0.99,
+                       max_hypotheses: Optional[int] = None, select_model: bool = True, model_confidence: float = 0.99,
                        flow_precision_px: float = 0.05, seed: Optional[int] = 0,
-                       rotation_iterations: int = 3, ambiguity_px: float = 2.0) -> Egomotion:
+                       rotation_iterations: Optional[int] = None, ambiguity_px: float = 2.0,
+                       config: Optional[EstimatorConfig] = None) -> Egomotion:
     """Robust, refined, degeneracy-aware camera motion from flow: flowmotion's default.
 
     Parameters
@@ -623,19 +909,21 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     dt : float, optional
         Frame interval: ``x + u * dt`` is the point's position in the next frame. The
         rotation over the frame is then removed exactly (rotational homography) and the
-        remaining small motion re-estimated, ``rotation_iterations`` times, so large
-        rotations per frame are not biased by the first-order flow model. ``omega`` is
-        ``rotvec(R) / dt`` for the inter-frame rotation ``R``.
+        remaining small motion re-estimated, up to ``rotation_iterations`` times (with the
+        model chosen on the first pass), so large rotations per frame are not biased by
+        the first-order flow model. ``omega`` is ``rotvec(R) / dt`` for the inter-frame
+        rotation ``R``.
     focal_px : float, optional
         Focal length in pixels that pixel thresholds refer to; default
         :data:`DEFAULT_FOCAL_PX` (500 px, a typical 640-px-wide camera).
     threshold_px : float
-        RANSAC inlier threshold on the epipolar distance, pixels (per unit time of ``u``).
-        The final inlier threshold adapts: 3 robust sigmas of the residuals, at least
-        a quarter of this.
+        RANSAC inlier threshold on the epipolar distance, pixels per frame (per unit time
+        of ``u`` when ``dt`` is not given). The final inlier threshold adapts: 3 robust
+        sigmas of the residuals.
     confidence, max_hypotheses
         Adaptive RANSAC stopping: hypotheses until the chance of having missed an
-        all-inlier sample is below ``1 - confidence``.
+        all-inlier sample is below ``1 - confidence``, at most ``max_hypotheses``
+        (default ``config.max_hypotheses``, 2000).
     select_model : bool
         Model selection by nested F-tests between the general, rotation-only and planar
         models (:func:`_select_model`).
@@ -654,6 +942,8 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         by more than ``ambiguity_px / focal_px`` rad per frame (``dt``; per unit time
         without it) - a rotation about an axis in the image plane that moves the image
         centre by that many pixels: the flow does not decide between them.
+    config : EstimatorConfig, optional
+        The phases' constants (:class:`EstimatorConfig`).
 
     Returns
     -------
@@ -661,22 +951,29 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         ``status``: ``ok`` (general motion), ``ambiguous`` (general motion, but another
         minimum with a different rotation fits about as well: the lowest cost is returned,
         the others are in ``alternatives``), ``pure_rotation`` (``v`` NaN), ``planar``
-        (Kanatani's closed form; the second solution in ``alternatives``), ``degenerate``
-        (too few flows) or ``failed``. ``diagnostics``: ``residual_rms`` (inliers,
-        units of ``u``), ``sigma`` (robust noise scale of the epipolar distance),
-        ``model_tests`` (F statistics and critical values), ``hypotheses``, ``singular_values`` and
-        ``eigenvalues`` of the linear start, ``model``.
+        (Kanatani's closed form; the second solution and the general model's solution in
+        ``alternatives``, the plane in ``plane``), ``degenerate`` (too few flows) or
+        ``failed``. ``model``, ``robust_cost``, ``sigma`` (robust noise scale of the
+        epipolar distance), ``residual_rms`` (inliers, units of ``u``). ``diagnostics``:
+        ``model_tests`` (F statistics and critical values), ``hypotheses``,
+        ``singular_values`` of the linear system on the start's subsample, ``rotation_iterations``.
 
     Notes
     -----
+    The phases (constants in :class:`EstimatorConfig`):
+
     1. Robust start: MSAC over hypotheses of the eight-flow linear algorithm (vectorised
        batches, adaptive count), scored on the normalized epipolar distance (75).
-    2. Refinement: Levenberg-Marquardt over ``omega`` and ``v`` on the sphere minimising
+    2. Basin check: the start refined on a subsample; if it puts more than 5 % of the
+       points behind the camera, a hemisphere search over ``v`` (``omega`` solved in
+       closed form per direction) competes with it.
+    3. Noise scale (MAD, then the RMS within 3 sigma) and inliers.
+    4. Refinement: Levenberg-Marquardt over ``omega`` and ``v`` on the sphere minimising
        (75) - under isotropic Gaussian flow noise the exact maximum-likelihood cost with
        the depths eliminated (the residual is the distance from the measured flow to the
-       line of flows the motion allows at that point) - first with Cauchy IRLS weights,
-       then on the inliers. Covariance ``sigma^2 (J^T W J)^-1``.
-    3. Model selection by nested F-tests. Counting each flow's depth as a parameter,
+       line of flows the motion allows at that point) - with mixture-model (MLESAC)
+       weights. Covariance ``sigma^2 (J^T W J)^-1``.
+    5. Model selection by nested F-tests. Counting each flow's depth as a parameter,
        rotation only (3 parameters) is nested in the planar model (8: rotation,
        translation, plane) which is nested in the general one (5 + N); the general
        model's residual sum of squares with the depths eliminated is that of (75) with
@@ -685,8 +982,14 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
        (Theorem 6: ``v`` unobservable) with ``omega`` from the rotation fit; planar gives
        ``planar`` with the two solutions of Kanatani's Appendix H converted to camera
        motion, the one that keeps every sample in front of the camera first.
-    4. Sign of ``v`` by positive depth (Remark 2).
+    6. Basins: when the planar model is only just rejected and the solution puts points
+       behind the camera, refinement from both planar solutions as well; minima within
+       1.5x of the best robust cost are ``alternatives``.
+    7. Depth cleanup: flows that imply a negative depth are dropped and the fit redone.
+    Sign of ``v`` by positive depth (Remark 2).
     """
+    cfg = DEFAULT_CONFIG if config is None else config
+    rotation_iterations = cfg.rotation_iterations if rotation_iterations is None else int(rotation_iterations)
     q, uu = to_rays(x, u, projection)
     n = len(q)
     perspective = projection == "perspective"
@@ -699,28 +1002,37 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     q = np.where(finite[:, None], q, 0.0)
     uu = np.where(finite[:, None], uu, 0.0)
     if np.count_nonzero(w) < MIN_GENERAL_SAMPLES:
-        return _failure("degenerate", n, method, f"{np.count_nonzero(w)} usable flows; at least 8 are needed")
+        return egomotion_failure("degenerate", n, method, f"{np.count_nonzero(w)} usable flows; at least 8 are needed")
     focal = DEFAULT_FOCAL_PX if focal_px is None else float(focal_px)
     if not focal > 0:
         raise ValueError("focal_px must be positive")
     if dt is not None and not (np.isfinite(dt) and dt > 0):
         raise ValueError("dt must be positive")
     rng = np.random.default_rng(seed)
+    frame = 1.0 if dt is None else float(dt)
+    units = _Units(px=1.0 / (focal * frame), threshold_px=threshold_px, precision_px=flow_precision_px,
+                   confidence=confidence,
+                   max_hypotheses=cfg.max_hypotheses if max_hypotheses is None else int(max_hypotheses),
+                   select_model=select_model,
+                   model_confidence=model_confidence, focal=focal)
 
     if dt is None:
-        est = _estimate_velocity(q, uu, w, perspective, focal, threshold_px, confidence, max_hypotheses,
-                                 select_model, model_confidence, rng, precision=flow_precision_px / focal)
-        return _mark_ambiguous(replace(est, method=method), ambiguity_px / focal)
+        est = _velocity_estimate(q, uu, w, perspective, units, cfg, rng)[0]
+        return _mark_ambiguous(replace(est, method=method), ambiguity_px * units.px)
 
     # Finite displacements: remove the estimated inter-frame rotation exactly and
-    # re-estimate the small remainder; the rotation is accumulated on SO(3).
+    # re-estimate the small remainder; the rotation is accumulated on SO(3). The first
+    # pass chooses the model; the later passes refine within it.
     q2 = q + uu * dt
     if perspective:
         q2[:, 2] = 1.0
     else:
         q2 /= np.linalg.norm(q2, axis=1, keepdims=True)
     R = np.eye(3)  # scene rotation over the frame, q2 ~ R q1 + t
+    reach = 1.0 + float(np.max(np.einsum("ij,ij->i", q[:, :2], q[:, :2]))) if perspective else 1.0
     est = None
+    decision = None
+    start = None
     for it in range(max(1, rotation_iterations + 1)):
         q2r = q2 @ R  # R^T q2, row-wise
         if perspective:
@@ -728,213 +1040,401 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         else:
             q2r = q2r / np.linalg.norm(q2r, axis=1, keepdims=True)
         flow = (q2r - q) / dt
-        est = _estimate_velocity(q, flow, w, perspective, focal, threshold_px, confidence, max_hypotheses,
-                                 select_model, model_confidence, rng, precision=flow_precision_px / focal / dt,
-                                 fixed_inliers=None if it == 0 else est.inliers)
+        # Every pass chooses the model again on its own derotated flow (choosing once, on
+        # the first pass, was measured worse: docs/estimators.md). With light_first_pass
+        # the first pass only finds the rotation to remove, on a subsample.
+        light = cfg.light_first_pass and it == 0 and rotation_iterations > 0
+        est, decision = _velocity_estimate(q, flow, w, perspective, units, cfg, rng,
+                                           decision=decision if cfg.reuse_decision else None,
+                                           start=start, light=light)
         if not est.ok:
             break
         step = -est.omega * dt  # scene rotation vector of the remainder
         R = R @ exp_so3(step)
-        # Converged once the update is below half its own uncertainty (or 1e-7 rad).
+        if cfg.warm_start and np.all(np.isfinite(est.v)):
+            # The next pass starts where this one ended (no remaining rotation, the
+            # translation direction seen from the newly derotated frame), or from the linear
+            # solution on this pass's inliers, whichever a short refinement fits better.
+            start = _Start(np.zeros(3), exp_so3(step).T @ -est.v, est.inliers)
+        else:
+            start = est.inliers  # the linear solution on these flows
+        # Converged once the update is below half its own uncertainty, below
+        # derotation_tol, or so small that the first-order model's error from it,
+        # |rho|^2 (1 + |x|^2), is a small fraction of the flow's noise per frame.
         cov = est.covariance
         spread = float(np.sqrt(np.nansum(np.diag(cov)[:3]))) * dt if cov is not None else 0.0
-        if np.linalg.norm(step) < max(1e-7, 0.5 * spread):
+        noise = est.sigma * dt if np.isfinite(est.sigma) else 0.0
+        second_order = np.sqrt(cfg.derotation_noise_fraction * noise / reach)
+        if not light and np.linalg.norm(step) < max(cfg.derotation_tol, 0.5 * spread, second_order):
             break
     if not est.ok:
         return replace(est, method=method)
     omega_cam = -log_so3(R) / dt
-    diagnostics = dict(est.diagnostics)
-    diagnostics["rotation_iterations"] = it + 1
+    diagnostics = {**est.diagnostics, "rotation_iterations": it + 1}
     alternatives = tuple(replace(a, omega=-log_so3(R @ exp_so3(-(a.omega - est.omega) * dt)) / dt)
                          for a in est.alternatives)
     est = replace(est, omega=omega_cam, alternatives=alternatives, diagnostics=diagnostics, method=method)
-    return _mark_ambiguous(est, ambiguity_px / focal / dt)
+    return _mark_ambiguous(est, ambiguity_px * units.px)
 
 
 def _mark_ambiguous(est: Egomotion, max_gap: float) -> Egomotion:
     """Status ``ambiguous`` for a general-motion estimate with an alternative minimum whose
     angular velocity differs by more than ``max_gap`` (rad per unit time)."""
-    if est.status != "ok":
+    if est.status != Status.OK:
         return est
     gaps = [float(np.linalg.norm(a.omega - est.omega)) for a in est.alternatives
-            if a.status == "ok" and np.all(np.isfinite(a.omega))]
+            if a.status == Status.OK and np.all(np.isfinite(a.omega))]
     if max(gaps, default=0.0) <= max_gap:
         return est
-    return replace(est, status="ambiguous", diagnostics={**est.diagnostics, "omega_gap": max(gaps)})
+    return replace(est, status=Status.AMBIGUOUS, omega_gap=max(gaps))
 
 
-def _estimate_velocity(q, u, w, perspective, focal, threshold_px, confidence, max_hypotheses, select_model,
-                       model_confidence, rng, precision=0.0, fixed_inliers=None) -> Egomotion:
-    """One differential estimate (flow per unit time) with robust start, refinement and selection."""
+@dataclass(frozen=True)
+class _Units:
+    """The settings of one call, with pixels per frame converted to flow units."""
+
+    px: float  # one pixel per frame in flow units
+    threshold_px: float
+    precision_px: float
+    confidence: float
+    max_hypotheses: int
+    select_model: bool
+    model_confidence: float
+    focal: float
+
+
+@dataclass(frozen=True)
+class _Decision:
+    """The model chosen on the first pass (phase 5) and its test statistics."""
+
+    model: str
+    tests: dict
+
+
+@dataclass
+class _Fit:
+    """A general-model solution on all flows (scene convention) during the phases."""
+
+    omega: np.ndarray
+    v: np.ndarray
+    r: np.ndarray
+    J: np.ndarray
+    B: np.ndarray
+    inliers: np.ndarray
+    depth: np.ndarray
+    sigma: float
+    covariance: Optional[np.ndarray]
+
+
+def _velocity_estimate(q, u, w, perspective, units: _Units, cfg: EstimatorConfig, rng, decision=None,
+                       start=None, light=False):
+    """One differential estimate (flow per unit time of ``u``): the phases of
+    :func:`estimate_egomotion`. With ``decision`` the model is not chosen again; ``start``
+    replaces the robust start and the basin check: the inliers of a previous pass (start
+    from the linear solution on them) or a scene ``(omega, v)``; ``light`` stops after
+    phase 4, refined on at most ``cfg.coarse_samples`` flows. Returns the estimate and the
+    model decision."""
     n = len(q)
     method = "estimate_egomotion"
-    thr = threshold_px / focal
-    pre = {"qxu": np.cross(q, u), "q2": np.sum(q * q, axis=1)}  # shared by every full-data evaluation
-    if fixed_inliers is not None and fixed_inliers.sum() >= MIN_GENERAL_SAMPLES:
-        start_w = w * fixed_inliers
-        A = essential_design(q, u) * np.sqrt(start_w)[:, None]
-        omega, v, sv, lam = _linear_solve(A)[:4]
-        hypotheses = 0
-    else:
-        omega, v, hypotheses = _ransac(q, u, w, thr, perspective, rng, confidence, max_hypotheses)
-        sv = lam = None  # filled in from the subsample below
-    if omega is None or not np.all(np.isfinite(omega)) or not np.all(np.isfinite(v)):
-        return _failure("failed", n, method, "no usable hypothesis")
-    r = epipolar_residuals(q, u, omega, v, perspective, **pre)
+    rays = _Rays(q, u, perspective)
+    # The RANSAC threshold is in pixels per unit time of u (the estimator's documented
+    # unit: per second in the pipeline, where 2 px/s is 0.067 px per frame at 30 fps - a
+    # narrow consensus among the most precise flows, which the accuracy depends on).
+    thr = units.threshold_px / units.focal
+    noise_floor = cfg.noise_floor_px * units.px
+    inlier_floor = cfg.inlier_floor_px * units.px
     used = w > 0
-    sigma = max(MAD_GAUSS * float(np.median(np.abs(r[used]))), thr / 12, 1e-12)
-    # Outliers are modelled as uniform over +-span, the flows' own magnitude scale.
-    mags = np.linalg.norm(u[used], axis=1)
-    span = float(np.partition(mags, int(0.95 * (len(mags) - 1)))[int(0.95 * (len(mags) - 1))])
-    if fixed_inliers is None:
-        # The cost has separate basins (the rotation/translation ambiguity of small fields
-        # of view): compare the RANSAC start with the best directions of a global search,
-        # each refined on a subsample, before refining the winner on all flows.
-        cand = used & (np.abs(r) <= max(3 * sigma, thr))
-        idx = np.flatnonzero(cand if cand.sum() >= MIN_GENERAL_SAMPLES else used)
-        if len(idx) > 150:
-            idx = rng.choice(idx, 150, replace=False)
-        qs, us, ws = q[idx], u[idx], w[idx]
-        # Diagnostics of the linear system (singular values; eigenvalues of s) on that subsample.
-        sv, lam = _linear_solve(essential_design(qs[:100], us[:100]) * np.sqrt(ws[:100])[:, None])[2:4]
-        omega, v, r_s, _, _ = _refine(qs, us, omega, v, ws, perspective, iterations=8, robust_scale=sigma,
-                                      loss="mixture", outlier_span=span)
-        # A start in the wrong basin puts many points behind the camera (either sign of v);
-        # only then is the global search needed.
-        depth_s = depths_from_flow(qs, us, omega, v)
-        behind = min(np.mean(depth_s < 0), np.mean(depth_s > 0))
-        if behind > 0.05:
-            best = (_robust_cost(r_s, ws, sigma), omega, v)
-            g = slice(0, 100)
-            for om_s, v_s in _global_seeds(qs[g], us[g], ws[g], perspective, sigma, n_best=1):
-                om_s, v_s, r_g, _, _ = _refine(qs, us, om_s, v_s, ws, perspective, iterations=6, robust_scale=sigma)
-                cost = _robust_cost(r_g, ws, sigma)
-                if cost < best[0]:
-                    best = (cost, om_s, v_s)
-            omega, v = best[1], best[2]
-    # Noise scale: MAD, then the RMS of the residuals within 3 sigma (the MAD alone is
-    # inflated by outliers; a Gaussian tail beyond 3 sigma holds 0.3 %).
-    r = epipolar_residuals(q, u, omega, v, perspective, **pre)
-    sigma = max(MAD_GAUSS * float(np.median(np.abs(r[used]))), 1e-15)
-    for _ in range(3):
-        core = used & (np.abs(r) <= 3 * sigma)
-        if core.sum() < MIN_GENERAL_SAMPLES:
-            break
-        sigma = max(float(np.sqrt(np.average(r[core] ** 2, weights=w[core]))), 1e-15)
-    tau = max(3.0 * sigma, thr / 4)
-    inliers = used & (np.abs(r) <= tau)
-    if inliers.sum() < MIN_GENERAL_SAMPLES:
-        return _failure("failed", n, method, "fewer than 8 flows agree with any motion")
-    omega, v, r, J, B = _refine(q, u, omega, v, w, perspective, iterations=FINAL_ITERATIONS if n > 150 else 12,
-                                robust_scale=sigma, loss="mixture", outlier_span=span, **pre)
-    inliers = used & (np.abs(r) <= tau)
-    wi = w * inliers
-    v, depth = _orient_by_depth(q, u, omega, v, wi)
-    dof = max(int(inliers.sum()) - 5, 1)
-    sigma = float(np.sqrt(np.sum(wi * r * r) / np.sum(wi) * inliers.sum() / dof)) if inliers.any() else np.nan
-    diagnostics = {"singular_values": sv, "eigenvalues": lam, "hypotheses": hypotheses,
-                   "sigma": sigma, "sigma_px": sigma * focal, "n_inliers": int(inliers.sum()),
-                   "residual_rms": float(np.sqrt(np.mean(r[inliers] ** 2))), "model": "general"}
-    covariance = _covariance(J, B, wi, sigma)
 
-    basins: list = []  # other local minima of the general cost that fit about as well
-    if select_model:
-        n_in = int(inliers.sum())
+    # 1. Robust start.
+    hypotheses = 0
+    sv = lam = None
+    if isinstance(start, _Start):
+        omega, v = _choose_start(rays, w, used, start, cfg, rng)
+    elif isinstance(start, tuple):
+        omega, v = start
+    elif start is not None and np.count_nonzero(start) >= MIN_GENERAL_SAMPLES:
+        A = essential_design(q, u) * np.sqrt(w * start)[:, None]
+        omega, v, sv, lam = _linear_solve(A)[:4]
+    else:
+        omega, v, hypotheses = _ransac(q, u, w, thr, perspective, rng, units.confidence, units.max_hypotheses, cfg)
+    if omega is None or not np.all(np.isfinite(omega)) or not np.all(np.isfinite(v)):
+        return egomotion_failure("failed", n, method, "no usable hypothesis"), decision
+    # Outliers are modelled as uniform over +-span, the flows' own magnitude scale.
+    mags = np.sqrt(np.einsum("ij,ij->i", u[used], u[used]))
+    k95 = int(0.95 * (len(mags) - 1))
+    span = float(np.partition(mags, k95)[k95])
+
+    # 2. Basin check on a subsample.
+    if hypotheses:
+        omega, v, sv, lam = _check_basin(rays, w, used, omega, v, span, noise_floor, inlier_floor, rng, cfg)
+
+    # 3. Noise scale and inliers.
+    r = rays.residuals(omega, v)
+    sigma = _noise_scale(r, used, w, cfg)
+    tau = max(cfg.inlier_sigmas * sigma, inlier_floor)
+    if np.count_nonzero(used & (np.abs(r) <= tau)) < MIN_GENERAL_SAMPLES:
+        return egomotion_failure("failed", n, method, "fewer than 8 flows agree with any motion"), decision
+
+    # 4. Refinement on all flows (a light pass: on a subsample).
+    diagnostics = {"hypotheses": hypotheses}
+    if sv is not None:
+        diagnostics["singular_values"] = sv
+    if light:
+        sub = np.flatnonzero(used)
+        if len(sub) > cfg.coarse_samples:
+            sub = np.sort(rng.choice(sub, cfg.coarse_samples, replace=False))
+        rays_s = rays.subset(sub)
+        omega, v, r_s, J, B = _refine(rays_s, omega, v, w[sub], iterations=cfg.coarse_iterations, robust_scale=sigma,
+                                      loss="mixture", outlier_span=span)
+        return from_scene_motion(omega, v, Status.OK, inliers=used & (np.abs(rays.residuals(omega, v)) <= tau),
+                                 model="general", method=method, diagnostics=diagnostics), decision
+    iterations = cfg.final_iterations if n > cfg.small_sample else cfg.small_final_iterations
+    fit = _refine_general(rays, w, used, omega, v, sigma, tau, span, iterations)
+    common = {"model": "general", "sigma": fit.sigma, "residual_rms": _rms(fit.r[fit.inliers]), "method": method}
+
+    # 5. Model selection.
+    wi = w * fit.inliers
+    omega_rot = res_rot = None
+    if units.select_model and decision is None:
         omega_rot, res_rot = _fit_rotation(q, u, wi, perspective)
-        rss = {"general": float(np.sum(wi * r * r)), "rotation": float(np.sum(wi * res_rot ** 2))}
-        if perspective:
-            planar_theta, res_pl = _planar_residuals(q, u, wi)
-            if planar_theta is not None:
-                rss["planar"] = float(np.sum(wi * res_pl ** 2))
-        model, tests = _select_model(rss, n_in, model_confidence, precision ** 2 * float(np.sum(wi)))
-        diagnostics["model_tests"] = tests
-        diagnostics["model"] = model
-        if model == "rotation":
-            cov = np.full((6, 6), np.nan)
-            G = rotational_flow_basis(q, perspective)[inliers].reshape(-1, 3)
-            per_axis = np.sum(res_rot[inliers] ** 2) / max(2 * n_in - 3, 1)
-            try:
-                cov[:3, :3] = np.linalg.inv(G.T @ G) * per_axis
-            except np.linalg.LinAlgError:
-                pass
-            diagnostics["residual_rms"] = float(np.sqrt(np.mean(res_rot[inliers] ** 2)))
-            return _camera_result(omega_rot, _nan3(), "pure_rotation", inliers, cov, diagnostics, method)
-        if model == "planar":
-            planar = _planar_solutions(q, u, wi, inliers, diagnostics, method)
-            if planar is not None:
-                # The general model's solution stays available (last alternative): where the
-                # planar model is accepted for a scene that is not quite planar, it may be the
-                # right one, and a caller with a history can tell.
-                general = _camera_result(omega, v, "ok", inliers, covariance,
-                                         {**diagnostics, "model": "general"}, method)
-                return replace(planar, alternatives=(*planar.alternatives, general))
-        # A nearly planar scene leaves the general model's cost with the planar twin's basin
-        # beside the true one (the two interpretations of Kanatani's closed form). When the
-        # planar model is only just rejected and the solution puts more than 5 % of the
-        # inliers behind the camera (the mark of the wrong basin), refine from both planar
-        # solutions as well; the lowest robust cost leads, close minima are alternatives.
-        pg = tests.get("planar_vs_general")
-        behind = float(np.mean(depth[inliers] < 0)) if inliers.any() else 0.0
-        seeds = []  # (omega, v) starts of other basins, scene motion
-        if perspective and pg is not None and pg["F"] < 10 * pg["critical"] and behind > 0.05:
-            planar = _planar_solutions(q, u, wi, inliers, diagnostics, method)
-            if planar is not None:
-                seeds += [(-c.omega, -c.v) for c in (planar, *planar.alternatives)]
-        base_cost = _robust_cost(r, w * used, sigma) if seeds else np.nan
-        spread = 3 * max(float(np.sqrt(np.trace(covariance[:3, :3]))) if covariance is not None else 0.0, 1e-9)
-        for om_0, v_0 in seeds:
-            if not (np.all(np.isfinite(om_0)) and np.all(np.isfinite(v_0))):
-                continue
-            om_c, v_c, r_c, J_c, B_c = _refine(q, u, om_0, v_0, w, perspective, iterations=6,
-                                               robust_scale=sigma, loss="mixture", outlier_span=span, **pre)
-            cost_c = _robust_cost(r_c, w * used, sigma)
-            distinct = np.linalg.norm(om_c - omega) > spread and all(
-                np.linalg.norm(om_c - b[1]) > spread for b in basins)
-            if distinct and cost_c <= 1.5 * base_cost:
-                inl_c = used & (np.abs(r_c) <= tau)
-                v_c, _ = _orient_by_depth(q, u, om_c, v_c, w * inl_c)
-                wi_c = w * inl_c
-                dof_c = max(int(inl_c.sum()) - 5, 1)
-                sigma_c = float(np.sqrt(np.sum(wi_c * r_c * r_c) / max(np.sum(wi_c), 1e-300)
-                                        * inl_c.sum() / dof_c))
-                basins.append((cost_c, om_c, v_c, inl_c, _covariance(J_c, B_c, wi_c, sigma_c), sigma_c))
-        if seeds:
-            diagnostics["basin_costs"] = [base_cost] + [b[0] for b in basins]
-    # General motion: an outlier can hide along its epipolar line, but then it implies a
-    # random depth, half the time a negative one. Drop those and re-fit.
-    front = inliers & (depth > 0)
-    if MIN_GENERAL_SAMPLES <= front.sum() and inliers.sum() - front.sum() <= 0.01 * inliers.sum():
-        inliers = front  # a few noisy far points: drop them, the fit stands
-        diagnostics["n_inliers"] = int(inliers.sum())
-    elif MIN_GENERAL_SAMPLES <= front.sum() < inliers.sum():
-        omega, v, r, J, B = _refine(q, u, omega, v, w * (used & (depth > 0)), perspective, iterations=FINAL_ITERATIONS if n > 150 else 10,
-                                    robust_scale=sigma, loss="mixture", outlier_span=span, **pre)
-        inliers = front & (np.abs(r) <= tau)
-        wi = w * inliers
-        v, _ = _orient_by_depth(q, u, omega, v, wi)
-        dof = max(int(inliers.sum()) - 5, 1)
-        sigma = float(np.sqrt(np.sum(wi * r * r) / np.sum(wi) * inliers.sum() / dof))
-        covariance = _covariance(J, B, wi, sigma)
-        diagnostics.update(sigma=sigma, sigma_px=sigma * focal, n_inliers=int(inliers.sum()),
-                           residual_rms=float(np.sqrt(np.mean(r[inliers] ** 2))))
-    alternatives = [_camera_result(om_c, v_c, "ok", inl_c, cov_c,
-                                   {"robust_cost": cost_c, "basin": "planar-seeded", "sigma": sigma_c,
-                                    "sigma_px": sigma_c * focal, "n_inliers": int(inl_c.sum())},
-                                   method) for cost_c, om_c, v_c, inl_c, cov_c, sigma_c in sorted(basins, key=lambda b: b[0])]
-    diagnostics["robust_cost"] = diagnostics.get("basin_costs", [np.nan])[0]
-    primary = _camera_result(omega, v, "ok", inliers, covariance, diagnostics, method, alternatives)
-    if alternatives and alternatives[0].diagnostics["robust_cost"] < diagnostics["robust_cost"]:
-        # The lowest cost leads; the others stay as alternatives for the caller (the pipeline
-        # chooses by continuity among those that fit about as well).
+        decision = _decide_model(q, u, wi, fit, res_rot, perspective, units)
+    elif decision is None:
+        decision = _Decision("general", {})
+    if decision.tests:
+        diagnostics["model_tests"] = decision.tests
+    if decision.model == "rotation":
+        if omega_rot is None:
+            omega_rot, res_rot = _fit_rotation(q, u, wi, perspective)
+        return _rotation_result(q, fit.inliers, omega_rot, res_rot, perspective, diagnostics, common), decision
+    if decision.model == "planar":
+        planar = _planar_solutions(q, u, wi, fit.inliers, diagnostics, method, cfg)
+        if planar is not None:
+            # The general model's solution stays available (last alternative): where the
+            # planar model is accepted for a scene that is not quite planar, it may be the
+            # right one, and a caller with a history can tell.
+            general = from_scene_motion(fit.omega, fit.v, Status.OK, inliers=fit.inliers, covariance=fit.covariance,
+                                        diagnostics=diagnostics, **common)
+            return replace(planar, alternatives=(*planar.alternatives, general)), decision
+
+    # 6. Other basins of the general cost (nearly planar scenes).
+    basins, base_cost = _planar_basins(rays, w, used, fit, tau, span, decision, cfg, method)
+
+    # 7. Depth cleanup.
+    fit = _drop_behind(rays, w, used, fit, tau, span, cfg)
+    common.update(sigma=fit.sigma, residual_rms=_rms(fit.r[fit.inliers]))
+
+    # Assemble: the lowest robust cost leads; the others stay as alternatives for the
+    # caller (the pipeline chooses by continuity among those that fit about as well).
+    alternatives = [from_scene_motion(b.omega, b.v, Status.OK, inliers=b.inliers, covariance=b.covariance,
+                                      model="general", robust_cost=b.cost, sigma=b.sigma, method=method,
+                                      diagnostics={"basin": "planar-seeded"})
+                    for b in sorted(basins, key=lambda b: b.cost)]
+    if basins:
+        diagnostics["basin_costs"] = [base_cost] + [b.cost for b in basins]
+    primary = from_scene_motion(fit.omega, fit.v, Status.OK, inliers=fit.inliers, covariance=fit.covariance,
+                                alternatives=alternatives, robust_cost=base_cost, diagnostics=diagnostics, **common)
+    if alternatives and alternatives[0].robust_cost < base_cost:
         best = alternatives[0]
         others = (replace(primary, alternatives=()), *alternatives[1:])
-        return replace(best, inliers=best.inliers, diagnostics={**diagnostics, **best.diagnostics}, alternatives=others)
-    return primary
+        return replace(best, residual_rms=primary.residual_rms, diagnostics={**diagnostics, "basin": "planar-seeded"},
+                       alternatives=others), decision
+    return primary, decision
 
 
-def _planar_solutions(q, u, w, inliers, diagnostics, method) -> Optional[Egomotion]:
+@dataclass(frozen=True)
+class _Start:
+    """Where a derotation pass may start: the previous pass's solution (scene omega, v in
+    the newly derotated frame) or the linear solution on its inliers."""
+
+    omega: np.ndarray
+    v: np.ndarray
+    inliers: np.ndarray
+
+
+def _choose_start(rays: "_Rays", w, used, start: _Start, cfg: EstimatorConfig, rng):
+    """Of the warm start and the linear restart, the one a short LM refinement on a
+    subsample fits better (Cauchy cost): a warm start keeps the previous basin, the linear
+    solution of the derotated flow can leave a wrong one (fast turns)."""
+    candidates = [(start.omega, start.v)]
+    if np.count_nonzero(start.inliers) >= MIN_GENERAL_SAMPLES:
+        A = essential_design(rays.q, rays.u) * np.sqrt(w * start.inliers)[:, None]
+        om, v = _linear_solve(A)[:2]
+        if np.all(np.isfinite(om)) and np.all(np.isfinite(v)):
+            candidates.append((om, v))
+    if len(candidates) == 1:
+        return candidates[0]
+    sub = np.flatnonzero(used)
+    if len(sub) > cfg.coarse_samples:
+        sub = np.sort(rng.choice(sub, cfg.coarse_samples, replace=False))
+    rs, ws = rays.subset(sub), w[sub]
+    r0 = rs.residuals(*candidates[0])
+    sigma = max(MAD_GAUSS * float(np.median(np.abs(r0))), 1e-15)
+    best = None
+    for om, v in candidates:
+        om, v, r, _, _ = _refine(rs, om, v, ws, iterations=cfg.start_iterations, robust_scale=sigma)
+        cost = _robust_cost(r, ws, sigma, cfg)
+        if best is None or cost < best[0]:
+            best = (cost, om, v)
+    return best[1], best[2]
+
+
+def _rms(values: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(values * values))) if len(values) else float("nan")
+
+
+def _noise_scale(r, used, w, cfg: EstimatorConfig) -> float:
+    """MAD, then the RMS of the residuals within ``inlier_sigmas`` (the MAD alone is
+    inflated by outliers; a Gaussian tail beyond 3 sigma holds 0.3 %)."""
+    sigma = max(MAD_GAUSS * float(np.median(np.abs(r[used]))), 1e-15)
+    for _ in range(cfg.scale_iterations):
+        core = used & (np.abs(r) <= cfg.inlier_sigmas * sigma)
+        if np.count_nonzero(core) < MIN_GENERAL_SAMPLES:
+            break
+        sigma = max(float(np.sqrt(np.average(r[core] ** 2, weights=w[core]))), 1e-15)
+    return sigma
+
+
+def _check_basin(rays: _Rays, w, used, omega, v, span, noise_floor, inlier_floor, rng, cfg):
+    """Phase 2. The cost has separate basins (the rotation/translation ambiguity of small
+    fields of view): the RANSAC start is refined on a subsample; when it puts many points
+    behind the camera (either sign of v: the mark of a wrong basin), the best directions of
+    a global search compete with it. Returns omega, v and the linear system's diagnostics
+    (singular values) on the subsample."""
+    r = rays.residuals(omega, v)
+    sigma = max(MAD_GAUSS * float(np.median(np.abs(r[used]))), noise_floor, 1e-12)
+    cand = used & (np.abs(r) <= max(cfg.inlier_sigmas * sigma, inlier_floor))
+    idx = np.flatnonzero(cand if np.count_nonzero(cand) >= MIN_GENERAL_SAMPLES else used)
+    if len(idx) > cfg.basin_samples:
+        idx = rng.choice(idx, cfg.basin_samples, replace=False)
+    sub = rays.subset(idx)
+    ws = w[idx]
+    d = slice(0, cfg.diagnostic_samples)
+    # The conditioning of the linear system there (a diagnostic: singular values only).
+    sv = np.linalg.svd(essential_design(sub.q[d], sub.u[d]) * np.sqrt(ws[d])[:, None], compute_uv=False)
+    lam = None
+    omega, v, r_s, _, _ = _refine(sub, omega, v, ws, iterations=cfg.basin_iterations, robust_scale=sigma,
+                                  loss="mixture", outlier_span=span)
+    depth_s = depths_from_flow(sub.q, sub.u, omega, v)
+    behind = min(np.mean(depth_s < 0), np.mean(depth_s > 0))
+    if behind > cfg.behind_fraction:
+        best = (_robust_cost(r_s, ws, sigma, cfg), omega, v)
+        g = slice(0, cfg.global_samples)
+        for om_s, v_s in _global_seeds(sub.q[g], sub.u[g], ws[g], rays.perspective, sigma, cfg, n_best=1):
+            om_s, v_s, r_g, _, _ = _refine(sub, om_s, v_s, ws, iterations=cfg.global_iterations, robust_scale=sigma)
+            cost = _robust_cost(r_g, ws, sigma, cfg)
+            if cost < best[0]:
+                best = (cost, om_s, v_s)
+        omega, v = best[1], best[2]
+    return omega, v, sv, lam
+
+
+def _refine_general(rays: _Rays, w, used, omega, v, sigma, tau, span, iterations) -> _Fit:
+    """Phase 4: mixture-weighted LM on all flows, inliers, orientation, noise and covariance."""
+    omega, v, r, J, B = _refine(rays, omega, v, w, iterations=iterations, robust_scale=sigma, loss="mixture",
+                                outlier_span=span)
+    return _finish_fit(rays, w, omega, v, r, J, B, used & (np.abs(r) <= tau))
+
+
+def _finish_fit(rays: _Rays, w, omega, v, r, J, B, inliers) -> _Fit:
+    wi = w * inliers
+    v, depth = orient_by_depth(rays.q, rays.u, omega, v, wi)
+    n_in = np.count_nonzero(inliers)
+    dof = max(n_in - 5, 1)
+    sigma = float(np.sqrt((wi @ (r * r)) / max(np.sum(wi), 1e-300) * n_in / dof)) if n_in else np.nan
+    return _Fit(omega, v, r, J, B, inliers, depth, sigma, _covariance(J, B, wi, sigma))
+
+
+def _decide_model(q, u, wi, fit: _Fit, res_rot, perspective, units: _Units) -> _Decision:
+    """Phase 5: the nested F-tests of :func:`_select_model` on the inliers."""
+    n_in = int(np.count_nonzero(fit.inliers))
+    rss = {"general": float(wi @ (fit.r * fit.r)), "rotation": float(wi @ (res_rot * res_rot))}
+    if perspective:
+        res_pl = planar_flow_residuals(q[:, 0], q[:, 1], u[:, 0], u[:, 1], wi)
+        if res_pl is not None:
+            rss["planar"] = float(wi @ (res_pl * res_pl))
+    precision = units.precision_px * units.px
+    model, tests = _select_model(rss, n_in, units.model_confidence, precision ** 2 * float(np.sum(wi)))
+    return _Decision(model, tests)
+
+
+def _rotation_result(q, inliers, omega_rot, res_rot, perspective, diagnostics, common) -> Egomotion:
+    """A ``pure_rotation`` estimate from the rotation-only fit, with its covariance."""
+    n_in = int(inliers.sum())
+    cov = np.full((6, 6), np.nan)
+    G = rotational_flow_basis(q[inliers], perspective).reshape(-1, 3)
+    per_axis = np.sum(res_rot[inliers] ** 2) / max(2 * n_in - 3, 1)
+    try:
+        cov[:3, :3] = np.linalg.inv(G.T @ G) * per_axis
+    except np.linalg.LinAlgError:
+        pass
+    fields = {**common, "model": "rotation", "residual_rms": _rms(res_rot[inliers])}
+    return from_scene_motion(omega_rot, _nan3(), Status.PURE_ROTATION, inliers=inliers, covariance=cov,
+                             diagnostics=diagnostics, **fields)
+
+
+@dataclass(frozen=True)
+class _Basin:
+    cost: float
+    omega: np.ndarray
+    v: np.ndarray
+    inliers: np.ndarray
+    covariance: Optional[np.ndarray]
+    sigma: float
+
+
+def _planar_basins(rays: _Rays, w, used, fit: _Fit, tau, span, decision: _Decision, cfg, method) -> tuple[list, float]:
+    """Phase 6. A nearly planar scene leaves the general model's cost with the planar twin's
+    basin beside the true one (the two interpretations of Kanatani's closed form). When the
+    planar model is only just rejected and the solution puts more than ``behind_fraction``
+    of the inliers behind the camera, refine from both planar solutions as well; minima
+    within ``basin_cost_ratio`` of the base cost are kept. Returns them and the base cost."""
+    pg = decision.tests.get("planar_vs_general")
+    behind = float(np.mean(fit.depth[fit.inliers] < 0)) if fit.inliers.any() else 0.0
+    seeds = []  # (omega, v) starts of other basins, scene motion
+    if rays.perspective and pg is not None and pg["F"] < cfg.marginal_planar_ratio * pg["critical"] \
+            and behind > cfg.behind_fraction:
+        planar = _planar_solutions(rays.q, rays.u, w * fit.inliers, fit.inliers, {}, method, cfg)
+        if planar is not None:
+            seeds += [(-c.omega, -c.v) for c in planar.candidates]
+    if not seeds:
+        return [], np.nan
+    base_cost = _robust_cost(fit.r, w * used, fit.sigma, cfg)
+    spread = 3 * max(float(np.sqrt(np.trace(fit.covariance[:3, :3]))) if fit.covariance is not None else 0.0, 1e-9)
+    basins: list = []
+    for om_0, v_0 in seeds:
+        if not (np.all(np.isfinite(om_0)) and np.all(np.isfinite(v_0))):
+            continue
+        om_c, v_c, r_c, J_c, B_c = _refine(rays, om_0, v_0, w, iterations=cfg.basin_seed_iterations,
+                                           robust_scale=fit.sigma, loss="mixture", outlier_span=span)
+        cost_c = _robust_cost(r_c, w * used, fit.sigma, cfg)
+        distinct = np.linalg.norm(om_c - fit.omega) > spread and all(
+            np.linalg.norm(om_c - b.omega) > spread for b in basins)
+        if distinct and cost_c <= cfg.basin_cost_ratio * base_cost:
+            inl_c = used & (np.abs(r_c) <= tau)
+            basin = _finish_fit(rays, w, om_c, v_c, r_c, J_c, B_c, inl_c)
+            basins.append(_Basin(cost_c, basin.omega, basin.v, inl_c, basin.covariance, basin.sigma))
+    return basins, base_cost
+
+
+def _drop_behind(rays: _Rays, w, used, fit: _Fit, tau, span, cfg) -> _Fit:
+    """Phase 7. An outlier can hide along its epipolar line, but then it implies a random
+    depth, half the time a negative one: drop those (a few: without re-fitting) and re-fit."""
+    front = fit.inliers & (fit.depth > 0)
+    n_front, n_in = np.count_nonzero(front), np.count_nonzero(fit.inliers)
+    if MIN_GENERAL_SAMPLES <= n_front and n_in - n_front <= cfg.behind_drop_fraction * n_in:
+        return replace(fit, inliers=front)
+    if MIN_GENERAL_SAMPLES <= n_front < n_in:
+        iterations = cfg.final_iterations if len(rays) > cfg.small_sample else cfg.small_cleanup_iterations
+        omega, v, r, J, B = _refine(rays, fit.omega, fit.v, w * (used & (fit.depth > 0)), iterations=iterations,
+                                    robust_scale=fit.sigma, loss="mixture", outlier_span=span)
+        refit = _finish_fit(rays, w, omega, v, r, J, B, front & (np.abs(r) <= tau))
+        return replace(refit, depth=fit.depth)
+    return fit
+
+
+def _planar_solutions(q, u, w, inliers, diagnostics, method, cfg: EstimatorConfig) -> Optional[Egomotion]:
     """Camera motion from Kanatani's closed form on a robust planar fit (normalized units)."""
-    fit = fit_planar_flow(q[:, 0], q[:, 1], u[:, 0], u[:, 1], weights=w, robust="cauchy")
+    fit = fit_planar_flow(q[:, 0], q[:, 1], u[:, 0], u[:, 1], weights=w, robust="cauchy", tol=cfg.planar_tol)
     if not fit.ok:
         return None
     sols = planar_motion_from_flow(fit.params)
@@ -954,9 +1454,8 @@ def _planar_solutions(q, u, w, inliers, diagnostics, method) -> Optional[Egomoti
     candidates.sort(key=lambda c: -c[0])
     results = []
     for consistent, omega_cam, v_cam, s, speed_over_depth in candidates:
-        diag = dict(diagnostics)
-        diag.update({"plane_gradient": (s.p, s.q), "plane_normal": s.normal, "in_front": consistent,
-                     "speed_over_depth": speed_over_depth,
-                     "planar_status": sols.status, "residual_rms": fit.residual_rms})
-        results.append(Egomotion(omega_cam, v_cam, "planar", inliers, None, (), diag, method))
+        plane = PlaneGeometry(np.asarray(s.normal, float), (float(s.p), float(s.q)), float(speed_over_depth), consistent)
+        results.append(Egomotion(omega_cam, v_cam, Status.PLANAR, inliers, None, (), model="planar",
+                                 residual_rms=fit.residual_rms, plane=plane,
+                                 diagnostics={**diagnostics, "planar_status": sols.status}, method=method))
     return replace(results[0], alternatives=tuple(results[1:]))

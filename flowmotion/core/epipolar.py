@@ -32,6 +32,8 @@ __all__ = [
     "epipolar_residuals",
     "depths_from_flow",
     "rotational_flow_basis",
+    "best_omega_for_directions",
+    "eigh_symmetric_3x3",
 ]
 
 PROJECTIONS = ("perspective", "spherical")
@@ -102,15 +104,57 @@ def project_special_symmetric(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
     eigenvalues : ndarray (..., 3)
         The unclamped eigenvalues, descending (a diagnostic).
     """
-    lam, V1 = np.linalg.eigh(s)
-    lam = lam[..., ::-1]
-    V1 = V1[..., ::-1]
+    if s.ndim > 2 and s.shape[0] >= CLOSED_FORM_BATCH:
+        lam, V1 = eigh_symmetric_3x3(s)  # RANSAC batches: vectorised closed form
+    else:
+        lam, V1 = np.linalg.eigh(s)
+        lam = lam[..., ::-1]
+        V1 = V1[..., ::-1]
     V1 = V1 * np.where(np.linalg.det(V1) < 0, -1.0, 1.0)[..., None, None]
     l1 = np.maximum(lam[..., 0], 0.0)
     l2 = lam[..., 1]
     l3 = np.minimum(lam[..., 2], 0.0)
     sigma = np.stack([(2 * l1 + l2 - l3) / 3, (l1 + 2 * l2 + l3) / 3, (2 * l3 + l2 - l1) / 3], axis=-1)
     return sigma, V1, lam
+
+
+CLOSED_FORM_BATCH = 64  # batches at least this large use the closed-form 3x3 eigensolver
+
+
+def eigh_symmetric_3x3(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (descending) and orthonormal eigenvectors (columns) of symmetric 3x3
+    matrices ``A`` (..., 3, 3), vectorised in closed form (trigonometric solution of the
+    characteristic cubic; eigenvectors from cross products of the rows of ``A - lambda I``).
+
+    Agrees with ``numpy.linalg.eigh`` to ~1e-14 for distinct eigenvalues; for (nearly)
+    repeated ones the eigenvectors are any orthonormal basis of their space.
+    """
+    a00, a11, a22 = A[..., 0, 0], A[..., 1, 1], A[..., 2, 2]
+    a01, a02, a12 = A[..., 0, 1], A[..., 0, 2], A[..., 1, 2]
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = np.sqrt((b00 ** 2 + b11 ** 2 + b22 ** 2 + 2.0 * (a01 ** 2 + a02 ** 2 + a12 ** 2)) / 6.0)
+    safe = np.where(p > 0, p, 1.0)
+    det = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+    phi = np.arccos(np.clip(det / (2.0 * safe ** 3), -1.0, 1.0)) / 3.0
+    l1 = q + 2.0 * p * np.cos(phi)
+    l3 = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    lam = np.stack([l1, 3.0 * q - l1 - l3, l3], axis=-1)
+
+    def vector(eigenvalue):
+        M = A - eigenvalue[..., None, None] * np.eye(3)
+        c = np.stack([np.cross(M[..., 0, :], M[..., 1, :]), np.cross(M[..., 0, :], M[..., 2, :]),
+                      np.cross(M[..., 1, :], M[..., 2, :])], axis=-2)
+        n = np.einsum("...ki,...ki->...k", c, c)
+        k = np.argmax(n, axis=-1)
+        v = np.take_along_axis(c, k[..., None, None], axis=-2)[..., 0, :]
+        return v / np.sqrt(np.maximum(np.take_along_axis(n, k[..., None], axis=-1), 1e-300))
+
+    v1 = vector(l1)
+    v3 = vector(l3)
+    v3 = v3 - np.einsum("...i,...i->...", v3, v1)[..., None] * v1
+    v3 = v3 / np.maximum(np.linalg.norm(v3, axis=-1, keepdims=True), 1e-300)
+    return lam, np.stack([v1, np.cross(v3, v1), v3], axis=-1)
 
 
 def _rot_y(theta: np.ndarray) -> np.ndarray:
@@ -210,3 +254,36 @@ def depths_from_flow(q: np.ndarray, u: np.ndarray, omega: np.ndarray, v: np.ndar
     rhs = np.cross(v, q)
     den = np.sum(lhs * lhs, axis=-1)
     return np.sum(lhs * rhs, axis=-1) / np.maximum(den, 1e-300)
+
+
+def best_omega_for_directions(q: np.ndarray, u: np.ndarray, vs: np.ndarray, w: np.ndarray,
+                              perspective: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """For each direction ``v`` (K, 3): the ``omega`` minimising the weighted cost (75), and the residuals.
+
+    The normalized epipolar residual is linear in ``omega`` for fixed ``v`` (variable
+    projection): ``r = (b + M omega) / d`` with ``b = v . (q x u)``,
+    ``M = (q . v) q - |q|^2 v`` (Ma's convention, like everything in this module).
+
+    Parameters
+    ----------
+    q, u : ndarray (N, 3)
+    vs : ndarray (K, 3) unit directions
+    w : ndarray (N,) weights
+
+    Returns
+    -------
+    omega : ndarray (K, 3)
+    r : ndarray (K, N) residuals at that omega
+    """
+    num0, d = _epipolar_parts(q, u, np.zeros_like(vs), vs, perspective)  # (K, N)
+    d = np.maximum(d, 1e-300)
+    b = num0 / d
+    qv = vs @ q.T  # (K, N)
+    q2 = np.sum(q * q, axis=1)
+    M = (qv[..., None] * q[None] - q2[None, :, None] * vs[:, None, :]) / d[..., None]  # (K, N, 3)
+    Mw = M * w[None, :, None]
+    H = np.matmul(np.swapaxes(Mw, 1, 2), M) + 1e-18 * np.eye(3)
+    g = np.matmul(np.swapaxes(Mw, 1, 2), b[..., None])
+    omega = -np.linalg.solve(H, g)[..., 0]
+    r = b + np.matmul(M, omega[..., None])[..., 0]
+    return omega, r

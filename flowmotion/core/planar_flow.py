@@ -34,6 +34,7 @@ from .lie import hat
 __all__ = [
     "PlanarFlow",
     "planar_flow_field",
+    "flow_scale",
     "planar_flow_from_motion",
     "flow_matrix",
     "planar_flow_from_matrix",
@@ -381,8 +382,19 @@ def flow_orientation(params: ParamsLike, f: float = 1.0) -> np.ndarray:
     return np.linalg.det(np.stack([a, Ba, B2a], axis=-1))
 
 
-def _flow_scale(params: ParamsLike, f: float) -> np.ndarray:
-    """sqrt(|a|^2 + tr B^2): a rotation-invariant magnitude of the flow (1/s)."""
+def flow_scale(params: ParamsLike, f: float = 1.0) -> np.ndarray:
+    """``sqrt(|a|^2 + tr B^2)``: a rotation-invariant magnitude of planar flows (1/s).
+
+    Parameters
+    ----------
+    params : PlanarFlow or array_like (..., 8)
+    f : float
+        Focal length in the units of the parameters.
+
+    Returns
+    -------
+    ndarray (...,)
+    """
     a = vector_part(params, f)
     Bt = tensor_part(params, f)
     return np.sqrt(np.einsum("...i,...i->...", a, a) + np.einsum("...ij,...ij->...", Bt, Bt))
@@ -409,7 +421,7 @@ def equivalent_flows(params1: ParamsLike, params2: ParamsLike, f: float = 1.0,
     -------
     bool or ndarray of bool
     """
-    s = np.maximum(_flow_scale(params1, f), _flow_scale(params2, f))
+    s = np.maximum(flow_scale(params1, f), flow_scale(params2, f))
     s = np.where(s > 0, s, 1.0)[..., None]
     degrees = np.array([2, 2, 3, 3, 4])
     i1 = flow_invariants(params1, f) / s ** degrees

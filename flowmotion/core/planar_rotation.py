@@ -6,7 +6,7 @@ import numpy as np
 
 from ._checks import check_focal
 from .lie import exp_so3
-from .planar_flow import ParamsLike, _flow_scale, equivalent_flows, params_array, tensor_part, vector_part
+from .planar_flow import ParamsLike, flow_scale, equivalent_flows, params_array, tensor_part, vector_part
 
 __all__ = ["RotationSolutions", "rotation_between"]
 
@@ -117,7 +117,7 @@ def rotation_between(params1: ParamsLike, params2: ParamsLike, f: float = 1.0,
         raise ValueError("rotation_between takes two single flows of shape (8,)")
     a1, a2 = vector_part(p1, f), vector_part(p2, f)
     B1, B2 = tensor_part(p1, f), tensor_part(p2, f)
-    scale = float(max(_flow_scale(p1, f), _flow_scale(p2, f)))
+    scale = float(max(flow_scale(p1, f), flow_scale(p2, f)))
     equivalent = bool(equivalent_flows(p1, p2, f, rtol=max(rtol, 1e-12)))
     if scale == 0.0:
         return RotationSolutions([np.eye(3)], "any", [0.0], equivalent)

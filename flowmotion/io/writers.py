@@ -45,6 +45,11 @@ class CsvWriter:
         self._writer.writerow([_fmt(row.get(c, "")) for c in self.columns])
         self._fh.flush()
 
+    def write_many(self, rows) -> None:
+        """Several rows, flushed once."""
+        self._writer.writerows([[_fmt(row.get(c, "")) for c in self.columns] for row in rows])
+        self._fh.flush()
+
     def close(self) -> None:
         if not self._fh.closed:
             self._fh.close()

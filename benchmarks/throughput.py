@@ -1,0 +1,258 @@
+"""Throughput of `flowmotion run` against a plain decode + optical-flow loop, in one run.
+
+    python benchmarks/throughput.py [--quick]      # writes docs/performance.md and docs/performance_*.png
+
+Measured, all on this machine in one run (ratios are what to compare; absolute numbers move
+with the machine's load):
+
+1. The main target: default `flowmotion run` (all outputs, default jobs) on a 640x480 FFV1
+   clip of 534 frames against a plain loop that decodes it and computes one DIS-medium flow
+   per pair with OpenCV's default threads. The clip is real footage: TartanAir's factory
+   sequence (../shared/data) played forwards and backwards (ping-pong) to 534 frames; a
+   rendered 640x480 corridor walk of the same length is measured too (no ../shared needed).
+2. The share of each stage in the run (summary.json's timings: seconds summed over worker
+   threads, so the per-pair columns are comparable with the plain loop's).
+3. `--jobs 1` against `--jobs 2`.
+4. Frames per second at 320x240, 640x480 and 1280x720 for each fast flow method, beside the
+   plain loop for the same method.
+5. Peak memory (RSS) of a run against the length of the input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+sys.path.insert(0, str(ROOT))
+
+PLAIN_LOOP = r"""
+import sys, time, cv2
+path, method = sys.argv[1], sys.argv[2]
+presets = {"dis-ultrafast": 0, "dis-fast": 1, "dis-medium": 2}
+if method in presets:
+    dis = cv2.DISOpticalFlow_create(presets[method])
+    flow = lambda a, b: dis.calc(a, b, None)
+elif method == "farneback":
+    flow = lambda a, b: cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 5, 21, 5, 7, 1.5, 0)
+else:
+    raise SystemExit("plain loop: unknown method " + method)
+t0 = time.perf_counter()
+cap = cv2.VideoCapture(path)
+prev, n = None, 0
+while True:
+    ok, im = cap.read()
+    if not ok:
+        break
+    g = cv2.cvtColor(im, cv2.COLOR_BGR2GRAY)
+    if prev is not None:
+        flow(prev, g)
+        n += 1
+    prev = g
+print(n, time.perf_counter() - t0)
+"""
+
+RUN = r"""
+import sys, json, time, resource
+t0 = time.perf_counter()
+import flowmotion as fm
+from flowmotion.io.camera import load_camera
+args = json.loads(sys.argv[1])
+opts = fm.RunOptions(**args["options"])
+res = fm.run(args["input"], args["out"], load_camera(args["camera"]), opts)
+wall = time.perf_counter() - t0
+rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+print(json.dumps({"wall": wall, "rss_mib": rss, "summary": res.summary}))
+"""
+
+
+def plain_loop(video: Path, method: str) -> tuple[int, float]:
+    out = subprocess.run([sys.executable, "-c", PLAIN_LOOP, str(video), method], capture_output=True, text=True,
+                         check=True)
+    n, t = out.stdout.split()
+    return int(n), float(t)
+
+
+def flowmotion_run(video: Path, camera: Path, out: Path, **options) -> dict:
+    args = {"input": str(video), "camera": str(camera), "out": str(out), "options": options}
+    res = subprocess.run([sys.executable, "-c", RUN, json.dumps(args)], capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(res.stderr[-3000:])
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def write_video(frames, path: Path, fps: float) -> None:
+    import cv2
+
+    h, w = frames[0].shape[:2]
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), fps, (w, h))
+    for f in frames:
+        vw.write(f if f.ndim == 3 else cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    vw.release()
+
+
+def read_frames(path: Path) -> list:
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    out = []
+    while True:
+        ok, im = cap.read()
+        if not ok:
+            return out
+        out.append(im)
+
+
+def ping_pong(frames: list, n: int) -> list:
+    """frames 0..N-1, N-2..0, 1..N-1, ... until n frames (no frame repeated back to back)."""
+    order, k, step = [], 0, 1
+    while len(order) < n:
+        order.append(k)
+        if not 0 <= k + step < len(frames):
+            step = -step
+        k += step
+    return [frames[i] for i in order]
+
+
+def make_clips(work: Path, n: int, quick: bool) -> dict:
+    """name -> (video, camera.json) at 640x480: real (TartanAir ping-pong) and rendered."""
+    from flowmotion.synth import render_scene, write_scene
+
+    clips = {}
+    if (SHARED / "tartanair_factory").is_dir():
+        src = SHARED / "tartanair_factory"
+        frames = read_frames(src / "frames_000-099.mkv")
+        video = work / f"tartanair_pingpong_{n}.mkv"
+        write_video(ping_pong(frames, n), video, 10.0)
+        clips["tartanair ping-pong"] = (video, src / "camera.json")
+    clip = render_scene("corridor", n_frames=n if not quick else min(n, 120), width=640, height=480)
+    paths = write_scene(clip, work / "corridor640")
+    clips["synth corridor"] = (Path(paths["video"]), Path(paths["camera"]))
+    return clips
+
+
+def resized_clip(video: Path, camera: Path, size: tuple, n: int, work: Path) -> tuple[Path, Path]:
+    import cv2
+
+    frames = [cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in read_frames(video)[:n]]
+    out = work / f"{video.stem}_{size[0]}x{size[1]}.mkv"
+    write_video(frames, out, 10.0)
+    cam = json.loads(Path(camera).read_text())
+    sx, sy = size[0] / cam["width"], size[1] / cam["height"]
+    K = np.array(cam["K"], float)
+    K[0] *= sx
+    K[1] *= sy
+    K[0, 2] = (cam["K"][0][2] + 0.5) * sx - 0.5
+    K[1, 2] = (cam["K"][1][2] + 0.5) * sy - 0.5
+    cam.update(K=K.tolist(), width=size[0], height=size[1])
+    cam_path = work / f"camera_{size[0]}x{size[1]}.json"
+    cam_path.write_text(json.dumps(cam))
+    return out, cam_path
+
+
+def machine() -> str:
+    try:
+        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        model = platform.processor() or platform.machine()
+    return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=534)
+    ap.add_argument("--quick", action="store_true", help="fewer frames and methods (a smoke test)")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs")
+    args = ap.parse_args()
+    n = 120 if args.quick else args.frames
+    work = Path(tempfile.mkdtemp(prefix="flowmotion-throughput-"))
+    clips = make_clips(work, n, args.quick)
+    lines = ["# Performance", "",
+             f"Command: `python benchmarks/throughput.py{' --quick' if args.quick else ''}`; machine: {machine()}. "
+             "One run; every ratio below compares numbers measured in that run.", ""]
+
+    # 1-3: the main target, stage shares, jobs.
+    lines += ["## `flowmotion run` against a plain decode + DIS-medium loop (640x480)", "",
+              "Plain loop: decode every frame (OpenCV, FFV1), convert to gray, one DIS-medium flow per pair, "
+              "OpenCV's default threads. flowmotion: default settings, all outputs (motion.csv, trajectory.tum, "
+              "regions.csv with 4x4 regions, recording.rrd, summary.json).", "",
+              "| clip | pairs | plain loop s | flowmotion s (jobs 2) | ratio | flowmotion s (jobs 1) | jobs 2 speed-up |"
+              " pairs with the derotated pass |",
+              "|---|---|---|---|---|---|---|---|"]
+    stage_rows = []
+    for name, (video, camera) in clips.items():
+        pairs, t_plain = plain_loop(video, "dis-medium")
+        r2 = flowmotion_run(video, camera, work / f"run2_{video.stem}", jobs=2)
+        r1 = flowmotion_run(video, camera, work / f"run1_{video.stem}", jobs=1)
+        rows2 = (work / f"run2_{video.stem}" / "motion.csv").read_bytes()
+        rows1 = (work / f"run1_{video.stem}" / "motion.csv").read_bytes()
+        passes = sum(1 for line in rows2.decode().splitlines()[1:] if line.split(",")[28] == "2")
+        lines.append(f"| {name} | {pairs} | {t_plain:.1f} | {r2['wall']:.1f} | {r2['wall'] / t_plain:.2f} | "
+                     f"{r1['wall']:.1f} | {r1['wall'] / r2['wall']:.2f} | {passes} |")
+        stage_rows.append((name, pairs, r2, rows1 == rows2))
+    lines += ["", "Ratio: flowmotion's wall time (process start to exit: imports included) over the plain loop's. "
+              "motion.csv is byte-identical for jobs 1 and 2: "
+              + ", ".join(f"{name}: {'yes' if same else 'NO'}" for name, _, _, same in stage_rows) + ".", ""]
+    lines += ["## Where the time goes (jobs 2)", "",
+              "Seconds summed over the run (worker threads add up, so the sum exceeds the wall time); per pair in ms.",
+              "", "| clip | stage | s | ms per pair | share of (wall x jobs) |", "|---|---|---|---|---|"]
+    for name, pairs, r, _ in stage_rows:
+        timings = r["summary"]["timings_s"]
+        budget = r["wall"] * r["summary"]["jobs"]
+        for stage, secs in timings.items():
+            lines.append(f"| {name} | {stage} | {secs:.2f} | {1000 * secs / max(pairs, 1):.2f} | "
+                         f"{100 * secs / budget:.1f} % |")
+        other = sum(v for k, v in timings.items() if k not in ("decode", "flow"))
+        lines.append(f"| {name} | **all but decode and flow** | {other:.2f} | {1000 * other / max(pairs, 1):.2f} | "
+                     f"**{100 * other / budget:.1f} %** |")
+    # Per-pair medians of the worker stages (summary.json pair_timings_ms).
+    lines += ["", "## Per pair, inside the pipeline (jobs 2; median / 95th percentile, ms)", "",
+              "| clip | flow | samples | egomotion | regions | encode |", "|---|---|---|---|---|---|"]
+    for name, pairs, r, _ in stage_rows:
+        pt = r["summary"].get("pair_timings_ms", {})
+        cell = lambda k: f"{pt[k]['median']:.1f} / {pt[k]['p95']:.1f}" if k in pt else "–"  # noqa: E731
+        lines.append(f"| {name} | {cell('flow')} | {cell('samples')} | {cell('egomotion')} | {cell('regions')} | "
+                     f"{cell('encode')} |")
+
+    # 4: methods x resolutions against the plain loop for the same method.
+    real = next(iter(clips.values()))
+    sizes = [(320, 240), (640, 480)] + ([] if args.quick else [(1280, 720)])
+    methods = ["dis-ultrafast", "dis-fast", "dis-medium"] + ([] if args.quick else ["farneback"])
+    n_small = 60 if args.quick else 150
+    lines += ["", f"## Flow methods and sizes ({n_small} frames of {next(iter(clips))}, resized; jobs 2, all outputs)",
+              "", "| size | method | plain loop fps | flowmotion fps | ratio |", "|---|---|---|---|---|"]
+    for size in sizes:
+        video, camera = resized_clip(real[0], real[1], size, n_small, work)
+        for method in methods:
+            pairs, t_plain = plain_loop(video, method)
+            r = flowmotion_run(video, camera, work / f"m_{size[0]}_{method}", flow=method, jobs=2)
+            lines.append(f"| {size[0]}x{size[1]} | {method} | {pairs / t_plain:.1f} | {pairs / r['wall']:.1f} | "
+                         f"{r['wall'] / t_plain:.2f} |")
+
+    # 5: peak memory against length.
+    lines += ["", "## Peak memory against length (jobs 2, all outputs, 640x480)", "",
+              "| clip | frames | peak RSS MiB |", "|---|---|---|"]
+    name, (video, camera) = next(iter(clips.items()))
+    frames = read_frames(video)
+    for count in ([60, 120] if args.quick else [89, 534]):
+        clip_path = work / f"len_{count}.mkv"
+        write_video((frames * (count // len(frames) + 1))[:count], clip_path, 10.0)
+        r = flowmotion_run(clip_path, camera, work / f"len_{count}_run", jobs=2)
+        lines.append(f"| {name} | {count} | {r['rss_mib']:.0f} |")
+    (args.out / "performance.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

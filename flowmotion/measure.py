@@ -1,0 +1,426 @@
+"""The pure per-pair stage: flow, samples, region analysis and every candidate motion of one
+frame pair.
+
+:func:`measure_pair` depends only on the two frames, the camera and the settings (random
+sampling is seeded from the run's seed and the pair's frame index), so pairs can be
+measured in any order, on any thread, process or machine, and give the same result. The
+choice among the candidates needs the neighbouring pairs and is the tracker's
+(:mod:`flowmotion.track`).
+
+Per pair:
+
+1. contrast stretch of dark or flat frames (one gain for both);
+2. the backward field (second frame to first) of the forward-backward check (default DIS
+   ultrafast, :mod:`flowmotion.samples`);
+3. one pass of the chosen flow method, samples weighted by the forward-backward error, and
+   the ego-motion on them (:func:`flowmotion.estimate_egomotion` or a baseline), with every
+   competing solution kept in ``alternatives``;
+4. ``prewarp="auto"`` (default): when that estimate's rotation moves the image by more than
+   ``prewarp_min_px`` and every competing minimum agrees on it, a second pass on the pair
+   derotated by it - the second frame resampled by ``K R^T K^-1``, so that the flow only has
+   the translation and the estimate's error left to find - kept when it fits its flow at
+   least as well. ``prewarp="pilot"`` instead derotates the pair up front by a *pilot*
+   estimate from the backward field alone: always one pass, less accurate (docs/accuracy.md);
+5. Kanatani's analysis of every region, in one batched fit;
+6. optionally the second frame JPEG-encoded for the recording.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from .core.egomotion import Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion
+from .core.lie import exp_so3
+from .flow import FLOW_METHODS, create_flow, stretch_contrast
+from .io.camera import Camera
+from .io.video import Frame
+from .regions import RegionAnalysis, analyse_regions
+from .samples import FlowSamples, Sampler, backward_field_method, warp_second_frame
+
+__all__ = ["MeasureSettings", "PairMeasurement", "measure_pair", "measure_with_settings", "use_settings",
+           "ESTIMATORS", "register_estimator",
+           "rotation_prewarp", "derotation_warp", "PREWARP_AGREEMENT_PX", "PILOT_SAMPLES"]
+
+PREWARP_AGREEMENT_PX = 4.0  # competing minima of the pilot must predict the derotation warp to within this (px)
+REFINE_AGREEMENT_PX = 2.0  # --prewarp auto: the same for a first pass's estimate
+PREWARP_MODES = ("auto", "pilot", "off")
+PILOT_SAMPLES = 400  # correspondences of the pilot estimate (from the backward field)
+# The pilot only predicts the rotation to warp by (a few pixels of error are the flow's to
+# find) and whether competing minima disagree: fewer hypotheses and passes than a pair's
+# own estimate.
+PILOT_CONFIG = EstimatorConfig(max_hypotheses=128, local_optimization=2, rotation_iterations=1,
+                               light_first_pass=True, warm_start=True, final_iterations=4)
+
+
+# --------------------------------------------------------------------------- estimators
+def _flowmotion(x, u, dt, weights, focal_px, s: "MeasureSettings", seed) -> Egomotion:
+    return estimate_egomotion(x, u, dt=dt, weights=weights, focal_px=focal_px, threshold_px=s.threshold_px,
+                              flow_precision_px=s.flow_precision_px, seed=seed, ambiguity_px=s.ambiguity_px)
+
+
+def _linear(x, u, dt, weights, focal_px, s, seed) -> Egomotion:
+    from .core.egomotion import egomotion_linear
+
+    return egomotion_linear(x, u)
+
+
+def _heeger_jepson(x, u, dt, weights, focal_px, s, seed) -> Egomotion:
+    from .core.baselines import egomotion_heeger_jepson
+
+    return egomotion_heeger_jepson(x, u)
+
+
+def _opencv(x, u, dt, weights, focal_px, s, seed) -> Egomotion:
+    from .core.baselines import egomotion_opencv
+
+    return egomotion_opencv(x, u, dt=dt, focal_px=focal_px, threshold_px=s.threshold_px)
+
+
+# name -> f(x, u, dt, weights, focal_px, settings, seed) -> Egomotion (camera motion, per second)
+ESTIMATORS: dict[str, Callable] = {"flowmotion": _flowmotion, "linear": _linear, "heeger_jepson": _heeger_jepson,
+                                   "opencv": _opencv}
+
+
+def register_estimator(name: str, estimator: Callable) -> None:
+    """Add an estimator ``f(x, u, dt, weights, focal_px, settings, seed) -> Egomotion``."""
+    ESTIMATORS[name] = estimator
+
+
+# --------------------------------------------------------------------------- settings and result
+@dataclass(frozen=True)
+class MeasureSettings:
+    """Everything a pair's measurement depends on besides its two frames (picklable).
+
+    Attributes
+    ----------
+    camera : Camera
+        Intrinsics of the frames as they are measured (after any resize).
+    flow : str
+        Flow method (:data:`flowmotion.flow.FLOW_METHODS`).
+    fb_check : str
+        Forward-backward check (:data:`flowmotion.samples.FB_CHECKS`).
+    estimator : str
+        :data:`ESTIMATORS` key.
+    regions : tuple of Region
+    max_samples, threshold_px, flow_precision_px, fb_threshold_px, ambiguity_px
+        As in :class:`flowmotion.RunOptions`.
+    prewarp : {"auto", "pilot", "off"}
+        ``auto``: a pass on the frames as they are and, when its estimate's rotation moves the
+        image by more than ``prewarp_min_px``, a second on the pair derotated by it (kept when
+        it fits at least as well); ``pilot``: always one pass, on the pair derotated by the
+        pilot estimate of the backward field (faster on fast turns, less accurate:
+        docs/accuracy.md); ``off``: one pass on the frames as they are.
+    prewarp_min_px : float
+    seed : int
+    jpeg_quality : int or None
+        Encode the second frame for the recording at this quality (None: no image).
+    jpeg_every, jpeg_origin : int
+        Only frames whose index is ``jpeg_origin`` plus a multiple of ``jpeg_every``.
+    """
+
+    camera: Camera
+    flow: str = "dis-medium"
+    fb_check: str = "dis-ultrafast"
+    estimator: str = "flowmotion"
+    regions: tuple = ()
+    max_samples: int = 2000
+    threshold_px: float = 2.0
+    flow_precision_px: float = 0.05
+    fb_threshold_px: float = 1.0
+    ambiguity_px: float = 2.0
+    prewarp: str = "auto"
+    prewarp_min_px: float = 10.0
+    seed: int = 0
+    jpeg_quality: Optional[int] = None
+    jpeg_every: int = 1
+    jpeg_origin: int = 0
+
+    def __post_init__(self):
+        if self.flow not in FLOW_METHODS:
+            raise ValueError(f"unknown flow method {self.flow!r}; choose from {', '.join(FLOW_METHODS)}")
+        backward_field_method(self.fb_check, self.flow)  # raises for an unknown check
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
+        if self.prewarp not in PREWARP_MODES:
+            raise ValueError(f"prewarp must be one of {', '.join(PREWARP_MODES)}, got {self.prewarp!r}")
+        if not (np.isfinite(self.ambiguity_px) and self.ambiguity_px > 0):
+            raise ValueError(f"ambiguity_px must be positive, got {self.ambiguity_px!r}")
+
+
+@dataclass(frozen=True)
+class PairMeasurement:
+    """What one frame pair k -> k+1 shows, before any choice that needs other pairs.
+
+    Attributes
+    ----------
+    index, next_index : int
+        Input frame numbers of the pair's first and second frame.
+    t, dt : float
+        Time of the first frame and the interval to the second, s.
+    samples : FlowSamples
+        Pixel positions, displacements (pixels per frame, in the second frame's own pixels
+        even when the flow was measured on a pre-warped pair) and weights.
+    estimate : Egomotion
+        Camera motion per second, with every competing solution in ``alternatives``.
+    regions : RegionAnalysis
+    flow_pass : int
+        1: flow measured on the frames as they are; 2: on the pair derotated by the pilot.
+    pilot_omega : ndarray (3,)
+        The pilot estimate's angular velocity (rad/s; NaN without a pilot).
+    image : bytes or None
+        The second frame as JPEG (for the recording).
+    timings : dict
+        Seconds spent in ``flow`` (all flow calls), ``samples``, ``egomotion`` (the pilot
+        included), ``regions``, ``encode``.
+    """
+
+    index: int
+    next_index: int
+    t: float
+    dt: float
+    samples: FlowSamples
+    estimate: Egomotion
+    regions: RegionAnalysis
+    flow_pass: int = 1
+    pilot_omega: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    image: Optional[bytes] = None
+    timings: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- the pre-warp
+def rotation_prewarp(camera: Camera, omega, dt: float, min_px: float = 10.0) -> Optional[np.ndarray]:
+    """The homography ``K R^T K^-1`` (pixels of the first frame to the second) of the camera
+    rotation ``R = exp(omega dt)`` (``omega``: camera angular velocity, rad/s), or None when
+    there is no prediction or it moves no image corner or the centre by more than ``min_px``
+    pixels (then the flow method is run on the frames as they are). Lens distortion is
+    ignored: the warp is only a prediction that the flow then corrects."""
+    if omega is None or not np.all(np.isfinite(omega)):
+        return None
+    K = camera.K
+    H = K @ exp_so3(np.asarray(omega, float) * dt).T @ np.linalg.inv(K)
+    w, h = camera.width, camera.height
+    pts = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1], [camera.cx, camera.cy, 1]], float)
+    moved = pts @ H.T
+    if np.any(moved[:, 2] <= 0):
+        return None
+    shift = np.linalg.norm(moved[:, :2] / moved[:, 2:3] - pts[:, :2], axis=1)
+    return H if float(shift.max()) > min_px else None
+
+
+def derotation_warp(camera: Camera, est: Egomotion, dt: float, min_px: float,
+                    agreement_px: float = PREWARP_AGREEMENT_PX) -> Optional[np.ndarray]:
+    """The pre-warp for the flow pass, or None: only for a rotation that moves the image by
+    more than ``min_px`` and that every competing minimum (``est.alternatives``) predicts to
+    within ``agreement_px`` (a warp by a wrong basin's rotation would bias the flow towards
+    it)."""
+    if not est.ok:
+        return None
+    H = rotation_prewarp(camera, est.omega, dt, min_px)
+    if H is None:
+        return None
+    corners = np.array([[0, 0, 1], [camera.width - 1, 0, 1], [0, camera.height - 1, 1],
+                        [camera.width - 1, camera.height - 1, 1]], float)
+
+    def moved(M):
+        p = corners @ M.T
+        return p[:, :2] / p[:, 2:3]
+
+    for alt in est.alternatives:
+        if not np.all(np.isfinite(alt.omega)):
+            continue
+        Ha = rotation_prewarp(camera, alt.omega, dt, 0.0)
+        if Ha is None or np.max(np.linalg.norm(moved(Ha) - moved(H), axis=1)) > agreement_px:
+            return None
+    return H
+
+
+# --------------------------------------------------------------------------- per-thread state
+_local = threading.local()
+
+
+def _state(settings: MeasureSettings, width: int, height: int) -> dict:
+    """Flow method instances, the sampler and the normalized sampling grid, per thread."""
+    cache = getattr(_local, "cache", None)
+    if cache is None:
+        cache = _local.cache = {}
+    cam = settings.camera
+    key = (settings.flow, settings.fb_check, width, height, settings.max_samples, settings.fb_threshold_px,
+           cam.K.tobytes(), cam.dist.tobytes())
+    state = cache.get(key)
+    if state is None:
+        if len(cache) > 8:
+            cache.clear()
+        sampler = Sampler(width, height, settings.max_samples, settings.fb_threshold_px)
+        backward = backward_field_method(settings.fb_check, settings.flow)
+        state = cache[key] = {
+            "flow": create_flow(settings.flow),
+            "backward": None if backward is None else (create_flow(backward) if backward != settings.flow else None),
+            "backward_name": backward,
+            "pilot": create_flow("dis-ultrafast"),
+            "sampler": sampler,
+            "grid_normalized": cam.normalize(sampler.grid) if FLOW_METHODS[settings.flow].kind == "dense" else None,
+        }
+    return state
+
+
+_WORKER_SETTINGS: Optional["MeasureSettings"] = None
+
+
+def use_settings(settings: "MeasureSettings") -> None:
+    """Make ``settings`` the ones :func:`measure_with_settings` uses (once per worker)."""
+    global _WORKER_SETTINGS
+    _WORKER_SETTINGS = settings
+
+
+def measure_with_settings(prev: Frame, frame: Frame) -> "PairMeasurement":
+    """:func:`measure_pair` with the settings of :func:`use_settings` (a worker's task: the
+    settings travel once per worker, the frames once per pair)."""
+    if _WORKER_SETTINGS is None:
+        raise RuntimeError("measure_with_settings before use_settings")
+    return measure_pair(prev, frame, _WORKER_SETTINGS)
+
+
+def _normalized_flow(camera: Camera, samples: FlowSamples, dt: float, first: Optional[np.ndarray] = None):
+    x1 = camera.normalize(samples.points) if first is None else first
+    x2 = camera.normalize(samples.points + samples.displacement)
+    return x1, (x2 - x1) / dt
+
+
+# --------------------------------------------------------------------------- the stage
+def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMeasurement:
+    """Measure one frame pair (pure: the result depends only on the arguments).
+
+    Parameters
+    ----------
+    prev, frame : Frame
+        The pair's first and second frame (gray, the size of ``settings.camera``).
+    settings : MeasureSettings
+
+    Returns
+    -------
+    PairMeasurement
+
+    Raises
+    ------
+    ValueError
+        Frames of different sizes, or a time that does not increase.
+    """
+    import cv2
+
+    cv2.setNumThreads(1)  # parallelism is across pairs; a measurement must not depend on thread counts
+    dt = frame.time - prev.time
+    if not dt > 0:
+        raise ValueError(f"frame {frame.index}: time does not increase ({prev.time} -> {frame.time})")
+    if prev.gray.shape != frame.gray.shape:
+        raise ValueError(f"frame {frame.index}: size {frame.gray.shape[::-1]} differs from frame {prev.index}'s "
+                         f"{prev.gray.shape[::-1]}")
+    h, w = prev.gray.shape
+    cam = settings.camera
+    state = _state(settings, w, h)
+    sampler: Sampler = state["sampler"]
+    timings = dict.fromkeys(("flow", "samples", "egomotion", "regions", "encode"), 0.0)
+    rng = np.random.default_rng((settings.seed, prev.index, 1))
+    seed = settings.seed + frame.index
+    t0 = time.perf_counter()
+    a, b = stretch_contrast(prev.gray, frame.gray)
+    dense = FLOW_METHODS[settings.flow].kind == "dense"
+
+    # 2. the backward field
+    backward = None
+    if state["backward_name"] is not None:
+        backward = (state["backward"] or state["flow"])(b, a).astype(np.float32)
+    pilot_field = backward  # the backward field also gives the pilot estimate
+    t1 = time.perf_counter()
+    timings["flow"] += t1 - t0
+
+    backward_method = (state["backward"] or state["flow"]) if state["backward_name"] is not None else None
+
+    def flow_pass(H):
+        """One pass of the flow method on the pair (the second frame warped by ``H``):
+        samples checked against the backward field of that same pair, and the estimate."""
+        t0 = time.perf_counter()
+        target, valid, back = b, None, backward
+        if H is not None:
+            target, valid = warp_second_frame(b, H)
+            if backward_method is not None:  # the check sees the same small residual motion
+                back = backward_method(target, a).astype(np.float32)
+        if dense:
+            forward = state["flow"](a, target)
+            t1 = time.perf_counter()
+            samples = sampler.dense(a, forward, back, rng, prewarp=H, valid=valid)
+        else:
+            p0, p1, ok = state["flow"](a, target, settings.max_samples)
+            t1 = time.perf_counter()
+            samples = sampler.sparse(target, a, p0, p1, ok, prewarp=H, valid=valid)
+        t2 = time.perf_counter()
+        first = state["grid_normalized"][samples.grid_index] if samples.grid_index is not None else None
+        x1, u = _normalized_flow(cam, samples, dt, first)
+        if len(x1) >= 8:
+            est = ESTIMATORS[settings.estimator](x1, u, dt, samples.weights, cam.focal_px, settings, seed)
+        else:
+            est = egomotion_failure(Status.DEGENERATE, len(x1), "estimate_egomotion",
+                                    f"only {len(x1)} flow samples (texture? exposure?)")
+        t3 = time.perf_counter()
+        timings["flow"] += t1 - t0
+        timings["samples"] += t2 - t1
+        timings["egomotion"] += t3 - t2
+        return samples, x1, u, est
+
+    # 3. the pre-warp: from the pilot estimate (pilot), or from a first pass (auto)
+    H = None
+    pilot_omega = np.full(3, np.nan)
+    if settings.prewarp == "pilot":
+        t1 = time.perf_counter()
+        if pilot_field is None:
+            pilot_field = state["pilot"](b, a).astype(np.float32)
+        t2 = time.perf_counter()
+        timings["flow"] += t2 - t1
+        p_prev, p_curr = sampler.pilot(b, pilot_field, rng, PILOT_SAMPLES)
+        # A rotation that moves the image by more than prewarp_min_px shows as flow that
+        # large: without any, there is nothing to derotate and no pilot estimate to make.
+        moving = len(p_prev) >= 8 and float(np.percentile(np.linalg.norm(p_curr - p_prev, axis=1), 99)) \
+            > settings.prewarp_min_px
+        if moving:
+            x1p, x2p = cam.normalize(p_prev), cam.normalize(p_curr)
+            pilot = estimate_egomotion(x1p, (x2p - x1p) / dt, dt=dt, focal_px=cam.focal_px,
+                                       threshold_px=settings.threshold_px,
+                                       flow_precision_px=settings.flow_precision_px, seed=seed,
+                                       ambiguity_px=settings.ambiguity_px, config=PILOT_CONFIG)
+            if pilot.ok:
+                pilot_omega = pilot.omega
+                H = derotation_warp(cam, pilot, dt, settings.prewarp_min_px, PREWARP_AGREEMENT_PX)
+        timings["egomotion"] += time.perf_counter() - t2
+
+    # 4. the flow pass (auto: a second one on the pair derotated by the first's estimate,
+    # kept when it fits its flow at least as well)
+    samples, x1, u, est = flow_pass(H)
+    flow_pass_no = 2 if H is not None else 1
+    if settings.prewarp == "auto":
+        H2 = derotation_warp(cam, est, dt, settings.prewarp_min_px, REFINE_AGREEMENT_PX)
+        if H2 is not None:
+            second = flow_pass(H2)
+            if second[3].ok and second[3].residual_rms <= est.residual_rms:
+                samples, x1, u, est = second
+                flow_pass_no = 2
+    t4 = time.perf_counter()
+
+    # 7. regions
+    regions = analyse_regions(settings.regions, samples.points, x1, u, samples.weights, dt, cam.focal_px) \
+        if settings.regions else RegionAnalysis.empty()
+    t5 = time.perf_counter()
+    timings["regions"] += t5 - t4
+
+    # 8. the image for the recording
+    image = None
+    if settings.jpeg_quality is not None and (frame.index - settings.jpeg_origin) % max(settings.jpeg_every, 1) == 0:
+        ok, buf = cv2.imencode(".jpg", frame.gray, [cv2.IMWRITE_JPEG_QUALITY, int(settings.jpeg_quality)])
+        image = buf.tobytes() if ok else None
+        timings["encode"] += time.perf_counter() - t5
+    return PairMeasurement(prev.index, frame.index, prev.time, dt, samples, est, regions, flow_pass_no,
+                           pilot_omega, image, timings)
+

@@ -1,0 +1,176 @@
+"""Pair measurements on every core, consumed in frame order through a bounded window.
+
+Measurements are pure (:mod:`flowmotion.measure`), so any number of them can run at once;
+the tracker needs them in order. :func:`ordered_map` keeps at most ``window`` tasks in
+flight (memory stays flat however long the input), hands out results in input order and
+re-raises a task's exception at its place in the order.
+
+Backends: ``"process"`` (the pipeline's default with more than one job) runs the tasks in
+worker processes started from a fork server that has imported the measurement code once:
+the estimator is numpy-bound Python, and in threads the GIL serialised it (measured on
+TartanAir: two threads ran 1.28x one, the estimation time per pair doubled). Each frame is
+sent to a worker once per pair (about 0.3 MB for 640x480 gray). ``"thread"`` needs no copies
+and suits work that releases the GIL. In every worker each OpenCV call runs single-threaded
+(``cv2.setNumThreads(1)``) and BLAS is limited to one thread (threadpoolctl), so ``jobs``
+workers use ``jobs`` cores, not ``jobs`` times more threads than there are cores. Workers
+ignore SIGINT: an interruption is the caller's to handle (it stops taking results and shuts
+the pool down; running tasks finish).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections import deque
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from contextlib import contextmanager
+from typing import Callable, Iterable, Iterator, Optional
+
+__all__ = ["default_jobs", "ordered_map", "single_threaded_numerics", "BACKENDS"]
+
+BACKENDS = ("thread", "process")
+PRELOAD = ["flowmotion.measure"]  # imported once by the fork server, inherited by every worker
+
+
+def default_jobs() -> int:
+    """The cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+@contextmanager
+def single_threaded_numerics():
+    """BLAS/OpenMP pools limited to one thread while the block runs (threadpoolctl)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - a dependency; tolerate its absence
+        yield
+        return
+    with threadpool_limits(limits=1):
+        yield
+
+
+def _ready() -> bool:
+    return True
+
+
+def _worker_init(initializer, initargs) -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=1)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # pragma: no cover
+        pass
+    if initializer is not None:
+        initializer(*initargs)
+
+
+_CONTEXT = None
+
+
+@contextmanager
+def _main_module_hidden():
+    """Workers must not re-run the caller's ``__main__`` (a script without a main guard would
+    run again in every worker): while processes start, ``__main__`` looks like an
+    interactive session's. The workers only need flowmotion's own modules."""
+    main = sys.modules.get("__main__")
+    saved = {k: getattr(main, k) for k in ("__file__", "__spec__") if main is not None and hasattr(main, k)}
+    try:
+        for k in saved:
+            if k == "__spec__":
+                main.__spec__ = None
+            else:
+                delattr(main, k)
+        yield
+    finally:
+        for k, v in saved.items():
+            setattr(main, k, v)
+
+
+def _process_context():
+    """A fork-server context that preloads the measurement code (started once per process)."""
+    global _CONTEXT
+    if _CONTEXT is None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(PRELOAD)
+        _CONTEXT = ctx
+    return _CONTEXT
+
+
+def ordered_map(fn: Callable, items: Iterable, jobs: int = 1, window: Optional[int] = None, backend: str = "thread",
+                initializer: Optional[Callable] = None, initargs: tuple = ()) -> Iterator:
+    """``fn(*item)`` for every item, in order, with up to ``jobs`` running at once.
+
+    Parameters
+    ----------
+    fn : callable
+        With ``backend="process"``: a module-level function (it is pickled by name).
+    items : iterable of tuples
+        Arguments; consumed lazily, at most ``window`` ahead of the result being handed out.
+    jobs : int
+        Workers; 1 runs everything in the calling thread.
+    window : int, optional
+        Tasks in flight (default ``2 * jobs``).
+    backend : {"thread", "process"}
+    initializer, initargs
+        Called once in each worker (process backend), e.g. to receive settings once rather
+        than with every task.
+
+    Yields
+    ------
+    The results, in the order of ``items``. When the consumer stops early (an exception,
+    an interruption, ``close()``), tasks not yet started are cancelled and running ones
+    finish before the generator returns.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if jobs <= 1:
+        if initializer is not None:
+            initializer(*initargs)
+        for item in items:
+            yield fn(*item)
+        return
+    window = max(int(window or 2 * jobs), jobs)
+    if backend == "process":
+        with _main_module_hidden():
+            pool = ProcessPoolExecutor(max_workers=jobs, mp_context=_process_context(), initializer=_worker_init,
+                                       initargs=(initializer, initargs))
+            # Start every worker now, while __main__ is hidden (they start on demand otherwise).
+            for f in [pool.submit(_ready) for _ in range(jobs)]:
+                f.result()
+    else:
+        if initializer is not None:
+            initializer(*initargs)
+        pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="flowmotion-measure")
+    inflight: deque[Future] = deque()
+    source = iter(items)
+    exhausted = False
+    try:
+        while True:
+            while not exhausted and len(inflight) < window:
+                try:
+                    item = next(source)
+                except StopIteration:
+                    exhausted = True
+                    break
+                inflight.append(pool.submit(fn, *item))
+            if not inflight:
+                return
+            yield inflight.popleft().result()
+    finally:
+        for f in inflight:
+            f.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)

@@ -1,0 +1,193 @@
+"""The writers of a run, as sinks fed tracked pairs in frame order.
+
+Every sink has ``start(first_frame)``, ``write(pair)`` and ``close()``; each line or block
+is flushed as it is written, so an interrupted run leaves valid files. Sinks are looked up
+by name in :data:`SINKS` (name -> factory), so a notebook or a batch runner can add its own.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from .core.trajectory import quaternion_xyzw
+from .io.camera import Camera
+from .io.video import Frame
+from .io.writers import MOTION_COLUMNS, CsvWriter, TumWriter
+from .regions import REGION_COLUMNS
+from .track import TrackedPair
+
+__all__ = ["Sink", "SinkContext", "SINKS", "register_sink", "motion_row", "MotionSink", "TrajectorySink",
+           "RegionsSink", "RecordingSink"]
+
+
+@dataclass(frozen=True)
+class SinkContext:
+    """What sinks are told when a run starts.
+
+    Attributes
+    ----------
+    out_dir : Path
+    camera : Camera
+        Intrinsics of the processed frames.
+    scale_meaning : str
+    video_path : str or None
+        The input video (the recording may reference it).
+    codec : str or None
+    image_every : int
+        Log every n-th frame image.
+    ground_truth : ndarray (M, 8) or None
+        TUM rows, line k = frame k.
+    recording_id : str or None
+    """
+
+    out_dir: Path
+    camera: Camera
+    scale_meaning: str = ""
+    video_path: Optional[str] = None
+    codec: Optional[str] = None
+    image_every: int = 1
+    ground_truth: Optional[np.ndarray] = None
+    recording_id: Optional[str] = None
+
+
+class Sink:
+    """Base class: override what you need."""
+
+    filename: str = ""
+
+    def __init__(self, ctx: SinkContext):
+        self.ctx = ctx
+
+    @property
+    def path(self) -> Path:
+        return self.ctx.out_dir / self.filename
+
+    def start(self, first: Frame, image: Optional[bytes]) -> None:
+        """The first frame of the run (``image``: its JPEG, when encoded)."""
+
+    def write(self, pair: TrackedPair) -> None:
+        """One tracked pair, in frame order."""
+
+    def close(self) -> None:
+        """End of the run (also after an interruption or an error)."""
+
+
+def _sigma(est) -> np.ndarray:
+    if est.covariance is None:
+        return np.full(3, np.nan)
+    return np.sqrt(np.clip(np.diag(est.covariance)[:3], 0, None))
+
+
+def motion_row(pair: TrackedPair, camera: Camera) -> dict:
+    """The ``motion.csv`` row (:data:`flowmotion.io.writers.MOTION_COLUMNS`) of a tracked pair."""
+    m, est = pair.measurement, pair.motion
+    omega = est.omega if est.ok else np.full(3, np.nan)
+    quat = quaternion_xyzw(pair.R_wc)
+    n = len(m.samples)
+    n_in = int(est.inliers.sum()) if est.inliers is not None else 0
+    px_per_frame = camera.focal_px * m.dt
+    sigma = _sigma(est)
+    gaps = [float(np.linalg.norm(a.omega - est.omega)) for a in est.alternatives if np.all(np.isfinite(a.omega))]
+    return {"frame": m.index, "t": m.t, "dt": m.dt, "wx": omega[0], "wy": omega[1], "wz": omega[2],
+            "vx": est.v[0], "vy": est.v[1], "vz": est.v[2],
+            "px": pair.t_wc[0], "py": pair.t_wc[1], "pz": pair.t_wc[2],
+            "qx": quat[0], "qy": quat[1], "qz": quat[2], "qw": quat[3], "status": str(est.status),
+            "inlier_ratio": n_in / n if n else math.nan, "residual_px": est.residual_rms * px_per_frame,
+            "n_samples": n, "wx_sigma": sigma[0], "wy_sigma": sigma[1], "wz_sigma": sigma[2],
+            "model": est.model, "n_inliers": n_in, "sigma_px": est.sigma * px_per_frame, "speed": pair.speed,
+            "alternatives": len(est.alternatives), "flow_pass": m.flow_pass,
+            "alternative_omega_gap": (max(gaps, default=0.0) if est.ok else math.nan)}
+
+
+class MotionSink(Sink):
+    """``motion.csv``: one row per frame pair."""
+
+    filename = "motion.csv"
+
+    def __init__(self, ctx: SinkContext):
+        super().__init__(ctx)
+        self._w = CsvWriter(self.path, MOTION_COLUMNS)
+
+    def write(self, pair: TrackedPair) -> None:
+        self._w.write(motion_row(pair, self.ctx.camera))
+
+    def close(self) -> None:
+        self._w.close()
+
+
+class TrajectorySink(Sink):
+    """``trajectory.tum``: the camera-to-world pose of every frame (the first: identity)."""
+
+    filename = "trajectory.tum"
+
+    def __init__(self, ctx: SinkContext):
+        super().__init__(ctx)
+        self._w = TumWriter(self.path, "t tx ty tz qx qy qz qw: camera-to-world, world = first camera, "
+                                       f"OpenCV axes; scale: {ctx.scale_meaning}")
+
+    def start(self, first: Frame, image: Optional[bytes]) -> None:
+        self._w.write(first.time, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+
+    def write(self, pair: TrackedPair) -> None:
+        m = pair.measurement
+        self._w.write(m.t + m.dt, pair.t_wc, quaternion_xyzw(pair.R_wc))
+
+    def close(self) -> None:
+        self._w.close()
+
+
+class RegionsSink(Sink):
+    """``regions.csv``: one row per frame pair and region."""
+
+    filename = "regions.csv"
+
+    def __init__(self, ctx: SinkContext):
+        super().__init__(ctx)
+        self._w = CsvWriter(self.path, REGION_COLUMNS)
+
+    def write(self, pair: TrackedPair) -> None:
+        m = pair.measurement
+        self._w.write_many(m.regions.rows(m.index, m.t))
+
+    def close(self) -> None:
+        self._w.close()
+
+
+class RecordingSink(Sink):
+    """``recording.rrd``: the Rerun recording (:mod:`flowmotion.io.recording`)."""
+
+    filename = "recording.rrd"
+
+    def __init__(self, ctx: SinkContext):
+        super().__init__(ctx)
+        from .io.recording import RecordingWriter
+
+        self._rec = RecordingWriter(self.path, ctx.camera, video_path=ctx.video_path, codec=ctx.codec,
+                                    image_every=ctx.image_every, recording_id=ctx.recording_id,
+                                    ground_truth=ctx.ground_truth)
+
+    def start(self, first: Frame, image: Optional[bytes]) -> None:
+        self._rec.start(first.index, first.time, image)
+
+    def write(self, pair: TrackedPair) -> None:
+        self._rec.write(pair)
+
+    def note(self, text: str, level: str = "INFO") -> None:
+        self._rec.log_text(text, level)
+
+    def close(self) -> None:
+        self._rec.close()
+
+
+SINKS: dict[str, Callable[[SinkContext], Sink]] = {
+    "motion": MotionSink, "trajectory": TrajectorySink, "regions": RegionsSink, "recording": RecordingSink}
+
+
+def register_sink(name: str, factory: Callable[[SinkContext], Sink]) -> None:
+    """Add (or replace) a sink: ``factory(SinkContext) -> Sink``."""
+    SINKS[name] = factory

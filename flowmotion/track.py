@@ -1,0 +1,266 @@
+"""The sequential stage: what needs the history of a run.
+
+Pair measurements (:mod:`flowmotion.measure`) arrive in frame order; :class:`Tracker`
+chooses among each pair's candidate motions by continuity with the previous pair (camera
+motion is smooth), holds the first pairs of a run until a later pair can choose for them
+(start-up look-ahead), applies the scale policy and integrates the trajectory. It is
+small, cheap and deterministic: the same measurements give the same track.
+
+Continuity (:func:`choose_by_continuity`): among solutions that fit about as well
+(robust cost within ``CONTINUITY_COST_RATIO`` of the best), the one that departs least
+from the previous pair's motion, ``|d omega| f dt / AMBIGUITY_PX + heading change /
+HEADING_SCALE_DEG``; for a planar pair right after a planar pair, the plane that continues
+the previous plane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Optional
+
+import numpy as np
+
+from .core.egomotion import Egomotion, Status
+from .core.lie import exp_so3
+from .core.trajectory import integrate_step
+from .measure import PairMeasurement
+
+__all__ = ["Tracker", "TrackedPair", "MotionHistory", "ScalePolicy", "choose_by_continuity", "LOOKAHEAD_PAIRS",
+           "CONTINUITY_COST_RATIO", "AMBIGUITY_PX", "HEADING_SCALE_DEG"]
+
+CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compete on continuity
+# A rotation difference that moves the image by AMBIGUITY_PX counts as much as a heading
+# change of HEADING_SCALE_DEG (measured: 3, 10, 30 deg and rotation alone on the real
+# sequences; 30 was best or equal on each, docs/accuracy.md).
+AMBIGUITY_PX = 2.0  # continuity's unit of rotation difference (not tied to --ambiguity-px)
+HEADING_SCALE_DEG = 30.0
+LOOKAHEAD_PAIRS = 3  # pairs at the start of a run held until a later pair can choose among their solutions
+
+
+@dataclass(frozen=True)
+class MotionHistory:
+    """What the previous pairs say about the next one: the last omega and heading, and the
+    last plane when the last pair was planar."""
+
+    omega: Optional[np.ndarray] = None
+    v: Optional[np.ndarray] = None
+    normal: Optional[np.ndarray] = None
+
+    def after(self, est: Egomotion) -> "MotionHistory":
+        """The history once ``est`` is the chosen motion of the next pair."""
+        if not est.ok:
+            return replace(self, normal=None)
+        v = est.v if np.all(np.isfinite(est.v)) else self.v
+        normal = est.plane.normal if est.status == Status.PLANAR and est.plane is not None else None
+        return MotionHistory(est.omega, v, normal)
+
+
+def _departure(c: Egomotion, last_omega, last_v, omega_scale: float) -> float:
+    """How far a candidate departs from the previous pair's motion: |omega - omega_last| in
+    units of ``omega_scale`` (rad/s) plus the angle between the headings in units of
+    HEADING_SCALE_DEG (when both are known). Infinite for a candidate without an omega."""
+    if not np.all(np.isfinite(c.omega)):
+        return np.inf
+    d = float(np.linalg.norm(c.omega - last_omega)) / omega_scale
+    if last_v is not None and np.all(np.isfinite(last_v)) and np.all(np.isfinite(c.v)):
+        d += float(np.degrees(np.arccos(np.clip(c.v @ last_v, -1.0, 1.0)))) / HEADING_SCALE_DEG
+    return d
+
+
+def _with_alternatives(chosen: Egomotion, candidates) -> Egomotion:
+    others = tuple(replace(c, alternatives=()) for c in candidates if c is not chosen)
+    return replace(chosen, alternatives=others)
+
+
+def choose_by_continuity(est: Egomotion, history: MotionHistory, dt: float, focal_px: float) -> Egomotion:
+    """The candidate of ``est`` (it or one of its alternatives) that continues ``history``.
+
+    Parameters
+    ----------
+    est : Egomotion
+        A pair's estimate with its alternatives (camera motion per second).
+    history : MotionHistory
+    dt : float
+        The pair's interval, s.
+    focal_px : float
+
+    Returns
+    -------
+    Egomotion
+        The chosen solution with the others as its alternatives. A general-motion pair
+        keeps its status (``ambiguous`` stays ``ambiguous``: the flow alone did not
+        decide), its residual and covariance when the chosen minimum has none. Unchanged
+        when there is nothing to choose or no history to choose by.
+    """
+    scale = AMBIGUITY_PX / (focal_px * dt)  # a rotation difference that moves the image by AMBIGUITY_PX
+    if not est.alternatives:
+        return est
+    candidates = est.candidates
+    if est.status == Status.PLANAR:
+        planar = [c for c in candidates if c.status == Status.PLANAR]
+        if history.normal is not None:
+            def angle(c):
+                n_pred = exp_so3(np.nan_to_num(c.omega) * dt).T @ history.normal  # the plane's normal, new frame
+                return -abs(float(c.plane.normal @ n_pred)) if c.plane is not None else 0.0
+            chosen = min(planar, key=angle)
+        elif history.omega is not None:
+            chosen = min(candidates, key=lambda c: _departure(c, history.omega, history.v, scale))
+        else:
+            chosen = candidates[0]
+        return _with_alternatives(chosen, candidates)
+    if est.status not in (Status.OK, Status.AMBIGUOUS) or history.omega is None:
+        return est
+    # Nearly planar scenes: several minima fit about as well; only those within
+    # CONTINUITY_COST_RATIO of the best robust cost compete.
+    costs = np.array([c.robust_cost for c in candidates])
+    if np.any(np.isfinite(costs)):
+        best = np.nanmin(costs)
+        competing = [c for c, k in zip(candidates, costs) if not np.isfinite(k) or k <= CONTINUITY_COST_RATIO * best]
+    else:
+        competing = list(candidates)
+    chosen = min(competing, key=lambda c: _departure(c, history.omega, history.v, scale))
+    if chosen is est:
+        return est
+    others = tuple(replace(c, alternatives=()) for c in candidates if c is not chosen)
+    covariance = chosen.covariance if chosen.covariance is not None else est.covariance
+    return replace(chosen, status=est.status, covariance=covariance, residual_rms=est.residual_rms,
+                   omega_gap=est.omega_gap, diagnostics={**est.diagnostics, "chosen_by": "continuity"},
+                   alternatives=others)
+
+
+@dataclass(frozen=True)
+class ScalePolicy:
+    """How translation gets a length: ``unit`` (1 per second, up to scale), ``speed``
+    (metres at ``value`` m/s) or ``plane_distance`` (metres from the dominant plane at a
+    perpendicular distance of ``value`` m: in planar pairs Kanatani's translation over depth
+    times the plane's depth on the optical axis; other pairs keep the last speed, and
+    before the first planar pair nothing moves)."""
+
+    policy: str = "unit"
+    value: Optional[float] = None
+
+    def initial_speed(self) -> float:
+        return {"unit": 1.0, "speed": float(self.value or 0.0), "plane_distance": np.nan}[self.policy]
+
+    def speed(self, est: Egomotion, last: float) -> float:
+        if self.policy != "plane_distance" or est.status != Status.PLANAR or est.plane is None:
+            return last
+        p, q = est.plane.gradient
+        r = self.value * np.sqrt(1 + p * p + q * q)
+        return float(est.plane.speed_over_depth * r)
+
+    @property
+    def meaning(self) -> str:
+        return {"unit": "translation up to scale: unit speed (1 per second)",
+                "speed": f"metres, at {self.value} m/s",
+                "plane_distance": f"metres, from the dominant plane at {self.value} m"}[self.policy]
+
+
+@dataclass(frozen=True)
+class TrackedPair:
+    """A pair with its chosen motion and the pose it leads to.
+
+    Attributes
+    ----------
+    measurement : PairMeasurement
+    motion : Egomotion
+        The chosen candidate (camera motion per second; the others in ``alternatives``).
+    R_wc, t_wc : ndarray (3, 3), (3,)
+        Camera-to-world pose of the pair's second frame (world = the first camera).
+    speed : float
+        The speed used for this step (scale policy).
+    """
+
+    measurement: PairMeasurement
+    motion: Egomotion
+    R_wc: np.ndarray
+    t_wc: np.ndarray
+    speed: float
+
+    @property
+    def status(self) -> Status:
+        return self.motion.status
+
+
+class Tracker:
+    """Chooses, scales and integrates pair measurements in frame order.
+
+    ``push(measurement)`` returns the pairs ready to write (in order); ``finish()`` releases
+    what is held. Pairs are written at most :data:`LOOKAHEAD_PAIRS` late, and only at the
+    start of a run: the first pairs with several solutions (before any pair with an omega
+    has been released) wait for a pair with an omega and a single solution, whose motion
+    then chooses for them, backwards (camera motion is as smooth backwards as forwards).
+    When none comes within the limit (or the input ends), the held pairs are chosen
+    forwards from the first, as continuity does everywhere else.
+
+    Examples
+    --------
+    >>> tracker = Tracker(focal_px=500.0)
+    >>> tracker.finish()
+    []
+    """
+
+    def __init__(self, focal_px: float, scale: ScalePolicy = ScalePolicy(), lookahead: int = LOOKAHEAD_PAIRS):
+        self.focal_px = float(focal_px)
+        self.scale = scale
+        self.lookahead = int(lookahead)
+        self.history = MotionHistory()
+        self.held: list[PairMeasurement] = []
+        self.started = False
+        self.R_wc = np.eye(3)
+        self.t_wc = np.zeros(3)
+        self.speed = scale.initial_speed()
+
+    def push(self, m: PairMeasurement) -> list[TrackedPair]:
+        est = m.estimate
+        if not self.started and est.ok and est.alternatives and len(self.held) < self.lookahead:
+            self.held.append(m)
+            return []
+        return self._release(self.held + [m])
+
+    def finish(self) -> list[TrackedPair]:
+        """Release the held pairs (end of the input, an interruption or an error)."""
+        return self._release(self.held)
+
+    def _release(self, ready: list[PairMeasurement]) -> list[TrackedPair]:
+        self.held = []
+        if not ready:
+            return []
+        if not self.started:
+            chosen = self._start(ready)
+        else:
+            chosen = []
+            for m in ready:
+                est = choose_by_continuity(m.estimate, self.history, m.dt, self.focal_px)
+                self.history = self.history.after(est)
+                chosen.append(est)
+        out = [self._integrate(m, est) for m, est in zip(ready, chosen)]
+        self.started = self.started or any(est.ok for est in chosen)
+        return out
+
+    def _start(self, ready: list[PairMeasurement]) -> list[Egomotion]:
+        last = ready[-1].estimate
+        if last.ok and not last.alternatives:
+            # A single solution decides for the held pairs, backwards.
+            chosen = [last]
+            anchor = MotionHistory(last.omega, last.v if np.all(np.isfinite(last.v)) else None)
+            for m in reversed(ready[:-1]):
+                est = choose_by_continuity(m.estimate, anchor, m.dt, self.focal_px)
+                chosen.insert(0, est)
+                anchor = MotionHistory(est.omega, est.v if np.all(np.isfinite(est.v)) else None)
+        else:
+            chosen = []
+            forward = MotionHistory()
+            for m in ready:
+                est = choose_by_continuity(m.estimate, forward, m.dt, self.focal_px)
+                forward = forward.after(est)
+                chosen.append(est)
+        for est in chosen:
+            self.history = self.history.after(est)
+        return chosen
+
+    def _integrate(self, m: PairMeasurement, est: Egomotion) -> TrackedPair:
+        self.speed = self.scale.speed(est, self.speed)
+        omega = est.omega if est.ok else np.full(3, np.nan)
+        self.R_wc, self.t_wc = integrate_step(self.R_wc, self.t_wc, omega, est.v, m.dt, self.speed)
+        return TrackedPair(m, est, self.R_wc, self.t_wc, self.speed)

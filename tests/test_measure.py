@@ -1,0 +1,145 @@
+"""The pure per-pair stage and the ordered parallel map around it."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from flowmotion.io.camera import load_camera
+from flowmotion.io.video import open_source
+from flowmotion.measure import MeasureSettings, measure_pair
+from flowmotion.parallel import ordered_map
+from flowmotion.regions import grid_regions
+
+
+@pytest.fixture(scope="module")
+def corridor_pairs(synth_clips):
+    paths = synth_clips["corridor"]
+    cam = load_camera(paths["camera"])
+    _, frames = open_source(paths["video"], fps=30)
+    frames = list(frames)[:6]
+    settings = MeasureSettings(camera=cam, regions=tuple(grid_regions("4x4", cam.width, cam.height)))
+    return frames, settings
+
+
+def same_measurement(a, b):
+    np.testing.assert_array_equal(a.samples.points, b.samples.points)
+    np.testing.assert_array_equal(a.samples.displacement, b.samples.displacement)
+    np.testing.assert_array_equal(a.estimate.omega, b.estimate.omega)
+    np.testing.assert_array_equal(a.estimate.v, b.estimate.v)
+    assert a.estimate.status == b.estimate.status and len(a.estimate.alternatives) == len(b.estimate.alternatives)
+    np.testing.assert_array_equal(a.regions.params, b.regions.params)
+    assert a.flow_pass == b.flow_pass
+
+
+def test_a_pair_measurement_depends_only_on_its_frames(corridor_pairs):
+    """Measured alone, after other pairs, in another order or on another thread: the same."""
+    frames, settings = corridor_pairs
+    pairs = list(zip(frames[:-1], frames[1:]))
+    forward = [measure_pair(a, b, settings) for a, b in pairs]
+    backward = [measure_pair(a, b, settings) for a, b in reversed(pairs)][::-1]
+    for f, b in zip(forward, backward):
+        same_measurement(f, b)
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("m", measure_pair(*pairs[2], settings)))
+    t.start()
+    t.join()
+    same_measurement(out["m"], forward[2])
+    # Another seed draws other samples.
+    other = measure_pair(*pairs[2], MeasureSettings(**{**settings.__dict__, "seed": 7}))
+    assert not np.array_equal(other.samples.points, forward[2].samples.points)
+
+
+def test_measurement_fields(corridor_pairs):
+    frames, settings = corridor_pairs
+    m = measure_pair(frames[0], frames[1], settings)
+    assert (m.index, m.next_index) == (frames[0].index, frames[1].index)
+    assert m.dt == pytest.approx(1 / 30) and m.t == frames[0].time
+    assert 1000 < len(m.samples) <= settings.max_samples
+    assert np.all((m.samples.weights > 0) & (m.samples.weights <= 1))
+    assert m.estimate.ok and m.estimate.inliers.shape == (len(m.samples),)
+    assert len(m.regions) == 16 and m.regions.status.tolist().count("ok") >= 12
+    assert set(m.timings) == {"flow", "samples", "egomotion", "regions", "encode"}
+    # A gentle walk: no flow beyond prewarp_min_px, so no pilot estimate and no pre-warp.
+    assert np.all(np.isnan(m.pilot_omega)) and m.flow_pass == 1
+
+
+def test_fast_turn_pilot_and_prewarp(tmp_path):
+    """At 6 deg/frame the pair is measured again derotated (auto); with prewarp="pilot" the
+    pilot estimate (from the coarse backward field alone) predicts the rotation to within a
+    pixel or two - all a pre-warp needs - and the one pass runs on the derotated pair."""
+    from flowmotion.synth import render_scene, write_scene
+
+    paths = write_scene(render_scene("fast_turn", n_frames=3, width=320, height=240), tmp_path / "ft")
+    cam = load_camera(paths["camera"])
+    _, frames = open_source(paths["video"], fps=30)
+    a, b = list(frames)[:2]
+    auto = measure_pair(a, b, MeasureSettings(camera=cam))
+    assert auto.flow_pass == 2 and np.all(np.isnan(auto.pilot_omega))
+    m = measure_pair(a, b, MeasureSettings(camera=cam, prewarp="pilot"))
+    assert m.flow_pass == 2 and np.all(np.isfinite(m.pilot_omega))
+    gap_px = np.linalg.norm(m.pilot_omega - m.estimate.omega) * m.dt * cam.focal_px
+    assert gap_px < 2.0, gap_px
+    off = measure_pair(a, b, MeasureSettings(camera=cam, prewarp="off"))
+    assert off.flow_pass == 1 and np.all(np.isnan(off.pilot_omega))
+
+
+def test_bad_pairs_are_refused(corridor_pairs):
+    frames, settings = corridor_pairs
+    with pytest.raises(ValueError, match="time does not increase"):
+        measure_pair(frames[1], frames[0], settings)
+    with pytest.raises(ValueError, match="unknown flow method"):
+        MeasureSettings(camera=settings.camera, flow="magic")
+    with pytest.raises(ValueError, match="forward-backward"):
+        MeasureSettings(camera=settings.camera, fb_check="magic")
+
+
+def test_ordered_map_keeps_order_and_a_bounded_window():
+    inflight, peak = [0], [0]
+    lock = threading.Lock()
+
+    def work(i, delay):
+        with lock:
+            inflight[0] += 1
+            peak[0] = max(peak[0], inflight[0])
+        time.sleep(delay)
+        with lock:
+            inflight[0] -= 1
+        return i
+
+    consumed = []
+
+    def items():
+        for i in range(20):
+            consumed.append(i)
+            yield i, 0.02 * ((i * 7) % 3)  # later items often finish first
+
+    out = []
+    for r in ordered_map(work, items(), jobs=3, window=4):
+        out.append(r)
+        assert len(consumed) <= len(out) + 4  # never more than the window ahead
+    assert out == list(range(20)) and peak[0] <= 3
+
+
+def test_ordered_map_raises_in_order_and_stops_early():
+    done = []
+
+    def work(i):
+        time.sleep(0.01)
+        if i == 3:
+            raise RuntimeError("pair 3")
+        done.append(i)
+        return i
+
+    got = []
+    with pytest.raises(RuntimeError, match="pair 3"):
+        for r in ordered_map(work, ((i,) for i in range(100)), jobs=2, window=4):
+            got.append(r)
+    assert got == [0, 1, 2]  # every result before the failing one, none after
+    assert max(done) < 10  # the rest of the input was never started
+    # Closing the generator early cancels what has not started.
+    gen = ordered_map(work, ((i,) for i in range(4, 100)), jobs=2, window=4)
+    assert next(gen) == 4
+    gen.close()
+    assert max(done) < 20
