@@ -72,7 +72,7 @@ args = json.loads(sys.argv[1])
 opts = fm.RunOptions(**args["options"])
 res = fm.run(args["input"], args["out"], load_camera(args["camera"]), opts)
 wall = time.perf_counter() - t0
-rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+rss = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")) / 1024.0  # per process image (ru_maxrss would include the parent's at fork)
 print(json.dumps({"wall": wall, "rss_mib": rss, "summary": res.summary}))
 """
 
@@ -188,18 +188,22 @@ def main():
               "OpenCV's default threads. flowmotion: default settings, all outputs (motion.csv, trajectory.tum, "
               "regions.csv with 4x4 regions, recording.rrd, summary.json).", "",
               "| clip | pairs | plain loop s | flowmotion s (jobs 2) | ratio | flowmotion s (jobs 1) | jobs 2 speed-up |"
-              " pairs with the derotated pass |",
-              "|---|---|---|---|---|---|---|---|"]
+              " pairs derotated | `--prewarp pilot` s (jobs 2) | ratio |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     stage_rows = []
     for name, (video, camera) in clips.items():
         pairs, t_plain = plain_loop(video, "dis-medium")
         r2 = flowmotion_run(video, camera, work / f"run2_{video.stem}", jobs=2)
         r1 = flowmotion_run(video, camera, work / f"run1_{video.stem}", jobs=1)
+        rp = flowmotion_run(video, camera, work / f"runp_{video.stem}", jobs=2, prewarp="pilot")
         rows2 = (work / f"run2_{video.stem}" / "motion.csv").read_bytes()
         rows1 = (work / f"run1_{video.stem}" / "motion.csv").read_bytes()
-        passes = sum(1 for line in rows2.decode().splitlines()[1:] if line.split(",")[28] == "2")
+        header = rows2.decode().splitlines()[0].split(",")
+        col = header.index("flow_pass")
+        passes = sum(1 for line in rows2.decode().splitlines()[1:] if line.split(",")[col] == "2")
         lines.append(f"| {name} | {pairs} | {t_plain:.1f} | {r2['wall']:.1f} | {r2['wall'] / t_plain:.2f} | "
-                     f"{r1['wall']:.1f} | {r1['wall'] / r2['wall']:.2f} | {passes} |")
+                     f"{r1['wall']:.1f} | {r1['wall'] / r2['wall']:.2f} | {passes} | {rp['wall']:.1f} | "
+                     f"{rp['wall'] / t_plain:.2f} |")
         stage_rows.append((name, pairs, r2, rows1 == rows2))
     lines += ["", "Ratio: flowmotion's wall time (process start to exit: imports included) over the plain loop's. "
               "motion.csv is byte-identical for jobs 1 and 2: "

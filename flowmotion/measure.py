@@ -58,36 +58,38 @@ PILOT_CONFIG = EstimatorConfig(max_hypotheses=128, local_optimization=2, rotatio
 
 
 # --------------------------------------------------------------------------- estimators
-def _flowmotion(x, u, dt, weights, focal_px, s: "MeasureSettings", seed) -> Egomotion:
+def _flowmotion(x, u, dt, weights, focal_px, s: "MeasureSettings", seed, start=None) -> Egomotion:
     return estimate_egomotion(x, u, dt=dt, weights=weights, focal_px=focal_px, threshold_px=s.threshold_px,
-                              flow_precision_px=s.flow_precision_px, seed=seed, ambiguity_px=s.ambiguity_px)
+                              flow_precision_px=s.flow_precision_px, seed=seed, ambiguity_px=s.ambiguity_px,
+                              start=start)
 
 
-def _linear(x, u, dt, weights, focal_px, s, seed) -> Egomotion:
+def _linear(x, u, dt, weights, focal_px, s, seed, start=None) -> Egomotion:
     from .core.egomotion import egomotion_linear
 
     return egomotion_linear(x, u)
 
 
-def _heeger_jepson(x, u, dt, weights, focal_px, s, seed) -> Egomotion:
+def _heeger_jepson(x, u, dt, weights, focal_px, s, seed, start=None) -> Egomotion:
     from .core.baselines import egomotion_heeger_jepson
 
     return egomotion_heeger_jepson(x, u)
 
 
-def _opencv(x, u, dt, weights, focal_px, s, seed) -> Egomotion:
+def _opencv(x, u, dt, weights, focal_px, s, seed, start=None) -> Egomotion:
     from .core.baselines import egomotion_opencv
 
     return egomotion_opencv(x, u, dt=dt, focal_px=focal_px, threshold_px=s.threshold_px)
 
 
-# name -> f(x, u, dt, weights, focal_px, settings, seed) -> Egomotion (camera motion, per second)
+# name -> f(x, u, dt, weights, focal_px, settings, seed, start=None) -> Egomotion (camera motion, per
+# second); ``start``: the pair's estimate from a first pass, for a second, derotated one
 ESTIMATORS: dict[str, Callable] = {"flowmotion": _flowmotion, "linear": _linear, "heeger_jepson": _heeger_jepson,
                                    "opencv": _opencv}
 
 
 def register_estimator(name: str, estimator: Callable) -> None:
-    """Add an estimator ``f(x, u, dt, weights, focal_px, settings, seed) -> Egomotion``."""
+    """Add an estimator ``f(x, u, dt, weights, focal_px, settings, seed, start=None) -> Egomotion``."""
     ESTIMATORS[name] = estimator
 
 
@@ -340,9 +342,10 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
 
     backward_method = (state["backward"] or state["flow"]) if state["backward_name"] is not None else None
 
-    def flow_pass(H):
+    def flow_pass(H, start=None):
         """One pass of the flow method on the pair (the second frame warped by ``H``):
-        samples checked against the backward field of that same pair, and the estimate."""
+        samples checked against the backward field of that same pair, and the estimate
+        (started from ``start``, an estimate of the pair from another pass, when given)."""
         t0 = time.perf_counter()
         target, valid, back = b, None, backward
         if H is not None:
@@ -361,7 +364,8 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
         first = state["grid_normalized"][samples.grid_index] if samples.grid_index is not None else None
         x1, u = _normalized_flow(cam, samples, dt, first)
         if len(x1) >= 8:
-            est = ESTIMATORS[settings.estimator](x1, u, dt, samples.weights, cam.focal_px, settings, seed)
+            est = ESTIMATORS[settings.estimator](x1, u, dt, samples.weights, cam.focal_px, settings, seed,
+                                                 start=start)
         else:
             est = egomotion_failure(Status.DEGENERATE, len(x1), "estimate_egomotion",
                                     f"only {len(x1)} flow samples (texture? exposure?)")
@@ -403,7 +407,7 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     if settings.prewarp == "auto":
         H2 = derotation_warp(cam, est, dt, settings.prewarp_min_px, REFINE_AGREEMENT_PX)
         if H2 is not None:
-            second = flow_pass(H2)
+            second = flow_pass(H2, start=est)  # derotated by the first estimate, and started from it
             if second[3].ok and second[3].residual_rms <= est.residual_rms:
                 samples, x1, u, est = second
                 flow_pass_no = 2

@@ -123,7 +123,7 @@ def ordered_map(fn: Callable, items: Iterable, jobs: int = 1, window: Optional[i
     jobs : int
         Workers; 1 runs everything in the calling thread.
     window : int, optional
-        Tasks in flight (default ``2 * jobs``).
+        Tasks in flight (default ``4 * jobs``: room for pairs that take longer than others).
     backend : {"thread", "process"}
     initializer, initargs
         Called once in each worker (process backend), e.g. to receive settings once rather
@@ -143,7 +143,7 @@ def ordered_map(fn: Callable, items: Iterable, jobs: int = 1, window: Optional[i
         for item in items:
             yield fn(*item)
         return
-    window = max(int(window or 2 * jobs), jobs)
+    window = max(int(window or 4 * jobs), jobs)
     if backend == "process":
         with _main_module_hidden():
             pool = ProcessPoolExecutor(max_workers=jobs, mp_context=_process_context(), initializer=_worker_init,

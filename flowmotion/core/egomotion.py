@@ -896,7 +896,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
                        max_hypotheses: Optional[int] = None, select_model: bool = True, model_confidence: float = 0.99,
                        flow_precision_px: float = 0.05, seed: Optional[int] = 0,
                        rotation_iterations: Optional[int] = None, ambiguity_px: float = 2.0,
-                       config: Optional[EstimatorConfig] = None) -> Egomotion:
+                       config: Optional[EstimatorConfig] = None, start: Optional[Egomotion] = None) -> Egomotion:
     """Robust, refined, degeneracy-aware camera motion from flow: flowmotion's default.
 
     Parameters
@@ -944,6 +944,10 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         centre by that many pixels: the flow does not decide between them.
     config : EstimatorConfig, optional
         The phases' constants (:class:`EstimatorConfig`).
+    start : Egomotion, optional
+        With ``dt``: an estimate of the same motion from other flow of the same pair (the
+        pipeline's first pass before a derotated second one). The flow is derotated by its
+        rotation at once and the first pass starts from it: no RANSAC, no basin check.
 
     Returns
     -------
@@ -1032,7 +1036,12 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     reach = 1.0 + float(np.max(np.einsum("ij,ij->i", q[:, :2], q[:, :2]))) if perspective else 1.0
     est = None
     decision = None
+    given = start if start is not None and start.ok and np.all(np.isfinite(start.omega)) else None
     start = None
+    if given is not None:
+        R = exp_so3(-given.omega * dt)
+        v_given = -given.v if np.all(np.isfinite(given.v)) else None
+        start = (np.zeros(3), v_given) if v_given is not None else None
     for it in range(max(1, rotation_iterations + 1)):
         q2r = q2 @ R  # R^T q2, row-wise
         if perspective:
@@ -1043,7 +1052,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         # Every pass chooses the model again on its own derotated flow (choosing once, on
         # the first pass, was measured worse: docs/estimators.md). With light_first_pass
         # the first pass only finds the rotation to remove, on a subsample.
-        light = cfg.light_first_pass and it == 0 and rotation_iterations > 0
+        light = cfg.light_first_pass and it == 0 and rotation_iterations > 0 and given is None
         est, decision = _velocity_estimate(q, flow, w, perspective, units, cfg, rng,
                                            decision=decision if cfg.reuse_decision else None,
                                            start=start, light=light)
