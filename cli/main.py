@@ -198,6 +198,90 @@ def run(
 
 
 @app.command()
+def batch(
+    inputs: Annotated[list[str], typer.Argument(help="Video files, image folders, globs or manifest CSVs (input, camera, gt, timestamps, fps, speed).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output directory: one run directory per input, batch_summary.json/.csv.")],
+    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", help="Camera file for inputs without their own (else camera.json beside the input, else --hfov).")] = None,
+    workers: Annotated[Optional[int], typer.Option(min=1, help="Workers of the local Dask cluster (default: every core), one thread each.")] = None,
+    scheduler: Annotated[Optional[str], typer.Option(help="Address of a running Dask scheduler (tcp://HOST:PORT) instead of a local cluster.")] = None,
+    chunk_pairs: Annotated[int, typer.Option(min=1, help="Frame pairs per task: longer inputs are split.")] = 100,
+    overwrite: Annotated[bool, typer.Option(help="Run again inputs whose run already completed.")] = False,
+    flow: Annotated[str, typer.Option(help="Flow method: " + ", ".join(FLOW_METHODS))] = DEFAULT_FLOW,
+    regions: Annotated[str, typer.Option(help="Region grid COLSxROWS, or 'none'.")] = "4x4",
+    prewarp: Annotated[str, typer.Option(help="auto, pilot or off (see run --help).")] = "auto",
+    hfov: Annotated[float, typer.Option(help="Horizontal field of view (deg) assumed for inputs without a camera.")] = 60.0,
+    no_recording: Annotated[bool, typer.Option("--no-recording", help="Skip recording.rrd.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress lines.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Tracebacks on errors.")] = False,
+) -> None:
+    """Run many inputs on Dask distributed (a local cluster, or --scheduler): the run directory
+    'flowmotion run' would write for each, and batch_summary.json/.csv."""
+    import time as _time
+
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        _fail(EXIT_USAGE, "batch needs Dask: pip install 'flowmotion[batch]'")
+    from flowmotion.batch import collect_inputs, run_batch
+    from flowmotion.io.camera import CameraError
+    from flowmotion.io.video import SourceError
+    from flowmotion.parallel import default_jobs
+    from flowmotion.pipeline import RunOptions
+
+    if flow not in FLOW_METHODS:
+        _fail(EXIT_USAGE, f"unknown --flow {flow!r}; choose from {', '.join(FLOW_METHODS)}")
+    try:
+        items = collect_inputs(inputs, str(camera) if camera else None)
+    except (SourceError, CameraError) as exc:
+        _fail(EXIT_INPUT, str(exc), verbose)
+    if not items:
+        _fail(EXIT_USAGE, "no inputs")
+    options = RunOptions(flow=flow, regions=regions, prewarp=prewarp, recording=not no_recording)
+    cluster = None
+    try:
+        if scheduler:
+            client = Client(scheduler, timeout=30)
+        else:
+            cluster = LocalCluster(n_workers=workers or default_jobs(), threads_per_worker=1, processes=True)
+            client = Client(cluster)
+    except (OSError, TimeoutError) as exc:
+        _fail(EXIT_INPUT, f"cannot reach the Dask scheduler {scheduler}: {exc}", verbose)
+    if not quiet:
+        _err(f"{len(items)} inputs on {sum(client.nthreads().values())} worker threads; "
+             f"dashboard: {client.dashboard_link}")
+    last = [0.0]
+
+    def progress(c):
+        now = _time.perf_counter()
+        if quiet or now - last[0] < 2.0:
+            return
+        last[0] = now
+        rate = c["pairs_done"] / max(now - c["started"], 1e-9)
+        _err(f"inputs {c['inputs_done'] + c['skipped'] + c['failed']}/{c['inputs']} "
+             f"(failed {c['failed']}, skipped {c['skipped']}), pairs {c['pairs_done']}/{c['pairs_total']}, "
+             f"{rate:.1f} pairs/s, now {c.get('current', '')}")
+
+    try:
+        res = run_batch(items, out, client, options, chunk_pairs=chunk_pairs, overwrite=overwrite, hfov=hfov,
+                        progress=progress, notice=None if quiet else (lambda m: _err(f"note: {m}")))
+    except KeyboardInterrupt:
+        _fail(EXIT_INTERRUPTED, f"interrupted; finished runs and batch_summary.json are in {out}")
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    if not quiet:
+        typer.echo(f"{'input':24s} {'status':11s} {'pairs':>6s} {'pairs/s':>8s} {'omega err deg/frame':>20s}")
+        for r in res.rows:
+            err = r["omega_error_median_deg_per_frame"]
+            typer.echo(f"{r['name'][:24]:24s} {r['status']:11s} {r['pairs']:6d} {r['fps']:8.1f} "
+                       f"{'' if err != err else f'{err:.4f}':>20s}")
+        typer.echo(f"-> {res.files['json']}")
+    if any(r["status"] == "failed" for r in res.rows):
+        raise typer.Exit(code=EXIT_FAILURE)
+
+
+@app.command()
 def synth(
     scene: Annotated[str, typer.Argument(help="Scene: corridor, pan, fast_turn, drone, moving_object.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output directory (../shared/data layout).")],

@@ -38,8 +38,8 @@ from .samples import DEFAULT_FB_CHECK
 from .sinks import SINKS, SinkContext
 from .track import ScalePolicy, Tracker
 
-__all__ = ["RunOptions", "RunResult", "OutputExistsError", "run", "measure_video", "ground_truth_rates",
-           "rotation_prewarp", "ESTIMATORS"]
+__all__ = ["RunOptions", "RunResult", "OutputExistsError", "run", "plan_run", "write_run", "measure_video",
+           "ground_truth_rates", "rotation_prewarp", "ESTIMATORS"]
 
 JPEG_QUALITY = 80
 MAX_RECORDED_IMAGES = 300  # inputs with more frames log every n-th image (unless image_every is given)
@@ -129,8 +129,9 @@ class _Plan:
     ground_truth: Optional[np.ndarray]
 
 
-def _plan(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str], None]) -> _Plan:
-    """Check everything that can be checked before an output is touched."""
+def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str], None] = lambda msg: None) -> "_Plan":
+    """Check everything that can be checked before an output is touched; the run's source,
+    the camera of the processed frames and the measurement settings."""
     info, frames = open_source(input_path, fps=opts.fps or camera.fps, start=opts.start, end=opts.end,
                                stride=opts.stride, resize=opts.resize, timestamps=opts.timestamps)
     source_size = (info.width, info.height)
@@ -202,7 +203,7 @@ def measure_video(input_path, camera: Camera, options: Optional[RunOptions] = No
     """The measurements of every frame pair of an input, in order (no tracking, no files):
     the first stage of :func:`run` for a notebook or a custom tracker."""
     opts = options or RunOptions()
-    plan = _plan(input_path, camera, opts, lambda msg: None)
+    plan = plan_run(input_path, camera, opts)
     timing = {"decode": 0.0}
     with single_threaded_numerics():
         yield from _measurements(plan, lambda f: None, timing, int(opts.jobs or default_jobs()))
@@ -218,7 +219,6 @@ def _measurements(plan: "_Plan", first_seen, timing: dict, jobs: int) -> Iterato
         return
     yield from ordered_map(measure_with_settings, pairs, jobs=jobs, backend="process", initializer=use_settings,
                            initargs=(plan.settings,))
-
 
 
 def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = None,
@@ -255,7 +255,6 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
     ``options.seed`` and its frame index, and computed single-threaded.
     """
     opts = options or RunOptions()
-    out_dir = Path(out_dir)
     notices: list[str] = []
 
     def warn(msg: str) -> None:
@@ -263,10 +262,37 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         if notice:
             notice(msg)
 
-    plan = _plan(input_path, camera, opts, warn)
+    plan = plan_run(input_path, camera, opts, warn)
     jobs = int(opts.jobs or default_jobs())
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
+
+    def stream(timing: dict):
+        first: list = []
+        measurements = _measurements(plan, first.append, timing, jobs)
+        for m in measurements:
+            if first:
+                yield first.pop()
+            yield m
+        if first:  # a single frame: no pair
+            yield first.pop()
+
+    return write_run(plan, input_path, out_dir, opts, stream, jobs=jobs, notices=notices, progress=progress)
+
+
+def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Callable[[dict], Iterator],
+              jobs: int = 1, notices: Optional[list] = None,
+              progress: Optional[Callable[[int, Optional[int]], None]] = None) -> RunResult:
+    """Track and write a planned run: the sequential half of :func:`run`, shared with
+    :mod:`flowmotion.batch`.
+
+    ``stream(timing)`` yields the run's first :class:`Frame`, then its
+    :class:`PairMeasurement` objects in frame order (wherever they were measured); it may
+    add seconds to ``timing``'s keys. Every file is written as the pairs come, and
+    summary.json says how the run ended.
+    """
+    out_dir = Path(out_dir)
+    notices = [] if notices is None else notices
     names = ["motion", "trajectory", "regions"] + (["recording"] if opts.recording else []) + list(opts.extra_sinks)
     unknown = [n for n in names if n not in SINKS]
     if unknown:
@@ -305,7 +331,6 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
     end_status, error_message = "error", None
     t_start = time.perf_counter()
     written = 0
-    first: list = []
 
     def write(pairs) -> None:
         nonlocal written
@@ -322,7 +347,6 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
                 progress(written, plan.n_pairs)
 
     def first_seen(frame: Frame) -> None:
-        first.append(frame)
         image = None
         if plan.settings.jpeg_quality is not None:
             import cv2
@@ -343,18 +367,23 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
                 for msg in notices:
                     sink.note(msg, "WARN")
         with single_threaded_numerics():
-            stream = _measurements(plan, first_seen, timing, jobs)
+            items = stream(timing)
             try:
-                for m in stream:
+                for m in items:
+                    if isinstance(m, Frame):
+                        first_seen(m)
+                        continue
                     for k, v in m.timings.items():
-                        timing[k] += v
+                        timing[k] = timing.get(k, 0.0) + v
                         per_pair.setdefault(k, []).append(v)
                     t1 = time.perf_counter()
                     ready = tracker.push(m)
                     timing["track"] += time.perf_counter() - t1
                     write(ready)
             finally:
-                stream.close()
+                close = getattr(items, "close", None)
+                if close:
+                    close()
                 write(tracker.finish())  # pairs held by the look-ahead are written whatever happened
         if written < 1:
             raise SourceError(f"{input_path}: fewer than two frames in the selected range")
@@ -366,10 +395,10 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         error_message = f"{type(exc).__name__}: {exc}"
         raise
     finally:
-        for _, sink in sinks:
+        for name, sink in sinks:
             t1 = time.perf_counter()
             sink.close()
-            timing["recording" if _ == "recording" else "write"] += time.perf_counter() - t1
+            timing["recording" if name == "recording" else "write"] += time.perf_counter() - t1
         wall = time.perf_counter() - t_start
         summary["status"] = end_status
         if error_message:

@@ -1,0 +1,467 @@
+"""Many inputs, long ones split into chunks of pairs, measured on Dask distributed.
+
+``flowmotion batch`` (and :func:`run_batch`) writes, for every input, the run directory
+``flowmotion run`` would write: pair measurements are pure (:mod:`flowmotion.measure`), so
+chunks of pairs are measured on the workers in any order, and the client tracks and writes
+each input's chunks in frame order with the same tracker and writers as :func:`flowmotion.run`
+(:func:`flowmotion.pipeline.write_run`): the rows are identical, however the work was split.
+
+Workers read the inputs themselves (``open_source`` at the chunk's first frame): every path
+must mean the same file on the client and on every worker (a shared or replicated file
+system). Only the client writes files, so a worker that dies mid-task loses nothing: Dask
+runs its tasks again elsewhere, and no row is written twice or half.
+
+Dask and distributed are an optional extra: ``pip install "flowmotion[batch]"``.
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import json
+import time
+from collections import deque
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Iterator, Optional
+
+import numpy as np
+
+from .io.camera import Camera, assumed_camera, load_camera
+from .io.video import IMAGE_SUFFIXES, Frame, SourceError, open_source, probe_source
+from .io.writers import write_json_atomic
+from .measure import MeasureSettings, PairMeasurement, measure_pair
+
+__all__ = ["BatchItem", "ChunkResult", "collect_inputs", "read_manifest", "measure_chunk", "run_batch",
+           "BatchResult", "DEFAULT_CHUNK_PAIRS", "MANIFEST_COLUMNS", "VIDEO_SUFFIXES"]
+
+DEFAULT_CHUNK_PAIRS = 100
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
+MANIFEST_COLUMNS = ("input", "camera", "gt", "timestamps", "fps", "speed")
+
+
+@dataclass(frozen=True)
+class BatchItem:
+    """One input of a batch.
+
+    Attributes
+    ----------
+    name : str
+        Its run directory under the batch's output directory (unique in the batch).
+    input : str
+        Video file, image folder or glob.
+    camera, gt, timestamps : str or None
+        Camera file; TUM ground truth (line k = frame k); a file of frame times (s).
+    fps, speed : float or None
+    """
+
+    name: str
+    input: str
+    camera: Optional[str] = None
+    gt: Optional[str] = None
+    timestamps: Optional[str] = None
+    fps: Optional[float] = None
+    speed: Optional[float] = None
+
+
+@dataclass
+class ChunkResult:
+    """What a worker returns for pairs ``[first_pair, end_pair)`` of an input."""
+
+    first: Optional[Frame]  # the input's first frame (chunk 0 only)
+    measurements: list = field(default_factory=list)
+    decode_s: float = 0.0
+
+
+def _is_image(path: str) -> bool:
+    return Path(path).suffix.lower() in IMAGE_SUFFIXES
+
+
+def _is_video(path: str) -> bool:
+    return Path(path).suffix.lower() in VIDEO_SUFFIXES
+
+
+def read_manifest(path) -> list[dict]:
+    """Rows of a manifest CSV: ``input`` (required), ``camera``, ``gt``, ``timestamps``,
+    ``fps``, ``speed`` (optional). Relative paths are relative to the manifest's folder."""
+    path = Path(path)
+    try:
+        rows = list(csv.DictReader(path.read_text().splitlines()))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise SourceError(f"{path}: not a readable manifest CSV ({exc})") from None
+    if not rows or "input" not in rows[0]:
+        raise SourceError(f"{path}: a manifest needs a header with an 'input' column "
+                          f"(and optionally {', '.join(MANIFEST_COLUMNS[1:])})")
+    out = []
+    for k, row in enumerate(rows, start=2):
+        entry = {}
+        for col in MANIFEST_COLUMNS:
+            value = (row.get(col) or "").strip()
+            if not value:
+                continue
+            if col in ("fps", "speed"):
+                try:
+                    entry[col] = float(value)
+                except ValueError:
+                    raise SourceError(f"{path}, line {k}: {col} must be a number, got {value!r}") from None
+            else:
+                p = Path(value)
+                entry[col] = str(p if p.is_absolute() else path.parent / p)
+        if "input" not in entry:
+            raise SourceError(f"{path}, line {k}: no input")
+        out.append(entry)
+    return out
+
+
+def collect_inputs(args, camera: Optional[str] = None) -> list[BatchItem]:
+    """Batch items from command-line inputs: video files, image folders, globs (of videos:
+    one item each; of images: one image sequence) and manifest CSVs.
+
+    The camera of an item is its manifest's ``camera``, else ``camera``, else a
+    ``camera.json`` beside the input (the layout of ``flowmotion synth`` and of
+    ../shared/data), else None (an assumed field of view); its ground truth the manifest's
+    ``gt``, else a ``groundtruth.tum`` beside it.
+    """
+    entries: list[dict] = []
+    for arg in args:
+        arg = str(arg)
+        p = Path(arg)
+        if p.suffix.lower() == ".csv" and p.is_file():
+            entries += read_manifest(p)
+        elif any(c in arg for c in "*?["):
+            matches = sorted(glob.glob(arg))
+            if not matches:
+                raise SourceError(f"no files match {arg}")
+            if all(_is_image(m) for m in matches):
+                entries.append({"input": arg})
+            else:
+                entries += [{"input": m} for m in matches if _is_video(m)]
+        elif p.is_dir():
+            files = sorted(str(f) for f in p.iterdir())
+            if any(_is_image(f) for f in files):
+                entries.append({"input": arg})
+            else:
+                videos = [f for f in files if _is_video(f)]
+                if not videos:
+                    raise SourceError(f"{arg}: no images or videos in this folder")
+                entries += [{"input": v} for v in videos]
+        else:
+            entries.append({"input": arg})
+    items, names = [], set()
+    for e in entries:
+        src = Path(e["input"].rstrip("/*"))
+        base = (src.stem if src.suffix else src.name) or "input"
+        if base in ("images", "rgb", "frames") and src.parent.name:  # a dataset's image folder
+            base = src.parent.name
+        name, k = base, 2
+        while name in names:
+            name, k = f"{base}-{k}", k + 1
+        names.add(name)
+        folders = [src if src.is_dir() else src.parent, src.parent]
+        cam = e.get("camera") or camera or _beside(folders, "camera.json")
+        gt = e.get("gt") or _beside(folders, "groundtruth.tum")
+        items.append(BatchItem(name, e["input"], cam, gt, e.get("timestamps"), e.get("fps"), e.get("speed")))
+    return items
+
+
+def _beside(folders, filename: str) -> Optional[str]:
+    for folder in folders:
+        if (folder / filename).is_file():
+            return str(folder / filename)
+    return None
+
+
+def _read_times(path) -> list[float]:
+    times = []
+    for line in Path(path).read_text().splitlines():
+        parts = line.replace(",", " ").split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        times.append(float(parts[-1] if len(parts) > 1 else parts[0]))
+    return times
+
+
+def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, first_pair: int,
+                  end_pair: int) -> ChunkResult:
+    """Measure pairs ``[first_pair, end_pair)`` of an input (a worker's task).
+
+    ``source`` holds the arguments of :func:`flowmotion.io.video.open_source` for the whole
+    run (``fps``, ``start``, ``stride``, ``resize``, ``timestamps``); the chunk reads frames
+    ``start + first_pair * stride`` to ``start + end_pair * stride``.
+    """
+    from .parallel import single_threaded_numerics
+
+    with single_threaded_numerics():
+        stride = source.get("stride", 1)
+        start = source.get("start", 0) + first_pair * stride
+        end = start + (end_pair - first_pair) * stride + 1
+        t0 = time.perf_counter()
+        _, frames = open_source(input_path, fps=source.get("fps"), start=start, end=end, stride=stride,
+                                resize=source.get("resize"), timestamps=source.get("timestamps"))
+        out = ChunkResult(None)
+        prev = None
+        frames = iter(frames)
+        while True:
+            t1 = time.perf_counter()
+            frame = next(frames, None)
+            decode = time.perf_counter() - t1
+            if frame is None:
+                break
+            if prev is None:
+                if first_pair == 0:
+                    out.first = frame
+            else:
+                m = measure_pair(prev, frame, settings)
+                m.timings["decode"] = decode  # reading the pair's second frame, on the worker
+                out.measurements.append(m)
+            prev = frame
+        if len(out.measurements) != end_pair - first_pair:
+            raise SourceError(f"{input_path}: pairs {first_pair}-{end_pair} expected, "
+                              f"{len(out.measurements)} read (a short or unreadable stream)")
+        out.decode_s = time.perf_counter() - t0
+        return out
+
+
+def _chunks(n_pairs: int, chunk_pairs: int) -> list[tuple[int, int]]:
+    chunk_pairs = max(int(chunk_pairs), 1)
+    return [(a, min(a + chunk_pairs, n_pairs)) for a in range(0, n_pairs, chunk_pairs)]
+
+
+@dataclass
+class BatchResult:
+    """Per input: its run directory and its row of batch_summary.csv."""
+
+    out_dir: Path
+    rows: list
+    files: dict
+
+
+SUMMARY_COLUMNS = ("name", "input", "status", "pairs", "fps", "omega_error_median_deg_per_frame", "counts", "message",
+                   "run_dir")
+
+
+def _omega_error(run_dir: Path, gt_path: Optional[str]) -> float:
+    if not gt_path:
+        return float("nan")
+    from .pipeline import ground_truth_rates
+
+    rows = list(csv.DictReader(open(run_dir / "motion.csv")))
+    if not rows:
+        return float("nan")
+    frames = [int(r["frame"]) for r in rows]
+    times = [float(r["t"]) for r in rows]
+    frames.append(frames[-1] + 1)
+    times.append(times[-1] + float(rows[-1]["dt"]))
+    gt = ground_truth_rates(gt_path, frames, times)
+    errs = [np.degrees(np.linalg.norm(np.array([float(r[c]) for c in ("wx", "wy", "wz")]) - gt[int(r["frame"])][0]))
+            * float(r["dt"]) for r in rows if int(r["frame"]) in gt]
+    errs = [e for e in errs if np.isfinite(e)]
+    return float(np.median(errs)) if errs else float("nan")
+
+
+class _Window:
+    """Chunk futures submitted ahead across all inputs (at most ``window`` at once),
+    handed back input by input, chunk by chunk."""
+
+    def __init__(self, client, tasks: list, window: int):
+        self.client = client
+        self.tasks = iter(tasks)  # (item index, chunk index, args)
+        self.window = window
+        self.inflight: deque = deque()
+        self.exhausted = False
+
+    def _fill(self) -> None:
+        while not self.exhausted and len(self.inflight) < self.window:
+            task = next(self.tasks, None)
+            if task is None:
+                self.exhausted = True
+                return
+            item, chunk, args = task
+            key = f"flowmotion-chunk-{args[-1]}-{chunk}-{time.time_ns()}"
+            self.inflight.append((item, chunk, self.client.submit(measure_chunk, *args[:-1], key=key, retries=2,
+                                                                  pure=False)))
+
+    def results(self, item: int) -> Iterator[ChunkResult]:
+        """The chunk results of ``item`` in order (its futures are released as they are read)."""
+        while True:
+            self._fill()
+            if not self.inflight or self.inflight[0][0] != item:
+                return
+            _, _, future = self.inflight.popleft()
+            try:
+                yield future.result()
+            finally:
+                future.release()
+
+    def drop(self, item: int) -> None:
+        """Cancel what is left of ``item`` (it failed or was interrupted)."""
+        self._fill()
+        while self.inflight and self.inflight[0][0] == item:
+            _, _, future = self.inflight.popleft()
+            future.cancel()
+
+    def cancel_all(self) -> None:
+        for _, _, future in self.inflight:
+            future.cancel()
+        self.inflight.clear()
+        self.exhausted = True
+
+
+def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs: int = DEFAULT_CHUNK_PAIRS,
+              overwrite: bool = False, hfov: float = 60.0, window: Optional[int] = None,
+              progress: Optional[Callable[[dict], None]] = None, notice: Optional[Callable[[str], None]] = None
+              ) -> BatchResult:
+    """Run every item into ``out_dir/<name>`` on a Dask ``client``.
+
+    Parameters
+    ----------
+    items : list of BatchItem
+    out_dir : path
+    client : distributed.Client
+    options : RunOptions
+        Settings shared by every item (each item's fps, speed, timestamps and ground truth
+        override them).
+    chunk_pairs : int
+        Pairs per task; an input with more pairs is split.
+    overwrite : bool
+        Run again inputs whose summary.json says ``completed`` (otherwise they are skipped;
+        other existing run directories are replaced).
+    window : int, optional
+        Chunks in flight at once (default: 2 per worker thread).
+    progress : callable(dict), optional
+        Called after every written pair and input with the batch's counters.
+
+    Returns
+    -------
+    BatchResult; ``batch_summary.json`` and ``.csv`` are written in ``out_dir`` (and
+    rewritten after every input, so an interrupted batch keeps them).
+    """
+    from .pipeline import RunOptions, plan_run, write_run
+
+    options = options or RunOptions()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if window is None:
+        threads = sum(client.nthreads().values()) or 1
+        window = 2 * threads
+    state = {"inputs": len(items), "inputs_done": 0, "failed": 0, "skipped": 0, "pairs_done": 0,
+             "pairs_total": 0, "started": time.perf_counter()}
+    rows: list = []
+    plans: list = []
+    tasks: list = []
+
+    def say(msg: str) -> None:
+        if notice:
+            notice(msg)
+
+    # Plan every input on the client first: bad input is reported before any work.
+    for i, item in enumerate(items):
+        run_dir = out_dir / item.name
+        row = {"name": item.name, "input": item.input, "status": "pending", "pairs": 0, "fps": 0.0,
+               "omega_error_median_deg_per_frame": float("nan"), "counts": {}, "message": "", "run_dir": str(run_dir)}
+        rows.append(row)
+        summary_path = run_dir / "summary.json"
+        if summary_path.is_file() and not overwrite:
+            try:
+                previous = json.loads(summary_path.read_text())
+            except (OSError, ValueError):
+                previous = {}
+            if previous.get("status") == "completed":
+                row.update(status="skipped", pairs=previous.get("frames_processed", 0),
+                           counts=previous.get("counts", {}), message="completed before (use --overwrite)")
+                state["skipped"] += 1
+                plans.append(None)
+                continue
+        try:
+            cam = load_camera(item.camera) if item.camera else None
+            opts = replace(options, fps=item.fps or options.fps, speed=item.speed or options.speed,
+                           gt=item.gt or options.gt,
+                           timestamps=_read_times(item.timestamps) if item.timestamps else options.timestamps,
+                           overwrite=True)
+            if cam is None:
+                info = probe_source(item.input, opts.fps)
+                cam = assumed_camera(info.width, info.height, hfov)
+            messages: list = []
+            plan = plan_run(item.input, cam, opts, messages.append)
+        except (OSError, ValueError) as exc:  # SourceError, CameraError, bad options
+            row.update(status="failed", message=f"{type(exc).__name__}: {exc}")
+            state["failed"] += 1
+            plans.append(None)
+            say(f"{item.name}: {exc}")
+            continue
+        n_pairs = plan.n_pairs
+        if n_pairs is None:  # the container does not say: count the frames
+            n_pairs = max(sum(1 for _ in plan.frames) - 1, 0)
+            plan = plan_run(item.input, cam, opts, lambda m: None)
+        source = {"fps": opts.fps or cam.fps, "start": opts.start, "stride": opts.stride, "resize": opts.resize,
+                  "timestamps": opts.timestamps}
+        for c, (a, b) in enumerate(_chunks(n_pairs, chunk_pairs)):
+            tasks.append((i, c, (item.input, plan.settings, source, a, b, item.name)))
+        state["pairs_total"] += n_pairs
+        plans.append((plan, opts, messages, n_pairs))
+
+    files = {"json": out_dir / "batch_summary.json", "csv": out_dir / "batch_summary.csv"}
+
+    def save() -> None:
+        write_json_atomic(files["json"], {"inputs": rows, "counters": {k: v for k, v in state.items()
+                                                                         if k != "started"},
+                                          "wall_s": round(time.perf_counter() - state["started"], 3)})
+        tmp = files["csv"].with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(SUMMARY_COLUMNS)
+            for r in rows:
+                w.writerow([json.dumps(r[c]) if c == "counts" else r[c] for c in SUMMARY_COLUMNS])
+        tmp.replace(files["csv"])
+
+    save()
+    win = _Window(client, tasks, window)
+    try:
+        for i, item in enumerate(items):
+            if plans[i] is None:
+                continue
+            plan, opts, messages, n_pairs = plans[i]
+            row = rows[i]
+            row["status"] = "running"
+
+            def stream(timing, i=i):
+                for chunk in win.results(i):
+                    if chunk.first is not None:
+                        yield chunk.first
+                    yield from chunk.measurements
+
+            def pair_progress(done, total):
+                if done:
+                    state["pairs_done"] += 1
+                if progress:
+                    progress(dict(state, current=item.name))
+
+            t0 = time.perf_counter()
+            try:
+                result = write_run(plan, item.input, out_dir / item.name, opts, stream,
+                                   jobs=sum(client.nthreads().values()), notices=messages, progress=pair_progress)
+            except KeyboardInterrupt:
+                row["status"] = "interrupted"
+                raise
+            except Exception as exc:  # noqa: BLE001 - this input failed; the batch goes on
+                win.drop(i)
+                row.update(status="failed", message=f"{type(exc).__name__}: {exc}")
+                state["failed"] += 1
+                say(f"{item.name}: {exc}")
+                save()
+                continue
+            s = result.summary
+            row.update(status=s["status"], pairs=s["frames_processed"], counts=s["counts"],
+                       fps=round(s["frames_processed"] / max(time.perf_counter() - t0, 1e-9), 2),
+                       omega_error_median_deg_per_frame=_omega_error(out_dir / item.name, opts.gt))
+            state["inputs_done"] += 1
+            if progress:
+                progress(dict(state, current=item.name))
+            save()
+    except KeyboardInterrupt:
+        win.cancel_all()
+        save()
+        raise
+    save()
+    return BatchResult(out_dir, rows, {k: str(v) for k, v in files.items()})
+

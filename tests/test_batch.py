@@ -1,0 +1,141 @@
+"""`flowmotion batch` on Dask distributed: a LocalCluster, chunks of pairs, and real
+`dask scheduler` / `dask worker` processes with one worker killed mid-batch."""
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+distributed = pytest.importorskip("distributed", reason="batch needs the 'batch' extra (dask, distributed)")
+
+import flowmotion as fm  # noqa: E402
+from flowmotion.batch import collect_inputs, run_batch  # noqa: E402
+from flowmotion.io.camera import load_camera  # noqa: E402
+
+OUTPUTS = ("motion.csv", "regions.csv", "trajectory.tum")
+
+
+@pytest.fixture(scope="module")
+def clips(tmp_path_factory):
+    """Three short rendered clips in the synth layout (video + camera.json + groundtruth.tum)."""
+    from flowmotion.synth import render_scene, write_scene
+
+    root = tmp_path_factory.mktemp("batch-clips")
+    out = {}
+    for name, scene, n in (("walk", "corridor", 14), ("pan", "pan", 10), ("turn", "fast_turn", 12)):
+        paths = write_scene(render_scene(scene, n_frames=n, width=160, height=120), root / name)
+        out[name] = paths
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs(clips, tmp_path_factory):
+    """`flowmotion run` on each clip: what the batch must reproduce."""
+    root = tmp_path_factory.mktemp("batch-runs")
+    for name, paths in clips.items():
+        fm.run(paths["video"], root / name, load_camera(paths["camera"]), fm.RunOptions(recording=False, jobs=1))
+    return root
+
+
+def same_outputs(a: Path, b: Path):
+    for f in OUTPUTS:
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f"{a.name}/{f} differs"
+
+
+def test_local_cluster_batch_equals_run_and_chunks_change_nothing(clips, runs, tmp_path):
+    from distributed import Client, LocalCluster
+
+    items = collect_inputs([str(p["video"]) for p in clips.values()])
+    assert [i.name for i in items] == ["corridor", "pan", "fast_turn"]
+    assert all(i.camera and i.camera.endswith("camera.json") for i in items)  # found beside the video
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        opts = fm.RunOptions(recording=False)
+        whole = run_batch(items, tmp_path / "whole", client, opts)
+        chunked = run_batch(items, tmp_path / "chunked", client, opts, chunk_pairs=4)
+        # A re-run skips what is complete.
+        again = run_batch(items, tmp_path / "chunked", client, opts, chunk_pairs=4)
+    for res in (whole, chunked):
+        assert [r["status"] for r in res.rows] == ["completed"] * 3
+        for item, (name, _) in zip(items, clips.items()):
+            same_outputs(res.out_dir / item.name, runs / name)
+    assert [r["status"] for r in again.rows] == ["skipped"] * 3
+    summary = json.loads((tmp_path / "whole" / "batch_summary.json").read_text())
+    assert summary["counters"]["inputs_done"] == 3 and summary["counters"]["pairs_done"] == 13 + 9 + 11
+    assert all(r["omega_error_median_deg_per_frame"] < 0.2 for r in summary["inputs"])  # ground truth beside
+    assert (tmp_path / "whole" / "batch_summary.csv").read_text().count("\n") == 4
+
+
+def test_a_bad_input_is_reported_and_the_batch_goes_on(clips, tmp_path):
+    from distributed import Client, LocalCluster
+
+    bad = tmp_path / "broken.mkv"
+    bad.write_bytes(b"not a video")
+    items = collect_inputs([str(clips["pan"]["video"]), str(bad)])
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False))
+    assert [r["status"] for r in res.rows] == ["completed", "failed"]
+    assert "broken.mkv" in res.rows[1]["message"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_real_scheduler_and_workers_survive_a_killed_worker(clips, runs, tmp_path):
+    """`dask scheduler` and two `dask worker` processes on localhost; one worker is killed
+    (SIGKILL) while it holds chunks: its tasks run again elsewhere, and every run directory
+    holds exactly what `flowmotion run` writes - no row lost or written twice."""
+    from distributed import Client
+
+    dask = shutil.which("dask", path=str(Path(sys.executable).parent)) or shutil.which("dask")
+    if dask is None:
+        pytest.skip("the dask command is not installed")
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)]
+    try:
+        for k in range(2):
+            procs.append(subprocess.Popen([dask, "worker", address, "--nthreads", "1", "--no-nanny",
+                                           "--no-dashboard", "--name", f"w{k}"],
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=60)
+            victim = procs[1]
+            killed = []
+
+            def kill_once(counters):
+                if not killed and counters["pairs_done"] >= 3:
+                    victim.send_signal(signal.SIGKILL)
+                    killed.append(time.time())
+
+            # Small chunks, so that the killed worker holds work when it dies.
+            items = collect_inputs([str(p["video"]) for p in clips.values()])
+            res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), chunk_pairs=2,
+                            progress=kill_once)
+        assert killed, "the worker was never killed"
+        assert [r["status"] for r in res.rows] == ["completed"] * 3
+        for item, (name, _) in zip(items, clips.items()):
+            same_outputs(res.out_dir / item.name, runs / name)
+    finally:
+        for p in procs[::-1]:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
