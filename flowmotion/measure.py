@@ -40,7 +40,7 @@ from .flow import FLOW_METHODS, create_flow, stretch_contrast
 from .io.camera import Camera
 from .io.video import Frame
 from .regions import RegionAnalysis, analyse_regions
-from .samples import FlowSamples, Sampler, backward_field_method, warp_second_frame
+from .samples import FB_CHECKS, FlowSamples, Sampler, backward_field_method, warp_second_frame
 
 __all__ = ["MeasureSettings", "PairMeasurement", "measure_pair", "measure_with_settings", "use_settings",
            "ESTIMATORS", "register_estimator",
@@ -110,7 +110,7 @@ class MeasureSettings:
         :data:`ESTIMATORS` key.
     regions : tuple of Region
     max_samples, threshold_px, flow_precision_px, fb_threshold_px, ambiguity_px
-        As in :class:`flowmotion.RunOptions`.
+        As in :class:`flowmotion.RunOptions` (``fb_threshold_px`` None: the check's own).
     prewarp : {"auto", "pilot", "off"}
         ``auto``: a pass on the frames as they are and, when its estimate's rotation moves the
         image by more than ``prewarp_min_px``, a second on the pair derotated by it (kept when
@@ -133,7 +133,7 @@ class MeasureSettings:
     max_samples: int = 2000
     threshold_px: float = 2.0
     flow_precision_px: float = 0.05
-    fb_threshold_px: float = 1.0
+    fb_threshold_px: Optional[float] = None
     ambiguity_px: float = 2.0
     prewarp: str = "auto"
     prewarp_min_px: float = 10.0
@@ -257,7 +257,9 @@ def _state(settings: MeasureSettings, width: int, height: int) -> dict:
     if state is None:
         if len(cache) > 8:
             cache.clear()
-        sampler = Sampler(width, height, settings.max_samples, settings.fb_threshold_px)
+        check = FB_CHECKS[settings.fb_check]
+        threshold = check.threshold_px if settings.fb_threshold_px is None else settings.fb_threshold_px
+        sampler = Sampler(width, height, settings.max_samples, threshold, check.scale_px)
         backward = backward_field_method(settings.fb_check, settings.flow)
         state = cache[key] = {
             "flow": create_flow(settings.flow),

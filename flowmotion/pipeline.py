@@ -60,9 +60,9 @@ class RunOptions:
     max_samples: int = 2000
     threshold_px: float = 2.0
     flow_precision_px: float = 0.05  # noise floor of the model tests, px per frame
-    fb_threshold_px: float = 1.0
+    fb_threshold_px: Optional[float] = None  # px; None: the check's own (1.0 px for both built-in checks)
     fb_check: str = DEFAULT_FB_CHECK  # backward field of the forward-backward check (flowmotion.samples)
-    prewarp: str = "auto"  # "auto": derotate the pair by its pilot estimate first; "refine": a second, derotated pass; "off"
+    prewarp: str = "auto"  # "auto": a second pass derotated by the first's estimate when it turns > prewarp_min_px; "pilot"; "off" (MeasureSettings)
     prewarp_min_px: float = 10.0
     ambiguity_px: float = 2.0  # 'ambiguous': a competing minimum's rotation moves the image by more than this
     start: int = 0

@@ -19,7 +19,8 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["FlowSamples", "Sampler", "FB_CHECKS", "DEFAULT_FB_CHECK", "register_fb_check", "backward_field_method",
+__all__ = ["FlowSamples", "Sampler", "FBCheck", "FB_CHECKS", "DEFAULT_FB_CHECK", "register_fb_check",
+           "backward_field_method",
            "warp_second_frame", "TEXTURE_MIN_GRADIENT"]
 
 TEXTURE_MIN_GRADIENT = 4.0  # Sobel magnitude (gray levels/px) below which a pixel's flow is interpolated, not measured
@@ -60,19 +61,36 @@ class FlowSamples:
         return cls(z, z.copy(), np.zeros(0), np.zeros(0))
 
 
-# Forward-backward checks: name -> flow method of the backward field (None: no check).
-FB_CHECKS: dict[str, Optional[str]] = {}
+@dataclass(frozen=True)
+class FBCheck:
+    """A forward-backward check: the backward field's flow method (``"same"``: the pair's own
+    method; None: no check) and the error scale of the weights and the rejection threshold
+    that suit its precision (pixels)."""
+
+    backward_method: Optional[str]
+    scale_px: float = 0.5
+    threshold_px: float = 1.0
+
+
+FB_CHECKS: dict[str, FBCheck] = {}
 DEFAULT_FB_CHECK = "dis-ultrafast"
 
 
-def register_fb_check(name: str, backward_method: Optional[str]) -> None:
-    """A forward-backward check measured against ``backward_method``'s backward field
-    (a dense flow method's name; ``"same"``: the pair's own method; None: no check)."""
-    FB_CHECKS[name] = backward_method
+def register_fb_check(name: str, backward_method: Optional[str], scale_px: float = 0.5,
+                      threshold_px: float = 1.0) -> None:
+    """A forward-backward check measured against ``backward_method``'s backward field (a dense
+    flow method's name; ``"same"``: the pair's own method; None: no check), with samples
+    weighted ``exp(-(e / scale_px)^2)`` and dropped beyond ``threshold_px``."""
+    FB_CHECKS[name] = FBCheck(backward_method, float(scale_px), float(threshold_px))
 
 
-register_fb_check("dis-ultrafast", "dis-ultrafast")
-register_fb_check("same", "same")
+# DIS ultrafast works at a quarter of the resolution: its own error widens the forward-backward
+# error, so its weights are twice as wide (scale 1.0 px). Measured (3 seeds, rendered scenes;
+# TartanAir factory, 99 pairs): with scale 0.5 px the drone's omega error was 7 % and
+# TartanAir's mean 18 % larger; a 1.5 px threshold helped the corridor but kept TartanAir's
+# occlusion edges (median over the first 24 pairs 0.14 -> 0.22 deg/frame), so it stays 1.0 px.
+register_fb_check("dis-ultrafast", "dis-ultrafast", scale_px=1.0, threshold_px=1.0)
+register_fb_check("same", "same", scale_px=0.5, threshold_px=1.0)
 register_fb_check("none", None)
 
 
@@ -80,7 +98,7 @@ def backward_field_method(fb_check: str, flow_method: str) -> Optional[str]:
     """The dense flow method that computes the backward field of ``fb_check``, or None."""
     if fb_check not in FB_CHECKS:
         raise ValueError(f"unknown forward-backward check {fb_check!r}; choose from {', '.join(FB_CHECKS)}")
-    method = FB_CHECKS[fb_check]
+    method = FB_CHECKS[fb_check].backward_method
     return flow_method if method == "same" else method
 
 
