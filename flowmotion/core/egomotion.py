@@ -613,7 +613,7 @@ def _mixture_posterior(r, state):
     post = eps * g / (eps * g + (1 - eps) * density)
     total = post.sum()
     if total > 0:
-        state[1] = float(np.clip(total / len(r), 0.05, 0.999))
+        state[1] = min(max(float(total) / len(r), 0.05), 0.999)
         state[0] = max(float(np.sqrt(np.sum(post * r * r) / total)), sigma * 0.5)
     return post
 
