@@ -1,12 +1,16 @@
 """The ``flowmotion`` command: a thin layer over the library API (flowmotion.pipeline.run).
 
-Exit codes (docs/cli.md):
-  0  success
-  1  unexpected failure (a bug: rerun with --verbose for the traceback)
-  2  bad usage or bad option values
-  3  input cannot be read (video, images, camera or ground-truth file)
-  4  output directory exists and is not empty (use --overwrite)
-  130 interrupted (outputs written so far are valid)
+Exit codes (docs/pipeline.md, "When things go wrong"):
+  0   success
+  1   unexpected failure (a bug: rerun with --verbose for the traceback)
+  2   bad usage or bad option values
+  3   input cannot be read or used (video, images, camera, timestamps, ground truth, run files)
+  4   output cannot be written (not empty without --overwrite, not a folder, not writable)
+  5   the input ended early (a cut or corrupt stream): the pairs before are written
+  130 interrupted by SIGINT (Ctrl-C); 143 terminated by SIGTERM (outputs so far are valid)
+
+Expected failures are flowmotion.errors types, each with its exit code; the commands map
+them by type (never by catching ValueError).
 """
 
 from __future__ import annotations
@@ -24,12 +28,14 @@ import typer
 import flowmotion
 from flowmotion.flow import DEFAULT_FLOW, FLOW_METHODS
 
-EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INPUT, EXIT_OUTPUT, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INPUT, EXIT_OUTPUT, EXIT_TRUNCATED, EXIT_INTERRUPTED, EXIT_TERMINATED = \
+    0, 1, 2, 3, 4, 5, 130, 143
 
 app = typer.Typer(
     name="flowmotion",
     help="Camera motion (angular velocity and heading) from optical flow. Exit codes: 0 ok, 1 failure, "
-         "2 bad usage, 3 unreadable input, 4 output not empty, 130 interrupted.",
+         "2 bad usage, 3 unreadable input, 4 output not writable or not empty, 5 input ended early, "
+         "130 interrupted, 143 terminated.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -47,6 +53,25 @@ def _fail(code: int, message: str, verbose: bool = False) -> None:
     raise typer.Exit(code=code)
 
 
+def _exit_for(exc: BaseException, verbose: bool, out_dir=None) -> None:
+    """The one-line message and exit code of an error (flowmotion.errors types by their
+    ``exit_code``; anything else is a bug, exit 1)."""
+    from flowmotion.errors import FlowmotionError, Interrupted, Terminated, TruncatedInputError
+
+    where = f" (outputs so far in {out_dir})" if out_dir is not None else ""
+    if isinstance(exc, Terminated):
+        _fail(EXIT_TERMINATED, f"terminated (SIGTERM){'; outputs so far are in ' + str(out_dir) if out_dir else ''}")
+    if isinstance(exc, (Interrupted, KeyboardInterrupt)):
+        _fail(EXIT_INTERRUPTED, f"interrupted{'; outputs so far are in ' + str(out_dir) if out_dir else ''}")
+    if isinstance(exc, TruncatedInputError):
+        _fail(EXIT_TRUNCATED, f"{exc}{where}", verbose)
+    if isinstance(exc, FlowmotionError):
+        _fail(exc.exit_code, str(exc), verbose)
+    if isinstance(exc, MemoryError):
+        _fail(EXIT_FAILURE, f"out of memory{where}; try --resize or fewer --jobs", verbose)
+    _fail(EXIT_FAILURE, f"{type(exc).__name__}: {exc}{where}; --verbose for details", verbose)
+
+
 def _parse_size(text: Optional[str], name: str) -> Optional[tuple[int, int]]:
     if text is None:
         return None
@@ -54,16 +79,6 @@ def _parse_size(text: Optional[str], name: str) -> Optional[tuple[int, int]]:
     if not m or int(m.group(1)) < 8 or int(m.group(2)) < 8:
         _fail(EXIT_USAGE, f"{name} must look like WIDTHxHEIGHT (e.g. 640x480), got {text!r}")
     return int(m.group(1)), int(m.group(2))
-
-
-def _read_times(path: Path) -> list[float]:
-    times = []
-    for line in path.read_text().splitlines():
-        parts = line.replace(",", " ").split()
-        if not parts or parts[0].startswith("#"):
-            continue
-        times.append(float(parts[-1] if len(parts) > 1 else parts[0]))
-    return times
 
 
 @app.command()
@@ -75,11 +90,11 @@ def run(
     cx: Annotated[Optional[float], typer.Option(help="Principal point x, pixels (default: image centre).")] = None,
     cy: Annotated[Optional[float], typer.Option(help="Principal point y, pixels (default: image centre).")] = None,
     dist: Annotated[Optional[str], typer.Option(help="Distortion k1,k2,p1,p2[,k3...] (OpenCV order), with --fx.")] = None,
-    hfov: Annotated[float, typer.Option(help="Horizontal field of view (deg) assumed when no camera is given.")] = 60.0,
+    hfov: Annotated[float, typer.Option(min=1.0, max=179.0, help="Horizontal field of view (deg) assumed when no camera is given.")] = 60.0,
     rescale_camera: Annotated[bool, typer.Option(help="Scale the intrinsics when their size differs from the input's.")] = False,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output directory (default: <input stem>.flowmotion).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Write into a non-empty output directory.")] = False,
-    fps: Annotated[Optional[float], typer.Option(help="Frame rate (required for image sequences without a camera fps).")] = None,
+    fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, help="Frame rate (required for image sequences without a camera fps).")] = None,
     timestamps: Annotated[Optional[Path], typer.Option(help="File with one time (s) per input frame (last column).")] = None,
     start: Annotated[int, typer.Option(min=0, help="First frame (input numbering).")] = 0,
     end: Annotated[Optional[int], typer.Option(min=1, help="Stop before this frame.")] = None,
@@ -105,54 +120,55 @@ def run(
 ) -> None:
     """Estimate camera omega and heading for every frame pair; write motion.csv, trajectory.tum,
     regions.csv, recording.rrd and summary.json."""
-    from flowmotion.io.camera import CameraError, assumed_camera, camera_from_flags, load_camera
-    from flowmotion.io.video import SourceError, probe_source
-    from flowmotion.pipeline import OutputExistsError, RunOptions
+    from flowmotion.errors import FlowmotionError, OptionsError, SourceError
+    from flowmotion.interrupts import stop_on_signals
+    from flowmotion.io.camera import assumed_camera, camera_from_flags, load_camera
+    from flowmotion.io.video import probe_source, read_timestamps
+    from flowmotion.pipeline import RunOptions, validate_options
     from flowmotion.pipeline import run as run_pipeline
 
-    if flow not in FLOW_METHODS:
-        _fail(EXIT_USAGE, f"unknown --flow {flow!r}; choose from {', '.join(FLOW_METHODS)}")
-    resize_wh = _parse_size(resize, "--resize")
     if speed and plane_distance:
         _fail(EXIT_USAGE, "give --speed or --plane-distance, not both")
+    if camera is not None and fx is not None:
+        _fail(EXIT_USAGE, "give --camera or --fx/--fy/--cx/--cy, not both")
+    resize_wh = _parse_size(resize, "--resize")
+    out_dir = out or Path(f"{Path(str(input).rstrip('/*')).stem or 'input'}.flowmotion")
     try:
+        options = RunOptions(flow=flow, estimator=estimator, regions=regions, max_samples=samples,
+                             threshold_px=threshold_px, prewarp=prewarp, prewarp_min_px=prewarp_min_px,
+                             ambiguity_px=ambiguity_px, fb_check=fb_check, jobs=jobs, start=start, end=end,
+                             stride=stride, resize=resize_wh, fps=fps, speed=speed, plane_distance=plane_distance,
+                             gt=str(gt) if gt else None, recording=not no_recording, overwrite=overwrite,
+                             rescale_camera=rescale_camera)
+        validate_options(options)  # choices and ranges first: nothing is read for a typo
         info = probe_source(input, fps)
         if camera is not None:
-            if fx is not None:
-                _fail(EXIT_USAGE, "give --camera or --fx/--fy/--cx/--cy, not both")
             cam = load_camera(camera)
         elif fx is not None:
-            coeffs = [float(v) for v in dist.split(",")] if dist else None
+            try:
+                coeffs = [float(v) for v in dist.split(",")] if dist else None
+            except ValueError:
+                raise OptionsError(f"--dist must be comma-separated numbers, got {dist!r}") from None
             cam = camera_from_flags(fx, fy, info.width / 2 - 0.5 if cx is None else cx,
                                     info.height / 2 - 0.5 if cy is None else cy, coeffs, info.width, info.height)
         else:
             cam = assumed_camera(info.width, info.height, hfov)
-        times = _read_times(timestamps) if timestamps else None
-        masks = None
+        options.timestamps = read_timestamps(timestamps) if timestamps else None
         if mask:
             import cv2
 
             masks = []
             for m in mask:
-                img = cv2.imread(str(m), cv2.IMREAD_GRAYSCALE)
+                img = cv2.imread(str(m), cv2.IMREAD_GRAYSCALE) if m.is_file() else None
                 if img is None:
-                    raise SourceError(f"cannot read mask {m}")
+                    raise SourceError(f"cannot read mask {m} (an image: non-zero = inside)")
                 size = resize_wh or (info.width, info.height)
                 if (img.shape[1], img.shape[0]) != size:
                     img = cv2.resize(img, size, interpolation=cv2.INTER_NEAREST)
                 masks.append(img > 0)
-        if gt is not None and not gt.is_file():
-            raise SourceError(f"ground truth not found: {gt}")
-    except (SourceError, CameraError) as exc:
-        _fail(EXIT_INPUT, str(exc), verbose)
-    except ValueError as exc:
-        _fail(EXIT_USAGE, str(exc), verbose)
-    out_dir = out or Path(f"{Path(str(input).rstrip('/*')).stem or 'input'}.flowmotion")
-    options = RunOptions(flow=flow, estimator=estimator, regions=regions, masks=masks, max_samples=samples, threshold_px=threshold_px,
-                         prewarp=prewarp, prewarp_min_px=prewarp_min_px, ambiguity_px=ambiguity_px, fb_check=fb_check,
-                         jobs=jobs, start=start, end=end, stride=stride, resize=resize_wh, fps=fps, timestamps=times,
-                         speed=speed, plane_distance=plane_distance, gt=str(gt) if gt else None,
-                         recording=not no_recording, overwrite=overwrite, rescale_camera=rescale_camera)
+            options.masks = masks
+    except (FlowmotionError, KeyboardInterrupt) as exc:
+        _exit_for(exc, verbose)
     if cam.assumed:
         _err(f"WARNING: no camera given; assuming a {hfov:g} deg horizontal field of view "
              f"(f = {cam.focal_px:.1f} px). Pass --camera or --fx for meaningful angles.")
@@ -176,21 +192,16 @@ def run(
             elapsed = _time.perf_counter() - t_begin
             progress_cm.update(task, completed=done, total=total, fps=done / elapsed if elapsed > 0 else 0.0)
     try:
-        if progress_cm:
-            with progress_cm:
-                result = run_pipeline(input, out_dir, cam, options, progress=progress_cb, notice=notices)
-        else:
-            result = run_pipeline(input, out_dir, cam, options, notice=notices)
-    except KeyboardInterrupt:
-        _fail(EXIT_INTERRUPTED, f"interrupted; outputs so far are in {out_dir}")
-    except OutputExistsError as exc:
-        _fail(EXIT_OUTPUT, str(exc), verbose)
-    except (SourceError, CameraError) as exc:
-        _fail(EXIT_INPUT, str(exc), verbose)
-    except ValueError as exc:
-        _fail(EXIT_USAGE, str(exc), verbose)
-    except Exception as exc:  # noqa: BLE001
-        _fail(EXIT_FAILURE, f"{type(exc).__name__}: {exc} (outputs so far in {out_dir}; --verbose for details)", verbose)
+        with stop_on_signals():
+            if progress_cm:
+                with progress_cm:
+                    result = run_pipeline(input, out_dir, cam, options, progress=progress_cb, notice=notices)
+            else:
+                result = run_pipeline(input, out_dir, cam, options, notice=notices)
+    except BaseException as exc:  # noqa: BLE001 - every ending gets its line and exit code
+        if isinstance(exc, (SystemExit, typer.Exit)):
+            raise
+        _exit_for(exc, verbose, out_dir if out_dir.is_dir() else None)
     s = result.summary
     if not quiet:
         counts = ", ".join(f"{k} {v}" for k, v in sorted(s["counts"].items()))
@@ -223,20 +234,24 @@ def batch(
     except ImportError:
         _fail(EXIT_USAGE, "batch needs Dask: pip install 'flowmotion[batch]'")
     from flowmotion.batch import collect_inputs, run_batch
-    from flowmotion.io.camera import CameraError
-    from flowmotion.io.video import SourceError
+    from flowmotion.errors import FlowmotionError
+    from flowmotion.interrupts import stop_on_signals
     from flowmotion.parallel import default_jobs
-    from flowmotion.pipeline import RunOptions
+    from flowmotion.pipeline import RunOptions, validate_options
 
-    if flow not in FLOW_METHODS:
-        _fail(EXIT_USAGE, f"unknown --flow {flow!r}; choose from {', '.join(FLOW_METHODS)}")
+    options = RunOptions(flow=flow, regions=regions, prewarp=prewarp, recording=not no_recording)
     try:
+        validate_options(options)
         items = collect_inputs(inputs, str(camera) if camera else None)
-    except (SourceError, CameraError) as exc:
-        _fail(EXIT_INPUT, str(exc), verbose)
+        if out.exists() and not out.is_dir():
+            _fail(EXIT_OUTPUT, f"output path {out} exists and is not a directory")
+        out.mkdir(parents=True, exist_ok=True)
+    except (FlowmotionError, KeyboardInterrupt) as exc:
+        _exit_for(exc, verbose)
+    except OSError as exc:
+        _fail(EXIT_OUTPUT, f"cannot write to {out}: {exc.strerror or exc}")
     if not items:
         _fail(EXIT_USAGE, "no inputs")
-    options = RunOptions(flow=flow, regions=regions, prewarp=prewarp, recording=not no_recording)
     cluster = None
     try:
         if scheduler:
@@ -262,10 +277,15 @@ def batch(
              f"{rate:.1f} pairs/s, now {c.get('current', '')}")
 
     try:
-        res = run_batch(items, out, client, options, chunk_pairs=chunk_pairs, overwrite=overwrite, hfov=hfov,
-                        progress=progress, notice=None if quiet else (lambda m: _err(f"note: {m}")))
-    except KeyboardInterrupt:
-        _fail(EXIT_INTERRUPTED, f"interrupted; finished runs and batch_summary.json are in {out}")
+        with stop_on_signals():
+            res = run_batch(items, out, client, options, chunk_pairs=chunk_pairs, overwrite=overwrite, hfov=hfov,
+                            progress=progress, notice=None if quiet else (lambda m: _err(f"note: {m}")))
+    except KeyboardInterrupt as exc:
+        code = getattr(exc, "exit_code", EXIT_INTERRUPTED)
+        _fail(code, f"{'terminated' if code == EXIT_TERMINATED else 'interrupted'}; finished runs and "
+                    f"batch_summary.json are in {out}")
+    except FlowmotionError as exc:
+        _exit_for(exc, verbose)
     finally:
         client.close()
         if cluster is not None:
@@ -279,6 +299,8 @@ def batch(
         typer.echo(f"-> {res.files['json']}")
     if any(r["status"] == "failed" for r in res.rows):
         raise typer.Exit(code=EXIT_FAILURE)
+    if any(r["status"] == "truncated" for r in res.rows):
+        raise typer.Exit(code=EXIT_TRUNCATED)
 
 
 @app.command()
@@ -300,12 +322,27 @@ def synth(
         _fail(EXIT_USAGE, f"unknown scene {scene!r}; choose from {', '.join(SCENES)}")
     if codec not in ("ffv1", "vp9", "mjpg"):
         _fail(EXIT_USAGE, "codec must be ffv1, vp9 or mjpg")
+    if out.exists() and not out.is_dir():
+        _fail(EXIT_OUTPUT, f"output path {out} exists and is not a directory")
     if out.exists() and any(out.iterdir()) and not overwrite:
         _fail(EXIT_OUTPUT, f"output directory {out} is not empty (use --overwrite)")
     w, h = _parse_size(size, "--size")
-    clip = render_scene(scene, n_frames=frames, width=w, height=h, fps=fps, hfov_deg=hfov)
+    if w < 32 or h < 32 or w > 8192 or h > 8192:
+        _fail(EXIT_USAGE, f"--size must be between 32x32 and 8192x8192, got {size}")
     try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".flowmotion-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        _fail(EXIT_OUTPUT, f"cannot write to {out}: {exc.strerror or exc}")
+    try:
+        clip = render_scene(scene, n_frames=frames, width=w, height=h, fps=fps, hfov_deg=hfov)
         paths = write_scene(clip, out, codec=codec)
+    except KeyboardInterrupt:
+        _fail(EXIT_INTERRUPTED, "interrupted")
+    except OSError as exc:
+        _fail(EXIT_OUTPUT, f"cannot write to {out}: {exc.strerror or exc}")
     except RuntimeError as exc:
         _fail(EXIT_FAILURE, str(exc))
     if not quiet:
@@ -319,12 +356,13 @@ def info(
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
 ) -> None:
     """What flowmotion sees in a video: size, frame rate, frames, codec."""
-    from flowmotion.io.video import SourceError, probe_source
+    from flowmotion.errors import FlowmotionError
+    from flowmotion.io.video import probe_source
 
     try:
         meta = probe_source(input, fps)
-    except SourceError as exc:
-        _fail(EXIT_INPUT, str(exc))
+    except FlowmotionError as exc:
+        _exit_for(exc, False)
     data = meta.to_dict()
     if as_json:
         typer.echo(json.dumps(data))
@@ -347,8 +385,9 @@ def eval_(
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
     """Compare a run with ground truth and/or a gyroscope: eval.json, eval.md and plots in RUN_DIR."""
+    from flowmotion.errors import FlowmotionError
     from flowmotion.evaluate import evaluate_run
-    from flowmotion.io.groundtruth import GT_FORMATS, GroundTruthError
+    from flowmotion.io.groundtruth import GT_FORMATS
 
     if gt_format not in GT_FORMATS:
         _fail(EXIT_USAGE, f"--gt-format must be one of {', '.join(GT_FORMATS)}")
@@ -363,10 +402,8 @@ def eval_(
     try:
         res = evaluate_run(run_dir, gt=str(gt) if gt else None, gt_format=gt_format, gyro=str(gyro) if gyro else None,
                            gyro_axes=gyro_axes, gyro_offset=offset, match=match, tolerance=tolerance)
-    except GroundTruthError as exc:
-        _fail(EXIT_INPUT, str(exc), verbose)
-    except ValueError as exc:
-        _fail(EXIT_USAGE, str(exc), verbose)
+    except (FlowmotionError, KeyboardInterrupt) as exc:
+        _exit_for(exc, verbose)
     if not quiet:
         for ref in ("ground_truth", "gyroscope"):
             if ref in res and "omega_error_deg_per_frame" in res[ref]:

@@ -19,6 +19,7 @@ _LAZY = {
     "RunOptions": ".pipeline", "RunResult": ".pipeline", "run": ".pipeline", "measure_video": ".pipeline",
     "measure_pair": ".measure", "MeasureSettings": ".measure", "PairMeasurement": ".measure",
     "Tracker": ".track", "TrackedPair": ".track",
+    "FlowmotionError": ".errors", "OptionsError": ".errors", "InputError": ".errors", "OutputError": ".errors",
 }
 _CORE = (
     "DEFAULT_FOCAL_PX", "Egomotion", "EstimatorConfig", "FlowDecomposition", "PlanarFit", "PlanarFits", "PlanarFlow",

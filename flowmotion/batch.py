@@ -28,7 +28,9 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 
 from .io.camera import Camera, assumed_camera, load_camera
-from .io.video import IMAGE_SUFFIXES, Frame, SourceError, open_source, probe_source
+from .errors import FlowmotionError, Interrupted, TruncatedInputError
+from .interrupts import raise_if_stopped
+from .io.video import IMAGE_SUFFIXES, Frame, SourceError, open_source, probe_source, read_timestamps
 from .io.writers import write_json_atomic
 from .measure import MeasureSettings, PairMeasurement, measure_pair
 
@@ -71,6 +73,7 @@ class ChunkResult:
     first: Optional[Frame]  # the input's first frame (chunk 0 only)
     measurements: list = field(default_factory=list)
     decode_s: float = 0.0
+    truncated: Optional[str] = None  # the input ended inside this chunk: the message (pairs before are here)
 
 
 def _is_image(path: str) -> bool:
@@ -171,16 +174,6 @@ def _beside(folders, filename: str) -> Optional[str]:
     return None
 
 
-def _read_times(path) -> list[float]:
-    times = []
-    for line in Path(path).read_text().splitlines():
-        parts = line.replace(",", " ").split()
-        if not parts or parts[0].startswith("#"):
-            continue
-        times.append(float(parts[-1] if len(parts) > 1 else parts[0]))
-    return times
-
-
 def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, first_pair: int,
                   end_pair: int) -> ChunkResult:
     """Measure pairs ``[first_pair, end_pair)`` of an input (a worker's task).
@@ -203,7 +196,11 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
         frames = iter(frames)
         while True:
             t1 = time.perf_counter()
-            frame = next(frames, None)
+            try:
+                frame = next(frames, None)
+            except TruncatedInputError as exc:
+                out.truncated = str(exc)
+                break
             decode = time.perf_counter() - t1
             if frame is None:
                 break
@@ -215,9 +212,9 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
                 m.timings["decode"] = decode  # reading the pair's second frame, on the worker
                 out.measurements.append(m)
             prev = frame
-        if len(out.measurements) != end_pair - first_pair:
-            raise SourceError(f"{input_path}: pairs {first_pair}-{end_pair} expected, "
-                              f"{len(out.measurements)} read (a short or unreadable stream)")
+        if len(out.measurements) != end_pair - first_pair and out.truncated is None:
+            out.truncated = (f"{input_path}: pairs {first_pair}-{end_pair} expected, "
+                             f"{len(out.measurements)} read (a short or unreadable stream)")
         out.decode_s = time.perf_counter() - t0
         return out
 
@@ -376,15 +373,16 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
             cam = load_camera(item.camera) if item.camera else None
             opts = replace(options, fps=item.fps or options.fps, speed=item.speed or options.speed,
                            gt=item.gt or options.gt,
-                           timestamps=_read_times(item.timestamps) if item.timestamps else options.timestamps,
+                           timestamps=read_timestamps(item.timestamps) if item.timestamps else options.timestamps,
                            overwrite=True)
             if cam is None:
                 info = probe_source(item.input, opts.fps)
                 cam = assumed_camera(info.width, info.height, hfov)
             messages: list = []
             plan = plan_run(item.input, cam, opts, messages.append)
-        except (OSError, ValueError) as exc:  # SourceError, CameraError, bad options
-            row.update(status="failed", message=f"{type(exc).__name__}: {exc}")
+        except Exception as exc:  # noqa: BLE001 - reported; the rest of the batch goes on
+            row.update(status="failed",
+                       message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}")
             state["failed"] += 1
             plans.append(None)
             say(f"{item.name}: {exc}")
@@ -418,6 +416,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     win = _Window(client, tasks, window)
     try:
         for i, item in enumerate(items):
+            raise_if_stopped()
             if plans[i] is None:
                 continue
             plan, opts, messages, n_pairs = plans[i]
@@ -429,6 +428,8 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                     if chunk.first is not None:
                         yield chunk.first
                     yield from chunk.measurements
+                    if chunk.truncated:
+                        raise TruncatedInputError(chunk.truncated)
 
             def pair_progress(done, total):
                 if done:
@@ -440,12 +441,17 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
             try:
                 result = write_run(plan, item.input, out_dir / item.name, opts, stream,
                                    jobs=sum(client.nthreads().values()), notices=messages, progress=pair_progress)
-            except KeyboardInterrupt:
-                row["status"] = "interrupted"
+            except KeyboardInterrupt as exc:
+                row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
                 raise
             except Exception as exc:  # noqa: BLE001 - this input failed; the batch goes on
                 win.drop(i)
-                row.update(status="failed", message=f"{type(exc).__name__}: {exc}")
+                truncated = isinstance(exc, TruncatedInputError)
+                summary_path = out_dir / item.name / "summary.json"
+                done = json.loads(summary_path.read_text()) if truncated and summary_path.is_file() else {}
+                row.update(status="truncated" if truncated else "failed",
+                           message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}",
+                           pairs=done.get("frames_processed", 0), counts=done.get("counts", {}))
                 state["failed"] += 1
                 say(f"{item.name}: {exc}")
                 save()

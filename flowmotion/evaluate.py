@@ -23,7 +23,8 @@ from .core.evaluation import (
 from .core.egomotion import OMEGA_STATUSES
 from .core.lie import log_so3
 from .core.trajectory import rotation_from_quaternion
-from .io.groundtruth import GroundTruthError, read_ground_truth, read_gyro
+from .errors import GroundTruthError, OptionsError, RunFileError
+from .io.groundtruth import read_ground_truth, read_gyro
 from .io.writers import read_tum, write_json_atomic
 
 __all__ = ["evaluate_run", "parse_axes"]
@@ -33,16 +34,16 @@ def parse_axes(text: str) -> np.ndarray:
     """``"x,-y,z"``-style mapping: camera axis i is the given signed gyro axis (a rotation)."""
     parts = [p.strip().lower() for p in text.split(",")]
     if len(parts) != 3:
-        raise ValueError(f"axis mapping needs three entries like 'x,-y,z', got {text!r}")
+        raise OptionsError(f"axis mapping needs three entries like 'x,-y,z', got {text!r}")
     M = np.zeros((3, 3))
     for row, p in enumerate(parts):
         sign = -1.0 if p.startswith("-") else 1.0
         axis = p.lstrip("+-")
         if axis not in ("x", "y", "z"):
-            raise ValueError(f"axis mapping entries are x, y, z with an optional sign, got {p!r}")
+            raise OptionsError(f"axis mapping entries are x, y, z with an optional sign, got {p!r}")
         M[row, "xyz".index(axis)] = sign
     if abs(abs(np.linalg.det(M)) - 1) > 1e-9 or np.linalg.det(M) < 0:
-        raise ValueError(f"axis mapping {text!r} is not a rotation (a permutation with det +1)")
+        raise OptionsError(f"axis mapping {text!r} is not a rotation (a permutation with det +1)")
     return M
 
 
@@ -54,17 +55,54 @@ def _format_axes(M: np.ndarray) -> str:
     return ",".join(out)
 
 
+MOTION_REQUIRED = ("frame", "t", "dt", "wx", "wy", "wz", "vx", "vy", "vz", "status")
+
+
 def _read_motion(run_dir: Path) -> dict:
+    """motion.csv's columns for the evaluation; :class:`RunFileError` naming the line for
+    anything that is not what ``flowmotion run`` writes (a cut last line, a missing column)."""
     path = run_dir / "motion.csv"
+    if not run_dir.is_dir():
+        raise RunFileError(f"{run_dir} is not a directory (give a flowmotion run directory)")
     if not path.is_file():
-        raise GroundTruthError(f"{run_dir} has no motion.csv (is it a flowmotion run directory?)")
-    rows = list(csv.DictReader(open(path)))
-    if not rows:
-        raise GroundTruthError(f"{path} has no rows")
-    get = lambda cols: np.array([[float(r[c]) for c in cols] for r in rows])  # noqa: E731
-    return {"frame": np.array([int(r["frame"]) for r in rows]), "t": get(["t"])[:, 0], "dt": get(["dt"])[:, 0],
-            "omega": get(["wx", "wy", "wz"]), "v": get(["vx", "vy", "vz"]),
-            "status": np.array([r["status"] for r in rows])}
+        raise RunFileError(f"{run_dir} has no motion.csv (is it a flowmotion run directory?)")
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.reader(fh)
+            header = next(reader, None)
+            body = list(reader)
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise RunFileError(f"{path}: not a motion.csv ({exc})") from None
+    except OSError as exc:
+        raise RunFileError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if not header:
+        raise RunFileError(f"{path} is empty")
+    missing = [c for c in MOTION_REQUIRED if c not in header]
+    if missing:
+        raise RunFileError(f"{path}: no column {', '.join(missing)} (is it flowmotion's motion.csv?)")
+    col = {c: header.index(c) for c in MOTION_REQUIRED}
+    frames, numbers, statuses = [], [], []
+    for number, row in enumerate(body, 2):
+        if not row:
+            continue
+        if len(row) != len(header):
+            raise RunFileError(f"{path}, line {number}: {len(row)} fields, the header has {len(header)} "
+                               f"(a cut or edited line)")
+        try:
+            frame = int(row[col["frame"]])
+            values = [float(row[col[c]]) for c in MOTION_REQUIRED[1:-1]]
+        except ValueError:
+            raise RunFileError(f"{path}, line {number}: not a number where one is expected") from None
+        if not (np.isfinite(values[0]) and np.isfinite(values[1]) and values[1] > 0):
+            raise RunFileError(f"{path}, line {number}: t must be finite and dt positive")
+        frames.append(frame)
+        numbers.append(values)
+        statuses.append(row[col["status"]])
+    if not frames:
+        raise RunFileError(f"{path} has no rows")
+    data = np.array(numbers)
+    return {"frame": np.array(frames), "t": data[:, 0], "dt": data[:, 1], "omega": data[:, 2:5],
+            "v": data[:, 5:8], "status": np.array(statuses)}
 
 
 def _match(gt_times, gt_len, run_frames, run_times, match, tolerance):
@@ -131,6 +169,13 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
             nd = np.linalg.norm(d)
             if nd > 1e-12:
                 v_gt[k] = d / nd
+        if not np.any(np.all(np.isfinite(omega_gt), axis=1)):
+            raise GroundTruthError(f"{gt}: no frame pair of the run matches the ground truth "
+                                   f"({how} matching{f', tolerance {tolerance:g} s' if how == 'timestamp' else ''}; "
+                                   f"run t {t.min():.3f}-{(t + dt).max():.3f} s, frames {frames.min()}-{frames.max() + 1}; "
+                                   f"ground truth {len(gt_traj)} poses"
+                                   + (f", t {gt_traj.times.min():.3f}-{gt_traj.times.max():.3f} s)"
+                                      if gt_traj.times is not None else ")"))
         references["ground truth"] = (omega_gt, v_gt)
         result["ground_truth"] = {"path": str(gt), "format": gt_format, "match": how, "matched": int((idx0 >= 0).sum())}
     if gyro:
@@ -148,7 +193,10 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         references["gyroscope"] = (rot / dt[:, None], None)
         result["gyroscope"] = info
     if not references:
-        raise GroundTruthError("nothing to compare with: give --gt and/or --gyro")
+        raise OptionsError("nothing to compare with: give --gt and/or --gyro")
+    if no_answer.all():
+        raise RunFileError(f"{run_dir / 'motion.csv'}: no pair has an estimate of omega (statuses: "
+                           + ", ".join(f"{k} {v}" for k, v in result["counts"].items()) + "); nothing to evaluate")
 
     per_pair = {}
     for name, (w_ref, v_ref) in references.items():
@@ -182,10 +230,36 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
             result["_aligned"] = (ate.get("aligned"), gt_traj.t[idx[ok]], est[ok, 0])
     aligned = result.pop("_aligned", None)
     write_json_atomic(run_dir / "eval.json", result)
-    (run_dir / "eval.md").write_text(_markdown(result))
+    _write_text_atomic(run_dir / "eval.md", _markdown(result))
     if plots:
         _plots(run_dir, t, omega, per_pair, status, aligned)
     return result
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    import os
+
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        if tmp.is_symlink() or tmp.exists():
+            tmp.unlink()
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except OSError as exc:
+        from .errors import OutputError
+
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def _savefig(fig, path: Path) -> None:
+    """Save a plot beside its temporary name and rename it over ``path`` (never through a link)."""
+    import os
+
+    tmp = path.with_name(path.stem + ".tmp.png")
+    if tmp.is_symlink() or tmp.exists():
+        tmp.unlink()
+    fig.savefig(tmp, dpi=80)
+    os.replace(tmp, path)
 
 
 def _markdown(res: dict) -> str:
@@ -243,7 +317,7 @@ def _plots(run_dir, t, omega, per_pair, status, aligned):
     axes[0].legend(fontsize=8)
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
-    fig.savefig(run_dir / "eval_omega.png", dpi=80)
+    _savefig(fig, run_dir / "eval_omega.png")
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for name, (_, err) in per_pair.items():
@@ -254,7 +328,7 @@ def _plots(run_dir, t, omega, per_pair, status, aligned):
     ax.set_ylabel("frame pairs")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(run_dir / "eval_errors.png", dpi=80)
+    _savefig(fig, run_dir / "eval_errors.png")
     plt.close(fig)
     fig, axes = plt.subplots(1, 2, figsize=(9, 4))
     if aligned is not None and aligned[0] is not None:
@@ -267,5 +341,5 @@ def _plots(run_dir, t, omega, per_pair, status, aligned):
             ax.grid(alpha=0.3)
         axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(run_dir / "eval_trajectory.png", dpi=80)
+    _savefig(fig, run_dir / "eval_trajectory.png")
     plt.close(fig)

@@ -13,8 +13,9 @@ sent to a worker once per pair (about 0.3 MB for 640x480 gray). ``"thread"`` nee
 and suits work that releases the GIL. In every worker each OpenCV call runs single-threaded
 (``cv2.setNumThreads(1)``) and BLAS is limited to one thread (threadpoolctl), so ``jobs``
 workers use ``jobs`` cores, not ``jobs`` times more threads than there are cores. Workers
-ignore SIGINT: an interruption is the caller's to handle (it stops taking results and shuts
-the pool down; running tasks finish).
+ignore SIGINT and SIGTERM: an interruption is the caller's to handle (it stops taking results
+and shuts the pool down; running tasks finish). A worker whose parent has gone (killed) exits
+on its own: it polls the parent's process id.
 """
 
 from __future__ import annotations
@@ -56,10 +57,28 @@ def _ready() -> bool:
     return True
 
 
+def _exit_with_parent() -> None:
+    """A daemon thread that ends this worker when its parent process is gone."""
+    import threading
+    import time
+
+    parent = os.getppid()
+
+    def watch():
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(0)
+
+    threading.Thread(target=watch, name="flowmotion-parent-watch", daemon=True).start()
+
+
 def _worker_init(initializer, initargs) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _exit_with_parent()
     try:
         from threadpoolctl import threadpool_limits
 
@@ -131,7 +150,8 @@ def ordered_map(fn: Callable, items: Iterable, jobs: int = 1, window: Optional[i
 
     Yields
     ------
-    The results, in the order of ``items``. When the consumer stops early (an exception,
+    The results, in the order of ``items``. An exception raised by ``items`` itself (a
+    truncated input) is raised after the results of every item before it. When the consumer stops early (an exception,
     an interruption, ``close()``), tasks not yet started are cancelled and running ones
     finish before the generator returns.
     """
@@ -158,6 +178,7 @@ def ordered_map(fn: Callable, items: Iterable, jobs: int = 1, window: Optional[i
     inflight: deque[Future] = deque()
     source = iter(items)
     exhausted = False
+    source_error: Optional[Exception] = None
     try:
         while True:
             while not exhausted and len(inflight) < window:
@@ -166,8 +187,13 @@ def ordered_map(fn: Callable, items: Iterable, jobs: int = 1, window: Optional[i
                 except StopIteration:
                     exhausted = True
                     break
+                except Exception as exc:  # noqa: BLE001 - raised after the items before it
+                    exhausted, source_error = True, exc
+                    break
                 inflight.append(pool.submit(fn, *item))
             if not inflight:
+                if source_error is not None:
+                    raise source_error
                 return
             yield inflight.popleft().result()
     finally:

@@ -15,7 +15,10 @@ short composition of three stages:
 
 from __future__ import annotations
 
+import math
+import os
 import platform
+import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,27 +29,34 @@ import numpy as np
 from . import __version__
 from .core.lie import log_so3
 from .core.trajectory import rotation_from_quaternion
-from .flow import DEFAULT_FLOW
-from .io.camera import Camera, CameraError
-from .io.video import Frame, SourceError, open_source
+from .errors import (CameraError, FlowmotionError, Interrupted, OptionsError, OutputError, OutputExistsError,
+                     SourceError, TruncatedInputError)
+from .flow import DEFAULT_FLOW, FLOW_METHODS
+from .interrupts import raise_if_stopped
+from .io.camera import Camera
+from .io.video import MIN_SIZE_PX, Frame, open_source
 from .io.writers import read_tum, write_json_atomic
 from .measure import (ESTIMATORS, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
                       rotation_prewarp, use_settings)
 from .parallel import default_jobs, ordered_map, single_threaded_numerics
 from .regions import grid_regions, regions_from_masks
-from .samples import DEFAULT_FB_CHECK
+from .samples import DEFAULT_FB_CHECK, FB_CHECKS
 from .sinks import SINKS, SinkContext
 from .track import ScalePolicy, Tracker
 
-__all__ = ["RunOptions", "RunResult", "OutputExistsError", "run", "plan_run", "write_run", "measure_video",
+__all__ = ["RunOptions", "RunResult", "OutputExistsError", "OWN_OUTPUTS", "validate_options", "run", "plan_run", "write_run", "measure_video",
            "ground_truth_rates", "rotation_prewarp", "ESTIMATORS"]
 
 JPEG_QUALITY = 80
 MAX_RECORDED_IMAGES = 300  # inputs with more frames log every n-th image (unless image_every is given)
 
 
-class OutputExistsError(RuntimeError):
-    """The output directory exists and is not empty."""
+PREWARP_MODES = ("auto", "pilot", "off")
+MAX_FPS = 100_000.0
+# flowmotion's own files in a run directory: what --overwrite replaces (nothing else is touched)
+OWN_OUTPUTS = ("motion.csv", "trajectory.tum", "regions.csv", "recording.rrd", "summary.json", "eval.json",
+               "eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png")
+PREVIOUS_DIR = ".flowmotion-previous"  # the outputs --overwrite replaces, kept until the new run's first pair
 
 
 @dataclass
@@ -106,13 +116,140 @@ def ground_truth_rates(path, frames: list[int], times: list[float]) -> dict:
     return out
 
 
-def _prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
-    if out_dir.exists():
-        if not out_dir.is_dir():
-            raise OutputExistsError(f"output path {out_dir} exists and is not a directory")
-        if any(out_dir.iterdir()) and not overwrite:
-            raise OutputExistsError(f"output directory {out_dir} is not empty (use --overwrite)")
-    out_dir.mkdir(parents=True, exist_ok=True)
+def _own_outputs(out_dir: Path, extra: tuple = ()) -> list[Path]:
+    names = set(OWN_OUTPUTS) | set(extra)
+    return [p for p in out_dir.iterdir()
+            if p.name in names or (p.name.endswith(".tmp") and p.name[:-4] in names)
+            or (p.name.endswith(".tmp.png") and p.name[:-8] + ".png" in names)]
+
+
+class _OutputDir:
+    """The run directory, prepared so that a run never loses the previous results.
+
+    Without ``overwrite`` the directory must be empty (or new). With it, flowmotion's own
+    outputs there (:data:`OWN_OUTPUTS`; links are moved as links, their targets never
+    touched) are moved into ``.flowmotion-previous/`` and the new run writes fresh files
+    beside the user's other files. Once the new run has written its first pair the old
+    outputs are deleted; a run that ends before its first pair (bad input found late, an
+    interruption, a crash) puts them back.
+    """
+
+    def __init__(self, out_dir: Path, overwrite: bool, extra_names: tuple = ()):
+        self.path = Path(out_dir)
+        self.extra = tuple(extra_names)
+        self.previous: Optional[Path] = None
+        try:
+            if self.path.is_symlink() and not self.path.exists():
+                raise OutputError(f"output path {self.path} is a broken link")
+            if self.path.exists() and not self.path.is_dir():
+                raise OutputExistsError(f"output path {self.path} exists and is not a directory")
+            if self.path.exists() and any(self.path.iterdir()) and not overwrite:
+                raise OutputExistsError(f"output directory {self.path} is not empty (use --overwrite)")
+            self.path.mkdir(parents=True, exist_ok=True)
+            if not os.access(self.path, os.W_OK | os.X_OK):
+                raise OutputError(f"output directory {self.path} is not writable")
+            stash = self.path / PREVIOUS_DIR
+            own = _own_outputs(self.path, self.extra)
+            if stash.is_dir() and not stash.is_symlink():
+                # An earlier --overwrite run stopped before its first pair without restoring
+                # (killed): the stash holds the last good results, the folder that run's empty files.
+                for p in own:
+                    p.unlink()
+                self.previous = stash
+            elif own:
+                if stash.is_symlink() or stash.exists():
+                    stash.unlink()
+                stash.mkdir()
+                for p in own:
+                    os.rename(p, stash / p.name)
+                self.previous = stash
+        except FileExistsError as exc:
+            raise OutputError(f"cannot prepare {self.path}: {exc.filename} exists") from None
+        except OSError as exc:
+            if isinstance(exc, OutputError):
+                raise
+            raise OutputError(f"cannot write to {self.path}: {exc.strerror or exc}") from None
+
+    def commit(self) -> None:
+        """The new run has a pair: the previous outputs go."""
+        if self.previous is not None:
+            shutil.rmtree(self.previous, ignore_errors=True)
+            self.previous = None
+
+    def restore(self) -> bool:
+        """The new run has nothing: remove its files and put the previous outputs back."""
+        if self.previous is None:
+            return False
+        for p in _own_outputs(self.path, self.extra):
+            p.unlink()
+        for p in self.previous.iterdir():
+            os.replace(p, self.path / p.name)
+        self.previous.rmdir()
+        self.previous = None
+        return True
+
+
+def _prepare_out_dir(out_dir: Path, overwrite: bool) -> _OutputDir:
+    return _OutputDir(out_dir, overwrite)
+
+
+def validate_options(opts: "RunOptions") -> None:
+    """Every setting in range and of the right kind, before anything is read or written.
+
+    Raises :class:`~flowmotion.errors.OptionsError` naming the setting.
+    """
+    def positive(name, value, upper=math.inf, allow_none=True, integer=False, lower_open=True):
+        if value is None and allow_none:
+            return
+        ok = not isinstance(value, bool) and isinstance(value, (int, float, np.integer, np.floating))
+        if ok:
+            v = float(value)
+            ok = math.isfinite(v) and (v > 0 if lower_open else v >= 0) and v <= upper
+            ok = ok and (not integer or v == int(v))
+        if not ok:
+            kind = "a whole number" if integer else "a number"
+            raise OptionsError(f"{name} must be {kind} in {'(' if lower_open else '['}0, {upper:g}], got {value!r}")
+
+    if opts.flow not in FLOW_METHODS:
+        raise OptionsError(f"unknown flow method {opts.flow!r}; choose from {', '.join(FLOW_METHODS)}")
+    if opts.estimator not in ESTIMATORS:
+        raise OptionsError(f"unknown estimator {opts.estimator!r}; choose from {', '.join(ESTIMATORS)}")
+    if opts.fb_check not in FB_CHECKS:
+        raise OptionsError(f"unknown forward-backward check {opts.fb_check!r}; choose from {', '.join(FB_CHECKS)}")
+    if opts.prewarp not in PREWARP_MODES:
+        raise OptionsError(f"prewarp must be one of {', '.join(PREWARP_MODES)}, got {opts.prewarp!r}")
+    if not isinstance(opts.regions, str):
+        raise OptionsError(f"regions must be 'COLSxROWS' or 'none', got {opts.regions!r}")
+    positive("max_samples", opts.max_samples, 10_000_000, allow_none=False, integer=True)
+    if opts.max_samples < 16:
+        raise OptionsError(f"max_samples must be at least 16, got {opts.max_samples}")
+    for name in ("threshold_px", "flow_precision_px"):
+        positive(name, getattr(opts, name), 1000.0, allow_none=False)
+    positive("ambiguity_px", opts.ambiguity_px, 1e12, allow_none=False)  # large: never 'ambiguous'
+    positive("fb_threshold_px", opts.fb_threshold_px, 1000.0)
+    positive("prewarp_min_px", opts.prewarp_min_px, 100_000.0, allow_none=False, lower_open=False)
+    positive("start", opts.start, 10**12, allow_none=False, integer=True, lower_open=False)
+    positive("end", opts.end, 10**12, integer=True)
+    if opts.end is not None and opts.end <= opts.start:
+        raise OptionsError(f"end ({opts.end}) must be after start ({opts.start})")
+    positive("stride", opts.stride, 10**6, allow_none=False, integer=True)
+    positive("fps", opts.fps, MAX_FPS)
+    positive("speed", opts.speed, 1e6)
+    positive("plane_distance", opts.plane_distance, 1e9)
+    positive("jobs", opts.jobs, 4096, integer=True)
+    positive("image_every", opts.image_every, 10**9, integer=True)
+    if opts.resize is not None:
+        try:
+            w, h = (int(v) for v in opts.resize)
+            ok = (w, h) == tuple(opts.resize) and MIN_SIZE_PX <= w <= 100_000 and MIN_SIZE_PX <= h <= 100_000
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise OptionsError(f"resize must be (width, height), whole pixels from {MIN_SIZE_PX} to 100000, "
+                               f"got {opts.resize!r}")
+    unknown = [n for n in opts.extra_sinks if n not in SINKS]
+    if unknown:
+        raise OptionsError(f"unknown sink {unknown[0]!r}; registered: {', '.join(SINKS)}")
 
 
 @dataclass
@@ -131,17 +268,27 @@ class _Plan:
 
 def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str], None] = lambda msg: None) -> "_Plan":
     """Check everything that can be checked before an output is touched; the run's source,
-    the camera of the processed frames and the measurement settings."""
+    the camera of the processed frames and the measurement settings.
+
+    Raises :class:`~flowmotion.errors.FlowmotionError` subclasses (options, source, camera,
+    timestamps, ground truth), before any output file exists.
+    """
+    validate_options(opts)
+    if not isinstance(camera, Camera):
+        raise CameraError(f"camera must be a flowmotion Camera (see flowmotion.io.camera.load_camera), got {type(camera).__name__}")
     info, frames = open_source(input_path, fps=opts.fps or camera.fps, start=opts.start, end=opts.end,
                                stride=opts.stride, resize=opts.resize, timestamps=opts.timestamps)
-    source_size = (info.width, info.height)
-    if opts.resize is None and (camera.width, camera.height) != source_size:
+    source_size = tuple(info.source_size or (info.width, info.height))
+    if (camera.width, camera.height) != source_size:
         if not opts.rescale_camera:
             raise CameraError(f"camera is {camera.width}x{camera.height} but the input is "
                               f"{source_size[0]}x{source_size[1]} (pass --rescale-camera to scale the intrinsics)")
-        warn(f"camera intrinsics rescaled from {camera.width}x{camera.height} to {source_size[0]}x{source_size[1]}")
+        aspect_c, aspect_s = camera.width / max(camera.height, 1), source_size[0] / source_size[1]
+        warn(f"camera intrinsics rescaled from {camera.width}x{camera.height} to {source_size[0]}x{source_size[1]}"
+             + (f" (aspect ratio {aspect_c:.3f} -> {aspect_s:.3f}: fx and fy scaled differently)"
+                if abs(aspect_c / aspect_s - 1) > 0.01 else ""))
         camera = camera.rescaled(*source_size)
-    elif opts.resize is not None:
+    if opts.resize is not None:
         camera = camera.rescaled(*opts.resize)
     if camera.assumed:
         warn(f"no camera given: {camera.source} (f = {camera.focal_px:.1f} px); angles and headings are "
@@ -246,8 +393,20 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
 
     Raises
     ------
-    SourceError, CameraError, OutputExistsError, ValueError
-        Bad input; nothing but the output directory has been written.
+    OptionsError, SourceError, CameraError, TimestampsError, GroundTruthError
+        Bad settings or input (flowmotion.errors), found before any output is touched.
+    OutputError, OutputExistsError
+        The output directory cannot be written, or is not empty without ``overwrite``.
+    TruncatedInputError
+        The input ended before the frames its container declares; every pair before the
+        break is written and summary.json says ``truncated``.
+    Interrupted, Terminated (KeyboardInterrupt)
+        Stopped (SIGINT / SIGTERM under :func:`flowmotion.interrupts.stop_on_signals`);
+        the files hold every pair written and summary.json says how it ended.
+
+    With ``overwrite``, flowmotion's previous outputs in ``out_dir`` are replaced only once
+    the new run has written its first pair (until then they wait in
+    ``.flowmotion-previous/``); a run that ends before that leaves them as they were.
 
     Notes
     -----
@@ -265,7 +424,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
     plan = plan_run(input_path, camera, opts, warn)
     jobs = int(opts.jobs or default_jobs())
     if jobs < 1:
-        raise ValueError(f"jobs must be >= 1, got {jobs}")
+        raise OptionsError(f"jobs must be >= 1, got {jobs}")
 
     def stream(timing: dict):
         first: list = []
@@ -296,8 +455,10 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
     names = ["motion", "trajectory", "regions"] + (["recording"] if opts.recording else []) + list(opts.extra_sinks)
     unknown = [n for n in names if n not in SINKS]
     if unknown:
-        raise ValueError(f"unknown sink {unknown[0]!r}; registered: {', '.join(SINKS)}")
-    _prepare_out_dir(out_dir, opts.overwrite)
+        raise OptionsError(f"unknown sink {unknown[0]!r}; registered: {', '.join(SINKS)}")
+    extra_names = tuple(getattr(SINKS[n], "filename", "") for n in opts.extra_sinks)
+    raise_if_stopped()
+    outdir = _OutputDir(out_dir, opts.overwrite, tuple(n for n in extra_names if n))
     ctx = SinkContext(out_dir, plan.camera, plan.scale.meaning,
                       video_path=str(input_path) if plan.info.kind == "video" else None,
                       codec=plan.info.codec if _video_asset_codec(plan.info, opts) else None,
@@ -314,7 +475,9 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         "settings": {k: v for k, v in asdict(opts).items() if k not in ("masks", "timestamps", "extra_sinks")},
         "scale": {"policy": plan.scale.policy, "meaning": plan.scale.meaning},
         "notices": notices,
-        "status": "running",
+        "status": "running",  # until the run ends; a run killed (SIGKILL, power) stays "running"
+        "pid": os.getpid(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "frames_processed": 0,
         "counts": {},
         "jobs": jobs,
@@ -322,7 +485,11 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         "files": {k: str(v) for k, v in files.items()},
     }
     summary["settings"]["jobs"] = jobs
-    write_json_atomic(files["summary"], summary)
+    try:
+        write_json_atomic(files["summary"], summary)
+    except BaseException:
+        outdir.restore()
+        raise
     timing = dict.fromkeys(("decode", "flow", "samples", "egomotion", "regions", "encode", "track", "write",
                             "recording"), 0.0)
     counts: dict = {}
@@ -338,10 +505,13 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
             for name, sink in sinks:
                 t1 = time.perf_counter()
                 sink.write(pair)
+                if name == "motion":  # counted with its motion.csv row (the summary never disagrees)
+                    status = str(pair.status)
+                    counts[status] = counts.get(status, 0) + 1
+                    written += 1
                 timing["recording" if name == "recording" else "write"] += time.perf_counter() - t1
-            status = str(pair.status)
-            counts[status] = counts.get(status, 0) + 1
-            written += 1
+            if written == 1:
+                outdir.commit()
             summary["frames_processed"] = written
             if progress:
                 progress(written, plan.n_pairs)
@@ -380,6 +550,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
                     ready = tracker.push(m)
                     timing["track"] += time.perf_counter() - t1
                     write(ready)
+                    raise_if_stopped()
             finally:
                 close = getattr(items, "close", None)
                 if close:
@@ -388,8 +559,14 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         if written < 1:
             raise SourceError(f"{input_path}: fewer than two frames in the selected range")
         end_status = "completed"
-    except KeyboardInterrupt:
-        end_status = "interrupted"
+    except KeyboardInterrupt as exc:
+        end_status = exc.status if isinstance(exc, Interrupted) else "interrupted"
+        raise
+    except TruncatedInputError as exc:
+        end_status, error_message = "truncated", str(exc)
+        raise
+    except FlowmotionError as exc:
+        error_message = str(exc)
         raise
     except Exception as exc:  # noqa: BLE001 - recorded, then re-raised
         error_message = f"{type(exc).__name__}: {exc}"
@@ -411,7 +588,8 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         summary["wall_s"] = round(wall, 4)
         summary["frames_processed"] = written
         summary["fps"] = written / wall if written and wall > 0 else 0.0
-        write_json_atomic(files["summary"], summary)
+        if not (written == 0 and outdir.restore()):  # nothing new: the previous results are back
+            write_json_atomic(files["summary"], summary)
     return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})
 
 

@@ -103,7 +103,7 @@ def test_eval_command(tmp_path):
     assert res.exit_code == 0, res.stderr
     assert "omega error median" in res.stdout and (tmp_path / "r" / "eval.json").is_file()
     res = invoke("eval", tmp_path / "r")
-    assert res.exit_code == 3 and "--gt" in res.stderr
+    assert res.exit_code == 2 and "--gt" in res.stderr
     res = invoke("eval", tmp_path / "r", "--gt", tmp_path / "missing.tum")
     assert res.exit_code == 3 and "not found" in res.stderr
     res = invoke("eval", tmp_path / "r", "--gt", tmp_path / "sc" / "groundtruth.tum", "--gt-format", "csv")

@@ -4,19 +4,21 @@ rescaling, and pixel <-> normalized conversion with distortion removed from poin
 from __future__ import annotations
 
 import json
+import math
+import numbers
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
 
+from ..errors import CameraError
+
 __all__ = ["Camera", "CameraError", "load_camera", "camera_from_flags", "assumed_camera", "DEFAULT_HFOV_DEG"]
 
 DEFAULT_HFOV_DEG = 60.0  # horizontal field of view assumed when no camera is given
-
-
-class CameraError(ValueError):
-    """A camera file or camera parameters that cannot be used."""
+MAX_SIZE_PX = 100_000  # image sides beyond this are a mistake (and overflow OpenCV)
+MAX_FPS = 100_000.0
 
 
 @dataclass(frozen=True)
@@ -48,12 +50,32 @@ class Camera:
     assumed: bool = False
 
     def __post_init__(self):
-        K = np.asarray(self.K, dtype=float)
+        where = f"{self.source}: " if self.source else ""
+        try:
+            K = np.asarray(self.K, dtype=float)
+            dist = np.asarray(self.dist, dtype=float).ravel()
+        except (TypeError, ValueError):
+            raise CameraError(f"{where}K and dist must be numbers") from None
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise CameraError(f"camera matrix must be 3x3 with positive fx, fy; got {np.asarray(self.K).tolist()}")
-        dist = np.asarray(self.dist, dtype=float).ravel()
+            raise CameraError(f"{where}camera matrix K must be 3x3 with finite entries and positive fx, fy; "
+                              f"got {np.asarray(self.K).tolist()}")
+        if abs(K[2, 2]) < 1e-12:
+            raise CameraError(f"{where}K's last row must be [0, 0, 1], got {K[2].tolist()}")
+        K = K / K[2, 2]
+        if np.any(np.abs(K[2, :2]) > 1e-9) or abs(K[1, 0]) > 1e-9:
+            raise CameraError(f"{where}K must be upper triangular with last row [0, 0, 1] "
+                              f"(fx s cx; 0 fy cy; 0 0 1), got {np.asarray(self.K).tolist()}")
+        if max(K[0, 0], K[1, 1]) > 100 * min(K[0, 0], K[1, 1]):
+            raise CameraError(f"{where}fx = {K[0, 0]:g} and fy = {K[1, 1]:g} differ by more than 100x")
         if dist.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)):
-            raise CameraError(f"distortion must have 4, 5, 8, 12 or 14 OpenCV coefficients, got {dist.size}")
+            raise CameraError(f"{where}distortion must have 4, 5, 8, 12 or 14 finite OpenCV coefficients, "
+                              f"got {dist.size}")
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= MAX_SIZE_PX:
+                raise CameraError(f"{where}{name} must be a whole number of pixels up to {MAX_SIZE_PX}, got {value!r}")
+        if self.fps is not None and not (math.isfinite(self.fps) and 0 < self.fps <= MAX_FPS):
+            raise CameraError(f"{where}fps must be in (0, {MAX_FPS:g}], got {self.fps!r}")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "dist", dist if dist.size else np.zeros(5))
 
@@ -121,23 +143,48 @@ class Camera:
                 "fps": self.fps, "source": self.source, "assumed": self.assumed}
 
 
+def _number(data: dict, key: str, source: str, *, integer: bool = False, required: bool = True):
+    value = data.get(key)
+    if value is None:
+        if required:
+            raise CameraError(f"{source}: '{key}' is required")
+        return None
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(float(value)):
+        raise CameraError(f"{source}: '{key}' must be a finite number, got {value!r}")
+    if integer:
+        if float(value) != int(value) or not 1 <= int(value) <= MAX_SIZE_PX:
+            raise CameraError(f"{source}: '{key}' must be a whole number of pixels in [1, {MAX_SIZE_PX}], got {value!r}")
+        return int(value)
+    return float(value)
+
+
+def _matrix(value, key: str, source: str, sizes: tuple) -> np.ndarray:
+    def flat(v):
+        if isinstance(v, (list, tuple)):
+            return [x for item in v for x in flat(item)]
+        if isinstance(v, bool) or not isinstance(v, numbers.Real):
+            raise CameraError(f"{source}: '{key}' must be a list of numbers, got {value!r}"[:200])
+        return [float(v)]
+
+    numbers_ = flat(value)
+    if len(numbers_) not in sizes:
+        raise CameraError(f"{source}: '{key}' must have {' or '.join(map(str, sizes))} numbers, got {len(numbers_)}")
+    return np.array(numbers_)
+
+
 def _from_mapping(data: dict, source: str) -> Camera:
-    try:
-        K = np.asarray(data["K"], dtype=float)
-    except KeyError:
-        raise CameraError(f"{source}: no 'K' (3x3 camera matrix)") from None
-    except (TypeError, ValueError):
-        raise CameraError(f"{source}: 'K' is not a 3x3 matrix of numbers") from None
-    if K.size == 9:
-        K = K.reshape(3, 3)
-    dist = data.get("dist", data.get("distortion", [0, 0, 0, 0, 0])) or [0, 0, 0, 0, 0]
-    width, height = data.get("width"), data.get("height")
-    if width is None or height is None:
-        raise CameraError(f"{source}: 'width' and 'height' (pixels) are required")
-    fps = data.get("fps")
-    return Camera(K, np.asarray(dist, dtype=float), int(width), int(height), float(fps) if fps else None, source)
-
-
+    if "K" not in data:
+        raise CameraError(f"{source}: no 'K' (3x3 camera matrix)")
+    K = _matrix(data["K"], "K", source, (9,)).reshape(3, 3)
+    dist_value = data.get("dist", data.get("distortion"))
+    dist = np.zeros(5) if dist_value in (None, []) else _matrix(dist_value, "dist", source, (4, 5, 8, 12, 14))
+    model = data.get("model", data.get("camera_model"))
+    if model is not None and str(model).lower() not in ("pinhole", "opencv", "radtan", "plumb_bob", "pinhole-radtan"):
+        raise CameraError(f"{source}: camera model {model!r} is not supported (pinhole with OpenCV distortion only)")
+    width = _number(data, "width", source, integer=True)
+    height = _number(data, "height", source, integer=True)
+    fps = _number(data, "fps", source, required=False)
+    return Camera(K, dist, width, height, fps or None, source)
 def load_camera(path) -> Camera:
     """Load intrinsics from JSON (``{"K", "dist", "width", "height", "fps"}``, unknown keys
     ignored) or OpenCV FileStorage YAML/XML (``camera_matrix``, ``distortion_coefficients``,
@@ -145,7 +192,10 @@ def load_camera(path) -> Camera:
     path = Path(path)
     if not path.is_file():
         raise CameraError(f"camera file not found: {path}")
-    text = path.read_text(errors="replace")
+    try:
+        text = path.read_text(errors="replace")
+    except OSError as exc:
+        raise CameraError(f"cannot read camera file {path}: {exc.strerror or exc}") from None
     if path.suffix.lower() == ".json" or text.lstrip().startswith("{"):
         try:
             data = json.loads(text)
@@ -164,17 +214,30 @@ def load_camera(path) -> Camera:
         raise CameraError(f"{path}: neither JSON nor an OpenCV FileStorage (YAML/XML) file")
     try:
         K = fs.getNode("camera_matrix").mat()
+    except cv2.error:
+        fs.release()
+        raise CameraError(f"{path}: 'camera_matrix' is not a matrix") from None
+    try:
         if K is None:
             raise CameraError(f"{path}: no 'camera_matrix' node")
         dist_node = fs.getNode("distortion_coefficients")
         dist = dist_node.mat() if not dist_node.empty() else None
         width = fs.getNode("image_width").real()
         height = fs.getNode("image_height").real()
+    except cv2.error:
+        raise CameraError(f"{path}: 'distortion_coefficients', 'image_width' or 'image_height' of the wrong kind") from None
     finally:
         fs.release()
     if not width or not height:
         raise CameraError(f"{path}: 'image_width' and 'image_height' are required")
-    return Camera(K, np.zeros(5) if dist is None else dist.ravel(), int(width), int(height), None, str(path))
+    if not (math.isfinite(width) and math.isfinite(height)) or width != int(width) or height != int(height) \
+            or not (1 <= width <= MAX_SIZE_PX and 1 <= height <= MAX_SIZE_PX):
+        raise CameraError(f"{path}: 'image_width' and 'image_height' must be whole numbers of pixels, "
+                          f"got {width!r}, {height!r}")
+    if K.size != 9:
+        raise CameraError(f"{path}: 'camera_matrix' must be 3x3, got {K.shape}")
+    return Camera(K.reshape(3, 3), np.zeros(5) if dist is None else dist.ravel(), int(width), int(height), None,
+                  str(path))
 
 
 def camera_from_flags(fx: float, fy: Optional[float], cx: float, cy: float, dist: Optional[Sequence[float]],

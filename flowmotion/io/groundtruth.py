@@ -9,14 +9,11 @@ from typing import Optional
 import numpy as np
 
 from ..core.trajectory import rotation_from_quaternion
+from ..errors import GroundTruthError
 
 __all__ = ["Trajectory", "GroundTruthError", "read_ground_truth", "read_gyro", "GT_FORMATS"]
 
 GT_FORMATS = ("tum", "kitti", "euroc")
-
-
-class GroundTruthError(ValueError):
-    """A ground-truth or gyroscope file that cannot be read."""
 
 
 @dataclass(frozen=True)
@@ -34,20 +31,42 @@ class Trajectory:
 
 def _numbers(path: Path, delimiter=None) -> np.ndarray:
     rows = []
-    with open(path) as fh:
-        for line in fh:
-            s = line.strip()
-            if not s or s.startswith("#") or s[0].isalpha():
-                continue
-            parts = s.replace(",", " ").split() if delimiter is None else s.split(delimiter)
-            try:
-                rows.append([float(p) for p in parts])
-            except ValueError:
-                raise GroundTruthError(f"{path}: not a number in line {line[:60]!r}") from None
+    try:
+        with open(path, encoding="utf-8") as fh:
+            for number, line in enumerate(fh, 1):
+                s = line.strip()
+                if not s or s.startswith("#") or s[0].isalpha():
+                    continue
+                parts = s.replace(",", " ").split() if delimiter is None else s.split(delimiter)
+                try:
+                    values = [float(p) for p in parts]
+                except ValueError:
+                    raise GroundTruthError(f"{path}, line {number}: not a number in {s[:60]!r}") from None
+                if not all(np.isfinite(values)):
+                    raise GroundTruthError(f"{path}, line {number}: numbers must be finite")
+                rows.append(values)
+    except UnicodeDecodeError:
+        raise GroundTruthError(f"{path}: not a text file") from None
+    except IsADirectoryError:
+        raise GroundTruthError(f"{path} is a folder, not a file") from None
+    except OSError as exc:
+        if isinstance(exc, GroundTruthError):
+            raise
+        raise GroundTruthError(f"cannot read {path}: {exc.strerror or exc}") from None
     if not rows:
         raise GroundTruthError(f"{path}: no data lines")
     width = min(len(r) for r in rows)
-    return np.array([r[:width] for r in rows])
+    if width != max(len(r) for r in rows):
+        number = next(i for i, r in enumerate(rows) if len(r) == width)
+        raise GroundTruthError(f"{path}: data line {number + 1} has {width} numbers, others {max(len(r) for r in rows)} "
+                               f"(cut or mixed lines?)")
+    return np.array(rows)
+
+
+def _check_quaternions(path: Path, q: np.ndarray) -> None:
+    norms = np.linalg.norm(q, axis=1)
+    if np.any(norms < 1e-6):
+        raise GroundTruthError(f"{path}: pose {int(np.argmax(norms < 1e-6))} has a zero quaternion")
 
 
 def read_ground_truth(path, fmt: str = "tum", camera_from_body: Optional[np.ndarray] = None) -> Trajectory:
@@ -75,18 +94,24 @@ def read_ground_truth(path, fmt: str = "tum", camera_from_body: Optional[np.ndar
     if fmt == "tum":
         if data.shape[1] < 8:
             raise GroundTruthError(f"{path}: TUM lines have 8 numbers (t tx ty tz qx qy qz qw)")
+        _check_quaternions(path, data[:, 4:8])
         times, t, R = data[:, 0], data[:, 1:4], rotation_from_quaternion(data[:, 4:8])
     elif fmt == "kitti":
         if data.shape[1] < 12:
             raise GroundTruthError(f"{path}: KITTI lines have 12 numbers (3x4 pose)")
         P = data[:, :12].reshape(-1, 3, 4)
         times, t, R = None, P[:, :, 3], P[:, :, :3]
+        off = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
+        if np.any(off > 1e-3) or np.any(np.linalg.det(R) < 0):
+            k = int(np.argmax((off > 1e-3) | (np.linalg.det(R) < 0)))
+            raise GroundTruthError(f"{path}: pose {k} is not a rotation and translation (KITTI: 3x4 [R|t] per line)")
     else:
         if data.shape[1] < 8:
             raise GroundTruthError(f"{path}: EuRoC state lines have at least 8 numbers")
         times = data[:, 0] * 1e-9
         t = data[:, 1:4]
         q_wxyz = data[:, 4:8]
+        _check_quaternions(path, q_wxyz)
         R = rotation_from_quaternion(np.column_stack([q_wxyz[:, 1:], q_wxyz[:, :1]]))
     if camera_from_body is not None:
         R = R @ np.asarray(camera_from_body, float).T

@@ -11,7 +11,9 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["MOTION_COLUMNS", "CsvWriter", "TumWriter", "write_json_atomic", "read_tum"]
+from ..errors import GroundTruthError, OutputError
+
+__all__ = ["MOTION_COLUMNS", "CsvWriter", "TumWriter", "write_json_atomic", "read_tum", "create_new"]
 
 MOTION_COLUMNS = [
     "frame", "t", "dt", "wx", "wy", "wz", "vx", "vy", "vz", "px", "py", "pz", "qx", "qy", "qz", "qw",
@@ -20,6 +22,20 @@ MOTION_COLUMNS = [
     "wx_sigma", "wy_sigma", "wz_sigma", "model", "n_inliers", "sigma_px", "speed", "alternatives",
     "flow_pass", "alternative_omega_gap",
 ]
+
+
+def create_new(path, mode: str = "w", newline=None):
+    """Open a new file for writing, never through a link: a file or link already at ``path``
+    is refused (the run directory was prepared for this run, see flowmotion.pipeline)."""
+    path = Path(path)
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags, 0o666)
+    except FileExistsError:
+        raise OutputError(f"{path} appeared while the run was starting (another run in the same folder?)") from None
+    except OSError as exc:
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    return os.fdopen(fd, mode, newline=newline)
 
 
 def _fmt(value) -> str:
@@ -36,7 +52,7 @@ class CsvWriter:
     def __init__(self, path, columns: Sequence[str]):
         self.path = Path(path)
         self.columns = list(columns)
-        self._fh = open(self.path, "w", newline="")
+        self._fh = create_new(self.path, "w", newline="")
         self._writer = csv.writer(self._fh)
         self._writer.writerow(self.columns)
         self._fh.flush()
@@ -59,7 +75,7 @@ class TumWriter:
     """``t tx ty tz qx qy qz qw`` lines (TUM RGB-D format, read by evo), flushed per pose."""
 
     def __init__(self, path, comment: str = ""):
-        self._fh = open(path, "w")
+        self._fh = create_new(path, "w")
         if comment:
             self._fh.write(f"# {comment}\n")
         self._fh.flush()
@@ -88,20 +104,52 @@ def write_json_atomic(path, data: dict) -> None:
     """Write JSON to a temporary file and rename it over ``path`` (never half-written)."""
     path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default, allow_nan=True))
-    os.replace(tmp, path)
+    text = json.dumps(data, indent=2, default=_json_default, allow_nan=True)
+    try:
+        if tmp.is_symlink() or tmp.exists():
+            tmp.unlink()
+        with create_new(tmp) as fh:
+            fh.write(text)
+        os.replace(tmp, path)  # replaces a link at ``path`` itself, never its target
+    except OSError as exc:
+        if isinstance(exc, OutputError):
+            raise
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
 def read_tum(path) -> np.ndarray:
-    """Rows ``t tx ty tz qx qy qz qw`` (N, 8) of a TUM trajectory file (comments skipped)."""
+    """Rows ``t tx ty tz qx qy qz qw`` (N, 8) of a TUM trajectory file (comments skipped).
+
+    Raises :class:`GroundTruthError` for a file that is missing, not text, or has a line
+    that is not 8 finite numbers (line number named) or a quaternion of zero length.
+    """
     rows = []
-    with open(path) as fh:
-        for line in fh:
-            line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = line.replace(",", " ").split()
-            if len(parts) < 8:
-                raise ValueError(f"{path}: a TUM line has 8 numbers, got {len(parts)}: {line[:60]!r}")
-            rows.append([float(v) for v in parts[:8]])
+    try:
+        with open(path, encoding="utf-8") as fh:
+            for number, line in enumerate(fh, 1):
+                line = line.strip()
+                if not line or line.startswith("#"):
+                    continue
+                parts = line.replace(",", " ").split()
+                if len(parts) < 8:
+                    raise GroundTruthError(f"{path}, line {number}: a TUM line has 8 numbers "
+                                           f"(t tx ty tz qx qy qz qw), got {len(parts)}")
+                try:
+                    values = [float(v) for v in parts[:8]]
+                except ValueError:
+                    raise GroundTruthError(f"{path}, line {number}: not a number in {line[:60]!r}") from None
+                if not all(math.isfinite(v) for v in values) or sum(v * v for v in values[4:8]) < 1e-12:
+                    raise GroundTruthError(f"{path}, line {number}: numbers must be finite and the "
+                                           f"quaternion non-zero")
+                rows.append(values)
+    except FileNotFoundError:
+        raise GroundTruthError(f"ground truth not found: {path}") from None
+    except UnicodeDecodeError:
+        raise GroundTruthError(f"{path}: not a text file (TUM: t tx ty tz qx qy qz qw per line)") from None
+    except IsADirectoryError:
+        raise GroundTruthError(f"{path} is a folder, not a TUM file") from None
+    except OSError as exc:
+        raise GroundTruthError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if not rows:
+        raise GroundTruthError(f"{path}: no poses (TUM: t tx ty tz qx qy qz qw per line)")
     return np.array(rows).reshape(-1, 8)
