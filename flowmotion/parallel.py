@@ -14,8 +14,8 @@ and suits work that releases the GIL. In every worker each OpenCV call runs sing
 (``cv2.setNumThreads(1)``) and BLAS is limited to one thread (threadpoolctl), so ``jobs``
 workers use ``jobs`` cores, not ``jobs`` times more threads than there are cores. Workers
 ignore SIGINT and SIGTERM: an interruption is the caller's to handle (it stops taking results
-and shuts the pool down; running tasks finish). A worker whose parent has gone (killed) exits
-on its own: it polls the parent's process id.
+and shuts the pool down; running tasks finish). A worker whose owner has gone (killed) exits
+on its own: it polls the owner's process id.
 """
 
 from __future__ import annotations
@@ -57,28 +57,40 @@ def _ready() -> bool:
     return True
 
 
-def _exit_with_parent() -> None:
-    """A daemon thread that ends this worker when its parent process is gone."""
+def _exit_with(owner: int) -> None:
+    """A daemon thread that ends this worker when the process that owns the pool is gone
+    (killed: SIGKILL leaves no time to shut the pool down). The worker's parent is the fork
+    server, which outlives the owner, so the owner's pid is watched, not the parent's."""
     import threading
     import time
 
-    parent = os.getppid()
+    def gone() -> bool:
+        try:
+            os.kill(owner, 0)
+        except (ProcessLookupError, PermissionError):  # PermissionError: the pid now is another user's
+            return True
+        try:  # a killed owner its parent has not reaped yet is a zombie: gone too
+            with open(f"/proc/{owner}/stat") as fh:
+                return fh.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+        except (OSError, IndexError):
+            return False
 
     def watch():
         while True:
-            time.sleep(1.0)
-            if os.getppid() != parent:
+            time.sleep(0.5)
+            if gone():
                 os._exit(0)
 
     threading.Thread(target=watch, name="flowmotion-parent-watch", daemon=True).start()
 
 
-def _worker_init(initializer, initargs) -> None:
+def _worker_init(initializer, initargs, owner: Optional[int] = None) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    _exit_with_parent()
+    if owner is not None:
+        _exit_with(owner)
     try:
         from threadpoolctl import threadpool_limits
 
@@ -167,7 +179,7 @@ def ordered_map(fn: Callable, items: Iterable, jobs: int = 1, window: Optional[i
     if backend == "process":
         with _main_module_hidden():
             pool = ProcessPoolExecutor(max_workers=jobs, mp_context=_process_context(), initializer=_worker_init,
-                                       initargs=(initializer, initargs))
+                                       initargs=(initializer, initargs, os.getpid()))
             # Start every worker now, while __main__ is hidden (they start on demand otherwise).
             for f in [pool.submit(_ready) for _ in range(jobs)]:
                 f.result()

@@ -59,10 +59,7 @@ class Camera:
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise CameraError(f"{where}camera matrix K must be 3x3 with finite entries and positive fx, fy; "
                               f"got {np.asarray(self.K).tolist()}")
-        if abs(K[2, 2]) < 1e-12:
-            raise CameraError(f"{where}K's last row must be [0, 0, 1], got {K[2].tolist()}")
-        K = K / K[2, 2]
-        if np.any(np.abs(K[2, :2]) > 1e-9) or abs(K[1, 0]) > 1e-9:
+        if np.any(np.abs(K[2] - [0.0, 0.0, 1.0]) > 1e-9) or abs(K[1, 0]) > 1e-9:
             raise CameraError(f"{where}K must be upper triangular with last row [0, 0, 1] "
                               f"(fx s cx; 0 fy cy; 0 0 1), got {np.asarray(self.K).tolist()}")
         if max(K[0, 0], K[1, 1]) > 100 * min(K[0, 0], K[1, 1]):

@@ -294,6 +294,7 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                 got = int(cap.get(cv2.CAP_PROP_POS_FRAMES))
                 if got == start:
                     i = start
+            pending = None  # one frame held back: the last frame before a break may be damaged
             while end is None or i < end:
                 ok = cap.grab()
                 if not ok:
@@ -305,13 +306,18 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                     if (image.shape[1], image.shape[0]) != (size[0], size[1]):
                         raise SourceError(f"{path}: frame {i} is {image.shape[1]}x{image.shape[0]}, "
                                           f"the first {size[0]}x{size[1]}")
-                    yield prepare(i, image)
+                    if pending is not None:
+                        yield pending
+                    pending = prepare(i, image)
                 i += 1
         finally:
             cap.release()
         expected = info.n_frames if end is None or info.n_frames is None else min(end, info.n_frames)
         if expected is not None and i < expected - truncation_tolerance(expected):
             raise TruncatedInputError(f"{path}: the stream ended at frame {i} of the {expected} its container "
-                                      f"declares (cut or corrupt); the pairs before are written")
+                                      f"declares (cut or corrupt); the pairs before frame {i - 1} are written "
+                                      f"(the last decoded frame may be damaged and is not used)")
+        if pending is not None:
+            yield pending
 
     return info, frames()

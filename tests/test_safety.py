@@ -1,0 +1,355 @@
+"""Nothing lost, nothing invented: bad input, --overwrite, signals and cut streams.
+
+Each case of docs/pipeline.md's failure table: the exit code, a one-line message without a
+traceback, and what is left on disk. Signals are sent to a real ``flowmotion`` process.
+"""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from flowmotion_cli.main import app
+
+runner = CliRunner()
+FLOWMOTION = Path(sys.executable).with_name("flowmotion")
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def one_line_error(res, code):
+    assert res.exit_code == code, (res.exit_code, res.stderr)
+    if code == 2 and res.stderr.startswith("Usage:"):  # the command line's own range checks (click)
+        assert "Traceback" not in res.stderr and "Invalid value" in res.stderr, res.stderr
+        return res.stderr
+    assert "Traceback" not in res.stderr and res.stderr.strip().startswith("flowmotion: "), res.stderr
+    lines = [line for line in res.stderr.splitlines() if line.strip() and not line.startswith(("flowmotion: note", "flowmotion: WARNING"))]
+    assert len(lines) == 1, res.stderr
+    return res.stderr
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    d = tmp_path_factory.mktemp("clip")
+    res = invoke("synth", "corridor", "--out", d, "--frames", 12, "--size", "160x120", "-q", "--overwrite")
+    assert res.exit_code == 0, res.stderr
+    return {"video": d / "corridor.mkv", "camera": d / "camera.json", "gt": d / "groundtruth.tum", "dir": d}
+
+
+def run_clip(clip, out, *extra):
+    return invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "--no-recording", "-q",
+                  "--samples", 400, *extra)
+
+
+def rows(path):
+    return path.read_text().splitlines()[1:]
+
+
+# ---------------------------------------------------------------- --overwrite
+
+
+def test_overwrite_never_writes_through_links(clip, tmp_path):
+    out = tmp_path / "out"
+    assert run_clip(clip, out).exit_code == 0
+    target = tmp_path / "precious.csv"
+    target.write_text("do not touch\n")
+    (out / "regions.csv").unlink()
+    (out / "regions.csv").symlink_to(target)
+    (out / "summary.json.tmp").symlink_to(target)
+    res = run_clip(clip, out, "--overwrite")
+    assert res.exit_code == 0, res.stderr
+    assert target.read_text() == "do not touch\n"
+    assert not (out / "regions.csv").is_symlink() and rows(out / "regions.csv")
+    assert not (out / ".flowmotion-previous").exists()
+
+
+def test_failing_overwrite_keeps_previous_results(clip, tmp_path):
+    out = tmp_path / "out"
+    assert run_clip(clip, out).exit_code == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    # Found before any output is touched: a start beyond the clip, a bad --gt, a bad --fps.
+    gt = tmp_path / "garbage.tum"
+    gt.write_text("1 2 3\n")
+    for extra, code in ((("--start", 500), 3), (("--gt", gt), 3), (("--fps", 0), 2), (("--flow", "nope"), 2)):
+        res = run_clip(clip, out, "--overwrite", *extra)
+        one_line_error(res, code)
+        assert {p.name: p.read_bytes() for p in out.iterdir()} == before, extra
+    # Found only once the run has started (fewer than two frames in the range): the old files come back.
+    res = run_clip(clip, out, "--overwrite", "--start", 11)
+    one_line_error(res, 3)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_overwrite_removes_stale_outputs_only(clip, tmp_path):
+    out = tmp_path / "out"
+    res = invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "-q", "--samples", 400)
+    assert res.exit_code == 0 and (out / "recording.rrd").is_file()
+    assert invoke("eval", out, "--gt", clip["gt"], "-q").exit_code == 0
+    (out / "notes.txt").write_text("mine")
+    assert run_clip(clip, out, "--overwrite").exit_code == 0
+    names = {p.name for p in out.iterdir()}
+    assert "recording.rrd" not in names and "eval.json" not in names and "eval_omega.png" not in names
+    assert {"motion.csv", "trajectory.tum", "regions.csv", "summary.json", "notes.txt"} <= names
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+# ---------------------------------------------------------------- bad input, one line each
+
+
+@pytest.mark.parametrize("field,value", [
+    ("width", [320]), ("width", 1e400), ("width", "wide"), ("width", 12.5), ("height", -1), ("dist", {"k1": 0}),
+    ("dist", [0.1, "x", 0, 0]), ("K", [[500, 0, 80], [0, 500, 60], [0, 0, 2]]), ("K", [[500, 0, 80], [0, 500, 60]]),
+    ("K", [[-5, 0, 80], [0, 500, 60], [0, 0, 1]]), ("fps", -30), ("fps", "fast"), ("model", "fisheye"),
+])
+def test_bad_camera_fields(clip, tmp_path, field, value):
+    data = json.loads(clip["camera"].read_text())
+    data[field] = value
+    cam = tmp_path / "camera.json"
+    cam.write_text(json.dumps(data))
+    res = invoke("run", clip["video"], "--camera", cam, "--out", tmp_path / "out", "--no-recording", "-q")
+    err = one_line_error(res, 3)
+    assert str(cam) in err and (field in err or field == "K" or field == "model")
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_inputs_one_line_each(clip, tmp_path):
+    (tmp_path / "text.mp4").write_text("not a video")
+    (tmp_path / "empty").mkdir()
+    cut = tmp_path / "cut.csv"
+    cut.write_text("frame,t\n0,0.0\n")
+    cases = [
+        (("run", tmp_path / "missing.mp4"), 3),
+        (("run", tmp_path / "text.mp4"), 3),
+        (("run", tmp_path / "empty"), 3),
+        (("run", clip["video"], "--camera", clip["camera"], "--timestamps", tmp_path / "none.txt"), 3),
+        (("run", clip["video"], "--camera", clip["camera"], "--resize", "80x60", "--fps", "-1"), 2),
+        (("run", clip["video"], "--camera", clip["camera"], "--hfov", 0), 2),
+        (("run", clip["video"], "--camera", clip["camera"], "--estimator", "foo"), 2),
+        (("run", clip["video"], "--camera", clip["camera"], "--fb-check", "foo"), 2),
+        (("run", clip["video"], "--camera", clip["camera"], "--prewarp", "sometimes"), 2),
+        (("run", clip["video"], "--camera", clip["camera"], "--jobs", 0), 2),
+        (("synth", "corridor", "--out", clip["video"]), 4),
+        (("synth", "corridor", "--out", clip["video"] / "sub"), 4),
+        (("run", clip["video"], "--camera", clip["camera"], "--out", clip["video"] / "sub"), 4),
+        (("info", tmp_path / "text.mp4"), 3),
+        (("eval", tmp_path / "nowhere", "--gt", clip["gt"]), 3),
+    ]
+    for args, code in cases:
+        res = invoke(*args, *(("--out", tmp_path / "o") if args[0] == "run" and "--out" not in args else ()))
+        one_line_error(res, code)
+    assert not (tmp_path / "o").exists()
+
+
+def test_camera_size_checked_with_resize(clip, tmp_path):
+    data = json.loads(clip["camera"].read_text())
+    data["width"], data["height"] = 320, 180  # another camera (another aspect ratio)
+    cam = tmp_path / "camera.json"
+    cam.write_text(json.dumps(data))
+    res = invoke("run", clip["video"], "--camera", cam, "--resize", "80x60", "--out", tmp_path / "o", "-q")
+    assert "--rescale-camera" in one_line_error(res, 3)
+    res = invoke("run", clip["video"], "--camera", cam, "--resize", "80x60", "--rescale-camera",
+                 "--out", tmp_path / "o", "--no-recording", "--samples", 300)
+    assert res.exit_code == 0, res.stderr
+    assert "aspect ratio" in json.dumps(json.loads((tmp_path / "o" / "summary.json").read_text())["notices"])
+
+
+def test_non_utf8_file_name_is_refused_not_crashed(clip, tmp_path):
+    name = os.fsdecode(b"clip-\xff\xfe.mkv")
+    shutil.copy(clip["video"], tmp_path / name)
+    res = invoke("run", tmp_path / name, "--camera", clip["camera"], "--out", tmp_path / "o")
+    assert "UTF-8" in one_line_error(res, 3)
+    res = invoke("info", tmp_path / name)
+    one_line_error(res, 3)
+
+
+def test_mixed_image_sizes_and_tiny_frames(tmp_path):
+    import cv2
+
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(4):
+        size = (120, 160) if k != 2 else (100, 160)
+        cv2.imwrite(str(seq / f"{k:03d}.png"), rng.integers(0, 255, size, dtype=np.uint8))
+    res = invoke("run", seq, "--fps", 30, "--out", tmp_path / "o", "--no-recording", "-q")
+    assert "002.png" in one_line_error(res, 3)
+    tiny = tmp_path / "tiny"
+    tiny.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(tiny / f"{k}.png"), rng.integers(0, 255, (16, 16), dtype=np.uint8))
+    res = invoke("run", tiny, "--fps", 30, "--out", tmp_path / "t", "-q")
+    assert "too small" in one_line_error(res, 3)
+    res = invoke("info", tiny / "0.png", "--json")
+    assert res.exit_code == 3  # one 16x16 image: too small, said as such
+
+
+def test_single_image_info(tmp_path):
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "one.png"), np.full((64, 64), 128, np.uint8))
+    res = invoke("info", tmp_path / "one.png", "--json")
+    assert res.exit_code == 0 and json.loads(res.stdout)["n_frames"] == 1
+
+
+def test_eval_refuses_what_it_cannot_compare(clip, tmp_path):
+    out = tmp_path / "out"
+    assert run_clip(clip, out).exit_code == 0
+    motion = out / "motion.csv"
+    text = motion.read_text()
+    motion.write_text(text[: len(text) - 25])  # the last line cut
+    assert "line" in one_line_error(invoke("eval", out, "--gt", clip["gt"]), 3)
+    header, *body = text.splitlines()
+    cols = header.split(",")
+    k = cols.index("wz")
+    motion.write_text("\n".join(",".join(v for i, v in enumerate(line.split(",")) if i != k)
+                                for line in [header] + body) + "\n")
+    assert "wz" in one_line_error(invoke("eval", out, "--gt", clip["gt"]), 3)
+    motion.write_text(text)
+    shifted = tmp_path / "shifted.tum"
+    gt = np.loadtxt(clip["gt"])
+    gt[:, 0] += 1000.0
+    np.savetxt(shifted, gt)
+    assert "no frame pair" in one_line_error(invoke("eval", out, "--gt", shifted, "--match", "timestamp"), 3)
+    # A run where no pair has an estimate: said, not a table of NaN.
+    lines = text.splitlines()
+    cols = lines[0].split(",")
+    nan_rows = []
+    for line in lines[1:]:
+        v = line.split(",")
+        for c in ("wx", "wy", "wz"):
+            v[cols.index(c)] = "nan"
+        v[cols.index("status")] = "degenerate"
+        nan_rows.append(",".join(v))
+    motion.write_text("\n".join([lines[0]] + nan_rows) + "\n")
+    assert "no pair has an estimate" in one_line_error(invoke("eval", out, "--gt", clip["gt"]), 3)
+
+
+# ---------------------------------------------------------------- cut streams
+
+
+@pytest.mark.parametrize("codec,suffix", [("ffv1", "mkv"), ("mjpg", "avi")])
+def test_truncated_stream_is_said_and_kept(tmp_path, codec, suffix):
+    res = invoke("synth", "corridor", "--out", tmp_path / "sc", "--frames", 40, "--size", "160x120",
+                 "--codec", codec, "-q")
+    assert res.exit_code == 0, res.stderr
+    video = tmp_path / "sc" / f"corridor.{suffix}"
+    data = video.read_bytes()
+    cut = tmp_path / f"cut.{suffix}"
+    cut.write_bytes(data[: len(data) // 2])
+    res = invoke("run", cut, "--camera", tmp_path / "sc" / "camera.json", "--out", tmp_path / "o",
+                 "--samples", 300, "-q")
+    err = one_line_error(res, 5)
+    assert "40" in err and "cut or corrupt" in err
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    n = len(rows(tmp_path / "o" / "motion.csv"))
+    assert summary["status"] == "truncated" and 10 <= n < 38 and summary["frames_processed"] == n
+    assert len(rows(tmp_path / "o" / "trajectory.tum")) == n + 1  # a comment line, then a pose per frame
+    res = invoke("run", video, "--camera", tmp_path / "sc" / "camera.json", "--out", tmp_path / "whole",
+                 "--samples", 300, "-q", "--no-recording")
+    assert res.exit_code == 0
+    whole = rows(tmp_path / "whole" / "motion.csv")
+    assert rows(tmp_path / "o" / "motion.csv") == whole[:n]
+
+
+# ---------------------------------------------------------------- signals, on a real process
+
+
+def _start(args, tmp_path):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([str(FLOWMOTION), *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env, cwd=tmp_path)
+
+
+def _wait_for_rows(motion: Path, n: int, proc, timeout=120.0):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if motion.is_file() and len(motion.read_text().splitlines()) > n:
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended early: {proc.communicate()}")
+        time.sleep(0.1)
+    raise AssertionError("no rows appeared")
+
+
+@pytest.fixture(scope="module")
+def long_clip(tmp_path_factory):
+    d = tmp_path_factory.mktemp("long")
+    res = invoke("synth", "corridor", "--out", d, "--frames", 150, "--size", "320x240", "-q")
+    assert res.exit_code == 0, res.stderr
+    return {"video": d / "corridor.mkv", "camera": d / "camera.json", "dir": d}
+
+
+@pytest.mark.parametrize("sig,code,status", [(signal.SIGTERM, 143, "terminated"), (signal.SIGINT, 130, "interrupted")])
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_signal_leaves_whole_valid_files(long_clip, tmp_path, sig, code, status, jobs):
+    out = tmp_path / "out"
+    proc = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--jobs", jobs,
+                   "--samples", 500], tmp_path)
+    _wait_for_rows(out / "motion.csv", 8, proc)
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == code, stderr
+    assert "Traceback" not in stderr and status.split("ed")[0][:6] in stderr.lower()
+    summary = json.loads((out / "summary.json").read_text())
+    motion = rows(out / "motion.csv")
+    assert summary["status"] == status
+    assert summary["frames_processed"] == len(motion) == sum(summary["counts"].values())
+    assert all(len(r.split(",")) == len(motion[0].split(",")) for r in motion)
+    tum = [line for line in (out / "trajectory.tum").read_text().splitlines() if not line.startswith("#")]
+    assert len(tum) == len(motion) + 1
+    rerun = Path(sys.executable).with_name("rerun")
+    if rerun.is_file():
+        check = subprocess.run([str(rerun), "rrd", "verify", str(out / "recording.rrd")], capture_output=True,
+                               text=True, timeout=120)
+        assert check.returncode == 0, check.stderr[-2000:]
+    time.sleep(0.5)
+    left = subprocess.run(["pgrep", "-f", "multiprocessing.forkserver|multiprocessing-fork"], capture_output=True,
+                          text=True).stdout.split()
+    mine = [p for p in left if _parent_chain_contains(int(p), proc.pid)]
+    assert not mine, "worker processes left behind"
+
+
+def _parent_chain_contains(pid: int, ancestor: int) -> bool:
+    for _ in range(10):
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return False
+        pid = int(fields[1])
+        if pid == ancestor:
+            return True
+        if pid <= 1:
+            return False
+    return False
+
+
+def test_sigkill_leaves_valid_rows_and_no_workers(long_clip, tmp_path):
+    out = tmp_path / "out"
+    proc = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--jobs", 2,
+                   "--samples", 500, "--no-recording"], tmp_path)
+    _wait_for_rows(out / "motion.csv", 8, proc)
+    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    children += [g for c in children
+                 for g in subprocess.run(["pgrep", "-P", c], capture_output=True, text=True).stdout.split()]
+    assert len(children) >= 3  # the fork server, its two workers (and a resource tracker)
+    proc.kill()
+    proc.communicate(timeout=30)
+    motion = rows(out / "motion.csv")
+    assert motion and all(len(r.split(",")) == len(motion[0].split(",")) for r in motion)
+    assert json.loads((out / "summary.json").read_text())["status"] == "running"  # what a killed run can say
+    deadline = time.time() + 10
+    while time.time() < deadline and any(Path(f"/proc/{c}").exists() for c in children):
+        time.sleep(0.2)
+    alive = [c for c in children if Path(f"/proc/{c}").exists()
+             and "zombie" not in Path(f"/proc/{c}/status").read_text().lower()]
+    assert not alive, f"children outlived a killed run: {alive}"
