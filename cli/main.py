@@ -28,6 +28,8 @@ import typer
 import flowmotion
 from flowmotion.flow import DEFAULT_FLOW, FLOW_METHODS
 
+SCHEDULER_TIMEOUT_S = 10  # --scheduler: how long to try to reach it
+
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INPUT, EXIT_OUTPUT, EXIT_TRUNCATED, EXIT_INTERRUPTED, EXIT_TERMINATED = \
     0, 1, 2, 3, 4, 5, 130, 143
 
@@ -120,7 +122,7 @@ def run(
 ) -> None:
     """Estimate camera omega and heading for every frame pair; write motion.csv, trajectory.tum,
     regions.csv, recording.rrd and summary.json."""
-    from flowmotion.errors import FlowmotionError, OptionsError, SourceError
+    from flowmotion.errors import CameraError, FlowmotionError, OptionsError, SourceError
     from flowmotion.interrupts import stop_on_signals
     from flowmotion.io.camera import assumed_camera, camera_from_flags, load_camera
     from flowmotion.io.video import probe_source, read_timestamps
@@ -149,8 +151,12 @@ def run(
                 coeffs = [float(v) for v in dist.split(",")] if dist else None
             except ValueError:
                 raise OptionsError(f"--dist must be comma-separated numbers, got {dist!r}") from None
-            cam = camera_from_flags(fx, fy, info.width / 2 - 0.5 if cx is None else cx,
-                                    info.height / 2 - 0.5 if cy is None else cy, coeffs, info.width, info.height)
+            try:
+                cam = camera_from_flags(fx, fy, info.width / 2 - 0.5 if cx is None else cx,
+                                        info.height / 2 - 0.5 if cy is None else cy, coeffs, info.width,
+                                        info.height)
+            except CameraError as exc:  # the values came from options: bad usage
+                raise OptionsError(f"--fx/--fy/--cx/--cy/--dist: {exc}") from None
         else:
             cam = assumed_camera(info.width, info.height, hfov)
         options.timestamps = read_timestamps(timestamps) if timestamps else None
@@ -201,7 +207,7 @@ def run(
     except BaseException as exc:  # noqa: BLE001 - every ending gets its line and exit code
         if isinstance(exc, (SystemExit, typer.Exit)):
             raise
-        _exit_for(exc, verbose, out_dir if out_dir.is_dir() else None)
+        _exit_for(exc, verbose, out_dir if (out_dir / "summary.json").is_file() else None)
     s = result.summary
     if not quiet:
         counts = ", ".join(f"{k} {v}" for k, v in sorted(s["counts"].items()))
@@ -253,13 +259,15 @@ def batch(
     if not items:
         _fail(EXIT_USAGE, "no inputs")
     cluster = None
+    if scheduler and not re.fullmatch(r"(tcp|tls|inproc|ucx|ws|wss)://[^\s/]+:\d+/?", scheduler):
+        _fail(EXIT_USAGE, f"--scheduler must look like tcp://HOST:PORT, got {scheduler!r}")
     try:
         if scheduler:
-            client = Client(scheduler, timeout=30)
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
         else:
             cluster = LocalCluster(n_workers=workers or default_jobs(), threads_per_worker=1, processes=True)
             client = Client(cluster)
-    except (OSError, TimeoutError) as exc:
+    except (OSError, TimeoutError, ValueError) as exc:
         _fail(EXIT_INPUT, f"cannot reach the Dask scheduler {scheduler}: {exc}", verbose)
     if not quiet:
         _err(f"{len(items)} inputs on {sum(client.nthreads().values())} worker threads; "
@@ -290,6 +298,9 @@ def batch(
         client.close()
         if cluster is not None:
             cluster.close()
+    for r in res.rows:  # failures are said even with --quiet
+        if r["status"] in ("failed", "truncated") and quiet:
+            _err(f"{r['name']}: {r['status']}: {r['message']}")
     if not quiet:
         typer.echo(f"{'input':24s} {'status':11s} {'pairs':>6s} {'pairs/s':>8s} {'omega err deg/frame':>20s}")
         for r in res.rows:
@@ -339,8 +350,8 @@ def synth(
     try:
         clip = render_scene(scene, n_frames=frames, width=w, height=h, fps=fps, hfov_deg=hfov)
         paths = write_scene(clip, out, codec=codec)
-    except KeyboardInterrupt:
-        _fail(EXIT_INTERRUPTED, "interrupted")
+    except KeyboardInterrupt as exc:
+        _exit_for(exc, False)
     except OSError as exc:
         _fail(EXIT_OUTPUT, f"cannot write to {out}: {exc.strerror or exc}")
     except RuntimeError as exc:
@@ -441,5 +452,33 @@ def main() -> None:
     """flowmotion: camera angular velocity and heading from video."""
 
 
+def entry() -> None:
+    """The ``flowmotion`` command: the app with SIGINT/SIGTERM and FFmpeg's own log set up.
+
+    A signal that arrives before a run has set up its own handling (while the command line
+    is parsed, modules imported, inputs checked) ends the command with its exit code and one
+    line; nothing has been written then. FFmpeg's messages (``moov atom not found``) are
+    silenced unless ``--verbose``: flowmotion says what went wrong in its own words.
+    """
+    import os
+    import signal
+
+    if not {"-v", "--verbose"} & set(sys.argv[1:]):
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
+    def terminated(signum, frame):
+        from flowmotion.errors import Terminated
+
+        raise Terminated("stopped by SIGTERM")
+
+    signal.signal(signal.SIGTERM, terminated)
+    try:
+        app()
+    except KeyboardInterrupt as exc:
+        code = getattr(exc, "exit_code", EXIT_INTERRUPTED)
+        _err("terminated" if code == EXIT_TERMINATED else "interrupted")
+        sys.exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    app()
+    entry()

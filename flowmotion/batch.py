@@ -174,6 +174,14 @@ def _beside(folders, filename: str) -> Optional[str]:
     return None
 
 
+def _summary_of(run_dir: Path) -> dict:
+    """A run directory's summary.json, or {} (absent or unreadable)."""
+    try:
+        return json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
 def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, first_pair: int,
                   end_pair: int) -> ChunkResult:
     """Measure pairs ``[first_pair, end_pair)`` of an input (a worker's task).
@@ -238,11 +246,21 @@ SUMMARY_COLUMNS = ("name", "input", "status", "pairs", "fps", "omega_error_media
 
 
 def _omega_error(run_dir: Path, gt_path: Optional[str]) -> float:
+    """Median omega error (deg/frame) of a run against its TUM ground truth; NaN without one
+    (or when the files cannot be read: the batch's table is not the place to fail)."""
     if not gt_path:
         return float("nan")
+    try:
+        return _omega_error_of(run_dir, gt_path)
+    except (OSError, ValueError, KeyError, IndexError):
+        return float("nan")
+
+
+def _omega_error_of(run_dir: Path, gt_path: str) -> float:
     from .pipeline import ground_truth_rates
 
-    rows = list(csv.DictReader(open(run_dir / "motion.csv")))
+    with open(run_dir / "motion.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
     if not rows:
         return float("nan")
     frames = [int(r["frame"]) for r in rows]
@@ -365,7 +383,9 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 previous = {}
             if previous.get("status") == "completed":
                 row.update(status="skipped", pairs=previous.get("frames_processed", 0),
-                           counts=previous.get("counts", {}), message="completed before (use --overwrite)")
+                           counts=previous.get("counts", {}), message="completed before (use --overwrite)",
+                           fps=round(float(previous.get("fps", 0.0)), 2),
+                           omega_error_median_deg_per_frame=_omega_error(run_dir, item.gt or options.gt))
                 state["skipped"] += 1
                 plans.append(None)
                 continue
@@ -381,7 +401,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
             messages: list = []
             plan = plan_run(item.input, cam, opts, messages.append)
         except Exception as exc:  # noqa: BLE001 - reported; the rest of the batch goes on
-            row.update(status="failed",
+            row.update(status="failed", run_dir="",
                        message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}")
             state["failed"] += 1
             plans.append(None)
@@ -443,12 +463,13 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                                    jobs=sum(client.nthreads().values()), notices=messages, progress=pair_progress)
             except KeyboardInterrupt as exc:
                 row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
+                done = _summary_of(out_dir / item.name)
+                row.update(pairs=done.get("frames_processed", 0), counts=done.get("counts", {}))
                 raise
             except Exception as exc:  # noqa: BLE001 - this input failed; the batch goes on
                 win.drop(i)
                 truncated = isinstance(exc, TruncatedInputError)
-                summary_path = out_dir / item.name / "summary.json"
-                done = json.loads(summary_path.read_text()) if truncated and summary_path.is_file() else {}
+                done = _summary_of(out_dir / item.name) if truncated else {}
                 row.update(status="truncated" if truncated else "failed",
                            message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}",
                            pairs=done.get("frames_processed", 0), counts=done.get("counts", {}))

@@ -110,6 +110,16 @@ def _worker_init(initializer, initargs, owner: Optional[int] = None) -> None:
 _CONTEXT = None
 
 
+def _terminate(pool: ProcessPoolExecutor) -> None:
+    """Stop a process pool now (its workers killed), so that interpreter exit does not wait on it."""
+    for process in list(getattr(pool, "_processes", {}).values()):
+        try:
+            process.terminate()
+        except (OSError, AttributeError):  # pragma: no cover - already gone
+            pass
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
 @contextmanager
 def _main_module_hidden():
     """Workers must not re-run the caller's ``__main__`` (a script without a main guard would
@@ -181,8 +191,12 @@ def ordered_map(fn: Callable, items: Iterable, jobs: int = 1, window: Optional[i
             pool = ProcessPoolExecutor(max_workers=jobs, mp_context=_process_context(), initializer=_worker_init,
                                        initargs=(initializer, initargs, os.getpid()))
             # Start every worker now, while __main__ is hidden (they start on demand otherwise).
-            for f in [pool.submit(_ready) for _ in range(jobs)]:
-                f.result()
+            try:
+                for f in [pool.submit(_ready) for _ in range(jobs)]:
+                    f.result()
+            except BaseException:  # interrupted while starting: no half-started pool left to join at exit
+                _terminate(pool)
+                raise
     else:
         if initializer is not None:
             initializer(*initargs)

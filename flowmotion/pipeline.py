@@ -53,6 +53,7 @@ MAX_RECORDED_IMAGES = 300  # inputs with more frames log every n-th image (unles
 
 PREWARP_MODES = ("auto", "pilot", "off")
 MAX_FPS = 100_000.0
+MAX_JOBS = 256  # worker processes (each holds a copy of the measurement code: ~150 MB)
 # flowmotion's own files in a run directory: what --overwrite replaces (nothing else is touched)
 OWN_OUTPUTS = ("motion.csv", "trajectory.tum", "regions.csv", "recording.rrd", "summary.json", "eval.json",
                "eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png")
@@ -236,7 +237,7 @@ def validate_options(opts: "RunOptions") -> None:
     positive("fps", opts.fps, MAX_FPS)
     positive("speed", opts.speed, 1e6)
     positive("plane_distance", opts.plane_distance, 1e9)
-    positive("jobs", opts.jobs, 4096, integer=True)
+    positive("jobs", opts.jobs, MAX_JOBS, integer=True)
     positive("image_every", opts.image_every, 10**9, integer=True)
     if opts.resize is not None:
         try:
@@ -423,8 +424,8 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
 
     plan = plan_run(input_path, camera, opts, warn)
     jobs = int(opts.jobs or default_jobs())
-    if jobs < 1:
-        raise OptionsError(f"jobs must be >= 1, got {jobs}")
+    if plan.n_pairs is not None:
+        jobs = max(1, min(jobs, plan.n_pairs))  # no more workers than pairs (the rows do not depend on it)
 
     def stream(timing: dict):
         first: list = []
