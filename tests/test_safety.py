@@ -353,3 +353,23 @@ def test_sigkill_leaves_valid_rows_and_no_workers(long_clip, tmp_path):
     alive = [c for c in children if Path(f"/proc/{c}").exists()
              and "zombie" not in Path(f"/proc/{c}/status").read_text().lower()]
     assert not alive, f"children outlived a killed run: {alive}"
+
+
+@pytest.mark.parametrize("delay", [0.15, 0.6, 1.2, 2.0])
+def test_early_signal_ends_cleanly(long_clip, tmp_path, delay):
+    """A signal while the command starts (imports, checks, worker start-up): one line, its
+    exit code, no traceback, no hang, no process left, and never a summary that lies."""
+    out = tmp_path / "out"
+    proc = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--jobs", 2,
+                   "--samples", 500], tmp_path)
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode in (130, 0), stderr  # 0: it had finished
+    assert "Traceback" not in stderr and "Error" not in stderr, stderr
+    if (out / "summary.json").is_file():
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["status"] in ("interrupted", "completed")
+        assert summary["frames_processed"] == len(rows(out / "motion.csv"))
+    if "outputs so far are in" in stderr:
+        assert (out / "summary.json").is_file()

@@ -203,15 +203,16 @@ def load_camera(path) -> Camera:
         return _from_mapping(data, str(path))
     import cv2
 
+    cv_errors = (cv2.error, SystemError, ValueError, TypeError)  # OpenCV's parser raises any of them on bad text
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error:
+    except cv_errors:
         fs = None
     if fs is None or not fs.isOpened():
         raise CameraError(f"{path}: neither JSON nor an OpenCV FileStorage (YAML/XML) file")
     try:
         K = fs.getNode("camera_matrix").mat()
-    except cv2.error:
+    except cv_errors:
         fs.release()
         raise CameraError(f"{path}: 'camera_matrix' is not a matrix") from None
     try:
@@ -221,7 +222,7 @@ def load_camera(path) -> Camera:
         dist = dist_node.mat() if not dist_node.empty() else None
         width = fs.getNode("image_width").real()
         height = fs.getNode("image_height").real()
-    except cv2.error:
+    except cv_errors:
         raise CameraError(f"{path}: 'distortion_coefficients', 'image_width' or 'image_height' of the wrong kind") from None
     finally:
         fs.release()

@@ -124,8 +124,11 @@ def read_gyro(path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise GroundTruthError(f"gyroscope log not found: {path}")
-    with open(path) as fh:
-        sample = fh.read(2048)
+    try:
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            sample = fh.read(2048)
+    except OSError as exc:
+        raise GroundTruthError(f"cannot read {path}: {exc.strerror or exc}") from None
     delimiter = "," if "," in sample else None
     data = _numbers(path, delimiter=delimiter) if delimiter else _numbers(path)
     if data.shape[1] < 4:
