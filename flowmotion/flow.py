@@ -26,6 +26,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
+from .errors import OptionsError
+
 __all__ = ["FlowMethod", "FLOW_METHODS", "DEFAULT_FLOW", "register_flow_method", "create_flow", "stretch_contrast",
            "MIN_FLOW_SIZE"]
 
@@ -68,7 +70,7 @@ def create_flow(name: str) -> Callable:
     try:
         return FLOW_METHODS[name].factory()
     except KeyError:
-        raise ValueError(f"unknown flow method {name!r}; choose from {', '.join(FLOW_METHODS)}") from None
+        raise OptionsError(f"unknown flow method {name!r}; choose from {', '.join(FLOW_METHODS)}") from None
 
 
 def stretch_contrast(prev, curr, min_range: float = 96.0):

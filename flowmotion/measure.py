@@ -41,6 +41,7 @@ from .io.camera import Camera
 from .io.video import Frame
 from .regions import RegionAnalysis, analyse_regions
 from .samples import FB_CHECKS, FlowSamples, Sampler, backward_field_method, warp_second_frame
+from .errors import OptionsError, SourceError, TimestampsError
 
 __all__ = ["MeasureSettings", "PairMeasurement", "measure_pair", "measure_with_settings", "use_settings",
            "ESTIMATORS", "register_estimator",
@@ -144,14 +145,14 @@ class MeasureSettings:
 
     def __post_init__(self):
         if self.flow not in FLOW_METHODS:
-            raise ValueError(f"unknown flow method {self.flow!r}; choose from {', '.join(FLOW_METHODS)}")
+            raise OptionsError(f"unknown flow method {self.flow!r}; choose from {', '.join(FLOW_METHODS)}")
         backward_field_method(self.fb_check, self.flow)  # raises for an unknown check
         if self.estimator not in ESTIMATORS:
-            raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
+            raise OptionsError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
         if self.prewarp not in PREWARP_MODES:
-            raise ValueError(f"prewarp must be one of {', '.join(PREWARP_MODES)}, got {self.prewarp!r}")
+            raise OptionsError(f"prewarp must be one of {', '.join(PREWARP_MODES)}, got {self.prewarp!r}")
         if not (np.isfinite(self.ambiguity_px) and self.ambiguity_px > 0):
-            raise ValueError(f"ambiguity_px must be positive, got {self.ambiguity_px!r}")
+            raise OptionsError(f"ambiguity_px must be positive, got {self.ambiguity_px!r}")
 
 
 @dataclass(frozen=True)
@@ -319,9 +320,9 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     cv2.setNumThreads(1)  # parallelism is across pairs; a measurement must not depend on thread counts
     dt = frame.time - prev.time
     if not dt > 0:
-        raise ValueError(f"frame {frame.index}: time does not increase ({prev.time} -> {frame.time})")
+        raise TimestampsError(f"frame {frame.index}: time does not increase ({prev.time} -> {frame.time})")
     if prev.gray.shape != frame.gray.shape:
-        raise ValueError(f"frame {frame.index}: size {frame.gray.shape[::-1]} differs from frame {prev.index}'s "
+        raise SourceError(f"frame {frame.index}: size {frame.gray.shape[::-1]} differs from frame {prev.index}'s "
                          f"{prev.gray.shape[::-1]}")
     h, w = prev.gray.shape
     cam = settings.camera

@@ -10,6 +10,7 @@ import numpy as np
 
 from .core.planar_fit import fit_planar_flows
 from .core.planar_flow import flow_invariants, tensor_part, vector_part
+from .errors import OptionsError, SourceError
 
 __all__ = ["Region", "RegionAnalysis", "grid_regions", "regions_from_masks", "analyse_regions", "REGION_COLUMNS",
            "MIN_REGION_SAMPLES"]
@@ -43,10 +44,10 @@ def grid_regions(spec: str, width: int, height: int) -> list[Region]:
     """Regions of a ``"COLSxROWS"`` grid (e.g. ``"4x4"``), ids row by row from the top left."""
     m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", spec or "")
     if not m:
-        raise ValueError(f"regions must look like '4x4' (columns x rows), got {spec!r}")
+        raise OptionsError(f"regions must look like '4x4' (columns x rows), got {spec!r}")
     cols, rows = int(m.group(1)), int(m.group(2))
     if not (1 <= cols <= 32 and 1 <= rows <= 32):
-        raise ValueError("regions: 1 to 32 columns and rows")
+        raise OptionsError("regions: 1 to 32 columns and rows")
     xs = np.linspace(0, width, cols + 1).round().astype(int)
     ys = np.linspace(0, height, rows + 1).round().astype(int)
     return [Region(r * cols + c, int(xs[c]), int(ys[r]), int(xs[c + 1]), int(ys[r + 1]))
@@ -60,7 +61,7 @@ def regions_from_masks(masks: Sequence[np.ndarray]) -> list[Region]:
         m = np.asarray(m).astype(bool)
         ys, xs = np.nonzero(m)
         if not len(xs):
-            raise ValueError(f"mask {i} is empty")
+            raise SourceError(f"mask {i} is empty (no non-zero pixel)")
         out.append(Region(i, int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1, m))
     return out
 

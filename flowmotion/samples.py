@@ -19,6 +19,8 @@ from typing import Optional
 
 import numpy as np
 
+from .errors import OptionsError
+
 __all__ = ["FlowSamples", "Sampler", "FBCheck", "FB_CHECKS", "DEFAULT_FB_CHECK", "register_fb_check",
            "backward_field_method",
            "warp_second_frame", "TEXTURE_MIN_GRADIENT"]
@@ -97,7 +99,7 @@ register_fb_check("none", None)
 def backward_field_method(fb_check: str, flow_method: str) -> Optional[str]:
     """The dense flow method that computes the backward field of ``fb_check``, or None."""
     if fb_check not in FB_CHECKS:
-        raise ValueError(f"unknown forward-backward check {fb_check!r}; choose from {', '.join(FB_CHECKS)}")
+        raise OptionsError(f"unknown forward-backward check {fb_check!r}; choose from {', '.join(FB_CHECKS)}")
     method = FB_CHECKS[fb_check].backward_method
     return flow_method if method == "same" else method
 

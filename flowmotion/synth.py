@@ -22,6 +22,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .core.lie import exp_so3
+from .errors import OptionsError
 
 __all__ = ["SCENES", "Plane", "SyntheticClip", "render_scene", "write_scene", "look_rotation"]
 
@@ -218,7 +219,7 @@ def _scene_definition(name: str):
             yaw = np.radians(6) * np.sin(2 * np.pi * 0.3 * t)
             return look_rotation([np.cos(yaw), np.sin(yaw), -0.05]), np.array([0.5 * t, 0.0, 1.5])
         return planes, [(box, box_pose)], path, "walking 0.5 m/s in a room while a box crosses the view at 1 m/s"
-    raise ValueError(f"unknown scene {name!r}; choose from {', '.join(SCENES)}")
+    raise OptionsError(f"unknown scene {name!r}; choose from {', '.join(SCENES)}")
 
 
 SCENES = ("corridor", "pan", "fast_turn", "drone", "moving_object")

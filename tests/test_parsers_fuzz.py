@@ -230,3 +230,29 @@ def test_video_layer_on_cut_and_corrupted_clips(tmp_path, source):
     assert res.returncode == 0, f"crashed on {tried[-1] if tried else '?'}: rc {res.returncode}\n{res.stderr[-1500:]}"
     outcomes = [line.split()[0] for line in res.stdout.splitlines() if line.startswith(("OK", "REFUSED"))]
     assert len(outcomes) == len(files)
+
+
+@pytest.mark.parametrize("ext", ["yaml", "xml"])
+def test_opencv_filestorage_written_by_opencv(tmp_path, ext):
+    """Files written by OpenCV's own FileStorage (what its calibration samples write) read
+    back exactly by flowmotion's reader."""
+    import cv2
+
+    K = np.array([[612.25, 0.0, 319.5], [0.0, 611.75, 239.25], [0.0, 0.0, 1.0]])
+    D = np.array([[-0.21, 0.043, 0.0012, -0.0007, 0.0]])
+    path = tmp_path / f"calib.{ext}"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    fs.write("calibration_time", "today")
+    fs.write("image_width", 640)
+    fs.write("image_height", 480)
+    fs.write("camera_matrix", K)
+    fs.write("distortion_coefficients", D)
+    fs.write("avg_reprojection_error", 0.31)
+    fs.release()
+    cam = load_camera(path)
+    assert np.array_equal(cam.K, K) and np.array_equal(cam.dist, D.ravel()) and (cam.width, cam.height) == (640, 480)
+    # A wrong size of matrix is named, not guessed.
+    text = path.read_text().replace("3</rows>", "2</rows>").replace("rows: 3", "rows: 2")
+    path.write_text(text)
+    with pytest.raises(CameraError, match="camera_matrix"):
+        load_camera(path)

@@ -373,3 +373,22 @@ def test_early_signal_ends_cleanly(long_clip, tmp_path, delay):
         assert summary["frames_processed"] == len(rows(out / "motion.csv"))
     if "outputs so far are in" in stderr:
         assert (out / "summary.json").is_file()
+
+
+def test_every_expected_failure_maps_to_its_code(clip, tmp_path):
+    """Errors raised deep in the library (regions, masks, ground truth) reach the user as
+    their own exit code, not as 'a bug' (exit 1)."""
+    bad_gt = tmp_path / "gt.tum"
+    bad_gt.write_bytes(b"\xff\xfe\x00 not text")
+    empty_mask = tmp_path / "mask.png"
+    import cv2
+
+    cv2.imwrite(str(empty_mask), np.zeros((120, 160), np.uint8))
+    for extra, code in ((("--regions", "0x0"), 2), (("--regions", "banana"), 2), (("--gt", bad_gt), 3),
+                        (("--mask", empty_mask), 3), (("--mask", tmp_path / "none.png"), 3),
+                        (("--fx", -100), 2), (("--start", 10, "--end", 5), 2), (("--resize", "10x10"), 2)):
+        args = ["run", clip["video"], "--out", tmp_path / "o", "-q", *extra]
+        if "--fx" not in extra:
+            args[2:2] = ["--camera", clip["camera"]]
+        one_line_error(invoke(*args), code)
+        assert not (tmp_path / "o").exists(), extra

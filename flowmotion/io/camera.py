@@ -185,7 +185,16 @@ def _from_mapping(data: dict, source: str) -> Camera:
 def load_camera(path) -> Camera:
     """Load intrinsics from JSON (``{"K", "dist", "width", "height", "fps"}``, unknown keys
     ignored) or OpenCV FileStorage YAML/XML (``camera_matrix``, ``distortion_coefficients``,
-    ``image_width``, ``image_height``, as written by OpenCV's calibration samples)."""
+    ``image_width``, ``image_height``, as written by OpenCV's calibration samples).
+
+    Raises :class:`CameraError` naming the file and the field for anything else.
+
+    Notes
+    -----
+    The YAML/XML files are read by flowmotion itself (:func:`_opencv_storage`), not by
+    ``cv2.FileStorage``: OpenCV's parser aborts the whole process on some malformed files
+    (found by tests/test_parsers_fuzz.py), which no ``except`` can catch.
+    """
     path = Path(path)
     if not path.is_file():
         raise CameraError(f"camera file not found: {path}")
@@ -193,49 +202,119 @@ def load_camera(path) -> Camera:
         text = path.read_text(errors="replace")
     except OSError as exc:
         raise CameraError(f"cannot read camera file {path}: {exc.strerror or exc}") from None
-    if path.suffix.lower() == ".json" or text.lstrip().startswith("{"):
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise CameraError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
-        if not isinstance(data, dict):
-            raise CameraError(f"{path}: expected a JSON object")
-        return _from_mapping(data, str(path))
-    import cv2
+    try:
+        if path.suffix.lower() == ".json" or text.lstrip().startswith("{"):
+            try:
+                data = json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise CameraError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
+            if not isinstance(data, dict):
+                raise CameraError(f"{path}: expected a JSON object")
+            return _from_mapping(data, str(path))
+        return _opencv_storage(text, str(path))
+    except RecursionError:
+        raise CameraError(f"{path}: nested too deeply to be a camera file") from None
 
-    cv_errors = (cv2.error, SystemError, ValueError, TypeError)  # OpenCV's parser raises any of them on bad text
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv_errors:
-        fs = None
-    if fs is None or not fs.isOpened():
-        raise CameraError(f"{path}: neither JSON nor an OpenCV FileStorage (YAML/XML) file")
-    try:
-        K = fs.getNode("camera_matrix").mat()
-    except cv_errors:
-        fs.release()
-        raise CameraError(f"{path}: 'camera_matrix' is not a matrix") from None
-    try:
-        if K is None:
-            raise CameraError(f"{path}: no 'camera_matrix' node")
-        dist_node = fs.getNode("distortion_coefficients")
-        dist = dist_node.mat() if not dist_node.empty() else None
-        width = fs.getNode("image_width").real()
-        height = fs.getNode("image_height").real()
-    except cv_errors:
-        raise CameraError(f"{path}: 'distortion_coefficients', 'image_width' or 'image_height' of the wrong kind") from None
-    finally:
-        fs.release()
-    if not width or not height:
-        raise CameraError(f"{path}: 'image_width' and 'image_height' are required")
-    if not (math.isfinite(width) and math.isfinite(height)) or width != int(width) or height != int(height) \
-            or not (1 <= width <= MAX_SIZE_PX and 1 <= height <= MAX_SIZE_PX):
-        raise CameraError(f"{path}: 'image_width' and 'image_height' must be whole numbers of pixels, "
-                          f"got {width!r}, {height!r}")
+
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+
+
+def _opencv_storage(text: str, source: str) -> Camera:
+    """Intrinsics from an OpenCV FileStorage file (YAML ``%YAML:1.0`` with ``!!opencv-matrix``
+    nodes, or XML with ``type_id="opencv-matrix"``), the layout OpenCV's calibration writes."""
+    if text.lstrip().startswith("<"):
+        values = _opencv_xml(text, source)
+    elif "opencv-matrix" in text or "camera_matrix" in text:
+        values = _opencv_yaml(text, source)
+    else:
+        raise CameraError(f"{source}: neither JSON nor an OpenCV FileStorage (YAML/XML) file")
+    K, dist, width, height = (values.get(k) for k in ("camera_matrix", "distortion_coefficients", "image_width",
+                                                        "image_height"))
+    if K is None:
+        raise CameraError(f"{source}: no 'camera_matrix' node")
     if K.size != 9:
-        raise CameraError(f"{path}: 'camera_matrix' must be 3x3, got {K.shape}")
-    return Camera(K.reshape(3, 3), np.zeros(5) if dist is None else dist.ravel(), int(width), int(height), None,
-                  str(path))
+        raise CameraError(f"{source}: 'camera_matrix' must be 3x3, got {K.size} numbers")
+    if width is None or height is None:
+        raise CameraError(f"{source}: 'image_width' and 'image_height' are required")
+    sizes = []
+    for name, value in (("image_width", width), ("image_height", height)):
+        if not (math.isfinite(value) and value == int(value) and 1 <= value <= MAX_SIZE_PX):
+            raise CameraError(f"{source}: '{name}' must be a whole number of pixels, got {value!r}")
+        sizes.append(int(value))
+    return Camera(K.reshape(3, 3), np.zeros(5) if dist is None else dist.ravel(), sizes[0], sizes[1], None, source)
+
+
+def _matrix_values(name: str, rows: str, cols: str, data: str, source: str) -> np.ndarray:
+    try:
+        r, c = int(rows), int(cols)
+        values = [float(v) for v in data.replace(",", " ").split()]
+    except ValueError:
+        raise CameraError(f"{source}: '{name}' has rows, cols or data that are not numbers") from None
+    if r * c != len(values) or not 0 < len(values) <= 64:
+        raise CameraError(f"{source}: '{name}' is {r}x{c} but holds {len(values)} numbers")
+    return np.array(values)
+
+
+def _opencv_yaml(text: str, source: str) -> dict:
+    import re
+
+    out = {}
+    for name in ("image_width", "image_height"):
+        m = re.search(rf"^[ \t]*{name}[ \t]*:[ \t]*({_NUMBER})[ \t]*(?:#.*)?$", text, re.M)
+        if m:
+            out[name] = float(m.group(1))
+        elif re.search(rf"^[ \t]*{name}[ \t]*:", text, re.M):
+            raise CameraError(f"{source}: '{name}' must be a number")
+    for name in ("camera_matrix", "distortion_coefficients"):
+        head = re.search(rf"^[ \t]*{name}[ \t]*:[ \t]*!!opencv-matrix[ \t]*$", text, re.M)
+        if not head:
+            if re.search(rf"^[ \t]*{name}[ \t]*:", text, re.M):
+                raise CameraError(f"{source}: '{name}' is not an !!opencv-matrix node")
+            continue
+        body = text[head.end():]
+        nxt = re.search(r"^[ \t]*[A-Za-z_]\w*[ \t]*:[ \t]*(?:!!|$)", body[1:], re.M)  # the next top-level node
+        block = body[: nxt.start() + 1] if nxt else body
+        fields = {}
+        for key in ("rows", "cols"):
+            m = re.search(rf"^[ \t]*{key}[ \t]*:[ \t]*(\S+)", block, re.M)
+            if not m:
+                raise CameraError(f"{source}: '{name}' has no '{key}'")
+            fields[key] = m.group(1)
+        m = re.search(r"data[ \t]*:[ \t]*\[([^\]]*)\]", block, re.S)
+        if not m:
+            raise CameraError(f"{source}: '{name}' has no 'data: [...]'")
+        out[name] = _matrix_values(name, fields["rows"], fields["cols"], m.group(1), source)
+    return out
+
+
+def _opencv_xml(text: str, source: str) -> dict:
+    import xml.etree.ElementTree as ET
+
+    if "<!DOCTYPE" in text or "<!ENTITY" in text:  # OpenCV never writes them; entities can explode
+        raise CameraError(f"{source}: XML with a DOCTYPE or entities is not an OpenCV camera file")
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise CameraError(f"{source}: not valid XML ({exc})") from None
+    out = {}
+    for name in ("image_width", "image_height"):
+        node = root.find(name)
+        if node is not None:
+            try:
+                out[name] = float((node.text or "").strip())
+            except ValueError:
+                raise CameraError(f"{source}: '{name}' must be a number") from None
+    for name in ("camera_matrix", "distortion_coefficients"):
+        node = root.find(name)
+        if node is None:
+            continue
+        parts = {key: node.find(key) for key in ("rows", "cols", "data")}
+        missing = [k for k, v in parts.items() if v is None]
+        if missing:
+            raise CameraError(f"{source}: '{name}' has no '{missing[0]}'")
+        out[name] = _matrix_values(name, parts["rows"].text or "", parts["cols"].text or "", parts["data"].text or "",
+                                   source)
+    return out
 
 
 def camera_from_flags(fx: float, fy: Optional[float], cx: float, cy: float, dist: Optional[Sequence[float]],
