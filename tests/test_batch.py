@@ -86,6 +86,31 @@ def test_a_bad_input_is_reported_and_the_batch_goes_on(clips, tmp_path):
     assert "broken.mkv" in res.rows[1]["message"]
 
 
+def test_a_cut_input_is_truncated_in_chunks_as_in_run(tmp_path):
+    """A stream cut in half: the batch writes the same pairs as `flowmotion run` (in chunks
+    too), says `truncated`, and the other inputs are done."""
+    from distributed import Client, LocalCluster
+    from flowmotion.errors import TruncatedInputError
+    from flowmotion.synth import render_scene, write_scene
+
+    paths = write_scene(render_scene("corridor", n_frames=30, width=160, height=120), tmp_path / "sc")
+    data = Path(paths["video"]).read_bytes()
+    cut = tmp_path / "cut" / "cut.mkv"
+    cut.parent.mkdir()
+    cut.write_bytes(data[: len(data) // 2])
+    shutil.copy(paths["camera"], cut.parent / "camera.json")
+    with pytest.raises(TruncatedInputError):
+        fm.run(cut, tmp_path / "run", load_camera(paths["camera"]), fm.RunOptions(recording=False, jobs=1))
+    items = collect_inputs([str(cut), str(paths["video"])])
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), chunk_pairs=4)
+    assert [r["status"] for r in res.rows] == ["truncated", "completed"]
+    assert res.rows[0]["pairs"] == len((tmp_path / "run" / "motion.csv").read_text().splitlines()) - 1 > 5
+    assert json.loads((tmp_path / "out" / "cut" / "summary.json").read_text())["status"] == "truncated"
+    same_outputs(tmp_path / "out" / "cut", tmp_path / "run")
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
