@@ -3,10 +3,11 @@
     python benchmarks/batch.py [--quick]    # writes docs/batch.md (linked from docs/performance.md)
 
 1. Four short videos (rendered, 640x480, 120 frames each) on a LocalCluster of 1 and of 2
-   workers (one thread each): pairs per second and the ratio.
+   workers (one thread each), default (automatic) chunks: pairs per second and the ratio.
 2. One long video (TartanAir ping-pong, 534 frames, when ../shared/data is there; else a
-   rendered one) split into chunks of 25, 50, 100 and 250 pairs on 1 and 2 workers, and
-   whether its motion.csv equals that of `flowmotion run --jobs 1` on the whole video.
+   rendered one) split into automatic chunks and chunks of 25, 50, 100 and 250 pairs on 1
+   and 2 workers, and whether its motion.csv equals that of `flowmotion run --jobs 1` on
+   the whole video.
 """
 
 from __future__ import annotations
@@ -60,14 +61,14 @@ def main():
         return pairs, wall, res
 
     items = collect_inputs([str(v) for v in short])
-    lines += [f"## Four videos of {n_short} frames (640x480)", "", "| workers | pairs | wall s | pairs/s | ratio |",
-              "|---|---|---|---|---|"]
+    lines += [f"## Four videos of {n_short} frames (640x480), default chunks", "",
+              "| workers | chunk pairs (automatic) | pairs | wall s | pairs/s | ratio |", "|---|---|---|---|---|---|"]
     base = None
     for workers in (1, 2):
-        pairs, wall, _ = timed(items, workers, 1000, work / f"short_{workers}")
+        pairs, wall, res = timed(items, workers, None, work / f"short_{workers}")
         rate = pairs / wall
         base = base or rate
-        lines.append(f"| {workers} | {pairs} | {wall:.1f} | {rate:.1f} | {rate / base:.2f} |")
+        lines.append(f"| {workers} | {res.chunk_pairs} | {pairs} | {wall:.1f} | {rate:.1f} | {rate / base:.2f} |")
 
     fm.run(long_video, work / "long_run", load_camera(long_camera), fm.RunOptions(recording=False, jobs=1))
     reference = (work / "long_run" / "motion.csv").read_bytes()
@@ -75,7 +76,7 @@ def main():
     lines += ["", f"## One video of {n_long} frames ({source}, 640x480) in chunks", "",
               "| chunk pairs | workers | wall s | pairs/s | ratio to 1 worker | motion.csv = `flowmotion run` |",
               "|---|---|---|---|---|---|"]
-    for chunk in ((50, 250) if args.quick else (25, 50, 100, 250)):
+    for chunk in ((None, 250) if args.quick else (None, 25, 50, 100, 250)):
         one = None
         for workers in (1, 2):
             out = work / f"long_{chunk}_{workers}"
@@ -83,7 +84,8 @@ def main():
             rate = pairs / wall
             one = one or rate
             same = (out / res.rows[0]["name"] / "motion.csv").read_bytes() == reference
-            lines.append(f"| {chunk} | {workers} | {wall:.1f} | {rate:.1f} | {rate / one:.2f} | {'yes' if same else 'NO'} |")
+            label = f"{res.chunk_pairs} (automatic)" if chunk is None else str(chunk)
+            lines.append(f"| {label} | {workers} | {wall:.1f} | {rate:.1f} | {rate / one:.2f} | {'yes' if same else 'NO'} |")
     lines.append("")
     (ROOT / "docs" / "batch.md").write_text("\n".join(lines))
     print("\n".join(lines))

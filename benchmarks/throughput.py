@@ -97,6 +97,8 @@ def write_video(frames, path: Path, fps: float) -> None:
 
     h, w = frames[0].shape[:2]
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), fps, (w, h))
+    if not vw.isOpened():
+        raise RuntimeError(f"cannot write {path} (FFV1)")
     for f in frames:
         vw.write(f if f.ndim == 3 else cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
     vw.release()
@@ -130,6 +132,7 @@ def make_clips(work: Path, n: int, quick: bool) -> dict:
     from flowmotion.synth import render_scene, write_scene
 
     clips = {}
+    work.mkdir(parents=True, exist_ok=True)
     if (SHARED / "tartanair_factory").is_dir():
         src = SHARED / "tartanair_factory"
         frames = read_frames(src / "frames_000-099.mkv")

@@ -221,7 +221,7 @@ def batch(
     camera: Annotated[Optional[Path], typer.Option("--camera", "-c", help="Camera file for inputs without their own (else camera.json beside the input, else --hfov).")] = None,
     workers: Annotated[Optional[int], typer.Option(min=1, help="Workers of the local Dask cluster (default: every core), one thread each.")] = None,
     scheduler: Annotated[Optional[str], typer.Option(help="Address of a running Dask scheduler (tcp://HOST:PORT) instead of a local cluster.")] = None,
-    chunk_pairs: Annotated[int, typer.Option(min=1, help="Frame pairs per task: longer inputs are split.")] = 100,
+    chunk_pairs: Annotated[Optional[int], typer.Option(min=1, help="Frame pairs per task (longer inputs are split into equal chunks); default: about 4 tasks per worker over the batch, 10 to 100 pairs each.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Run again inputs whose run already completed.")] = False,
     flow: Annotated[str, typer.Option(help="Flow method: " + ", ".join(FLOW_METHODS))] = DEFAULT_FLOW,
     regions: Annotated[str, typer.Option(help="Region grid COLSxROWS, or 'none'.")] = "4x4",

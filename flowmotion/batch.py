@@ -37,7 +37,9 @@ from .measure import MeasureSettings, PairMeasurement, measure_pair
 __all__ = ["BatchItem", "ChunkResult", "collect_inputs", "read_manifest", "measure_chunk", "run_batch",
            "BatchResult", "DEFAULT_CHUNK_PAIRS", "MANIFEST_COLUMNS", "VIDEO_SUFFIXES"]
 
-DEFAULT_CHUNK_PAIRS = 100
+DEFAULT_CHUNK_PAIRS = 100  # at most, with the automatic chunk size
+MIN_CHUNK_PAIRS = 10
+CHUNKS_PER_THREAD = 4
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
 MANIFEST_COLUMNS = ("input", "camera", "gt", "timestamps", "fps", "speed")
 
@@ -195,7 +197,9 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
     with single_threaded_numerics():
         stride = source.get("stride", 1)
         start = source.get("start", 0) + first_pair * stride
-        end = start + (end_pair - first_pair) * stride + 1
+        # One frame beyond the chunk: the chunk's last frame is used only if the stream goes on
+        # after it (open_source holds the last frame before a break back), as in a whole run.
+        end = start + (end_pair - first_pair + 1) * stride + 1
         t0 = time.perf_counter()
         _, frames = open_source(input_path, fps=source.get("fps"), start=start, end=end, stride=stride,
                                 resize=source.get("resize"), timestamps=source.get("timestamps"))
@@ -219,7 +223,10 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
                 m = measure_pair(prev, frame, settings)
                 m.timings["decode"] = decode  # reading the pair's second frame, on the worker
                 out.measurements.append(m)
+                if len(out.measurements) == end_pair - first_pair:
+                    break
             prev = frame
+        frames.close()  # the reader of the frame beyond the chunk
         if len(out.measurements) != end_pair - first_pair and out.truncated is None:
             out.truncated = (f"{input_path}: pairs {first_pair}-{end_pair} expected, "
                              f"{len(out.measurements)} read (a short or unreadable stream)")
@@ -228,8 +235,22 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
 
 
 def _chunks(n_pairs: int, chunk_pairs: int) -> list[tuple[int, int]]:
-    chunk_pairs = max(int(chunk_pairs), 1)
-    return [(a, min(a + chunk_pairs, n_pairs)) for a in range(0, n_pairs, chunk_pairs)]
+    """``[first, end)`` pair ranges of at most ``chunk_pairs``, as equal as they can be (119
+    pairs in chunks of 100: 60 + 59, not 100 + 19: the last task of a batch is not a long one)."""
+    if n_pairs <= 0:
+        return []
+    count = -(-n_pairs // max(int(chunk_pairs), 1))
+    bounds = [round(k * n_pairs / count) for k in range(count + 1)]
+    return list(zip(bounds[:-1], bounds[1:]))
+
+
+def auto_chunk_pairs(total_pairs: int, threads: int) -> int:
+    """Pairs per task when ``chunk_pairs`` is not given: about ``CHUNKS_PER_THREAD`` tasks per
+    worker thread over the whole batch (so that the batch does not end waiting on one long
+    task while the other workers idle), between ``MIN_CHUNK_PAIRS`` and ``DEFAULT_CHUNK_PAIRS``
+    (a task costs a video open and a seek, about 0.1 s)."""
+    want = -(-max(total_pairs, 1) // (CHUNKS_PER_THREAD * max(threads, 1)))
+    return int(min(DEFAULT_CHUNK_PAIRS, max(MIN_CHUNK_PAIRS, want)))
 
 
 @dataclass
@@ -239,6 +260,7 @@ class BatchResult:
     out_dir: Path
     rows: list
     files: dict
+    chunk_pairs: int = 0  # pairs per task used
 
 
 SUMMARY_COLUMNS = ("name", "input", "status", "pairs", "fps", "omega_error_median_deg_per_frame", "counts", "message",
@@ -280,21 +302,23 @@ class _Window:
 
     def __init__(self, client, tasks: list, window: int):
         self.client = client
-        self.tasks = iter(tasks)  # (item index, chunk index, args)
+        self.tasks = deque(tasks)  # (item index, chunk index, args), not submitted yet
         self.window = window
         self.inflight: deque = deque()
         self.exhausted = False
+        self.submitted = 0
 
     def _fill(self) -> None:
         while not self.exhausted and len(self.inflight) < self.window:
-            task = next(self.tasks, None)
-            if task is None:
+            if not self.tasks:
                 self.exhausted = True
                 return
-            item, chunk, args = task
+            item, chunk, args = self.tasks.popleft()
             key = f"flowmotion-chunk-{args[-1]}-{chunk}-{time.time_ns()}"
+            self.submitted += 1
+            # First in, first out (the client consumes in order): earlier chunks have higher priority.
             self.inflight.append((item, chunk, self.client.submit(measure_chunk, *args[:-1], key=key, retries=2,
-                                                                  pure=False)))
+                                                                  pure=False, priority=-self.submitted)))
 
     def results(self, item: int) -> Iterator[ChunkResult]:
         """The chunk results of ``item`` in order (its futures are released as they are read)."""
@@ -309,11 +333,15 @@ class _Window:
                 future.release()
 
     def drop(self, item: int) -> None:
-        """Cancel what is left of ``item`` (it failed or was interrupted)."""
-        self._fill()
+        """Cancel what is left of ``item`` (it failed or was interrupted), also its chunks not
+        submitted yet."""
+        while self.tasks and self.tasks[0][0] == item:  # never submitted
+            self.tasks.popleft()
         while self.inflight and self.inflight[0][0] == item:
             _, _, future = self.inflight.popleft()
             future.cancel()
+        keep = deque(entry for entry in self.inflight if entry[0] != item)  # (an item's chunks are contiguous)
+        self.inflight = keep
 
     def cancel_all(self) -> None:
         for _, _, future in self.inflight:
@@ -322,7 +350,7 @@ class _Window:
         self.exhausted = True
 
 
-def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs: int = DEFAULT_CHUNK_PAIRS,
+def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs: Optional[int] = None,
               overwrite: bool = False, hfov: float = 60.0, window: Optional[int] = None,
               progress: Optional[Callable[[dict], None]] = None, notice: Optional[Callable[[str], None]] = None
               ) -> BatchResult:
@@ -336,8 +364,10 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     options : RunOptions
         Settings shared by every item (each item's fps, speed, timestamps and ground truth
         override them).
-    chunk_pairs : int
-        Pairs per task; an input with more pairs is split.
+    chunk_pairs : int, optional
+        Pairs per task; an input with more pairs is split into equal chunks. Default
+        (:func:`auto_chunk_pairs`): about 4 tasks per worker thread over the batch, 10 to
+        100 pairs each. The rows do not depend on it.
     overwrite : bool
         Run again inputs whose summary.json says ``completed`` (otherwise they are skipped;
         other existing run directories are replaced).
@@ -364,6 +394,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     rows: list = []
     plans: list = []
     tasks: list = []
+    pending: list = []  # (item index, chunk arguments, pairs) of every input to run
 
     def say(msg: str) -> None:
         if notice:
@@ -413,10 +444,15 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
             plan = plan_run(item.input, cam, opts, lambda m: None)
         source = {"fps": opts.fps or cam.fps, "start": opts.start, "stride": opts.stride, "resize": opts.resize,
                   "timestamps": opts.timestamps}
-        for c, (a, b) in enumerate(_chunks(n_pairs, chunk_pairs)):
-            tasks.append((i, c, (item.input, plan.settings, source, a, b, item.name)))
+        pending.append((i, (item.input, plan.settings, source, item.name), n_pairs))
         state["pairs_total"] += n_pairs
         plans.append((plan, opts, messages, n_pairs))
+    threads = sum(client.nthreads().values()) or 1
+    chunk = int(chunk_pairs) if chunk_pairs else auto_chunk_pairs(state["pairs_total"], threads)
+    state["chunk_pairs"] = chunk
+    for i, (path, settings, source, name), n_pairs in pending:
+        for c, (a, b) in enumerate(_chunks(n_pairs, chunk)):
+            tasks.append((i, c, (path, settings, source, a, b, name)))
 
     files = {"json": out_dir / "batch_summary.json", "csv": out_dir / "batch_summary.csv"}
 
@@ -490,5 +526,5 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         save()
         raise
     save()
-    return BatchResult(out_dir, rows, {k: str(v) for k, v in files.items()})
+    return BatchResult(out_dir, rows, {k: str(v) for k, v in files.items()}, state.get("chunk_pairs", 0))
 

@@ -104,11 +104,14 @@ def test_a_cut_input_is_truncated_in_chunks_as_in_run(tmp_path):
     items = collect_inputs([str(cut), str(paths["video"])])
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
             Client(cluster) as client:
-        res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), chunk_pairs=4)
-    assert [r["status"] for r in res.rows] == ["truncated", "completed"]
-    assert res.rows[0]["pairs"] == len((tmp_path / "run" / "motion.csv").read_text().splitlines()) - 1 > 5
-    assert json.loads((tmp_path / "out" / "cut" / "summary.json").read_text())["status"] == "truncated"
-    same_outputs(tmp_path / "out" / "cut", tmp_path / "run")
+        # Chunk boundaries at, before and after the break: the same pairs every time.
+        for chunk in (2, 3, 4, 5):
+            out = tmp_path / f"out{chunk}"
+            res = run_batch(items, out, client, fm.RunOptions(recording=False), chunk_pairs=chunk)
+            assert [r["status"] for r in res.rows] == ["truncated", "completed"], [r["message"] for r in res.rows]
+            assert res.rows[0]["pairs"] == len((tmp_path / "run" / "motion.csv").read_text().splitlines()) - 1 > 5
+            assert json.loads((out / "cut" / "summary.json").read_text())["status"] == "truncated"
+            same_outputs(out / "cut", tmp_path / "run")
 
 
 def _free_port() -> int:

@@ -159,6 +159,20 @@ def test_parsers_on_random_bytes(tmp_path_factory, data):
     accepts_or_refuses(read_timestamps, path, TimestampsError)
 
 
+@FUZZ
+@given(st.lists(st.lists(st.one_of(st.text(max_size=6), st.sampled_from(["input", "camera", "fps", "speed", "gt",
+                                                                       "a.mp4", "nan", "1e400", "30", ""])),
+                         max_size=7).map(",".join), max_size=6).map("\n".join))
+def test_batch_manifest_random_text(tmp_path_factory, text):
+    from flowmotion.batch import read_manifest
+    from flowmotion.errors import SourceError
+
+    path = tmp_path_factory.mktemp("m") / "manifest.csv"
+    path.write_text(text)
+    rows = accepts_or_refuses(read_manifest, path, SourceError)
+    assert rows is None or all("input" in r for r in rows)
+
+
 # ---------------------------------------------------------------- motion.csv for eval
 
 

@@ -30,29 +30,21 @@ class Trajectory:
 
 
 def _numbers(path: Path, delimiter=None) -> np.ndarray:
+    from .textfile import read_text
+
     rows = []
-    try:
-        with open(path, encoding="utf-8") as fh:
-            for number, line in enumerate(fh, 1):
-                s = line.strip()
-                if not s or s.startswith("#") or s[0].isalpha():
-                    continue
-                parts = s.replace(",", " ").split() if delimiter is None else s.split(delimiter)
-                try:
-                    values = [float(p) for p in parts]
-                except ValueError:
-                    raise GroundTruthError(f"{path}, line {number}: not a number in {s[:60]!r}") from None
-                if not all(np.isfinite(values)):
-                    raise GroundTruthError(f"{path}, line {number}: numbers must be finite")
-                rows.append(values)
-    except UnicodeDecodeError:
-        raise GroundTruthError(f"{path}: not a text file") from None
-    except IsADirectoryError:
-        raise GroundTruthError(f"{path} is a folder, not a file") from None
-    except OSError as exc:
-        if isinstance(exc, GroundTruthError):
-            raise
-        raise GroundTruthError(f"cannot read {path}: {exc.strerror or exc}") from None
+    for number, line in enumerate(read_text(path, GroundTruthError, "numbers per line").splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#") or s[0].isalpha():
+            continue
+        parts = s.replace(",", " ").split() if delimiter is None else s.split(delimiter)
+        try:
+            values = [float(p) for p in parts]
+        except ValueError:
+            raise GroundTruthError(f"{path}, line {number}: not a number in {s[:60]!r}") from None
+        if not all(np.isfinite(values)):
+            raise GroundTruthError(f"{path}, line {number}: numbers must be finite")
+        rows.append(values)
     if not rows:
         raise GroundTruthError(f"{path}: no data lines")
     width = min(len(r) for r in rows)

@@ -155,15 +155,10 @@ def read_timestamps(path) -> list[float]:
     the last column (``frame_times.txt``, a TUM-style file, CSV); ``#`` comments and a
     header line are skipped. Raises :class:`TimestampsError` naming the line.
     """
+    from .textfile import read_text
+
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise TimestampsError(f"timestamps file not found: {path}") from None
-    except UnicodeDecodeError:
-        raise TimestampsError(f"{path}: not a text file (one time in seconds per line)") from None
-    except OSError as exc:
-        raise TimestampsError(f"cannot read {path}: {exc.strerror or exc}") from None
+    text = read_text(path, TimestampsError, "timestamps: one time in seconds per line")
     times = []
     for number, line in enumerate(text.splitlines(), 1):
         parts = line.replace(",", " ").split()
@@ -312,9 +307,14 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                 i += 1
         finally:
             cap.release()
-        expected = info.n_frames if end is None or info.n_frames is None else min(end, info.n_frames)
-        if expected is not None and i < expected - truncation_tolerance(expected):
-            raise TruncatedInputError(f"{path}: the stream ended at frame {i} of the {expected} its container "
+        declared = info.n_frames
+        # Frames that must be there: the container's count, less what its estimate may be off
+        # by (near the end only: a range that ends earlier needs every frame before its end).
+        need = None if declared is None else declared - truncation_tolerance(declared)
+        if need is not None and end is not None:
+            need = min(end, need)
+        if need is not None and i < need:
+            raise TruncatedInputError(f"{path}: the stream ended at frame {i} of the {declared} its container "
                                       f"declares (cut or corrupt); the pairs before frame {i - 1} are written "
                                       f"(the last decoded frame may be damaged and is not used)")
         if pending is not None:

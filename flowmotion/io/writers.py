@@ -123,33 +123,25 @@ def read_tum(path) -> np.ndarray:
     Raises :class:`GroundTruthError` for a file that is missing, not text, or has a line
     that is not 8 finite numbers (line number named) or a quaternion of zero length.
     """
+    from .textfile import read_text
+
     rows = []
-    try:
-        with open(path, encoding="utf-8") as fh:
-            for number, line in enumerate(fh, 1):
-                line = line.strip()
-                if not line or line.startswith("#"):
-                    continue
-                parts = line.replace(",", " ").split()
-                if len(parts) < 8:
-                    raise GroundTruthError(f"{path}, line {number}: a TUM line has 8 numbers "
-                                           f"(t tx ty tz qx qy qz qw), got {len(parts)}")
-                try:
-                    values = [float(v) for v in parts[:8]]
-                except ValueError:
-                    raise GroundTruthError(f"{path}, line {number}: not a number in {line[:60]!r}") from None
-                if not all(math.isfinite(v) for v in values) or sum(v * v for v in values[4:8]) < 1e-12:
-                    raise GroundTruthError(f"{path}, line {number}: numbers must be finite and the "
-                                           f"quaternion non-zero")
-                rows.append(values)
-    except FileNotFoundError:
-        raise GroundTruthError(f"ground truth not found: {path}") from None
-    except UnicodeDecodeError:
-        raise GroundTruthError(f"{path}: not a text file (TUM: t tx ty tz qx qy qz qw per line)") from None
-    except IsADirectoryError:
-        raise GroundTruthError(f"{path} is a folder, not a TUM file") from None
-    except OSError as exc:
-        raise GroundTruthError(f"cannot read {path}: {exc.strerror or exc}") from None
+    for number, line in enumerate(read_text(path, GroundTruthError, "TUM: t tx ty tz qx qy qz qw per line")
+                                  .splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) < 8:
+            raise GroundTruthError(f"{path}, line {number}: a TUM line has 8 numbers "
+                                   f"(t tx ty tz qx qy qz qw), got {len(parts)}")
+        try:
+            values = [float(v) for v in parts[:8]]
+        except ValueError:
+            raise GroundTruthError(f"{path}, line {number}: not a number in {line[:60]!r}") from None
+        if not all(math.isfinite(v) for v in values) or sum(v * v for v in values[4:8]) < 1e-12:
+            raise GroundTruthError(f"{path}, line {number}: numbers must be finite and the quaternion non-zero")
+        rows.append(values)
     if not rows:
         raise GroundTruthError(f"{path}: no poses (TUM: t tx ty tz qx qy qz qw per line)")
     return np.array(rows).reshape(-1, 8)
