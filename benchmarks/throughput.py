@@ -172,6 +172,22 @@ def machine() -> str:
     return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
+FINDINGS = """### Why the wall-time target is out of reach on two cores, and what is left
+
+flowmotion's flow is the plain loop's flow: one DIS-medium pass per pair, plus the forward-backward
+check (DIS ultrafast, about a tenth of it) and, on pairs that turn by more than 10 px, a second
+derotated pass (the accuracy of fast turns rests on it; `--prewarp pilot` avoids it at a measured
+cost in accuracy). The plain loop lets OpenCV run DIS on both cores; flowmotion runs one
+single-threaded measurement per core. Per pair, flowmotion's CPU is the flow (as much CPU as the
+loop's) plus estimation, regions, sampling and the writers: even at the issue's own stage targets
+(10 ms estimation, 3 ms regions) that is about 1.5x the loop's CPU on the rendered corridor, where
+no pair is derotated, so 1.25x the loop's wall time on the same two cores would need the other
+stages to be nearly free. The estimator's floor is numpy call overhead: about 23
+Levenberg-Marquardt iterations per pair at about 0.3 ms each, plus the basin and model tests, all
+on 2000 samples; fewer samples or iterations measured as less accurate (docs/estimators.md).
+"""
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=534)
@@ -252,11 +268,41 @@ def main():
               "| clip | frames | peak RSS MiB |", "|---|---|---|"]
     name, (video, camera) = next(iter(clips.items()))
     frames = read_frames(video)
+    rss = []
     for count in ([60, 120] if args.quick else [89, 534]):
         clip_path = work / f"len_{count}.mkv"
         write_video((frames * (count // len(frames) + 1))[:count], clip_path, 10.0)
         r = flowmotion_run(clip_path, camera, work / f"len_{count}_run", jobs=2)
+        rss.append(r["rss_mib"])
         lines.append(f"| {name} | {count} | {r['rss_mib']:.0f} |")
+
+    # The throughput issue's targets against what this run measured.
+    name, pairs, r2, same = stage_rows[0]
+    first = lines.index(next(line for line in lines if line.startswith(f"| {name} | {pairs} |")))
+    cells = [c.strip() for c in lines[first].split("|")[1:-1]]
+    ratio, speedup = float(cells[4]), float(cells[6])
+    timings = r2["summary"]["timings_s"]
+    other_share = sum(v for k, v in timings.items() if k not in ("decode", "flow")) / (r2["wall"] * r2["summary"]["jobs"])
+    pt = r2["summary"].get("pair_timings_ms", {})
+    rows = [("wall time / plain DIS-medium loop", "<= 1.25", f"{ratio:.2f}", ratio <= 1.25),
+            ("all but decode and flow, share of wall x jobs", "<= 15 %", f"{100 * other_share:.1f} %",
+             other_share <= 0.15),
+            ("estimation per pair (median, in the pipeline)", "<= 10 ms", f"{pt['egomotion']['median']:.1f} ms",
+             pt["egomotion"]["median"] <= 10),
+            ("region analysis 4x4 per pair (median)", "<= 3 ms", f"{pt['regions']['median']:.1f} ms",
+             pt["regions"]["median"] <= 3),
+            ("jobs 2 / jobs 1 (frames per second)", ">= 1.6", f"{speedup:.2f}", speedup >= 1.6),
+            ("peak RSS, 6x longer input / short one", "<= 1.1", f"{rss[-1] / rss[0]:.2f}", rss[-1] / rss[0] <= 1.1),
+            ("motion.csv identical for jobs 1 and 2", "yes", "yes" if same else "NO", same)]
+    lines += ["", f"## Targets of the throughput issue ({name}, this run)", "", "| target | wanted | measured | met |",
+              "|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} | {'yes' if d else '**no**'} |" for a, b, c, d in rows]
+    lines += ["", FINDINGS]
+    batch = args.out / "batch.md"
+    if batch.is_file():
+        lines += ["", "## Many inputs: `flowmotion batch` (from [batch.md](batch.md), `python benchmarks/batch.py`)", ""]
+        lines += [line.replace("# ", "### ", 1) if line.startswith("## ") else line
+                  for line in batch.read_text().splitlines()[2:]]
     (args.out / "performance.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
