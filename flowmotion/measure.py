@@ -387,7 +387,9 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
             pilot_field = state["pilot"](b, a).astype(np.float32)
         t2 = time.perf_counter()
         timings["flow"] += t2 - t1
-        p_prev, p_curr = sampler.pilot(b, pilot_field, rng, PILOT_SAMPLES)
+        # Its own random stream: the flow pass draws the same samples with and without a pilot.
+        pilot_rng = np.random.default_rng((settings.seed, prev.index, 2))
+        p_prev, p_curr = sampler.pilot(b, pilot_field, pilot_rng, PILOT_SAMPLES)
         # A rotation that moves the image by more than prewarp_min_px shows as flow that
         # large: without any, there is nothing to derotate and no pilot estimate to make.
         moving = len(p_prev) >= 8 and float(np.percentile(np.linalg.norm(p_curr - p_prev, axis=1), 99)) \

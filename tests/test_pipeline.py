@@ -361,3 +361,21 @@ def test_recording_layout_does_not_depend_on_timing(synth_clips, tmp_path):
         sizes.append(rrd.stat().st_size)
     assert layouts[0] == layouts[1]
     assert abs(sizes[0] - sizes[1]) < 1e-3 * sizes[0], sizes
+
+
+def test_pilot_that_does_not_warp_changes_nothing(tmp_path):
+    """A pilot that finds nothing to derotate (the sample's rotation moves the image by a few
+    pixels) leaves every row as --prewarp off writes it: the pilot draws its own samples."""
+    from pathlib import Path
+
+    sample = Path(__file__).resolve().parents[1] / "sample_data" / "corridor"
+    cam = load_camera(sample / "camera.json")
+    rows = {}
+    for mode in ("off", "pilot"):
+        fm.run(sample / "corridor.mp4", tmp_path / mode, cam,
+               fm.RunOptions(prewarp=mode, end=12, recording=False, max_samples=500, jobs=1))
+        rows[mode] = (tmp_path / mode / "motion.csv").read_text()
+    header = rows["off"].splitlines()[0].split(",")
+    col = header.index("flow_pass")
+    assert all(line.split(",")[col] == "1" for line in rows["pilot"].splitlines()[1:])
+    assert rows["pilot"] == rows["off"]
