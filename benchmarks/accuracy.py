@@ -38,6 +38,17 @@ from sequences import collect_jobs, evaluate  # noqa: E402
 
 FINDINGS = """## Findings (what moved the numbers, and what is left)
 
+- **This version against 748c47a (before the throughput reshaping), five seeds each** (table
+  above). Within the seeds' spread on every synthetic scene. Worse on the real footage: the
+  slider's median 0.133 -> 0.147 deg/frame (+10 %), TartanAir's RMS 0.188 -> 0.242 (+29 %; its
+  median is better, 0.059 -> 0.056), TUM's median 0.180 -> 0.224 (+24 %; 9 pairs) with its heading
+  14.0 -> 18.8 deg. The throughput issue asked for every row within +5 %: not met on these three.
+  What was measured of the causes: on TUM the converged refinement (5 final LM iterations, needed
+  with 256 hypotheses so that the slider does not lock into its planar twin) lands further from
+  the truth than the old 3-iteration stop, and 3 iterations bring the lock back (docs/estimators.md);
+  the TartanAir RMS is carried by a handful of pairs on untextured panels (below), whose errors move
+  with the sampling. Not yet separated: the forward-backward check's share (DIS ultrafast instead of
+  a second full pass) on the real sequences.
 - **synth:fast_turn** (6 deg/frame while moving 1 cm/frame: about 1 px of translational flow
   against 30 px of rotation). The heading rests on sub-pixel flow accuracy, and DIS's error grows
   with the displacement and with the perspective distortion of its patches. Now a second
