@@ -466,12 +466,13 @@ def entry() -> None:
     if not {"-v", "--verbose"} & set(sys.argv[1:]):
         os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
-    def terminated(signum, frame):
-        from flowmotion.errors import Terminated
+    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):  # not started by flowmotion_cli.launch
+        def terminated(signum, frame):
+            from flowmotion.errors import Terminated
 
-        raise Terminated("stopped by SIGTERM")
+            raise Terminated("stopped by SIGTERM")
 
-    signal.signal(signal.SIGTERM, terminated)
+        signal.signal(signal.SIGTERM, terminated)
     try:
         app()
     except KeyboardInterrupt as exc:

@@ -58,6 +58,7 @@ MAX_JOBS = 256  # worker processes (each holds a copy of the measurement code: ~
 OWN_OUTPUTS = ("motion.csv", "trajectory.tum", "regions.csv", "recording.rrd", "summary.json", "eval.json",
                "eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png")
 PREVIOUS_DIR = ".flowmotion-previous"  # the outputs --overwrite replaces, kept until the new run's first pair
+STASH_MARKER = ".flowmotion-stash"  # inside PREVIOUS_DIR: it is flowmotion's (never a user's folder)
 
 
 @dataclass
@@ -151,16 +152,20 @@ class _OutputDir:
                 raise OutputError(f"output directory {self.path} is not writable")
             stash = self.path / PREVIOUS_DIR
             own = _own_outputs(self.path, self.extra)
-            if stash.is_dir() and not stash.is_symlink():
+            ours = stash.is_dir() and not stash.is_symlink() and (stash / STASH_MARKER).is_file()
+            if (stash.exists() or stash.is_symlink()) and not ours:
+                if own:
+                    raise OutputError(f"{stash} is in the way: flowmotion keeps the previous outputs there while "
+                                      f"--overwrite runs; move it")
+            elif ours:
                 # An earlier --overwrite run stopped before its first pair without restoring
                 # (killed): the stash holds the last good results, the folder that run's empty files.
                 for p in own:
                     p.unlink()
                 self.previous = stash
-            elif own:
-                if stash.is_symlink() or stash.exists():
-                    stash.unlink()
+            if own and not ours:
                 stash.mkdir()
+                (stash / STASH_MARKER).write_text("flowmotion's previous outputs, kept until the new run's first pair\n")
                 for p in own:
                     os.rename(p, stash / p.name)
                 self.previous = stash
@@ -184,7 +189,9 @@ class _OutputDir:
         for p in _own_outputs(self.path, self.extra):
             p.unlink()
         for p in self.previous.iterdir():
-            os.replace(p, self.path / p.name)
+            if p.name != STASH_MARKER:
+                os.replace(p, self.path / p.name)
+        (self.previous / STASH_MARKER).unlink(missing_ok=True)
         self.previous.rmdir()
         self.previous = None
         return True
@@ -242,11 +249,12 @@ def validate_options(opts: "RunOptions") -> None:
     if opts.resize is not None:
         try:
             w, h = (int(v) for v in opts.resize)
-            ok = (w, h) == tuple(opts.resize) and MIN_SIZE_PX <= w <= 100_000 and MIN_SIZE_PX <= h <= 100_000
+            ok = (w, h) == tuple(opts.resize) and MIN_SIZE_PX <= w <= 16384 and MIN_SIZE_PX <= h <= 16384 \
+                and w * h <= 64 * 2**20
         except (TypeError, ValueError):
             ok = False
         if not ok:
-            raise OptionsError(f"resize must be (width, height), whole pixels from {MIN_SIZE_PX} to 100000, "
+            raise OptionsError(f"resize must be (width, height), whole pixels from {MIN_SIZE_PX} to 16384 (64 MP at most), "
                                f"got {opts.resize!r}")
     unknown = [n for n in opts.extra_sinks if n not in SINKS]
     if unknown:

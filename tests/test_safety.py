@@ -392,3 +392,68 @@ def test_every_expected_failure_maps_to_its_code(clip, tmp_path):
             args[2:2] = ["--camera", clip["camera"]]
         one_line_error(invoke(*args), code)
         assert not (tmp_path / "o").exists(), extra
+
+
+def test_second_review_cases(clip, tmp_path):
+    """Found by the second hostile review: pipes and devices as files, absurd cameras, a
+    user's file where the stash goes, a huge --resize."""
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    for extra in (("--gt", "/dev/zero"), ("--timestamps", "/dev/zero"), ("--gt", fifo), ("--timestamps", fifo)):
+        assert "not a regular file" in one_line_error(run_clip(clip, tmp_path / "o", *extra), 3)
+    data = json.loads(clip["camera"].read_text())
+    for key, value in (("K", [[1e308, 0, 80], [0, 1e308, 60], [0, 0, 1]]), ("K", [[250, 0, 1e9], [0, 250, -1e9], [0, 0, 1]]),
+                       ("dist", [1e308, 0, 0, 0, 0]), ("dist", [[0, 0], [0, 0]])):
+        cam = tmp_path / "cam.json"
+        cam.write_text(json.dumps({**data, key: value}))
+        res = invoke("run", clip["video"], "--camera", cam, "--out", tmp_path / "o", "-q")
+        one_line_error(res, 3)
+    assert "not a regular file" in one_line_error(
+        invoke("run", clip["video"], "--camera", tmp_path, "--out", tmp_path / "o"), 3)
+    one_line_error(run_clip(clip, tmp_path / "o", "--resize", "20000x20000"), 2)
+    assert not (tmp_path / "o").exists()
+    out = tmp_path / "good"
+    assert run_clip(clip, out).exit_code == 0
+    (out / ".flowmotion-previous").write_text("the user's own notes")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert ".flowmotion-previous" in one_line_error(run_clip(clip, out, "--overwrite"), 4)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_two_frames_short_is_truncated(clip, tmp_path):
+    """A stream two frames short of its container's count (a corrupt tail) is not 'completed'."""
+    import cv2
+
+    data = clip["video"].read_bytes()
+    cut = tmp_path / "cut.mkv"
+
+    def decoded(n_bytes):
+        cut.write_bytes(data[:n_bytes])
+        cap = cv2.VideoCapture(str(cut))
+        k = 0
+        while cap.grab():
+            k += 1
+        return int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), k
+
+    n = len(data)
+    for step in range(1, 400):  # shorten from the end until exactly two frames are lost
+        declared, k = decoded(n - 40 * step)
+        if k <= declared - 2:
+            break
+    assert declared == 12 and k == 10, (declared, k)
+    res = invoke("run", cut, "--camera", clip["camera"], "--out", tmp_path / "o", "-q", "--samples", 300,
+                 "--no-recording")
+    one_line_error(res, 5)
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["status"] == "truncated"
+
+
+@pytest.mark.parametrize("sig,code,word", [(signal.SIGTERM, 143, "terminated"), (signal.SIGINT, 130, "interrupted")])
+@pytest.mark.parametrize("delay", [0.05, 0.15, 0.3])
+def test_signal_while_starting_says_so(long_clip, tmp_path, sig, code, word, delay):
+    proc = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", tmp_path / "o", "--jobs", 2],
+                  tmp_path)
+    time.sleep(delay)
+    proc.send_signal(sig)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == code, (proc.returncode, stderr)
+    assert "Traceback" not in stderr and word in stderr, stderr

@@ -19,6 +19,8 @@ __all__ = ["Camera", "CameraError", "load_camera", "camera_from_flags", "assumed
 DEFAULT_HFOV_DEG = 60.0  # horizontal field of view assumed when no camera is given
 MAX_SIZE_PX = 100_000  # image sides beyond this are a mistake (and overflow OpenCV)
 MAX_FPS = 100_000.0
+MAX_FOCAL_PX = 1e6  # beyond a 100 MP sensor behind a 1 deg lens
+MAX_DISTORTION = 1e4  # |coefficient|; real calibrations stay well below 1e3
 
 
 @dataclass(frozen=True)
@@ -62,11 +64,20 @@ class Camera:
         if np.any(np.abs(K[2] - [0.0, 0.0, 1.0]) > 1e-9) or abs(K[1, 0]) > 1e-9:
             raise CameraError(f"{where}K must be upper triangular with last row [0, 0, 1] "
                               f"(fx s cx; 0 fy cy; 0 0 1), got {np.asarray(self.K).tolist()}")
+        if max(K[0, 0], K[1, 1]) > MAX_FOCAL_PX:
+            raise CameraError(f"{where}fx = {K[0, 0]:g}, fy = {K[1, 1]:g}: focal lengths above {MAX_FOCAL_PX:g} px "
+                              f"are not a camera")
+        size = max(int(self.width or 0), int(self.height or 0), 1) if isinstance(self.width, (int, np.integer)) \
+            and isinstance(self.height, (int, np.integer)) else 1
+        if abs(K[0, 2]) > 10 * max(size, 100) or abs(K[1, 2]) > 10 * max(size, 100) or abs(K[0, 1]) > K[0, 0]:
+            raise CameraError(f"{where}principal point ({K[0, 2]:g}, {K[1, 2]:g}) or skew {K[0, 1]:g} is far outside "
+                              f"the image")
         if max(K[0, 0], K[1, 1]) > 100 * min(K[0, 0], K[1, 1]):
             raise CameraError(f"{where}fx = {K[0, 0]:g} and fy = {K[1, 1]:g} differ by more than 100x")
-        if dist.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)):
-            raise CameraError(f"{where}distortion must have 4, 5, 8, 12 or 14 finite OpenCV coefficients, "
-                              f"got {dist.size}")
+        if dist.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)) \
+                or np.any(np.abs(dist) > MAX_DISTORTION):
+            raise CameraError(f"{where}distortion must have 4, 5, 8, 12 or 14 finite OpenCV coefficients of at "
+                              f"most {MAX_DISTORTION:g} in size, got {dist.tolist()[:14]}")
         for name in ("width", "height"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= MAX_SIZE_PX:
@@ -174,6 +185,8 @@ def _from_mapping(data: dict, source: str) -> Camera:
         raise CameraError(f"{source}: no 'K' (3x3 camera matrix)")
     K = _matrix(data["K"], "K", source, (9,)).reshape(3, 3)
     dist_value = data.get("dist", data.get("distortion"))
+    if isinstance(dist_value, (list, tuple)) and any(isinstance(v, (list, tuple)) for v in dist_value):
+        raise CameraError(f"{source}: 'dist' must be a flat list of numbers (k1, k2, p1, p2[, k3...]), got {dist_value!r}"[:200])
     dist = np.zeros(5) if dist_value in (None, []) else _matrix(dist_value, "dist", source, (4, 5, 8, 12, 14))
     model = data.get("model", data.get("camera_model"))
     if model is not None and str(model).lower() not in ("pinhole", "opencv", "radtan", "plumb_bob", "pinhole-radtan"):
@@ -196,8 +209,12 @@ def load_camera(path) -> Camera:
     (found by tests/test_parsers_fuzz.py), which no ``except`` can catch.
     """
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise CameraError(f"camera file not found: {path}")
+    if not path.is_file():
+        raise CameraError(f"{path} is not a regular file (a folder, a pipe or a device?)")
+    if path.stat().st_size > 16 * 2**20:
+        raise CameraError(f"{path} is too large to be a camera file")
     try:
         text = path.read_text(errors="replace")
     except OSError as exc:

@@ -176,13 +176,14 @@ def read_timestamps(path) -> list[float]:
 
 
 def truncation_tolerance(declared: int) -> int:
-    """Frames a video may fall short of its container's count and still be whole.
+    """Frames a video may fall short of its container's count and still be whole: one.
 
     Containers that store no frame count (Matroska, WebM) have it estimated by OpenCV from the
-    duration and the frame rate, which can be a frame or two off (measured: 0 to 1 on the
-    FFV1, VP9 and MJPEG files ``flowmotion synth`` writes); a stream cut or broken loses more.
+    duration and the frame rate; measured exact on the FFV1, VP9 and MJPEG files ``flowmotion
+    synth`` writes and on the shared sequences. A stream one frame short is taken as whole (an
+    estimate rounded up); two or more is a cut or corrupt stream.
     """
-    return max(2, int(0.01 * declared))
+    return 1
 
 
 def _to_gray(image: np.ndarray) -> np.ndarray:

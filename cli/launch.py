@@ -1,0 +1,28 @@
+"""The ``flowmotion`` console script: signals handled before anything heavy is imported.
+
+A SIGINT or SIGTERM that arrives while the command starts (Python importing typer, numpy,
+OpenCV; options parsed; inputs checked) ends it at once with one line and its exit code
+(130, 143): nothing has been written then. A run replaces these handlers with its own
+(flowmotion.interrupts.stop_on_signals: stop between pairs, files closed) and puts them
+back when it ends.
+"""
+
+import os
+import signal
+import sys
+
+
+def _early(signum, frame):
+    name, code = ("terminated", 143) if signum == signal.SIGTERM else ("interrupted", 130)
+    try:
+        os.write(2, f"flowmotion: {name}\n".encode())
+    finally:
+        os._exit(code)
+
+
+def entry() -> None:
+    signal.signal(signal.SIGINT, _early)
+    signal.signal(signal.SIGTERM, _early)
+    from flowmotion_cli.main import entry as main_entry
+
+    main_entry()
