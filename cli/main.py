@@ -235,6 +235,10 @@ def batch(
     'flowmotion run' would write for each, and batch_summary.json/.csv."""
     import time as _time
 
+    if not verbose:  # Dask's own warnings (cancelled tasks on Ctrl-C) are not the user's business
+        import os
+
+        os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "error")
     try:
         from distributed import Client, LocalCluster
     except ImportError:
