@@ -21,6 +21,12 @@ def _early(signum, frame):
 
 
 def entry() -> None:
+    # BLAS runs single-threaded during a run anyway (threadpoolctl, flowmotion.parallel); with
+    # its default of a thread per core, OpenBLAS reserves a buffer per thread when it loads and,
+    # under an address-space limit (ulimit -v), spins forever in that allocation (found by
+    # review: `run --jobs 2` hung at 100 % CPU inside scipy's BLAS import).
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(name, "1")
     signal.signal(signal.SIGINT, _early)
     signal.signal(signal.SIGTERM, _early)
     from flowmotion_cli.main import entry as main_entry
