@@ -4,7 +4,8 @@ A SIGINT or SIGTERM that arrives while the command starts (Python importing type
 OpenCV; options parsed; inputs checked) ends it at once with one line and its exit code
 (130, 143): nothing has been written then. A run replaces these handlers with its own
 (flowmotion.interrupts.stop_on_signals: stop between pairs, files closed) and puts them
-back when it ends.
+back when it ends. FFmpeg's own messages (``moov atom not found``) are silenced unless
+``--verbose``: flowmotion says what went wrong in its own words.
 """
 
 import os
@@ -27,8 +28,10 @@ def entry() -> None:
     # review: `run --jobs 2` hung at 100 % CPU inside scipy's BLAS import).
     for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(name, "1")
+    if not {"-v", "--verbose"} & set(sys.argv[1:]):
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     signal.signal(signal.SIGINT, _early)
     signal.signal(signal.SIGTERM, _early)
-    from flowmotion_cli.main import entry as main_entry
+    from flowmotion_cli.main import app
 
-    main_entry()
+    app()

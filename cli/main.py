@@ -58,15 +58,13 @@ def _fail(code: int, message: str, verbose: bool = False) -> None:
 def _exit_for(exc: BaseException, verbose: bool, out_dir=None) -> None:
     """The one-line message and exit code of an error (flowmotion.errors types by their
     ``exit_code``; anything else is a bug, exit 1)."""
-    from flowmotion.errors import FlowmotionError, Interrupted, Terminated, TruncatedInputError
+    from flowmotion.errors import FlowmotionError, Interrupted, Terminated
 
     where = f" (outputs so far in {out_dir})" if out_dir is not None else ""
     if isinstance(exc, Terminated):
         _fail(EXIT_TERMINATED, f"terminated (SIGTERM){'; outputs so far are in ' + str(out_dir) if out_dir else ''}")
     if isinstance(exc, (Interrupted, KeyboardInterrupt)):
         _fail(EXIT_INTERRUPTED, f"interrupted{'; outputs so far are in ' + str(out_dir) if out_dir else ''}")
-    if isinstance(exc, TruncatedInputError):
-        _fail(EXIT_TRUNCATED, f"{exc}{where}", verbose)
     if isinstance(exc, FlowmotionError):
         _fail(exc.exit_code, str(exc), verbose)
     if isinstance(exc, MemoryError):
@@ -456,34 +454,7 @@ def main() -> None:
     """flowmotion: camera angular velocity and heading from video."""
 
 
-def entry() -> None:
-    """The ``flowmotion`` command: the app with SIGINT/SIGTERM and FFmpeg's own log set up.
-
-    A signal that arrives before a run has set up its own handling (while the command line
-    is parsed, modules imported, inputs checked) ends the command with its exit code and one
-    line; nothing has been written then. FFmpeg's messages (``moov atom not found``) are
-    silenced unless ``--verbose``: flowmotion says what went wrong in its own words.
-    """
-    import os
-    import signal
-
-    if not {"-v", "--verbose"} & set(sys.argv[1:]):
-        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
-
-    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):  # not started by flowmotion_cli.launch
-        def terminated(signum, frame):
-            from flowmotion.errors import Terminated
-
-            raise Terminated("stopped by SIGTERM")
-
-        signal.signal(signal.SIGTERM, terminated)
-    try:
-        app()
-    except KeyboardInterrupt as exc:
-        code = getattr(exc, "exit_code", EXIT_INTERRUPTED)
-        _err("terminated" if code == EXIT_TERMINATED else "interrupted")
-        sys.exit(code)
-
-
 if __name__ == "__main__":  # pragma: no cover
+    from flowmotion_cli.launch import entry
+
     entry()

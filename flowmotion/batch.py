@@ -335,13 +335,11 @@ class _Window:
     def drop(self, item: int) -> None:
         """Cancel what is left of ``item`` (it failed or was interrupted), also its chunks not
         submitted yet."""
-        while self.tasks and self.tasks[0][0] == item:  # never submitted
-            self.tasks.popleft()
-        while self.inflight and self.inflight[0][0] == item:
-            _, _, future = self.inflight.popleft()
-            future.cancel()
-        keep = deque(entry for entry in self.inflight if entry[0] != item)  # (an item's chunks are contiguous)
-        self.inflight = keep
+        for entry in self.inflight:
+            if entry[0] == item:
+                entry[2].cancel()
+        self.inflight = deque(entry for entry in self.inflight if entry[0] != item)
+        self.tasks = deque(task for task in self.tasks if task[0] != item)
 
     def cancel_all(self) -> None:
         for _, _, future in self.inflight:

@@ -33,10 +33,10 @@ from .errors import (CameraError, FlowmotionError, Interrupted, OptionsError, Ou
                      SourceError, TruncatedInputError)
 from .flow import DEFAULT_FLOW, FLOW_METHODS
 from .interrupts import raise_if_stopped
-from .io.camera import Camera
+from .io.camera import MAX_FPS, Camera
 from .io.video import MIN_SIZE_PX, Frame, open_source
 from .io.writers import read_tum, write_json_atomic
-from .measure import (ESTIMATORS, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
+from .measure import (ESTIMATORS, PREWARP_MODES, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
                       rotation_prewarp, use_settings)
 from .parallel import default_jobs, ordered_map, single_threaded_numerics
 from .regions import grid_regions, regions_from_masks
@@ -51,8 +51,6 @@ JPEG_QUALITY = 80
 MAX_RECORDED_IMAGES = 300  # inputs with more frames log every n-th image (unless image_every is given)
 
 
-PREWARP_MODES = ("auto", "pilot", "off")
-MAX_FPS = 100_000.0
 MAX_JOBS = 256  # worker processes (each holds a copy of the measurement code: ~150 MB)
 # flowmotion's own files in a run directory: what --overwrite replaces (nothing else is touched)
 OWN_OUTPUTS = ("motion.csv", "trajectory.tum", "regions.csv", "recording.rrd", "summary.json", "eval.json",
@@ -152,18 +150,16 @@ class _OutputDir:
                 raise OutputError(f"output directory {self.path} is not writable")
             stash = self.path / PREVIOUS_DIR
             own = _own_outputs(self.path, self.extra)
-            ours = stash.is_dir() and not stash.is_symlink() and (stash / STASH_MARKER).is_file()
-            if (stash.exists() or stash.is_symlink()) and not ours:
-                if own:
-                    raise OutputError(f"{stash} is in the way: flowmotion keeps the previous outputs there while "
-                                      f"--overwrite runs; move it")
-            elif ours:
+            if stash.is_dir() and not stash.is_symlink() and (stash / STASH_MARKER).is_file():
                 # An earlier --overwrite run stopped before its first pair without restoring
                 # (killed): the stash holds the last good results, the folder that run's empty files.
                 for p in own:
                     p.unlink()
                 self.previous = stash
-            if own and not ours:
+            elif own:
+                if stash.exists() or stash.is_symlink():  # the user's, not flowmotion's
+                    raise OutputError(f"{stash} is in the way: flowmotion keeps the previous outputs there while "
+                                      f"--overwrite runs; move it")
                 stash.mkdir()
                 (stash / STASH_MARKER).write_text("flowmotion's previous outputs, kept until the new run's first pair\n")
                 for p in own:
@@ -195,10 +191,6 @@ class _OutputDir:
         self.previous.rmdir()
         self.previous = None
         return True
-
-
-def _prepare_out_dir(out_dir: Path, overwrite: bool) -> _OutputDir:
-    return _OutputDir(out_dir, overwrite)
 
 
 def validate_options(opts: "RunOptions") -> None:
@@ -462,9 +454,6 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
     out_dir = Path(out_dir)
     notices = [] if notices is None else notices
     names = ["motion", "trajectory", "regions"] + (["recording"] if opts.recording else []) + list(opts.extra_sinks)
-    unknown = [n for n in names if n not in SINKS]
-    if unknown:
-        raise OptionsError(f"unknown sink {unknown[0]!r}; registered: {', '.join(SINKS)}")
     extra_names = tuple(getattr(SINKS[n], "filename", "") for n in opts.extra_sinks)
     raise_if_stopped()
     outdir = _OutputDir(out_dir, opts.overwrite, tuple(n for n in extra_names if n))
