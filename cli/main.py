@@ -84,7 +84,7 @@ def _parse_size(text: Optional[str], name: str) -> Optional[tuple[int, int]]:
 @app.command()
 def run(
     input: Annotated[Path, typer.Argument(help="Video file, image folder or glob ('frames/*.png').")],
-    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", help="Camera JSON (K, dist, width, height, fps) or OpenCV YAML/XML.")] = None,
+    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", help="Calibration: camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt or ROS camera_info YAML (FILE#NAME picks one camera of several; docs/cameras.md).")] = None,
     fx: Annotated[Optional[float], typer.Option(help="Focal length x, pixels (instead of --camera).")] = None,
     fy: Annotated[Optional[float], typer.Option(help="Focal length y, pixels (default: fx).")] = None,
     cx: Annotated[Optional[float], typer.Option(help="Principal point x, pixels (default: image centre).")] = None,
@@ -94,8 +94,9 @@ def run(
     rescale_camera: Annotated[bool, typer.Option(help="Scale the intrinsics when their size differs from the input's.")] = False,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output directory (default: <input stem>.flowmotion).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Write into a non-empty output directory.")] = False,
-    fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, help="Frame rate (required for image sequences without a camera fps).")] = None,
-    timestamps: Annotated[Optional[Path], typer.Option(help="File with one time (s) per input frame (last column).")] = None,
+    fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, help="Constant frame rate: frame i at i/fps s, overriding the video's own timestamps (required for image sequences without a camera fps).")] = None,
+    timestamps: Annotated[Optional[Path], typer.Option(help="File with one time (s) per input frame (last column); overrides the video's timestamps and --fps.")] = None,
+    orientation: Annotated[str, typer.Option(help="sensor: frames as stored, the orientation of their calibration (default); display: turned as the video's rotation tag says. omega and v are in the axes of the frames processed.")] = "sensor",
     start: Annotated[int, typer.Option(min=0, help="First frame (input numbering).")] = 0,
     end: Annotated[Optional[int], typer.Option(min=1, help="Stop before this frame.")] = None,
     stride: Annotated[int, typer.Option(min=1, help="Use every n-th frame.")] = 1,
@@ -139,9 +140,9 @@ def run(
                              ambiguity_px=ambiguity_px, fb_check=fb_check, jobs=jobs, start=start, end=end,
                              stride=stride, resize=resize_wh, fps=fps, speed=speed, plane_distance=plane_distance,
                              gt=str(gt) if gt else None, recording=not no_recording, overwrite=overwrite,
-                             rescale_camera=rescale_camera)
+                             rescale_camera=rescale_camera, orientation=orientation)
         validate_options(options)  # choices and ranges first: nothing is read for a typo
-        info = probe_source(input, fps)
+        info = probe_source(input, fps, orientation)
         if camera is not None:
             cam = load_camera(camera)
         elif fx is not None:
@@ -380,8 +381,9 @@ def info(
     if as_json:
         typer.echo(json.dumps(data))
         return
-    for key in ("path", "kind", "width", "height", "fps", "n_frames", "codec", "duration"):
-        typer.echo(f"{key:9s} {data[key]}")
+    for key in ("path", "kind", "width", "height", "fps", "n_frames", "codec", "duration", "rotation_tag_deg",
+                "time_source"):
+        typer.echo(f"{key:16s} {data[key]}")
 
 
 @app.command("eval")

@@ -189,7 +189,8 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
     """Measure pairs ``[first_pair, end_pair)`` of an input (a worker's task).
 
     ``source`` holds the arguments of :func:`flowmotion.io.video.open_source` for the whole
-    run (``fps``, ``start``, ``stride``, ``resize``, ``timestamps``); the chunk reads frames
+    run (``fps``, ``fallback_fps``, ``start``, ``stride``, ``resize``, ``timestamps``,
+    ``orientation``); the chunk reads frames
     ``start + first_pair * stride`` to ``start + end_pair * stride``.
     """
     from .parallel import single_threaded_numerics
@@ -202,7 +203,9 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
         end = start + (end_pair - first_pair + 1) * stride + 1
         t0 = time.perf_counter()
         _, frames = open_source(input_path, fps=source.get("fps"), start=start, end=end, stride=stride,
-                                resize=source.get("resize"), timestamps=source.get("timestamps"))
+                                resize=source.get("resize"), timestamps=source.get("timestamps"),
+                                fallback_fps=source.get("fallback_fps"),
+                                orientation=source.get("orientation", "sensor"))
         out = ChunkResult(None)
         prev = None
         frames = iter(frames)
@@ -425,7 +428,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                            timestamps=read_timestamps(item.timestamps) if item.timestamps else options.timestamps,
                            overwrite=True)
             if cam is None:
-                info = probe_source(item.input, opts.fps)
+                info = probe_source(item.input, opts.fps, opts.orientation)
                 cam = assumed_camera(info.width, info.height, hfov)
             messages: list = []
             plan = plan_run(item.input, cam, opts, messages.append)
@@ -440,8 +443,8 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         if n_pairs is None:  # the container does not say: count the frames
             n_pairs = max(sum(1 for _ in plan.frames) - 1, 0)
             plan = plan_run(item.input, cam, opts, lambda m: None)
-        source = {"fps": opts.fps or cam.fps, "start": opts.start, "stride": opts.stride, "resize": opts.resize,
-                  "timestamps": opts.timestamps}
+        source = {"fps": opts.fps, "fallback_fps": cam.fps, "start": opts.start, "stride": opts.stride,
+                  "resize": opts.resize, "timestamps": opts.timestamps, "orientation": opts.orientation}
         pending.append((i, (item.input, plan.settings, source, item.name), n_pairs))
         state["pairs_total"] += n_pairs
         plans.append((plan, opts, messages, n_pairs))

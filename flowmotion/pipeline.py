@@ -33,8 +33,8 @@ from .errors import (CameraError, FlowmotionError, Interrupted, OptionsError, Ou
                      SourceError, TruncatedInputError)
 from .flow import DEFAULT_FLOW, FLOW_METHODS
 from .interrupts import raise_if_stopped
-from .io.camera import MAX_FPS, Camera
-from .io.video import MIN_SIZE_PX, Frame, open_source
+from .io.camera import MAX_FPS, Camera, quarter_turn_matrix
+from .io.video import MIN_SIZE_PX, ORIENTATIONS, Frame, open_source
 from .io.writers import read_tum, write_json_atomic
 from .measure import (ESTIMATORS, PREWARP_MODES, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
                       rotation_prewarp, use_settings)
@@ -79,8 +79,9 @@ class RunOptions:
     end: Optional[int] = None
     stride: int = 1
     resize: Optional[tuple] = None
-    fps: Optional[float] = None
+    fps: Optional[float] = None  # explicit frame rate: overrides the container's timestamps
     timestamps: Optional[list] = None
+    orientation: str = "sensor"  # "sensor": frames as stored; "display": turned as the rotation tag says
     speed: Optional[float] = None  # m/s; None: unit speed (up to scale)
     plane_distance: Optional[float] = None  # m, perpendicular distance to the dominant plane
     gt: Optional[str] = None  # TUM ground truth, one line per input frame
@@ -218,6 +219,8 @@ def validate_options(opts: "RunOptions") -> None:
         raise OptionsError(f"unknown forward-backward check {opts.fb_check!r}; choose from {', '.join(FB_CHECKS)}")
     if opts.prewarp not in PREWARP_MODES:
         raise OptionsError(f"prewarp must be one of {', '.join(PREWARP_MODES)}, got {opts.prewarp!r}")
+    if opts.orientation not in ORIENTATIONS:
+        raise OptionsError(f"orientation must be one of {', '.join(ORIENTATIONS)}, got {opts.orientation!r}")
     if not isinstance(opts.regions, str):
         raise OptionsError(f"regions must be 'COLSxROWS' or 'none', got {opts.regions!r}")
     positive("max_samples", opts.max_samples, 10_000_000, allow_none=False, integer=True)
@@ -265,6 +268,7 @@ class _Plan:
     n_pairs: Optional[int]
     image_every: int
     ground_truth: Optional[np.ndarray]
+    camera_turns: int = 0  # clockwise quarter turns applied to the calibration given
 
 
 def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str], None] = lambda msg: None) -> "_Plan":
@@ -277,8 +281,18 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
     validate_options(opts)
     if not isinstance(camera, Camera):
         raise CameraError(f"camera must be a flowmotion Camera (see flowmotion.io.camera.load_camera), got {type(camera).__name__}")
-    info, frames = open_source(input_path, fps=opts.fps or camera.fps, start=opts.start, end=opts.end,
-                               stride=opts.stride, resize=opts.resize, timestamps=opts.timestamps)
+    info, frames = open_source(input_path, fps=opts.fps, fallback_fps=camera.fps, start=opts.start, end=opts.end,
+                               stride=opts.stride, resize=opts.resize, timestamps=opts.timestamps,
+                               orientation=opts.orientation)
+    if camera.fps and info.time_source == "container" and info.fps and abs(camera.fps / info.fps - 1) > 1e-3:
+        warn(f"the camera file's fps ({camera.fps:g}) is not used: frame times are the container's timestamps "
+             f"({info.fps:g} fps nominal); pass --fps to force a constant rate")
+    camera, turns = camera_for_orientation(camera, info)
+    if turns:
+        warn(f"camera {camera.width}x{camera.height}: the calibration is of the "
+             f"{'displayed' if info.orientation == 'sensor' else 'stored'} frames of this "
+             f"{info.rotation_tag_deg} degree rotation-tagged video; its intrinsics were turned exactly to the "
+             f"{'stored' if info.orientation == 'sensor' else 'displayed'} frames (not rescaled)")
     source_size = tuple(info.source_size or (info.width, info.height))
     if (camera.width, camera.height) != source_size:
         if not opts.rescale_camera:
@@ -320,13 +334,48 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
     else:
         scale = ScalePolicy("unit")
     gt = read_tum(opts.gt) if opts.gt else None
-    return _Plan(info, frames, camera, settings, scale, None if n_frames is None else max(n_frames - 1, 0), every, gt)
+    return _Plan(info, frames, camera, settings, scale, None if n_frames is None else max(n_frames - 1, 0), every, gt,
+                 turns)
+
+
+def camera_for_orientation(camera: Camera, info) -> tuple[Camera, int]:
+    """The camera of the processed frames and the clockwise quarter turns applied to it.
+
+    A calibration belongs to the frames as stored (the sensor's orientation) unless its size
+    fits only the displayed frames of a 90 or 270 degree rotation-tagged video. It is turned
+    exactly (:meth:`Camera.turned`) to the orientation processed: never rescaled for a 90
+    degree aspect swap. An assumed camera is made for the processed frames already.
+    """
+    if camera.assumed or info.kind != "video" or not info.rotation_tag_deg:
+        return camera, 0
+    tag_turns = info.rotation_tag_deg // 90
+    stored = tuple(info.stored_size or (info.width, info.height))
+    size = (camera.width, camera.height)
+    of_display = tag_turns % 2 == 1 and size == stored[::-1] and size != stored
+    if info.orientation == "sensor":
+        turns = (-tag_turns) % 4 if of_display else 0
+    else:
+        turns = 0 if of_display else tag_turns
+    return (camera.turned(turns) if turns else camera), turns
+
+
+def time_summary(info, dts) -> dict:
+    """summary.json's ``time``: where frame times came from and what the intervals were."""
+    dts = np.asarray([d for d in dts if np.isfinite(d)], float)
+    out = {"source": info.time_source, "nominal_fps": info.fps}
+    if len(dts):
+        median = float(np.median(dts))
+        out.update(interval_s={"min": float(dts.min()), "median": median, "max": float(dts.max())},
+                   variable_frame_rate=bool(np.any(np.abs(dts / median - 1) > 0.02)),
+                   gaps=int(np.sum(dts > 1.5 * median)))
+    return out
 
 
 def _video_asset_codec(info, opts: RunOptions) -> bool:
     from .io.recording import VIDEO_ASSET_CODECS
 
     return (opts.resize is None and opts.start == 0 and opts.stride == 1 and info.codec in VIDEO_ASSET_CODECS
+            and not info.quarter_turns
             and str(info.path).lower().endswith(".mp4"))
 
 
@@ -470,6 +519,8 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         "versions": _versions(),
         "input": {**plan.info.to_dict(), "start": opts.start, "end": opts.end, "stride": opts.stride},
         "camera": plan.camera.to_dict(),
+        "orientation": orientation_summary(plan),
+        "time": time_summary(plan.info, []),
         "settings": {k: v for k, v in asdict(opts).items() if k not in ("masks", "timestamps", "extra_sinks")},
         "scale": {"policy": plan.scale.policy, "meaning": plan.scale.meaning},
         "notices": notices,
@@ -496,6 +547,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
     end_status, error_message = "error", None
     t_start = time.perf_counter()
     written = 0
+    intervals: list = []
 
     def write(pairs) -> None:
         nonlocal written
@@ -504,6 +556,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
                 t1 = time.perf_counter()
                 sink.write(pair)
                 if name == "motion":  # counted with its motion.csv row (the summary never disagrees)
+                    intervals.append(pair.measurement.dt)
                     status = str(pair.status)
                     counts[status] = counts.get(status, 0) + 1
                     written += 1
@@ -579,6 +632,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         if error_message:
             summary["error"] = error_message
         summary["counts"] = counts
+        summary["time"] = time_summary(plan.info, intervals)
         summary["timings_s"] = {k: round(v, 4) for k, v in timing.items()}
         summary["pair_timings_ms"] = {k: {"median": round(1000 * float(np.median(v)), 3),
                                           "p95": round(1000 * float(np.percentile(v, 95)), 3)}
@@ -589,6 +643,17 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         if not (written == 0 and outdir.restore()):  # nothing new: the previous results are back
             write_json_atomic(files["summary"], summary)
     return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})
+
+
+def orientation_summary(plan: "_Plan") -> dict:
+    """summary.json's ``orientation``: the rotation tag, the orientation processed (the frame
+    of omega and v, docs/conventions.md) and the turn applied to the calibration."""
+    info = plan.info
+    turns = info.quarter_turns
+    return {"rotation_tag_deg": info.rotation_tag_deg, "processed": info.orientation,
+            "frames_turned_clockwise_deg": 90 * turns, "camera_turned_clockwise_deg": 90 * plan.camera_turns,
+            "stored_size": list(info.stored_size) if info.stored_size else None,
+            "processed_from_stored_axes": quarter_turn_matrix(turns).tolist()}
 
 
 def _versions() -> dict:

@@ -1,5 +1,7 @@
-"""Camera intrinsics: loading (JSON, OpenCV FileStorage, flags, assumed field of view),
-rescaling, and pixel <-> normalized conversion with distortion removed from points."""
+"""Camera intrinsics: loading (JSON, OpenCV FileStorage, Kalibr, COLMAP, ROS, flags, assumed
+field of view), rescaling, turning by quarter turns, and pixel <-> normalized conversion with
+the lens distortion (pinhole with OpenCV's model, or fisheye / Kannala-Brandt) removed from
+points."""
 
 from __future__ import annotations
 
@@ -14,25 +16,37 @@ import numpy as np
 
 from ..errors import CameraError
 
-__all__ = ["Camera", "CameraError", "load_camera", "camera_from_flags", "assumed_camera", "DEFAULT_HFOV_DEG"]
+__all__ = ["Camera", "CameraError", "load_camera", "camera_from_flags", "assumed_camera", "DEFAULT_HFOV_DEG",
+           "CAMERA_MODELS", "quarter_turn_matrix"]
 
 DEFAULT_HFOV_DEG = 60.0  # horizontal field of view assumed when no camera is given
 MAX_SIZE_PX = 100_000  # image sides beyond this are a mistake (and overflow OpenCV)
 MAX_FPS = 100_000.0
 MAX_FOCAL_PX = 1e6  # beyond a 100 MP sensor behind a 1 deg lens
 MAX_DISTORTION = 1e4  # |coefficient|; real calibrations stay well below 1e3
+CAMERA_MODELS = ("pinhole", "fisheye")
+PINHOLE_DIST_SIZES = (4, 5, 8, 12, 14)  # OpenCV's k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4 [tx ty]]]]
+FISHEYE_DIST_SIZES = (4,)  # cv2.fisheye's k1 k2 k3 k4 (Kannala-Brandt, equidistant base)
+# Names other tools give the two models (Kalibr, ROS, COLMAP, OpenCV), in lower case.
+MODEL_ALIASES = {"pinhole": "pinhole", "opencv": "pinhole", "radtan": "pinhole", "plumb_bob": "pinhole",
+                 "pinhole-radtan": "pinhole", "rational_polynomial": "pinhole", "brown": "pinhole",
+                 "fisheye": "fisheye", "equidistant": "fisheye", "kannala_brandt": "fisheye",
+                 "kannala-brandt": "fisheye", "opencv_fisheye": "fisheye", "pinhole-equi": "fisheye", "equi": "fisheye"}
 
 
 @dataclass(frozen=True)
 class Camera:
-    """Pinhole camera with OpenCV distortion.
+    """A central camera: pinhole with OpenCV's distortion, or fisheye (Kannala-Brandt).
 
     Attributes
     ----------
     K : ndarray (3, 3)
-        Intrinsic matrix in pixels (``fx, fy, cx, cy``).
+        Intrinsic matrix in pixels (``fx, fy, cx, cy``; OpenCV's pixel convention: the centre
+        of the top-left pixel is (0, 0)).
     dist : ndarray (k,)
-        OpenCV distortion coefficients ``k1, k2, p1, p2[, k3[, k4, k5, k6]]``.
+        ``model="pinhole"``: OpenCV distortion coefficients ``k1, k2, p1, p2[, k3[, k4, k5, k6
+        [, s1..s4[, tx, ty]]]]`` (4, 5, 8, 12 or 14). ``model="fisheye"``: ``k1, k2, k3, k4`` of
+        ``cv2.fisheye``, ``theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``.
     width, height : int
         Image size the intrinsics refer to, pixels.
     fps : float or None
@@ -41,6 +55,13 @@ class Camera:
         Where the intrinsics came from (a path, ``"flags"`` or ``"assumed"``).
     assumed : bool
         True when no intrinsics were given and a default field of view was assumed.
+    model : str
+        ``"pinhole"`` or ``"fisheye"`` (:data:`CAMERA_MODELS`).
+
+    Notes
+    -----
+    Normalized coordinates are ``x = X / Z, y = Y / Z`` of the ray in camera axes (x right,
+    y down, z forward) for both models, so every later stage is the same for both.
     """
 
     K: np.ndarray
@@ -50,6 +71,7 @@ class Camera:
     fps: Optional[float] = None
     source: str = ""
     assumed: bool = False
+    model: str = "pinhole"
 
     def __post_init__(self):
         where = f"{self.source}: " if self.source else ""
@@ -74,7 +96,16 @@ class Camera:
                               f"the image")
         if max(K[0, 0], K[1, 1]) > 100 * min(K[0, 0], K[1, 1]):
             raise CameraError(f"{where}fx = {K[0, 0]:g} and fy = {K[1, 1]:g} differ by more than 100x")
-        if dist.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)) \
+        if self.model not in CAMERA_MODELS:
+            raise CameraError(f"{where}camera model {self.model!r} is not supported "
+                              f"(one of {', '.join(CAMERA_MODELS)})")
+        if self.model == "fisheye":
+            if dist.size not in (0, 4) or not np.all(np.isfinite(dist)) or np.any(np.abs(dist) > MAX_DISTORTION):
+                raise CameraError(f"{where}a fisheye camera has 4 finite distortion coefficients k1, k2, k3, k4 "
+                                  f"(cv2.fisheye, Kannala-Brandt), got {dist.tolist()[:14]}")
+            if not dist.size:
+                dist = np.zeros(4)
+        elif dist.size not in (0,) + PINHOLE_DIST_SIZES or not np.all(np.isfinite(dist)) \
                 or np.any(np.abs(dist) > MAX_DISTORTION):
             raise CameraError(f"{where}distortion must have 4, 5, 8, 12 or 14 finite OpenCV coefficients of at "
                               f"most {MAX_DISTORTION:g} in size, got {dist.tolist()[:14]}")
@@ -113,16 +144,36 @@ class Camera:
         return bool(np.any(self.dist != 0))
 
     def normalize(self, pixels) -> np.ndarray:
-        """Pixel coordinates (N, 2) -> undistorted normalized coordinates (N, 2), ``x = X/Z``."""
+        """Pixel coordinates (N, 2) -> undistorted normalized coordinates (N, 2), ``x = X/Z``.
+
+        Pinhole: ``cv2.undistortPoints``; fisheye: ``cv2.fisheye.undistortPoints`` (both
+        iterated to 1e-9; fisheye pixels beyond 90 degrees off the axis have no ``X/Z`` and
+        come back NaN)."""
         import cv2
 
         pts = np.ascontiguousarray(np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2))
         if not len(pts):
             return np.zeros((0, 2))
         if not self.has_distortion:
-            out = (pts[:, 0, :] - [self.cx, self.cy]) / [self.fx, self.fy]
-            return out
-        return cv2.undistortPoints(pts, self.K, self.dist, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9))[:, 0, :]
+            # x = (u - cx - s y) / fx with y = (v - cy) / fy (skew s = K[0, 1])
+            y = (pts[:, 0, 1] - self.cy) / self.fy
+            x = (pts[:, 0, 0] - self.cx - self.K[0, 1] * y) / self.fx
+            return np.column_stack([x, y])
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)
+        if self.model == "fisheye":
+            out = cv2.fisheye.undistortPoints(pts, self.K, self.dist, criteria=(criteria[0], 30, 1e-12))[:, 0, :]
+            return self._fisheye_valid(pts[:, 0, :], out)
+        return cv2.undistortPoints(pts, self.K, self.dist, criteria=criteria)[:, 0, :]
+
+    def _fisheye_valid(self, pixels: np.ndarray, normalized: np.ndarray) -> np.ndarray:
+        """NaN where ``cv2.fisheye.undistortPoints`` did not invert the model (beyond the
+        angle where ``theta_d(theta)`` stops increasing, or behind the camera)."""
+        back = self.pixels(normalized)
+        bad = ~np.all(np.abs(back - pixels) < 1e-4 * max(1.0, self.focal_px / 100), axis=1)
+        if np.any(bad):
+            normalized = normalized.copy()
+            normalized[bad] = np.nan
+        return normalized
 
     def pixels(self, normalized) -> np.ndarray:
         """Normalized coordinates (N, 2) -> distorted pixel coordinates (N, 2)."""
@@ -130,7 +181,13 @@ class Camera:
 
         xn = np.asarray(normalized, dtype=np.float64).reshape(-1, 2)
         if not self.has_distortion:
-            return xn * [self.fx, self.fy] + [self.cx, self.cy]
+            return np.column_stack([xn[:, 0] * self.fx + xn[:, 1] * self.K[0, 1] + self.cx, xn[:, 1] * self.fy + self.cy])
+        if self.model == "fisheye":
+            if not len(xn):
+                return np.zeros((0, 2))
+            alpha = self.K[0, 1] / self.fx
+            return cv2.fisheye.distortPoints(np.ascontiguousarray(xn.reshape(-1, 1, 2)), self.K, self.dist,
+                                             alpha=alpha)[:, 0, :]
         obj = np.column_stack([xn, np.ones(len(xn))]).reshape(-1, 1, 3)
         img, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), self.K, self.dist)
         return img[:, 0, :]
@@ -146,9 +203,46 @@ class Camera:
         K[1, 2] = (self.cy + 0.5) * sy - 0.5
         return replace(self, K=K, width=int(width), height=int(height))
 
+    def turned(self, quarter_turns: int) -> "Camera":
+        """The same camera for its images turned clockwise by ``quarter_turns`` x 90 degrees
+        (``cv2.rotate`` with ``ROTATE_90_CLOCKWISE`` applied that many times).
+
+        Exact for both models: a clockwise quarter turn maps pixel ``(u, v)`` of a W x H image
+        to ``(H - 1 - v, u)`` and the camera axes by ``x' = -y, y' = x, z' = z``
+        (:func:`quarter_turn_matrix`), so ``fx' = fy, fy' = fx, cx' = H - 1 - cy, cy' = cx``;
+        radial coefficients are unchanged and OpenCV's tangential and thin-prism ones become
+        ``p1' = p2, p2' = -p1, s1' = -s3, s2' = -s4, s3' = s1, s4' = s2``. Refused for a
+        skewed K or a tilted sensor model (``tx, ty``), which do not turn into the same form.
+        """
+        turns = int(quarter_turns) % 4
+        if turns == 0:
+            return self
+        if abs(self.K[0, 1]) > 1e-12:
+            raise CameraError(f"{self.source or 'camera'}: a skewed camera matrix cannot be turned by 90 degrees")
+        cam = self
+        for _ in range(turns):
+            K = np.array([[cam.fy, 0.0, cam.height - 1 - cam.cy], [0.0, cam.fx, cam.cx], [0.0, 0.0, 1.0]])
+            dist = cam.dist.copy()
+            if cam.model == "pinhole":
+                if dist.size == 14 and np.any(dist[12:] != 0):
+                    raise CameraError(f"{self.source or 'camera'}: a tilted sensor model (tx, ty) cannot be "
+                                      f"turned by 90 degrees")
+                dist[2], dist[3] = cam.dist[3], -cam.dist[2]
+                if dist.size >= 12:
+                    dist[8], dist[9], dist[10], dist[11] = -cam.dist[10], -cam.dist[11], cam.dist[8], cam.dist[9]
+            cam = replace(cam, K=K, dist=dist, width=cam.height, height=cam.width)
+        return cam
+
     def to_dict(self) -> dict:
-        return {"K": self.K.tolist(), "dist": self.dist.tolist(), "width": self.width, "height": self.height,
-                "fps": self.fps, "source": self.source, "assumed": self.assumed}
+        return {"model": self.model, "K": self.K.tolist(), "dist": self.dist.tolist(), "width": self.width,
+                "height": self.height, "fps": self.fps, "source": self.source, "assumed": self.assumed}
+
+
+def quarter_turn_matrix(quarter_turns: int) -> np.ndarray:
+    """Rotation (3, 3) from a camera's axes to the axes of its images turned clockwise by
+    ``quarter_turns`` x 90 degrees: ``p_turned = M @ p`` (one turn: ``x' = -y, y' = x``)."""
+    one = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    return np.linalg.matrix_power(one, int(quarter_turns) % 4)
 
 
 def _number(data: dict, key: str, source: str, *, integer: bool = False, required: bool = True):
@@ -187,14 +281,26 @@ def _from_mapping(data: dict, source: str) -> Camera:
     dist_value = data.get("dist", data.get("distortion"))
     if isinstance(dist_value, (list, tuple)) and any(isinstance(v, (list, tuple)) for v in dist_value):
         raise CameraError(f"{source}: 'dist' must be a flat list of numbers (k1, k2, p1, p2[, k3...]), got {dist_value!r}"[:200])
-    dist = np.zeros(5) if dist_value in (None, []) else _matrix(dist_value, "dist", source, (4, 5, 8, 12, 14))
-    model = data.get("model", data.get("camera_model"))
-    if model is not None and str(model).lower() not in ("pinhole", "opencv", "radtan", "plumb_bob", "pinhole-radtan"):
-        raise CameraError(f"{source}: camera model {model!r} is not supported (pinhole with OpenCV distortion only)")
+    model = camera_model(data.get("model", data.get("camera_model")), source)
+    sizes = FISHEYE_DIST_SIZES if model == "fisheye" else PINHOLE_DIST_SIZES
+    dist = np.zeros(sizes[0] if model == "fisheye" else 5) if dist_value in (None, []) \
+        else _matrix(dist_value, "dist", source, sizes)
     width = _number(data, "width", source, integer=True)
     height = _number(data, "height", source, integer=True)
     fps = _number(data, "fps", source, required=False)
-    return Camera(K, dist, width, height, fps or None, source)
+    return Camera(K, dist, width, height, fps or None, source, model=model)
+
+
+def camera_model(name, source: str, default: str = "pinhole") -> str:
+    """``"pinhole"`` or ``"fisheye"`` for a model name as tools write it (:data:`MODEL_ALIASES`);
+    :class:`CameraError` for anything else (an unknown model is never taken as pinhole)."""
+    if name is None:
+        return default
+    model = MODEL_ALIASES.get(str(name).strip().lower())
+    if model is None:
+        raise CameraError(f"{source}: camera model {name!r} is not supported (pinhole with OpenCV distortion, "
+                          f"or fisheye: {', '.join(sorted(MODEL_ALIASES))})")
+    return model
 def load_camera(path) -> Camera:
     """Load intrinsics from JSON (``{"K", "dist", "width", "height", "fps"}``, unknown keys
     ignored) or OpenCV FileStorage YAML/XML (``camera_matrix``, ``distortion_coefficients``,

@@ -2,13 +2,21 @@
 
 Frames are decoded once, converted to 8-bit gray once, and handed out as
 :class:`Frame` (index in the input, time in seconds, gray image, optional colour image).
+
+Times (docs/conventions.md, "Time"): a timestamps file, else an explicit frame rate, else
+the container's presentation timestamps (every video: variable frame rate and dropped
+frames come out as they are), else (image sequences) a frame rate from the camera file.
+
+Orientation: a video's display-rotation tag (phones store portrait video as landscape
+frames and a 90 degree tag) is read, and frames are handed out as stored (the sensor's
+orientation, the one its calibration belongs to) unless ``orientation="display"``.
 """
 
 from __future__ import annotations
 
 import glob
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterator, Optional
 
@@ -17,7 +25,11 @@ import numpy as np
 from ..errors import SourceError, TimestampsError, TruncatedInputError
 
 __all__ = ["Frame", "SourceInfo", "SourceError", "TruncatedInputError", "open_source", "probe_source",
-           "IMAGE_SUFFIXES", "MIN_SIZE_PX", "read_timestamps", "truncation_tolerance"]
+           "IMAGE_SUFFIXES", "MIN_SIZE_PX", "ORIENTATIONS", "read_timestamps", "truncation_tolerance",
+           "snap_to_frame_grid"]
+
+ORIENTATIONS = ("sensor", "display")  # frames as stored, or turned as the rotation tag says
+TIME_SOURCES = ("timestamps", "fps", "container", "frame rate")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp", ".exr")
 
@@ -43,7 +55,16 @@ class SourceInfo:
     n_frames: Optional[int]
     codec: Optional[str]
     duration: Optional[float]
-    source_size: Optional[tuple] = None  # (width, height) as stored, when frames are resized
+    source_size: Optional[tuple] = None  # (width, height) before resizing, in the processed orientation
+    rotation_tag_deg: int = 0  # the container's display rotation: displayed = stored turned clockwise by this
+    orientation: str = "sensor"  # "sensor": frames as stored; "display": turned by rotation_tag_deg
+    time_source: str = "frame rate"  # where frame times come from (TIME_SOURCES)
+    stored_size: Optional[tuple] = None  # (width, height) of the frames as stored in the file
+
+    @property
+    def quarter_turns(self) -> int:
+        """Clockwise quarter turns applied to the stored frames (0 in sensor orientation)."""
+        return (self.rotation_tag_deg // 90) % 4 if self.orientation == "display" else 0
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -91,14 +112,64 @@ def _check_size(path: str, width: int, height: int) -> None:
         raise SourceError(f"{path}: frames of {width}x{height} are too small (at least {MIN_SIZE_PX}x{MIN_SIZE_PX})")
 
 
-def probe_source(path, fps: Optional[float] = None) -> SourceInfo:
+def _rotation_tag(cap) -> int:
+    """The display rotation (0, 90, 180 or 270 degrees clockwise) an open capture's stream
+    declares; other angles are rounded to a quarter turn."""
+    import cv2
+
+    try:
+        deg = float(cap.get(cv2.CAP_PROP_ORIENTATION_META))
+    except cv2.error:
+        return 0
+    if not np.isfinite(deg):
+        return 0
+    return int(round(deg / 90.0)) % 4 * 90
+
+
+def _open_capture(path: str):
+    """A capture that hands out frames as stored (OpenCV's automatic rotation off)."""
+    import cv2
+
+    cap = cv2.VideoCapture(path)
+    if cap.isOpened():
+        cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 0)
+    return cap
+
+
+def snap_to_frame_grid(pts_s: float, fps: Optional[float]) -> float:
+    """A container time (s) snapped to the nominal frame grid ``n / fps`` when it lies within
+    the container's time resolution of a grid point, else as it is.
+
+    Matroska and WebM store times in whole milliseconds (33, 67, 100 ms at 30 fps): without
+    the snap every constant-rate clip would carry a +-1.5 % jitter in dt, hence in omega in
+    rad/s. The tolerance is ``min(1 ms, 0.25 / fps)``: dropped frames keep their grid times
+    (``n`` skips), times between grid points (a true variable frame rate) are kept.
+    """
+    if not fps or not np.isfinite(pts_s):
+        return pts_s
+    n = round(pts_s * fps)
+    grid = n / fps
+    return grid if abs(grid - pts_s) <= min(1e-3, 0.25 / fps) else pts_s
+
+
+def probe_source(path, fps: Optional[float] = None, orientation: str = "sensor") -> SourceInfo:
     """What flowmotion sees in a video or image sequence, without decoding it all.
+
+    Parameters
+    ----------
+    path : str or Path
+    fps : float, optional
+        An explicit frame rate: frame times ``i / fps`` instead of the container's.
+    orientation : {"sensor", "display"}
+        Frames as stored, or turned as the container's rotation tag says.
 
     Raises :class:`SourceError` for an input that cannot be read (missing, not a video, no
     decodable frame, a name OpenCV cannot take, frames smaller than ``MIN_SIZE_PX``).
     """
     import cv2
 
+    if orientation not in ORIENTATIONS:
+        raise SourceError(f"orientation must be one of {', '.join(ORIENTATIONS)}, got {orientation!r}")
     path = str(path)
     if _undecodable(path):  # OpenCV's FFmpeg backend crashes on names that are not UTF-8
         raise SourceError(f"{_printable(path)}: the file name is not valid UTF-8; rename the file")
@@ -114,8 +185,9 @@ def probe_source(path, fps: Optional[float] = None) -> SourceInfo:
             raise SourceError(f"cannot read image {images[0]}")
         _check_size(images[0], first.shape[1], first.shape[0])
         n = len(images)
-        return SourceInfo(path, "images", first.shape[1], first.shape[0], fps, n, Path(images[0]).suffix.lstrip("."),
-                          (n / fps) if fps else None)
+        size = (first.shape[1], first.shape[0])
+        return SourceInfo(path, "images", size[0], size[1], fps, n, Path(images[0]).suffix.lstrip("."),
+                          (n / fps) if fps else None, time_source="fps" if fps else "frame rate", stored_size=size)
     p = Path(path)
     if not p.exists():
         raise SourceError(f"input not found: {path}")
@@ -126,17 +198,24 @@ def probe_source(path, fps: Optional[float] = None) -> SourceInfo:
             fh.read(1)
     except OSError as exc:
         raise SourceError(f"cannot read {path}: {exc.strerror or exc}") from None
-    cap = cv2.VideoCapture(path)
+    cap = _open_capture(path)
     try:
         if not cap.isOpened():
             raise SourceError(f"OpenCV cannot open {path} as a video (unsupported container or codec)")
-        width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
-        height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         vfps = cap.get(cv2.CAP_PROP_FPS) or None
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
         codec = _fourcc(cap.get(cv2.CAP_PROP_FOURCC))
-        ok, frame = cap.read()
-        if not ok or frame is None:
+        tag = _rotation_tag(cap)
+        stamps = []
+        for _ in range(2):  # the first two frames' container times tell whether there are any
+            if not cap.grab():
+                break
+            stamps.append(cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
+            if len(stamps) == 1:
+                ok, frame = cap.retrieve()
+                if not ok or frame is None:
+                    raise SourceError(f"{path}: no frame could be decoded")
+        if not stamps:
             raise SourceError(f"{path}: no frame could be decoded")
         height, width = frame.shape[:2]
         _check_size(path, width, height)
@@ -146,8 +225,18 @@ def probe_source(path, fps: Optional[float] = None) -> SourceInfo:
         vfps = None
     if n is not None and n < 0:
         n = None
-    use_fps = fps or vfps
-    return SourceInfo(path, "video", width, height, use_fps, n, codec, (n / use_fps) if (n and use_fps) else None)
+    container_times = len(stamps) == 2 and all(np.isfinite(stamps)) and 0 <= stamps[0] < stamps[1]
+    if fps:
+        use_fps, time_source = fps, "fps"
+    elif container_times:
+        use_fps, time_source = vfps, "container"
+    else:
+        use_fps, time_source = vfps, "frame rate"
+    stored = (width, height)
+    if orientation == "display" and tag in (90, 270):
+        width, height = height, width
+    return SourceInfo(path, "video", width, height, use_fps, n, codec, (n / vfps) if (n and vfps) else None,
+                      rotation_tag_deg=tag, orientation=orientation, time_source=time_source, stored_size=stored)
 
 
 def read_timestamps(path) -> list[float]:
@@ -200,8 +289,9 @@ def _to_gray(image: np.ndarray) -> np.ndarray:
 
 
 def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optional[int] = None, stride: int = 1,
-                resize: Optional[tuple[int, int]] = None, timestamps=None,
-                keep_color: bool = False) -> tuple[SourceInfo, Iterator[Frame]]:
+                resize: Optional[tuple[int, int]] = None, timestamps=None, keep_color: bool = False,
+                fallback_fps: Optional[float] = None,
+                orientation: str = "sensor") -> tuple[SourceInfo, Iterator[Frame]]:
     """Open a video or image sequence; return its info and an iterator of frames.
 
     Parameters
@@ -209,14 +299,31 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
     path : str or Path
         A video file, a folder of images, or a glob (``"frames/*.png"``), sorted naturally.
     fps : float, optional
-        Frame rate; overrides the video's. Required for image sequences without ``timestamps``.
+        An explicit frame rate: frame ``i`` at ``i / fps`` s, whatever the container says.
     start, end, stride : int
-        Frames ``start, start + stride, ...`` before ``end`` (exclusive), input numbering.
+        Frames ``start, start + stride, ...`` before ``end`` (exclusive), input numbering
+        (decoding order of the file).
     resize : (width, height), optional
+        In the processed orientation.
     timestamps : sequence of float, optional
-        Time of every input frame in seconds (e.g. ``frame_times.txt``).
+        Time of every input frame in seconds (e.g. ``frame_times.txt``); overrides the rest.
     keep_color : bool
         Also hand out the (resized) colour frame.
+    fallback_fps : float, optional
+        The frame rate used only when the input has no time base of its own (image sequences,
+        a video without timestamps): a camera file's ``fps``.
+    orientation : {"sensor", "display"}
+        ``"sensor"`` (default): frames as stored in the file. ``"display"``: turned as the
+        container's rotation tag says (what a player shows).
+
+    Notes
+    -----
+    A video's frame times are its presentation timestamps (``CAP_PROP_POS_MSEC``, relative
+    to the stream's start) snapped to the nominal frame grid where they lie on it
+    (:func:`snap_to_frame_grid`): a variable frame rate and dropped frames give the times the
+    container holds. A seek (``start > 0``) is checked against them and replaced by reading
+    from the first frame where it does not land on frame ``start`` (OpenCV seeks by
+    ``start / fps``, which is not frame ``start`` of a variable-rate file).
     """
     import cv2
 
@@ -224,7 +331,7 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
         raise SourceError("stride must be >= 1")
     if start < 0 or (end is not None and end <= start):
         raise SourceError("need 0 <= start < end")
-    info = probe_source(path, fps)
+    info = probe_source(path, fps, orientation)
     times = None
     if timestamps is not None:
         try:
@@ -241,23 +348,42 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
         slack = 0 if info.kind == "images" or needed is None else truncation_tolerance(needed)
         if needed is not None and len(times) < needed - slack:
             raise TimestampsError(f"{len(times)} timestamps for {needed} frames")
-    if info.fps is None and times is None:
+        info = replace(info, time_source="timestamps")
+    elif info.fps is None and fallback_fps:
+        info = replace(info, fps=float(fallback_fps), time_source="frame rate",
+                       duration=(info.n_frames / fallback_fps) if info.n_frames else None)
+    if info.fps is None and times is None and info.time_source != "container":
         raise SourceError(f"{path} has no time base: pass --fps (or timestamps)")
     if info.n_frames is not None and start >= info.n_frames:
         raise SourceError(f"{path}: --start {start} is beyond the input's {info.n_frames} frames")
-    size = (info.width, info.height)
+    stored = tuple(info.stored_size or (info.width, info.height))
+    turns = info.quarter_turns
+    processed = (info.width, info.height)
     if resize is not None:
-        info = SourceInfo(info.path, info.kind, int(resize[0]), int(resize[1]), info.fps, info.n_frames, info.codec,
-                          info.duration, size)
+        info = replace(info, width=int(resize[0]), height=int(resize[1]), source_size=processed)
+    container = info.time_source == "container"
+    grid_fps = info.fps  # the container's nominal rate (the snap grid)
+    tolerance = min(1e-3, 0.25 / grid_fps) if grid_fps else 1e-3
 
-    def time_of(i: int) -> float:
+    def time_of(i: int, pts: Optional[float], previous: Optional[float]) -> float:
         if times is not None:
             if i >= len(times):
                 raise TimestampsError(f"no timestamp for frame {i} (only {len(times)} given)")
             return float(times[i])
-        return i / info.fps
+        if not container:
+            return i / info.fps
+        t = snap_to_frame_grid(pts, grid_fps)
+        if previous is not None and not t > previous:
+            t = pts  # a true variable rate faster than the grid: the time as it is
+        if previous is not None and not t > previous:
+            raise TimestampsError(f"{path}: the container's time of frame {i} ({pts:.6f} s) does not come after "
+                                  f"the previous frame's ({previous:.6f} s); pass --fps to use a constant "
+                                  f"frame rate")
+        return t
 
-    def prepare(i: int, image: np.ndarray) -> Frame:
+    def prepare(i: int, image: np.ndarray, t: float) -> Frame:
+        if turns:
+            image = np.ascontiguousarray(np.rot90(image, -turns))  # clockwise, as cv2.rotate
         if resize is not None and (image.shape[1], image.shape[0]) != tuple(resize):
             image = cv2.resize(image, tuple(int(v) for v in resize), interpolation=cv2.INTER_AREA)
         color = None
@@ -267,7 +393,22 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                 color = cv2.cvtColor(_to_gray(image), cv2.COLOR_GRAY2BGR)
             if color.shape[2] == 4:
                 color = color[:, :, :3]
-        return Frame(i, time_of(i), _to_gray(image), color)
+        return Frame(i, t, _to_gray(image), color)
+
+    def seek(cap) -> tuple:
+        """(capture, first frame number, whether that frame is grabbed already)."""
+        if start == 0:
+            return cap, 0, False
+        cap.set(cv2.CAP_PROP_POS_FRAMES, start)
+        if int(cap.get(cv2.CAP_PROP_POS_FRAMES)) == start:
+            if not container:
+                return cap, start, False
+            if cap.grab():
+                pts = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+                if grid_fps and abs(pts - start / grid_fps) <= tolerance:
+                    return cap, start, True
+        cap.release()  # the seek did not land on frame `start`: read from the first frame
+        return _open_capture(str(path)), 0, False
 
     def frames() -> Iterator[Frame]:
         images = _image_list(str(path))
@@ -277,34 +418,33 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                 image = cv2.imread(images[i], cv2.IMREAD_UNCHANGED)
                 if image is None:
                     raise SourceError(f"cannot read image {images[i]}")
-                if (image.shape[1], image.shape[0]) != (size[0], size[1]):
+                if (image.shape[1], image.shape[0]) != stored:
                     raise SourceError(f"{images[i]} is {image.shape[1]}x{image.shape[0]}, the sequence's first "
-                                      f"image {size[0]}x{size[1]}")
-                yield prepare(i, image)
+                                      f"image {stored[0]}x{stored[1]}")
+                yield prepare(i, image, time_of(i, None, None))
             return
-        cap = cv2.VideoCapture(str(path))
+        cap, i, grabbed = seek(_open_capture(str(path)))
+        last_pts = None
         try:
-            i = 0
-            if start > 0:
-                cap.set(cv2.CAP_PROP_POS_FRAMES, start)
-                got = int(cap.get(cv2.CAP_PROP_POS_FRAMES))
-                if got == start:
-                    i = start
+            previous = None
             pending = None  # one frame held back: the last frame before a break may be damaged
             while end is None or i < end:
-                ok = cap.grab()
-                if not ok:
+                if not grabbed and not cap.grab():
                     break
+                grabbed = False
+                last_pts = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0 if container else None
                 if i >= start and (i - start) % stride == 0:
                     ok, image = cap.retrieve()
                     if not ok or image is None:
                         break
-                    if (image.shape[1], image.shape[0]) != (size[0], size[1]):
+                    if (image.shape[1], image.shape[0]) != stored:
                         raise SourceError(f"{path}: frame {i} is {image.shape[1]}x{image.shape[0]}, "
-                                          f"the first {size[0]}x{size[1]}")
+                                          f"the first {stored[0]}x{stored[1]}")
+                    t = time_of(i, last_pts, previous)
+                    previous = t
                     if pending is not None:
                         yield pending
-                    pending = prepare(i, image)
+                    pending = prepare(i, image, t)
                 i += 1
         finally:
             cap.release()
@@ -314,7 +454,11 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
         need = None if declared is None else declared - truncation_tolerance(declared)
         if need is not None and end is not None:
             need = min(end, need)
-        if need is not None and i < need:
+        # A variable-rate Matroska file's count is its duration times the nominal rate (too
+        # many frames): a stream whose times reach the declared duration is whole.
+        reached_end = (last_pts is not None and info.duration is not None and grid_fps
+                       and last_pts + 1.5 / grid_fps >= info.duration)
+        if need is not None and i < need and not reached_end:
             raise TruncatedInputError(f"{path}: the stream ended at frame {i} of the {declared} its container "
                                       f"declares (cut or corrupt); the pairs before frame {i - 1} are written "
                                       f"(the last decoded frame may be damaged and is not used)")
