@@ -324,8 +324,11 @@ def synth(
     frames: Annotated[int, typer.Option(min=2, help="Number of frames.")] = 60,
     size: Annotated[str, typer.Option(help="WIDTHxHEIGHT.")] = "320x240",
     fps: Annotated[float, typer.Option(min=1.0, help="Frame rate.")] = 30.0,
-    hfov: Annotated[float, typer.Option(min=10.0, max=150.0, help="Horizontal field of view, degrees.")] = 70.0,
-    codec: Annotated[str, typer.Option(help="ffv1 (.mkv, lossless), vp9 (.mp4, small, plays in Rerun), mjpg (.avi).")] = "ffv1",
+    hfov: Annotated[float, typer.Option(min=10.0, max=170.0, help="Horizontal field of view, degrees.")] = 70.0,
+    lens: Annotated[str, typer.Option(help="pinhole, or fisheye (Kannala-Brandt k1..k4, cv2.fisheye; camera.json says which).")] = "pinhole",
+    codec: Annotated[str, typer.Option(help="ffv1 (.mkv, lossless), vp9 (.mp4, small, plays in Rerun), mjpg (.avi), mp4v (.mp4, MPEG-4).")] = "ffv1",
+    drop_every: Annotated[int, typer.Option(min=0, help="Drop every n-th frame: a variable frame rate, each frame with its own container time (needs the 'footage' extra, PyAV).")] = 0,
+    rotate: Annotated[int, typer.Option(help="Display rotation tag of the MP4 (0, 90, 180, 270 degrees), as phones store portrait video; the frames stay as rendered.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Write into a non-empty directory.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
 ) -> None:
@@ -334,8 +337,19 @@ def synth(
 
     if scene not in SCENES:
         _fail(EXIT_USAGE, f"unknown scene {scene!r}; choose from {', '.join(SCENES)}")
-    if codec not in ("ffv1", "vp9", "mjpg"):
-        _fail(EXIT_USAGE, "codec must be ffv1, vp9 or mjpg")
+    from flowmotion.errors import FlowmotionError
+    from flowmotion.synth import CODECS, LENSES
+
+    if codec not in CODECS:
+        _fail(EXIT_USAGE, f"codec must be one of {', '.join(CODECS)}, got {codec!r}")
+    if lens not in LENSES:
+        _fail(EXIT_USAGE, f"lens must be one of {', '.join(LENSES)}, got {lens!r}")
+    if rotate not in (0, 90, 180, 270):
+        _fail(EXIT_USAGE, f"--rotate must be 0, 90, 180 or 270, got {rotate}")
+    if rotate and CODECS[codec][0] != ".mp4":
+        _fail(EXIT_USAGE, "--rotate needs an MP4 codec: --codec mp4v or vp9")
+    if drop_every == 1:
+        _fail(EXIT_USAGE, "--drop-every must be at least 2 (0: keep every frame)")
     if out.exists() and not out.is_dir():
         _fail(EXIT_OUTPUT, f"output path {out} exists and is not a directory")
     if out.exists() and any(out.iterdir()) and not overwrite:
@@ -351,9 +365,9 @@ def synth(
     except OSError as exc:
         _fail(EXIT_OUTPUT, f"cannot write to {out}: {exc.strerror or exc}")
     try:
-        clip = render_scene(scene, n_frames=frames, width=w, height=h, fps=fps, hfov_deg=hfov)
-        paths = write_scene(clip, out, codec=codec)
-    except KeyboardInterrupt as exc:
+        clip = render_scene(scene, n_frames=frames, width=w, height=h, fps=fps, hfov_deg=hfov, lens=lens)
+        paths = write_scene(clip, out, codec=codec, drop_every=drop_every, rotation_tag_deg=rotate)
+    except (KeyboardInterrupt, FlowmotionError) as exc:
         _exit_for(exc, False)
     except OSError as exc:
         _fail(EXIT_OUTPUT, f"cannot write to {out}: {exc.strerror or exc}")

@@ -230,9 +230,9 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
                     break
             prev = frame
         frames.close()  # the reader of the frame beyond the chunk
-        if len(out.measurements) != end_pair - first_pair and out.truncated is None:
-            out.truncated = (f"{input_path}: pairs {first_pair}-{end_pair} expected, "
-                             f"{len(out.measurements)} read (a short or unreadable stream)")
+        # Fewer pairs than planned without a TruncatedInputError: the input ends here (a count
+        # the container estimates, e.g. Matroska with a variable frame rate), as in a whole run;
+        # the later chunks of the input read nothing.
         out.decode_s = time.perf_counter() - t0
         return out
 

@@ -253,7 +253,7 @@ def _state(settings: MeasureSettings, width: int, height: int) -> dict:
         cache = _local.cache = {}
     cam = settings.camera
     key = (settings.flow, settings.fb_check, width, height, settings.max_samples, settings.fb_threshold_px,
-           cam.K.tobytes(), cam.dist.tobytes())
+           cam.model, cam.K.tobytes(), cam.dist.tobytes())
     state = cache.get(key)
     if state is None:
         if len(cache) > 8:
@@ -288,6 +288,11 @@ def measure_with_settings(prev: Frame, frame: Frame) -> "PairMeasurement":
     if _WORKER_SETTINGS is None:
         raise RuntimeError("measure_with_settings before use_settings")
     return measure_pair(prev, frame, _WORKER_SETTINGS)
+
+
+def _subset(samples: FlowSamples, keep: np.ndarray) -> FlowSamples:
+    return FlowSamples(samples.points[keep], samples.displacement[keep], samples.weights[keep], samples.fb_error[keep],
+                       None if samples.grid_index is None else samples.grid_index[keep])
 
 
 def _normalized_flow(camera: Camera, samples: FlowSamples, dt: float, first: Optional[np.ndarray] = None):
@@ -366,6 +371,10 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
         t2 = time.perf_counter()
         first = state["grid_normalized"][samples.grid_index] if samples.grid_index is not None else None
         x1, u = _normalized_flow(cam, samples, dt, first)
+        seen = np.isfinite(x1).all(axis=1) & np.isfinite(u).all(axis=1)
+        if not seen.all():  # a fisheye's pixels beyond 90 degrees off the axis have no X/Z
+            samples = _subset(samples, seen)
+            x1, u = x1[seen], u[seen]
         if len(x1) >= 8:
             est = ESTIMATORS[settings.estimator](x1, u, dt, samples.weights, cam.focal_px, settings, seed,
                                                  start=start)
@@ -396,6 +405,8 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
             > settings.prewarp_min_px
         if moving:
             x1p, x2p = cam.normalize(p_prev), cam.normalize(p_curr)
+            seen = np.isfinite(x1p).all(axis=1) & np.isfinite(x2p).all(axis=1)
+            x1p, x2p = x1p[seen], x2p[seen]
             pilot = estimate_egomotion(x1p, (x2p - x1p) / dt, dt=dt, focal_px=cam.focal_px,
                                        threshold_px=settings.threshold_px,
                                        flow_precision_px=settings.flow_precision_px, seed=seed,

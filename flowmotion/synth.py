@@ -11,6 +11,11 @@ Scenes
 - ``fast_turn``: turning at 6 degrees per frame while walking slowly.
 - ``drone``: flying over a textured ground plane, looking obliquely down.
 - ``moving_object``: walking in a room while a box moves across the view.
+
+Lenses: a pinhole (default) or a fisheye (``cv2.fisheye``'s Kannala-Brandt model, rays cast
+through its exact inverse). Footage as phones store it: ``write_scene`` can drop frames
+(a variable frame rate, the container's timestamps saying when each frame was taken; needs
+PyAV, the ``footage`` extra) and tag an MP4 with a display rotation.
 """
 
 from __future__ import annotations
@@ -53,6 +58,15 @@ class SyntheticClip:
     fps: float
     description: str = ""
     moving_mask: list = field(default_factory=list)
+    model: str = "pinhole"
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+
+    @property
+    def camera(self):
+        """The clip's :class:`~flowmotion.io.camera.Camera`."""
+        from .io.camera import Camera
+
+        return Camera(self.K, self.dist, self.width, self.height, self.fps, f"synth:{self.name}", model=self.model)
 
 
 def look_rotation(forward, up=(0.0, 0.0, 1.0), roll: float = 0.0) -> np.ndarray:
@@ -130,11 +144,10 @@ def _room(length, width, height, seed, x0=0.0):
     ]
 
 
-def _render(planes, moving, R_wc, c, K, width, height, t):
-    """Ray-cast one gray frame; ``moving`` = list of (planes, pose(t) -> (R, p)) objects."""
-    Kinv = np.linalg.inv(K)
-    u, v = np.meshgrid(np.arange(width) + 0.0, np.arange(height) + 0.0)
-    rays_c = np.stack([u, v, np.ones_like(u)], axis=-1) @ Kinv.T
+def _render(planes, moving, R_wc, c, rays_c, t):
+    """Ray-cast one gray frame; ``rays_c`` (H, W, 3): every pixel's ray in camera axes;
+    ``moving`` = list of (planes, pose(t) -> (R, p)) objects."""
+    u = rays_c[..., 0]
     d = rays_c @ R_wc.T  # world directions
     best_t = np.full(u.shape, np.inf)
     value = np.full(u.shape, 0.5)
@@ -225,17 +238,56 @@ def _scene_definition(name: str):
 SCENES = ("corridor", "pan", "fast_turn", "drone", "moving_object")
 
 
-def render_scene(name: str, n_frames: int = 60, width: int = 320, height: int = 240, fps: float = 30.0,
-                 hfov_deg: float = 70.0, progress: Optional[Callable[[int], None]] = None) -> SyntheticClip:
-    """Render ``n_frames`` of scene ``name`` with a pinhole camera of ``hfov_deg``."""
-    planes, moving, path, description = _scene_definition(name)
-    f = 0.5 * width / np.tan(np.radians(hfov_deg) / 2)
+LENSES = ("pinhole", "fisheye")
+FISHEYE_K = (0.08, -0.03, 0.01, -0.002)  # Kannala-Brandt k1..k4 of an action-camera-like lens
+
+
+def lens_camera(lens: str, width: int, height: int, hfov_deg: float, fisheye_k=FISHEYE_K):
+    """The camera of a synthetic lens: ``hfov_deg`` across the image width, principal point at
+    the centre; a fisheye's focal length puts ``theta = hfov/2`` at the image's side edge."""
+    from .io.camera import Camera
+
+    if lens not in LENSES:
+        raise OptionsError(f"lens must be one of {', '.join(LENSES)}, got {lens!r}")
+    half = np.radians(hfov_deg) / 2
+    if lens == "pinhole":
+        if not 0 < hfov_deg < 179:
+            raise OptionsError(f"a pinhole's field of view must be below 179 degrees, got {hfov_deg:g}")
+        f = 0.5 * width / np.tan(half)
+        dist = np.zeros(5)
+    else:
+        k = np.asarray(fisheye_k, float)
+        theta_d = half * (1 + k[0] * half**2 + k[1] * half**4 + k[2] * half**6 + k[3] * half**8)
+        f = 0.5 * width / theta_d
+        dist = k
     K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])
+    return Camera(K, dist, width, height, None, f"synth {lens}", model=lens)
+
+
+def _pixel_rays(camera) -> np.ndarray:
+    """(H, W, 3) ray of every pixel centre, camera axes (``(x, y, 1)``, x = X/Z)."""
+    u, v = np.meshgrid(np.arange(camera.width) + 0.0, np.arange(camera.height) + 0.0)
+    xn = camera.normalize(np.column_stack([u.ravel(), v.ravel()]))
+    if np.any(~np.isfinite(xn)):
+        raise OptionsError("the lens sees beyond 90 degrees off its axis at the image corners; "
+                           "use a smaller field of view")
+    return np.concatenate([xn, np.ones((len(xn), 1))], axis=1).reshape(camera.height, camera.width, 3)
+
+
+def render_scene(name: str, n_frames: int = 60, width: int = 320, height: int = 240, fps: float = 30.0,
+                 hfov_deg: float = 70.0, progress: Optional[Callable[[int], None]] = None,
+                 lens: str = "pinhole") -> SyntheticClip:
+    """Render ``n_frames`` of scene ``name`` through a ``lens`` (:data:`LENSES`) with
+    ``hfov_deg`` across the image width."""
+    planes, moving, path, description = _scene_definition(name)
+    camera = lens_camera(lens, width, height, hfov_deg)
+    K = camera.K
+    rays = _pixel_rays(camera)
     frames, poses, masks = [], [], []
     times = np.arange(n_frames) / fps
     for i, t in enumerate(times):
         R, c = path(t)
-        img, mask = _render(planes, moving, R, c, K, width, height, t)
+        img, mask = _render(planes, moving, R, c, rays, t)
         frames.append(img)
         masks.append(mask)
         T = np.eye(4)
@@ -244,13 +296,31 @@ def render_scene(name: str, n_frames: int = 60, width: int = 320, height: int = 
         poses.append(T)
         if progress:
             progress(i)
-    return SyntheticClip(name, frames, np.array(poses), times, K, width, height, fps, description, masks)
+    return SyntheticClip(name, frames, np.array(poses), times, K, width, height, fps,
+                         description + (f"; fisheye lens k = {list(FISHEYE_K)}" if lens == "fisheye" else ""), masks,
+                         camera.model, camera.dist)
 
 
-def write_scene(clip: SyntheticClip, out_dir, codec: str = "ffv1") -> dict:
+CODECS = {"ffv1": (".mkv", "FFV1"), "vp9": (".mp4", "vp09"), "mjpg": (".avi", "MJPG"), "mp4v": (".mp4", "mp4v")}
+
+
+def write_scene(clip: SyntheticClip, out_dir, codec: str = "ffv1", drop_every: int = 0,
+                rotation_tag_deg: int = 0) -> dict:
     """Write video + ``groundtruth.tum`` + ``camera.json`` (the ../shared/data layout).
 
-    ``codec``: ``ffv1`` (lossless, .mkv), ``vp9`` (.mp4, small, plays in Rerun) or ``mjpg`` (.avi).
+    Parameters
+    ----------
+    codec : str
+        ``ffv1`` (lossless, .mkv), ``vp9`` (.mp4, small, plays in Rerun), ``mjpg`` (.avi) or
+        ``mp4v`` (.mp4, MPEG-4 part 2, what many cameras write).
+    drop_every : int
+        Drop every ``drop_every``-th frame (frames 2, 2 + n, ...) as a phone under load does:
+        the video is written with each kept frame's own time (a variable frame rate; needs
+        PyAV, ``pip install flowmotion[footage]``), ``groundtruth.tum`` lists the kept frames.
+    rotation_tag_deg : int
+        0, 90, 180 or 270: an MP4's display rotation (as phones store portrait video), written
+        into its track header; the frames stay as rendered (the sensor's orientation).
+
     Returns the written paths.
     """
     import json
@@ -258,22 +328,118 @@ def write_scene(clip: SyntheticClip, out_dir, codec: str = "ffv1") -> dict:
     import cv2
     from scipy.spatial.transform import Rotation
 
+    if codec not in CODECS:
+        raise OptionsError(f"codec must be one of {', '.join(CODECS)}, got {codec!r}")
+    if rotation_tag_deg not in (0, 90, 180, 270):
+        raise OptionsError(f"rotation tag must be 0, 90, 180 or 270 degrees, got {rotation_tag_deg!r}")
+    if rotation_tag_deg and CODECS[codec][0] != ".mp4":
+        raise OptionsError("a rotation tag needs an MP4 codec (vp9 or mp4v)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ext, fourcc = {"ffv1": (".mkv", "FFV1"), "vp9": (".mp4", "vp09"), "mjpg": (".avi", "MJPG")}[codec]
+    ext, fourcc = CODECS[codec]
     video = out / f"{clip.name}{ext}"
-    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*fourcc), clip.fps, (clip.width, clip.height))
-    if not writer.isOpened():
-        raise RuntimeError(f"OpenCV cannot encode {codec} here")
-    for img in clip.frames:
-        writer.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
-    writer.release()
+    keep = [i for i in range(len(clip.frames)) if not (drop_every and i % drop_every == 2 % drop_every)]
+    if drop_every:
+        if drop_every < 2:
+            raise OptionsError("drop_every must be at least 2 (or 0: keep every frame)")
+        _write_timed_video(video, codec, [clip.frames[i] for i in keep], [float(clip.times[i]) for i in keep],
+                           clip.fps)
+    else:
+        writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*fourcc), clip.fps, (clip.width, clip.height))
+        if not writer.isOpened():
+            raise RuntimeError(f"OpenCV cannot encode {codec} here")
+        for img in clip.frames:
+            writer.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+        writer.release()
+    if rotation_tag_deg:
+        tag_mp4_rotation(video, rotation_tag_deg)
     with open(out / "groundtruth.tum", "w") as fh:
         fh.write("# timestamp tx ty tz qx qy qz qw (camera-to-world, OpenCV camera axes, world z up)\n")
-        for t, T in zip(clip.times, clip.poses):
+        for i in keep:
+            t, T = clip.times[i], clip.poses[i]
             q = Rotation.from_matrix(T[:3, :3]).as_quat()
             fh.write(f"{t:.6f} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
-    camera = {"K": clip.K.tolist(), "dist": [0.0, 0.0, 0.0, 0.0, 0.0], "width": clip.width, "height": clip.height,
-              "fps": clip.fps, "model": "pinhole", "scene": clip.name, "description": clip.description}
+    camera = {"model": clip.model, "K": clip.K.tolist(), "dist": np.asarray(clip.dist, float).tolist(),
+              "width": clip.width, "height": clip.height, "fps": clip.fps, "scene": clip.name,
+              "description": clip.description}
+    if drop_every:
+        camera["description"] += f"; every {drop_every}th frame dropped (variable frame rate)"
+    if rotation_tag_deg:
+        camera["description"] += f"; display rotation tag {rotation_tag_deg} deg (calibration of the stored frames)"
     (out / "camera.json").write_text(json.dumps(camera, indent=2))
     return {"video": str(video), "groundtruth": str(out / "groundtruth.tum"), "camera": str(out / "camera.json")}
+
+
+def _write_timed_video(path: Path, codec: str, frames: list, times: list, fps: float) -> None:
+    """A video whose frames carry the given times (s) as presentation timestamps (PyAV)."""
+    import fractions
+
+    try:
+        import av
+    except ImportError:
+        raise OptionsError("dropping frames (a variable frame rate) needs PyAV: pip install 'flowmotion[footage]'") \
+            from None
+    name, pix_fmt = {"ffv1": ("ffv1", "gray"), "vp9": ("libvpx-vp9", "yuv420p"), "mjpg": ("mjpeg", "yuvj420p"),
+                     "mp4v": ("mpeg4", "yuv420p")}[codec]
+    time_base = fractions.Fraction(1, 90000)
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream(name, rate=fractions.Fraction(fps).limit_denominator(1001))
+        stream.width, stream.height = frames[0].shape[1], frames[0].shape[0]
+        stream.pix_fmt = pix_fmt
+        stream.time_base = time_base
+        stream.codec_context.time_base = time_base
+        for img, t in zip(frames, times):
+            frame = av.VideoFrame.from_ndarray(img, format="gray").reformat(format=pix_fmt)
+            frame.pts = int(round(t * 90000))
+            frame.time_base = time_base
+            for packet in stream.encode(frame):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def _find_box(data: bytes, names: tuple, start: int = 0, end: Optional[int] = None) -> Optional[int]:
+    """Offset of the type field of the ISO-BMFF box at ``names`` (a path of box types, the
+    first matching box at each level), or None."""
+    import struct
+
+    end = len(data) if end is None else end
+    pos = start
+    while pos + 8 <= end:
+        size, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        header = 8
+        if size == 1:
+            size, header = struct.unpack(">Q", data[pos + 8:pos + 16])[0], 16
+        elif size == 0:
+            size = end - pos
+        if size < header:
+            return None
+        if kind == names[0]:
+            if len(names) == 1:
+                return pos + 4
+            return _find_box(data, names[1:], pos + header, pos + size)
+        pos += size
+    return None
+
+
+def tag_mp4_rotation(path, degrees: int) -> None:
+    """Write a display rotation into an MP4's first video track header (``tkhd`` matrix), as
+    phones do for portrait video: players (and OpenCV, unless told not to) turn the frames
+    clockwise by ``degrees``. The frames themselves are not touched."""
+    import struct
+
+    path = Path(path)
+    data = bytearray(path.read_bytes())
+    i = _find_box(data, (b"moov", b"trak", b"tkhd"))
+    if i is None:
+        raise OptionsError(f"{path}: no MP4 track header to tag")
+    version = data[i + 4]
+    # size(4) 'tkhd' version+flags(4) times/ids/duration (20 or 32) reserved(8) layer, group,
+    # volume, reserved (2 each), then the 3x3 matrix of 16.16 / 2.30 fixed-point numbers
+    offset = i + 4 + 4 + (32 if version == 1 else 20) + 8 + 8
+    c = round(np.cos(np.radians(degrees)))
+    s = round(np.sin(np.radians(degrees)))
+    one = 0x10000
+    matrix = [c * one, s * one, 0, -s * one, c * one, 0, 0, 0, 0x40000000]
+    data[offset:offset + 36] = struct.pack(">9i", *matrix)
+    path.write_bytes(bytes(data))
