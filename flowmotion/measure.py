@@ -193,6 +193,42 @@ class PairMeasurement:
     pilot_omega: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     image: Optional[bytes] = None
     timings: dict = field(default_factory=dict)
+    content_dt: Optional[float] = None  # s between the images compared, when the first frame repeats earlier ones
+
+    @property
+    def interval(self) -> float:
+        """Seconds of camera motion the pair's flow shows: ``dt``, or more when its first
+        frame duplicates the frames before it (:meth:`retimed`)."""
+        return self.dt if self.content_dt is None else self.content_dt
+
+    def retimed(self, content_dt: float) -> "PairMeasurement":
+        """The measurement of a pair whose first image was taken ``content_dt`` s before the
+        second (its first frame repeats earlier ones): every rate (angular velocity, flow
+        parameters, residuals per second, their covariance) scaled by ``dt / content_dt``;
+        pixel quantities and the heading stay. ``dt`` (the rows' interval) stays."""
+        from dataclasses import replace
+
+        scale = self.dt / content_dt
+        return replace(self, estimate=retime_egomotion(self.estimate, scale), regions=self.regions.retimed(scale),
+                       pilot_omega=self.pilot_omega * scale, content_dt=float(content_dt))
+
+
+def retime_egomotion(est: Egomotion, scale: float) -> Egomotion:
+    """``est`` with its rates multiplied by ``scale`` (the flow's time unit changed):
+    ``omega``, the omega rows and columns of the covariance, ``sigma``, ``residual_rms``, the
+    plane's speed over depth, the alternatives'; the unit heading is unchanged."""
+    from dataclasses import replace
+
+    cov = est.covariance
+    if cov is not None:
+        S = np.diag([scale] * 3 + [1.0] * 3)
+        cov = S @ cov @ S
+    plane = est.plane
+    if plane is not None:
+        plane = replace(plane, speed_over_depth=plane.speed_over_depth * scale)
+    return replace(est, omega=est.omega * scale, covariance=cov, sigma=est.sigma * scale,
+                   residual_rms=est.residual_rms * scale, plane=plane, omega_gap=est.omega_gap * scale,
+                   alternatives=tuple(retime_egomotion(a, scale) for a in est.alternatives))
 
 
 # --------------------------------------------------------------------------- the pre-warp
@@ -290,6 +326,33 @@ def measure_with_settings(prev: Frame, frame: Frame) -> "PairMeasurement":
     return measure_pair(prev, frame, _WORKER_SETTINGS)
 
 
+DUPLICATE_MAX_DIFF = 1  # gray levels: a decoded duplicate differs by rounding at most
+DUPLICATE_MEAN_DIFF = 0.05  # gray levels on average (sensor noise alone is ~1: a still camera is not a duplicate)
+
+
+def is_duplicate(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether gray frame ``b`` repeats ``a`` (a duplicated frame, as constant-rate re-encodes
+    of variable-rate footage insert): no pixel differs by more than DUPLICATE_MAX_DIFF and the
+    mean difference is below DUPLICATE_MEAN_DIFF."""
+    import cv2
+
+    if a.shape != b.shape:
+        return False
+    if cv2.norm(a, b, cv2.NORM_INF) > DUPLICATE_MAX_DIFF:
+        return False
+    return cv2.norm(a, b, cv2.NORM_L1) <= DUPLICATE_MEAN_DIFF * a.size
+
+
+def _recording_image(frame: Frame, settings: MeasureSettings) -> Optional[bytes]:
+    """The second frame as JPEG when the recording takes this frame's image."""
+    import cv2
+
+    if settings.jpeg_quality is None or (frame.index - settings.jpeg_origin) % max(settings.jpeg_every, 1):
+        return None
+    ok, buf = cv2.imencode(".jpg", frame.gray, [cv2.IMWRITE_JPEG_QUALITY, int(settings.jpeg_quality)])
+    return buf.tobytes() if ok else None
+
+
 def _subset(samples: FlowSamples, keep: np.ndarray) -> FlowSamples:
     return FlowSamples(samples.points[keep], samples.displacement[keep], samples.weights[keep], samples.fb_error[keep],
                        None if samples.grid_index is None else samples.grid_index[keep])
@@ -331,6 +394,13 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
                          f"{prev.gray.shape[::-1]}")
     h, w = prev.gray.shape
     cam = settings.camera
+    if is_duplicate(prev.gray, frame.gray):
+        est = egomotion_failure(Status.DUPLICATE, 0, "measure_pair",
+                                f"frame {frame.index} repeats frame {prev.index} (a duplicated frame)")
+        regions = analyse_regions(settings.regions, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)),
+                                  np.zeros(0), dt, cam.focal_px) if settings.regions else RegionAnalysis.empty()
+        return PairMeasurement(prev.index, frame.index, prev.time, dt, FlowSamples.empty(), est, regions, 0,
+                               np.full(3, np.nan), _recording_image(frame, settings), {})
     state = _state(settings, w, h)
     sampler: Sampler = state["sampler"]
     timings = dict.fromkeys(("flow", "samples", "egomotion", "regions", "encode"), 0.0)
@@ -436,11 +506,8 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     timings["regions"] += t5 - t4
 
     # 8. the image for the recording
-    image = None
-    if settings.jpeg_quality is not None and (frame.index - settings.jpeg_origin) % max(settings.jpeg_every, 1) == 0:
-        ok, buf = cv2.imencode(".jpg", frame.gray, [cv2.IMWRITE_JPEG_QUALITY, int(settings.jpeg_quality)])
-        image = buf.tobytes() if ok else None
-        timings["encode"] += time.perf_counter() - t5
+    image = _recording_image(frame, settings)
+    timings["encode"] += time.perf_counter() - t5
     return PairMeasurement(prev.index, frame.index, prev.time, dt, samples, est, regions, flow_pass_no,
                            pilot_omega, image, timings)
 

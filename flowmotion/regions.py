@@ -111,6 +111,15 @@ class RegionAnalysis:
     def __len__(self) -> int:
         return len(self.regions)
 
+    def retimed(self, scale: float) -> "RegionAnalysis":
+        """The analysis with its time unit changed: rates times ``scale``, each invariant by
+        its degree (``a.a, tr B^2``: 2; ``tr B^3, a.B.a``: 3; ``a.B^2.a``: 4)."""
+        from dataclasses import replace
+
+        return replace(self, params=self.params * scale, vector=self.vector * scale, tensor=self.tensor * scale,
+                       invariants=self.invariants * scale ** np.array([2, 2, 3, 3, 4]),
+                       residual=self.residual * scale)
+
     def rows(self, frame: int, t: float) -> list[dict]:
         """One ``regions.csv`` row (:data:`REGION_COLUMNS`) per region."""
         out = []

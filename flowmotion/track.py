@@ -210,8 +210,16 @@ class Tracker:
         self.R_wc = np.eye(3)
         self.t_wc = np.zeros(3)
         self.speed = scale.initial_speed()
+        self.repeated_s = 0.0  # seconds of duplicated frames since the last distinct image
 
     def push(self, m: PairMeasurement) -> list[TrackedPair]:
+        if m.estimate.status == Status.DUPLICATE:
+            self.repeated_s += m.dt
+        elif self.repeated_s:
+            # The first frame repeats earlier ones: the flow shows the motion since the last
+            # distinct image, over the duplicates' time as well.
+            m = m.retimed(m.dt + self.repeated_s)
+            self.repeated_s = 0.0
         est = m.estimate
         if not self.started and est.ok and est.alternatives and len(self.held) < self.lookahead:
             self.held.append(m)
@@ -231,7 +239,7 @@ class Tracker:
         else:
             chosen = []
             for m in ready:
-                est = choose_by_continuity(m.estimate, self.history, m.dt, self.focal_px)
+                est = choose_by_continuity(m.estimate, self.history, m.interval, self.focal_px)
                 self.history = self.history.after(est)
                 chosen.append(est)
         out = [self._integrate(m, est) for m, est in zip(ready, chosen)]
@@ -245,14 +253,14 @@ class Tracker:
             chosen = [last]
             anchor = MotionHistory(last.omega, last.v if np.all(np.isfinite(last.v)) else None)
             for m in reversed(ready[:-1]):
-                est = choose_by_continuity(m.estimate, anchor, m.dt, self.focal_px)
+                est = choose_by_continuity(m.estimate, anchor, m.interval, self.focal_px)
                 chosen.insert(0, est)
                 anchor = MotionHistory(est.omega, est.v if np.all(np.isfinite(est.v)) else None)
         else:
             chosen = []
             forward = MotionHistory()
             for m in ready:
-                est = choose_by_continuity(m.estimate, forward, m.dt, self.focal_px)
+                est = choose_by_continuity(m.estimate, forward, m.interval, self.focal_px)
                 forward = forward.after(est)
                 chosen.append(est)
         for est in chosen:
@@ -262,5 +270,5 @@ class Tracker:
     def _integrate(self, m: PairMeasurement, est: Egomotion) -> TrackedPair:
         self.speed = self.scale.speed(est, self.speed)
         omega = est.omega if est.ok else np.full(3, np.nan)
-        self.R_wc, self.t_wc = integrate_step(self.R_wc, self.t_wc, omega, est.v, m.dt, self.speed)
+        self.R_wc, self.t_wc = integrate_step(self.R_wc, self.t_wc, omega, est.v, m.interval, self.speed)
         return TrackedPair(m, est, self.R_wc, self.t_wc, self.speed)

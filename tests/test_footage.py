@@ -226,3 +226,53 @@ def test_unknown_camera_model_is_refused(tmp_path):
         load_camera(path)
     path.write_text(json.dumps({**base, "model": "fisheye", "dist": [0.1, 0.01, 0, 0]}))
     assert load_camera(path).model == "fisheye"
+
+
+# --------------------------------------------------------------------------- duplicated frames
+def test_duplicated_frames_are_what_they_are(corridor, tmp_path):
+    """A constant-rate re-encode of variable-rate footage repeats frames (the image of frame 2
+    again at frame 3's time): the repeat is a `duplicate` row with NaN motion, and the next
+    pair, which sees the motion since frame 2, gives the rate over both intervals (not twice
+    the rate), so the integrated orientation stays on the ground truth."""
+    import cv2
+
+    from flowmotion.core.lie import log_so3
+
+    repeated = {3, 11, 12, 25}  # frame k shows frame k - 1's image (12: two in a row)
+    images, source = [], []
+    for k in range(N_FRAMES):
+        j = k
+        while j in repeated:
+            j -= 1
+        images.append(corridor.frames[j])
+        source.append(j)
+    video = tmp_path / "dup.mkv"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 30.0, (320, 240))
+    for img in images:
+        writer.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+    writer.release()
+    camera = corridor.camera
+    summary = _run(str(video), camera, tmp_path / "o")
+    rows = _rows(tmp_path / "o")
+    status = {int(r["frame"]) + 1: r["status"] for r in rows}  # by the pair's second frame
+    assert {k for k, s in status.items() if s == "duplicate"} == repeated
+    assert summary["counts"]["duplicate"] == len(repeated)
+    w = _omega(rows)
+    assert np.all(np.isnan(w[[k - 1 for k in repeated]]))
+    # after a repeat: the mean rate since the last distinct image, against the ground truth's
+    poses = corridor.poses
+    for r, omega in zip(rows, w):
+        a, b = int(r["frame"]), int(r["frame"]) + 1
+        if b in repeated or not np.all(np.isfinite(omega)):
+            continue
+        first = source[a]
+        truth = log_so3(poses[first][:3, :3].T @ poses[b][:3, :3]) / ((b - first) / 30.0)
+        assert np.linalg.norm(omega - truth) < max(0.25 * np.linalg.norm(truth), np.radians(1.0)), (a, omega, truth)
+    # the integrated orientation of the last frame against the truth
+    with open(tmp_path / "o" / "trajectory.tum") as fh:
+        last = [float(v) for v in fh.read().split("\n")[-2].split()]
+    from scipy.spatial.transform import Rotation
+
+    R_est = Rotation.from_quat(last[4:8]).as_matrix()
+    R_gt = poses[0][:3, :3].T @ poses[-1][:3, :3]
+    assert np.degrees(np.linalg.norm(log_so3(R_est.T @ R_gt))) < 1.0

@@ -102,6 +102,95 @@ def test_camera_files_mutated(tmp_path_factory, rng):
         assert cam is None or (cam.fx > 0 and cam.width > 0)
 
 
+# ---------------------------------------------------------------- Kalibr, COLMAP, ROS camera files
+
+
+def _calibration_files() -> dict:
+    """Valid files of the three tools (flowmotion's writers, and a ros2 topic echo dump)."""
+    from flowmotion.io.calibration_formats import to_colmap, to_kalibr, to_ros
+
+    K = np.array([[461.629, 0.0, 362.68], [0.0, 460.152, 246.049], [0.0, 0.0, 1.0]])
+    pinhole = Camera(K, [-0.27695497, 0.06712482, 0.00087538, 0.00011556, 0.0021], 752, 480)
+    fisheye = Camera(K, [0.0034824, 0.0007150, -0.0020532, 0.0002029], 752, 480, model="fisheye")
+    echo = textwrap.dedent("""\
+        header:
+          stamp:
+            sec: 1712345678
+            nanosec: 123456789
+          frame_id: camera_optical_frame
+        height: 480
+        width: 752
+        distortion_model: plumb_bob
+        d:
+        - -0.27695497
+        - 0.06712482
+        - 0.00087538
+        - 0.00011556
+        - 0.0
+        k: [461.629, 0.0, 362.68, 0.0, 460.152, 246.049, 0.0, 0.0, 1.0]
+        binning_x: 0
+        binning_y: 0
+        roi: {x_offset: 0, y_offset: 0, height: 0, width: 0, do_rectify: false}
+        ---
+        """)
+    radtan = Camera(K, pinhole.dist[:4], 752, 480)  # Kalibr's radtan has no k3
+    return {"camchain.yaml": to_kalibr([radtan, fisheye]).encode(),
+            "cameras.txt": to_colmap([pinhole, fisheye]).encode(), "ost.yaml": to_ros(pinhole).encode(),
+            "fisheye.yaml": to_ros(fisheye).encode(), "camera_info.yaml": echo.encode()}
+
+
+@FUZZ
+@given(st.randoms(use_true_random=False), st.sampled_from(["", "#cam1", "#2", "#cam0", "#x"]))
+def test_calibration_files_mutated(tmp_path_factory, rng, select):
+    d = tmp_path_factory.mktemp("cal")
+    for name, data in _calibration_files().items():
+        path = d / name
+        path.write_bytes(mutate(data, rng))
+        cam = accepts_or_refuses(load_camera, f"{path}{select}", CameraError)
+        assert cam is None or (cam.fx > 0 and cam.width > 0 and cam.model in ("pinhole", "fisheye"))
+
+
+_CAMERA_FIELDS = ["camera_model", "intrinsics", "distortion_model", "distortion_coeffs", "resolution", "T_cn_cnm1",
+                  "image_width", "image_height", "camera_name", "camera_matrix", "distortion_coefficients",
+                  "width", "height", "k", "K", "d", "D", "binning_x", "roi"]
+_field_values = st.one_of(
+    json_values,
+    st.sampled_from(["pinhole", "omni", "radtan", "equidistant", "none", "fov", "plumb_bob", "rational_polynomial",
+                     "1e-05", ".nan", ""]),
+    st.lists(st.one_of(st.floats(-1e3, 1e3), st.integers(0, 2000), st.text(max_size=3)), max_size=15),
+    st.fixed_dictionaries({"rows": scalars, "cols": scalars, "data": st.lists(scalars, max_size=12)}),
+    st.fixed_dictionaries({"x_offset": scalars, "width": scalars}))
+
+
+@FUZZ
+@given(st.dictionaries(st.sampled_from(_CAMERA_FIELDS), _field_values, max_size=8), st.booleans())
+def test_calibration_yaml_random_fields(tmp_path_factory, fields, chain):
+    """Kalibr and ROS fields of every kind, at the top level or as a camchain's cam0."""
+    import yaml
+
+    path = tmp_path_factory.mktemp("cal") / "camera.yaml"
+    path.write_text(yaml.safe_dump({"cam0": fields} if chain else fields))
+    cam = accepts_or_refuses(load_camera, path, CameraError)
+    if cam is not None:
+        assert cam.fx > 0 and cam.fy > 0 and cam.width > 0 and cam.height > 0 and np.all(np.isfinite(cam.dist))
+
+
+_colmap_token = st.one_of(st.sampled_from(["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV",
+                                           "FULL_OPENCV", "OPENCV_FISHEYE", "FOV", "1", "2", "640", "480", "0",
+                                           "500.5", "-0.1", "nan", "1e999", "#", "x"]),
+                          st.floats(-1e4, 1e4).map(repr), st.integers(-5, 3000).map(str))
+
+
+@FUZZ
+@given(st.lists(st.lists(_colmap_token, max_size=14).map(" ".join), max_size=6).map("\n".join),
+       st.sampled_from(["", "#1", "#2", "#x"]))
+def test_colmap_random_lines(tmp_path_factory, text, select):
+    path = tmp_path_factory.mktemp("cal") / "cameras.txt"
+    path.write_text(text)
+    cam = accepts_or_refuses(load_camera, f"{path}{select}", CameraError)
+    assert cam is None or (cam.fx > 0 and cam.width > 0)
+
+
 # ---------------------------------------------------------------- ground truth, gyro, timestamps
 
 

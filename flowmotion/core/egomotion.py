@@ -69,6 +69,7 @@ class Status(StrEnum):
     PLANAR = "planar"  # the flow is that of a plane: Kanatani's closed form, two solutions
     DEGENERATE = "degenerate"  # too few usable flows
     FAILED = "failed"  # no motion explains the flows
+    DUPLICATE = "duplicate"  # the second frame repeats the first (a duplicated frame): nothing measured
 
     @property
     def has_omega(self) -> bool:

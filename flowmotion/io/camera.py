@@ -1,4 +1,5 @@
-"""Camera intrinsics: loading (JSON, OpenCV FileStorage, Kalibr, COLMAP, ROS, flags, assumed
+"""Camera intrinsics: loading (JSON, OpenCV FileStorage, Kalibr camchain, COLMAP cameras.txt,
+ROS camera_info - the last three in :mod:`flowmotion.io.calibration_formats` - flags, assumed
 field of view), rescaling, turning by quarter turns, and pixel <-> normalized conversion with
 the lens distortion (pinhole with OpenCV's model, or fisheye / Kannala-Brandt) removed from
 points."""
@@ -17,7 +18,7 @@ import numpy as np
 from ..errors import CameraError
 
 __all__ = ["Camera", "CameraError", "load_camera", "camera_from_flags", "assumed_camera", "DEFAULT_HFOV_DEG",
-           "CAMERA_MODELS", "quarter_turn_matrix"]
+           "CAMERA_MODELS", "quarter_turn_matrix", "looks_opencv_yaml"]
 
 DEFAULT_HFOV_DEG = 60.0  # horizontal field of view assumed when no camera is given
 MAX_SIZE_PX = 100_000  # image sides beyond this are a mistake (and overflow OpenCV)
@@ -154,7 +155,7 @@ class Camera:
         pts = np.ascontiguousarray(np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2))
         if not len(pts):
             return np.zeros((0, 2))
-        if not self.has_distortion:
+        if not self.has_distortion and self.model == "pinhole":
             # x = (u - cx - s y) / fx with y = (v - cy) / fy (skew s = K[0, 1])
             y = (pts[:, 0, 1] - self.cy) / self.fy
             x = (pts[:, 0, 0] - self.cx - self.K[0, 1] * y) / self.fx
@@ -180,7 +181,7 @@ class Camera:
         import cv2
 
         xn = np.asarray(normalized, dtype=np.float64).reshape(-1, 2)
-        if not self.has_distortion:
+        if not self.has_distortion and self.model == "pinhole":
             return np.column_stack([xn[:, 0] * self.fx + xn[:, 1] * self.K[0, 1] + self.cx, xn[:, 1] * self.fy + self.cy])
         if self.model == "fisheye":
             if not len(xn):
@@ -301,32 +302,53 @@ def camera_model(name, source: str, default: str = "pinhole") -> str:
         raise CameraError(f"{source}: camera model {name!r} is not supported (pinhole with OpenCV distortion, "
                           f"or fisheye: {', '.join(sorted(MODEL_ALIASES))})")
     return model
+
+
 def load_camera(path) -> Camera:
-    """Load intrinsics from JSON (``{"K", "dist", "width", "height", "fps"}``, unknown keys
-    ignored) or OpenCV FileStorage YAML/XML (``camera_matrix``, ``distortion_coefficients``,
-    ``image_width``, ``image_height``, as written by OpenCV's calibration samples).
+    """Load intrinsics from a camera file, the format told by its content (and the name
+    ``cameras.txt``); ``file#name`` selects one camera of a file that holds several.
+
+    Formats (docs/cameras.md): flowmotion's JSON (``{"model", "K", "dist", "width",
+    "height", "fps"}``, unknown keys ignored); OpenCV FileStorage YAML/XML (``camera_matrix``,
+    ``distortion_coefficients``, ``image_width``, ``image_height``, as OpenCV's calibration
+    samples write them); Kalibr camchain YAML (``camchain.yaml#cam1``); COLMAP
+    ``cameras.txt`` (``cameras.txt#2``, the camera id; its half-pixel principal point
+    convention converted); ROS camera_info YAML (camera_calibration's ``ost.yaml``, or a
+    CameraInfo message dumped by ``rostopic echo`` / ``ros2 topic echo``).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file, or ``file#name`` when ``file#name`` itself does not exist.
+
+    Returns
+    -------
+    Camera
+        ``source`` is the path (with ``#name`` when one was selected).
 
     Raises :class:`CameraError` naming the file and the field for anything else.
 
     Notes
     -----
-    The YAML/XML files are read by flowmotion itself (:func:`_opencv_storage`), not by
-    ``cv2.FileStorage``: OpenCV's parser aborts the whole process on some malformed files
+    The OpenCV YAML/XML files are read by flowmotion itself (:func:`_opencv_storage`), not
+    by ``cv2.FileStorage``: OpenCV's parser aborts the whole process on some malformed files
     (found by tests/test_parsers_fuzz.py), which no ``except`` can catch.
     """
-    path = Path(path)
-    if not path.exists():
-        raise CameraError(f"camera file not found: {path}")
-    if not path.is_file():
-        raise CameraError(f"{path} is not a regular file (a folder, a pipe or a device?)")
+    from .calibration_formats import detect_format, read_colmap, read_yaml
+
+    path, select = _split_selection(path)
     if path.stat().st_size > 16 * 2**20:
         raise CameraError(f"{path} is too large to be a camera file")
     try:
-        text = path.read_text(errors="replace")
+        text = path.read_text(errors="replace").removeprefix("\ufeff")
     except OSError as exc:
         raise CameraError(f"cannot read camera file {path}: {exc.strerror or exc}") from None
+    fmt = detect_format(text, path.name)
+    if select is not None and fmt in ("json", "opencv"):
+        raise CameraError(f"{path}: a {'JSON' if fmt == 'json' else 'OpenCV FileStorage'} camera file holds one "
+                          f"camera, so '#{select}' selects nothing (and {path}#{select} does not exist)")
     try:
-        if path.suffix.lower() == ".json" or text.lstrip().startswith("{"):
+        if fmt == "json":
             try:
                 data = json.loads(text)
             except json.JSONDecodeError as exc:
@@ -334,9 +356,34 @@ def load_camera(path) -> Camera:
             if not isinstance(data, dict):
                 raise CameraError(f"{path}: expected a JSON object")
             return _from_mapping(data, str(path))
-        return _opencv_storage(text, str(path))
+        if fmt == "opencv":
+            return _opencv_storage(text, str(path))
+        reader = read_colmap if fmt == "colmap" else read_yaml
+        return reader(text, str(path), select)
     except RecursionError:
         raise CameraError(f"{path}: nested too deeply to be a camera file") from None
+
+
+def _split_selection(path) -> tuple[Path, Optional[str]]:
+    """``(file, name)`` of ``file#name`` when that path does not exist but ``file`` does;
+    ``(path, None)`` for an existing regular file. :class:`CameraError` otherwise."""
+    given = Path(path)
+    select = None
+    if not given.exists() and "#" in str(path):
+        base, _, name = str(path).rpartition("#")
+        if base and name and Path(base).exists():
+            given, select = Path(base), name
+    if not given.exists():
+        raise CameraError(f"camera file not found: {path}")
+    if not given.is_file():
+        raise CameraError(f"{given} is not a regular file (a folder, a pipe or a device?)")
+    return given, select
+
+
+def looks_opencv_yaml(text: str) -> bool:
+    """Whether ``text`` is OpenCV FileStorage YAML: the ``%YAML:1.0`` header OpenCV writes or
+    an ``!!opencv-matrix`` node (a ROS camera_info file has ``camera_matrix`` too, but neither)."""
+    return text.lstrip().startswith("%YAML:") or "!!opencv-matrix" in text
 
 
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
@@ -347,10 +394,11 @@ def _opencv_storage(text: str, source: str) -> Camera:
     nodes, or XML with ``type_id="opencv-matrix"``), the layout OpenCV's calibration writes."""
     if text.lstrip().startswith("<"):
         values = _opencv_xml(text, source)
-    elif "opencv-matrix" in text or "camera_matrix" in text:
+    elif looks_opencv_yaml(text):
         values = _opencv_yaml(text, source)
     else:
-        raise CameraError(f"{source}: neither JSON nor an OpenCV FileStorage (YAML/XML) file")
+        raise CameraError(f"{source}: not an OpenCV FileStorage file (YAML with %YAML:1.0 and !!opencv-matrix "
+                          f"nodes, or XML)")
     K, dist, width, height = (values.get(k) for k in ("camera_matrix", "distortion_coefficients", "image_width",
                                                         "image_height"))
     if K is None:

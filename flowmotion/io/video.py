@@ -432,7 +432,7 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                 if not grabbed and not cap.grab():
                     break
                 grabbed = False
-                last_pts = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0 if container else None
+                last_pts = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0  # also for the end check under --fps
                 if i >= start and (i - start) % stride == 0:
                     ok, image = cap.retrieve()
                     if not ok or image is None:
@@ -456,8 +456,9 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
             need = min(end, need)
         # A variable-rate Matroska file's count is its duration times the nominal rate (too
         # many frames): a stream whose times reach the declared duration is whole.
-        reached_end = (last_pts is not None and info.duration is not None and grid_fps
-                       and last_pts + 1.5 / grid_fps >= info.duration)
+        container_fps = info.n_frames / info.duration if info.n_frames and info.duration else None
+        reached_end = (last_pts is not None and container_fps is not None and i > 1
+                       and last_pts + 1.5 / container_fps >= info.duration)
         if need is not None and i < need and not reached_end:
             raise TruncatedInputError(f"{path}: the stream ended at frame {i} of the {declared} its container "
                                       f"declares (cut or corrupt); the pairs before frame {i - 1} are written "
