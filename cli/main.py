@@ -400,6 +400,47 @@ def info(
         typer.echo(f"{key:16s} {data[key]}")
 
 
+CAMERA_FORMATS = ("json", "opencv", "kalibr", "colmap", "ros")
+
+
+@app.command("camera")
+def camera_(
+    path: Annotated[str, typer.Argument(help="Calibration file (FILE#NAME for one camera of several): camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info.")],
+    to: Annotated[str, typer.Option("--to", help="Format written: " + ", ".join(CAMERA_FORMATS) + ".")] = "json",
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Write to this file (refused if it exists) instead of stdout.")] = None,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Tracebacks on errors.")] = False,
+) -> None:
+    """Read a calibration as flowmotion reads it and write it in any supported format
+    (docs/cameras.md): a check of what --camera will use, and a converter."""
+    from flowmotion.errors import FlowmotionError
+    from flowmotion.io import calibration_formats as formats
+    from flowmotion.io.camera import load_camera
+
+    if to not in CAMERA_FORMATS:
+        _fail(EXIT_USAGE, f"--to must be one of {', '.join(CAMERA_FORMATS)}, got {to!r}")
+    try:
+        cam = load_camera(path)
+        writer = {"json": formats.to_json, "opencv": formats.to_opencv_yaml, "kalibr": formats.to_kalibr,
+                  "colmap": formats.to_colmap, "ros": formats.to_ros}[to]
+        text = writer(cam)
+    except FlowmotionError as exc:
+        _exit_for(exc, verbose)
+    if out is None:
+        typer.echo(text.rstrip("\n"))
+        return
+    from flowmotion.io.writers import create_new
+
+    if out.exists() or out.is_symlink():
+        _fail(EXIT_OUTPUT, f"{out} exists; choose another name or remove it")
+    try:
+        with create_new(out) as fh:
+            fh.write(text)
+    except FlowmotionError as exc:
+        _exit_for(exc, verbose)
+    except OSError as exc:
+        _fail(EXIT_OUTPUT, f"cannot write {out}: {exc.strerror or exc}", verbose)
+
+
 @app.command("eval")
 def eval_(
     run_dir: Annotated[Path, typer.Argument(help="A flowmotion run directory (with motion.csv).")],

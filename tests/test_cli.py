@@ -108,3 +108,28 @@ def test_eval_command(tmp_path):
     assert res.exit_code == 3 and "not found" in res.stderr
     res = invoke("eval", tmp_path / "r", "--gt", tmp_path / "sc" / "groundtruth.tum", "--gt-format", "csv")
     assert res.exit_code == 2
+
+
+def test_camera_command_converts_between_formats(tmp_path):
+    """`flowmotion camera FILE --to FORMAT` writes what load_camera reads back, exactly."""
+    from flowmotion.io.camera import Camera, load_camera
+
+    cam = Camera([[400.5, 0, 321.25], [0, 401.75, 239.5], [0, 0, 1]], [0.05, -0.02, 0.004, -0.001], 640, 480,
+                 model="fisheye")
+    (tmp_path / "camera.json").write_text(json.dumps({"model": "fisheye", "K": cam.K.tolist(),
+                                                      "dist": cam.dist.tolist(), "width": 640, "height": 480}))
+    for fmt, name in (("kalibr", "camchain.yaml"), ("colmap", "cameras.txt"), ("ros", "ost.yaml"),
+                      ("json", "back.json")):
+        res = invoke("camera", tmp_path / "camera.json", "--to", fmt, "--out", tmp_path / name)
+        assert res.exit_code == 0, res.stderr
+        back = load_camera(tmp_path / name)
+        assert back.model == "fisheye"
+        assert abs(back.K - cam.K).max() < 1e-9 and abs(back.dist - cam.dist).max() < 1e-12
+    res = invoke("camera", tmp_path / "camera.json", "--to", "kalibr", "--out", tmp_path / "camchain.yaml")
+    assert res.exit_code == 4 and "exists" in res.stderr
+    res = invoke("camera", tmp_path / "camera.json", "--to", "opencv")  # no model field: refused
+    assert res.exit_code == 3 and "fisheye" in res.stderr and "Traceback" not in res.stderr
+    res = invoke("camera", tmp_path / "camera.json", "--to", "yaml")
+    assert res.exit_code == 2 and "--to" in res.stderr
+    res = invoke("camera", tmp_path / "cameras.txt")
+    assert res.exit_code == 0 and json.loads(res.stdout)["model"] == "fisheye"

@@ -695,4 +695,12 @@ def to_json(camera: Camera) -> str:
             "height": camera.height}
     if camera.fps is not None:
         data["fps"] = camera.fps
-    return json.dumps(data, indent=2) + "\n"
+    # One line per key (K's rows on one line each): readable, and exact (json writes repr floats)
+    lines = []
+    for key, value in data.items():
+        if key == "K":
+            rows = ",\n        ".join(json.dumps(row) for row in value)
+            lines.append(f'  "K": [{rows}]')
+        else:
+            lines.append(f"  {json.dumps(key)}: {json.dumps(value)}")
+    return "{\n" + ",\n".join(lines) + "\n}\n"
