@@ -30,12 +30,13 @@ from flowmotion.synth import render_scene, tag_mp4_rotation, write_scene  # noqa
 from test_footage import _omega_errors  # noqa: E402
 
 
-def _median_deg_s(out, gt, axes=np.eye(3)) -> tuple[float, int]:
-    e = _omega_errors(out, gt, axes)
-    return float(np.degrees(np.median(e))), len(e)
+def _median_deg_s(out, gt, axes=np.eye(3)) -> tuple[tuple, int]:
+    e = np.degrees(_omega_errors(out, gt, axes))
+    return (float(np.median(e)), float(np.sqrt(np.mean(e ** 2)))), len(e)
 
 
 def _run(video, camera, out, **kw) -> dict:
+    kw.setdefault("overwrite", True)
     return run(video, out, camera, RunOptions(recording=False, **kw)).summary
 
 
@@ -62,15 +63,16 @@ def main() -> None:
             _run(plain["video"], cam, tmp / "o1")
             base, n = _median_deg_s(tmp / "o1", plain["groundtruth"])
             rows.append((scene, "MP4, no tag", base, n, 1.0))
+            base = base[0]
             _run(tagged, cam, tmp / "o2", overwrite=True)
             e, n = _median_deg_s(tmp / "o2", plain["groundtruth"])
-            rows.append((scene, "same, 90 deg tag, sensor calibration", e, n, e / base))
+            rows.append((scene, "same, 90 deg tag, sensor calibration", e, n, e[0] / base[0]))
             _run(tagged, cam.turned(1), tmp / "o3", overwrite=True)
             e, n = _median_deg_s(tmp / "o3", plain["groundtruth"])
-            rows.append((scene, "same, 90 deg tag, calibration of the displayed frames", e, n, e / base))
+            rows.append((scene, "same, 90 deg tag, calibration of the displayed frames", e, n, e[0] / base[0]))
             _run(tagged, cam, tmp / "o4", orientation="display", overwrite=True)
             e, n = _median_deg_s(tmp / "o4", plain["groundtruth"], quarter_turn_matrix(1))
-            rows.append((scene, "same, 90 deg tag, --orientation display (omega in display axes)", e, n, e / base))
+            rows.append((scene, "same, 90 deg tag, --orientation display (omega in display axes)", e, n, e[0] / base[0]))
             # variable frame rate
             cfr = write_scene(clip, tmp / f"{scene}_cfr")
             vfr = write_scene(clip, tmp / f"{scene}_vfr", drop_every=5)
@@ -79,10 +81,10 @@ def main() -> None:
             rows.append((scene, "FFV1, constant 30 fps", base, n, 1.0))
             s = _run(vfr["video"], cam, tmp / "o6", overwrite=True)
             e, n = _median_deg_s(tmp / "o6", vfr["groundtruth"])
-            rows.append((scene, f"every 5th frame dropped ({s['time']['gaps']} gaps)", e, n, e / base))
+            rows.append((scene, f"every 5th frame dropped ({s['time']['gaps']} gaps)", e, n, e[0] / base[0]))
             as_cfr = _run(vfr["video"], cam, tmp / "o7", fps=30.0, overwrite=True)  # what t = i / fps gave
             e, n = _median_deg_s(tmp / "o7", vfr["groundtruth"])
-            rows.append((scene, "same, times i / fps (the old behaviour, --fps 30)", e, n, e / base))
+            rows.append((scene, "same, times i / fps (the old behaviour, --fps 30)", e, n, e[0] / base[0]))
             # fisheye
             pin = render_scene(scene, n_frames=args.frames, width=w, height=h, hfov_deg=110)
             fish = render_scene(scene, n_frames=args.frames, width=w, height=h, hfov_deg=110, lens="fisheye")
@@ -94,20 +96,21 @@ def main() -> None:
             fcam = load_camera(f["camera"])
             _run(f["video"], fcam, tmp / "o9", overwrite=True)
             e, n = _median_deg_s(tmp / "o9", f["groundtruth"])
-            rows.append((scene, "fisheye lens (Kannala-Brandt), 110 deg", e, n, e / base))
+            rows.append((scene, "fisheye lens (Kannala-Brandt), 110 deg", e, n, e[0] / base[0]))
             wrong = Camera(fcam.K, np.zeros(5), fcam.width, fcam.height)
             _run(f["video"], wrong, tmp / "o10", overwrite=True)
             e, n = _median_deg_s(tmp / "o10", f["groundtruth"])
-            rows.append((scene, "same fisheye clip read as a pinhole (distortion ignored)", e, n, e / base))
+            rows.append((scene, "same fisheye clip read as a pinhole (distortion ignored)", e, n, e[0] / base[0]))
     lines = ["# Footage: rotation tags, variable frame rates, fisheye lenses", "",
              f"`python benchmarks/footage.py --frames {args.frames} --size {args.size} --scenes {args.scenes}` "
              f"({time.time() - t0:.0f} s; {platform.processor() or platform.machine()}, "
              f"{platform.python_version()}, {time.strftime('%Y-%m-%d')}).", "",
-             "Median |omega - omega_gt| in deg/s over the pairs with an omega (default settings); "
-             "the ratio is to the first row of its group.", "",
-             "| scene | clip | omega error (deg/s) | pairs | ratio |", "|---|---|---|---|---|"]
-    for scene, what, e, n, ratio in rows:
-        lines.append(f"| {scene} | {what} | {e:.3f} | {n} | {ratio:.2f} |")
+             "|omega - omega_gt| in deg/s over the pairs with an omega (default settings): median and RMS "
+             "(a wrong dt shows in the RMS: few pairs span a dropped frame); the ratio is of the medians, to "
+             "the first row of its group.", "",
+             "| scene | clip | median (deg/s) | RMS (deg/s) | pairs | ratio |", "|---|---|---|---|---|---|"]
+    for scene, what, (median, rms), n, ratio in rows:
+        lines.append(f"| {scene} | {what} | {median:.3f} | {rms:.3f} | {n} | {ratio:.2f} |")
     Path(args.out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

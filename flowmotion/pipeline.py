@@ -86,6 +86,7 @@ class RunOptions:
     plane_distance: Optional[float] = None  # m, perpendicular distance to the dominant plane
     gt: Optional[str] = None  # TUM ground truth, one line per input frame
     recording: bool = True
+    recording_video: bool = False  # reference the input MP4 (H.264/VP9/AV1) instead of JPEG frames; needs FFmpeg in the viewer
     image_every: Optional[int] = None  # log every n-th frame image (default: decimate long inputs)
     overwrite: bool = False
     rescale_camera: bool = False
@@ -374,7 +375,8 @@ def time_summary(info, dts) -> dict:
 def _video_asset_codec(info, opts: RunOptions) -> bool:
     from .io.recording import VIDEO_ASSET_CODECS
 
-    return (opts.resize is None and opts.start == 0 and opts.stride == 1 and info.codec in VIDEO_ASSET_CODECS
+    return (opts.recording_video and opts.resize is None and opts.start == 0 and opts.stride == 1
+            and info.codec in VIDEO_ASSET_CODECS
             and not info.quarter_turns
             and str(info.path).lower().endswith(".mp4"))
 

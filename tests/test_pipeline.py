@@ -88,11 +88,11 @@ def test_corridor_end_to_end_all_outputs(synth_clips, tmp_path):
     entities = {}
     for chunk in reader.stream().to_chunks():
         entities.setdefault(str(chunk.entity_path), []).append(chunk)
-    for path in ("/camera/image/frame", "/camera/image/flow", "/camera/image/regions",
-                 "/world/camera", "/series/omega/wx", "/series/omega/wx_gt", "/series/v/vz", "/log"):
+    for path in ("/world/camera/image/frame", "/world/camera/image/flow", "/world/camera/image/regions",
+                 "/world/camera", "/series/omega/wx", "/series/omega/wx_gt", "/series/v/vz", "/states/status"):
         assert path in entities, path
     # The trajectory comes in blocks (one growing strip each), never the whole path per frame.
-    blocks = sorted(p for p in entities if p.startswith("/world/trajectory/"))
+    blocks = sorted(p for p in entities if p.startswith("/world/estimate/block"))
     assert 1 <= len(blocks) <= len(clip.frames) // 32 + 2, blocks
     # The camera pose logged at frame k is frame k's pose (trajectory.tum line k).
     poses = {}

@@ -1,15 +1,30 @@
 """The Rerun recording of a run (``recording.rrd``), with a stored default blueprint.
 
-Layout: input frames with the flow (decimated arrows) and the region grid coloured by
-planar-fit residual; the 3-D trajectory with the camera frustum at the current pose; time
-series of omega (with ground truth when given), v, inlier ratio, residual and the region
-invariants; a text log of status changes.
+What a first-time user sees (docs/recording.md):
+
+- **Frame k** (``/world/camera/image``): the frame's image (JPEG, decoded by every viewer
+  without FFmpeg), the flow from frame k to k + 1 as arrows scaled by a run-wide factor
+  (:func:`arrow_scale`, said in the view's name) and coloured by class (an annotation
+  context: inlier cyan, outlier red), and the region grid coloured by the planar fit
+  (green to red with the fit's residual, grey where the fit failed), labelled.
+- **3-D** (``/world``): the estimated trajectory (yellow, growing; the whole path faint) and
+  the camera at frame k with the image inside its frustum; with ground truth, its path
+  (green) and camera, aligned as ``flowmotion eval`` aligns them (Sim(3), Umeyama).
+- **States** (a state timeline): per frame the status (coloured per status), the flow pass
+  and the number of competing solutions.
+- **Series**: omega with +-sigma lines and the ground truth, the heading error against the
+  ground truth, the inlier ratio, the residual (each its own axis), the five region
+  invariants per region, one tab per invariant.
+- **Log**: the run's notices and every frame that is not ``ok``, with why.
+
+Time: timeline ``frame`` (input frame number; the time panel opens on it) and ``time`` (s).
+Entity ``/world/camera`` at frame k holds the pose of frame k.
 
 Constant cost per frame: everything that changes per frame is buffered for
-:data:`BLOCK_PAIRS` pairs and sent as columns (``send_columns``, one chunk per entity and
-block), the trajectory as one growing strip per block (never the whole path again), so the
-file's layout - and its size - does not depend on how busy the machine was. Each block is
-written when it is full and at ``close()`` (an interrupted run keeps every block it wrote).
+:data:`BLOCK_PAIRS` pairs and sent as columns (``send_columns``), the trajectory as one
+growing strip per block (never the whole path again). Each block is written when it is full
+and at ``close()`` (an interrupted run keeps every block it wrote); what needs the whole run
+(the full path, the ground truth's alignment) is written at ``close()``.
 """
 
 from __future__ import annotations
@@ -18,23 +33,46 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["RecordingWriter", "VIDEO_ASSET_CODECS", "BLOCK_PAIRS"]
+__all__ = ["RecordingWriter", "VIDEO_ASSET_CODECS", "BLOCK_PAIRS", "STATUS_COLORS", "FLOW_CLASSES", "arrow_scale",
+           "INVARIANT_NAMES"]
 
-# Codecs Rerun's AssetVideo plays (in MP4 containers only).
+# Codecs Rerun's AssetVideo plays (in MP4 containers only; the native viewer needs FFmpeg for them).
 VIDEO_ASSET_CODECS = {"avc1", "h264", "H264", "av01", "AV01", "vp09", "VP90", "vp9 "}
 BLOCK_PAIRS = 32
 MAX_ARROWS = 400
 OMEGA_COLORS = [[230, 60, 60], [60, 180, 60], [60, 100, 230]]
+STATUS_COLORS = {  # the state timeline's colours, one per status (docs/recording.md)
+    "ok": [60, 180, 75], "ambiguous": [255, 190, 0], "pure_rotation": [70, 140, 230], "planar": [160, 90, 220],
+    "degenerate": [150, 150, 150], "failed": [220, 50, 50], "duplicate": [90, 90, 90]}
+FLOW_CLASSES = {1: ("inlier", [40, 220, 255]), 2: ("outlier", [255, 60, 60])}
+INVARIANT_NAMES = (("aa", "a·a", "1/s²"), ("trB2", "tr B²", "1/s²"), ("trB3", "tr B³", "1/s³"),
+                   ("aBa", "a·B·a", "1/s³"), ("aB2a", "a·B²·a", "1/s⁴"))
+REGION_RESIDUAL_SCALE_PX = 0.5  # region boxes: green at 0, red at this planar-fit residual (px per frame)
+ESTIMATE_COLOR = [255, 200, 0]
+GT_COLOR = [60, 200, 90]
 
 
-def _residual_colors(values: np.ndarray, scale: float) -> np.ndarray:
-    """Green (small) to red (large) RGBA for residuals; grey for NaN."""
-    t = np.clip(np.nan_to_num(values / max(scale, 1e-12), nan=-1.0), -1.0, 1.0)
-    out = np.zeros((len(values), 4), np.uint8)
+def arrow_scale(displacements: np.ndarray, target_px: float = 20.0) -> float:
+    """The run-wide arrow length factor: the 1-2-5 step that draws the median flow of the
+    first pair with flow about ``target_px`` long (1 to 50; flows of a few pixels are
+    otherwise only arrowheads)."""
+    d = np.linalg.norm(np.asarray(displacements, float).reshape(-1, 2), axis=1)
+    d = d[np.isfinite(d)]
+    if not len(d) or np.median(d) <= 0:
+        return 1.0
+    raw = target_px / float(np.median(d))
+    steps = [1, 2, 5, 10, 20, 50]
+    return float(max([s for s in steps if s <= max(raw, 1.0)]))
+
+
+def _ramp(values: np.ndarray, scale: float) -> np.ndarray:
+    """Green (0) to yellow to red (``scale`` and above) RGBA; grey for NaN."""
+    t = np.clip(np.nan_to_num(np.asarray(values, float) / max(scale, 1e-12), nan=-1.0), -1.0, 1.0)
+    out = np.zeros((len(t), 4), np.uint8)
     out[:, 3] = 255
     good = t >= 0
-    out[good, 0] = (255 * t[good]).astype(np.uint8)
-    out[good, 1] = (255 * (1 - t[good])).astype(np.uint8)
+    out[good, 0] = (255 * np.clip(2 * t[good], 0, 1)).astype(np.uint8)
+    out[good, 1] = (255 * np.clip(2 * (1 - t[good]), 0, 1)).astype(np.uint8)
     out[good, 2] = 40
     out[~good, :3] = 128
     return out
@@ -65,19 +103,19 @@ class RecordingWriter:
     path : path of the ``.rrd`` file
     camera : flowmotion.io.camera.Camera
     video_path : str, optional
-        The input video; referenced as an AssetVideo when Rerun can play its codec.
+        The input video; referenced as an AssetVideo (instead of JPEG frames) when ``codec``
+        is given and Rerun plays it (the native viewer then needs FFmpeg).
     codec : str, optional
-        The input's FourCC.
+        The input's FourCC, to use the video itself; None: JPEG frames.
     image_every : int
-        Log every n-th frame as a JPEG (when the video is not an asset).
+        Log every n-th frame as a JPEG.
     ground_truth : ndarray (M, 8), optional
-        TUM rows (line k = frame k): omega is logged beside the estimate.
+        TUM rows (line k = frame k): omega, the heading error and the aligned trajectory.
     """
 
     def __init__(self, path, camera, video_path: Optional[str] = None, codec: Optional[str] = None,
                  image_every: int = 1, recording_id: Optional[str] = None, ground_truth=None):
         import rerun as rr
-        import rerun.blueprint as rrb
 
         self.rr = rr
         self.camera = camera
@@ -85,53 +123,13 @@ class RecordingWriter:
         self.ground_truth = ground_truth
         self.rec = rr.RecordingStream("flowmotion", recording_id=recording_id,
                                       batcher_config=rr.ChunkBatcherConfig.NEVER())
-        blueprint = rrb.Blueprint(
-            rrb.Horizontal(
-                rrb.Vertical(
-                    rrb.Spatial2DView(origin="/camera/image", name="Frames, flow, regions"),
-                    rrb.TextLogView(origin="/log", name="Status"),
-                    row_shares=[4, 1],
-                ),
-                rrb.Vertical(
-                    rrb.Spatial3DView(origin="/world", name="Trajectory"),
-                    rrb.Tabs(
-                        rrb.TimeSeriesView(origin="/series/omega", name="omega (rad/s)"),
-                        rrb.TimeSeriesView(origin="/series/v", name="v (unit)"),
-                        rrb.TimeSeriesView(origin="/series/quality", name="inliers, residual"),
-                        rrb.TimeSeriesView(origin="/series/invariants", name="region invariants"),
-                    ),
-                    row_shares=[1, 1],
-                ),
-                column_shares=[3, 2],
-            ),
-            collapse_panels=True,
-        )
-        self.rec.save(str(path), default_blueprint=blueprint)
-        log = self.rec.log
-        log("/world", rr.ViewCoordinates.RIGHT_HAND_Y_DOWN, static=True)
-        log("/camera/image", rr.Pinhole(image_from_camera=camera.K, width=camera.width, height=camera.height),
-            static=True)
-        log("/world/camera", rr.Pinhole(image_from_camera=camera.K, width=camera.width, height=camera.height,
-                                        image_plane_distance=0.3), static=True)
-        for group, labels in {"omega": ["wx", "wy", "wz"], "v": ["vx", "vy", "vz"]}.items():
-            for label, color in zip(labels, OMEGA_COLORS):
-                log(f"/series/{group}/{label}", rr.SeriesLines(colors=[color], names=[label]), static=True)
-                if group == "omega":
-                    log(f"/series/{group}/{label}_gt", rr.SeriesPoints(colors=[[c // 2 for c in color]],
-                                                                       names=[f"{label} ground truth"],
-                                                                       marker_sizes=[1.5]), static=True)
-        log("/series/quality/inlier_ratio", rr.SeriesLines(colors=[[200, 150, 30]], names=["inlier ratio"]), static=True)
-        log("/series/quality/residual_px", rr.SeriesLines(colors=[[150, 60, 200]], names=["residual px"]), static=True)
+        self._path = path
+        self._arrow_scale: Optional[float] = None
+        self._blueprint_sent = False
         self.video_asset = False
         self._frame_ns = None
-        if video_path and codec and codec in VIDEO_ASSET_CODECS and str(video_path).lower().endswith(".mp4"):
-            try:
-                asset = rr.AssetVideo(path=str(video_path))
-                log("/camera/image/video", asset, static=True)
-                self._frame_ns = asset.read_frame_timestamps_nanos()
-                self.video_asset = True
-            except Exception:  # noqa: BLE001 - fall back to images
-                self.video_asset = False
+        self.rec.save(str(path))  # the blueprint follows with the first pair (its arrow scale in a view's name)
+        self._static_setup(video_path, codec)
         self.rec.flush()
         self._columns: dict[str, _Column] = {}
         self._last_status = None
@@ -139,6 +137,103 @@ class RecordingWriter:
         self._block_points: list = []  # trajectory points of the current block (the previous block's last first)
         self._block = 0
         self._pending = 0
+        self._poses: list[tuple] = []  # (frame, t, R_wc, t_wc) of every frame, for close()
+
+    # ------------------------------------------------------------------ layout
+    def _send_blueprint(self) -> None:
+        """The stored default blueprint (once: at the first pair, or at close)."""
+        self._blueprint_sent = True
+        self.rec.send_blueprint(self._blueprint(self._arrow_scale), make_active=True, make_default=True)
+
+    def _blueprint(self, scale: Optional[float]):
+        import rerun.blueprint as rrb
+
+        has_gt = self.ground_truth is not None
+        flow = f"flow ×{scale:g}" if scale else "flow"
+        invariants = [rrb.TimeSeriesView(origin=f"/series/invariants/{key}", name=f"{label} ({unit})",
+                                         plot_legend=rrb.PlotLegend(visible=False))
+                      for key, label, unit in INVARIANT_NAMES]
+        series = [rrb.TimeSeriesView(origin="/series/omega",
+                                     name="ω (rad/s): x red, y green, z blue; thin: ±σ"
+                                          + ("; dots: ground truth" if has_gt else ""),
+                                     plot_legend=rrb.PlotLegend(visible=False))]
+        if has_gt:
+            series.append(rrb.TimeSeriesView(origin="/series/heading_error", name="heading error (deg)",
+                                             plot_legend=rrb.PlotLegend(visible=False)))
+        series += [rrb.TimeSeriesView(origin="/series/v", name="heading v (unit): x red, y green, z blue",
+                                      plot_legend=rrb.PlotLegend(visible=False)),
+                   rrb.TimeSeriesView(origin="/series/inlier_ratio", name="inlier ratio",
+                                      plot_legend=rrb.PlotLegend(visible=False)),
+                   rrb.TimeSeriesView(origin="/series/residual", name="residual (px/frame)",
+                                      plot_legend=rrb.PlotLegend(visible=False)),
+                   rrb.TextLogView(origin="/log", name="log")]
+        return rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Vertical(
+                    rrb.Spatial2DView(origin="/world/camera/image",
+                                      name=f"frame k: {flow} (cyan inlier, red outlier), regions (green to red: "
+                                           f"planar-fit residual 0 to {REGION_RESIDUAL_SCALE_PX:g} px)"),
+                    rrb.StateTimelineView(origin="/states", name="status, flow pass, solutions"),
+                    row_shares=[3, 1],
+                ),
+                rrb.Vertical(
+                    rrb.Spatial3DView(origin="/world", name="trajectory: estimate (yellow)"
+                                      + (", ground truth aligned as eval (green)" if has_gt else ""),
+                                      contents=["+ $origin/**", "- /world/camera/image/flow",
+                                                "- /world/camera/image/regions"],
+                                      eye_controls=rrb.EyeControls3D(tracking_entity="/world/camera")),
+                    rrb.Tabs(*series, rrb.Tabs(*invariants, name="region invariants"), active_tab=0),
+                    row_shares=[1, 1],
+                ),
+                column_shares=[3, 2],
+            ),
+            rrb.BlueprintPanel(state="collapsed"),
+            rrb.SelectionPanel(state="collapsed"),
+            rrb.TimePanel(state="expanded", timeline="frame"),
+        )
+
+    def _static_setup(self, video_path, codec) -> None:
+        rr = self.rr
+        camera = self.camera
+        log = self.rec.log
+        log("/world", rr.ViewCoordinates.RIGHT_HAND_Y_DOWN, static=True)
+        log("/world/camera/image", rr.Pinhole(image_from_camera=camera.K, width=camera.width, height=camera.height,
+                                              image_plane_distance=0.3), static=True)
+        log("/world/camera/image", rr.AnnotationContext(
+            [rr.AnnotationInfo(id=k, label=label, color=color) for k, (label, color) in FLOW_CLASSES.items()]),
+            static=True)
+        for group, labels in {"omega": ["wx", "wy", "wz"], "v": ["vx", "vy", "vz"]}.items():
+            for label, color in zip(labels, OMEGA_COLORS):
+                log(f"/series/{group}/{label}", rr.SeriesLines(colors=[color], names=[label], widths=[2.0]),
+                    static=True)
+                if group == "omega":
+                    light = [min(255, c + 120) for c in color]
+                    for side in ("plus_sigma", "minus_sigma"):
+                        log(f"/series/omega/{label}_{side}",
+                            rr.SeriesLines(colors=[light], names=[f"{label} {'+' if side[0] == 'p' else '-'}σ"],
+                                           widths=[0.75]), static=True)
+                    if self.ground_truth is not None:
+                        log(f"/series/omega/{label}_gt", rr.SeriesPoints(colors=[[c // 2 for c in color]],
+                                                                         names=[f"{label} ground truth"],
+                                                                         marker_sizes=[1.5]), static=True)
+        log("/series/inlier_ratio", rr.SeriesLines(colors=[[200, 150, 30]], names=["inlier ratio"]), static=True)
+        log("/series/residual", rr.SeriesLines(colors=[[150, 60, 200]], names=["residual px/frame"]), static=True)
+        log("/series/heading_error", rr.SeriesLines(colors=[[230, 120, 30]], names=["heading error deg"]),
+            static=True)
+        log("/states/status", rr.StateConfiguration(values=list(STATUS_COLORS), labels=list(STATUS_COLORS),
+                                                    colors=list(STATUS_COLORS.values())), static=True)
+        log("/states/flow_pass", rr.StateConfiguration(values=["as is", "derotated"],
+                                                       colors=[[120, 120, 120], [70, 140, 230]]), static=True)
+        log("/states/solutions", rr.StateConfiguration(values=["one", "several"],
+                                                       colors=[[60, 180, 75], [255, 190, 0]]), static=True)
+        if video_path and codec and codec in VIDEO_ASSET_CODECS and str(video_path).lower().endswith(".mp4"):
+            try:
+                asset = rr.AssetVideo(path=str(video_path))
+                log("/world/camera/image/video", asset, static=True)
+                self._frame_ns = asset.read_frame_timestamps_nanos()
+                self.video_asset = True
+            except Exception:  # noqa: BLE001 - fall back to images
+                self.video_asset = False
 
     # ------------------------------------------------------------------ buffering
     def _col(self, entity: str) -> _Column:
@@ -150,20 +245,35 @@ class RecordingWriter:
     def _image(self, frame: int, t: float, position: int, jpeg: Optional[bytes]) -> None:
         if self.video_asset:
             if self._frame_ns is not None and position < len(self._frame_ns):
-                self._col("/camera/image/video").add(frame, t, timestamp=int(self._frame_ns[position]))
+                self._col("/world/camera/image/video").add(frame, t, timestamp=int(self._frame_ns[position]))
         elif jpeg is not None:  # the measurement encodes only every image_every-th frame
-            self._col("/camera/image/frame").add(frame, t, blob=jpeg)
+            self._col("/world/camera/image/frame").add(frame, t, blob=jpeg)
 
     def _pose(self, frame: int, t: float, R_wc, t_wc) -> None:
-        self._col("/world/camera").add(frame, t, translation=np.asarray(t_wc, float), mat3x3=np.asarray(R_wc, float))
-        self._block_points.append(np.asarray(t_wc, float))
-        self._col(f"/world/trajectory/block{self._block:05d}").add(frame, t, strip=np.array(self._block_points))
+        R_wc, t_wc = np.asarray(R_wc, float), np.asarray(t_wc, float)
+        self._col("/world/camera").add(frame, t, translation=t_wc, mat3x3=R_wc)
+        self._block_points.append(t_wc)
+        self._col(f"/world/estimate/block{self._block:05d}").add(frame, t, strip=np.array(self._block_points))
+        self._poses.append((frame, t, R_wc, t_wc))
 
     def start(self, frame: int, t: float, jpeg: Optional[bytes]) -> None:
         """The first frame: its image and the identity pose."""
         self._image(frame, t, 0, jpeg)
         self._pose(frame, t, np.eye(3), np.zeros(3))
         self._position = 1
+
+    def _ground_truth_motion(self, m) -> tuple:
+        """(omega_gt rad/s, v_gt unit) of a pair from the ground truth, or (None, None)."""
+        gt = self.ground_truth
+        if gt is None or m.next_index >= len(gt):
+            return None, None
+        from ..core.lie import log_so3
+        from ..core.trajectory import rotation_from_quaternion
+
+        Ra, Rb = rotation_from_quaternion(gt[m.index, 4:8]), rotation_from_quaternion(gt[m.next_index, 4:8])
+        d = Ra.T @ (gt[m.next_index, 1:4] - gt[m.index, 1:4])
+        norm = np.linalg.norm(d)
+        return log_so3(Ra.T @ Rb) / m.interval, (d / norm if norm > 1e-12 else None)
 
     def write(self, pair) -> None:
         """One tracked pair (:class:`flowmotion.track.TrackedPair`)."""
@@ -172,57 +282,56 @@ class RecordingWriter:
         s = m.samples
         n = len(s)
         # Flow arrows and regions belong to the first frame of the pair (positions in it).
+        if self._arrow_scale is None and n:
+            self._arrow_scale = arrow_scale(s.displacement)
+        if not self._blueprint_sent:
+            self._send_blueprint()
+        scale = self._arrow_scale or 1.0
         if n:
             idx = np.linspace(0, n - 1, min(n, MAX_ARROWS)).astype(int)
             inl = est.inliers[idx] if est.inliers is not None and len(est.inliers) == n else np.ones(len(idx), bool)
-            colors = np.where(inl[:, None], [[40, 220, 255, 255]], [[255, 60, 60, 255]]).astype(np.uint8)
-            self._col("/camera/image/flow").add(k, t, origins=s.points[idx], vectors=s.displacement[idx],
-                                                colors=colors)
+            self._col("/world/camera/image/flow").add(k, t, origins=s.points[idx], vectors=s.displacement[idx] * scale,
+                                                      class_ids=np.where(inl, 1, 2).astype(np.uint16))
         else:
-            self._col("/camera/image/flow").add(k, t, origins=np.zeros((0, 2)), vectors=np.zeros((0, 2)),
-                                                colors=np.zeros((0, 4), np.uint8))
-        reg = m.regions
-        if len(reg):
-            mins = np.array([[r.x0, r.y0] for r in reg.regions], float)
-            sizes = np.array([[r.x1 - r.x0, r.y1 - r.y0] for r in reg.regions], float)
-            labels = []
-            for i, r in enumerate(reg.regions):
-                if np.all(np.isfinite(reg.vector[i])):
-                    a = reg.vector[i]
-                    labels.append(f"#{r.id} a=({a[0]:+.2f},{a[1]:+.2f},{a[2]:+.2f}) "
-                                  f"|B|={np.linalg.norm(reg.tensor[i]):.2f} res={reg.residual_px[i]:.2f}px")
-                else:
-                    labels.append(f"#{r.id} {reg.status[i]}")
-            self._col("/camera/image/regions").add(k, t, centers=mins + sizes / 2, half_sizes=sizes / 2,
-                                                   colors=_residual_colors(reg.residual_px, 2.0), labels=labels)
-            for i, r in enumerate(reg.regions):
-                if np.isfinite(reg.invariants[i, 1]):
-                    self._col(f"/series/invariants/region{r.id}/trB2").add(k, t, scalars=float(reg.invariants[i, 1]))
+            self._col("/world/camera/image/flow").add(k, t, origins=np.zeros((0, 2)), vectors=np.zeros((0, 2)),
+                                                      class_ids=np.zeros(0, np.uint16))
+        self._regions(k, t, m.regions)
         omega = est.omega if est.ok else np.full(3, np.nan)
+        sigma = np.sqrt(np.clip(np.diag(est.covariance)[:3], 0, None)) if est.covariance is not None \
+            else np.full(3, np.nan)
         for axis, label in enumerate("xyz"):
             if np.isfinite(omega[axis]):
                 self._col(f"/series/omega/w{label}").add(k, t, scalars=float(omega[axis]))
+                if np.isfinite(sigma[axis]):
+                    self._col(f"/series/omega/w{label}_plus_sigma").add(k, t, scalars=float(omega[axis] + sigma[axis]))
+                    self._col(f"/series/omega/w{label}_minus_sigma").add(k, t,
+                                                                         scalars=float(omega[axis] - sigma[axis]))
             if np.isfinite(est.v[axis]):
                 self._col(f"/series/v/v{label}").add(k, t, scalars=float(est.v[axis]))
-        gt = self.ground_truth
-        if gt is not None and m.next_index < len(gt):
-            from ..core.lie import log_so3
-            from ..core.trajectory import rotation_from_quaternion
-
-            Ra, Rb = rotation_from_quaternion(gt[m.index, 4:8]), rotation_from_quaternion(gt[m.next_index, 4:8])
-            omega_gt = log_so3(Ra.T @ Rb) / m.dt
+        omega_gt, v_gt = self._ground_truth_motion(m)
+        if omega_gt is not None:
             for axis, label in enumerate("xyz"):
                 self._col(f"/series/omega/w{label}_gt").add(k, t, scalars=float(omega_gt[axis]))
+            if v_gt is not None and np.all(np.isfinite(est.v)):
+                angle = float(np.degrees(np.arccos(np.clip(est.v @ v_gt, -1.0, 1.0))))
+                self._col("/series/heading_error").add(k, t, scalars=angle)
         if n:
             n_in = int(est.inliers.sum()) if est.inliers is not None else 0
-            self._col("/series/quality/inlier_ratio").add(k, t, scalars=n_in / n)
-        residual_px = est.residual_rms * self.camera.focal_px * m.dt
+            self._col("/series/inlier_ratio").add(k, t, scalars=n_in / n)
+        residual_px = est.residual_rms * self.camera.focal_px * m.interval
         if np.isfinite(residual_px):
-            self._col("/series/quality/residual_px").add(k, t, scalars=float(residual_px))
-        if est.status != self._last_status:
-            level = "INFO" if est.status in ("ok", "pure_rotation") else "WARN"
-            self._col("/log").add(k, t, text=f"frame {k}: status {est.status}", level=level)
-            self._last_status = est.status
+            self._col("/series/residual").add(k, t, scalars=float(residual_px))
+        status = str(est.status)
+        self._col("/states/status").add(k, t, state=status)
+        self._col("/states/flow_pass").add(k, t, state="derotated" if m.flow_pass == 2 else "as is")
+        self._col("/states/solutions").add(k, t, state="several" if est.alternatives else "one")
+        if status != "ok" or self._last_status not in (None, "ok"):
+            level = "INFO" if status in ("ok", "pure_rotation", "duplicate") else "WARN"
+            why = f": {est.message}" if est.message else ""
+            if est.alternatives:
+                why += f" ({len(est.alternatives) + 1} solutions)"
+            self._col("/log").add(k, t, text=f"frame {k}: {status}{why}", level=level)
+        self._last_status = status
         # The second frame: its image and its pose.
         t_next = m.t + m.dt
         self._image(m.next_index, t_next, self._position, m.image)
@@ -231,6 +340,22 @@ class RecordingWriter:
         self._pending += 1
         if self._pending >= BLOCK_PAIRS:
             self.flush_block()
+
+    def _regions(self, k: int, t: float, reg) -> None:
+        if not len(reg):
+            return
+        mins = np.array([[r.x0, r.y0] for r in reg.regions], float)
+        sizes = np.array([[r.x1 - r.x0, r.y1 - r.y0] for r in reg.regions], float)
+        residual = np.where(reg.status == "ok", reg.residual_px, np.nan)
+        labels = [f"#{r.id} {reg.residual_px[i]:.2f}px" if reg.status[i] == "ok" else f"#{r.id} {reg.status[i]}"
+                  for i, r in enumerate(reg.regions)]
+        self._col("/world/camera/image/regions").add(k, t, centers=mins + sizes / 2, half_sizes=sizes / 2,
+                                                     colors=_ramp(residual, REGION_RESIDUAL_SCALE_PX), labels=labels)
+        for i, r in enumerate(reg.regions):
+            for j, (key, _, _) in enumerate(INVARIANT_NAMES):
+                if np.isfinite(reg.invariants[i, j]):
+                    self._col(f"/series/invariants/{key}/region{r.id:02d}").add(k, t,
+                                                                                scalars=float(reg.invariants[i, j]))
 
     def log_text(self, text: str, level: str = "INFO") -> None:
         """A note for the whole run (static)."""
@@ -247,27 +372,29 @@ class RecordingWriter:
             rows = col.rows
             if entity.startswith("/series/"):
                 columns = rr.Scalars.columns(scalars=[r["scalars"] for r in rows])
-            elif entity == "/camera/image/frame":
+            elif entity.startswith("/states/"):
+                columns = rr.StateChange.columns(state=[r["state"] for r in rows])
+            elif entity == "/world/camera/image/frame":
                 columns = rr.EncodedImage.columns(blob=[r["blob"] for r in rows], media_type=["image/jpeg"] * len(rows))
-            elif entity == "/camera/image/video":
+            elif entity == "/world/camera/image/video":
                 columns = rr.VideoFrameReference.columns_nanos([r["timestamp"] for r in rows])
-            elif entity == "/world/camera":
+            elif entity in ("/world/camera", "/world/ground_truth/camera"):
                 columns = rr.Transform3D.columns(translation=[r["translation"] for r in rows],
                                                  mat3x3=[r["mat3x3"] for r in rows])
-            elif entity.startswith("/world/trajectory/"):
+            elif entity.startswith("/world/estimate/"):
                 strips = [r["strip"] for r in rows]
-                columns = rr.LineStrips3D.columns(strips=strips, colors=[[255, 200, 0]] * len(rows))
-            elif entity == "/camera/image/flow":
+                columns = rr.LineStrips3D.columns(strips=strips, colors=[ESTIMATE_COLOR] * len(rows))
+            elif entity == "/world/camera/image/flow":
                 lengths = [len(r["origins"]) for r in rows]
                 columns = rr.Arrows2D.columns(origins=_cat(rows, "origins", 2), vectors=_cat(rows, "vectors", 2),
-                                              colors=_cat(rows, "colors", 4, np.uint8),
+                                              class_ids=np.concatenate([r["class_ids"] for r in rows]),
                                               radii=[0.6] * sum(lengths)).partition(lengths)
-            elif entity == "/camera/image/regions":
+            elif entity == "/world/camera/image/regions":
                 lengths = [len(r["centers"]) for r in rows]
                 columns = rr.Boxes2D.columns(centers=_cat(rows, "centers", 2), half_sizes=_cat(rows, "half_sizes", 2),
                                              colors=_cat(rows, "colors", 4, np.uint8),
                                              labels=[lab for r in rows for lab in r["labels"]],
-                                             show_labels=[False] * sum(lengths)).partition(lengths)
+                                             show_labels=[True] * sum(lengths)).partition(lengths)
             elif entity == "/log":
                 columns = rr.TextLog.columns(text=[r["text"] for r in rows], level=[r["level"] for r in rows])
             else:  # pragma: no cover - every entity above
@@ -281,10 +408,69 @@ class RecordingWriter:
         self._block += 1
         self._block_points = self._block_points[-1:]
 
+    def _whole_run(self) -> None:
+        """What needs every pose: the whole path (faint, static: the 3-D view frames it from
+        the start), a frustum sized to the path, and the ground truth aligned as eval does."""
+        rr = self.rr
+        if not self._poses:
+            return
+        frames = np.array([p[0] for p in self._poses])
+        times = np.array([p[1] for p in self._poses])
+        positions = np.array([p[3] for p in self._poses])
+        extent = float(np.max(np.ptp(positions, axis=0))) if len(positions) > 1 else 0.0
+        if np.isfinite(extent) and extent > 0:
+            self.rec.log("/world/camera/image", rr.Pinhole(image_from_camera=self.camera.K, width=self.camera.width,
+                                                           height=self.camera.height,
+                                                           image_plane_distance=0.15 * extent), static=True)
+        ok = np.all(np.isfinite(positions), axis=1)
+        if ok.sum() >= 2:
+            self.rec.log("/world/estimate/path", rr.LineStrips3D([positions[ok]], colors=[ESTIMATE_COLOR + [90]],
+                                                                 radii=[rr.Radius.ui_points(1.0)]), static=True)
+        gt = self.ground_truth
+        if gt is None:
+            return
+        from ..core.evaluation import umeyama
+        from ..core.trajectory import rotation_from_quaternion
+
+        inside = frames < len(gt)
+        if inside.sum() < 2:
+            return
+        g_pos = gt[frames[inside], 1:4]
+        g_R = rotation_from_quaternion(gt[frames[inside], 4:8])
+        e_pos = positions[inside]
+        good = np.all(np.isfinite(e_pos), axis=1)
+        s, R, t0 = 1.0, None, None
+        if good.sum() >= 3 and np.ptp(e_pos[good], axis=0).max() > 1e-9 and np.ptp(g_pos[good], axis=0).max() > 1e-9:
+            try:
+                s, R, t0 = umeyama(e_pos[good], g_pos[good], with_scale=True)  # gt ~ s R est + t
+            except (ValueError, np.linalg.LinAlgError):
+                R = None
+        if R is None or not np.isfinite(s) or s <= 0:
+            # No translation to align (pure rotation): the first poses coincide.
+            R0 = g_R[0]
+            s, R, t0 = 1.0, R0, g_pos[0]
+        # The ground truth in the estimate's world: x_est = R^T (x_gt - t) / s
+        gt_in_est = ((g_pos - t0) @ R) / s
+        gt_R_in_est = np.einsum("ji,njk->nik", R, g_R)
+        self.rec.log("/world/ground_truth/path", rr.LineStrips3D([gt_in_est], colors=[GT_COLOR],
+                                                                 radii=[rr.Radius.ui_points(1.5)]), static=True)
+        self.rec.log("/world/ground_truth/camera/frustum",
+                     rr.Pinhole(image_from_camera=self.camera.K, width=self.camera.width, height=self.camera.height,
+                                image_plane_distance=0.1 * max(extent, 1e-3), color=GT_COLOR), static=True)
+        col = self._col("/world/ground_truth/camera")
+        for f, tt, p, Rg in zip(frames[inside], times[inside], gt_in_est, gt_R_in_est):
+            col.add(int(f), float(tt), translation=p, mat3x3=Rg)
+
     def close(self) -> None:
+        if not self._blueprint_sent:
+            self._send_blueprint()
         self.flush_block()
-        self.rec.flush()
-        self.rec.disconnect()
+        try:
+            self._whole_run()
+            self.flush_block()
+        finally:
+            self.rec.flush()
+            self.rec.disconnect()
 
 
 def _cat(rows, key, width, dtype=float):
