@@ -21,6 +21,7 @@ import re
 import sys
 import traceback
 from pathlib import Path
+from enum import Enum
 from typing import Annotated, Optional
 
 import typer
@@ -33,13 +34,44 @@ SCHEDULER_TIMEOUT_S = 10  # --scheduler: how long to try to reach it
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INPUT, EXIT_OUTPUT, EXIT_TRUNCATED, EXIT_INTERRUPTED, EXIT_TERMINATED = \
     0, 1, 2, 3, 4, 5, 130, 143
 
+def _flags_take_no_value() -> None:
+    """Help shows no ``<bool>`` beside a flag (``--help``, ``--overwrite``): it takes no value."""
+    from typer.core import TyperOption
+
+    shown = TyperOption.display_type_rich
+
+    def display_type_rich(self, ctx):
+        if getattr(self, "is_flag", False) and not getattr(self, "count", False) and self.metavar is None:
+            return None
+        return shown(self, ctx)
+
+    TyperOption.display_type_rich = display_type_rich
+
+
+def _one_line_usage_errors() -> None:
+    """Usage errors (a bad choice, a missing argument) in one line, as every other error:
+    ``flowmotion: Invalid value for '--flow': 'x' is not one of ... (see 'flowmotion run --help')``."""
+    from typer import rich_utils
+
+    def one_line(error) -> None:
+        ctx = getattr(error, "ctx", None)
+        where = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+        message = " ".join(error.format_message().replace("Value error, ", "").split())
+        typer.echo(f"flowmotion: {message}{where}", err=True)
+
+    rich_utils.rich_format_error = one_line
+
+
+_flags_take_no_value()
+_one_line_usage_errors()
+
 app = typer.Typer(
     name="flowmotion",
     help="Camera motion (angular velocity and heading) from optical flow. Exit codes: 0 ok, 1 failure, "
          "2 bad usage, 3 unreadable input, 4 output not writable or not empty, 5 input ended early, "
          "130 interrupted, 143 terminated.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_enable=False,
 )
 
@@ -81,46 +113,141 @@ def _parse_size(text: Optional[str], name: str) -> Optional[tuple[int, int]]:
     return int(m.group(1)), int(m.group(2))
 
 
+def _choices(name: str, values) -> type:
+    """An Enum of the choices of an option: typer lists them in --help and refuses anything
+    else before any work."""
+    return Enum(name, {v: v for v in values}, type=str)
+
+
+# The library's registries, spelled out here so that --help needs no numerics imported;
+# tests/test_cli.py checks they are the same.
+ESTIMATOR_NAMES = ("flowmotion", "linear", "heeger_jepson", "opencv")
+FB_CHECK_NAMES = ("dis-ultrafast", "same", "none")
+PREWARP_NAMES = ("auto", "pilot", "off")
+ORIENTATION_NAMES = ("sensor", "display")
+GT_FORMAT_NAMES = ("tum", "kitti", "euroc")
+MATCH_NAMES = ("auto", "index", "timestamp")
+SCENE_NAMES = ("corridor", "pan", "fast_turn", "drone", "moving_object")
+LENS_NAMES = ("pinhole", "fisheye")
+CODEC_NAMES = ("ffv1", "vp9", "mjpg", "mp4v")
+GtFormatChoice = _choices("GtFormatChoice", GT_FORMAT_NAMES)
+MatchChoice = _choices("MatchChoice", MATCH_NAMES)
+SceneChoice = _choices("SceneChoice", SCENE_NAMES)
+LensChoice = _choices("LensChoice", LENS_NAMES)
+CodecChoice = _choices("CodecChoice", CODEC_NAMES)
+FlowChoice = _choices("FlowChoice", FLOW_METHODS)
+EstimatorChoice = _choices("EstimatorChoice", ESTIMATOR_NAMES)
+FbCheckChoice = _choices("FbCheckChoice", FB_CHECK_NAMES)
+PrewarpChoice = _choices("PrewarpChoice", PREWARP_NAMES)
+OrientationChoice = _choices("OrientationChoice", ORIENTATION_NAMES)
+
+INPUT, CAMERA, FLOW, ESTIMATION, OUTPUTS, CONTROL = "Input", "Camera", "Flow", "Estimation", "Outputs", "Run control"
+PROGRESS_EVERY_S = 5.0  # a progress line this often when stderr is not a terminal
+
+
+def _progress_reporter(quiet: bool):
+    """(context manager, callback(done, total)): a bar on a terminal, a line every few
+    seconds otherwise (a log, CI), nothing with --quiet."""
+    import contextlib
+    import time as _time
+
+    if quiet:
+        return contextlib.nullcontext(), None
+    t_begin = _time.perf_counter()
+    if sys.stderr.isatty():
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        bar = Progress(TextColumn("frame pairs"), BarColumn(), MofNCompleteColumn(),
+                       TextColumn("{task.fields[rate]:.1f} pairs/s"), TimeRemainingColumn(),
+                       console=Console(stderr=True), transient=True)
+        task = bar.add_task("run", total=None, rate=0.0)
+
+        def on_terminal(done, total):
+            elapsed = _time.perf_counter() - t_begin
+            bar.update(task, completed=done, total=total, rate=done / elapsed if elapsed > 0 else 0.0)
+        return bar, on_terminal
+    last = [t_begin]
+
+    def in_log(done, total):
+        now = _time.perf_counter()
+        if now - last[0] < PROGRESS_EVERY_S or not done:
+            return
+        last[0] = now
+        rate = done / max(now - t_begin, 1e-9)
+        left = f", about {(total - done) / rate:.0f} s left" if total and rate > 0 and total >= done else ""
+        of = f"/{total}" if total else ""
+        _err(f"{done}{of} frame pairs, {rate:.1f} pairs/s{left}")
+    return contextlib.nullcontext(), in_log
+
+
+def _shell_quote(value) -> str:
+    import shlex
+
+    return shlex.quote(str(value))
+
+
+def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: bool) -> None:
+    """What the run did, how right it is when the ground truth was given, what to run next."""
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(summary["counts"].items(), key=lambda kv: -kv[1]))
+    typer.echo(f"{summary['frames_processed']} frame pairs in {summary['wall_s']:.1f} s "
+               f"({summary['pairs_per_s']:.1f} pairs/s): {counts}")
+    acc = summary.get("accuracy")
+    if acc:
+        typer.echo(f"against the ground truth: omega error median {acc['omega_error_median_deg_per_frame']:.4f} "
+                   f"deg/frame ({acc['omega_error_median_deg_per_s']:.3f} deg/s) over {acc['pairs_compared']} pairs"
+                   + (f", heading error median {acc['heading_error_median_deg']:.2f} deg"
+                      if acc.get("heading_error_median_deg") == acc.get("heading_error_median_deg")
+                      and acc.get("heading_error_median_deg") is not None else ""))
+    typer.echo(f"-> {out_dir}/ (motion.csv, trajectory.tum, regions.csv{', recording.rrd' if recording else ''}, "
+               f"summary.json)")
+    typer.echo("next:")
+    if recording:
+        typer.echo(f"  rerun {_shell_quote(out_dir / 'recording.rrd')}")
+    typer.echo(f"  flowmotion eval {_shell_quote(out_dir)}" + (f" --gt {_shell_quote(gt)}" if gt else " --gt GROUND_TRUTH"))
+
+
 @app.command()
 def run(
-    input: Annotated[Path, typer.Argument(help="Video file, image folder or glob ('frames/*.png').")],
-    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", help="Calibration: camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt or ROS camera_info YAML (FILE#NAME picks one camera of several; docs/cameras.md).")] = None,
-    fx: Annotated[Optional[float], typer.Option(help="Focal length x, pixels (instead of --camera).")] = None,
-    fy: Annotated[Optional[float], typer.Option(help="Focal length y, pixels (default: fx).")] = None,
-    cx: Annotated[Optional[float], typer.Option(help="Principal point x, pixels (default: image centre).")] = None,
-    cy: Annotated[Optional[float], typer.Option(help="Principal point y, pixels (default: image centre).")] = None,
-    dist: Annotated[Optional[str], typer.Option(help="Distortion k1,k2,p1,p2[,k3...] (OpenCV order), with --fx.")] = None,
-    hfov: Annotated[float, typer.Option(min=1.0, max=179.0, help="Horizontal field of view (deg) assumed when no camera is given.")] = 60.0,
-    rescale_camera: Annotated[bool, typer.Option(help="Scale the intrinsics when their size differs from the input's.")] = False,
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output directory (default: <input stem>.flowmotion).")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Write into a non-empty output directory.")] = False,
-    fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, help="Constant frame rate: frame i at i/fps s, overriding the video's own timestamps (required for image sequences without a camera fps).")] = None,
-    timestamps: Annotated[Optional[Path], typer.Option(help="File with one time (s) per input frame (last column); overrides the video's timestamps and --fps.")] = None,
-    orientation: Annotated[str, typer.Option(help="sensor: frames as stored, the orientation of their calibration (default); display: turned as the video's rotation tag says. omega and v are in the axes of the frames processed.")] = "sensor",
-    start: Annotated[int, typer.Option(min=0, help="First frame (input numbering).")] = 0,
-    end: Annotated[Optional[int], typer.Option(min=1, help="Stop before this frame.")] = None,
-    stride: Annotated[int, typer.Option(min=1, help="Use every n-th frame.")] = 1,
-    resize: Annotated[Optional[str], typer.Option(help="Process at WIDTHxHEIGHT (intrinsics are scaled).")] = None,
-    flow: Annotated[str, typer.Option(help="Flow method: " + ", ".join(FLOW_METHODS))] = DEFAULT_FLOW,
-    estimator: Annotated[str, typer.Option(help="flowmotion (default), or a baseline for comparison: linear, heeger_jepson, opencv.")] = "flowmotion",
-    regions: Annotated[str, typer.Option(help="Region grid COLSxROWS for the planar analysis, or 'none'.")] = "4x4",
-    mask: Annotated[Optional[list[Path]], typer.Option(help="Region mask image (non-zero = inside); repeat for several.")] = None,
-    samples: Annotated[int, typer.Option(min=16, help="Flow samples per frame pair.")] = 2000,
-    threshold_px: Annotated[float, typer.Option(min=0.05, help="RANSAC inlier threshold, pixels.")] = 2.0,
-    prewarp: Annotated[str, typer.Option(help="auto: when the first pass's rotation moves the image by more than --prewarp-min-px, a second pass on the pair derotated by it; pilot: always one pass, derotated up front by a pilot estimate (faster on fast turns, less accurate); off.")] = "auto",
-    prewarp_min_px: Annotated[float, typer.Option(min=0.0, help="Image motion (px) of the rotation above which the pair is derotated.")] = 10.0,
-    ambiguity_px: Annotated[float, typer.Option(min=0.01, help="Status 'ambiguous' when another minimum that fits about as well has a rotation that moves the image by more than this (px).")] = 2.0,
-    fb_check: Annotated[str, typer.Option(help="Backward field of the forward-backward check: dis-ultrafast (default), same (the flow method itself, a second full pass), none.")] = "dis-ultrafast",
-    jobs: Annotated[Optional[int], typer.Option("--jobs", "-j", min=1, help="Frame pairs measured at once (default: every core). Results do not depend on it.")] = None,
-    speed: Annotated[Optional[float], typer.Option(min=0.0, help="Camera speed (m/s) for a metric trajectory.")] = None,
-    plane_distance: Annotated[Optional[float], typer.Option(min=0.0, help="Distance (m) to the dominant plane (e.g. height over ground) for metric scale.")] = None,
-    gt: Annotated[Optional[Path], typer.Option(help="Ground-truth TUM poses (line k = frame k), shown beside the estimates.")] = None,
-    no_recording: Annotated[bool, typer.Option("--no-recording", help="Skip recording.rrd.")] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or notices.")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Tracebacks on errors.")] = False,
+    input: Annotated[Path, typer.Argument(help="Video file, image folder or glob ('frames/*.png').", show_default=False)],
+    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration: camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info (FILE#NAME: one camera of several; docs/cameras.md).")] = None,
+    fx: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Focal length x, pixels (instead of --camera).")] = None,
+    fy: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Focal length y, pixels (default: fx).")] = None,
+    cx: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Principal point x, pixels (default: image centre).")] = None,
+    cy: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Principal point y, pixels (default: image centre).")] = None,
+    dist: Annotated[Optional[str], typer.Option(metavar="K1,K2,P1,P2[,K3..]", rich_help_panel=CAMERA, help="Distortion (OpenCV order), with --fx.")] = None,
+    hfov: Annotated[float, typer.Option(min=1.0, max=179.0, metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed without a camera.")] = 60.0,
+    rescale_camera: Annotated[bool, typer.Option("--rescale-camera", rich_help_panel=CAMERA, help="Scale intrinsics made for another image size.", metavar="")] = False,
+    fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, metavar="HZ", rich_help_panel=INPUT, help="Constant frame rate: frame i at i/fps s, overriding the video's timestamps (image sequences: required without a camera fps).")] = None,
+    timestamps: Annotated[Optional[Path], typer.Option(metavar="FILE", rich_help_panel=INPUT, help="One time (s) per input frame (last column); overrides the video's times and --fps.")] = None,
+    start: Annotated[int, typer.Option(min=0, metavar="N", rich_help_panel=INPUT, help="First frame (input numbering).")] = 0,
+    end: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel=INPUT, help="Stop before this frame.")] = None,
+    stride: Annotated[int, typer.Option(min=1, metavar="N", rich_help_panel=INPUT, help="Use every n-th frame.")] = 1,
+    resize: Annotated[Optional[str], typer.Option(metavar="WxH", rich_help_panel=INPUT, help="Process at this size (intrinsics scaled).")] = None,
+    orientation: Annotated[OrientationChoice, typer.Option(rich_help_panel=INPUT, help="sensor: frames as stored, as calibrated; display: turned as the video's rotation tag says. omega and v are in the processed frames' axes.")] = OrientationChoice.sensor,
+    flow: Annotated[FlowChoice, typer.Option(rich_help_panel=FLOW, help="Optical flow method (docs/flow_methods.md).")] = FlowChoice(DEFAULT_FLOW),
+    fb_check: Annotated[FbCheckChoice, typer.Option(rich_help_panel=FLOW, help="Backward field of the forward-backward check: DIS ultrafast, the flow method itself, or none.")] = FbCheckChoice(FB_CHECK_NAMES[0]),
+    samples: Annotated[int, typer.Option(min=16, metavar="N", rich_help_panel=FLOW, help="Flow samples per frame pair.")] = 2000,
+    prewarp: Annotated[PrewarpChoice, typer.Option(rich_help_panel=FLOW, help="auto: a second flow pass on the pair derotated by the first's estimate when it turns the image by more than --prewarp-min-px; pilot: one pass, derotated by a pilot estimate; off.")] = PrewarpChoice.auto,
+    prewarp_min_px: Annotated[float, typer.Option(min=0.0, metavar="PX", rich_help_panel=FLOW, help="Image motion of the rotation above which a pair is derotated.")] = 10.0,
+    estimator: Annotated[EstimatorChoice, typer.Option(rich_help_panel=ESTIMATION, help="flowmotion, or a baseline for comparison.")] = EstimatorChoice.flowmotion,
+    threshold_px: Annotated[float, typer.Option(min=0.05, metavar="PX", rich_help_panel=ESTIMATION, help="RANSAC inlier threshold.")] = 2.0,
+    ambiguity_px: Annotated[float, typer.Option(min=0.01, metavar="PX", rich_help_panel=ESTIMATION, help="Status 'ambiguous' when another minimum that fits as well has a rotation moving the image by more than this.")] = 2.0,
+    regions: Annotated[str, typer.Option(metavar="CxR|none", rich_help_panel=ESTIMATION, help="Region grid for the planar-flow analysis.")] = "4x4",
+    mask: Annotated[Optional[list[Path]], typer.Option(metavar="IMAGE", rich_help_panel=ESTIMATION, help="Region mask (non-zero = inside); repeat for several; replaces the grid.")] = None,
+    speed: Annotated[Optional[float], typer.Option(min=0.0, metavar="M/S", rich_help_panel=ESTIMATION, help="Camera speed, for a metric trajectory.")] = None,
+    plane_distance: Annotated[Optional[float], typer.Option(min=0.0, metavar="M", rich_help_panel=ESTIMATION, help="Distance to the dominant plane (height over ground), for metric scale.")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="Output directory (default: INPUT-STEM.flowmotion).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Replace flowmotion's outputs in a non-empty output directory.", metavar="")] = False,
+    gt: Annotated[Optional[Path], typer.Option(metavar="TUM", rich_help_panel=OUTPUTS, help="Ground-truth poses (line k = frame k): accuracy at the end, ground truth in the recording.")] = None,
+    no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.", metavar="")] = False,
+    recording_video: Annotated[bool, typer.Option("--recording-video", rich_help_panel=OUTPUTS, help="Reference an H.264/VP9/AV1 MP4 input in the recording instead of JPEG frames (smaller; the viewer needs FFmpeg).", metavar="")] = False,
+    jobs: Annotated[Optional[int], typer.Option("--jobs", "-j", min=1, metavar="N", rich_help_panel=CONTROL, help="Frame pairs measured at once (default: every core); results do not depend on it.")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", rich_help_panel=CONTROL, help="Errors only: no progress, notices or summary.", metavar="")] = False,
+    verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, metavar="", rich_help_panel=CONTROL, help="-v: tracebacks on errors and FFmpeg's messages.")] = 0,
 ) -> None:
-    """Estimate camera omega and heading for every frame pair; write motion.csv, trajectory.tum,
-    regions.csv, recording.rrd and summary.json."""
+    """Estimate the camera's angular velocity and heading for every frame pair; write
+    motion.csv, trajectory.tum, regions.csv, recording.rrd and summary.json (docs/cli.md)."""
     from flowmotion.errors import CameraError, FlowmotionError, OptionsError, SourceError
     from flowmotion.interrupts import stop_on_signals
     from flowmotion.io.camera import assumed_camera, camera_from_flags, load_camera
@@ -135,14 +262,15 @@ def run(
     resize_wh = _parse_size(resize, "--resize")
     out_dir = out or Path(f"{Path(str(input).rstrip('/*')).stem or 'input'}.flowmotion")
     try:
-        options = RunOptions(flow=flow, estimator=estimator, regions=regions, max_samples=samples,
-                             threshold_px=threshold_px, prewarp=prewarp, prewarp_min_px=prewarp_min_px,
-                             ambiguity_px=ambiguity_px, fb_check=fb_check, jobs=jobs, start=start, end=end,
+        options = RunOptions(flow=flow.value, estimator=estimator.value, regions=regions, max_samples=samples,
+                             threshold_px=threshold_px, prewarp=prewarp.value, prewarp_min_px=prewarp_min_px,
+                             ambiguity_px=ambiguity_px, fb_check=fb_check.value, jobs=jobs, start=start, end=end,
                              stride=stride, resize=resize_wh, fps=fps, speed=speed, plane_distance=plane_distance,
                              gt=str(gt) if gt else None, recording=not no_recording, overwrite=overwrite,
-                             rescale_camera=rescale_camera, orientation=orientation)
+                             rescale_camera=rescale_camera, orientation=orientation.value,
+                             recording_video=recording_video)
         validate_options(options)  # choices and ranges first: nothing is read for a typo
-        info = probe_source(input, fps, orientation)
+        info = probe_source(input, fps, orientation.value)
         if camera is not None:
             cam = load_camera(camera)
         elif fx is not None:
@@ -174,64 +302,39 @@ def run(
             options.masks = masks
     except (FlowmotionError, KeyboardInterrupt) as exc:
         _exit_for(exc, verbose)
-    if cam.assumed:
-        _err(f"WARNING: no camera given; assuming a {hfov:g} deg horizontal field of view "
-             f"(f = {cam.focal_px:.1f} px). Pass --camera or --fx for meaningful angles.")
-
-    notices = (lambda msg: None) if quiet else (lambda msg: _err(f"note: {msg}"))
-    progress_cm = None
-    progress_cb = None
-    if not quiet and sys.stderr.isatty():
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-        progress_cm = Progress(TextColumn("frames"), BarColumn(), MofNCompleteColumn(),
-                               TextColumn("{task.fields[fps]:.1f} fps"), TimeRemainingColumn(),
-                               console=Console(stderr=True), transient=True)
-        task = progress_cm.add_task("run", total=None, fps=0.0)
-        import time as _time
-
-        t_begin = _time.perf_counter()
-
-        def progress_cb(done, total):
-            elapsed = _time.perf_counter() - t_begin
-            progress_cm.update(task, completed=done, total=total, fps=done / elapsed if elapsed > 0 else 0.0)
+    # Notices (the assumed camera first among them) are said once, by the run, as they come.
+    notices = (lambda msg: None) if quiet else (lambda msg: _err(f"warning: {msg}"))
+    progress_cm, progress_cb = _progress_reporter(quiet)
     try:
         with stop_on_signals():
-            if progress_cm:
-                with progress_cm:
-                    result = run_pipeline(input, out_dir, cam, options, progress=progress_cb, notice=notices)
-            else:
-                result = run_pipeline(input, out_dir, cam, options, notice=notices)
+            with progress_cm:
+                result = run_pipeline(input, out_dir, cam, options, progress=progress_cb, notice=notices)
     except BaseException as exc:  # noqa: BLE001 - every ending gets its line and exit code
         if isinstance(exc, (SystemExit, typer.Exit)):
             raise
         _exit_for(exc, verbose, out_dir if (out_dir / "summary.json").is_file() else None)
-    s = result.summary
     if not quiet:
-        counts = ", ".join(f"{k} {v}" for k, v in sorted(s["counts"].items()))
-        typer.echo(f"{s['frames_processed']} frame pairs ({counts}) at {s['fps']:.1f} fps -> {result.out_dir}")
+        _end_of_run(result.summary, Path(result.out_dir), gt, not no_recording)
 
 
 @app.command()
 def batch(
-    inputs: Annotated[list[str], typer.Argument(help="Video files, image folders, globs or manifest CSVs (input, camera, gt, timestamps, fps, speed).")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output directory: one run directory per input, batch_summary.json/.csv.")],
-    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", help="Camera file for inputs without their own (else camera.json beside the input, else --hfov).")] = None,
-    workers: Annotated[Optional[int], typer.Option(min=1, help="Workers of the local Dask cluster (default: every core), one thread each.")] = None,
-    scheduler: Annotated[Optional[str], typer.Option(help="Address of a running Dask scheduler (tcp://HOST:PORT) instead of a local cluster.")] = None,
-    chunk_pairs: Annotated[Optional[int], typer.Option(min=1, help="Frame pairs per task (longer inputs are split into equal chunks); default: about 4 tasks per worker over the batch, 10 to 100 pairs each.")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Run again inputs whose run already completed.")] = False,
-    flow: Annotated[str, typer.Option(help="Flow method: " + ", ".join(FLOW_METHODS))] = DEFAULT_FLOW,
-    regions: Annotated[str, typer.Option(help="Region grid COLSxROWS, or 'none'.")] = "4x4",
-    prewarp: Annotated[str, typer.Option(help="auto, pilot or off (see run --help).")] = "auto",
-    hfov: Annotated[float, typer.Option(help="Horizontal field of view (deg) assumed for inputs without a camera.")] = 60.0,
-    no_recording: Annotated[bool, typer.Option("--no-recording", help="Skip recording.rrd.")] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress lines.")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Tracebacks on errors.")] = False,
+    inputs: Annotated[list[str], typer.Argument(help="Video files, image folders, globs or manifest CSVs (columns input, camera, gt, timestamps, fps, speed).", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="One run directory per input, and the batch's summary (JSON and CSV).")],
+    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration for inputs without their own (else camera.json beside the input, else --hfov).")] = None,
+    hfov: Annotated[float, typer.Option(metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed for inputs without a camera.")] = 60.0,
+    workers: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Workers of the local Dask cluster (default: every core), one thread each.")] = None,
+    scheduler: Annotated[Optional[str], typer.Option(metavar="tcp://HOST:PORT", rich_help_panel="Engine", help="A running Dask scheduler instead of a local cluster.")] = None,
+    chunk_pairs: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Frame pairs per task (long inputs split into equal chunks); default: about 4 tasks per worker, 10 to 100 pairs each.")] = None,
+    flow: Annotated[FlowChoice, typer.Option(rich_help_panel=FLOW, help="Optical flow method.")] = FlowChoice(DEFAULT_FLOW),
+    prewarp: Annotated[PrewarpChoice, typer.Option(rich_help_panel=FLOW, help="See run --help.")] = PrewarpChoice.auto,
+    regions: Annotated[str, typer.Option(metavar="CxR|none", rich_help_panel=ESTIMATION, help="Region grid.")] = "4x4",
+    overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Run again inputs whose run already completed.")] = False,
+    no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", rich_help_panel=CONTROL, help="No progress lines (failures are still said).")] = False,
+    verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, metavar="", rich_help_panel=CONTROL, help="-v: tracebacks on errors and Dask's own messages.")] = 0,
 ) -> None:
-    """Run many inputs on Dask distributed (a local cluster, or --scheduler): the run directory
-    'flowmotion run' would write for each, and batch_summary.json/.csv."""
+    """Run many inputs on Dask distributed (a local cluster, or --scheduler): for each the run directory 'flowmotion run' would write, and batch_summary.json/.csv (docs/batch.md)."""
     import time as _time
 
     if not verbose:  # Dask's own warnings (cancelled tasks on Ctrl-C) are not the user's business
@@ -248,7 +351,7 @@ def batch(
     from flowmotion.parallel import default_jobs
     from flowmotion.pipeline import RunOptions, validate_options
 
-    options = RunOptions(flow=flow, regions=regions, prewarp=prewarp, recording=not no_recording)
+    options = RunOptions(flow=flow.value, regions=regions, prewarp=prewarp.value, recording=not no_recording)
     try:
         validate_options(options)
         items = collect_inputs(inputs, str(camera) if camera else None)
@@ -308,7 +411,7 @@ def batch(
         typer.echo(f"{'input':24s} {'status':11s} {'pairs':>6s} {'pairs/s':>8s} {'omega err deg/frame':>20s}")
         for r in res.rows:
             err = r["omega_error_median_deg_per_frame"]
-            typer.echo(f"{r['name'][:24]:24s} {r['status']:11s} {r['pairs']:6d} {r['fps']:8.1f} "
+            typer.echo(f"{r['name'][:24]:24s} {r['status']:11s} {r['pairs']:6d} {r['pairs_per_s']:8.1f} "
                        f"{'' if err != err else f'{err:.4f}':>20s}")
         typer.echo(f"-> {res.files['json']}")
     if any(r["status"] == "failed" for r in res.rows):
@@ -319,31 +422,24 @@ def batch(
 
 @app.command()
 def synth(
-    scene: Annotated[str, typer.Argument(help="Scene: corridor, pan, fast_turn, drone, moving_object.")],
+    scene: Annotated[SceneChoice, typer.Argument(help="The world and camera path (flowmotion.synth).", show_default=False)],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output directory (../shared/data layout).")],
     frames: Annotated[int, typer.Option(min=2, help="Number of frames.")] = 60,
     size: Annotated[str, typer.Option(help="WIDTHxHEIGHT.")] = "320x240",
     fps: Annotated[float, typer.Option(min=1.0, help="Frame rate.")] = 30.0,
     hfov: Annotated[float, typer.Option(min=10.0, max=170.0, help="Horizontal field of view, degrees.")] = 70.0,
-    lens: Annotated[str, typer.Option(help="pinhole, or fisheye (Kannala-Brandt k1..k4, cv2.fisheye; camera.json says which).")] = "pinhole",
-    codec: Annotated[str, typer.Option(help="ffv1 (.mkv, lossless), vp9 (.mp4, small, plays in Rerun), mjpg (.avi), mp4v (.mp4, MPEG-4).")] = "ffv1",
+    lens: Annotated[LensChoice, typer.Option(help="fisheye: Kannala-Brandt k1..k4 (cv2.fisheye); camera.json says which.")] = LensChoice.pinhole,
+    codec: Annotated[CodecChoice, typer.Option(help="ffv1 (.mkv, lossless), vp9 (.mp4, small), mjpg (.avi), mp4v (.mp4, MPEG-4).")] = CodecChoice.ffv1,
     drop_every: Annotated[int, typer.Option(min=0, help="Drop every n-th frame: a variable frame rate, each frame with its own container time (needs the 'footage' extra, PyAV).")] = 0,
     rotate: Annotated[int, typer.Option(help="Display rotation tag of the MP4 (0, 90, 180, 270 degrees), as phones store portrait video; the frames stay as rendered.")] = 0,
-    overwrite: Annotated[bool, typer.Option(help="Write into a non-empty directory.")] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Write into a non-empty directory.", metavar="")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Say nothing on success.")] = False,
 ) -> None:
     """Render a textured piecewise-planar world with a known camera path: video, groundtruth.tum, camera.json."""
-    from flowmotion.synth import SCENES, render_scene, write_scene
-
-    if scene not in SCENES:
-        _fail(EXIT_USAGE, f"unknown scene {scene!r}; choose from {', '.join(SCENES)}")
     from flowmotion.errors import FlowmotionError
-    from flowmotion.synth import CODECS, LENSES
+    from flowmotion.synth import CODECS, render_scene, write_scene
 
-    if codec not in CODECS:
-        _fail(EXIT_USAGE, f"codec must be one of {', '.join(CODECS)}, got {codec!r}")
-    if lens not in LENSES:
-        _fail(EXIT_USAGE, f"lens must be one of {', '.join(LENSES)}, got {lens!r}")
+    scene, lens, codec = scene.value, lens.value, codec.value
     if rotate not in (0, 90, 180, 270):
         _fail(EXIT_USAGE, f"--rotate must be 0, 90, 180 or 270, got {rotate}")
     if rotate and CODECS[codec][0] != ".mp4":
@@ -381,7 +477,7 @@ def synth(
 def info(
     input: Annotated[Path, typer.Argument(help="Video file, image folder or glob.")],
     fps: Annotated[Optional[float], typer.Option(help="Frame rate for image sequences.")] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.", metavar="")] = False,
 ) -> None:
     """What flowmotion sees in a video: size, frame rate, frames, codec."""
     from flowmotion.errors import FlowmotionError
@@ -408,7 +504,7 @@ def camera_(
     path: Annotated[str, typer.Argument(help="Calibration file (FILE#NAME for one camera of several): camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info.")],
     to: Annotated[str, typer.Option("--to", help="Format written: " + ", ".join(CAMERA_FORMATS) + ".")] = "json",
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Write to this file (refused if it exists) instead of stdout.")] = None,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Tracebacks on errors.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Tracebacks on errors.", metavar="")] = False,
 ) -> None:
     """Read a calibration as flowmotion reads it and write it in any supported format
     (docs/cameras.md): a check of what --camera will use, and a converter."""
@@ -445,24 +541,19 @@ def camera_(
 def eval_(
     run_dir: Annotated[Path, typer.Argument(help="A flowmotion run directory (with motion.csv).")],
     gt: Annotated[Optional[Path], typer.Option(help="Ground-truth trajectory.")] = None,
-    gt_format: Annotated[str, typer.Option(help="tum, kitti or euroc.")] = "tum",
+    gt_format: Annotated[GtFormatChoice, typer.Option(help="Format of --gt.")] = GtFormatChoice.tum,
     gyro: Annotated[Optional[Path], typer.Option(help="Gyroscope CSV: t, wx, wy, wz (s, rad/s).")] = None,
     gyro_axes: Annotated[str, typer.Option(help="'auto' or camera-from-gyro axes like 'x,-y,z'.")] = "auto",
     gyro_offset: Annotated[str, typer.Option(help="'auto' or seconds (gyro time = camera time - offset).")] = "auto",
-    match: Annotated[str, typer.Option(help="auto, index or timestamp.")] = "auto",
+    match: Annotated[MatchChoice, typer.Option(help="Pair rows with ground truth by frame index or timestamp (auto: timestamps when the time ranges overlap).")] = MatchChoice.auto,
     tolerance: Annotated[float, typer.Option(min=0.0, help="Timestamp matching tolerance, s.")] = 0.02,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", metavar="")] = False,
 ) -> None:
     """Compare a run with ground truth and/or a gyroscope: eval.json, eval.md and plots in RUN_DIR."""
     from flowmotion.errors import FlowmotionError
     from flowmotion.evaluate import evaluate_run
-    from flowmotion.io.groundtruth import GT_FORMATS
-
-    if gt_format not in GT_FORMATS:
-        _fail(EXIT_USAGE, f"--gt-format must be one of {', '.join(GT_FORMATS)}")
-    if match not in ("auto", "index", "timestamp"):
-        _fail(EXIT_USAGE, "--match must be auto, index or timestamp")
+    gt_format, match = gt_format.value, match.value
     offset = gyro_offset
     if gyro_offset != "auto":
         try:
@@ -475,19 +566,15 @@ def eval_(
     except (FlowmotionError, KeyboardInterrupt) as exc:
         _exit_for(exc, verbose)
     if not quiet:
-        for ref in ("ground_truth", "gyroscope"):
-            if ref in res and "omega_error_deg_per_frame" in res[ref]:
-                st = res[ref]["omega_error_deg_per_frame"]["all"]
-                line = f"{ref.replace('_', ' ')}: omega error median {st['median']:.4f} deg/frame, RMS {st['rms']:.4f}"
-                if "direction_error_deg" in res[ref]:
-                    line += f"; heading median {res[ref]['direction_error_deg']['all']['median']:.2f} deg"
-                typer.echo(line)
-        typer.echo(f"-> {run_dir / 'eval.md'}")
+        from flowmotion.evaluate import statistics_table
+
+        typer.echo(statistics_table(res))
+        typer.echo(f"-> {run_dir / 'eval.md'}, eval.json, eval_omega.png, eval_errors.png, eval_trajectory.png")
 
 
 @app.command()
 def version(
-    as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.", metavar="")] = False,
 ) -> None:
     """Print flowmotion's version and the versions of its dependencies."""
     from importlib import metadata
@@ -506,9 +593,18 @@ def version(
             typer.echo(f"{key:11s} {value}")
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"flowmotion {flowmotion.__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
-def main() -> None:
-    """flowmotion: camera angular velocity and heading from video."""
+def main(
+    version: Annotated[bool, typer.Option("--version", callback=_print_version, is_eager=True,
+                                          help="Print the version and exit.")] = False,
+) -> None:
+    """flowmotion: camera angular velocity and heading from video (docs/cli.md)."""
 
 
 if __name__ == "__main__":  # pragma: no cover

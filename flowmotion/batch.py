@@ -266,7 +266,7 @@ class BatchResult:
     chunk_pairs: int = 0  # pairs per task used
 
 
-SUMMARY_COLUMNS = ("name", "input", "status", "pairs", "fps", "omega_error_median_deg_per_frame", "counts", "message",
+SUMMARY_COLUMNS = ("name", "input", "status", "pairs", "pairs_per_s", "omega_error_median_deg_per_frame", "counts", "message",
                    "run_dir")
 
 
@@ -404,7 +404,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     # Plan every input on the client first: bad input is reported before any work.
     for i, item in enumerate(items):
         run_dir = out_dir / item.name
-        row = {"name": item.name, "input": item.input, "status": "pending", "pairs": 0, "fps": 0.0,
+        row = {"name": item.name, "input": item.input, "status": "pending", "pairs": 0, "pairs_per_s": 0.0,
                "omega_error_median_deg_per_frame": float("nan"), "counts": {}, "message": "", "run_dir": str(run_dir)}
         rows.append(row)
         summary_path = run_dir / "summary.json"
@@ -416,7 +416,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
             if previous.get("status") == "completed":
                 row.update(status="skipped", pairs=previous.get("frames_processed", 0),
                            counts=previous.get("counts", {}), message="completed before (use --overwrite)",
-                           fps=round(float(previous.get("fps", 0.0)), 2),
+                           pairs_per_s=round(float(previous.get("pairs_per_s", previous.get("fps", 0.0))), 2),
                            omega_error_median_deg_per_frame=_omega_error(run_dir, item.gt or options.gt))
                 state["skipped"] += 1
                 plans.append(None)
@@ -516,7 +516,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 continue
             s = result.summary
             row.update(status=s["status"], pairs=s["frames_processed"], counts=s["counts"],
-                       fps=round(s["frames_processed"] / max(time.perf_counter() - t0, 1e-9), 2),
+                       pairs_per_s=round(s["frames_processed"] / max(time.perf_counter() - t0, 1e-9), 2),
                        omega_error_median_deg_per_frame=_omega_error(out_dir / item.name, opts.gt))
             state["inputs_done"] += 1
             if progress:

@@ -213,7 +213,7 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
             entry["sign_flips"] = int(np.sum(ang > 90))
             entry["direction_compared"] = int(np.sum(np.isfinite(ang)))
         result[name.replace(" ", "_")] = {**result.get(name.replace(" ", "_"), {}), **entry}
-        per_pair[name] = (w_ref, err_f)
+        per_pair[name] = (w_ref, err_s)
 
     if gt_traj is not None and (run_dir / "trajectory.tum").is_file():
         est = read_tum(run_dir / "trajectory.tum")
@@ -226,13 +226,17 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
             ate = absolute_trajectory_error(est[ok, 1:4], gt_traj.t[idx[ok]], with_scale=True)
             result["rpe"] = {"rotation_deg": error_statistics(rpe["rotation_deg"])["all"],
                              "direction_deg": error_statistics(rpe["direction_deg"])["all"]}
-            result["ate_sim3"] = {k: ate[k] for k in ("rmse", "mean", "median", "max", "scale", "n")}
-            result["_aligned"] = (ate.get("aligned"), gt_traj.t[idx[ok]], est[ok, 0])
+            aligned_est = ate.get("aligned")
+            ape = np.linalg.norm(aligned_est - gt_traj.t[idx[ok]], axis=1) if aligned_est is not None else None
+            result["ate_sim3"] = {**(error_statistics(ape)["all"] if ape is not None else {}),
+                                  **{k: ate[k] for k in ("rmse", "mean", "median", "max", "scale", "n")}}
+            result["_aligned"] = (aligned_est, gt_traj.t[idx[ok]], est[ok, 0])
     aligned = result.pop("_aligned", None)
     write_json_atomic(run_dir / "eval.json", result)
     _write_text_atomic(run_dir / "eval.md", _markdown(result))
     if plots:
-        _plots(run_dir, t, omega, per_pair, status, aligned)
+        heading = angle_between(v, references["ground truth"][1]) if "ground truth" in references else None
+        _plots(run_dir, t, omega, per_pair, status, aligned, heading)
     return result
 
 
@@ -262,18 +266,54 @@ def _savefig(fig, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def statistics_rows(res: dict) -> list[tuple[str, str, dict]]:
+    """(quantity, unit, statistics) of every error an evaluation measured, in the order of
+    its table (the rows ``flowmotion eval`` prints, evo's columns)."""
+    rows = []
+    for ref in ("ground_truth", "gyroscope"):
+        r = res.get(ref) or {}
+        against = "" if ref == "ground_truth" else " (gyroscope)"
+        for key, label, unit in (("omega_error_deg_per_frame", "ω error", "°/frame"),
+                                 ("omega_error_deg_per_s", "ω error", "°/s"),
+                                 ("direction_error_deg", "heading error", "°")):
+            if key in r:
+                rows.append((label + against, unit, r[key]["all"]))
+    if "ate_sim3" in res and "sse" in res["ate_sim3"]:
+        rows.append(("APE after Sim(3)", "gt units", res["ate_sim3"]))
+    if "rpe" in res:
+        rows.append(("RPE rotation (1 frame)", "°", res["rpe"]["rotation_deg"]))
+        rows.append(("RPE direction (1 frame)", "°", res["rpe"]["direction_deg"]))
+    return rows
+
+
+def statistics_table(res: dict, markdown: bool = False) -> str:
+    """The evo-style statistics table (``rmse mean median std min max sse n``)."""
+    from .core.evaluation import STATISTICS
+
+    rows = statistics_rows(res)
+    head = ["quantity", "unit", *STATISTICS, "n"]
+    body = [[q, u, *(f"{st[k]:.4g}" for k in STATISTICS), str(st["n"])] for q, u, st in rows]
+    if markdown:
+        return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+                         + ["| " + " | ".join(r) + " |" for r in body])
+    widths = [max(len(x[i]) for x in [head] + body) for i in range(len(head))]
+    fmt = lambda r: "  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
+    return "\n".join([fmt(head)] + [fmt(r) for r in body])
+
+
 def _markdown(res: dict) -> str:
     lines = [f"# Evaluation of {res['run']}", "", f"{res['pairs']} frame pairs; statuses: "
              + ", ".join(f"{k} {v}" for k, v in res["counts"].items())
-             + f"; without ω: {100 * res['no_omega_share']:.1f} %.", ""]
+             + f"; without ω: {100 * res['no_omega_share']:.1f} %.", "",
+             "## Statistics", "", statistics_table(res, markdown=True), ""]
     for ref in ("ground_truth", "gyroscope"):
         if ref not in res or "omega_error_deg_per_frame" not in res[ref]:
             continue
         r = res[ref]
-        lines += [f"## Against the {ref.replace('_', ' ')}", "",
+        lines += [f"## Against the {ref.replace('_', ' ')}, by status", "",
                   "| quantity | status | n | median | RMS | p95 | max |", "|---|---|---|---|---|---|---|"]
         for key, label in (("omega_error_deg_per_frame", "ω error °/frame"), ("omega_error_deg_per_s", "ω error °/s"),
-                           ("direction_error_deg", "direction error °")):
+                           ("direction_error_deg", "heading error °")):
             if key not in r:
                 continue
             groups = {"all": r[key]["all"], **r[key].get("by_status", {})}
@@ -287,18 +327,20 @@ def _markdown(res: dict) -> str:
             lines.append(f"Gyroscope axes `{r['axes']}`, offset {r['offset_s']:.4f} s"
                          + (f" (estimated: correlation {r['estimated']['correlation']:.3f})" if "estimated" in r else "") + ".")
         lines.append("")
-    if "rpe" in res:
+    if "ate_sim3" in res:
         lines += ["## Trajectory", "",
-                  f"RPE (1 frame): rotation median {res['rpe']['rotation_deg']['median']:.4f}°, RMS "
-                  f"{res['rpe']['rotation_deg']['rms']:.4f}°; translation direction median "
-                  f"{res['rpe']['direction_deg']['median']:.2f}°.",
-                  f"ATE after Sim(3) alignment (Umeyama): RMSE {res['ate_sim3']['rmse']:.4f}, median "
-                  f"{res['ate_sim3']['median']:.4f} (ground-truth units), scale {res['ate_sim3']['scale']:.4f}.", ""]
-    lines += ["Plots: `eval_omega.png`, `eval_errors.png`, `eval_trajectory.png`.", ""]
+                  f"APE after Sim(3) alignment of the estimate to the ground truth (Umeyama; a monocular run "
+                  f"has no scale): scale {res['ate_sim3']['scale']:.4f}; RPE over one frame: the rotation and the "
+                  f"translation direction (scale-free).", ""]
+    lines += ["Plots: `eval_omega.png` (ω against the references), `eval_errors.png` (histograms of the ω and "
+              "heading errors), `eval_trajectory.png` (the aligned trajectories coloured by APE, errors over time).",
+              ""]
     return "\n".join(lines)
 
 
-def _plots(run_dir, t, omega, per_pair, status, aligned):
+def _plots(run_dir, t, omega, per_pair, status, aligned, heading=None):
+    """eval_omega.png, eval_errors.png, eval_trajectory.png: rates in °/s, angles in °,
+    positions in the ground truth's units."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -311,35 +353,67 @@ def _plots(run_dir, t, omega, per_pair, status, aligned):
         ax.plot(t, np.degrees(omega[:, k]), "k.", ms=3, label="flowmotion")
         bad = ~np.isin(status, OMEGA_STATUSES)
         if bad.any():
-            ax.plot(t[bad], np.zeros(bad.sum()), "rx", label="no answer")
+            ax.plot(t[bad], np.zeros(bad.sum()), "rx", label="no ω (status)")
         ax.set_ylabel(f"ω{'xyz'[k]} (°/s)")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[0].legend(fontsize=8, loc="best")
+    axes[0].set_title("camera angular velocity, camera axes")
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
     _savefig(fig, run_dir / "eval_omega.png")
     plt.close(fig)
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for name, (_, err) in per_pair.items():
-        e = err[np.isfinite(err)]
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for name, (_, err_s) in per_pair.items():
+        e = err_s[np.isfinite(err_s)]
         if len(e):
-            ax.hist(e, bins=30, alpha=0.6, label=name)
-    ax.set_xlabel("ω error (°/frame)")
-    ax.set_ylabel("frame pairs")
-    ax.legend()
+            axes[0].hist(e, bins=30, alpha=0.6, label=name)
+    axes[0].set_xlabel("ω error |ω − ω_ref| (°/s)")
+    axes[0].set_ylabel("frame pairs")
+    axes[0].set_title("angular velocity error")
+    axes[0].legend(fontsize=8)
+    if heading is not None and np.isfinite(heading).any():
+        axes[1].hist(heading[np.isfinite(heading)], bins=30, color="tab:orange", alpha=0.8, label="ground truth")
+        axes[1].legend(fontsize=8)
+    else:
+        axes[1].text(0.5, 0.5, "no heading reference", ha="center", va="center", transform=axes[1].transAxes)
+    axes[1].set_xlabel("heading error (°)")
+    axes[1].set_ylabel("frame pairs")
+    axes[1].set_title("translation direction error")
     fig.tight_layout()
     _savefig(fig, run_dir / "eval_errors.png")
     plt.close(fig)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8), layout="constrained")
     if aligned is not None and aligned[0] is not None:
-        est, gt, _ = aligned
-        for ax, (i, j, lab) in zip(axes, ((0, 1, "x–y"), (0, 2, "x–z"))):
-            ax.plot(gt[:, i], gt[:, j], "-", lw=3, alpha=0.4, label="ground truth")
-            ax.plot(est[:, i], est[:, j], ".-", ms=2, label="flowmotion (Sim(3)-aligned)")
-            ax.set_title(lab)
+        est, gt, times = aligned
+        ape = np.linalg.norm(est - gt, axis=1)
+        for ax, (i, j, lab) in zip(axes[0], ((0, 1, ("x", "y")), (0, 2, ("x", "z")))):
+            ax.plot(gt[:, i], gt[:, j], "-", lw=4, color="0.6", alpha=0.6, label="ground truth", zorder=1)
+            sc = ax.scatter(est[:, i], est[:, j], c=ape, s=8, cmap="viridis", label="flowmotion (Sim(3)-aligned)",
+                            zorder=2)
+            ax.set_xlabel(f"{lab[0]} (ground-truth units)")
+            ax.set_ylabel(f"{lab[1]} (ground-truth units)")
+            ax.set_title(f"trajectory, {lab[0]}–{lab[1]}")
             ax.axis("equal")
             ax.grid(alpha=0.3)
-        axes[0].legend(fontsize=8)
-    fig.tight_layout()
+        fig.colorbar(sc, ax=axes[0].tolist(), label="APE (ground-truth units)")
+        axes[0][0].legend(fontsize=8, loc="best")
+        axes[1][0].plot(times, ape, "-", color="tab:purple")
+        axes[1][0].set_xlabel("time (s)")
+        axes[1][0].set_ylabel("APE (ground-truth units)")
+        axes[1][0].set_title("position error over time (after Sim(3) alignment)")
+        axes[1][0].grid(alpha=0.3)
+    else:
+        for ax in axes[0]:
+            ax.text(0.5, 0.5, "no trajectory to align", ha="center", va="center", transform=ax.transAxes)
+        axes[1][0].axis("off")
+    for name, (_, err_s) in per_pair.items():
+        axes[1][1].plot(t, err_s, ".", ms=3, label=name)
+    axes[1][1].set_xlabel("time (s)")
+    axes[1][1].set_ylabel("ω error (°/s)")
+    axes[1][1].set_title("angular velocity error over time")
+    axes[1][1].legend(fontsize=8)
+    axes[1][1].grid(alpha=0.3)
     _savefig(fig, run_dir / "eval_trajectory.png")
     plt.close(fig)

@@ -550,6 +550,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
     t_start = time.perf_counter()
     written = 0
     intervals: list = []
+    accuracy_rows: list = []  # (frame, next frame, interval s, omega, v) for the accuracy against --gt
 
     def write(pairs) -> None:
         nonlocal written
@@ -559,6 +560,11 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
                 sink.write(pair)
                 if name == "motion":  # counted with its motion.csv row (the summary never disagrees)
                     intervals.append(pair.measurement.dt)
+                    if plan.ground_truth is not None:
+                        est = pair.motion
+                        accuracy_rows.append((pair.measurement.index, pair.measurement.next_index,
+                                              pair.measurement.interval, est.omega if est.ok else np.full(3, np.nan),
+                                              est.v))
                     status = str(pair.status)
                     counts[status] = counts.get(status, 0) + 1
                     written += 1
@@ -641,10 +647,37 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
                                       for k, v in per_pair.items() if v}
         summary["wall_s"] = round(wall, 4)
         summary["frames_processed"] = written
-        summary["fps"] = written / wall if written and wall > 0 else 0.0
+        summary["pairs_per_s"] = written / wall if written and wall > 0 else 0.0  # processing rate
+        if plan.ground_truth is not None and accuracy_rows:
+            summary["accuracy"] = accuracy_against(plan.ground_truth, accuracy_rows)
         if not (written == 0 and outdir.restore()):  # nothing new: the previous results are back
             write_json_atomic(files["summary"], summary)
     return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})
+
+
+def accuracy_against(ground_truth: np.ndarray, rows: list) -> Optional[dict]:
+    """summary.json's ``accuracy``: median omega error (deg/frame, deg/s) and heading error
+    (deg) of the written pairs against TUM ground truth rows (line k = frame k)."""
+    from .core.evaluation import angle_between
+    from .core.lie import log_so3
+    from .core.trajectory import rotation_from_quaternion
+
+    err_s, err_f, heading = [], [], []
+    for a, b, interval, omega, v in rows:
+        if b >= len(ground_truth) or not np.all(np.isfinite(omega)):
+            continue
+        Ra, Rb = rotation_from_quaternion(ground_truth[a, 4:8]), rotation_from_quaternion(ground_truth[b, 4:8])
+        e = float(np.degrees(np.linalg.norm(omega - log_so3(Ra.T @ Rb) / interval)))
+        err_s.append(e)
+        err_f.append(e * interval)
+        d = Ra.T @ (ground_truth[b, 1:4] - ground_truth[a, 1:4])
+        if np.linalg.norm(d) > 1e-12 and np.all(np.isfinite(v)):
+            heading.append(float(angle_between(v, d)))
+    if not err_s:
+        return None
+    return {"pairs_compared": len(err_s), "omega_error_median_deg_per_frame": float(np.median(err_f)),
+            "omega_error_median_deg_per_s": float(np.median(err_s)),
+            "heading_error_median_deg": float(np.median(heading)) if heading else None}
 
 
 def orientation_summary(plan: "_Plan") -> dict:

@@ -38,7 +38,7 @@ def test_synth_info_run_roundtrip(tmp_path):
     assert res.exit_code == 4 and "--overwrite" in res.stderr and "Traceback" not in res.stderr
     # No camera: assumed field of view, said loudly, recorded in summary.json.
     res = invoke("run", tmp_path / "sc" / "corridor.mkv", "--out", tmp_path / "nocam", "--no-recording", "--hfov", 70)
-    assert res.exit_code == 0 and "WARNING" in res.stderr
+    assert res.exit_code == 0 and res.stderr.count("no camera given") == 1
     summary = json.loads((tmp_path / "nocam" / "summary.json").read_text())
     assert summary["camera"]["assumed"] and summary["notices"]
     # Flags instead of a camera file.
@@ -49,7 +49,7 @@ def test_synth_info_run_roundtrip(tmp_path):
 @pytest.mark.parametrize("args,code,text", [
     (["run", "missing.mp4"], 3, "not found"),
     (["info", "missing.mp4"], 3, "not found"),
-    (["synth", "castle", "--out", "x"], 2, "unknown scene"),
+    (["synth", "castle", "--out", "x"], 2, "'castle' is not one of 'corridor'"),
 ])
 def test_bad_input_exit_codes(tmp_path, args, code, text):
     res = invoke(*args)
@@ -101,7 +101,15 @@ def test_eval_command(tmp_path):
     assert res.exit_code == 0, res.stderr
     res = invoke("eval", tmp_path / "r", "--gt", tmp_path / "sc" / "groundtruth.tum")
     assert res.exit_code == 0, res.stderr
-    assert "omega error median" in res.stdout and (tmp_path / "r" / "eval.json").is_file()
+    # evo's statistics table on stdout and in eval.md, the numbers of eval.json
+    lines = res.stdout.splitlines()
+    assert lines[0].split() == ["quantity", "unit", "rmse", "mean", "median", "std", "min", "max", "sse", "n"]
+    omega = next(line for line in lines if line.startswith("ω error") and "°/frame" in line).split()
+    stats = json.loads((tmp_path / "r" / "eval.json").read_text())["ground_truth"]["omega_error_deg_per_frame"]["all"]
+    assert abs(float(omega[5]) - stats["median"]) <= 1e-3 * stats["median"] and int(omega[-1]) == stats["n"] == 7
+    assert abs(stats["sse"] - stats["rmse"] ** 2 * stats["n"]) < 1e-9 * max(stats["sse"], 1)
+    assert any(line.startswith("heading error") for line in lines) and any("APE" in line for line in lines)
+    assert "| quantity | unit | rmse | mean | median | std | min | max | sse | n |" in (tmp_path / "r" / "eval.md").read_text()
     res = invoke("eval", tmp_path / "r")
     assert res.exit_code == 2 and "--gt" in res.stderr
     res = invoke("eval", tmp_path / "r", "--gt", tmp_path / "missing.tum")
@@ -133,3 +141,62 @@ def test_camera_command_converts_between_formats(tmp_path):
     assert res.exit_code == 2 and "--to" in res.stderr
     res = invoke("camera", tmp_path / "cameras.txt")
     assert res.exit_code == 0 and json.loads(res.stdout)["model"] == "fisheye"
+
+
+def test_choices_are_the_library_registries_and_help_fits_100_columns():
+    """The CLI spells out the choices (so --help imports no numerics); they must be the
+    library's. Every command's help fits 100 columns without cutting text, flags show no type."""
+    import os
+    import subprocess
+    import sys
+
+    from flowmotion.io.groundtruth import GT_FORMATS
+    from flowmotion.measure import ESTIMATORS, PREWARP_MODES
+    from flowmotion.samples import FB_CHECKS
+    from flowmotion.synth import CODECS, LENSES, SCENES
+    from flowmotion_cli import main as cli
+
+    assert cli.ESTIMATOR_NAMES == tuple(ESTIMATORS) and cli.FB_CHECK_NAMES == tuple(FB_CHECKS)
+    assert cli.PREWARP_NAMES == PREWARP_MODES and cli.GT_FORMAT_NAMES == GT_FORMATS
+    assert cli.SCENE_NAMES == SCENES and cli.LENS_NAMES == LENSES and cli.CODEC_NAMES == tuple(CODECS)
+    for command in ("", "run", "batch", "synth", "info", "eval", "camera", "version"):
+        env = dict(os.environ, COLUMNS="100", TERM="dumb")
+        args = [sys.executable, "-m", "flowmotion"] + ([command] if command else []) + ["--help"]
+        text = subprocess.run(args, capture_output=True, text=True, env=env, check=True).stdout
+        lines = text.splitlines()
+        assert max(len(line) for line in lines) <= 100, command
+        assert not any("…" in line for line in lines), command
+        assert "<bool>" not in text, command
+
+
+def test_bad_choice_is_refused_before_any_work(tmp_path):
+    res = invoke("run", tmp_path / "missing.mp4", "--estimator", "foo")
+    assert res.exit_code == 2 and "foo" in res.stderr and "camera" not in res.stderr.lower()
+    res = invoke("--version")
+    assert res.exit_code == 0 and res.stdout.startswith("flowmotion ")
+
+
+def test_progress_in_a_log_and_the_end_of_run_summary(tmp_path, monkeypatch):
+    """Not on a terminal (a log, CI): progress lines on stderr; at the end the wall time, the
+    statuses, the accuracy against --gt and the next commands on stdout."""
+    from flowmotion_cli import main as cli
+
+    monkeypatch.setattr(cli, "PROGRESS_EVERY_S", 0.0)
+    res = invoke("synth", "corridor", "--out", tmp_path / "sc", "--frames", 8, "--size", "160x120", "-q")
+    assert res.exit_code == 0
+    res = invoke("run", tmp_path / "sc" / "corridor.mkv", "--camera", tmp_path / "sc" / "camera.json",
+                 "--gt", tmp_path / "sc" / "groundtruth.tum", "--out", tmp_path / "out", "--samples", 500)
+    assert res.exit_code == 0, res.stderr
+    progress = [line for line in res.stderr.splitlines() if "frame pairs," in line]
+    assert progress and progress[-1].startswith("flowmotion: 7/7 frame pairs")
+    out = res.stdout
+    assert "7 frame pairs in " in out and " s (" in out and "pairs/s): ok" in out
+    assert "against the ground truth: omega error median" in out and "heading error median" in out
+    assert f"rerun {tmp_path / 'out' / 'recording.rrd'}" in out
+    assert f"flowmotion eval {tmp_path / 'out'} --gt {tmp_path / 'sc' / 'groundtruth.tum'}" in out
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["pairs_per_s"] > 0 and summary["wall_s"] > 0 and "fps" not in summary
+    assert summary["accuracy"]["pairs_compared"] == 7
+    res = invoke("run", tmp_path / "sc" / "corridor.mkv", "--camera", tmp_path / "sc" / "camera.json",
+                 "--out", tmp_path / "out2", "-q")
+    assert res.exit_code == 0 and res.stdout == "" and res.stderr == ""

@@ -108,16 +108,28 @@ def relative_pose_error(est_R, est_t, gt_R, gt_t, delta: int = 1) -> dict:
     return {"rotation_deg": np.array(rot), "direction_deg": np.array(direction)}
 
 
+STATISTICS = ("rmse", "mean", "median", "std", "min", "max", "sse")  # evo's, in its order
+
+
 def error_statistics(values, groups=None) -> dict:
-    """median / RMS / p95 / max / count of finite values, overall and per group label."""
+    """Statistics of the finite values, overall and per group label: evo's ``rmse, mean,
+    median, std, min, max, sse``, plus ``n``, ``rms`` (= ``rmse``) and ``p95``.
+
+    Examples
+    --------
+    >>> error_statistics([3.0, 4.0])["all"]["rmse"]
+    3.5355339059327378
+    """
     v = np.asarray(values, float)
 
     def stats(x):
         x = x[np.isfinite(x)]
         if not len(x):
-            return {"n": 0, "median": np.nan, "rms": np.nan, "p95": np.nan, "max": np.nan}
-        return {"n": int(len(x)), "median": float(np.median(x)), "rms": float(np.sqrt(np.mean(x * x))),
-                "p95": float(np.percentile(x, 95)), "max": float(x.max())}
+            return {"n": 0, **{k: np.nan for k in STATISTICS}, "rms": np.nan, "p95": np.nan}
+        rmse = float(np.sqrt(np.mean(x * x)))
+        return {"n": int(len(x)), "rmse": rmse, "mean": float(x.mean()), "median": float(np.median(x)),
+                "std": float(x.std()), "min": float(x.min()), "max": float(x.max()), "sse": float(np.sum(x * x)),
+                "rms": rmse, "p95": float(np.percentile(x, 95))}
 
     out = {"all": stats(v)}
     if groups is not None:

@@ -1,0 +1,5 @@
+"""``python -m flowmotion``: the ``flowmotion`` command."""
+
+from flowmotion_cli.launch import entry
+
+entry()
