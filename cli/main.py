@@ -297,6 +297,10 @@ def run(
                     raise SourceError(f"cannot read mask {m} (an image: non-zero = inside)")
                 size = resize_wh or (info.width, info.height)
                 if (img.shape[1], img.shape[0]) != size:
+                    if abs(img.shape[1] * size[1] - img.shape[0] * size[0]) > 0.01 * img.shape[1] * size[1]:
+                        raise OptionsError(f"mask {m} is {img.shape[1]}x{img.shape[0]}, the processed frames "
+                                           f"{size[0]}x{size[1]}: a mask must have their aspect ratio (masks are "
+                                           f"in the processed frames' pixels, after --orientation and --resize)")
                     img = cv2.resize(img, size, interpolation=cv2.INTER_NEAREST)
                 masks.append(img > 0)
             options.masks = masks
@@ -319,7 +323,7 @@ def run(
 
 @app.command()
 def batch(
-    inputs: Annotated[list[str], typer.Argument(help="Video files, image folders, globs or manifest CSVs (columns input, camera, gt, timestamps, fps, speed).", show_default=False)],
+    inputs: Annotated[list[str], typer.Argument(help="Video files, image folders, globs or manifest CSVs (columns input, camera, gt, timestamps, fps, speed, orientation).", show_default=False)],
     out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="One run directory per input, and the batch's summary (JSON and CSV).")],
     camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration for inputs without their own (else camera.json beside the input, else --hfov).")] = None,
     hfov: Annotated[float, typer.Option(metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed for inputs without a camera.")] = 60.0,
@@ -329,6 +333,7 @@ def batch(
     flow: Annotated[FlowChoice, typer.Option(rich_help_panel=FLOW, help="Optical flow method.")] = FlowChoice(DEFAULT_FLOW),
     prewarp: Annotated[PrewarpChoice, typer.Option(rich_help_panel=FLOW, help="See run --help.")] = PrewarpChoice.auto,
     regions: Annotated[str, typer.Option(metavar="CxR|none", rich_help_panel=ESTIMATION, help="Region grid.")] = "4x4",
+    orientation: Annotated[OrientationChoice, typer.Option(rich_help_panel=INPUT, help="sensor or display (see run --help); a manifest's orientation column overrides it per input.")] = OrientationChoice.sensor,
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Run again inputs whose run already completed.")] = False,
     no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", rich_help_panel=CONTROL, help="No progress lines (failures are still said).")] = False,
@@ -351,7 +356,8 @@ def batch(
     from flowmotion.parallel import default_jobs
     from flowmotion.pipeline import RunOptions, validate_options
 
-    options = RunOptions(flow=flow.value, regions=regions, prewarp=prewarp.value, recording=not no_recording)
+    options = RunOptions(flow=flow.value, regions=regions, prewarp=prewarp.value, recording=not no_recording,
+                         orientation=orientation.value)
     try:
         validate_options(options)
         items = collect_inputs(inputs, str(camera) if camera else None)

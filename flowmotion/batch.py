@@ -41,7 +41,7 @@ DEFAULT_CHUNK_PAIRS = 100  # at most, with the automatic chunk size
 MIN_CHUNK_PAIRS = 10
 CHUNKS_PER_THREAD = 4
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
-MANIFEST_COLUMNS = ("input", "camera", "gt", "timestamps", "fps", "speed")
+MANIFEST_COLUMNS = ("input", "camera", "gt", "timestamps", "fps", "speed", "orientation")
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,8 @@ class BatchItem:
     camera, gt, timestamps : str or None
         Camera file; TUM ground truth (line k = frame k); a file of frame times (s).
     fps, speed : float or None
+    orientation : str or None
+        ``sensor`` or ``display`` (None: the batch's).
     """
 
     name: str
@@ -66,6 +68,7 @@ class BatchItem:
     timestamps: Optional[str] = None
     fps: Optional[float] = None
     speed: Optional[float] = None
+    orientation: Optional[str] = None
 
 
 @dataclass
@@ -88,7 +91,9 @@ def _is_video(path: str) -> bool:
 
 def read_manifest(path) -> list[dict]:
     """Rows of a manifest CSV: ``input`` (required), ``camera``, ``gt``, ``timestamps``,
-    ``fps``, ``speed`` (optional). Relative paths are relative to the manifest's folder."""
+    ``fps``, ``speed``, ``orientation`` (optional; any other column is refused: a typo must
+    not fall back to an assumed camera). Relative paths are relative to the manifest's
+    folder."""
     path = Path(path)
     try:
         rows = list(csv.DictReader(path.read_text().splitlines()))
@@ -97,6 +102,9 @@ def read_manifest(path) -> list[dict]:
     if not rows or "input" not in rows[0]:
         raise SourceError(f"{path}: a manifest needs a header with an 'input' column "
                           f"(and optionally {', '.join(MANIFEST_COLUMNS[1:])})")
+    unknown = [c for c in rows[0] if c is not None and c.strip() not in MANIFEST_COLUMNS]
+    if unknown:
+        raise SourceError(f"{path}: unknown column {unknown[0]!r} (the columns are {', '.join(MANIFEST_COLUMNS)})")
     out = []
     for k, row in enumerate(rows, start=2):
         entry = {}
@@ -109,6 +117,10 @@ def read_manifest(path) -> list[dict]:
                     entry[col] = float(value)
                 except ValueError:
                     raise SourceError(f"{path}, line {k}: {col} must be a number, got {value!r}") from None
+            elif col == "orientation":
+                if value not in ("sensor", "display"):
+                    raise SourceError(f"{path}, line {k}: orientation must be sensor or display, got {value!r}")
+                entry[col] = value
             else:
                 p = Path(value)
                 entry[col] = str(p if p.is_absolute() else path.parent / p)
@@ -165,7 +177,8 @@ def collect_inputs(args, camera: Optional[str] = None) -> list[BatchItem]:
         folders = [src if src.is_dir() else src.parent, src.parent]
         cam = e.get("camera") or camera or _beside(folders, "camera.json")
         gt = e.get("gt") or _beside(folders, "groundtruth.tum")
-        items.append(BatchItem(name, e["input"], cam, gt, e.get("timestamps"), e.get("fps"), e.get("speed")))
+        items.append(BatchItem(name, e["input"], cam, gt, e.get("timestamps"), e.get("fps"), e.get("speed"),
+                               e.get("orientation")))
     return items
 
 
@@ -424,6 +437,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         try:
             cam = load_camera(item.camera) if item.camera else None
             opts = replace(options, fps=item.fps or options.fps, speed=item.speed or options.speed,
+                           orientation=item.orientation or options.orientation,
                            gt=item.gt or options.gt,
                            timestamps=read_timestamps(item.timestamps) if item.timestamps else options.timestamps,
                            overwrite=True)
@@ -432,6 +446,9 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 cam = assumed_camera(info.width, info.height, hfov)
             messages: list = []
             plan = plan_run(item.input, cam, opts, messages.append)
+            if notice:
+                for msg in messages:  # said as the run would (also in its summary.json)
+                    notice(f"{item.name}: warning: {msg}")
         except Exception as exc:  # noqa: BLE001 - reported; the rest of the batch goes on
             row.update(status="failed", run_dir="",
                        message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}")

@@ -7,6 +7,8 @@ Writes ``eval.json``, ``eval.md`` and PNG plots (``eval_omega.png``, ``eval_erro
 from __future__ import annotations
 
 import csv
+import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Optional
 
@@ -125,6 +127,17 @@ def _match(gt_times, gt_len, run_frames, run_times, match, tolerance):
     return np.where(ok, nearest, -1), "timestamp"
 
 
+def _processed_axes(run_dir: Path) -> Optional[np.ndarray]:
+    """The run's ``orientation.processed_from_stored_axes`` (summary.json) when it is not the
+    identity (frames turned by ``--orientation display``), else None."""
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        axes = np.asarray(summary["orientation"]["processed_from_stored_axes"], float)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return None if axes.shape != (3, 3) or np.allclose(axes, np.eye(3)) else axes
+
+
 def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro: Optional[str] = None,
                  gyro_axes: str = "auto", gyro_offset="auto", match: str = "auto", tolerance: float = 0.02,
                  camera_from_body=None, plots: bool = True) -> dict:
@@ -155,16 +168,26 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
     gt_traj = None
     if gt:
         gt_traj = read_ground_truth(gt, gt_format, camera_from_body)
+        axes = _processed_axes(run_dir)
+        if axes is not None:  # a run in display orientation: the ground truth is of the stored camera
+            gt_traj = replace(gt_traj, R=gt_traj.R @ axes.T)
+            result["ground_truth_turned"] = axes.tolist()
         idx0, how = _match(gt_traj.times, len(gt_traj), frames, t, match, tolerance)
         idx1, _ = _match(gt_traj.times, len(gt_traj), frames + 1, t + dt, how, tolerance)
         omega_gt = np.full((n, 3), np.nan)
         v_gt = np.full((n, 3), np.nan)
+        # A row after duplicate rows measures the motion since the last distinct image (its
+        # omega is over that whole time, docs/conventions.md "Frame times"): compare it so.
+        first = np.arange(n)
+        for k in range(1, n):
+            if status[k - 1] == "duplicate" and frames[k - 1] == frames[k] - 1:
+                first[k] = first[k - 1]
         for k in range(n):
-            a, b = idx0[k], idx1[k]
-            if a < 0 or b < 0 or a == b:
+            a, b = idx0[first[k]], idx1[k]
+            if a < 0 or b < 0 or a == b or status[k] == "duplicate":
                 continue
             Ra, Rb = gt_traj.R[a], gt_traj.R[b]
-            omega_gt[k] = log_so3(Ra.T @ Rb) / dt[k]
+            omega_gt[k] = log_so3(Ra.T @ Rb) / float(np.sum(dt[first[k]:k + 1]))
             d = Ra.T @ (gt_traj.t[b] - gt_traj.t[a])
             nd = np.linalg.norm(d)
             if nd > 1e-12:

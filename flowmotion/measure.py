@@ -194,6 +194,7 @@ class PairMeasurement:
     image: Optional[bytes] = None
     timings: dict = field(default_factory=dict)
     content_dt: Optional[float] = None  # s between the images compared, when the first frame repeats earlier ones
+    content_index: Optional[int] = None  # the frame whose image the first frame repeats (then)
 
     @property
     def interval(self) -> float:
@@ -201,7 +202,13 @@ class PairMeasurement:
         frame duplicates the frames before it (:meth:`retimed`)."""
         return self.dt if self.content_dt is None else self.content_dt
 
-    def retimed(self, content_dt: float) -> "PairMeasurement":
+    @property
+    def first_image_index(self) -> int:
+        """The frame the pair's first image was taken at: ``index``, or the frame that a
+        duplicated first frame repeats (:meth:`retimed`)."""
+        return self.index if self.content_index is None else self.content_index
+
+    def retimed(self, content_dt: float, content_index: Optional[int] = None) -> "PairMeasurement":
         """The measurement of a pair whose first image was taken ``content_dt`` s before the
         second (its first frame repeats earlier ones): every rate (angular velocity, flow
         parameters, residuals per second, their covariance) scaled by ``dt / content_dt``;
@@ -210,7 +217,8 @@ class PairMeasurement:
 
         scale = self.dt / content_dt
         return replace(self, estimate=retime_egomotion(self.estimate, scale), regions=self.regions.retimed(scale),
-                       pilot_omega=self.pilot_omega * scale, content_dt=float(content_dt))
+                       pilot_omega=self.pilot_omega * scale, content_dt=float(content_dt),
+                       content_index=content_index)
 
 
 def retime_egomotion(est: Egomotion, scale: float) -> Egomotion:
@@ -328,6 +336,18 @@ def measure_with_settings(prev: Frame, frame: Frame) -> "PairMeasurement":
 
 DUPLICATE_MAX_DIFF = 1  # gray levels: a decoded duplicate differs by rounding at most
 DUPLICATE_MEAN_DIFF = 0.05  # gray levels on average (sensor noise alone is ~1: a still camera is not a duplicate)
+
+
+DUPLICATE_REENCODED_MEAN_DIFF = 3.0  # gray levels: a lossy re-encode's duplicate (a new key frame: ~2.5); the flow decides
+DUPLICATE_FLOW_PX = 0.05  # median flow of a re-encoded duplicate, px (95 % of it below 4x this)
+
+
+def looks_repeated(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether ``b`` may be a lossy re-encode of ``a``'s image: the mean difference is below
+    DUPLICATE_REENCODED_MEAN_DIFF gray levels (the flow then decides, :func:`measure_pair`)."""
+    import cv2
+
+    return a.shape == b.shape and cv2.norm(a, b, cv2.NORM_L1) <= DUPLICATE_REENCODED_MEAN_DIFF * a.size
 
 
 def is_duplicate(a: np.ndarray, b: np.ndarray) -> bool:
@@ -498,6 +518,14 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
                 samples, x1, u, est = second
                 flow_pass_no = 2
     t4 = time.perf_counter()
+    if looks_repeated(prev.gray, frame.gray) and len(samples) >= 8:
+        # A lossy re-encode's duplicate differs by its compression noise: the flow says it is
+        # the same image (no sample moved), where a still camera's sensor noise moves pixels.
+        motion = np.linalg.norm(samples.displacement, axis=1)
+        if float(np.median(motion)) < DUPLICATE_FLOW_PX and float(np.percentile(motion, 95)) < 4 * DUPLICATE_FLOW_PX:
+            est = egomotion_failure(Status.DUPLICATE, len(samples), "measure_pair",
+                                    f"frame {frame.index} repeats frame {prev.index} (a duplicated frame, "
+                                    f"re-encoded: no flow)")
 
     # 7. regions
     regions = analyse_regions(settings.regions, samples.points, x1, u, samples.weights, dt, cam.focal_px) \

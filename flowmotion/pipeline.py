@@ -288,16 +288,20 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
     if camera.fps and info.time_source == "container" and info.fps and abs(camera.fps / info.fps - 1) > 1e-3:
         warn(f"the camera file's fps ({camera.fps:g}) is not used: frame times are the container's timestamps "
              f"({info.fps:g} fps nominal); pass --fps to force a constant rate")
+    given_size = (camera.width, camera.height)
     camera, turns = camera_for_orientation(camera, info)
     if turns:
-        warn(f"camera {camera.width}x{camera.height}: the calibration is of the "
+        warn(f"camera {given_size[0]}x{given_size[1]}: taken as a calibration of the "
              f"{'displayed' if info.orientation == 'sensor' else 'stored'} frames of this "
-             f"{info.rotation_tag_deg} degree rotation-tagged video; its intrinsics were turned exactly to the "
-             f"{'stored' if info.orientation == 'sensor' else 'displayed'} frames (not rescaled)")
+             f"{info.rotation_tag_deg} degree rotation-tagged video, and turned exactly by {90 * turns} degrees to "
+             f"the {'stored' if info.orientation == 'sensor' else 'displayed'} frames "
+             f"({camera.width}x{camera.height})")
     source_size = tuple(info.source_size or (info.width, info.height))
     if (camera.width, camera.height) != source_size:
         if not opts.rescale_camera:
-            raise CameraError(f"camera is {camera.width}x{camera.height} but the input is "
+            turned = (f" ({given_size[0]}x{given_size[1]} as given, turned by {90 * turns} degrees to the "
+                      f"{'stored' if info.orientation == 'sensor' else 'displayed'} frames)") if turns else ""
+            raise CameraError(f"camera is {camera.width}x{camera.height}{turned} but the input is "
                               f"{source_size[0]}x{source_size[1]} (pass --rescale-camera to scale the intrinsics)")
         aspect_c, aspect_s = camera.width / max(camera.height, 1), source_size[0] / source_size[1]
         warn(f"camera intrinsics rescaled from {camera.width}x{camera.height} to {source_size[0]}x{source_size[1]}"
@@ -335,24 +339,43 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
     else:
         scale = ScalePolicy("unit")
     gt = read_tum(opts.gt) if opts.gt else None
+    if gt is not None and info.quarter_turns:
+        gt = turn_ground_truth(gt, quarter_turn_matrix(info.quarter_turns))
     return _Plan(info, frames, camera, settings, scale, None if n_frames is None else max(n_frames - 1, 0), every, gt,
                  turns)
+
+
+def turn_ground_truth(rows: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """TUM rows of the stored (sensor) camera as poses of the processed camera, whose axes are
+    ``p_processed = axes @ p_stored``: ``R_wc' = R_wc axes^T``, the positions unchanged."""
+    from .core.trajectory import quaternion_xyzw, rotation_from_quaternion
+
+    out = np.array(rows, float, copy=True)
+    out[:, 4:8] = quaternion_xyzw(rotation_from_quaternion(out[:, 4:8]) @ np.asarray(axes, float).T)
+    return out
 
 
 def camera_for_orientation(camera: Camera, info) -> tuple[Camera, int]:
     """The camera of the processed frames and the clockwise quarter turns applied to it.
 
     A calibration belongs to the frames as stored (the sensor's orientation) unless its size
-    fits only the displayed frames of a 90 or 270 degree rotation-tagged video. It is turned
-    exactly (:meth:`Camera.turned`) to the orientation processed: never rescaled for a 90
-    degree aspect swap. An assumed camera is made for the processed frames already.
+    or, at another resolution, its aspect ratio fits only the displayed frames of a 90 or
+    270 degree rotation-tagged video (a portrait calibration). It is turned exactly
+    (:meth:`Camera.turned`) to the orientation processed, never rescaled for a 90 degree
+    aspect swap (a calibration at another resolution is then rescaled with
+    ``rescale_camera``, as any). An assumed camera is made for the processed frames already.
     """
     if camera.assumed or info.kind != "video" or not info.rotation_tag_deg:
         return camera, 0
     tag_turns = info.rotation_tag_deg // 90
     stored = tuple(info.stored_size or (info.width, info.height))
     size = (camera.width, camera.height)
-    of_display = tag_turns % 2 == 1 and size == stored[::-1] and size != stored
+
+    def aspect_fits(a, b) -> bool:
+        return abs(a[0] * b[1] - a[1] * b[0]) <= 0.01 * a[0] * b[1]
+
+    of_display = tag_turns % 2 == 1 and size != stored and (
+        size == stored[::-1] or (aspect_fits(size, stored[::-1]) and not aspect_fits(size, stored)))
     if info.orientation == "sensor":
         turns = (-tag_turns) % 4 if of_display else 0
     else:
@@ -550,7 +573,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
     t_start = time.perf_counter()
     written = 0
     intervals: list = []
-    accuracy_rows: list = []  # (frame, next frame, interval s, omega, v) for the accuracy against --gt
+    accuracy_rows: list = []  # (first image's frame, next frame, interval s, dt s, omega, v), against --gt
 
     def write(pairs) -> None:
         nonlocal written
@@ -562,9 +585,9 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
                     intervals.append(pair.measurement.dt)
                     if plan.ground_truth is not None:
                         est = pair.motion
-                        accuracy_rows.append((pair.measurement.index, pair.measurement.next_index,
-                                              pair.measurement.interval, est.omega if est.ok else np.full(3, np.nan),
-                                              est.v))
+                        accuracy_rows.append((pair.measurement.first_image_index, pair.measurement.next_index,
+                                              pair.measurement.interval, pair.measurement.dt,
+                                              est.omega if est.ok else np.full(3, np.nan), est.v))
                     status = str(pair.status)
                     counts[status] = counts.get(status, 0) + 1
                     written += 1
@@ -663,13 +686,13 @@ def accuracy_against(ground_truth: np.ndarray, rows: list) -> Optional[dict]:
     from .core.trajectory import rotation_from_quaternion
 
     err_s, err_f, heading = [], [], []
-    for a, b, interval, omega, v in rows:
+    for a, b, interval, dt, omega, v in rows:
         if b >= len(ground_truth) or not np.all(np.isfinite(omega)):
             continue
         Ra, Rb = rotation_from_quaternion(ground_truth[a, 4:8]), rotation_from_quaternion(ground_truth[b, 4:8])
         e = float(np.degrees(np.linalg.norm(omega - log_so3(Ra.T @ Rb) / interval)))
         err_s.append(e)
-        err_f.append(e * interval)
+        err_f.append(e * dt)  # per frame of the row, as flowmotion eval
         d = Ra.T @ (ground_truth[b, 1:4] - ground_truth[a, 1:4])
         if np.linalg.norm(d) > 1e-12 and np.all(np.isfinite(v)):
             heading.append(float(angle_between(v, d)))

@@ -314,7 +314,8 @@ def write_scene(clip: SyntheticClip, out_dir, codec: str = "ffv1", drop_every: i
         ``ffv1`` (lossless, .mkv), ``vp9`` (.mp4, small, plays in Rerun), ``mjpg`` (.avi) or
         ``mp4v`` (.mp4, MPEG-4 part 2, what many cameras write).
     drop_every : int
-        Drop every ``drop_every``-th frame (frames 2, 2 + n, ...) as a phone under load does:
+        Drop every ``drop_every``-th frame (frames 2, 2 + n, ...; 1, 3, ... for 2) as a phone
+        under load does:
         the video is written with each kept frame's own time (a variable frame rate; needs
         PyAV, ``pip install flowmotion[footage]``), ``groundtruth.tum`` lists the kept frames.
     rotation_tag_deg : int
@@ -338,10 +339,14 @@ def write_scene(clip: SyntheticClip, out_dir, codec: str = "ffv1", drop_every: i
     out.mkdir(parents=True, exist_ok=True)
     ext, fourcc = CODECS[codec]
     video = out / f"{clip.name}{ext}"
-    keep = [i for i in range(len(clip.frames)) if not (drop_every and i % drop_every == 2 % drop_every)]
+    drop_at = min(2, drop_every - 1) if drop_every else -1  # frames 2, 2 + n, ... (1, 3, ... for n = 2)
+    keep = [i for i in range(len(clip.frames)) if not (drop_every and i % drop_every == drop_at)]
     if drop_every:
         if drop_every < 2:
             raise OptionsError("drop_every must be at least 2 (or 0: keep every frame)")
+        if ext == ".avi":
+            raise OptionsError("AVI has no per-frame times: a variable frame rate needs ffv1 (.mkv), vp9 or mp4v "
+                               "(.mp4)")
         _write_timed_video(video, codec, [clip.frames[i] for i in keep], [float(clip.times[i]) for i in keep],
                            clip.fps)
     else:
@@ -381,7 +386,7 @@ def _write_timed_video(path: Path, codec: str, frames: list, times: list, fps: f
             from None
     name, pix_fmt = {"ffv1": ("ffv1", "gray"), "vp9": ("libvpx-vp9", "yuv420p"), "mjpg": ("mjpeg", "yuvj420p"),
                      "mp4v": ("mpeg4", "yuv420p")}[codec]
-    time_base = fractions.Fraction(1, 90000)
+    time_base = fractions.Fraction(1, 60000)  # exact for 24, 25, 30, 50, 60, 120 fps; MPEG-4 allows at most 65535
     with av.open(str(path), "w") as container:
         stream = container.add_stream(name, rate=fractions.Fraction(fps).limit_denominator(1001))
         stream.width, stream.height = frames[0].shape[1], frames[0].shape[0]
@@ -390,7 +395,7 @@ def _write_timed_video(path: Path, codec: str, frames: list, times: list, fps: f
         stream.codec_context.time_base = time_base
         for img, t in zip(frames, times):
             frame = av.VideoFrame.from_ndarray(img, format="gray").reformat(format=pix_fmt)
-            frame.pts = int(round(t * 90000))
+            frame.pts = int(round(t * 60000))
             frame.time_base = time_base
             for packet in stream.encode(frame):
                 container.mux(packet)

@@ -211,14 +211,17 @@ class Tracker:
         self.t_wc = np.zeros(3)
         self.speed = scale.initial_speed()
         self.repeated_s = 0.0  # seconds of duplicated frames since the last distinct image
+        self.repeated_from = 0  # that image's frame
 
     def push(self, m: PairMeasurement) -> list[TrackedPair]:
         if m.estimate.status == Status.DUPLICATE:
+            if not self.repeated_s:
+                self.repeated_from = m.index  # the last distinct image
             self.repeated_s += m.dt
         elif self.repeated_s:
             # The first frame repeats earlier ones: the flow shows the motion since the last
             # distinct image, over the duplicates' time as well.
-            m = m.retimed(m.dt + self.repeated_s)
+            m = m.retimed(m.dt + self.repeated_s, self.repeated_from)
             self.repeated_s = 0.0
         est = m.estimate
         if not self.started and est.ok and est.alternatives and len(self.held) < self.lookahead:

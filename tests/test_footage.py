@@ -86,20 +86,31 @@ def test_rotation_tagged_clip_gives_the_untagged_clip_motion(corridor, tmp_path)
     assert summary["orientation"]["rotation_tag_deg"] == 90 and summary["orientation"]["processed"] == "sensor"
     summary_p = _run(tagged, portrait, tmp_path / "o_portrait")
     assert summary_p["orientation"]["camera_turned_clockwise_deg"] == 270
-    assert any("turned exactly" in n for n in summary_p["notices"])
+    assert any("turned exactly by 270 degrees" in n for n in summary_p["notices"])
+    # a portrait calibration at twice the resolution (a phone calibrated at 4K, filming HD): turned, then rescaled
+    summary_2x = _run(tagged, portrait.rescaled(480, 640), tmp_path / "o_portrait2x", rescale_camera=True)
+    assert summary_2x["orientation"]["camera_turned_clockwise_deg"] == 270
+    np.testing.assert_allclose(summary_2x["camera"]["K"], camera.K, atol=1e-9)
     w_plain, w_tagged, w_portrait = (_omega(_rows(tmp_path / d)) for d in ("o_plain", "o_tagged", "o_portrait"))
     np.testing.assert_array_equal(w_tagged, w_plain)
     np.testing.assert_allclose(w_portrait, w_plain, atol=1e-9)
     e_plain = _omega_errors(tmp_path / "o_plain", plain["groundtruth"])
     assert len(e_plain) >= N_FRAMES - 3
 
-    summary_d = _run(tagged, camera, tmp_path / "o_display", orientation="display")
+    summary_d = _run(tagged, camera, tmp_path / "o_display", orientation="display", gt=plain["groundtruth"])
     assert summary_d["orientation"]["frames_turned_clockwise_deg"] == 90
     assert summary_d["camera"]["width"] == 240
     M = quarter_turn_matrix(1)
     e_display = _omega_errors(tmp_path / "o_display", plain["groundtruth"], axes=M)
     assert len(e_display) >= N_FRAMES - 3
     assert np.median(e_display) <= 1.10 * np.median(e_plain), (np.median(e_display), np.median(e_plain))
+    # the ground truth (of the stored camera) is turned to the processed axes: by the run, by eval
+    from flowmotion.evaluate import evaluate_run
+
+    assert abs(summary_d["accuracy"]["omega_error_median_deg_per_s"] - np.degrees(np.median(e_display))) < 1e-6
+    res = evaluate_run(tmp_path / "o_display", gt=plain["groundtruth"], plots=False)
+    assert abs(res["ground_truth"]["omega_error_deg_per_s"]["all"]["median"] - np.degrees(np.median(e_display))) < 1e-6
+    assert res["ground_truth_turned"] == M.tolist()
 
 
 def test_quarter_turns_of_both_models_are_exact():
@@ -118,6 +129,8 @@ def test_quarter_turns_of_both_models_are_exact():
             Pt = P @ quarter_turn_matrix(turns).T
             np.testing.assert_allclose(turned.pixels(Pt[:, :2] / Pt[:, 2:]), q, atol=1e-9)
             assert (turned.width, turned.height) == (w, h)
+        np.testing.assert_allclose(cam.turned(2).K, cam.turned(1).turned(1).K, atol=1e-12)
+        np.testing.assert_allclose(cam.turned(2).dist, cam.turned(1).turned(1).dist, atol=1e-15)
         back = cam.turned(1).turned(3)
         np.testing.assert_allclose(back.K, cam.K, atol=1e-12)
         np.testing.assert_allclose(back.dist, cam.dist, atol=1e-15)
@@ -195,6 +208,19 @@ def test_fisheye_clip_is_as_accurate_as_a_pinhole_one(tmp_path):
     assert np.median(_omega_errors(tmp_path / "o_wrong", f["groundtruth"])) > 2 * np.median(e_f)
 
 
+def test_a_skewed_camera_turns_by_half_a_turn():
+    K = np.array([[300.0, 2.5, 322.5], [0, 305.0, 241.25], [0, 0, 1]])
+    cam = Camera(K, [0.1, -0.05, 0.002, -0.001, 0.01], 640, 480)
+    P = np.random.default_rng(1).normal(size=(100, 3)) * [1, 1, 0.3] + [0, 0, 3]
+    q = cam.pixels(P[:, :2] / P[:, 2:])
+    Pt = P * [-1, -1, 1]  # half a turn about the optical axis
+    np.testing.assert_allclose(cam.turned(2).pixels(Pt[:, :2] / Pt[:, 2:]), [639, 479] - q, atol=1e-9)
+    from flowmotion.errors import CameraError
+
+    with pytest.raises(CameraError, match="only by 180"):
+        cam.turned(1)
+
+
 def test_fisheye_normalize_inverts_the_kannala_brandt_model():
     K = np.array([[350.0, 0, 319.5], [0, 351.0, 239.5], [0, 0, 1]])
     k = np.array([0.08, -0.03, 0.01, -0.002])
@@ -229,7 +255,8 @@ def test_unknown_camera_model_is_refused(tmp_path):
 
 
 # --------------------------------------------------------------------------- duplicated frames
-def test_duplicated_frames_are_what_they_are(corridor, tmp_path):
+@pytest.mark.parametrize("codec", ["FFV1", "mp4v"])
+def test_duplicated_frames_are_what_they_are(corridor, tmp_path, codec):
     """A constant-rate re-encode of variable-rate footage repeats frames (the image of frame 2
     again at frame 3's time): the repeat is a `duplicate` row with NaN motion, and the next
     pair, which sees the motion since frame 2, gives the rate over both intervals (not twice
@@ -246,8 +273,8 @@ def test_duplicated_frames_are_what_they_are(corridor, tmp_path):
             j -= 1
         images.append(corridor.frames[j])
         source.append(j)
-    video = tmp_path / "dup.mkv"
-    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 30.0, (320, 240))
+    video = tmp_path / ("dup.mkv" if codec == "FFV1" else "dup.mp4")  # lossless, and lossy as re-encodes are
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*codec), 30.0, (320, 240))
     for img in images:
         writer.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
     writer.release()
@@ -276,3 +303,17 @@ def test_duplicated_frames_are_what_they_are(corridor, tmp_path):
     R_est = Rotation.from_quat(last[4:8]).as_matrix()
     R_gt = poses[0][:3, :3].T @ poses[-1][:3, :3]
     assert np.degrees(np.linalg.norm(log_so3(R_est.T @ R_gt))) < 1.0
+    # eval and the run's own accuracy compare the rows after repeats over the same time
+    from flowmotion.evaluate import evaluate_run
+
+    gt_path = tmp_path / "gt.tum"
+    with open(gt_path, "w") as fh:
+        for k, T in enumerate(poses):
+            q = Rotation.from_matrix(T[:3, :3]).as_quat()
+            fh.write(f"{k / 30.0:.6f} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} "
+                     f"{q[3]:.9f}\n")
+    res = evaluate_run(tmp_path / "o", gt=str(gt_path), plots=False)
+    errors = res["ground_truth"]["omega_error_deg_per_frame"]["all"]
+    assert errors["max"] < 5 * errors["median"] + 0.05, errors
+    summary = _run(str(video), camera, tmp_path / "o2", gt=str(gt_path))
+    assert abs(summary["accuracy"]["omega_error_median_deg_per_frame"] - errors["median"]) < 1e-6

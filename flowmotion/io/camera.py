@@ -212,22 +212,33 @@ class Camera:
         to ``(H - 1 - v, u)`` and the camera axes by ``x' = -y, y' = x, z' = z``
         (:func:`quarter_turn_matrix`), so ``fx' = fy, fy' = fx, cx' = H - 1 - cy, cy' = cx``;
         radial coefficients are unchanged and OpenCV's tangential and thin-prism ones become
-        ``p1' = p2, p2' = -p1, s1' = -s3, s2' = -s4, s3' = s1, s4' = s2``. Refused for a
-        skewed K or a tilted sensor model (``tx, ty``), which do not turn into the same form.
+        ``p1' = p2, p2' = -p1, s1' = -s3, s2' = -s4, s3' = s1, s4' = s2``; a half turn is
+        ``cx' = W - 1 - cx, cy' = H - 1 - cy`` with the tangential and thin-prism terms negated
+        (exact with a skew too). Refused: a quarter turn of a skewed K, any turn of a tilted
+        sensor model (``tx, ty``), which do not turn into the same form.
         """
         turns = int(quarter_turns) % 4
         if turns == 0:
             return self
+        if self.model == "pinhole" and self.dist.size == 14 and np.any(self.dist[12:] != 0):
+            raise CameraError(f"{self.source or 'camera'}: a tilted sensor model (tx, ty) cannot be turned")
+        if turns == 2:  # u' = W - 1 - u, v' = H - 1 - v: exact with a skew as well
+            K = self.K.copy()
+            K[0, 2], K[1, 2] = self.width - 1 - self.cx, self.height - 1 - self.cy
+            dist = self.dist.copy()
+            if self.model == "pinhole":
+                dist[2:4] = -dist[2:4]
+                if dist.size >= 12:
+                    dist[8:12] = -dist[8:12]
+            return replace(self, K=K, dist=dist)
         if abs(self.K[0, 1]) > 1e-12:
-            raise CameraError(f"{self.source or 'camera'}: a skewed camera matrix cannot be turned by 90 degrees")
+            raise CameraError(f"{self.source or 'camera'}: a skewed camera matrix cannot be turned by 90 degrees "
+                              f"(only by 180)")
         cam = self
         for _ in range(turns):
             K = np.array([[cam.fy, 0.0, cam.height - 1 - cam.cy], [0.0, cam.fx, cam.cx], [0.0, 0.0, 1.0]])
             dist = cam.dist.copy()
             if cam.model == "pinhole":
-                if dist.size == 14 and np.any(dist[12:] != 0):
-                    raise CameraError(f"{self.source or 'camera'}: a tilted sensor model (tx, ty) cannot be "
-                                      f"turned by 90 degrees")
                 dist[2], dist[3] = cam.dist[3], -cam.dist[2]
                 if dist.size >= 12:
                     dist[8], dist[9], dist[10], dist[11] = -cam.dist[10], -cam.dist[11], cam.dist[8], cam.dist[9]
@@ -299,8 +310,10 @@ def camera_model(name, source: str, default: str = "pinhole") -> str:
         return default
     model = MODEL_ALIASES.get(str(name).strip().lower())
     if model is None:
-        raise CameraError(f"{source}: camera model {name!r} is not supported (pinhole with OpenCV distortion, "
-                          f"or fisheye: {', '.join(sorted(MODEL_ALIASES))})")
+        pinhole = ", ".join(sorted(k for k, v in MODEL_ALIASES.items() if v == "pinhole"))
+        fisheye = ", ".join(sorted(k for k, v in MODEL_ALIASES.items() if v == "fisheye"))
+        raise CameraError(f"{source}: camera model {name!r} is not supported: pinhole with OpenCV distortion "
+                          f"({pinhole}) or fisheye ({fisheye})")
     return model
 
 

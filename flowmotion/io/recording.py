@@ -270,8 +270,9 @@ class RecordingWriter:
         from ..core.lie import log_so3
         from ..core.trajectory import rotation_from_quaternion
 
-        Ra, Rb = rotation_from_quaternion(gt[m.index, 4:8]), rotation_from_quaternion(gt[m.next_index, 4:8])
-        d = Ra.T @ (gt[m.next_index, 1:4] - gt[m.index, 1:4])
+        a = m.first_image_index
+        Ra, Rb = rotation_from_quaternion(gt[a, 4:8]), rotation_from_quaternion(gt[m.next_index, 4:8])
+        d = Ra.T @ (gt[m.next_index, 1:4] - gt[a, 1:4])
         norm = np.linalg.norm(d)
         return log_so3(Ra.T @ Rb) / m.interval, (d / norm if norm > 1e-12 else None)
 

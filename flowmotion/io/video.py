@@ -126,6 +126,18 @@ def _rotation_tag(cap) -> int:
     return int(round(deg / 90.0)) % 4 * 90
 
 
+def _count_frames(path: str, limit: int) -> int:
+    """Frames a video holds (decoded without conversion), counting up to ``limit``."""
+    cap = _open_capture(path)
+    n = 0
+    try:
+        while n < limit and cap.grab():
+            n += 1
+    finally:
+        cap.release()
+    return n
+
+
 def _open_capture(path: str):
     """A capture that hands out frames as stored (OpenCV's automatic rotation off)."""
     import cv2
@@ -187,7 +199,8 @@ def probe_source(path, fps: Optional[float] = None, orientation: str = "sensor")
         n = len(images)
         size = (first.shape[1], first.shape[0])
         return SourceInfo(path, "images", size[0], size[1], fps, n, Path(images[0]).suffix.lstrip("."),
-                          (n / fps) if fps else None, time_source="fps" if fps else "frame rate", stored_size=size)
+                          (n / fps) if fps else None, time_source="fps" if fps else "frame rate", stored_size=size,
+                          orientation=orientation)  # images carry no rotation tag: both are the same
     p = Path(path)
     if not p.exists():
         raise SourceError(f"input not found: {path}")
@@ -201,7 +214,8 @@ def probe_source(path, fps: Optional[float] = None, orientation: str = "sensor")
     cap = _open_capture(path)
     try:
         if not cap.isOpened():
-            raise SourceError(f"OpenCV cannot open {path} as a video (unsupported container or codec)")
+            raise SourceError(f"OpenCV cannot open {path} as a video (unsupported container or codec, or a file "
+                              f"cut before its index: an MP4 whose 'moov' box is missing)")
         vfps = cap.get(cv2.CAP_PROP_FPS) or None
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
         codec = _fourcc(cap.get(cv2.CAP_PROP_FOURCC))
@@ -347,7 +361,11 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
         needed = info.n_frames if end is None or info.n_frames is None else min(end, info.n_frames)
         slack = 0 if info.kind == "images" or needed is None else truncation_tolerance(needed)
         if needed is not None and len(times) < needed - slack:
-            raise TimestampsError(f"{len(times)} timestamps for {needed} frames")
+            # Matroska's count is an estimate (its duration times the nominal rate: too many for a
+            # variable rate): count the frames before calling the file short of timestamps.
+            needed = needed if info.kind == "images" else min(needed, _count_frames(str(path), needed))
+            if len(times) < needed - slack:
+                raise TimestampsError(f"{len(times)} timestamps for {needed} frames")
         info = replace(info, time_source="timestamps")
     elif info.fps is None and fallback_fps:
         info = replace(info, fps=float(fallback_fps), time_source="frame rate",
@@ -458,7 +476,7 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
         # many frames): a stream whose times reach the declared duration is whole.
         container_fps = info.n_frames / info.duration if info.n_frames and info.duration else None
         reached_end = (last_pts is not None and container_fps is not None and i > 1
-                       and last_pts + 1.5 / container_fps >= info.duration)
+                       and last_pts + 2.5 / container_fps >= info.duration)  # a dropped last frame or two
         if need is not None and i < need and not reached_end:
             raise TruncatedInputError(f"{path}: the stream ended at frame {i} of the {declared} its container "
                                       f"declares (cut or corrupt); the pairs before frame {i - 1} are written "
