@@ -29,6 +29,7 @@ and at ``close()`` (an interrupted run keeps every block it wrote); what needs t
 
 from __future__ import annotations
 
+import functools
 from typing import Optional
 
 import numpy as np
@@ -76,6 +77,28 @@ def _ramp(values: np.ndarray, scale: float) -> np.ndarray:
     out[good, 2] = 40
     out[~good, :3] = 128
     return out
+
+
+@functools.lru_cache(maxsize=1)
+def _playing_time_panel_class():
+    """rerun's TimePanel, playing (in a loop, ``loop_mode="all"``) instead of following the
+    newest data, which leaves a viewer that opens a finished recording on its last frame.
+    rerun-sdk 0.46's Python API has no ``play_state`` argument though the viewer reads the
+    component (a blueprint cannot place the time cursor); it is logged beside."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+    import rerun.blueprint.components as components
+
+    class PlayingTimePanel(rrb.TimePanel):
+        def _log_to_stream(self, stream) -> None:
+            super()._log_to_stream(stream)
+            descriptor = rr.ComponentDescriptor("TimePanelBlueprint:play_state",
+                                                archetype="rerun.blueprint.archetypes.TimePanelBlueprint",
+                                                component_type="rerun.blueprint.components.PlayState")
+            batch = components.PlayStateBatch("playing").described(descriptor)
+            stream.log(self.blueprint_path(), [batch])
+
+    return PlayingTimePanel
 
 
 class _Column:
@@ -189,7 +212,7 @@ class RecordingWriter:
             ),
             rrb.BlueprintPanel(state="collapsed"),
             rrb.SelectionPanel(state="collapsed"),
-            rrb.TimePanel(state="expanded", timeline="frame"),
+            _playing_time_panel_class()(state="expanded", timeline="frame", loop_mode="all"),
         )
 
     def _static_setup(self, video_path, codec) -> None:
