@@ -63,7 +63,6 @@ def main() -> None:
             _run(plain["video"], cam, tmp / "o1")
             base, n = _median_deg_s(tmp / "o1", plain["groundtruth"])
             rows.append((scene, "MP4, no tag", base, n, 1.0))
-            base = base[0]
             _run(tagged, cam, tmp / "o2", overwrite=True)
             e, n = _median_deg_s(tmp / "o2", plain["groundtruth"])
             rows.append((scene, "same, 90 deg tag, sensor calibration", e, n, e[0] / base[0]))
