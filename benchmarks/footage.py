@@ -30,6 +30,27 @@ from flowmotion.synth import render_scene, tag_mp4_rotation, write_scene  # noqa
 from test_footage import _omega_errors  # noqa: E402
 
 
+NOTES = """
+Notes (what the table shows, checked by hand on the runs):
+
+- A rotation tag changes nothing in the default (sensor) orientation: the frames are the stored
+  ones, the ω rows are identical, with the sensor's calibration or with the calibration of the
+  displayed frames (turned exactly). `--orientation display` turns the frames (the flow is then
+  measured on other pixels: within 5 %).
+- Dropped frames: with the container's times the median error stays within 12 % of the
+  constant-rate clip's and the RMS with it on the corridor; with times `i / fps` (what flowmotion
+  did before, and what `--fps 30` still does, explicitly) every pair across a gap reports twice
+  its rate (RMS 7.1 against 0.105 deg/s, corridor; 85 against 14 deg/s, fast turn).
+- The fast turn's RMS with dropped frames (13.7 deg/s) comes from one pair: across a gap it turns
+  12 degrees, and the planar interpretation's wrong twin was chosen (frame 5: `planar`, 2
+  solutions, 114 deg/s off). That is the estimator's honesty about `planar` pairs (issue 13), not
+  the timing: the same pair's dt is right.
+- The fisheye clip is more accurate than the pinhole one at the same 110 degree field of view
+  (a pinhole stretches the image's edges); the same fisheye frames read as a pinhole (what a reader
+  that ignored `"model": "fisheye"` did) are 7 and 540 times worse.
+"""
+
+
 def _median_deg_s(out, gt, axes=np.eye(3)) -> tuple[tuple, int]:
     e = np.degrees(_omega_errors(out, gt, axes))
     return (float(np.median(e)), float(np.sqrt(np.mean(e ** 2)))), len(e)
@@ -110,6 +131,7 @@ def main() -> None:
              "| scene | clip | median (deg/s) | RMS (deg/s) | pairs | ratio |", "|---|---|---|---|---|---|"]
     for scene, what, (median, rms), n, ratio in rows:
         lines.append(f"| {scene} | {what} | {median:.3f} | {rms:.3f} | {n} | {ratio:.2f} |")
+    lines.append(NOTES)
     Path(args.out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -35,7 +35,8 @@ EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INPUT, EXIT_OUTPUT, EXIT_TRUNCATED, EXIT
     0, 1, 2, 3, 4, 5, 130, 143
 
 def _flags_take_no_value() -> None:
-    """Help shows no ``<bool>`` beside a flag (``--help``, ``--overwrite``): it takes no value."""
+    """Help shows no ``<bool>`` beside a flag (``--help``, ``--overwrite``): it takes no value;
+    arguments show their metavar alone, in the usage line without typer's braces."""
     from typer.core import TyperOption
 
     shown = TyperOption.display_type_rich
@@ -46,6 +47,21 @@ def _flags_take_no_value() -> None:
         return shown(self, ctx)
 
     TyperOption.display_type_rich = display_type_rich
+
+    from typer.core import TyperArgument
+
+    argument_type = TyperArgument.display_type_rich
+    usage_name = TyperArgument._usage_display_name
+
+    def argument_display_type(self, ctx):  # an argument named by its metavar needs no type beside it
+        return None if self.metavar is not None else argument_type(self, ctx)
+
+    def argument_usage_name(self):  # INPUT, not {INPUT}: the POSIX way for a required argument
+        name = usage_name(self)
+        return name[1:-1] if name.startswith("{") and name.endswith("}") else name.replace("{", "").replace("}", "")
+
+    TyperArgument.display_type_rich = argument_display_type
+    TyperArgument._usage_display_name = argument_usage_name
 
 
 def _one_line_usage_errors() -> None:
@@ -111,6 +127,11 @@ def _parse_size(text: Optional[str], name: str) -> Optional[tuple[int, int]]:
     if not m or int(m.group(1)) < 8 or int(m.group(2)) < 8:
         _fail(EXIT_USAGE, f"{name} must look like WIDTHxHEIGHT (e.g. 640x480), got {text!r}")
     return int(m.group(1)), int(m.group(2))
+
+
+def _one_of(text: str, names) -> str:
+    """An option's help with its choices (shown here, where the text wraps between words)."""
+    return f"{text.rstrip('.')}. One of: {', '.join(names)}."
 
 
 def _choices(name: str, values) -> type:
@@ -194,8 +215,10 @@ def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: boo
                f"({summary['pairs_per_s']:.1f} pairs/s): {counts}")
     acc = summary.get("accuracy")
     if acc:
+        stride = int(summary.get("input", {}).get("stride", 1) or 1)
+        per = "deg/frame" if stride == 1 else f"deg per pair of frames {stride} apart"
         typer.echo(f"against the ground truth: omega error median {acc['omega_error_median_deg_per_frame']:.4f} "
-                   f"deg/frame ({acc['omega_error_median_deg_per_s']:.3f} deg/s) over {acc['pairs_compared']} pairs"
+                   f"{per} ({acc['omega_error_median_deg_per_s']:.3f} deg/s) over {acc['pairs_compared']} pairs"
                    + (f", heading error median {acc['heading_error_median_deg']:.2f} deg"
                       if acc.get("heading_error_median_deg") == acc.get("heading_error_median_deg")
                       and acc.get("heading_error_median_deg") is not None else ""))
@@ -209,7 +232,7 @@ def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: boo
 
 @app.command()
 def run(
-    input: Annotated[Path, typer.Argument(help="Video file, image folder or glob ('frames/*.png').", show_default=False)],
+    input: Annotated[Path, typer.Argument(metavar="INPUT", help="Video file, image folder or glob ('frames/*.png').", show_default=False)],
     camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration: camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info (FILE#NAME: one camera of several; docs/cameras.md).")] = None,
     fx: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Focal length x, pixels (instead of --camera).")] = None,
     fy: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Focal length y, pixels (default: fx).")] = None,
@@ -224,19 +247,19 @@ def run(
     end: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel=INPUT, help="Stop before this frame.")] = None,
     stride: Annotated[int, typer.Option(min=1, metavar="N", rich_help_panel=INPUT, help="Use every n-th frame.")] = 1,
     resize: Annotated[Optional[str], typer.Option(metavar="WxH", rich_help_panel=INPUT, help="Process at this size (intrinsics scaled).")] = None,
-    orientation: Annotated[OrientationChoice, typer.Option(rich_help_panel=INPUT, help="sensor: frames as stored, as calibrated; display: turned as the video's rotation tag says. omega and v are in the processed frames' axes.")] = OrientationChoice.sensor,
-    flow: Annotated[FlowChoice, typer.Option(rich_help_panel=FLOW, help="Optical flow method (docs/flow_methods.md).")] = FlowChoice(DEFAULT_FLOW),
-    fb_check: Annotated[FbCheckChoice, typer.Option(rich_help_panel=FLOW, help="Backward field of the forward-backward check: DIS ultrafast, the flow method itself, or none.")] = FbCheckChoice(FB_CHECK_NAMES[0]),
+    orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", rich_help_panel=INPUT, help=_one_of("sensor: frames as stored, as calibrated; display: turned as the video's rotation tag says. omega and v are in the processed frames' axes.", ORIENTATION_NAMES))] = OrientationChoice.sensor,
+    flow: Annotated[FlowChoice, typer.Option(metavar="METHOD", rich_help_panel=FLOW, help=_one_of("Optical flow method (docs/flow_methods.md).", tuple(FLOW_METHODS)))] = FlowChoice(DEFAULT_FLOW),
+    fb_check: Annotated[FbCheckChoice, typer.Option(metavar="CHECK", rich_help_panel=FLOW, help=_one_of("Backward field of the forward-backward check: DIS ultrafast, the flow method itself, or none.", FB_CHECK_NAMES))] = FbCheckChoice(FB_CHECK_NAMES[0]),
     samples: Annotated[int, typer.Option(min=16, metavar="N", rich_help_panel=FLOW, help="Flow samples per frame pair.")] = 2000,
-    prewarp: Annotated[PrewarpChoice, typer.Option(rich_help_panel=FLOW, help="auto: a second flow pass on the pair derotated by the first's estimate when it turns the image by more than --prewarp-min-px; pilot: one pass, derotated by a pilot estimate; off.")] = PrewarpChoice.auto,
+    prewarp: Annotated[PrewarpChoice, typer.Option(metavar="MODE", rich_help_panel=FLOW, help=_one_of("auto: a second flow pass on the pair derotated by the first's estimate when it turns the image by more than --prewarp-min-px; pilot: one pass, derotated by a pilot estimate; off.", PREWARP_NAMES))] = PrewarpChoice.auto,
     prewarp_min_px: Annotated[float, typer.Option(min=0.0, metavar="PX", rich_help_panel=FLOW, help="Image motion of the rotation above which a pair is derotated.")] = 10.0,
-    estimator: Annotated[EstimatorChoice, typer.Option(rich_help_panel=ESTIMATION, help="flowmotion, or a baseline for comparison.")] = EstimatorChoice.flowmotion,
+    estimator: Annotated[EstimatorChoice, typer.Option(metavar="NAME", rich_help_panel=ESTIMATION, help=_one_of("flowmotion, or a baseline for comparison.", ESTIMATOR_NAMES))] = EstimatorChoice.flowmotion,
     threshold_px: Annotated[float, typer.Option(min=0.05, metavar="PX", rich_help_panel=ESTIMATION, help="RANSAC inlier threshold.")] = 2.0,
     ambiguity_px: Annotated[float, typer.Option(min=0.01, metavar="PX", rich_help_panel=ESTIMATION, help="Status 'ambiguous' when another minimum that fits as well has a rotation moving the image by more than this.")] = 2.0,
     regions: Annotated[str, typer.Option(metavar="CxR|none", rich_help_panel=ESTIMATION, help="Region grid for the planar-flow analysis.")] = "4x4",
     mask: Annotated[Optional[list[Path]], typer.Option(metavar="IMAGE", rich_help_panel=ESTIMATION, help="Region mask (non-zero = inside); repeat for several; replaces the grid.")] = None,
-    speed: Annotated[Optional[float], typer.Option(min=0.0, metavar="M/S", rich_help_panel=ESTIMATION, help="Camera speed, for a metric trajectory.")] = None,
-    plane_distance: Annotated[Optional[float], typer.Option(min=0.0, metavar="M", rich_help_panel=ESTIMATION, help="Distance to the dominant plane (height over ground), for metric scale.")] = None,
+    speed: Annotated[Optional[float], typer.Option(metavar="M/S", rich_help_panel=ESTIMATION, help="Camera speed, for a metric trajectory.")] = None,
+    plane_distance: Annotated[Optional[float], typer.Option(metavar="M", rich_help_panel=ESTIMATION, help="Distance to the dominant plane (height over ground), for metric scale.")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="Output directory (default: INPUT-STEM.flowmotion).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Replace flowmotion's outputs in a non-empty output directory.", metavar="")] = False,
     gt: Annotated[Optional[Path], typer.Option(metavar="TUM", rich_help_panel=OUTPUTS, help="Ground-truth poses (line k = frame k): accuracy at the end, ground truth in the recording.")] = None,
@@ -323,17 +346,17 @@ def run(
 
 @app.command()
 def batch(
-    inputs: Annotated[list[str], typer.Argument(help="Video files, image folders, globs or manifest CSVs (columns input, camera, gt, timestamps, fps, speed, orientation).", show_default=False)],
+    inputs: Annotated[list[str], typer.Argument(metavar="INPUT...", help="Video files, image folders, globs or manifest CSVs (columns input, camera, gt, timestamps, fps, speed, orientation).", show_default=False)],
     out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="One run directory per input, and the batch's summary (JSON and CSV).")],
     camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration for inputs without their own (else camera.json beside the input, else --hfov).")] = None,
     hfov: Annotated[float, typer.Option(metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed for inputs without a camera.")] = 60.0,
     workers: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Workers of the local Dask cluster (default: every core), one thread each.")] = None,
     scheduler: Annotated[Optional[str], typer.Option(metavar="tcp://HOST:PORT", rich_help_panel="Engine", help="A running Dask scheduler instead of a local cluster.")] = None,
     chunk_pairs: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Frame pairs per task (long inputs split into equal chunks); default: about 4 tasks per worker, 10 to 100 pairs each.")] = None,
-    flow: Annotated[FlowChoice, typer.Option(rich_help_panel=FLOW, help="Optical flow method.")] = FlowChoice(DEFAULT_FLOW),
-    prewarp: Annotated[PrewarpChoice, typer.Option(rich_help_panel=FLOW, help="See run --help.")] = PrewarpChoice.auto,
+    flow: Annotated[FlowChoice, typer.Option(metavar="METHOD", rich_help_panel=FLOW, help=_one_of("Optical flow method.", tuple(FLOW_METHODS)))] = FlowChoice(DEFAULT_FLOW),
+    prewarp: Annotated[PrewarpChoice, typer.Option(metavar="MODE", rich_help_panel=FLOW, help=_one_of("See run --help.", PREWARP_NAMES))] = PrewarpChoice.auto,
     regions: Annotated[str, typer.Option(metavar="CxR|none", rich_help_panel=ESTIMATION, help="Region grid.")] = "4x4",
-    orientation: Annotated[OrientationChoice, typer.Option(rich_help_panel=INPUT, help="sensor or display (see run --help); a manifest's orientation column overrides it per input.")] = OrientationChoice.sensor,
+    orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", rich_help_panel=INPUT, help=_one_of("sensor or display (see run --help); a manifest's orientation column overrides it per input.", ORIENTATION_NAMES))] = OrientationChoice.sensor,
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Run again inputs whose run already completed.")] = False,
     no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", rich_help_panel=CONTROL, help="No progress lines (failures are still said).")] = False,
@@ -428,16 +451,16 @@ def batch(
 
 @app.command()
 def synth(
-    scene: Annotated[SceneChoice, typer.Argument(help="The world and camera path (flowmotion.synth).", show_default=False)],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output directory (../shared/data layout).")],
-    frames: Annotated[int, typer.Option(min=2, help="Number of frames.")] = 60,
-    size: Annotated[str, typer.Option(help="WIDTHxHEIGHT.")] = "320x240",
-    fps: Annotated[float, typer.Option(min=1.0, help="Frame rate.")] = 30.0,
-    hfov: Annotated[float, typer.Option(min=10.0, max=170.0, help="Horizontal field of view, degrees.")] = 70.0,
-    lens: Annotated[LensChoice, typer.Option(help="fisheye: Kannala-Brandt k1..k4 (cv2.fisheye); camera.json says which.")] = LensChoice.pinhole,
-    codec: Annotated[CodecChoice, typer.Option(help="ffv1 (.mkv, lossless), vp9 (.mp4, small), mjpg (.avi), mp4v (.mp4, MPEG-4).")] = CodecChoice.ffv1,
-    drop_every: Annotated[int, typer.Option(min=0, help="Drop every n-th frame: a variable frame rate, each frame with its own container time (needs the 'footage' extra, PyAV).")] = 0,
-    rotate: Annotated[int, typer.Option(help="Display rotation tag of the MP4 (0, 90, 180, 270 degrees), as phones store portrait video; the frames stay as rendered.")] = 0,
+    scene: Annotated[SceneChoice, typer.Argument(metavar="SCENE", help=_one_of("The world and camera path (flowmotion.synth).", SCENE_NAMES), show_default=False)],
+    out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", help="Output directory: the video, groundtruth.tum and camera.json.")],
+    frames: Annotated[int, typer.Option(min=2, metavar="N", help="Number of frames.")] = 60,
+    size: Annotated[str, typer.Option(metavar="WxH", help="Frame size.")] = "320x240",
+    fps: Annotated[float, typer.Option(min=1.0, metavar="HZ", help="Frame rate.")] = 30.0,
+    hfov: Annotated[float, typer.Option(min=10.0, max=170.0, metavar="DEG", help="Horizontal field of view.")] = 70.0,
+    lens: Annotated[LensChoice, typer.Option(metavar="LENS", help=_one_of("fisheye: Kannala-Brandt k1..k4 (cv2.fisheye); camera.json says which.", LENS_NAMES))] = LensChoice.pinhole,
+    codec: Annotated[CodecChoice, typer.Option(metavar="CODEC", help=_one_of("ffv1 (.mkv, lossless), vp9 (.mp4, small), mjpg (.avi), mp4v (.mp4, MPEG-4).", CODEC_NAMES))] = CodecChoice.ffv1,
+    drop_every: Annotated[int, typer.Option(min=0, metavar="N", help="Drop every n-th frame: a variable frame rate, each frame with its own container time (needs the 'footage' extra, PyAV).")] = 0,
+    rotate: Annotated[int, typer.Option(metavar="DEG", help="Display rotation tag of the MP4 (0, 90, 180, 270 degrees), as phones store portrait video; the frames stay as rendered.")] = 0,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Write into a non-empty directory.", metavar="")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Say nothing on success.")] = False,
 ) -> None:
@@ -481,11 +504,11 @@ def synth(
 
 @app.command()
 def info(
-    input: Annotated[Path, typer.Argument(help="Video file, image folder or glob.")],
-    fps: Annotated[Optional[float], typer.Option(help="Frame rate for image sequences.")] = None,
+    input: Annotated[Path, typer.Argument(metavar="INPUT", help="Video file, image folder or glob.", show_default=False)],
+    fps: Annotated[Optional[float], typer.Option(metavar="HZ", help="Frame rate for image sequences.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.", metavar="")] = False,
 ) -> None:
-    """What flowmotion sees in a video: size, frame rate, frames, codec."""
+    """What flowmotion sees in a video or image sequence: size, frame rate, frames, codec, rotation tag, time source."""
     from flowmotion.errors import FlowmotionError
     from flowmotion.io.video import probe_source
 
@@ -507,9 +530,9 @@ CAMERA_FORMATS = ("json", "opencv", "kalibr", "colmap", "ros")
 
 @app.command("camera")
 def camera_(
-    path: Annotated[str, typer.Argument(help="Calibration file (FILE#NAME for one camera of several): camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info.")],
-    to: Annotated[str, typer.Option("--to", help="Format written: " + ", ".join(CAMERA_FORMATS) + ".")] = "json",
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Write to this file (refused if it exists) instead of stdout.")] = None,
+    path: Annotated[str, typer.Argument(metavar="FILE", show_default=False, help="Calibration file (FILE#NAME for one camera of several): camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info.")],
+    to: Annotated[str, typer.Option("--to", metavar="FORMAT", help="Format written: " + ", ".join(CAMERA_FORMATS) + ".")] = "json",
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="FILE", help="Write to this file (refused if it exists) instead of stdout.")] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Tracebacks on errors.", metavar="")] = False,
 ) -> None:
     """Read a calibration as flowmotion reads it and write it in any supported format
@@ -545,16 +568,16 @@ def camera_(
 
 @app.command("eval")
 def eval_(
-    run_dir: Annotated[Path, typer.Argument(help="A flowmotion run directory (with motion.csv).")],
-    gt: Annotated[Optional[Path], typer.Option(help="Ground-truth trajectory.")] = None,
-    gt_format: Annotated[GtFormatChoice, typer.Option(help="Format of --gt.")] = GtFormatChoice.tum,
-    gyro: Annotated[Optional[Path], typer.Option(help="Gyroscope CSV: t, wx, wy, wz (s, rad/s).")] = None,
-    gyro_axes: Annotated[str, typer.Option(help="'auto' or camera-from-gyro axes like 'x,-y,z'.")] = "auto",
-    gyro_offset: Annotated[str, typer.Option(help="'auto' or seconds (gyro time = camera time - offset).")] = "auto",
-    match: Annotated[MatchChoice, typer.Option(help="Pair rows with ground truth by frame index or timestamp (auto: timestamps when the time ranges overlap).")] = MatchChoice.auto,
-    tolerance: Annotated[float, typer.Option(min=0.0, help="Timestamp matching tolerance, s.")] = 0.02,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", metavar="")] = False,
+    run_dir: Annotated[Path, typer.Argument(metavar="RUN_DIR", help="A flowmotion run directory (with motion.csv).", show_default=False)],
+    gt: Annotated[Optional[Path], typer.Option(metavar="FILE", help="Ground-truth trajectory.")] = None,
+    gt_format: Annotated[GtFormatChoice, typer.Option(metavar="FORMAT", help=_one_of("Format of --gt.", GT_FORMAT_NAMES))] = GtFormatChoice.tum,
+    gyro: Annotated[Optional[Path], typer.Option(metavar="CSV", help="Gyroscope CSV: t, wx, wy, wz (s, rad/s).")] = None,
+    gyro_axes: Annotated[str, typer.Option(metavar="AXES", help="'auto' or camera-from-gyro axes like 'x,-y,z'.")] = "auto",
+    gyro_offset: Annotated[str, typer.Option(metavar="S", help="'auto' or seconds (gyro time = camera time - offset).")] = "auto",
+    match: Annotated[MatchChoice, typer.Option(metavar="BY", help=_one_of("Pair rows with ground truth by frame index or timestamp (auto: timestamps when the time ranges overlap).", MATCH_NAMES))] = MatchChoice.auto,
+    tolerance: Annotated[float, typer.Option(min=0.0, metavar="S", help="Timestamp matching tolerance.")] = 0.02,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Write the files, print nothing.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", metavar="", help="Tracebacks on errors.")] = False,
 ) -> None:
     """Compare a run with ground truth and/or a gyroscope: eval.json, eval.md and plots in RUN_DIR."""
     from flowmotion.errors import FlowmotionError

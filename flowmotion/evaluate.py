@@ -243,7 +243,10 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         est_frames = np.concatenate([frames[:1], frames + 1])[: len(est)]
         idx, _ = _match(gt_traj.times, len(gt_traj), est_frames, est[:, 0], result["ground_truth"]["match"], tolerance)
         ok = idx >= 0
-        if ok.sum() >= 3:
+        moves = ok.sum() >= 3 and float(np.ptp(gt_traj.t[idx[ok]], axis=0).max()) > 1e-9
+        if ok.sum() >= 3 and not moves:
+            result["ate_sim3"] = {"n": int(ok.sum()), "note": "no translation in the ground truth: nothing to align"}
+        if ok.sum() >= 3 and moves:
             R_est = rotation_from_quaternion(est[ok, 4:8])
             rpe = relative_pose_error(R_est, est[ok, 1:4], gt_traj.R[idx[ok]], gt_traj.t[idx[ok]])
             ate = absolute_trajectory_error(est[ok, 1:4], gt_traj.t[idx[ok]], with_scale=True)
@@ -299,13 +302,14 @@ def statistics_rows(res: dict) -> list[tuple[str, str, dict]]:
         for key, label, unit in (("omega_error_deg_per_frame", "ω error", "°/frame"),
                                  ("omega_error_deg_per_s", "ω error", "°/s"),
                                  ("direction_error_deg", "heading error", "°")):
-            if key in r:
+            if key in r and r[key]["all"]["n"]:
                 rows.append((label + against, unit, r[key]["all"]))
-    if "ate_sim3" in res and "sse" in res["ate_sim3"]:
+    if "ate_sim3" in res and "sse" in res["ate_sim3"] and "scale" in res["ate_sim3"]:
         rows.append(("APE after Sim(3)", "gt units", res["ate_sim3"]))
     if "rpe" in res:
-        rows.append(("RPE rotation (1 frame)", "°", res["rpe"]["rotation_deg"]))
-        rows.append(("RPE direction (1 frame)", "°", res["rpe"]["direction_deg"]))
+        rows.append(("RPE rotation (1 pair)", "°", res["rpe"]["rotation_deg"]))
+        if res["rpe"]["direction_deg"]["n"]:
+            rows.append(("RPE direction (1 pair)", "°", res["rpe"]["direction_deg"]))
     return rows
 
 
@@ -350,7 +354,9 @@ def _markdown(res: dict) -> str:
             lines.append(f"Gyroscope axes `{r['axes']}`, offset {r['offset_s']:.4f} s"
                          + (f" (estimated: correlation {r['estimated']['correlation']:.3f})" if "estimated" in r else "") + ".")
         lines.append("")
-    if "ate_sim3" in res:
+    if "ate_sim3" in res and "note" in res["ate_sim3"]:
+        lines += ["## Trajectory", "", f"APE: n/a ({res['ate_sim3']['note']}).", ""]
+    elif "ate_sim3" in res:
         lines += ["## Trajectory", "",
                   f"APE after Sim(3) alignment of the estimate to the ground truth (Umeyama; a monocular run "
                   f"has no scale): scale {res['ate_sim3']['scale']:.4f}; RPE over one frame: the rotation and the "

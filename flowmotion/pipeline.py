@@ -48,6 +48,7 @@ __all__ = ["RunOptions", "RunResult", "OutputExistsError", "OWN_OUTPUTS", "valid
            "ground_truth_rates", "rotation_prewarp", "ESTIMATORS"]
 
 JPEG_QUALITY = 80
+GT_TIME_TOLERANCE_S = 0.02  # --gt line k against frame k's time
 MAX_RECORDED_IMAGES = 300  # inputs with more frames log every n-th image (unless image_every is given)
 
 
@@ -224,6 +225,8 @@ def validate_options(opts: "RunOptions") -> None:
         raise OptionsError(f"orientation must be one of {', '.join(ORIENTATIONS)}, got {opts.orientation!r}")
     if not isinstance(opts.regions, str):
         raise OptionsError(f"regions must be 'COLSxROWS' or 'none', got {opts.regions!r}")
+    if opts.regions != "none" and not opts.masks:
+        grid_regions(opts.regions, 64, 64)  # the spelling and the range, before anything is read
     positive("max_samples", opts.max_samples, 10_000_000, allow_none=False, integer=True)
     if opts.max_samples < 16:
         raise OptionsError(f"max_samples must be at least 16, got {opts.max_samples}")
@@ -325,6 +328,12 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
         n_frames = max(0, (stop - opts.start + opts.stride - 1) // opts.stride)
     every = opts.image_every or max(1, (n_frames or 0) // MAX_RECORDED_IMAGES)
     video_asset = opts.recording and info.kind == "video" and _video_asset_codec(info, opts)
+    if opts.recording and opts.recording_video and not video_asset:
+        warn("--recording-video: the input is not an H.264, VP9 or AV1 MP4 read whole at its own size and "
+             "orientation; the recording holds JPEG frames")
+    elif video_asset:
+        warn("--recording-video: the recording references the input video; Rerun's native viewer decodes "
+             "H.264 and VP9 only with FFmpeg installed")
     settings = MeasureSettings(camera=camera, flow=opts.flow, fb_check=opts.fb_check, estimator=opts.estimator,
                                regions=tuple(regions), max_samples=opts.max_samples, threshold_px=opts.threshold_px,
                                flow_precision_px=opts.flow_precision_px, fb_threshold_px=opts.fb_threshold_px,
@@ -511,12 +520,14 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         if first:  # a single frame: no pair
             yield first.pop()
 
-    return write_run(plan, input_path, out_dir, opts, stream, jobs=jobs, notices=notices, progress=progress)
+    return write_run(plan, input_path, out_dir, opts, stream, jobs=jobs, notices=notices, progress=progress,
+                     notice=notice)
 
 
 def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Callable[[dict], Iterator],
               jobs: int = 1, notices: Optional[list] = None,
-              progress: Optional[Callable[[int, Optional[int]], None]] = None) -> RunResult:
+              progress: Optional[Callable[[int, Optional[int]], None]] = None,
+              notice: Optional[Callable[[str], None]] = None) -> RunResult:
     """Track and write a planned run: the sequential half of :func:`run`, shared with
     :mod:`flowmotion.batch`.
 
@@ -575,9 +586,24 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
     intervals: list = []
     accuracy_rows: list = []  # (first image's frame, next frame, interval s, dt s, omega, v), against --gt
 
+    def check_ground_truth_times(m) -> None:
+        """--gt pairs line k with frame k; say so when the file's own times disagree."""
+        gt = plan.ground_truth
+        if gt is None or m.index >= len(gt):
+            return
+        if gt[0, 0] - GT_TIME_TOLERANCE_S <= m.t <= gt[-1, 0] + GT_TIME_TOLERANCE_S \
+                and abs(gt[m.index, 0] - m.t) > GT_TIME_TOLERANCE_S:
+            msg = (f"--gt: line {m.index} of the ground truth is at {gt[m.index, 0]:.3f} s but frame {m.index} at "
+                   f"{m.t:.3f} s; the run pairs line k with frame k (flowmotion eval matches by timestamp)")
+            notices.append(msg)
+            if notice:
+                notice(msg)
+
     def write(pairs) -> None:
         nonlocal written
         for pair in pairs:
+            if written == 0:
+                check_ground_truth_times(pair.measurement)
             for name, sink in sinks:
                 t1 = time.perf_counter()
                 sink.write(pair)

@@ -147,6 +147,7 @@ def test_choices_are_the_library_registries_and_help_fits_100_columns():
     """The CLI spells out the choices (so --help imports no numerics); they must be the
     library's. Every command's help fits 100 columns without cutting text, flags show no type."""
     import os
+    import re
     import subprocess
     import sys
 
@@ -167,6 +168,9 @@ def test_choices_are_the_library_registries_and_help_fits_100_columns():
         assert max(len(line) for line in lines) <= 100, command
         assert not any("…" in line for line in lines), command
         assert "<bool>" not in text, command
+        # no type names as metavars (<int range>, <str>), no braces, every choice whole in the help
+        assert not re.search(r"<[a-z\[\]]+( range)?>|\{\w+\}", text), (command, text)
+        assert "|" not in text.replace("CxR|none", ""), command
 
 
 def test_bad_choice_is_refused_before_any_work(tmp_path):

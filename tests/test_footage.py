@@ -11,6 +11,7 @@ import pytest
 
 from flowmotion.io.camera import Camera, load_camera, quarter_turn_matrix
 from flowmotion.io.video import open_source, probe_source, snap_to_frame_grid
+from flowmotion.io.writers import read_tum
 from flowmotion.pipeline import RunOptions, ground_truth_rates, run
 from flowmotion.synth import render_scene, tag_mp4_rotation, write_scene
 
@@ -31,10 +32,13 @@ def _omega_errors(out_dir, gt_path, axes=np.eye(3)) -> np.ndarray:
     camera axes to those of the processed frames."""
     rows = _rows(out_dir)
     frames = [int(r["frame"]) for r in rows] + [int(rows[-1]["frame"]) + 1]
-    times = [float(r["t"]) for r in rows] + [float(rows[-1]["t"]) + float(rows[-1]["dt"])]
+    # the ground truth's own times (the truth), not the run's: a run with wrong frame times must
+    # not be judged against ground truth rates divided by the same wrong intervals
+    gt_times = read_tum(gt_path)[:, 0]
+    times = [float(gt_times[f]) if f < len(gt_times) else float("nan") for f in frames]
     gt = ground_truth_rates(gt_path, frames, times)
     err = []
-    for r, w in zip(rows, _omega(rows)):
+    for r, w in zip(rows, _omega(rows)):  # omega_gt over the true interval; omega as the run says
         if np.all(np.isfinite(w)) and int(r["frame"]) in gt:
             err.append(np.linalg.norm(w - axes @ gt[int(r["frame"])][0]))
     return np.array(err)
@@ -107,9 +111,10 @@ def test_rotation_tagged_clip_gives_the_untagged_clip_motion(corridor, tmp_path)
     # the ground truth (of the stored camera) is turned to the processed axes: by the run, by eval
     from flowmotion.evaluate import evaluate_run
 
-    assert abs(summary_d["accuracy"]["omega_error_median_deg_per_s"] - np.degrees(np.median(e_display))) < 1e-6
+    expected = np.degrees(np.median(e_display))  # (groundtruth.tum's times are rounded to 1 us)
+    assert abs(summary_d["accuracy"]["omega_error_median_deg_per_s"] - expected) < 1e-3 * expected
     res = evaluate_run(tmp_path / "o_display", gt=plain["groundtruth"], plots=False)
-    assert abs(res["ground_truth"]["omega_error_deg_per_s"]["all"]["median"] - np.degrees(np.median(e_display))) < 1e-6
+    assert abs(res["ground_truth"]["omega_error_deg_per_s"]["all"]["median"] - expected) < 1e-3 * expected
     assert res["ground_truth_turned"] == M.tolist()
 
 

@@ -62,9 +62,8 @@ def test_blueprint_opens_on_the_frame_timeline_with_every_view(sample_run):
     bp = _entities(sample_run / "recording.rrd", blueprints[0])
     assert _column(bp["/time_panel"], "TimePanelBlueprint:state")[0][1] == 3  # expanded
     assert _column(bp["/time_panel"], "TimePanelBlueprint:timeline")[0][1] == "frame"
-    # playing in a loop from frame 0, not following the newest data (which opens on the last frame)
+    # looping over the run from frame 0, not stopping on the last frame
     assert _column(bp["/time_panel"], "TimePanelBlueprint:loop_mode")[0][1] == 3
-    assert _column(bp["/time_panel"], "TimePanelBlueprint:play_state")[0][1] == 2
     views = {}
     for path, batches in bp.items():
         kind = _column(batches, "ViewBlueprint:class_identifier")

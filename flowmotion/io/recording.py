@@ -29,7 +29,6 @@ and at ``close()`` (an interrupted run keeps every block it wrote); what needs t
 
 from __future__ import annotations
 
-import functools
 from typing import Optional
 
 import numpy as np
@@ -77,28 +76,6 @@ def _ramp(values: np.ndarray, scale: float) -> np.ndarray:
     out[good, 2] = 40
     out[~good, :3] = 128
     return out
-
-
-@functools.lru_cache(maxsize=1)
-def _playing_time_panel_class():
-    """rerun's TimePanel, playing (in a loop, ``loop_mode="all"``) instead of following the
-    newest data, which leaves a viewer that opens a finished recording on its last frame.
-    rerun-sdk 0.46's Python API has no ``play_state`` argument though the viewer reads the
-    component (a blueprint cannot place the time cursor); it is logged beside."""
-    import rerun as rr
-    import rerun.blueprint as rrb
-    import rerun.blueprint.components as components
-
-    class PlayingTimePanel(rrb.TimePanel):
-        def _log_to_stream(self, stream) -> None:
-            super()._log_to_stream(stream)
-            descriptor = rr.ComponentDescriptor("TimePanelBlueprint:play_state",
-                                                archetype="rerun.blueprint.archetypes.TimePanelBlueprint",
-                                                component_type="rerun.blueprint.components.PlayState")
-            batch = components.PlayStateBatch("playing").described(descriptor)
-            stream.log(self.blueprint_path(), [batch])
-
-    return PlayingTimePanel
 
 
 class _Column:
@@ -203,7 +180,7 @@ class RecordingWriter:
                     rrb.Spatial3DView(origin="/world", name="trajectory: estimate (yellow)"
                                       + (", ground truth aligned as eval (green)" if has_gt else ""),
                                       contents=["+ $origin/**", "- /world/camera/image/flow",
-                                                "- /world/camera/image/regions"],
+                                                "- /world/camera/image/regions", "- /world/camera/image/region_labels"],
                                       eye_controls=rrb.EyeControls3D(tracking_entity="/world/camera")),
                     rrb.Tabs(*series, rrb.Tabs(*invariants, name="region invariants"), active_tab=0),
                     row_shares=[1, 1],
@@ -212,7 +189,7 @@ class RecordingWriter:
             ),
             rrb.BlueprintPanel(state="collapsed"),
             rrb.SelectionPanel(state="collapsed"),
-            _playing_time_panel_class()(state="expanded", timeline="frame", loop_mode="all"),
+            rrb.TimePanel(state="expanded", timeline="frame", loop_mode="all"),
         )
 
     def _static_setup(self, video_path, codec) -> None:
@@ -373,8 +350,13 @@ class RecordingWriter:
         residual = np.where(reg.status == "ok", reg.residual_px, np.nan)
         labels = [f"#{r.id} {reg.residual_px[i]:.2f}px" if reg.status[i] == "ok" else f"#{r.id} {reg.status[i]}"
                   for i, r in enumerate(reg.regions)]
+        colors = _ramp(residual, REGION_RESIDUAL_SCALE_PX)
         self._col("/world/camera/image/regions").add(k, t, centers=mins + sizes / 2, half_sizes=sizes / 2,
-                                                     colors=_ramp(residual, REGION_RESIDUAL_SCALE_PX), labels=labels)
+                                                     colors=colors, labels=labels)
+        # The labels on points at the boxes' centres: the viewer draws a box's own label under
+        # the box, where it reads as the next row's.
+        self._col("/world/camera/image/region_labels").add(k, t, positions=mins + sizes / 2, colors=colors,
+                                                           labels=labels)
         for i, r in enumerate(reg.regions):
             for j, (key, _, _) in enumerate(INVARIANT_NAMES):
                 if np.isfinite(reg.invariants[i, j]):
@@ -418,7 +400,13 @@ class RecordingWriter:
                 columns = rr.Boxes2D.columns(centers=_cat(rows, "centers", 2), half_sizes=_cat(rows, "half_sizes", 2),
                                              colors=_cat(rows, "colors", 4, np.uint8),
                                              labels=[lab for r in rows for lab in r["labels"]],
-                                             show_labels=[True] * sum(lengths)).partition(lengths)
+                                             show_labels=[False] * sum(lengths)).partition(lengths)
+            elif entity == "/world/camera/image/region_labels":
+                lengths = [len(r["positions"]) for r in rows]
+                columns = rr.Points2D.columns(positions=_cat(rows, "positions", 2), colors=_cat(rows, "colors", 4, np.uint8),
+                                              labels=[lab for r in rows for lab in r["labels"]],
+                                              radii=[0.5] * sum(lengths),
+                                              show_labels=[True] * sum(lengths)).partition(lengths)
             elif entity == "/log":
                 columns = rr.TextLog.columns(text=[r["text"] for r in rows], level=[r["level"] for r in rows])
             else:  # pragma: no cover - every entity above
@@ -473,6 +461,18 @@ class RecordingWriter:
             # No translation to align (pure rotation): the first poses coincide.
             R0 = g_R[0]
             s, R, t0 = 1.0, R0, g_pos[0]
+        elif _collinear(e_pos[good]):
+            # Positions on a line leave the turn about it free (Umeyama then may pick a half turn):
+            # the rotation from the cameras' orientations, scale and shift from the positions.
+            e_R = np.array([p[2] for p in self._poses])[inside]
+            M = np.einsum("nij,nkj->ik", g_R[good], e_R[good])  # sum of R_gt R_est^T
+            U, _, Vt = np.linalg.svd(M)
+            R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+            xc = e_pos[good] - e_pos[good].mean(axis=0)
+            yc = g_pos[good] - g_pos[good].mean(axis=0)
+            s = float(np.sum((xc @ R.T) * yc) / max(np.sum(xc * xc), 1e-300))
+            s = s if np.isfinite(s) and s > 0 else 1.0
+            t0 = g_pos[good].mean(axis=0) - s * R @ e_pos[good].mean(axis=0)
         # The ground truth in the estimate's world: x_est = R^T (x_gt - t) / s
         gt_in_est = ((g_pos - t0) @ R) / s
         gt_R_in_est = np.einsum("ji,njk->nik", R, g_R)
@@ -495,6 +495,14 @@ class RecordingWriter:
         finally:
             self.rec.flush()
             self.rec.disconnect()
+
+
+def _collinear(points: np.ndarray) -> bool:
+    """Whether points (N, 3) lie on a line to 1 % of their extent."""
+    if len(points) < 3:
+        return True
+    sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    return bool(sv[0] == 0 or sv[1] <= 0.01 * sv[0])
 
 
 def _cat(rows, key, width, dtype=float):
