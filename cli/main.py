@@ -103,16 +103,27 @@ def _fail(code: int, message: str, verbose: bool = False) -> None:
     raise typer.Exit(code=code)
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
 def _exit_for(exc: BaseException, verbose: bool, out_dir=None) -> None:
     """The one-line message and exit code of an error (flowmotion.errors types by their
     ``exit_code``; anything else is a bug, exit 1)."""
     from flowmotion.errors import FlowmotionError, Interrupted, Terminated
 
     where = f" (outputs so far in {out_dir})" if out_dir is not None else ""
+    so_far = ""
+    if out_dir is not None:
+        try:
+            pairs = int(json.loads((Path(out_dir) / "summary.json").read_text()).get("frames_processed", 0))
+            so_far = f"; {_count(pairs, 'frame pair')} written to {out_dir}"
+        except (OSError, ValueError, TypeError):
+            so_far = f"; outputs so far are in {out_dir}"
     if isinstance(exc, Terminated):
-        _fail(EXIT_TERMINATED, f"terminated (SIGTERM){'; outputs so far are in ' + str(out_dir) if out_dir else ''}")
+        _fail(EXIT_TERMINATED, f"terminated (SIGTERM){so_far}")
     if isinstance(exc, (Interrupted, KeyboardInterrupt)):
-        _fail(EXIT_INTERRUPTED, f"interrupted{'; outputs so far are in ' + str(out_dir) if out_dir else ''}")
+        _fail(EXIT_INTERRUPTED, f"interrupted{so_far}")
     if isinstance(exc, FlowmotionError):
         _fail(exc.exit_code, str(exc), verbose)
     if isinstance(exc, MemoryError):
@@ -163,7 +174,7 @@ PrewarpChoice = _choices("PrewarpChoice", PREWARP_NAMES)
 OrientationChoice = _choices("OrientationChoice", ORIENTATION_NAMES)
 
 INPUT, CAMERA, FLOW, ESTIMATION, OUTPUTS, CONTROL = "Input", "Camera", "Flow", "Estimation", "Outputs", "Run control"
-PROGRESS_EVERY_S = 5.0  # a progress line this often when stderr is not a terminal
+PROGRESS_EVERY_S = 5.0  # a progress line this often (and at the first pair) when stderr is not a terminal
 
 
 def _progress_reporter(quiet: bool):
@@ -188,16 +199,22 @@ def _progress_reporter(quiet: bool):
             elapsed = _time.perf_counter() - t_begin
             bar.update(task, completed=done, total=total, rate=done / elapsed if elapsed > 0 else 0.0)
         return bar, on_terminal
-    last = [t_begin]
+    last = [None]
+    first = [0.0, 0]
 
     def in_log(done, total):
         now = _time.perf_counter()
-        if now - last[0] < PROGRESS_EVERY_S or not done:
+        if not done or (last[0] is not None and now - last[0] < PROGRESS_EVERY_S):
+            return  # the first pair at once (the run has started), then every PROGRESS_EVERY_S
+        of = f"/{total}" if total else ""
+        if last[0] is None:
+            first[:] = [now, done]
+            last[0] = now
+            _err(f"{done}{of} frame pairs")
             return
         last[0] = now
-        rate = done / max(now - t_begin, 1e-9)
+        rate = (done - first[1]) / max(now - first[0], 1e-9)  # since the first pair: start-up excluded
         left = f", about {(total - done) / rate:.0f} s left" if total and rate > 0 and total >= done else ""
-        of = f"/{total}" if total else ""
         _err(f"{done}{of} frame pairs, {rate:.1f} pairs/s{left}")
     return contextlib.nullcontext(), in_log
 
@@ -211,14 +228,14 @@ def _shell_quote(value) -> str:
 def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: bool) -> None:
     """What the run did, how right it is when the ground truth was given, what to run next."""
     counts = ", ".join(f"{k} {v}" for k, v in sorted(summary["counts"].items(), key=lambda kv: -kv[1]))
-    typer.echo(f"{summary['frames_processed']} frame pairs in {summary['wall_s']:.1f} s "
+    typer.echo(f"{_count(summary['frames_processed'], 'frame pair')} in {summary['wall_s']:.1f} s "
                f"({summary['pairs_per_s']:.1f} pairs/s): {counts}")
     acc = summary.get("accuracy")
     if acc:
         stride = int(summary.get("input", {}).get("stride", 1) or 1)
         per = "deg/frame" if stride == 1 else f"deg per pair of frames {stride} apart"
         typer.echo(f"against the ground truth: omega error median {acc['omega_error_median_deg_per_frame']:.4f} "
-                   f"{per} ({acc['omega_error_median_deg_per_s']:.3f} deg/s) over {acc['pairs_compared']} pairs"
+                   f"{per} ({acc['omega_error_median_deg_per_s']:.3f} deg/s) over {_count(acc['pairs_compared'], 'pair')}"
                    + (f", heading error median {acc['heading_error_median_deg']:.2f} deg"
                       if acc.get("heading_error_median_deg") == acc.get("heading_error_median_deg")
                       and acc.get("heading_error_median_deg") is not None else ""))
@@ -500,6 +517,8 @@ def synth(
         _fail(EXIT_FAILURE, str(exc))
     if not quiet:
         typer.echo(f"{scene}: {frames} frames {w}x{h} -> {paths['video']}")
+        typer.echo(f"next:\n  flowmotion run {_shell_quote(paths['video'])} --camera {_shell_quote(paths['camera'])} "
+                   f"--gt {_shell_quote(paths['groundtruth'])}")
 
 
 @app.command()
@@ -596,6 +615,10 @@ def eval_(
         _exit_for(exc, verbose)
     if not quiet:
         from flowmotion.evaluate import statistics_table
+
+        if res.get("run_status") not in (None, "completed"):
+            _err(f"warning: the run's summary.json says {res['run_status']!r}: {res['pairs']} pairs evaluated, "
+                 f"not the whole input")
 
         typer.echo(statistics_table(res))
         typer.echo(f"-> {run_dir / 'eval.md'}, eval.json, eval_omega.png, eval_errors.png, eval_trajectory.png")

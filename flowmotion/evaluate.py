@@ -162,6 +162,10 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
     frames, t, dt, omega, v, status = (motion[k] for k in ("frame", "t", "dt", "omega", "v", "status"))
     n = len(frames)
     result = {"run": str(run_dir), "pairs": n, "counts": {s: int((status == s).sum()) for s in sorted(set(status))}}
+    try:  # how the run ended (an interrupted or killed run covers part of the input)
+        result["run_status"] = json.loads((run_dir / "summary.json").read_text()).get("status")
+    except (OSError, ValueError, AttributeError):
+        result["run_status"] = None
     no_answer = ~np.all(np.isfinite(omega), axis=1)
     result["no_omega_share"] = float(no_answer.mean())
     references = {}
@@ -331,7 +335,9 @@ def statistics_table(res: dict, markdown: bool = False) -> str:
 def _markdown(res: dict) -> str:
     lines = [f"# Evaluation of {res['run']}", "", f"{res['pairs']} frame pairs; statuses: "
              + ", ".join(f"{k} {v}" for k, v in res["counts"].items())
-             + f"; without ω: {100 * res['no_omega_share']:.1f} %.", "",
+             + f"; without ω: {100 * res['no_omega_share']:.1f} %."
+             + (f" **The run did not complete** (summary.json: `{res['run_status']}`): these pairs are part of "
+                f"the input." if res.get("run_status") not in (None, "completed") else ""), "",
              "## Statistics", "", statistics_table(res, markdown=True), ""]
     for ref in ("ground_truth", "gyroscope"):
         if ref not in res or "omega_error_deg_per_frame" not in res[ref]:

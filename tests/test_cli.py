@@ -191,8 +191,8 @@ def test_progress_in_a_log_and_the_end_of_run_summary(tmp_path, monkeypatch):
     res = invoke("run", tmp_path / "sc" / "corridor.mkv", "--camera", tmp_path / "sc" / "camera.json",
                  "--gt", tmp_path / "sc" / "groundtruth.tum", "--out", tmp_path / "out", "--samples", 500)
     assert res.exit_code == 0, res.stderr
-    progress = [line for line in res.stderr.splitlines() if "frame pairs," in line]
-    assert progress and progress[-1].startswith("flowmotion: 7/7 frame pairs")
+    progress = [line for line in res.stderr.splitlines() if " frame pairs" in line]
+    assert progress and progress[0].startswith("flowmotion: 1/7 frame pairs") and progress[-1].startswith("flowmotion: 7/7")
     out = res.stdout
     assert "7 frame pairs in " in out and " s (" in out and "pairs/s): ok" in out
     assert "against the ground truth: omega error median" in out and "heading error median" in out
