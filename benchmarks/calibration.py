@@ -1,0 +1,138 @@
+"""Are `ok` and sigma honest? Per sequence: how often omega's 95 % ellipsoid holds the truth,
+the normalized squared error, `ok` pairs far off, and the omega error by status.
+
+    python benchmarks/calibration.py [--shared ../shared/data] [--frames 60]
+
+Every sequence in ../shared/data and every `flowmotion synth` scene, default settings, through
+the library API (measure, then track: the chosen estimate with its full covariance). Writes
+docs/calibration.md. What issue 13 asks of these numbers (per sequence): 85-99 % of `ok`
+pairs inside their 95 % ellipsoid, median normalized squared error 1.5-5 (chi-squared with 3
+degrees of freedom: median 2.37), no `ok` pair above 5x the median omega error.
+
+The normalized squared error of a pair is ``e^T S^-1 e`` with ``e = omega - omega_gt``
+(rad/s, camera axes) and ``S`` the omega block of the estimate's covariance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from flowmotion.io.camera import load_camera  # noqa: E402
+from flowmotion.io.video import read_timestamps  # noqa: E402
+from flowmotion.io.writers import read_tum  # noqa: E402
+from flowmotion.pipeline import RunOptions, measure_video, plan_run  # noqa: E402
+from flowmotion.track import Tracker  # noqa: E402
+from sequences import collect_jobs  # noqa: E402
+
+CHI2_95_3DOF = 7.814727903251178
+CHI2_MEDIAN_3DOF = 2.365973884375338
+
+
+def pairs_of(video, camera, times, opts):
+    """(measurement, chosen estimate) of every pair, as flowmotion run tracks them."""
+    plan = plan_run(video, camera, opts)
+    tracker = Tracker(plan.camera.focal_px, plan.scale)
+    for m in measure_video(video, camera, opts):
+        yield from ((p.measurement, p.motion) for p in tracker.push(m))
+    yield from ((p.measurement, p.motion) for p in tracker.finish())
+
+
+def sequence_row(name, video, camera_path, gt_path, times, opts) -> dict:
+    from flowmotion.core.lie import log_so3
+    from flowmotion.core.trajectory import rotation_from_quaternion
+
+    camera = load_camera(camera_path)
+    gt = read_tum(gt_path)
+    if times is not None:
+        opts = RunOptions(**{**opts.__dict__, "timestamps": times})
+    nees, err, status = [], [], []
+    t0 = time.perf_counter()
+    n_pairs = 0
+    for m, est in pairs_of(video, camera, times, opts):
+        n_pairs += 1
+        a, b = m.first_image_index, m.next_index
+        if b >= len(gt):
+            continue
+        Ra, Rb = rotation_from_quaternion(gt[a, 4:8]), rotation_from_quaternion(gt[b, 4:8])
+        truth = log_so3(Ra.T @ Rb) / m.interval
+        status.append(str(est.status))
+        if not est.ok:
+            err.append(np.nan)
+            nees.append(np.nan)
+            continue
+        e = est.omega - truth
+        err.append(float(np.degrees(np.linalg.norm(e)) * m.dt))
+        S = est.covariance[:3, :3] if est.covariance is not None else None
+        if S is None or not np.all(np.isfinite(S)):
+            nees.append(np.nan)
+            continue
+        try:
+            nees.append(float(e @ np.linalg.solve(S, e)))
+        except np.linalg.LinAlgError:
+            nees.append(np.inf)
+    elapsed = time.perf_counter() - t0
+    err, nees, status = np.array(err), np.array(nees), np.array(status)
+    ok = status == "ok"
+    finite = np.isfinite(err)
+    median = float(np.median(err[finite])) if finite.any() else np.nan
+    ok_n = ok & np.isfinite(nees)
+    by_status = {s: (int((status == s).sum()), float(np.median(err[(status == s) & finite]))
+                     if ((status == s) & finite).any() else np.nan) for s in sorted(set(status))}
+    return {
+        "name": name, "pairs": n_pairs, "median_deg_per_frame": median,
+        "no_omega": float(np.mean(~finite)) if len(err) else np.nan,
+        "ok_inside_95": float(np.mean(nees[ok_n] <= CHI2_95_3DOF)) if ok_n.any() else np.nan,
+        "nees_median_ok": float(np.median(nees[ok_n])) if ok_n.any() else np.nan,
+        "nees_median_all": float(np.nanmedian(nees)) if np.isfinite(nees).any() else np.nan,
+        "ok_above_5x": int(np.sum(ok & finite & (err > 5 * median))) if np.isfinite(median) else 0,
+        "ok_pairs": int(ok.sum()), "by_status": by_status, "seconds": elapsed,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--shared", default=str(ROOT.parent / "shared" / "data"))
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--out", default=str(ROOT / "docs" / "calibration.md"))
+    args = ap.parse_args()
+    opts = RunOptions(recording=False, jobs=1)
+    rows = []
+    t0 = time.time()
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, video, cam, gt, times in collect_jobs(Path(args.shared), args.frames, Path(tmp)):
+            row = sequence_row(name, video, cam, gt, times, opts)
+            rows.append(row)
+            print(f"{name:28s} median {row['median_deg_per_frame']:.4f} deg/frame, ok inside 95 % "
+                  f"{100 * row['ok_inside_95']:.0f} %, NEES median (ok) {row['nees_median_ok']:.1f}, "
+                  f"ok above 5x median {row['ok_above_5x']}", flush=True)
+    lines = ["# Calibration: are `ok` and σ honest?", "",
+             f"`python benchmarks/calibration.py --frames {args.frames}` ({time.time() - t0:.0f} s; "
+             f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "
+             f"{time.strftime('%Y-%m-%d')}); default settings, synth scenes {args.frames} frames at 320×240.", "",
+             "NEES: `eᵀ S⁻¹ e` of ω's error with the ω block `S` of the estimate's covariance (χ² with 3 degrees "
+             "of freedom when σ is honest: median 2.37, 95 % below 7.81). Targets of issue 13: 85–99 % of `ok` "
+             "pairs inside their 95 % ellipsoid, median NEES 1.5–5, no `ok` pair above 5 × the median error.", "",
+             "| sequence | pairs | ω median (°/frame) | no ω | `ok` inside 95 % | NEES median (`ok`) | "
+             "`ok` above 5 × median | ω median by status (°/frame) |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        statuses = ", ".join(f"{s} {n}: {m:.4f}" for s, (n, m) in r["by_status"].items())
+        lines.append(f"| {r['name']} | {r['pairs']} | {r['median_deg_per_frame']:.4f} | {100 * r['no_omega']:.1f} % | "
+                     f"{100 * r['ok_inside_95']:.0f} % of {r['ok_pairs']} | {r['nees_median_ok']:.1f} | "
+                     f"{r['ok_above_5x']} | {statuses} |")
+    Path(args.out).write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
