@@ -35,6 +35,18 @@ from flowmotion.pipeline import RunOptions, measure_video, plan_run  # noqa: E40
 from flowmotion.track import Tracker  # noqa: E402
 from sequences import collect_jobs  # noqa: E402
 
+READING = """
+## Reading (the baseline before issue 13's work)
+
+The covariance is that of independent samples: on every sequence the normalized squared error is
+tens to thousands of times what an honest σ gives, and 0–3 % of `ok` pairs hold the truth in their
+95 % ellipsoid. The synthetic scenes' NEES scales with the number of samples per independent flow
+patch (2000 samples on a 320×240 image; DIS's patches and its variational smoothing correlate them
+over ~20 px); the real sequences add the bias the flow has where texture is weak (TartanAir: 12
+`ok` pairs above 5× the median, consecutive; TUM: motion blur). `planar` pairs carry no ω
+covariance (the drone row); `pure_rotation` pairs do (the pan row, last NEES column). This table
+is the baseline the calibration of issue 13 is measured against.
+"""
 CHI2_95_3DOF = 7.814727903251178
 CHI2_MEDIAN_3DOF = 2.365973884375338
 
@@ -94,7 +106,8 @@ def sequence_row(name, video, camera_path, gt_path, times, opts) -> dict:
         "no_omega": float(np.mean(~finite)) if len(err) else np.nan,
         "ok_inside_95": float(np.mean(nees[ok_n] <= CHI2_95_3DOF)) if ok_n.any() else np.nan,
         "nees_median_ok": float(np.median(nees[ok_n])) if ok_n.any() else np.nan,
-        "nees_median_all": float(np.nanmedian(nees)) if np.isfinite(nees).any() else np.nan,
+        "nees_median_all": float(np.nanmedian(nees[np.isfinite(nees)])) if np.isfinite(nees).any() else np.nan,
+        "with_covariance": int(np.isfinite(nees).sum()),
         "ok_above_5x": int(np.sum(ok & finite & (err > 5 * median))) if np.isfinite(median) else 0,
         "ok_pairs": int(ok.sum()), "by_status": by_status, "seconds": elapsed,
     }
@@ -124,12 +137,14 @@ def main() -> None:
              "of freedom when σ is honest: median 2.37, 95 % below 7.81). Targets of issue 13: 85–99 % of `ok` "
              "pairs inside their 95 % ellipsoid, median NEES 1.5–5, no `ok` pair above 5 × the median error.", "",
              "| sequence | pairs | ω median (°/frame) | no ω | `ok` inside 95 % | NEES median (`ok`) | "
-             "`ok` above 5 × median | ω median by status (°/frame) |", "|---|---|---|---|---|---|---|---|"]
+             "NEES median (all with a covariance) | `ok` above 5 × median | ω median by status (°/frame) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         statuses = ", ".join(f"{s} {n}: {m:.4f}" for s, (n, m) in r["by_status"].items())
         lines.append(f"| {r['name']} | {r['pairs']} | {r['median_deg_per_frame']:.4f} | {100 * r['no_omega']:.1f} % | "
                      f"{100 * r['ok_inside_95']:.0f} % of {r['ok_pairs']} | {r['nees_median_ok']:.1f} | "
-                     f"{r['ok_above_5x']} | {statuses} |")
+                     f"{r['nees_median_all']:.1f} ({r['with_covariance']} pairs) | {r['ok_above_5x']} | {statuses} |")
+    lines.append(READING)
     Path(args.out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
