@@ -114,6 +114,41 @@ def test_a_cut_input_is_truncated_in_chunks_as_in_run(tmp_path):
             same_outputs(out / "cut", tmp_path / "run")
 
 
+def test_footage_in_chunks_equals_run_and_the_manifest_says_the_orientation(tmp_path):
+    """A variable-frame-rate clip (Matroska's estimated count is too high) and a rotation-tagged
+    MP4 processed in display orientation (a manifest column): in chunks, the rows of `run`. A
+    manifest column the batch does not know is refused (a typo must not fall back silently)."""
+    pytest.importorskip("av", reason="a variable-frame-rate clip needs PyAV (the footage extra)")
+    from distributed import Client, LocalCluster
+    from flowmotion.batch import read_manifest
+    from flowmotion.errors import SourceError
+    from flowmotion.synth import render_scene, tag_mp4_rotation, write_scene
+
+    clip = render_scene("corridor", n_frames=16, width=160, height=120)
+    vfr = write_scene(clip, tmp_path / "vfr", drop_every=5)
+    tagged = write_scene(clip, tmp_path / "tagged", codec="mp4v")
+    tag_mp4_rotation(tagged["video"], 90)
+    cam = load_camera(vfr["camera"])
+    fm.run(vfr["video"], tmp_path / "run_vfr", cam, fm.RunOptions(recording=False, jobs=1))
+    fm.run(tagged["video"], tmp_path / "run_tagged", cam, fm.RunOptions(recording=False, jobs=1, orientation="display"))
+    manifest = tmp_path / "inputs.csv"
+    manifest.write_text(f"input,camera,orientation\n{vfr['video']},{vfr['camera']},\n"
+                        f"{tagged['video']},{tagged['camera']},display\n")
+    items = collect_inputs([str(manifest)])
+    assert [i.orientation for i in items] == [None, "display"]
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), chunk_pairs=4)
+    assert [r["status"] for r in res.rows] == ["completed", "completed"], [r["message"] for r in res.rows]
+    same_outputs(tmp_path / "out" / items[0].name, tmp_path / "run_vfr")
+    same_outputs(tmp_path / "out" / items[1].name, tmp_path / "run_tagged")
+    assert json.loads((tmp_path / "out" / items[1].name / "summary.json").read_text())["orientation"]["processed"] \
+        == "display"
+    manifest.write_text(f"input,camra\n{vfr['video']},{vfr['camera']}\n")
+    with pytest.raises(SourceError, match="unknown column 'camra'"):
+        read_manifest(manifest)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
