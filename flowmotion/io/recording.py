@@ -160,11 +160,11 @@ class RecordingWriter:
         if has_gt:
             series.append(rrb.TimeSeriesView(origin="/series/heading_error", name="heading error (deg)",
                                              plot_legend=rrb.PlotLegend(visible=False)))
-        series += [rrb.TimeSeriesView(origin="/series/v", name="heading v (unit): x red, y green, z blue",
+        series.append(rrb.TimeSeriesView(origin="/series/v", name="heading v (unit): x red, y green, z blue",
+                                         plot_legend=rrb.PlotLegend(visible=False)))
+        quality = [rrb.TimeSeriesView(origin="/series/residual", name="residual (px/frame)",
                                       plot_legend=rrb.PlotLegend(visible=False)),
                    rrb.TimeSeriesView(origin="/series/inlier_ratio", name="inlier ratio",
-                                      plot_legend=rrb.PlotLegend(visible=False)),
-                   rrb.TimeSeriesView(origin="/series/residual", name="residual (px/frame)",
                                       plot_legend=rrb.PlotLegend(visible=False)),
                    rrb.TextLogView(origin="/log", name="log")]
         return rrb.Blueprint(
@@ -182,8 +182,9 @@ class RecordingWriter:
                                       contents=["+ $origin/**", "- /world/camera/image/flow",
                                                 "- /world/camera/image/regions", "- /world/camera/image/region_labels"],
                                       eye_controls=rrb.EyeControls3D(tracking_entity="/world/camera")),
-                    rrb.Tabs(*series, rrb.Tabs(*invariants, name="region invariants"), active_tab=0),
-                    row_shares=[1, 1],
+                    rrb.Tabs(*series, active_tab=0),  # the motion
+                    rrb.Tabs(*quality, *invariants, active_tab=0),  # the fit, the log, the regions' invariants
+                    row_shares=[4, 3, 2],
                 ),
                 column_shares=[3, 2],
             ),
