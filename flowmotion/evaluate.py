@@ -383,9 +383,10 @@ def _plots(run_dir, t, omega, per_pair, status, aligned, heading=None):
 
     fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     for k, ax in enumerate(axes):
-        for name, (w_ref, _) in per_pair.items():
-            ax.plot(t, np.degrees(w_ref[:, k]), lw=3, alpha=0.35, label=name)
-        ax.plot(t, np.degrees(omega[:, k]), "k.", ms=3, label="flowmotion")
+        # as in the recording: the estimate a line, the references dots
+        ax.plot(t, np.degrees(omega[:, k]), "-", color="tab:blue", lw=1.5, label="flowmotion")
+        for j, (name, (w_ref, _)) in enumerate(per_pair.items()):
+            ax.plot(t, np.degrees(w_ref[:, k]), ".", color=("k", "tab:orange")[j % 2], ms=3, label=name)
         bad = ~np.isin(status, OMEGA_STATUSES)
         if bad.any():
             ax.plot(t[bad], np.zeros(bad.sum()), "rx", label="no ω (status)")
