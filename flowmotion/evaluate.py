@@ -20,10 +20,10 @@ from .core.evaluation import (
     error_statistics,
     estimate_gyro_alignment,
     integrate_gyro,
+    pair_rates,
     relative_pose_error,
 )
 from .core.egomotion import OMEGA_STATUSES
-from .core.lie import log_so3
 from .core.trajectory import rotation_from_quaternion
 from .errors import GroundTruthError, OptionsError, RunFileError
 from .io.groundtruth import read_ground_truth, read_gyro
@@ -186,16 +186,12 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         for k in range(1, n):
             if status[k - 1] == "duplicate" and frames[k - 1] == frames[k] - 1:
                 first[k] = first[k - 1]
-        for k in range(n):
-            a, b = idx0[first[k]], idx1[k]
-            if a < 0 or b < 0 or a == b or status[k] == "duplicate":
-                continue
-            Ra, Rb = gt_traj.R[a], gt_traj.R[b]
-            omega_gt[k] = log_so3(Ra.T @ Rb) / float(np.sum(dt[first[k]:k + 1]))
-            d = Ra.T @ (gt_traj.t[b] - gt_traj.t[a])
-            nd = np.linalg.norm(d)
-            if nd > 1e-12:
-                v_gt[k] = d / nd
+        a, b = idx0[first], idx1
+        use = (a >= 0) & (b >= 0) & (a != b) & (status != "duplicate")
+        elapsed = np.concatenate([[0.0], np.cumsum(dt)])
+        interval = elapsed[np.arange(n) + 1] - elapsed[first]  # dt, and the duplicates' before it
+        omega_gt[use], v_gt[use] = pair_rates(gt_traj.R[a[use]], gt_traj.t[a[use]], gt_traj.R[b[use]],
+                                              gt_traj.t[b[use]], interval[use])
         if not np.any(np.all(np.isfinite(omega_gt), axis=1)):
             raise GroundTruthError(f"{gt}: no frame pair of the run matches the ground truth "
                                    f"({how} matching{f', tolerance {tolerance:g} s' if how == 'timestamp' else ''}; "

@@ -27,7 +27,7 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 
 from . import __version__
-from .core.lie import log_so3
+from .core.evaluation import pair_rates
 from .core.trajectory import rotation_from_quaternion
 from .errors import (CameraError, FlowmotionError, Interrupted, OptionsError, OutputError, OutputExistsError,
                      SourceError, TruncatedInputError)
@@ -108,15 +108,13 @@ def ground_truth_rates(path, frames: list[int], times: list[float]) -> dict:
     from a TUM ground truth whose line k is frame k: ``rotvec(R_k^T R_k+1) / dt`` and
     ``R_k^T (t_k+1 - t_k)``."""
     rows = read_tum(path)
-    out = {}
-    for a, b, ta, tb in zip(frames[:-1], frames[1:], times[:-1], times[1:]):
-        if b >= len(rows):
-            break
-        Ra, Rb = rotation_from_quaternion(rows[a, 4:8]), rotation_from_quaternion(rows[b, 4:8])
-        d = Ra.T @ (rows[b, 1:4] - rows[a, 1:4])
-        n = np.linalg.norm(d)
-        out[a] = (log_so3(Ra.T @ Rb) / (tb - ta), d / n if n > 0 else np.full(3, np.nan))
-    return out
+    frames, times = np.asarray(frames, int), np.asarray(times, float)
+    inside = np.flatnonzero(frames[1:] >= len(rows))
+    n = int(inside[0]) if len(inside) else len(frames) - 1  # the pairs before the ground truth ends
+    a, b = frames[:n], frames[1:n + 1]
+    omega, v = pair_rates(rotation_from_quaternion(rows[a, 4:8]), rows[a, 1:4], rotation_from_quaternion(rows[b, 4:8]),
+                          rows[b, 1:4], times[1:n + 1] - times[:n])
+    return {int(k): (w, d) for k, w, d in zip(a, omega, v)}
 
 
 def _own_outputs(out_dir: Path, extra: tuple = ()) -> list[Path]:
@@ -357,7 +355,7 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
 def turn_ground_truth(rows: np.ndarray, axes: np.ndarray) -> np.ndarray:
     """TUM rows of the stored (sensor) camera as poses of the processed camera, whose axes are
     ``p_processed = axes @ p_stored``: ``R_wc' = R_wc axes^T``, the positions unchanged."""
-    from .core.trajectory import quaternion_xyzw, rotation_from_quaternion
+    from .core.trajectory import quaternion_xyzw
 
     out = np.array(rows, float, copy=True)
     out[:, 4:8] = quaternion_xyzw(rotation_from_quaternion(out[:, 4:8]) @ np.asarray(axes, float).T)
@@ -708,25 +706,21 @@ def accuracy_against(ground_truth: np.ndarray, rows: list) -> Optional[dict]:
     """summary.json's ``accuracy``: median omega error (deg/frame, deg/s) and heading error
     (deg) of the written pairs against TUM ground truth rows (line k = frame k)."""
     from .core.evaluation import angle_between
-    from .core.lie import log_so3
-    from .core.trajectory import rotation_from_quaternion
 
-    err_s, err_f, heading = [], [], []
-    for a, b, interval, dt, omega, v in rows:
-        if b >= len(ground_truth) or not np.all(np.isfinite(omega)):
-            continue
-        Ra, Rb = rotation_from_quaternion(ground_truth[a, 4:8]), rotation_from_quaternion(ground_truth[b, 4:8])
-        e = float(np.degrees(np.linalg.norm(omega - log_so3(Ra.T @ Rb) / interval)))
-        err_s.append(e)
-        err_f.append(e * dt)  # per frame of the row, as flowmotion eval
-        d = Ra.T @ (ground_truth[b, 1:4] - ground_truth[a, 1:4])
-        if np.linalg.norm(d) > 1e-12 and np.all(np.isfinite(v)):
-            heading.append(float(angle_between(v, d)))
-    if not err_s:
+    rows = [r for r in rows if r[1] < len(ground_truth) and np.all(np.isfinite(r[4]))]
+    if not rows:
         return None
-    return {"pairs_compared": len(err_s), "omega_error_median_deg_per_frame": float(np.median(err_f)),
+    a, b, interval, dt = (np.array([r[k] for r in rows]) for k in range(4))
+    omega, v = np.array([r[4] for r in rows]), np.array([r[5] for r in rows])
+    g = ground_truth
+    omega_gt, v_gt = pair_rates(rotation_from_quaternion(g[a, 4:8]), g[a, 1:4], rotation_from_quaternion(g[b, 4:8]),
+                                g[b, 1:4], interval)
+    err_s = np.degrees(np.linalg.norm(omega - omega_gt, axis=1))
+    heading = angle_between(v, v_gt)  # NaN where either has no direction
+    heading = heading[np.isfinite(heading)]
+    return {"pairs_compared": len(rows), "omega_error_median_deg_per_frame": float(np.median(err_s * dt)),
             "omega_error_median_deg_per_s": float(np.median(err_s)),
-            "heading_error_median_deg": float(np.median(heading)) if heading else None}
+            "heading_error_median_deg": float(np.median(heading)) if len(heading) else None}
 
 
 def orientation_summary(plan: "_Plan") -> dict:

@@ -28,6 +28,7 @@ __all__ = [
     "angle_between",
     "error_statistics",
     "rates_from_poses",
+    "pair_rates",
     "integrate_gyro",
     "AXIS_MAPPINGS",
     "estimate_gyro_alignment",
@@ -138,20 +139,36 @@ def error_statistics(values, groups=None) -> dict:
     return out
 
 
-def rates_from_poses(R, t, times) -> tuple[np.ndarray, np.ndarray]:
-    """Per consecutive pair: camera angular velocity ``rotvec(R_k^T R_k+1)/dt`` (rad/s) and the
-    unit direction of ``R_k^T (t_k+1 - t_k)`` (NaN without translation)."""
-    R = np.asarray(R, float)
-    t = np.asarray(t, float)
-    times = np.asarray(times, float)
-    dt = np.diff(times)
-    rel = np.swapaxes(R[:-1], -1, -2) @ R[1:]
-    omega = log_so3(rel) / dt[:, None]
-    d = np.einsum("nji,nj->ni", R[:-1], t[1:] - t[:-1])
-    norm = np.linalg.norm(d, axis=1, keepdims=True)
+def pair_rates(Ra, ta, Rb, tb, dt) -> tuple[np.ndarray, np.ndarray]:
+    """Camera motion between two camera-to-world poses ``(Ra, ta)`` and ``(Rb, tb)`` taken
+    ``dt`` s apart: the angular velocity ``rotvec(Ra^T Rb) / dt`` (rad/s, camera axes of a)
+    and the unit direction of ``Ra^T (tb - ta)`` (NaN without translation).
+
+    Parameters
+    ----------
+    Ra, Rb : array_like (..., 3, 3)
+    ta, tb : array_like (..., 3)
+    dt : float or array_like (...)
+
+    Returns
+    -------
+    omega, v : ndarray (..., 3)
+    """
+    Ra, Rb = np.asarray(Ra, float), np.asarray(Rb, float)
+    d = np.einsum("...ji,...j->...i", Ra, np.asarray(tb, float) - np.asarray(ta, float))
+    omega = log_so3(np.swapaxes(Ra, -1, -2) @ Rb) / np.asarray(dt, float)[..., None]
+    norm = np.linalg.norm(d, axis=-1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         v = np.where(norm > 1e-12, d / norm, np.nan)
     return omega, v
+
+
+def rates_from_poses(R, t, times) -> tuple[np.ndarray, np.ndarray]:
+    """Per consecutive pair: camera angular velocity ``rotvec(R_k^T R_k+1)/dt`` (rad/s) and the
+    unit direction of ``R_k^T (t_k+1 - t_k)`` (NaN without translation): :func:`pair_rates`."""
+    R = np.asarray(R, float)
+    t = np.asarray(t, float)
+    return pair_rates(R[:-1], t[:-1], R[1:], t[1:], np.diff(np.asarray(times, float)))
 
 
 def integrate_gyro(t_gyro, w_gyro, t0, t1, axis_map=None, offset: float = 0.0) -> np.ndarray:

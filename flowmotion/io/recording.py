@@ -264,18 +264,16 @@ class RecordingWriter:
         self._position = 1
 
     def _ground_truth_motion(self, m) -> tuple:
-        """(omega_gt rad/s, v_gt unit) of a pair from the ground truth, or (None, None)."""
+        """(omega_gt rad/s, v_gt unit or NaN) of a pair from the ground truth, or (None, None)."""
         gt = self.ground_truth
         if gt is None or m.next_index >= len(gt):
             return None, None
-        from ..core.lie import log_so3
+        from ..core.evaluation import pair_rates
         from ..core.trajectory import rotation_from_quaternion
 
-        a = m.first_image_index
-        Ra, Rb = rotation_from_quaternion(gt[a, 4:8]), rotation_from_quaternion(gt[m.next_index, 4:8])
-        d = Ra.T @ (gt[m.next_index, 1:4] - gt[a, 1:4])
-        norm = np.linalg.norm(d)
-        return log_so3(Ra.T @ Rb) / m.interval, (d / norm if norm > 1e-12 else None)
+        a, b = m.first_image_index, m.next_index
+        return pair_rates(rotation_from_quaternion(gt[a, 4:8]), gt[a, 1:4], rotation_from_quaternion(gt[b, 4:8]),
+                          gt[b, 1:4], m.interval)
 
     def write(self, pair) -> None:
         """One tracked pair (:class:`flowmotion.track.TrackedPair`)."""
@@ -314,7 +312,7 @@ class RecordingWriter:
         if omega_gt is not None:
             for axis, label in enumerate("xyz"):
                 self._col(f"/series/omega/w{label}_gt").add(k, t, scalars=float(omega_gt[axis]))
-            if v_gt is not None and np.all(np.isfinite(est.v)):
+            if np.all(np.isfinite(v_gt)) and np.all(np.isfinite(est.v)):
                 angle = float(np.degrees(np.arccos(np.clip(est.v @ v_gt, -1.0, 1.0))))
                 self._col("/series/heading_error").add(k, t, scalars=angle)
         if n:
