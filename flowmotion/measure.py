@@ -336,31 +336,29 @@ def measure_with_settings(prev: Frame, frame: Frame) -> "PairMeasurement":
 
 DUPLICATE_MAX_DIFF = 1  # gray levels: a decoded duplicate differs by rounding at most
 DUPLICATE_MEAN_DIFF = 0.05  # gray levels on average (sensor noise alone is ~1: a still camera is not a duplicate)
-
-
 DUPLICATE_REENCODED_MEAN_DIFF = 3.0  # gray levels: a lossy re-encode's duplicate (a new key frame: ~2.5); the flow decides
 DUPLICATE_FLOW_PX = 0.05  # median flow of a re-encoded duplicate, px (95 % of it below 4x this)
 
 
-def looks_repeated(a: np.ndarray, b: np.ndarray) -> bool:
-    """Whether ``b`` may be a lossy re-encode of ``a``'s image: the mean difference is below
-    DUPLICATE_REENCODED_MEAN_DIFF gray levels (the flow then decides, :func:`measure_pair`)."""
+def mean_difference(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean absolute difference of two gray frames of one size, gray levels."""
     import cv2
 
-    return a.shape == b.shape and cv2.norm(a, b, cv2.NORM_L1) <= DUPLICATE_REENCODED_MEAN_DIFF * a.size
+    return cv2.norm(a, b, cv2.NORM_L1) / a.size
 
 
-def is_duplicate(a: np.ndarray, b: np.ndarray) -> bool:
+def is_duplicate(a: np.ndarray, b: np.ndarray, mean_diff: Optional[float] = None) -> bool:
     """Whether gray frame ``b`` repeats ``a`` (a duplicated frame, as constant-rate re-encodes
-    of variable-rate footage insert): no pixel differs by more than DUPLICATE_MAX_DIFF and the
-    mean difference is below DUPLICATE_MEAN_DIFF."""
+    of variable-rate footage insert): the mean difference (``mean_diff``, computed when not
+    given) is below DUPLICATE_MEAN_DIFF and no pixel differs by more than DUPLICATE_MAX_DIFF.
+    A lossy re-encode's duplicate (mean difference up to DUPLICATE_REENCODED_MEAN_DIFF) is
+    told by its flow instead (:func:`measure_pair`)."""
     import cv2
 
     if a.shape != b.shape:
         return False
-    if cv2.norm(a, b, cv2.NORM_INF) > DUPLICATE_MAX_DIFF:
-        return False
-    return cv2.norm(a, b, cv2.NORM_L1) <= DUPLICATE_MEAN_DIFF * a.size
+    mean_diff = mean_difference(a, b) if mean_diff is None else mean_diff
+    return mean_diff <= DUPLICATE_MEAN_DIFF and cv2.norm(a, b, cv2.NORM_INF) <= DUPLICATE_MAX_DIFF
 
 
 def _recording_image(frame: Frame, settings: MeasureSettings) -> Optional[bytes]:
@@ -414,7 +412,8 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
                          f"{prev.gray.shape[::-1]}")
     h, w = prev.gray.shape
     cam = settings.camera
-    if is_duplicate(prev.gray, frame.gray):
+    difference = mean_difference(prev.gray, frame.gray)  # once per pair: the exact and the re-encoded test
+    if is_duplicate(prev.gray, frame.gray, difference):
         est = egomotion_failure(Status.DUPLICATE, 0, "measure_pair",
                                 f"frame {frame.index} repeats frame {prev.index} (a duplicated frame)")
         regions = analyse_regions(settings.regions, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)),
@@ -518,7 +517,7 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
                 samples, x1, u, est = second
                 flow_pass_no = 2
     t4 = time.perf_counter()
-    if looks_repeated(prev.gray, frame.gray) and len(samples) >= 8:
+    if difference <= DUPLICATE_REENCODED_MEAN_DIFF and len(samples) >= 8:
         # A lossy re-encode's duplicate differs by its compression noise: the flow says it is
         # the same image (no sample moved), where a still camera's sensor noise moves pixels.
         motion = np.linalg.norm(samples.displacement, axis=1)
