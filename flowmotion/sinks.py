@@ -168,7 +168,7 @@ class RecordingSink(Sink):
         from .io.recording import RecordingWriter
 
         self._rec = RecordingWriter(self.path, ctx.camera, video_path=ctx.video_path, codec=ctx.codec,
-                                    image_every=ctx.image_every, recording_id=ctx.recording_id,
+                                    recording_id=ctx.recording_id,
                                     ground_truth=ctx.ground_truth)
 
     def start(self, first: Frame, image: Optional[bytes]) -> None:

@@ -109,3 +109,26 @@ def test_eval_on_a_synthetic_run_with_gyro(synth_clips, tmp_path):
     assert saved["pairs"] == len(clip.frames) - 1
     for name in ("eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png"):
         assert (out / name).stat().st_size > 0
+
+
+def test_align_trajectories_takes_what_the_positions_leave_free_from_the_orientations():
+    """A straight path: Umeyama on positions leaves the turn about the line free; the
+    orientations decide it. A pure rotation: the first poses coincide."""
+    from flowmotion.core.evaluation import align_trajectories
+    from flowmotion.core.lie import exp_so3
+
+    rng = np.random.default_rng(4)
+    n = 20
+    R_true = exp_so3([0.3, -1.2, 2.0])
+    s_true, t_true = 2.5, np.array([1.0, -2.0, 0.5])
+    est_p = np.outer(np.linspace(0, 3, n), [1.0, 0.2, -0.1])  # a line
+    est_R = np.array([exp_so3(rng.normal(size=3) * 0.1) for _ in range(n)])
+    gt_p = s_true * est_p @ R_true.T + t_true
+    gt_R = R_true @ est_R
+    s, R, t = align_trajectories(est_p, gt_p, est_R, gt_R)
+    np.testing.assert_allclose(R, R_true, atol=1e-9)
+    assert abs(s - s_true) < 1e-9 and np.allclose(t, t_true, atol=1e-9)
+    still = np.zeros((n, 3))
+    s, R, t = align_trajectories(still, still + t_true, est_R, gt_R)
+    np.testing.assert_allclose(R, R_true, atol=1e-9)
+    assert s == 1.0 and np.allclose(t, t_true)

@@ -23,6 +23,7 @@ from .lie import exp_so3, log_so3
 
 __all__ = [
     "umeyama",
+    "align_trajectories",
     "absolute_trajectory_error",
     "relative_pose_error",
     "angle_between",
@@ -64,6 +65,48 @@ def umeyama(source, target, with_scale: bool = True):
     s = float(np.trace(np.diag(d) @ S) / var_x) if (with_scale and var_x > 0) else 1.0
     t = my - s * R @ mx
     return s, R, t
+
+
+def align_trajectories(est_positions, gt_positions, est_R, gt_R) -> tuple[float, np.ndarray, np.ndarray]:
+    """The similarity ``gt ~ s R est + t`` that shows an estimated trajectory beside its
+    ground truth: :func:`umeyama` on the positions, as ``flowmotion eval`` aligns them, with
+    the cases positions do not decide taken from the cameras' orientations.
+
+    Parameters
+    ----------
+    est_positions, gt_positions : array_like (N, 3)
+        Positions of the same frames (rows with a NaN are left out).
+    est_R, gt_R : array_like (N, 3, 3)
+        Their camera-to-world rotations.
+
+    Returns
+    -------
+    s : float, R : ndarray (3, 3), t : ndarray (3,)
+
+    Notes
+    -----
+    Without translation in either trajectory (a pure rotation) the first poses are made to
+    coincide (``s = 1``). Positions on a line leave the turn about it free (Umeyama may then
+    pick a half turn): ``R`` is the rotation closest to ``sum_k Rgt_k Rest_k^T`` and ``s, t``
+    the least-squares scale and shift with that ``R``.
+    """
+    e, g = np.asarray(est_positions, float), np.asarray(gt_positions, float)
+    eR, gR = np.asarray(est_R, float), np.asarray(gt_R, float)
+    good = np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(g), axis=1)
+    moves = good.sum() >= 3 and np.ptp(e[good], axis=0).max() > 1e-9 and np.ptp(g[good], axis=0).max() > 1e-9
+    if not moves:
+        R = gR[0] @ eR[0].T
+        return 1.0, R, g[0] - R @ e[0]
+    s, R, t = umeyama(e[good], g[good], with_scale=True)
+    sv = np.linalg.svd(e[good] - e[good].mean(axis=0), compute_uv=False)
+    if sv[1] > 0.01 * sv[0] and np.isfinite(s) and s > 0:
+        return s, R, t
+    U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", gR[good], eR[good]))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    xc, yc = e[good] - e[good].mean(axis=0), g[good] - g[good].mean(axis=0)
+    s = float(np.sum((xc @ R.T) * yc) / max(np.sum(xc * xc), 1e-300))
+    s = s if np.isfinite(s) and s > 0 else 1.0
+    return s, R, g[good].mean(axis=0) - s * R @ e[good].mean(axis=0)
 
 
 def absolute_trajectory_error(est_positions, gt_positions, with_scale: bool = True) -> dict:

@@ -107,23 +107,19 @@ class RecordingWriter:
         is given and Rerun plays it (the native viewer then needs FFmpeg).
     codec : str, optional
         The input's FourCC, to use the video itself; None: JPEG frames.
-    image_every : int
-        Log every n-th frame as a JPEG.
     ground_truth : ndarray (M, 8), optional
         TUM rows (line k = frame k): omega, the heading error and the aligned trajectory.
     """
 
     def __init__(self, path, camera, video_path: Optional[str] = None, codec: Optional[str] = None,
-                 image_every: int = 1, recording_id: Optional[str] = None, ground_truth=None):
+                 recording_id: Optional[str] = None, ground_truth=None):
         import rerun as rr
 
         self.rr = rr
         self.camera = camera
-        self.image_every = max(int(image_every), 1)
         self.ground_truth = ground_truth
         self.rec = rr.RecordingStream("flowmotion", recording_id=recording_id,
                                       batcher_config=rr.ChunkBatcherConfig.NEVER())
-        self._path = path
         self._arrow_scale: Optional[float] = None
         self._blueprint_sent = False
         self.video_asset = False
@@ -247,7 +243,7 @@ class RecordingWriter:
         if self.video_asset:
             if self._frame_ns is not None and position < len(self._frame_ns):
                 self._col("/world/camera/image/video").add(frame, t, timestamp=int(self._frame_ns[position]))
-        elif jpeg is not None:  # the measurement encodes only every image_every-th frame
+        elif jpeg is not None:  # the measurement encodes only every n-th frame (MeasureSettings.jpeg_every)
             self._col("/world/camera/image/frame").add(frame, t, blob=jpeg)
 
     def _pose(self, frame: int, t: float, R_wc, t_wc) -> None:
@@ -440,7 +436,7 @@ class RecordingWriter:
         gt = self.ground_truth
         if gt is None:
             return
-        from ..core.evaluation import umeyama
+        from ..core.evaluation import align_trajectories
         from ..core.trajectory import rotation_from_quaternion
 
         inside = frames < len(gt)
@@ -448,30 +444,8 @@ class RecordingWriter:
             return
         g_pos = gt[frames[inside], 1:4]
         g_R = rotation_from_quaternion(gt[frames[inside], 4:8])
-        e_pos = positions[inside]
-        good = np.all(np.isfinite(e_pos), axis=1)
-        s, R, t0 = 1.0, None, None
-        if good.sum() >= 3 and np.ptp(e_pos[good], axis=0).max() > 1e-9 and np.ptp(g_pos[good], axis=0).max() > 1e-9:
-            try:
-                s, R, t0 = umeyama(e_pos[good], g_pos[good], with_scale=True)  # gt ~ s R est + t
-            except (ValueError, np.linalg.LinAlgError):
-                R = None
-        if R is None or not np.isfinite(s) or s <= 0:
-            # No translation to align (pure rotation): the first poses coincide.
-            R0 = g_R[0]
-            s, R, t0 = 1.0, R0, g_pos[0]
-        elif _collinear(e_pos[good]):
-            # Positions on a line leave the turn about it free (Umeyama then may pick a half turn):
-            # the rotation from the cameras' orientations, scale and shift from the positions.
-            e_R = np.array([p[2] for p in self._poses])[inside]
-            M = np.einsum("nij,nkj->ik", g_R[good], e_R[good])  # sum of R_gt R_est^T
-            U, _, Vt = np.linalg.svd(M)
-            R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-            xc = e_pos[good] - e_pos[good].mean(axis=0)
-            yc = g_pos[good] - g_pos[good].mean(axis=0)
-            s = float(np.sum((xc @ R.T) * yc) / max(np.sum(xc * xc), 1e-300))
-            s = s if np.isfinite(s) and s > 0 else 1.0
-            t0 = g_pos[good].mean(axis=0) - s * R @ e_pos[good].mean(axis=0)
+        e_R = np.array([p[2] for p in self._poses])[inside]
+        s, R, t0 = align_trajectories(positions[inside], g_pos, e_R, g_R)  # gt ~ s R est + t0
         # The ground truth in the estimate's world: x_est = R^T (x_gt - t) / s
         gt_in_est = ((g_pos - t0) @ R) / s
         gt_R_in_est = np.einsum("ji,njk->nik", R, g_R)
@@ -494,14 +468,6 @@ class RecordingWriter:
         finally:
             self.rec.flush()
             self.rec.disconnect()
-
-
-def _collinear(points: np.ndarray) -> bool:
-    """Whether points (N, 3) lie on a line to 1 % of their extent."""
-    if len(points) < 3:
-        return True
-    sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
-    return bool(sv[0] == 0 or sv[1] <= 0.01 * sv[0])
 
 
 def _cat(rows, key, width, dtype=float):
