@@ -57,8 +57,7 @@ def _flags_take_no_value() -> None:
         return None if self.metavar is not None else argument_type(self, ctx)
 
     def argument_usage_name(self):  # INPUT, not {INPUT}: the POSIX way for a required argument
-        name = usage_name(self)
-        return name[1:-1] if name.startswith("{") and name.endswith("}") else name.replace("{", "").replace("}", "")
+        return usage_name(self).replace("{", "").replace("}", "")
 
     TyperArgument.display_type_rich = argument_display_type
     TyperArgument._usage_display_name = argument_usage_name

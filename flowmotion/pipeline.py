@@ -291,17 +291,16 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
              f"({info.fps:g} fps nominal); pass --fps to force a constant rate")
     given_size = (camera.width, camera.height)
     camera, turns = camera_for_orientation(camera, info)
+    processed, other = ("stored", "displayed") if info.orientation == "sensor" else ("displayed", "stored")
     if turns:
-        warn(f"camera {given_size[0]}x{given_size[1]}: taken as a calibration of the "
-             f"{'displayed' if info.orientation == 'sensor' else 'stored'} frames of this "
+        warn(f"camera {given_size[0]}x{given_size[1]}: taken as a calibration of the {other} frames of this "
              f"{info.rotation_tag_deg} degree rotation-tagged video, and turned exactly by {90 * turns} degrees to "
-             f"the {'stored' if info.orientation == 'sensor' else 'displayed'} frames "
-             f"({camera.width}x{camera.height})")
+             f"the {processed} frames ({camera.width}x{camera.height})")
     source_size = tuple(info.source_size or (info.width, info.height))
     if (camera.width, camera.height) != source_size:
         if not opts.rescale_camera:
             turned = (f" ({given_size[0]}x{given_size[1]} as given, turned by {90 * turns} degrees to the "
-                      f"{'stored' if info.orientation == 'sensor' else 'displayed'} frames)") if turns else ""
+                      f"{processed} frames)") if turns else ""
             raise CameraError(f"camera is {camera.width}x{camera.height}{turned} but the input is "
                               f"{source_size[0]}x{source_size[1]} (pass --rescale-camera to scale the intrinsics)")
         aspect_c, aspect_s = camera.width / max(camera.height, 1), source_size[0] / source_size[1]

@@ -295,8 +295,7 @@ def _from_mapping(data: dict, source: str) -> Camera:
         raise CameraError(f"{source}: 'dist' must be a flat list of numbers (k1, k2, p1, p2[, k3...]), got {dist_value!r}"[:200])
     model = camera_model(data.get("model", data.get("camera_model")), source)
     sizes = FISHEYE_DIST_SIZES if model == "fisheye" else PINHOLE_DIST_SIZES
-    dist = np.zeros(sizes[0] if model == "fisheye" else 5) if dist_value in (None, []) \
-        else _matrix(dist_value, "dist", source, sizes)
+    dist = [] if dist_value in (None, []) else _matrix(dist_value, "dist", source, sizes)  # Camera fills zeros
     width = _number(data, "width", source, integer=True)
     height = _number(data, "height", source, integer=True)
     fps = _number(data, "fps", source, required=False)

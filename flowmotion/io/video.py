@@ -29,7 +29,6 @@ __all__ = ["Frame", "SourceInfo", "SourceError", "TruncatedInputError", "open_so
            "snap_to_frame_grid"]
 
 ORIENTATIONS = ("sensor", "display")  # frames as stored, or turned as the rotation tag says
-TIME_SOURCES = ("timestamps", "fps", "container", "frame rate")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp", ".exr")
 
@@ -58,7 +57,7 @@ class SourceInfo:
     source_size: Optional[tuple] = None  # (width, height) before resizing, in the processed orientation
     rotation_tag_deg: int = 0  # the container's display rotation: displayed = stored turned clockwise by this
     orientation: str = "sensor"  # "sensor": frames as stored; "display": turned by rotation_tag_deg
-    time_source: str = "frame rate"  # where frame times come from (TIME_SOURCES)
+    time_source: str = "frame rate"  # where frame times come from: timestamps, fps, container or frame rate
     stored_size: Optional[tuple] = None  # (width, height) of the frames as stored in the file
 
     @property
@@ -240,12 +239,8 @@ def probe_source(path, fps: Optional[float] = None, orientation: str = "sensor")
     if n is not None and n < 0:
         n = None
     container_times = len(stamps) == 2 and all(np.isfinite(stamps)) and 0 <= stamps[0] < stamps[1]
-    if fps:
-        use_fps, time_source = fps, "fps"
-    elif container_times:
-        use_fps, time_source = vfps, "container"
-    else:
-        use_fps, time_source = vfps, "frame rate"
+    use_fps = fps or vfps
+    time_source = "fps" if fps else ("container" if container_times else "frame rate")
     stored = (width, height)
     if orientation == "display" and tag in (90, 270):
         width, height = height, width
