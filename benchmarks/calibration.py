@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from flowmotion.flow import flow_error_model  # noqa: E402
 from flowmotion.io.camera import load_camera  # noqa: E402
 from flowmotion.io.video import read_timestamps  # noqa: E402
 from flowmotion.io.writers import read_tum  # noqa: E402
@@ -54,7 +55,7 @@ CHI2_MEDIAN_3DOF = 2.365973884375338
 def pairs_of(video, camera, times, opts):
     """(measurement, chosen estimate) of every pair, as flowmotion run tracks them."""
     plan = plan_run(video, camera, opts)
-    tracker = Tracker(plan.camera.focal_px, plan.scale)
+    tracker = Tracker(plan.camera.focal_px, plan.scale, max_sigma_px=opts.max_sigma_px)
     for m in measure_video(video, camera, opts):
         yield from ((p.measurement, p.motion) for p in tracker.push(m))
     yield from ((p.measurement, p.motion) for p in tracker.finish())
@@ -110,6 +111,7 @@ def sequence_row(name, video, camera_path, gt_path, times, opts) -> dict:
         "with_covariance": int(np.isfinite(nees).sum()),
         "ok_above_5x": int(np.sum(ok & finite & (err > 5 * median))) if np.isfinite(median) else 0,
         "ok_pairs": int(ok.sum()), "by_status": by_status, "seconds": elapsed,
+        "nees": nees, "status": status,
     }
 
 
@@ -129,6 +131,12 @@ def main() -> None:
             print(f"{name:28s} median {row['median_deg_per_frame']:.4f} deg/frame, ok inside 95 % "
                   f"{100 * row['ok_inside_95']:.0f} %, NEES median (ok) {row['nees_median_ok']:.1f}, "
                   f"ok above 5x median {row['ok_above_5x']}", flush=True)
+    # The inflation kappa^2 that makes the pooled median NEES of the synth scenes' pairs with
+    # a covariance (exact ground truth) that of chi-squared(3): NEES scales as 1 / kappa^2.
+    inflation = flow_error_model(opts.flow).inflation
+    pooled = np.concatenate([r["nees"][np.isfinite(r["nees"])] for r in rows if r["name"].startswith("synth:")])
+    fitted = inflation * float(np.median(pooled)) / CHI2_MEDIAN_3DOF if len(pooled) else float("nan")
+    print(f"inflation in use {inflation:.3f}; fitted on {len(pooled)} synth pairs: {fitted:.3f}")
     lines = ["# Calibration: are `ok` and σ honest?", "",
              f"`python benchmarks/calibration.py --frames {args.frames}` ({time.time() - t0:.0f} s; "
              f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "

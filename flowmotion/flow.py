@@ -24,14 +24,22 @@ Examples
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Optional
 
+from .core.uncertainty import FlowErrorModel
 from .errors import OptionsError
 
-__all__ = ["FlowMethod", "FLOW_METHODS", "DEFAULT_FLOW", "register_flow_method", "create_flow", "stretch_contrast",
+__all__ = ["FlowMethod", "FLOW_METHODS", "DEFAULT_FLOW", "register_flow_method", "create_flow", "flow_error_model",
+           "stretch_contrast",
            "MIN_FLOW_SIZE"]
 
 DEFAULT_FLOW = "dis-medium"
+# The covariance's error model of DIS medium (the default flow), measured against ground
+# truth on the synth scenes by benchmarks/calibration.py (docs/calibration.md).
+DIS_MEDIUM_ERROR_MODEL = FlowErrorModel(correlation_px=32.0, inflation=4.7,
+                                        calibrated_on="synth scenes at 320x240, benchmarks/calibration.py")
+# Flow methods not calibrated: DIS medium's model, and summary.json says it is not theirs.
+UNCALIBRATED_ERROR_MODEL = FlowErrorModel(correlation_px=32.0, inflation=4.7, calibrated_on="")
 MIN_FLOW_SIZE = 32  # frames smaller than this (either side) are refused: DIS needs a few patches per level
 
 
@@ -47,22 +55,34 @@ class FlowMethod:
         ``factory()`` returns the method: dense ``f(prev, curr) -> (H, W, 2) float32``;
         sparse ``f(prev, curr, max_points) -> (p0 (N, 2), p1 (N, 2), ok (N,))``.
     description : str
+    error_model : FlowErrorModel or None
+        The correlation length of the method's errors and the calibration of the covariance
+        (:mod:`flowmotion.core.uncertainty`), measured by ``benchmarks/calibration.py``; None:
+        not calibrated (the pipeline then uses :data:`UNCALIBRATED_ERROR_MODEL` and says so).
     """
 
     name: str
     kind: str
     factory: Callable[[], Callable]
     description: str
+    error_model: Optional[FlowErrorModel] = None
 
 
 FLOW_METHODS: dict[str, FlowMethod] = {}
 
 
-def register_flow_method(name: str, kind: str, factory: Callable[[], Callable], description: str = "") -> None:
+def register_flow_method(name: str, kind: str, factory: Callable[[], Callable], description: str = "",
+                         error_model: Optional[FlowErrorModel] = None) -> None:
     """Add (or replace) a flow method under ``name`` (``kind``: ``"dense"`` or ``"sparse"``)."""
     if kind not in ("dense", "sparse"):
         raise ValueError(f"kind must be 'dense' or 'sparse', got {kind!r}")
-    FLOW_METHODS[name] = FlowMethod(name, kind, factory, description)
+    FLOW_METHODS[name] = FlowMethod(name, kind, factory, description, error_model)
+
+
+def flow_error_model(name: str) -> FlowErrorModel:
+    """The error model the pipeline's covariance uses for flow method ``name``."""
+    model = FLOW_METHODS[name].error_model if name in FLOW_METHODS else None
+    return UNCALIBRATED_ERROR_MODEL if model is None else model
 
 
 def create_flow(name: str) -> Callable:
@@ -183,8 +203,10 @@ def _lk_tracker(detector: str):
     return factory
 
 
-for _name, _preset in (("dis-ultrafast", "ultrafast"), ("dis-fast", "fast"), ("dis-medium", "medium")):
+for _name, _preset in (("dis-ultrafast", "ultrafast"), ("dis-fast", "fast")):
     register_flow_method(_name, "dense", _dis(_preset), f"DIS, OpenCV's {_preset} preset")
+register_flow_method("dis-medium", "dense", _dis("medium"), "DIS, OpenCV's medium preset",
+                     error_model=DIS_MEDIUM_ERROR_MODEL)
 register_flow_method("dis-fine", "dense", _dis("medium", finest_scale=0),
                      "DIS medium preset down to full resolution (finest scale 0): about half the omega error "
                      "on textured scenes at 1.5-2x the time (docs/flow_methods.md)")

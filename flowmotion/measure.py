@@ -36,7 +36,7 @@ import numpy as np
 
 from .core.egomotion import Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion
 from .core.lie import exp_so3
-from .flow import FLOW_METHODS, create_flow, stretch_contrast
+from .flow import FLOW_METHODS, create_flow, flow_error_model, stretch_contrast
 from .io.camera import Camera
 from .io.video import Frame
 from .regions import RegionAnalysis, analyse_regions
@@ -62,7 +62,7 @@ PILOT_CONFIG = EstimatorConfig(max_hypotheses=128, local_optimization=2, rotatio
 def _flowmotion(x, u, dt, weights, focal_px, s: "MeasureSettings", seed, start=None) -> Egomotion:
     return estimate_egomotion(x, u, dt=dt, weights=weights, focal_px=focal_px, threshold_px=s.threshold_px,
                               flow_precision_px=s.flow_precision_px, seed=seed, ambiguity_px=s.ambiguity_px,
-                              start=start)
+                              start=start, flow_error=flow_error_model(s.flow))
 
 
 def _linear(x, u, dt, weights, focal_px, s, seed, start=None) -> Egomotion:

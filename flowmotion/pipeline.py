@@ -31,7 +31,7 @@ from .core.evaluation import pair_rates
 from .core.trajectory import rotation_from_quaternion
 from .errors import (CameraError, FlowmotionError, Interrupted, OptionsError, OutputError, OutputExistsError,
                      SourceError, TruncatedInputError)
-from .flow import DEFAULT_FLOW, FLOW_METHODS
+from .flow import DEFAULT_FLOW, FLOW_METHODS, flow_error_model
 from .interrupts import raise_if_stopped
 from .io.camera import MAX_FPS, Camera, quarter_turn_matrix
 from .io.video import MIN_SIZE_PX, ORIENTATIONS, Frame, open_source
@@ -42,7 +42,7 @@ from .parallel import default_jobs, ordered_map, single_threaded_numerics
 from .regions import grid_regions, regions_from_masks
 from .samples import DEFAULT_FB_CHECK, FB_CHECKS
 from .sinks import SINKS, SinkContext
-from .track import ScalePolicy, Tracker
+from .track import MAX_SIGMA_PX, ScalePolicy, Tracker
 
 __all__ = ["RunOptions", "RunResult", "OutputExistsError", "OWN_OUTPUTS", "validate_options", "run", "plan_run", "write_run", "measure_video",
            "ground_truth_rates", "rotation_prewarp", "ESTIMATORS"]
@@ -76,6 +76,7 @@ class RunOptions:
     prewarp: str = "auto"  # "auto": a second pass derotated by the first's estimate when it turns > prewarp_min_px; "pilot"; "off" (MeasureSettings)
     prewarp_min_px: float = 10.0
     ambiguity_px: float = 2.0  # 'ambiguous': a competing minimum's rotation moves the image by more than this
+    max_sigma_px: float = MAX_SIGMA_PX  # 'uncertain': omega's uncertainty moves the image by more than this (px per frame)
     start: int = 0
     end: Optional[int] = None
     stride: int = 1
@@ -231,6 +232,7 @@ def validate_options(opts: "RunOptions") -> None:
     for name in ("threshold_px", "flow_precision_px"):
         positive(name, getattr(opts, name), 1000.0, allow_none=False)
     positive("ambiguity_px", opts.ambiguity_px, 1e12, allow_none=False)  # large: never 'ambiguous'
+    positive("max_sigma_px", opts.max_sigma_px, 1e12, allow_none=False)  # large: never 'uncertain'
     positive("fb_threshold_px", opts.fb_threshold_px, 1000.0)
     positive("prewarp_min_px", opts.prewarp_min_px, 100_000.0, allow_none=False, lower_open=False)
     positive("start", opts.start, 10**12, allow_none=False, integer=True, lower_open=False)
@@ -521,6 +523,16 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
                      notice=notice)
 
 
+def _covariance_summary(opts: RunOptions) -> dict:
+    """How the run's covariances were made (summary.json ``covariance``)."""
+    if opts.estimator != "flowmotion":
+        return {"model": "the baseline's own (independent samples)"}
+    model = flow_error_model(opts.flow)
+    return {"model": "spatial sandwich (Conley), flowmotion.core.uncertainty", **model.to_dict(),
+            "calibrated": bool(model.calibrated_on),
+            "note": "" if model.calibrated_on else f"not calibrated for {opts.flow}: dis-medium's constants"}
+
+
 def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Callable[[dict], Iterator],
               jobs: int = 1, notices: Optional[list] = None,
               progress: Optional[Callable[[int, Optional[int]], None]] = None,
@@ -555,6 +567,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         "orientation": orientation_summary(plan),
         "time": time_summary(plan.info, []),
         "settings": {k: v for k, v in asdict(opts).items() if k not in ("masks", "timestamps", "extra_sinks")},
+        "covariance": _covariance_summary(opts),
         "scale": {"policy": plan.scale.policy, "meaning": plan.scale.meaning},
         "notices": notices,
         "status": "running",  # until the run ends; a run killed (SIGKILL, power) stays "running"
@@ -633,7 +646,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         if progress:
             progress(0, plan.n_pairs)
 
-    tracker = Tracker(plan.camera.focal_px, plan.scale)
+    tracker = Tracker(plan.camera.focal_px, plan.scale, max_sigma_px=opts.max_sigma_px)
     try:
         for name in names:
             sinks.append((name, SINKS[name](ctx)))

@@ -26,6 +26,7 @@ from .core.trajectory import integrate_step
 from .measure import PairMeasurement
 
 __all__ = ["Tracker", "TrackedPair", "MotionHistory", "ScalePolicy", "choose_by_continuity", "LOOKAHEAD_PAIRS",
+           "MAX_SIGMA_PX", "omega_sigma_px", "grade_by_uncertainty",
            "CONTINUITY_COST_RATIO", "AMBIGUITY_PX", "HEADING_SCALE_DEG"]
 
 CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compete on continuity
@@ -35,6 +36,38 @@ CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compet
 AMBIGUITY_PX = 2.0  # continuity's unit of rotation difference (not tied to --ambiguity-px)
 HEADING_SCALE_DEG = 30.0
 LOOKAHEAD_PAIRS = 3  # pairs at the start of a run held until a later pair can choose among their solutions
+MAX_SIGMA_PX = 0.5  # an 'ok' pair whose omega uncertainty moves the image by more than this is 'uncertain'
+
+
+def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
+    """The image motion that ``est``'s angular-velocity uncertainty stands for (pixels per frame).
+
+    ``sqrt(trace(S)) * dt * focal_px`` with ``S`` the omega block of the covariance (rad^2/s^2):
+    the RMS length of omega's error over the frame interval, as the displacement it causes
+    near the image centre. Infinite without a covariance.
+    """
+    cov = est.covariance
+    if cov is None:
+        return float("inf")
+    trace = float(np.trace(cov[:3, :3]))
+    return float(np.sqrt(trace)) * dt * focal_px if np.isfinite(trace) and trace >= 0 else float("inf")
+
+
+def grade_by_uncertainty(est: Egomotion, dt: float, focal_px: float, max_sigma_px: float = MAX_SIGMA_PX) -> Egomotion:
+    """``ok`` only where omega is known to ``max_sigma_px`` of image motion; else ``uncertain``.
+
+    ``uncertain`` keeps omega, v and the covariance: the evidence (few or poorly spread
+    samples, flow that fits badly, a short baseline of texture) does not pin the motion down
+    to the precision ``ok`` promises. Other statuses, and estimates without a covariance (the
+    baseline estimators), are returned unchanged.
+    """
+    if est.status != Status.OK or est.covariance is None:  # without a covariance (baselines) nothing is stated
+        return est
+    sigma_px = omega_sigma_px(est, dt, focal_px)
+    if sigma_px <= max_sigma_px:
+        return est
+    return replace(est, status=Status.UNCERTAIN,
+                   message=f"omega uncertainty {sigma_px:.2f} px per frame above {max_sigma_px:g} px")
 
 
 @dataclass(frozen=True)
@@ -200,8 +233,10 @@ class Tracker:
     []
     """
 
-    def __init__(self, focal_px: float, scale: ScalePolicy = ScalePolicy(), lookahead: int = LOOKAHEAD_PAIRS):
+    def __init__(self, focal_px: float, scale: ScalePolicy = ScalePolicy(), lookahead: int = LOOKAHEAD_PAIRS,
+                 max_sigma_px: float = MAX_SIGMA_PX):
         self.focal_px = float(focal_px)
+        self.max_sigma_px = float(max_sigma_px)
         self.scale = scale
         self.lookahead = int(lookahead)
         self.history = MotionHistory()
@@ -271,6 +306,7 @@ class Tracker:
         return chosen
 
     def _integrate(self, m: PairMeasurement, est: Egomotion) -> TrackedPair:
+        est = grade_by_uncertainty(est, m.interval, self.focal_px, self.max_sigma_px)
         self.speed = self.scale.speed(est, self.speed)
         omega = est.omega if est.ok else np.full(3, np.nan)
         self.R_wc, self.t_wc = integrate_step(self.R_wc, self.t_wc, omega, est.v, m.interval, self.speed)

@@ -42,6 +42,7 @@ from .lie import exp_so3, log_so3
 from .planar_fit import fit_planar_flow, planar_flow_residuals
 from .planar_motion import planar_motion_from_flow
 from .robust import M_ESTIMATORS, MAD_GAUSS, m_estimator_weights
+from .uncertainty import FlowErrorModel, sandwich_covariance
 
 __all__ = [
     "Egomotion",
@@ -65,6 +66,7 @@ class Status(StrEnum):
 
     OK = "ok"  # general motion, omega and v
     AMBIGUOUS = "ambiguous"  # general motion, but another minimum with a different rotation fits as well
+    UNCERTAIN = "uncertain"  # general motion, but omega's uncertainty is above the run's precision (weak evidence)
     PURE_ROTATION = "pure_rotation"  # no translation detected: omega, v NaN
     PLANAR = "planar"  # the flow is that of a plane: Kanatani's closed form, two solutions
     DEGENERATE = "degenerate"  # too few usable flows
@@ -74,7 +76,7 @@ class Status(StrEnum):
     @property
     def has_omega(self) -> bool:
         """Whether an estimate of this status comes with an angular velocity."""
-        return self in (Status.OK, Status.AMBIGUOUS, Status.PURE_ROTATION, Status.PLANAR)
+        return self in (Status.OK, Status.AMBIGUOUS, Status.UNCERTAIN, Status.PURE_ROTATION, Status.PLANAR)
 
 
 STATUSES = tuple(str(s) for s in Status)
@@ -169,7 +171,7 @@ class Egomotion:
 
     @property
     def ok(self) -> bool:
-        """Whether ``omega`` is available (status ``ok``, ``ambiguous``, ``pure_rotation`` or ``planar``)."""
+        """Whether ``omega`` is available (status ``ok``, ``ambiguous``, ``uncertain``, ``pure_rotation`` or ``planar``)."""
         return self.status.has_omega
 
     @property
@@ -681,25 +683,29 @@ def _covariance(J, B, w, sigma):
 
 
 # --------------------------------------------------------------------------- models for selection
+def _rotation_design(q, u, perspective):
+    """The rotational flow's design ``G`` (N, d, 3) and the flow components ``b`` (N, d) it
+    predicts (perspective: the image-plane components, d = 2; spherical: d = 3)."""
+    if not perspective:
+        return rotational_flow_basis(q, perspective), u
+    x, y = q[:, 0], q[:, 1]
+    G = np.empty((len(q), 2, 3))
+    G[:, 0, 0] = -x * y
+    G[:, 0, 1] = 1 + x * x
+    G[:, 0, 2] = -y
+    G[:, 1, 0] = -(1 + y * y)
+    G[:, 1, 1] = x * y
+    G[:, 1, 2] = x
+    return G, u[:, :2]
+
+
 def _fit_rotation(q, u, w, perspective):
     """Rotation-only model (scene omega) by weighted least squares; residual norms (N,).
 
     Perspective rotational flow: ``u = -xy w1 + (1 + x^2) w2 - y w3``,
     ``v = -(1 + y^2) w1 + xy w2 + x w3``; spherical: ``u = w x q``.
     """
-    if perspective:
-        x, y = q[:, 0], q[:, 1]
-        G = np.empty((len(q), 2, 3))
-        G[:, 0, 0] = -x * y
-        G[:, 0, 1] = 1 + x * x
-        G[:, 0, 2] = -y
-        G[:, 1, 0] = -(1 + y * y)
-        G[:, 1, 1] = x * y
-        G[:, 1, 2] = x
-        b = u[:, :2]
-    else:
-        G = rotational_flow_basis(q, perspective)
-        b = u
+    G, b = _rotation_design(q, u, perspective)
     Gw = G * w[:, None, None]
     H = np.einsum("nki,nkj->ij", Gw, G)
     omega = np.linalg.lstsq(H, np.einsum("nki,nk->i", Gw, b), rcond=None)[0]
@@ -897,7 +903,8 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
                        max_hypotheses: Optional[int] = None, select_model: bool = True, model_confidence: float = 0.99,
                        flow_precision_px: float = 0.05, seed: Optional[int] = 0,
                        rotation_iterations: Optional[int] = None, ambiguity_px: float = 2.0,
-                       config: Optional[EstimatorConfig] = None, start: Optional[Egomotion] = None) -> Egomotion:
+                       config: Optional[EstimatorConfig] = None, start: Optional[Egomotion] = None,
+                       flow_error: Optional[FlowErrorModel] = None) -> Egomotion:
     """Robust, refined, degeneracy-aware camera motion from flow: flowmotion's default.
 
     Parameters
@@ -949,6 +956,12 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         With ``dt``: an estimate of the same motion from other flow of the same pair (the
         pipeline's first pass before a derotated second one). The flow is derotated by its
         rotation at once and the first pass starts from it: no RANSAC, no basin check.
+    flow_error : FlowErrorModel, optional
+        How the flow's errors are correlated over the image, and the calibration of the
+        covariance (:mod:`flowmotion.core.uncertainty`; the pipeline passes its flow
+        method's). The reported ``covariance`` is then the spatial sandwich
+        ``kappa^2 H^-1 M H^-1`` at the final estimate. None: independent samples,
+        ``sigma^2 (J^T W J)^-1``. It never changes the estimate itself.
 
     Returns
     -------
@@ -977,7 +990,8 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
        (75) - under isotropic Gaussian flow noise the exact maximum-likelihood cost with
        the depths eliminated (the residual is the distance from the measured flow to the
        line of flows the motion allows at that point) - with mixture-model (MLESAC)
-       weights. Covariance ``sigma^2 (J^T W J)^-1``.
+       weights. Covariance ``sigma^2 (J^T W J)^-1`` (with ``flow_error``: the spatial
+       sandwich of :mod:`flowmotion.core.uncertainty`, once, at the final estimate).
     5. Model selection by nested F-tests. Counting each flow's depth as a parameter,
        rotation only (3 parameters) is nested in the planar model (8: rotation,
        translation, plane) which is nested in the general one (5 + N); the general
@@ -1023,6 +1037,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
 
     if dt is None:
         est = _velocity_estimate(q, uu, w, perspective, units, cfg, rng)[0]
+        est = _with_flow_error(est, q, uu, w, perspective, focal, flow_error)
         return _mark_ambiguous(replace(est, method=method), ambiguity_px * units.px)
 
     # Finite displacements: remove the estimated inter-frame rotation exactly and
@@ -1079,12 +1094,62 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
             break
     if not est.ok:
         return replace(est, method=method)
+    est = _with_flow_error(est, q, flow, w, perspective, focal, flow_error)
     omega_cam = -log_so3(R) / dt
     diagnostics = {**est.diagnostics, "rotation_iterations": it + 1}
     alternatives = tuple(replace(a, omega=-log_so3(R @ exp_so3(-(a.omega - est.omega) * dt)) / dt)
                          for a in est.alternatives)
     est = replace(est, omega=omega_cam, alternatives=alternatives, diagnostics=diagnostics, method=method)
     return _mark_ambiguous(est, ambiguity_px * units.px)
+
+
+def _general_covariance(q, u, w, perspective, focal, model: FlowErrorModel, omega, v, inliers):
+    """Spatial sandwich covariance (6x6) of a general-motion estimate (camera convention)."""
+    rays = _Rays(q, u, perspective)
+    omega_s, v_s = -np.asarray(omega, float), -np.asarray(v, float)  # scene motion
+    r, J6 = rays.residuals_and_jacobian(omega_s, v_s)
+    B = _tangent_basis(v_s)
+    J = np.concatenate([J6[:3], B.T @ J6[3:]], axis=0)
+    wi = w * inliers
+    C5 = sandwich_covariance((J * wi) @ J.T, (J * (wi * r)).T, q[:, :2] * focal, model)
+    if C5 is None:
+        return None
+    M = np.zeros((6, 5))
+    M[:3, :3] = np.eye(3)
+    M[3:, 3:] = B
+    return M @ C5 @ M.T
+
+
+def _rotation_covariance(q, u, w, perspective, focal, model: FlowErrorModel, omega, inliers):
+    """Spatial sandwich covariance (6x6, NaN outside the omega block) of a rotation-only fit."""
+    G, b = _rotation_design(q, u, perspective)
+    wi = w * inliers
+    res = b - G @ -np.asarray(omega, float)  # the fit is in scene convention
+    Gw = G * wi[:, None, None]
+    C3 = sandwich_covariance(np.einsum("nki,nkj->ij", Gw, G), np.einsum("nki,nk->ni", Gw, res),
+                             q[:, :2] * focal, model)
+    cov = np.full((6, 6), np.nan)
+    if C3 is not None:
+        cov[:3, :3] = C3
+    return cov
+
+
+def _with_flow_error(est: Egomotion, q, u, w, perspective, focal, model: Optional[FlowErrorModel]) -> Egomotion:
+    """``est`` and its alternatives with the covariance of :mod:`flowmotion.core.uncertainty`
+    (``u``: the flow the estimate was made on; with ``dt``, the last pass's derotated flow)."""
+    if model is None:
+        return est
+
+    def report(e: Egomotion) -> Egomotion:
+        if not e.ok or not np.all(np.isfinite(e.omega)):
+            return e
+        if e.status == Status.PURE_ROTATION:
+            return replace(e, covariance=_rotation_covariance(q, u, w, perspective, focal, model, e.omega, e.inliers))
+        if e.status == Status.PLANAR or not np.all(np.isfinite(e.v)):
+            return e
+        return replace(e, covariance=_general_covariance(q, u, w, perspective, focal, model, e.omega, e.v, e.inliers))
+
+    return replace(report(est), alternatives=tuple(report(a) for a in est.alternatives))
 
 
 def _mark_ambiguous(est: Egomotion, max_gap: float) -> Egomotion:

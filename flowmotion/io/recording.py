@@ -42,7 +42,7 @@ BLOCK_PAIRS = 32
 MAX_ARROWS = 400
 OMEGA_COLORS = [[230, 60, 60], [60, 180, 60], [60, 100, 230]]
 STATUS_COLORS = {  # the state timeline's colours, one per status (docs/recording.md)
-    "ok": [60, 180, 75], "ambiguous": [255, 190, 0], "pure_rotation": [70, 140, 230], "planar": [160, 90, 220],
+    "ok": [60, 180, 75], "ambiguous": [255, 190, 0], "uncertain": [200, 200, 90], "pure_rotation": [70, 140, 230], "planar": [160, 90, 220],
     "degenerate": [150, 150, 150], "failed": [220, 50, 50], "duplicate": [90, 90, 90]}
 FLOW_CLASSES = {1: ("inlier", [40, 220, 255]), 2: ("outlier", [255, 60, 60])}
 INVARIANT_NAMES = (("aa", "a·a", "1/s²"), ("trB2", "tr B²", "1/s²"), ("trB3", "tr B³", "1/s³"),

@@ -1,0 +1,161 @@
+"""Covariances that account for the spatial correlation of dense-flow errors.
+
+A least-squares fit to ``N`` flow samples reports ``sigma^2 (J^T W J)^-1`` when the samples'
+errors are independent. Dense optical flow is not: DIS fits patches of 8-12 px that overlap,
+then smooths the field variationally and coarse-to-fine, so neighbouring samples share their
+errors, and 2000 samples of a 640x480 field carry the information of far fewer. The
+independent covariance is then 4-15x too small in variance (docs/calibration.md).
+
+This module gives the estimators a sandwich (heteroscedasticity- and
+autocorrelation-consistent) covariance with a spatial kernel (Conley 1999),
+
+    C = kappa^2 H^-1 M H^-1,   H = sum_i w_i J_i J_i^T,
+    M = sum_i sum_j K(|p_i - p_j|) s_i s_j^T,   s_i = w_i J_i^T r_i,
+
+``K(d) = exp(-d^2 / (2 h^2))`` with the correlation length ``h`` of the flow's errors
+(pixels), and a calibration factor ``kappa^2`` for the part of the error that the residuals
+cannot show: an error field that varies slowly over the image looks like motion and is
+absorbed by the fit, so no residual-based estimate sees it. Both constants are properties
+of a flow method (:class:`FlowErrorModel`, :data:`flowmotion.flow.FLOW_METHODS`), measured
+against ground truth by ``benchmarks/calibration.py``.
+
+The kernel sum is computed on a grid: the scores are summed into cells of ``cell_px``
+pixels and the grid is blurred with the (separable, unnormalised) Gaussian, so the cost is
+that of a small image filter, not of the N x N kernel matrix.
+
+References
+----------
+.. [1] T. G. Conley, "GMM estimation with cross sectional dependence", J. Econometrics 92
+   (1999) 1-45.
+.. [2] H. White, "A heteroskedasticity-consistent covariance matrix estimator and a direct
+   test for heteroskedasticity", Econometrica 48 (1980) 817-838.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+__all__ = ["FlowErrorModel", "INDEPENDENT", "spatial_meat", "sandwich_covariance"]
+
+
+@dataclass(frozen=True)
+class FlowErrorModel:
+    """How a flow method's errors are correlated, and the calibration of its covariance.
+
+    Attributes
+    ----------
+    correlation_px : float
+        Correlation length ``h`` of the flow's errors (pixels): the Gaussian kernel's
+        standard deviation. 0: independent samples (the kernel is the identity).
+    inflation : float
+        ``kappa^2``, the factor on the sandwich covariance for the error that spans the
+        image (not visible in the residuals). 1: none.
+    cell_px : float
+        Grid cell of the kernel sum (pixels); samples within one cell count as at distance 0.
+    calibrated_on : str
+        What the constants were measured on (``""``: not calibrated).
+    """
+
+    correlation_px: float = 0.0
+    inflation: float = 1.0
+    cell_px: float = 8.0
+    calibrated_on: str = ""
+
+    def __post_init__(self):
+        if not (np.isfinite(self.correlation_px) and self.correlation_px >= 0):
+            raise ValueError("correlation_px must be >= 0")
+        if not (np.isfinite(self.inflation) and self.inflation > 0):
+            raise ValueError("inflation must be positive")
+        if not (np.isfinite(self.cell_px) and self.cell_px > 0):
+            raise ValueError("cell_px must be positive")
+
+    def to_dict(self) -> dict:
+        return {"correlation_px": self.correlation_px, "inflation": self.inflation, "cell_px": self.cell_px,
+                "calibrated_on": self.calibrated_on}
+
+
+INDEPENDENT = FlowErrorModel()
+
+
+def spatial_meat(scores: np.ndarray, pixels: np.ndarray, correlation_px: float, cell_px: float = 8.0) -> np.ndarray:
+    """The kernel-weighted outer products ``sum_ij K(|p_i - p_j|) s_i s_j^T``.
+
+    Parameters
+    ----------
+    scores : ndarray (N, k)
+        Per-sample score vectors ``s_i``.
+    pixels : ndarray (N, 2)
+        The samples' image positions (pixels).
+    correlation_px : float
+        Kernel standard deviation ``h`` (pixels); 0 gives ``sum_i s_i s_i^T``.
+    cell_px : float
+        Grid cell of the sum (pixels).
+
+    Returns
+    -------
+    ndarray (k, k)
+        Symmetric; positive semi-definite up to the grid's rounding (the Gaussian kernel is
+        positive definite).
+
+    Examples
+    --------
+    >>> s = np.array([[1.0], [1.0]]); p = np.array([[0.0, 0.0], [1000.0, 0.0]])
+    >>> float(spatial_meat(s, p, 10.0)[0, 0])  # far apart: independent
+    2.0
+    >>> float(spatial_meat(s, np.zeros((2, 2)), 10.0)[0, 0])  # together: one sample, counted twice
+    4.0
+    """
+    scores = np.asarray(scores, dtype=float)
+    pixels = np.asarray(pixels, dtype=float)
+    if scores.ndim != 2 or pixels.shape != (len(scores), 2):
+        raise ValueError(f"scores (N, k) and pixels (N, 2) expected, got {scores.shape} and {pixels.shape}")
+    if correlation_px <= 0 or len(scores) == 0:
+        return scores.T @ scores
+    from scipy.ndimage import correlate1d
+
+    cells = np.floor((pixels - pixels.min(axis=0)) / cell_px).astype(np.int64)
+    nx, ny = cells.max(axis=0) + 1
+    flat = cells[:, 1] * nx + cells[:, 0]
+    k = scores.shape[1]
+    grid = np.stack([np.bincount(flat, weights=scores[:, j], minlength=nx * ny) for j in range(k)], axis=1)
+    grid = grid.reshape(ny, nx, k)
+    s = correlation_px / cell_px
+    radius = int(np.ceil(3.0 * s))
+    kernel = np.exp(-0.5 * (np.arange(-radius, radius + 1) / s) ** 2)
+    blurred = correlate1d(correlate1d(grid, kernel, axis=0, mode="constant"), kernel, axis=1, mode="constant")
+    meat = np.einsum("yxk,yxl->kl", grid, blurred)
+    return 0.5 * (meat + meat.T)
+
+
+def sandwich_covariance(bread: np.ndarray, scores: np.ndarray, pixels: np.ndarray,
+                        model: FlowErrorModel) -> Optional[np.ndarray]:
+    """``kappa^2 H^-1 M H^-1`` of a weighted least-squares fit (see the module's Notes).
+
+    Parameters
+    ----------
+    bread : ndarray (k, k)
+        ``H = sum_i w_i J_i J_i^T`` (the Gauss-Newton Hessian of the weighted cost).
+    scores : ndarray (N, k)
+        ``s_i = w_i J_i^T r_i`` (each sample's gradient of the cost).
+    pixels : ndarray (N, 2)
+        Image positions of the samples (pixels).
+    model : FlowErrorModel
+
+    Returns
+    -------
+    ndarray (k, k) or None
+        None where ``H`` is singular (a direction the samples do not determine).
+    """
+    bread = 0.5 * (bread + bread.T)
+    lam, V = np.linalg.eigh(bread)
+    if not np.all(np.isfinite(lam)) or lam[0] <= 1e-12 * max(lam[-1], 1e-300):
+        return None
+    inverse = (V / lam) @ V.T
+    meat = spatial_meat(scores, pixels, model.correlation_px, model.cell_px)
+    lam_m, V_m = np.linalg.eigh(meat)
+    meat = (V_m * np.clip(lam_m, 0.0, None)) @ V_m.T  # the grid's rounding can leave tiny negative modes
+    cov = model.inflation * inverse @ meat @ inverse
+    return 0.5 * (cov + cov.T)
