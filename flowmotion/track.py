@@ -37,6 +37,11 @@ AMBIGUITY_PX = 2.0  # continuity's unit of rotation difference (not tied to --am
 HEADING_SCALE_DEG = 30.0
 LOOKAHEAD_PAIRS = 3  # pairs at the start of a run held until a later pair can choose among their solutions
 MAX_SIGMA_PX = 0.5  # an 'ok' pair whose omega uncertainty moves the image by more than this is 'uncertain'
+# ... or whose uncertainty is more than this many times the median of the run's pairs so far
+# (once there are RELATIVE_SIGMA_PAIRS of them): with honest Gaussian errors a pair at the
+# median has no chance of an error 5x the median error, a pair at 2.5x about 1 in 50.
+RELATIVE_SIGMA = 2.5
+RELATIVE_SIGMA_PAIRS = 10
 
 
 def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
@@ -53,8 +58,11 @@ def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
     return float(np.sqrt(trace)) * dt * focal_px if np.isfinite(trace) and trace >= 0 else float("inf")
 
 
-def grade_by_uncertainty(est: Egomotion, dt: float, focal_px: float, max_sigma_px: float = MAX_SIGMA_PX) -> Egomotion:
-    """``ok`` only where omega is known to ``max_sigma_px`` of image motion; else ``uncertain``.
+def grade_by_uncertainty(est: Egomotion, dt: float, focal_px: float, max_sigma_px: float = MAX_SIGMA_PX,
+                         typical_sigma_px: float = float("nan")) -> Egomotion:
+    """``ok`` only where omega is known to ``max_sigma_px`` of image motion, and to
+    :data:`RELATIVE_SIGMA` times ``typical_sigma_px`` (the run's median so far; NaN: no
+    such test); else ``uncertain``.
 
     ``uncertain`` keeps omega, v and the covariance: the evidence (few or poorly spread
     samples, flow that fits badly, a short baseline of texture) does not pin the motion down
@@ -64,10 +72,14 @@ def grade_by_uncertainty(est: Egomotion, dt: float, focal_px: float, max_sigma_p
     if est.status != Status.OK or est.covariance is None:  # without a covariance (baselines) nothing is stated
         return est
     sigma_px = omega_sigma_px(est, dt, focal_px)
-    if sigma_px <= max_sigma_px:
-        return est
-    return replace(est, status=Status.UNCERTAIN,
-                   message=f"omega uncertainty {sigma_px:.2f} px per frame above {max_sigma_px:g} px")
+    if sigma_px > max_sigma_px:
+        return replace(est, status=Status.UNCERTAIN,
+                       message=f"omega uncertainty {sigma_px:.2f} px per frame above {max_sigma_px:g} px")
+    if sigma_px > RELATIVE_SIGMA * typical_sigma_px:
+        return replace(est, status=Status.UNCERTAIN,
+                       message=f"omega uncertainty {sigma_px:.3f} px per frame above {RELATIVE_SIGMA:g}x the run's "
+                               f"median {typical_sigma_px:.3f} px")
+    return est
 
 
 @dataclass(frozen=True)
@@ -237,6 +249,7 @@ class Tracker:
                  max_sigma_px: float = MAX_SIGMA_PX):
         self.focal_px = float(focal_px)
         self.max_sigma_px = float(max_sigma_px)
+        self.sigmas_px: list[float] = []  # omega uncertainty (px per frame) of the general-motion pairs so far
         self.scale = scale
         self.lookahead = int(lookahead)
         self.history = MotionHistory()
@@ -306,7 +319,10 @@ class Tracker:
         return chosen
 
     def _integrate(self, m: PairMeasurement, est: Egomotion) -> TrackedPair:
-        est = grade_by_uncertainty(est, m.interval, self.focal_px, self.max_sigma_px)
+        typical = float(np.median(self.sigmas_px)) if len(self.sigmas_px) >= RELATIVE_SIGMA_PAIRS else float("nan")
+        est = grade_by_uncertainty(est, m.interval, self.focal_px, self.max_sigma_px, typical)
+        if est.status in (Status.OK, Status.UNCERTAIN):
+            self.sigmas_px.append(omega_sigma_px(est, m.interval, self.focal_px))
         self.speed = self.scale.speed(est, self.speed)
         omega = est.omega if est.ok else np.full(3, np.nan)
         self.R_wc, self.t_wc = integrate_step(self.R_wc, self.t_wc, omega, est.v, m.interval, self.speed)

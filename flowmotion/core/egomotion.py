@@ -39,7 +39,7 @@ from .epipolar import (
     velocities_from_special_symmetric,
 )
 from .lie import exp_so3, log_so3
-from .planar_fit import fit_planar_flow, planar_flow_residuals
+from .planar_fit import fit_planar_flow, planar_design, planar_flow_residuals
 from .planar_motion import planar_motion_from_flow
 from .robust import M_ESTIMATORS, MAD_GAUSS, m_estimator_weights
 from .uncertainty import FlowErrorModel, sandwich_covariance
@@ -1037,7 +1037,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
 
     if dt is None:
         est = _velocity_estimate(q, uu, w, perspective, units, cfg, rng)[0]
-        est = _with_flow_error(est, q, uu, w, perspective, focal, flow_error)
+        est = _with_flow_error(est, q, uu, w, perspective, focal, flow_error, cfg)
         return _mark_ambiguous(replace(est, method=method), ambiguity_px * units.px)
 
     # Finite displacements: remove the estimated inter-frame rotation exactly and
@@ -1094,7 +1094,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
             break
     if not est.ok:
         return replace(est, method=method)
-    est = _with_flow_error(est, q, flow, w, perspective, focal, flow_error)
+    est = _with_flow_error(est, q, flow, w, perspective, focal, flow_error, cfg)
     omega_cam = -log_so3(R) / dt
     diagnostics = {**est.diagnostics, "rotation_iterations": it + 1}
     alternatives = tuple(replace(a, omega=-log_so3(R @ exp_so3(-(a.omega - est.omega) * dt)) / dt)
@@ -1134,11 +1134,28 @@ def _rotation_covariance(q, u, w, perspective, focal, model: FlowErrorModel, ome
     return cov
 
 
-def _with_flow_error(est: Egomotion, q, u, w, perspective, focal, model: Optional[FlowErrorModel]) -> Egomotion:
+def _with_flow_error(est: Egomotion, q, u, w, perspective, focal, model: Optional[FlowErrorModel],
+                     cfg: EstimatorConfig) -> Egomotion:
     """``est`` and its alternatives with the covariance of :mod:`flowmotion.core.uncertainty`
     (``u``: the flow the estimate was made on; with ``dt``, the last pass's derotated flow)."""
     if model is None:
         return est
+    report = _report_covariance(q, u, w, perspective, focal, model)
+    if est.status == Status.PLANAR:
+        planar = [e for e in est.candidates if e.status == Status.PLANAR]
+        covs = _planar_covariances(q, u, w, perspective, focal, model, est.inliers,
+                                   [(e.omega, e.v) for e in planar], cfg)
+        by_id = {id(e): c for e, c in zip(planar, covs)}
+
+        def report_planar(e: Egomotion) -> Egomotion:
+            return replace(e, covariance=by_id[id(e)]) if id(e) in by_id else report(e)
+
+        return replace(report_planar(est), alternatives=tuple(report_planar(a) for a in est.alternatives))
+    return replace(report(est), alternatives=tuple(report(a) for a in est.alternatives))
+
+
+def _report_covariance(q, u, w, perspective, focal, model: FlowErrorModel):
+    """The function that gives one non-planar estimate its spatial-sandwich covariance."""
 
     def report(e: Egomotion) -> Egomotion:
         if not e.ok or not np.all(np.isfinite(e.omega)):
@@ -1149,7 +1166,7 @@ def _with_flow_error(est: Egomotion, q, u, w, perspective, focal, model: Optiona
             return e
         return replace(e, covariance=_general_covariance(q, u, w, perspective, focal, model, e.omega, e.v, e.inliers))
 
-    return replace(report(est), alternatives=tuple(report(a) for a in est.alternatives))
+    return report
 
 
 def _mark_ambiguous(est: Egomotion, max_gap: float) -> Egomotion:
@@ -1507,14 +1524,13 @@ def _drop_behind(rays: _Rays, w, used, fit: _Fit, tau, span, cfg) -> _Fit:
     return fit
 
 
-def _planar_solutions(q, u, w, inliers, diagnostics, method, cfg: EstimatorConfig) -> Optional[Egomotion]:
-    """Camera motion from Kanatani's closed form on a robust planar fit (normalized units)."""
-    fit = fit_planar_flow(q[:, 0], q[:, 1], u[:, 0], u[:, 1], weights=w, robust="cauchy", tol=cfg.planar_tol)
-    if not fit.ok:
-        return None
-    sols = planar_motion_from_flow(fit.params)
+def _planar_candidates(q, inliers, params) -> list:
+    """Kanatani's solutions (Appendix H) of planar-flow ``params`` as camera motion:
+    ``(share of the inliers in front, omega, unit v, solution, |V| / r)``, most consistent
+    first, and the solutions' status."""
+    sols = planar_motion_from_flow(params)
     if sols.status == "zero_tensor" or not len(sols):
-        return None
+        return [], sols.status
     candidates = []
     for s in sols:
         rot = s.rotation  # plane's rotation relative to the camera, about (0, 0, r)
@@ -1527,10 +1543,64 @@ def _planar_solutions(q, u, w, inliers, diagnostics, method, cfg: EstimatorConfi
         norm = np.linalg.norm(v_cam)
         candidates.append((consistent, omega_cam, v_cam / norm if norm > 0 else _nan3(), s, norm))
     candidates.sort(key=lambda c: -c[0])
+    return candidates, sols.status
+
+
+def _planar_covariances(q, u, w, perspective, focal, model: FlowErrorModel, inliers, solutions, cfg):
+    """Covariances (6x6) of planar solutions (camera ``(omega, v)`` pairs): the spatial
+    sandwich of the eight planar-flow parameters, propagated through Kanatani's closed form
+    by central differences (each perturbed solution matched to its own by omega)."""
+    if not perspective:
+        return [None] * len(solutions)
+    wi = w * inliers
+    fit = fit_planar_flow(q[:, 0], q[:, 1], u[:, 0], u[:, 1], weights=wi, robust="cauchy", tol=cfg.planar_tol)
+    if not fit.ok:
+        return [None] * len(solutions)
+    theta = fit.params.as_array()
+    G = planar_design(q[:, 0], q[:, 1]).reshape(len(q), 2, 8)
+    fw = fit.weights
+    res = u[:, :2] - G @ theta
+    Gw = G * fw[:, None, None]
+    C8 = sandwich_covariance(np.einsum("nki,nkj->ij", Gw, G), np.einsum("nki,nk->ni", Gw, res), q[:, :2] * focal,
+                             model)
+    if C8 is None:
+        return [None] * len(solutions)
+    steps = 1e-3 * np.sqrt(np.clip(np.diag(C8), 1e-300, None))
+    covs = []
+    for omega0, v0 in solutions:
+        J = np.zeros((6, 8))
+        ok = True
+        for k in range(8):
+            ends = []
+            for sign in (1.0, -1.0):
+                th = theta.copy()
+                th[k] += sign * steps[k]
+                cands = _planar_candidates(q, inliers, th)[0]
+                if not cands:
+                    ok = False
+                    break
+                c = min(cands, key=lambda c: float(np.linalg.norm(c[1] - omega0)))
+                v = c[2] if float(c[2] @ v0) >= 0 else -c[2]
+                ends.append(np.concatenate([c[1], v]))
+            if not ok:
+                break
+            J[:, k] = (ends[0] - ends[1]) / (2 * steps[k])
+        covs.append(J @ C8 @ J.T if ok and np.all(np.isfinite(J)) else None)
+    return covs
+
+
+def _planar_solutions(q, u, w, inliers, diagnostics, method, cfg: EstimatorConfig) -> Optional[Egomotion]:
+    """Camera motion from Kanatani's closed form on a robust planar fit (normalized units)."""
+    fit = fit_planar_flow(q[:, 0], q[:, 1], u[:, 0], u[:, 1], weights=w, robust="cauchy", tol=cfg.planar_tol)
+    if not fit.ok:
+        return None
+    candidates, planar_status = _planar_candidates(q, inliers, fit.params)
+    if not candidates:
+        return None
     results = []
     for consistent, omega_cam, v_cam, s, speed_over_depth in candidates:
         plane = PlaneGeometry(np.asarray(s.normal, float), (float(s.p), float(s.q)), float(speed_over_depth), consistent)
         results.append(Egomotion(omega_cam, v_cam, Status.PLANAR, inliers, None, (), model="planar",
                                  residual_rms=fit.residual_rms, plane=plane,
-                                 diagnostics={**diagnostics, "planar_status": sols.status}, method=method))
+                                 diagnostics={**diagnostics, "planar_status": planar_status}, method=method))
     return replace(results[0], alternatives=tuple(results[1:]))
