@@ -69,7 +69,7 @@ def sequence_row(name, video, camera_path, gt_path, times, opts) -> dict:
     gt = read_tum(gt_path)
     if times is not None:
         opts = RunOptions(**{**opts.__dict__, "timestamps": times})
-    nees, err, status = [], [], []
+    nees, err, status, rot = [], [], [], []
     t0 = time.perf_counter()
     n_pairs = 0
     for m, est in pairs_of(video, camera, times, opts):
@@ -80,6 +80,8 @@ def sequence_row(name, video, camera_path, gt_path, times, opts) -> dict:
         Ra, Rb = rotation_from_quaternion(gt[a, 4:8]), rotation_from_quaternion(gt[b, 4:8])
         truth = log_so3(Ra.T @ Rb) / m.interval
         status.append(str(est.status))
+        rot.append((m.first_image_index, b, est.omega * m.interval, truth * m.interval,
+                    est.covariance[:3, :3] * m.interval ** 2 if est.covariance is not None else None, str(est.status)))
         if not est.ok:
             err.append(np.nan)
             nees.append(np.nan)
@@ -95,6 +97,13 @@ def sequence_row(name, video, camera_path, gt_path, times, opts) -> dict:
         except np.linalg.LinAlgError:
             nees.append(np.inf)
     elapsed = time.perf_counter() - t0
+    # Two consecutive ok pairs summed (rotation vectors over both intervals): an error in the
+    # ground truth's time of the middle frame cancels in the sum, the estimate's does not.
+    nees2 = []
+    for (a0, b0, r0, g0, S0, s0), (a1, b1, r1, g1, S1, s1) in zip(rot[:-1], rot[1:]):
+        if b0 == a1 and s0 == s1 == "ok" and S0 is not None and S1 is not None:
+            e2 = (r0 + r1) - (g0 + g1)
+            nees2.append(float(e2 @ np.linalg.solve(S0 + S1, e2)))
     err, nees, status = np.array(err), np.array(nees), np.array(status)
     ok = status == "ok"
     finite = np.isfinite(err)
@@ -112,6 +121,7 @@ def sequence_row(name, video, camera_path, gt_path, times, opts) -> dict:
         "ok_above_5x": int(np.sum(ok & finite & (err > 5 * median))) if np.isfinite(median) else 0,
         "ok_pairs": int(ok.sum()), "by_status": by_status, "seconds": elapsed,
         "nees": nees, "status": status,
+        "nees_two_pairs": float(np.median(nees2)) if nees2 else np.nan, "two_pairs": len(nees2),
     }
 
 
@@ -145,13 +155,15 @@ def main() -> None:
              "of freedom when σ is honest: median 2.37, 95 % below 7.81). Targets of issue 13: 85–99 % of `ok` "
              "pairs inside their 95 % ellipsoid, median NEES 1.5–5, no `ok` pair above 5 × the median error.", "",
              "| sequence | pairs | ω median (°/frame) | no ω | `ok` inside 95 % | NEES median (`ok`) | "
-             "NEES median (all with a covariance) | `ok` above 5 × median | ω median by status (°/frame) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "NEES median (all with a covariance) | NEES median, two `ok` pairs summed | `ok` above 5 × median | "
+             "ω median by status (°/frame) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         statuses = ", ".join(f"{s} {n}: {m:.4f}" for s, (n, m) in r["by_status"].items())
         lines.append(f"| {r['name']} | {r['pairs']} | {r['median_deg_per_frame']:.4f} | {100 * r['no_omega']:.1f} % | "
                      f"{100 * r['ok_inside_95']:.0f} % of {r['ok_pairs']} | {r['nees_median_ok']:.1f} | "
-                     f"{r['nees_median_all']:.1f} ({r['with_covariance']} pairs) | {r['ok_above_5x']} | {statuses} |")
+                     f"{r['nees_median_all']:.1f} ({r['with_covariance']} pairs) | {r['nees_two_pairs']:.1f} ({r['two_pairs']}) | "
+                     f"{r['ok_above_5x']} | {statuses} |")
     lines.append(READING)
     Path(args.out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -40,7 +40,8 @@ from .flow import FLOW_METHODS, create_flow, flow_error_model, stretch_contrast
 from .io.camera import Camera
 from .io.video import Frame
 from .regions import RegionAnalysis, analyse_regions
-from .samples import FB_CHECKS, FlowSamples, Sampler, backward_field_method, warp_second_frame
+from .samples import (FB_CHECKS, MIN_PHOTOMETRIC_AGREEMENT, FlowSamples, Sampler, backward_field_method,
+                      photometric_agreement, warp_second_frame)
 from .errors import OptionsError, SourceError, TimestampsError
 
 __all__ = ["MeasureSettings", "PairMeasurement", "measure_pair", "measure_with_settings", "use_settings",
@@ -525,6 +526,14 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
             est = egomotion_failure(Status.DUPLICATE, len(samples), "measure_pair",
                                     f"frame {frame.index} repeats frame {prev.index} (a duplicated frame, "
                                     f"re-encoded: no flow)")
+
+    agreement = photometric_agreement(a, b, samples.points, samples.displacement) if est.ok else float("nan")
+    if est.ok and not agreement >= MIN_PHOTOMETRIC_AGREEMENT:
+        # Frames of noise (a dark sensor, a lens cap, snow): the solver's smoothness makes a
+        # flow that agrees with itself forwards and backwards but matches nothing.
+        est = egomotion_failure(Status.DEGENERATE, len(samples), "measure_pair",
+                                f"the flow does not explain the images: patches correlate {agreement:.2f} after "
+                                f"the flow (noise or no texture; {MIN_PHOTOMETRIC_AGREEMENT} needed)")
 
     # 7. regions
     regions = analyse_regions(settings.regions, samples.points, x1, u, samples.weights, dt, cam.focal_px) \

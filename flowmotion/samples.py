@@ -22,12 +22,15 @@ import numpy as np
 from .errors import OptionsError
 
 __all__ = ["FlowSamples", "Sampler", "FBCheck", "FB_CHECKS", "DEFAULT_FB_CHECK", "register_fb_check",
+           "photometric_agreement", "MIN_PHOTOMETRIC_AGREEMENT",
            "backward_field_method",
            "warp_second_frame", "TEXTURE_MIN_GRADIENT"]
 
 TEXTURE_MIN_GRADIENT = 4.0  # Sobel magnitude (gray levels/px) below which a pixel's flow is interpolated, not measured
 CANDIDATES_PER_SAMPLE = 4.0  # the candidate grid holds about this many pixels per sample wanted
 WARP_MARGIN_PX = 9  # samples whose end point lies this close to the warped frame's border are dropped
+MIN_PHOTOMETRIC_AGREEMENT = 0.5  # below: the flow does not explain the images (noise), the pair is 'degenerate'
+AGREEMENT_PATCH = 5  # px, the side of the patches that photometric_agreement compares
 
 
 @dataclass(frozen=True)
@@ -287,3 +290,50 @@ def warp_second_frame(curr: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.n
     valid = cv2.erode(valid, np.ones((WARP_MARGIN_PX, WARP_MARGIN_PX), np.uint8)) > 0
     return warped, valid
 
+
+
+def photometric_agreement(first: np.ndarray, second: np.ndarray, points: np.ndarray, displacement: np.ndarray) -> float:
+    """Whether the flow explains the images: the median zero-mean normalized correlation of
+    small patches of ``first`` at ``points`` with ``second`` at ``points + displacement``.
+
+    Parameters
+    ----------
+    first, second : ndarray (H, W) uint8
+        The pair's frames.
+    points, displacement : ndarray (N, 2)
+        Sample positions in ``first`` and their flow to ``second`` (pixels).
+
+    Returns
+    -------
+    float
+        In [-1, 1]; NaN without samples. Measured (docs/calibration.md): 0.88-1.0 on every
+        real and rendered sequence, 0.1-0.35 for frames of independent noise, where the
+        flow is an artefact of the solver's smoothness and agrees with itself forwards and
+        backwards although it matches nothing.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> a = (rng.random((60, 80)) * 255).astype(np.uint8)
+    >>> b = np.roll(a, 3, axis=1)  # moved 3 px to the right
+    >>> p = np.array([[40.0, 30.0], [20.0, 20.0], [50.0, 40.0]])
+    >>> round(photometric_agreement(a, b, p, np.tile([3.0, 0.0], (3, 1))), 3)
+    1.0
+    """
+    import cv2
+
+    points = np.asarray(points, dtype=np.float32).reshape(-1, 2)
+    displacement = np.asarray(displacement, dtype=np.float32).reshape(-1, 2)
+    if len(points) == 0:
+        return float("nan")
+    half = AGREEMENT_PATCH // 2
+    offsets = np.array([(dx, dy) for dy in range(-half, half + 1) for dx in range(-half, half + 1)], np.float32)
+    p = points[:, None, :] + offsets[None]
+    q = p + displacement[:, None, :]
+    pa = cv2.remap(first.astype(np.float32), p[..., 0], p[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    pb = cv2.remap(second.astype(np.float32), q[..., 0], q[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    pa -= pa.mean(axis=1, keepdims=True)
+    pb -= pb.mean(axis=1, keepdims=True)
+    den = np.sqrt(np.sum(pa * pa, axis=1) * np.sum(pb * pb, axis=1))
+    ncc = np.where(den > 0, np.sum(pa * pb, axis=1) / np.maximum(den, 1e-12), 0.0)
+    return float(np.median(ncc))

@@ -143,3 +143,27 @@ def test_ordered_map_raises_in_order_and_stops_early():
     assert next(gen) == 4
     gen.close()
     assert max(done) < 20
+
+
+def test_frames_of_noise_are_degenerate_never_a_motion(corridor_pairs):
+    """Dark frames of new noise every frame: DIS still returns a smooth field that passes the
+    forward-backward check; the flow must not be taken for motion."""
+    frames, settings = corridor_pairs
+    from flowmotion.io.video import Frame
+    from flowmotion.samples import photometric_agreement
+
+    rng = np.random.default_rng(3)
+    h, w = frames[0].gray.shape
+    statuses = []
+    for k in range(6):
+        a = Frame(2 * k, 2 * k / 30, np.clip(rng.normal(30, 10, (h, w)), 0, 255).astype(np.uint8))
+        b = Frame(2 * k + 1, (2 * k + 1) / 30, np.clip(rng.normal(30, 10, (h, w)), 0, 255).astype(np.uint8))
+        m = measure_pair(a, b, settings)
+        statuses.append(str(m.estimate.status))
+        assert np.all(np.isnan(m.estimate.omega))
+    assert set(statuses) <= {"degenerate", "failed"}, statuses
+    # The corridor's own pairs: the flow explains them (and they keep their motion).
+    for a, b in zip(frames[:3], frames[1:4]):
+        m = measure_pair(a, b, settings)
+        assert m.estimate.status == "ok"
+        assert photometric_agreement(a.gray, b.gray, m.samples.points, m.samples.displacement) > 0.9
