@@ -12,8 +12,10 @@ autocorrelation-consistent) covariance with a spatial kernel (Conley 1999),
     C = kappa^2 H^-1 M H^-1,   H = sum_i w_i J_i J_i^T,
     M = sum_i sum_j K(|p_i - p_j|) s_i s_j^T,   s_i = w_i J_i^T r_i,
 
-``K(d) = exp(-d^2 / (2 h^2))`` with the correlation length ``h`` of the flow's errors
-(pixels), and a calibration factor ``kappa^2`` for the part of the error that the residuals
+``K(d) = exp(-d^2 / (2 h^2))`` with a bandwidth ``h`` (pixels) of at least twice the
+correlation length of the flow's errors (the kernel multiplies the correlation it counts: a
+kernel as wide as the correlation itself leaves the covariance ~1.7x optimistic, measured in
+tests/test_uncertainty.py), and a calibration factor ``kappa^2`` for the part of the error that the residuals
 cannot show: an error field that varies slowly over the image looks like motion and is
 absorbed by the fit, so no residual-based estimate sees it. Both constants are properties
 of a flow method (:class:`FlowErrorModel`, :data:`flowmotion.flow.FLOW_METHODS`), measured
@@ -48,8 +50,9 @@ class FlowErrorModel:
     Attributes
     ----------
     correlation_px : float
-        Correlation length ``h`` of the flow's errors (pixels): the Gaussian kernel's
-        standard deviation. 0: independent samples (the kernel is the identity).
+        The Gaussian kernel's standard deviation ``h`` (pixels): at least twice the
+        correlation length of the flow's errors. 0: independent samples (the kernel is the
+        identity).
     inflation : float
         ``kappa^2``, the factor on the sandwich covariance for the error that spans the
         image (not visible in the residuals). 1: none.

@@ -1,0 +1,153 @@
+"""Covariances that mean what they say: the spatial sandwich, its use in the estimator, the
+calibrated pipeline against rendered ground truth, and the `uncertain` status."""
+
+import numpy as np
+import pytest
+
+import flowmotion as fm
+from tests.render import instantaneous_flow
+from flowmotion.core.uncertainty import INDEPENDENT, FlowErrorModel, sandwich_covariance, spatial_meat
+from flowmotion.io.camera import load_camera
+from flowmotion.pipeline import ground_truth_rates
+from flowmotion.track import MAX_SIGMA_PX, RELATIVE_SIGMA, Tracker, grade_by_uncertainty, omega_sigma_px
+
+CHI2_95_3DOF = 7.814727903251178
+
+
+def test_spatial_meat_is_the_kernel_sum():
+    """On distinct integer pixels with 1-px cells the grid sum is the truncated kernel sum exactly."""
+    rng = np.random.default_rng(0)
+    pix = rng.choice(60 * 40, 300, replace=False)
+    p = np.column_stack([pix % 60, pix // 60]).astype(float)
+    s = rng.normal(size=(300, 4))
+    h = 3.0
+    radius = int(np.ceil(3 * h))
+    d = p[:, None, :] - p[None, :, :]
+    K = np.exp(-0.5 * np.sum(d * d, axis=-1) / h ** 2) * np.all(np.abs(d) <= radius, axis=-1)
+    np.testing.assert_allclose(spatial_meat(s, p, h, cell_px=1.0), s.T @ K @ s, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(spatial_meat(s, p, 0.0), s.T @ s)
+    with pytest.raises(ValueError, match="pixels"):
+        spatial_meat(s, p[:, :1], h)
+
+
+def test_sandwich_of_independent_noise_is_the_classical_covariance():
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(5000, 3))
+    r = rng.normal(size=5000) * 0.3
+    cov = sandwich_covariance(X.T @ X, X * r[:, None], rng.random((5000, 2)) * 500, INDEPENDENT)
+    expected = 0.09 * np.linalg.inv(X.T @ X)
+    np.testing.assert_allclose(cov, expected, atol=0.1 * expected[0, 0])
+    assert sandwich_covariance(np.zeros((3, 3)), X * r[:, None], np.zeros((5000, 2)), INDEPENDENT) is None
+    with pytest.raises(ValueError):
+        FlowErrorModel(correlation_px=-1)
+
+
+def _smooth_noise(rng, shape, blur_px, std):
+    import cv2
+
+    field = cv2.GaussianBlur(rng.normal(size=shape), (0, 0), blur_px)
+    return field * (std / field.std())
+
+
+def test_estimator_covariance_with_correlated_flow_noise():
+    """Flow errors correlated over ~10 px (white noise blurred): the independent covariance is
+    several times too small; the spatial sandwich with a kernel twice the field's correlation
+    length holds the truth in its 95 % ellipsoid about as often as it should. (With the kernel
+    as wide as the correlation, the kernel tapers the correlation it should count: median NEES
+    4.1, 77 % inside, over 150 trials.)"""
+    rng = np.random.default_rng(2)
+    f, w, h = 250.0, 320, 240
+    gx, gy = np.meshgrid(np.arange(8, w - 8, 6.0), np.arange(8, h - 8, 6.0))
+    pix = np.column_stack([gx.ravel(), gy.ravel()])
+    x = (pix - [w / 2, h / 2]) / f
+    depth = 2.0 + 3.0 * (x[:, 0] > 0) + rng.random(len(x))
+    X = np.column_stack([x * depth[:, None], depth])
+    omega, V = np.array([0.2, -0.1, 0.05]), np.array([0.3, 0.0, 1.0])
+    _, u0 = instantaneous_flow(X, omega, V)
+    blur = 5.0  # the field's autocorrelation is Gaussian with sigma blur * sqrt(2)
+    model = FlowErrorModel(correlation_px=2 * blur * np.sqrt(2), inflation=1.0, cell_px=2.0)
+    nees_hac, nees_indep = [], []
+    for _ in range(60):
+        noise = np.stack([_smooth_noise(rng, (h, w), blur, 0.2) for _ in range(2)], axis=-1)
+        du = noise[pix[:, 1].astype(int), pix[:, 0].astype(int)] / f  # 0.2 px per second, normalized
+        for flow_error, out in ((model, nees_hac), (None, nees_indep)):
+            est = fm.estimate_egomotion(x, u0 + du, focal_px=f, flow_error=flow_error)
+            e = est.omega - omega
+            out.append(float(e @ np.linalg.solve(est.covariance[:3, :3], e)))
+    nees_hac, nees_indep = np.array(nees_hac), np.array(nees_indep)
+    assert np.median(nees_indep) > 4 * 2.37, np.median(nees_indep)  # the independent model is far too confident
+    assert 1.5 < np.median(nees_hac) < 4.0, np.round(nees_hac, 1)
+    assert np.mean(nees_hac <= CHI2_95_3DOF) >= 0.8
+
+
+def _pairs(paths, opts=None):
+    cam = load_camera(paths["camera"])
+    opts = opts or fm.RunOptions(recording=False, jobs=1)
+    tracker = Tracker(cam.focal_px, max_sigma_px=opts.max_sigma_px)
+    pairs = []
+    for m in fm.measure_video(paths["video"], cam, opts):
+        pairs += tracker.push(m)
+    return pairs + tracker.finish(), cam
+
+
+def _nees(pairs, gt_path):
+    frames = [p.measurement.index for p in pairs] + [pairs[-1].measurement.next_index]
+    times = [p.measurement.t for p in pairs] + [pairs[-1].measurement.t + pairs[-1].measurement.dt]
+    truth = ground_truth_rates(gt_path, frames, times)
+    out = []
+    for p in pairs:
+        S = p.motion.covariance[:3, :3]
+        e = p.motion.omega - truth[p.measurement.index][0]
+        out.append(float(e @ np.linalg.solve(S, e)))
+    return np.array(out)
+
+
+def test_calibrated_covariance_on_a_rendered_corridor(synth_clips):
+    """The pipeline's covariance (DIS medium's calibrated error model) against exact ground truth."""
+    pairs, _ = _pairs(synth_clips["corridor"])
+    assert all(p.status == "ok" for p in pairs)
+    nees = _nees(pairs, synth_clips["corridor"]["groundtruth"])
+    assert 0.7 < np.median(nees) < 6.0, np.round(nees, 1)
+    assert np.mean(nees <= CHI2_95_3DOF) >= 0.75
+
+
+def test_planar_pairs_have_an_honest_covariance(synth_clips):
+    pairs, _ = _pairs(synth_clips["drone"])
+    assert all(p.status == "planar" for p in pairs)
+    nees = _nees(pairs, synth_clips["drone"]["groundtruth"])
+    assert np.all(np.isfinite(nees))
+    assert 0.5 < np.median(nees) < 8.0, np.round(nees, 1)
+    for p in pairs:  # the heading's block too: v is a unit vector, its covariance is tangent to it
+        C = p.motion.covariance
+        assert np.all(np.isfinite(C)) and abs(p.motion.v @ C[3:, 3:] @ p.motion.v) < 1e-3 * np.trace(C[3:, 3:])
+
+
+def test_pure_rotation_pairs_have_an_honest_covariance(synth_clips):
+    pairs, _ = _pairs(synth_clips["pan"])
+    assert all(p.status == "pure_rotation" for p in pairs)
+    nees = _nees(pairs, synth_clips["pan"]["groundtruth"])
+    assert 0.5 < np.median(nees) < 8.0, np.round(nees, 1)
+
+
+def _ok(sigma_rad_s):
+    return fm.Egomotion(np.array([0.1, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]), "ok", np.ones(10, bool),
+                        np.diag([sigma_rad_s ** 2] * 3 + [1e-4] * 3))
+
+
+def test_uncertain_when_sigma_moves_the_image_too_much():
+    f, dt = 500.0, 1 / 30
+    per_px = 1 / (f * dt * np.sqrt(3))  # rad/s per axis whose sqrt(trace) is 1 px per frame
+    small, large = _ok(0.2 * MAX_SIGMA_PX * per_px), _ok(2 * MAX_SIGMA_PX * per_px)
+    assert omega_sigma_px(small, dt, f) == pytest.approx(0.2 * MAX_SIGMA_PX)
+    assert grade_by_uncertainty(small, dt, f).status == "ok"
+    graded = grade_by_uncertainty(large, dt, f)
+    assert graded.status == "uncertain" and graded.status.has_omega and np.all(graded.omega == large.omega)
+    assert "above" in graded.message
+    # relative to the run's typical precision
+    typical = 0.01 * MAX_SIGMA_PX
+    assert grade_by_uncertainty(small, dt, f, typical_sigma_px=typical).status == "uncertain"
+    assert grade_by_uncertainty(small, dt, f, typical_sigma_px=0.2 * MAX_SIGMA_PX / RELATIVE_SIGMA * 1.01).status == "ok"
+    # no covariance (a baseline estimator): nothing is stated, nothing is graded
+    bare = fm.Egomotion(small.omega, small.v, "ok", small.inliers)
+    assert grade_by_uncertainty(bare, dt, f).status == "ok"
+    assert grade_by_uncertainty(fm.Egomotion(small.omega, small.v, "planar", small.inliers), dt, f).status == "planar"
