@@ -158,7 +158,7 @@ PREWARP_NAMES = ("auto", "pilot", "off")
 ORIENTATION_NAMES = ("sensor", "display")
 GT_FORMAT_NAMES = ("tum", "kitti", "euroc")
 MATCH_NAMES = ("auto", "index", "timestamp")
-SCENE_NAMES = ("corridor", "pan", "fast_turn", "drone", "moving_object")
+SCENE_NAMES = ("corridor", "pan", "fast_turn", "drone", "moving_object", "rotation_planes", "noise")
 LENS_NAMES = ("pinhole", "fisheye")
 CODEC_NAMES = ("ffv1", "vp9", "mjpg", "mp4v")
 GtFormatChoice = _choices("GtFormatChoice", GT_FORMAT_NAMES)
@@ -474,6 +474,7 @@ def synth(
     fps: Annotated[float, typer.Option(min=1.0, metavar="HZ", help="Frame rate.")] = 30.0,
     hfov: Annotated[float, typer.Option(min=10.0, max=170.0, metavar="DEG", help="Horizontal field of view.")] = 70.0,
     lens: Annotated[LensChoice, typer.Option(metavar="LENS", help=_one_of("fisheye: Kannala-Brandt k1..k4 (cv2.fisheye); camera.json says which.", LENS_NAMES))] = LensChoice.pinhole,
+    supersample: Annotated[Optional[int], typer.Option(min=1, max=8, metavar="N", help="Antialiasing: NxN rays per pixel, averaged (default: 3 for rotation_planes, 1 for the others).")] = None,
     codec: Annotated[CodecChoice, typer.Option(metavar="CODEC", help=_one_of("ffv1 (.mkv, lossless), vp9 (.mp4, small), mjpg (.avi), mp4v (.mp4, MPEG-4).", CODEC_NAMES))] = CodecChoice.ffv1,
     drop_every: Annotated[int, typer.Option(min=0, metavar="N", help="Drop every n-th frame: a variable frame rate, each frame with its own container time (needs the 'footage' extra, PyAV).")] = 0,
     rotate: Annotated[int, typer.Option(metavar="DEG", help="Display rotation tag of the MP4 (0, 90, 180, 270 degrees), as phones store portrait video; the frames stay as rendered.")] = 0,
@@ -506,7 +507,8 @@ def synth(
     except OSError as exc:
         _fail(EXIT_OUTPUT, f"cannot write to {out}: {exc.strerror or exc}")
     try:
-        clip = render_scene(scene, n_frames=frames, width=w, height=h, fps=fps, hfov_deg=hfov, lens=lens)
+        clip = render_scene(scene, n_frames=frames, width=w, height=h, fps=fps, hfov_deg=hfov, lens=lens,
+                             supersample=supersample)
         paths = write_scene(clip, out, codec=codec, drop_every=drop_every, rotation_tag_deg=rotate)
     except (KeyboardInterrupt, FlowmotionError) as exc:
         _exit_for(exc, False)

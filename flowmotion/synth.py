@@ -11,6 +11,11 @@ Scenes
 - ``fast_turn``: turning at 6 degrees per frame while walking slowly.
 - ``drone``: flying over a textured ground plane, looking obliquely down.
 - ``moving_object``: walking in a room while a box moves across the view.
+- ``rotation_planes``: pure rotation (pan, tilt, roll about the optical centre) in front of
+  panels at 1.5 m, 4 m and 12 m with a different texture (:func:`texture_shapes`: sharp-edged
+  checkers, stripes, discs and blocks, fine grain, varying contrast, weakly textured patches),
+  antialiased (3x3 rays per pixel): a check that does not depend on our own value noise.
+- ``noise``: dark sensor noise, new every frame, of a static camera (nothing to measure).
 
 Lenses: a pinhole (default) or a fisheye (``cv2.fisheye``'s Kannala-Brandt model, rays cast
 through its exact inverse). Footage as phones store it: ``write_scene`` can drop frames
@@ -29,7 +34,8 @@ import numpy as np
 from .core.lie import exp_so3
 from .errors import OptionsError
 
-__all__ = ["SCENES", "Plane", "SyntheticClip", "render_scene", "write_scene", "look_rotation"]
+__all__ = ["SCENES", "Plane", "SyntheticClip", "render_scene", "write_scene", "look_rotation", "texture_shapes",
+           "noise_frame"]
 
 
 @dataclass(frozen=True)
@@ -44,6 +50,7 @@ class Plane:
     seed: int
     scale: float = 1.0  # texture scale (metres per base cell)
     brightness: float = 1.0
+    pattern: str = "value_noise"  # "value_noise" (:func:`texture`) or "shapes" (:func:`texture_shapes`)
 
 
 @dataclass
@@ -120,6 +127,47 @@ def texture(s1, s2, seed, scale=1.0):
     return np.clip((out - 0.5) * 2.2 + 0.5, 0.0, 1.0)
 
 
+def texture_shapes(s1, s2, seed, scale=1.0):
+    """Sharp-edged patterns with fine grain in [0, 1], unlike :func:`texture`'s smooth value noise.
+
+    The plane is cut into regions of ``3 scale`` metres; each holds one pattern at its own
+    orientation, period (``0.15 .. 0.65 scale``), mean grey and contrast (0.08 .. 1): a
+    checkerboard, square-wave stripes, discs on a jittered grid, random blocks, or (one region
+    in five) a nearly uniform patch (contrast 0.03). Over all of it lies a grain of square
+    texels ``scale / 50`` across (+-0.05): finer than a pixel on far planes, where only
+    antialiasing keeps it from aliasing.
+    """
+    region = 3.0 * scale
+    a = np.floor(s1 / region).astype(np.int64)
+    b = np.floor(s2 / region).astype(np.int64)
+    pick = _hash(a, b, seed)
+    contrast = 0.08 + 0.92 * _hash(a, b, seed + 1)
+    base = 0.25 + 0.5 * _hash(a, b, seed + 2)
+    angle = np.pi * _hash(a, b, seed + 3)
+    period = scale * (0.15 + 0.5 * _hash(a, b, seed + 4))
+    p = (s1 * np.cos(angle) + s2 * np.sin(angle)) / period
+    q = (-s1 * np.sin(angle) + s2 * np.cos(angle)) / period
+    fp, fq = np.floor(p), np.floor(q)
+    checker = np.where((fp + fq) % 2 == 0, 1.0, -1.0)
+    stripes = np.where(fp % 2 == 0, 1.0, -1.0)
+    # discs: one per cell of 2 periods, centre jittered, radius 0.2 .. 0.45 of the cell
+    c1, c2 = np.floor(p / 2), np.floor(q / 2)
+    i1, i2 = c1.astype(np.int64), c2.astype(np.int64)
+    j1 = 0.3 + 0.4 * _hash(i1, i2, seed + 5)
+    j2 = 0.3 + 0.4 * _hash(i1, i2, seed + 6)
+    radius = 0.2 + 0.25 * _hash(i1, i2, seed + 7)
+    discs = np.where((p / 2 - c1 - j1) ** 2 + (q / 2 - c2 - j2) ** 2 < radius ** 2, 1.0, -1.0)
+    blocks = 2 * _hash(np.floor(p * 0.7).astype(np.int64), np.floor(q / 1.9).astype(np.int64), seed + 8) - 1
+    pattern = np.select([pick < 0.2, pick < 0.4, pick < 0.6, pick < 0.8], [checker, stripes, discs, blocks], 0.0)
+    contrast = np.where(pick < 0.8, contrast, 0.03)
+    g = scale / 50.0
+    grain = _hash(np.floor(s1 / g).astype(np.int64), np.floor(s2 / g).astype(np.int64), seed + 9) - 0.5
+    return np.clip(base + 0.5 * contrast * pattern + 0.1 * grain, 0.0, 1.0)
+
+
+_TEXTURES = {"value_noise": texture, "shapes": texture_shapes}
+
+
 def _box(centre, size, seed, scale=0.5):
     c = np.asarray(centre, float)
     sx, sy, sz = (0.5 * np.asarray(size, float)).tolist()
@@ -145,8 +193,9 @@ def _room(length, width, height, seed, x0=0.0):
 
 
 def _render(planes, moving, R_wc, c, rays_c, t):
-    """Ray-cast one gray frame; ``rays_c`` (H, W, 3): every pixel's ray in camera axes;
-    ``moving`` = list of (planes, pose(t) -> (R, p)) objects."""
+    """Ray-cast one frame's radiance (0.5 where nothing is hit) and where the moving objects
+    are; ``rays_c`` (..., 3): the rays in camera axes; ``moving`` = list of
+    (planes, pose(t) -> (R, p)) objects."""
     u = rays_c[..., 0]
     d = rays_c @ R_wc.T  # world directions
     best_t = np.full(u.shape, np.inf)
@@ -170,7 +219,7 @@ def _render(planes, moving, R_wc, c, rays_c, t):
             if not ok.any():
                 continue
             best_t = np.where(ok, tt, best_t)
-            tex = texture(s1[ok], s2[ok], pl.seed, pl.scale) * pl.brightness
+            tex = _TEXTURES[pl.pattern](s1[ok], s2[ok], pl.seed, pl.scale) * pl.brightness
             value[ok] = tex
             moving_hit[ok] = is_moving
 
@@ -178,8 +227,11 @@ def _render(planes, moving, R_wc, c, rays_c, t):
     for plist, pose in moving:
         Ro, po = pose(t)  # object-to-world
         cast(plist, Ro.T @ (c - po), d @ Ro, True)
-    img = np.clip(value * 220 + 18, 0, 255).astype(np.uint8)
-    return img, moving_hit
+    return value, moving_hit
+
+
+def _to_gray(value) -> np.ndarray:
+    return np.clip(value * 220 + 18, 0, 255).astype(np.uint8)
 
 
 def _scene_definition(name: str):
@@ -232,10 +284,59 @@ def _scene_definition(name: str):
             yaw = np.radians(6) * np.sin(2 * np.pi * 0.3 * t)
             return look_rotation([np.cos(yaw), np.sin(yaw), -0.05]), np.array([0.5 * t, 0.0, 1.5])
         return planes, [(box, box_pose)], path, "walking 0.5 m/s in a room while a box crosses the view at 1 m/s"
+    if name == "rotation_planes":
+        centre = np.array([0.0, 0.0, 1.6])
+        planes = []
+        # (azimuth deg, distance m, height offset m, half width, half height, slant deg, texture scale)
+        for k, (az, dist, dz, hw, hh, slant, scale) in enumerate([
+                (-10, 1.5, -0.2, 0.45, 0.6, 0, 0.4), (80, 1.5, 0.3, 0.45, 0.6, 20, 0.4),
+                (170, 1.5, 0.0, 0.45, 0.6, -15, 0.4), (260, 1.5, -0.4, 0.45, 0.6, 0, 0.4),
+                (25, 4.0, 0.5, 1.4, 1.1, 30, 0.8), (115, 4.0, -0.6, 1.4, 1.1, -25, 0.8),
+                (205, 4.0, 0.2, 1.4, 1.1, 0, 0.8), (295, 4.0, -0.3, 1.4, 1.1, 40, 0.8)]):
+            a, n = np.radians(az), np.radians(az + slant)
+            origin = centre + dist * np.array([np.cos(a), np.sin(a), 0.0]) + [0.0, 0.0, dz]
+            planes.append(Plane(origin, np.array([-np.sin(n), np.cos(n), 0.0]), np.array([0.0, 0.0, 1.0]), hw, hh,
+                                200 + 10 * k, scale, 1.0, "shapes"))
+        X, Y, Z = np.eye(3)
+        for k, (axis, e1, e2) in enumerate([(X, Y, Z), (-X, Y, Z), (Y, X, Z), (-Y, X, Z), (Z, X, Y), (-Z, X, Y)]):
+            planes.append(Plane(centre + 12.0 * axis, e1, e2, 12.0, 12.0, 300 + 10 * k, 2.0, 0.9, "shapes"))
+
+        def path(t):
+            yaw = np.radians(36) * t + np.radians(5) * np.sin(2 * np.pi * 0.6 * t)
+            pitch = np.radians(10) * np.sin(2 * np.pi * 0.35 * t + 0.3)
+            roll = np.radians(4) * np.sin(2 * np.pi * 0.25 * t + 1.0)
+            f = [np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)]
+            return look_rotation(f, roll=roll), centre
+        return planes, [], path, ("pure rotation about the optical centre: pan 36 +- 19 deg/s, tilt +-10 deg, roll "
+                                  "+-4 deg; shape-textured panels at 1.5 m and 4 m before a background at 12 m")
+    if name == "noise":
+        def path(t):
+            return np.eye(3), np.zeros(3)
+        return [], [], path, (f"dark sensor noise (mean {NOISE_MEAN:g}, std {NOISE_STD:g} grey levels), new every "
+                              "frame; static camera, nothing to see")
     raise OptionsError(f"unknown scene {name!r}; choose from {', '.join(SCENES)}")
 
 
-SCENES = ("corridor", "pan", "fast_turn", "drone", "moving_object")
+SCENES = ("corridor", "pan", "fast_turn", "drone", "moving_object", "rotation_planes", "noise")
+SUPERSAMPLE = {"rotation_planes": 3}  # rays per pixel side of a scene when not given (1: one ray per pixel centre)
+NOISE_MEAN, NOISE_STD, NOISE_SEED = 28.0, 10.0, 1313
+
+
+def noise_frame(index: int, width: int, height: int, mean: float = NOISE_MEAN, std: float = NOISE_STD) -> np.ndarray:
+    """Frame ``index`` of the ``noise`` scene: dark sensor noise, drawn anew for every frame
+    (seeded by the index), half white and half blurred over about a pixel (as demosaicing
+    leaves it), ``mean`` and ``std`` in grey levels."""
+    import cv2
+
+    rng = np.random.default_rng([NOISE_SEED, index])
+    white = rng.standard_normal((height, width))
+    blurred = cv2.GaussianBlur(rng.standard_normal((height, width)), (0, 0), 1.2)
+    blurred /= blurred.std()
+    img = mean + std * np.sqrt(0.5) * (white + blurred)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+_FRAME_SOURCES = {"noise": noise_frame}  # scenes whose frames are not ray cast
 
 
 LENSES = ("pinhole", "fisheye")
@@ -264,9 +365,10 @@ def lens_camera(lens: str, width: int, height: int, hfov_deg: float, fisheye_k=F
     return Camera(K, dist, width, height, None, f"synth {lens}", model=lens)
 
 
-def _pixel_rays(camera) -> np.ndarray:
-    """(H, W, 3) ray of every pixel centre, camera axes (``(x, y, 1)``, x = X/Z)."""
-    u, v = np.meshgrid(np.arange(camera.width) + 0.0, np.arange(camera.height) + 0.0)
+def _pixel_rays(camera, offset=(0.0, 0.0)) -> np.ndarray:
+    """(H, W, 3) ray of every pixel centre (moved by ``offset`` pixels), camera axes
+    (``(x, y, 1)``, x = X/Z)."""
+    u, v = np.meshgrid(np.arange(camera.width) + offset[0], np.arange(camera.height) + offset[1])
     xn = camera.normalize(np.column_stack([u.ravel(), v.ravel()]))
     if np.any(~np.isfinite(xn)):
         raise OptionsError("the lens sees beyond 90 degrees off its axis at the image corners; "
@@ -276,18 +378,33 @@ def _pixel_rays(camera) -> np.ndarray:
 
 def render_scene(name: str, n_frames: int = 60, width: int = 320, height: int = 240, fps: float = 30.0,
                  hfov_deg: float = 70.0, progress: Optional[Callable[[int], None]] = None,
-                 lens: str = "pinhole") -> SyntheticClip:
+                 lens: str = "pinhole", supersample: Optional[int] = None) -> SyntheticClip:
     """Render ``n_frames`` of scene ``name`` through a ``lens`` (:data:`LENSES`) with
-    ``hfov_deg`` across the image width."""
+    ``hfov_deg`` across the image width; ``supersample`` n: n x n rays per pixel (on a
+    regular grid inside it), their radiance averaged (antialiasing); default the scene's own
+    (:data:`SUPERSAMPLE`, else 1)."""
     planes, moving, path, description = _scene_definition(name)
+    n_sub = SUPERSAMPLE.get(name, 1) if supersample is None else int(supersample)
+    if not 1 <= n_sub <= 8:
+        raise OptionsError(f"supersample must be 1 to 8 rays per pixel side, got {supersample!r}")
     camera = lens_camera(lens, width, height, hfov_deg)
     K = camera.K
-    rays = _pixel_rays(camera)
+    source = _FRAME_SOURCES.get(name)
+    if source is None:
+        offsets = (np.arange(n_sub) + 0.5) / n_sub - 0.5
+        rays = _pixel_rays(camera) if n_sub == 1 else \
+            np.stack([_pixel_rays(camera, (du, dv)) for dv in offsets for du in offsets], axis=2)  # (H, W, n^2, 3)
     frames, poses, masks = [], [], []
     times = np.arange(n_frames) / fps
     for i, t in enumerate(times):
         R, c = path(t)
-        img, mask = _render(planes, moving, R, c, rays, t)
+        if source is not None:
+            img, mask = source(i, width, height), np.zeros((height, width), bool)
+        else:
+            value, mask = _render(planes, moving, R, c, rays, t)
+            if n_sub > 1:
+                value, mask = value.mean(axis=2), mask.mean(axis=2) >= 0.5
+            img = _to_gray(value)
         frames.append(img)
         masks.append(mask)
         T = np.eye(4)
@@ -296,6 +413,8 @@ def render_scene(name: str, n_frames: int = 60, width: int = 320, height: int = 
         poses.append(T)
         if progress:
             progress(i)
+    if n_sub > 1 and source is None:
+        description += f"; {n_sub}x{n_sub} rays per pixel, averaged"
     return SyntheticClip(name, frames, np.array(poses), times, K, width, height, fps,
                          description + (f"; fisheye lens k = {list(FISHEYE_K)}" if lens == "fisheye" else ""), masks,
                          camera.model, camera.dist)

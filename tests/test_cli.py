@@ -56,6 +56,18 @@ def test_bad_input_exit_codes(tmp_path, args, code, text):
     assert res.exit_code == code and text in res.stderr and "Traceback" not in res.stderr
 
 
+def test_synth_writes_the_rotation_planes_and_noise_scenes(tmp_path):
+    for scene, extra in (("rotation_planes", ["--supersample", 2]), ("noise", [])):
+        res = invoke("synth", scene, "--out", tmp_path / scene, "--frames", 3, "--size", "64x48", "-q", *extra)
+        assert res.exit_code == 0, res.stderr
+        camera = json.loads((tmp_path / scene / "camera.json").read_text())
+        assert camera["scene"] == scene and camera["width"] == 64
+        assert len((tmp_path / scene / "groundtruth.tum").read_text().splitlines()) == 1 + 3
+    assert "2x2 rays per pixel" in json.loads((tmp_path / "rotation_planes" / "camera.json").read_text())["description"]
+    res = invoke("synth", "noise", "--out", tmp_path / "x", "--supersample", 0)
+    assert res.exit_code == 2
+
+
 def test_bad_camera_and_options(tmp_path):
     invoke("synth", "pan", "--out", tmp_path / "sc", "--frames", 4, "--size", "160x120", "-q")
     video = tmp_path / "sc" / "pan.mkv"
