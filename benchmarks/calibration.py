@@ -147,6 +147,13 @@ def main() -> None:
     pooled = np.concatenate([r["nees"][np.isfinite(r["nees"])] for r in rows if r["name"].startswith("synth:")])
     fitted = inflation * float(np.median(pooled)) / CHI2_MEDIAN_3DOF if len(pooled) else float("nan")
     print(f"inflation in use {inflation:.3f}; fitted on {len(pooled)} synth pairs: {fitted:.3f}")
+    for group in (("ok", "ambiguous", "uncertain"), ("pure_rotation",), ("planar",)):
+        sel = [r["nees"][np.isfinite(r["nees"]) & np.isin(r["status"], group)] for r in rows if r["name"].startswith("synth:")]
+        sel = np.concatenate(sel) if sel else np.zeros(0)
+        real = [r["nees"][np.isfinite(r["nees"]) & np.isin(r["status"], group)] for r in rows if not r["name"].startswith("synth:")]
+        real = np.concatenate(real) if real else np.zeros(0)
+        print(f"  {'/'.join(group)}: synth {len(sel)} pairs, fitted {inflation * np.median(sel) / CHI2_MEDIAN_3DOF if len(sel) else np.nan:.3f}; "
+              f"real {len(real)} pairs, fitted {inflation * np.median(real) / CHI2_MEDIAN_3DOF if len(real) else np.nan:.3f}")
     lines = ["# Calibration: are `ok` and σ honest?", "",
              f"`python benchmarks/calibration.py --frames {args.frames}` ({time.time() - t0:.0f} s; "
              f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "

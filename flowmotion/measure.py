@@ -51,6 +51,11 @@ __all__ = ["MeasureSettings", "PairMeasurement", "measure_pair", "measure_with_s
 PREWARP_AGREEMENT_PX = 4.0  # competing minima of the pilot must predict the derotation warp to within this (px)
 REFINE_AGREEMENT_PX = 2.0  # --prewarp auto: the same for a first pass's estimate
 PREWARP_MODES = ("auto", "pilot", "off")
+# --prewarp auto also derotates a pair whose translation explains less than this much flow
+# (median over the inliers, px per frame), when its rotation moves the image by at least
+# WEAK_PARALLAX_MIN_ROTATION_PX: that pass decides whether the translation is real.
+WEAK_PARALLAX_PX = 0.5
+WEAK_PARALLAX_MIN_ROTATION_PX = 1.0
 PILOT_SAMPLES = 400  # correspondences of the pilot estimate (from the backward field)
 # The pilot only predicts the rotation to warp by (a few pixels of error are the flow's to
 # find) and whether competing minima disagree: fewer hypotheses and passes than a pair's
@@ -258,6 +263,21 @@ def rotation_prewarp(camera: Camera, omega, dt: float, min_px: float = 10.0) -> 
         return None
     shift = np.linalg.norm(moved[:, :2] / moved[:, 2:3] - pts[:, :2], axis=1)
     return H if float(shift.max()) > min_px else None
+
+
+def translation_parallax_px(camera: Camera, samples: FlowSamples, est: Egomotion, dt: float) -> float:
+    """The flow a general-motion estimate leaves to its translation: the median over its
+    inliers of ``|x2 - pi(R^T x1)|`` (pixels per frame), ``R = exp(omega dt)`` the camera's
+    rotation over the pair. NaN without an estimate."""
+    if not est.ok or len(samples) == 0:
+        return float("nan")
+    x1 = camera.normalize(samples.points)
+    x2 = camera.normalize(samples.points + samples.displacement)
+    rays = np.column_stack([x1, np.ones(len(x1))]) @ exp_so3(est.omega * dt)  # R^T x1, row-wise
+    moved = np.linalg.norm(x2 - rays[:, :2] / rays[:, 2:3], axis=1) * camera.focal_px
+    inliers = est.inliers if est.inliers is not None and len(est.inliers) == len(moved) else np.ones(len(moved), bool)
+    moved = moved[inliers & np.isfinite(moved)]
+    return float(np.median(moved)) if len(moved) else float("nan")
 
 
 def derotation_warp(camera: Camera, est: Egomotion, dt: float, min_px: float,
@@ -512,9 +532,18 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     flow_pass_no = 2 if H is not None else 1
     if settings.prewarp == "auto":
         H2 = derotation_warp(cam, est, dt, settings.prewarp_min_px, REFINE_AGREEMENT_PX)
+        # Weak parallax: a translation that explains less than WEAK_PARALLAX_PX of flow may be
+        # the flow's own error (coarse-to-fine flow errs smoothly, by tenths of a pixel, on a
+        # rotation's displacement, and a translation soaks that up): the derotated pair, whose
+        # flow is far more precise, decides whether there is any.
+        weak = H2 is None and est.status in (Status.OK, Status.AMBIGUOUS) \
+            and translation_parallax_px(cam, samples, est, dt) < WEAK_PARALLAX_PX
+        if weak:
+            H2 = derotation_warp(cam, est, dt, WEAK_PARALLAX_MIN_ROTATION_PX, REFINE_AGREEMENT_PX)
         if H2 is not None:
             second = flow_pass(H2, start=est)  # derotated by the first estimate, and started from it
-            if second[3].ok and second[3].residual_rms <= est.residual_rms:
+            if second[3].ok and (second[3].residual_rms <= est.residual_rms
+                                 or (weak and second[3].status == Status.PURE_ROTATION)):
                 samples, x1, u, est = second
                 flow_pass_no = 2
     t4 = time.perf_counter()

@@ -284,6 +284,10 @@ class EstimatorConfig:
     local_optimization : int
         RANSAC: the best this-many hypotheses are refined by iterated linear fits on the
         score samples within the threshold (LO-RANSAC; 0: off).
+    min_parallax_precisions : float
+        Phase 5: translation is accepted only when the flow it explains (the median over the
+        inliers of the flow the general fit's rotation leaves) exceeds this many
+        ``flow_precision_px``; else the pair is a pure rotation (0: the F-tests alone).
     """
 
     max_hypotheses: int = 256
@@ -320,6 +324,7 @@ class EstimatorConfig:
     start_iterations: int = 3
     reuse_decision: bool = False
     local_optimization: int = 0
+    min_parallax_precisions: float = 2.0
 
 
 DEFAULT_CONFIG = EstimatorConfig()
@@ -1033,7 +1038,8 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
                    confidence=confidence,
                    max_hypotheses=cfg.max_hypotheses if max_hypotheses is None else int(max_hypotheses),
                    select_model=select_model,
-                   model_confidence=model_confidence, focal=focal)
+                   model_confidence=model_confidence, focal=focal,
+                   min_parallax_precisions=cfg.min_parallax_precisions)
 
     if dt is None:
         est = _velocity_estimate(q, uu, w, perspective, units, cfg, rng)[0]
@@ -1193,6 +1199,7 @@ class _Units:
     select_model: bool
     model_confidence: float
     focal: float
+    min_parallax_precisions: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -1446,6 +1453,18 @@ def _decide_model(q, u, wi, fit: _Fit, res_rot, perspective, units: _Units) -> _
             rss["planar"] = float(wi @ (res_pl * res_pl))
     precision = units.precision_px * units.px
     model, tests = _select_model(rss, n_in, units.model_confidence, precision ** 2 * float(np.sum(wi)))
+    if model != "rotation" and units.min_parallax_precisions > 0:
+        # Effect size: the flow the translation explains must exceed the flow's precision.
+        # Coarse-to-fine flow errs smoothly (tenths of a pixel on a rotation's displacement)
+        # and a translation soaks such an error up, significantly by the F-tests, whose
+        # samples are not independent.
+        G, b = _rotation_design(q, u, perspective)
+        left = np.linalg.norm(b - G @ fit.omega, axis=1)[fit.inliers]
+        parallax = float(np.median(left)) / units.px if len(left) else 0.0
+        needed = units.min_parallax_precisions * units.precision_px
+        tests["parallax"] = {"px": parallax, "needed_px": needed}
+        if parallax < needed:
+            model = "rotation"
     return _Decision(model, tests)
 
 
