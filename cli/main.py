@@ -161,6 +161,7 @@ MATCH_NAMES = ("auto", "index", "timestamp")
 SCENE_NAMES = ("corridor", "pan", "fast_turn", "drone", "moving_object")
 LENS_NAMES = ("pinhole", "fisheye")
 CODEC_NAMES = ("ffv1", "vp9", "mjpg", "mp4v")
+SMOOTH_MODEL_NAMES = ("constant_acceleration", "random_walk")
 GtFormatChoice = _choices("GtFormatChoice", GT_FORMAT_NAMES)
 MatchChoice = _choices("MatchChoice", MATCH_NAMES)
 SceneChoice = _choices("SceneChoice", SCENE_NAMES)
@@ -171,8 +172,53 @@ EstimatorChoice = _choices("EstimatorChoice", ESTIMATOR_NAMES)
 FbCheckChoice = _choices("FbCheckChoice", FB_CHECK_NAMES)
 PrewarpChoice = _choices("PrewarpChoice", PREWARP_NAMES)
 OrientationChoice = _choices("OrientationChoice", ORIENTATION_NAMES)
+SmoothModelChoice = _choices("SmoothModelChoice", SMOOTH_MODEL_NAMES)
 
 INPUT, CAMERA, FLOW, ESTIMATION, OUTPUTS, CONTROL = "Input", "Camera", "Flow", "Estimation", "Outputs", "Run control"
+SMOOTHING = "Smoothing"
+# The library's defaults (flowmotion.smooth), spelled out so that --help needs no numerics imported;
+# tests/test_cli.py checks they are the same.
+SMOOTH_LAG_DEFAULT = 30
+SMOOTH_OMEGA_NOISE_DEFAULT = {"constant_acceleration": 0.13, "random_walk": 0.032}
+SMOOTH_HEADING_NOISE_DEFAULT = 0.15
+SMOOTH_HELP = {
+    "smooth": "Also smooth omega and heading over time (Kalman filter + fixed-lag RTS smoother with the per-pair "
+              "covariances): motion.csv gains *_smooth columns, and trajectory_smoothed.tum; every file's rows are "
+              "then written --smooth-lag pairs late (docs/smoothing.md).",
+    "lag": "Pairs each row waits for later pairs before it is smoothed and written.",
+    "model": "Process model of omega (its noise: angular jerk; random_walk: angular acceleration).",
+    "omega": "Process noise of omega, rad/s^3 per sqrt(Hz) (random_walk: rad/s^2 per sqrt(Hz)), or 'auto': "
+             "its maximum likelihood over the run's pairs so far (default: "
+             f"{SMOOTH_OMEGA_NOISE_DEFAULT['constant_acceleration']}; random_walk: "
+             f"{SMOOTH_OMEGA_NOISE_DEFAULT['random_walk']}).",
+    "heading": "Process noise of the heading, 1/s per sqrt(Hz), or 'auto' (default: "
+               f"{SMOOTH_HEADING_NOISE_DEFAULT}).",
+}
+
+
+def _smooth_options(ctx: typer.Context, smooth: bool, lag: int, model: "SmoothModelChoice",
+                    omega_noise: Optional[str], heading_noise: Optional[str]) -> dict:
+    """RunOptions' smooth_* fields from the Smoothing panel; the others need --smooth."""
+    given = [f"--{name.replace('_', '-')}" for name in ("smooth_lag", "smooth_model", "smooth_omega_noise",
+                                                         "smooth_heading_noise")
+             if getattr(ctx.get_parameter_source(name), "name", "DEFAULT") != "DEFAULT"]  # typer's own click
+    if given and not smooth:
+        _fail(EXIT_USAGE, f"{given[0]} needs --smooth")
+    out = {"smooth": smooth, "smooth_lag": lag, "smooth_model": model.value}
+    for key, value in (("smooth_omega_noise", omega_noise), ("smooth_heading_noise", heading_noise)):
+        if value is not None:
+            out[key] = value if value == "auto" else _noise_number(value, "--" + key.replace("_", "-"))
+    return out
+
+
+def _noise_number(text: str, name: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and value != float("inf")):
+        _fail(EXIT_USAGE, f"{name} must be a positive number or 'auto', got {text!r}")
+    return value
 PROGRESS_EVERY_S = 5.0  # a progress line this often (and at the first pair) when stderr is not a terminal
 
 
@@ -238,7 +284,15 @@ def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: boo
                    + (f", heading error median {acc['heading_error_median_deg']:.2f} deg"
                       if acc.get("heading_error_median_deg") == acc.get("heading_error_median_deg")
                       and acc.get("heading_error_median_deg") is not None else ""))
-    typer.echo(f"-> {out_dir}/ (motion.csv, trajectory.tum, regions.csv{', recording.rrd' if recording else ''}, "
+        smoothed = acc.get("smoothed")
+        if smoothed:
+            typer.echo(f"smoothed: omega error median {smoothed['omega_error_median_deg_per_frame']:.4f} {per} "
+                       f"({smoothed['omega_error_median_deg_per_s']:.3f} deg/s)"
+                       + (f", heading error median {smoothed['heading_error_median_deg']:.2f} deg"
+                          if smoothed.get("heading_error_median_deg") is not None
+                          and smoothed["heading_error_median_deg"] == smoothed["heading_error_median_deg"] else ""))
+    smooth = ", trajectory_smoothed.tum" if "smoothing" in summary else ""
+    typer.echo(f"-> {out_dir}/ (motion.csv, trajectory.tum{smooth}, regions.csv{', recording.rrd' if recording else ''}, "
                f"summary.json)")
     typer.echo("next:")
     if recording:
@@ -248,6 +302,7 @@ def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: boo
 
 @app.command()
 def run(
+    ctx: typer.Context,
     input: Annotated[Path, typer.Argument(metavar="INPUT", help="Video file, image folder or glob ('frames/*.png').", show_default=False)],
     camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration: camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info (FILE#NAME: one camera of several; docs/cameras.md).")] = None,
     fx: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Focal length x, pixels (instead of --camera).")] = None,
@@ -281,12 +336,18 @@ def run(
     gt: Annotated[Optional[Path], typer.Option(metavar="TUM", rich_help_panel=OUTPUTS, help="Ground-truth poses (line k = frame k): accuracy at the end, ground truth in the recording.")] = None,
     no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.", metavar="")] = False,
     recording_video: Annotated[bool, typer.Option("--recording-video", rich_help_panel=OUTPUTS, help="Reference an H.264/VP9/AV1 MP4 input in the recording instead of JPEG frames (smaller; the viewer needs FFmpeg).", metavar="")] = False,
+    smooth: Annotated[bool, typer.Option("--smooth", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["smooth"], metavar="")] = False,
+    smooth_lag: Annotated[int, typer.Option(min=0, max=10000, metavar="N", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["lag"])] = SMOOTH_LAG_DEFAULT,
+    smooth_model: Annotated[SmoothModelChoice, typer.Option(metavar="MODEL", rich_help_panel=SMOOTHING, help=_one_of(SMOOTH_HELP["model"], SMOOTH_MODEL_NAMES))] = SmoothModelChoice.constant_acceleration,
+    smooth_omega_noise: Annotated[Optional[str], typer.Option(metavar="NOISE", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["omega"], show_default=False)] = None,
+    smooth_heading_noise: Annotated[Optional[str], typer.Option(metavar="NOISE", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["heading"], show_default=False)] = None,
     jobs: Annotated[Optional[int], typer.Option("--jobs", "-j", min=1, metavar="N", rich_help_panel=CONTROL, help="Frame pairs measured at once (default: every core); results do not depend on it.")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", rich_help_panel=CONTROL, help="Errors only: no progress, notices or summary.", metavar="")] = False,
     verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, metavar="", rich_help_panel=CONTROL, help="-v: tracebacks on errors and FFmpeg's messages.")] = 0,
 ) -> None:
     """Estimate the camera's angular velocity and heading for every frame pair; write
-    motion.csv, trajectory.tum, regions.csv, recording.rrd and summary.json (docs/cli.md)."""
+    motion.csv, trajectory.tum, regions.csv, recording.rrd and summary.json (docs/cli.md);
+    with --smooth, smoothed columns and trajectory_smoothed.tum too."""
     from flowmotion.errors import CameraError, FlowmotionError, OptionsError, SourceError
     from flowmotion.interrupts import stop_on_signals
     from flowmotion.io.camera import assumed_camera, camera_from_flags, load_camera
@@ -299,6 +360,7 @@ def run(
     if camera is not None and fx is not None:
         _fail(EXIT_USAGE, "give --camera or --fx/--fy/--cx/--cy, not both")
     resize_wh = _parse_size(resize, "--resize")
+    smoothing = _smooth_options(ctx, smooth, smooth_lag, smooth_model, smooth_omega_noise, smooth_heading_noise)
     out_dir = out or Path(f"{Path(str(input).rstrip('/*')).stem or 'input'}.flowmotion")
     try:
         options = RunOptions(flow=flow.value, estimator=estimator.value, regions=regions, max_samples=samples,
@@ -307,7 +369,7 @@ def run(
                              stride=stride, resize=resize_wh, fps=fps, speed=speed, plane_distance=plane_distance,
                              gt=str(gt) if gt else None, recording=not no_recording, overwrite=overwrite,
                              rescale_camera=rescale_camera, orientation=orientation.value,
-                             recording_video=recording_video)
+                             recording_video=recording_video, **smoothing)
         validate_options(options)  # choices and ranges first: nothing is read for a typo
         info = probe_source(input, fps, orientation.value)
         if camera is not None:
@@ -362,6 +424,7 @@ def run(
 
 @app.command()
 def batch(
+    ctx: typer.Context,
     inputs: Annotated[list[str], typer.Argument(metavar="INPUT...", help="Video files, image folders, globs or manifest CSVs (columns input, camera, gt, timestamps, fps, speed, orientation).", show_default=False)],
     out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="One run directory per input, and the batch's summary (JSON and CSV).")],
     camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration for inputs without their own (else camera.json beside the input, else --hfov).")] = None,
@@ -375,6 +438,11 @@ def batch(
     orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", rich_help_panel=INPUT, help=_one_of("sensor or display (see run --help); a manifest's orientation column overrides it per input.", ORIENTATION_NAMES))] = OrientationChoice.sensor,
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Run again inputs whose run already completed.")] = False,
     no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.")] = False,
+    smooth: Annotated[bool, typer.Option("--smooth", rich_help_panel=SMOOTHING, help="See run --help: smoothed columns and trajectory_smoothed.tum in every run directory.", metavar="")] = False,
+    smooth_lag: Annotated[int, typer.Option(min=0, max=10000, metavar="N", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["lag"])] = SMOOTH_LAG_DEFAULT,
+    smooth_model: Annotated[SmoothModelChoice, typer.Option(metavar="MODEL", rich_help_panel=SMOOTHING, help=_one_of("See run --help.", SMOOTH_MODEL_NAMES))] = SmoothModelChoice.constant_acceleration,
+    smooth_omega_noise: Annotated[Optional[str], typer.Option(metavar="NOISE", rich_help_panel=SMOOTHING, help="See run --help.", show_default=False)] = None,
+    smooth_heading_noise: Annotated[Optional[str], typer.Option(metavar="NOISE", rich_help_panel=SMOOTHING, help="See run --help.", show_default=False)] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", rich_help_panel=CONTROL, help="No progress lines (failures are still said).")] = False,
     verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, metavar="", rich_help_panel=CONTROL, help="-v: tracebacks on errors and Dask's own messages.")] = 0,
 ) -> None:
@@ -396,7 +464,8 @@ def batch(
     from flowmotion.pipeline import RunOptions, validate_options
 
     options = RunOptions(flow=flow.value, regions=regions, prewarp=prewarp.value, recording=not no_recording,
-                         orientation=orientation.value)
+                         orientation=orientation.value,
+                         **_smooth_options(ctx, smooth, smooth_lag, smooth_model, smooth_omega_noise, smooth_heading_noise))
     try:
         validate_options(options)
         items = collect_inputs(inputs, str(camera) if camera else None)

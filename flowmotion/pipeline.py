@@ -11,6 +11,10 @@ short composition of three stages:
 3. **write** (:mod:`flowmotion.sinks`): motion.csv, trajectory.tum, regions.csv, the
    recording, and summary.json - every row flushed as it is written, so an interrupted or
    failed run leaves valid files with every pair it finished.
+
+With ``RunOptions.smooth`` a smoothing stage (:class:`flowmotion.smooth.PairSmoother`) sits
+between 2 and 3: the pairs reach the writers ``smooth_lag`` pairs late with their smoothed
+motion, and whatever it holds is written when the run ends, however it ends.
 """
 
 from __future__ import annotations
@@ -20,9 +24,10 @@ import os
 import platform
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from collections import deque
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Iterator, Optional
+from typing import Callable, Iterator, Optional, Union
 
 import numpy as np
 
@@ -42,6 +47,7 @@ from .parallel import default_jobs, ordered_map, single_threaded_numerics
 from .regions import grid_regions, regions_from_masks
 from .samples import DEFAULT_FB_CHECK, FB_CHECKS
 from .sinks import SINKS, SinkContext
+from .smooth import DEFAULT_LAG, DEFAULT_MODEL, MAX_LAG, MODELS, PairSmoother, SmoothSettings, parse_noise
 from .track import ScalePolicy, Tracker
 
 __all__ = ["RunOptions", "RunResult", "OutputExistsError", "OWN_OUTPUTS", "validate_options", "run", "plan_run", "write_run", "measure_video",
@@ -54,8 +60,8 @@ MAX_RECORDED_IMAGES = 300  # inputs with more frames log every n-th image (unles
 
 MAX_JOBS = 256  # worker processes (each holds a copy of the measurement code: ~150 MB)
 # flowmotion's own files in a run directory: what --overwrite replaces (nothing else is touched)
-OWN_OUTPUTS = ("motion.csv", "trajectory.tum", "regions.csv", "recording.rrd", "summary.json", "eval.json",
-               "eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png")
+OWN_OUTPUTS = ("motion.csv", "trajectory.tum", "trajectory_smoothed.tum", "regions.csv", "recording.rrd",
+               "summary.json", "eval.json", "eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png")
 PREVIOUS_DIR = ".flowmotion-previous"  # the outputs --overwrite replaces, kept until the new run's first pair
 STASH_MARKER = ".flowmotion-stash"  # inside PREVIOUS_DIR: it is flowmotion's (never a user's folder)
 
@@ -94,6 +100,13 @@ class RunOptions:
     seed: int = 0
     jobs: Optional[int] = None  # pairs measured at once (default: every core); results do not depend on it
     extra_sinks: tuple = ()  # names of flowmotion.sinks.SINKS fed every tracked pair besides the standard files
+    # Temporal smoothing (flowmotion.smooth, docs/smoothing.md): smoothed columns in motion.csv and
+    # trajectory_smoothed.tum; every file's rows are then written smooth_lag pairs late.
+    smooth: bool = False
+    smooth_lag: int = DEFAULT_LAG  # pairs
+    smooth_model: str = DEFAULT_MODEL  # "constant_acceleration" or "random_walk"
+    smooth_omega_noise: Optional[Union[float, str]] = None  # the model's unit; "auto": ML per run; None: default
+    smooth_heading_noise: Optional[Union[float, str]] = None  # 1/s per sqrt(Hz); "auto"; None: default
 
 
 @dataclass
@@ -242,6 +255,16 @@ def validate_options(opts: "RunOptions") -> None:
     positive("speed", opts.speed, 1e6)
     positive("plane_distance", opts.plane_distance, 1e9)
     positive("jobs", opts.jobs, MAX_JOBS, integer=True)
+    if not isinstance(opts.smooth, bool):
+        raise OptionsError(f"smooth must be True or False, got {opts.smooth!r}")
+    positive("smooth_lag", opts.smooth_lag, MAX_LAG, allow_none=False, integer=True, lower_open=False)
+    if opts.smooth_model not in MODELS:
+        raise OptionsError(f"smooth_model must be one of {', '.join(MODELS)}, got {opts.smooth_model!r}")
+    for name in ("smooth_omega_noise", "smooth_heading_noise"):
+        try:
+            parse_noise(getattr(opts, name))
+        except ValueError as exc:
+            raise OptionsError(f"{name} {exc}") from None
     positive("image_every", opts.image_every, 10**9, integer=True)
     if opts.resize is not None:
         try:
@@ -535,18 +558,26 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
     """
     out_dir = Path(out_dir)
     notices = [] if notices is None else notices
-    names = ["motion", "trajectory", "regions"] + (["recording"] if opts.recording else []) + list(opts.extra_sinks)
+    names = (["motion", "trajectory"] + (["trajectory_smoothed"] if opts.smooth else []) + ["regions"]
+             + (["recording"] if opts.recording else []) + list(opts.extra_sinks))
     extra_names = tuple(getattr(SINKS[n], "filename", "") for n in opts.extra_sinks)
     raise_if_stopped()
     outdir = _OutputDir(out_dir, opts.overwrite, tuple(n for n in extra_names if n))
     ctx = SinkContext(out_dir, plan.camera, plan.scale.meaning,
                       video_path=str(input_path) if plan.info.kind == "video" else None,
                       codec=plan.info.codec if _video_asset_codec(plan.info, opts) else None,
-                      image_every=plan.image_every, ground_truth=plan.ground_truth)
+                      image_every=plan.image_every, ground_truth=plan.ground_truth, smoothing=opts.smooth)
     files = {"motion": out_dir / "motion.csv", "trajectory": out_dir / "trajectory.tum",
              "regions": out_dir / "regions.csv", "summary": out_dir / "summary.json"}
+    if opts.smooth:
+        files["trajectory_smoothed"] = out_dir / "trajectory_smoothed.tum"
     if opts.recording:
         files["recording"] = out_dir / "recording.rrd"
+    smoother = None
+    if opts.smooth:
+        smoother = PairSmoother(SmoothSettings.from_options(
+            replace(opts, smooth_omega_noise=parse_noise(opts.smooth_omega_noise),
+                    smooth_heading_noise=parse_noise(opts.smooth_heading_noise))))
     summary = {
         "flowmotion": __version__,
         "versions": _versions(),
@@ -566,6 +597,8 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         "timings_s": {},
         "files": {k: str(v) for k, v in files.items()},
     }
+    if smoother is not None:
+        summary["smoothing"] = smoother.summary()
     summary["settings"]["jobs"] = jobs
     try:
         write_json_atomic(files["summary"], summary)
@@ -582,6 +615,8 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
     written = 0
     intervals: list = []
     accuracy_rows: list = []  # (first image's frame, next frame, interval s, dt s, omega, v), against --gt
+    smoothed_rows: list = []  # the same with the smoothed omega and v (--smooth)
+    pending: deque = deque()  # pairs ready to write: what an interruption leaves here is written in the end
 
     def check_ground_truth_times(m) -> None:
         """--gt pairs line k with frame k; say so when the file's own times disagree."""
@@ -598,7 +633,9 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
 
     def write(pairs) -> None:
         nonlocal written
-        for pair in pairs:
+        pending.extend(pairs)
+        while pending:
+            pair = pending.popleft()
             if written == 0:
                 check_ground_truth_times(pair.measurement)
             for name, sink in sinks:
@@ -611,6 +648,8 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
                         accuracy_rows.append((pair.measurement.first_image_index, pair.measurement.next_index,
                                               pair.measurement.interval, pair.measurement.dt,
                                               est.omega if est.ok else np.full(3, np.nan), est.v))
+                        if pair.smoothed is not None:
+                            smoothed_rows.append(accuracy_rows[-1][:4] + (pair.smoothed.omega, pair.smoothed.v))
                     status = str(pair.status)
                     counts[status] = counts.get(status, 0) + 1
                     written += 1
@@ -654,13 +693,21 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
                     t1 = time.perf_counter()
                     ready = tracker.push(m)
                     timing["track"] += time.perf_counter() - t1
+                    if smoother is not None:
+                        t1 = time.perf_counter()
+                        ready = smoother.push(ready)
+                        timing["smooth"] = timing.get("smooth", 0.0) + time.perf_counter() - t1
                     write(ready)
                     raise_if_stopped()
             finally:
                 close = getattr(items, "close", None)
                 if close:
                     close()
-                write(tracker.finish())  # pairs held by the look-ahead are written whatever happened
+                # Pairs held by the look-ahead (and by the smoother) are written whatever happened.
+                held = tracker.finish()
+                if smoother is not None:
+                    held = smoother.push(held) + smoother.finish()
+                write(held)
         if written < 1:
             raise SourceError(f"{input_path}: fewer than two frames in the selected range")
         end_status = "completed"
@@ -696,6 +743,10 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         summary["pairs_per_s"] = written / wall if written and wall > 0 else 0.0  # processing rate
         if plan.ground_truth is not None and accuracy_rows:
             summary["accuracy"] = accuracy_against(plan.ground_truth, accuracy_rows)
+            if smoothed_rows and summary["accuracy"] is not None:
+                summary["accuracy"]["smoothed"] = accuracy_against(plan.ground_truth, smoothed_rows)
+        if smoother is not None:
+            summary["smoothing"] = smoother.summary()
         if not (written == 0 and outdir.restore()):  # nothing new: the previous results are back
             write_json_atomic(files["summary"], summary)
     return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})

@@ -17,12 +17,12 @@ import numpy as np
 from .core.trajectory import quaternion_xyzw
 from .io.camera import Camera
 from .io.video import Frame
-from .io.writers import MOTION_COLUMNS, CsvWriter, TumWriter
+from .io.writers import MOTION_COLUMNS, SMOOTH_COLUMNS, CsvWriter, TumWriter
 from .regions import REGION_COLUMNS
 from .track import TrackedPair
 
-__all__ = ["Sink", "SinkContext", "SINKS", "register_sink", "motion_row", "MotionSink", "TrajectorySink",
-           "RegionsSink", "RecordingSink"]
+__all__ = ["Sink", "SinkContext", "SINKS", "register_sink", "motion_row", "smoothed_row", "MotionSink",
+           "TrajectorySink", "SmoothedTrajectorySink", "RegionsSink", "RecordingSink"]
 
 
 @dataclass(frozen=True)
@@ -43,6 +43,9 @@ class SinkContext:
     ground_truth : ndarray (M, 8) or None
         TUM rows, line k = frame k.
     recording_id : str or None
+    smoothing : bool
+        The pairs come with their smoothed motion (``--smooth``): motion.csv gains
+        :data:`~flowmotion.io.writers.SMOOTH_COLUMNS`.
     """
 
     out_dir: Path
@@ -53,6 +56,7 @@ class SinkContext:
     image_every: int = 1
     ground_truth: Optional[np.ndarray] = None
     recording_id: Optional[str] = None
+    smoothing: bool = False
 
 
 class Sink:
@@ -104,17 +108,32 @@ def motion_row(pair: TrackedPair, camera: Camera) -> dict:
             "alternative_omega_gap": (max(gaps, default=0.0) if est.ok else math.nan)}
 
 
+def smoothed_row(pair: TrackedPair) -> dict:
+    """The smoothed columns (:data:`flowmotion.io.writers.SMOOTH_COLUMNS`) of a pair that went
+    through the smoothing stage (``pair.smoothed``)."""
+    s = pair.smoothed
+    sigma = s.omega_sigma
+    return {"wx_smooth": s.omega[0], "wy_smooth": s.omega[1], "wz_smooth": s.omega[2],
+            "wx_smooth_sigma": sigma[0], "wy_smooth_sigma": sigma[1], "wz_smooth_sigma": sigma[2],
+            "omega_smooth_measured": int(s.omega_measured), "vx_smooth": s.v[0], "vy_smooth": s.v[1],
+            "vz_smooth": s.v[2], "v_smooth_sigma_deg": s.v_sigma_deg, "v_smooth_measured": int(s.v_measured)}
+
+
 class MotionSink(Sink):
-    """``motion.csv``: one row per frame pair."""
+    """``motion.csv``: one row per frame pair (with the smoothed columns after the others
+    when the run smooths)."""
 
     filename = "motion.csv"
 
     def __init__(self, ctx: SinkContext):
         super().__init__(ctx)
-        self._w = CsvWriter(self.path, MOTION_COLUMNS)
+        self._w = CsvWriter(self.path, MOTION_COLUMNS + (SMOOTH_COLUMNS if ctx.smoothing else []))
 
     def write(self, pair: TrackedPair) -> None:
-        self._w.write(motion_row(pair, self.ctx.camera))
+        row = motion_row(pair, self.ctx.camera)
+        if self.ctx.smoothing:
+            row.update(smoothed_row(pair))
+        self._w.write(row)
 
     def close(self) -> None:
         self._w.close()
@@ -136,6 +155,33 @@ class TrajectorySink(Sink):
     def write(self, pair: TrackedPair) -> None:
         m = pair.measurement
         self._w.write(m.t + m.dt, pair.t_wc, quaternion_xyzw(pair.R_wc))
+
+    def close(self) -> None:
+        self._w.close()
+
+
+class SmoothedTrajectorySink(Sink):
+    """``trajectory_smoothed.tum``: the trajectory of the smoothed omega and heading
+    (:func:`flowmotion.smooth.integrate_smoothed`: the integration of trajectory.tum), one
+    pose per frame as trajectory.tum."""
+
+    filename = "trajectory_smoothed.tum"
+
+    def __init__(self, ctx: SinkContext):
+        super().__init__(ctx)
+        self._w = TumWriter(self.path, "t tx ty tz qx qy qz qw: camera-to-world from the smoothed omega and heading "
+                                       f"(--smooth), world = first camera, OpenCV axes; scale: {ctx.scale_meaning}")
+        self._R, self._t = np.eye(3), np.zeros(3)
+
+    def start(self, first: Frame, image: Optional[bytes]) -> None:
+        self._w.write(first.time, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+
+    def write(self, pair: TrackedPair) -> None:
+        from .smooth import integrate_smoothed
+
+        self._R, self._t = integrate_smoothed(pair, self._R, self._t)
+        m = pair.measurement
+        self._w.write(m.t + m.dt, self._t, quaternion_xyzw(self._R))
 
     def close(self) -> None:
         self._w.close()
@@ -185,7 +231,8 @@ class RecordingSink(Sink):
 
 
 SINKS: dict[str, Callable[[SinkContext], Sink]] = {
-    "motion": MotionSink, "trajectory": TrajectorySink, "regions": RegionsSink, "recording": RecordingSink}
+    "motion": MotionSink, "trajectory": TrajectorySink, "regions": RegionsSink, "recording": RecordingSink,
+    "trajectory_smoothed": SmoothedTrajectorySink}
 
 
 def register_sink(name: str, factory: Callable[[SinkContext], Sink]) -> None:

@@ -169,6 +169,8 @@ class TrackedPair:
         Camera-to-world pose of the pair's second frame (world = the first camera).
     speed : float
         The speed used for this step (scale policy).
+    smoothed : flowmotion.smooth.SmoothedMotion or None
+        The smoothed motion, set by the smoothing stage (``--smooth``); None without it.
     """
 
     measurement: PairMeasurement
@@ -176,6 +178,7 @@ class TrackedPair:
     R_wc: np.ndarray
     t_wc: np.ndarray
     speed: float
+    smoothed: Optional[object] = None
 
     @property
     def status(self) -> Status:

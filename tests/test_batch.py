@@ -202,3 +202,22 @@ def test_real_scheduler_and_workers_survive_a_killed_worker(clips, runs, tmp_pat
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def test_batch_passes_smoothing_through(clips, tmp_path):
+    """RunOptions.smooth reaches every input's run: the same motion.csv (with its smoothed
+    columns) and trajectory_smoothed.tum as `flowmotion run --smooth`, in chunks of pairs."""
+    from distributed import Client, LocalCluster
+
+    paths = clips["walk"]
+    opts = fm.RunOptions(recording=False, smooth=True, smooth_lag=3)
+    fm.run(paths["video"], tmp_path / "run", load_camera(paths["camera"]), fm.RunOptions(**{**opts.__dict__, "jobs": 1}))
+    items = collect_inputs([str(paths["video"])])
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        res = run_batch(items, tmp_path / "batch", client, opts, chunk_pairs=4)
+    assert [r["status"] for r in res.rows] == ["completed"]
+    for f in OUTPUTS + ("trajectory_smoothed.tum",):
+        assert (tmp_path / "batch" / items[0].name / f).read_bytes() == (tmp_path / "run" / f).read_bytes(), f
+    header = (tmp_path / "run" / "motion.csv").read_text().splitlines()[0]
+    assert header.endswith("v_smooth_sigma_deg,v_smooth_measured")

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..errors import GroundTruthError, OutputError
 
-__all__ = ["MOTION_COLUMNS", "CsvWriter", "TumWriter", "write_json_atomic", "read_tum", "create_new"]
+__all__ = ["MOTION_COLUMNS", "SMOOTH_COLUMNS", "CsvWriter", "TumWriter", "write_json_atomic", "read_tum", "create_new"]
 
 MOTION_COLUMNS = [
     "frame", "t", "dt", "wx", "wy", "wz", "vx", "vy", "vz", "px", "py", "pz", "qx", "qy", "qz", "qw",
@@ -21,6 +21,11 @@ MOTION_COLUMNS = [
     # extras
     "wx_sigma", "wy_sigma", "wz_sigma", "model", "n_inliers", "sigma_px", "speed", "alternatives",
     "flow_pass", "alternative_omega_gap",
+]
+# appended to MOTION_COLUMNS with --smooth only (docs/conventions.md, docs/smoothing.md)
+SMOOTH_COLUMNS = [
+    "wx_smooth", "wy_smooth", "wz_smooth", "wx_smooth_sigma", "wy_smooth_sigma", "wz_smooth_sigma",
+    "omega_smooth_measured", "vx_smooth", "vy_smooth", "vz_smooth", "v_smooth_sigma_deg", "v_smooth_measured",
 ]
 
 
