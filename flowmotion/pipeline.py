@@ -747,6 +747,12 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
                 summary["accuracy"]["smoothed"] = accuracy_against(plan.ground_truth, smoothed_rows)
         if smoother is not None:
             summary["smoothing"] = smoother.summary()
+            if written and not smoother.counts["omega_measured"]:
+                msg = ("--smooth: no pair had an omega with a covariance (planar pairs and the baseline estimators "
+                       "have none): the smoothed columns are NaN")
+                notices.append(msg)
+                if notice:
+                    notice(msg)
         if not (written == 0 and outdir.restore()):  # nothing new: the previous results are back
             write_json_atomic(files["summary"], summary)
     return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})

@@ -89,3 +89,21 @@ def test_ecd_slider_with_frame_times(shared_data, tmp_path):
     for r, l, changed in zip(rows, lax_rows, relabelled):
         if changed:
             assert [r[c] for c in ("wx", "wy", "wz")] == [l[c] for c in ("wx", "wy", "wz")]
+
+
+@pytest.mark.shared_data
+def test_tartanair_smoothed_is_closer_to_the_ground_truth(shared_data, tmp_path):
+    """--smooth at its defaults on TartanAir's first 40 frames: the smoothed omega's median error
+    is below the raw one's (measured 0.093 -> 0.078 deg/frame; docs/smoothing.md for all sequences)."""
+    seq = shared_data / "tartanair_factory"
+    res = fm.run(seq / "frames_000-099.mkv", tmp_path / "ta", load_camera(seq / "camera.json"),
+                 RunOptions(end=40, recording=False, smooth=True, gt=str(seq / "groundtruth.tum")))
+    err, rows = omega_errors(tmp_path / "ta", seq / "groundtruth.tum")
+    frames = [int(r["frame"]) for r in rows] + [int(rows[-1]["frame"]) + 1]
+    times = [float(r["t"]) for r in rows] + [float(rows[-1]["t"]) + float(rows[-1]["dt"])]
+    gt = ground_truth_rates(seq / "groundtruth.tum", frames, times)
+    smoothed = np.array([np.degrees(np.linalg.norm(np.array([float(r[f"w{a}_smooth"]) for a in "xyz"])
+                                                   - gt[int(r["frame"])][0])) * float(r["dt"]) for r in rows])
+    assert len(rows) == 39 and np.median(smoothed) < 0.9 * np.median(err)
+    acc = res.summary["accuracy"]
+    assert acc["smoothed"]["omega_error_median_deg_per_frame"] == pytest.approx(np.median(smoothed))

@@ -396,3 +396,19 @@ def test_cli_smooth_on_a_synth_clip(tmp_path):
     assert res.exit_code == 2 and "--smooth-lag needs --smooth" in res.stderr and not (tmp_path / "o2").exists()
     res = invoke("run", video, "--camera", cam, "--out", tmp_path / "o3", "--smooth", "--smooth-heading-noise", "x")
     assert res.exit_code == 2 and "--smooth-heading-noise" in res.stderr
+
+
+def test_a_run_without_covariances_says_so(synth_clips, tmp_path):
+    """The drone's pairs are all planar (no covariance): nothing to smooth, NaN smoothed columns,
+    a smoothed trajectory that stays at the start, and a notice."""
+    paths = synth_clips["drone"]
+    said = []
+    res = fm.run(paths["video"], tmp_path / "d", load_camera(paths["camera"]),
+                 fm.RunOptions(recording=False, jobs=1, smooth=True), notice=said.append)
+    rows = read_rows(tmp_path / "d" / "motion.csv")
+    assert rows and all(r["status"] == "planar" and r["omega_smooth_measured"] == "0" for r in rows)
+    assert all(r["wx_smooth"] == "nan" and r["vx_smooth"] == "nan" for r in rows)
+    assert any("no pair had an omega with a covariance" in m for m in said)
+    assert said[-1] in res.summary["notices"] and res.summary["smoothing"]["pairs_omega_measured"] == 0
+    tum = read_tum(tmp_path / "d" / "trajectory_smoothed.tum")
+    assert np.allclose(tum[:, 1:7], 0) and np.allclose(tum[:, 7], 1)

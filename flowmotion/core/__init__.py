@@ -74,3 +74,7 @@ __all__ += ["DEFAULT_FOCAL_PX", "Egomotion", "EstimatorConfig", "PlaneGeometry",
 from .baselines import egomotion_heeger_jepson, egomotion_opencv
 
 __all__ += ["egomotion_heeger_jepson", "egomotion_opencv"]
+
+from .smoothing import FixedLagSmoother, fit_noise, smooth_heading, smooth_omega
+
+__all__ += ["FixedLagSmoother", "fit_noise", "smooth_heading", "smooth_omega"]
