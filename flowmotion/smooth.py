@@ -205,7 +205,7 @@ class PairSmoother:
             used = self._used[kind]
             out = {"setting": setting, "unit": unit}
             if setting == "auto":
-                out["maximum_likelihood"] = smoother.best_noise if smoother._measured_steps > smoother.skip + 1 else None
+                out["maximum_likelihood"] = smoother.best_noise if smoother.has_noise_estimate else None
                 out["grid"] = [float(smoother.noise[0]), float(smoother.noise[-1]), len(smoother.noise)]
                 out["used_min"] = min(used) if used else None
                 out["used_max"] = max(used) if used else None

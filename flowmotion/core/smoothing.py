@@ -249,6 +249,18 @@ def kalman_filter(t, y, covariance, noise, model: str = "random_walk",
     Returns
     -------
     KalmanResult
+
+    Notes
+    -----
+    Prediction ``x_k|k-1 = F_k x_k-1|k-1``, ``P_k|k-1 = F_k P_k-1|k-1 F_k^T + Q_k``; update
+    (measured steps) with ``H = [I 0]``: ``S_k = H P_k|k-1 H^T + R_k``,
+    ``K_k = P_k|k-1 H^T S_k^-1``, ``x_k|k = x_k|k-1 + K_k (y_k - H x_k|k-1)``,
+    ``P_k|k = (I - K_k H) P_k|k-1 (I - K_k H)^T + K_k R_k K_k^T`` (Joseph form: symmetric
+    and positive semi-definite in floating point). Särkkä 2013, Theorem 4.2.
+
+    References
+    ----------
+    S. Särkkä, *Bayesian Filtering and Smoothing*, Cambridge University Press, 2013.
     """
     t, y, R = _measurements(t, y, covariance, "y")
     d = _model(model)
@@ -618,6 +630,20 @@ class FixedLagSmoother:
         (:func:`smooth_heading`).
     prior_sigma : float, optional
 
+    Notes
+    -----
+    The filter (:func:`kalman_filter`) runs as the steps come; the window holds, for each
+    step not emitted yet, ``x_j|j, P_j|j`` and the prediction ``x_j|j-1, P_j|j-1``. When step
+    ``m = k + lag`` arrives, the RTS recursion (:func:`rts_smoother`) from ``x_m|m`` back to
+    ``k`` gives ``x_k|m`` and ``P_k|m``: the fixed-lag smoother's estimate, exact for the
+    linear Gaussian model (Särkkä 2013, Sec. 8.1 and 12.2). Cost per step: ``lag`` backward
+    steps on the selected noise value, and one filter step per noise value.
+
+    References
+    ----------
+    H. E. Rauch, F. Tung, C. T. Striebel, "Maximum likelihood estimates of linear dynamic
+    systems", AIAA Journal 3(8), 1965. S. Särkkä, *Bayesian Filtering and Smoothing*, 2013.
+
     Examples
     --------
     >>> s = FixedLagSmoother(lag=2, noise=0.1)
@@ -648,6 +674,17 @@ class FixedLagSmoother:
         self._window: list = []  # per step not emitted: (x_pred, P_pred, F, x_filt, P_filt, measured)
         self._measured_steps = 0
         self.log_likelihood = np.zeros(G)  # over the measured steps after the first ``skip``
+
+    @property
+    def measured_steps(self) -> int:
+        """Steps pushed so far with a usable measurement."""
+        return self._measured_steps
+
+    @property
+    def has_noise_estimate(self) -> bool:
+        """Enough measured steps for :attr:`best_noise` to be a maximum-likelihood value (with a
+        grid): two likelihood terms, as :func:`fit_noise` asks."""
+        return self._measured_steps >= self.skip + 2
 
     @property
     def best_noise(self) -> float:
