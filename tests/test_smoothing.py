@@ -380,8 +380,12 @@ def test_cli_smooth_on_a_synth_clip(tmp_path):
     assert all(r["omega_smooth_measured"] == "1" and r["v_smooth_measured"] == "0"
                for r, rot in zip(rows, rotation) if rot)
     sigma = [float(r["v_smooth_sigma_deg"]) for r in rows]
-    last_measured = max(k for k, rot in enumerate(rotation) if not rot)
-    assert all(a < b for a, b in zip(sigma[last_measured:], sigma[last_measured + 1:]))
+    measured = [k for k, rot in enumerate(rotation) if not rot]
+    if measured:  # after the last pair with a heading, its sigma only grows
+        last_measured = max(measured)
+        assert all(a < b for a, b in zip(sigma[last_measured:], sigma[last_measured + 1:]))
+    else:  # no pair ever measured a heading: the smoothed one is unknown, not invented
+        assert all(np.isnan(s) or s > 0 for s in sigma)
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["smoothing"]["omega_noise"]["setting"] == "auto"
     assert summary["smoothing"]["omega_noise"]["maximum_likelihood"] > 0
@@ -399,16 +403,26 @@ def test_cli_smooth_on_a_synth_clip(tmp_path):
 
 
 def test_a_run_without_covariances_says_so(synth_clips, tmp_path):
-    """The drone's pairs are all planar (no covariance): nothing to smooth, NaN smoothed columns,
-    a smoothed trajectory that stays at the start, and a notice."""
-    paths = synth_clips["drone"]
+    """A baseline estimator gives no covariance: nothing to smooth, NaN smoothed columns, a
+    smoothed trajectory that stays at the start, and a notice."""
+    paths = synth_clips["corridor"]
     said = []
     res = fm.run(paths["video"], tmp_path / "d", load_camera(paths["camera"]),
-                 fm.RunOptions(recording=False, jobs=1, smooth=True), notice=said.append)
+                 fm.RunOptions(recording=False, jobs=1, smooth=True, estimator="linear", end=8), notice=said.append)
     rows = read_rows(tmp_path / "d" / "motion.csv")
-    assert rows and all(r["status"] == "planar" and r["omega_smooth_measured"] == "0" for r in rows)
+    assert rows and all(r["omega_smooth_measured"] == "0" for r in rows)
     assert all(r["wx_smooth"] == "nan" and r["vx_smooth"] == "nan" for r in rows)
     assert any("no pair had an omega with a covariance" in m for m in said)
     assert said[-1] in res.summary["notices"] and res.summary["smoothing"]["pairs_omega_measured"] == 0
     tum = read_tum(tmp_path / "d" / "trajectory_smoothed.tum")
     assert np.allclose(tum[:, 1:7], 0) and np.allclose(tum[:, 7], 1)
+
+
+def test_planar_pairs_are_smoothed(synth_clips, tmp_path):
+    """The drone's pairs are all planar; they carry a covariance (Kanatani's closed form's) and are smoothed."""
+    paths = synth_clips["drone"]
+    fm.run(paths["video"], tmp_path / "d", load_camera(paths["camera"]), fm.RunOptions(recording=False, jobs=1, smooth=True))
+    rows = read_rows(tmp_path / "d" / "motion.csv")
+    assert rows and all(r["status"] == "planar" and r["omega_smooth_measured"] == "1" for r in rows)
+    assert all(np.isfinite(float(r["wx_smooth"])) and float(r["wx_smooth_sigma"]) < float(r["wx_sigma"]) * 1.01
+               for r in rows)
