@@ -5,7 +5,7 @@ the normalized squared error, `ok` pairs far off, and the omega error by status.
 
 Every sequence in ../shared/data and every `flowmotion synth` scene, default settings, through
 the library API (measure, then track: the chosen estimate with its full covariance). Writes
-docs/calibration.md. What issue 13 asks of these numbers (per sequence): 85-99 % of `ok`
+docs/calibration.md and the same table into docs/accuracy.md (between its calibration markers). What issue 13 asks of these numbers (per sequence): 85-99 % of `ok`
 pairs inside their 95 % ellipsoid, median normalized squared error 1.5-5 (chi-squared with 3
 degrees of freedom: median 2.37), no `ok` pair above 5x the median omega error.
 
@@ -37,17 +37,36 @@ from flowmotion.track import Tracker  # noqa: E402
 from sequences import collect_jobs  # noqa: E402
 
 READING = """
-## Reading (the baseline before issue 13's work)
+## Reading
 
-The covariance is that of independent samples: on every sequence the normalized squared error is
-tens to thousands of times what an honest σ gives, and 0–3 % of `ok` pairs hold the truth in their
-95 % ellipsoid. The synthetic scenes' NEES scales with the number of samples per independent flow
-patch (2000 samples on a 320×240 image; DIS's patches and its variational smoothing correlate them
-over ~20 px); the real sequences add the bias the flow has where texture is weak (TartanAir: 12
-`ok` pairs above 5× the median, consecutive; TUM: motion blur). `planar` pairs carry no ω
-covariance (the drone row); `pure_rotation` pairs do (the pan row, last NEES column). This table
-is the baseline the calibration of issue 13 is measured against.
+**The covariance.** An independent-sample covariance `σ²(JᵀWJ)⁻¹` was 4–15× too small in
+variance on every sequence (median NEES 89–5156 before issue 13's work; 0–3 % of `ok` pairs inside
+their 95 % ellipsoid). flowmotion now reports the spatial sandwich of
+`flowmotion.core.uncertainty`: a Gaussian kernel of 32 px between the samples' scores (DIS's
+patches, its variational smoothing and its pyramid correlate a dense field's errors), times a
+calibration factor κ² for the slowly varying part of the error that a fit absorbs and no residual
+shows. κ² is fitted here, on the synth scenes only (exact ground truth): the value for which 95 % of
+their pairs with a covariance lie inside their 95 % ellipsoid (printed as "fitted" above; the
+registry's `DIS_MEDIUM_ERROR_MODEL` holds it). The real sequences are not used in the fit: they are
+the test of it.
+
+**Statuses.** `uncertain` (ω's σ moves the image by more than 0.5 px per frame, or by more than 2.5×
+the run's median) takes the weakly determined pairs out of `ok` with their honest σ: TartanAir's
+first 20 pairs (600–1000 samples, residuals 1–2 px) and its fast turns. A translation is accepted
+only when the flow it explains exceeds twice the flow's precision (0.1 px), and a pair whose
+translation explains less than 0.5 px gets the derotated flow pass: DIS errs smoothly by tenths
+of a pixel on a rotation's displacement on sharp-edged textures (the `rotation_planes` scene), and
+a translation soaks that up with F statistics 25–65× their critical value. Frames whose flow does
+not explain them (patch correlation after the flow below 0.5: `noise`) are `degenerate`.
+
+**What is not met, and why.** TUM fr1/xyz (9 pairs): its ground truth is at nominal 30 Hz times
+(the data's README) while the Kinect's frames are not; the errors of consecutive pairs partly
+cancel (NEES of two pairs summed about half that of one), and the rest is of the size of the
+hand-held camera's rolling shutter and motion blur, which the rigid model does not describe. ECD's
+slider: its later half barely moves in the images (median flow 0.06–0.1 px) while the interpolated
+ground truth keeps 7 mm/frame; those pairs are `pure_rotation` with ω right to 0.01°/frame.
 """
+
 CHI2_95_3DOF = 7.814727903251178
 CHI2_MEDIAN_3DOF = 2.365973884375338
 
@@ -117,6 +136,7 @@ def sequence_row(name, video, camera_path, gt_path, times, opts) -> dict:
         "ok_inside_95": float(np.mean(nees[ok_n] <= CHI2_95_3DOF)) if ok_n.any() else np.nan,
         "nees_median_ok": float(np.median(nees[ok_n])) if ok_n.any() else np.nan,
         "nees_median_all": float(np.nanmedian(nees[np.isfinite(nees)])) if np.isfinite(nees).any() else np.nan,
+        "all_inside_95": float(np.mean(nees[np.isfinite(nees)] <= CHI2_95_3DOF)) if np.isfinite(nees).any() else np.nan,
         "with_covariance": int(np.isfinite(nees).sum()),
         "ok_above_5x": int(np.sum(ok & finite & (err > 5 * median))) if np.isfinite(median) else 0,
         "ok_pairs": int(ok.sum()), "by_status": by_status, "seconds": elapsed,
@@ -146,7 +166,9 @@ def main() -> None:
     inflation = flow_error_model(opts.flow).inflation
     pooled = np.concatenate([r["nees"][np.isfinite(r["nees"])] for r in rows if r["name"].startswith("synth:")])
     fitted = inflation * float(np.median(pooled)) / CHI2_MEDIAN_3DOF if len(pooled) else float("nan")
-    print(f"inflation in use {inflation:.3f}; fitted on {len(pooled)} synth pairs: {fitted:.3f}")
+    fitted95 = inflation * float(np.percentile(pooled, 95)) / CHI2_95_3DOF if len(pooled) else float("nan")
+    print(f"inflation in use {inflation:.3f}; fitted on {len(pooled)} synth pairs: median {fitted:.3f}, "
+          f"95 % ellipsoid {fitted95:.3f}")
     for group in (("ok", "ambiguous", "uncertain"), ("pure_rotation",), ("planar",)):
         sel = [r["nees"][np.isfinite(r["nees"]) & np.isin(r["status"], group)] for r in rows if r["name"].startswith("synth:")]
         sel = np.concatenate(sel) if sel else np.zeros(0)
@@ -162,17 +184,34 @@ def main() -> None:
              "of freedom when σ is honest: median 2.37, 95 % below 7.81). Targets of issue 13: 85–99 % of `ok` "
              "pairs inside their 95 % ellipsoid, median NEES 1.5–5, no `ok` pair above 5 × the median error.", "",
              "| sequence | pairs | ω median (°/frame) | no ω | `ok` inside 95 % | NEES median (`ok`) | "
-             "NEES median (all with a covariance) | NEES median, two `ok` pairs summed | `ok` above 5 × median | "
-             "ω median by status (°/frame) |",
+             "all with a covariance: inside 95 %, NEES median | NEES median, two `ok` pairs summed | "
+             "`ok` above 5 × median | ω median by status (°/frame) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         statuses = ", ".join(f"{s} {n}: {m:.4f}" for s, (n, m) in r["by_status"].items())
         lines.append(f"| {r['name']} | {r['pairs']} | {r['median_deg_per_frame']:.4f} | {100 * r['no_omega']:.1f} % | "
                      f"{100 * r['ok_inside_95']:.0f} % of {r['ok_pairs']} | {r['nees_median_ok']:.1f} | "
-                     f"{r['nees_median_all']:.1f} ({r['with_covariance']} pairs) | {r['nees_two_pairs']:.1f} ({r['two_pairs']}) | "
+                     f"{100 * r['all_inside_95']:.0f} %, {r['nees_median_all']:.1f} ({r['with_covariance']} pairs) | "
+                     f"{r['nees_two_pairs']:.1f} ({r['two_pairs']}) | "
                      f"{r['ok_above_5x']} | {statuses} |")
+    lines.insert(3, f"Error model: DIS medium, kernel {flow_error_model(opts.flow).correlation_px:g} px, κ² in use "
+                    f"{inflation:.2f}; fitted on the synth scenes' {len(pooled)} pairs with a covariance: "
+                    f"{fitted95:.2f} (95 % inside the 95 % ellipsoid; {fitted:.2f} by the median).")
+    lines.insert(4, "")
     lines.append(READING)
     Path(args.out).write_text("\n".join(lines) + "\n")
+    # The same table in docs/accuracy.md, between its markers.
+    accuracy = Path(args.out).with_name("accuracy.md")
+    if accuracy.is_file():
+        text = accuracy.read_text()
+        start, end = "<!-- calibration:start -->", "<!-- calibration:end -->"
+        table = "\n".join(lines[2:])
+        block = f"{start}\n{table}\n{end}"
+        if start in text and end in text:
+            text = text[:text.index(start)] + block + text[text.index(end) + len(end):]
+        else:
+            text = text.rstrip("\n") + "\n\n## Calibration: are `ok` and σ honest? (`benchmarks/calibration.py`)\n\n" + block + "\n"
+        accuracy.write_text(text)
     print("\n".join(lines))
 
 
