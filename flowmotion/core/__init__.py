@@ -78,3 +78,7 @@ __all__ += ["egomotion_heeger_jepson", "egomotion_opencv"]
 from .smoothing import FixedLagSmoother, fit_noise, smooth_heading, smooth_omega
 
 __all__ += ["FixedLagSmoother", "fit_noise", "smooth_heading", "smooth_omega"]
+
+from .uncertainty import INDEPENDENT, FlowErrorModel, sandwich_covariance, spatial_meat
+
+__all__ += ["INDEPENDENT", "FlowErrorModel", "sandwich_covariance", "spatial_meat"]
