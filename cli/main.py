@@ -292,7 +292,7 @@ def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: boo
                           if smoothed.get("heading_error_median_deg") is not None
                           and smoothed["heading_error_median_deg"] == smoothed["heading_error_median_deg"] else ""))
     smooth = ", trajectory_smoothed.tum" if "smoothing" in summary else ""
-    typer.echo(f"-> {out_dir}/ (motion.csv, trajectory.tum{smooth}, regions.csv{', recording.rrd' if recording else ''}, "
+    typer.echo(f"-> {out_dir}/ (motion.csv, covariance.csv, trajectory.tum{smooth}, regions.csv{', recording.rrd' if recording else ''}, "
                f"summary.json)")
     typer.echo("next:")
     if recording:
@@ -347,7 +347,7 @@ def run(
     verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, metavar="", rich_help_panel=CONTROL, help="-v: tracebacks on errors and FFmpeg's messages.")] = 0,
 ) -> None:
     """Estimate the camera's angular velocity and heading for every frame pair; write
-    motion.csv, trajectory.tum, regions.csv, recording.rrd and summary.json (docs/cli.md);
+    motion.csv, covariance.csv, trajectory.tum, regions.csv, recording.rrd and summary.json (docs/cli.md);
     with --smooth, smoothed columns and trajectory_smoothed.tum too."""
     from flowmotion.errors import CameraError, FlowmotionError, OptionsError, SourceError
     from flowmotion.interrupts import stop_on_signals

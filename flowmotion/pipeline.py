@@ -60,8 +60,8 @@ MAX_RECORDED_IMAGES = 300  # inputs with more frames log every n-th image (unles
 
 MAX_JOBS = 256  # worker processes (each holds a copy of the measurement code: ~150 MB)
 # flowmotion's own files in a run directory: what --overwrite replaces (nothing else is touched)
-OWN_OUTPUTS = ("motion.csv", "trajectory.tum", "trajectory_smoothed.tum", "regions.csv", "recording.rrd",
-               "summary.json", "eval.json", "eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png")
+OWN_OUTPUTS = ("motion.csv", "covariance.csv", "trajectory.tum", "trajectory_smoothed.tum", "regions.csv",
+               "recording.rrd", "summary.json", "eval.json", "eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png")
 PREVIOUS_DIR = ".flowmotion-previous"  # the outputs --overwrite replaces, kept until the new run's first pair
 STASH_MARKER = ".flowmotion-stash"  # inside PREVIOUS_DIR: it is flowmotion's (never a user's folder)
 
@@ -570,7 +570,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
     """
     out_dir = Path(out_dir)
     notices = [] if notices is None else notices
-    names = (["motion", "trajectory"] + (["trajectory_smoothed"] if opts.smooth else []) + ["regions"]
+    names = (["motion", "covariance", "trajectory"] + (["trajectory_smoothed"] if opts.smooth else []) + ["regions"]
              + (["recording"] if opts.recording else []) + list(opts.extra_sinks))
     extra_names = tuple(getattr(SINKS[n], "filename", "") for n in opts.extra_sinks)
     raise_if_stopped()
@@ -579,7 +579,8 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
                       video_path=str(input_path) if plan.info.kind == "video" else None,
                       codec=plan.info.codec if _video_asset_codec(plan.info, opts) else None,
                       image_every=plan.image_every, ground_truth=plan.ground_truth, smoothing=opts.smooth)
-    files = {"motion": out_dir / "motion.csv", "trajectory": out_dir / "trajectory.tum",
+    files = {"motion": out_dir / "motion.csv", "covariance": out_dir / "covariance.csv",
+             "trajectory": out_dir / "trajectory.tum",
              "regions": out_dir / "regions.csv", "summary": out_dir / "summary.json"}
     if opts.smooth:
         files["trajectory_smoothed"] = out_dir / "trajectory_smoothed.tum"

@@ -17,11 +17,12 @@ import numpy as np
 from .core.trajectory import quaternion_xyzw
 from .io.camera import Camera
 from .io.video import Frame
-from .io.writers import MOTION_COLUMNS, SMOOTH_COLUMNS, CsvWriter, TumWriter
+from .io.writers import COVARIANCE_COLUMNS, MOTION_AXES, MOTION_COLUMNS, SMOOTH_COLUMNS, CsvWriter, TumWriter
 from .regions import REGION_COLUMNS
 from .track import TrackedPair
 
 __all__ = ["Sink", "SinkContext", "SINKS", "register_sink", "motion_row", "smoothed_row", "MotionSink",
+           "CovarianceSink",
            "TrajectorySink", "SmoothedTrajectorySink", "RegionsSink", "RecordingSink"]
 
 
@@ -139,6 +140,31 @@ class MotionSink(Sink):
         self._w.close()
 
 
+class CovarianceSink(Sink):
+    """``covariance.csv``: the full 6x6 covariance of every pair's (omega, v), its upper
+    triangle (``c_wx_wx, c_wx_wy, ..., c_vz_vz``; rad^2/s^2, rad/s and unit-vector products;
+    docs/conventions.md). NaN where the status has no such block (``pure_rotation``: v) or
+    no estimate."""
+
+    filename = "covariance.csv"
+
+    def __init__(self, ctx: SinkContext):
+        super().__init__(ctx)
+        self._w = CsvWriter(self.path, COVARIANCE_COLUMNS)
+
+    def write(self, pair: TrackedPair) -> None:
+        m, est = pair.measurement, pair.motion
+        cov = est.covariance if est.covariance is not None and est.ok else np.full((6, 6), np.nan)
+        row = {"frame": m.index, "t": m.t, "status": str(est.status)}
+        for i, a in enumerate(MOTION_AXES):
+            for j in range(i, 6):
+                row[f"c_{a}_{MOTION_AXES[j]}"] = float(cov[i, j])
+        self._w.write(row)
+
+    def close(self) -> None:
+        self._w.close()
+
+
 class TrajectorySink(Sink):
     """``trajectory.tum``: the camera-to-world pose of every frame (the first: identity)."""
 
@@ -231,7 +257,8 @@ class RecordingSink(Sink):
 
 
 SINKS: dict[str, Callable[[SinkContext], Sink]] = {
-    "motion": MotionSink, "trajectory": TrajectorySink, "regions": RegionsSink, "recording": RecordingSink,
+    "motion": MotionSink, "covariance": CovarianceSink, "trajectory": TrajectorySink, "regions": RegionsSink,
+    "recording": RecordingSink,
     "trajectory_smoothed": SmoothedTrajectorySink}
 
 

@@ -107,3 +107,30 @@ def test_tartanair_smoothed_is_closer_to_the_ground_truth(shared_data, tmp_path)
     assert len(rows) == 39 and np.median(smoothed) < 0.9 * np.median(err)
     acc = res.summary["accuracy"]
     assert acc["smoothed"]["omega_error_median_deg_per_frame"] == pytest.approx(np.median(smoothed))
+
+
+@pytest.mark.shared_data
+def test_tartanair_ok_and_sigma_are_honest(shared_data, tmp_path):
+    """Issue 13's targets on a real sequence: the truth inside the 95 % ellipsoid for 85-99 % of
+    the `ok` pairs, median normalized squared error 1.5-5, no `ok` pair above 5x the median error
+    (measured 89 %, 3.4, none: docs/calibration.md)."""
+    seq = shared_data / "tartanair_factory"
+    fm.run(seq / "frames_000-099.mkv", tmp_path / "ta", load_camera(seq / "camera.json"), RunOptions(recording=False))
+    err, rows = omega_errors(tmp_path / "ta", seq / "groundtruth.tum")
+    frames = [int(r["frame"]) for r in rows] + [int(rows[-1]["frame"]) + 1]
+    times = [float(r["t"]) for r in rows] + [float(rows[-1]["t"]) + float(rows[-1]["dt"])]
+    gt = ground_truth_rates(seq / "groundtruth.tum", frames, times)
+    nees = []
+    for r in rows:
+        if r["status"] != "ok":
+            continue
+        e = np.array([float(r[c]) for c in ("wx", "wy", "wz")]) - gt[int(r["frame"])][0]
+        sigma = np.array([float(r[c]) for c in ("wx_sigma", "wy_sigma", "wz_sigma")])
+        nees.append(float(np.sum((e / sigma) ** 2)))  # diagonal: the csv holds the sigmas
+    nees = np.array(nees)
+    status = np.array([r["status"] for r in rows])
+    assert len(nees) >= 40 and np.mean(np.isfinite(err)) == 1.0
+    assert not np.any((status == "ok") & (err > 5 * np.median(err))), err[status == "ok"]
+    assert 0.85 <= np.mean(nees <= 7.815) <= 0.99 and 1.0 <= np.median(nees) <= 5.0, (np.mean(nees <= 7.815),
+                                                                                       np.median(nees))
+    assert (status == "uncertain").any()  # its first, poorly textured pairs say so

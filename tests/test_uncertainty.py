@@ -151,3 +151,39 @@ def test_uncertain_when_sigma_moves_the_image_too_much():
     bare = fm.Egomotion(small.omega, small.v, "ok", small.inliers)
     assert grade_by_uncertainty(bare, dt, f).status == "ok"
     assert grade_by_uncertainty(fm.Egomotion(small.omega, small.v, "planar", small.inliers), dt, f).status == "planar"
+
+
+def test_covariance_csv_holds_the_full_covariance(synth_clips, tmp_path):
+    import csv
+
+    paths = synth_clips["corridor"]
+    fm.run(paths["video"], tmp_path / "r", load_camera(paths["camera"]), fm.RunOptions(end=6, recording=False, jobs=1))
+    motion = list(csv.DictReader(open(tmp_path / "r" / "motion.csv")))
+    cov = list(csv.DictReader(open(tmp_path / "r" / "covariance.csv")))
+    assert len(cov) == len(motion) == 5
+    axes = ("wx", "wy", "wz", "vx", "vy", "vz")
+    for m, c in zip(motion, cov):
+        assert c["frame"] == m["frame"] and c["status"] == m["status"]
+        C = np.array([[float(c[f"c_{axes[min(i, j)]}_{axes[max(i, j)]}"]) for j in range(6)] for i in range(6)])
+        assert np.all(np.linalg.eigvalsh(C) > -1e-12 * np.trace(C))
+        np.testing.assert_allclose(np.sqrt(np.diag(C)[:3]), [float(m[k]) for k in ("wx_sigma", "wy_sigma", "wz_sigma")],
+                                   rtol=1e-9)
+        v = np.array([float(m[k]) for k in ("vx", "vy", "vz")])
+        assert abs(v @ C[3:, 3:] @ v) < 1e-6 * np.trace(C[3:, 3:])  # tangent to the unit sphere
+
+
+def test_rotation_planes_is_pure_rotation():
+    """Another texture and an antialiased renderer (the rotation_planes scene): pure rotation is
+    flagged on at least 90 % of the pairs, with no heading and omega right."""
+    from flowmotion.synth import render_scene, write_scene
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        clip = render_scene("rotation_planes", n_frames=14, width=320, height=240)
+        paths = write_scene(clip, tmp)
+        pairs, cam = _pairs(paths)
+        rotation = [p.status == "pure_rotation" for p in pairs]
+        assert np.mean(rotation) >= 0.9, [str(p.status) for p in pairs]
+        assert all(np.all(np.isnan(p.motion.v)) for p, r in zip(pairs, rotation) if r)
+        nees = _nees(pairs, paths["groundtruth"])
+        assert np.median(nees) < 8.0

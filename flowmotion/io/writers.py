@@ -13,7 +13,7 @@ import numpy as np
 
 from ..errors import GroundTruthError, OutputError
 
-__all__ = ["MOTION_COLUMNS", "SMOOTH_COLUMNS", "CsvWriter", "TumWriter", "write_json_atomic", "read_tum", "create_new"]
+__all__ = ["MOTION_COLUMNS", "MOTION_AXES", "COVARIANCE_COLUMNS", "SMOOTH_COLUMNS", "CsvWriter", "TumWriter", "write_json_atomic", "read_tum", "create_new"]
 
 MOTION_COLUMNS = [
     "frame", "t", "dt", "wx", "wy", "wz", "vx", "vy", "vz", "px", "py", "pz", "qx", "qy", "qz", "qw",
@@ -22,6 +22,10 @@ MOTION_COLUMNS = [
     "wx_sigma", "wy_sigma", "wz_sigma", "model", "n_inliers", "sigma_px", "speed", "alternatives",
     "flow_pass", "alternative_omega_gap",
 ]
+MOTION_AXES = ("wx", "wy", "wz", "vx", "vy", "vz")
+# covariance.csv: the upper triangle of each pair's 6x6 covariance of (omega, v), row by row
+COVARIANCE_COLUMNS = ["frame", "t", "status"] + [f"c_{a}_{b}" for i, a in enumerate(MOTION_AXES)
+                                                  for b in MOTION_AXES[i:]]
 # appended to MOTION_COLUMNS with --smooth only (docs/conventions.md, docs/smoothing.md)
 SMOOTH_COLUMNS = [
     "wx_smooth", "wy_smooth", "wz_smooth", "wx_smooth_sigma", "wy_smooth_sigma", "wz_smooth_sigma",
