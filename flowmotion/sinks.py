@@ -241,7 +241,7 @@ class RecordingSink(Sink):
 
         self._rec = RecordingWriter(self.path, ctx.camera, video_path=ctx.video_path, codec=ctx.codec,
                                     recording_id=ctx.recording_id,
-                                    ground_truth=ctx.ground_truth)
+                                    ground_truth=ctx.ground_truth, smoothing=ctx.smoothing)
 
     def start(self, first: Frame, image: Optional[bytes]) -> None:
         self._rec.start(first.index, first.time, image)

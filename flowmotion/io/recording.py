@@ -112,12 +112,13 @@ class RecordingWriter:
     """
 
     def __init__(self, path, camera, video_path: Optional[str] = None, codec: Optional[str] = None,
-                 recording_id: Optional[str] = None, ground_truth=None):
+                 recording_id: Optional[str] = None, ground_truth=None, smoothing: bool = False):
         import rerun as rr
 
         self.rr = rr
         self.camera = camera
         self.ground_truth = ground_truth
+        self.smoothing = smoothing  # the pairs carry their smoothed motion (--smooth): series of it too
         self.rec = rr.RecordingStream("flowmotion", recording_id=recording_id,
                                       batcher_config=rr.ChunkBatcherConfig.NEVER())
         self._arrow_scale: Optional[float] = None
@@ -151,6 +152,7 @@ class RecordingWriter:
                       for key, label, unit in INVARIANT_NAMES]
         series = [rrb.TimeSeriesView(origin="/series/omega",
                                      name="ω (rad/s): x red, y green, z blue; thin: ±σ"
+                                          + ("; dark: smoothed" if self.smoothing else "")
                                           + ("; dots: ground truth" if has_gt else ""),
                                      plot_legend=rrb.PlotLegend(visible=False))]
         if has_gt:
@@ -209,6 +211,10 @@ class RecordingWriter:
                         log(f"/series/omega/{label}_{side}",
                             rr.SeriesLines(colors=[light], names=[f"{label} {'+' if side[0] == 'p' else '-'}σ"],
                                            widths=[0.75]), static=True)
+                    if self.smoothing:
+                        log(f"/series/omega/{label}_smooth",
+                            rr.SeriesLines(colors=[[c // 2 for c in color]], names=[f"{label} smoothed"],
+                                           widths=[1.25]), static=True)
                     if self.ground_truth is not None:
                         log(f"/series/omega/{label}_gt", rr.SeriesPoints(colors=[[c // 2 for c in color]],
                                                                          names=[f"{label} ground truth"],
@@ -304,6 +310,9 @@ class RecordingWriter:
                                                                          scalars=float(omega[axis] - sigma[axis]))
             if np.isfinite(est.v[axis]):
                 self._col(f"/series/v/v{label}").add(k, t, scalars=float(est.v[axis]))
+            smoothed = getattr(pair, "smoothed", None)
+            if self.smoothing and smoothed is not None and np.isfinite(smoothed.omega[axis]):
+                self._col(f"/series/omega/w{label}_smooth").add(k, t, scalars=float(smoothed.omega[axis]))
         omega_gt, v_gt = self._ground_truth_motion(m)
         if omega_gt is not None:
             for axis, label in enumerate("xyz"):
