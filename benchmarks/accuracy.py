@@ -38,6 +38,18 @@ from sequences import collect_jobs, evaluate  # noqa: E402
 
 FINDINGS = """## Findings (what moved the numbers, and what is left)
 
+- **Issue 13 (statuses and sigma a user can trust), against the table before it** (845f821, the
+  same command without seeds). omega is unchanged on TartanAir, TUM, the corridor, the pan, the
+  drone; the slider's median 0.1533 -> 0.1547 (+0.9 %, RMS +0.6 %) and its heading 7.1 -> 4.4 deg;
+  moving_object 0.0141 -> 0.0123 and fast_turn's RMS 0.0131 -> 0.0110 (the derotated flow pass
+  on pairs whose translation explains less than 0.5 px). The statuses changed: `uncertain`
+  (omega's calibrated sigma above 0.5 px of image motion per frame, or 2.5x the run's median)
+  on TartanAir's poorly determined pairs (39) and some of the slider's; `pure_rotation` on the
+  slider's second half, whose images barely move (median flow 0.06-0.1 px) while the
+  interpolated ground truth keeps 7 mm/frame; the new rendered scenes `rotation_planes` (pure
+  rotation, another texture, antialiased: 59 of 59 `pure_rotation`, was 18 of 89 at 320x240) and
+  `noise` (59 of 59 `degenerate`, was `ok`/`ambiguous`/`planar` with 0.2-14 deg/frame). The
+  covariance is calibrated: docs/calibration.md and the last section here.
 - **This version against 748c47a (before the throughput reshaping), five seeds each** (table
   above). Within the seeds' spread on every synthetic scene. Worse on the real footage: the
   slider's median 0.133 -> 0.147 deg/frame (+10 %), TartanAir's RMS 0.188 -> 0.242 (+29 %; its
@@ -293,7 +305,14 @@ def main():
             versions[f"{args.baseline}"] = export_revision(args.baseline, work)
         lines += seed_table(seed_runs(jobs, versions, args.seeds, work), args.seeds)
     lines += ["", FINDINGS]
-    (ROOT / "docs" / "accuracy.md").write_text("\n".join(lines))
+    # benchmarks/calibration.py's section (between its markers) is its own: kept as it is.
+    path = ROOT / "docs" / "accuracy.md"
+    old = path.read_text() if path.is_file() else ""
+    start, end = "<!-- calibration:start -->", "<!-- calibration:end -->"
+    if start in old and end in old:
+        lines += ["", "## Calibration: are `ok` and σ honest? (`benchmarks/calibration.py`)", "",
+                  old[old.index(start):old.index(end) + len(end)], ""]
+    path.write_text("\n".join(lines))
 
 
 if __name__ == "__main__":
