@@ -74,7 +74,8 @@ CHI2_MEDIAN_3DOF = 2.365973884375338
 def pairs_of(video, camera, times, opts):
     """(measurement, chosen estimate) of every pair, as flowmotion run tracks them."""
     plan = plan_run(video, camera, opts)
-    tracker = Tracker(plan.camera.focal_px, plan.scale, max_sigma_px=opts.max_sigma_px)
+    tracker = Tracker(plan.camera.focal_px, plan.scale, max_sigma_px=opts.max_sigma_px,
+                      max_sigma_ratio=opts.max_sigma_ratio)
     for m in measure_video(video, camera, opts):
         yield from ((p.measurement, p.motion) for p in tracker.push(m))
     yield from ((p.measurement, p.motion) for p in tracker.finish())

@@ -275,9 +275,10 @@ def main():
                      f"{fmt(r.get('ca_joint_error'))} | {fmt(r.get('rw_joint_error'))} | {fmt(r['heading_raw'], '.2f')} | "
                      f"{fmt(r['heading_default'], '.2f')} | {fmt(r['heading_auto'], '.2f')} | "
                      f"{fmt(r.get('heading_joint_error'), '.2f')} |")
-    lines += ["", "Pairs without an ω covariance (all `planar` pairs: the drone scene; `degenerate`, `failed`, "
-              "`duplicate`) are prediction-only: their smoothed value comes from the pairs around them. A run "
-              "without any (the drone) has NaN smoothed columns and a smoothed trajectory that does not move.", "",
+    lines += ["", "Pairs without an ω covariance (`degenerate`, `failed`, "
+              "`duplicate`, and the baseline estimators' pairs) are prediction-only: their smoothed value comes "
+              "from the pairs around them. A run without any has NaN smoothed columns and a smoothed trajectory that "
+              "does not move. `planar` pairs have a covariance (Kanatani's closed form's) and are smoothed.", "",
               "## The process noise by maximum likelihood", "",
               "Per sequence, the filter's marginal log-likelihood of the pairs' ω (prediction-error decomposition, "
               "`flowmotion.core.smoothing.log_likelihood`) maximised over the process noise q alone (*q, s = 1*: "
@@ -334,8 +335,8 @@ def main():
               "each row uses the value of highest likelihood over the pairs seen when it is written) costs one "
               "filter per grid value (57 for ω, 41 for the heading) and is robust in one direction: covariances "
               "that are too small make its q larger, i.e. less smoothing, never a worse ω than the raw one here. "
-              "With today's covariances it smooths little; once they are honest it adapts to the motion "
-              f"(the joint ML q is {spread}). It is an option, not the default, until then.",
+              "With the calibrated covariances it adapts to the motion (the joint ML q is "
+              f"{spread}); it is an option, not the default: its early rows rest on few pairs.",
               ""]
     lag_rows = [r for r in fitted if "lag_deviation_sigma" in r]
     lines += ["## The lag", "",
@@ -381,7 +382,7 @@ fit_noise(t, omega, cov[:, :3, :3], "constant_acceleration").noise   # maximum l
 h = smooth_heading(t, v, cov[:, 3:, 3:], noise=0.15)                # unit vectors, tangent covariance
 ```
 
-Not (yet) covered: the recording shows the raw ω only, and `flowmotion eval` evaluates the raw
+Not (yet) covered: `flowmotion eval` evaluates the raw
 columns (the smoothed errors are in `summary.json` → `accuracy.smoothed`).
 """
 
@@ -398,7 +399,7 @@ and Smoothing*, Theorem 8.2).
   spectral density, rad/s³/√Hz. Random walk: state `ω`, `F = I`, `Q = q² Δ I`, q in rad/s²/√Hz.
 - **Measurement**: each pair's ω with the 3×3 block `Egomotion.covariance[:3, :3]`; a pair without
   ω (`degenerate`, `failed`, `duplicate`) or without a finite, symmetric, positive semi-definite
-  covariance (`planar` pairs have none) is prediction-only: its smoothed value comes from the others
+  covariance (the baseline estimators give none) is prediction-only: its smoothed value comes from the others
   and its σ grows with the distance to them.
 - **Heading**: the unit vector `v` with the block `[3:6, 3:6]` (rank 2, tangent to the sphere), a
   random walk in R³ (`Q = q² Δ I`, q in 1/s/√Hz), then normalized with its covariance carried

@@ -327,7 +327,8 @@ def run(
     estimator: Annotated[EstimatorChoice, typer.Option(metavar="NAME", rich_help_panel=ESTIMATION, help=_one_of("flowmotion, or a baseline for comparison.", ESTIMATOR_NAMES))] = EstimatorChoice.flowmotion,
     threshold_px: Annotated[float, typer.Option(min=0.05, metavar="PX", rich_help_panel=ESTIMATION, help="RANSAC inlier threshold.")] = 2.0,
     ambiguity_px: Annotated[float, typer.Option(min=0.01, metavar="PX", rich_help_panel=ESTIMATION, help="Status 'ambiguous' when another minimum that fits as well has a rotation moving the image by more than this.")] = 2.0,
-    max_sigma_px: Annotated[float, typer.Option(min=0.01, metavar="PX", rich_help_panel=ESTIMATION, help="Status 'uncertain' instead of 'ok' when the angular velocity's standard uncertainty moves the image by more than this per frame.")] = 0.5,
+    max_sigma_px: Annotated[float, typer.Option(min=0.01, metavar="PX", rich_help_panel=ESTIMATION, help="Status 'uncertain' instead of 'ok' when the angular velocity's standard uncertainty moves the image by more than this per frame (or an 'ok' fit has fewer than 100 inlier flows).")] = 0.5,
+    max_sigma_ratio: Annotated[float, typer.Option(min=1.0, metavar="R", rich_help_panel=ESTIMATION, help="... or by more than R times the median of the run's general-motion pairs so far (from the 11th pair). Large: off.")] = 2.5,
     regions: Annotated[str, typer.Option(metavar="CxR|none", rich_help_panel=ESTIMATION, help="Region grid for the planar-flow analysis.")] = "4x4",
     mask: Annotated[Optional[list[Path]], typer.Option(metavar="IMAGE", rich_help_panel=ESTIMATION, help="Region mask (non-zero = inside); repeat for several; replaces the grid.")] = None,
     speed: Annotated[Optional[float], typer.Option(metavar="M/S", rich_help_panel=ESTIMATION, help="Camera speed, for a metric trajectory.")] = None,
@@ -366,7 +367,7 @@ def run(
     try:
         options = RunOptions(flow=flow.value, estimator=estimator.value, regions=regions, max_samples=samples,
                              threshold_px=threshold_px, prewarp=prewarp.value, prewarp_min_px=prewarp_min_px,
-                             ambiguity_px=ambiguity_px, max_sigma_px=max_sigma_px, fb_check=fb_check.value, jobs=jobs, start=start, end=end,
+                             ambiguity_px=ambiguity_px, max_sigma_px=max_sigma_px, max_sigma_ratio=max_sigma_ratio, fb_check=fb_check.value, jobs=jobs, start=start, end=end,
                              stride=stride, resize=resize_wh, fps=fps, speed=speed, plane_distance=plane_distance,
                              gt=str(gt) if gt else None, recording=not no_recording, overwrite=overwrite,
                              rescale_camera=rescale_camera, orientation=orientation.value,

@@ -23,7 +23,7 @@ Examples
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Optional
 
 from .core.uncertainty import FlowErrorModel
@@ -39,7 +39,7 @@ DEFAULT_FLOW = "dis-medium"
 DIS_MEDIUM_ERROR_MODEL = FlowErrorModel(correlation_px=32.0, inflation=4.1,
                                         calibrated_on="synth scenes at 320x240, benchmarks/calibration.py")
 # Flow methods not calibrated: DIS medium's model, and summary.json says it is not theirs.
-UNCALIBRATED_ERROR_MODEL = FlowErrorModel(correlation_px=32.0, inflation=4.1, calibrated_on="")
+UNCALIBRATED_ERROR_MODEL = replace(DIS_MEDIUM_ERROR_MODEL, calibrated_on="")
 MIN_FLOW_SIZE = 32  # frames smaller than this (either side) are refused: DIS needs a few patches per level
 
 

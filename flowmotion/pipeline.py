@@ -48,7 +48,7 @@ from .regions import grid_regions, regions_from_masks
 from .samples import DEFAULT_FB_CHECK, FB_CHECKS
 from .sinks import SINKS, SinkContext
 from .smooth import DEFAULT_LAG, DEFAULT_MODEL, MAX_LAG, MODELS, PairSmoother, SmoothSettings, parse_noise
-from .track import MAX_SIGMA_PX, ScalePolicy, Tracker
+from .track import MAX_SIGMA_PX, RELATIVE_SIGMA, ScalePolicy, Tracker
 
 __all__ = ["RunOptions", "RunResult", "OutputExistsError", "OWN_OUTPUTS", "validate_options", "run", "plan_run", "write_run", "measure_video",
            "ground_truth_rates", "rotation_prewarp", "ESTIMATORS"]
@@ -83,6 +83,7 @@ class RunOptions:
     prewarp_min_px: float = 10.0
     ambiguity_px: float = 2.0  # 'ambiguous': a competing minimum's rotation moves the image by more than this
     max_sigma_px: float = MAX_SIGMA_PX  # 'uncertain': omega's uncertainty moves the image by more than this (px per frame)
+    max_sigma_ratio: float = RELATIVE_SIGMA  # ... or by more than this many times the run's median so far
     start: int = 0
     end: Optional[int] = None
     stride: int = 1
@@ -245,7 +246,8 @@ def validate_options(opts: "RunOptions") -> None:
     for name in ("threshold_px", "flow_precision_px"):
         positive(name, getattr(opts, name), 1000.0, allow_none=False)
     positive("ambiguity_px", opts.ambiguity_px, 1e12, allow_none=False)  # large: never 'ambiguous'
-    positive("max_sigma_px", opts.max_sigma_px, 1e12, allow_none=False)  # large: never 'uncertain'
+    positive("max_sigma_px", opts.max_sigma_px, 1e12, allow_none=False)  # large (with max_sigma_ratio): never 'uncertain'
+    positive("max_sigma_ratio", opts.max_sigma_ratio, 1e12, allow_none=False)
     positive("fb_threshold_px", opts.fb_threshold_px, 1000.0)
     positive("prewarp_min_px", opts.prewarp_min_px, 100_000.0, allow_none=False, lower_open=False)
     positive("start", opts.start, 10**12, allow_none=False, integer=True, lower_open=False)
@@ -549,7 +551,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
 def _covariance_summary(opts: RunOptions) -> dict:
     """How the run's covariances were made (summary.json ``covariance``)."""
     if opts.estimator != "flowmotion":
-        return {"model": "the baseline's own (independent samples)"}
+        return {"model": "none: the baseline estimators give no covariance (sigma NaN, statuses not graded)"}
     model = flow_error_model(opts.flow)
     return {"model": "spatial sandwich (Conley), flowmotion.core.uncertainty", **model.to_dict(),
             "calibrated": bool(model.calibrated_on),
@@ -686,7 +688,8 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         if progress:
             progress(0, plan.n_pairs)
 
-    tracker = Tracker(plan.camera.focal_px, plan.scale, max_sigma_px=opts.max_sigma_px)
+    tracker = Tracker(plan.camera.focal_px, plan.scale, max_sigma_px=opts.max_sigma_px,
+                      max_sigma_ratio=opts.max_sigma_ratio)
     try:
         for name in names:
             sinks.append((name, SINKS[name](ctx)))
@@ -762,7 +765,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         if smoother is not None:
             summary["smoothing"] = smoother.summary()
             if written and not smoother.counts["omega_measured"]:
-                msg = ("--smooth: no pair had an omega with a covariance (planar pairs and the baseline estimators "
+                msg = ("--smooth: no pair had an omega with a covariance (the baseline estimators "
                        "have none): the smoothed columns are NaN")
                 notices.append(msg)
                 if notice:

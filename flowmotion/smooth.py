@@ -51,7 +51,7 @@ class SmoothedMotion:
         (rad/s)^2.
     omega_measured : bool
         The pair's own omega was used (False: predicted from the other pairs: no omega, or
-        no covariance - ``planar`` pairs and the baseline estimators have none).
+        no covariance - the baseline estimators give none).
     v : ndarray (3,)
         Smoothed unit heading (NaN when no pair had one).
     v_covariance : ndarray (3, 3)
@@ -120,16 +120,19 @@ class SmoothSettings:
         return HEADING_NOISE_GRID if self.heading_noise == "auto" else np.array([float(self.heading_noise)])
 
 
+MAX_NOISE = 1e6  # a process noise this large means no smoothing at all; beyond it the filter's algebra overflows
+
+
 def parse_noise(value) -> Union[float, str, None]:
-    """A noise option: None, ``"auto"`` or a positive number (as a number or its text)."""
+    """A noise option: None, ``"auto"`` or a positive number up to :data:`MAX_NOISE` (as a number or its text)."""
     if value is None or value == "auto":
         return value
     try:
         number = float(value)
     except (TypeError, ValueError):
         number = math.nan
-    if isinstance(value, bool) or not (math.isfinite(number) and number > 0):
-        raise ValueError(f"must be a positive number or 'auto', got {value!r}")
+    if isinstance(value, bool) or not (math.isfinite(number) and 0 < number <= MAX_NOISE):
+        raise ValueError(f"must be a positive number up to {MAX_NOISE:g} or 'auto', got {value!r}")
     return number
 
 

@@ -26,7 +26,7 @@ from .core.trajectory import integrate_step
 from .measure import PairMeasurement
 
 __all__ = ["Tracker", "TrackedPair", "MotionHistory", "ScalePolicy", "choose_by_continuity", "LOOKAHEAD_PAIRS",
-           "MAX_SIGMA_PX", "omega_sigma_px", "grade_by_uncertainty",
+           "MAX_SIGMA_PX", "RELATIVE_SIGMA", "MIN_OK_INLIERS", "omega_sigma_px", "grade_by_uncertainty",
            "CONTINUITY_COST_RATIO", "AMBIGUITY_PX", "HEADING_SCALE_DEG"]
 
 CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compete on continuity
@@ -42,6 +42,10 @@ MAX_SIGMA_PX = 0.5  # an 'ok' pair whose omega uncertainty moves the image by mo
 # median has no chance of an error 5x the median error, a pair at 2.5x about 1 in 50.
 RELATIVE_SIGMA = 2.5
 RELATIVE_SIGMA_PAIRS = 10
+# ... or whose fit rests on fewer inliers than this: the covariance is an asymptotic one (with
+# 10-30 flows its NEES median was 5-28 on independent noise) and a handful of flows can agree
+# on a wrong basin.
+MIN_OK_INLIERS = 100
 
 
 def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
@@ -59,10 +63,11 @@ def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
 
 
 def grade_by_uncertainty(est: Egomotion, dt: float, focal_px: float, max_sigma_px: float = MAX_SIGMA_PX,
-                         typical_sigma_px: float = float("nan")) -> Egomotion:
-    """``ok`` only where omega is known to ``max_sigma_px`` of image motion, and to
-    :data:`RELATIVE_SIGMA` times ``typical_sigma_px`` (the run's median so far; NaN: no
-    such test); else ``uncertain``.
+                         typical_sigma_px: float = float("nan"), max_sigma_ratio: float = RELATIVE_SIGMA,
+                         min_inliers: int = MIN_OK_INLIERS) -> Egomotion:
+    """``ok`` only where omega is known to ``max_sigma_px`` of image motion, to
+    ``max_sigma_ratio`` times ``typical_sigma_px`` (the run's median so far; NaN: no such
+    test), from at least ``min_inliers`` flows; else ``uncertain``.
 
     ``uncertain`` keeps omega, v and the covariance: the evidence (few or poorly spread
     samples, flow that fits badly, a short baseline of texture) does not pin the motion down
@@ -71,13 +76,17 @@ def grade_by_uncertainty(est: Egomotion, dt: float, focal_px: float, max_sigma_p
     """
     if est.status != Status.OK or est.covariance is None:  # without a covariance (baselines) nothing is stated
         return est
+    n_inliers = int(np.count_nonzero(est.inliers)) if est.inliers is not None else 0
+    if n_inliers < min_inliers:
+        return replace(est, status=Status.UNCERTAIN,
+                       message=f"{n_inliers} inlier flows: fewer than {min_inliers}, the covariance is not reliable")
     sigma_px = omega_sigma_px(est, dt, focal_px)
     if sigma_px > max_sigma_px:
         return replace(est, status=Status.UNCERTAIN,
                        message=f"omega uncertainty {sigma_px:.2f} px per frame above {max_sigma_px:g} px")
-    if sigma_px > RELATIVE_SIGMA * typical_sigma_px:
+    if sigma_px > max_sigma_ratio * typical_sigma_px:
         return replace(est, status=Status.UNCERTAIN,
-                       message=f"omega uncertainty {sigma_px:.3f} px per frame above {RELATIVE_SIGMA:g}x the run's "
+                       message=f"omega uncertainty {sigma_px:.3f} px per frame above {max_sigma_ratio:g}x the run's "
                                f"median {typical_sigma_px:.3f} px")
     return est
 
@@ -249,9 +258,10 @@ class Tracker:
     """
 
     def __init__(self, focal_px: float, scale: ScalePolicy = ScalePolicy(), lookahead: int = LOOKAHEAD_PAIRS,
-                 max_sigma_px: float = MAX_SIGMA_PX):
+                 max_sigma_px: float = MAX_SIGMA_PX, max_sigma_ratio: float = RELATIVE_SIGMA):
         self.focal_px = float(focal_px)
         self.max_sigma_px = float(max_sigma_px)
+        self.max_sigma_ratio = float(max_sigma_ratio)
         self.sigmas_px: list[float] = []  # omega uncertainty (px per frame) of the general-motion pairs so far
         self.scale = scale
         self.lookahead = int(lookahead)
@@ -323,7 +333,7 @@ class Tracker:
 
     def _integrate(self, m: PairMeasurement, est: Egomotion) -> TrackedPair:
         typical = float(np.median(self.sigmas_px)) if len(self.sigmas_px) >= RELATIVE_SIGMA_PAIRS else float("nan")
-        est = grade_by_uncertainty(est, m.interval, self.focal_px, self.max_sigma_px, typical)
+        est = grade_by_uncertainty(est, m.interval, self.focal_px, self.max_sigma_px, typical, self.max_sigma_ratio)
         if est.status in (Status.OK, Status.UNCERTAIN):
             self.sigmas_px.append(omega_sigma_px(est, m.interval, self.focal_px))
         self.speed = self.scale.speed(est, self.speed)

@@ -9,7 +9,7 @@ from tests.render import instantaneous_flow
 from flowmotion.core.uncertainty import INDEPENDENT, FlowErrorModel, sandwich_covariance, spatial_meat
 from flowmotion.io.camera import load_camera
 from flowmotion.pipeline import ground_truth_rates
-from flowmotion.track import MAX_SIGMA_PX, RELATIVE_SIGMA, Tracker, grade_by_uncertainty, omega_sigma_px
+from flowmotion.track import MAX_SIGMA_PX, MIN_OK_INLIERS, RELATIVE_SIGMA, Tracker, grade_by_uncertainty, omega_sigma_px
 
 CHI2_95_3DOF = 7.814727903251178
 
@@ -40,6 +40,10 @@ def test_sandwich_of_independent_noise_is_the_classical_covariance():
     assert sandwich_covariance(np.zeros((3, 3)), X * r[:, None], np.zeros((5000, 2)), INDEPENDENT) is None
     with pytest.raises(ValueError):
         FlowErrorModel(correlation_px=-1)
+    with pytest.raises(TypeError, match="correlation_px must be a number"):
+        FlowErrorModel(correlation_px="32")
+    with pytest.raises(TypeError, match="flow_error must be"):
+        fm.estimate_egomotion(np.zeros((20, 2)), np.zeros((20, 2)), flow_error={"correlation_px": 32})
 
 
 def _smooth_noise(rng, shape, blur_px, std):
@@ -130,7 +134,7 @@ def test_pure_rotation_pairs_have_an_honest_covariance(synth_clips):
 
 
 def _ok(sigma_rad_s):
-    return fm.Egomotion(np.array([0.1, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]), "ok", np.ones(10, bool),
+    return fm.Egomotion(np.array([0.1, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]), "ok", np.ones(200, bool),
                         np.diag([sigma_rad_s ** 2] * 3 + [1e-4] * 3))
 
 
@@ -147,6 +151,11 @@ def test_uncertain_when_sigma_moves_the_image_too_much():
     typical = 0.01 * MAX_SIGMA_PX
     assert grade_by_uncertainty(small, dt, f, typical_sigma_px=typical).status == "uncertain"
     assert grade_by_uncertainty(small, dt, f, typical_sigma_px=0.2 * MAX_SIGMA_PX / RELATIVE_SIGMA * 1.01).status == "ok"
+    # a fit on a handful of flows: its covariance is not to be trusted
+    few = fm.Egomotion(small.omega, small.v, "ok", np.ones(MIN_OK_INLIERS - 1, bool), small.covariance)
+    assert grade_by_uncertainty(few, dt, f).status == "uncertain" and "inlier" in grade_by_uncertainty(few, dt, f).message
+    # the relative rule has its own switch
+    assert grade_by_uncertainty(small, dt, f, typical_sigma_px=typical, max_sigma_ratio=1e12).status == "ok"
     # no covariance (a baseline estimator): nothing is stated, nothing is graded
     bare = fm.Egomotion(small.omega, small.v, "ok", small.inliers)
     assert grade_by_uncertainty(bare, dt, f).status == "ok"

@@ -69,7 +69,7 @@ class Status(StrEnum):
     UNCERTAIN = "uncertain"  # general motion, but omega's uncertainty is above the run's precision (weak evidence)
     PURE_ROTATION = "pure_rotation"  # no translation detected: omega, v NaN
     PLANAR = "planar"  # the flow is that of a plane: Kanatani's closed form, two solutions
-    DEGENERATE = "degenerate"  # too few usable flows
+    DEGENERATE = "degenerate"  # too few usable flows, or a flow that does not explain the images (noise)
     FAILED = "failed"  # no motion explains the flows
     DUPLICATE = "duplicate"  # the second frame repeats the first (a duplicated frame): nothing measured
 
@@ -1013,6 +1013,8 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     Sign of ``v`` by positive depth (Remark 2).
     """
     cfg = DEFAULT_CONFIG if config is None else config
+    if flow_error is not None and not isinstance(flow_error, FlowErrorModel):
+        raise TypeError(f"flow_error must be a flowmotion.FlowErrorModel or None, got {type(flow_error).__name__}")
     rotation_iterations = cfg.rotation_iterations if rotation_iterations is None else int(rotation_iterations)
     q, uu = to_rays(x, u, projection)
     n = len(q)

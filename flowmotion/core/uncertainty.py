@@ -68,6 +68,10 @@ class FlowErrorModel:
     calibrated_on: str = ""
 
     def __post_init__(self):
+        for name in ("correlation_px", "inflation", "cell_px"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise TypeError(f"FlowErrorModel.{name} must be a number, got {value!r}")
         if not (np.isfinite(self.correlation_px) and self.correlation_px >= 0):
             raise ValueError("correlation_px must be >= 0")
         if not (np.isfinite(self.inflation) and self.inflation > 0):
@@ -150,7 +154,9 @@ def sandwich_covariance(bread: np.ndarray, scores: np.ndarray, pixels: np.ndarra
     Returns
     -------
     ndarray (k, k) or None
-        None where ``H`` is singular (a direction the samples do not determine).
+        None where ``H`` is singular (a direction the samples do not determine) or there
+        are no more samples than parameters. Includes the small-sample factor
+        ``n / (n - k)`` (MacKinnon and White's HC1) for ``n`` samples with a score.
     """
     bread = 0.5 * (bread + bread.T)
     lam, V = np.linalg.eigh(bread)
@@ -160,5 +166,10 @@ def sandwich_covariance(bread: np.ndarray, scores: np.ndarray, pixels: np.ndarra
     meat = spatial_meat(scores, pixels, model.correlation_px, model.cell_px)
     lam_m, V_m = np.linalg.eigh(meat)
     meat = (V_m * np.clip(lam_m, 0.0, None)) @ V_m.T  # the grid's rounding can leave tiny negative modes
-    cov = model.inflation * inverse @ meat @ inverse
+    # The residuals are smaller than the errors by the k fitted parameters: n / (n - k) (HC1).
+    n = int(np.count_nonzero(np.any(scores != 0, axis=1)))
+    k = bread.shape[0]
+    if n <= k:
+        return None
+    cov = model.inflation * n / (n - k) * inverse @ meat @ inverse
     return 0.5 * (cov + cov.T)

@@ -47,6 +47,7 @@ STATUS_COLORS = {  # the state timeline's colours, one per status (docs/recordin
 FLOW_CLASSES = {1: ("inlier", [40, 220, 255]), 2: ("outlier", [255, 60, 60])}
 INVARIANT_NAMES = (("aa", "a·a", "1/s²"), ("trB2", "tr B²", "1/s²"), ("trB3", "tr B³", "1/s³"),
                    ("aBa", "a·B·a", "1/s³"), ("aB2a", "a·B²·a", "1/s⁴"))
+SIGMA_LINE_MAX_PX = 20.0  # omega +-sigma lines are drawn where sigma moves the image by at most this (px per frame)
 REGION_RESIDUAL_SCALE_PX = 0.5  # region boxes: green at 0, red at this planar-fit residual (px per frame)
 ESTIMATE_COLOR = [255, 200, 0]
 GT_COLOR = [60, 200, 90]
@@ -304,7 +305,9 @@ class RecordingWriter:
         for axis, label in enumerate("xyz"):
             if np.isfinite(omega[axis]):
                 self._col(f"/series/omega/w{label}").add(k, t, scalars=float(omega[axis]))
-                if np.isfinite(sigma[axis]):
+                # sigma lines only where sigma is of the size of a motion (an 'uncertain' pair's
+                # sigma of tens of rad/s would flatten the plot; the state timeline says so)
+                if np.isfinite(sigma[axis]) and sigma[axis] * self.camera.focal_px * m.interval <= SIGMA_LINE_MAX_PX:
                     self._col(f"/series/omega/w{label}_plus_sigma").add(k, t, scalars=float(omega[axis] + sigma[axis]))
                     self._col(f"/series/omega/w{label}_minus_sigma").add(k, t,
                                                                          scalars=float(omega[axis] - sigma[axis]))
