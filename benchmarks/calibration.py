@@ -65,6 +65,8 @@ cancel (NEES of two pairs summed about half that of one), and the rest is of the
 hand-held camera's rolling shutter and motion blur, which the rigid model does not describe. ECD's
 slider: its later half barely moves in the images (median flow 0.06–0.1 px) while the interpolated
 ground truth keeps 7 mm/frame; those pairs are `pure_rotation` with ω right to 0.01°/frame.
+Other cameras than the fit's (120 fps, a 40° lens) are not calibrated by it:
+[calibration_setups.md](calibration_setups.md).
 """
 
 CHI2_95_3DOF = 7.814727903251178
