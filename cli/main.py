@@ -437,6 +437,8 @@ def batch(
     flow: Annotated[FlowChoice, typer.Option(metavar="METHOD", rich_help_panel=FLOW, help=_one_of("Optical flow method.", tuple(FLOW_METHODS)))] = FlowChoice(DEFAULT_FLOW),
     prewarp: Annotated[PrewarpChoice, typer.Option(metavar="MODE", rich_help_panel=FLOW, help=_one_of("See run --help.", PREWARP_NAMES))] = PrewarpChoice.auto,
     regions: Annotated[str, typer.Option(metavar="CxR|none", rich_help_panel=ESTIMATION, help="Region grid.")] = "4x4",
+    max_sigma_px: Annotated[float, typer.Option(min=0.01, metavar="PX", rich_help_panel=ESTIMATION, help="See run --help: 'uncertain' instead of 'ok' above this omega uncertainty.")] = 0.5,
+    max_sigma_ratio: Annotated[float, typer.Option(min=1.0, metavar="R", rich_help_panel=ESTIMATION, help="See run --help.")] = 2.5,
     orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", rich_help_panel=INPUT, help=_one_of("sensor or display (see run --help); a manifest's orientation column overrides it per input.", ORIENTATION_NAMES))] = OrientationChoice.sensor,
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Run again inputs whose run already completed.")] = False,
     no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.")] = False,
@@ -466,6 +468,7 @@ def batch(
     from flowmotion.pipeline import RunOptions, validate_options
 
     options = RunOptions(flow=flow.value, regions=regions, prewarp=prewarp.value, recording=not no_recording,
+                         max_sigma_px=max_sigma_px, max_sigma_ratio=max_sigma_ratio,
                          orientation=orientation.value,
                          **_smooth_options(ctx, smooth, smooth_lag, smooth_model, smooth_omega_noise, smooth_heading_noise))
     try:
