@@ -193,14 +193,16 @@ def main() -> None:
     for r in rows:
         statuses = ", ".join(f"{s} {n}: {m:.4f}" for s, (n, m) in r["by_status"].items())
         lines.append(f"| {r['name']} | {r['pairs']} | {r['median_deg_per_frame']:.4f} | {100 * r['no_omega']:.1f} % | "
-                     f"{100 * r['ok_inside_95']:.0f} % of {r['ok_pairs']} | {r['nees_median_ok']:.1f} | "
-                     f"{100 * r['all_inside_95']:.0f} %, {r['nees_median_all']:.1f} ({r['with_covariance']} pairs) | "
-                     f"{r['nees_two_pairs']:.1f} ({r['two_pairs']}) | "
-                     f"{r['ok_above_5x']} | {statuses} |")
-    lines.insert(3, f"Error model: DIS medium, kernel {flow_error_model(opts.flow).correlation_px:g} px, κ² in use "
+                     + (f"{100 * r['ok_inside_95']:.0f} % of {r['ok_pairs']} | {r['nees_median_ok']:.1f} | "
+                        if r["ok_pairs"] else "– (no `ok` pair) | – | ")
+                     + (f"{100 * r['all_inside_95']:.0f} %, {r['nees_median_all']:.1f} ({r['with_covariance']} pairs) | "
+                        if r["with_covariance"] else "– (0 pairs) | ")
+                     + (f"{r['nees_two_pairs']:.1f} ({r['two_pairs']}) | " if r["two_pairs"] else "– | ")
+                     + f"{r['ok_above_5x']} | {statuses} |")
+    lines.insert(3, "")
+    lines.insert(4, f"Error model: DIS medium, kernel {flow_error_model(opts.flow).correlation_px:g} px, κ² in use "
                     f"{inflation:.2f}; fitted on the synth scenes' {len(pooled)} pairs with a covariance: "
                     f"{fitted95:.2f} (95 % inside the 95 % ellipsoid; {fitted:.2f} by the median).")
-    lines.insert(4, "")
     lines.append(READING)
     Path(args.out).write_text("\n".join(lines) + "\n")
     # The same table in docs/accuracy.md, between its markers.
