@@ -71,6 +71,22 @@ Other cameras than the fit's (120 fps, a 40° lens) are not calibrated by it:
 
 CHI2_95_3DOF = 7.814727903251178
 CHI2_MEDIAN_3DOF = 2.365973884375338
+CHI2_95_2DOF = 5.991464547107979  # the heading: a unit vector, 2 degrees of freedom
+CHI2_MEDIAN_2DOF = 1.3862943611198906
+
+
+def heading_nees(est, R_a, t_a, t_b) -> float:
+    """``e^T C^+ e`` of the heading's error in the tangent plane at the estimate (NaN without
+    a heading, its covariance block, or a ground-truth translation)."""
+    d = R_a.T @ (t_b - t_a)
+    if est.covariance is None or not np.all(np.isfinite(est.v)) or np.linalg.norm(d) < 1e-12:
+        return float("nan")
+    C = est.covariance[3:, 3:]
+    if not np.all(np.isfinite(C)):
+        return float("nan")
+    e = d / np.linalg.norm(d) - est.v
+    e -= (e @ est.v) * est.v
+    return float(e @ np.linalg.pinv(C, rcond=1e-9) @ e)
 
 
 def pairs_of(video, camera, times, opts):
@@ -91,7 +107,7 @@ def sequence_row(name, video, camera_path, gt_path, times, opts) -> dict:
     gt = read_tum(gt_path)
     if times is not None:
         opts = RunOptions(**{**opts.__dict__, "timestamps": times})
-    nees, err, status, rot = [], [], [], []
+    nees, err, status, rot, hnees = [], [], [], [], []
     t0 = time.perf_counter()
     n_pairs = 0
     for m, est in pairs_of(video, camera, times, opts):
@@ -100,6 +116,7 @@ def sequence_row(name, video, camera_path, gt_path, times, opts) -> dict:
         if b >= len(gt):
             continue
         Ra, Rb = rotation_from_quaternion(gt[a, 4:8]), rotation_from_quaternion(gt[b, 4:8])
+        hnees.append(heading_nees(est, Ra, gt[a, 1:4], gt[b, 1:4]) if est.ok else float("nan"))
         truth = log_so3(Ra.T @ Rb) / m.interval
         status.append(str(est.status))
         rot.append((m.first_image_index, b, est.omega * m.interval, truth * m.interval,
@@ -143,7 +160,7 @@ def sequence_row(name, video, camera_path, gt_path, times, opts) -> dict:
         "with_covariance": int(np.isfinite(nees).sum()),
         "ok_above_5x": int(np.sum(ok & finite & (err > 5 * median))) if np.isfinite(median) else 0,
         "ok_pairs": int(ok.sum()), "by_status": by_status, "seconds": elapsed,
-        "nees": nees, "status": status,
+        "nees": nees, "status": status, "heading_nees": np.array(hnees),
         "nees_two_pairs": float(np.median(nees2)) if nees2 else np.nan, "two_pairs": len(nees2),
     }
 
@@ -172,6 +189,13 @@ def main() -> None:
     fitted95 = inflation * float(np.percentile(pooled, 95)) / CHI2_95_3DOF if len(pooled) else float("nan")
     print(f"inflation in use {inflation:.3f}; fitted on {len(pooled)} synth pairs: median {fitted:.3f}, "
           f"95 % ellipsoid {fitted95:.3f}")
+    h_inflation = flow_error_model(opts.flow).heading_inflation
+    h_pooled = np.concatenate([r["heading_nees"][np.isfinite(r["heading_nees"])] for r in rows
+                               if r["name"].startswith("synth:")])
+    h_fitted95 = h_inflation * float(np.percentile(h_pooled, 95)) / CHI2_95_2DOF if len(h_pooled) else float("nan")
+    h_fitted = h_inflation * float(np.median(h_pooled)) / CHI2_MEDIAN_2DOF if len(h_pooled) else float("nan")
+    print(f"heading inflation in use {h_inflation:.3f}; fitted on {len(h_pooled)} synth pairs: median {h_fitted:.3f}, "
+          f"95 % ellipsoid {h_fitted95:.3f}")
     for group in (("ok", "ambiguous", "uncertain"), ("pure_rotation",), ("planar",)):
         sel = [r["nees"][np.isfinite(r["nees"]) & np.isin(r["status"], group)] for r in rows if r["name"].startswith("synth:")]
         sel = np.concatenate(sel) if sel else np.zeros(0)
@@ -188,21 +212,28 @@ def main() -> None:
              "pairs inside their 95 % ellipsoid, median NEES 1.5–5, no `ok` pair above 5 × the median error.", "",
              "| sequence | pairs | ω median (°/frame) | no ω | `ok` inside 95 % | NEES median (`ok`) | "
              "all with a covariance: inside 95 %, NEES median | NEES median, two `ok` pairs summed | "
-             "`ok` above 5 × median | ω median by status (°/frame) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "`ok` above 5 × median | heading: inside 95 %, NEES median (2 dof: 1.39) | ω median by status (°/frame) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         statuses = ", ".join(f"{s} {n}: {m:.4f}" for s, (n, m) in r["by_status"].items())
+        h = r["heading_nees"][np.isfinite(r["heading_nees"])]
         lines.append(f"| {r['name']} | {r['pairs']} | {r['median_deg_per_frame']:.4f} | {100 * r['no_omega']:.1f} % | "
                      + (f"{100 * r['ok_inside_95']:.0f} % of {r['ok_pairs']} | {r['nees_median_ok']:.1f} | "
                         if r["ok_pairs"] else "– (no `ok` pair) | – | ")
                      + (f"{100 * r['all_inside_95']:.0f} %, {r['nees_median_all']:.1f} ({r['with_covariance']} pairs) | "
                         if r["with_covariance"] else "– (0 pairs) | ")
                      + (f"{r['nees_two_pairs']:.1f} ({r['two_pairs']}) | " if r["two_pairs"] else "– | ")
-                     + f"{r['ok_above_5x']} | {statuses} |")
+                     + f"{r['ok_above_5x']} | "
+                     + (f"{100 * np.mean(h <= CHI2_95_2DOF):.0f} %, {np.median(h):.1f} ({len(h)})" if len(h) else "–")
+                     + f" | {statuses} |")
     lines.insert(3, "")
     lines.insert(4, f"Error model: DIS medium, kernel {flow_error_model(opts.flow).correlation_px:g} px, κ² in use "
                     f"{inflation:.2f}; fitted on the synth scenes' {len(pooled)} pairs with a covariance: "
-                    f"{fitted95:.2f} (95 % inside the 95 % ellipsoid; {fitted:.2f} by the median).")
+                    f"{fitted95:.2f} (95 % inside the 95 % ellipsoid; {fitted:.2f} by the median). The heading's "
+                    f"factor in use {h_inflation:.2f}; fitted on the synth scenes' {len(h_pooled)} pairs with a heading "
+                    f"by the median: {h_fitted:.2f} ({h_fitted95:.2f} for 95 % inside: the heading's errors are "
+                    f"heavy-tailed, a moving object biases it, and that factor would make every other pair's "
+                    f"ellipse several times too large).")
     lines.append(READING)
     Path(args.out).write_text("\n".join(lines) + "\n")
     # The same table in docs/accuracy.md, between its markers.

@@ -36,7 +36,7 @@ __all__ = ["FlowMethod", "FLOW_METHODS", "DEFAULT_FLOW", "register_flow_method",
 DEFAULT_FLOW = "dis-medium"
 # The covariance's error model of DIS medium (the default flow), measured against ground
 # truth on the synth scenes by benchmarks/calibration.py (docs/calibration.md).
-DIS_MEDIUM_ERROR_MODEL = FlowErrorModel(correlation_px=32.0, inflation=4.1,
+DIS_MEDIUM_ERROR_MODEL = FlowErrorModel(correlation_px=32.0, inflation=4.1, heading_inflation=1.7,
                                         calibrated_on="synth scenes at 320x240, benchmarks/calibration.py")
 # Flow methods not calibrated: DIS medium's model, and summary.json says it is not theirs.
 UNCALIBRATED_ERROR_MODEL = replace(DIS_MEDIUM_ERROR_MODEL, calibrated_on="")

@@ -42,7 +42,7 @@ from .lie import exp_so3, log_so3
 from .planar_fit import fit_planar_flow, planar_design, planar_flow_residuals
 from .planar_motion import planar_motion_from_flow
 from .robust import M_ESTIMATORS, MAD_GAUSS, m_estimator_weights
-from .uncertainty import FlowErrorModel, sandwich_covariance
+from .uncertainty import FlowErrorModel, inflate_heading, sandwich_covariance
 
 __all__ = [
     "Egomotion",
@@ -1125,7 +1125,7 @@ def _general_covariance(q, u, w, perspective, focal, model: FlowErrorModel, omeg
     M = np.zeros((6, 5))
     M[:3, :3] = np.eye(3)
     M[3:, 3:] = B
-    return M @ C5 @ M.T
+    return inflate_heading(M @ C5 @ M.T, model)
 
 
 def _rotation_covariance(q, u, w, perspective, focal, model: FlowErrorModel, omega, inliers):
@@ -1606,7 +1606,7 @@ def _planar_covariances(q, u, w, perspective, focal, model: FlowErrorModel, inli
             if not ok:
                 break
             J[:, k] = (ends[0] - ends[1]) / (2 * steps[k])
-        covs.append(J @ C8 @ J.T if ok and np.all(np.isfinite(J)) else None)
+        covs.append(inflate_heading(J @ C8 @ J.T, model) if ok and np.all(np.isfinite(J)) else None)
     return covs
 
 

@@ -40,7 +40,7 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["FlowErrorModel", "INDEPENDENT", "spatial_meat", "sandwich_covariance"]
+__all__ = ["FlowErrorModel", "INDEPENDENT", "spatial_meat", "sandwich_covariance", "inflate_heading"]
 
 
 @dataclass(frozen=True)
@@ -60,15 +60,20 @@ class FlowErrorModel:
         Grid cell of the kernel sum (pixels); samples within one cell count as at distance 0.
     calibrated_on : str
         What the constants were measured on (``""``: not calibrated).
+    heading_inflation : float
+        A further factor on the heading's block of a (omega, v) covariance (and its square root
+        on the cross terms: ``D C D``, ``D = diag(1, 1, 1, h, h, h)^(1/2)``), calibrated as
+        ``inflation`` is but on the heading's error (:func:`inflate_heading`).
     """
 
     correlation_px: float = 0.0
     inflation: float = 1.0
     cell_px: float = 8.0
     calibrated_on: str = ""
+    heading_inflation: float = 1.0
 
     def __post_init__(self):
-        for name in ("correlation_px", "inflation", "cell_px"):
+        for name in ("correlation_px", "inflation", "cell_px", "heading_inflation"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
                 raise TypeError(f"FlowErrorModel.{name} must be a number, got {value!r}")
@@ -78,10 +83,12 @@ class FlowErrorModel:
             raise ValueError("inflation must be positive")
         if not (np.isfinite(self.cell_px) and self.cell_px > 0):
             raise ValueError("cell_px must be positive")
+        if not (np.isfinite(self.heading_inflation) and self.heading_inflation > 0):
+            raise ValueError("heading_inflation must be positive")
 
     def to_dict(self) -> dict:
         return {"correlation_px": self.correlation_px, "inflation": self.inflation, "cell_px": self.cell_px,
-                "calibrated_on": self.calibrated_on}
+                "heading_inflation": self.heading_inflation, "calibrated_on": self.calibrated_on}
 
 
 INDEPENDENT = FlowErrorModel()
@@ -173,3 +180,14 @@ def sandwich_covariance(bread: np.ndarray, scores: np.ndarray, pixels: np.ndarra
         return None
     cov = model.inflation * n / (n - k) * inverse @ meat @ inverse
     return 0.5 * (cov + cov.T)
+
+
+def inflate_heading(covariance: Optional[np.ndarray], model: FlowErrorModel) -> Optional[np.ndarray]:
+    """A 6x6 covariance of (omega, v) with its heading block scaled by
+    ``model.heading_inflation`` (``D C D``, ``D = diag(1, 1, 1, sqrt h, sqrt h, sqrt h)``:
+    positive semi-definite as ``C`` is). None stays None."""
+    if covariance is None or model.heading_inflation == 1.0:
+        return covariance
+    d = np.ones(6)
+    d[3:] = np.sqrt(model.heading_inflation)
+    return covariance * np.outer(d, d)
