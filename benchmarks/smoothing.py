@@ -283,9 +283,10 @@ def main():
               "Per sequence, the filter's marginal log-likelihood of the pairs' ω (prediction-error decomposition, "
               "`flowmotion.core.smoothing.log_likelihood`) maximised over the process noise q alone (*q, s = 1*: "
               "the covariances as they are), and jointly over q and a factor s on every pair's covariance "
-              "(*q, s*; s on a grid 0.1 … 10⁴): the covariances are known to be too small (raw NEES: "
-              "mean of eᵀ Σ⁻¹ e, 3 if honest; [calibration.md](calibration.md)), and with s = 1 the likelihood "
-              "explains the excess noise as motion (q too large, too little smoothing). *truth*: the same fit to "
+              "(*q, s*; s on a grid 0.1 … 10⁴): s near 1 where the covariances are honest (raw NEES: "
+              "mean of eᵀ Σ⁻¹ e, 3 if honest; they are calibrated on the synth scenes: [calibration.md](calibration.md)); "
+              "where they are too small, with s = 1 the likelihood explains the excess noise as motion (q too large, "
+              "too little smoothing). *truth*: the same fit to "
               "the ground truth's own ω (the motion's q). NEES smoothed: of the whole-run smoother at (q, s), "
               "against ground truth (3 if its σ is honest). *error autocorr.*: the raw ω error's correlation between "
               "consecutive pairs (mean over the axes; 0 for independent errors).", "",
