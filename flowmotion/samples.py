@@ -31,6 +31,7 @@ CANDIDATES_PER_SAMPLE = 4.0  # the candidate grid holds about this many pixels p
 WARP_MARGIN_PX = 9  # samples whose end point lies this close to the warped frame's border are dropped
 MIN_PHOTOMETRIC_AGREEMENT = 0.5  # below: the flow does not explain the images (noise), the pair is 'degenerate'
 AGREEMENT_PATCH = 5  # px, the side of the patches that photometric_agreement compares
+AGREEMENT_SAMPLES = 500  # at most this many samples' patches are compared
 
 
 @dataclass(frozen=True)
@@ -326,6 +327,9 @@ def photometric_agreement(first: np.ndarray, second: np.ndarray, points: np.ndar
     displacement = np.asarray(displacement, dtype=np.float32).reshape(-1, 2)
     if len(points) == 0:
         return float("nan")
+    if len(points) > AGREEMENT_SAMPLES:  # a median over evenly spaced samples: plenty, a quarter of the cost
+        every = np.linspace(0, len(points) - 1, AGREEMENT_SAMPLES).astype(int)
+        points, displacement = points[every], displacement[every]
     half = AGREEMENT_PATCH // 2
     offsets = np.array([(dx, dy) for dy in range(-half, half + 1) for dx in range(-half, half + 1)], np.float32)
     p = points[:, None, :] + offsets[None]
