@@ -128,7 +128,7 @@ def spatial_meat(scores: np.ndarray, pixels: np.ndarray, correlation_px: float, 
         raise ValueError(f"scores (N, k) and pixels (N, 2) expected, got {scores.shape} and {pixels.shape}")
     if correlation_px <= 0 or len(scores) == 0:
         return scores.T @ scores
-    from scipy.ndimage import correlate1d
+    import cv2
 
     cells = np.floor((pixels - pixels.min(axis=0)) / cell_px).astype(np.int64)
     nx, ny = cells.max(axis=0) + 1
@@ -139,7 +139,7 @@ def spatial_meat(scores: np.ndarray, pixels: np.ndarray, correlation_px: float, 
     s = correlation_px / cell_px
     radius = int(np.ceil(3.0 * s))
     kernel = np.exp(-0.5 * (np.arange(-radius, radius + 1) / s) ** 2)
-    blurred = correlate1d(correlate1d(grid, kernel, axis=0, mode="constant"), kernel, axis=1, mode="constant")
+    blurred = cv2.sepFilter2D(grid, cv2.CV_64F, kernel, kernel, borderType=cv2.BORDER_CONSTANT).reshape(grid.shape)
     meat = np.einsum("yxk,yxl->kl", grid, blurred)
     return 0.5 * (meat + meat.T)
 
