@@ -265,19 +265,11 @@ def rotation_prewarp(camera: Camera, omega, dt: float, min_px: float = 10.0) -> 
     return H if float(shift.max()) > min_px else None
 
 
-def translation_parallax_px(camera: Camera, samples: FlowSamples, est: Egomotion, dt: float) -> float:
-    """The flow a general-motion estimate leaves to its translation: the median over its
-    inliers of ``|x2 - pi(R^T x1)|`` (pixels per frame), ``R = exp(omega dt)`` the camera's
-    rotation over the pair. NaN without an estimate."""
-    if not est.ok or len(samples) == 0:
-        return float("nan")
-    x1 = camera.normalize(samples.points)
-    x2 = camera.normalize(samples.points + samples.displacement)
-    rays = np.column_stack([x1, np.ones(len(x1))]) @ exp_so3(est.omega * dt)  # R^T x1, row-wise
-    moved = np.linalg.norm(x2 - rays[:, :2] / rays[:, 2:3], axis=1) * camera.focal_px
-    inliers = est.inliers if est.inliers is not None and len(est.inliers) == len(moved) else np.ones(len(moved), bool)
-    moved = moved[inliers & np.isfinite(moved)]
-    return float(np.median(moved)) if len(moved) else float("nan")
+def translation_parallax_px(est: Egomotion) -> float:
+    """The flow a general-motion estimate leaves to its translation (pixels per frame), as its
+    model decision measured it (``diagnostics["model_tests"]["parallax"]``, the median over the
+    inliers); NaN where the decision did not measure it."""
+    return float(est.diagnostics.get("model_tests", {}).get("parallax", {}).get("px", float("nan")))
 
 
 def derotation_warp(camera: Camera, est: Egomotion, dt: float, min_px: float,
@@ -537,7 +529,7 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
         # rotation's displacement, and a translation soaks that up): the derotated pair, whose
         # flow is far more precise, decides whether there is any.
         weak = H2 is None and est.status in (Status.OK, Status.AMBIGUOUS) \
-            and translation_parallax_px(cam, samples, est, dt) < WEAK_PARALLAX_PX
+            and translation_parallax_px(est) < WEAK_PARALLAX_PX
         if weak:
             H2 = derotation_warp(cam, est, dt, WEAK_PARALLAX_MIN_ROTATION_PX, REFINE_AGREEMENT_PX)
         if H2 is not None:
