@@ -1148,24 +1148,16 @@ def _with_flow_error(est: Egomotion, q, u, w, perspective, focal, model: Optiona
     (``u``: the flow the estimate was made on; with ``dt``, the last pass's derotated flow)."""
     if model is None:
         return est
-    report = _report_covariance(q, u, w, perspective, focal, model)
-    if est.status == Status.PLANAR:
-        planar = [e for e in est.candidates if e.status == Status.PLANAR]
+    planar = {}
+    if est.status == Status.PLANAR:  # the planar solutions share one planar fit
+        solutions = [e for e in est.candidates if e.status == Status.PLANAR]
         covs = _planar_covariances(q, u, w, perspective, focal, model, est.inliers,
-                                   [(e.omega, e.v) for e in planar], cfg)
-        by_id = {id(e): c for e, c in zip(planar, covs)}
-
-        def report_planar(e: Egomotion) -> Egomotion:
-            return replace(e, covariance=by_id[id(e)]) if id(e) in by_id else report(e)
-
-        return replace(report_planar(est), alternatives=tuple(report_planar(a) for a in est.alternatives))
-    return replace(report(est), alternatives=tuple(report(a) for a in est.alternatives))
-
-
-def _report_covariance(q, u, w, perspective, focal, model: FlowErrorModel):
-    """The function that gives one non-planar estimate its spatial-sandwich covariance."""
+                                   [(e.omega, e.v) for e in solutions], cfg)
+        planar = {id(e): c for e, c in zip(solutions, covs)}
 
     def report(e: Egomotion) -> Egomotion:
+        if id(e) in planar:
+            return replace(e, covariance=planar[id(e)])
         if not e.ok or not np.all(np.isfinite(e.omega)):
             return e
         if e.status == Status.PURE_ROTATION:
@@ -1174,7 +1166,7 @@ def _report_covariance(q, u, w, perspective, focal, model: FlowErrorModel):
             return e
         return replace(e, covariance=_general_covariance(q, u, w, perspective, focal, model, e.omega, e.v, e.inliers))
 
-    return report
+    return replace(report(est), alternatives=tuple(report(a) for a in est.alternatives))
 
 
 def _mark_ambiguous(est: Egomotion, max_gap: float) -> Egomotion:
