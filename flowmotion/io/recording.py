@@ -313,9 +313,8 @@ class RecordingWriter:
                                                                          scalars=float(omega[axis] - sigma[axis]))
             if np.isfinite(est.v[axis]):
                 self._col(f"/series/v/v{label}").add(k, t, scalars=float(est.v[axis]))
-            smoothed = getattr(pair, "smoothed", None)
-            if self.smoothing and smoothed is not None and np.isfinite(smoothed.omega[axis]):
-                self._col(f"/series/omega/w{label}_smooth").add(k, t, scalars=float(smoothed.omega[axis]))
+            if self.smoothing and pair.smoothed is not None and np.isfinite(pair.smoothed.omega[axis]):
+                self._col(f"/series/omega/w{label}_smooth").add(k, t, scalars=float(pair.smoothed.omega[axis]))
         omega_gt, v_gt = self._ground_truth_motion(m)
         if omega_gt is not None:
             for axis, label in enumerate("xyz"):
