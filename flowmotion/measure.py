@@ -451,6 +451,7 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     timings["flow"] += t1 - t0
 
     backward_method = (state["backward"] or state["flow"]) if state["backward_name"] is not None else None
+    shared: dict = {}  # what the pair's flow passes have in common
 
     def flow_pass(H, start=None):
         """One pass of the flow method on the pair (the second frame warped by ``H``):
@@ -465,7 +466,9 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
         if dense:
             forward = state["flow"](a, target)
             t1 = time.perf_counter()
-            samples = sampler.dense(a, forward, back, rng, prewarp=H, valid=valid)
+            if "texture" not in shared:  # the first frame's texture at the grid: the same in every pass
+                shared["texture"] = sampler.grid_texture(a)
+            samples = sampler.dense(a, forward, back, rng, prewarp=H, valid=valid, texture=shared["texture"])
         else:
             p0, p1, ok = state["flow"](a, target, settings.max_samples)
             t1 = time.perf_counter()

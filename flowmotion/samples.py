@@ -181,8 +181,13 @@ class Sampler:
             idx, weights = idx[pick], weights[pick]
         return idx, weights
 
+    def grid_texture(self, image: np.ndarray) -> np.ndarray:
+        """Whether ``image`` is textured at each node of the sampling grid (:meth:`textured`)."""
+        return self.textured(image, self.grid_x, self.grid_y)
+
     def dense(self, prev: np.ndarray, field: np.ndarray, backward: Optional[np.ndarray], rng,
-              prewarp: Optional[np.ndarray] = None, valid: Optional[np.ndarray] = None) -> FlowSamples:
+              prewarp: Optional[np.ndarray] = None, valid: Optional[np.ndarray] = None,
+              texture: Optional[np.ndarray] = None) -> FlowSamples:
         """Samples of a dense forward ``field`` (H, W, 2), checked against ``backward``.
 
         Parameters
@@ -201,6 +206,8 @@ class Sampler:
             The homography ``H``: end points are mapped back into the second frame.
         valid : ndarray (H, W) bool, optional
             Where the warped second frame has pixels (end points elsewhere are dropped).
+        texture : ndarray (nodes,) bool, optional
+            :meth:`grid_texture` of ``prev``, when already computed (a pair's passes share it).
         """
         gx, gy = self.grid_x, self.grid_y
         f = field[gy, gx].astype(np.float64)
@@ -211,7 +218,7 @@ class Sampler:
         if prewarp is not None and valid is not None:
             ok &= valid[np.clip(np.rint(end[:, 1]).astype(int), 0, h - 1),
                         np.clip(np.rint(end[:, 0]).astype(int), 0, w - 1)]
-        ok &= self.textured(prev, gx, gy)
+        ok &= self.grid_texture(prev) if texture is None else texture
         idx = np.flatnonzero(ok)
         end = end[idx]
         if backward is not None:

@@ -522,14 +522,37 @@ def egomotion_vehicle(x, u, axis=(0.0, 0.0, 1.0), projection: str = "perspective
 # --------------------------------------------------------------------------- refinement
 def _tangent_basis(v: np.ndarray) -> np.ndarray:
     """Orthonormal 3x2 basis of the plane perpendicular to the unit vector v."""
-    k = int(np.argmin(np.abs(v)))
-    # b1 = v x e_k, b2 = v x b1 (written out: np.cross is slow on single vectors)
-    e = np.zeros(3)
-    e[k] = 1.0
-    b1 = np.array([v[1] * e[2] - v[2] * e[1], v[2] * e[0] - v[0] * e[2], v[0] * e[1] - v[1] * e[0]])
-    b1 /= np.sqrt(b1 @ b1)
-    b2 = np.array([v[1] * b1[2] - v[2] * b1[1], v[2] * b1[0] - v[0] * b1[2], v[0] * b1[1] - v[1] * b1[0]])
-    return np.column_stack([b1, b2])
+    # b1 = v x e_k, b2 = v x b1, written out on Python floats (numpy's per-call overhead on
+    # 3-vectors is most of the cost of a Levenberg-Marquardt iteration's bookkeeping).
+    v0, v1, v2 = float(v[0]), float(v[1]), float(v[2])
+    a0, a1, a2 = abs(v0), abs(v1), abs(v2)
+    k = 0 if a0 <= a1 and a0 <= a2 else (1 if a1 <= a2 else 2)  # np.argmin: the first minimum
+    if k == 0:
+        b = (0.0, v2, -v1)
+    elif k == 1:
+        b = (-v2, 0.0, v0)
+    else:
+        b = (v1, -v0, 0.0)
+    norm = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+    b10, b11, b12 = b[0] / norm, b[1] / norm, b[2] / norm
+    return np.array([[b10, v1 * b12 - v2 * b11], [b11, v2 * b10 - v0 * b12], [b12, v0 * b11 - v1 * b10]])
+
+
+_DGESV = None
+
+
+def _solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.linalg.solve`` for one small system (the same LAPACK ``gesv``, without numpy's
+    per-call overhead; raises LinAlgError for a singular matrix as it does)."""
+    global _DGESV
+    if _DGESV is None:
+        from scipy.linalg.lapack import dgesv
+
+        _DGESV = dgesv
+    x, info = _DGESV(A, b)[2:]
+    if info > 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return x
 
 
 class _Rays:
@@ -655,7 +678,7 @@ def _refine(rays: _Rays, omega, v, weights, iterations=30, robust_scale=None, to
         cost = float(w @ (r * r))
         improved = False
         for _ in range(8):
-            step = -np.linalg.solve(H + mu * (np.diag(H) + 1e-30) * eye, g)
+            step = -_solve_small(H + mu * (np.diag(H) + 1e-30) * eye, g)
             omega_new = omega + step[:3]
             v_new = v + B @ step[3:]
             v_new /= np.sqrt(v_new @ v_new)
