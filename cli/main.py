@@ -15,6 +15,7 @@ them by type (never by catching ValueError).
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 import json
 import platform
 import re
@@ -424,6 +425,33 @@ def run(
         _end_of_run(result.summary, Path(result.out_dir), gt, not no_recording)
 
 
+def _refused(address: str) -> None:
+    """Raise ConnectionRefusedError at once when nothing listens at a tcp:// address (the
+    Dask client would wait its whole timeout for it)."""
+    import socket
+
+    m = re.fullmatch(r"tcp://\[?([^\s/\]]+)\]?:(\d+)/?", address)
+    if m is None:
+        return
+    try:
+        socket.create_connection((m.group(1), int(m.group(2))), timeout=SCHEDULER_TIMEOUT_S).close()
+    except ConnectionRefusedError:
+        raise
+    except OSError:
+        pass  # unreachable or slow: the client's own timeout says so
+
+
+@contextmanager
+def _sigint_ignored():
+    import signal
+
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 @app.command()
 def batch(
     ctx: typer.Context,
@@ -440,6 +468,7 @@ def batch(
     max_sigma_px: Annotated[float, typer.Option(min=0.01, metavar="PX", rich_help_panel=ESTIMATION, help="See run --help: 'uncertain' instead of 'ok' above this omega uncertainty.")] = 0.5,
     max_sigma_ratio: Annotated[float, typer.Option(min=1.0, metavar="R", rich_help_panel=ESTIMATION, help="See run --help.")] = 2.5,
     orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", rich_help_panel=INPUT, help=_one_of("sensor or display (see run --help); a manifest's orientation column overrides it per input.", ORIENTATION_NAMES))] = OrientationChoice.sensor,
+    fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, metavar="HZ", rich_help_panel=INPUT, help="Constant frame rate of every input (see run --help); a manifest's fps column overrides it per input.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Run again inputs whose run already completed.")] = False,
     no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.")] = False,
     smooth: Annotated[bool, typer.Option("--smooth", rich_help_panel=SMOOTHING, help="See run --help: smoothed columns and trajectory_smoothed.tum in every run directory.", metavar="")] = False,
@@ -469,11 +498,12 @@ def batch(
 
     options = RunOptions(flow=flow.value, regions=regions, prewarp=prewarp.value, recording=not no_recording,
                          max_sigma_px=max_sigma_px, max_sigma_ratio=max_sigma_ratio,
-                         orientation=orientation.value,
+                         orientation=orientation.value, fps=fps,
                          **_smooth_options(ctx, smooth, smooth_lag, smooth_model, smooth_omega_noise, smooth_heading_noise))
     try:
         validate_options(options)
-        items = collect_inputs(inputs, str(camera) if camera else None)
+        items = collect_inputs(inputs, str(camera) if camera else None,
+                               notice=None if quiet else (lambda m: _err(f"warning: {m}")))
         if out.exists() and not out.is_dir():
             _fail(EXIT_OUTPUT, f"output path {out} exists and is not a directory")
         out.mkdir(parents=True, exist_ok=True)
@@ -486,11 +516,20 @@ def batch(
     cluster = None
     if scheduler and not re.fullmatch(r"(tcp|tls|inproc|ucx|ws|wss)://[^\s/]+:\d+/?", scheduler):
         _fail(EXIT_USAGE, f"--scheduler must look like tcp://HOST:PORT, got {scheduler!r}")
+    if scheduler and workers is not None:
+        _fail(EXIT_USAGE, "give --workers (a local cluster) or --scheduler (a running one), not both")
+    if workers is not None and workers > default_jobs() and not quiet:
+        _err(f"warning: --workers {workers} on {default_jobs()} cores: the workers share them, which is slower "
+             f"than --workers {default_jobs()}")
     try:
         if scheduler:
+            _refused(scheduler)
             client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
         else:
-            cluster = LocalCluster(n_workers=workers or default_jobs(), threads_per_worker=1, processes=True)
+            # The workers start with SIGINT ignored (they inherit it): a terminal's Ctrl-C goes to the
+            # whole process group, and it is the client's to act on (cancel, write, exit 130).
+            with _sigint_ignored():
+                cluster = LocalCluster(n_workers=workers or default_jobs(), threads_per_worker=1, processes=True)
             client = Client(cluster)
     except (OSError, TimeoutError, ValueError) as exc:
         _fail(EXIT_INPUT, f"cannot reach the Dask scheduler {scheduler}: {exc}", verbose)
@@ -512,7 +551,7 @@ def batch(
     try:
         with stop_on_signals():
             res = run_batch(items, out, client, options, chunk_pairs=chunk_pairs, overwrite=overwrite, hfov=hfov,
-                            progress=progress, notice=None if quiet else (lambda m: _err(f"note: {m}")))
+                            progress=progress, notice=None if quiet else _err)
     except KeyboardInterrupt as exc:
         code = getattr(exc, "exit_code", EXIT_INTERRUPTED)
         _fail(code, f"{'terminated' if code == EXIT_TERMINATED else 'interrupted'}; finished runs and "

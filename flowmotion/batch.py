@@ -18,7 +18,11 @@ from __future__ import annotations
 
 import csv
 import glob
+import itertools
 import json
+import math
+import os
+import re
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
@@ -28,7 +32,7 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 
 from .io.camera import Camera, assumed_camera, load_camera
-from .errors import FlowmotionError, Interrupted, TruncatedInputError
+from .errors import EngineError, FlowmotionError, Interrupted, OutputExistsError, TruncatedInputError
 from .interrupts import raise_if_stopped
 from .io.video import IMAGE_SUFFIXES, Frame, SourceError, open_source, probe_source, read_timestamps
 from .io.writers import write_json_atomic
@@ -37,6 +41,8 @@ from .measure import MeasureSettings, PairMeasurement, measure_pair
 __all__ = ["BatchItem", "ChunkResult", "collect_inputs", "read_manifest", "measure_chunk", "run_batch",
            "BatchResult", "DEFAULT_CHUNK_PAIRS", "MANIFEST_COLUMNS", "VIDEO_SUFFIXES"]
 
+WAIT_STEP_S = 0.5  # a chunk's result is waited for in steps this long (a stop request is seen within one)
+NO_WORKERS_TIMEOUT_S = 60.0  # a cluster without any worker this long stops the batch (EngineError)
 DEFAULT_CHUNK_PAIRS = 100  # at most, with the automatic chunk size
 MIN_CHUNK_PAIRS = 10
 CHUNKS_PER_THREAD = 4
@@ -95,18 +101,26 @@ def read_manifest(path) -> list[dict]:
     not fall back to an assumed camera). Relative paths are relative to the manifest's
     folder."""
     path = Path(path)
-    try:
-        rows = list(csv.DictReader(path.read_text().splitlines()))
+    try:  # utf-8-sig: spreadsheets' "CSV UTF-8" starts with a byte-order mark
+        reader = csv.DictReader(path.read_text(encoding="utf-8-sig").splitlines())
+        header = [c.strip() for c in (reader.fieldnames or [])]
+        rows = list(reader)
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise SourceError(f"{path}: not a readable manifest CSV ({exc})") from None
-    if not rows or "input" not in rows[0]:
+    if "input" not in header:
         raise SourceError(f"{path}: a manifest needs a header with an 'input' column "
                           f"(and optionally {', '.join(MANIFEST_COLUMNS[1:])})")
-    unknown = [c for c in rows[0] if c is not None and c.strip() not in MANIFEST_COLUMNS]
+    unknown = [c for c in header if c not in MANIFEST_COLUMNS]
     if unknown:
         raise SourceError(f"{path}: unknown column {unknown[0]!r} (the columns are {', '.join(MANIFEST_COLUMNS)})")
+    if not rows:
+        raise SourceError(f"{path}: the manifest has a header but no inputs")
     out = []
     for k, row in enumerate(rows, start=2):
+        row = {(c.strip() if isinstance(c, str) else c): v for c, v in row.items()}
+        if row.get(None):  # DictReader's key for the fields beyond the header
+            raise SourceError(f"{path}, line {k}: {len(header) + len(row[None])} fields, the header has "
+                              f"{len(header)}")
         entry = {}
         for col in MANIFEST_COLUMNS:
             value = (row.get(col) or "").strip()
@@ -117,6 +131,8 @@ def read_manifest(path) -> list[dict]:
                     entry[col] = float(value)
                 except ValueError:
                     raise SourceError(f"{path}, line {k}: {col} must be a number, got {value!r}") from None
+                if not (math.isfinite(entry[col]) and entry[col] > 0):
+                    raise SourceError(f"{path}, line {k}: {col} must be positive, got {value!r}")
             elif col == "orientation":
                 if value not in ("sensor", "display"):
                     raise SourceError(f"{path}, line {k}: orientation must be sensor or display, got {value!r}")
@@ -130,7 +146,14 @@ def read_manifest(path) -> list[dict]:
     return out
 
 
-def collect_inputs(args, camera: Optional[str] = None) -> list[BatchItem]:
+def _glob_folder(pattern: str) -> str:
+    """The folder of a glob: its path up to the first component with a pattern in it."""
+    parts = Path(pattern).parts
+    fixed = [p for p in itertools.takewhile(lambda part: not any(c in part for c in "*?["), parts)]
+    return str(Path(*fixed)) if fixed else "."
+
+
+def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable[[str], None]] = None) -> list[BatchItem]:
     """Batch items from command-line inputs: video files, image folders, globs (of videos:
     one item each; of images: one image sequence) and manifest CSVs.
 
@@ -150,9 +173,12 @@ def collect_inputs(args, camera: Optional[str] = None) -> list[BatchItem]:
             if not matches:
                 raise SourceError(f"no files match {arg}")
             if all(_is_image(m) for m in matches):
-                entries.append({"input": arg})
+                entries.append({"input": arg, "folder": _glob_folder(arg)})  # one image sequence
             else:
-                entries += [{"input": m} for m in matches if _is_video(m)]
+                videos = [m for m in matches if _is_video(m)]
+                if not videos:
+                    raise SourceError(f"{arg} matches {len(matches)} files, none a video or an image")
+                entries += [{"input": m} for m in videos]
         elif p.is_dir():
             files = sorted(str(f) for f in p.iterdir())
             if any(_is_image(f) for f in files):
@@ -164,16 +190,24 @@ def collect_inputs(args, camera: Optional[str] = None) -> list[BatchItem]:
                 entries += [{"input": v} for v in videos]
         else:
             entries.append({"input": arg})
-    items, names = [], set()
+    items, names, seen = [], set(), {}
     for e in entries:
-        src = Path(e["input"].rstrip("/*"))
-        base = (src.stem if src.suffix else src.name) or "input"
+        key = (e["input"] if "folder" in e else os.path.realpath(e["input"]),
+               *(e.get(c) for c in MANIFEST_COLUMNS[1:]))
+        if key in seen:
+            if notice:
+                notice(f"{e['input']} is given more than once (as {seen[key]}): measured once")
+            continue
+        src = Path(e["folder"]) if "folder" in e else Path(e["input"].rstrip("/*"))
+        base = (src.stem if src.suffix and "folder" not in e else src.name) or "input"
         if base in ("images", "rgb", "frames") and src.parent.name:  # a dataset's image folder
             base = src.parent.name
+        base = re.sub(r"[^\w.+-]", "_", base) or "input"  # a directory name, never a pattern
         name, k = base, 2
         while name in names:
             name, k = f"{base}-{k}", k + 1
         names.add(name)
+        seen[key] = e["input"]
         folders = [src if src.is_dir() else src.parent, src.parent]
         cam = e.get("camera") or camera or _beside(folders, "camera.json")
         gt = e.get("gt") or _beside(folders, "groundtruth.tum")
@@ -187,6 +221,29 @@ def _beside(folders, filename: str) -> Optional[str]:
         if (folder / filename).is_file():
             return str(folder / filename)
     return None
+
+
+# Settings that do not change what a run writes (a re-run with other values may skip it).
+_RESULT_NEUTRAL_SETTINGS = ("jobs", "overwrite", "masks", "timestamps", "extra_sinks")
+
+
+def _other_run(previous: dict, item: "BatchItem", opts) -> str:
+    """What differs between a completed run's summary.json and this input with these
+    settings ("" when nothing does: the run may be skipped)."""
+    from dataclasses import asdict
+
+    given = previous.get("input", {})
+    resolved = given.get("resolved") or (os.path.realpath(given["path"]) if given.get("path") else "")
+    if resolved != os.path.realpath(item.input):
+        return f"another input ({given.get('path', '?')})"
+    now = json.loads(json.dumps({k: v for k, v in asdict(opts).items() if k not in _RESULT_NEUTRAL_SETTINGS},
+                                default=str))
+    before = previous.get("settings", {})
+    changed = sorted(k for k, v in now.items() if k in before and before[k] != v)
+    if changed:
+        return "the same input with other settings (" + ", ".join(
+            f"{k} {before[k]!r} -> {now[k]!r}" for k in changed[:3]) + (", ..." if len(changed) > 3 else "") + ")"
+    return ""
 
 
 def _summary_of(run_dir: Path) -> dict:
@@ -344,9 +401,28 @@ class _Window:
                 return
             _, _, future = self.inflight.popleft()
             try:
-                yield future.result()
+                yield self._wait(future)
             finally:
                 future.release()
+
+    def _wait(self, future):
+        """The future's result, waiting in short steps: a stop request (Ctrl-C, SIGTERM) is
+        honoured within one step, and a cluster left without workers for
+        ``NO_WORKERS_TIMEOUT_S`` is an error instead of a wait without end."""
+        alone_since = None
+        while True:
+            try:
+                return future.result(timeout=WAIT_STEP_S)
+            except TimeoutError:
+                pass
+            raise_if_stopped()
+            if self.client.scheduler_info().get("workers"):
+                alone_since = None
+            elif alone_since is None:
+                alone_since = time.monotonic()
+            elif time.monotonic() - alone_since > NO_WORKERS_TIMEOUT_S:
+                raise EngineError(f"the Dask cluster has had no workers for {NO_WORKERS_TIMEOUT_S:.0f} s; "
+                                  "the finished inputs are written")
 
     def drop(self, item: int) -> None:
         """Cancel what is left of ``item`` (it failed or was interrupted), also its chunks not
@@ -421,19 +497,6 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                "omega_error_median_deg_per_frame": float("nan"), "counts": {}, "message": "", "run_dir": str(run_dir)}
         rows.append(row)
         summary_path = run_dir / "summary.json"
-        if summary_path.is_file() and not overwrite:
-            try:
-                previous = json.loads(summary_path.read_text())
-            except (OSError, ValueError):
-                previous = {}
-            if previous.get("status") == "completed":
-                row.update(status="skipped", pairs=previous.get("frames_processed", 0),
-                           counts=previous.get("counts", {}), message="completed before (use --overwrite)",
-                           pairs_per_s=round(float(previous.get("pairs_per_s", previous.get("fps", 0.0))), 2),
-                           omega_error_median_deg_per_frame=_omega_error(run_dir, item.gt or options.gt))
-                state["skipped"] += 1
-                plans.append(None)
-                continue
         try:
             cam = load_camera(item.camera) if item.camera else None
             opts = replace(options, fps=item.fps or options.fps, speed=item.speed or options.speed,
@@ -441,6 +504,23 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                            gt=item.gt or options.gt,
                            timestamps=read_timestamps(item.timestamps) if item.timestamps else options.timestamps,
                            overwrite=True)
+            if summary_path.is_file() and not overwrite:
+                try:
+                    previous = json.loads(summary_path.read_text())
+                except (OSError, ValueError):
+                    previous = {}
+                if previous.get("status") == "completed":
+                    other = _other_run(previous, item, opts)
+                    if other:
+                        raise OutputExistsError(f"{run_dir} holds a completed run of {other}: --overwrite to "
+                                                "replace it, or another --out")
+                    row.update(status="skipped", pairs=previous.get("frames_processed", 0),
+                               counts=previous.get("counts", {}), message="completed before (use --overwrite)",
+                               pairs_per_s=round(float(previous.get("pairs_per_s", previous.get("fps", 0.0))), 2),
+                               omega_error_median_deg_per_frame=_omega_error(run_dir, item.gt or options.gt))
+                    state["skipped"] += 1
+                    plans.append(None)
+                    continue
             if cam is None:
                 info = probe_source(item.input, opts.fps, opts.orientation)
                 cam = assumed_camera(info.width, info.height, hfov)
@@ -454,7 +534,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                        message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}")
             state["failed"] += 1
             plans.append(None)
-            say(f"{item.name}: {exc}")
+            say(f"{item.name}: failed: {exc}")
             continue
         n_pairs = plan.n_pairs
         if n_pairs is None:  # the container does not say: count the frames
@@ -520,6 +600,13 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 done = _summary_of(out_dir / item.name)
                 row.update(pairs=done.get("frames_processed", 0), counts=done.get("counts", {}))
                 raise
+            except EngineError as exc:  # the cluster, not this input: the batch cannot go on
+                done = _summary_of(out_dir / item.name)
+                row.update(status="failed", message=str(exc), pairs=done.get("frames_processed", 0),
+                           counts=done.get("counts", {}))
+                win.cancel_all()
+                save()
+                raise
             except Exception as exc:  # noqa: BLE001 - this input failed; the batch goes on
                 win.drop(i)
                 truncated = isinstance(exc, TruncatedInputError)
@@ -528,7 +615,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                            message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}",
                            pairs=done.get("frames_processed", 0), counts=done.get("counts", {}))
                 state["failed"] += 1
-                say(f"{item.name}: {exc}")
+                say(f"{item.name}: failed: {exc}")
                 save()
                 continue
             s = result.summary

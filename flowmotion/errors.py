@@ -87,6 +87,12 @@ class TruncatedInputError(SourceError):
     exit_code = 5
 
 
+class EngineError(FlowmotionError):
+    """The batch engine cannot go on (a Dask cluster without workers)."""
+
+    exit_code = 1
+
+
 class Interrupted(KeyboardInterrupt):
     """SIGINT (Ctrl-C), raised between pairs; summary.json says ``interrupted`` (exit 130)."""
 

@@ -531,6 +531,9 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
 
     plan = plan_run(input_path, camera, opts, warn)
     jobs = int(opts.jobs or default_jobs())
+    if jobs > default_jobs():
+        warn(f"--jobs {jobs} on {default_jobs()} cores: the workers share them and the run is slower than with "
+             f"--jobs {default_jobs()} (each worker is single-threaded)")
     if plan.n_pairs is not None:
         jobs = max(1, min(jobs, plan.n_pairs))  # no more workers than pairs (the rows do not depend on it)
 
@@ -596,7 +599,8 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
     summary = {
         "flowmotion": __version__,
         "versions": _versions(),
-        "input": {**plan.info.to_dict(), "start": opts.start, "end": opts.end, "stride": opts.stride},
+        "input": {**plan.info.to_dict(), "resolved": os.path.realpath(str(input_path)), "start": opts.start,
+                  "end": opts.end, "stride": opts.stride},
         "camera": plan.camera.to_dict(),
         "orientation": orientation_summary(plan),
         "time": time_summary(plan.info, []),

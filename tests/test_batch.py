@@ -17,6 +17,7 @@ distributed = pytest.importorskip("distributed", reason="batch needs the 'batch'
 
 import flowmotion as fm  # noqa: E402
 from flowmotion.batch import collect_inputs, run_batch  # noqa: E402
+from flowmotion.errors import SourceError  # noqa: E402
 from flowmotion.io.camera import load_camera  # noqa: E402
 
 OUTPUTS = ("motion.csv", "regions.csv", "trajectory.tum")
@@ -221,3 +222,102 @@ def test_batch_passes_smoothing_through(clips, tmp_path):
         assert (tmp_path / "batch" / items[0].name / f).read_bytes() == (tmp_path / "run" / f).read_bytes(), f
     header = (tmp_path / "run" / "motion.csv").read_text().splitlines()[0]
     assert header.endswith("v_smooth_sigma_deg,v_smooth_measured")
+
+
+def test_a_rerun_skips_only_the_same_input_with_the_same_settings(clips, tmp_path):
+    """A completed run directory is skipped only when its summary.json is of this input with
+    these settings; another input under the same name, or other settings, are refused (the
+    old results are kept) instead of being reported as this input's."""
+    from distributed import Client, LocalCluster
+
+    other = tmp_path / "elsewhere" / "corridor.mkv"  # another file, the same run-directory name
+    other.parent.mkdir()
+    shutil.copy(clips["turn"]["video"], other)
+    shutil.copy(clips["turn"]["camera"], other.parent / "camera.json")
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        opts = fm.RunOptions(recording=False)
+        first = run_batch(collect_inputs([str(clips["walk"]["video"])]), tmp_path / "out", client, opts)
+        kept = (tmp_path / "out" / "corridor" / "motion.csv").read_bytes()
+        same = run_batch(collect_inputs([str(clips["walk"]["video"])]), tmp_path / "out", client, opts)
+        moved = run_batch(collect_inputs([str(other)]), tmp_path / "out", client, opts)
+        flow = run_batch(collect_inputs([str(clips["walk"]["video"])]), tmp_path / "out", client,
+                         fm.RunOptions(recording=False, flow="dis-fast"))
+    assert first.rows[0]["status"] == "completed" and same.rows[0]["status"] == "skipped"
+    assert moved.rows[0]["status"] == "failed" and "another input" in moved.rows[0]["message"]
+    assert flow.rows[0]["status"] == "failed" and "flow 'dis-medium' -> 'dis-fast'" in flow.rows[0]["message"]
+    assert (tmp_path / "out" / "corridor" / "motion.csv").read_bytes() == kept
+
+
+def test_inputs_are_named_and_found_as_a_user_means_them(tmp_path):
+    """An image glob is named after its folder (never after the pattern) and finds the camera
+    beside that folder, as the folder itself does; an input given twice is measured once."""
+    from flowmotion.batch import collect_inputs
+
+    images = tmp_path / "seq1" / "images"
+    images.mkdir(parents=True)
+    for k in range(3):
+        (images / f"{k:04d}.png").write_bytes(b"")
+    (tmp_path / "seq1" / "camera.json").write_text("{}")
+    video = tmp_path / "v" / "clip.mkv"
+    video.parent.mkdir()
+    video.write_bytes(b"")
+    said = []
+    items = collect_inputs([str(images / "*.png"), str(images / "000[0-1].png"), str(images), str(video),
+                            str(tmp_path / "v" / ".." / "v" / "clip.mkv")], notice=said.append)
+    assert [i.name for i in items] == ["seq1", "seq1-2", "seq1-3", "clip"]
+    assert all(i.camera == str(tmp_path / "seq1" / "camera.json") for i in items[:3])
+    assert len(said) == 1 and "more than once" in said[0]
+    with pytest.raises(SourceError, match="none a video or an image"):
+        collect_inputs([str(tmp_path / "seq1" / "*.json")])
+
+
+@pytest.mark.parametrize("text, message", [
+    ("\ufeffinput,camera\r\nclip.mkv,\r\n", None),  # a spreadsheet's UTF-8 CSV: its byte-order mark
+    ("input,camera\n", "header but no inputs"),
+    ("input,camera\nclip.mkv,cam.json,extra\n", "3 fields, the header has 2"),
+    ("input,fps\nclip.mkv,0\n", "fps must be positive"),
+    ("input,speed\nclip.mkv,-1\n", "speed must be positive"),
+    ("input,fps\nclip.mkv,nan\n", "fps must be positive"),
+])
+def test_manifest_rows_are_checked(tmp_path, text, message):
+    from flowmotion.batch import read_manifest
+
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(text, encoding="utf-8")
+    if message is None:
+        assert read_manifest(manifest) == [{"input": str(tmp_path / "clip.mkv")}]
+    else:
+        with pytest.raises(SourceError, match=message):
+            read_manifest(manifest)
+
+
+def test_a_cluster_without_workers_stops_the_batch_and_ctrl_c_is_seen_while_waiting(clips, tmp_path, monkeypatch):
+    """The client waits for a chunk in short steps: a stop request is honoured while it waits,
+    and a cluster left without any worker is an error after NO_WORKERS_TIMEOUT_S (it used to
+    wait for ever)."""
+    from distributed import Client, LocalCluster
+
+    import flowmotion.batch as batch
+    from flowmotion.errors import EngineError
+    from flowmotion.interrupts import request_stop, stop_on_signals
+
+    monkeypatch.setattr(batch, "NO_WORKERS_TIMEOUT_S", 2.0)
+    items = collect_inputs([str(clips["walk"]["video"])])
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        client.retire_workers(list(client.scheduler_info()["workers"]), close_workers=True)
+        t0 = time.monotonic()
+        with pytest.raises(EngineError, match="no workers"):
+            run_batch(items, tmp_path / "alone", client, fm.RunOptions(recording=False))
+        assert time.monotonic() - t0 < 30
+        assert json.loads((tmp_path / "alone" / "batch_summary.json").read_text())["inputs"][0]["status"] == "failed"
+        monkeypatch.setattr(batch, "NO_WORKERS_TIMEOUT_S", 3600.0)
+        with stop_on_signals():
+            import threading
+
+            threading.Timer(1.5, request_stop).start()
+            t0 = time.monotonic()
+            with pytest.raises(KeyboardInterrupt):
+                run_batch(items, tmp_path / "stopped", client, fm.RunOptions(recording=False))
+            assert time.monotonic() - t0 < 30

@@ -359,3 +359,12 @@ def test_opencv_filestorage_written_by_opencv(tmp_path, ext):
     path.write_text(text)
     with pytest.raises(CameraError, match="camera_matrix"):
         load_camera(path)
+
+
+def test_a_huge_quaternion_is_a_rotation(tmp_path):
+    """Found by the fuzzing above: the norm of (0, 0, 0, 1.34e154) overflows to inf, and the
+    rotation came back all zeros."""
+    path = tmp_path / "gt.txt"
+    path.write_text("0.0 0.0 0.0 0.0 0.0 0.0 0.0 1.3407807929942597e+154\n")
+    traj = read_ground_truth(path, "tum")
+    assert np.allclose(traj.R, np.eye(3))

@@ -457,3 +457,32 @@ def test_signal_while_starting_says_so(long_clip, tmp_path, sig, code, word, del
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == code, (proc.returncode, stderr)
     assert "Traceback" not in stderr and word in stderr, stderr
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_terminal_ctrl_c_stops_a_batch_once_and_cleanly(long_clip, tmp_path, sig, code):
+    """A terminal sends Ctrl-C to the whole process group, so the local cluster's workers get it
+    too: they must leave it to the client (they used to die with tracebacks while the client
+    waited for ever). One signal: exit 130 (143), one line, valid files."""
+    pytest.importorskip("distributed", reason="batch needs the 'batch' extra")
+    out = tmp_path / "b"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([str(FLOWMOTION), "batch", str(long_clip["video"]), "--camera", str(long_clip["camera"]),
+                             "--out", str(out), "--workers", "2", "--chunk-pairs", "10", "--no-recording", "-q"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
+                            start_new_session=True)  # its own process group, as a terminal's job
+    try:
+        _wait_for_rows(out / "corridor" / "motion.csv", 15, proc, timeout=180)
+        os.killpg(proc.pid, sig)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == code, stderr
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr
+    summary = json.loads((out / "corridor" / "summary.json").read_text())
+    assert summary["status"] in ("interrupted", "terminated")
+    rows = (out / "corridor" / "motion.csv").read_text().splitlines()
+    assert summary["frames_processed"] == len(rows) - 1
+    assert json.loads((out / "batch_summary.json").read_text())["inputs"][0]["status"] in ("interrupted", "terminated")

@@ -57,4 +57,7 @@ def rotation_from_quaternion(q) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     q = check_last_dims(as_float_array(q, "q"), (4,), "q")
+    # Divided by the largest component first: the norm of (0, 0, 0, 1e154) overflows.
+    scale = np.max(np.abs(q), axis=-1, keepdims=True)
+    q = q / np.where(scale > 0, scale, 1.0)
     return Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))

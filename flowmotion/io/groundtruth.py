@@ -56,7 +56,8 @@ def _numbers(path: Path, delimiter=None) -> np.ndarray:
 
 
 def _check_quaternions(path: Path, q: np.ndarray) -> None:
-    norms = np.linalg.norm(q, axis=1)
+    scale = np.max(np.abs(q), axis=1)  # the largest component first: a huge quaternion's norm overflows
+    norms = scale * np.linalg.norm(q / np.where(scale > 0, scale, 1.0)[:, None], axis=1)
     if np.any(norms < 1e-6):
         raise GroundTruthError(f"{path}: pose {int(np.argmax(norms < 1e-6))} has a zero quaternion")
 
