@@ -83,7 +83,7 @@ class ChunkResult:
 
     first: Optional[Frame]  # the input's first frame (chunk 0 only)
     measurements: list = field(default_factory=list)
-    decode_s: float = 0.0
+    seconds: float = 0.0  # the chunk's time on its worker (opening the input, decoding, measuring)
     truncated: Optional[str] = None  # the input ended inside this chunk: the message (pairs before are here)
 
 
@@ -303,7 +303,7 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
         # Fewer pairs than planned without a TruncatedInputError: the input ends here (a count
         # the container estimates, e.g. Matroska with a variable frame rate), as in a whole run;
         # the later chunks of the input read nothing.
-        out.decode_s = time.perf_counter() - t0
+        out.seconds = time.perf_counter() - t0
         return out
 
 
@@ -577,8 +577,11 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
             row = rows[i]
             row["status"] = "running"
 
+            worker_s = [0.0]
+
             def stream(timing, i=i):
                 for chunk in win.results(i):
+                    worker_s[0] += chunk.seconds
                     if chunk.first is not None:
                         yield chunk.first
                     yield from chunk.measurements
@@ -591,7 +594,6 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 if progress:
                     progress(dict(state, current=item.name))
 
-            t0 = time.perf_counter()
             try:
                 result = write_run(plan, item.input, out_dir / item.name, opts, stream,
                                    jobs=sum(client.nthreads().values()), notices=messages, progress=pair_progress)
@@ -620,7 +622,9 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 continue
             s = result.summary
             row.update(status=s["status"], pairs=s["frames_processed"], counts=s["counts"],
-                       pairs_per_s=round(s["frames_processed"] / max(time.perf_counter() - t0, 1e-9), 2),
+                       # per worker thread: the input's chunks' own times (chunks measured ahead
+                       # of their turn would make the client's writing time meaningless)
+                       pairs_per_s=round(s["frames_processed"] / max(worker_s[0], 1e-9), 2),
                        omega_error_median_deg_per_frame=_omega_error(out_dir / item.name, opts.gt))
             state["inputs_done"] += 1
             if progress:

@@ -425,6 +425,10 @@ class RecordingWriter:
         # The next block's strip starts at this block's last point.
         self._block += 1
         self._block_points = self._block_points[-1:]
+        # Until it is flushed the SDK holds what was sent (measured: memory grew by about the
+        # images' size per frame, 20 KB at 320x240, however long the input); once per block
+        # keeps it flat.
+        self.rec.flush()
 
     def _whole_run(self) -> None:
         """What needs every pose: the whole path (faint, static: the 3-D view frames it from
