@@ -24,6 +24,20 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
+def _own_cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def cpu_seconds(client) -> tuple[float, float, float]:
+    """CPU seconds used so far by the workers, the nannies and this (client) process."""
+    workers = sum(client.run(_own_cpu).values())
+    nannies = sum(client.run(_own_cpu, nanny=True).values())
+    return workers, nannies, _own_cpu()
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
@@ -51,13 +65,18 @@ def main():
              "LocalCluster, one thread per worker; pairs per second of wall time (cluster start excluded); "
              "default settings without the recording.", ""]
 
-    def timed(items, workers, chunk, out):
+    cpu_rows = []  # (label, workers, wall, worker CPU s, nanny CPU s, client CPU s)
+
+    def timed(items, workers, chunk, out, label=""):
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
                 Client(cluster) as client:
+            before = cpu_seconds(client)
             t0 = time.perf_counter()
             res = run_batch(items, out, client, opts, chunk_pairs=chunk, overwrite=True)
             wall = time.perf_counter() - t0
+            after = cpu_seconds(client)
         pairs = sum(r["pairs"] for r in res.rows)
+        cpu_rows.append((label, workers, wall, *(b - a for a, b in zip(before, after))))
         return pairs, wall, res
 
     items = collect_inputs([str(v) for v in short])
@@ -65,7 +84,7 @@ def main():
               "| workers | chunk pairs (automatic) | pairs | wall s | pairs/s | ratio |", "|---|---|---|---|---|---|"]
     base = None
     for workers in (1, 2):
-        pairs, wall, res = timed(items, workers, None, work / f"short_{workers}")
+        pairs, wall, res = timed(items, workers, None, work / f"short_{workers}", "four videos")
         rate = pairs / wall
         base = base or rate
         lines.append(f"| {workers} | {res.chunk_pairs} | {pairs} | {wall:.1f} | {rate:.1f} | {rate / base:.2f} |")
@@ -80,12 +99,29 @@ def main():
         one = None
         for workers in (1, 2):
             out = work / f"long_{chunk}_{workers}"
-            pairs, wall, res = timed(collect_inputs([str(long_video)], str(long_camera)), workers, chunk, out)
+            pairs, wall, res = timed(collect_inputs([str(long_video)], str(long_camera)), workers, chunk, out,
+                                     f"one video, chunks of {chunk or 'automatic'}")
             rate = pairs / wall
             one = one or rate
             same = (out / res.rows[0]["name"] / "motion.csv").read_bytes() == reference
             label = f"{res.chunk_pairs} (automatic)" if chunk is None else str(chunk)
             lines.append(f"| {label} | {workers} | {wall:.1f} | {rate:.1f} | {rate / one:.2f} | {'yes' if same else 'NO'} |")
+    # Where the CPU went: a 2-worker run can be at best (CPU it used) / cores long, so against
+    # the 1-worker run's wall time its speed-up is at most 2 x wall_1 / CPU_2 (cores = 2).
+    cores = os.cpu_count() or 1
+    lines += ["", "## Where the CPU went (seconds of CPU during the batch, per process kind)", "",
+              "Workers: the Dask worker processes (decode, flow, estimation). Nannies: their Dask supervisors. "
+              "Client: this process, which tracks, writes every file and runs the LocalCluster's scheduler. "
+              f"The ceiling of a 2-worker run against the 1-worker run of the same input on {cores} cores is "
+              f"wall(1 worker) / (its own CPU / {cores}): the most it could gain were every core busy all the time.",
+              "", "| run | workers | wall s | workers CPU s | nannies CPU s | client CPU s | CPU / (wall x cores) | "
+              "ceiling of the speed-up |", "|---|---|---|---|---|---|---|---|"]
+    walls_1 = {label: wall for label, n, wall, *_ in cpu_rows if n == 1}
+    for label, n, wall, w_cpu, n_cpu, c_cpu in cpu_rows:
+        total = w_cpu + n_cpu + c_cpu
+        ceiling = f"{walls_1[label] / (total / cores):.2f}" if n > 1 and label in walls_1 else "–"
+        lines.append(f"| {label} | {n} | {wall:.1f} | {w_cpu:.1f} | {n_cpu:.1f} | {c_cpu:.1f} | "
+                     f"{100 * total / (wall * cores):.0f} % | {ceiling} |")
     lines.append("")
     (ROOT / "docs" / "batch.md").write_text("\n".join(lines))
     print("\n".join(lines))

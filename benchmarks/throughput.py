@@ -178,13 +178,35 @@ flowmotion's flow is the plain loop's flow: one DIS-medium pass per pair, plus t
 check (DIS ultrafast, about a tenth of it) and, on pairs that turn by more than 10 px, a second
 derotated pass (the accuracy of fast turns rests on it; `--prewarp pilot` avoids it at a measured
 cost in accuracy). The plain loop lets OpenCV run DIS on both cores; flowmotion runs one
-single-threaded measurement per core. Per pair, flowmotion's CPU is the flow (as much CPU as the
-loop's) plus estimation, regions, sampling and the writers: even at the issue's own stage targets
-(10 ms estimation, 3 ms regions) that is about 1.5x the loop's CPU on the rendered corridor, where
-no pair is derotated, so 1.25x the loop's wall time on the same two cores would need the other
-stages to be nearly free. The estimator's floor is numpy call overhead: about 23
-Levenberg-Marquardt iterations per pair at about 0.3 ms each, plus the basin and model tests, all
+single-threaded measurement per core. The table "The CPU the 1.25x target leaves per pair" is the
+arithmetic: on the TartanAir clip, whose pairs turn fast (about half are derotated), decode and
+flow alone take about all the CPU the target allows, before sampling, estimation, regions and the
+writers; on the corridor (no pair derotated) the target leaves about 20 ms per pair for all of
+those together, where they take about 30. Two single-threaded DIS passes on the two cores also
+slow each other by about 8 % (memory bandwidth; measured with two processes against one), which
+is the ceiling of `--jobs 2` against `--jobs 1` together with the main process's share (decode,
+tracking, writers, recording). The estimator's floor is numpy call overhead: about 23
+Levenberg-Marquardt iterations per pair at about 0.2 ms each, plus the basin and model tests, all
 on 2000 samples; fewer samples or iterations measured as less accurate (docs/estimators.md).
+
+### Tried, measured, and not kept (accuracy on the sequences of docs/accuracy.md, 60 synth frames)
+
+- **Derotating up front by the pilot, verified.** The pilot estimate (the backward field, 400
+  samples) derotates the pair before its only DIS-medium pass; a second pass only where that
+  pass's rotation differs from the pilot's by more than 2 px. omega RMS on TartanAir 0.218 ->
+  0.275 deg/frame, TUM 0.247 -> 0.464, the fast turn's median 0.0074 -> 0.0098: without a pass on
+  the frames as they are there is nothing to fall back on when the warp was wrong.
+- **A DIS-fast scout first pass** where the pilot predicts a turn above 10 px (DIS medium only on
+  the pair derotated by the scout's estimate). Better on TartanAir (median 0.057 -> 0.046) and TUM
+  (RMS 0.247 -> 0.191), but the slider's RMS doubled (0.357 -> 0.68): on one pair the scout and
+  the pilot agreed on a basin that the DIS-medium pass calls ambiguous, and continuity followed it
+  for the next 16 pairs (1.6-1.7 deg/frame). It was also slower: the pilot's and the scout's
+  estimates cost more than the DIS-medium pass they saved (99 TartanAir pairs, one process: 14.9
+  s against 11.8 s).
+- **A cheaper DIS for the derotated pass** (its displacements are small): stride 4 and 16
+  iterations (-31 % of that pass's DIS time) made TartanAir's RMS +9 % and the fast turn's +19 %;
+  no variational refinement (-38 %) the fast turn's heading 2.5 -> 3.8 deg; 12 iterations (-15 %)
+  stayed within the seeds' spread but saves about 2 % of the wall time.
 """
 
 

@@ -425,9 +425,9 @@ class RecordingWriter:
         # The next block's strip starts at this block's last point.
         self._block += 1
         self._block_points = self._block_points[-1:]
-        # Until it is flushed the SDK holds what was sent (measured: memory grew by about the
-        # images' size per frame, 20 KB at 320x240, however long the input); once per block
-        # keeps it flat.
+        # The SDK holds what was sent until its writer has written it: a writer that falls
+        # behind (a busy machine; measured with images logged faster than it writes: memory
+        # grew by their size, 10-20 KB per frame) is waited for once per block.
         self.rec.flush()
 
     def _whole_run(self) -> None:
