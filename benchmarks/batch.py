@@ -24,18 +24,22 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
-def _own_cpu() -> float:
+def _own_cpu() -> tuple[int, float]:
+    import os
     import resource
 
     r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
+    return os.getpid(), r.ru_utime + r.ru_stime
 
 
 def cpu_seconds(client) -> tuple[float, float, float]:
-    """CPU seconds used so far by the workers, the nannies and this (client) process."""
-    workers = sum(client.run(_own_cpu).values())
-    nannies = sum(client.run(_own_cpu, nanny=True).values())
-    return workers, nannies, _own_cpu()
+    """CPU seconds used so far by the worker processes, the nanny processes that are not this
+    one (a LocalCluster's nannies run in the client's process) and this (client) process,
+    each process counted once."""
+    me, mine = _own_cpu()
+    workers = dict(client.run(_own_cpu).values())
+    nannies = {pid: cpu for pid, cpu in client.run(_own_cpu, nanny=True).values() if pid != me and pid not in workers}
+    return sum(workers.values()), sum(nannies.values()), mine
 
 
 def main():
@@ -110,8 +114,10 @@ def main():
     # the 1-worker run's wall time its speed-up is at most 2 x wall_1 / CPU_2 (cores = 2).
     cores = os.cpu_count() or 1
     lines += ["", "## Where the CPU went (seconds of CPU during the batch, per process kind)", "",
-              "Workers: the Dask worker processes (decode, flow, estimation). Nannies: their Dask supervisors. "
-              "Client: this process, which tracks, writes every file and runs the LocalCluster's scheduler. "
+              "Workers: the Dask worker processes (decode, with FFmpeg's own threads, flow, estimation). "
+              "Nannies: their Dask supervisors where they are processes of their own (a LocalCluster runs them in "
+              "the client's process). Client: this process, which tracks, writes every file and runs the "
+              "LocalCluster's scheduler and nannies. "
               f"The ceiling of a 2-worker run against the 1-worker run of the same input on {cores} cores is "
               f"wall(1 worker) / (its own CPU / {cores}): the most it could gain were every core busy all the time.",
               "", "| run | workers | wall s | workers CPU s | nannies CPU s | client CPU s | CPU / (wall x cores) | "

@@ -180,14 +180,17 @@ derotated pass (the accuracy of fast turns rests on it; `--prewarp pilot` avoids
 cost in accuracy). The plain loop lets OpenCV run DIS on both cores; flowmotion runs one
 single-threaded measurement per core. The table "The CPU the 1.25x target leaves per pair" is the
 arithmetic: on the TartanAir clip, whose pairs turn fast (about half are derotated), decode and
-flow alone take about all the CPU the target allows, before sampling, estimation, regions and the
-writers; on the corridor (no pair derotated) the target leaves about 20 ms per pair for all of
-those together, where they take about 30. Two single-threaded DIS passes on the two cores also
-slow each other by about 8 % (memory bandwidth; measured with two processes against one), which
-is the ceiling of `--jobs 2` against `--jobs 1` together with the main process's share (decode,
-tracking, writers, recording). The estimator's floor is numpy call overhead: about 23
-Levenberg-Marquardt iterations per pair at about 0.2 ms each, plus the basin and model tests, all
-on 2000 samples; fewer samples or iterations measured as less accurate (docs/estimators.md).
+flow alone take most of the CPU the target allows (the table), before
+sampling, estimation, regions and the writers; on the corridor (no pair derotated) the target
+leaves less for all of those together than they take (the table). Both at a
+perfect use of the two cores, which the measured runs do not reach: two single-threaded DIS
+passes at once slow each other by about 8 % (memory bandwidth; 44 -> 48 ms per pair measured with
+two processes against one), and the main process (decode, tracking, writers, recording) shares
+the cores with the workers, so `--jobs 2` spends about 20 % more CPU per pair than `--jobs 1`
+(measured on the corridor, 2026-12-15: 69 ms per pair at jobs 1, 83 at jobs 2). The estimator's floor is numpy call
+overhead: about 23 Levenberg-Marquardt iterations per pair at about 0.2 ms each, plus the basin
+and model tests, all on 2000 samples; fewer samples or iterations measured as less accurate
+(docs/estimators.md).
 
 ### Tried, measured, and not kept (accuracy on the sequences of docs/accuracy.md, 60 synth frames)
 
@@ -232,6 +235,7 @@ def main():
               " pairs derotated | `--prewarp pilot` s (jobs 2) | ratio |",
               "|---|---|---|---|---|---|---|---|---|---|"]
     stage_rows = []
+    budget_rows = []  # (clip, pairs, plain loop s, jobs-1 run)
     for name, (video, camera) in clips.items():
         pairs, t_plain = plain_loop(video, "dis-medium")
         r2 = flowmotion_run(video, camera, work / f"run2_{video.stem}", jobs=2)
@@ -246,6 +250,7 @@ def main():
                      f"{r1['wall']:.1f} | {r1['wall'] / r2['wall']:.2f} | {passes} | {rp['wall']:.1f} | "
                      f"{rp['wall'] / t_plain:.2f} |")
         stage_rows.append((name, pairs, r2, rows1 == rows2))
+        budget_rows.append((name, pairs, t_plain, r1))
     lines += ["", "Ratio: flowmotion's wall time (process start to exit: imports included) over the plain loop's. "
               "motion.csv is byte-identical for jobs 1 and 2: "
               + ", ".join(f"{name}: {'yes' if same else 'NO'}" for name, _, _, same in stage_rows) + ".", ""]
@@ -261,6 +266,23 @@ def main():
         other = sum(v for k, v in timings.items() if k not in ("decode", "flow"))
         lines.append(f"| {name} | **all but decode and flow** | {other:.2f} | {1000 * other / max(pairs, 1):.2f} | "
                      f"**{100 * other / budget:.1f} %** |")
+    # The CPU the wall-time target leaves per pair, against what the jobs-1 run spent (one
+    # process, every stage in turn: its stage times are CPU times, without contention).
+    cores = os.cpu_count() or 1
+    lines += ["", f"## The CPU the 1.25x target leaves per pair ({cores} cores), against `--jobs 1`", "",
+              "At the target, flowmotion may take 1.25x the plain loop's wall time on all cores: "
+              f"1.25 x (plain loop s per pair) x {cores} ms of CPU per pair. The jobs-1 run measures each stage "
+              "in turn in one process (no contention between stages), so its stage times are what each costs.", "",
+              "| clip | plain loop ms/pair | CPU budget ms/pair | jobs-1 total ms/pair | decode + flow ms/pair | "
+              "decode + flow / budget | the rest ms/pair |", "|---|---|---|---|---|---|---|"]
+    for name, pairs, t_plain, r1 in budget_rows:
+        t1 = r1["summary"]["timings_s"]
+        per = lambda secs: 1000 * secs / max(pairs, 1)  # noqa: E731
+        budget = 1.25 * per(t_plain) * cores
+        heavy = per(t1.get("decode", 0) + t1.get("flow", 0))
+        rest = per(sum(v for k, v in t1.items() if k not in ("decode", "flow")))
+        lines.append(f"| {name} | {per(t_plain):.1f} | {budget:.1f} | {per(r1['wall']):.1f} | {heavy:.1f} | "
+                     f"{100 * heavy / budget:.0f} % | {rest:.1f} |")
     # Per-pair medians of the worker stages (summary.json pair_timings_ms).
     lines += ["", "## Per pair, inside the pipeline (jobs 2; median / 95th percentile, ms)", "",
               "| clip | flow | samples | egomotion | regions | encode |", "|---|---|---|---|---|---|"]
