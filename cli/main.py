@@ -500,6 +500,10 @@ def batch(
                          max_sigma_px=max_sigma_px, max_sigma_ratio=max_sigma_ratio,
                          orientation=orientation.value, fps=fps,
                          **_smooth_options(ctx, smooth, smooth_lag, smooth_model, smooth_omega_noise, smooth_heading_noise))
+    if scheduler and not re.fullmatch(r"(tcp|tls|inproc|ucx|ws|wss)://[^\s/]+:\d+/?", scheduler):
+        _fail(EXIT_USAGE, f"--scheduler must look like tcp://HOST:PORT, got {scheduler!r}")
+    if scheduler and workers is not None:
+        _fail(EXIT_USAGE, "give --workers (a local cluster) or --scheduler (a running one), not both")
     try:
         validate_options(options)
         items = collect_inputs(inputs, str(camera) if camera else None,
@@ -514,10 +518,6 @@ def batch(
     if not items:
         _fail(EXIT_USAGE, "no inputs")
     cluster = None
-    if scheduler and not re.fullmatch(r"(tcp|tls|inproc|ucx|ws|wss)://[^\s/]+:\d+/?", scheduler):
-        _fail(EXIT_USAGE, f"--scheduler must look like tcp://HOST:PORT, got {scheduler!r}")
-    if scheduler and workers is not None:
-        _fail(EXIT_USAGE, "give --workers (a local cluster) or --scheduler (a running one), not both")
     if workers is not None and workers > default_jobs() and not quiet:
         _err(f"warning: --workers {workers} on {default_jobs()} cores: the workers share them, which is slower "
              f"than --workers {default_jobs()}")

@@ -555,7 +555,10 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     files = {"json": out_dir / "batch_summary.json", "csv": out_dir / "batch_summary.csv"}
 
     def save() -> None:
-        write_json_atomic(files["json"], {"inputs": rows, "counters": {k: v for k, v in state.items()
+        # Strict JSON: an input without a ground truth (or without an omega) has null, not NaN.
+        finite = [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()}
+                  for r in rows]
+        write_json_atomic(files["json"], {"inputs": finite, "counters": {k: v for k, v in state.items()
                                                                          if k != "started"},
                                           "wall_s": round(time.perf_counter() - state["started"], 3)})
         tmp = files["csv"].with_suffix(".csv.tmp")

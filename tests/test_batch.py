@@ -311,7 +311,10 @@ def test_a_cluster_without_workers_stops_the_batch_and_ctrl_c_is_seen_while_wait
         with pytest.raises(EngineError, match="no workers"):
             run_batch(items, tmp_path / "alone", client, fm.RunOptions(recording=False))
         assert time.monotonic() - t0 < 30
-        assert json.loads((tmp_path / "alone" / "batch_summary.json").read_text())["inputs"][0]["status"] == "failed"
+        alone = json.loads((tmp_path / "alone" / "batch_summary.json").read_text(),
+                           parse_constant=lambda c: pytest.fail(f"batch_summary.json is not strict JSON: {c}"))
+        assert alone["inputs"][0]["status"] == "failed"
+        assert alone["inputs"][0]["omega_error_median_deg_per_frame"] is None  # no omega: null, not NaN
         monkeypatch.setattr(batch, "NO_WORKERS_TIMEOUT_S", 3600.0)
         with stop_on_signals():
             import threading
