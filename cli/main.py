@@ -518,9 +518,10 @@ def batch(
     if not items:
         _fail(EXIT_USAGE, "no inputs")
     cluster = None
-    if workers is not None and workers > default_jobs() and not quiet:
-        _err(f"warning: --workers {workers} on {default_jobs()} cores: the workers share them, which is slower "
-             f"than --workers {default_jobs()}")
+    cores = default_jobs()
+    if workers is not None and workers > cores and not quiet:
+        _err(f"warning: --workers {workers} on {cores} cores: the workers share them, which is slower "
+             f"than --workers {cores}")
     try:
         if scheduler:
             _refused(scheduler)
@@ -529,7 +530,7 @@ def batch(
             # The workers start with SIGINT ignored (they inherit it): a terminal's Ctrl-C goes to the
             # whole process group, and it is the client's to act on (cancel, write, exit 130).
             with _sigint_ignored():
-                cluster = LocalCluster(n_workers=workers or default_jobs(), threads_per_worker=1, processes=True)
+                cluster = LocalCluster(n_workers=workers or cores, threads_per_worker=1, processes=True)
             client = Client(cluster)
     except (OSError, TimeoutError, ValueError) as exc:
         _fail(EXIT_INPUT, f"cannot reach the Dask scheduler {scheduler}: {exc}", verbose)

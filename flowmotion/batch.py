@@ -149,7 +149,7 @@ def read_manifest(path) -> list[dict]:
 def _glob_folder(pattern: str) -> str:
     """The folder of a glob: its path up to the first component with a pattern in it."""
     parts = Path(pattern).parts
-    fixed = [p for p in itertools.takewhile(lambda part: not any(c in part for c in "*?["), parts)]
+    fixed = list(itertools.takewhile(lambda part: not any(c in part for c in "*?["), parts))
     return str(Path(*fixed)) if fixed else "."
 
 

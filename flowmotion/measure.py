@@ -451,7 +451,10 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     timings["flow"] += t1 - t0
 
     backward_method = (state["backward"] or state["flow"]) if state["backward_name"] is not None else None
-    shared: dict = {}  # what the pair's flow passes have in common
+    # The first frame's texture at the sampling grid: the same for every flow pass of the pair.
+    t1 = time.perf_counter()
+    texture = sampler.grid_texture(a) if dense else None
+    timings["samples"] += time.perf_counter() - t1
 
     def flow_pass(H, start=None):
         """One pass of the flow method on the pair (the second frame warped by ``H``):
@@ -466,9 +469,7 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
         if dense:
             forward = state["flow"](a, target)
             t1 = time.perf_counter()
-            if "texture" not in shared:  # the first frame's texture at the grid: the same in every pass
-                shared["texture"] = sampler.grid_texture(a)
-            samples = sampler.dense(a, forward, back, rng, prewarp=H, valid=valid, texture=shared["texture"])
+            samples = sampler.dense(a, forward, back, rng, prewarp=H, valid=valid, texture=texture)
         else:
             p0, p1, ok = state["flow"](a, target, settings.max_samples)
             t1 = time.perf_counter()

@@ -530,10 +530,11 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
             notice(msg)
 
     plan = plan_run(input_path, camera, opts, warn)
-    jobs = int(opts.jobs or default_jobs())
-    if jobs > default_jobs():
-        warn(f"--jobs {jobs} on {default_jobs()} cores: the workers share them and the run is slower than with "
-             f"--jobs {default_jobs()} (each worker is single-threaded)")
+    cores = default_jobs()
+    jobs = int(opts.jobs or cores)
+    if jobs > cores:
+        warn(f"--jobs {jobs} on {cores} cores: the workers share them and the run is slower than with "
+             f"--jobs {cores} (each worker is single-threaded)")
     if plan.n_pairs is not None:
         jobs = max(1, min(jobs, plan.n_pairs))  # no more workers than pairs (the rows do not depend on it)
 

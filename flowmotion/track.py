@@ -15,6 +15,8 @@ the previous plane.
 
 from __future__ import annotations
 
+import bisect
+import math
 from dataclasses import dataclass, replace
 from typing import Optional
 
@@ -262,7 +264,10 @@ class Tracker:
         self.focal_px = float(focal_px)
         self.max_sigma_px = float(max_sigma_px)
         self.max_sigma_ratio = float(max_sigma_ratio)
-        self.sigmas_px: list[float] = []  # omega uncertainty (px per frame) of the general-motion pairs so far
+        # omega uncertainty (px per frame) of the general-motion pairs so far, kept sorted: its
+        # median is read every pair (np.median of the whole list would be quadratic in length)
+        self.sigmas_px: list[float] = []
+        self._nan_sigmas = 0  # pairs without one (no covariance): the median is then NaN, as np.median's
         self.scale = scale
         self.lookahead = int(lookahead)
         self.history = MotionHistory()
@@ -331,11 +336,22 @@ class Tracker:
             self.history = self.history.after(est)
         return chosen
 
+    def _typical_sigma_px(self) -> float:
+        """The median of :attr:`sigmas_px` (NaN before RELATIVE_SIGMA_PAIRS pairs, or when a pair had none)."""
+        n = len(self.sigmas_px)
+        if n + self._nan_sigmas < RELATIVE_SIGMA_PAIRS or self._nan_sigmas:
+            return float("nan")
+        return self.sigmas_px[n // 2] if n % 2 else (self.sigmas_px[n // 2 - 1] + self.sigmas_px[n // 2]) / 2
+
     def _integrate(self, m: PairMeasurement, est: Egomotion) -> TrackedPair:
-        typical = float(np.median(self.sigmas_px)) if len(self.sigmas_px) >= RELATIVE_SIGMA_PAIRS else float("nan")
+        typical = self._typical_sigma_px()
         est = grade_by_uncertainty(est, m.interval, self.focal_px, self.max_sigma_px, typical, self.max_sigma_ratio)
         if est.status in (Status.OK, Status.UNCERTAIN):
-            self.sigmas_px.append(omega_sigma_px(est, m.interval, self.focal_px))
+            sigma = omega_sigma_px(est, m.interval, self.focal_px)
+            if math.isnan(sigma):
+                self._nan_sigmas += 1
+            else:
+                bisect.insort(self.sigmas_px, sigma)
         self.speed = self.scale.speed(est, self.speed)
         omega = est.omega if est.ok else np.full(3, np.nan)
         self.R_wc, self.t_wc = integrate_step(self.R_wc, self.t_wc, omega, est.v, m.interval, self.speed)
