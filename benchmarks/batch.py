@@ -42,6 +42,12 @@ def cpu_seconds(client) -> tuple[float, float, float]:
     return sum(workers.values()), sum(nannies.values()), mine
 
 
+def _sizes(res) -> str:
+    """The automatic (guided) chunks of a batch: how many, and their largest and smallest."""
+    sizes = res.chunk_sizes
+    return f"guided: {len(sizes)} tasks of {max(sizes)} to {min(sizes)}" if sizes else "-"
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
@@ -67,7 +73,9 @@ def main():
     lines = ["# `flowmotion batch` on Dask distributed", "",
              f"Command: `python benchmarks/batch.py{' --quick' if args.quick else ''}`; machine: {machine()}. "
              "LocalCluster, one thread per worker; pairs per second of wall time (cluster start excluded); "
-             "default settings without the recording.", ""]
+             "default settings without the recording. FFmpeg decodes on the cores the workers leave free (2 "
+             "threads with 1 worker, 1 with 2); automatic chunks are guided (long tasks first, short ones at "
+             "the end).", ""]
 
     cpu_rows = []  # (label, workers, wall, worker CPU s, nanny CPU s, client CPU s)
 
@@ -85,15 +93,17 @@ def main():
 
     items = collect_inputs([str(v) for v in short])
     lines += [f"## Four videos of {n_short} frames (640x480), default chunks", "",
-              "| workers | chunk pairs (automatic) | pairs | wall s | pairs/s | ratio |", "|---|---|---|---|---|---|"]
+              "| workers | chunks (automatic) | pairs | wall s | pairs/s | ratio |", "|---|---|---|---|---|---|"]
     base = None
     for workers in (1, 2):
         pairs, wall, res = timed(items, workers, None, work / f"short_{workers}", "four videos")
         rate = pairs / wall
         base = base or rate
-        lines.append(f"| {workers} | {res.chunk_pairs} | {pairs} | {wall:.1f} | {rate:.1f} | {rate / base:.2f} |")
+        lines.append(f"| {workers} | {_sizes(res)} | {pairs} | {wall:.1f} | {rate:.1f} | {rate / base:.2f} |")
 
+    t0 = time.perf_counter()
     fm.run(long_video, work / "long_run", load_camera(long_camera), fm.RunOptions(recording=False, jobs=1))
+    run_wall = time.perf_counter() - t0
     reference = (work / "long_run" / "motion.csv").read_bytes()
     source = "TartanAir ping-pong" if (SHARED / "tartanair_factory").is_dir() else "rendered corridor"
     lines += ["", f"## One video of {n_long} frames ({source}, 640x480) in chunks", "",
@@ -108,13 +118,15 @@ def main():
             rate = pairs / wall
             one = one or rate
             same = (out / res.rows[0]["name"] / "motion.csv").read_bytes() == reference
-            label = f"{res.chunk_pairs} (automatic)" if chunk is None else str(chunk)
+            label = _sizes(res) if chunk is None else str(chunk)
             lines.append(f"| {label} | {workers} | {wall:.1f} | {rate:.1f} | {rate / one:.2f} | {'yes' if same else 'NO'} |")
+    lines += ["", f"For comparison, `flowmotion run --jobs 1` on the whole video (one process, FFmpeg decoding on "
+              f"its own threads, one per core): {run_wall:.1f} s, {(n_long - 1) / run_wall:.1f} pairs/s."]
     # Where the CPU went: a 2-worker run can be at best (CPU it used) / cores long, so against
     # the 1-worker run's wall time its speed-up is at most 2 x wall_1 / CPU_2 (cores = 2).
     cores = os.cpu_count() or 1
     lines += ["", "## Where the CPU went (seconds of CPU during the batch, per process kind)", "",
-              "Workers: the Dask worker processes (decode, with FFmpeg's own threads, flow, estimation). "
+              "Workers: the Dask worker processes (decode, flow, estimation). "
               "Nannies: their Dask supervisors where they are processes of their own (a LocalCluster runs them in "
               "the client's process). Client: this process, which tracks, writes every file and runs the "
               "LocalCluster's scheduler and nannies. "

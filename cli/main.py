@@ -461,7 +461,7 @@ def batch(
     hfov: Annotated[float, typer.Option(metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed for inputs without a camera.")] = 60.0,
     workers: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Workers of the local Dask cluster (default: every core), one thread each.")] = None,
     scheduler: Annotated[Optional[str], typer.Option(metavar="tcp://HOST:PORT", rich_help_panel="Engine", help="A running Dask scheduler instead of a local cluster.")] = None,
-    chunk_pairs: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Frame pairs per task (long inputs split into equal chunks); default: about 4 tasks per worker, 10 to 100 pairs each.")] = None,
+    chunk_pairs: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Frame pairs per task (long inputs split into equal chunks); default: guided, long tasks first and short ones at the end, 10 to 100 pairs each.")] = None,
     flow: Annotated[FlowChoice, typer.Option(metavar="METHOD", rich_help_panel=FLOW, help=_one_of("Optical flow method.", tuple(FLOW_METHODS)))] = FlowChoice(DEFAULT_FLOW),
     prewarp: Annotated[PrewarpChoice, typer.Option(metavar="MODE", rich_help_panel=FLOW, help=_one_of("See run --help.", PREWARP_NAMES))] = PrewarpChoice.auto,
     regions: Annotated[str, typer.Option(metavar="CxR|none", rich_help_panel=ESTIMATION, help="Region grid.")] = "4x4",

@@ -39,13 +39,13 @@ from .io.writers import write_json_atomic
 from .measure import MeasureSettings, PairMeasurement, measure_pair
 
 __all__ = ["BatchItem", "ChunkResult", "collect_inputs", "read_manifest", "measure_chunk", "run_batch",
-           "BatchResult", "DEFAULT_CHUNK_PAIRS", "MANIFEST_COLUMNS", "VIDEO_SUFFIXES"]
+           "BatchResult", "DEFAULT_CHUNK_PAIRS", "guided_chunks", "decode_threads", "MANIFEST_COLUMNS", "VIDEO_SUFFIXES"]
 
 WAIT_STEP_S = 0.5  # a chunk's result is waited for in steps this long (a stop request is seen within one)
 NO_WORKERS_TIMEOUT_S = 60.0  # a cluster without any worker this long stops the batch (EngineError)
-DEFAULT_CHUNK_PAIRS = 100  # at most, with the automatic chunk size
-MIN_CHUNK_PAIRS = 10
-CHUNKS_PER_THREAD = 4
+DEFAULT_CHUNK_PAIRS = 100  # at most, with the automatic (guided) chunk sizes
+MIN_CHUNK_PAIRS = 10  # at least, with the automatic chunk sizes (the input's own pairs permitting)
+GUIDED_DIVISOR = 1  # a guided task takes 1 / (this x threads) of the pairs left (1: classic guided self-scheduling)
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
 MANIFEST_COLUMNS = ("input", "camera", "gt", "timestamps", "fps", "speed", "orientation")
 
@@ -254,6 +254,42 @@ def _summary_of(run_dir: Path) -> dict:
         return {}
 
 
+def decode_threads(worker_threads_by_host: Optional[dict]) -> int:
+    """FFmpeg's decoding threads for a task on this Dask worker: this host's cores shared by
+    the worker threads on it, at least one.
+
+    Worker threads as many as the cores (the default) decode on one thread each: FFmpeg's own
+    threads would only compete with the other workers, at about a third more CPU per decoded
+    frame. Fewer workers than cores (``--workers 1`` on 2 cores) leave cores free, and
+    FFmpeg's threads decode the next frames on them while the task measures the last ones,
+    as in ``flowmotion run``. One outside a worker, or for a host the batch did not see at
+    its start.
+    """
+    from .parallel import default_jobs
+
+    try:
+        from distributed import get_worker
+        from distributed.comm import get_address_host
+
+        threads = (worker_threads_by_host or {}).get(get_address_host(get_worker().address))
+    except (ImportError, ValueError):  # not on a worker
+        threads = None
+    return max(1, default_jobs() // threads) if threads else 1
+
+
+def _worker_threads_by_host(client) -> dict:
+    out: dict = {}
+    from distributed.comm import get_address_host
+
+    for address, threads in client.nthreads().items():
+        try:
+            host = get_address_host(address)
+        except ValueError:
+            continue
+        out[host] = out.get(host, 0) + int(threads)
+    return out
+
+
 def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, first_pair: int,
                   end_pair: int) -> ChunkResult:
     """Measure pairs ``[first_pair, end_pair)`` of an input (a worker's task).
@@ -262,6 +298,10 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
     run (``fps``, ``fallback_fps``, ``start``, ``stride``, ``resize``, ``timestamps``,
     ``orientation``); the chunk reads frames
     ``start + first_pair * stride`` to ``start + end_pair * stride``.
+
+    ``source["worker_threads_by_host"]`` (optional) holds the cluster's worker threads per
+    host: FFmpeg decodes on ``cores // worker threads`` of this host, at least one
+    (:func:`decode_threads`). OpenCV and BLAS run on one thread.
     """
     from .parallel import single_threaded_numerics
 
@@ -275,7 +315,8 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
         _, frames = open_source(input_path, fps=source.get("fps"), start=start, end=end, stride=stride,
                                 resize=source.get("resize"), timestamps=source.get("timestamps"),
                                 fallback_fps=source.get("fallback_fps"),
-                                orientation=source.get("orientation", "sensor"))
+                                orientation=source.get("orientation", "sensor"),
+                                decode_threads=decode_threads(source.get("worker_threads_by_host")))
         out = ChunkResult(None)
         prev = None
         frames = iter(frames)
@@ -317,13 +358,47 @@ def _chunks(n_pairs: int, chunk_pairs: int) -> list[tuple[int, int]]:
     return list(zip(bounds[:-1], bounds[1:]))
 
 
-def auto_chunk_pairs(total_pairs: int, threads: int) -> int:
-    """Pairs per task when ``chunk_pairs`` is not given: about ``CHUNKS_PER_THREAD`` tasks per
-    worker thread over the whole batch (so that the batch does not end waiting on one long
-    task while the other workers idle), between ``MIN_CHUNK_PAIRS`` and ``DEFAULT_CHUNK_PAIRS``
-    (a task costs a video open and a seek, about 0.1 s)."""
-    want = -(-max(total_pairs, 1) // (CHUNKS_PER_THREAD * max(threads, 1)))
-    return int(min(DEFAULT_CHUNK_PAIRS, max(MIN_CHUNK_PAIRS, want)))
+def guided_chunks(n_pairs: list, threads: int) -> list:
+    """Pair ranges per input when ``chunk_pairs`` is not given: guided self-scheduling.
+
+    Walking the batch in order with ``R`` pairs not yet given to a task, the next task takes
+    ``ceil(R / (GUIDED_DIVISOR * threads))`` pairs, between ``MIN_CHUNK_PAIRS`` and
+    ``DEFAULT_CHUNK_PAIRS`` (and no more than the input has left; a remainder smaller than
+    ``MIN_CHUNK_PAIRS`` joins the task before it, or the task leaves ``MIN_CHUNK_PAIRS``). Tasks are long while there is much work
+    left (a task costs a video open and a seek, about 0.1 s) and short at the end, so the
+    batch does not end with one worker finishing a long task while the others idle.
+
+    Parameters
+    ----------
+    n_pairs : list of int
+        Pairs of each input, in the batch's order.
+    threads : int
+        Worker threads of the cluster.
+
+    Returns
+    -------
+    list of list of (first, end)
+        Per input, its ``[first, end)`` pair ranges in order (empty for an input without pairs).
+
+    References
+    ----------
+    C. D. Polychronopoulos and D. J. Kuck, "Guided self-scheduling: a practical scheduling
+    scheme for parallel supercomputers", IEEE Trans. Computers C-36(12), 1987.
+    """
+    remaining = sum(max(int(n), 0) for n in n_pairs)
+    divisor = GUIDED_DIVISOR * max(int(threads), 1)
+    plans = []
+    for n in n_pairs:
+        ranges, first, n = [], 0, max(int(n), 0)
+        while first < n:
+            size = min(DEFAULT_CHUNK_PAIRS, max(MIN_CHUNK_PAIRS, -(-remaining // divisor)), n - first)
+            if 0 < n - first - size < MIN_CHUNK_PAIRS:  # no task smaller than the least
+                size = n - first if n - first <= DEFAULT_CHUNK_PAIRS else n - first - MIN_CHUNK_PAIRS
+            ranges.append((first, first + size))
+            first += size
+            remaining -= size
+        plans.append(ranges)
+    return plans
 
 
 @dataclass
@@ -333,7 +408,8 @@ class BatchResult:
     out_dir: Path
     rows: list
     files: dict
-    chunk_pairs: int = 0  # pairs per task used
+    chunk_pairs: int = 0  # pairs per task: the largest task's
+    chunk_sizes: list = field(default_factory=list)  # pairs of every task, in the order submitted
 
 
 SUMMARY_COLUMNS = ("name", "input", "status", "pairs", "pairs_per_s", "omega_error_median_deg_per_frame", "counts", "message",
@@ -370,25 +446,48 @@ def _omega_error_of(run_dir: Path, gt_path: str) -> float:
 
 
 class _Window:
-    """Chunk futures submitted ahead across all inputs (at most ``window`` at once),
-    handed back input by input, chunk by chunk."""
+    """Chunk futures submitted ahead across all inputs, handed back input by input, chunk by
+    chunk.
+
+    Two bounds: at most one unfinished task per worker thread (a task is submitted when a
+    thread is free, so Dask places it on that free worker: tasks submitted ahead of time sit
+    in the queue of whichever worker Dask picked then, and one worker then works through two
+    chunks while the other idles; Dask's own queuing applies to large groups of tasks only),
+    and at most ``window`` futures held (finished ones wait for the client's turn: a bound on
+    memory, and on how far the workers run ahead of the writing)."""
 
     def __init__(self, client, tasks: list, window: int):
         self.client = client
         self.tasks = deque(tasks)  # (item index, chunk index, args), not submitted yet
         self.window = window
         self.inflight: deque = deque()
+        self.head = None  # the future being waited for (popped from inflight, not finished)
         self.exhausted = False
         self.submitted = 0
 
+    def _unfinished(self) -> list:
+        pending = [f for _, _, f in self.inflight if not f.done()]
+        return pending + ([self.head] if self.head is not None and not self.head.done() else [])
+
+    def _threads(self) -> int:
+        try:
+            return max(1, sum(self.client.nthreads().values()))
+        except Exception:  # noqa: BLE001 - the scheduler is away: _wait says so
+            return 1
+
     def _fill(self) -> None:
-        while not self.exhausted and len(self.inflight) < self.window:
+        if self.exhausted:
+            return
+        threads = self._threads()
+        busy = len(self._unfinished())
+        while busy < threads and len(self.inflight) + (self.head is not None) < self.window:
             if not self.tasks:
                 self.exhausted = True
                 return
             item, chunk, args = self.tasks.popleft()
             key = f"flowmotion-chunk-{args[-1]}-{chunk}-{time.time_ns()}"
             self.submitted += 1
+            busy += 1
             # First in, first out (the client consumes in order): earlier chunks have higher priority.
             self.inflight.append((item, chunk, self.client.submit(measure_chunk, *args[:-1], key=key, retries=2,
                                                                   pure=False, priority=-self.submitted)))
@@ -400,22 +499,35 @@ class _Window:
             if not self.inflight or self.inflight[0][0] != item:
                 return
             _, _, future = self.inflight.popleft()
+            self.head = future
             try:
-                yield self._wait(future)
+                result = self._wait(future)
+            finally:
+                self.head = None
+            try:
+                yield result
             finally:
                 future.release()
 
     def _wait(self, future):
-        """The future's result, waiting in short steps: a stop request (Ctrl-C, SIGTERM) is
-        honoured within one step, and a cluster left without workers for
-        ``NO_WORKERS_TIMEOUT_S`` is an error instead of a wait without end."""
+        """The future's result. Waits in steps of at most ``WAIT_STEP_S``, and submits the next
+        task whenever any task finishes; a stop request (Ctrl-C, SIGTERM) is honoured within
+        one step, and a cluster left without workers for ``NO_WORKERS_TIMEOUT_S`` is an
+        error instead of a wait without end."""
+        from distributed import wait
+
         alone_since = None
         while True:
+            self._fill()
+            if future.done():
+                return future.result()
             try:
-                return future.result(timeout=WAIT_STEP_S)
+                wait(self._unfinished() or [future], timeout=WAIT_STEP_S, return_when="FIRST_COMPLETED")
             except TimeoutError:
                 pass
             raise_if_stopped()
+            if future.done():
+                continue
             if self.client.scheduler_info().get("workers"):
                 alone_since = None
             elif alone_since is None:
@@ -456,13 +568,15 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         override them).
     chunk_pairs : int, optional
         Pairs per task; an input with more pairs is split into equal chunks. Default
-        (:func:`auto_chunk_pairs`): about 4 tasks per worker thread over the batch, 10 to
-        100 pairs each. The rows do not depend on it.
+        (:func:`guided_chunks`): long tasks first and short ones at the end, 10 to 100 pairs
+        each. The rows do not depend on it.
     overwrite : bool
         Run again inputs whose summary.json says ``completed`` (otherwise they are skipped;
         other existing run directories are replaced).
     window : int, optional
-        Chunks in flight at once (default: 2 per worker thread).
+        Chunk futures held at once, running or finished and waiting for their turn to be
+        written (default: 3 per worker thread). Tasks are submitted one per free worker
+        thread, so at most one runs per thread.
     progress : callable(dict), optional
         Called after every written pair and input with the batch's counters.
 
@@ -478,7 +592,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     out_dir.mkdir(parents=True, exist_ok=True)
     if window is None:
         threads = sum(client.nthreads().values()) or 1
-        window = 2 * threads
+        window = 3 * threads
     state = {"inputs": len(items), "inputs_done": 0, "failed": 0, "skipped": 0, "pairs_done": 0,
              "pairs_total": 0, "started": time.perf_counter()}
     rows: list = []
@@ -546,11 +660,18 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         state["pairs_total"] += n_pairs
         plans.append((plan, opts, messages, n_pairs))
     threads = sum(client.nthreads().values()) or 1
-    chunk = int(chunk_pairs) if chunk_pairs else auto_chunk_pairs(state["pairs_total"], threads)
-    state["chunk_pairs"] = chunk
-    for i, (path, settings, source, name), n_pairs in pending:
-        for c, (a, b) in enumerate(_chunks(n_pairs, chunk)):
+    by_host = _worker_threads_by_host(client)
+    for _, (_, _, source, _), _ in pending:
+        source["worker_threads_by_host"] = by_host
+    if chunk_pairs:
+        ranges = [_chunks(n_pairs, int(chunk_pairs)) for _, _, n_pairs in pending]
+    else:
+        ranges = guided_chunks([n_pairs for _, _, n_pairs in pending], threads)
+    for (i, (path, settings, source, name), _), chunks in zip(pending, ranges):
+        for c, (a, b) in enumerate(chunks):
             tasks.append((i, c, (path, settings, source, a, b, name)))
+    sizes = [args[4] - args[3] for _, _, args in tasks]
+    state["chunk_pairs"] = max(sizes, default=0)
 
     files = {"json": out_dir / "batch_summary.json", "csv": out_dir / "batch_summary.csv"}
 
@@ -638,5 +759,5 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         save()
         raise
     save()
-    return BatchResult(out_dir, rows, {k: str(v) for k, v in files.items()}, state.get("chunk_pairs", 0))
+    return BatchResult(out_dir, rows, {k: str(v) for k, v in files.items()}, state.get("chunk_pairs", 0), sizes)
 

@@ -324,3 +324,76 @@ def test_a_cluster_without_workers_stops_the_batch_and_ctrl_c_is_seen_while_wait
             with pytest.raises(KeyboardInterrupt):
                 run_batch(items, tmp_path / "stopped", client, fm.RunOptions(recording=False))
             assert time.monotonic() - t0 < 30
+
+
+@pytest.mark.parametrize("n_pairs, threads", [([119] * 4, 2), ([533], 2), ([533], 1), ([5, 3, 200, 15], 2),
+                                              ([1000], 8), ([0, 12, 101], 3), ([9], 4)])
+def test_guided_chunks_cover_every_pair_once_long_tasks_first_short_at_the_end(n_pairs, threads):
+    from flowmotion.batch import DEFAULT_CHUNK_PAIRS, MIN_CHUNK_PAIRS, guided_chunks
+
+    plans = guided_chunks(n_pairs, threads)
+    assert len(plans) == len(n_pairs)
+    sizes = []
+    for n, ranges in zip(n_pairs, plans):
+        # contiguous, in order, every pair of the input exactly once
+        assert [a for a, _ in ranges] == ([0] + [b for _, b in ranges[:-1]] if ranges else [])
+        assert (ranges[-1][1] if ranges else 0) == n
+        for a, b in ranges:
+            assert MIN_CHUNK_PAIRS <= b - a <= DEFAULT_CHUNK_PAIRS or (b - a == n < MIN_CHUNK_PAIRS)
+        sizes += [b - a for a, b in ranges]
+    # Guided self-scheduling: a task is at most 1/threads of what is left when it is given
+    # out (the least and the input's own end permitting), so the last ones are short.
+    left = sum(n_pairs)
+    for size in sizes:
+        assert size <= max(MIN_CHUNK_PAIRS, -(-left // threads)) + MIN_CHUNK_PAIRS - 1
+        left -= size
+    if threads > 1 and sum(n_pairs) > 4 * DEFAULT_CHUNK_PAIRS:
+        assert sizes[-1] < 2 * MIN_CHUNK_PAIRS and sizes[0] == DEFAULT_CHUNK_PAIRS
+
+
+def test_tasks_are_submitted_to_free_workers_only(clips, runs, tmp_path):
+    """At most one chunk per worker thread is processing at a time: a task submitted ahead of a
+    free thread was placed at once on a busy worker, and one worker then ran two chunks in a row
+    while the other idled (seen: 34.5 s instead of 30 s for four videos on 2 workers). The
+    scheduler's own record of every worker's processing set says how many it held."""
+    from distributed import Client, LocalCluster
+    from distributed.diagnostics.plugin import SchedulerPlugin
+
+    class MostProcessing(SchedulerPlugin):
+        def __init__(self, scheduler):
+            self.scheduler = scheduler
+            self.most = 0
+
+        def transition(self, key, start, finish, *args, **kwargs):
+            if finish == "processing":
+                self.most = max(self.most, max(len(ws.processing) for ws in self.scheduler.workers.values()))
+
+    items = collect_inputs([str(p["video"]) for p in clips.values()])
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        plugin = MostProcessing(cluster.scheduler)
+        cluster.scheduler.add_plugin(plugin, name="most-processing")
+        res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), chunk_pairs=3)
+    assert len(res.chunk_sizes) >= 10 and plugin.most == 1
+    for item, (name, _) in zip(items, clips.items()):
+        same_outputs(res.out_dir / item.name, runs / name)
+
+
+def test_a_task_decodes_on_the_cores_its_workers_leave_free():
+    """FFmpeg's threads per task: the host's cores over the worker threads on it (two workers
+    on two cores: one each; one worker: every core), one outside a worker or on a host the
+    batch did not see."""
+    from distributed import Client, LocalCluster
+
+    from flowmotion.batch import _worker_threads_by_host, decode_threads
+    from flowmotion.parallel import default_jobs
+
+    assert decode_threads(None) == 1 and decode_threads({"127.0.0.1": 1}) == 1  # not on a worker
+    for workers in (1, 2):
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                          host="127.0.0.1") as cluster, Client(cluster) as client:
+            by_host = _worker_threads_by_host(client)
+            assert by_host == {"127.0.0.1": workers}
+            got = set(client.gather([client.submit(decode_threads, by_host, pure=False) for _ in range(4)]))
+            assert got == {max(1, default_jobs() // workers)}
+            assert client.submit(decode_threads, {"10.9.9.9": 1}, pure=False).result() == 1

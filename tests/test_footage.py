@@ -178,6 +178,24 @@ def test_variable_frame_rate_clip_has_the_container_times(corridor, tmp_path):
     assert [(f.index, f.time) for f in part] == [(f.index, f.time) for f in whole[7:10]]
 
 
+def test_decoding_on_one_thread_gives_the_same_frames(corridor, tmp_path):
+    """``decode_threads=1`` (a batch worker's tasks) changes FFmpeg's threads, not the frames."""
+    import cv2
+
+    from flowmotion.io.video import _open_capture
+
+    paths = write_scene(corridor, tmp_path / "c")
+    cap = _open_capture(str(paths["video"]), threads=1)
+    assert cap.isOpened() and cap.get(cv2.CAP_PROP_N_THREADS) == 1
+    cap.release()
+    _, default = open_source(paths["video"], start=3, end=12)
+    _, single = open_source(paths["video"], start=3, end=12, decode_threads=1)
+    default, single = list(default), list(single)
+    assert len(single) == len(default) == 9
+    for a, b in zip(default, single):
+        assert (a.index, a.time) == (b.index, b.time) and np.array_equal(a.gray, b.gray)
+
+
 def test_explicit_rates_override_the_container(corridor, tmp_path):
     paths = write_scene(corridor, tmp_path / "c")
     camera = load_camera(paths["camera"])

@@ -137,11 +137,17 @@ def _count_frames(path: str, limit: int) -> int:
     return n
 
 
-def _open_capture(path: str):
-    """A capture that hands out frames as stored (OpenCV's automatic rotation off)."""
+def _open_capture(path: str, threads: Optional[int] = None):
+    """A capture that hands out frames as stored (OpenCV's automatic rotation off), decoding
+    on ``threads`` FFmpeg threads (None: FFmpeg's choice, one per core)."""
     import cv2
 
-    cap = cv2.VideoCapture(path)
+    if threads is None:
+        cap = cv2.VideoCapture(path)
+    else:
+        cap = cv2.VideoCapture(path, cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, int(threads)])
+        if not cap.isOpened():  # a backend that does not take the property: its own threads
+            cap = cv2.VideoCapture(path)
     if cap.isOpened():
         cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 0)
     return cap
@@ -300,7 +306,8 @@ def _to_gray(image: np.ndarray) -> np.ndarray:
 def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optional[int] = None, stride: int = 1,
                 resize: Optional[tuple[int, int]] = None, timestamps=None, keep_color: bool = False,
                 fallback_fps: Optional[float] = None,
-                orientation: str = "sensor") -> tuple[SourceInfo, Iterator[Frame]]:
+                orientation: str = "sensor", decode_threads: Optional[int] = None
+                ) -> tuple[SourceInfo, Iterator[Frame]]:
     """Open a video or image sequence; return its info and an iterator of frames.
 
     Parameters
@@ -324,6 +331,11 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
     orientation : {"sensor", "display"}
         ``"sensor"`` (default): frames as stored in the file. ``"display"``: turned as the
         container's rotation tag says (what a player shows).
+    decode_threads : int, optional
+        Threads FFmpeg decodes a video on. None (default): FFmpeg's choice, one per core,
+        which is fastest for one run alone. 1: one core per run, for processes that share
+        the cores already (``flowmotion batch``'s workers): FFmpeg's threads cost about a
+        third more CPU per frame than one thread does. The frames do not depend on it.
 
     Notes
     -----
@@ -421,7 +433,7 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                 if grid_fps and abs(pts - start / grid_fps) <= tolerance:
                     return cap, start, True
         cap.release()  # the seek did not land on frame `start`: read from the first frame
-        return _open_capture(str(path)), 0, False
+        return _open_capture(str(path), decode_threads), 0, False
 
     def frames() -> Iterator[Frame]:
         images = _image_list(str(path))
@@ -436,7 +448,7 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                                       f"image {stored[0]}x{stored[1]}")
                 yield prepare(i, image, time_of(i, None, None))
             return
-        cap, i, grabbed = seek(_open_capture(str(path)))
+        cap, i, grabbed = seek(_open_capture(str(path), decode_threads))
         last_pts = None
         try:
             previous = None
