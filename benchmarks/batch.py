@@ -2,18 +2,22 @@
 
     python benchmarks/batch.py [--quick]    # writes docs/batch.md (linked from docs/performance.md)
 
-1. Four short videos (rendered, 640x480, 120 frames each) on a LocalCluster of 1 and of 2
-   workers (one thread each), default (automatic) chunks: pairs per second and the ratio.
+1. Four short videos (rendered, 640x480, 120 frames each) on a LocalCluster of 1 worker, of
+   1 worker whose FFmpeg decodes on one thread, and of 2 workers (one thread each), default
+   (guided) chunks, three repetitions interleaved: wall times, the ratio per repetition and
+   its median.
 2. One long video (TartanAir ping-pong, 534 frames, when ../shared/data is there; else a
-   rendered one) split into automatic chunks and chunks of 25, 50, 100 and 250 pairs on 1
-   and 2 workers, and whether its motion.csv equals that of `flowmotion run --jobs 1` on
-   the whole video.
+   rendered one): the same three configurations in automatic chunks, three repetitions; then
+   chunks of 25, 100 and 250 pairs on 1 and 2 workers once each; and whether its motion.csv
+   equals that of `flowmotion run --jobs 1` on the whole video.
+3. The CPU of each process kind in the first repetition, and the speed-up's ceiling.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -77,55 +81,98 @@ def main():
              "threads with 1 worker, 1 with 2); automatic chunks are guided (long tasks first, short ones at "
              "the end).", ""]
 
-    cpu_rows = []  # (label, workers, wall, worker CPU s, nanny CPU s, client CPU s)
+    cpu_rows = []  # (label, workers, wall, worker CPU s, nanny CPU s, client CPU s), first repetition
+    reps = 1 if args.quick else 3
 
-    def timed(items, workers, chunk, out, label=""):
+    def timed(items, workers, chunk, out, label="", decode_threads=None, record=True):
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
                 Client(cluster) as client:
             before = cpu_seconds(client)
             t0 = time.perf_counter()
-            res = run_batch(items, out, client, opts, chunk_pairs=chunk, overwrite=True)
+            res = run_batch(items, out, client, opts, chunk_pairs=chunk, overwrite=True, decode_threads=decode_threads)
             wall = time.perf_counter() - t0
             after = cpu_seconds(client)
         pairs = sum(r["pairs"] for r in res.rows)
-        cpu_rows.append((label, workers, wall, *(b - a for a, b in zip(before, after))))
+        if record:
+            cpu_rows.append((label, workers, wall, *(b - a for a, b in zip(before, after))))
         return pairs, wall, res
 
+    # (name, workers, FFmpeg threads per task: None = the cores the workers leave free)
+    configs = (("1 worker", 1, None), ("1 worker, FFmpeg on one thread", 1, 1), ("2 workers", 2, None))
+
+    def repeated(items, out, label, check=None):
+        """Every configuration ``reps`` times, interleaved (1, 1 single, 2, 1, ...): the machine's
+        drift hits all of them alike. Returns rows of the table and the ratios per repetition."""
+        walls = {name: [] for name, _, _ in configs}
+        sizes, pairs, same = {}, 0, {}
+        for rep in range(reps):
+            for name, workers, threads in configs:
+                pairs, wall, res = timed(items, workers, None, out / f"{workers}_{threads}", label,
+                                         decode_threads=threads, record=rep == 0 and threads is None)
+                walls[name].append(wall)
+                sizes[name] = _sizes(res)
+                if check:
+                    same[name] = same.get(name, True) and check(out / f"{workers}_{threads}", res)
+        ratio = [a / b for a, b in zip(walls["1 worker"], walls["2 workers"])]
+        ratio_single = [a / b for a, b in zip(walls["1 worker, FFmpeg on one thread"], walls["2 workers"])]
+        rows = []
+        for name, _, _ in configs:
+            med = statistics.median(walls[name])
+            rows.append((name, sizes[name], pairs, ", ".join(f"{w:.1f}" for w in walls[name]), med, pairs / med,
+                         same.get(name)))
+        return rows, ratio, ratio_single
+
+    def ratios_text(ratio, ratio_single) -> list:
+        return ["", f"2 workers / 1 worker, per repetition: {', '.join(f'{r:.2f}' for r in ratio)}; "
+                f"**median {statistics.median(ratio):.2f}**. Against a 1-worker run whose FFmpeg decodes on one "
+                f"thread (a worker that uses one core, the free core idle): "
+                f"{', '.join(f'{r:.2f}' for r in ratio_single)}; median {statistics.median(ratio_single):.2f}."]
+
     items = collect_inputs([str(v) for v in short])
-    lines += [f"## Four videos of {n_short} frames (640x480), default chunks", "",
-              "| workers | chunks (automatic) | pairs | wall s | pairs/s | ratio |", "|---|---|---|---|---|---|"]
-    base = None
-    for workers in (1, 2):
-        pairs, wall, res = timed(items, workers, None, work / f"short_{workers}", "four videos")
-        rate = pairs / wall
-        base = base or rate
-        lines.append(f"| {workers} | {_sizes(res)} | {pairs} | {wall:.1f} | {rate:.1f} | {rate / base:.2f} |")
+    rows, ratio, ratio_single = repeated(items, work / "short", "four videos")
+    lines += [f"## Four videos of {n_short} frames (640x480), default chunks, {reps} repetitions interleaved", "",
+              "| run | chunks (automatic) | pairs | wall s, each repetition | median wall s | pairs/s |",
+              "|---|---|---|---|---|---|"]
+    lines += [f"| {n} | {c} | {p} | {w} | {m:.1f} | {r:.1f} |" for n, c, p, w, m, r, _ in rows]
+    lines += ratios_text(ratio, ratio_single)
 
     t0 = time.perf_counter()
     fm.run(long_video, work / "long_run", load_camera(long_camera), fm.RunOptions(recording=False, jobs=1))
     run_wall = time.perf_counter() - t0
     reference = (work / "long_run" / "motion.csv").read_bytes()
+    long_items = collect_inputs([str(long_video)], str(long_camera))
+
+    def same_as_run(out, res) -> bool:
+        return (out / res.rows[0]["name"] / "motion.csv").read_bytes() == reference
+
     source = "TartanAir ping-pong" if (SHARED / "tartanair_factory").is_dir() else "rendered corridor"
-    lines += ["", f"## One video of {n_long} frames ({source}, 640x480) in chunks", "",
+    rows, ratio, ratio_single = repeated(long_items, work / "long_auto", "one video, automatic chunks", same_as_run)
+    lines += ["", f"## One video of {n_long} frames ({source}, 640x480) in automatic chunks, {reps} repetitions "
+              "interleaved", "",
+              "| run | chunks (automatic) | pairs | wall s, each repetition | median wall s | pairs/s | "
+              "motion.csv = `flowmotion run` |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {n} | {c} | {p} | {w} | {m:.1f} | {r:.1f} | {'yes' if ok else 'NO'} |"
+              for n, c, p, w, m, r, ok in rows]
+    lines += ratios_text(ratio, ratio_single)
+    lines += ["", f"For comparison, `flowmotion run --jobs 1` on the whole video (one process, FFmpeg decoding on "
+              f"its own threads, one per core): {run_wall:.1f} s, {(n_long - 1) / run_wall:.1f} pairs/s."]
+    lines += ["", f"## The same video in chunks of a given size (one run each)", "",
               "| chunk pairs | workers | wall s | pairs/s | ratio to 1 worker | motion.csv = `flowmotion run` |",
               "|---|---|---|---|---|---|"]
-    for chunk in ((None, 250) if args.quick else (None, 25, 50, 100, 250)):
+    for chunk in ((250,) if args.quick else (25, 100, 250)):
         one = None
         for workers in (1, 2):
             out = work / f"long_{chunk}_{workers}"
-            pairs, wall, res = timed(collect_inputs([str(long_video)], str(long_camera)), workers, chunk, out,
-                                     f"one video, chunks of {chunk or 'automatic'}")
+            pairs, wall, res = timed(long_items, workers, chunk, out, f"one video, chunks of {chunk}")
             rate = pairs / wall
             one = one or rate
-            same = (out / res.rows[0]["name"] / "motion.csv").read_bytes() == reference
-            label = _sizes(res) if chunk is None else str(chunk)
-            lines.append(f"| {label} | {workers} | {wall:.1f} | {rate:.1f} | {rate / one:.2f} | {'yes' if same else 'NO'} |")
-    lines += ["", f"For comparison, `flowmotion run --jobs 1` on the whole video (one process, FFmpeg decoding on "
-              f"its own threads, one per core): {run_wall:.1f} s, {(n_long - 1) / run_wall:.1f} pairs/s."]
+            lines.append(f"| {chunk} | {workers} | {wall:.1f} | {rate:.1f} | {rate / one:.2f} | "
+                         f"{'yes' if same_as_run(out, res) else 'NO'} |")
     # Where the CPU went: a 2-worker run can be at best (CPU it used) / cores long, so against
     # the 1-worker run's wall time its speed-up is at most 2 x wall_1 / CPU_2 (cores = 2).
     cores = os.cpu_count() or 1
-    lines += ["", "## Where the CPU went (seconds of CPU during the batch, per process kind)", "",
+    lines += ["", "## Where the CPU went (seconds of CPU during the batch, per process kind; the first "
+              "repetition)", "",
               "Workers: the Dask worker processes (decode, flow, estimation). "
               "Nannies: their Dask supervisors where they are processes of their own (a LocalCluster runs them in "
               "the client's process). Client: this process, which tracks, writes every file and runs the "

@@ -538,8 +538,10 @@ def batch(
         _err(f"{len(items)} inputs on {sum(client.nthreads().values())} worker threads; "
              f"dashboard: {client.dashboard_link}")
     last = [0.0]
+    counters: dict = {}  # the newest counters, also those not printed (for the line on interruption)
 
     def progress(c):
+        counters.update(c)
         now = _time.perf_counter()
         if quiet or now - last[0] < 2.0:
             return
@@ -555,7 +557,8 @@ def batch(
                             progress=progress, notice=None if quiet else _err)
     except KeyboardInterrupt as exc:
         code = getattr(exc, "exit_code", EXIT_INTERRUPTED)
-        _fail(code, f"{'terminated' if code == EXIT_TERMINATED else 'interrupted'}; finished runs and "
+        done = (f" after {counters['pairs_done']}/{counters['pairs_total']} pairs" if counters else "")
+        _fail(code, f"{'terminated' if code == EXIT_TERMINATED else 'interrupted'}{done}; finished runs and "
                     f"batch_summary.json are in {out}")
     except FlowmotionError as exc:
         _exit_for(exc, verbose)

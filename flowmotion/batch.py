@@ -246,6 +246,11 @@ def _other_run(previous: dict, item: "BatchItem", opts) -> str:
     return ""
 
 
+def _rate(pairs: int, seconds: float) -> float:
+    """Pairs per second of worker time (0 without any)."""
+    return round(pairs / seconds, 2) if seconds > 0 else 0.0
+
+
 def _summary_of(run_dir: Path) -> dict:
     """A run directory's summary.json, or {} (absent or unreadable)."""
     try:
@@ -299,8 +304,9 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
     ``orientation``); the chunk reads frames
     ``start + first_pair * stride`` to ``start + end_pair * stride``.
 
+    ``source["decode_threads"]`` (optional) is FFmpeg's decoding threads; without it,
     ``source["worker_threads_by_host"]`` (optional) holds the cluster's worker threads per
-    host: FFmpeg decodes on ``cores // worker threads`` of this host, at least one
+    host, and FFmpeg decodes on ``cores // worker threads`` of this host, at least one
     (:func:`decode_threads`). OpenCV and BLAS run on one thread.
     """
     from .parallel import single_threaded_numerics
@@ -316,7 +322,8 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, firs
                                 resize=source.get("resize"), timestamps=source.get("timestamps"),
                                 fallback_fps=source.get("fallback_fps"),
                                 orientation=source.get("orientation", "sensor"),
-                                decode_threads=decode_threads(source.get("worker_threads_by_host")))
+                                decode_threads=source.get("decode_threads")
+                                or decode_threads(source.get("worker_threads_by_host")))
         out = ChunkResult(None)
         prev = None
         frames = iter(frames)
@@ -554,6 +561,7 @@ class _Window:
 
 def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs: Optional[int] = None,
               overwrite: bool = False, hfov: float = 60.0, window: Optional[int] = None,
+              decode_threads: Optional[int] = None,
               progress: Optional[Callable[[dict], None]] = None, notice: Optional[Callable[[str], None]] = None
               ) -> BatchResult:
     """Run every item into ``out_dir/<name>`` on a Dask ``client``.
@@ -577,6 +585,9 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         Chunk futures held at once, running or finished and waiting for their turn to be
         written (default: 3 per worker thread). Tasks are submitted one per free worker
         thread, so at most one runs per thread.
+    decode_threads : int, optional
+        FFmpeg's decoding threads per task. Default: the host's cores shared by its worker
+        threads, at least one (:func:`decode_threads`). The rows do not depend on it.
     progress : callable(dict), optional
         Called after every written pair and input with the batch's counters.
 
@@ -663,6 +674,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     by_host = _worker_threads_by_host(client)
     for _, (_, _, source, _), _ in pending:
         source["worker_threads_by_host"] = by_host
+        source["decode_threads"] = None if decode_threads is None else max(1, int(decode_threads))
     if chunk_pairs:
         ranges = [_chunks(n_pairs, int(chunk_pairs)) for _, _, n_pairs in pending]
     else:
@@ -724,7 +736,8 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
             except KeyboardInterrupt as exc:
                 row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
                 done = _summary_of(out_dir / item.name)
-                row.update(pairs=done.get("frames_processed", 0), counts=done.get("counts", {}))
+                row.update(pairs=done.get("frames_processed", 0), counts=done.get("counts", {}),
+                           pairs_per_s=_rate(done.get("frames_processed", 0), worker_s[0]))
                 raise
             except EngineError as exc:  # the cluster, not this input: the batch cannot go on
                 done = _summary_of(out_dir / item.name)
@@ -739,7 +752,8 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 done = _summary_of(out_dir / item.name) if truncated else {}
                 row.update(status="truncated" if truncated else "failed",
                            message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}",
-                           pairs=done.get("frames_processed", 0), counts=done.get("counts", {}))
+                           pairs=done.get("frames_processed", 0), counts=done.get("counts", {}),
+                           pairs_per_s=_rate(done.get("frames_processed", 0), worker_s[0]))
                 state["failed"] += 1
                 say(f"{item.name}: failed: {exc}")
                 save()
@@ -748,7 +762,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
             row.update(status=s["status"], pairs=s["frames_processed"], counts=s["counts"],
                        # per worker thread: the input's chunks' own times (chunks measured ahead
                        # of their turn would make the client's writing time meaningless)
-                       pairs_per_s=round(s["frames_processed"] / max(worker_s[0], 1e-9), 2),
+                       pairs_per_s=_rate(s["frames_processed"], worker_s[0]),
                        omega_error_median_deg_per_frame=_omega_error(out_dir / item.name, opts.gt))
             state["inputs_done"] += 1
             if progress:

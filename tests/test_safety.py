@@ -5,6 +5,7 @@ traceback, and what is left on disk. Signals are sent to a real ``flowmotion`` p
 """
 
 import json
+import re
 import os
 import shutil
 import signal
@@ -485,4 +486,8 @@ def test_a_terminal_ctrl_c_stops_a_batch_once_and_cleanly(long_clip, tmp_path, s
     assert summary["status"] in ("interrupted", "terminated")
     rows = (out / "corridor" / "motion.csv").read_text().splitlines()
     assert summary["frames_processed"] == len(rows) - 1
-    assert json.loads((out / "batch_summary.json").read_text())["inputs"][0]["status"] in ("interrupted", "terminated")
+    row = json.loads((out / "batch_summary.json").read_text())["inputs"][0]
+    assert row["status"] in ("interrupted", "terminated")
+    assert row["pairs"] == summary["frames_processed"] and row["pairs_per_s"] > 0  # the chunks' own rate
+    # the one line says how far it got (counted also while --quiet prints no progress)
+    assert re.search(r"after \d+/\d+ pairs", lines[0]), lines[0]
