@@ -128,6 +128,10 @@ def main():
                 f"thread (a worker that uses one core, the free core idle): "
                 f"{', '.join(f'{r:.2f}' for r in ratio_single)}; median {statistics.median(ratio_single):.2f}."]
 
+    # Warm-up (not timed): the first batch of a process imports what the client's tracking and
+    # writing need (about 1 s); it would fall on whichever run came first.
+    tiny = write_scene(render_scene("pan", n_frames=8, width=160, height=120), work / "tiny")
+    timed(collect_inputs([str(tiny["video"])]), 1, None, work / "warm", record=False)
     items = collect_inputs([str(v) for v in short])
     rows, ratio, ratio_single = repeated(items, work / "short", "four videos")
     lines += [f"## Four videos of {n_short} frames (640x480), default chunks, {reps} repetitions interleaved", "",
