@@ -46,6 +46,30 @@ def cpu_seconds(client) -> tuple[float, float, float]:
     return sum(workers.values()), sum(nannies.values()), mine
 
 
+FINDINGS = """## Reading it
+
+- **Tasks go to free workers only.** A task submitted while every worker was busy was placed at
+  once on one of them, and Dask's queuing (for large groups of tasks only) and work stealing
+  (tasks of unknown length) did not move it: in a run of the four videos with 2 workers, one
+  worker ran both of the last input's chunks in a row (8 s each) while the other idled for 16 s
+  (Dask's task stream: 34.5 s in all). Submitting a task only when a worker thread is free: 30.0 s
+  in the next run, both workers ending within 0.3 s. A test holds the scheduler to at most one
+  processing task per worker thread.
+- **Guided chunks** keep the end short: the last tasks are 14-16 pairs (about 1.5 s), not 60.
+- **The ceiling on 2 cores.** A 1-worker batch uses more than one core: the client tracks and
+  writes on the other one, and FFmpeg decodes the next frames there while the worker measures
+  (`flowmotion.batch.decode_threads`: the cores the workers leave free). TartanAir's lossless
+  FFV1 frames cost about 17 ms each to decode, so its 1-worker run uses about 1.24 cores and the
+  2-worker run can gain at most about 1.6x over it (the CPU table's ceiling). Against a worker
+  that uses one core (its FFmpeg on one thread, the free core idle) the ratio is about 1.75-1.85.
+  With 2 workers FFmpeg's threads would only compete with the other worker; they decode on one.
+- **The machine is shared**: a repetition whose 1-worker run was slowed by other load moves its
+  ratio by 0.2 (in the run of 2026-12-15, TartanAir's 1-worker run took 56 s in the first
+  repetition and 72-73 s in the others); the repetitions are interleaved so that every
+  configuration meets the same drift, and the table shows each one.
+"""
+
+
 def _sizes(res) -> str:
     """The automatic (guided) chunks of a batch: how many, and their largest and smallest."""
     sizes = res.chunk_sizes
@@ -63,7 +87,7 @@ def main():
     from flowmotion.batch import collect_inputs, run_batch
     from flowmotion.io.camera import load_camera
     from flowmotion.synth import render_scene, write_scene
-    from throughput import SHARED, machine, make_clips
+    from throughput import BATCH_HEADING, SHARED, batch_section, machine, make_clips
 
     work = Path(tempfile.mkdtemp(prefix="flowmotion-batch-"))
     n_short = 40 if args.quick else 120
@@ -191,8 +215,15 @@ def main():
         ceiling = f"{walls_1[label] / (total / cores):.2f}" if n > 1 and label in walls_1 else "–"
         lines.append(f"| {label} | {n} | {wall:.1f} | {w_cpu:.1f} | {n_cpu:.1f} | {c_cpu:.1f} | "
                      f"{100 * total / (wall * cores):.0f} % | {ceiling} |")
-    lines.append("")
+    lines += ["", FINDINGS]
     (ROOT / "docs" / "batch.md").write_text("\n".join(lines))
+    # docs/performance.md carries it as its last section (benchmarks/throughput.py writes the rest)
+    performance = ROOT / "docs" / "performance.md"
+    if performance.is_file():
+        text = performance.read_text()
+        kept = text[:text.index(BATCH_HEADING)].rstrip("\n").split("\n") if BATCH_HEADING in text else \
+            text.rstrip("\n").split("\n")
+        performance.write_text("\n".join(kept + batch_section("\n".join(lines))) + "\n")
     print("\n".join(lines))
 
 

@@ -127,6 +127,15 @@ def ping_pong(frames: list, n: int) -> list:
     return [frames[i] for i in order]
 
 
+BATCH_HEADING = "## Many inputs: `flowmotion batch` (from [batch.md](batch.md), `python benchmarks/batch.py`)"
+
+
+def batch_section(batch_md: str) -> list:
+    """docs/batch.md as the last section of docs/performance.md (its headings one level down)."""
+    return ["", BATCH_HEADING, ""] + [line.replace("# ", "### ", 1) if line.startswith("## ") else line
+                                      for line in batch_md.splitlines()[2:]]
+
+
 def make_clips(work: Path, n: int, quick: bool) -> dict:
     """name -> (video, camera.json) at 640x480: real (TartanAir ping-pong) and rendered."""
     from flowmotion.synth import render_scene, write_scene
@@ -344,9 +353,7 @@ def main():
     lines += ["", FINDINGS]
     batch = args.out / "batch.md"
     if batch.is_file():
-        lines += ["", "## Many inputs: `flowmotion batch` (from [batch.md](batch.md), `python benchmarks/batch.py`)", ""]
-        lines += [line.replace("# ", "### ", 1) if line.startswith("## ") else line
-                  for line in batch.read_text().splitlines()[2:]]
+        lines += batch_section(batch.read_text())
     (args.out / "performance.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
