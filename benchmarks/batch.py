@@ -81,10 +81,10 @@ def main():
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     import flowmotion as fm
-    from flowmotion.batch import collect_inputs, run_batch
+    from flowmotion.batch import collect_inputs, local_cluster, run_batch
     from flowmotion.io.camera import load_camera
     from flowmotion.synth import render_scene, write_scene
     from throughput import BATCH_HEADING, SHARED, batch_section, machine, make_clips
@@ -100,7 +100,8 @@ def main():
     opts = fm.RunOptions(recording=False)
     lines = ["# `flowmotion batch` on Dask distributed", "",
              f"Command: `python benchmarks/batch.py{' --quick' if args.quick else ''}`; machine: {machine()}. "
-             "LocalCluster, one thread per worker; pairs per second of wall time (cluster start excluded); "
+             "LocalCluster as `flowmotion batch` starts it (`flowmotion.batch.local_cluster`: one thread per worker, "
+             "no MALLOC_TRIM_THRESHOLD_); pairs per second of wall time (cluster start excluded); "
              "default settings without the recording. FFmpeg decodes on the cores the workers leave free (2 "
              "threads with 1 worker, 1 with 2); automatic chunks are guided (long tasks first, short ones at "
              "the end).", ""]
@@ -109,8 +110,7 @@ def main():
     reps = 1 if args.quick else 3
 
     def timed(items, workers, chunk, out, label="", decode_threads=None, record=True):
-        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-                Client(cluster) as client:
+        with local_cluster(workers, dashboard_address=None) as cluster, Client(cluster) as client:
             before = cpu_seconds(client)
             t0 = time.perf_counter()
             res = run_batch(items, out, client, opts, chunk_pairs=chunk, overwrite=True, decode_threads=decode_threads)

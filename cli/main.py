@@ -487,10 +487,10 @@ def batch(
 
         os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "error")
     try:
-        from distributed import Client, LocalCluster
+        from distributed import Client
     except ImportError:
         _fail(EXIT_USAGE, "batch needs Dask: pip install 'flowmotion[batch]'")
-    from flowmotion.batch import collect_inputs, run_batch
+    from flowmotion.batch import collect_inputs, local_cluster, run_batch
     from flowmotion.errors import FlowmotionError
     from flowmotion.interrupts import stop_on_signals
     from flowmotion.parallel import default_jobs
@@ -530,7 +530,7 @@ def batch(
             # The workers start with SIGINT ignored (they inherit it): a terminal's Ctrl-C goes to the
             # whole process group, and it is the client's to act on (cancel, write, exit 130).
             with _sigint_ignored():
-                cluster = LocalCluster(n_workers=workers or cores, threads_per_worker=1, processes=True)
+                cluster = local_cluster(workers or cores)
             client = Client(cluster)
     except (OSError, TimeoutError, ValueError) as exc:
         _fail(EXIT_INPUT, f"cannot reach the Dask scheduler {scheduler}: {exc}", verbose)

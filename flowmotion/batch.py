@@ -39,7 +39,7 @@ from .io.writers import write_json_atomic
 from .measure import MeasureSettings, PairMeasurement, measure_pair
 
 __all__ = ["BatchItem", "ChunkResult", "collect_inputs", "read_manifest", "measure_chunk", "run_batch",
-           "BatchResult", "DEFAULT_CHUNK_PAIRS", "guided_chunks", "decode_threads", "MANIFEST_COLUMNS", "VIDEO_SUFFIXES"]
+           "BatchResult", "DEFAULT_CHUNK_PAIRS", "guided_chunks", "decode_threads", "local_cluster", "WORKER_CONFIG", "MANIFEST_COLUMNS", "VIDEO_SUFFIXES"]
 
 WAIT_STEP_S = 0.5  # a chunk's result is waited for in steps this long (a stop request is seen within one)
 NO_WORKERS_TIMEOUT_S = 60.0  # a cluster without any worker this long stops the batch (EngineError)
@@ -257,6 +257,41 @@ def _summary_of(run_dir: Path) -> dict:
         return json.loads((run_dir / "summary.json").read_text())
     except (OSError, ValueError):
         return {}
+
+
+WORKER_CONFIG = {
+    # Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536 (to hand unmanaged memory back
+    # to the system). Any explicit threshold also turns off glibc's sliding mmap threshold, so every
+    # frame-sized array (a 640x480 float32 is 1.2 MB) is a fresh mmap, zeroed page by page:
+    # measured on TartanAir, 3.8x the page faults and about 12 ms more system time per pair
+    # (0.4 -> 1.1 s per 60 pairs) for 10 MiB less resident memory. Unset for flowmotion's workers.
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+}
+
+
+def local_cluster(n_workers: Optional[int] = None, **kwargs):
+    """A ``distributed.LocalCluster`` as ``flowmotion batch`` starts it: ``n_workers`` worker
+    processes (default: every core) of one thread each, started with :data:`WORKER_CONFIG`
+    (a ``MALLOC_TRIM_THRESHOLD_`` set in this process's environment is kept: it is the user's).
+
+    Other keyword arguments go to ``LocalCluster`` (e.g. ``dashboard_address=None``).
+
+    Examples
+    --------
+    >>> from distributed import Client                           # doctest: +SKIP
+    >>> with local_cluster(2) as cluster, Client(cluster) as client:   # doctest: +SKIP
+    ...     result = run_batch(collect_inputs(["a.mp4", "b.mp4"]), "out", client)
+    """
+    import dask
+    from distributed import LocalCluster
+
+    from .parallel import default_jobs
+
+    config = {k: v for k, v in WORKER_CONFIG.items() if k.rsplit(".", 1)[-1] not in os.environ}
+    kwargs.setdefault("threads_per_worker", 1)
+    kwargs.setdefault("processes", True)
+    with dask.config.set(config):
+        return LocalCluster(n_workers=n_workers or default_jobs(), **kwargs)
 
 
 def decode_threads(worker_threads_by_host: Optional[dict]) -> int:

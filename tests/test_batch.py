@@ -397,3 +397,23 @@ def test_a_task_decodes_on_the_cores_its_workers_leave_free():
             got = set(client.gather([client.submit(decode_threads, by_host, pure=False) for _ in range(4)]))
             assert got == {max(1, default_jobs() // workers)}
             assert client.submit(decode_threads, {"10.9.9.9": 1}, pure=False).result() == 1
+
+
+def test_local_cluster_workers_keep_glibc_s_sliding_mmap_threshold(monkeypatch):
+    """Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in its workers, which turns off glibc's
+    sliding mmap threshold (every frame-sized array a fresh mmap, zeroed page by page: 3.8x the
+    page faults on TartanAir). flowmotion's local cluster leaves it unset, unless the user set it."""
+    from distributed import Client
+
+    from flowmotion.batch import local_cluster
+
+    def environ():
+        return os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ.get("OMP_NUM_THREADS")
+
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)  # an earlier plain LocalCluster sets it here
+    with local_cluster(1, dashboard_address=None) as cluster, Client(cluster) as client:
+        assert list(client.run(environ).values()) == [(None, "1")]  # Dask's other settings stay
+        assert sum(client.nthreads().values()) == 1
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "262144")
+    with local_cluster(1, dashboard_address=None) as cluster, Client(cluster) as client:
+        assert list(client.run(environ).values()) == [("262144", "1")]
