@@ -485,7 +485,12 @@ def batch(
     if not verbose:  # Dask's own warnings (cancelled tasks on Ctrl-C) are not the user's business
         import os
 
-        os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "error")
+        os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "critical")  # e.g. a lost scheduler: said in one line
+        import warnings
+
+        # distributed's multi-line notice that the dashboard's port 8787 is taken (another port is used,
+        # and the dashboard's address is printed)
+        warnings.filterwarnings("ignore", message=".*[Pp]ort .* is already in use", category=UserWarning)
     try:
         from distributed import Client
     except ImportError:

@@ -45,6 +45,8 @@ WAIT_STEP_S = 0.5  # a chunk's result is waited for in steps this long (a stop r
 NO_WORKERS_TIMEOUT_S = 60.0  # a cluster without any worker this long stops the batch (EngineError)
 DEFAULT_CHUNK_PAIRS = 100  # at most, with the automatic (guided) chunk sizes
 MIN_CHUNK_PAIRS = 10  # at least, with the automatic chunk sizes (the input's own pairs permitting)
+WINDOW_PAIRS_PER_THREAD = 3 * 100  # pairs held per worker thread (3 chunks of the largest automatic size)
+CHUNK_RETRIES = 1  # a chunk that raises is run once more before its input fails
 GUIDED_DIVISOR = 1  # a guided task takes 1 / (this x threads) of the pairs left (1: classic guided self-scheduling)
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
 MANIFEST_COLUMNS = ("input", "camera", "gt", "timestamps", "fps", "speed", "orientation")
@@ -495,21 +497,27 @@ class _Window:
     thread is free, so Dask places it on that free worker: tasks submitted ahead of time sit
     in the queue of whichever worker Dask picked then, and one worker then works through two
     chunks while the other idles; Dask's own queuing applies to large groups of tasks only),
-    and at most ``window`` futures held (finished ones wait for the client's turn: a bound on
-    memory, and on how far the workers run ahead of the writing)."""
+    and at most ``window_pairs`` pairs held in submitted chunks, running or finished and
+    waiting for the client's turn (a bound on memory, about 0.12 MB per pair, and on how far
+    the workers run ahead of the writing; counted in pairs, not chunks, so that short chunks
+    finished behind a long one do not leave a worker idle). Both are read again as workers
+    come and go (``window_pairs=None``: ``WINDOW_PAIRS_PER_THREAD`` per worker thread)."""
 
-    def __init__(self, client, tasks: list, window: int):
+    def __init__(self, client, tasks: list, window_pairs: Optional[int] = None):
+        import threading
+
         self.client = client
         self.tasks = deque(tasks)  # (item index, chunk index, args), not submitted yet
-        self.window = window
-        self.inflight: deque = deque()
-        self.head = None  # the future being waited for (popped from inflight, not finished)
+        self.window_pairs = window_pairs
+        self.inflight: deque = deque()  # (item, chunk, future, pairs)
+        self.head = None  # (future, pairs) being waited for or read (popped from inflight)
+        self.head_item = None  # its input
         self.exhausted = False
         self.submitted = 0
+        self.finished = threading.Event()  # set by every future that finishes (from Dask's thread)
 
-    def _unfinished(self) -> list:
-        pending = [f for _, _, f in self.inflight if not f.done()]
-        return pending + ([self.head] if self.head is not None and not self.head.done() else [])
+    def _held(self) -> list:
+        return list(self.inflight) + ([(None, None) + self.head] if self.head is not None else [])
 
     def _threads(self) -> int:
         try:
@@ -521,18 +529,38 @@ class _Window:
         if self.exhausted:
             return
         threads = self._threads()
-        busy = len(self._unfinished())
-        while busy < threads and len(self.inflight) + (self.head is not None) < self.window:
+        limit = self.window_pairs or WINDOW_PAIRS_PER_THREAD * threads
+        held = self._held()
+        busy = sum(1 for entry in held if not entry[2].done())
+        pairs = sum(entry[3] for entry in held)
+        # An input with a failed chunk gets no more (it is dropped when the client reaches it).
+        failed = {entry[0] for entry in self.inflight if entry[2].status in ("error", "cancelled")}
+        if self.head is not None and self.head[0].status in ("error", "cancelled"):
+            failed.add(self.head_item)
+        while busy < threads:
             if not self.tasks:
                 self.exhausted = True
                 return
-            item, chunk, args = self.tasks.popleft()
+            k = next((k for k, task in enumerate(self.tasks) if task[0] not in failed), None)
+            if k is None:
+                return
+            item, chunk, args = self.tasks[k]
+            size = args[4] - args[3]
+            if held and pairs + size > limit:
+                return
+            del self.tasks[k]
             key = f"flowmotion-chunk-{args[-1]}-{chunk}-{time.time_ns()}"
             self.submitted += 1
-            busy += 1
             # First in, first out (the client consumes in order): earlier chunks have higher priority.
-            self.inflight.append((item, chunk, self.client.submit(measure_chunk, *args[:-1], key=key, retries=2,
-                                                                  pure=False, priority=-self.submitted)))
+            # A chunk that raises is run once more (a shared file system's hiccup); a worker that dies
+            # is Dask's to recover from (its tasks run again elsewhere), not a retry.
+            future = self.client.submit(measure_chunk, *args[:-1], key=key, retries=CHUNK_RETRIES, pure=False,
+                                        priority=-self.submitted)
+            future.add_done_callback(lambda _: self.finished.set())
+            self.inflight.append((item, chunk, future, size))
+            held.append(self.inflight[-1])
+            busy += 1
+            pairs += size
 
     def results(self, item: int) -> Iterator[ChunkResult]:
         """The chunk results of ``item`` in order (its futures are released as they are read)."""
@@ -540,43 +568,57 @@ class _Window:
             self._fill()
             if not self.inflight or self.inflight[0][0] != item:
                 return
-            _, _, future = self.inflight.popleft()
-            self.head = future
+            _, _, future, size = self.inflight.popleft()
+            self.head, self.head_item = (future, size), item
             try:
                 result = self._wait(future)
-            finally:
-                self.head = None
-            try:
                 yield result
             finally:
+                self.head = None
                 future.release()
 
     def _wait(self, future):
         """The future's result. Waits in steps of at most ``WAIT_STEP_S``, and submits the next
         task whenever any task finishes; a stop request (Ctrl-C, SIGTERM) is honoured within
-        one step, and a cluster left without workers for ``NO_WORKERS_TIMEOUT_S`` is an
-        error instead of a wait without end."""
-        from distributed import wait
-
+        one step, and a cluster left without workers for ``NO_WORKERS_TIMEOUT_S``, or a lost
+        scheduler, is an :class:`EngineError` instead of a wait without end."""
         alone_since = None
         while True:
+            self.finished.clear()  # before the checks: a future finishing after them sets it again
+            if future.done():  # first: a failed chunk must not let its input's next chunk be submitted
+                return self._result(future)
             self._fill()
-            if future.done():
-                return future.result()
-            try:
-                wait(self._unfinished() or [future], timeout=WAIT_STEP_S, return_when="FIRST_COMPLETED")
-            except TimeoutError:
-                pass
+            self.finished.wait(WAIT_STEP_S)
             raise_if_stopped()
             if future.done():
                 continue
-            if self.client.scheduler_info().get("workers"):
+            if self.client.status not in ("running", "connecting", "newly-created"):
+                raise EngineError(f"the Dask client is {self.client.status}; the finished inputs are written")
+            try:
+                workers = self.client.nthreads()
+            except Exception as exc:  # noqa: BLE001 - the scheduler is gone
+                raise EngineError(f"lost the Dask scheduler ({type(exc).__name__}); the finished inputs "
+                                  "are written") from None
+            if workers:
                 alone_since = None
             elif alone_since is None:
                 alone_since = time.monotonic()
             elif time.monotonic() - alone_since > NO_WORKERS_TIMEOUT_S:
                 raise EngineError(f"the Dask cluster has had no workers for {NO_WORKERS_TIMEOUT_S:.0f} s; "
                                   "the finished inputs are written")
+
+    def _result(self, future):
+        """A finished future's result; a chunk the cluster cancelled (the scheduler lost, say)
+        is the engine's failure, not its input's."""
+        if future.status == "cancelled":
+            reason = ""
+            try:
+                future.result()
+            except Exception as exc:  # noqa: BLE001 - only its reason is wanted
+                reason = str(getattr(exc, "reason", "") or "")
+            raise EngineError("the Dask cluster cancelled a chunk" + (f" ({reason})" if reason else "") +
+                              "; the finished inputs are written")
+        return future.result()
 
     def drop(self, item: int) -> None:
         """Cancel what is left of ``item`` (it failed or was interrupted), also its chunks not
@@ -588,10 +630,25 @@ class _Window:
         self.tasks = deque(task for task in self.tasks if task[0] != item)
 
     def cancel_all(self) -> None:
-        for _, _, future in self.inflight:
+        for _, _, future, _ in self.inflight:
             future.cancel()
         self.inflight.clear()
         self.exhausted = True
+
+
+def _wait_for_workers(client, notice: Optional[Callable[[str], None]]) -> None:
+    """Return once the cluster has a worker: the chunk plan is made for the threads there are.
+    A cluster without any for ``NO_WORKERS_TIMEOUT_S`` is an :class:`EngineError`."""
+    if client.nthreads():
+        return
+    if notice:
+        notice(f"waiting up to {NO_WORKERS_TIMEOUT_S:.0f} s for a Dask worker to join the scheduler")
+    t0 = time.monotonic()
+    while not client.nthreads():
+        raise_if_stopped()
+        if time.monotonic() - t0 > NO_WORKERS_TIMEOUT_S:
+            raise EngineError(f"the Dask cluster has had no workers for {NO_WORKERS_TIMEOUT_S:.0f} s")
+        time.sleep(WAIT_STEP_S)
 
 
 def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs: Optional[int] = None,
@@ -617,9 +674,11 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         Run again inputs whose summary.json says ``completed`` (otherwise they are skipped;
         other existing run directories are replaced).
     window : int, optional
-        Chunk futures held at once, running or finished and waiting for their turn to be
-        written (default: 3 per worker thread). Tasks are submitted one per free worker
-        thread, so at most one runs per thread.
+        Pairs held at once in submitted chunks, running or finished and waiting for their
+        turn to be written (default: ``WINDOW_PAIRS_PER_THREAD`` = 300 per worker thread, read
+        again as workers come and go; about 0.12 MB per pair). Tasks are submitted one per free
+        worker thread, so at most one runs per thread; a chunk larger than the window is
+        submitted when nothing else is held.
     decode_threads : int, optional
         FFmpeg's decoding threads per task. Default: the host's cores shared by its worker
         threads, at least one (:func:`decode_threads`). The rows do not depend on it.
@@ -636,9 +695,8 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     options = options or RunOptions()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    if window is None:
-        threads = sum(client.nthreads().values()) or 1
-        window = 3 * threads
+    if window is not None and not (isinstance(window, int) and window >= 1):
+        raise ValueError(f"window must be a positive number of pairs, got {window!r}")
     state = {"inputs": len(items), "inputs_done": 0, "failed": 0, "skipped": 0, "pairs_done": 0,
              "pairs_total": 0, "started": time.perf_counter()}
     rows: list = []
@@ -676,7 +734,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                                                 "replace it, or another --out")
                     row.update(status="skipped", pairs=previous.get("frames_processed", 0),
                                counts=previous.get("counts", {}), message="completed before (use --overwrite)",
-                               pairs_per_s=round(float(previous.get("pairs_per_s", previous.get("fps", 0.0))), 2),
+                               pairs_per_s=float("nan"),  # not measured by this batch
                                omega_error_median_deg_per_frame=_omega_error(run_dir, item.gt or options.gt))
                     state["skipped"] += 1
                     plans.append(None)
@@ -705,21 +763,6 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         pending.append((i, (item.input, plan.settings, source, item.name), n_pairs))
         state["pairs_total"] += n_pairs
         plans.append((plan, opts, messages, n_pairs))
-    threads = sum(client.nthreads().values()) or 1
-    by_host = _worker_threads_by_host(client)
-    for _, (_, _, source, _), _ in pending:
-        source["worker_threads_by_host"] = by_host
-        source["decode_threads"] = None if decode_threads is None else max(1, int(decode_threads))
-    if chunk_pairs:
-        ranges = [_chunks(n_pairs, int(chunk_pairs)) for _, _, n_pairs in pending]
-    else:
-        ranges = guided_chunks([n_pairs for _, _, n_pairs in pending], threads)
-    for (i, (path, settings, source, name), _), chunks in zip(pending, ranges):
-        for c, (a, b) in enumerate(chunks):
-            tasks.append((i, c, (path, settings, source, a, b, name)))
-    sizes = [args[4] - args[3] for _, _, args in tasks]
-    state["chunk_pairs"] = max(sizes, default=0)
-
     files = {"json": out_dir / "batch_summary.json", "csv": out_dir / "batch_summary.csv"}
 
     def save() -> None:
@@ -737,7 +780,33 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 w.writerow([json.dumps(r[c]) if c == "counts" else r[c] for c in SUMMARY_COLUMNS])
         tmp.replace(files["csv"])
 
+    if pending:
+        try:  # the chunks are planned for the worker threads there are
+            _wait_for_workers(client, notice)
+        except EngineError as exc:
+            for row in rows:
+                if row["status"] == "pending":
+                    row.update(status="failed", message=str(exc))
+            save()
+            raise
+    threads = sum(client.nthreads().values()) or 1
+    by_host = _worker_threads_by_host(client)
+    for _, (_, _, source, _), _ in pending:
+        source["worker_threads_by_host"] = by_host
+        source["decode_threads"] = None if decode_threads is None else max(1, int(decode_threads))
+    if chunk_pairs:
+        ranges = [_chunks(n_pairs, int(chunk_pairs)) for _, _, n_pairs in pending]
+    else:
+        ranges = guided_chunks([n_pairs for _, _, n_pairs in pending], threads)
+    for (i, (path, settings, source, name), _), chunks in zip(pending, ranges):
+        for c, (a, b) in enumerate(chunks):
+            tasks.append((i, c, (path, settings, source, a, b, name)))
+    sizes = [args[4] - args[3] for _, _, args in tasks]
+    state["chunk_pairs"] = max(sizes, default=0)
+
     save()
+    if progress:
+        progress(dict(state))
     win = _Window(client, tasks, window)
     try:
         for i, item in enumerate(items):
@@ -777,7 +846,8 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
             except EngineError as exc:  # the cluster, not this input: the batch cannot go on
                 done = _summary_of(out_dir / item.name)
                 row.update(status="failed", message=str(exc), pairs=done.get("frames_processed", 0),
-                           counts=done.get("counts", {}))
+                           counts=done.get("counts", {}), pairs_per_s=_rate(done.get("frames_processed", 0),
+                                                                           worker_s[0]))
                 win.cancel_all()
                 save()
                 raise

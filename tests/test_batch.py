@@ -2,6 +2,7 @@
 `dask scheduler` / `dask worker` processes with one worker killed mid-batch."""
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -244,6 +245,8 @@ def test_a_rerun_skips_only_the_same_input_with_the_same_settings(clips, tmp_pat
         flow = run_batch(collect_inputs([str(clips["walk"]["video"])]), tmp_path / "out", client,
                          fm.RunOptions(recording=False, flow="dis-fast"))
     assert first.rows[0]["status"] == "completed" and same.rows[0]["status"] == "skipped"
+    assert first.rows[0]["pairs_per_s"] > 0
+    assert math.isnan(same.rows[0]["pairs_per_s"])  # nothing measured by that batch: null, not another run's rate
     assert moved.rows[0]["status"] == "failed" and "another input" in moved.rows[0]["message"]
     assert flow.rows[0]["status"] == "failed" and "flow 'dis-medium' -> 'dis-fast'" in flow.rows[0]["message"]
     assert (tmp_path / "out" / "corridor" / "motion.csv").read_bytes() == kept
@@ -370,7 +373,7 @@ def test_tasks_are_submitted_to_free_workers_only(clips, runs, tmp_path):
 
     items = collect_inputs([str(p["video"]) for p in clips.values()])
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-            Client(cluster) as client:
+            Client(cluster, set_as_default=False) as client:  # the batch uses the client it is given
         plugin = MostProcessing(cluster.scheduler)
         cluster.scheduler.add_plugin(plugin, name="most-processing")
         res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), chunk_pairs=3)
@@ -417,3 +420,129 @@ def test_local_cluster_workers_keep_glibc_s_sliding_mmap_threshold(monkeypatch):
     monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "262144")
     with local_cluster(1, dashboard_address=None) as cluster, Client(cluster) as client:
         assert list(client.run(environ).values()) == [("262144", "1")]
+
+
+class _FakeFuture:
+    def __init__(self, status="pending", value=None):
+        self.status, self.value, self.callbacks = status, value, []
+
+    def done(self):
+        return self.status != "pending"
+
+    def finish(self, status="finished", value=None):
+        self.status, self.value = status, value
+        for cb in self.callbacks:
+            cb(self)
+
+    def result(self, timeout=None):
+        if self.status == "error":
+            raise RuntimeError("bad chunk")
+        if self.status == "cancelled":
+            err = RuntimeError("cancelled")
+            err.reason = "scheduler-connection-lost"
+            raise err
+        return self.value
+
+    def add_done_callback(self, cb):
+        self.callbacks.append(cb)
+
+    def release(self):
+        pass
+
+    def cancel(self):
+        self.status = "cancelled"
+
+
+class _FakeClient:
+    status = "running"
+
+    def __init__(self, threads=2):
+        self.threads, self.submitted = threads, []
+
+    def nthreads(self):
+        return {f"tcp://127.0.0.1:{k}": 1 for k in range(self.threads)}
+
+    def submit(self, fn, *args, **kwargs):
+        self.submitted.append((args[3], args[4], _FakeFuture()))
+        return self.submitted[-1][2]
+
+
+def _tasks(*inputs):
+    """(item, chunk, args) as run_batch makes them, for inputs given as lists of chunk sizes."""
+    out = []
+    for item, sizes in enumerate(inputs):
+        first = 0
+        for c, size in enumerate(sizes):
+            out.append((item, c, ("in", None, {}, first, first + size, f"input{item}")))
+            first += size
+    return out
+
+
+def test_the_window_counts_pairs_so_short_chunks_behind_a_long_one_keep_workers_busy():
+    """A long head chunk running while short ones finished behind it: the window is in pairs,
+    so the free worker is given more (it was 3 chunk futures per thread: the second worker sat
+    idle 6.5 s of 28 s behind a 99-pair TartanAir chunk)."""
+    from flowmotion.batch import WINDOW_PAIRS_PER_THREAD, _Window
+
+    client = _FakeClient(threads=2)
+    win = _Window(client, _tasks([99], [10] * 30), None)
+    win._fill()
+    assert [(a, b) for a, b, _ in client.submitted] == [(0, 99), (0, 10)]  # one per free thread
+    for k in range(12):  # the short ones finish one after another, the long head keeps running
+        client.submitted[-1][2].finish(value="chunk")
+        win._fill()
+        running = [f for _, _, f in client.submitted if not f.done()]
+        assert len(running) == 2, k  # the free thread got the next chunk every time
+    held = 99 + 10 * 12
+    assert held <= WINDOW_PAIRS_PER_THREAD * 2
+    # the bound in pairs: a window of 150 pairs stops submitting once 150 are held
+    client = _FakeClient(threads=2)
+    win = _Window(client, _tasks([99], [10] * 30), 150)
+    win._fill()
+    for _ in range(10):
+        client.submitted[-1][2].finish(value="chunk")
+        win._fill()
+    assert sum(b - a for a, b, _ in client.submitted) <= 150 and len(client.submitted) == 6
+
+
+def test_a_failed_head_chunk_is_raised_before_its_input_s_next_chunk_is_submitted():
+    from flowmotion.batch import _Window
+    from flowmotion.errors import EngineError
+
+    client = _FakeClient(threads=1)
+    win = _Window(client, _tasks([10, 10, 10], [10]), None)
+    stream = win.results(0)
+    win._fill()
+    client.submitted[0][2].finish("error")
+    with pytest.raises(RuntimeError, match="bad chunk"):
+        next(stream)
+    # the input's next chunk was not submitted after the failure (the other input's was)
+    assert [(a, b) for a, b, _ in client.submitted] == [(0, 10), (0, 10)]
+    # a chunk the cluster cancelled (the scheduler lost) is the engine's failure, in one line
+    client = _FakeClient(threads=1)
+    win = _Window(client, _tasks([10]), None)
+    stream = win.results(0)
+    win._fill()
+    client.submitted[0][2].finish("cancelled")
+    with pytest.raises(EngineError, match="cancelled a chunk .scheduler-connection-lost."):
+        next(stream)
+    with pytest.raises(ValueError, match="window"):
+        run_batch([], "unused", client, window=0)
+
+
+def test_a_batch_waits_for_workers_that_join_after_it_starts(clips, runs, tmp_path):
+    """A scheduler without workers yet (they are starting): the batch waits for them (saying
+    so), then plans its chunks for the threads there are."""
+    import threading
+
+    from distributed import Client, LocalCluster
+
+    items = collect_inputs([str(clips["walk"]["video"])])
+    said = []
+    with LocalCluster(n_workers=0, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        threading.Timer(1.0, lambda: cluster.scale(2)).start()
+        res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), notice=said.append)
+    assert any("waiting up to" in m for m in said), said
+    assert res.rows[0]["status"] == "completed" and len(res.chunk_sizes) >= 1
+    same_outputs(tmp_path / "out" / items[0].name, runs / "walk")
