@@ -495,6 +495,11 @@ def batch(
         from distributed import Client
     except ImportError:
         _fail(EXIT_USAGE, "batch needs Dask: pip install 'flowmotion[batch]'")
+    if not verbose:  # also the loggers Dask's config gives levels of their own (distributed.client: a
+        import logging  # lost scheduler's reconnection traceback); flowmotion says what matters in one line
+
+        for name in [n for n in logging.root.manager.loggerDict if n == "distributed" or n.startswith("distributed.")]:
+            logging.getLogger(name).setLevel(logging.CRITICAL)
     from flowmotion.batch import collect_inputs, local_cluster, run_batch
     from flowmotion.errors import FlowmotionError
     from flowmotion.interrupts import stop_on_signals

@@ -280,9 +280,11 @@ def local_cluster(n_workers: Optional[int] = None, **kwargs):
 
     Examples
     --------
-    >>> from distributed import Client                           # doctest: +SKIP
-    >>> with local_cluster(2) as cluster, Client(cluster) as client:   # doctest: +SKIP
-    ...     result = run_batch(collect_inputs(["a.mp4", "b.mp4"]), "out", client)
+    Two workers, and the run directories of two videos under ``out/``::
+
+        from distributed import Client
+        with local_cluster(2) as cluster, Client(cluster) as client:
+            result = run_batch(collect_inputs(["a.mp4", "b.mp4"]), "out", client)
     """
     import dask
     from distributed import LocalCluster
