@@ -59,13 +59,19 @@ FINDINGS = """## Reading it
 - **The ceiling on 2 cores.** A 1-worker batch uses more than one core: the client tracks and
   writes on the other one, and FFmpeg decodes the next frames there while the worker measures
   (`flowmotion.batch.decode_threads`: the cores the workers leave free). TartanAir's lossless
-  FFV1 frames cost about 17 ms each to decode, so its 1-worker run uses about 1.24 cores and the
-  2-worker run can gain at most about 1.6x over it (the CPU table's ceiling). Against a worker
-  that uses one core (its FFmpeg on one thread, the free core idle) the ratio is about 1.75-1.85.
-  With 2 workers FFmpeg's threads would only compete with the other worker; they decode on one.
-- **The machine is shared**: a repetition whose 1-worker run was slowed by other load moves its
-  ratio by 0.2 (in the run of 2026-12-15, TartanAir's 1-worker run took 56 s in the first
-  repetition and 72-73 s in the others); the repetitions are interleaved so that every
+  FFV1 frames cost about 17 ms each to decode, so its 1-worker run uses about 1.2-1.3 cores (the
+  CPU table), and on a quiet machine the 2-worker run can gain little more than 2 / 1.25 = 1.6x
+  over it. Against a worker that uses one core (its FFmpeg on one thread, the free core idle)
+  the ratio is about 1.7-1.9. With 2 workers FFmpeg's threads would only compete with the other
+  worker; they decode on one.
+- **Dask's `MALLOC_TRIM_THRESHOLD_`** (set by its nanny) turned off glibc's sliding mmap
+  threshold: every frame-sized array a fresh mmap, zeroed page by page. Without it (the local
+  cluster's workers) a TartanAir pair costs about 12 ms less system time; this benchmark's system
+  time went from 2 min 41 s to 52 s.
+- **The machine is shared**: a repetition whose 1-worker or 2-worker run is slowed by other load
+  moves its ratio by 0.2-0.4 (on 2026-12-15: TartanAir's 1-worker run took 56 s in one
+  repetition and 72-73 s in two others; the four videos' 2 workers used 60.5 s of CPU in one
+  repetition against 47 s in another run); the repetitions are interleaved so that every
   configuration meets the same drift, and the table shows each one.
 """
 
