@@ -545,7 +545,7 @@ def batch(
     except (OSError, TimeoutError, ValueError) as exc:
         _fail(EXIT_INPUT, f"cannot reach the Dask scheduler {scheduler}: {exc}", verbose)
     if not quiet:
-        _err(f"{len(items)} inputs on {sum(client.nthreads().values())} worker threads; "
+        _err(f"{len(items)} input{'s' if len(items) != 1 else ''} on {sum(client.nthreads().values())} worker threads; "
              f"dashboard: {client.dashboard_link}")
     last = [0.0]
     counters: dict = {}  # the newest counters, also those not printed (for the line on interruption)
@@ -559,7 +559,7 @@ def batch(
         rate = c["pairs_done"] / max(now - c["started"], 1e-9)
         _err(f"inputs {c['inputs_done'] + c['skipped'] + c['failed']}/{c['inputs']} "
              f"(failed {c['failed']}, skipped {c['skipped']}), pairs {c['pairs_done']}/{c['pairs_total']}, "
-             f"{rate:.1f} pairs/s, now {c.get('current', '')}")
+             f"{rate:.1f} pairs/s" + (f", now {c['current']}" if c.get("current") else ""))
 
     try:
         with stop_on_signals():
