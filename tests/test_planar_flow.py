@@ -225,7 +225,15 @@ def test_derotation_removes_a_gyro_rate_and_leaves_the_tensor_part(seed):
     with_rotation = fm.fit_planar_flow(x, y, u + ur, v + vr, f=f).params
     derotated = fm.derotate_planar_flow(with_rotation, gyro, f)
     clean = fm.planar_flow_from_motion(p, q, r, t, w, f)
-    np.testing.assert_allclose(derotated.as_array(), clean.as_array(), rtol=1e-6, atol=1e-9)
+    # The fit is exact up to float64 rounding of the flow it fitted: the rotation's flow is up to
+    # hundreds of px, so the tolerance scales with it (an element-wise rtol on a parameter near 0
+    # failed at 4e-7 absolute with seed 483404, 3e-9 of the fitted flow's scale).
+    scale = max(1.0, float(np.abs(u + ur).max()), float(np.abs(v + vr).max()))
+    np.testing.assert_allclose(derotated.as_array(), clean.as_array(), rtol=1e-6, atol=1e-8 * scale)
+    ud, vd = fm.planar_flow_field(derotated, x, y, f)
+    uc, vc = fm.planar_flow_field(clean, x, y, f)
+    np.testing.assert_allclose(ud, uc, atol=1e-8 * scale)
+    np.testing.assert_allclose(vd, vc, atol=1e-8 * scale)
     np.testing.assert_allclose(fm.tensor_part(with_rotation, f), fm.tensor_part(clean, f), atol=1e-7)
     np.testing.assert_allclose(fm.vector_part(with_rotation, f), fm.vector_part(clean, f) - gyro, atol=1e-7)
 
