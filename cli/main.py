@@ -583,7 +583,9 @@ def batch(
         typer.echo(f"{'input':24s} {'status':11s} {'pairs':>6s} {'pairs/s':>8s} {'omega err deg/frame':>20s}")
         for r in res.rows:
             err = r["omega_error_median_deg_per_frame"]
-            typer.echo(f"{r['name'][:24]:24s} {r['status']:11s} {r['pairs']:6d} {r['pairs_per_s']:8.1f} "
+            rate = r["pairs_per_s"]  # NaN: skipped, nothing measured by this batch
+            typer.echo(f"{r['name'][:24]:24s} {r['status']:11s} {r['pairs']:6d} "
+                       f"{'' if rate != rate else f'{rate:.1f}':>8s} "
                        f"{'' if err != err else f'{err:.4f}':>20s}")
         typer.echo(f"-> {res.files['json']}")
     if any(r["status"] == "failed" for r in res.rows):

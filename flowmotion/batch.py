@@ -325,7 +325,7 @@ def _worker_threads_by_host(client) -> dict:
     out: dict = {}
     from distributed.comm import get_address_host
 
-    for address, threads in client.nthreads().items():
+    for address, threads in _nthreads(client).items():
         try:
             host = get_address_host(address)
         except ValueError:
@@ -638,15 +638,24 @@ class _Window:
         self.exhausted = True
 
 
+def _nthreads(client) -> dict:
+    """``client.nthreads()``; a scheduler that cannot be reached is an :class:`EngineError`."""
+    try:
+        return client.nthreads()
+    except Exception as exc:  # noqa: BLE001 - CommClosedError, OSError, TimeoutError, ...
+        raise EngineError(f"lost the Dask scheduler ({type(exc).__name__}); the finished inputs are "
+                          "written") from None
+
+
 def _wait_for_workers(client, notice: Optional[Callable[[str], None]]) -> None:
     """Return once the cluster has a worker: the chunk plan is made for the threads there are.
     A cluster without any for ``NO_WORKERS_TIMEOUT_S`` is an :class:`EngineError`."""
-    if client.nthreads():
+    if _nthreads(client):
         return
     if notice:
         notice(f"waiting up to {NO_WORKERS_TIMEOUT_S:.0f} s for a Dask worker to join the scheduler")
     t0 = time.monotonic()
-    while not client.nthreads():
+    while not _nthreads(client):
         raise_if_stopped()
         if time.monotonic() - t0 > NO_WORKERS_TIMEOUT_S:
             raise EngineError(f"the Dask cluster has had no workers for {NO_WORKERS_TIMEOUT_S:.0f} s")
@@ -694,11 +703,11 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     """
     from .pipeline import RunOptions, plan_run, write_run
 
+    if window is not None and not (isinstance(window, int) and not isinstance(window, bool) and window >= 1):
+        raise ValueError(f"window must be a positive number of pairs, got {window!r}")
     options = options or RunOptions()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    if window is not None and not (isinstance(window, int) and window >= 1):
-        raise ValueError(f"window must be a positive number of pairs, got {window!r}")
     state = {"inputs": len(items), "inputs_done": 0, "failed": 0, "skipped": 0, "pairs_done": 0,
              "pairs_total": 0, "started": time.perf_counter()}
     rows: list = []
@@ -782,17 +791,20 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 w.writerow([json.dumps(r[c]) if c == "counts" else r[c] for c in SUMMARY_COLUMNS])
         tmp.replace(files["csv"])
 
-    if pending:
-        try:  # the chunks are planned for the worker threads there are
+    def not_run(exc) -> None:  # the engine stopped the batch: what it did not reach
+        for row in rows:
+            if row["status"] == "pending":
+                row.update(status="failed", message=f"not run: {exc}")
+
+    try:  # the chunks are planned for the worker threads there are
+        if pending:
             _wait_for_workers(client, notice)
-        except EngineError as exc:
-            for row in rows:
-                if row["status"] == "pending":
-                    row.update(status="failed", message=str(exc))
-            save()
-            raise
-    threads = sum(client.nthreads().values()) or 1
-    by_host = _worker_threads_by_host(client)
+        threads = sum(_nthreads(client).values()) or 1
+        by_host = _worker_threads_by_host(client)
+    except EngineError as exc:
+        not_run(exc)
+        save()
+        raise
     for _, (_, _, source, _), _ in pending:
         source["worker_threads_by_host"] = by_host
         source["decode_threads"] = None if decode_threads is None else max(1, int(decode_threads))
@@ -838,7 +850,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
 
             try:
                 result = write_run(plan, item.input, out_dir / item.name, opts, stream,
-                                   jobs=sum(client.nthreads().values()), notices=messages, progress=pair_progress)
+                                   jobs=sum(_nthreads(client).values()), notices=messages, progress=pair_progress)
             except KeyboardInterrupt as exc:
                 row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
                 done = _summary_of(out_dir / item.name)
@@ -851,6 +863,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                            counts=done.get("counts", {}), pairs_per_s=_rate(done.get("frames_processed", 0),
                                                                            worker_s[0]))
                 win.cancel_all()
+                not_run(exc)
                 save()
                 raise
             except Exception as exc:  # noqa: BLE001 - this input failed; the batch goes on

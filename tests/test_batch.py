@@ -546,3 +546,27 @@ def test_a_batch_waits_for_workers_that_join_after_it_starts(clips, runs, tmp_pa
     assert any("waiting up to" in m for m in said), said
     assert res.rows[0]["status"] == "completed" and len(res.chunk_sizes) >= 1
     same_outputs(tmp_path / "out" / items[0].name, runs / "walk")
+
+
+def test_a_scheduler_lost_between_inputs_stops_the_batch_in_one_line(clips, tmp_path):
+    """The scheduler gone while the client is between inputs (it was each later input's own
+    'failure', with Dask's exception text): an EngineError, the inputs not reached say so."""
+    from distributed import Client, LocalCluster
+
+    from flowmotion.errors import EngineError
+
+    items = collect_inputs([str(p["video"]) for p in clips.values()])
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        def lose_scheduler(counters):
+            if counters["inputs_done"] == 1:
+                def gone():
+                    raise OSError("ConnectionPool is closed")
+                client.nthreads = gone
+
+        with pytest.raises(EngineError, match="lost the Dask scheduler"):
+            run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), progress=lose_scheduler)
+    rows = json.loads((tmp_path / "out" / "batch_summary.json").read_text())["inputs"]
+    assert rows[0]["status"] == "completed"
+    assert [r["status"] for r in rows[1:]] == ["failed", "failed"]
+    assert "lost the Dask scheduler" in rows[1]["message"] and rows[2]["message"].startswith("not run: ")
