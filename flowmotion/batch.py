@@ -39,15 +39,15 @@ from .io.writers import write_json_atomic
 from .measure import MeasureSettings, PairMeasurement, measure_pair
 
 __all__ = ["BatchItem", "ChunkResult", "collect_inputs", "read_manifest", "measure_chunk", "run_batch",
-           "BatchResult", "DEFAULT_CHUNK_PAIRS", "guided_chunks", "decode_threads", "local_cluster", "WORKER_CONFIG", "MANIFEST_COLUMNS", "VIDEO_SUFFIXES"]
+           "BatchResult", "DEFAULT_CHUNK_PAIRS", "guided_chunks", "decode_threads", "local_cluster",
+           "WORKER_CONFIG", "MANIFEST_COLUMNS", "VIDEO_SUFFIXES"]
 
 WAIT_STEP_S = 0.5  # a chunk's result is waited for in steps this long (a stop request is seen within one)
 NO_WORKERS_TIMEOUT_S = 60.0  # a cluster without any worker this long stops the batch (EngineError)
 DEFAULT_CHUNK_PAIRS = 100  # at most, with the automatic (guided) chunk sizes
 MIN_CHUNK_PAIRS = 10  # at least, with the automatic chunk sizes (the input's own pairs permitting)
-WINDOW_PAIRS_PER_THREAD = 3 * 100  # pairs held per worker thread (3 chunks of the largest automatic size)
+WINDOW_PAIRS_PER_THREAD = 3 * DEFAULT_CHUNK_PAIRS  # pairs held per worker thread (3 of the largest automatic chunks)
 CHUNK_RETRIES = 1  # a chunk that raises is run once more before its input fails
-GUIDED_DIVISOR = 1  # a guided task takes 1 / (this x threads) of the pairs left (1: classic guided self-scheduling)
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
 MANIFEST_COLUMNS = ("input", "camera", "gt", "timestamps", "fps", "speed", "orientation")
 
@@ -253,6 +253,14 @@ def _rate(pairs: int, seconds: float) -> float:
     return round(pairs / seconds, 2) if seconds > 0 else 0.0
 
 
+def _written(run_dir: Path, worker_s: float) -> dict:
+    """What an input that stopped early has written (from its summary.json): pairs, statuses
+    counted, and pairs per second of its chunks' worker time."""
+    done = _summary_of(run_dir)
+    pairs = done.get("frames_processed", 0)
+    return {"pairs": pairs, "counts": done.get("counts", {}), "pairs_per_s": _rate(pairs, worker_s)}
+
+
 def _summary_of(run_dir: Path) -> dict:
     """A run directory's summary.json, or {} (absent or unreadable)."""
     try:
@@ -408,11 +416,12 @@ def guided_chunks(n_pairs: list, threads: int) -> list:
     """Pair ranges per input when ``chunk_pairs`` is not given: guided self-scheduling.
 
     Walking the batch in order with ``R`` pairs not yet given to a task, the next task takes
-    ``ceil(R / (GUIDED_DIVISOR * threads))`` pairs, between ``MIN_CHUNK_PAIRS`` and
+    ``ceil(R / threads)`` pairs, between ``MIN_CHUNK_PAIRS`` and
     ``DEFAULT_CHUNK_PAIRS`` (and no more than the input has left; a remainder smaller than
-    ``MIN_CHUNK_PAIRS`` joins the task before it, or the task leaves ``MIN_CHUNK_PAIRS``). Tasks are long while there is much work
-    left (a task costs a video open and a seek, about 0.1 s) and short at the end, so the
-    batch does not end with one worker finishing a long task while the others idle.
+    ``MIN_CHUNK_PAIRS`` joins the task before it, or the task leaves ``MIN_CHUNK_PAIRS``).
+    Tasks are long while there is much work left (a task costs a video open and a seek, about
+    0.1 s) and short at the end, so the batch does not end with one worker finishing a long
+    task while the others idle.
 
     Parameters
     ----------
@@ -432,7 +441,7 @@ def guided_chunks(n_pairs: list, threads: int) -> list:
     scheme for parallel supercomputers", IEEE Trans. Computers C-36(12), 1987.
     """
     remaining = sum(max(int(n), 0) for n in n_pairs)
-    divisor = GUIDED_DIVISOR * max(int(threads), 1)
+    divisor = max(int(threads), 1)
     plans = []
     for n in n_pairs:
         ranges, first, n = [], 0, max(int(n), 0)
@@ -512,14 +521,14 @@ class _Window:
         self.tasks = deque(tasks)  # (item index, chunk index, args), not submitted yet
         self.window_pairs = window_pairs
         self.inflight: deque = deque()  # (item, chunk, future, pairs)
-        self.head = None  # (future, pairs) being waited for or read (popped from inflight)
-        self.head_item = None  # its input
+        self.head = None  # the entry being waited for or read (popped from inflight)
         self.exhausted = False
         self.submitted = 0
         self.finished = threading.Event()  # set by every future that finishes (from Dask's thread)
 
     def _held(self) -> list:
-        return list(self.inflight) + ([(None, None) + self.head] if self.head is not None else [])
+        """(item, chunk, future, pairs) of every chunk submitted and not yet read."""
+        return list(self.inflight) + ([self.head] if self.head is not None else [])
 
     def _threads(self) -> int:
         try:
@@ -536,9 +545,7 @@ class _Window:
         busy = sum(1 for entry in held if not entry[2].done())
         pairs = sum(entry[3] for entry in held)
         # An input with a failed chunk gets no more (it is dropped when the client reaches it).
-        failed = {entry[0] for entry in self.inflight if entry[2].status in ("error", "cancelled")}
-        if self.head is not None and self.head[0].status in ("error", "cancelled"):
-            failed.add(self.head_item)
+        failed = {entry[0] for entry in held if entry[2].status in ("error", "cancelled")}
         while busy < threads:
             if not self.tasks:
                 self.exhausted = True
@@ -570,8 +577,8 @@ class _Window:
             self._fill()
             if not self.inflight or self.inflight[0][0] != item:
                 return
-            _, _, future, size = self.inflight.popleft()
-            self.head, self.head_item = (future, size), item
+            self.head = self.inflight.popleft()
+            future = self.head[2]
             try:
                 result = self._wait(future)
                 yield result
@@ -596,12 +603,7 @@ class _Window:
                 continue
             if self.client.status not in ("running", "connecting", "newly-created"):
                 raise EngineError(f"the Dask client is {self.client.status}; the finished inputs are written")
-            try:
-                workers = self.client.nthreads()
-            except Exception as exc:  # noqa: BLE001 - the scheduler is gone
-                raise EngineError(f"lost the Dask scheduler ({type(exc).__name__}); the finished inputs "
-                                  "are written") from None
-            if workers:
+            if _nthreads(self.client):
                 alone_since = None
             elif alone_since is None:
                 alone_since = time.monotonic()
@@ -853,15 +855,10 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                                    jobs=sum(_nthreads(client).values()), notices=messages, progress=pair_progress)
             except KeyboardInterrupt as exc:
                 row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
-                done = _summary_of(out_dir / item.name)
-                row.update(pairs=done.get("frames_processed", 0), counts=done.get("counts", {}),
-                           pairs_per_s=_rate(done.get("frames_processed", 0), worker_s[0]))
+                row.update(_written(out_dir / item.name, worker_s[0]))
                 raise
             except EngineError as exc:  # the cluster, not this input: the batch cannot go on
-                done = _summary_of(out_dir / item.name)
-                row.update(status="failed", message=str(exc), pairs=done.get("frames_processed", 0),
-                           counts=done.get("counts", {}), pairs_per_s=_rate(done.get("frames_processed", 0),
-                                                                           worker_s[0]))
+                row.update(status="failed", message=str(exc), **_written(out_dir / item.name, worker_s[0]))
                 win.cancel_all()
                 not_run(exc)
                 save()
@@ -869,11 +866,10 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
             except Exception as exc:  # noqa: BLE001 - this input failed; the batch goes on
                 win.drop(i)
                 truncated = isinstance(exc, TruncatedInputError)
-                done = _summary_of(out_dir / item.name) if truncated else {}
                 row.update(status="truncated" if truncated else "failed",
                            message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}",
-                           pairs=done.get("frames_processed", 0), counts=done.get("counts", {}),
-                           pairs_per_s=_rate(done.get("frames_processed", 0), worker_s[0]))
+                           **(_written(out_dir / item.name, worker_s[0]) if truncated else
+                              {"pairs": 0, "counts": {}, "pairs_per_s": 0.0}))
                 state["failed"] += 1
                 say(f"{item.name}: failed: {exc}")
                 save()

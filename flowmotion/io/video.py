@@ -333,9 +333,10 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
         container's rotation tag says (what a player shows).
     decode_threads : int, optional
         Threads FFmpeg decodes a video on. None (default): FFmpeg's choice, one per core,
-        which is fastest for one run alone. 1: one core per run, for processes that share
-        the cores already (``flowmotion batch``'s workers): FFmpeg's threads cost about a
-        third more CPU per frame than one thread does. The frames do not depend on it.
+        which is fastest for one run alone. Fewer for processes that share the cores already
+        (``flowmotion batch``'s tasks: :func:`flowmotion.batch.decode_threads`): FFmpeg's
+        threads cost about a third more CPU per frame than one thread does. The frames do
+        not depend on it.
 
     Notes
     -----
