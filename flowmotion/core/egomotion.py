@@ -27,6 +27,7 @@ from typing import Optional
 
 import numpy as np
 
+from . import kernels
 from ._checks import as_float_array
 from .epipolar import (
     best_omega_for_directions,
@@ -38,8 +39,8 @@ from .epipolar import (
     to_rays,
     velocities_from_special_symmetric,
 )
-from .lie import exp_so3, log_so3
-from .planar_fit import fit_planar_flow, planar_design, planar_flow_residuals
+from .lie import exp_so3
+from .planar_fit import PLANAR_MOMENT_MAPS, fit_planar_flow, planar_design
 from .planar_motion import planar_motion_from_flow
 from .robust import M_ESTIMATORS, MAD_GAUSS, m_estimator_weights
 from .uncertainty import FlowErrorModel, inflate_heading, sandwich_covariance
@@ -377,6 +378,15 @@ def _linear_solve(A: np.ndarray):
     return omega, v0, sv, lam, norm[..., 0], v_star
 
 
+def _linear_start(rays: "_Rays", w):
+    """The four-step linear solution (scene omega, v0, singular values, eigenvalues) of the
+    flows weighted ``w`` (perspective: one compiled pass, :func:`kernels.linear_motion`)."""
+    if rays.perspective:
+        omega, v0, sv, lam, ok = kernels.linear_motion(rays.x, rays.y, rays.u1, rays.u2, _weights(w))
+        return (omega, v0, sv, lam) if ok else (np.full(3, np.nan), np.full(3, np.nan), sv, lam)
+    return _linear_solve(essential_design(rays.q, rays.u) * np.sqrt(w)[:, None])[:4]
+
+
 def orient_by_depth(q, u, omega, v, weights=None):
     """Remark 2: the sign of ``v`` (scene convention) that puts the (weighted) majority of
     points in front of the camera; returns ``(v, depths)``.
@@ -538,37 +548,18 @@ def _tangent_basis(v: np.ndarray) -> np.ndarray:
     return np.array([[b10, v1 * b12 - v2 * b11], [b11, v2 * b10 - v0 * b12], [b12, v0 * b11 - v1 * b10]])
 
 
-_DGESV = None
-
-
-def _solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``np.linalg.solve`` for one small system (the same LAPACK ``gesv``, without numpy's
-    per-call overhead; raises LinAlgError for a singular matrix as it does)."""
-    global _DGESV
-    if _DGESV is None:
-        from scipy.linalg.lapack import dgesv
-
-        _DGESV = dgesv
-    x, info = _DGESV(A, b)[2:]
-    if info > 0:
-        raise np.linalg.LinAlgError("Singular matrix")
-    return x
-
-
 class _Rays:
     """Rays ``q`` (N, 3) and flows ``u`` (N, 3) with what every evaluation of the cost (75)
-    shares: for perspective rays the columns ``x, y, u1, u2``, ``c = x u2 - y u1`` (the
-    third component of ``q x u``) and ``|q|^2``, so that a residual and its Jacobian are a
-    few dozen operations on length-N vectors."""
+    needs: for perspective rays the contiguous columns ``x, y, u1, u2`` the compiled kernels
+    (:mod:`flowmotion.core.kernels`) take; spherical rays are evaluated with numpy."""
 
     def __init__(self, q: np.ndarray, u: np.ndarray, perspective: bool):
         self.q, self.u, self.perspective = q, u, perspective
-        self.q2 = np.einsum("ij,ij->i", q, q)
         if perspective:
             self.x, self.y = np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1])
             self.u1, self.u2 = np.ascontiguousarray(u[:, 0]), np.ascontiguousarray(u[:, 1])
-            self.c = self.x * self.u2 - self.y * self.u1
         else:
+            self.q2 = np.einsum("ij,ij->i", q, q)
             self.qxu = np.cross(q, u)
 
     def __len__(self) -> int:
@@ -581,14 +572,7 @@ class _Rays:
         """Normalized epipolar residuals (75) of one motion (scene convention), (N,)."""
         if not self.perspective:
             return epipolar_residuals(self.q, self.u, omega, v, False, self.qxu, self.q2)
-        w0, w1, w2 = omega
-        v0, v1, v2 = v
-        x, y = self.x, self.y
-        num = v1 * self.u1 - v0 * self.u2 + v2 * self.c + (w0 * x + w1 * y + w2) * (v0 * x + v1 * y + v2) \
-            - self.q2 * (w0 * v0 + w1 * v1 + w2 * v2)
-        a = v1 - v2 * y
-        b = v2 * x - v0
-        return num / np.maximum(np.sqrt(a * a + b * b), 1e-300)
+        return kernels.epipolar_residuals(self.x, self.y, self.u1, self.u2, _vec3(omega), _vec3(v))
 
     def residuals_and_jacobian(self, omega, v):
         """Residuals r (N,) and their derivatives (6, N) by (omega, v), scene convention.
@@ -599,25 +583,13 @@ class _Rays:
         """
         if not self.perspective:
             return self._residuals_and_jacobian_spherical(omega, v)
-        w0, w1, w2 = omega
-        v0, v1, v2 = v
-        x, y, q2 = self.x, self.y, self.q2
-        qv = v0 * x + v1 * y + v2
-        qw = w0 * x + w1 * y + w2
-        num = v1 * self.u1 - v0 * self.u2 + v2 * self.c + qw * qv - q2 * (w0 * v0 + w1 * v1 + w2 * v2)
-        a = v1 - v2 * y
-        b = v2 * x - v0
-        inv = 1.0 / np.maximum(np.sqrt(a * a + b * b), 1e-300)
-        r = num * inv
-        J = np.empty((6, len(x)))
-        J[0] = (qv * x - q2 * v0) * inv
-        J[1] = (qv * y - q2 * v1) * inv
-        J[2] = (qv - q2 * v2) * inv
-        rd = r * inv * inv  # grad d = (-b, a, b x - a y) / d
-        J[3] = (qw * x - self.u2 - q2 * w0) * inv + rd * b
-        J[4] = (qw * y + self.u1 - q2 * w1) * inv - rd * a
-        J[5] = (self.c + qw - q2 * w2) * inv - rd * (b * x - a * y)
-        return r, J
+        return kernels.residuals_jacobian(self.x, self.y, self.u1, self.u2, _vec3(omega), _vec3(v))
+
+    def depths(self, omega, v) -> np.ndarray:
+        """Depths (Remark 2, :func:`depths_from_flow`) of scene motion ``(omega, v)``."""
+        if not self.perspective:
+            return depths_from_flow(self.q, self.u, omega, v)
+        return kernels.depths(self.x, self.y, self.u1, self.u2, _vec3(omega), _vec3(v))
 
     def _residuals_and_jacobian_spherical(self, omega, v):
         q, q2 = self.q, self.q2
@@ -631,6 +603,24 @@ class _Rays:
         J_v = (grad_num_v - r[:, None] * grad_d) / d[:, None]
         J_w = (qv[:, None] * q - q2[:, None] * v[None, :]) / d[:, None]
         return r, np.concatenate([J_w.T, J_v.T], axis=0)
+
+
+def _rotation(rotation_vector) -> np.ndarray:
+    """``exp_so3`` of one rotation vector (compiled: a pass's bookkeeping)."""
+    return kernels.rotation_matrix(_vec3(rotation_vector))
+
+
+def _vec3(a) -> np.ndarray:
+    """A float64 3-vector for the kernels."""
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _weights(w) -> np.ndarray:
+    return np.ascontiguousarray(w, dtype=np.float64)
+
+
+_LOSS_CODES = {"cauchy": kernels.LOSS_CAUCHY, "huber": kernels.LOSS_HUBER, "tukey": kernels.LOSS_TUKEY,
+               "mixture": kernels.LOSS_MIXTURE}
 
 
 def _mixture_posterior(r, state):
@@ -656,7 +646,13 @@ def _refine(rays: _Rays, omega, v, weights, iterations=30, robust_scale=None, to
     With ``robust_scale`` the weights are re-computed each iteration with the M-estimator
     ``loss`` (IRLS, or ``"mixture"``: MLESAC posteriors); otherwise they are fixed.
     Returns omega, v, r, J (5, N) in (omega, tangent of v), B (the tangent basis).
+    Perspective rays: :func:`flowmotion.core.kernels.refine`; spherical: numpy.
     """
+    if rays.perspective:
+        code = kernels.LOSS_FIXED if robust_scale is None else _LOSS_CODES[loss]
+        return kernels.refine(rays.x, rays.y, rays.u1, rays.u2, _vec3(omega), _vec3(v), _weights(weights),
+                              int(iterations), code, 0.0 if robust_scale is None else float(robust_scale),
+                              0.0 if outlier_span is None else float(outlier_span), float(tol))
     mu = 1e-6
     w = weights
     r, J6 = rays.residuals_and_jacobian(omega, v)
@@ -678,7 +674,7 @@ def _refine(rays: _Rays, omega, v, weights, iterations=30, robust_scale=None, to
         cost = float(w @ (r * r))
         improved = False
         for _ in range(8):
-            step = -_solve_small(H + mu * (np.diag(H) + 1e-30) * eye, g)
+            step = -np.linalg.solve(H + mu * (np.diag(H) + 1e-30) * eye, g)
             omega_new = omega + step[:3]
             v_new = v + B @ step[3:]
             v_new /= np.sqrt(v_new @ v_new)
@@ -698,8 +694,7 @@ def _refine(rays: _Rays, omega, v, weights, iterations=30, robust_scale=None, to
 
 def _covariance(J, B, w, sigma):
     """Covariance (6x6) of (omega, v) from the Jacobian J (5, N) in (omega, tangent of v)."""
-    H = (J * w) @ J.T
-    H = 0.5 * (H + H.T)
+    H = kernels.weighted_normal(np.ascontiguousarray(J), _weights(w))
     lam, V = np.linalg.eigh(H)
     if not np.all(np.isfinite(lam)) or lam[0] <= 1e-12 * max(lam[-1], 1e-300) or not np.isfinite(sigma):
         return None  # not determined to first order (a degenerate direction)
@@ -733,12 +728,22 @@ def _fit_rotation(q, u, w, perspective):
     Perspective rotational flow: ``u = -xy w1 + (1 + x^2) w2 - y w3``,
     ``v = -(1 + y^2) w1 + xy w2 + x w3``; spherical: ``u = w x q``.
     """
+    if perspective:
+        omega, res, ok = kernels.fit_rotation(*_columns(q, u), _weights(w))
+        if ok:
+            return omega, res
     G, b = _rotation_design(q, u, perspective)
     Gw = G * w[:, None, None]
     H = np.einsum("nki,nkj->ij", Gw, G)
-    omega = np.linalg.lstsq(H, np.einsum("nki,nk->i", Gw, b), rcond=None)[0]
+    omega = np.linalg.lstsq(H, np.einsum("nki,nk->i", Gw, b), rcond=None)[0]  # also for a singular H
     res = b - G @ omega
     return omega, np.linalg.norm(res, axis=1)
+
+
+def _columns(q, u):
+    """The contiguous columns ``x, y, u1, u2`` of perspective rays and flows (for the kernels)."""
+    return (np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1]), np.ascontiguousarray(u[:, 0]),
+            np.ascontiguousarray(u[:, 1]))
 
 
 def _select_model(rss: dict, n: int, confidence: float, rss_floor: float = 0.0):
@@ -818,10 +823,13 @@ def _global_seeds(q, u, w, perspective, sigma, cfg: EstimatorConfig, n_best=1, s
     grid = _GRIDS.get(cfg.global_directions)
     if grid is None:
         grid = _GRIDS[cfg.global_directions] = _hemisphere(cfg.global_directions)
-    omega, r = best_omega_for_directions(q, u, grid, w, perspective)
     c = cfg.cauchy_c * sigma
-    cost = np.sum(w[None] * np.log1p((r / c) ** 2), axis=1)
-    order = np.argsort(cost)
+    if perspective:
+        omega, cost = kernels.global_costs(*_columns(q, u), _weights(w), grid, float(c))
+    else:
+        omega, r = best_omega_for_directions(q, u, grid, w, perspective)
+        cost = np.sum(w[None] * np.log1p((r / c) ** 2), axis=1)
+    order = np.argsort(cost, kind="stable")
     seeds = []
     cos_sep = np.cos(np.deg2rad(separation_deg))
     for k in order:
@@ -833,48 +841,22 @@ def _global_seeds(q, u, w, perspective, sigma, cfg: EstimatorConfig, n_best=1, s
 
 
 def _robust_cost(r, w, sigma, cfg: EstimatorConfig):
-    c = cfg.cauchy_c * sigma
-    return float(np.sum(w * np.log1p((r / c) ** 2)))
+    """Cauchy cost ``sum w log(1 + (r / c sigma)^2)`` of residuals that compares minima."""
+    return float(kernels.cauchy_cost(r, _weights(w), float(cfg.cauchy_c * sigma)))
 
 
 # --------------------------------------------------------------------------- RANSAC
-class _HypothesisScores:
-    """Squared residuals (75) of many hypotheses at the same flows, as two matrix products.
-
-    For perspective rays the numerator ``v.(q x u) + (w.q)(q.v) - |q|^2 (w.v)`` is linear in
-    ``(v, w v^T, w.v)`` and the squared denominator ``(v2 - v3 y)^2 + (v3 x - v1)^2`` in
-    ``(v1^2 + v2^2, -2 v1 v3, -2 v2 v3, v3^2)``; the flows' factors are computed once.
-    """
-
-    def __init__(self, q: np.ndarray, u: np.ndarray, perspective: bool):
-        self.q, self.u, self.perspective = q, u, perspective
-        s = len(q)
-        qxu, q2 = np.cross(q, u), np.sum(q * q, axis=1)
-        self.qxu, self.q2 = qxu, q2
-        if perspective:
-            x, y = q[:, 0], q[:, 1]
-            self.num_factors = np.concatenate([qxu, (q[:, :, None] * q[:, None, :]).reshape(s, 9), -q2[:, None]],
-                                              axis=1).T  # (13, S)
-            self.den_factors = np.stack([np.ones(s), x, y, x * x + y * y])  # (4, S)
-
-    def squared_residuals(self, omega: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """(B, S) for hypotheses omega, v (B, 3) (scene convention)."""
-        if not self.perspective:
-            r = epipolar_residuals(self.q, self.u, omega, v, False, self.qxu, self.q2)
-            return r * r
-        b = len(omega)
-        wv = np.einsum("bi,bi->b", omega, v)
-        m = np.concatenate([v, (omega[:, :, None] * v[:, None, :]).reshape(b, 9), wv[:, None]], axis=1)
-        d = np.stack([v[:, 0] ** 2 + v[:, 1] ** 2, -2 * v[:, 0] * v[:, 2], -2 * v[:, 1] * v[:, 2], v[:, 2] ** 2], axis=1)
-        num = m @ self.num_factors
-        return num * num / np.maximum(d @ self.den_factors, 1e-300)
-
-
 def _ransac(q, u, weights, threshold, perspective, rng, confidence, max_hypotheses, cfg: EstimatorConfig):
-    """MSAC over 8-flow linear hypotheses, vectorised by batches; returns the best (omega, v).
+    """MSAC over 8-flow linear hypotheses, in batches; returns the best (omega, v).
 
-    With ``cfg.local_optimization = k`` the k best hypotheses are then refined by iterated
-    linear fits on the score samples within the threshold (LO-RANSAC, Chum et al. 2003).
+    Each batch draws ``cfg.ransac_batch`` minimal samples (weighted, with replacement: a
+    repeated flow only weakens that hypothesis), solves them by the linear algorithm and
+    scores them on ``cfg.ransac_score_samples`` flows by ``sum min(r^2, threshold^2)`` of the
+    residuals (75) (perspective rays: one compiled pass, :func:`kernels.ransac_batch`). The
+    count adapts: hypotheses until the chance of having missed an all-inlier sample is below
+    ``1 - confidence``. With ``cfg.local_optimization = k`` the k best hypotheses are then
+    refined by iterated linear fits on the score samples within the threshold (LO-RANSAC,
+    Chum et al. 2003).
     """
     n = len(q)
     p = weights / weights.sum()
@@ -882,41 +864,55 @@ def _ransac(q, u, weights, threshold, perspective, rng, confidence, max_hypothes
     score_idx = (np.arange(n) if n <= cfg.ransac_score_samples
                  else rng.choice(n, cfg.ransac_score_samples, replace=False, p=p))
     qs, us = q[score_idx], u[score_idx]
-    score = _HypothesisScores(qs, us, perspective)
+    thr2 = threshold ** 2
+    if perspective:
+        columns, score_columns = _columns(q, u), _columns(qs, us)
+
+        def squared_residuals(om, v):
+            return kernels.epipolar_residuals(*score_columns, _vec3(om), _vec3(v)) ** 2
+
+        def hypotheses(draws):
+            return kernels.ransac_batch(*columns, cumulative, draws, *score_columns, thr2)
+    else:
+        qxu, q2 = np.cross(qs, us), np.sum(qs * qs, axis=1)
+
+        def squared_residuals(om, v):
+            return epipolar_residuals(qs, us, om, v, False, qxu, q2) ** 2
+
+        def hypotheses(draws):
+            idx = np.minimum(np.searchsorted(cumulative, draws * cumulative[-1]), n - 1)
+            A = essential_design(q[idx].reshape(-1, 3), u[idx].reshape(-1, 3)).reshape(len(draws), -1, 9)
+            om, v0 = _linear_solve(A)[:2]
+            r2 = epipolar_residuals(qs, us, om, v0, False, qxu, q2) ** 2
+            cost = np.sum(np.minimum(r2, thr2), axis=1)
+            return om, v0, np.where(np.isfinite(cost), cost, np.inf), np.mean(r2 < thr2, axis=1)
+
     best = (np.inf, None, None)
     pool: list = []  # (cost, omega, v) of the best hypotheses, for local optimization
     keep = int(cfg.local_optimization)
     needed = max_hypotheses
     done = 0
     batch = cfg.ransac_batch
-    thr2 = threshold ** 2
     while done < min(needed, max_hypotheses):
-        # Weighted sampling with replacement (a repeated flow only weakens that hypothesis).
-        idx = np.minimum(np.searchsorted(cumulative, rng.random((batch, MIN_GENERAL_SAMPLES)) * cumulative[-1]), n - 1)
-        A = essential_design(q[idx].reshape(-1, 3), u[idx].reshape(-1, 3)).reshape(batch, MIN_GENERAL_SAMPLES, 9)
-        omega, v0 = _linear_solve(A)[:2]
-        r2 = score.squared_residuals(omega, v0)  # (batch, S)
-        cost = np.sum(np.minimum(r2, thr2), axis=1)
-        cost = np.where(np.isfinite(cost), cost, np.inf)
+        omega, v0, cost, inside = hypotheses(rng.random((batch, MIN_GENERAL_SAMPLES)))
         k = int(np.argmin(cost))
         if keep:
             top = np.argsort(cost)[:keep]
             pool = sorted(pool + [(float(cost[j]), omega[j], v0[j]) for j in top], key=lambda c: c[0])[:keep]
         if cost[k] < best[0]:
             best = (cost[k], omega[k], v0[k])
-            ratio = float(np.mean(r2[k] < thr2))
-            ratio = min(max(ratio, 1e-3), 1 - 1e-9)
+            ratio = min(max(float(inside[k]), 1e-3), 1 - 1e-9)
             p_good = ratio ** MIN_GENERAL_SAMPLES
             needed = (max_hypotheses if p_good < 1e-12
                       else int(min(np.ceil(np.log(1 - confidence) / np.log1p(-p_good)), max_hypotheses)))
         done += batch
     for cost0, om, v in pool:
         for _ in range(3):
-            inl = score.squared_residuals(om[None], v[None])[0] < thr2
+            inl = squared_residuals(om, v) < thr2
             if np.count_nonzero(inl) < MIN_GENERAL_SAMPLES + 1:
                 break
             om_new, v_new = _linear_solve(essential_design(qs[inl], us[inl]))[:2]
-            c_new = float(np.sum(np.minimum(score.squared_residuals(om_new[None], v_new[None])[0], thr2)))
+            c_new = float(np.sum(np.minimum(squared_residuals(om_new, v_new), thr2)))
             if not c_new < cost0:
                 break
             cost0, om, v = c_new, om_new, v_new
@@ -1086,16 +1082,18 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     given = start if start is not None and start.ok and np.all(np.isfinite(start.omega)) else None
     start = None
     if given is not None:
-        R = exp_so3(-given.omega * dt)
+        R = _rotation(-given.omega * dt)
         v_given = -given.v if np.all(np.isfinite(given.v)) else None
         start = (np.zeros(3), v_given) if v_given is not None else None
+    if perspective:
+        x1, y1, x2, y2 = (np.ascontiguousarray(a) for a in (q[:, 0], q[:, 1], q2[:, 0], q2[:, 1]))
+        flow = np.zeros_like(q)
     for it in range(max(1, rotation_iterations + 1)):
-        q2r = q2 @ R  # R^T q2, row-wise
-        if perspective:
-            q2r = q2r / q2r[:, 2:3]
+        if perspective:  # R^T q2, back on the image plane
+            flow[:, 0], flow[:, 1] = kernels.derotated_flow(x1, y1, x2, y2, R, float(dt))
         else:
-            q2r = q2r / np.linalg.norm(q2r, axis=1, keepdims=True)
-        flow = (q2r - q) / dt
+            q2r = q2 @ R  # R^T q2, row-wise
+            flow = (q2r / np.linalg.norm(q2r, axis=1, keepdims=True) - q) / dt
         # Every pass chooses the model again on its own derotated flow (choosing once, on
         # the first pass, was measured worse: docs/estimators.md). With light_first_pass
         # the first pass only finds the rotation to remove, on a subsample.
@@ -1106,12 +1104,12 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         if not est.ok:
             break
         step = -est.omega * dt  # scene rotation vector of the remainder
-        R = R @ exp_so3(step)
+        R = R @ _rotation(step)
         if cfg.warm_start and np.all(np.isfinite(est.v)):
             # The next pass starts where this one ended (no remaining rotation, the
             # translation direction seen from the newly derotated frame), or from the linear
             # solution on this pass's inliers, whichever a short refinement fits better.
-            start = _Start(np.zeros(3), exp_so3(step).T @ -est.v, est.inliers)
+            start = _Start(np.zeros(3), _rotation(step).T @ -est.v, est.inliers)
         else:
             start = est.inliers  # the linear solution on these flows
         # Converged once the update is below half its own uncertainty, below
@@ -1126,9 +1124,9 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     if not est.ok:
         return replace(est, method=method)
     est = _with_flow_error(est, q, flow, w, perspective, focal, flow_error, cfg)
-    omega_cam = -log_so3(R) / dt
+    omega_cam = -kernels.rotation_vector(R) / dt
     diagnostics = {**est.diagnostics, "rotation_iterations": it + 1}
-    alternatives = tuple(replace(a, omega=-log_so3(R @ exp_so3(-(a.omega - est.omega) * dt)) / dt)
+    alternatives = tuple(replace(a, omega=-kernels.rotation_vector(R @ _rotation(-(a.omega - est.omega) * dt)) / dt)
                          for a in est.alternatives)
     est = replace(est, omega=omega_cam, alternatives=alternatives, diagnostics=diagnostics, method=method)
     return _mark_ambiguous(est, ambiguity_px * units.px)
@@ -1140,9 +1138,9 @@ def _general_covariance(q, u, w, perspective, focal, model: FlowErrorModel, omeg
     omega_s, v_s = -np.asarray(omega, float), -np.asarray(v, float)  # scene motion
     r, J6 = rays.residuals_and_jacobian(omega_s, v_s)
     B = _tangent_basis(v_s)
-    J = np.concatenate([J6[:3], B.T @ J6[3:]], axis=0)
-    wi = w * inliers
-    C5 = sandwich_covariance((J * wi) @ J.T, (J * (wi * r)).T, q[:, :2] * focal, model)
+    J = np.ascontiguousarray(np.concatenate([J6[:3], B.T @ J6[3:]], axis=0))
+    H, scores = kernels.gauss_newton_parts(J, _weights(w * inliers), r)
+    C5 = sandwich_covariance(H, scores, q[:, :2] * focal, model)
     if C5 is None:
         return None
     M = np.zeros((6, 5))
@@ -1269,8 +1267,7 @@ def _velocity_estimate(q, u, w, perspective, units: _Units, cfg: EstimatorConfig
     elif isinstance(start, tuple):
         omega, v = start
     elif start is not None and np.count_nonzero(start) >= MIN_GENERAL_SAMPLES:
-        A = essential_design(q, u) * np.sqrt(w * start)[:, None]
-        omega, v, sv, lam = _linear_solve(A)[:4]
+        omega, v, sv, lam = _linear_start(rays, w * start)
     else:
         omega, v, hypotheses = _ransac(q, u, w, thr, perspective, rng, units.confidence, units.max_hypotheses, cfg)
     if omega is None or not np.all(np.isfinite(omega)) or not np.all(np.isfinite(v)):
@@ -1373,8 +1370,7 @@ def _choose_start(rays: "_Rays", w, used, start: _Start, cfg: EstimatorConfig, r
     solution of the derotated flow can leave a wrong one (fast turns)."""
     candidates = [(start.omega, start.v)]
     if np.count_nonzero(start.inliers) >= MIN_GENERAL_SAMPLES:
-        A = essential_design(rays.q, rays.u) * np.sqrt(w * start.inliers)[:, None]
-        om, v = _linear_solve(A)[:2]
+        om, v = _linear_start(rays, w * start.inliers)[:2]
         if np.all(np.isfinite(om)) and np.all(np.isfinite(v)):
             candidates.append((om, v))
     if len(candidates) == 1:
@@ -1401,13 +1397,8 @@ def _rms(values: np.ndarray) -> float:
 def _noise_scale(r, used, w, cfg: EstimatorConfig) -> float:
     """MAD, then the RMS of the residuals within ``inlier_sigmas`` (the MAD alone is
     inflated by outliers; a Gaussian tail beyond 3 sigma holds 0.3 %)."""
-    sigma = max(MAD_GAUSS * float(np.median(np.abs(r[used]))), 1e-15)
-    for _ in range(cfg.scale_iterations):
-        core = used & (np.abs(r) <= cfg.inlier_sigmas * sigma)
-        if np.count_nonzero(core) < MIN_GENERAL_SAMPLES:
-            break
-        sigma = max(float(np.sqrt(np.average(r[core] ** 2, weights=w[core]))), 1e-15)
-    return sigma
+    return float(kernels.noise_scale(r, used, _weights(w), MAD_GAUSS, float(cfg.inlier_sigmas),
+                                     int(cfg.scale_iterations), MIN_GENERAL_SAMPLES))
 
 
 def _check_basin(rays: _Rays, w, used, omega, v, span, noise_floor, inlier_floor, rng, cfg):
@@ -1417,8 +1408,8 @@ def _check_basin(rays: _Rays, w, used, omega, v, span, noise_floor, inlier_floor
     a global search compete with it. Returns omega, v and the linear system's diagnostics
     (singular values) on the subsample."""
     r = rays.residuals(omega, v)
-    sigma = max(MAD_GAUSS * float(np.median(np.abs(r[used]))), noise_floor, 1e-12)
-    cand = used & (np.abs(r) <= max(cfg.inlier_sigmas * sigma, inlier_floor))
+    sigma = max(MAD_GAUSS * float(kernels.masked_abs_median(r, used)), noise_floor, 1e-12)
+    cand = kernels.abs_within(r, used, max(cfg.inlier_sigmas * sigma, inlier_floor))
     idx = np.flatnonzero(cand if np.count_nonzero(cand) >= MIN_GENERAL_SAMPLES else used)
     if len(idx) > cfg.basin_samples:
         idx = rng.choice(idx, cfg.basin_samples, replace=False)
@@ -1430,8 +1421,7 @@ def _check_basin(rays: _Rays, w, used, omega, v, span, noise_floor, inlier_floor
     lam = None
     omega, v, r_s, _, _ = _refine(sub, omega, v, ws, iterations=cfg.basin_iterations, robust_scale=sigma,
                                   loss="mixture", outlier_span=span)
-    depth_s = depths_from_flow(sub.q, sub.u, omega, v)
-    behind = min(np.mean(depth_s < 0), np.mean(depth_s > 0))
+    behind = min(kernels.behind_fractions(sub.depths(omega, v)))
     if behind > cfg.behind_fraction:
         best = (_robust_cost(r_s, ws, sigma, cfg), omega, v)
         g = slice(0, cfg.global_samples)
@@ -1448,26 +1438,31 @@ def _refine_general(rays: _Rays, w, used, omega, v, sigma, tau, span, iterations
     """Phase 4: mixture-weighted LM on all flows, inliers, orientation, noise and covariance."""
     omega, v, r, J, B = _refine(rays, omega, v, w, iterations=iterations, robust_scale=sigma, loss="mixture",
                                 outlier_span=span)
-    return _finish_fit(rays, w, omega, v, r, J, B, used & (np.abs(r) <= tau))
+    return _finish_fit(rays, w, omega, v, r, J, B, kernels.abs_within(r, used, tau))
 
 
 def _finish_fit(rays: _Rays, w, omega, v, r, J, B, inliers) -> _Fit:
     wi = w * inliers
-    v, depth = orient_by_depth(rays.q, rays.u, omega, v, wi)
+    depth = rays.depths(omega, v)
+    if kernels.depth_sign_balance(depth, wi) < 0:  # Remark 2: the sign of v with the points in front
+        v, depth = -v, -depth
     n_in = np.count_nonzero(inliers)
     dof = max(n_in - 5, 1)
-    sigma = float(np.sqrt((wi @ (r * r)) / max(np.sum(wi), 1e-300) * n_in / dof)) if n_in else np.nan
+    sigma = float(np.sqrt(kernels.weighted_sum_squares(r, wi) / max(np.sum(wi), 1e-300) * n_in / dof)) \
+        if n_in else np.nan
     return _Fit(omega, v, r, J, B, inliers, depth, sigma, _covariance(J, B, wi, sigma))
 
 
 def _decide_model(q, u, wi, fit: _Fit, res_rot, perspective, units: _Units) -> _Decision:
     """Phase 5: the nested F-tests of :func:`_select_model` on the inliers."""
     n_in = int(np.count_nonzero(fit.inliers))
-    rss = {"general": float(wi @ (fit.r * fit.r)), "rotation": float(wi @ (res_rot * res_rot))}
+    wi = _weights(wi)
+    rss = {"general": float(kernels.weighted_sum_squares(fit.r, wi)),
+           "rotation": float(kernels.weighted_sum_squares(res_rot, wi))}
     if perspective:
-        res_pl = planar_flow_residuals(q[:, 0], q[:, 1], u[:, 0], u[:, 1], wi)
-        if res_pl is not None:
-            rss["planar"] = float(wi @ (res_pl * res_pl))
+        res_pl, solved = kernels.planar_flow_residuals(*_columns(q, u), wi, *PLANAR_MOMENT_MAPS)
+        if solved:
+            rss["planar"] = float(kernels.weighted_sum_squares(res_pl, wi))
     precision = units.precision_px * units.px
     model, tests = _select_model(rss, n_in, units.model_confidence, precision ** 2 * float(np.sum(wi)))
     if model != "rotation" and units.min_parallax_precisions > 0:
@@ -1475,9 +1470,12 @@ def _decide_model(q, u, wi, fit: _Fit, res_rot, perspective, units: _Units) -> _
         # Coarse-to-fine flow errs smoothly (tenths of a pixel on a rotation's displacement)
         # and a translation soaks such an error up, significantly by the F-tests, whose
         # samples are not independent.
-        G, b = _rotation_design(q, u, perspective)
-        left = np.linalg.norm(b - G @ fit.omega, axis=1)[fit.inliers]
-        parallax = float(np.median(left)) / units.px if len(left) else 0.0
+        if perspective:
+            left = kernels.rotation_residual_norms(*_columns(q, u), _vec3(fit.omega))
+        else:
+            G, b = _rotation_design(q, u, perspective)
+            left = np.linalg.norm(b - G @ fit.omega, axis=1)
+        parallax = float(np.median(left[fit.inliers])) / units.px if fit.inliers.any() else 0.0
         needed = units.min_parallax_precisions * units.precision_px
         tests["parallax"] = {"px": parallax, "needed_px": needed}
         if parallax < needed:

@@ -19,12 +19,13 @@ from typing import Optional
 
 import numpy as np
 
+from . import kernels
 from ._checks import as_float_array, check_focal
 from .planar_flow import PlanarFlow, flow_matrix, planar_flow_from_matrix
 from .robust import M_ESTIMATORS, RAYLEIGH_MEDIAN, m_estimator_weights
 
 __all__ = ["PlanarFit", "PlanarFits", "fit_planar_flow", "fit_planar_flows", "planar_design", "planar_flow_residuals",
-           "MIN_PLANAR_SAMPLES"]
+           "MIN_PLANAR_SAMPLES", "PLANAR_MOMENT_MAPS"]
 
 MIN_PLANAR_SAMPLES = 4  # 2 equations per sample, 8 unknowns
 SINGULAR_RATIO = 1e-9  # smallest / largest singular value of the weighted design below which it is degenerate
@@ -186,127 +187,27 @@ def _moment_maps():
 
 
 _NORMAL_MAP, _RHS_MAP = _moment_maps()
+PLANAR_MOMENT_MAPS = (_NORMAL_MAP, _RHS_MAP)  # for the compiled kernels (flowmotion.core.kernels)
 
 
-class _Groups:
-    """Sums and medians over the samples of each group, for samples sorted by group
-    (contiguous segments): sums by ``np.add.reduceat``, medians by one sort of a padded
-    table."""
-
-    def __init__(self, groups: np.ndarray, n_groups: int):
-        self.n = n_groups
-        self.groups = groups
-        counts = np.bincount(groups, minlength=n_groups)
-        self.counts = counts
-        self.starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.intp)
-        self.nonempty = counts > 0
-        if n_groups > 1 and len(groups) and np.any(np.diff(groups) < 0):
-            raise ValueError("samples must be sorted by group")
-        self._mask = None
-        self._membership = None
-        if n_groups > 1:
-            from scipy.sparse import csr_matrix
-
-            # Rows: groups; the samples are sorted by group, so the stored entries are in
-            # sample order and the weights can be written straight into them.
-            self._membership = csr_matrix((np.ones(len(groups)), (groups, np.arange(len(groups)))),
-                                          shape=(n_groups, len(groups)))
-        width = max(int(counts.max(initial=0)), 1)
-        rank = np.arange(len(groups)) - np.repeat(self.starts, counts)
-        self.table = np.full((n_groups, width), -1)
-        self.table[groups, rank] = np.arange(len(groups))
-
-    def weighted_sum(self, w: np.ndarray, values: np.ndarray) -> np.ndarray:
-        """Per group, sum of ``w * values`` over its samples: (N,), (N, k) -> (G, k)."""
-        if self._membership is None:
-            return (w @ values)[None]
-        self._membership.data[:] = w
-        return self._membership @ values
-
-    def sum(self, values: np.ndarray) -> np.ndarray:
-        """(N,) or (N, k) -> (G,) or (G, k)."""
-        if self.n == 1:
-            return values.sum(axis=0)[None]
-        out = np.zeros((self.n,) + values.shape[1:])
-        if len(values):
-            ne = self.nonempty
-            out[ne] = np.add.reduceat(values, self.starts[ne], axis=0)
-        return out
-
-    def median(self, values: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """Median of ``values[mask]`` within each group (as np.median); NaN for empty groups."""
-        if self.n == 1:
-            vals = values[mask]
-            return np.array([np.median(vals) if vals.size else np.nan])
-        if self._mask is not mask:  # the same mask across IRLS iterations: prepared once
-            present = self.table >= 0
-            self._idx = np.where(present, self.table, 0)
-            self._drop = ~(present & mask[self._idx])
-            counts = (~self._drop).sum(axis=1)
-            self._rows = np.flatnonzero(counts > 0)
-            self._lo, self._hi = (counts[self._rows] - 1) // 2, counts[self._rows] // 2
-            self._mask = mask
-        vals = values[self._idx]
-        vals[self._drop] = np.inf
-        vals.sort(axis=1)
-        out = np.full(self.n, np.nan)
-        out[self._rows] = 0.5 * (vals[self._rows, self._lo] + vals[self._rows, self._hi])
-        return out
+_LOSS_CODES = {"huber": kernels.LOSS_HUBER, "cauchy": kernels.LOSS_CAUCHY, "tukey": kernels.LOSS_TUKEY}
 
 
-def _monomials(xi: np.ndarray, eta: np.ndarray) -> np.ndarray:
-    """(N, 15) monomials ``xi^a eta^b`` of degree <= 4, in the order of _EXPONENTS."""
-    powers_x = [np.ones_like(xi), xi, xi * xi, xi * xi * xi, (xi * xi) ** 2]
-    powers_y = [np.ones_like(eta), eta, eta * eta, eta * eta * eta, (eta * eta) ** 2]
-    return np.column_stack([powers_x[a] * powers_y[b] for a, b in _EXPONENTS])
-
-
-def _moment_features(mono: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, 27): the monomials (15), and u and v times the monomials of degree <= 2 (6 + 6):
-    weighted sums of these columns are every entry of the normal equations."""
-    return np.concatenate([mono, mono[:, :6] * b[:, :1], mono[:, :6] * b[:, 1:2]], axis=1)
-
-
-def _normal_equations(features: np.ndarray, w: np.ndarray, groups: "_Groups"):
-    """Per group G^T W G (G, 8, 8) and G^T W b (G, 8) from the weighted moments."""
-    sums = groups.weighted_sum(w, features)  # (G, 27): one (sparse) matrix product
-    normal = (sums[:, :15] @ _NORMAL_MAP.T).reshape(-1, 8, 8)
-    rhs = sums[:, 15:] @ _RHS_MAP.T
-    return normal, rhs
-
-
-def _weighted_solve(features, w, groups: "_Groups", active, spectrum: bool = True):
-    """Weighted least squares per group through the 8x8 normal equations.
-
-    ``features`` (N, 27) from :func:`_moment_features`, ``w`` (N,) weights. Returns theta (G, 8) and, with ``spectrum``, the singular values of the
-    weighted design (G, 8, descending), V (G, 8, 8) (columns: right singular vectors) and
-    the truncated inverse singular values (G, 8) (else None, None, None: a Cholesky-type
-    solve, for the IRLS iterations). In centred, scaled coordinates the design is well
-    conditioned, so squaring its condition number in the normal equations costs no
-    accuracy that matters.
-    """
-    normal, rhs = _normal_equations(features, w, groups)
+def _spectral_solve(normal: np.ndarray, rhs: np.ndarray, active: np.ndarray):
+    """Weighted least squares per group from the 8x8 normal equations ``normal`` (G, 8, 8)
+    and ``rhs`` (G, 8), through their eigen-decomposition: theta (G, 8), the singular values
+    of the weighted design (G, 8, descending), V (G, 8, 8) (columns: right singular vectors)
+    and the truncated inverse singular values (G, 8). Groups not ``active`` get the identity.
+    In centred, scaled coordinates the design is well conditioned, so squaring its
+    condition number in the normal equations costs no accuracy that matters."""
+    normal = normal.copy()
     normal[~active] = np.eye(8)
-    if not spectrum:
-        try:
-            return np.linalg.solve(normal, rhs[..., None])[..., 0], None, None, None
-        except np.linalg.LinAlgError:
-            pass  # a singular group: the truncated solve below
     lam, V = np.linalg.eigh(normal)
     lam, V = lam[:, ::-1], V[:, :, ::-1]
     sv = np.sqrt(np.maximum(lam, 0.0))
     inv = np.where(sv > sv[:, :1] * TRUNCATION_RATIO, 1.0 / np.where(sv > 0, sv, 1.0), 0.0)
     theta = np.einsum("gij,gj->gi", V, inv ** 2 * np.einsum("gji,gj->gi", V, rhs))
     return theta, sv, V, inv
-
-
-def _predict(theta, mono: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Flow (u, v) at centred coordinates of parameters ``theta`` (8,) or per sample (8, N)."""
-    xi, eta, xi2, xe, eta2 = mono[:, 1], mono[:, 2], mono[:, 3], mono[:, 4], mono[:, 5]
-    t = theta
-    pu = t[0] + t[2] * xi + t[3] * eta + t[6] * xi2 + t[7] * xe
-    pv = t[1] + t[4] * xi + t[5] * eta + t[6] * xe + t[7] * eta2
-    return pu, pv
 
 
 def fit_planar_flows(x, y, u, v, groups, n_groups: Optional[int] = None, weights=None, f: float = 1.0,
@@ -396,14 +297,17 @@ def fit_planar_flows(x, y, u, v, groups, n_groups: Optional[int] = None, weights
         messages[g] = "all samples coincide"
     s = np.where(s > 1e-12 * f, s, 1.0)
     si = s[g_idx]
-    mono = _monomials((x - cx[g_idx]) / si, (y - cy[g_idx]) / si)
-    b = np.column_stack([u / si, v / si])
+    # Centred, scaled coordinates and flow, contiguous per group (the kernels' layout).
+    xi, eta = (x - cx[g_idx]) / si, (y - cy[g_idx]) / si
+    bu, bv = u / si, v / si
+    counts = np.bincount(g_idx, minlength=G)
+    stops = np.cumsum(counts)
+    starts = stops - counts
     L = _conditioning_maps(cx, cy, s, f)
-    sums = _Groups(g_idx, G)
-    features = _moment_features(mono, b)
 
     active = status == "ok"
-    theta, sv, V, inv = _weighted_solve(features, prior, sums, active)
+    normal, rhs = kernels.planar_normals(xi, eta, bu, bv, prior, starts, stops, _NORMAL_MAP, _RHS_MAP)
+    theta, sv, V, inv = _spectral_solve(normal, rhs, active)
     singular = active & (sv[:, -1] <= sv[:, 0] * SINGULAR_RATIO)
     for g in np.flatnonzero(singular):
         status[g] = "degenerate"
@@ -411,56 +315,29 @@ def fit_planar_flows(x, y, u, v, groups, n_groups: Optional[int] = None, weights
         condition[g] = float(sv[g, 0] / max(sv[g, -1], 1e-300))
     active &= ~singular
 
-    # The flow of parameters theta at the samples: u uses (theta 0, 2, 3, 6, 7) with the
-    # monomials (1, xi, eta, xi^2, xi eta), v (1, 4, 5, 6, 7) with (1, xi, eta, xi eta, eta^2);
-    # for several groups as block-diagonal sparse products (each sample's row holds its group's
-    # five columns).
-    mono_u, mono_v = mono[:, [0, 1, 2, 3, 4]], mono[:, [0, 1, 2, 4, 5]]
-    if G > 1:
-        from scipy.sparse import csr_matrix
-
-        rows = np.repeat(np.arange(n), 5)
-        cols = (g_idx[:, None] * 5 + np.arange(5)).ravel()
-        mono_u = csr_matrix((mono_u.ravel(), (rows, cols)), shape=(n, 5 * G))
-        mono_v = csr_matrix((mono_v.ravel(), (rows, cols)), shape=(n, 5 * G))
-
     def residual_norms(theta_now):
-        du = mono_u @ theta_now[:, [0, 2, 3, 6, 7]].ravel() - b[:, 0]
-        dv = mono_v @ theta_now[:, [1, 4, 5, 6, 7]].ravel() - b[:, 1]
-        return np.sqrt(du * du + dv * dv) * si
+        return kernels.planar_residuals_all(xi, eta, bu, bv, np.ascontiguousarray(theta_now), starts, stops, si)
 
     weights_now = prior.copy()
     iterations = np.zeros(G, int)
     if robust is not None:
         schedule = (["huber"] * 3 if robust == "tukey" else []) + [robust] * max_iter
+        codes = np.array([_LOSS_CODES[k] for k in schedule], np.int64)
         running = active.copy()
         b_max = np.zeros(G)
-        np.maximum.at(b_max, g_idx, np.abs(b).max(axis=1) * si)
-        for kind in schedule:
-            if not running.any():
-                break
-            iterations[running] += 1
-            rnorm = residual_norms(theta)
-            med = sums.median(rnorm, used) / RAYLEIGH_MEDIAN
-            scale = np.maximum(np.where(med > min_scale, med, min_scale), 1e-12 * (b_max + 1e-300))  # NaN -> floor
-            new_w = prior * m_estimator_weights(rnorm / scale[g_idx], kind)
-            run_s = running[g_idx]
-            weights_now = np.where(run_s, new_w, weights_now)
-            left = np.bincount(g_idx, weights=(weights_now > 0).astype(float), minlength=G)
-            starved = running & (left < MIN_PLANAR_SAMPLES)
-            for g in np.flatnonzero(starved):
-                status[g] = "too_few"
-                messages[g] = "robust weighting left fewer than 4 samples"
-            running &= ~starved
-            active &= ~starved
-            new_theta = _weighted_solve(features, weights_now, sums, running, spectrum=False)[0]
-            change = np.linalg.norm(new_theta - theta, axis=1) / np.maximum(np.linalg.norm(theta, axis=1), 1e-300)
-            theta = np.where(running[:, None], new_theta, theta)
-            if kind == robust:
-                running &= ~(change < tol)
+        if n:
+            np.maximum.at(b_max, g_idx, np.maximum(np.abs(bu), np.abs(bv)) * si)
+        theta = np.ascontiguousarray(theta)
+        weights_now, iterations, starved = kernels.planar_irls(
+            xi, eta, bu, bv, si, prior, used, starts, stops, theta, running, active, codes, float(tol),
+            float(min_scale), b_max, _NORMAL_MAP, _RHS_MAP, RAYLEIGH_MEDIAN, MIN_PLANAR_SAMPLES)
+        for g in np.flatnonzero(starved):
+            status[g] = "too_few"
+            messages[g] = "robust weighting left fewer than 4 samples"
         # The spectrum of the final weights (degeneracy test, covariance).
         fitted = active.copy()
-        theta_final, sv_f, V_f, inv_f = _weighted_solve(features, weights_now, sums, fitted)
+        normal, rhs = kernels.planar_normals(xi, eta, bu, bv, weights_now, starts, stops, _NORMAL_MAP, _RHS_MAP)
+        _, sv_f, V_f, inv_f = _spectral_solve(normal, rhs, fitted)
         sv = np.where(fitted[:, None], sv_f, sv)
         V = np.where(fitted[:, None, None], V_f, V)
         inv = np.where(fitted[:, None], inv_f, inv)
@@ -475,7 +352,8 @@ def fit_planar_flows(x, y, u, v, groups, n_groups: Optional[int] = None, weights
     if robust is not None:
         # The median is biased upwards by the outliers; refine the scale from the RMS of
         # the samples within 3 sigma (a Rayleigh tail beyond 3 sigma holds only 1.1 %).
-        scale = np.maximum(np.nan_to_num(sums.median(rnorm, used), nan=0.0) / RAYLEIGH_MEDIAN, min_scale)
+        scale = np.maximum(np.nan_to_num(kernels.segment_medians(rnorm, used, starts, stops), nan=0.0)
+                           / RAYLEIGH_MEDIAN, min_scale)
         for _ in range(3):
             inl = used & (rnorm <= 3.0 * scale[g_idx])
             cnt = np.bincount(g_idx, weights=inl.astype(float), minlength=G)
@@ -502,7 +380,7 @@ def fit_planar_flows(x, y, u, v, groups, n_groups: Optional[int] = None, weights
     # Conditioning of the problem in the caller's units (equilibrated columns): the design
     # in the caller's units is G~ L^-1 s, so its Gram matrix is s^2 L^-T (G~^T W G~) L^-1.
     Linv = np.linalg.inv(np.where(active[:, None, None], L, np.eye(8)))
-    normal = _normal_equations(features, weights_now, sums)[0]
+    normal = kernels.planar_normals(xi, eta, bu, bv, weights_now, starts, stops, _NORMAL_MAP, _RHS_MAP)[0]
     gram = np.swapaxes(Linv, -1, -2) @ normal @ Linv * (s ** 2)[:, None, None]
     norms = np.sqrt(np.maximum(np.diagonal(gram, axis1=1, axis2=2), 0.0))
     norms = np.where(norms > 0, norms, 1.0)
@@ -595,20 +473,6 @@ def planar_flow_residuals(x, y, u, v, weights) -> Optional[np.ndarray]:
     covariance): centred, scaled coordinates, the 8x8 normal equations with a ridge of
     ``1e-12`` of their mean diagonal. ``x, y, u, v`` in consistent units (f = 1).
     """
-    w = np.asarray(weights, float)
-    wsum = w.sum()
-    if not wsum > 0:
-        return None
-    cx, cy = (w @ x) / wsum, (w @ y) / wsum
-    xc, yc = x - cx, y - cy
-    s = float(np.sqrt((w @ (xc * xc + yc * yc)) / wsum)) or 1.0
-    mono = _monomials(xc / s, yc / s)
-    b = np.column_stack([u / s, v / s])
-    normal, rhs = _normal_equations(_moment_features(mono, b), w, _Groups(np.zeros(len(x), np.int64), 1))
-    normal = normal[0] + 1e-12 * np.trace(normal[0]) / 8 * np.eye(8)
-    try:
-        theta = np.linalg.solve(normal, rhs[0])
-    except np.linalg.LinAlgError:
-        return None
-    pu, pv = _predict(theta, mono)
-    return np.hypot(pu - b[:, 0], pv - b[:, 1]) * s
+    columns = [np.ascontiguousarray(a, dtype=np.float64) for a in (x, y, u, v, weights)]
+    res, solved = kernels.planar_flow_residuals(*columns, _NORMAL_MAP, _RHS_MAP)
+    return res if solved else None

@@ -22,8 +22,9 @@ of a flow method (:class:`FlowErrorModel`, :data:`flowmotion.flow.FLOW_METHODS`)
 against ground truth by ``benchmarks/calibration.py``.
 
 The kernel sum is computed on a grid: the scores are summed into cells of ``cell_px``
-pixels and the grid is blurred with the (separable, unnormalised) Gaussian, so the cost is
-that of a small image filter, not of the N x N kernel matrix.
+pixels and the grid is blurred with the (separable, unnormalised) Gaussian at the occupied
+cells (compiled: :func:`flowmotion.core.kernels.spatial_meat`), so the cost is that of a
+small image filter, not of the N x N kernel matrix.
 
 References
 ----------
@@ -128,20 +129,10 @@ def spatial_meat(scores: np.ndarray, pixels: np.ndarray, correlation_px: float, 
         raise ValueError(f"scores (N, k) and pixels (N, 2) expected, got {scores.shape} and {pixels.shape}")
     if correlation_px <= 0 or len(scores) == 0:
         return scores.T @ scores
-    import cv2
+    from .kernels import spatial_meat as compiled
 
-    cells = np.floor((pixels - pixels.min(axis=0)) / cell_px).astype(np.int64)
-    nx, ny = cells.max(axis=0) + 1
-    flat = cells[:, 1] * nx + cells[:, 0]
-    k = scores.shape[1]
-    grid = np.stack([np.bincount(flat, weights=scores[:, j], minlength=nx * ny) for j in range(k)], axis=1)
-    grid = grid.reshape(ny, nx, k)
-    s = correlation_px / cell_px
-    radius = int(np.ceil(3.0 * s))
-    kernel = np.exp(-0.5 * (np.arange(-radius, radius + 1) / s) ** 2)
-    blurred = cv2.sepFilter2D(grid, cv2.CV_64F, kernel, kernel, borderType=cv2.BORDER_CONSTANT).reshape(grid.shape)
-    meat = np.einsum("yxk,yxl->kl", grid, blurred)
-    return 0.5 * (meat + meat.T)
+    return compiled(np.ascontiguousarray(scores), np.ascontiguousarray(pixels), float(correlation_px),
+                    float(cell_px))
 
 
 def sandwich_covariance(bread: np.ndarray, scores: np.ndarray, pixels: np.ndarray,

@@ -1,0 +1,267 @@
+"""The compiled kernels (flowmotion.core.kernels) against the numpy code they replaced.
+
+The references are the numpy implementations of the commit before the compiled hot path
+(tests/reference/), or the public numpy functions of flowmotion.core where those compute the
+same thing. The kernels reassociate sums (vectorised reductions), so agreement is to rounding:
+relative 1e-9 on well-conditioned quantities.
+"""
+
+import numpy as np
+import pytest
+
+from flowmotion.core import kernels as K
+from flowmotion.core.epipolar import (best_omega_for_directions, depths_from_flow, eigh_symmetric_3x3,
+                                      epipolar_residuals, to_rays)
+from flowmotion.core.lie import exp_so3, log_so3
+from flowmotion.core.planar_fit import PLANAR_MOMENT_MAPS, fit_planar_flows
+from flowmotion.core.robust import MAD_GAUSS
+from tests.reference import egomotion_numpy as ref
+from tests.reference import planar_fit_numpy as planar_ref
+from tests.reference.uncertainty_numpy import spatial_meat as meat_ref
+
+
+def flow_problem(seed, n=400, noise=1e-3, outliers=0.1):
+    """Perspective rays and the flow of a random scene motion (Ma's convention), with noise
+    and outliers: x, y, u1, u2 and the true (omega, v)."""
+    rng = np.random.default_rng(seed)
+    x, y = rng.uniform(-0.6, 0.6, n), rng.uniform(-0.45, 0.45, n)
+    omega = rng.normal(0, 0.05, 3)
+    v = rng.normal(0, 1, 3)
+    v /= np.linalg.norm(v)
+    depth = rng.uniform(2, 8, n)
+    X = np.column_stack([x, y, np.ones(n)]) * depth[:, None]
+    Xdot = np.cross(omega, X) + v
+    u1 = (Xdot[:, 0] - x * Xdot[:, 2]) / X[:, 2] + rng.normal(0, noise, n)
+    u2 = (Xdot[:, 1] - y * Xdot[:, 2]) / X[:, 2] + rng.normal(0, noise, n)
+    bad = rng.random(n) < outliers
+    u1[bad] += rng.normal(0, 0.05, bad.sum())
+    u2[bad] += rng.normal(0, 0.05, bad.sum())
+    return x, y, u1, u2, omega, v
+
+
+def rays_of(x, y, u1, u2):
+    return to_rays(np.column_stack([x, y]), np.column_stack([u1, u2]))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_residuals_and_jacobian_equal_numpy(seed):
+    x, y, u1, u2, omega, v = flow_problem(seed)
+    q, u = rays_of(x, y, u1, u2)
+    om, vv = omega + 0.01, v + 0.05
+    np.testing.assert_allclose(K.epipolar_residuals(x, y, u1, u2, om, vv), epipolar_residuals(q, u, om, vv),
+                               rtol=1e-10, atol=1e-14)
+    r, J = K.residuals_jacobian(x, y, u1, u2, om, vv)
+    r_ref, J_ref = ref._Rays(q, u, True).residuals_and_jacobian(om, vv)
+    np.testing.assert_allclose(r, r_ref, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(J, J_ref, rtol=1e-9, atol=1e-12)
+    # and the Jacobian is the derivative (central differences)
+    h = 1e-7
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        plus = K.epipolar_residuals(x, y, u1, u2, om + d[:3], vv + d[3:])
+        minus = K.epipolar_residuals(x, y, u1, u2, om - d[:3], vv - d[3:])
+        np.testing.assert_allclose(J[k], (plus - minus) / (2 * h), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("loss", ["mixture", "cauchy", None])
+def test_refine_equals_numpy_levenberg_marquardt(seed, loss):
+    x, y, u1, u2, omega, v = flow_problem(seed)
+    q, u = rays_of(x, y, u1, u2)
+    w = np.random.default_rng(seed + 100).uniform(0.2, 1.0, len(x))
+    start_w, start_v = omega + 0.01, (v + 0.1) / np.linalg.norm(v + 0.1)
+    scale = 2e-3 if loss else None
+    code = {None: K.LOSS_FIXED, "cauchy": K.LOSS_CAUCHY, "mixture": K.LOSS_MIXTURE}[loss]
+    om_k, v_k, r_k, J_k, B_k = K.refine(x, y, u1, u2, start_w, start_v, w, 12, code, scale or 0.0, 0.05, 1e-10)
+    om_r, v_r, r_r, J_r, B_r = ref._refine(ref._Rays(q, u, True), start_w, start_v, w, iterations=12,
+                                           robust_scale=scale, loss=loss or "cauchy", outlier_span=0.05)
+    # 12 iterations from the same start: the same path to rounding (the sums are reassociated)
+    np.testing.assert_allclose(om_k, om_r, atol=1e-8)
+    np.testing.assert_allclose(v_k, v_r, atol=1e-8)
+    np.testing.assert_allclose(r_k, r_r, atol=1e-8)
+    np.testing.assert_allclose(np.abs(B_k), np.abs(B_r), atol=1e-9)
+    if loss:  # a robust fit finds the motion despite the outliers (plain least squares does not)
+        assert np.linalg.norm(om_k - omega) < 5e-3
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_ransac_batch_scores_like_numpy(seed):
+    x, y, u1, u2, _, _ = flow_problem(seed, n=300, noise=2e-4, outliers=0.05)
+    q, u = rays_of(x, y, u1, u2)
+    rng = np.random.default_rng(seed)
+    w = rng.uniform(0.1, 1.0, len(x))
+    cumulative = np.cumsum(w / w.sum())
+    draws = rng.random((256, 8))
+    score = np.arange(0, 300, 3)
+    thr2 = (3e-3) ** 2
+    om_k, v_k, cost_k, inside_k = K.ransac_batch(x, y, u1, u2, cumulative, draws, x[score].copy(),
+                                                 y[score].copy(), u1[score].copy(), u2[score].copy(), thr2)
+    idx = np.minimum(np.searchsorted(cumulative, draws * cumulative[-1]), len(x) - 1)
+    from flowmotion.core.epipolar import essential_design
+
+    A = essential_design(q[idx].reshape(-1, 3), u[idx].reshape(-1, 3)).reshape(256, 8, 9)
+    om_r, v_r = ref._linear_solve(A)[:2]
+    r2 = ref._HypothesisScores(q[score], u[score], True).squared_residuals(om_r, v_r)
+    cost_r = np.sum(np.minimum(r2, thr2), axis=1)
+    # Hypotheses that explain some flows; those that explain none come from nearly singular
+    # minimal systems, whose null vector is determined by rounding alone.
+    good = np.isfinite(cost_r) & (cost_r < 0.5 * thr2 * len(score))
+    assert good.sum() > 25
+    np.testing.assert_allclose(cost_k[good], cost_r[good], rtol=1e-6, atol=1e-14)
+    np.testing.assert_allclose(om_k[good], om_r[good], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(v_k[good], v_r[good], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(inside_k[good], np.mean(r2 < thr2, axis=1)[good], atol=0.011)
+    assert int(np.argmin(cost_k)) == int(np.argmin(np.where(good, cost_r, np.inf)))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_linear_motion_equals_the_svd_route(seed):
+    x, y, u1, u2, omega, v = flow_problem(seed, noise=1e-5, outliers=0.0)
+    q, u = rays_of(x, y, u1, u2)
+    w = np.random.default_rng(seed).uniform(0.5, 1.0, len(x))
+    om_k, v_k, sv_k, lam_k, ok = K.linear_motion(x, y, u1, u2, w)
+    from flowmotion.core.epipolar import essential_design
+
+    om_r, v_r, sv_r, lam_r = ref._linear_solve(essential_design(q, u) * np.sqrt(w)[:, None])[:4]
+    assert ok
+    np.testing.assert_allclose(sv_k, sv_r, rtol=1e-8, atol=1e-12 * sv_r[0])
+    sign = np.sign(v_k @ v_r)
+    np.testing.assert_allclose(v_k * sign, v_r, atol=1e-8)
+    np.testing.assert_allclose(om_k, om_r, atol=1e-8)
+    np.testing.assert_allclose(lam_k * sign, lam_r, atol=1e-8)
+    assert np.linalg.norm(om_k - omega) < 1e-3
+
+
+def test_null_vector_and_eigh_sym3():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        A = rng.normal(size=(8, 9))
+        e = K.null_vector(A)
+        assert abs(np.linalg.norm(e) - 1) < 1e-12 and np.linalg.norm(A @ e) < 1e-10
+        np.testing.assert_allclose(np.abs(e), np.abs(ref._null_vectors(A[None])[0]), atol=1e-10)
+        S = rng.normal(size=(3, 3))
+        S = S + S.T
+        V = np.empty((3, 3))
+        lam = np.array(K.eigh_sym3(S[0, 0], S[0, 1], S[0, 2], S[1, 1], S[1, 2], S[2, 2], V))
+        lam_r, V_r = eigh_symmetric_3x3(S[None])
+        np.testing.assert_allclose(lam, lam_r[0], atol=1e-12)
+        np.testing.assert_allclose(V, V_r[0], atol=1e-9)
+        np.testing.assert_allclose(S @ V, V * lam, atol=1e-9)
+
+
+def test_rotations_equal_lie():
+    rng = np.random.default_rng(2)
+    vectors = [rng.normal(size=3) * s for s in (1e-9, 1e-5, 1e-3, 0.1, 1.0, 3.0)]
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    vectors += [axis * (np.pi - 1e-9), axis * (np.pi - 1e-4), np.zeros(3)]
+    for w in vectors:
+        R = K.rotation_matrix(w)
+        np.testing.assert_allclose(R, exp_so3(w), atol=1e-14)
+        np.testing.assert_allclose(K.rotation_vector(R), log_so3(R), atol=1e-12)
+
+
+def test_noise_scale_and_medians_equal_numpy():
+    rng = np.random.default_rng(3)
+    r = rng.standard_t(3, 1000) * 1e-3
+    used = rng.random(1000) > 0.1
+    w = rng.uniform(0.1, 1, 1000)
+    assert K.noise_scale(r, used, w, MAD_GAUSS, 3.0, 3, 8) == pytest.approx(ref._noise_scale(r, used, w),
+                                                                           rel=1e-12)
+    assert K.masked_abs_median(r, used) == np.median(np.abs(r[used]))
+
+
+def test_depths_rotation_fit_and_global_costs_equal_numpy():
+    x, y, u1, u2, omega, v = flow_problem(7, outliers=0.0)
+    q, u = rays_of(x, y, u1, u2)
+    np.testing.assert_allclose(K.depths(x, y, u1, u2, omega, v), depths_from_flow(q, u, omega, v), rtol=1e-9)
+    w = np.random.default_rng(7).uniform(0.1, 1, len(x))
+    om_k, res_k, ok = K.fit_rotation(x, y, u1, u2, w)
+    om_r, res_r = ref._fit_rotation(q, u, w, True)
+    assert ok
+    np.testing.assert_allclose(om_k, om_r, rtol=1e-9, atol=1e-13)
+    np.testing.assert_allclose(res_k, res_r, rtol=1e-8, atol=1e-13)
+    grid = np.random.default_rng(8).normal(size=(30, 3))
+    grid /= np.linalg.norm(grid, axis=1, keepdims=True)
+    grid[:, 2] = np.abs(grid[:, 2])
+    om_g, cost_g = K.global_costs(x, y, u1, u2, w, grid, 5e-3)
+    om_gr, r_gr = best_omega_for_directions(q, u, grid, w)
+    np.testing.assert_allclose(om_g, om_gr, rtol=1e-7, atol=1e-10)
+    np.testing.assert_allclose(cost_g, np.sum(w * np.log1p((r_gr / 5e-3) ** 2), axis=1), rtol=1e-8)
+
+
+def test_planar_flow_residuals_equal_numpy():
+    rng = np.random.default_rng(4)
+    x, y = rng.uniform(-0.5, 0.5, 300), rng.uniform(-0.4, 0.4, 300)
+    u, v = rng.normal(size=300) * 0.01, rng.normal(size=300) * 0.01
+    w = rng.uniform(0, 1, 300)
+    res, ok = K.planar_flow_residuals(x, y, u, v, w, *PLANAR_MOMENT_MAPS)
+    assert ok
+    np.testing.assert_allclose(res, planar_ref.planar_flow_residuals(x, y, u, v, w), rtol=1e-8, atol=1e-14)
+
+
+@pytest.mark.parametrize("robust", [None, "huber", "cauchy", "tukey"])
+def test_fit_planar_flows_equals_the_numpy_fit(robust):
+    rng = np.random.default_rng(5)
+    n, G = 1200, 9
+    x, y = rng.uniform(-0.6, 0.6, n), rng.uniform(-0.45, 0.45, n)
+    groups = rng.integers(-1, G, n)
+    params = rng.normal(0, 0.05, (G, 8))
+    u = np.empty(n)
+    v = np.empty(n)
+    for g in range(-1, G):
+        m = groups == g
+        p = params[max(g, 0)]
+        u[m] = p[0] + p[2] * x[m] + p[3] * y[m] + p[6] * x[m] ** 2 + p[7] * x[m] * y[m]
+        v[m] = p[1] + p[4] * x[m] + p[5] * y[m] + p[6] * x[m] * y[m] + p[7] * y[m] ** 2
+    u += rng.normal(0, 1e-3, n)
+    v += rng.normal(0, 1e-3, n)
+    bad = rng.random(n) < 0.1
+    u[bad] += 0.05
+    groups[:3] = 3  # a group with few samples near others
+    weights = rng.uniform(0.2, 1, n)
+    kw = dict(weights=weights, robust=robust, max_iter=10, tol=1e-6)
+    fits = fit_planar_flows(x, y, u, v, groups, G, **kw)
+    expected = planar_ref.fit_planar_flows(x, y, u, v, groups, G, **kw)
+    assert fits.status.tolist() == expected.status.tolist()
+    np.testing.assert_allclose(fits.params, expected.params, rtol=1e-7, atol=1e-11)
+    np.testing.assert_allclose(fits.residual_rms, expected.residual_rms, rtol=1e-7)
+    np.testing.assert_allclose(fits.scale, expected.scale, rtol=1e-7)
+    np.testing.assert_allclose(fits.covariance, expected.covariance, rtol=1e-5, atol=1e-16)
+    np.testing.assert_allclose(fits.condition, expected.condition, rtol=1e-6)
+    np.testing.assert_array_equal(fits.iterations, expected.iterations)
+    np.testing.assert_array_equal(fits.inliers, expected.inliers)
+    np.testing.assert_allclose(fits.weights, expected.weights, rtol=1e-7, atol=1e-12)
+
+
+def test_spatial_meat_equals_the_filtered_grid():
+    rng = np.random.default_rng(6)
+    pixels = rng.uniform(0, [640, 480], (1500, 2))
+    scores = rng.normal(size=(1500, 5))
+    for h, cell in ((32.0, 8.0), (10.0, 4.0), (100.0, 16.0)):
+        np.testing.assert_allclose(K.spatial_meat(scores, pixels, h, cell), meat_ref(scores, pixels, h, cell),
+                                   rtol=1e-9, atol=1e-9)
+
+
+def test_bilinear_and_patch_correlation():
+    import cv2
+
+    rng = np.random.default_rng(9)
+    field = rng.normal(size=(40, 50, 2)).astype(np.float32)
+    px, py = rng.uniform(-2, 52, 200), rng.uniform(-2, 42, 200)
+    ref_values = cv2.remap(field, px.astype(np.float32)[None], py.astype(np.float32)[None], cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)[0]
+    np.testing.assert_allclose(K.bilinear2(field, px, py), ref_values, atol=0.15)  # cv2 rounds to 1/32 px
+    cx, cy = np.clip(px, 0, 49), np.clip(py, 0, 39)
+    x0, y0 = np.floor(cx).astype(int), np.floor(cy).astype(int)
+    x1, y1 = np.minimum(x0 + 1, 49), np.minimum(y0 + 1, 39)
+    fx, fy = (cx - x0)[:, None], (cy - y0)[:, None]
+    exact = (field[y0, x0] * (1 - fx) + field[y0, x1] * fx) * (1 - fy) + (field[y1, x0] * (1 - fx)
+                                                                        + field[y1, x1] * fx) * fy
+    np.testing.assert_allclose(K.bilinear2(field, px, py), exact, rtol=1e-6, atol=1e-6)
+    image = (rng.random((60, 80)) * 255).astype(np.uint8)
+    moved = np.roll(image, 3, axis=1)
+    p = rng.uniform(10, 50, (50, 2))
+    assert K.patch_ncc_median(image.astype(np.float64), moved.astype(np.float64), p[:, 0].copy(),
+                              p[:, 1].copy(), np.full(50, 3.0), np.zeros(50), 2) == pytest.approx(1.0)
