@@ -8,8 +8,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from .core.kernels import kanatani_parts
 from .core.planar_fit import fit_planar_flows
-from .core.planar_flow import flow_invariants, tensor_part, vector_part
 from .errors import OptionsError, SourceError
 
 __all__ = ["Region", "RegionAnalysis", "grid_regions", "regions_from_masks", "analyse_regions", "REGION_COLUMNS",
@@ -142,6 +142,12 @@ def region_membership(regions: Sequence[Region], pixels: np.ndarray) -> tuple[np
     """(sample index, region index) of every sample in every region that contains it."""
     if not regions or len(pixels) == 0:
         return np.zeros(0, int), np.zeros(0, int)
+    if all(r.mask is None for r in regions):  # bounds only: one compiled pass
+        from .core.kernels import region_membership as compiled
+
+        bounds = np.array([[r.x0, r.y0, r.x1, r.y1] for r in regions], np.float64)
+        return compiled(np.ascontiguousarray(pixels[:, 0], dtype=np.float64),
+                        np.ascontiguousarray(pixels[:, 1], dtype=np.float64), bounds)
     inside = np.stack([r.contains(pixels) for r in regions], axis=1)  # (N, R)
     samples, region = np.nonzero(inside)
     return samples, region
@@ -200,9 +206,7 @@ def analyse_regions(regions: Sequence[Region], pixels: np.ndarray, x: np.ndarray
     tensor = np.full((R, 3, 3), np.nan)
     invariants = np.full((R, 5), np.nan)
     if ok.any():
-        vector[ok] = vector_part(params[ok])
-        tensor[ok] = tensor_part(params[ok])
-        invariants[ok] = flow_invariants(params[ok])
+        vector[ok], tensor[ok], invariants[ok] = kanatani_parts(np.ascontiguousarray(params[ok]), 1.0)
     residual = np.where(ok, residual, np.nan)
     return RegionAnalysis(tuple(regions), status.astype(str), counts.astype(int), n_inliers, params, vector, tensor,
                           invariants, residual, residual * focal_px * dt)

@@ -110,7 +110,9 @@ def test_ransac_batch_scores_like_numpy(seed):
     assert good.sum() > 25
     np.testing.assert_allclose(cost_k[good], cost_r[good], rtol=1e-6, atol=1e-14)
     np.testing.assert_allclose(om_k[good], om_r[good], rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(v_k[good], v_r[good], rtol=1e-6, atol=1e-9)
+    # the null vector's sign is arbitrary: v up to sign (the cost is even in v)
+    sign = np.sign(np.sum(v_k * v_r, axis=1))[:, None]
+    np.testing.assert_allclose((v_k * sign)[good], v_r[good], rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(inside_k[good], np.mean(r2 < thr2, axis=1)[good], atol=0.011)
     assert int(np.argmin(cost_k)) == int(np.argmin(np.where(good, cost_r, np.inf)))
 
@@ -129,7 +131,8 @@ def test_linear_motion_equals_the_svd_route(seed):
     sign = np.sign(v_k @ v_r)
     np.testing.assert_allclose(v_k * sign, v_r, atol=1e-8)
     np.testing.assert_allclose(om_k, om_r, atol=1e-8)
-    np.testing.assert_allclose(lam_k * sign, lam_r, atol=1e-8)
+    # s changes sign with the null vector: its eigenvalues are negated and reversed
+    np.testing.assert_allclose(lam_k if sign > 0 else -lam_k[::-1], lam_r, atol=1e-8)
     assert np.linalg.norm(om_k - omega) < 1e-3
 
 
@@ -140,6 +143,9 @@ def test_null_vector_and_eigh_sym3():
         e = K.null_vector(A)
         assert abs(np.linalg.norm(e) - 1) < 1e-12 and np.linalg.norm(A @ e) < 1e-10
         np.testing.assert_allclose(np.abs(e), np.abs(ref._null_vectors(A[None])[0]), atol=1e-10)
+        e8 = np.empty(9)
+        assert K.null_vector_8x9(A, np.empty((8, 9)), e8)
+        np.testing.assert_allclose(e8 * np.sign(e8 @ e), e, atol=1e-10)
         S = rng.normal(size=(3, 3))
         S = S + S.T
         V = np.empty((3, 3))
@@ -265,3 +271,49 @@ def test_bilinear_and_patch_correlation():
     p = rng.uniform(10, 50, (50, 2))
     assert K.patch_ncc_median(image.astype(np.float64), moved.astype(np.float64), p[:, 0].copy(),
                               p[:, 1].copy(), np.full(50, 3.0), np.zeros(50), 2) == pytest.approx(1.0)
+
+
+def test_planar_motion_equals_the_numpy_closed_form():
+    from flowmotion.core.planar_flow import planar_flow_from_motion
+    from flowmotion.core.planar_motion import planar_motion_from_flow
+    from tests.reference.planar_motion_numpy import planar_motion_from_flow as closed_form_ref
+
+    rng = np.random.default_rng(10)
+    flows = [planar_flow_from_motion(*rng.normal(0, 0.3, 2), rng.uniform(1, 5), rng.normal(0, 1, 3),
+                                     rng.normal(0, 0.1, 3)).as_array() for _ in range(200)]
+    flows += [rng.normal(0, 0.05, 8) for _ in range(100)]  # not planar: complex roots, some
+    flows += [planar_flow_from_motion(0.0, 0.0, 2.0, [0, 0, 1.0], [0, 0, 0]).as_array(),  # along the normal
+              planar_flow_from_motion(0.3, 0.1, 2.0, [-0.3, -0.1, 1.0], [0, 0, 0]).as_array(),
+              np.array([0.1, -0.2, 0, 0.3, -0.3, 0, 0.1, -0.2])]  # a pure rotation: zero tensor part
+    statuses = set()
+    for p in flows:
+        ours, theirs = planar_motion_from_flow(p), closed_form_ref(p)
+        assert (ours.status, ours.message) == (theirs.status, theirs.message)
+        statuses.add(ours.status)
+        # a double root moves by sqrt(rounding) between eigen-solvers: 1e-8 of the flow's scale
+        tol = dict(rtol=1e-6, atol=1e-6) if ours.status == "repeated_root" else dict(rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(ours.cubic_roots, theirs.cubic_roots, **tol)
+        assert len(ours) == len(theirs)
+        for a, b in zip(ours, theirs):
+            np.testing.assert_allclose([a.p, a.q, *a.translation, *a.rotation],
+                                       [b.p, b.q, *b.translation, *b.rotation], **tol)
+    assert {"ok", "zero_tensor", "coincident"} <= statuses
+
+
+def test_region_membership_and_kanatani_parts():
+    from flowmotion.core.planar_flow import flow_invariants, tensor_part, vector_part
+    from flowmotion.regions import Region, grid_regions, region_membership
+
+    rng = np.random.default_rng(11)
+    pixels = rng.uniform(-5, [645, 485], (3000, 2))
+    regions = grid_regions("4x3", 640, 480) + [Region(99, 100, 100, 300, 250)]  # one overlapping the grid
+    samples, region = region_membership(regions, pixels)
+    inside = np.stack([r.contains(pixels) for r in regions], axis=1)
+    s_ref, r_ref = np.nonzero(inside)
+    np.testing.assert_array_equal(samples, s_ref)
+    np.testing.assert_array_equal(region, r_ref)
+    params = rng.normal(0, 0.1, (7, 8))
+    vec, ten, inv = K.kanatani_parts(params, 1.0)
+    np.testing.assert_allclose(vec, vector_part(params), atol=1e-15)
+    np.testing.assert_allclose(ten, tensor_part(params), atol=1e-15)
+    np.testing.assert_allclose(inv, flow_invariants(params), rtol=1e-12, atol=1e-17)

@@ -41,9 +41,9 @@ from .epipolar import (
 )
 from .lie import exp_so3
 from .planar_fit import PLANAR_MOMENT_MAPS, fit_planar_flow, planar_design
-from .planar_motion import planar_motion_from_flow
+from .planar_flow import params_array
 from .robust import M_ESTIMATORS, MAD_GAUSS, m_estimator_weights
-from .uncertainty import FlowErrorModel, inflate_heading, sandwich_covariance
+from .uncertainty import FlowErrorModel, inflate_heading, sandwich_covariance, sandwich_from_parts
 
 __all__ = [
     "Egomotion",
@@ -84,6 +84,7 @@ STATUSES = tuple(str(s) for s in Status)
 OMEGA_STATUSES = tuple(str(s) for s in Status if s.has_omega)  # statuses that come with an omega
 DEFAULT_FOCAL_PX = 500.0  # the pixel scale assumed for pixel thresholds when none is given
 MIN_GENERAL_SAMPLES = 8
+PLANAR_SEED_SAMPLES = 400  # inliers the planar solutions that seed other basins are fitted on (phase 6)
 
 
 @dataclass(frozen=True)
@@ -1134,13 +1135,20 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
 
 def _general_covariance(q, u, w, perspective, focal, model: FlowErrorModel, omega, v, inliers):
     """Spatial sandwich covariance (6x6) of a general-motion estimate (camera convention)."""
-    rays = _Rays(q, u, perspective)
     omega_s, v_s = -np.asarray(omega, float), -np.asarray(v, float)  # scene motion
-    r, J6 = rays.residuals_and_jacobian(omega_s, v_s)
-    B = _tangent_basis(v_s)
-    J = np.ascontiguousarray(np.concatenate([J6[:3], B.T @ J6[3:]], axis=0))
-    H, scores = kernels.gauss_newton_parts(J, _weights(w * inliers), r)
-    C5 = sandwich_covariance(H, scores, q[:, :2] * focal, model)
+    wi = _weights(w * inliers)
+    if perspective:
+        H, meat, n_scored, B = kernels.general_sandwich(*_columns(q, u), wi, omega_s, v_s,
+                                                         np.ascontiguousarray(q[:, 0] * focal),
+                                                         np.ascontiguousarray(q[:, 1] * focal),
+                                                         float(model.correlation_px), float(model.cell_px))
+        C5 = sandwich_from_parts(H, meat, int(n_scored), model)
+    else:
+        r, J6 = _Rays(q, u, perspective).residuals_and_jacobian(omega_s, v_s)
+        B = _tangent_basis(v_s)
+        J = np.ascontiguousarray(np.concatenate([J6[:3], B.T @ J6[3:]], axis=0))
+        H, scores = kernels.gauss_newton_parts(J, wi, r)
+        C5 = sandwich_covariance(H, scores, q[:, :2] * focal, model)
     if C5 is None:
         return None
     M = np.zeros((6, 5))
@@ -1273,13 +1281,32 @@ def _velocity_estimate(q, u, w, perspective, units: _Units, cfg: EstimatorConfig
     if omega is None or not np.all(np.isfinite(omega)) or not np.all(np.isfinite(v)):
         return egomotion_failure("failed", n, method, "no usable hypothesis"), decision
     # Outliers are modelled as uniform over +-span, the flows' own magnitude scale.
-    mags = np.sqrt(np.einsum("ij,ij->i", u[used], u[used]))
-    k95 = int(0.95 * (len(mags) - 1))
-    span = float(np.partition(mags, k95)[k95])
+    span = float(kernels.flow_span(np.ascontiguousarray(u[:, 0]), np.ascontiguousarray(u[:, 1]), used, 0.95)) \
+        if perspective else _span(u, used)
 
     # 2. Basin check on a subsample.
     if hypotheses:
         omega, v, sv, lam = _check_basin(rays, w, used, omega, v, span, noise_floor, inlier_floor, rng, cfg)
+
+    diagnostics = {"hypotheses": hypotheses}
+    if sv is not None:
+        diagnostics["singular_values"] = sv
+    iterations = cfg.final_iterations if n > cfg.small_sample else cfg.small_final_iterations
+    statistics = None
+    if perspective and not light:
+        # 3-5 (noise scale, inliers, refinement on all flows, the model tests' sums) in one
+        # compiled pass.
+        (agree, sigma, tau, omega_f, v_f, r_f, J_f, B_f, inliers_f, depth_f, sigma_f, cov_f, cov_ok, rms_f,
+         statistics) = kernels.general_pass(rays.x, rays.y, rays.u1, rays.u2, _weights(w), used, _vec3(omega),
+                                            _vec3(v), float(cfg.inlier_sigmas), int(cfg.scale_iterations),
+                                            float(inlier_floor), int(iterations), float(span), MIN_GENERAL_SAMPLES,
+                                            MAD_GAUSS, *PLANAR_MOMENT_MAPS)
+        if not agree:
+            return egomotion_failure("failed", n, method, "fewer than 8 flows agree with any motion"), decision
+        fit = _Fit(omega_f, v_f, r_f, J_f, B_f, inliers_f, depth_f, float(sigma_f), cov_f if cov_ok else None)
+        common = {"model": "general", "sigma": fit.sigma, "residual_rms": float(rms_f), "method": method}
+        return _after_general_fit(rays, q, u, w, used, fit, tau, span, units, cfg, diagnostics, common, decision,
+                                  statistics, method)
 
     # 3. Noise scale and inliers.
     r = rays.residuals(omega, v)
@@ -1289,9 +1316,6 @@ def _velocity_estimate(q, u, w, perspective, units: _Units, cfg: EstimatorConfig
         return egomotion_failure("failed", n, method, "fewer than 8 flows agree with any motion"), decision
 
     # 4. Refinement on all flows (a light pass: on a subsample).
-    diagnostics = {"hypotheses": hypotheses}
-    if sv is not None:
-        diagnostics["singular_values"] = sv
     if light:
         sub = np.flatnonzero(used)
         if len(sub) > cfg.coarse_samples:
@@ -1301,16 +1325,22 @@ def _velocity_estimate(q, u, w, perspective, units: _Units, cfg: EstimatorConfig
                                       loss="mixture", outlier_span=span)
         return from_scene_motion(omega, v, Status.OK, inliers=used & (np.abs(rays.residuals(omega, v)) <= tau),
                                  model="general", method=method, diagnostics=diagnostics), decision
-    iterations = cfg.final_iterations if n > cfg.small_sample else cfg.small_final_iterations
     fit = _refine_general(rays, w, used, omega, v, sigma, tau, span, iterations)
-    common = {"model": "general", "sigma": fit.sigma, "residual_rms": _rms(fit.r[fit.inliers]), "method": method}
+    common = {"model": "general", "sigma": fit.sigma, "residual_rms": _rms(fit.r, fit.inliers), "method": method}
+    return _after_general_fit(rays, q, u, w, used, fit, tau, span, units, cfg, diagnostics, common, decision,
+                              statistics, method)
 
-    # 5. Model selection.
+
+def _after_general_fit(rays, q, u, w, used, fit: "_Fit", tau, span, units, cfg, diagnostics, common, decision,
+                       statistics, method):
+    """Phases 5-7 after the general model's fit on all flows: model selection (from the
+    statistics of :func:`kernels.general_pass` where given), the planar and rotation
+    results, other basins, the depth cleanup; returns the estimate and the decision."""
+    perspective = rays.perspective
     wi = w * fit.inliers
     omega_rot = res_rot = None
     if units.select_model and decision is None:
-        omega_rot, res_rot = _fit_rotation(q, u, wi, perspective)
-        decision = _decide_model(q, u, wi, fit, res_rot, perspective, units)
+        decision, (omega_rot, res_rot) = _decide_model(q, u, wi, fit, perspective, units, statistics)
     elif decision is None:
         decision = _Decision("general", {})
     if decision.tests:
@@ -1334,7 +1364,7 @@ def _velocity_estimate(q, u, w, perspective, units: _Units, cfg: EstimatorConfig
 
     # 7. Depth cleanup.
     fit = _drop_behind(rays, w, used, fit, tau, span, cfg)
-    common.update(sigma=fit.sigma, residual_rms=_rms(fit.r[fit.inliers]))
+    common.update(sigma=fit.sigma, residual_rms=_rms(fit.r, fit.inliers))
 
     # Assemble: the lowest robust cost leads; the others stay as alternatives for the
     # caller (the pipeline chooses by continuity among those that fit about as well).
@@ -1390,8 +1420,17 @@ def _choose_start(rays: "_Rays", w, used, start: _Start, cfg: EstimatorConfig, r
     return best[1], best[2]
 
 
-def _rms(values: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(values * values))) if len(values) else float("nan")
+def _span(u, used) -> float:
+    """The 95th percentile (by rank) of the used flows' magnitudes."""
+    mags = np.sqrt(np.einsum("ij,ij->i", u[used], u[used]))
+    k95 = int(0.95 * (len(mags) - 1))
+    return float(np.partition(mags, k95)[k95])
+
+
+def _rms(values: np.ndarray, mask: Optional[np.ndarray] = None) -> float:
+    """RMS of ``values[mask]`` (all without a mask; NaN when empty)."""
+    mask = np.ones(len(values), bool) if mask is None else mask
+    return float(kernels.masked_rms(np.ascontiguousarray(values, dtype=np.float64), mask))
 
 
 def _noise_scale(r, used, w, cfg: EstimatorConfig) -> float:
@@ -1442,27 +1481,40 @@ def _refine_general(rays: _Rays, w, used, omega, v, sigma, tau, span, iterations
 
 
 def _finish_fit(rays: _Rays, w, omega, v, r, J, B, inliers) -> _Fit:
+    """A solution's orientation by depth (Remark 2), inliers' noise scale and covariance."""
+    if rays.perspective:
+        v, depth, sigma, cov, ok = kernels.finish_fit(rays.x, rays.y, rays.u1, rays.u2, _weights(w), _vec3(omega),
+                                                      _vec3(v), r, np.ascontiguousarray(J), B, inliers)
+        return _Fit(omega, v, r, J, B, inliers, depth, float(sigma), cov if ok else None)
     wi = w * inliers
-    depth = rays.depths(omega, v)
-    if kernels.depth_sign_balance(depth, wi) < 0:  # Remark 2: the sign of v with the points in front
-        v, depth = -v, -depth
+    v, depth = orient_by_depth(rays.q, rays.u, omega, v, wi)
     n_in = np.count_nonzero(inliers)
     dof = max(n_in - 5, 1)
-    sigma = float(np.sqrt(kernels.weighted_sum_squares(r, wi) / max(np.sum(wi), 1e-300) * n_in / dof)) \
-        if n_in else np.nan
+    sigma = float(np.sqrt((wi @ (r * r)) / max(np.sum(wi), 1e-300) * n_in / dof)) if n_in else np.nan
     return _Fit(omega, v, r, J, B, inliers, depth, sigma, _covariance(J, B, wi, sigma))
 
 
-def _decide_model(q, u, wi, fit: _Fit, res_rot, perspective, units: _Units) -> _Decision:
-    """Phase 5: the nested F-tests of :func:`_select_model` on the inliers."""
+def _decide_model(q, u, wi, fit: _Fit, perspective, units: _Units, statistics=None):
+    """Phase 5: the nested F-tests of :func:`_select_model` on the inliers, and the
+    parallax test (``statistics``: :func:`kernels.model_statistics` of the fit, when already
+    computed). Returns the decision and the rotation-only fit (scene omega, residual norms)
+    that the tests made."""
     n_in = int(np.count_nonzero(fit.inliers))
     wi = _weights(wi)
-    rss = {"general": float(kernels.weighted_sum_squares(fit.r, wi)),
-           "rotation": float(kernels.weighted_sum_squares(res_rot, wi))}
     if perspective:
-        res_pl, solved = kernels.planar_flow_residuals(*_columns(q, u), wi, *PLANAR_MOMENT_MAPS)
-        if solved:
-            rss["planar"] = float(kernels.weighted_sum_squares(res_pl, wi))
+        if statistics is None:
+            statistics = kernels.model_statistics(*_columns(q, u), wi, fit.r, _vec3(fit.omega), fit.inliers,
+                                                  *PLANAR_MOMENT_MAPS)
+        rss_general, omega_rot, res_rot, rss_rotation, _, rss_planar, planar_ok, parallax = statistics
+        rss = {"general": float(rss_general), "rotation": float(rss_rotation)}
+        if planar_ok:
+            rss["planar"] = float(rss_planar)
+    else:
+        omega_rot, res_rot = _fit_rotation(q, u, wi, perspective)
+        rss = {"general": float(wi @ (fit.r * fit.r)), "rotation": float(wi @ (res_rot * res_rot))}
+        G, b = _rotation_design(q, u, perspective)
+        left = np.linalg.norm(b - G @ fit.omega, axis=1)
+        parallax = float(np.median(left[fit.inliers])) if fit.inliers.any() else 0.0
     precision = units.precision_px * units.px
     model, tests = _select_model(rss, n_in, units.model_confidence, precision ** 2 * float(np.sum(wi)))
     if model != "rotation" and units.min_parallax_precisions > 0:
@@ -1470,17 +1522,12 @@ def _decide_model(q, u, wi, fit: _Fit, res_rot, perspective, units: _Units) -> _
         # Coarse-to-fine flow errs smoothly (tenths of a pixel on a rotation's displacement)
         # and a translation soaks such an error up, significantly by the F-tests, whose
         # samples are not independent.
-        if perspective:
-            left = kernels.rotation_residual_norms(*_columns(q, u), _vec3(fit.omega))
-        else:
-            G, b = _rotation_design(q, u, perspective)
-            left = np.linalg.norm(b - G @ fit.omega, axis=1)
-        parallax = float(np.median(left[fit.inliers])) / units.px if fit.inliers.any() else 0.0
+        parallax_px = float(parallax) / units.px
         needed = units.min_parallax_precisions * units.precision_px
-        tests["parallax"] = {"px": parallax, "needed_px": needed}
-        if parallax < needed:
+        tests["parallax"] = {"px": parallax_px, "needed_px": needed}
+        if parallax_px < needed:
             model = "rotation"
-    return _Decision(model, tests)
+    return _Decision(model, tests), (omega_rot, res_rot)
 
 
 def _rotation_result(q, inliers, omega_rot, res_rot, perspective, diagnostics, common) -> Egomotion:
@@ -1493,7 +1540,7 @@ def _rotation_result(q, inliers, omega_rot, res_rot, perspective, diagnostics, c
         cov[:3, :3] = np.linalg.inv(G.T @ G) * per_axis
     except np.linalg.LinAlgError:
         pass
-    fields = {**common, "model": "rotation", "residual_rms": _rms(res_rot[inliers])}
+    fields = {**common, "model": "rotation", "residual_rms": _rms(res_rot, inliers)}
     return from_scene_motion(omega_rot, _nan3(), Status.PURE_ROTATION, inliers=inliers, covariance=cov,
                              diagnostics=diagnostics, **fields)
 
@@ -1519,7 +1566,13 @@ def _planar_basins(rays: _Rays, w, used, fit: _Fit, tau, span, decision: _Decisi
     seeds = []  # (omega, v) starts of other basins, scene motion
     if rays.perspective and pg is not None and pg["F"] < cfg.marginal_planar_ratio * pg["critical"] \
             and behind > cfg.behind_fraction:
-        planar = _planar_solutions(rays.q, rays.u, w * fit.inliers, fit.inliers, {}, method, cfg)
+        # The seeds are refined on all flows below: their plane is fitted on at most
+        # PLANAR_SEED_SAMPLES evenly spaced inliers.
+        seed_idx = np.flatnonzero(fit.inliers)
+        if len(seed_idx) > PLANAR_SEED_SAMPLES:
+            seed_idx = seed_idx[np.linspace(0, len(seed_idx) - 1, PLANAR_SEED_SAMPLES).astype(int)]
+        planar = _planar_solutions(rays.q[seed_idx], rays.u[seed_idx], w[seed_idx], np.ones(len(seed_idx), bool), {},
+                                   method, cfg)
         if planar is not None:
             seeds += [(-c.omega, -c.v) for c in planar.candidates]
     if not seeds:
@@ -1560,24 +1613,19 @@ def _drop_behind(rays: _Rays, w, used, fit: _Fit, tau, span, cfg) -> _Fit:
 
 def _planar_candidates(q, inliers, params) -> list:
     """Kanatani's solutions (Appendix H) of planar-flow ``params`` as camera motion:
-    ``(share of the inliers in front, omega, unit v, solution, |V| / r)``, most consistent
-    first, and the solutions' status."""
-    sols = planar_motion_from_flow(params)
-    if sols.status == "zero_tensor" or not len(sols):
-        return [], sols.status
-    candidates = []
-    for s in sols:
-        rot = s.rotation  # plane's rotation relative to the camera, about (0, 0, r)
-        omega_cam = -rot
-        V_over_r = -s.translation + np.array([rot[1], -rot[0], 0.0])
-        g = 1.0 - s.p * q[inliers, 0] - s.q * q[inliers, 1]  # Z = r / g must be > 0
-        sign = np.sign(np.sum(np.sign(g))) or 1.0
-        consistent = float(np.mean(np.sign(g) == sign))
-        v_cam = sign * V_over_r
-        norm = np.linalg.norm(v_cam)
-        candidates.append((consistent, omega_cam, v_cam / norm if norm > 0 else _nan3(), s, norm))
-    candidates.sort(key=lambda c: -c[0])
-    return candidates, sols.status
+    ``(share of the inliers in front, omega, unit v, gradient (p, q), |V| / r)``, most
+    consistent first, and the solutions' status (:func:`kernels.planar_candidates`)."""
+    count, consistent, omegas, vs, norms, gradients, code = kernels.planar_candidates(
+        np.ascontiguousarray(q[inliers, 0]), np.ascontiguousarray(q[inliers, 1]),
+        np.ascontiguousarray(params_array(params), dtype=np.float64))
+    status = _PLANAR_MOTION_STATUS[int(code)]
+    return [(float(consistent[k]), omegas[k], vs[k], (float(gradients[k, 0]), float(gradients[k, 1])),
+             float(norms[k])) for k in range(count)], status
+
+
+_PLANAR_MOTION_STATUS = {kernels.PLANAR_MOTION_OK: "ok", kernels.PLANAR_MOTION_ZERO_TENSOR: "zero_tensor",
+                         kernels.PLANAR_MOTION_REPEATED: "repeated_root", kernels.PLANAR_MOTION_COINCIDENT: "coincident",
+                         kernels.PLANAR_MOTION_AT_INFINITY: "one_at_infinity"}
 
 
 def _planar_covariances(q, u, w, perspective, focal, model: FlowErrorModel, inliers, solutions, cfg):
@@ -1632,8 +1680,9 @@ def _planar_solutions(q, u, w, inliers, diagnostics, method, cfg: EstimatorConfi
     if not candidates:
         return None
     results = []
-    for consistent, omega_cam, v_cam, s, speed_over_depth in candidates:
-        plane = PlaneGeometry(np.asarray(s.normal, float), (float(s.p), float(s.q)), float(speed_over_depth), consistent)
+    for consistent, omega_cam, v_cam, (p, q_), speed_over_depth in candidates:
+        normal = np.array([-p, -q_, 1.0])
+        plane = PlaneGeometry(normal / np.linalg.norm(normal), (p, q_), float(speed_over_depth), consistent)
         results.append(Egomotion(omega_cam, v_cam, Status.PLANAR, inliers, None, (), model="planar",
                                  residual_rms=fit.residual_rms, plane=plane,
                                  diagnostics={**diagnostics, "planar_status": planar_status}, method=method))

@@ -26,9 +26,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-# Reassociation lets LLVM vectorise the reductions over samples; no flag that assumes the
-# absence of NaN or infinity (the kernels test for them).
-_FAST = {"reassoc", "contract", "nsz"}
+# No reassociation: LLVM then vectorises sums over samples in an order that depends on the
+# arrays' alignment in memory, and the same call gave results that differed in the last
+# digits from run to run (measured: 1.6e-13 on a region's flow parameters), so rows would
+# depend on --jobs. Contraction into fused multiply-adds is deterministic for the same code.
+# No flag that assumes the absence of NaN or infinity (the kernels test for them).
+_FAST = {"contract", "nsz"}
 # error_model="numpy": a division by zero gives inf or NaN as in numpy, not an exception.
 _JIT = dict(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
 _JIT_EXACT = dict(cache=True, nogil=True, error_model="numpy")  # medians, sorts: no reassociation
@@ -72,6 +75,114 @@ def lu_solve(A, b):
             s -= M[k, j] * x[j]
         x[k] = s / M[k, k]
     return x, True
+
+
+@njit(**_JIT_EXACT)
+def matmul(A, B):
+    """``A @ B`` of small matrices by loops: results that do not depend on a BLAS library's
+    threads or kernels (numba's ``@`` calls BLAS, whose small products differed between the
+    main thread and worker threads in the last digits)."""
+    n, k = A.shape
+    m = B.shape[1]
+    out = np.zeros((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for t in range(k):
+                acc += A[i, t] * B[t, j]
+            out[i, j] = acc
+    return out
+
+
+@njit(**_JIT_EXACT)
+def singular_values_vectors(R):
+    """Singular values (descending) and right singular vectors (columns) of a small square
+    matrix by one-sided Jacobi rotations (Hestenes; Demmel & Veselic 1992): accurate for
+    the small singular values the null vector depends on, and free of LAPACK calls."""
+    n = R.shape[0]
+    U = R.copy()
+    V = np.eye(n)
+    for _sweep in range(60):
+        rotated = False
+        for i in range(n - 1):
+            for j in range(i + 1, n):
+                alpha = 0.0
+                beta = 0.0
+                gamma = 0.0
+                for k in range(n):
+                    alpha += U[k, i] * U[k, i]
+                    beta += U[k, j] * U[k, j]
+                    gamma += U[k, i] * U[k, j]
+                if gamma == 0.0 or abs(gamma) <= 1e-15 * np.sqrt(alpha * beta):
+                    continue
+                rotated = True
+                zeta = (beta - alpha) / (2.0 * gamma)
+                t = (1.0 if zeta >= 0 else -1.0) / (abs(zeta) + np.sqrt(1.0 + zeta * zeta))
+                c = 1.0 / np.sqrt(1.0 + t * t)
+                sn = c * t
+                for k in range(n):
+                    ui, uj = U[k, i], U[k, j]
+                    U[k, i] = c * ui - sn * uj
+                    U[k, j] = sn * ui + c * uj
+                    vi, vj = V[k, i], V[k, j]
+                    V[k, i] = c * vi - sn * vj
+                    V[k, j] = sn * vi + c * vj
+        if not rotated:
+            break
+    sv = np.empty(n)
+    for j in range(n):
+        acc = 0.0
+        for k in range(n):
+            acc += U[k, j] * U[k, j]
+        sv[j] = np.sqrt(acc)
+    order = np.argsort(-sv)
+    return sv[order], V[:, order]
+
+
+@njit(**_JIT_EXACT)
+def symmetric_eigen(A):
+    """Eigenvalues (ascending) and eigenvectors (columns) of a small symmetric matrix by
+    cyclic Jacobi rotations (Golub & Van Loan, Alg. 8.4.3): for the 5x5 and 8x8 systems of
+    the fits, where it is as accurate as LAPACK's ``syevd`` and several times faster than a
+    call into it."""
+    n = A.shape[0]
+    M = A.copy()
+    V = np.eye(n)
+    for _sweep in range(50):
+        off = 0.0
+        diag = 0.0
+        for i in range(n):
+            diag += M[i, i] * M[i, i]
+            for j in range(i + 1, n):
+                off += M[i, j] * M[i, j]
+        if off <= 1e-36 * max(diag, 1e-300) or off == 0.0:
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = M[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (M[q, q] - M[p, p]) / (2.0 * apq)
+                t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                c = 1.0 / np.sqrt(t * t + 1.0)
+                sn = t * c
+                for k in range(n):
+                    mkp, mkq = M[k, p], M[k, q]
+                    M[k, p] = c * mkp - sn * mkq
+                    M[k, q] = sn * mkp + c * mkq
+                for k in range(n):
+                    mpk, mqk = M[p, k], M[q, k]
+                    M[p, k] = c * mpk - sn * mqk
+                    M[q, k] = sn * mpk + c * mqk
+                for k in range(n):
+                    vkp, vkq = V[k, p], V[k, q]
+                    V[k, p] = c * vkp - sn * vkq
+                    V[k, q] = sn * vkp + c * vkq
+    lam = np.empty(n)
+    for i in range(n):
+        lam[i] = M[i, i]
+    order = np.argsort(lam)
+    return lam[order], V[:, order]
 
 
 @njit(**_JIT)
@@ -124,6 +235,54 @@ def null_vector_into(A, T, vs, taus, e):
 
 
 @njit(**_JIT)
+def null_vector_8x9(A, M, e):
+    """Unit null vector of an 8 x 9 system into ``e`` (9,) by Gaussian elimination with
+    complete pivoting (the free unknown is the column left without a pivot); ``M`` (8, 9)
+    is a work buffer. False for a system of rank below 8 (a degenerate minimal sample)."""
+    cols = np.arange(9)
+    for i in range(8):
+        for j in range(9):
+            M[i, j] = A[i, j]
+    for k in range(8):
+        best = 0.0
+        pi, pj = k, k
+        for i in range(k, 8):
+            for j in range(k, 9):
+                a = abs(M[i, j])
+                if a > best:
+                    best, pi, pj = a, i, j
+        if best == 0.0:
+            return False
+        if pi != k:
+            for j in range(9):
+                M[k, j], M[pi, j] = M[pi, j], M[k, j]
+        if pj != k:
+            for i in range(8):
+                M[i, k], M[i, pj] = M[i, pj], M[i, k]
+            cols[k], cols[pj] = cols[pj], cols[k]
+        inv = 1.0 / M[k, k]
+        for i in range(k + 1, 8):
+            f = M[i, k] * inv
+            if f != 0.0:
+                for j in range(k + 1, 9):
+                    M[i, j] -= f * M[k, j]
+    z = np.empty(9)  # in pivoted order: the free unknown (position 8) is 1
+    z[8] = 1.0
+    for k in range(7, -1, -1):
+        acc = M[k, 8]
+        for j in range(k + 1, 8):
+            acc += M[k, j] * z[j]
+        z[k] = -acc / M[k, k]
+    norm = 0.0
+    for j in range(9):
+        norm += z[j] * z[j]
+    norm = np.sqrt(norm)
+    for j in range(9):
+        e[cols[j]] = z[j] / norm
+    return True
+
+
+@njit(**_JIT)
 def null_vector(A):
     """Unit null vector of an ``m x n`` system (m < n) (:func:`null_vector_into`)."""
     m, n = A.shape
@@ -133,19 +292,19 @@ def null_vector(A):
 
 
 @njit(**_JIT)
-def r_factor(A):
-    """The upper-triangular ``R`` (n, n) of a Householder QR of ``A`` (m, n), m >= n: the
-    same singular values and right singular vectors as ``A`` at the cost of one pass."""
-    m, n = A.shape
-    T = A.copy()
+def r_factor_t(At):
+    """The upper-triangular ``R`` (n, n) of a Householder QR of ``A = At^T`` (m, n), m >= n,
+    from its transpose ``At`` (n, m; rows contiguous): the same singular values and right
+    singular vectors as ``A`` at the cost of one pass. ``At`` is overwritten."""
+    n, m = At.shape
     v = np.empty(m)
     for k in range(n):
         xnorm2 = 0.0
         for i in range(k + 1, m):
-            xnorm2 += T[i, k] * T[i, k]
+            xnorm2 += At[k, i] * At[k, i]
         if xnorm2 == 0.0:
             continue
-        alpha = T[k, k]
+        alpha = At[k, k]
         beta = -np.sqrt(alpha * alpha + xnorm2)
         if alpha < 0:
             beta = -beta
@@ -153,18 +312,18 @@ def r_factor(A):
         scale = 1.0 / (alpha - beta)
         v[k] = 1.0
         for i in range(k + 1, m):
-            v[i] = T[i, k] * scale
+            v[i] = At[k, i] * scale
         for j in range(k, n):
             d = 0.0
             for i in range(k, m):
-                d += v[i] * T[i, j]
+                d += v[i] * At[j, i]
             d *= tau
             for i in range(k, m):
-                T[i, j] -= d * v[i]
+                At[j, i] -= d * v[i]
     R = np.zeros((n, n))
     for i in range(n):
         for j in range(i, n):
-            R[i, j] = T[i, j]
+            R[i, j] = At[j, i]
     return R
 
 
@@ -286,22 +445,22 @@ def linear_motion(x, y, u1, u2, w):
     scene ``(omega (3,), v0 (3,), singular values of the N x 9 system (9,), eigenvalues of
     its symmetric part (3,), ok)``; the null vector from the SVD of the system's R factor."""
     n = x.shape[0]
-    A = np.empty((n, 9))
+    At = np.empty((9, n))  # the design's columns (eq. 50), weighted
     for i in range(n):
         sw = np.sqrt(w[i])
         xi, yi, a1, a2 = x[i], y[i], u1[i], u2[i]
-        A[i, 0] = -a2 * sw
-        A[i, 1] = a1 * sw
-        A[i, 2] = (a2 * xi - a1 * yi) * sw
-        A[i, 3] = xi * xi * sw
-        A[i, 4] = 2 * xi * yi * sw
-        A[i, 5] = 2 * xi * sw
-        A[i, 6] = yi * yi * sw
-        A[i, 7] = 2 * yi * sw
-        A[i, 8] = sw
-    R = r_factor(A)
-    _, sv, Vt = np.linalg.svd(R)
-    e = Vt[8].copy()
+        At[0, i] = -a2 * sw
+        At[1, i] = a1 * sw
+        At[2, i] = (a2 * xi - a1 * yi) * sw
+        At[3, i] = xi * xi * sw
+        At[4, i] = 2 * xi * yi * sw
+        At[5, i] = 2 * xi * sw
+        At[6, i] = yi * yi * sw
+        At[7, i] = 2 * yi * sw
+        At[8, i] = sw
+    R = r_factor_t(At)
+    sv, Vr = singular_values_vectors(R)
+    e = Vr[:, 8].copy()
     out = np.full(6, np.nan)
     ok, l1, l2, l3 = motion_from_essential(e, np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), out)
     lam = np.array([l1, l2, l3])
@@ -681,7 +840,7 @@ def ransac_batch(x, y, u1, u2, cumulative, draws, xs, ys, us1, us2, thr2):
 
     ``draws`` (B, 8) uniform numbers pick the flows of each hypothesis by inverse transform
     of the weights' ``cumulative`` sum; each hypothesis is solved (null vector of its 8 x 9
-    system, eq. 50-53; steps 2-4, eq. 61-66) and scored on the score samples ``xs, ys, us1,
+    system, eq. 50-53, by :func:`null_vector_8x9`; steps 2-4, eq. 61-66) and scored on the score samples ``xs, ys, us1,
     us2`` by ``sum min(r^2, thr2)`` of the residuals (75). Returns omega (B, 3), v (B, 3),
     cost (B,) (inf for an unusable hypothesis) and the share of score samples within the
     threshold of each.
@@ -694,14 +853,24 @@ def ransac_batch(x, y, u1, u2, cumulative, draws, xs, ys, us1, us2, thr2):
     costs = np.full(nb, np.inf)
     inside = np.zeros(nb)
     A = np.empty((8, 9))
-    T = np.empty((9, 8))
     refl = np.empty((8, 9))
-    taus = np.empty(8)
     e = np.empty(9)
     V1 = np.empty((3, 3))
     V = np.empty((3, 3))
     U = np.empty((3, 3))
     out = np.empty(6)
+    feats = np.empty((9, s))  # u2, u1, x u2 - y u1, x^2, x y, x, y^2, y, x^2 + y^2
+    for i in range(s):
+        xi, yi = xs[i], ys[i]
+        feats[0, i] = us2[i]
+        feats[1, i] = us1[i]
+        feats[2, i] = xi * us2[i] - yi * us1[i]
+        feats[3, i] = xi * xi
+        feats[4, i] = xi * yi
+        feats[5, i] = xi
+        feats[6, i] = yi * yi
+        feats[7, i] = yi
+        feats[8, i] = xi * xi + yi * yi
     total = cumulative[n - 1]
     for b in range(nb):
         for k in range(8):
@@ -718,7 +887,8 @@ def ransac_batch(x, y, u1, u2, cumulative, draws, xs, ys, us1, us2, thr2):
             A[k, 6] = yi * yi
             A[k, 7] = 2 * yi
             A[k, 8] = 1.0
-        null_vector_into(A, T, refl, taus, e)
+        if not null_vector_8x9(A, refl, e):
+            continue
         ok = motion_from_essential(e, V1, V, U, out)[0]
         if not ok:
             continue
@@ -727,21 +897,21 @@ def ransac_batch(x, y, u1, u2, cumulative, draws, xs, ys, us1, us2, thr2):
         if not (np.isfinite(w0) and np.isfinite(w1) and np.isfinite(w2)):
             continue
         wv = w0 * v0 + w1 * v1 + w2 * v2
+        # num = v.(q x u) + (w.q)(q.v) - |q|^2 (w.v) and den^2 = |P (v x q)|^2 are linear in
+        # the score samples' monomials: coefficients per hypothesis, one fused pass.
+        c_u2, c_u1, c_c = -v0, v1, v2
+        c_xx, c_xy, c_x = w0 * v0 - wv, w0 * v1 + w1 * v0, w0 * v2 + w2 * v0
+        c_yy, c_y, c_1 = w1 * v1 - wv, w1 * v2 + w2 * v1, w2 * v2 - wv
+        d_1, d_x, d_y, d_r = v0 * v0 + v1 * v1, -2 * v0 * v2, -2 * v1 * v2, v2 * v2
         cost = 0.0
         count = 0
         for i in range(s):
-            xi, yi = xs[i], ys[i]
-            q2 = xi * xi + yi * yi + 1.0
-            num = v1 * us1[i] - v0 * us2[i] + v2 * (xi * us2[i] - yi * us1[i]) \
-                + (w0 * xi + w1 * yi + w2) * (v0 * xi + v1 * yi + v2) - q2 * wv
-            a = v1 - v2 * yi
-            bb = v2 * xi - v0
-            r2 = num * num / max(a * a + bb * bb, 1e-300)
-            if r2 < thr2:
-                cost += r2
-                count += 1
-            else:
-                cost += thr2
+            num = c_u2 * feats[0, i] + c_u1 * feats[1, i] + c_c * feats[2, i] + c_xx * feats[3, i] \
+                + c_xy * feats[4, i] + c_x * feats[5, i] + c_yy * feats[6, i] + c_y * feats[7, i] + c_1
+            den = d_1 + d_x * feats[5, i] + d_y * feats[7, i] + d_r * feats[8, i]
+            r2 = num * num / max(den, 1e-300)
+            cost += min(r2, thr2)
+            count += r2 < thr2
         if np.isfinite(cost):
             costs[b] = cost
             inside[b] = count / max(s, 1)
@@ -990,6 +1160,35 @@ def weighted_sum_squares(r, w):
 
 
 @njit(**_JIT)
+def masked_rms(r, mask):
+    """RMS of ``r[mask]`` (NaN for an empty mask)."""
+    s = 0.0
+    m = 0
+    for i in range(r.shape[0]):
+        if mask[i]:
+            s += r[i] * r[i]
+            m += 1
+    return np.sqrt(s / m) if m else np.nan
+
+
+@njit(**_JIT)
+def flow_span(u1, u2, used, quantile):
+    """The ``quantile`` (by rank, as ``np.partition`` at ``int(quantile (n - 1))``) of the
+    used flows' magnitudes: the outliers' span in the mixture model."""
+    n = u1.shape[0]
+    mags = np.empty(n)
+    m = 0
+    for i in range(n):
+        if used[i]:
+            mags[m] = np.sqrt(u1[i] * u1[i] + u2[i] * u2[i])
+            m += 1
+    if m == 0:
+        return np.nan
+    k = int(quantile * (m - 1))
+    return np.partition(mags[:m], k)[k]
+
+
+@njit(**_JIT)
 def abs_within(r, used, tau):
     """``used & (|r| <= tau)``."""
     n = r.shape[0]
@@ -999,54 +1198,202 @@ def abs_within(r, used, tau):
     return out
 
 
+# --------------------------------------------------------------------------- a general fit's summary
+@njit(**_JIT)
+def _tangent_covariance(H, B, sigma2):
+    """``M (H^-1 sigma2) M^T`` (6, 6) with ``M = diag(I3, B)``: the covariance of (omega, v)
+    from a Gauss-Newton matrix in (omega, tangent of v); ``ok`` False where ``H`` is not
+    positive definite to 1e-12 of its scale (a direction the flows do not determine)."""
+    out = np.full((6, 6), np.nan)
+    lam, V = symmetric_eigen(H)
+    k = lam.shape[0]
+    for j in range(k):
+        if not np.isfinite(lam[j]):
+            return out, False
+    if lam[0] <= 1e-12 * max(lam[k - 1], 1e-300) or not np.isfinite(sigma2):
+        return out, False
+    C5 = np.zeros((5, 5))
+    for a in range(5):
+        for b in range(5):
+            acc = 0.0
+            for j in range(5):
+                acc += V[a, j] * V[b, j] / lam[j]
+            C5[a, b] = acc * sigma2
+    M = np.zeros((6, 5))
+    M[0, 0] = M[1, 1] = M[2, 2] = 1.0
+    for i in range(3):
+        M[3 + i, 3] = B[i, 0]
+        M[3 + i, 4] = B[i, 1]
+    return matmul(matmul(M, C5), M.T.copy()), True
+
+
+@njit(**_JIT)
+def finish_fit(x, y, u1, u2, w, omega, v, r, J, B, inliers):
+    """What a general-model solution reports (``egomotion._finish_fit``): ``v`` with the sign
+    that puts the inliers' weighted majority in front (Remark 2), the depths, the noise
+    scale ``sqrt(sum w r^2 / sum w * n / (n - 5))`` over the inliers and the covariance
+    ``sigma^2 (J W J^T)^-1`` in (omega, v) (``ok`` False: not determined)."""
+    n = x.shape[0]
+    wi = np.empty(n)
+    for i in range(n):
+        wi[i] = w[i] if inliers[i] else 0.0
+    depth = depths(x, y, u1, u2, omega, v)
+    if depth_sign_balance(depth, wi) < 0:
+        v = -v
+        for i in range(n):
+            depth[i] = -depth[i]
+    n_in = 0
+    sw = 0.0
+    swr = 0.0
+    for i in range(n):
+        if inliers[i]:
+            n_in += 1
+        sw += wi[i]
+        swr += wi[i] * r[i] * r[i]
+    sigma = np.sqrt(swr / max(sw, 1e-300) * n_in / max(n_in - 5, 1)) if n_in else np.nan
+    H = weighted_normal(J, wi)
+    cov, ok = _tangent_covariance(H, B, sigma * sigma)
+    return v, depth, sigma, cov, ok
+
+
+@njit(**_JIT)
+def model_statistics(x, y, u1, u2, wi, r, omega, inliers, normal_map, rhs_map):
+    """The model tests' sums over the inliers' weights ``wi`` (``egomotion._decide_model``):
+    the general fit's ``sum w r^2``, the rotation-only fit (scene omega, residual norms,
+    ``sum w |res|^2``, solved), the eight-parameter flow's ``sum w |res|^2`` (solved) and the
+    median over the inliers of the flow the general fit's rotation ``omega`` leaves
+    (its parallax, flow units)."""
+    n = x.shape[0]
+    rss_general = weighted_sum_squares(r, wi)
+    omega_rot, res_rot, rot_ok = fit_rotation(x, y, u1, u2, wi)
+    rss_rotation = weighted_sum_squares(res_rot, wi)
+    res_pl, pl_ok = planar_flow_residuals(x, y, u1, u2, wi, normal_map, rhs_map)
+    rss_planar = weighted_sum_squares(res_pl, wi) if pl_ok else np.nan
+    left = rotation_residual_norms(x, y, u1, u2, omega)
+    m = 0
+    for i in range(n):
+        if inliers[i]:
+            left[m] = left[i]
+            m += 1
+    parallax = np.median(left[:m]) if m else 0.0
+    return rss_general, omega_rot, res_rot, rss_rotation, rot_ok, rss_planar, pl_ok, parallax
+
+
+@njit(**_JIT)
+def general_pass(x, y, u1, u2, w, used, omega, v, inlier_sigmas, scale_iterations, inlier_floor, iterations, span,
+                 min_samples, mad_gauss, normal_map, rhs_map):
+    """Phases 3-5 of one derotation pass on all flows (``egomotion._velocity_estimate``):
+    noise scale at the start ``(omega, v)`` and the inlier threshold ``tau``; mixture-weighted
+    Levenberg-Marquardt; inliers, orientation, noise and covariance (:func:`finish_fit`);
+    and the model tests' statistics (:func:`model_statistics`). ``ok`` False when fewer than
+    ``min_samples`` flows agree with the start."""
+    r0 = epipolar_residuals(x, y, u1, u2, omega, v)
+    sigma = noise_scale(r0, used, w, mad_gauss, inlier_sigmas, scale_iterations, min_samples)
+    tau = max(inlier_sigmas * sigma, inlier_floor)
+    agree = 0
+    for i in range(x.shape[0]):
+        if used[i] and abs(r0[i]) <= tau:
+            agree += 1
+    if agree < min_samples:
+        return (False, sigma, tau, omega, v, r0, np.empty((5, 0)), np.empty((3, 2)), used, r0, np.nan,
+                np.full((6, 6), np.nan), False, np.nan, (np.nan, np.full(3, np.nan), r0, np.nan, False, np.nan,
+                                                         False, np.nan))
+    omega, v, r, J, B = refine(x, y, u1, u2, omega, v, w, iterations, LOSS_MIXTURE, sigma, span, 1e-10)
+    inliers = abs_within(r, used, tau)
+    v, depth, sigma_fit, cov, cov_ok = finish_fit(x, y, u1, u2, w, omega, v, r, J, B, inliers)
+    n = x.shape[0]
+    wi = np.empty(n)
+    for i in range(n):
+        wi[i] = w[i] if inliers[i] else 0.0
+    stats = model_statistics(x, y, u1, u2, wi, r, omega, inliers, normal_map, rhs_map)
+    return (True, sigma, tau, omega, v, r, J, B, inliers, depth, sigma_fit, cov, cov_ok, masked_rms(r, inliers),
+            stats)
+
+
+@njit(**_JIT)
+def general_sandwich(x, y, u1, u2, wi, omega, v, px, py, correlation_px, cell_px):
+    """The spatial sandwich's parts of a general-motion estimate (scene ``omega, v``) in
+    (omega, tangent of v): the bread ``J W J^T`` (5, 5), the meat (5, 5) of the scores
+    ``w r J`` at the pixels (px, py), their count, and the tangent basis B (3, 2)."""
+    n = x.shape[0]
+    r, J6 = residuals_jacobian(x, y, u1, u2, omega, v)
+    B = tangent_basis(v)
+    J = np.empty((5, n))
+    for i in range(n):
+        J[0, i] = J6[0, i]
+        J[1, i] = J6[1, i]
+        J[2, i] = J6[2, i]
+        J[3, i] = B[0, 0] * J6[3, i] + B[1, 0] * J6[4, i] + B[2, 0] * J6[5, i]
+        J[4, i] = B[0, 1] * J6[3, i] + B[1, 1] * J6[4, i] + B[2, 1] * J6[5, i]
+    H, S = gauss_newton_parts(J, wi, r)
+    pixels = np.empty((n, 2))
+    counted = 0
+    for i in range(n):
+        pixels[i, 0] = px[i]
+        pixels[i, 1] = py[i]
+        nonzero = False
+        for a in range(5):
+            if S[i, a] != 0.0:
+                nonzero = True
+        if nonzero:
+            counted += 1
+    if correlation_px > 0:
+        meat = spatial_meat(S, pixels, correlation_px, cell_px)
+    else:
+        meat = matmul(S.T.copy(), S)
+    return H, meat, counted, B
+
+
 # --------------------------------------------------------------------------- the eight-parameter fit
 @njit(**_JIT)
 def planar_moments(xi, eta, bu, bv, w, start, stop, out):
     """The 27 weighted moments of samples ``start:stop`` (centred, scaled coordinates): the 15
     monomials ``xi^a eta^b`` of degree <= 4, then u and v times the 6 of degree <= 2
-    (``flowmotion.core.planar_fit._moment_features``), summed with weights ``w`` into ``out``."""
-    for k in range(27):
-        out[k] = 0.0
+    (``flowmotion.core.planar_fit._moment_features``), summed with weights ``w`` into ``out``
+    (in the order of ``_EXPONENTS``: 1 | x, y | x2, xy, y2 | x3, x2y, xy2, y3 | x4 .. y4)."""
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = s9 = s10 = s11 = s12 = s13 = s14 = 0.0
+    t0 = t1 = t2 = t3 = t4 = t5 = 0.0
+    p0 = p1 = p2 = p3 = p4 = p5 = 0.0
     for i in range(start, stop):
         wi = w[i]
-        if wi == 0.0:
-            continue
         x1 = xi[i]
         y1 = eta[i]
         x2, y2 = x1 * x1, y1 * y1
         xy = x1 * y1
-        x3, y3 = x2 * x1, y2 * y1
-        # degree order of _EXPONENTS: 1 | x, y | x2, xy, y2 | x3, x2y, xy2, y3 | x4, x3y, x2y2, xy3, y4
-        m0, m1, m2, m3, m4, m5 = 1.0, x1, y1, x2, xy, y2
-        out[0] += wi
-        out[1] += wi * m1
-        out[2] += wi * m2
-        out[3] += wi * m3
-        out[4] += wi * m4
-        out[5] += wi * m5
-        out[6] += wi * x3
-        out[7] += wi * x2 * y1
-        out[8] += wi * x1 * y2
-        out[9] += wi * y3
-        out[10] += wi * x2 * x2
-        out[11] += wi * x3 * y1
-        out[12] += wi * x2 * y2
-        out[13] += wi * x1 * y3
-        out[14] += wi * y2 * y2
-        wu = wi * bu[i]
-        wv = wi * bv[i]
-        out[15] += wu * m0
-        out[16] += wu * m1
-        out[17] += wu * m2
-        out[18] += wu * m3
-        out[19] += wu * m4
-        out[20] += wu * m5
-        out[21] += wv * m0
-        out[22] += wv * m1
-        out[23] += wv * m2
-        out[24] += wv * m3
-        out[25] += wv * m4
-        out[26] += wv * m5
+        wx, wy, wx2, wxy, wy2 = wi * x1, wi * y1, wi * x2, wi * xy, wi * y2
+        s0 += wi
+        s1 += wx
+        s2 += wy
+        s3 += wx2
+        s4 += wxy
+        s5 += wy2
+        s6 += wx2 * x1
+        s7 += wx2 * y1
+        s8 += wxy * y1
+        s9 += wy2 * y1
+        s10 += wx2 * x2
+        s11 += wx2 * xy
+        s12 += wx2 * y2
+        s13 += wxy * y2
+        s14 += wy2 * y2
+        a = bu[i]
+        c = bv[i]
+        t0 += wi * a
+        t1 += wx * a
+        t2 += wy * a
+        t3 += wx2 * a
+        t4 += wxy * a
+        t5 += wy2 * a
+        p0 += wi * c
+        p1 += wx * c
+        p2 += wy * c
+        p3 += wx2 * c
+        p4 += wxy * c
+        p5 += wy2 * c
+    out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7] = s0, s1, s2, s3, s4, s5, s6, s7
+    out[8], out[9], out[10], out[11], out[12], out[13], out[14] = s8, s9, s10, s11, s12, s13, s14
+    out[15], out[16], out[17], out[18], out[19], out[20] = t0, t1, t2, t3, t4, t5
+    out[21], out[22], out[23], out[24], out[25], out[26] = p0, p1, p2, p3, p4, p5
 
 
 @njit(**_JIT)
@@ -1092,14 +1439,21 @@ def _segment_median(values, used, start, stop, buf):
 def truncated_solve(normal, rhs):
     """Least-squares solve of symmetric normal equations through their eigen-decomposition,
     singular values below ``1e-12`` of the largest dropped (``planar_fit._weighted_solve``)."""
-    lam, V = np.linalg.eigh(normal)
+    lam, V = symmetric_eigen(normal)
     k = lam.shape[0]
     top = np.sqrt(max(lam[k - 1], 0.0))
-    proj = V.T @ rhs
+    proj = np.zeros(k)
+    for j in range(k):
+        for i in range(k):
+            proj[j] += V[i, j] * rhs[i]
     for j in range(k):
         sv = np.sqrt(max(lam[j], 0.0))
         proj[j] = proj[j] / (sv * sv) if sv > top * 1e-12 and sv > 0 else 0.0
-    return V @ proj
+    out = np.zeros(k)
+    for i in range(k):
+        for j in range(k):
+            out[i] += V[i, j] * proj[j]
+    return out
 
 
 @njit(**_JIT)
@@ -1270,6 +1624,476 @@ def segment_medians(values, used, starts, stops):
     for g in range(ng):
         out[g] = _segment_median(values, used, starts[g], stops[g], buf)
     return out
+
+
+PLANAR_OK, PLANAR_TOO_FEW, PLANAR_COINCIDENT, PLANAR_SINGULAR, PLANAR_STARVED, PLANAR_SINGULAR_INLIERS, \
+    PLANAR_ILL_CONDITIONED = 0, 1, 2, 3, 4, 5, 6
+
+
+@njit(**_JIT)
+def _planar_spectrum(normal, rhs, truncation):
+    """theta (8,), singular values of the weighted design (descending), V (columns, in that
+    order) and the truncated inverse singular values, from the normal equations."""
+    lam, Va = symmetric_eigen(normal)
+    sv = np.empty(8)
+    V = np.empty((8, 8))
+    for j in range(8):
+        sv[j] = np.sqrt(max(lam[7 - j], 0.0))
+        for i in range(8):
+            V[i, j] = Va[i, 7 - j]
+    inv = np.empty(8)
+    for j in range(8):
+        inv[j] = 1.0 / sv[j] if (sv[j] > sv[0] * truncation and sv[j] > 0) else 0.0
+    theta = np.zeros(8)
+    for j in range(8):
+        proj = 0.0
+        for i in range(8):
+            proj += V[i, j] * rhs[i]
+        proj *= inv[j] * inv[j]
+        for i in range(8):
+            theta[i] += V[i, j] * proj
+    return theta, sv, V, inv
+
+
+@njit(**_JIT)
+def _planar_unscale(cx, cy, s):
+    """L (8, 8): the parameters in the caller's coordinates from those fitted in centred,
+    scaled ones, ``x = cx + s xi``, ``u = s u~`` (the eight-parameter family is closed
+    under this change: ``planar_fit._conditioning_maps``, written out)."""
+    L = np.zeros((8, 8))
+    L[0, 0], L[0, 2], L[0, 3], L[0, 6], L[0, 7] = s, -cx, -cy, cx * cx / s, cx * cy / s
+    L[1, 1], L[1, 4], L[1, 5], L[1, 6], L[1, 7] = s, -cx, -cy, cx * cy / s, cy * cy / s
+    L[2, 2], L[2, 6], L[2, 7] = 1.0, -2 * cx / s, -cy / s
+    L[3, 3], L[3, 7] = 1.0, -cx / s
+    L[4, 4], L[4, 6] = 1.0, -cy / s
+    L[5, 5], L[5, 6], L[5, 7] = 1.0, -cx / s, -2 * cy / s
+    L[6, 6] = 1.0 / s
+    L[7, 7] = 1.0 / s
+    return L
+
+
+@njit(**_JIT)
+def _planar_rescale(cx, cy, s):
+    """The inverse of :func:`_planar_unscale`: fitted (centred, scaled) parameters from the
+    caller's, by the same substitution the other way, ``xi = (x - cx) / s``, ``u~ = u / s``
+    (the map of ``x = cx' + s' xi`` with ``cx' = -cx / s``, ``s' = 1 / s``)."""
+    return _planar_unscale(-cx / s, -cy / s, 1.0 / s)
+
+
+@njit(**_JIT)
+def planar_fits(x, y, u, v, prior, starts, stops, f, schedule, tol, max_condition, min_scale, normal_map,
+                rhs_map, rayleigh_median, min_samples, singular_ratio, truncation):
+    """Every group's eight-parameter fit (``flowmotion.core.planar_fit.fit_planar_flows``):
+    samples sorted by group (``starts``/``stops``), ``schedule`` the IRLS's M-estimator per
+    iteration (LOSS_* codes; empty: weighted least squares). Returns params (G, 8), a
+    PLANAR_* code (G,), the initial singular-value ratio (G,; for the messages),
+    residual_rms, scale, condition (G,), covariance (G, 8, 8), n_used, n_inliers, iterations
+    (G,), and the final weights and inliers (N,)."""
+    n = x.shape[0]
+    ng = starts.shape[0]
+    params = np.full((ng, 8), np.nan)
+    code = np.zeros(ng, np.int64)
+    condition = np.full(ng, np.inf)
+    residual_rms = np.full(ng, np.nan)
+    scale_out = np.full(ng, np.nan)
+    covariance = np.full((ng, 8, 8), np.nan)
+    n_used = np.zeros(ng, np.int64)
+    n_inliers = np.zeros(ng, np.int64)
+    iterations = np.zeros(ng, np.int64)
+    weights = prior.copy()
+    inliers = np.zeros(n, np.bool_)
+    robust = schedule.shape[0] > 0
+    xi = np.empty(n)
+    eta = np.empty(n)
+    bu = np.empty(n)
+    bv = np.empty(n)
+    rnorm = np.empty(n)
+    buf = np.empty(n)
+    moments = np.empty(27)
+    normal = np.empty((8, 8))
+    rhs = np.empty(8)
+    for g in range(ng):
+        start, stop = starts[g], stops[g]
+        used = 0
+        wsum = 0.0
+        sx = 0.0
+        sy = 0.0
+        for i in range(start, stop):
+            if prior[i] > 0:
+                used += 1
+            wsum += prior[i]
+            sx += prior[i] * x[i]
+            sy += prior[i] * y[i]
+        n_used[g] = used
+        if used < min_samples:
+            code[g] = PLANAR_TOO_FEW
+        safe = wsum if wsum > 0 else 1.0
+        cx, cy = sx / safe, sy / safe
+        spread = 0.0
+        for i in range(start, stop):
+            dx, dy = x[i] - cx, y[i] - cy
+            spread += prior[i] * (dx * dx + dy * dy)
+        s = np.sqrt(spread / (2 * safe))
+        if code[g] == PLANAR_OK and not s > 1e-12 * f:
+            code[g] = PLANAR_COINCIDENT
+        if not s > 1e-12 * f:
+            s = 1.0
+        for i in range(start, stop):
+            xi[i] = (x[i] - cx) / s
+            eta[i] = (y[i] - cy) / s
+            bu[i] = u[i] / s
+            bv[i] = v[i] / s
+        if code[g] != PLANAR_OK:
+            continue
+        planar_moments(xi, eta, bu, bv, prior, start, stop, moments)
+        planar_normal(moments, normal_map, rhs_map, normal, rhs)
+        theta, sv, V, inv = _planar_spectrum(normal, rhs, truncation)
+        if sv[7] <= sv[0] * singular_ratio:
+            code[g] = PLANAR_SINGULAR
+            condition[g] = sv[0] / max(sv[7], 1e-300)
+            continue
+        if robust:
+            b_max = 0.0
+            for i in range(start, stop):
+                b_max = max(b_max, max(abs(bu[i]), abs(bv[i])) * s)
+            final = schedule[schedule.shape[0] - 1]
+            for step in range(schedule.shape[0]):
+                kind = schedule[step]
+                iterations[g] += 1
+                planar_residual_norms(xi, eta, bu, bv, theta, start, stop, rnorm)
+                m = 0
+                for i in range(start, stop):
+                    rnorm[i] *= s
+                    if prior[i] > 0:
+                        buf[m] = rnorm[i]
+                        m += 1
+                med = np.median(buf[:m]) / rayleigh_median if m else np.nan
+                sc = med if med > min_scale else min_scale
+                sc = max(sc, 1e-12 * (b_max + 1e-300))
+                left = 0
+                for i in range(start, stop):
+                    z = rnorm[i] / sc
+                    if kind == LOSS_HUBER:
+                        mw = 1.0 if z <= HUBER_C else HUBER_C / max(z, 1e-300)
+                    elif kind == LOSS_CAUCHY:
+                        t = z / CAUCHY_C
+                        mw = 1.0 / (1.0 + t * t)
+                    else:
+                        t = z / TUKEY_C
+                        mw = (1.0 - t * t) ** 2 if t < 1.0 else 0.0
+                    weights[i] = prior[i] * mw
+                    if weights[i] > 0:
+                        left += 1
+                if left < min_samples:
+                    code[g] = PLANAR_STARVED
+                    break
+                planar_moments(xi, eta, bu, bv, weights, start, stop, moments)
+                planar_normal(moments, normal_map, rhs_map, normal, rhs)
+                new, ok = lu_solve(normal, rhs)
+                if not ok:
+                    new = truncated_solve(normal, rhs)
+                num = 0.0
+                den = 0.0
+                for k in range(8):
+                    num += (new[k] - theta[k]) ** 2
+                    den += theta[k] ** 2
+                change = np.sqrt(num) / max(np.sqrt(den), 1e-300)
+                for k in range(8):
+                    theta[k] = new[k]
+                if kind == final and change < tol:
+                    break
+            if code[g] != PLANAR_OK:
+                for i in range(start, stop):
+                    weights[i] = prior[i]
+                iterations[g] = 0
+                continue
+            planar_moments(xi, eta, bu, bv, weights, start, stop, moments)
+            planar_normal(moments, normal_map, rhs_map, normal, rhs)
+            _, sv, V, inv = _planar_spectrum(normal, rhs, truncation)
+            if sv[7] <= sv[0] * singular_ratio:
+                code[g] = PLANAR_SINGULAR_INLIERS
+                for i in range(start, stop):
+                    weights[i] = prior[i]
+                iterations[g] = 0
+                continue
+        L = _planar_unscale(cx, cy, s)
+        for a in range(8):
+            acc = 0.0
+            for b in range(8):
+                acc += L[a, b] * theta[b]
+            params[g, a] = acc
+        planar_residual_norms(xi, eta, bu, bv, theta, start, stop, rnorm)
+        for i in range(start, stop):
+            rnorm[i] *= s
+        if robust:
+            m = 0
+            for i in range(start, stop):
+                if prior[i] > 0:
+                    buf[m] = rnorm[i]
+                    m += 1
+            med = np.median(buf[:m]) if m else np.nan
+            if not np.isfinite(med):
+                med = 0.0
+            sc = max(med / rayleigh_median, min_scale)
+            for _ in range(3):  # the median is biased upwards by the outliers: the RMS within 3 sigma
+                cnt = 0
+                ms = 0.0
+                for i in range(start, stop):
+                    if prior[i] > 0 and rnorm[i] <= 3.0 * sc:
+                        cnt += 1
+                        ms += rnorm[i] * rnorm[i]
+                if cnt < min_samples:
+                    break
+                sc = max(np.sqrt(ms / cnt / 2.0), min_scale)
+            for i in range(start, stop):
+                inliers[i] = prior[i] > 0 and rnorm[i] <= 3.0 * sc
+        else:
+            dof = max(2 * used - 8, 1)
+            wr = 0.0
+            for i in range(start, stop):
+                wr += prior[i] * rnorm[i] * rnorm[i]
+            sc = np.sqrt(wr / safe * used / dof)
+            for i in range(start, stop):
+                inliers[i] = prior[i] > 0
+        cnt = 0
+        ss = 0.0
+        for i in range(start, stop):
+            if inliers[i]:
+                cnt += 1
+                ss += rnorm[i] * rnorm[i]
+        n_inliers[g] = cnt
+        residual_rms[g] = np.sqrt(ss / cnt) if cnt > 0 else np.nan
+        scale_out[g] = sc
+        # covariance of theta~ (units of u / s), then of the parameters
+        ct = np.zeros((8, 8))
+        fac = (sc / s) ** 2
+        for a in range(8):
+            for b in range(8):
+                acc = 0.0
+                for j in range(8):
+                    acc += V[a, j] * inv[j] * inv[j] * V[b, j]
+                ct[a, b] = acc * fac
+        covariance[g] = matmul(matmul(L, ct), L.T.copy())
+        # conditioning in the caller's units (equilibrated columns): s^2 L^-T (G~^T W G~) L^-1
+        planar_moments(xi, eta, bu, bv, weights, start, stop, moments)
+        planar_normal(moments, normal_map, rhs_map, normal, rhs)
+        Linv = _planar_rescale(cx, cy, s)
+        gram = matmul(matmul(Linv.T.copy(), normal), Linv) * (s * s)
+        norms = np.empty(8)
+        for a in range(8):
+            norms[a] = np.sqrt(max(gram[a, a], 0.0))
+            if not norms[a] > 0:
+                norms[a] = 1.0
+        for a in range(8):
+            for b in range(8):
+                gram[a, b] = gram[a, b] / norms[a] / norms[b]
+        ev = symmetric_eigen(0.5 * (gram + gram.T))[0]
+        condition[g] = np.sqrt(max(ev[7], 0.0) / max(ev[0], 1e-300))
+        if condition[g] > max_condition:
+            code[g] = PLANAR_ILL_CONDITIONED
+    for g in range(ng):
+        if code[g] != PLANAR_OK and code[g] != PLANAR_ILL_CONDITIONED:
+            n_inliers[g] = 0
+            for i in range(starts[g], stops[g]):
+                inliers[i] = False
+    return (params, code, condition, residual_rms, scale_out, covariance, n_used, n_inliers, iterations, weights,
+            inliers)
+
+
+# --------------------------------------------------------------------------- regions
+@njit(**_JIT)
+def region_membership(px, py, bounds):
+    """(sample, region) index pairs of every sample inside every region's pixel bounds
+    ``[x0, x1) x [y0, y1)`` (``bounds`` (R, 4)): a sample in overlapping regions counts in
+    each; samples in order, regions in order."""
+    n = px.shape[0]
+    nr = bounds.shape[0]
+    count = 0
+    for i in range(n):
+        for k in range(nr):
+            if bounds[k, 0] <= px[i] < bounds[k, 2] and bounds[k, 1] <= py[i] < bounds[k, 3]:
+                count += 1
+    samples = np.empty(count, np.int64)
+    regions = np.empty(count, np.int64)
+    m = 0
+    for i in range(n):
+        for k in range(nr):
+            if bounds[k, 0] <= px[i] < bounds[k, 2] and bounds[k, 1] <= py[i] < bounds[k, 3]:
+                samples[m] = i
+                regions[m] = k
+                m += 1
+    return samples, regions
+
+
+@njit(**_JIT)
+def kanatani_parts(params, f):
+    """Vector part a (R, 3), tensor part B (R, 3, 3) and the five invariants (R, 5)
+    ``(a.a, tr B^2, tr B^3, a.B.a, a.B^2.a)`` of planar flows ``params`` (R, 8)
+    (:func:`flowmotion.core.planar_flow.vector_part`, ``tensor_part``, ``flow_invariants``)."""
+    nr = params.shape[0]
+    vec = np.empty((nr, 3))
+    ten = np.empty((nr, 3, 3))
+    inv = np.empty((nr, 5))
+    C = np.empty((3, 3))
+    for k in range(nr):
+        u0, v0, A, Bp, Cp, D, E, F = (params[k, 0], params[k, 1], params[k, 2], params[k, 3], params[k, 4],
+                                      params[k, 5], params[k, 6], params[k, 7])
+        C[0, 0], C[0, 1], C[0, 2] = (2 * A - D) / 3, Bp, u0 / f
+        C[1, 0], C[1, 1], C[1, 2] = Cp, (2 * D - A) / 3, v0 / f
+        C[2, 0], C[2, 1], C[2, 2] = -f * E, -f * F, -(A + D) / 3
+        a = np.empty(3)
+        a[0] = 0.5 * (C[2, 1] - C[1, 2])
+        a[1] = 0.5 * (C[0, 2] - C[2, 0])
+        a[2] = 0.5 * (C[1, 0] - C[0, 1])
+        B = 0.5 * (C + C.T)
+        B2 = matmul(B, B)
+        Ba = np.zeros(3)
+        B2a = np.zeros(3)
+        for i in range(3):
+            for j in range(3):
+                Ba[i] += B[i, j] * a[j]
+                B2a[i] += B2[i, j] * a[j]
+        vec[k] = a
+        ten[k] = B
+        inv[k, 0] = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
+        inv[k, 1] = B2[0, 0] + B2[1, 1] + B2[2, 2]
+        B3 = matmul(B2, B)
+        inv[k, 2] = B3[0, 0] + B3[1, 1] + B3[2, 2]
+        inv[k, 3] = a[0] * Ba[0] + a[1] * Ba[1] + a[2] * Ba[2]
+        inv[k, 4] = a[0] * B2a[0] + a[1] * B2a[1] + a[2] * B2a[2]
+    return vec, ten, inv
+
+
+# --------------------------------------------------------------------------- Kanatani's closed form
+PLANAR_MOTION_OK, PLANAR_MOTION_ZERO_TENSOR, PLANAR_MOTION_REPEATED, PLANAR_MOTION_COINCIDENT, \
+    PLANAR_MOTION_AT_INFINITY = 0, 1, 2, 3, 4
+
+
+@njit(**_JIT_EXACT)
+def planar_motion(params, f, rtol):
+    """The interpretations (plane, motion) of a planar flow, Kanatani's Appendix H as
+    corrected in :func:`flowmotion.core.planar_motion.planar_motion_from_flow` (which wraps
+    this and documents the maths). Returns a PLANAR_MOTION_* code, whether the cubic (H.3)
+    had complex roots, the number of solutions, the solutions (2, 8): ``p, q, a/r, b/r, c/r,
+    w1, w2, w3``, and the cubic's roots (ascending)."""
+    u0, v0, A, Bp, Cp, D, E, F = params[0], params[1], params[2], params[3], params[4], params[5], params[6], params[7]
+    C = np.empty((3, 3))  # flow_matrix
+    C[0, 0], C[0, 1], C[0, 2] = (2 * A - D) / 3, Bp, u0 / f
+    C[1, 0], C[1, 1], C[1, 2] = Cp, (2 * D - A) / 3, v0 / f
+    C[2, 0], C[2, 1], C[2, 2] = -f * E, -f * F, -(A + D) / 3
+    a0 = 0.5 * (C[2, 1] - C[1, 2])
+    a1 = 0.5 * (C[0, 2] - C[2, 0])
+    a2 = 0.5 * (C[1, 0] - C[0, 1])
+    B = 0.5 * (C + C.T)
+    bb = 0.0
+    for i in range(3):
+        for j in range(3):
+            bb += B[i, j] * B[i, j]
+    scale = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + bb)
+    b_norm = np.sqrt(bb)
+    sols = np.full((2, 8), np.nan)
+    roots_out = np.zeros(3)
+    tx, ty = B[2, 0] + a1, B[2, 1] - a0
+    if scale == 0.0 or b_norm <= rtol * max(scale, 1e-300):
+        sols[0, 2], sols[0, 3], sols[0, 4] = a1, -a0, 0.0
+        sols[0, 5], sols[0, 6], sols[0, 7] = a0, a1, a2
+        return PLANAR_MOTION_ZERO_TENSOR, False, 1, sols, roots_out
+    T = B[2, 2]
+    S = complex(B[0, 0] - B[1, 1], 2 * B[0, 1])
+    L = complex(B[2, 0], B[2, 1])
+    abs_s2 = S.real * S.real + S.imag * S.imag
+    abs_l2 = L.real * L.real + L.imag * L.imag
+    coeffs = np.array([1.0 + 0j, -3.0 * T + 0j, 0.25 * (9 * T * T - abs_s2 - 4 * abs_l2) + 0j,
+                       0.5 * ((L * L * np.conj(S)).real + 3 * T * abs_l2) + 0j])  # complex: roots may be
+    croots = np.roots(coeffs)
+    complex_roots = False
+    for k in range(3):
+        if abs(croots[k].imag) > 1e-6 * b_norm:
+            complex_roots = True
+    re = np.sort(croots.real)
+    for k in range(3):
+        roots_out[k] = re[k]
+    alpha = re[1]
+    status = PLANAR_MOTION_OK
+    if min(re[1] - re[0], re[2] - re[1]) <= 1e-6 * b_norm:
+        status = PLANAR_MOTION_REPEATED
+    root = np.sqrt(L * L - alpha * S + 0j)
+    count = 0
+    for k in range(2):
+        sgn = 1.0 if k == 0 else -1.0
+        num = L + sgn * root
+        den = L - sgn * root
+        if abs(den) >= abs(num) and abs(den) > 0:
+            P = -S / den
+        elif alpha != 0.0:
+            P = -num / alpha
+        else:
+            continue
+        if not (np.isfinite(P.real) and np.isfinite(P.imag)) or abs(P) > 1e12:
+            continue
+        W = -1j * den
+        Z = W + 1j * L
+        sols[count, 0], sols[count, 1] = P.real, P.imag
+        sols[count, 2], sols[count, 3], sols[count, 4] = tx, ty, alpha
+        sols[count, 5], sols[count, 6], sols[count, 7] = Z.real + a0, Z.imag + a1, 0.5 * (P * np.conj(W)).real + a2
+        count += 1
+    if abs(root) <= 1e-7 * b_norm and count == 2:
+        count = 1
+        sols[1, :] = np.nan
+        status = PLANAR_MOTION_COINCIDENT
+    elif count == 1:
+        status = PLANAR_MOTION_AT_INFINITY
+    return status, complex_roots, count, sols, roots_out
+
+
+@njit(**_JIT_EXACT)
+def planar_candidates(x, y, params):
+    """Kanatani's solutions of ``params`` as camera motion (``egomotion._planar_candidates``):
+    per solution the share of the points (x, y) that it puts in front of the camera, camera
+    omega (3,), unit v (3,), ``|V| / r`` and the plane's gradient (p, q), most consistent
+    first (a stable order). Returns the count, those arrays and the
+    PLANAR_MOTION_* code."""
+    status, _, count, sols, _ = planar_motion(params, 1.0, 1e-9)
+    consistent = np.zeros(2)
+    omegas = np.full((2, 3), np.nan)
+    vs = np.full((2, 3), np.nan)
+    norms = np.full(2, np.nan)
+    gradients = np.full((2, 2), np.nan)
+    if status == PLANAR_MOTION_ZERO_TENSOR or count == 0:
+        return 0, consistent, omegas, vs, norms, gradients, status
+    n = x.shape[0]
+    for k in range(count):
+        p, q = sols[k, 0], sols[k, 1]
+        r0, r1, r2 = sols[k, 5], sols[k, 6], sols[k, 7]
+        vr0, vr1, vr2 = -sols[k, 2] + r1, -sols[k, 3] - r0, -sols[k, 4]
+        total = 0.0
+        for i in range(n):
+            g = 1.0 - p * x[i] - q * y[i]
+            total += 1.0 if g > 0 else (-1.0 if g < 0 else 0.0)
+        sign = 1.0 if total > 0 else (-1.0 if total < 0 else 1.0)
+        agree = 0
+        for i in range(n):
+            g = 1.0 - p * x[i] - q * y[i]
+            gs = 1.0 if g > 0 else (-1.0 if g < 0 else 0.0)
+            if gs == sign:
+                agree += 1
+        consistent[k] = agree / n if n else np.nan
+        omegas[k, 0], omegas[k, 1], omegas[k, 2] = -r0, -r1, -r2
+        vc0, vc1, vc2 = sign * vr0, sign * vr1, sign * vr2
+        norm = np.sqrt(vc0 * vc0 + vc1 * vc1 + vc2 * vc2)
+        norms[k] = norm
+        if norm > 0:
+            vs[k, 0], vs[k, 1], vs[k, 2] = vc0 / norm, vc1 / norm, vc2 / norm
+        gradients[k, 0], gradients[k, 1] = p, q
+    if count == 2 and consistent[1] > consistent[0]:  # most consistent first (stable)
+        for j in range(3):
+            omegas[0, j], omegas[1, j] = omegas[1, j], omegas[0, j]
+            vs[0, j], vs[1, j] = vs[1, j], vs[0, j]
+        for j in range(2):
+            gradients[0, j], gradients[1, j] = gradients[1, j], gradients[0, j]
+        consistent[0], consistent[1] = consistent[1], consistent[0]
+        norms[0], norms[1] = norms[1], norms[0]
+    return count, consistent, omegas, vs, norms, gradients, status
 
 
 # --------------------------------------------------------------------------- the spatial sandwich

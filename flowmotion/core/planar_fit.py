@@ -6,9 +6,10 @@ in centred and scaled coordinates ``m~ = H^-1 m`` the same flow has matrix
 ``M~ = H^-1 M H``. So we fit in coordinates centred on the samples and scaled to unit
 spread (where the design matrix is well conditioned) and map the result back exactly.
 
-:func:`fit_planar_flows` fits many groups of samples (the regions of an image) at once:
-every step - centring, normal equations, IRLS reweighting, robust scales - is one
-vectorised operation over all groups, so 16 regions cost about as much as one.
+:func:`fit_planar_flows` fits many groups of samples (the regions of an image) at once, in
+one compiled pass over the samples sorted by group (:func:`flowmotion.core.kernels.planar_fits`:
+centring, the normal equations from 27 weighted moments, IRLS reweighting, robust scales,
+spectrum, covariance and conditioning per group), so 16 regions cost about as much as one.
 :func:`fit_planar_flow` is the one-group case.
 """
 
@@ -21,8 +22,8 @@ import numpy as np
 
 from . import kernels
 from ._checks import as_float_array, check_focal
-from .planar_flow import PlanarFlow, flow_matrix, planar_flow_from_matrix
-from .robust import M_ESTIMATORS, RAYLEIGH_MEDIAN, m_estimator_weights
+from .planar_flow import PlanarFlow
+from .robust import M_ESTIMATORS, RAYLEIGH_MEDIAN
 
 __all__ = ["PlanarFit", "PlanarFits", "fit_planar_flow", "fit_planar_flows", "planar_design", "planar_flow_residuals",
            "MIN_PLANAR_SAMPLES", "PLANAR_MOMENT_MAPS"]
@@ -147,20 +148,6 @@ def planar_design(xi: np.ndarray, eta: np.ndarray) -> np.ndarray:
     return G.reshape(2 * n, 8)
 
 
-def _conditioning_maps(cx: np.ndarray, cy: np.ndarray, s: np.ndarray, f: float) -> np.ndarray:
-    """The 8x8 matrices L (G, 8, 8) with params(f) = L @ params~ for ``x = cx + s xi``, ``u = s u~``."""
-    G = cx.shape[0]
-    H = np.zeros((G, 3, 3))
-    H[:, 0, 0] = H[:, 1, 1] = s / f
-    H[:, 0, 2] = cx / f
-    H[:, 1, 2] = cy / f
-    H[:, 2, 2] = 1.0
-    Hinv = np.linalg.inv(H)
-    basis_matrices = flow_matrix(np.eye(8), 1.0)  # (8, 3, 3)
-    mapped = H[:, None] @ basis_matrices[None] @ Hinv[:, None]  # (G, 8, 3, 3)
-    return np.swapaxes(planar_flow_from_matrix(mapped, f).as_array(), -1, -2)
-
-
 # The design's entries are monomials of the centred coordinates: the u row of a sample is
 # (1, 0, xi, eta, 0, 0, xi^2, xi eta), the v row (0, 1, 0, 0, xi, eta, xi eta, eta^2). So the
 # normal matrix G^T W G of a group is a linear map of its 15 weighted moments of degree <= 4,
@@ -191,23 +178,6 @@ PLANAR_MOMENT_MAPS = (_NORMAL_MAP, _RHS_MAP)  # for the compiled kernels (flowmo
 
 
 _LOSS_CODES = {"huber": kernels.LOSS_HUBER, "cauchy": kernels.LOSS_CAUCHY, "tukey": kernels.LOSS_TUKEY}
-
-
-def _spectral_solve(normal: np.ndarray, rhs: np.ndarray, active: np.ndarray):
-    """Weighted least squares per group from the 8x8 normal equations ``normal`` (G, 8, 8)
-    and ``rhs`` (G, 8), through their eigen-decomposition: theta (G, 8), the singular values
-    of the weighted design (G, 8, descending), V (G, 8, 8) (columns: right singular vectors)
-    and the truncated inverse singular values (G, 8). Groups not ``active`` get the identity.
-    In centred, scaled coordinates the design is well conditioned, so squaring its
-    condition number in the normal equations costs no accuracy that matters."""
-    normal = normal.copy()
-    normal[~active] = np.eye(8)
-    lam, V = np.linalg.eigh(normal)
-    lam, V = lam[:, ::-1], V[:, :, ::-1]
-    sv = np.sqrt(np.maximum(lam, 0.0))
-    inv = np.where(sv > sv[:, :1] * TRUNCATION_RATIO, 1.0 / np.where(sv > 0, sv, 1.0), 0.0)
-    theta = np.einsum("gij,gj->gi", V, inv ** 2 * np.einsum("gji,gj->gi", V, rhs))
-    return theta, sv, V, inv
 
 
 def fit_planar_flows(x, y, u, v, groups, n_groups: Optional[int] = None, weights=None, f: float = 1.0,
@@ -276,134 +246,46 @@ def fit_planar_flows(x, y, u, v, groups, n_groups: Optional[int] = None, weights
     x, y, u, v, prior, g_idx, member = (a[order] for a in (x, y, u, v, prior, g_idx, member))
 
     G = n_groups
-    status = np.full(G, "ok", dtype=object)
-    messages = [""] * G
-    condition = np.full(G, np.inf)
     n_samples = np.bincount(g_idx[member], minlength=G).astype(int)
-    used = prior > 0
-    n_used = np.bincount(g_idx, weights=used.astype(float), minlength=G)
-    for g in np.flatnonzero(n_used < MIN_PLANAR_SAMPLES):
-        status[g] = "too_few"
-        messages[g] = (f"{int(n_used[g])} weighted samples; the eight-parameter flow needs "
-                       f"at least {MIN_PLANAR_SAMPLES}")
-    wsum = np.bincount(g_idx, weights=prior, minlength=G)
-    safe = np.where(wsum > 0, wsum, 1.0)
-    cx = np.bincount(g_idx, weights=prior * x, minlength=G) / safe
-    cy = np.bincount(g_idx, weights=prior * y, minlength=G) / safe
-    spread = np.bincount(g_idx, weights=prior * ((x - cx[g_idx]) ** 2 + (y - cy[g_idx]) ** 2), minlength=G)
-    s = np.sqrt(spread / (2 * safe))
-    for g in np.flatnonzero((status == "ok") & ~(s > 1e-12 * f)):
-        status[g] = "degenerate"
-        messages[g] = "all samples coincide"
-    s = np.where(s > 1e-12 * f, s, 1.0)
-    si = s[g_idx]
-    # Centred, scaled coordinates and flow, contiguous per group (the kernels' layout).
-    xi, eta = (x - cx[g_idx]) / si, (y - cy[g_idx]) / si
-    bu, bv = u / si, v / si
     counts = np.bincount(g_idx, minlength=G)
     stops = np.cumsum(counts)
     starts = stops - counts
-    L = _conditioning_maps(cx, cy, s, f)
-
-    active = status == "ok"
-    normal, rhs = kernels.planar_normals(xi, eta, bu, bv, prior, starts, stops, _NORMAL_MAP, _RHS_MAP)
-    theta, sv, V, inv = _spectral_solve(normal, rhs, active)
-    singular = active & (sv[:, -1] <= sv[:, 0] * SINGULAR_RATIO)
-    for g in np.flatnonzero(singular):
-        status[g] = "degenerate"
-        messages[g] = "samples do not determine the eight parameters (collinear or too few distinct points)"
-        condition[g] = float(sv[g, 0] / max(sv[g, -1], 1e-300))
-    active &= ~singular
-
-    def residual_norms(theta_now):
-        return kernels.planar_residuals_all(xi, eta, bu, bv, np.ascontiguousarray(theta_now), starts, stops, si)
-
-    weights_now = prior.copy()
-    iterations = np.zeros(G, int)
-    if robust is not None:
-        schedule = (["huber"] * 3 if robust == "tukey" else []) + [robust] * max_iter
-        codes = np.array([_LOSS_CODES[k] for k in schedule], np.int64)
-        running = active.copy()
-        b_max = np.zeros(G)
-        if n:
-            np.maximum.at(b_max, g_idx, np.maximum(np.abs(bu), np.abs(bv)) * si)
-        theta = np.ascontiguousarray(theta)
-        weights_now, iterations, starved = kernels.planar_irls(
-            xi, eta, bu, bv, si, prior, used, starts, stops, theta, running, active, codes, float(tol),
-            float(min_scale), b_max, _NORMAL_MAP, _RHS_MAP, RAYLEIGH_MEDIAN, MIN_PLANAR_SAMPLES)
-        for g in np.flatnonzero(starved):
-            status[g] = "too_few"
-            messages[g] = "robust weighting left fewer than 4 samples"
-        # The spectrum of the final weights (degeneracy test, covariance).
-        fitted = active.copy()
-        normal, rhs = kernels.planar_normals(xi, eta, bu, bv, weights_now, starts, stops, _NORMAL_MAP, _RHS_MAP)
-        _, sv_f, V_f, inv_f = _spectral_solve(normal, rhs, fitted)
-        sv = np.where(fitted[:, None], sv_f, sv)
-        V = np.where(fitted[:, None, None], V_f, V)
-        inv = np.where(fitted[:, None], inv_f, inv)
-        singular = active & (sv[:, -1] <= sv[:, 0] * SINGULAR_RATIO)
-        for g in np.flatnonzero(singular):
-            status[g] = "degenerate"
-            messages[g] = "the inliers do not determine the eight parameters"
-        active &= ~singular
-
-    params = np.einsum("gij,gj->gi", L, theta)
-    rnorm = residual_norms(theta)
-    if robust is not None:
-        # The median is biased upwards by the outliers; refine the scale from the RMS of
-        # the samples within 3 sigma (a Rayleigh tail beyond 3 sigma holds only 1.1 %).
-        scale = np.maximum(np.nan_to_num(kernels.segment_medians(rnorm, used, starts, stops), nan=0.0)
-                           / RAYLEIGH_MEDIAN, min_scale)
-        for _ in range(3):
-            inl = used & (rnorm <= 3.0 * scale[g_idx])
-            cnt = np.bincount(g_idx, weights=inl.astype(float), minlength=G)
-            ms = np.bincount(g_idx, weights=np.where(inl, rnorm ** 2, 0.0), minlength=G) / np.maximum(cnt, 1)
-            update = cnt >= MIN_PLANAR_SAMPLES
-            scale = np.where(update, np.maximum(np.sqrt(ms / 2.0), min_scale), scale)
-            if not update.any():
-                break
-        inliers = used & (rnorm <= 3.0 * scale[g_idx])
-    else:
-        dof = np.maximum(2 * n_used - 8, 1)
-        # sum of squared 2-D residual norms over (2N - 8) degrees of freedom
-        wr = np.bincount(g_idx, weights=prior * rnorm ** 2, minlength=G)
-        scale = np.sqrt(wr / safe * n_used / dof)
-        inliers = used.copy()
-    inliers &= active[g_idx]
-    n_inliers = np.bincount(g_idx, weights=inliers.astype(float), minlength=G).astype(int)
-    residual_rms = np.sqrt(np.bincount(g_idx, weights=np.where(inliers, rnorm ** 2, 0.0), minlength=G)
-                           / np.maximum(n_inliers, 1))
-    residual_rms = np.where(n_inliers > 0, residual_rms, np.nan)
-    # Covariance of theta~ (units of u~ = u/s) -> of params.
-    cov_t = np.einsum("gik,gk,gjk->gij", V, inv ** 2, V) * ((scale / s) ** 2)[:, None, None]
-    covariance = L @ cov_t @ np.swapaxes(L, -1, -2)
-    # Conditioning of the problem in the caller's units (equilibrated columns): the design
-    # in the caller's units is G~ L^-1 s, so its Gram matrix is s^2 L^-T (G~^T W G~) L^-1.
-    Linv = np.linalg.inv(np.where(active[:, None, None], L, np.eye(8)))
-    normal = kernels.planar_normals(xi, eta, bu, bv, weights_now, starts, stops, _NORMAL_MAP, _RHS_MAP)[0]
-    gram = np.swapaxes(Linv, -1, -2) @ normal @ Linv * (s ** 2)[:, None, None]
-    norms = np.sqrt(np.maximum(np.diagonal(gram, axis1=1, axis2=2), 0.0))
-    norms = np.where(norms > 0, norms, 1.0)
-    equil = gram / norms[:, :, None] / norms[:, None, :]
-    ev = np.linalg.eigvalsh(np.where(active[:, None, None], equil, np.eye(8)))
-    cond_active = np.sqrt(np.maximum(ev[:, -1], 0.0) / np.maximum(ev[:, 0], 1e-300))
-    condition = np.where(active, cond_active, condition)
-    for g in np.flatnonzero(active & (condition > max_condition)):
-        status[g] = "ill_conditioned"
-        messages[g] = (f"condition number {condition[g]:.3g} > {max_condition:.3g}: the region is too small "
-                       "or too far from the principal point for all eight parameters")
-    dead = ~active
-    params[dead] = np.nan
-    scale = np.where(dead, np.nan, scale)
-    residual_rms = np.where(dead, np.nan, residual_rms)
-    covariance[dead] = np.nan
-    n_inliers = np.where(dead, 0, n_inliers)
-    iterations = np.where(dead, 0, iterations)
-    weights_sorted = np.where(active[g_idx], weights_now, prior)
+    schedule = [] if robust is None else (["huber"] * 3 if robust == "tukey" else []) + [robust] * max_iter
+    codes = np.array([_LOSS_CODES[k] for k in schedule], np.int64)
+    (params, code, condition, residual_rms, scale, covariance, n_used, n_inliers, iterations, weights_sorted,
+     inliers) = kernels.planar_fits(x, y, u, v, prior, starts, stops, float(f), codes, float(tol), float(max_condition),
+                                    float(min_scale), _NORMAL_MAP, _RHS_MAP, RAYLEIGH_MEDIAN, MIN_PLANAR_SAMPLES,
+                                    SINGULAR_RATIO, TRUNCATION_RATIO)
+    status, messages = _statuses(code, n_used, condition, max_condition)
     weights_out, inliers_out = np.empty(n), np.empty(n, bool)
     weights_out[order], inliers_out[order] = weights_sorted, inliers
-    return PlanarFits(params, status.astype(str), residual_rms, np.asarray(scale, float), covariance, condition,
-                      n_samples, n_inliers, iterations, weights_out, inliers_out, tuple(messages))
+    return PlanarFits(params, status, residual_rms, scale, covariance, condition, n_samples, n_inliers.astype(int),
+                      iterations.astype(int), weights_out, inliers_out, messages)
+
+
+_STATUS_OF_CODE = {kernels.PLANAR_OK: "ok", kernels.PLANAR_TOO_FEW: "too_few", kernels.PLANAR_COINCIDENT: "degenerate",
+                   kernels.PLANAR_SINGULAR: "degenerate", kernels.PLANAR_STARVED: "too_few",
+                   kernels.PLANAR_SINGULAR_INLIERS: "degenerate", kernels.PLANAR_ILL_CONDITIONED: "ill_conditioned"}
+
+
+def _statuses(code: np.ndarray, n_used: np.ndarray, condition: np.ndarray, max_condition: float):
+    """The fits' status strings and messages from the kernel's codes."""
+    status = np.array([_STATUS_OF_CODE[int(c)] for c in code], dtype="<U15")
+    messages = []
+    for c, used, cond in zip(code.tolist(), n_used.tolist(), condition.tolist()):
+        messages.append({
+            kernels.PLANAR_OK: "",
+            kernels.PLANAR_TOO_FEW: f"{used} weighted samples; the eight-parameter flow needs at least "
+                                    f"{MIN_PLANAR_SAMPLES}",
+            kernels.PLANAR_COINCIDENT: "all samples coincide",
+            kernels.PLANAR_SINGULAR: "samples do not determine the eight parameters (collinear or too few distinct "
+                                     "points)",
+            kernels.PLANAR_STARVED: "robust weighting left fewer than 4 samples",
+            kernels.PLANAR_SINGULAR_INLIERS: "the inliers do not determine the eight parameters",
+            kernels.PLANAR_ILL_CONDITIONED: f"condition number {cond:.3g} > {max_condition:.3g}: the region is too "
+                                            "small or too far from the principal point for all eight parameters",
+        }[c])
+    return status, tuple(messages)
 
 
 def fit_planar_flow(x, y, u, v, weights=None, f: float = 1.0, robust: Optional[str] = None, *,

@@ -123,56 +123,25 @@ def planar_motion_from_flow(params: ParamsLike, f: float = 1.0, rtol: float = 1e
         raise ValueError(f"planar_motion_from_flow takes one flow of shape (8,), got {p_arr.shape}")
     if not np.all(np.isfinite(p_arr)):
         raise ValueError("flow parameters must be finite")
-    a = vector_part(p_arr, f)
-    B = tensor_part(p_arr, f)
-    scale = float(np.sqrt(a @ a + np.sum(B * B)))
-    b_norm = float(np.sqrt(np.sum(B * B)))
-    translation_xy = np.array([B[2, 0] + a[1], B[2, 1] - a[0]])
-    if scale == 0.0 or b_norm <= rtol * max(scale, 1e-300):
-        sol = PlanarMotion(np.nan, np.nan, np.array([a[1], -a[0], 0.0]), a.copy())
-        return PlanarMotionSolutions([sol], "zero_tensor",
+    from . import kernels
+
+    status, complex_roots, count, sols, roots = kernels.planar_motion(np.ascontiguousarray(p_arr, dtype=np.float64),
+                                                                      float(f), float(rtol))
+    solutions = [PlanarMotion(float(row[0]), float(row[1]), row[2:5].copy(), row[5:8].copy()) for row in sols[:count]]
+    if status == kernels.PLANAR_MOTION_ZERO_TENSOR:
+        return PlanarMotionSolutions(solutions, "zero_tensor",
                                      "tensor part is zero: the flow is a rotation about the lens centre; "
                                      "the plane's orientation and depth rate are unobservable", [0.0, 0.0, 0.0])
-    T = B[2, 2]
-    S = (B[0, 0] - B[1, 1]) + 2j * B[0, 1]
-    L = B[2, 0] + 1j * B[2, 1]
-    coeffs = [1.0, -3.0 * T, 0.25 * (9 * T * T - abs(S) ** 2 - 4 * abs(L) ** 2),
-              0.5 * ((L * L * np.conj(S)).real + 3 * T * abs(L) ** 2)]
-    roots = np.roots(coeffs)
-    if np.max(np.abs(roots.imag)) > 1e-6 * b_norm:
-        # The cubic has three real roots for every exact planar flow; complex ones mean the
-        # parameters are not those of a plane (noise): use the real parts, say so.
-        message = "cubic (H.3) has complex roots: flow inconsistent with a rigid plane; real parts used"
-    else:
-        message = ""
-    roots = np.sort(roots.real)
-    alpha = float(roots[1])
-    status = "ok"
-    if min(roots[1] - roots[0], roots[2] - roots[1]) <= 1e-6 * b_norm:
-        status = "repeated_root"
+    # The cubic has three real roots for every exact planar flow; complex ones mean the
+    # parameters are not those of a plane (noise): the real parts are used, and said.
+    message = "cubic (H.3) has complex roots: flow inconsistent with a rigid plane; real parts used" \
+        if complex_roots else ""
+    if status == kernels.PLANAR_MOTION_REPEATED:
         message = message or "middle root of (H.3) is repeated: the two solutions are noise-sensitive"
-    root = np.sqrt(L * L - alpha * S + 0j)
-    solutions = []
-    for s in (1.0, -1.0):
-        num = L + s * root
-        den = L - s * root
-        if abs(den) >= abs(num) and abs(den) > 0:
-            P = -S / den
-        elif alpha != 0.0:
-            P = -num / alpha
-        else:
-            continue
-        if not np.isfinite(P) or abs(P) > 1e12:
-            continue
-        W = -1j * den
-        w = np.array([(W + 1j * L).real + a[0], (W + 1j * L).imag + a[1], 0.5 * (P * np.conj(W)).real + a[2]])
-        solutions.append(PlanarMotion(float(P.real), float(P.imag),
-                                      np.array([translation_xy[0], translation_xy[1], alpha]), w))
-    if abs(root) <= 1e-7 * b_norm and len(solutions) == 2:
-        solutions = solutions[:1]
-        status = "coincident"
+    elif status == kernels.PLANAR_MOTION_COINCIDENT:
         message = "translation is along the plane normal: the two interpretations coincide"
-    elif len(solutions) == 1:
-        status = "one_at_infinity"
+    elif status == kernels.PLANAR_MOTION_AT_INFINITY:
         message = "c/r = 0: the second interpretation has an infinite gradient and is dropped"
-    return PlanarMotionSolutions(solutions, status, message, roots)
+    names = {kernels.PLANAR_MOTION_OK: "ok", kernels.PLANAR_MOTION_REPEATED: "repeated_root",
+             kernels.PLANAR_MOTION_COINCIDENT: "coincident", kernels.PLANAR_MOTION_AT_INFINITY: "one_at_infinity"}
+    return PlanarMotionSolutions(solutions, names[status], message, roots)

@@ -41,7 +41,8 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["FlowErrorModel", "INDEPENDENT", "spatial_meat", "sandwich_covariance", "inflate_heading"]
+__all__ = ["FlowErrorModel", "INDEPENDENT", "spatial_meat", "sandwich_covariance", "sandwich_from_parts",
+           "inflate_heading"]
 
 
 @dataclass(frozen=True)
@@ -156,20 +157,26 @@ def sandwich_covariance(bread: np.ndarray, scores: np.ndarray, pixels: np.ndarra
         are no more samples than parameters. Includes the small-sample factor
         ``n / (n - k)`` (MacKinnon and White's HC1) for ``n`` samples with a score.
     """
+    n = int(np.count_nonzero(np.any(scores != 0, axis=1)))
+    return sandwich_from_parts(bread, spatial_meat(scores, pixels, model.correlation_px, model.cell_px), n, model)
+
+
+def sandwich_from_parts(bread: np.ndarray, meat: np.ndarray, n_scored: int,
+                        model: FlowErrorModel) -> Optional[np.ndarray]:
+    """:func:`sandwich_covariance` from its bread ``H``, its meat ``M`` (:func:`spatial_meat`)
+    and the number of samples with a score (for ``n / (n - k)``)."""
     bread = 0.5 * (bread + bread.T)
     lam, V = np.linalg.eigh(bread)
     if not np.all(np.isfinite(lam)) or lam[0] <= 1e-12 * max(lam[-1], 1e-300):
         return None
     inverse = (V / lam) @ V.T
-    meat = spatial_meat(scores, pixels, model.correlation_px, model.cell_px)
     lam_m, V_m = np.linalg.eigh(meat)
     meat = (V_m * np.clip(lam_m, 0.0, None)) @ V_m.T  # the grid's rounding can leave tiny negative modes
     # The residuals are smaller than the errors by the k fitted parameters: n / (n - k) (HC1).
-    n = int(np.count_nonzero(np.any(scores != 0, axis=1)))
     k = bread.shape[0]
-    if n <= k:
+    if n_scored <= k:
         return None
-    cov = model.inflation * n / (n - k) * inverse @ meat @ inverse
+    cov = model.inflation * n_scored / (n_scored - k) * inverse @ meat @ inverse
     return 0.5 * (cov + cov.T)
 
 
