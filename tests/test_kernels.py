@@ -291,7 +291,8 @@ def test_planar_motion_equals_the_numpy_closed_form():
         assert (ours.status, ours.message) == (theirs.status, theirs.message)
         statuses.add(ours.status)
         # a double root moves by sqrt(rounding) between eigen-solvers: 1e-8 of the flow's scale
-        tol = dict(rtol=1e-6, atol=1e-6) if ours.status == "repeated_root" else dict(rtol=1e-9, atol=1e-12)
+        repeated = np.min(np.diff(theirs.cubic_roots)) <= 1e-6 * max(np.max(np.abs(theirs.cubic_roots)), 1e-12)
+        tol = dict(rtol=1e-6, atol=1e-6) if repeated else dict(rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(ours.cubic_roots, theirs.cubic_roots, **tol)
         assert len(ours) == len(theirs)
         for a, b in zip(ours, theirs):
