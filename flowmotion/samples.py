@@ -328,23 +328,16 @@ def photometric_agreement(first: np.ndarray, second: np.ndarray, points: np.ndar
     >>> round(photometric_agreement(a, b, p, np.tile([3.0, 0.0], (3, 1))), 3)
     1.0
     """
-    import cv2
+    from .core.kernels import patch_ncc_median
 
-    points = np.asarray(points, dtype=np.float32).reshape(-1, 2)
-    displacement = np.asarray(displacement, dtype=np.float32).reshape(-1, 2)
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    displacement = np.asarray(displacement, dtype=np.float64).reshape(-1, 2)
     if len(points) == 0:
         return float("nan")
     if len(points) > AGREEMENT_SAMPLES:  # a median over evenly spaced samples: plenty, a quarter of the cost
         every = np.linspace(0, len(points) - 1, AGREEMENT_SAMPLES).astype(int)
         points, displacement = points[every], displacement[every]
-    half = AGREEMENT_PATCH // 2
-    offsets = np.array([(dx, dy) for dy in range(-half, half + 1) for dx in range(-half, half + 1)], np.float32)
-    p = points[:, None, :] + offsets[None]
-    q = p + displacement[:, None, :]
-    pa = cv2.remap(first.astype(np.float32), p[..., 0], p[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    pb = cv2.remap(second.astype(np.float32), q[..., 0], q[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    pa -= pa.mean(axis=1, keepdims=True)
-    pb -= pb.mean(axis=1, keepdims=True)
-    den = np.sqrt(np.sum(pa * pa, axis=1) * np.sum(pb * pb, axis=1))
-    ncc = np.where(den > 0, np.sum(pa * pb, axis=1) / np.maximum(den, 1e-12), 0.0)
-    return float(np.median(ncc))
+    return float(patch_ncc_median(np.ascontiguousarray(first), np.ascontiguousarray(second),
+                                  np.ascontiguousarray(points[:, 0]), np.ascontiguousarray(points[:, 1]),
+                                  np.ascontiguousarray(displacement[:, 0]), np.ascontiguousarray(displacement[:, 1]),
+                                  AGREEMENT_PATCH // 2))

@@ -141,48 +141,142 @@ def singular_values_vectors(R):
 
 @njit(**_JIT_EXACT)
 def symmetric_eigen(A):
-    """Eigenvalues (ascending) and eigenvectors (columns) of a small symmetric matrix by
-    cyclic Jacobi rotations (Golub & Van Loan, Alg. 8.4.3): for the 5x5 and 8x8 systems of
-    the fits, where it is as accurate as LAPACK's ``syevd`` and several times faster than a
-    call into it."""
+    """Eigenvalues (ascending) and eigenvectors (columns) of a small symmetric matrix:
+    Householder tridiagonalisation and the implicit QL algorithm (EISPACK's tred2/tql2, as
+    in JAMA), for the 5x5 and 8x8 systems of the fits, where it is as accurate as LAPACK's
+    ``syevd``, several times faster than a call into it, and independent of BLAS threads."""
     n = A.shape[0]
-    M = A.copy()
-    V = np.eye(n)
-    for _sweep in range(50):
-        off = 0.0
-        diag = 0.0
-        for i in range(n):
-            diag += M[i, i] * M[i, i]
-            for j in range(i + 1, n):
-                off += M[i, j] * M[i, j]
-        if off <= 1e-36 * max(diag, 1e-300) or off == 0.0:
-            break
-        for p in range(n - 1):
-            for q in range(p + 1, n):
-                apq = M[p, q]
-                if apq == 0.0:
-                    continue
-                theta = (M[q, q] - M[p, p]) / (2.0 * apq)
-                t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
-                c = 1.0 / np.sqrt(t * t + 1.0)
-                sn = t * c
-                for k in range(n):
-                    mkp, mkq = M[k, p], M[k, q]
-                    M[k, p] = c * mkp - sn * mkq
-                    M[k, q] = sn * mkp + c * mkq
-                for k in range(n):
-                    mpk, mqk = M[p, k], M[q, k]
-                    M[p, k] = c * mpk - sn * mqk
-                    M[q, k] = sn * mpk + c * mqk
-                for k in range(n):
-                    vkp, vkq = V[k, p], V[k, q]
-                    V[k, p] = c * vkp - sn * vkq
-                    V[k, q] = sn * vkp + c * vkq
-    lam = np.empty(n)
-    for i in range(n):
-        lam[i] = M[i, i]
-    order = np.argsort(lam)
-    return lam[order], V[:, order]
+    V = A.copy()
+    d = np.empty(n)
+    e = np.empty(n)
+    for j in range(n):
+        d[j] = V[n - 1, j]
+    for i in range(n - 1, 0, -1):  # tred2: Householder reduction to tridiagonal form
+        scale = 0.0
+        h = 0.0
+        for k in range(i):
+            scale += abs(d[k])
+        if scale == 0.0:
+            e[i] = d[i - 1]
+            for j in range(i):
+                d[j] = V[i - 1, j]
+                V[i, j] = 0.0
+                V[j, i] = 0.0
+        else:
+            for k in range(i):
+                d[k] /= scale
+                h += d[k] * d[k]
+            f = d[i - 1]
+            g = np.sqrt(h)
+            if f > 0:
+                g = -g
+            e[i] = scale * g
+            h = h - f * g
+            d[i - 1] = f - g
+            for j in range(i):
+                e[j] = 0.0
+            for j in range(i):
+                f = d[j]
+                V[j, i] = f
+                g = e[j] + V[j, j] * f
+                for k in range(j + 1, i):
+                    g += V[k, j] * d[k]
+                    e[k] += V[k, j] * f
+                e[j] = g
+            f = 0.0
+            for j in range(i):
+                e[j] /= h
+                f += e[j] * d[j]
+            hh = f / (h + h)
+            for j in range(i):
+                e[j] -= hh * d[j]
+            for j in range(i):
+                f = d[j]
+                g = e[j]
+                for k in range(j, i):
+                    V[k, j] -= f * e[k] + g * d[k]
+                d[j] = V[i - 1, j]
+                V[i, j] = 0.0
+        d[i] = h
+    for i in range(n - 1):  # accumulate the transformations
+        V[n - 1, i] = V[i, i]
+        V[i, i] = 1.0
+        h = d[i + 1]
+        if h != 0.0:
+            for k in range(i + 1):
+                d[k] = V[k, i + 1] / h
+            for j in range(i + 1):
+                g = 0.0
+                for k in range(i + 1):
+                    g += V[k, i + 1] * V[k, j]
+                for k in range(i + 1):
+                    V[k, j] -= g * d[k]
+        for k in range(i + 1):
+            V[k, i + 1] = 0.0
+    for j in range(n):
+        d[j] = V[n - 1, j]
+        V[n - 1, j] = 0.0
+    V[n - 1, n - 1] = 1.0
+    e[0] = 0.0
+    for i in range(1, n):  # tql2: the implicit QL iteration on the tridiagonal matrix
+        e[i - 1] = e[i]
+    e[n - 1] = 0.0
+    f = 0.0
+    tst1 = 0.0
+    eps = 2.0 ** -52
+    for l in range(n):
+        tst1 = max(tst1, abs(d[l]) + abs(e[l]))
+        m = l
+        while m < n - 1:
+            if abs(e[m]) <= eps * tst1:
+                break
+            m += 1
+        if m > l:
+            for _iteration in range(100):
+                g = d[l]
+                p = (d[l + 1] - g) / (2.0 * e[l])
+                r = np.hypot(p, 1.0)
+                if p < 0:
+                    r = -r
+                d[l] = e[l] / (p + r)
+                d[l + 1] = e[l] * (p + r)
+                dl1 = d[l + 1]
+                h = g - d[l]
+                for i in range(l + 2, n):
+                    d[i] -= h
+                f += h
+                p = d[m]
+                c = 1.0
+                c2 = c
+                c3 = c
+                el1 = e[l + 1]
+                sn = 0.0
+                s2 = 0.0
+                for i in range(m - 1, l - 1, -1):
+                    c3 = c2
+                    c2 = c
+                    s2 = sn
+                    g = c * e[i]
+                    h = c * p
+                    r = np.hypot(p, e[i])
+                    e[i + 1] = sn * r
+                    sn = e[i] / r
+                    c = p / r
+                    p = c * d[i] - sn * g
+                    d[i + 1] = h + sn * (c * g + sn * d[i])
+                    for k in range(n):
+                        h = V[k, i + 1]
+                        V[k, i + 1] = sn * V[k, i] + c * h
+                        V[k, i] = c * V[k, i] - sn * h
+                p = -sn * s2 * c3 * el1 * e[l] / dl1
+                e[l] = sn * p
+                d[l] = c * p
+                if not abs(e[l]) > eps * tst1:
+                    break
+        d[l] = d[l] + f
+        e[l] = 0.0
+    order = np.argsort(d)
+    return d[order], V[:, order]
 
 
 @njit(**_JIT)
@@ -2225,8 +2319,8 @@ def patch_ncc_median(first, second, px, py, dx, dy, half):
                     y1 = min(y0 + 1, h - 1)
                     fx = x - x0
                     fy = y - y0
-                    val = (img[y0, x0] * (1 - fx) + img[y0, x1] * fx) * (1 - fy) \
-                        + (img[y1, x0] * (1 - fx) + img[y1, x1] * fx) * fy
+                    val = (float(img[y0, x0]) * (1 - fx) + float(img[y0, x1]) * fx) * (1 - fy) \
+                        + (float(img[y1, x0]) * (1 - fx) + float(img[y1, x1]) * fx) * fy
                     if which == 0:
                         pa[k] = val
                     else:
