@@ -44,10 +44,12 @@ STATS = ("omega_med", "omega_rms", "heading_med", "heading_rms")
 USABLE = ("ok", "pure_rotation")
 
 RUNNER = r"""
-import json, sys, time
+import json, os, runpy, sys, time
 args = json.loads(sys.argv[1])
 sys.path.insert(0, args["repo"])
 t0 = time.perf_counter()
+if os.environ.get("FLOWMOTION_GATE_SETUP"):  # registrations of methods under study (not the default's)
+    runpy.run_path(os.environ["FLOWMOTION_GATE_SETUP"])
 import flowmotion as fm
 from flowmotion.io.camera import load_camera
 from flowmotion.pipeline import RunOptions

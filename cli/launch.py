@@ -32,6 +32,12 @@ def entry() -> None:
         os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     signal.signal(signal.SIGINT, _early)
     signal.signal(signal.SIGTERM, _early)
+    from flowmotion_cli.versions import answer
+
+    text = answer(sys.argv[1:])  # the version alone: no command line to build
+    if text is not None:
+        print(text)
+        return
     from flowmotion_cli.main import app
 
     app()

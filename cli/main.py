@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 import json
-import platform
 import re
 import sys
 import traceback
@@ -27,7 +26,6 @@ from typing import Annotated, Optional
 
 import typer
 
-import flowmotion
 from flowmotion.flow import DEFAULT_FLOW, FLOW_METHODS
 
 SCHEDULER_TIMEOUT_S = 10  # --scheduler: how long to try to reach it
@@ -66,8 +64,11 @@ def _flags_take_no_value() -> None:
 
 def _one_line_usage_errors() -> None:
     """Usage errors (a bad choice, a missing argument) in one line, as every other error:
-    ``flowmotion: Invalid value for '--flow': 'x' is not one of ... (see 'flowmotion run --help')``."""
-    from typer import rich_utils
+    ``flowmotion: Invalid value for '--flow': 'x' is not one of ... (see 'flowmotion run --help')``.
+
+    typer imports its rich formatting (``typer.rich_utils``, rich's markdown: ~0.1 s) only to
+    show help or an error; the one-line formatter is put in place when it is imported, so
+    ``flowmotion version`` and a run never pay for it."""
 
     def one_line(error) -> None:
         ctx = getattr(error, "ctx", None)
@@ -75,7 +76,38 @@ def _one_line_usage_errors() -> None:
         message = " ".join(error.format_message().replace("Value error, ", "").split())
         typer.echo(f"flowmotion: {message}{where}", err=True)
 
-    rich_utils.rich_format_error = one_line
+    def patch(rich_utils) -> None:
+        rich_utils.rich_format_error = one_line
+
+    if "typer.rich_utils" in sys.modules:
+        patch(sys.modules["typer.rich_utils"])
+    else:
+        _after_import("typer.rich_utils", patch)
+
+
+def _after_import(name: str, then) -> None:
+    """Call ``then(module)`` once module ``name`` has been imported (a one-shot import hook)."""
+    import importlib.abc
+    import importlib.machinery
+
+    class Finder(importlib.abc.MetaPathFinder):
+        def find_spec(self, fullname, path, target=None):
+            if fullname != name:
+                return None
+            sys.meta_path.remove(self)
+            spec = importlib.machinery.PathFinder.find_spec(fullname, path)
+            if spec is None or spec.loader is None:
+                return spec
+            run = spec.loader.exec_module
+
+            def exec_module(module):
+                run(module)
+                then(module)
+
+            spec.loader.exec_module = exec_module
+            return spec
+
+    sys.meta_path.insert(0, Finder())
 
 
 _flags_take_no_value()
@@ -154,7 +186,7 @@ def _choices(name: str, values) -> type:
 # The library's registries, spelled out here so that --help needs no numerics imported;
 # tests/test_cli.py checks they are the same.
 ESTIMATOR_NAMES = ("flowmotion", "linear", "heeger_jepson", "opencv")
-FB_CHECK_NAMES = ("dis-ultrafast", "same", "none")
+FB_CHECK_NAMES = ("dis-ultrafast", "same", "none", "escalate", "escalate-final", "escalate-strict", "escalate-strict-final")
 PREWARP_NAMES = ("auto", "pilot", "off")
 ORIENTATION_NAMES = ("sensor", "display")
 GT_FORMAT_NAMES = ("tum", "kitti", "euroc")
@@ -759,25 +791,16 @@ def version(
     as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.", metavar="")] = False,
 ) -> None:
     """Print flowmotion's version and the versions of its dependencies."""
-    from importlib import metadata
+    from flowmotion_cli.versions import version_text
 
-    data = {"flowmotion": flowmotion.__version__, "python": platform.python_version()}
-    for key, dist in (("numpy", "numpy"), ("scipy", "scipy"), ("opencv", "opencv-contrib-python-headless"),
-                      ("rerun", "rerun-sdk"), ("typer", "typer")):
-        try:
-            data[key] = metadata.version(dist)
-        except metadata.PackageNotFoundError:  # pragma: no cover - e.g. another OpenCV wheel
-            pass
-    if as_json:
-        typer.echo(json.dumps(data))
-    else:
-        for key, value in data.items():
-            typer.echo(f"{key:11s} {value}")
+    typer.echo(version_text(as_json))
 
 
 def _print_version(value: bool) -> None:
     if value:
-        typer.echo(f"flowmotion {flowmotion.__version__}")
+        from flowmotion_cli.versions import short_version
+
+        typer.echo(short_version())
         raise typer.Exit()
 
 

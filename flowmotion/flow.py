@@ -26,7 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Callable, Optional
 
-from .core.uncertainty import FlowErrorModel
+from .core.flow_error import FlowErrorModel
 from .errors import OptionsError
 
 __all__ = ["FlowMethod", "FLOW_METHODS", "DEFAULT_FLOW", "register_flow_method", "create_flow", "flow_error_model",

@@ -201,6 +201,7 @@ class PairMeasurement:
     timings: dict = field(default_factory=dict)
     content_dt: Optional[float] = None  # s between the images compared, when the first frame repeats earlier ones
     content_index: Optional[int] = None  # the frame whose image the first frame repeats (then)
+    fb_check: str = ""  # the forward-backward check the estimate was made with (an escalating check's own or its full one)
 
     @property
     def interval(self) -> float:
@@ -315,19 +316,55 @@ def _state(settings: MeasureSettings, width: int, height: int) -> dict:
     if state is None:
         if len(cache) > 8:
             cache.clear()
-        check = FB_CHECKS[settings.fb_check]
-        threshold = check.threshold_px if settings.fb_threshold_px is None else settings.fb_threshold_px
-        sampler = Sampler(width, height, settings.max_samples, threshold, check.scale_px)
-        backward = backward_field_method(settings.fb_check, settings.flow)
+        flows = {settings.flow: create_flow(settings.flow)}  # one instance per method, shared
+
+        def check_state(name: str) -> dict:
+            check = FB_CHECKS[name]
+            threshold = check.threshold_px if settings.fb_threshold_px is None else settings.fb_threshold_px
+            backward = backward_field_method(name, settings.flow)
+            if backward is not None and backward not in flows:
+                flows[backward] = create_flow(backward)
+            return {"name": name, "sampler": Sampler(width, height, settings.max_samples, threshold, check.scale_px),
+                    "backward": None if backward is None else flows[backward], "backward_name": backward}
+
+        primary = check_state(settings.fb_check)
+        escalate = FB_CHECKS[settings.fb_check].escalate
         state = cache[key] = {
-            "flow": create_flow(settings.flow),
-            "backward": None if backward is None else (create_flow(backward) if backward != settings.flow else None),
-            "backward_name": backward,
+            "flow": flows[settings.flow],
+            "check": primary,
+            "escalation": None if escalate is None else check_state(escalate),
             "pilot": create_flow("dis-ultrafast"),
-            "sampler": sampler,
-            "grid_normalized": cam.normalize(sampler.grid) if FLOW_METHODS[settings.flow].kind == "dense" else None,
+            "grid_normalized": cam.normalize(primary["sampler"].grid)
+            if FLOW_METHODS[settings.flow].kind == "dense" else None,
         }
     return state
+
+
+def in_doubt(est: Egomotion, dt: float, focal_px: float) -> bool:
+    """Whether a pair's estimate leaves its motion in doubt, so that an escalating
+    forward-backward check measures it again with its full check: a competing minimum
+    (``ambiguous``), no motion found, or an angular velocity known to less than
+    ``MAX_SIGMA_PX`` of image motion (what the tracker calls ``uncertain``) -
+    :func:`doubt_rank` above 0."""
+    return doubt_rank(est, dt, focal_px) > 0
+
+
+def doubt_rank(est: Egomotion, dt: float, focal_px: float) -> int:
+    """How much doubt an estimate leaves about the flow (0: none): 1 an angular velocity known
+    to less than ``MAX_SIGMA_PX`` of image motion, 2 ``ambiguous``, 3 no motion found
+    (``failed``, ``degenerate``). A ``planar`` estimate is a model with two interpretations,
+    which the tracker chooses between by continuity: no doubt about the flow (measured:
+    escalating planar pairs of the fast turn replaced the general alternative the tracker had
+    chosen, RMS 0.008 -> 0.020 deg/frame)."""
+    from .track import MAX_SIGMA_PX, omega_sigma_px
+
+    if est.status in (Status.FAILED, Status.DEGENERATE):
+        return 3
+    if est.status == Status.AMBIGUOUS:
+        return 2
+    if est.status == Status.OK and omega_sigma_px(est, dt, focal_px) > MAX_SIGMA_PX:
+        return 1
+    return 0
 
 
 _WORKER_SETTINGS: Optional["MeasureSettings"] = None
@@ -395,6 +432,61 @@ def _normalized_flow(camera: Camera, samples: FlowSamples, dt: float, first: Opt
     return x1, (x2 - x1) / dt
 
 
+def _pilot_prewarp(a, b, backward, state: dict, sampler: Sampler, settings: MeasureSettings, index: int, dt: float,
+                   seed: int, timings: dict):
+    """``prewarp="pilot"``: the pilot estimate from the backward field alone (400 samples) and
+    the derotation warp it predicts (None when the pair does not turn by ``prewarp_min_px``);
+    returns ``(H, pilot omega)``."""
+    cam = settings.camera
+    t1 = time.perf_counter()
+    pilot_field = backward if backward is not None else state["pilot"](b, a).astype(np.float32)
+    t2 = time.perf_counter()
+    timings["flow"] += t2 - t1
+    # Its own random stream: the flow pass draws the same samples with and without a pilot.
+    pilot_rng = np.random.default_rng((settings.seed, index, 2))
+    p_prev, p_curr = sampler.pilot(b, pilot_field, pilot_rng, PILOT_SAMPLES)
+    # A rotation that moves the image by more than prewarp_min_px shows as flow that
+    # large: without any, there is nothing to derotate and no pilot estimate to make.
+    moving = len(p_prev) >= 8 and float(np.percentile(np.linalg.norm(p_curr - p_prev, axis=1), 99)) \
+        > settings.prewarp_min_px
+    H, pilot_omega = None, np.full(3, np.nan)
+    if moving:
+        x1p, x2p = cam.normalize(p_prev), cam.normalize(p_curr)
+        seen = np.isfinite(x1p).all(axis=1) & np.isfinite(x2p).all(axis=1)
+        x1p, x2p = x1p[seen], x2p[seen]
+        pilot = estimate_egomotion(x1p, (x2p - x1p) / dt, dt=dt, focal_px=cam.focal_px,
+                                   threshold_px=settings.threshold_px, flow_precision_px=settings.flow_precision_px,
+                                   seed=seed, ambiguity_px=settings.ambiguity_px, config=PILOT_CONFIG)
+        if pilot.ok:
+            pilot_omega = pilot.omega
+            H = derotation_warp(cam, pilot, dt, settings.prewarp_min_px, PREWARP_AGREEMENT_PX)
+    timings["egomotion"] += time.perf_counter() - t2
+    return H, pilot_omega
+
+
+def warm_up() -> float:
+    """Measure one small synthetic pair, so that every compiled kernel of a default
+    measurement is loaded (or, on a machine's first run, compiled) now: the workers' fork
+    server calls this once and each worker forked from it starts warm. Returns the seconds it
+    took."""
+    from .io.camera import Camera
+    from .regions import grid_regions
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    w, h = 128, 96
+    texture = (rng.random((h // 4 + 2, w // 4 + 2)) * 255).astype(np.uint8)
+    import cv2
+
+    big = cv2.resize(texture, (w + 8, h + 8), interpolation=cv2.INTER_CUBIC)
+    first, second = big[4:4 + h, 4:4 + w].copy(), big[3:3 + h, 5:5 + w].copy()  # a small shift
+    camera = Camera(K=np.array([[100.0, 0, w / 2], [0, 100.0, h / 2], [0, 0, 1]]), dist=np.zeros(5), width=w,
+                    height=h)
+    settings = MeasureSettings(camera=camera, regions=tuple(grid_regions("2x2", w, h)), max_samples=400)
+    measure_pair(Frame(0, 0.0, first), Frame(1, 0.1, second), settings)
+    return time.perf_counter() - t0
+
+
 # --------------------------------------------------------------------------- the stage
 def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMeasurement:
     """Measure one frame pair (pure: the result depends only on the arguments).
@@ -434,114 +526,126 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
         return PairMeasurement(prev.index, frame.index, prev.time, dt, FlowSamples.empty(), est, regions, 0,
                                np.full(3, np.nan), _recording_image(frame, settings), {})
     state = _state(settings, w, h)
-    sampler: Sampler = state["sampler"]
     timings = dict.fromkeys(("flow", "samples", "egomotion", "regions", "encode"), 0.0)
-    rng = np.random.default_rng((settings.seed, prev.index, 1))
     seed = settings.seed + frame.index
     t0 = time.perf_counter()
     a, b = stretch_contrast(prev.gray, frame.gray)
     dense = FLOW_METHODS[settings.flow].kind == "dense"
-
-    # 2. the backward field
-    backward = None
-    if state["backward_name"] is not None:
-        backward = (state["backward"] or state["flow"])(b, a).astype(np.float32)
-    pilot_field = backward  # the backward field also gives the pilot estimate
-    t1 = time.perf_counter()
-    timings["flow"] += t1 - t0
-
-    backward_method = (state["backward"] or state["flow"]) if state["backward_name"] is not None else None
+    timings["flow"] += time.perf_counter() - t0
     # The first frame's texture at the sampling grid: the same for every flow pass of the pair.
     t1 = time.perf_counter()
-    texture = sampler.grid_texture(a) if dense else None
+    texture = state["check"]["sampler"].grid_texture(a) if dense else None
     timings["samples"] += time.perf_counter() - t1
+    # What a check measured again reuses: the forward flow and the warped frame of each pre-warp.
+    forward_of: dict = {}
+    warped_of: dict = {}
 
-    def flow_pass(H, start=None):
-        """One pass of the flow method on the pair (the second frame warped by ``H``):
-        samples checked against the backward field of that same pair, and the estimate
-        (started from ``start``, an estimate of the pair from another pass, when given)."""
+    def warped(H):
+        key = H.tobytes()
+        if key not in warped_of:
+            warped_of[key] = warp_second_frame(b, H)
+        return warped_of[key]
+
+    def measure_with(check: dict, final_pass=None):
+        """The pair's passes with one forward-backward check: the backward field, the pilot
+        (``prewarp="pilot"``), the flow pass and (``auto``) the derotated second pass; with
+        ``final_pass`` (the pre-warp and start of a pass measured before) that pass alone.
+        Returns the samples, flows, estimate, flow pass number, pilot omega and the final
+        pass (pre-warp, start)."""
+        sampler: Sampler = check["sampler"]
+        backward_method = check["backward"]
+        # Each check draws the same samples from the same random stream.
+        rng = np.random.default_rng((settings.seed, prev.index, 1))
         t0 = time.perf_counter()
-        target, valid, back = b, None, backward
-        if H is not None:
-            target, valid = warp_second_frame(b, H)
-            if backward_method is not None:  # the check sees the same small residual motion
-                back = backward_method(target, a).astype(np.float32)
-        if dense:
-            forward = state["flow"](a, target)
-            t1 = time.perf_counter()
-            samples = sampler.dense(a, forward, back, rng, prewarp=H, valid=valid, texture=texture)
-        else:
-            p0, p1, ok = state["flow"](a, target, settings.max_samples)
-            t1 = time.perf_counter()
-            samples = sampler.sparse(target, a, p0, p1, ok, prewarp=H, valid=valid)
-        t2 = time.perf_counter()
-        first = state["grid_normalized"][samples.grid_index] if samples.grid_index is not None else None
-        x1, u = _normalized_flow(cam, samples, dt, first)
-        seen = np.isfinite(x1).all(axis=1) & np.isfinite(u).all(axis=1)
-        if not seen.all():  # a fisheye's pixels beyond 90 degrees off the axis have no X/Z
-            samples = _subset(samples, seen)
-            x1, u = x1[seen], u[seen]
-        if len(x1) >= 8:
-            est = ESTIMATORS[settings.estimator](x1, u, dt, samples.weights, cam.focal_px, settings, seed,
-                                                 start=start)
-        else:
-            est = egomotion_failure(Status.DEGENERATE, len(x1), "estimate_egomotion",
-                                    f"only {len(x1)} flow samples (texture? exposure?)")
-        t3 = time.perf_counter()
-        timings["flow"] += t1 - t0
-        timings["samples"] += t2 - t1
-        timings["egomotion"] += t3 - t2
-        return samples, x1, u, est
+        backward = backward_method(b, a).astype(np.float32) \
+            if backward_method is not None and (final_pass is None or final_pass[0] is None) else None
+        timings["flow"] += time.perf_counter() - t0
 
-    # 3. the pre-warp: from the pilot estimate (pilot), or from a first pass (auto)
-    H = None
-    pilot_omega = np.full(3, np.nan)
-    if settings.prewarp == "pilot":
-        t1 = time.perf_counter()
-        if pilot_field is None:
-            pilot_field = state["pilot"](b, a).astype(np.float32)
-        t2 = time.perf_counter()
-        timings["flow"] += t2 - t1
-        # Its own random stream: the flow pass draws the same samples with and without a pilot.
-        pilot_rng = np.random.default_rng((settings.seed, prev.index, 2))
-        p_prev, p_curr = sampler.pilot(b, pilot_field, pilot_rng, PILOT_SAMPLES)
-        # A rotation that moves the image by more than prewarp_min_px shows as flow that
-        # large: without any, there is nothing to derotate and no pilot estimate to make.
-        moving = len(p_prev) >= 8 and float(np.percentile(np.linalg.norm(p_curr - p_prev, axis=1), 99)) \
-            > settings.prewarp_min_px
-        if moving:
-            x1p, x2p = cam.normalize(p_prev), cam.normalize(p_curr)
-            seen = np.isfinite(x1p).all(axis=1) & np.isfinite(x2p).all(axis=1)
-            x1p, x2p = x1p[seen], x2p[seen]
-            pilot = estimate_egomotion(x1p, (x2p - x1p) / dt, dt=dt, focal_px=cam.focal_px,
-                                       threshold_px=settings.threshold_px,
-                                       flow_precision_px=settings.flow_precision_px, seed=seed,
-                                       ambiguity_px=settings.ambiguity_px, config=PILOT_CONFIG)
-            if pilot.ok:
-                pilot_omega = pilot.omega
-                H = derotation_warp(cam, pilot, dt, settings.prewarp_min_px, PREWARP_AGREEMENT_PX)
-        timings["egomotion"] += time.perf_counter() - t2
+        def flow_pass(H, start=None):
+            """One pass of the flow method on the pair (the second frame warped by ``H``):
+            samples checked against the backward field of that same pair, and the estimate
+            (started from ``start``, an estimate of the pair from another pass, when given)."""
+            t0 = time.perf_counter()
+            target, valid, back = b, None, backward
+            if H is not None:
+                target, valid = warped(H)
+                if backward_method is not None:  # the check sees the same small residual motion
+                    back = backward_method(target, a).astype(np.float32)
+            key = None if H is None else H.tobytes()
+            if key not in forward_of:
+                forward_of[key] = state["flow"](a, target) if dense else state["flow"](a, target,
+                                                                                        settings.max_samples)
+            forward = forward_of[key]
+            t1 = time.perf_counter()
+            if dense:
+                samples = sampler.dense(a, forward, back, rng, prewarp=H, valid=valid, texture=texture)
+            else:
+                p0, p1, ok = forward
+                samples = sampler.sparse(target, a, p0, p1, ok, prewarp=H, valid=valid)
+            t2 = time.perf_counter()
+            first = state["grid_normalized"][samples.grid_index] if samples.grid_index is not None else None
+            x1, u = _normalized_flow(cam, samples, dt, first)
+            seen = np.isfinite(x1).all(axis=1) & np.isfinite(u).all(axis=1)
+            if not seen.all():  # a fisheye's pixels beyond 90 degrees off the axis have no X/Z
+                samples = _subset(samples, seen)
+                x1, u = x1[seen], u[seen]
+            if len(x1) >= 8:
+                est = ESTIMATORS[settings.estimator](x1, u, dt, samples.weights, cam.focal_px, settings, seed,
+                                                     start=start)
+            else:
+                est = egomotion_failure(Status.DEGENERATE, len(x1), "estimate_egomotion",
+                                        f"only {len(x1)} flow samples (texture? exposure?)")
+            t3 = time.perf_counter()
+            timings["flow"] += t1 - t0
+            timings["samples"] += t2 - t1
+            timings["egomotion"] += t3 - t2
+            return samples, x1, u, est
 
-    # 4. the flow pass (auto: a second one on the pair derotated by the first's estimate,
-    # kept when it fits its flow at least as well)
-    samples, x1, u, est = flow_pass(H)
-    flow_pass_no = 2 if H is not None else 1
-    if settings.prewarp == "auto":
-        H2 = derotation_warp(cam, est, dt, settings.prewarp_min_px, REFINE_AGREEMENT_PX)
-        # Weak parallax: a translation that explains less than WEAK_PARALLAX_PX of flow may be
-        # the flow's own error (coarse-to-fine flow errs smoothly, by tenths of a pixel, on a
-        # rotation's displacement, and a translation soaks that up): the derotated pair, whose
-        # flow is far more precise, decides whether there is any.
-        weak = H2 is None and est.status in (Status.OK, Status.AMBIGUOUS) \
-            and translation_parallax_px(est) < WEAK_PARALLAX_PX
-        if weak:
-            H2 = derotation_warp(cam, est, dt, WEAK_PARALLAX_MIN_ROTATION_PX, REFINE_AGREEMENT_PX)
-        if H2 is not None:
-            second = flow_pass(H2, start=est)  # derotated by the first estimate, and started from it
-            if second[3].ok and (second[3].residual_rms <= est.residual_rms
-                                 or (weak and second[3].status == Status.PURE_ROTATION)):
-                samples, x1, u, est = second
-                flow_pass_no = 2
+        if final_pass is not None:
+            samples, x1, u, est = flow_pass(*final_pass)
+            return samples, x1, u, est, 1 if final_pass[0] is None else 2, np.full(3, np.nan), final_pass
+        # 3. the pre-warp: from the pilot estimate (pilot), or from a first pass (auto)
+        H = None
+        pilot_omega = np.full(3, np.nan)
+        if settings.prewarp == "pilot":
+            H, pilot_omega = _pilot_prewarp(a, b, backward, state, sampler, settings, prev.index, dt, seed, timings)
+        # 4. the flow pass (auto: a second one on the pair derotated by the first's estimate,
+        # kept when it fits its flow at least as well)
+        samples, x1, u, est = flow_pass(H)
+        flow_pass_no = 2 if H is not None else 1
+        final = (H, None)
+        if settings.prewarp == "auto":
+            H2 = derotation_warp(cam, est, dt, settings.prewarp_min_px, REFINE_AGREEMENT_PX)
+            # Weak parallax: a translation that explains less than WEAK_PARALLAX_PX of flow may be
+            # the flow's own error (coarse-to-fine flow errs smoothly, by tenths of a pixel, on a
+            # rotation's displacement, and a translation soaks that up): the derotated pair, whose
+            # flow is far more precise, decides whether there is any.
+            weak = H2 is None and est.status in (Status.OK, Status.AMBIGUOUS) \
+                and translation_parallax_px(est) < WEAK_PARALLAX_PX
+            if weak:
+                H2 = derotation_warp(cam, est, dt, WEAK_PARALLAX_MIN_ROTATION_PX, REFINE_AGREEMENT_PX)
+            if H2 is not None:
+                second = flow_pass(H2, start=est)  # derotated by the first estimate, and started from it
+                if second[3].ok and (second[3].residual_rms <= est.residual_rms
+                                     or (weak and second[3].status == Status.PURE_ROTATION)):
+                    final = (H2, est)
+                    samples, x1, u, est = second
+                    flow_pass_no = 2
+        return samples, x1, u, est, flow_pass_no, pilot_omega, final
+
+    measured = measure_with(state["check"])
+    check_used = state["check"]["name"]
+    if state["escalation"] is not None and in_doubt(measured[3], dt, cam.focal_px):
+        # Measured again with the full check (the forward flows reused), kept unless it
+        # leaves the pair in more doubt than the cheap check did.
+        final_only = FB_CHECKS[settings.fb_check].escalate_final_pass
+        again = measure_with(state["escalation"], measured[6] if final_only else None)
+        if final_only:  # the pilot's omega is the first measurement's
+            again = again[:5] + (measured[5],) + again[6:]
+        rank_again, rank = doubt_rank(again[3], dt, cam.focal_px), doubt_rank(measured[3], dt, cam.focal_px)
+        if rank_again < rank or (rank_again == rank and FB_CHECKS[settings.fb_check].escalate_keeps_ties):
+            measured, check_used = again, state["escalation"]["name"]
+    samples, x1, u, est, flow_pass_no, pilot_omega, _ = measured
     t4 = time.perf_counter()
     if difference <= DUPLICATE_REENCODED_MEAN_DIFF and len(samples) >= 8:
         # A lossy re-encode's duplicate differs by its compression noise: the flow says it is
@@ -570,5 +674,5 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     image = _recording_image(frame, settings)
     timings["encode"] += time.perf_counter() - t5
     return PairMeasurement(prev.index, frame.index, prev.time, dt, samples, est, regions, flow_pass_no,
-                           pilot_omega, image, timings)
+                           pilot_omega, image, timings, fb_check=check_used)
 

@@ -6,7 +6,10 @@ flight (memory stays flat however long the input), hands out results in input or
 re-raises a task's exception at its place in the order.
 
 Backends: ``"process"`` (the pipeline's default with more than one job) runs the tasks in
-worker processes started from a fork server that has imported the measurement code once:
+worker processes started from a fork server that has imported the measurement code and
+loaded its compiled kernels once (:data:`PRELOAD`; :func:`prestart_workers` starts it early,
+while the input is opened); until the workers are up, the calling process measures the first
+items itself, so that a short input does not wait seconds for them:
 the estimator is numpy-bound Python, and in threads the GIL serialised it (measured on
 TartanAir: two threads ran 1.28x one, the estimation time per pair doubled). Each frame is
 sent to a worker once per pair (about 0.3 MB for 640x480 gray). ``"thread"`` needs no copies
@@ -27,10 +30,12 @@ from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Callable, Iterable, Iterator, Optional
 
-__all__ = ["default_jobs", "ordered_map", "single_threaded_numerics", "BACKENDS"]
+__all__ = ["default_jobs", "ordered_map", "prestart_workers", "single_threaded_numerics", "BACKENDS"]
 
 BACKENDS = ("thread", "process")
-PRELOAD = ["flowmotion.measure"]  # imported once by the fork server, inherited by every worker
+# imported once by the fork server, inherited by every worker: the measurement code, and its
+# compiled kernels loaded (flowmotion._worker_warmup)
+PRELOAD = ["flowmotion.measure", "flowmotion._worker_warmup"]
 
 
 def default_jobs() -> int:
@@ -151,6 +156,32 @@ def _process_context():
     return _CONTEXT
 
 
+def prestart_workers() -> None:
+    """Start the workers' fork server now: it imports and warms the measurement code
+    (:data:`PRELOAD`) while the caller opens its input, and the workers a process-backed
+    :func:`ordered_map` starts later fork from it at once."""
+    from multiprocessing import forkserver
+
+    _process_context()
+    with _main_module_hidden():
+        forkserver.ensure_running()
+
+
+def _start_pool(jobs: int, initializer, initargs) -> ProcessPoolExecutor:
+    """A process pool of ``jobs`` started workers (forked from the warm fork server)."""
+    with _main_module_hidden():
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=_process_context(), initializer=_worker_init,
+                                   initargs=(initializer, initargs, os.getpid()))
+        # Start every worker now, while __main__ is hidden (they start on demand otherwise).
+        try:
+            for f in [pool.submit(_ready) for _ in range(jobs)]:
+                f.result()
+        except BaseException:  # interrupted while starting: no half-started pool left to join at exit
+            _terminate(pool)
+            raise
+    return pool
+
+
 def ordered_map(fn: Callable, items: Iterable, jobs: int = 1, window: Optional[int] = None, backend: str = "thread",
                 initializer: Optional[Callable] = None, initargs: tuple = ()) -> Iterator:
     """``fn(*item)`` for every item, in order, with up to ``jobs`` running at once.
@@ -186,23 +217,50 @@ def ordered_map(fn: Callable, items: Iterable, jobs: int = 1, window: Optional[i
             yield fn(*item)
         return
     window = max(int(window or 4 * jobs), jobs)
+    source = iter(items)
     if backend == "process":
-        with _main_module_hidden():
-            pool = ProcessPoolExecutor(max_workers=jobs, mp_context=_process_context(), initializer=_worker_init,
-                                       initargs=(initializer, initargs, os.getpid()))
-            # Start every worker now, while __main__ is hidden (they start on demand otherwise).
+        # The workers start in the background (importing and warming the measurement code
+        # takes seconds); meanwhile this process measures the first items itself, in order.
+        import threading
+
+        started: dict = {}
+
+        def start() -> None:
             try:
-                for f in [pool.submit(_ready) for _ in range(jobs)]:
-                    f.result()
-            except BaseException:  # interrupted while starting: no half-started pool left to join at exit
-                _terminate(pool)
-                raise
+                started["pool"] = _start_pool(jobs, initializer, initargs)
+            except BaseException as exc:  # noqa: BLE001 - raised below, in the caller's thread
+                started["error"] = exc
+
+        starter = threading.Thread(target=start, name="flowmotion-start-workers", daemon=True)
+        starter.start()
+
+        def discard() -> None:  # the pool is not needed (or not wanted) any more
+            starter.join()
+            if "pool" in started:
+                _terminate(started.pop("pool"))
+
+        try:
+            if initializer is not None and starter.is_alive():
+                initializer(*initargs)
+            while starter.is_alive():
+                try:
+                    item = next(source)
+                except StopIteration:
+                    discard()
+                    return
+                yield fn(*item)
+        except BaseException:  # the consumer stopped early, an item failed, an interruption
+            discard()
+            raise
+        starter.join()
+        if "error" in started:
+            raise started["error"]
+        pool = started["pool"]
     else:
         if initializer is not None:
             initializer(*initargs)
         pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="flowmotion-measure")
     inflight: deque[Future] = deque()
-    source = iter(items)
     exhausted = False
     source_error: Optional[Exception] = None
     try:

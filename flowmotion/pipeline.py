@@ -43,7 +43,7 @@ from .io.video import MIN_SIZE_PX, ORIENTATIONS, Frame, open_source
 from .io.writers import read_tum, write_json_atomic
 from .measure import (ESTIMATORS, PREWARP_MODES, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
                       rotation_prewarp, use_settings)
-from .parallel import default_jobs, ordered_map, single_threaded_numerics
+from .parallel import default_jobs, ordered_map, prestart_workers, single_threaded_numerics
 from .regions import grid_regions, regions_from_masks
 from .samples import DEFAULT_FB_CHECK, FB_CHECKS
 from .sinks import SINKS, SinkContext
@@ -529,6 +529,8 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         if notice:
             notice(msg)
 
+    if isinstance(opts.jobs, (int, type(None))) and not isinstance(opts.jobs, bool) and (opts.jobs or default_jobs()) > 1:
+        prestart_workers()  # the workers' fork server warms up while the input is opened
     plan = plan_run(input_path, camera, opts, warn)
     cores = default_jobs()
     jobs = int(opts.jobs or cores)

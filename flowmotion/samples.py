@@ -71,11 +71,15 @@ class FlowSamples:
 class FBCheck:
     """A forward-backward check: the backward field's flow method (``"same"``: the pair's own
     method; None: no check) and the error scale of the weights and the rejection threshold
-    that suit its precision (pixels)."""
+    that suit its precision (pixels). ``escalate``: another check's name, by which a pair is
+    measured again when this one leaves its estimate in doubt (:mod:`flowmotion.measure`)."""
 
     backward_method: Optional[str]
     scale_px: float = 0.5
     threshold_px: float = 1.0
+    escalate: Optional[str] = None
+    escalate_final_pass: bool = False  # measure again only the flow pass that gave the estimate
+    escalate_keeps_ties: bool = True  # keep the full check's estimate when it leaves as much doubt
 
 
 FB_CHECKS: dict[str, FBCheck] = {}
@@ -83,11 +87,17 @@ DEFAULT_FB_CHECK = "dis-ultrafast"
 
 
 def register_fb_check(name: str, backward_method: Optional[str], scale_px: float = 0.5,
-                      threshold_px: float = 1.0) -> None:
+                      threshold_px: float = 1.0, escalate: Optional[str] = None,
+                      escalate_final_pass: bool = False, escalate_keeps_ties: bool = True) -> None:
     """A forward-backward check measured against ``backward_method``'s backward field (a dense
     flow method's name; ``"same"``: the pair's own method; None: no check), with samples
-    weighted ``exp(-(e / scale_px)^2)`` and dropped beyond ``threshold_px``."""
-    FB_CHECKS[name] = FBCheck(backward_method, float(scale_px), float(threshold_px))
+    weighted ``exp(-(e / scale_px)^2)`` and dropped beyond ``threshold_px``; with ``escalate``
+    (a registered check's name) a pair whose estimate is in doubt is measured again with that
+    check (the forward flows reused)."""
+    if escalate is not None and (escalate not in FB_CHECKS or FB_CHECKS[escalate].escalate is not None):
+        raise OptionsError(f"escalate must name a registered check that does not escalate itself, got {escalate!r}")
+    FB_CHECKS[name] = FBCheck(backward_method, float(scale_px), float(threshold_px), escalate,
+                              bool(escalate_final_pass), bool(escalate_keeps_ties))
 
 
 # DIS ultrafast works at a quarter of the resolution: its own error widens the forward-backward
@@ -98,6 +108,13 @@ def register_fb_check(name: str, backward_method: Optional[str], scale_px: float
 register_fb_check("dis-ultrafast", "dis-ultrafast", scale_px=1.0, threshold_px=1.0)
 register_fb_check("same", "same", scale_px=0.5, threshold_px=1.0)
 register_fb_check("none", None)
+register_fb_check("escalate", "dis-ultrafast", scale_px=1.0, threshold_px=1.0, escalate="same")
+register_fb_check("escalate-final", "dis-ultrafast", scale_px=1.0, threshold_px=1.0, escalate="same",
+                  escalate_final_pass=True)
+register_fb_check("escalate-strict", "dis-ultrafast", scale_px=1.0, threshold_px=1.0, escalate="same",
+                  escalate_keeps_ties=False)
+register_fb_check("escalate-strict-final", "dis-ultrafast", scale_px=1.0, threshold_px=1.0, escalate="same",
+                  escalate_final_pass=True, escalate_keeps_ties=False)
 
 
 def backward_field_method(fb_check: str, flow_method: str) -> Optional[str]:
