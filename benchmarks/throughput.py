@@ -1,6 +1,6 @@
 """Throughput of `flowmotion run` against a plain decode + optical-flow loop, in one run.
 
-    python benchmarks/throughput.py [--quick]      # writes docs/performance.md and docs/performance_*.png
+    python benchmarks/throughput.py [--quick] [--no-methods]      # writes docs/performance.md
 
 Measured, all on this machine in one run (ratios are what to compare; absolute numbers move
 with the machine's load):
@@ -181,146 +181,144 @@ def machine() -> str:
     return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
-FINDINGS = """### Why the wall-time target is out of reach on two cores, and what is left
 
-flowmotion's flow is the plain loop's flow: one DIS-medium pass per pair, plus the forward-backward
-check (DIS ultrafast, about a tenth of it) and, on pairs that turn by more than 10 px, a second
-derotated pass (the accuracy of fast turns rests on it; `--prewarp pilot` avoids it at a measured
-cost in accuracy). The plain loop lets OpenCV run DIS on both cores; flowmotion runs one
-single-threaded measurement per core. The table "The CPU the 1.25x target leaves per pair" is the
-arithmetic: on the TartanAir clip, whose pairs turn fast (about half are derotated), decode and
-flow alone take most of the CPU the target allows (the table), before
-sampling, estimation, regions and the writers; on the corridor (no pair derotated) the target
-leaves less for all of those together than they take (the table). Both at a
-perfect use of the two cores, which the measured runs do not reach: two single-threaded DIS
-passes at once slow each other by about 8 % (memory bandwidth; 44 -> 48 ms per pair measured with
-two processes against one), and the main process (decode, tracking, writers, recording) shares
-the cores with the workers, so `--jobs 2` spends about 20 % more CPU per pair than `--jobs 1`
-(measured on the corridor, 2026-12-15: 69 ms per pair at jobs 1, 83 at jobs 2). The estimator's floor is numpy call
-overhead: about 23 Levenberg-Marquardt iterations per pair at about 0.2 ms each, plus the basin
-and model tests, all on 2000 samples; fewer samples or iterations measured as less accurate
-(docs/estimators.md).
+FINDINGS = """### Reading it
 
-### Tried, measured, and not kept (accuracy on the sequences of docs/accuracy.md, 60 synth frames)
-
-- **Derotating up front by the pilot, verified.** The pilot estimate (the backward field, 400
-  samples) derotates the pair before its only DIS-medium pass; a second pass only where that
-  pass's rotation differs from the pilot's by more than 2 px. omega RMS on TartanAir 0.218 ->
-  0.275 deg/frame, TUM 0.247 -> 0.464, the fast turn's median 0.0074 -> 0.0098: without a pass on
-  the frames as they are there is nothing to fall back on when the warp was wrong.
-- **A DIS-fast scout first pass** where the pilot predicts a turn above 10 px (DIS medium only on
-  the pair derotated by the scout's estimate). Better on TartanAir (median 0.057 -> 0.046) and TUM
-  (RMS 0.247 -> 0.191), but the slider's RMS doubled (0.357 -> 0.68): on one pair the scout and
-  the pilot agreed on a basin that the DIS-medium pass calls ambiguous, and continuity followed it
-  for the next 16 pairs (1.6-1.7 deg/frame). It was also slower: the pilot's and the scout's
-  estimates cost more than the DIS-medium pass they saved (99 TartanAir pairs, one process: 14.9
-  s against 11.8 s).
-- **A cheaper DIS for the derotated pass** (its displacements are small): stride 4 and 16
-  iterations (-31 % of that pass's DIS time) made TartanAir's RMS +9 % and the fast turn's +19 %;
-  no variational refinement (-38 %) the fast turn's heading 2.5 -> 3.8 deg; 12 iterations (-15 %)
-  stayed within the seeds' spread but saves about 2 % of the wall time.
+- **The compiled hot path** (`flowmotion.core.kernels`, numba): the estimator's phases, the batched
+  region fits, Kanatani's closed form, the photometric check and the region bookkeeping are fused
+  loops over the samples; what stays in Python is the orchestration of the phases and the
+  assembly of the results. `tests/test_kernels.py` holds each kernel to the numpy code it
+  replaced. Two findings on the way: sums vectorised by reassociation depended on the arrays'
+  alignment (the same call differed in the last digits from run to run: rows would depend on
+  `--jobs`), and numba's small matrix products call BLAS, whose results differed between the main
+  thread and a worker thread; the kernels use neither.
+- **The forward-backward check** is `escalate` (docs/fb_checks.md): on pairs the cheap check leaves in
+  doubt the pair is measured again with a second full pass of the flow method. That costs a
+  DIS-medium pass (two on derotated pairs) and a second estimate on those pairs, about 40 % of
+  TartanAir's: the ratio to the plain loop below includes it.
+- **Workers** start from a fork server that is started when the run starts and loads the compiled
+  kernels once (`flowmotion._worker_warmup`); until they are up, the main process measures the first
+  pairs itself, so a short clip does not wait for them.
 """
+
+
+def startup_times(repeats: int = 3) -> dict:
+    """Best wall time of ``flowmotion --help`` and ``flowmotion version`` (process start to exit)."""
+    exe = Path(sys.executable).parent / "flowmotion"
+    out = {}
+    for name, args in (("--help", ["--help"]), ("version", ["version"])):
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            subprocess.run([str(exe), *args], capture_output=True, check=True)
+            best = min(best, time.perf_counter() - t0)
+        out[name] = best
+    return out
+
+
+def per_pair_cpu(r: dict, pairs: int) -> dict:
+    """CPU ms per pair of a run: the workers' stages (medians over pairs) and the main process's
+    (totals over pairs)."""
+    pt = r["summary"].get("pair_timings_ms", {})
+    t = r["summary"]["timings_s"]
+    main_ms = {k: 1000 * t.get(k, 0.0) / max(pairs, 1) for k in ("track", "write", "recording")}
+    out = {k: pt[k]["median"] for k in ("flow", "samples", "egomotion", "regions", "encode", "all_but_flow") if k in pt}
+    out.update({f"{k} (main)": v for k, v in main_ms.items()})
+    out["all but decode and flow"] = out.get("all_but_flow", float("nan")) + sum(main_ms.values())
+    return out
+
+
+def escalated(out_dir: Path) -> int:
+    rows = (out_dir / "motion.csv").read_text().splitlines()
+    col = rows[0].split(",").index("fb_check")
+    return sum(1 for line in rows[1:] if line.split(",")[col] == "same")
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=534)
-    ap.add_argument("--quick", action="store_true", help="fewer frames and methods (a smoke test)")
+    ap.add_argument("--quick", action="store_true", help="fewer frames (a smoke test)")
+    ap.add_argument("--no-methods", action="store_true", help="skip the flow methods x sizes table")
     ap.add_argument("--out", type=Path, default=ROOT / "docs")
     args = ap.parse_args()
     n = 120 if args.quick else args.frames
     work = Path(tempfile.mkdtemp(prefix="flowmotion-throughput-"))
     clips = make_clips(work, n, args.quick)
     lines = ["# Performance", "",
-             f"Command: `python benchmarks/throughput.py{' --quick' if args.quick else ''}`; machine: {machine()}. "
-             "One run; every ratio below compares numbers measured in that run.", ""]
-
-    # 1-3: the main target, stage shares, jobs.
+             f"Command: `python benchmarks/throughput.py{' --quick' if args.quick else ''}"
+             f"{' --no-methods' if args.no_methods else ''}`; machine: {machine()}. "
+             "One run; every ratio below compares numbers measured in that run (the machine is shared: "
+             "absolute times move with its load).", ""]
     lines += ["## `flowmotion run` against a plain decode + DIS-medium loop (640x480)", "",
               "Plain loop: decode every frame (OpenCV, FFV1), convert to gray, one DIS-medium flow per pair, "
-              "OpenCV's default threads. flowmotion: default settings, all outputs (motion.csv, trajectory.tum, "
-              "regions.csv with 4x4 regions, recording.rrd, summary.json).", "",
+              "OpenCV's default threads. flowmotion: default settings, all outputs (motion.csv, covariance.csv, "
+              "trajectory.tum, regions.csv with 4x4 regions, recording.rrd, summary.json).", "",
               "| clip | pairs | plain loop s | flowmotion s (jobs 2) | ratio | flowmotion s (jobs 1) | jobs 2 speed-up |"
-              " pairs derotated | `--prewarp pilot` s (jobs 2) | ratio |",
+              " pairs derotated | pairs escalated (`same`) | motion.csv jobs 1 = jobs 2 |",
               "|---|---|---|---|---|---|---|---|---|---|"]
-    stage_rows = []
-    budget_rows = []  # (clip, pairs, plain loop s, jobs-1 run)
+    main_rows = []
     for name, (video, camera) in clips.items():
         pairs, t_plain = plain_loop(video, "dis-medium")
         r2 = flowmotion_run(video, camera, work / f"run2_{video.stem}", jobs=2)
         r1 = flowmotion_run(video, camera, work / f"run1_{video.stem}", jobs=1)
-        rp = flowmotion_run(video, camera, work / f"runp_{video.stem}", jobs=2, prewarp="pilot")
         rows2 = (work / f"run2_{video.stem}" / "motion.csv").read_bytes()
         rows1 = (work / f"run1_{video.stem}" / "motion.csv").read_bytes()
         header = rows2.decode().splitlines()[0].split(",")
         col = header.index("flow_pass")
         passes = sum(1 for line in rows2.decode().splitlines()[1:] if line.split(",")[col] == "2")
+        esc = escalated(work / f"run2_{video.stem}")
         lines.append(f"| {name} | {pairs} | {t_plain:.1f} | {r2['wall']:.1f} | {r2['wall'] / t_plain:.2f} | "
-                     f"{r1['wall']:.1f} | {r1['wall'] / r2['wall']:.2f} | {passes} | {rp['wall']:.1f} | "
-                     f"{rp['wall'] / t_plain:.2f} |")
-        stage_rows.append((name, pairs, r2, rows1 == rows2))
-        budget_rows.append((name, pairs, t_plain, r1))
-    lines += ["", "Ratio: flowmotion's wall time (process start to exit: imports included) over the plain loop's. "
-              "motion.csv is byte-identical for jobs 1 and 2: "
-              + ", ".join(f"{name}: {'yes' if same else 'NO'}" for name, _, _, same in stage_rows) + ".", ""]
-    lines += ["## Where the time goes (jobs 2)", "",
-              "Seconds summed over the run (worker threads add up, so the sum exceeds the wall time); per pair in ms.",
-              "", "| clip | stage | s | ms per pair | share of (wall x jobs) |", "|---|---|---|---|---|"]
-    for name, pairs, r, _ in stage_rows:
-        timings = r["summary"]["timings_s"]
-        budget = r["wall"] * r["summary"]["jobs"]
-        for stage, secs in timings.items():
-            lines.append(f"| {name} | {stage} | {secs:.2f} | {1000 * secs / max(pairs, 1):.2f} | "
-                         f"{100 * secs / budget:.1f} % |")
-        other = sum(v for k, v in timings.items() if k not in ("decode", "flow"))
-        lines.append(f"| {name} | **all but decode and flow** | {other:.2f} | {1000 * other / max(pairs, 1):.2f} | "
-                     f"**{100 * other / budget:.1f} %** |")
-    # The CPU the wall-time target leaves per pair, against what the jobs-1 run spent (one
-    # process, every stage in turn: its stage times are CPU times, without contention).
-    cores = os.cpu_count() or 1
-    lines += ["", f"## The CPU the 1.25x target leaves per pair ({cores} cores), against `--jobs 1`", "",
-              "At the target, flowmotion may take 1.25x the plain loop's wall time on all cores: "
-              f"1.25 x (plain loop s per pair) x {cores} ms of CPU per pair. The jobs-1 run measures each stage "
-              "in turn in one process (no contention between stages), so its stage times are what each costs.", "",
-              "| clip | plain loop ms/pair | CPU budget ms/pair | jobs-1 total ms/pair | decode + flow ms/pair | "
-              "decode + flow / budget | the rest ms/pair |", "|---|---|---|---|---|---|---|"]
-    for name, pairs, t_plain, r1 in budget_rows:
-        t1 = r1["summary"]["timings_s"]
-        per = lambda secs: 1000 * secs / max(pairs, 1)  # noqa: E731
-        budget = 1.25 * per(t_plain) * cores
-        heavy = per(t1.get("decode", 0) + t1.get("flow", 0))
-        rest = per(sum(v for k, v in t1.items() if k not in ("decode", "flow")))
-        lines.append(f"| {name} | {per(t_plain):.1f} | {budget:.1f} | {per(r1['wall']):.1f} | {heavy:.1f} | "
-                     f"{100 * heavy / budget:.0f} % | {rest:.1f} |")
-    # Per-pair medians of the worker stages (summary.json pair_timings_ms).
-    lines += ["", "## Per pair, inside the pipeline (jobs 2; median / 95th percentile, ms)", "",
-              "| clip | flow | samples | egomotion | regions | encode |", "|---|---|---|---|---|---|"]
-    for name, pairs, r, _ in stage_rows:
-        pt = r["summary"].get("pair_timings_ms", {})
-        cell = lambda k: f"{pt[k]['median']:.1f} / {pt[k]['p95']:.1f}" if k in pt else "–"  # noqa: E731
-        lines.append(f"| {name} | {cell('flow')} | {cell('samples')} | {cell('egomotion')} | {cell('regions')} | "
-                     f"{cell('encode')} |")
+                     f"{r1['wall']:.1f} | {r1['wall'] / r2['wall']:.2f} | {passes} | {esc} | "
+                     f"{'yes' if rows1 == rows2 else 'NO'} |")
+        main_rows.append((name, pairs, t_plain, r1, r2, rows1 == rows2))
+    lines += ["", "Ratio: flowmotion's wall time (process start to exit: imports included) over the plain loop's.", ""]
 
-    # 4: methods x resolutions against the plain loop for the same method.
-    real = next(iter(clips.values()))
-    sizes = [(320, 240), (640, 480)] + ([] if args.quick else [(1280, 720)])
-    methods = ["dis-ultrafast", "dis-fast", "dis-medium"] + ([] if args.quick else ["farneback"])
-    n_small = 60 if args.quick else 150
-    lines += ["", f"## Flow methods and sizes ({n_small} frames of {next(iter(clips))}, resized; jobs 2, all outputs)",
-              "", "| size | method | plain loop fps | flowmotion fps | ratio |", "|---|---|---|---|---|"]
-    for size in sizes:
-        video, camera = resized_clip(real[0], real[1], size, n_small, work)
-        for method in methods:
-            pairs, t_plain = plain_loop(video, method)
-            r = flowmotion_run(video, camera, work / f"m_{size[0]}_{method}", flow=method, jobs=2)
-            lines.append(f"| {size[0]}x{size[1]} | {method} | {pairs / t_plain:.1f} | {pairs / r['wall']:.1f} | "
-                         f"{r['wall'] / t_plain:.2f} |")
-
-    # 5: peak memory against length.
-    lines += ["", "## Peak memory against length (jobs 2, all outputs, 640x480)", "",
-              "| clip | frames | peak RSS MiB |", "|---|---|---|"]
+    # A short clip: worker start-up against the work.
     name, (video, camera) = next(iter(clips.items()))
     frames = read_frames(video)
+    short = work / "short_90.mkv"
+    write_video(frames[:90], short, 10.0)
+    s2 = flowmotion_run(short, camera, work / "short2", jobs=2)
+    s1 = flowmotion_run(short, camera, work / "short1", jobs=1)
+    same_short = (work / "short2" / "motion.csv").read_bytes() == (work / "short1" / "motion.csv").read_bytes()
+    lines += [f"## A 90-frame clip ({name}, its first 90 frames): `--jobs 2` against `--jobs 1`", "",
+              "| jobs 1 s | jobs 2 s | speed-up | motion.csv identical |", "|---|---|---|---|",
+              f"| {s1['wall']:.1f} | {s2['wall']:.1f} | {s1['wall'] / s2['wall']:.2f} | {'yes' if same_short else 'NO'} |", ""]
+
+    # CPU per pair, from the jobs-1 runs (every stage in turn, nothing competing within the run).
+    lines += ["## CPU per pair (ms), `--jobs 1`", "",
+              "Workers' stages: the median over pairs of each stage's CPU time (the measuring thread's); "
+              "`all_but_flow`: a pair's measurement but its flow calls. Main process: its stages' CPU time "
+              "over the pairs (the Rerun SDK's own thread not counted). Flow includes the derotated pass's "
+              "resampling and, on escalated pairs, the full check's passes.", ""]
+    keys = ["flow", "samples", "egomotion", "regions", "encode", "all_but_flow", "track (main)", "write (main)",
+            "recording (main)", "all but decode and flow"]
+    lines += ["| clip | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    cpu = {}
+    for name, pairs, t_plain, r1, r2, same in main_rows:
+        cpu[name] = per_pair_cpu(r1, pairs)
+        lines.append(f"| {name} | " + " | ".join(f"{cpu[name].get(k, float('nan')):.2f}" for k in keys) + " |")
+    lines.append("")
+
+    if not args.no_methods:
+        real = next(iter(clips.values()))
+        sizes = [(320, 240), (640, 480)] + ([] if args.quick else [(1280, 720)])
+        methods = ["dis-ultrafast", "dis-fast", "dis-medium"] + ([] if args.quick else ["farneback"])
+        n_small = 60 if args.quick else 150
+        lines += [f"## Flow methods and sizes ({n_small} frames of {next(iter(clips))}, resized; jobs 2, all outputs)",
+                  "", "| size | method | plain loop fps | flowmotion fps | ratio |", "|---|---|---|---|---|"]
+        for size in sizes:
+            v, c = resized_clip(real[0], real[1], size, n_small, work)
+            for method in methods:
+                pairs, t_plain = plain_loop(v, method)
+                r = flowmotion_run(v, c, work / f"m_{size[0]}_{method}", flow=method, jobs=2)
+                lines.append(f"| {size[0]}x{size[1]} | {method} | {pairs / t_plain:.1f} | {pairs / r['wall']:.1f} | "
+                             f"{r['wall'] / t_plain:.2f} |")
+        lines.append("")
+
+    lines += ["## Peak memory against length (jobs 2, all outputs, 640x480)", "",
+              "| clip | frames | peak RSS MiB |", "|---|---|---|"]
+    name, (video, camera) = next(iter(clips.items()))
     rss = []
     for count in ([60, 120] if args.quick else [89, 534]):
         clip_path = work / f"len_{count}.mkv"
@@ -328,26 +326,33 @@ def main():
         r = flowmotion_run(clip_path, camera, work / f"len_{count}_run", jobs=2)
         rss.append(r["rss_mib"])
         lines.append(f"| {name} | {count} | {r['rss_mib']:.0f} |")
+    starts = startup_times()
+    lines += ["", "## Start-up (best of 3, process start to exit)", "", "| command | s |", "|---|---|"]
+    lines += [f"| `flowmotion {k}` | {v:.2f} |" for k, v in starts.items()]
 
-    # The throughput issue's targets against what this run measured.
-    name, pairs, r2, same = stage_rows[0]
-    first = lines.index(next(line for line in lines if line.startswith(f"| {name} | {pairs} |")))
-    cells = [c.strip() for c in lines[first].split("|")[1:-1]]
-    ratio, speedup = float(cells[4]), float(cells[6])
-    timings = r2["summary"]["timings_s"]
-    other_share = sum(v for k, v in timings.items() if k not in ("decode", "flow")) / (r2["wall"] * r2["summary"]["jobs"])
-    pt = r2["summary"].get("pair_timings_ms", {})
-    rows = [("wall time / plain DIS-medium loop", "<= 1.25", f"{ratio:.2f}", ratio <= 1.25),
-            ("all but decode and flow, share of wall x jobs", "<= 15 %", f"{100 * other_share:.1f} %",
-             other_share <= 0.15),
-            ("estimation per pair (median, in the pipeline)", "<= 10 ms", f"{pt['egomotion']['median']:.1f} ms",
-             pt["egomotion"]["median"] <= 10),
-            ("region analysis 4x4 per pair (median)", "<= 3 ms", f"{pt['regions']['median']:.1f} ms",
-             pt["regions"]["median"] <= 3),
-            ("jobs 2 / jobs 1 (frames per second)", ">= 1.6", f"{speedup:.2f}", speedup >= 1.6),
-            ("peak RSS, 6x longer input / short one", "<= 1.1", f"{rss[-1] / rss[0]:.2f}", rss[-1] / rss[0] <= 1.1),
-            ("motion.csv identical for jobs 1 and 2", "yes", "yes" if same else "NO", same)]
-    lines += ["", f"## Targets of the throughput issue ({name}, this run)", "", "| target | wanted | measured | met |",
+    # The fast-and-right issue's targets against this run.
+    t_name, t_pairs, t_plain, t_r1, t_r2, t_same = main_rows[0]
+    c_row = main_rows[1] if len(main_rows) > 1 else None
+    c_cpu = cpu[t_name]
+    ratio = t_r2["wall"] / t_plain
+    rows = [("all but decode and flow, CPU ms per pair (median)", "<= 8", f"{c_cpu['all but decode and flow']:.1f}",
+             c_cpu["all but decode and flow"] <= 8),
+            ("estimation, CPU ms per pair (median)", "<= 3", f"{c_cpu['egomotion']:.1f}", c_cpu["egomotion"] <= 3),
+            ("regions 4x4, CPU ms per pair (median)", "<= 1", f"{c_cpu['regions']:.1f}", c_cpu["regions"] <= 1),
+            (f"{t_name}: wall / plain DIS-medium loop", "<= 1.8 (goal 1.6)", f"{ratio:.2f}", ratio <= 1.8)]
+    if c_row is not None:
+        c_ratio = c_row[4]["wall"] / c_row[2]
+        rows.append((f"{c_row[0]}: wall / plain loop", "<= 1.3", f"{c_ratio:.2f}", c_ratio <= 1.3))
+    rows += [("jobs 2 / jobs 1, 90-frame clip", ">= 1.6", f"{s1['wall'] / s2['wall']:.2f}",
+              s1["wall"] / s2["wall"] >= 1.6),
+             (f"jobs 2 / jobs 1, {t_pairs + 1}-frame clip", ">= 1.6", f"{t_r1['wall'] / t_r2['wall']:.2f}",
+              t_r1["wall"] / t_r2["wall"] >= 1.6),
+             ("motion.csv identical for jobs 1 and 2", "yes", "yes" if (t_same and same_short) else "NO",
+              t_same and same_short),
+             ("peak RSS, 6x longer input / short one", "<= 1.1", f"{rss[-1] / rss[0]:.2f}", rss[-1] / rss[0] <= 1.1),
+             ("`flowmotion --help` (best of 3)", "<= 0.3 s", f"{starts['--help']:.2f} s", starts["--help"] <= 0.3),
+             ("`flowmotion version` (best of 3)", "<= 0.3 s", f"{starts['version']:.2f} s", starts["version"] <= 0.3)]
+    lines += ["", f"## Targets of the fast-and-right issue (this run)", "", "| target | wanted | measured | met |",
               "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {'yes' if d else '**no**'} |" for a, b, c, d in rows]
     lines += ["", FINDINGS]

@@ -40,7 +40,7 @@ from .flow import FLOW_METHODS, create_flow, flow_error_model, stretch_contrast
 from .io.camera import Camera
 from .io.video import Frame
 from .regions import RegionAnalysis, analyse_regions
-from .samples import (FB_CHECKS, MIN_PHOTOMETRIC_AGREEMENT, FlowSamples, Sampler, backward_field_method,
+from .samples import (DEFAULT_FB_CHECK, FB_CHECKS, MIN_PHOTOMETRIC_AGREEMENT, FlowSamples, Sampler, backward_field_method,
                       photometric_agreement, warp_second_frame)
 from .errors import OptionsError, SourceError, TimestampsError
 
@@ -134,7 +134,7 @@ class MeasureSettings:
 
     camera: Camera
     flow: str = "dis-medium"
-    fb_check: str = "dis-ultrafast"
+    fb_check: str = DEFAULT_FB_CHECK
     estimator: str = "flowmotion"
     regions: tuple = ()
     max_samples: int = 2000
@@ -184,8 +184,9 @@ class PairMeasurement:
     image : bytes or None
         The second frame as JPEG (for the recording).
     timings : dict
-        Seconds spent in ``flow`` (all flow calls), ``samples``, ``egomotion`` (the pilot
-        included), ``regions``, ``encode``.
+        CPU seconds of the measuring thread spent in ``flow`` (all flow calls, the pre-warp's
+        resampling included), ``samples``, ``egomotion`` (the pilot included), ``regions``
+        (the photometric check included), ``encode``.
     """
 
     index: int
@@ -298,6 +299,12 @@ def derotation_warp(camera: Camera, est: Egomotion, dt: float, min_px: float,
         if Ha is None or np.max(np.linalg.norm(moved(Ha) - moved(H), axis=1)) > agreement_px:
             return None
     return H
+
+
+def _cpu() -> float:
+    """The measuring thread's CPU time (s): a measurement runs on one thread (OpenCV limited to
+    it), so its stage times are what each stage costs, whatever else the machine runs."""
+    return time.thread_time()
 
 
 # --------------------------------------------------------------------------- per-thread state
@@ -438,9 +445,9 @@ def _pilot_prewarp(a, b, backward, state: dict, sampler: Sampler, settings: Meas
     the derotation warp it predicts (None when the pair does not turn by ``prewarp_min_px``);
     returns ``(H, pilot omega)``."""
     cam = settings.camera
-    t1 = time.perf_counter()
+    t1 = _cpu()
     pilot_field = backward if backward is not None else state["pilot"](b, a).astype(np.float32)
-    t2 = time.perf_counter()
+    t2 = _cpu()
     timings["flow"] += t2 - t1
     # Its own random stream: the flow pass draws the same samples with and without a pilot.
     pilot_rng = np.random.default_rng((settings.seed, index, 2))
@@ -460,7 +467,7 @@ def _pilot_prewarp(a, b, backward, state: dict, sampler: Sampler, settings: Meas
         if pilot.ok:
             pilot_omega = pilot.omega
             H = derotation_warp(cam, pilot, dt, settings.prewarp_min_px, PREWARP_AGREEMENT_PX)
-    timings["egomotion"] += time.perf_counter() - t2
+    timings["egomotion"] += _cpu() - t2
     return H, pilot_omega
 
 
@@ -472,7 +479,7 @@ def warm_up() -> float:
     from .io.camera import Camera
     from .regions import grid_regions
 
-    t0 = time.perf_counter()
+    t0 = _cpu()
     rng = np.random.default_rng(0)
     w, h = 128, 96
     texture = (rng.random((h // 4 + 2, w // 4 + 2)) * 255).astype(np.uint8)
@@ -484,7 +491,7 @@ def warm_up() -> float:
                     height=h)
     settings = MeasureSettings(camera=camera, regions=tuple(grid_regions("2x2", w, h)), max_samples=400)
     measure_pair(Frame(0, 0.0, first), Frame(1, 0.1, second), settings)
-    return time.perf_counter() - t0
+    return _cpu() - t0
 
 
 # --------------------------------------------------------------------------- the stage
@@ -528,14 +535,14 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     state = _state(settings, w, h)
     timings = dict.fromkeys(("flow", "samples", "egomotion", "regions", "encode"), 0.0)
     seed = settings.seed + frame.index
-    t0 = time.perf_counter()
+    t0 = _cpu()
     a, b = stretch_contrast(prev.gray, frame.gray)
     dense = FLOW_METHODS[settings.flow].kind == "dense"
-    timings["flow"] += time.perf_counter() - t0
+    timings["flow"] += _cpu() - t0
     # The first frame's texture at the sampling grid: the same for every flow pass of the pair.
-    t1 = time.perf_counter()
+    t1 = _cpu()
     texture = state["check"]["sampler"].grid_texture(a) if dense else None
-    timings["samples"] += time.perf_counter() - t1
+    timings["samples"] += _cpu() - t1
     # What a check measured again reuses: the forward flow and the warped frame of each pre-warp.
     forward_of: dict = {}
     warped_of: dict = {}
@@ -546,26 +553,23 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
             warped_of[key] = warp_second_frame(b, H)
         return warped_of[key]
 
-    def measure_with(check: dict, final_pass=None):
+    def measure_with(check: dict):
         """The pair's passes with one forward-backward check: the backward field, the pilot
-        (``prewarp="pilot"``), the flow pass and (``auto``) the derotated second pass; with
-        ``final_pass`` (the pre-warp and start of a pass measured before) that pass alone.
-        Returns the samples, flows, estimate, flow pass number, pilot omega and the final
-        pass (pre-warp, start)."""
+        (``prewarp="pilot"``), the flow pass and (``auto``) the derotated second pass.
+        Returns the samples, flows, estimate, flow pass number and pilot omega."""
         sampler: Sampler = check["sampler"]
         backward_method = check["backward"]
         # Each check draws the same samples from the same random stream.
         rng = np.random.default_rng((settings.seed, prev.index, 1))
-        t0 = time.perf_counter()
-        backward = backward_method(b, a).astype(np.float32) \
-            if backward_method is not None and (final_pass is None or final_pass[0] is None) else None
-        timings["flow"] += time.perf_counter() - t0
+        t0 = _cpu()
+        backward = backward_method(b, a).astype(np.float32) if backward_method is not None else None
+        timings["flow"] += _cpu() - t0
 
         def flow_pass(H, start=None):
             """One pass of the flow method on the pair (the second frame warped by ``H``):
             samples checked against the backward field of that same pair, and the estimate
             (started from ``start``, an estimate of the pair from another pass, when given)."""
-            t0 = time.perf_counter()
+            t0 = _cpu()
             target, valid, back = b, None, backward
             if H is not None:
                 target, valid = warped(H)
@@ -576,13 +580,13 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
                 forward_of[key] = state["flow"](a, target) if dense else state["flow"](a, target,
                                                                                         settings.max_samples)
             forward = forward_of[key]
-            t1 = time.perf_counter()
+            t1 = _cpu()
             if dense:
                 samples = sampler.dense(a, forward, back, rng, prewarp=H, valid=valid, texture=texture)
             else:
                 p0, p1, ok = forward
                 samples = sampler.sparse(target, a, p0, p1, ok, prewarp=H, valid=valid)
-            t2 = time.perf_counter()
+            t2 = _cpu()
             first = state["grid_normalized"][samples.grid_index] if samples.grid_index is not None else None
             x1, u = _normalized_flow(cam, samples, dt, first)
             seen = np.isfinite(x1).all(axis=1) & np.isfinite(u).all(axis=1)
@@ -595,15 +599,12 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
             else:
                 est = egomotion_failure(Status.DEGENERATE, len(x1), "estimate_egomotion",
                                         f"only {len(x1)} flow samples (texture? exposure?)")
-            t3 = time.perf_counter()
+            t3 = _cpu()
             timings["flow"] += t1 - t0
             timings["samples"] += t2 - t1
             timings["egomotion"] += t3 - t2
             return samples, x1, u, est
 
-        if final_pass is not None:
-            samples, x1, u, est = flow_pass(*final_pass)
-            return samples, x1, u, est, 1 if final_pass[0] is None else 2, np.full(3, np.nan), final_pass
         # 3. the pre-warp: from the pilot estimate (pilot), or from a first pass (auto)
         H = None
         pilot_omega = np.full(3, np.nan)
@@ -613,7 +614,6 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
         # kept when it fits its flow at least as well)
         samples, x1, u, est = flow_pass(H)
         flow_pass_no = 2 if H is not None else 1
-        final = (H, None)
         if settings.prewarp == "auto":
             H2 = derotation_warp(cam, est, dt, settings.prewarp_min_px, REFINE_AGREEMENT_PX)
             # Weak parallax: a translation that explains less than WEAK_PARALLAX_PX of flow may be
@@ -628,25 +628,21 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
                 second = flow_pass(H2, start=est)  # derotated by the first estimate, and started from it
                 if second[3].ok and (second[3].residual_rms <= est.residual_rms
                                      or (weak and second[3].status == Status.PURE_ROTATION)):
-                    final = (H2, est)
                     samples, x1, u, est = second
                     flow_pass_no = 2
-        return samples, x1, u, est, flow_pass_no, pilot_omega, final
+        return samples, x1, u, est, flow_pass_no, pilot_omega
 
     measured = measure_with(state["check"])
     check_used = state["check"]["name"]
     if state["escalation"] is not None and in_doubt(measured[3], dt, cam.focal_px):
-        # Measured again with the full check (the forward flows reused), kept unless it
-        # leaves the pair in more doubt than the cheap check did.
-        final_only = FB_CHECKS[settings.fb_check].escalate_final_pass
-        again = measure_with(state["escalation"], measured[6] if final_only else None)
-        if final_only:  # the pilot's omega is the first measurement's
-            again = again[:5] + (measured[5],) + again[6:]
-        rank_again, rank = doubt_rank(again[3], dt, cam.focal_px), doubt_rank(measured[3], dt, cam.focal_px)
-        if rank_again < rank or (rank_again == rank and FB_CHECKS[settings.fb_check].escalate_keeps_ties):
+        # Measured again with the full check (the forward flows reused), kept where it leaves
+        # less doubt (kept on ties too, it was measured worse: the slider's RMS 0.37 -> 0.68
+        # deg/frame over three seeds, its planar twin's basin chosen more often).
+        again = measure_with(state["escalation"])
+        if doubt_rank(again[3], dt, cam.focal_px) < doubt_rank(measured[3], dt, cam.focal_px):
             measured, check_used = again, state["escalation"]["name"]
-    samples, x1, u, est, flow_pass_no, pilot_omega, _ = measured
-    t4 = time.perf_counter()
+    samples, x1, u, est, flow_pass_no, pilot_omega = measured
+    t4 = _cpu()
     if difference <= DUPLICATE_REENCODED_MEAN_DIFF and len(samples) >= 8:
         # A lossy re-encode's duplicate differs by its compression noise: the flow says it is
         # the same image (no sample moved), where a still camera's sensor noise moves pixels.
@@ -667,12 +663,12 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     # 7. regions
     regions = analyse_regions(settings.regions, samples.points, x1, u, samples.weights, dt, cam.focal_px) \
         if settings.regions else RegionAnalysis.empty()
-    t5 = time.perf_counter()
+    t5 = _cpu()
     timings["regions"] += t5 - t4
 
     # 8. the image for the recording
     image = _recording_image(frame, settings)
-    timings["encode"] += time.perf_counter() - t5
+    timings["encode"] += _cpu() - t5
     return PairMeasurement(prev.index, frame.index, prev.time, dt, samples, est, regions, flow_pass_no,
                            pilot_omega, image, timings, fb_check=check_used)
 

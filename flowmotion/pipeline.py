@@ -662,7 +662,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
             if written == 0:
                 check_ground_truth_times(pair.measurement)
             for name, sink in sinks:
-                t1 = time.perf_counter()
+                t1 = time.thread_time()
                 sink.write(pair)
                 if name == "motion":  # counted with its motion.csv row (the summary never disagrees)
                     intervals.append(pair.measurement.dt)
@@ -676,7 +676,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
                     status = str(pair.status)
                     counts[status] = counts.get(status, 0) + 1
                     written += 1
-                timing["recording" if name == "recording" else "write"] += time.perf_counter() - t1
+                timing["recording" if name == "recording" else "write"] += time.thread_time() - t1
             if written == 1:
                 outdir.commit()
             summary["frames_processed"] = written
@@ -714,13 +714,16 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
                     for k, v in m.timings.items():
                         timing[k] = timing.get(k, 0.0) + v
                         per_pair.setdefault(k, []).append(v)
-                    t1 = time.perf_counter()
+                    if m.timings:  # a pair's measurement but its flow calls
+                        per_pair.setdefault("all_but_flow", []).append(
+                            sum(v for k, v in m.timings.items() if k != "flow"))
+                    t1 = time.thread_time()  # the main thread's CPU (stages below run here)
                     ready = tracker.push(m)
-                    timing["track"] += time.perf_counter() - t1
+                    timing["track"] += time.thread_time() - t1
                     if smoother is not None:
-                        t1 = time.perf_counter()
+                        t1 = time.thread_time()
                         ready = smoother.push(ready)
-                        timing["smooth"] = timing.get("smooth", 0.0) + time.perf_counter() - t1
+                        timing["smooth"] = timing.get("smooth", 0.0) + time.thread_time() - t1
                     write(ready)
                     raise_if_stopped()
             finally:
@@ -749,9 +752,9 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         raise
     finally:
         for name, sink in sinks:
-            t1 = time.perf_counter()
+            t1 = time.thread_time()
             sink.close()
-            timing["recording" if name == "recording" else "write"] += time.perf_counter() - t1
+            timing["recording" if name == "recording" else "write"] += time.thread_time() - t1
         wall = time.perf_counter() - t_start
         summary["status"] = end_status
         if error_message:
@@ -815,15 +818,16 @@ def orientation_summary(plan: "_Plan") -> dict:
 
 
 def _versions() -> dict:
+    """The versions summary.json records (from the installed distributions: importing rerun
+    only for its version took 0.7-1.5 s)."""
+    from importlib import metadata
+
     import cv2
-    import scipy
 
-    out = {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
-           "opencv": cv2.__version__}
-    try:
-        import rerun
-
-        out["rerun"] = rerun.__version__
-    except ImportError:  # pragma: no cover
-        pass
-    return out
+    out = {"python": platform.python_version(), "numpy": np.__version__, "opencv": cv2.__version__}
+    for key, dist in (("scipy", "scipy"), ("numba", "numba"), ("rerun", "rerun-sdk")):
+        try:
+            out[key] = metadata.version(dist)
+        except metadata.PackageNotFoundError:  # pragma: no cover
+            pass
+    return {k: out[k] for k in ("python", "numpy", "scipy", "numba", "opencv", "rerun") if k in out}

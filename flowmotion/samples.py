@@ -78,17 +78,14 @@ class FBCheck:
     scale_px: float = 0.5
     threshold_px: float = 1.0
     escalate: Optional[str] = None
-    escalate_final_pass: bool = False  # measure again only the flow pass that gave the estimate
-    escalate_keeps_ties: bool = True  # keep the full check's estimate when it leaves as much doubt
 
 
 FB_CHECKS: dict[str, FBCheck] = {}
-DEFAULT_FB_CHECK = "dis-ultrafast"
+DEFAULT_FB_CHECK = "escalate"
 
 
 def register_fb_check(name: str, backward_method: Optional[str], scale_px: float = 0.5,
-                      threshold_px: float = 1.0, escalate: Optional[str] = None,
-                      escalate_final_pass: bool = False, escalate_keeps_ties: bool = True) -> None:
+                      threshold_px: float = 1.0, escalate: Optional[str] = None) -> None:
     """A forward-backward check measured against ``backward_method``'s backward field (a dense
     flow method's name; ``"same"``: the pair's own method; None: no check), with samples
     weighted ``exp(-(e / scale_px)^2)`` and dropped beyond ``threshold_px``; with ``escalate``
@@ -96,8 +93,7 @@ def register_fb_check(name: str, backward_method: Optional[str], scale_px: float
     check (the forward flows reused)."""
     if escalate is not None and (escalate not in FB_CHECKS or FB_CHECKS[escalate].escalate is not None):
         raise OptionsError(f"escalate must name a registered check that does not escalate itself, got {escalate!r}")
-    FB_CHECKS[name] = FBCheck(backward_method, float(scale_px), float(threshold_px), escalate,
-                              bool(escalate_final_pass), bool(escalate_keeps_ties))
+    FB_CHECKS[name] = FBCheck(backward_method, float(scale_px), float(threshold_px), escalate)
 
 
 # DIS ultrafast works at a quarter of the resolution: its own error widens the forward-backward
@@ -108,13 +104,13 @@ def register_fb_check(name: str, backward_method: Optional[str], scale_px: float
 register_fb_check("dis-ultrafast", "dis-ultrafast", scale_px=1.0, threshold_px=1.0)
 register_fb_check("same", "same", scale_px=0.5, threshold_px=1.0)
 register_fb_check("none", None)
+# The default: DIS ultrafast's cheap check, and the full one (a second pass of the pair's own
+# method) on the pairs it leaves in doubt - kept where it leaves less doubt. Measured on every
+# sequence of ../shared/data and every synth scene over three seeds (docs/performance.md,
+# "The forward-backward check"): never worse than either check alone on average but for two
+# statistics where the full check is better (TartanAir's median, TUM's RMS), at about a
+# quarter more time than the cheap check on TartanAir, where 40 % of the pairs escalate.
 register_fb_check("escalate", "dis-ultrafast", scale_px=1.0, threshold_px=1.0, escalate="same")
-register_fb_check("escalate-final", "dis-ultrafast", scale_px=1.0, threshold_px=1.0, escalate="same",
-                  escalate_final_pass=True)
-register_fb_check("escalate-strict", "dis-ultrafast", scale_px=1.0, threshold_px=1.0, escalate="same",
-                  escalate_keeps_ties=False)
-register_fb_check("escalate-strict-final", "dis-ultrafast", scale_px=1.0, threshold_px=1.0, escalate="same",
-                  escalate_final_pass=True, escalate_keeps_ties=False)
 
 
 def backward_field_method(fb_check: str, flow_method: str) -> Optional[str]:

@@ -106,7 +106,7 @@ def motion_row(pair: TrackedPair, camera: Camera) -> dict:
             "n_samples": n, "wx_sigma": sigma[0], "wy_sigma": sigma[1], "wz_sigma": sigma[2],
             "model": est.model, "n_inliers": n_in, "sigma_px": est.sigma * px_per_frame, "speed": pair.speed,
             "alternatives": len(est.alternatives), "flow_pass": m.flow_pass,
-            "alternative_omega_gap": (max(gaps, default=0.0) if est.ok else math.nan)}
+            "alternative_omega_gap": (max(gaps, default=0.0) if est.ok else math.nan), "fb_check": m.fb_check}
 
 
 def smoothed_row(pair: TrackedPair) -> dict:

@@ -339,10 +339,17 @@ def test_sigkill_leaves_valid_rows_and_no_workers(long_clip, tmp_path):
     proc = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--jobs", 2,
                    "--samples", 500, "--no-recording"], tmp_path)
     _wait_for_rows(out / "motion.csv", 8, proc)
-    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
-    children += [g for c in children
-                 for g in subprocess.run(["pgrep", "-P", c], capture_output=True, text=True).stdout.split()]
-    assert len(children) >= 3  # the fork server, its two workers (and a resource tracker)
+
+    def descendants():
+        children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+        return children + [g for c in children
+                           for g in subprocess.run(["pgrep", "-P", c], capture_output=True, text=True).stdout.split()]
+
+    # The run measures its first pairs itself while the workers start: wait for them.
+    deadline = time.time() + 60
+    while len(children := descendants()) < 4 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert len(children) >= 4  # the fork server, its two workers and a resource tracker
     proc.kill()
     proc.communicate(timeout=30)
     motion = rows(out / "motion.csv")
