@@ -27,6 +27,36 @@ from accuracy_gate import SHARED, measure, shared_sequences, synth_sequences  # 
 SINGLE = ("dis-ultrafast", "same")
 
 
+FINDINGS = """## Reading it
+
+- **No check is the better on every sequence.** `same` (a second DIS-medium pass as the backward
+  field, twice the flow cost) has the better median on TartanAir and RMS on TUM, but its samples
+  lock some pairs into a wrong basin of the cost: TartanAir pair 72 `ok` at 3.15 deg/frame (0.036
+  with DIS ultrafast; the first pass's RANSAC start already in the wrong basin, its residual 3x
+  that of the right one), TUM's last pair the planar twin (1.2 deg/frame), the slider's RMS
+  doubled in two seeds of three.
+- **`escalate`** measures again, with the full check, only the pairs the cheap one leaves
+  uncertain (omega known to less than 0.5 px of image motion) or without a motion, reusing their
+  forward flows, and keeps the result where it leaves less doubt, with the larger of the two
+  covariances. About as accurate as DIS ultrafast alone (the table), at about a fifth more time
+  on TartanAir (`farm-bench`, 89 pairs, jobs 1: 1.24x the wall time of an earlier version that
+  also measured ambiguous pairs again).
+- **Measuring ambiguous pairs again too** (tried): over the same three seeds the slider's median
+  0.1469 -> 0.1436 deg/frame and 55 -> 60 usable pairs, TartanAir's RMS 0.234 -> 0.233 and 55 -> 60
+  usable, TUM's RMS unchanged; but pairs it relabelled `ok` (the full check found one minimum where
+  the cheap one found two) had the truth outside their 95 % ellipsoid: TartanAir 47 of 57 `ok` pairs
+  inside against 47 of 55, 78 % of all such pairs inside against 94 % of the others. An `ok` that is
+  not right: not kept. Keeping the full check's estimate on ties of doubt as well: the slider's RMS
+  0.37 -> 0.68 deg/frame (its planar twin's basin chosen more often).
+- **Cheaper full checks** (one seed, the gate's sequences): DIS fast as the backward field at weight
+  scales 0.5 and 1.0 px, and DIS medium on a coarser finest scale (2): each worse than both checks
+  on several sequences (TartanAir RMS 0.27-0.31 deg/frame, the corridor's median +4-14 %).
+- **The issue's target, 1.05x the better of the two on every sequence**, compares with the minimum
+  of two noisy numbers: the RMS of 9 to 148 pairs moves with one basin flip. No check measured
+  meets it in every seed.
+"""
+
+
 def table(results: dict, checks: list, seeds: int) -> list:
     names = list(results[checks[0]][0])
     lines = ["| sequence | " + " | ".join(f"`{c}` ω median / RMS (usable)" for c in checks) + " | "
@@ -92,6 +122,7 @@ def main(argv=None) -> int:
             lines.append(f"| {name} | {k} | " + " | ".join(
                 f"{results[c][k][name]['omega_med']:.4f} / {results[c][k][name]['omega_rms']:.4f}" for c in checks)
                 + " |")
+    lines += ["", FINDINGS]
     args.out.write_text("\n".join(lines) + "\n")
     (args.out.with_suffix(".json")).write_text(json.dumps(results, indent=1))
     print("\n".join(lines))

@@ -192,10 +192,14 @@ FINDINGS = """### Reading it
   alignment (the same call differed in the last digits from run to run: rows would depend on
   `--jobs`), and numba's small matrix products call BLAS, whose results differed between the main
   thread and a worker thread; the kernels use neither.
-- **The forward-backward check** is `escalate` (docs/fb_checks.md): on pairs the cheap check leaves in
-  doubt the pair is measured again with a second full pass of the flow method. That costs a
-  DIS-medium pass (two on derotated pairs) and a second estimate on those pairs, about 40 % of
-  TartanAir's: the ratio to the plain loop below includes it.
+- **The forward-backward check** stays DIS ultrafast (docs/fb_checks.md: no check measured is the
+  better on every sequence; `same` doubles the flow cost, `escalate` adds about a fifth on
+  TartanAir for about the same accuracy).
+- **What is left** of "all but decode and flow": the estimator's orchestration in Python (the
+  phases, the derotation passes, the result objects: about half of its time), the sampler's
+  grid and bilinear look-ups, the region fits' IRLS (eleven robust iterations, each with a
+  median per region), and in the main process the CSV formatting, the recording's columns and
+  the trajectory's quaternions (scipy, per pair).
 - **Workers** start from a fork server that is started when the run starts and loads the compiled
   kernels once (`flowmotion._worker_warmup`); until they are up, the main process measures the first
   pairs itself, so a short clip does not wait for them.

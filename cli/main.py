@@ -187,7 +187,7 @@ def _choices(name: str, values) -> type:
 # tests/test_cli.py checks they are the same.
 ESTIMATOR_NAMES = ("flowmotion", "linear", "heeger_jepson", "opencv")
 FB_CHECK_NAMES = ("dis-ultrafast", "same", "none", "escalate")
-FB_CHECK_DEFAULT = "escalate"
+FB_CHECK_DEFAULT = "dis-ultrafast"
 PREWARP_NAMES = ("auto", "pilot", "off")
 ORIENTATION_NAMES = ("sensor", "display")
 GT_FORMAT_NAMES = ("tum", "kitti", "euroc")
@@ -354,7 +354,7 @@ def run(
     resize: Annotated[Optional[str], typer.Option(metavar="WxH", rich_help_panel=INPUT, help="Process at this size (intrinsics scaled).")] = None,
     orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", rich_help_panel=INPUT, help=_one_of("sensor: frames as stored, as calibrated; display: turned as the video's rotation tag says. omega and v are in the processed frames' axes.", ORIENTATION_NAMES))] = OrientationChoice.sensor,
     flow: Annotated[FlowChoice, typer.Option(metavar="METHOD", rich_help_panel=FLOW, help=_one_of("Optical flow method (docs/flow_methods.md).", tuple(FLOW_METHODS)))] = FlowChoice(DEFAULT_FLOW),
-    fb_check: Annotated[FbCheckChoice, typer.Option(metavar="CHECK", rich_help_panel=FLOW, help=_one_of("Backward field of the forward-backward check: DIS ultrafast, the flow method itself (same), none, or escalate: DIS ultrafast, and the pairs it leaves in doubt measured again with the flow method itself (docs/performance.md).", FB_CHECK_NAMES))] = FbCheckChoice(FB_CHECK_DEFAULT),
+    fb_check: Annotated[FbCheckChoice, typer.Option(metavar="CHECK", rich_help_panel=FLOW, help=_one_of("Backward field of the forward-backward check: DIS ultrafast, the flow method itself (same), none, or escalate: DIS ultrafast, and the pairs it leaves in doubt measured again with the flow method itself (docs/fb_checks.md).", FB_CHECK_NAMES))] = FbCheckChoice(FB_CHECK_DEFAULT),
     samples: Annotated[int, typer.Option(min=16, metavar="N", rich_help_panel=FLOW, help="Flow samples per frame pair.")] = 2000,
     prewarp: Annotated[PrewarpChoice, typer.Option(metavar="MODE", rich_help_panel=FLOW, help=_one_of("auto: a second flow pass on the pair derotated by the first's estimate when it turns the image by more than --prewarp-min-px; pilot: one pass, derotated by a pilot estimate; off.", PREWARP_NAMES))] = PrewarpChoice.auto,
     prewarp_min_px: Annotated[float, typer.Option(min=0.0, metavar="PX", rich_help_panel=FLOW, help="Image motion of the rotation above which a pair is derotated.")] = 10.0,

@@ -331,7 +331,9 @@ def _state(settings: MeasureSettings, width: int, height: int) -> dict:
             backward = backward_field_method(name, settings.flow)
             if backward is not None and backward not in flows:
                 flows[backward] = create_flow(backward)
-            return {"name": name, "sampler": Sampler(width, height, settings.max_samples, threshold, check.scale_px),
+            # named by the backward field it checks against (what motion.csv's fb_check says)
+            return {"name": check.backward_method or "none",
+                    "sampler": Sampler(width, height, settings.max_samples, threshold, check.scale_px),
                     "backward": None if backward is None else flows[backward], "backward_name": backward}
 
         primary = check_state(settings.fb_check)
@@ -349,11 +351,26 @@ def _state(settings: MeasureSettings, width: int, height: int) -> dict:
 
 def in_doubt(est: Egomotion, dt: float, focal_px: float) -> bool:
     """Whether a pair's estimate leaves its motion in doubt, so that an escalating
-    forward-backward check measures it again with its full check: a competing minimum
-    (``ambiguous``), no motion found, or an angular velocity known to less than
-    ``MAX_SIGMA_PX`` of image motion (what the tracker calls ``uncertain``) -
-    :func:`doubt_rank` above 0."""
-    return doubt_rank(est, dt, focal_px) > 0
+    forward-backward check measures it again with its full check: no motion found, or an
+    angular velocity known to less than ``MAX_SIGMA_PX`` of image motion (what the tracker
+    calls ``uncertain``) - :func:`doubt_rank` in :data:`ESCALATE_RANKS`."""
+    return doubt_rank(est, dt, focal_px) in ESCALATE_RANKS
+
+
+# The doubts an escalating check measures again: an uncertain omega, no motion found. Not a
+# competing minimum (rank 2): measured again, ambiguous pairs came out 'ok' with the truth
+# outside their 95 % ellipsoid (TartanAir: 47 of 57 'ok' pairs inside, against 47 of 55).
+ESCALATE_RANKS = (1, 3)
+
+
+def _larger_covariance(est: Egomotion, other: Egomotion) -> Egomotion:
+    """``est`` with ``other``'s covariance where that is the larger in omega (trace)."""
+    a, b = est.covariance, other.covariance
+    if b is None or (a is not None and np.trace(a[:3, :3]) >= np.trace(b[:3, :3])):
+        return est
+    from dataclasses import replace
+
+    return replace(est, covariance=b)
 
 
 def doubt_rank(est: Egomotion, dt: float, focal_px: float) -> int:
@@ -639,7 +656,16 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
         # less doubt (kept on ties too, it was measured worse: the slider's RMS 0.37 -> 0.68
         # deg/frame over three seeds, its planar twin's basin chosen more often).
         again = measure_with(state["escalation"])
-        if doubt_rank(again[3], dt, cam.focal_px) < doubt_rank(measured[3], dt, cam.focal_px):
+        rank = doubt_rank(measured[3], dt, cam.focal_px)
+        if doubt_rank(again[3], dt, cam.focal_px) < rank:
+            if rank == 1:
+                # The cheap check left omega uncertain (its covariance above MAX_SIGMA_PX): that
+                # is the flow's evidence, which weighting it differently does not add to. The
+                # full check's estimate is kept with the larger of the two covariances, so the
+                # pair stays as uncertain as it was (measured: pairs escalated for it and made
+                # 'ok' by their own covariance had the truth inside their 95 % ellipsoid for
+                # 78 % of them, against 94 % of the others; 3 seeds, every sequence).
+                again = again[:3] + (_larger_covariance(again[3], measured[3]),) + again[4:]
             measured, check_used = again, state["escalation"]["name"]
     samples, x1, u, est, flow_pass_no, pilot_omega = measured
     t4 = _cpu()

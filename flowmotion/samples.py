@@ -81,7 +81,7 @@ class FBCheck:
 
 
 FB_CHECKS: dict[str, FBCheck] = {}
-DEFAULT_FB_CHECK = "escalate"
+DEFAULT_FB_CHECK = "dis-ultrafast"
 
 
 def register_fb_check(name: str, backward_method: Optional[str], scale_px: float = 0.5,
@@ -104,12 +104,13 @@ def register_fb_check(name: str, backward_method: Optional[str], scale_px: float
 register_fb_check("dis-ultrafast", "dis-ultrafast", scale_px=1.0, threshold_px=1.0)
 register_fb_check("same", "same", scale_px=0.5, threshold_px=1.0)
 register_fb_check("none", None)
-# The default: DIS ultrafast's cheap check, and the full one (a second pass of the pair's own
-# method) on the pairs it leaves in doubt - kept where it leaves less doubt. Measured on every
-# sequence of ../shared/data and every synth scene over three seeds (docs/performance.md,
-# "The forward-backward check"): never worse than either check alone on average but for two
-# statistics where the full check is better (TartanAir's median, TUM's RMS), at about a
-# quarter more time than the cheap check on TartanAir, where 40 % of the pairs escalate.
+# DIS ultrafast's cheap check, and on the pairs it leaves in doubt - omega known to less than
+# 0.5 px of image motion, or no motion found - the full one (a second pass of the pair's own
+# method), its estimate kept where it leaves less doubt, with the larger covariance. Measured
+# on every sequence over three seeds (docs/fb_checks.md): about as accurate as the cheap check
+# alone, at a fifth more time on TartanAir; measuring ambiguous pairs again too was more
+# accurate but relabelled pairs 'ok' whose truth lay outside their 95 % ellipsoid. Not the
+# default: the measurements chose DIS ultrafast.
 register_fb_check("escalate", "dis-ultrafast", scale_px=1.0, threshold_px=1.0, escalate="same")
 
 

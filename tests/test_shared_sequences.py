@@ -79,12 +79,18 @@ def test_ecd_slider_with_frame_times(shared_data, tmp_path):
     assert not np.any((status == "ok") & (err > 5 * np.median(err))), err[status == "ok"]
     # --ambiguity-px sets where a competing minimum makes a frame `ambiguous`: with a gap
     # larger than any rotation here no frame is, and the rows that were keep their answer.
-    lax = tmp_path / "ecd_lax"
-    fm.run(seq / "images", lax, load_camera(seq / "camera.json"),
-           RunOptions(timestamps=times, end=16, recording=False, ambiguity_px=1e6))
+    # (With the cheap check alone: the default check measures an ambiguous pair again, so its
+    # answer depends on the label by design.)
+    strict, lax = tmp_path / "ecd_strict", tmp_path / "ecd_lax"
+    for out, gap in ((strict, 2.0), (lax, 1e6)):
+        fm.run(seq / "images", out, load_camera(seq / "camera.json"),
+               RunOptions(timestamps=times, end=16, recording=False, ambiguity_px=gap, fb_check="dis-ultrafast"))
+    rows = list(csv.DictReader(open(strict / "motion.csv")))
+    status = np.array([r["status"] for r in rows])
     lax_rows = list(csv.DictReader(open(lax / "motion.csv")))
     assert "ambiguous" in status[:15] and all(r["status"] != "ambiguous" for r in lax_rows)
-    relabelled = [r["status"] == "ambiguous" and l["status"] == "ok" for r, l in zip(rows, lax_rows)]
+    # (relabelled `ok` or, where its sigma is above the run's precision, `uncertain`)
+    relabelled = [r["status"] == "ambiguous" and l["status"] in ("ok", "uncertain") for r, l in zip(rows, lax_rows)]
     assert any(relabelled)
     for r, l, changed in zip(rows, lax_rows, relabelled):
         if changed:
