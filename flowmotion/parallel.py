@@ -224,20 +224,32 @@ def ordered_map(fn: Callable, items: Iterable, jobs: int = 1, window: Optional[i
         import threading
 
         started: dict = {}
+        lock = threading.Lock()
 
         def start() -> None:
             try:
-                started["pool"] = _start_pool(jobs, initializer, initargs)
+                pool = _start_pool(jobs, initializer, initargs)
             except BaseException as exc:  # noqa: BLE001 - raised below, in the caller's thread
                 started["error"] = exc
+                return
+            with lock:
+                if started.get("abandoned"):
+                    _terminate(pool)
+                else:
+                    started["pool"] = pool
 
         starter = threading.Thread(target=start, name="flowmotion-start-workers", daemon=True)
         starter.start()
 
-        def discard() -> None:  # the pool is not needed (or not wanted) any more
-            starter.join()
-            if "pool" in started:
-                _terminate(started.pop("pool"))
+        def discard() -> None:
+            """The pool is not needed (the items ran out) or not wanted (the consumer stopped,
+            an interruption): stopped if it is up, else stopped by the starter once it is -
+            an interruption does not wait for the workers to start."""
+            with lock:
+                started["abandoned"] = True
+                pool = started.pop("pool", None)
+            if pool is not None:
+                _terminate(pool)
 
         try:
             if initializer is not None and starter.is_alive():

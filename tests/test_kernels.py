@@ -140,12 +140,11 @@ def test_null_vector_and_eigh_sym3():
     rng = np.random.default_rng(1)
     for _ in range(50):
         A = rng.normal(size=(8, 9))
-        e = K.null_vector(A)
+        e = np.empty(9)
+        assert K.null_vector_8x9(A, np.empty((8, 9)), e)
         assert abs(np.linalg.norm(e) - 1) < 1e-12 and np.linalg.norm(A @ e) < 1e-10
-        np.testing.assert_allclose(np.abs(e), np.abs(ref._null_vectors(A[None])[0]), atol=1e-10)
-        e8 = np.empty(9)
-        assert K.null_vector_8x9(A, np.empty((8, 9)), e8)
-        np.testing.assert_allclose(e8 * np.sign(e8 @ e), e, atol=1e-10)
+        e_ref = ref._null_vectors(A[None])[0]
+        np.testing.assert_allclose(e * np.sign(e @ e_ref), e_ref, atol=1e-10)
         S = rng.normal(size=(3, 3))
         S = S + S.T
         V = np.empty((3, 3))
@@ -250,22 +249,8 @@ def test_spatial_meat_equals_the_filtered_grid():
                                    rtol=1e-9, atol=1e-9)
 
 
-def test_bilinear_and_patch_correlation():
-    import cv2
-
+def test_patch_correlation():
     rng = np.random.default_rng(9)
-    field = rng.normal(size=(40, 50, 2)).astype(np.float32)
-    px, py = rng.uniform(-2, 52, 200), rng.uniform(-2, 42, 200)
-    ref_values = cv2.remap(field, px.astype(np.float32)[None], py.astype(np.float32)[None], cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)[0]
-    np.testing.assert_allclose(K.bilinear2(field, px, py), ref_values, atol=0.15)  # cv2 rounds to 1/32 px
-    cx, cy = np.clip(px, 0, 49), np.clip(py, 0, 39)
-    x0, y0 = np.floor(cx).astype(int), np.floor(cy).astype(int)
-    x1, y1 = np.minimum(x0 + 1, 49), np.minimum(y0 + 1, 39)
-    fx, fy = (cx - x0)[:, None], (cy - y0)[:, None]
-    exact = (field[y0, x0] * (1 - fx) + field[y0, x1] * fx) * (1 - fy) + (field[y1, x0] * (1 - fx)
-                                                                        + field[y1, x1] * fx) * fy
-    np.testing.assert_allclose(K.bilinear2(field, px, py), exact, rtol=1e-6, atol=1e-6)
     image = (rng.random((60, 80)) * 255).astype(np.uint8)
     moved = np.roll(image, 3, axis=1)
     p = rng.uniform(10, 50, (50, 2))

@@ -1,14 +1,18 @@
 """Compiled kernels of the per-pair hot path (numba ``@njit``, cached on disk).
 
 The estimator (:mod:`flowmotion.core.egomotion`), the batched region fits
-(:mod:`flowmotion.core.planar_fit`) and the sampler (:mod:`flowmotion.samples`) spend their
+(:mod:`flowmotion.core.planar_fit`), Kanatani's closed form (:mod:`flowmotion.core.planar_motion`),
+the spatial sandwich (:mod:`flowmotion.core.uncertainty`), the regions' bookkeeping
+(:mod:`flowmotion.regions`) and the photometric check (:mod:`flowmotion.samples`) spend their
 time in loops over a few thousand flow samples. Written as numpy expressions those loops
 cost thousands of small array calls per frame pair, and most of the time was the calls'
 dispatch, not their arithmetic; here each loop is one fused pass over the samples.
 
 Every kernel computes what a numpy expression in the calling module computed before (the
 formulas are cited there, with the paper's equations); ``tests/test_kernels.py`` compares
-each with a plain numpy reference on random input. Conventions are those of
+each with the numpy code it replaced (``tests/reference/``) on random input. The kernels are
+deterministic: sums in a fixed order (no reassociation) and no BLAS or LAPACK calls, so that a
+pair gives the same bytes in any process or thread. Conventions are those of
 :mod:`flowmotion.core.epipolar`: Ma's scene motion ``(omega, v)``, perspective rays
 ``q = (x, y, 1)`` and flows ``u = (u1, u2, 0)``.
 
@@ -278,56 +282,6 @@ def symmetric_eigen(A):
     order = np.argsort(d)
     return d[order], V[:, order]
 
-
-@njit(**_JIT)
-def null_vector_into(A, T, vs, taus, e):
-    """Unit null vector of an ``m x n`` system ``A`` (m < n) into ``e`` (n,): the last column
-    of the complete Q of ``A^T`` from Householder reflections (LAPACK's ``geqrf`` sign
-    convention). ``T`` (n, m), ``vs`` (m, n), ``taus`` (m,) are work buffers."""
-    m, n = A.shape
-    for i in range(n):
-        for j in range(m):
-            T[i, j] = A[j, i]
-    for k in range(m):
-        alpha = T[k, k]
-        xnorm2 = 0.0
-        for i in range(k + 1, n):
-            xnorm2 += T[i, k] * T[i, k]
-        for i in range(n):
-            vs[k, i] = 0.0
-        if xnorm2 == 0.0:
-            taus[k] = 0.0
-            continue
-        beta = -np.sqrt(alpha * alpha + xnorm2)
-        if alpha < 0:
-            beta = -beta
-        tau = (beta - alpha) / beta
-        scale = 1.0 / (alpha - beta)
-        vs[k, k] = 1.0
-        for i in range(k + 1, n):
-            vs[k, i] = T[i, k] * scale
-        taus[k] = tau
-        for j in range(k, m):  # apply H_k = I - tau v v^T to the remaining columns
-            d = 0.0
-            for i in range(k, n):
-                d += vs[k, i] * T[i, j]
-            d *= tau
-            for i in range(k, n):
-                T[i, j] -= d * vs[k, i]
-    for i in range(n):
-        e[i] = 0.0
-    e[n - 1] = 1.0
-    for k in range(m - 1, -1, -1):  # Q e_n = H_0 ... H_{m-1} e_n
-        if taus[k] == 0.0:
-            continue
-        d = 0.0
-        for i in range(k, n):
-            d += vs[k, i] * e[i]
-        d *= taus[k]
-        for i in range(k, n):
-            e[i] -= d * vs[k, i]
-
-
 @njit(**_JIT)
 def null_vector_8x9(A, M, e):
     """Unit null vector of an 8 x 9 system into ``e`` (9,) by Gaussian elimination with
@@ -374,16 +328,6 @@ def null_vector_8x9(A, M, e):
     for j in range(9):
         e[cols[j]] = z[j] / norm
     return True
-
-
-@njit(**_JIT)
-def null_vector(A):
-    """Unit null vector of an ``m x n`` system (m < n) (:func:`null_vector_into`)."""
-    m, n = A.shape
-    e = np.empty(n)
-    null_vector_into(A, np.empty((n, m)), np.empty((m, n)), np.empty(m), e)
-    return e
-
 
 @njit(**_JIT)
 def r_factor_t(At):
@@ -1517,18 +1461,6 @@ def planar_residual_norms(xi, eta, bu, bv, theta, start, stop, out):
         out[i] = np.sqrt(du * du + dv * dv)
 
 
-@njit(**_JIT_EXACT)
-def _segment_median(values, used, start, stop, buf):
-    m = 0
-    for i in range(start, stop):
-        if used[i]:
-            buf[m] = values[i]
-            m += 1
-    if m == 0:
-        return np.nan
-    return np.median(buf[:m])
-
-
 @njit(**_JIT)
 def truncated_solve(normal, rhs):
     """Least-squares solve of symmetric normal equations through their eigen-decomposition,
@@ -1601,124 +1533,6 @@ def planar_flow_residuals(x, y, u, v, w, normal_map, rhs_map):
     for i in range(n):
         res[i] *= s
     return res, True
-
-
-@njit(**_JIT)
-def planar_irls(xi, eta, bu, bv, scale_of, prior, used, starts, stops, theta, running, active, schedule,
-                tol, min_scale, b_max, normal_map, rhs_map, rayleigh_median, min_samples):
-    """The IRLS loop of :func:`flowmotion.core.planar_fit.fit_planar_flows`, all groups.
-
-    Samples are sorted by group (``starts``/``stops``); ``theta`` (G, 8) holds the start
-    (the weighted least-squares solution) and is updated in place, as are ``running`` and
-    ``active``. ``schedule`` lists the M-estimator of each iteration (LOSS_* codes; the
-    last one is the fit's own, whose relative parameter change below ``tol`` ends a group).
-    ``scale_of`` (N,): each sample's group scale ``s`` (residual norms are in the caller's
-    units). Returns the final weights (N,), the iterations per group and a flag per group
-    whose robust weights left fewer than ``min_samples`` samples.
-    """
-    n = xi.shape[0]
-    ng = starts.shape[0]
-    weights = prior.copy()
-    iterations = np.zeros(ng, np.int64)
-    starved = np.zeros(ng, np.bool_)
-    rnorm = np.empty(n)
-    buf = np.empty(n)
-    moments = np.empty(27)
-    normal = np.empty((8, 8))
-    rhs = np.empty(8)
-    final = schedule[schedule.shape[0] - 1]
-    for step in range(schedule.shape[0]):
-        kind = schedule[step]
-        any_running = False
-        for g in range(ng):
-            if running[g]:
-                any_running = True
-        if not any_running:
-            break
-        for g in range(ng):
-            if not running[g]:
-                continue
-            start, stop = starts[g], stops[g]
-            iterations[g] += 1
-            planar_residual_norms(xi, eta, bu, bv, theta[g], start, stop, rnorm)
-            for i in range(start, stop):
-                rnorm[i] *= scale_of[i]
-            med = _segment_median(rnorm, used, start, stop, buf) / rayleigh_median
-            sc = med if med > min_scale else min_scale  # NaN -> the floor
-            sc = max(sc, 1e-12 * (b_max[g] + 1e-300))
-            left = 0
-            inv = 1.0 / sc
-            for i in range(start, stop):
-                z = rnorm[i] * inv
-                if kind == LOSS_HUBER:
-                    m = 1.0 if z <= HUBER_C else HUBER_C / max(z, 1e-300)
-                elif kind == LOSS_CAUCHY:
-                    t = z / CAUCHY_C
-                    m = 1.0 / (1.0 + t * t)
-                else:
-                    t = z / TUKEY_C
-                    m = (1.0 - t * t) ** 2 if t < 1.0 else 0.0
-                weights[i] = prior[i] * m
-                if weights[i] > 0:
-                    left += 1
-            if left < min_samples:
-                starved[g] = True
-                running[g] = False
-                active[g] = False
-                continue
-            planar_moments(xi, eta, bu, bv, weights, start, stop, moments)
-            planar_normal(moments, normal_map, rhs_map, normal, rhs)
-            new, ok = lu_solve(normal, rhs)
-            if not ok:
-                new = truncated_solve(normal, rhs)
-            num = 0.0
-            den = 0.0
-            for k in range(8):
-                num += (new[k] - theta[g, k]) ** 2
-                den += theta[g, k] ** 2
-            change = np.sqrt(num) / max(np.sqrt(den), 1e-300)
-            for k in range(8):
-                theta[g, k] = new[k]
-            if kind == final and change < tol:
-                running[g] = False
-    return weights, iterations, starved
-
-
-@njit(**_JIT)
-def planar_normals(xi, eta, bu, bv, w, starts, stops, normal_map, rhs_map):
-    """Every group's 8x8 normal equations (G, 8, 8) and right-hand sides (G, 8)."""
-    ng = starts.shape[0]
-    normal = np.zeros((ng, 8, 8))
-    rhs = np.zeros((ng, 8))
-    moments = np.empty(27)
-    for g in range(ng):
-        planar_moments(xi, eta, bu, bv, w, starts[g], stops[g], moments)
-        planar_normal(moments, normal_map, rhs_map, normal[g], rhs[g])
-    return normal, rhs
-
-
-@njit(**_JIT)
-def planar_residuals_all(xi, eta, bu, bv, theta, starts, stops, scale_of):
-    """Residual norms (N,) of each group's parameters, in the caller's units."""
-    n = xi.shape[0]
-    out = np.empty(n)
-    for g in range(starts.shape[0]):
-        planar_residual_norms(xi, eta, bu, bv, theta[g], starts[g], stops[g], out)
-    for i in range(n):
-        out[i] *= scale_of[i]
-    return out
-
-
-@njit(**_JIT_EXACT)
-def segment_medians(values, used, starts, stops):
-    """Median of ``values[used]`` within each segment (NaN where empty)."""
-    ng = starts.shape[0]
-    out = np.empty(ng)
-    buf = np.empty(values.shape[0])
-    for g in range(ng):
-        out[g] = _segment_median(values, used, starts[g], stops[g], buf)
-    return out
-
 
 PLANAR_OK, PLANAR_TOO_FEW, PLANAR_COINCIDENT, PLANAR_SINGULAR, PLANAR_STARVED, PLANAR_SINGULAR_INLIERS, \
     PLANAR_ILL_CONDITIONED = 0, 1, 2, 3, 4, 5, 6
@@ -2263,29 +2077,6 @@ def spatial_meat(scores, pixels, correlation_px, cell_px):
 
 
 # --------------------------------------------------------------------------- image sampling
-@njit(**_JIT)
-def bilinear2(field, px, py):
-    """``field`` (H, W, 2) float32 at pixel positions (px, py), bilinear, clamped at the
-    border (``cv2.remap`` with ``BORDER_REPLICATE``)."""
-    h, w = field.shape[0], field.shape[1]
-    n = px.shape[0]
-    out = np.empty((n, 2))
-    for i in range(n):
-        x = min(max(px[i], 0.0), w - 1.0)
-        y = min(max(py[i], 0.0), h - 1.0)
-        x0 = int(np.floor(x))
-        y0 = int(np.floor(y))
-        x1 = min(x0 + 1, w - 1)
-        y1 = min(y0 + 1, h - 1)
-        fx = x - x0
-        fy = y - y0
-        for c in range(2):
-            top = field[y0, x0, c] * (1 - fx) + field[y0, x1, c] * fx
-            bot = field[y1, x0, c] * (1 - fx) + field[y1, x1, c] * fx
-            out[i, c] = top * (1 - fy) + bot * fy
-    return out
-
-
 @njit(**_JIT)
 def patch_ncc_median(first, second, px, py, dx, dy, half):
     """Median over samples of the zero-mean normalized correlation of the ``2 half + 1``
