@@ -2,7 +2,9 @@
 
 A SIGINT or SIGTERM that arrives while the command starts (Python importing typer, numpy,
 OpenCV; options parsed; inputs checked) ends it at once with one line and its exit code
-(130, 143): nothing has been written then. A run replaces these handlers with its own
+(130, 143): nothing has been written then. The handlers are installed by the first line of
+flowmotion's code; a signal in the interpreter's own start-up before it (20-50 ms) meets Python's
+defaults (SIGINT: a KeyboardInterrupt; SIGTERM: killed by the signal, exit status -15). A run replaces these handlers with its own
 (flowmotion.interrupts.stop_on_signals: stop between pairs, files closed) and puts them
 back when it ends. FFmpeg's own messages (``moov atom not found``) are silenced unless
 ``--verbose``: flowmotion says what went wrong in its own words.

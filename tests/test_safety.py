@@ -271,6 +271,27 @@ def _start(args, tmp_path):
                             text=True, env=env, cwd=tmp_path)
 
 
+def _wait_for_handlers(proc, timeout=30.0):
+    """Wait until the process catches SIGTERM (Linux: bit 15 of SigCgt in /proc/PID/status), i.e.
+    flowmotion's launcher has installed its handlers; Python catches SIGTERM only when told to."""
+    status = Path(f"/proc/{proc.pid}/status")
+    if not status.exists():
+        time.sleep(0.3)  # no /proc: a generous guess at the interpreter's start-up
+        return
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        try:
+            caught = next(line for line in status.read_text().splitlines() if line.startswith("SigCgt:"))
+        except (OSError, StopIteration):
+            caught = "SigCgt:\t0"
+        if int(caught.split()[1], 16) >> (signal.SIGTERM - 1) & 1:
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"the process ended while starting: {proc.communicate()}")
+        time.sleep(0.002)
+    raise AssertionError("the launcher never installed its signal handlers")
+
+
 def _wait_for_rows(motion: Path, n: int, proc, timeout=120.0):
     t0 = time.time()
     while time.time() - t0 < timeout:
@@ -458,8 +479,13 @@ def test_two_frames_short_is_truncated(clip, tmp_path):
 @pytest.mark.parametrize("sig,code,word", [(signal.SIGTERM, 143, "terminated"), (signal.SIGINT, 130, "interrupted")])
 @pytest.mark.parametrize("delay", [0.05, 0.15, 0.3])
 def test_signal_while_starting_says_so(long_clip, tmp_path, sig, code, word, delay):
+    """A signal from the first line of flowmotion's own code on (its handlers are installed before
+    anything heavy is imported) ends the start with one line and the exit code. Before that line
+    runs, the interpreter is still starting (20-50 ms, longer under load) and Python's defaults
+    apply: no program can answer then, so the delays count from the handlers' installation."""
     proc = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", tmp_path / "o", "--jobs", 2],
                   tmp_path)
+    _wait_for_handlers(proc)
     time.sleep(delay)
     proc.send_signal(sig)
     _, stderr = proc.communicate(timeout=60)
