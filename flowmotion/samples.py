@@ -138,6 +138,9 @@ def _transform(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return p / w[:, None]
 
 
+_NO_PIXELS = np.zeros((1, 1), bool)  # dense_candidates' ``valid`` when there is none
+
+
 class Sampler:
     """Draws flow samples for frames of one size.
 
@@ -175,14 +178,11 @@ class Sampler:
 
     def textured(self, image: np.ndarray, xi: np.ndarray, yi: np.ndarray) -> np.ndarray:
         """Whether the image is textured at integer pixels ``(xi, yi)`` (3x3 Sobel magnitude)."""
-        img = image.astype(np.float32)
-        h, w = img.shape
-        x0, x1 = np.clip(xi - 1, 0, w - 1), np.clip(xi + 1, 0, w - 1)
-        y0, y1 = np.clip(yi - 1, 0, h - 1), np.clip(yi + 1, 0, h - 1)
+        from .core import kernels
+
         # 3x3 Sobel at the nodes only (what cv2.Sobel with BORDER_REFLECT_101 gives inside).
-        gx = (img[y0, x1] - img[y0, x0]) + 2 * (img[yi, x1] - img[yi, x0]) + (img[y1, x1] - img[y1, x0])
-        gy = (img[y1, x0] - img[y0, x0]) + 2 * (img[y1, xi] - img[y0, xi]) + (img[y1, x1] - img[y0, x1])
-        grad = np.hypot(gx, gy)
+        grad = kernels.node_gradients(np.ascontiguousarray(image), np.ascontiguousarray(xi),
+                                      np.ascontiguousarray(yi))
         return grad > max(TEXTURE_MIN_GRADIENT, 0.1 * float(np.median(grad)))
 
     def _weights(self, fb: np.ndarray) -> np.ndarray:
@@ -223,18 +223,15 @@ class Sampler:
         texture : ndarray (nodes,) bool, optional
             :meth:`grid_texture` of ``prev``, when already computed (a pair's passes share it).
         """
-        gx, gy = self.grid_x, self.grid_y
-        f = field[gy, gx].astype(np.float64)
-        end = self.grid + f  # in the (warped) second frame that the flow was measured towards
+        from .core import kernels
+
         w, h = self.width, self.height
-        ok = np.all(np.isfinite(f), axis=1) & (end[:, 0] >= 0) & (end[:, 0] <= w - 1) \
-            & (end[:, 1] >= 0) & (end[:, 1] <= h - 1)
-        if prewarp is not None and valid is not None:
-            ok &= valid[np.clip(np.rint(end[:, 1]).astype(int), 0, h - 1),
-                        np.clip(np.rint(end[:, 0]).astype(int), 0, w - 1)]
-        ok &= self.grid_texture(prev) if texture is None else texture
-        idx = np.flatnonzero(ok)
-        end = end[idx]
+        use_valid = prewarp is not None and valid is not None
+        # The textured nodes whose end point (in the warped second frame that the flow was
+        # measured towards) is finite, inside it and, pre-warped, on its pixels.
+        idx, end = kernels.dense_candidates(np.ascontiguousarray(field), self.grid_x, self.grid_y,
+                                            self.grid_texture(prev) if texture is None else texture,
+                                            valid if use_valid else _NO_PIXELS, use_valid)
         if backward is not None:
             back = _bilinear(backward, end).astype(np.float64)
             fb = np.hypot(end[:, 0] + back[:, 0] - self.grid[idx, 0], end[:, 1] + back[:, 1] - self.grid[idx, 1])

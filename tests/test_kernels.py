@@ -303,3 +303,33 @@ def test_region_membership_and_kanatani_parts():
     np.testing.assert_allclose(vec, vector_part(params), atol=1e-15)
     np.testing.assert_allclose(ten, tensor_part(params), atol=1e-15)
     np.testing.assert_allclose(inv, flow_invariants(params), rtol=1e-12, atol=1e-17)
+
+
+def test_node_gradients_and_dense_candidates_are_the_numpy_sampler():
+    """The sampler's texture test and candidate nodes: bit for bit what its numpy code gave
+    (uint8 frames: integer differences; NaN flows, end points outside, masked pixels)."""
+    from flowmotion.samples import Sampler
+    from tests.reference import samples_numpy as sampler_ref
+
+    rng = np.random.default_rng(5)
+    h, w = 96, 128
+    image = (rng.random((h, w)) * 255).astype(np.uint8)
+    image[:, :40] = 7  # a flat part: no texture there
+    sampler = Sampler(w, h, max_samples=500)
+    grad = K.node_gradients(image, sampler.grid_x, sampler.grid_y)
+    assert grad.dtype == np.float32
+    assert np.array_equal(grad, sampler_ref.node_gradients(image, sampler.grid_x, sampler.grid_y))
+    border_x, border_y = np.array([0, w - 1, 0, w - 1], np.int32), np.array([0, 0, h - 1, h - 1], np.int32)
+    assert np.array_equal(K.node_gradients(image, border_x, border_y),
+                          sampler_ref.node_gradients(image, border_x, border_y))
+    texture = sampler.grid_texture(image)
+    assert 0 < texture.sum() < len(texture)
+    field = rng.normal(0, 6, (h, w, 2)).astype(np.float32)
+    field[rng.random((h, w)) < 0.05] = np.nan
+    valid = rng.random((h, w)) < 0.9
+    for mask in (None, valid):
+        idx, end = K.dense_candidates(field, sampler.grid_x, sampler.grid_y, texture,
+                                      valid if mask is not None else np.zeros((1, 1), bool), mask is not None)
+        with np.errstate(invalid="ignore"):  # the reference casts NaN end points before masking them
+            idx_ref, end_ref = sampler_ref.dense_candidates(field, sampler.grid_x, sampler.grid_y, texture, mask)
+        assert len(idx) > 0 and np.array_equal(idx, idx_ref) and np.array_equal(end, end_ref)

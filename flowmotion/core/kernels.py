@@ -2136,3 +2136,60 @@ def patch_ncc_median(first, second, px, py, dx, dy, half):
         den = np.sqrt(saa * sbb)
         ncc[i] = sab / max(den, 1e-12) if den > 0 else 0.0
     return np.median(ncc)
+
+
+@njit(**_JIT_EXACT)
+def node_gradients(image, xi, yi):
+    """3x3 Sobel gradient magnitude (float32) of a gray ``image`` at integer pixels
+    ``(xi, yi)``, neighbours clamped to the image (``flowmotion.samples.Sampler.textured``:
+    what ``cv2.Sobel`` with ``BORDER_REFLECT_101`` gives inside the image). For uint8 images
+    the differences are of integers, exact in any order, and the magnitude is float32 as
+    numpy's ``np.hypot`` of float32 differences gives it."""
+    h, w = image.shape
+    n = xi.shape[0]
+    out = np.empty(n, np.float32)
+    for i in range(n):
+        x = xi[i]
+        y = yi[i]
+        x0 = min(max(x - 1, 0), w - 1)
+        x1 = min(max(x + 1, 0), w - 1)
+        y0 = min(max(y - 1, 0), h - 1)
+        y1 = min(max(y + 1, 0), h - 1)
+        gx = (float(image[y0, x1]) - float(image[y0, x0])) + 2.0 * (float(image[y, x1]) - float(image[y, x0])) \
+            + (float(image[y1, x1]) - float(image[y1, x0]))
+        gy = (float(image[y1, x0]) - float(image[y0, x0])) + 2.0 * (float(image[y1, x]) - float(image[y0, x])) \
+            + (float(image[y1, x1]) - float(image[y0, x1]))
+        out[i] = np.hypot(np.float32(gx), np.float32(gy))
+    return out
+
+
+@njit(**_JIT_EXACT)
+def dense_candidates(field, grid_x, grid_y, texture, valid, use_valid):
+    """The grid nodes whose dense flow can be a sample (``flowmotion.samples.Sampler.dense``):
+    textured, a finite flow, an end point inside the (warped) second frame and, with
+    ``use_valid``, on a pixel of ``valid`` (the nearest, as ``np.rint``). Returns the nodes'
+    indices (ascending) and their end points ``(k, 2)``, pixels."""
+    h, w = field.shape[0], field.shape[1]
+    n = grid_x.shape[0]
+    idx = np.empty(n, np.int64)
+    end = np.empty((n, 2))
+    k = 0
+    for i in range(n):
+        if not texture[i]:
+            continue
+        gx = grid_x[i]
+        gy = grid_y[i]
+        ex = float(gx) + float(field[gy, gx, 0])
+        ey = float(gy) + float(field[gy, gx, 1])
+        if not (ex >= 0.0 and ex <= w - 1.0 and ey >= 0.0 and ey <= h - 1.0):  # NaN fails too
+            continue
+        if use_valid:
+            r = min(max(int(np.rint(ey)), 0), h - 1)
+            c = min(max(int(np.rint(ex)), 0), w - 1)
+            if not valid[r, c]:
+                continue
+        idx[k] = i
+        end[k, 0] = ex
+        end[k, 1] = ey
+        k += 1
+    return idx[:k].copy(), end[:k].copy()

@@ -273,8 +273,10 @@ def _statuses(code: np.ndarray, n_used: np.ndarray, condition: np.ndarray, max_c
     status = np.array([_STATUS_OF_CODE[int(c)] for c in code], dtype="<U15")
     messages = []
     for c, used, cond in zip(code.tolist(), n_used.tolist(), condition.tolist()):
+        if c == kernels.PLANAR_OK:
+            messages.append("")
+            continue
         messages.append({
-            kernels.PLANAR_OK: "",
             kernels.PLANAR_TOO_FEW: f"{used} weighted samples; the eight-parameter flow needs at least "
                                     f"{MIN_PLANAR_SAMPLES}",
             kernels.PLANAR_COINCIDENT: "all samples coincide",

@@ -29,6 +29,7 @@ and at ``close()`` (an interrupted run keeps every block it wrote); what needs t
 
 from __future__ import annotations
 
+import math
 from typing import Optional
 
 import numpy as np
@@ -130,6 +131,7 @@ class RecordingWriter:
         self._static_setup(video_path, codec)
         self.rec.flush()
         self._columns: dict[str, _Column] = {}
+        self._invariant_entities: dict[int, list] = {}  # region id -> its invariants' entity paths
         self._last_status = None
         self._position = 0  # frames seen so far
         self._block_points: list = []  # trajectory points of the current block (the previous block's last first)
@@ -363,11 +365,15 @@ class RecordingWriter:
         # the box, where it reads as the next row's.
         self._col("/world/camera/image/region_labels").add(k, t, positions=mins + sizes / 2, colors=colors,
                                                            labels=labels)
+        invariants = reg.invariants.tolist()
         for i, r in enumerate(reg.regions):
-            for j, (key, _, _) in enumerate(INVARIANT_NAMES):
-                if np.isfinite(reg.invariants[i, j]):
-                    self._col(f"/series/invariants/{key}/region{r.id:02d}").add(k, t,
-                                                                                scalars=float(reg.invariants[i, j]))
+            entities = self._invariant_entities.get(r.id)
+            if entities is None:
+                entities = self._invariant_entities[r.id] = [f"/series/invariants/{key}/region{r.id:02d}"
+                                                             for key, _, _ in INVARIANT_NAMES]
+            for entity, value in zip(entities, invariants[i]):
+                if math.isfinite(value):
+                    self._col(entity).add(k, t, scalars=value)
 
     def log_text(self, text: str, level: str = "INFO") -> None:
         """A note for the whole run (static)."""
@@ -377,13 +383,18 @@ class RecordingWriter:
     def flush_block(self) -> None:
         """Send every buffered row as columns, one chunk per entity."""
         rr = self.rr
+        shared_indexes: dict = {}  # most entities have a row at every pair: their time columns made once
         for entity, col in self._columns.items():
             if not len(col):
                 continue
-            indexes = [rr.TimeColumn("frame", sequence=col.frames), rr.TimeColumn("time", duration=col.times)]
+            key = (tuple(col.frames), tuple(col.times))
+            indexes = shared_indexes.get(key)
+            if indexes is None:
+                indexes = shared_indexes[key] = [rr.TimeColumn("frame", sequence=np.asarray(col.frames, np.int64)),
+                                                 rr.TimeColumn("time", duration=np.asarray(col.times, np.float64))]
             rows = col.rows
             if entity.startswith("/series/"):
-                columns = rr.Scalars.columns(scalars=[r["scalars"] for r in rows])
+                columns = rr.Scalars.columns(scalars=np.asarray([r["scalars"] for r in rows], np.float64))
             elif entity.startswith("/states/"):
                 columns = rr.StateChange.columns(state=[r["state"] for r in rows])
             elif entity == "/world/camera/image/frame":
