@@ -73,7 +73,9 @@ opts = fm.RunOptions(**args["options"])
 res = fm.run(args["input"], args["out"], load_camera(args["camera"]), opts)
 wall = time.perf_counter() - t0
 rss = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")) / 1024.0  # per process image (ru_maxrss would include the parent's at fork)
-print(json.dumps({"wall": wall, "rss_mib": rss, "summary": res.summary}))
+own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+cpu = own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime  # every thread; reaped workers
+print(json.dumps({"wall": wall, "cpu_s": cpu, "rss_mib": rss, "summary": res.summary}))
 """
 
 
@@ -82,6 +84,19 @@ def plain_loop(video: Path, method: str) -> tuple[int, float]:
                          check=True)
     n, t = out.stdout.split()
     return int(n), float(t)
+
+
+CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def busy(r: dict) -> float:
+    """Cores a run kept busy on average: its CPU time (all threads, reaped children) over its wall time."""
+    return r["cpu_s"] / r["wall"]
+
+
+def ceiling(r1: dict) -> float:
+    """The most a run on every core could gain over the jobs-1 run ``r1``."""
+    return CORES / busy(r1)
 
 
 def flowmotion_run(video: Path, camera: Path, out: Path, **options) -> dict:
@@ -196,13 +211,24 @@ FINDINGS = """### Reading it
   better on every sequence; `same` doubles the flow cost, `escalate` adds about a fifth on
   TartanAir for about the same accuracy).
 - **What is left** of "all but decode and flow": the estimator's orchestration in Python (the
-  phases, the derotation passes, the result objects: about half of its time), the sampler's
-  grid and bilinear look-ups, the region fits' IRLS (eleven robust iterations, each with a
-  median per region), and in the main process the CSV formatting, the recording's columns and
-  the trajectory's quaternions (scipy, per pair).
+  phases, the derotation passes, the result objects: about half of its time; a derotated pair
+  runs the estimator twice, on 283 of TartanAir's 533 pairs), the region fits' IRLS (eleven
+  robust iterations, each with a median per region: its arithmetic, about 0.7 ms of the regions'
+  time), and in the main process the recording's columns (the Rerun SDK's own conversions) and
+  the CSV formatting. The sampler's texture test and candidate nodes are compiled
+  (`kernels.node_gradients`, `kernels.dense_candidates`).
 - **Workers** start from a fork server that is started when the run starts and loads the compiled
   kernels once (`flowmotion._worker_warmup`); until they are up, the main process measures the first
   pairs itself, so a short clip does not wait for them.
+- **The ceiling of `--jobs 2`.** A jobs-1 run already keeps more than one core busy (FFmpeg decodes
+  on its own threads, the Rerun SDK encodes on its own): 1.16-1.25 cores here, so on 2 cores no
+  number of workers can make it more than 2 / 1.25 = 1.60x faster on TartanAir (1.73x on the
+  corridor), and only if both cores were busy from process start to exit. Start-up runs on one
+  core: the imports (numpy, OpenCV, numba, scipy, typer: about 0.5 s), the Rerun SDK (0.7 s when the
+  recording opens), the kernels' loading (0.5 s in the fork server, numba importing its registries
+  and scipy.linalg). A thread backend instead of worker processes (tried: the kernels release the
+  GIL, OpenCV too) gave the same wall time on the 90-frame clip (`farm-bench`, 5 pairs of runs:
+  0.97x of the processes' median) with less CPU; not switched.
 """
 
 
@@ -258,8 +284,9 @@ def main():
               "OpenCV's default threads. flowmotion: default settings, all outputs (motion.csv, covariance.csv, "
               "trajectory.tum, regions.csv with 4x4 regions, recording.rrd, summary.json).", "",
               "| clip | pairs | plain loop s | flowmotion s (jobs 2) | ratio | flowmotion s (jobs 1) | jobs 2 speed-up |"
-              " pairs derotated | pairs escalated (`same`) | motion.csv jobs 1 = jobs 2 |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              " jobs 1: cores busy | ceiling of the speed-up | pairs derotated | pairs escalated (`same`) |"
+              " motion.csv jobs 1 = jobs 2 |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     main_rows = []
     for name, (video, camera) in clips.items():
         pairs, t_plain = plain_loop(video, "dis-medium")
@@ -272,10 +299,14 @@ def main():
         passes = sum(1 for line in rows2.decode().splitlines()[1:] if line.split(",")[col] == "2")
         esc = escalated(work / f"run2_{video.stem}")
         lines.append(f"| {name} | {pairs} | {t_plain:.1f} | {r2['wall']:.1f} | {r2['wall'] / t_plain:.2f} | "
-                     f"{r1['wall']:.1f} | {r1['wall'] / r2['wall']:.2f} | {passes} | {esc} | "
-                     f"{'yes' if rows1 == rows2 else 'NO'} |")
+                     f"{r1['wall']:.1f} | {r1['wall'] / r2['wall']:.2f} | {busy(r1):.2f} | {ceiling(r1):.2f} | "
+                     f"{passes} | {esc} | {'yes' if rows1 == rows2 else 'NO'} |")
         main_rows.append((name, pairs, t_plain, r1, r2, rows1 == rows2))
-    lines += ["", "Ratio: flowmotion's wall time (process start to exit: imports included) over the plain loop's.", ""]
+    lines += ["", "Ratio: flowmotion's wall time (process start to exit: imports included) over the plain loop's. "
+              f"Cores busy: the jobs-1 run's CPU time (every thread: FFmpeg decodes on its own) over its wall time; "
+              f"the ceiling of the jobs-2 speed-up on {CORES} cores is {CORES} / that (every core busy from start "
+              "to exit, no more CPU than the jobs-1 run): start-up (imports, the kernels' loading) runs on one "
+              "core and bounds it further on short clips.", ""]
 
     # A short clip: worker start-up against the work.
     name, (video, camera) = next(iter(clips.items()))
@@ -286,8 +317,10 @@ def main():
     s1 = flowmotion_run(short, camera, work / "short1", jobs=1)
     same_short = (work / "short2" / "motion.csv").read_bytes() == (work / "short1" / "motion.csv").read_bytes()
     lines += [f"## A 90-frame clip ({name}, its first 90 frames): `--jobs 2` against `--jobs 1`", "",
-              "| jobs 1 s | jobs 2 s | speed-up | motion.csv identical |", "|---|---|---|---|",
-              f"| {s1['wall']:.1f} | {s2['wall']:.1f} | {s1['wall'] / s2['wall']:.2f} | {'yes' if same_short else 'NO'} |", ""]
+              "| jobs 1 s | jobs 2 s | speed-up | jobs 1: cores busy | ceiling of the speed-up | motion.csv identical |",
+              "|---|---|---|---|---|---|",
+              f"| {s1['wall']:.1f} | {s2['wall']:.1f} | {s1['wall'] / s2['wall']:.2f} | {busy(s1):.2f} | "
+              f"{ceiling(s1):.2f} | {'yes' if same_short else 'NO'} |", ""]
 
     # CPU per pair, from the jobs-1 runs (every stage in turn, nothing competing within the run).
     lines += ["## CPU per pair (ms), `--jobs 1`", "",
