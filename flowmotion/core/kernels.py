@@ -587,6 +587,21 @@ def residuals_jacobian(x, y, u1, u2, omega, v):
 
 
 @njit(**_JIT)
+def tangent_jacobian(J6, B):
+    """The Jacobian (5, n) in (omega, tangent of v) from the one in (omega, v) (6, n): the
+    translation rows projected on the tangent basis ``B`` (3, 2) of the unit sphere at v."""
+    n = J6.shape[1]
+    J = np.empty((5, n))
+    for i in range(n):
+        J[0, i] = J6[0, i]
+        J[1, i] = J6[1, i]
+        J[2, i] = J6[2, i]
+        J[3, i] = B[0, 0] * J6[3, i] + B[1, 0] * J6[4, i] + B[2, 0] * J6[5, i]
+        J[4, i] = B[0, 1] * J6[3, i] + B[1, 1] * J6[4, i] + B[2, 1] * J6[5, i]
+    return J
+
+
+@njit(**_JIT)
 def _robust_weights(r, weights, loss, scale, state, out):
     """IRLS weights of the residuals ``r`` into ``out``: the prior ``weights`` times the
     M-estimator's ``psi(z)/z`` of ``z = |r| / scale`` or, for the mixture, the MLESAC
@@ -739,13 +754,7 @@ def refine(x, y, u1, u2, omega, v, weights, iterations, loss, robust_scale, outl
         if not improved or size < tol * (1 + np.sqrt(omega[0] ** 2 + omega[1] ** 2 + omega[2] ** 2)):
             break
     B = tangent_basis(v)
-    J = np.empty((5, n))
-    for i in range(n):
-        J[0, i] = J6[0, i]
-        J[1, i] = J6[1, i]
-        J[2, i] = J6[2, i]
-        J[3, i] = B[0, 0] * J6[3, i] + B[1, 0] * J6[4, i] + B[2, 0] * J6[5, i]
-        J[4, i] = B[0, 1] * J6[3, i] + B[1, 1] * J6[4, i] + B[2, 1] * J6[5, i]
+    J = tangent_jacobian(J6, B)
     return omega, v, r, J, B
 
 
@@ -1356,13 +1365,7 @@ def general_sandwich(x, y, u1, u2, wi, omega, v, px, py, correlation_px, cell_px
     n = x.shape[0]
     r, J6 = residuals_jacobian(x, y, u1, u2, omega, v)
     B = tangent_basis(v)
-    J = np.empty((5, n))
-    for i in range(n):
-        J[0, i] = J6[0, i]
-        J[1, i] = J6[1, i]
-        J[2, i] = J6[2, i]
-        J[3, i] = B[0, 0] * J6[3, i] + B[1, 0] * J6[4, i] + B[2, 0] * J6[5, i]
-        J[4, i] = B[0, 1] * J6[3, i] + B[1, 1] * J6[4, i] + B[2, 1] * J6[5, i]
+    J = tangent_jacobian(J6, B)
     H, S = gauss_newton_parts(J, wi, r)
     pixels = np.empty((n, 2))
     counted = 0
