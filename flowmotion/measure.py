@@ -463,7 +463,7 @@ def _pilot_prewarp(a, b, backward, state: dict, sampler: Sampler, settings: Meas
     returns ``(H, pilot omega)``."""
     cam = settings.camera
     t1 = _cpu()
-    pilot_field = backward if backward is not None else state["pilot"](b, a).astype(np.float32)
+    pilot_field = backward if backward is not None else np.asarray(state["pilot"](b, a), dtype=np.float32)
     t2 = _cpu()
     timings["flow"] += t2 - t1
     # Its own random stream: the flow pass draws the same samples with and without a pilot.
@@ -579,7 +579,7 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
         # Each check draws the same samples from the same random stream.
         rng = np.random.default_rng((settings.seed, prev.index, 1))
         t0 = _cpu()
-        backward = backward_method(b, a).astype(np.float32) if backward_method is not None else None
+        backward = np.asarray(backward_method(b, a), dtype=np.float32) if backward_method is not None else None
         timings["flow"] += _cpu() - t0
 
         def flow_pass(H, start=None):
@@ -591,7 +591,7 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
             if H is not None:
                 target, valid = warped(H)
                 if backward_method is not None:  # the check sees the same small residual motion
-                    back = backward_method(target, a).astype(np.float32)
+                    back = np.asarray(backward_method(target, a), dtype=np.float32)
             key = None if H is None else H.tobytes()
             if key not in forward_of:
                 forward_of[key] = state["flow"](a, target) if dense else state["flow"](a, target,

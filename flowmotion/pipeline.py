@@ -19,10 +19,12 @@ motion, and whatever it holds is written when the run ends, however it ends.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import platform
 import shutil
+import sys
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field, replace
@@ -64,6 +66,7 @@ OWN_OUTPUTS = ("motion.csv", "covariance.csv", "trajectory.tum", "trajectory_smo
                "recording.rrd", "summary.json", "eval.json", "eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png")
 PREVIOUS_DIR = ".flowmotion-previous"  # the outputs --overwrite replaces, kept until the new run's first pair
 STASH_MARKER = ".flowmotion-stash"  # inside PREVIOUS_DIR: it is flowmotion's (never a user's folder)
+LOCK_INFO = ".flowmotion-lock"  # who writes the folder (pid, start, command) while the folder's lock is held
 
 
 @dataclass
@@ -154,16 +157,22 @@ class _OutputDir:
         self.path = Path(out_dir)
         self.extra = tuple(extra_names)
         self.previous: Optional[Path] = None
+        self.taken_over: Optional[dict] = None  # the lock record of a run that died holding the folder
+        self._lock = None
         try:
             if self.path.is_symlink() and not self.path.exists():
                 raise OutputError(f"output path {self.path} is a broken link")
             if self.path.exists() and not self.path.is_dir():
                 raise OutputExistsError(f"output path {self.path} exists and is not a directory")
-            if self.path.exists() and any(self.path.iterdir()) and not overwrite:
-                raise OutputExistsError(f"output directory {self.path} is not empty (use --overwrite)")
+            existed = self.path.exists()
             self.path.mkdir(parents=True, exist_ok=True)
+            self._lock = _FolderLock(self.path)  # one writer per folder, before anything there is judged
+            self.taken_over = self._lock.stale
+            if existed and any(p.name != LOCK_INFO for p in self.path.iterdir()) and not overwrite:
+                raise OutputExistsError(f"output directory {self.path} is not empty (use --overwrite)")
             if not os.access(self.path, os.W_OK | os.X_OK):
                 raise OutputError(f"output directory {self.path} is not writable")
+            self._lock.write_record()
             stash = self.path / PREVIOUS_DIR
             own = _own_outputs(self.path, self.extra)
             if stash.is_dir() and not stash.is_symlink() and (stash / STASH_MARKER).is_file():
@@ -181,12 +190,19 @@ class _OutputDir:
                 for p in own:
                     os.rename(p, stash / p.name)
                 self.previous = stash
-        except FileExistsError as exc:
-            raise OutputError(f"cannot prepare {self.path}: {exc.filename} exists") from None
-        except OSError as exc:
-            if isinstance(exc, OutputError):
-                raise
-            raise OutputError(f"cannot write to {self.path}: {exc.strerror or exc}") from None
+        except BaseException as exc:
+            self.release()
+            if isinstance(exc, FileExistsError):
+                raise OutputError(f"cannot prepare {self.path}: {exc.filename} exists") from None
+            if isinstance(exc, OSError) and not isinstance(exc, OutputError):
+                raise OutputError(f"cannot write to {self.path}: {exc.strerror or exc}") from None
+            raise
+
+    def release(self) -> None:
+        """The run has ended: its lock record removed, the folder's lock released."""
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
     def commit(self) -> None:
         """The new run has a pair: the previous outputs go."""
@@ -207,6 +223,75 @@ class _OutputDir:
         self.previous.rmdir()
         self.previous = None
         return True
+
+
+class _FolderLock:
+    """One writer per output folder: an advisory lock (``flock``) on the folder itself, held
+    while the run writes there, and a record of who holds it (:data:`LOCK_INFO`: pid, start,
+    command) for the message a second run prints.
+
+    The operating system releases the lock when its holder ends in any way (a crash, SIGKILL),
+    so a lock is never stale; a record left by a killed run is taken over (``stale``: its
+    contents, for a notice). Where the file system has no ``flock`` (some network file systems;
+    Windows has no ``fcntl``) the folder is written unlocked.
+
+    Raises
+    ------
+    OutputExistsError
+        Another process holds the folder's lock (exit code 4).
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.record = path / LOCK_INFO
+        self.fd: Optional[int] = None
+        self.stale: Optional[dict] = None
+        self.written = False  # the record is this run's (a refused run leaves a dead run's record)
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX
+            return
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            holder = self._read()
+            who = (f"flowmotion pid {holder.get('pid')}, started {holder.get('started')}: "
+                   f"{holder.get('command', '')}".rstrip(": ")) if holder else "another process"
+            raise OutputExistsError(f"output directory {path} is being written by another run ({who}); wait for "
+                                    f"it to end or choose another output directory") from None
+        except OSError:  # no flock here (ENOLCK, EOPNOTSUPP): unlocked, as before
+            os.close(fd)
+            return
+        self.fd = fd
+        self.stale = self._read() if self.record.exists() else None
+
+    def _read(self) -> dict:
+        try:
+            data = json.loads(self.record.read_text())
+            return data if isinstance(data, dict) else {}
+        except (OSError, ValueError):
+            return {}
+
+    def write_record(self) -> None:
+        if self.fd is None:
+            return
+        record = {"pid": os.getpid(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                  "command": " ".join([os.path.basename(sys.argv[0])] + sys.argv[1:]) if sys.argv else ""}
+        write_json_atomic(self.record, record)
+        self.written = True
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        try:
+            if self.written:
+                self.record.unlink(missing_ok=True)
+        except OSError:  # the folder is gone or read-only now: the record goes with the lock's release
+            pass
+        os.close(self.fd)
+        self.fd = None
 
 
 def validate_options(opts: "RunOptions") -> None:
@@ -583,6 +668,22 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
     extra_names = tuple(getattr(SINKS[n], "filename", "") for n in opts.extra_sinks)
     raise_if_stopped()
     outdir = _OutputDir(out_dir, opts.overwrite, tuple(n for n in extra_names if n))
+    try:
+        if outdir.taken_over is not None:
+            held = outdir.taken_over
+            msg = (f"{out_dir}: a run that ended without finishing held this folder (pid {held.get('pid', '?')}, "
+                   f"started {held.get('started', '?')}: killed?); this run takes it over")
+            notices.append(msg)
+            if notice:
+                notice(msg)
+        return _write_locked(plan, input_path, out_dir, opts, stream, jobs, notices, progress, notice, outdir, names)
+    finally:
+        outdir.release()
+
+
+def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, stream, jobs: int, notices: list,
+                  progress, notice, outdir: "_OutputDir", names: list) -> RunResult:
+    """:func:`write_run` once the output folder is prepared and locked."""
     ctx = SinkContext(out_dir, plan.camera, plan.scale.meaning,
                       video_path=str(input_path) if plan.info.kind == "video" else None,
                       codec=plan.info.codec if _video_asset_codec(plan.info, opts) else None,

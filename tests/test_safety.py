@@ -524,3 +524,77 @@ def test_a_terminal_ctrl_c_stops_a_batch_once_and_cleanly(long_clip, tmp_path, s
     assert row["pairs"] == summary["frames_processed"] and row["pairs_per_s"] > 0  # the chunks' own rate
     # the one line says how far it got (counted also while --quiet prints no progress)
     assert re.search(r"after \d+/\d+ pairs", lines[0]), lines[0]
+
+
+# ---------------------------------------------------------------- one writer per folder
+def test_a_second_run_into_a_folder_being_written_is_refused(long_clip, tmp_path):
+    """Two runs into one folder at once: the second (with or without --overwrite) exits 4 and
+    names the first; the first completes with its own files only, and leaves no lock record."""
+    out = tmp_path / "out"
+    first = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--jobs", 1,
+                    "--samples", 500, "--no-recording"], tmp_path)
+    _wait_for_rows(out / "motion.csv", 2, first)
+    first.send_signal(signal.SIGSTOP)  # still running (holding the folder) however fast the machine
+    record = json.loads((out / ".flowmotion-lock").read_text())
+    assert record["pid"] == first.pid and "--out" in record["command"]
+    for extra in (["--overwrite"], []):
+        second = subprocess.run([str(FLOWMOTION), "run", str(long_clip["video"]), "--camera", str(long_clip["camera"]),
+                                 "--out", str(out), "--start", "20", "--end", "24", "-q", *extra],
+                                capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        assert second.returncode == 4, second.stderr
+        assert "Traceback" not in second.stderr and len(second.stderr.strip().splitlines()) == 1, second.stderr
+        assert f"being written by another run (flowmotion pid {first.pid}" in second.stderr, second.stderr
+    first.send_signal(signal.SIGCONT)
+    _, stderr = first.communicate(timeout=300)
+    assert first.returncode == 0, stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["frames_processed"] == len(rows(out / "motion.csv")) == 149
+    assert not (out / ".flowmotion-lock").exists()
+
+
+def test_a_killed_runs_folder_is_taken_over_with_a_notice(long_clip, tmp_path):
+    """SIGKILL leaves the lock record but not the lock (the kernel releases it): the next run
+    with --overwrite takes the folder over and says whose it was; without, the folder is not empty."""
+    out = tmp_path / "out"
+    killed = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--jobs", 1,
+                     "--samples", 500, "--no-recording"], tmp_path)
+    _wait_for_rows(out / "motion.csv", 2, killed)
+    killed.kill()
+    killed.communicate(timeout=30)
+    assert json.loads((out / ".flowmotion-lock").read_text())["pid"] == killed.pid
+    one_line_error(invoke("run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--end", 4,
+                          "--no-recording", "-q"), 4)
+    res = invoke("run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--end", 4,
+                 "--no-recording", "--overwrite")
+    assert res.exit_code == 0, res.stderr
+    assert f"pid {killed.pid}" in res.stderr and "takes it over" in res.stderr, res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and any(f"pid {killed.pid}" in n for n in summary["notices"])
+    assert not (out / ".flowmotion-lock").exists()
+
+
+def test_the_folder_lock_is_released_by_every_ending(clip, tmp_path, monkeypatch):
+    """In one process (the Python API, batch's client): a failed, a completed and an
+    unlockable (no flock on the file system) run each leave the folder free for the next."""
+    import fcntl
+
+    import flowmotion as fm
+    from flowmotion.errors import FlowmotionError
+    from flowmotion.io.camera import load_camera
+
+    out = tmp_path / "o"
+    camera = load_camera(clip["camera"])
+    with pytest.raises(FlowmotionError):  # fewer than two frames: fails after the folder was prepared
+        fm.run(clip["video"], out, camera, fm.RunOptions(max_samples=300, recording=False, jobs=1, start=11))
+    assert not (out / ".flowmotion-lock").exists()
+    fm.run(clip["video"], out, camera, fm.RunOptions(max_samples=300, recording=False, jobs=1, overwrite=True))
+    assert not (out / ".flowmotion-lock").exists()
+    fm.run(clip["video"], out, camera, fm.RunOptions(max_samples=300, recording=False, jobs=1, overwrite=True))
+
+    def no_flock(fd, op):
+        raise OSError(37, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_flock)
+    result = fm.run(clip["video"], out, camera, fm.RunOptions(max_samples=300, recording=False, jobs=1,
+                                                              overwrite=True))
+    assert result.summary["status"] == "completed" and not (out / ".flowmotion-lock").exists()
