@@ -40,6 +40,17 @@ def entry() -> None:
     if text is not None:
         print(text)
         return
-    from flowmotion_cli.main import app
+    from flowmotion_cli.main import app, path_refused
 
-    app()
+    try:
+        app()
+    except OSError as exc:  # a path the OS refused where no command's own handler saw it
+        refused = path_refused(exc)
+        if refused is None:
+            raise
+        if any(a == "--verbose" or (a.startswith("-v") and set(a[1:]) == {"v"}) for a in sys.argv[1:]):
+            import traceback
+
+            traceback.print_exc()
+        os.write(2, f"flowmotion: {refused[1]}\n".encode(errors="replace"))
+        sys.exit(refused[0])

@@ -139,9 +139,47 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
+OUTPUT_FLAGS = ("--out", "-o", "--output")  # the options that name what a command writes
+
+
+def path_refused(exc: BaseException, argv: Optional[list] = None) -> Optional[tuple[int, str]]:
+    """The exit code and one-line message of a path the operating system refused (a name too
+    long, permission denied on a folder on the way, a loop of links, a read-only or full file
+    system): exit 4 when the path is one the command writes (under an ``--out``/``-o`` value),
+    else 3 (an input that cannot be read). None for any other error."""
+    import errno
+
+    refused = {errno.ENAMETOOLONG, errno.EACCES, errno.EPERM, errno.ELOOP, errno.ENOTDIR, errno.EROFS,
+               errno.ENOSPC, errno.EISDIR, errno.EDQUOT, errno.ENXIO, errno.EIO}
+    if not isinstance(exc, OSError) or exc.errno not in refused:
+        return None
+    name = exc.filename if exc.filename is not None else exc.filename2
+    argv = sys.argv[1:] if argv is None else argv
+    outputs = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a in OUTPUT_FLAGS]
+    outputs += [a.split("=", 1)[1] for a in argv if a.startswith(tuple(f + "=" for f in OUTPUT_FLAGS))]
+    text = str(name) if name is not None else ""
+
+    def under(path: str) -> bool:
+        return bool(path) and (text == path or text.startswith(path.rstrip("/") + "/"))
+
+    writes = any(under(o) for o in outputs)
+    shown = text if len(text) <= 120 else text[:60] + "..." + text[-40:]
+    what = "cannot write" if writes else "cannot read"
+    return (EXIT_OUTPUT if writes else EXIT_INPUT,
+            f"{what} {shown}: {exc.strerror or exc}" if text else f"{what}: {exc.strerror or exc}")
+
+
+def _is_file(path) -> bool:
+    """``Path.is_file`` that says False where the OS refuses the path (a name too long)."""
+    try:
+        return Path(path).is_file()
+    except OSError:
+        return False
+
+
 def _exit_for(exc: BaseException, verbose: bool, out_dir=None) -> None:
     """The one-line message and exit code of an error (flowmotion.errors types by their
-    ``exit_code``; anything else is a bug, exit 1)."""
+    ``exit_code``; a path the OS refused by :func:`path_refused`; anything else is a bug, exit 1)."""
     from flowmotion.errors import FlowmotionError, Interrupted, Terminated
 
     where = f" (outputs so far in {out_dir})" if out_dir is not None else ""
@@ -160,6 +198,9 @@ def _exit_for(exc: BaseException, verbose: bool, out_dir=None) -> None:
         _fail(exc.exit_code, str(exc), verbose)
     if isinstance(exc, MemoryError):
         _fail(EXIT_FAILURE, f"out of memory{where}; try --resize or fewer --jobs", verbose)
+    refused = path_refused(exc)
+    if refused is not None:
+        _fail(refused[0], refused[1] + where, verbose)
     _fail(EXIT_FAILURE, f"{type(exc).__name__}: {exc}{where}; --verbose for details", verbose)
 
 
@@ -453,7 +494,7 @@ def run(
     except BaseException as exc:  # noqa: BLE001 - every ending gets its line and exit code
         if isinstance(exc, (SystemExit, typer.Exit)):
             raise
-        _exit_for(exc, verbose, out_dir if (out_dir / "summary.json").is_file() else None)
+        _exit_for(exc, verbose, out_dir if _is_file(out_dir / "summary.json") else None)
     if not quiet:
         _end_of_run(result.summary, Path(result.out_dir), gt, not no_recording)
 
@@ -556,7 +597,9 @@ def batch(
         out.mkdir(parents=True, exist_ok=True)
     except (FlowmotionError, KeyboardInterrupt) as exc:
         _exit_for(exc, verbose)
-    except OSError as exc:
+    except OSError as exc:  # an input's path refused (collect_inputs) or the output folder's
+        if path_refused(exc) is not None and not str(exc.filename or "").startswith(str(out)):
+            _exit_for(exc, verbose)
         _fail(EXIT_OUTPUT, f"cannot write to {out}: {exc.strerror or exc}")
     if not items:
         _fail(EXIT_USAGE, "no inputs")

@@ -6,6 +6,9 @@ same thing. The kernels reassociate sums (vectorised reductions), so agreement i
 relative 1e-9 on well-conditioned quantities.
 """
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -333,3 +336,25 @@ def test_node_gradients_and_dense_candidates_are_the_numpy_sampler():
         with np.errstate(invalid="ignore"):  # the reference casts NaN end points before masking them
             idx_ref, end_ref = sampler_ref.dense_candidates(field, sampler.grid_x, sampler.grid_y, texture, mask)
         assert len(idx) > 0 and np.array_equal(idx, idx_ref) and np.array_equal(end, end_ref)
+
+
+def test_a_cache_where_numba_finds_none(tmp_path, monkeypatch):
+    """No writable cache for the kernels (a read-only install, a HOME that does not exist):
+    numba refused to decorate them ("no locator available"); the cache then goes to this
+    user's private folder in the temporary directory, never to one another user can write."""
+    import numba.core.caching as caching
+    from numba.core import config
+
+    def no_locator(py_func):
+        raise RuntimeError("cannot cache function: no locator available")
+
+    monkeypatch.setattr(caching, "FunctionCache", no_locator)
+    monkeypatch.setattr(K.tempfile, "gettempdir", lambda: str(tmp_path))
+    monkeypatch.setattr(config, "CACHE_DIR", config.CACHE_DIR)
+    K._ensure_cache_location()
+    private = tmp_path / f"flowmotion-numba-cache-{os.getuid()}"
+    assert config.CACHE_DIR == str(private) and private.is_dir() and (private.stat().st_mode & 0o777) == 0o700
+    private.chmod(0o777)  # someone else could plant compiled code there: not used
+    K._ensure_cache_location()
+    assert config.CACHE_DIR != str(private) and Path(config.CACHE_DIR).parent == tmp_path
+    assert (Path(config.CACHE_DIR).stat().st_mode & 0o777) == 0o700

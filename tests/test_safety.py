@@ -598,3 +598,50 @@ def test_the_folder_lock_is_released_by_every_ending(clip, tmp_path, monkeypatch
     result = fm.run(clip["video"], out, camera, fm.RunOptions(max_samples=300, recording=False, jobs=1,
                                                               overwrite=True))
     assert result.summary["status"] == "completed" and not (out / ".flowmotion-lock").exists()
+
+
+# ---------------------------------------------------------------- paths the OS refuses
+LONG_NAME = "x" * 300  # longer than any file system's NAME_MAX (255): ENAMETOOLONG
+
+
+@pytest.mark.parametrize("args,code", [
+    (["run", "{video}", "--camera", "{camera}", "--out", LONG_NAME, "--end", "3"], 4),
+    (["run", "{video}", "--camera", "{camera}", "--out", f"o/{LONG_NAME}/run", "--end", "3"], 4),
+    (["run", "{video}", "--camera", LONG_NAME, "--end", "3", "--out", "o1"], 3),
+    (["run", "{video}", "--camera", "{camera}", "--mask", LONG_NAME, "--end", "3", "--out", "o2"], 3),
+    (["run", "{video}", "--camera", "{camera}", "--timestamps", LONG_NAME, "--end", "3", "--out", "o3"], 3),
+    (["run", "{video}", "--camera", "{camera}", "--gt", LONG_NAME, "--end", "3", "--out", "o4"], 3),
+    (["run", LONG_NAME, "--camera", "{camera}"], 3),
+    (["info", LONG_NAME], 3),
+    (["eval", LONG_NAME], 3),
+    (["camera", LONG_NAME], 3),
+    (["synth", "corridor", "--out", LONG_NAME], 4),
+    (["batch", LONG_NAME, "--camera", "{camera}", "--out", "b1"], 3),
+    (["batch", "{video}", "--camera", "{camera}", "--out", LONG_NAME], 4),
+])
+def test_a_path_the_os_refuses_is_one_line_and_its_areas_code(clip, tmp_path, args, code):
+    """A name too long for the file system, for every command and path option: one line, no
+    traceback, exit 4 for what the command writes and 3 for what it reads."""
+    argv = [a.format(video=clip["video"], camera=clip["camera"]) for a in args]
+    res = subprocess.run([str(FLOWMOTION), *argv], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert res.returncode == code, (res.returncode, res.stderr[-2000:])
+    lines = [line for line in res.stderr.splitlines() if line.strip() and "warning" not in line]
+    assert len(lines) == 1 and "Traceback" not in res.stderr and lines[0].startswith("flowmotion: "), res.stderr
+    assert "too long" in lines[0], lines[0]
+
+
+def test_permission_denied_on_the_way_is_said_by_area():
+    """EACCES (a folder on the way not searchable; not reproducible as root, so as the error
+    object the OS raises): what the command reads is exit 3, what it writes exit 4."""
+    import errno
+
+    from flowmotion_cli.main import path_refused
+
+    argv = ["run", "v.mkv", "--camera", "/secret/cam.json", "--out", "/data/runs/a"]
+    denied = PermissionError(errno.EACCES, "Permission denied", "/secret/cam.json")
+    assert path_refused(denied, argv) == (3, "cannot read /secret/cam.json: Permission denied")
+    denied = PermissionError(errno.EACCES, "Permission denied", "/data/runs/a/motion.csv")
+    assert path_refused(denied, argv) == (4, "cannot write /data/runs/a/motion.csv: Permission denied")
+    assert path_refused(PermissionError(errno.EACCES, "Permission denied", "/data/runs/a"), ["synth", "x", "--out=/data/runs/a"])[0] == 4
+    assert path_refused(ValueError("not a path"), argv) is None
+    assert path_refused(FileNotFoundError(errno.ENOENT, "No such file", "x"), argv) is None  # the commands say it

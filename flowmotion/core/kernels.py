@@ -27,8 +27,44 @@ when that is not writable); later runs load it in milliseconds.
 
 from __future__ import annotations
 
+import os
+import stat
+import tempfile
+
 import numpy as np
 from numba import njit
+
+
+def _cache_probe():  # pragma: no cover - never called: numba locates this file's cache with it
+    pass
+
+
+def _ensure_cache_location() -> None:
+    """Where numba can cache nothing for this file (the install read-only and no writable
+    per-user cache: a service account whose HOME does not exist), every kernel's decoration
+    raised "cannot cache function ...: no locator available". Then the cache goes to a
+    folder of this user's own in the temporary directory (created private; one that another
+    user could write is never used: a fresh private folder instead, compiled anew each run)."""
+    from numba.core import config
+    from numba.core.caching import FunctionCache
+
+    try:
+        FunctionCache(_cache_probe)
+        return
+    except RuntimeError:
+        pass
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    folder = os.path.join(tempfile.gettempdir(), f"flowmotion-numba-cache-{uid}")
+    try:
+        os.makedirs(folder, mode=0o700, exist_ok=True)
+        info = os.lstat(folder)
+        private = stat.S_ISDIR(info.st_mode) and info.st_uid == uid and not info.st_mode & 0o022
+    except OSError:
+        private = False
+    config.CACHE_DIR = folder if private else tempfile.mkdtemp(prefix="flowmotion-numba-cache-")
+
+
+_ensure_cache_location()
 
 # No reassociation: LLVM then vectorises sums over samples in an order that depends on the
 # arrays' alignment in memory, and the same call gave results that differed in the last
