@@ -799,7 +799,7 @@ def eval_(
     gyro: Annotated[Optional[Path], typer.Option(metavar="CSV", help="Gyroscope CSV: t, wx, wy, wz (s, rad/s).")] = None,
     gyro_axes: Annotated[str, typer.Option(metavar="AXES", help="'auto' or camera-from-gyro axes like 'x,-y,z'.")] = "auto",
     gyro_offset: Annotated[str, typer.Option(metavar="S", help="'auto' or seconds (gyro time = camera time - offset).")] = "auto",
-    match: Annotated[MatchChoice, typer.Option(metavar="BY", help=_one_of("Pair rows with ground truth by frame index or timestamp (auto: timestamps when the time ranges overlap).", MATCH_NAMES))] = MatchChoice.auto,
+    match: Annotated[MatchChoice, typer.Option(metavar="BY", help=_one_of("Pair rows with ground truth by frame index or timestamp (auto: timestamps; index for a ground truth without times; time ranges that do not overlap are refused).", MATCH_NAMES))] = MatchChoice.auto,
     tolerance: Annotated[float, typer.Option(min=0.0, metavar="S", help="Timestamp matching tolerance.")] = 0.02,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Write the files, print nothing.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", metavar="", help="Tracebacks on errors.")] = False,

@@ -111,10 +111,15 @@ def _match(gt_times, gt_len, run_frames, run_times, match, tolerance):
     """GT index of every run frame (or -1): by index, by timestamp, or automatically."""
     run_frames = np.asarray(run_frames)
     if match == "auto":
-        if gt_times is not None and run_times.min() <= gt_times.max() and run_times.max() >= gt_times.min():
-            match = "timestamp"
-        else:
+        if gt_times is None:  # KITTI poses: no times, line k is frame k
             match = "index"
+        elif run_times.min() <= gt_times.max() and run_times.max() >= gt_times.min():
+            match = "timestamp"
+        else:  # index matching here reported numbers of the wrong poses (0.33 deg/frame against 0.012)
+            raise GroundTruthError(
+                f"the ground truth's times ({gt_times.min():.3f} to {gt_times.max():.3f} s) and the run's "
+                f"({run_times.min():.3f} to {run_times.max():.3f} s) do not overlap: another clock? Give "
+                f"--match index to pair ground-truth line k with frame k")
     if match == "index":
         idx = np.where(run_frames < gt_len, run_frames, -1)
         return idx, "index"
@@ -150,7 +155,8 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
     gyro : CSV ``t, wx, wy, wz`` (s, rad/s); ``gyro_axes`` ``"auto"`` or a mapping like ``"x,-y,z"``
         (camera axis from gyro axis); ``gyro_offset`` ``"auto"`` or seconds (gyro time =
         camera time - offset)
-    match : ``auto`` (timestamps when the time ranges overlap, else index), ``index``, ``timestamp``
+    match : ``auto`` (timestamps; index for a ground truth without times; time ranges that do
+        not overlap are refused), ``index``, ``timestamp``
     tolerance : s, for timestamp matching
 
     Returns

@@ -1,6 +1,7 @@
 """Evaluation metrics and flowmotion eval against constructed ground truth."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -132,3 +133,46 @@ def test_align_trajectories_takes_what_the_positions_leave_free_from_the_orienta
     s, R, t = align_trajectories(still, still + t_true, est_R, gt_R)
     np.testing.assert_allclose(R, R_true, atol=1e-9)
     assert s == 1.0 and np.allclose(t, t_true)
+
+
+def test_ground_truth_of_another_format_or_order_is_refused_by_name(tmp_path):
+    """A TUM reader that took 12-number KITTI lines or EuRoC's commas gave heading errors of
+    160 degrees with exit 0: exactly 8 numbers, spaces, increasing times, or a refusal that
+    names the likely format and the line."""
+    from flowmotion.io.writers import read_tum
+
+    good = "0.0 0 0 0 0 0 0 1\n0.1 0 0 0.1 0 0 0 1\n"
+    cases = {
+        "kitti.txt": ("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0.1 0 1 0 0 0 0 1 0\n", "line 1: 12 numbers, a KITTI pose"),
+        "euroc.csv": ("#timestamp,p_x\n1403636579758555392,4.688,-1.786,0.783,0.534,-0.153,-0.827,-0.082,0,0\n",
+                      "line 2: TUM lines are numbers separated by spaces, this one by commas (EuRoC"),
+        "nine.tum": ("0.0 0 0 0 0 0 0 1 7\n", "line 1: a TUM line has exactly 8 numbers"),
+        "repeated.tum": (good + "0.1 0 0 0.2 0 0 0 1\n", "line 3: time 0.1 is not after line 2's"),
+        "unsorted.tum": ("0.2 0 0 0 0 0 0 1\n" + good, "line 2: time 0.0 is not after line 1's"),
+    }
+    for name, (text, said) in cases.items():
+        (tmp_path / name).write_text(text)
+        for reader in (read_tum, lambda p: read_ground_truth(p, "tum")):
+            with pytest.raises(GroundTruthError, match=re.escape(said)):
+                reader(tmp_path / name)
+    (tmp_path / "good.tum").write_text(good)
+    assert read_tum(tmp_path / "good.tum").shape == (2, 8)
+    (tmp_path / "euroc_back.csv").write_text("2000000000,0,0,0,1,0,0,0\n1000000000,0,0,0,1,0,0,0\n")
+    with pytest.raises(GroundTruthError, match="data line 2's timestamp is not after"):
+        read_ground_truth(tmp_path / "euroc_back.csv", "euroc")
+
+
+def test_eval_refuses_ground_truth_on_another_clock(synth_clips, tmp_path):
+    """Times that do not overlap the run's (a +100 s offset) were matched by index without a
+    word (0.33 deg/frame reported against a true 0.012): refused, unless --match index."""
+    paths = synth_clips["corridor"]
+    run_dir = tmp_path / "run"
+    fm.run(paths["video"], run_dir, load_camera(paths["camera"]), RunOptions(recording=False, end=8, jobs=1))
+    shifted = tmp_path / "shifted.tum"
+    rows = np.loadtxt(paths["groundtruth"])
+    rows[:, 0] += 100.0
+    np.savetxt(shifted, rows, fmt="%.9f")
+    with pytest.raises(GroundTruthError, match=r"do not overlap: another clock\? Give --match index"):
+        evaluate_run(run_dir, gt=str(shifted), plots=False)
+    by_index = evaluate_run(run_dir, gt=str(shifted), match="index", plots=False)
+    assert by_index["ground_truth"]["match"] == "index" and by_index["ground_truth"]["matched"] > 0

@@ -83,13 +83,17 @@ def read_ground_truth(path, fmt: str = "tum", camera_from_body: Optional[np.ndar
         raise GroundTruthError(f"ground-truth format must be one of {GT_FORMATS}, got {fmt!r}")
     if not path.is_file():
         raise GroundTruthError(f"ground truth not found: {path}")
-    data = _numbers(path)
-    if fmt == "tum":
-        if data.shape[1] < 8:
-            raise GroundTruthError(f"{path}: TUM lines have 8 numbers (t tx ty tz qx qy qz qw)")
+    if fmt == "tum":  # one TUM reader (run --gt, eval and the run's own trajectory.tum)
+        from .writers import read_tum
+
+        data = read_tum(path)
         _check_quaternions(path, data[:, 4:8])
         times, t, R = data[:, 0], data[:, 1:4], rotation_from_quaternion(data[:, 4:8])
-    elif fmt == "kitti":
+        if camera_from_body is not None:
+            R = R @ np.asarray(camera_from_body, float).T
+        return Trajectory(R, t, times, fmt)
+    data = _numbers(path)
+    if fmt == "kitti":
         if data.shape[1] < 12:
             raise GroundTruthError(f"{path}: KITTI lines have 12 numbers (3x4 pose)")
         P = data[:, :12].reshape(-1, 3, 4)
@@ -102,6 +106,10 @@ def read_ground_truth(path, fmt: str = "tum", camera_from_body: Optional[np.ndar
         if data.shape[1] < 8:
             raise GroundTruthError(f"{path}: EuRoC state lines have at least 8 numbers")
         times = data[:, 0] * 1e-9
+        if np.any(np.diff(data[:, 0]) <= 0):
+            k = int(np.argmax(np.diff(data[:, 0]) <= 0)) + 1
+            raise GroundTruthError(f"{path}: data line {k + 1}'s timestamp is not after the line before's "
+                                   f"(EuRoC times increase, one state per time)")
         t = data[:, 1:4]
         q_wxyz = data[:, 4:8]
         _check_quaternions(path, q_wxyz)

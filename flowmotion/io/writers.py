@@ -126,30 +126,49 @@ def write_json_atomic(path, data: dict) -> None:
         raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
+def _not_tum(path, number: int, parts: list, commas: bool) -> str:
+    """Why a line is not TUM, naming the format it looks like (a KITTI or EuRoC file passed
+    as TUM was read, and gave heading errors of 160 degrees)."""
+    where = f"{path}, line {number}"
+    if commas:
+        looks = " (EuRoC's state CSV? use --gt-format euroc)" if len(parts) >= 8 else ""
+        return f"{where}: TUM lines are numbers separated by spaces, this one by commas{looks}"
+    if len(parts) == 12:
+        return f"{where}: 12 numbers, a KITTI pose (3x4 [R|t]); use --gt-format kitti"
+    return f"{where}: a TUM line has exactly 8 numbers (t tx ty tz qx qy qz qw), got {len(parts)}"
+
+
 def read_tum(path) -> np.ndarray:
     """Rows ``t tx ty tz qx qy qz qw`` (N, 8) of a TUM trajectory file (comments skipped).
 
-    Raises :class:`GroundTruthError` for a file that is missing, not text, or has a line
-    that is not 8 finite numbers (line number named) or a quaternion of zero length.
+    Raises :class:`GroundTruthError` for a file that is missing or not text, a line that is
+    not exactly 8 finite numbers separated by spaces (the format it looks like named: KITTI's
+    12 numbers, EuRoC's commas), a quaternion of zero length, or a time that is not after the
+    line before's (line numbers named).
     """
     from .textfile import read_text
 
     rows = []
+    last = None
     for number, line in enumerate(read_text(path, GroundTruthError, "TUM: t tx ty tz qx qy qz qw per line")
                                   .splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
+        commas = "," in line
         parts = line.replace(",", " ").split()
-        if len(parts) < 8:
-            raise GroundTruthError(f"{path}, line {number}: a TUM line has 8 numbers "
-                                   f"(t tx ty tz qx qy qz qw), got {len(parts)}")
+        if commas or len(parts) != 8:
+            raise GroundTruthError(_not_tum(path, number, parts, commas))
         try:
-            values = [float(v) for v in parts[:8]]
+            values = [float(v) for v in parts]
         except ValueError:
             raise GroundTruthError(f"{path}, line {number}: not a number in {line[:60]!r}") from None
         if not all(math.isfinite(v) for v in values) or sum(v * v for v in values[4:8]) < 1e-12:
             raise GroundTruthError(f"{path}, line {number}: numbers must be finite and the quaternion non-zero")
+        if last is not None and not values[0] > last[1]:
+            raise GroundTruthError(f"{path}, line {number}: time {values[0]!r} is not after line {last[0]}'s "
+                                   f"({last[1]!r}): TUM times increase, one pose per time")
+        last = (number, values[0])
         rows.append(values)
     if not rows:
         raise GroundTruthError(f"{path}: no poses (TUM: t tx ty tz qx qy qz qw per line)")
