@@ -80,8 +80,17 @@ def register_flow_method(name: str, kind: str, factory: Callable[[], Callable], 
 
 
 def flow_error_model(name: str) -> FlowErrorModel:
-    """The error model the pipeline's covariance uses for flow method ``name``."""
-    model = FLOW_METHODS[name].error_model if name in FLOW_METHODS else None
+    """The error model the pipeline's covariance uses for flow method ``name`` (a method
+    without a calibrated model: dis-medium's constants, ``UNCALIBRATED_ERROR_MODEL``).
+
+    Raises
+    ------
+    OptionsError
+        ``name`` is not a flow method (a misspelt name silently got the uncalibrated model).
+    """
+    if not isinstance(name, str) or name not in FLOW_METHODS:
+        raise OptionsError(f"unknown flow method {name!r}; choose from {', '.join(FLOW_METHODS)}")
+    model = FLOW_METHODS[name].error_model
     return UNCALIBRATED_ERROR_MODEL if model is None else model
 
 

@@ -53,7 +53,7 @@ from .smooth import DEFAULT_LAG, DEFAULT_MODEL, MAX_LAG, MODELS, PairSmoother, S
 from .track import MAX_SIGMA_PX, RELATIVE_SIGMA, ScalePolicy, Tracker
 
 __all__ = ["RunOptions", "RunResult", "OutputExistsError", "OWN_OUTPUTS", "validate_options", "run", "plan_run", "write_run", "measure_video",
-           "ground_truth_rates", "rotation_prewarp", "ESTIMATORS"]
+           "ground_truth_rates", "rotation_prewarp", "ESTIMATORS", "check_run_arguments"]
 
 JPEG_QUALITY = 80
 GT_TIME_TOLERANCE_S = 0.02  # --gt line k against frame k's time
@@ -606,6 +606,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
     The rows do not depend on ``options.jobs``: every pair's measurement is seeded from
     ``options.seed`` and its frame index, and computed single-threaded.
     """
+    check_run_arguments(input_path, out_dir, camera, options)
     opts = options or RunOptions()
     notices: list[str] = []
 
@@ -637,6 +638,30 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
 
     return write_run(plan, input_path, out_dir, opts, stream, jobs=jobs, notices=notices, progress=progress,
                      notice=notice)
+
+
+def check_run_arguments(input_path, out_dir, camera, options) -> None:
+    """The Python API's argument types, before anything is opened: a dict for ``options``
+    failed deep inside with AttributeError, an array for ``input_path`` with "File name too
+    long" and the array printed.
+
+    Raises
+    ------
+    TypeError
+        Naming the parameter, what it accepts and what it got.
+    """
+    def kind(value) -> str:
+        return type(value).__name__
+
+    for name, value in (("input_path", input_path), ("out_dir", out_dir)):
+        if not isinstance(value, (str, os.PathLike)):
+            raise TypeError(f"{name} must be a path (str or os.PathLike), got {kind(value)}")
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be a flowmotion Camera (flowmotion.load_camera(path), assumed_camera(w, h, hfov)), "
+                        f"got {kind(camera)}")
+    if options is not None and not isinstance(options, RunOptions):
+        hint = " (RunOptions(**that_dict))" if isinstance(options, dict) else ""
+        raise TypeError(f"options must be a RunOptions or None{hint}, got {kind(options)}")
 
 
 def _covariance_summary(opts: RunOptions) -> dict:

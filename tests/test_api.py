@@ -3,6 +3,7 @@
 import csv
 
 import numpy as np
+import pytest
 
 import flowmotion as fm
 from flowmotion.io.camera import load_camera
@@ -73,3 +74,25 @@ def test_estimator_config_is_the_phases_constants():
         est = fm.estimate_egomotion(x, u, config=cfg)
         assert est.status == "ok" and np.allclose(est.omega, omega, atol=1e-9)
         assert est.model == "general" and np.isfinite(est.sigma) and isinstance(est.status, fm.Status)
+
+
+def test_the_api_names_a_wrong_type_and_a_wrong_name():
+    """A dict for options failed with AttributeError deep inside, an array as the input with
+    "File name too long" and the array printed, a misspelt flow method got the uncalibrated
+    error model without a word: each is refused by name."""
+    import numpy as np
+
+    from flowmotion.errors import OptionsError
+    from flowmotion.flow import flow_error_model
+    from flowmotion.io.camera import assumed_camera
+
+    camera = assumed_camera(64, 48)
+    with pytest.raises(TypeError, match=r"options must be a RunOptions or None \(RunOptions\(\*\*that_dict\)\), got dict"):
+        fm.run("v.mkv", "out", camera, {"jobs": 1})
+    with pytest.raises(TypeError, match="input_path must be a path .*, got ndarray"):
+        fm.run(np.zeros((4, 4)), "out", camera)
+    with pytest.raises(TypeError, match="camera must be a flowmotion Camera"):
+        fm.run("v.mkv", "out", "camera.json")
+    with pytest.raises(OptionsError, match="unknown flow method 'dis-mediun'; choose from"):
+        flow_error_model("dis-mediun")
+    assert flow_error_model("dis-medium").calibrated_on
