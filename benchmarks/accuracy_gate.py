@@ -205,7 +205,15 @@ def main(argv=None) -> int:
     if args.only:
         wanted = set(args.only.split(","))
         jobs = [j for j in jobs if j[0] in wanted]
-    options = json.loads(args.options)
+    try:
+        options = json.loads(args.options)
+        if not isinstance(options, dict):
+            raise ValueError("not a JSON object")
+        from flowmotion.pipeline import RunOptions, validate_options
+
+        validate_options(RunOptions(**options))
+    except (ValueError, TypeError) as exc:  # bad JSON, an unknown field, a value out of range
+        ap.error(f"--options {args.options!r}: {exc}")
     work = Path(tempfile.mkdtemp(prefix="flowmotion-gate-"))
     current = measure(jobs, options, work)
     record = {"command": "python benchmarks/accuracy_gate.py" + (f" --options '{args.options}'" if options else ""),

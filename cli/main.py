@@ -177,6 +177,18 @@ def _is_file(path) -> bool:
         return False
 
 
+def _say_if_compiling(quiet: bool) -> None:
+    """One line when this run compiles the numerical kernels (the first after an install or
+    an update: one to two minutes of silence otherwise, and a rate and ETA that mislead)."""
+    if quiet:
+        return
+    from flowmotion.core.kernels import compiled_before
+
+    if compiled_before() is False:
+        _err("note: the first run since flowmotion was installed or updated compiles its numerical kernels "
+             "(numba, once: one to two minutes); the first pairs are slow")
+
+
 def _exit_for(exc: BaseException, verbose: bool, out_dir=None) -> None:
     """The one-line message and exit code of an error (flowmotion.errors types by their
     ``exit_code``; a path the OS refused by :func:`path_refused`; anything else is a bug, exit 1)."""
@@ -487,6 +499,7 @@ def run(
     # Notices (the assumed camera first among them) are said once, by the run, as they come.
     notices = (lambda msg: None) if quiet else (lambda msg: _err(f"warning: {msg}"))
     progress_cm, progress_cb = _progress_reporter(quiet)
+    _say_if_compiling(quiet)
     try:
         with stop_on_signals():
             with progress_cm:
@@ -637,6 +650,7 @@ def batch(
              f"(failed {c['failed']}, skipped {c['skipped']}), pairs {c['pairs_done']}/{c['pairs_total']}, "
              f"{rate:.1f} pairs/s" + (f", now {c['current']}" if c.get("current") else ""))
 
+    _say_if_compiling(quiet)
     try:
         with stop_on_signals():
             res = run_batch(items, out, client, options, chunk_pairs=chunk_pairs, overwrite=overwrite, hfov=hfov,

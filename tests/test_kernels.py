@@ -358,3 +358,28 @@ def test_a_cache_where_numba_finds_none(tmp_path, monkeypatch):
     K._ensure_cache_location()
     assert config.CACHE_DIR != str(private) and Path(config.CACHE_DIR).parent == tmp_path
     assert (Path(config.CACHE_DIR).stat().st_mode & 0o777) == 0o700
+
+
+def test_a_cut_cache_file_is_compiled_again(tmp_path):
+    """A kernel's cache index or data emptied or cut (a full disk, a killed write) made every
+    later run fail with EOFError: it is compiled again, in a fresh process, and rewritten."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    script = ("import numpy as np; from flowmotion.core import kernels as K; "
+              "print(K.masked_rms(np.array([3.0, 4.0]), np.array([True, True])))")
+
+    def call():
+        return subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+
+    first = call()
+    assert first.returncode == 0, first.stderr[-2000:]
+    index = list(tmp_path.rglob("kernels.masked_rms-*.nbi"))
+    data = list(tmp_path.rglob("kernels.masked_rms-*.nbc"))
+    assert index and data
+    for damage in ((index[0], b""), (data[0], data[0].read_bytes()[:20])):
+        damage[0].write_bytes(damage[1])
+        again = call()
+        assert again.returncode == 0 and again.stdout == first.stdout, again.stderr[-2000:]
+        assert call().stdout == first.stdout  # rewritten: the next process loads it

@@ -64,7 +64,44 @@ def _ensure_cache_location() -> None:
     config.CACHE_DIR = folder if private else tempfile.mkdtemp(prefix="flowmotion-numba-cache-")
 
 
+def _recompile_unreadable_cache_entries() -> None:
+    """A cache file of these kernels cut or emptied (a full disk, a killed write, a copy)
+    made every later run fail with ``EOFError: Ran out of input``: numba reads its index and
+    data with ``pickle`` and treats only a missing file as absent. Here an unreadable index or
+    data file of this module's kernels counts as absent: the kernel is compiled again and the
+    entry rewritten."""
+    from numba.core.caching import IndexDataCacheFile
+
+    if getattr(IndexDataCacheFile, "_flowmotion_tolerant", False):
+        return
+    load_index, load = IndexDataCacheFile._load_index, IndexDataCacheFile.load
+
+    def ours(cache_file) -> bool:
+        return os.path.basename(getattr(cache_file, "_index_path", "")).startswith(__name__.rpartition(".")[2] + ".")
+
+    def tolerant_load_index(self):
+        try:
+            return load_index(self)
+        except Exception:  # noqa: BLE001 - EOFError, pickle.UnpicklingError...: for our files, absent
+            if not ours(self):
+                raise
+            return {}
+
+    def tolerant_load(self, key):
+        try:
+            return load(self, key)
+        except Exception:  # noqa: BLE001 - a cut or corrupt data file: compile again
+            if not ours(self):
+                raise
+            return None
+
+    IndexDataCacheFile._load_index = tolerant_load_index
+    IndexDataCacheFile.load = tolerant_load
+    IndexDataCacheFile._flowmotion_tolerant = True
+
+
 _ensure_cache_location()
+_recompile_unreadable_cache_entries()
 
 # No reassociation: LLVM then vectorises sums over samples in an order that depends on the
 # arrays' alignment in memory, and the same call gave results that differed in the last
@@ -2232,3 +2269,14 @@ def dense_candidates(field, grid_x, grid_y, texture, valid, use_valid):
         end[k, 1] = ey
         k += 1
     return idx[:k].copy(), end[:k].copy()
+
+
+def compiled_before() -> "bool | None":
+    """Whether this machine's cache holds the kernels of a default measurement for this
+    source (False: the next measurement compiles them, one to two minutes on two cores; None:
+    unknown). Read from numba's cache index of a few kernels every measurement calls."""
+    try:
+        return all(bool(kernel._cache._cache_file._load_index())
+                   for kernel in (refine, general_pass, planar_fits, node_gradients, dense_candidates))
+    except Exception:  # noqa: BLE001 - numba's cache internals moved: say nothing
+        return None
