@@ -76,7 +76,7 @@ def _ramp(values: np.ndarray, scale: float) -> np.ndarray:
     out[good, 0] = (255 * np.clip(2 * t[good], 0, 1)).astype(np.uint8)
     out[good, 1] = (255 * np.clip(2 * (1 - t[good]), 0, 1)).astype(np.uint8)
     out[good, 2] = 40
-    out[~good, :3] = 128
+    out[~good, :3] = 215  # light grey: a failed region's label readable on its dark backdrop
     return out
 
 
