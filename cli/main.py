@@ -833,6 +833,8 @@ def eval_(
                            gyro_axes=gyro_axes, gyro_offset=offset, match=match, tolerance=tolerance)
     except (FlowmotionError, KeyboardInterrupt) as exc:
         _exit_for(exc, verbose)
+    for message in res.get("warnings", []):  # said even with --quiet: the numbers may be wrong
+        _err(f"warning: {message}")
     if not quiet:
         from flowmotion.evaluate import statistics_table
 

@@ -132,6 +132,11 @@ def _match(gt_times, gt_len, run_frames, run_times, match, tolerance):
     return np.where(ok, nearest, -1), "timestamp"
 
 
+GYRO_MAX_OFFSET_S = 0.5  # the automatic time offset's search: +- this
+GYRO_MIN_CORRELATION = 0.5  # below: the log and the estimates do not agree (a warning)
+GT_MIN_COVERAGE = 0.9  # a reference covering fewer pairs than this share: a warning
+
+
 def _processed_axes(run_dir: Path) -> Optional[np.ndarray]:
     """The run's ``orientation.processed_from_stored_axes`` (summary.json) when it is not the
     identity (frames turned by ``--orientation display``), else None."""
@@ -175,6 +180,7 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
     no_answer = ~np.all(np.isfinite(omega), axis=1)
     result["no_omega_share"] = float(no_answer.mean())
     references = {}
+    warnings: list = []  # said on stderr by the CLI, kept in eval.json
     gt_traj = None
     if gt:
         gt_traj = read_ground_truth(gt, gt_format, camera_from_body)
@@ -211,10 +217,29 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         tg, wg = read_gyro(gyro)
         times = np.append(t, t[-1] + dt[-1])
         info = {"path": str(gyro)}
+        reach = GYRO_MAX_OFFSET_S if gyro_offset == "auto" else abs(float(gyro_offset))
+        shift = 0.0 if gyro_offset == "auto" else float(gyro_offset)
+        if times[0] - shift > tg[-1] + reach or times[-1] - shift < tg[0] - reach:
+            unit = " (nanoseconds? the log's times are in seconds)" if tg[-1] > 1e12 else ""
+            raise GroundTruthError(f"{gyro}: the gyroscope's times ({tg[0]:.6g} to {tg[-1]:.6g} s) and the run's "
+                                   f"({times[0]:.3f} to {times[-1]:.3f} s) do not overlap{unit}: give the log on the "
+                                   f"video's clock, or --gyro-offset SECONDS")
         if gyro_axes == "auto" or gyro_offset == "auto":
-            est = estimate_gyro_alignment(tg, wg, times, omega)
+            est = estimate_gyro_alignment(tg, wg, times, omega, max_offset=GYRO_MAX_OFFSET_S)
+            if not np.isfinite(est["correlation"]):
+                raise GroundTruthError(f"{gyro}: too few frame intervals inside the gyroscope log to align it "
+                                       f"(times {tg[0]:.6g} to {tg[-1]:.6g} s, the run's {times[0]:.3f} to "
+                                       f"{times[-1]:.3f} s)")
             info["estimated"] = {"axes": _format_axes(est["axis_map"]), "offset_s": est["offset"],
                                  "correlation": est["correlation"]}
+            if gyro_offset == "auto" and abs(est["offset"]) >= GYRO_MAX_OFFSET_S - 1e-9:
+                warnings.append(f"--gyro: the time offset found, {est['offset']:+.3f} s, is at the search's bound "
+                                f"(+-{GYRO_MAX_OFFSET_S} s): the clocks are probably further apart; give "
+                                f"--gyro-offset SECONDS")
+            if est["correlation"] < GYRO_MIN_CORRELATION:
+                warnings.append(f"--gyro: the log correlates {est['correlation']:.2f} with the estimates at its best "
+                                f"axes and offset (below {GYRO_MIN_CORRELATION}): a wrong log, clock or unit? The "
+                                f"numbers against it are not to be trusted")
         M = est["axis_map"] if gyro_axes == "auto" else parse_axes(gyro_axes)
         off = est["offset"] if gyro_offset == "auto" else float(gyro_offset)
         rot = integrate_gyro(tg, wg, t, t + dt, axis_map=M, offset=off)
@@ -223,6 +248,13 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         result["gyroscope"] = info
     if not references:
         raise OptionsError("nothing to compare with: give --gt and/or --gyro")
+    for name, (w_ref, _) in references.items():
+        covered = int(np.sum(np.all(np.isfinite(w_ref), axis=1)))
+        if covered == 0:
+            raise GroundTruthError(f"the {name} covers none of the run's {n} pairs")
+        if covered < GT_MIN_COVERAGE * n:
+            warnings.append(f"the {name} covers {covered} of the run's {n} pairs: the statistics are of those only")
+    result["warnings"] = warnings
     if no_answer.all():
         raise RunFileError(f"{run_dir / 'motion.csv'}: no pair has an estimate of omega (statuses: "
                            + ", ".join(f"{k} {v}" for k, v in result["counts"].items()) + "); nothing to evaluate")

@@ -106,10 +106,36 @@ def test_eval_on_a_synthetic_run_with_gyro(synth_clips, tmp_path):
     assert res["gyroscope"]["axes"] == "y,-x,z" and abs(res["gyroscope"]["offset_s"] - 0.05) < 0.005
     assert res["gyroscope"]["omega_error_deg_per_frame"]["all"]["median"] < 0.05
     assert res["rpe"]["rotation_deg"]["median"] < 0.03 and res["ate_sim3"]["rmse"] < 0.05
+    assert res["warnings"] == []
     saved = json.loads((out / "eval.json").read_text())
     assert saved["pairs"] == len(clip.frames) - 1
     for name in ("eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png"):
         assert (out / name).stat().st_size > 0
+
+    # A log in nanoseconds, one 1000 s away, one of a single line: refused, no numbers.
+    good = np.loadtxt(tmp_path / "gyro.csv", delimiter=",", skiprows=1)
+    for name, rows, said in (("ns.csv", np.column_stack([(good[:, 0] + 1.7e9) * 1e9, good[:, 1:]]), "(nanoseconds?"),
+                             ("far.csv", np.column_stack([good[:, 0] + 1000, good[:, 1:]]), "do not overlap"),
+                             ("one.csv", good[:1], "1 gyroscope sample")):
+        np.savetxt(tmp_path / name, rows, delimiter=",", header="t,wx,wy,wz", comments="")
+        with pytest.raises(GroundTruthError, match=re.escape(said)):
+            evaluate_run(out, gyro=str(tmp_path / name), plots=False)
+    # Noise for a log: its best correlation is low, and said; a clock 0.6 s off: the bound, said.
+    rng = np.random.default_rng(0)
+    np.savetxt(tmp_path / "noise.csv", np.column_stack([good[:, 0], rng.normal(0, 0.3, (len(good), 3))]),
+               delimiter=",", header="t,wx,wy,wz", comments="")
+    noisy = evaluate_run(out, gyro=str(tmp_path / "noise.csv"), plots=False)
+    assert any("correlates" in w and "not to be trusted" in w for w in noisy["warnings"]), noisy["warnings"]
+    np.savetxt(tmp_path / "late.csv", np.column_stack([good[:, 0] - 0.6, good[:, 1:]]), delimiter=",",
+               header="t,wx,wy,wz", comments="")
+    late = evaluate_run(out, gyro=str(tmp_path / "late.csv"), plots=False)
+    assert any("search's bound" in w for w in late["warnings"]), late["warnings"]
+    # A ground truth that covers a quarter of the pairs: the statistics say whose they are.
+    rows = np.loadtxt(paths["groundtruth"])
+    np.savetxt(tmp_path / "part.tum", rows[: len(rows) // 4], fmt="%.9f")
+    part = evaluate_run(out, gt=str(tmp_path / "part.tum"), plots=False)
+    assert any(f"covers {len(rows) // 4 - 1} of the run's {len(clip.frames) - 1} pairs" in w
+               for w in part["warnings"]), part["warnings"]
 
 
 def test_align_trajectories_takes_what_the_positions_leave_free_from_the_orientations():

@@ -262,6 +262,9 @@ def _proper_signed_permutations() -> list[np.ndarray]:
 AXIS_MAPPINGS = _proper_signed_permutations()  # the 24 axis-aligned rotations
 
 
+MIN_GYRO_OVERLAP = 0.8  # share of the best-covered offset's intervals an offset must keep to be scored
+
+
 def estimate_gyro_alignment(t_gyro, w_gyro, t_frames, omega_est, max_offset: float = 0.5,
                             step: Optional[float] = None) -> dict:
     """Axis mapping and time offset that best align a gyroscope log with estimated rates.
@@ -286,11 +289,16 @@ def estimate_gyro_alignment(t_gyro, w_gyro, t_frames, omega_est, max_offset: flo
     cum = np.vstack([np.zeros(3), np.cumsum(0.5 * (wg[1:] + wg[:-1]) * np.diff(tg)[:, None], axis=0)])
     ok = np.all(np.isfinite(est), axis=1)
     scores = np.full((len(AXIS_MAPPINGS), len(offsets)), -np.inf)
+    # Offsets that leave only a few intervals inside the log fit noise (a log of noise
+    # correlated 0.8 at an offset that kept 6 of 15 intervals): every offset scored must keep
+    # most of the intervals the best-covered offset keeps.
+    counts = np.array([np.sum(ok & (tf[:-1] - off >= tg[0]) & (tf[1:] - off <= tg[-1])) for off in offsets])
+    least = max(5, int(np.ceil(MIN_GYRO_OVERLAP * counts.max()))) if len(counts) else 5
     for j, off in enumerate(offsets):
         a, b = tf[:-1] - off, tf[1:] - off
         inside = (a >= tg[0]) & (b <= tg[-1])
         use = ok & inside
-        if use.sum() < 5:
+        if use.sum() < least:
             continue
         mean_w = np.column_stack([(np.interp(b, tg, cum[:, i]) - np.interp(a, tg, cum[:, i])) / dt for i in range(3)])
         g = mean_w[use] - mean_w[use].mean(axis=0)

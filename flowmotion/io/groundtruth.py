@@ -134,6 +134,9 @@ def read_gyro(path) -> tuple[np.ndarray, np.ndarray]:
     data = _numbers(path, delimiter=delimiter) if delimiter else _numbers(path)
     if data.shape[1] < 4:
         raise GroundTruthError(f"{path}: a gyroscope line has t, wx, wy, wz")
+    if len(data) < 2:
+        raise GroundTruthError(f"{path}: {len(data)} gyroscope sample; integrating over frame intervals needs "
+                               f"at least 2")
     order = np.argsort(data[:, 0], kind="stable")
     data = data[order]
     if np.any(np.diff(data[:, 0]) <= 0):
