@@ -645,3 +645,29 @@ def test_permission_denied_on_the_way_is_said_by_area():
     assert path_refused(PermissionError(errno.EACCES, "Permission denied", "/data/runs/a"), ["synth", "x", "--out=/data/runs/a"])[0] == 4
     assert path_refused(ValueError("not a path"), argv) is None
     assert path_refused(FileNotFoundError(errno.ENOENT, "No such file", "x"), argv) is None  # the commands say it
+
+
+def test_a_worker_forked_for_a_stopped_run_says_nothing(capsys, monkeypatch):
+    """A signal while the workers start: the fork server may still fork a worker for the pool
+    of a run that has just ended, which finds the pool's semaphores removed and printed a
+    FileNotFoundError traceback after flowmotion's one line (seen in CI). The fork server's
+    children keep quiet about exactly that; any other error is printed."""
+    import multiprocessing.synchronize as synchronize
+
+    monkeypatch.setattr(sys, "excepthook", sys.excepthook)  # importing the warm-up sets the server's hook
+    from flowmotion._worker_warmup import _quiet_orphaned_worker
+
+    def raised(source: str, filename: str):
+        try:
+            exec(compile(source, filename, "exec"), {})
+        except Exception:  # noqa: BLE001
+            return sys.exc_info()
+
+    orphan = raised("def _rebuild():\n    raise FileNotFoundError(2, 'No such file or directory')\n_rebuild()",
+                    synchronize.__file__)
+    _quiet_orphaned_worker(*orphan)
+    assert capsys.readouterr().err == ""
+    for other in (raised("raise FileNotFoundError(2, 'a file of the worker')", "worker.py"),
+                  raised("raise ValueError('a bug')", "worker.py")):
+        _quiet_orphaned_worker(*other)
+        assert "Traceback" in capsys.readouterr().err

@@ -1176,17 +1176,9 @@ def fit_rotation(x, y, u1, u2, w):
         g[2] += wi * (a2 * u1[i] + b2 * u2[i])
     H[1, 0], H[2, 0], H[2, 1] = H[0, 1], H[0, 2], H[1, 2]
     omega, ok = lu_solve(H, g)
-    res = np.empty(n)
     if not ok:
         omega[:] = 0.0
-    for i in range(n):
-        xi, yi = x[i], y[i]
-        xy = xi * yi
-        pu = -xy * omega[0] + (1 + xi * xi) * omega[1] - yi * omega[2]
-        pv = -(1 + yi * yi) * omega[0] + xy * omega[1] + xi * omega[2]
-        du, dv = u1[i] - pu, u2[i] - pv
-        res[i] = np.sqrt(du * du + dv * dv)
-    return omega, res, ok
+    return omega, rotation_residual_norms(x, y, u1, u2, omega), ok
 
 
 @njit(**_JIT)
