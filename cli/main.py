@@ -220,9 +220,20 @@ def _parse_size(text: Optional[str], name: str) -> Optional[tuple[int, int]]:
     if text is None:
         return None
     m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
-    if not m or int(m.group(1)) < 8 or int(m.group(2)) < 8:
+    if not m:
         _fail(EXIT_USAGE, f"{name} must look like WIDTHxHEIGHT (e.g. 640x480), got {text!r}")
-    return int(m.group(1)), int(m.group(2))
+    w, h = int(m.group(1)), int(m.group(2))
+    if not (8 <= w <= 16384 and 8 <= h <= 16384):
+        _fail(EXIT_USAGE, f"{name} {w}x{h} is out of range: 8 to 16384 pixels a side")
+    return w, h
+
+
+FLAG_OF_FIELD = {"max_samples": "--samples", "gt": "--gt", "recording": "--no-recording"}  # others: --field-name
+
+
+def flag_of(field: str) -> str:
+    """The command-line flag of a RunOptions field (what messages name)."""
+    return FLAG_OF_FIELD.get(field, "--" + field.replace("_", "-"))
 
 
 def _one_of(text: str, names) -> str:
@@ -448,6 +459,9 @@ def run(
         _fail(EXIT_USAGE, "give --speed or --plane-distance, not both")
     if camera is not None and fx is not None:
         _fail(EXIT_USAGE, "give --camera or --fx/--fy/--cx/--cy, not both")
+    if getattr(ctx.get_parameter_source("hfov"), "name", "DEFAULT") != "DEFAULT" and (camera is not None or fx is not None):
+        _fail(EXIT_USAGE, f"give {'--camera' if camera is not None else '--fx'} or --hfov (a field of view assumed "
+                          f"without a calibration), not both")
     resize_wh = _parse_size(resize, "--resize")
     smoothing = _smooth_options(ctx, smooth, smooth_lag, smooth_model, smooth_omega_noise, smooth_heading_noise)
     out_dir = out or Path(f"{Path(str(input).rstrip('/*')).stem or 'input'}.flowmotion")
@@ -459,7 +473,7 @@ def run(
                              gt=str(gt) if gt else None, recording=not no_recording, overwrite=overwrite,
                              rescale_camera=rescale_camera, orientation=orientation.value,
                              recording_video=recording_video, **smoothing)
-        validate_options(options)  # choices and ranges first: nothing is read for a typo
+        validate_options(options, flag_of)  # choices and ranges first: nothing is read for a typo
         info = probe_source(input, fps, orientation.value)
         if camera is not None:
             cam = load_camera(camera)
@@ -602,7 +616,7 @@ def batch(
     if scheduler and workers is not None:
         _fail(EXIT_USAGE, "give --workers (a local cluster) or --scheduler (a running one), not both")
     try:
-        validate_options(options)
+        validate_options(options, flag_of)
         items = collect_inputs(inputs, str(camera) if camera else None,
                                notice=None if quiet else (lambda m: _err(f"warning: {m}")))
         if out.exists() and not out.is_dir():
@@ -838,7 +852,12 @@ def eval_(
     if not quiet:
         from flowmotion.evaluate import statistics_table
 
-        if res.get("run_status") not in (None, "completed"):
+        if res.get("run_process") == "gone":
+            _err(f"warning: the run was killed (its summary.json says 'running' but its process is gone: SIGKILL, "
+                 f"a crash or a power loss): {res['pairs']} pairs evaluated, not the whole input")
+        elif res.get("run_process") == "alive":
+            _err(f"warning: the run is still running: {res['pairs']} pairs evaluated so far, not the whole input")
+        elif res.get("run_status") not in (None, "completed"):
             _err(f"warning: the run's summary.json says {res['run_status']!r}: {res['pairs']} pairs evaluated, "
                  f"not the whole input")
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from dataclasses import replace
 from pathlib import Path
 from typing import Optional
@@ -132,6 +133,20 @@ def _match(gt_times, gt_len, run_frames, run_times, match, tolerance):
     return np.where(ok, nearest, -1), "timestamp"
 
 
+def _process_state(pid) -> str:
+    """``alive``, ``gone`` or ``unknown``: whether the process that wrote a "running" summary
+    still exists (this machine's process table; a pid reused since is counted alive)."""
+    if not isinstance(pid, int) or pid <= 0:
+        return "unknown"
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return "gone"
+    except (PermissionError, OSError):
+        return "alive"  # someone else's process has that pid now, or ours: not provably gone
+    return "alive"
+
+
 GYRO_MAX_OFFSET_S = 0.5  # the automatic time offset's search: +- this
 GYRO_MIN_CORRELATION = 0.5  # below: the log and the estimates do not agree (a warning)
 GT_MIN_COVERAGE = 0.9  # a reference covering fewer pairs than this share: a warning
@@ -174,9 +189,12 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
     n = len(frames)
     result = {"run": str(run_dir), "pairs": n, "counts": {s: int((status == s).sum()) for s in sorted(set(status))}}
     try:  # how the run ended (an interrupted or killed run covers part of the input)
-        result["run_status"] = json.loads((run_dir / "summary.json").read_text()).get("status")
+        run_summary = json.loads((run_dir / "summary.json").read_text())
+        result["run_status"] = run_summary.get("status")
     except (OSError, ValueError, AttributeError):
-        result["run_status"] = None
+        run_summary, result["run_status"] = {}, None
+    if result["run_status"] == "running":  # still running, or killed (SIGKILL, a crash: it could not say)
+        result["run_process"] = _process_state(run_summary.get("pid"))
     no_answer = ~np.all(np.isfinite(omega), axis=1)
     result["no_omega_share"] = float(no_answer.mean())
     references = {}

@@ -294,11 +294,16 @@ class _FolderLock:
         self.fd = None
 
 
-def validate_options(opts: "RunOptions") -> None:
+def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] = None) -> None:
     """Every setting in range and of the right kind, before anything is read or written.
+
+    ``called(field)`` names a setting in the messages (the command line passes its flags:
+    ``--samples``, not ``max_samples``); by default the field's own name.
 
     Raises :class:`~flowmotion.errors.OptionsError` naming the setting.
     """
+    called = called or (lambda field: field)
+
     def positive(name, value, upper=math.inf, allow_none=True, integer=False, lower_open=True):
         if value is None and allow_none:
             return
@@ -309,7 +314,8 @@ def validate_options(opts: "RunOptions") -> None:
             ok = ok and (not integer or v == int(v))
         if not ok:
             kind = "a whole number" if integer else "a number"
-            raise OptionsError(f"{name} must be {kind} in {'(' if lower_open else '['}0, {upper:g}], got {value!r}")
+            raise OptionsError(f"{called(name)} must be {kind} in {'(' if lower_open else '['}0, {upper:g}], "
+                               f"got {value!r}")
 
     if opts.flow not in FLOW_METHODS:
         raise OptionsError(f"unknown flow method {opts.flow!r}; choose from {', '.join(FLOW_METHODS)}")
@@ -318,16 +324,16 @@ def validate_options(opts: "RunOptions") -> None:
     if opts.fb_check not in FB_CHECKS:
         raise OptionsError(f"unknown forward-backward check {opts.fb_check!r}; choose from {', '.join(FB_CHECKS)}")
     if opts.prewarp not in PREWARP_MODES:
-        raise OptionsError(f"prewarp must be one of {', '.join(PREWARP_MODES)}, got {opts.prewarp!r}")
+        raise OptionsError(f"{called('prewarp')} must be one of {', '.join(PREWARP_MODES)}, got {opts.prewarp!r}")
     if opts.orientation not in ORIENTATIONS:
-        raise OptionsError(f"orientation must be one of {', '.join(ORIENTATIONS)}, got {opts.orientation!r}")
+        raise OptionsError(f"{called('orientation')} must be one of {', '.join(ORIENTATIONS)}, got {opts.orientation!r}")
     if not isinstance(opts.regions, str):
-        raise OptionsError(f"regions must be 'COLSxROWS' or 'none', got {opts.regions!r}")
+        raise OptionsError(f"{called('regions')} must be 'COLSxROWS' or 'none', got {opts.regions!r}")
     if opts.regions != "none" and not opts.masks:
         grid_regions(opts.regions, 64, 64)  # the spelling and the range, before anything is read
     positive("max_samples", opts.max_samples, 10_000_000, allow_none=False, integer=True)
     if opts.max_samples < 16:
-        raise OptionsError(f"max_samples must be at least 16, got {opts.max_samples}")
+        raise OptionsError(f"{called('max_samples')} must be at least 16, got {opts.max_samples}")
     for name in ("threshold_px", "flow_precision_px"):
         positive(name, getattr(opts, name), 1000.0, allow_none=False)
     positive("ambiguity_px", opts.ambiguity_px, 1e12, allow_none=False)  # large: never 'ambiguous'
@@ -338,33 +344,35 @@ def validate_options(opts: "RunOptions") -> None:
     positive("start", opts.start, 10**12, allow_none=False, integer=True, lower_open=False)
     positive("end", opts.end, 10**12, integer=True)
     if opts.end is not None and opts.end <= opts.start:
-        raise OptionsError(f"end ({opts.end}) must be after start ({opts.start})")
+        raise OptionsError(f"{called('end')} ({opts.end}) must be after {called('start')} ({opts.start})")
     positive("stride", opts.stride, 10**6, allow_none=False, integer=True)
     positive("fps", opts.fps, MAX_FPS)
     positive("speed", opts.speed, 1e6)
     positive("plane_distance", opts.plane_distance, 1e9)
     positive("jobs", opts.jobs, MAX_JOBS, integer=True)
     if not isinstance(opts.smooth, bool):
-        raise OptionsError(f"smooth must be True or False, got {opts.smooth!r}")
+        raise OptionsError(f"{called('smooth')} must be True or False, got {opts.smooth!r}")
     positive("smooth_lag", opts.smooth_lag, MAX_LAG, allow_none=False, integer=True, lower_open=False)
     if opts.smooth_model not in MODELS:
-        raise OptionsError(f"smooth_model must be one of {', '.join(MODELS)}, got {opts.smooth_model!r}")
+        raise OptionsError(f"{called('smooth_model')} must be one of {', '.join(MODELS)}, got {opts.smooth_model!r}")
     for name in ("smooth_omega_noise", "smooth_heading_noise"):
         try:
             parse_noise(getattr(opts, name))
         except ValueError as exc:
-            raise OptionsError(f"{name} {exc}") from None
+            raise OptionsError(f"{called(name)} {exc}") from None
     positive("image_every", opts.image_every, 10**9, integer=True)
     if opts.resize is not None:
         try:
             w, h = (int(v) for v in opts.resize)
-            ok = (w, h) == tuple(opts.resize) and MIN_SIZE_PX <= w <= 16384 and MIN_SIZE_PX <= h <= 16384 \
-                and w * h <= 64 * 2**20
+            whole = (w, h) == tuple(opts.resize)
         except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise OptionsError(f"resize must be (width, height), whole pixels from {MIN_SIZE_PX} to 16384 (64 MP at most), "
-                               f"got {opts.resize!r}")
+            whole = False
+        if not whole:
+            raise OptionsError(f"{called('resize')} must be a width and a height in whole pixels, got {opts.resize!r}")
+        if not (MIN_SIZE_PX <= w and MIN_SIZE_PX <= h):
+            raise OptionsError(f"{called('resize')} {w}x{h} is too small: {MIN_SIZE_PX} pixels a side at least")
+        if not (w <= 16384 and h <= 16384 and w * h <= 64 * 2**20):
+            raise OptionsError(f"{called('resize')} {w}x{h} is too large: 16384 pixels a side and 64 MP at most")
     unknown = [n for n in opts.extra_sinks if n not in SINKS]
     if unknown:
         raise OptionsError(f"unknown sink {unknown[0]!r}; registered: {', '.join(SINKS)}")

@@ -219,3 +219,19 @@ def test_progress_in_a_log_and_the_end_of_run_summary(tmp_path, monkeypatch):
     res = invoke("run", tmp_path / "sc" / "corridor.mkv", "--camera", tmp_path / "sc" / "camera.json",
                  "--out", tmp_path / "out2", "-q")
     assert res.exit_code == 0 and res.stdout == "" and res.stderr == ""
+
+
+def test_messages_name_the_flags(tmp_path):
+    """Out-of-range options are named by their flags (--samples, not max_samples), a size
+    out of range is not a format error, and --hfov beside a calibration is refused as --fx is."""
+    invoke("synth", "pan", "--out", tmp_path / "sc", "--frames", 4, "--size", "160x120", "-q")
+    video, camera = tmp_path / "sc" / "pan.mkv", tmp_path / "sc" / "camera.json"
+    cases = [(["--resize", "99999999999x2"], "--resize 99999999999x2 is out of range: 8 to 16384 pixels a side"),
+             (["--resize", "12000x12000"], "--resize 12000x12000 is too large: 16384 pixels a side and 64 MP at most"),
+             (["--start", 5, "--end", 5], "--end (5) must be after --start (5)"),
+             (["--jobs", 300], "--jobs must be a whole number in (0, 256], got 300"),
+             (["--hfov", 70], "give --camera or --hfov (a field of view assumed without a calibration), not both")]
+    for extra, said in cases:
+        res = invoke("run", video, "--camera", camera, "--out", tmp_path / "o", *extra)
+        assert res.exit_code == 2 and said in res.stderr, (extra, res.stderr)
+        assert not (tmp_path / "o").exists()

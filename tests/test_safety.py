@@ -562,6 +562,9 @@ def test_a_killed_runs_folder_is_taken_over_with_a_notice(long_clip, tmp_path):
     killed.kill()
     killed.communicate(timeout=30)
     assert json.loads((out / ".flowmotion-lock").read_text())["pid"] == killed.pid
+    evaluated = invoke("eval", out, "--gt", long_clip["dir"] / "groundtruth.tum")
+    assert evaluated.exit_code == 0, evaluated.stderr
+    assert "the run was killed (its summary.json says 'running' but its process is gone" in evaluated.stderr
     one_line_error(invoke("run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--end", 4,
                           "--no-recording", "-q"), 4)
     res = invoke("run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--end", 4,
