@@ -803,6 +803,8 @@ def camera_(
         text = writer(cam)
     except FlowmotionError as exc:
         _exit_for(exc, verbose)
+    if cam.fps is not None and to != "json":  # only camera.json carries a frame rate
+        _err(f"warning: the camera's fps ({cam.fps:g} Hz) is dropped: {to} files have no frame rate")
     if out is None:
         typer.echo(text.rstrip("\n"))
         return

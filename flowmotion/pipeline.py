@@ -791,6 +791,10 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
     def write(pairs) -> None:
         nonlocal written
         pending.extend(pairs)
+        if pending and not out_dir.is_dir():  # removed under the run: its rows would go to files no one can see
+            pending.clear()
+            raise OutputError(f"output directory {out_dir} was removed while the run wrote to it "
+                              f"(after {written} pairs)")
         while pending:
             pair = pending.popleft()
             if written == 0:
@@ -914,7 +918,7 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
                 notices.append(msg)
                 if notice:
                     notice(msg)
-        if not (written == 0 and outdir.restore()):  # nothing new: the previous results are back
+        if out_dir.is_dir() and not (written == 0 and outdir.restore()):  # nothing new: the previous results are back
             write_json_atomic(files["summary"], summary)
     return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})
 

@@ -235,3 +235,14 @@ def test_messages_name_the_flags(tmp_path):
         res = invoke("run", video, "--camera", camera, "--out", tmp_path / "o", *extra)
         assert res.exit_code == 2 and said in res.stderr, (extra, res.stderr)
         assert not (tmp_path / "o").exists()
+
+
+def test_camera_conversion_says_what_it_drops(tmp_path):
+    """Only camera.json carries a frame rate: a conversion to another format says it drops it."""
+    cam = tmp_path / "camera.json"
+    cam.write_text(json.dumps({"K": [[100, 0, 79.5], [0, 100, 59.5], [0, 0, 1]], "width": 160, "height": 120,
+                               "fps": 30}))
+    for to in ("ros", "colmap", "opencv", "kalibr"):
+        res = invoke("camera", cam, "--to", to)
+        assert res.exit_code == 0 and "fps (30 Hz) is dropped: " + to in res.stderr, (to, res.stderr)
+    assert "dropped" not in invoke("camera", cam, "--to", "json").stderr

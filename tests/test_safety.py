@@ -674,3 +674,35 @@ def test_a_worker_forked_for_a_stopped_run_says_nothing(capsys, monkeypatch):
                   raised("raise ValueError('a bug')", "worker.py")):
         _quiet_orphaned_worker(*other)
         assert "Traceback" in capsys.readouterr().err
+
+
+def test_an_output_folder_removed_mid_run_is_noticed_at_the_next_write(long_clip, tmp_path):
+    """The folder deleted under a run: said at the next pair (exit 4), not at the end."""
+    out = tmp_path / "out"
+    proc = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--jobs", 1,
+                   "--samples", 500, "--no-recording", "-q"], tmp_path)
+    _wait_for_rows(out / "motion.csv", 3, proc)
+    shutil.rmtree(out)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 4, stderr
+    assert "Traceback" not in stderr and "was removed while the run wrote to it (after " in stderr, stderr
+    assert not out.exists()
+
+
+def test_a_video_named_like_an_image_is_read_as_a_video(clip, tmp_path):
+    """clip.png that FFmpeg decodes: read as the video it is (it was 'cannot read image');
+    a text file named .png is still refused as an image."""
+    misnamed = tmp_path / "clip.png"
+    shutil.copy(clip["video"], misnamed)
+    info = invoke("info", misnamed, "--json")
+    assert info.exit_code == 0 and json.loads(info.stdout)["kind"] == "video", info.stderr
+    res = run_clip({**clip, "video": misnamed}, tmp_path / "o")
+    assert res.exit_code == 0, res.stderr
+    assert rows(tmp_path / "o" / "motion.csv") == rows_of_the_clip(clip, tmp_path / "ref")
+    (tmp_path / "text.png").write_text("not an image")
+    assert "cannot read image" in one_line_error(invoke("info", tmp_path / "text.png"), 3)
+
+
+def rows_of_the_clip(clip, out):
+    assert run_clip(clip, out).exit_code == 0
+    return rows(out / "motion.csv")

@@ -69,6 +69,28 @@ class SourceInfo:
         return dict(self.__dict__)
 
 
+def _source_images(path: str) -> Optional[list[str]]:
+    """:func:`_image_list`, but None for a video named like an image (``clip.png`` that
+    FFmpeg decodes and OpenCV's image reader does not): it is read as the video it is."""
+    import cv2
+
+    images = _image_list(path)
+    if images == [path] and cv2.imread(path, cv2.IMREAD_UNCHANGED) is None and _is_video(path):
+        return None
+    return images
+
+
+def _is_video(path: str) -> bool:
+    """Whether FFmpeg (through OpenCV) decodes a frame of ``path``."""
+    import cv2
+
+    cap = cv2.VideoCapture(path)
+    try:
+        return bool(cap.isOpened() and cap.grab())
+    finally:
+        cap.release()
+
+
 def _natural_key(path: str):
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", Path(path).name)]
 
@@ -190,7 +212,7 @@ def probe_source(path, fps: Optional[float] = None, orientation: str = "sensor")
     path = str(path)
     if _undecodable(path):  # OpenCV's FFmpeg backend crashes on names that are not UTF-8
         raise SourceError(f"{_printable(path)}: the file name is not valid UTF-8; rename the file")
-    images = _image_list(path)
+    images = _source_images(path)
     if images is not None:
         if not images:
             raise SourceError(f"no images ({', '.join(IMAGE_SUFFIXES[:4])}, ...) in {path}")
@@ -437,7 +459,7 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
         return _open_capture(str(path), decode_threads), 0, False
 
     def frames() -> Iterator[Frame]:
-        images = _image_list(str(path))
+        images = _source_images(str(path))
         if images is not None:
             stop = len(images) if end is None else min(end, len(images))
             for i in range(start, stop, stride):
