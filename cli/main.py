@@ -648,8 +648,8 @@ def batch(
     except (OSError, TimeoutError, ValueError) as exc:
         _fail(EXIT_INPUT, f"cannot reach the Dask scheduler {scheduler}: {exc}", verbose)
     if not quiet:
-        _err(f"{len(items)} input{'s' if len(items) != 1 else ''} on {sum(client.nthreads().values())} worker threads; "
-             f"dashboard: {client.dashboard_link}")
+        threads = sum(client.nthreads().values())
+        _err(f"{_count(len(items), 'input')} on {_count(threads, 'worker thread')}; dashboard: {client.dashboard_link}")
     last = [0.0]
     counters: dict = {}  # the newest counters, also those not printed (for the line on interruption)
 
