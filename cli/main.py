@@ -139,6 +139,7 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
+SECOND_SIGNAL_GRACE_S = 5.0  # a second Ctrl-C not taken in this time (a kernel compiling) ends the process
 OUTPUT_FLAGS = ("--out", "-o", "--output")  # the options that name what a command writes
 
 
@@ -515,7 +516,7 @@ def run(
     progress_cm, progress_cb = _progress_reporter(quiet)
     _say_if_compiling(quiet)
     try:
-        with stop_on_signals():
+        with stop_on_signals(force_exit_after=SECOND_SIGNAL_GRACE_S):
             with progress_cm:
                 result = run_pipeline(input, out_dir, cam, options, progress=progress_cb, notice=notices)
     except BaseException as exc:  # noqa: BLE001 - every ending gets its line and exit code
@@ -666,7 +667,7 @@ def batch(
 
     _say_if_compiling(quiet)
     try:
-        with stop_on_signals():
+        with stop_on_signals(force_exit_after=SECOND_SIGNAL_GRACE_S):
             res = run_batch(items, out, client, options, chunk_pairs=chunk_pairs, overwrite=overwrite, hfov=hfov,
                             progress=progress, notice=None if quiet else _err)
     except KeyboardInterrupt as exc:

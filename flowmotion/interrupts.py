@@ -41,14 +41,77 @@ def raise_if_stopped() -> None:
         raise _requested(f"stopped by {'SIGTERM' if _requested is Terminated else 'SIGINT'}")
 
 
+def _force_exit_watch(grace_s: float):
+    """A thread that ends the process when a second signal is not taken within ``grace_s``.
+
+    Python runs a signal handler only between bytecodes of the main thread: while that thread
+    is in a long C call (numba compiling a kernel on the first run: 30 s and more) neither
+    the first nor the second signal was taken. The C-level handler writes each signal's number
+    to the wake-up file descriptor at once, so this thread sees the signals as they come; after
+    the second one it waits ``grace_s`` for the normal way out (the handler's exception, the
+    files closed) and then exits with the signal's code. Rows already written stay; a
+    summary.json written before then still says ``running`` (what a killed run says).
+    Returns a function that stops the watch."""
+    import os
+    import socket
+
+    reader, writer = socket.socketpair()
+    reader.setblocking(True)
+    writer.setblocking(False)
+    try:
+        previous_fd = signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+    except (ValueError, OSError):  # not the main thread, or no wake-up fd here
+        reader.close()
+        writer.close()
+        return lambda: None
+    stopped = threading.Event()
+
+    def watch():
+        seen = []
+        while not stopped.is_set():
+            try:
+                data = reader.recv(64)
+            except OSError:
+                return
+            if not data:
+                return
+            seen += [b for b in data if b in (signal.SIGINT, signal.SIGTERM)]
+            if len(seen) >= 2:
+                if stopped.wait(grace_s):
+                    return
+                terminated = seen[-1] == signal.SIGTERM
+                word = "terminated" if terminated else "interrupted"
+                os.write(2, f"flowmotion: {word} at once (a second signal while the run could not stop between "
+                            f"pairs; its rows so far are written, summary.json may still say 'running')\n".encode())
+                os._exit(143 if terminated else 130)
+
+    threading.Thread(target=watch, name="flowmotion-signal-watch", daemon=True).start()
+
+    def stop():
+        stopped.set()
+        try:
+            signal.set_wakeup_fd(previous_fd)
+        except (ValueError, OSError):
+            pass
+        writer.close()
+        reader.close()
+
+    return stop
+
+
 @contextmanager
-def stop_on_signals():
-    """SIGINT and SIGTERM become stop requests while the block runs (main thread only)."""
+def stop_on_signals(force_exit_after: Optional[float] = None):
+    """SIGINT and SIGTERM become stop requests while the block runs (main thread only).
+
+    With ``force_exit_after`` (seconds; the command line's choice), a second signal that is
+    not taken within that time (the main thread in a long C call) ends the process
+    (:func:`_force_exit_watch`)."""
     global _requested
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     _requested = None
+    stop_watch = _force_exit_watch(force_exit_after) if force_exit_after is not None else (lambda: None)
 
     def handler(signum, frame):
         kind = Terminated if signum == signal.SIGTERM else Interrupted
@@ -60,6 +123,7 @@ def stop_on_signals():
     try:
         yield
     finally:
+        stop_watch()
         for s, h in previous.items():
             signal.signal(s, h)
         _requested = None

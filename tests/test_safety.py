@@ -706,3 +706,45 @@ def test_a_video_named_like_an_image_is_read_as_a_video(clip, tmp_path):
 def rows_of_the_clip(clip, out):
     assert run_clip(clip, out).exit_code == 0
     return rows(out / "motion.csv")
+
+
+STUCK = """
+import sys
+from numba import njit
+from flowmotion.interrupts import stop_on_signals, raise_if_stopped
+
+@njit(nogil=True)
+def busy(n):
+    s = 0.0
+    for i in range(n):
+        s += (i % 7) * 1e-9
+    return s
+
+busy(10)
+print("ready", flush=True)
+with stop_on_signals(force_exit_after=1.0):
+    busy(10 ** 12)  # minutes in C, where Python runs no signal handler
+    raise_if_stopped()
+"""
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_second_signal_ends_a_run_stuck_in_c(tmp_path, sig, code):
+    """The main thread in a long C call (numba compiling on the first run: 30 s and more)
+    took neither signal; the second now ends the process after the command line's grace."""
+    proc = subprocess.Popen([sys.executable, "-c", STUCK], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tmp_path)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(0.3)
+        proc.send_signal(sig)
+        time.sleep(0.3)
+        assert proc.poll() is None  # the first one waits for a pair boundary
+        t0 = time.time()
+        proc.send_signal(sig)
+        _, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == code and time.time() - t0 < 10, (proc.returncode, stderr)
+    assert "at once (a second signal" in stderr and "Traceback" not in stderr, stderr
