@@ -1046,17 +1046,7 @@ def noise_scale(r, used, w, mad_gauss, inlier_sigmas, iterations, min_samples):
     """MAD of ``r[used]``, then the weighted RMS of the residuals within ``inlier_sigmas``
     scales, ``iterations`` times (``flowmotion.core.egomotion._noise_scale``)."""
     n = r.shape[0]
-    count = 0
-    for i in range(n):
-        if used[i]:
-            count += 1
-    a = np.empty(count)
-    k = 0
-    for i in range(n):
-        if used[i]:
-            a[k] = abs(r[i])
-            k += 1
-    sigma = max(mad_gauss * np.median(a), 1e-15)
+    sigma = max(mad_gauss * masked_abs_median(r, used), 1e-15)
     for _ in range(iterations):
         lim = inlier_sigmas * sigma
         m = 0
