@@ -6,8 +6,8 @@ compilation) on its first pair.
 
 It also quiets one message of the fork server's children: a worker forked for a pool whose
 owner has just stopped (a signal while the workers start) finds the pool's semaphores already
-removed and printed ``FileNotFoundError`` from ``SemLock._rebuild`` on the user's terminal,
-after flowmotion's own one-line message. Nothing is lost there (the owner is gone); any other
+removed and printed ``FileNotFoundError`` from ``SemLock.__setstate__`` (its C ``_rebuild``)
+on the user's terminal, after flowmotion's own one-line message. Nothing is lost there (the owner is gone); any other
 error of a child is printed as before."""
 
 import sys
@@ -20,7 +20,8 @@ def _quiet_orphaned_worker(kind, value, tb, _default=sys.excepthook) -> None:
         frame = tb
         while frame is not None:
             code = frame.tb_frame.f_code
-            if code.co_name == "_rebuild" and code.co_filename.endswith("synchronize.py"):
+            # SemLock.__setstate__ (multiprocessing/synchronize.py) calls the C _rebuild
+            if code.co_name == "__setstate__" and code.co_filename.endswith("synchronize.py"):
                 return  # the pool's owner is gone: the worker it asked for is not needed
             frame = frame.tb_next
     _default(kind, value, tb)

@@ -666,8 +666,9 @@ def test_a_worker_forked_for_a_stopped_run_says_nothing(capsys, monkeypatch):
         except Exception:  # noqa: BLE001
             return sys.exc_info()
 
-    orphan = raised("def _rebuild():\n    raise FileNotFoundError(2, 'No such file or directory')\n_rebuild()",
-                    synchronize.__file__)
+    # what the child raises: SemLock.__setstate__ in synchronize.py, whose C _rebuild finds no semaphore
+    orphan = raised("def __setstate__():\n    raise FileNotFoundError(2, 'No such file or directory')\n"
+                    "__setstate__()", synchronize.__file__)
     _quiet_orphaned_worker(*orphan)
     assert capsys.readouterr().err == ""
     for other in (raised("raise FileNotFoundError(2, 'a file of the worker')", "worker.py"),
