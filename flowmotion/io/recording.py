@@ -221,7 +221,7 @@ class RecordingWriter:
                     if self.ground_truth is not None:
                         log(f"/series/omega/{label}_gt", rr.SeriesPoints(colors=[[c // 2 for c in color]],
                                                                          names=[f"{label} ground truth"],
-                                                                         marker_sizes=[1.5]), static=True)
+                                                                         marker_sizes=[3.0]), static=True)
         log("/series/inlier_ratio", rr.SeriesLines(colors=[[200, 150, 30]], names=["inlier ratio"]), static=True)
         log("/series/residual", rr.SeriesLines(colors=[[150, 60, 200]], names=["residual px/frame"]), static=True)
         log("/series/heading_error", rr.SeriesLines(colors=[[230, 120, 30]], names=["heading error deg"]),
@@ -457,8 +457,8 @@ class RecordingWriter:
                                                            image_plane_distance=0.15 * extent), static=True)
         ok = np.all(np.isfinite(positions), axis=1)
         if ok.sum() >= 2:
-            self.rec.log("/world/estimate/path", rr.LineStrips3D([positions[ok]], colors=[ESTIMATE_COLOR + [90]],
-                                                                 radii=[rr.Radius.ui_points(1.0)]), static=True)
+            self.rec.log("/world/estimate/path", rr.LineStrips3D([positions[ok]], colors=[ESTIMATE_COLOR + [200]],
+                                                                 radii=[rr.Radius.ui_points(2.0)]), static=True)
         gt = self.ground_truth
         if gt is None:
             return
@@ -476,7 +476,7 @@ class RecordingWriter:
         gt_in_est = ((g_pos - t0) @ R) / s
         gt_R_in_est = np.einsum("ji,njk->nik", R, g_R)
         self.rec.log("/world/ground_truth/path", rr.LineStrips3D([gt_in_est], colors=[GT_COLOR],
-                                                                 radii=[rr.Radius.ui_points(1.5)]), static=True)
+                                                                 radii=[rr.Radius.ui_points(0.75)]), static=True)
         self.rec.log("/world/ground_truth/camera/frustum",
                      rr.Pinhole(image_from_camera=self.camera.K, width=self.camera.width, height=self.camera.height,
                                 image_plane_distance=0.1 * max(extent, 1e-3), color=GT_COLOR), static=True)
