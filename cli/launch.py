@@ -30,7 +30,8 @@ def entry() -> None:
     # review: `run --jobs 2` hung at 100 % CPU inside scipy's BLAS import).
     for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(name, "1")
-    if not any(a == "--verbose" or (a.startswith("-v") and set(a[1:]) == {"v"}) for a in sys.argv[1:]):
+    verbose = any(a == "--verbose" or (a.startswith("-v") and set(a[1:]) == {"v"}) for a in sys.argv[1:])
+    if not verbose:
         os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     signal.signal(signal.SIGINT, _early)
     signal.signal(signal.SIGTERM, _early)
@@ -48,7 +49,7 @@ def entry() -> None:
         refused = path_refused(exc)
         if refused is None:
             raise
-        if any(a == "--verbose" or (a.startswith("-v") and set(a[1:]) == {"v"}) for a in sys.argv[1:]):
+        if verbose:
             import traceback
 
             traceback.print_exc()

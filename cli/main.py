@@ -229,7 +229,12 @@ def _parse_size(text: Optional[str], name: str) -> Optional[tuple[int, int]]:
     return w, h
 
 
-FLAG_OF_FIELD = {"max_samples": "--samples", "gt": "--gt", "recording": "--no-recording"}  # others: --field-name
+FLAG_OF_FIELD = {"max_samples": "--samples"}  # the others: --field-name
+
+
+def _given(ctx, name: str) -> bool:
+    """Whether option ``name`` was given on the command line (not its default)."""
+    return getattr(ctx.get_parameter_source(name), "name", "DEFAULT") != "DEFAULT"  # typer's own click
 
 
 def flag_of(field: str) -> str:
@@ -298,9 +303,8 @@ SMOOTH_HELP = {
 def _smooth_options(ctx: typer.Context, smooth: bool, lag: int, model: "SmoothModelChoice",
                     omega_noise: Optional[str], heading_noise: Optional[str]) -> dict:
     """RunOptions' smooth_* fields from the Smoothing panel; the others need --smooth."""
-    given = [f"--{name.replace('_', '-')}" for name in ("smooth_lag", "smooth_model", "smooth_omega_noise",
-                                                         "smooth_heading_noise")
-             if getattr(ctx.get_parameter_source(name), "name", "DEFAULT") != "DEFAULT"]  # typer's own click
+    given = [flag_of(name) for name in ("smooth_lag", "smooth_model", "smooth_omega_noise", "smooth_heading_noise")
+             if _given(ctx, name)]
     if given and not smooth:
         _fail(EXIT_USAGE, f"{given[0]} needs --smooth")
     out = {"smooth": smooth, "smooth_lag": lag, "smooth_model": model.value}
@@ -460,7 +464,7 @@ def run(
         _fail(EXIT_USAGE, "give --speed or --plane-distance, not both")
     if camera is not None and fx is not None:
         _fail(EXIT_USAGE, "give --camera or --fx/--fy/--cx/--cy, not both")
-    if getattr(ctx.get_parameter_source("hfov"), "name", "DEFAULT") != "DEFAULT" and (camera is not None or fx is not None):
+    if _given(ctx, "hfov") and (camera is not None or fx is not None):
         _fail(EXIT_USAGE, f"give {'--camera' if camera is not None else '--fx'} or --hfov (a field of view assumed "
                           f"without a calibration), not both")
     resize_wh = _parse_size(resize, "--resize")
@@ -625,8 +629,8 @@ def batch(
         out.mkdir(parents=True, exist_ok=True)
     except (FlowmotionError, KeyboardInterrupt) as exc:
         _exit_for(exc, verbose)
-    except OSError as exc:  # an input's path refused (collect_inputs) or the output folder's
-        if path_refused(exc) is not None and not str(exc.filename or "").startswith(str(out)):
+    except OSError as exc:  # a path refused (an input's by collect_inputs, or --out's), or the output folder's
+        if path_refused(exc) is not None:
             _exit_for(exc, verbose)
         _fail(EXIT_OUTPUT, f"cannot write to {out}: {exc.strerror or exc}")
     if not items:
