@@ -7,9 +7,10 @@
 Runs flowmotion's default settings on every sequence of ../shared/data (each whole, with its
 ``frame_times.txt`` where it has one) and on every synth scene (``--frames`` frames at 320x240,
 rendered once into a cache), measures per sequence the omega error (|omega - omega_gt| dt,
-deg/frame) and the heading error (deg) - median and RMS over the pairs that have one - and
-the status counts, prints the table and compares it with the baseline. It fails (exit 1)
-when any median or RMS grows by more than ``--tolerance`` (5 %), when the pairs with a usable
+deg/frame) and the heading error (deg) - median and RMS over the pairs that have one -, the
+trajectory's ATE after Sim(3) as a share of the path (sequences with translation:
+benchmarks/trajectory_scale.py) and the status counts, prints the table and compares it with the baseline. It fails (exit 1)
+when any median, RMS or ATE share grows by more than ``--tolerance`` (5 %), when the pairs with a usable
 answer (``ok`` or ``pure_rotation``) fall by more than that share, or when a sequence of the
 baseline is missing (exit 2 when ../shared/data is absent: nothing to gate). A change that
 moves the numbers updates the baseline in the same commit, with the reason in its message.
@@ -40,7 +41,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 BASELINE = ROOT / "benchmarks" / "accuracy_baseline.json"
 SHARED = ROOT.parent / "shared" / "data"
-STATS = ("omega_med", "omega_rms", "heading_med", "heading_rms")
+STATS = ("omega_med", "omega_rms", "heading_med", "heading_rms", "ate_path")
 USABLE = ("ok", "pure_rotation")
 
 RUNNER = r"""
@@ -109,9 +110,13 @@ def statistics(run_dir: Path, gt: Path, times) -> dict:
     def rms(a):
         return float(np.sqrt(np.mean(a * a))) if len(a) else None
 
+    from trajectory_scale import trajectory_statistics
+
     counts = {s: statuses.count(s) for s in sorted(set(statuses))}
+    trajectory = trajectory_statistics(run_dir, gt)  # None without translation
     return {"pairs": len(statuses), "omega_med": med(fin), "omega_rms": rms(fin), "heading_med": med(ev),
-            "heading_rms": rms(ev), "statuses": counts, "usable": sum(counts.get(s, 0) for s in USABLE)}
+            "heading_rms": rms(ev), "ate_path": trajectory["ate_path"] if trajectory else None,
+            "statuses": counts, "usable": sum(counts.get(s, 0) for s in USABLE)}
 
 
 def measure(jobs: list, options: dict, work: Path, repo: Path = ROOT) -> dict:
@@ -150,16 +155,16 @@ def _fmt(x, digits=4) -> str:
 
 def compare(current: dict, baseline: dict, tolerance: float) -> tuple[list, list]:
     """Table lines and the failures (one line each)."""
-    lines = ["| sequence | pairs | ω median °/frame | ω RMS | heading median ° | heading RMS | usable | statuses |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| sequence | pairs | ω median °/frame | ω RMS | heading median ° | heading RMS | ATE / path | usable | "
+             "statuses |", "|---|---|---|---|---|---|---|---|---|"]
     failures = []
     base = baseline.get("sequences", {})
     for name, s in current.items():
         b = base.get(name)
         cells = []
         for key in STATS:
-            now, was = s[key], (b or {}).get(key)
-            cell = _fmt(now, 4 if key.startswith("omega") else 2)
+            now, was = s.get(key), (b or {}).get(key)
+            cell = _fmt(now, 4 if key.startswith(("omega", "ate")) else 2)
             if was is not None and now is not None:
                 change = now / was - 1 if was > 0 else (0.0 if now == was else np.inf)
                 cell += f" ({100 * change:+.1f} %)"

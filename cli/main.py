@@ -262,7 +262,7 @@ PREWARP_NAMES = ("auto", "pilot", "off")
 ORIENTATION_NAMES = ("sensor", "display")
 GT_FORMAT_NAMES = ("tum", "kitti", "euroc")
 MATCH_NAMES = ("auto", "index", "timestamp")
-SCENE_NAMES = ("corridor", "pan", "fast_turn", "drone", "moving_object", "rotation_planes", "noise")
+SCENE_NAMES = ("corridor", "pan", "fast_turn", "drone", "moving_object", "rotation_planes", "noise", "speed_change")
 LENS_NAMES = ("pinhole", "fisheye")
 CODEC_NAMES = ("ffv1", "vp9", "mjpg", "mp4v")
 SMOOTH_MODEL_NAMES = ("constant_acceleration", "random_walk")
@@ -434,7 +434,7 @@ def run(
     max_sigma_ratio: Annotated[float, typer.Option(min=1.0, metavar="R", rich_help_panel=ESTIMATION, help="... or by more than R times the median of the run's general-motion pairs so far (from the 11th pair). Large: off.")] = 2.5,
     regions: Annotated[str, typer.Option(metavar="CxR|none", rich_help_panel=ESTIMATION, help="Region grid for the planar-flow analysis.")] = "4x4",
     mask: Annotated[Optional[list[Path]], typer.Option(metavar="IMAGE", rich_help_panel=ESTIMATION, help="Region mask (non-zero = inside); repeat for several; replaces the grid.")] = None,
-    speed: Annotated[Optional[float], typer.Option(metavar="M/S", rich_help_panel=ESTIMATION, help="Camera speed, for a metric trajectory.")] = None,
+    speed: Annotated[Optional[float], typer.Option(metavar="M/S", rich_help_panel=ESTIMATION, help="The first moving pair's speed, for a metric trajectory (later steps by the ratios between pairs).")] = None,
     plane_distance: Annotated[Optional[float], typer.Option(metavar="M", rich_help_panel=ESTIMATION, help="Distance to the dominant plane (height over ground), for metric scale.")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="Output directory (default: INPUT-STEM.flowmotion).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Replace flowmotion's outputs in a non-empty output directory.", metavar="")] = False,
@@ -857,7 +857,7 @@ def eval_(
     for message in res.get("warnings", []):  # said even with --quiet: the numbers may be wrong
         _err(f"warning: {message}")
     if not quiet:
-        from flowmotion.evaluate import statistics_table
+        from flowmotion.evaluate import scale_summary, statistics_table
 
         if res.get("run_process") == "gone":
             _err(f"warning: the run was killed (its summary.json says 'running' but its process is gone: SIGKILL, "
@@ -869,6 +869,8 @@ def eval_(
                  f"not the whole input")
 
         typer.echo(statistics_table(res))
+        if scale_summary(res):
+            typer.echo(scale_summary(res))
         typer.echo(f"-> {run_dir / 'eval.md'}, eval.json, eval_omega.png, eval_errors.png, eval_trajectory.png")
 
 

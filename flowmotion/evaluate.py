@@ -23,6 +23,9 @@ from .core.evaluation import (
     integrate_gyro,
     pair_rates,
     relative_pose_error,
+    scale_drift,
+    step_lengths,
+    step_ratio_errors,
 )
 from .core.egomotion import OMEGA_STATUSES
 from .core.trajectory import rotation_from_quaternion
@@ -84,7 +87,8 @@ def _read_motion(run_dir: Path) -> dict:
     if missing:
         raise RunFileError(f"{path}: no column {', '.join(missing)} (is it flowmotion's motion.csv?)")
     col = {c: header.index(c) for c in MOTION_REQUIRED}
-    frames, numbers, statuses = [], [], []
+    source_col = header.index("scale_source") if "scale_source" in header else None  # older runs have none
+    frames, numbers, statuses, sources = [], [], [], []
     for number, row in enumerate(body, 2):
         if not row:
             continue
@@ -101,11 +105,12 @@ def _read_motion(run_dir: Path) -> dict:
         frames.append(frame)
         numbers.append(values)
         statuses.append(row[col["status"]])
+        sources.append(row[source_col] if source_col is not None else "")
     if not frames:
         raise RunFileError(f"{path} has no rows")
     data = np.array(numbers)
     return {"frame": np.array(frames), "t": data[:, 0], "dt": data[:, 1], "omega": data[:, 2:5],
-            "v": data[:, 5:8], "status": np.array(statuses)}
+            "v": data[:, 5:8], "status": np.array(statuses), "scale_source": np.array(sources)}
 
 
 def _match(gt_times, gt_len, run_frames, run_times, match, tolerance):
@@ -313,6 +318,8 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
             result["ate_sim3"] = {**(error_statistics(ape)["all"] if ape is not None else {}),
                                   **{k: ate[k] for k in ("rmse", "mean", "median", "max", "scale", "n")}}
             result["_aligned"] = (aligned_est, gt_traj.t[idx[ok]], est[ok, 0])
+            result["scale"] = _scale_statistics(est[:, 1:4], np.where(ok[:, None], gt_traj.t[np.maximum(idx, 0)],
+                                                                       np.nan), ate, motion["scale_source"])
     aligned = result.pop("_aligned", None)
     write_json_atomic(run_dir / "eval.json", result)
     _write_text_atomic(run_dir / "eval.md", _markdown(result))
@@ -320,6 +327,27 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         heading = angle_between(v, references["ground truth"][1]) if "ground truth" in references else None
         _plots(run_dir, t, omega, per_pair, status, aligned, heading)
     return result
+
+
+def _scale_statistics(est_positions, gt_positions, ate: dict, sources) -> dict:
+    """How the trajectory's scale holds along it: the path length, ATE as a share of it, the
+    scale drift (each step's length after the Sim(3) scale over the true one) and the error of
+    the consecutive step-length ratios where the run measured them (``scale_source`` ratio)."""
+    gt_steps = step_lengths(gt_positions)
+    path = float(np.nansum(gt_steps))
+    drift = scale_drift(est_positions, gt_positions, ate["scale"])
+    ratio_errors = step_ratio_errors(step_lengths(est_positions), gt_steps)
+    sources = np.asarray(sources)
+    out = {"path_length": path, "ate_rmse_share_of_path": ate["rmse"] / path if path > 0 else float("nan"),
+           "drift": error_statistics(drift)["all"],
+           "sources": {str(k): int(np.sum(sources == k)) for k in sorted(set(sources.tolist())) if k}}
+    if len(sources) == len(ratio_errors) + 1:  # step k's ratio to step k - 1 is row k's
+        measured = ratio_errors[sources[1:] == "ratio"]
+        finite = measured[np.isfinite(measured)]
+        out["ratio_error"] = {"n": int(len(finite)),
+                              "median_abs": float(np.median(np.abs(finite))) if len(finite) else float("nan"),
+                              "mean": float(np.mean(finite)) if len(finite) else float("nan")}
+    return out
 
 
 def _write_text_atomic(path: Path, text: str) -> None:
@@ -366,7 +394,25 @@ def statistics_rows(res: dict) -> list[tuple[str, str, dict]]:
         rows.append(("RPE rotation (1 pair)", "°", res["rpe"]["rotation_deg"]))
         if res["rpe"]["direction_deg"]["n"]:
             rows.append(("RPE direction (1 pair)", "°", res["rpe"]["direction_deg"]))
+    if "scale" in res and res["scale"]["drift"]["n"]:
+        rows.append(("scale drift (step/true)", "ratio", res["scale"]["drift"]))
     return rows
+
+
+def scale_summary(res: dict) -> str:
+    """One line on the trajectory's scale (empty without ``res["scale"]``): the path, ATE as a
+    share of it, the step-ratio errors where the run measured them, the scale sources."""
+    sc = res.get("scale")
+    if not sc:
+        return ""
+    text = f"trajectory: path {sc['path_length']:.4g} gt units, ATE {100 * sc['ate_rmse_share_of_path']:.2f} % of it"
+    ratio = sc.get("ratio_error")
+    if ratio and ratio["n"]:
+        text += (f"; step-length ratios measured on {ratio['n']} pairs: median error {100 * ratio['median_abs']:.2f} %, "
+                 f"mean (bias) {100 * ratio['mean']:+.3f} %")
+    if sc["sources"]:
+        text += "; scale_source " + ", ".join(f"{k} {v}" for k, v in sc["sources"].items())
+    return text
 
 
 def statistics_table(res: dict, markdown: bool = False) -> str:
@@ -419,6 +465,9 @@ def _markdown(res: dict) -> str:
                   f"APE after Sim(3) alignment of the estimate to the ground truth (Umeyama; a monocular run "
                   f"has no scale): scale {res['ate_sim3']['scale']:.4f}; RPE over one frame: the rotation and the "
                   f"translation direction (scale-free).", ""]
+        if scale_summary(res):
+            lines += [scale_summary(res)[0].upper() + scale_summary(res)[1:] + ". Scale drift: each step's length "
+                      "after the Sim(3) scale over the true one (docs/trajectory.md).", ""]
     lines += ["Plots: `eval_omega.png` (ω against the references), `eval_errors.png` (histograms of the ω and "
               "heading errors), `eval_trajectory.png` (the aligned trajectories coloured by APE, errors over time).",
               ""]

@@ -36,6 +36,7 @@ import numpy as np
 
 from .core.egomotion import Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion
 from .core.lie import exp_so3
+from .core.scale import pair_structure
 from .flow import FLOW_METHODS, create_flow, flow_error_model, stretch_contrast
 from .io.camera import Camera
 from .io.video import Frame
@@ -456,6 +457,36 @@ def _normalized_flow(camera: Camera, samples: FlowSamples, dt: float, first: Opt
     return x1, (x2 - x1) / dt
 
 
+def with_structure(est: Egomotion, samples: FlowSamples, x1: np.ndarray, u: np.ndarray, dt: float,
+                   focal_px: float, image_size: tuple) -> Egomotion:
+    """``est`` and each of its alternatives with the inverse depths its motion gives the
+    samples (:func:`flowmotion.core.scale.pair_structure`; inliers only): what the pair can say
+    alone about its scale, for the tracker to compare with the next pair. Solutions without a
+    heading (pure rotation, failures) are returned as they are."""
+    from dataclasses import replace
+
+    if not est.ok or len(samples) < 8:
+        return est
+    x2 = x1 + u * dt
+
+    def one(c: Egomotion) -> Egomotion:
+        if not (np.all(np.isfinite(c.omega)) and np.all(np.isfinite(c.v))):
+            return c
+        usable = c.inliers if c.inliers is not None and len(c.inliers) == len(x1) else est.inliers
+        if usable is None or len(usable) != len(x1):
+            usable = None
+        cov = c.covariance if c.covariance is not None else est.covariance
+        trace = float(np.trace(cov[:3, :3])) if cov is not None else float("nan")
+        rotation_px = np.sqrt(trace) * dt * focal_px if np.isfinite(trace) and trace >= 0 else 0.0
+        trace_v = float(np.trace(cov[3:, 3:])) if cov is not None else float("nan")
+        heading = np.sqrt(trace_v) if np.isfinite(trace_v) and trace_v >= 0 else 0.0
+        structure = pair_structure(samples.points, samples.displacement, x1, x2, exp_so3(c.omega * dt), c.v,
+                                   focal_px, image_size, usable, rotation_sigma_px=rotation_px, heading_sigma=heading)
+        return replace(c, structure=structure)
+
+    return replace(one(est), alternatives=tuple(one(a) for a in est.alternatives))
+
+
 def _pilot_prewarp(a, b, backward, state: dict, sampler: Sampler, settings: MeasureSettings, index: int, dt: float,
                    seed: int, timings: dict):
     """``prewarp="pilot"``: the pilot estimate from the backward field alone (400 samples) and
@@ -685,6 +716,11 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
         est = egomotion_failure(Status.DEGENERATE, len(samples), "measure_pair",
                                 f"the flow does not explain the images: patches correlate {agreement:.2f} after "
                                 f"the flow (noise or no texture; {MIN_PHOTOMETRIC_AGREEMENT} needed)")
+
+    # 6b. the scene's depths each solution implies (the tracker's relative scale)
+    t_structure = _cpu()
+    est = with_structure(est, samples, x1, u, dt, cam.focal_px, (w, h))
+    timings["egomotion"] += _cpu() - t_structure
 
     # 7. regions
     regions = analyse_regions(settings.regions, samples.points, x1, u, samples.weights, dt, cam.focal_px) \

@@ -98,6 +98,7 @@ def motion_row(pair: TrackedPair, camera: Camera) -> dict:
     px_per_frame = camera.focal_px * m.dt
     sigma = _sigma(est)
     gaps = [float(np.linalg.norm(a.omega - est.omega)) for a in est.alternatives if np.all(np.isfinite(a.omega))]
+    ratio = pair.scale_ratio
     return {"frame": m.index, "t": m.t, "dt": m.dt, "wx": omega[0], "wy": omega[1], "wz": omega[2],
             "vx": est.v[0], "vy": est.v[1], "vz": est.v[2],
             "px": pair.t_wc[0], "py": pair.t_wc[1], "pz": pair.t_wc[2],
@@ -106,7 +107,9 @@ def motion_row(pair: TrackedPair, camera: Camera) -> dict:
             "n_samples": n, "wx_sigma": sigma[0], "wy_sigma": sigma[1], "wz_sigma": sigma[2],
             "model": est.model, "n_inliers": n_in, "sigma_px": est.sigma * px_per_frame, "speed": pair.speed,
             "alternatives": len(est.alternatives), "flow_pass": m.flow_pass,
-            "alternative_omega_gap": (max(gaps, default=0.0) if est.ok else math.nan), "fb_check": m.fb_check}
+            "alternative_omega_gap": (max(gaps, default=0.0) if est.ok else math.nan), "fb_check": m.fb_check,
+            "scale_source": pair.scale_source, "scale_ratio": ratio.ratio if ratio is not None else math.nan,
+            "scale_ratio_sigma": ratio.log_sigma if ratio is not None else math.nan}
 
 
 def smoothed_row(pair: TrackedPair) -> dict:

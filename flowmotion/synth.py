@@ -309,6 +309,19 @@ def _scene_definition(name: str):
             return look_rotation(f, roll=roll), centre
         return planes, [], path, ("pure rotation about the optical centre: pan 36 +- 19 deg/s, tilt +-10 deg, roll "
                                   "+-4 deg; shape-textured panels at 1.5 m and 4 m before a background at 12 m")
+    if name == "speed_change":
+        planes = _room(40.0, 4.0, 2.8, 61, x0=-2.0) + _box([5, 1.1, 0.5], [0.8, 0.8, 1.0], 65) \
+            + _box([8, -1.0, 0.6], [0.6, 0.6, 1.2], 75) + _box([11, 0.9, 0.4], [0.5, 0.7, 0.8], 85)
+
+        def path(t):
+            # speed 0.9 - 0.6 cos(pi t): 0.3 m/s at t = 0, 1.5 m/s at t = 1 s, braking to 0.3 m/s at t = 2 s
+            yaw = np.radians(12) * np.sin(2 * np.pi * 0.35 * t)
+            pitch = np.radians(4) * np.sin(2 * np.pi * 0.5 * t + 0.3)
+            f = [np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)]
+            x = 0.9 * t - 0.6 / np.pi * np.sin(np.pi * t)
+            return look_rotation(f), np.array([x, 0.25 * np.sin(2 * np.pi * 0.3 * t), 1.4])
+        return planes, [], path, ("accelerating from 0.3 to 1.5 m/s and braking back (0.9 - 0.6 cos(pi t) m/s) down "
+                                  "a hall with boxes, yaw +-12 deg, pitch +-4 deg")
     if name == "noise":
         def path(t):
             return np.eye(3), np.zeros(3)
@@ -317,7 +330,7 @@ def _scene_definition(name: str):
     raise OptionsError(f"unknown scene {name!r}; choose from {', '.join(SCENES)}")
 
 
-SCENES = ("corridor", "pan", "fast_turn", "drone", "moving_object", "rotation_planes", "noise")
+SCENES = ("corridor", "pan", "fast_turn", "drone", "moving_object", "rotation_planes", "noise", "speed_change")
 SUPERSAMPLE = {"rotation_planes": 3}  # rays per pixel side of a scene when not given (1: one ray per pixel centre)
 NOISE_MEAN, NOISE_STD, NOISE_SEED = 28.0, 10.0, 1313
 

@@ -24,11 +24,12 @@ import numpy as np
 
 from .core.egomotion import Egomotion, Status
 from .core.lie import exp_so3
+from .core.scale import StepRatio, step_ratio
 from .core.trajectory import integrate_step
 from .measure import PairMeasurement
 
 __all__ = ["Tracker", "TrackedPair", "MotionHistory", "ScalePolicy", "choose_by_continuity", "LOOKAHEAD_PAIRS",
-           "MAX_SIGMA_PX", "RELATIVE_SIGMA", "MIN_OK_INLIERS", "omega_sigma_px", "grade_by_uncertainty",
+           "MAX_SIGMA_PX", "SCALE_SOURCES", "SCALE_STATUSES", "MAX_RATIO_LOG_SIGMA", "RELATIVE_SIGMA", "MIN_OK_INLIERS", "omega_sigma_px", "grade_by_uncertainty",
            "CONTINUITY_COST_RATIO", "AMBIGUITY_PX", "HEADING_SCALE_DEG"]
 
 CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compete on continuity
@@ -37,6 +38,11 @@ CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compet
 # sequences; 30 was best or equal on each, docs/accuracy.md).
 AMBIGUITY_PX = 2.0  # continuity's unit of rotation difference (not tied to --ambiguity-px)
 HEADING_SCALE_DEG = 30.0
+UNRESOLVED = "unresolved"  # diagnostics["chosen_by"] of a planar pair chosen without anything to choose by
+SCALE_SOURCES = ("ratio", "held", "speed", "plane")
+# Statuses whose chosen motion's depths carry the scale (planar ones when their interpretation was chosen)
+SCALE_STATUSES = (Status.OK, Status.UNCERTAIN, Status.AMBIGUOUS, Status.PLANAR)
+MAX_RATIO_LOG_SIGMA = 0.2  # a step ratio known worse than this (relative) is not used: the speed is held
 LOOKAHEAD_PAIRS = 3  # pairs at the start of a run held until a later pair can choose among their solutions
 MAX_SIGMA_PX = 0.5  # an 'ok' pair whose omega uncertainty moves the image by more than this is 'uncertain'
 # ... or whose uncertainty is more than this many times the median of the run's pairs so far
@@ -158,12 +164,14 @@ def choose_by_continuity(est: Egomotion, history: MotionHistory, dt: float, foca
             def angle(c):
                 n_pred = exp_so3(np.nan_to_num(c.omega) * dt).T @ history.normal  # the plane's normal, new frame
                 return -abs(float(c.plane.normal @ n_pred)) if c.plane is not None else 0.0
-            chosen = min(planar, key=angle)
+            chosen, by = min(planar, key=angle), "plane continuity"
         elif history.omega is not None:
-            chosen = min(candidates, key=lambda c: _departure(c, history.omega, history.v, scale))
+            chosen, by = min(candidates, key=lambda c: _departure(c, history.omega, history.v, scale)), "continuity"
         else:
-            chosen = candidates[0]
-        return _with_alternatives(chosen, candidates)
+            # Nothing to choose by: the flow's two planar interpretations stay unresolved.
+            chosen, by = candidates[0], UNRESOLVED
+        chosen = _with_alternatives(chosen, candidates)
+        return replace(chosen, diagnostics={**chosen.diagnostics, "chosen_by": by})
     if est.status not in (Status.OK, Status.AMBIGUOUS) or history.omega is None:
         return est
     # Nearly planar scenes: several minima fit about as well; only those within
@@ -198,18 +206,22 @@ class ScalePolicy:
     def initial_speed(self) -> float:
         return {"unit": 1.0, "speed": float(self.value or 0.0), "plane_distance": np.nan}[self.policy]
 
-    def speed(self, est: Egomotion, last: float) -> float:
+    def plane_speed(self, est: Egomotion) -> Optional[float]:
+        """The speed (m/s) a ``planar`` pair's plane gives with ``plane_distance``; None otherwise."""
         if self.policy != "plane_distance" or est.status != Status.PLANAR or est.plane is None:
-            return last
+            return None
         p, q = est.plane.gradient
         r = self.value * np.sqrt(1 + p * p + q * q)
         return float(est.plane.speed_over_depth * r)
 
     @property
     def meaning(self) -> str:
-        return {"unit": "translation up to scale: unit speed (1 per second)",
-                "speed": f"metres, at {self.value} m/s",
-                "plane_distance": f"metres, from the dominant plane at {self.value} m"}[self.policy]
+        return {"unit": "translation up to scale: the first moving pair at unit speed (1 per second), the others "
+                        "by the ratios of consecutive steps",
+                "speed": f"metres: the first moving pair at {self.value} m/s, the others by the ratios of "
+                         f"consecutive steps",
+                "plane_distance": f"metres, from the dominant plane at {self.value} m (the ratios of consecutive "
+                                  f"steps between planar pairs)"}[self.policy]
 
 
 @dataclass(frozen=True)
@@ -224,7 +236,15 @@ class TrackedPair:
     R_wc, t_wc : ndarray (3, 3), (3,)
         Camera-to-world pose of the pair's second frame (world = the first camera).
     speed : float
-        The speed used for this step (scale policy).
+        The speed used for this step (scale policy and step ratios), per second.
+    scale_source : str
+        Where the step's length comes from (:data:`SCALE_SOURCES`): ``ratio`` (the previous
+        step's times the ratio measured from the frame the two pairs share), ``held`` (the
+        last speed, kept: no ratio was observable), ``speed`` (the run's given or unit speed:
+        the steps before and at the first pair with a measured translation), ``plane`` (the
+        dominant plane's distance, ``--plane-distance``).
+    scale_ratio : flowmotion.core.scale.StepRatio or None
+        The measured ratio to the previous step (also when not used: its message says why).
     smoothed : flowmotion.smooth.SmoothedMotion or None
         The smoothed motion, set by the smoothing stage (``--smooth``); None without it.
     """
@@ -234,6 +254,8 @@ class TrackedPair:
     R_wc: np.ndarray
     t_wc: np.ndarray
     speed: float
+    scale_source: str = "speed"
+    scale_ratio: Optional[StepRatio] = None
     smoothed: Optional[object] = None
 
     @property
@@ -276,6 +298,9 @@ class Tracker:
         self.R_wc = np.eye(3)
         self.t_wc = np.zeros(3)
         self.speed = scale.initial_speed()
+        self.anchored = False  # a pair with a translation has been integrated: later steps are ratios or held
+        self.last_step = float("nan")  # the previous step's length (the run's units)
+        self.last_structure = None  # (PairStructure, its second frame) of the previous pair, when it had one
         self.repeated_s = 0.0  # seconds of duplicated frames since the last distinct image
         self.repeated_from = 0  # that image's frame
 
@@ -352,7 +377,33 @@ class Tracker:
                 self._nan_sigmas += 1
             else:
                 bisect.insort(self.sigmas_px, sigma)
-        self.speed = self.scale.speed(est, self.speed)
+        source, ratio = self._scale(m, est)
         omega = est.omega if est.ok else np.full(3, np.nan)
         self.R_wc, self.t_wc = integrate_step(self.R_wc, self.t_wc, omega, est.v, m.interval, self.speed)
-        return TrackedPair(m, est, self.R_wc, self.t_wc, self.speed)
+        return TrackedPair(m, est, self.R_wc, self.t_wc, self.speed, source, ratio)
+
+    def _scale(self, m: PairMeasurement, est: Egomotion) -> tuple:
+        """Set :attr:`speed` for the pair's step; returns its ``scale_source`` and the measured
+        :class:`StepRatio` (None when there was nothing to compare)."""
+        moving = est.ok and bool(np.all(np.isfinite(est.v)))
+        structure = est.structure if moving and est.status in SCALE_STATUSES \
+            and est.diagnostics.get("chosen_by") != UNRESOLVED else None
+        ratio = None
+        if structure is not None and self.last_structure is not None \
+                and self.last_structure[1] == m.first_image_index:
+            ratio = step_ratio(self.last_structure[0], structure)
+        plane_speed = self.scale.plane_speed(est)
+        if plane_speed is not None:
+            self.speed, source = plane_speed, "plane"
+        elif ratio is not None and np.isfinite(ratio.ratio) and ratio.log_sigma <= MAX_RATIO_LOG_SIGMA \
+                and self.last_step > 0:
+            self.speed, source = ratio.ratio * self.last_step / m.interval, "ratio"
+        else:
+            source = "held" if self.anchored else "speed"
+        if est.status == Status.DUPLICATE:
+            return source, ratio  # nothing seen: the next pair compares with the pair before the duplicates
+        if moving:
+            self.anchored = True
+            self.last_step = self.speed * m.interval
+        self.last_structure = (structure, m.next_index) if structure is not None else None
+        return source, ratio

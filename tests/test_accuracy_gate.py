@@ -20,19 +20,19 @@ def gate():
     return module
 
 
-def row(med=0.05, rms=0.1, hmed=2.0, hrms=5.0, usable=90, pairs=99, statuses=None):
+def row(med=0.05, rms=0.1, hmed=2.0, hrms=5.0, usable=90, pairs=99, statuses=None, ate=0.01):
     return {"pairs": pairs, "omega_med": med, "omega_rms": rms, "heading_med": hmed, "heading_rms": hrms,
-            "usable": usable, "statuses": statuses or {"ok": usable, "uncertain": pairs - usable}}
+            "ate_path": ate, "usable": usable, "statuses": statuses or {"ok": usable, "uncertain": pairs - usable}}
 
 
 def test_equal_or_better_passes(gate):
-    baseline = {"sequences": {"a": row(), "b": row(hmed=None, hrms=None)}}
-    current = {"a": row(med=0.0525, rms=0.09), "b": row(hmed=None, hrms=None, usable=95)}
+    baseline = {"sequences": {"a": row(), "b": row(hmed=None, hrms=None, ate=None)}}
+    current = {"a": row(med=0.0525, rms=0.09, ate=0.0104), "b": row(hmed=None, hrms=None, usable=95, ate=None)}
     lines, failures = gate.compare(current, baseline, 0.05)
     assert failures == [] and len(lines) == 4
 
 
-@pytest.mark.parametrize("key", ["omega_med", "omega_rms", "heading_med", "heading_rms"])
+@pytest.mark.parametrize("key", ["omega_med", "omega_rms", "heading_med", "heading_rms", "ate_path"])
 def test_a_statistic_growing_beyond_the_tolerance_fails(gate, key):
     baseline = {"sequences": {"a": row()}}
     grown = row()

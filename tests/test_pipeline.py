@@ -379,3 +379,38 @@ def test_pilot_that_does_not_warp_changes_nothing(tmp_path):
     col = header.index("flow_pass")
     assert all(line.split(",")[col] == "1" for line in rows["pilot"].splitlines()[1:])
     assert rows["pilot"] == rows["off"]
+
+
+def test_speed_changes_are_carried_by_step_ratios(tmp_path):
+    """The speed-change render (0.3 -> 1.5 -> 0.3 m/s): the trajectory's steps follow the true
+    speed, pair by pair, from the ratio of consecutive steps (docs/trajectory.md)."""
+    from flowmotion.core.evaluation import absolute_trajectory_error, scale_drift, step_lengths
+    from flowmotion.synth import render_scene, write_scene
+
+    clip = render_scene("speed_change", n_frames=30, width=320, height=240)
+    paths = write_scene(clip, tmp_path / "scene")
+    out = tmp_path / "run"
+    fm.run(paths["video"], out, load_camera(paths["camera"]), RunOptions(recording=False, regions="none", speed=0.3))
+    rows = read_csv(out / "motion.csv")
+    sources = [r["scale_source"] for r in rows]
+    assert sources[0] == "speed" and sources.count("ratio") >= 0.9 * len(rows), sources
+    est = read_tum(out / "trajectory.tum")[:, 1:4]
+    gt = clip.poses[:, :3, 3]
+    path = step_lengths(gt).sum()
+    assert absolute_trajectory_error(est, gt)["rmse"] < 0.01 * path
+    # --speed fixes the first moving pair's speed (m/s), the ratios the others': metres.
+    assert float(rows[0]["speed"]) == 0.3
+    # The steps after the global scale: within 5 % of the true ones (median), while the true
+    # steps grow 2.7x over the clip.
+    drift = scale_drift(est, gt, absolute_trajectory_error(est, gt)["scale"])
+    assert np.median(np.abs(drift - 1)) < 0.05, drift
+    assert step_lengths(gt)[-1] / step_lengths(gt)[0] > 2.5
+    assert np.isnan(float(rows[0]["scale_ratio"])) and all(float(r["scale_ratio_sigma"]) > 0 for r in rows[1:])
+
+
+def test_pure_rotation_has_no_scale_to_carry(synth_clips, tmp_path):
+    paths = synth_clips["pan"]
+    fm.run(paths["video"], tmp_path / "pan", load_camera(paths["camera"]), RunOptions(recording=False))
+    rows = read_csv(tmp_path / "pan" / "motion.csv")
+    assert all(r["scale_source"] in ("speed", "held") for r in rows), [r["scale_source"] for r in rows]
+    assert all(r["status"] != "pure_rotation" or np.isnan(float(r["scale_ratio"])) for r in rows)

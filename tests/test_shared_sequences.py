@@ -140,3 +140,23 @@ def test_tartanair_ok_and_sigma_are_honest(shared_data, tmp_path):
     assert 0.85 <= np.mean(nees <= 7.815) <= 0.99 and 1.0 <= np.median(nees) <= 5.0, (np.mean(nees <= 7.815),
                                                                                        np.median(nees))
     assert (status == "uncertain").any()  # its first, poorly textured pairs say so
+
+
+@pytest.mark.shared_data
+def test_kitti_trajectory_carries_its_scale(shared_data, tmp_path):
+    """KITTI 07, 0.9 to 8.2 m/s: the step-length ratios between pairs keep the trajectory at one
+    scale (ATE after Sim(3) 7.7 % of the path at constant speed, 0.18 % with the ratios:
+    docs/trajectory.md)."""
+    from flowmotion.evaluate import evaluate_run
+
+    seq = shared_data / "kitti_07"
+    times = [float(line.split()[-1]) for line in (seq / "frame_times.txt").read_text().splitlines()
+             if line.strip() and not line.startswith("#")]
+    out = tmp_path / "kitti"
+    fm.run(seq / "frames_000-079.mkv", out, load_camera(seq / "camera.json"),
+           RunOptions(timestamps=times, recording=False, regions="none"))
+    res = evaluate_run(out, str(seq / "groundtruth.tum"), plots=False)
+    scale = res["scale"]
+    assert scale["ate_rmse_share_of_path"] < 0.01, scale
+    assert scale["sources"].get("ratio", 0) >= 0.9 * res["pairs"], scale["sources"]
+    assert scale["ratio_error"]["median_abs"] < 0.02 and abs(scale["ratio_error"]["mean"]) < 0.003, scale

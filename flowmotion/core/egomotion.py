@@ -146,6 +146,9 @@ class Egomotion:
         ``ambiguous`` (NaN otherwise).
     message : str
         Why an estimate is ``degenerate`` or ``failed``.
+    structure : flowmotion.core.scale.PairStructure or None
+        The scene's inverse depths this solution implies (units of its step length), set by
+        the pipeline's pair stage for the relative scale between pairs; None elsewhere.
     diagnostics : dict
         Method-specific numbers for a reader (singular values, eigenvalues, model tests);
         never needed to use the result.
@@ -167,6 +170,7 @@ class Egomotion:
     message: str = ""
     diagnostics: dict = field(default_factory=dict)
     method: str = ""
+    structure: Optional[object] = None
 
     def __post_init__(self):
         object.__setattr__(self, "status", Status(self.status))

@@ -26,6 +26,9 @@ __all__ = [
     "align_trajectories",
     "absolute_trajectory_error",
     "relative_pose_error",
+    "step_lengths",
+    "scale_drift",
+    "step_ratio_errors",
     "angle_between",
     "error_statistics",
     "rates_from_poses",
@@ -150,6 +153,34 @@ def relative_pose_error(est_R, est_t, gt_R, gt_t, delta: int = 1) -> dict:
         rot.append(np.degrees(np.linalg.norm(log_so3(dG.T @ dE))))
         direction.append(float(angle_between(eR[i].T @ (et[j] - et[i]), gR[i].T @ (gt_[j] - gt_[i]))))
     return {"rotation_deg": np.array(rot), "direction_deg": np.array(direction)}
+
+
+def step_lengths(positions) -> np.ndarray:
+    """Lengths ``|p_{k+1} - p_k|`` (N - 1,) of the steps of positions (N, 3)."""
+    p = check_last_dims(as_float_array(positions, "positions"), (3,), "positions")
+    return np.linalg.norm(np.diff(p, axis=0), axis=1)
+
+
+def scale_drift(est_positions, gt_positions, scale: float, min_step: float = 1e-9) -> np.ndarray:
+    """Per step, the estimated step length after the global Sim(3) ``scale`` over the true one
+    (N - 1,): 1 where the trajectory's scale holds; NaN where the true step is below
+    ``min_step`` (the camera did not move)."""
+    e, g = step_lengths(est_positions), step_lengths(gt_positions)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(g > min_step, scale * e / g, np.nan)
+
+
+def step_ratio_errors(est_steps, gt_steps, min_step: float = 1e-9) -> np.ndarray:
+    """Relative error of each consecutive step-length ratio, ``(e_k / e_{k-1}) / (g_k / g_{k-1}) - 1``
+    (N - 1,) for step lengths (N,): what a relative scale between pairs gets wrong, whatever the
+    global scale; NaN where a step is below ``min_step``."""
+    e = np.asarray(est_steps, float)
+    g = np.asarray(gt_steps, float)
+    if e.shape != g.shape or e.ndim != 1:
+        raise ValueError(f"est_steps and gt_steps must be 1-D of one length, got {e.shape} and {g.shape}")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        good = (e[1:] > min_step) & (e[:-1] > min_step) & (g[1:] > min_step) & (g[:-1] > min_step)
+        return np.where(good, (e[1:] / e[:-1]) / (g[1:] / g[:-1]) - 1.0, np.nan)
 
 
 STATISTICS = ("rmse", "mean", "median", "std", "min", "max", "sse")  # evo's, in its order

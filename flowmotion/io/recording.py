@@ -131,6 +131,7 @@ class RecordingWriter:
         self._static_setup(video_path, codec)
         self.rec.flush()
         self._columns: dict[str, _Column] = {}
+        self._gt_speed_scale: Optional[float] = None  # the run's speed over the ground truth's at the first moving pair
         self._invariant_entities: dict[int, list] = {}  # region id -> its invariants' entity paths
         self._last_status = None
         self._position = 0  # frames seen so far
@@ -162,6 +163,11 @@ class RecordingWriter:
             series.append(rrb.TimeSeriesView(origin="/series/heading_error", name="heading error (deg)",
                                              plot_legend=rrb.PlotLegend(visible=False)))
         series.append(rrb.TimeSeriesView(origin="/series/v", name="heading v (unit): x red, y green, z blue",
+                                         plot_legend=rrb.PlotLegend(visible=False)))
+        series.append(rrb.TimeSeriesView(origin="/series/speed",
+                                         name="speed (the run's unit per s): thin ±σ of the step ratio"
+                                              + ("; dots: ground truth, scaled to the first moving pair"
+                                                 if has_gt else ""),
                                          plot_legend=rrb.PlotLegend(visible=False)))
         quality = [rrb.TimeSeriesView(origin="/series/residual", name="residual (px/frame)",
                                       plot_legend=rrb.PlotLegend(visible=False)),
@@ -222,6 +228,14 @@ class RecordingWriter:
                         log(f"/series/omega/{label}_gt", rr.SeriesPoints(colors=[[c // 2 for c in color]],
                                                                          names=[f"{label} ground truth"],
                                                                          marker_sizes=[3.0]), static=True)
+        log("/series/speed/speed", rr.SeriesLines(colors=[[40, 160, 200]], names=["speed"], widths=[2.0]), static=True)
+        for side in ("plus", "minus"):
+            log(f"/series/speed/{side}_sigma", rr.SeriesLines(colors=[[150, 210, 230]], widths=[1.0],
+                                                               names=[f"speed {'+' if side == 'plus' else '-'}σ"]),
+                static=True)
+        if self.ground_truth is not None:
+            log("/series/speed/ground_truth", rr.SeriesPoints(colors=[[20, 80, 100]], names=["ground truth"],
+                                                              marker_sizes=[3.0]), static=True)
         log("/series/inlier_ratio", rr.SeriesLines(colors=[[200, 150, 30]], names=["inlier ratio"]), static=True)
         log("/series/residual", rr.SeriesLines(colors=[[150, 60, 200]], names=["residual px/frame"]), static=True)
         log("/series/heading_error", rr.SeriesLines(colors=[[230, 120, 30]], names=["heading error deg"]),
@@ -324,6 +338,7 @@ class RecordingWriter:
             if np.all(np.isfinite(v_gt)) and np.all(np.isfinite(est.v)):
                 angle = float(np.degrees(np.arccos(np.clip(est.v @ v_gt, -1.0, 1.0))))
                 self._col("/series/heading_error").add(k, t, scalars=angle)
+        self._speed(k, t, pair, omega_gt, v_gt)
         if n:
             n_in = int(est.inliers.sum()) if est.inliers is not None else 0
             self._col("/series/inlier_ratio").add(k, t, scalars=n_in / n)
@@ -349,6 +364,25 @@ class RecordingWriter:
         self._pending += 1
         if self._pending >= BLOCK_PAIRS:
             self.flush_block()
+
+    def _speed(self, k: int, t: float, pair, omega_gt, v_gt) -> None:
+        """The step's speed, ±σ of its ratio to the previous step, and the ground truth's speed
+        scaled to the run's at its first moving pair (the run's scale is its own)."""
+        m, speed = pair.measurement, float(pair.speed)
+        if not (np.isfinite(speed) and pair.motion.ok and np.all(np.isfinite(pair.motion.v))):
+            return
+        self._col("/series/speed/speed").add(k, t, scalars=speed)
+        ratio = pair.scale_ratio
+        if pair.scale_source == "ratio" and ratio is not None and np.isfinite(ratio.log_sigma):
+            self._col("/series/speed/plus_sigma").add(k, t, scalars=speed * float(np.exp(ratio.log_sigma)))
+            self._col("/series/speed/minus_sigma").add(k, t, scalars=speed * float(np.exp(-ratio.log_sigma)))
+        gt = self.ground_truth
+        if gt is not None and m.next_index < len(gt):
+            gt_speed = float(np.linalg.norm(gt[m.next_index, 1:4] - gt[m.first_image_index, 1:4])) / m.interval
+            if self._gt_speed_scale is None and gt_speed > 0:
+                self._gt_speed_scale = speed / gt_speed
+            if self._gt_speed_scale is not None:
+                self._col("/series/speed/ground_truth").add(k, t, scalars=gt_speed * self._gt_speed_scale)
 
     def _regions(self, k: int, t: float, reg) -> None:
         if not len(reg):

@@ -1,0 +1,195 @@
+"""Trajectory scale: the default run's trajectory against the constant-speed one and the bound.
+
+    python benchmarks/trajectory_scale.py [--shared ../shared/data] [--frames 60]
+
+Runs the default ``flowmotion run`` on every sequence of ../shared/data (whole, with its
+``frame_times.txt``) and every synth scene (``--frames`` frames, 320x240), and reports per
+sequence with translation:
+
+- ATE after Sim(3) alignment (Umeyama, as ``evo_ape -as``), as a share of the true path length, of
+  ``trajectory.tum`` (each step's length carried by the ratios of consecutive steps), of the
+  constant-speed trajectory the same rows give (what flowmotion wrote before the ratios: every
+  step at unit speed) and of the bound: the run's own rotations and headings with the true step
+  lengths;
+- the consecutive step-length ratio's error where ``scale_source`` is ``ratio``: median of its
+  absolute value and mean (the bias), against the ground truth's ratio;
+- the share of general-motion pairs (``ok``, ``uncertain``, ``ambiguous``) whose step is a ratio,
+  and the ``scale_source`` counts.
+
+Writes docs/trajectory_scale.json, the table into docs/trajectory.md (between its markers) and
+docs/trajectory_scale.png (KITTI 07's and the speed-change scene's speed against the truth).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from accuracy_gate import SHARED, measure, shared_sequences, synth_sequences  # noqa: E402
+
+GENERAL = ("ok", "uncertain", "ambiguous")
+MARK_START, MARK_END = "<!-- trajectory_scale table start -->", "<!-- trajectory_scale table end -->"
+
+
+def _integrate(omega, v, dt, steps):
+    """Positions (N + 1, 3) from per-pair omega (rad/s), unit headings and step lengths."""
+    from flowmotion.core.trajectory import integrate_step
+
+    R, t = np.eye(3), np.zeros(3)
+    out = [t]
+    for w, h, d, s in zip(omega, v, dt, steps):
+        R, t = integrate_step(R, t, w, h, d, s / d)
+        out.append(t)
+    return np.array(out)
+
+
+def trajectory_statistics(run_dir: Path, gt_path: Path) -> dict | None:
+    """The numbers above for one run (ground-truth line k = frame k); None without translation."""
+    from flowmotion.core.evaluation import absolute_trajectory_error, step_lengths, step_ratio_errors
+    from flowmotion.io.writers import read_tum
+
+    rows = list(csv.DictReader(open(run_dir / "motion.csv")))
+    est = read_tum(run_dir / "trajectory.tum")[:, 1:4]
+    gt_all = read_tum(gt_path)[:, 1:4]
+    frames = np.array([int(r["frame"]) for r in rows] + [int(rows[-1]["frame"]) + 1])
+    if frames[-1] >= len(gt_all) or len(est) != len(frames):
+        return None
+    gt = gt_all[frames]
+    gt_steps = step_lengths(gt)
+    path = float(gt_steps.sum())
+    if path < 1e-6 or np.median(gt_steps) < 1e-6:
+        return None
+    omega = np.array([[float(r[c]) for c in ("wx", "wy", "wz")] for r in rows])
+    v = np.array([[float(r[c]) for c in ("vx", "vy", "vz")] for r in rows])
+    dt = np.array([float(r["dt"]) for r in rows])
+    status = np.array([r["status"] for r in rows])
+    source = np.array([r["scale_source"] for r in rows])
+
+    def ate(positions):
+        return absolute_trajectory_error(positions, gt, with_scale=True)["rmse"] / path
+
+    constant = _integrate(np.where(np.isfinite(omega), omega, np.nan), v, dt, dt)  # unit speed
+    bound = _integrate(omega, v, dt, gt_steps)
+    errors = step_ratio_errors(step_lengths(est), gt_steps)
+    measured = errors[(source[1:] == "ratio")]
+    measured = measured[np.isfinite(measured)]
+    # sigma's honesty: the measured ratio (also where not used) against the truth, in its sigmas
+    ratio = np.array([float(r["scale_ratio"]) for r in rows])[1:]
+    sigma = np.array([float(r["scale_ratio_sigma"]) for r in rows])[1:]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.log(ratio / (gt_steps[1:] / gt_steps[:-1])) / sigma
+    used_z = z[(source[1:] == "ratio") & np.isfinite(z)]
+    general = np.isin(status, GENERAL)
+    gt_ratio = gt_steps[1:] / gt_steps[:-1]
+    return {"pairs": len(rows), "path_length": path, "ate_path": ate(est), "ate_path_constant_speed": ate(constant),
+            "ate_path_true_steps": ate(bound),
+            "ratio_error_median_abs": float(np.median(np.abs(measured))) if len(measured) else None,
+            "ratio_error_mean": float(np.mean(measured)) if len(measured) else None, "ratios": int(len(measured)),
+            "ratio_share_of_general": float(np.mean(source[general] == "ratio")) if general.any() else None,
+            "general_pairs": int(general.sum()),
+            "ratio_within_1_sigma": float(np.mean(np.abs(used_z) <= 1)) if len(used_z) else None,
+            "ratio_within_2_sigma": float(np.mean(np.abs(used_z) <= 2)) if len(used_z) else None,
+            "sources": {k: int(np.sum(source == k)) for k in sorted(set(source.tolist()))},
+            "gt_ratio_range": [float(np.min(gt_ratio)), float(np.max(gt_ratio))],
+            "speed": [float(r["speed"]) for r in rows], "gt_step": gt_steps.tolist(), "dt": dt.tolist()}
+
+
+def _pct(x, digits=2):
+    return "–" if x is None else f"{100 * x:.{digits}f} %"
+
+
+def table(results: dict) -> list:
+    lines = ["| sequence | path | ATE / path | constant speed | true steps (bound) | goal | ratio error median | "
+             "ratio bias (mean) | within 1σ / 2σ | ratio / general pairs | scale_source |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, s in results.items():
+        if s is None:
+            lines.append(f"| {name} | no translation | – | – | – | – | – | – | – | – | – |")
+            continue
+        goal = max(1.5 * s["ate_path_true_steps"], 0.01)
+        ok = "yes" if s["ate_path"] <= goal else "**no**"
+        share = "–" if s["ratio_share_of_general"] is None else \
+            f"{100 * s['ratio_share_of_general']:.0f} % of {s['general_pairs']}"
+        sources = ", ".join(f"{k} {v}" for k, v in s["sources"].items())
+        lines.append(f"| {name} | {s['path_length']:.2f} | {_pct(s['ate_path'])} | {_pct(s['ate_path_constant_speed'])} "
+                     f"| {_pct(s['ate_path_true_steps'])} | ≤ {_pct(goal)}: {ok} | {_pct(s['ratio_error_median_abs'])} "
+                     f"| {_pct(s['ratio_error_mean'], 3)} | {_pct(s['ratio_within_1_sigma'], 0)} / "
+                     f"{_pct(s['ratio_within_2_sigma'], 0)} | {share} | {sources} |")
+    return lines
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n in ("kitti_07", "tartanair_factory", "synth:speed_change") if results.get(n)]
+    fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.6 * len(names)), squeeze=False)
+    for ax, name in zip(axes[:, 0], names):
+        s = results[name]
+        step = np.array(s["speed"]) * np.array(s["dt"])
+        gt = np.array(s["gt_step"])
+        scale = np.nansum(gt * step) / np.nansum(step * step)  # least squares: the Sim(3) scale's role
+        ax.plot(gt, "k-", lw=2.5, alpha=0.35, label="true step length")
+        ax.plot(scale * step, "C0.-", lw=1.2, ms=3, label="flowmotion (ratios), one global scale")
+        ax.set_title(name, fontsize=10)
+        ax.set_ylabel("m per frame")
+        ax.legend(fontsize=8)
+    axes[-1, 0].set_xlabel("pair")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--shared", type=Path, default=SHARED)
+    ap.add_argument("--frames", type=int, default=60, help="frames per synth scene")
+    ap.add_argument("--options", default="{}", help="RunOptions fields as JSON, on top of the default")
+    ap.add_argument("--only", default=None)
+    ap.add_argument("--out", type=Path, default=ROOT / "docs", help="where the table, JSON and plot go")
+    ap.add_argument("--cache", type=Path, default=Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+                    / "flowmotion-gate")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    jobs = (shared_sequences(args.shared) if args.shared.is_dir() else []) + synth_sequences(args.frames, args.cache)
+    if args.only:
+        jobs = [j for j in jobs if j[0] in set(args.only.split(","))]
+    options = json.loads(args.options)
+    work = Path(tempfile.mkdtemp(prefix="flowmotion-scale-"))
+    measure(jobs, options, work)
+    results = {name: trajectory_statistics(work / name.replace(":", "_"), gt) for name, _, _, gt, _ in jobs}
+    lines = table(results)
+    print("\n".join(lines))
+    record = {"command": "python benchmarks/trajectory_scale.py" + (f" --options '{args.options}'" if options else ""),
+              "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+              "synth_frames": args.frames, "date": time.strftime("%Y-%m-%d"), "sequences": results}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "trajectory_scale.json").write_text(json.dumps(record, indent=1) + "\n")
+    doc = args.out / "trajectory.md"
+    if doc.is_file() and MARK_START in doc.read_text():
+        text = doc.read_text()
+        head, rest = text.split(MARK_START, 1)
+        tail = rest.split(MARK_END, 1)[1]
+        body = [f"`{record['command']}` ({record['machine']}, {record['date']}; synth scenes {args.frames} frames "
+                f"at 320×240):", ""] + lines
+        doc.write_text(head + MARK_START + "\n" + "\n".join(body) + "\n" + MARK_END + tail)
+    plot(results, args.out / "trajectory_scale.png")
+    print(f"\n{len(jobs)} sequences in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

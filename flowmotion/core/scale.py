@@ -1,0 +1,334 @@
+"""Relative scale between consecutive frame pairs from the structure they share (pure numpy).
+
+A frame pair k -> k+1 fixes its translation's direction only: the depths of its scene points
+are known in units of its step length ``|t_k|``. Frame k+1 is seen by the pair before it (as
+its second frame) and by the pair after it (as its first): at the same scene points the first
+gives inverse depths ``|t_k| / Z``, the second ``|t_{k+1}| / Z``, and their ratio is the ratio
+of the step lengths. This is the standard way monocular visual odometry carries one scale
+along a sequence (Scaramuzza & Fraundorfer, "Visual Odometry, Part I", IEEE RAM 18(4), 2011,
+section "2-D-to-2-D: motion from image features", eq. (16): the relative scale from the
+distances of points triangulated by consecutive pairs); here the points are the flow samples,
+compared cell by cell on the shared frame's image (dense flow has no identities to match).
+
+Depths come from the finite motion of the pair (``R = exp(hat(omega) dt)``, translation along
+the unit heading ``v``, both in the first camera's axes: docs/conventions.md), not from the
+differential flow equation: the two pairs see frame k+1 from opposite sides, and the
+differential model's depth, ``Z(1 - V_z dt / Z)``-biased in opposite senses on the two sides,
+would give a ratio biased by about ``2 t_z / Z`` (5 % for a car's 0.5 m step at 20 m). After
+removing the rotation (the second ray turned into the first camera's axes), the two rays and
+the translation close a triangle, which the mid-point method (Hartley & Sturm, "Triangulation",
+CVIU 68(2), 1997, section 5.3) solves in closed form: ``lambda_1 x_1 - lambda_2 R x_2 = t``
+in the least-squares sense. With ``a = x_1``, ``b = R x_2`` (homogeneous normalized rays,
+``z = 1``) the normal equations give
+
+    lambda_1 = ((a.t)(b.b) - (a.b)(b.t)) / D,    lambda_2 = ((a.b)(a.t) - (a.a)(b.t)) / D,
+
+``D = |a x b|^2``; the depths are ``Z_1 = lambda_1`` and ``Z_2 = lambda_2`` (the rays have unit
+z), in units of ``|t|``. Their conditioning is the parallax: the angle between the rays after
+derotation, which the translational flow is (times the focal length, in pixels).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._checks import as_float_array, check_last_dims
+
+__all__ = ["PairStructure", "StepRatio", "triangulate_depths", "cell_log_medians", "pair_structure", "step_ratio",
+           "weighted_median", "MOTION_SIGMA_FACTOR", "MIN_PARALLAX_PX", "MIN_SHARED_CELLS", "CELLS_PER_IMAGE", "cell_size_px"]
+
+MIN_PARALLAX_PX = 1.0  # samples whose derotated rays differ by less (focal length x angle) carry no depth
+MIN_SHARED_CELLS = 20  # a ratio needs at least this many cells of the shared frame seen by both pairs
+# The motion terms' share of the ratio's variance (sigma factor), fitted so that the median of
+# |log error| / log_sigma is 0.6745 (a Gaussian's) over the pairs of KITTI 07, TartanAir, the ECD
+# slider and the corridor, drone and speed-change renders (docs/trajectory.md): the two pairs'
+# motion errors are partly shared (consecutive flows), and most of the parallax is nearer.
+MOTION_SIGMA_FACTOR = 0.215
+CELLS_PER_IMAGE = 2400  # the shared frame is compared in about this many square cells
+
+
+def cell_size_px(width: int, height: int, cells: int = CELLS_PER_IMAGE) -> int:
+    """The side (pixels) of the square cells that divide a ``width`` x ``height`` image into
+    about ``cells`` of them (at least 4 px)."""
+    return max(4, int(round(np.sqrt(width * height / cells))))
+
+
+def triangulate_depths(x1, x2, R, t):
+    """Depths of correspondences under a known finite motion (mid-point method).
+
+    Parameters
+    ----------
+    x1, x2 : array_like (N, 2)
+        Undistorted normalized coordinates (``X/Z``, ``Y/Z``) of each point in the first and
+        the second camera.
+    R : array_like (3, 3)
+        Orientation of the second camera in the first camera's axes (camera-to-camera:
+        ``X_1 = R X_2 + t``): ``exp(hat(omega) dt)`` for a camera angular velocity ``omega``.
+    t : array_like (3,)
+        Position of the second camera's centre in the first camera's axes; a unit vector (the
+        heading) gives depths in units of the step length.
+
+    Returns
+    -------
+    depth1, depth2 : ndarray (N,)
+        ``Z`` of each point in the first and the second camera, units of ``|t|``; NaN where the
+        rays are parallel (no parallax) or a depth is not positive (behind a camera).
+    parallax : ndarray (N,)
+        Angle (radians) between the first ray and the second one turned into the first
+        camera's axes: the translational part of the flow, what the depth is measured from.
+
+    Notes
+    -----
+    Minimises ``|lambda_1 a - lambda_2 b - t|^2`` with ``a = (x1, 1)``, ``b = R (x2, 1)``
+    (module docstring). Exact for noise-free correspondences of a static scene.
+
+    References
+    ----------
+    R. I. Hartley and P. Sturm, "Triangulation", Computer Vision and Image Understanding
+    68(2):146-157, 1997 (the mid-point method).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> X = np.array([[0.5, -0.2, 4.0]])                      # a point 4 steps ahead
+    >>> t = np.array([0.0, 0.0, 1.0])                          # one step forward
+    >>> z1, z2, _ = triangulate_depths(X[:, :2] / X[:, 2:], (X - t)[:, :2] / (X - t)[:, 2:], np.eye(3), t)
+    >>> np.round([z1[0], z2[0]], 6).tolist()
+    [4.0, 3.0]
+    """
+    x1 = check_last_dims(as_float_array(x1, "x1"), (2,), "x1")
+    x2 = check_last_dims(as_float_array(x2, "x2"), (2,), "x2")
+    if x1.shape != x2.shape or x1.ndim != 2:
+        raise ValueError(f"x1 and x2 must both have shape (N, 2), got {x1.shape} and {x2.shape}")
+    R = check_last_dims(as_float_array(R, "R"), (3, 3), "R")
+    t = check_last_dims(as_float_array(t, "t"), (3,), "t")
+    a = np.column_stack([x1, np.ones(len(x1))])
+    b = np.column_stack([x2, np.ones(len(x2))]) @ R.T
+    aa = np.einsum("ij,ij->i", a, a)
+    bb = np.einsum("ij,ij->i", b, b)
+    ab = np.einsum("ij,ij->i", a, b)
+    at, bt = a @ t, b @ t
+    D = aa * bb - ab * ab  # |a x b|^2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth1 = (at * bb - ab * bt) / D
+        depth2 = (ab * at - aa * bt) / D
+    parallax = np.arctan2(np.sqrt(np.clip(D, 0.0, None)), ab)
+    bad = ~(depth1 > 0) | ~(depth2 > 0) | ~(D > 0)
+    depth1[bad] = np.nan
+    depth2[bad] = np.nan
+    return depth1, depth2, parallax
+
+
+def cell_log_medians(points_px, values, cell_px: int, columns: int, parallax_px=None):
+    """Median of ``log(values)`` in each square cell of side ``cell_px`` that holds any.
+
+    Parameters
+    ----------
+    points_px : ndarray (N, 2)
+        Pixel positions (column, row), non-negative.
+    values : ndarray (N,)
+        Positive values (NaN ones are left out).
+    cell_px, columns : int
+        The cells' side and how many there are across the image.
+    parallax_px : ndarray (N,), optional
+        Each value's parallax (pixels), averaged per cell.
+
+    Returns
+    -------
+    cells : ndarray (M,) int32, increasing
+        Index ``row_cell * columns + column_cell`` of each cell with a value.
+    log_medians : ndarray (M,) float32
+    counts : ndarray (M,) int32
+    mean_parallax_px : ndarray (M,) float32
+        The mean of ``parallax_px`` over each cell's values (NaN without ``parallax_px``).
+    """
+    points_px = check_last_dims(np.asarray(points_px, dtype=float), (2,), "points_px")
+    values = np.asarray(values, dtype=float)
+    keep = np.isfinite(values) & (values > 0) & np.isfinite(points_px).all(axis=1) & (points_px >= 0).all(axis=1)
+    col = (points_px[keep, 0] // cell_px).astype(np.int64)
+    keep_idx = np.flatnonzero(keep)
+    inside = col < columns
+    col, keep_idx = col[inside], keep_idx[inside]
+    cell = (points_px[keep_idx, 1] // cell_px).astype(np.int64) * columns + col
+    logs = np.log(values[keep_idx])
+    if not len(cell):
+        return np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, np.int32), np.zeros(0, np.float32)
+    order = np.lexsort((logs, cell))
+    cell, logs = cell[order], logs[order]
+    starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]])
+    counts = np.diff(np.r_[starts, len(cell)])
+    lower = logs[starts + (counts - 1) // 2]
+    upper = logs[starts + counts // 2]
+    if parallax_px is None:
+        parallax = np.full(len(starts), np.nan)
+    else:
+        parallax = np.add.reduceat(np.asarray(parallax_px, dtype=float)[keep_idx][order], starts) / counts
+    return (cell[starts].astype(np.int32), ((lower + upper) / 2).astype(np.float32), counts.astype(np.int32),
+            parallax.astype(np.float32))
+
+
+@dataclass(frozen=True)
+class PairStructure:
+    """What one solution of a frame pair says about the scene's depths, compactly: the median
+    log inverse depth (units of the pair's step length: ``log(|t| / Z)``) in each cell of the
+    first and of the second frame that holds inlier samples with parallax.
+
+    Attributes
+    ----------
+    cell_px, columns : int
+        The cells' side (pixels) and how many there are across the image.
+    first_cells, first_log_inverse_depth : ndarray (M1,) int32, float32
+        Cells of the first frame (at the samples' positions) and their values.
+    second_cells, second_log_inverse_depth : ndarray (M2,) int32, float32
+        Cells of the second frame (at the samples' flow ends) and their values.
+    first_weights, second_weights : ndarray (M1,), (M2,) float32
+        Each cell's precision up to the flow's noise: samples times squared mean parallax
+        (pixels^2); a cell's log inverse depth has a variance of about ``sigma_px^2 / weight``.
+    n_samples : int
+        Samples that gave a depth (inliers with parallax, in front of both cameras).
+    parallax_px : float
+        Their median parallax (pixels).
+    rotation_log_sigma : float
+        The error of the log inverse depths that the motion's uncertainty makes, common to the
+        samples (it does not average out over them; 0 when not given): the rotation's,
+        ``sigma_rotation_px / parallax_px`` (an error in omega moves every derotated ray alike),
+        and the heading's, ``sigma_heading * median |cot theta|`` (``theta`` the ray's angle to
+        the heading: the parallax a point shows is ``|t| sin(theta) / Z``), in quadrature.
+    """
+
+    cell_px: int
+    columns: int
+    first_cells: np.ndarray
+    first_log_inverse_depth: np.ndarray
+    second_cells: np.ndarray
+    second_log_inverse_depth: np.ndarray
+    first_weights: np.ndarray
+    second_weights: np.ndarray
+    n_samples: int
+    parallax_px: float = float("nan")
+    rotation_log_sigma: float = 0.0
+
+
+def pair_structure(points_px, displacement_px, x1, x2, R, t, focal_px: float, image_size: tuple, usable=None,
+                   cells: int = CELLS_PER_IMAGE, min_parallax_px: float = MIN_PARALLAX_PX,
+                   rotation_sigma_px: float = 0.0, heading_sigma: float = 0.0) -> PairStructure:
+    """The :class:`PairStructure` of one solution ``(R, t)`` of a pair's flow samples.
+
+    Parameters
+    ----------
+    points_px, displacement_px : array_like (N, 2)
+        Samples' pixel positions in the first frame and their displacements to the second.
+    x1, x2 : array_like (N, 2)
+        The same in undistorted normalized coordinates, both ends.
+    R, t : array_like (3, 3), (3,)
+        The solution's finite motion (:func:`triangulate_depths`); ``t`` a unit heading.
+    focal_px : float
+        Converts parallax angles to pixels.
+    image_size : (width, height)
+    usable : array_like (N,) of bool, optional
+        The solution's inliers (default: all samples).
+    cells, min_parallax_px : the cell grid's size and the parallax a sample needs.
+    rotation_sigma_px : float
+        The solution's rotation uncertainty as image motion (pixels per frame:
+        ``sqrt(trace(cov_omega)) dt f``), for :attr:`PairStructure.rotation_log_sigma`.
+    heading_sigma : float
+        Its heading's uncertainty (radians: ``sqrt(trace(cov_v))``), for the same.
+    """
+    points_px = np.asarray(points_px, dtype=float)
+    ends_px = points_px + np.asarray(displacement_px, dtype=float)
+    depth1, depth2, parallax = triangulate_depths(x1, x2, R, t)
+    keep = np.isfinite(depth1) & (parallax * focal_px >= min_parallax_px)
+    if usable is not None:
+        keep &= np.asarray(usable, dtype=bool)
+    width, height = image_size
+    cell_px = cell_size_px(width, height, cells)
+    columns = -(-int(width) // cell_px)
+    with np.errstate(divide="ignore"):
+        inverse1 = np.where(keep, 1.0 / depth1, np.nan)
+        inverse2 = np.where(keep, 1.0 / depth2, np.nan)
+    parallax_px = parallax * focal_px
+    c1, l1, n1, p1 = cell_log_medians(points_px, inverse1, cell_px, columns, parallax_px)
+    c2, l2, n2, p2 = cell_log_medians(ends_px, inverse2, cell_px, columns, parallax_px)
+    used = int(np.count_nonzero(keep))
+    median_parallax = float(np.median(parallax_px[keep])) if used else float("nan")
+    if used:
+        rays = np.column_stack([np.asarray(x1, dtype=float)[keep], np.ones(used)])
+        cos = np.abs(rays @ np.asarray(t, dtype=float)) / np.linalg.norm(rays, axis=1)
+        cot = float(np.median(cos / np.sqrt(np.clip(1.0 - cos * cos, 1e-12, None))))
+        rotation = float(np.hypot(float(rotation_sigma_px) / median_parallax, float(heading_sigma) * cot))
+    else:
+        rotation = float("inf")
+    return PairStructure(cell_px, columns, c1, l1, c2, l2, (n1 * p1 * p1).astype(np.float32),
+                         (n2 * p2 * p2).astype(np.float32), used, median_parallax,
+                         rotation if np.isfinite(rotation) else float("inf"))
+
+
+@dataclass(frozen=True)
+class StepRatio:
+    """``|t_next| / |t_previous|`` of two consecutive pairs and how well it is known.
+
+    Attributes
+    ----------
+    ratio : float
+        NaN when not observable (``message`` says why).
+    log_sigma : float
+        Standard deviation of ``log(ratio)`` (about its relative error).
+    n_cells : int
+        Cells of the shared frame both pairs gave a depth in.
+    message : str
+    sampling_log_sigma : float
+        The part of ``log_sigma`` that the cells' scatter gives (the rest: the two pairs'
+        :attr:`PairStructure.rotation_log_sigma`).
+    """
+
+    ratio: float
+    log_sigma: float
+    n_cells: int
+    message: str = ""
+    sampling_log_sigma: float = float("nan")
+
+
+def step_ratio(previous: PairStructure, following: PairStructure, min_cells: int = MIN_SHARED_CELLS) -> StepRatio:
+    """The ratio of the step lengths of two consecutive pairs from their shared frame.
+
+    ``previous`` ends at the frame ``following`` starts at. In each cell of that frame seen by
+    both, the difference of the median log inverse depths is ``log(|t_following| / |t_previous|)``;
+    the ratio is the exponential of their weighted median (each cell weighted by the inverse
+    variance of its difference, :attr:`PairStructure.first_weights`). ``log_sigma`` adds the
+    median's standard error (``1.2533 * 1.4826 * MAD / sqrt(n_effective)``) and both pairs'
+    :attr:`PairStructure.rotation_log_sigma` times :data:`MOTION_SIGMA_FACTOR`, in quadrature.
+    """
+    if (previous.cell_px, previous.columns) != (following.cell_px, following.columns):
+        raise ValueError("the two pairs' structures are on different cell grids (different image sizes?)")
+    shared, i_prev, i_next = np.intersect1d(previous.second_cells, following.first_cells, assume_unique=True,
+                                            return_indices=True)
+    n = len(shared)
+    if n < min_cells:
+        return StepRatio(float("nan"), float("nan"), n, f"{n} cells of the shared frame with depth in both pairs "
+                                                         f"(fewer than {min_cells})")
+    d = following.first_log_inverse_depth[i_next].astype(float) - previous.second_log_inverse_depth[i_prev]
+    # Each cell weighted by the inverse of its difference's variance (up to the flow's noise).
+    w = 1.0 / (1.0 / previous.second_weights[i_prev].astype(float) + 1.0 / following.first_weights[i_next])
+    centre = weighted_median(d, w)
+    spread = weighted_median(np.abs(d - centre), w)
+    n_effective = float(w.sum() ** 2 / np.sum(w * w))
+    sampling = 1.2533 * 1.4826 * spread / np.sqrt(n_effective)
+    coherent = MOTION_SIGMA_FACTOR * np.hypot(previous.rotation_log_sigma, following.rotation_log_sigma)
+    log_sigma = float(np.hypot(sampling, coherent))
+    return StepRatio(float(np.exp(centre)), log_sigma, n, sampling_log_sigma=float(sampling))
+
+
+def weighted_median(values, weights) -> float:
+    """The value where the cumulative weight of the sorted ``values`` reaches half (the mean
+    of the two middle ones on an exact tie)."""
+    values = np.asarray(values, dtype=float)
+    weights = np.asarray(weights, dtype=float)
+    order = np.argsort(values)
+    v, c = values[order], np.cumsum(weights[order])
+    half = c[-1] / 2
+    k = int(np.searchsorted(c, half))
+    if k + 1 < len(v) and np.isclose(c[k], half, rtol=1e-12, atol=0.0):
+        return float((v[k] + v[k + 1]) / 2)
+    return float(v[k])
