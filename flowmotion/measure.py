@@ -36,7 +36,8 @@ import numpy as np
 
 from .core.egomotion import Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion
 from .core.lie import exp_so3
-from .core.scale import pair_structure
+from .core.scale import (BRIDGE_MAX_DEPTH_CHANGE, PairStructure, cell_centres_px, cell_size_px, pair_structure,
+                         rotation_transport)
 from .flow import FLOW_METHODS, create_flow, flow_error_model, stretch_contrast
 from .io.camera import Camera
 from .io.video import Frame
@@ -346,6 +347,7 @@ def _state(settings: MeasureSettings, width: int, height: int) -> dict:
             "pilot": create_flow("dis-ultrafast"),
             "grid_normalized": cam.normalize(primary["sampler"].grid)
             if FLOW_METHODS[settings.flow].kind == "dense" else None,
+            "cell_centres_normalized": cam.normalize(cell_centres_px(width, height)),
         }
     return state
 
@@ -458,20 +460,34 @@ def _normalized_flow(camera: Camera, samples: FlowSamples, dt: float, first: Opt
 
 
 def with_structure(est: Egomotion, samples: FlowSamples, x1: np.ndarray, u: np.ndarray, dt: float,
-                   focal_px: float, image_size: tuple) -> Egomotion:
+                   camera: Camera, image_size: tuple, centres_normalized: Optional[np.ndarray] = None) -> Egomotion:
     """``est`` and each of its alternatives with the inverse depths its motion gives the
     samples (:func:`flowmotion.core.scale.pair_structure`; inliers only): what the pair can say
-    alone about its scale, for the tracker to compare with the next pair. Solutions without a
-    heading (pure rotation, failures) are returned as they are."""
+    alone about its scale, for the tracker to compare with the next pair. A solution without
+    a heading (pure rotation) or whose step barely changes the depths also gets where its
+    rotation takes each cell (:func:`flowmotion.core.scale.rotation_transport`: the tracker
+    carries the depths before it across it); failures are returned as they are.
+    ``centres_normalized``: the cells' centres in normalized coordinates (computed when not
+    given)."""
     from dataclasses import replace
 
     if not est.ok or len(samples) < 8:
         return est
     x2 = x1 + u * dt
+    focal_px = camera.focal_px
+    if centres_normalized is None:
+        centres_normalized = camera.normalize(cell_centres_px(*image_size))
+
+    def transport(c: Egomotion):
+        return rotation_transport(centres_normalized, exp_so3(c.omega * dt), camera.pixels, image_size)
 
     def one(c: Egomotion) -> Egomotion:
-        if not (np.all(np.isfinite(c.omega)) and np.all(np.isfinite(c.v))):
+        if not np.all(np.isfinite(c.omega)):
             return c
+        if not np.all(np.isfinite(c.v)):  # no translation: only the rotation's transport
+            width, _ = image_size
+            cell_px = cell_size_px(*image_size)
+            return replace(c, structure=PairStructure.without_depths(cell_px, -(-int(width) // cell_px), transport(c)))
         usable = c.inliers if c.inliers is not None and len(c.inliers) == len(x1) else est.inliers
         if usable is None or len(usable) != len(x1):
             usable = None
@@ -482,6 +498,8 @@ def with_structure(est: Egomotion, samples: FlowSamples, x1: np.ndarray, u: np.n
         heading = np.sqrt(trace_v) if np.isfinite(trace_v) and trace_v >= 0 else 0.0
         structure = pair_structure(samples.points, samples.displacement, x1, x2, exp_so3(c.omega * dt), c.v,
                                    focal_px, image_size, usable, rotation_sigma_px=rotation_px, heading_sigma=heading)
+        if not structure.median_inverse_depth >= BRIDGE_MAX_DEPTH_CHANGE:  # NaN too: no depths
+            structure = replace(structure, transport=transport(c))
         return replace(c, structure=structure)
 
     return replace(one(est), alternatives=tuple(one(a) for a in est.alternatives))
@@ -719,7 +737,7 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
 
     # 6b. the scene's depths each solution implies (the tracker's relative scale)
     t_structure = _cpu()
-    est = with_structure(est, samples, x1, u, dt, cam.focal_px, (w, h))
+    est = with_structure(est, samples, x1, u, dt, cam, (w, h), state["cell_centres_normalized"])
     timings["egomotion"] += _cpu() - t_structure
 
     # 7. regions

@@ -24,7 +24,7 @@ import numpy as np
 
 from .core.egomotion import Egomotion, Status
 from .core.lie import exp_so3
-from .core.scale import StepRatio, step_ratio
+from .core.scale import StepRatio, step_ratio, transported
 from .core.trajectory import integrate_step
 from .measure import PairMeasurement
 
@@ -42,7 +42,7 @@ UNRESOLVED = "unresolved"  # diagnostics["chosen_by"] of a planar pair chosen wi
 SCALE_SOURCES = ("ratio", "held", "speed", "plane")
 # Statuses whose chosen motion's depths carry the scale (planar ones when their interpretation was chosen)
 SCALE_STATUSES = (Status.OK, Status.UNCERTAIN, Status.AMBIGUOUS, Status.PLANAR)
-MAX_RATIO_LOG_SIGMA = 0.2  # a step ratio known worse than this (relative) is not used: the speed is held
+MAX_RATIO_LOG_SIGMA = 0.1  # a step ratio known worse than this (relative, 1 sigma) is not used: the speed is held
 LOOKAHEAD_PAIRS = 3  # pairs at the start of a run held until a later pair can choose among their solutions
 MAX_SIGMA_PX = 0.5  # an 'ok' pair whose omega uncertainty moves the image by more than this is 'uncertain'
 # ... or whose uncertainty is more than this many times the median of the run's pairs so far
@@ -299,8 +299,9 @@ class Tracker:
         self.t_wc = np.zeros(3)
         self.speed = scale.initial_speed()
         self.anchored = False  # a pair with a translation has been integrated: later steps are ratios or held
-        self.last_step = float("nan")  # the previous step's length (the run's units)
-        self.last_structure = None  # (PairStructure, its second frame) of the previous pair, when it had one
+        # (PairStructure whose second-frame cells are the depths of frame f, f, the step length they
+        # are in units of): what the next pair's depths are compared with (:meth:`_scale`)
+        self.anchor: Optional[tuple] = None
         self.repeated_s = 0.0  # seconds of duplicated frames since the last distinct image
         self.repeated_from = 0  # that image's frame
 
@@ -384,26 +385,41 @@ class Tracker:
 
     def _scale(self, m: PairMeasurement, est: Egomotion) -> tuple:
         """Set :attr:`speed` for the pair's step; returns its ``scale_source`` and the measured
-        :class:`StepRatio` (None when there was nothing to compare)."""
+        :class:`StepRatio` (None when there was nothing to compare).
+
+        The anchor (:attr:`anchor`: the depths of the last frame whose step length the chain
+        knows, in units of that step) is compared with the pair's first-frame depths. A pair
+        that only rotates, or whose step changes the depths by less than
+        :data:`flowmotion.core.scale.BRIDGE_MAX_DEPTH_CHANGE`, carries the anchor through its
+        rotation to its second frame (its own tiny step, whose depths are mostly noise, never
+        becomes the anchor: a near-stop or a pause to turn does not break the chain); any other
+        pair makes its own second frame the anchor."""
         moving = est.ok and bool(np.all(np.isfinite(est.v)))
-        structure = est.structure if moving and est.status in SCALE_STATUSES \
+        structure = est.structure if est.ok and est.status in SCALE_STATUSES + (Status.PURE_ROTATION,) \
             and est.diagnostics.get("chosen_by") != UNRESOLVED else None
+        depths = structure is not None and moving and structure.n_samples > 0
         ratio = None
-        if structure is not None and self.last_structure is not None \
-                and self.last_structure[1] == m.first_image_index:
-            ratio = step_ratio(self.last_structure[0], structure)
+        anchor = self.anchor
+        if depths and anchor is not None and anchor[1] == m.first_image_index:
+            ratio = step_ratio(anchor[0], structure)
         plane_speed = self.scale.plane_speed(est)
         if plane_speed is not None:
             self.speed, source = plane_speed, "plane"
         elif ratio is not None and np.isfinite(ratio.ratio) and ratio.log_sigma <= MAX_RATIO_LOG_SIGMA \
-                and self.last_step > 0:
-            self.speed, source = ratio.ratio * self.last_step / m.interval, "ratio"
+                and anchor[2] > 0:
+            self.speed, source = ratio.ratio * anchor[2] / m.interval, "ratio"
         else:
             source = "held" if self.anchored else "speed"
         if est.status == Status.DUPLICATE:
-            return source, ratio  # nothing seen: the next pair compares with the pair before the duplicates
+            return source, ratio  # nothing seen: the next pair compares with the anchor as it is
+        step = self.speed * m.interval if moving else 0.0
         if moving:
             self.anchored = True
-            self.last_step = self.speed * m.interval
-        self.last_structure = (structure, m.next_index) if structure is not None else None
+        bridge = structure is not None and structure.transport is not None
+        if bridge and anchor is not None and anchor[1] == m.first_image_index:
+            self.anchor = (transported(anchor[0], structure.transport), m.next_index, anchor[2])
+        elif depths and np.isfinite(step) and step > 0:
+            self.anchor = (structure, m.next_index, step)
+        else:
+            self.anchor = None
         return source, ratio

@@ -120,3 +120,34 @@ def test_step_ratio_refuses_without_shared_cells():
     assert np.isnan(r.ratio) and "fewer than" in r.message
     with pytest.raises(ValueError, match="cell grids"):
         step_ratio(_empty(), _empty(12, 54))
+
+
+def test_depths_carried_through_a_rotation_give_the_ratio_across_it():
+    """A pause to turn between two steps: the first step's depths, carried through the turn's
+    rotation (transported), against the third pair's give the ratio of the two steps."""
+    from flowmotion.core.scale import cell_centres_px, rotation_transport, transported
+
+    rng = np.random.default_rng(4)
+    world = _scene(rng, 40000) * 2.0
+    t_a = np.array([0.2, 0.0, 0.6])
+    R_turn = exp_so3([0.0, 0.04, 0.01])
+    t_c = np.array([0.1, 0.02, 0.45])
+
+    def structure(X, R, t):
+        X = X[X[:, 2] > 0.5]
+        X2 = (X - t) @ R
+        p1, p2 = _pixels(_project(X)), _pixels(_project(X2))
+        inside = (p1 >= 0).all(1) & (p1 < [W, H]).all(1) & (p2 >= 0).all(1) & (p2 < [W, H]).all(1) & (X2[:, 2] > 0)
+        p1, p2 = p1[inside][:2000], p2[inside][:2000]
+        return pair_structure(p1, p2 - p1, _project(X[inside][:2000]), _project(X2[inside][:2000]), R,
+                              t / np.linalg.norm(t), F, (W, H))
+
+    a = structure(world, np.eye(3), t_a)
+    X1 = world - t_a  # camera 1's axes (no rotation in pair a)
+    X2 = X1 @ R_turn  # camera 2's, after the turn
+    c = structure(X2, np.eye(3), t_c)
+    centres = (cell_centres_px(W, H) - [W / 2, H / 2]) / F
+    carried = transported(a, rotation_transport(centres, R_turn, _pixels, (W, H)))
+    r = step_ratio(carried, c)
+    assert r.n_cells >= MIN_SHARED_CELLS
+    assert r.ratio == pytest.approx(np.linalg.norm(t_c) / np.linalg.norm(t_a), rel=0.02)

@@ -30,13 +30,15 @@ derotation, which the translational flow is (times the focal length, in pixels).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Optional
 
 import numpy as np
 
 from ._checks import as_float_array, check_last_dims
 
-__all__ = ["PairStructure", "StepRatio", "triangulate_depths", "cell_log_medians", "pair_structure", "step_ratio",
+__all__ = ["PairStructure", "StepRatio", "RotationTransport", "rotation_transport", "transported", "cell_centres_px",
+           "BRIDGE_MAX_DEPTH_CHANGE", "triangulate_depths", "cell_log_medians", "pair_structure", "step_ratio",
            "weighted_median", "MOTION_SIGMA_FACTOR", "MIN_PARALLAX_PX", "MIN_SHARED_CELLS", "CELLS_PER_IMAGE", "cell_size_px"]
 
 MIN_PARALLAX_PX = 1.0  # samples whose derotated rays differ by less (focal length x angle) carry no depth
@@ -47,6 +49,9 @@ MIN_SHARED_CELLS = 20  # a ratio needs at least this many cells of the shared fr
 # motion errors are partly shared (consecutive flows), and most of the parallax is nearer.
 MOTION_SIGMA_FACTOR = 0.215
 CELLS_PER_IMAGE = 2400  # the shared frame is compared in about this many square cells
+# A pair whose step changes the depths by less than this (median |t| / Z) is bridged: the depths
+# before it are carried through its rotation to the pair after it.
+BRIDGE_MAX_DEPTH_CHANGE = 0.005
 
 
 def cell_size_px(width: int, height: int, cells: int = CELLS_PER_IMAGE) -> int:
@@ -190,6 +195,12 @@ class PairStructure:
         Samples that gave a depth (inliers with parallax, in front of both cameras).
     parallax_px : float
         Their median parallax (pixels).
+    median_inverse_depth : float
+        The median of the samples' ``|t| / Z``: how much the step changes the scene's depths
+        (a pair below :data:`BRIDGE_MAX_DEPTH_CHANGE` leaves them as they were, up to its rotation).
+    transport : RotationTransport or None
+        Where the pair's rotation alone takes each cell of its first frame (pairs that may be
+        bridged: pure rotation, or a step below :data:`BRIDGE_MAX_DEPTH_CHANGE`).
     rotation_log_sigma : float
         The error of the log inverse depths that the motion's uncertainty makes, common to the
         samples (it does not average out over them; 0 when not given): the rotation's,
@@ -209,6 +220,15 @@ class PairStructure:
     n_samples: int
     parallax_px: float = float("nan")
     rotation_log_sigma: float = 0.0
+    median_inverse_depth: float = float("nan")
+    transport: Optional["RotationTransport"] = None
+
+    @classmethod
+    def without_depths(cls, cell_px: int, columns: int, transport: Optional["RotationTransport"] = None):
+        """The structure of a solution without translation (pure rotation): no depths, only
+        where its rotation takes each cell (``transport``)."""
+        cells, values = np.zeros(0, np.int32), np.zeros(0, np.float32)
+        return cls(cell_px, columns, cells, values, cells, values, values, values, 0, transport=transport)
 
 
 def pair_structure(points_px, displacement_px, x1, x2, R, t, focal_px: float, image_size: tuple, usable=None,
@@ -262,7 +282,79 @@ def pair_structure(points_px, displacement_px, x1, x2, R, t, focal_px: float, im
         rotation = float("inf")
     return PairStructure(cell_px, columns, c1, l1, c2, l2, (n1 * p1 * p1).astype(np.float32),
                          (n2 * p2 * p2).astype(np.float32), used, median_parallax,
-                         rotation if np.isfinite(rotation) else float("inf"))
+                         rotation if np.isfinite(rotation) else float("inf"),
+                         float(np.median(1.0 / depth1[keep])) if used else float("nan"))
+
+
+@dataclass(frozen=True)
+class RotationTransport:
+    """Where a rotation ``R`` (second camera in the first's axes) takes each cell of the first
+    frame, and how it changes the log inverse depth there.
+
+    Attributes
+    ----------
+    destination : ndarray (n_cells,) int32
+        The second frame's cell each first-frame cell's centre lands in (-1: out of the image
+        or behind the camera).
+    log_change : ndarray (n_cells,) float32
+        ``-log((R^T x)_z)``: a point's depth in the second camera is ``Z (R^T x)_z`` for the
+        ray ``x = (x, y, 1)`` of its cell's centre.
+    """
+
+    destination: np.ndarray
+    log_change: np.ndarray
+
+
+def cell_centres_px(width: int, height: int, cells: int = CELLS_PER_IMAGE) -> np.ndarray:
+    """Pixel positions (n_cells, 2) of the centres of the cells of :func:`cell_size_px`, in
+    cell-index order (row by row)."""
+    cell_px = cell_size_px(width, height, cells)
+    columns, rows = -(-int(width) // cell_px), -(-int(height) // cell_px)
+    gy, gx = np.mgrid[0:rows, 0:columns]
+    return np.column_stack([gx.ravel(), gy.ravel()]).astype(float) * cell_px + (cell_px - 1) / 2
+
+
+def rotation_transport(centres_normalized, R, to_pixels, image_size: tuple,
+                       cells: int = CELLS_PER_IMAGE) -> RotationTransport:
+    """The :class:`RotationTransport` of rotation ``R`` for cells whose centres have the
+    normalized coordinates ``centres_normalized`` (n_cells, 2; NaN where none);
+    ``to_pixels`` maps normalized coordinates (M, 2) to pixels (the camera's distortion)."""
+    x = np.asarray(centres_normalized, dtype=float)
+    R = check_last_dims(as_float_array(R, "R"), (3, 3), "R")
+    rays = np.column_stack([x, np.ones(len(x))]) @ R  # R^T x, row-wise
+    width, height = image_size
+    cell_px = cell_size_px(width, height, cells)
+    columns = -(-int(width) // cell_px)
+    destination = np.full(len(x), -1, np.int32)
+    change = np.zeros(len(x), np.float32)
+    ahead = np.isfinite(rays).all(axis=1) & (rays[:, 2] > 1e-6)
+    if ahead.any():
+        pixels = np.asarray(to_pixels(rays[ahead, :2] / rays[ahead, 2:]), dtype=float)
+        inside = np.isfinite(pixels).all(axis=1) & (pixels >= 0).all(axis=1) & (pixels[:, 0] < width) \
+            & (pixels[:, 1] < height)
+        idx = np.flatnonzero(ahead)[inside]
+        destination[idx] = ((pixels[inside, 1] // cell_px) * columns + pixels[inside, 0] // cell_px).astype(np.int32)
+        change[idx] = -np.log(rays[idx, 2])
+    return RotationTransport(destination, change)
+
+
+def transported(structure: PairStructure, transport: RotationTransport) -> PairStructure:
+    """``structure``'s second-frame cells carried into the next frame by a pair that only
+    rotates (its translation negligible against the depths): each cell moved to its
+    destination with its log inverse depth changed (a destination reached from several cells
+    keeps the one with the largest weight); the first-frame cells are dropped."""
+    dest = transport.destination[structure.second_cells]
+    keep = dest >= 0
+    cells = dest[keep]
+    values = structure.second_log_inverse_depth[keep] + transport.log_change[structure.second_cells[keep]]
+    weights = structure.second_weights[keep]
+    order = np.lexsort((-weights, cells))  # by cell, the heaviest first
+    cells, values, weights = cells[order], values[order], weights[order]
+    first = np.r_[True, cells[1:] != cells[:-1]] if len(cells) else np.zeros(0, bool)
+    empty = np.zeros(0, np.int32), np.zeros(0, np.float32)
+    return replace(structure, first_cells=empty[0], first_log_inverse_depth=empty[1], first_weights=empty[1],
+                   second_cells=cells[first].astype(np.int32), second_log_inverse_depth=values[first].astype(np.float32),
+                   second_weights=weights[first].astype(np.float32), transport=None)
 
 
 @dataclass(frozen=True)
