@@ -73,7 +73,7 @@ def test_blueprint_opens_on_the_frame_timeline_with_every_view(sample_run):
     assert views["/world/camera/image"][0] == "2D" and "flow ×" in views["/world/camera/image"][1]
     assert views["/world"][0] == "3D" and "ground truth" in views["/world"][1]
     assert views["/states"][0] == "StateTimeline"
-    for origin in ("/series/omega", "/series/heading_error", "/series/inlier_ratio", "/series/residual",
+    for origin in ("/series/omega", "/series/heading_error", "/series/speed", "/series/inlier_ratio", "/series/residual",
                    "/series/invariants/trB2", "/series/invariants/aB2a"):
         assert views[origin][0] == "TimeSeries", origin
 
@@ -111,6 +111,32 @@ def test_states_sigma_lines_and_arrows_follow_motion_csv(sample_run):
     assert {c for _, ids in classes for c in np.atleast_1d(ids)} <= {1, 2}
     context = _column(ents["/world/camera/image"], "AnnotationContext:context")
     assert context
+
+
+def test_speed_with_its_sigma_and_the_ground_truth_speed(sample_run):
+    """The speed tab: motion.csv's speed, ± the step ratio's σ where the step is a ratio, and the
+    ground truth's speed scaled to the run's at the first moving pair."""
+    ents = _entities(sample_run / "recording.rrd")
+    rows = _rows(sample_run)
+    speed = dict(_column(ents["/series/speed/speed"], "Scalars:scalars"))
+    plus = dict(_column(ents["/series/speed/plus_sigma"], "Scalars:scalars"))
+    truth = dict(_column(ents["/series/speed/ground_truth"], "Scalars:scalars"))
+    gt = read_tum(SAMPLE / "groundtruth.tum")
+    for r in rows:
+        k = int(r["frame"])
+        assert speed[k] == pytest.approx(float(r["speed"]), rel=1e-12)
+        if r["scale_source"] == "ratio":
+            assert plus[k] == pytest.approx(float(r["speed"]) * np.exp(float(r["scale_ratio_sigma"])), rel=1e-9)
+        else:
+            assert k not in plus
+    first = int(rows[0]["frame"])
+    gt_speed = [np.linalg.norm(gt[int(r["frame"]) + 1, 1:4] - gt[int(r["frame"]), 1:4]) / float(r["dt"]) for r in rows]
+    scale = float(rows[0]["speed"]) / gt_speed[0]
+    assert truth[first] == pytest.approx(float(rows[0]["speed"]))
+    for r, g in zip(rows, gt_speed):
+        assert truth[int(r["frame"])] == pytest.approx(g * scale, rel=1e-9)
+    # the chain holds the sample's speed to within a few percent of the truth over 40 frames
+    assert abs(speed[int(rows[-1]["frame"])] / truth[int(rows[-1]["frame"])] - 1) < 0.1
 
 
 def test_ground_truth_is_aligned_as_eval_aligns_it(sample_run):
