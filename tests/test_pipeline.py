@@ -140,6 +140,9 @@ def test_drone_planar_scene_and_metric_scale(synth_clips, tmp_path):
     # Height 20 m over the ground, 6 m/s: metric speed from Kanatani's translation over depth.
     speeds = np.array([float(r["speed"]) for r in rows if r["status"] == "planar"])
     assert abs(np.median(speeds) - 6.0) < 0.6
+    # Every planar pair's step from its plane; a pair without one is carried by the ratios (or held).
+    assert all(r["scale_source"] == "plane" for r in rows if r["status"] == "planar")
+    assert all(r["scale_source"] in ("ratio", "held") for r in rows if r["status"] != "planar")
 
 
 def test_output_rules_and_interruption(synth_clips, tmp_path):
