@@ -26,6 +26,7 @@ import hashlib
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -220,7 +221,10 @@ def main(argv=None) -> int:
     except (ValueError, TypeError) as exc:  # bad JSON, an unknown field, a value out of range
         ap.error(f"--options {args.options!r}: {exc}")
     work = Path(tempfile.mkdtemp(prefix="flowmotion-gate-"))
-    current = measure(jobs, options, work)
+    try:
+        current = measure(jobs, options, work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     record = {"command": "python benchmarks/accuracy_gate.py" + (f" --options '{args.options}'" if options else ""),
               "options": options, "synth_frames": args.frames,
               "machine": f"{platform.machine()}, Python {platform.python_version()}", "sequences": current}

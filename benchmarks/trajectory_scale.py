@@ -11,8 +11,9 @@ sequence with translation:
   constant-speed trajectory the same rows give (what flowmotion wrote before the ratios: every
   step at unit speed) and of the bound: the run's own rotations and headings with the true step
   lengths;
-- the consecutive step-length ratio's error where ``scale_source`` is ``ratio``: median of its
-  absolute value and mean (the bias), against the ground truth's ratio;
+- the step-length ratio's error where ``scale_source`` is ``ratio`` (to the step of the row
+  ``scale_reference`` names): median of its absolute value and mean (the bias), against the
+  ground truth's ratio; the share of those ratios within 1 and 2 of their sigma;
 - the share of general-motion pairs (``ok``, ``uncertain``, ``ambiguous``) whose step is a ratio,
   and the ``scale_source`` counts.
 
@@ -27,6 +28,7 @@ import csv
 import json
 import os
 import platform
+import shutil
 import sys
 import tempfile
 import time
@@ -83,14 +85,17 @@ def trajectory_statistics(run_dir: Path, gt_path: Path) -> dict | None:
 
     constant = _integrate(np.where(np.isfinite(omega), omega, np.nan), v, dt, dt)  # unit speed
     bound = _integrate(omega, v, dt, gt_steps)
-    errors = step_ratio_errors(step_lengths(est), gt_steps)
+    where = {int(r["frame"]): i for i, r in enumerate(rows)}
+    reference = np.array([where.get(int(r["scale_reference"]), -1) for r in rows])  # the ratio's reference row
+    errors = step_ratio_errors(step_lengths(est), gt_steps, reference)
     measured = errors[(source[1:] == "ratio")]
     measured = measured[np.isfinite(measured)]
     # sigma's honesty: the measured ratio (also where not used) against the truth, in its sigmas
     ratio = np.array([float(r["scale_ratio"]) for r in rows])[1:]
     sigma = np.array([float(r["scale_ratio_sigma"]) for r in rows])[1:]
+    ref_steps = gt_steps[np.where(reference[1:] >= 0, reference[1:], np.arange(len(rows) - 1))]
     with np.errstate(invalid="ignore", divide="ignore"):
-        z = np.log(ratio / (gt_steps[1:] / gt_steps[:-1])) / sigma
+        z = np.log(ratio / (gt_steps[1:] / ref_steps)) / sigma
     used_z = z[(source[1:] == "ratio") & np.isfinite(z)]
     general = np.isin(status, GENERAL)
     gt_ratio = gt_steps[1:] / gt_steps[:-1]
@@ -159,7 +164,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=60, help="frames per synth scene")
     ap.add_argument("--options", default="{}", help="RunOptions fields as JSON, on top of the default")
     ap.add_argument("--only", default=None)
-    ap.add_argument("--out", type=Path, default=ROOT / "docs", help="where the table, JSON and plot go")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="where the table, JSON and plot go (default docs/, or a new temporary folder with --only)")
     ap.add_argument("--cache", type=Path, default=Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
                     / "flowmotion-gate")
     args = ap.parse_args(argv)
@@ -168,9 +174,14 @@ def main(argv=None) -> int:
     if args.only:
         jobs = [j for j in jobs if j[0] in set(args.only.split(","))]
     options = json.loads(args.options)
+    if args.out is None:  # a partial or modified measurement never replaces the docs' table
+        args.out = ROOT / "docs" if not args.only and not options else Path(tempfile.mkdtemp(prefix="trajectory-scale-"))
     work = Path(tempfile.mkdtemp(prefix="flowmotion-scale-"))
-    measure(jobs, options, work)
-    results = {name: trajectory_statistics(work / name.replace(":", "_"), gt) for name, _, _, gt, _ in jobs}
+    try:
+        measure(jobs, options, work)
+        results = {name: trajectory_statistics(work / name.replace(":", "_"), gt) for name, _, _, gt, _ in jobs}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     lines = table(results)
     print("\n".join(lines))
     record = {"command": "python benchmarks/trajectory_scale.py" + (f" --options '{args.options}'" if options else ""),
@@ -187,7 +198,7 @@ def main(argv=None) -> int:
                 f"at 320×240):", ""] + lines
         doc.write_text(head + MARK_START + "\n" + "\n".join(body) + "\n" + MARK_END + tail)
     plot(results, args.out / "trajectory_scale.png")
-    print(f"\n{len(jobs)} sequences in {time.perf_counter() - t0:.0f} s")
+    print(f"\n{len(jobs)} sequences in {time.perf_counter() - t0:.0f} s; written to {args.out}")
     return 0
 
 

@@ -88,7 +88,8 @@ def _read_motion(run_dir: Path) -> dict:
         raise RunFileError(f"{path}: no column {', '.join(missing)} (is it flowmotion's motion.csv?)")
     col = {c: header.index(c) for c in MOTION_REQUIRED}
     source_col = header.index("scale_source") if "scale_source" in header else None  # older runs have none
-    frames, numbers, statuses, sources = [], [], [], []
+    reference_col = header.index("scale_reference") if "scale_reference" in header else None
+    frames, numbers, statuses, sources, references = [], [], [], [], []
     for number, row in enumerate(body, 2):
         if not row:
             continue
@@ -106,11 +107,16 @@ def _read_motion(run_dir: Path) -> dict:
         numbers.append(values)
         statuses.append(row[col["status"]])
         sources.append(row[source_col] if source_col is not None else "")
+        try:
+            references.append(int(row[reference_col]) if reference_col is not None else -1)
+        except ValueError:
+            raise RunFileError(f"{path}, line {number}: scale_reference is not a frame number") from None
     if not frames:
         raise RunFileError(f"{path} has no rows")
     data = np.array(numbers)
     return {"frame": np.array(frames), "t": data[:, 0], "dt": data[:, 1], "omega": data[:, 2:5],
-            "v": data[:, 5:8], "status": np.array(statuses), "scale_source": np.array(sources)}
+            "v": data[:, 5:8], "status": np.array(statuses), "scale_source": np.array(sources),
+            "scale_reference": np.array(references)}
 
 
 def _match(gt_times, gt_len, run_frames, run_times, match, tolerance):
@@ -319,7 +325,8 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
                                   **{k: ate[k] for k in ("rmse", "mean", "median", "max", "scale", "n")}}
             result["_aligned"] = (aligned_est, gt_traj.t[idx[ok]], est[ok, 0])
             result["scale"] = _scale_statistics(est[:, 1:4], np.where(ok[:, None], gt_traj.t[np.maximum(idx, 0)],
-                                                                       np.nan), ate, motion["scale_source"])
+                                                                       np.nan), ate, motion["scale_source"],
+                                                _row_of(motion["frame"], motion["scale_reference"]))
     aligned = result.pop("_aligned", None)
     write_json_atomic(run_dir / "eval.json", result)
     _write_text_atomic(run_dir / "eval.md", _markdown(result))
@@ -329,14 +336,24 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
     return result
 
 
-def _scale_statistics(est_positions, gt_positions, ate: dict, sources) -> dict:
+def _row_of(frames, reference_frames) -> np.ndarray:
+    """The row index of each row's ``scale_reference`` frame (-1: none, or not a row)."""
+    where = {int(f): i for i, f in enumerate(frames)}
+    return np.array([where.get(int(f), -1) if f >= 0 else -1 for f in reference_frames], dtype=int)
+
+
+def _scale_statistics(est_positions, gt_positions, ate: dict, sources, reference_rows=None) -> dict:
     """How the trajectory's scale holds along it: the path length, ATE as a share of it, the
-    scale drift (each step's length after the Sim(3) scale over the true one) and the error of
-    the consecutive step-length ratios where the run measured them (``scale_source`` ratio)."""
+    scale drift (each step's length after the Sim(3) scale over the true one, minus 1) and the
+    error of the step-length ratios where the run measured them (``scale_source`` ratio; to
+    the row ``scale_reference`` names)."""
     gt_steps = step_lengths(gt_positions)
     path = float(np.nansum(gt_steps))
     drift = scale_drift(est_positions, gt_positions, ate["scale"])
-    ratio_errors = step_ratio_errors(step_lengths(est_positions), gt_steps)
+    est_steps = step_lengths(est_positions)
+    n = min(len(est_steps), len(gt_steps))
+    reference = None if reference_rows is None or len(reference_rows) < n else np.asarray(reference_rows)[:n]
+    ratio_errors = step_ratio_errors(est_steps[:n], gt_steps[:n], reference)
     sources = np.asarray(sources)
     out = {"path_length": path, "ate_rmse_share_of_path": ate["rmse"] / path if path > 0 else float("nan"),
            "drift": error_statistics(drift)["all"],
@@ -395,7 +412,7 @@ def statistics_rows(res: dict) -> list[tuple[str, str, dict]]:
         if res["rpe"]["direction_deg"]["n"]:
             rows.append(("RPE direction (1 pair)", "°", res["rpe"]["direction_deg"]))
     if "scale" in res and res["scale"]["drift"]["n"]:
-        rows.append(("scale drift (step/true)", "ratio", res["scale"]["drift"]))
+        rows.append(("scale drift (step/true - 1)", "1", res["scale"]["drift"]))
     return rows
 
 
@@ -467,7 +484,7 @@ def _markdown(res: dict) -> str:
                   f"translation direction (scale-free).", ""]
         if scale_summary(res):
             lines += [scale_summary(res)[0].upper() + scale_summary(res)[1:] + ". Scale drift: each step's length "
-                      "after the Sim(3) scale over the true one (docs/trajectory.md).", ""]
+                      "after the Sim(3) scale over the true one, minus 1 (docs/trajectory.md).", ""]
     lines += ["Plots: `eval_omega.png` (ω against the references), `eval_errors.png` (histograms of the ω and "
               "heading errors), `eval_trajectory.png` (the aligned trajectories coloured by APE, errors over time).",
               ""]

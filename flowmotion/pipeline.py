@@ -765,6 +765,7 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
     timing = dict.fromkeys(("decode", "flow", "samples", "egomotion", "regions", "encode", "track", "write",
                             "recording"), 0.0)
     counts: dict = {}
+    scale_sources: dict = {}  # scale_source -> rows
     per_pair: dict = {}  # stage -> seconds of every pair (a few floats per pair)
     sinks: list = []
     end_status, error_message = "error", None
@@ -813,6 +814,7 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
                             smoothed_rows.append(accuracy_rows[-1][:4] + (pair.smoothed.omega, pair.smoothed.v))
                     status = str(pair.status)
                     counts[status] = counts.get(status, 0) + 1
+                    scale_sources[pair.scale_source] = scale_sources.get(pair.scale_source, 0) + 1
                     written += 1
                 timing["recording" if name == "recording" else "write"] += time.thread_time() - t1
             if written == 1:
@@ -898,6 +900,13 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
         if error_message:
             summary["error"] = error_message
         summary["counts"] = counts
+        summary["scale_sources"] = scale_sources
+        if written and opts.plane_distance and not scale_sources.get("plane"):
+            msg = (f"--plane-distance: none of the {written} pairs was planar (no dominant plane seen): no metric "
+                   f"scale, the trajectory did not move (give --speed for a scale)")
+            notices.append(msg)
+            if notice:
+                notice(msg)
         summary["time"] = time_summary(plan.info, intervals)
         summary["timings_s"] = {k: round(v, 4) for k, v in timing.items()}
         summary["pair_timings_ms"] = {k: {"median": round(1000 * float(np.median(v)), 3),

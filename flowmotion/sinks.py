@@ -109,7 +109,8 @@ def motion_row(pair: TrackedPair, camera: Camera) -> dict:
             "alternatives": len(est.alternatives), "flow_pass": m.flow_pass,
             "alternative_omega_gap": (max(gaps, default=0.0) if est.ok else math.nan), "fb_check": m.fb_check,
             "scale_source": pair.scale_source, "scale_ratio": ratio.ratio if ratio is not None else math.nan,
-            "scale_ratio_sigma": ratio.log_sigma if ratio is not None else math.nan}
+            "scale_ratio_sigma": ratio.log_sigma if ratio is not None else math.nan,
+            "scale_reference": pair.scale_reference if pair.scale_reference is not None else -1}
 
 
 def smoothed_row(pair: TrackedPair) -> dict:

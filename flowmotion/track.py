@@ -244,7 +244,11 @@ class TrackedPair:
         the steps before and at the first pair with a measured translation), ``plane`` (the
         dominant plane's distance, ``--plane-distance``).
     scale_ratio : flowmotion.core.scale.StepRatio or None
-        The measured ratio to the previous step (also when not used: its message says why).
+        The measured ratio of this step to the anchor's (also when not used: its message says
+        why); the anchor is the previous pair, or the last one before pairs that only rotated
+        or barely moved (:meth:`Tracker._scale`).
+    scale_reference : int or None
+        The first frame of the pair whose step ``scale_ratio`` is relative to.
     smoothed : flowmotion.smooth.SmoothedMotion or None
         The smoothed motion, set by the smoothing stage (``--smooth``); None without it.
     """
@@ -256,6 +260,7 @@ class TrackedPair:
     speed: float
     scale_source: str = "speed"
     scale_ratio: Optional[StepRatio] = None
+    scale_reference: Optional[int] = None
     smoothed: Optional[object] = None
 
     @property
@@ -378,14 +383,15 @@ class Tracker:
                 self._nan_sigmas += 1
             else:
                 bisect.insort(self.sigmas_px, sigma)
-        source, ratio = self._scale(m, est)
+        source, ratio, reference = self._scale(m, est)
         omega = est.omega if est.ok else np.full(3, np.nan)
         self.R_wc, self.t_wc = integrate_step(self.R_wc, self.t_wc, omega, est.v, m.interval, self.speed)
-        return TrackedPair(m, est, self.R_wc, self.t_wc, self.speed, source, ratio)
+        return TrackedPair(m, est, self.R_wc, self.t_wc, self.speed, source, ratio, reference)
 
     def _scale(self, m: PairMeasurement, est: Egomotion) -> tuple:
-        """Set :attr:`speed` for the pair's step; returns its ``scale_source`` and the measured
-        :class:`StepRatio` (None when there was nothing to compare).
+        """Set :attr:`speed` for the pair's step; returns its ``scale_source``, the measured
+        :class:`StepRatio` (None when there was nothing to compare) and the first frame of the
+        pair whose step the ratio is to (None without a ratio).
 
         The anchor (:attr:`anchor`: the depths of the last frame whose step length the chain
         knows, in units of that step) is compared with the pair's first-frame depths. A pair
@@ -398,10 +404,10 @@ class Tracker:
         structure = est.structure if est.ok and est.status in SCALE_STATUSES + (Status.PURE_ROTATION,) \
             and est.diagnostics.get("chosen_by") != UNRESOLVED else None
         depths = structure is not None and moving and structure.n_samples > 0
-        ratio = None
+        ratio, reference = None, None
         anchor = self.anchor
         if depths and anchor is not None and anchor[1] == m.first_image_index:
-            ratio = step_ratio(anchor[0], structure)
+            ratio, reference = step_ratio(anchor[0], structure), anchor[3]
         plane_speed = self.scale.plane_speed(est)
         if plane_speed is not None:
             self.speed, source = plane_speed, "plane"
@@ -411,15 +417,21 @@ class Tracker:
         else:
             source = "held" if self.anchored else "speed"
         if est.status == Status.DUPLICATE:
-            return source, ratio  # nothing seen: the next pair compares with the anchor as it is
+            return source, ratio, reference  # nothing seen: the next pair compares with the anchor as it is
         step = self.speed * m.interval if moving else 0.0
+        if moving and not self.anchored and m.content_dt is not None:
+            # The first moving pair follows duplicated frames: its interval spans them, and the
+            # given speed over it is a step of unknown length (a camera that waited still looks
+            # the same): the chain's unit is set by the next pair, over its own interval.
+            self.anchor = None
+            return source, ratio, reference
         if moving:
             self.anchored = True
         bridge = structure is not None and structure.transport is not None
         if bridge and anchor is not None and anchor[1] == m.first_image_index:
-            self.anchor = (transported(anchor[0], structure.transport), m.next_index, anchor[2])
+            self.anchor = (transported(anchor[0], structure.transport), m.next_index, anchor[2], anchor[3])
         elif depths and np.isfinite(step) and step > 0:
-            self.anchor = (structure, m.next_index, step)
+            self.anchor = (structure, m.next_index, step, m.index)
         else:
             self.anchor = None
-        return source, ratio
+        return source, ratio, reference

@@ -406,7 +406,7 @@ def test_speed_changes_are_carried_by_step_ratios(tmp_path):
     # The steps after the global scale: within 5 % of the true ones (median), while the true
     # steps grow 2.7x over the clip.
     drift = scale_drift(est, gt, absolute_trajectory_error(est, gt)["scale"])
-    assert np.median(np.abs(drift - 1)) < 0.05, drift
+    assert np.median(np.abs(drift)) < 0.05, drift
     assert step_lengths(gt)[-1] / step_lengths(gt)[0] > 2.5
     assert np.isnan(float(rows[0]["scale_ratio"])) and all(float(r["scale_ratio_sigma"]) > 0 for r in rows[1:])
 
@@ -417,3 +417,35 @@ def test_pure_rotation_has_no_scale_to_carry(synth_clips, tmp_path):
     rows = read_csv(tmp_path / "pan" / "motion.csv")
     assert all(r["scale_source"] in ("speed", "held") for r in rows), [r["scale_source"] for r in rows]
     assert all(r["status"] != "pure_rotation" or np.isnan(float(r["scale_ratio"])) for r in rows)
+
+
+def test_a_still_start_does_not_multiply_the_given_speed(tmp_path):
+    """Five copies of the first frame (a camera that waits, or a duplicated start), then motion:
+    the first moving pair spans the duplicates' time, so the chain's unit is set by the next pair,
+    over its own interval, and --speed keeps its meaning (the review: 6x the speed before)."""
+    from dataclasses import replace as dc_replace
+
+    from flowmotion.synth import render_scene, write_scene
+
+    clip = render_scene("speed_change", n_frames=16, width=320, height=240)
+    still = 5
+    clip = dc_replace(clip, frames=[clip.frames[0]] * still + clip.frames,
+                      poses=np.concatenate([clip.poses[:1].repeat(still, axis=0), clip.poses]),
+                      times=np.arange(len(clip.frames) + still) / clip.fps,
+                      moving_mask=[clip.moving_mask[0]] * still + clip.moving_mask)
+    paths = write_scene(clip, tmp_path / "scene")
+    out = tmp_path / "run"
+    fm.run(paths["video"], out, load_camera(paths["camera"]), RunOptions(recording=False, regions="none", speed=2.0))
+    rows = read_csv(out / "motion.csv")
+    assert [r["status"] for r in rows[:still - 1]] == ["duplicate"] * (still - 1)
+    moving = [r for r in rows if r["status"] != "duplicate"]
+    assert moving[0]["scale_source"] == "speed" and moving[1]["scale_source"] == "speed"
+    assert float(moving[1]["speed"]) == 2.0
+    # the chain follows the true speed from that unit on, to its own precision at this slow start
+    # (the second ratio 7 % off: 13 % at most, measured); before the fix it ran at 6x the speed
+    speeds = np.array([float(r["speed"]) for r in moving[1:]])
+    true = np.array([np.linalg.norm(clip.poses[int(r["frame"]) + 1, :3, 3] - clip.poses[int(r["frame"]), :3, 3])
+                     for r in moving[1:]])
+    np.testing.assert_allclose(speeds, 2.0 * true / true[0], rtol=0.2)
+    assert all(r["scale_source"] == "ratio" for r in moving[2:]), [r["scale_source"] for r in moving]
+    assert int(moving[2]["scale_reference"]) == int(moving[1]["frame"])

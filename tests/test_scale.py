@@ -151,3 +151,25 @@ def test_depths_carried_through_a_rotation_give_the_ratio_across_it():
     r = step_ratio(carried, c)
     assert r.n_cells >= MIN_SHARED_CELLS
     assert r.ratio == pytest.approx(np.linalg.norm(t_c) / np.linalg.norm(t_a), rel=0.02)
+
+
+def test_bad_input_is_refused_with_a_reason():
+    pts = np.full((5, 2), 10.0)
+    x = np.zeros((5, 2))
+    ok = dict(points_px=pts, displacement_px=pts * 0, x1=x, x2=x + 0.01, R=np.eye(3), t=[1.0, 0, 0], focal_px=F,
+              image_size=(W, H))
+    for change, message in (({"cells": 0}, "cells"), ({"image_size": (0, 0)}, "image_size"),
+                            ({"x2": np.zeros((4, 2))}, "x2"), ({"usable": np.ones(3, bool)}, "usable"),
+                            ({"rotation_sigma_px": -1.0}, "rotation_sigma_px"), ({"focal_px": 0.0}, "focal_px")):
+        with pytest.raises(ValueError, match=message):
+            pair_structure(**{**ok, **change})
+    # samples outside the image give no depth, and are not counted as if they did
+    assert pair_structure(**{**ok, "points_px": pts - 100}).n_samples == 0
+    with pytest.raises(TypeError, match="PairStructure"):
+        step_ratio(None, _empty())
+    with pytest.raises(ValueError, match="min_cells"):
+        step_ratio(_empty(), _empty(), min_cells=0)
+    with pytest.raises(ValueError, match="non-zero length"):
+        weighted_median([], [])
+    with pytest.raises(ValueError, match="weights"):
+        weighted_median([1.0, 2.0], [0.0, 0.0])

@@ -162,25 +162,33 @@ def step_lengths(positions) -> np.ndarray:
 
 
 def scale_drift(est_positions, gt_positions, scale: float, min_step: float = 1e-9) -> np.ndarray:
-    """Per step, the estimated step length after the global Sim(3) ``scale`` over the true one
-    (N - 1,): 1 where the trajectory's scale holds; NaN where the true step is below
-    ``min_step`` (the camera did not move)."""
+    """Per step, the relative error of its length after the global Sim(3) ``scale``,
+    ``scale |e_k| / |g_k| - 1`` (N - 1,): 0 where the trajectory's scale holds; NaN where either
+    step is below ``min_step`` (the camera did not move, or the estimate has no length there)."""
     e, g = step_lengths(est_positions), step_lengths(gt_positions)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(g > min_step, scale * e / g, np.nan)
+        return np.where((g > min_step) & (e > min_step), scale * e / g - 1.0, np.nan)
 
 
-def step_ratio_errors(est_steps, gt_steps, min_step: float = 1e-9) -> np.ndarray:
-    """Relative error of each consecutive step-length ratio, ``(e_k / e_{k-1}) / (g_k / g_{k-1}) - 1``
-    (N - 1,) for step lengths (N,): what a relative scale between pairs gets wrong, whatever the
-    global scale; NaN where a step is below ``min_step``."""
+def step_ratio_errors(est_steps, gt_steps, reference=None, min_step: float = 1e-9) -> np.ndarray:
+    """Relative error of each step-length ratio, ``(e_k / e_r) / (g_k / g_r) - 1`` (N - 1,) for
+    step lengths (N,) and steps ``k = 1 .. N - 1``: what a relative scale between pairs gets
+    wrong, whatever the global scale. ``r = k - 1``, or ``reference[k]`` where given (an index
+    array (N,); negative: the previous step). NaN where a step is below ``min_step``."""
     e = np.asarray(est_steps, float)
     g = np.asarray(gt_steps, float)
     if e.shape != g.shape or e.ndim != 1:
         raise ValueError(f"est_steps and gt_steps must be 1-D of one length, got {e.shape} and {g.shape}")
+    k = np.arange(1, len(e))
+    r = k - 1
+    if reference is not None:
+        ref = np.asarray(reference, dtype=int)
+        if ref.shape != e.shape:
+            raise ValueError(f"reference must have the steps' shape {e.shape}, got {ref.shape}")
+        r = np.where((ref[1:] >= 0) & (ref[1:] < k), ref[1:], r)
     with np.errstate(invalid="ignore", divide="ignore"):
-        good = (e[1:] > min_step) & (e[:-1] > min_step) & (g[1:] > min_step) & (g[:-1] > min_step)
-        return np.where(good, (e[1:] / e[:-1]) / (g[1:] / g[:-1]) - 1.0, np.nan)
+        good = (e[k] > min_step) & (e[r] > min_step) & (g[k] > min_step) & (g[r] > min_step)
+        return np.where(good, (e[k] / e[r]) / (g[k] / g[r]) - 1.0, np.nan)
 
 
 STATISTICS = ("rmse", "mean", "median", "std", "min", "max", "sse")  # evo's, in its order

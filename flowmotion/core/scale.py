@@ -256,13 +256,31 @@ def pair_structure(points_px, displacement_px, x1, x2, R, t, focal_px: float, im
     heading_sigma : float
         Its heading's uncertainty (radians: ``sqrt(trace(cov_v))``), for the same.
     """
-    points_px = np.asarray(points_px, dtype=float)
-    ends_px = points_px + np.asarray(displacement_px, dtype=float)
+    points_px = check_last_dims(as_float_array(points_px, "points_px"), (2,), "points_px")
+    displacement_px = check_last_dims(as_float_array(displacement_px, "displacement_px"), (2,), "displacement_px")
+    n = len(points_px)
+    for name, a in (("displacement_px", displacement_px), ("x1", np.asarray(x1)), ("x2", np.asarray(x2))):
+        if a.shape != (n, 2):
+            raise ValueError(f"{name} must have the shape of points_px {(n, 2)}, got {a.shape}")
+    if usable is not None and np.shape(usable) != (n,):
+        raise ValueError(f"usable must have shape {(n,)}, got {np.shape(usable)}")
+    width, height = (int(v) for v in image_size)
+    if width < 1 or height < 1 or int(cells) < 1:
+        raise ValueError(f"image_size must be positive and cells at least 1, got {image_size} and {cells}")
+    for name, value in (("focal_px", focal_px), ("min_parallax_px", min_parallax_px),
+                        ("rotation_sigma_px", rotation_sigma_px), ("heading_sigma", heading_sigma)):
+        if not (np.isfinite(value) and value >= 0) or (name == "focal_px" and value <= 0):
+            raise ValueError(f"{name} must be finite and {'positive' if name == 'focal_px' else 'non-negative'}, "
+                             f"got {value}")
+    ends_px = points_px + displacement_px
     depth1, depth2, parallax = triangulate_depths(x1, x2, R, t)
-    keep = np.isfinite(depth1) & (parallax * focal_px >= min_parallax_px)
+
+    def inside(p):
+        return np.isfinite(p).all(axis=1) & (p >= 0).all(axis=1) & (p[:, 0] < width) & (p[:, 1] < height)
+
+    keep = np.isfinite(depth1) & (parallax * focal_px >= min_parallax_px) & inside(points_px) & inside(ends_px)
     if usable is not None:
         keep &= np.asarray(usable, dtype=bool)
-    width, height = image_size
     cell_px = cell_size_px(width, height, cells)
     columns = -(-int(width) // cell_px)
     with np.errstate(divide="ignore"):
@@ -392,6 +410,11 @@ def step_ratio(previous: PairStructure, following: PairStructure, min_cells: int
     median's standard error (``1.2533 * 1.4826 * MAD / sqrt(n_effective)``) and both pairs'
     :attr:`PairStructure.rotation_log_sigma` times :data:`MOTION_SIGMA_FACTOR`, in quadrature.
     """
+    if not isinstance(previous, PairStructure) or not isinstance(following, PairStructure):
+        raise TypeError(f"step_ratio compares two PairStructure, got {type(previous).__name__} and "
+                        f"{type(following).__name__}")
+    if int(min_cells) < 1:
+        raise ValueError(f"min_cells must be at least 1, got {min_cells}")
     if (previous.cell_px, previous.columns) != (following.cell_px, following.columns):
         raise ValueError("the two pairs' structures are on different cell grids (different image sizes?)")
     shared, i_prev, i_next = np.intersect1d(previous.second_cells, following.first_cells, assume_unique=True,
@@ -402,7 +425,13 @@ def step_ratio(previous: PairStructure, following: PairStructure, min_cells: int
                                                          f"(fewer than {min_cells})")
     d = following.first_log_inverse_depth[i_next].astype(float) - previous.second_log_inverse_depth[i_prev]
     # Each cell weighted by the inverse of its difference's variance (up to the flow's noise).
-    w = 1.0 / (1.0 / previous.second_weights[i_prev].astype(float) + 1.0 / following.first_weights[i_next])
+    with np.errstate(divide="ignore"):
+        w = 1.0 / (1.0 / previous.second_weights[i_prev].astype(float) + 1.0 / following.first_weights[i_next])
+    good = np.isfinite(d) & np.isfinite(w) & (w > 0)
+    if np.count_nonzero(good) < min_cells:
+        return StepRatio(float("nan"), float("nan"), n, f"{int(np.count_nonzero(good))} of the {n} shared cells "
+                                                        f"have a finite depth and weight (fewer than {min_cells})")
+    d, w = d[good], w[good]
     centre = weighted_median(d, w)
     spread = weighted_median(np.abs(d - centre), w)
     n_effective = float(w.sum() ** 2 / np.sum(w * w))
@@ -417,6 +446,11 @@ def weighted_median(values, weights) -> float:
     of the two middle ones on an exact tie)."""
     values = np.asarray(values, dtype=float)
     weights = np.asarray(weights, dtype=float)
+    if values.ndim != 1 or values.shape != weights.shape or not len(values):
+        raise ValueError(f"weighted_median needs 1-D values and weights of one non-zero length, got "
+                         f"{values.shape} and {weights.shape}")
+    if not (np.all(np.isfinite(weights)) and np.all(weights >= 0) and weights.sum() > 0):
+        raise ValueError("weighted_median needs finite, non-negative weights with a positive sum")
     order = np.argsort(values)
     v, c = values[order], np.cumsum(weights[order])
     half = c[-1] / 2

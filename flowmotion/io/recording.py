@@ -159,15 +159,16 @@ class RecordingWriter:
                                           + ("; dark: smoothed" if self.smoothing else "")
                                           + ("; dots: ground truth" if has_gt else ""),
                                      plot_legend=rrb.PlotLegend(visible=False))]
+        # second: the speed (the trajectory's scale), where the first tabs of the strip show it
+        series.append(rrb.TimeSeriesView(origin="/series/speed",
+                                         name="speed: thin ±σ of the step ratio"
+                                              + ("; dots: ground truth, scaled at the first moving pair"
+                                                 if has_gt else ""),
+                                         plot_legend=rrb.PlotLegend(visible=False)))
         if has_gt:
             series.append(rrb.TimeSeriesView(origin="/series/heading_error", name="heading error (deg)",
                                              plot_legend=rrb.PlotLegend(visible=False)))
         series.append(rrb.TimeSeriesView(origin="/series/v", name="heading v (unit): x red, y green, z blue",
-                                         plot_legend=rrb.PlotLegend(visible=False)))
-        series.append(rrb.TimeSeriesView(origin="/series/speed",
-                                         name="speed (the run's unit per s): thin ±σ of the step ratio"
-                                              + ("; dots: ground truth, scaled to the first moving pair"
-                                                 if has_gt else ""),
                                          plot_legend=rrb.PlotLegend(visible=False)))
         quality = [rrb.TimeSeriesView(origin="/series/residual", name="residual (px/frame)",
                                       plot_legend=rrb.PlotLegend(visible=False)),

@@ -20,7 +20,7 @@ MOTION_COLUMNS = [
     "status", "inlier_ratio", "residual_px", "n_samples",
     # extras
     "wx_sigma", "wy_sigma", "wz_sigma", "model", "n_inliers", "sigma_px", "speed", "alternatives",
-    "flow_pass", "alternative_omega_gap", "fb_check", "scale_source", "scale_ratio", "scale_ratio_sigma",
+    "flow_pass", "alternative_omega_gap", "fb_check", "scale_source", "scale_ratio", "scale_ratio_sigma", "scale_reference",
 ]
 MOTION_AXES = ("wx", "wy", "wz", "vx", "vy", "vz")
 # covariance.csv: the upper triangle of each pair's 6x6 covariance of (omega, v), row by row
