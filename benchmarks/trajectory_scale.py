@@ -60,7 +60,7 @@ def _integrate(omega, v, dt, steps):
 
 def trajectory_statistics(run_dir: Path, gt_path: Path) -> dict | None:
     """The numbers above for one run (ground-truth line k = frame k); None without translation."""
-    from flowmotion.core.evaluation import absolute_trajectory_error, step_lengths, step_ratio_errors
+    from flowmotion.core.evaluation import absolute_trajectory_error, reference_rows, step_lengths, step_ratio_errors
     from flowmotion.io.writers import read_tum
 
     rows = list(csv.DictReader(open(run_dir / "motion.csv")))
@@ -85,8 +85,7 @@ def trajectory_statistics(run_dir: Path, gt_path: Path) -> dict | None:
 
     constant = _integrate(np.where(np.isfinite(omega), omega, np.nan), v, dt, dt)  # unit speed
     bound = _integrate(omega, v, dt, gt_steps)
-    where = {int(r["frame"]): i for i, r in enumerate(rows)}
-    reference = np.array([where.get(int(r["scale_reference"]), -1) for r in rows])  # the ratio's reference row
+    reference = reference_rows([int(r["frame"]) for r in rows], [int(r["scale_reference"]) for r in rows])
     errors = step_ratio_errors(step_lengths(est), gt_steps, reference)
     measured = errors[(source[1:] == "ratio")]
     measured = measured[np.isfinite(measured)]

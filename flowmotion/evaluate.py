@@ -22,6 +22,7 @@ from .core.evaluation import (
     estimate_gyro_alignment,
     integrate_gyro,
     pair_rates,
+    reference_rows,
     relative_pose_error,
     scale_drift,
     step_lengths,
@@ -326,7 +327,7 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
             result["_aligned"] = (aligned_est, gt_traj.t[idx[ok]], est[ok, 0])
             result["scale"] = _scale_statistics(est[:, 1:4], np.where(ok[:, None], gt_traj.t[np.maximum(idx, 0)],
                                                                        np.nan), ate, motion["scale_source"],
-                                                _row_of(motion["frame"], motion["scale_reference"]))
+                                                reference_rows(motion["frame"], motion["scale_reference"]))
     aligned = result.pop("_aligned", None)
     write_json_atomic(run_dir / "eval.json", result)
     _write_text_atomic(run_dir / "eval.md", _markdown(result))
@@ -334,12 +335,6 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         heading = angle_between(v, references["ground truth"][1]) if "ground truth" in references else None
         _plots(run_dir, t, omega, per_pair, status, aligned, heading)
     return result
-
-
-def _row_of(frames, reference_frames) -> np.ndarray:
-    """The row index of each row's ``scale_reference`` frame (-1: none, or not a row)."""
-    where = {int(f): i for i, f in enumerate(frames)}
-    return np.array([where.get(int(f), -1) if f >= 0 else -1 for f in reference_frames], dtype=int)
 
 
 def _scale_statistics(est_positions, gt_positions, ate: dict, sources, reference_rows=None) -> dict:

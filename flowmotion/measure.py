@@ -36,8 +36,7 @@ import numpy as np
 
 from .core.egomotion import Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion
 from .core.lie import exp_so3
-from .core.scale import (BRIDGE_MAX_DEPTH_CHANGE, PairStructure, cell_centres_px, cell_size_px, pair_structure,
-                         rotation_transport)
+from .core.scale import BRIDGE_MAX_DEPTH_CHANGE, PairStructure, cell_centres_px, pair_structure, rotation_transport
 from .flow import FLOW_METHODS, create_flow, flow_error_model, stretch_contrast
 from .io.camera import Camera
 from .io.video import Frame
@@ -471,6 +470,8 @@ def with_structure(est: Egomotion, samples: FlowSamples, x1: np.ndarray, u: np.n
     given)."""
     from dataclasses import replace
 
+    from .track import omega_sigma_px
+
     if not est.ok or len(samples) < 8:
         return est
     x2 = x1 + u * dt
@@ -485,16 +486,14 @@ def with_structure(est: Egomotion, samples: FlowSamples, x1: np.ndarray, u: np.n
         if not np.all(np.isfinite(c.omega)):
             return c
         if not np.all(np.isfinite(c.v)):  # no translation: only the rotation's transport
-            width, _ = image_size
-            cell_px = cell_size_px(*image_size)
-            return replace(c, structure=PairStructure.without_depths(cell_px, -(-int(width) // cell_px), transport(c)))
+            return replace(c, structure=PairStructure.without_depths(image_size, transport(c)))
         usable = c.inliers if c.inliers is not None and len(c.inliers) == len(x1) else est.inliers
         if usable is None or len(usable) != len(x1):
             usable = None
-        cov = c.covariance if c.covariance is not None else est.covariance
-        trace = float(np.trace(cov[:3, :3])) if cov is not None else float("nan")
-        rotation_px = np.sqrt(trace) * dt * focal_px if np.isfinite(trace) and trace >= 0 else 0.0
-        trace_v = float(np.trace(cov[3:, 3:])) if cov is not None else float("nan")
+        with_cov = c if c.covariance is not None else est  # an alternative without one: the pair's
+        rotation_px = omega_sigma_px(with_cov, dt, focal_px)  # inf without a covariance: no such term
+        rotation_px = rotation_px if np.isfinite(rotation_px) else 0.0
+        trace_v = float(np.trace(with_cov.covariance[3:, 3:])) if with_cov.covariance is not None else float("nan")
         heading = np.sqrt(trace_v) if np.isfinite(trace_v) and trace_v >= 0 else 0.0
         structure = pair_structure(samples.points, samples.displacement, x1, x2, exp_so3(c.omega * dt), c.v,
                                    focal_px, image_size, usable, rotation_sigma_px=rotation_px, heading_sigma=heading)

@@ -234,6 +234,12 @@ def _to_gray(value) -> np.ndarray:
     return np.clip(value * 220 + 18, 0, 255).astype(np.uint8)
 
 
+def _forward(yaw, pitch) -> list:
+    """The viewing direction (world axes, z up) of a camera turned by ``yaw`` about z and
+    tilted up by ``pitch`` (radians), for :func:`look_rotation`."""
+    return [np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)]
+
+
 def _scene_definition(name: str):
     """Static planes, moving objects, camera path t -> (R_wc, c), duration scale, description."""
     if name == "corridor":
@@ -243,7 +249,7 @@ def _scene_definition(name: str):
         def path(t):
             yaw = np.radians(10) * np.sin(2 * np.pi * 0.25 * t)
             pitch = np.radians(5) * np.sin(2 * np.pi * 0.4 * t + 0.5)
-            f = [np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)]
+            f = _forward(yaw, pitch)
             return look_rotation(f), np.array([1.2 * t, 0.3 * np.sin(2 * np.pi * 0.2 * t), 1.5])
         return planes, [], path, "walking down a corridor (1.2 m/s) with boxes, yaw +-10 deg, pitch +-5 deg"
     if name == "pan":
@@ -252,7 +258,7 @@ def _scene_definition(name: str):
         def path(t):
             yaw = np.radians(25) * t
             pitch = np.radians(8) * np.sin(2 * np.pi * 0.3 * t)
-            f = [np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)]
+            f = _forward(yaw, pitch)
             return look_rotation(f), np.array([0.0, 0.0, 1.5])
         return planes, [], path, "pure rotation: pan 25 deg/s with tilt +-8 deg, no translation"
     if name == "fast_turn":
@@ -270,7 +276,7 @@ def _scene_definition(name: str):
 
         def path(t):
             yaw = np.radians(5) * np.sin(2 * np.pi * 0.1 * t)
-            f = [np.cos(yaw) * np.cos(np.radians(-60)), np.sin(yaw) * np.cos(np.radians(-60)), np.sin(np.radians(-60))]
+            f = _forward(yaw, np.radians(-60))
             return look_rotation(f), np.array([6.0 * t, 0.0, 20.0])
         return planes, [], path, "drone at 20 m over a ground plane, 6 m/s, looking 60 deg down, yaw +-5 deg"
     if name == "moving_object":
@@ -305,7 +311,7 @@ def _scene_definition(name: str):
             yaw = np.radians(36) * t + np.radians(5) * np.sin(2 * np.pi * 0.6 * t)
             pitch = np.radians(10) * np.sin(2 * np.pi * 0.35 * t + 0.3)
             roll = np.radians(4) * np.sin(2 * np.pi * 0.25 * t + 1.0)
-            f = [np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)]
+            f = _forward(yaw, pitch)
             return look_rotation(f, roll=roll), centre
         return planes, [], path, ("pure rotation about the optical centre: pan 36 +- 19 deg/s, tilt +-10 deg, roll "
                                   "+-4 deg; shape-textured panels at 1.5 m and 4 m before a background at 12 m")
@@ -317,7 +323,7 @@ def _scene_definition(name: str):
             # speed 0.9 - 0.6 cos(pi t): 0.3 m/s at t = 0, 1.5 m/s at t = 1 s, braking to 0.3 m/s at t = 2 s
             yaw = np.radians(12) * np.sin(2 * np.pi * 0.35 * t)
             pitch = np.radians(4) * np.sin(2 * np.pi * 0.5 * t + 0.3)
-            f = [np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)]
+            f = _forward(yaw, pitch)
             x = 0.9 * t - 0.6 / np.pi * np.sin(np.pi * t)
             return look_rotation(f), np.array([x, 0.25 * np.sin(2 * np.pi * 0.3 * t), 1.4])
         return planes, [], path, ("accelerating from 0.3 to 1.5 m/s and braking back (0.9 - 0.6 cos(pi t) m/s) down "

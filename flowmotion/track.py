@@ -18,19 +18,20 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass, replace
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import numpy as np
 
 from .core.egomotion import Egomotion, Status
 from .core.lie import exp_so3
-from .core.scale import StepRatio, step_ratio, transported
+from .core.scale import PairStructure, StepRatio, step_ratio, transported
 from .core.trajectory import integrate_step
 from .measure import PairMeasurement
 
 __all__ = ["Tracker", "TrackedPair", "MotionHistory", "ScalePolicy", "choose_by_continuity", "LOOKAHEAD_PAIRS",
-           "MAX_SIGMA_PX", "SCALE_SOURCES", "SCALE_STATUSES", "MAX_RATIO_LOG_SIGMA", "RELATIVE_SIGMA", "MIN_OK_INLIERS", "omega_sigma_px", "grade_by_uncertainty",
-           "CONTINUITY_COST_RATIO", "AMBIGUITY_PX", "HEADING_SCALE_DEG"]
+           "MAX_SIGMA_PX", "RELATIVE_SIGMA", "MIN_OK_INLIERS", "omega_sigma_px", "grade_by_uncertainty",
+           "CONTINUITY_COST_RATIO", "AMBIGUITY_PX", "HEADING_SCALE_DEG", "SCALE_SOURCES", "SCALE_STATUSES",
+           "MAX_RATIO_LOG_SIGMA"]
 
 CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compete on continuity
 # A rotation difference that moves the image by AMBIGUITY_PX counts as much as a heading
@@ -224,6 +225,17 @@ class ScalePolicy:
                                   f"steps between planar pairs)"}[self.policy]
 
 
+class _Anchor(NamedTuple):
+    """The depths the chain compares the next pair with: ``structure``'s second-frame cells
+    are those of frame ``frame``, in units of ``step``, the length of the step of the pair
+    starting at frame ``pair`` (the row a ratio to them is relative to)."""
+
+    structure: PairStructure
+    frame: int
+    step: float
+    pair: int
+
+
 @dataclass(frozen=True)
 class TrackedPair:
     """A pair with its chosen motion and the pose it leads to.
@@ -238,7 +250,7 @@ class TrackedPair:
     speed : float
         The speed used for this step (scale policy and step ratios), per second.
     scale_source : str
-        Where the step's length comes from (:data:`SCALE_SOURCES`): ``ratio`` (the previous
+        Where the step's length comes from (:data:`SCALE_SOURCES`): ``ratio`` (the reference
         step's times the ratio measured from the frame the two pairs share), ``held`` (the
         last speed, kept: no ratio was observable), ``speed`` (the run's given or unit speed:
         the steps before and at the first pair with a measured translation), ``plane`` (the
@@ -304,9 +316,7 @@ class Tracker:
         self.t_wc = np.zeros(3)
         self.speed = scale.initial_speed()
         self.anchored = False  # a pair with a translation has been integrated: later steps are ratios or held
-        # (PairStructure whose second-frame cells are the depths of frame f, f, the step length they
-        # are in units of): what the next pair's depths are compared with (:meth:`_scale`)
-        self.anchor: Optional[tuple] = None
+        self.anchor: Optional[_Anchor] = None  # what the next pair's depths are compared with (:meth:`_scale`)
         self.repeated_s = 0.0  # seconds of duplicated frames since the last distinct image
         self.repeated_from = 0  # that image's frame
 
@@ -406,14 +416,14 @@ class Tracker:
         depths = structure is not None and moving and structure.n_samples > 0
         ratio, reference = None, None
         anchor = self.anchor
-        if depths and anchor is not None and anchor[1] == m.first_image_index:
-            ratio, reference = step_ratio(anchor[0], structure), anchor[3]
+        if depths and anchor is not None and anchor.frame == m.first_image_index:
+            ratio, reference = step_ratio(anchor.structure, structure), anchor.pair
         plane_speed = self.scale.plane_speed(est)
         if plane_speed is not None:
             self.speed, source = plane_speed, "plane"
         elif ratio is not None and np.isfinite(ratio.ratio) and ratio.log_sigma <= MAX_RATIO_LOG_SIGMA \
-                and anchor[2] > 0:
-            self.speed, source = ratio.ratio * anchor[2] / m.interval, "ratio"
+                and anchor.step > 0:
+            self.speed, source = ratio.ratio * anchor.step / m.interval, "ratio"
         else:
             source = "held" if self.anchored else "speed"
         if est.status == Status.DUPLICATE:
@@ -428,10 +438,11 @@ class Tracker:
         if moving:
             self.anchored = True
         bridge = structure is not None and structure.transport is not None
-        if bridge and anchor is not None and anchor[1] == m.first_image_index:
-            self.anchor = (transported(anchor[0], structure.transport), m.next_index, anchor[2], anchor[3])
+        if bridge and anchor is not None and anchor.frame == m.first_image_index:
+            self.anchor = anchor._replace(structure=transported(anchor.structure, structure.transport),
+                                          frame=m.next_index)
         elif depths and np.isfinite(step) and step > 0:
-            self.anchor = (structure, m.next_index, step, m.index)
+            self.anchor = _Anchor(structure, m.next_index, step, m.index)
         else:
             self.anchor = None
         return source, ratio, reference

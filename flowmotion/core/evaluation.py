@@ -29,6 +29,7 @@ __all__ = [
     "step_lengths",
     "scale_drift",
     "step_ratio_errors",
+    "reference_rows",
     "angle_between",
     "error_statistics",
     "rates_from_poses",
@@ -189,6 +190,14 @@ def step_ratio_errors(est_steps, gt_steps, reference=None, min_step: float = 1e-
     with np.errstate(invalid="ignore", divide="ignore"):
         good = (e[k] > min_step) & (e[r] > min_step) & (g[k] > min_step) & (g[r] > min_step)
         return np.where(good, (e[k] / e[r]) / (g[k] / g[r]) - 1.0, np.nan)
+
+
+def reference_rows(frames, reference_frames) -> np.ndarray:
+    """The row index (N,) of each row's reference frame (``motion.csv`` → ``scale_reference``)
+    among the rows' ``frames`` (N,); -1 for a negative reference or a frame that is no row."""
+    where = {int(f): i for i, f in enumerate(np.asarray(frames).tolist())}
+    return np.array([where.get(int(f), -1) if f >= 0 else -1 for f in np.asarray(reference_frames).tolist()],
+                    dtype=int)
 
 
 STATISTICS = ("rmse", "mean", "median", "std", "min", "max", "sse")  # evo's, in its order

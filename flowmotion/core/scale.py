@@ -39,7 +39,7 @@ from ._checks import as_float_array, check_last_dims
 
 __all__ = ["PairStructure", "StepRatio", "RotationTransport", "rotation_transport", "transported", "cell_centres_px",
            "BRIDGE_MAX_DEPTH_CHANGE", "triangulate_depths", "cell_log_medians", "pair_structure", "step_ratio",
-           "weighted_median", "MOTION_SIGMA_FACTOR", "MIN_PARALLAX_PX", "MIN_SHARED_CELLS", "CELLS_PER_IMAGE", "cell_size_px"]
+           "weighted_median", "MOTION_SIGMA_FACTOR", "MIN_PARALLAX_PX", "MIN_SHARED_CELLS", "CELLS_PER_IMAGE", "cell_size_px", "cell_grid"]
 
 MIN_PARALLAX_PX = 1.0  # samples whose derotated rays differ by less (focal length x angle) carry no depth
 MIN_SHARED_CELLS = 20  # a ratio needs at least this many cells of the shared frame seen by both pairs
@@ -58,6 +58,13 @@ def cell_size_px(width: int, height: int, cells: int = CELLS_PER_IMAGE) -> int:
     """The side (pixels) of the square cells that divide a ``width`` x ``height`` image into
     about ``cells`` of them (at least 4 px)."""
     return max(4, int(round(np.sqrt(width * height / cells))))
+
+
+def cell_grid(width: int, height: int, cells: int = CELLS_PER_IMAGE) -> tuple:
+    """``(cell_px, columns, rows)`` of the cell grid of a ``width`` x ``height`` image
+    (:func:`cell_size_px`; the last column and row may be cut by the image's edge)."""
+    cell_px = cell_size_px(width, height, cells)
+    return cell_px, -(-int(width) // cell_px), -(-int(height) // cell_px)
 
 
 def triangulate_depths(x1, x2, R, t):
@@ -224,11 +231,14 @@ class PairStructure:
     transport: Optional["RotationTransport"] = None
 
     @classmethod
-    def without_depths(cls, cell_px: int, columns: int, transport: Optional["RotationTransport"] = None):
-        """The structure of a solution without translation (pure rotation): no depths, only
-        where its rotation takes each cell (``transport``)."""
-        cells, values = np.zeros(0, np.int32), np.zeros(0, np.float32)
-        return cls(cell_px, columns, cells, values, cells, values, values, values, 0, transport=transport)
+    def without_depths(cls, image_size: tuple, transport: Optional["RotationTransport"] = None,
+                       cells: int = CELLS_PER_IMAGE):
+        """The structure of a solution without translation (pure rotation) on the cell grid of
+        an ``image_size`` (width, height) image: no depths, only where its rotation takes each
+        cell (``transport``)."""
+        cell_px, columns, _ = cell_grid(*image_size, cells)
+        empty_cells, values = np.zeros(0, np.int32), np.zeros(0, np.float32)
+        return cls(cell_px, columns, empty_cells, values, empty_cells, values, values, values, 0, transport=transport)
 
 
 def pair_structure(points_px, displacement_px, x1, x2, R, t, focal_px: float, image_size: tuple, usable=None,
@@ -281,8 +291,7 @@ def pair_structure(points_px, displacement_px, x1, x2, R, t, focal_px: float, im
     keep = np.isfinite(depth1) & (parallax * focal_px >= min_parallax_px) & inside(points_px) & inside(ends_px)
     if usable is not None:
         keep &= np.asarray(usable, dtype=bool)
-    cell_px = cell_size_px(width, height, cells)
-    columns = -(-int(width) // cell_px)
+    cell_px, columns, _ = cell_grid(width, height, cells)
     with np.errstate(divide="ignore"):
         inverse1 = np.where(keep, 1.0 / depth1, np.nan)
         inverse2 = np.where(keep, 1.0 / depth2, np.nan)
@@ -326,8 +335,7 @@ class RotationTransport:
 def cell_centres_px(width: int, height: int, cells: int = CELLS_PER_IMAGE) -> np.ndarray:
     """Pixel positions (n_cells, 2) of the centres of the cells of :func:`cell_size_px`, in
     cell-index order (row by row)."""
-    cell_px = cell_size_px(width, height, cells)
-    columns, rows = -(-int(width) // cell_px), -(-int(height) // cell_px)
+    cell_px, columns, rows = cell_grid(width, height, cells)
     gy, gx = np.mgrid[0:rows, 0:columns]
     return np.column_stack([gx.ravel(), gy.ravel()]).astype(float) * cell_px + (cell_px - 1) / 2
 
@@ -341,8 +349,7 @@ def rotation_transport(centres_normalized, R, to_pixels, image_size: tuple,
     R = check_last_dims(as_float_array(R, "R"), (3, 3), "R")
     rays = np.column_stack([x, np.ones(len(x))]) @ R  # R^T x, row-wise
     width, height = image_size
-    cell_px = cell_size_px(width, height, cells)
-    columns = -(-int(width) // cell_px)
+    cell_px, columns, _ = cell_grid(width, height, cells)
     destination = np.full(len(x), -1, np.int32)
     change = np.zeros(len(x), np.float32)
     ahead = np.isfinite(rays).all(axis=1) & (rays[:, 2] > 1e-6)

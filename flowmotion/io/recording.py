@@ -339,7 +339,7 @@ class RecordingWriter:
             if np.all(np.isfinite(v_gt)) and np.all(np.isfinite(est.v)):
                 angle = float(np.degrees(np.arccos(np.clip(est.v @ v_gt, -1.0, 1.0))))
                 self._col("/series/heading_error").add(k, t, scalars=angle)
-        self._speed(k, t, pair, omega_gt, v_gt)
+        self._speed(k, t, pair)
         if n:
             n_in = int(est.inliers.sum()) if est.inliers is not None else 0
             self._col("/series/inlier_ratio").add(k, t, scalars=n_in / n)
@@ -366,8 +366,8 @@ class RecordingWriter:
         if self._pending >= BLOCK_PAIRS:
             self.flush_block()
 
-    def _speed(self, k: int, t: float, pair, omega_gt, v_gt) -> None:
-        """The step's speed, ±σ of its ratio to the previous step, and the ground truth's speed
+    def _speed(self, k: int, t: float, pair) -> None:
+        """The step's speed, ±σ of its ratio to the reference step, and the ground truth's speed
         scaled to the run's at its first moving pair (the run's scale is its own)."""
         m, speed = pair.measurement, float(pair.speed)
         if not (np.isfinite(speed) and pair.motion.ok and np.all(np.isfinite(pair.motion.v))):
