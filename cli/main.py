@@ -7,6 +7,7 @@ Exit codes (docs/pipeline.md, "When things go wrong"):
   3   input cannot be read or used (video, images, camera, timestamps, ground truth, run files)
   4   output cannot be written (not empty without --overwrite, not a folder, not writable)
   5   the input ended early (a cut or corrupt stream): the pairs before are written
+  6   the clip does not determine what was asked (--camera auto, calibrate: the focal length)
   130 interrupted by SIGINT (Ctrl-C); 143 terminated by SIGTERM (outputs so far are valid)
 
 Expected failures are flowmotion.errors types, each with its exit code; the commands map
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 import json
+import math
 import re
 import sys
 import traceback
@@ -375,6 +377,10 @@ def _shell_quote(value) -> str:
 
 def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: bool) -> None:
     """What the run did, how right it is when the ground truth was given, what to run next."""
+    calibration = summary.get("camera", {}).get("calibration")
+    if calibration and calibration.get("focal_px"):
+        typer.echo(f"camera: f = {calibration['focal_px']:.1f} +- {calibration['focal_sigma_px']:.1f} px estimated from "
+                   f"{_count(calibration['pairs_used'], 'frame pair')} in {calibration['seconds']:.1f} s (--camera auto)")
     counts = ", ".join(f"{k} {v}" for k, v in sorted(summary["counts"].items(), key=lambda kv: -kv[1]))
     typer.echo(f"{_count(summary['frames_processed'], 'frame pair')} in {summary['wall_s']:.1f} s "
                f"({summary['pairs_per_s']:.1f} pairs/s): {counts}")
@@ -407,13 +413,13 @@ def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: boo
 def run(
     ctx: typer.Context,
     input: Annotated[Path, typer.Argument(metavar="INPUT", help="Video file, image folder or glob ('frames/*.png').", show_default=False)],
-    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration: camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info (FILE#NAME: one camera of several; docs/cameras.md).")] = None,
+    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration: camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info (FILE#NAME: one camera of several; docs/cameras.md); auto: the focal length estimated from the clip (exit 6 where it is not observable; with --hfov that field of view instead, with a warning).")] = None,
     fx: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Focal length x, pixels (instead of --camera).")] = None,
     fy: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Focal length y, pixels (default: fx).")] = None,
     cx: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Principal point x, pixels (default: image centre).")] = None,
     cy: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Principal point y, pixels (default: image centre).")] = None,
     dist: Annotated[Optional[str], typer.Option(metavar="K1,K2,P1,P2[,K3..]", rich_help_panel=CAMERA, help="Distortion (OpenCV order), with --fx.")] = None,
-    hfov: Annotated[float, typer.Option(min=1.0, max=179.0, metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed without a camera.")] = 60.0,
+    hfov: Annotated[float, typer.Option(min=1.0, max=179.0, metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed without a camera (with --camera auto: where f is not observable).")] = 60.0,
     rescale_camera: Annotated[bool, typer.Option("--rescale-camera", rich_help_panel=CAMERA, help="Scale intrinsics made for another image size.", metavar="")] = False,
     fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, metavar="HZ", rich_help_panel=INPUT, help="Constant frame rate: frame i at i/fps s, overriding the video's timestamps (image sequences: required without a camera fps).")] = None,
     timestamps: Annotated[Optional[Path], typer.Option(metavar="FILE", rich_help_panel=INPUT, help="One time (s) per input frame (last column); overrides the video's times and --fps.")] = None,
@@ -453,7 +459,8 @@ def run(
     """Estimate the camera's angular velocity and heading for every frame pair; write
     motion.csv, covariance.csv, trajectory.tum, regions.csv, recording.rrd and summary.json (docs/cli.md);
     with --smooth, smoothed columns and trajectory_smoothed.tum too."""
-    from flowmotion.errors import CameraError, FlowmotionError, OptionsError, SourceError
+    from flowmotion.calibrate import AUTO_CAMERA
+    from flowmotion.errors import CameraError, FlowmotionError, NotObservableError, OptionsError, SourceError
     from flowmotion.interrupts import stop_on_signals
     from flowmotion.io.camera import assumed_camera, camera_from_flags, load_camera
     from flowmotion.io.video import probe_source, read_timestamps
@@ -462,9 +469,10 @@ def run(
 
     if speed and plane_distance:
         _fail(EXIT_USAGE, "give --speed or --plane-distance, not both")
+    auto = camera is not None and str(camera) == AUTO_CAMERA
     if camera is not None and fx is not None:
         _fail(EXIT_USAGE, "give --camera or --fx/--fy/--cx/--cy, not both")
-    if _given(ctx, "hfov") and (camera is not None or fx is not None):
+    if _given(ctx, "hfov") and ((camera is not None and not auto) or fx is not None):
         _fail(EXIT_USAGE, f"give {'--camera' if camera is not None else '--fx'} or --hfov (a field of view assumed "
                           f"without a calibration), not both")
     resize_wh = _parse_size(resize, "--resize")
@@ -480,7 +488,9 @@ def run(
                              recording_video=recording_video, **smoothing)
         validate_options(options, flag_of)  # choices and ranges first: nothing is read for a typo
         info = probe_source(input, fps, orientation.value)
-        if camera is not None:
+        if auto:
+            cam = AUTO_CAMERA  # estimated by the run from the frames (flowmotion.calibrate)
+        elif camera is not None:
             cam = load_camera(camera)
         elif fx is not None:
             try:
@@ -519,10 +529,22 @@ def run(
     notices = (lambda msg: None) if quiet else (lambda msg: _err(f"warning: {msg}"))
     progress_cm, progress_cb = _progress_reporter(quiet)
     _say_if_compiling(quiet)
+    if auto and not quiet:
+        _err("--camera auto: estimating the focal length from the clip's point tracks...")
     try:
         with stop_on_signals(force_exit_after=SECOND_SIGNAL_GRACE_S):
             with progress_cm:
-                result = run_pipeline(input, out_dir, cam, options, progress=progress_cb, notice=notices)
+                try:
+                    result = run_pipeline(input, out_dir, cam, options, progress=progress_cb, notice=notices)
+                except NotObservableError as exc:
+                    if not (auto and _given(ctx, "hfov")):
+                        raise
+                    from flowmotion.io.camera import assumed_camera
+
+                    notices(f"--camera auto: f is not observable from this clip ({exc.reason}); "
+                            f"{hfov:g} deg horizontal field of view assumed instead (--hfov)")
+                    result = run_pipeline(input, out_dir, assumed_camera(info.width, info.height, hfov), options,
+                                          progress=progress_cb, notice=notices)
     except BaseException as exc:  # noqa: BLE001 - every ending gets its line and exit code
         if isinstance(exc, (SystemExit, typer.Exit)):
             raise
@@ -563,8 +585,8 @@ def batch(
     ctx: typer.Context,
     inputs: Annotated[list[str], typer.Argument(metavar="INPUT...", help="Video files, image folders, globs or manifest CSVs (columns input, camera, gt, timestamps, fps, speed, orientation).", show_default=False)],
     out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="One run directory per input, and the batch's summary (JSON and CSV).")],
-    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration for inputs without their own (else camera.json beside the input, else --hfov).")] = None,
-    hfov: Annotated[float, typer.Option(metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed for inputs without a camera.")] = 60.0,
+    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration for inputs without their own (else camera.json beside the input, else --hfov); auto: each input's focal length estimated from its clip (a manifest's camera column may say auto too).")] = None,
+    hfov: Annotated[float, typer.Option(metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed for inputs without a camera (and, given with --camera auto, where f is not observable).")] = 60.0,
     workers: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Workers of the local Dask cluster (default: every core), one thread each.")] = None,
     scheduler: Annotated[Optional[str], typer.Option(metavar="tcp://HOST:PORT", rich_help_panel="Engine", help="A running Dask scheduler instead of a local cluster.")] = None,
     chunk_pairs: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Frame pairs per task (long inputs split into equal chunks); default: guided, long tasks first and short ones at the end, 10 to 100 pairs each.")] = None,
@@ -673,6 +695,7 @@ def batch(
     try:
         with stop_on_signals(force_exit_after=SECOND_SIGNAL_GRACE_S):
             res = run_batch(items, out, client, options, chunk_pairs=chunk_pairs, overwrite=overwrite, hfov=hfov,
+                            auto_fallback_hfov=hfov if _given(ctx, "hfov") else None,
                             progress=progress, notice=None if quiet else _err)
     except KeyboardInterrupt as exc:
         code = getattr(exc, "exit_code", EXIT_INTERRUPTED)
@@ -784,6 +807,66 @@ def info(
 
 
 CAMERA_FORMATS = ("json", "opencv", "kalibr", "colmap", "ros")
+
+
+@app.command("calibrate")
+def calibrate(
+    input: Annotated[str, typer.Argument(metavar="INPUT", help="Video file, image folder or glob.", show_default=False)],
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="FILE", help="Write the camera to this file (refused if it exists) instead of stdout.")] = None,
+    to: Annotated[str, typer.Option("--to", metavar="FORMAT", help="Format written: " + ", ".join(CAMERA_FORMATS) + " (camera.json also carries f_sigma_px, which readers ignore).")] = "json",
+    fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, metavar="HZ", help="Frame rate written into camera.json (image sequences have none of their own).")] = None,
+    start: Annotated[int, typer.Option(min=0, metavar="N", help="First frame (input numbering).")] = 0,
+    end: Annotated[Optional[int], typer.Option(min=1, metavar="N", help="Stop before this frame.")] = None,
+    orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", help=_one_of("sensor: frames as stored; display: turned as the video's rotation tag says (the camera of those frames).", ORIENTATION_NAMES))] = OrientationChoice.sensor,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Write the camera, print nothing else.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Tracebacks on errors.", metavar="")] = False,
+) -> None:
+    """Estimate the camera from the clip itself (the focal length, fx = fy; the principal point at
+    the image centre; no distortion) and write it (docs/cameras.md, "--camera auto"). Exit 6,
+    and no file, where the clip does not determine it."""
+    from flowmotion.calibrate import auto_camera, required_camera
+    from flowmotion.errors import FlowmotionError, OptionsError
+    from flowmotion.io import calibration_formats as formats
+
+    if to not in CAMERA_FORMATS:
+        _fail(EXIT_USAGE, f"--to must be one of {', '.join(CAMERA_FORMATS)}, got {to!r}")
+    if out is not None and (out.exists() or out.is_symlink()):
+        _fail(EXIT_OUTPUT, f"{out} exists; choose another name or remove it")
+    try:
+        if end is not None and end <= start:
+            raise OptionsError(f"--end ({end}) must be after --start ({start})")
+        estimate = auto_camera(input, fps=fps, start=start, end=end, orientation=orientation.value)
+        cam = required_camera(estimate, input)
+        if fps is not None:
+            from dataclasses import replace
+
+            cam = replace(cam, fps=float(fps))
+        writer = {"json": formats.to_json, "opencv": formats.to_opencv_yaml, "kalibr": formats.to_kalibr,
+                  "colmap": formats.to_colmap, "ros": formats.to_ros}[to]
+        text = writer(cam)
+    except BaseException as exc:  # noqa: BLE001 - every ending gets its line and exit code
+        if isinstance(exc, (SystemExit, typer.Exit)):
+            raise
+        _exit_for(exc, verbose)
+    focal = estimate.focal
+    if not quiet:
+        hfov = 2 * math.degrees(math.atan(0.5 * cam.width / focal.focal_px))
+        _err(f"f = {focal.focal_px:.1f} +- {focal.sigma_px:.1f} px ({100 * focal.sigma_px / focal.focal_px:.1f} %; "
+             f"horizontal field of view {hfov:.1f} deg) from {_count(focal.n_informative, 'frame pair')} of "
+             f"{focal.n_pairs} ({focal.n_points} points, {estimate.frames} frames read, {estimate.seconds:.1f} s)"
+             + ("; weakly constrained" if focal.weak else ""))
+    if out is None:
+        typer.echo(text.rstrip("\n"))
+        return
+    from flowmotion.io.writers import create_new
+
+    try:
+        with create_new(out) as fh:
+            fh.write(text)
+    except FlowmotionError as exc:
+        _exit_for(exc, verbose)
+    except OSError as exc:
+        _fail(EXIT_OUTPUT, f"cannot write {out}: {exc.strerror or exc}", verbose)
 
 
 @app.command("camera")

@@ -31,8 +31,9 @@ from typing import Callable, Iterator, Optional
 
 import numpy as np
 
+from .calibrate import AUTO_CAMERA
 from .io.camera import Camera, assumed_camera, load_camera
-from .errors import EngineError, FlowmotionError, Interrupted, OutputExistsError, TruncatedInputError
+from .errors import EngineError, FlowmotionError, Interrupted, NotObservableError, OutputExistsError, TruncatedInputError
 from .interrupts import raise_if_stopped
 from .io.video import IMAGE_SUFFIXES, Frame, SourceError, open_source, probe_source, read_timestamps
 from .io.writers import write_json_atomic
@@ -101,7 +102,7 @@ def read_manifest(path) -> list[dict]:
     """Rows of a manifest CSV: ``input`` (required), ``camera``, ``gt``, ``timestamps``,
     ``fps``, ``speed``, ``orientation`` (optional; any other column is refused: a typo must
     not fall back to an assumed camera). Relative paths are relative to the manifest's
-    folder."""
+    folder; ``camera`` may be ``auto`` (the focal length estimated from the clip)."""
     path = Path(path)
     try:  # utf-8-sig: spreadsheets' "CSV UTF-8" starts with a byte-order mark
         reader = csv.DictReader(path.read_text(encoding="utf-8-sig").splitlines())
@@ -138,6 +139,8 @@ def read_manifest(path) -> list[dict]:
             elif col == "orientation":
                 if value not in ("sensor", "display"):
                     raise SourceError(f"{path}, line {k}: orientation must be sensor or display, got {value!r}")
+                entry[col] = value
+            elif col == "camera" and value == AUTO_CAMERA:  # estimated from the clip (--camera auto)
                 entry[col] = value
             else:
                 p = Path(value)
@@ -665,7 +668,8 @@ def _wait_for_workers(client, notice: Optional[Callable[[str], None]]) -> None:
 
 
 def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs: Optional[int] = None,
-              overwrite: bool = False, hfov: float = 60.0, window: Optional[int] = None,
+              overwrite: bool = False, hfov: float = 60.0, auto_fallback_hfov: Optional[float] = None,
+              window: Optional[int] = None,
               decode_threads: Optional[int] = None,
               progress: Optional[Callable[[dict], None]] = None, notice: Optional[Callable[[str], None]] = None
               ) -> BatchResult:
@@ -686,6 +690,12 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     overwrite : bool
         Run again inputs whose summary.json says ``completed`` (otherwise they are skipped;
         other existing run directories are replaced).
+    hfov : float
+        Horizontal field of view (degrees) assumed for items without a camera.
+    auto_fallback_hfov : float, optional
+        For items whose camera is ``"auto"``: the field of view assumed (with a warning) where
+        the clip does not determine the focal length; None (default): such an item fails with
+        the reason (:class:`~flowmotion.errors.NotObservableError`).
     window : int, optional
         Pairs held at once in submitted chunks, running or finished and waiting for their
         turn to be written (default: ``WINDOW_PAIRS_PER_THREAD`` = 300 per worker thread, read
@@ -729,7 +739,10 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         rows.append(row)
         summary_path = run_dir / "summary.json"
         try:
-            cam = load_camera(item.camera) if item.camera else None
+            if item.camera == AUTO_CAMERA:
+                cam = AUTO_CAMERA  # estimated by plan_run from the clip (flowmotion.calibrate)
+            else:
+                cam = load_camera(item.camera) if item.camera else None
             opts = replace(options, fps=item.fps or options.fps, speed=item.speed or options.speed,
                            orientation=item.orientation or options.orientation,
                            gt=item.gt or options.gt,
@@ -756,7 +769,18 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 info = probe_source(item.input, opts.fps, opts.orientation)
                 cam = assumed_camera(info.width, info.height, hfov)
             messages: list = []
-            plan = plan_run(item.input, cam, opts, messages.append)
+            try:
+                plan = plan_run(item.input, cam, opts, messages.append)
+            except NotObservableError as exc:
+                if auto_fallback_hfov is None:
+                    raise
+                messages.append(f"--camera auto: f is not observable from this clip ({exc.reason}); "
+                                f"{auto_fallback_hfov:g} deg horizontal field of view assumed instead (--hfov)")
+                info = probe_source(item.input, opts.fps, opts.orientation)
+                cam = assumed_camera(info.width, info.height, auto_fallback_hfov)
+                plan = plan_run(item.input, cam, opts, messages.append)
+            if plan.calibration is not None:  # estimated once (at the source's size, before --resize)
+                cam = plan.calibration.camera
             if notice:
                 for msg in messages:  # said as the run would (also in its summary.json)
                     notice(f"{item.name}: warning: {msg}")
@@ -770,7 +794,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         n_pairs = plan.n_pairs
         if n_pairs is None:  # the container does not say: count the frames
             n_pairs = max(sum(1 for _ in plan.frames) - 1, 0)
-            plan = plan_run(item.input, cam, opts, lambda m: None)
+            plan = replace(plan_run(item.input, cam, opts, lambda m: None), calibration=plan.calibration)
         source = {"fps": opts.fps, "fallback_fps": cam.fps, "start": opts.start, "stride": opts.stride,
                   "resize": opts.resize, "timestamps": opts.timestamps, "orientation": opts.orientation}
         pending.append((i, (item.input, plan.settings, source, item.name), n_pairs))

@@ -16,6 +16,8 @@ error                     exit  raised for
 ``OutputError``           4     an output location that cannot be written
 ``OutputExistsError``     4     an output directory that is not empty (``--overwrite``)
 ``TruncatedInputError``   5     the input ended before the frames its container declares
+``NotObservableError``    6     the clip does not determine what was asked of it
+                                (``--camera auto``: the focal length)
 ========================  ====  ==================================================
 
 The input errors derive from ``ValueError`` too, so ``except ValueError`` in older callers
@@ -26,7 +28,7 @@ from __future__ import annotations
 
 __all__ = ["FlowmotionError", "OptionsError", "InputError", "SourceError", "CameraError", "TimestampsError",
            "GroundTruthError", "RunFileError", "OutputError", "OutputExistsError", "TruncatedInputError",
-           "Interrupted", "Terminated"]
+           "NotObservableError", "Interrupted", "Terminated"]
 
 
 class FlowmotionError(Exception):
@@ -85,6 +87,15 @@ class TruncatedInputError(SourceError):
     """
 
     exit_code = 5
+
+
+class NotObservableError(FlowmotionError):
+    """The clip does not determine the focal length (``--camera auto``, ``flowmotion
+    calibrate``): pure translation, rotation about the optical axis only, a static camera, too
+    short a clip, or pairs that disagree. Never guessed through: give a calibration, or allow
+    an assumed field of view (``--camera auto --hfov DEG``)."""
+
+    exit_code = 6
 
 
 class EngineError(FlowmotionError):

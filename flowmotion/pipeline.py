@@ -36,6 +36,7 @@ import numpy as np
 from . import __version__
 from .core.evaluation import pair_rates
 from .core.trajectory import rotation_from_quaternion
+from .calibrate import AUTO_CAMERA, auto_camera, required_camera, weak_notice
 from .errors import (CameraError, FlowmotionError, Interrupted, OptionsError, OutputError, OutputExistsError,
                      SourceError, TruncatedInputError)
 from .flow import DEFAULT_FLOW, FLOW_METHODS, flow_error_model
@@ -391,6 +392,7 @@ class _Plan:
     image_every: int
     ground_truth: Optional[np.ndarray]
     camera_turns: int = 0  # clockwise quarter turns applied to the calibration given
+    calibration: Optional[object] = None  # flowmotion.calibrate.CameraEstimate of camera="auto"
 
 
 def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str], None] = lambda msg: None) -> "_Plan":
@@ -401,11 +403,20 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
     timestamps, ground truth), before any output file exists.
     """
     validate_options(opts)
-    if not isinstance(camera, Camera):
-        raise CameraError(f"camera must be a flowmotion Camera (see flowmotion.io.camera.load_camera), got {type(camera).__name__}")
-    info, frames = open_source(input_path, fps=opts.fps, fallback_fps=camera.fps, start=opts.start, end=opts.end,
-                               stride=opts.stride, resize=opts.resize, timestamps=opts.timestamps,
+    auto = isinstance(camera, str) and camera == AUTO_CAMERA
+    if not auto and not isinstance(camera, Camera):
+        raise CameraError(f"camera must be a flowmotion Camera (see flowmotion.io.camera.load_camera) or "
+                          f"{AUTO_CAMERA!r}, got {type(camera).__name__}")
+    info, frames = open_source(input_path, fps=opts.fps, fallback_fps=None if auto else camera.fps, start=opts.start,
+                               end=opts.end, stride=opts.stride, resize=opts.resize, timestamps=opts.timestamps,
                                orientation=opts.orientation)
+    calibration = None
+    if auto:  # the source opens (checked above): estimate the focal length from its frames
+        calibration = auto_camera(input_path, fps=opts.fps, start=opts.start, end=opts.end,
+                                  timestamps=opts.timestamps, orientation=opts.orientation)
+        camera = required_camera(calibration, input_path)
+        if weak_notice(calibration):
+            warn(weak_notice(calibration))
     if camera.fps and info.time_source == "container" and info.fps and abs(camera.fps / info.fps - 1) > 1e-3:
         warn(f"the camera file's fps ({camera.fps:g}) is not used: frame times are the container's timestamps "
              f"({info.fps:g} fps nominal); pass --fps to force a constant rate")
@@ -468,7 +479,7 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
     if gt is not None and info.quarter_turns:
         gt = turn_ground_truth(gt, quarter_turn_matrix(info.quarter_turns))
     return _Plan(info, frames, camera, settings, scale, None if n_frames is None else max(n_frames - 1, 0), every, gt,
-                 turns)
+                 turns, calibration)
 
 
 def turn_ground_truth(rows: np.ndarray, axes: np.ndarray) -> np.ndarray:
@@ -489,10 +500,11 @@ def camera_for_orientation(camera: Camera, info) -> tuple[Camera, int]:
     270 degree rotation-tagged video (a portrait calibration). It is turned exactly
     (:meth:`Camera.turned`) to the orientation processed, never rescaled for a 90 degree
     aspect swap (a calibration at another resolution is then rescaled with
-    ``rescale_camera``, as any). An assumed camera is made for the processed frames already.
+    ``rescale_camera``, as any). An assumed camera and one estimated from the clip (``"auto"``)
+    are made for the processed frames already.
     """
-    if camera.assumed or info.kind != "video" or not info.rotation_tag_deg:
-        return camera, 0
+    if camera.assumed or camera.source == AUTO_CAMERA or info.kind != "video" or not info.rotation_tag_deg:
+        return camera, 0  # made for the processed frames
     tag_turns = info.rotation_tag_deg // 90
     stored = tuple(info.stored_size or (info.width, info.height))
     size = (camera.width, camera.height)
@@ -664,9 +676,9 @@ def check_run_arguments(input_path, out_dir, camera, options) -> None:
     for name, value in (("input_path", input_path), ("out_dir", out_dir)):
         if not isinstance(value, (str, os.PathLike)):
             raise TypeError(f"{name} must be a path (str or os.PathLike), got {kind(value)}")
-    if not isinstance(camera, Camera):
-        raise TypeError(f"camera must be a flowmotion Camera (flowmotion.load_camera(path), assumed_camera(w, h, hfov)), "
-                        f"got {kind(camera)}")
+    if not isinstance(camera, Camera) and not (isinstance(camera, str) and camera == AUTO_CAMERA):
+        raise TypeError(f"camera must be a flowmotion Camera (flowmotion.load_camera(path), assumed_camera(w, h, hfov)) "
+                        f"or {AUTO_CAMERA!r} (estimated from the clip), got {kind(camera)}")
     if options is not None and not isinstance(options, RunOptions):
         hint = " (RunOptions(**that_dict))" if isinstance(options, dict) else ""
         raise TypeError(f"options must be a RunOptions or None{hint}, got {kind(options)}")
@@ -720,7 +732,8 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
     ctx = SinkContext(out_dir, plan.camera, plan.scale.meaning,
                       video_path=str(input_path) if plan.info.kind == "video" else None,
                       codec=plan.info.codec if _video_asset_codec(plan.info, opts) else None,
-                      image_every=plan.image_every, ground_truth=plan.ground_truth, smoothing=opts.smooth)
+                      image_every=plan.image_every, ground_truth=plan.ground_truth, smoothing=opts.smooth,
+                      calibration=plan.calibration)
     files = {"motion": out_dir / "motion.csv", "covariance": out_dir / "covariance.csv",
              "trajectory": out_dir / "trajectory.tum",
              "regions": out_dir / "regions.csv", "summary": out_dir / "summary.json"}
@@ -738,7 +751,8 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
         "versions": _versions(),
         "input": {**plan.info.to_dict(), "resolved": os.path.realpath(str(input_path)), "start": opts.start,
                   "end": opts.end, "stride": opts.stride},
-        "camera": plan.camera.to_dict(),
+        "camera": {**plan.camera.to_dict(),
+                   **({"calibration": plan.calibration.to_dict()} if plan.calibration is not None else {})},
         "orientation": orientation_summary(plan),
         "time": time_summary(plan.info, []),
         "settings": {k: v for k, v in asdict(opts).items() if k not in ("masks", "timestamps", "extra_sinks")},

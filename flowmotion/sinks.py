@@ -47,6 +47,8 @@ class SinkContext:
     smoothing : bool
         The pairs come with their smoothed motion (``--smooth``): motion.csv gains
         :data:`~flowmotion.io.writers.SMOOTH_COLUMNS`.
+    calibration : flowmotion.calibrate.CameraEstimate or None
+        The focal length's estimate of ``--camera auto`` (the recording shows its convergence).
     """
 
     out_dir: Path
@@ -58,6 +60,7 @@ class SinkContext:
     ground_truth: Optional[np.ndarray] = None
     recording_id: Optional[str] = None
     smoothing: bool = False
+    calibration: Optional[object] = None
 
 
 class Sink:
@@ -245,7 +248,8 @@ class RecordingSink(Sink):
 
         self._rec = RecordingWriter(self.path, ctx.camera, video_path=ctx.video_path, codec=ctx.codec,
                                     recording_id=ctx.recording_id,
-                                    ground_truth=ctx.ground_truth, smoothing=ctx.smoothing)
+                                    ground_truth=ctx.ground_truth, smoothing=ctx.smoothing,
+                                    calibration=ctx.calibration)
 
     def start(self, first: Frame, image: Optional[bytes]) -> None:
         self._rec.start(first.index, first.time, image)

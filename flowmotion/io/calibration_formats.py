@@ -695,6 +695,8 @@ def to_json(camera: Camera) -> str:
             "height": camera.height}
     if camera.fps is not None:
         data["fps"] = camera.fps
+    if camera.focal_sigma_px is not None:  # estimated from a clip (--camera auto): readers ignore it
+        data["f_sigma_px"] = camera.focal_sigma_px
     # One line per key (K's rows on one line each): readable, and exact (json writes repr floats)
     lines = []
     for key, value in data.items():

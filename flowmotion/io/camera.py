@@ -58,6 +58,9 @@ class Camera:
         True when no intrinsics were given and a default field of view was assumed.
     model : str
         ``"pinhole"`` or ``"fisheye"`` (:data:`CAMERA_MODELS`).
+    focal_sigma_px : float or None
+        The focal length's standard deviation (pixels) when it was estimated from the clip
+        (``--camera auto``, ``flowmotion calibrate``; ``source="auto"``); None otherwise.
 
     Notes
     -----
@@ -73,6 +76,7 @@ class Camera:
     source: str = ""
     assumed: bool = False
     model: str = "pinhole"
+    focal_sigma_px: Optional[float] = None
 
     def __post_init__(self):
         where = f"{self.source}: " if self.source else ""
@@ -202,7 +206,8 @@ class Camera:
         # Pixel centres: x' + 0.5 = s (x + 0.5)
         K[0, 2] = (self.cx + 0.5) * sx - 0.5
         K[1, 2] = (self.cy + 0.5) * sy - 0.5
-        return replace(self, K=K, width=int(width), height=int(height))
+        sigma = None if self.focal_sigma_px is None else self.focal_sigma_px * sx
+        return replace(self, K=K, width=int(width), height=int(height), focal_sigma_px=sigma)
 
     def turned(self, quarter_turns: int) -> "Camera":
         """The same camera for its images turned clockwise by ``quarter_turns`` x 90 degrees
@@ -247,7 +252,8 @@ class Camera:
 
     def to_dict(self) -> dict:
         return {"model": self.model, "K": self.K.tolist(), "dist": self.dist.tolist(), "width": self.width,
-                "height": self.height, "fps": self.fps, "source": self.source, "assumed": self.assumed}
+                "height": self.height, "fps": self.fps, "source": self.source, "assumed": self.assumed,
+                **({} if self.focal_sigma_px is None else {"f_sigma_px": self.focal_sigma_px})}
 
 
 def quarter_turn_matrix(quarter_turns: int) -> np.ndarray:

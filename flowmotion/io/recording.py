@@ -111,16 +111,20 @@ class RecordingWriter:
         The input's FourCC, to use the video itself; None: JPEG frames.
     ground_truth : ndarray (M, 8), optional
         TUM rows (line k = frame k): omega, the heading error and the aligned trajectory.
+    calibration : flowmotion.calibrate.CameraEstimate, optional
+        ``--camera auto``'s estimate: a tab with its convergence (the focal length and +-sigma
+        after each frame pair, at the pair's second frame; dots: each pair's own minimum).
     """
 
     def __init__(self, path, camera, video_path: Optional[str] = None, codec: Optional[str] = None,
-                 recording_id: Optional[str] = None, ground_truth=None, smoothing: bool = False):
+                 recording_id: Optional[str] = None, ground_truth=None, smoothing: bool = False, calibration=None):
         import rerun as rr
 
         self.rr = rr
         self.camera = camera
         self.ground_truth = ground_truth
         self.smoothing = smoothing  # the pairs carry their smoothed motion (--smooth): series of it too
+        self.calibration = calibration
         self.rec = rr.RecordingStream("flowmotion", recording_id=recording_id,
                                       batcher_config=rr.ChunkBatcherConfig.NEVER())
         self._arrow_scale: Optional[float] = None
@@ -175,6 +179,10 @@ class RecordingWriter:
                    rrb.TimeSeriesView(origin="/series/inlier_ratio", name="inlier ratio",
                                       plot_legend=rrb.PlotLegend(visible=False)),
                    rrb.TextLogView(origin="/log", name="log")]
+        if self.calibration is not None:
+            quality.append(rrb.TimeSeriesView(origin="/series/calibration",
+                                              name="--camera auto: f (px) after each frame pair, thin ±σ; "
+                                                   "dots: each pair's own", plot_legend=rrb.PlotLegend(visible=False)))
         return rrb.Blueprint(
             rrb.Horizontal(
                 rrb.Vertical(
@@ -247,6 +255,8 @@ class RecordingWriter:
                                                        colors=[[120, 120, 120], [70, 140, 230]]), static=True)
         log("/states/solutions", rr.StateConfiguration(values=["one", "several"],
                                                        colors=[[60, 180, 75], [255, 190, 0]]), static=True)
+        if self.calibration is not None:
+            self._calibration_series()
         if video_path and codec and codec in VIDEO_ASSET_CODECS and str(video_path).lower().endswith(".mp4"):
             try:
                 asset = rr.AssetVideo(path=str(video_path))
@@ -255,6 +265,26 @@ class RecordingWriter:
                 self.video_asset = True
             except Exception:  # noqa: BLE001 - fall back to images
                 self.video_asset = False
+
+    def _calibration_series(self) -> None:
+        """The focal length's convergence (``--camera auto``), on the frame timeline at each
+        pair's second frame: the estimate after the pairs so far, +-sigma, each pair's own."""
+        rr = self.rr
+        focal = self.calibration.focal
+        frames = np.asarray([second for _, second in self.calibration.pairs], np.int64)
+        styles = {"estimate": rr.SeriesLines(colors=[[240, 140, 40]], names=["f"], widths=[2.0]),
+                  "plus_sigma": rr.SeriesLines(colors=[[245, 200, 150]], names=["f +σ"], widths=[0.75]),
+                  "minus_sigma": rr.SeriesLines(colors=[[245, 200, 150]], names=["f -σ"], widths=[0.75]),
+                  "pair": rr.SeriesPoints(colors=[[150, 80, 20]], names=["pair's own"], marker_sizes=[3.0])}
+        values = {"estimate": focal.running_px, "plus_sigma": focal.running_px + focal.running_sigma_px,
+                  "minus_sigma": focal.running_px - focal.running_sigma_px, "pair": focal.pair_focal_px}
+        for name, style in styles.items():
+            entity = f"/series/calibration/{name}"
+            self.rec.log(entity, style, static=True)
+            keep = np.isfinite(values[name]) if len(values[name]) == len(frames) else np.zeros(len(frames), bool)
+            if keep.any():
+                self.rec.send_columns(entity, indexes=[rr.TimeColumn("frame", sequence=frames[keep])],
+                                      columns=rr.Scalars.columns(scalars=np.asarray(values[name], np.float64)[keep]))
 
     # ------------------------------------------------------------------ buffering
     def _col(self, entity: str) -> _Column:
