@@ -199,7 +199,8 @@ class RecordingWriter:
                                                 "- /world/camera/image/regions", "- /world/camera/image/region_labels"],
                                       eye_controls=rrb.EyeControls3D(tracking_entity="/world/camera")),
                     rrb.Tabs(*series, active_tab=0),  # the motion
-                    rrb.Tabs(*quality, *invariants, active_tab=0),  # the fit, the log, the regions' invariants
+                    # the fit, the log (the focal length's convergence first with --camera auto), the regions' invariants
+                    rrb.Tabs(*quality, *invariants, active_tab=len(quality) - 1 if self.calibration is not None else 0),
                     row_shares=[4, 3, 2],
                 ),
                 column_shares=[3, 2],
