@@ -131,50 +131,65 @@ def track_calibration_pairs(frames: Iterable, width: int, height: int, total_fra
     centre = ((width - 1) / 2.0, (height - 1) / 2.0)
     min_distance = max(4, width // 60)
     pairs: list[CalibrationPair] = []
-    start = None  # (frame index, image, points)
-    points = alive = None
+    window = None  # the open window: _Window
     previous = None
     next_start = 0
     read = 0
+
+    def opened(frame, position: int, image):
+        corners = cv2.goodFeaturesToTrack(image, _CORNERS, 0.01, min_distance)
+        if corners is None or len(corners) < MIN_POINTS:
+            return None
+        corners = corners.reshape(-1, 2).astype(np.float32)
+        return _Window(frame.index, position, corners, corners.copy(), np.ones(len(corners), dtype=bool))
+
+    def closed(w, last_index: int, motion: float) -> None:
+        if motion >= MIN_WINDOW_MOTION * width and w.alive.sum() >= MIN_POINTS:
+            keep = np.flatnonzero(w.alive)[:MAX_POINTS]  # corners come strongest first
+            pair = calibration_pair(w.first_index, last_index, w.corners[keep], w.points[keep], centre)
+            if pair is not None:
+                pairs.append(pair)
+
+    motion, last_index = 0.0, None
     for position, frame in enumerate(frames):
         read += 1
         if progress is not None:
             progress(read)
         image = frame.gray
-        if start is None:
-            if position >= next_start:
-                corners = cv2.goodFeaturesToTrack(image, _CORNERS, 0.01, min_distance)
-                if corners is not None and len(corners) >= MIN_POINTS:
-                    start = (frame.index, position, corners.reshape(-1, 2).astype(np.float32))
-                    points = start[2].copy()
-                    alive = np.ones(len(points), dtype=bool)
-            previous = image
-            continue
-        moved, status, _ = cv2.calcOpticalFlowPyrLK(previous, image, points, None, **_LK)
-        back, status_back, _ = cv2.calcOpticalFlowPyrLK(image, previous, moved, None, **_LK)
-        alive &= ((status.ravel() == 1) & (status_back.ravel() == 1)
-                  & (np.linalg.norm(back - points, axis=1) < _FORWARD_BACKWARD_PX))
-        points = moved
+        if window is not None:
+            moved, status, _ = cv2.calcOpticalFlowPyrLK(previous, image, window.points, None, **_LK)
+            back, status_back, _ = cv2.calcOpticalFlowPyrLK(image, previous, moved, None, **_LK)
+            window.alive &= ((status.ravel() == 1) & (status_back.ravel() == 1)
+                             & (np.linalg.norm(back - window.points, axis=1) < _FORWARD_BACKWARD_PX))
+            window.points = moved
+            alive = window.alive
+            motion = float(np.median(np.linalg.norm(moved[alive] - window.corners[alive], axis=1))) if alive.any() else 0.0
+            last_index = frame.index
+            if (motion >= WINDOW_MOTION * width or position - window.first_position >= MAX_WINDOW_FRAMES
+                    or alive.sum() < MIN_POINTS):
+                closed(window, frame.index, motion)
+                next_start = max(position, window.first_position + spacing)
+                window = None
+                if len(pairs) >= max_pairs:
+                    break
+        if window is None and position >= next_start:  # a window starts at this frame
+            window = opened(frame, position, image)
+            motion = 0.0
         previous = image
-        motion = float(np.median(np.linalg.norm(points[alive] - start[2][alive], axis=1))) if alive.any() else 0.0
-        frames_in = position - start[1]
-        if motion >= WINDOW_MOTION * width or frames_in >= MAX_WINDOW_FRAMES or alive.sum() < MIN_POINTS:
-            if motion >= MIN_WINDOW_MOTION * width and alive.sum() >= MIN_POINTS:
-                keep = np.flatnonzero(alive)[:MAX_POINTS]  # corners come strongest first
-                pair = calibration_pair(start[0], frame.index, start[2][keep], points[keep], centre)
-                if pair is not None:
-                    pairs.append(pair)
-            next_start = max(position, start[1] + spacing)
-            start = None
-            if len(pairs) >= max_pairs:
-                break
-            if position >= next_start:  # the next window starts at this frame
-                corners = cv2.goodFeaturesToTrack(image, _CORNERS, 0.01, min_distance)
-                if corners is not None and len(corners) >= MIN_POINTS:
-                    start = (frame.index, position, corners.reshape(-1, 2).astype(np.float32))
-                    points = start[2].copy()
-                    alive = np.ones(len(points), dtype=bool)
+    if window is not None and last_index is not None and last_index != window.first_index:
+        closed(window, last_index, motion)  # the clip ended inside a window
     return pairs, read
+
+
+@dataclass
+class _Window:
+    """A window of point tracks: where it began, its corners there, where they are now."""
+
+    first_index: int
+    first_position: int
+    corners: np.ndarray
+    points: np.ndarray
+    alive: np.ndarray
 
 
 def estimate_camera(frames: Iterable, width: int, height: int, total_frames: Optional[int] = None,

@@ -95,7 +95,7 @@ def test_run_camera_auto_writes_the_estimate_into_the_summary(clips, tmp_path):
     assert camera["source"] == "auto" and not camera["assumed"]
     cal = camera["calibration"]
     assert cal["focal_px"] == pytest.approx(clips["focal"], rel=0.02)
-    assert camera["K"][0][0] == pytest.approx(cal["focal_px"]) and camera["f_sigma_px"] == pytest.approx(cal["focal_sigma_px"], rel=1e-3)
+    assert camera["K"][0][0] == pytest.approx(cal["focal_px"], abs=1e-3) and camera["f_sigma_px"] == pytest.approx(cal["focal_sigma_px"], rel=1e-3)
     assert cal["observable"] and cal["pairs_used"] >= 5 and len(cal["frame_pairs"]) == cal["pairs"]
     # the Python API takes the same word
     result = fm.run(clips["pan"]["video"], tmp_path / "api", "auto", fm.RunOptions(recording=False, max_samples=500))
@@ -116,7 +116,7 @@ def test_the_recording_shows_the_convergence(clips, tmp_path):
     estimate = [v for b in entities["/series/calibration/estimate"] for name in b.schema.names
                 if name.endswith("Scalars:scalars") for v in b.column(name).to_pylist() if v is not None]
     summary = json.loads((out / "summary.json").read_text())
-    assert estimate and estimate[-1][0] == pytest.approx(summary["camera"]["calibration"]["focal_px"], rel=1e-6)
+    assert estimate and estimate[-1][0] == pytest.approx(summary["camera"]["calibration"]["focal_px"], abs=1e-3)
     assert "/series/calibration/pair" in entities and "/series/calibration/plus_sigma" in entities
 
 

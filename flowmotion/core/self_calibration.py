@@ -49,7 +49,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ._checks import as_float_array, check_last_dims
-from .lie import exp_so3
+from .lie import exp_so3, log_so3
 
 __all__ = ["CalibrationPair", "FocalProfile", "FocalEstimate", "ray_residuals", "refine_pair_motions",
            "initial_motions", "focal_profiles", "estimate_focal", "focal_grid", "MIN_INFORMATIVE_PAIRS",
@@ -347,12 +347,6 @@ def _nearest_rotation(M: np.ndarray) -> np.ndarray:
     return U @ Vt
 
 
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    from .lie import log_so3
-
-    return log_so3(R)
-
-
 def initial_motions(pair: CalibrationPair, focal_px: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """Starting motions of ``pair`` at every focal length of ``focal_px`` (G,).
 
@@ -393,10 +387,10 @@ def initial_motions(pair: CalibrationPair, focal_px: np.ndarray) -> list[tuple[n
             best_count = np.where(take, count, best_count)
             best_R = np.where(take[:, None, None], R, best_R)
             best_t = np.where(take[:, None], t, best_t)
-    candidates.append((_rotvec(best_R), best_t))
+    candidates.append((log_so3(best_R), best_t))
     if pair.homography is not None:
         R = _nearest_rotation(Kinv @ pair.homography @ K)
-        candidates.append((_rotvec(R), np.tile(np.array([0, 0, -1.0]), (G, 1))))
+        candidates.append((log_so3(R), np.tile(np.array([0, 0, -1.0]), (G, 1))))
     return candidates
 
 
