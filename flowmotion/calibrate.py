@@ -73,7 +73,7 @@ class CameraEstimate:
         f = self.focal
 
         def num(x):
-            return None if x is None or not np.isfinite(x) else round(float(x), 3)
+            return None if x is None or not np.isfinite(x) else round(float(x), 6)
 
         return {"method": "ray-profile (point tracks, profile likelihood over f, jackknife sigma)",
                 "focal_px": num(f.focal_px), "focal_sigma_px": num(f.sigma_px), "observable": f.observable,
