@@ -809,6 +809,22 @@ def info(
 CAMERA_FORMATS = ("json", "opencv", "kalibr", "colmap", "ros")
 
 
+def _write_new_file(out: Path, text: str, verbose: bool) -> None:
+    """Write ``text`` into a file that must not exist yet (exit 4 if it does or cannot be written)."""
+    from flowmotion.errors import FlowmotionError
+    from flowmotion.io.writers import create_new
+
+    if out.exists() or out.is_symlink():
+        _fail(EXIT_OUTPUT, f"{out} exists; choose another name or remove it")
+    try:
+        with create_new(out) as fh:
+            fh.write(text)
+    except FlowmotionError as exc:
+        _exit_for(exc, verbose)
+    except OSError as exc:
+        _fail(EXIT_OUTPUT, f"cannot write {out}: {exc.strerror or exc}", verbose)
+
+
 @app.command("calibrate")
 def calibrate(
     input: Annotated[str, typer.Argument(metavar="INPUT", help="Video file, image folder or glob.", show_default=False)],
@@ -825,7 +841,7 @@ def calibrate(
     the image centre; no distortion) and write it (docs/cameras.md, "--camera auto"). Exit 6,
     and no file, where the clip does not determine it."""
     from flowmotion.calibrate import auto_camera, required_camera
-    from flowmotion.errors import FlowmotionError, OptionsError
+    from flowmotion.errors import OptionsError
     from flowmotion.io import calibration_formats as formats
 
     if to not in CAMERA_FORMATS:
@@ -858,15 +874,7 @@ def calibrate(
     if out is None:
         typer.echo(text.rstrip("\n"))
         return
-    from flowmotion.io.writers import create_new
-
-    try:
-        with create_new(out) as fh:
-            fh.write(text)
-    except FlowmotionError as exc:
-        _exit_for(exc, verbose)
-    except OSError as exc:
-        _fail(EXIT_OUTPUT, f"cannot write {out}: {exc.strerror or exc}", verbose)
+    _write_new_file(out, text, verbose)
 
 
 @app.command("camera")
@@ -896,17 +904,7 @@ def camera_(
     if out is None:
         typer.echo(text.rstrip("\n"))
         return
-    from flowmotion.io.writers import create_new
-
-    if out.exists() or out.is_symlink():
-        _fail(EXIT_OUTPUT, f"{out} exists; choose another name or remove it")
-    try:
-        with create_new(out) as fh:
-            fh.write(text)
-    except FlowmotionError as exc:
-        _exit_for(exc, verbose)
-    except OSError as exc:
-        _fail(EXIT_OUTPUT, f"cannot write {out}: {exc.strerror or exc}", verbose)
+    _write_new_file(out, text, verbose)
 
 
 @app.command("eval")

@@ -163,7 +163,7 @@ def test_rotation_about_the_optical_axis_alone_is_not_observable():
     f = focal_of(60)
     motions = [(np.array([0, 0, np.radians(8)]) * rng.choice([-1, 1]), np.zeros(3)) for _ in range(10)]
     est = estimate_focal(clip_pairs(rng, f, motions), W)
-    assert not est.observable and "rotate enough" in est.reason
+    assert not est.observable and "turn enough" in est.reason
 
 
 def test_no_pairs_and_too_few_pairs_are_said():
@@ -171,7 +171,7 @@ def test_no_pairs_and_too_few_pairs_are_said():
     rng = np.random.default_rng(7)
     f = focal_of(60)
     est = estimate_focal(clip_pairs(rng, f, turning_motions(rng, n=3)), W)
-    assert not est.observable and "at least 5" in est.reason
+    assert not est.observable and "fewer than the 5 needed" in est.reason
 
 
 def test_the_convergence_ends_at_the_estimate():

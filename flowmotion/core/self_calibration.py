@@ -588,8 +588,8 @@ def estimate_focal(pairs: Sequence[CalibrationPair], width: int) -> FocalEstimat
     n_inf = int(informative.sum())
     n_points = int(sum(len(p.first_px) for p, use in zip(pairs, informative) if use))
     if n_inf < MIN_INFORMATIVE_PAIRS:
-        return refused(f"{n_inf} of {P} frame pairs rotate enough about an axis across the view (at least "
-                       f"{MIN_INFORMATIVE_PAIRS} are needed): pure translation, rotation about the optical axis "
+        return refused(f"{n_inf} of the clip's {P} frame pairs turn enough about an axis across the view, fewer "
+                       f"than the {MIN_INFORMATIVE_PAIRS} needed: pure translation, rotation about the optical axis "
                        f"only, or too short a clip", n_inf, n_points, coarse)
     inf_cost = coarse.cost[informative]
     g = int(np.argmin(inf_cost.sum(axis=0)))
