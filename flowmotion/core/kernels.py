@@ -3,7 +3,8 @@
 The estimator (:mod:`flowmotion.core.egomotion`), the batched region fits
 (:mod:`flowmotion.core.planar_fit`), Kanatani's closed form (:mod:`flowmotion.core.planar_motion`),
 the spatial sandwich (:mod:`flowmotion.core.uncertainty`), the regions' bookkeeping
-(:mod:`flowmotion.regions`) and the photometric check (:mod:`flowmotion.samples`) spend their
+(:mod:`flowmotion.regions`), the photometric check (:mod:`flowmotion.samples`) and the
+focal-length profile of ``--camera auto`` (:mod:`flowmotion.core.self_calibration`) spend their
 time in loops over a few thousand flow samples. Written as numpy expressions those loops
 cost thousands of small array calls per frame pair, and most of the time was the calls'
 dispatch, not their arithmetic; here each loop is one fused pass over the samples.
@@ -2251,6 +2252,176 @@ def dense_candidates(field, grid_x, grid_y, texture, valid, use_valid):
         end[k, 1] = ey
         k += 1
     return idx[:k].copy(), end[:k].copy()
+
+
+# --------------------------------------------------------------------------- self-calibration
+# flowmotion.core.self_calibration.refine_pair_motions (the numpy reference) as one loop per fit:
+# a focal-length profile re-fits every pair's motion at dozens of focal lengths, a few thousand
+# small Levenberg-Marquardt problems per clip (measured: 4.0 s in numpy against 0.3 s here on
+# TartanAir's 13 pairs). The same residual, forward-difference Jacobian, damping schedule and
+# stopping rule; tests/test_self_calibration.py compares the two.
+@njit(**_JIT)
+def _ray_residuals(rot, trans, f, first, second, n, out, rotation_only):
+    """The ray residuals of one fit into ``out`` (n, 2) (see ``ray_residuals``); with
+    ``rotation_only`` the whole distance from the point at infinity."""
+    R = rotation_matrix(rot)
+    tz = trans[2]
+    bx = f * trans[0]
+    by = f * trans[1]
+    for j in range(n):
+        x = first[j, 0] / f
+        y = first[j, 1] / f
+        ax = R[0, 0] * x + R[0, 1] * y + R[0, 2]
+        ay = R[1, 0] * x + R[1, 1] * y + R[1, 2]
+        az = max(R[2, 0] * x + R[2, 1] * y + R[2, 2], 1e-9)
+        px = f * ax / az
+        py = f * ay / az
+        ux = bx - px * tz
+        uy = by - py * tz
+        length = max(np.sqrt(ux * ux + uy * uy), 1e-300)
+        ux /= length
+        uy /= length
+        dx = second[j, 0] - px
+        dy = second[j, 1] - py
+        if rotation_only:
+            out[j, 0] = dx
+            out[j, 1] = dy
+        else:
+            out[j, 0] = dx * uy - dy * ux
+            out[j, 1] = min(dx * ux + dy * uy, 0.0)
+
+
+@njit(**_JIT)
+def _ray_cost(res, n, scale):
+    total = 0.0
+    for j in range(n):
+        total += np.log1p((res[j, 0] * res[j, 0] + res[j, 1] * res[j, 1]) / (scale * scale))
+    return total
+
+
+@njit(**_JIT)
+def _unit3_inplace(v):
+    length = max(np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]), 1e-300)
+    v[0] /= length
+    v[1] /= length
+    v[2] /= length
+
+
+@njit(**_JIT)
+def _ray_refine_one(rot, trans, f, first, second, n, scale, iterations, res, trial, columns, rotation_only):
+    """One fit, in place on ``rot`` (3,) and ``trans`` (3,); returns its cost."""
+    step = 1e-6
+    _unit3_inplace(trans)
+    _ray_residuals(rot, trans, f, first, second, n, res, rotation_only)
+    cost = _ray_cost(res, n, scale)
+    damping = 1e-3
+    e1 = np.empty(3)
+    e2 = np.empty(3)
+    rv = np.empty(3)
+    tv = np.empty(3)
+    H = np.empty((5, 5))
+    g = np.empty(5)
+    delta = np.empty(5)
+    for _ in range(iterations):
+        # tangent basis across the translation (as _tangent_basis)
+        if abs(trans[0]) < 0.9:
+            hx, hy, hz = 1.0, 0.0, 0.0
+        else:
+            hx, hy, hz = 0.0, 1.0, 0.0
+        e1[0] = trans[1] * hz - trans[2] * hy
+        e1[1] = trans[2] * hx - trans[0] * hz
+        e1[2] = trans[0] * hy - trans[1] * hx
+        _unit3_inplace(e1)
+        e2[0] = trans[1] * e1[2] - trans[2] * e1[1]
+        e2[1] = trans[2] * e1[0] - trans[0] * e1[2]
+        e2[2] = trans[0] * e1[1] - trans[1] * e1[0]
+        for c in range(5):
+            for i in range(3):
+                rv[i] = rot[i]
+                tv[i] = trans[i]
+            if c < 3:
+                rv[c] += step
+            else:
+                d = e1 if c == 3 else e2
+                for i in range(3):
+                    tv[i] = trans[i] + step * d[i]
+                _unit3_inplace(tv)
+            _ray_residuals(rv, tv, f, first, second, n, trial, rotation_only)
+            for j in range(n):
+                columns[c, j, 0] = (trial[j, 0] - res[j, 0]) / step
+                columns[c, j, 1] = (trial[j, 1] - res[j, 1]) / step
+        for a in range(5):
+            g[a] = 0.0
+            for b in range(5):
+                H[a, b] = 0.0
+        for j in range(n):
+            w = 1.0 / (1.0 + (res[j, 0] * res[j, 0] + res[j, 1] * res[j, 1]) / (scale * scale))
+            for k in range(2):
+                r = res[j, k]
+                for a in range(5):
+                    ja = columns[a, j, k] * w
+                    g[a] += ja * r
+                    for b in range(a + 1):
+                        H[a, b] += ja * columns[b, j, k]
+        for a in range(5):
+            for b in range(a):
+                H[b, a] = H[a, b]
+        if rotation_only:  # the translation is not a parameter
+            for a in range(3, 5):
+                g[a] = 0.0
+                for b in range(5):
+                    H[a, b] = 0.0
+                    H[b, a] = 0.0
+                H[a, a] = 1.0
+        for a in range(5):
+            H[a, a] += damping * (H[a, a] + 1e-9)
+        solution, ok = lu_solve(H, g)
+        if ok:
+            for i in range(5):
+                delta[i] = -solution[i]
+            for i in range(3):
+                rv[i] = rot[i] + delta[i]
+                tv[i] = trans[i] + delta[3] * e1[i] + delta[4] * e2[i]
+            _unit3_inplace(tv)
+            _ray_residuals(rv, tv, f, first, second, n, trial, rotation_only)
+            new_cost = _ray_cost(trial, n, scale)
+        else:
+            new_cost = np.inf
+        if new_cost < cost:
+            for i in range(3):
+                rot[i] = rv[i]
+                trans[i] = tv[i]
+            for j in range(n):
+                res[j, 0] = trial[j, 0]
+                res[j, 1] = trial[j, 1]
+            cost = new_cost
+            damping = max(damping / 3.0, 1e-9)
+        else:
+            damping = min(damping * 4.0, 1e9)
+        if damping > 1e6:
+            break
+    return cost
+
+
+@njit(**_JIT)
+def ray_refine(rotation, translation, focal, first, second, counts, noise, rotation_only, pair_index, iterations):
+    """Fits ``b = 0..B-1``: pair ``pair_index[b]``'s points (``first``, ``second`` (P, N, 2),
+    the first ``counts[p]`` real; ``rotation_only[p]``: the pair's model has no translation) at
+    focal length ``focal[b]`` from the motion ``rotation[b]``, ``translation[b]`` (B, 3). Returns the refined rotation (B, 3), unit translation (B, 3) and
+    cost (B,)."""
+    B = rotation.shape[0]
+    N = first.shape[1]
+    rot_out = rotation.copy()
+    trans_out = translation.copy()
+    cost = np.empty(B)
+    res = np.empty((N, 2))
+    trial = np.empty((N, 2))
+    columns = np.empty((5, N, 2))
+    for b in range(B):
+        p = pair_index[b]
+        cost[b] = _ray_refine_one(rot_out[b], trans_out[b], focal[b], first[p], second[p], counts[p], noise[p],
+                                  iterations, res, trial, columns, rotation_only[p])
+    return rot_out, trans_out, cost
 
 
 def compiled_before() -> "bool | None":

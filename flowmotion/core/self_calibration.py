@@ -407,7 +407,7 @@ def _padded(pairs: Sequence[CalibrationPair]) -> tuple[np.ndarray, np.ndarray, n
 
 
 def _compiled_refine(rotation, translation, focal, first, second, valid, noise, only, pair_index):
-    from .calibration_kernels import ray_refine
+    from .kernels import ray_refine
 
     return ray_refine(np.ascontiguousarray(rotation, dtype=float), np.ascontiguousarray(translation, dtype=float),
                       np.ascontiguousarray(focal, dtype=float), first, second, valid.sum(axis=1).astype(np.int64),
@@ -435,7 +435,7 @@ def focal_profiles(pairs: Sequence[CalibrationPair], focal_px, start: Optional[F
     rotation_only : array (P,) of bool, optional
         Pairs fitted by the pure-rotation model (default: none).
     compiled : bool
-        The numba kernel (:func:`flowmotion.core.calibration_kernels.ray_refine`, default) or
+        The numba kernel (:func:`flowmotion.core.kernels.ray_refine`, default) or
         the numpy reference (:func:`refine_pair_motions`); the same steps.
 
     Returns
