@@ -201,6 +201,49 @@ def plot(rows: list, path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
+COST_START, COST_END = "<!-- self_calibration cost start -->", "<!-- self_calibration cost end -->"
+
+
+def cost(cache: Path, repeats: int = 3) -> str:
+    """The issue's cost targets on a 300-frame 640x480 render (the corridor walk): a default run
+    with the true camera (B), ``run --camera auto`` and ``calibrate`` (A), whole processes, in
+    turn B A A' B A A' ...; the ratios pair by pair, their medians."""
+    import subprocess
+
+    from flowmotion.synth import render_scene, write_scene
+
+    clip = cache / "corridor_640x480_300"
+    if not (clip / "groundtruth.tum").is_file():
+        write_scene(render_scene("corridor", n_frames=300, width=640, height=480), clip)
+    video = next(p for p in sorted(clip.iterdir()) if p.suffix in (".mkv", ".mp4"))
+    exe = str(Path(sys.executable).with_name("flowmotion"))
+    out = Path(tempfile.mkdtemp(prefix="fm-selfcal-cost-"))
+    commands = {"run (camera.json)": [exe, "run", str(video), "--camera", str(clip / "camera.json"), "-o",
+                                      str(out / "b"), "--overwrite", "-q", "--no-recording"],
+                "run --camera auto": [exe, "run", str(video), "--camera", "auto", "-o", str(out / "a"), "--overwrite",
+                                      "-q", "--no-recording"],
+                "calibrate": [exe, "calibrate", str(video), "-q"]}
+    times = {k: [] for k in commands}
+    try:
+        subprocess.run(commands["run --camera auto"], check=True, capture_output=True)  # warm: kernels, caches
+        for _ in range(repeats):
+            for name, cmd in commands.items():
+                began = time.perf_counter()
+                subprocess.run(cmd, check=True, capture_output=True)
+                times[name].append(time.perf_counter() - began)
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    base = np.array(times["run (camera.json)"])
+    lines = [f"`python benchmarks/self_calibration.py --cost` ({time.strftime('%Y-%m-%d')}): 300 frames of the "
+             f"corridor render at 640x480, whole processes, {repeats} rounds in turn; ratios to the calibrated run "
+             f"of the same round, their median.", "",
+             "| command | wall s (median) | ratio to the calibrated run | target |", "|---|---|---|---|"]
+    targets = {"run (camera.json)": "", "run --camera auto": "≤ 1.5", "calibrate": "≤ 2"}
+    for name, t in times.items():
+        lines.append(f"| `{name}` | {np.median(t):.1f} | {np.median(np.array(t) / base):.2f} | {targets[name]} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shared", type=Path, default=SHARED)
@@ -208,7 +251,16 @@ def main(argv=None) -> None:
     ap.add_argument("--no-colmap", action="store_true")
     ap.add_argument("--only", help="comma-separated names (then nothing is written into docs/)")
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "flowmotion-self-calibration")
+    ap.add_argument("--cost", action="store_true", help="only the cost table (written into the doc's cost markers)")
     args = ap.parse_args(argv)
+    if args.cost:
+        text = cost(args.cache)
+        print(text)
+        doc = ROOT / "docs" / "self_calibration.md"
+        body = doc.read_text()
+        start, end = body.index(COST_START) + len(COST_START), body.index(COST_END)
+        doc.write_text(body[:start] + "\n" + text + "\n" + body[end:])
+        return
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP: warnings and errors only
     jobs = sequences(args.shared, args.frames, args.cache)
