@@ -1,6 +1,8 @@
 """Self-calibration (``--camera auto``, ``flowmotion calibrate``) against the true focal length.
 
     python benchmarks/self_calibration.py [--shared ../shared/data] [--frames 90] [--no-colmap]
+    python benchmarks/self_calibration.py --cost      # the issue's cost targets
+    python benchmarks/self_calibration.py --routes    # poselib's shared-focal route on the same windows
 
 For every sequence of ../shared/data, the shipped sample, and synth scenes rendered at 40, 60, 90
 and 120 degree horizontal fields of view (pinhole; pan, fast turn, corridor, drone: ``--frames``
@@ -244,6 +246,56 @@ def cost(cache: Path, repeats: int = 3) -> str:
     return "\n".join(lines)
 
 
+ROUTES_START, ROUTES_END = "<!-- self_calibration routes start -->", "<!-- self_calibration routes end -->"
+
+
+def routes(jobs: list) -> str:
+    """Issue 24's third route, measured on the same tracks: poselib's shared-focal relative pose
+    (Kocur et al., CVPR 2024: a minimal solver in RANSAC, then refinement) on every window, the
+    median over the windows (and 1.4826 MAD / sqrt(n) as its sigma), against this estimate."""
+    import poselib
+
+    from flowmotion.calibrate import track_calibration_pairs
+    from flowmotion.core.self_calibration import estimate_focal
+    from flowmotion.io.camera import load_camera
+    from flowmotion.io.video import open_source
+
+    lines = ["| sequence | flowmotion: error ± σ | poselib, median of windows: error ± σ | windows | "
+             "poselib's per-window spread |", "|---|---|---|---|---|"]
+    for name, inp, cam_path, _, times, kind in jobs:
+        true_cam = load_camera(cam_path)
+        info, frames = open_source(inp, timestamps=times, fallback_fps=30.0)
+        pairs, _ = track_calibration_pairs(frames, info.width, info.height, info.n_frames)
+        ours = estimate_focal(pairs, info.width)
+        focal = []
+        for pair in pairs:
+            image_pair, _ = poselib.estimate_shared_focal_relative_pose(pair.first_px, pair.second_px, np.zeros(2),
+                                                                        {"max_epipolar_error": 1.0}, {})
+            f = image_pair.camera1.focal()
+            if np.isfinite(f) and f > 0:
+                focal.append(f)
+        f_true = true_cam.fx
+        mine = (f"{100 * (ours.focal_px / f_true - 1):+.1f} ± {100 * ours.sigma_px / f_true:.1f} %" if ours.observable
+                else "not observable")
+        if focal:
+            focal = np.array(focal)
+            med = float(np.median(focal))
+            sig = 1.4826 * float(np.median(np.abs(focal - med))) / np.sqrt(len(focal))
+            theirs = f"{100 * (med / f_true - 1):+.1f} ± {100 * sig / f_true:.1f} %"
+            spread = f"{100 * float(np.std(focal / f_true)):.0f} %"
+        else:
+            theirs, spread = "no estimate", "–"
+        lines.append(f"| {name} | {mine} | {theirs} | {len(pairs)} | {spread} |")
+    return "\n".join(lines)
+
+
+def _write_between(start_mark: str, end_mark: str, text: str) -> None:
+    doc = ROOT / "docs" / "self_calibration.md"
+    body = doc.read_text()
+    start, end = body.index(start_mark) + len(start_mark), body.index(end_mark)
+    doc.write_text(body[:start] + "\n" + text + "\n" + body[end:])
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shared", type=Path, default=SHARED)
@@ -252,18 +304,22 @@ def main(argv=None) -> None:
     ap.add_argument("--only", help="comma-separated names (then nothing is written into docs/)")
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "flowmotion-self-calibration")
     ap.add_argument("--cost", action="store_true", help="only the cost table (written into the doc's cost markers)")
+    ap.add_argument("--routes", action="store_true", help="only poselib's shared-focal route on the same windows")
     args = ap.parse_args(argv)
     if args.cost:
         text = cost(args.cache)
         print(text)
-        doc = ROOT / "docs" / "self_calibration.md"
-        body = doc.read_text()
-        start, end = body.index(COST_START) + len(COST_START), body.index(COST_END)
-        doc.write_text(body[:start] + "\n" + text + "\n" + body[end:])
+        _write_between(COST_START, COST_END, text)
         return
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP: warnings and errors only
     jobs = sequences(args.shared, args.frames, args.cache)
+    if args.routes:
+        text = (f"`python benchmarks/self_calibration.py --routes` ({time.strftime('%Y-%m-%d')}, poselib "
+                f"{__import__('poselib').__version__}): the same windows for both\n\n" + routes(jobs))
+        print(text)
+        _write_between(ROUTES_START, ROUTES_END, text)
+        return
     if args.only:
         keep = set(args.only.split(","))
         jobs = [j for j in jobs if j[0] in keep]
@@ -286,12 +342,9 @@ def main(argv=None) -> None:
     (ROOT / "docs" / "self_calibration.json").write_text(json.dumps(
         {"command": "python benchmarks/self_calibration.py", "machine": machine, "frames": args.frames,
          "rows": rows}, indent=1, default=float) + "\n")
-    doc = ROOT / "docs" / "self_calibration.md"
-    body = doc.read_text()
     stamp = (f"`python benchmarks/self_calibration.py` ({time.strftime('%Y-%m-%d')}, {machine}; synth scenes "
              f"{args.frames} frames, 320x240)\n\n")
-    start, end = body.index(MARK_START) + len(MARK_START), body.index(MARK_END)
-    doc.write_text(body[:start] + "\n" + stamp + text + "\n" + body[end:])
+    _write_between(MARK_START, MARK_END, stamp + text)
     plot(rows, ROOT / "docs" / "self_calibration.png")
 
 
