@@ -189,3 +189,31 @@ def test_calibration_pair_refuses_too_few_points_and_checks_shapes():
         CalibrationPair(0, 1, np.zeros((5, 2)), np.zeros((4, 2)), np.eye(3), None, 0.1)
     with pytest.raises(ValueError, match="noise_px"):
         CalibrationPair(0, 1, np.zeros((5, 2)), np.zeros((5, 2)), np.eye(3), None, 0.0)
+
+
+def test_pairs_that_disagree_are_not_observable_and_never_a_small_sigma():
+    """Half the windows of another focal length (a moving object, a zoom): refused, not pooled."""
+    rng = np.random.default_rng(9)
+    f = focal_of(60)
+    pairs = clip_pairs(rng, f, turning_motions(rng, n=4)) + clip_pairs(rng, 1.6 * f, turning_motions(rng, n=4))
+    est = estimate_focal(pairs, W)
+    assert not est.observable and "disagree" in est.reason
+    assert np.isnan(est.focal_px)
+
+
+def test_sigma_covers_the_spread_of_the_pairs_own_minima():
+    rng = np.random.default_rng(11)
+    f = focal_of(60)
+    # each window at its own focal length, spread by 6 %: the pooled sigma must say it
+    pairs = []
+    for k in range(8):
+        pairs += clip_pairs(rng, f * np.exp(rng.normal(0, 0.06)), turning_motions(rng, n=1))
+    est = estimate_focal(pairs, W)
+    assert est.observable, est.reason
+    own = est.pair_focal_px[np.isfinite(est.pair_focal_px)]
+    spread = 1.4826 * np.median(np.abs(np.log(own) - np.median(np.log(own)))) / np.sqrt(len(own))
+    assert est.sigma_px >= 0.99 * spread * est.focal_px
+    assert est.sigma_px > 0.015 * est.focal_px
+    # each pair's own minimum is interpolated, not a grid node
+    grid = est.profile.focal_px
+    assert not np.any(np.isclose(own[:, None], grid[None, :], rtol=1e-9).any(axis=1) & (np.ptp(own) > 0))

@@ -2259,7 +2259,10 @@ def dense_candidates(field, grid_x, grid_y, texture, valid, use_valid):
 # a focal-length profile re-fits every pair's motion at dozens of focal lengths, a few thousand
 # small Levenberg-Marquardt problems per clip (measured: 4.0 s in numpy against 0.3 s here on
 # TartanAir's 13 pairs). The same residual, forward-difference Jacobian, damping schedule and
-# stopping rule; tests/test_self_calibration.py compares the two.
+# stopping rule; tests/test_self_calibration.py compares the two. A fit stops when a step gains
+# less than _RAY_COST_TOL, after _RAY_MAX_REJECTED rejected steps in a row, or at its iterations.
+_RAY_COST_TOL = 1e-6
+_RAY_MAX_REJECTED = 4
 @njit(**_JIT)
 def _ray_residuals(rot, trans, f, first, second, n, out, rotation_only):
     """The ray residuals of one fit into ``out`` (n, 2) (see ``ray_residuals``); with
@@ -2315,6 +2318,7 @@ def _ray_refine_one(rot, trans, f, first, second, n, scale, iterations, res, tri
     _ray_residuals(rot, trans, f, first, second, n, res, rotation_only)
     cost = _ray_cost(res, n, scale)
     damping = 1e-3
+    rejected = 0
     e1 = np.empty(3)
     e2 = np.empty(3)
     rv = np.empty(3)
@@ -2394,11 +2398,16 @@ def _ray_refine_one(rot, trans, f, first, second, n, scale, iterations, res, tri
             for j in range(n):
                 res[j, 0] = trial[j, 0]
                 res[j, 1] = trial[j, 1]
+            converged = cost - new_cost < _RAY_COST_TOL
             cost = new_cost
             damping = max(damping / 3.0, 1e-9)
+            rejected = 0
+            if converged:
+                break
         else:
             damping = min(damping * 4.0, 1e9)
-        if damping > 1e6:
+            rejected += 1
+        if damping > 1e6 or rejected >= _RAY_MAX_REJECTED:
             break
     return cost
 

@@ -53,7 +53,7 @@ from .lie import exp_so3, log_so3
 
 __all__ = ["CalibrationPair", "FocalProfile", "FocalEstimate", "ray_residuals", "refine_pair_motions",
            "initial_motions", "focal_profiles", "estimate_focal", "focal_grid", "MIN_INFORMATIVE_PAIRS",
-           "MAX_RELATIVE_SIGMA", "WEAK_RELATIVE_SIGMA", "SYSTEMATIC_RELATIVE_SIGMA", "INFORMATIVE_ROTATION_NOISE", "HFOV_RANGE_DEG"]
+           "MAX_RELATIVE_SIGMA", "WEAK_RELATIVE_SIGMA", "SYSTEMATIC_RELATIVE_SIGMA", "MAX_OUTSIDE_SHARE", "INFORMATIVE_ROTATION_NOISE", "HFOV_RANGE_DEG"]
 
 HFOV_RANGE_DEG = (15.0, 150.0)  # the horizontal fields of view the search covers (pinhole)
 MIN_INFORMATIVE_PAIRS = 5  # fewer pairs with enough rotation across the view: not observable
@@ -66,7 +66,14 @@ INFORMATIVE_ROTATION_NOISE = 3.0
 SYSTEMATIC_RELATIVE_SIGMA = 0.01
 WEAK_RELATIVE_SIGMA = 0.05  # sigma / f above this: "weakly constrained" (used, with a warning)
 MAX_RELATIVE_SIGMA = 0.15  # sigma / f above this: not observable (never guessed through)
+# More than this share of the informative pairs with their own minimum outside the fine range
+# (over 28 % from the pooled f): they disagree, not observable. Measured: at most 20 % on the
+# clips whose estimate holds (docs/self_calibration.md), 55-62 % on renders with a moving
+# object or a narrow view with translation, whose pooled f was 7-53 % off.
+MAX_OUTSIDE_SHARE = 1 / 3
 _LM_ITERATIONS = 25
+_COST_TOL = 1e-6  # a fit stops when a step gains less than this (kernels._RAY_COST_TOL) ...
+_MAX_REJECTED = 4  # ... or after this many rejected steps in a row (kernels._RAY_MAX_REJECTED)
 _FINE_HALF_WIDTH = 0.25  # the fine grid spans f_coarse * exp(+-0.25) ...
 _FINE_POINTS = 11  # ... in this many points (5 % steps)
 _COARSE_POINTS = 19
@@ -154,7 +161,8 @@ class FocalEstimate:
         The estimate and its sigma after the first p + 1 pairs (the convergence; NaN before
         there are enough pairs).
     pair_focal_px : ndarray (P,)
-        Each pair's own minimum on the fine grid (NaN for uninformative pairs).
+        Each pair's own minimum of the fine profile (a parabola in log f; NaN for uninformative
+        pairs and for pairs whose minimum is outside the fine range).
     profile : FocalProfile
         The fine profile the estimate is the minimum of.
     """
@@ -280,7 +288,9 @@ def refine_pair_motions(rotation, translation, focal_px, first_px, second_px, va
     -----
     Iteratively reweighted Gauss-Newton with Levenberg's damping per batch element; the
     Jacobian by forward differences (1e-6 rad) in the tangent space (rotation vector; two
-    directions across the translation), so forward motion has no singular parameter.
+    directions across the translation), so forward motion has no singular parameter. A fit
+    stops when a step gains less than 1e-6 of cost, after 4 rejected steps in a row, or after
+    ``iterations``.
     """
     rot = np.array(as_float_array(rotation, "rotation"), copy=True)
     trans = _unit(np.array(as_float_array(translation, "translation"), copy=True))
@@ -296,9 +306,11 @@ def refine_pair_motions(rotation, translation, focal_px, first_px, second_px, va
     res = residual(rot, trans)
     cost, weights = _costs(res, valid, scale)
     damping = np.full(batch, 1e-3)
+    rejected = np.zeros(batch, dtype=int)
+    stopped = np.zeros(batch, dtype=bool)
     step = 1e-6
     for _ in range(int(iterations)):
-        active = damping <= 1e6  # a fit stops once its damping has grown past this
+        active = ~stopped
         if not active.any():
             break
         e1, e2 = _tangent_basis(trans)
@@ -330,12 +342,15 @@ def refine_pair_motions(rotation, translation, focal_px, first_px, second_px, va
         new_res = residual(new_rot, new_trans)
         new_cost, new_weights = _costs(new_res, valid, scale)
         better = (new_cost < cost) & active
+        converged = better & (cost - new_cost < _COST_TOL)
         rot = np.where(better[:, None], new_rot, rot)
         trans = np.where(better[:, None], new_trans, trans)
         res = np.where(better[:, None, None], new_res, res)
         cost = np.where(better, new_cost, cost)
         weights = np.where(better[:, None], new_weights, weights)
         damping = np.where(active, np.clip(np.where(better, damping / 3.0, damping * 4.0), 1e-9, 1e9), damping)
+        rejected = np.where(better, 0, np.where(active, rejected + 1, rejected))
+        stopped |= converged | (damping > 1e6) | (rejected >= _MAX_REJECTED)
     return rot, trans, cost
 
 
@@ -507,6 +522,19 @@ def _minimum(focal_px: np.ndarray, total: np.ndarray) -> tuple[float, bool]:
     return float(np.exp(log_f[i] + np.clip(offset, -0.5, 0.5) * (log_f[i + 1] - log_f[i]))), True
 
 
+def _sigma(estimate: float, jackknife_sigma: float, own_minima: np.ndarray) -> float:
+    """The estimate's sigma: the larger of the jackknife's and the pairs' own minima's spread
+    (1.4826 MAD of log f over sqrt(n), those with a minimum inside the fine range), and the
+    floor :data:`SYSTEMATIC_RELATIVE_SIGMA` in quadrature."""
+    own = np.asarray(own_minima, float)
+    own = own[np.isfinite(own)]
+    spread = 0.0
+    if len(own) >= 2:
+        log_own = np.log(own)
+        spread = estimate * 1.4826 * float(np.median(np.abs(log_own - np.median(log_own)))) / np.sqrt(len(own))
+    return float(np.hypot(max(jackknife_sigma, spread), SYSTEMATIC_RELATIVE_SIGMA * estimate))
+
+
 def _jackknife(focal_px: np.ndarray, cost: np.ndarray) -> tuple[float, float, bool]:
     total = cost.sum(axis=0)
     estimate, inside = _minimum(focal_px, total)
@@ -543,9 +571,12 @@ def estimate_focal(pairs: Sequence[CalibrationPair], width: int) -> FocalEstimat
     quadratic term) by more than :data:`INFORMATIVE_ROTATION_NOISE` times its noise; only those
     pairs are pooled. Not observable: fewer than :data:`MIN_INFORMATIVE_PAIRS` of them; the summed
     coarse profile lowest at an end of the search range; a relative sigma above
-    :data:`MAX_RELATIVE_SIGMA`. The sigma is the delete-one-pair jackknife of the minimum (pairs
-    share no frames, so it counts what the clip's pairs disagree by, noise and model error alike)
-    and, in quadrature, :data:`SYSTEMATIC_RELATIVE_SIGMA` for what they share.
+    :data:`MAX_RELATIVE_SIGMA`; more than :data:`MAX_OUTSIDE_SHARE` of the informative pairs
+    with their own minimum outside the fine range. The sigma is the larger of the delete-one-pair
+    jackknife of the minimum and the spread of the pairs' own minima over sqrt(n) (pairs share
+    no frames, so both count what the clip's pairs disagree by, noise and model error alike; the
+    jackknife alone is too small when a few deep profiles dominate the sum) and, in quadrature,
+    :data:`SYSTEMATIC_RELATIVE_SIGMA` for what they share.
 
     Each pair is fitted by the model its points choose (Torr's GRIC): a pure rotation, whose
     residual is the whole distance from the point at infinity, or two views with depths (the
@@ -601,18 +632,26 @@ def estimate_focal(pairs: Sequence[CalibrationPair], width: int) -> FocalEstimat
     fine_grid = coarse.focal_px[g] * np.exp(np.linspace(-_FINE_HALF_WIDTH, _FINE_HALF_WIDTH, _FINE_POINTS))
     sub = FocalProfile(coarse.focal_px, inf_cost, coarse.rotation_rad[informative], coarse.translation[informative])
     fine = focal_profiles(used, fine_grid, start=sub, rotation_only=rotation_only[informative])
-    estimate, sigma, inside = _jackknife(fine.focal_px, fine.cost)
-    sigma = float(np.hypot(sigma, SYSTEMATIC_RELATIVE_SIGMA * estimate))
+    estimate, jackknife_sigma, inside = _jackknife(fine.focal_px, fine.cost)
     if not inside:
         return refused("the pairs' fit has no minimum near the coarse search's", n_inf, n_points, fine)
+    order = np.flatnonzero(informative)
+    own = np.array([_minimum(fine.focal_px, c) for c in fine.cost], dtype=object)
+    per_pair = np.full(P, np.nan)
+    per_pair[order] = [m if ok else np.nan for m, ok in own]
+    outside = int(sum(not ok for _, ok in own))
+    if outside > MAX_OUTSIDE_SHARE * n_inf:
+        return FocalEstimate(np.nan, np.nan, False, False,
+                             f"the pairs disagree: {outside} of the {n_inf} informative ones have their own minimum "
+                             f"more than {100 * (np.exp(_FINE_HALF_WIDTH) - 1):.0f} % from the pooled f = "
+                             f"{estimate:.0f} px (a moving object, a lens the pinhole model cannot follow?)",
+                             P, n_inf, n_points, nan, nan, per_pair, fine)
+    sigma = _sigma(estimate, jackknife_sigma, per_pair[order])
     running = np.full(P, np.nan)
     running_sigma = np.full(P, np.nan)
-    order = np.flatnonzero(informative)
     for k in range(2, n_inf):  # after the first k + 1 informative pairs
         e, s, ok = _jackknife(fine.focal_px, fine.cost[:k + 1])
-        running[order[k]], running_sigma[order[k]] = (e, np.hypot(s, SYSTEMATIC_RELATIVE_SIGMA * e)) if ok else (np.nan, np.nan)
-    per_pair = np.full(P, np.nan)
-    per_pair[order] = fine.focal_px[np.argmin(fine.cost, axis=1)]
+        running[order[k]], running_sigma[order[k]] = (e, _sigma(e, s, per_pair[order[:k + 1]])) if ok else (np.nan, np.nan)
     relative = sigma / estimate
     if not np.isfinite(relative) or relative > MAX_RELATIVE_SIGMA:
         return FocalEstimate(np.nan, np.nan, False, False,
