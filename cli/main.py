@@ -119,7 +119,7 @@ app = typer.Typer(
     name="flowmotion",
     help="Camera motion (angular velocity and heading) from optical flow. Exit codes: 0 ok, 1 failure, "
          "2 bad usage, 3 unreadable input, 4 output not writable or not empty, 5 input ended early, "
-         "130 interrupted, 143 terminated.",
+         "6 not observable from the clip (--camera auto), 130 interrupted, 143 terminated.",
     no_args_is_help=True,
     add_completion=True,
     pretty_exceptions_enable=False,
@@ -413,7 +413,7 @@ def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: boo
 def run(
     ctx: typer.Context,
     input: Annotated[Path, typer.Argument(metavar="INPUT", help="Video file, image folder or glob ('frames/*.png').", show_default=False)],
-    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration: camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info (FILE#NAME: one camera of several; docs/cameras.md); auto: the focal length estimated from the clip (exit 6 where it is not observable; with --hfov that field of view instead, with a warning).")] = None,
+    camera: Annotated[Optional[str], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration: camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info (FILE#NAME: one camera of several; docs/cameras.md); auto: the focal length estimated from the clip (exit 6 where it is not observable; with --hfov that field of view instead, with a warning).")] = None,
     fx: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Focal length x, pixels (instead of --camera).")] = None,
     fy: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Focal length y, pixels (default: fx).")] = None,
     cx: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Principal point x, pixels (default: image centre).")] = None,
@@ -469,9 +469,13 @@ def run(
 
     if speed and plane_distance:
         _fail(EXIT_USAGE, "give --speed or --plane-distance, not both")
-    auto = camera is not None and str(camera) == AUTO_CAMERA
-    if camera is not None and fx is not None:
-        _fail(EXIT_USAGE, "give --camera or --fx/--fy/--cx/--cy, not both")
+    auto = camera == AUTO_CAMERA  # the word itself: ./auto is a file
+    flags = [name for name, value in (("--fx", fx), ("--fy", fy), ("--cx", cx), ("--cy", cy), ("--dist", dist))
+             if value is not None]
+    if camera is not None and flags:
+        _fail(EXIT_USAGE, f"give --camera or --fx/--fy/--cx/--cy/--dist, not both ({', '.join(flags)} given)")
+    if fx is None and flags:
+        _fail(EXIT_USAGE, f"{', '.join(flags)} need --fx (the focal length in pixels)")
     if _given(ctx, "hfov") and ((camera is not None and not auto) or fx is not None):
         _fail(EXIT_USAGE, f"give {'--camera' if camera is not None else '--fx'} or --hfov (a field of view assumed "
                           f"without a calibration), not both")
@@ -539,12 +543,10 @@ def run(
                 except NotObservableError as exc:
                     if not (auto and _given(ctx, "hfov")):
                         raise
-                    from flowmotion.io.camera import assumed_camera
+                    from flowmotion.calibrate import fallback_camera
 
-                    notices(f"--camera auto: f is not observable from this clip ({exc.reason}); "
-                            f"{hfov:g} deg horizontal field of view assumed instead (--hfov)")
-                    result = run_pipeline(input, out_dir, assumed_camera(info.width, info.height, hfov), options,
-                                          progress=progress_cb, notice=notices)
+                    result = run_pipeline(input, out_dir, fallback_camera(info.width, info.height, hfov, exc.reason),
+                                          options, progress=progress_cb, notice=notices)
     except BaseException as exc:  # noqa: BLE001 - every ending gets its line and exit code
         if isinstance(exc, (SystemExit, typer.Exit)):
             raise
@@ -585,8 +587,8 @@ def batch(
     ctx: typer.Context,
     inputs: Annotated[list[str], typer.Argument(metavar="INPUT...", help="Video files, image folders, globs or manifest CSVs (columns input, camera, gt, timestamps, fps, speed, orientation).", show_default=False)],
     out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="One run directory per input, and the batch's summary (JSON and CSV).")],
-    camera: Annotated[Optional[Path], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration for inputs without their own (else camera.json beside the input, else --hfov); auto: each input's focal length estimated from its clip (a manifest's camera column may say auto too).")] = None,
-    hfov: Annotated[float, typer.Option(metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed for inputs without a camera (and, given with --camera auto, where f is not observable).")] = 60.0,
+    camera: Annotated[Optional[str], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration for inputs without their own (else camera.json beside the input, else --hfov); auto: each input's focal length estimated from its clip (a manifest's camera column may say auto too).")] = None,
+    hfov: Annotated[float, typer.Option(min=1.0, max=179.0, metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed for inputs without a camera (and, given with --camera auto, where f is not observable).")] = 60.0,
     workers: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Workers of the local Dask cluster (default: every core), one thread each.")] = None,
     scheduler: Annotated[Optional[str], typer.Option(metavar="tcp://HOST:PORT", rich_help_panel="Engine", help="A running Dask scheduler instead of a local cluster.")] = None,
     chunk_pairs: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Frame pairs per task (long inputs split into equal chunks); default: guided, long tasks first and short ones at the end, 10 to 100 pairs each.")] = None,
@@ -848,10 +850,16 @@ def calibrate(
         _fail(EXIT_USAGE, f"--to must be one of {', '.join(CAMERA_FORMATS)}, got {to!r}")
     if out is not None and (out.exists() or out.is_symlink()):
         _fail(EXIT_OUTPUT, f"{out} exists; choose another name or remove it")
+    if out is not None and not out.absolute().parent.is_dir():  # said before the estimate, not after it
+        _fail(EXIT_OUTPUT, f"cannot write {out}: {out.absolute().parent} is not a folder")
+    from flowmotion.interrupts import raise_if_stopped, stop_on_signals
+
     try:
         if end is not None and end <= start:
             raise OptionsError(f"--end ({end}) must be after --start ({start})")
-        estimate = auto_camera(input, fps=fps, start=start, end=end, orientation=orientation.value)
+        with stop_on_signals(force_exit_after=SECOND_SIGNAL_GRACE_S):  # Ctrl-C: exit 130 and no file
+            estimate = auto_camera(input, fps=fps, start=start, end=end, orientation=orientation.value)
+            raise_if_stopped()  # a signal during the fit
         cam = required_camera(estimate, input)
         if fps is not None:
             from dataclasses import replace
@@ -871,10 +879,20 @@ def calibrate(
              f"horizontal field of view {hfov:.1f} deg) from {_count(focal.n_informative, 'frame pair')} of "
              f"{focal.n_pairs} ({focal.n_points} points, {estimate.frames} frames read, {estimate.seconds:.1f} s)"
              + ("; weakly constrained" if focal.weak else ""))
-    if out is None:
-        typer.echo(text.rstrip("\n"))
-        return
-    _write_new_file(out, text, verbose)
+    with stop_on_signals():  # once the estimate is made, a signal does not cut the file it is written to
+        if out is None:
+            _echo_or_fail(text.rstrip("\n"), verbose)
+        else:
+            _write_new_file(out, text, verbose)
+
+
+def _echo_or_fail(text: str, verbose: bool) -> None:
+    """Print to standard output; a full or closed one is an output error (exit 4), not a read."""
+    try:
+        typer.echo(text)
+        sys.stdout.flush()
+    except (OSError, ValueError) as exc:
+        _fail(EXIT_OUTPUT, f"cannot write to standard output: {getattr(exc, 'strerror', None) or exc}", verbose)
 
 
 @app.command("camera")
@@ -902,7 +920,7 @@ def camera_(
     if cam.fps is not None and to != "json":  # only camera.json carries a frame rate
         _err(f"warning: the camera's fps ({cam.fps:g} Hz) is dropped: {to} files have no frame rate")
     if out is None:
-        typer.echo(text.rstrip("\n"))
+        _echo_or_fail(text.rstrip("\n"), verbose)
         return
     _write_new_file(out, text, verbose)
 

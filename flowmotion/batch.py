@@ -31,7 +31,7 @@ from typing import Callable, Iterator, Optional
 
 import numpy as np
 
-from .calibrate import AUTO_CAMERA
+from .calibrate import AUTO_CAMERA, fallback_camera
 from .io.camera import Camera, assumed_camera, load_camera
 from .errors import EngineError, FlowmotionError, Interrupted, NotObservableError, OutputExistsError, TruncatedInputError
 from .interrupts import raise_if_stopped
@@ -774,10 +774,8 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
             except NotObservableError as exc:
                 if auto_fallback_hfov is None:
                     raise
-                messages.append(f"--camera auto: f is not observable from this clip ({exc.reason}); "
-                                f"{auto_fallback_hfov:g} deg horizontal field of view assumed instead (--hfov)")
                 info = probe_source(item.input, opts.fps, opts.orientation)
-                cam = assumed_camera(info.width, info.height, auto_fallback_hfov)
+                cam = fallback_camera(info.width, info.height, auto_fallback_hfov, exc.reason)
                 plan = plan_run(item.input, cam, opts, messages.append)
             if plan.calibration is not None:  # estimated once (at the source's size, before --resize)
                 cam = plan.calibration.camera

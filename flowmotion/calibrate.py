@@ -16,19 +16,21 @@ a tracking error of a few tenths of a pixel, where the dense flow of neighbourin
 
 from __future__ import annotations
 
+import math
 import time
-from dataclasses import dataclass
-from typing import Callable, Iterable, Optional
+from dataclasses import dataclass, replace
+from typing import Callable, Iterable, Iterator, Optional
 
 import cv2
 import numpy as np
 
 from .core.self_calibration import CalibrationPair, FocalEstimate, estimate_focal
-from .errors import NotObservableError
+from .errors import NotObservableError, OptionsError, TruncatedInputError
+from .interrupts import raise_if_stopped
 from .io.camera import Camera
 
 __all__ = ["NotObservableError", "AUTO_CAMERA", "CameraEstimate", "track_calibration_pairs", "calibration_pair",
-           "estimate_camera", "auto_camera", "required_camera", "weak_notice", "MAX_PAIRS", "WINDOW_MOTION", "MAX_WINDOW_FRAMES"]
+           "estimate_camera", "auto_camera", "required_camera", "weak_notice", "fallback_camera", "FALLBACK_NOTE", "MAX_PAIRS", "WINDOW_MOTION", "MAX_WINDOW_FRAMES"]
 
 WINDOW_MOTION = 0.08  # a window ends when its points' median motion reaches this share of the width
 MAX_WINDOW_FRAMES = 30  # ... or after this many frames
@@ -69,7 +71,8 @@ class CameraEstimate:
     seconds: float
 
     def to_dict(self) -> dict:
-        """summary.json's ``camera.calibration`` (numbers in pixels; NaN as null)."""
+        """summary.json's ``camera.calibration`` (numbers in pixels of the frames estimated from,
+        ``image_size``: before ``--resize``; NaN as null)."""
         f = self.focal
 
         def num(x):
@@ -79,6 +82,7 @@ class CameraEstimate:
                 "focal_px": num(f.focal_px), "focal_sigma_px": num(f.sigma_px), "observable": f.observable,
                 "weak": f.weak, "reason": f.reason or None, "pairs": f.n_pairs, "pairs_used": f.n_informative,
                 "points_used": f.n_points, "frames_read": self.frames, "seconds": round(self.seconds, 3),
+                "image_size": None if self.camera is None else [self.camera.width, self.camera.height],
                 "frame_pairs": [list(p) for p in self.pairs]}
 
 
@@ -152,6 +156,7 @@ def track_calibration_pairs(frames: Iterable, width: int, height: int, total_fra
 
     motion, last_index = 0.0, None
     for position, frame in enumerate(frames):
+        raise_if_stopped()  # Ctrl-C and SIGTERM are taken between frames (flowmotion.interrupts)
         read += 1
         if progress is not None:
             progress(read)
@@ -200,6 +205,8 @@ def estimate_camera(frames: Iterable, width: int, height: int, total_frames: Opt
     began = time.perf_counter()
     pairs, read = track_calibration_pairs(frames, width, height, total_frames, progress=progress)
     focal = estimate_focal(pairs, width)
+    if read < 2:
+        focal = replace(focal, reason=f"the clip has {read} frame{'' if read == 1 else 's'}: two or more are needed")
     camera = None
     if focal.observable:
         K = np.array([[focal.focal_px, 0.0, (width - 1) / 2], [0.0, focal.focal_px, (height - 1) / 2], [0, 0, 1.0]])
@@ -212,13 +219,27 @@ def auto_camera(input_path, *, fps: Optional[float] = None, start: int = 0, end:
                 timestamps=None, orientation: str = "sensor",
                 progress: Optional[Callable[[int], None]] = None) -> CameraEstimate:
     """:func:`estimate_camera` on a video or image sequence (its frames ``start`` to ``end``,
-    every one of them: tracks need neighbouring frames, whatever a run's ``stride``)."""
+    every one of them: tracks need neighbouring frames, whatever a run's ``stride``).
+
+    A stream cut before the frames its container declares is estimated from the frames before
+    the cut (the run that follows says the cut, and writes its pairs)."""
     from .io.video import open_source
 
+    if fps is not None and not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+        raise OptionsError(f"fps must be a positive number of frames per second, got {fps!r}")
     info, frames = open_source(input_path, fps=fps, start=start, end=end, timestamps=timestamps,
                                orientation=orientation, fallback_fps=30.0)
     total = None if info.n_frames is None else max(0, min(info.n_frames, end or info.n_frames) - start)
-    return estimate_camera(frames, info.width, info.height, total, fps=None, progress=progress)
+    estimate = estimate_camera(_until_cut(frames), info.width, info.height, total, progress=progress)
+    return estimate
+
+
+def _until_cut(frames: Iterable) -> Iterator:
+    """The frames, ending quietly where the stream is cut (:class:`TruncatedInputError`)."""
+    try:
+        yield from frames
+    except TruncatedInputError:
+        return
 
 
 def required_camera(estimate: CameraEstimate, input_path) -> Camera:
@@ -231,6 +252,21 @@ def required_camera(estimate: CameraEstimate, input_path) -> Camera:
         error.reason = estimate.focal.reason
         raise error
     return estimate.camera
+
+
+FALLBACK_NOTE = "--camera auto: f is not observable from this clip"
+
+
+def fallback_camera(width: int, height: int, hfov_deg: float, reason: str) -> Camera:
+    """The assumed camera ``--camera auto --hfov DEG`` falls back to where f is not observable;
+    its ``source`` says why (and so the run's notice and summary.json)."""
+    from dataclasses import replace
+
+    from .io.camera import assumed_camera
+
+    camera = assumed_camera(width, height, hfov_deg)
+    return replace(camera, source=f"{FALLBACK_NOTE} ({reason}); assumed {hfov_deg:g} deg horizontal field of "
+                                  f"view instead (--hfov)")
 
 
 def weak_notice(estimate: CameraEstimate) -> Optional[str]:

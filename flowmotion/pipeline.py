@@ -36,7 +36,7 @@ import numpy as np
 from . import __version__
 from .core.evaluation import pair_rates
 from .core.trajectory import rotation_from_quaternion
-from .calibrate import AUTO_CAMERA, auto_camera, required_camera, weak_notice
+from .calibrate import AUTO_CAMERA, FALLBACK_NOTE, auto_camera, required_camera, weak_notice
 from .errors import (CameraError, FlowmotionError, Interrupted, OptionsError, OutputError, OutputExistsError,
                      SourceError, TruncatedInputError)
 from .flow import DEFAULT_FLOW, FLOW_METHODS, flow_error_model
@@ -442,7 +442,8 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
     if opts.resize is not None:
         camera = camera.rescaled(*opts.resize)
     if camera.assumed:
-        warn(f"no camera given: {camera.source} (f = {camera.focal_px:.1f} px); angles and headings are "
+        lead = "" if camera.source.startswith(FALLBACK_NOTE) else "no camera given: "
+        warn(f"{lead}{camera.source} (f = {camera.focal_px:.1f} px); angles and headings are "
              f"only as good as that guess")
     if opts.masks:
         regions = regions_from_masks(opts.masks)

@@ -79,9 +79,11 @@ def test_the_fallback_field_of_view_is_used_only_when_asked(clips, tmp_path):
     res = invoke("run", clips["still"], "--fps", 10, "--camera", "auto", "--hfov", 60, "-o", tmp_path / "run",
                  "--no-recording")
     assert res.exit_code == 0, res.stderr
-    assert "f is not observable from this clip" in res.stderr and "60 deg horizontal field of view assumed" in res.stderr
+    assert "f is not observable from this clip" in res.stderr and "60 deg horizontal field of view instead" in res.stderr
+    assert "no camera given" not in res.stderr and res.stderr.count("not observable") == 1
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["camera"]["assumed"] and "calibration" not in summary["camera"]
+    assert "no frame pair moves" in summary["camera"]["source"] and "not observable" in summary["notices"][0]
     res = invoke("run", clips["pan"]["video"], "--camera", "auto", "--fx", 300, "-o", tmp_path / "x")
     assert res.exit_code == 2 and "not both" in res.stderr
 
@@ -154,3 +156,67 @@ def test_the_estimated_camera_rescales_its_sigma_with_resize(clips, tmp_path):
     assert camera["K"][0][0] == pytest.approx(cal["focal_px"] / 2, rel=1e-6)
     assert camera["f_sigma_px"] == pytest.approx(cal["focal_sigma_px"] / 2, rel=1e-3)
     assert np.isfinite(camera["f_sigma_px"])
+
+
+def test_the_word_auto_only(clips, tmp_path, monkeypatch):
+    """./auto is a file named auto (its camera used); --fy, --cy, --dist with --camera refused."""
+    monkeypatch.chdir(tmp_path)
+    from pathlib import Path
+
+    (tmp_path / "auto").write_text((Path(clips["pan"]["video"]).parent / "camera.json").read_text())
+    res = invoke("run", clips["pan"]["video"], "--camera", "./auto", "-o", tmp_path / "file", "--no-recording",
+                 "--end", 4)
+    assert res.exit_code == 0, res.stderr
+    camera = json.loads((tmp_path / "file" / "summary.json").read_text())["camera"]
+    assert "calibration" not in camera and camera["K"][0][0] == pytest.approx(clips["focal"])
+    for extra in (["--fy", 100], ["--cy", 10], ["--dist", "0.1,0,0,0"]):
+        res = invoke("run", clips["pan"]["video"], "--camera", "auto", *extra, "-o", tmp_path / "x")
+        assert res.exit_code == 2 and "not both" in res.stderr and extra[0] in res.stderr
+    res = invoke("batch", clips["pan"]["video"], "--camera", "auto", "--hfov", 500, "-o", tmp_path / "b")
+    assert res.exit_code == 2
+
+
+def test_a_cut_stream_is_estimated_from_the_frames_before_the_cut(clips, tmp_path):
+    from pathlib import Path
+
+    video = Path(clips["pan"]["video"])
+    cut = tmp_path / f"cut{video.suffix}"
+    data = video.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.75)])
+    res = invoke("run", cut, "--camera", "auto", "-o", tmp_path / "run", "--no-recording", "--samples", 300)
+    assert res.exit_code == 5, res.stderr
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["status"] == "truncated" and summary["frames_processed"] > 10
+    assert summary["camera"]["calibration"]["focal_px"] == pytest.approx(clips["focal"], rel=0.03)
+
+
+def test_calibrate_output_errors_and_a_one_frame_clip(clips, tmp_path):
+    res = invoke("calibrate", clips["pan"]["video"], "-o", tmp_path / "no" / "such" / "c.json")
+    assert res.exit_code == 4 and "is not a folder" in res.stderr
+    one = tmp_path / "one"
+    one.mkdir()
+    cv2.imwrite(str(one / "0.png"), np.full((64, 64), 128, np.uint8))
+    res = invoke("calibrate", one, "--fps", 10)
+    assert res.exit_code != 0 and "Traceback" not in res.stderr
+
+
+def test_calibrate_takes_ctrl_c_and_leaves_no_file(clips, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "c.json"
+    command = [sys.executable, "-m", "flowmotion", "calibrate", str(clips["pan"]["video"]), "-o", str(out)]
+    began = time.perf_counter()
+    subprocess.run(command[:-2], capture_output=True, check=True)  # how long a whole estimate takes here
+    whole = time.perf_counter() - began
+    proc = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.8 * whole)  # past the imports, inside the estimate
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:  # the estimate had ended before the signal: the file is complete
+        assert out.is_file() and json.loads(out.read_text())["K"]
+    else:
+        assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
+        assert not out.exists()

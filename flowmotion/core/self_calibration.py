@@ -619,15 +619,17 @@ def estimate_focal(pairs: Sequence[CalibrationPair], width: int) -> FocalEstimat
     n_inf = int(informative.sum())
     n_points = int(sum(len(p.first_px) for p, use in zip(pairs, informative) if use))
     if n_inf < MIN_INFORMATIVE_PAIRS:
-        return refused(f"{n_inf} of the clip's {P} frame pairs turn enough about an axis across the view, fewer "
-                       f"than the {MIN_INFORMATIVE_PAIRS} needed: pure translation, rotation about the optical axis "
-                       f"only, or too short a clip", n_inf, n_points, coarse)
+        return refused(f"{n_inf} of the clip's {P} frame {'pair turns' if P == 1 else 'pairs turn'} enough about an "
+                       f"axis across the view, fewer than the {MIN_INFORMATIVE_PAIRS} needed: pure translation, "
+                       f"rotation about the optical axis only, or too short a clip", n_inf, n_points, coarse)
     inf_cost = coarse.cost[informative]
     g = int(np.argmin(inf_cost.sum(axis=0)))
     if g in (0, len(coarse.focal_px) - 1):
-        return refused(f"the pairs' fit has no minimum between f = {coarse.focal_px[0]:.0f} and "
-                       f"{coarse.focal_px[-1]:.0f} px: a camera that translates without turning, or lens "
-                       f"distortion the pinhole model cannot follow", n_inf, n_points, coarse)
+        lo, hi = HFOV_RANGE_DEG
+        side = (f"the widest view searched, {hi:g} deg (a wider lens, a fisheye?)" if g == 0 else
+                f"the narrowest view searched, {lo:g} deg (a longer lens, or a camera that translates without turning?)")
+        return refused(f"the pairs' fit is lowest at the end of the search, f = {coarse.focal_px[g]:.0f} px: "
+                       f"{side}; lens distortion the pinhole model cannot follow does the same", n_inf, n_points, coarse)
     used = [p for p, use in zip(pairs, informative) if use]
     fine_grid = coarse.focal_px[g] * np.exp(np.linspace(-_FINE_HALF_WIDTH, _FINE_HALF_WIDTH, _FINE_POINTS))
     sub = FocalProfile(coarse.focal_px, inf_cost, coarse.rotation_rad[informative], coarse.translation[informative])

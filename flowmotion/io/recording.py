@@ -181,8 +181,7 @@ class RecordingWriter:
                    rrb.TextLogView(origin="/log", name="log")]
         if self.calibration is not None:
             quality.append(rrb.TimeSeriesView(origin="/series/calibration",
-                                              name="--camera auto: f (px) after each frame pair, thin ±σ; "
-                                                   "dots: each pair's own", plot_legend=rrb.PlotLegend(visible=False)))
+                                              name="f (px) ±σ, --camera auto", plot_legend=rrb.PlotLegend(visible=False)))
         return rrb.Blueprint(
             rrb.Horizontal(
                 rrb.Vertical(
