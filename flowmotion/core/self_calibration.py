@@ -461,9 +461,10 @@ def focal_profiles(pairs: Sequence[CalibrationPair], focal_px, start: Optional[F
     Notes
     -----
     A continuation along the grid: at each focal length every pair's fit starts from
-    :func:`initial_motions`, from its fit at the previous focal length and (``start``) from the
-    nearest coarse fit, and keeps the lowest cost; a backward sweep then restarts each from the
-    next focal length's fit, so a fit stuck in another basin is found again from the side.
+    :func:`initial_motions` (without ``start``; a pure-rotation pair from the homography's
+    rotation only), from its fit at the previous focal length and (``start``) from the nearest
+    coarse fit, and keeps the lowest cost; a backward sweep then restarts each from the next
+    focal length's fit, so a fit stuck in another basin is found again from the side.
     """
     if not pairs:
         raise ValueError("focal_profiles needs at least one pair")
@@ -475,7 +476,11 @@ def focal_profiles(pairs: Sequence[CalibrationPair], focal_px, start: Optional[F
     first, second, valid = _padded(pairs)
     noise = np.array([p.noise_px for p in pairs])
     only = np.zeros(P, dtype=bool) if rotation_only is None else np.asarray(rotation_only, dtype=bool)
-    inits = [initial_motions(p, grid) for p in pairs]  # per pair: [(rot (G,3), trans (G,3)), ...]
+    if start is None:  # fresh starts: E's decomposition (two views) and H's rotation (pure rotations: only it)
+        inits = [initial_motions(p, grid)[-1:] if o and p.homography is not None else initial_motions(p, grid)
+                 for p, o in zip(pairs, only)]
+    else:  # around a coarse profile: its fits are the starts
+        inits = [[] for _ in pairs]
     n_init = max(len(c) for c in inits)
     rot = np.zeros((P, G, 3))
     trans = np.zeros((P, G, 3))
@@ -499,7 +504,7 @@ def focal_profiles(pairs: Sequence[CalibrationPair], focal_px, start: Optional[F
 
     for g in range(G):
         candidates = [(np.stack([c[min(k, len(c) - 1)][0][g] for c in inits]),
-                       np.stack([c[min(k, len(c) - 1)][1][g] for c in inits])) for k in range(n_init)]
+                       np.stack([c[min(k, len(c) - 1)][1][g] for c in inits])) for k in range(n_init)] if n_init else []
         if g > 0:
             candidates.append((rot[:, g - 1], trans[:, g - 1]))
         if start is not None:
