@@ -375,12 +375,17 @@ def _shell_quote(value) -> str:
     return shlex.quote(str(value))
 
 
-def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: bool) -> None:
-    """What the run did, how right it is when the ground truth was given, what to run next."""
+def _say_estimated_camera(summary: dict) -> None:
+    """The camera line of a ``--camera auto`` run (also of one that ended early)."""
     calibration = summary.get("camera", {}).get("calibration")
     if calibration and calibration.get("focal_px"):
         typer.echo(f"camera: f = {calibration['focal_px']:.1f} +- {calibration['focal_sigma_px']:.1f} px estimated from "
                    f"{_count(calibration['pairs_used'], 'frame pair')} in {calibration['seconds']:.1f} s (--camera auto)")
+
+
+def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: bool) -> None:
+    """What the run did, how right it is when the ground truth was given, what to run next."""
+    _say_estimated_camera(summary)
     counts = ", ".join(f"{k} {v}" for k, v in sorted(summary["counts"].items(), key=lambda kv: -kv[1]))
     typer.echo(f"{_count(summary['frames_processed'], 'frame pair')} in {summary['wall_s']:.1f} s "
                f"({summary['pairs_per_s']:.1f} pairs/s): {counts}")
@@ -469,13 +474,15 @@ def run(
 
     if speed and plane_distance:
         _fail(EXIT_USAGE, "give --speed or --plane-distance, not both")
+    if camera is not None and not camera.strip():
+        _fail(EXIT_USAGE, "--camera needs a calibration file or auto, got an empty value")
     auto = camera == AUTO_CAMERA  # the word itself: ./auto is a file
     flags = [name for name, value in (("--fx", fx), ("--fy", fy), ("--cx", cx), ("--cy", cy), ("--dist", dist))
              if value is not None]
     if camera is not None and flags:
         _fail(EXIT_USAGE, f"give --camera or --fx/--fy/--cx/--cy/--dist, not both ({', '.join(flags)} given)")
     if fx is None and flags:
-        _fail(EXIT_USAGE, f"{', '.join(flags)} need --fx (the focal length in pixels)")
+        _fail(EXIT_USAGE, f"{', '.join(flags)} {'needs' if len(flags) == 1 else 'need'} --fx (the focal length in pixels)")
     if _given(ctx, "hfov") and ((camera is not None and not auto) or fx is not None):
         _fail(EXIT_USAGE, f"give {'--camera' if camera is not None else '--fx'} or --hfov (a field of view assumed "
                           f"without a calibration), not both")
@@ -550,6 +557,11 @@ def run(
     except BaseException as exc:  # noqa: BLE001 - every ending gets its line and exit code
         if isinstance(exc, (SystemExit, typer.Exit)):
             raise
+        if auto and not quiet and _is_file(out_dir / "summary.json"):
+            try:
+                _say_estimated_camera(json.loads((out_dir / "summary.json").read_text()))
+            except (OSError, ValueError):
+                pass
         _exit_for(exc, verbose, out_dir if _is_file(out_dir / "summary.json") else None)
     if not quiet:
         _end_of_run(result.summary, Path(result.out_dir), gt, not no_recording)
@@ -646,6 +658,8 @@ def batch(
         _fail(EXIT_USAGE, "give --workers (a local cluster) or --scheduler (a running one), not both")
     try:
         validate_options(options, flag_of)
+        if camera is not None and not camera.strip():
+            _fail(EXIT_USAGE, "--camera needs a calibration file or auto, got an empty value")
         items = collect_inputs(inputs, str(camera) if camera else None,
                                notice=None if quiet else (lambda m: _err(f"warning: {m}")))
         if out.exists() and not out.is_dir():
@@ -702,8 +716,9 @@ def batch(
     except KeyboardInterrupt as exc:
         code = getattr(exc, "exit_code", EXIT_INTERRUPTED)
         done = (f" after {counters['pairs_done']}/{counters['pairs_total']} pairs" if counters else "")
-        _fail(code, f"{'terminated' if code == EXIT_TERMINATED else 'interrupted'}{done}; finished runs and "
-                    f"batch_summary.json are in {out}")
+        kept = (f"; finished runs and batch_summary.json are in {out}" if (out / "batch_summary.json").is_file()
+                else " while the inputs were planned (their cameras estimated): nothing written")
+        _fail(code, f"{'terminated' if code == EXIT_TERMINATED else 'interrupted'}{done}{kept}")
     except FlowmotionError as exc:
         _exit_for(exc, verbose)
     finally:
@@ -879,11 +894,15 @@ def calibrate(
              f"horizontal field of view {hfov:.1f} deg) from {_count(focal.n_informative, 'frame pair')} of "
              f"{focal.n_pairs} ({focal.n_points} points, {estimate.frames} frames read, {estimate.seconds:.1f} s)"
              + ("; weakly constrained" if focal.weak else ""))
+    import signal
+
     with stop_on_signals():  # once the estimate is made, a signal does not cut the file it is written to
         if out is None:
             _echo_or_fail(text.rstrip("\n"), verbose)
         else:
             _write_new_file(out, text, verbose)
+    for sig in (signal.SIGINT, signal.SIGTERM):  # the camera is written: the command has succeeded
+        signal.signal(sig, signal.SIG_IGN)
 
 
 def _echo_or_fail(text: str, verbose: bool) -> None:

@@ -230,8 +230,9 @@ def auto_camera(input_path, *, fps: Optional[float] = None, start: int = 0, end:
     info, frames = open_source(input_path, fps=fps, start=start, end=end, timestamps=timestamps,
                                orientation=orientation, fallback_fps=30.0)
     total = None if info.n_frames is None else max(0, min(info.n_frames, end or info.n_frames) - start)
-    estimate = estimate_camera(_until_cut(frames), info.width, info.height, total, progress=progress)
-    return estimate
+    # the camera's frame rate: the one given, else a video's own (an image folder's is not known)
+    rate = float(fps) if fps is not None else (info.fps if info.kind == "video" and timestamps is None else None)
+    return estimate_camera(_until_cut(frames), info.width, info.height, total, fps=rate, progress=progress)
 
 
 def _until_cut(frames: Iterable) -> Iterator:

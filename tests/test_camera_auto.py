@@ -187,6 +187,7 @@ def test_a_cut_stream_is_estimated_from_the_frames_before_the_cut(clips, tmp_pat
     assert res.exit_code == 5, res.stderr
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["status"] == "truncated" and summary["frames_processed"] > 10
+    assert "camera: f = " in res.stdout  # said though the run ended early
     assert summary["camera"]["calibration"]["focal_px"] == pytest.approx(clips["focal"], rel=0.03)
 
 
@@ -220,3 +221,10 @@ def test_calibrate_takes_ctrl_c_and_leaves_no_file(clips, tmp_path):
     else:
         assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
         assert not out.exists()
+
+
+def test_an_empty_camera_is_bad_usage_and_a_video_keeps_its_frame_rate(clips, tmp_path):
+    res = invoke("run", clips["pan"]["video"], "--camera", "", "-o", tmp_path / "x")
+    assert res.exit_code == 2 and "empty" in res.stderr
+    res = invoke("calibrate", clips["pan"]["video"], "-q")
+    assert res.exit_code == 0 and json.loads(res.stdout)["fps"] == pytest.approx(30.0)

@@ -624,7 +624,8 @@ def estimate_focal(pairs: Sequence[CalibrationPair], width: int) -> FocalEstimat
     n_inf = int(informative.sum())
     n_points = int(sum(len(p.first_px) for p, use in zip(pairs, informative) if use))
     if n_inf < MIN_INFORMATIVE_PAIRS:
-        return refused(f"{n_inf} of the clip's {P} frame {'pair turns' if P == 1 else 'pairs turn'} enough about an "
+        return refused(f"{n_inf} of the clip's {P} frame {'pair' if P == 1 else 'pairs'} "
+                       f"{'turns' if n_inf == 1 or P == 1 else 'turn'} enough about an "
                        f"axis across the view, fewer than the {MIN_INFORMATIVE_PAIRS} needed: pure translation, "
                        f"rotation about the optical axis only, or too short a clip", n_inf, n_points, coarse)
     inf_cost = coarse.cost[informative]
