@@ -169,6 +169,7 @@ def test_the_word_auto_only(clips, tmp_path, monkeypatch):
     assert res.exit_code == 0, res.stderr
     camera = json.loads((tmp_path / "file" / "summary.json").read_text())["camera"]
     assert "calibration" not in camera and camera["K"][0][0] == pytest.approx(clips["focal"])
+    assert camera["source"] == "./auto"  # never the word of an estimated camera
     for extra in (["--fy", 100], ["--cy", 10], ["--dist", "0.1,0,0,0"]):
         res = invoke("run", clips["pan"]["video"], "--camera", "auto", *extra, "-o", tmp_path / "x")
         assert res.exit_code == 2 and "not both" in res.stderr and extra[0] in res.stderr

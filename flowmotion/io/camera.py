@@ -7,6 +7,7 @@ points."""
 from __future__ import annotations
 
 import json
+import os
 import math
 import numbers
 from dataclasses import dataclass, field, replace
@@ -355,6 +356,9 @@ def load_camera(path) -> Camera:
     from .calibration_formats import detect_format, read_colmap, read_yaml
 
     path, select = _split_selection(path)
+    # A file named like the word for an estimated camera ("auto") is recorded as ./auto, so that
+    # summary.json's camera.source never reads as --camera auto's.
+    source = f".{os.sep}{path}" if str(path) == "auto" else str(path)
     if path.stat().st_size > 16 * 2**20:
         raise CameraError(f"{path} is too large to be a camera file")
     try:
@@ -373,11 +377,11 @@ def load_camera(path) -> Camera:
                 raise CameraError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
             if not isinstance(data, dict):
                 raise CameraError(f"{path}: expected a JSON object")
-            return _from_mapping(data, str(path))
+            return _from_mapping(data, source)
         if fmt == "opencv":
-            return _opencv_storage(text, str(path))
+            return _opencv_storage(text, source)
         reader = read_colmap if fmt == "colmap" else read_yaml
-        return reader(text, str(path), select)
+        return reader(text, source, select)
     except RecursionError:
         raise CameraError(f"{path}: nested too deeply to be a camera file") from None
 
