@@ -847,7 +847,7 @@ def calibrate(
     input: Annotated[str, typer.Argument(metavar="INPUT", help="Video file, image folder or glob.", show_default=False)],
     out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="FILE", help="Write the camera to this file (refused if it exists) instead of stdout.")] = None,
     to: Annotated[str, typer.Option("--to", metavar="FORMAT", help="Format written: " + ", ".join(CAMERA_FORMATS) + " (camera.json also carries f_sigma_px, which readers ignore).")] = "json",
-    fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, metavar="HZ", help="Frame rate written into camera.json (image sequences have none of their own).")] = None,
+    fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, metavar="HZ", help="Frame rate written into camera.json (default: a video's own; an image sequence has none).")] = None,
     start: Annotated[int, typer.Option(min=0, metavar="N", help="First frame (input numbering).")] = 0,
     end: Annotated[Optional[int], typer.Option(min=1, metavar="N", help="Stop before this frame.")] = None,
     orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", help=_one_of("sensor: frames as stored; display: turned as the video's rotation tag says (the camera of those frames).", ORIENTATION_NAMES))] = OrientationChoice.sensor,
