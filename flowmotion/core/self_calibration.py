@@ -25,9 +25,12 @@ depth of half of those points would be negative; the half-line keeps the constra
 point is in front of the camera (cheirality, Hartley 1998), and restores the information.
 
 The focal length is then the minimum of the profile cost (the pair's motion re-fitted at every
-``f``, Cauchy-robust), summed over many pairs of frames some frames apart (:func:`focal_profiles`,
-:func:`pool_profiles`); its sigma is the delete-one-pair jackknife of that minimum (Efron &
-Stein 1981), which measures what the pairs' disagreement says, not what a noise model assumes.
+``f``, Cauchy-robust; a pure rotation or two views with depths, chosen per pair by GRIC),
+summed over many pairs of frames some frames apart (:func:`focal_profiles`,
+:func:`estimate_focal`); its sigma is the larger of the delete-one-pair jackknife of that
+minimum (Efron & Stein 1981) and the spread of the pairs' own minima, with a 1 % floor: what
+the pairs' disagreement says, not what a noise model assumes. Pairs that disagree beyond that
+(a moving object, a lens the pinhole model cannot follow) are refused, never pooled.
 This is the uncalibrated two-view problem with one shared focal length (Kocur et al.,
 "Robust Self-calibration of Focal Lengths from the Fundamental Matrix", CVPR 2024; Sturm,
 "On Focal Length Calibration from Two Views", CVPR 2001, for its degeneracies) solved by
@@ -36,7 +39,7 @@ profile likelihood over the focal length instead of a minimal solver.
 What is observable (docs/cameras.md, "--camera auto"): ``f`` needs rotation about an axis across
 the view (x or y) or a general motion whose optical axes do not meet; pure translation (any
 direction), rotation about the optical axis alone and a static camera do not determine it (the
-profile is flat), and :func:`pool_profiles` says so. The principal point is taken at the image
+profile is flat), and :func:`estimate_focal` says so. The principal point is taken at the image
 centre; radial distortion is not estimated (both are weakly observable from two views and
 trade against ``f``; docs/cameras.md).
 """
