@@ -415,8 +415,9 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
         calibration = auto_camera(input_path, fps=opts.fps, start=opts.start, end=opts.end,
                                   timestamps=opts.timestamps, orientation=opts.orientation)
         camera = required_camera(calibration, input_path)
-        if weak_notice(calibration):
-            warn(weak_notice(calibration))
+        weak = weak_notice(calibration)
+        if weak:
+            warn(weak)
     if camera.fps and info.time_source == "container" and info.fps and abs(camera.fps / info.fps - 1) > 1e-3:
         warn(f"the camera file's fps ({camera.fps:g}) is not used: frame times are the container's timestamps "
              f"({info.fps:g} fps nominal); pass --fps to force a constant rate")

@@ -2327,18 +2327,10 @@ def _ray_refine_one(rot, trans, f, first, second, n, scale, iterations, res, tri
     g = np.empty(5)
     delta = np.empty(5)
     for _ in range(iterations):
-        # tangent basis across the translation (as _tangent_basis)
-        if abs(trans[0]) < 0.9:
-            hx, hy, hz = 1.0, 0.0, 0.0
-        else:
-            hx, hy, hz = 0.0, 1.0, 0.0
-        e1[0] = trans[1] * hz - trans[2] * hy
-        e1[1] = trans[2] * hx - trans[0] * hz
-        e1[2] = trans[0] * hy - trans[1] * hx
-        _unit3_inplace(e1)
-        e2[0] = trans[1] * e1[2] - trans[2] * e1[1]
-        e2[1] = trans[2] * e1[0] - trans[0] * e1[2]
-        e2[2] = trans[0] * e1[1] - trans[1] * e1[0]
+        B = tangent_basis(trans)  # the two directions across the translation
+        for i in range(3):
+            e1[i] = B[i, 0]
+            e2[i] = B[i, 1]
         for c in range(5):
             for i in range(3):
                 rv[i] = rot[i]

@@ -258,8 +258,11 @@ def _costs(res: np.ndarray, valid: np.ndarray, scale: np.ndarray) -> tuple[np.nd
 
 
 def _tangent_basis(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    helper = np.where(np.abs(t[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    e1 = _unit(np.cross(t, helper))
+    """The two directions across each unit vector of ``t`` (B, 3): batched
+    :func:`flowmotion.core.kernels.tangent_basis` (``b1 = v x e_k`` with ``k`` its smallest
+    component, ``b2 = v x b1``), the basis the compiled fit uses."""
+    k = np.argmin(np.abs(t), axis=1)
+    e1 = _unit(np.cross(t, np.eye(3)[k]))
     return e1, np.cross(t, e1)
 
 
@@ -647,10 +650,10 @@ def estimate_focal(pairs: Sequence[CalibrationPair], width: int) -> FocalEstimat
     if not inside:
         return refused("the pairs' fit has no minimum near the coarse search's", n_inf, n_points, fine)
     order = np.flatnonzero(informative)
-    own = np.array([_minimum(fine.focal_px, c) for c in fine.cost], dtype=object)
+    own = [_minimum(fine.focal_px, c) for c in fine.cost]  # each informative pair's (f, inside the range)
     per_pair = np.full(P, np.nan)
     per_pair[order] = [m if ok else np.nan for m, ok in own]
-    outside = int(sum(not ok for _, ok in own))
+    outside = sum(not ok for _, ok in own)
     if outside > MAX_OUTSIDE_SHARE * n_inf:
         return FocalEstimate(np.nan, np.nan, False, False,
                              f"the pairs disagree: {outside} of the {n_inf} informative ones have their own minimum "

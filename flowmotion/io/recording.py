@@ -281,7 +281,7 @@ class RecordingWriter:
         for name, style in styles.items():
             entity = f"/series/calibration/{name}"
             self.rec.log(entity, style, static=True)
-            keep = np.isfinite(values[name]) if len(values[name]) == len(frames) else np.zeros(len(frames), bool)
+            keep = np.isfinite(values[name])  # one value per pair of the estimate, NaN before it has one
             if keep.any():
                 self.rec.send_columns(entity, indexes=[rr.TimeColumn("frame", sequence=frames[keep])],
                                       columns=rr.Scalars.columns(scalars=np.asarray(values[name], np.float64)[keep]))
