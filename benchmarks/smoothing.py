@@ -45,6 +45,19 @@ SCALE_GRID = 10.0 ** np.arange(-1.0, 4.0 + 1e-9, 0.125)  # factors on the pairs'
 LAGS = (5, 10, 20, 30, 40)
 HEADING_CA_GRID = 10.0 ** np.arange(-3.0, 3.0 + 1e-9, 0.125)
 KEPT: list = []
+FIXED_OMEGA_NOISE = 0.13  # rad/s^3/sqrt(Hz): the default until issue 25 (the median of the sequences' ML values)
+CLAIM_TOLERANCE = 0.02  # "no worse than raw": median and RMS within +2 %
+
+
+def claim(row) -> list:
+    """Where the default is worse than raw by more than the tolerance: ["omega median", ...]."""
+    out = []
+    for kind in ("omega", "heading"):
+        raw, smoothed = row[kind]["raw"], row[kind]["default"]
+        for i, stat in enumerate(("median", "RMS")):
+            if np.isfinite(raw[i]) and not smoothed[i] <= raw[i] * (1 + CLAIM_TOLERANCE):
+                out.append(f"{kind} {stat}")
+    return out
 
 
 class KeepPairs(Sink):
@@ -87,14 +100,15 @@ def truth(pairs, gt_path):
     return wg, vg
 
 
-def omega_error(w, wg, dt) -> float:
-    e = np.degrees(np.linalg.norm(w - wg, axis=1)) * dt
-    return float(np.nanmedian(e)) if np.any(np.isfinite(e)) else float("nan")
+def omega_errors(w, wg, dt) -> np.ndarray:
+    """|omega - omega_gt| dt per pair, degrees per frame."""
+    return np.degrees(np.linalg.norm(w - wg, axis=1)) * dt
 
 
-def heading_error(v, vg) -> float:
-    e = angle_between(v, vg)
-    return float(np.nanmedian(e)) if np.any(np.isfinite(e)) else float("nan")
+def median_rms(e, where) -> list:
+    """[median, RMS] of the finite errors among the pairs ``where`` ([NaN, NaN] without any)."""
+    e = e[where & np.isfinite(e)]
+    return [float(np.median(e)), float(np.sqrt(np.mean(e ** 2)))] if len(e) else [float("nan")] * 2
 
 
 def joint_fit(t, y, R, grid, model, prior=sm.OMEGA_PRIOR_SIGMA):
@@ -149,19 +163,31 @@ def sequence(name, inp, cam_path, gt_path, times, work: Path) -> dict:
         rows = list(csv.DictReader(fh))
     w_run = np.array([[float(r[f"w{a}_smooth"]) for a in "xyz"] for r in rows])
     v_run = np.array([[float(r[f"v{a}_smooth"]) for a in "xyz"] for r in rows])
-    default_out, _ = stage(pairs)
+    default_out, default_stage = stage(pairs)
     w_def, v_def = smoothed_arrays(default_out)
     assert np.allclose(w_def, w_run, equal_nan=True, rtol=1e-12, atol=1e-15), name
+    assert np.allclose(v_def, v_run, equal_nan=True, rtol=1e-12, atol=1e-15), name
+    fixed_out, _ = stage(pairs, omega_noise=FIXED_OMEGA_NOISE)
+    w_fixed, _ = smoothed_arrays(fixed_out)
     auto_out, auto = stage(pairs, omega_noise="auto", heading_noise="auto")
     w_auto, v_auto = smoothed_arrays(auto_out)
-    rw_out, _ = stage(pairs, model="random_walk", omega_noise=DEFAULT_OMEGA_NOISE["random_walk"])
+    rw_out, _ = stage(pairs, model="random_walk", omega_noise="auto")
     w_rw, _ = smoothed_arrays(rw_out)
-    row.update(omega_raw=omega_error(w, wg, dt), omega_default=omega_error(w_def, wg, dt),
-               omega_auto=omega_error(w_auto, wg, dt), omega_rw=omega_error(w_rw, wg, dt),
-               heading_raw=heading_error(v, vg), heading_default=heading_error(v_def, vg),
-               heading_auto=heading_error(v_auto, vg),
-               auto_noise=auto.summary()["omega_noise"].get("maximum_likelihood"),
+    # Raw and smoothed on the same pairs: those with a raw value (the smoothed value of a pair
+    # without one - pure_rotation's heading, a failed pair's omega - is a prediction, reported apart).
+    with_w, with_v = np.all(np.isfinite(w), axis=1), np.all(np.isfinite(v), axis=1)
+    ew = {"raw": w, "default": w_def, "fixed": w_fixed, "auto": w_auto, "rw": w_rw}
+    ev = {"raw": v, "default": v_def, "auto": v_auto}
+    row["omega"] = {k: median_rms(omega_errors(x, wg, dt), with_w) for k, x in ew.items()}
+    row["heading"] = {k: median_rms(angle_between(x, vg), with_v) for k, x in ev.items()}
+    row["heading_predicted"] = {"pairs": int((~with_v).sum()),
+                                "default": median_rms(angle_between(v_def, vg), ~with_v)}
+    row["disagreeing"] = sum(int(r["smooth_disagrees"]) for r in rows)
+    row["default_noise"] = default_stage.summary()["omega_noise"].get("maximum_likelihood")
+    row.update(omega_raw=row["omega"]["raw"][0], omega_default=row["omega"]["default"][0],
+               heading_raw=row["heading"]["raw"][0], heading_default=row["heading"]["default"][0],
                auto_heading_noise=auto.summary()["heading_noise"].get("maximum_likelihood"))
+    row["claim"] = claim(row)
     row["accuracy_summary"] = res.summary.get("accuracy")
     if mw.sum() >= 3:
         e = w - wg
@@ -180,10 +206,10 @@ def sequence(name, inp, cam_path, gt_path, times, work: Path) -> dict:
             g = sm.fit_noise(t[gt_ok], wg[gt_ok], np.broadcast_to(1e-12 * np.eye(3), (gt_ok.sum(), 3, 3)), model, grid)
             row[f"{key}_truth"] = g.refined
             b = sm.smooth_omega(t, w, Rw * s, q, model)
-            row[f"{key}_joint_error"] = omega_error(b.mean, wg, dt)
+            row[f"{key}_joint_error"] = median_rms(omega_errors(b.mean, wg, dt), np.all(np.isfinite(w), axis=1))
             row[f"{key}_joint_nees"] = nees(b.mean - wg, b.covariance)
             if model == DEFAULT_MODEL:  # the fixed lag against the whole run, with covariances scaled by s
-                q0 = DEFAULT_OMEGA_NOISE[model]
+                q0 = fit.noise  # what the default (auto) settles on
                 batch = sm.smooth_omega(t, w, Rw * s, q0, model)
                 lag_dev = {}
                 for lag in LAGS:
@@ -200,7 +226,7 @@ def sequence(name, inp, cam_path, gt_path, times, work: Path) -> dict:
         llc, qc, sc, _ = joint_fit(t, v, Rv, HEADING_CA_GRID, "constant_acceleration", sm.HEADING_PRIOR_SIGMA)
         row["heading_ca_joint"] = {"ll": llc, "noise": qc, "scale": sc}
         b = sm.smooth_heading(t, v, Rv * s, q)
-        row["heading_joint_error"] = heading_error(b.mean, vg)
+        row["heading_joint_error"] = median_rms(angle_between(b.mean, vg), np.all(np.isfinite(v), axis=1))
     return row
 
 
@@ -222,9 +248,11 @@ def main():
     for job in collect_jobs(args.shared, args.frames, work):
         rows.append(sequence(*job, work))
         r = rows[-1]
-        print(f"{r['name']}: omega raw {fmt(r['omega_raw'])} default {fmt(r['omega_default'])} auto "
-              f"{fmt(r['omega_auto'])} deg/frame; heading raw {fmt(r['heading_raw'], '.2f')} default "
-              f"{fmt(r['heading_default'], '.2f')}", flush=True)
+        print(f"{r['name']}: omega raw {fmt(r['omega']['raw'][0])}/{fmt(r['omega']['raw'][1])} default "
+              f"{fmt(r['omega']['default'][0])}/{fmt(r['omega']['default'][1])} deg/frame; heading raw "
+              f"{fmt(r['heading']['raw'][0], '.2f')}/{fmt(r['heading']['raw'][1], '.2f')} default "
+              f"{fmt(r['heading']['default'][0], '.2f')}/{fmt(r['heading']['default'][1], '.2f')}; worse than raw: "
+              f"{', '.join(r['claim']) or 'nowhere'}", flush=True)
     fitted = [r for r in rows if "ca_joint" in r]
     headed = [r for r in rows if "heading_joint" in r]
     ll_ca = sum(r["ca_joint"]["ll"] for r in fitted)
@@ -234,9 +262,8 @@ def main():
     pooled_rw = sm.OMEGA_NOISE_GRID[int(np.argmax(np.sum([r["rw_joint"]["profile"] for r in fitted], axis=0)))]
     pooled_h = sm.HEADING_NOISE_GRID[int(np.argmax(np.sum([r["heading_joint"]["profile"] for r in headed], axis=0)))]
     med_ca = log_median([r["ca_joint"]["noise"] for r in fitted])
-    med_rw = log_median([r["rw_joint"]["noise"] for r in fitted])
     med_h = log_median([r["heading_joint"]["noise"] for r in headed])
-    worse_ca = [r["name"] for r in fitted if r["ca_joint_error"] > r["rw_joint_error"] + 5e-5]
+    worse_ca = [r["name"] for r in fitted if r["ca_joint_error"][0] > r["rw_joint_error"][0] + 5e-5]
     ll_hca = sum(r["heading_ca_joint"]["ll"] for r in headed)
     ll_hrw = sum(r["heading_joint"]["ll"] for r in headed)
     nees_s = [r["ca_joint_nees"] for r in fitted]
@@ -246,8 +273,8 @@ def main():
         return max(max(r[f"{key}_joint"]["noise"] / r[f"{key}_truth"], r[f"{key}_truth"] / r[f"{key}_joint"]["noise"])
                    for r in fitted if r[f"{key}_truth"] > floor)
 
-    q0 = DEFAULT_OMEGA_NOISE[DEFAULT_MODEL]
-    spread = ", ".join(f"{r['ca_joint']['noise'] / q0:.2g}× the default on {r['name']}"
+    q0 = FIXED_OMEGA_NOISE
+    spread = ", ".join(f"{r['ca_joint']['noise'] / q0:.2g}× {q0} on {r['name']}"
                        for r in sorted(fitted, key=lambda r: r["ca_joint"]["noise"]))
     ratio_ca, ratio_rw = truth_ratio("ca", 10 * sm.JERK_NOISE_GRID[0]), truth_ratio("rw", 10 * sm.OMEGA_NOISE_GRID[0])
 
@@ -258,23 +285,42 @@ def main():
              f"{platform.python_version()}. What the smoother is: [the method](#the-method) below; the options: "
              "[cli.md](cli.md); the columns: [conventions.md](conventions.md#smoothed-motion---smooth).", ""]
     lines += USE.splitlines() + [""]
+    def pair_cell(x, spec=".4f"):
+        return f"{fmt(x[0], spec)} / {fmt(x[1], spec)}"
+
+    failing = [f"{r['name']} ({', '.join(r['claim'])})" for r in rows if r["claim"]]
     lines += ["## ω and heading errors, raw and smoothed", "",
-             "Median per pair against ground truth: ω in °/frame (|ω − ω_gt|·dt), heading in degrees. *default*: "
-             f"`--smooth` as shipped ({DEFAULT_MODEL}, ω noise {DEFAULT_OMEGA_NOISE[DEFAULT_MODEL]} rad/s³/√Hz, "
-             f"heading noise {DEFAULT_HEADING_NOISE} 1/s/√Hz, lag {DEFAULT_LAG}: what `flowmotion run --smooth` "
-             "wrote); *auto*: `--smooth-omega-noise auto --smooth-heading-noise auto`; *random walk*: "
-             f"`--smooth-model random_walk` (noise {DEFAULT_OMEGA_NOISE['random_walk']} rad/s²/√Hz); *ML (q, s)*: the "
-             "whole-run smoother at the joint maximum-likelihood process noise q and covariance scale s (below) - "
-             "what the smoother gives once the covariances are honest (s = 1) and the noise is right.", "",
-             "| sequence | pairs | with ω cov. | ω raw | ω default | ω auto | ω random walk | ω ML (q, s) | "
-             "ω ML (q, s) random walk | heading raw | heading default | heading auto | heading ML (q, s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "Median / RMS per pair against ground truth, raw and smoothed on the same pairs (those with a raw "
+              "value): ω in °/frame (|ω − ω_gt|·dt), heading in degrees. *default*: `--smooth` as shipped "
+              f"({DEFAULT_MODEL}, ω noise `{DEFAULT_OMEGA_NOISE}`: the run's own maximum likelihood, heading noise "
+              f"{DEFAULT_HEADING_NOISE} 1/s/√Hz, lag {DEFAULT_LAG}: what `flowmotion run --smooth` wrote); "
+              f"*fixed 0.13*: the default before (ω noise {FIXED_OMEGA_NOISE} rad/s³/√Hz, the median of the "
+              "sequences' ML values); *auto both*: `--smooth-heading-noise auto` too; *random walk*: "
+              "`--smooth-model random_walk` (auto); *ML (q, s)*: the whole-run smoother at the joint "
+              "maximum-likelihood process noise q and covariance scale s (below) - what the smoother gives once "
+              "the covariances are honest (s = 1) and the noise is right. *worse than raw*: where the default's "
+              f"median or RMS exceeds raw's by more than {100 * CLAIM_TOLERANCE:.0f} %.", "",
+              "| sequence | pairs | ω raw | ω default | ω fixed 0.13 | ω auto both | ω random walk | ω ML (q, s) | "
+              "heading raw | heading default | heading auto both | heading ML (q, s) | worse than raw |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['name']} | {r['pairs']} | {r['omega_measured']} | {fmt(r['omega_raw'])} | "
-                     f"{fmt(r['omega_default'])} | {fmt(r['omega_auto'])} | {fmt(r['omega_rw'])} | "
-                     f"{fmt(r.get('ca_joint_error'))} | {fmt(r.get('rw_joint_error'))} | {fmt(r['heading_raw'], '.2f')} | "
-                     f"{fmt(r['heading_default'], '.2f')} | {fmt(r['heading_auto'], '.2f')} | "
-                     f"{fmt(r.get('heading_joint_error'), '.2f')} |")
+        lines.append(f"| {r['name']} | {r['pairs']} | {pair_cell(r['omega']['raw'])} | "
+                     f"**{pair_cell(r['omega']['default'])}** | {pair_cell(r['omega']['fixed'])} | "
+                     f"{pair_cell(r['omega']['auto'])} | {pair_cell(r['omega']['rw'])} | "
+                     f"{pair_cell(r.get('ca_joint_error', [None, None]))} | {pair_cell(r['heading']['raw'], '.2f')} | "
+                     f"**{pair_cell(r['heading']['default'], '.2f')}** | {pair_cell(r['heading']['auto'], '.2f')} | "
+                     f"{pair_cell(r.get('heading_joint_error', [None, None]), '.2f')} | "
+                     f"{', '.join(r['claim']) or 'no'} |")
+    predicted = [r for r in rows if r["heading_predicted"]["pairs"] and np.isfinite(r["heading_predicted"]["default"][0])]
+    lines += ["", ("The default is no worse than raw on every sequence." if not failing else
+                   "The default is worse than raw on: " + "; ".join(failing) + "."), "",
+              "Headings of pairs without a raw one (`pure_rotation`: no heading is measured; the smoothed value is "
+              "the other pairs' prediction, `v_smooth_measured` 0), against ground truth, median / RMS: "
+              + ("; ".join(f"{r['name']} {r['heading_predicted']['pairs']} pairs, "
+                           f"{pair_cell(r['heading_predicted']['default'], '.2f')}°" for r in predicted) or "none") + ".",
+              "", "Pairs whose smoothed value disagrees with their own measurement (`smooth_disagrees`: χ² of the "
+              "residual above its 0.999 quantile; 0.1 % of the pairs if the covariances were honest): "
+              + ", ".join(f"{r['name']} {r['disagreeing']} of {r['pairs']}" for r in rows) + ".", ""]
     lines += ["", "Pairs without an ω covariance (`degenerate`, `failed`, "
               "`duplicate`, and the baseline estimators' pairs) are prediction-only: their smoothed value comes "
               "from the pairs around them. A run without any has NaN smoothed columns and a smoothed trajectory that "
@@ -324,20 +370,21 @@ def main():
               f"log-likelihood of {ll_hca:.0f} against {ll_hrw:.0f}, "
               + ("no better than" if ll_hca <= ll_hrw else "about the same as") + " the random walk, for a "
               "model with no physical meaning on the sphere.",
-              f"- **Default process noise: the median over the sequences of their joint ML values**, "
-              f"{med_ca:.3g} rad/s³/√Hz for ω (random walk: {med_rw:.3g} rad/s²/√Hz), {med_h:.3g} 1/s/√Hz for the "
-              f"heading; shipped rounded: {DEFAULT_OMEGA_NOISE[DEFAULT_MODEL]}, "
-              f"{DEFAULT_OMEGA_NOISE['random_walk']}, {DEFAULT_HEADING_NOISE}. The joint fit's q is the motion's "
-              f"own (within a factor {ratio_ca:.1f} of the *truth* column where the motion is not constant; random walk "
-              f"{ratio_rw:.1f}), so it does not move when the covariances are rescaled. The pooled ML (one q for all sequences, the likelihoods summed, s per "
-              f"sequence) is {pooled_ca:.3g} (random walk {pooled_rw:.3g}; heading {pooled_h:.3g}, where one "
-              "sequence with many outlying headings, the slider, dominates the sum: hence the median).",
-              "- **`auto`** (maximum likelihood per run, s = 1, on the same grids, updated with every pair: "
-              "each row uses the value of highest likelihood over the pairs seen when it is written) costs one "
-              "filter per grid value (57 for ω, 41 for the heading) and is robust in one direction: covariances "
-              "that are too small make its q larger, i.e. less smoothing, never a worse ω than the raw one here. "
-              "With the calibrated covariances it adapts to the motion (the joint ML q is "
-              f"{spread}); it is an option, not the default: its early rows rest on few pairs.",
+              "- **Default process noise of ω: `auto`, the run's own maximum likelihood** (s = 1, on the grid "
+              "above, updated with every pair: each row uses the value of highest likelihood over the pairs seen "
+              "when it is written, at least the lag's 31). A fixed value cannot hold across footage: the joint ML "
+              f"q is {spread}. The fixed default used before ({FIXED_OMEGA_NOISE}, the median of the joint ML "
+              f"values of the sequences there were then; over today's {len(fitted)} it is {med_ca:.3g}) made raw ω worse where the motion is rougher than the median (the *fixed 0.13* "
+              "column), and on footage outside ../shared/data (issue 25: a hand-held 30 fps phone clip 2.7× worse). "
+              "`auto` is robust in one direction: covariances that are too small make its q larger, i.e. less "
+              "smoothing, never a worse ω than the raw one here. It costs one filter per grid value (57).",
+              f"- **Heading: a fixed process noise, {DEFAULT_HEADING_NOISE} 1/s/√Hz** (the median of the joint ML "
+              f"values, {med_h:.3g}): on the same pairs it is no worse than raw on every sequence, while `auto` "
+              "is on some (the *heading auto both* column). The pooled ML (one q for all sequences, the "
+              f"likelihoods summed, s per sequence) is {pooled_ca:.3g} for ω (random walk {pooled_rw:.3g}) and "
+              f"{pooled_h:.3g} for the heading, where one sequence with many outlying headings, the slider, "
+              "dominates the sum. The joint fit's q is the motion's own (within a factor "
+              f"{ratio_ca:.1f} of the *truth* column where the motion is not constant; random walk {ratio_rw:.1f}).",
               ""]
     lag_rows = [r for r in fitted if "lag_deviation_sigma" in r]
     lines += ["## The lag", "",
@@ -364,12 +411,14 @@ USE = """## Use
 
 ```
 flowmotion run clip.mp4 --camera camera.json --smooth
-flowmotion run clip.mp4 --camera camera.json --smooth --smooth-omega-noise auto --smooth-heading-noise auto
+flowmotion run clip.mp4 --camera camera.json --smooth --smooth-omega-noise 0.13 --smooth-heading-noise auto
 ```
 
 motion.csv keeps its raw columns and gains `wx_smooth..wz_smooth` (rad/s), their sigmas,
-`vx_smooth..vz_smooth`, `v_smooth_sigma_deg` and two 0/1 columns saying whether the pair's own
-value was used; `trajectory_smoothed.tum` is integrated from them as `trajectory.tum` is from the
+`vx_smooth..vz_smooth`, `v_smooth_sigma_deg`, two 0/1 columns saying whether the pair's own
+value was used, and how far each pair's own ω and heading lie from their smoothed values
+(`omega_smooth_chi2`, `v_smooth_chi2`: χ² with 3 and 2 degrees of freedom when the covariances are
+honest; `smooth_disagrees` 1 beyond the 0.999 quantile); `trajectory_smoothed.tum` is integrated from them as `trajectory.tum` is from the
 raw ones; `summary.json` → `smoothing` says what ran, `accuracy.smoothed` (with `--gt`) how well.
 Every file's rows are written `--smooth-lag` (30) pairs late; an interruption writes the waiting
 ones. From Python, on your own series:
@@ -377,9 +426,9 @@ ones. From Python, on your own series:
 ```python
 from flowmotion.core.smoothing import FixedLagSmoother, fit_noise, smooth_heading, smooth_omega
 
-s = smooth_omega(t, omega, cov[:, :3, :3], noise=0.13, model="constant_acceleration")
+q = fit_noise(t, omega, cov[:, :3, :3], "constant_acceleration").noise  # maximum likelihood (the default)
+s = smooth_omega(t, omega, cov[:, :3, :3], noise=q, model="constant_acceleration")
 s.mean, s.sigma, s.measured                      # (n, 3) rad/s, (n, 3) rad/s, (n,) bool
-fit_noise(t, omega, cov[:, :3, :3], "constant_acceleration").noise   # maximum likelihood
 h = smooth_heading(t, v, cov[:, 3:, 3:], noise=0.15)                # unit vectors, tangent covariance
 ```
 

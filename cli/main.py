@@ -285,7 +285,7 @@ SMOOTHING = "Smoothing"
 # The library's defaults (flowmotion.smooth), spelled out so that --help needs no numerics imported;
 # tests/test_cli.py checks they are the same.
 SMOOTH_LAG_DEFAULT = 30
-SMOOTH_OMEGA_NOISE_DEFAULT = {"constant_acceleration": 0.13, "random_walk": 0.032}
+SMOOTH_OMEGA_NOISE_DEFAULT = "auto"
 SMOOTH_HEADING_NOISE_DEFAULT = 0.15
 SMOOTH_HELP = {
     "smooth": "Also smooth omega and heading over time (Kalman filter + fixed-lag RTS smoother with the per-pair "
@@ -295,8 +295,7 @@ SMOOTH_HELP = {
     "model": "Process model of omega (its noise: angular jerk; random_walk: angular acceleration).",
     "omega": "Process noise of omega, rad/s^3 per sqrt(Hz) (random_walk: rad/s^2 per sqrt(Hz)), or 'auto': "
              "its maximum likelihood over the run's pairs so far (default: "
-             f"{SMOOTH_OMEGA_NOISE_DEFAULT['constant_acceleration']}; random_walk: "
-             f"{SMOOTH_OMEGA_NOISE_DEFAULT['random_walk']}).",
+             f"{SMOOTH_OMEGA_NOISE_DEFAULT}).",
     "heading": "Process noise of the heading, 1/s per sqrt(Hz), or 'auto' (default: "
                f"{SMOOTH_HEADING_NOISE_DEFAULT}).",
 }

@@ -124,7 +124,8 @@ def smoothed_row(pair: TrackedPair) -> dict:
     return {"wx_smooth": s.omega[0], "wy_smooth": s.omega[1], "wz_smooth": s.omega[2],
             "wx_smooth_sigma": sigma[0], "wy_smooth_sigma": sigma[1], "wz_smooth_sigma": sigma[2],
             "omega_smooth_measured": int(s.omega_measured), "vx_smooth": s.v[0], "vy_smooth": s.v[1],
-            "vz_smooth": s.v[2], "v_smooth_sigma_deg": s.v_sigma_deg, "v_smooth_measured": int(s.v_measured)}
+            "vz_smooth": s.v[2], "v_smooth_sigma_deg": s.v_sigma_deg, "v_smooth_measured": int(s.v_measured),
+            "omega_smooth_chi2": s.omega_chi2, "v_smooth_chi2": s.v_chi2, "smooth_disagrees": int(s.disagrees)}
 
 
 class MotionSink(Sink):

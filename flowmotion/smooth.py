@@ -18,8 +18,8 @@ from typing import Optional, Union
 import numpy as np
 
 from .core.egomotion import Status
-from .core.smoothing import (HEADING_NOISE_GRID, JERK_NOISE_GRID, MODELS, OMEGA_NOISE_GRID, FixedLagSmoother,
-                             SmoothedStep)
+from .core.smoothing import (DISAGREEMENT_CHI2, HEADING_NOISE_GRID, JERK_NOISE_GRID, MODELS, OMEGA_NOISE_GRID,
+                             FixedLagSmoother, SmoothedStep, measurement_chi2)
 from .track import TrackedPair
 
 __all__ = ["SmoothedMotion", "SmoothSettings", "PairSmoother", "DEFAULT_MODEL", "DEFAULT_LAG", "DEFAULT_OMEGA_NOISE",
@@ -27,10 +27,13 @@ __all__ = ["SmoothedMotion", "SmoothSettings", "PairSmoother", "DEFAULT_MODEL", 
 
 # Chosen by measurement (docs/smoothing.md, benchmarks/smoothing.py): the constant-angular-
 # acceleration model had the higher likelihood summed over the sequences and the smaller
-# omega error at the maximum-likelihood noise; the defaults are the median over the
-# sequences of the per-sequence maximum-likelihood values.
+# omega error at the maximum-likelihood noise. Omega's process noise is the run's own maximum
+# likelihood: a fixed value (the median of the sequences' ML values, 0.13 rad/s^3/sqrt(Hz))
+# made KITTI 28 % and TUM 39 % worse than raw, "auto" is no worse than raw on any sequence.
+# The heading's fixed value is no worse than raw on every sequence, "auto" is (KITTI's RMS
+# +11 %, TartanAir's median +12 %).
 DEFAULT_MODEL = "constant_acceleration"
-DEFAULT_OMEGA_NOISE = {"constant_acceleration": 0.13, "random_walk": 0.032}  # rad/s^3, rad/s^2 per sqrt(Hz)
+DEFAULT_OMEGA_NOISE = "auto"  # or a number: rad/s^3 (random_walk: rad/s^2) per sqrt(Hz)
 DEFAULT_HEADING_NOISE = 0.15  # 1/s per sqrt(Hz)
 DEFAULT_LAG = 30  # pairs: the fixed-lag values within 1 sigma of the whole-run smoother on every sequence
 MAX_LAG = 10_000
@@ -60,6 +63,10 @@ class SmoothedMotion:
         The pair's own heading was used (False for ``pure_rotation`` pairs, among others).
     lag : int
         Later pairs the values were smoothed with.
+    omega_chi2, v_chi2 : float
+        The pair's own omega (heading) against its smoothed value, in units of their joint
+        uncertainty (:func:`flowmotion.core.smoothing.measurement_chi2`: chi-square with 3
+        (2) degrees of freedom when the covariances are honest); NaN when not measured.
     """
 
     omega: np.ndarray
@@ -69,6 +76,15 @@ class SmoothedMotion:
     v_covariance: np.ndarray
     v_measured: bool
     lag: int
+    omega_chi2: float = math.nan
+    v_chi2: float = math.nan
+
+    @property
+    def disagrees(self) -> bool:
+        """The smoothed value is further from the pair's own measurement than their joint σ
+        allows (omega's or the heading's chi-square above its 0.999 quantile,
+        :data:`~flowmotion.core.smoothing.DISAGREEMENT_CHI2`)."""
+        return bool(self.omega_chi2 > DISAGREEMENT_CHI2[3] or self.v_chi2 > DISAGREEMENT_CHI2[2])
 
     @property
     def omega_sigma(self) -> np.ndarray:
@@ -101,13 +117,13 @@ class SmoothSettings:
 
     lag: int = DEFAULT_LAG
     model: str = DEFAULT_MODEL
-    omega_noise: Union[float, str] = DEFAULT_OMEGA_NOISE[DEFAULT_MODEL]
+    omega_noise: Union[float, str] = DEFAULT_OMEGA_NOISE
     heading_noise: Union[float, str] = DEFAULT_HEADING_NOISE
 
     @classmethod
     def from_options(cls, opts) -> "SmoothSettings":
         model = opts.smooth_model
-        omega = opts.smooth_omega_noise if opts.smooth_omega_noise is not None else DEFAULT_OMEGA_NOISE[model]
+        omega = opts.smooth_omega_noise if opts.smooth_omega_noise is not None else DEFAULT_OMEGA_NOISE
         heading = opts.smooth_heading_noise if opts.smooth_heading_noise is not None else DEFAULT_HEADING_NOISE
         return cls(int(opts.smooth_lag), model, omega, heading)
 
@@ -153,6 +169,13 @@ def _measurements(pair: TrackedPair):
     return omega, cov[:3, :3], v, cov[3:, 3:]
 
 
+def _chi2(step: SmoothedStep, y, covariance, heading: bool) -> float:
+    """:func:`measurement_chi2` of one pair's measurement (NaN when the smoother did not use it)."""
+    if not step.measured or covariance is None:
+        return math.nan
+    return float(measurement_chi2(y[None], covariance[None], step.mean[None], step.covariance[None], heading)[0])
+
+
 class PairSmoother:
     """The smoothing stage: ``push(pairs)`` and ``finish()`` return tracked pairs with
     ``smoothed`` set, in frame order, each ``lag`` pairs after it came in (fewer at the end).
@@ -169,7 +192,7 @@ class PairSmoother:
         self._omega = FixedLagSmoother(settings.lag, settings.omega_grid(), settings.model)
         self._heading = FixedLagSmoother(settings.lag, settings.heading_grid(), heading=True)
         self._held: list[TrackedPair] = []
-        self.counts = {"pairs": 0, "omega_measured": 0, "heading_measured": 0}
+        self.counts = {"pairs": 0, "omega_measured": 0, "heading_measured": 0, "disagreeing": 0}
         self._used = {"omega": [], "heading": []}  # noise used per emitted pair
 
     def push(self, pairs) -> list[TrackedPair]:
@@ -189,8 +212,13 @@ class PairSmoother:
         out = []
         for w, h in zip(omegas, headings):  # the two smoothers emit the same steps
             pair = self._held.pop(0)
-            smoothed = SmoothedMotion(w.mean, w.covariance, w.measured, h.mean, h.covariance, h.measured, w.lag)
+            omega, omega_cov, v, v_cov = _measurements(pair)
+            omega_chi2 = _chi2(w, omega, omega_cov, heading=False)
+            v_chi2 = _chi2(h, v, v_cov, heading=True)
+            smoothed = SmoothedMotion(w.mean, w.covariance, w.measured, h.mean, h.covariance, h.measured, w.lag,
+                                      omega_chi2, v_chi2)
             self.counts["pairs"] += 1
+            self.counts["disagreeing"] += int(smoothed.disagrees)
             self.counts["omega_measured"] += int(w.measured)
             self.counts["heading_measured"] += int(h.measured)
             self._used["omega"].append(w.noise)
@@ -220,6 +248,10 @@ class PairSmoother:
                 "heading_noise": noise("heading", s.heading_noise, self._heading, HEADING_NOISE_UNIT),
                 "pairs": self.counts["pairs"], "pairs_omega_measured": self.counts["omega_measured"],
                 "pairs_heading_measured": self.counts["heading_measured"],
+                "pairs_disagreeing": self.counts["disagreeing"],
+                "disagreement": (f"smooth_disagrees: the pair's own omega or heading is further from its smoothed "
+                                 f"value than chi-square's 0.999 quantile ({DISAGREEMENT_CHI2[3]:.2f} for omega, "
+                                 f"{DISAGREEMENT_CHI2[2]:.2f} for the heading)"),
                 "time_of_pair": "t + dt/2 (s)", "files": ["motion.csv (columns *_smooth*)", "trajectory_smoothed.tum"]}
 
 

@@ -222,7 +222,7 @@ def test_batch_passes_smoothing_through(clips, tmp_path):
     for f in OUTPUTS + ("trajectory_smoothed.tum",):
         assert (tmp_path / "batch" / items[0].name / f).read_bytes() == (tmp_path / "run" / f).read_bytes(), f
     header = (tmp_path / "run" / "motion.csv").read_text().splitlines()[0]
-    assert header.endswith("v_smooth_sigma_deg,v_smooth_measured")
+    assert header.endswith("v_smooth_sigma_deg,v_smooth_measured,omega_smooth_chi2,v_smooth_chi2,smooth_disagrees")
 
 
 def test_a_rerun_skips_only_the_same_input_with_the_same_settings(clips, tmp_path):

@@ -274,8 +274,14 @@ def test_smoothed_outputs(plain_and_smoothed):
         np.testing.assert_allclose(np.abs(pose[4:] @ quaternion_xyzw(R)), 1.0, atol=1e-8)
     s = smoothed.summary["smoothing"]
     assert s["model"] == "constant_acceleration" and s["lag_pairs"] == 4
-    assert s["omega_noise"]["setting"] == 0.13 and s["heading_noise"]["setting"] == 0.15
+    assert s["omega_noise"]["setting"] == "auto" and s["heading_noise"]["setting"] == 0.15
+    assert s["omega_noise"]["maximum_likelihood"] in sm.JERK_NOISE_GRID
     assert s["pairs"] == s["pairs_omega_measured"] == len(rows)
+    chi2 = np.array([[float(r["omega_smooth_chi2"]), float(r["v_smooth_chi2"])] for r in rows])
+    flags = np.array([int(r["smooth_disagrees"]) for r in rows])
+    assert np.all(np.isfinite(chi2)) and np.all(chi2 >= 0)
+    np.testing.assert_array_equal(flags, (chi2[:, 0] > sm.DISAGREEMENT_CHI2[3]) | (chi2[:, 1] > sm.DISAGREEMENT_CHI2[2]))
+    assert s["pairs_disagreeing"] == flags.sum()
     acc = smoothed.summary["accuracy"]
     assert acc["smoothed"]["pairs_compared"] == acc["pairs_compared"] == len(rows)
     assert acc["smoothed"]["omega_error_median_deg_per_frame"] < 1.1 * acc["omega_error_median_deg_per_frame"]
@@ -302,10 +308,15 @@ def test_stage_values_are_the_fixed_lag_smoother_on_the_pairs(synth_clips, tmp_p
     t = np.array([p.measurement.t + p.measurement.dt / 2 for p in kept])
     w = np.array([p.motion.omega for p in kept])
     cov = np.array([p.motion.covariance[:3, :3] for p in kept])
-    batch = sm.smooth_omega(t, w, cov, 0.13, "constant_acceleration")
+    # the default process noise: the maximum likelihood over the run (here: every pair)
+    fit = sm.fit_noise(t, w, cov, "constant_acceleration")
+    assert res.summary["smoothing"]["omega_noise"]["maximum_likelihood"] == fit.noise
+    batch = sm.smooth_omega(t, w, cov, fit.noise, "constant_acceleration")
     rows = read_rows(tmp_path / "o" / "motion.csv")
     written = np.array([[float(r[f"w{a}_smooth"]) for a in "xyz"] for r in rows])
-    assert np.array_equal(written, batch.mean)  # repr round-trips exactly
+    np.testing.assert_allclose(written, batch.mean, rtol=1e-12, atol=1e-15)
+    chi2 = np.array([float(r["omega_smooth_chi2"]) for r in rows])
+    np.testing.assert_allclose(chi2, sm.measurement_chi2(w, cov, batch.mean, batch.covariance), rtol=1e-9)
 
 
 def test_interrupted_smoothed_run_keeps_every_pair_with_its_smoothed_values(synth_clips, tmp_path, monkeypatch):
@@ -426,3 +437,72 @@ def test_planar_pairs_are_smoothed(synth_clips, tmp_path):
     assert rows and all(r["status"] == "planar" and r["omega_smooth_measured"] == "1" for r in rows)
     assert all(np.isfinite(float(r["wx_smooth"])) and float(r["wx_smooth_sigma"]) < float(r["wx_sigma"]) * 1.01
                for r in rows)
+
+
+def test_disagreement_quantiles_are_chi_square_s():
+    from scipy.stats import chi2
+
+    for dof, value in sm.DISAGREEMENT_CHI2.items():
+        assert value == pytest.approx(chi2.ppf(1 - sm.DISAGREEMENT_PROBABILITY, dof), rel=1e-12)
+
+
+def test_measurement_chi2_is_the_leave_one_out_statistic_and_chi_square_on_honest_runs():
+    """d^2 = e^T (R - P)^-1 e of the smoothed residual equals the measurement against the
+    smoother run without it, (y - x_-k)^T (R + P_-k)^-1 (y - x_-k); on simulated runs with honest
+    covariances it is chi-square with 3 degrees of freedom (mean 3, 0.1 % above the 0.999
+    quantile), and one corrupted measurement stands out."""
+    rng = np.random.default_rng(11)
+    model, q = "constant_acceleration", 1.0
+    t, truth, y, R = simulate(rng, 80, model, q, missing=0.0)
+    R[~sm.valid_measurements(y, R)] = 1e-4 * np.eye(3)
+    s = sm.smooth_omega(t, y, R, q, model)
+    d2 = sm.measurement_chi2(y, R, s.mean, s.covariance)
+    exact = []
+    for k in range(len(t)):
+        held = y.copy()
+        held[k] = np.nan
+        loo = sm.smooth_omega(t, held, R, q, model)
+        e = y[k] - loo.mean[k]
+        exact.append(e @ np.linalg.solve(R[k] + loo.covariance[k], e))
+    exact = np.array(exact)
+    # equal, except where the smoother follows a measurement to within 10 % of its sigma in some
+    # direction: there the floor makes the distance smaller (conservative), never larger
+    assert np.all(d2 <= exact * (1 + 1e-9))
+    assert np.mean(np.isclose(d2, exact, rtol=1e-6)) > 0.8  # 70 of 80 here
+    values = []
+    for _ in range(60):
+        t, truth, y, R = simulate(rng, 120, model, q, missing=0.0)
+        ok = sm.valid_measurements(y, R)
+        s = sm.smooth_omega(t, y, R, q, model)
+        values.append(sm.measurement_chi2(y, R, s.mean, s.covariance)[ok])
+    values = np.concatenate(values)
+    assert np.mean(values) == pytest.approx(3.0, rel=0.05)
+    assert np.mean(values > sm.DISAGREEMENT_CHI2[3]) < 0.004
+    t, truth, y, R = simulate(rng, 120, model, q, missing=0.0)
+    R[~sm.valid_measurements(y, R)] = 1e-4 * np.eye(3)
+    y[60] += 12 * np.sqrt(np.diag(R[60]))
+    s = sm.smooth_omega(t, y, R, q, model)
+    d2 = sm.measurement_chi2(y, R, s.mean, s.covariance)
+    assert d2[60] > sm.DISAGREEMENT_CHI2[3] and int(np.argmax(d2)) == 60
+
+
+def test_measurement_chi2_of_headings():
+    """Headings: two degrees of freedom in the tangent plane; an antipodal measurement is far;
+    invalid inputs give NaN and mismatched shapes are refused."""
+    rng = np.random.default_rng(5)
+    n, sigma = 4000, np.radians(2.0)
+    truth = np.array([0.0, 0.0, 1.0])
+    tangent = rng.normal(size=(n, 2)) * sigma
+    v = np.column_stack([tangent, np.ones(n)])
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    T = np.eye(3) - v[:, :, None] * v[:, None, :]
+    R = sigma ** 2 * T
+    # the smoothed value: the truth, known far better than each measurement
+    d2 = sm.measurement_chi2(v, R, np.broadcast_to(truth, (n, 3)), 1e-6 * sigma ** 2 * np.broadcast_to(np.eye(3), (n, 3, 3)),
+                             heading=True)
+    assert np.mean(d2) == pytest.approx(2.0, rel=0.06)
+    far = sm.measurement_chi2([[0, 0, -1.0]], R[:1], [truth], 1e-8 * np.eye(3)[None], heading=True)
+    assert far[0] == pytest.approx((np.pi / sigma) ** 2, rel=0.01)  # 180° at σ 2°
+    assert np.isnan(sm.measurement_chi2([[np.nan, 0, 1.0]], R[:1], [truth], np.eye(3)[None], heading=True)[0])
+    with pytest.raises(ValueError):
+        sm.measurement_chi2(v[:3], R[:2], v[:3], R[:3])

@@ -34,7 +34,7 @@ from ._checks import as_float_array, check_last_dims
 __all__ = ["MODELS", "OMEGA_NOISE_GRID", "HEADING_NOISE_GRID", "JERK_NOISE_GRID", "Smoothed", "KalmanResult",
            "valid_measurements", "process_model", "kalman_filter", "rts_smoother", "smooth_omega",
            "smooth_heading", "normalize_heading", "log_likelihood", "fit_noise", "NoiseFit", "FixedLagSmoother",
-           "SmoothedStep"]
+           "SmoothedStep", "measurement_chi2", "DISAGREEMENT_PROBABILITY", "DISAGREEMENT_CHI2"]
 
 MODELS = ("random_walk", "constant_acceleration")
 OMEGA_PRIOR_SIGMA = 10.0  # rad/s: the diffuse prior of omega (and rad/s^2 of the angular acceleration)
@@ -45,6 +45,12 @@ LOG2PI = float(np.log(2.0 * np.pi))
 OMEGA_NOISE_GRID = 10.0 ** np.arange(-4.0, 2.0 + 1e-9, 0.125)  # rad/s^2 per sqrt(Hz), random walk
 JERK_NOISE_GRID = 10.0 ** np.arange(-3.0, 4.0 + 1e-9, 0.125)  # rad/s^3 per sqrt(Hz), constant acceleration
 HEADING_NOISE_GRID = 10.0 ** np.arange(-4.0, 1.0 + 1e-9, 0.125)  # 1/sqrt(s) (rad/s per sqrt(Hz))
+# A measurement disagrees with its smoothed value beyond this upper-tail probability of the
+# chi-square law of its residual (measurement_chi2); the quantiles, per degree of freedom, are
+# scipy.stats.chi2.ppf(1 - 0.001, dof) (tests/test_smoothing.py checks them):
+DISAGREEMENT_PROBABILITY = 0.001
+DISAGREEMENT_CHI2 = {3: 16.266236196238129, 2: 13.815510557964274}
+_RESIDUAL_FLOOR = 1e-2  # eigenvalues of the residual covariance, whitened by the measurement's, floored at this
 
 
 # --------------------------------------------------------------------------- checks
@@ -576,6 +582,110 @@ def fit_noise(t, y, covariance, model: str = "random_walk", grid=None, heading: 
         return NoiseFit(float("nan"), float("nan"), False, grid, ll, n_terms)
     i = int(np.argmax(ll))
     return NoiseFit(float(grid[i]), _refine(grid, ll, i), i in (0, len(grid) - 1), grid, ll, n_terms)
+
+
+# --------------------------------------------------------------------------- consistency
+def _heading_basis(y: np.ndarray) -> np.ndarray:
+    """(..., 3, 2): an orthonormal basis of the plane tangent to the unit vectors ``y``."""
+    other = np.where((np.abs(y[..., :1]) < 0.9), np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    b1 = np.cross(y, other)
+    b1 /= np.linalg.norm(b1, axis=-1, keepdims=True)
+    return np.stack([b1, np.cross(y, b1)], axis=-1)
+
+
+def measurement_chi2(y, covariance, mean, mean_covariance, heading: bool = False) -> np.ndarray:
+    """How far each measurement lies from its own smoothed value, in units of their joint
+    uncertainty: the squared Mahalanobis distance of the smoothed residual.
+
+    Parameters
+    ----------
+    y : array_like (n, 3)
+        The measurements (rad/s, or unit headings with ``heading``).
+    covariance : array_like (n, 3, 3)
+        Their covariances ``R`` (for headings rank 2, tangent to the sphere at ``y``).
+    mean : array_like (n, 3)
+        The smoothed values that used them (:class:`SmoothedStep`, :func:`smooth_omega`).
+    mean_covariance : array_like (n, 3, 3)
+        Their covariances ``P``.
+    heading : bool
+        ``y`` and ``mean`` are unit headings: the residual is the tangent vector at ``y``
+        towards ``mean`` (its length the angle between them), two degrees of freedom.
+
+    Returns
+    -------
+    ndarray (n,)
+        ``d^2 = e^T (R - P)^-1 e``; chi-square with 3 degrees of freedom (2 for headings)
+        when the covariances are honest; NaN where an input is not finite or ``R`` is not
+        positive definite (in the tangent plane, for headings).
+
+    Notes
+    -----
+    For a linear Gaussian smoother that used the measurement, the residual
+    ``e = y - x_k|n`` has covariance ``R - P_k|n`` (the smoothed estimate is correlated
+    with its own measurement), and the statistic equals the leave-one-out one,
+    ``(y - x_k|-k)^T (R + P_k|-k)^-1 (y - x_k|-k)``: the measurement against what the
+    other pairs say. ``R - P`` is ill-conditioned where the smoother follows its measurement
+    closely; whitened by ``R`` (``I - L^-1 P L^-T``, ``R = L L^T``) its eigenvalues are
+    floored at 0.01 (a conservative distance, where the smoother follows the measurement
+    to within 10 % of its σ). A value above :data:`DISAGREEMENT_CHI2` (probability 0.001 for honest
+    covariances) is the pipeline's ``smooth_disagrees``.
+
+    References
+    ----------
+    S. Särkkä, *Bayesian Filtering and Smoothing*, 2013, Sec. 8.2 (smoothed covariances);
+    Y. Bar-Shalom, X. R. Li, T. Kirubarajan, *Estimation with Applications to Tracking and
+    Navigation*, Wiley 2001, Sec. 5.4 (consistency by normalized residuals).
+
+    Examples
+    --------
+    >>> R = np.broadcast_to(1e-4 * np.eye(3), (2, 3, 3))
+    >>> d2 = measurement_chi2([[0.1, 0, 0], [0.2, 0, 0]], R, [[0.1, 0, 0], [0.1, 0, 0]], 0.5 * R)
+    >>> [round(float(x), 1) for x in d2]
+    [0.0, 200.0]
+    """
+    y = check_last_dims(as_float_array(y, "y"), (3,), "y")
+    R = check_last_dims(as_float_array(covariance, "covariance"), (3, 3), "covariance")
+    m = check_last_dims(as_float_array(mean, "mean"), (3,), "mean")
+    P = check_last_dims(as_float_array(mean_covariance, "mean_covariance"), (3, 3), "mean_covariance")
+    if not (y.shape[:-1] == R.shape[:-2] == m.shape[:-1] == P.shape[:-2]):
+        raise ValueError(f"shapes disagree: y {y.shape}, covariance {R.shape}, mean {m.shape}, "
+                         f"mean_covariance {P.shape}")
+    ok = (np.all(np.isfinite(y), -1) & np.all(np.isfinite(m), -1) & np.all(np.isfinite(R), (-2, -1))
+          & np.all(np.isfinite(P), (-2, -1)))
+    y, m = np.where(ok[..., None], y, [1.0, 0.0, 0.0]), np.where(ok[..., None], m, [1.0, 0.0, 0.0])
+    R, P = np.where(ok[..., None, None], R, np.eye(3)), np.where(ok[..., None, None], P, 0.0)
+    C = R - P
+    if heading:
+        B = _heading_basis(y)
+        c = np.clip(np.sum(y * m, axis=-1), -1.0, 1.0)
+        toward = m - c[..., None] * y
+        norm = np.linalg.norm(toward, axis=-1, keepdims=True)
+        angle = np.arccos(c)[..., None]
+        # antipodal: every direction is as far; the first basis vector's is taken
+        direction = np.where(norm > 1e-15, toward / np.where(norm > 1e-15, norm, 1.0),
+                             np.where(c[..., None] < 0, B[..., 0], 0.0))
+        e3 = angle * direction
+        e = np.einsum("...ij,...i->...j", B, e3)
+        Bt = np.swapaxes(B, -1, -2)
+        C, R = Bt @ C @ B, Bt @ R @ B
+    else:
+        e = y - m
+    # Whitened by R (affine invariant): C_w = L^-1 (R - P) L^-T = I - L^-1 P L^-T, e_w = L^-1 e.
+    dim = e.shape[-1]
+    R = 0.5 * (R + np.swapaxes(R, -1, -2))
+    eig = np.linalg.eigvalsh(R)
+    ok &= eig[..., 0] > 1e-12 * np.maximum(eig[..., -1], 1e-300)  # a usable measurement covariance
+    R = np.where(ok[..., None, None], R, np.eye(dim))
+    scale = np.maximum(np.trace(R, axis1=-2, axis2=-1), 1e-300)[..., None, None]
+    L = np.linalg.cholesky(R / scale + 1e-12 * np.eye(dim)) * np.sqrt(scale)
+    e_w = np.linalg.solve(L, e[..., None])[..., 0]
+    Linv_C = np.linalg.solve(L, C)
+    C_w = np.swapaxes(np.linalg.solve(L, np.swapaxes(Linv_C, -1, -2)), -1, -2)
+    lam, vec = np.linalg.eigh(0.5 * (C_w + np.swapaxes(C_w, -1, -2)))
+    lam = np.maximum(lam, _RESIDUAL_FLOOR)
+    proj = np.einsum("...ij,...i->...j", vec, e_w)
+    d2 = np.sum(proj ** 2 / lam, axis=-1)
+    return np.where(ok, d2, np.nan)
 
 
 # --------------------------------------------------------------------------- fixed lag

@@ -30,6 +30,7 @@ COVARIANCE_COLUMNS = ["frame", "t", "status"] + [f"c_{a}_{b}" for i, a in enumer
 SMOOTH_COLUMNS = [
     "wx_smooth", "wy_smooth", "wz_smooth", "wx_smooth_sigma", "wy_smooth_sigma", "wz_smooth_sigma",
     "omega_smooth_measured", "vx_smooth", "vy_smooth", "vz_smooth", "v_smooth_sigma_deg", "v_smooth_measured",
+    "omega_smooth_chi2", "v_smooth_chi2", "smooth_disagrees",
 ]
 
 
