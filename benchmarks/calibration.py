@@ -160,7 +160,7 @@ def sequence_row(name, video, camera_path, gt_path, times, opts) -> dict:
         "with_covariance": int(np.isfinite(nees).sum()),
         "ok_above_5x": int(np.sum(ok & finite & (err > 5 * median))) if np.isfinite(median) else 0,
         "ok_pairs": int(ok.sum()), "by_status": by_status, "seconds": elapsed,
-        "nees": nees, "status": status, "heading_nees": np.array(hnees),
+        "nees": nees, "status": status, "errors": err, "heading_nees": np.array(hnees),
         "nees_two_pairs": float(np.median(nees2)) if nees2 else np.nan, "two_pairs": len(nees2),
     }
 

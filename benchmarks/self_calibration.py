@@ -132,11 +132,11 @@ def one(job, work: Path, colmap: bool) -> dict:
     out = work / name.replace(":", "_").replace("@", "_").replace(" ", "_")
     opts = dict(timestamps=times, recording=False, jobs=1, rescale_camera=True)
     began = time.perf_counter()
-    run(inp, out / "calibrated", true_cam, RunOptions(**opts, gt=str(gt)))
+    run(inp, out / "calibrated", true_cam, RunOptions(**opts, gt=str(gt), gt_match="index"))
     row["run_seconds"] = time.perf_counter() - began
     row["omega_calibrated"] = statistics(out / "calibrated", gt, times)["omega_med"]
     if f.observable:
-        run(inp, out / "auto", estimate.camera, RunOptions(**opts, gt=str(gt)))
+        run(inp, out / "auto", estimate.camera, RunOptions(**opts, gt=str(gt), gt_match="index"))
         row["omega_auto"] = statistics(out / "auto", gt, times)["omega_med"]
         if row["omega_calibrated"] and row["omega_auto"] is not None:
             row["omega_ratio"] = row["omega_auto"] / row["omega_calibrated"]

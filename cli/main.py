@@ -263,7 +263,11 @@ FB_CHECK_DEFAULT = "dis-ultrafast"
 PREWARP_NAMES = ("auto", "pilot", "off")
 ORIENTATION_NAMES = ("sensor", "display")
 GT_FORMAT_NAMES = ("tum", "kitti", "euroc")
-MATCH_NAMES = ("auto", "index", "timestamp")
+MATCH_NAMES = ("auto", "index", "timestamp")  # flowmotion.io.groundtruth.GT_MATCHES (tests/test_cli.py)
+GT_MATCH_HELP = ("How ground-truth poses are matched to frames: auto matches by time (each frame takes the nearest pose "
+                 "within 0.02 s; a file without times by index) and refuses times that do not overlap the frames' "
+                 "(another clock); index: line k is frame k.")
+GT_OFFSET_HELP = "Seconds added to the ground truth's times to put them on the frames' clock (frame time = ground-truth time + S)."
 SCENE_NAMES = ("corridor", "pan", "fast_turn", "drone", "moving_object", "rotation_planes", "noise", "speed_change")
 LENS_NAMES = ("pinhole", "fisheye")
 CODEC_NAMES = ("ffv1", "vp9", "mjpg", "mp4v")
@@ -410,7 +414,10 @@ def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: boo
     typer.echo("next:")
     if recording:
         typer.echo(f"  rerun {_shell_quote(out_dir / 'recording.rrd')}")
-    typer.echo(f"  flowmotion eval {_shell_quote(out_dir)}" + (f" --gt {_shell_quote(gt)}" if gt else " --gt GROUND_TRUTH"))
+    matched = summary.get("ground_truth", {})
+    how = (f" --gt-match {matched['matched_by']}" if summary.get("settings", {}).get("gt_match", "auto") != "auto" else "") \
+        + (f" --gt-offset {matched['offset_s']:g}" if matched.get("offset_s") else "")
+    typer.echo(f"  flowmotion eval {_shell_quote(out_dir)}" + (f" --gt {_shell_quote(gt)}{how}" if gt else " --gt GROUND_TRUTH"))
 
 
 @app.command()
@@ -448,7 +455,9 @@ def run(
     plane_distance: Annotated[Optional[float], typer.Option(metavar="M", rich_help_panel=ESTIMATION, help="Distance to the dominant plane (height over ground), for metric scale.")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="Output directory (default: INPUT-STEM.flowmotion).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Replace flowmotion's outputs in a non-empty output directory.", metavar="")] = False,
-    gt: Annotated[Optional[Path], typer.Option(metavar="TUM", rich_help_panel=OUTPUTS, help="Ground-truth poses (line k = frame k): accuracy at the end, ground truth in the recording.")] = None,
+    gt: Annotated[Optional[Path], typer.Option(metavar="TUM", rich_help_panel=OUTPUTS, help="Ground-truth poses (TUM): accuracy at the end, ground truth in the recording; matched to frames by time (see --gt-match).")] = None,
+    gt_match: Annotated[MatchChoice, typer.Option(metavar="BY", rich_help_panel=OUTPUTS, help=_one_of(GT_MATCH_HELP, MATCH_NAMES))] = MatchChoice.auto,
+    gt_offset: Annotated[float, typer.Option(min=-1e9, max=1e9, metavar="S", rich_help_panel=OUTPUTS, help=GT_OFFSET_HELP)] = 0.0,
     no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.", metavar="")] = False,
     recording_video: Annotated[bool, typer.Option("--recording-video", rich_help_panel=OUTPUTS, help="Reference an H.264/VP9/AV1 MP4 input in the recording instead of JPEG frames (smaller; the viewer needs FFmpeg).", metavar="")] = False,
     smooth: Annotated[bool, typer.Option("--smooth", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["smooth"], metavar="")] = False,
@@ -493,7 +502,7 @@ def run(
                              threshold_px=threshold_px, prewarp=prewarp.value, prewarp_min_px=prewarp_min_px,
                              ambiguity_px=ambiguity_px, max_sigma_px=max_sigma_px, max_sigma_ratio=max_sigma_ratio, fb_check=fb_check.value, jobs=jobs, start=start, end=end,
                              stride=stride, resize=resize_wh, fps=fps, speed=speed, plane_distance=plane_distance,
-                             gt=str(gt) if gt else None, recording=not no_recording, overwrite=overwrite,
+                             gt=str(gt) if gt else None, gt_match=gt_match.value, gt_offset=gt_offset, recording=not no_recording, overwrite=overwrite,
                              rescale_camera=rescale_camera, orientation=orientation.value,
                              recording_video=recording_video, **smoothing)
         validate_options(options, flag_of)  # choices and ranges first: nothing is read for a typo
@@ -611,6 +620,8 @@ def batch(
     orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", rich_help_panel=INPUT, help=_one_of("sensor or display (see run --help); a manifest's orientation column overrides it per input.", ORIENTATION_NAMES))] = OrientationChoice.sensor,
     fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, metavar="HZ", rich_help_panel=INPUT, help="Constant frame rate of every input (see run --help); a manifest's fps column overrides it per input.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Run again inputs whose run already completed.")] = False,
+    gt_match: Annotated[MatchChoice, typer.Option(metavar="BY", rich_help_panel=OUTPUTS, help=_one_of("For every input's ground truth (a manifest's gt column); see run --help.", MATCH_NAMES))] = MatchChoice.auto,
+    gt_offset: Annotated[float, typer.Option(min=-1e9, max=1e9, metavar="S", rich_help_panel=OUTPUTS, help="For every input's ground truth; see run --help.")] = 0.0,
     no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.")] = False,
     smooth: Annotated[bool, typer.Option("--smooth", rich_help_panel=SMOOTHING, help="See run --help: smoothed columns and trajectory_smoothed.tum in every run directory.", metavar="")] = False,
     smooth_lag: Annotated[int, typer.Option(min=0, max=10000, metavar="N", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["lag"])] = SMOOTH_LAG_DEFAULT,
@@ -649,7 +660,7 @@ def batch(
 
     options = RunOptions(flow=flow.value, regions=regions, prewarp=prewarp.value, recording=not no_recording,
                          max_sigma_px=max_sigma_px, max_sigma_ratio=max_sigma_ratio,
-                         orientation=orientation.value, fps=fps,
+                         orientation=orientation.value, fps=fps, gt_match=gt_match.value, gt_offset=gt_offset,
                          **_smooth_options(ctx, smooth, smooth_lag, smooth_model, smooth_omega_noise, smooth_heading_noise))
     if scheduler and not re.fullmatch(r"(tcp|tls|inproc|ucx|ws|wss)://[^\s/]+:\d+/?", scheduler):
         _fail(EXIT_USAGE, f"--scheduler must look like tcp://HOST:PORT, got {scheduler!r}")
@@ -951,7 +962,8 @@ def eval_(
     gyro: Annotated[Optional[Path], typer.Option(metavar="CSV", help="Gyroscope CSV: t, wx, wy, wz (s, rad/s).")] = None,
     gyro_axes: Annotated[str, typer.Option(metavar="AXES", help="'auto' or camera-from-gyro axes like 'x,-y,z'.")] = "auto",
     gyro_offset: Annotated[str, typer.Option(metavar="S", help="'auto' or seconds (gyro time = camera time - offset).")] = "auto",
-    match: Annotated[MatchChoice, typer.Option(metavar="BY", help=_one_of("Pair rows with ground truth by frame index or timestamp (auto: timestamps; index for a ground truth without times; time ranges that do not overlap are refused).", MATCH_NAMES))] = MatchChoice.auto,
+    match: Annotated[MatchChoice, typer.Option("--gt-match", "--match", metavar="BY", help=_one_of(GT_MATCH_HELP + " The rule run --gt follows.", MATCH_NAMES))] = MatchChoice.auto,
+    gt_offset: Annotated[float, typer.Option(min=-1e9, max=1e9, metavar="S", help=GT_OFFSET_HELP)] = 0.0,
     tolerance: Annotated[float, typer.Option(min=0.0, metavar="S", help="Timestamp matching tolerance.")] = 0.02,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Write the files, print nothing.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", metavar="", help="Tracebacks on errors.")] = False,
@@ -968,7 +980,8 @@ def eval_(
             _fail(EXIT_USAGE, f"--gyro-offset must be 'auto' or seconds, got {gyro_offset!r}")
     try:
         res = evaluate_run(run_dir, gt=str(gt) if gt else None, gt_format=gt_format, gyro=str(gyro) if gyro else None,
-                           gyro_axes=gyro_axes, gyro_offset=offset, match=match, tolerance=tolerance)
+                           gyro_axes=gyro_axes, gyro_offset=offset, match=match, tolerance=tolerance,
+                           gt_offset=gt_offset)
     except (FlowmotionError, KeyboardInterrupt) as exc:
         _exit_for(exc, verbose)
     for message in res.get("warnings", []):  # said even with --quiet: the numbers may be wrong

@@ -29,7 +29,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterator, Optional
 
-import numpy as np
 
 from .calibrate import AUTO_CAMERA, fallback_camera
 from .io.camera import Camera, assumed_camera, load_camera
@@ -64,7 +63,7 @@ class BatchItem:
     input : str
         Video file, image folder or glob.
     camera, gt, timestamps : str or None
-        Camera file; TUM ground truth (line k = frame k); a file of frame times (s).
+        Camera file; TUM ground truth (matched by time, ``gt_match``); a file of frame times (s).
     fps, speed : float or None
     orientation : str or None
         ``sensor`` or ``display`` (None: the batch's).
@@ -474,33 +473,12 @@ SUMMARY_COLUMNS = ("name", "input", "status", "pairs", "pairs_per_s", "omega_err
                    "run_dir")
 
 
-def _omega_error(run_dir: Path, gt_path: Optional[str]) -> float:
-    """Median omega error (deg/frame) of a run against its TUM ground truth; NaN without one
-    (or when the files cannot be read: the batch's table is not the place to fail)."""
-    if not gt_path:
-        return float("nan")
-    try:
-        return _omega_error_of(run_dir, gt_path)
-    except (OSError, ValueError, KeyError, IndexError):
-        return float("nan")
-
-
-def _omega_error_of(run_dir: Path, gt_path: str) -> float:
-    from .pipeline import ground_truth_rates
-
-    with open(run_dir / "motion.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    if not rows:
-        return float("nan")
-    frames = [int(r["frame"]) for r in rows]
-    times = [float(r["t"]) for r in rows]
-    frames.append(frames[-1] + 1)
-    times.append(times[-1] + float(rows[-1]["dt"]))
-    gt = ground_truth_rates(gt_path, frames, times)
-    errs = [np.degrees(np.linalg.norm(np.array([float(r[c]) for c in ("wx", "wy", "wz")]) - gt[int(r["frame"])][0]))
-            * float(r["dt"]) for r in rows if int(r["frame"]) in gt]
-    errs = [e for e in errs if np.isfinite(e)]
-    return float(np.median(errs)) if errs else float("nan")
+def _omega_error(summary: dict) -> float:
+    """Median omega error (deg/frame) of a run against its ground truth: its summary's
+    ``accuracy`` (``run --gt``'s own, matched by its rule); NaN without one."""
+    accuracy = summary.get("accuracy") if isinstance(summary, dict) else None
+    value = accuracy.get("omega_error_median_deg_per_frame") if isinstance(accuracy, dict) else None
+    return float(value) if isinstance(value, (int, float)) else float("nan")
 
 
 class _Window:
@@ -761,7 +739,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                     row.update(status="skipped", pairs=previous.get("frames_processed", 0),
                                counts=previous.get("counts", {}), message="completed before (use --overwrite)",
                                pairs_per_s=float("nan"),  # not measured by this batch
-                               omega_error_median_deg_per_frame=_omega_error(run_dir, item.gt or options.gt))
+                               omega_error_median_deg_per_frame=_omega_error(previous))
                     state["skipped"] += 1
                     plans.append(None)
                     continue
@@ -901,7 +879,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                        # per worker thread: the input's chunks' own times (chunks measured ahead
                        # of their turn would make the client's writing time meaningless)
                        pairs_per_s=_rate(s["frames_processed"], worker_s[0]),
-                       omega_error_median_deg_per_frame=_omega_error(out_dir / item.name, opts.gt))
+                       omega_error_median_deg_per_frame=_omega_error(s))
             state["inputs_done"] += 1
             if progress:
                 progress(dict(state, current=item.name))

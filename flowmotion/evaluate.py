@@ -31,7 +31,7 @@ from .core.evaluation import (
 from .core.egomotion import OMEGA_STATUSES
 from .core.trajectory import rotation_from_quaternion
 from .errors import GroundTruthError, OptionsError, RunFileError
-from .io.groundtruth import read_ground_truth, read_gyro
+from .io.groundtruth import GT_MIN_COVERAGE, GT_TIME_TOLERANCE_S, choose_match, match_ground_truth, read_ground_truth, read_gyro
 from .io.writers import read_tum, write_json_atomic
 
 __all__ = ["evaluate_run", "parse_axes"]
@@ -121,28 +121,11 @@ def _read_motion(run_dir: Path) -> dict:
 
 
 def _match(gt_times, gt_len, run_frames, run_times, match, tolerance):
-    """GT index of every run frame (or -1): by index, by timestamp, or automatically."""
-    run_frames = np.asarray(run_frames)
-    if match == "auto":
-        if gt_times is None:  # KITTI poses: no times, line k is frame k
-            match = "index"
-        elif run_times.min() <= gt_times.max() and run_times.max() >= gt_times.min():
-            match = "timestamp"
-        else:  # index matching here reported numbers of the wrong poses (0.33 deg/frame against 0.012)
-            raise GroundTruthError(
-                f"the ground truth's times ({gt_times.min():.3f} to {gt_times.max():.3f} s) and the run's "
-                f"({run_times.min():.3f} to {run_times.max():.3f} s) do not overlap: another clock? Give "
-                f"--match index to pair ground-truth line k with frame k")
-    if match == "index":
-        idx = np.where(run_frames < gt_len, run_frames, -1)
-        return idx, "index"
-    if gt_times is None:
-        raise GroundTruthError("ground truth has no timestamps: use --match index")
-    pos = np.clip(np.searchsorted(gt_times, run_times), 1, len(gt_times) - 1)
-    left, right = gt_times[pos - 1], gt_times[pos]
-    nearest = np.where(np.abs(run_times - left) <= np.abs(right - run_times), pos - 1, pos)
-    ok = np.abs(gt_times[nearest] - run_times) <= tolerance
-    return np.where(ok, nearest, -1), "timestamp"
+    """GT line of every run frame (or -1) and how: the rule ``run --gt`` follows
+    (:func:`flowmotion.io.groundtruth.choose_match`)."""
+    run_times = np.asarray(run_times, float)
+    how = choose_match(gt_times, (run_times.min(), run_times.max()) if len(run_times) else (0.0, 0.0), match)
+    return match_ground_truth(gt_times, gt_len, run_frames, run_times, how, tolerance), how
 
 
 def _process_state(pid) -> str:
@@ -161,7 +144,6 @@ def _process_state(pid) -> str:
 
 GYRO_MAX_OFFSET_S = 0.5  # the automatic time offset's search: +- this
 GYRO_MIN_CORRELATION = 0.5  # below: the log and the estimates do not agree (a warning)
-GT_MIN_COVERAGE = 0.9  # a reference covering fewer pairs than this share: a warning
 
 
 def _processed_axes(run_dir: Path) -> Optional[np.ndarray]:
@@ -176,8 +158,8 @@ def _processed_axes(run_dir: Path) -> Optional[np.ndarray]:
 
 
 def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro: Optional[str] = None,
-                 gyro_axes: str = "auto", gyro_offset="auto", match: str = "auto", tolerance: float = 0.02,
-                 camera_from_body=None, plots: bool = True) -> dict:
+                 gyro_axes: str = "auto", gyro_offset="auto", match: str = "auto", tolerance: float = GT_TIME_TOLERANCE_S,
+                 camera_from_body=None, plots: bool = True, gt_offset: float = 0.0) -> dict:
     """Compare a run with ground-truth poses and/or a gyroscope log; write eval.json/md and plots.
 
     Parameters
@@ -190,6 +172,8 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
     match : ``auto`` (timestamps; index for a ground truth without times; time ranges that do
         not overlap are refused), ``index``, ``timestamp``
     tolerance : s, for timestamp matching
+    gt_offset : s, added to the ground truth's times to put them on the run's clock (run time =
+        ground-truth time + offset), as ``run --gt-offset``
 
     Returns
     -------
@@ -214,6 +198,9 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
     gt_traj = None
     if gt:
         gt_traj = read_ground_truth(gt, gt_format, camera_from_body)
+        if gt_offset and gt_traj.times is not None:
+            gt_traj = replace(gt_traj, times=gt_traj.times + float(gt_offset))
+            result["ground_truth_offset_s"] = float(gt_offset)
         axes = _processed_axes(run_dir)
         if axes is not None:  # a run in display orientation: the ground truth is of the stored camera
             gt_traj = replace(gt_traj, R=gt_traj.R @ axes.T)

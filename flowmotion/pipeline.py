@@ -42,6 +42,7 @@ from .errors import (CameraError, FlowmotionError, Interrupted, OptionsError, Ou
 from .flow import DEFAULT_FLOW, FLOW_METHODS, flow_error_model
 from .interrupts import raise_if_stopped
 from .io.camera import MAX_FPS, Camera, quarter_turn_matrix
+from .io.groundtruth import GT_MATCHES, GT_MIN_COVERAGE, GroundTruthPoses, choose_match
 from .io.video import MIN_SIZE_PX, ORIENTATIONS, Frame, open_source
 from .io.writers import read_tum, write_json_atomic
 from .measure import (ESTIMATORS, PREWARP_MODES, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
@@ -57,7 +58,6 @@ __all__ = ["RunOptions", "RunResult", "OutputExistsError", "OWN_OUTPUTS", "valid
            "ground_truth_rates", "rotation_prewarp", "ESTIMATORS", "check_run_arguments"]
 
 JPEG_QUALITY = 80
-GT_TIME_TOLERANCE_S = 0.02  # --gt line k against frame k's time
 MAX_RECORDED_IMAGES = 300  # inputs with more frames log every n-th image (unless image_every is given)
 
 
@@ -97,7 +97,9 @@ class RunOptions:
     orientation: str = "sensor"  # "sensor": frames as stored; "display": turned as the rotation tag says
     speed: Optional[float] = None  # m/s; None: unit speed (up to scale)
     plane_distance: Optional[float] = None  # m, perpendicular distance to the dominant plane
-    gt: Optional[str] = None  # TUM ground truth, one line per input frame
+    gt: Optional[str] = None  # TUM ground truth
+    gt_match: str = "auto"  # poses to frames: "auto" (by time; refused if the clocks do not overlap), "timestamp", "index"
+    gt_offset: float = 0.0  # s added to the ground truth's times to put them on the run's clock
     recording: bool = True
     recording_video: bool = False  # reference the input MP4 (H.264/VP9/AV1) instead of JPEG frames; needs FFmpeg in the viewer
     image_every: Optional[int] = None  # log every n-th frame image (default: decimate long inputs)
@@ -326,6 +328,11 @@ def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] 
         raise OptionsError(f"unknown forward-backward check {opts.fb_check!r}; choose from {', '.join(FB_CHECKS)}")
     if opts.prewarp not in PREWARP_MODES:
         raise OptionsError(f"{called('prewarp')} must be one of {', '.join(PREWARP_MODES)}, got {opts.prewarp!r}")
+    if opts.gt_match not in GT_MATCHES:
+        raise OptionsError(f"{called('gt_match')} must be one of {', '.join(GT_MATCHES)}, got {opts.gt_match!r}")
+    if isinstance(opts.gt_offset, bool) or not isinstance(opts.gt_offset, (int, float)) \
+            or not np.isfinite(opts.gt_offset):
+        raise OptionsError(f"{called('gt_offset')} must be a finite number of seconds, got {opts.gt_offset!r}")
     if opts.orientation not in ORIENTATIONS:
         raise OptionsError(f"{called('orientation')} must be one of {', '.join(ORIENTATIONS)}, got {opts.orientation!r}")
     if not isinstance(opts.regions, str):
@@ -390,7 +397,7 @@ class _Plan:
     scale: ScalePolicy
     n_pairs: Optional[int]
     image_every: int
-    ground_truth: Optional[np.ndarray]
+    ground_truth: Optional[GroundTruthPoses]  # --gt, with the rule matching its poses to frames
     camera_turns: int = 0  # clockwise quarter turns applied to the calibration given
     calibration: Optional[object] = None  # flowmotion.calibrate.CameraEstimate of camera="auto"
 
@@ -480,8 +487,31 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
     gt = read_tum(opts.gt) if opts.gt else None
     if gt is not None and info.quarter_turns:
         gt = turn_ground_truth(gt, quarter_turn_matrix(info.quarter_turns))
+    if gt is not None:
+        if opts.gt_offset:
+            gt = np.column_stack([gt[:, 0] + float(opts.gt_offset), gt[:, 1:]])
+        how = choose_match(gt[:, 0], _frame_time_range(info, opts), opts.gt_match,
+                           also="--gt-offset S to put its times on the run's clock, or --timestamps with "
+                                "the frames' own times")
+        gt = GroundTruthPoses(gt, how)
     return _Plan(info, frames, camera, settings, scale, None if n_frames is None else max(n_frames - 1, 0), every, gt,
                  turns, calibration)
+
+
+def _frame_time_range(info, opts: RunOptions) -> tuple:
+    """The first and last frame's times as far as they are known before decoding (s): the
+    --timestamps, or the frame rate and the frame count (a container's own timestamps are
+    close to them). Enough to tell another clock from this one (:func:`choose_match`)."""
+    start = opts.start or 0
+    if opts.timestamps:
+        times = [float(x) for x in opts.timestamps[start:opts.end]] or [float(opts.timestamps[0])]
+        return min(times), max(times)
+    fps = opts.fps or info.fps
+    if not fps:
+        return 0.0, float(info.duration or 0.0)
+    n = opts.end if opts.end is not None else info.n_frames
+    last = (n - 1) / fps if n else start / fps + float(info.duration or 0.0)
+    return start / fps, max(last, start / fps)
 
 
 def turn_ground_truth(rows: np.ndarray, axes: np.ndarray) -> np.ndarray:
@@ -760,6 +790,8 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
         "settings": {k: v for k, v in asdict(opts).items() if k not in ("masks", "timestamps", "extra_sinks")},
         "covariance": _covariance_summary(opts),
         "scale": {"policy": plan.scale.policy, "meaning": plan.scale.meaning},
+        **({"ground_truth": {"path": str(opts.gt), "matched_by": plan.ground_truth.how, "offset_s": float(opts.gt_offset),
+                             "tolerance_s": plan.ground_truth.tolerance}} if plan.ground_truth is not None else {}),
         "notices": notices,
         "status": "running",  # until the run ends; a run killed (SIGKILL, power) stays "running"
         "pid": os.getpid(),
@@ -792,18 +824,25 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
     smoothed_rows: list = []  # the same with the smoothed omega and v (--smooth)
     pending: deque = deque()  # pairs ready to write: what an interruption leaves here is written in the end
 
+    gt_said = [False]  # the matching's notice is said once, at the first frame whose line is not its index
+
     def check_ground_truth_times(m) -> None:
-        """--gt pairs line k with frame k; say so when the file's own times disagree."""
+        """--gt: say how the poses are matched where line k is not frame k (or no pose is near):
+        a video on a nominal clock drifts from the file's (KITTI: 0.3 s in 80 frames)."""
         gt = plan.ground_truth
-        if gt is None or m.index >= len(gt):
+        if gt is None or gt.how != "timestamp" or gt_said[0]:
             return
-        if gt[0, 0] - GT_TIME_TOLERANCE_S <= m.t <= gt[-1, 0] + GT_TIME_TOLERANCE_S \
-                and abs(gt[m.index, 0] - m.t) > GT_TIME_TOLERANCE_S:
-            msg = (f"--gt: line {m.index} of the ground truth is at {gt[m.index, 0]:.3f} s but frame {m.index} at "
-                   f"{m.t:.3f} s; the run pairs line k with frame k (flowmotion eval matches by timestamp)")
-            notices.append(msg)
-            if notice:
-                notice(msg)
+        line = gt.line(m.index, m.t)
+        if line == m.index:
+            return
+        gt_said[0] = True
+        found = (f"the nearest pose in time is line {line} (at {gt.rows[line, 0]:.3f} s)" if line >= 0 else
+                 f"no pose is within {gt.tolerance:g} s")
+        msg = (f"--gt is matched by time: frame {m.index} is at {m.t:.3f} s and {found}; if the frames' times "
+               f"are nominal, give --timestamps with their own, or --gt-match index if line k of the file is frame k")
+        notices.append(msg)
+        if notice:
+            notice(msg)
 
     def write(pairs) -> None:
         nonlocal written
@@ -814,17 +853,16 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
                               f"(after {written} pairs)")
         while pending:
             pair = pending.popleft()
-            if written == 0:
-                check_ground_truth_times(pair.measurement)
+            check_ground_truth_times(pair.measurement)
             for name, sink in sinks:
                 t1 = time.thread_time()
                 sink.write(pair)
                 if name == "motion":  # counted with its motion.csv row (the summary never disagrees)
                     intervals.append(pair.measurement.dt)
-                    if plan.ground_truth is not None:
+                    poses = plan.ground_truth.pair(pair.measurement) if plan.ground_truth is not None else None
+                    if poses is not None:
                         est = pair.motion
-                        accuracy_rows.append((pair.measurement.first_image_index, pair.measurement.next_index,
-                                              pair.measurement.interval, pair.measurement.dt,
+                        accuracy_rows.append((poses[0], poses[1], pair.measurement.interval, pair.measurement.dt,
                                               est.omega if est.ok else np.full(3, np.nan), est.v))
                         if pair.smoothed is not None:
                             smoothed_rows.append(accuracy_rows[-1][:4] + (pair.smoothed.omega, pair.smoothed.v))
@@ -931,6 +969,14 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
         summary["wall_s"] = round(wall, 4)
         summary["frames_processed"] = written
         summary["pairs_per_s"] = written / wall if written and wall > 0 else 0.0  # processing rate
+        if plan.ground_truth is not None and written:
+            compared = sum(1 for r in accuracy_rows if np.all(np.isfinite(r[4])))
+            if compared < GT_MIN_COVERAGE * written:
+                msg = (f"--gt: the ground truth covers {compared} of the run's {written} pairs "
+                       f"({plan.ground_truth.how} matching): the accuracy is of those only")
+                notices.append(msg)
+                if notice:
+                    notice(msg)
         if plan.ground_truth is not None and accuracy_rows:
             summary["accuracy"] = accuracy_against(plan.ground_truth, accuracy_rows)
             if smoothed_rows and summary["accuracy"] is not None:
@@ -948,23 +994,24 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
     return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})
 
 
-def accuracy_against(ground_truth: np.ndarray, rows: list) -> Optional[dict]:
+def accuracy_against(ground_truth: GroundTruthPoses, rows: list) -> Optional[dict]:
     """summary.json's ``accuracy``: median omega error (deg/frame, deg/s) and heading error
-    (deg) of the written pairs against TUM ground truth rows (line k = frame k)."""
+    (deg) of the written pairs against their ground-truth poses (rows of
+    ``(pose_a, pose_b, interval s, dt s, omega, v)``, the poses matched by ``ground_truth``'s rule)."""
     from .core.evaluation import angle_between
 
-    rows = [r for r in rows if r[1] < len(ground_truth) and np.all(np.isfinite(r[4]))]
+    rows = [r for r in rows if np.all(np.isfinite(r[4]))]
     if not rows:
         return None
-    a, b, interval, dt = (np.array([r[k] for r in rows]) for k in range(4))
+    ga, gb, interval, dt = (np.array([r[k] for r in rows]) for k in range(4))
     omega, v = np.array([r[4] for r in rows]), np.array([r[5] for r in rows])
-    g = ground_truth
-    omega_gt, v_gt = pair_rates(rotation_from_quaternion(g[a, 4:8]), g[a, 1:4], rotation_from_quaternion(g[b, 4:8]),
-                                g[b, 1:4], interval)
+    omega_gt, v_gt = pair_rates(rotation_from_quaternion(ga[:, 4:8]), ga[:, 1:4], rotation_from_quaternion(gb[:, 4:8]),
+                                gb[:, 1:4], interval)
     err_s = np.degrees(np.linalg.norm(omega - omega_gt, axis=1))
     heading = angle_between(v, v_gt)  # NaN where either has no direction
     heading = heading[np.isfinite(heading)]
-    return {"pairs_compared": len(rows), "omega_error_median_deg_per_frame": float(np.median(err_s * dt)),
+    return {"pairs_compared": len(rows), "matched_by": ground_truth.how,
+            "omega_error_median_deg_per_frame": float(np.median(err_s * dt)),
             "omega_error_median_deg_per_s": float(np.median(err_s)),
             "heading_error_median_deg": float(np.median(heading)) if len(heading) else None}
 

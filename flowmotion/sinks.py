@@ -41,8 +41,8 @@ class SinkContext:
     codec : str or None
     image_every : int
         Log every n-th frame image.
-    ground_truth : ndarray (M, 8) or None
-        TUM rows, line k = frame k.
+    ground_truth : flowmotion.io.groundtruth.GroundTruthPoses or None
+        ``--gt``'s poses (TUM rows) with the rule matching them to frames.
     recording_id : str or None
     smoothing : bool
         The pairs come with their smoothed motion (``--smooth``): motion.csv gains
@@ -57,7 +57,7 @@ class SinkContext:
     video_path: Optional[str] = None
     codec: Optional[str] = None
     image_every: int = 1
-    ground_truth: Optional[np.ndarray] = None
+    ground_truth: Optional[object] = None  # GroundTruthPoses
     recording_id: Optional[str] = None
     smoothing: bool = False
     calibration: Optional[object] = None

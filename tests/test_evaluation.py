@@ -198,7 +198,78 @@ def test_eval_refuses_ground_truth_on_another_clock(synth_clips, tmp_path):
     rows = np.loadtxt(paths["groundtruth"])
     rows[:, 0] += 100.0
     np.savetxt(shifted, rows, fmt="%.9f")
-    with pytest.raises(GroundTruthError, match=r"do not overlap: another clock\? Give --match index"):
+    with pytest.raises(GroundTruthError, match=r"do not overlap: another clock\? Give --gt-match index"):
         evaluate_run(run_dir, gt=str(shifted), plots=False)
     by_index = evaluate_run(run_dir, gt=str(shifted), match="index", plots=False)
     assert by_index["ground_truth"]["match"] == "index" and by_index["ground_truth"]["matched"] > 0
+
+
+def _resampled(rows: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """TUM rows at other times: positions linear, rotations slerped (the corridor's motion is smooth)."""
+    from scipy.spatial.transform import Slerp
+
+    slerp = Slerp(rows[:, 0], Rotation.from_quat(rows[:, 4:8]))
+    positions = np.column_stack([np.interp(times, rows[:, 0], rows[:, k]) for k in (1, 2, 3)])
+    return np.column_stack([times, positions, slerp(times).as_quat()])
+
+
+def test_run_gt_and_eval_match_a_60_hz_ground_truth_by_time(synth_clips, tmp_path):
+    """A 60 Hz ground truth on the video's (30 fps) clock: run --gt paired line k with frame k
+    (0.310 deg/frame reported against a true 0.012) while eval matched by time. One rule, by
+    time: run's accuracy is eval's and what the ground truth at the frames' own times gives."""
+    paths = synth_clips["corridor"]
+    rows = np.loadtxt(paths["groundtruth"])
+    fast = tmp_path / "gt60.tum"
+    np.savetxt(fast, _resampled(rows, np.arange(0.0, rows[-1, 0] + 1e-9, 1 / 60)), fmt="%.9f")
+    cam = load_camera(paths["camera"])
+    at_frames = fm.run(paths["video"], tmp_path / "frames", cam,
+                       RunOptions(recording=False, jobs=1, gt=paths["groundtruth"])).summary["accuracy"]
+    res = fm.run(paths["video"], tmp_path / "sixty", cam, RunOptions(recording=False, jobs=1, gt=str(fast)))
+    acc = res.summary["accuracy"]
+    assert acc["matched_by"] == "timestamp" and acc["pairs_compared"] == at_frames["pairs_compared"] == 15
+    assert acc["omega_error_median_deg_per_frame"] == pytest.approx(at_frames["omega_error_median_deg_per_frame"],
+                                                                    rel=0.05, abs=2e-3)
+    assert acc["omega_error_median_deg_per_frame"] < 0.05
+    evaluated = evaluate_run(tmp_path / "sixty", gt=str(fast), plots=False)
+    assert evaluated["ground_truth"]["match"] == "timestamp"
+    ok = evaluated["ground_truth"]["omega_error_deg_per_frame"]["by_status"]["ok"]
+    assert ok["n"] == acc["pairs_compared"]
+    assert ok["median"] == pytest.approx(acc["omega_error_median_deg_per_frame"], rel=1e-9)
+    # Pairing line k with frame k (what the file says only where asked): the wrong poses' numbers.
+    by_index = fm.run(paths["video"], tmp_path / "index", cam,
+                      RunOptions(recording=False, jobs=1, gt=str(fast), gt_match="index")).summary["accuracy"]
+    assert by_index["matched_by"] == "index"
+    assert by_index["omega_error_median_deg_per_frame"] > 5 * acc["omega_error_median_deg_per_frame"]
+
+
+def test_run_gt_on_another_clock_is_refused_before_any_output(synth_clips, tmp_path):
+    """Times 100 s away: run refuses (exit 3, both ranges and the ways out named) before it writes
+    anything; --gt-match index pairs line k with frame k, --gt-offset puts the file on the clock."""
+    from typer.testing import CliRunner
+
+    from flowmotion_cli.main import app
+
+    paths = synth_clips["corridor"]
+    rows = np.loadtxt(paths["groundtruth"])
+    rows[:, 0] += 100.0
+    shifted = tmp_path / "shifted.tum"
+    np.savetxt(shifted, rows, fmt="%.9f")
+    base = ["run", paths["video"], "--camera", paths["camera"], "--no-recording", "--jobs", "1", "--end", "8",
+            "--gt", shifted]
+    res = CliRunner().invoke(app, [str(a) for a in base + ["--out", tmp_path / "refused"]])
+    assert res.exit_code == 3, res.output
+    message = res.stderr.strip()
+    assert "\n" not in message and "Traceback" not in res.output
+    assert "100.000 to 100.500 s" in message and "0.000 to 0.233 s" in message
+    assert "--gt-match index" in message and "--gt-offset" in message
+    assert not (tmp_path / "refused").exists() or not any((tmp_path / "refused").iterdir())
+    reference = fm.run(paths["video"], tmp_path / "plain", load_camera(paths["camera"]),
+                       RunOptions(recording=False, jobs=1, end=8, gt=paths["groundtruth"])).summary["accuracy"]
+    for extra, name, how in ((["--gt-match", "index"], "index", "index"), (["--gt-offset", "-100"], "offset", "timestamp")):
+        res = CliRunner().invoke(app, [str(a) for a in base + extra + ["--out", tmp_path / name, "-q"]])
+        assert res.exit_code == 0, res.output
+        acc = json.loads((tmp_path / name / "summary.json").read_text())["accuracy"]
+        assert acc["matched_by"] == how and acc["pairs_compared"] == reference["pairs_compared"]
+        assert acc["omega_error_median_deg_per_frame"] == pytest.approx(reference["omega_error_median_deg_per_frame"])
+    evaluated = evaluate_run(tmp_path / "offset", gt=str(shifted), gt_offset=-100.0, plots=False)
+    assert evaluated["ground_truth"]["match"] == "timestamp" and evaluated["ground_truth_offset_s"] == -100.0

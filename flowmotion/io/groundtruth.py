@@ -11,9 +11,110 @@ import numpy as np
 from ..core.trajectory import rotation_from_quaternion
 from ..errors import GroundTruthError
 
-__all__ = ["Trajectory", "GroundTruthError", "read_ground_truth", "read_gyro", "GT_FORMATS"]
+__all__ = ["Trajectory", "GroundTruthError", "read_ground_truth", "read_gyro", "GT_FORMATS", "GT_MATCHES",
+           "GT_TIME_TOLERANCE_S", "GT_MIN_COVERAGE", "choose_match", "match_ground_truth", "GroundTruthPoses"]
 
 GT_FORMATS = ("tum", "kitti", "euroc")
+# How ground-truth poses are matched to frames, one rule for run --gt, its recording, batch and
+# eval (docs/conventions.md "Ground truth"): by time by default.
+GT_MATCHES = ("auto", "timestamp", "index")
+GT_TIME_TOLERANCE_S = 0.02  # a frame takes the nearest pose within this, s
+GT_MIN_COVERAGE = 0.9  # a ground truth covering fewer of the run's pairs than this share: said
+
+
+def choose_match(gt_times: Optional[np.ndarray], run_range: tuple, match: str = "auto",
+                 flag: str = "--gt-match", also: str = "--gt-offset S to put its times on the run's clock") -> str:
+    """``timestamp`` or ``index``: how a ground truth is matched to a run's frames.
+
+    ``auto`` matches by time where the file has times that overlap the run's ``(first, last)``
+    frame times, by index where it has none (KITTI poses); times that do not overlap (another
+    clock) are refused with both ranges, naming ``flag index`` and the other ways out (``also``) -
+    pairing line k with frame k there reported the wrong poses' numbers without a word
+    (0.33 deg/frame against 0.012).
+    """
+    if match not in GT_MATCHES:
+        raise GroundTruthError(f"{flag} must be one of {', '.join(GT_MATCHES)}, got {match!r}")
+    if match == "index":
+        return "index"
+    if gt_times is None or not len(gt_times):
+        if match == "timestamp":
+            raise GroundTruthError(f"the ground truth has no timestamps: use {flag} index")
+        return "index"
+    if match == "timestamp":
+        return "timestamp"
+    first, last = float(run_range[0]), float(run_range[1])
+    if first <= gt_times.max() + GT_TIME_TOLERANCE_S and last >= gt_times.min() - GT_TIME_TOLERANCE_S:
+        return "timestamp"
+    raise GroundTruthError(
+        f"the ground truth's times ({gt_times.min():.3f} to {gt_times.max():.3f} s) and the run's "
+        f"({first:.3f} to {last:.3f} s) do not overlap: another clock? Give {flag} index to pair "
+        f"ground-truth line k with frame k, or {also}")
+
+
+def match_ground_truth(gt_times: Optional[np.ndarray], gt_len: int, frames, times, how: str,
+                       tolerance: float = GT_TIME_TOLERANCE_S) -> np.ndarray:
+    """The ground-truth line of every frame, or -1: line ``frame`` (``how="index"``), or the
+    nearest pose in time within ``tolerance`` s (``"timestamp"``, ``gt_times`` increasing).
+
+    Parameters
+    ----------
+    gt_times : ndarray (M,) or None
+    gt_len : int
+        Lines of the ground truth (M).
+    frames, times : array_like (n,)
+        The frames' indices and times (s, the run's clock).
+    how : ``"index"`` or ``"timestamp"`` (:func:`choose_match`)
+    """
+    frames = np.asarray(frames, int)
+    if how == "index":
+        return np.where((frames >= 0) & (frames < gt_len), frames, -1)
+    times = np.asarray(times, float)
+    if gt_times is None or not len(gt_times):
+        return np.full(len(frames), -1)
+    if len(gt_times) == 1:
+        return np.where(np.abs(times - gt_times[0]) <= tolerance, 0, -1)
+    pos = np.clip(np.searchsorted(gt_times, times), 1, len(gt_times) - 1)
+    nearest = np.where(np.abs(times - gt_times[pos - 1]) <= np.abs(gt_times[pos] - times), pos - 1, pos)
+    return np.where(np.abs(gt_times[nearest] - times) <= tolerance, nearest, -1)
+
+
+class GroundTruthPoses:
+    """TUM rows (M, 8) with the rule matching them to frames: what ``run --gt``'s accuracy and
+    recording read.
+
+    Parameters
+    ----------
+    rows : ndarray (M, 8)
+        ``t tx ty tz qx qy qz qw``, camera-to-world (docs/conventions.md).
+    how : ``"timestamp"`` or ``"index"`` (:func:`choose_match`)
+    tolerance : float
+        s, for ``timestamp``.
+    """
+
+    def __init__(self, rows: np.ndarray, how: str, tolerance: float = GT_TIME_TOLERANCE_S):
+        self.rows = np.asarray(rows, float)
+        self.how = how
+        self.tolerance = float(tolerance)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def line(self, frame: int, t: float) -> int:
+        """The ground-truth line of a frame at time ``t`` (s), or -1."""
+        return int(match_ground_truth(self.rows[:, 0], len(self.rows), [frame], [t], self.how, self.tolerance)[0])
+
+    def pose(self, frame: int, t: float) -> Optional[np.ndarray]:
+        """The row (8,) of a frame, or None."""
+        k = self.line(frame, t)
+        return self.rows[k] if k >= 0 else None
+
+    def pair(self, m) -> Optional[tuple]:
+        """The rows of a pair's two images (its first image, the duplicates' before it
+        included, and the next one; :class:`flowmotion.measure.PairMeasurement`), or None."""
+        t_next = m.t + m.dt
+        a, b = self.line(m.first_image_index, t_next - m.interval), self.line(m.next_index, t_next)
+        return (self.rows[a], self.rows[b]) if a >= 0 and b >= 0 and a != b else None
+
 
 
 @dataclass(frozen=True)

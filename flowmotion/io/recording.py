@@ -109,8 +109,9 @@ class RecordingWriter:
         is given and Rerun plays it (the native viewer then needs FFmpeg).
     codec : str, optional
         The input's FourCC, to use the video itself; None: JPEG frames.
-    ground_truth : ndarray (M, 8), optional
-        TUM rows (line k = frame k): omega, the heading error and the aligned trajectory.
+    ground_truth : flowmotion.io.groundtruth.GroundTruthPoses, optional
+        TUM rows with the rule matching them to frames (by time, or line k = frame k): omega,
+        the heading error and the aligned trajectory.
     calibration : flowmotion.calibrate.CameraEstimate, optional
         ``--camera auto``'s estimate: a tab with its convergence (the focal length and +-sigma
         after each frame pair, at the pair's second frame; dots: each pair's own minimum).
@@ -315,15 +316,15 @@ class RecordingWriter:
 
     def _ground_truth_motion(self, m) -> tuple:
         """(omega_gt rad/s, v_gt unit or NaN) of a pair from the ground truth, or (None, None)."""
-        gt = self.ground_truth
-        if gt is None or m.next_index >= len(gt):
+        poses = self.ground_truth.pair(m) if self.ground_truth is not None else None
+        if poses is None:
             return None, None
         from ..core.evaluation import pair_rates
         from ..core.trajectory import rotation_from_quaternion
 
-        a, b = m.first_image_index, m.next_index
-        return pair_rates(rotation_from_quaternion(gt[a, 4:8]), gt[a, 1:4], rotation_from_quaternion(gt[b, 4:8]),
-                          gt[b, 1:4], m.interval)
+        a, b = poses
+        return pair_rates(rotation_from_quaternion(a[4:8]), a[1:4], rotation_from_quaternion(b[4:8]), b[1:4],
+                          m.interval)
 
     def write(self, pair) -> None:
         """One tracked pair (:class:`flowmotion.track.TrackedPair`)."""
@@ -407,9 +408,9 @@ class RecordingWriter:
         if pair.scale_source == "ratio" and ratio is not None and np.isfinite(ratio.log_sigma):
             self._col("/series/speed/plus_sigma").add(k, t, scalars=speed * float(np.exp(ratio.log_sigma)))
             self._col("/series/speed/minus_sigma").add(k, t, scalars=speed * float(np.exp(-ratio.log_sigma)))
-        gt = self.ground_truth
-        if gt is not None and m.next_index < len(gt):
-            gt_speed = float(np.linalg.norm(gt[m.next_index, 1:4] - gt[m.first_image_index, 1:4])) / m.interval
+        poses = self.ground_truth.pair(m) if self.ground_truth is not None else None
+        if poses is not None:
+            gt_speed = float(np.linalg.norm(poses[1][1:4] - poses[0][1:4])) / m.interval
             if self._gt_speed_scale is None and gt_speed > 0:
                 self._gt_speed_scale = speed / gt_speed
             if self._gt_speed_scale is not None:
@@ -530,11 +531,12 @@ class RecordingWriter:
         from ..core.evaluation import align_trajectories
         from ..core.trajectory import rotation_from_quaternion
 
-        inside = frames < len(gt)
+        lines = np.array([gt.line(int(f), float(tt)) for f, tt in zip(frames, times)])
+        inside = lines >= 0
         if inside.sum() < 2:
             return
-        g_pos = gt[frames[inside], 1:4]
-        g_R = rotation_from_quaternion(gt[frames[inside], 4:8])
+        g_pos = gt.rows[lines[inside], 1:4]
+        g_R = rotation_from_quaternion(gt.rows[lines[inside], 4:8])
         e_R = np.array([p[2] for p in self._poses])[inside]
         s, R, t0 = align_trajectories(positions[inside], g_pos, e_R, g_R)  # gt ~ s R est + t0
         # The ground truth in the estimate's world: x_est = R^T (x_gt - t) / s
