@@ -204,6 +204,8 @@ class PairMeasurement:
     content_dt: Optional[float] = None  # s between the images compared, when the first frame repeats earlier ones
     content_index: Optional[int] = None  # the frame whose image the first frame repeats (then)
     fb_check: str = ""  # the forward-backward check the estimate was made with (an escalating check's own or its full one)
+    saturated_share: float = 0.0  # the larger share of the two frames' pixels at 255 (flowmotion.track.MAX_SATURATED_SHARE)
+    grey_levels: float = 255.0  # the smaller of the two frames' 0.5-99.5 percentile ranges (flowmotion.track.MIN_GREY_LEVELS)
 
     @property
     def interval(self) -> float:
@@ -560,6 +562,19 @@ def warm_up() -> float:
 
 
 # --------------------------------------------------------------------------- the stage
+def saturated_share(gray: np.ndarray) -> float:
+    """The share of a grey frame's pixels at 255: saturated, their texture lost (0 to 1)."""
+    return float(np.count_nonzero(gray == 255)) / max(gray.size, 1)
+
+
+def grey_levels(gray: np.ndarray) -> float:
+    """The grey levels a frame's texture spans: its 0.5-99.5 percentile range (of 255)."""
+    from .flow import _percentiles_u8
+
+    lo, hi = _percentiles_u8(gray, (0.5, 99.5))
+    return float(hi - lo)
+
+
 def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMeasurement:
     """Measure one frame pair (pure: the result depends only on the arguments).
 
@@ -601,6 +616,8 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     timings = dict.fromkeys(("flow", "samples", "egomotion", "regions", "encode"), 0.0)
     seed = settings.seed + frame.index
     t0 = _cpu()
+    saturated = max(saturated_share(prev.gray), saturated_share(frame.gray))  # before any stretch
+    levels = min(grey_levels(prev.gray), grey_levels(frame.gray))
     a, b = stretch_contrast(prev.gray, frame.gray)
     dense = FLOW_METHODS[settings.flow].kind == "dense"
     timings["flow"] += _cpu() - t0
@@ -749,5 +766,6 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     image = _recording_image(frame, settings)
     timings["encode"] += _cpu() - t5
     return PairMeasurement(prev.index, frame.index, prev.time, dt, samples, est, regions, flow_pass_no,
-                           pilot_omega, image, timings, fb_check=check_used)
+                           pilot_omega, image, timings, fb_check=check_used, saturated_share=saturated,
+                           grey_levels=levels)
 

@@ -29,7 +29,7 @@ from .core.trajectory import integrate_step
 from .measure import PairMeasurement
 
 __all__ = ["Tracker", "TrackedPair", "MotionHistory", "ScalePolicy", "choose_by_continuity", "LOOKAHEAD_PAIRS",
-           "MAX_SIGMA_PX", "RELATIVE_SIGMA", "MIN_OK_INLIERS", "omega_sigma_px", "grade_by_uncertainty",
+           "MAX_SIGMA_PX", "RELATIVE_SIGMA", "MIN_OK_INLIERS", "MAX_SATURATED_SHARE", "MIN_OK_PATCHES", "MIN_GREY_LEVELS", "omega_sigma_px", "grade_by_uncertainty",
            "CONTINUITY_COST_RATIO", "AMBIGUITY_PX", "HEADING_SCALE_DEG", "SCALE_SOURCES", "SCALE_STATUSES",
            "MAX_RATIO_LOG_SIGMA"]
 
@@ -55,6 +55,27 @@ RELATIVE_SIGMA_PAIRS = 10
 # 10-30 flows its NEES median was 5-28 on independent noise) and a handful of flows can agree
 # on a wrong basin.
 MIN_OK_INLIERS = 100
+# ... or whose frames are saturated (pixels at 255) over more than this share: the texture left
+# is isolated patches and clipped edges, and the flow's errors outgrow the covariance's
+# calibration (benchmarks/degraded.py, gain sweeps of every sequence: clips whose frames are
+# saturated up to 0.55 held 85-97 % of their ok pairs inside the 95 % ellipsoid; at 0.72-0.79
+# four of seven missed it or had ok pairs above 5x the clean median, at 0.84-0.94 all did, NEES
+# up to 6220; with 0.70 here, TartanAir's and the fast turn's frames of 0.56-0.70 were ok at
+# 38-40 % inside). The cost: a clip at 0.55 (speed_change x2) keeps 15 of its 39 honest ok pairs.
+MAX_SATURATED_SHARE = 0.55
+# ... or whose flows span fewer independent patches of the flow's error than this
+# (diagnostics["effective_patches"], flowmotion.core.uncertainty.effective_patches): the
+# residuals show too little of the error. Measured (benchmarks/degraded.py, every clip
+# resized): at 12-54 patches (320x240 and larger) 87-97 % of the synth scenes' ok pairs held
+# their 95 % ellipsoid, at 6-9 (200x150, 240x180) 64-82 %, at 3-5 (160x120) 11-82 %.
+MIN_OK_PATCHES = 10.0
+# ... or whose frames span fewer grey levels than this (0.5-99.5 percentiles): the flow is
+# measured on quantised texture, its errors outgrow the covariance (brightness sweeps, every
+# clip: at 11-12 levels the fast turn's ok pairs held 76 % with one above 5x the clean median,
+# TartanAir's at 6-8 and 13-15 levels 71 % and 69 %, at 5 levels three of six clips missed; at
+# 22 and more every synth clip held 87-97 %; the clean clips span 131-250, the ECD slider 4-123,
+# median 41: 7 of its 149 frames below).
+MIN_GREY_LEVELS = 16.0
 
 
 def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
@@ -73,10 +94,15 @@ def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
 
 def grade_by_uncertainty(est: Egomotion, dt: float, focal_px: float, max_sigma_px: float = MAX_SIGMA_PX,
                          typical_sigma_px: float = float("nan"), max_sigma_ratio: float = RELATIVE_SIGMA,
-                         min_inliers: int = MIN_OK_INLIERS) -> Egomotion:
+                         min_inliers: int = MIN_OK_INLIERS, saturated_share: float = 0.0,
+                         max_saturated_share: float = MAX_SATURATED_SHARE,
+                         min_patches: float = MIN_OK_PATCHES, grey_levels: float = 255.0,
+                         min_grey_levels: float = MIN_GREY_LEVELS) -> Egomotion:
     """``ok`` only where omega is known to ``max_sigma_px`` of image motion, to
     ``max_sigma_ratio`` times ``typical_sigma_px`` (the run's median so far; NaN: no such
-    test), from at least ``min_inliers`` flows; else ``uncertain``.
+    test), from at least ``min_inliers`` flows spanning at least ``min_patches`` independent
+    patches of the flow's error, on frames saturated over at most ``max_saturated_share`` of
+    their pixels and spanning at least ``min_grey_levels`` grey levels; else ``uncertain``.
 
     ``uncertain`` keeps omega, v and the covariance: the evidence (few or poorly spread
     samples, flow that fits badly, a short baseline of texture) does not pin the motion down
@@ -85,6 +111,19 @@ def grade_by_uncertainty(est: Egomotion, dt: float, focal_px: float, max_sigma_p
     """
     if est.status != Status.OK or est.covariance is None:  # without a covariance (baselines) nothing is stated
         return est
+    patches = est.diagnostics.get("effective_patches") if est.diagnostics else None
+    if patches is not None and patches < min_patches:
+        return replace(est, status=Status.UNCERTAIN,
+                       message=f"the flows span {patches:.1f} independent patches of the flow's error, fewer than "
+                               f"{min_patches:g}: too few for the covariance to be trusted")
+    if grey_levels < min_grey_levels:
+        return replace(est, status=Status.UNCERTAIN,
+                       message=f"the frames span {grey_levels:.0f} grey levels, fewer than {min_grey_levels:g}: "
+                               f"the flow is measured on quantised texture")
+    if saturated_share > max_saturated_share:
+        return replace(est, status=Status.UNCERTAIN,
+                       message=f"{100 * saturated_share:.0f} % of the frame saturated (255): beyond "
+                               f"{100 * max_saturated_share:.0f} % the flow's errors outgrow its covariance")
     n_inliers = int(np.count_nonzero(est.inliers)) if est.inliers is not None else 0
     if n_inliers < min_inliers:
         return replace(est, status=Status.UNCERTAIN,
@@ -386,7 +425,8 @@ class Tracker:
 
     def _integrate(self, m: PairMeasurement, est: Egomotion) -> TrackedPair:
         typical = self._typical_sigma_px()
-        est = grade_by_uncertainty(est, m.interval, self.focal_px, self.max_sigma_px, typical, self.max_sigma_ratio)
+        est = grade_by_uncertainty(est, m.interval, self.focal_px, self.max_sigma_px, typical, self.max_sigma_ratio,
+                                   saturated_share=m.saturated_share, grey_levels=m.grey_levels)
         if est.status in (Status.OK, Status.UNCERTAIN):
             sigma = omega_sigma_px(est, m.interval, self.focal_px)
             if math.isnan(sigma):

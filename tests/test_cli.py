@@ -1,6 +1,7 @@
 """The command line: exit codes, messages, outputs (typer's CliRunner, no subprocess)."""
 
 import json
+import re
 
 import pytest
 from typer.testing import CliRunner
@@ -210,7 +211,8 @@ def test_progress_in_a_log_and_the_end_of_run_summary(tmp_path, monkeypatch):
     progress = [line for line in res.stderr.splitlines() if " frame pairs" in line]
     assert progress and progress[0].startswith("flowmotion: 1/7 frame pairs") and progress[-1].startswith("flowmotion: 7/7")
     out = res.stdout
-    assert "7 frame pairs in " in out and " s (" in out and "pairs/s): ok" in out
+    # 160x120 spans ~4 independent patches of the flow's error: uncertain, not ok (docs/degraded.md)
+    assert re.search(r"7 frame pairs in [0-9.]+ s \([0-9.]+ pairs/s\): uncertain 7", out), out
     assert "against the ground truth: omega error median" in out and "heading error median" in out
     assert f"rerun {tmp_path / 'out' / 'recording.rrd'}" in out
     assert f"flowmotion eval {tmp_path / 'out'} --gt {tmp_path / 'sc' / 'groundtruth.tum'}" in out

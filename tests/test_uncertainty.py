@@ -196,3 +196,127 @@ def test_rotation_planes_is_pure_rotation():
         assert all(np.all(np.isnan(p.motion.v)) for p, r in zip(pairs, rotation) if r)
         nees = _nees(pairs, paths["groundtruth"])
         assert np.median(nees) < 8.0
+
+
+def test_effective_patches_count_the_independent_patches():
+    """Kish's N^2 / sum K: samples far apart count each, samples within a kernel count once;
+    2000 samples of a 320x240 frame span ~14 patches of 32 px, of a 32x32 frame ~1.2."""
+    from flowmotion.core.uncertainty import MIN_EFFECTIVE_PATCHES, effective_patches
+    from flowmotion.track import MIN_OK_PATCHES
+
+    rng = np.random.default_rng(3)
+    spans = {}
+    for w, h in ((320, 240), (160, 120), (32, 32), (1226, 370)):
+        pixels = np.column_stack([rng.uniform(0, w, 2000), rng.uniform(0, h, 2000)])
+        spans[(w, h)] = effective_patches(pixels, 32.0)
+    assert 12 < spans[(320, 240)] < 17 and 3.5 < spans[(160, 120)] < 5.5 and spans[(32, 32)] < 1.5
+    assert spans[(1226, 370)] > 60
+    assert spans[(32, 32)] < MIN_EFFECTIVE_PATCHES < spans[(160, 120)] < MIN_OK_PATCHES < spans[(320, 240)]
+    assert effective_patches(np.zeros((0, 2)), 32.0) == 0.0 and effective_patches(np.zeros((7, 2)), 0.0) == 7.0
+    with pytest.raises(ValueError, match="pixels"):
+        effective_patches(np.zeros((3, 3)), 32.0)
+
+
+def test_flows_on_too_few_patches_give_no_covariance_and_no_ok():
+    """The same motion seen on a 320x240 and a 32x32 frame: on the small one the samples span
+    one patch of the flow's error, the residuals cannot show it (the scores sum to zero) and
+    the sandwich collapsed (NEES 300-13852 measured at 32x32): no covariance, uncertain."""
+    from flowmotion.core.uncertainty import MIN_EFFECTIVE_PATCHES
+
+    rng = np.random.default_rng(4)
+    omega, V = np.array([0.2, -0.1, 0.05]), np.array([0.3, 0.0, 1.0])
+    model = FlowErrorModel(correlation_px=32.0, inflation=4.1)
+    results = {}
+    for w, f in ((320, 250.0), (32, 25.0)):
+        h = w * 3 // 4
+        pix = np.column_stack([rng.uniform(0, w, 1500), rng.uniform(0, h, 1500)])
+        x = (pix - [w / 2, h / 2]) / f
+        depth = 2.0 + 3.0 * rng.random(len(x))
+        _, u = instantaneous_flow(np.column_stack([x * depth[:, None], depth]), omega, V)
+        u = u + rng.normal(0, 0.05 / f, u.shape)
+        results[w] = fm.estimate_egomotion(x, u, focal_px=f, flow_error=model)
+    big, small = results[320], results[32]
+    assert big.status == "ok" and big.covariance is not None
+    assert big.diagnostics["effective_patches"] >= MIN_EFFECTIVE_PATCHES
+    assert small.status == "uncertain" and small.covariance is None and small.status.has_omega
+    assert small.diagnostics["effective_patches"] < 2 and "independent" in small.message
+    assert np.all(np.isfinite(small.omega))
+
+
+def test_saturated_frames_are_not_ok():
+    """Frames saturated over more than 70 % of their pixels: the flow's errors outgrow the
+    covariance (gain sweeps: NEES up to 6220): ok becomes uncertain and says why."""
+    from flowmotion.measure import saturated_share
+    from flowmotion.track import MAX_SATURATED_SHARE
+
+    f, dt = 500.0, 1 / 30
+    small = _ok(0.2 * MAX_SIGMA_PX / (f * dt * np.sqrt(3)))
+    assert grade_by_uncertainty(small, dt, f, saturated_share=MAX_SATURATED_SHARE).status == "ok"
+    graded = grade_by_uncertainty(small, dt, f, saturated_share=0.93)
+    assert graded.status == "uncertain" and "93 % of the frame saturated" in graded.message
+    assert graded.covariance is not None and np.all(graded.omega == small.omega)
+    # flows over too few independent patches (a 200x150 frame: 6): uncertain, sigma kept
+    patchy = fm.Egomotion(small.omega, small.v, "ok", small.inliers, small.covariance,
+                          diagnostics={"effective_patches": 6.0})
+    graded = grade_by_uncertainty(patchy, dt, f)
+    assert graded.status == "uncertain" and "6.0 independent patches" in graded.message
+    assert graded.covariance is not None
+    assert grade_by_uncertainty(patchy, dt, f, min_patches=5.0).status == "ok"
+    image = np.zeros((10, 10), np.uint8)
+    image[:3] = 255
+    assert saturated_share(image) == pytest.approx(0.3)
+
+
+def test_frames_of_few_grey_levels_are_not_ok():
+    """A clip at 2-5 % brightness (5-12 grey levels): the flow is measured on quantised texture
+    (ok pairs 71-76 % inside, above 5x the clean median): ok becomes uncertain and says why."""
+    from flowmotion.measure import grey_levels
+    from flowmotion.track import MIN_GREY_LEVELS
+
+    f, dt = 500.0, 1 / 30
+    small = _ok(0.2 * MAX_SIGMA_PX / (f * dt * np.sqrt(3)))
+    assert grade_by_uncertainty(small, dt, f, grey_levels=MIN_GREY_LEVELS).status == "ok"
+    graded = grade_by_uncertainty(small, dt, f, grey_levels=5)
+    assert graded.status == "uncertain" and "5 grey levels" in graded.message and graded.covariance is not None
+    ramp = np.tile(np.arange(200, dtype=np.uint8), (10, 1))
+    assert grey_levels(ramp) == pytest.approx(198.0, abs=1.5)
+    assert grey_levels(np.rint(ramp * 0.02).astype(np.uint8)) <= 4
+
+
+def test_degraded_clips_are_not_ok(synth_clips, tmp_path):
+    """The corridor (all ok clean) saturated by a gain of 6 (93 % of the pixels at 255: ok pairs
+    at 3x the clean error and NEES up to 13 before) and resized to 32x32 (1.2 patches: NEES
+    300+): no pair is ok; the general-motion pairs are uncertain, with their omega; at 32x32
+    no row has a sigma."""
+    import csv
+
+    import cv2
+
+    paths = synth_clips["corridor"]
+    cam = load_camera(paths["camera"])
+    folder = tmp_path / "gain6"
+    folder.mkdir()
+    times = []
+    capture = cv2.VideoCapture(paths["video"])
+    k = 0
+    while True:
+        good, image = capture.read()
+        if not good:
+            break
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        cv2.imwrite(str(folder / f"{k:04d}.png"), np.clip(gray.astype(np.int32) * 6, 0, 255).astype(np.uint8))
+        times.append(k / cam.fps)
+        k += 1
+    runs = {"gain6": fm.run(folder, tmp_path / "o_gain6", cam, fm.RunOptions(recording=False, jobs=1, timestamps=times)),
+            "32x32": fm.run(paths["video"], tmp_path / "o_small", cam,
+                            fm.RunOptions(recording=False, jobs=1, resize=(32, 32), rescale_camera=True))}
+    for name, result in runs.items():
+        rows = list(csv.DictReader(open(result.out_dir / "motion.csv")))
+        statuses = {r["status"] for r in rows}
+        assert "ok" not in statuses and len(rows) == 15, (name, statuses)
+        with_omega = [r for r in rows if np.isfinite(float(r["wx"]))]
+        assert len(with_omega) >= 12, (name, statuses)  # kept, with what was measured
+        if name == "gain6":
+            assert {r["status"] for r in with_omega} == {"uncertain"}
+        else:  # one patch: no status claims a precision (planar and uncertain rows without a sigma)
+            assert all(np.isnan(float(r["wx_sigma"])) for r in with_omega)

@@ -43,7 +43,8 @@ from .lie import exp_so3
 from .planar_fit import PLANAR_MOMENT_MAPS, fit_planar_flow, planar_design
 from .planar_flow import params_array
 from .robust import M_ESTIMATORS, MAD_GAUSS, m_estimator_weights
-from .uncertainty import FlowErrorModel, inflate_heading, sandwich_covariance, sandwich_from_parts
+from .uncertainty import (MIN_EFFECTIVE_PATCHES, FlowErrorModel, effective_patches, inflate_heading,
+                          sandwich_covariance, sandwich_from_parts)
 
 __all__ = [
     "Egomotion",
@@ -1188,7 +1189,7 @@ def _with_flow_error(est: Egomotion, q, u, w, perspective, focal, model: Optiona
                                    [(e.omega, e.v) for e in solutions], cfg)
         planar = {id(e): c for e, c in zip(solutions, covs)}
 
-    def report(e: Egomotion) -> Egomotion:
+    def covariance_of(e: Egomotion) -> Egomotion:
         if id(e) in planar:
             return replace(e, covariance=planar[id(e)])
         if not e.ok or not np.all(np.isfinite(e.omega)):
@@ -1198,6 +1199,22 @@ def _with_flow_error(est: Egomotion, q, u, w, perspective, focal, model: Optiona
         if e.status == Status.PLANAR or not np.all(np.isfinite(e.v)):
             return e
         return replace(e, covariance=_general_covariance(q, u, w, perspective, focal, model, e.omega, e.v, e.inliers))
+
+    def report(e: Egomotion) -> Egomotion:
+        e = covariance_of(e)
+        if e.covariance is None or e.inliers is None or model.correlation_px <= 0:
+            return e
+        # Too few independent patches for the residuals to show the error: no covariance (it
+        # collapses: the scores sum to zero), no ok (uncertainty.MIN_EFFECTIVE_PATCHES).
+        scored = (np.asarray(w, float) * np.asarray(e.inliers, float)) > 0
+        patches = effective_patches(q[scored, :2] * focal, model.correlation_px, model.cell_px)
+        diagnostics = {**e.diagnostics, "effective_patches": patches}
+        if patches >= MIN_EFFECTIVE_PATCHES:
+            return replace(e, diagnostics=diagnostics)
+        why = (f"the flows span {patches:.1f} independent {model.correlation_px:g}-px patches of the flow's error, "
+               f"fewer than {MIN_EFFECTIVE_PATCHES:g}: no covariance can be told from their residuals")
+        return replace(e, covariance=None, diagnostics=diagnostics, message=why,
+                       status=Status.UNCERTAIN if e.status == Status.OK else e.status)
 
     return replace(report(est), alternatives=tuple(report(a) for a in est.alternatives))
 

@@ -43,9 +43,54 @@ import numpy as np
 from .flow_error import INDEPENDENT, FlowErrorModel
 
 __all__ = ["FlowErrorModel", "INDEPENDENT", "spatial_meat", "sandwich_covariance", "sandwich_from_parts",
-           "inflate_heading"]
+           "inflate_heading", "effective_patches", "MIN_EFFECTIVE_PATCHES"]
+
+# A covariance from the residuals needs the samples to span at least this many independent
+# patches of the flow's error (:func:`effective_patches`); below, it is not reported. At 32x32
+# (1.1-1.3 patches) the ok pairs' median NEES was 300-13852 on every clip, and at 64x48-80x60
+# (1.5-1.8) 17-168 (benchmarks/degraded.py). flowmotion.track.MIN_OK_PATCHES asks more of `ok`.
+MIN_EFFECTIVE_PATCHES = 3.0
 
 
+def effective_patches(pixels: np.ndarray, correlation_px: float, cell_px: float = 8.0) -> float:
+    """How many independent patches of the flow's error the samples span: ``N^2 / sum_ij K_ij``.
+
+    Kish's effective sample size under the spatial kernel ``K`` of :func:`spatial_meat`
+    (``N`` samples far apart: ``N``; all within one kernel width: 1). The sandwich estimates
+    its meat from the residuals of these patches; the fit's ``k`` parameters absorb ``k`` of
+    them (the scores sum to zero at the optimum), so with few patches the residuals show
+    almost nothing of the error and the covariance collapses (a 32x32 clip: 1.2 patches,
+    median NEES 300-13852).
+
+    Parameters
+    ----------
+    pixels : ndarray (N, 2)
+        Positions of the samples with a score (pixels).
+    correlation_px, cell_px : float
+        The flow error model's kernel and grid (:class:`FlowErrorModel`).
+
+    Returns
+    -------
+    float
+        In ``[1, N]``; ``N`` without a kernel (``correlation_px <= 0``), 0 without samples.
+
+    Examples
+    --------
+    >>> round(effective_patches(np.array([[0.0, 0.0], [1000.0, 0.0]]), 10.0), 6)
+    2.0
+    >>> round(effective_patches(np.zeros((50, 2)), 10.0), 6)
+    1.0
+    """
+    pixels = np.asarray(pixels, dtype=float)
+    if pixels.ndim != 2 or pixels.shape[1] != 2:
+        raise ValueError(f"pixels (N, 2) expected, got {pixels.shape}")
+    n = len(pixels)
+    if n == 0:
+        return 0.0
+    if correlation_px <= 0:
+        return float(n)
+    total = float(spatial_meat(np.ones((n, 1)), pixels, correlation_px, cell_px)[0, 0])
+    return float(min(max(n * n / total, 1.0), n)) if total > 0 else float(n)
 
 
 
