@@ -48,20 +48,23 @@ What takes `ok` away (docs/conventions.md, "Uncertainty and status"), each from 
 [degraded_sweep.md](degraded_sweep.md):
 
 - **Effective patches** (`N²/ΣK` of the samples under the 32-px kernel): a general motion over
-  fewer than 10 is `uncertain`; below 3 no covariance is reported at all (32×32: 1.1–1.3; the
-  sandwich's meat collapses, its scores sum to zero). This is what the 32×32 column and most
-  of `gain6` (9–11 patches left) show.
-- **Saturation**: more than 70 % of a frame's pixels at 255 → `uncertain`.
+  fewer than 10 is `uncertain`; below 3 no covariance is reported at all, and no model is stated
+  either (`ok`, `planar` and `pure_rotation` become `uncertain`: the model tests count independent
+  residuals as the covariance does; at 32×32 the corridor's pairs were `planar` at 24× its clean
+  ω error). 32×32 has 1.1–1.3 patches (the sandwich's meat collapses, its scores sum to zero);
+  most of `gain6` keeps 9–11.
+- **Saturation**: more than 55 % of a frame's pixels at 255 → `uncertain`.
 - **Grey levels**: a frame spanning fewer than 16 (0.5–99.5 percentiles) → `uncertain`
   (`dark2`: 2–5 levels).
 
-What is not met, and why: KITTI 07 and TUM fr1/xyz miss the calibration clean (σ about 4×
-too small on KITTI, NEES 39; TUM's ground truth is at nominal times): no residual-based
-statistic tried by hand on these runs (the scripts were not kept) sees KITTI's error (a block jackknife with 64–128 px blocks: NEES
-36–68; split-half consistency of the left and right, top and bottom halves: 2.5–3.0, that is
-the halves agree; wider kernels 64–256 px: NEES 33–79; the forward-backward error: 0.29 px
-against TartanAir's honest 0.43): it is a coherent error that looks like motion (a roll bias of
-+0.007–0.010 °/frame, ωx error correlated 0.47 with speed). The synth drone's degraded pairs
+What is not met, and why: KITTI 07 and TUM fr1/xyz miss the calibration clean. KITTI's NEES is
+mostly its reference's ([reference_check.md](reference_check.md)): a clock offset of about 10 ms
+against frame_times.txt, a body frame turned 0.4° about x against the camera's (the car's yaw
+shows as a roll bias), and single frames' pitch errors (consecutive pairs' errors anticorrelated,
+−0.5); no residual-based statistic of the flow sees those (a block jackknife with 64–128 px
+blocks: NEES 36–68; split-half consistency: 2.5–3.0; wider kernels 64–256 px: 33–79; the
+forward-backward error: 0.29 px against TartanAir's honest 0.43), as none could: they are not in
+the images. TUM's ground truth is at nominal times. The synth drone's degraded pairs
 that keep a wrong general fit of the ground plane (planar against general confusion) are
 `uncertain` or `planar` here, not `ok`, but their ω is 0.5 °/frame off (90× clean).
 """

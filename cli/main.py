@@ -305,6 +305,14 @@ SMOOTH_HELP = {
 }
 
 
+def _needs_gt(ctx: typer.Context, gt) -> None:
+    """--gt-match and --gt-offset say how to read a ground truth: without --gt they would be
+    silently ignored."""
+    given = [flag_of(name) for name in ("gt_match", "gt_offset", "gt_format") if _given(ctx, name)]
+    if given and gt is None:
+        _fail(EXIT_USAGE, f"{given[0]} needs --gt (it says how the ground truth's poses are matched to the frames)")
+
+
 def _smooth_options(ctx: typer.Context, smooth: bool, lag: int, model: "SmoothModelChoice",
                     omega_noise: Optional[str], heading_noise: Optional[str]) -> dict:
     """RunOptions' smooth_* fields from the Smoothing panel; the others need --smooth."""
@@ -415,8 +423,13 @@ def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: boo
     if recording:
         typer.echo(f"  rerun {_shell_quote(out_dir / 'recording.rrd')}")
     matched = summary.get("ground_truth", {})
-    how = (f" --gt-match {matched['matched_by']}" if summary.get("settings", {}).get("gt_match", "auto") != "auto" else "") \
+    how = (f" --gt-match {matched['matched_by']}" if matched.get("matched_by")
+           and summary.get("settings", {}).get("gt_match", "auto") != "auto" else "") \
         + (f" --gt-offset {matched['offset_s']:g}" if matched.get("offset_s") else "")
+    how = (f" --gt-format {matched['format']}" if matched.get("format", "tum") != "tum" else "") + how
+    if gt and not summary.get("accuracy"):  # it matched no pair: eval would refuse it the same way
+        typer.echo(f"  flowmotion eval {_shell_quote(out_dir)} --gt GROUND_TRUTH (one that matches the frames' times)")
+        return
     typer.echo(f"  flowmotion eval {_shell_quote(out_dir)}" + (f" --gt {_shell_quote(gt)}{how}" if gt else " --gt GROUND_TRUTH"))
 
 
@@ -457,7 +470,8 @@ def run(
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Replace flowmotion's outputs in a non-empty output directory.", metavar="")] = False,
     gt: Annotated[Optional[Path], typer.Option(metavar="TUM", rich_help_panel=OUTPUTS, help="Ground-truth poses (TUM): accuracy at the end, ground truth in the recording; matched to frames by time (see --gt-match).")] = None,
     gt_match: Annotated[MatchChoice, typer.Option(metavar="BY", rich_help_panel=OUTPUTS, help=_one_of(GT_MATCH_HELP, MATCH_NAMES))] = MatchChoice.auto,
-    gt_offset: Annotated[float, typer.Option(min=-1e9, max=1e9, metavar="S", rich_help_panel=OUTPUTS, help=GT_OFFSET_HELP)] = 0.0,
+    gt_offset: Annotated[float, typer.Option(metavar="S", rich_help_panel=OUTPUTS, help=GT_OFFSET_HELP)] = 0.0,
+    gt_format: Annotated[GtFormatChoice, typer.Option(metavar="FORMAT", rich_help_panel=OUTPUTS, help=_one_of("Format of --gt (kitti: no times, frame k is line k).", GT_FORMAT_NAMES))] = GtFormatChoice.tum,
     no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.", metavar="")] = False,
     recording_video: Annotated[bool, typer.Option("--recording-video", rich_help_panel=OUTPUTS, help="Reference an H.264/VP9/AV1 MP4 input in the recording instead of JPEG frames (smaller; the viewer needs FFmpeg).", metavar="")] = False,
     smooth: Annotated[bool, typer.Option("--smooth", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["smooth"], metavar="")] = False,
@@ -495,6 +509,7 @@ def run(
         _fail(EXIT_USAGE, f"give {'--camera' if camera is not None else '--fx'} or --hfov (a field of view assumed "
                           f"without a calibration), not both")
     resize_wh = _parse_size(resize, "--resize")
+    _needs_gt(ctx, gt)
     smoothing = _smooth_options(ctx, smooth, smooth_lag, smooth_model, smooth_omega_noise, smooth_heading_noise)
     out_dir = out or Path(f"{Path(str(input).rstrip('/*')).stem or 'input'}.flowmotion")
     try:
@@ -502,7 +517,7 @@ def run(
                              threshold_px=threshold_px, prewarp=prewarp.value, prewarp_min_px=prewarp_min_px,
                              ambiguity_px=ambiguity_px, max_sigma_px=max_sigma_px, max_sigma_ratio=max_sigma_ratio, fb_check=fb_check.value, jobs=jobs, start=start, end=end,
                              stride=stride, resize=resize_wh, fps=fps, speed=speed, plane_distance=plane_distance,
-                             gt=str(gt) if gt else None, gt_match=gt_match.value, gt_offset=gt_offset, recording=not no_recording, overwrite=overwrite,
+                             gt=str(gt) if gt else None, gt_match=gt_match.value, gt_offset=gt_offset, gt_format=gt_format.value, recording=not no_recording, overwrite=overwrite,
                              rescale_camera=rescale_camera, orientation=orientation.value,
                              recording_video=recording_video, **smoothing)
         validate_options(options, flag_of)  # choices and ranges first: nothing is read for a typo
@@ -621,7 +636,8 @@ def batch(
     fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, metavar="HZ", rich_help_panel=INPUT, help="Constant frame rate of every input (see run --help); a manifest's fps column overrides it per input.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Run again inputs whose run already completed.")] = False,
     gt_match: Annotated[MatchChoice, typer.Option(metavar="BY", rich_help_panel=OUTPUTS, help=_one_of("For every input's ground truth (a manifest's gt column); see run --help.", MATCH_NAMES))] = MatchChoice.auto,
-    gt_offset: Annotated[float, typer.Option(min=-1e9, max=1e9, metavar="S", rich_help_panel=OUTPUTS, help="For every input's ground truth; see run --help.")] = 0.0,
+    gt_offset: Annotated[float, typer.Option(metavar="S", rich_help_panel=OUTPUTS, help="For every input's ground truth; see run --help.")] = 0.0,
+    gt_format: Annotated[GtFormatChoice, typer.Option(metavar="FORMAT", rich_help_panel=OUTPUTS, help=_one_of("Format of every input's ground truth; see run --help.", GT_FORMAT_NAMES))] = GtFormatChoice.tum,
     no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.")] = False,
     smooth: Annotated[bool, typer.Option("--smooth", rich_help_panel=SMOOTHING, help="See run --help: smoothed columns and trajectory_smoothed.tum in every run directory.", metavar="")] = False,
     smooth_lag: Annotated[int, typer.Option(min=0, max=10000, metavar="N", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["lag"])] = SMOOTH_LAG_DEFAULT,
@@ -660,7 +676,7 @@ def batch(
 
     options = RunOptions(flow=flow.value, regions=regions, prewarp=prewarp.value, recording=not no_recording,
                          max_sigma_px=max_sigma_px, max_sigma_ratio=max_sigma_ratio,
-                         orientation=orientation.value, fps=fps, gt_match=gt_match.value, gt_offset=gt_offset,
+                         orientation=orientation.value, fps=fps, gt_match=gt_match.value, gt_offset=gt_offset, gt_format=gt_format.value,
                          **_smooth_options(ctx, smooth, smooth_lag, smooth_model, smooth_omega_noise, smooth_heading_noise))
     if scheduler and not re.fullmatch(r"(tcp|tls|inproc|ucx|ws|wss)://[^\s/]+:\d+/?", scheduler):
         _fail(EXIT_USAGE, f"--scheduler must look like tcp://HOST:PORT, got {scheduler!r}")
@@ -963,7 +979,7 @@ def eval_(
     gyro_axes: Annotated[str, typer.Option(metavar="AXES", help="'auto' or camera-from-gyro axes like 'x,-y,z'.")] = "auto",
     gyro_offset: Annotated[str, typer.Option(metavar="S", help="'auto' or seconds (gyro time = camera time - offset).")] = "auto",
     match: Annotated[MatchChoice, typer.Option("--gt-match", "--match", metavar="BY", help=_one_of(GT_MATCH_HELP + " The rule run --gt follows.", MATCH_NAMES))] = MatchChoice.auto,
-    gt_offset: Annotated[float, typer.Option(min=-1e9, max=1e9, metavar="S", help=GT_OFFSET_HELP)] = 0.0,
+    gt_offset: Annotated[float, typer.Option(metavar="S", help=GT_OFFSET_HELP)] = 0.0,
     tolerance: Annotated[float, typer.Option(min=0.0, metavar="S", help="Timestamp matching tolerance.")] = 0.02,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Write the files, print nothing.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", metavar="", help="Tracebacks on errors.")] = False,
@@ -972,6 +988,8 @@ def eval_(
     from flowmotion.errors import FlowmotionError
     from flowmotion.evaluate import evaluate_run
     gt_format, match = gt_format.value, match.value
+    if not math.isfinite(gt_offset):
+        _fail(EXIT_USAGE, f"--gt-offset must be a finite number of seconds, got {gt_offset!r}")
     offset = gyro_offset
     if gyro_offset != "auto":
         try:

@@ -31,7 +31,8 @@ from .core.evaluation import (
 from .core.egomotion import OMEGA_STATUSES
 from .core.trajectory import rotation_from_quaternion
 from .errors import GroundTruthError, OptionsError, RunFileError
-from .io.groundtruth import GT_MIN_COVERAGE, GT_TIME_TOLERANCE_S, choose_match, match_ground_truth, read_ground_truth, read_gyro
+from .io.groundtruth import (GT_MIN_COVERAGE, GT_TIME_TOLERANCE_S, choose_match, index_rate_notice,
+                             match_ground_truth, read_ground_truth, read_gyro)
 from .io.writers import read_tum, write_json_atomic
 
 __all__ = ["evaluate_run", "parse_axes"]
@@ -120,12 +121,69 @@ def _read_motion(run_dir: Path) -> dict:
             "scale_reference": np.array(references)}
 
 
-def _match(gt_times, gt_len, run_frames, run_times, match, tolerance):
+def _match(gt_times, gt_len, run_frames, run_times, match, tolerance, run_range=None):
     """GT line of every run frame (or -1) and how: the rule ``run --gt`` follows
-    (:func:`flowmotion.io.groundtruth.choose_match`)."""
+    (:func:`flowmotion.io.groundtruth.choose_match`); ``run_range`` the first and last frame's
+    times (s) that a refusal names (default: those of ``run_times``)."""
     run_times = np.asarray(run_times, float)
-    how = choose_match(gt_times, (run_times.min(), run_times.max()) if len(run_times) else (0.0, 0.0), match)
+    if run_range is None:
+        run_range = (run_times.min(), run_times.max()) if len(run_times) else (0.0, 0.0)
+    how = choose_match(gt_times, run_range, match)
     return match_ground_truth(gt_times, gt_len, run_frames, run_times, how, tolerance), how
+
+
+CLOCK_HINT_REACH_S = 2.0  # eval looks this far (both ways) for a shift of the ground truth's times that fits far better
+CLOCK_HINT_RATIO = 3.0  # and says so when the omega error median drops this many times
+
+
+def _clock_hint(gt_traj, frames, t, dt, omega, first, interval, stride, tolerance, omega_gt) -> Optional[dict]:
+    """A shift of the ground truth's times (within +-CLOCK_HINT_REACH_S, in steps of half the
+    median frame interval, then refined to a tenth of it) under which omega's error median
+    is CLOCK_HINT_RATIO times smaller than as matched, or None. Timestamp matching only
+    covers the overlap: a reference half a second late (0.46 against 0.014 deg/frame) was
+    evaluated with no more than a coverage warning."""
+    have = np.all(np.isfinite(omega), axis=1)
+
+    def median_at(shift):
+        times = gt_traj.times + shift
+        i0 = match_ground_truth(times, len(gt_traj), frames, t, "timestamp", tolerance)[first]
+        i1 = match_ground_truth(times, len(gt_traj), frames + stride, t + dt, "timestamp", tolerance)
+        use = (i0 >= 0) & (i1 >= 0) & (i0 != i1) & have
+        if use.sum() < max(5, 0.5 * have.sum()):
+            return np.inf
+        w, _ = pair_rates(gt_traj.R[i0[use]], gt_traj.t[i0[use]], gt_traj.R[i1[use]], gt_traj.t[i1[use]], interval[use])
+        return float(np.median(np.degrees(np.linalg.norm(omega[use] - w, axis=1)) * dt[use]))
+
+    ok = have & np.all(np.isfinite(omega_gt), axis=1)
+    if ok.sum() < 5 or gt_traj.times is None:
+        return None
+    current = float(np.median(np.degrees(np.linalg.norm(omega[ok] - omega_gt[ok], axis=1)) * dt[ok]))
+    step = 0.5 * float(np.median(dt))
+    if not step > 0:
+        return None
+    shifts = np.arange(-CLOCK_HINT_REACH_S, CLOCK_HINT_REACH_S + step / 2, step)
+    medians = np.array([median_at(x) for x in shifts])
+    best = int(np.argmin(medians))
+    if not np.isfinite(medians[best]):
+        return None
+    fine = shifts[best] + np.arange(-step, step + step / 20, step / 5)
+    fine_medians = np.array([median_at(x) for x in fine])
+    # Nearest-pose matching within the tolerance makes the minimum flat: its middle.
+    flat = fine[fine_medians <= 1.01 * fine_medians.min()]
+    shift = float(np.median(flat))
+    median = median_at(shift)
+    if abs(shift) <= tolerance or not median * CLOCK_HINT_RATIO < current:
+        return None
+    return {"offset_s": round(shift, 4), "median_deg": median, "current_deg": current, "ratio": current / median}
+
+
+def _run_stride(summary: dict) -> int:
+    """The run's ``--stride`` from its summary.json (1 when it does not say)."""
+    try:
+        stride = int((summary.get("settings") or {}).get("stride") or (summary.get("input") or {}).get("stride") or 1)
+    except (TypeError, ValueError, AttributeError):
+        return 1
+    return max(stride, 1)
 
 
 def _process_state(pid) -> str:
@@ -184,17 +242,30 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
     frames, t, dt, omega, v, status = (motion[k] for k in ("frame", "t", "dt", "omega", "v", "status"))
     n = len(frames)
     result = {"run": str(run_dir), "pairs": n, "counts": {s: int((status == s).sum()) for s in sorted(set(status))}}
+    warnings: list = []  # said on stderr by the CLI, kept in eval.json
     try:  # how the run ended (an interrupted or killed run covers part of the input)
         run_summary = json.loads((run_dir / "summary.json").read_text())
+        if not isinstance(run_summary, dict):
+            raise ValueError("not a JSON object")
         result["run_status"] = run_summary.get("status")
-    except (OSError, ValueError, AttributeError):
+    except FileNotFoundError:
         run_summary, result["run_status"] = {}, None
+        warnings.append(f"{run_dir / 'summary.json'} is missing: how the run ended, its --stride and its "
+                        f"orientation are unknown (taken as completed, 1 and the sensor's)")
+    except (OSError, ValueError) as exc:
+        run_summary, result["run_status"] = {}, None
+        warnings.append(f"{run_dir / 'summary.json'} cannot be read ({getattr(exc, 'strerror', None) or exc}): how "
+                        f"the run ended, its --stride and its orientation are unknown (taken as completed, 1 and "
+                        f"the sensor's)")
+    # Frames between a pair's two images (--stride): the second image of the row at frame k is
+    # frame k + stride, and its "per frame" errors are per pair of frames that far apart.
+    stride = _run_stride(run_summary)
+    result["frames_per_pair"] = stride
     if result["run_status"] == "running":  # still running, or killed (SIGKILL, a crash: it could not say)
         result["run_process"] = _process_state(run_summary.get("pid"))
     no_answer = ~np.all(np.isfinite(omega), axis=1)
     result["no_omega_share"] = float(no_answer.mean())
     references = {}
-    warnings: list = []  # said on stderr by the CLI, kept in eval.json
     gt_traj = None
     if gt:
         gt_traj = read_ground_truth(gt, gt_format, camera_from_body)
@@ -205,15 +276,20 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         if axes is not None:  # a run in display orientation: the ground truth is of the stored camera
             gt_traj = replace(gt_traj, R=gt_traj.R @ axes.T)
             result["ground_truth_turned"] = axes.tolist()
-        idx0, how = _match(gt_traj.times, len(gt_traj), frames, t, match, tolerance)
-        idx1, _ = _match(gt_traj.times, len(gt_traj), frames + 1, t + dt, how, tolerance)
+        idx0, how = _match(gt_traj.times, len(gt_traj), frames, t, match, tolerance,
+                           run_range=(float(t.min()), float((t + dt).max())) if n else None)
+        idx1, _ = _match(gt_traj.times, len(gt_traj), frames + stride, t + dt, how, tolerance)
+        if how == "index":
+            said = index_rate_notice(gt_traj.times, float(np.median(dt)) / stride if n else 0.0)
+            if said:
+                warnings.append(said)
         omega_gt = np.full((n, 3), np.nan)
         v_gt = np.full((n, 3), np.nan)
         # A row after duplicate rows measures the motion since the last distinct image (its
         # omega is over that whole time, docs/conventions.md "Frame times"): compare it so.
         first = np.arange(n)
         for k in range(1, n):
-            if status[k - 1] == "duplicate" and frames[k - 1] == frames[k] - 1:
+            if status[k - 1] == "duplicate" and frames[k - 1] == frames[k] - stride:
                 first[k] = first[k - 1]
         a, b = idx0[first], idx1
         use = (a >= 0) & (b >= 0) & (a != b) & (status != "duplicate")
@@ -230,6 +306,14 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
                                       if gt_traj.times is not None else ")"))
         references["ground truth"] = (omega_gt, v_gt)
         result["ground_truth"] = {"path": str(gt), "format": gt_format, "match": how, "matched": int((idx0 >= 0).sum())}
+        if how == "timestamp":
+            hint = _clock_hint(gt_traj, frames, t, dt, omega, first, interval, stride, tolerance, omega_gt)
+            if hint is not None:
+                result["ground_truth"]["better_offset_s"] = hint["offset_s"]
+                warnings.append(f"the ground truth fits the estimates {hint['ratio']:.0f}x better (omega error median "
+                                f"{hint['median_deg']:.4f} against {hint['current_deg']:.4f} deg/frame) with its times "
+                                f"shifted by {hint['offset_s']:+.3f} s: are its clock and the video's apart? "
+                                f"(--gt-offset {float(gt_offset) + hint['offset_s']:g})")
     if gyro:
         tg, wg = read_gyro(gyro)
         times = np.append(t, t[-1] + dt[-1])
@@ -295,7 +379,7 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
 
     if gt_traj is not None and (run_dir / "trajectory.tum").is_file():
         est = read_tum(run_dir / "trajectory.tum")
-        est_frames = np.concatenate([frames[:1], frames + 1])[: len(est)]
+        est_frames = np.concatenate([frames[:1], frames + stride])[: len(est)]
         idx, _ = _match(gt_traj.times, len(gt_traj), est_frames, est[:, 0], result["ground_truth"]["match"], tolerance)
         ok = idx >= 0
         moves = ok.sum() >= 3 and float(np.ptp(gt_traj.t[idx[ok]], axis=0).max()) > 1e-9
@@ -382,7 +466,9 @@ def statistics_rows(res: dict) -> list[tuple[str, str, dict]]:
     for ref in ("ground_truth", "gyroscope"):
         r = res.get(ref) or {}
         against = "" if ref == "ground_truth" else " (gyroscope)"
-        for key, label, unit in (("omega_error_deg_per_frame", "ω error", "°/frame"),
+        per_pair = res.get("frames_per_pair", 1)
+        for key, label, unit in (("omega_error_deg_per_frame", "ω error",
+                                  "°/frame" if per_pair == 1 else f"°/pair ({per_pair} fr)"),
                                  ("omega_error_deg_per_s", "ω error", "°/s"),
                                  ("direction_error_deg", "heading error", "°")):
             if key in r and r[key]["all"]["n"]:
@@ -442,7 +528,8 @@ def _markdown(res: dict) -> str:
         r = res[ref]
         lines += [f"## Against the {ref.replace('_', ' ')}, by status", "",
                   "| quantity | status | n | median | RMS | p95 | max |", "|---|---|---|---|---|---|---|"]
-        for key, label in (("omega_error_deg_per_frame", "ω error °/frame"), ("omega_error_deg_per_s", "ω error °/s"),
+        per_frame = "°/frame" if res.get("frames_per_pair", 1) == 1 else f"°/pair of frames {res['frames_per_pair']} apart"
+        for key, label in (("omega_error_deg_per_frame", f"ω error {per_frame}"), ("omega_error_deg_per_s", "ω error °/s"),
                            ("direction_error_deg", "heading error °")):
             if key not in r:
                 continue

@@ -42,7 +42,7 @@ from .errors import (CameraError, FlowmotionError, Interrupted, OptionsError, Ou
 from .flow import DEFAULT_FLOW, FLOW_METHODS, flow_error_model
 from .interrupts import raise_if_stopped
 from .io.camera import MAX_FPS, Camera, quarter_turn_matrix
-from .io.groundtruth import GT_MATCHES, GT_MIN_COVERAGE, GroundTruthPoses, choose_match
+from .io.groundtruth import GT_FORMATS, GT_MATCHES, GT_MIN_COVERAGE, GroundTruthPoses, choose_match, index_rate_notice
 from .io.video import MIN_SIZE_PX, ORIENTATIONS, Frame, open_source
 from .io.writers import read_tum, write_json_atomic
 from .measure import (ESTIMATORS, PREWARP_MODES, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
@@ -100,6 +100,7 @@ class RunOptions:
     gt: Optional[str] = None  # TUM ground truth
     gt_match: str = "auto"  # poses to frames: "auto" (by time; refused if the clocks do not overlap), "timestamp", "index"
     gt_offset: float = 0.0  # s added to the ground truth's times to put them on the run's clock
+    gt_format: str = "tum"  # of gt: "tum", "kitti" (no times: matched by index), "euroc" (flowmotion.io.groundtruth)
     recording: bool = True
     recording_video: bool = False  # reference the input MP4 (H.264/VP9/AV1) instead of JPEG frames; needs FFmpeg in the viewer
     image_every: Optional[int] = None  # log every n-th frame image (default: decimate long inputs)
@@ -270,6 +271,20 @@ class _FolderLock:
         self.fd = fd
         self.stale = self._read() if self.record.exists() else None
 
+    @classmethod
+    def refuse_if_held(cls, path: Path) -> None:
+        """Raise :class:`OutputExistsError` if another process holds ``path``'s lock now (a
+        folder that does not exist, or cannot be opened, is for the real lock to judge)."""
+        if not path.is_dir():
+            return
+        try:
+            lock = cls(path)
+        except OutputExistsError:
+            raise
+        except OSError:
+            return
+        lock.release()
+
     def _read(self) -> dict:
         try:
             data = json.loads(self.record.read_text())
@@ -320,6 +335,12 @@ def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] 
             raise OptionsError(f"{called(name)} must be {kind} in {'(' if lower_open else '['}0, {upper:g}], "
                                f"got {value!r}")
 
+    if opts.gt is not None and not isinstance(opts.gt, (str, os.PathLike)):
+        raise TypeError(f"{called('gt')} must be a path (str or os.PathLike) or None, got {type(opts.gt).__name__}")
+    if opts.timestamps is not None and (isinstance(opts.timestamps, (str, bytes, os.PathLike))
+                                        or not hasattr(opts.timestamps, "__len__")):
+        raise TypeError(f"{called('timestamps')} must be a sequence of frame times (s; "
+                        f"flowmotion.io.video.read_timestamps(path) reads a file), got {type(opts.timestamps).__name__}")
     if opts.flow not in FLOW_METHODS:
         raise OptionsError(f"unknown flow method {opts.flow!r}; choose from {', '.join(FLOW_METHODS)}")
     if opts.estimator not in ESTIMATORS:
@@ -328,6 +349,8 @@ def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] 
         raise OptionsError(f"unknown forward-backward check {opts.fb_check!r}; choose from {', '.join(FB_CHECKS)}")
     if opts.prewarp not in PREWARP_MODES:
         raise OptionsError(f"{called('prewarp')} must be one of {', '.join(PREWARP_MODES)}, got {opts.prewarp!r}")
+    if opts.gt_format not in GT_FORMATS:
+        raise OptionsError(f"{called('gt_format')} must be one of {', '.join(GT_FORMATS)}, got {opts.gt_format!r}")
     if opts.gt_match not in GT_MATCHES:
         raise OptionsError(f"{called('gt_match')} must be one of {', '.join(GT_MATCHES)}, got {opts.gt_match!r}")
     if isinstance(opts.gt_offset, bool) or not isinstance(opts.gt_offset, (int, float)) \
@@ -484,18 +507,38 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
         scale = ScalePolicy("plane_distance", float(opts.plane_distance))
     else:
         scale = ScalePolicy("unit")
-    gt = read_tum(opts.gt) if opts.gt else None
+    gt = _ground_truth_rows(opts.gt, opts.gt_format) if opts.gt else None
     if gt is not None and info.quarter_turns:
         gt = turn_ground_truth(gt, quarter_turn_matrix(info.quarter_turns))
     if gt is not None:
         if opts.gt_offset:
             gt = np.column_stack([gt[:, 0] + float(opts.gt_offset), gt[:, 1:]])
-        how = choose_match(gt[:, 0], _frame_time_range(info, opts), opts.gt_match,
+        timed = opts.gt_format != "kitti"  # KITTI's poses have no times: frame k is line k
+        if not timed and opts.gt_offset:
+            warn("--gt-offset has no effect on KITTI poses (no times: frame k is line k)")
+        how = choose_match(gt[:, 0] if timed else None, _frame_time_range(info, opts), opts.gt_match,
                            also="--gt-offset S to put its times on the run's clock, or --timestamps with "
                                 "the frames' own times")
+        if how == "index" and timed:
+            first, last = _frame_time_range(info, opts)
+            count = (len(opts.timestamps) if opts.timestamps else info.n_frames) or 0
+            said = index_rate_notice(gt[:, 0], (last - first) / (count - 1) if count > 1 else 0.0)
+            if said:
+                warn(said)
         gt = GroundTruthPoses(gt, how)
     return _Plan(info, frames, camera, settings, scale, None if n_frames is None else max(n_frames - 1, 0), every, gt,
                  turns, calibration)
+
+
+def _ground_truth_rows(path, fmt: str) -> np.ndarray:
+    """A ground truth of any :data:`GT_FORMATS` as TUM rows ``t tx ty tz qx qy qz qw`` (KITTI's
+    times: the line numbers, matched by index)."""
+    from .core.trajectory import quaternion_xyzw
+    from .io.groundtruth import read_ground_truth
+
+    traj = read_ground_truth(path, fmt)
+    times = traj.times if traj.times is not None else np.arange(len(traj), dtype=float)
+    return np.column_stack([times, traj.t, quaternion_xyzw(traj.R)])
 
 
 def _frame_time_range(info, opts: RunOptions) -> tuple:
@@ -661,6 +704,10 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
     check_run_arguments(input_path, out_dir, camera, options)
     opts = options or RunOptions()
     notices: list[str] = []
+    # A folder another run is writing is refused now, not after planning: a plan can take
+    # seconds (--camera auto: minutes), and a run that ended meanwhile would be replaced
+    # (with --overwrite) by one the user started while it was running.
+    _FolderLock.refuse_if_held(Path(out_dir))
 
     def warn(msg: str) -> None:
         notices.append(msg)
@@ -790,7 +837,7 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
         "settings": {k: v for k, v in asdict(opts).items() if k not in ("masks", "timestamps", "extra_sinks")},
         "covariance": _covariance_summary(opts),
         "scale": {"policy": plan.scale.policy, "meaning": plan.scale.meaning},
-        **({"ground_truth": {"path": str(opts.gt), "matched_by": plan.ground_truth.how, "offset_s": float(opts.gt_offset),
+        **({"ground_truth": {"path": str(opts.gt), "format": opts.gt_format, "matched_by": plan.ground_truth.how, "offset_s": float(opts.gt_offset),
                              "tolerance_s": plan.ground_truth.tolerance}} if plan.ground_truth is not None else {}),
         "notices": notices,
         "status": "running",  # until the run ends; a run killed (SIGKILL, power) stays "running"
@@ -836,10 +883,11 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
         if line == m.index:
             return
         gt_said[0] = True
-        found = (f"the nearest pose in time is line {line} (at {gt.rows[line, 0]:.3f} s)" if line >= 0 else
+        found = (f"the nearest pose in time is pose {line} (counting poses from 0, as frames are; at "
+                 f"{gt.rows[line, 0]:.3f} s)" if line >= 0 else
                  f"no pose is within {gt.tolerance:g} s")
         msg = (f"--gt is matched by time: frame {m.index} is at {m.t:.3f} s and {found}; if the frames' times "
-               f"are nominal, give --timestamps with their own, or --gt-match index if line k of the file is frame k")
+               f"are nominal, give --timestamps with their own, or --gt-match index if pose k of the file is frame k")
         notices.append(msg)
         if notice:
             notice(msg)
@@ -971,7 +1019,15 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
         summary["pairs_per_s"] = written / wall if written and wall > 0 else 0.0  # processing rate
         if plan.ground_truth is not None and written:
             compared = sum(1 for r in accuracy_rows if np.all(np.isfinite(r[4])))
-            if compared < GT_MIN_COVERAGE * written:
+            if compared == 0:
+                msg = (f"--gt: the ground truth matches none of the run's {written} pairs ({plan.ground_truth.how} "
+                       + (f"matching: a pose within {plan.ground_truth.tolerance:g} s of both frames of a pair; a "
+                          f"ground truth at a lower rate than the frames, or on another clock? --gt-offset S"
+                          if plan.ground_truth.how == "timestamp" else "matching") + "): no accuracy")
+                notices.append(msg)
+                if notice:
+                    notice(msg)
+            elif compared < GT_MIN_COVERAGE * written:
                 msg = (f"--gt: the ground truth covers {compared} of the run's {written} pairs "
                        f"({plan.ground_truth.how} matching): the accuracy is of those only")
                 notices.append(msg)

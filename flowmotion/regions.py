@@ -47,7 +47,7 @@ def grid_regions(spec: str, width: int, height: int) -> list[Region]:
         raise OptionsError(f"regions must look like '4x4' (columns x rows), got {spec!r}")
     cols, rows = int(m.group(1)), int(m.group(2))
     if not (1 <= cols <= 32 and 1 <= rows <= 32):
-        raise OptionsError("regions: 1 to 32 columns and rows")
+        raise OptionsError(f"--regions {spec.strip()}: 1 to 32 columns and rows (e.g. 4x4, or none)")
     xs = np.linspace(0, width, cols + 1).round().astype(int)
     ys = np.linspace(0, height, rows + 1).round().astype(int)
     return [Region(r * cols + c, int(xs[c]), int(ys[r]), int(xs[c + 1]), int(ys[r + 1]))

@@ -13,6 +13,8 @@ from flowmotion.core.evaluation import (
     absolute_trajectory_error,
     estimate_gyro_alignment,
     integrate_gyro,
+    pair_and_frame_errors,
+    reference_misfit,
     rates_from_poses,
     relative_pose_error,
     umeyama,
@@ -236,9 +238,14 @@ def test_run_gt_and_eval_match_a_60_hz_ground_truth_by_time(synth_clips, tmp_pat
     assert ok["n"] == acc["pairs_compared"]
     assert ok["median"] == pytest.approx(acc["omega_error_median_deg_per_frame"], rel=1e-9)
     # Pairing line k with frame k (what the file says only where asked): the wrong poses' numbers.
-    by_index = fm.run(paths["video"], tmp_path / "index", cam,
-                      RunOptions(recording=False, jobs=1, gt=str(fast), gt_match="index")).summary["accuracy"]
+    indexed = fm.run(paths["video"], tmp_path / "index", cam, RunOptions(recording=False, jobs=1, gt=str(fast),
+                                                                         gt_match="index"))
+    by_index = indexed.summary["accuracy"]
     assert by_index["matched_by"] == "index"
+    # ... said (review: 0.42 deg/frame with no hint), by run and by eval
+    said = "the ground truth's poses are 0.01667 s apart and the frames 0.03333 s: pose k is probably not frame k"
+    assert any(said in n for n in indexed.summary["notices"]), indexed.summary["notices"]
+    assert any(said in w for w in evaluate_run(tmp_path / "index", gt=str(fast), match="index", plots=False)["warnings"])
     assert by_index["omega_error_median_deg_per_frame"] > 5 * acc["omega_error_median_deg_per_frame"]
 
 
@@ -273,3 +280,179 @@ def test_run_gt_on_another_clock_is_refused_before_any_output(synth_clips, tmp_p
         assert acc["omega_error_median_deg_per_frame"] == pytest.approx(reference["omega_error_median_deg_per_frame"])
     evaluated = evaluate_run(tmp_path / "offset", gt=str(shifted), gt_offset=-100.0, plots=False)
     assert evaluated["ground_truth"]["match"] == "timestamp" and evaluated["ground_truth_offset_s"] == -100.0
+
+
+def test_reference_misfit_finds_a_late_and_turned_reference_and_says_what_it_cannot_see():
+    # A driving camera: mostly yaw (about y) with some pitch and roll; a reference 8 ms late
+    # and turned 0.4 deg about x. omega_est = exp(delta) omega_ref(t + o) exactly, plus noise.
+    rng = np.random.default_rng(3)
+    t = np.arange(300) * 0.1
+    def rates(tt):
+        return np.column_stack([0.02 * np.sin(1.3 * tt), -0.2 + 0.15 * np.sin(0.7 * tt), 0.01 * np.cos(2.1 * tt)])
+    def accelerations(tt):
+        return np.column_stack([0.026 * np.cos(1.3 * tt), 0.105 * np.cos(0.7 * tt), -0.021 * np.sin(2.1 * tt)])
+    turn = Rotation.from_rotvec(np.radians([0.4, 0.0, 0.0])).as_matrix()
+    sigma = 2e-4
+    estimated = rates(t + 0.008) @ turn.T + rng.normal(0, sigma, (300, 3))
+    errors = estimated - rates(t)
+    errors[7] = np.nan  # a pair without an estimate is left out
+    C = np.broadcast_to(sigma ** 2 * np.eye(3), (300, 3, 3))
+    fit = reference_misfit(errors, rates(t), accelerations(t), C)
+    assert fit["n"] == 299
+    assert fit["offset_s"] == pytest.approx(0.008, abs=3 * fit["offset_sigma_s"] + 2e-4)
+    assert np.degrees(fit["turn_rad"][0]) == pytest.approx(0.4, abs=0.03)
+    assert np.degrees(abs(fit["turn_rad"][2])) < 0.1
+    # Constant rates about one axis: the offset and the turn about that axis are not observable;
+    # they stay at the prior's 0 with the prior's sigma.
+    still = np.tile([0.0, -0.2, 0.0], (50, 1))
+    blind = reference_misfit(rng.normal(0, sigma, (50, 3)), still, np.zeros((50, 3)), C[:50],
+                             prior_offset_s=0.02, prior_turn_rad=0.0175)
+    assert blind["offset_sigma_s"] == pytest.approx(0.02) and blind["turn_sigma_rad"][1] == pytest.approx(0.0175)
+    assert blind["turn_sigma_rad"][0] < 0.001 and abs(blind["offset_s"]) < 1e-12
+    with pytest.raises(ValueError, match="reference_rates"):
+        reference_misfit(errors, rates(t)[:, :2], accelerations(t))
+
+
+def test_pair_and_frame_errors_separates_a_frames_error_from_a_pairs():
+    # 20000 consecutive pairs: each pair's own error (sigma 0.004) plus the difference of its two
+    # frames' reference errors (sigma 0.01, on x only), as KITTI 07's pitch shows it. Where the frame
+    # part dominates, the pair part is a small difference of large moments (its variance's standard
+    # error about 2.2 gamma_0 / sqrt(n): 15 % in sigma at this n; 80 pairs leave it undetermined).
+    rng = np.random.default_rng(4)
+    n = 20000
+    frame = np.column_stack([rng.normal(0, 0.01, n + 1), np.zeros(n + 1), np.zeros(n + 1)])
+    own = rng.normal(0, 0.004, (n, 3))
+    split = pair_and_frame_errors(own + np.diff(frame, axis=0))
+    assert split["n_pairs"] == n and split["n_lags"] == n - 1
+    assert np.sqrt(split["frame_var"][0]) == pytest.approx(0.01, rel=0.08)
+    assert np.sqrt(split["pair_var"][0]) == pytest.approx(0.004, rel=0.3)
+    assert np.sqrt(split["pair_var"][1:]) == pytest.approx([0.004] * 2, rel=0.05)
+    assert split["lag1_correlation"][0] == pytest.approx(-1e-4 / (1.6e-5 + 2e-4), abs=0.05)
+    assert np.all(np.sqrt(split["frame_var"][1:]) < 0.001)  # independent errors: no frame part
+    assert split["frame_significant"].tolist() == [True, False, False]
+    # A missing pair breaks the chain: its neighbours are not a lag.
+    broken = own + np.diff(frame, axis=0)
+    broken[10] = np.nan
+    assert pair_and_frame_errors(broken)["n_lags"] == n - 3
+    assert np.all(np.isnan(pair_and_frame_errors(broken[:3])["frame_var"]))
+
+
+def _cli(args):
+    from typer.testing import CliRunner
+
+    from flowmotion_cli.main import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def test_eval_of_a_strided_run_pairs_frame_k_plus_stride_and_says_per_pair(synth_clips, tmp_path):
+    """Review: by index on a --stride 3 run, eval paired pose line k with output row k
+    (0.84 deg against run's 0.0126) and called per-pair errors per frame."""
+    paths = synth_clips["corridor"]
+    kitti = tmp_path / "gt.kitti"
+    rows = np.loadtxt(paths["groundtruth"])
+    R = Rotation.from_quat(rows[:, 4:8]).as_matrix()
+    np.savetxt(kitti, np.concatenate([R, rows[:, 1:4, None]], axis=2).reshape(len(rows), 12), fmt="%.9f")
+    res = _cli(["run", paths["video"], "--camera", paths["camera"], "--gt", paths["groundtruth"], "--gt-match",
+                "index", "--stride", 3, "--out", tmp_path / "s3", "--no-recording", "--jobs", 1])
+    assert res.exit_code == 0, res.output
+    acc = json.loads((tmp_path / "s3" / "summary.json").read_text())["accuracy"]
+    for gt, fmt in ((paths["groundtruth"], "tum"), (kitti, "kitti")):
+        evaluated = evaluate_run(tmp_path / "s3", gt=str(gt), gt_format=fmt, match="index", plots=False)
+        assert evaluated["frames_per_pair"] == 3
+        ok = evaluated["ground_truth"]["omega_error_deg_per_frame"]["all"]
+        assert ok["n"] == acc["pairs_compared"] and ok["median"] == pytest.approx(acc["omega_error_median_deg_per_frame"])
+    table = _cli(["eval", tmp_path / "s3", "--gt", paths["groundtruth"], "--gt-match", "index"])
+    assert table.exit_code == 0 and "°/pair (3 fr)" in table.stdout and "°/frame" not in table.stdout
+
+
+def test_run_reads_kitti_poses_and_refuses_gt_settings_without_gt(synth_clips, tmp_path):
+    """Review: run's refusal of a KITTI file named --gt-format, which run did not have; --gt-match
+    without --gt crashed after the run (KeyError, exit 1); --gt-offset stopped at 1e9 s (a Unix
+    epoch is 1.3e9) and called nan 'less than or equal to 1e9'."""
+    paths = synth_clips["corridor"]
+    rows = np.loadtxt(paths["groundtruth"])
+    kitti = tmp_path / "gt.kitti"
+    R = Rotation.from_quat(rows[:, 4:8]).as_matrix()
+    np.savetxt(kitti, np.concatenate([R, rows[:, 1:4, None]], axis=2).reshape(len(rows), 12), fmt="%.9f")
+    base = ["run", paths["video"], "--camera", paths["camera"], "--no-recording", "--jobs", 1, "--end", 8]
+    tum = _cli(base + ["--gt", paths["groundtruth"], "--out", tmp_path / "tum", "-q"])
+    res = _cli(base + ["--gt", kitti, "--gt-format", "kitti", "--out", tmp_path / "kitti"])
+    assert tum.exit_code == 0 and res.exit_code == 0, res.output
+    a, b = (json.loads((tmp_path / n / "summary.json").read_text())["accuracy"] for n in ("tum", "kitti"))
+    assert b["matched_by"] == "index" and b["omega_error_median_deg_per_frame"] == pytest.approx(a["omega_error_median_deg_per_frame"])
+    assert f"flowmotion eval {tmp_path / 'kitti'} --gt {kitti} --gt-format kitti" in res.stdout
+    for flag, value in (("--gt-match", "index"), ("--gt-offset", "0.1"), ("--gt-format", "kitti")):
+        refused = _cli(base + [flag, value, "--out", tmp_path / "no"])
+        assert refused.exit_code == 2 and f"{flag} needs --gt" in refused.stderr, refused.output
+        assert "Traceback" not in refused.output and not (tmp_path / "no").exists()
+    epoch = tmp_path / "epoch.tum"
+    shifted = rows.copy()
+    shifted[:, 0] += 1305031102.1658
+    np.savetxt(epoch, shifted, fmt="%.6f")
+    res = _cli(base + ["--gt", epoch, "--gt-offset", "-1305031102.1658", "--out", tmp_path / "epoch", "-q"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "epoch" / "summary.json").read_text())["accuracy"]["pairs_compared"] == a["pairs_compared"]
+    for bad in ("nan", "inf"):
+        for command in (base + ["--gt", paths["groundtruth"], "--out", tmp_path / "bad"],
+                        ["eval", tmp_path / "tum", "--gt", paths["groundtruth"]]):
+            refused = _cli(command + ["--gt-offset", bad])
+            assert refused.exit_code == 2 and "--gt-offset must be a finite number of seconds" in refused.stderr
+
+
+def test_eval_says_when_shifted_times_fit_far_better_and_when_summary_is_unreadable(synth_clips, tmp_path):
+    """Review: a ground truth 0.1 s late overlaps the run, so it was matched by time and its
+    error (many times the true one) reported with a coverage warning only; a corrupt summary.json
+    was ignored without a word."""
+    paths = synth_clips["corridor"]
+    run_dir = tmp_path / "run"
+    fm.run(paths["video"], run_dir, load_camera(paths["camera"]), RunOptions(recording=False, jobs=1))
+    rows = np.loadtxt(paths["groundtruth"])
+    rows[:, 0] += 0.1
+    late = tmp_path / "late.tum"
+    np.savetxt(late, rows, fmt="%.9f")
+    res = evaluate_run(run_dir, gt=str(late), plots=False)
+    hint = [w for w in res["warnings"] if "better" in w]
+    assert len(hint) == 1 and "shifted by -0.100 s" in hint[0] and "(--gt-offset -0.1)" in hint[0], res["warnings"]
+    assert res["ground_truth"]["better_offset_s"] == pytest.approx(-0.1)
+    right = evaluate_run(run_dir, gt=str(late), gt_offset=-0.1, plots=False)
+    assert not [w for w in right["warnings"] if "better" in w]
+    assert not [w for w in evaluate_run(run_dir, gt=paths["groundtruth"], plots=False)["warnings"]]
+    (run_dir / "summary.json").write_text('{"status": "comp')
+    broken = evaluate_run(run_dir, gt=paths["groundtruth"], plots=False)
+    assert any("summary.json cannot be read" in w for w in broken["warnings"]), broken["warnings"]
+
+
+def test_run_says_when_the_ground_truth_matches_no_pair(synth_clips, tmp_path):
+    """Review: a 10 Hz ground truth of a 30 fps clip matches no pair (a pose near both frames):
+    run exited 0 with a coverage line and suggested an eval that then refused it."""
+    paths = synth_clips["corridor"]
+    lines = [line for line in open(paths["groundtruth"]).read().splitlines() if line and not line.startswith("#")]
+    sparse = tmp_path / "gt10.tum"
+    sparse.write_text("\n".join(lines[::3]) + "\n")
+    res = _cli(["run", paths["video"], "--camera", paths["camera"], "--gt", sparse, "--no-recording", "--jobs", 1,
+                "--out", tmp_path / "r"])
+    assert res.exit_code == 0, res.output
+    assert "the ground truth matches none of the run's 15 pairs" in res.stderr
+    assert f"--gt {sparse}" not in res.stdout and "GROUND_TRUTH" in res.stdout
+    with pytest.raises(GroundTruthError, match="no frame pair of the run matches"):
+        evaluate_run(tmp_path / "r", gt=str(sparse), plots=False)
+
+
+def test_messages_count_poses_from_zero_and_print_plain_numbers(synth_clips, tmp_path):
+    """Review: the matching notice named 'line 2' of a 60 Hz file for the pose at 0.033 s (the
+    file's third line); decreasing --timestamps printed 'np.float64(0.1)'."""
+    paths = synth_clips["corridor"]
+    rows = np.loadtxt(paths["groundtruth"])
+    fast = tmp_path / "gt60.tum"
+    np.savetxt(fast, _resampled(rows, np.arange(0.0, rows[-1, 0] + 1e-9, 1 / 60)), fmt="%.9f")
+    res = _cli(["run", paths["video"], "--camera", paths["camera"], "--gt", fast, "--no-recording", "--jobs", 1,
+                "--end", 4, "--out", tmp_path / "r"])
+    assert res.exit_code == 0, res.output
+    assert "the nearest pose in time is pose 2 (counting poses from 0, as frames are; at 0.033 s)" in res.stderr
+    times = tmp_path / "times.txt"
+    times.write_text("0\n0.033\n0.1\n0.1\n0.2\n")
+    res = _cli(["run", paths["video"], "--camera", paths["camera"], "--timestamps", times, "--end", 5,
+                "--no-recording", "--out", tmp_path / "t"])
+    assert res.exit_code != 0 and "frame 3 at 0.1 s after frame 2 at 0.1 s" in res.stderr, res.output
+    assert "np.float64" not in res.output

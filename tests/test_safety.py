@@ -544,6 +544,13 @@ def test_a_second_run_into_a_folder_being_written_is_refused(long_clip, tmp_path
         assert second.returncode == 4, second.stderr
         assert "Traceback" not in second.stderr and len(second.stderr.strip().splitlines()) == 1, second.stderr
         assert f"being written by another run (flowmotion pid {first.pid}" in second.stderr, second.stderr
+    # Refused before anything is planned: a plan takes seconds (--camera auto: minutes), and the
+    # first run ending meanwhile let an --overwrite started while it ran replace its results.
+    import flowmotion as fm
+    from flowmotion.errors import OutputExistsError
+    from flowmotion.io.camera import load_camera
+    with pytest.raises(OutputExistsError, match=f"being written by another run \\(flowmotion pid {first.pid}"):
+        fm.run(tmp_path / "no such input.mp4", out, load_camera(long_clip["camera"]), fm.RunOptions(overwrite=True))
     first.send_signal(signal.SIGCONT)
     _, stderr = first.communicate(timeout=300)
     assert first.returncode == 0, stderr

@@ -287,7 +287,7 @@ def test_degraded_clips_are_not_ok(synth_clips, tmp_path):
     """The corridor (all ok clean) saturated by a gain of 6 (93 % of the pixels at 255: ok pairs
     at 3x the clean error and NEES up to 13 before) and resized to 32x32 (1.2 patches: NEES
     300+): no pair is ok; the general-motion pairs are uncertain, with their omega; at 32x32
-    no row has a sigma."""
+    no row has a sigma, and none is planar or pure_rotation."""
     import csv
 
     import cv2
@@ -318,5 +318,7 @@ def test_degraded_clips_are_not_ok(synth_clips, tmp_path):
         assert len(with_omega) >= 12, (name, statuses)  # kept, with what was measured
         if name == "gain6":
             assert {r["status"] for r in with_omega} == {"uncertain"}
-        else:  # one patch: no status claims a precision (planar and uncertain rows without a sigma)
+        else:  # one patch: no status claims a precision, nor a model (the review: 79 of 89 corridor
+            # pairs at 32x32 were planar at 24x the clean error), and no row has a sigma
             assert all(np.isnan(float(r["wx_sigma"])) for r in with_omega)
+            assert not statuses & {"planar", "pure_rotation"}, statuses

@@ -1212,9 +1212,14 @@ def _with_flow_error(est: Egomotion, q, u, w, perspective, focal, model: Optiona
         if patches >= MIN_EFFECTIVE_PATCHES:
             return replace(e, diagnostics=diagnostics)
         why = (f"the flows span {patches:.1f} independent {model.correlation_px:g}-px patches of the flow's error, "
-               f"fewer than {MIN_EFFECTIVE_PATCHES:g}: no covariance can be told from their residuals")
+               f"fewer than {MIN_EFFECTIVE_PATCHES:g}: no covariance can be told from their residuals"
+               + ("" if e.status == Status.OK else f", nor a model ({e.status})"))
+        # The model tests (pure rotation, planar: nested F tests on the residuals) count
+        # independent residuals as the covariance does: at 32x32 (1.2 patches) 79 of 89 pairs
+        # were `planar` at 24x the clean clip's omega error. Not stated, like ok.
+        stated = (Status.OK, Status.PLANAR, Status.PURE_ROTATION)
         return replace(e, covariance=None, diagnostics=diagnostics, message=why,
-                       status=Status.UNCERTAIN if e.status == Status.OK else e.status)
+                       status=Status.UNCERTAIN if e.status in stated else e.status)
 
     return replace(report(est), alternatives=tuple(report(a) for a in est.alternatives))
 

@@ -37,6 +37,8 @@ __all__ = [
     "integrate_gyro",
     "AXIS_MAPPINGS",
     "estimate_gyro_alignment",
+    "reference_misfit",
+    "pair_and_frame_errors",
 ]
 
 
@@ -364,3 +366,145 @@ def estimate_gyro_alignment(t_gyro, w_gyro, t_frames, omega_est, max_offset: flo
         if den < 0:
             offset += float(0.5 * (y0 - y2) / den * step)
     return {"axis_map": AXIS_MAPPINGS[k], "offset": offset, "correlation": float(scores[k, j])}
+
+
+def reference_misfit(errors, reference_rates, reference_accelerations, covariances=None,
+                     prior_offset_s: float = 0.02, prior_turn_rad: float = 0.0175) -> dict:
+    """A reference's clock offset and the turn of its body frame against the camera's, from the
+    errors of angular velocities measured against it (generalised least squares).
+
+    A reference sampled ``o`` seconds late and turned by a small rotation ``delta`` shows the
+    camera's angular velocity as ``omega_est ~ exp(delta) omega_ref(t + o)``; to first order
+
+        e = omega_est - omega_ref = -[omega_ref]_x delta + o d(omega_ref)/dt,
+
+    linear in ``(delta, o)``. The turn makes an error proportional to the motion (a driving
+    camera's yaw shows as a roll bias); the offset one proportional to the angular
+    acceleration. Each is observable only through the motion: a turn about the axis the camera
+    turns about, or an offset under constant rates, are not. Zero-mean Gaussian priors of
+    ``prior_turn_rad`` and ``prior_offset_s`` keep those directions at 0, and the returned
+    σ says which directions the data determined (σ near the prior: not).
+
+    Parameters
+    ----------
+    errors : array_like (N, 3)
+        ``omega_est - omega_ref`` per pair (rad/s, camera axes); rows with a non-finite value
+        are left out.
+    reference_rates : array_like (N, 3)
+        ``omega_ref`` (rad/s).
+    reference_accelerations : array_like (N, 3)
+        ``d omega_ref / dt`` (rad/s^2).
+    covariances : array_like (N, 3, 3), optional
+        Covariance of each error (rad^2/s^2); the identity when omitted.
+    prior_offset_s, prior_turn_rad : float
+        Prior standard deviations (s, rad).
+
+    Returns
+    -------
+    dict
+        ``offset_s``, ``offset_sigma_s``, ``turn_rad`` (3,) (a rotation vector), ``turn_sigma_rad``
+        (3,), ``covariance`` (4, 4) of ``(delta, o)``, ``n`` (pairs used).
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> w = rng.normal(size=(200, 3)); dw = rng.normal(size=(200, 3))
+    >>> e = np.cross([0.0, 0.0, 0.01], w) + 0.008 * dw  # delta x omega + o d(omega)/dt
+    >>> fit = reference_misfit(e, w, dw, np.broadcast_to(1e-6 * np.eye(3), (200, 3, 3)))
+    >>> round(fit["offset_s"], 4), np.round(fit["turn_rad"], 4).tolist()
+    (0.008, [0.0, 0.0, 0.01])
+    """
+    e = check_last_dims(as_float_array(errors, "errors"), (3,), "errors")
+    w = check_last_dims(as_float_array(reference_rates, "reference_rates"), (3,), "reference_rates")
+    dw = check_last_dims(as_float_array(reference_accelerations, "reference_accelerations"), (3,),
+                         "reference_accelerations")
+    if e.ndim != 2 or w.shape != e.shape or dw.shape != e.shape:
+        raise ValueError(f"errors, reference_rates, reference_accelerations (N, 3) expected, got "
+                         f"{e.shape}, {w.shape}, {dw.shape}")
+    if covariances is None:
+        C = np.broadcast_to(np.eye(3), (len(e), 3, 3))
+    else:
+        C = check_last_dims(as_float_array(covariances, "covariances"), (3, 3), "covariances")
+        if C.shape != (len(e), 3, 3):
+            raise ValueError(f"covariances (N, 3, 3) expected, got {C.shape}")
+    if not (prior_offset_s > 0 and prior_turn_rad > 0):
+        raise ValueError("prior_offset_s and prior_turn_rad must be positive")
+    keep = (np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(w), axis=1) & np.all(np.isfinite(dw), axis=1)
+            & np.all(np.isfinite(C), axis=(1, 2)))
+    normal = np.diag([prior_turn_rad ** -2] * 3 + [prior_offset_s ** -2])
+    rhs = np.zeros(4)
+    for ek, wk, dwk, Ck in zip(e[keep], w[keep], dw[keep], C[keep]):
+        # d(delta x w)/d(delta) = -[w]_x
+        A = np.column_stack([-np.array([[0.0, -wk[2], wk[1]], [wk[2], 0.0, -wk[0]], [-wk[1], wk[0], 0.0]]), dwk])
+        try:
+            Wk = np.linalg.inv(Ck)
+        except np.linalg.LinAlgError:
+            continue
+        normal += A.T @ Wk @ A
+        rhs += A.T @ Wk @ ek
+    covariance = np.linalg.inv(normal)
+    x = covariance @ rhs
+    sigma = np.sqrt(np.diag(covariance))
+    return {"offset_s": float(x[3]), "offset_sigma_s": float(sigma[3]), "turn_rad": x[:3],
+            "turn_sigma_rad": sigma[:3], "covariance": covariance, "n": int(keep.sum())}
+
+
+def pair_and_frame_errors(errors) -> dict:
+    """Split consecutive pairs' errors into a part of each pair and a part of each frame.
+
+    Pair ``k`` compares frames ``k`` and ``k+1``. An error of the reference's pose (or
+    time) of one frame enters the two pairs that share it with opposite signs, an error of
+    a pair's own measurement only that pair:
+
+        e_k = m_k + (f_{k+1} - f_k),   m, f white and independent,
+
+    so the lag-1 autocovariance is ``gamma_1 = -var(f)`` and the variance
+    ``gamma_0 = var(m) + 2 var(f)``, per axis. Independent per-pair errors have
+    ``gamma_1 = 0``; a slowly varying error (a clock offset times the angular
+    acceleration) makes it positive and so hides frame errors (the split is then
+    conservative: ``var(f)`` too small).
+
+    Parameters
+    ----------
+    errors : array_like (N, k)
+        Errors of N consecutive pairs (rows in order, each pair's second frame the next
+        pair's first); NaN rows (pairs without an estimate) break the chain. Each column's
+        mean is removed first.
+
+    Returns
+    -------
+    dict
+        ``pair_var`` (k,) ``max(gamma_0 + 2 gamma_1, 0)``, ``frame_var`` (k,)
+        ``max(-gamma_1, 0)``, ``lag1_correlation`` (k,) ``gamma_1 / gamma_0``,
+        ``frame_significant`` (k,) whether that correlation is below ``-2 / sqrt(n_lags)``
+        (twice its standard error for independent errors: below it, the frame part is not
+        told apart from chance), ``n_pairs`` and ``n_lags`` (consecutive finite pairs used).
+        NaN (and not significant) with fewer than 3 lags.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(1)
+    >>> f = rng.normal(size=(20001, 1)); m = 0.5 * rng.normal(size=(20000, 1))
+    >>> split = pair_and_frame_errors(m + np.diff(f, axis=0))
+    >>> round(float(split["frame_var"][0]), 1), round(float(split["pair_var"][0]), 1)
+    (1.0, 0.2)
+    """
+    e = as_float_array(errors, "errors")
+    if e.ndim == 1:
+        e = e[:, None]
+    if e.ndim != 2:
+        raise ValueError(f"errors (N, k) expected, got {e.shape}")
+    finite = np.all(np.isfinite(e), axis=1)
+    k = e.shape[1]
+    lags = finite[:-1] & finite[1:]
+    out = {"n_pairs": int(finite.sum()), "n_lags": int(lags.sum())}
+    if lags.sum() < 3:
+        nan = np.full(k, np.nan)
+        return {**out, "pair_var": nan, "frame_var": nan.copy(), "lag1_correlation": nan.copy(),
+                "frame_significant": np.zeros(k, bool)}
+    centred = np.where(finite[:, None], e - e[finite].mean(axis=0), np.nan)
+    gamma0 = np.mean(centred[finite] ** 2, axis=0)
+    gamma1 = np.mean(centred[:-1][lags] * centred[1:][lags], axis=0)
+    correlation = gamma1 / gamma0
+    return {**out, "pair_var": np.maximum(gamma0 + 2 * gamma1, 0.0), "frame_var": np.maximum(-gamma1, 0.0),
+            "lag1_correlation": correlation, "frame_significant": correlation < -2.0 / np.sqrt(lags.sum())}

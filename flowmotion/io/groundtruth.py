@@ -51,6 +51,21 @@ def choose_match(gt_times: Optional[np.ndarray], run_range: tuple, match: str = 
         f"ground-truth line k with frame k, or {also}")
 
 
+def index_rate_notice(gt_times: Optional[np.ndarray], frame_interval_s: float, flag: str = "--gt-match index"
+                      ) -> Optional[str]:
+    """What to say when poses are paired with frames by index but the file's own times say
+    its poses come at another rate than the frames (a 60 Hz motion capture against a 30 fps
+    video: pose k is not frame k, 0.42 deg/frame reported against a true 0.014), or None.
+    Rates within 10 % of each other (a nominal clock's drift) say nothing."""
+    if gt_times is None or len(gt_times) < 3 or not frame_interval_s or not frame_interval_s > 0:
+        return None
+    pose_interval = float(np.median(np.diff(gt_times)))
+    if not pose_interval > 0 or abs(pose_interval / frame_interval_s - 1.0) <= 0.1:
+        return None
+    return (f"{flag}: the ground truth's poses are {pose_interval:.4g} s apart and the frames "
+            f"{frame_interval_s:.4g} s: pose k is probably not frame k (match by time: --gt-match auto)")
+
+
 def match_ground_truth(gt_times: Optional[np.ndarray], gt_len: int, frames, times, how: str,
                        tolerance: float = GT_TIME_TOLERANCE_S) -> np.ndarray:
     """The ground-truth line of every frame, or -1: line ``frame`` (``how="index"``), or the
@@ -182,8 +197,13 @@ def read_ground_truth(path, fmt: str = "tum", camera_from_body: Optional[np.ndar
     path = Path(path)
     if fmt not in GT_FORMATS:
         raise GroundTruthError(f"ground-truth format must be one of {GT_FORMATS}, got {fmt!r}")
-    if not path.is_file():
+    if path.is_dir():
+        raise GroundTruthError(f"{path} is a folder, not a file (ground truth: {fmt} poses)")
+    if not path.exists():
         raise GroundTruthError(f"ground truth not found: {path}")
+    if not path.is_file():
+        raise GroundTruthError(f"{path} is not a regular file (a pipe or a device?); give a file (ground truth: "
+                               f"{fmt} poses)")
     if fmt == "tum":  # one TUM reader (run --gt, eval and the run's own trajectory.tum)
         from .writers import read_tum
 

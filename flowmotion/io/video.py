@@ -386,8 +386,8 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
             raise TimestampsError("timestamps must be finite")
         if np.any(np.diff(times) <= 0):
             k = int(np.argmax(np.diff(times) <= 0))
-            raise TimestampsError(f"timestamps must increase: frame {k + 1} at {times[k + 1]!r} s "
-                                  f"after frame {k} at {times[k]!r} s")
+            raise TimestampsError(f"timestamps must increase: frame {k + 1} at {float(times[k + 1])!r} s "
+                                  f"after frame {k} at {float(times[k])!r} s")
         needed = info.n_frames if end is None or info.n_frames is None else min(end, info.n_frames)
         slack = 0 if info.kind == "images" or needed is None else truncation_tolerance(needed)
         if needed is not None and len(times) < needed - slack:
