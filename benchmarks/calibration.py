@@ -60,10 +60,10 @@ a translation soaks that up with F statistics 25–65× their critical value. Fr
 not explain them (patch correlation after the flow below 0.5: `noise`) are `degenerate`.
 
 **What is not met, and why.** KITTI 07 (NEES 58): mostly its reference, shown out of sample in
-[reference_check.md](reference_check.md) (a clock offset of 9–12 ms against frame_times.txt and
+[reference_check.md](reference_check.md) (a clock offset of 8.6–12.2 ms against frame_times.txt and
 single frames' pitch errors take it to 12.6 with nothing of flowmotion's changed, while the same
 fit leaves every exact-reference control where it was); what is left of flowmotion's own is σ
-some 1.7–2.2× too small on yaw and roll there. TUM fr1/xyz (9 pairs): its ground truth is at nominal 30 Hz times
+some 1.6–1.7× too small on yaw and roll there. TUM fr1/xyz (9 pairs): its ground truth is at nominal 30 Hz times
 (the data's README) while the Kinect's frames are not; the errors of consecutive pairs partly
 cancel (NEES of two pairs summed about half that of one), and the rest is of the size of the
 hand-held camera's rolling shutter and motion blur, which the rigid model does not describe. ECD's

@@ -72,8 +72,10 @@ frame: the reference's pose at a frame's time, or a vibration of the camera that
 car body does not feel; pairs measured independently cannot make it). In sample, a turn of the
 reference's frame of −0.42° about x (the car's yaw then shows as a roll bias of +0.01°/frame)
 brings it to 3.1 (78 % inside), but that part is not shown out of sample with 79 pairs. What stays
-flowmotion's: after all three, yaw's and roll's own errors are 5.0× [2.5–7.3] and 3.0×
-[1.1–5.0] the variance σ² says, that is σ some 1.7–2.2× too small there, on this sequence; pitch's
+flowmotion's: after all three, yaw's error variance is 2.6× what σ² says, and its errors persist
+from pair to pair (lag-1 +0.47; the lag-1 model's "pair part", 5.0× [2.5–7.3], counts that
+persistence too), roll's 7.4×, of which single frames' errors (σ 0.007°) leave 3.0× [1.1–5.0]
+to each pair: σ some 1.6–1.7× too small on yaw and roll there, on this sequence; pitch's own part
 is within its σ.
 
 **TUM fr1/xyz (6 `ok` pairs) and the ECD slider (none).** Too few pairs for a split: TUM's lag-1
