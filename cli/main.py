@@ -308,9 +308,12 @@ SMOOTH_HELP = {
 def _needs_gt(ctx: typer.Context, gt) -> None:
     """--gt-match and --gt-offset say how to read a ground truth: without --gt they would be
     silently ignored."""
-    given = [flag_of(name) for name in ("gt_match", "gt_offset", "gt_format") if _given(ctx, name)]
+    given = [name for name in ("gt_match", "gt_offset", "gt_format") if _given(ctx, name)]
     if given and gt is None:
-        _fail(EXIT_USAGE, f"{given[0]} needs --gt (it says how the ground truth's poses are matched to the frames)")
+        what = {"gt_match": "how the ground truth's poses are matched to the frames",
+                "gt_offset": "how the ground truth's times are put on the frames' clock",
+                "gt_format": "how the ground truth file is read"}[given[0]]
+        _fail(EXIT_USAGE, f"{flag_of(given[0])} needs --gt (it says {what})")
 
 
 def _smooth_options(ctx: typer.Context, smooth: bool, lag: int, model: "SmoothModelChoice",
@@ -988,8 +991,10 @@ def eval_(
     from flowmotion.errors import FlowmotionError
     from flowmotion.evaluate import evaluate_run
     gt_format, match = gt_format.value, match.value
-    if not math.isfinite(gt_offset):
-        _fail(EXIT_USAGE, f"--gt-offset must be a finite number of seconds, got {gt_offset!r}")
+    from flowmotion.io.groundtruth import GT_OFFSET_MAX_S
+
+    if not (math.isfinite(gt_offset) and abs(gt_offset) <= GT_OFFSET_MAX_S):
+        _fail(EXIT_USAGE, f"--gt-offset must be a finite number of seconds within +-{GT_OFFSET_MAX_S:g}, got {gt_offset!r}")
     offset = gyro_offset
     if gyro_offset != "auto":
         try:

@@ -32,7 +32,8 @@ from typing import Callable, Iterator, Optional
 
 from .calibrate import AUTO_CAMERA, fallback_camera
 from .io.camera import Camera, assumed_camera, load_camera
-from .errors import EngineError, FlowmotionError, Interrupted, NotObservableError, OutputExistsError, TruncatedInputError
+from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted, NotObservableError, OutputExistsError,
+                     TruncatedInputError)
 from .interrupts import raise_if_stopped
 from .io.video import IMAGE_SUFFIXES, Frame, SourceError, open_source, probe_source, read_timestamps
 from .io.writers import write_json_atomic
@@ -67,6 +68,9 @@ class BatchItem:
     fps, speed : float or None
     orientation : str or None
         ``sensor`` or ``display`` (None: the batch's).
+    gt_found : bool
+        ``gt`` was found beside the input (``groundtruth.tum``), not named: one that cannot be
+        matched to the frames is left out with a notice instead of failing the input.
     """
 
     name: str
@@ -77,6 +81,7 @@ class BatchItem:
     fps: Optional[float] = None
     speed: Optional[float] = None
     orientation: Optional[str] = None
+    gt_found: bool = False  # gt is a groundtruth.tum found beside the input, not named by a manifest
 
 
 @dataclass
@@ -216,7 +221,7 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
         cam = e.get("camera") or camera or _beside(folders, "camera.json")
         gt = e.get("gt") or _beside(folders, "groundtruth.tum")
         items.append(BatchItem(name, e["input"], cam, gt, e.get("timestamps"), e.get("fps"), e.get("speed"),
-                               e.get("orientation")))
+                               e.get("orientation"), gt_found=bool(gt) and not e.get("gt")))
     return items
 
 
@@ -748,7 +753,18 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 cam = assumed_camera(info.width, info.height, hfov)
             messages: list = []
             try:
-                plan = plan_run(item.input, cam, opts, messages.append)
+                try:
+                    plan = plan_run(item.input, cam, opts, messages.append)
+                except GroundTruthError as exc:
+                    # A groundtruth.tum found beside the input (nobody named it) that cannot be matched
+                    # to its frames (another clock: TUM's Unix times against an image folder's 0 s)
+                    # does not fail the input: it runs without one, and says why.
+                    if not item.gt_found or opts.gt is None:
+                        raise
+                    messages.append(f"{item.gt} (found beside the input) is not used: {exc}; name it in a "
+                                    f"manifest's gt column to match it otherwise (--gt-offset, --gt-match)")
+                    opts = replace(opts, gt=None)
+                    plan = plan_run(item.input, cam, opts, messages.append)
             except NotObservableError as exc:
                 if auto_fallback_hfov is None:
                     raise

@@ -149,13 +149,13 @@ def _clock_hint(gt_traj, frames, t, dt, omega, first, interval, stride, toleranc
         i0 = match_ground_truth(times, len(gt_traj), frames, t, "timestamp", tolerance)[first]
         i1 = match_ground_truth(times, len(gt_traj), frames + stride, t + dt, "timestamp", tolerance)
         use = (i0 >= 0) & (i1 >= 0) & (i0 != i1) & have
-        if use.sum() < max(5, 0.5 * have.sum()):
+        if use.sum() < max(2, 0.5 * have.sum()):
             return np.inf
         w, _ = pair_rates(gt_traj.R[i0[use]], gt_traj.t[i0[use]], gt_traj.R[i1[use]], gt_traj.t[i1[use]], interval[use])
         return float(np.median(np.degrees(np.linalg.norm(omega[use] - w, axis=1)) * dt[use]))
 
     ok = have & np.all(np.isfinite(omega_gt), axis=1)
-    if ok.sum() < 5 or gt_traj.times is None:
+    if ok.sum() < 1 or gt_traj.times is None:
         return None
     current = float(np.median(np.degrees(np.linalg.norm(omega[ok] - omega_gt[ok], axis=1)) * dt[ok]))
     step = 0.5 * float(np.median(dt))
@@ -177,13 +177,23 @@ def _clock_hint(gt_traj, frames, t, dt, omega, first, interval, stride, toleranc
     return {"offset_s": round(shift, 4), "median_deg": median, "current_deg": current, "ratio": current / median}
 
 
-def _run_stride(summary: dict) -> int:
-    """The run's ``--stride`` from its summary.json (1 when it does not say)."""
+def _run_stride(summary: dict, frames: np.ndarray) -> int:
+    """The run's ``--stride`` from its summary.json, or, where it does not say (missing or
+    unreadable), from motion.csv's frames: the commonest step between consecutive rows (a
+    strided run's rows are frames 0, N, 2N, ...)."""
     try:
-        stride = int((summary.get("settings") or {}).get("stride") or (summary.get("input") or {}).get("stride") or 1)
+        settings = summary.get("settings") or {}
+        given = settings.get("stride") or (summary.get("input") or {}).get("stride")
+        if given:
+            return max(int(given), 1)
     except (TypeError, ValueError, AttributeError):
+        pass
+    steps = np.diff(np.asarray(frames, int))
+    steps = steps[steps > 0]
+    if not len(steps):
         return 1
-    return max(stride, 1)
+    values, counts = np.unique(steps, return_counts=True)
+    return max(int(values[np.argmax(counts)]), 1)
 
 
 def _process_state(pid) -> str:
@@ -250,16 +260,16 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         result["run_status"] = run_summary.get("status")
     except FileNotFoundError:
         run_summary, result["run_status"] = {}, None
-        warnings.append(f"{run_dir / 'summary.json'} is missing: how the run ended, its --stride and its "
-                        f"orientation are unknown (taken as completed, 1 and the sensor's)")
+        warnings.append(f"{run_dir / 'summary.json'} is missing: how the run ended and its orientation are "
+                        f"unknown (taken as completed and the sensor's; its --stride is read from motion.csv's frames)")
     except (OSError, ValueError) as exc:
         run_summary, result["run_status"] = {}, None
         warnings.append(f"{run_dir / 'summary.json'} cannot be read ({getattr(exc, 'strerror', None) or exc}): how "
-                        f"the run ended, its --stride and its orientation are unknown (taken as completed, 1 and "
-                        f"the sensor's)")
+                        f"the run ended and its orientation are unknown (taken as completed and the sensor's; its "
+                        f"--stride is read from motion.csv's frames)")
     # Frames between a pair's two images (--stride): the second image of the row at frame k is
     # frame k + stride, and its "per frame" errors are per pair of frames that far apart.
-    stride = _run_stride(run_summary)
+    stride = _run_stride(run_summary, frames)
     result["frames_per_pair"] = stride
     if result["run_status"] == "running":  # still running, or killed (SIGKILL, a crash: it could not say)
         result["run_process"] = _process_state(run_summary.get("pid"))
@@ -283,6 +293,8 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
             said = index_rate_notice(gt_traj.times, float(np.median(dt)) / stride if n else 0.0)
             if said:
                 warnings.append(said)
+            if gt_offset:
+                warnings.append(f"--gt-offset {float(gt_offset):g} has no effect: the poses are matched by index")
         omega_gt = np.full((n, 3), np.nan)
         v_gt = np.full((n, 3), np.nan)
         # A row after duplicate rows measures the motion since the last distinct image (its
@@ -310,8 +322,9 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
             hint = _clock_hint(gt_traj, frames, t, dt, omega, first, interval, stride, tolerance, omega_gt)
             if hint is not None:
                 result["ground_truth"]["better_offset_s"] = hint["offset_s"]
+                per = "deg/frame" if stride == 1 else f"deg per pair of frames {stride} apart"
                 warnings.append(f"the ground truth fits the estimates {hint['ratio']:.0f}x better (omega error median "
-                                f"{hint['median_deg']:.4f} against {hint['current_deg']:.4f} deg/frame) with its times "
+                                f"{hint['median_deg']:.4f} against {hint['current_deg']:.4f} {per}) with its times "
                                 f"shifted by {hint['offset_s']:+.3f} s: are its clock and the video's apart? "
                                 f"(--gt-offset {float(gt_offset) + hint['offset_s']:g})")
     if gyro:
@@ -349,12 +362,17 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         result["gyroscope"] = info
     if not references:
         raise OptionsError("nothing to compare with: give --gt and/or --gyro")
+    # Coverage of the pairs there is something to compare (a duplicate frame's row has no omega).
+    comparable = status != "duplicate"
+    n_comparable = int(comparable.sum())
     for name, (w_ref, _) in references.items():
-        covered = int(np.sum(np.all(np.isfinite(w_ref), axis=1)))
+        covered = int(np.sum(np.all(np.isfinite(w_ref), axis=1) & comparable))
         if covered == 0:
             raise GroundTruthError(f"the {name} covers none of the run's {n} pairs")
-        if covered < GT_MIN_COVERAGE * n:
-            warnings.append(f"the {name} covers {covered} of the run's {n} pairs: the statistics are of those only")
+        if covered < GT_MIN_COVERAGE * n_comparable:
+            warnings.append(f"the {name} covers {covered} of the run's {n_comparable} pairs"
+                            + (" that are not duplicates" if n_comparable < n else "")
+                            + ": the statistics are of those only")
     result["warnings"] = warnings
     if no_answer.all():
         raise RunFileError(f"{run_dir / 'motion.csv'}: no pair has an estimate of omega (statuses: "
@@ -549,7 +567,7 @@ def _markdown(res: dict) -> str:
     elif "ate_sim3" in res:
         lines += ["## Trajectory", "",
                   f"APE after Sim(3) alignment of the estimate to the ground truth (Umeyama; a monocular run "
-                  f"has no scale): scale {res['ate_sim3']['scale']:.4f}; RPE over one frame: the rotation and the "
+                  f"has no scale): scale {res['ate_sim3']['scale']:.4f}; RPE over one pair: the rotation and the "
                   f"translation direction (scale-free).", ""]
         if scale_summary(res):
             lines += [scale_summary(res)[0].upper() + scale_summary(res)[1:] + ". Scale drift: each step's length "

@@ -42,7 +42,8 @@ from .errors import (CameraError, FlowmotionError, Interrupted, OptionsError, Ou
 from .flow import DEFAULT_FLOW, FLOW_METHODS, flow_error_model
 from .interrupts import raise_if_stopped
 from .io.camera import MAX_FPS, Camera, quarter_turn_matrix
-from .io.groundtruth import GT_FORMATS, GT_MATCHES, GT_MIN_COVERAGE, GroundTruthPoses, choose_match, index_rate_notice
+from .io.groundtruth import (GT_FORMATS, GT_MATCHES, GT_MIN_COVERAGE, GT_OFFSET_MAX_S, GroundTruthPoses, choose_match,
+                              index_rate_notice)
 from .io.video import MIN_SIZE_PX, ORIENTATIONS, Frame, open_source
 from .io.writers import read_tum, write_json_atomic
 from .measure import (ESTIMATORS, PREWARP_MODES, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
@@ -354,8 +355,9 @@ def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] 
     if opts.gt_match not in GT_MATCHES:
         raise OptionsError(f"{called('gt_match')} must be one of {', '.join(GT_MATCHES)}, got {opts.gt_match!r}")
     if isinstance(opts.gt_offset, bool) or not isinstance(opts.gt_offset, (int, float)) \
-            or not np.isfinite(opts.gt_offset):
-        raise OptionsError(f"{called('gt_offset')} must be a finite number of seconds, got {opts.gt_offset!r}")
+            or not np.isfinite(opts.gt_offset) or abs(opts.gt_offset) > GT_OFFSET_MAX_S:
+        raise OptionsError(f"{called('gt_offset')} must be a finite number of seconds within +-{GT_OFFSET_MAX_S:g}, "
+                           f"got {opts.gt_offset!r}")
     if opts.orientation not in ORIENTATIONS:
         raise OptionsError(f"{called('orientation')} must be one of {', '.join(ORIENTATIONS)}, got {opts.orientation!r}")
     if not isinstance(opts.regions, str):
@@ -514,15 +516,14 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
         if opts.gt_offset:
             gt = np.column_stack([gt[:, 0] + float(opts.gt_offset), gt[:, 1:]])
         timed = opts.gt_format != "kitti"  # KITTI's poses have no times: frame k is line k
-        if not timed and opts.gt_offset:
-            warn("--gt-offset has no effect on KITTI poses (no times: frame k is line k)")
         how = choose_match(gt[:, 0] if timed else None, _frame_time_range(info, opts), opts.gt_match,
                            also="--gt-offset S to put its times on the run's clock, or --timestamps with "
                                 "the frames' own times")
+        if how == "index" and opts.gt_offset:
+            warn(f"--gt-offset {float(opts.gt_offset):g} has no effect: the poses are matched by index"
+                 + ("" if timed else " (KITTI poses have no times)"))
         if how == "index" and timed:
-            first, last = _frame_time_range(info, opts)
-            count = (len(opts.timestamps) if opts.timestamps else info.n_frames) or 0
-            said = index_rate_notice(gt[:, 0], (last - first) / (count - 1) if count > 1 else 0.0)
+            said = index_rate_notice(gt[:, 0], _frame_interval(info, opts))
             if said:
                 warn(said)
         gt = GroundTruthPoses(gt, how)
@@ -539,6 +540,18 @@ def _ground_truth_rows(path, fmt: str) -> np.ndarray:
     traj = read_ground_truth(path, fmt)
     times = traj.times if traj.times is not None else np.arange(len(traj), dtype=float)
     return np.column_stack([times, traj.t, quaternion_xyzw(traj.R)])
+
+
+def _frame_interval(info, opts: RunOptions) -> float:
+    """Seconds between consecutive frames of the input (not of the pairs: a --stride does not
+    change which pose is which frame's), before decoding: the --timestamps' median step over
+    the run's range, else one over the frame rate (0: unknown)."""
+    if opts.timestamps:
+        times = np.asarray([float(x) for x in opts.timestamps[opts.start or 0:opts.end]], float)
+        steps = np.diff(times)
+        return float(np.median(steps)) if len(steps) else 0.0
+    fps = opts.fps or info.fps
+    return 1.0 / float(fps) if fps else 0.0
 
 
 def _frame_time_range(info, opts: RunOptions) -> tuple:
@@ -868,6 +881,7 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
     written = 0
     intervals: list = []
     accuracy_rows: list = []  # (first image's frame, next frame, interval s, dt s, omega, v), against --gt
+    comparable = [0, 0]  # written pairs that are not duplicates, and of those with both frames' poses (--gt)
     smoothed_rows: list = []  # the same with the smoothed omega and v (--smooth)
     pending: deque = deque()  # pairs ready to write: what an interruption leaves here is written in the end
 
@@ -908,6 +922,9 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
                 if name == "motion":  # counted with its motion.csv row (the summary never disagrees)
                     intervals.append(pair.measurement.dt)
                     poses = plan.ground_truth.pair(pair.measurement) if plan.ground_truth is not None else None
+                    if str(pair.motion.status) != "duplicate":  # a duplicate frame's row has nothing to compare
+                        comparable[0] += 1
+                        comparable[1] += poses is not None
                     if poses is not None:
                         est = pair.motion
                         accuracy_rows.append((poses[0], poses[1], pair.measurement.interval, pair.measurement.dt,
@@ -1018,7 +1035,7 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
         summary["frames_processed"] = written
         summary["pairs_per_s"] = written / wall if written and wall > 0 else 0.0  # processing rate
         if plan.ground_truth is not None and written:
-            compared = sum(1 for r in accuracy_rows if np.all(np.isfinite(r[4])))
+            compared = comparable[1]
             if compared == 0:
                 msg = (f"--gt: the ground truth matches none of the run's {written} pairs ({plan.ground_truth.how} "
                        + (f"matching: a pose within {plan.ground_truth.tolerance:g} s of both frames of a pair; a "
@@ -1027,9 +1044,10 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
                 notices.append(msg)
                 if notice:
                     notice(msg)
-            elif compared < GT_MIN_COVERAGE * written:
-                msg = (f"--gt: the ground truth covers {compared} of the run's {written} pairs "
-                       f"({plan.ground_truth.how} matching): the accuracy is of those only")
+            elif compared < GT_MIN_COVERAGE * comparable[0]:
+                msg = (f"--gt: the ground truth covers {compared} of the run's {comparable[0]} pairs"
+                       + (" that are not duplicates" if comparable[0] < written else "")
+                       + f" ({plan.ground_truth.how} matching): the accuracy is of those only")
                 notices.append(msg)
                 if notice:
                     notice(msg)

@@ -17,6 +17,10 @@ Scenes
   antialiased (3x3 rays per pixel): a check that does not depend on our own value noise.
 - ``noise``: dark sensor noise, new every frame, of a static camera (nothing to measure).
 
+Extra scenes (:data:`EXTRA_SCENES`, rendered on request): ``car_crossing`` and ``car_ahead``,
+walking down a street while a car-sized box crosses 6 m ahead or drives away 4 m ahead, a
+large independently moving object (benchmarks/moving_objects.py).
+
 Lenses: a pinhole (default) or a fisheye (``cv2.fisheye``'s Kannala-Brandt model, rays cast
 through its exact inverse). Footage as phones store it: ``write_scene`` can drop frames
 (a variable frame rate, the container's timestamps saying when each frame was taken; needs
@@ -34,7 +38,7 @@ import numpy as np
 from .core.lie import exp_so3
 from .errors import OptionsError
 
-__all__ = ["SCENES", "Plane", "SyntheticClip", "render_scene", "write_scene", "look_rotation", "texture_shapes",
+__all__ = ["SCENES", "EXTRA_SCENES", "Plane", "SyntheticClip", "render_scene", "write_scene", "look_rotation", "texture_shapes",
            "noise_frame"]
 
 
@@ -328,15 +332,32 @@ def _scene_definition(name: str):
             return look_rotation(f), np.array([x, 0.25 * np.sin(2 * np.pi * 0.3 * t), 1.4])
         return planes, [], path, ("accelerating from 0.3 to 1.5 m/s and braking back (0.9 - 0.6 cos(pi t) m/s) down "
                                   "a hall with boxes, yaw +-12 deg, pitch +-4 deg")
+    if name in ("car_crossing", "car_ahead"):
+        planes = _room(60.0, 12.0, 8.0, 61, x0=-5.0)  # a street between facades
+        car = _box([0, 0, 0], [4.2, 1.8, 1.5], 97, 0.3)
+
+        def car_pose(t):
+            if name == "car_crossing":  # 6 m ahead, crossing from right to left at 5 m/s
+                return np.eye(3), np.array([6.0, -5.0 + 5.0 * t, 0.75])
+            return np.eye(3), np.array([4.0 + 3.0 * t, -0.8, 0.75])  # 4 m ahead, driving away at 3 m/s
+
+        def path(t):
+            yaw = np.radians(3) * np.sin(2 * np.pi * 0.4 * t)
+            return look_rotation([np.cos(yaw), np.sin(yaw), -0.03]), np.array([2.0 * t, 0.0, 1.5])
+        return planes, [(car, car_pose)], path, (
+            "a street, walking 2 m/s with yaw +-3 deg, while a car (4.2 x 1.8 x 1.5 m) "
+            + ("crosses 6 m ahead at 5 m/s" if name == "car_crossing" else "4 m ahead drives away at 3 m/s"))
     if name == "noise":
         def path(t):
             return np.eye(3), np.zeros(3)
         return [], [], path, (f"dark sensor noise (mean {NOISE_MEAN:g}, std {NOISE_STD:g} grey levels), new every "
                               "frame; static camera, nothing to see")
-    raise OptionsError(f"unknown scene {name!r}; choose from {', '.join(SCENES)}")
+    raise OptionsError(f"unknown scene {name!r}; choose from {', '.join(SCENES + EXTRA_SCENES)}")
 
 
 SCENES = ("corridor", "pan", "fast_turn", "drone", "moving_object", "rotation_planes", "noise", "speed_change")
+# Rendered on request (render_scene, benchmarks/moving_objects.py), not by every benchmark's loop.
+EXTRA_SCENES = ("car_crossing", "car_ahead")
 SUPERSAMPLE = {"rotation_planes": 3}  # rays per pixel side of a scene when not given (1: one ray per pixel centre)
 NOISE_MEAN, NOISE_STD, NOISE_SEED = 28.0, 10.0, 1313
 

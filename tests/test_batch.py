@@ -570,3 +570,28 @@ def test_a_scheduler_lost_between_inputs_stops_the_batch_in_one_line(clips, tmp_
     assert rows[0]["status"] == "completed"
     assert [r["status"] for r in rows[1:]] == ["failed", "failed"]
     assert "lost the Dask scheduler" in rows[1]["message"] and rows[2]["message"].startswith("not run: ")
+
+
+def test_a_ground_truth_found_beside_an_input_on_another_clock_does_not_fail_it(clips, tmp_path):
+    """Review: batch picked up the groundtruth.tum beside an input (TUM's Unix times against the
+    image folder's 0 s) and failed the input for a ground truth nobody asked for."""
+    import numpy as np
+    from distributed import Client, LocalCluster
+
+    folder = tmp_path / "epoch"
+    shutil.copytree(Path(clips["pan"]["video"]).parent, folder)
+    rows = np.loadtxt(folder / "groundtruth.tum")
+    rows[:, 0] += 1305031102.1658
+    np.savetxt(folder / "groundtruth.tum", rows, fmt="%.6f")
+    items = collect_inputs([str(folder / Path(clips["pan"]["video"]).name)])
+    assert items[0].gt_found and items[0].gt == str(folder / "groundtruth.tum")
+    named = [type(items[0])(**{**items[0].__dict__, "name": "named", "gt_found": False})]
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        res = run_batch(items + named, tmp_path / "out", client, fm.RunOptions(recording=False))
+    found, refused = res.rows
+    assert found["status"] == "completed" and found["pairs"] == 9, found
+    summary = json.loads((tmp_path / "out" / found["name"] / "summary.json").read_text())
+    assert any("(found beside the input) is not used" in n and "do not overlap" in n for n in summary["notices"])
+    assert "accuracy" not in summary or summary["accuracy"] is None
+    assert refused["status"] == "failed" and "do not overlap" in refused["message"]  # named: refused as run --gt

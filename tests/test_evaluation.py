@@ -364,6 +364,22 @@ def test_eval_of_a_strided_run_pairs_frame_k_plus_stride_and_says_per_pair(synth
         assert ok["n"] == acc["pairs_compared"] and ok["median"] == pytest.approx(acc["omega_error_median_deg_per_frame"])
     table = _cli(["eval", tmp_path / "s3", "--gt", paths["groundtruth"], "--gt-match", "index"])
     assert table.exit_code == 0 and "°/pair (3 fr)" in table.stdout and "°/frame" not in table.stdout
+    # Without its summary.json (deleted, cut) the stride is read from motion.csv's frames (0, 3, 6):
+    # review: 2.58 deg/frame reported against 0.0213.
+    (tmp_path / "s3" / "summary.json").write_text("{")
+    blind = evaluate_run(tmp_path / "s3", gt=str(kitti), gt_format="kitti", match="index", plots=False)
+    assert blind["frames_per_pair"] == 3
+    assert blind["ground_truth"]["omega_error_deg_per_frame"]["all"]["median"] == pytest.approx(
+        acc["omega_error_median_deg_per_frame"])
+    # A correct file matched by index over part of the input (--end): no 'pose k is not frame k'.
+    part = _cli(["run", paths["video"], "--camera", paths["camera"], "--gt", paths["groundtruth"], "--gt-match",
+                 "index", "--end", 8, "--out", tmp_path / "part", "--no-recording", "--jobs", 1])
+    assert part.exit_code == 0 and "probably not frame k" not in part.stderr, part.stderr
+    # KITTI lines of 13 numbers (a time and a pose?) are refused, as TUM lines of 9 are.
+    thirteen = tmp_path / "gt13.kitti"
+    thirteen.write_text("".join(line.rstrip("\n") + " 0.5\n" for line in open(kitti)))
+    with pytest.raises(GroundTruthError, match="exactly 12 numbers .* these have 13"):
+        read_ground_truth(thirteen, "kitti")
 
 
 def test_run_reads_kitti_poses_and_refuses_gt_settings_without_gt(synth_clips, tmp_path):
@@ -393,7 +409,7 @@ def test_run_reads_kitti_poses_and_refuses_gt_settings_without_gt(synth_clips, t
     res = _cli(base + ["--gt", epoch, "--gt-offset", "-1305031102.1658", "--out", tmp_path / "epoch", "-q"])
     assert res.exit_code == 0, res.output
     assert json.loads((tmp_path / "epoch" / "summary.json").read_text())["accuracy"]["pairs_compared"] == a["pairs_compared"]
-    for bad in ("nan", "inf"):
+    for bad in ("nan", "inf", "1e308"):
         for command in (base + ["--gt", paths["groundtruth"], "--out", tmp_path / "bad"],
                         ["eval", tmp_path / "tum", "--gt", paths["groundtruth"]]):
             refused = _cli(command + ["--gt-offset", bad])
@@ -415,6 +431,9 @@ def test_eval_says_when_shifted_times_fit_far_better_and_when_summary_is_unreada
     hint = [w for w in res["warnings"] if "better" in w]
     assert len(hint) == 1 and "shifted by -0.100 s" in hint[0] and "(--gt-offset -0.1)" in hint[0], res["warnings"]
     assert res["ground_truth"]["better_offset_s"] == pytest.approx(-0.1)
+    short = tmp_path / "short"  # a short run whose overlap with the late file is a few pairs (review)
+    fm.run(paths["video"], short, load_camera(paths["camera"]), RunOptions(recording=False, jobs=1, end=6))
+    assert any("shifted by -0.100 s" in w for w in evaluate_run(short, gt=str(late), plots=False)["warnings"])
     right = evaluate_run(run_dir, gt=str(late), gt_offset=-0.1, plots=False)
     assert not [w for w in right["warnings"] if "better" in w]
     assert not [w for w in evaluate_run(run_dir, gt=paths["groundtruth"], plots=False)["warnings"]]
@@ -456,3 +475,21 @@ def test_messages_count_poses_from_zero_and_print_plain_numbers(synth_clips, tmp
                 "--no-recording", "--out", tmp_path / "t"])
     assert res.exit_code != 0 and "frame 3 at 0.1 s after frame 2 at 0.1 s" in res.stderr, res.output
     assert "np.float64" not in res.output
+
+
+def test_a_closed_output_pipe_ends_eval_as_it_ends_cat(synth_clips, tmp_path):
+    """Review: `flowmotion eval RUN | head -1` ended with exit 1 (a bug, by the docs) and no
+    message; it now ends as cat does, by SIGPIPE, quietly."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    paths = synth_clips["corridor"]
+    fm.run(paths["video"], tmp_path / "r", load_camera(paths["camera"]), RunOptions(recording=False, jobs=1))
+    flowmotion = Path(sys.executable).with_name("flowmotion")
+    proc = subprocess.run(f"'{flowmotion}' eval '{tmp_path / 'r'}' --gt '{paths['groundtruth']}' | true; "
+                          "echo \" ${PIPESTATUS[0]}\"", shell=True, executable="/bin/bash", capture_output=True, text=True,
+                          timeout=120)
+    code = int(proc.stdout.split()[-1])
+    assert code == 141, (proc.stdout, proc.stderr)  # killed by SIGPIPE at its first line, as cat is
+    assert "Traceback" not in proc.stderr and "Error" not in proc.stderr, proc.stderr

@@ -435,9 +435,16 @@ def test_a_still_start_does_not_multiply_the_given_speed(tmp_path):
                       moving_mask=[clip.moving_mask[0]] * still + clip.moving_mask)
     paths = write_scene(clip, tmp_path / "scene")
     out = tmp_path / "run"
-    fm.run(paths["video"], out, load_camera(paths["camera"]), RunOptions(recording=False, regions="none", speed=2.0))
+    result = fm.run(paths["video"], out, load_camera(paths["camera"]),
+                    RunOptions(recording=False, regions="none", speed=2.0, gt=paths["groundtruth"]))
     rows = read_csv(out / "motion.csv")
     assert [r["status"] for r in rows[:still - 1]] == ["duplicate"] * (still - 1)
+    # The ground truth covers every pair: the duplicates' rows (no omega to compare) are not
+    # counted as pairs it misses (review: "covers 9 of the run's 12 pairs"), by run or by eval.
+    assert not [n for n in result.summary["notices"] if "covers" in n], result.summary["notices"]
+    from flowmotion.evaluate import evaluate_run
+
+    assert not [w for w in evaluate_run(out, gt=paths["groundtruth"], plots=False)["warnings"] if "covers" in w]
     moving = [r for r in rows if r["status"] != "duplicate"]
     assert moving[0]["scale_source"] == "speed" and moving[1]["scale_source"] == "speed"
     assert float(moving[1]["speed"]) == 2.0

@@ -6,7 +6,8 @@ import pytest
 
 from flowmotion.core.evaluation import pair_rates
 from flowmotion.io.groundtruth import read_ground_truth
-from flowmotion.synth import NOISE_MEAN, NOISE_STD, SCENES, SUPERSAMPLE, noise_frame, render_scene, write_scene
+from flowmotion.synth import (EXTRA_SCENES, NOISE_MEAN, NOISE_STD, SCENES, SUPERSAMPLE, noise_frame, render_scene,
+                              write_scene)
 
 
 @pytest.mark.parametrize("name", SCENES)
@@ -16,6 +17,16 @@ def test_every_scene_renders(name):
     assert all(f.dtype == np.uint8 and f.shape == (32, 48) for f in clip.frames)
     assert all(m.shape == (32, 48) for m in clip.moving_mask)
     assert clip.description and np.allclose(clip.poses[:, 3], [0, 0, 0, 1])
+
+
+@pytest.mark.parametrize("name", EXTRA_SCENES)
+def test_the_car_scenes_show_a_car_sized_object_moving_on_its_own(name):
+    """car_crossing / car_ahead (benchmarks/moving_objects.py): the car covers a large part of the
+    view (a tenth to a third of the pixels) in most frames, and moves in the image unlike the street."""
+    clip = render_scene(name, n_frames=30, width=80, height=60)
+    share = np.array([m.mean() for m in clip.moving_mask])
+    assert np.median(share) > 0.05 and share.max() < 0.6, share
+    assert "car" in clip.description and name not in SCENES
 
 
 @pytest.mark.parametrize("name", [s for s in SCENES if s not in SUPERSAMPLE])

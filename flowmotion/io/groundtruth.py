@@ -15,6 +15,7 @@ __all__ = ["Trajectory", "GroundTruthError", "read_ground_truth", "read_gyro", "
            "GT_TIME_TOLERANCE_S", "GT_MIN_COVERAGE", "choose_match", "match_ground_truth", "GroundTruthPoses"]
 
 GT_FORMATS = ("tum", "kitti", "euroc")
+GT_OFFSET_MAX_S = 1e10  # --gt-offset's bound (s): a Unix epoch (1.3e9 s) and centuries more, numbers a message can print
 # How ground-truth poses are matched to frames, one rule for run --gt, its recording, batch and
 # eval (docs/conventions.md "Ground truth"): by time by default.
 GT_MATCHES = ("auto", "timestamp", "index")
@@ -215,8 +216,12 @@ def read_ground_truth(path, fmt: str = "tum", camera_from_body: Optional[np.ndar
         return Trajectory(R, t, times, fmt)
     data = _numbers(path)
     if fmt == "kitti":
-        if data.shape[1] < 12:
-            raise GroundTruthError(f"{path}: KITTI lines have 12 numbers (3x4 pose)")
+        if data.shape[1] != 12:
+            hint = ("; 8, a TUM line (t tx ty tz qx qy qz qw): use --gt-format tum" if data.shape[1] == 8 else
+                    "; 13, a time and a pose? KITTI's times are in their own times.txt (--timestamps)"
+                    if data.shape[1] == 13 else "")
+            raise GroundTruthError(f"{path}: KITTI lines have exactly 12 numbers (3x4 [R|t]), these have "
+                                   f"{data.shape[1]}{hint}")
         P = data[:, :12].reshape(-1, 3, 4)
         times, t, R = None, P[:, :, 3], P[:, :, :3]
         off = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
