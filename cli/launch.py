@@ -35,12 +35,13 @@ def entry() -> None:
         os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     signal.signal(signal.SIGINT, _early)
     signal.signal(signal.SIGTERM, _early)
-    # `flowmotion eval RUN | head -1`: a closed output pipe ends the reading commands as it ends
+    # `flowmotion eval RUN | head -1`: a closed output pipe ends the reporting commands as it ends
     # cat or grep (SIGPIPE, exit status 141 in the shell, no message), not with click's silent
-    # exit 1 (which is "a bug" here). run and batch keep Python's handling: they write files
-    # and talk to Dask over sockets, where a broken connection must be an error, not a death.
+    # exit 1 (which is "a bug" here); they have written their files when they print. The commands
+    # that write as they go (run, batch, synth, calibrate) keep Python's handling: batch talks to
+    # Dask over sockets, where a broken connection must be an error, not a death.
     command = next((a for a in sys.argv[1:] if not a.startswith("-")), "")
-    if command not in ("run", "batch") and hasattr(signal, "SIGPIPE"):
+    if command in ("eval", "info", "camera", "version") and hasattr(signal, "SIGPIPE"):
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     from flowmotion_cli.versions import answer
 
