@@ -975,12 +975,14 @@ def camera_(
 
 @app.command("eval")
 def eval_(
+    ctx: typer.Context,
     run_dir: Annotated[Path, typer.Argument(metavar="RUN_DIR", help="A flowmotion run directory (with motion.csv).", show_default=False)],
     gt: Annotated[Optional[Path], typer.Option(metavar="FILE", help="Ground-truth trajectory.")] = None,
     gt_format: Annotated[GtFormatChoice, typer.Option(metavar="FORMAT", help=_one_of("Format of --gt.", GT_FORMAT_NAMES))] = GtFormatChoice.tum,
     gyro: Annotated[Optional[Path], typer.Option(metavar="CSV", help="Gyroscope CSV: t, wx, wy, wz (s, rad/s).")] = None,
     gyro_axes: Annotated[str, typer.Option(metavar="AXES", help="'auto' or camera-from-gyro axes like 'x,-y,z'.")] = "auto",
     gyro_offset: Annotated[str, typer.Option(metavar="S", help="'auto' or seconds (gyro time = camera time - offset).")] = "auto",
+    gyro_bias: Annotated[str, typer.Option(metavar="B", help="'none' (measured and reported, not removed), 'auto' (the measured constant bias subtracted from the gyroscope) or 'bx,by,bz' (rad/s, camera axes).")] = "none",
     match: Annotated[MatchChoice, typer.Option("--gt-match", "--match", metavar="BY", help=_one_of(GT_MATCH_HELP + " The rule run --gt follows.", MATCH_NAMES))] = MatchChoice.auto,
     gt_offset: Annotated[float, typer.Option(metavar="S", help=GT_OFFSET_HELP)] = 0.0,
     tolerance: Annotated[float, typer.Option(min=0.0, metavar="S", help="Timestamp matching tolerance.")] = 0.02,
@@ -1001,9 +1003,19 @@ def eval_(
             offset = float(gyro_offset)
         except ValueError:
             _fail(EXIT_USAGE, f"--gyro-offset must be 'auto' or seconds, got {gyro_offset!r}")
+    bias = gyro_bias
+    if gyro_bias not in ("none", "auto"):
+        try:
+            bias = [float(x) for x in gyro_bias.split(",")]
+        except ValueError:
+            bias = []
+        if len(bias) != 3 or not all(math.isfinite(b) for b in bias):
+            _fail(EXIT_USAGE, f"--gyro-bias must be 'none', 'auto' or three numbers bx,by,bz (rad/s), got {gyro_bias!r}")
+    if gyro is None and _given(ctx, "gyro_bias"):
+        _fail(EXIT_USAGE, "--gyro-bias needs --gyro")
     try:
         res = evaluate_run(run_dir, gt=str(gt) if gt else None, gt_format=gt_format, gyro=str(gyro) if gyro else None,
-                           gyro_axes=gyro_axes, gyro_offset=offset, match=match, tolerance=tolerance,
+                           gyro_axes=gyro_axes, gyro_offset=offset, match=match, tolerance=tolerance, gyro_bias=bias,
                            gt_offset=gt_offset)
     except (FlowmotionError, KeyboardInterrupt) as exc:
         _exit_for(exc, verbose)

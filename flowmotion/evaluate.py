@@ -177,6 +177,33 @@ def _clock_hint(gt_traj, frames, t, dt, omega, first, interval, stride, toleranc
     return {"offset_s": round(shift, 4), "median_deg": median, "current_deg": current, "ratio": current / median}
 
 
+GYRO_BIAS_MIN_PAIRS = 10  # pairs with both rates below which no gyroscope bias is measured
+GYRO_BIAS_Z = 4.0  # a bias this many standard errors from zero is said
+
+
+def gyro_bias_estimate(w_gyro: np.ndarray, omega: np.ndarray, status) -> Optional[dict]:
+    """The gyroscope's constant bias against the estimates: the median of ``w_gyro - omega``
+    over the `ok` and `pure_rotation` pairs with both (rad/s, camera axes), with its standard
+    error (1.2533 x 1.4826 MAD / sqrt(n): the median's, for Gaussian scatter), or None with
+    fewer than GYRO_BIAS_MIN_PAIRS.
+
+    A MEMS gyroscope reads ``omega + b + noise`` with a bias ``b`` of hundredths to tenths of a
+    degree per second that drifts slowly; against a camera whose ω errors are thousandths of a
+    degree per frame it shows as every pair's error leaning one way, and the pairs' σ cannot
+    cover it. It is a property of the reference (or, if the estimates lean, theirs: the test
+    here cannot tell which; against ground-truth poses there is no such term)."""
+    use = (np.all(np.isfinite(w_gyro), axis=1) & np.all(np.isfinite(omega), axis=1)
+           & np.isin(np.asarray(status), ("ok", "pure_rotation")))
+    if use.sum() < GYRO_BIAS_MIN_PAIRS:
+        return None
+    d = w_gyro[use] - omega[use]
+    b = np.median(d, axis=0)
+    se = 1.2533 * 1.4826 * np.median(np.abs(d - b), axis=0) / np.sqrt(use.sum())
+    z = np.abs(b) / np.maximum(se, 1e-300)
+    return {"rad_s": b.tolist(), "sigma_rad_s": se.tolist(), "pairs": int(use.sum()), "z_max": float(z.max()),
+            "significant": bool(z.max() > GYRO_BIAS_Z)}
+
+
 def _run_stride(summary: dict, frames: np.ndarray) -> int:
     """The run's ``--stride`` from its summary.json, or, where it does not say (missing or
     unreadable), from motion.csv's frames: the commonest step between consecutive rows (a
@@ -227,7 +254,7 @@ def _processed_axes(run_dir: Path) -> Optional[np.ndarray]:
 
 def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro: Optional[str] = None,
                  gyro_axes: str = "auto", gyro_offset="auto", match: str = "auto", tolerance: float = GT_TIME_TOLERANCE_S,
-                 camera_from_body=None, plots: bool = True, gt_offset: float = 0.0) -> dict:
+                 camera_from_body=None, plots: bool = True, gt_offset: float = 0.0, gyro_bias="none") -> dict:
     """Compare a run with ground-truth poses and/or a gyroscope log; write eval.json/md and plots.
 
     Parameters
@@ -242,6 +269,9 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
     tolerance : s, for timestamp matching
     gt_offset : s, added to the ground truth's times to put them on the run's clock (run time =
         ground-truth time + offset), as ``run --gt-offset``
+    gyro_bias : ``"none"`` (measured, reported in eval.json and warned about when significant,
+        not removed), ``"auto"`` (the measured bias subtracted from the gyroscope) or three
+        numbers (rad/s, camera axes) to subtract (:func:`gyro_bias_estimate`)
 
     Returns
     -------
@@ -358,7 +388,21 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         off = est["offset"] if gyro_offset == "auto" else float(gyro_offset)
         rot = integrate_gyro(tg, wg, t, t + dt, axis_map=M, offset=off)
         info.update({"axes": _format_axes(M), "offset_s": off})
-        references["gyroscope"] = (rot / dt[:, None], None)
+        w_gyro = rot / dt[:, None]
+        bias = gyro_bias_estimate(w_gyro, omega, status)
+        info["bias_measured"] = bias
+        if gyro_bias == "auto" and bias is not None:
+            w_gyro = w_gyro - np.asarray(bias["rad_s"])
+            info["bias_subtracted_rad_s"] = bias["rad_s"]
+        elif gyro_bias not in ("none", "auto"):
+            given = np.asarray(gyro_bias, float).reshape(3)
+            w_gyro = w_gyro - given
+            info["bias_subtracted_rad_s"] = given.tolist()
+        elif bias is not None and bias["significant"]:
+            warnings.append("--gyro: the gyroscope reads (" + ", ".join(f"{np.degrees(b):+.3f}" for b in bias["rad_s"])
+                            + ") deg/s more than the estimates on average, "
+                            + f"{bias['z_max']:.0f} sigma from zero: a gyroscope bias? (--gyro-bias auto subtracts it)")
+        references["gyroscope"] = (w_gyro, None)
         result["gyroscope"] = info
     if not references:
         raise OptionsError("nothing to compare with: give --gt and/or --gyro")

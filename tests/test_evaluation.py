@@ -109,6 +109,23 @@ def test_eval_on_a_synthetic_run_with_gyro(synth_clips, tmp_path):
     assert res["gyroscope"]["omega_error_deg_per_frame"]["all"]["median"] < 0.05
     assert res["rpe"]["rotation_deg"]["median"] < 0.03 and res["ate_sim3"]["rmse"] < 0.05
     assert res["warnings"] == []
+    assert not res["gyroscope"]["bias_measured"]["significant"], res["gyroscope"]["bias_measured"]
+    # A MEMS bias of 0.5 deg/s about the camera's y: every pair leans one way; measured, said, and
+    # with --gyro-bias auto subtracted (the per-pair errors back to the unbiased log's).
+    bias = np.radians([0.0, 0.5, 0.0])
+    np.savetxt(tmp_path / "biased.csv", np.column_stack([tg - 0.05, (w_cam + bias) @ M]), delimiter=",",
+               header="t,wx,wy,wz", comments="")
+    biased = evaluate_run(out, gyro=str(tmp_path / "biased.csv"), plots=False)
+    measured = biased["gyroscope"]["bias_measured"]
+    assert measured["significant"], measured
+    assert np.all(np.abs(np.array(measured["rad_s"]) - bias) <= 3 * np.array(measured["sigma_rad_s"])), measured
+    assert any("a gyroscope bias?" in w and "deg/s more than the estimates" in w for w in biased["warnings"]), biased["warnings"]
+    removed = evaluate_run(out, gyro=str(tmp_path / "biased.csv"), gyro_bias="auto", plots=False)
+    clean = res["gyroscope"]["omega_error_deg_per_frame"]["all"]["median"]
+    leaning = biased["gyroscope"]["omega_error_deg_per_frame"]["all"]["median"]
+    assert leaning > 1.3 * clean  # 0.5 deg/s at 30 fps: 0.0167 deg/frame on every pair
+    assert removed["gyroscope"]["omega_error_deg_per_frame"]["all"]["median"] < min(leaning, 1.2 * clean + 1e-3)
+    assert not [w for w in removed["warnings"] if "bias" in w]
     saved = json.loads((out / "eval.json").read_text())
     assert saved["pairs"] == len(clip.frames) - 1
     for name in ("eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png"):
