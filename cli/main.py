@@ -306,8 +306,8 @@ SMOOTH_HELP = {
 
 
 def _needs_gt(ctx: typer.Context, gt) -> None:
-    """--gt-match and --gt-offset say how to read a ground truth: without --gt they would be
-    silently ignored."""
+    """--gt-match, --gt-offset and --gt-format say how to read a ground truth: without --gt they
+    would be silently ignored."""
     given = [name for name in ("gt_match", "gt_offset", "gt_format") if _given(ctx, name)]
     if given and gt is None:
         what = {"gt_match": "how the ground truth's poses are matched to the frames",
@@ -992,9 +992,9 @@ def eval_(
     """Compare a run with ground truth and/or a gyroscope: eval.json, eval.md and plots in RUN_DIR."""
     from flowmotion.errors import FlowmotionError
     from flowmotion.evaluate import evaluate_run
-    gt_format, match = gt_format.value, match.value
     from flowmotion.io.groundtruth import GT_OFFSET_MAX_S
 
+    gt_format, match = gt_format.value, match.value
     if not (math.isfinite(gt_offset) and abs(gt_offset) <= GT_OFFSET_MAX_S):
         _fail(EXIT_USAGE, f"--gt-offset must be a finite number of seconds within +-{GT_OFFSET_MAX_S:g}, got {gt_offset!r}")
     offset = gyro_offset

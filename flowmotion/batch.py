@@ -29,7 +29,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterator, Optional
 
-
 from .calibrate import AUTO_CAMERA, fallback_camera
 from .io.camera import Camera, assumed_camera, load_camera
 from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted, NotObservableError, OutputExistsError,
@@ -223,6 +222,24 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
         items.append(BatchItem(name, e["input"], cam, gt, e.get("timestamps"), e.get("fps"), e.get("speed"),
                                e.get("orientation"), gt_found=bool(gt) and not e.get("gt")))
     return items
+
+
+def _plan_item(item: BatchItem, cam, opts, say: Callable[[str], None]) -> tuple:
+    """``plan_run`` of an input, and the options it ran with: a groundtruth.tum found beside
+    the input (nobody named it) that cannot be matched to its frames (another clock: TUM's
+    Unix times against an image folder's 0 s) does not fail the input, which runs without it
+    and says why."""
+    from .pipeline import plan_run
+
+    try:
+        return plan_run(item.input, cam, opts, say), opts
+    except GroundTruthError as exc:
+        if not item.gt_found or opts.gt is None:
+            raise
+        say(f"{item.gt} (found beside the input) is not used: {exc}; name it in a manifest's gt column to match "
+            f"it otherwise (--gt-offset, --gt-match)")
+        opts = replace(opts, gt=None)
+        return plan_run(item.input, cam, opts, say), opts
 
 
 def _beside(folders, filename: str) -> Optional[str]:
@@ -753,24 +770,13 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 cam = assumed_camera(info.width, info.height, hfov)
             messages: list = []
             try:
-                try:
-                    plan = plan_run(item.input, cam, opts, messages.append)
-                except GroundTruthError as exc:
-                    # A groundtruth.tum found beside the input (nobody named it) that cannot be matched
-                    # to its frames (another clock: TUM's Unix times against an image folder's 0 s)
-                    # does not fail the input: it runs without one, and says why.
-                    if not item.gt_found or opts.gt is None:
-                        raise
-                    messages.append(f"{item.gt} (found beside the input) is not used: {exc}; name it in a "
-                                    f"manifest's gt column to match it otherwise (--gt-offset, --gt-match)")
-                    opts = replace(opts, gt=None)
-                    plan = plan_run(item.input, cam, opts, messages.append)
+                plan, opts = _plan_item(item, cam, opts, messages.append)
             except NotObservableError as exc:
                 if auto_fallback_hfov is None:
                     raise
                 info = probe_source(item.input, opts.fps, opts.orientation)
                 cam = fallback_camera(info.width, info.height, auto_fallback_hfov, exc.reason)
-                plan = plan_run(item.input, cam, opts, messages.append)
+                plan, opts = _plan_item(item, cam, opts, messages.append)
             if plan.calibration is not None:  # estimated once (at the source's size, before --resize)
                 cam = plan.calibration.camera
             if notice:

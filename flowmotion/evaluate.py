@@ -121,19 +121,24 @@ def _read_motion(run_dir: Path) -> dict:
             "scale_reference": np.array(references)}
 
 
-def _match(gt_times, gt_len, run_frames, run_times, match, tolerance, run_range=None):
-    """GT line of every run frame (or -1) and how: the rule ``run --gt`` follows
-    (:func:`flowmotion.io.groundtruth.choose_match`); ``run_range`` the first and last frame's
-    times (s) that a refusal names (default: those of ``run_times``)."""
-    run_times = np.asarray(run_times, float)
-    if run_range is None:
-        run_range = (run_times.min(), run_times.max()) if len(run_times) else (0.0, 0.0)
-    how = choose_match(gt_times, run_range, match)
-    return match_ground_truth(gt_times, gt_len, run_frames, run_times, how, tolerance), how
-
-
 CLOCK_HINT_REACH_S = 2.0  # eval looks this far (both ways) for a shift of the ground truth's times that fits far better
 CLOCK_HINT_RATIO = 3.0  # and says so when the omega error median drops this many times
+
+
+def _pair_reference(gt_traj, times, frames, t, dt, first, interval, stride, how, tolerance, usable) -> tuple:
+    """omega and v (n, 3) of every row from ground-truth poses whose times are ``times`` (s),
+    matched to the row's first image (``first``: the row of the last distinct image before
+    duplicates) and next frame (``frames + stride``) by ``how``; NaN where a frame has no
+    pose or the row is not ``usable``. Also returns the line of each row's own frame (-1: none)."""
+    start = match_ground_truth(times, len(gt_traj), frames, t, how, tolerance)
+    end = match_ground_truth(times, len(gt_traj), frames + stride, t + dt, how, tolerance)
+    a, b = start[first], end
+    use = (a >= 0) & (b >= 0) & (a != b) & usable
+    omega_gt, v_gt = np.full((len(frames), 3), np.nan), np.full((len(frames), 3), np.nan)
+    if use.any():
+        omega_gt[use], v_gt[use] = pair_rates(gt_traj.R[a[use]], gt_traj.t[a[use]], gt_traj.R[b[use]],
+                                              gt_traj.t[b[use]], interval[use])
+    return omega_gt, v_gt, start
 
 
 def _clock_hint(gt_traj, frames, t, dt, omega, first, interval, stride, tolerance, omega_gt) -> Optional[dict]:
@@ -145,14 +150,12 @@ def _clock_hint(gt_traj, frames, t, dt, omega, first, interval, stride, toleranc
     have = np.all(np.isfinite(omega), axis=1)
 
     def median_at(shift):
-        times = gt_traj.times + shift
-        i0 = match_ground_truth(times, len(gt_traj), frames, t, "timestamp", tolerance)[first]
-        i1 = match_ground_truth(times, len(gt_traj), frames + stride, t + dt, "timestamp", tolerance)
-        use = (i0 >= 0) & (i1 >= 0) & (i0 != i1) & have
+        w, _, _ = _pair_reference(gt_traj, gt_traj.times + shift, frames, t, dt, first, interval, stride,
+                                  "timestamp", tolerance, have)
+        use = np.all(np.isfinite(w), axis=1)
         if use.sum() < max(2, 0.5 * have.sum()):
             return np.inf
-        w, _ = pair_rates(gt_traj.R[i0[use]], gt_traj.t[i0[use]], gt_traj.R[i1[use]], gt_traj.t[i1[use]], interval[use])
-        return float(np.median(np.degrees(np.linalg.norm(omega[use] - w, axis=1)) * dt[use]))
+        return float(np.median(np.degrees(np.linalg.norm(omega[use] - w[use], axis=1)) * dt[use]))
 
     ok = have & np.all(np.isfinite(omega_gt), axis=1)
     if ok.sum() < 1 or gt_traj.times is None:
@@ -288,15 +291,12 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         if not isinstance(run_summary, dict):
             raise ValueError("not a JSON object")
         result["run_status"] = run_summary.get("status")
-    except FileNotFoundError:
-        run_summary, result["run_status"] = {}, None
-        warnings.append(f"{run_dir / 'summary.json'} is missing: how the run ended and its orientation are "
-                        f"unknown (taken as completed and the sensor's; its --stride is read from motion.csv's frames)")
     except (OSError, ValueError) as exc:
         run_summary, result["run_status"] = {}, None
-        warnings.append(f"{run_dir / 'summary.json'} cannot be read ({getattr(exc, 'strerror', None) or exc}): how "
-                        f"the run ended and its orientation are unknown (taken as completed and the sensor's; its "
-                        f"--stride is read from motion.csv's frames)")
+        why = ("is missing" if isinstance(exc, FileNotFoundError)
+               else f"cannot be read ({getattr(exc, 'strerror', None) or exc})")
+        warnings.append(f"{run_dir / 'summary.json'} {why}: how the run ended and its orientation are unknown (taken "
+                        f"as completed and the sensor's; its --stride is read from motion.csv's frames)")
     # Frames between a pair's two images (--stride): the second image of the row at frame k is
     # frame k + stride, and its "per frame" errors are per pair of frames that far apart.
     stride = _run_stride(run_summary, frames)
@@ -316,29 +316,23 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
         if axes is not None:  # a run in display orientation: the ground truth is of the stored camera
             gt_traj = replace(gt_traj, R=gt_traj.R @ axes.T)
             result["ground_truth_turned"] = axes.tolist()
-        idx0, how = _match(gt_traj.times, len(gt_traj), frames, t, match, tolerance,
-                           run_range=(float(t.min()), float((t + dt).max())) if n else None)
-        idx1, _ = _match(gt_traj.times, len(gt_traj), frames + stride, t + dt, how, tolerance)
+        how = choose_match(gt_traj.times, (float(t.min()), float((t + dt).max())) if n else (0.0, 0.0), match)
         if how == "index":
             said = index_rate_notice(gt_traj.times, float(np.median(dt)) / stride if n else 0.0)
             if said:
                 warnings.append(said)
             if gt_offset:
                 warnings.append(f"--gt-offset {float(gt_offset):g} has no effect: the poses are matched by index")
-        omega_gt = np.full((n, 3), np.nan)
-        v_gt = np.full((n, 3), np.nan)
         # A row after duplicate rows measures the motion since the last distinct image (its
         # omega is over that whole time, docs/conventions.md "Frame times"): compare it so.
         first = np.arange(n)
         for k in range(1, n):
             if status[k - 1] == "duplicate" and frames[k - 1] == frames[k] - stride:
                 first[k] = first[k - 1]
-        a, b = idx0[first], idx1
-        use = (a >= 0) & (b >= 0) & (a != b) & (status != "duplicate")
         elapsed = np.concatenate([[0.0], np.cumsum(dt)])
         interval = elapsed[np.arange(n) + 1] - elapsed[first]  # dt, and the duplicates' before it
-        omega_gt[use], v_gt[use] = pair_rates(gt_traj.R[a[use]], gt_traj.t[a[use]], gt_traj.R[b[use]],
-                                              gt_traj.t[b[use]], interval[use])
+        omega_gt, v_gt, idx0 = _pair_reference(gt_traj, gt_traj.times, frames, t, dt, first, interval, stride, how,
+                                               tolerance, status != "duplicate")
         if not np.any(np.all(np.isfinite(omega_gt), axis=1)):
             raise GroundTruthError(f"{gt}: no frame pair of the run matches the ground truth "
                                    f"({how} matching{f', tolerance {tolerance:g} s' if how == 'timestamp' else ''}; "
@@ -442,7 +436,8 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro
     if gt_traj is not None and (run_dir / "trajectory.tum").is_file():
         est = read_tum(run_dir / "trajectory.tum")
         est_frames = np.concatenate([frames[:1], frames + stride])[: len(est)]
-        idx, _ = _match(gt_traj.times, len(gt_traj), est_frames, est[:, 0], result["ground_truth"]["match"], tolerance)
+        idx = match_ground_truth(gt_traj.times, len(gt_traj), est_frames, est[:, 0], result["ground_truth"]["match"],
+                                 tolerance)
         ok = idx >= 0
         moves = ok.sum() >= 3 and float(np.ptp(gt_traj.t[idx[ok]], axis=0).max()) > 1e-9
         if ok.sum() >= 3 and not moves:

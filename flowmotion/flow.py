@@ -102,17 +102,18 @@ def create_flow(name: str) -> Callable:
         raise OptionsError(f"unknown flow method {name!r}; choose from {', '.join(FLOW_METHODS)}") from None
 
 
-def stretch_contrast(prev, curr, min_range: float = 96.0):
+def stretch_contrast(prev, curr, min_range: float = 96.0, prev_levels: Optional[tuple] = None):
     """Stretch the gray levels of a frame pair whose range is small (dark or flat footage).
 
-    One gain and offset for both frames, from the 0.5 and 99.5 percentiles of ``prev``, so
-    brightness constancy between them is kept; frames already using ``min_range`` gray
-    levels are returned unchanged. With a large gain the amplified sensor noise is
-    smoothed (Gaussian, sigma 1 px).
+    One gain and offset for both frames, from the 0.5 and 99.5 percentiles of ``prev``
+    (``prev_levels`` when the caller has them: :func:`grey_statistics`), so brightness
+    constancy between them is kept; frames already using ``min_range`` gray levels are
+    returned unchanged. With a large gain the amplified sensor noise is smoothed
+    (Gaussian, sigma 1 px).
     """
     import cv2
 
-    lo, hi = _percentiles_u8(prev, (0.5, 99.5))
+    lo, hi = prev_levels if prev_levels is not None else _percentiles_u8(prev, (0.5, 99.5))
     if hi - lo >= min_range:
         return prev, curr
     gain = 255.0 / max(hi - lo, 1.0)
@@ -124,6 +125,22 @@ def stretch_contrast(prev, curr, min_range: float = 96.0):
     return apply(prev), apply(curr)
 
 
+def grey_statistics(image) -> tuple:
+    """``(saturated share, 0.5 percentile, 99.5 percentile)`` of a grey frame from one
+    histogram: the share of its pixels at 255 and the range its texture spans (what
+    :func:`stretch_contrast` and ``flowmotion.track``'s evidence rules read)."""
+    import numpy as np
+
+    if image.dtype != np.uint8:
+        lo, hi = np.percentile(image, (0.5, 99.5))
+        return float(np.count_nonzero(image >= 255)) / max(image.size, 1), float(lo), float(hi)
+    import cv2
+
+    hist = cv2.calcHist([image], [0], None, [256], [0, 256]).ravel()
+    lo, hi = _percentiles_from_histogram(hist, image.size, (0.5, 99.5))
+    return float(hist[255]) / max(image.size, 1), float(lo), float(hi)
+
+
 def _percentiles_u8(image, q) -> list:
     """``np.percentile(image, q)`` (linear interpolation) of a uint8 image from its histogram."""
     import numpy as np
@@ -132,8 +149,13 @@ def _percentiles_u8(image, q) -> list:
         return list(np.percentile(image, q))
     import cv2
 
-    cum = np.cumsum(cv2.calcHist([image], [0], None, [256], [0, 256]).ravel())
-    n = image.size
+    return _percentiles_from_histogram(cv2.calcHist([image], [0], None, [256], [0, 256]).ravel(), image.size, q)
+
+
+def _percentiles_from_histogram(hist, n: int, q) -> list:
+    import numpy as np
+
+    cum = np.cumsum(hist)
     out = []
     for p in q:
         rank = p / 100.0 * (n - 1)

@@ -37,7 +37,7 @@ import numpy as np
 from .core.egomotion import Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion
 from .core.lie import exp_so3
 from .core.scale import BRIDGE_MAX_DEPTH_CHANGE, PairStructure, cell_centres_px, pair_structure, rotation_transport
-from .flow import FLOW_METHODS, create_flow, flow_error_model, stretch_contrast
+from .flow import FLOW_METHODS, create_flow, flow_error_model, grey_statistics, stretch_contrast
 from .io.camera import Camera
 from .io.video import Frame
 from .regions import RegionAnalysis, analyse_regions
@@ -564,14 +564,12 @@ def warm_up() -> float:
 # --------------------------------------------------------------------------- the stage
 def saturated_share(gray: np.ndarray) -> float:
     """The share of a grey frame's pixels at 255: saturated, their texture lost (0 to 1)."""
-    return float(np.count_nonzero(gray == 255)) / max(gray.size, 1)
+    return grey_statistics(gray)[0]
 
 
 def grey_levels(gray: np.ndarray) -> float:
     """The grey levels a frame's texture spans: its 0.5-99.5 percentile range (of 255)."""
-    from .flow import _percentiles_u8
-
-    lo, hi = _percentiles_u8(gray, (0.5, 99.5))
+    _, lo, hi = grey_statistics(gray)
     return float(hi - lo)
 
 
@@ -616,9 +614,10 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     timings = dict.fromkeys(("flow", "samples", "egomotion", "regions", "encode"), 0.0)
     seed = settings.seed + frame.index
     t0 = _cpu()
-    saturated = max(saturated_share(prev.gray), saturated_share(frame.gray))  # before any stretch
-    levels = min(grey_levels(prev.gray), grey_levels(frame.gray))
-    a, b = stretch_contrast(prev.gray, frame.gray)
+    # One histogram per frame, before any stretch: the evidence for the status and the stretch's range.
+    (sat_prev, lo_prev, hi_prev), (sat_next, lo_next, hi_next) = grey_statistics(prev.gray), grey_statistics(frame.gray)
+    saturated, levels = max(sat_prev, sat_next), min(hi_prev - lo_prev, hi_next - lo_next)
+    a, b = stretch_contrast(prev.gray, frame.gray, prev_levels=(lo_prev, hi_prev))
     dense = FLOW_METHODS[settings.flow].kind == "dense"
     timings["flow"] += _cpu() - t0
     # The first frame's texture at the sampling grid: the same for every flow pass of the pair.

@@ -43,7 +43,7 @@ from .flow import DEFAULT_FLOW, FLOW_METHODS, flow_error_model
 from .interrupts import raise_if_stopped
 from .io.camera import MAX_FPS, Camera, quarter_turn_matrix
 from .io.groundtruth import (GT_FORMATS, GT_MATCHES, GT_MIN_COVERAGE, GT_OFFSET_MAX_S, GroundTruthPoses, choose_match,
-                              index_rate_notice)
+                              index_rate_notice, read_ground_truth)
 from .io.video import MIN_SIZE_PX, ORIENTATIONS, Frame, open_source
 from .io.writers import read_tum, write_json_atomic
 from .measure import (ESTIMATORS, PREWARP_MODES, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
@@ -535,7 +535,6 @@ def _ground_truth_rows(path, fmt: str) -> np.ndarray:
     """A ground truth of any :data:`GT_FORMATS` as TUM rows ``t tx ty tz qx qy qz qw`` (KITTI's
     times: the line numbers, matched by index)."""
     from .core.trajectory import quaternion_xyzw
-    from .io.groundtruth import read_ground_truth
 
     traj = read_ground_truth(path, fmt)
     times = traj.times if traj.times is not None else np.arange(len(traj), dtype=float)

@@ -236,7 +236,7 @@ def test_flows_on_too_few_patches_give_no_covariance_and_no_ok():
         u = u + rng.normal(0, 0.05 / f, u.shape)
         results[w] = fm.estimate_egomotion(x, u, focal_px=f, flow_error=model)
     big, small = results[320], results[32]
-    assert big.status == "ok" and big.covariance is not None
+    assert big.status == "ok" and np.all(np.linalg.eigvalsh(big.covariance[:3, :3]) > 0)  # a covariance, reported
     assert big.diagnostics["effective_patches"] >= MIN_EFFECTIVE_PATCHES
     assert small.status == "uncertain" and small.covariance is None and small.status.has_omega
     assert small.diagnostics["effective_patches"] < 2 and "independent" in small.message
@@ -244,8 +244,9 @@ def test_flows_on_too_few_patches_give_no_covariance_and_no_ok():
 
 
 def test_saturated_frames_are_not_ok():
-    """Frames saturated over more than 70 % of their pixels: the flow's errors outgrow the
-    covariance (gain sweeps: NEES up to 6220): ok becomes uncertain and says why."""
+    """Frames saturated over more than 55 % of their pixels (MAX_SATURATED_SHARE): the flow's
+    errors outgrow the covariance (gain sweeps: NEES up to 6220): ok becomes uncertain and says
+    why, with its sigma as it was."""
     from flowmotion.measure import saturated_share
     from flowmotion.track import MAX_SATURATED_SHARE
 
@@ -254,13 +255,13 @@ def test_saturated_frames_are_not_ok():
     assert grade_by_uncertainty(small, dt, f, saturated_share=MAX_SATURATED_SHARE).status == "ok"
     graded = grade_by_uncertainty(small, dt, f, saturated_share=0.93)
     assert graded.status == "uncertain" and "93 % of the frame saturated" in graded.message
-    assert graded.covariance is not None and np.all(graded.omega == small.omega)
+    assert np.array_equal(graded.covariance, small.covariance) and np.all(graded.omega == small.omega)
     # flows over too few independent patches (a 200x150 frame: 6): uncertain, sigma kept
     patchy = fm.Egomotion(small.omega, small.v, "ok", small.inliers, small.covariance,
                           diagnostics={"effective_patches": 6.0})
     graded = grade_by_uncertainty(patchy, dt, f)
     assert graded.status == "uncertain" and "6.0 independent patches" in graded.message
-    assert graded.covariance is not None
+    assert np.array_equal(graded.covariance, small.covariance)
     assert grade_by_uncertainty(patchy, dt, f, min_patches=5.0).status == "ok"
     image = np.zeros((10, 10), np.uint8)
     image[:3] = 255
@@ -277,7 +278,8 @@ def test_frames_of_few_grey_levels_are_not_ok():
     small = _ok(0.2 * MAX_SIGMA_PX / (f * dt * np.sqrt(3)))
     assert grade_by_uncertainty(small, dt, f, grey_levels=MIN_GREY_LEVELS).status == "ok"
     graded = grade_by_uncertainty(small, dt, f, grey_levels=5)
-    assert graded.status == "uncertain" and "5 grey levels" in graded.message and graded.covariance is not None
+    assert graded.status == "uncertain" and "5 grey levels" in graded.message
+    assert np.array_equal(graded.covariance, small.covariance)
     ramp = np.tile(np.arange(200, dtype=np.uint8), (10, 1))
     assert grey_levels(ramp) == pytest.approx(198.0, abs=1.5)
     assert grey_levels(np.rint(ramp * 0.02).astype(np.uint8)) <= 4

@@ -115,9 +115,13 @@ class GroundTruthPoses:
     def __len__(self) -> int:
         return len(self.rows)
 
+    def lines(self, frames, times) -> np.ndarray:
+        """The ground-truth line of every frame (at its time, s), or -1."""
+        return match_ground_truth(self.rows[:, 0], len(self.rows), frames, times, self.how, self.tolerance)
+
     def line(self, frame: int, t: float) -> int:
         """The ground-truth line of a frame at time ``t`` (s), or -1."""
-        return int(match_ground_truth(self.rows[:, 0], len(self.rows), [frame], [t], self.how, self.tolerance)[0])
+        return int(self.lines([frame], [t])[0])
 
     def pose(self, frame: int, t: float) -> Optional[np.ndarray]:
         """The row (8,) of a frame, or None."""
@@ -130,7 +134,6 @@ class GroundTruthPoses:
         t_next = m.t + m.dt
         a, b = self.line(m.first_image_index, t_next - m.interval), self.line(m.next_index, t_next)
         return (self.rows[a], self.rows[b]) if a >= 0 and b >= 0 and a != b else None
-
 
 
 @dataclass(frozen=True)

@@ -531,7 +531,7 @@ class RecordingWriter:
         from ..core.evaluation import align_trajectories
         from ..core.trajectory import rotation_from_quaternion
 
-        lines = np.array([gt.line(int(f), float(tt)) for f, tt in zip(frames, times)])
+        lines = gt.lines(frames, times)
         inside = lines >= 0
         if inside.sum() < 2:
             return
