@@ -53,7 +53,7 @@ from .regions import grid_regions, regions_from_masks
 from .samples import DEFAULT_FB_CHECK, FB_CHECKS
 from .sinks import SINKS, SinkContext
 from .smooth import DEFAULT_LAG, DEFAULT_MODEL, MAX_LAG, MODELS, PairSmoother, SmoothSettings, parse_noise
-from .track import MAX_SIGMA_PX, RELATIVE_SIGMA, ScalePolicy, Tracker
+from .track import MAX_SIGMA_PX, RELATIVE_SIGMA, ScalePolicy, Tracker, hidden_parallax_px
 
 __all__ = ["RunOptions", "RunResult", "OutputExistsError", "OWN_OUTPUTS", "validate_options", "run", "plan_run", "write_run", "measure_video",
            "ground_truth_rates", "rotation_prewarp", "ESTIMATORS", "check_run_arguments"]
@@ -954,7 +954,8 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
             progress(0, plan.n_pairs)
 
     tracker = Tracker(plan.camera.focal_px, plan.scale, max_sigma_px=opts.max_sigma_px,
-                      max_sigma_ratio=opts.max_sigma_ratio)
+                      max_sigma_ratio=opts.max_sigma_ratio, principal_point=(plan.camera.cx, plan.camera.cy),
+                      parallax_px=hidden_parallax_px(plan.settings))
     try:
         for name in names:
             sinks.append((name, SINKS[name](ctx)))

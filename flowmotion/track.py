@@ -22,16 +22,17 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
-from .core.egomotion import Egomotion, Status
+from .core.egomotion import DEFAULT_CONFIG, Egomotion, Status
 from .core.lie import exp_so3
-from .core.scale import PairStructure, StepRatio, step_ratio, transported
+from .core.scale import PairStructure, StepRatio, step_ratio, transported, weighted_median
 from .core.trajectory import integrate_step
-from .measure import PairMeasurement
+from .core.uncertainty import hidden_translation_covariance
+from .measure import MeasureSettings, PairMeasurement
 
 __all__ = ["Tracker", "TrackedPair", "MotionHistory", "ScalePolicy", "choose_by_continuity", "LOOKAHEAD_PAIRS",
            "MAX_SIGMA_PX", "RELATIVE_SIGMA", "MIN_OK_INLIERS", "MAX_SATURATED_SHARE", "MIN_OK_PATCHES", "MIN_GREY_LEVELS", "omega_sigma_px", "grade_by_uncertainty",
            "CONTINUITY_COST_RATIO", "AMBIGUITY_PX", "HEADING_SCALE_DEG", "SCALE_SOURCES", "SCALE_STATUSES",
-           "MAX_RATIO_LOG_SIGMA"]
+           "MAX_RATIO_LOG_SIGMA", "MIN_HIDDEN_CELLS", "HIDDEN_PARALLAX_PX", "hidden_parallax_px"]
 
 CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compete on continuity
 # A rotation difference that moves the image by AMBIGUITY_PX counts as much as a heading
@@ -76,6 +77,20 @@ MIN_OK_PATCHES = 10.0
 # 22 and more every synth clip held 87-97 %; the clean clips span 131-250, the ECD slider 4-123,
 # median 41: 7 of its 149 frames below).
 MIN_GREY_LEVELS = 16.0
+# A pure rotation's covariance gains the omega a continuing translation could hide in it
+# (Tracker._hidden_translation) when the last pair that moved gave depths in at least this
+# many cells of its second frame.
+MIN_HIDDEN_CELLS = 20
+# The flow (pixels per frame, median over the inliers) that a translation must explain beyond
+# the rotation for the estimator to keep it: its parallax test,
+# EstimatorConfig.min_parallax_precisions times the flow's precision (MeasureSettings).
+HIDDEN_PARALLAX_PX = DEFAULT_CONFIG.min_parallax_precisions * MeasureSettings.flow_precision_px
+
+
+def hidden_parallax_px(settings: MeasureSettings) -> float:
+    """The parallax test's threshold of a run measured with ``settings`` (pixels per frame):
+    what :class:`Tracker` takes as the least translation flow a pair would have shown."""
+    return DEFAULT_CONFIG.min_parallax_precisions * settings.flow_precision_px
 
 
 def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
@@ -275,6 +290,37 @@ class _Anchor(NamedTuple):
     pair: int
 
 
+class _SeenDepths(NamedTuple):
+    """Depths of frame ``frame`` (``structure``'s second-frame cells) in units of the step of
+    the last pair that moved, whose interval was ``interval`` seconds."""
+
+    structure: PairStructure
+    frame: int
+    interval: float
+    typical_log_inverse_depth: float  # the moving pair's median, for the cells whose depth is not known
+
+
+def _last_depths(last: Optional[_SeenDepths], m: PairMeasurement, est: Egomotion) -> Optional[_SeenDepths]:
+    """:attr:`Tracker.last_depths` after pair ``m`` with chosen motion ``est``: its own depths
+    when it is ``ok`` and moved (any step, however short), the previous ones carried through
+    its rotation when it only rotated, unchanged over a duplicated frame, else none (the
+    depths of an ``uncertain``, ``ambiguous`` or ``planar`` pair are not evidence enough: on
+    the ECD slider they would have made 16 of 42 right pure rotations ``uncertain``)."""
+    if est.status == Status.DUPLICATE:
+        return last
+    structure = est.structure if est.ok and est.diagnostics.get("chosen_by") != UNRESOLVED else None
+    if structure is None:
+        return None
+    if est.status == Status.OK and np.all(np.isfinite(est.v)) \
+            and len(structure.second_cells) >= MIN_HIDDEN_CELLS:
+        typical = weighted_median(structure.second_log_inverse_depth.astype(float),
+                                  structure.second_weights.astype(float))
+        return _SeenDepths(structure, m.next_index, m.interval, typical)
+    if last is not None and last.frame == m.first_image_index and structure.transport is not None:
+        return last._replace(structure=transported(last.structure, structure.transport), frame=m.next_index)
+    return None
+
+
 @dataclass(frozen=True)
 class TrackedPair:
     """A pair with its chosen motion and the pose it leads to.
@@ -338,8 +384,13 @@ class Tracker:
     """
 
     def __init__(self, focal_px: float, scale: ScalePolicy = ScalePolicy(), lookahead: int = LOOKAHEAD_PAIRS,
-                 max_sigma_px: float = MAX_SIGMA_PX, max_sigma_ratio: float = RELATIVE_SIGMA):
+                 max_sigma_px: float = MAX_SIGMA_PX, max_sigma_ratio: float = RELATIVE_SIGMA,
+                 principal_point: Optional[tuple] = None, parallax_px: float = HIDDEN_PARALLAX_PX):
         self.focal_px = float(focal_px)
+        # pixel position of the optical axis (None: the middle of each pair's samples) and the
+        # flow beyond a rotation that a pair's fit would have taken for a translation (pixels)
+        self.principal_point = None if principal_point is None else np.asarray(principal_point, float)
+        self.parallax_px = float(parallax_px)
         self.max_sigma_px = float(max_sigma_px)
         self.max_sigma_ratio = float(max_sigma_ratio)
         # omega uncertainty (px per frame) of the general-motion pairs so far, kept sorted: its
@@ -356,6 +407,9 @@ class Tracker:
         self.speed = scale.initial_speed()
         self.anchored = False  # a pair with a translation has been integrated: later steps are ratios or held
         self.anchor: Optional[_Anchor] = None  # what the next pair's depths are compared with (:meth:`_scale`)
+        # the depths of the last pair that moved, carried through the rotations since (what a
+        # pure rotation's hidden translation is measured against: _hidden_translation)
+        self.last_depths: Optional[_SeenDepths] = None
         self.repeated_s = 0.0  # seconds of duplicated frames since the last distinct image
         self.repeated_from = 0  # that image's frame
 
@@ -425,18 +479,63 @@ class Tracker:
 
     def _integrate(self, m: PairMeasurement, est: Egomotion) -> TrackedPair:
         typical = self._typical_sigma_px()
+        general = est.status == Status.OK
         est = grade_by_uncertainty(est, m.interval, self.focal_px, self.max_sigma_px, typical, self.max_sigma_ratio,
                                    saturated_share=m.saturated_share, grey_levels=m.grey_levels)
-        if est.status in (Status.OK, Status.UNCERTAIN):
+        est = self._hidden_translation(m, est)
+        if general:
             sigma = omega_sigma_px(est, m.interval, self.focal_px)
             if math.isnan(sigma):
                 self._nan_sigmas += 1
             else:
                 bisect.insort(self.sigmas_px, sigma)
+        self.last_depths = _last_depths(self.last_depths, m, est)
         source, ratio, reference = self._scale(m, est)
         omega = est.omega if est.ok else np.full(3, np.nan)
         self.R_wc, self.t_wc = integrate_step(self.R_wc, self.t_wc, omega, est.v, m.interval, self.speed)
         return TrackedPair(m, est, self.R_wc, self.t_wc, self.speed, source, ratio, reference)
+
+    def _hidden_translation(self, m: PairMeasurement, est: Egomotion) -> Egomotion:
+        """A pure rotation seen after a pair that moved: its covariance gains what a
+        continuing translation could hide in its omega
+        (:func:`flowmotion.core.uncertainty.hidden_translation_covariance`, on the depths of
+        :attr:`last_depths` at the pair's first frame, the last moving pair's step continuing
+        over this pair's interval), and the pair is ``uncertain`` when that moves the image by
+        more than ``max_sigma_px``. Without such depths (the run has not moved yet, or a pair
+        between had none) the rotation's own covariance stands."""
+        seen_before = self.last_depths
+        if est.status != Status.PURE_ROTATION or est.covariance is None or est.inliers is None \
+                or seen_before is None or seen_before.frame != m.first_image_index:
+            return est
+        continuing = m.interval / seen_before.interval
+        structure = seen_before.structure
+        points = m.samples.points[est.inliers]
+        cells = (points[:, 1] // structure.cell_px).astype(np.int64) * structure.columns \
+            + (points[:, 0] // structure.cell_px).astype(np.int64)
+        order = np.argsort(structure.second_cells)
+        known = structure.second_cells[order]
+        at = np.clip(np.searchsorted(known, cells), 0, max(len(known) - 1, 0))
+        seen = (known[at] == cells) if len(known) else np.zeros(len(cells), bool)
+        centre = self.principal_point if self.principal_point is not None else \
+            (points.min(axis=0) + points.max(axis=0)) / 2
+        if not (np.isfinite(continuing) and continuing > 0):
+            return est
+        log_inverse_depth = np.where(seen, structure.second_log_inverse_depth[order][at] if len(known) else 0.0,
+                                     seen_before.typical_log_inverse_depth)
+        inverse_depth = np.exp(log_inverse_depth.astype(float)) * continuing
+        rays = (points - centre) / self.focal_px
+        hidden = hidden_translation_covariance(rays, inverse_depth, self.parallax_px, self.focal_px)
+        cov = est.covariance.copy()
+        cov[:3, :3] += hidden / m.interval ** 2
+        est = replace(est, covariance=cov)
+        sigma_px = omega_sigma_px(est, m.interval, self.focal_px)
+        if sigma_px > self.max_sigma_px:
+            hidden_px = float(np.sqrt(np.trace(hidden))) * self.focal_px
+            est = replace(est, status=Status.UNCERTAIN,
+                          message=f"a translation like the last moving step's could hide in this rotation: omega "
+                                  f"uncertain by {sigma_px:.2f} px per frame ({hidden_px:.2f} px of it the hidden "
+                                  f"translation's), above {self.max_sigma_px:g} px")
+        return est
 
     def _scale(self, m: PairMeasurement, est: Egomotion) -> tuple:
         """Set :attr:`speed` for the pair's step; returns its ``scale_source``, the measured

@@ -6,7 +6,8 @@ import pytest
 
 import flowmotion as fm
 from tests.render import instantaneous_flow
-from flowmotion.core.uncertainty import INDEPENDENT, FlowErrorModel, sandwich_covariance, spatial_meat
+from flowmotion.core.uncertainty import (INDEPENDENT, FlowErrorModel, hidden_translation_covariance,
+                                         sandwich_covariance, spatial_meat)
 from flowmotion.io.camera import load_camera
 from flowmotion.pipeline import ground_truth_rates
 from flowmotion.track import MAX_SIGMA_PX, MIN_OK_INLIERS, RELATIVE_SIGMA, Tracker, grade_by_uncertainty, omega_sigma_px
@@ -87,7 +88,7 @@ def test_estimator_covariance_with_correlated_flow_noise():
 def _pairs(paths, opts=None):
     cam = load_camera(paths["camera"])
     opts = opts or fm.RunOptions(recording=False, jobs=1)
-    tracker = Tracker(cam.focal_px, max_sigma_px=opts.max_sigma_px)
+    tracker = Tracker(cam.focal_px, max_sigma_px=opts.max_sigma_px, principal_point=(cam.cx, cam.cy))
     pairs = []
     for m in fm.measure_video(paths["video"], cam, opts):
         pairs += tracker.push(m)
@@ -100,6 +101,9 @@ def _nees(pairs, gt_path):
     truth = ground_truth_rates(gt_path, frames, times)
     out = []
     for p in pairs:
+        if p.motion.covariance is None:  # a degenerate pair states no motion
+            out.append(float("nan"))
+            continue
         S = p.motion.covariance[:3, :3]
         e = p.motion.omega - truth[p.measurement.index][0]
         out.append(float(e @ np.linalg.solve(S, e)))
@@ -324,3 +328,64 @@ def test_degraded_clips_are_not_ok(synth_clips, tmp_path):
             # pairs at 32x32 were planar at 24x the clean error), and no row has a sigma
             assert all(np.isnan(float(r["wx_sigma"])) for r in with_omega)
             assert not statuses & {"planar", "pure_rotation"}, statuses
+
+
+def _narrow_wall(width=640, height=480, hfov_deg=40.0, depth_m=5.0):
+    f = width / 2 / np.tan(np.radians(hfov_deg / 2))
+    gx, gy = np.meshgrid(np.arange(10, width - 10, 16.0), np.arange(10, height - 10, 16.0))
+    x = (np.column_stack([gx.ravel(), gy.ravel()]) - [width / 2, height / 2]) / f
+    return f, x, np.column_stack([x * depth_m, np.full(len(x), depth_m)])
+
+
+def test_hidden_translation_is_what_a_rotation_fit_absorbs_of_the_projected_flow():
+    """Against the projection model: the flow of a camera translating past a far wall
+    (perspective projection, central differences), fitted by a rotation alone (its basis also
+    from projected flows), moves omega by exactly what hidden_translation_covariance counts
+    per axis while the translation hides; a larger one hides only the share whose leftover
+    flow is the detectable one."""
+    f, x, X = _narrow_wall()
+    basis = np.stack([instantaneous_flow(X, axis, np.zeros(3))[1].reshape(-1) for axis in np.eye(3)], axis=1)
+
+    def absorbed(V):
+        u = instantaneous_flow(X, np.zeros(3), V)[1].reshape(-1)
+        d = np.linalg.lstsq(basis, u, rcond=None)[0]
+        return d, f * np.median(np.linalg.norm((u - basis @ d).reshape(-1, 2), axis=1))
+
+    step = 1e-4  # m per frame at 5 m: every axis' leftover is below 0.1 px, all of it hides
+    biases = [absorbed(step * axis) for axis in np.eye(3)]
+    assert max(left for _, left in biases) < 0.1
+    expected = sum(np.outer(d, d) for d, _ in biases) / 3
+    cov = hidden_translation_covariance(x, np.full(len(x), step / 5.0), 0.1, f)
+    np.testing.assert_allclose(cov, expected, rtol=1e-4, atol=1e-6 * np.trace(expected))
+    # a lateral step hides in a turn about the other axis, nearly all of it (yaw ~ step / Z)
+    assert np.sqrt(3 * cov[1, 1]) > 0.9 * step / 5.0 and cov[2, 2] < 1e-3 * cov[1, 1]
+
+    step = 0.05  # 5 cm: its leftover is 0.35 px, only 0.1 px's worth can hide
+    d_x, left_x = absorbed(step * np.eye(3)[0])
+    assert left_x > 0.3
+    cov = hidden_translation_covariance(x, np.full(len(x), step / 5.0), 0.1, f)
+    lateral = np.sqrt(3 * cov[1, 1])  # omega_y: the x-step's (the y-step moves omega_x, the z-step neither)
+    np.testing.assert_allclose(lateral, abs(d_x[1]) * 0.1 / left_x, rtol=0.02)
+    with pytest.raises(ValueError, match="inverse_depth"):
+        hidden_translation_covariance(x, np.ones(3), 0.1, f)
+    with pytest.raises(ValueError, match="positive"):
+        hidden_translation_covariance(x, np.ones(len(x)), 0.0, f)
+    assert not np.any(hidden_translation_covariance(x[:2], np.ones(2), 0.1, f))
+
+
+def test_a_turn_past_a_far_wall_through_a_narrow_lens_is_not_a_confident_pure_rotation(tmp_path):
+    """The fast turn through a 40 degree lens: while the camera faces the far wall its 1 cm
+    per frame is lateral, the flow it makes is a turn's to 0.1 px, and the rotation-only fit
+    carries it in its yaw (0.1 deg per frame, 15x the ok pairs' error). Those pairs said
+    pure_rotation at NEES 190-9600; with the translation the last moving pair's depths allow
+    in their covariance they are uncertain, and their NEES is honest."""
+    from flowmotion.synth import render_scene, write_scene
+
+    paths = write_scene(render_scene("fast_turn", n_frames=50, width=320, height=240, hfov_deg=40.0), tmp_path / "ft")
+    pairs, _ = _pairs(paths)
+    nees = _nees(pairs, paths["groundtruth"])
+    hidden = [k for k, p in enumerate(pairs) if p.status == "uncertain" and "could hide" in p.motion.message]
+    rotations = [k for k, p in enumerate(pairs) if p.status == "pure_rotation"]
+    assert len(hidden) >= 10, [(p.measurement.index, str(p.status)) for p in pairs]
+    assert np.all(nees[hidden] < 11.34), np.round(nees[hidden], 1)  # chi-square 3 dof, 99 %
+    assert np.all(nees[rotations] < 11.34), np.round(nees[rotations], 1)

@@ -43,7 +43,7 @@ import numpy as np
 from .flow_error import INDEPENDENT, FlowErrorModel
 
 __all__ = ["FlowErrorModel", "INDEPENDENT", "spatial_meat", "sandwich_covariance", "sandwich_from_parts",
-           "inflate_heading", "effective_patches", "MIN_EFFECTIVE_PATCHES"]
+           "inflate_heading", "effective_patches", "MIN_EFFECTIVE_PATCHES", "hidden_translation_covariance"]
 
 # A covariance from the residuals needs the samples to span at least this many independent
 # patches of the flow's error (:func:`effective_patches`); below, it is not reported. At 32x32
@@ -187,3 +187,85 @@ def inflate_heading(covariance: Optional[np.ndarray], model: FlowErrorModel) -> 
     d = np.ones(6)
     d[3:] = np.sqrt(model.heading_inflation)
     return covariance * np.outer(d, d)
+
+
+def hidden_translation_covariance(rays: np.ndarray, inverse_depth: np.ndarray, detectable_px: float,
+                                  focal_px: float) -> np.ndarray:
+    """The angular-velocity covariance (rad^2 per frame^2) that a translation hidden in a
+    rotation-only fit adds, for a scene of known inverse depths.
+
+    A pure rotation is stated when the flow that a translation would explain beyond the
+    best rotation is too small to see. A translation against a scene that spans little depth
+    (a far wall, a narrow field of view) makes flow that a rotation nearly reproduces:
+    ``-rho t_xy`` is almost uniform, and a turn about the perpendicular axis absorbs it. The
+    rotation-only fit then carries the translation in its omega, by ``rho |t|`` rad per
+    frame, while its own covariance (which assumes no translation) says nothing of it.
+
+    Given the scene's inverse depths at the fit's samples (from a pair that moved, in units
+    of a step that is assumed to continue), for each axis ``k`` of a translation ``t = e_k``
+    the flow ``u_i = rho_i (t_z x_i - t_xy)`` is split into the rotation that absorbs it
+    (``d_k``, least squares over the samples) and what is left (``l_i``). A translation of
+    ``s`` steps leaves ``s f median|l|`` pixels; ``detectable_px`` being the least that the
+    fit would have seen, ``s_k = min(1, detectable_px / (f median|l|))`` steps can hide, and
+    they move omega by ``b_k = s_k d_k``. The step's direction unknown (uniform on the
+    sphere, each axis carrying a third of its square), the covariance is
+    ``sum_k b_k b_k^T / 3``.
+
+    Parameters
+    ----------
+    rays : ndarray (N, 2)
+        Undistorted normalized image coordinates ``x = X/Z`` of the samples.
+    inverse_depth : ndarray (N,)
+        ``|t| / Z`` at each sample (t the assumed step), >= 0.
+    detectable_px : float
+        The least flow (pixels per frame, median over the samples) beyond the rotation that
+        the fit would have taken for a translation.
+    focal_px : float
+
+    Returns
+    -------
+    ndarray (3, 3)
+        In the camera frame (scene and camera omega differ in sign only: the same matrix).
+
+    Notes
+    -----
+    The perspective flow of a camera translating by ``t`` per frame at inverse depth ``rho``
+    is ``rho (x t_z - t_xy)`` (Longuet-Higgins & Prazdny 1980), its rotational flow is
+    linear in omega (:func:`flowmotion.core.epipolar.rotational_flow_basis`), and the
+    least-squares rotation of a flow field is linear in it, so ``d_k`` and ``l`` follow by
+    one solve per axis.
+
+    References
+    ----------
+    .. [1] H. C. Longuet-Higgins and K. Prazdny, "The interpretation of a moving retinal
+       image", Proc. R. Soc. Lond. B 208 (1980) 385-397.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> g = np.linspace(-0.3, 0.3, 9)
+    >>> rays = np.array([(x, y) for x in g for y in g])
+    >>> cov = hidden_translation_covariance(rays, np.full(len(rays), 0.002), 0.1, 800.0)
+    >>> bool(np.sqrt(cov[1, 1]) > 0.5 * 0.002 / np.sqrt(3))   # a far wall: most of a lateral step hides
+    True
+    """
+    from .epipolar import rotational_flow_basis
+
+    rays = np.asarray(rays, dtype=float)
+    rho = np.asarray(inverse_depth, dtype=float)
+    if rays.ndim != 2 or rays.shape[1] != 2 or rho.shape != (len(rays),):
+        raise ValueError(f"rays must be (N, 2) and inverse_depth (N,), got {rays.shape} and {rho.shape}")
+    if not (np.isfinite(detectable_px) and detectable_px > 0 and np.isfinite(focal_px) and focal_px > 0):
+        raise ValueError(f"detectable_px and focal_px must be positive, got {detectable_px!r} and {focal_px!r}")
+    cov = np.zeros((3, 3))
+    if len(rays) < 3:
+        return cov
+    q = np.column_stack([rays, np.ones(len(rays))])
+    G = rotational_flow_basis(q)[:, :2, :].reshape(-1, 3)
+    for t in np.eye(3):
+        u = (rho[:, None] * (rays * t[2] - t[:2])).reshape(-1)
+        d = np.linalg.lstsq(G, u, rcond=None)[0]
+        left_px = focal_px * float(np.median(np.linalg.norm((u - G @ d).reshape(-1, 2), axis=1)))
+        s = 1.0 if left_px <= detectable_px else detectable_px / left_px
+        cov += np.outer(s * d, s * d) / 3.0
+    return cov
