@@ -23,12 +23,12 @@ import re
 import sys
 import traceback
 from pathlib import Path
-from enum import Enum
 from typing import Annotated, Optional
 
 import typer
 
-from flowmotion.flow import DEFAULT_FLOW, FLOW_METHODS
+from flowmotion_cli.options import CONTROL_PANEL, RawSettings, choices_enum, one_of, with_settings
+from flowmotion.config import CAMERA, ESTIMATION, INPUT, OUTPUTS, flag_of, setting
 
 SCHEDULER_TIMEOUT_S = 10  # --scheduler: how long to try to reach it
 
@@ -231,78 +231,33 @@ def _parse_size(text: Optional[str], name: str) -> Optional[tuple[int, int]]:
     return w, h
 
 
-FLAG_OF_FIELD = {"max_samples": "--samples"}  # the others: --field-name
-
-
 def _given(ctx, name: str) -> bool:
     """Whether option ``name`` was given on the command line (not its default)."""
     return getattr(ctx.get_parameter_source(name), "name", "DEFAULT") != "DEFAULT"  # typer's own click
 
 
-def flag_of(field: str) -> str:
-    """The command-line flag of a RunOptions field (what messages name)."""
-    return FLAG_OF_FIELD.get(field, "--" + field.replace("_", "-"))
+_one_of = one_of  # an option's help with its choices
+_choices = choices_enum  # an Enum of an option's choices (typer lists them and refuses the rest)
 
-
-def _one_of(text: str, names) -> str:
-    """An option's help with its choices (shown here, where the text wraps between words)."""
-    return f"{text.rstrip('.')}. One of: {', '.join(names)}."
-
-
-def _choices(name: str, values) -> type:
-    """An Enum of the choices of an option: typer lists them in --help and refuses anything
-    else before any work."""
-    return Enum(name, {v: v for v in values}, type=str)
-
-
-# The library's registries, spelled out here so that --help needs no numerics imported;
-# tests/test_cli.py checks they are the same.
-ESTIMATOR_NAMES = ("flowmotion", "linear", "heeger_jepson", "opencv")
-FB_CHECK_NAMES = ("dis-ultrafast", "same", "none", "escalate")
-FB_CHECK_DEFAULT = "dis-ultrafast"
-PREWARP_NAMES = ("auto", "pilot", "off")
-ORIENTATION_NAMES = ("sensor", "display")
-GT_FORMAT_NAMES = ("tum", "kitti", "euroc")
-MATCH_NAMES = ("auto", "index", "timestamp")  # flowmotion.io.groundtruth.GT_MATCHES (tests/test_cli.py)
-GT_MATCH_HELP = ("How ground-truth poses are matched to frames: auto matches by time (each frame takes the nearest pose "
-                 "within 0.02 s; a file without times by index) and refuses times that do not overlap the frames' "
-                 "(another clock); index: line k is frame k.")
-GT_OFFSET_HELP = "Seconds added to the ground truth's times to put them on the frames' clock (frame time = ground-truth time + S)."
+# The choices of the commands' own options (synth, camera formats), spelled out so that --help
+# needs no numerics imported; tests/test_cli.py checks they are the library's. The run's
+# settings' choices are flowmotion.config's (tests/test_config.py).
 SCENE_NAMES = ("corridor", "pan", "fast_turn", "drone", "moving_object", "rotation_planes", "noise", "speed_change")
 LENS_NAMES = ("pinhole", "fisheye")
 CODEC_NAMES = ("ffv1", "vp9", "mjpg", "mp4v")
-SMOOTH_MODEL_NAMES = ("constant_acceleration", "random_walk")
+ORIENTATION_NAMES = setting("orientation").choices
+GT_FORMAT_NAMES = setting("gt_format").choices
+MATCH_NAMES = setting("gt_match").choices
+GT_MATCH_HELP = setting("gt_match").help
+GT_OFFSET_HELP = setting("gt_offset").help
 GtFormatChoice = _choices("GtFormatChoice", GT_FORMAT_NAMES)
 MatchChoice = _choices("MatchChoice", MATCH_NAMES)
 SceneChoice = _choices("SceneChoice", SCENE_NAMES)
 LensChoice = _choices("LensChoice", LENS_NAMES)
 CodecChoice = _choices("CodecChoice", CODEC_NAMES)
-FlowChoice = _choices("FlowChoice", FLOW_METHODS)
-EstimatorChoice = _choices("EstimatorChoice", ESTIMATOR_NAMES)
-FbCheckChoice = _choices("FbCheckChoice", FB_CHECK_NAMES)
-PrewarpChoice = _choices("PrewarpChoice", PREWARP_NAMES)
 OrientationChoice = _choices("OrientationChoice", ORIENTATION_NAMES)
-SmoothModelChoice = _choices("SmoothModelChoice", SMOOTH_MODEL_NAMES)
 
-INPUT, CAMERA, FLOW, ESTIMATION, OUTPUTS, CONTROL = "Input", "Camera", "Flow", "Estimation", "Outputs", "Run control"
-SMOOTHING = "Smoothing"
-# The library's defaults (flowmotion.smooth), spelled out so that --help needs no numerics imported;
-# tests/test_cli.py checks they are the same.
-SMOOTH_LAG_DEFAULT = 30
-SMOOTH_OMEGA_NOISE_DEFAULT = "auto"
-SMOOTH_HEADING_NOISE_DEFAULT = 0.15
-SMOOTH_HELP = {
-    "smooth": "Also smooth omega and heading over time (Kalman filter + fixed-lag RTS smoother with the per-pair "
-              "covariances): motion.csv gains *_smooth columns, and trajectory_smoothed.tum; every file's rows are "
-              "then written --smooth-lag pairs late (docs/smoothing.md).",
-    "lag": "Pairs each row waits for later pairs before it is smoothed and written.",
-    "model": "Process model of omega (its noise: angular jerk; random_walk: angular acceleration).",
-    "omega": "Process noise of omega, rad/s^3 per sqrt(Hz) (random_walk: rad/s^2 per sqrt(Hz)), or 'auto': "
-             "its maximum likelihood over the run's pairs so far (default: "
-             f"{SMOOTH_OMEGA_NOISE_DEFAULT}).",
-    "heading": "Process noise of the heading, 1/s per sqrt(Hz), or 'auto' (default: "
-               f"{SMOOTH_HEADING_NOISE_DEFAULT}).",
-}
+CONTROL = CONTROL_PANEL
 
 
 def _needs_gt(ctx: typer.Context, gt) -> None:
@@ -316,28 +271,30 @@ def _needs_gt(ctx: typer.Context, gt) -> None:
         _fail(EXIT_USAGE, f"{flag_of(given[0])} needs --gt (it says {what})")
 
 
-def _smooth_options(ctx: typer.Context, smooth: bool, lag: int, model: "SmoothModelChoice",
-                    omega_noise: Optional[str], heading_noise: Optional[str]) -> dict:
-    """RunOptions' smooth_* fields from the Smoothing panel; the others need --smooth."""
-    given = [flag_of(name) for name in ("smooth_lag", "smooth_model", "smooth_omega_noise", "smooth_heading_noise")
-             if _given(ctx, name)]
-    if given and not smooth:
-        _fail(EXIT_USAGE, f"{given[0]} needs --smooth")
-    out = {"smooth": smooth, "smooth_lag": lag, "smooth_model": model.value}
-    for key, value in (("smooth_omega_noise", omega_noise), ("smooth_heading_noise", heading_noise)):
-        if value is not None:
-            out[key] = value if value == "auto" else _noise_number(value, "--" + key.replace("_", "-"))
-    return out
+def _setting_fields(settings: "RawSettings", given) -> dict:
+    """RunOptions fields of the schema's options (flowmotion.config) and --config, converted; a
+    value that cannot be (--resize 99x, a bad --config file, --smooth-lag without --smooth) is a
+    usage error."""
+    from flowmotion.errors import OptionsError
 
-
-def _noise_number(text: str, name: str) -> float:
     try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (value > 0 and value != float("inf")):
-        _fail(EXIT_USAGE, f"{name} must be a positive number or 'auto', got {text!r}")
-    return value
+        fields = settings.fields()
+    except OptionsError as exc:
+        _fail(EXIT_USAGE, str(exc))
+    set_here = set(given) | settings.from_config
+    needs_smooth = [name for name in ("smooth_lag", "smooth_model", "smooth_omega_noise", "smooth_heading_noise")
+                    if name in set_here]
+    if needs_smooth and not fields["smooth"]:
+        name = needs_smooth[0]
+        _fail(EXIT_USAGE, f"{flag_of(name) if name in given else name + ' (--config)'} needs --smooth")
+    if fields["speed"] and fields["plane_distance"]:
+        _fail(EXIT_USAGE, "give --speed or --plane-distance, not both")
+    for name in ("smooth_omega_noise", "smooth_heading_noise"):  # unset: the library's default
+        if fields.get(name) is None:
+            fields.pop(name, None)
+    return fields
+
+
 PROGRESS_EVERY_S = 5.0  # a progress line this often (and at the first pair) when stderr is not a terminal
 
 
@@ -437,6 +394,7 @@ def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: boo
 
 
 @app.command()
+@with_settings
 def run(
     ctx: typer.Context,
     input: Annotated[Path, typer.Argument(metavar="INPUT", help="Video file, image folder or glob ('frames/*.png').", show_default=False)],
@@ -447,44 +405,16 @@ def run(
     cy: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Principal point y, pixels (default: image centre).")] = None,
     dist: Annotated[Optional[str], typer.Option(metavar="K1,K2,P1,P2[,K3..]", rich_help_panel=CAMERA, help="Distortion (OpenCV order), with --fx.")] = None,
     hfov: Annotated[float, typer.Option(min=1.0, max=179.0, metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed without a camera (with --camera auto: where f is not observable).")] = 60.0,
-    rescale_camera: Annotated[bool, typer.Option("--rescale-camera", rich_help_panel=CAMERA, help="Scale intrinsics made for another image size.", metavar="")] = False,
-    fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, metavar="HZ", rich_help_panel=INPUT, help="Constant frame rate: frame i at i/fps s, overriding the video's timestamps (image sequences: required without a camera fps).")] = None,
     timestamps: Annotated[Optional[Path], typer.Option(metavar="FILE", rich_help_panel=INPUT, help="One time (s) per input frame (last column); overrides the video's times and --fps.")] = None,
-    start: Annotated[int, typer.Option(min=0, metavar="N", rich_help_panel=INPUT, help="First frame (input numbering).")] = 0,
-    end: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel=INPUT, help="Stop before this frame.")] = None,
-    stride: Annotated[int, typer.Option(min=1, metavar="N", rich_help_panel=INPUT, help="Use every n-th frame.")] = 1,
-    resize: Annotated[Optional[str], typer.Option(metavar="WxH", rich_help_panel=INPUT, help="Process at this size (intrinsics scaled).")] = None,
-    orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", rich_help_panel=INPUT, help=_one_of("sensor: frames as stored, as calibrated; display: turned as the video's rotation tag says. omega and v are in the processed frames' axes.", ORIENTATION_NAMES))] = OrientationChoice.sensor,
-    flow: Annotated[FlowChoice, typer.Option(metavar="METHOD", rich_help_panel=FLOW, help=_one_of("Optical flow method (docs/flow_methods.md).", tuple(FLOW_METHODS)))] = FlowChoice(DEFAULT_FLOW),
-    fb_check: Annotated[FbCheckChoice, typer.Option(metavar="CHECK", rich_help_panel=FLOW, help=_one_of("Backward field of the forward-backward check: DIS ultrafast, the flow method itself (same), none, or escalate: DIS ultrafast, and the pairs it leaves in doubt measured again with the flow method itself (docs/fb_checks.md).", FB_CHECK_NAMES))] = FbCheckChoice(FB_CHECK_DEFAULT),
-    samples: Annotated[int, typer.Option(min=16, metavar="N", rich_help_panel=FLOW, help="Flow samples per frame pair.")] = 2000,
-    prewarp: Annotated[PrewarpChoice, typer.Option(metavar="MODE", rich_help_panel=FLOW, help=_one_of("auto: a second flow pass on the pair derotated by the first's estimate when it turns the image by more than --prewarp-min-px; pilot: one pass, derotated by a pilot estimate; off.", PREWARP_NAMES))] = PrewarpChoice.auto,
-    prewarp_min_px: Annotated[float, typer.Option(min=0.0, metavar="PX", rich_help_panel=FLOW, help="Image motion of the rotation above which a pair is derotated.")] = 10.0,
-    estimator: Annotated[EstimatorChoice, typer.Option(metavar="NAME", rich_help_panel=ESTIMATION, help=_one_of("flowmotion, or a baseline for comparison.", ESTIMATOR_NAMES))] = EstimatorChoice.flowmotion,
-    threshold_px: Annotated[float, typer.Option(min=0.05, metavar="PX", rich_help_panel=ESTIMATION, help="RANSAC inlier threshold.")] = 2.0,
-    ambiguity_px: Annotated[float, typer.Option(min=0.01, metavar="PX", rich_help_panel=ESTIMATION, help="Status 'ambiguous' when another minimum that fits as well has a rotation moving the image by more than this.")] = 2.0,
-    max_sigma_px: Annotated[float, typer.Option(min=0.01, metavar="PX", rich_help_panel=ESTIMATION, help="Status 'uncertain' instead of 'ok' when the angular velocity's standard uncertainty moves the image by more than this per frame (or an 'ok' fit has fewer than 100 inlier flows).")] = 0.5,
-    max_sigma_ratio: Annotated[float, typer.Option(min=1.0, metavar="R", rich_help_panel=ESTIMATION, help="... or by more than R times the median of the run's general-motion pairs so far (from the 11th pair). Large: off.")] = 2.5,
-    regions: Annotated[str, typer.Option(metavar="CxR|none", rich_help_panel=ESTIMATION, help="Region grid for the planar-flow analysis.")] = "4x4",
     mask: Annotated[Optional[list[Path]], typer.Option(metavar="IMAGE", rich_help_panel=ESTIMATION, help="Region mask (non-zero = inside); repeat for several; replaces the grid.")] = None,
-    speed: Annotated[Optional[float], typer.Option(metavar="M/S", rich_help_panel=ESTIMATION, help="The first moving pair's speed, for a metric trajectory (later steps by the ratios between pairs).")] = None,
-    plane_distance: Annotated[Optional[float], typer.Option(metavar="M", rich_help_panel=ESTIMATION, help="Distance to the dominant plane (height over ground), for metric scale.")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="Output directory (default: INPUT-STEM.flowmotion).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Replace flowmotion's outputs in a non-empty output directory.", metavar="")] = False,
     gt: Annotated[Optional[Path], typer.Option(metavar="TUM", rich_help_panel=OUTPUTS, help="Ground-truth poses (TUM): accuracy at the end, ground truth in the recording; matched to frames by time (see --gt-match).")] = None,
-    gt_match: Annotated[MatchChoice, typer.Option(metavar="BY", rich_help_panel=OUTPUTS, help=_one_of(GT_MATCH_HELP, MATCH_NAMES))] = MatchChoice.auto,
-    gt_offset: Annotated[float, typer.Option(metavar="S", rich_help_panel=OUTPUTS, help=GT_OFFSET_HELP)] = 0.0,
-    gt_format: Annotated[GtFormatChoice, typer.Option(metavar="FORMAT", rich_help_panel=OUTPUTS, help=_one_of("Format of --gt (kitti: no times, frame k is line k).", GT_FORMAT_NAMES))] = GtFormatChoice.tum,
-    no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.", metavar="")] = False,
-    recording_video: Annotated[bool, typer.Option("--recording-video", rich_help_panel=OUTPUTS, help="Reference an H.264/VP9/AV1 MP4 input in the recording instead of JPEG frames (smaller; the viewer needs FFmpeg).", metavar="")] = False,
-    smooth: Annotated[bool, typer.Option("--smooth", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["smooth"], metavar="")] = False,
-    smooth_lag: Annotated[int, typer.Option(min=0, max=10000, metavar="N", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["lag"])] = SMOOTH_LAG_DEFAULT,
-    smooth_model: Annotated[SmoothModelChoice, typer.Option(metavar="MODEL", rich_help_panel=SMOOTHING, help=_one_of(SMOOTH_HELP["model"], SMOOTH_MODEL_NAMES))] = SmoothModelChoice.constant_acceleration,
-    smooth_omega_noise: Annotated[Optional[str], typer.Option(metavar="NOISE", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["omega"], show_default=False)] = None,
-    smooth_heading_noise: Annotated[Optional[str], typer.Option(metavar="NOISE", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["heading"], show_default=False)] = None,
     jobs: Annotated[Optional[int], typer.Option("--jobs", "-j", min=1, metavar="N", rich_help_panel=CONTROL, help="Frame pairs measured at once (default: every core); results do not depend on it.")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", rich_help_panel=CONTROL, help="Errors only: no progress, notices or summary.", metavar="")] = False,
     verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, metavar="", rich_help_panel=CONTROL, help="-v: tracebacks on errors and FFmpeg's messages.")] = 0,
+    settings: RawSettings = None,
+    given: frozenset = frozenset(),
 ) -> None:
     """Estimate the camera's angular velocity and heading for every frame pair; write
     motion.csv, covariance.csv, trajectory.tum, regions.csv, recording.rrd and summary.json (docs/cli.md);
@@ -497,8 +427,7 @@ def run(
     from flowmotion.pipeline import RunOptions, validate_options
     from flowmotion.pipeline import run as run_pipeline
 
-    if speed and plane_distance:
-        _fail(EXIT_USAGE, "give --speed or --plane-distance, not both")
+    fields = _setting_fields(settings, given)
     if camera is not None and not camera.strip():
         _fail(EXIT_USAGE, "--camera needs a calibration file or auto, got an empty value")
     auto = camera == AUTO_CAMERA  # the word itself: ./auto is a file
@@ -511,20 +440,13 @@ def run(
     if _given(ctx, "hfov") and ((camera is not None and not auto) or fx is not None):
         _fail(EXIT_USAGE, f"give {'--camera' if camera is not None else '--fx'} or --hfov (a field of view assumed "
                           f"without a calibration), not both")
-    resize_wh = _parse_size(resize, "--resize")
     _needs_gt(ctx, gt)
-    smoothing = _smooth_options(ctx, smooth, smooth_lag, smooth_model, smooth_omega_noise, smooth_heading_noise)
     out_dir = out or Path(f"{Path(str(input).rstrip('/*')).stem or 'input'}.flowmotion")
+    resize_wh = fields["resize"]
     try:
-        options = RunOptions(flow=flow.value, estimator=estimator.value, regions=regions, max_samples=samples,
-                             threshold_px=threshold_px, prewarp=prewarp.value, prewarp_min_px=prewarp_min_px,
-                             ambiguity_px=ambiguity_px, max_sigma_px=max_sigma_px, max_sigma_ratio=max_sigma_ratio, fb_check=fb_check.value, jobs=jobs, start=start, end=end,
-                             stride=stride, resize=resize_wh, fps=fps, speed=speed, plane_distance=plane_distance,
-                             gt=str(gt) if gt else None, gt_match=gt_match.value, gt_offset=gt_offset, gt_format=gt_format.value, recording=not no_recording, overwrite=overwrite,
-                             rescale_camera=rescale_camera, orientation=orientation.value,
-                             recording_video=recording_video, **smoothing)
+        options = RunOptions(**fields, jobs=jobs, gt=str(gt) if gt else None, overwrite=overwrite)
         validate_options(options, flag_of)  # choices and ranges first: nothing is read for a typo
-        info = probe_source(input, fps, orientation.value)
+        info = probe_source(input, options.fps, options.orientation)
         if auto:
             cam = AUTO_CAMERA  # estimated by the run from the frames (flowmotion.calibrate)
         elif camera is not None:
@@ -590,7 +512,7 @@ def run(
                 pass
         _exit_for(exc, verbose, out_dir if _is_file(out_dir / "summary.json") else None)
     if not quiet:
-        _end_of_run(result.summary, Path(result.out_dir), gt, not no_recording)
+        _end_of_run(result.summary, Path(result.out_dir), gt, options.recording)
 
 
 def _refused(address: str) -> None:
@@ -621,34 +543,21 @@ def _sigint_ignored():
 
 
 @app.command()
+@with_settings
 def batch(
     ctx: typer.Context,
-    inputs: Annotated[list[str], typer.Argument(metavar="INPUT...", help="Video files, image folders, globs or manifest CSVs (columns input, camera, gt, timestamps, fps, speed, orientation).", show_default=False)],
+    inputs: Annotated[list[str], typer.Argument(metavar="INPUT...", help="Video files, image folders, globs or manifest CSVs (columns input, camera, gt, timestamps, and any setting by its option's name with underscores: fps, samples, no_recording, ...; docs/cli.md).", show_default=False)],
     out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="One run directory per input, and the batch's summary (JSON and CSV).")],
     camera: Annotated[Optional[str], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration for inputs without their own (else camera.json beside the input, else --hfov); auto: each input's focal length estimated from its clip (a manifest's camera column may say auto too).")] = None,
     hfov: Annotated[float, typer.Option(min=1.0, max=179.0, metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed for inputs without a camera (and, given with --camera auto, where f is not observable).")] = 60.0,
     workers: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Workers of the local Dask cluster (default: every core), one thread each.")] = None,
     scheduler: Annotated[Optional[str], typer.Option(metavar="tcp://HOST:PORT", rich_help_panel="Engine", help="A running Dask scheduler instead of a local cluster.")] = None,
     chunk_pairs: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Frame pairs per task (long inputs split into equal chunks); default: guided, long tasks first and short ones at the end, 10 to 100 pairs each.")] = None,
-    flow: Annotated[FlowChoice, typer.Option(metavar="METHOD", rich_help_panel=FLOW, help=_one_of("Optical flow method.", tuple(FLOW_METHODS)))] = FlowChoice(DEFAULT_FLOW),
-    prewarp: Annotated[PrewarpChoice, typer.Option(metavar="MODE", rich_help_panel=FLOW, help=_one_of("See run --help.", PREWARP_NAMES))] = PrewarpChoice.auto,
-    regions: Annotated[str, typer.Option(metavar="CxR|none", rich_help_panel=ESTIMATION, help="Region grid.")] = "4x4",
-    max_sigma_px: Annotated[float, typer.Option(min=0.01, metavar="PX", rich_help_panel=ESTIMATION, help="See run --help: 'uncertain' instead of 'ok' above this omega uncertainty.")] = 0.5,
-    max_sigma_ratio: Annotated[float, typer.Option(min=1.0, metavar="R", rich_help_panel=ESTIMATION, help="See run --help.")] = 2.5,
-    orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", rich_help_panel=INPUT, help=_one_of("sensor or display (see run --help); a manifest's orientation column overrides it per input.", ORIENTATION_NAMES))] = OrientationChoice.sensor,
-    fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, metavar="HZ", rich_help_panel=INPUT, help="Constant frame rate of every input (see run --help); a manifest's fps column overrides it per input.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", rich_help_panel=OUTPUTS, help="Run again inputs whose run already completed.")] = False,
-    gt_match: Annotated[MatchChoice, typer.Option(metavar="BY", rich_help_panel=OUTPUTS, help=_one_of("For every input's ground truth (a manifest's gt column); see run --help.", MATCH_NAMES))] = MatchChoice.auto,
-    gt_offset: Annotated[float, typer.Option(metavar="S", rich_help_panel=OUTPUTS, help="For every input's ground truth; see run --help.")] = 0.0,
-    gt_format: Annotated[GtFormatChoice, typer.Option(metavar="FORMAT", rich_help_panel=OUTPUTS, help=_one_of("Format of every input's ground truth; see run --help.", GT_FORMAT_NAMES))] = GtFormatChoice.tum,
-    no_recording: Annotated[bool, typer.Option("--no-recording", rich_help_panel=OUTPUTS, help="Skip recording.rrd.")] = False,
-    smooth: Annotated[bool, typer.Option("--smooth", rich_help_panel=SMOOTHING, help="See run --help: smoothed columns and trajectory_smoothed.tum in every run directory.", metavar="")] = False,
-    smooth_lag: Annotated[int, typer.Option(min=0, max=10000, metavar="N", rich_help_panel=SMOOTHING, help=SMOOTH_HELP["lag"])] = SMOOTH_LAG_DEFAULT,
-    smooth_model: Annotated[SmoothModelChoice, typer.Option(metavar="MODEL", rich_help_panel=SMOOTHING, help=_one_of("See run --help.", SMOOTH_MODEL_NAMES))] = SmoothModelChoice.constant_acceleration,
-    smooth_omega_noise: Annotated[Optional[str], typer.Option(metavar="NOISE", rich_help_panel=SMOOTHING, help="See run --help.", show_default=False)] = None,
-    smooth_heading_noise: Annotated[Optional[str], typer.Option(metavar="NOISE", rich_help_panel=SMOOTHING, help="See run --help.", show_default=False)] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", rich_help_panel=CONTROL, help="No progress lines (failures are still said).")] = False,
     verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, metavar="", rich_help_panel=CONTROL, help="-v: tracebacks on errors and Dask's own messages.")] = 0,
+    settings: RawSettings = None,
+    given: frozenset = frozenset(),
 ) -> None:
     """Run many inputs on Dask distributed (a local cluster, or --scheduler): for each the run directory 'flowmotion run' would write, and batch_summary.json/.csv (docs/batch.md)."""
     import time as _time
@@ -677,10 +586,7 @@ def batch(
     from flowmotion.parallel import default_jobs
     from flowmotion.pipeline import RunOptions, validate_options
 
-    options = RunOptions(flow=flow.value, regions=regions, prewarp=prewarp.value, recording=not no_recording,
-                         max_sigma_px=max_sigma_px, max_sigma_ratio=max_sigma_ratio,
-                         orientation=orientation.value, fps=fps, gt_match=gt_match.value, gt_offset=gt_offset, gt_format=gt_format.value,
-                         **_smooth_options(ctx, smooth, smooth_lag, smooth_model, smooth_omega_noise, smooth_heading_noise))
+    options = RunOptions(**_setting_fields(settings, given))
     if scheduler and not re.fullmatch(r"(tcp|tls|inproc|ucx|ws|wss)://[^\s/]+:\d+/?", scheduler):
         _fail(EXIT_USAGE, f"--scheduler must look like tcp://HOST:PORT, got {scheduler!r}")
     if scheduler and workers is not None:

@@ -30,9 +30,10 @@ from pathlib import Path
 from typing import Callable, Iterator, Optional
 
 from .calibrate import AUTO_CAMERA, fallback_camera
+from .config import SETTINGS, manifest_columns, parse_text
 from .io.camera import Camera, assumed_camera, load_camera
-from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted, NotObservableError, OutputExistsError,
-                     TruncatedInputError)
+from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted, NotObservableError, OptionsError,
+                     OutputExistsError, TruncatedInputError)
 from .interrupts import raise_if_stopped
 from .io.video import IMAGE_SUFFIXES, Frame, SourceError, open_source, probe_source, read_timestamps
 from .io.writers import write_json_atomic
@@ -40,7 +41,7 @@ from .measure import MeasureSettings, PairMeasurement, measure_pair
 
 __all__ = ["BatchItem", "ChunkResult", "collect_inputs", "read_manifest", "measure_chunk", "run_batch",
            "BatchResult", "DEFAULT_CHUNK_PAIRS", "guided_chunks", "decode_threads", "local_cluster",
-           "WORKER_CONFIG", "MANIFEST_COLUMNS", "VIDEO_SUFFIXES"]
+           "WORKER_CONFIG", "MANIFEST_COLUMNS", "INPUT_COLUMNS", "VIDEO_SUFFIXES"]
 
 WAIT_STEP_S = 0.5  # a chunk's result is waited for in steps this long (a stop request is seen within one)
 NO_WORKERS_TIMEOUT_S = 60.0  # a cluster without any worker this long stops the batch (EngineError)
@@ -49,7 +50,11 @@ MIN_CHUNK_PAIRS = 10  # at least, with the automatic chunk sizes (the input's ow
 WINDOW_PAIRS_PER_THREAD = 3 * DEFAULT_CHUNK_PAIRS  # pairs held per worker thread (3 of the largest automatic chunks)
 CHUNK_RETRIES = 1  # a chunk that raises is run once more before its input fails
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
-MANIFEST_COLUMNS = ("input", "camera", "gt", "timestamps", "fps", "speed", "orientation")
+# A manifest's columns: what is per input, then every setting of a run (flowmotion.config), by
+# its flag's name with underscores (samples, no_recording, ...).
+INPUT_COLUMNS = ("input", "camera", "gt", "timestamps")
+MANIFEST_COLUMNS = INPUT_COLUMNS + manifest_columns()
+_SETTING_OF_COLUMN = {s.column: s for s in SETTINGS if s.column in MANIFEST_COLUMNS}
 
 
 @dataclass(frozen=True)
@@ -64,9 +69,9 @@ class BatchItem:
         Video file, image folder or glob.
     camera, gt, timestamps : str or None
         Camera file; TUM ground truth (matched by time, ``gt_match``); a file of frame times (s).
-    fps, speed : float or None
-    orientation : str or None
-        ``sensor`` or ``display`` (None: the batch's).
+    settings : dict
+        RunOptions fields this input sets over the batch's (a manifest's setting columns:
+        ``fps``, ``orientation``, ``samples``, ... every setting of :mod:`flowmotion.config`).
     gt_found : bool
         ``gt`` was found beside the input (``groundtruth.tum``), not named: one that cannot be
         matched to the frames is left out with a notice instead of failing the input.
@@ -77,9 +82,7 @@ class BatchItem:
     camera: Optional[str] = None
     gt: Optional[str] = None
     timestamps: Optional[str] = None
-    fps: Optional[float] = None
-    speed: Optional[float] = None
-    orientation: Optional[str] = None
+    settings: dict = field(default_factory=dict)
     gt_found: bool = False  # gt is a groundtruth.tum found beside the input, not named by a manifest
 
 
@@ -102,10 +105,13 @@ def _is_video(path: str) -> bool:
 
 
 def read_manifest(path) -> list[dict]:
-    """Rows of a manifest CSV: ``input`` (required), ``camera``, ``gt``, ``timestamps``,
-    ``fps``, ``speed``, ``orientation`` (optional; any other column is refused: a typo must
-    not fall back to an assumed camera). Relative paths are relative to the manifest's
-    folder; ``camera`` may be ``auto`` (the focal length estimated from the clip)."""
+    """Rows of a manifest CSV: ``input`` (required), ``camera``, ``gt``, ``timestamps``
+    (optional), and any setting of a run by its column (:func:`flowmotion.config.manifest_columns`:
+    ``fps``, ``speed``, ``orientation``, ``samples``, ``threshold_px``, ``no_recording``, ...;
+    a row's empty cell: the batch's value). Any other column is refused (a typo must not fall
+    back to a default). Relative paths are relative to the manifest's folder; ``camera`` may
+    be ``auto`` (the focal length estimated from the clip). Each row: the per-input columns
+    it gives, and ``settings`` (RunOptions fields, parsed and checked as the command line's)."""
     path = Path(path)
     try:  # utf-8-sig: spreadsheets' "CSV UTF-8" starts with a byte-order mark
         reader = csv.DictReader(path.read_text(encoding="utf-8-sig").splitlines())
@@ -127,22 +133,17 @@ def read_manifest(path) -> list[dict]:
         if row.get(None):  # DictReader's key for the fields beyond the header
             raise SourceError(f"{path}, line {k}: {len(header) + len(row[None])} fields, the header has "
                               f"{len(header)}")
-        entry = {}
+        entry, settings = {}, {}
         for col in MANIFEST_COLUMNS:
             value = (row.get(col) or "").strip()
             if not value:
                 continue
-            if col in ("fps", "speed"):
+            if col in _SETTING_OF_COLUMN:
+                s = _SETTING_OF_COLUMN[col]
                 try:
-                    entry[col] = float(value)
-                except ValueError:
-                    raise SourceError(f"{path}, line {k}: {col} must be a number, got {value!r}") from None
-                if not (math.isfinite(entry[col]) and entry[col] > 0):
-                    raise SourceError(f"{path}, line {k}: {col} must be positive, got {value!r}")
-            elif col == "orientation":
-                if value not in ("sensor", "display"):
-                    raise SourceError(f"{path}, line {k}: orientation must be sensor or display, got {value!r}")
-                entry[col] = value
+                    settings[s.name] = parse_text(s, value)
+                except OptionsError as exc:
+                    raise SourceError(f"{path}, line {k}: {exc}") from None
             elif col == "camera" and value == AUTO_CAMERA:  # estimated from the clip (--camera auto)
                 entry[col] = value
             else:
@@ -150,6 +151,8 @@ def read_manifest(path) -> list[dict]:
                 entry[col] = str(p if p.is_absolute() else path.parent / p)
         if "input" not in entry:
             raise SourceError(f"{path}, line {k}: no input")
+        if settings:
+            entry["settings"] = settings
         out.append(entry)
     return out
 
@@ -201,7 +204,7 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
     items, names, seen = [], set(), {}
     for e in entries:
         key = (e["input"] if "folder" in e else os.path.realpath(e["input"]),
-               *(e.get(c) for c in MANIFEST_COLUMNS[1:]))
+               *(e.get(c) for c in INPUT_COLUMNS[1:]), tuple(sorted(e.get("settings", {}).items())))
         if key in seen:
             if notice:
                 notice(f"{e['input']} is given more than once (as {seen[key]}): measured once")
@@ -219,8 +222,8 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
         folders = [src if src.is_dir() else src.parent, src.parent]
         cam = e.get("camera") or camera or _beside(folders, "camera.json")
         gt = e.get("gt") or _beside(folders, "groundtruth.tum")
-        items.append(BatchItem(name, e["input"], cam, gt, e.get("timestamps"), e.get("fps"), e.get("speed"),
-                               e.get("orientation"), gt_found=bool(gt) and not e.get("gt")))
+        items.append(BatchItem(name, e["input"], cam, gt, e.get("timestamps"), dict(e.get("settings", {})),
+                               gt_found=bool(gt) and not e.get("gt")))
     return items
 
 
@@ -743,9 +746,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
                 cam = AUTO_CAMERA  # estimated by plan_run from the clip (flowmotion.calibrate)
             else:
                 cam = load_camera(item.camera) if item.camera else None
-            opts = replace(options, fps=item.fps or options.fps, speed=item.speed or options.speed,
-                           orientation=item.orientation or options.orientation,
-                           gt=item.gt or options.gt,
+            opts = replace(options, **item.settings, gt=item.gt or options.gt,
                            timestamps=read_timestamps(item.timestamps) if item.timestamps else options.timestamps,
                            overwrite=True)
             if summary_path.is_file() and not overwrite:

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from .core.self_calibration import CalibrationPair, FocalEstimate, estimate_focal
+from .config import DEFAULTS
 from .errors import NotObservableError, OptionsError, TruncatedInputError
 from .interrupts import raise_if_stopped
 from .io.camera import Camera
@@ -216,7 +217,7 @@ def estimate_camera(frames: Iterable, width: int, height: int, total_frames: Opt
 
 
 def auto_camera(input_path, *, fps: Optional[float] = None, start: int = 0, end: Optional[int] = None,
-                timestamps=None, orientation: str = "sensor",
+                timestamps=None, orientation: str = DEFAULTS["orientation"],
                 progress: Optional[Callable[[int], None]] = None) -> CameraEstimate:
     """:func:`estimate_camera` on a video or image sequence (its frames ``start`` to ``end``,
     every one of them: tracks need neighbouring frames, whatever a run's ``stride``).

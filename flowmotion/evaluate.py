@@ -30,6 +30,7 @@ from .core.evaluation import (
 )
 from .core.egomotion import OMEGA_STATUSES
 from .core.trajectory import rotation_from_quaternion
+from .config import DEFAULTS
 from .errors import GroundTruthError, OptionsError, RunFileError
 from .io.groundtruth import (GT_MIN_COVERAGE, GT_TIME_TOLERANCE_S, choose_match, index_rate_notice,
                              match_ground_truth, read_ground_truth, read_gyro)
@@ -255,7 +256,7 @@ def _processed_axes(run_dir: Path) -> Optional[np.ndarray]:
     return None if axes.shape != (3, 3) or np.allclose(axes, np.eye(3)) else axes
 
 
-def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = "tum", gyro: Optional[str] = None,
+def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = DEFAULTS["gt_format"], gyro: Optional[str] = None,
                  gyro_axes: str = "auto", gyro_offset="auto", match: str = "auto", tolerance: float = GT_TIME_TOLERANCE_S,
                  camera_from_body=None, plots: bool = True, gt_offset: float = 0.0, gyro_bias="none") -> dict:
     """Compare a run with ground-truth poses and/or a gyroscope log; write eval.json/md and plots.

@@ -34,6 +34,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from .config import DEFAULTS
 from .core.egomotion import Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion
 from .core.lie import exp_so3
 from .core.scale import BRIDGE_MAX_DEPTH_CHANGE, PairStructure, cell_centres_px, pair_structure, rotation_transport
@@ -41,7 +42,7 @@ from .flow import FLOW_METHODS, create_flow, flow_error_model, grey_statistics, 
 from .io.camera import Camera
 from .io.video import Frame
 from .regions import RegionAnalysis, analyse_regions
-from .samples import (DEFAULT_FB_CHECK, FB_CHECKS, MIN_PHOTOMETRIC_AGREEMENT, FlowSamples, Sampler, backward_field_method,
+from .samples import (FB_CHECKS, MIN_PHOTOMETRIC_AGREEMENT, FlowSamples, Sampler, backward_field_method,
                       photometric_agreement, warp_second_frame)
 from .errors import OptionsError, SourceError, TimestampsError
 
@@ -134,18 +135,18 @@ class MeasureSettings:
     """
 
     camera: Camera
-    flow: str = "dis-medium"
-    fb_check: str = DEFAULT_FB_CHECK
-    estimator: str = "flowmotion"
+    flow: str = DEFAULTS["flow"]
+    fb_check: str = DEFAULTS["fb_check"]
+    estimator: str = DEFAULTS["estimator"]
     regions: tuple = ()
-    max_samples: int = 2000
-    threshold_px: float = 2.0
-    flow_precision_px: float = 0.05
+    max_samples: int = DEFAULTS["max_samples"]
+    threshold_px: float = DEFAULTS["threshold_px"]
+    flow_precision_px: float = DEFAULTS["flow_precision_px"]
     fb_threshold_px: Optional[float] = None
-    ambiguity_px: float = 2.0
-    prewarp: str = "auto"
-    prewarp_min_px: float = 10.0
-    seed: int = 0
+    ambiguity_px: float = DEFAULTS["ambiguity_px"]
+    prewarp: str = DEFAULTS["prewarp"]
+    prewarp_min_px: float = DEFAULTS["prewarp_min_px"]
+    seed: int = DEFAULTS["seed"]
     jpeg_quality: Optional[int] = None
     jpeg_every: int = 1
     jpeg_origin: int = 0
@@ -251,7 +252,7 @@ def retime_egomotion(est: Egomotion, scale: float) -> Egomotion:
 
 
 # --------------------------------------------------------------------------- the pre-warp
-def rotation_prewarp(camera: Camera, omega, dt: float, min_px: float = 10.0) -> Optional[np.ndarray]:
+def rotation_prewarp(camera: Camera, omega, dt: float, min_px: float = DEFAULTS["prewarp_min_px"]) -> Optional[np.ndarray]:
     """The homography ``K R^T K^-1`` (pixels of the first frame to the second) of the camera
     rotation ``R = exp(omega dt)`` (``omega``: camera angular velocity, rad/s), or None when
     there is no prediction or it moves no image corner or the centre by more than ``min_px``

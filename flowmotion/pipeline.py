@@ -36,12 +36,13 @@ import numpy as np
 from . import __version__
 from .core.evaluation import pair_rates
 from .core.trajectory import rotation_from_quaternion
+from .config import DEFAULTS, SETTINGS, check as check_setting
 from .calibrate import AUTO_CAMERA, FALLBACK_NOTE, auto_camera, required_camera, weak_notice
 from .errors import (CameraError, FlowmotionError, Interrupted, OptionsError, OutputError, OutputExistsError,
                      SourceError, TruncatedInputError)
-from .flow import DEFAULT_FLOW, FLOW_METHODS, flow_error_model
+from .flow import FLOW_METHODS, flow_error_model
 from .interrupts import raise_if_stopped
-from .io.camera import MAX_FPS, Camera, quarter_turn_matrix
+from .io.camera import Camera, quarter_turn_matrix
 from .io.groundtruth import (GT_FORMATS, GT_MATCHES, GT_MIN_COVERAGE, GT_OFFSET_MAX_S, GroundTruthPoses, choose_match,
                               index_rate_notice, read_ground_truth)
 from .io.video import MIN_SIZE_PX, ORIENTATIONS, Frame, open_source
@@ -50,10 +51,10 @@ from .measure import (ESTIMATORS, PREWARP_MODES, MeasureSettings, PairMeasuremen
                       rotation_prewarp, use_settings)
 from .parallel import default_jobs, ordered_map, prestart_workers, single_threaded_numerics
 from .regions import grid_regions, regions_from_masks
-from .samples import DEFAULT_FB_CHECK, FB_CHECKS
+from .samples import FB_CHECKS
 from .sinks import SINKS, SinkContext
-from .smooth import DEFAULT_LAG, DEFAULT_MODEL, MAX_LAG, MODELS, PairSmoother, SmoothSettings, parse_noise
-from .track import MAX_SIGMA_PX, RELATIVE_SIGMA, ScalePolicy, Tracker, hidden_parallax_px
+from .smooth import MODELS, PairSmoother, SmoothSettings, parse_noise
+from .track import ScalePolicy, Tracker, hidden_parallax_px
 
 __all__ = ["RunOptions", "RunResult", "OutputExistsError", "OWN_OUTPUTS", "validate_options", "run", "plan_run", "write_run", "measure_video",
            "ground_truth_rates", "rotation_prewarp", "ESTIMATORS", "check_run_arguments"]
@@ -73,50 +74,54 @@ LOCK_INFO = ".flowmotion-lock"  # who writes the folder (pid, start, command) wh
 
 @dataclass
 class RunOptions:
-    """Settings of a run (defaults are flowmotion's; see docs/pipeline.md)."""
+    """Settings of a run (docs/pipeline.md). The settings that are not per input are
+    :data:`flowmotion.config.SETTINGS`, which holds their defaults, ranges and help once (the
+    command line's options of ``run`` and ``batch`` are made from it); the others (``masks``,
+    ``timestamps``, ``gt``, ``overwrite``, ``jobs``, ``extra_sinks``) are the input's or the
+    run's own."""
 
-    flow: str = DEFAULT_FLOW
-    estimator: str = "flowmotion"  # or "linear", "heeger_jepson", "opencv" (baselines, for comparison)
-    regions: str = "4x4"  # "none": no region analysis
+    flow: str = DEFAULTS["flow"]
+    estimator: str = DEFAULTS["estimator"]  # or "linear", "heeger_jepson", "opencv" (baselines, for comparison)
+    regions: str = DEFAULTS["regions"]  # "none": no region analysis
     masks: Optional[list] = None
-    max_samples: int = 2000
-    threshold_px: float = 2.0
-    flow_precision_px: float = 0.05  # noise floor of the model tests, px per frame
-    fb_threshold_px: Optional[float] = None  # px; None: the check's own (1.0 px for both built-in checks)
-    fb_check: str = DEFAULT_FB_CHECK  # backward field of the forward-backward check (flowmotion.samples)
-    prewarp: str = "auto"  # "auto": a second pass derotated by the first's estimate when it turns > prewarp_min_px; "pilot"; "off" (MeasureSettings)
-    prewarp_min_px: float = 10.0
-    ambiguity_px: float = 2.0  # 'ambiguous': a competing minimum's rotation moves the image by more than this
-    max_sigma_px: float = MAX_SIGMA_PX  # 'uncertain': omega's uncertainty moves the image by more than this (px per frame)
-    max_sigma_ratio: float = RELATIVE_SIGMA  # ... or by more than this many times the run's median so far
-    start: int = 0
-    end: Optional[int] = None
-    stride: int = 1
-    resize: Optional[tuple] = None
-    fps: Optional[float] = None  # explicit frame rate: overrides the container's timestamps
+    max_samples: int = DEFAULTS["max_samples"]
+    threshold_px: float = DEFAULTS["threshold_px"]
+    flow_precision_px: float = DEFAULTS["flow_precision_px"]  # noise floor of the model tests, px per frame
+    fb_threshold_px: Optional[float] = DEFAULTS["fb_threshold_px"]  # px; None: the check's own (1.0 px for both built-in checks)
+    fb_check: str = DEFAULTS["fb_check"]  # backward field of the forward-backward check (flowmotion.samples)
+    prewarp: str = DEFAULTS["prewarp"]  # "auto": a second pass derotated by the first's estimate when it turns > prewarp_min_px; "pilot"; "off" (MeasureSettings)
+    prewarp_min_px: float = DEFAULTS["prewarp_min_px"]
+    ambiguity_px: float = DEFAULTS["ambiguity_px"]  # 'ambiguous': a competing minimum's rotation moves the image by more than this
+    max_sigma_px: float = DEFAULTS["max_sigma_px"]  # 'uncertain': omega's uncertainty moves the image by more than this (px per frame)
+    max_sigma_ratio: float = DEFAULTS["max_sigma_ratio"]  # ... or by more than this many times the run's median so far
+    start: int = DEFAULTS["start"]
+    end: Optional[int] = DEFAULTS["end"]
+    stride: int = DEFAULTS["stride"]
+    resize: Optional[tuple] = DEFAULTS["resize"]
+    fps: Optional[float] = DEFAULTS["fps"]  # explicit frame rate: overrides the container's timestamps
     timestamps: Optional[list] = None
-    orientation: str = "sensor"  # "sensor": frames as stored; "display": turned as the rotation tag says
-    speed: Optional[float] = None  # m/s; None: unit speed (up to scale)
-    plane_distance: Optional[float] = None  # m, perpendicular distance to the dominant plane
+    orientation: str = DEFAULTS["orientation"]  # "sensor": frames as stored; "display": turned as the rotation tag says
+    speed: Optional[float] = DEFAULTS["speed"]  # m/s; None: unit speed (up to scale)
+    plane_distance: Optional[float] = DEFAULTS["plane_distance"]  # m, perpendicular distance to the dominant plane
     gt: Optional[str] = None  # TUM ground truth
-    gt_match: str = "auto"  # poses to frames: "auto" (by time; refused if the clocks do not overlap), "timestamp", "index"
-    gt_offset: float = 0.0  # s added to the ground truth's times to put them on the run's clock
-    gt_format: str = "tum"  # of gt: "tum", "kitti" (no times: matched by index), "euroc" (flowmotion.io.groundtruth)
-    recording: bool = True
-    recording_video: bool = False  # reference the input MP4 (H.264/VP9/AV1) instead of JPEG frames; needs FFmpeg in the viewer
-    image_every: Optional[int] = None  # log every n-th frame image (default: decimate long inputs)
+    gt_match: str = DEFAULTS["gt_match"]  # poses to frames: "auto" (by time; refused if the clocks do not overlap), "timestamp", "index"
+    gt_offset: float = DEFAULTS["gt_offset"]  # s added to the ground truth's times to put them on the run's clock
+    gt_format: str = DEFAULTS["gt_format"]  # of gt: "tum", "kitti" (no times: matched by index), "euroc" (flowmotion.io.groundtruth)
+    recording: bool = DEFAULTS["recording"]
+    recording_video: bool = DEFAULTS["recording_video"]  # reference the input MP4 (H.264/VP9/AV1) instead of JPEG frames; needs FFmpeg in the viewer
+    image_every: Optional[int] = DEFAULTS["image_every"]  # log every n-th frame image (default: decimate long inputs)
     overwrite: bool = False
-    rescale_camera: bool = False
-    seed: int = 0
+    rescale_camera: bool = DEFAULTS["rescale_camera"]
+    seed: int = DEFAULTS["seed"]
     jobs: Optional[int] = None  # pairs measured at once (default: every core); results do not depend on it
     extra_sinks: tuple = ()  # names of flowmotion.sinks.SINKS fed every tracked pair besides the standard files
     # Temporal smoothing (flowmotion.smooth, docs/smoothing.md): smoothed columns in motion.csv and
     # trajectory_smoothed.tum; every file's rows are then written smooth_lag pairs late.
-    smooth: bool = False
-    smooth_lag: int = DEFAULT_LAG  # pairs
-    smooth_model: str = DEFAULT_MODEL  # "constant_acceleration" or "random_walk"
-    smooth_omega_noise: Optional[Union[float, str]] = None  # the model's unit; "auto": ML per run; None: default
-    smooth_heading_noise: Optional[Union[float, str]] = None  # 1/s per sqrt(Hz); "auto"; None: default
+    smooth: bool = DEFAULTS["smooth"]
+    smooth_lag: int = DEFAULTS["smooth_lag"]  # pairs
+    smooth_model: str = DEFAULTS["smooth_model"]  # "constant_acceleration" or "random_walk"
+    smooth_omega_noise: Optional[Union[float, str]] = DEFAULTS["smooth_omega_noise"]  # the model's unit; "auto": ML per run; None: default
+    smooth_heading_noise: Optional[Union[float, str]] = DEFAULTS["smooth_heading_noise"]  # 1/s per sqrt(Hz); "auto"; None: default
 
 
 @dataclass
@@ -364,28 +369,12 @@ def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] 
         raise OptionsError(f"{called('regions')} must be 'COLSxROWS' or 'none', got {opts.regions!r}")
     if opts.regions != "none" and not opts.masks:
         grid_regions(opts.regions, 64, 64)  # the spelling and the range, before anything is read
-    positive("max_samples", opts.max_samples, 10_000_000, allow_none=False, integer=True)
-    if opts.max_samples < 16:
-        raise OptionsError(f"{called('max_samples')} must be at least 16, got {opts.max_samples}")
-    for name in ("threshold_px", "flow_precision_px"):
-        positive(name, getattr(opts, name), 1000.0, allow_none=False)
-    positive("ambiguity_px", opts.ambiguity_px, 1e12, allow_none=False)  # large: never 'ambiguous'
-    positive("max_sigma_px", opts.max_sigma_px, 1e12, allow_none=False)  # large (with max_sigma_ratio): never 'uncertain'
-    positive("max_sigma_ratio", opts.max_sigma_ratio, 1e12, allow_none=False)
-    positive("fb_threshold_px", opts.fb_threshold_px, 1000.0)
-    positive("prewarp_min_px", opts.prewarp_min_px, 100_000.0, allow_none=False, lower_open=False)
-    positive("start", opts.start, 10**12, allow_none=False, integer=True, lower_open=False)
-    positive("end", opts.end, 10**12, integer=True)
+    for s in SETTINGS:  # numbers and flags: the schema's ranges (flowmotion.config), the one check
+        if s.kind in ("int", "float", "bool"):
+            check_setting(s, getattr(opts, s.name), called)
     if opts.end is not None and opts.end <= opts.start:
         raise OptionsError(f"{called('end')} ({opts.end}) must be after {called('start')} ({opts.start})")
-    positive("stride", opts.stride, 10**6, allow_none=False, integer=True)
-    positive("fps", opts.fps, MAX_FPS)
-    positive("speed", opts.speed, 1e6)
-    positive("plane_distance", opts.plane_distance, 1e9)
     positive("jobs", opts.jobs, MAX_JOBS, integer=True)
-    if not isinstance(opts.smooth, bool):
-        raise OptionsError(f"{called('smooth')} must be True or False, got {opts.smooth!r}")
-    positive("smooth_lag", opts.smooth_lag, MAX_LAG, allow_none=False, integer=True, lower_open=False)
     if opts.smooth_model not in MODELS:
         raise OptionsError(f"{called('smooth_model')} must be one of {', '.join(MODELS)}, got {opts.smooth_model!r}")
     for name in ("smooth_omega_noise", "smooth_heading_noise"):
@@ -393,7 +382,6 @@ def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] 
             parse_noise(getattr(opts, name))
         except ValueError as exc:
             raise OptionsError(f"{called(name)} {exc}") from None
-    positive("image_every", opts.image_every, 10**9, integer=True)
     if opts.resize is not None:
         try:
             w, h = (int(v) for v in opts.resize)

@@ -19,6 +19,7 @@ from typing import Optional
 
 import numpy as np
 
+from .config import DEFAULTS
 from .errors import OptionsError
 
 __all__ = ["FlowSamples", "Sampler", "FBCheck", "FB_CHECKS", "DEFAULT_FB_CHECK", "register_fb_check",
@@ -81,7 +82,7 @@ class FBCheck:
 
 
 FB_CHECKS: dict[str, FBCheck] = {}
-DEFAULT_FB_CHECK = "dis-ultrafast"
+DEFAULT_FB_CHECK = DEFAULTS["fb_check"]
 
 
 def register_fb_check(name: str, backward_method: Optional[str], scale_px: float = 0.5,
@@ -164,7 +165,7 @@ class Sampler:
     their weight.
     """
 
-    def __init__(self, width: int, height: int, max_samples: int = 2000, fb_threshold: float = 1.0,
+    def __init__(self, width: int, height: int, max_samples: int = DEFAULTS["max_samples"], fb_threshold: float = 1.0,
                  fb_scale: float = 0.5):
         self.width, self.height = int(width), int(height)
         self.max_samples = int(max_samples)

@@ -17,6 +17,7 @@ from typing import Optional, Union
 
 import numpy as np
 
+from .config import DEFAULTS, setting
 from .core.egomotion import Status
 from .core.smoothing import (DISAGREEMENT_CHI2, HEADING_NOISE_GRID, JERK_NOISE_GRID, MODELS, OMEGA_NOISE_GRID,
                              FixedLagSmoother, SmoothedStep, measurement_chi2)
@@ -32,11 +33,11 @@ __all__ = ["SmoothedMotion", "SmoothSettings", "PairSmoother", "DEFAULT_MODEL", 
 # made KITTI 28 % and TUM 39 % worse than raw, "auto" is no worse than raw on any sequence.
 # The heading's fixed value is no worse than raw on every sequence, "auto" is (KITTI's RMS
 # +11 %, TartanAir's median +12 %).
-DEFAULT_MODEL = "constant_acceleration"
-DEFAULT_OMEGA_NOISE = "auto"  # or a number: rad/s^3 (random_walk: rad/s^2) per sqrt(Hz)
-DEFAULT_HEADING_NOISE = 0.15  # 1/s per sqrt(Hz)
-DEFAULT_LAG = 30  # pairs: the fixed-lag values within 1 sigma of the whole-run smoother on every sequence
-MAX_LAG = 10_000
+DEFAULT_MODEL = DEFAULTS["smooth_model"]
+DEFAULT_OMEGA_NOISE = DEFAULTS["smooth_omega_noise"]  # or a number: rad/s^3 (random_walk: rad/s^2) per sqrt(Hz)
+DEFAULT_HEADING_NOISE = DEFAULTS["smooth_heading_noise"]  # 1/s per sqrt(Hz)
+DEFAULT_LAG = DEFAULTS["smooth_lag"]  # pairs: the fixed-lag values within 1 sigma of the whole-run smoother on every sequence
+MAX_LAG = int(setting("smooth_lag").maximum)
 NOISE_UNITS = {"constant_acceleration": "rad/s^3/sqrt(Hz) (angular jerk)",
                "random_walk": "rad/s^2/sqrt(Hz) (angular acceleration)"}
 HEADING_NOISE_UNIT = "1/s/sqrt(Hz) (rate of change of the unit heading)"

@@ -22,6 +22,7 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
+from .config import DEFAULTS
 from .core.egomotion import DEFAULT_CONFIG, Egomotion, Status
 from .core.lie import exp_so3
 from .core.scale import PairStructure, StepRatio, step_ratio, transported, weighted_median
@@ -46,11 +47,11 @@ SCALE_SOURCES = ("ratio", "held", "speed", "plane")
 SCALE_STATUSES = (Status.OK, Status.UNCERTAIN, Status.AMBIGUOUS, Status.PLANAR)
 MAX_RATIO_LOG_SIGMA = 0.1  # a step ratio known worse than this (relative, 1 sigma) is not used: the speed is held
 LOOKAHEAD_PAIRS = 3  # pairs at the start of a run held until a later pair can choose among their solutions
-MAX_SIGMA_PX = 0.5  # an 'ok' pair whose omega uncertainty moves the image by more than this is 'uncertain'
+MAX_SIGMA_PX = DEFAULTS["max_sigma_px"]  # an 'ok' pair whose omega uncertainty moves the image by more than this is 'uncertain'
 # ... or whose uncertainty is more than this many times the median of the run's pairs so far
 # (once there are RELATIVE_SIGMA_PAIRS of them): with honest Gaussian errors a pair at the
 # median has no chance of an error 5x the median error, a pair at 2.5x about 1 in 50.
-RELATIVE_SIGMA = 2.5
+RELATIVE_SIGMA = DEFAULTS["max_sigma_ratio"]
 RELATIVE_SIGMA_PAIRS = 10
 # ... or whose fit rests on fewer inliers than this: the covariance is an asymptotic one (with
 # 10-30 flows its NEES median was 5-28 on independent noise) and a handful of flows can agree

@@ -137,7 +137,7 @@ def test_footage_in_chunks_equals_run_and_the_manifest_says_the_orientation(tmp_
     manifest.write_text(f"input,camera,orientation\n{vfr['video']},{vfr['camera']},\n"
                         f"{tagged['video']},{tagged['camera']},display\n")
     items = collect_inputs([str(manifest)])
-    assert [i.orientation for i in items] == [None, "display"]
+    assert [i.settings.get("orientation") for i in items] == [None, "display"]
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
             Client(cluster) as client:
         res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), chunk_pairs=4)
@@ -279,9 +279,11 @@ def test_inputs_are_named_and_found_as_a_user_means_them(tmp_path):
     ("\ufeffinput,camera\r\nclip.mkv,\r\n", None),  # a spreadsheet's UTF-8 CSV: its byte-order mark
     ("input,camera\n", "header but no inputs"),
     ("input,camera\nclip.mkv,cam.json,extra\n", "3 fields, the header has 2"),
-    ("input,fps\nclip.mkv,0\n", "fps must be positive"),
-    ("input,speed\nclip.mkv,-1\n", "speed must be positive"),
-    ("input,fps\nclip.mkv,nan\n", "fps must be positive"),
+    ("input,fps\nclip.mkv,0\n", r"line 2: fps must be a number in \(0, 100000\], got 0.0"),
+    ("input,speed\nclip.mkv,-1\n", r"speed must be a number in \(0, 1e\+06\], got -1.0"),
+    ("input,fps\nclip.mkv,nan\n", r"fps must be a number in \(0, 100000\], got nan"),
+    ("input,orientation\nclip.mkv,up\n", "orientation must be one of sensor, display, got 'up'"),
+    ("input,samples\nclip.mkv,many\n", "samples must be a whole number, got 'many'"),
 ])
 def test_manifest_rows_are_checked(tmp_path, text, message):
     from flowmotion.batch import read_manifest
@@ -595,3 +597,34 @@ def test_a_ground_truth_found_beside_an_input_on_another_clock_does_not_fail_it(
     assert any("(found beside the input) is not used" in n and "do not overlap" in n for n in summary["notices"])
     assert "accuracy" not in summary or summary["accuracy"] is None
     assert refused["status"] == "failed" and "do not overlap" in refused["message"]  # named: refused as run --gt
+
+
+def test_batch_takes_every_setting_of_run_on_its_command_line_and_per_input_in_its_manifest(clips, tmp_path):
+    """`flowmotion batch` with run's options (--start/--end/--stride, --samples, --threshold-px,
+    --no-recording: the settings schema gives both commands the same) and a manifest column
+    that sets one input's --fb-check and --samples: each run directory holds the rows
+    `flowmotion run` writes with the same flags."""
+    from typer.testing import CliRunner
+
+    from flowmotion_cli.main import app
+
+    runner = CliRunner()
+    walk, turn = clips["walk"], clips["turn"]
+    common = ["--start", "1", "--end", "11", "--stride", "2", "--threshold-px", "1.5", "--no-recording", "-q"]
+    manifest = tmp_path / "inputs.csv"
+    manifest.write_text(f"input,camera,samples,fb_check\n{walk['video']},{walk['camera']},800,same\n"
+                        f"{turn['video']},{turn['camera']},,\n")
+    res = runner.invoke(app, ["batch", str(manifest), "--out", str(tmp_path / "b"), "--workers", "1", "--samples",
+                              "600", *common])
+    assert res.exit_code == 0, res.output
+    for paths, own in ((walk, ["--samples", "800", "--fb-check", "same"]), (turn, ["--samples", "600"])):
+        name = Path(paths["video"]).stem
+        out = tmp_path / f"run-{name}"
+        res = runner.invoke(app, ["run", str(paths["video"]), "--camera", str(paths["camera"]), "--out", str(out),
+                                  "--jobs", "1", *common, *own])
+        assert res.exit_code == 0, res.output
+        same_outputs(tmp_path / "b" / name, out)
+        settings = json.loads((tmp_path / "b" / name / "summary.json").read_text())["settings"]
+        assert (settings["start"], settings["end"], settings["stride"], settings["threshold_px"]) == (1, 11, 2, 1.5)
+        assert not (tmp_path / "b" / name / "recording.rrd").exists()
+    assert (tmp_path / "b" / "corridor" / "motion.csv").read_text().count("\n") == 1 + 4  # frames 1, 3, ..., 9: 4 pairs

@@ -164,18 +164,10 @@ def test_choices_are_the_library_registries_and_help_fits_100_columns():
     import subprocess
     import sys
 
-    from flowmotion.io.groundtruth import GT_FORMATS, GT_MATCHES
-    from flowmotion.measure import ESTIMATORS, PREWARP_MODES
-    from flowmotion.samples import FB_CHECKS
     from flowmotion.synth import CODECS, LENSES, SCENES
     from flowmotion_cli import main as cli
 
-    from flowmotion.samples import DEFAULT_FB_CHECK
-
-    assert cli.ESTIMATOR_NAMES == tuple(ESTIMATORS) and cli.FB_CHECK_NAMES == tuple(FB_CHECKS)
-    assert cli.FB_CHECK_DEFAULT == DEFAULT_FB_CHECK
-    assert cli.PREWARP_NAMES == PREWARP_MODES and cli.GT_FORMAT_NAMES == GT_FORMATS
-    assert set(cli.MATCH_NAMES) == set(GT_MATCHES)
+    # the run's settings' choices: tests/test_config.py::test_choices_are_the_registries
     assert cli.SCENE_NAMES == SCENES and cli.LENS_NAMES == LENSES and cli.CODEC_NAMES == tuple(CODECS)
     for command in ("", "run", "batch", "synth", "info", "eval", "camera", "version"):
         env = dict(os.environ, COLUMNS="100", TERM="dumb")

@@ -364,13 +364,11 @@ def test_options_are_checked():
 
 
 def test_cli_smooth_on_a_synth_clip(tmp_path):
-    from flowmotion_cli import main as cli
+    from flowmotion.config import setting
     from flowmotion.core.smoothing import MODELS as CORE_MODELS
-    from flowmotion.smooth import DEFAULT_HEADING_NOISE, DEFAULT_LAG, DEFAULT_OMEGA_NOISE
+    from flowmotion_cli import main as cli
 
-    assert set(cli.SMOOTH_MODEL_NAMES) == set(CORE_MODELS) and cli.SMOOTH_LAG_DEFAULT == DEFAULT_LAG
-    assert cli.SMOOTH_OMEGA_NOISE_DEFAULT == DEFAULT_OMEGA_NOISE
-    assert cli.SMOOTH_HEADING_NOISE_DEFAULT == DEFAULT_HEADING_NOISE
+    assert set(setting("smooth_model").choices) == set(CORE_MODELS)  # the defaults: tests/test_config.py
     runner = CliRunner()
 
     def invoke(*args):

@@ -27,6 +27,7 @@ from typing import Optional
 
 import numpy as np
 
+from .defaults import AMBIGUITY_PX, FLOW_PRECISION_PX, THRESHOLD_PX
 from . import kernels
 from ._checks import as_float_array
 from .epipolar import (
@@ -929,10 +930,10 @@ def _ransac(q, u, weights, threshold, perspective, rng, confidence, max_hypothes
 
 # --------------------------------------------------------------------------- default estimator
 def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, dt: Optional[float] = None,
-                       focal_px: Optional[float] = None, threshold_px: float = 2.0, confidence: float = 0.999,
+                       focal_px: Optional[float] = None, threshold_px: float = THRESHOLD_PX, confidence: float = 0.999,
                        max_hypotheses: Optional[int] = None, select_model: bool = True, model_confidence: float = 0.99,
-                       flow_precision_px: float = 0.05, seed: Optional[int] = 0,
-                       rotation_iterations: Optional[int] = None, ambiguity_px: float = 2.0,
+                       flow_precision_px: float = FLOW_PRECISION_PX, seed: Optional[int] = 0,
+                       rotation_iterations: Optional[int] = None, ambiguity_px: float = AMBIGUITY_PX,
                        config: Optional[EstimatorConfig] = None, start: Optional[Egomotion] = None,
                        flow_error: Optional[FlowErrorModel] = None) -> Egomotion:
     """Robust, refined, degeneracy-aware camera motion from flow: flowmotion's default.

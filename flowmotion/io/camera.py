@@ -16,6 +16,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from ..config import setting
 from ..errors import CameraError
 
 __all__ = ["Camera", "CameraError", "load_camera", "camera_from_flags", "assumed_camera", "DEFAULT_HFOV_DEG",
@@ -23,7 +24,7 @@ __all__ = ["Camera", "CameraError", "load_camera", "camera_from_flags", "assumed
 
 DEFAULT_HFOV_DEG = 60.0  # horizontal field of view assumed when no camera is given
 MAX_SIZE_PX = 100_000  # image sides beyond this are a mistake (and overflow OpenCV)
-MAX_FPS = 100_000.0
+MAX_FPS = float(setting("fps").maximum)  # flowmotion.config: --fps and a camera's fps alike
 MAX_FOCAL_PX = 1e6  # beyond a 100 MP sensor behind a 1 deg lens
 MAX_DISTORTION = 1e4  # |coefficient|; real calibrations stay well below 1e3
 CAMERA_MODELS = ("pinhole", "fisheye")

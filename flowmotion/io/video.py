@@ -22,6 +22,7 @@ from typing import Iterator, Optional
 
 import numpy as np
 
+from ..config import DEFAULTS
 from ..errors import SourceError, TimestampsError, TruncatedInputError
 
 __all__ = ["Frame", "SourceInfo", "SourceError", "TruncatedInputError", "open_source", "probe_source",
@@ -56,7 +57,7 @@ class SourceInfo:
     duration: Optional[float]
     source_size: Optional[tuple] = None  # (width, height) before resizing, in the processed orientation
     rotation_tag_deg: int = 0  # the container's display rotation: displayed = stored turned clockwise by this
-    orientation: str = "sensor"  # "sensor": frames as stored; "display": turned by rotation_tag_deg
+    orientation: str = DEFAULTS["orientation"]  # "sensor": frames as stored; "display": turned by rotation_tag_deg
     time_source: str = "frame rate"  # where frame times come from: timestamps, fps, container or frame rate
     stored_size: Optional[tuple] = None  # (width, height) of the frames as stored in the file
 
@@ -191,7 +192,7 @@ def snap_to_frame_grid(pts_s: float, fps: Optional[float]) -> float:
     return grid if abs(grid - pts_s) <= min(1e-3, 0.25 / fps) else pts_s
 
 
-def probe_source(path, fps: Optional[float] = None, orientation: str = "sensor") -> SourceInfo:
+def probe_source(path, fps: Optional[float] = None, orientation: str = DEFAULTS["orientation"]) -> SourceInfo:
     """What flowmotion sees in a video or image sequence, without decoding it all.
 
     Parameters
@@ -328,7 +329,7 @@ def _to_gray(image: np.ndarray) -> np.ndarray:
 def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optional[int] = None, stride: int = 1,
                 resize: Optional[tuple[int, int]] = None, timestamps=None, keep_color: bool = False,
                 fallback_fps: Optional[float] = None,
-                orientation: str = "sensor", decode_threads: Optional[int] = None
+                orientation: str = DEFAULTS["orientation"], decode_threads: Optional[int] = None
                 ) -> tuple[SourceInfo, Iterator[Frame]]:
     """Open a video or image sequence; return its info and an iterator of frames.
 
