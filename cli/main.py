@@ -376,9 +376,8 @@ def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: boo
                        + (f", heading error median {smoothed['heading_error_median_deg']:.2f} deg"
                           if smoothed.get("heading_error_median_deg") is not None
                           and smoothed["heading_error_median_deg"] == smoothed["heading_error_median_deg"] else ""))
-    smooth = ", trajectory_smoothed.tum" if "smoothing" in summary else ""
-    typer.echo(f"-> {out_dir}/ (motion.csv, covariance.csv, trajectory.tum{smooth}, regions.csv{', recording.rrd' if recording else ''}, "
-               f"summary.json)")
+    written = [Path(path).name for path in summary.get("files", {}).values()]  # the sinks' own files, in order
+    typer.echo(f"-> {out_dir}/ ({', '.join(written)})")
     typer.echo("next:")
     if recording:
         typer.echo(f"  rerun {_shell_quote(out_dir / 'recording.rrd')}")

@@ -34,7 +34,7 @@ from typing import Any, Callable, Optional
 from .core.defaults import AMBIGUITY_PX, FLOW_PRECISION_PX, THRESHOLD_PX  # the estimator's own
 from .flow import DEFAULT_FLOW, FLOW_METHODS  # the registry of flow methods (import-light)
 
-__all__ = ["Setting", "SETTINGS", "DEFAULTS", "SECTIONS", "PANELS", "setting", "check", "parse_text",
+__all__ = ["Setting", "SETTINGS", "DEFAULTS", "SECTIONS", "PANELS", "setting", "check", "parse_text", "registered_choices",
            "manifest_columns", "settings_from_toml", "options_table", "flag_of"]
 
 # What a setting is about (summary.json groups nothing by it; docs/cli.md's table does) and the
@@ -72,6 +72,12 @@ class Setting:
         The range of a number (None: unbounded on that side); ``lower_open``: the minimum
         itself is refused.
     choices : tuple of str
+        The built-in choices (what ``--help`` lists).
+    registry : str
+        ``"module:NAME"`` of the registry the choices come from (a dict or tuple), read when a
+        value is checked: a method registered by a notebook or a plugin
+        (``flowmotion.flow.register_flow_method``, ``flowmotion.measure.register_estimator``) is
+        accepted by RunOptions, manifests and ``--config`` files.
     flag : str or None
         The command-line flag (default: ``--`` and the name with dashes; a ``bool`` whose flag
         turns it off, such as ``--no-recording``, has ``inverted``).
@@ -92,6 +98,7 @@ class Setting:
     maximum: Optional[float] = None
     lower_open: bool = False
     choices: tuple = ()
+    registry: str = ""
     flag: Optional[str] = None
     inverted: bool = False
     manifest: bool = True
@@ -137,11 +144,11 @@ SETTINGS: tuple = (
             flag="--rescale-camera"),
     # Flow and its sampling
     Setting("flow", "flow", FLOW, "choice", DEFAULT_FLOW, "Optical flow method (docs/flow_methods.md).", "METHOD",
-            choices=tuple(FLOW_METHODS)),
+            choices=tuple(FLOW_METHODS), registry="flowmotion.flow:FLOW_METHODS"),
     Setting("fb_check", "flow", FLOW, "choice", "dis-ultrafast", "Backward field of the forward-backward check: DIS "
             "ultrafast, the flow method itself (same), none, or escalate: DIS ultrafast, and the pairs it leaves in "
             "doubt measured again with the flow method itself (docs/fb_checks.md).", "CHECK",
-            choices=("dis-ultrafast", "same", "none", "escalate")),
+            choices=("dis-ultrafast", "same", "none", "escalate"), registry="flowmotion.samples:FB_CHECKS"),
     Setting("fb_threshold_px", "flow", FLOW, "float", None, "Forward-backward error beyond which a sample is dropped "
             "(default: the check's own, 1.0 px for both built-in checks).", "PX", 0.0, 1000.0, lower_open=True,
             command_line=False),
@@ -154,7 +161,7 @@ SETTINGS: tuple = (
             flag="--samples"),
     # Estimator
     Setting("estimator", "estimator", ESTIMATION, "choice", "flowmotion", "flowmotion, or a baseline for comparison.",
-            "NAME", choices=("flowmotion", "linear", "heeger_jepson", "opencv")),
+            "NAME", choices=("flowmotion", "linear", "heeger_jepson", "opencv"), registry="flowmotion.measure:ESTIMATORS"),
     Setting("threshold_px", "estimator", ESTIMATION, "float", THRESHOLD_PX, "RANSAC inlier threshold.", "PX", 0.0, 1000.0,
             lower_open=True),
     Setting("flow_precision_px", "estimator", ESTIMATION, "float", FLOW_PRECISION_PX, "Noise floor of the model tests (pixels per "
@@ -257,12 +264,24 @@ def check(s: Setting, value: Any, called: Optional[Callable[[str], str]] = None)
         if not isinstance(value, bool):
             raise OptionsError(f"{name} must be True or False, got {value!r}")
     elif s.kind == "choice":
-        if value not in s.choices:
-            raise OptionsError(f"{name} must be one of {', '.join(s.choices)}, got {value!r}")
+        choices = registered_choices(s)
+        if value not in choices:
+            raise OptionsError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
     elif s.kind == "str":
         if not isinstance(value, str):
             raise OptionsError(f"{name} must be text, got {value!r}")
     # "size" and "noise" are checked where they are parsed (flowmotion.pipeline.validate_options)
+
+
+def registered_choices(s: Setting) -> tuple:
+    """The choices of setting ``s`` as its registry holds them now (the built-in ones without
+    a registry)."""
+    if not s.registry:
+        return s.choices
+    import importlib
+
+    module, name = s.registry.split(":")
+    return tuple(getattr(importlib.import_module(module), name))
 
 
 def _is_number(value) -> bool:

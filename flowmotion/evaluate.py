@@ -36,6 +36,11 @@ from .io.groundtruth import (GT_MIN_COVERAGE, GT_TIME_TOLERANCE_S, choose_match,
                              match_ground_truth, read_ground_truth, read_gyro)
 from .io.writers import read_tum, write_json_atomic
 
+# What eval writes into a run directory (flowmotion.pipeline.own_outputs counts them as the run's own)
+EVAL_JSON, EVAL_MD = "eval.json", "eval.md"
+EVAL_PLOTS = ("eval_omega.png", "eval_errors.png", "eval_trajectory.png")
+EVAL_OUTPUTS = (EVAL_JSON, EVAL_MD) + EVAL_PLOTS
+
 __all__ = ["evaluate_run", "parse_axes"]
 
 
@@ -458,8 +463,8 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = DEFAULTS["g
                                                                        np.nan), ate, motion["scale_source"],
                                                 reference_rows(motion["frame"], motion["scale_reference"]))
     aligned = result.pop("_aligned", None)
-    write_json_atomic(run_dir / "eval.json", result)
-    _write_text_atomic(run_dir / "eval.md", _markdown(result))
+    write_json_atomic(run_dir / EVAL_JSON, result)
+    _write_text_atomic(run_dir / EVAL_MD, _markdown(result))
     if plots:
         heading = angle_between(v, references["ground truth"][1]) if "ground truth" in references else None
         _plots(run_dir, t, omega, per_pair, status, aligned, heading)
@@ -641,7 +646,7 @@ def _plots(run_dir, t, omega, per_pair, status, aligned, heading=None):
     axes[0].set_title("camera angular velocity, camera axes")
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
-    _savefig(fig, run_dir / "eval_omega.png")
+    _savefig(fig, run_dir / EVAL_PLOTS[0])
     plt.close(fig)
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
@@ -662,7 +667,7 @@ def _plots(run_dir, t, omega, per_pair, status, aligned, heading=None):
     axes[1].set_ylabel("frame pairs")
     axes[1].set_title("translation direction error")
     fig.tight_layout()
-    _savefig(fig, run_dir / "eval_errors.png")
+    _savefig(fig, run_dir / EVAL_PLOTS[1])
     plt.close(fig)
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 8), layout="constrained")
@@ -696,5 +701,5 @@ def _plots(run_dir, t, omega, per_pair, status, aligned, heading=None):
     axes[1][1].set_title("angular velocity error over time")
     axes[1][1].legend(fontsize=8)
     axes[1][1].grid(alpha=0.3)
-    _savefig(fig, run_dir / "eval_trajectory.png")
+    _savefig(fig, run_dir / EVAL_PLOTS[2])
     plt.close(fig)

@@ -52,11 +52,12 @@ from .measure import (ESTIMATORS, PREWARP_MODES, MeasureSettings, PairMeasuremen
 from .parallel import default_jobs, ordered_map, prestart_workers, single_threaded_numerics
 from .regions import grid_regions, regions_from_masks
 from .samples import FB_CHECKS
-from .sinks import SINKS, SinkContext
+from .evaluate import EVAL_OUTPUTS
+from .sinks import SINKS, STANDARD_SINKS, SinkContext, run_sinks, sink_filename
 from .smooth import MODELS, PairSmoother, SmoothSettings, parse_noise
 from .track import ScalePolicy, Tracker, hidden_parallax_px
 
-__all__ = ["RunOptions", "RunResult", "OutputExistsError", "OWN_OUTPUTS", "validate_options", "run", "plan_run", "write_run", "measure_video",
+__all__ = ["RunOptions", "RunResult", "OutputExistsError", "OWN_OUTPUTS", "own_outputs", "SUMMARY_FILE", "validate_options", "run", "plan_run", "write_run", "measure_video",
            "ground_truth_rates", "rotation_prewarp", "ESTIMATORS", "check_run_arguments"]
 
 JPEG_QUALITY = 80
@@ -64,9 +65,17 @@ MAX_RECORDED_IMAGES = 300  # inputs with more frames log every n-th image (unles
 
 
 MAX_JOBS = 256  # worker processes (each holds a copy of the measurement code: ~150 MB)
-# flowmotion's own files in a run directory: what --overwrite replaces (nothing else is touched)
-OWN_OUTPUTS = ("motion.csv", "covariance.csv", "trajectory.tum", "trajectory_smoothed.tum", "regions.csv",
-               "recording.rrd", "summary.json", "eval.json", "eval.md", "eval_omega.png", "eval_errors.png", "eval_trajectory.png")
+SUMMARY_FILE = "summary.json"
+
+
+def own_outputs() -> tuple:
+    """flowmotion's own files in a run directory, what ``--overwrite`` replaces (nothing else
+    is touched): every standard sink's file (:data:`flowmotion.sinks.STANDARD_SINKS`, those
+    registered since too), summary.json, and what ``eval`` writes."""
+    return tuple(f for f in (sink_filename(n) for n in STANDARD_SINKS) if f) + (SUMMARY_FILE,) + EVAL_OUTPUTS
+
+
+OWN_OUTPUTS = own_outputs()  # as at import; own_outputs() also counts sinks registered since
 PREVIOUS_DIR = ".flowmotion-previous"  # the outputs --overwrite replaces, kept until the new run's first pair
 STASH_MARKER = ".flowmotion-stash"  # inside PREVIOUS_DIR: it is flowmotion's (never a user's folder)
 LOCK_INFO = ".flowmotion-lock"  # who writes the folder (pid, start, command) while the folder's lock is held
@@ -146,7 +155,7 @@ def ground_truth_rates(path, frames: list[int], times: list[float]) -> dict:
 
 
 def _own_outputs(out_dir: Path, extra: tuple = ()) -> list[Path]:
-    names = set(OWN_OUTPUTS) | set(extra)
+    names = set(own_outputs()) | set(extra)
     return [p for p in out_dir.iterdir()
             if p.name in names or (p.name.endswith(".tmp") and p.name[:-4] in names)
             or (p.name.endswith(".tmp.png") and p.name[:-8] + ".png" in names)]
@@ -156,7 +165,7 @@ class _OutputDir:
     """The run directory, prepared so that a run never loses the previous results.
 
     Without ``overwrite`` the directory must be empty (or new). With it, flowmotion's own
-    outputs there (:data:`OWN_OUTPUTS`; links are moved as links, their targets never
+    outputs there (:func:`own_outputs`; links are moved as links, their targets never
     touched) are moved into ``.flowmotion-previous/`` and the new run writes fresh files
     beside the user's other files. Once the new run has written its first pair the old
     outputs are deleted; a run that ends before its first pair (bad input found late, an
@@ -787,9 +796,8 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
     """
     out_dir = Path(out_dir)
     notices = [] if notices is None else notices
-    names = (["motion", "covariance", "trajectory"] + (["trajectory_smoothed"] if opts.smooth else []) + ["regions"]
-             + (["recording"] if opts.recording else []) + list(opts.extra_sinks))
-    extra_names = tuple(getattr(SINKS[n], "filename", "") for n in opts.extra_sinks)
+    names = run_sinks(opts)
+    extra_names = tuple(sink_filename(n) for n in opts.extra_sinks)
     raise_if_stopped()
     outdir = _OutputDir(out_dir, opts.overwrite, tuple(n for n in extra_names if n))
     try:
@@ -813,13 +821,8 @@ def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, st
                       codec=plan.info.codec if _video_asset_codec(plan.info, opts) else None,
                       image_every=plan.image_every, ground_truth=plan.ground_truth, smoothing=opts.smooth,
                       calibration=plan.calibration)
-    files = {"motion": out_dir / "motion.csv", "covariance": out_dir / "covariance.csv",
-             "trajectory": out_dir / "trajectory.tum",
-             "regions": out_dir / "regions.csv", "summary": out_dir / "summary.json"}
-    if opts.smooth:
-        files["trajectory_smoothed"] = out_dir / "trajectory_smoothed.tum"
-    if opts.recording:
-        files["recording"] = out_dir / "recording.rrd"
+    files = {name: out_dir / sink_filename(name) for name in names if sink_filename(name)}
+    files["summary"] = out_dir / SUMMARY_FILE
     smoother = None
     if opts.smooth:
         smoother = PairSmoother(SmoothSettings.from_options(

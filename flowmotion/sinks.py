@@ -3,6 +3,14 @@
 Every sink has ``start(first_frame)``, ``write(pair)`` and ``close()``; each line or block
 is flushed as it is written, so an interrupted run leaves valid files. Sinks are looked up
 by name in :data:`SINKS` (name -> factory), so a notebook or a batch runner can add its own.
+
+A sink describes itself: its ``filename``, ``content`` (one line: what the file holds) and
+``enabled(options)`` (whether a run with these :class:`flowmotion.RunOptions` writes it).
+The run's files (:func:`run_sinks`), what ``--overwrite`` may replace
+(:func:`flowmotion.pipeline.own_outputs`), the command line's end-of-run list and the
+README's outputs table (checked by ``tests/test_pipeline.py``) are read from them: a new
+output file is one sink, registered with :func:`register_sink` (``standard=True``: written by
+every run it is enabled for).
 """
 
 from __future__ import annotations
@@ -21,7 +29,8 @@ from .io.writers import COVARIANCE_COLUMNS, MOTION_AXES, MOTION_COLUMNS, SMOOTH_
 from .regions import REGION_COLUMNS
 from .track import TrackedPair
 
-__all__ = ["Sink", "SinkContext", "SINKS", "register_sink", "motion_row", "smoothed_row", "MotionSink",
+__all__ = ["Sink", "SinkContext", "SINKS", "STANDARD_SINKS", "register_sink", "run_sinks", "sink_filename",
+           "motion_row", "smoothed_row", "MotionSink",
            "CovarianceSink",
            "TrajectorySink", "SmoothedTrajectorySink", "RegionsSink", "RecordingSink"]
 
@@ -64,9 +73,24 @@ class SinkContext:
 
 
 class Sink:
-    """Base class: override what you need."""
+    """Base class: override what you need.
+
+    Attributes
+    ----------
+    filename : str
+        The file it writes in the run directory ("" for a sink that writes none).
+    content : str
+        What the file holds, one line (the README's outputs table has it at length).
+    """
 
     filename: str = ""
+    content: str = ""
+
+    @classmethod
+    def enabled(cls, options) -> bool:
+        """Whether a run with ``options`` (:class:`flowmotion.RunOptions`) writes this sink's
+        file (a standard sink; an extra one is written when named in ``extra_sinks``)."""
+        return True
 
     def __init__(self, ctx: SinkContext):
         self.ctx = ctx
@@ -133,6 +157,7 @@ class MotionSink(Sink):
     when the run smooths)."""
 
     filename = "motion.csv"
+    content = "per frame pair: time, omega (rad/s), heading, pose, status, sigmas (and the smoothed columns)"
 
     def __init__(self, ctx: SinkContext):
         super().__init__(ctx)
@@ -155,6 +180,7 @@ class CovarianceSink(Sink):
     no estimate."""
 
     filename = "covariance.csv"
+    content = "per frame pair: the upper triangle of the 6x6 covariance of (omega, v)"
 
     def __init__(self, ctx: SinkContext):
         super().__init__(ctx)
@@ -174,57 +200,58 @@ class CovarianceSink(Sink):
 
 
 class TrajectorySink(Sink):
-    """``trajectory.tum``: the camera-to-world pose of every frame (the first: identity)."""
+    """``trajectory.tum``: the camera-to-world pose of every frame (the first: identity), as
+    the tracker integrated it; :class:`SmoothedTrajectorySink` the same of the smoothed omega
+    and heading. One writer, parameterised by its source (``smoothed``)."""
 
     filename = "trajectory.tum"
+    content = "t tx ty tz qx qy qz qw per frame (first = identity), for evo"
+    smoothed = False  # the source: the tracked poses, or the smoothed motion integrated here
 
     def __init__(self, ctx: SinkContext):
         super().__init__(ctx)
-        self._w = TumWriter(self.path, "t tx ty tz qx qy qz qw: camera-to-world, world = first camera, "
-                                       f"OpenCV axes; scale: {ctx.scale_meaning}")
-
-    def start(self, first: Frame, image: Optional[bytes]) -> None:
-        self._w.write(first.time, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
-
-    def write(self, pair: TrackedPair) -> None:
-        m = pair.measurement
-        self._w.write(m.t + m.dt, pair.t_wc, quaternion_xyzw(pair.R_wc))
-
-    def close(self) -> None:
-        self._w.close()
-
-
-class SmoothedTrajectorySink(Sink):
-    """``trajectory_smoothed.tum``: the trajectory of the smoothed omega and heading
-    (:func:`flowmotion.smooth.integrate_smoothed`: the integration of trajectory.tum), one
-    pose per frame as trajectory.tum."""
-
-    filename = "trajectory_smoothed.tum"
-
-    def __init__(self, ctx: SinkContext):
-        super().__init__(ctx)
-        self._w = TumWriter(self.path, "t tx ty tz qx qy qz qw: camera-to-world from the smoothed omega and heading "
-                                       f"(--smooth), world = first camera, OpenCV axes; scale: {ctx.scale_meaning}")
+        source = "camera-to-world from the smoothed omega and heading (--smooth)" if self.smoothed \
+            else "camera-to-world"
+        self._w = TumWriter(self.path, f"t tx ty tz qx qy qz qw: {source}, world = first camera, OpenCV axes; "
+                                       f"scale: {ctx.scale_meaning}")
         self._R, self._t = np.eye(3), np.zeros(3)
 
     def start(self, first: Frame, image: Optional[bytes]) -> None:
         self._w.write(first.time, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
 
     def write(self, pair: TrackedPair) -> None:
-        from .smooth import integrate_smoothed
-
-        self._R, self._t = integrate_smoothed(pair, self._R, self._t)
         m = pair.measurement
-        self._w.write(m.t + m.dt, self._t, quaternion_xyzw(self._R))
+        if self.smoothed:
+            from .smooth import integrate_smoothed
+
+            self._R, self._t = integrate_smoothed(pair, self._R, self._t)
+            self._w.write(m.t + m.dt, self._t, quaternion_xyzw(self._R))
+        else:
+            self._w.write(m.t + m.dt, pair.t_wc, quaternion_xyzw(pair.R_wc))
 
     def close(self) -> None:
         self._w.close()
+
+
+class SmoothedTrajectorySink(TrajectorySink):
+    """``trajectory_smoothed.tum``: the trajectory of the smoothed omega and heading
+    (:func:`flowmotion.smooth.integrate_smoothed`: the integration of trajectory.tum), one
+    pose per frame as trajectory.tum; written by runs with ``--smooth``."""
+
+    filename = "trajectory_smoothed.tum"
+    content = "the trajectory of the smoothed omega and heading (--smooth), as trajectory.tum"
+    smoothed = True
+
+    @classmethod
+    def enabled(cls, options) -> bool:
+        return bool(options.smooth)
 
 
 class RegionsSink(Sink):
     """``regions.csv``: one row per frame pair and region."""
 
     filename = "regions.csv"
+    content = "per frame pair and region: the planar flow's eight parameters, its vector and tensor parts, invariants"
 
     def __init__(self, ctx: SinkContext):
         super().__init__(ctx)
@@ -242,6 +269,11 @@ class RecordingSink(Sink):
     """``recording.rrd``: the Rerun recording (:mod:`flowmotion.io.recording`)."""
 
     filename = "recording.rrd"
+    content = "the Rerun recording (open it with rerun)"
+
+    @classmethod
+    def enabled(cls, options) -> bool:
+        return bool(options.recording)
 
     def __init__(self, ctx: SinkContext):
         super().__init__(ctx)
@@ -266,11 +298,30 @@ class RecordingSink(Sink):
 
 
 SINKS: dict[str, Callable[[SinkContext], Sink]] = {
-    "motion": MotionSink, "covariance": CovarianceSink, "trajectory": TrajectorySink, "regions": RegionsSink,
-    "recording": RecordingSink,
-    "trajectory_smoothed": SmoothedTrajectorySink}
+    "motion": MotionSink, "covariance": CovarianceSink, "trajectory": TrajectorySink,
+    "trajectory_smoothed": SmoothedTrajectorySink, "regions": RegionsSink, "recording": RecordingSink}
+STANDARD_SINKS: list = list(SINKS)  # written by every run they are enabled for, in this order
 
 
-def register_sink(name: str, factory: Callable[[SinkContext], Sink]) -> None:
-    """Add (or replace) a sink: ``factory(SinkContext) -> Sink``."""
+def register_sink(name: str, factory: Callable[[SinkContext], Sink], standard: bool = False) -> None:
+    """Add (or replace) a sink: ``factory(SinkContext) -> Sink`` (a :class:`Sink` subclass
+    describes its file: ``filename``, ``content``, ``enabled``). ``standard``: every run
+    writes it where ``enabled(options)`` says so (else only runs that name it in
+    ``RunOptions.extra_sinks``); its file is then one of the run's own outputs."""
     SINKS[name] = factory
+    if standard and name not in STANDARD_SINKS:
+        STANDARD_SINKS.append(name)
+    elif not standard and name in STANDARD_SINKS:
+        STANDARD_SINKS.remove(name)
+
+
+def run_sinks(options) -> list:
+    """The names of the sinks a run with ``options`` writes: the standard ones it enables, in
+    order, then ``options.extra_sinks``."""
+    standard = [n for n in STANDARD_SINKS if getattr(SINKS[n], "enabled", lambda o: True)(options)]
+    return standard + [n for n in options.extra_sinks if n not in standard]
+
+
+def sink_filename(name: str) -> str:
+    """The file sink ``name`` writes ("" for none, or a factory that does not say)."""
+    return getattr(SINKS[name], "filename", "")

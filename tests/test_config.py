@@ -242,3 +242,19 @@ def test_the_summary_keeps_every_setting(tmp_path):
     kept = res.summary["settings"]
     for s in SETTINGS:
         assert s.name in kept, s.name
+
+
+def test_a_registered_method_is_a_choice_of_every_setting_path():
+    """A flow method registered at run time is accepted by RunOptions' check, a manifest cell
+    and a --config file (the setting reads its registry when it checks), not only at import."""
+    from flowmotion.flow import FLOW_METHODS, create_flow, register_flow_method
+    from flowmotion.pipeline import validate_options
+
+    with pytest.raises(OptionsError, match="flow must be one of"):
+        parse_text(setting("flow"), "my-flow")
+    register_flow_method("my-flow", "dense", lambda: create_flow("farneback"))
+    try:
+        assert parse_text(setting("flow"), "my-flow") == "my-flow"
+        validate_options(fm.RunOptions(flow="my-flow"))
+    finally:
+        del FLOW_METHODS["my-flow"]

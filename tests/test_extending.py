@@ -1,0 +1,51 @@
+"""docs/extending.md's examples, run as written: each change a newcomer makes is one place."""
+
+import os
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_examples_of_docs_extending_run(tmp_path, monkeypatch):
+    from flowmotion.flow import FLOW_METHODS
+    from flowmotion.measure import ESTIMATORS
+    from flowmotion.sinks import SINKS, STANDARD_SINKS
+    from flowmotion.synth import render_scene, write_scene
+
+    paths = write_scene(render_scene("corridor", n_frames=5, width=160, height=120), tmp_path / "sc")
+    os.link(paths["video"], tmp_path / "clip.mkv")
+    os.link(paths["camera"], tmp_path / "camera.json")
+    monkeypatch.chdir(tmp_path)
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "docs" / "extending.md").read_text(), re.S)
+    assert len(blocks) >= 4
+    saved = (dict(FLOW_METHODS), dict(ESTIMATORS), dict(SINKS), list(STANDARD_SINKS))
+    try:
+        scope: dict = {}
+        for block in blocks:
+            exec(compile(block, "docs/extending.md", "exec"), scope)
+        # the new file counts as the run's own while it is a standard sink (--overwrite replaces it)
+        from flowmotion.pipeline import own_outputs
+        from flowmotion.sinks import register_sink
+
+        register_sink("angular_speed", scope["SpeedSink"], standard=True)
+        assert "angular_speed.csv" in own_outputs()
+    finally:
+        FLOW_METHODS.clear(), FLOW_METHODS.update(saved[0])
+        ESTIMATORS.clear(), ESTIMATORS.update(saved[1])
+        SINKS.clear(), SINKS.update(saved[2])
+        STANDARD_SINKS[:] = saved[3]
+    assert (tmp_path / "out-flow" / "motion.csv").is_file() and (tmp_path / "out-estimator" / "motion.csv").is_file()
+
+
+def test_the_readme_lists_every_file_a_run_writes():
+    """The README's outputs table names every standard sink's file and summary.json (the
+    sinks describe themselves: flowmotion.sinks)."""
+    from flowmotion.pipeline import SUMMARY_FILE
+    from flowmotion.sinks import STANDARD_SINKS, sink_filename
+
+    text = (ROOT / "README.md").read_text()
+    table = text.split("## Outputs", 1)[1].split("\n\n", 2)[1]
+    for name in STANDARD_SINKS:
+        assert f"`{sink_filename(name)}`" in table, name
+    assert f"`{SUMMARY_FILE}`" in table
