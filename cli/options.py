@@ -24,7 +24,7 @@ import typer
 
 import typer.models
 
-from flowmotion.config import PANELS, SETTINGS, Setting, parse_text
+from flowmotion.config import PANELS, PRESETS, SETTINGS, Setting, parse_text
 
 COMMAND_LINE_SETTINGS = tuple(s for s in SETTINGS if s.command_line)
 
@@ -113,7 +113,7 @@ def with_settings(command):
     signature = inspect.signature(command, eval_str=True)  # the command module's names
     own = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in signature.parameters.values()
            if p.name not in ("settings", "given")]
-    parameters = _in_panel_order(own + [_parameter(s) for s in COMMAND_LINE_SETTINGS] + [_CONFIG])
+    parameters = _in_panel_order(own + [_parameter(s) for s in COMMAND_LINE_SETTINGS] + [_PRESET, _CONFIG])
     columns = {s.column: s for s in COMMAND_LINE_SETTINGS}
 
     @functools.wraps(command)
@@ -121,9 +121,11 @@ def with_settings(command):
         ctx = kwargs.get("ctx") or next((a for a in args if isinstance(a, typer.Context)), None)
         raw = {column: kwargs.pop(column) for column in list(kwargs) if column in columns}
         config = kwargs.pop("config", None)
+        preset = kwargs.pop("preset", None)
         given = {columns[c].name for c in raw if ctx is not None and
                  getattr(ctx.get_parameter_source(c), "name", "DEFAULT") != "DEFAULT"}
-        return command(*args, settings=RawSettings(raw, columns, given, config), given=given, **kwargs)
+        return command(*args, settings=RawSettings(raw, columns, given, config,
+                                                   None if preset is None else preset.value), given=given, **kwargs)
 
     wrapper.__signature__ = signature.replace(parameters=parameters)
     wrapper.__annotations__ = {p.name: p.annotation for p in parameters}
@@ -137,22 +139,36 @@ class RawSettings:
     file is read and every value converted there, where OptionsError can be reported by the
     command)."""
 
-    def __init__(self, raw: dict, columns: dict, given=frozenset(), config=None):
+    def __init__(self, raw: dict, columns: dict, given=frozenset(), config=None, preset: Optional[str] = None):
         self._raw, self._columns, self._given, self.config = raw, columns, set(given), config
-        self.from_config: set = set()  # the fields the --config file set (and no flag overrode)
+        self.preset = preset
+        self.from_config: set = set()  # the fields the --config file or the preset set (and no flag overrode)
 
     def fields(self) -> dict:
         out = {self._columns[c].name: field_value(self._columns[c], v) for c, v in self._raw.items()}
+        if self.preset is not None:
+            from flowmotion.config import PRESETS
+
+            from_preset = {k: v for k, v in PRESETS[self.preset].items() if k not in self._given}
+            out.update(from_preset)
+            self.from_config = set(from_preset)
         if self.config is not None:
             from flowmotion.config import settings_from_toml
 
             from_file = {k: v for k, v in settings_from_toml(self.config).items() if k not in self._given}
             out.update(from_file)
-            self.from_config = set(from_file)
+            self.from_config |= set(from_file)
         return out
 
 
 CONTROL_PANEL = "Run control"
+PresetChoice = choices_enum("PresetChoice", tuple(PRESETS))
+_PRESET = inspect.Parameter(
+    "preset", inspect.Parameter.KEYWORD_ONLY, default=None,
+    annotation=Annotated[Optional[PresetChoice], typer.Option(
+        "--preset", metavar="NAME", rich_help_panel=CONTROL_PANEL, show_default=False,
+        help=one_of("Named settings, each a measured trade of speed and accuracy (docs/presets.md); --config "
+                    "and the options given win over it", tuple(PRESETS)))])
 _CONFIG = inspect.Parameter(
     "config", inspect.Parameter.KEYWORD_ONLY, default=None,
     annotation=Annotated[Optional[Path], typer.Option(

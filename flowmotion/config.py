@@ -34,7 +34,7 @@ from typing import Any, Callable, Optional
 from .core.defaults import AMBIGUITY_PX, FLOW_PRECISION_PX, THRESHOLD_PX  # the estimator's own
 from .flow import DEFAULT_FLOW, FLOW_METHODS  # the registry of flow methods (import-light)
 
-__all__ = ["Setting", "SETTINGS", "DEFAULTS", "SECTIONS", "PANELS", "setting", "check", "parse_text", "registered_choices",
+__all__ = ["Setting", "SETTINGS", "DEFAULTS", "PRESETS", "SECTIONS", "PANELS", "setting", "check", "parse_text", "registered_choices",
            "manifest_columns", "settings_from_toml", "options_table", "flag_of"]
 
 # What a setting is about (summary.json groups nothing by it; docs/cli.md's table does) and the
@@ -216,6 +216,20 @@ SETTINGS: tuple = (
 
 _BY_NAME = {s.name: s for s in SETTINGS}
 DEFAULTS: dict = {s.name: s.default for s in SETTINGS}
+
+# Named configurations (``--preset``; as hloc keeps its confs): settings over the defaults, each a
+# measured point of docs/presets.md (benchmarks/presets.py: accuracy and wall time on every
+# sequence). A --config file and the flags given win over a preset. Each trades: no setting
+# measured is better on every sequence (docs/presets.md says where each loses).
+PRESETS: dict = {
+    # the second, derotated flow pass off, half the samples, no region analysis: 0.76x the wall
+    # time; fast turns lose most (synth fast_turn's omega median x2.7, TartanAir's +41 %)
+    "fast": {"prewarp": "off", "max_samples": 1000, "regions": "none"},
+    "default": {},
+    # the backward field of the flow method itself and twice the samples: 1.3-1.5x the wall
+    # time; TartanAir's RMS 0.218 -> 0.127 deg/frame, the ECD slider's RMS 0.357 -> 0.739
+    "accurate": {"fb_check": "same", "max_samples": 4000},
+}
 
 
 def setting(name: str) -> Setting:

@@ -127,10 +127,21 @@ def _bilinear(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """``field`` (H, W, 2) sampled at pixel positions ``xy`` (N, 2), bilinear, clamped."""
     import cv2
 
-    if len(xy) == 0:
+    n = len(xy)
+    if n == 0:
         return np.zeros((0, 2), np.float32)
-    m = xy.astype(np.float32).reshape(1, -1, 2)
-    return cv2.remap(field, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]
+    # cv2.remap's maps must be under 32767 a side: the points as rows of at most REMAP_ROW
+    # (each point's value does not depend on the layout)
+    width = min(n, REMAP_ROW)
+    rows = -(-n // width)
+    m = np.zeros((rows * width, 2), np.float32)
+    m[:n] = xy
+    m = m.reshape(rows, width, 2)
+    out = cv2.remap(field, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1, 2)[:n]
+
+
+REMAP_ROW = 4096  # points per row of _bilinear's maps (cv2.remap refuses maps of 32767 or more a side)
 
 
 def _transform(H: np.ndarray, xy: np.ndarray) -> np.ndarray:

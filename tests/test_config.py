@@ -128,9 +128,9 @@ def test_run_and_batch_have_every_setting_with_the_same_flag_default_help_and_pa
     own_run = set(run) - {s.column for s in COMMAND_LINE_SETTINGS}
     own_batch = set(batch) - {s.column for s in COMMAND_LINE_SETTINGS}
     assert own_run == {"input", "camera", "fx", "fy", "cx", "cy", "dist", "hfov", "timestamps", "mask", "out",
-                       "overwrite", "gt", "jobs", "config", "quiet", "verbose"}, own_run
+                       "overwrite", "gt", "jobs", "preset", "config", "quiet", "verbose"}, own_run
     assert own_batch == {"inputs", "out", "camera", "hfov", "workers", "scheduler", "chunk_pairs", "overwrite",
-                         "config", "quiet", "verbose"}, own_batch
+                         "preset", "config", "quiet", "verbose"}, own_batch
 
 
 SAMPLE_TEXT = {"int": "7", "float": "3.5", "bool": "true", "size": "320x240", "noise": "0.2", "str": "2x3"}
@@ -258,3 +258,38 @@ def test_a_registered_method_is_a_choice_of_every_setting_path():
         validate_options(fm.RunOptions(flow="my-flow"))
     finally:
         del FLOW_METHODS["my-flow"]
+
+
+def test_a_preset_sets_its_settings_under_a_config_file_and_the_flags(tmp_path):
+    """--preset fast|default|accurate: its settings (flowmotion.config.PRESETS, every one a
+    setting with a valid value), then a --config file's, then the flags given."""
+    import json
+
+    from flowmotion.config import PRESETS
+    from flowmotion.synth import render_scene, write_scene
+
+    for name, values in PRESETS.items():
+        for key, value in values.items():
+            from flowmotion.config import check
+
+            check(setting(key), value)
+    assert set(PRESETS) == {"fast", "default", "accurate"} and PRESETS["default"] == {}
+    paths = write_scene(render_scene("corridor", n_frames=4, width=160, height=120), tmp_path / "sc")
+    config = tmp_path / "run.toml"
+    config.write_text("samples = 1500\n")
+    runner = CliRunner()
+
+    def settings_of(*args):
+        out = tmp_path / f"out{len(list(tmp_path.iterdir()))}"
+        res = runner.invoke(app, ["run", str(paths["video"]), "--camera", str(paths["camera"]), "--out", str(out),
+                                  "--no-recording", "-q", *args])
+        assert res.exit_code == 0, res.output
+        return json.loads((out / "summary.json").read_text())["settings"]
+
+    fast = settings_of("--preset", "fast")
+    assert (fast["prewarp"], fast["max_samples"], fast["regions"]) == ("off", 1000, "none")
+    assert settings_of("--preset", "fast", "--config", str(config))["max_samples"] == 1500
+    both = settings_of("--preset", "accurate", "--config", str(config), "--samples", "700")
+    assert (both["fb_check"], both["max_samples"]) == ("same", 700)
+    res = runner.invoke(app, ["run", str(paths["video"]), "--preset", "fastest"])
+    assert res.exit_code == 2 and "fastest" in res.output

@@ -167,3 +167,26 @@ def test_frames_of_noise_are_degenerate_never_a_motion(corridor_pairs):
         m = measure_pair(a, b, settings)
         assert m.estimate.status == "ok"
         assert photometric_agreement(a.gray, b.gray, m.samples.points, m.samples.displacement) > 0.9
+
+
+def test_many_samples_are_sampled_from_the_backward_field_in_rows():
+    """cv2.remap refuses maps of 32767 points or more a side: --samples 4000 drew over 32767
+    candidates on a 640x480 TartanAir pair and ended the run with an OpenCV assertion. The
+    points go in rows now, each value as a single row gave it."""
+    from flowmotion.samples import REMAP_ROW, _bilinear
+
+    rng = np.random.default_rng(0)
+    field = rng.normal(size=(48, 64, 2)).astype(np.float32)
+    xy = rng.uniform([0, 0], [63, 47], size=(40000, 2))
+    many = _bilinear(field, xy)
+    assert many.shape == (40000, 2)
+    for part in (slice(0, REMAP_ROW), slice(REMAP_ROW, 2 * REMAP_ROW), slice(39000, 40000)):
+        np.testing.assert_array_equal(many[part], _bilinear(field, xy[part]))
+    x0, y0 = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)
+    fx, fy = xy[:, 0] - x0, xy[:, 1] - y0
+    x1, y1 = np.minimum(x0 + 1, 63), np.minimum(y0 + 1, 47)
+    expect = (field[y0, x0] * ((1 - fx) * (1 - fy))[:, None] + field[y0, x1] * (fx * (1 - fy))[:, None]
+              + field[y1, x0] * ((1 - fx) * fy)[:, None] + field[y1, x1] * (fx * fy)[:, None])
+    # OpenCV's bilinear weights are fixed-point (steps of 1/32): within a 32nd of the corners' spread
+    spread = np.abs(field).max() * 2
+    np.testing.assert_allclose(many, expect, atol=spread / 32)
