@@ -31,13 +31,13 @@ from typing import Callable, Iterator, Optional
 
 from .calibrate import AUTO_CAMERA, fallback_camera
 from .config import SETTINGS, manifest_columns, parse_text
-from .io.camera import Camera, assumed_camera, load_camera
+from .io.camera import assumed_camera, load_camera
 from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted, NotObservableError, OptionsError,
                      OutputExistsError, TruncatedInputError)
 from .interrupts import raise_if_stopped
-from .io.video import IMAGE_SUFFIXES, Frame, SourceError, open_source, probe_source, read_timestamps
+from .io.video import IMAGE_SUFFIXES, Frame, SourceError, SourceSpec, probe_source, read_timestamps
 from .io.writers import write_json_atomic
-from .measure import MeasureSettings, PairMeasurement, measure_pair
+from .measure import MeasureSettings, measure_pair
 
 __all__ = ["BatchItem", "ChunkResult", "collect_inputs", "read_manifest", "measure_chunk", "run_batch",
            "BatchResult", "DEFAULT_CHUNK_PAIRS", "guided_chunks", "decode_threads", "local_cluster",
@@ -369,35 +369,22 @@ def _worker_threads_by_host(client) -> dict:
     return out
 
 
-def measure_chunk(input_path: str, settings: MeasureSettings, source: dict, first_pair: int,
+def measure_chunk(input_path: str, settings: MeasureSettings, source: SourceSpec, first_pair: int,
                   end_pair: int) -> ChunkResult:
-    """Measure pairs ``[first_pair, end_pair)`` of an input (a worker's task).
+    """Measure pairs ``[first_pair, end_pair)`` of an input (a worker's task), read as the
+    whole run reads it (``source``: :meth:`flowmotion.io.video.SourceSpec.open_pairs`).
 
-    ``source`` holds the arguments of :func:`flowmotion.io.video.open_source` for the whole
-    run (``fps``, ``fallback_fps``, ``start``, ``stride``, ``resize``, ``timestamps``,
-    ``orientation``); the chunk reads frames
-    ``start + first_pair * stride`` to ``start + end_pair * stride``.
-
-    ``source["decode_threads"]`` (optional) is FFmpeg's decoding threads; without it,
-    ``source["worker_threads_by_host"]`` (optional) holds the cluster's worker threads per
-    host, and FFmpeg decodes on ``cores // worker threads`` of this host, at least one
+    FFmpeg decodes on ``source.decode_threads`` threads; without them, on ``cores // worker
+    threads`` of this host (``source.worker_threads_by_host``), at least one
     (:func:`decode_threads`). OpenCV and BLAS run on one thread.
     """
     from .parallel import single_threaded_numerics
 
     with single_threaded_numerics():
-        stride = source.get("stride", 1)
-        start = source.get("start", 0) + first_pair * stride
-        # One frame beyond the chunk: the chunk's last frame is used only if the stream goes on
-        # after it (open_source holds the last frame before a break back), as in a whole run.
-        end = start + (end_pair - first_pair + 1) * stride + 1
         t0 = time.perf_counter()
-        _, frames = open_source(input_path, fps=source.get("fps"), start=start, end=end, stride=stride,
-                                resize=source.get("resize"), timestamps=source.get("timestamps"),
-                                fallback_fps=source.get("fallback_fps"),
-                                orientation=source.get("orientation", "sensor"),
-                                decode_threads=source.get("decode_threads")
-                                or decode_threads(source.get("worker_threads_by_host")))
+        _, frames = source.open_pairs(input_path, first_pair, end_pair,
+                                      decode_threads=source.decode_threads
+                                      or decode_threads(source.worker_threads_by_host))
         out = ChunkResult(None)
         prev = None
         frames = iter(frames)
@@ -794,8 +781,8 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         if n_pairs is None:  # the container does not say: count the frames
             n_pairs = max(sum(1 for _ in plan.frames) - 1, 0)
             plan = replace(plan_run(item.input, cam, opts, lambda m: None), calibration=plan.calibration)
-        source = {"fps": opts.fps, "fallback_fps": cam.fps, "start": opts.start, "stride": opts.stride,
-                  "resize": opts.resize, "timestamps": opts.timestamps, "orientation": opts.orientation}
+        source = SourceSpec(fps=opts.fps, fallback_fps=cam.fps, start=opts.start, stride=opts.stride,
+                            resize=opts.resize, timestamps=opts.timestamps, orientation=opts.orientation)
         pending.append((i, (item.input, plan.settings, source, item.name), n_pairs))
         state["pairs_total"] += n_pairs
         plans.append((plan, opts, messages, n_pairs))
@@ -830,9 +817,9 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         not_run(exc)
         save()
         raise
-    for _, (_, _, source, _), _ in pending:
-        source["worker_threads_by_host"] = by_host
-        source["decode_threads"] = None if decode_threads is None else max(1, int(decode_threads))
+    pending = [(i, (path, settings, replace(source, worker_threads_by_host=by_host,
+                                            decode_threads=None if decode_threads is None else max(1, int(decode_threads))),
+                    name), n) for i, (path, settings, source, name), n in pending]
     if chunk_pairs:
         ranges = [_chunks(n_pairs, int(chunk_pairs)) for _, _, n_pairs in pending]
     else:

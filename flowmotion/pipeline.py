@@ -57,7 +57,7 @@ from .sinks import SINKS, STANDARD_SINKS, SinkContext, run_sinks, sink_filename
 from .smooth import MODELS, PairSmoother, SmoothSettings, parse_noise
 from .track import ScalePolicy, Tracker, hidden_parallax_px
 
-__all__ = ["RunOptions", "RunResult", "OutputExistsError", "OWN_OUTPUTS", "own_outputs", "SUMMARY_FILE", "validate_options", "run", "plan_run", "write_run", "measure_video",
+__all__ = ["RunOptions", "RunResult", "RunPlan", "OutputExistsError", "OWN_OUTPUTS", "own_outputs", "SUMMARY_FILE", "validate_options", "run", "plan_run", "write_run", "measure_video",
            "ground_truth_rates", "rotation_prewarp", "ESTIMATORS", "check_run_arguments"]
 
 JPEG_QUALITY = 80
@@ -409,8 +409,32 @@ def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] 
 
 
 @dataclass
-class _Plan:
-    """A validated run: the source, the camera of the processed frames, the settings."""
+class RunPlan:
+    """A validated run, what :func:`plan_run` returns and :func:`write_run` carries out (and
+    ``flowmotion batch`` splits into chunks): the source, the camera of the processed frames,
+    the settings.
+
+    Attributes
+    ----------
+    info : flowmotion.io.video.SourceInfo
+    frames : iterator of Frame
+        The processed frames, from the run's first.
+    camera : Camera
+        Intrinsics of the processed frames (after ``--orientation``, ``--resize``, an estimate).
+    settings : flowmotion.measure.MeasureSettings
+        What a pair's measurement depends on besides its frames.
+    scale : flowmotion.track.ScalePolicy
+    n_pairs : int or None
+        Frame pairs the run will measure (None: the container does not say).
+    image_every : int
+        The recording logs every n-th frame's image.
+    ground_truth : flowmotion.io.groundtruth.GroundTruthPoses or None
+        ``--gt``, with the rule matching its poses to frames.
+    camera_turns : int
+        Clockwise quarter turns applied to the calibration given.
+    calibration : flowmotion.calibrate.CameraEstimate or None
+        The focal length's estimate of ``camera="auto"``.
+    """
 
     info: object  # SourceInfo
     frames: Iterator[Frame]
@@ -424,7 +448,7 @@ class _Plan:
     calibration: Optional[object] = None  # flowmotion.calibrate.CameraEstimate of camera="auto"
 
 
-def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str], None] = lambda msg: None) -> "_Plan":
+def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str], None] = lambda msg: None) -> "RunPlan":
     """Check everything that can be checked before an output is touched; the run's source,
     the camera of the processed frames and the measurement settings.
 
@@ -524,7 +548,7 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
             if said:
                 warn(said)
         gt = GroundTruthPoses(gt, how)
-    return _Plan(info, frames, camera, settings, scale, None if n_frames is None else max(n_frames - 1, 0), every, gt,
+    return RunPlan(info, frames, camera, settings, scale, None if n_frames is None else max(n_frames - 1, 0), every, gt,
                  turns, calibration)
 
 
@@ -653,7 +677,7 @@ def measure_video(input_path, camera: Camera, options: Optional[RunOptions] = No
         yield from _measurements(plan, lambda f: None, timing, int(opts.jobs or default_jobs()))
 
 
-def _measurements(plan: "_Plan", first_seen, timing: dict, jobs: int) -> Iterator[PairMeasurement]:
+def _measurements(plan: "RunPlan", first_seen, timing: dict, jobs: int) -> Iterator[PairMeasurement]:
     """The pair measurements of a planned run, in order, measured by ``jobs`` worker processes
     (in this thread with one job)."""
     pairs = _pairs(plan.frames, first_seen, timing)
@@ -782,7 +806,7 @@ def _covariance_summary(opts: RunOptions) -> dict:
             "note": "" if model.calibrated_on else f"not calibrated for {opts.flow}: dis-medium's constants"}
 
 
-def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Callable[[dict], Iterator],
+def write_run(plan: "RunPlan", input_path, out_dir, opts: RunOptions, stream: Callable[[dict], Iterator],
               jobs: int = 1, notices: Optional[list] = None,
               progress: Optional[Callable[[int, Optional[int]], None]] = None,
               notice: Optional[Callable[[str], None]] = None) -> RunResult:
@@ -813,7 +837,7 @@ def write_run(plan: "_Plan", input_path, out_dir, opts: RunOptions, stream: Call
         outdir.release()
 
 
-def _write_locked(plan: "_Plan", input_path, out_dir: Path, opts: RunOptions, stream, jobs: int, notices: list,
+def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, stream, jobs: int, notices: list,
                   progress, notice, outdir: "_OutputDir", names: list) -> RunResult:
     """:func:`write_run` once the output folder is prepared and locked."""
     ctx = SinkContext(out_dir, plan.camera, plan.scale.meaning,
@@ -1081,7 +1105,7 @@ def accuracy_against(ground_truth: GroundTruthPoses, rows: list) -> Optional[dic
             "heading_error_median_deg": float(np.median(heading)) if len(heading) else None}
 
 
-def orientation_summary(plan: "_Plan") -> dict:
+def orientation_summary(plan: "RunPlan") -> dict:
     """summary.json's ``orientation``: the rotation tag, the orientation processed (the frame
     of omega and v, docs/conventions.md) and the turn applied to the calibration."""
     info = plan.info

@@ -25,7 +25,7 @@ import numpy as np
 from ..config import DEFAULTS
 from ..errors import SourceError, TimestampsError, TruncatedInputError
 
-__all__ = ["Frame", "SourceInfo", "SourceError", "TruncatedInputError", "open_source", "probe_source",
+__all__ = ["Frame", "SourceInfo", "SourceSpec", "SourceError", "TruncatedInputError", "open_source", "probe_source",
            "IMAGE_SUFFIXES", "MIN_SIZE_PX", "ORIENTATIONS", "read_timestamps", "truncation_tolerance",
            "snap_to_frame_grid"]
 
@@ -324,6 +324,51 @@ def _to_gray(image: np.ndarray) -> np.ndarray:
     if image.shape[2] == 4:
         return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
     return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """How a run reads its input: :func:`open_source`'s arguments for the whole run, so that
+    a part of it (a batch chunk: pairs ``[first_pair, end_pair)``) opens as the run would.
+
+    Attributes
+    ----------
+    fps, fallback_fps : float or None
+        A constant frame rate given (``--fps``), and the camera's (image sequences without one).
+    start, stride : int
+        The run's first frame and its step (``--start``, ``--stride``).
+    resize : (width, height) or None
+    timestamps : sequence of float or None
+        One time (s) per input frame (``--timestamps``).
+    orientation : str
+        ``sensor`` or ``display``.
+    decode_threads : int or None
+        FFmpeg's decoding threads (None: FFmpeg's choice, or ``worker_threads_by_host``).
+    worker_threads_by_host : dict or None
+        A cluster's worker threads per host: FFmpeg then decodes on the cores they leave free
+        (:func:`flowmotion.batch.decode_threads`).
+    """
+
+    fps: Optional[float] = None
+    fallback_fps: Optional[float] = None
+    start: int = 0
+    stride: int = 1
+    resize: Optional[tuple] = None
+    timestamps: Optional[tuple] = None
+    orientation: str = DEFAULTS["orientation"]
+    decode_threads: Optional[int] = None
+    worker_threads_by_host: Optional[dict] = None
+
+    def open_pairs(self, path, first_pair: int, end_pair: int, decode_threads: Optional[int] = None):
+        """:func:`open_source` for pairs ``[first_pair, end_pair)`` of the run: frames
+        ``start + first_pair * stride`` on, and one frame beyond the last pair (used only if
+        the stream goes on after it: :func:`open_source` holds the last frame before a break
+        back, as in a whole run)."""
+        start = self.start + first_pair * self.stride
+        end = start + (end_pair - first_pair + 1) * self.stride + 1
+        return open_source(path, fps=self.fps, start=start, end=end, stride=self.stride, resize=self.resize,
+                           timestamps=self.timestamps, fallback_fps=self.fallback_fps,
+                           orientation=self.orientation, decode_threads=decode_threads or self.decode_threads)
 
 
 def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optional[int] = None, stride: int = 1,
