@@ -35,6 +35,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .config import DEFAULTS
+from .timing import stage
 from .core.egomotion import Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion
 from .core.lie import exp_so3
 from .core.scale import BRIDGE_MAX_DEPTH_CHANGE, PairStructure, cell_centres_px, pair_structure, rotation_transport
@@ -622,9 +623,8 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     dense = FLOW_METHODS[settings.flow].kind == "dense"
     timings["flow"] += _cpu() - t0
     # The first frame's texture at the sampling grid: the same for every flow pass of the pair.
-    t1 = _cpu()
-    texture = state["check"]["sampler"].grid_texture(a) if dense else None
-    timings["samples"] += _cpu() - t1
+    with stage(timings, "samples"):
+        texture = state["check"]["sampler"].grid_texture(a) if dense else None
     # What a check measured again reuses: the forward flow and the warped frame of each pre-warp.
     forward_of: dict = {}
     warped_of: dict = {}
@@ -643,9 +643,8 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
         backward_method = check["backward"]
         # Each check draws the same samples from the same random stream.
         rng = np.random.default_rng((settings.seed, prev.index, 1))
-        t0 = _cpu()
-        backward = np.asarray(backward_method(b, a), dtype=np.float32) if backward_method is not None else None
-        timings["flow"] += _cpu() - t0
+        with stage(timings, "flow"):
+            backward = np.asarray(backward_method(b, a), dtype=np.float32) if backward_method is not None else None
 
         def flow_pass(H, start=None):
             """One pass of the flow method on the pair (the second frame warped by ``H``):
@@ -752,19 +751,17 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
                                 f"the flow (noise or no texture; {MIN_PHOTOMETRIC_AGREEMENT} needed)")
 
     # 6b. the scene's depths each solution implies (the tracker's relative scale)
-    t_structure = _cpu()
-    est = with_structure(est, samples, x1, u, dt, cam, (w, h), state["cell_centres_normalized"])
-    timings["egomotion"] += _cpu() - t_structure
+    with stage(timings, "egomotion"):
+        est = with_structure(est, samples, x1, u, dt, cam, (w, h), state["cell_centres_normalized"])
 
     # 7. regions
     regions = analyse_regions(settings.regions, samples.points, x1, u, samples.weights, dt, cam.focal_px) \
         if settings.regions else RegionAnalysis.empty()
-    t5 = _cpu()
-    timings["regions"] += t5 - t4
+    timings["regions"] += _cpu() - t4
 
     # 8. the image for the recording
-    image = _recording_image(frame, settings)
-    timings["encode"] += _cpu() - t5
+    with stage(timings, "encode"):
+        image = _recording_image(frame, settings)
     return PairMeasurement(prev.index, frame.index, prev.time, dt, samples, est, regions, flow_pass_no,
                            pilot_omega, image, timings, fb_check=check_used, saturated_share=saturated,
                            grey_levels=levels)

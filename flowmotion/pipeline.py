@@ -55,6 +55,7 @@ from .samples import FB_CHECKS
 from .evaluate import EVAL_OUTPUTS
 from .sinks import SINKS, STANDARD_SINKS, SinkContext, run_sinks, sink_filename
 from .smooth import MODELS, PairSmoother, SmoothSettings, parse_noise
+from .timing import stage
 from .track import ScalePolicy, Tracker, hidden_parallax_px
 
 __all__ = ["RunOptions", "RunResult", "RunPlan", "OutputExistsError", "OWN_OUTPUTS", "own_outputs", "SUMMARY_FILE", "validate_options", "run", "plan_run", "write_run", "measure_video",
@@ -655,9 +656,8 @@ def _pairs(frames: Iterator[Frame], first_seen: Callable[[Frame], None], timing:
     prev = None
     source = iter(frames)
     while True:
-        t0 = time.perf_counter()
-        frame = next(source, None)
-        timing["decode"] += time.perf_counter() - t0
+        with stage(timing, "decode", time.perf_counter):  # wall: FFmpeg decodes on threads of its own
+            frame = next(source, None)
         if frame is None:
             return
         if prev is None:
@@ -931,8 +931,8 @@ def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, 
             pair = pending.popleft()
             check_ground_truth_times(pair.measurement)
             for name, sink in sinks:
-                t1 = time.thread_time()
-                sink.write(pair)
+                with stage(timing, "recording" if name == "recording" else "write"):
+                    sink.write(pair)
                 if name == "motion":  # counted with its motion.csv row (the summary never disagrees)
                     intervals.append(pair.measurement.dt)
                     poses = plan.ground_truth.pair(pair.measurement) if plan.ground_truth is not None else None
@@ -949,7 +949,6 @@ def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, 
                     counts[status] = counts.get(status, 0) + 1
                     scale_sources[pair.scale_source] = scale_sources.get(pair.scale_source, 0) + 1
                     written += 1
-                timing["recording" if name == "recording" else "write"] += time.thread_time() - t1
             if written == 1:
                 outdir.commit()
             summary["frames_processed"] = written
@@ -991,13 +990,11 @@ def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, 
                     if m.timings:  # a pair's measurement but its flow calls
                         per_pair.setdefault("all_but_flow", []).append(
                             sum(v for k, v in m.timings.items() if k != "flow"))
-                    t1 = time.thread_time()  # the main thread's CPU (stages below run here)
-                    ready = tracker.push(m)
-                    timing["track"] += time.thread_time() - t1
+                    with stage(timing, "track"):  # the main thread's CPU (the stages below run here)
+                        ready = tracker.push(m)
                     if smoother is not None:
-                        t1 = time.thread_time()
-                        ready = smoother.push(ready)
-                        timing["smooth"] = timing.get("smooth", 0.0) + time.thread_time() - t1
+                        with stage(timing, "smooth"):
+                            ready = smoother.push(ready)
                     write(ready)
                     raise_if_stopped()
             finally:
@@ -1026,9 +1023,8 @@ def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, 
         raise
     finally:
         for name, sink in sinks:
-            t1 = time.thread_time()
-            sink.close()
-            timing["recording" if name == "recording" else "write"] += time.thread_time() - t1
+            with stage(timing, "recording" if name == "recording" else "write"):
+                sink.close()
         wall = time.perf_counter() - t_start
         summary["status"] = end_status
         if error_message:
