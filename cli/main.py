@@ -287,8 +287,6 @@ def _setting_fields(settings: "RawSettings", given) -> dict:
     if needs_smooth and not fields["smooth"]:
         name = needs_smooth[0]
         _fail(EXIT_USAGE, f"{flag_of(name) if name in given else name + ' (--config)'} needs --smooth")
-    if fields["speed"] and fields["plane_distance"]:
-        _fail(EXIT_USAGE, "give --speed or --plane-distance, not both")
     for name in ("smooth_omega_noise", "smooth_heading_noise"):  # unset: the library's default
         if fields.get(name) is None:
             fields.pop(name, None)
@@ -579,7 +577,7 @@ def batch(
 
         for name in [n for n in logging.root.manager.loggerDict if n == "distributed" or n.startswith("distributed.")]:
             logging.getLogger(name).setLevel(logging.CRITICAL)
-    from flowmotion.batch import collect_inputs, local_cluster, run_batch
+    from flowmotion.batch import check_items, collect_inputs, local_cluster, run_batch
     from flowmotion.errors import FlowmotionError
     from flowmotion.interrupts import stop_on_signals
     from flowmotion.parallel import default_jobs
@@ -596,6 +594,7 @@ def batch(
             _fail(EXIT_USAGE, "--camera needs a calibration file or auto, got an empty value")
         items = collect_inputs(inputs, str(camera) if camera else None,
                                notice=None if quiet else (lambda m: _err(f"warning: {m}")))
+        check_items(items, options)  # a manifest's rows with the batch's settings: refused before any work
         if out.exists() and not out.is_dir():
             _fail(EXIT_OUTPUT, f"output path {out} exists and is not a directory")
         out.mkdir(parents=True, exist_ok=True)

@@ -39,7 +39,7 @@ from .io.video import IMAGE_SUFFIXES, Frame, SourceError, SourceSpec, probe_sour
 from .io.writers import write_json_atomic
 from .measure import MeasureSettings, measure_pair
 
-__all__ = ["BatchItem", "ChunkResult", "collect_inputs", "read_manifest", "measure_chunk", "run_batch",
+__all__ = ["BatchItem", "ChunkResult", "collect_inputs", "read_manifest", "check_items", "measure_chunk", "run_batch",
            "BatchResult", "DEFAULT_CHUNK_PAIRS", "guided_chunks", "decode_threads", "local_cluster",
            "WORKER_CONFIG", "MANIFEST_COLUMNS", "INPUT_COLUMNS", "VIDEO_SUFFIXES"]
 
@@ -72,6 +72,8 @@ class BatchItem:
     settings : dict
         RunOptions fields this input sets over the batch's (a manifest's setting columns:
         ``fps``, ``orientation``, ``samples``, ... every setting of :mod:`flowmotion.config`).
+    origin : str
+        The manifest row that named it (``"inputs.csv, line 3"``), for messages; "" otherwise.
     gt_found : bool
         ``gt`` was found beside the input (``groundtruth.tum``), not named: one that cannot be
         matched to the frames is left out with a notice instead of failing the input.
@@ -84,6 +86,7 @@ class BatchItem:
     timestamps: Optional[str] = None
     settings: dict = field(default_factory=dict)
     gt_found: bool = False  # gt is a groundtruth.tum found beside the input, not named by a manifest
+    origin: str = ""  # where the input was named: "inputs.csv, line 3" (a manifest's row), else ""
 
 
 @dataclass
@@ -116,7 +119,7 @@ def read_manifest(path) -> list[dict]:
     try:  # utf-8-sig: spreadsheets' "CSV UTF-8" starts with a byte-order mark
         reader = csv.DictReader(path.read_text(encoding="utf-8-sig").splitlines())
         header = [c.strip() for c in (reader.fieldnames or [])]
-        rows = list(reader)
+        rows = [(reader.line_num, row) for row in reader]  # the line each row ends on (blank lines are skipped)
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise SourceError(f"{path}: not a readable manifest CSV ({exc})") from None
     if "input" not in header:
@@ -125,10 +128,13 @@ def read_manifest(path) -> list[dict]:
     unknown = [c for c in header if c not in MANIFEST_COLUMNS]
     if unknown:
         raise SourceError(f"{path}: unknown column {unknown[0]!r} (the columns are {', '.join(MANIFEST_COLUMNS)})")
+    twice = [c for c in header if c and header.count(c) > 1]
+    if twice:
+        raise SourceError(f"{path}: the column {twice[0]!r} is in the header twice (which one would count?)")
     if not rows:
         raise SourceError(f"{path}: the manifest has a header but no inputs")
     out = []
-    for k, row in enumerate(rows, start=2):
+    for k, row in rows:
         row = {(c.strip() if isinstance(c, str) else c): v for c, v in row.items()}
         if row.get(None):  # DictReader's key for the fields beyond the header
             raise SourceError(f"{path}, line {k}: {len(header) + len(row[None])} fields, the header has "
@@ -153,6 +159,7 @@ def read_manifest(path) -> list[dict]:
             raise SourceError(f"{path}, line {k}: no input")
         if settings:
             entry["settings"] = settings
+        entry["origin"] = f"{path}, line {k}"
         out.append(entry)
     return out
 
@@ -223,8 +230,48 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
         cam = e.get("camera") or camera or _beside(folders, "camera.json")
         gt = e.get("gt") or _beside(folders, "groundtruth.tum")
         items.append(BatchItem(name, e["input"], cam, gt, e.get("timestamps"), dict(e.get("settings", {})),
-                               gt_found=bool(gt) and not e.get("gt")))
+                               gt_found=bool(gt) and not e.get("gt"), origin=e.get("origin", "")))
     return items
+
+
+# Settings that only mean something with another: what a manifest row gives without it is refused
+NEEDS = {"smooth_lag": "smooth", "smooth_model": "smooth", "smooth_omega_noise": "smooth",
+         "smooth_heading_noise": "smooth", "gt_match": "gt", "gt_offset": "gt", "gt_format": "gt"}
+
+
+def check_items(items: list, options) -> None:
+    """Refuse, before any work, an input whose settings (its manifest row's over the batch's
+    ``options``) a run would refuse, or that set what they would not use: a row that gives
+    ``smooth_lag`` without smoothing, ``gt_match`` without a ground truth, ``end`` before the
+    batch's ``start``. The message names the manifest row and its columns.
+
+    Raises :class:`flowmotion.errors.SourceError` (a manifest that cannot be run: exit 3).
+    """
+    from .config import setting
+    from .pipeline import validate_options
+
+    def column(name: str) -> str:
+        try:
+            return setting(name).column
+        except KeyError:
+            return name
+
+    for item in items:
+        if not item.settings:
+            continue
+        where = item.origin or item.input
+        opts = replace(options, **item.settings)
+        for name in item.settings:
+            need = NEEDS.get(name)
+            if need == "smooth" and not opts.smooth:
+                raise SourceError(f"{where}: {column(name)} needs smooth (true in the row, or --smooth)")
+            if need == "gt" and not (item.gt or opts.gt):
+                raise SourceError(f"{where}: {column(name)} needs a ground truth (a gt column, or a "
+                                  f"groundtruth.tum beside the input)")
+        try:
+            validate_options(opts, column)
+        except OptionsError as exc:
+            raise SourceError(f"{where}: {exc}") from None
 
 
 def _plan_item(item: BatchItem, cam, opts, say: Callable[[str], None]) -> tuple:
@@ -721,6 +768,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         if notice:
             notice(msg)
 
+    check_items(items, options)  # a manifest's rows as a whole, before anything is planned
     # Plan every input on the client first: bad input is reported before any work.
     for i, item in enumerate(items):
         run_dir = out_dir / item.name

@@ -306,7 +306,7 @@ def _is_number(value) -> bool:
     return not isinstance(value, (str, bytes))
 
 
-SIZE_RANGE_PX = (8, 16384)  # a processed frame's side (flowmotion.io.video refuses below MIN_SIZE_PX too)
+SIZE_RANGE_PX = (32, 16384)  # a processed frame's side (flowmotion.io.video.MIN_SIZE_PX: tests/test_config.py)
 
 
 def parse_text(s: Setting, text: str, label: Optional[str] = None) -> Any:
@@ -381,9 +381,9 @@ def settings_from_toml(path) -> dict:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
     except OSError as exc:
-        raise OptionsError(f"cannot read --config {path}: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise OptionsError(f"--config {path} is not TOML: {exc}") from None
+        raise OptionsError(f"cannot read --config {path or repr(str(path))}: {exc.strerror or exc}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:  # TOML is UTF-8
+        raise OptionsError(f"--config {path} is not TOML (UTF-8 text): {exc}") from None
     if isinstance(data.get("flowmotion"), dict) and len(data) == 1:
         data = data["flowmotion"]
     by_key = {s.name: s for s in SETTINGS}
@@ -394,15 +394,20 @@ def settings_from_toml(path) -> dict:
         if s is None:
             raise OptionsError(f"--config {path}: unknown setting {key!r} (the settings are "
                                f"{', '.join(s.column for s in SETTINGS if s.command_line)})")
+        if s.name in out:
+            raise OptionsError(f"--config {path}: {key!r} sets {s.column} a second time")
+        if s.kind == "int" and not isinstance(value, int):  # TOML has integers: 2000.0 is not one
+            raise OptionsError(f"--config {path}: {key} must be a whole number, got {value!r}")
+        where = f"--config {path}: {key}"
         if s.kind == "size" and isinstance(value, str):
-            value = parse_text(s, value)
+            value = parse_text(s, value, where)
         elif s.kind == "size" and isinstance(value, list):
             value = tuple(value)
         elif s.kind == "bool" and s.inverted and key == s.column and isinstance(value, bool):
             value = not value  # no_recording = true
         elif s.kind == "noise" and isinstance(value, str) and value != "auto":
-            value = parse_text(s, value)
-        check(s, value, lambda _: f"--config {path}: {key}")
+            value = parse_text(s, value, where)
+        check(s, value, lambda _: where)
         out[s.name] = value
     return out
 

@@ -378,12 +378,22 @@ def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] 
     if not isinstance(opts.regions, str):
         raise OptionsError(f"{called('regions')} must be 'COLSxROWS' or 'none', got {opts.regions!r}")
     if opts.regions != "none" and not opts.masks:
-        grid_regions(opts.regions, 64, 64)  # the spelling and the range, before anything is read
+        try:
+            grid_regions(opts.regions, 64, 64)  # the spelling and the range, before anything is read
+        except OptionsError as exc:
+            message = str(exc)  # named by the caller's name of the setting (--regions, a manifest's regions)
+            for own in ("--regions", "regions"):
+                if message.startswith(own):
+                    message = called("regions") + message[len(own):]
+                    break
+            raise OptionsError(message) from None
     for s in SETTINGS:  # numbers and flags: the schema's ranges (flowmotion.config), the one check
         if s.kind in ("int", "float", "bool"):
             check_setting(s, getattr(opts, s.name), called)
     if opts.end is not None and opts.end <= opts.start:
         raise OptionsError(f"{called('end')} ({opts.end}) must be after {called('start')} ({opts.start})")
+    if opts.speed and opts.plane_distance:  # two scales: which would the trajectory have?
+        raise OptionsError(f"give {called('speed')} or {called('plane_distance')}, not both")
     positive("jobs", opts.jobs, MAX_JOBS, integer=True)
     if opts.smooth_model not in MODELS:
         raise OptionsError(f"{called('smooth_model')} must be one of {', '.join(MODELS)}, got {opts.smooth_model!r}")
@@ -891,6 +901,7 @@ def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, 
     per_pair: dict = {}  # stage -> seconds of every pair (a few floats per pair)
     sinks: list = []
     end_status, error_message = "error", None
+    close_failure: Optional[BaseException] = None  # a sink that could not close its file (raised after the summary)
     t_start = time.perf_counter()
     written = 0
     intervals: list = []
@@ -1023,8 +1034,13 @@ def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, 
         raise
     finally:
         for name, sink in sinks:
-            with stage(timing, "recording" if name == "recording" else "write"):
-                sink.close()
+            try:
+                with stage(timing, "recording" if name == "recording" else "write"):
+                    sink.close()
+            except Exception as exc:  # noqa: BLE001 - every other sink still closes, the summary is written
+                close_failure = close_failure or exc
+                if end_status == "completed":
+                    end_status, error_message = "error", f"{type(exc).__name__} closing {name}: {exc}"
         wall = time.perf_counter() - t_start
         summary["status"] = end_status
         if error_message:
@@ -1076,6 +1092,8 @@ def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, 
                     notice(msg)
         if out_dir.is_dir() and not (written == 0 and outdir.restore()):  # nothing new: the previous results are back
             write_json_atomic(files["summary"], summary)
+    if close_failure is not None:
+        raise close_failure
     return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})
 
 

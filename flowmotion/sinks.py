@@ -307,7 +307,21 @@ def register_sink(name: str, factory: Callable[[SinkContext], Sink], standard: b
     """Add (or replace) a sink: ``factory(SinkContext) -> Sink`` (a :class:`Sink` subclass
     describes its file: ``filename``, ``content``, ``enabled``). ``standard``: every run
     writes it where ``enabled(options)`` says so (else only runs that name it in
-    ``RunOptions.extra_sinks``); its file is then one of the run's own outputs."""
+    ``RunOptions.extra_sinks``); its file is then one of the run's own outputs.
+
+    Raises ValueError for a file name that is not a plain name in the run directory (a path,
+    ``..``, hidden) or that is another sink's or the summary's."""
+    import re
+
+    filename = getattr(factory, "filename", "")
+    if filename:
+        if not re.fullmatch(r"[\w+-][\w.+-]*", filename) or filename in (".", ".."):
+            raise ValueError(f"sink {name!r}: filename {filename!r} must be a plain file name in the run directory "
+                             f"(letters, digits, '.', '_', '+', '-'; no path)")
+        taken = {getattr(f, "filename", ""): n for n, f in SINKS.items() if n != name}
+        taken["summary.json"] = "the run's summary"
+        if filename in taken:
+            raise ValueError(f"sink {name!r}: {filename} is already written by {taken[filename]!r}")
     SINKS[name] = factory
     if standard and name not in STANDARD_SINKS:
         STANDARD_SINKS.append(name)

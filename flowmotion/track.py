@@ -82,6 +82,13 @@ MIN_GREY_LEVELS = 16.0
 # (Tracker._hidden_translation) when the last pair that moved gave depths in at least this
 # many cells of its second frame.
 MIN_HIDDEN_CELLS = 20
+# ... and only for HIDDEN_CARRY_S after the last moving pair. Measured: the fast turn through
+# 40-50 degree lenses hides its step in runs of 2-7 pure rotations (0.07-0.23 s at 30 fps); a
+# robot that drives, stops and turns in place (a corridor at 50 degrees, 20 pure rotations after
+# the stop, errors 0.003-0.008 deg/frame) kept all 20 'uncertain' without the limit, 8 with it.
+# The model tests' own detection is no guide: in that corridor DIS's smooth errors make them find a
+# translation (rotation against planar 3-122x the critical value) in 11 of the 20 true rotations.
+HIDDEN_CARRY_S = 0.25
 # The flow (pixels per frame, median over the inliers) that a translation must explain beyond
 # the rotation for the estimator to keep it: its parallax test,
 # EstimatorConfig.min_parallax_precisions times the flow's precision (MeasureSettings).
@@ -299,6 +306,7 @@ class _SeenDepths(NamedTuple):
     frame: int
     interval: float
     typical_log_inverse_depth: float  # the moving pair's median, for the cells whose depth is not known
+    moved_until: float  # s: the end of the last moving pair (the time of frame ``frame`` when it was made)
 
 
 def _last_depths(last: Optional[_SeenDepths], m: PairMeasurement, est: Egomotion) -> Optional[_SeenDepths]:
@@ -316,7 +324,7 @@ def _last_depths(last: Optional[_SeenDepths], m: PairMeasurement, est: Egomotion
             and len(structure.second_cells) >= MIN_HIDDEN_CELLS:
         typical = weighted_median(structure.second_log_inverse_depth.astype(float),
                                   structure.second_weights.astype(float))
-        return _SeenDepths(structure, m.next_index, m.interval, typical)
+        return _SeenDepths(structure, m.next_index, m.interval, typical, m.t + m.dt)
     if last is not None and last.frame == m.first_image_index and structure.transport is not None:
         return last._replace(structure=transported(last.structure, structure.transport), frame=m.next_index)
     return None
@@ -507,6 +515,10 @@ class Tracker:
         seen_before = self.last_depths
         if est.status != Status.PURE_ROTATION or est.covariance is None or est.inliers is None \
                 or seen_before is None or seen_before.frame != m.first_image_index:
+            return est
+        # Only while the camera moved less than HIDDEN_CARRY_S ago (a step does not stop at once);
+        # after that a stop is as likely as a hidden step, and the rotation's own covariance stands.
+        if m.t - seen_before.moved_until > HIDDEN_CARRY_S:
             return est
         continuing = m.interval / seen_before.interval
         structure = seen_before.structure

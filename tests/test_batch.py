@@ -284,6 +284,8 @@ def test_inputs_are_named_and_found_as_a_user_means_them(tmp_path):
     ("input,fps\nclip.mkv,nan\n", r"fps must be a number in \(0, 100000\], got nan"),
     ("input,orientation\nclip.mkv,up\n", "orientation must be one of sensor, display, got 'up'"),
     ("input,samples\nclip.mkv,many\n", "samples must be a whole number, got 'many'"),
+    ("input,samples,samples\nclip.mkv,100,200\n", "the column 'samples' is in the header twice"),
+    ("input,samples\n\nclip.mkv,abc\n", "line 3: samples must be a whole number"),
 ])
 def test_manifest_rows_are_checked(tmp_path, text, message):
     from flowmotion.batch import read_manifest
@@ -291,7 +293,7 @@ def test_manifest_rows_are_checked(tmp_path, text, message):
     manifest = tmp_path / "m.csv"
     manifest.write_text(text, encoding="utf-8")
     if message is None:
-        assert read_manifest(manifest) == [{"input": str(tmp_path / "clip.mkv")}]
+        assert read_manifest(manifest) == [{"input": str(tmp_path / "clip.mkv"), "origin": f"{manifest}, line 2"}]
     else:
         with pytest.raises(SourceError, match=message):
             read_manifest(manifest)
@@ -628,3 +630,27 @@ def test_batch_takes_every_setting_of_run_on_its_command_line_and_per_input_in_i
         assert (settings["start"], settings["end"], settings["stride"], settings["threshold_px"]) == (1, 11, 2, 1.5)
         assert not (tmp_path / "b" / name / "recording.rrd").exists()
     assert (tmp_path / "b" / "corridor" / "motion.csv").read_text().count("\n") == 1 + 4  # frames 1, 3, ..., 9: 4 pairs
+
+
+@pytest.mark.parametrize("columns, cells, message", [
+    ("speed,plane_distance", "1,2", "line 2: give speed or plane_distance, not both"),
+    ("smooth_lag", "5", "line 2: smooth_lag needs smooth"),
+    ("smooth_omega_noise", "2", "line 2: smooth_omega_noise needs smooth"),
+    ("gt_match", "index", "line 2: gt_match needs a ground truth"),
+    ("start,end", "5,3", r"line 2: end \(3\) must be after start \(5\)"),
+    ("regions", "99x99", "line 2: regions 99x99: 1 to 32 columns"),
+    ("resize", "16x16", "line 2: resize 16x16 is out of range: 32 to 16384"),
+])
+def test_a_manifest_row_is_checked_as_a_whole_before_any_work(tmp_path, columns, cells, message):
+    """What a run would refuse only in combination (two scales, end before start) or what a row
+    sets that nothing would use (a smoothing setting without smoothing, a ground-truth rule
+    without a ground truth) refuses the manifest, naming its row and columns, before any work."""
+    from flowmotion.batch import check_items
+
+    (tmp_path / "clip.mkv").write_bytes(b"")
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(f"input,{columns}\nclip.mkv,{cells}\n")
+    with pytest.raises(SourceError, match=message):
+        check_items(collect_inputs([str(manifest)]), fm.RunOptions())
+    manifest.write_text("input,smooth,smooth_lag,end\nclip.mkv,true,5,9\n")  # each with what it needs: fine
+    check_items(collect_inputs([str(manifest)]), fm.RunOptions(start=2))

@@ -221,7 +221,7 @@ def test_messages_name_the_flags(tmp_path):
     out of range is not a format error, and --hfov beside a calibration is refused as --fx is."""
     invoke("synth", "pan", "--out", tmp_path / "sc", "--frames", 4, "--size", "160x120", "-q")
     video, camera = tmp_path / "sc" / "pan.mkv", tmp_path / "sc" / "camera.json"
-    cases = [(["--resize", "99999999999x2"], "--resize 99999999999x2 is out of range: 8 to 16384 pixels a side"),
+    cases = [(["--resize", "99999999999x2"], "--resize 99999999999x2 is out of range: 32 to 16384 pixels a side"),
              (["--resize", "12000x12000"], "--resize 12000x12000 is too large: 16384 pixels a side and 64 MP at most"),
              (["--start", 5, "--end", 5], "--end (5) must be after --start (5)"),
              (["--jobs", 300], "--jobs must be a whole number in (0, 256], got 300"),

@@ -49,3 +49,40 @@ def test_the_readme_lists_every_file_a_run_writes():
     for name in STANDARD_SINKS:
         assert f"`{sink_filename(name)}`" in table, name
     assert f"`{SUMMARY_FILE}`" in table
+
+
+def test_a_sink_that_cannot_close_leaves_a_summary_that_says_so(tmp_path):
+    """A sink whose close() raises: the other files are closed, summary.json says 'error' with
+    the pairs written (not 'running' with none, which eval reads as a killed run), and the
+    exception reaches the caller."""
+    import json
+
+    import pytest
+
+    import flowmotion as fm
+    from flowmotion.io.camera import load_camera
+    from flowmotion.sinks import SINKS, STANDARD_SINKS, Sink, register_sink
+    from flowmotion.synth import render_scene, write_scene
+
+    class Failing(Sink):
+        filename = "failing.txt"
+
+        def close(self):
+            raise RuntimeError("disk gone")
+
+    paths = write_scene(render_scene("corridor", n_frames=5, width=160, height=120), tmp_path / "sc")
+    saved = (dict(SINKS), list(STANDARD_SINKS))
+    try:
+        register_sink("failing", Failing, standard=True)
+        with pytest.raises(RuntimeError, match="disk gone"):
+            fm.run(paths["video"], tmp_path / "out", load_camera(paths["camera"]), fm.RunOptions(recording=False, jobs=1))
+    finally:
+        SINKS.clear(), SINKS.update(saved[0])
+        STANDARD_SINKS[:] = saved[1]
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["status"] == "error" and "disk gone" in summary["error"] and summary["frames_processed"] == 4
+    assert (tmp_path / "out" / "motion.csv").read_text().count("\n") == 5
+    with pytest.raises(ValueError, match="plain file name"):
+        register_sink("bad", type("Bad", (Sink,), {"filename": "../outside.csv"}))
+    with pytest.raises(ValueError, match="already written by 'motion'"):
+        register_sink("bad", type("Bad", (Sink,), {"filename": "motion.csv"}))

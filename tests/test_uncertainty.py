@@ -389,3 +389,36 @@ def test_a_turn_past_a_far_wall_through_a_narrow_lens_is_not_a_confident_pure_ro
     assert len(hidden) >= 10, [(p.measurement.index, str(p.status)) for p in pairs]
     assert np.all(nees[hidden] < 11.34), np.round(nees[hidden], 1)  # chi-square 3 dof, 99 %
     assert np.all(nees[rotations] < 11.34), np.round(nees[rotations], 1)
+
+
+def test_a_camera_that_stops_and_turns_is_a_pure_rotation_again_after_a_quarter_second(tmp_path, monkeypatch):
+    """Drive along a corridor, stop, turn in place (a ground robot): the hidden translation is
+    carried only HIDDEN_CARRY_S past the last moving pair, so the turn is 'uncertain' for its
+    first quarter second and 'pure_rotation' after it, each pair within its ellipsoid."""
+    import flowmotion.synth as synth
+    from flowmotion.track import HIDDEN_CARRY_S
+
+    corridor = synth._scene_definition
+
+    def drive_stop_turn(name):
+        planes, moving, _, _ = corridor("corridor")
+
+        def path(t):
+            if t < 0.5:
+                return synth.look_rotation(synth._forward(0.0, 0.0)), np.array([1.2 * t, 0.0, 1.5])
+            return synth.look_rotation(synth._forward(np.radians(25.0) * (t - 0.5), 0.0)), np.array([0.6, 0.0, 1.5])
+        return planes, moving, path, "drive, stop, turn"
+
+    monkeypatch.setattr(synth, "_scene_definition", drive_stop_turn)
+    paths = synth.write_scene(synth.render_scene("corridor", n_frames=36, width=320, height=240, hfov_deg=50.0),
+                              tmp_path / "dst")
+    pairs, _ = _pairs(paths)
+    nees = _nees(pairs, paths["groundtruth"])
+    turning = [k for k, p in enumerate(pairs) if p.measurement.t >= 0.5]
+    stopped_since = [pairs[k].measurement.t - 0.5 for k in turning]
+    early = [k for k, s in zip(turning, stopped_since) if s <= HIDDEN_CARRY_S - 1e-9]
+    late = [k for k, s in zip(turning, stopped_since) if s > HIDDEN_CARRY_S + 1e-9]
+    assert len(late) >= 10 and all(pairs[k].status == "pure_rotation" for k in late), \
+        [(pairs[k].measurement.index, str(pairs[k].status)) for k in late]
+    assert all(pairs[k].status in ("pure_rotation", "uncertain") for k in early)
+    assert np.all(nees[turning] < 11.34), np.round(nees[turning], 2)
