@@ -905,6 +905,8 @@ def eval_(
     if gyro_offset != "auto":
         try:
             offset = float(gyro_offset)
+            if not math.isfinite(offset):
+                raise ValueError(gyro_offset)
         except ValueError:
             _fail(EXIT_USAGE, f"--gyro-offset must be 'auto' or seconds, got {gyro_offset!r}")
     bias = gyro_bias
@@ -915,8 +917,11 @@ def eval_(
             bias = []
         if len(bias) != 3 or not all(math.isfinite(b) for b in bias):
             _fail(EXIT_USAGE, f"--gyro-bias must be 'none', 'auto' or three numbers bx,by,bz (rad/s), got {gyro_bias!r}")
-    if gyro is None and _given(ctx, "gyro_bias"):
-        _fail(EXIT_USAGE, "--gyro-bias needs --gyro")
+    for name in ("gyro_bias", "gyro_offset", "gyro_axes"):  # they say how to read a gyroscope log
+        if gyro is None and _given(ctx, name):
+            _fail(EXIT_USAGE, f"--{name.replace('_', '-')} needs --gyro")
+    if not math.isfinite(tolerance):
+        _fail(EXIT_USAGE, f"--tolerance must be a finite number of seconds, got {tolerance}")
     try:
         res = evaluate_run(run_dir, gt=str(gt) if gt else None, gt_format=gt_format, gyro=str(gyro) if gyro else None,
                            gyro_axes=gyro_axes, gyro_offset=offset, match=match, tolerance=tolerance, gyro_bias=bias,
@@ -940,7 +945,9 @@ def eval_(
         typer.echo(statistics_table(res))
         if scale_summary(res):
             typer.echo(scale_summary(res))
-        typer.echo(f"-> {run_dir / 'eval.md'}, eval.json, eval_omega.png, eval_errors.png, eval_trajectory.png")
+        from flowmotion.evaluate import EVAL_OUTPUTS
+
+        typer.echo(f"-> {run_dir / EVAL_OUTPUTS[1]}, " + ", ".join(n for n in EVAL_OUTPUTS if n != EVAL_OUTPUTS[1]))
 
 
 @app.command()

@@ -241,3 +241,17 @@ def test_camera_conversion_says_what_it_drops(tmp_path):
         res = invoke("camera", cam, "--to", to)
         assert res.exit_code == 0 and "fps (30 Hz) is dropped: " + to in res.stderr, (to, res.stderr)
     assert "dropped" not in invoke("camera", cam, "--to", "json").stderr
+
+
+def test_eval_refuses_gyroscope_options_without_a_gyroscope_and_values_that_are_not_finite(tmp_path):
+    """Found by a review: --gyro-offset nan ran (exit 3, 'covers none of the pairs'),
+    --tolerance inf ran, and --gyro-offset/--gyro-axes without --gyro were silently ignored."""
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    for args, message in ((["--gyro", "g.csv", "--gyro-offset", "nan"], "--gyro-offset must be 'auto' or seconds"),
+                          (["--gyro", "g.csv", "--gyro-offset", "inf"], "--gyro-offset must be 'auto' or seconds"),
+                          (["--gyro-offset", "0.01"], "--gyro-offset needs --gyro"),
+                          (["--gyro-axes", "x,y,z"], "--gyro-axes needs --gyro"),
+                          (["--gt", "gt.tum", "--tolerance", "inf"], "--tolerance must be a finite number")):
+        res = invoke("eval", run_dir, *args)
+        assert res.exit_code == 2 and message in res.stderr, (args, res.exit_code, res.stderr)
