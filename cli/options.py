@@ -49,7 +49,8 @@ def _parameter(s: Setting) -> inspect.Parameter:
     ``no_recording``)."""
     if s.kind == "bool":
         annotation, default = bool, (not s.default) if s.inverted else s.default
-        option = typer.Option(s.cli_flag, rich_help_panel=s.panel, help=s.help, metavar="")
+        option = typer.Option(f"{s.cli_flag}/{s.off_flag}", rich_help_panel=s.panel, metavar="", show_default=False,
+                              help=f"{s.help.rstrip('.')}; {s.off_flag} undoes it over a --config file or a preset.")
     elif s.kind == "choice":
         enum = _ENUMS[s.name]
         annotation, default = enum, enum(s.default)

@@ -120,6 +120,16 @@ class Setting:
         return self.flag or "--" + self.name.replace("_", "-")
 
     @property
+    def off_flag(self) -> str:
+        """A flag's opposite (``--no-smooth``, ``--recording``): the command line can undo what a
+        ``--config`` file or a preset set ("" for a setting that is not a flag)."""
+        if self.kind != "bool":
+            return ""
+        if self.cli_flag.startswith("--no-"):
+            return "--" + self.cli_flag[len("--no-"):]
+        return "--no-" + self.cli_flag[2:]
+
+    @property
     def column(self) -> str:
         """Its column in a batch manifest: the flag's name with underscores (``samples``)."""
         return self.cli_flag[2:].replace("-", "_")
@@ -420,7 +430,7 @@ def options_table(command_line_only: bool = True) -> str:
         if command_line_only and not s.command_line:
             continue
         if s.kind == "bool":  # every flag is off unless given (--no-recording: recording on)
-            default, values = "off", "flag"
+            default, values = "off", f"flag (`{s.off_flag}`: off)"
         else:
             default = "–" if s.default is None else f"`{s.default}`"
             if s.kind == "choice":

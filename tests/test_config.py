@@ -121,6 +121,7 @@ def test_run_and_batch_have_every_setting_with_the_same_flag_default_help_and_pa
     for s in COMMAND_LINE_SETTINGS:
         a, b = run[s.column], batch[s.column]
         assert a.opts == b.opts == [s.cli_flag], s.name
+        assert a.secondary_opts == b.secondary_opts == ([s.off_flag] if s.kind == "bool" else []), s.name
         assert a.default == b.default and a.help == b.help, s.name
         assert getattr(a, "rich_help_panel", None) == getattr(b, "rich_help_panel", None) == s.panel, s.name
         assert a.type_descriptor.annotation == b.type_descriptor.annotation, s.name
@@ -291,5 +292,9 @@ def test_a_preset_sets_its_settings_under_a_config_file_and_the_flags(tmp_path):
     assert settings_of("--preset", "fast", "--config", str(config))["max_samples"] == 1500
     both = settings_of("--preset", "accurate", "--config", str(config), "--samples", "700")
     assert (both["fb_check"], both["max_samples"]) == ("same", 700)
+    config.write_text("smooth = true\nno_recording = true\n")  # a flag's opposite undoes a file's flag
+    undone = settings_of("--config", str(config), "--no-smooth")
+    assert (undone["smooth"], undone["recording"]) == (False, False)
+    assert settings_of("--config", str(config), "--recording")["recording"] is True
     res = runner.invoke(app, ["run", str(paths["video"]), "--preset", "fastest"])
     assert res.exit_code == 2 and "fastest" in res.output
