@@ -260,15 +260,16 @@ OrientationChoice = _choices("OrientationChoice", ORIENTATION_NAMES)
 CONTROL = CONTROL_PANEL
 
 
-def _needs_gt(ctx: typer.Context, gt) -> None:
+def _needs_gt(ctx: typer.Context, gt, from_file=frozenset()) -> None:
     """--gt-match, --gt-offset and --gt-format say how to read a ground truth: without --gt they
-    would be silently ignored."""
-    given = [name for name in ("gt_match", "gt_offset", "gt_format") if _given(ctx, name)]
+    would be silently ignored (given as flags, or set by --config: ``from_file``)."""
+    given = [name for name in ("gt_match", "gt_offset", "gt_format") if _given(ctx, name) or name in from_file]
     if given and gt is None:
         what = {"gt_match": "how the ground truth's poses are matched to the frames",
                 "gt_offset": "how the ground truth's times are put on the frames' clock",
                 "gt_format": "how the ground truth file is read"}[given[0]]
-        _fail(EXIT_USAGE, f"{flag_of(given[0])} needs --gt (it says {what})")
+        named = flag_of(given[0]) if _given(ctx, given[0]) else f"{setting(given[0]).column} (--config)"
+        _fail(EXIT_USAGE, f"{named} needs --gt (it says {what})")
 
 
 def _setting_fields(settings: "RawSettings", given) -> dict:
@@ -437,7 +438,7 @@ def run(
     if _given(ctx, "hfov") and ((camera is not None and not auto) or fx is not None):
         _fail(EXIT_USAGE, f"give {'--camera' if camera is not None else '--fx'} or --hfov (a field of view assumed "
                           f"without a calibration), not both")
-    _needs_gt(ctx, gt)
+    _needs_gt(ctx, gt, settings.from_config)
     out_dir = out or Path(f"{Path(str(input).rstrip('/*')).stem or 'input'}.flowmotion")
     resize_wh = fields["resize"]
     try:

@@ -333,6 +333,8 @@ def parse_text(s: Setting, text: str, label: Optional[str] = None) -> Any:
     label = label or s.column
     if s.kind in ("int", "float"):
         try:
+            if "_" in text:  # Python's int("1_000"): not how a number is written in a table
+                raise ValueError(text)
             value = int(text) if s.kind == "int" else float(text)
         except ValueError:
             raise OptionsError(f"{label} must be {'a whole number' if s.kind == 'int' else 'a number'}, "

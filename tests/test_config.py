@@ -165,6 +165,8 @@ def test_a_manifest_column_and_a_flag_give_the_same_field():
     with pytest.raises(OptionsError, match="no_recording must be true or false"):
         parse_text(setting("recording"), "maybe")
     assert parse_text(setting("recording"), "true") is False  # no_recording = true
+    with pytest.raises(OptionsError, match="samples must be a whole number, got '1_000'"):
+        parse_text(setting("max_samples"), "1_000")
     with pytest.raises(OptionsError, match="resize 99999999999x2 is out of range"):
         parse_text(setting("resize"), "99999999999x2")
 
@@ -218,6 +220,10 @@ def test_a_config_file_sets_a_run_and_the_command_line_overrides_it(tmp_path):
     settings = json.loads((tmp_path / "out" / "summary.json").read_text())["settings"]
     assert (settings["max_samples"], settings["threshold_px"], settings["recording"]) == (500, 1.5, False)
     assert not (tmp_path / "out" / "recording.rrd").exists()
+    path.write_text('gt_match = "index"\n')  # says how to match a ground truth: without --gt, refused as the flag is
+    res = runner.invoke(app, ["run", str(paths["video"]), "--camera", str(paths["camera"]), "--out",
+                              str(tmp_path / "out2"), "--config", str(path)])
+    assert res.exit_code == 2 and "gt_match (--config) needs --gt" in res.output, res.output
     path.write_text("samples = 5\n")
     res = runner.invoke(app, ["run", str(paths["video"]), "--camera", str(paths["camera"]), "--out",
                               str(tmp_path / "out2"), "--config", str(path)])
