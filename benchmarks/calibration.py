@@ -98,7 +98,7 @@ def pairs_of(video, camera, times, opts):
     plan = plan_run(video, camera, opts)
     tracker = Tracker(plan.camera.focal_px, plan.scale, max_sigma_px=opts.max_sigma_px,
                       max_sigma_ratio=opts.max_sigma_ratio, principal_point=(plan.camera.cx, plan.camera.cy),
-                      parallax_px=hidden_parallax_px(plan.settings))
+                      parallax_px=hidden_parallax_px(plan.settings.flow_precision_px))
     for m in measure_video(video, camera, opts):
         yield from ((p.measurement, p.motion) for p in tracker.push(m))
     yield from ((p.measurement, p.motion) for p in tracker.finish())

@@ -236,9 +236,6 @@ def _given(ctx, name: str) -> bool:
     return getattr(ctx.get_parameter_source(name), "name", "DEFAULT") != "DEFAULT"  # typer's own click
 
 
-_one_of = one_of  # an option's help with its choices
-_choices = choices_enum  # an Enum of an option's choices (typer lists them and refuses the rest)
-
 # The choices of the commands' own options (synth, camera formats), spelled out so that --help
 # needs no numerics imported; tests/test_cli.py checks they are the library's. The run's
 # settings' choices are flowmotion.config's (tests/test_config.py).
@@ -250,12 +247,12 @@ GT_FORMAT_NAMES = setting("gt_format").choices
 MATCH_NAMES = setting("gt_match").choices
 GT_MATCH_HELP = setting("gt_match").help
 GT_OFFSET_HELP = setting("gt_offset").help
-GtFormatChoice = _choices("GtFormatChoice", GT_FORMAT_NAMES)
-MatchChoice = _choices("MatchChoice", MATCH_NAMES)
-SceneChoice = _choices("SceneChoice", SCENE_NAMES)
-LensChoice = _choices("LensChoice", LENS_NAMES)
-CodecChoice = _choices("CodecChoice", CODEC_NAMES)
-OrientationChoice = _choices("OrientationChoice", ORIENTATION_NAMES)
+GtFormatChoice = choices_enum("GtFormatChoice", GT_FORMAT_NAMES)
+MatchChoice = choices_enum("MatchChoice", MATCH_NAMES)
+SceneChoice = choices_enum("SceneChoice", SCENE_NAMES)
+LensChoice = choices_enum("LensChoice", LENS_NAMES)
+CodecChoice = choices_enum("CodecChoice", CODEC_NAMES)
+OrientationChoice = choices_enum("OrientationChoice", ORIENTATION_NAMES)
 
 CONTROL = CONTROL_PANEL
 
@@ -679,15 +676,15 @@ def batch(
 
 @app.command()
 def synth(
-    scene: Annotated[SceneChoice, typer.Argument(metavar="SCENE", help=_one_of("The world and camera path (flowmotion.synth).", SCENE_NAMES), show_default=False)],
+    scene: Annotated[SceneChoice, typer.Argument(metavar="SCENE", help=one_of("The world and camera path (flowmotion.synth).", SCENE_NAMES), show_default=False)],
     out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", help="Output directory: the video, groundtruth.tum and camera.json.")],
     frames: Annotated[int, typer.Option(min=2, metavar="N", help="Number of frames.")] = 60,
     size: Annotated[str, typer.Option(metavar="WxH", help="Frame size.")] = "320x240",
     fps: Annotated[float, typer.Option(min=1.0, metavar="HZ", help="Frame rate.")] = 30.0,
     hfov: Annotated[float, typer.Option(min=10.0, max=170.0, metavar="DEG", help="Horizontal field of view.")] = 70.0,
-    lens: Annotated[LensChoice, typer.Option(metavar="LENS", help=_one_of("fisheye: Kannala-Brandt k1..k4 (cv2.fisheye); camera.json says which.", LENS_NAMES))] = LensChoice.pinhole,
+    lens: Annotated[LensChoice, typer.Option(metavar="LENS", help=one_of("fisheye: Kannala-Brandt k1..k4 (cv2.fisheye); camera.json says which.", LENS_NAMES))] = LensChoice.pinhole,
     supersample: Annotated[Optional[int], typer.Option(min=1, max=8, metavar="N", help="Antialiasing: NxN rays per pixel, averaged (default: 3 for rotation_planes, 1 for the others).")] = None,
-    codec: Annotated[CodecChoice, typer.Option(metavar="CODEC", help=_one_of("ffv1 (.mkv, lossless), vp9 (.mp4, small), mjpg (.avi), mp4v (.mp4, MPEG-4).", CODEC_NAMES))] = CodecChoice.ffv1,
+    codec: Annotated[CodecChoice, typer.Option(metavar="CODEC", help=one_of("ffv1 (.mkv, lossless), vp9 (.mp4, small), mjpg (.avi), mp4v (.mp4, MPEG-4).", CODEC_NAMES))] = CodecChoice.ffv1,
     drop_every: Annotated[int, typer.Option(min=0, metavar="N", help="Drop every n-th frame: a variable frame rate, each frame with its own container time (needs the 'footage' extra, PyAV).")] = 0,
     rotate: Annotated[int, typer.Option(metavar="DEG", help="Display rotation tag of the MP4 (0, 90, 180, 270 degrees), as phones store portrait video; the frames stay as rendered.")] = 0,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Write into a non-empty directory.", metavar="")] = False,
@@ -784,7 +781,7 @@ def calibrate(
     fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, metavar="HZ", help="Frame rate written into camera.json (default: a video's own; an image sequence has none).")] = None,
     start: Annotated[int, typer.Option(min=0, metavar="N", help="First frame (input numbering).")] = 0,
     end: Annotated[Optional[int], typer.Option(min=1, metavar="N", help="Stop before this frame.")] = None,
-    orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", help=_one_of("sensor: frames as stored; display: turned as the video's rotation tag says (the camera of those frames).", ORIENTATION_NAMES))] = OrientationChoice.sensor,
+    orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", help=one_of("sensor: frames as stored; display: turned as the video's rotation tag says (the camera of those frames).", ORIENTATION_NAMES))] = OrientationChoice.sensor,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Write the camera, print nothing else.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Tracebacks on errors.", metavar="")] = False,
 ) -> None:
@@ -883,12 +880,12 @@ def eval_(
     ctx: typer.Context,
     run_dir: Annotated[Path, typer.Argument(metavar="RUN_DIR", help="A flowmotion run directory (with motion.csv).", show_default=False)],
     gt: Annotated[Optional[Path], typer.Option(metavar="FILE", help="Ground-truth trajectory.")] = None,
-    gt_format: Annotated[GtFormatChoice, typer.Option(metavar="FORMAT", help=_one_of("Format of --gt.", GT_FORMAT_NAMES))] = GtFormatChoice.tum,
+    gt_format: Annotated[GtFormatChoice, typer.Option(metavar="FORMAT", help=one_of("Format of --gt.", GT_FORMAT_NAMES))] = GtFormatChoice.tum,
     gyro: Annotated[Optional[Path], typer.Option(metavar="CSV", help="Gyroscope CSV: t, wx, wy, wz (s, rad/s).")] = None,
     gyro_axes: Annotated[str, typer.Option(metavar="AXES", help="'auto' or camera-from-gyro axes like 'x,-y,z'.")] = "auto",
     gyro_offset: Annotated[str, typer.Option(metavar="S", help="'auto' or seconds (gyro time = camera time - offset).")] = "auto",
     gyro_bias: Annotated[str, typer.Option(metavar="B", help="'none' (measured and reported, not removed), 'auto' (the measured constant bias subtracted from the gyroscope) or 'bx,by,bz' (rad/s, camera axes).")] = "none",
-    match: Annotated[MatchChoice, typer.Option("--gt-match", "--match", metavar="BY", help=_one_of(GT_MATCH_HELP + " The rule run --gt follows.", MATCH_NAMES))] = MatchChoice.auto,
+    match: Annotated[MatchChoice, typer.Option("--gt-match", "--match", metavar="BY", help=one_of(GT_MATCH_HELP + " The rule run --gt follows.", MATCH_NAMES))] = MatchChoice.auto,
     gt_offset: Annotated[float, typer.Option(metavar="S", help=GT_OFFSET_HELP)] = 0.0,
     tolerance: Annotated[float, typer.Option(min=0.0, metavar="S", help="Timestamp matching tolerance.")] = 0.02,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Write the files, print nothing.")] = False,

@@ -60,14 +60,11 @@ def _parameter(s: Setting) -> inspect.Parameter:
         annotation, default = (Optional[kind] if s.default is None else kind), s.default
         option = typer.Option(s.cli_flag, metavar=s.unit, rich_help_panel=s.panel, help=s.help,
                               show_default=s.default is not None)
-    else:  # str, size, noise: text, parsed and checked by the schema
-        annotation, default = Optional[str], None if s.default is None else str(s.default)
-        show = s.default is not None
-        option = typer.Option(s.cli_flag, metavar=s.unit, rich_help_panel=s.panel, show_default=show,
+    else:  # str, size, noise: text, parsed and checked by the schema; a noise unset is the library's default
+        shown = s.default is not None and s.kind != "noise"
+        annotation, default = Optional[str], str(s.default) if shown else None
+        option = typer.Option(s.cli_flag, metavar=s.unit, rich_help_panel=s.panel, show_default=shown,
                               help=s.help + (f" (default: {s.default})" if s.kind == "noise" else ""))
-        if s.kind == "noise":
-            default = None  # unset: the library's default (said in the help)
-            option.show_default = False
     return inspect.Parameter(s.column, inspect.Parameter.KEYWORD_ONLY, default=default,
                              annotation=Annotated[annotation, option])
 

@@ -43,18 +43,18 @@ from .errors import (CameraError, FlowmotionError, Interrupted, OptionsError, Ou
 from .flow import FLOW_METHODS, flow_error_model
 from .interrupts import raise_if_stopped
 from .io.camera import Camera, quarter_turn_matrix
-from .io.groundtruth import (GT_FORMATS, GT_MATCHES, GT_MIN_COVERAGE, GT_OFFSET_MAX_S, GroundTruthPoses, choose_match,
+from .io.groundtruth import (GT_MIN_COVERAGE, GT_OFFSET_MAX_S, GroundTruthPoses, choose_match,
                               index_rate_notice, read_ground_truth)
-from .io.video import MIN_SIZE_PX, ORIENTATIONS, Frame, open_source
+from .io.video import MIN_SIZE_PX, Frame, open_source
 from .io.writers import read_tum, write_json_atomic
-from .measure import (ESTIMATORS, PREWARP_MODES, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
+from .measure import (ESTIMATORS, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
                       rotation_prewarp, use_settings)
 from .parallel import default_jobs, ordered_map, prestart_workers, single_threaded_numerics
 from .regions import grid_regions, regions_from_masks
 from .samples import FB_CHECKS
 from .evaluate import EVAL_OUTPUTS
 from .sinks import SINKS, STANDARD_SINKS, SinkContext, run_sinks, sink_filename
-from .smooth import MODELS, PairSmoother, SmoothSettings, parse_noise
+from .smooth import PairSmoother, SmoothSettings, parse_noise
 from .timing import stage
 from .track import ScalePolicy, Tracker, hidden_parallax_px
 
@@ -363,18 +363,10 @@ def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] 
         raise OptionsError(f"unknown estimator {opts.estimator!r}; choose from {', '.join(ESTIMATORS)}")
     if opts.fb_check not in FB_CHECKS:
         raise OptionsError(f"unknown forward-backward check {opts.fb_check!r}; choose from {', '.join(FB_CHECKS)}")
-    if opts.prewarp not in PREWARP_MODES:
-        raise OptionsError(f"{called('prewarp')} must be one of {', '.join(PREWARP_MODES)}, got {opts.prewarp!r}")
-    if opts.gt_format not in GT_FORMATS:
-        raise OptionsError(f"{called('gt_format')} must be one of {', '.join(GT_FORMATS)}, got {opts.gt_format!r}")
-    if opts.gt_match not in GT_MATCHES:
-        raise OptionsError(f"{called('gt_match')} must be one of {', '.join(GT_MATCHES)}, got {opts.gt_match!r}")
     if isinstance(opts.gt_offset, bool) or not isinstance(opts.gt_offset, (int, float)) \
             or not np.isfinite(opts.gt_offset) or abs(opts.gt_offset) > GT_OFFSET_MAX_S:
         raise OptionsError(f"{called('gt_offset')} must be a finite number of seconds within +-{GT_OFFSET_MAX_S:g}, "
                            f"got {opts.gt_offset!r}")
-    if opts.orientation not in ORIENTATIONS:
-        raise OptionsError(f"{called('orientation')} must be one of {', '.join(ORIENTATIONS)}, got {opts.orientation!r}")
     if not isinstance(opts.regions, str):
         raise OptionsError(f"{called('regions')} must be 'COLSxROWS' or 'none', got {opts.regions!r}")
     if opts.regions != "none" and not opts.masks:
@@ -387,16 +379,14 @@ def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] 
                     message = called("regions") + message[len(own):]
                     break
             raise OptionsError(message) from None
-    for s in SETTINGS:  # numbers and flags: the schema's ranges (flowmotion.config), the one check
-        if s.kind in ("int", "float", "bool"):
+    for s in SETTINGS:  # numbers, flags and choices: the schema's ranges and registries (flowmotion.config)
+        if s.kind in ("int", "float", "bool", "choice"):
             check_setting(s, getattr(opts, s.name), called)
     if opts.end is not None and opts.end <= opts.start:
         raise OptionsError(f"{called('end')} ({opts.end}) must be after {called('start')} ({opts.start})")
     if opts.speed and opts.plane_distance:  # two scales: which would the trajectory have?
         raise OptionsError(f"give {called('speed')} or {called('plane_distance')}, not both")
     positive("jobs", opts.jobs, MAX_JOBS, integer=True)
-    if opts.smooth_model not in MODELS:
-        raise OptionsError(f"{called('smooth_model')} must be one of {', '.join(MODELS)}, got {opts.smooth_model!r}")
     for name in ("smooth_omega_noise", "smooth_heading_noise"):
         try:
             parse_noise(getattr(opts, name))
@@ -980,7 +970,7 @@ def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, 
 
     tracker = Tracker(plan.camera.focal_px, plan.scale, max_sigma_px=opts.max_sigma_px,
                       max_sigma_ratio=opts.max_sigma_ratio, principal_point=(plan.camera.cx, plan.camera.cy),
-                      parallax_px=hidden_parallax_px(plan.settings))
+                      parallax_px=hidden_parallax_px(plan.settings.flow_precision_px))
     try:
         for name in names:
             sinks.append((name, SINKS[name](ctx)))

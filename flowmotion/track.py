@@ -28,7 +28,7 @@ from .core.lie import exp_so3
 from .core.scale import PairStructure, StepRatio, step_ratio, transported, weighted_median
 from .core.trajectory import integrate_step
 from .core.uncertainty import hidden_translation_covariance
-from .measure import MeasureSettings, PairMeasurement
+from .measure import PairMeasurement
 
 __all__ = ["Tracker", "TrackedPair", "MotionHistory", "ScalePolicy", "choose_by_continuity", "LOOKAHEAD_PAIRS",
            "MAX_SIGMA_PX", "RELATIVE_SIGMA", "MIN_OK_INLIERS", "MAX_SATURATED_SHARE", "MIN_OK_PATCHES", "MIN_GREY_LEVELS", "omega_sigma_px", "grade_by_uncertainty",
@@ -89,16 +89,17 @@ MIN_HIDDEN_CELLS = 20
 # The model tests' own detection is no guide: in that corridor DIS's smooth errors make them find a
 # translation (rotation against planar 3-122x the critical value) in 11 of the 20 true rotations.
 HIDDEN_CARRY_S = 0.25
-# The flow (pixels per frame, median over the inliers) that a translation must explain beyond
-# the rotation for the estimator to keep it: its parallax test,
-# EstimatorConfig.min_parallax_precisions times the flow's precision (MeasureSettings).
-HIDDEN_PARALLAX_PX = DEFAULT_CONFIG.min_parallax_precisions * MeasureSettings.flow_precision_px
 
 
-def hidden_parallax_px(settings: MeasureSettings) -> float:
-    """The parallax test's threshold of a run measured with ``settings`` (pixels per frame):
-    what :class:`Tracker` takes as the least translation flow a pair would have shown."""
-    return DEFAULT_CONFIG.min_parallax_precisions * settings.flow_precision_px
+def hidden_parallax_px(flow_precision_px: float = DEFAULTS["flow_precision_px"]) -> float:
+    """The flow (pixels per frame, median over the inliers) that a translation must explain
+    beyond the rotation for the estimator to keep it, at a flow precision of
+    ``flow_precision_px`` (its parallax test: ``EstimatorConfig.min_parallax_precisions`` times
+    it): what :class:`Tracker` takes as the least translation flow a pair would have shown."""
+    return DEFAULT_CONFIG.min_parallax_precisions * flow_precision_px
+
+
+HIDDEN_PARALLAX_PX = hidden_parallax_px()  # at the default precision
 
 
 def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
@@ -305,7 +306,7 @@ class _SeenDepths(NamedTuple):
     structure: PairStructure
     frame: int
     interval: float
-    typical_log_inverse_depth: float  # the moving pair's median, for the cells whose depth is not known
+    moved: PairStructure  # the moving pair's own structure (its median stands for the cells not known)
     moved_until: float  # s: the end of the last moving pair (the time of frame ``frame`` when it was made)
 
 
@@ -322,9 +323,7 @@ def _last_depths(last: Optional[_SeenDepths], m: PairMeasurement, est: Egomotion
         return None
     if est.status == Status.OK and np.all(np.isfinite(est.v)) \
             and len(structure.second_cells) >= MIN_HIDDEN_CELLS:
-        typical = weighted_median(structure.second_log_inverse_depth.astype(float),
-                                  structure.second_weights.astype(float))
-        return _SeenDepths(structure, m.next_index, m.interval, typical, m.t + m.dt)
+        return _SeenDepths(structure, m.next_index, m.interval, structure, m.t + m.dt)
     if last is not None and last.frame == m.first_image_index and structure.transport is not None:
         return last._replace(structure=transported(last.structure, structure.transport), frame=m.next_index)
     return None
@@ -533,8 +532,10 @@ class Tracker:
             (points.min(axis=0) + points.max(axis=0)) / 2
         if not (np.isfinite(continuing) and continuing > 0):
             return est
+        typical = weighted_median(seen_before.moved.second_log_inverse_depth.astype(float),
+                                  seen_before.moved.second_weights.astype(float))  # only for a pure rotation
         log_inverse_depth = np.where(seen, structure.second_log_inverse_depth[order][at] if len(known) else 0.0,
-                                     seen_before.typical_log_inverse_depth)
+                                     typical)
         inverse_depth = np.exp(log_inverse_depth.astype(float)) * continuing
         rays = (points - centre) / self.focal_px
         hidden = hidden_translation_covariance(rays, inverse_depth, self.parallax_px, self.focal_px)

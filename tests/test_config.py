@@ -286,12 +286,14 @@ def test_a_preset_sets_its_settings_under_a_config_file_and_the_flags(tmp_path):
     config.write_text("samples = 1500\n")
     runner = CliRunner()
 
-    def settings_of(*args):
+    def settings_of(*args, recording="--no-recording"):
         out = tmp_path / f"out{len(list(tmp_path.iterdir()))}"
         res = runner.invoke(app, ["run", str(paths["video"]), "--camera", str(paths["camera"]), "--out", str(out),
-                                  "--no-recording", "-q", *args])
+                                  *([recording] if recording else []), "-q", *args])
         assert res.exit_code == 0, res.output
-        return json.loads((out / "summary.json").read_text())["settings"]
+        settings = json.loads((out / "summary.json").read_text())["settings"]
+        assert settings["recording"] == (out / "recording.rrd").is_file()  # what ran, not only what was said
+        return settings
 
     fast = settings_of("--preset", "fast")
     assert (fast["prewarp"], fast["max_samples"], fast["regions"]) == ("off", 1000, "none")
@@ -299,8 +301,11 @@ def test_a_preset_sets_its_settings_under_a_config_file_and_the_flags(tmp_path):
     both = settings_of("--preset", "accurate", "--config", str(config), "--samples", "700")
     assert (both["fb_check"], both["max_samples"]) == ("same", 700)
     config.write_text("smooth = true\nno_recording = true\n")  # a flag's opposite undoes a file's flag
-    undone = settings_of("--config", str(config), "--no-smooth")
+    from_file = settings_of("--config", str(config), recording=None)  # the file alone: smoothing on, no recording
+    assert (from_file["smooth"], from_file["recording"]) == (True, False)
+    undone = settings_of("--config", str(config), "--no-smooth", recording=None)
     assert (undone["smooth"], undone["recording"]) == (False, False)
-    assert settings_of("--config", str(config), "--recording")["recording"] is True
+    redone = settings_of("--config", str(config), "--recording", recording=None)
+    assert (redone["smooth"], redone["recording"]) == (True, True)
     res = runner.invoke(app, ["run", str(paths["video"]), "--preset", "fastest"])
     assert res.exit_code == 2 and "fastest" in res.output
