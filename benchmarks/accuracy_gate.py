@@ -3,6 +3,8 @@
     python benchmarks/accuracy_gate.py                 # compare with benchmarks/accuracy_baseline.json
     python benchmarks/accuracy_gate.py --update        # re-measure and write the baseline
     python benchmarks/accuracy_gate.py --options '{"fb_check": "same"}' --json same.json --no-compare
+    python benchmarks/accuracy_gate.py --json before.json   # then, after a refactoring:
+    python benchmarks/accuracy_gate.py --same-rows before.json   # every motion.csv byte-identical
 
 Runs flowmotion's default settings on every sequence of ../shared/data (each whole, with its
 ``frame_times.txt`` where it has one) and on every synth scene (``--frames`` frames at 320x240,
@@ -136,6 +138,7 @@ def measure(jobs: list, options: dict, work: Path, repo: Path = ROOT) -> dict:
             raise RuntimeError(f"{name}: flowmotion run failed:\n{res.stderr[-2000:]}")
         stats = statistics(out, gt, times)
         stats["wall_s"] = json.loads(res.stdout.strip().splitlines()[-1])["wall"]
+        stats["rows_sha256"] = hashlib.sha256((out / "motion.csv").read_bytes()).hexdigest()
         return name, stats
 
     # Longest first, two at a time.
@@ -199,7 +202,11 @@ def main(argv=None) -> int:
     ap.add_argument("--shared", type=Path, default=SHARED)
     ap.add_argument("--options", default="{}", help="RunOptions fields as JSON, on top of the default")
     ap.add_argument("--only", default=None, help="comma-separated sequence names")
-    ap.add_argument("--json", type=Path, default=None, help="also write the measured numbers here")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="also write the measured numbers here (with each motion.csv's sha256: a refactoring "
+                         "that must keep the rows byte-identical compares two of these with --same-rows)")
+    ap.add_argument("--same-rows", type=Path, default=None,
+                    help="fail unless every motion.csv is byte-identical to the one recorded in this --json file")
     ap.add_argument("--cache", type=Path, default=Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
                     / "flowmotion-gate")
     args = ap.parse_args(argv)
@@ -235,10 +242,18 @@ def main(argv=None) -> int:
     print("\n".join(lines))
     print(f"\n{len(jobs)} sequences in {time.perf_counter() - t0:.0f} s")
     if args.update:
-        record["sequences"] = {k: {kk: vv for kk, vv in v.items() if kk != "wall_s"} for k, v in current.items()}
+        record["sequences"] = {k: {kk: vv for kk, vv in v.items() if kk not in ("wall_s", "rows_sha256")}
+                               for k, v in current.items()}
         args.baseline.write_text(json.dumps(record, indent=1) + "\n")
         print(f"baseline written: {args.baseline}")
         return 0
+    if args.same_rows:
+        recorded = json.loads(args.same_rows.read_text())["sequences"]
+        changed = [k for k in current if recorded.get(k, {}).get("rows_sha256") != current[k]["rows_sha256"]]
+        if changed:
+            print(f"rows differ from {args.same_rows} on: {', '.join(changed)}", file=sys.stderr)
+            return 1
+        print(f"rows byte-identical to {args.same_rows} on all {len(current)} sequences")
     if args.no_compare:
         return 0
     if not baseline:
