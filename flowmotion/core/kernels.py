@@ -771,7 +771,7 @@ def refine(x, y, u1, u2, omega, v, weights, iterations, loss, robust_scale, outl
     iteration at ``robust_scale``) or LOSS_MIXTURE (MLESAC posteriors, outliers uniform over
     ``+-max(outlier_span, 3 robust_scale)``). Returns omega, v, r (N,), J (5, N) in
     (omega, tangent of v) and the tangent basis B (3, 2) - as
-    :func:`flowmotion.core.egomotion._refine`.
+    :func:`flowmotion.core.egomotion.refine.refine`.
     """
     n = x.shape[0]
     omega = omega.copy()
@@ -1045,7 +1045,7 @@ def ransac_batch(x, y, u1, u2, cumulative, draws, xs, ys, us1, us2, thr2):
 @njit(**_JIT_EXACT)
 def noise_scale(r, used, w, mad_gauss, inlier_sigmas, iterations, min_samples):
     """MAD of ``r[used]``, then the weighted RMS of the residuals within ``inlier_sigmas``
-    scales, ``iterations`` times (``flowmotion.core.egomotion._noise_scale``)."""
+    scales, ``iterations`` times (``flowmotion.core.egomotion.refine.noise_scale``)."""
     n = r.shape[0]
     sigma = max(mad_gauss * masked_abs_median(r, used), 1e-15)
     for _ in range(iterations):
@@ -1142,7 +1142,7 @@ def fit_rotation(x, y, u1, u2, w):
     """Rotation-only flow (scene omega) by weighted least squares, and the residual norms.
 
     Perspective rotational flow ``u = -xy w1 + (1 + x^2) w2 - y w3``,
-    ``v = -(1 + y^2) w1 + xy w2 + x w3`` (``flowmotion.core.egomotion._fit_rotation``).
+    ``v = -(1 + y^2) w1 + xy w2 + x w3`` (``flowmotion.core.egomotion.rays.fit_rotation``).
     Returns ``(omega, residual norms, ok)``.
     """
     n = x.shape[0]
@@ -1332,7 +1332,7 @@ def _tangent_covariance(H, B, sigma2):
 
 @njit(**_JIT)
 def finish_fit(x, y, u1, u2, w, omega, v, r, J, B, inliers):
-    """What a general-model solution reports (``egomotion._finish_fit``): ``v`` with the sign
+    """What a general-model solution reports (``egomotion.refine.finish_fit``): ``v`` with the sign
     that puts the inliers' weighted majority in front (Remark 2), the depths, the noise
     scale ``sqrt(sum w r^2 / sum w * n / (n - 5))`` over the inliers and the covariance
     ``sigma^2 (J W J^T)^-1`` in (omega, v) (``ok`` False: not determined)."""
@@ -1361,7 +1361,7 @@ def finish_fit(x, y, u1, u2, w, omega, v, r, J, B, inliers):
 
 @njit(**_JIT)
 def model_statistics(x, y, u1, u2, wi, r, omega, inliers, normal_map, rhs_map):
-    """The model tests' sums over the inliers' weights ``wi`` (``egomotion._decide_model``):
+    """The model tests' sums over the inliers' weights ``wi`` (``egomotion.model_selection.decide_model``):
     the general fit's ``sum w r^2``, the rotation-only fit (scene omega, residual norms,
     ``sum w |res|^2``, solved), the eight-parameter flow's ``sum w |res|^2`` (solved) and the
     median over the inliers of the flow the general fit's rotation ``omega`` leaves
@@ -1385,7 +1385,7 @@ def model_statistics(x, y, u1, u2, wi, r, omega, inliers, normal_map, rhs_map):
 @njit(**_JIT)
 def general_pass(x, y, u1, u2, w, used, omega, v, inlier_sigmas, scale_iterations, inlier_floor, iterations, span,
                  min_samples, mad_gauss, normal_map, rhs_map):
-    """Phases 3-5 of one derotation pass on all flows (``egomotion._velocity_estimate``):
+    """Phases 3-5 of one derotation pass on all flows (``egomotion.estimate._velocity_estimate``):
     noise scale at the start ``(omega, v)`` and the inlier threshold ``tau``; mixture-weighted
     Levenberg-Marquardt; inliers, orientation, noise and covariance (:func:`finish_fit`);
     and the model tests' statistics (:func:`model_statistics`). ``ok`` False when fewer than
@@ -2015,7 +2015,7 @@ def planar_motion(params, f, rtol):
 
 @njit(**_JIT_EXACT)
 def planar_candidates(x, y, params):
-    """Kanatani's solutions of ``params`` as camera motion (``egomotion._planar_candidates``):
+    """Kanatani's solutions of ``params`` as camera motion (``egomotion.planar._planar_candidates``):
     per solution the share of the points (x, y) that it puts in front of the camera, camera
     omega (3,), unit v (3,), ``|V| / r`` and the plane's gradient (p, q), most consistent
     first (a stable order). Returns the count, those arrays and the

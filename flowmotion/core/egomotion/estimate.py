@@ -1,0 +1,374 @@
+"""The robust estimator, :func:`estimate_egomotion`: the phases of one derotation pass and the
+passes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Optional
+
+import numpy as np
+
+from ..defaults import AMBIGUITY_PX, FLOW_PRECISION_PX, THRESHOLD_PX
+from .. import kernels
+from .._checks import as_float_array
+from ..epipolar import to_rays
+from ..planar_fit import PLANAR_MOMENT_MAPS
+from ..robust import MAD_GAUSS
+from ..uncertainty import FlowErrorModel
+from .basins import check_basin, drop_behind, planar_basins
+from .covariance import mark_ambiguous, with_flow_error
+from .linear import linear_start
+from .model_selection import Decision, decide_model, rotation_result
+from .planar import planar_solutions
+from .ransac import Start, choose_start, ransac_start
+from .rays import Rays, as_weights, fit_rotation, flow_span, rms, rotation_matrix, vec3
+from .refine import Fit, noise_scale, refine, refine_general
+from .types import DEFAULT_CONFIG, DEFAULT_FOCAL_PX, Egomotion, EstimatorConfig, MIN_GENERAL_SAMPLES, Status, Units, egomotion_failure, from_scene_motion
+
+
+# --------------------------------------------------------------------------- default estimator
+def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, dt: Optional[float] = None,
+                       focal_px: Optional[float] = None, threshold_px: float = THRESHOLD_PX, confidence: float = 0.999,
+                       max_hypotheses: Optional[int] = None, select_model: bool = True, model_confidence: float = 0.99,
+                       flow_precision_px: float = FLOW_PRECISION_PX, seed: Optional[int] = 0,
+                       rotation_iterations: Optional[int] = None, ambiguity_px: float = AMBIGUITY_PX,
+                       config: Optional[EstimatorConfig] = None, start: Optional[Egomotion] = None,
+                       flow_error: Optional[FlowErrorModel] = None) -> Egomotion:
+    """Robust, refined, degeneracy-aware camera motion from flow: flowmotion's default.
+
+    Parameters
+    ----------
+    x : array_like (N, 2) normalized points, or (N, 3) unit bearings (spherical).
+    u : array_like, shape of ``x``: flow per unit time.
+    projection : {"perspective", "spherical"}
+    weights : array_like (N,), optional
+        Prior confidence of each flow (RANSAC sampling and all fits).
+    dt : float, optional
+        Frame interval: ``x + u * dt`` is the point's position in the next frame. The
+        rotation over the frame is then removed exactly (rotational homography) and the
+        remaining small motion re-estimated, up to ``rotation_iterations`` times (with the
+        model chosen on the first pass), so large rotations per frame are not biased by
+        the first-order flow model. ``omega`` is ``rotvec(R) / dt`` for the inter-frame
+        rotation ``R``.
+    focal_px : float, optional
+        Focal length in pixels that pixel thresholds refer to; default
+        :data:`DEFAULT_FOCAL_PX` (500 px, a typical 640-px-wide camera).
+    threshold_px : float
+        RANSAC inlier threshold on the epipolar distance, pixels per frame (per unit time
+        of ``u`` when ``dt`` is not given). The final inlier threshold adapts: 3 robust
+        sigmas of the residuals.
+    confidence, max_hypotheses
+        Adaptive RANSAC stopping: hypotheses until the chance of having missed an
+        all-inlier sample is below ``1 - confidence``, at most ``max_hypotheses``
+        (default ``config.max_hypotheses``, 2000).
+    select_model : bool
+        Model selection by nested F-tests between the general, rotation-only and planar
+        models (:func:`_select_model`).
+    model_confidence : float
+        Confidence at which a simpler model must be rejected before the general one is used.
+    flow_precision_px : float
+        Floor of the noise scale in the model tests, pixels per frame (per unit time of ``u``
+        when ``dt`` is not given): real flow fields have errors that are smooth and
+        correlated over the image, so a residual below this precision is not evidence for
+        the more complex model.
+    seed : int or None
+        Random seed of the sampler (reproducible by default).
+    ambiguity_px : float
+        A general-motion estimate is ``ambiguous`` when another local minimum of the cost
+        (in ``alternatives``, robust cost within 1.5x) has an angular velocity that differs
+        by more than ``ambiguity_px / focal_px`` rad per frame (``dt``; per unit time
+        without it) - a rotation about an axis in the image plane that moves the image
+        centre by that many pixels: the flow does not decide between them.
+    config : EstimatorConfig, optional
+        The phases' constants (:class:`EstimatorConfig`).
+    start : Egomotion, optional
+        With ``dt``: an estimate of the same motion from other flow of the same pair (the
+        pipeline's first pass before a derotated second one). The flow is derotated by its
+        rotation at once and the first pass starts from it: no RANSAC, no basin check.
+    flow_error : FlowErrorModel, optional
+        How the flow's errors are correlated over the image, and the calibration of the
+        covariance (:mod:`flowmotion.core.uncertainty`; the pipeline passes its flow
+        method's). The reported ``covariance`` is then the spatial sandwich
+        ``kappa^2 H^-1 M H^-1`` at the final estimate. None: independent samples,
+        ``sigma^2 (J^T W J)^-1``. It never changes the estimate itself.
+
+    Returns
+    -------
+    Egomotion
+        ``status``: ``ok`` (general motion), ``ambiguous`` (general motion, but another
+        minimum with a different rotation fits about as well: the lowest cost is returned,
+        the others are in ``alternatives``), ``pure_rotation`` (``v`` NaN), ``planar``
+        (Kanatani's closed form; the second solution and the general model's solution in
+        ``alternatives``, the plane in ``plane``), ``degenerate`` (too few flows) or
+        ``failed``. ``model``, ``robust_cost``, ``sigma`` (robust noise scale of the
+        epipolar distance), ``residual_rms`` (inliers, units of ``u``). ``diagnostics``:
+        ``model_tests`` (F statistics and critical values), ``hypotheses``,
+        ``singular_values`` of the linear system on the start's subsample, ``rotation_iterations``.
+
+    Notes
+    -----
+    The phases (constants in :class:`EstimatorConfig`):
+
+    1. Robust start: MSAC over hypotheses of the eight-flow linear algorithm (vectorised
+       batches, adaptive count), scored on the normalized epipolar distance (75).
+    2. Basin check: the start refined on a subsample; if it puts more than 5 % of the
+       points behind the camera, a hemisphere search over ``v`` (``omega`` solved in
+       closed form per direction) competes with it.
+    3. Noise scale (MAD, then the RMS within 3 sigma) and inliers.
+    4. Refinement: Levenberg-Marquardt over ``omega`` and ``v`` on the sphere minimising
+       (75) - under isotropic Gaussian flow noise the exact maximum-likelihood cost with
+       the depths eliminated (the residual is the distance from the measured flow to the
+       line of flows the motion allows at that point) - with mixture-model (MLESAC)
+       weights. Covariance ``sigma^2 (J^T W J)^-1`` (with ``flow_error``: the spatial
+       sandwich of :mod:`flowmotion.core.uncertainty`, once, at the final estimate).
+    5. Model selection by nested F-tests. Counting each flow's depth as a parameter,
+       rotation only (3 parameters) is nested in the planar model (8: rotation,
+       translation, plane) which is nested in the general one (5 + N); the general
+       model's residual sum of squares with the depths eliminated is that of (75) with
+       N - 5 degrees of freedom. A simpler model is kept unless its extra residual is
+       significant at ``model_confidence``: rotation only gives ``pure_rotation``
+       (Theorem 6: ``v`` unobservable) with ``omega`` from the rotation fit; planar gives
+       ``planar`` with the two solutions of Kanatani's Appendix H converted to camera
+       motion, the one that keeps every sample in front of the camera first.
+    6. Basins: when the planar model is only just rejected and the solution puts points
+       behind the camera, refinement from both planar solutions as well; minima within
+       1.5x of the best robust cost are ``alternatives``.
+    7. Depth cleanup: flows that imply a negative depth are dropped and the fit redone.
+    Sign of ``v`` by positive depth (Remark 2).
+    """
+    cfg = DEFAULT_CONFIG if config is None else config
+    if flow_error is not None and not isinstance(flow_error, FlowErrorModel):
+        raise TypeError(f"flow_error must be a flowmotion.FlowErrorModel or None, got {type(flow_error).__name__}")
+    rotation_iterations = cfg.rotation_iterations if rotation_iterations is None else int(rotation_iterations)
+    q, uu = to_rays(x, u, projection)
+    n = len(q)
+    perspective = projection == "perspective"
+    method = "estimate_egomotion"
+    w = np.ones(n) if weights is None else as_float_array(weights, "weights").ravel()
+    if w.shape[0] != n or np.any(w < 0) or not np.all(np.isfinite(w)):
+        raise ValueError("weights must be finite, non-negative, one per flow")
+    finite = np.all(np.isfinite(q), axis=1) & np.all(np.isfinite(uu), axis=1)
+    w = np.where(finite, w, 0.0)
+    q = np.where(finite[:, None], q, 0.0)
+    uu = np.where(finite[:, None], uu, 0.0)
+    if np.count_nonzero(w) < MIN_GENERAL_SAMPLES:
+        return egomotion_failure("degenerate", n, method, f"{np.count_nonzero(w)} usable flows; at least 8 are needed")
+    focal = DEFAULT_FOCAL_PX if focal_px is None else float(focal_px)
+    if not focal > 0:
+        raise ValueError("focal_px must be positive")
+    if dt is not None and not (np.isfinite(dt) and dt > 0):
+        raise ValueError("dt must be positive")
+    rng = np.random.default_rng(seed)
+    frame = 1.0 if dt is None else float(dt)
+    units = Units(px=1.0 / (focal * frame), threshold_px=threshold_px, precision_px=flow_precision_px,
+                   confidence=confidence,
+                   max_hypotheses=cfg.max_hypotheses if max_hypotheses is None else int(max_hypotheses),
+                   select_model=select_model,
+                   model_confidence=model_confidence, focal=focal,
+                   min_parallax_precisions=cfg.min_parallax_precisions)
+
+    if dt is None:
+        est = _velocity_estimate(q, uu, w, perspective, units, cfg, rng)[0]
+        est = with_flow_error(est, q, uu, w, perspective, focal, flow_error, cfg)
+        return mark_ambiguous(replace(est, method=method), ambiguity_px * units.px)
+
+    # Finite displacements: remove the estimated inter-frame rotation exactly and
+    # re-estimate the small remainder; the rotation is accumulated on SO(3). The first
+    # pass chooses the model; the later passes refine within it.
+    q2 = q + uu * dt
+    if perspective:
+        q2[:, 2] = 1.0
+    else:
+        q2 /= np.linalg.norm(q2, axis=1, keepdims=True)
+    R = np.eye(3)  # scene rotation over the frame, q2 ~ R q1 + t
+    reach = 1.0 + float(np.max(np.einsum("ij,ij->i", q[:, :2], q[:, :2]))) if perspective else 1.0
+    est = None
+    decision = None
+    given = start if start is not None and start.ok and np.all(np.isfinite(start.omega)) else None
+    start = None
+    if given is not None:
+        R = rotation_matrix(-given.omega * dt)
+        v_given = -given.v if np.all(np.isfinite(given.v)) else None
+        start = (np.zeros(3), v_given) if v_given is not None else None
+    if perspective:
+        x1, y1, x2, y2 = (np.ascontiguousarray(a) for a in (q[:, 0], q[:, 1], q2[:, 0], q2[:, 1]))
+        flow = np.zeros_like(q)
+    for it in range(max(1, rotation_iterations + 1)):
+        if perspective:  # R^T q2, back on the image plane
+            flow[:, 0], flow[:, 1] = kernels.derotated_flow(x1, y1, x2, y2, R, float(dt))
+        else:
+            q2r = q2 @ R  # R^T q2, row-wise
+            flow = (q2r / np.linalg.norm(q2r, axis=1, keepdims=True) - q) / dt
+        # Every pass chooses the model again on its own derotated flow (choosing once, on
+        # the first pass, was measured worse: docs/estimators.md). With light_first_pass
+        # the first pass only finds the rotation to remove, on a subsample.
+        light = cfg.light_first_pass and it == 0 and rotation_iterations > 0 and given is None
+        est, decision = _velocity_estimate(q, flow, w, perspective, units, cfg, rng,
+                                           decision=decision if cfg.reuse_decision else None,
+                                           start=start, light=light)
+        if not est.ok:
+            break
+        step = -est.omega * dt  # scene rotation vector of the remainder
+        R = R @ rotation_matrix(step)
+        if cfg.warm_start and np.all(np.isfinite(est.v)):
+            # The next pass starts where this one ended (no remaining rotation, the
+            # translation direction seen from the newly derotated frame), or from the linear
+            # solution on this pass's inliers, whichever a short refinement fits better.
+            start = Start(np.zeros(3), rotation_matrix(step).T @ -est.v, est.inliers)
+        else:
+            start = est.inliers  # the linear solution on these flows
+        # Converged once the update is below half its own uncertainty, below
+        # derotation_tol, or so small that the first-order model's error from it,
+        # |rho|^2 (1 + |x|^2), is a small fraction of the flow's noise per frame.
+        cov = est.covariance
+        spread = float(np.sqrt(np.nansum(np.diag(cov)[:3]))) * dt if cov is not None else 0.0
+        noise = est.sigma * dt if np.isfinite(est.sigma) else 0.0
+        second_order = np.sqrt(cfg.derotation_noise_fraction * noise / reach)
+        if not light and np.linalg.norm(step) < max(cfg.derotation_tol, 0.5 * spread, second_order):
+            break
+    if not est.ok:
+        return replace(est, method=method)
+    est = with_flow_error(est, q, flow, w, perspective, focal, flow_error, cfg)
+    omega_cam = -kernels.rotation_vector(R) / dt
+    diagnostics = {**est.diagnostics, "rotation_iterations": it + 1}
+    alternatives = tuple(replace(a, omega=-kernels.rotation_vector(R @ rotation_matrix(-(a.omega - est.omega) * dt)) / dt)
+                         for a in est.alternatives)
+    est = replace(est, omega=omega_cam, alternatives=alternatives, diagnostics=diagnostics, method=method)
+    return mark_ambiguous(est, ambiguity_px * units.px)
+
+
+def _velocity_estimate(q, u, w, perspective, units: Units, cfg: EstimatorConfig, rng, decision=None,
+                       start=None, light=False):
+    """One differential estimate (flow per unit time of ``u``): the phases of
+    :func:`estimate_egomotion`. With ``decision`` the model is not chosen again; ``start``
+    replaces the robust start and the basin check: the inliers of a previous pass (start
+    from the linear solution on them) or a scene ``(omega, v)``; ``light`` stops after
+    phase 4, refined on at most ``cfg.coarse_samples`` flows. Returns the estimate and the
+    model decision."""
+    n = len(q)
+    method = "estimate_egomotion"
+    rays = Rays(q, u, perspective)
+    # The RANSAC threshold is in pixels per unit time of u (the estimator's documented
+    # unit: per second in the pipeline, where 2 px/s is 0.067 px per frame at 30 fps - a
+    # narrow consensus among the most precise flows, which the accuracy depends on).
+    thr = units.threshold_px / units.focal
+    noise_floor = cfg.noise_floor_px * units.px
+    inlier_floor = cfg.inlier_floor_px * units.px
+    used = w > 0
+
+    # 1. Robust start.
+    hypotheses = 0
+    sv = lam = None
+    if isinstance(start, Start):
+        omega, v = choose_start(rays, w, used, start, cfg, rng)
+    elif isinstance(start, tuple):
+        omega, v = start
+    elif start is not None and np.count_nonzero(start) >= MIN_GENERAL_SAMPLES:
+        omega, v, sv, lam = linear_start(rays, w * start)
+    else:
+        omega, v, hypotheses = ransac_start(q, u, w, thr, perspective, rng, units.confidence, units.max_hypotheses, cfg)
+    if omega is None or not np.all(np.isfinite(omega)) or not np.all(np.isfinite(v)):
+        return egomotion_failure("failed", n, method, "no usable hypothesis"), decision
+    # Outliers are modelled as uniform over +-span, the flows' own magnitude scale.
+    span = float(kernels.flow_span(np.ascontiguousarray(u[:, 0]), np.ascontiguousarray(u[:, 1]), used, 0.95)) \
+        if perspective else flow_span(u, used)
+
+    # 2. Basin check on a subsample.
+    if hypotheses:
+        omega, v, sv, lam = check_basin(rays, w, used, omega, v, span, noise_floor, inlier_floor, rng, cfg)
+
+    diagnostics = {"hypotheses": hypotheses}
+    if sv is not None:
+        diagnostics["singular_values"] = sv
+    iterations = cfg.final_iterations if n > cfg.small_sample else cfg.small_final_iterations
+    statistics = None
+    if perspective and not light:
+        # 3-5 (noise scale, inliers, refinement on all flows, the model tests' sums) in one
+        # compiled pass.
+        (agree, sigma, tau, omega_f, v_f, r_f, J_f, B_f, inliers_f, depth_f, sigma_f, cov_f, cov_ok, rms_f,
+         statistics) = kernels.general_pass(rays.x, rays.y, rays.u1, rays.u2, as_weights(w), used, vec3(omega),
+                                            vec3(v), float(cfg.inlier_sigmas), int(cfg.scale_iterations),
+                                            float(inlier_floor), int(iterations), float(span), MIN_GENERAL_SAMPLES,
+                                            MAD_GAUSS, *PLANAR_MOMENT_MAPS)
+        if not agree:
+            return egomotion_failure("failed", n, method, "fewer than 8 flows agree with any motion"), decision
+        fit = Fit(omega_f, v_f, r_f, J_f, B_f, inliers_f, depth_f, float(sigma_f), cov_f if cov_ok else None)
+        common = {"model": "general", "sigma": fit.sigma, "residual_rms": float(rms_f), "method": method}
+        return _after_general_fit(rays, q, u, w, used, fit, tau, span, units, cfg, diagnostics, common, decision,
+                                  statistics, method)
+
+    # 3. Noise scale and inliers.
+    r = rays.residuals(omega, v)
+    sigma = noise_scale(r, used, w, cfg)
+    tau = max(cfg.inlier_sigmas * sigma, inlier_floor)
+    if np.count_nonzero(used & (np.abs(r) <= tau)) < MIN_GENERAL_SAMPLES:
+        return egomotion_failure("failed", n, method, "fewer than 8 flows agree with any motion"), decision
+
+    # 4. Refinement on all flows (a light pass: on a subsample).
+    if light:
+        sub = np.flatnonzero(used)
+        if len(sub) > cfg.coarse_samples:
+            sub = np.sort(rng.choice(sub, cfg.coarse_samples, replace=False))
+        rays_s = rays.subset(sub)
+        omega, v, r_s, J, B = refine(rays_s, omega, v, w[sub], iterations=cfg.coarse_iterations, robust_scale=sigma,
+                                      loss="mixture", outlier_span=span)
+        return from_scene_motion(omega, v, Status.OK, inliers=used & (np.abs(rays.residuals(omega, v)) <= tau),
+                                 model="general", method=method, diagnostics=diagnostics), decision
+    fit = refine_general(rays, w, used, omega, v, sigma, tau, span, iterations)
+    common = {"model": "general", "sigma": fit.sigma, "residual_rms": rms(fit.r, fit.inliers), "method": method}
+    return _after_general_fit(rays, q, u, w, used, fit, tau, span, units, cfg, diagnostics, common, decision,
+                              statistics, method)
+
+
+def _after_general_fit(rays, q, u, w, used, fit: "Fit", tau, span, units, cfg, diagnostics, common, decision,
+                       statistics, method):
+    """Phases 5-7 after the general model's fit on all flows: model selection (from the
+    statistics of :func:`kernels.general_pass` where given), the planar and rotation
+    results, other basins, the depth cleanup; returns the estimate and the decision."""
+    perspective = rays.perspective
+    wi = w * fit.inliers
+    omega_rot = res_rot = None
+    if units.select_model and decision is None:
+        decision, (omega_rot, res_rot) = decide_model(q, u, wi, fit, perspective, units, statistics)
+    elif decision is None:
+        decision = Decision("general", {})
+    if decision.tests:
+        diagnostics["model_tests"] = decision.tests
+    if decision.model == "rotation":
+        if omega_rot is None:
+            omega_rot, res_rot = fit_rotation(q, u, wi, perspective)
+        return rotation_result(q, fit.inliers, omega_rot, res_rot, perspective, diagnostics, common), decision
+    if decision.model == "planar":
+        planar = planar_solutions(q, u, wi, fit.inliers, diagnostics, method, cfg)
+        if planar is not None:
+            # The general model's solution stays available (last alternative): where the
+            # planar model is accepted for a scene that is not quite planar, it may be the
+            # right one, and a caller with a history can tell.
+            general = from_scene_motion(fit.omega, fit.v, Status.OK, inliers=fit.inliers, covariance=fit.covariance,
+                                        diagnostics=diagnostics, **common)
+            return replace(planar, alternatives=(*planar.alternatives, general)), decision
+
+    # 6. Other basins of the general cost (nearly planar scenes).
+    basins, base_cost = planar_basins(rays, w, used, fit, tau, span, decision, cfg, method)
+
+    # 7. Depth cleanup.
+    fit = drop_behind(rays, w, used, fit, tau, span, cfg)
+    common.update(sigma=fit.sigma, residual_rms=rms(fit.r, fit.inliers))
+
+    # Assemble: the lowest robust cost leads; the others stay as alternatives for the
+    # caller (the pipeline chooses by continuity among those that fit about as well).
+    alternatives = [from_scene_motion(b.omega, b.v, Status.OK, inliers=b.inliers, covariance=b.covariance,
+                                      model="general", robust_cost=b.cost, sigma=b.sigma, method=method,
+                                      diagnostics={"basin": "planar-seeded"})
+                    for b in sorted(basins, key=lambda b: b.cost)]
+    if basins:
+        diagnostics["basin_costs"] = [base_cost] + [b.cost for b in basins]
+    primary = from_scene_motion(fit.omega, fit.v, Status.OK, inliers=fit.inliers, covariance=fit.covariance,
+                                alternatives=alternatives, robust_cost=base_cost, diagnostics=diagnostics, **common)
+    if alternatives and alternatives[0].robust_cost < base_cost:
+        best = alternatives[0]
+        others = (replace(primary, alternatives=()), *alternatives[1:])
+        return replace(best, residual_rms=primary.residual_rms, diagnostics={**diagnostics, "basin": "planar-seeded"},
+                       alternatives=others), decision
+    return primary, decision

@@ -1,0 +1,308 @@
+"""What the estimators return and how they are configured: :class:`Status`, :class:`Egomotion`,
+:class:`PlaneGeometry`, :class:`EstimatorConfig` and the conversion from Ma's scene motion
+(:func:`from_scene_motion`: the one sign change, docs/conventions.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Optional
+
+import numpy as np
+
+from ..robust import M_ESTIMATORS
+
+
+class Status(StrEnum):
+    """What a frame pair's estimate is (docs/conventions.md; ``str(Status.OK) == "ok"``)."""
+
+    OK = "ok"  # general motion, omega and v
+    AMBIGUOUS = "ambiguous"  # general motion, but another minimum with a different rotation fits as well
+    UNCERTAIN = "uncertain"  # general motion, but omega's uncertainty is above the run's precision (weak evidence)
+    PURE_ROTATION = "pure_rotation"  # no translation detected: omega, v NaN
+    PLANAR = "planar"  # the flow is that of a plane: Kanatani's closed form, two solutions
+    DEGENERATE = "degenerate"  # too few usable flows, or a flow that does not explain the images (noise)
+    FAILED = "failed"  # no motion explains the flows
+    DUPLICATE = "duplicate"  # the second frame repeats the first (a duplicated frame): nothing measured
+
+    @property
+    def has_omega(self) -> bool:
+        """Whether an estimate of this status comes with an angular velocity."""
+        return self in (Status.OK, Status.AMBIGUOUS, Status.UNCERTAIN, Status.PURE_ROTATION, Status.PLANAR)
+
+
+STATUSES = tuple(str(s) for s in Status)
+
+
+OMEGA_STATUSES = tuple(str(s) for s in Status if s.has_omega)  # statuses that come with an omega
+
+
+DEFAULT_FOCAL_PX = 500.0  # the pixel scale assumed for pixel thresholds when none is given
+
+
+MIN_GENERAL_SAMPLES = 8
+
+
+@dataclass(frozen=True)
+class PlaneGeometry:
+    """The plane of a ``planar`` estimate (Kanatani's Appendix H), camera axes of frame k.
+
+    Attributes
+    ----------
+    normal : ndarray (3,)
+        Unit normal of the plane ``Z = r + p X + q Y`` (towards the camera's side).
+    gradient : tuple (p, q)
+        Its gradient; the plane meets the optical axis at depth ``r``.
+    speed_over_depth : float
+        ``|V| / r``: the camera's speed over the plane's depth on the optical axis (1/s).
+    in_front : float
+        Share of the inliers that this interpretation puts in front of the camera.
+    """
+
+    normal: np.ndarray
+    gradient: tuple
+    speed_over_depth: float
+    in_front: float
+
+
+@dataclass(frozen=True)
+class Egomotion:
+    """Camera motion estimated from one flow field.
+
+    Attributes
+    ----------
+    omega : ndarray (3,)
+        Camera angular velocity in camera axes (OpenCV: x right, y down, z forward),
+        rad per unit time of the flow. NaN when ``status`` is ``degenerate``/``failed``.
+    v : ndarray (3,)
+        Unit direction of the camera's own translation in camera axes; NaN where not
+        observable (``pure_rotation``, ``degenerate``, ``failed``).
+    status : Status
+        ``ok``, ``ambiguous``, ``pure_rotation``, ``planar``, ``degenerate`` or ``failed``.
+    inliers : ndarray (N,) of bool or None
+    covariance : ndarray (6, 6) or None
+        Covariance of ``(omega, v)``; the ``v`` block has rank 2 (tangent to the sphere)
+        and is NaN where ``v`` is.
+    alternatives : tuple of Egomotion
+        Other solutions that explain the flow as well (e.g. the second planar solution).
+    model : str
+        The model the flow was explained by: ``general``, ``rotation``, ``planar`` (empty
+        for the baselines).
+    robust_cost : float
+        Cauchy cost of the epipolar residuals of this solution (comparable between a
+        solution and its alternatives; NaN where not computed).
+    sigma : float
+        Robust noise scale of the epipolar distance, units of the flow.
+    residual_rms : float
+        RMS residual over the inliers, units of the flow (per unit time).
+    plane : PlaneGeometry or None
+        The plane of a planar interpretation.
+    omega_gap : float
+        Largest ``|omega_alt - omega|`` over the competing minima that made the estimate
+        ``ambiguous`` (NaN otherwise).
+    message : str
+        Why an estimate is ``degenerate`` or ``failed``.
+    structure : flowmotion.core.scale.PairStructure or None
+        The scene's inverse depths this solution implies (units of its step length), set by
+        the pipeline's pair stage for the relative scale between pairs; None elsewhere.
+    diagnostics : dict
+        Method-specific numbers for a reader (singular values, eigenvalues, model tests);
+        never needed to use the result.
+    method : str
+    """
+
+    omega: np.ndarray
+    v: np.ndarray
+    status: Status
+    inliers: Optional[np.ndarray] = None
+    covariance: Optional[np.ndarray] = None
+    alternatives: tuple = ()
+    model: str = ""
+    robust_cost: float = float("nan")
+    sigma: float = float("nan")
+    residual_rms: float = float("nan")
+    plane: Optional[PlaneGeometry] = None
+    omega_gap: float = float("nan")
+    message: str = ""
+    diagnostics: dict = field(default_factory=dict)
+    method: str = ""
+    structure: Optional[object] = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "status", Status(self.status))
+
+    @property
+    def ok(self) -> bool:
+        """Whether ``omega`` is available (status ``ok``, ``ambiguous``, ``uncertain``, ``pure_rotation`` or ``planar``)."""
+        return self.status.has_omega
+
+    @property
+    def candidates(self) -> tuple:
+        """This solution and its alternatives, in the estimator's order."""
+        return (self, *self.alternatives)
+
+
+def nan3() -> np.ndarray:
+    return np.full(3, np.nan)
+
+
+def egomotion_failure(status: str, n: int, method: str, message: str) -> Egomotion:
+    """A ``degenerate`` or ``failed`` result for ``n`` flows: NaN motion, no inliers, the reason."""
+    return Egomotion(nan3(), nan3(), status, np.zeros(n, bool), message=message, method=method)
+
+
+def from_scene_motion(omega_scene, v_scene, status, **fields) -> Egomotion:
+    """Camera motion from Ma's scene motion ``(omega, v)``: the one sign change.
+
+    ``v`` is normalized (NaN when it has no direction); ``fields`` are the other
+    :class:`Egomotion` attributes.
+    """
+    v = np.asarray(v_scene, dtype=float)
+    norm = np.linalg.norm(v)
+    v = -v / norm if np.isfinite(norm) and norm > 0 else nan3()
+    if "alternatives" in fields:
+        fields["alternatives"] = tuple(fields["alternatives"])
+    return Egomotion(-np.asarray(omega_scene, dtype=float), v, status, **fields)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """The constants of :func:`estimate_egomotion`'s phases, in one place.
+
+    Pixel quantities are per frame (per unit time of the flow when ``dt`` is not given)
+    and are converted with ``focal_px``. The defaults were set by the measurements in
+    docs/estimators.md and docs/accuracy.md.
+
+    Attributes
+    ----------
+    max_hypotheses : int
+        RANSAC hypotheses at most (the default of ``estimate_egomotion(max_hypotheses=)``).
+    ransac_batch : int
+        Minimal-sample hypotheses solved per vectorised call (phase 1).
+    ransac_score_samples : int
+        Flows (weighted draw) that score every hypothesis (phase 1).
+    basin_samples : int
+        Flows refined from the start to check its basin (phase 2).
+    basin_iterations : int
+        Levenberg-Marquardt iterations of that check.
+    behind_fraction : float
+        A solution that puts more than this share of the points behind the camera (for
+        either sign of v) is in a wrong basin of the cost (phases 2 and 6).
+    global_samples, global_directions, global_iterations : int
+        The hemisphere search that replaces a start in a wrong basin: flows, grid
+        directions and refinement iterations (phase 2).
+    noise_floor_px : float
+        Floor of the robust noise scale (phase 3).
+    inlier_floor_px : float
+        Floor of the inlier threshold ``tau = max(inlier_sigmas * sigma, inlier_floor)``.
+    inlier_sigmas : float
+        Inliers are within this many noise scales (phase 3).
+    scale_iterations : int
+        Re-estimations of the noise scale from the residuals within ``inlier_sigmas``.
+    final_iterations, small_final_iterations, small_sample : int
+        LM iterations on all flows (phase 4); ``small_final_iterations`` when there are at
+        most ``small_sample`` flows.
+    small_cleanup_iterations : int
+        LM iterations of the depth cleanup (phase 7) on at most ``small_sample`` flows.
+    cauchy_c : float
+        Cauchy constant (in noise scales) of the robust cost that compares minima.
+    basin_cost_ratio : float
+        Minima within this factor of the best robust cost are alternatives (phase 6).
+    marginal_planar_ratio : float
+        The planar model counts as only just rejected when its F statistic is below this
+        multiple of the critical value: then its two solutions seed other basins (phase 6).
+    basin_seed_iterations : int
+        LM iterations from each seed.
+    behind_drop_fraction : float
+        When at most this share of the inliers is behind the camera they are dropped
+        without re-fitting (phase 7).
+    diagnostic_samples : int
+        Flows whose 9-column linear system gives the singular-value diagnostics.
+    planar_tol : float
+        Relative convergence tolerance of the robust planar fit (planar model).
+    derotation_tol : float
+        With ``dt``: the derotation passes stop once the remaining rotation is below this
+        (rad per frame) or below half its own uncertainty.
+    derotation_noise_fraction : float
+        With ``dt``: the passes also stop once the first-order model's error from the
+        remaining rotation, ``|rho|^2 (1 + |x|^2_max)``, is below this fraction of the flow's
+        noise per frame (0: off).
+    rotation_iterations : int
+        With ``dt``: derotation passes after the first, at most (the default of
+        ``estimate_egomotion(rotation_iterations=)``).
+    light_first_pass : bool
+        With ``dt``: the first pass only finds the rotation to remove (start, basin check
+        and ``coarse_iterations`` of LM on ``coarse_samples`` flows), the model is chosen
+        on the derotated flow.
+    coarse_samples, coarse_iterations : int
+    warm_start : bool
+        The passes after the first start from the previous pass's solution or from the
+        linear solution on its inliers, whichever ``start_iterations`` of LM on
+        ``coarse_samples`` flows fit better (else always from the linear solution).
+    start_iterations : int
+    reuse_decision : bool
+        Keep the first pass's model for the later passes (False: every pass decides on its
+        own derotated flow, as measured best).
+    local_optimization : int
+        RANSAC: the best this-many hypotheses are refined by iterated linear fits on the
+        score samples within the threshold (LO-RANSAC; 0: off).
+    min_parallax_precisions : float
+        Phase 5: translation is accepted only when the flow it explains (the median over the
+        inliers of the flow the general fit's rotation leaves) exceeds this many
+        ``flow_precision_px``; else the pair is a pure rotation (0: the F-tests alone).
+    """
+
+    max_hypotheses: int = 256
+    ransac_batch: int = 256
+    ransac_score_samples: int = 128
+    basin_samples: int = 150
+    basin_iterations: int = 8
+    behind_fraction: float = 0.05
+    global_samples: int = 100
+    global_directions: int = 100
+    global_iterations: int = 6
+    noise_floor_px: float = 0.005
+    inlier_floor_px: float = 0.015
+    inlier_sigmas: float = 3.0
+    scale_iterations: int = 3
+    final_iterations: int = 5
+    small_final_iterations: int = 12
+    small_sample: int = 150
+    small_cleanup_iterations: int = 10
+    cauchy_c: float = M_ESTIMATORS["cauchy"]
+    basin_cost_ratio: float = 1.5
+    marginal_planar_ratio: float = 10.0
+    basin_seed_iterations: int = 6
+    behind_drop_fraction: float = 0.01
+    diagnostic_samples: int = 100
+    planar_tol: float = 1e-6
+    derotation_tol: float = 1e-7
+    derotation_noise_fraction: float = 0.01
+    rotation_iterations: int = 3
+    light_first_pass: bool = True
+    coarse_samples: int = 500
+    coarse_iterations: int = 8
+    warm_start: bool = False
+    start_iterations: int = 3
+    reuse_decision: bool = False
+    local_optimization: int = 0
+    min_parallax_precisions: float = 2.0
+
+
+DEFAULT_CONFIG = EstimatorConfig()
+
+
+@dataclass(frozen=True)
+class Units:
+    """The settings of one call, with pixels per frame converted to flow units."""
+
+    px: float  # one pixel per frame in flow units
+    threshold_px: float
+    precision_px: float
+    confidence: float
+    max_hypotheses: int
+    select_model: bool
+    model_confidence: float
+    focal: float
+    min_parallax_precisions: float = 0.0

@@ -1,0 +1,165 @@
+"""The shape of the house, checked: what is shipped, what imports what, and how long things are.
+
+Read with docs/extending.md: ``core/`` is pure (numpy, scipy, the compiled kernels) and
+imports nothing outside itself; no module reaches for another module's private (``_name``)
+names; every package is in pyproject.toml's package list (else a non-editable install would
+leave it out); and functions stay short and narrow (issue 26: at most 80 lines and 8
+parameters), with the exceptions listed here each saying why, and a ceiling that only falls.
+"""
+
+from __future__ import annotations
+
+import ast
+import tomllib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "flowmotion"
+
+MAX_LINES = 80
+MAX_PARAMETERS = 8
+
+
+def _modules():
+    return sorted(p for p in PACKAGE.rglob("*.py") if "__pycache__" not in p.parts)
+
+
+def _dotted(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _absolute(module: str, path: Path, node: ast.ImportFrom) -> str:
+    if not node.level:
+        return node.module or ""
+    package = _dotted(path).split(".")
+    if path.name != "__init__.py":
+        package = package[:-1]
+    base = package[: len(package) - node.level + 1]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def test_every_package_is_shipped():
+    """A folder with an ``__init__.py`` under flowmotion/ missing from pyproject.toml's
+    ``packages`` installs from a wheel without its code (the editable install hides it)."""
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    packages = {_dotted(p) for p in PACKAGE.rglob("__init__.py") if "__pycache__" not in p.parts}
+    assert packages - listed == set()
+
+
+def test_core_imports_nothing_outside_itself():
+    outside = []
+    for path in _modules():
+        name = _dotted(path)
+        if not name.startswith("flowmotion.core"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                target = _absolute(name, path, node)
+                if target.startswith("flowmotion") and not target.startswith("flowmotion.core"):
+                    outside.append(f"{name}: {target}")
+            elif isinstance(node, ast.Import):
+                outside += [f"{name}: {a.name}" for a in node.names if a.name.startswith("flowmotion")
+                            and not a.name.startswith("flowmotion.core")]
+    assert outside == []
+
+
+def test_no_module_imports_another_modules_private_names():
+    leaks = []
+    for path in _modules():
+        name = _dotted(path)
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and _absolute(name, path, node).startswith("flowmotion"):
+                leaks += [f"{name}: {_absolute(name, path, node)}.{a.name}" for a in node.names
+                          if a.name.startswith("_") and not a.name.startswith("__")]
+    assert leaks == []
+
+
+def _functions():
+    for path in _modules():
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                args = node.args
+                n_params = len(args.posonlyargs) + len(args.args) + len(args.kwonlyargs) \
+                    + bool(args.vararg) + bool(args.kwarg)
+                if args.args and args.args[0].arg in ("self", "cls"):
+                    n_params -= 1
+                yield f"{_dotted(path)}.{node.name}", node.end_lineno - node.lineno + 1, n_params
+
+
+# Functions above the limits, with why. The ceiling only falls: a new long function fails, a
+# shortened one must leave this list (the test says so).
+LONG_FUNCTIONS: dict[str, str] = {
+    "flowmotion.batch.run_batch": "not yet split (issue 26)",
+    "flowmotion.core.egomotion.estimate._velocity_estimate": "not yet split (issue 26)",
+    "flowmotion.core.egomotion.estimate.estimate_egomotion": "not yet split (issue 26)",
+    "flowmotion.core.planar_fit.fit_planar_flows": "not yet split (issue 26)",
+    "flowmotion.core.planar_rotation.rotation_between": "not yet split (issue 26)",
+    "flowmotion.core.self_calibration.estimate_focal": "not yet split (issue 26)",
+    "flowmotion.core.self_calibration.refine_pair_motions": "not yet split (issue 26)",
+    "flowmotion.core.smoothing.measurement_chi2": "not yet split (issue 26)",
+    "flowmotion.evaluate.evaluate_run": "not yet split (issue 26)",
+    "flowmotion.io.video.open_source": "not yet split (issue 26)",
+    "flowmotion.io.video.probe_source": "not yet split (issue 26)",
+    "flowmotion.measure.measure_pair": "not yet split (issue 26)",
+    "flowmotion.parallel.ordered_map": "not yet split (issue 26)",
+    "flowmotion.pipeline._write_locked": "not yet split (issue 26)",
+    "flowmotion.pipeline.plan_run": "not yet split (issue 26)",
+    "flowmotion.pipeline.run": "not yet split (issue 26)",
+    "flowmotion.synth._scene_definition": "a table of the scenes' definitions, one branch per scene",
+}
+WIDE_FUNCTIONS: dict[str, str] = {
+    "flowmotion.batch.run_batch": "not yet split (issue 26)",
+    "flowmotion.core.egomotion.basins.check_basin": "not yet split (issue 26)",
+    "flowmotion.core.egomotion.basins.planar_basins": "not yet split (issue 26)",
+    "flowmotion.core.egomotion.covariance._general_covariance": "not yet split (issue 26)",
+    "flowmotion.core.egomotion.estimate._after_general_fit": "not yet split (issue 26)",
+    "flowmotion.core.egomotion.estimate._velocity_estimate": "not yet split (issue 26)",
+    "flowmotion.core.egomotion.estimate.estimate_egomotion": "not yet split (issue 26)",
+    "flowmotion.core.egomotion.planar.planar_covariances": "not yet split (issue 26)",
+    "flowmotion.core.egomotion.ransac.ransac_start": "not yet split (issue 26)",
+    "flowmotion.core.egomotion.refine.refine": "not yet split (issue 26)",
+    "flowmotion.core.egomotion.refine.refine_general": "not yet split (issue 26)",
+    "flowmotion.core.planar_fit.fit_planar_flow": "not yet split (issue 26)",
+    "flowmotion.core.planar_fit.fit_planar_flows": "not yet split (issue 26)",
+    "flowmotion.core.scale.pair_structure": "not yet split (issue 26)",
+    "flowmotion.core.self_calibration._compiled_refine": "the compiled kernel's flat arguments",
+    "flowmotion.core.self_calibration._numpy_refine": "the reference of _compiled_refine, with its signature",
+    "flowmotion.core.self_calibration.refine_pair_motions": "not yet split (issue 26)",
+    "flowmotion.evaluate._clock_hint": "not yet split (issue 26)",
+    "flowmotion.evaluate._pair_reference": "not yet split (issue 26)",
+    "flowmotion.evaluate.evaluate_run": "not yet split (issue 26)",
+    "flowmotion.io.video.open_source": "not yet split (issue 26)",
+    "flowmotion.measure._pilot_prewarp": "not yet split (issue 26)",
+    "flowmotion.pipeline._write_locked": "not yet split (issue 26)",
+    "flowmotion.pipeline.write_run": "not yet split (issue 26)",
+    "flowmotion.synth.render_scene": "not yet split (issue 26)",
+    "flowmotion.track.grade_by_uncertainty": "not yet split (issue 26)",
+}
+
+
+# The compiled kernels (flowmotion.core.kernels, numba @njit) are exempt: they take flat arrays
+# (numba compiles scalars and arrays, not the dataclasses around them) and fuse their loops on
+# purpose (one pass over the data instead of many numpy calls: the hot path of issue 22).
+COMPILED = "flowmotion.core.kernels."
+
+
+def test_functions_are_short_and_narrow():
+    functions = [f for f in _functions() if not f[0].startswith(COMPILED)]
+    long = {name for name, lines, _ in functions if lines > MAX_LINES}
+    wide = {name for name, _, params in functions if params > MAX_PARAMETERS}
+    assert sorted(long - set(LONG_FUNCTIONS)) == [], f"over {MAX_LINES} lines"
+    assert sorted(wide - set(WIDE_FUNCTIONS)) == [], f"over {MAX_PARAMETERS} parameters"
+    assert sorted(set(LONG_FUNCTIONS) - long) == [], "no longer long: remove from LONG_FUNCTIONS"
+    assert sorted(set(WIDE_FUNCTIONS) - wide) == [], "no longer wide: remove from WIDE_FUNCTIONS"
+
+
+@pytest.mark.parametrize("name", ["flowmotion.core.egomotion"])
+def test_the_estimator_package_keeps_its_public_names(name):
+    import importlib
+
+    module = importlib.import_module(name)
+    assert all(hasattr(module, n) for n in module.__all__)
