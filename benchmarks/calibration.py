@@ -33,7 +33,6 @@ from flowmotion.io.camera import load_camera  # noqa: E402
 from flowmotion.io.video import read_timestamps  # noqa: E402
 from flowmotion.io.writers import read_tum  # noqa: E402
 from flowmotion.pipeline import RunOptions, measure_video, plan_run  # noqa: E402
-from flowmotion.track import Tracker, hidden_parallax_px  # noqa: E402
 from sequences import collect_jobs  # noqa: E402
 
 READING = """
@@ -96,9 +95,7 @@ def heading_nees(est, R_a, t_a, t_b) -> float:
 def pairs_of(video, camera, times, opts):
     """(measurement, chosen estimate) of every pair, as flowmotion run tracks them."""
     plan = plan_run(video, camera, opts)
-    tracker = Tracker(plan.camera.focal_px, plan.scale, max_sigma_px=opts.max_sigma_px,
-                      max_sigma_ratio=opts.max_sigma_ratio, principal_point=(plan.camera.cx, plan.camera.cy),
-                      parallax_px=hidden_parallax_px(plan.settings.flow_precision_px))
+    tracker = plan.tracker()
     for m in measure_video(video, camera, opts):
         yield from ((p.measurement, p.motion) for p in tracker.push(m))
     yield from ((p.measurement, p.motion) for p in tracker.finish())

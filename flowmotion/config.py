@@ -31,7 +31,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
-from .core.defaults import AMBIGUITY_PX, FLOW_PRECISION_PX, THRESHOLD_PX  # the estimator's own
+from .core.defaults import FLOW_PRECISION_PX, THRESHOLD_PX  # the estimator's own
+from .core.status_policy import DEFAULT_POLICY  # the status rules' thresholds (import-light)
 from .flow import DEFAULT_FLOW, FLOW_METHODS  # the registry of flow methods (import-light)
 
 __all__ = ["Setting", "SETTINGS", "DEFAULTS", "PRESETS", "SECTIONS", "PANELS", "setting", "check", "parse_text", "registered_choices",
@@ -180,13 +181,15 @@ SETTINGS: tuple = (
             command_line=False),
     Setting("regions", "estimator", ESTIMATION, "str", "4x4", "Region grid for the planar-flow analysis.", "CxR|none"),
     # Status policy
-    Setting("ambiguity_px", "status", ESTIMATION, "float", AMBIGUITY_PX, "Status 'ambiguous' when another minimum that fits as "
+    Setting("ambiguity_px", "status", ESTIMATION, "float", DEFAULT_POLICY.ambiguity_px, "Status 'ambiguous' when another minimum that fits as "
             "well has a rotation moving the image by more than this.", "PX", 0.0, NEVER, lower_open=True),
-    Setting("max_sigma_px", "status", ESTIMATION, "float", 0.5, "Status 'uncertain' instead of 'ok' when the angular "
-            "velocity's standard uncertainty moves the image by more than this per frame (or an 'ok' fit has fewer "
-            "than 100 inlier flows).", "PX", 0.0, NEVER, lower_open=True),
-    Setting("max_sigma_ratio", "status", ESTIMATION, "float", 2.5, "... or by more than R times the median of the "
-            "run's general-motion pairs so far (from the 11th pair). Large: off.", "R", 0.0, NEVER, lower_open=True),
+    Setting("max_sigma_px", "status", ESTIMATION, "float", DEFAULT_POLICY.max_sigma_px, "Status 'uncertain' instead "
+            "of 'ok' when the angular velocity's standard uncertainty moves the image by more than this per frame (or "
+            f"an 'ok' fit has fewer than {DEFAULT_POLICY.min_ok_inliers} inlier flows: docs/status.md).", "PX", 0.0,
+            NEVER, lower_open=True),
+    Setting("max_sigma_ratio", "status", ESTIMATION, "float", DEFAULT_POLICY.max_sigma_ratio, "... or by more than R "
+            "times the median of the run's general-motion pairs so far (from pair "
+            f"{DEFAULT_POLICY.relative_sigma_pairs + 1}). Large: off.", "R", 0.0, NEVER, lower_open=True),
     # Tracking: the trajectory's scale
     Setting("speed", "tracking", ESTIMATION, "float", None, "The first moving pair's speed, for a metric trajectory "
             "(later steps by the ratios between pairs).", "M/S", 0.0, 1e6, lower_open=True),

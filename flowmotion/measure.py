@@ -37,13 +37,14 @@ import numpy as np
 from .config import DEFAULTS
 from .timing import stage
 from .core.egomotion import Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion
+from .core.status_policy import DEFAULT_POLICY, StatusPolicy
 from .core.lie import exp_so3
 from .core.scale import BRIDGE_MAX_DEPTH_CHANGE, PairStructure, cell_centres_px, pair_structure, rotation_transport
 from .flow import FLOW_METHODS, create_flow, flow_error_model, grey_statistics, stretch_contrast
 from .io.camera import Camera
 from .io.video import Frame
 from .regions import RegionAnalysis, analyse_regions
-from .samples import (FB_CHECKS, MIN_PHOTOMETRIC_AGREEMENT, FlowSamples, Sampler, backward_field_method,
+from .samples import (FB_CHECKS, FlowSamples, Sampler, backward_field_method,
                       photometric_agreement, warp_second_frame)
 from .errors import OptionsError, SourceError, TimestampsError
 
@@ -70,7 +71,7 @@ PILOT_CONFIG = EstimatorConfig(max_hypotheses=128, local_optimization=2, rotatio
 # --------------------------------------------------------------------------- estimators
 def _flowmotion(x, u, dt, weights, focal_px, s: "MeasureSettings", seed, start=None) -> Egomotion:
     return estimate_egomotion(x, u, dt=dt, weights=weights, focal_px=focal_px, threshold_px=s.threshold_px,
-                              flow_precision_px=s.flow_precision_px, seed=seed, ambiguity_px=s.ambiguity_px,
+                              flow_precision_px=s.flow_precision_px, seed=seed, policy=s.policy,
                               start=start, flow_error=flow_error_model(s.flow))
 
 
@@ -119,8 +120,12 @@ class MeasureSettings:
     estimator : str
         :data:`ESTIMATORS` key.
     regions : tuple of Region
-    max_samples, threshold_px, flow_precision_px, fb_threshold_px, ambiguity_px
+    max_samples, threshold_px, flow_precision_px, fb_threshold_px
         As in :class:`flowmotion.RunOptions` (``fb_threshold_px`` None: the check's own).
+    policy : StatusPolicy
+        The status rules (:mod:`flowmotion.core.status_policy`; ``--ambiguity-px`` is its field):
+        the pair stage's duplicate and photometric tests, the estimator's, and the doubt that
+        makes an escalating check measure again.
     prewarp : {"auto", "pilot", "off"}
         ``auto``: a pass on the frames as they are and, when its estimate's rotation moves the
         image by more than ``prewarp_min_px``, a second on the pair derotated by it (kept when
@@ -144,7 +149,7 @@ class MeasureSettings:
     threshold_px: float = DEFAULTS["threshold_px"]
     flow_precision_px: float = DEFAULTS["flow_precision_px"]
     fb_threshold_px: Optional[float] = None
-    ambiguity_px: float = DEFAULTS["ambiguity_px"]
+    policy: StatusPolicy = DEFAULT_POLICY
     prewarp: str = DEFAULTS["prewarp"]
     prewarp_min_px: float = DEFAULTS["prewarp_min_px"]
     seed: int = DEFAULTS["seed"]
@@ -160,8 +165,8 @@ class MeasureSettings:
             raise OptionsError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
         if self.prewarp not in PREWARP_MODES:
             raise OptionsError(f"prewarp must be one of {', '.join(PREWARP_MODES)}, got {self.prewarp!r}")
-        if not (np.isfinite(self.ambiguity_px) and self.ambiguity_px > 0):
-            raise OptionsError(f"ambiguity_px must be positive, got {self.ambiguity_px!r}")
+        if not isinstance(self.policy, StatusPolicy):
+            raise OptionsError(f"policy must be a StatusPolicy, got {type(self.policy).__name__}")
 
 
 @dataclass(frozen=True)
@@ -206,8 +211,8 @@ class PairMeasurement:
     content_dt: Optional[float] = None  # s between the images compared, when the first frame repeats earlier ones
     content_index: Optional[int] = None  # the frame whose image the first frame repeats (then)
     fb_check: str = ""  # the forward-backward check the estimate was made with (an escalating check's own or its full one)
-    saturated_share: float = 0.0  # the larger share of the two frames' pixels at 255 (flowmotion.track.MAX_SATURATED_SHARE)
-    grey_levels: float = 255.0  # the smaller of the two frames' 0.5-99.5 percentile ranges (flowmotion.track.MIN_GREY_LEVELS)
+    saturated_share: float = 0.0  # the larger share of the two frames' pixels at 255 (StatusPolicy.max_saturated_share)
+    grey_levels: float = 255.0  # the smaller of the two frames' 0.5-99.5 percentile ranges (StatusPolicy.min_grey_levels)
 
     @property
     def interval(self) -> float:
@@ -270,13 +275,6 @@ def rotation_prewarp(camera: Camera, omega, dt: float, min_px: float = DEFAULTS[
         return None
     shift = np.linalg.norm(moved[:, :2] / moved[:, 2:3] - pts[:, :2], axis=1)
     return H if float(shift.max()) > min_px else None
-
-
-def translation_parallax_px(est: Egomotion) -> float:
-    """The flow a general-motion estimate leaves to its translation (pixels per frame), as its
-    model decision measured it (``diagnostics["model_tests"]["parallax"]``, the median over the
-    inliers); NaN where the decision did not measure it."""
-    return float(est.diagnostics.get("model_tests", {}).get("parallax", {}).get("px", float("nan")))
 
 
 def derotation_warp(camera: Camera, est: Egomotion, dt: float, min_px: float,
@@ -355,12 +353,12 @@ def _state(settings: MeasureSettings, width: int, height: int) -> dict:
     return state
 
 
-def in_doubt(est: Egomotion, dt: float, focal_px: float) -> bool:
+def in_doubt(est: Egomotion, dt: float, focal_px: float, policy: StatusPolicy = DEFAULT_POLICY) -> bool:
     """Whether a pair's estimate leaves its motion in doubt, so that an escalating
     forward-backward check measures it again with its full check: no motion found, or an
-    angular velocity known to less than ``MAX_SIGMA_PX`` of image motion (what the tracker
-    calls ``uncertain``) - :func:`doubt_rank` in :data:`ESCALATE_RANKS`."""
-    return doubt_rank(est, dt, focal_px) in ESCALATE_RANKS
+    angular velocity known to less than the policy's ``max_sigma_px`` of image motion (what
+    the tracker calls ``uncertain``) - :func:`doubt_rank` in :data:`ESCALATE_RANKS`."""
+    return doubt_rank(est, dt, focal_px, policy) in ESCALATE_RANKS
 
 
 # The doubts an escalating check measures again: an uncertain omega, no motion found. Not a
@@ -379,20 +377,20 @@ def _larger_covariance(est: Egomotion, other: Egomotion) -> Egomotion:
     return replace(est, covariance=b)
 
 
-def doubt_rank(est: Egomotion, dt: float, focal_px: float) -> int:
+def doubt_rank(est: Egomotion, dt: float, focal_px: float, policy: StatusPolicy = DEFAULT_POLICY) -> int:
     """How much doubt an estimate leaves about the flow (0: none): 1 an angular velocity known
-    to less than ``MAX_SIGMA_PX`` of image motion, 2 ``ambiguous``, 3 no motion found
+    to less than ``policy.max_sigma_px`` of image motion, 2 ``ambiguous``, 3 no motion found
     (``failed``, ``degenerate``). A ``planar`` estimate is a model with two interpretations,
     which the tracker chooses between by continuity: no doubt about the flow (measured:
     escalating planar pairs of the fast turn replaced the general alternative the tracker had
     chosen, RMS 0.008 -> 0.020 deg/frame)."""
-    from .track import MAX_SIGMA_PX, omega_sigma_px
+    from .track import omega_sigma_px
 
     if est.status in (Status.FAILED, Status.DEGENERATE):
         return 3
     if est.status == Status.AMBIGUOUS:
         return 2
-    if est.status == Status.OK and omega_sigma_px(est, dt, focal_px) > MAX_SIGMA_PX:
+    if est.status == Status.OK and omega_sigma_px(est, dt, focal_px) > policy.max_sigma_px:
         return 1
     return 0
 
@@ -414,12 +412,6 @@ def measure_with_settings(prev: Frame, frame: Frame) -> "PairMeasurement":
     return measure_pair(prev, frame, _WORKER_SETTINGS)
 
 
-DUPLICATE_MAX_DIFF = 1  # gray levels: a decoded duplicate differs by rounding at most
-DUPLICATE_MEAN_DIFF = 0.05  # gray levels on average (sensor noise alone is ~1: a still camera is not a duplicate)
-DUPLICATE_REENCODED_MEAN_DIFF = 3.0  # gray levels: a lossy re-encode's duplicate (a new key frame: ~2.5); the flow decides
-DUPLICATE_FLOW_PX = 0.05  # median flow of a re-encoded duplicate, px (95 % of it below 4x this)
-
-
 def mean_difference(a: np.ndarray, b: np.ndarray) -> float:
     """Mean absolute difference of two gray frames of one size, gray levels."""
     import cv2
@@ -427,18 +419,18 @@ def mean_difference(a: np.ndarray, b: np.ndarray) -> float:
     return cv2.norm(a, b, cv2.NORM_L1) / a.size
 
 
-def is_duplicate(a: np.ndarray, b: np.ndarray, mean_diff: Optional[float] = None) -> bool:
+def is_duplicate(a: np.ndarray, b: np.ndarray, mean_diff: Optional[float] = None,
+                 policy: StatusPolicy = DEFAULT_POLICY) -> bool:
     """Whether gray frame ``b`` repeats ``a`` (a duplicated frame, as constant-rate re-encodes
-    of variable-rate footage insert): the mean difference (``mean_diff``, computed when not
-    given) is below DUPLICATE_MEAN_DIFF and no pixel differs by more than DUPLICATE_MAX_DIFF.
-    A lossy re-encode's duplicate (mean difference up to DUPLICATE_REENCODED_MEAN_DIFF) is
+    of variable-rate footage insert): :meth:`StatusPolicy.is_duplicate` of the mean difference
+    (``mean_diff``, computed when not given) and the largest. A lossy re-encode's duplicate is
     told by its flow instead (:func:`measure_pair`)."""
     import cv2
 
     if a.shape != b.shape:
         return False
     mean_diff = mean_difference(a, b) if mean_diff is None else mean_diff
-    return mean_diff <= DUPLICATE_MEAN_DIFF and cv2.norm(a, b, cv2.NORM_INF) <= DUPLICATE_MAX_DIFF
+    return policy.is_duplicate(mean_diff, cv2.norm(a, b, cv2.NORM_INF))
 
 
 def _recording_image(frame: Frame, settings: MeasureSettings) -> Optional[bytes]:
@@ -532,7 +524,7 @@ def _pilot_prewarp(a, b, backward, state: dict, sampler: Sampler, settings: Meas
         x1p, x2p = x1p[seen], x2p[seen]
         pilot = estimate_egomotion(x1p, (x2p - x1p) / dt, dt=dt, focal_px=cam.focal_px,
                                    threshold_px=settings.threshold_px, flow_precision_px=settings.flow_precision_px,
-                                   seed=seed, ambiguity_px=settings.ambiguity_px, config=PILOT_CONFIG)
+                                   seed=seed, policy=settings.policy, config=PILOT_CONFIG)
         if pilot.ok:
             pilot_omega = pilot.omega
             H = derotation_warp(cam, pilot, dt, settings.prewarp_min_px, PREWARP_AGREEMENT_PX)
@@ -605,11 +597,12 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     h, w = prev.gray.shape
     cam = settings.camera
     difference = mean_difference(prev.gray, frame.gray)  # once per pair: the exact and the re-encoded test
-    if is_duplicate(prev.gray, frame.gray, difference):
+    if is_duplicate(prev.gray, frame.gray, difference, settings.policy):
         est = egomotion_failure(Status.DUPLICATE, 0, "measure_pair",
                                 f"frame {frame.index} repeats frame {prev.index} (a duplicated frame)")
         regions = analyse_regions(settings.regions, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)),
-                                  np.zeros(0), dt, cam.focal_px) if settings.regions else RegionAnalysis.empty()
+                                  np.zeros(0), dt, cam.focal_px, settings.policy.min_region_samples) \
+            if settings.regions else RegionAnalysis.empty()
         return PairMeasurement(prev.index, frame.index, prev.time, dt, FlowSamples.empty(), est, regions, 0,
                                np.full(3, np.nan), _recording_image(frame, settings), {})
     state = _state(settings, w, h)
@@ -702,7 +695,7 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
             # rotation's displacement, and a translation soaks that up): the derotated pair, whose
             # flow is far more precise, decides whether there is any.
             weak = H2 is None and est.status in (Status.OK, Status.AMBIGUOUS) \
-                and translation_parallax_px(est) < WEAK_PARALLAX_PX
+                and est.parallax_px < WEAK_PARALLAX_PX
             if weak:
                 H2 = derotation_warp(cam, est, dt, WEAK_PARALLAX_MIN_ROTATION_PX, REFINE_AGREEMENT_PX)
             if H2 is not None:
@@ -715,15 +708,16 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
 
     measured = measure_with(state["check"])
     check_used = state["check"]["name"]
-    if state["escalation"] is not None and in_doubt(measured[3], dt, cam.focal_px):
+    policy = settings.policy
+    if state["escalation"] is not None and in_doubt(measured[3], dt, cam.focal_px, policy):
         # Measured again with the full check (the forward flows reused), kept where it leaves
         # less doubt (kept on ties too, it was measured worse: the slider's RMS 0.37 -> 0.68
         # deg/frame over three seeds, its planar twin's basin chosen more often).
         again = measure_with(state["escalation"])
-        rank = doubt_rank(measured[3], dt, cam.focal_px)
-        if doubt_rank(again[3], dt, cam.focal_px) < rank:
+        rank = doubt_rank(measured[3], dt, cam.focal_px, policy)
+        if doubt_rank(again[3], dt, cam.focal_px, policy) < rank:
             if rank == 1:
-                # The cheap check left omega uncertain (its covariance above MAX_SIGMA_PX): that
+                # The cheap check left omega uncertain (its covariance above max_sigma_px): that
                 # is the flow's evidence, which weighting it differently does not add to. The
                 # full check's estimate is kept with the larger of the two covariances, so the
                 # pair stays as uncertain as it was (measured: pairs escalated for it and made
@@ -733,30 +727,29 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
             measured, check_used = again, state["escalation"]["name"]
     samples, x1, u, est, flow_pass_no, pilot_omega = measured
     t4 = _cpu()
-    if difference <= DUPLICATE_REENCODED_MEAN_DIFF and len(samples) >= 8:
+    if policy.may_be_reencoded_duplicate(difference) and len(samples) >= 8:
         # A lossy re-encode's duplicate differs by its compression noise: the flow says it is
         # the same image (no sample moved), where a still camera's sensor noise moves pixels.
         motion = np.linalg.norm(samples.displacement, axis=1)
-        if float(np.median(motion)) < DUPLICATE_FLOW_PX and float(np.percentile(motion, 95)) < 4 * DUPLICATE_FLOW_PX:
+        if policy.is_reencoded_duplicate(float(np.median(motion)), float(np.percentile(motion, 95))):
             est = egomotion_failure(Status.DUPLICATE, len(samples), "measure_pair",
                                     f"frame {frame.index} repeats frame {prev.index} (a duplicated frame, "
                                     f"re-encoded: no flow)")
 
     agreement = photometric_agreement(a, b, samples.points, samples.displacement) if est.ok else float("nan")
-    if est.ok and not agreement >= MIN_PHOTOMETRIC_AGREEMENT:
+    unexplained = policy.flow_explains_images(agreement) if est.ok else None
+    if unexplained:
         # Frames of noise (a dark sensor, a lens cap, snow): the solver's smoothness makes a
         # flow that agrees with itself forwards and backwards but matches nothing.
-        est = egomotion_failure(Status.DEGENERATE, len(samples), "measure_pair",
-                                f"the flow does not explain the images: patches correlate {agreement:.2f} after "
-                                f"the flow (noise or no texture; {MIN_PHOTOMETRIC_AGREEMENT} needed)")
+        est = egomotion_failure(Status.DEGENERATE, len(samples), "measure_pair", unexplained)
 
     # 6b. the scene's depths each solution implies (the tracker's relative scale)
     with stage(timings, "egomotion"):
         est = with_structure(est, samples, x1, u, dt, cam, (w, h), state["cell_centres_normalized"])
 
     # 7. regions
-    regions = analyse_regions(settings.regions, samples.points, x1, u, samples.weights, dt, cam.focal_px) \
-        if settings.regions else RegionAnalysis.empty()
+    regions = analyse_regions(settings.regions, samples.points, x1, u, samples.weights, dt, cam.focal_px,
+                              settings.policy.min_region_samples) if settings.regions else RegionAnalysis.empty()
     timings["regions"] += _cpu() - t4
 
     # 8. the image for the recording

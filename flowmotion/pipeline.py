@@ -35,6 +35,7 @@ import numpy as np
 
 from . import __version__
 from .core.evaluation import pair_rates
+from .core.status_policy import StatusPolicy
 from .core.trajectory import rotation_from_quaternion
 from .config import DEFAULTS, SETTINGS, check as check_setting
 from .calibrate import AUTO_CAMERA, FALLBACK_NOTE, auto_camera, required_camera, weak_notice
@@ -56,7 +57,7 @@ from .evaluate import EVAL_OUTPUTS
 from .sinks import SINKS, STANDARD_SINKS, SinkContext, run_sinks, sink_filename
 from .smooth import PairSmoother, SmoothSettings, parse_noise
 from .timing import stage
-from .track import ScalePolicy, Tracker, hidden_parallax_px
+from .track import ScalePolicy, Tracker
 
 __all__ = ["RunOptions", "RunResult", "RunPlan", "OutputExistsError", "OWN_OUTPUTS", "own_outputs", "SUMMARY_FILE", "validate_options", "run", "plan_run", "write_run", "measure_video",
            "ground_truth_rates", "rotation_prewarp", "ESTIMATORS", "check_run_arguments"]
@@ -448,6 +449,12 @@ class RunPlan:
     camera_turns: int = 0  # clockwise quarter turns applied to the calibration given
     calibration: Optional[object] = None  # flowmotion.calibrate.CameraEstimate of camera="auto"
 
+    def tracker(self) -> Tracker:
+        """A new :class:`flowmotion.track.Tracker` for the run: its camera, scale and status policy."""
+        return Tracker(self.camera.focal_px, self.scale, policy=self.settings.policy,
+                       principal_point=(self.camera.cx, self.camera.cy),
+                       flow_precision_px=self.settings.flow_precision_px)
+
 
 def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str], None] = lambda msg: None) -> "RunPlan":
     """Check everything that can be checked before an output is touched; the run's source,
@@ -521,7 +528,7 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
     settings = MeasureSettings(camera=camera, flow=opts.flow, fb_check=opts.fb_check, estimator=opts.estimator,
                                regions=tuple(regions), max_samples=opts.max_samples, threshold_px=opts.threshold_px,
                                flow_precision_px=opts.flow_precision_px, fb_threshold_px=opts.fb_threshold_px,
-                               ambiguity_px=opts.ambiguity_px, prewarp=opts.prewarp,
+                               policy=StatusPolicy.from_settings(opts), prewarp=opts.prewarp,
                                prewarp_min_px=opts.prewarp_min_px, seed=opts.seed,
                                jpeg_quality=JPEG_QUALITY if (opts.recording and not video_asset) else None,
                                jpeg_every=every * opts.stride, jpeg_origin=opts.start)
@@ -968,9 +975,7 @@ def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, 
         if progress:
             progress(0, plan.n_pairs)
 
-    tracker = Tracker(plan.camera.focal_px, plan.scale, max_sigma_px=opts.max_sigma_px,
-                      max_sigma_ratio=opts.max_sigma_ratio, principal_point=(plan.camera.cx, plan.camera.cy),
-                      parallax_px=hidden_parallax_px(plan.settings.flow_precision_px))
+    tracker = plan.tracker()
     try:
         for name in names:
             sinks.append((name, SINKS[name](ctx)))

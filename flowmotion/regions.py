@@ -10,12 +10,11 @@ import numpy as np
 
 from .core.kernels import kanatani_parts
 from .core.planar_fit import fit_planar_flows
+from .core.status_policy import DEFAULT_POLICY
 from .errors import OptionsError, SourceError
 
-__all__ = ["Region", "RegionAnalysis", "grid_regions", "regions_from_masks", "analyse_regions", "REGION_COLUMNS",
-           "MIN_REGION_SAMPLES"]
+__all__ = ["Region", "RegionAnalysis", "grid_regions", "regions_from_masks", "analyse_regions", "REGION_COLUMNS"]
 
-MIN_REGION_SAMPLES = 12  # fewer samples in a region: status "too_few", no fit
 REGION_FIT_TOL = 1e-4  # IRLS stops when the parameters change by less than this (relative): far below the flow noise
 
 
@@ -155,7 +154,7 @@ def region_membership(regions: Sequence[Region], pixels: np.ndarray) -> tuple[np
 
 def analyse_regions(regions: Sequence[Region], pixels: np.ndarray, x: np.ndarray, flow: np.ndarray,
                     weights: np.ndarray, dt: float, focal_px: float,
-                    min_samples: int = MIN_REGION_SAMPLES) -> RegionAnalysis:
+                    min_samples: int = DEFAULT_POLICY.min_region_samples) -> RegionAnalysis:
     """Robust (Tukey) eight-parameter fit per region, in normalized coordinates, per second.
 
     Parameters

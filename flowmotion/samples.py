@@ -23,14 +23,13 @@ from .config import DEFAULTS
 from .errors import OptionsError
 
 __all__ = ["FlowSamples", "Sampler", "FBCheck", "FB_CHECKS", "DEFAULT_FB_CHECK", "register_fb_check",
-           "photometric_agreement", "MIN_PHOTOMETRIC_AGREEMENT",
+           "photometric_agreement",
            "backward_field_method",
            "warp_second_frame", "TEXTURE_MIN_GRADIENT"]
 
 TEXTURE_MIN_GRADIENT = 4.0  # Sobel magnitude (gray levels/px) below which a pixel's flow is interpolated, not measured
 CANDIDATES_PER_SAMPLE = 4.0  # the candidate grid holds about this many pixels per sample wanted
 WARP_MARGIN_PX = 9  # samples whose end point lies this close to the warped frame's border are dropped
-MIN_PHOTOMETRIC_AGREEMENT = 0.5  # below: the flow does not explain the images (noise), the pair is 'degenerate'
 AGREEMENT_PATCH = 5  # px, the side of the patches that photometric_agreement compares
 AGREEMENT_SAMPLES = 500  # at most this many samples' patches are compared
 

@@ -22,18 +22,18 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
-from .config import DEFAULTS
-from .core.egomotion import DEFAULT_CONFIG, Egomotion, Status
+from .core.defaults import FLOW_PRECISION_PX
+from .core.egomotion import Egomotion, Status
 from .core.lie import exp_so3
 from .core.scale import PairStructure, StepRatio, step_ratio, transported, weighted_median
+from .core.status_policy import DEFAULT_POLICY, StatusPolicy, UncertaintyEvidence
 from .core.trajectory import integrate_step
 from .core.uncertainty import hidden_translation_covariance
 from .measure import PairMeasurement
 
 __all__ = ["Tracker", "TrackedPair", "MotionHistory", "ScalePolicy", "choose_by_continuity", "LOOKAHEAD_PAIRS",
-           "MAX_SIGMA_PX", "RELATIVE_SIGMA", "MIN_OK_INLIERS", "MAX_SATURATED_SHARE", "MIN_OK_PATCHES", "MIN_GREY_LEVELS", "omega_sigma_px", "grade_by_uncertainty",
-           "CONTINUITY_COST_RATIO", "AMBIGUITY_PX", "HEADING_SCALE_DEG", "SCALE_SOURCES", "SCALE_STATUSES",
-           "MAX_RATIO_LOG_SIGMA", "MIN_HIDDEN_CELLS", "HIDDEN_PARALLAX_PX", "hidden_parallax_px"]
+           "omega_sigma_px", "grade_by_uncertainty", "CONTINUITY_COST_RATIO", "AMBIGUITY_PX", "HEADING_SCALE_DEG",
+           "SCALE_SOURCES", "SCALE_STATUSES", "MAX_RATIO_LOG_SIGMA"]
 
 CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compete on continuity
 # A rotation difference that moves the image by AMBIGUITY_PX counts as much as a heading
@@ -47,61 +47,6 @@ SCALE_SOURCES = ("ratio", "held", "speed", "plane")
 SCALE_STATUSES = (Status.OK, Status.UNCERTAIN, Status.AMBIGUOUS, Status.PLANAR)
 MAX_RATIO_LOG_SIGMA = 0.1  # a step ratio known worse than this (relative, 1 sigma) is not used: the speed is held
 LOOKAHEAD_PAIRS = 3  # pairs at the start of a run held until a later pair can choose among their solutions
-MAX_SIGMA_PX = DEFAULTS["max_sigma_px"]  # an 'ok' pair whose omega uncertainty moves the image by more than this is 'uncertain'
-# ... or whose uncertainty is more than this many times the median of the run's pairs so far
-# (once there are RELATIVE_SIGMA_PAIRS of them): with honest Gaussian errors a pair at the
-# median has no chance of an error 5x the median error, a pair at 2.5x about 1 in 50.
-RELATIVE_SIGMA = DEFAULTS["max_sigma_ratio"]
-RELATIVE_SIGMA_PAIRS = 10
-# ... or whose fit rests on fewer inliers than this: the covariance is an asymptotic one (with
-# 10-30 flows its NEES median was 5-28 on independent noise) and a handful of flows can agree
-# on a wrong basin.
-MIN_OK_INLIERS = 100
-# ... or whose frames are saturated (pixels at 255) over more than this share: the texture left
-# is isolated patches and clipped edges, and the flow's errors outgrow the covariance's
-# calibration (benchmarks/degraded.py, gain sweeps of every sequence: clips whose frames are
-# saturated up to 0.55 held 85-97 % of their ok pairs inside the 95 % ellipsoid; at 0.72-0.79
-# four of seven missed it or had ok pairs above 5x the clean median, at 0.84-0.94 all did, NEES
-# up to 6220; with 0.70 here, TartanAir's and the fast turn's frames of 0.56-0.70 were ok at
-# 38-40 % inside). The cost: a clip at 0.55 (speed_change x2) keeps 15 of its 39 honest ok pairs.
-MAX_SATURATED_SHARE = 0.55
-# ... or whose flows span fewer independent patches of the flow's error than this
-# (diagnostics["effective_patches"], flowmotion.core.uncertainty.effective_patches): the
-# residuals show too little of the error. Measured (benchmarks/degraded.py, every clip
-# resized): at 12-54 patches (320x240 and larger) 87-97 % of the synth scenes' ok pairs held
-# their 95 % ellipsoid, at 6-9 (200x150, 240x180) 64-82 %, at 3-5 (160x120) 11-82 %.
-MIN_OK_PATCHES = 10.0
-# ... or whose frames span fewer grey levels than this (0.5-99.5 percentiles): the flow is
-# measured on quantised texture, its errors outgrow the covariance (brightness sweeps, every
-# clip: at 11-12 levels the fast turn's ok pairs held 76 % with one above 5x the clean median,
-# TartanAir's at 6-8 and 13-15 levels 71 % and 69 %, at 5 levels three of six clips missed; at
-# 22 and more every synth clip held 87-97 %; the clean clips span 131-250, the ECD slider 4-123,
-# median 41: 7 of its 149 frames below).
-MIN_GREY_LEVELS = 16.0
-# A pure rotation's covariance gains the omega a continuing translation could hide in it
-# (Tracker._hidden_translation) when the last pair that moved gave depths in at least this
-# many cells of its second frame.
-MIN_HIDDEN_CELLS = 20
-# ... and only for HIDDEN_CARRY_S after the last moving pair. Measured: the fast turn through
-# 40-50 degree lenses hides its step in runs of 2-7 pure rotations (0.07-0.23 s at 30 fps); a
-# robot that drives, stops and turns in place (a corridor at 50 degrees, 20 pure rotations after
-# the stop, errors 0.003-0.008 deg/frame) kept all 20 'uncertain' without the limit, 8 with it.
-# The model tests' own detection is no guide: in that corridor DIS's smooth errors make them find a
-# translation (rotation against planar 3-122x the critical value) in 11 of the 20 true rotations.
-HIDDEN_CARRY_S = 0.25
-
-
-def hidden_parallax_px(flow_precision_px: float = DEFAULTS["flow_precision_px"]) -> float:
-    """The flow (pixels per frame, median over the inliers) that a translation must explain
-    beyond the rotation for the estimator to keep it, at a flow precision of
-    ``flow_precision_px`` (its parallax test: ``EstimatorConfig.min_parallax_precisions`` times
-    it): what :class:`Tracker` takes as the least translation flow a pair would have shown."""
-    return DEFAULT_CONFIG.min_parallax_precisions * flow_precision_px
-
-
-HIDDEN_PARALLAX_PX = hidden_parallax_px()  # at the default precision
-
-
 def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
     """The image motion that ``est``'s angular-velocity uncertainty stands for (pixels per frame).
 
@@ -116,17 +61,16 @@ def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
     return float(np.sqrt(trace)) * dt * focal_px if np.isfinite(trace) and trace >= 0 else float("inf")
 
 
-def grade_by_uncertainty(est: Egomotion, dt: float, focal_px: float, max_sigma_px: float = MAX_SIGMA_PX,
-                         typical_sigma_px: float = float("nan"), max_sigma_ratio: float = RELATIVE_SIGMA,
-                         min_inliers: int = MIN_OK_INLIERS, saturated_share: float = 0.0,
-                         max_saturated_share: float = MAX_SATURATED_SHARE,
-                         min_patches: float = MIN_OK_PATCHES, grey_levels: float = 255.0,
-                         min_grey_levels: float = MIN_GREY_LEVELS) -> Egomotion:
-    """``ok`` only where omega is known to ``max_sigma_px`` of image motion, to
-    ``max_sigma_ratio`` times ``typical_sigma_px`` (the run's median so far; NaN: no such
-    test), from at least ``min_inliers`` flows spanning at least ``min_patches`` independent
-    patches of the flow's error, on frames saturated over at most ``max_saturated_share`` of
-    their pixels and spanning at least ``min_grey_levels`` grey levels; else ``uncertain``.
+def grade_by_uncertainty(est: Egomotion, dt: float, focal_px: float, policy: StatusPolicy = DEFAULT_POLICY,
+                         typical_sigma_px: float = float("nan"), saturated_share: float = 0.0,
+                         grey_levels: float = 255.0) -> Egomotion:
+    """``ok`` only where the policy's tests of omega's uncertainty pass
+    (:meth:`flowmotion.core.status_policy.StatusPolicy.uncertain_because`: known to
+    ``max_sigma_px`` of image motion, to ``max_sigma_ratio`` times ``typical_sigma_px``, the
+    run's median so far (NaN: no such test), from at least ``min_ok_inliers`` flows spanning at
+    least ``min_ok_patches`` independent patches of the flow's error, on frames saturated over
+    at most ``max_saturated_share`` of their pixels (``saturated_share``) and spanning at least
+    ``min_grey_levels`` grey levels (``grey_levels``)); else ``uncertain``.
 
     ``uncertain`` keeps omega, v and the covariance: the evidence (few or poorly spread
     samples, flow that fits badly, a short baseline of texture) does not pin the motion down
@@ -135,32 +79,13 @@ def grade_by_uncertainty(est: Egomotion, dt: float, focal_px: float, max_sigma_p
     """
     if est.status != Status.OK or est.covariance is None:  # without a covariance (baselines) nothing is stated
         return est
-    patches = est.diagnostics.get("effective_patches") if est.diagnostics else None
-    if patches is not None and patches < min_patches:
-        return replace(est, status=Status.UNCERTAIN,
-                       message=f"the flows span {patches:.1f} independent patches of the flow's error, fewer than "
-                               f"{min_patches:g}: too few for the covariance to be trusted")
-    if grey_levels < min_grey_levels:
-        return replace(est, status=Status.UNCERTAIN,
-                       message=f"the frames span {grey_levels:.0f} grey levels, fewer than {min_grey_levels:g}: "
-                               f"the flow is measured on quantised texture")
-    if saturated_share > max_saturated_share:
-        return replace(est, status=Status.UNCERTAIN,
-                       message=f"{100 * saturated_share:.0f} % of the frame saturated (255): beyond "
-                               f"{100 * max_saturated_share:.0f} % the flow's errors outgrow its covariance")
-    n_inliers = int(np.count_nonzero(est.inliers)) if est.inliers is not None else 0
-    if n_inliers < min_inliers:
-        return replace(est, status=Status.UNCERTAIN,
-                       message=f"{n_inliers} inlier flows: fewer than {min_inliers}, the covariance is not reliable")
-    sigma_px = omega_sigma_px(est, dt, focal_px)
-    if sigma_px > max_sigma_px:
-        return replace(est, status=Status.UNCERTAIN,
-                       message=f"omega uncertainty {sigma_px:.2f} px per frame above {max_sigma_px:g} px")
-    if sigma_px > max_sigma_ratio * typical_sigma_px:
-        return replace(est, status=Status.UNCERTAIN,
-                       message=f"omega uncertainty {sigma_px:.3f} px per frame above {max_sigma_ratio:g}x the run's "
-                               f"median {typical_sigma_px:.3f} px")
-    return est
+    evidence = UncertaintyEvidence(
+        sigma_px=omega_sigma_px(est, dt, focal_px), typical_sigma_px=typical_sigma_px,
+        n_inliers=int(np.count_nonzero(est.inliers)) if est.inliers is not None else 0,
+        effective_patches=est.diagnostics.get("effective_patches") if est.diagnostics else None,
+        saturated_share=saturated_share, grey_levels=grey_levels)
+    why = policy.uncertain_because(evidence)
+    return est if why is None else replace(est, status=Status.UNCERTAIN, message=why)
 
 
 @dataclass(frozen=True)
@@ -310,7 +235,8 @@ class _SeenDepths(NamedTuple):
     moved_until: float  # s: the end of the last moving pair (the time of frame ``frame`` when it was made)
 
 
-def _last_depths(last: Optional[_SeenDepths], m: PairMeasurement, est: Egomotion) -> Optional[_SeenDepths]:
+def _last_depths(last: Optional[_SeenDepths], m: PairMeasurement, est: Egomotion,
+                 policy: StatusPolicy) -> Optional[_SeenDepths]:
     """:attr:`Tracker.last_depths` after pair ``m`` with chosen motion ``est``: its own depths
     when it is ``ok`` and moved (any step, however short), the previous ones carried through
     its rotation when it only rotated, unchanged over a duplicated frame, else none (the
@@ -322,7 +248,7 @@ def _last_depths(last: Optional[_SeenDepths], m: PairMeasurement, est: Egomotion
     if structure is None:
         return None
     if est.status == Status.OK and np.all(np.isfinite(est.v)) \
-            and len(structure.second_cells) >= MIN_HIDDEN_CELLS:
+            and policy.depths_hold_hidden_translation(len(structure.second_cells)):
         return _SeenDepths(structure, m.next_index, m.interval, structure, m.t + m.dt)
     if last is not None and last.frame == m.first_image_index and structure.transport is not None:
         return last._replace(structure=transported(last.structure, structure.transport), frame=m.next_index)
@@ -384,6 +310,23 @@ class Tracker:
     When none comes within the limit (or the input ends), the held pairs are chosen
     forwards from the first, as continuity does everywhere else.
 
+    Parameters
+    ----------
+    focal_px : float
+        Focal length of the measured frames, pixels.
+    scale : ScalePolicy
+        How the trajectory's steps get their length.
+    lookahead : int
+        Pairs held at the start of a run, at most.
+    policy : StatusPolicy
+        The status rules the tracker applies (``uncertain``: omega's uncertainty, the run's
+        median of it, the hidden translation of a pure rotation; docs/status.md).
+    principal_point : (2,) pixels, optional
+        Where the optical axis meets the image (None: the middle of each pair's samples).
+    flow_precision_px : float
+        The estimator's ``flow_precision_px``: with the policy's ``min_parallax_precisions`` the
+        least translation flow a pair would have shown (what can hide in a pure rotation).
+
     Examples
     --------
     >>> tracker = Tracker(focal_px=500.0)
@@ -392,15 +335,14 @@ class Tracker:
     """
 
     def __init__(self, focal_px: float, scale: ScalePolicy = ScalePolicy(), lookahead: int = LOOKAHEAD_PAIRS,
-                 max_sigma_px: float = MAX_SIGMA_PX, max_sigma_ratio: float = RELATIVE_SIGMA,
-                 principal_point: Optional[tuple] = None, parallax_px: float = HIDDEN_PARALLAX_PX):
+                 policy: StatusPolicy = DEFAULT_POLICY, principal_point: Optional[tuple] = None,
+                 flow_precision_px: float = FLOW_PRECISION_PX):
         self.focal_px = float(focal_px)
         # pixel position of the optical axis (None: the middle of each pair's samples) and the
         # flow beyond a rotation that a pair's fit would have taken for a translation (pixels)
         self.principal_point = None if principal_point is None else np.asarray(principal_point, float)
-        self.parallax_px = float(parallax_px)
-        self.max_sigma_px = float(max_sigma_px)
-        self.max_sigma_ratio = float(max_sigma_ratio)
+        self.parallax_px = policy.parallax_needed_px(flow_precision_px)
+        self.policy = policy
         # omega uncertainty (px per frame) of the general-motion pairs so far, kept sorted: its
         # median is read every pair (np.median of the whole list would be quadratic in length)
         self.sigmas_px: list[float] = []
@@ -479,16 +421,17 @@ class Tracker:
         return chosen
 
     def _typical_sigma_px(self) -> float:
-        """The median of :attr:`sigmas_px` (NaN before RELATIVE_SIGMA_PAIRS pairs, or when a pair had none)."""
+        """The median of :attr:`sigmas_px` (NaN before the policy's ``relative_sigma_pairs`` pairs, or
+        when a pair had none)."""
         n = len(self.sigmas_px)
-        if n + self._nan_sigmas < RELATIVE_SIGMA_PAIRS or self._nan_sigmas:
+        if not self.policy.typical_sigma_ready(n + self._nan_sigmas) or self._nan_sigmas:
             return float("nan")
         return self.sigmas_px[n // 2] if n % 2 else (self.sigmas_px[n // 2 - 1] + self.sigmas_px[n // 2]) / 2
 
     def _integrate(self, m: PairMeasurement, est: Egomotion) -> TrackedPair:
         typical = self._typical_sigma_px()
         general = est.status == Status.OK
-        est = grade_by_uncertainty(est, m.interval, self.focal_px, self.max_sigma_px, typical, self.max_sigma_ratio,
+        est = grade_by_uncertainty(est, m.interval, self.focal_px, self.policy, typical,
                                    saturated_share=m.saturated_share, grey_levels=m.grey_levels)
         est = self._hidden_translation(m, est)
         if general:
@@ -497,7 +440,7 @@ class Tracker:
                 self._nan_sigmas += 1
             else:
                 bisect.insort(self.sigmas_px, sigma)
-        self.last_depths = _last_depths(self.last_depths, m, est)
+        self.last_depths = _last_depths(self.last_depths, m, est, self.policy)
         source, ratio, reference = self._scale(m, est)
         omega = est.omega if est.ok else np.full(3, np.nan)
         self.R_wc, self.t_wc = integrate_step(self.R_wc, self.t_wc, omega, est.v, m.interval, self.speed)
@@ -515,9 +458,9 @@ class Tracker:
         if est.status != Status.PURE_ROTATION or est.covariance is None or est.inliers is None \
                 or seen_before is None or seen_before.frame != m.first_image_index:
             return est
-        # Only while the camera moved less than HIDDEN_CARRY_S ago (a step does not stop at once);
-        # after that a stop is as likely as a hidden step, and the rotation's own covariance stands.
-        if m.t - seen_before.moved_until > HIDDEN_CARRY_S:
+        # Only while the camera moved a moment ago (a step does not stop at once); after that a
+        # stop is as likely as a hidden step, and the rotation's own covariance stands.
+        if not self.policy.hidden_translation_carries(m.t - seen_before.moved_until):
             return est
         continuing = m.interval / seen_before.interval
         structure = seen_before.structure
@@ -542,14 +485,9 @@ class Tracker:
         cov = est.covariance.copy()
         cov[:3, :3] += hidden / m.interval ** 2
         est = replace(est, covariance=cov)
-        sigma_px = omega_sigma_px(est, m.interval, self.focal_px)
-        if sigma_px > self.max_sigma_px:
-            hidden_px = float(np.sqrt(np.trace(hidden))) * self.focal_px
-            est = replace(est, status=Status.UNCERTAIN,
-                          message=f"a translation like the last moving step's could hide in this rotation: omega "
-                                  f"uncertain by {sigma_px:.2f} px per frame ({hidden_px:.2f} px of it the hidden "
-                                  f"translation's), above {self.max_sigma_px:g} px")
-        return est
+        hidden_px = float(np.sqrt(np.trace(hidden))) * self.focal_px
+        why = self.policy.hidden_translation_because(omega_sigma_px(est, m.interval, self.focal_px), hidden_px)
+        return est if why is None else replace(est, status=Status.UNCERTAIN, message=why)
 
     def _scale(self, m: PairMeasurement, est: Egomotion) -> tuple:
         """Set :attr:`speed` for the pair's step; returns its ``scale_source``, the measured

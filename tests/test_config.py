@@ -55,22 +55,26 @@ def test_the_library_takes_its_defaults_from_the_schema():
     from flowmotion.measure import MeasureSettings
     from flowmotion.samples import DEFAULT_FB_CHECK
     from flowmotion.smooth import DEFAULT_HEADING_NOISE, DEFAULT_LAG, DEFAULT_MODEL, DEFAULT_OMEGA_NOISE
-    from flowmotion.track import MAX_SIGMA_PX, RELATIVE_SIGMA
+    from flowmotion.core.status_policy import DEFAULT_POLICY
 
     run_fields = {f.name: f for f in dataclasses.fields(fm.RunOptions)}
     for s in SETTINGS:
         assert run_fields[s.name].default == s.default, s.name
     measure_fields = {f.name: f.default for f in dataclasses.fields(MeasureSettings)}
     for name in ("flow", "fb_check", "estimator", "max_samples", "threshold_px", "flow_precision_px",
-                 "ambiguity_px", "prewarp", "prewarp_min_px", "seed"):
+                 "prewarp", "prewarp_min_px", "seed"):
         assert measure_fields[name] == DEFAULTS[name], name
     core = inspect.signature(fm.estimate_egomotion).parameters
-    for name in ("threshold_px", "flow_precision_px", "ambiguity_px"):
+    for name in ("threshold_px", "flow_precision_px"):
         assert core[name].default == DEFAULTS[name], name
+    # The status rules' settings are fields of the one policy the stages share.
+    assert measure_fields["policy"] is core["policy"].default is DEFAULT_POLICY
     assert (DEFAULT_FB_CHECK, DEFAULT_LAG, DEFAULT_MODEL, DEFAULT_OMEGA_NOISE, DEFAULT_HEADING_NOISE) == \
         (DEFAULTS["fb_check"], DEFAULTS["smooth_lag"], DEFAULTS["smooth_model"], DEFAULTS["smooth_omega_noise"],
          DEFAULTS["smooth_heading_noise"])
-    assert (MAX_SIGMA_PX, RELATIVE_SIGMA) == (DEFAULTS["max_sigma_px"], DEFAULTS["max_sigma_ratio"])
+    for s in SETTINGS:
+        if s.section == "status":
+            assert getattr(DEFAULT_POLICY, s.name) == s.default, s.name
 
 
 def _code_only(text: str) -> str:
@@ -100,7 +104,7 @@ def test_each_default_is_written_once():
     """No module but the schema (and the core's defaults it reads) assigns a setting's default
     as a literal: ``threshold_px: float = 2.0``, ``max_samples=2000``, ``--samples`` ``= 2000``."""
     sources = [p for p in list((ROOT / "flowmotion").rglob("*.py")) + list((ROOT / "cli").rglob("*.py"))
-               if p.name not in ("config.py", "defaults.py")]
+               if p.name not in ("config.py", "defaults.py", "status_policy.py")]
     texts = {p: _code_only(p.read_text()) for p in sources}
     found = []
     for s in SETTINGS:

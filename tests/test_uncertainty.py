@@ -1,6 +1,8 @@
 """Covariances that mean what they say: the spatial sandwich, its use in the estimator, the
 calibrated pipeline against rendered ground truth, and the `uncertain` status."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -10,7 +12,8 @@ from flowmotion.core.uncertainty import (INDEPENDENT, FlowErrorModel, hidden_tra
                                          sandwich_covariance, spatial_meat)
 from flowmotion.io.camera import load_camera
 from flowmotion.pipeline import ground_truth_rates
-from flowmotion.track import MAX_SIGMA_PX, MIN_OK_INLIERS, RELATIVE_SIGMA, Tracker, grade_by_uncertainty, omega_sigma_px
+from flowmotion.core.status_policy import DEFAULT_POLICY, StatusPolicy
+from flowmotion.track import Tracker, grade_by_uncertainty, omega_sigma_px
 
 CHI2_95_3DOF = 7.814727903251178
 
@@ -88,7 +91,7 @@ def test_estimator_covariance_with_correlated_flow_noise():
 def _pairs(paths, opts=None):
     cam = load_camera(paths["camera"])
     opts = opts or fm.RunOptions(recording=False, jobs=1)
-    tracker = Tracker(cam.focal_px, max_sigma_px=opts.max_sigma_px, principal_point=(cam.cx, cam.cy))
+    tracker = Tracker(cam.focal_px, policy=StatusPolicy.from_settings(opts), principal_point=(cam.cx, cam.cy))
     pairs = []
     for m in fm.measure_video(paths["video"], cam, opts):
         pairs += tracker.push(m)
@@ -145,21 +148,22 @@ def _ok(sigma_rad_s):
 def test_uncertain_when_sigma_moves_the_image_too_much():
     f, dt = 500.0, 1 / 30
     per_px = 1 / (f * dt * np.sqrt(3))  # rad/s per axis whose sqrt(trace) is 1 px per frame
-    small, large = _ok(0.2 * MAX_SIGMA_PX * per_px), _ok(2 * MAX_SIGMA_PX * per_px)
-    assert omega_sigma_px(small, dt, f) == pytest.approx(0.2 * MAX_SIGMA_PX)
+    small, large = _ok(0.2 * DEFAULT_POLICY.max_sigma_px * per_px), _ok(2 * DEFAULT_POLICY.max_sigma_px * per_px)
+    assert omega_sigma_px(small, dt, f) == pytest.approx(0.2 * DEFAULT_POLICY.max_sigma_px)
     assert grade_by_uncertainty(small, dt, f).status == "ok"
     graded = grade_by_uncertainty(large, dt, f)
     assert graded.status == "uncertain" and graded.status.has_omega and np.all(graded.omega == large.omega)
     assert "above" in graded.message
     # relative to the run's typical precision
-    typical = 0.01 * MAX_SIGMA_PX
+    typical = 0.01 * DEFAULT_POLICY.max_sigma_px
     assert grade_by_uncertainty(small, dt, f, typical_sigma_px=typical).status == "uncertain"
-    assert grade_by_uncertainty(small, dt, f, typical_sigma_px=0.2 * MAX_SIGMA_PX / RELATIVE_SIGMA * 1.01).status == "ok"
+    assert grade_by_uncertainty(small, dt, f, typical_sigma_px=0.2 * DEFAULT_POLICY.max_sigma_px / DEFAULT_POLICY.max_sigma_ratio * 1.01).status == "ok"
     # a fit on a handful of flows: its covariance is not to be trusted
-    few = fm.Egomotion(small.omega, small.v, "ok", np.ones(MIN_OK_INLIERS - 1, bool), small.covariance)
+    few = fm.Egomotion(small.omega, small.v, "ok", np.ones(DEFAULT_POLICY.min_ok_inliers - 1, bool), small.covariance)
     assert grade_by_uncertainty(few, dt, f).status == "uncertain" and "inlier" in grade_by_uncertainty(few, dt, f).message
     # the relative rule has its own switch
-    assert grade_by_uncertainty(small, dt, f, typical_sigma_px=typical, max_sigma_ratio=1e12).status == "ok"
+    relaxed = replace(DEFAULT_POLICY, max_sigma_ratio=1e12)
+    assert grade_by_uncertainty(small, dt, f, typical_sigma_px=typical, policy=relaxed).status == "ok"
     # no covariance (a baseline estimator): nothing is stated, nothing is graded
     bare = fm.Egomotion(small.omega, small.v, "ok", small.inliers)
     assert grade_by_uncertainty(bare, dt, f).status == "ok"
@@ -205,8 +209,7 @@ def test_rotation_planes_is_pure_rotation():
 def test_effective_patches_count_the_independent_patches():
     """Kish's N^2 / sum K: samples far apart count each, samples within a kernel count once;
     2000 samples of a 320x240 frame span ~14 patches of 32 px, of a 32x32 frame ~1.2."""
-    from flowmotion.core.uncertainty import MIN_EFFECTIVE_PATCHES, effective_patches
-    from flowmotion.track import MIN_OK_PATCHES
+    from flowmotion.core.uncertainty import effective_patches
 
     rng = np.random.default_rng(3)
     spans = {}
@@ -215,7 +218,7 @@ def test_effective_patches_count_the_independent_patches():
         spans[(w, h)] = effective_patches(pixels, 32.0)
     assert 12 < spans[(320, 240)] < 17 and 3.5 < spans[(160, 120)] < 5.5 and spans[(32, 32)] < 1.5
     assert spans[(1226, 370)] > 60
-    assert spans[(32, 32)] < MIN_EFFECTIVE_PATCHES < spans[(160, 120)] < MIN_OK_PATCHES < spans[(320, 240)]
+    assert spans[(32, 32)] < DEFAULT_POLICY.min_effective_patches < spans[(160, 120)] < DEFAULT_POLICY.min_ok_patches < spans[(320, 240)]
     assert effective_patches(np.zeros((0, 2)), 32.0) == 0.0 and effective_patches(np.zeros((7, 2)), 0.0) == 7.0
     with pytest.raises(ValueError, match="pixels"):
         effective_patches(np.zeros((3, 3)), 32.0)
@@ -225,7 +228,6 @@ def test_flows_on_too_few_patches_give_no_covariance_and_no_ok():
     """The same motion seen on a 320x240 and a 32x32 frame: on the small one the samples span
     one patch of the flow's error, the residuals cannot show it (the scores sum to zero) and
     the sandwich collapsed (NEES 300-13852 measured at 32x32): no covariance, uncertain."""
-    from flowmotion.core.uncertainty import MIN_EFFECTIVE_PATCHES
 
     rng = np.random.default_rng(4)
     omega, V = np.array([0.2, -0.1, 0.05]), np.array([0.3, 0.0, 1.0])
@@ -241,22 +243,21 @@ def test_flows_on_too_few_patches_give_no_covariance_and_no_ok():
         results[w] = fm.estimate_egomotion(x, u, focal_px=f, flow_error=model)
     big, small = results[320], results[32]
     assert big.status == "ok" and np.all(np.linalg.eigvalsh(big.covariance[:3, :3]) > 0)  # a covariance, reported
-    assert big.diagnostics["effective_patches"] >= MIN_EFFECTIVE_PATCHES
+    assert big.diagnostics["effective_patches"] >= DEFAULT_POLICY.min_effective_patches
     assert small.status == "uncertain" and small.covariance is None and small.status.has_omega
     assert small.diagnostics["effective_patches"] < 2 and "independent" in small.message
     assert np.all(np.isfinite(small.omega))
 
 
 def test_saturated_frames_are_not_ok():
-    """Frames saturated over more than 55 % of their pixels (MAX_SATURATED_SHARE): the flow's
+    """Frames saturated over more than 55 % of their pixels (DEFAULT_POLICY.max_saturated_share): the flow's
     errors outgrow the covariance (gain sweeps: NEES up to 6220): ok becomes uncertain and says
     why, with its sigma as it was."""
     from flowmotion.measure import saturated_share
-    from flowmotion.track import MAX_SATURATED_SHARE
 
     f, dt = 500.0, 1 / 30
-    small = _ok(0.2 * MAX_SIGMA_PX / (f * dt * np.sqrt(3)))
-    assert grade_by_uncertainty(small, dt, f, saturated_share=MAX_SATURATED_SHARE).status == "ok"
+    small = _ok(0.2 * DEFAULT_POLICY.max_sigma_px / (f * dt * np.sqrt(3)))
+    assert grade_by_uncertainty(small, dt, f, saturated_share=DEFAULT_POLICY.max_saturated_share).status == "ok"
     graded = grade_by_uncertainty(small, dt, f, saturated_share=0.93)
     assert graded.status == "uncertain" and "93 % of the frame saturated" in graded.message
     assert np.array_equal(graded.covariance, small.covariance) and np.all(graded.omega == small.omega)
@@ -266,7 +267,7 @@ def test_saturated_frames_are_not_ok():
     graded = grade_by_uncertainty(patchy, dt, f)
     assert graded.status == "uncertain" and "6.0 independent patches" in graded.message
     assert np.array_equal(graded.covariance, small.covariance)
-    assert grade_by_uncertainty(patchy, dt, f, min_patches=5.0).status == "ok"
+    assert grade_by_uncertainty(patchy, dt, f, policy=replace(DEFAULT_POLICY, min_ok_patches=5.0)).status == "ok"
     image = np.zeros((10, 10), np.uint8)
     image[:3] = 255
     assert saturated_share(image) == pytest.approx(0.3)
@@ -276,11 +277,10 @@ def test_frames_of_few_grey_levels_are_not_ok():
     """A clip at 2-5 % brightness (5-12 grey levels): the flow is measured on quantised texture
     (ok pairs 71-76 % inside, above 5x the clean median): ok becomes uncertain and says why."""
     from flowmotion.measure import grey_levels
-    from flowmotion.track import MIN_GREY_LEVELS
 
     f, dt = 500.0, 1 / 30
-    small = _ok(0.2 * MAX_SIGMA_PX / (f * dt * np.sqrt(3)))
-    assert grade_by_uncertainty(small, dt, f, grey_levels=MIN_GREY_LEVELS).status == "ok"
+    small = _ok(0.2 * DEFAULT_POLICY.max_sigma_px / (f * dt * np.sqrt(3)))
+    assert grade_by_uncertainty(small, dt, f, grey_levels=DEFAULT_POLICY.min_grey_levels).status == "ok"
     graded = grade_by_uncertainty(small, dt, f, grey_levels=5)
     assert graded.status == "uncertain" and "5 grey levels" in graded.message
     assert np.array_equal(graded.covariance, small.covariance)
@@ -393,10 +393,9 @@ def test_a_turn_past_a_far_wall_through_a_narrow_lens_is_not_a_confident_pure_ro
 
 def test_a_camera_that_stops_and_turns_is_a_pure_rotation_again_after_a_quarter_second(tmp_path, monkeypatch):
     """Drive along a corridor, stop, turn in place (a ground robot): the hidden translation is
-    carried only HIDDEN_CARRY_S past the last moving pair, so the turn is 'uncertain' for its
+    carried only DEFAULT_POLICY.hidden_carry_s past the last moving pair, so the turn is 'uncertain' for its
     first quarter second and 'pure_rotation' after it, each pair within its ellipsoid."""
     import flowmotion.synth as synth
-    from flowmotion.track import HIDDEN_CARRY_S
 
     corridor = synth._scene_definition
 
@@ -416,8 +415,8 @@ def test_a_camera_that_stops_and_turns_is_a_pure_rotation_again_after_a_quarter_
     nees = _nees(pairs, paths["groundtruth"])
     turning = [k for k, p in enumerate(pairs) if p.measurement.t >= 0.5]
     stopped_since = [pairs[k].measurement.t - 0.5 for k in turning]
-    early = [k for k, s in zip(turning, stopped_since) if s <= HIDDEN_CARRY_S - 1e-9]
-    late = [k for k, s in zip(turning, stopped_since) if s > HIDDEN_CARRY_S + 1e-9]
+    early = [k for k, s in zip(turning, stopped_since) if s <= DEFAULT_POLICY.hidden_carry_s - 1e-9]
+    late = [k for k, s in zip(turning, stopped_since) if s > DEFAULT_POLICY.hidden_carry_s + 1e-9]
     assert len(late) >= 10 and all(pairs[k].status == "pure_rotation" for k in late), \
         [(pairs[k].measurement.index, str(pairs[k].status)) for k in late]
     assert all(pairs[k].status in ("pure_rotation", "uncertain") for k in early)

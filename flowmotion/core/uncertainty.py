@@ -43,13 +43,7 @@ import numpy as np
 from .flow_error import INDEPENDENT, FlowErrorModel
 
 __all__ = ["FlowErrorModel", "INDEPENDENT", "spatial_meat", "sandwich_covariance", "sandwich_from_parts",
-           "inflate_heading", "effective_patches", "MIN_EFFECTIVE_PATCHES", "hidden_translation_covariance"]
-
-# A covariance from the residuals needs the samples to span at least this many independent
-# patches of the flow's error (:func:`effective_patches`); below, it is not reported. At 32x32
-# (1.1-1.3 patches) the ok pairs' median NEES was 300-13852 on every clip, and at 64x48-80x60
-# (1.5-1.8) 17-168 (benchmarks/degraded.py). flowmotion.track.MIN_OK_PATCHES asks more of `ok`.
-MIN_EFFECTIVE_PATCHES = 3.0
+           "inflate_heading", "effective_patches", "hidden_translation_covariance"]
 
 
 def effective_patches(pixels: np.ndarray, correlation_px: float, cell_px: float = 8.0) -> float:

@@ -10,8 +10,8 @@ from typing import Optional
 import numpy as np
 
 from .. import kernels
-from ..uncertainty import (MIN_EFFECTIVE_PATCHES, FlowErrorModel, effective_patches, inflate_heading,
-                          sandwich_covariance, sandwich_from_parts)
+from ..status_policy import StatusPolicy
+from ..uncertainty import FlowErrorModel, effective_patches, inflate_heading, sandwich_covariance, sandwich_from_parts
 from .planar import planar_covariances
 from .rays import Rays, as_weights, kernel_columns, rotation_design, tangent_basis
 from .types import Egomotion, EstimatorConfig, Status
@@ -55,12 +55,15 @@ def _rotation_covariance(q, u, w, perspective, focal, model: FlowErrorModel, ome
     return cov
 
 
-def with_flow_error(est: Egomotion, q, u, w, perspective, focal, model: Optional[FlowErrorModel],
-                     cfg: EstimatorConfig) -> Egomotion:
+def with_flow_error(est: Egomotion, rays: Rays, w, focal, model: Optional[FlowErrorModel], cfg: EstimatorConfig,
+                    policy: StatusPolicy) -> Egomotion:
     """``est`` and its alternatives with the covariance of :mod:`flowmotion.core.uncertainty`
-    (``u``: the flow the estimate was made on; with ``dt``, the last pass's derotated flow)."""
+    (``rays.u``: the flow the estimate was made on; with ``dt``, the last pass's derotated
+    flow); ``uncertain`` without a covariance where the policy finds too few independent
+    patches of the flow's error (:meth:`StatusPolicy.covariance_untold`)."""
     if model is None:
         return est
+    q, u, perspective = rays.q, rays.u, rays.perspective
     planar = {}
     if est.status == Status.PLANAR:  # the planar solutions share one planar fit
         solutions = [e for e in est.candidates if e.status == Status.PLANAR]
@@ -84,14 +87,14 @@ def with_flow_error(est: Egomotion, q, u, w, perspective, focal, model: Optional
         if e.covariance is None or e.inliers is None or model.correlation_px <= 0:
             return e
         # Too few independent patches for the residuals to show the error: no covariance (it
-        # collapses: the scores sum to zero), no ok (uncertainty.MIN_EFFECTIVE_PATCHES).
+        # collapses: the scores sum to zero), no ok (StatusPolicy.min_effective_patches).
         scored = (np.asarray(w, float) * np.asarray(e.inliers, float)) > 0
         patches = effective_patches(q[scored, :2] * focal, model.correlation_px, model.cell_px)
         diagnostics = {**e.diagnostics, "effective_patches": patches}
-        if patches >= MIN_EFFECTIVE_PATCHES:
+        if not policy.covariance_untold(patches):
             return replace(e, diagnostics=diagnostics)
         why = (f"the flows span {patches:.1f} independent {model.correlation_px:g}-px patches of the flow's error, "
-               f"fewer than {MIN_EFFECTIVE_PATCHES:g}: no covariance can be told from their residuals"
+               f"fewer than {policy.min_effective_patches:g}: no covariance can be told from their residuals"
                + ("" if e.status == Status.OK else f", nor a model ({e.status})"))
         # The model tests (pure rotation, planar: nested F tests on the residuals) count
         # independent residuals as the covariance does: at 32x32 (1.2 patches) 79 of 89 pairs
@@ -103,13 +106,14 @@ def with_flow_error(est: Egomotion, q, u, w, perspective, focal, model: Optional
     return replace(report(est), alternatives=tuple(report(a) for a in est.alternatives))
 
 
-def mark_ambiguous(est: Egomotion, max_gap: float) -> Egomotion:
+def mark_ambiguous(est: Egomotion, px: float, policy: StatusPolicy) -> Egomotion:
     """Status ``ambiguous`` for a general-motion estimate with an alternative minimum whose
-    angular velocity differs by more than ``max_gap`` (rad per unit time)."""
+    angular velocity differs by more than the policy's ``ambiguity_px`` (``px``: one pixel per
+    frame in rad per unit time)."""
     if est.status != Status.OK:
         return est
     gaps = [float(np.linalg.norm(a.omega - est.omega)) for a in est.alternatives
             if a.status == Status.OK and np.all(np.isfinite(a.omega))]
-    if max(gaps, default=0.0) <= max_gap:
+    if not policy.is_ambiguous(max(gaps, default=0.0) / px):
         return est
     return replace(est, status=Status.AMBIGUOUS, omega_gap=max(gaps))

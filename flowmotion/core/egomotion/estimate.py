@@ -9,12 +9,13 @@ from typing import Optional
 
 import numpy as np
 
-from ..defaults import AMBIGUITY_PX, FLOW_PRECISION_PX, THRESHOLD_PX
+from ..defaults import FLOW_PRECISION_PX, THRESHOLD_PX
 from .. import kernels
 from .._checks import as_float_array
 from ..epipolar import to_rays
 from ..planar_fit import PLANAR_MOMENT_MAPS
 from ..robust import MAD_GAUSS
+from ..status_policy import DEFAULT_POLICY, StatusPolicy
 from ..uncertainty import FlowErrorModel
 from .basins import check_basin, drop_behind, planar_basins
 from .covariance import mark_ambiguous, with_flow_error
@@ -24,15 +25,16 @@ from .planar import planar_solutions
 from .ransac import Start, choose_start, ransac_start
 from .rays import Rays, as_weights, fit_rotation, flow_span, rms, rotation_matrix, vec3
 from .refine import Fit, noise_scale, refine, refine_general
-from .types import DEFAULT_CONFIG, DEFAULT_FOCAL_PX, Egomotion, EstimatorConfig, MIN_GENERAL_SAMPLES, Status, Units, egomotion_failure, from_scene_motion
+from .types import (DEFAULT_CONFIG, DEFAULT_FOCAL_PX, MIN_GENERAL_SAMPLES, Egomotion, EstimatorConfig, Status, Units,
+                    egomotion_failure, from_scene_motion)
 
 
 # --------------------------------------------------------------------------- default estimator
 def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, dt: Optional[float] = None,
                        focal_px: Optional[float] = None, threshold_px: float = THRESHOLD_PX, confidence: float = 0.999,
-                       max_hypotheses: Optional[int] = None, select_model: bool = True, model_confidence: float = 0.99,
+                       max_hypotheses: Optional[int] = None, select_model: bool = True,
                        flow_precision_px: float = FLOW_PRECISION_PX, seed: Optional[int] = 0,
-                       rotation_iterations: Optional[int] = None, ambiguity_px: float = AMBIGUITY_PX,
+                       rotation_iterations: Optional[int] = None, policy: StatusPolicy = DEFAULT_POLICY,
                        config: Optional[EstimatorConfig] = None, start: Optional[Egomotion] = None,
                        flow_error: Optional[FlowErrorModel] = None) -> Egomotion:
     """Robust, refined, degeneracy-aware camera motion from flow: flowmotion's default.
@@ -64,9 +66,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         (default ``config.max_hypotheses``, 2000).
     select_model : bool
         Model selection by nested F-tests between the general, rotation-only and planar
-        models (:func:`_select_model`).
-    model_confidence : float
-        Confidence at which a simpler model must be rejected before the general one is used.
+        models (:func:`flowmotion.core.status_policy.choose_model`).
     flow_precision_px : float
         Floor of the noise scale in the model tests, pixels per frame (per unit time of ``u``
         when ``dt`` is not given): real flow fields have errors that are smooth and
@@ -74,12 +74,14 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         the more complex model.
     seed : int or None
         Random seed of the sampler (reproducible by default).
-    ambiguity_px : float
-        A general-motion estimate is ``ambiguous`` when another local minimum of the cost
-        (in ``alternatives``, robust cost within 1.5x) has an angular velocity that differs
-        by more than ``ambiguity_px / focal_px`` rad per frame (``dt``; per unit time
-        without it) - a rotation about an axis in the image plane that moves the image
-        centre by that many pixels: the flow does not decide between them.
+    policy : StatusPolicy
+        The status rules (:mod:`flowmotion.core.status_policy`): the model tests' level and
+        parallax, and ``ambiguity_px`` - a general-motion estimate is ``ambiguous`` when
+        another local minimum of the cost (in ``alternatives``, robust cost within 1.5x) has
+        an angular velocity that differs by more than ``ambiguity_px / focal_px`` rad per
+        frame (``dt``; per unit time without it) - a rotation about an axis in the image
+        plane that moves the image centre by that many pixels: the flow does not decide
+        between them.
     config : EstimatorConfig, optional
         The phases' constants (:class:`EstimatorConfig`).
     start : Egomotion, optional
@@ -127,7 +129,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
        translation, plane) which is nested in the general one (5 + N); the general
        model's residual sum of squares with the depths eliminated is that of (75) with
        N - 5 degrees of freedom. A simpler model is kept unless its extra residual is
-       significant at ``model_confidence``: rotation only gives ``pure_rotation``
+       significant at ``policy.model_confidence``: rotation only gives ``pure_rotation``
        (Theorem 6: ``v`` unobservable) with ``omega`` from the rotation fit; planar gives
        ``planar`` with the two solutions of Kanatani's Appendix H converted to camera
        motion, the one that keeps every sample in front of the camera first.
@@ -164,14 +166,12 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     units = Units(px=1.0 / (focal * frame), threshold_px=threshold_px, precision_px=flow_precision_px,
                    confidence=confidence,
                    max_hypotheses=cfg.max_hypotheses if max_hypotheses is None else int(max_hypotheses),
-                   select_model=select_model,
-                   model_confidence=model_confidence, focal=focal,
-                   min_parallax_precisions=cfg.min_parallax_precisions)
+                   select_model=select_model, focal=focal, policy=policy)
 
     if dt is None:
         est = _velocity_estimate(q, uu, w, perspective, units, cfg, rng)[0]
-        est = with_flow_error(est, q, uu, w, perspective, focal, flow_error, cfg)
-        return mark_ambiguous(replace(est, method=method), ambiguity_px * units.px)
+        est = with_flow_error(est, Rays(q, uu, perspective), w, focal, flow_error, cfg, policy)
+        return mark_ambiguous(replace(est, method=method), units.px, policy)
 
     # Finite displacements: remove the estimated inter-frame rotation exactly and
     # re-estimate the small remainder; the rotation is accumulated on SO(3). The first
@@ -229,13 +229,13 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
             break
     if not est.ok:
         return replace(est, method=method)
-    est = with_flow_error(est, q, flow, w, perspective, focal, flow_error, cfg)
+    est = with_flow_error(est, Rays(q, flow, perspective), w, focal, flow_error, cfg, policy)
     omega_cam = -kernels.rotation_vector(R) / dt
     diagnostics = {**est.diagnostics, "rotation_iterations": it + 1}
     alternatives = tuple(replace(a, omega=-kernels.rotation_vector(R @ rotation_matrix(-(a.omega - est.omega) * dt)) / dt)
                          for a in est.alternatives)
     est = replace(est, omega=omega_cam, alternatives=alternatives, diagnostics=diagnostics, method=method)
-    return mark_ambiguous(est, ambiguity_px * units.px)
+    return mark_ambiguous(est, units.px, policy)
 
 
 def _velocity_estimate(q, u, w, perspective, units: Units, cfg: EstimatorConfig, rng, decision=None,
@@ -335,6 +335,7 @@ def _after_general_fit(rays, q, u, w, used, fit: "Fit", tau, span, units, cfg, d
         decision = Decision("general", {})
     if decision.tests:
         diagnostics["model_tests"] = decision.tests
+    common["parallax_px"] = decision.parallax_px
     if decision.model == "rotation":
         if omega_rot is None:
             omega_rot, res_rot = fit_rotation(q, u, wi, perspective)
@@ -370,5 +371,5 @@ def _after_general_fit(rays, q, u, w, used, fit: "Fit", tau, span, units, cfg, d
         best = alternatives[0]
         others = (replace(primary, alternatives=()), *alternatives[1:])
         return replace(best, residual_rms=primary.residual_rms, diagnostics={**diagnostics, "basin": "planar-seeded"},
-                       alternatives=others), decision
+                       alternatives=others, parallax_px=decision.parallax_px), decision
     return primary, decision

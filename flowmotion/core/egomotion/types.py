@@ -12,6 +12,7 @@ from typing import Optional
 import numpy as np
 
 from ..robust import M_ESTIMATORS
+from ..status_policy import DEFAULT_POLICY, StatusPolicy
 
 
 class Status(StrEnum):
@@ -101,6 +102,11 @@ class Egomotion:
     omega_gap : float
         Largest ``|omega_alt - omega|`` over the competing minima that made the estimate
         ``ambiguous`` (NaN otherwise).
+    parallax_px : float
+        The flow the translation explains beyond the rotation (median over the inliers, pixels
+        per frame), as the model tests measured it: the evidence of
+        :meth:`flowmotion.core.status_policy.StatusPolicy.parallax_needed_px` (NaN where that
+        test was not made: a rotation by the F-tests alone, the baselines).
     message : str
         Why an estimate is ``degenerate`` or ``failed``.
     structure : flowmotion.core.scale.PairStructure or None
@@ -124,6 +130,7 @@ class Egomotion:
     residual_rms: float = float("nan")
     plane: Optional[PlaneGeometry] = None
     omega_gap: float = float("nan")
+    parallax_px: float = float("nan")
     message: str = ""
     diagnostics: dict = field(default_factory=dict)
     method: str = ""
@@ -247,10 +254,6 @@ class EstimatorConfig:
     local_optimization : int
         RANSAC: the best this-many hypotheses are refined by iterated linear fits on the
         score samples within the threshold (LO-RANSAC; 0: off).
-    min_parallax_precisions : float
-        Phase 5: translation is accepted only when the flow it explains (the median over the
-        inliers of the flow the general fit's rotation leaves) exceeds this many
-        ``flow_precision_px``; else the pair is a pure rotation (0: the F-tests alone).
     """
 
     max_hypotheses: int = 256
@@ -287,7 +290,6 @@ class EstimatorConfig:
     start_iterations: int = 3
     reuse_decision: bool = False
     local_optimization: int = 0
-    min_parallax_precisions: float = 2.0
 
 
 DEFAULT_CONFIG = EstimatorConfig()
@@ -303,6 +305,5 @@ class Units:
     confidence: float
     max_hypotheses: int
     select_model: bool
-    model_confidence: float
     focal: float
-    min_parallax_precisions: float = 0.0
+    policy: StatusPolicy = DEFAULT_POLICY
