@@ -137,7 +137,6 @@ WIDE_FUNCTIONS: dict[str, str] = {
     "flowmotion.pipeline._write_locked": "not yet split (issue 26)",
     "flowmotion.pipeline.write_run": "not yet split (issue 26)",
     "flowmotion.synth.render_scene": "not yet split (issue 26)",
-    "flowmotion.track.grade_by_uncertainty": "not yet split (issue 26)",
 }
 
 
@@ -163,3 +162,12 @@ def test_the_estimator_package_keeps_its_public_names(name):
 
     module = importlib.import_module(name)
     assert all(hasattr(module, n) for n in module.__all__)
+
+
+def test_the_status_table_in_docs_is_current():
+    from flowmotion.core.status_policy import TABLE_BEGIN, TABLE_END, status_table
+
+    text = (ROOT / "docs" / "status.md").read_text()
+    assert TABLE_BEGIN in text and TABLE_END in text, "docs/status.md has no generated table"
+    current = text.split(TABLE_BEGIN + "\n", 1)[1].split(TABLE_END, 1)[0]
+    assert current == status_table() + "\n", "docs/status.md is stale: python -m flowmotion.core.status_policy"
