@@ -29,7 +29,7 @@ import time
 from collections import deque
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Iterator, Optional, Union
+from typing import Callable, Iterator, NamedTuple, Optional, Union
 
 import numpy as np
 
@@ -839,26 +839,265 @@ def write_run(plan: "RunPlan", input_path, out_dir, opts: RunOptions, stream: Ca
             notices.append(msg)
             if notice:
                 notice(msg)
-        return _write_locked(plan, input_path, out_dir, opts, stream, jobs, notices, progress, notice, outdir, names)
+        return _RunWriter(plan, input_path, opts, outdir, names, jobs, notices, _Hooks(progress, notice)).run(stream)
     finally:
         outdir.release()
 
 
-def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, stream, jobs: int, notices: list,
-                  progress, notice, outdir: "_OutputDir", names: list) -> RunResult:
-    """:func:`write_run` once the output folder is prepared and locked."""
-    ctx = SinkContext(out_dir, plan.camera, plan.scale.meaning,
-                      video_path=str(input_path) if plan.info.kind == "video" else None,
-                      codec=plan.info.codec if _video_asset_codec(plan.info, opts) else None,
-                      image_every=plan.image_every, ground_truth=plan.ground_truth, smoothing=opts.smooth,
-                      calibration=plan.calibration)
-    files = {name: out_dir / sink_filename(name) for name in names if sink_filename(name)}
-    files["summary"] = out_dir / SUMMARY_FILE
-    smoother = None
-    if opts.smooth:
-        smoother = PairSmoother(SmoothSettings.from_options(
-            replace(opts, smooth_omega_noise=parse_noise(opts.smooth_omega_noise),
-                    smooth_heading_noise=parse_noise(opts.smooth_heading_noise))))
+class _Hooks(NamedTuple):
+    """A run's callbacks: ``progress(written, total or None)`` and ``notice(message)`` (None: not told)."""
+
+    progress: Optional[Callable[[int, Optional[int]], None]] = None
+    notice: Optional[Callable[[str], None]] = None
+
+
+class _Account:
+    """What summary.json counts of the written pairs, counted with motion.csv's rows (the sink
+    whose ``counts_rows`` is set: the summary never disagrees with that file)."""
+
+    def __init__(self, ground_truth):
+        self.ground_truth = ground_truth
+        self.written = 0
+        self.counts: dict = {}
+        self.scale_sources: dict = {}  # scale_source -> rows
+        self.intervals: list = []
+        self.accuracy_rows: list = []  # (first image's frame, next frame, interval s, dt s, omega, v), against --gt
+        self.smoothed_rows: list = []  # the same with the smoothed omega and v (--smooth)
+        self.comparable = 0  # written pairs that are not duplicates ...
+        self.compared = 0  # ... and of those, the ones with both frames' poses (--gt)
+
+    def add(self, pair) -> None:
+        m, est = pair.measurement, pair.motion
+        self.intervals.append(m.dt)
+        poses = self.ground_truth.pair(m) if self.ground_truth is not None else None
+        if str(est.status) != "duplicate":  # a duplicate frame's row has nothing to compare
+            self.comparable += 1
+            self.compared += poses is not None
+        if poses is not None:
+            self.accuracy_rows.append((poses[0], poses[1], m.interval, m.dt,
+                                       est.omega if est.ok else np.full(3, np.nan), est.v))
+            if pair.smoothed is not None:
+                self.smoothed_rows.append(self.accuracy_rows[-1][:4] + (pair.smoothed.omega, pair.smoothed.v))
+        status = str(pair.status)
+        self.counts[status] = self.counts.get(status, 0) + 1
+        self.scale_sources[pair.scale_source] = self.scale_sources.get(pair.scale_source, 0) + 1
+        self.written += 1
+
+
+class _RunWriter:
+    """The sequential half of a run once its folder is locked: the sinks, the summary and
+    the accounting of what was written (:func:`_write_locked` drives it)."""
+
+    def __init__(self, plan: "RunPlan", input_path, opts: RunOptions, outdir: "_OutputDir", names: list, jobs: int,
+                 notices: list, hooks: "_Hooks"):
+        out_dir = outdir.path
+        self.plan, self.opts, self.out_dir, self.outdir, self.names = plan, opts, out_dir, outdir, names
+        self.input_path, self.notices, self.hooks = input_path, notices, hooks
+        self.files = {name: out_dir / sink_filename(name) for name in names if sink_filename(name)}
+        self.files["summary"] = out_dir / SUMMARY_FILE
+        self.smoother = None
+        if opts.smooth:
+            self.smoother = PairSmoother(SmoothSettings.from_options(
+                replace(opts, smooth_omega_noise=parse_noise(opts.smooth_omega_noise),
+                        smooth_heading_noise=parse_noise(opts.smooth_heading_noise))))
+        self.summary = _initial_summary(plan, input_path, opts, jobs, notices, self.files, self.smoother)
+        self.timing = dict.fromkeys(("decode", "flow", "samples", "egomotion", "regions", "encode", "track",
+                                     "write", "recording"), 0.0)
+        self.per_pair: dict = {}  # stage -> seconds of every pair (a few floats per pair)
+        self.account = _Account(plan.ground_truth)
+        self.sinks: list = []
+        self.pending: deque = deque()  # pairs ready to write: what an interruption leaves here is written in the end
+        self.gt_said = False  # the matching's notice is said once, at the first frame whose line is not its index
+        self.close_failure: Optional[BaseException] = None  # a sink that could not close (raised after the summary)
+        self.t_start = time.perf_counter()
+        self.tracker = plan.tracker()
+
+    def say(self, msg: str) -> None:
+        """A notice: kept for summary.json and told to the caller."""
+        self.notices.append(msg)
+        if self.hooks.notice:
+            self.hooks.notice(msg)
+
+    def open(self) -> None:
+        """The first summary.json (the previous outputs restored if it cannot be written), then the sinks."""
+        try:
+            write_json_atomic(self.files["summary"], self.summary)
+        except BaseException:
+            self.outdir.restore()
+            raise
+
+    def open_sinks(self) -> None:
+        ctx = SinkContext(self.out_dir, self.plan.camera, self.plan.scale.meaning,
+                          video_path=str(self.input_path) if self.plan.info.kind == "video" else None,
+                          codec=self.plan.info.codec if _video_asset_codec(self.plan.info, self.opts) else None,
+                          image_every=self.plan.image_every, ground_truth=self.plan.ground_truth,
+                          smoothing=self.opts.smooth, calibration=self.plan.calibration)
+        for name in self.names:
+            self.sinks.append((name, SINKS[name](ctx)))
+        for _, sink in self.sinks:
+            if hasattr(sink, "note"):
+                for msg in self.notices:
+                    sink.note(msg, "WARN")
+
+    def _check_ground_truth_times(self, m) -> None:
+        """--gt: say how the poses are matched where line k is not frame k (or no pose is near):
+        a video on a nominal clock drifts from the file's (KITTI: 0.3 s in 80 frames)."""
+        gt = self.plan.ground_truth
+        if gt is None or gt.how != "timestamp" or self.gt_said:
+            return
+        line = gt.line(m.index, m.t)
+        if line == m.index:
+            return
+        self.gt_said = True
+        found = (f"the nearest pose in time is pose {line} (counting poses from 0, as frames are; at "
+                 f"{gt.rows[line, 0]:.3f} s)" if line >= 0 else
+                 f"no pose is within {gt.tolerance:g} s")
+        self.say(f"--gt is matched by time: frame {m.index} is at {m.t:.3f} s and {found}; if the frames' times "
+                 f"are nominal, give --timestamps with their own, or --gt-match index if pose k of the file is "
+                 f"frame k")
+
+    def write(self, pairs) -> None:
+        """Every sink's rows of ``pairs`` (and of any left pending by an interruption)."""
+        self.pending.extend(pairs)
+        if self.pending and not self.out_dir.is_dir():  # removed under the run: its rows would go to files no one can see
+            self.pending.clear()
+            raise OutputError(f"output directory {self.out_dir} was removed while the run wrote to it "
+                              f"(after {self.account.written} pairs)")
+        while self.pending:
+            pair = self.pending.popleft()
+            self._check_ground_truth_times(pair.measurement)
+            for name, sink in self.sinks:
+                with stage(self.timing, "recording" if name == "recording" else "write"):
+                    sink.write(pair)
+                if getattr(sink, "counts_rows", False):  # counted with its motion.csv row (the summary never disagrees)
+                    self.account.add(pair)
+            if self.account.written == 1:
+                self.outdir.commit()
+            self.summary["frames_processed"] = self.account.written
+            if self.hooks.progress:
+                self.hooks.progress(self.account.written, self.plan.n_pairs)
+
+    def _first_seen(self, frame: Frame) -> None:
+        image = None
+        if self.plan.settings.jpeg_quality is not None:
+            import cv2
+
+            ok, buf = cv2.imencode(".jpg", frame.gray, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+            image = buf.tobytes() if ok else None
+        for _, sink in self.sinks:
+            sink.start(frame, image)
+        if self.hooks.progress:
+            self.hooks.progress(0, self.plan.n_pairs)
+
+    def _time_pair(self, m: PairMeasurement) -> None:
+        for k, v in m.timings.items():
+            self.timing[k] = self.timing.get(k, 0.0) + v
+            self.per_pair.setdefault(k, []).append(v)
+        if m.timings:  # a pair's measurement but its flow calls
+            self.per_pair.setdefault("all_but_flow", []).append(sum(v for k, v in m.timings.items() if k != "flow"))
+
+    def consume(self, stream) -> None:
+        """Track, smooth and write every item of ``stream(timing)`` (its first Frame, then the
+        pairs); what the look-ahead and the smoother hold is written whatever happens."""
+        with single_threaded_numerics():
+            items = stream(self.timing)
+            try:
+                for m in items:
+                    if isinstance(m, Frame):
+                        self._first_seen(m)
+                        continue
+                    self._time_pair(m)
+                    with stage(self.timing, "track"):  # the main thread's CPU (the stages below run here)
+                        ready = self.tracker.push(m)
+                    if self.smoother is not None:
+                        with stage(self.timing, "smooth"):
+                            ready = self.smoother.push(ready)
+                    self.write(ready)
+                    raise_if_stopped()
+            finally:
+                close = getattr(items, "close", None)
+                if close:
+                    close()
+                held = self.tracker.finish()
+                if self.smoother is not None:
+                    held = self.smoother.push(held) + self.smoother.finish()
+                self.write(held)
+
+    def close_sinks(self, end_status: str, error_message: Optional[str]) -> tuple:
+        """Close every sink (each, whatever the others do); a failure to close makes a
+        completed run an error. Returns the end status and message."""
+        for name, sink in self.sinks:
+            try:
+                with stage(self.timing, "recording" if name == "recording" else "write"):
+                    sink.close()
+            except Exception as exc:  # noqa: BLE001 - every other sink still closes, the summary is written
+                self.close_failure = self.close_failure or exc
+                if end_status == "completed":
+                    end_status, error_message = "error", f"{type(exc).__name__} closing {name}: {exc}"
+        return end_status, error_message
+
+    def finish(self, end_status: str, error_message: Optional[str]) -> None:
+        """The final summary.json: how the run ended, what it wrote, its accuracy and notices."""
+        summary, account, wall = self.summary, self.account, time.perf_counter() - self.t_start
+        summary["status"] = end_status
+        if error_message:
+            summary["error"] = error_message
+        summary["counts"] = account.counts
+        summary["scale_sources"] = account.scale_sources
+        for msg in _closing_notices(self.plan, self.opts, account, self.smoother):
+            self.say(msg)
+        summary["time"] = time_summary(self.plan.info, account.intervals)
+        summary["timings_s"] = {k: round(v, 4) for k, v in self.timing.items()}
+        summary["pair_timings_ms"] = {k: {"median": round(1000 * float(np.median(v)), 3),
+                                          "p95": round(1000 * float(np.percentile(v, 95)), 3)}
+                                      for k, v in self.per_pair.items() if v}
+        summary["wall_s"] = round(wall, 4)
+        summary["frames_processed"] = account.written
+        summary["pairs_per_s"] = account.written / wall if account.written and wall > 0 else 0.0  # processing rate
+        if self.plan.ground_truth is not None and account.accuracy_rows:
+            summary["accuracy"] = accuracy_against(self.plan.ground_truth, account.accuracy_rows)
+            if account.smoothed_rows and summary["accuracy"] is not None:
+                summary["accuracy"]["smoothed"] = accuracy_against(self.plan.ground_truth, account.smoothed_rows)
+        if self.smoother is not None:
+            summary["smoothing"] = self.smoother.summary()
+        # nothing new: the previous results are back
+        if self.out_dir.is_dir() and not (account.written == 0 and self.outdir.restore()):
+            write_json_atomic(self.files["summary"], summary)
+
+    def run(self, stream) -> RunResult:
+        """Write the run: summary.json first, the sinks' rows as the pairs come, the final
+        summary however the run ends (and the error re-raised)."""
+        self.open()
+        end_status, error_message = "error", None
+        try:
+            self.open_sinks()
+            self.consume(stream)
+            if self.account.written < 1:
+                raise SourceError(f"{self.input_path}: fewer than two frames in the selected range")
+            end_status = "completed"
+        except KeyboardInterrupt as exc:
+            end_status = exc.status if isinstance(exc, Interrupted) else "interrupted"
+            raise
+        except TruncatedInputError as exc:
+            end_status, error_message = "truncated", str(exc)
+            raise
+        except FlowmotionError as exc:
+            error_message = str(exc)
+            raise
+        except Exception as exc:  # noqa: BLE001 - recorded, then re-raised
+            error_message = f"{type(exc).__name__}: {exc}"
+            raise
+        finally:
+            self.finish(*self.close_sinks(end_status, error_message))
+        if self.close_failure is not None:
+            raise self.close_failure
+        return RunResult(self.out_dir, self.summary, {k: str(v) for k, v in self.files.items()})
+
+
+def _initial_summary(plan: "RunPlan", input_path, opts: RunOptions, jobs: int, notices: list, files: dict,
+                     smoother) -> dict:
+    """summary.json as a run starts (status "running" until it ends; a run killed stays so)."""
+    gt = plan.ground_truth
     summary = {
         "flowmotion": __version__,
         "versions": _versions(),
@@ -871,8 +1110,8 @@ def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, 
         "settings": {k: v for k, v in asdict(opts).items() if k not in ("masks", "timestamps", "extra_sinks")},
         "covariance": _covariance_summary(opts),
         "scale": {"policy": plan.scale.policy, "meaning": plan.scale.meaning},
-        **({"ground_truth": {"path": str(opts.gt), "format": opts.gt_format, "matched_by": plan.ground_truth.how, "offset_s": float(opts.gt_offset),
-                             "tolerance_s": plan.ground_truth.tolerance}} if plan.ground_truth is not None else {}),
+        **({"ground_truth": {"path": str(opts.gt), "format": opts.gt_format, "matched_by": gt.how,
+                             "offset_s": float(opts.gt_offset), "tolerance_s": gt.tolerance}} if gt is not None else {}),
         "notices": notices,
         "status": "running",  # until the run ends; a run killed (SIGKILL, power) stays "running"
         "pid": os.getpid(),
@@ -886,210 +1125,30 @@ def _write_locked(plan: "RunPlan", input_path, out_dir: Path, opts: RunOptions, 
     if smoother is not None:
         summary["smoothing"] = smoother.summary()
     summary["settings"]["jobs"] = jobs
-    try:
-        write_json_atomic(files["summary"], summary)
-    except BaseException:
-        outdir.restore()
-        raise
-    timing = dict.fromkeys(("decode", "flow", "samples", "egomotion", "regions", "encode", "track", "write",
-                            "recording"), 0.0)
-    counts: dict = {}
-    scale_sources: dict = {}  # scale_source -> rows
-    per_pair: dict = {}  # stage -> seconds of every pair (a few floats per pair)
-    sinks: list = []
-    end_status, error_message = "error", None
-    close_failure: Optional[BaseException] = None  # a sink that could not close its file (raised after the summary)
-    t_start = time.perf_counter()
-    written = 0
-    intervals: list = []
-    accuracy_rows: list = []  # (first image's frame, next frame, interval s, dt s, omega, v), against --gt
-    comparable = [0, 0]  # written pairs that are not duplicates, and of those with both frames' poses (--gt)
-    smoothed_rows: list = []  # the same with the smoothed omega and v (--smooth)
-    pending: deque = deque()  # pairs ready to write: what an interruption leaves here is written in the end
+    return summary
 
-    gt_said = [False]  # the matching's notice is said once, at the first frame whose line is not its index
 
-    def check_ground_truth_times(m) -> None:
-        """--gt: say how the poses are matched where line k is not frame k (or no pose is near):
-        a video on a nominal clock drifts from the file's (KITTI: 0.3 s in 80 frames)."""
-        gt = plan.ground_truth
-        if gt is None or gt.how != "timestamp" or gt_said[0]:
-            return
-        line = gt.line(m.index, m.t)
-        if line == m.index:
-            return
-        gt_said[0] = True
-        found = (f"the nearest pose in time is pose {line} (counting poses from 0, as frames are; at "
-                 f"{gt.rows[line, 0]:.3f} s)" if line >= 0 else
-                 f"no pose is within {gt.tolerance:g} s")
-        msg = (f"--gt is matched by time: frame {m.index} is at {m.t:.3f} s and {found}; if the frames' times "
-               f"are nominal, give --timestamps with their own, or --gt-match index if pose k of the file is frame k")
-        notices.append(msg)
-        if notice:
-            notice(msg)
-
-    def write(pairs) -> None:
-        nonlocal written
-        pending.extend(pairs)
-        if pending and not out_dir.is_dir():  # removed under the run: its rows would go to files no one can see
-            pending.clear()
-            raise OutputError(f"output directory {out_dir} was removed while the run wrote to it "
-                              f"(after {written} pairs)")
-        while pending:
-            pair = pending.popleft()
-            check_ground_truth_times(pair.measurement)
-            for name, sink in sinks:
-                with stage(timing, "recording" if name == "recording" else "write"):
-                    sink.write(pair)
-                if name == "motion":  # counted with its motion.csv row (the summary never disagrees)
-                    intervals.append(pair.measurement.dt)
-                    poses = plan.ground_truth.pair(pair.measurement) if plan.ground_truth is not None else None
-                    if str(pair.motion.status) != "duplicate":  # a duplicate frame's row has nothing to compare
-                        comparable[0] += 1
-                        comparable[1] += poses is not None
-                    if poses is not None:
-                        est = pair.motion
-                        accuracy_rows.append((poses[0], poses[1], pair.measurement.interval, pair.measurement.dt,
-                                              est.omega if est.ok else np.full(3, np.nan), est.v))
-                        if pair.smoothed is not None:
-                            smoothed_rows.append(accuracy_rows[-1][:4] + (pair.smoothed.omega, pair.smoothed.v))
-                    status = str(pair.status)
-                    counts[status] = counts.get(status, 0) + 1
-                    scale_sources[pair.scale_source] = scale_sources.get(pair.scale_source, 0) + 1
-                    written += 1
-            if written == 1:
-                outdir.commit()
-            summary["frames_processed"] = written
-            if progress:
-                progress(written, plan.n_pairs)
-
-    def first_seen(frame: Frame) -> None:
-        image = None
-        if plan.settings.jpeg_quality is not None:
-            import cv2
-
-            ok, buf = cv2.imencode(".jpg", frame.gray, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-            image = buf.tobytes() if ok else None
-        for _, sink in sinks:
-            sink.start(frame, image)
-        if progress:
-            progress(0, plan.n_pairs)
-
-    tracker = plan.tracker()
-    try:
-        for name in names:
-            sinks.append((name, SINKS[name](ctx)))
-        for _, sink in sinks:
-            if hasattr(sink, "note"):
-                for msg in notices:
-                    sink.note(msg, "WARN")
-        with single_threaded_numerics():
-            items = stream(timing)
-            try:
-                for m in items:
-                    if isinstance(m, Frame):
-                        first_seen(m)
-                        continue
-                    for k, v in m.timings.items():
-                        timing[k] = timing.get(k, 0.0) + v
-                        per_pair.setdefault(k, []).append(v)
-                    if m.timings:  # a pair's measurement but its flow calls
-                        per_pair.setdefault("all_but_flow", []).append(
-                            sum(v for k, v in m.timings.items() if k != "flow"))
-                    with stage(timing, "track"):  # the main thread's CPU (the stages below run here)
-                        ready = tracker.push(m)
-                    if smoother is not None:
-                        with stage(timing, "smooth"):
-                            ready = smoother.push(ready)
-                    write(ready)
-                    raise_if_stopped()
-            finally:
-                close = getattr(items, "close", None)
-                if close:
-                    close()
-                # Pairs held by the look-ahead (and by the smoother) are written whatever happened.
-                held = tracker.finish()
-                if smoother is not None:
-                    held = smoother.push(held) + smoother.finish()
-                write(held)
-        if written < 1:
-            raise SourceError(f"{input_path}: fewer than two frames in the selected range")
-        end_status = "completed"
-    except KeyboardInterrupt as exc:
-        end_status = exc.status if isinstance(exc, Interrupted) else "interrupted"
-        raise
-    except TruncatedInputError as exc:
-        end_status, error_message = "truncated", str(exc)
-        raise
-    except FlowmotionError as exc:
-        error_message = str(exc)
-        raise
-    except Exception as exc:  # noqa: BLE001 - recorded, then re-raised
-        error_message = f"{type(exc).__name__}: {exc}"
-        raise
-    finally:
-        for name, sink in sinks:
-            try:
-                with stage(timing, "recording" if name == "recording" else "write"):
-                    sink.close()
-            except Exception as exc:  # noqa: BLE001 - every other sink still closes, the summary is written
-                close_failure = close_failure or exc
-                if end_status == "completed":
-                    end_status, error_message = "error", f"{type(exc).__name__} closing {name}: {exc}"
-        wall = time.perf_counter() - t_start
-        summary["status"] = end_status
-        if error_message:
-            summary["error"] = error_message
-        summary["counts"] = counts
-        summary["scale_sources"] = scale_sources
-        if written and opts.plane_distance and not scale_sources.get("plane"):
-            msg = (f"--plane-distance: none of the {written} pairs was planar (no dominant plane seen): no metric "
-                   f"scale, the trajectory did not move (give --speed for a scale)")
-            notices.append(msg)
-            if notice:
-                notice(msg)
-        summary["time"] = time_summary(plan.info, intervals)
-        summary["timings_s"] = {k: round(v, 4) for k, v in timing.items()}
-        summary["pair_timings_ms"] = {k: {"median": round(1000 * float(np.median(v)), 3),
-                                          "p95": round(1000 * float(np.percentile(v, 95)), 3)}
-                                      for k, v in per_pair.items() if v}
-        summary["wall_s"] = round(wall, 4)
-        summary["frames_processed"] = written
-        summary["pairs_per_s"] = written / wall if written and wall > 0 else 0.0  # processing rate
-        if plan.ground_truth is not None and written:
-            compared = comparable[1]
-            if compared == 0:
-                msg = (f"--gt: the ground truth matches none of the run's {written} pairs ({plan.ground_truth.how} "
-                       + (f"matching: a pose within {plan.ground_truth.tolerance:g} s of both frames of a pair; a "
-                          f"ground truth at a lower rate than the frames, or on another clock? --gt-offset S"
-                          if plan.ground_truth.how == "timestamp" else "matching") + "): no accuracy")
-                notices.append(msg)
-                if notice:
-                    notice(msg)
-            elif compared < GT_MIN_COVERAGE * comparable[0]:
-                msg = (f"--gt: the ground truth covers {compared} of the run's {comparable[0]} pairs"
-                       + (" that are not duplicates" if comparable[0] < written else "")
-                       + f" ({plan.ground_truth.how} matching): the accuracy is of those only")
-                notices.append(msg)
-                if notice:
-                    notice(msg)
-        if plan.ground_truth is not None and accuracy_rows:
-            summary["accuracy"] = accuracy_against(plan.ground_truth, accuracy_rows)
-            if smoothed_rows and summary["accuracy"] is not None:
-                summary["accuracy"]["smoothed"] = accuracy_against(plan.ground_truth, smoothed_rows)
-        if smoother is not None:
-            summary["smoothing"] = smoother.summary()
-            if written and not smoother.counts["omega_measured"]:
-                msg = ("--smooth: no pair had an omega with a covariance (the baseline estimators "
-                       "have none): the smoothed columns are NaN")
-                notices.append(msg)
-                if notice:
-                    notice(msg)
-        if out_dir.is_dir() and not (written == 0 and outdir.restore()):  # nothing new: the previous results are back
-            write_json_atomic(files["summary"], summary)
-    if close_failure is not None:
-        raise close_failure
-    return RunResult(out_dir, summary, {k: str(v) for k, v in files.items()})
+def _closing_notices(plan: "RunPlan", opts: RunOptions, account: _Account, smoother) -> list:
+    """What a run says at its end about what it could not do: no plane for --plane-distance, a
+    ground truth that matches few pairs, smoothing without covariances."""
+    written, gt, said = account.written, plan.ground_truth, []
+    if written and opts.plane_distance and not account.scale_sources.get("plane"):
+        said.append(f"--plane-distance: none of the {written} pairs was planar (no dominant plane seen): no metric "
+                    f"scale, the trajectory did not move (give --speed for a scale)")
+    if gt is not None and written:
+        if account.compared == 0:
+            said.append(f"--gt: the ground truth matches none of the run's {written} pairs ({gt.how} "
+                        + (f"matching: a pose within {gt.tolerance:g} s of both frames of a pair; a ground truth at "
+                           f"a lower rate than the frames, or on another clock? --gt-offset S"
+                           if gt.how == "timestamp" else "matching") + "): no accuracy")
+        elif account.compared < GT_MIN_COVERAGE * account.comparable:
+            said.append(f"--gt: the ground truth covers {account.compared} of the run's {account.comparable} pairs"
+                        + (" that are not duplicates" if account.comparable < written else "")
+                        + f" ({gt.how} matching): the accuracy is of those only")
+    if smoother is not None and written and not smoother.counts["omega_measured"]:
+        said.append("--smooth: no pair had an omega with a covariance (the baseline estimators have none): the "
+                    "smoothed columns are NaN")
+    return said
 
 
 def accuracy_against(ground_truth: GroundTruthPoses, rows: list) -> Optional[dict]:

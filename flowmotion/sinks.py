@@ -81,10 +81,14 @@ class Sink:
         The file it writes in the run directory ("" for a sink that writes none).
     content : str
         What the file holds, one line (the README's outputs table has it at length).
+    counts_rows : bool
+        summary.json's ``frames_processed`` and ``counts`` are counted as this sink writes each
+        pair (motion.csv's; one sink is enough: the summary never disagrees with its file).
     """
 
     filename: str = ""
     content: str = ""
+    counts_rows: bool = False  # summary.json counts the pairs as this sink writes them (motion.csv's rows)
 
     @classmethod
     def enabled(cls, options) -> bool:
@@ -158,6 +162,7 @@ class MotionSink(Sink):
 
     filename = "motion.csv"
     content = "per frame pair: time, omega (rad/s), heading, pose, status, sigmas (and the smoothed columns)"
+    counts_rows = True  # summary.json's frames_processed and counts are its rows
 
     def __init__(self, ctx: SinkContext):
         super().__init__(ctx)
