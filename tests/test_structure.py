@@ -130,7 +130,6 @@ WIDE_FUNCTIONS: dict[str, str] = {
     "flowmotion.evaluate.evaluate_run": "not yet split (issue 26)",
     "flowmotion.io.video.open_source": "not yet split (issue 26)",
     "flowmotion.measure._pilot_prewarp": "not yet split (issue 26)",
-    "flowmotion.pipeline._write_locked": "not yet split (issue 26)",
     "flowmotion.pipeline.write_run": "not yet split (issue 26)",
     "flowmotion.synth.render_scene": "not yet split (issue 26)",
 }
