@@ -594,99 +594,134 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     if prev.gray.shape != frame.gray.shape:
         raise SourceError(f"frame {frame.index}: size {frame.gray.shape[::-1]} differs from frame {prev.index}'s "
                          f"{prev.gray.shape[::-1]}")
-    h, w = prev.gray.shape
-    cam = settings.camera
     difference = mean_difference(prev.gray, frame.gray)  # once per pair: the exact and the re-encoded test
     if is_duplicate(prev.gray, frame.gray, difference, settings.policy):
-        est = egomotion_failure(Status.DUPLICATE, 0, "measure_pair",
-                                f"frame {frame.index} repeats frame {prev.index} (a duplicated frame)")
-        regions = analyse_regions(settings.regions, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)),
-                                  np.zeros(0), dt, cam.focal_px, settings.policy.min_region_samples) \
-            if settings.regions else RegionAnalysis.empty()
-        return PairMeasurement(prev.index, frame.index, prev.time, dt, FlowSamples.empty(), est, regions, 0,
-                               np.full(3, np.nan), _recording_image(frame, settings), {})
-    state = _state(settings, w, h)
-    timings = dict.fromkeys(("flow", "samples", "egomotion", "regions", "encode"), 0.0)
-    seed = settings.seed + frame.index
-    t0 = _cpu()
-    # One histogram per frame, before any stretch: the evidence for the status and the stretch's range.
-    (sat_prev, lo_prev, hi_prev), (sat_next, lo_next, hi_next) = grey_statistics(prev.gray), grey_statistics(frame.gray)
-    saturated, levels = max(sat_prev, sat_next), min(hi_prev - lo_prev, hi_next - lo_next)
-    a, b = stretch_contrast(prev.gray, frame.gray, prev_levels=(lo_prev, hi_prev))
-    dense = FLOW_METHODS[settings.flow].kind == "dense"
-    timings["flow"] += _cpu() - t0
-    # The first frame's texture at the sampling grid: the same for every flow pass of the pair.
-    with stage(timings, "samples"):
-        texture = state["check"]["sampler"].grid_texture(a) if dense else None
-    # What a check measured again reuses: the forward flow and the warped frame of each pre-warp.
-    forward_of: dict = {}
-    warped_of: dict = {}
+        return _duplicate_measurement(prev, frame, settings, dt)
+    pair = _PairPasses(prev, frame, settings, dt)
+    samples, x1, u, est, flow_pass_no, pilot_omega, check_used = pair.measure()
+    timings, policy, cam = pair.timings, settings.policy, settings.camera
+    t4 = _cpu()
+    est = _judged_by_images(est, samples, pair, difference, policy)
+    with stage(timings, "egomotion"):  # the scene's depths each solution implies (the tracker's relative scale)
+        est = with_structure(est, samples, x1, u, dt, cam, pair.size, pair.state["cell_centres_normalized"])
+    regions = analyse_regions(settings.regions, samples.points, x1, u, samples.weights, dt, cam.focal_px,
+                              policy.min_region_samples) if settings.regions else RegionAnalysis.empty()
+    timings["regions"] += _cpu() - t4
+    with stage(timings, "encode"):  # the image for the recording
+        image = _recording_image(frame, settings)
+    return PairMeasurement(prev.index, frame.index, prev.time, dt, samples, est, regions, flow_pass_no,
+                           pilot_omega, image, timings, fb_check=check_used, saturated_share=pair.saturated,
+                           grey_levels=pair.levels)
 
-    def warped(H):
+
+def _duplicate_measurement(prev: Frame, frame: Frame, settings: MeasureSettings, dt: float) -> PairMeasurement:
+    """A pair whose second frame repeats the first: status ``duplicate``, nothing measured."""
+    est = egomotion_failure(Status.DUPLICATE, 0, "measure_pair",
+                            f"frame {frame.index} repeats frame {prev.index} (a duplicated frame)")
+    regions = analyse_regions(settings.regions, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)),
+                              np.zeros(0), dt, settings.camera.focal_px, settings.policy.min_region_samples) \
+        if settings.regions else RegionAnalysis.empty()
+    return PairMeasurement(prev.index, frame.index, prev.time, dt, FlowSamples.empty(), est, regions, 0,
+                           np.full(3, np.nan), _recording_image(frame, settings), {})
+
+
+def _judged_by_images(est: Egomotion, samples: FlowSamples, pair: "_PairPasses", difference: float,
+                      policy: StatusPolicy) -> Egomotion:
+    """The estimate, or the status the images give it: ``duplicate`` for a lossy re-encode's
+    repeated frame (no sample moved), ``degenerate`` where the flow does not explain the images."""
+    if policy.may_be_reencoded_duplicate(difference) and len(samples) >= 8:
+        # A lossy re-encode's duplicate differs by its compression noise: the flow says it is
+        # the same image (no sample moved), where a still camera's sensor noise moves pixels.
+        motion = np.linalg.norm(samples.displacement, axis=1)
+        if policy.is_reencoded_duplicate(float(np.median(motion)), float(np.percentile(motion, 95))):
+            est = egomotion_failure(Status.DUPLICATE, len(samples), "measure_pair",
+                                    f"frame {pair.frame.index} repeats frame {pair.prev.index} (a duplicated frame, "
+                                    f"re-encoded: no flow)")
+    agreement = photometric_agreement(pair.a, pair.b, samples.points, samples.displacement) if est.ok \
+        else float("nan")
+    unexplained = policy.flow_explains_images(agreement) if est.ok else None
+    if unexplained:
+        # Frames of noise (a dark sensor, a lens cap, snow): the solver's smoothness makes a
+        # flow that agrees with itself forwards and backwards but matches nothing.
+        est = egomotion_failure(Status.DEGENERATE, len(samples), "measure_pair", unexplained)
+    return est
+
+
+class _PairPasses:
+    """The flow passes of one frame pair, what :func:`measure_pair` measures with: the frames as
+    measured (contrast stretched), the first frame's texture, what a check measured that
+    another reuses (the forward flows, the warped frames of each pre-warp) and the timings.
+
+    :meth:`measure` is one forward-backward check's passes, measured again with the full check
+    where an escalating check leaves the motion in doubt."""
+
+    def __init__(self, prev: Frame, frame: Frame, settings: MeasureSettings, dt: float):
+        h, w = prev.gray.shape
+        self.prev, self.frame, self.settings, self.dt, self.size = prev, frame, settings, dt, (w, h)
+        self.state = _state(settings, w, h)
+        self.timings = dict.fromkeys(("flow", "samples", "egomotion", "regions", "encode"), 0.0)
+        self.seed = settings.seed + frame.index
+        with stage(self.timings, "flow"):
+            # One histogram per frame, before any stretch: the evidence for the status and the stretch's range.
+            (sat_prev, lo_prev, hi_prev), (sat_next, lo_next, hi_next) = grey_statistics(prev.gray), \
+                grey_statistics(frame.gray)
+            self.saturated, self.levels = max(sat_prev, sat_next), min(hi_prev - lo_prev, hi_next - lo_next)
+            self.a, self.b = stretch_contrast(prev.gray, frame.gray, prev_levels=(lo_prev, hi_prev))
+            self.dense = FLOW_METHODS[settings.flow].kind == "dense"
+        # The first frame's texture at the sampling grid: the same for every flow pass of the pair.
+        with stage(self.timings, "samples"):
+            self.texture = self.state["check"]["sampler"].grid_texture(self.a) if self.dense else None
+        self.forward_of: dict = {}
+        self.warped_of: dict = {}
+
+    def measure(self) -> tuple:
+        """Samples, flows, estimate, flow pass, pilot omega and the check used, after escalation."""
+        state, dt, cam, policy = self.state, self.dt, self.settings.camera, self.settings.policy
+        measured = self.with_check(state["check"])
+        check_used = state["check"]["name"]
+        if state["escalation"] is not None and in_doubt(measured[3], dt, cam.focal_px, policy):
+            # Measured again with the full check (the forward flows reused), kept where it leaves
+            # less doubt (kept on ties too, it was measured worse: the slider's RMS 0.37 -> 0.68
+            # deg/frame over three seeds, its planar twin's basin chosen more often).
+            again = self.with_check(state["escalation"])
+            rank = doubt_rank(measured[3], dt, cam.focal_px, policy)
+            if doubt_rank(again[3], dt, cam.focal_px, policy) < rank:
+                if rank == 1:
+                    # The cheap check left omega uncertain (its covariance above max_sigma_px): that
+                    # is the flow's evidence, which weighting it differently does not add to. The
+                    # full check's estimate is kept with the larger of the two covariances, so the
+                    # pair stays as uncertain as it was (measured: pairs escalated for it and made
+                    # 'ok' by their own covariance had the truth inside their 95 % ellipsoid for
+                    # 78 % of them, against 94 % of the others; 3 seeds, every sequence).
+                    again = again[:3] + (_larger_covariance(again[3], measured[3]),) + again[4:]
+                measured, check_used = again, state["escalation"]["name"]
+        return measured + (check_used,)
+
+    def warped(self, H):
         key = H.tobytes()
-        if key not in warped_of:
-            warped_of[key] = warp_second_frame(b, H)
-        return warped_of[key]
+        if key not in self.warped_of:
+            self.warped_of[key] = warp_second_frame(self.b, H)
+        return self.warped_of[key]
 
-    def measure_with(check: dict):
+    def with_check(self, check: dict) -> tuple:
         """The pair's passes with one forward-backward check: the backward field, the pilot
         (``prewarp="pilot"``), the flow pass and (``auto``) the derotated second pass.
         Returns the samples, flows, estimate, flow pass number and pilot omega."""
-        sampler: Sampler = check["sampler"]
-        backward_method = check["backward"]
+        settings, dt, cam, a, b = self.settings, self.dt, self.settings.camera, self.a, self.b
         # Each check draws the same samples from the same random stream.
-        rng = np.random.default_rng((settings.seed, prev.index, 1))
-        with stage(timings, "flow"):
-            backward = np.asarray(backward_method(b, a), dtype=np.float32) if backward_method is not None else None
-
-        def flow_pass(H, start=None):
-            """One pass of the flow method on the pair (the second frame warped by ``H``):
-            samples checked against the backward field of that same pair, and the estimate
-            (started from ``start``, an estimate of the pair from another pass, when given)."""
-            t0 = _cpu()
-            target, valid, back = b, None, backward
-            if H is not None:
-                target, valid = warped(H)
-                if backward_method is not None:  # the check sees the same small residual motion
-                    back = np.asarray(backward_method(target, a), dtype=np.float32)
-            key = None if H is None else H.tobytes()
-            if key not in forward_of:
-                forward_of[key] = state["flow"](a, target) if dense else state["flow"](a, target,
-                                                                                        settings.max_samples)
-            forward = forward_of[key]
-            t1 = _cpu()
-            if dense:
-                samples = sampler.dense(a, forward, back, rng, prewarp=H, valid=valid, texture=texture)
-            else:
-                p0, p1, ok = forward
-                samples = sampler.sparse(target, a, p0, p1, ok, prewarp=H, valid=valid)
-            t2 = _cpu()
-            first = state["grid_normalized"][samples.grid_index] if samples.grid_index is not None else None
-            x1, u = _normalized_flow(cam, samples, dt, first)
-            seen = np.isfinite(x1).all(axis=1) & np.isfinite(u).all(axis=1)
-            if not seen.all():  # a fisheye's pixels beyond 90 degrees off the axis have no X/Z
-                samples = _subset(samples, seen)
-                x1, u = x1[seen], u[seen]
-            if len(x1) >= 8:
-                est = ESTIMATORS[settings.estimator](x1, u, dt, samples.weights, cam.focal_px, settings, seed,
-                                                     start=start)
-            else:
-                est = egomotion_failure(Status.DEGENERATE, len(x1), "estimate_egomotion",
-                                        f"only {len(x1)} flow samples (texture? exposure?)")
-            t3 = _cpu()
-            timings["flow"] += t1 - t0
-            timings["samples"] += t2 - t1
-            timings["egomotion"] += t3 - t2
-            return samples, x1, u, est
-
+        rng = np.random.default_rng((settings.seed, self.prev.index, 1))
+        with stage(self.timings, "flow"):
+            backward = np.asarray(check["backward"](b, a), dtype=np.float32) if check["backward"] is not None \
+                else None
         # 3. the pre-warp: from the pilot estimate (pilot), or from a first pass (auto)
         H = None
         pilot_omega = np.full(3, np.nan)
         if settings.prewarp == "pilot":
-            H, pilot_omega = _pilot_prewarp(a, b, backward, state, sampler, settings, prev.index, dt, seed, timings)
+            H, pilot_omega = _pilot_prewarp(a, b, backward, self.state, check["sampler"], settings, self.prev.index,
+                                            dt, self.seed, self.timings)
         # 4. the flow pass (auto: a second one on the pair derotated by the first's estimate,
         # kept when it fits its flow at least as well)
-        samples, x1, u, est = flow_pass(H)
+        samples, x1, u, est = self.flow_pass(check, backward, rng, H)
         flow_pass_no = 2 if H is not None else 1
         if settings.prewarp == "auto":
             H2 = derotation_warp(cam, est, dt, settings.prewarp_min_px, REFINE_AGREEMENT_PX)
@@ -699,63 +734,48 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
             if weak:
                 H2 = derotation_warp(cam, est, dt, WEAK_PARALLAX_MIN_ROTATION_PX, REFINE_AGREEMENT_PX)
             if H2 is not None:
-                second = flow_pass(H2, start=est)  # derotated by the first estimate, and started from it
+                # derotated by the first estimate, and started from it
+                second = self.flow_pass(check, backward, rng, H2, start=est)
                 if second[3].ok and (second[3].residual_rms <= est.residual_rms
                                      or (weak and second[3].status == Status.PURE_ROTATION)):
                     samples, x1, u, est = second
                     flow_pass_no = 2
         return samples, x1, u, est, flow_pass_no, pilot_omega
 
-    measured = measure_with(state["check"])
-    check_used = state["check"]["name"]
-    policy = settings.policy
-    if state["escalation"] is not None and in_doubt(measured[3], dt, cam.focal_px, policy):
-        # Measured again with the full check (the forward flows reused), kept where it leaves
-        # less doubt (kept on ties too, it was measured worse: the slider's RMS 0.37 -> 0.68
-        # deg/frame over three seeds, its planar twin's basin chosen more often).
-        again = measure_with(state["escalation"])
-        rank = doubt_rank(measured[3], dt, cam.focal_px, policy)
-        if doubt_rank(again[3], dt, cam.focal_px, policy) < rank:
-            if rank == 1:
-                # The cheap check left omega uncertain (its covariance above max_sigma_px): that
-                # is the flow's evidence, which weighting it differently does not add to. The
-                # full check's estimate is kept with the larger of the two covariances, so the
-                # pair stays as uncertain as it was (measured: pairs escalated for it and made
-                # 'ok' by their own covariance had the truth inside their 95 % ellipsoid for
-                # 78 % of them, against 94 % of the others; 3 seeds, every sequence).
-                again = again[:3] + (_larger_covariance(again[3], measured[3]),) + again[4:]
-            measured, check_used = again, state["escalation"]["name"]
-    samples, x1, u, est, flow_pass_no, pilot_omega = measured
-    t4 = _cpu()
-    if policy.may_be_reencoded_duplicate(difference) and len(samples) >= 8:
-        # A lossy re-encode's duplicate differs by its compression noise: the flow says it is
-        # the same image (no sample moved), where a still camera's sensor noise moves pixels.
-        motion = np.linalg.norm(samples.displacement, axis=1)
-        if policy.is_reencoded_duplicate(float(np.median(motion)), float(np.percentile(motion, 95))):
-            est = egomotion_failure(Status.DUPLICATE, len(samples), "measure_pair",
-                                    f"frame {frame.index} repeats frame {prev.index} (a duplicated frame, "
-                                    f"re-encoded: no flow)")
-
-    agreement = photometric_agreement(a, b, samples.points, samples.displacement) if est.ok else float("nan")
-    unexplained = policy.flow_explains_images(agreement) if est.ok else None
-    if unexplained:
-        # Frames of noise (a dark sensor, a lens cap, snow): the solver's smoothness makes a
-        # flow that agrees with itself forwards and backwards but matches nothing.
-        est = egomotion_failure(Status.DEGENERATE, len(samples), "measure_pair", unexplained)
-
-    # 6b. the scene's depths each solution implies (the tracker's relative scale)
-    with stage(timings, "egomotion"):
-        est = with_structure(est, samples, x1, u, dt, cam, (w, h), state["cell_centres_normalized"])
-
-    # 7. regions
-    regions = analyse_regions(settings.regions, samples.points, x1, u, samples.weights, dt, cam.focal_px,
-                              settings.policy.min_region_samples) if settings.regions else RegionAnalysis.empty()
-    timings["regions"] += _cpu() - t4
-
-    # 8. the image for the recording
-    with stage(timings, "encode"):
-        image = _recording_image(frame, settings)
-    return PairMeasurement(prev.index, frame.index, prev.time, dt, samples, est, regions, flow_pass_no,
-                           pilot_omega, image, timings, fb_check=check_used, saturated_share=saturated,
-                           grey_levels=levels)
+    def flow_pass(self, check: dict, backward, rng, H, start=None) -> tuple:
+        """One pass of the flow method on the pair (the second frame warped by ``H``): samples
+        checked against the backward field of that same pair, and the estimate (started from
+        ``start``, an estimate of the pair from another pass, when given)."""
+        settings, cam, sampler, a = self.settings, self.settings.camera, check["sampler"], self.a
+        with stage(self.timings, "flow"):
+            target, valid, back = self.b, None, backward
+            if H is not None:
+                target, valid = self.warped(H)
+                if check["backward"] is not None:  # the check sees the same small residual motion
+                    back = np.asarray(check["backward"](target, a), dtype=np.float32)
+            key = None if H is None else H.tobytes()
+            if key not in self.forward_of:
+                flow = self.state["flow"]
+                self.forward_of[key] = flow(a, target) if self.dense else flow(a, target, settings.max_samples)
+            forward = self.forward_of[key]
+        with stage(self.timings, "samples"):
+            if self.dense:
+                samples = sampler.dense(a, forward, back, rng, prewarp=H, valid=valid, texture=self.texture)
+            else:
+                p0, p1, ok = forward
+                samples = sampler.sparse(target, a, p0, p1, ok, prewarp=H, valid=valid)
+        with stage(self.timings, "egomotion"):
+            first = self.state["grid_normalized"][samples.grid_index] if samples.grid_index is not None else None
+            x1, u = _normalized_flow(cam, samples, self.dt, first)
+            seen = np.isfinite(x1).all(axis=1) & np.isfinite(u).all(axis=1)
+            if not seen.all():  # a fisheye's pixels beyond 90 degrees off the axis have no X/Z
+                samples = _subset(samples, seen)
+                x1, u = x1[seen], u[seen]
+            if len(x1) >= 8:
+                est = ESTIMATORS[settings.estimator](x1, u, self.dt, samples.weights, cam.focal_px, settings,
+                                                     self.seed, start=start)
+            else:
+                est = egomotion_failure(Status.DEGENERATE, len(x1), "estimate_egomotion",
+                                        f"only {len(x1)} flow samples (texture? exposure?)")
+        return samples, x1, u, est
 

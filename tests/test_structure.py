@@ -102,7 +102,6 @@ LONG_FUNCTIONS: dict[str, str] = {
     "flowmotion.core.egomotion.estimate.estimate_egomotion": "not yet split (issue 26)",
     "flowmotion.evaluate.evaluate_run": "not yet split (issue 26)",
     "flowmotion.io.video.open_source": "not yet split (issue 26)",
-    "flowmotion.measure.measure_pair": "not yet split (issue 26)",
     "flowmotion.parallel.ordered_map": "not yet split (issue 26)",
     "flowmotion.pipeline.plan_run": "not yet split (issue 26)",
     "flowmotion.synth._scene_definition": "a table of the scenes' definitions, one branch per scene",
