@@ -99,7 +99,6 @@ def _functions():
 # shortened one must leave this list (the test says so).
 LONG_FUNCTIONS: dict[str, str] = {
     "flowmotion.batch.run_batch": "not yet split (issue 26)",
-    "flowmotion.core.egomotion.estimate.estimate_egomotion": "not yet split (issue 26)",
     "flowmotion.evaluate.evaluate_run": "not yet split (issue 26)",
     "flowmotion.io.video.open_source": "not yet split (issue 26)",
     "flowmotion.parallel.ordered_map": "not yet split (issue 26)",

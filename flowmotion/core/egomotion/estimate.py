@@ -142,7 +142,10 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     cfg = DEFAULT_CONFIG if config is None else config
     if flow_error is not None and not isinstance(flow_error, FlowErrorModel):
         raise TypeError(f"flow_error must be a flowmotion.FlowErrorModel or None, got {type(flow_error).__name__}")
-    rotation_iterations = cfg.rotation_iterations if rotation_iterations is None else int(rotation_iterations)
+    if rotation_iterations is not None:
+        cfg = replace(cfg, rotation_iterations=int(rotation_iterations))
+    if not isinstance(policy, StatusPolicy):
+        raise TypeError(f"policy must be a flowmotion.core.status_policy.StatusPolicy, got {type(policy).__name__}")
     q, uu = to_rays(x, u, projection)
     n = len(q)
     perspective = projection == "perspective"
@@ -173,9 +176,29 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         est = with_flow_error(est, Rays(q, uu, perspective), w, focal, flow_error, cfg, policy)
         return mark_ambiguous(replace(est, method=method), units.px, policy)
 
-    # Finite displacements: remove the estimated inter-frame rotation exactly and
-    # re-estimate the small remainder; the rotation is accumulated on SO(3). The first
-    # pass chooses the model; the later passes refine within it.
+    # Finite displacements: the passes remove the estimated inter-frame rotation exactly.
+    est, R, flow = _derotation_passes(Rays(q, uu, perspective), w, units, cfg, rng, float(dt), start)
+    if not est.ok:
+        return replace(est, method=method)
+    est = with_flow_error(est, Rays(q, flow, perspective), w, focal, flow_error, cfg, policy)
+    omega_cam = -kernels.rotation_vector(R) / dt
+    alternatives = tuple(replace(a, omega=-kernels.rotation_vector(R @ rotation_matrix(-(a.omega - est.omega) * dt)) / dt)
+                         for a in est.alternatives)
+    est = replace(est, omega=omega_cam, alternatives=alternatives, method=method)
+    return mark_ambiguous(est, units.px, policy)
+
+
+def _derotation_passes(rays: Rays, w, units: Units, cfg: EstimatorConfig, rng, dt: float,
+                       start: Optional[Egomotion]) -> tuple:
+    """With ``dt``: the passes of :func:`estimate_egomotion` on finite displacements. Each
+    removes the rotation estimated so far exactly (accumulated on SO(3)) and re-estimates the
+    small remainder, until it is below its own uncertainty, ``cfg.derotation_tol`` or what the
+    first-order model's error makes negligible (at most ``cfg.rotation_iterations`` passes after
+    the first). Returns the last pass's estimate (its diagnostics with ``rotation_iterations``),
+    the scene rotation over the frame and the last derotated flow."""
+    q, uu, perspective = rays.q, rays.u, rays.perspective
+    rotation_iterations = cfg.rotation_iterations
+    # The first pass chooses the model; the later passes refine within it.
     q2 = q + uu * dt
     if perspective:
         q2[:, 2] = 1.0
@@ -227,15 +250,9 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         second_order = np.sqrt(cfg.derotation_noise_fraction * noise / reach)
         if not light and np.linalg.norm(step) < max(cfg.derotation_tol, 0.5 * spread, second_order):
             break
-    if not est.ok:
-        return replace(est, method=method)
-    est = with_flow_error(est, Rays(q, flow, perspective), w, focal, flow_error, cfg, policy)
-    omega_cam = -kernels.rotation_vector(R) / dt
-    diagnostics = {**est.diagnostics, "rotation_iterations": it + 1}
-    alternatives = tuple(replace(a, omega=-kernels.rotation_vector(R @ rotation_matrix(-(a.omega - est.omega) * dt)) / dt)
-                         for a in est.alternatives)
-    est = replace(est, omega=omega_cam, alternatives=alternatives, diagnostics=diagnostics, method=method)
-    return mark_ambiguous(est, units.px, policy)
+    if est.ok:
+        est = replace(est, diagnostics={**est.diagnostics, "rotation_iterations": it + 1})
+    return est, R, flow
 
 
 def _velocity_estimate(q, u, w, perspective, units: Units, cfg: EstimatorConfig, rng, decision=None,
