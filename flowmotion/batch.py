@@ -750,202 +750,247 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     BatchResult; ``batch_summary.json`` and ``.csv`` are written in ``out_dir`` (and
     rewritten after every input, so an interrupted batch keeps them).
     """
-    from .pipeline import RunOptions, plan_run, write_run
+    from .pipeline import RunOptions
 
     if window is not None and not (isinstance(window, int) and not isinstance(window, bool) and window >= 1):
         raise ValueError(f"window must be a positive number of pairs, got {window!r}")
     options = options or RunOptions()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    state = {"inputs": len(items), "inputs_done": 0, "failed": 0, "skipped": 0, "pairs_done": 0,
-             "pairs_total": 0, "started": time.perf_counter()}
-    rows: list = []
-    plans: list = []
-    tasks: list = []
-    pending: list = []  # (item index, chunk arguments, pairs) of every input to run
-
-    def say(msg: str) -> None:
-        if notice:
-            notice(msg)
-
+    batch = _Batch(items, out_dir, options, progress, notice)
     check_items(items, options)  # a manifest's rows as a whole, before anything is planned
     # Plan every input on the client first: bad input is reported before any work.
     for i, item in enumerate(items):
-        run_dir = out_dir / item.name
+        batch.plan(i, item, overwrite, hfov, auto_fallback_hfov)
+    try:  # the chunks are planned for the worker threads there are
+        if batch.pending:
+            _wait_for_workers(client, notice)
+        threads = sum(_nthreads(client).values()) or 1
+        by_host = _worker_threads_by_host(client)
+    except EngineError as exc:
+        batch.not_run(exc)
+        batch.save()
+        raise
+    tasks = batch.tasks(threads, by_host, chunk_pairs, decode_threads)
+    batch.save()
+    batch.report()
+    win = _Window(client, tasks, window)
+    try:
+        for i, item in enumerate(items):
+            raise_if_stopped()
+            if batch.plans[i] is not None:
+                batch.write(i, item, win, client)
+    except KeyboardInterrupt:
+        win.cancel_all()
+        batch.save()
+        raise
+    batch.save()
+    return BatchResult(out_dir, batch.rows, {k: str(v) for k, v in batch.files.items()},
+                       batch.state.get("chunk_pairs", 0), batch.sizes)
+
+
+class _Batch:
+    """A batch's inputs as it runs them: their rows of batch_summary.json, their plans, the
+    chunks to measure and the counters (:func:`run_batch` drives it)."""
+
+    def __init__(self, items: list, out_dir: Path, options, progress, notice):
+        self.items, self.out_dir, self.options, self.progress, self.notice = items, out_dir, options, progress, notice
+        self.state = {"inputs": len(items), "inputs_done": 0, "failed": 0, "skipped": 0, "pairs_done": 0,
+                      "pairs_total": 0, "started": time.perf_counter()}
+        self.rows: list = []
+        self.plans: list = []  # per input: (plan, options, messages, pairs) or None (skipped, failed)
+        self.pending: list = []  # (item index, chunk arguments, pairs) of every input to run
+        self.sizes: list = []  # pairs of every chunk
+        self.files = {"json": out_dir / "batch_summary.json", "csv": out_dir / "batch_summary.csv"}
+
+    def say(self, msg: str) -> None:
+        if self.notice:
+            self.notice(msg)
+
+    def report(self, **current) -> None:
+        if self.progress:
+            self.progress(dict(self.state, **current))
+
+    def plan(self, i: int, item: BatchItem, overwrite: bool, hfov: float, auto_fallback_hfov) -> None:
+        """Plan input ``i``: its row, and its chunks pending (or the row says why not: skipped, failed)."""
+        run_dir = self.out_dir / item.name
         row = {"name": item.name, "input": item.input, "status": "pending", "pairs": 0, "pairs_per_s": 0.0,
                "omega_error_median_deg_per_frame": float("nan"), "counts": {}, "message": "", "run_dir": str(run_dir)}
-        rows.append(row)
-        summary_path = run_dir / "summary.json"
+        self.rows.append(row)
         try:
             if item.camera == AUTO_CAMERA:
                 cam = AUTO_CAMERA  # estimated by plan_run from the clip (flowmotion.calibrate)
             else:
                 cam = load_camera(item.camera) if item.camera else None
-            opts = replace(options, **item.settings, gt=item.gt or options.gt,
-                           timestamps=read_timestamps(item.timestamps) if item.timestamps else options.timestamps,
+            opts = replace(self.options, **item.settings, gt=item.gt or self.options.gt,
+                           timestamps=read_timestamps(item.timestamps) if item.timestamps else self.options.timestamps,
                            overwrite=True)
-            if summary_path.is_file() and not overwrite:
-                try:
-                    previous = json.loads(summary_path.read_text())
-                except (OSError, ValueError):
-                    previous = {}
-                if previous.get("status") == "completed":
-                    other = _other_run(previous, item, opts)
-                    if other:
-                        raise OutputExistsError(f"{run_dir} holds a completed run of {other}: --overwrite to "
-                                                "replace it, or another --out")
-                    row.update(status="skipped", pairs=previous.get("frames_processed", 0),
-                               counts=previous.get("counts", {}), message="completed before (use --overwrite)",
-                               pairs_per_s=float("nan"),  # not measured by this batch
-                               omega_error_median_deg_per_frame=_omega_error(previous))
-                    state["skipped"] += 1
-                    plans.append(None)
-                    continue
-            if cam is None:
-                info = probe_source(item.input, opts.fps, opts.orientation)
-                cam = assumed_camera(info.width, info.height, hfov)
-            messages: list = []
-            try:
-                plan, opts = _plan_item(item, cam, opts, messages.append)
-            except NotObservableError as exc:
-                if auto_fallback_hfov is None:
-                    raise
-                info = probe_source(item.input, opts.fps, opts.orientation)
-                cam = fallback_camera(info.width, info.height, auto_fallback_hfov, exc.reason)
-                plan, opts = _plan_item(item, cam, opts, messages.append)
-            if plan.calibration is not None:  # estimated once (at the source's size, before --resize)
-                cam = plan.calibration.camera
-            if notice:
+            if not overwrite and _skipped(row, item, opts, run_dir):
+                self.state["skipped"] += 1
+                self.plans.append(None)
+                return
+            plan, opts, cam, messages = _planned(item, cam, opts, hfov, auto_fallback_hfov)
+            if self.notice:
                 for msg in messages:  # said as the run would (also in its summary.json)
-                    notice(f"{item.name}: warning: {msg}")
+                    self.notice(f"{item.name}: warning: {msg}")
         except Exception as exc:  # noqa: BLE001 - reported; the rest of the batch goes on
             row.update(status="failed", run_dir="",
                        message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}")
-            state["failed"] += 1
-            plans.append(None)
-            say(f"{item.name}: failed: {exc}")
-            continue
+            self.state["failed"] += 1
+            self.plans.append(None)
+            self.say(f"{item.name}: failed: {exc}")
+            return
+        from .pipeline import plan_run
+
         n_pairs = plan.n_pairs
         if n_pairs is None:  # the container does not say: count the frames
             n_pairs = max(sum(1 for _ in plan.frames) - 1, 0)
             plan = replace(plan_run(item.input, cam, opts, lambda m: None), calibration=plan.calibration)
         source = SourceSpec(fps=opts.fps, fallback_fps=cam.fps, start=opts.start, stride=opts.stride,
                             resize=opts.resize, timestamps=opts.timestamps, orientation=opts.orientation)
-        pending.append((i, (item.input, plan.settings, source, item.name), n_pairs))
-        state["pairs_total"] += n_pairs
-        plans.append((plan, opts, messages, n_pairs))
-    files = {"json": out_dir / "batch_summary.json", "csv": out_dir / "batch_summary.csv"}
+        self.pending.append((i, (item.input, plan.settings, source, item.name), n_pairs))
+        self.state["pairs_total"] += n_pairs
+        self.plans.append((plan, opts, messages, n_pairs))
 
-    def save() -> None:
-        # Strict JSON: an input without a ground truth (or without an omega) has null, not NaN.
+    def tasks(self, threads: int, by_host: dict, chunk_pairs: Optional[int], decode_threads: Optional[int]) -> list:
+        """The chunks to measure, ``(item index, chunk, (path, settings, source, first, end, name))``:
+        ``chunk_pairs`` each, or guided (:func:`guided_chunks`) for ``threads`` worker threads."""
+        decode = None if decode_threads is None else max(1, int(decode_threads))
+        pending = [(i, (path, settings, replace(source, worker_threads_by_host=by_host, decode_threads=decode), name),
+                    n) for i, (path, settings, source, name), n in self.pending]
+        if chunk_pairs:
+            ranges = [_chunks(n_pairs, int(chunk_pairs)) for _, _, n_pairs in pending]
+        else:
+            ranges = guided_chunks([n_pairs for _, _, n_pairs in pending], threads)
+        tasks = []
+        for (i, (path, settings, source, name), _), chunks in zip(pending, ranges):
+            for c, (a, b) in enumerate(chunks):
+                tasks.append((i, c, (path, settings, source, a, b, name)))
+        self.sizes = [args[4] - args[3] for _, _, args in tasks]
+        self.state["chunk_pairs"] = max(self.sizes, default=0)
+        return tasks
+
+    def save(self) -> None:
+        """batch_summary.json and .csv as they stand (strict JSON: an input without a ground
+        truth, or without an omega, has null, not NaN)."""
         finite = [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()}
-                  for r in rows]
-        write_json_atomic(files["json"], {"inputs": finite, "counters": {k: v for k, v in state.items()
-                                                                         if k != "started"},
-                                          "wall_s": round(time.perf_counter() - state["started"], 3)})
-        tmp = files["csv"].with_suffix(".csv.tmp")
+                  for r in self.rows]
+        write_json_atomic(self.files["json"], {"inputs": finite, "counters": {k: v for k, v in self.state.items()
+                                                                              if k != "started"},
+                                               "wall_s": round(time.perf_counter() - self.state["started"], 3)})
+        tmp = self.files["csv"].with_suffix(".csv.tmp")
         with open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(SUMMARY_COLUMNS)
-            for r in rows:
+            for r in self.rows:
                 w.writerow([json.dumps(r[c]) if c == "counts" else r[c] for c in SUMMARY_COLUMNS])
-        tmp.replace(files["csv"])
+        tmp.replace(self.files["csv"])
 
-    def not_run(exc) -> None:  # the engine stopped the batch: what it did not reach
-        for row in rows:
+    def not_run(self, exc) -> None:
+        """The engine stopped the batch: what it did not reach failed with the reason."""
+        for row in self.rows:
             if row["status"] == "pending":
                 row.update(status="failed", message=f"not run: {exc}")
 
-    try:  # the chunks are planned for the worker threads there are
-        if pending:
-            _wait_for_workers(client, notice)
-        threads = sum(_nthreads(client).values()) or 1
-        by_host = _worker_threads_by_host(client)
-    except EngineError as exc:
-        not_run(exc)
-        save()
-        raise
-    pending = [(i, (path, settings, replace(source, worker_threads_by_host=by_host,
-                                            decode_threads=None if decode_threads is None else max(1, int(decode_threads))),
-                    name), n) for i, (path, settings, source, name), n in pending]
-    if chunk_pairs:
-        ranges = [_chunks(n_pairs, int(chunk_pairs)) for _, _, n_pairs in pending]
-    else:
-        ranges = guided_chunks([n_pairs for _, _, n_pairs in pending], threads)
-    for (i, (path, settings, source, name), _), chunks in zip(pending, ranges):
-        for c, (a, b) in enumerate(chunks):
-            tasks.append((i, c, (path, settings, source, a, b, name)))
-    sizes = [args[4] - args[3] for _, _, args in tasks]
-    state["chunk_pairs"] = max(sizes, default=0)
+    def write(self, i: int, item: BatchItem, win: "_Window", client) -> None:
+        """Track and write input ``i`` from its chunks' measurements as they arrive (its row says
+        how it went; an engine failure stops the batch, any other failure only this input)."""
+        from .pipeline import write_run
 
-    save()
-    if progress:
-        progress(dict(state))
-    win = _Window(client, tasks, window)
+        plan, opts, messages, n_pairs = self.plans[i]
+        row = self.rows[i]
+        row["status"] = "running"
+        worker_s = [0.0]
+        run_dir = self.out_dir / item.name
+
+        def stream(timing):
+            for chunk in win.results(i):
+                worker_s[0] += chunk.seconds
+                if chunk.first is not None:
+                    yield chunk.first
+                yield from chunk.measurements
+                if chunk.truncated:
+                    raise TruncatedInputError(chunk.truncated)
+
+        def pair_progress(done, total):
+            if done:
+                self.state["pairs_done"] += 1
+            self.report(current=item.name)
+
+        try:
+            result = write_run(plan, item.input, run_dir, opts, stream, jobs=sum(_nthreads(client).values()),
+                               notices=messages, progress=pair_progress)
+        except KeyboardInterrupt as exc:
+            row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
+            row.update(_written(run_dir, worker_s[0]))
+            raise
+        except EngineError as exc:  # the cluster, not this input: the batch cannot go on
+            row.update(status="failed", message=str(exc), **_written(run_dir, worker_s[0]))
+            win.cancel_all()
+            self.not_run(exc)
+            self.save()
+            raise
+        except Exception as exc:  # noqa: BLE001 - this input failed; the batch goes on
+            win.drop(i)
+            truncated = isinstance(exc, TruncatedInputError)
+            row.update(status="truncated" if truncated else "failed",
+                       message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}",
+                       **(_written(run_dir, worker_s[0]) if truncated else
+                          {"pairs": 0, "counts": {}, "pairs_per_s": 0.0}))
+            self.state["failed"] += 1
+            self.say(f"{item.name}: failed: {exc}")
+            self.save()
+            return
+        s = result.summary
+        row.update(status=s["status"], pairs=s["frames_processed"], counts=s["counts"],
+                   # per worker thread: the input's chunks' own times (chunks measured ahead
+                   # of their turn would make the client's writing time meaningless)
+                   pairs_per_s=_rate(s["frames_processed"], worker_s[0]),
+                   omega_error_median_deg_per_frame=_omega_error(s))
+        self.state["inputs_done"] += 1
+        self.report(current=item.name)
+        self.save()
+
+
+def _skipped(row: dict, item: BatchItem, opts, run_dir: Path) -> bool:
+    """Whether input ``item`` already completed in ``run_dir`` (its row then says so); a
+    completed run of another input there is refused."""
+    summary_path = run_dir / "summary.json"
+    if not summary_path.is_file():
+        return False
     try:
-        for i, item in enumerate(items):
-            raise_if_stopped()
-            if plans[i] is None:
-                continue
-            plan, opts, messages, n_pairs = plans[i]
-            row = rows[i]
-            row["status"] = "running"
+        previous = json.loads(summary_path.read_text())
+    except (OSError, ValueError):
+        previous = {}
+    if previous.get("status") != "completed":
+        return False
+    other = _other_run(previous, item, opts)
+    if other:
+        raise OutputExistsError(f"{run_dir} holds a completed run of {other}: --overwrite to replace it, or another "
+                                "--out")
+    row.update(status="skipped", pairs=previous.get("frames_processed", 0), counts=previous.get("counts", {}),
+               message="completed before (use --overwrite)", pairs_per_s=float("nan"),  # not measured by this batch
+               omega_error_median_deg_per_frame=_omega_error(previous))
+    return True
 
-            worker_s = [0.0]
 
-            def stream(timing, i=i):
-                for chunk in win.results(i):
-                    worker_s[0] += chunk.seconds
-                    if chunk.first is not None:
-                        yield chunk.first
-                    yield from chunk.measurements
-                    if chunk.truncated:
-                        raise TruncatedInputError(chunk.truncated)
-
-            def pair_progress(done, total):
-                if done:
-                    state["pairs_done"] += 1
-                if progress:
-                    progress(dict(state, current=item.name))
-
-            try:
-                result = write_run(plan, item.input, out_dir / item.name, opts, stream,
-                                   jobs=sum(_nthreads(client).values()), notices=messages, progress=pair_progress)
-            except KeyboardInterrupt as exc:
-                row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
-                row.update(_written(out_dir / item.name, worker_s[0]))
-                raise
-            except EngineError as exc:  # the cluster, not this input: the batch cannot go on
-                row.update(status="failed", message=str(exc), **_written(out_dir / item.name, worker_s[0]))
-                win.cancel_all()
-                not_run(exc)
-                save()
-                raise
-            except Exception as exc:  # noqa: BLE001 - this input failed; the batch goes on
-                win.drop(i)
-                truncated = isinstance(exc, TruncatedInputError)
-                row.update(status="truncated" if truncated else "failed",
-                           message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}",
-                           **(_written(out_dir / item.name, worker_s[0]) if truncated else
-                              {"pairs": 0, "counts": {}, "pairs_per_s": 0.0}))
-                state["failed"] += 1
-                say(f"{item.name}: failed: {exc}")
-                save()
-                continue
-            s = result.summary
-            row.update(status=s["status"], pairs=s["frames_processed"], counts=s["counts"],
-                       # per worker thread: the input's chunks' own times (chunks measured ahead
-                       # of their turn would make the client's writing time meaningless)
-                       pairs_per_s=_rate(s["frames_processed"], worker_s[0]),
-                       omega_error_median_deg_per_frame=_omega_error(s))
-            state["inputs_done"] += 1
-            if progress:
-                progress(dict(state, current=item.name))
-            save()
-    except KeyboardInterrupt:
-        win.cancel_all()
-        save()
-        raise
-    save()
-    return BatchResult(out_dir, rows, {k: str(v) for k, v in files.items()}, state.get("chunk_pairs", 0), sizes)
+def _planned(item: BatchItem, cam, opts, hfov: float, auto_fallback_hfov) -> tuple:
+    """The plan of an input to run, its options, camera and the warnings its run will say:
+    with its camera ``cam`` (a Camera, ``auto``: estimated from the clip, or the fallback field
+    of view where the clip does not determine it; None: the assumed ``hfov``)."""
+    if cam is None:
+        info = probe_source(item.input, opts.fps, opts.orientation)
+        cam = assumed_camera(info.width, info.height, hfov)
+    messages: list = []
+    try:
+        plan, opts = _plan_item(item, cam, opts, messages.append)
+    except NotObservableError as exc:
+        if auto_fallback_hfov is None:
+            raise
+        info = probe_source(item.input, opts.fps, opts.orientation)
+        cam = fallback_camera(info.width, info.height, auto_fallback_hfov, exc.reason)
+        plan, opts = _plan_item(item, cam, opts, messages.append)
+    if plan.calibration is not None:  # estimated once (at the source's size, before --resize)
+        cam = plan.calibration.camera
+    return plan, opts, cam, messages
 

@@ -79,26 +79,32 @@ def test_no_module_imports_another_modules_private_names():
 
 
 def _functions():
+    """(dotted name, lines of code after the docstring, parameters) of every function and method."""
+    def walk(node, prefix):
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.ClassDef):
+                yield from walk(child, f"{prefix}.{child.name}")
+            elif isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                yield f"{prefix}.{child.name}", child
+                yield from walk(child, f"{prefix}.{child.name}")
+
     for path in _modules():
-        tree = ast.parse(path.read_text())
-        for node in ast.walk(tree):
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                args = node.args
-                n_params = len(args.posonlyargs) + len(args.args) + len(args.kwonlyargs) \
-                    + bool(args.vararg) + bool(args.kwarg)
-                if args.args and args.args[0].arg in ("self", "cls"):
-                    n_params -= 1
-                body = node.body
-                if body and isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant) \
-                        and isinstance(body[0].value.value, str) and len(body) > 1:
-                    body = body[1:]  # the docstring does not count: scikit-image's are long on purpose
-                yield f"{_dotted(path)}.{node.name}", node.end_lineno - body[0].lineno + 1, n_params
+        for name, node in walk(ast.parse(path.read_text()), _dotted(path)):
+            args = node.args
+            n_params = len(args.posonlyargs) + len(args.args) + len(args.kwonlyargs) \
+                + bool(args.vararg) + bool(args.kwarg)
+            if args.args and args.args[0].arg in ("self", "cls"):
+                n_params -= 1
+            body = node.body
+            if body and isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant) \
+                    and isinstance(body[0].value.value, str) and len(body) > 1:
+                body = body[1:]  # the docstring does not count: scikit-image's are long on purpose
+            yield name, node.end_lineno - body[0].lineno + 1, n_params
 
 
 # Functions above the limits, with why. The ceiling only falls: a new long function fails, a
 # shortened one must leave this list (the test says so).
 LONG_FUNCTIONS: dict[str, str] = {
-    "flowmotion.batch.run_batch": "not yet split (issue 26)",
     "flowmotion.evaluate.evaluate_run": "not yet split (issue 26)",
     "flowmotion.io.video.open_source": "not yet split (issue 26)",
     "flowmotion.parallel.ordered_map": "not yet split (issue 26)",
