@@ -286,42 +286,75 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = DEFAULTS["g
     -------
     dict, as written to eval.json.
     """
-    run_dir = Path(run_dir)
-    motion = _read_motion(run_dir)
-    frames, t, dt, omega, v, status = (motion[k] for k in ("frame", "t", "dt", "omega", "v", "status"))
-    n = len(frames)
-    result = {"run": str(run_dir), "pairs": n, "counts": {s: int((status == s).sum()) for s in sorted(set(status))}}
-    warnings: list = []  # said on stderr by the CLI, kept in eval.json
-    try:  # how the run ended (an interrupted or killed run covers part of the input)
-        run_summary = json.loads((run_dir / "summary.json").read_text())
-        if not isinstance(run_summary, dict):
-            raise ValueError("not a JSON object")
-        result["run_status"] = run_summary.get("status")
-    except (OSError, ValueError) as exc:
-        run_summary, result["run_status"] = {}, None
-        why = ("is missing" if isinstance(exc, FileNotFoundError)
-               else f"cannot be read ({getattr(exc, 'strerror', None) or exc})")
-        warnings.append(f"{run_dir / 'summary.json'} {why}: how the run ended and its orientation are unknown (taken "
-                        f"as completed and the sensor's; its --stride is read from motion.csv's frames)")
-    # Frames between a pair's two images (--stride): the second image of the row at frame k is
-    # frame k + stride, and its "per frame" errors are per pair of frames that far apart.
-    stride = _run_stride(run_summary, frames)
-    result["frames_per_pair"] = stride
-    if result["run_status"] == "running":  # still running, or killed (SIGKILL, a crash: it could not say)
-        result["run_process"] = _process_state(run_summary.get("pid"))
-    no_answer = ~np.all(np.isfinite(omega), axis=1)
-    result["no_omega_share"] = float(no_answer.mean())
-    references = {}
-    gt_traj = None
+    ev = _Evaluation(Path(run_dir))
     if gt:
+        ev.against_ground_truth(gt, gt_format, camera_from_body, gt_offset, match, tolerance)
+    if gyro:
+        ev.against_gyroscope(gyro, gyro_axes, gyro_offset, gyro_bias)
+    if not ev.references:
+        raise OptionsError("nothing to compare with: give --gt and/or --gyro")
+    ev.check_coverage()
+    per_pair = ev.omega_errors()
+    aligned = ev.trajectory_errors(tolerance)
+    write_json_atomic(ev.run_dir / EVAL_JSON, ev.result)
+    _write_text_atomic(ev.run_dir / EVAL_MD, _markdown(ev.result))
+    if plots:
+        heading = angle_between(ev.v, ev.references["ground truth"][1]) if "ground truth" in ev.references else None
+        _plots(ev.run_dir, ev.t, ev.omega, per_pair, ev.status, aligned, heading)
+    return ev.result
+
+
+class _Evaluation:
+    """One run's rows and what :func:`evaluate_run` compares them with: the references (name ->
+    (omega, v or None) per pair), the result as eval.json will hold it, and its warnings."""
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = run_dir
+        self.motion = motion = _read_motion(run_dir)
+        self.frames, self.t, self.dt, self.omega, self.v, self.status = (
+            motion[k] for k in ("frame", "t", "dt", "omega", "v", "status"))
+        status = self.status
+        n = self.n = len(self.frames)
+        result = self.result = {"run": str(run_dir), "pairs": n,
+                                "counts": {s: int((status == s).sum()) for s in sorted(set(status))}}
+        warnings = self.warnings = []  # said on stderr by the CLI, kept in eval.json
+        try:  # how the run ended (an interrupted or killed run covers part of the input)
+            run_summary = json.loads((run_dir / "summary.json").read_text())
+            if not isinstance(run_summary, dict):
+                raise ValueError("not a JSON object")
+            result["run_status"] = run_summary.get("status")
+        except (OSError, ValueError) as exc:
+            run_summary, result["run_status"] = {}, None
+            why = ("is missing" if isinstance(exc, FileNotFoundError)
+                   else f"cannot be read ({getattr(exc, 'strerror', None) or exc})")
+            warnings.append(f"{run_dir / 'summary.json'} {why}: how the run ended and its orientation are unknown "
+                            f"(taken as completed and the sensor's; its --stride is read from motion.csv's frames)")
+        # Frames between a pair's two images (--stride): the second image of the row at frame k is
+        # frame k + stride, and its "per frame" errors are per pair of frames that far apart.
+        self.stride = _run_stride(run_summary, self.frames)
+        result["frames_per_pair"] = self.stride
+        if result["run_status"] == "running":  # still running, or killed (SIGKILL, a crash: it could not say)
+            result["run_process"] = _process_state(run_summary.get("pid"))
+        self.no_answer = ~np.all(np.isfinite(self.omega), axis=1)
+        result["no_omega_share"] = float(self.no_answer.mean())
+        self.references: dict = {}
+        self.gt_traj = None
+
+    def against_ground_truth(self, gt, gt_format, camera_from_body, gt_offset, match, tolerance) -> None:
+        """The ground truth's omega and heading per pair (matched by time or index), and a hint
+        where its times fit far better shifted."""
+        frames, t, dt, omega, status, n, stride = self.frames, self.t, self.dt, self.omega, self.status, self.n, \
+            self.stride
+        result, warnings = self.result, self.warnings
         gt_traj = read_ground_truth(gt, gt_format, camera_from_body)
         if gt_offset and gt_traj.times is not None:
             gt_traj = replace(gt_traj, times=gt_traj.times + float(gt_offset))
             result["ground_truth_offset_s"] = float(gt_offset)
-        axes = _processed_axes(run_dir)
+        axes = _processed_axes(self.run_dir)
         if axes is not None:  # a run in display orientation: the ground truth is of the stored camera
             gt_traj = replace(gt_traj, R=gt_traj.R @ axes.T)
             result["ground_truth_turned"] = axes.tolist()
+        self.gt_traj = gt_traj
         how = choose_match(gt_traj.times, (float(t.min()), float((t + dt).max())) if n else (0.0, 0.0), match)
         if how == "index":
             said = index_rate_notice(gt_traj.times, float(np.median(dt)) / stride if n else 0.0)
@@ -346,7 +379,7 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = DEFAULTS["g
                                    f"ground truth {len(gt_traj)} poses"
                                    + (f", t {gt_traj.times.min():.3f}-{gt_traj.times.max():.3f} s)"
                                       if gt_traj.times is not None else ")"))
-        references["ground truth"] = (omega_gt, v_gt)
+        self.references["ground truth"] = (omega_gt, v_gt)
         result["ground_truth"] = {"path": str(gt), "format": gt_format, "match": how, "matched": int((idx0 >= 0).sum())}
         if how == "timestamp":
             hint = _clock_hint(gt_traj, frames, t, dt, omega, first, interval, stride, tolerance, omega_gt)
@@ -357,7 +390,11 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = DEFAULTS["g
                                 f"{hint['median_deg']:.4f} against {hint['current_deg']:.4f} {per}) with its times "
                                 f"shifted by {hint['offset_s']:+.3f} s: are its clock and the video's apart? "
                                 f"(--gt-offset {float(gt_offset) + hint['offset_s']:g})")
-    if gyro:
+
+    def against_gyroscope(self, gyro, gyro_axes, gyro_offset, gyro_bias) -> None:
+        """The gyroscope's omega per pair, its axes and time offset given or found, its bias
+        measured (and subtracted when asked)."""
+        t, dt, omega, status, warnings = self.t, self.dt, self.omega, self.status, self.warnings
         tg, wg = read_gyro(gyro)
         times = np.append(t, t[-1] + dt[-1])
         info = {"path": str(gyro)}
@@ -402,49 +439,63 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = DEFAULTS["g
             warnings.append("--gyro: the gyroscope reads (" + ", ".join(f"{np.degrees(b):+.3f}" for b in bias["rad_s"])
                             + ") deg/s more than the estimates on average, "
                             + f"{bias['z_max']:.0f} sigma from zero: a gyroscope bias? (--gyro-bias auto subtracts it)")
-        references["gyroscope"] = (w_gyro, None)
-        result["gyroscope"] = info
-    if not references:
-        raise OptionsError("nothing to compare with: give --gt and/or --gyro")
-    # Coverage of the pairs there is something to compare (a duplicate frame's row has no omega).
-    comparable = status != "duplicate"
-    n_comparable = int(comparable.sum())
-    for name, (w_ref, _) in references.items():
-        covered = int(np.sum(np.all(np.isfinite(w_ref), axis=1) & comparable))
-        if covered == 0:
-            raise GroundTruthError(f"the {name} covers none of the run's {n} pairs")
-        if covered < GT_MIN_COVERAGE * n_comparable:
-            warnings.append(f"the {name} covers {covered} of the run's {n_comparable} pairs"
-                            + (" that are not duplicates" if n_comparable < n else "")
-                            + ": the statistics are of those only")
-    result["warnings"] = warnings
-    if no_answer.all():
-        raise RunFileError(f"{run_dir / 'motion.csv'}: no pair has an estimate of omega (statuses: "
-                           + ", ".join(f"{k} {v}" for k, v in result["counts"].items()) + "); nothing to evaluate")
+        self.references["gyroscope"] = (w_gyro, None)
+        self.result["gyroscope"] = info
 
-    per_pair = {}
-    for name, (w_ref, v_ref) in references.items():
-        err_s = np.degrees(np.linalg.norm(omega - w_ref, axis=1))
-        err_f = err_s * dt
-        entry = {"omega_error_deg_per_s": error_statistics(err_s, status),
-                 "omega_error_deg_per_frame": error_statistics(err_f, status)}
-        med = entry["omega_error_deg_per_frame"]["all"]["median"]
-        ok_status = status == "ok"
-        entry["ok_frames_above_5x_median"] = int(np.sum(ok_status & (err_f > 5 * med))) if np.isfinite(med) else 0
-        if v_ref is not None:
-            ang = angle_between(v, v_ref)
-            entry["direction_error_deg"] = error_statistics(ang, status)
-            entry["sign_flips"] = int(np.sum(ang > 90))
-            entry["direction_compared"] = int(np.sum(np.isfinite(ang)))
-        result[name.replace(" ", "_")] = {**result.get(name.replace(" ", "_"), {}), **entry}
-        per_pair[name] = (w_ref, err_s)
+    def check_coverage(self) -> None:
+        """Refuse a reference that covers no pair, warn about one that covers few; refuse a run
+        without any omega."""
+        status, n, result, warnings = self.status, self.n, self.result, self.warnings
+        # Coverage of the pairs there is something to compare (a duplicate frame's row has no omega).
+        comparable = status != "duplicate"
+        n_comparable = int(comparable.sum())
+        for name, (w_ref, _) in self.references.items():
+            covered = int(np.sum(np.all(np.isfinite(w_ref), axis=1) & comparable))
+            if covered == 0:
+                raise GroundTruthError(f"the {name} covers none of the run's {n} pairs")
+            if covered < GT_MIN_COVERAGE * n_comparable:
+                warnings.append(f"the {name} covers {covered} of the run's {n_comparable} pairs"
+                                + (" that are not duplicates" if n_comparable < n else "")
+                                + ": the statistics are of those only")
+        result["warnings"] = warnings
+        if self.no_answer.all():
+            raise RunFileError(f"{self.run_dir / 'motion.csv'}: no pair has an estimate of omega (statuses: "
+                               + ", ".join(f"{k} {v}" for k, v in result["counts"].items()) + "); nothing to evaluate")
 
-    if gt_traj is not None and (run_dir / "trajectory.tum").is_file():
-        est = read_tum(run_dir / "trajectory.tum")
+    def omega_errors(self) -> dict:
+        """The omega (and heading) error statistics against every reference; returns name ->
+        (reference omega, error deg/s) per pair for the plots."""
+        omega, v, dt, status, result = self.omega, self.v, self.dt, self.status, self.result
+        per_pair = {}
+        for name, (w_ref, v_ref) in self.references.items():
+            err_s = np.degrees(np.linalg.norm(omega - w_ref, axis=1))
+            err_f = err_s * dt
+            entry = {"omega_error_deg_per_s": error_statistics(err_s, status),
+                     "omega_error_deg_per_frame": error_statistics(err_f, status)}
+            med = entry["omega_error_deg_per_frame"]["all"]["median"]
+            ok_status = status == "ok"
+            entry["ok_frames_above_5x_median"] = int(np.sum(ok_status & (err_f > 5 * med))) if np.isfinite(med) else 0
+            if v_ref is not None:
+                ang = angle_between(v, v_ref)
+                entry["direction_error_deg"] = error_statistics(ang, status)
+                entry["sign_flips"] = int(np.sum(ang > 90))
+                entry["direction_compared"] = int(np.sum(np.isfinite(ang)))
+            result[name.replace(" ", "_")] = {**result.get(name.replace(" ", "_"), {}), **entry}
+            per_pair[name] = (w_ref, err_s)
+        return per_pair
+
+    def trajectory_errors(self, tolerance: float):
+        """RPE, ATE after Sim(3) and the scale's statistics of trajectory.tum against the ground
+        truth; returns (aligned positions, true positions, times) for the plots, or None."""
+        gt_traj, frames, stride, motion, result = self.gt_traj, self.frames, self.stride, self.motion, self.result
+        if gt_traj is None or not (self.run_dir / "trajectory.tum").is_file():
+            return None
+        est = read_tum(self.run_dir / "trajectory.tum")
         est_frames = np.concatenate([frames[:1], frames + stride])[: len(est)]
         idx = match_ground_truth(gt_traj.times, len(gt_traj), est_frames, est[:, 0], result["ground_truth"]["match"],
                                  tolerance)
         ok = idx >= 0
+        aligned = None
         moves = ok.sum() >= 3 and float(np.ptp(gt_traj.t[idx[ok]], axis=0).max()) > 1e-9
         if ok.sum() >= 3 and not moves:
             result["ate_sim3"] = {"n": int(ok.sum()), "note": "no translation in the ground truth: nothing to align"}
@@ -458,17 +509,11 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = DEFAULTS["g
             ape = np.linalg.norm(aligned_est - gt_traj.t[idx[ok]], axis=1) if aligned_est is not None else None
             result["ate_sim3"] = {**(error_statistics(ape)["all"] if ape is not None else {}),
                                   **{k: ate[k] for k in ("rmse", "mean", "median", "max", "scale", "n")}}
-            result["_aligned"] = (aligned_est, gt_traj.t[idx[ok]], est[ok, 0])
+            aligned = (aligned_est, gt_traj.t[idx[ok]], est[ok, 0])
             result["scale"] = _scale_statistics(est[:, 1:4], np.where(ok[:, None], gt_traj.t[np.maximum(idx, 0)],
                                                                        np.nan), ate, motion["scale_source"],
                                                 reference_rows(motion["frame"], motion["scale_reference"]))
-    aligned = result.pop("_aligned", None)
-    write_json_atomic(run_dir / EVAL_JSON, result)
-    _write_text_atomic(run_dir / EVAL_MD, _markdown(result))
-    if plots:
-        heading = angle_between(v, references["ground truth"][1]) if "ground truth" in references else None
-        _plots(run_dir, t, omega, per_pair, status, aligned, heading)
-    return result
+        return aligned
 
 
 def _scale_statistics(est_positions, gt_positions, ate: dict, sources, reference_rows=None) -> dict:

@@ -105,7 +105,6 @@ def _functions():
 # Functions above the limits, with why. The ceiling only falls: a new long function fails, a
 # shortened one must leave this list (the test says so).
 LONG_FUNCTIONS: dict[str, str] = {
-    "flowmotion.evaluate.evaluate_run": "not yet split (issue 26)",
     "flowmotion.io.video.open_source": "not yet split (issue 26)",
     "flowmotion.parallel.ordered_map": "not yet split (issue 26)",
     "flowmotion.pipeline.plan_run": "not yet split (issue 26)",
