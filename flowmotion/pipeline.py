@@ -479,6 +479,30 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
         weak = weak_notice(calibration)
         if weak:
             warn(weak)
+    camera, turns = _processed_camera(camera, info, opts, warn)
+    regions = _regions(opts, info)
+    n_frames = None
+    if info.n_frames:
+        stop = info.n_frames if opts.end is None else min(opts.end, info.n_frames)
+        n_frames = max(0, (stop - opts.start + opts.stride - 1) // opts.stride)
+    every, video_asset = _recording_plan(info, opts, n_frames, warn)
+    settings = MeasureSettings(camera=camera, flow=opts.flow, fb_check=opts.fb_check, estimator=opts.estimator,
+                               regions=tuple(regions), max_samples=opts.max_samples, threshold_px=opts.threshold_px,
+                               flow_precision_px=opts.flow_precision_px, fb_threshold_px=opts.fb_threshold_px,
+                               policy=StatusPolicy.from_settings(opts), prewarp=opts.prewarp,
+                               prewarp_min_px=opts.prewarp_min_px, seed=opts.seed,
+                               jpeg_quality=JPEG_QUALITY if (opts.recording and not video_asset) else None,
+                               jpeg_every=every * opts.stride, jpeg_origin=opts.start)
+    scale = _scale_policy(opts)
+    gt = _planned_ground_truth(opts, info, warn)
+    return RunPlan(info, frames, camera, settings, scale, None if n_frames is None else max(n_frames - 1, 0), every, gt,
+                 turns, calibration)
+
+
+def _processed_camera(camera: Camera, info, opts: RunOptions, warn) -> tuple:
+    """The camera of the processed frames: the calibration given, turned to the processed
+    orientation, rescaled to the source's size (with --rescale-camera) and to --resize; and the
+    quarter turns applied. Says what it did and what it assumed."""
     if camera.fps and info.time_source == "container" and info.fps and abs(camera.fps / info.fps - 1) > 1e-3:
         warn(f"the camera file's fps ({camera.fps:g}) is not used: frame times are the container's timestamps "
              f"({info.fps:g} fps nominal); pass --fps to force a constant rate")
@@ -507,16 +531,21 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
         lead = "" if camera.source.startswith(FALLBACK_NOTE) else "no camera given: "
         warn(f"{lead}{camera.source} (f = {camera.focal_px:.1f} px); angles and headings are "
              f"only as good as that guess")
+    return camera, turns
+
+
+def _regions(opts: RunOptions, info) -> list:
+    """The regions of the planar-flow analysis: the masks, a grid, or none."""
     if opts.masks:
-        regions = regions_from_masks(opts.masks)
-    elif opts.regions == "none":
-        regions = []
-    else:
-        regions = grid_regions(opts.regions, info.width, info.height)
-    n_frames = None
-    if info.n_frames:
-        stop = info.n_frames if opts.end is None else min(opts.end, info.n_frames)
-        n_frames = max(0, (stop - opts.start + opts.stride - 1) // opts.stride)
+        return regions_from_masks(opts.masks)
+    if opts.regions == "none":
+        return []
+    return grid_regions(opts.regions, info.width, info.height)
+
+
+def _recording_plan(info, opts: RunOptions, n_frames: Optional[int], warn) -> tuple:
+    """The recording's image decimation (every n-th frame) and whether it references the input
+    video instead of JPEG frames."""
     every = opts.image_every or max(1, (n_frames or 0) // MAX_RECORDED_IMAGES)
     video_asset = opts.recording and info.kind == "video" and _video_asset_codec(info, opts)
     if opts.recording and opts.recording_video and not video_asset:
@@ -525,39 +554,40 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
     elif video_asset:
         warn("--recording-video: the recording references the input video; Rerun's native viewer decodes "
              "H.264 and VP9 only with FFmpeg installed")
-    settings = MeasureSettings(camera=camera, flow=opts.flow, fb_check=opts.fb_check, estimator=opts.estimator,
-                               regions=tuple(regions), max_samples=opts.max_samples, threshold_px=opts.threshold_px,
-                               flow_precision_px=opts.flow_precision_px, fb_threshold_px=opts.fb_threshold_px,
-                               policy=StatusPolicy.from_settings(opts), prewarp=opts.prewarp,
-                               prewarp_min_px=opts.prewarp_min_px, seed=opts.seed,
-                               jpeg_quality=JPEG_QUALITY if (opts.recording and not video_asset) else None,
-                               jpeg_every=every * opts.stride, jpeg_origin=opts.start)
+    return every, video_asset
+
+
+def _scale_policy(opts: RunOptions) -> ScalePolicy:
+    """How the trajectory's steps get their length: --speed, --plane-distance or unit speed."""
     if opts.speed:
-        scale = ScalePolicy("speed", float(opts.speed))
-    elif opts.plane_distance:
-        scale = ScalePolicy("plane_distance", float(opts.plane_distance))
-    else:
-        scale = ScalePolicy("unit")
-    gt = _ground_truth_rows(opts.gt, opts.gt_format) if opts.gt else None
-    if gt is not None and info.quarter_turns:
+        return ScalePolicy("speed", float(opts.speed))
+    if opts.plane_distance:
+        return ScalePolicy("plane_distance", float(opts.plane_distance))
+    return ScalePolicy("unit")
+
+
+def _planned_ground_truth(opts: RunOptions, info, warn) -> Optional[GroundTruthPoses]:
+    """--gt as the run matches it to frames (by time, or by index where it has no usable times),
+    on the run's clock (--gt-offset) and orientation; None without one."""
+    if not opts.gt:
+        return None
+    gt = _ground_truth_rows(opts.gt, opts.gt_format)
+    if info.quarter_turns:
         gt = turn_ground_truth(gt, quarter_turn_matrix(info.quarter_turns))
-    if gt is not None:
-        if opts.gt_offset:
-            gt = np.column_stack([gt[:, 0] + float(opts.gt_offset), gt[:, 1:]])
-        timed = opts.gt_format != "kitti"  # KITTI's poses have no times: frame k is line k
-        how = choose_match(gt[:, 0] if timed else None, _frame_time_range(info, opts), opts.gt_match,
-                           also="--gt-offset S to put its times on the run's clock, or --timestamps with "
-                                "the frames' own times")
-        if how == "index" and opts.gt_offset:
-            warn(f"--gt-offset {float(opts.gt_offset):g} has no effect: the poses are matched by index"
-                 + ("" if timed else " (KITTI poses have no times)"))
-        if how == "index" and timed:
-            said = index_rate_notice(gt[:, 0], _frame_interval(info, opts))
-            if said:
-                warn(said)
-        gt = GroundTruthPoses(gt, how)
-    return RunPlan(info, frames, camera, settings, scale, None if n_frames is None else max(n_frames - 1, 0), every, gt,
-                 turns, calibration)
+    if opts.gt_offset:
+        gt = np.column_stack([gt[:, 0] + float(opts.gt_offset), gt[:, 1:]])
+    timed = opts.gt_format != "kitti"  # KITTI's poses have no times: frame k is line k
+    how = choose_match(gt[:, 0] if timed else None, _frame_time_range(info, opts), opts.gt_match,
+                       also="--gt-offset S to put its times on the run's clock, or --timestamps with "
+                            "the frames' own times")
+    if how == "index" and opts.gt_offset:
+        warn(f"--gt-offset {float(opts.gt_offset):g} has no effect: the poses are matched by index"
+             + ("" if timed else " (KITTI poses have no times)"))
+    if how == "index" and timed:
+        said = index_rate_notice(gt[:, 0], _frame_interval(info, opts))
+        if said:
+            warn(said)
+    return GroundTruthPoses(gt, how)
 
 
 def _ground_truth_rows(path, fmt: str) -> np.ndarray:

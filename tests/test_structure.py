@@ -107,7 +107,6 @@ def _functions():
 LONG_FUNCTIONS: dict[str, str] = {
     "flowmotion.io.video.open_source": "not yet split (issue 26)",
     "flowmotion.parallel.ordered_map": "not yet split (issue 26)",
-    "flowmotion.pipeline.plan_run": "not yet split (issue 26)",
     "flowmotion.synth._scene_definition": "a table of the scenes' definitions, one branch per scene",
 }
 WIDE_FUNCTIONS: dict[str, str] = {
