@@ -415,8 +415,6 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
     from the first frame where it does not land on frame ``start`` (OpenCV seeks by
     ``start / fps``, which is not frame ``start`` of a variable-rate file).
     """
-    import cv2
-
     if stride < 1:
         raise SourceError("stride must be >= 1")
     if start < 0 or (end is not None and end <= start):
@@ -424,24 +422,7 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
     info = probe_source(path, fps, orientation)
     times = None
     if timestamps is not None:
-        try:
-            times = np.asarray(timestamps, dtype=float).ravel()
-        except (TypeError, ValueError):
-            raise TimestampsError("timestamps must be numbers (seconds)") from None
-        if not np.all(np.isfinite(times)):
-            raise TimestampsError("timestamps must be finite")
-        if np.any(np.diff(times) <= 0):
-            k = int(np.argmax(np.diff(times) <= 0))
-            raise TimestampsError(f"timestamps must increase: frame {k + 1} at {float(times[k + 1])!r} s "
-                                  f"after frame {k} at {float(times[k])!r} s")
-        needed = info.n_frames if end is None or info.n_frames is None else min(end, info.n_frames)
-        slack = 0 if info.kind == "images" or needed is None else truncation_tolerance(needed)
-        if needed is not None and len(times) < needed - slack:
-            # Matroska's count is an estimate (its duration times the nominal rate: too many for a
-            # variable rate): count the frames before calling the file short of timestamps.
-            needed = needed if info.kind == "images" else min(needed, _count_frames(str(path), needed))
-            if len(times) < needed - slack:
-                raise TimestampsError(f"{len(times)} timestamps for {needed} frames")
+        times = _checked_timestamps(timestamps, info, end, path)
         info = replace(info, time_source="timestamps")
     elif info.fps is None and fallback_fps:
         info = replace(info, fps=float(fallback_fps), time_source="frame rate",
@@ -451,22 +432,65 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
     if info.n_frames is not None and start >= info.n_frames:
         raise SourceError(f"{path}: --start {start} is beyond the input's {info.n_frames} frames")
     stored = tuple(info.stored_size or (info.width, info.height))
-    turns = info.quarter_turns
     processed = (info.width, info.height)
     if resize is not None:
         info = replace(info, width=int(resize[0]), height=int(resize[1]), source_size=processed)
-    container = info.time_source == "container"
-    grid_fps = info.fps  # the container's nominal rate (the snap grid)
-    tolerance = min(1e-3, 0.25 / grid_fps) if grid_fps else 1e-3
+    reader = _FrameReader(str(path), info, times, start, end, stride, resize, keep_color, decode_threads, stored)
+    return info, reader.frames()
 
-    def time_of(i: int, pts: Optional[float], previous: Optional[float]) -> float:
+
+def _checked_timestamps(timestamps, info: "SourceInfo", end: Optional[int], path) -> np.ndarray:
+    """``timestamps`` as seconds, refused unless finite, increasing and one per frame of the range."""
+    try:
+        times = np.asarray(timestamps, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise TimestampsError("timestamps must be numbers (seconds)") from None
+    if not np.all(np.isfinite(times)):
+        raise TimestampsError("timestamps must be finite")
+    if np.any(np.diff(times) <= 0):
+        k = int(np.argmax(np.diff(times) <= 0))
+        raise TimestampsError(f"timestamps must increase: frame {k + 1} at {float(times[k + 1])!r} s "
+                              f"after frame {k} at {float(times[k])!r} s")
+    needed = info.n_frames if end is None or info.n_frames is None else min(end, info.n_frames)
+    slack = 0 if info.kind == "images" or needed is None else truncation_tolerance(needed)
+    if needed is not None and len(times) < needed - slack:
+        # Matroska's count is an estimate (its duration times the nominal rate: too many for a
+        # variable rate): count the frames before calling the file short of timestamps.
+        needed = needed if info.kind == "images" else min(needed, _count_frames(str(path), needed))
+        if len(times) < needed - slack:
+            raise TimestampsError(f"{len(times)} timestamps for {needed} frames")
+    return times
+
+
+@dataclass
+class _FrameReader:
+    """The frames of an opened source (:func:`open_source`), decoded as they are asked for."""
+
+    path: str
+    info: "SourceInfo"  # as processed (after --resize)
+    times: Optional[np.ndarray]  # the given timestamps (None: the container's, or the frame rate's)
+    start: int
+    end: Optional[int]
+    stride: int
+    resize: Optional[tuple]
+    keep_color: bool
+    decode_threads: Optional[int]
+    stored: tuple  # the frames' size in the file
+
+    def __post_init__(self):
+        self.container = self.info.time_source == "container"
+        self.grid_fps = self.info.fps  # the container's nominal rate (the snap grid)
+        self.tolerance = min(1e-3, 0.25 / self.grid_fps) if self.grid_fps else 1e-3
+
+    def time_of(self, i: int, pts: Optional[float], previous: Optional[float]) -> float:
+        times, path = self.times, self.path
         if times is not None:
             if i >= len(times):
                 raise TimestampsError(f"no timestamp for frame {i} (only {len(times)} given)")
             return float(times[i])
-        if not container:
-            return i / info.fps
-        t = snap_to_frame_grid(pts, grid_fps)
+        if not self.container:
+            return i / self.info.fps
+        t = snap_to_frame_grid(pts, self.grid_fps)
         if previous is not None and not t > previous:
             t = pts  # a true variable rate faster than the grid: the time as it is
         if previous is not None and not t > previous:
@@ -475,13 +499,16 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                                   f"frame rate")
         return t
 
-    def prepare(i: int, image: np.ndarray, t: float) -> Frame:
+    def prepare(self, i: int, image: np.ndarray, t: float) -> Frame:
+        import cv2
+
+        turns, resize = self.info.quarter_turns, self.resize
         if turns:
             image = np.ascontiguousarray(np.rot90(image, -turns))  # clockwise, as cv2.rotate
         if resize is not None and (image.shape[1], image.shape[0]) != tuple(resize):
             image = cv2.resize(image, tuple(int(v) for v in resize), interpolation=cv2.INTER_AREA)
         color = None
-        if keep_color:
+        if self.keep_color:
             color = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
             if color.dtype != np.uint8:
                 color = cv2.cvtColor(_to_gray(image), cv2.COLOR_GRAY2BGR)
@@ -489,23 +516,29 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                 color = color[:, :, :3]
         return Frame(i, t, _to_gray(image), color)
 
-    def seek(cap) -> tuple:
+    def seek(self, cap) -> tuple:
         """(capture, first frame number, whether that frame is grabbed already)."""
+        import cv2
+
+        start = self.start
         if start == 0:
             return cap, 0, False
         cap.set(cv2.CAP_PROP_POS_FRAMES, start)
         if int(cap.get(cv2.CAP_PROP_POS_FRAMES)) == start:
-            if not container:
+            if not self.container:
                 return cap, start, False
             if cap.grab():
                 pts = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
-                if grid_fps and abs(pts - start / grid_fps) <= tolerance:
+                if self.grid_fps and abs(pts - start / self.grid_fps) <= self.tolerance:
                     return cap, start, True
         cap.release()  # the seek did not land on frame `start`: read from the first frame
-        return _open_capture(str(path), decode_threads), 0, False
+        return _open_capture(self.path, self.decode_threads), 0, False
 
-    def frames() -> Iterator[Frame]:
-        images = _source_images(str(path))
+    def frames(self) -> Iterator[Frame]:
+        import cv2
+
+        path, start, end, stride, stored, info = self.path, self.start, self.end, self.stride, self.stored, self.info
+        images = _source_images(path)
         if images is not None:
             stop = len(images) if end is None else min(end, len(images))
             for i in range(start, stop, stride):
@@ -515,9 +548,9 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                 if (image.shape[1], image.shape[0]) != stored:
                     raise SourceError(f"{images[i]} is {image.shape[1]}x{image.shape[0]}, the sequence's first "
                                       f"image {stored[0]}x{stored[1]}")
-                yield prepare(i, image, time_of(i, None, None))
+                yield self.prepare(i, image, self.time_of(i, None, None))
             return
-        cap, i, grabbed = seek(_open_capture(str(path), decode_threads))
+        cap, i, grabbed = self.seek(_open_capture(path, self.decode_threads))
         last_pts = None
         try:
             previous = None
@@ -534,11 +567,11 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                     if (image.shape[1], image.shape[0]) != stored:
                         raise SourceError(f"{path}: frame {i} is {image.shape[1]}x{image.shape[0]}, "
                                           f"the first {stored[0]}x{stored[1]}")
-                    t = time_of(i, last_pts, previous)
+                    t = self.time_of(i, last_pts, previous)
                     previous = t
                     if pending is not None:
                         yield pending
-                    pending = prepare(i, image, t)
+                    pending = self.prepare(i, image, t)
                 i += 1
         finally:
             cap.release()
@@ -559,5 +592,3 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
                                       f"(the last decoded frame may be damaged and is not used)")
         if pending is not None:
             yield pending
-
-    return info, frames()
