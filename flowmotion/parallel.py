@@ -219,59 +219,73 @@ def ordered_map(fn: Callable, items: Iterable, jobs: int = 1, window: Optional[i
     window = max(int(window or 4 * jobs), jobs)
     source = iter(items)
     if backend == "process":
-        # The workers start in the background (importing and warming the measurement code
-        # takes seconds); meanwhile this process measures the first items itself, in order.
-        import threading
-
-        started: dict = {}
-        lock = threading.Lock()
-
-        def start() -> None:
-            try:
-                pool = _start_pool(jobs, initializer, initargs)
-            except BaseException as exc:  # noqa: BLE001 - raised below, in the caller's thread
-                started["error"] = exc
-                return
-            with lock:
-                if started.get("abandoned"):
-                    _terminate(pool)
-                else:
-                    started["pool"] = pool
-
-        starter = threading.Thread(target=start, name="flowmotion-start-workers", daemon=True)
-        starter.start()
-
-        def discard() -> None:
-            """The pool is not needed (the items ran out) or not wanted (the consumer stopped,
-            an interruption): stopped if it is up, else stopped by the starter once it is -
-            an interruption does not wait for the workers to start."""
-            with lock:
-                started["abandoned"] = True
-                pool = started.pop("pool", None)
-            if pool is not None:
-                _terminate(pool)
-
-        try:
-            if initializer is not None and starter.is_alive():
-                initializer(*initargs)
-            while starter.is_alive():
-                try:
-                    item = next(source)
-                except StopIteration:
-                    discard()
-                    return
-                yield fn(*item)
-        except BaseException:  # the consumer stopped early, an item failed, an interruption
-            discard()
-            raise
-        starter.join()
-        if "error" in started:
-            raise started["error"]
-        pool = started["pool"]
+        pool = yield from _while_workers_start(fn, source, jobs, initializer, initargs)
+        if pool is None:  # the items ran out before the workers were up
+            return
     else:
         if initializer is not None:
             initializer(*initargs)
         pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="flowmotion-measure")
+    yield from _pooled(fn, source, pool, window)
+
+
+def _while_workers_start(fn: Callable, source: Iterator, jobs: int, initializer, initargs: tuple):
+    """The process backend's start: the workers start in the background (importing and warming
+    the measurement code takes seconds); meanwhile this process measures the first items
+    itself, in order (yielded). Returns the pool once it is up, None when the items ran out
+    first (the pool is then stopped, now or by the starter once it is up)."""
+    import threading
+
+    started: dict = {}
+    lock = threading.Lock()
+
+    def start() -> None:
+        try:
+            pool = _start_pool(jobs, initializer, initargs)
+        except BaseException as exc:  # noqa: BLE001 - raised below, in the caller's thread
+            started["error"] = exc
+            return
+        with lock:
+            if started.get("abandoned"):
+                _terminate(pool)
+            else:
+                started["pool"] = pool
+
+    starter = threading.Thread(target=start, name="flowmotion-start-workers", daemon=True)
+    starter.start()
+
+    def discard() -> None:
+        """The pool is not needed (the items ran out) or not wanted (the consumer stopped,
+        an interruption): stopped if it is up, else stopped by the starter once it is -
+        an interruption does not wait for the workers to start."""
+        with lock:
+            started["abandoned"] = True
+            pool = started.pop("pool", None)
+        if pool is not None:
+            _terminate(pool)
+
+    try:
+        if initializer is not None and starter.is_alive():
+            initializer(*initargs)
+        while starter.is_alive():
+            try:
+                item = next(source)
+            except StopIteration:
+                discard()
+                return None
+            yield fn(*item)
+    except BaseException:  # the consumer stopped early, an item failed, an interruption
+        discard()
+        raise
+    starter.join()
+    if "error" in started:
+        raise started["error"]
+    return started["pool"]
+
+
+def _pooled(fn: Callable, source: Iterator, pool, window: int) -> Iterator:
+    """``fn(*item)`` of the items left, on ``pool``, ``window`` in flight, in order; what is
+    not started when the consumer stops is cancelled, and the pool shut down."""
     inflight: deque[Future] = deque()
     exhausted = False
     source_error: Optional[Exception] = None

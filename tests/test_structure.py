@@ -105,7 +105,6 @@ def _functions():
 # Functions above the limits, with why. The ceiling only falls: a new long function fails, a
 # shortened one must leave this list (the test says so).
 LONG_FUNCTIONS: dict[str, str] = {
-    "flowmotion.parallel.ordered_map": "not yet split (issue 26)",
     "flowmotion.synth._scene_definition": "a table of the scenes' definitions, one branch per scene",
 }
 WIDE_FUNCTIONS: dict[str, str] = {
