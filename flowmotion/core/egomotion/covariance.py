@@ -17,8 +17,9 @@ from .rays import Rays, as_weights, kernel_columns, rotation_design, tangent_bas
 from .types import Egomotion, EstimatorConfig, Status
 
 
-def _general_covariance(q, u, w, perspective, focal, model: FlowErrorModel, omega, v, inliers):
+def _general_covariance(rays: Rays, w, focal, model: FlowErrorModel, omega, v, inliers):
     """Spatial sandwich covariance (6x6) of a general-motion estimate (camera convention)."""
+    q, u, perspective = rays.q, rays.u, rays.perspective
     omega_s, v_s = -np.asarray(omega, float), -np.asarray(v, float)  # scene motion
     wi = as_weights(w * inliers)
     if perspective:
@@ -28,7 +29,7 @@ def _general_covariance(q, u, w, perspective, focal, model: FlowErrorModel, omeg
                                                          float(model.correlation_px), float(model.cell_px))
         C5 = sandwich_from_parts(H, meat, int(n_scored), model)
     else:
-        r, J6 = Rays(q, u, perspective).residuals_and_jacobian(omega_s, v_s)
+        r, J6 = rays.residuals_and_jacobian(omega_s, v_s)
         B = tangent_basis(v_s)
         J = np.ascontiguousarray(np.concatenate([J6[:3], B.T @ J6[3:]], axis=0))
         H, scores = kernels.gauss_newton_parts(J, wi, r)
@@ -41,8 +42,9 @@ def _general_covariance(q, u, w, perspective, focal, model: FlowErrorModel, omeg
     return inflate_heading(M @ C5 @ M.T, model)
 
 
-def _rotation_covariance(q, u, w, perspective, focal, model: FlowErrorModel, omega, inliers):
+def _rotation_covariance(rays: Rays, w, focal, model: FlowErrorModel, omega, inliers):
     """Spatial sandwich covariance (6x6, NaN outside the omega block) of a rotation-only fit."""
+    q, u, perspective = rays.q, rays.u, rays.perspective
     G, b = rotation_design(q, u, perspective)
     wi = w * inliers
     res = b - G @ -np.asarray(omega, float)  # the fit is in scene convention
@@ -63,12 +65,11 @@ def with_flow_error(est: Egomotion, rays: Rays, w, focal, model: Optional[FlowEr
     patches of the flow's error (:meth:`StatusPolicy.covariance_untold`)."""
     if model is None:
         return est
-    q, u, perspective = rays.q, rays.u, rays.perspective
+    q = rays.q
     planar = {}
     if est.status == Status.PLANAR:  # the planar solutions share one planar fit
         solutions = [e for e in est.candidates if e.status == Status.PLANAR]
-        covs = planar_covariances(q, u, w, perspective, focal, model, est.inliers,
-                                   [(e.omega, e.v) for e in solutions], cfg)
+        covs = planar_covariances(rays, w, focal, model, est.inliers, [(e.omega, e.v) for e in solutions], cfg)
         planar = {id(e): c for e, c in zip(solutions, covs)}
 
     def covariance_of(e: Egomotion) -> Egomotion:
@@ -77,10 +78,10 @@ def with_flow_error(est: Egomotion, rays: Rays, w, focal, model: Optional[FlowEr
         if not e.ok or not np.all(np.isfinite(e.omega)):
             return e
         if e.status == Status.PURE_ROTATION:
-            return replace(e, covariance=_rotation_covariance(q, u, w, perspective, focal, model, e.omega, e.inliers))
+            return replace(e, covariance=_rotation_covariance(rays, w, focal, model, e.omega, e.inliers))
         if e.status == Status.PLANAR or not np.all(np.isfinite(e.v)):
             return e
-        return replace(e, covariance=_general_covariance(q, u, w, perspective, focal, model, e.omega, e.v, e.inliers))
+        return replace(e, covariance=_general_covariance(rays, w, focal, model, e.omega, e.v, e.inliers))
 
     def report(e: Egomotion) -> Egomotion:
         e = covariance_of(e)

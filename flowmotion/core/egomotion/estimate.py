@@ -284,7 +284,7 @@ def _velocity_estimate(q, u, w, perspective, units: Units, cfg: EstimatorConfig,
     elif start is not None and np.count_nonzero(start) >= MIN_GENERAL_SAMPLES:
         omega, v, sv, lam = linear_start(rays, w * start)
     else:
-        omega, v, hypotheses = ransac_start(q, u, w, thr, perspective, rng, units.confidence, units.max_hypotheses, cfg)
+        omega, v, hypotheses = ransac_start(rays, w, thr, rng, units, cfg)
     if omega is None or not np.all(np.isfinite(omega)) or not np.all(np.isfinite(v)):
         return egomotion_failure("failed", n, method, "no usable hypothesis"), decision
     # Outliers are modelled as uniform over +-span, the flows' own magnitude scale.

@@ -13,6 +13,7 @@ from .. import kernels
 from ..planar_fit import fit_planar_flow, planar_design
 from ..planar_flow import params_array
 from ..uncertainty import FlowErrorModel, inflate_heading, sandwich_covariance
+from .rays import Rays
 from .types import Egomotion, EstimatorConfig, PlaneGeometry, Status
 
 
@@ -33,12 +34,13 @@ _PLANAR_MOTION_STATUS = {kernels.PLANAR_MOTION_OK: "ok", kernels.PLANAR_MOTION_Z
                          kernels.PLANAR_MOTION_AT_INFINITY: "one_at_infinity"}
 
 
-def planar_covariances(q, u, w, perspective, focal, model: FlowErrorModel, inliers, solutions, cfg):
+def planar_covariances(rays: Rays, w, focal, model: FlowErrorModel, inliers, solutions, cfg):
     """Covariances (6x6) of planar solutions (camera ``(omega, v)`` pairs): the spatial
     sandwich of the eight planar-flow parameters, propagated through Kanatani's closed form
     by central differences (each perturbed solution matched to its own by omega)."""
-    if not perspective:
+    if not rays.perspective:
         return [None] * len(solutions)
+    q, u = rays.q, rays.u
     wi = w * inliers
     fit = fit_planar_flow(q[:, 0], q[:, 1], u[:, 0], u[:, 1], weights=wi, robust="cauchy", tol=cfg.planar_tol)
     if not fit.ok:

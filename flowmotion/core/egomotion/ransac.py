@@ -14,7 +14,7 @@ from ..robust import MAD_GAUSS
 from .linear import linear_solve, linear_start
 from .rays import Rays, as_weights, kernel_columns, vec3
 from .refine import refine
-from .types import EstimatorConfig, MIN_GENERAL_SAMPLES
+from .types import MIN_GENERAL_SAMPLES, EstimatorConfig, Units
 
 
 # --------------------------------------------------------------------------- global search over v
@@ -58,7 +58,7 @@ def robust_cost(r, w, sigma, cfg: EstimatorConfig):
 
 
 # --------------------------------------------------------------------------- RANSAC
-def ransac_start(q, u, weights, threshold, perspective, rng, confidence, max_hypotheses, cfg: EstimatorConfig):
+def ransac_start(rays: Rays, weights, threshold, rng, units: Units, cfg: EstimatorConfig):
     """MSAC over 8-flow linear hypotheses, in batches; returns the best (omega, v).
 
     Each batch draws ``cfg.ransac_batch`` minimal samples (weighted, with replacement: a
@@ -66,10 +66,12 @@ def ransac_start(q, u, weights, threshold, perspective, rng, confidence, max_hyp
     scores them on ``cfg.ransac_score_samples`` flows by ``sum min(r^2, threshold^2)`` of the
     residuals (75) (perspective rays: one compiled pass, :func:`kernels.ransac_batch`). The
     count adapts: hypotheses until the chance of having missed an all-inlier sample is below
-    ``1 - confidence``. With ``cfg.local_optimization = k`` the k best hypotheses are then
+    ``1 - units.confidence`` (at most ``units.max_hypotheses``). With ``cfg.local_optimization = k`` the k best hypotheses are then
     refined by iterated linear fits on the score samples within the threshold (LO-RANSAC,
     Chum et al. 2003).
     """
+    q, u, perspective = rays.q, rays.u, rays.perspective
+    confidence, max_hypotheses = units.confidence, units.max_hypotheses
     n = len(q)
     p = weights / weights.sum()
     cumulative = np.cumsum(p)
