@@ -269,26 +269,35 @@ def _needs_gt(ctx: typer.Context, gt, from_file=frozenset()) -> None:
         _fail(EXIT_USAGE, f"{named} needs --gt (it says {what})")
 
 
-def _setting_fields(settings: "RawSettings", given) -> dict:
+def _setting_fields(settings: "RawSettings", given, rows_may_smooth: bool = False) -> dict:
     """RunOptions fields of the schema's options (flowmotion.config) and --config, converted; a
     value that cannot be (--resize 99x, a bad --config file, --smooth-lag without --smooth) is a
-    usage error."""
+    usage error. ``rows_may_smooth`` (batch): the smoothing settings are checked against the
+    manifest's rows instead (:func:`_check_smoothing_used`)."""
     from flowmotion.errors import OptionsError
 
     try:
         fields = settings.fields()
     except OptionsError as exc:
         _fail(EXIT_USAGE, str(exc))
-    set_here = set(given) | settings.from_config
-    needs_smooth = [name for name in ("smooth_lag", "smooth_model", "smooth_omega_noise", "smooth_heading_noise")
-                    if name in set_here]
-    if needs_smooth and not fields["smooth"]:
-        name = needs_smooth[0]
-        _fail(EXIT_USAGE, f"{flag_of(name) if name in given else name + ' (--config)'} needs --smooth")
+    if not rows_may_smooth:
+        _check_smoothing_used(settings, given, fields["smooth"])
     for name in ("smooth_omega_noise", "smooth_heading_noise"):  # unset: the library's default
         if fields.get(name) is None:
             fields.pop(name, None)
     return fields
+
+
+def _check_smoothing_used(settings: "RawSettings", given, smoothing: bool, manifest: bool = False) -> None:
+    """--smooth-lag, --smooth-model and the noises mean nothing without smoothing: refused
+    unless something smooths (--smooth, or in batch a manifest row's smooth)."""
+    set_here = set(given) | settings.from_config
+    needs_smooth = [name for name in ("smooth_lag", "smooth_model", "smooth_omega_noise", "smooth_heading_noise")
+                    if name in set_here]
+    if needs_smooth and not smoothing:
+        name = needs_smooth[0]
+        _fail(EXIT_USAGE, f"{flag_of(name) if name in given else name + ' (--config)'} needs --smooth"
+              + (" (or a manifest row with smooth true)" if manifest else ""))
 
 
 PROGRESS_EVERY_S = 5.0  # a progress line this often (and at the first pair) when stderr is not a terminal
@@ -581,7 +590,7 @@ def batch(
     from flowmotion.parallel import default_jobs
     from flowmotion.pipeline import RunOptions, validate_options
 
-    options = RunOptions(**_setting_fields(settings, given))
+    options = RunOptions(**_setting_fields(settings, given, rows_may_smooth=True))
     if scheduler and not re.fullmatch(r"(tcp|tls|inproc|ucx|ws|wss)://[^\s/]+:\d+/?", scheduler):
         _fail(EXIT_USAGE, f"--scheduler must look like tcp://HOST:PORT, got {scheduler!r}")
     if scheduler and workers is not None:
@@ -592,6 +601,8 @@ def batch(
             _fail(EXIT_USAGE, "--camera needs a calibration file or auto, got an empty value")
         items = collect_inputs(inputs, str(camera) if camera else None,
                                notice=None if quiet else (lambda m: _err(f"warning: {m}")))
+        _check_smoothing_used(settings, given, options.smooth or any(i.settings.get("smooth") for i in items),
+                              manifest=True)
         check_items(items, options)  # a manifest's rows with the batch's settings: refused before any work
         if out.exists() and not out.is_dir():
             _fail(EXIT_OUTPUT, f"output path {out} exists and is not a directory")

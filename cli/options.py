@@ -17,7 +17,6 @@ from __future__ import annotations
 import functools
 import inspect
 from enum import Enum
-from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
@@ -152,6 +151,10 @@ class RawSettings:
             self.from_config = set(from_preset)
         if self.config is not None:
             from flowmotion.config import settings_from_toml
+            from flowmotion.errors import OptionsError
+
+            if not str(self.config).strip():
+                raise OptionsError("--config: an empty path (give a TOML file)")
 
             from_file = {k: v for k, v in settings_from_toml(self.config).items() if k not in self._given}
             out.update(from_file)
@@ -169,7 +172,7 @@ _PRESET = inspect.Parameter(
                     "and the options given win over it", tuple(PRESETS)))])
 _CONFIG = inspect.Parameter(
     "config", inspect.Parameter.KEYWORD_ONLY, default=None,
-    annotation=Annotated[Optional[Path], typer.Option(
+    annotation=Annotated[Optional[str], typer.Option(  # str: Path("") would read as "." (a directory)
         "--config", metavar="FILE.toml", rich_help_panel=CONTROL_PANEL,
         help="Settings from a TOML file (keys: the options' names with underscores, e.g. samples = 4000; "
              "docs/cli.md); options given on the command line win.")])

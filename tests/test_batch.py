@@ -632,6 +632,29 @@ def test_batch_takes_every_setting_of_run_on_its_command_line_and_per_input_in_i
     assert (tmp_path / "b" / "corridor" / "motion.csv").read_text().count("\n") == 1 + 4  # frames 1, 3, ..., 9: 4 pairs
 
 
+def test_a_batch_smoothing_flag_counts_the_manifest_rows_that_smooth(clips, tmp_path):
+    """--smooth-lag on the batch's command line with a manifest row that sets smooth = true
+    (review: refused as "--smooth-lag needs --smooth"): the lag reaches that row's run; without
+    any row or flag that smooths it is refused, naming the manifest too."""
+    from typer.testing import CliRunner
+
+    from flowmotion_cli.main import app
+
+    walk = clips["walk"]
+    manifest = tmp_path / "inputs.csv"
+    manifest.write_text(f"input,camera,smooth,end\n{walk['video']},{walk['camera']},true,6\n")
+    res = CliRunner().invoke(app, ["batch", str(manifest), "--out", str(tmp_path / "b"), "--workers", "1",
+                                   "--smooth-lag", "2", "--no-recording", "-q"])
+    assert res.exit_code == 0, res.output
+    settings = json.loads((tmp_path / "b" / Path(walk["video"]).stem / "summary.json").read_text())["settings"]
+    assert settings["smooth"] is True and settings["smooth_lag"] == 2
+    manifest.write_text(f"input,camera,end\n{walk['video']},{walk['camera']},6\n")
+    res = CliRunner().invoke(app, ["batch", str(manifest), "--out", str(tmp_path / "b2"), "--workers", "1",
+                                   "--smooth-lag", "2", "-q"])
+    assert res.exit_code == 2 and "--smooth-lag needs --smooth (or a manifest row with smooth true)" in res.output
+    assert not (tmp_path / "b2").exists()
+
+
 @pytest.mark.parametrize("columns, cells, message", [
     ("speed,plane_distance", "1,2", "line 2: give speed or plane_distance, not both"),
     ("smooth_lag", "5", "line 2: smooth_lag needs smooth"),

@@ -209,6 +209,11 @@ def test_a_config_file_sets_a_run_and_the_command_line_overrides_it(tmp_path):
     path.write_text("samples = ")
     with pytest.raises(OptionsError, match="is not TOML"):
         settings_from_toml(path)
+    # an empty --config is refused as such (it read as ".", "Is a directory")
+    from flowmotion_cli.options import RawSettings
+
+    with pytest.raises(OptionsError, match="--config: an empty path"):
+        RawSettings({}, {}, config="").fields()
 
     # the command line: --config's values, then the flags given (they win); a bad file is exit 2
     from flowmotion.synth import render_scene, write_scene
