@@ -282,6 +282,8 @@ def _setting_fields(settings: "RawSettings", given, rows_may_smooth: bool = Fals
         _fail(EXIT_USAGE, str(exc))
     if not rows_may_smooth:
         _check_smoothing_used(settings, given, fields["smooth"])
+    if settings.origin() is not None:
+        fields["origin"] = settings.origin()
     for name in ("smooth_omega_noise", "smooth_heading_noise"):  # unset: the library's default
         if fields.get(name) is None:
             fields.pop(name, None)

@@ -141,6 +141,15 @@ class RawSettings:
         self.preset = preset
         self.from_config: set = set()  # the fields the --config file or the preset set (and no flag overrode)
 
+    def origin(self) -> Optional[dict]:
+        """Where the settings came from besides the flags (summary.json's ``settings_origin``):
+        the preset's name and the --config file's absolute path; None without either."""
+        import os
+
+        if self.preset is None and self.config is None:
+            return None
+        return {"preset": self.preset, "config": None if self.config is None else os.path.abspath(self.config)}
+
     def fields(self) -> dict:
         out = {self._columns[c].name: field_value(self._columns[c], v) for c, v in self._raw.items()}
         if self.preset is not None:

@@ -300,7 +300,7 @@ def _beside(folders, filename: str) -> Optional[str]:
 
 
 # Settings that do not change what a run writes (a re-run with other values may skip it).
-_RESULT_NEUTRAL_SETTINGS = ("jobs", "overwrite", "masks", "timestamps", "extra_sinks")
+_RESULT_NEUTRAL_SETTINGS = ("jobs", "overwrite", "masks", "timestamps", "extra_sinks", "origin")
 
 
 def _other_run(previous: dict, item: "BatchItem", opts) -> str:

@@ -126,6 +126,8 @@ class RunOptions:
     seed: int = DEFAULTS["seed"]
     jobs: Optional[int] = None  # pairs measured at once (default: every core); results do not depend on it
     extra_sinks: tuple = ()  # names of flowmotion.sinks.SINKS fed every tracked pair besides the standard files
+    # Where the settings came from (the command line's --preset and --config file): summary.json's settings_origin
+    origin: Optional[dict] = None
     # Temporal smoothing (flowmotion.smooth, docs/smoothing.md): smoothed columns in motion.csv and
     # trajectory_smoothed.tum; every file's rows are then written smooth_lag pairs late.
     smooth: bool = DEFAULTS["smooth"]
@@ -1137,7 +1139,8 @@ def _initial_summary(plan: "RunPlan", input_path, opts: RunOptions, jobs: int, n
                    **({"calibration": plan.calibration.to_dict()} if plan.calibration is not None else {})},
         "orientation": orientation_summary(plan),
         "time": time_summary(plan.info, []),
-        "settings": {k: v for k, v in asdict(opts).items() if k not in ("masks", "timestamps", "extra_sinks")},
+        "settings": {k: v for k, v in asdict(opts).items() if k not in ("masks", "timestamps", "extra_sinks", "origin")},
+        "settings_origin": {"preset": None, "config": None, **(opts.origin or {})},
         "covariance": _covariance_summary(opts),
         "scale": {"policy": plan.scale.policy, "meaning": plan.scale.meaning},
         **({"ground_truth": {"path": str(opts.gt), "format": opts.gt_format, "matched_by": gt.how,

@@ -300,8 +300,12 @@ def test_a_preset_sets_its_settings_under_a_config_file_and_the_flags(tmp_path):
         res = runner.invoke(app, ["run", str(paths["video"]), "--camera", str(paths["camera"]), "--out", str(out),
                                   *([recording] if recording else []), "-q", *args])
         assert res.exit_code == 0, res.output
-        settings = json.loads((out / "summary.json").read_text())["settings"]
+        summary = json.loads((out / "summary.json").read_text())
+        settings = summary["settings"]
         assert settings["recording"] == (out / "recording.rrd").is_file()  # what ran, not only what was said
+        origin = summary["settings_origin"]  # where they came from, said
+        assert origin["preset"] == (args[args.index("--preset") + 1] if "--preset" in args else None)
+        assert origin["config"] == (str(config.resolve()) if "--config" in args else None)
         return settings
 
     fast = settings_of("--preset", "fast")
