@@ -35,7 +35,7 @@ from .io.camera import assumed_camera, load_camera
 from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted, NotObservableError, OptionsError,
                      OutputExistsError, TruncatedInputError)
 from .interrupts import raise_if_stopped
-from .io.video import IMAGE_SUFFIXES, Frame, SourceError, SourceSpec, probe_source, read_timestamps
+from .io.video import IMAGE_SUFFIXES, Frame, SourceError, SourceSpec, frame_pairs, probe_source, read_timestamps
 from .io.writers import write_json_atomic
 from .measure import MeasureSettings, measure_pair
 
@@ -433,28 +433,20 @@ def measure_chunk(input_path: str, settings: MeasureSettings, source: SourceSpec
                                       decode_threads=source.decode_threads
                                       or decode_threads(source.worker_threads_by_host))
         out = ChunkResult(None)
-        prev = None
         frames = iter(frames)
-        while True:
-            t1 = time.perf_counter()
-            try:
-                frame = next(frames, None)
-            except TruncatedInputError as exc:
-                out.truncated = str(exc)
-                break
-            decode = time.perf_counter() - t1
-            if frame is None:
-                break
-            if prev is None:
-                if first_pair == 0:
-                    out.first = frame
-            else:
+        try:
+            for prev, frame, decode in frame_pairs(frames):
+                if prev is None:
+                    if first_pair == 0:
+                        out.first = frame
+                    continue
                 m = measure_pair(prev, frame, settings)
                 m.timings["decode"] = decode  # reading the pair's second frame, on the worker
                 out.measurements.append(m)
                 if len(out.measurements) == end_pair - first_pair:
                     break
-            prev = frame
+        except TruncatedInputError as exc:
+            out.truncated = str(exc)
         frames.close()  # the reader of the frame beyond the chunk
         # Fewer pairs than planned without a TruncatedInputError: the input ends here (a count
         # the container estimates, e.g. Matroska with a variable frame rate), as in a whole run;

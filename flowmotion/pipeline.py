@@ -46,7 +46,7 @@ from .interrupts import raise_if_stopped
 from .io.camera import Camera, quarter_turn_matrix
 from .io.groundtruth import (GT_MIN_COVERAGE, GT_OFFSET_MAX_S, GroundTruthPoses, choose_match,
                               index_rate_notice, read_ground_truth)
-from .io.video import MIN_SIZE_PX, Frame, open_source
+from .io.video import MIN_SIZE_PX, Frame, frame_pairs, open_source
 from .io.writers import read_tum, write_json_atomic
 from .measure import (ESTIMATORS, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
                       rotation_prewarp, use_settings)
@@ -691,19 +691,14 @@ def _video_asset_codec(info, opts: RunOptions) -> bool:
 
 
 def _pairs(frames: Iterator[Frame], first_seen: Callable[[Frame], None], timing: dict) -> Iterator[tuple]:
-    """(prev, frame) for consecutive frames; the first frame goes to ``first_seen``."""
-    prev = None
-    source = iter(frames)
-    while True:
-        with stage(timing, "decode", time.perf_counter):  # wall: FFmpeg decodes on threads of its own
-            frame = next(source, None)
-        if frame is None:
-            return
+    """(prev, frame) for consecutive frames (:func:`flowmotion.io.video.frame_pairs`); the
+    first frame goes to ``first_seen``, the reading time to ``timing["decode"]``."""
+    for prev, frame, decode_s in frame_pairs(frames):
+        timing["decode"] = timing.get("decode", 0.0) + decode_s
         if prev is None:
             first_seen(frame)
         else:
             yield prev, frame
-        prev = frame
 
 
 def measure_video(input_path, camera: Camera, options: Optional[RunOptions] = None) -> Iterator[PairMeasurement]:

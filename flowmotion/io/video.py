@@ -27,7 +27,7 @@ from ..errors import SourceError, TimestampsError, TruncatedInputError
 
 __all__ = ["Frame", "SourceInfo", "SourceSpec", "SourceError", "TruncatedInputError", "open_source", "probe_source",
            "IMAGE_SUFFIXES", "MIN_SIZE_PX", "ORIENTATIONS", "read_timestamps", "truncation_tolerance",
-           "snap_to_frame_grid"]
+           "snap_to_frame_grid", "frame_pairs"]
 
 ORIENTATIONS = ("sensor", "display")  # frames as stored, or turned as the rotation tag says
 
@@ -592,3 +592,27 @@ class _FrameReader:
                                       f"(the last decoded frame may be damaged and is not used)")
         if pending is not None:
             yield pending
+
+
+def frame_pairs(frames) -> Iterator[tuple]:
+    """``(prev, frame, decode_s)`` for the frames in order: ``prev`` None for the first frame,
+    then each frame with the one before it; ``decode_s`` the wall time it took to read
+    ``frame`` (FFmpeg decodes on threads of its own). The one pairing of frames that ``run``
+    (:mod:`flowmotion.pipeline`) and ``batch``'s chunks (:mod:`flowmotion.batch`) share: an
+    error of the source (a truncated input) is raised where it is met, after the pairs before.
+
+    >>> [(p and p.index, f.index) for p, f, _ in frame_pairs(Frame(k, k / 10, None) for k in range(3))]
+    [(None, 0), (0, 1), (1, 2)]
+    """
+    import time
+
+    prev = None
+    source = iter(frames)
+    while True:
+        t0 = time.perf_counter()
+        frame = next(source, None)
+        decode_s = time.perf_counter() - t0
+        if frame is None:
+            return
+        yield prev, frame, decode_s
+        prev = frame
