@@ -36,7 +36,7 @@ import numpy as np
 
 from .config import DEFAULTS
 from .timing import stage
-from .core.egomotion import Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion
+from .core.egomotion import Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion, omega_sigma_px
 from .core.status_policy import DEFAULT_POLICY, StatusPolicy
 from .core.lie import exp_so3
 from .core.scale import BRIDGE_MAX_DEPTH_CHANGE, PairStructure, cell_centres_px, pair_structure, rotation_transport
@@ -384,8 +384,6 @@ def doubt_rank(est: Egomotion, dt: float, focal_px: float, policy: StatusPolicy 
     which the tracker chooses between by continuity: no doubt about the flow (measured:
     escalating planar pairs of the fast turn replaced the general alternative the tracker had
     chosen, RMS 0.008 -> 0.020 deg/frame)."""
-    from .track import omega_sigma_px
-
     if est.status in (Status.FAILED, Status.DEGENERATE):
         return 3
     if est.status == Status.AMBIGUOUS:
@@ -465,8 +463,6 @@ def with_structure(est: Egomotion, samples: FlowSamples, x1: np.ndarray, u: np.n
     ``centres_normalized``: the cells' centres in normalized coordinates (computed when not
     given)."""
     from dataclasses import replace
-
-    from .track import omega_sigma_px
 
     if not est.ok or len(samples) < 8:
         return est

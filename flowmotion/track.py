@@ -23,7 +23,7 @@ from typing import NamedTuple, Optional
 import numpy as np
 
 from .core.defaults import FLOW_PRECISION_PX
-from .core.egomotion import Egomotion, Status
+from .core.egomotion import Egomotion, Status, omega_sigma_px
 from .core.lie import exp_so3
 from .core.scale import PairStructure, StepRatio, step_ratio, transported, weighted_median
 from .core.status_policy import DEFAULT_POLICY, StatusPolicy, UncertaintyEvidence
@@ -47,20 +47,6 @@ SCALE_SOURCES = ("ratio", "held", "speed", "plane")
 SCALE_STATUSES = (Status.OK, Status.UNCERTAIN, Status.AMBIGUOUS, Status.PLANAR)
 MAX_RATIO_LOG_SIGMA = 0.1  # a step ratio known worse than this (relative, 1 sigma) is not used: the speed is held
 LOOKAHEAD_PAIRS = 3  # pairs at the start of a run held until a later pair can choose among their solutions
-def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
-    """The image motion that ``est``'s angular-velocity uncertainty stands for (pixels per frame).
-
-    ``sqrt(trace(S)) * dt * focal_px`` with ``S`` the omega block of the covariance (rad^2/s^2):
-    the RMS length of omega's error over the frame interval, as the displacement it causes
-    near the image centre. Infinite without a covariance.
-    """
-    cov = est.covariance
-    if cov is None:
-        return float("inf")
-    trace = float(np.trace(cov[:3, :3]))
-    return float(np.sqrt(trace)) * dt * focal_px if np.isfinite(trace) and trace >= 0 else float("inf")
-
-
 def grade_by_uncertainty(est: Egomotion, dt: float, focal_px: float, policy: StatusPolicy = DEFAULT_POLICY,
                          typical_sigma_px: float = float("nan"), saturated_share: float = 0.0,
                          grey_levels: float = 255.0) -> Egomotion:

@@ -275,7 +275,7 @@ class UncertaintyEvidence:
     Attributes
     ----------
     sigma_px : float
-        Omega's standard uncertainty as image motion, pixels per frame (``flowmotion.track.omega_sigma_px``).
+        Omega's standard uncertainty as image motion, pixels per frame (``flowmotion.core.egomotion.omega_sigma_px``).
     typical_sigma_px : float
         The run's median of it so far (NaN: not yet known; the relative test is then off).
     n_inliers : int

@@ -36,7 +36,7 @@ the public surface):
 from .estimate import estimate_egomotion
 from .linear import egomotion_linear, egomotion_vehicle, orient_by_depth
 from .types import (DEFAULT_CONFIG, DEFAULT_FOCAL_PX, OMEGA_STATUSES, STATUSES, Egomotion, EstimatorConfig,
-                    PlaneGeometry, Status, egomotion_failure, from_scene_motion)
+                    PlaneGeometry, Status, egomotion_failure, from_scene_motion, omega_sigma_px)
 
 __all__ = [
     "Egomotion",
@@ -53,4 +53,5 @@ __all__ = [
     "estimate_egomotion",
     "from_scene_motion",
     "orient_by_depth",
+    "omega_sigma_px",
 ]

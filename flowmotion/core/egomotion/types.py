@@ -173,6 +173,20 @@ def from_scene_motion(omega_scene, v_scene, status, **fields) -> Egomotion:
     return Egomotion(-np.asarray(omega_scene, dtype=float), v, status, **fields)
 
 
+def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
+    """The image motion that ``est``'s angular-velocity uncertainty stands for (pixels per frame).
+
+    ``sqrt(trace(S)) * dt * focal_px`` with ``S`` the omega block of the covariance (rad^2/s^2):
+    the RMS length of omega's error over the frame interval, as the displacement it causes
+    near the image centre. Infinite without a covariance.
+    """
+    cov = est.covariance
+    if cov is None:
+        return float("inf")
+    trace = float(np.trace(cov[:3, :3]))
+    return float(np.sqrt(trace)) * dt * focal_px if np.isfinite(trace) and trace >= 0 else float("inf")
+
+
 @dataclass(frozen=True)
 class EstimatorConfig:
     """The constants of :func:`estimate_egomotion`'s phases, in one place.
