@@ -11,7 +11,7 @@ import json
 import os
 from dataclasses import replace
 from pathlib import Path
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import numpy as np
 
@@ -131,11 +131,25 @@ CLOCK_HINT_REACH_S = 2.0  # eval looks this far (both ways) for a shift of the g
 CLOCK_HINT_RATIO = 3.0  # and says so when the omega error median drops this many times
 
 
-def _pair_reference(gt_traj, times, frames, t, dt, first, interval, stride, how, tolerance, usable) -> tuple:
+class _RowFrames(NamedTuple):
+    """The frames and times of a run's rows: ``frames``, ``t``, ``dt`` (motion.csv), ``first``
+    (the row of the last distinct image before duplicates), ``interval`` (the time since that
+    image) and ``stride`` (frames between a row's two images)."""
+
+    frames: np.ndarray
+    t: np.ndarray
+    dt: np.ndarray
+    first: np.ndarray
+    interval: np.ndarray
+    stride: int
+
+
+def _pair_reference(gt_traj, times, rows: _RowFrames, how, tolerance, usable) -> tuple:
     """omega and v (n, 3) of every row from ground-truth poses whose times are ``times`` (s),
-    matched to the row's first image (``first``: the row of the last distinct image before
-    duplicates) and next frame (``frames + stride``) by ``how``; NaN where a frame has no
-    pose or the row is not ``usable``. Also returns the line of each row's own frame (-1: none)."""
+    matched to the row's first image (``rows.first``) and next frame (``frames + stride``) by
+    ``how``; NaN where a frame has no pose or the row is not ``usable``. Also returns the line
+    of each row's own frame (-1: none)."""
+    frames, t, dt, first, interval, stride = rows
     start = match_ground_truth(times, len(gt_traj), frames, t, how, tolerance)
     end = match_ground_truth(times, len(gt_traj), frames + stride, t + dt, how, tolerance)
     a, b = start[first], end
@@ -147,17 +161,17 @@ def _pair_reference(gt_traj, times, frames, t, dt, first, interval, stride, how,
     return omega_gt, v_gt, start
 
 
-def _clock_hint(gt_traj, frames, t, dt, omega, first, interval, stride, tolerance, omega_gt) -> Optional[dict]:
+def _clock_hint(gt_traj, rows: _RowFrames, omega, tolerance, omega_gt) -> Optional[dict]:
     """A shift of the ground truth's times (within +-CLOCK_HINT_REACH_S, in steps of half the
     median frame interval, then refined to a tenth of it) under which omega's error median
     is CLOCK_HINT_RATIO times smaller than as matched, or None. Timestamp matching only
     covers the overlap: a reference half a second late (0.46 against 0.014 deg/frame) was
     evaluated with no more than a coverage warning."""
     have = np.all(np.isfinite(omega), axis=1)
+    dt = rows.dt
 
     def median_at(shift):
-        w, _, _ = _pair_reference(gt_traj, gt_traj.times + shift, frames, t, dt, first, interval, stride,
-                                  "timestamp", tolerance, have)
+        w, _, _ = _pair_reference(gt_traj, gt_traj.times + shift, rows, "timestamp", tolerance, have)
         use = np.all(np.isfinite(w), axis=1)
         if use.sum() < max(2, 0.5 * have.sum()):
             return np.inf
@@ -370,8 +384,8 @@ class _Evaluation:
                 first[k] = first[k - 1]
         elapsed = np.concatenate([[0.0], np.cumsum(dt)])
         interval = elapsed[np.arange(n) + 1] - elapsed[first]  # dt, and the duplicates' before it
-        omega_gt, v_gt, idx0 = _pair_reference(gt_traj, gt_traj.times, frames, t, dt, first, interval, stride, how,
-                                               tolerance, status != "duplicate")
+        rows = _RowFrames(frames, t, dt, first, interval, stride)
+        omega_gt, v_gt, idx0 = _pair_reference(gt_traj, gt_traj.times, rows, how, tolerance, status != "duplicate")
         if not np.any(np.all(np.isfinite(omega_gt), axis=1)):
             raise GroundTruthError(f"{gt}: no frame pair of the run matches the ground truth "
                                    f"({how} matching{f', tolerance {tolerance:g} s' if how == 'timestamp' else ''}; "
@@ -382,7 +396,7 @@ class _Evaluation:
         self.references["ground truth"] = (omega_gt, v_gt)
         result["ground_truth"] = {"path": str(gt), "format": gt_format, "match": how, "matched": int((idx0 >= 0).sum())}
         if how == "timestamp":
-            hint = _clock_hint(gt_traj, frames, t, dt, omega, first, interval, stride, tolerance, omega_gt)
+            hint = _clock_hint(gt_traj, rows, omega, tolerance, omega_gt)
             if hint is not None:
                 result["ground_truth"]["better_offset_s"] = hint["offset_s"]
                 per = "deg/frame" if stride == 1 else f"deg per pair of frames {stride} apart"

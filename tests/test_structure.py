@@ -122,8 +122,6 @@ WIDE_FUNCTIONS: dict[str, str] = {
     "flowmotion.core.self_calibration._compiled_refine": "the compiled kernel's flat arguments",
     "flowmotion.core.self_calibration._numpy_refine": "the reference of _compiled_refine, with its signature",
     "flowmotion.core.self_calibration.refine_pair_motions": "not yet narrowed (issue 26)",
-    "flowmotion.evaluate._clock_hint": "not yet narrowed (issue 26)",
-    "flowmotion.evaluate._pair_reference": "not yet narrowed (issue 26)",
     "flowmotion.evaluate.evaluate_run": "not yet narrowed (issue 26)",
     "flowmotion.io.video.open_source": "not yet narrowed (issue 26)",
     "flowmotion.measure._pilot_prewarp": "not yet narrowed (issue 26)",
