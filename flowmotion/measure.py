@@ -496,38 +496,6 @@ def with_structure(est: Egomotion, samples: FlowSamples, x1: np.ndarray, u: np.n
     return replace(one(est), alternatives=tuple(one(a) for a in est.alternatives))
 
 
-def _pilot_prewarp(a, b, backward, state: dict, sampler: Sampler, settings: MeasureSettings, index: int, dt: float,
-                   seed: int, timings: dict):
-    """``prewarp="pilot"``: the pilot estimate from the backward field alone (400 samples) and
-    the derotation warp it predicts (None when the pair does not turn by ``prewarp_min_px``);
-    returns ``(H, pilot omega)``."""
-    cam = settings.camera
-    t1 = _cpu()
-    pilot_field = backward if backward is not None else np.asarray(state["pilot"](b, a), dtype=np.float32)
-    t2 = _cpu()
-    timings["flow"] += t2 - t1
-    # Its own random stream: the flow pass draws the same samples with and without a pilot.
-    pilot_rng = np.random.default_rng((settings.seed, index, 2))
-    p_prev, p_curr = sampler.pilot(b, pilot_field, pilot_rng, PILOT_SAMPLES)
-    # A rotation that moves the image by more than prewarp_min_px shows as flow that
-    # large: without any, there is nothing to derotate and no pilot estimate to make.
-    moving = len(p_prev) >= 8 and float(np.percentile(np.linalg.norm(p_curr - p_prev, axis=1), 99)) \
-        > settings.prewarp_min_px
-    H, pilot_omega = None, np.full(3, np.nan)
-    if moving:
-        x1p, x2p = cam.normalize(p_prev), cam.normalize(p_curr)
-        seen = np.isfinite(x1p).all(axis=1) & np.isfinite(x2p).all(axis=1)
-        x1p, x2p = x1p[seen], x2p[seen]
-        pilot = estimate_egomotion(x1p, (x2p - x1p) / dt, dt=dt, focal_px=cam.focal_px,
-                                   threshold_px=settings.threshold_px, flow_precision_px=settings.flow_precision_px,
-                                   seed=seed, policy=settings.policy, config=PILOT_CONFIG)
-        if pilot.ok:
-            pilot_omega = pilot.omega
-            H = derotation_warp(cam, pilot, dt, settings.prewarp_min_px, PREWARP_AGREEMENT_PX)
-    timings["egomotion"] += _cpu() - t2
-    return H, pilot_omega
-
-
 def warm_up() -> float:
     """Measure one small synthetic pair, so that every compiled kernel of a default
     measurement is loaded (or, on a machine's first run, compiled) now: the workers' fork
@@ -713,8 +681,7 @@ class _PairPasses:
         H = None
         pilot_omega = np.full(3, np.nan)
         if settings.prewarp == "pilot":
-            H, pilot_omega = _pilot_prewarp(a, b, backward, self.state, check["sampler"], settings, self.prev.index,
-                                            dt, self.seed, self.timings)
+            H, pilot_omega = self.pilot_prewarp(backward, check["sampler"])
         # 4. the flow pass (auto: a second one on the pair derotated by the first's estimate,
         # kept when it fits its flow at least as well)
         samples, x1, u, est = self.flow_pass(check, backward, rng, H)
@@ -737,6 +704,38 @@ class _PairPasses:
                     samples, x1, u, est = second
                     flow_pass_no = 2
         return samples, x1, u, est, flow_pass_no, pilot_omega
+
+    def pilot_prewarp(self, backward, sampler: Sampler):
+        """``prewarp="pilot"``: the pilot estimate from the backward field alone (400 samples) and
+        the derotation warp it predicts (None when the pair does not turn by ``prewarp_min_px``);
+        returns ``(H, pilot omega)``."""
+        a, b, state, settings, index, dt, seed, timings = (self.a, self.b, self.state, self.settings, self.prev.index,
+                                                           self.dt, self.seed, self.timings)
+        cam = settings.camera
+        t1 = _cpu()
+        pilot_field = backward if backward is not None else np.asarray(state["pilot"](b, a), dtype=np.float32)
+        t2 = _cpu()
+        timings["flow"] += t2 - t1
+        # Its own random stream: the flow pass draws the same samples with and without a pilot.
+        pilot_rng = np.random.default_rng((settings.seed, index, 2))
+        p_prev, p_curr = sampler.pilot(b, pilot_field, pilot_rng, PILOT_SAMPLES)
+        # A rotation that moves the image by more than prewarp_min_px shows as flow that
+        # large: without any, there is nothing to derotate and no pilot estimate to make.
+        moving = len(p_prev) >= 8 and float(np.percentile(np.linalg.norm(p_curr - p_prev, axis=1), 99)) \
+            > settings.prewarp_min_px
+        H, pilot_omega = None, np.full(3, np.nan)
+        if moving:
+            x1p, x2p = cam.normalize(p_prev), cam.normalize(p_curr)
+            seen = np.isfinite(x1p).all(axis=1) & np.isfinite(x2p).all(axis=1)
+            x1p, x2p = x1p[seen], x2p[seen]
+            pilot = estimate_egomotion(x1p, (x2p - x1p) / dt, dt=dt, focal_px=cam.focal_px,
+                                       threshold_px=settings.threshold_px, flow_precision_px=settings.flow_precision_px,
+                                       seed=seed, policy=settings.policy, config=PILOT_CONFIG)
+            if pilot.ok:
+                pilot_omega = pilot.omega
+                H = derotation_warp(cam, pilot, dt, settings.prewarp_min_px, PREWARP_AGREEMENT_PX)
+        timings["egomotion"] += _cpu() - t2
+        return H, pilot_omega
 
     def flow_pass(self, check: dict, backward, rng, H, start=None) -> tuple:
         """One pass of the flow method on the pair (the second frame warped by ``H``): samples

@@ -124,7 +124,6 @@ WIDE_FUNCTIONS: dict[str, str] = {
     "flowmotion.core.self_calibration.refine_pair_motions": "not yet narrowed (issue 26)",
     "flowmotion.evaluate.evaluate_run": "not yet narrowed (issue 26)",
     "flowmotion.io.video.open_source": "not yet narrowed (issue 26)",
-    "flowmotion.measure._pilot_prewarp": "not yet narrowed (issue 26)",
     "flowmotion.pipeline.write_run": "not yet narrowed (issue 26)",
     "flowmotion.synth.render_scene": "not yet narrowed (issue 26)",
 }
