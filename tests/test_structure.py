@@ -109,13 +109,8 @@ LONG_FUNCTIONS: dict[str, str] = {
 }
 WIDE_FUNCTIONS: dict[str, str] = {
     "flowmotion.batch.run_batch": "not yet narrowed (issue 26)",
-    "flowmotion.core.egomotion.basins.check_basin": "not yet narrowed (issue 26)",
-    "flowmotion.core.egomotion.basins.planar_basins": "not yet narrowed (issue 26)",
-    "flowmotion.core.egomotion.estimate._after_general_fit": "not yet narrowed (issue 26)",
-    "flowmotion.core.egomotion.estimate._velocity_estimate": "not yet narrowed (issue 26)",
     "flowmotion.core.egomotion.estimate.estimate_egomotion": "not yet narrowed (issue 26)",
     "flowmotion.core.egomotion.refine.refine": "not yet narrowed (issue 26)",
-    "flowmotion.core.egomotion.refine.refine_general": "not yet narrowed (issue 26)",
     "flowmotion.core.planar_fit.fit_planar_flow": "not yet narrowed (issue 26)",
     "flowmotion.core.planar_fit.fit_planar_flows": "not yet narrowed (issue 26)",
     "flowmotion.core.scale.pair_structure": "not yet narrowed (issue 26)",

@@ -16,7 +16,7 @@ from ..robust import MAD_GAUSS
 from .model_selection import Decision
 from .planar import planar_solutions
 from .ransac import global_seeds, robust_cost
-from .rays import Rays
+from .rays import PassFlows
 from .refine import Fit, finish_fit, refine
 from .types import MIN_GENERAL_SAMPLES
 
@@ -24,12 +24,13 @@ from .types import MIN_GENERAL_SAMPLES
 PLANAR_SEED_SAMPLES = 400  # inliers the planar solutions that seed other basins are fitted on (phase 6)
 
 
-def check_basin(rays: Rays, w, used, omega, v, span, noise_floor, inlier_floor, rng, cfg):
+def check_basin(flows: PassFlows, omega, v, noise_floor, inlier_floor, rng, cfg):
     """Phase 2. The cost has separate basins (the rotation/translation ambiguity of small
     fields of view): the RANSAC start is refined on a subsample; when it puts many points
     behind the camera (either sign of v: the mark of a wrong basin), the best directions of
     a global search compete with it. Returns omega, v and the linear system's diagnostics
     (singular values) on the subsample."""
+    rays, w, used, span = flows.rays, flows.w, flows.used, flows.span
     r = rays.residuals(omega, v)
     sigma = max(MAD_GAUSS * float(kernels.masked_abs_median(r, used)), noise_floor, 1e-12)
     cand = kernels.abs_within(r, used, max(cfg.inlier_sigmas * sigma, inlier_floor))
@@ -67,12 +68,13 @@ class _Basin:
     sigma: float
 
 
-def planar_basins(rays: Rays, w, used, fit: Fit, tau, span, decision: Decision, cfg, method) -> tuple[list, float]:
+def planar_basins(flows: PassFlows, fit: Fit, decision: Decision, cfg, method) -> tuple[list, float]:
     """Phase 6. A nearly planar scene leaves the general model's cost with the planar twin's
     basin beside the true one (the two interpretations of Kanatani's closed form). When the
     planar model is only just rejected and the solution puts more than ``behind_fraction``
     of the inliers behind the camera, refine from both planar solutions as well; minima
     within ``basin_cost_ratio`` of the base cost are kept. Returns them and the base cost."""
+    rays, w, used, span, tau = flows.rays, flows.w, flows.used, flows.span, flows.tau
     pg = decision.tests.get("planar_vs_general")
     behind = float(np.mean(fit.depth[fit.inliers] < 0)) if fit.inliers.any() else 0.0
     seeds = []  # (omega, v) starts of other basins, scene motion
@@ -107,9 +109,10 @@ def planar_basins(rays: Rays, w, used, fit: Fit, tau, span, decision: Decision, 
     return basins, base_cost
 
 
-def drop_behind(rays: Rays, w, used, fit: Fit, tau, span, cfg) -> Fit:
+def drop_behind(flows: PassFlows, fit: Fit, cfg) -> Fit:
     """Phase 7. An outlier can hide along its epipolar line, but then it implies a random
     depth, half the time a negative one: drop those (a few: without re-fitting) and re-fit."""
+    rays, w, used, span, tau = flows.rays, flows.w, flows.used, flows.span, flows.tau
     front = fit.inliers & (fit.depth > 0)
     n_front, n_in = np.count_nonzero(front), np.count_nonzero(fit.inliers)
     if MIN_GENERAL_SAMPLES <= n_front and n_in - n_front <= cfg.behind_drop_fraction * n_in:

@@ -23,10 +23,13 @@ from .linear import linear_start
 from .model_selection import Decision, decide_model, rotation_result
 from .planar import planar_solutions
 from .ransac import Start, choose_start, ransac_start
-from .rays import Rays, as_weights, fit_rotation, flow_span, rms, rotation_matrix, vec3
+from .rays import PassFlows, Rays, as_weights, fit_rotation, flow_span, rms, rotation_matrix, vec3
 from .refine import Fit, noise_scale, refine, refine_general
 from .types import (DEFAULT_CONFIG, DEFAULT_FOCAL_PX, MIN_GENERAL_SAMPLES, Egomotion, EstimatorConfig, Status, Units,
                     egomotion_failure, from_scene_motion)
+
+
+METHOD = "estimate_egomotion"  # Egomotion.method of this estimator's results
 
 
 # --------------------------------------------------------------------------- default estimator
@@ -149,7 +152,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     q, uu = to_rays(x, u, projection)
     n = len(q)
     perspective = projection == "perspective"
-    method = "estimate_egomotion"
+    method = METHOD
     w = np.ones(n) if weights is None else as_float_array(weights, "weights").ravel()
     if w.shape[0] != n or np.any(w < 0) or not np.all(np.isfinite(w)):
         raise ValueError("weights must be finite, non-negative, one per flow")
@@ -172,7 +175,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
                    select_model=select_model, focal=focal, policy=policy)
 
     if dt is None:
-        est = _velocity_estimate(q, uu, w, perspective, units, cfg, rng)[0]
+        est = _velocity_estimate(Rays(q, uu, perspective), w, units, cfg, rng)[0]
         est = with_flow_error(est, Rays(q, uu, perspective), w, focal, flow_error, cfg, policy)
         return mark_ambiguous(replace(est, method=method), units.px, policy)
 
@@ -227,7 +230,7 @@ def _derotation_passes(rays: Rays, w, units: Units, cfg: EstimatorConfig, rng, d
         # the first pass, was measured worse: docs/estimators.md). With light_first_pass
         # the first pass only finds the rotation to remove, on a subsample.
         light = cfg.light_first_pass and it == 0 and rotation_iterations > 0 and given is None
-        est, decision = _velocity_estimate(q, flow, w, perspective, units, cfg, rng,
+        est, decision = _velocity_estimate(Rays(q, flow, perspective), w, units, cfg, rng,
                                            decision=decision if cfg.reuse_decision else None,
                                            start=start, light=light)
         if not est.ok:
@@ -255,17 +258,17 @@ def _derotation_passes(rays: Rays, w, units: Units, cfg: EstimatorConfig, rng, d
     return est, R, flow
 
 
-def _velocity_estimate(q, u, w, perspective, units: Units, cfg: EstimatorConfig, rng, decision=None,
-                       start=None, light=False):
+def _velocity_estimate(rays: Rays, w, units: Units, cfg: EstimatorConfig, rng, decision=None, start=None,
+                       light=False):
     """One differential estimate (flow per unit time of ``u``): the phases of
     :func:`estimate_egomotion`. With ``decision`` the model is not chosen again; ``start``
     replaces the robust start and the basin check: the inliers of a previous pass (start
     from the linear solution on them) or a scene ``(omega, v)``; ``light`` stops after
     phase 4, refined on at most ``cfg.coarse_samples`` flows. Returns the estimate and the
     model decision."""
+    q, u, perspective = rays.q, rays.u, rays.perspective
     n = len(q)
-    method = "estimate_egomotion"
-    rays = Rays(q, u, perspective)
+    method = METHOD
     # The RANSAC threshold is in pixels per unit time of u (the estimator's documented
     # unit: per second in the pipeline, where 2 px/s is 0.067 px per frame at 30 fps - a
     # narrow consensus among the most precise flows, which the accuracy depends on).
@@ -291,9 +294,10 @@ def _velocity_estimate(q, u, w, perspective, units: Units, cfg: EstimatorConfig,
     span = float(kernels.flow_span(np.ascontiguousarray(u[:, 0]), np.ascontiguousarray(u[:, 1]), used, 0.95)) \
         if perspective else flow_span(u, used)
 
+    flows = PassFlows(rays, w, used, span)
     # 2. Basin check on a subsample.
     if hypotheses:
-        omega, v, sv, lam = check_basin(rays, w, used, omega, v, span, noise_floor, inlier_floor, rng, cfg)
+        omega, v, sv, lam = check_basin(flows, omega, v, noise_floor, inlier_floor, rng, cfg)
 
     diagnostics = {"hypotheses": hypotheses}
     if sv is not None:
@@ -312,8 +316,7 @@ def _velocity_estimate(q, u, w, perspective, units: Units, cfg: EstimatorConfig,
             return egomotion_failure("failed", n, method, "fewer than 8 flows agree with any motion"), decision
         fit = Fit(omega_f, v_f, r_f, J_f, B_f, inliers_f, depth_f, float(sigma_f), cov_f if cov_ok else None)
         common = {"model": "general", "sigma": fit.sigma, "residual_rms": float(rms_f), "method": method}
-        return _after_general_fit(rays, q, u, w, used, fit, tau, span, units, cfg, diagnostics, common, decision,
-                                  statistics, method)
+        return _after_general_fit(replace(flows, tau=tau), fit, units, cfg, diagnostics, common, decision, statistics)
 
     # 3. Noise scale and inliers.
     r = rays.residuals(omega, v)
@@ -332,18 +335,18 @@ def _velocity_estimate(q, u, w, perspective, units: Units, cfg: EstimatorConfig,
                                       loss="mixture", outlier_span=span)
         return from_scene_motion(omega, v, Status.OK, inliers=used & (np.abs(rays.residuals(omega, v)) <= tau),
                                  model="general", method=method, diagnostics=diagnostics), decision
-    fit = refine_general(rays, w, used, omega, v, sigma, tau, span, iterations)
+    flows = replace(flows, tau=tau)
+    fit = refine_general(flows, omega, v, sigma, iterations)
     common = {"model": "general", "sigma": fit.sigma, "residual_rms": rms(fit.r, fit.inliers), "method": method}
-    return _after_general_fit(rays, q, u, w, used, fit, tau, span, units, cfg, diagnostics, common, decision,
-                              statistics, method)
+    return _after_general_fit(flows, fit, units, cfg, diagnostics, common, decision, statistics)
 
 
-def _after_general_fit(rays, q, u, w, used, fit: "Fit", tau, span, units, cfg, diagnostics, common, decision,
-                       statistics, method):
+def _after_general_fit(flows: PassFlows, fit: "Fit", units, cfg, diagnostics, common, decision, statistics):
     """Phases 5-7 after the general model's fit on all flows: model selection (from the
     statistics of :func:`kernels.general_pass` where given), the planar and rotation
     results, other basins, the depth cleanup; returns the estimate and the decision."""
-    perspective = rays.perspective
+    rays, w, method = flows.rays, flows.w, METHOD
+    q, u, perspective = rays.q, rays.u, rays.perspective
     wi = w * fit.inliers
     omega_rot = res_rot = None
     if units.select_model and decision is None:
@@ -368,10 +371,10 @@ def _after_general_fit(rays, q, u, w, used, fit: "Fit", tau, span, units, cfg, d
             return replace(planar, alternatives=(*planar.alternatives, general)), decision
 
     # 6. Other basins of the general cost (nearly planar scenes).
-    basins, base_cost = planar_basins(rays, w, used, fit, tau, span, decision, cfg, method)
+    basins, base_cost = planar_basins(flows, fit, decision, cfg, method)
 
     # 7. Depth cleanup.
-    fit = drop_behind(rays, w, used, fit, tau, span, cfg)
+    fit = drop_behind(flows, fit, cfg)
     common.update(sigma=fit.sigma, residual_rms=rms(fit.r, fit.inliers))
 
     # Assemble: the lowest robust cost leads; the others stay as alternatives for the

@@ -4,6 +4,8 @@ compiled kernels' columns), and the rotation-only flow model (Kanatani's rotatio
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from typing import Optional
 
 import numpy as np
@@ -154,3 +156,17 @@ def rms(values: np.ndarray, mask: Optional[np.ndarray] = None) -> float:
     """RMS of ``values[mask]`` (all without a mask; NaN when empty)."""
     mask = np.ones(len(values), bool) if mask is None else mask
     return float(kernels.masked_rms(np.ascontiguousarray(values, dtype=np.float64), mask))
+
+
+@dataclass(frozen=True)
+class PassFlows:
+    """One estimation pass's flows as its phases use them: the rays and flows, their weights
+    ``w`` (0: not used), ``used`` (``w > 0``), the outliers' span (flow units: outliers are
+    modelled as uniform over +-span) and, once the noise scale is known, the inlier threshold
+    ``tau`` of the normalized epipolar distance."""
+
+    rays: Rays
+    w: np.ndarray
+    used: np.ndarray
+    span: float
+    tau: float = float("nan")

@@ -12,7 +12,7 @@ import numpy as np
 from .. import kernels
 from ..robust import MAD_GAUSS, m_estimator_weights
 from .linear import orient_by_depth
-from .rays import Rays, as_weights, tangent_basis, vec3
+from .rays import PassFlows, Rays, as_weights, tangent_basis, vec3
 from .types import EstimatorConfig, MIN_GENERAL_SAMPLES
 
 
@@ -124,11 +124,12 @@ def noise_scale(r, used, w, cfg: EstimatorConfig) -> float:
                                      int(cfg.scale_iterations), MIN_GENERAL_SAMPLES))
 
 
-def refine_general(rays: Rays, w, used, omega, v, sigma, tau, span, iterations) -> Fit:
+def refine_general(flows: PassFlows, omega, v, sigma, iterations) -> Fit:
     """Phase 4: mixture-weighted LM on all flows, inliers, orientation, noise and covariance."""
+    rays, w = flows.rays, flows.w
     omega, v, r, J, B = refine(rays, omega, v, w, iterations=iterations, robust_scale=sigma, loss="mixture",
-                                outlier_span=span)
-    return finish_fit(rays, w, omega, v, r, J, B, kernels.abs_within(r, used, tau))
+                                outlier_span=flows.span)
+    return finish_fit(rays, w, omega, v, r, J, B, kernels.abs_within(r, flows.used, flows.tau))
 
 
 def finish_fit(rays: Rays, w, omega, v, r, J, B, inliers) -> Fit:
