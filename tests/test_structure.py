@@ -108,19 +108,18 @@ LONG_FUNCTIONS: dict[str, str] = {
     "flowmotion.synth._scene_definition": "a table of the scenes' definitions, one branch per scene",
 }
 WIDE_FUNCTIONS: dict[str, str] = {
-    "flowmotion.batch.run_batch": "not yet narrowed (issue 26)",
-    "flowmotion.core.egomotion.estimate.estimate_egomotion": "not yet narrowed (issue 26)",
-    "flowmotion.core.egomotion.refine.refine": "not yet narrowed (issue 26)",
-    "flowmotion.core.planar_fit.fit_planar_flow": "not yet narrowed (issue 26)",
-    "flowmotion.core.planar_fit.fit_planar_flows": "not yet narrowed (issue 26)",
-    "flowmotion.core.scale.pair_structure": "not yet narrowed (issue 26)",
+    "flowmotion.batch.run_batch": "a command's library entry point, its options the command's: not yet narrowed (issue 26)",
+    "flowmotion.core.egomotion.estimate.estimate_egomotion": "public functional API, keyword options documented one by one: not yet narrowed (an API change, issue 26)",
+    "flowmotion.core.planar_fit.fit_planar_flow": "public functional API, keyword options documented one by one: not yet narrowed (an API change, issue 26)",
+    "flowmotion.core.planar_fit.fit_planar_flows": "public functional API, keyword options documented one by one: not yet narrowed (an API change, issue 26)",
+    "flowmotion.core.scale.pair_structure": "public functional API, keyword options documented one by one: not yet narrowed (an API change, issue 26)",
     "flowmotion.core.self_calibration._compiled_refine": "the compiled kernel's flat arguments",
     "flowmotion.core.self_calibration._numpy_refine": "the reference of _compiled_refine, with its signature",
-    "flowmotion.core.self_calibration.refine_pair_motions": "not yet narrowed (issue 26)",
-    "flowmotion.evaluate.evaluate_run": "not yet narrowed (issue 26)",
-    "flowmotion.io.video.open_source": "not yet narrowed (issue 26)",
-    "flowmotion.pipeline.write_run": "not yet narrowed (issue 26)",
-    "flowmotion.synth.render_scene": "not yet narrowed (issue 26)",
+    "flowmotion.core.self_calibration.refine_pair_motions": "public functional API, keyword options documented one by one: not yet narrowed (an API change, issue 26)",
+    "flowmotion.evaluate.evaluate_run": "a command's library entry point, its options the command's: not yet narrowed (issue 26)",
+    "flowmotion.io.video.open_source": "public functional API, keyword options documented one by one: not yet narrowed (an API change, issue 26)",
+    "flowmotion.pipeline.write_run": "a command's library entry point, its options the command's: not yet narrowed (issue 26)",
+    "flowmotion.synth.render_scene": "public functional API, keyword options documented one by one: not yet narrowed (an API change, issue 26)",
 }
 
 

@@ -36,8 +36,10 @@ def _mixture_posterior(r, state):
     return post
 
 
-def refine(rays: Rays, omega, v, weights, iterations=30, robust_scale=None, tol=1e-10, loss="cauchy",
-            outlier_span=None):
+REFINE_TOL = 1e-10  # LM stops once its step is below this, relative to 1 + |omega|
+
+
+def refine(rays: Rays, omega, v, weights, iterations=30, robust_scale=None, loss="cauchy", outlier_span=None):
     """Levenberg-Marquardt on the normalized epipolar cost (75) over omega and v on S^2.
 
     With ``robust_scale`` the weights are re-computed each iteration with the M-estimator
@@ -49,7 +51,7 @@ def refine(rays: Rays, omega, v, weights, iterations=30, robust_scale=None, tol=
         code = kernels.LOSS_FIXED if robust_scale is None else _LOSS_CODES[loss]
         return kernels.refine(rays.x, rays.y, rays.u1, rays.u2, vec3(omega), vec3(v), as_weights(weights),
                               int(iterations), code, 0.0 if robust_scale is None else float(robust_scale),
-                              0.0 if outlier_span is None else float(outlier_span), float(tol))
+                              0.0 if outlier_span is None else float(outlier_span), REFINE_TOL)
     mu = 1e-6
     w = weights
     r, J6 = rays.residuals_and_jacobian(omega, v)
@@ -82,7 +84,7 @@ def refine(rays: Rays, omega, v, weights, iterations=30, robust_scale=None, tol=
                 improved = True
                 break
             mu *= 10
-        if not improved or np.sqrt(step @ step) < tol * (1 + np.sqrt(omega @ omega)):
+        if not improved or np.sqrt(step @ step) < REFINE_TOL * (1 + np.sqrt(omega @ omega)):
             break
     B = tangent_basis(v)
     J = np.concatenate([J6[:3], B.T @ J6[3:]], axis=0)
