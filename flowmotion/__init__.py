@@ -29,7 +29,8 @@ _CORE = (
     "flow_matrix", "flow_orientation", "hat", "infinitesimal_generators", "log_so3", "planar_flow_field",
     "planar_flow_from_matrix", "planar_flow_from_motion", "planar_motion_from_flow", "rotate_planar_flow",
     "rotation_between", "rotation_flow", "rotation_representation", "tensor_part", "vector_part", "vee",
-    "FixedLagSmoother", "fit_noise", "smooth_heading", "smooth_omega", "FlowErrorModel",
+    "FixedLagSmoother", "fit_noise", "smooth_heading", "smooth_omega", "FlowErrorModel", "StatusPolicy",
+    "DEFAULT_POLICY",
 )
 _LAZY.update({name: ".core" for name in _CORE})
 __all__ = sorted(_LAZY)

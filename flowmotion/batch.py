@@ -300,7 +300,7 @@ def _beside(folders, filename: str) -> Optional[str]:
 
 
 # Settings that do not change what a run writes (a re-run with other values may skip it).
-_RESULT_NEUTRAL_SETTINGS = ("jobs", "overwrite", "masks", "timestamps", "extra_sinks", "origin")
+_RESULT_NEUTRAL_SETTINGS = ("jobs", "overwrite", "masks", "timestamps", "extra_sinks", "origin", "policy")
 
 
 def _other_run(previous: dict, item: "BatchItem", opts) -> str:
@@ -316,9 +316,20 @@ def _other_run(previous: dict, item: "BatchItem", opts) -> str:
                                 default=str))
     before = previous.get("settings", {})
     changed = sorted(k for k, v in now.items() if k in before and before[k] != v)
+    from .pipeline import run_policy
+
+    policy_now, policy_before = asdict(run_policy(opts)), previous.get("status_policy")
+    if policy_before is not None:  # the status rules' thresholds (a library policy) count too
+        changed += sorted(f"status_policy.{k}" for k, v in policy_now.items() if policy_before.get(k) != v)
     if changed:
+        def was(k):
+            return before[k] if k in before else policy_before.get(k.split(".", 1)[1])
+
+        def now_of(k):
+            return now[k] if k in now else policy_now[k.split(".", 1)[1]]
+
         return "the same input with other settings (" + ", ".join(
-            f"{k} {before[k]!r} -> {now[k]!r}" for k in changed[:3]) + (", ..." if len(changed) > 3 else "") + ")"
+            f"{k} {was(k)!r} -> {now_of(k)!r}" for k in changed[:3]) + (", ..." if len(changed) > 3 else "") + ")"
     return ""
 
 

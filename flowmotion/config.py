@@ -184,12 +184,12 @@ SETTINGS: tuple = (
     Setting("ambiguity_px", "status", ESTIMATION, "float", DEFAULT_POLICY.ambiguity_px, "Status 'ambiguous' when another minimum that fits as "
             "well has a rotation moving the image by more than this.", "PX", 0.0, NEVER, lower_open=True),
     Setting("max_sigma_px", "status", ESTIMATION, "float", DEFAULT_POLICY.max_sigma_px, "Status 'uncertain' instead "
-            "of 'ok' when the angular velocity's standard uncertainty moves the image by more than this per frame (or "
-            f"an 'ok' fit has fewer than {DEFAULT_POLICY.min_ok_inliers} inlier flows: docs/status.md).", "PX", 0.0,
-            NEVER, lower_open=True),
+            "of 'ok' when the angular velocity's standard uncertainty moves the image by more than this per frame; "
+            "also a pure rotation's with the translation that could hide in it, and the doubt that --fb-check "
+            "escalate measures again (every rule: docs/status.md).", "PX", 0.0, NEVER, lower_open=True),
     Setting("max_sigma_ratio", "status", ESTIMATION, "float", DEFAULT_POLICY.max_sigma_ratio, "... or by more than R "
-            "times the median of the run's general-motion pairs so far (from pair "
-            f"{DEFAULT_POLICY.relative_sigma_pairs + 1}). Large: off.", "R", 0.0, NEVER, lower_open=True),
+            "times the median of the run's general-motion pairs so far (once there are "
+            f"{DEFAULT_POLICY.relative_sigma_pairs} of them). Large: off.", "R", 0.0, NEVER, lower_open=True),
     # Tracking: the trajectory's scale
     Setting("speed", "tracking", ESTIMATION, "float", None, "The first moving pair's speed, for a metric trajectory "
             "(later steps by the ratios between pairs).", "M/S", 0.0, 1e6, lower_open=True),

@@ -128,6 +128,10 @@ class RunOptions:
     extra_sinks: tuple = ()  # names of flowmotion.sinks.SINKS fed every tracked pair besides the standard files
     # Where the settings came from (the command line's --preset and --config file): summary.json's settings_origin
     origin: Optional[dict] = None
+    # The status rules' thresholds (flowmotion.core.status_policy; None: the default policy), with
+    # ambiguity_px, max_sigma_px and max_sigma_ratio above where those are not at their defaults;
+    # summary.json's status_policy
+    policy: Optional[StatusPolicy] = None
     # Temporal smoothing (flowmotion.smooth, docs/smoothing.md): smoothed columns in motion.csv and
     # trajectory_smoothed.tum; every file's rows are then written smooth_lag pairs late.
     smooth: bool = DEFAULTS["smooth"]
@@ -410,6 +414,21 @@ def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] 
     unknown = [n for n in opts.extra_sinks if n not in SINKS]
     if unknown:
         raise OptionsError(f"unknown sink {unknown[0]!r}; registered: {', '.join(SINKS)}")
+    run_policy(opts)  # a policy of the right kind that does not disagree with the settings
+
+
+def run_policy(opts: "RunOptions") -> StatusPolicy:
+    """The run's status policy: ``opts.policy`` (default
+    :data:`flowmotion.core.status_policy.DEFAULT_POLICY`) with the run's settings that are its
+    fields (``ambiguity_px``, ``max_sigma_px``, ``max_sigma_ratio``) where they are not at their
+    defaults. Raises OptionsError for a policy of another type, or a field set in both to
+    different values."""
+    if opts.policy is not None and not isinstance(opts.policy, StatusPolicy):
+        raise OptionsError(f"policy must be a flowmotion.StatusPolicy or None, got {type(opts.policy).__name__}")
+    try:
+        return StatusPolicy.from_settings(opts, base=opts.policy)
+    except ValueError as exc:
+        raise OptionsError(str(exc)) from None
 
 
 @dataclass
@@ -491,7 +510,7 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
     settings = MeasureSettings(camera=camera, flow=opts.flow, fb_check=opts.fb_check, estimator=opts.estimator,
                                regions=tuple(regions), max_samples=opts.max_samples, threshold_px=opts.threshold_px,
                                flow_precision_px=opts.flow_precision_px, fb_threshold_px=opts.fb_threshold_px,
-                               policy=StatusPolicy.from_settings(opts), prewarp=opts.prewarp,
+                               policy=run_policy(opts), prewarp=opts.prewarp,
                                prewarp_min_px=opts.prewarp_min_px, seed=opts.seed,
                                jpeg_quality=JPEG_QUALITY if (opts.recording and not video_asset) else None,
                                jpeg_every=every * opts.stride, jpeg_origin=opts.start)
@@ -1134,7 +1153,9 @@ def _initial_summary(plan: "RunPlan", input_path, opts: RunOptions, jobs: int, n
                    **({"calibration": plan.calibration.to_dict()} if plan.calibration is not None else {})},
         "orientation": orientation_summary(plan),
         "time": time_summary(plan.info, []),
-        "settings": {k: v for k, v in asdict(opts).items() if k not in ("masks", "timestamps", "extra_sinks", "origin")},
+        "settings": {k: v for k, v in asdict(opts).items()
+                     if k not in ("masks", "timestamps", "extra_sinks", "origin", "policy")},
+        "status_policy": asdict(plan.settings.policy),
         "settings_origin": {"preset": None, "config": None, **(opts.origin or {})},
         "covariance": _covariance_summary(opts),
         "scale": {"policy": plan.scale.policy, "meaning": plan.scale.meaning},

@@ -8,7 +8,7 @@ small, cheap and deterministic: the same measurements give the same track.
 
 Continuity (:func:`choose_by_continuity`): among solutions that fit about as well
 (robust cost within ``CONTINUITY_COST_RATIO`` of the best), the one that departs least
-from the previous pair's motion, ``|d omega| f dt / AMBIGUITY_PX + heading change /
+from the previous pair's motion, ``|d omega| f dt / CONTINUITY_OMEGA_PX + heading change /
 HEADING_SCALE_DEG``; for a planar pair right after a planar pair, the plane that continues
 the previous plane.
 """
@@ -32,14 +32,14 @@ from .core.uncertainty import hidden_translation_covariance
 from .measure import PairMeasurement
 
 __all__ = ["Tracker", "TrackedPair", "MotionHistory", "ScalePolicy", "choose_by_continuity", "LOOKAHEAD_PAIRS",
-           "omega_sigma_px", "grade_by_uncertainty", "CONTINUITY_COST_RATIO", "AMBIGUITY_PX", "HEADING_SCALE_DEG",
+           "omega_sigma_px", "grade_by_uncertainty", "CONTINUITY_COST_RATIO", "CONTINUITY_OMEGA_PX", "HEADING_SCALE_DEG",
            "SCALE_SOURCES", "SCALE_STATUSES", "MAX_RATIO_LOG_SIGMA"]
 
 CONTINUITY_COST_RATIO = 1.5  # minima within this factor of the best cost compete on continuity
-# A rotation difference that moves the image by AMBIGUITY_PX counts as much as a heading
+# A rotation difference that moves the image by CONTINUITY_OMEGA_PX counts as much as a heading
 # change of HEADING_SCALE_DEG (measured: 3, 10, 30 deg and rotation alone on the real
 # sequences; 30 was best or equal on each, docs/accuracy.md).
-AMBIGUITY_PX = 2.0  # continuity's unit of rotation difference (not tied to --ambiguity-px)
+CONTINUITY_OMEGA_PX = 2.0  # continuity's unit of rotation difference, px (not the status policy's ambiguity_px)
 HEADING_SCALE_DEG = 30.0
 UNRESOLVED = "unresolved"  # diagnostics["chosen_by"] of a planar pair chosen without anything to choose by
 SCALE_SOURCES = ("ratio", "held", "speed", "plane")
@@ -129,7 +129,7 @@ def choose_by_continuity(est: Egomotion, history: MotionHistory, dt: float, foca
         decide), its residual and covariance when the chosen minimum has none. Unchanged
         when there is nothing to choose or no history to choose by.
     """
-    scale = AMBIGUITY_PX / (focal_px * dt)  # a rotation difference that moves the image by AMBIGUITY_PX
+    scale = CONTINUITY_OMEGA_PX / (focal_px * dt)  # a rotation difference that moves the image by CONTINUITY_OMEGA_PX
     if not est.alternatives:
         return est
     candidates = est.candidates
@@ -323,6 +323,11 @@ class Tracker:
     def __init__(self, focal_px: float, scale: ScalePolicy = ScalePolicy(), lookahead: int = LOOKAHEAD_PAIRS,
                  policy: StatusPolicy = DEFAULT_POLICY, principal_point: Optional[tuple] = None,
                  flow_precision_px: float = FLOW_PRECISION_PX):
+        if not isinstance(policy, StatusPolicy):
+            raise TypeError(f"policy must be a flowmotion.StatusPolicy, got {type(policy).__name__}")
+        if isinstance(flow_precision_px, bool) or not (isinstance(flow_precision_px, (int, float, np.number))
+                                                       and math.isfinite(flow_precision_px) and flow_precision_px >= 0):
+            raise ValueError(f"flow_precision_px must be a finite number >= 0, got {flow_precision_px!r}")
         self.focal_px = float(focal_px)
         # pixel position of the optical axis (None: the middle of each pair's samples) and the
         # flow beyond a rotation that a pair's fit would have taken for a translation (pixels)

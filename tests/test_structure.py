@@ -14,7 +14,6 @@ import ast
 import tomllib
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "flowmotion"
@@ -139,12 +138,45 @@ def test_functions_are_short_and_narrow():
     assert sorted(set(WIDE_FUNCTIONS) - wide) == [], "no longer wide: remove from WIDE_FUNCTIONS"
 
 
-@pytest.mark.parametrize("name", ["flowmotion.core.egomotion"])
-def test_the_estimator_package_keeps_its_public_names(name):
-    import importlib
+# The public names of flowmotion.core.egomotion before it became a package (its __all__ then),
+# and one added since (omega_sigma_px): the split must not drop one.
+ESTIMATOR_NAMES = ("Egomotion", "EstimatorConfig", "PlaneGeometry", "Status", "STATUSES", "OMEGA_STATUSES",
+                   "DEFAULT_FOCAL_PX", "egomotion_failure", "egomotion_linear", "egomotion_vehicle",
+                   "estimate_egomotion", "from_scene_motion", "orient_by_depth", "DEFAULT_CONFIG", "omega_sigma_px")
 
-    module = importlib.import_module(name)
-    assert all(hasattr(module, n) for n in module.__all__)
+
+def test_the_estimator_package_keeps_its_public_names():
+    import flowmotion.core.egomotion as egomotion
+
+    assert set(ESTIMATOR_NAMES) <= set(egomotion.__all__)
+    assert all(hasattr(egomotion, n) for n in egomotion.__all__)
+
+
+def test_no_module_reaches_into_another_modules_private_names():
+    """``module._name`` on a flowmotion module imported as a name (``from . import kernels``,
+    ``import flowmotion.x as y``): the import test above sees only ``from x import _y``."""
+    leaks = []
+    for path in _modules():
+        name = _dotted(path)
+        tree = ast.parse(path.read_text())
+        modules = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and _absolute(name, path, node).startswith("flowmotion"):
+                base = _absolute(name, path, node)
+                modules |= {a.asname or a.name for a in node.names
+                            if _is_module(f"{base}.{a.name}")}
+            elif isinstance(node, ast.Import):
+                modules |= {a.asname for a in node.names if a.name.startswith("flowmotion") and a.asname}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in modules \
+                    and node.attr.startswith("_") and not node.attr.startswith("__"):
+                leaks.append(f"{name}: {node.value.id}.{node.attr}")
+    assert leaks == []
+
+
+def _is_module(dotted: str) -> bool:
+    relative = Path(*dotted.split("."))
+    return (ROOT / relative).with_suffix(".py").is_file() or (ROOT / relative / "__init__.py").is_file()
 
 
 def test_the_status_table_in_docs_is_current():

@@ -42,6 +42,7 @@ _LAZY = {
         "sandwich_covariance", "spatial_meat"
     ), ".uncertainty"),
     **dict.fromkeys(("FlowErrorModel", "INDEPENDENT"), ".flow_error"),
+    **dict.fromkeys(("StatusPolicy", "DEFAULT_POLICY"), ".status_policy"),
 }
 __all__ = sorted(_LAZY)
 

@@ -130,11 +130,11 @@ class Egomotion:
     residual_rms: float = float("nan")
     plane: Optional[PlaneGeometry] = None
     omega_gap: float = float("nan")
-    parallax_px: float = float("nan")
     message: str = ""
     diagnostics: dict = field(default_factory=dict)
     method: str = ""
     structure: Optional[object] = None
+    parallax_px: float = float("nan")  # last: the fields before keep their positions
 
     def __post_init__(self):
         object.__setattr__(self, "status", Status(self.status))
