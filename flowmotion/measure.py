@@ -712,29 +712,28 @@ class _PairPasses:
         a, b, state, settings, index, dt, seed, timings = (self.a, self.b, self.state, self.settings, self.prev.index,
                                                            self.dt, self.seed, self.timings)
         cam = settings.camera
-        t1 = _cpu()
-        pilot_field = backward if backward is not None else np.asarray(state["pilot"](b, a), dtype=np.float32)
-        t2 = _cpu()
-        timings["flow"] += t2 - t1
-        # Its own random stream: the flow pass draws the same samples with and without a pilot.
-        pilot_rng = np.random.default_rng((settings.seed, index, 2))
-        p_prev, p_curr = sampler.pilot(b, pilot_field, pilot_rng, PILOT_SAMPLES)
-        # A rotation that moves the image by more than prewarp_min_px shows as flow that
-        # large: without any, there is nothing to derotate and no pilot estimate to make.
-        moving = len(p_prev) >= 8 and float(np.percentile(np.linalg.norm(p_curr - p_prev, axis=1), 99)) \
-            > settings.prewarp_min_px
-        H, pilot_omega = None, np.full(3, np.nan)
-        if moving:
-            x1p, x2p = cam.normalize(p_prev), cam.normalize(p_curr)
-            seen = np.isfinite(x1p).all(axis=1) & np.isfinite(x2p).all(axis=1)
-            x1p, x2p = x1p[seen], x2p[seen]
-            pilot = estimate_egomotion(x1p, (x2p - x1p) / dt, dt=dt, focal_px=cam.focal_px,
-                                       threshold_px=settings.threshold_px, flow_precision_px=settings.flow_precision_px,
-                                       seed=seed, policy=settings.policy, config=PILOT_CONFIG)
-            if pilot.ok:
-                pilot_omega = pilot.omega
-                H = derotation_warp(cam, pilot, dt, settings.prewarp_min_px, PREWARP_AGREEMENT_PX)
-        timings["egomotion"] += _cpu() - t2
+        with stage(timings, "flow"):
+            pilot_field = backward if backward is not None else np.asarray(state["pilot"](b, a), dtype=np.float32)
+        with stage(timings, "egomotion"):
+            # Its own random stream: the flow pass draws the same samples with and without a pilot.
+            pilot_rng = np.random.default_rng((settings.seed, index, 2))
+            p_prev, p_curr = sampler.pilot(b, pilot_field, pilot_rng, PILOT_SAMPLES)
+            # A rotation that moves the image by more than prewarp_min_px shows as flow that
+            # large: without any, there is nothing to derotate and no pilot estimate to make.
+            moving = len(p_prev) >= 8 and float(np.percentile(np.linalg.norm(p_curr - p_prev, axis=1), 99)) \
+                > settings.prewarp_min_px
+            H, pilot_omega = None, np.full(3, np.nan)
+            if moving:
+                x1p, x2p = cam.normalize(p_prev), cam.normalize(p_curr)
+                seen = np.isfinite(x1p).all(axis=1) & np.isfinite(x2p).all(axis=1)
+                x1p, x2p = x1p[seen], x2p[seen]
+                pilot = estimate_egomotion(x1p, (x2p - x1p) / dt, dt=dt, focal_px=cam.focal_px,
+                                           threshold_px=settings.threshold_px,
+                                           flow_precision_px=settings.flow_precision_px, seed=seed,
+                                           policy=settings.policy, config=PILOT_CONFIG)
+                if pilot.ok:
+                    pilot_omega = pilot.omega
+                    H = derotation_warp(cam, pilot, dt, settings.prewarp_min_px, PREWARP_AGREEMENT_PX)
         return H, pilot_omega
 
     def flow_pass(self, check: dict, backward, rng, H, start=None) -> tuple:

@@ -19,10 +19,9 @@ from ..status_policy import DEFAULT_POLICY, StatusPolicy
 from ..uncertainty import FlowErrorModel
 from .basins import check_basin, drop_behind, planar_basins
 from .covariance import mark_ambiguous, with_flow_error
-from .linear import linear_start
 from .model_selection import Decision, decide_model, rotation_result
 from .planar import planar_solutions
-from .ransac import Start, choose_start, ransac_start
+from .ransac import GivenMotion, LinearOnInliers, RansacStart, WarmStart
 from .rays import PassFlows, Rays, as_weights, fit_rotation, flow_span, rms, rotation_matrix, vec3
 from .refine import Fit, noise_scale, refine, refine_general
 from .types import (DEFAULT_CONFIG, DEFAULT_FOCAL_PX, MIN_GENERAL_SAMPLES, Egomotion, EstimatorConfig, Status, Units,
@@ -216,7 +215,7 @@ def _derotation_passes(rays: Rays, w, units: Units, cfg: EstimatorConfig, rng, d
     if given is not None:
         R = rotation_matrix(-given.omega * dt)
         v_given = -given.v if np.all(np.isfinite(given.v)) else None
-        start = (np.zeros(3), v_given) if v_given is not None else None
+        start = GivenMotion(np.zeros(3), v_given) if v_given is not None else None
     if perspective:
         x1, y1, x2, y2 = (np.ascontiguousarray(a) for a in (q[:, 0], q[:, 1], q2[:, 0], q2[:, 1]))
         flow = np.zeros_like(q)
@@ -241,9 +240,9 @@ def _derotation_passes(rays: Rays, w, units: Units, cfg: EstimatorConfig, rng, d
             # The next pass starts where this one ended (no remaining rotation, the
             # translation direction seen from the newly derotated frame), or from the linear
             # solution on this pass's inliers, whichever a short refinement fits better.
-            start = Start(np.zeros(3), rotation_matrix(step).T @ -est.v, est.inliers)
+            start = WarmStart(np.zeros(3), rotation_matrix(step).T @ -est.v, est.inliers)
         else:
-            start = est.inliers  # the linear solution on these flows
+            start = LinearOnInliers(est.inliers)  # the linear solution on these flows
         # Converged once the update is below half its own uncertainty, below
         # derotation_tol, or so small that the first-order model's error from it,
         # |rho|^2 (1 + |x|^2), is a small fraction of the flow's noise per frame.
@@ -262,32 +261,19 @@ def _velocity_estimate(rays: Rays, w, units: Units, cfg: EstimatorConfig, rng, d
                        light=False):
     """One differential estimate (flow per unit time of ``u``): the phases of
     :func:`estimate_egomotion`. With ``decision`` the model is not chosen again; ``start``
-    replaces the robust start and the basin check: the inliers of a previous pass (start
-    from the linear solution on them) or a scene ``(omega, v)``; ``light`` stops after
-    phase 4, refined on at most ``cfg.coarse_samples`` flows. Returns the estimate and the
-    model decision."""
+    (a start state of :mod:`.ransac`: ``WarmStart``, ``GivenMotion``, ``LinearOnInliers``;
+    None: ``RansacStart``) replaces the robust start, and the basin check with it; ``light``
+    stops after phase 4, refined on at most ``cfg.coarse_samples`` flows. Returns the
+    estimate and the model decision."""
     q, u, perspective = rays.q, rays.u, rays.perspective
     n = len(q)
     method = METHOD
-    # The RANSAC threshold is in pixels per unit time of u (the estimator's documented
-    # unit: per second in the pipeline, where 2 px/s is 0.067 px per frame at 30 fps - a
-    # narrow consensus among the most precise flows, which the accuracy depends on).
-    thr = units.threshold_px / units.focal
     noise_floor = cfg.noise_floor_px * units.px
     inlier_floor = cfg.inlier_floor_px * units.px
     used = w > 0
 
-    # 1. Robust start.
-    hypotheses = 0
-    sv = lam = None
-    if isinstance(start, Start):
-        omega, v = choose_start(rays, w, used, start, cfg, rng)
-    elif isinstance(start, tuple):
-        omega, v = start
-    elif start is not None and np.count_nonzero(start) >= MIN_GENERAL_SAMPLES:
-        omega, v, sv, lam = linear_start(rays, w * start)
-    else:
-        omega, v, hypotheses = ransac_start(rays, w, thr, rng, units, cfg)
+    # 1. Robust start (RANSAC unless the pass is given a start state).
+    omega, v, sv, lam, hypotheses = (start if start is not None else RansacStart()).initial(rays, w, units, cfg, rng)
     if omega is None or not np.all(np.isfinite(omega)) or not np.all(np.isfinite(v)):
         return egomotion_failure("failed", n, method, "no usable hypothesis"), decision
     # Outliers are modelled as uniform over +-span, the flows' own magnitude scale.

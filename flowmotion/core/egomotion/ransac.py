@@ -66,7 +66,8 @@ def ransac_start(rays: Rays, weights, threshold, rng, units: Units, cfg: Estimat
     scores them on ``cfg.ransac_score_samples`` flows by ``sum min(r^2, threshold^2)`` of the
     residuals (75) (perspective rays: one compiled pass, :func:`kernels.ransac_batch`). The
     count adapts: hypotheses until the chance of having missed an all-inlier sample is below
-    ``1 - units.confidence`` (at most ``units.max_hypotheses``). With ``cfg.local_optimization = k`` the k best hypotheses are then
+    ``1 - units.confidence`` (at most ``units.max_hypotheses``). With
+    ``cfg.local_optimization = k`` the k best hypotheses are then
     refined by iterated linear fits on the score samples within the threshold (LO-RANSAC,
     Chum et al. 2003).
     """
@@ -135,17 +136,7 @@ def ransac_start(rays: Rays, weights, threshold, rng, units: Units, cfg: Estimat
     return best[1], best[2], done
 
 
-@dataclass(frozen=True)
-class Start:
-    """Where a derotation pass may start: the previous pass's solution (scene omega, v in
-    the newly derotated frame) or the linear solution on its inliers."""
-
-    omega: np.ndarray
-    v: np.ndarray
-    inliers: np.ndarray
-
-
-def choose_start(rays: "Rays", w, used, start: Start, cfg: EstimatorConfig, rng):
+def choose_start(rays: "Rays", w, used, start: "WarmStart", cfg: EstimatorConfig, rng):
     """Of the warm start and the linear restart, the one a short LM refinement on a
     subsample fits better (Cauchy cost): a warm start keeps the previous basin, the linear
     solution of the derotated flow can leave a wrong one (fast turns)."""
@@ -169,3 +160,56 @@ def choose_start(rays: "Rays", w, used, start: Start, cfg: EstimatorConfig, rng)
         if best is None or cost < best[0]:
             best = (cost, om, v)
     return best[1], best[2]
+
+
+# --------------------------------------------------------------------------- start states
+# What a pass starts from, one object each (``initial`` -> scene omega, v, the linear system's
+# singular values and lambda where it was solved, and the RANSAC hypotheses drawn).
+@dataclass(frozen=True)
+class WarmStart:
+    """Start a derotation pass from the previous pass's solution (scene omega, v in the newly
+    derotated frame) or from the linear solution on its inliers, whichever a short refinement
+    fits better (:func:`choose_start`)."""
+
+    omega: np.ndarray
+    v: np.ndarray
+    inliers: np.ndarray
+
+    def initial(self, rays: "Rays", w, units: Units, cfg: EstimatorConfig, rng) -> tuple:
+        return (*choose_start(rays, w, w > 0, self, cfg, rng), None, None, 0)
+
+
+@dataclass(frozen=True)
+class GivenMotion:
+    """Start from a scene motion as it is (another pass's estimate of the same pair)."""
+
+    omega: np.ndarray
+    v: np.ndarray
+
+    def initial(self, rays: "Rays", w, units: Units, cfg: EstimatorConfig, rng) -> tuple:
+        return self.omega, self.v, None, None, 0
+
+
+@dataclass(frozen=True)
+class LinearOnInliers:
+    """Start from the linear solution on a previous pass's inliers (RANSAC with fewer than 8)."""
+
+    inliers: np.ndarray
+
+    def initial(self, rays: "Rays", w, units: Units, cfg: EstimatorConfig, rng) -> tuple:
+        if np.count_nonzero(self.inliers) < MIN_GENERAL_SAMPLES:
+            return RansacStart().initial(rays, w, units, cfg, rng)
+        return (*linear_start(rays, w * self.inliers), 0)
+
+
+@dataclass(frozen=True)
+class RansacStart:
+    """Start from MSAC over 8-flow linear hypotheses (:func:`ransac_start`); the only start
+    whose result the basin check examines (it counts its hypotheses)."""
+
+    def initial(self, rays: "Rays", w, units: Units, cfg: EstimatorConfig, rng) -> tuple:
+        # The RANSAC threshold is in pixels per unit time of u (the estimator's documented
+        # unit: per second in the pipeline, where 2 px/s is 0.067 px per frame at 30 fps - a
+        # narrow consensus among the most precise flows, which the accuracy depends on).
+        omega, v, hypotheses = ransac_start(rays, w, units.threshold_px / units.focal, rng, units, cfg)
+        return omega, v, None, None, hypotheses
