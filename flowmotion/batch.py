@@ -898,7 +898,7 @@ class _Batch:
     def write(self, i: int, item: BatchItem, win: "_Window", client) -> None:
         """Track and write input ``i`` from its chunks' measurements as they arrive (its row says
         how it went; an engine failure stops the batch, any other failure only this input)."""
-        from .pipeline import write_run
+        from .pipeline import RunHooks, write_run
 
         plan, opts, messages, n_pairs = self.plans[i]
         row = self.rows[i]
@@ -922,7 +922,7 @@ class _Batch:
 
         try:
             result = write_run(plan, item.input, run_dir, opts, stream, jobs=sum(_nthreads(client).values()),
-                               notices=messages, progress=pair_progress)
+                               notices=messages, hooks=RunHooks(progress=pair_progress))
         except KeyboardInterrupt as exc:
             row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
             row.update(_written(run_dir, worker_s[0]))

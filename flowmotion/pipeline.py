@@ -59,7 +59,8 @@ from .smooth import PairSmoother, SmoothSettings, parse_noise
 from .timing import stage
 from .track import ScalePolicy, Tracker
 
-__all__ = ["RunOptions", "RunResult", "RunPlan", "OutputExistsError", "OWN_OUTPUTS", "own_outputs", "SUMMARY_FILE", "validate_options", "run", "plan_run", "write_run", "measure_video",
+__all__ = ["RunOptions", "RunResult", "RunPlan", "OutputExistsError", "OWN_OUTPUTS", "own_outputs", "SUMMARY_FILE",
+           "validate_options", "run", "plan_run", "write_run", "RunHooks", "run_policy", "measure_video",
            "ground_truth_rates", "rotation_prewarp", "ESTIMATORS", "check_run_arguments"]
 
 JPEG_QUALITY = 80
@@ -821,8 +822,8 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
         if first:  # a single frame: no pair
             yield first.pop()
 
-    return write_run(plan, input_path, out_dir, opts, stream, jobs=jobs, notices=notices, progress=progress,
-                     notice=notice)
+    return write_run(plan, input_path, out_dir, opts, stream, jobs=jobs, notices=notices,
+                     hooks=RunHooks(progress, notice))
 
 
 def check_run_arguments(input_path, out_dir, camera, options) -> None:
@@ -860,17 +861,17 @@ def _covariance_summary(opts: RunOptions) -> dict:
 
 
 def write_run(plan: "RunPlan", input_path, out_dir, opts: RunOptions, stream: Callable[[dict], Iterator],
-              jobs: int = 1, notices: Optional[list] = None,
-              progress: Optional[Callable[[int, Optional[int]], None]] = None,
-              notice: Optional[Callable[[str], None]] = None) -> RunResult:
+              jobs: int = 1, notices: Optional[list] = None, hooks: Optional["RunHooks"] = None) -> RunResult:
     """Track and write a planned run: the sequential half of :func:`run`, shared with
     :mod:`flowmotion.batch`.
 
     ``stream(timing)`` yields the run's first :class:`Frame`, then its
     :class:`PairMeasurement` objects in frame order (wherever they were measured); it may
     add seconds to ``timing``'s keys. Every file is written as the pairs come, and
-    summary.json says how the run ended.
+    summary.json says how the run ended. ``hooks``: the caller's progress and notice callbacks
+    (:class:`RunHooks`).
     """
+    hooks = RunHooks() if hooks is None else hooks
     out_dir = Path(out_dir)
     notices = [] if notices is None else notices
     names = run_sinks(opts)
@@ -883,14 +884,14 @@ def write_run(plan: "RunPlan", input_path, out_dir, opts: RunOptions, stream: Ca
             msg = (f"{out_dir}: a run that ended without finishing held this folder (pid {held.get('pid', '?')}, "
                    f"started {held.get('started', '?')}: killed?); this run takes it over")
             notices.append(msg)
-            if notice:
-                notice(msg)
-        return _RunWriter(plan, input_path, opts, outdir, names, jobs, notices, _Hooks(progress, notice)).run(stream)
+            if hooks.notice:
+                hooks.notice(msg)
+        return _RunWriter(plan, input_path, opts, outdir, names, jobs, notices, hooks).run(stream)
     finally:
         outdir.release()
 
 
-class _Hooks(NamedTuple):
+class RunHooks(NamedTuple):
     """A run's callbacks: ``progress(written, total or None)`` and ``notice(message)`` (None: not told)."""
 
     progress: Optional[Callable[[int, Optional[int]], None]] = None
@@ -935,7 +936,7 @@ class _RunWriter:
     the accounting of what was written (:func:`_write_locked` drives it)."""
 
     def __init__(self, plan: "RunPlan", input_path, opts: RunOptions, outdir: "_OutputDir", names: list, jobs: int,
-                 notices: list, hooks: "_Hooks"):
+                 notices: list, hooks: RunHooks):
         out_dir = outdir.path
         self.plan, self.opts, self.out_dir, self.outdir, self.names = plan, opts, out_dir, outdir, names
         self.input_path, self.notices, self.hooks = input_path, notices, hooks
