@@ -391,7 +391,7 @@ def _end_of_run(summary: dict, out_dir: Path, gt: Optional[Path], recording: boo
     matched = summary.get("ground_truth", {})
     how = (f" --gt-match {matched['matched_by']}" if matched.get("matched_by")
            and summary.get("settings", {}).get("gt_match", "auto") != "auto" else "") \
-        + (f" --gt-offset {matched['offset_s']:g}" if matched.get("offset_s") else "")
+        + (f" --gt-offset {matched['offset_s']!r}" if matched.get("offset_s") else "")
     how = (f" --gt-format {matched['format']}" if matched.get("format", "tum") != "tum" else "") + how
     if gt and not summary.get("accuracy"):  # it matched no pair: eval would refuse it the same way
         typer.echo(f"  flowmotion eval {_shell_quote(out_dir)} --gt GROUND_TRUTH (one that matches the frames' times)")

@@ -162,7 +162,7 @@ class RawSettings:
             from flowmotion.config import settings_from_toml
             from flowmotion.errors import OptionsError
 
-            if not str(self.config).strip():
+            if str(self.config) == "":
                 raise OptionsError("--config: an empty path (give a TOML file)")
 
             from_file = {k: v for k, v in settings_from_toml(self.config).items() if k not in self._given}

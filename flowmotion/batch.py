@@ -301,35 +301,37 @@ def _beside(folders, filename: str) -> Optional[str]:
 
 # Settings that do not change what a run writes (a re-run with other values may skip it).
 _RESULT_NEUTRAL_SETTINGS = ("jobs", "overwrite", "masks", "timestamps", "extra_sinks", "origin", "policy")
+# Settings that change no row of a run that does not smooth
+_SMOOTHING_SETTINGS = ("smooth_lag", "smooth_model", "smooth_omega_noise", "smooth_heading_noise")
 
 
 def _other_run(previous: dict, item: "BatchItem", opts) -> str:
     """What differs between a completed run's summary.json and this input with these
-    settings ("" when nothing does: the run may be skipped)."""
+    settings ("" when nothing does: the run may be skipped). Compared as the run records them
+    (:func:`flowmotion.pipeline.summary_settings`: a policy's values of its settings), the
+    status policy too (a summary written before it had none: the default's), and the smoothing
+    settings only where a run smooths."""
     from dataclasses import asdict
+
+    from .core.status_policy import DEFAULT_POLICY
+    from .pipeline import run_policy, summary_settings
 
     given = previous.get("input", {})
     resolved = given.get("resolved") or (os.path.realpath(given["path"]) if given.get("path") else "")
     if resolved != os.path.realpath(item.input):
         return f"another input ({given.get('path', '?')})"
-    now = json.loads(json.dumps({k: v for k, v in asdict(opts).items() if k not in _RESULT_NEUTRAL_SETTINGS},
+    policy = run_policy(opts)
+    neutral = set(_RESULT_NEUTRAL_SETTINGS) | (set() if opts.smooth else set(_SMOOTHING_SETTINGS))
+    now = json.loads(json.dumps({k: v for k, v in summary_settings(opts, policy).items() if k not in neutral},
                                 default=str))
-    before = previous.get("settings", {})
+    before = dict(previous.get("settings", {}))
+    now.update({f"status_policy.{k}": v for k, v in asdict(policy).items()})
+    before.update({f"status_policy.{k}": v for k, v in (previous.get("status_policy")
+                                                         or asdict(DEFAULT_POLICY)).items()})
     changed = sorted(k for k, v in now.items() if k in before and before[k] != v)
-    from .pipeline import run_policy
-
-    policy_now, policy_before = asdict(run_policy(opts)), previous.get("status_policy")
-    if policy_before is not None:  # the status rules' thresholds (a library policy) count too
-        changed += sorted(f"status_policy.{k}" for k, v in policy_now.items() if policy_before.get(k) != v)
     if changed:
-        def was(k):
-            return before[k] if k in before else policy_before.get(k.split(".", 1)[1])
-
-        def now_of(k):
-            return now[k] if k in now else policy_now[k.split(".", 1)[1]]
-
         return "the same input with other settings (" + ", ".join(
-            f"{k} {was(k)!r} -> {now_of(k)!r}" for k in changed[:3]) + (", ..." if len(changed) > 3 else "") + ")"
+            f"{k} {before[k]!r} -> {now[k]!r}" for k in changed[:3]) + (", ..." if len(changed) > 3 else "") + ")"
     return ""
 
 
@@ -753,11 +755,12 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     BatchResult; ``batch_summary.json`` and ``.csv`` are written in ``out_dir`` (and
     rewritten after every input, so an interrupted batch keeps them).
     """
-    from .pipeline import RunOptions
+    from .pipeline import RunOptions, run_policy
 
     if window is not None and not (isinstance(window, int) and not isinstance(window, bool) and window >= 1):
         raise ValueError(f"window must be a positive number of pairs, got {window!r}")
     options = options or RunOptions()
+    run_policy(options)  # the batch's own options (a policy that disagrees with them) before any row's
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     batch = _Batch(items, out_dir, options, progress, notice)

@@ -416,6 +416,20 @@ def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] 
     if unknown:
         raise OptionsError(f"unknown sink {unknown[0]!r}; registered: {', '.join(SINKS)}")
     run_policy(opts)  # a policy of the right kind that does not disagree with the settings
+    origin = opts.origin
+    if origin is not None and not (isinstance(origin, dict) and set(origin) <= {"preset", "config"}
+                                   and all(v is None or isinstance(v, str) for v in origin.values())):
+        raise OptionsError(f"origin must be None or a dict of 'preset' and 'config' (str or None), got {origin!r}")
+
+
+def summary_settings(opts: "RunOptions", policy: StatusPolicy) -> dict:
+    """summary.json's ``settings``: the run's options as run, the policy's value of each
+    setting that is a field of it (``RunOptions(policy=P)`` with ``max_sigma_px`` at its default
+    ran with P's), JSON-ready (batch compares them before skipping a completed input)."""
+    settings = {k: v for k, v in asdict(opts).items() if k not in ("masks", "timestamps", "extra_sinks", "origin",
+                                                                    "policy")}
+    settings.update({k: getattr(policy, k) for k in settings if hasattr(policy, k)})
+    return settings
 
 
 def run_policy(opts: "RunOptions") -> StatusPolicy:
@@ -1013,11 +1027,15 @@ class _RunWriter:
         while self.pending:
             pair = self.pending.popleft()
             self._check_ground_truth_times(pair.measurement)
+            counted = False
             for name, sink in self.sinks:
                 with stage(self.timing, "recording" if name == "recording" else "write"):
                     sink.write(pair)
-                if getattr(sink, "counts_rows", False):  # counted with its motion.csv row (the summary never disagrees)
-                    self.account.add(pair)
+                if not counted and getattr(sink, "counts_rows", False):
+                    self.account.add(pair)  # with its motion.csv row (the summary never disagrees), once
+                    counted = True
+            if not counted:  # no sink declares it (a replaced motion sink): once every sink has the pair
+                self.account.add(pair)
             if self.account.written == 1:
                 self.outdir.commit()
             self.summary["frames_processed"] = self.account.written
@@ -1154,8 +1172,7 @@ def _initial_summary(plan: "RunPlan", input_path, opts: RunOptions, jobs: int, n
                    **({"calibration": plan.calibration.to_dict()} if plan.calibration is not None else {})},
         "orientation": orientation_summary(plan),
         "time": time_summary(plan.info, []),
-        "settings": {k: v for k, v in asdict(opts).items()
-                     if k not in ("masks", "timestamps", "extra_sinks", "origin", "policy")},
+        "settings": summary_settings(opts, plan.settings.policy),
         "status_policy": asdict(plan.settings.policy),
         "settings_origin": {"preset": None, "config": None, **(opts.origin or {})},
         "covariance": _covariance_summary(opts),

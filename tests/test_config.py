@@ -214,6 +214,8 @@ def test_a_config_file_sets_a_run_and_the_command_line_overrides_it(tmp_path):
 
     with pytest.raises(OptionsError, match="--config: an empty path"):
         RawSettings({}, {}, config="").fields()
+    with pytest.raises(OptionsError, match="cannot read --config"):  # " " is a file name like any other
+        RawSettings({}, {}, config=" ").fields()
 
     # the command line: --config's values, then the flags given (they win); a bad file is exit 2
     from flowmotion.synth import render_scene, write_scene

@@ -103,8 +103,11 @@ def test_a_library_policy_is_the_one_every_stage_applies(tmp_path):
     assert rows["policy"] == rows["settings"] != rows["default"]
     with open(tmp_path / "policy" / "motion.csv") as fh:
         assert "uncertain" in [row["status"] for row in csv.DictReader(fh)]
-    recorded = json.loads((tmp_path / "policy" / "summary.json").read_text())["status_policy"]
+    summary = json.loads((tmp_path / "policy" / "summary.json").read_text())
+    recorded = summary["status_policy"]
     assert recorded == asdict(strict) and set(recorded) == {f.name for f in fields(StatusPolicy)}
+    # the settings say what ran (review: settings.max_sigma_px 0.5 beside the policy's 0.02)
+    assert (summary["settings"]["max_sigma_px"], summary["settings"]["ambiguity_px"]) == (0.02, 0.5)
 
 
 def test_the_smallest_run_median_does_not_crash_the_tracker():
@@ -113,3 +116,72 @@ def test_the_smallest_run_median_does_not_crash_the_tracker():
     assert np.isnan(tracker._typical_sigma_px())
     est = Egomotion(np.zeros(3), np.array([0, 0, 1.0]), "ok", np.ones(200, bool), np.eye(6) * 1e-8)
     assert grade_by_uncertainty(est, 1 / 30, 500.0, tracker.policy, tracker._typical_sigma_px()).status == "ok"
+
+
+def test_summary_json_counts_each_pair_once_whatever_the_sinks(tmp_path):
+    """Review: a sink subclassing MotionSink (counts_rows inherited) doubled frames_processed and
+    the counts; a replaced "motion" sink without the attribute counted nothing (the run failed
+    as "fewer than two frames")."""
+    from flowmotion.sinks import SINKS, STANDARD_SINKS, MotionSink, register_sink
+    from flowmotion.synth import render_scene, write_scene
+
+    clip = write_scene(render_scene("corridor", n_frames=6, width=160, height=120), tmp_path / "clip")
+    from flowmotion.io.camera import load_camera
+
+    camera = load_camera(clip["camera"])
+
+    class MotionCopy(MotionSink):
+        filename = "motion_copy.csv"
+        content = "a copy of motion.csv"
+
+    class Plain:  # no Sink base, no counts_rows
+        filename, content = "motion.csv", "rows"
+
+        def __init__(self, ctx):
+            self.fh = open(ctx.out_dir / "motion.csv", "w")
+
+        def start(self, first, image):
+            self.fh.write("frame\n")
+
+        def write(self, pair):
+            self.fh.write(f"{pair.measurement.index}\n")
+
+        def close(self):
+            self.fh.close()
+
+    saved = (dict(SINKS), list(STANDARD_SINKS))
+    try:
+        register_sink("motion_copy", MotionCopy)
+        copied = fm.run(clip["video"], tmp_path / "copy", camera,
+                        fm.RunOptions(recording=False, regions="none", extra_sinks=("motion_copy",)))
+        assert copied.summary["frames_processed"] == sum(copied.summary["counts"].values()) == 5
+        register_sink("motion", Plain, standard=True)
+        plain = fm.run(clip["video"], tmp_path / "plain", camera, fm.RunOptions(recording=False, regions="none"))
+        assert plain.summary["status"] == "completed" and plain.summary["frames_processed"] == 5
+    finally:
+        SINKS.clear(), SINKS.update(saved[0])
+        STANDARD_SINKS[:] = saved[1]
+
+
+def test_batch_compares_the_policy_and_the_smoothing_a_run_used():
+    """Review: a completed run whose summary.json predates status_policy was skipped under another
+    policy (it is the default's); smoothing settings refused a re-run of a row that never smoothed."""
+    from flowmotion.batch import BatchItem, _other_run
+    from flowmotion.pipeline import summary_settings
+
+    item = BatchItem(name="a", input=__file__)
+    opts = fm.RunOptions()
+    previous = {"input": {"path": __file__}, "settings": json.loads(json.dumps(
+        summary_settings(opts, DEFAULT_POLICY), default=str))}
+    assert _other_run(previous, item, opts) == ""  # an old summary: the default policy
+    strict = fm.RunOptions(policy=replace(DEFAULT_POLICY, min_ok_inliers=100_000))
+    assert "status_policy.min_ok_inliers 100 -> 100000" in _other_run(previous, item, strict)
+    assert _other_run(previous, item, fm.RunOptions(smooth_model="random_walk")) == ""  # it does not smooth
+    assert "smooth" in _other_run(previous, item, fm.RunOptions(smooth=True))
+
+
+def test_the_origin_of_the_settings_is_checked_before_a_run():
+    validate_options(fm.RunOptions(origin={"preset": "fast", "config": None}))
+    for bad in ("fast", ["a"], {"junk": 1}, {"preset": 3}):
+        with pytest.raises(OptionsError, match="origin must be None or a dict"):
+            validate_options(fm.RunOptions(origin=bad))
