@@ -99,7 +99,7 @@ class NotObservableError(FlowmotionError):
 
 
 class EngineError(FlowmotionError):
-    """The batch engine cannot go on (a Dask cluster without workers)."""
+    """The engine cannot go on: a Dask cluster without workers, a run's worker process that died."""
 
     exit_code = 1
 

@@ -27,6 +27,7 @@ import os
 import sys
 from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from typing import Callable, Iterable, Iterator, Optional
 
@@ -115,11 +116,14 @@ def _worker_init(initializer, initargs, owner: Optional[int] = None) -> None:
 _CONTEXT = None
 
 
-def _terminate(pool: ProcessPoolExecutor) -> None:
-    """Stop a process pool now (its workers killed), so that interpreter exit does not wait on it."""
-    for process in list(getattr(pool, "_processes", {}).values()):
+def _terminate(pool: ProcessPoolExecutor, kill: bool = False) -> None:
+    """Stop a process pool now (its workers terminated), so that interpreter exit does not wait on
+    it. ``kill``: SIGKILL, for a broken pool - the workers ignore SIGTERM (the caller stops them),
+    and CPython's manager thread of a pool whose worker died waits for the others to exit after
+    sending them SIGTERM: without this, forever (a worker killed by the OOM killer hung the run)."""
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
         try:
-            process.terminate()
+            process.kill() if kill else process.terminate()
         except (OSError, AttributeError):  # pragma: no cover - already gone
             pass
     pool.shutdown(wait=False, cancel_futures=True)
@@ -176,6 +180,9 @@ def _start_pool(jobs: int, initializer, initargs) -> ProcessPoolExecutor:
         try:
             for f in [pool.submit(_ready) for _ in range(jobs)]:
                 f.result()
+        except BrokenProcessPool as exc:  # a worker died while starting: the others killed (they ignore SIGTERM)
+            _terminate(pool, kill=True)
+            raise _worker_died(exc) from exc
         except BaseException:  # interrupted while starting: no half-started pool left to join at exit
             _terminate(pool)
             raise
@@ -285,7 +292,8 @@ def _while_workers_start(fn: Callable, source: Iterator, jobs: int, initializer,
 
 def _pooled(fn: Callable, source: Iterator, pool, window: int) -> Iterator:
     """``fn(*item)`` of the items left, on ``pool``, ``window`` in flight, in order; what is
-    not started when the consumer stops is cancelled, and the pool shut down."""
+    not started when the consumer stops is cancelled, and the pool shut down. A worker that dies
+    (a broken process pool) ends it with :class:`flowmotion.errors.EngineError`."""
     inflight: deque[Future] = deque()
     exhausted = False
     source_error: Optional[Exception] = None
@@ -300,13 +308,37 @@ def _pooled(fn: Callable, source: Iterator, pool, window: int) -> Iterator:
                 except Exception as exc:  # noqa: BLE001 - raised after the items before it
                     exhausted, source_error = True, exc
                     break
-                inflight.append(pool.submit(fn, *item))
+                inflight.append(_submitted(pool, fn, item))
             if not inflight:
                 if source_error is not None:
                     raise source_error
                 return
-            yield inflight.popleft().result()
+            yield _result(inflight.popleft())
     finally:
         for f in inflight:
             f.cancel()
-        pool.shutdown(wait=True, cancel_futures=True)
+        if getattr(pool, "_broken", False):  # a worker died (killed, out of memory): the others are not waited for
+            _terminate(pool, kill=True)
+        else:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _worker_died(exc: BaseException):
+    from .errors import EngineError
+
+    return EngineError("a measuring worker process died (killed by a signal, or by the out-of-memory killer?): the "
+                       "run stops, the pairs before it are written; --jobs 1 measures in this process")
+
+
+def _submitted(pool, fn: Callable, item: tuple) -> Future:
+    try:
+        return pool.submit(fn, *item)
+    except BrokenProcessPool as exc:
+        raise _worker_died(exc) from exc
+
+
+def _result(future: Future):
+    try:
+        return future.result()
+    except BrokenProcessPool as exc:
+        raise _worker_died(exc) from exc

@@ -756,3 +756,41 @@ def test_a_second_signal_ends_a_run_stuck_in_c(tmp_path, sig, code):
             proc.kill()
     assert proc.returncode == code and time.time() - t0 < 10, (proc.returncode, stderr)
     assert "at once (a second signal" in stderr and "Traceback" not in stderr, stderr
+
+
+def test_a_worker_killed_mid_run_ends_the_run_in_one_line(tmp_path):
+    """Review: a measuring worker of --jobs 2 killed (SIGKILL, as the out-of-memory killer does)
+    hung the run for ever in 3 of 6 tries: the other worker ignores SIGTERM, which is all that
+    CPython's broken-pool handling sends it. Now: exit 1, one line, summary.json says error."""
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "flowmotion", "run", str(root / "sample_data/corridor/corridor.mp4"),
+                             "--camera", str(root / "sample_data/corridor/camera.json"), "--out", str(out), "--jobs", "2",
+                             "--no-recording", "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+    def workers() -> list:
+        rows = [line.split(None, 2) for line in subprocess.run(["ps", "-eo", "pid,ppid,cmd"], capture_output=True,
+                                                                text=True).stdout.splitlines()[1:]]
+        children = {}
+        for pid, ppid, cmd in (r for r in rows if len(r) == 3):
+            children.setdefault(int(ppid), []).append((int(pid), cmd))
+        servers = [pid for pid, cmd in children.get(proc.pid, []) if "forkserver" in cmd]
+        return [pid for pid, _ in children.get(servers[0], [])] if servers else []
+
+    deadline = time.time() + 120
+    while proc.poll() is None and len(workers()) < 2 and time.time() < deadline:
+        time.sleep(0.02)
+    killed = workers()[:1]
+    for pid in killed:
+        os.kill(pid, signal.SIGKILL)
+    try:
+        _, err = proc.communicate(timeout=90)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("the run hung after one of its workers was killed")
+    if not killed:
+        pytest.skip("the run ended before its workers were up")
+    assert proc.returncode == 1 and err.strip().count("\n") == 0, err
+    assert "a measuring worker process died" in err
+    assert json.loads((out / "summary.json").read_text())["status"] == "error"
