@@ -182,7 +182,7 @@ def _start_pool(jobs: int, initializer, initargs) -> ProcessPoolExecutor:
                 f.result()
         except BrokenProcessPool as exc:  # a worker died while starting: the others killed (they ignore SIGTERM)
             _terminate(pool, kill=True)
-            raise _worker_died(exc) from exc
+            raise _worker_died() from exc
         except BaseException:  # interrupted while starting: no half-started pool left to join at exit
             _terminate(pool)
             raise
@@ -323,7 +323,8 @@ def _pooled(fn: Callable, source: Iterator, pool, window: int) -> Iterator:
             pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _worker_died(exc: BaseException):
+def _worker_died():
+    """A worker process died (the pool is broken): the run cannot go on."""
     from .errors import EngineError
 
     return EngineError("a measuring worker process died (killed by a signal, or by the out-of-memory killer?): the "
@@ -334,11 +335,11 @@ def _submitted(pool, fn: Callable, item: tuple) -> Future:
     try:
         return pool.submit(fn, *item)
     except BrokenProcessPool as exc:
-        raise _worker_died(exc) from exc
+        raise _worker_died() from exc
 
 
 def _result(future: Future):
     try:
         return future.result()
     except BrokenProcessPool as exc:
-        raise _worker_died(exc) from exc
+        raise _worker_died() from exc

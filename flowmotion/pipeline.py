@@ -893,14 +893,12 @@ def write_run(plan: "RunPlan", input_path, out_dir, opts: RunOptions, stream: Ca
     raise_if_stopped()
     outdir = _OutputDir(out_dir, opts.overwrite, tuple(n for n in extra_names if n))
     try:
+        writer = _RunWriter(plan, input_path, opts, outdir, names, jobs, notices, hooks)
         if outdir.taken_over is not None:
             held = outdir.taken_over
-            msg = (f"{out_dir}: a run that ended without finishing held this folder (pid {held.get('pid', '?')}, "
-                   f"started {held.get('started', '?')}: killed?); this run takes it over")
-            notices.append(msg)
-            if hooks.notice:
-                hooks.notice(msg)
-        return _RunWriter(plan, input_path, opts, outdir, names, jobs, notices, hooks).run(stream)
+            writer.say(f"{out_dir}: a run that ended without finishing held this folder (pid {held.get('pid', '?')}, "
+                       f"started {held.get('started', '?')}: killed?); this run takes it over")
+        return writer.run(stream)
     finally:
         outdir.release()
 
@@ -947,7 +945,7 @@ class _Account:
 
 class _RunWriter:
     """The sequential half of a run once its folder is locked: the sinks, the summary and
-    the accounting of what was written (:func:`_write_locked` drives it)."""
+    the accounting of what was written (:func:`write_run` drives it: :meth:`run`)."""
 
     def __init__(self, plan: "RunPlan", input_path, opts: RunOptions, outdir: "_OutputDir", names: list, jobs: int,
                  notices: list, hooks: RunHooks):
@@ -979,8 +977,8 @@ class _RunWriter:
         if self.hooks.notice:
             self.hooks.notice(msg)
 
-    def open(self) -> None:
-        """The first summary.json (the previous outputs restored if it cannot be written), then the sinks."""
+    def write_first_summary(self) -> None:
+        """The first summary.json (the previous outputs restored if it cannot be written)."""
         try:
             write_json_atomic(self.files["summary"], self.summary)
         except BaseException:
@@ -1132,7 +1130,7 @@ class _RunWriter:
     def run(self, stream) -> RunResult:
         """Write the run: summary.json first, the sinks' rows as the pairs come, the final
         summary however the run ends (and the error re-raised)."""
-        self.open()
+        self.write_first_summary()
         end_status, error_message = "error", None
         try:
             self.open_sinks()

@@ -766,7 +766,9 @@ def test_a_worker_killed_mid_run_ends_the_run_in_one_line(tmp_path):
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "flowmotion", "run", str(root / "sample_data/corridor/corridor.mp4"),
                              "--camera", str(root / "sample_data/corridor/camera.json"), "--out", str(out), "--jobs", "2",
-                             "--no-recording", "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             # pairs slow enough (the full check, many samples) that the workers are up long
+                             # before the last pair
+                             "--fb-check", "same", "--samples", "8000", "--no-recording", "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
 
     def workers() -> list:
@@ -789,8 +791,7 @@ def test_a_worker_killed_mid_run_ends_the_run_in_one_line(tmp_path):
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         pytest.fail("the run hung after one of its workers was killed")
-    if not killed:
-        pytest.skip("the run ended before its workers were up")
+    assert killed, "the run ended before its workers were up"
     assert proc.returncode == 1 and err.strip().count("\n") == 0, err
     assert "a measuring worker process died" in err
     assert json.loads((out / "summary.json").read_text())["status"] == "error"

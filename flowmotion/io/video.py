@@ -478,6 +478,9 @@ class _FrameReader:
     stored: tuple  # the frames' size in the file
 
     def __post_init__(self):
+        import cv2  # once per source, not per frame (the command line's help does not import it)
+
+        self.cv2 = cv2
         self.container = self.info.time_source == "container"
         self.grid_fps = self.info.fps  # the container's nominal rate (the snap grid)
         self.tolerance = min(1e-3, 0.25 / self.grid_fps) if self.grid_fps else 1e-3
@@ -500,9 +503,7 @@ class _FrameReader:
         return t
 
     def prepare(self, i: int, image: np.ndarray, t: float) -> Frame:
-        import cv2
-
-        turns, resize = self.info.quarter_turns, self.resize
+        cv2, turns, resize = self.cv2, self.info.quarter_turns, self.resize
         if turns:
             image = np.ascontiguousarray(np.rot90(image, -turns))  # clockwise, as cv2.rotate
         if resize is not None and (image.shape[1], image.shape[0]) != tuple(resize):
