@@ -772,7 +772,7 @@ def test_a_worker_killed_mid_run_ends_the_run_in_one_line(tmp_path):
                             start_new_session=True)
 
     def workers() -> list:
-        rows = [line.split(None, 2) for line in subprocess.run(["ps", "-eo", "pid,ppid,cmd"], capture_output=True,
+        rows = [line.split(None, 2) for line in subprocess.run(["ps", "-eww", "-o", "pid,ppid,args"], capture_output=True,
                                                                 text=True).stdout.splitlines()[1:]]
         children = {}
         for pid, ppid, cmd in (r for r in rows if len(r) == 3):
