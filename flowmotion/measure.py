@@ -29,14 +29,14 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Optional
 
 import numpy as np
 
 from .config import DEFAULTS
 from .timing import stage
-from .core.egomotion import Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion, omega_sigma_px
+from .core.egomotion import DEFAULT_CONFIG, Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion, omega_sigma_px
 from .core.status_policy import DEFAULT_POLICY, StatusPolicy
 from .core.lie import exp_so3
 from .core.scale import BRIDGE_MAX_DEPTH_CHANGE, PairStructure, cell_centres_px, pair_structure, rotation_transport
@@ -69,10 +69,17 @@ PILOT_CONFIG = EstimatorConfig(max_hypotheses=128, local_optimization=2, rotatio
 
 
 # --------------------------------------------------------------------------- estimators
+def estimator_config(s: "MeasureSettings", seed: int, base: EstimatorConfig = DEFAULT_CONFIG,
+                     covariance: bool = True) -> EstimatorConfig:
+    """``base`` with the run's estimator settings and status policy, a pair's ``seed`` and, with
+    ``covariance``, the flow method's error model (:func:`flowmotion.flow.flow_error_model`)."""
+    return replace(base, threshold_px=s.threshold_px, flow_precision_px=s.flow_precision_px, seed=seed,
+                   policy=s.policy, flow_error=flow_error_model(s.flow) if covariance else None)
+
+
 def _flowmotion(x, u, dt, weights, focal_px, s: "MeasureSettings", seed, start=None) -> Egomotion:
-    return estimate_egomotion(x, u, dt=dt, weights=weights, focal_px=focal_px, threshold_px=s.threshold_px,
-                              flow_precision_px=s.flow_precision_px, seed=seed, policy=s.policy,
-                              start=start, flow_error=flow_error_model(s.flow))
+    return estimate_egomotion(x, u, dt=dt, weights=weights, focal_px=focal_px, config=estimator_config(s, seed),
+                              start=start)
 
 
 def _linear(x, u, dt, weights, focal_px, s, seed, start=None) -> Egomotion:
@@ -231,7 +238,6 @@ class PairMeasurement:
         second (its first frame repeats earlier ones): every rate (angular velocity, flow
         parameters, residuals per second, their covariance) scaled by ``dt / content_dt``;
         pixel quantities and the heading stay. ``dt`` (the rows' interval) stays."""
-        from dataclasses import replace
 
         scale = self.dt / content_dt
         return replace(self, estimate=retime_egomotion(self.estimate, scale), regions=self.regions.retimed(scale),
@@ -243,7 +249,6 @@ def retime_egomotion(est: Egomotion, scale: float) -> Egomotion:
     """``est`` with its rates multiplied by ``scale`` (the flow's time unit changed):
     ``omega``, the omega rows and columns of the covariance, ``sigma``, ``residual_rms``, the
     plane's speed over depth, the alternatives'; the unit heading is unchanged."""
-    from dataclasses import replace
 
     cov = est.covariance
     if cov is not None:
@@ -372,7 +377,6 @@ def _larger_covariance(est: Egomotion, other: Egomotion) -> Egomotion:
     a, b = est.covariance, other.covariance
     if b is None or (a is not None and np.trace(a[:3, :3]) >= np.trace(b[:3, :3])):
         return est
-    from dataclasses import replace
 
     return replace(est, covariance=b)
 
@@ -462,7 +466,6 @@ def with_structure(est: Egomotion, samples: FlowSamples, x1: np.ndarray, u: np.n
     carries the depths before it across it); failures are returned as they are.
     ``centres_normalized``: the cells' centres in normalized coordinates (computed when not
     given)."""
-    from dataclasses import replace
 
     if not est.ok or len(samples) < 8:
         return est
@@ -728,9 +731,7 @@ class _PairPasses:
                 seen = np.isfinite(x1p).all(axis=1) & np.isfinite(x2p).all(axis=1)
                 x1p, x2p = x1p[seen], x2p[seen]
                 pilot = estimate_egomotion(x1p, (x2p - x1p) / dt, dt=dt, focal_px=cam.focal_px,
-                                           threshold_px=settings.threshold_px,
-                                           flow_precision_px=settings.flow_precision_px, seed=seed,
-                                           policy=settings.policy, config=PILOT_CONFIG)
+                                           config=estimator_config(settings, seed, PILOT_CONFIG, covariance=False))
                 if pilot.ok:
                     pilot_omega = pilot.omega
                     H = derotation_warp(cam, pilot, dt, settings.prewarp_min_px, PREWARP_AGREEMENT_PX)

@@ -74,7 +74,9 @@ def test_every_stage_refuses_a_policy_of_another_kind():
     with pytest.raises(TypeError, match="got float"):
         fm.Tracker(500.0, ScalePolicy(), 3, 0.5)  # the old positional max_sigma_px
     with pytest.raises(TypeError, match="policy must be a flowmotion.core.status_policy.StatusPolicy, got NoneType"):
-        fm.estimate_egomotion(x, 0.01 * x, dt=1 / 30, policy=None)
+        fm.EstimatorConfig(policy=None)
+    with pytest.raises(TypeError, match="config must be a flowmotion.EstimatorConfig, got dict"):
+        fm.estimate_egomotion(x, 0.01 * x, dt=1 / 30, config={"threshold_px": 1.0})
     evidence = ModelEvidence(100, 1.0, 2.0, None, 0.0, 0.5, 0.05)
     with pytest.raises(TypeError, match="policy must be a StatusPolicy"):
         choose_model(evidence, None)

@@ -47,7 +47,7 @@ def test_sandwich_of_independent_noise_is_the_classical_covariance():
     with pytest.raises(TypeError, match="correlation_px must be a number"):
         FlowErrorModel(correlation_px="32")
     with pytest.raises(TypeError, match="flow_error must be"):
-        fm.estimate_egomotion(np.zeros((20, 2)), np.zeros((20, 2)), flow_error={"correlation_px": 32})
+        fm.EstimatorConfig(flow_error={"correlation_px": 32})
 
 
 def _smooth_noise(rng, shape, blur_px, std):
@@ -79,7 +79,7 @@ def test_estimator_covariance_with_correlated_flow_noise():
         noise = np.stack([_smooth_noise(rng, (h, w), blur, 0.2) for _ in range(2)], axis=-1)
         du = noise[pix[:, 1].astype(int), pix[:, 0].astype(int)] / f  # 0.2 px per second, normalized
         for flow_error, out in ((model, nees_hac), (None, nees_indep)):
-            est = fm.estimate_egomotion(x, u0 + du, focal_px=f, flow_error=flow_error)
+            est = fm.estimate_egomotion(x, u0 + du, focal_px=f, config=fm.EstimatorConfig(flow_error=flow_error))
             e = est.omega - omega
             out.append(float(e @ np.linalg.solve(est.covariance[:3, :3], e)))
     nees_hac, nees_indep = np.array(nees_hac), np.array(nees_indep)
@@ -240,7 +240,7 @@ def test_flows_on_too_few_patches_give_no_covariance_and_no_ok():
         depth = 2.0 + 3.0 * rng.random(len(x))
         _, u = instantaneous_flow(np.column_stack([x * depth[:, None], depth]), omega, V)
         u = u + rng.normal(0, 0.05 / f, u.shape)
-        results[w] = fm.estimate_egomotion(x, u, focal_px=f, flow_error=model)
+        results[w] = fm.estimate_egomotion(x, u, focal_px=f, config=fm.EstimatorConfig(flow_error=model))
     big, small = results[320], results[32]
     assert big.status == "ok" and np.all(np.linalg.eigvalsh(big.covariance[:3, :3]) > 0)  # a covariance, reported
     assert big.diagnostics["effective_patches"] >= DEFAULT_POLICY.min_effective_patches

@@ -9,14 +9,11 @@ from typing import Optional
 
 import numpy as np
 
-from ..defaults import FLOW_PRECISION_PX, THRESHOLD_PX
 from .. import kernels
 from .._checks import as_float_array
 from ..epipolar import to_rays
 from ..planar_fit import PLANAR_MOMENT_MAPS
 from ..robust import MAD_GAUSS
-from ..status_policy import DEFAULT_POLICY, StatusPolicy
-from ..uncertainty import FlowErrorModel
 from .basins import check_basin, drop_behind, planar_basins
 from .covariance import mark_ambiguous, with_flow_error
 from .model_selection import Decision, decide_model, rotation_result
@@ -33,12 +30,8 @@ METHOD = "estimate_egomotion"  # Egomotion.method of this estimator's results
 
 # --------------------------------------------------------------------------- default estimator
 def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, dt: Optional[float] = None,
-                       focal_px: Optional[float] = None, threshold_px: float = THRESHOLD_PX, confidence: float = 0.999,
-                       max_hypotheses: Optional[int] = None, select_model: bool = True,
-                       flow_precision_px: float = FLOW_PRECISION_PX, seed: Optional[int] = 0,
-                       rotation_iterations: Optional[int] = None, policy: StatusPolicy = DEFAULT_POLICY,
-                       config: Optional[EstimatorConfig] = None, start: Optional[Egomotion] = None,
-                       flow_error: Optional[FlowErrorModel] = None) -> Egomotion:
+                       focal_px: Optional[float] = None, config: EstimatorConfig = DEFAULT_CONFIG,
+                       start: Optional[Egomotion] = None) -> Egomotion:
     """Robust, refined, degeneracy-aware camera motion from flow: flowmotion's default.
 
     Parameters
@@ -51,51 +44,21 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     dt : float, optional
         Frame interval: ``x + u * dt`` is the point's position in the next frame. The
         rotation over the frame is then removed exactly (rotational homography) and the
-        remaining small motion re-estimated, up to ``rotation_iterations`` times (with the
+        remaining small motion re-estimated, up to ``config.rotation_iterations`` times (with the
         model chosen on the first pass), so large rotations per frame are not biased by
         the first-order flow model. ``omega`` is ``rotvec(R) / dt`` for the inter-frame
         rotation ``R``.
     focal_px : float, optional
         Focal length in pixels that pixel thresholds refer to; default
         :data:`DEFAULT_FOCAL_PX` (500 px, a typical 640-px-wide camera).
-    threshold_px : float
-        RANSAC inlier threshold on the epipolar distance, pixels per frame (per unit time
-        of ``u`` when ``dt`` is not given). The final inlier threshold adapts: 3 robust
-        sigmas of the residuals.
-    confidence, max_hypotheses
-        Adaptive RANSAC stopping: hypotheses until the chance of having missed an
-        all-inlier sample is below ``1 - confidence``, at most ``max_hypotheses``
-        (default ``config.max_hypotheses``, 2000).
-    select_model : bool
-        Model selection by nested F-tests between the general, rotation-only and planar
-        models (:func:`flowmotion.core.status_policy.choose_model`).
-    flow_precision_px : float
-        Floor of the noise scale in the model tests, pixels per frame (per unit time of ``u``
-        when ``dt`` is not given): real flow fields have errors that are smooth and
-        correlated over the image, so a residual below this precision is not evidence for
-        the more complex model.
-    seed : int or None
-        Random seed of the sampler (reproducible by default).
-    policy : StatusPolicy
-        The status rules (:mod:`flowmotion.core.status_policy`): the model tests' level and
-        parallax, and ``ambiguity_px`` - a general-motion estimate is ``ambiguous`` when
-        another local minimum of the cost (in ``alternatives``, robust cost within 1.5x) has
-        an angular velocity that differs by more than ``ambiguity_px / focal_px`` rad per
-        frame (``dt``; per unit time without it) - a rotation about an axis in the image
-        plane that moves the image centre by that many pixels: the flow does not decide
-        between them.
-    config : EstimatorConfig, optional
-        The phases' constants (:class:`EstimatorConfig`).
+    config : EstimatorConfig
+        Its settings (:class:`EstimatorConfig`): the inlier threshold, RANSAC's confidence and
+        hypotheses, model selection and its noise floor, the seed, the status policy, the
+        flow's error model for the covariance, and the constants of the phases.
     start : Egomotion, optional
         With ``dt``: an estimate of the same motion from other flow of the same pair (the
         pipeline's first pass before a derotated second one). The flow is derotated by its
         rotation at once and the first pass starts from it: no RANSAC, no basin check.
-    flow_error : FlowErrorModel, optional
-        How the flow's errors are correlated over the image, and the calibration of the
-        covariance (:mod:`flowmotion.core.uncertainty`; the pipeline passes its flow
-        method's). The reported ``covariance`` is then the spatial sandwich
-        ``kappa^2 H^-1 M H^-1`` at the final estimate. None: independent samples,
-        ``sigma^2 (J^T W J)^-1``. It never changes the estimate itself.
 
     Returns
     -------
@@ -141,13 +104,9 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     7. Depth cleanup: flows that imply a negative depth are dropped and the fit redone.
     Sign of ``v`` by positive depth (Remark 2).
     """
-    cfg = DEFAULT_CONFIG if config is None else config
-    if flow_error is not None and not isinstance(flow_error, FlowErrorModel):
-        raise TypeError(f"flow_error must be a flowmotion.FlowErrorModel or None, got {type(flow_error).__name__}")
-    if rotation_iterations is not None:
-        cfg = replace(cfg, rotation_iterations=int(rotation_iterations))
-    if not isinstance(policy, StatusPolicy):
-        raise TypeError(f"policy must be a flowmotion.core.status_policy.StatusPolicy, got {type(policy).__name__}")
+    if not isinstance(config, EstimatorConfig):
+        raise TypeError(f"config must be a flowmotion.EstimatorConfig, got {type(config).__name__}")
+    cfg, policy, flow_error = config, config.policy, config.flow_error
     q, uu = to_rays(x, u, projection)
     n = len(q)
     perspective = projection == "perspective"
@@ -166,12 +125,11 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         raise ValueError("focal_px must be positive")
     if dt is not None and not (np.isfinite(dt) and dt > 0):
         raise ValueError("dt must be positive")
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(cfg.seed)
     frame = 1.0 if dt is None else float(dt)
-    units = Units(px=1.0 / (focal * frame), threshold_px=threshold_px, precision_px=flow_precision_px,
-                   confidence=confidence,
-                   max_hypotheses=cfg.max_hypotheses if max_hypotheses is None else int(max_hypotheses),
-                   select_model=select_model, focal=focal, policy=policy)
+    units = Units(px=1.0 / (focal * frame), threshold_px=cfg.threshold_px, precision_px=cfg.flow_precision_px,
+                  confidence=cfg.confidence, max_hypotheses=int(cfg.max_hypotheses), select_model=cfg.select_model,
+                  focal=focal, policy=policy)
 
     if dt is None:
         est = _velocity_estimate(Rays(q, uu, perspective), w, units, cfg, rng)[0]

@@ -11,6 +11,8 @@ from typing import Optional
 
 import numpy as np
 
+from ..defaults import FLOW_PRECISION_PX, THRESHOLD_PX
+from ..flow_error import FlowErrorModel
 from ..robust import M_ESTIMATORS
 from ..status_policy import DEFAULT_POLICY, StatusPolicy
 
@@ -189,7 +191,8 @@ def omega_sigma_px(est: Egomotion, dt: float, focal_px: float) -> float:
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """The constants of :func:`estimate_egomotion`'s phases, in one place.
+    """The settings of :func:`estimate_egomotion`, in one place: what a user tunes (the first
+    group), the status rules it applies, the flow's error model, and the constants of its phases.
 
     Pixel quantities are per frame (per unit time of the flow when ``dt`` is not given)
     and are converted with ``focal_px``. The defaults were set by the measurements in
@@ -197,8 +200,39 @@ class EstimatorConfig:
 
     Attributes
     ----------
+    threshold_px : float
+        RANSAC inlier threshold on the epipolar distance, pixels per frame (per unit time
+        of ``u`` when ``dt`` is not given). The final inlier threshold adapts: 3 robust
+        sigmas of the residuals.
+    confidence : float
+        Adaptive RANSAC stopping: hypotheses until the chance of having missed an
+        all-inlier sample is below ``1 - confidence``, at most ``max_hypotheses``.
+    select_model : bool
+        Model selection by nested F-tests between the general, rotation-only and planar
+        models (:func:`flowmotion.core.status_policy.choose_model`); False: always general.
+    flow_precision_px : float
+        Floor of the noise scale in the model tests, pixels per frame (per unit time of ``u``
+        when ``dt`` is not given): real flow fields have errors that are smooth and
+        correlated over the image, so a residual below this precision is not evidence for
+        the more complex model.
+    seed : int or None
+        Random seed of the sampler (reproducible by default).
+    policy : StatusPolicy
+        The status rules (:mod:`flowmotion.core.status_policy`): the model tests' level and
+        parallax, and ``ambiguity_px`` - a general-motion estimate is ``ambiguous`` when
+        another local minimum of the cost (in ``alternatives``, robust cost within
+        ``basin_cost_ratio``) has an angular velocity that differs by more than
+        ``ambiguity_px / focal_px`` rad per frame (``dt``; per unit time without it) - a
+        rotation about an axis in the image plane that moves the image centre by that many
+        pixels: the flow does not decide between them.
+    flow_error : FlowErrorModel or None
+        How the flow's errors are correlated over the image, and the calibration of the
+        covariance (:mod:`flowmotion.core.uncertainty`; the pipeline passes its flow
+        method's). The reported ``covariance`` is then the spatial sandwich
+        ``kappa^2 H^-1 M H^-1`` at the final estimate. None: independent samples,
+        ``sigma^2 (J^T W J)^-1``. It never changes the estimate itself.
     max_hypotheses : int
-        RANSAC hypotheses at most (the default of ``estimate_egomotion(max_hypotheses=)``).
+        RANSAC hypotheses at most.
     ransac_batch : int
         Minimal-sample hypotheses solved per vectorised call (phase 1).
     ransac_score_samples : int
@@ -250,8 +284,7 @@ class EstimatorConfig:
         remaining rotation, ``|rho|^2 (1 + |x|^2_max)``, is below this fraction of the flow's
         noise per frame (0: off).
     rotation_iterations : int
-        With ``dt``: derotation passes after the first, at most (the default of
-        ``estimate_egomotion(rotation_iterations=)``).
+        With ``dt``: derotation passes after the first, at most.
     light_first_pass : bool
         With ``dt``: the first pass only finds the rotation to remove (start, basin check
         and ``coarse_iterations`` of LM on ``coarse_samples`` flows), the model is chosen
@@ -270,6 +303,13 @@ class EstimatorConfig:
         score samples within the threshold (LO-RANSAC; 0: off).
     """
 
+    threshold_px: float = THRESHOLD_PX
+    confidence: float = 0.999
+    select_model: bool = True
+    flow_precision_px: float = FLOW_PRECISION_PX
+    seed: Optional[int] = 0
+    policy: StatusPolicy = DEFAULT_POLICY
+    flow_error: Optional[FlowErrorModel] = None
     max_hypotheses: int = 256
     ransac_batch: int = 256
     ransac_score_samples: int = 128
@@ -304,6 +344,19 @@ class EstimatorConfig:
     start_iterations: int = 3
     reuse_decision: bool = False
     local_optimization: int = 0
+
+    def __post_init__(self):
+        if not isinstance(self.policy, StatusPolicy):
+            raise TypeError(f"policy must be a flowmotion.core.status_policy.StatusPolicy, got {type(self.policy).__name__}")
+        if self.flow_error is not None and not isinstance(self.flow_error, FlowErrorModel):
+            raise TypeError(f"flow_error must be a flowmotion.FlowErrorModel or None, got {type(self.flow_error).__name__}")
+        if not 0.0 < self.confidence < 1.0:
+            raise ValueError(f"confidence must be in (0, 1), got {self.confidence}")
+        for name in ("threshold_px", "flow_precision_px"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if int(self.max_hypotheses) < 1 or int(self.rotation_iterations) < 0:
+            raise ValueError("max_hypotheses must be at least 1 and rotation_iterations at least 0")
 
 
 DEFAULT_CONFIG = EstimatorConfig()
