@@ -22,7 +22,7 @@ _LAZY = {
     "FlowmotionError": ".errors", "OptionsError": ".errors", "InputError": ".errors", "OutputError": ".errors",
 }
 _CORE = (
-    "DEFAULT_FOCAL_PX", "Egomotion", "EstimatorConfig", "FlowDecomposition", "PlanarFit", "PlanarFits", "PlanarFlow",
+    "DEFAULT_FOCAL_PX", "Egomotion", "EstimatorConfig", "FlowDecomposition", "PlanarFit", "PlanarFitOptions", "PlanarFits", "PlanarFlow",
     "PlanarMotion", "PlanarMotionSolutions", "PlaneGeometry", "RotationSolutions", "Status", "derotate_planar_flow",
     "egomotion_heeger_jepson", "egomotion_linear", "egomotion_opencv", "egomotion_vehicle", "equivalent_flows",
     "estimate_egomotion", "exp_so3", "fit_planar_flow", "fit_planar_flows", "flow_decomposition", "flow_invariants",

@@ -9,13 +9,14 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .core.kernels import kanatani_parts
-from .core.planar_fit import fit_planar_flows
+from .core.planar_fit import PlanarFitOptions, fit_planar_flows
 from .core.status_policy import DEFAULT_POLICY
 from .errors import OptionsError, SourceError
 
 __all__ = ["Region", "RegionAnalysis", "grid_regions", "regions_from_masks", "analyse_regions", "REGION_COLUMNS"]
 
-REGION_FIT_TOL = 1e-4  # IRLS stops when the parameters change by less than this (relative): far below the flow noise
+# IRLS stops after 8 iterations or when the parameters change by less than 1e-4 (relative): far below the flow noise
+REGION_FIT = PlanarFitOptions(max_iter=8, tol=1e-4)
 
 
 @dataclass(frozen=True)
@@ -194,8 +195,8 @@ def analyse_regions(regions: Sequence[Region], pixels: np.ndarray, x: np.ndarray
     n_inliers = np.zeros(R, int)
     residual = np.full(R, np.nan)
     if len(fit_ids):
-        fits = fit_planar_flows(x[s_idx, 0], x[s_idx, 1], flow[s_idx, 0], flow[s_idx, 1], renumber[r_idx],
-                                len(fit_ids), weights=weights[s_idx], robust="tukey", max_iter=8, tol=REGION_FIT_TOL)
+        fits = fit_planar_flows(x[s_idx], flow[s_idx], renumber[r_idx], len(fit_ids), weights=weights[s_idx],
+                                robust="tukey", options=REGION_FIT)
         params[fit_ids] = fits.params
         status[fit_ids] = fits.status
         n_inliers[fit_ids] = fits.n_inliers

@@ -16,7 +16,7 @@ from flowmotion.core import kernels as K
 from flowmotion.core.epipolar import (best_omega_for_directions, depths_from_flow, eigh_symmetric_3x3,
                                       epipolar_residuals, to_rays)
 from flowmotion.core.lie import exp_so3, log_so3
-from flowmotion.core.planar_fit import PLANAR_MOMENT_MAPS, fit_planar_flows
+from flowmotion.core.planar_fit import PLANAR_MOMENT_MAPS, PlanarFitOptions, fit_planar_flows
 from flowmotion.core.robust import MAD_GAUSS
 from tests.reference import egomotion_numpy as ref
 from tests.reference import planar_fit_numpy as planar_ref
@@ -230,7 +230,8 @@ def test_fit_planar_flows_equals_the_numpy_fit(robust):
     groups[:3] = 3  # a group with few samples near others
     weights = rng.uniform(0.2, 1, n)
     kw = dict(weights=weights, robust=robust, max_iter=10, tol=1e-6)
-    fits = fit_planar_flows(x, y, u, v, groups, G, **kw)
+    fits = fit_planar_flows(np.column_stack([x, y]), np.column_stack([u, v]), groups, G, weights=weights, robust=robust,
+                            options=PlanarFitOptions(max_iter=10, tol=1e-6))
     expected = planar_ref.fit_planar_flows(x, y, u, v, groups, G, **kw)
     assert fits.status.tolist() == expected.status.tolist()
     np.testing.assert_allclose(fits.params, expected.params, rtol=1e-7, atol=1e-11)

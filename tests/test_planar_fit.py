@@ -108,6 +108,23 @@ def test_nan_samples_are_ignored_and_bad_arguments_raise():
         fm.fit_planar_flow(x, y, u, v, robust="l1")
     with pytest.raises(ValueError, match="non-negative"):
         fm.fit_planar_flow(x, y, u, v, weights=-np.ones(x.size))
+    with pytest.raises(ValueError, match="must both have shape"):
+        fm.fit_planar_flows(np.column_stack([x, y]), np.column_stack([u, v])[:-1], np.zeros(x.size, int))
+    with pytest.raises(TypeError, match="PlanarFitOptions"):
+        fm.fit_planar_flow(x, y, u, v, options={"tol": 1e-3})
+    with pytest.raises(ValueError, match="max_condition positive"):
+        fm.PlanarFitOptions(max_condition=0)
+
+
+def test_the_options_bound_the_iterations_and_flag_the_condition():
+    rng = np.random.default_rng(6)
+    truth = fm.PlanarFlow.from_array(rng.normal(size=8) * 0.1)
+    x, y = image_grid(n=12)
+    u, v = fm.planar_flow_field(truth, x, y)
+    u = u + rng.normal(0, 1e-3, u.shape)
+    once = fm.fit_planar_flow(x, y, u, v, robust="huber", options=fm.PlanarFitOptions(max_iter=1))
+    assert once.iterations <= 1 < fm.fit_planar_flow(x, y, u, v, robust="huber").iterations
+    assert fm.fit_planar_flow(x, y, u, v, options=fm.PlanarFitOptions(max_condition=1.0)).status == "ill_conditioned"
 
 
 def test_covariance_matches_monte_carlo():

@@ -14,7 +14,7 @@ _LAZY = {
         "exp_so3", "hat", "log_so3", "vee"
     ), ".lie"),
     **dict.fromkeys((
-        "PlanarFit", "PlanarFits", "fit_planar_flow", "fit_planar_flows"
+        "PlanarFit", "PlanarFits", "PlanarFitOptions", "fit_planar_flow", "fit_planar_flows"
     ), ".planar_fit"),
     **dict.fromkeys((
         "FlowDecomposition", "PlanarFlow", "derotate_planar_flow", "equivalent_flows", "flow_decomposition",

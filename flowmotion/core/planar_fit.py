@@ -25,7 +25,7 @@ from ._checks import as_float_array, check_focal
 from .planar_flow import PlanarFlow
 from .robust import M_ESTIMATORS, RAYLEIGH_MEDIAN
 
-__all__ = ["PlanarFit", "PlanarFits", "fit_planar_flow", "fit_planar_flows", "planar_design", "planar_flow_residuals",
+__all__ = ["PlanarFit", "PlanarFits", "PlanarFitOptions", "DEFAULT_FIT_OPTIONS", "fit_planar_flow", "fit_planar_flows", "planar_design", "planar_flow_residuals",
            "MIN_PLANAR_SAMPLES", "PLANAR_MOMENT_MAPS"]
 
 MIN_PLANAR_SAMPLES = 4  # 2 equations per sample, 8 unknowns
@@ -180,20 +180,55 @@ PLANAR_MOMENT_MAPS = (_NORMAL_MAP, _RHS_MAP)  # for the compiled kernels (flowmo
 _LOSS_CODES = {"huber": kernels.LOSS_HUBER, "cauchy": kernels.LOSS_CAUCHY, "tukey": kernels.LOSS_TUKEY}
 
 
-def fit_planar_flows(x, y, u, v, groups, n_groups: Optional[int] = None, weights=None, f: float = 1.0,
-                     robust: Optional[str] = None, *, max_iter: int = 30, tol: float = 1e-10,
-                     max_condition: float = 1e8, min_scale: float = 0.0) -> PlanarFits:
+@dataclass(frozen=True)
+class PlanarFitOptions:
+    """How :func:`fit_planar_flow` and :func:`fit_planar_flows` iterate and judge a fit.
+
+    Attributes
+    ----------
+    max_iter : int
+        Iterations of iteratively reweighted least squares at most (with ``robust``).
+    tol : float
+        Relative parameter change below which the iterations stop.
+    max_condition : float
+        Above this condition number the result is flagged ``ill_conditioned``.
+    min_scale : float
+        Floor for the robust scale (units of ``u``), e.g. the flow's quantization.
+    """
+
+    max_iter: int = 30
+    tol: float = 1e-10
+    max_condition: float = 1e8
+    min_scale: float = 0.0
+
+    def __post_init__(self):
+        if int(self.max_iter) < 0:
+            raise ValueError(f"max_iter must be non-negative, got {self.max_iter}")
+        if not (self.tol >= 0 and self.max_condition > 0 and self.min_scale >= 0):
+            raise ValueError("tol and min_scale must be non-negative and max_condition positive, got "
+                             f"{self.tol}, {self.min_scale}, {self.max_condition}")
+
+
+DEFAULT_FIT_OPTIONS = PlanarFitOptions()
+
+
+def fit_planar_flows(points, flow, groups, n_groups: Optional[int] = None, weights=None, f: float = 1.0,
+                     robust: Optional[str] = None, *, options: PlanarFitOptions = DEFAULT_FIT_OPTIONS) -> PlanarFits:
     """Fit the eight planar-flow parameters (Kanatani eq. 3.1) to each group of samples, batched.
 
     Parameters
     ----------
-    x, y, u, v, weights, f, robust, max_iter, tol, max_condition, min_scale
-        As in :func:`fit_planar_flow`, for all samples at once.
+    points : array_like (N, 2)
+        Sample positions ``(x, y)`` relative to the principal point, units of ``f``.
+    flow : array_like (N, 2)
+        Flow ``(u, v)`` at the samples, units of ``points`` per second (or per frame).
     groups : array_like (N,) of int
         Group (region) of each sample, ``0 <= groups < n_groups``; samples of group ``-1``
         belong to none.
     n_groups : int, optional
         Number of groups (default ``max(groups) + 1``).
+    weights, f, robust, options
+        As in :func:`fit_planar_flow`, for all samples at once.
 
     Returns
     -------
@@ -213,15 +248,18 @@ def fit_planar_flows(x, y, u, v, groups, n_groups: Optional[int] = None, weights
     >>> u, v = np.zeros_like(x), np.zeros_like(x)
     >>> for g, p in enumerate(truth):
     ...     u[groups == g], v[groups == g] = planar_flow_field(p, x[groups == g], y[groups == g])
-    >>> fits = fit_planar_flows(x, y, u, v, groups)
+    >>> fits = fit_planar_flows(np.column_stack([x, y]), np.column_stack([u, v]), groups)
     >>> bool(np.allclose(fits.params, [t.as_array() for t in truth])), fits.status.tolist()
     (True, ['ok', 'ok'])
     """
     f = check_focal(f)
-    x, y, u, v = (as_float_array(a, n).ravel() for a, n in ((x, "x"), (y, "y"), (u, "u"), (v, "v")))
+    if not isinstance(options, PlanarFitOptions):
+        raise TypeError(f"options must be a PlanarFitOptions, got {type(options).__name__}")
+    points, flow = as_float_array(points, "points"), as_float_array(flow, "flow")
+    if points.ndim != 2 or points.shape[1] != 2 or flow.shape != points.shape:
+        raise ValueError(f"points and flow must both have shape (N, 2), got {points.shape} and {flow.shape}")
+    x, y, u, v = points[:, 0], points[:, 1], flow[:, 0], flow[:, 1]
     n = x.shape[0]
-    if not (y.shape[0] == n and u.shape[0] == n and v.shape[0] == n):
-        raise ValueError(f"x, y, u, v must have the same length, got {x.size}, {y.size}, {u.size}, {v.size}")
     groups = np.asarray(groups).ravel()
     if groups.shape[0] != n or (n and not np.issubdtype(groups.dtype, np.integer)):
         raise ValueError(f"groups must be {n} integers")
@@ -250,13 +288,13 @@ def fit_planar_flows(x, y, u, v, groups, n_groups: Optional[int] = None, weights
     counts = np.bincount(g_idx, minlength=G)
     stops = np.cumsum(counts)
     starts = stops - counts
-    schedule = [] if robust is None else (["huber"] * 3 if robust == "tukey" else []) + [robust] * max_iter
+    schedule = [] if robust is None else (["huber"] * 3 if robust == "tukey" else []) + [robust] * int(options.max_iter)
     codes = np.array([_LOSS_CODES[k] for k in schedule], np.int64)
     (params, code, condition, residual_rms, scale, covariance, n_used, n_inliers, iterations, weights_sorted,
-     inliers) = kernels.planar_fits(x, y, u, v, prior, starts, stops, float(f), codes, float(tol), float(max_condition),
-                                    float(min_scale), _NORMAL_MAP, _RHS_MAP, RAYLEIGH_MEDIAN, MIN_PLANAR_SAMPLES,
-                                    SINGULAR_RATIO, TRUNCATION_RATIO)
-    status, messages = _statuses(code, n_used, condition, max_condition)
+     inliers) = kernels.planar_fits(x, y, u, v, prior, starts, stops, float(f), codes, float(options.tol),
+                                    float(options.max_condition), float(options.min_scale), _NORMAL_MAP, _RHS_MAP,
+                                    RAYLEIGH_MEDIAN, MIN_PLANAR_SAMPLES, SINGULAR_RATIO, TRUNCATION_RATIO)
+    status, messages = _statuses(code, n_used, condition, options.max_condition)
     weights_out, inliers_out = np.empty(n), np.empty(n, bool)
     weights_out[order], inliers_out[order] = weights_sorted, inliers
     return PlanarFits(params, status, residual_rms, scale, covariance, condition, n_samples, n_inliers.astype(int),
@@ -291,8 +329,7 @@ def _statuses(code: np.ndarray, n_used: np.ndarray, condition: np.ndarray, max_c
 
 
 def fit_planar_flow(x, y, u, v, weights=None, f: float = 1.0, robust: Optional[str] = None, *,
-                    max_iter: int = 30, tol: float = 1e-10, max_condition: float = 1e8,
-                    min_scale: float = 0.0) -> PlanarFit:
+                    options: PlanarFitOptions = DEFAULT_FIT_OPTIONS) -> PlanarFit:
     """Fit the eight planar-flow parameters (Kanatani eq. 3.1) to flow samples.
 
     Parameters
@@ -311,12 +348,9 @@ def fit_planar_flow(x, y, u, v, weights=None, f: float = 1.0, robust: Optional[s
         squares with that M-estimator; the residual scale is re-estimated each
         iteration from the median residual norm (:func:`robust_scale_2d`). Tukey's
         redescending estimator is started from the Huber solution.
-    max_iter, tol
-        IRLS iteration limit and relative parameter-change tolerance.
-    max_condition : float
-        Above this condition number the result is flagged ``ill_conditioned``.
-    min_scale : float
-        Floor for the robust scale (units of ``u``), e.g. the flow's quantization.
+    options : PlanarFitOptions
+        The iterations' limit and tolerance, the condition number beyond which a fit is
+        ``ill_conditioned``, the robust scale's floor.
 
     Returns
     -------
@@ -342,9 +376,12 @@ def fit_planar_flow(x, y, u, v, weights=None, f: float = 1.0, robust: Optional[s
     >>> bool(np.allclose(fit.params.as_array(), true.as_array())), fit.status
     (True, 'ok')
     """
-    n = np.asarray(x).size
-    fits = fit_planar_flows(x, y, u, v, np.zeros(n, np.int64), 1, weights=weights, f=f, robust=robust,
-                            max_iter=max_iter, tol=tol, max_condition=max_condition, min_scale=min_scale)
+    x, y, u, v = (as_float_array(a, name).ravel() for a, name in ((x, "x"), (y, "y"), (u, "u"), (v, "v")))
+    n = x.shape[0]
+    if not (y.shape[0] == n and u.shape[0] == n and v.shape[0] == n):
+        raise ValueError(f"x, y, u, v must have the same length, got {x.size}, {y.size}, {u.size}, {v.size}")
+    fits = fit_planar_flows(np.column_stack((x, y)), np.column_stack((u, v)), np.zeros(n, np.int64), 1,
+                            weights=weights, f=f, robust=robust, options=options)
     return PlanarFit(PlanarFlow.from_array(fits.params[0]), str(fits.status[0]), float(fits.residual_rms[0]),
                      float(fits.scale[0]), fits.weights, fits.inliers, fits.covariance[0], float(fits.condition[0]),
                      n, int(fits.n_inliers[0]), int(fits.iterations[0]), fits.messages[0])

@@ -10,7 +10,7 @@ from typing import Optional
 import numpy as np
 
 from .. import kernels
-from ..planar_fit import fit_planar_flow, planar_design
+from ..planar_fit import PlanarFitOptions, fit_planar_flow, planar_design
 from ..planar_flow import params_array
 from ..uncertainty import FlowErrorModel, inflate_heading, sandwich_covariance
 from .rays import Rays
@@ -42,7 +42,8 @@ def planar_covariances(rays: Rays, w, focal, model: FlowErrorModel, inliers, sol
         return [None] * len(solutions)
     q, u = rays.q, rays.u
     wi = w * inliers
-    fit = fit_planar_flow(q[:, 0], q[:, 1], u[:, 0], u[:, 1], weights=wi, robust="cauchy", tol=cfg.planar_tol)
+    fit = fit_planar_flow(q[:, 0], q[:, 1], u[:, 0], u[:, 1], weights=wi, robust="cauchy",
+                          options=PlanarFitOptions(tol=cfg.planar_tol))
     if not fit.ok:
         return [None] * len(solutions)
     theta = fit.params.as_array()
@@ -80,7 +81,8 @@ def planar_covariances(rays: Rays, w, focal, model: FlowErrorModel, inliers, sol
 
 def planar_solutions(q, u, w, inliers, diagnostics, method, cfg: EstimatorConfig) -> Optional[Egomotion]:
     """Camera motion from Kanatani's closed form on a robust planar fit (normalized units)."""
-    fit = fit_planar_flow(q[:, 0], q[:, 1], u[:, 0], u[:, 1], weights=w, robust="cauchy", tol=cfg.planar_tol)
+    fit = fit_planar_flow(q[:, 0], q[:, 1], u[:, 0], u[:, 1], weights=w, robust="cauchy",
+                          options=PlanarFitOptions(tol=cfg.planar_tol))
     if not fit.ok:
         return None
     candidates, planar_status = _planar_candidates(q, inliers, fit.params)
