@@ -39,7 +39,8 @@ from .timing import stage
 from .core.egomotion import DEFAULT_CONFIG, Egomotion, EstimatorConfig, Status, egomotion_failure, estimate_egomotion, omega_sigma_px
 from .core.status_policy import DEFAULT_POLICY, StatusPolicy
 from .core.lie import exp_so3
-from .core.scale import BRIDGE_MAX_DEPTH_CHANGE, PairStructure, cell_centres_px, pair_structure, rotation_transport
+from .core.scale import (BRIDGE_MAX_DEPTH_CHANGE, PairStructure, StructureSolution, cell_centres_px, pair_structure,
+                         rotation_transport)
 from .flow import FLOW_METHODS, create_flow, flow_error_model, grey_statistics, stretch_contrast
 from .io.camera import Camera
 from .io.video import Frame
@@ -490,8 +491,8 @@ def with_structure(est: Egomotion, samples: FlowSamples, x1: np.ndarray, u: np.n
         rotation_px = rotation_px if np.isfinite(rotation_px) else 0.0
         trace_v = float(np.trace(with_cov.covariance[3:, 3:])) if with_cov.covariance is not None else float("nan")
         heading = np.sqrt(trace_v) if np.isfinite(trace_v) and trace_v >= 0 else 0.0
-        structure = pair_structure(samples.points, samples.displacement, x1, x2, exp_so3(c.omega * dt), c.v,
-                                   focal_px, image_size, usable, rotation_sigma_px=rotation_px, heading_sigma=heading)
+        solution = StructureSolution(exp_so3(c.omega * dt), c.v, usable, rotation_px, heading)
+        structure = pair_structure(samples.points, samples.displacement, x1, x2, solution, focal_px, image_size)
         if not structure.median_inverse_depth >= BRIDGE_MAX_DEPTH_CHANGE:  # NaN too: no depths
             structure = replace(structure, transport=transport(c))
         return replace(c, structure=structure)

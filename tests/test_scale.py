@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from flowmotion.core.lie import exp_so3
-from flowmotion.core.scale import (MIN_SHARED_CELLS, PairStructure, cell_log_medians, pair_structure, step_ratio,
+from flowmotion.core.scale import (MIN_SHARED_CELLS, PairStructure, StructureOptions, StructureSolution, cell_log_medians,
+                                   pair_structure, step_ratio,
                                    triangulate_depths, weighted_median)
 
 F, W, H = 300.0, 640, 480
@@ -94,7 +95,7 @@ def _structures(speed_ratio, rng, omega=(0.01, 0.03, -0.005), noise_px=0.0):
         if noise_px:
             p2 = p2 + rng.normal(0, noise_px, p2.shape)
             x2 = (p2 - [W / 2, H / 2]) / F
-        out.append((pair_structure(p1, p2 - p1, x1, x2, R, t / np.linalg.norm(t), F, (W, H)), np.linalg.norm(t)))
+        out.append((pair_structure(p1, p2 - p1, x1, x2, StructureSolution(R, t / np.linalg.norm(t)), F, (W, H)), np.linalg.norm(t)))
     return out
 
 
@@ -139,8 +140,8 @@ def test_depths_carried_through_a_rotation_give_the_ratio_across_it():
         p1, p2 = _pixels(_project(X)), _pixels(_project(X2))
         inside = (p1 >= 0).all(1) & (p1 < [W, H]).all(1) & (p2 >= 0).all(1) & (p2 < [W, H]).all(1) & (X2[:, 2] > 0)
         p1, p2 = p1[inside][:2000], p2[inside][:2000]
-        return pair_structure(p1, p2 - p1, _project(X[inside][:2000]), _project(X2[inside][:2000]), R,
-                              t / np.linalg.norm(t), F, (W, H))
+        return pair_structure(p1, p2 - p1, _project(X[inside][:2000]), _project(X2[inside][:2000]),
+                              StructureSolution(R, t / np.linalg.norm(t)), F, (W, H))
 
     a = structure(world, np.eye(3), t_a)
     X1 = world - t_a  # camera 1's axes (no rotation in pair a)
@@ -156,15 +157,24 @@ def test_depths_carried_through_a_rotation_give_the_ratio_across_it():
 def test_bad_input_is_refused_with_a_reason():
     pts = np.full((5, 2), 10.0)
     x = np.zeros((5, 2))
-    ok = dict(points_px=pts, displacement_px=pts * 0, x1=x, x2=x + 0.01, R=np.eye(3), t=[1.0, 0, 0], focal_px=F,
-              image_size=(W, H))
-    for change, message in (({"cells": 0}, "cells"), ({"image_size": (0, 0)}, "image_size"),
-                            ({"x2": np.zeros((4, 2))}, "x2"), ({"usable": np.ones(3, bool)}, "usable"),
-                            ({"rotation_sigma_px": -1.0}, "rotation_sigma_px"), ({"focal_px": 0.0}, "focal_px")):
+    ok = dict(points_px=pts, displacement_px=pts * 0, x1=x, x2=x - [0.01, 0.0], solution=StructureSolution(np.eye(3), [1.0, 0, 0]),
+              focal_px=F, image_size=(W, H))
+    for change, message in (({"image_size": (0, 0)}, "image_size"), ({"x2": np.zeros((4, 2))}, "x2"),
+                            ({"solution": StructureSolution(np.eye(3), [1.0, 0, 0], np.ones(3, bool))}, "usable"),
+                            ({"focal_px": 0.0}, "focal_px")):
         with pytest.raises(ValueError, match=message):
             pair_structure(**{**ok, **change})
+    with pytest.raises(ValueError, match="cells"):
+        StructureOptions(cells=0)
+    with pytest.raises(ValueError, match="rotation_sigma_px"):
+        StructureSolution(np.eye(3), [1.0, 0, 0], rotation_sigma_px=-1.0)
+    with pytest.raises(TypeError, match="StructureSolution"):
+        pair_structure(**{**ok, "solution": (np.eye(3), [1.0, 0, 0])})
     # samples outside the image give no depth, and are not counted as if they did
     assert pair_structure(**{**ok, "points_px": pts - 100}).n_samples == 0
+    # nor do samples below the parallax the options ask for
+    assert pair_structure(**ok).n_samples == 5
+    assert pair_structure(**{**ok, "options": StructureOptions(min_parallax_px=1e6)}).n_samples == 0
     with pytest.raises(TypeError, match="PairStructure"):
         step_ratio(None, _empty())
     with pytest.raises(ValueError, match="min_cells"):

@@ -38,7 +38,8 @@ import numpy as np
 from ._checks import as_float_array, check_last_dims
 
 __all__ = ["PairStructure", "StepRatio", "RotationTransport", "rotation_transport", "transported", "cell_centres_px",
-           "BRIDGE_MAX_DEPTH_CHANGE", "triangulate_depths", "cell_log_medians", "pair_structure", "step_ratio",
+           "BRIDGE_MAX_DEPTH_CHANGE", "triangulate_depths", "cell_log_medians", "pair_structure", "StructureSolution",
+           "StructureOptions", "DEFAULT_STRUCTURE", "step_ratio",
            "weighted_median", "MOTION_SIGMA_FACTOR", "MIN_PARALLAX_PX", "MIN_SHARED_CELLS", "CELLS_PER_IMAGE", "cell_size_px", "cell_grid"]
 
 MIN_PARALLAX_PX = 1.0  # samples whose derotated rays differ by less (focal length x angle) carry no depth
@@ -241,10 +242,64 @@ class PairStructure:
         return cls(cell_px, columns, empty_cells, values, empty_cells, values, values, values, 0, transport=transport)
 
 
-def pair_structure(points_px, displacement_px, x1, x2, R, t, focal_px: float, image_size: tuple, usable=None,
-                   cells: int = CELLS_PER_IMAGE, min_parallax_px: float = MIN_PARALLAX_PX,
-                   rotation_sigma_px: float = 0.0, heading_sigma: float = 0.0) -> PairStructure:
-    """The :class:`PairStructure` of one solution ``(R, t)`` of a pair's flow samples.
+@dataclass(frozen=True, eq=False)
+class StructureSolution:
+    """One solution of a pair's flow samples, as :func:`pair_structure` reads it.
+
+    Attributes
+    ----------
+    rotation, heading : ndarray (3, 3), (3,)
+        The solution's finite motion (:func:`triangulate_depths`): ``heading`` a unit vector.
+    inliers : ndarray (N,) of bool, optional
+        The solution's inliers among the samples (default: all).
+    rotation_sigma_px : float
+        Its rotation's uncertainty as image motion (pixels per frame:
+        ``sqrt(trace(cov_omega)) dt f``), for :attr:`PairStructure.rotation_log_sigma`.
+    heading_sigma : float
+        Its heading's uncertainty (radians: ``sqrt(trace(cov_v))``), for the same.
+    """
+
+    rotation: np.ndarray
+    heading: np.ndarray
+    inliers: Optional[np.ndarray] = None
+    rotation_sigma_px: float = 0.0
+    heading_sigma: float = 0.0
+
+    def __post_init__(self):
+        for name in ("rotation_sigma_px", "heading_sigma"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and non-negative, got {value}")
+
+
+@dataclass(frozen=True)
+class StructureOptions:
+    """The cell grid of :func:`pair_structure` and the parallax a sample needs to carry a depth.
+
+    Attributes
+    ----------
+    cells : int
+        The image is compared in about this many square cells.
+    min_parallax_px : float
+        Samples whose derotated rays differ by less (focal length x angle) carry no depth.
+    """
+
+    cells: int = CELLS_PER_IMAGE
+    min_parallax_px: float = MIN_PARALLAX_PX
+
+    def __post_init__(self):
+        if int(self.cells) < 1:
+            raise ValueError(f"cells must be at least 1, got {self.cells}")
+        if not (np.isfinite(self.min_parallax_px) and self.min_parallax_px >= 0):
+            raise ValueError(f"min_parallax_px must be finite and non-negative, got {self.min_parallax_px}")
+
+
+DEFAULT_STRUCTURE = StructureOptions()
+
+
+def pair_structure(points_px, displacement_px, x1, x2, solution: StructureSolution, focal_px: float,
+                   image_size: tuple, options: StructureOptions = DEFAULT_STRUCTURE) -> PairStructure:
+    """The :class:`PairStructure` of one solution of a pair's flow samples.
 
     Parameters
     ----------
@@ -252,36 +307,33 @@ def pair_structure(points_px, displacement_px, x1, x2, R, t, focal_px: float, im
         Samples' pixel positions in the first frame and their displacements to the second.
     x1, x2 : array_like (N, 2)
         The same in undistorted normalized coordinates, both ends.
-    R, t : array_like (3, 3), (3,)
-        The solution's finite motion (:func:`triangulate_depths`); ``t`` a unit heading.
+    solution : StructureSolution
+        The solution's finite motion, inliers and uncertainty.
     focal_px : float
         Converts parallax angles to pixels.
     image_size : (width, height)
-    usable : array_like (N,) of bool, optional
-        The solution's inliers (default: all samples).
-    cells, min_parallax_px : the cell grid's size and the parallax a sample needs.
-    rotation_sigma_px : float
-        The solution's rotation uncertainty as image motion (pixels per frame:
-        ``sqrt(trace(cov_omega)) dt f``), for :attr:`PairStructure.rotation_log_sigma`.
-    heading_sigma : float
-        Its heading's uncertainty (radians: ``sqrt(trace(cov_v))``), for the same.
+    options : StructureOptions
+        The cell grid's size and the parallax a sample needs.
     """
+    if not isinstance(solution, StructureSolution) or not isinstance(options, StructureOptions):
+        raise TypeError(f"solution must be a StructureSolution and options a StructureOptions, got "
+                        f"{type(solution).__name__} and {type(options).__name__}")
     points_px = check_last_dims(as_float_array(points_px, "points_px"), (2,), "points_px")
     displacement_px = check_last_dims(as_float_array(displacement_px, "displacement_px"), (2,), "displacement_px")
     n = len(points_px)
     for name, a in (("displacement_px", displacement_px), ("x1", np.asarray(x1)), ("x2", np.asarray(x2))):
         if a.shape != (n, 2):
             raise ValueError(f"{name} must have the shape of points_px {(n, 2)}, got {a.shape}")
+    usable, R, t = solution.inliers, solution.rotation, solution.heading
     if usable is not None and np.shape(usable) != (n,):
         raise ValueError(f"usable must have shape {(n,)}, got {np.shape(usable)}")
     width, height = (int(v) for v in image_size)
-    if width < 1 or height < 1 or int(cells) < 1:
-        raise ValueError(f"image_size must be positive and cells at least 1, got {image_size} and {cells}")
-    for name, value in (("focal_px", focal_px), ("min_parallax_px", min_parallax_px),
-                        ("rotation_sigma_px", rotation_sigma_px), ("heading_sigma", heading_sigma)):
-        if not (np.isfinite(value) and value >= 0) or (name == "focal_px" and value <= 0):
-            raise ValueError(f"{name} must be finite and {'positive' if name == 'focal_px' else 'non-negative'}, "
-                             f"got {value}")
+    if width < 1 or height < 1:
+        raise ValueError(f"image_size must be positive, got {image_size}")
+    if not (np.isfinite(focal_px) and focal_px > 0):
+        raise ValueError(f"focal_px must be finite and positive, got {focal_px}")
+    cells, min_parallax_px = options.cells, options.min_parallax_px
+    rotation_sigma_px, heading_sigma = solution.rotation_sigma_px, solution.heading_sigma
     ends_px = points_px + displacement_px
     depth1, depth2, parallax = triangulate_depths(x1, x2, R, t)
 
