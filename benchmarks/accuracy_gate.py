@@ -90,7 +90,7 @@ def synth_sequences(frames: int, cache: Path) -> list:
         with ThreadPoolExecutor(2) as pool:  # rendering is numpy-bound: two processes
             list(pool.map(lambda s: subprocess.run(
                 [sys.executable, "-c", "import sys; from flowmotion.synth import render_scene, write_scene; "
-                 "write_scene(render_scene(sys.argv[1], n_frames=int(sys.argv[2]), width=320, height=240), sys.argv[3])",
+                 "write_scene(render_scene(sys.argv[1], n_frames=int(sys.argv[2]), size=(320, 240)), sys.argv[3])",
                  s, str(frames), str(folder / s)], check=True, cwd=ROOT), missing))
     jobs = []
     for scene in synth.SCENES:

@@ -99,7 +99,7 @@ def main():
     n_short = 40 if args.quick else 120
     short = []
     for k, scene in enumerate(("corridor", "drone", "moving_object", "pan")):
-        paths = write_scene(render_scene(scene, n_frames=n_short, width=640, height=480), work / "short" / scene)
+        paths = write_scene(render_scene(scene, n_frames=n_short, size=(640, 480)), work / "short" / scene)
         short.append(paths["video"])
     n_long = 120 if args.quick else 534
     long_video, long_camera = next(iter(make_clips(work / "long", n_long, quick=True).values()))
@@ -160,7 +160,7 @@ def main():
 
     # Warm-up (not timed): the first batch of a process imports what the client's tracking and
     # writing need (about 1 s); it would fall on whichever run came first.
-    tiny = write_scene(render_scene("pan", n_frames=8, width=160, height=120), work / "tiny")
+    tiny = write_scene(render_scene("pan", n_frames=8, size=(160, 120)), work / "tiny")
     timed(collect_inputs([str(tiny["video"])]), 1, None, work / "warm", record=False)
     items = collect_inputs([str(v) for v in short])
     rows, ratio, ratio_single = repeated(items, work / "short", "four videos")

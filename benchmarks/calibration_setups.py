@@ -64,7 +64,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for fps, hfov in SETUPS:
             for scene in SCENES:
-                clip = render_scene(scene, n_frames=args.frames, width=320, height=240, fps=fps, hfov_deg=hfov)
+                clip = render_scene(scene, n_frames=args.frames, size=(320, 240), fps=fps, hfov_deg=hfov)
                 nees, statuses = nees_of(write_scene(clip, Path(tmp) / f"{scene}_{fps:g}_{hfov:g}"))
                 cell = (f"{100 * np.mean(nees <= CHI2_95_3DOF):.0f} %, {np.median(nees):.1f}" if len(nees) else "–")
                 table[(fps, hfov, scene)] = cell + " (" + ", ".join(f"{k} {v}" for k, v in sorted(statuses.items())) + ")"

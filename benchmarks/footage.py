@@ -74,7 +74,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for scene in args.scenes.split(","):
-            clip = render_scene(scene, n_frames=args.frames, width=w, height=h)
+            clip = render_scene(scene, n_frames=args.frames, size=(w, h))
             # rotation tag (MP4, MPEG-4 part 2 as many cameras write)
             plain = write_scene(clip, tmp / f"{scene}_mp4", codec="mp4v")
             tagged = tmp / f"{scene}_tagged.mp4"
@@ -106,8 +106,8 @@ def main() -> None:
             e, n = _median_deg_s(tmp / "o7", vfr["groundtruth"])
             rows.append((scene, "same, times i / fps (the old behaviour, --fps 30)", e, n, e[0] / base[0]))
             # fisheye
-            pin = render_scene(scene, n_frames=args.frames, width=w, height=h, hfov_deg=110)
-            fish = render_scene(scene, n_frames=args.frames, width=w, height=h, hfov_deg=110, lens="fisheye")
+            pin = render_scene(scene, n_frames=args.frames, size=(w, h), hfov_deg=110)
+            fish = render_scene(scene, n_frames=args.frames, size=(w, h), hfov_deg=110, lens="fisheye")
             p = write_scene(pin, tmp / f"{scene}_pin")
             f = write_scene(fish, tmp / f"{scene}_fish")
             _run(p["video"], load_camera(p["camera"]), tmp / "o8", overwrite=True)

@@ -63,7 +63,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for scene in SCENES:
             for w, h in SIZES:
-                clip = render_scene(scene, n_frames=args.frames, width=w, height=h)
+                clip = render_scene(scene, n_frames=args.frames, size=(w, h))
                 paths = write_scene(clip, Path(tmp) / f"{scene}_{w}x{h}")
                 row = sequence_row(f"{scene} {w}x{h}", paths["video"], paths["camera"], paths["groundtruth"], None, opts)
                 hn = row["heading_nees"][np.isfinite(row["heading_nees"])]

@@ -51,7 +51,7 @@ def render(scene: str, hfov: float, frames: int, folder: Path, lens: str = "pinh
     from flowmotion.synth import render_scene, write_scene
 
     if not (folder / "groundtruth.tum").is_file():
-        write_scene(render_scene(scene, n_frames=frames, width=320, height=240, hfov_deg=hfov, lens=lens), folder)
+        write_scene(render_scene(scene, n_frames=frames, size=(320, 240), hfov_deg=hfov, lens=lens), folder)
     return next(p for p in sorted(folder.iterdir()) if p.suffix in (".mkv", ".mp4"))
 
 
@@ -216,7 +216,7 @@ def cost(cache: Path, repeats: int = 3) -> str:
 
     clip = cache / "corridor_640x480_300"
     if not (clip / "groundtruth.tum").is_file():
-        write_scene(render_scene("corridor", n_frames=300, width=640, height=480), clip)
+        write_scene(render_scene("corridor", n_frames=300, size=(640, 480)), clip)
     video = next(p for p in sorted(clip.iterdir()) if p.suffix in (".mkv", ".mp4"))
     exe = str(Path(sys.executable).with_name("flowmotion"))
     out = Path(tempfile.mkdtemp(prefix="fm-selfcal-cost-"))

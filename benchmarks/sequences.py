@@ -49,7 +49,7 @@ def collect_jobs(shared: Path, frames: int, work: Path) -> list:
             inp, times = find_input(folder)
             jobs.append((folder.name, inp, folder / "camera.json", folder / "groundtruth.tum", times))
     for scene in SCENES:
-        clip = render_scene(scene, n_frames=frames, width=320, height=240)
+        clip = render_scene(scene, n_frames=frames, size=(320, 240))
         paths = write_scene(clip, work / "synth" / scene)
         jobs.append((f"synth:{scene}", Path(paths["video"]), Path(paths["camera"]), Path(paths["groundtruth"]), None))
     return jobs

@@ -163,7 +163,7 @@ def make_clips(work: Path, n: int, quick: bool) -> dict:
         video = work / f"tartanair_pingpong_{n}.mkv"
         write_video(ping_pong(frames, n), video, 10.0)
         clips["tartanair ping-pong"] = (video, src / "camera.json")
-    clip = render_scene("corridor", n_frames=n if not quick else min(n, 120), width=640, height=480)
+    clip = render_scene("corridor", n_frames=n if not quick else min(n, 120), size=(640, 480))
     paths = write_scene(clip, work / "corridor640")
     clips["synth corridor"] = (Path(paths["video"]), Path(paths["camera"]))
     return clips

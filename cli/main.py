@@ -729,7 +729,7 @@ def synth(
     except OSError as exc:
         _fail(EXIT_OUTPUT, f"cannot write to {out}: {exc.strerror or exc}")
     try:
-        clip = render_scene(scene, n_frames=frames, width=w, height=h, fps=fps, hfov_deg=hfov, lens=lens,
+        clip = render_scene(scene, n_frames=frames, size=(w, h), fps=fps, hfov_deg=hfov, lens=lens,
                              supersample=supersample)
         paths = write_scene(clip, out, codec=codec, drop_every=drop_every, rotation_tag_deg=rotate)
     except (KeyboardInterrupt, FlowmotionError) as exc:

@@ -416,13 +416,18 @@ def _pixel_rays(camera, offset=(0.0, 0.0)) -> np.ndarray:
     return np.concatenate([xn, np.ones((len(xn), 1))], axis=1).reshape(camera.height, camera.width, 3)
 
 
-def render_scene(name: str, n_frames: int = 60, width: int = 320, height: int = 240, fps: float = 30.0,
+def render_scene(name: str, n_frames: int = 60, size: tuple[int, int] = (320, 240), fps: float = 30.0,
                  hfov_deg: float = 70.0, progress: Optional[Callable[[int], None]] = None,
                  lens: str = "pinhole", supersample: Optional[int] = None) -> SyntheticClip:
-    """Render ``n_frames`` of scene ``name`` through a ``lens`` (:data:`LENSES`) with
-    ``hfov_deg`` across the image width; ``supersample`` n: n x n rays per pixel (on a
-    regular grid inside it), their radiance averaged (antialiasing); default the scene's own
+    """Render ``n_frames`` of scene ``name`` at ``size`` (width, height) pixels and ``fps``
+    through a ``lens`` (:data:`LENSES`) with ``hfov_deg`` across the image width;
+    ``progress(i)`` after frame i; ``supersample`` n: n x n rays per pixel (on a regular grid
+    inside it), their radiance averaged (antialiasing); default the scene's own
     (:data:`SUPERSAMPLE`, else 1)."""
+    try:
+        width, height = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise OptionsError(f"size must be (width, height) in pixels, got {size!r}") from None
     planes, moving, path, description = _scene_definition(name)
     n_sub = SUPERSAMPLE.get(name, 1) if supersample is None else int(supersample)
     if not 1 <= n_sub <= 8:

@@ -21,7 +21,7 @@ def synth_clips(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth")
     out = {}
     for name, n in (("corridor", 16), ("pan", 12), ("drone", 12)):
-        clip = render_scene(name, n_frames=n, width=320, height=240)
+        clip = render_scene(name, n_frames=n, size=(320, 240))
         out[name] = write_scene(clip, root / name)
         out[name]["clip"] = clip
     return out

@@ -32,7 +32,7 @@ def clips(tmp_path_factory):
     root = tmp_path_factory.mktemp("batch-clips")
     out = {}
     for name, scene, n in (("walk", "corridor", 14), ("pan", "pan", 10), ("turn", "fast_turn", 12)):
-        paths = write_scene(render_scene(scene, n_frames=n, width=160, height=120), root / name)
+        paths = write_scene(render_scene(scene, n_frames=n, size=(160, 120)), root / name)
         out[name] = paths
     return out
 
@@ -95,7 +95,7 @@ def test_a_cut_input_is_truncated_in_chunks_as_in_run(tmp_path):
     from flowmotion.errors import TruncatedInputError
     from flowmotion.synth import render_scene, write_scene
 
-    paths = write_scene(render_scene("corridor", n_frames=30, width=160, height=120), tmp_path / "sc")
+    paths = write_scene(render_scene("corridor", n_frames=30, size=(160, 120)), tmp_path / "sc")
     data = Path(paths["video"]).read_bytes()
     cut = tmp_path / "cut" / "cut.mkv"
     cut.parent.mkdir()
@@ -126,7 +126,7 @@ def test_footage_in_chunks_equals_run_and_the_manifest_says_the_orientation(tmp_
     from flowmotion.errors import SourceError
     from flowmotion.synth import render_scene, tag_mp4_rotation, write_scene
 
-    clip = render_scene("corridor", n_frames=16, width=160, height=120)
+    clip = render_scene("corridor", n_frames=16, size=(160, 120))
     vfr = write_scene(clip, tmp_path / "vfr", drop_every=5)
     tagged = write_scene(clip, tmp_path / "tagged", codec="mp4v")
     tag_mp4_rotation(tagged["video"], 90)

@@ -29,7 +29,7 @@ def clips(tmp_path_factory):
     from flowmotion.synth import render_scene, write_scene
 
     root = tmp_path_factory.mktemp("auto")
-    clip = render_scene("pan", n_frames=48, width=320, height=240, hfov_deg=60.0)
+    clip = render_scene("pan", n_frames=48, size=(320, 240), hfov_deg=60.0)
     pan = write_scene(clip, root / "pan")
     still = root / "still"
     still.mkdir()

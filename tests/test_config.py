@@ -220,7 +220,7 @@ def test_a_config_file_sets_a_run_and_the_command_line_overrides_it(tmp_path):
     # the command line: --config's values, then the flags given (they win); a bad file is exit 2
     from flowmotion.synth import render_scene, write_scene
 
-    paths = write_scene(render_scene("corridor", n_frames=4, width=160, height=120), tmp_path / "sc")
+    paths = write_scene(render_scene("corridor", n_frames=4, size=(160, 120)), tmp_path / "sc")
     path.write_text('samples = 600\nthreshold_px = 1.5\nno_recording = true\nregions = "none"\n')
     runner = CliRunner()
     res = runner.invoke(app, ["run", str(paths["video"]), "--camera", str(paths["camera"]), "--out",
@@ -254,7 +254,7 @@ def test_the_summary_keeps_every_setting(tmp_path):
     from flowmotion.io.camera import load_camera
     from flowmotion.synth import render_scene, write_scene
 
-    paths = write_scene(render_scene("corridor", n_frames=3, width=160, height=120), tmp_path / "sc")
+    paths = write_scene(render_scene("corridor", n_frames=3, size=(160, 120)), tmp_path / "sc")
     res = fm.run(paths["video"], tmp_path / "out", load_camera(paths["camera"]),
                  fm.RunOptions(recording=False, jobs=1, regions="none"))
     kept = res.summary["settings"]
@@ -292,7 +292,7 @@ def test_a_preset_sets_its_settings_under_a_config_file_and_the_flags(tmp_path):
 
             check(setting(key), value)
     assert set(PRESETS) == {"fast", "default", "accurate"} and PRESETS["default"] == {}
-    paths = write_scene(render_scene("corridor", n_frames=4, width=160, height=120), tmp_path / "sc")
+    paths = write_scene(render_scene("corridor", n_frames=4, size=(160, 120)), tmp_path / "sc")
     config = tmp_path / "run.toml"
     config.write_text("samples = 1500\n")
     runner = CliRunner()

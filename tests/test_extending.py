@@ -13,7 +13,7 @@ def test_the_examples_of_docs_extending_run(tmp_path, monkeypatch):
     from flowmotion.sinks import SINKS, STANDARD_SINKS
     from flowmotion.synth import render_scene, write_scene
 
-    paths = write_scene(render_scene("corridor", n_frames=5, width=160, height=120), tmp_path / "sc")
+    paths = write_scene(render_scene("corridor", n_frames=5, size=(160, 120)), tmp_path / "sc")
     os.link(paths["video"], tmp_path / "clip.mkv")
     os.link(paths["camera"], tmp_path / "camera.json")
     monkeypatch.chdir(tmp_path)
@@ -70,7 +70,7 @@ def test_a_sink_that_cannot_close_leaves_a_summary_that_says_so(tmp_path):
         def close(self):
             raise RuntimeError("disk gone")
 
-    paths = write_scene(render_scene("corridor", n_frames=5, width=160, height=120), tmp_path / "sc")
+    paths = write_scene(render_scene("corridor", n_frames=5, size=(160, 120)), tmp_path / "sc")
     saved = (dict(SINKS), list(STANDARD_SINKS))
     try:
         register_sink("failing", Failing, standard=True)

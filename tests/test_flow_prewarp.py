@@ -82,7 +82,7 @@ def test_no_prewarp_for_small_or_missing_rotations():
 
 
 def test_fast_turn_derotated_flow_pass(tmp_path):
-    clip = render_scene("fast_turn", n_frames=16, width=320, height=240)
+    clip = render_scene("fast_turn", n_frames=16, size=(320, 240))
     paths = write_scene(clip, tmp_path / "clip")
     gt = ground_truth_rates(paths["groundtruth"], list(range(len(clip.times))), list(clip.times))
     results = {}

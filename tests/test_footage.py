@@ -51,7 +51,7 @@ def _run(video, camera, out, **options) -> dict:
 
 @pytest.fixture(scope="module")
 def corridor(tmp_path_factory):
-    return render_scene("corridor", n_frames=N_FRAMES, width=320, height=240)
+    return render_scene("corridor", n_frames=N_FRAMES, size=(320, 240))
 
 
 # --------------------------------------------------------------------------- rotation tags
@@ -213,8 +213,8 @@ def test_explicit_rates_override_the_container(corridor, tmp_path):
 
 # --------------------------------------------------------------------------- fisheye
 def test_fisheye_clip_is_as_accurate_as_a_pinhole_one(tmp_path):
-    pinhole = render_scene("corridor", n_frames=N_FRAMES, width=320, height=240, hfov_deg=110)
-    fisheye = render_scene("corridor", n_frames=N_FRAMES, width=320, height=240, hfov_deg=110, lens="fisheye")
+    pinhole = render_scene("corridor", n_frames=N_FRAMES, size=(320, 240), hfov_deg=110)
+    fisheye = render_scene("corridor", n_frames=N_FRAMES, size=(320, 240), hfov_deg=110, lens="fisheye")
     p = write_scene(pinhole, tmp_path / "p")
     f = write_scene(fisheye, tmp_path / "f")
     cam_f = load_camera(f["camera"])

@@ -71,7 +71,7 @@ def test_fast_turn_pilot_and_prewarp(tmp_path):
     pixel or two - all a pre-warp needs - and the one pass runs on the derotated pair."""
     from flowmotion.synth import render_scene, write_scene
 
-    paths = write_scene(render_scene("fast_turn", n_frames=3, width=320, height=240), tmp_path / "ft")
+    paths = write_scene(render_scene("fast_turn", n_frames=3, size=(320, 240)), tmp_path / "ft")
     cam = load_camera(paths["camera"])
     _, frames = open_source(paths["video"], fps=30)
     a, b = list(frames)[:2]

@@ -318,7 +318,7 @@ def test_video_layer_on_cut_and_corrupted_clips(tmp_path, source):
         from flowmotion.synth import render_scene, write_scene
 
         codec = source.split("_")[1]
-        paths = write_scene(render_scene("corridor", n_frames=20, width=96, height=64), tmp_path / "sc", codec=codec)
+        paths = write_scene(render_scene("corridor", n_frames=20, size=(96, 64)), tmp_path / "sc", codec=codec)
         clip = Path(paths["video"])
     data = clip.read_bytes()
     rng = random.Random(1234)

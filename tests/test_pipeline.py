@@ -390,7 +390,7 @@ def test_speed_changes_are_carried_by_step_ratios(tmp_path):
     from flowmotion.core.evaluation import absolute_trajectory_error, scale_drift, step_lengths
     from flowmotion.synth import render_scene, write_scene
 
-    clip = render_scene("speed_change", n_frames=30, width=320, height=240)
+    clip = render_scene("speed_change", n_frames=30, size=(320, 240))
     paths = write_scene(clip, tmp_path / "scene")
     out = tmp_path / "run"
     fm.run(paths["video"], out, load_camera(paths["camera"]), RunOptions(recording=False, regions="none", speed=0.3))
@@ -427,7 +427,7 @@ def test_a_still_start_does_not_multiply_the_given_speed(tmp_path):
 
     from flowmotion.synth import render_scene, write_scene
 
-    clip = render_scene("speed_change", n_frames=16, width=320, height=240)
+    clip = render_scene("speed_change", n_frames=16, size=(320, 240))
     still = 5
     clip = dc_replace(clip, frames=[clip.frames[0]] * still + clip.frames,
                       poses=np.concatenate([clip.poses[:1].repeat(still, axis=0), clip.poses]),

@@ -94,7 +94,7 @@ def test_a_library_policy_is_the_one_every_stage_applies(tmp_path):
     from flowmotion.io.camera import load_camera
     from flowmotion.synth import render_scene, write_scene
 
-    clip = write_scene(render_scene("fast_turn", n_frames=10, width=320, height=240), tmp_path / "clip")
+    clip = write_scene(render_scene("fast_turn", n_frames=10, size=(320, 240)), tmp_path / "clip")
     camera = load_camera(clip["camera"])
     common = dict(regions="none", recording=False, fb_check="escalate", jobs=1)
     strict = replace(DEFAULT_POLICY, max_sigma_px=0.02, ambiguity_px=0.5)
@@ -127,7 +127,7 @@ def test_summary_json_counts_each_pair_once_whatever_the_sinks(tmp_path):
     from flowmotion.sinks import SINKS, STANDARD_SINKS, MotionSink, register_sink
     from flowmotion.synth import render_scene, write_scene
 
-    clip = write_scene(render_scene("corridor", n_frames=6, width=160, height=120), tmp_path / "clip")
+    clip = write_scene(render_scene("corridor", n_frames=6, size=(160, 120)), tmp_path / "clip")
     from flowmotion.io.camera import load_camera
 
     camera = load_camera(clip["camera"])

@@ -12,7 +12,7 @@ from flowmotion.synth import (EXTRA_SCENES, NOISE_MEAN, NOISE_STD, SCENES, SUPER
 
 @pytest.mark.parametrize("name", SCENES)
 def test_every_scene_renders(name):
-    clip = render_scene(name, n_frames=3, width=48, height=32)
+    clip = render_scene(name, n_frames=3, size=(48, 32))
     assert len(clip.frames) == 3 and clip.poses.shape == (3, 4, 4) and len(clip.moving_mask) == 3
     assert all(f.dtype == np.uint8 and f.shape == (32, 48) for f in clip.frames)
     assert all(m.shape == (32, 48) for m in clip.moving_mask)
@@ -23,7 +23,7 @@ def test_every_scene_renders(name):
 def test_the_car_scenes_show_a_car_sized_object_moving_on_its_own(name):
     """car_crossing / car_ahead (benchmarks/moving_objects.py): the car covers a large part of the
     view (a tenth to a third of the pixels) in most frames, and moves in the image unlike the street."""
-    clip = render_scene(name, n_frames=30, width=80, height=60)
+    clip = render_scene(name, n_frames=30, size=(80, 60))
     share = np.array([m.mean() for m in clip.moving_mask])
     assert np.median(share) > 0.05 and share.max() < 0.6, share
     assert "car" in clip.description and name not in SCENES
@@ -31,22 +31,22 @@ def test_the_car_scenes_show_a_car_sized_object_moving_on_its_own(name):
 
 @pytest.mark.parametrize("name", [s for s in SCENES if s not in SUPERSAMPLE])
 def test_scenes_without_their_own_supersampling_cast_one_ray_per_pixel(name):
-    default, one = render_scene(name, n_frames=2, width=40, height=30), \
-        render_scene(name, n_frames=2, width=40, height=30, supersample=1)
+    default, one = render_scene(name, n_frames=2, size=(40, 30)), \
+        render_scene(name, n_frames=2, size=(40, 30), supersample=1)
     assert all(np.array_equal(a, b) for a, b in zip(default.frames, one.frames))
     assert default.description == one.description
 
 
 @pytest.mark.parametrize("name", ["rotation_planes", "noise"])
 def test_new_scenes_are_deterministic(name):
-    a = render_scene(name, n_frames=4, width=64, height=48)
-    b = render_scene(name, n_frames=6, width=64, height=48)  # frame k does not depend on the clip's length
+    a = render_scene(name, n_frames=4, size=(64, 48))
+    b = render_scene(name, n_frames=6, size=(64, 48))  # frame k does not depend on the clip's length
     assert all(np.array_equal(x, y) for x, y in zip(a.frames, b.frames))
     assert np.array_equal(a.poses, b.poses[:4])
 
 
 def test_rotation_planes_is_a_pure_rotation_at_half_to_two_degrees_per_frame(tmp_path):
-    clip = render_scene("rotation_planes", n_frames=90, width=40, height=30, supersample=1)
+    clip = render_scene("rotation_planes", n_frames=90, size=(40, 30), supersample=1)
     paths = write_scene(clip, tmp_path / "rp")
     gt = read_ground_truth(paths["groundtruth"])
     assert len(gt) == 90 and np.ptp(gt.t, axis=0).max() < 1e-9  # the camera centre never moves
@@ -62,7 +62,7 @@ def test_rotation_planes_is_a_pure_rotation_at_half_to_two_degrees_per_frame(tmp
 
 
 def test_rotation_planes_sees_several_depths_and_textures():
-    clip = render_scene("rotation_planes", n_frames=2, width=160, height=120, supersample=1)
+    clip = render_scene("rotation_planes", n_frames=2, size=(160, 120), supersample=1)
     from flowmotion.synth import _pixel_rays, _scene_definition
 
     planes, _, path, _ = _scene_definition("rotation_planes")
@@ -86,20 +86,20 @@ def test_rotation_planes_sees_several_depths_and_textures():
 
 
 def test_rotation_planes_renders_at_640x480_and_supersampling_averages_subpixel_rays():
-    big = render_scene("rotation_planes", n_frames=1, width=640, height=480, supersample=1)
-    small = render_scene("rotation_planes", n_frames=1, width=320, height=240, supersample=2)
+    big = render_scene("rotation_planes", n_frames=1, size=(640, 480), supersample=1)
+    small = render_scene("rotation_planes", n_frames=1, size=(320, 240), supersample=2)
     assert big.frames[0].shape == (480, 640) and np.isclose(big.K[0, 0], 2 * small.K[0, 0])
     # with principal points at (W - 1) / 2, the 2x2 rays of a 320x240 pixel are the centres of
     # the four 640x480 pixels it covers: the average of those (each quantized) within a level
     block = big.frames[0].astype(float).reshape(240, 2, 320, 2).mean(axis=(1, 3))
     assert np.abs(block - small.frames[0]).max() <= 1.0
     assert "2x2 rays per pixel" in small.description
-    default = render_scene("rotation_planes", n_frames=1, width=64, height=48)
+    default = render_scene("rotation_planes", n_frames=1, size=(64, 48))
     assert f"{SUPERSAMPLE['rotation_planes']}x{SUPERSAMPLE['rotation_planes']} rays" in default.description
 
 
 def test_noise_is_dark_new_every_frame_and_nothing_moves(tmp_path):
-    clip = render_scene("noise", n_frames=5, width=160, height=120)
+    clip = render_scene("noise", n_frames=5, size=(160, 120))
     frames = np.array(clip.frames, float)
     assert 20 <= frames.mean() <= 40 and all(5 <= f.std() <= 15 for f in frames)
     assert abs(frames.mean() - NOISE_MEAN) < 1 and abs(frames.std() - NOISE_STD) < 1
@@ -126,4 +126,4 @@ def test_supersample_is_checked():
     from flowmotion.errors import OptionsError
 
     with pytest.raises(OptionsError, match="supersample"):
-        render_scene("rotation_planes", n_frames=2, width=32, height=32, supersample=0)
+        render_scene("rotation_planes", n_frames=2, size=(32, 32), supersample=0)

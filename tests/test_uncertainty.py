@@ -196,7 +196,7 @@ def test_rotation_planes_is_pure_rotation():
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        clip = render_scene("rotation_planes", n_frames=14, width=320, height=240)
+        clip = render_scene("rotation_planes", n_frames=14, size=(320, 240))
         paths = write_scene(clip, tmp)
         pairs, cam = _pairs(paths)
         rotation = [p.status == "pure_rotation" for p in pairs]
@@ -381,7 +381,7 @@ def test_a_turn_past_a_far_wall_through_a_narrow_lens_is_not_a_confident_pure_ro
     in their covariance they are uncertain, and their NEES is honest."""
     from flowmotion.synth import render_scene, write_scene
 
-    paths = write_scene(render_scene("fast_turn", n_frames=50, width=320, height=240, hfov_deg=40.0), tmp_path / "ft")
+    paths = write_scene(render_scene("fast_turn", n_frames=50, size=(320, 240), hfov_deg=40.0), tmp_path / "ft")
     pairs, _ = _pairs(paths)
     nees = _nees(pairs, paths["groundtruth"])
     hidden = [k for k, p in enumerate(pairs) if p.status == "uncertain" and "could hide" in p.motion.message]
@@ -409,7 +409,7 @@ def test_a_camera_that_stops_and_turns_is_a_pure_rotation_again_after_a_quarter_
         return planes, moving, path, "drive, stop, turn"
 
     monkeypatch.setattr(synth, "_scene_definition", drive_stop_turn)
-    paths = synth.write_scene(synth.render_scene("corridor", n_frames=36, width=320, height=240, hfov_deg=50.0),
+    paths = synth.write_scene(synth.render_scene("corridor", n_frames=36, size=(320, 240), hfov_deg=50.0),
                               tmp_path / "dst")
     pairs, _ = _pairs(paths)
     nees = _nees(pairs, paths["groundtruth"])

@@ -267,7 +267,7 @@ def _tangent_basis(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def refine_pair_motions(rotation, translation, focal_px, first_px, second_px, valid, noise_px,
-                        rotation_only=None, iterations: int = _LM_ITERATIONS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                        rotation_only=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on the Cauchy-robust ray residuals, for a batch of (pair, focal) fits.
 
     Parameters
@@ -296,7 +296,7 @@ def refine_pair_motions(rotation, translation, focal_px, first_px, second_px, va
     Jacobian by forward differences (1e-6 rad) in the tangent space (rotation vector; two
     directions across the translation), so forward motion has no singular parameter. A fit
     stops when a step gains less than 1e-6 of cost, after 4 rejected steps in a row, or after
-    ``iterations``.
+    ``_LM_ITERATIONS`` (the compiled fit's limit: this is its numpy reference).
     """
     rot = np.array(as_float_array(rotation, "rotation"), copy=True)
     trans = _unit(np.array(as_float_array(translation, "translation"), copy=True))
@@ -315,7 +315,7 @@ def refine_pair_motions(rotation, translation, focal_px, first_px, second_px, va
     rejected = np.zeros(batch, dtype=int)
     stopped = np.zeros(batch, dtype=bool)
     step = 1e-6
-    for _ in range(int(iterations)):
+    for _ in range(_LM_ITERATIONS):
         active = ~stopped
         if not active.any():
             break
