@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from calibration import CHI2_95_3DOF, sequence_row  # noqa: E402
 from flowmotion.io.camera import load_camera  # noqa: E402
-from flowmotion.io.video import open_source  # noqa: E402
+from flowmotion.io.video import SourceSpec, open_source  # noqa: E402
 from flowmotion.pipeline import RunOptions  # noqa: E402
 from sequences import collect_jobs  # noqa: E402
 
@@ -87,7 +87,7 @@ def write_degraded(video, camera, times, how: str, out: Path, n_frames: int) -> 
     import cv2
 
     out.mkdir(parents=True, exist_ok=True)
-    info, frames = open_source(video, end=n_frames, timestamps=times, fallback_fps=load_camera(camera).fps)
+    info, frames = open_source(video, SourceSpec(end=n_frames, timestamps=times, fallback_fps=load_camera(camera).fps))
     stamps = []
     for frame in frames:
         cv2.imwrite(str(out / f"{frame.index:06d}.png"), degrade(frame.gray, how))

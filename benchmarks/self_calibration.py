@@ -81,11 +81,11 @@ def colmap_focal(inp, times, work: Path) -> dict:
         return {"error": "pycolmap not installed (pip install pycolmap)"}
     import cv2
 
-    from flowmotion.io.video import open_source
+    from flowmotion.io.video import SourceSpec, open_source
 
     images = work / "images"
     images.mkdir(parents=True, exist_ok=True)
-    info, frames = open_source(inp, timestamps=times, fallback_fps=30.0)
+    info, frames = open_source(inp, SourceSpec(timestamps=times, fallback_fps=30.0))
     total = info.n_frames or 0
     step = max(1, total // COLMAP_FRAMES) if total else 1
     for k, frame in enumerate(frames):
@@ -258,13 +258,13 @@ def routes(jobs: list) -> str:
     from flowmotion.calibrate import track_calibration_pairs
     from flowmotion.core.self_calibration import estimate_focal
     from flowmotion.io.camera import load_camera
-    from flowmotion.io.video import open_source
+    from flowmotion.io.video import SourceSpec, open_source
 
     lines = ["| sequence | flowmotion: error ± σ | poselib, median of windows: error ± σ | windows | "
              "poselib's per-window spread |", "|---|---|---|---|---|"]
     for name, inp, cam_path, _, times, kind in jobs:
         true_cam = load_camera(cam_path)
-        info, frames = open_source(inp, timestamps=times, fallback_fps=30.0)
+        info, frames = open_source(inp, SourceSpec(timestamps=times, fallback_fps=30.0))
         pairs, _ = track_calibration_pairs(frames, info.width, info.height, info.n_frames)
         ours = estimate_focal(pairs, info.width)
         focal = []

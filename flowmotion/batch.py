@@ -846,14 +846,13 @@ class _Batch:
             self.plans.append(None)
             self.say(f"{item.name}: failed: {exc}")
             return
-        from .pipeline import plan_run
+        from .pipeline import plan_run, run_source
 
         n_pairs = plan.n_pairs
         if n_pairs is None:  # the container does not say: count the frames
             n_pairs = max(sum(1 for _ in plan.frames) - 1, 0)
             plan = replace(plan_run(item.input, cam, opts, lambda m: None), calibration=plan.calibration)
-        source = SourceSpec(fps=opts.fps, fallback_fps=cam.fps, start=opts.start, stride=opts.stride,
-                            resize=opts.resize, timestamps=opts.timestamps, orientation=opts.orientation)
+        source = run_source(opts, cam.fps)
         self.pending.append((i, (item.input, plan.settings, source, item.name), n_pairs))
         self.state["pairs_total"] += n_pairs
         self.plans.append((plan, opts, messages, n_pairs))

@@ -224,12 +224,12 @@ def auto_camera(input_path, *, fps: Optional[float] = None, start: int = 0, end:
 
     A stream cut before the frames its container declares is estimated from the frames before
     the cut (the run that follows says the cut, and writes its pairs)."""
-    from .io.video import open_source
+    from .io.video import SourceSpec, open_source
 
     if fps is not None and not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
         raise OptionsError(f"fps must be a positive number of frames per second, got {fps!r}")
-    info, frames = open_source(input_path, fps=fps, start=start, end=end, timestamps=timestamps,
-                               orientation=orientation, fallback_fps=30.0)
+    info, frames = open_source(input_path, SourceSpec(fps=fps, fallback_fps=30.0, start=start, end=end,
+                                                      timestamps=timestamps, orientation=orientation))
     total = None if info.n_frames is None else max(0, min(info.n_frames, end or info.n_frames) - start)
     # the camera's frame rate: the one given, else a video's own (an image folder's is not known)
     rate = float(fps) if fps is not None else (info.fps if info.kind == "video" and timestamps is None else None)

@@ -46,7 +46,7 @@ from .interrupts import raise_if_stopped
 from .io.camera import Camera, quarter_turn_matrix
 from .io.groundtruth import (GT_MIN_COVERAGE, GT_OFFSET_MAX_S, GroundTruthPoses, choose_match,
                               index_rate_notice, read_ground_truth)
-from .io.video import MIN_SIZE_PX, Frame, frame_pairs, open_source
+from .io.video import MIN_SIZE_PX, Frame, SourceSpec, frame_pairs, open_source
 from .io.writers import read_tum, write_json_atomic
 from .measure import (ESTIMATORS, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
                       rotation_prewarp, use_settings)
@@ -492,6 +492,14 @@ class RunPlan:
                        flow_precision_px=self.settings.flow_precision_px)
 
 
+def run_source(opts: RunOptions, fallback_fps: Optional[float]) -> SourceSpec:
+    """How a run with ``opts`` reads its input (``--fps``, ``--start/--end/--stride``, ``--resize``,
+    ``--timestamps``, ``--orientation``); ``fallback_fps``: the camera's frame rate, for inputs
+    without a time base of their own."""
+    return SourceSpec(fps=opts.fps, fallback_fps=fallback_fps, start=opts.start, end=opts.end, stride=opts.stride,
+                      resize=opts.resize, timestamps=opts.timestamps, orientation=opts.orientation)
+
+
 def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str], None] = lambda msg: None) -> "RunPlan":
     """Check everything that can be checked before an output is touched; the run's source,
     the camera of the processed frames and the measurement settings.
@@ -504,9 +512,7 @@ def plan_run(input_path, camera: Camera, opts: RunOptions, warn: Callable[[str],
     if not auto and not isinstance(camera, Camera):
         raise CameraError(f"camera must be a flowmotion Camera (see flowmotion.io.camera.load_camera) or "
                           f"{AUTO_CAMERA!r}, got {type(camera).__name__}")
-    info, frames = open_source(input_path, fps=opts.fps, fallback_fps=None if auto else camera.fps, start=opts.start,
-                               end=opts.end, stride=opts.stride, resize=opts.resize, timestamps=opts.timestamps,
-                               orientation=opts.orientation)
+    info, frames = open_source(input_path, run_source(opts, None if auto else camera.fps))
     calibration = None
     if auto:  # the source opens (checked above): estimate the focal length from its frames
         calibration = auto_camera(input_path, fps=opts.fps, start=opts.start, end=opts.end,

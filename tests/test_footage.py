@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from flowmotion.io.camera import Camera, load_camera, quarter_turn_matrix
-from flowmotion.io.video import open_source, probe_source, snap_to_frame_grid
+from flowmotion.io.video import SourceSpec, open_source, probe_source, snap_to_frame_grid
 from flowmotion.io.writers import read_tum
 from flowmotion.pipeline import RunOptions, ground_truth_rates, run
 from flowmotion.synth import render_scene, tag_mp4_rotation, write_scene
@@ -63,13 +63,13 @@ def test_rotation_tag_is_read_and_frames_stay_as_stored(corridor, tmp_path):
     tag_mp4_rotation(tagged, 90)
     info = probe_source(tagged)
     assert (info.rotation_tag_deg, info.width, info.height, info.orientation) == (90, 320, 240, "sensor")
-    _, a = open_source(plain["video"], end=3)
-    _, b = open_source(tagged, end=3)
+    _, a = open_source(plain["video"], SourceSpec(end=3))
+    _, b = open_source(tagged, SourceSpec(end=3))
     assert all(np.array_equal(fa.gray, fb.gray) for fa, fb in zip(a, b))
-    info_d, frames_d = open_source(tagged, end=2, orientation="display")
+    info_d, frames_d = open_source(tagged, SourceSpec(end=2, orientation="display"))
     first = next(frames_d)
     assert (info_d.width, info_d.height) == (240, 320) and first.gray.shape == (320, 240)
-    _, frames_s = open_source(tagged, end=2)
+    _, frames_s = open_source(tagged, SourceSpec(end=2))
     assert np.array_equal(first.gray, np.rot90(next(frames_s).gray, -1))  # a clockwise quarter turn
 
 
@@ -174,7 +174,7 @@ def test_variable_frame_rate_clip_has_the_container_times(corridor, tmp_path):
     # a seek into a variable-rate file lands on the frame, not on start / fps
     _, whole = open_source(vfr["video"])
     whole = list(whole)
-    _, part = open_source(vfr["video"], start=7, end=10)
+    _, part = open_source(vfr["video"], SourceSpec(start=7, end=10))
     assert [(f.index, f.time) for f in part] == [(f.index, f.time) for f in whole[7:10]]
 
 
@@ -188,8 +188,8 @@ def test_decoding_on_one_thread_gives_the_same_frames(corridor, tmp_path):
     cap = _open_capture(str(paths["video"]), threads=1)
     assert cap.isOpened() and cap.get(cv2.CAP_PROP_N_THREADS) == 1
     cap.release()
-    _, default = open_source(paths["video"], start=3, end=12)
-    _, single = open_source(paths["video"], start=3, end=12, decode_threads=1)
+    _, default = open_source(paths["video"], SourceSpec(start=3, end=12))
+    _, single = open_source(paths["video"], SourceSpec(start=3, end=12, decode_threads=1))
     default, single = list(default), list(single)
     assert len(single) == len(default) == 9
     for a, b in zip(default, single):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from flowmotion.io.camera import load_camera
-from flowmotion.io.video import open_source
+from flowmotion.io.video import SourceSpec, open_source
 from flowmotion.measure import MeasureSettings, measure_pair
 from flowmotion.parallel import ordered_map
 from flowmotion.regions import grid_regions
@@ -17,7 +17,7 @@ from flowmotion.regions import grid_regions
 def corridor_pairs(synth_clips):
     paths = synth_clips["corridor"]
     cam = load_camera(paths["camera"])
-    _, frames = open_source(paths["video"], fps=30)
+    _, frames = open_source(paths["video"], SourceSpec(fps=30))
     frames = list(frames)[:6]
     settings = MeasureSettings(camera=cam, regions=tuple(grid_regions("4x4", cam.width, cam.height)))
     return frames, settings
@@ -73,7 +73,7 @@ def test_fast_turn_pilot_and_prewarp(tmp_path):
 
     paths = write_scene(render_scene("fast_turn", n_frames=3, size=(320, 240)), tmp_path / "ft")
     cam = load_camera(paths["camera"])
-    _, frames = open_source(paths["video"], fps=30)
+    _, frames = open_source(paths["video"], SourceSpec(fps=30))
     a, b = list(frames)[:2]
     auto = measure_pair(a, b, MeasureSettings(camera=cam))
     assert auto.flow_pass == 2 and np.all(np.isnan(auto.pilot_omega))

@@ -295,11 +295,11 @@ def test_eval_on_mutated_motion_csv(run_dir, tmp_path_factory, rng):
 FUZZ_VIDEO = r"""
 import json, sys
 from flowmotion.errors import SourceError
-from flowmotion.io.video import open_source
+from flowmotion.io.video import SourceSpec, open_source
 for path in json.loads(sys.argv[1]):
     print("TRY", path, flush=True)
     try:
-        info, frames = open_source(path, fps=30.0)
+        info, frames = open_source(path, SourceSpec(fps=30.0))
         n = sum(1 for _ in frames)
         print("OK", path, n, flush=True)
     except SourceError as exc:

@@ -111,7 +111,6 @@ WIDE_FUNCTIONS: dict[str, str] = {
     "flowmotion.core.self_calibration._compiled_refine": "the compiled kernel's flat arguments",
     "flowmotion.core.self_calibration._numpy_refine": "the reference of _compiled_refine, with its signature",
     "flowmotion.evaluate.evaluate_run": "a command's library entry point, its options the command's: not yet narrowed (issue 26)",
-    "flowmotion.io.video.open_source": "public functional API, keyword options documented one by one: not yet narrowed (an API change, issue 26)",
 }
 
 

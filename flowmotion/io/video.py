@@ -328,34 +328,49 @@ def _to_gray(image: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SourceSpec:
-    """How a run reads its input: :func:`open_source`'s arguments for the whole run, so that
-    a part of it (a batch chunk: pairs ``[first_pair, end_pair)``) opens as the run would.
+    """How a run reads its input (:func:`open_source`), so that a part of it (a batch chunk:
+    pairs ``[first_pair, end_pair)``) opens as the run would.
 
     Attributes
     ----------
-    fps, fallback_fps : float or None
-        A constant frame rate given (``--fps``), and the camera's (image sequences without one).
-    start, stride : int
-        The run's first frame and its step (``--start``, ``--stride``).
-    resize : (width, height) or None
-    timestamps : sequence of float or None
-        One time (s) per input frame (``--timestamps``).
-    orientation : str
-        ``sensor`` or ``display``.
-    decode_threads : int or None
-        FFmpeg's decoding threads (None: FFmpeg's choice, or ``worker_threads_by_host``).
-    worker_threads_by_host : dict or None
+    fps : float, optional
+        An explicit frame rate (``--fps``): frame ``i`` at ``i / fps`` s, whatever the
+        container says.
+    fallback_fps : float, optional
+        The frame rate used only when the input has no time base of its own (image sequences,
+        a video without timestamps): a camera file's ``fps``.
+    start, end, stride : int
+        Frames ``start, start + stride, ...`` before ``end`` (exclusive; None: to the input's
+        end), input numbering (decoding order of the file): ``--start``, ``--end``, ``--stride``.
+    resize : (width, height), optional
+        In the processed orientation.
+    timestamps : sequence of float, optional
+        Time of every input frame in seconds (``--timestamps``); overrides the rest.
+    orientation : {"sensor", "display"}
+        ``"sensor"`` (default): frames as stored in the file. ``"display"``: turned as the
+        container's rotation tag says (what a player shows).
+    keep_color : bool
+        Also hand out the (resized) colour frame.
+    decode_threads : int, optional
+        Threads FFmpeg decodes a video on. None (default): FFmpeg's choice, one per core,
+        which is fastest for one run alone. Fewer for processes that share the cores already
+        (``flowmotion batch``'s tasks: :func:`flowmotion.batch.decode_threads`): FFmpeg's
+        threads cost about a third more CPU per frame than one thread does. The frames do
+        not depend on it.
+    worker_threads_by_host : dict, optional
         A cluster's worker threads per host: FFmpeg then decodes on the cores they leave free
-        (:func:`flowmotion.batch.decode_threads`).
+        (:func:`flowmotion.batch.decode_threads`; :func:`open_source` does not read it).
     """
 
     fps: Optional[float] = None
     fallback_fps: Optional[float] = None
     start: int = 0
+    end: Optional[int] = None
     stride: int = 1
     resize: Optional[tuple] = None
     timestamps: Optional[tuple] = None
     orientation: str = DEFAULTS["orientation"]
+    keep_color: bool = False
     decode_threads: Optional[int] = None
     worker_threads_by_host: Optional[dict] = None
 
@@ -366,45 +381,21 @@ class SourceSpec:
         back, as in a whole run)."""
         start = self.start + first_pair * self.stride
         end = start + (end_pair - first_pair + 1) * self.stride + 1
-        return open_source(path, fps=self.fps, start=start, end=end, stride=self.stride, resize=self.resize,
-                           timestamps=self.timestamps, fallback_fps=self.fallback_fps,
-                           orientation=self.orientation, decode_threads=decode_threads or self.decode_threads)
+        return open_source(path, replace(self, start=start, end=end, decode_threads=decode_threads or self.decode_threads))
 
 
-def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optional[int] = None, stride: int = 1,
-                resize: Optional[tuple[int, int]] = None, timestamps=None, keep_color: bool = False,
-                fallback_fps: Optional[float] = None,
-                orientation: str = DEFAULTS["orientation"], decode_threads: Optional[int] = None
-                ) -> tuple[SourceInfo, Iterator[Frame]]:
+DEFAULT_SOURCE = SourceSpec()
+
+
+def open_source(path, spec: SourceSpec = DEFAULT_SOURCE) -> tuple[SourceInfo, Iterator[Frame]]:
     """Open a video or image sequence; return its info and an iterator of frames.
 
     Parameters
     ----------
     path : str or Path
         A video file, a folder of images, or a glob (``"frames/*.png"``), sorted naturally.
-    fps : float, optional
-        An explicit frame rate: frame ``i`` at ``i / fps`` s, whatever the container says.
-    start, end, stride : int
-        Frames ``start, start + stride, ...`` before ``end`` (exclusive), input numbering
-        (decoding order of the file).
-    resize : (width, height), optional
-        In the processed orientation.
-    timestamps : sequence of float, optional
-        Time of every input frame in seconds (e.g. ``frame_times.txt``); overrides the rest.
-    keep_color : bool
-        Also hand out the (resized) colour frame.
-    fallback_fps : float, optional
-        The frame rate used only when the input has no time base of its own (image sequences,
-        a video without timestamps): a camera file's ``fps``.
-    orientation : {"sensor", "display"}
-        ``"sensor"`` (default): frames as stored in the file. ``"display"``: turned as the
-        container's rotation tag says (what a player shows).
-    decode_threads : int, optional
-        Threads FFmpeg decodes a video on. None (default): FFmpeg's choice, one per core,
-        which is fastest for one run alone. Fewer for processes that share the cores already
-        (``flowmotion batch``'s tasks: :func:`flowmotion.batch.decode_threads`): FFmpeg's
-        threads cost about a third more CPU per frame than one thread does. The frames do
-        not depend on it.
+    spec : SourceSpec
+        Which frames, at which times, size and orientation (:class:`SourceSpec`).
 
     Notes
     -----
@@ -415,14 +406,17 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
     from the first frame where it does not land on frame ``start`` (OpenCV seeks by
     ``start / fps``, which is not frame ``start`` of a variable-rate file).
     """
+    if not isinstance(spec, SourceSpec):
+        raise TypeError(f"spec must be a flowmotion.io.video.SourceSpec, got {type(spec).__name__}")
+    fps, fallback_fps, start, end, stride = spec.fps, spec.fallback_fps, spec.start, spec.end, spec.stride
     if stride < 1:
         raise SourceError("stride must be >= 1")
     if start < 0 or (end is not None and end <= start):
         raise SourceError("need 0 <= start < end")
-    info = probe_source(path, fps, orientation)
+    info = probe_source(path, fps, spec.orientation)
     times = None
-    if timestamps is not None:
-        times = _checked_timestamps(timestamps, info, end, path)
+    if spec.timestamps is not None:
+        times = _checked_timestamps(spec.timestamps, info, end, path)
         info = replace(info, time_source="timestamps")
     elif info.fps is None and fallback_fps:
         info = replace(info, fps=float(fallback_fps), time_source="frame rate",
@@ -433,9 +427,10 @@ def open_source(path, *, fps: Optional[float] = None, start: int = 0, end: Optio
         raise SourceError(f"{path}: --start {start} is beyond the input's {info.n_frames} frames")
     stored = tuple(info.stored_size or (info.width, info.height))
     processed = (info.width, info.height)
-    if resize is not None:
-        info = replace(info, width=int(resize[0]), height=int(resize[1]), source_size=processed)
-    reader = _FrameReader(str(path), info, times, start, end, stride, resize, keep_color, decode_threads, stored)
+    if spec.resize is not None:
+        info = replace(info, width=int(spec.resize[0]), height=int(spec.resize[1]), source_size=processed)
+    reader = _FrameReader(str(path), info, times, start, end, stride, spec.resize, spec.keep_color, spec.decode_threads,
+                          stored)
     return info, reader.frames()
 
 
