@@ -90,7 +90,7 @@ def main():
     from distributed import Client
 
     import flowmotion as fm
-    from flowmotion.batch import collect_inputs, local_cluster, run_batch
+    from flowmotion.batch import BatchSettings, collect_inputs, local_cluster, run_batch
     from flowmotion.io.camera import load_camera
     from flowmotion.synth import render_scene, write_scene
     from throughput import BATCH_HEADING, SHARED, batch_section, machine, make_clips
@@ -119,7 +119,7 @@ def main():
         with local_cluster(workers, dashboard_address=None) as cluster, Client(cluster) as client:
             before = cpu_seconds(client)
             t0 = time.perf_counter()
-            res = run_batch(items, out, client, opts, chunk_pairs=chunk, overwrite=True, decode_threads=decode_threads)
+            res = run_batch(items, out, client, opts, BatchSettings(chunk_pairs=chunk, overwrite=True, decode_threads=decode_threads))
             wall = time.perf_counter() - t0
             after = cpu_seconds(client)
         pairs = sum(r["pairs"] for r in res.rows)

@@ -586,7 +586,7 @@ def batch(
 
         for name in [n for n in logging.root.manager.loggerDict if n == "distributed" or n.startswith("distributed.")]:
             logging.getLogger(name).setLevel(logging.CRITICAL)
-    from flowmotion.batch import check_items, collect_inputs, local_cluster, run_batch
+    from flowmotion.batch import BatchSettings, check_items, collect_inputs, local_cluster, run_batch
     from flowmotion.errors import FlowmotionError
     from flowmotion.interrupts import stop_on_signals
     from flowmotion.parallel import default_jobs
@@ -654,9 +654,9 @@ def batch(
     _say_if_compiling(quiet)
     try:
         with stop_on_signals(force_exit_after=SECOND_SIGNAL_GRACE_S):
-            res = run_batch(items, out, client, options, chunk_pairs=chunk_pairs, overwrite=overwrite, hfov=hfov,
-                            auto_fallback_hfov=hfov if _given(ctx, "hfov") else None,
-                            progress=progress, notice=None if quiet else _err)
+            execution = BatchSettings(chunk_pairs=chunk_pairs, overwrite=overwrite, hfov=hfov,
+                                      auto_fallback_hfov=hfov if _given(ctx, "hfov") else None)
+            res = run_batch(items, out, client, options, execution, progress=progress, notice=None if quiet else _err)
     except KeyboardInterrupt as exc:
         code = getattr(exc, "exit_code", EXIT_INTERRUPTED)
         done = (f" after {counters['pairs_done']}/{counters['pairs_total']} pairs" if counters else "")
@@ -906,7 +906,7 @@ def eval_(
 ) -> None:
     """Compare a run with ground truth and/or a gyroscope: eval.json, eval.md and plots in RUN_DIR."""
     from flowmotion.errors import FlowmotionError
-    from flowmotion.evaluate import evaluate_run
+    from flowmotion.evaluate import GroundTruthReference, GyroReference, evaluate_run
     from flowmotion.io.groundtruth import GT_OFFSET_MAX_S
 
     gt_format, match = gt_format.value, match.value
@@ -934,9 +934,9 @@ def eval_(
     if not math.isfinite(tolerance):
         _fail(EXIT_USAGE, f"--tolerance must be a finite number of seconds, got {tolerance}")
     try:
-        res = evaluate_run(run_dir, gt=str(gt) if gt else None, gt_format=gt_format, gyro=str(gyro) if gyro else None,
-                           gyro_axes=gyro_axes, gyro_offset=offset, match=match, tolerance=tolerance, gyro_bias=bias,
-                           gt_offset=gt_offset)
+        reference = GroundTruthReference(str(gt), gt_format, match, tolerance, gt_offset) if gt else None
+        gyroscope = GyroReference(str(gyro), gyro_axes, offset, bias) if gyro else None
+        res = evaluate_run(run_dir, reference, gyroscope)
     except (FlowmotionError, KeyboardInterrupt) as exc:
         _exit_for(exc, verbose)
     for message in res.get("warnings", []):  # said even with --quiet: the numbers may be wrong

@@ -39,7 +39,7 @@ from .io.video import IMAGE_SUFFIXES, Frame, SourceError, SourceSpec, frame_pair
 from .io.writers import write_json_atomic
 from .measure import MeasureSettings, measure_pair
 
-__all__ = ["BatchItem", "ChunkResult", "collect_inputs", "read_manifest", "check_items", "measure_chunk", "run_batch",
+__all__ = ["BatchItem", "BatchSettings", "DEFAULT_BATCH", "ChunkResult", "collect_inputs", "read_manifest", "check_items", "measure_chunk", "run_batch",
            "BatchResult", "DEFAULT_CHUNK_PAIRS", "guided_chunks", "decode_threads", "local_cluster",
            "WORKER_CONFIG", "MANIFEST_COLUMNS", "INPUT_COLUMNS", "VIDEO_SUFFIXES"]
 
@@ -709,26 +709,18 @@ def _wait_for_workers(client, notice: Optional[Callable[[str], None]]) -> None:
         time.sleep(WAIT_STEP_S)
 
 
-def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs: Optional[int] = None,
-              overwrite: bool = False, hfov: float = 60.0, auto_fallback_hfov: Optional[float] = None,
-              window: Optional[int] = None,
-              decode_threads: Optional[int] = None,
-              progress: Optional[Callable[[dict], None]] = None, notice: Optional[Callable[[str], None]] = None
-              ) -> BatchResult:
-    """Run every item into ``out_dir/<name>`` on a Dask ``client``.
+@dataclass(frozen=True)
+class BatchSettings:
+    """How :func:`run_batch` carries a batch out (what is not a run's setting: those are the
+    :class:`flowmotion.RunOptions` shared by its inputs). The rows do not depend on any of it
+    but ``overwrite`` (which inputs run) and the field of view.
 
-    Parameters
+    Attributes
     ----------
-    items : list of BatchItem
-    out_dir : path
-    client : distributed.Client
-    options : RunOptions
-        Settings shared by every item (each item's fps, speed, timestamps and ground truth
-        override them).
     chunk_pairs : int, optional
         Pairs per task; an input with more pairs is split into equal chunks. Default
         (:func:`guided_chunks`): long tasks first and short ones at the end, 10 to 100 pairs
-        each. The rows do not depend on it.
+        each.
     overwrite : bool
         Run again inputs whose summary.json says ``completed`` (otherwise they are skipped;
         other existing run directories are replaced).
@@ -746,9 +738,50 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         submitted when nothing else is held.
     decode_threads : int, optional
         FFmpeg's decoding threads per task. Default: the host's cores shared by its worker
-        threads, at least one (:func:`decode_threads`). The rows do not depend on it.
+        threads, at least one (:func:`decode_threads`).
+    """
+
+    chunk_pairs: Optional[int] = None
+    overwrite: bool = False
+    hfov: float = 60.0
+    auto_fallback_hfov: Optional[float] = None
+    window: Optional[int] = None
+    decode_threads: Optional[int] = None
+
+    def __post_init__(self):
+        for name in ("chunk_pairs", "window", "decode_threads"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
+        for name in ("hfov", "auto_fallback_hfov"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, float)) and 0.0 < value < 180.0):
+                raise ValueError(f"{name} must be a field of view in (0, 180) degrees, got {value!r}")
+
+
+DEFAULT_BATCH = BatchSettings()
+
+
+def run_batch(items: list[BatchItem], out_dir, client, options=None, settings: BatchSettings = DEFAULT_BATCH,
+              progress: Optional[Callable[[dict], None]] = None, notice: Optional[Callable[[str], None]] = None
+              ) -> BatchResult:
+    """Run every item into ``out_dir/<name>`` on a Dask ``client``.
+
+    Parameters
+    ----------
+    items : list of BatchItem
+    out_dir : path
+    client : distributed.Client
+    options : RunOptions
+        Settings shared by every item (each item's fps, speed, timestamps and ground truth
+        override them).
+    settings : BatchSettings
+        How the batch is carried out: chunk size, overwriting, the field of view of inputs
+        without a camera, the window of pairs in flight, FFmpeg's threads.
     progress : callable(dict), optional
         Called after every written pair and input with the batch's counters.
+    notice : callable(str), optional
+        Told what the batch notices (waiting for workers, a worker lost, ...).
 
     Returns
     -------
@@ -757,8 +790,8 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     """
     from .pipeline import RunOptions, run_policy
 
-    if window is not None and not (isinstance(window, int) and not isinstance(window, bool) and window >= 1):
-        raise ValueError(f"window must be a positive number of pairs, got {window!r}")
+    if not isinstance(settings, BatchSettings):
+        raise TypeError(f"settings must be a flowmotion.batch.BatchSettings, got {type(settings).__name__}")
     options = options or RunOptions()
     run_policy(options)  # the batch's own options (a policy that disagrees with them) before any row's
     out_dir = Path(out_dir)
@@ -767,7 +800,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
     check_items(items, options)  # a manifest's rows as a whole, before anything is planned
     # Plan every input on the client first: bad input is reported before any work.
     for i, item in enumerate(items):
-        batch.plan(i, item, overwrite, hfov, auto_fallback_hfov)
+        batch.plan(i, item, settings)
     try:  # the chunks are planned for the worker threads there are
         if batch.pending:
             _wait_for_workers(client, notice)
@@ -777,10 +810,10 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, chunk_pairs
         batch.not_run(exc)
         batch.save()
         raise
-    tasks = batch.tasks(threads, by_host, chunk_pairs, decode_threads)
+    tasks = batch.tasks(threads, by_host, settings.chunk_pairs, settings.decode_threads)
     batch.save()
     batch.report()
-    win = _Window(client, tasks, window)
+    win = _Window(client, tasks, settings.window)
     try:
         for i, item in enumerate(items):
             raise_if_stopped()
@@ -817,7 +850,7 @@ class _Batch:
         if self.progress:
             self.progress(dict(self.state, **current))
 
-    def plan(self, i: int, item: BatchItem, overwrite: bool, hfov: float, auto_fallback_hfov) -> None:
+    def plan(self, i: int, item: BatchItem, settings: BatchSettings) -> None:
         """Plan input ``i``: its row, and its chunks pending (or the row says why not: skipped, failed)."""
         run_dir = self.out_dir / item.name
         row = {"name": item.name, "input": item.input, "status": "pending", "pairs": 0, "pairs_per_s": 0.0,
@@ -831,11 +864,11 @@ class _Batch:
             opts = replace(self.options, **item.settings, gt=item.gt or self.options.gt,
                            timestamps=read_timestamps(item.timestamps) if item.timestamps else self.options.timestamps,
                            overwrite=True)
-            if not overwrite and _skipped(row, item, opts, run_dir):
+            if not settings.overwrite and _skipped(row, item, opts, run_dir):
                 self.state["skipped"] += 1
                 self.plans.append(None)
                 return
-            plan, opts, cam, messages = _planned(item, cam, opts, hfov, auto_fallback_hfov)
+            plan, opts, cam, messages = _planned(item, cam, opts, settings.hfov, settings.auto_fallback_hfov)
             if self.notice:
                 for msg in messages:  # said as the run would (also in its summary.json)
                     self.notice(f"{item.name}: warning: {msg}")

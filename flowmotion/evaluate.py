@@ -9,7 +9,7 @@ from __future__ import annotations
 import csv
 import json
 import os
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import NamedTuple, Optional
 
@@ -41,7 +41,7 @@ EVAL_JSON, EVAL_MD = "eval.json", "eval.md"
 EVAL_PLOTS = ("eval_omega.png", "eval_errors.png", "eval_trajectory.png")
 EVAL_OUTPUTS = (EVAL_JSON, EVAL_MD) + EVAL_PLOTS
 
-__all__ = ["evaluate_run", "parse_axes"]
+__all__ = ["evaluate_run", "GroundTruthReference", "GyroReference", "parse_axes"]
 
 
 def parse_axes(text: str) -> np.ndarray:
@@ -275,41 +275,103 @@ def _processed_axes(run_dir: Path) -> Optional[np.ndarray]:
     return None if axes.shape != (3, 3) or np.allclose(axes, np.eye(3)) else axes
 
 
-def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = DEFAULTS["gt_format"], gyro: Optional[str] = None,
-                 gyro_axes: str = "auto", gyro_offset="auto", match: str = "auto", tolerance: float = GT_TIME_TOLERANCE_S,
-                 camera_from_body=None, plots: bool = True, gt_offset: float = 0.0, gyro_bias="none") -> dict:
+@dataclass(frozen=True)
+class GroundTruthReference:
+    """A ground-truth trajectory to compare a run with, and how its poses meet the run's frames.
+
+    Attributes
+    ----------
+    path : str
+        The trajectory file.
+    format : {"tum", "kitti", "euroc"}
+    match : {"auto", "timestamp", "index"}
+        ``auto``: by time (index for a file without times; time ranges that do not overlap are
+        refused); ``timestamp``; ``index`` (line k is frame k).
+    tolerance : float
+        Seconds, for matching by time.
+    offset : float
+        Seconds added to the ground truth's times to put them on the run's clock (run time =
+        ground-truth time + offset), as ``run --gt-offset``.
+    camera_from_body : array_like (4, 4), optional
+        The camera's pose in the ground truth's body frame (poses of a body, not the camera).
+    """
+
+    path: str
+    format: str = DEFAULTS["gt_format"]
+    match: str = DEFAULTS["gt_match"]
+    tolerance: float = GT_TIME_TOLERANCE_S
+    offset: float = DEFAULTS["gt_offset"]
+    camera_from_body: Optional[object] = None
+
+    def __post_init__(self):
+        if not isinstance(self.path, (str, os.PathLike)) or not str(self.path):
+            raise OptionsError(f"the ground truth's path must be a file name, got {self.path!r}")
+        if not (isinstance(self.tolerance, (int, float)) and np.isfinite(self.tolerance) and self.tolerance >= 0):
+            raise OptionsError(f"--tolerance must be a non-negative number of seconds, got {self.tolerance!r}")
+        if not (isinstance(self.offset, (int, float)) and np.isfinite(self.offset)):
+            raise OptionsError(f"--gt-offset must be a finite number of seconds, got {self.offset!r}")
+
+
+@dataclass(frozen=True)
+class GyroReference:
+    """A gyroscope log to compare a run's angular velocity with.
+
+    Attributes
+    ----------
+    path : str
+        CSV ``t, wx, wy, wz`` (s, rad/s).
+    axes : str
+        ``"auto"`` or a mapping like ``"x,-y,z"`` (camera axis from gyro axis).
+    offset : "auto" or float
+        Seconds (gyro time = camera time - offset), or found by correlation.
+    bias : "none", "auto" or three numbers
+        ``"none"`` (measured, reported in eval.json and warned about when significant, not
+        removed), ``"auto"`` (the measured bias subtracted from the gyroscope) or three numbers
+        (rad/s, camera axes) to subtract (:func:`gyro_bias_estimate`).
+    """
+
+    path: str
+    axes: str = "auto"
+    offset: object = "auto"
+    bias: object = "none"
+
+    def __post_init__(self):
+        if not isinstance(self.path, (str, os.PathLike)) or not str(self.path):
+            raise OptionsError(f"the gyroscope log's path must be a file name, got {self.path!r}")
+
+
+def evaluate_run(run_dir, gt=None, gyro=None, plots: bool = True) -> dict:
     """Compare a run with ground-truth poses and/or a gyroscope log; write eval.json/md and plots.
 
     Parameters
     ----------
     run_dir : the ``flowmotion run`` output directory
-    gt : ground-truth trajectory file; ``gt_format`` tum, kitti or euroc
-    gyro : CSV ``t, wx, wy, wz`` (s, rad/s); ``gyro_axes`` ``"auto"`` or a mapping like ``"x,-y,z"``
-        (camera axis from gyro axis); ``gyro_offset`` ``"auto"`` or seconds (gyro time =
-        camera time - offset)
-    match : ``auto`` (timestamps; index for a ground truth without times; time ranges that do
-        not overlap are refused), ``index``, ``timestamp``
-    tolerance : s, for timestamp matching
-    gt_offset : s, added to the ground truth's times to put them on the run's clock (run time =
-        ground-truth time + offset), as ``run --gt-offset``
-    gyro_bias : ``"none"`` (measured, reported in eval.json and warned about when significant,
-        not removed), ``"auto"`` (the measured bias subtracted from the gyroscope) or three
-        numbers (rad/s, camera axes) to subtract (:func:`gyro_bias_estimate`)
+    gt : GroundTruthReference or path, optional
+        The ground truth and how it is matched (a path: a TUM file, matched by time).
+    gyro : GyroReference or path, optional
+        The gyroscope log, its axes, time offset and bias (a path: all found from the data).
+    plots : bool
+        Also write the plots (PNG) beside eval.json.
 
     Returns
     -------
     dict, as written to eval.json.
     """
+    gt = GroundTruthReference(gt) if isinstance(gt, (str, os.PathLike)) else gt
+    gyro = GyroReference(gyro) if isinstance(gyro, (str, os.PathLike)) else gyro
+    for given, kind in ((gt, GroundTruthReference), (gyro, GyroReference)):
+        if given is not None and not isinstance(given, kind):
+            raise TypeError(f"expected a path or a flowmotion.evaluate.{kind.__name__}, got {type(given).__name__}")
     ev = _Evaluation(Path(run_dir))
-    if gt:
-        ev.against_ground_truth(gt, gt_format, camera_from_body, gt_offset, match, tolerance)
-    if gyro:
-        ev.against_gyroscope(gyro, gyro_axes, gyro_offset, gyro_bias)
+    if gt is not None:
+        ev.against_ground_truth(gt)
+    if gyro is not None:
+        ev.against_gyroscope(gyro)
     if not ev.references:
         raise OptionsError("nothing to compare with: give --gt and/or --gyro")
     ev.check_coverage()
     per_pair = ev.omega_errors()
-    aligned = ev.trajectory_errors(tolerance)
+    aligned = ev.trajectory_errors(gt.tolerance if gt is not None else GT_TIME_TOLERANCE_S)
     write_json_atomic(ev.run_dir / EVAL_JSON, ev.result)
     _write_text_atomic(ev.run_dir / EVAL_MD, _markdown(ev.result))
     if plots:
@@ -354,9 +416,12 @@ class _Evaluation:
         self.references: dict = {}
         self.gt_traj = None
 
-    def against_ground_truth(self, gt, gt_format, camera_from_body, gt_offset, match, tolerance) -> None:
+    def against_ground_truth(self, reference: GroundTruthReference) -> None:
         """The ground truth's omega and heading per pair (matched by time or index), and a hint
         where its times fit far better shifted."""
+        gt, gt_format, camera_from_body, gt_offset, match, tolerance = (
+            reference.path, reference.format, reference.camera_from_body, reference.offset, reference.match,
+            reference.tolerance)
         frames, t, dt, omega, status, n, stride = self.frames, self.t, self.dt, self.omega, self.status, self.n, \
             self.stride
         result, warnings = self.result, self.warnings
@@ -405,9 +470,10 @@ class _Evaluation:
                                 f"shifted by {hint['offset_s']:+.3f} s: are its clock and the video's apart? "
                                 f"(--gt-offset {float(gt_offset) + hint['offset_s']:g})")
 
-    def against_gyroscope(self, gyro, gyro_axes, gyro_offset, gyro_bias) -> None:
+    def against_gyroscope(self, reference: GyroReference) -> None:
         """The gyroscope's omega per pair, its axes and time offset given or found, its bias
         measured (and subtracted when asked)."""
+        gyro, gyro_axes, gyro_offset, gyro_bias = reference.path, reference.axes, reference.offset, reference.bias
         t, dt, omega, status, warnings = self.t, self.dt, self.omega, self.status, self.warnings
         tg, wg = read_gyro(gyro)
         times = np.append(t, t[-1] + dt[-1])

@@ -17,7 +17,7 @@ import pytest
 distributed = pytest.importorskip("distributed", reason="batch needs the 'batch' extra (dask, distributed)")
 
 import flowmotion as fm  # noqa: E402
-from flowmotion.batch import collect_inputs, run_batch  # noqa: E402
+from flowmotion.batch import BatchSettings, collect_inputs, run_batch  # noqa: E402
 from flowmotion.errors import SourceError  # noqa: E402
 from flowmotion.io.camera import load_camera  # noqa: E402
 
@@ -61,9 +61,9 @@ def test_local_cluster_batch_equals_run_and_chunks_change_nothing(clips, runs, t
             Client(cluster) as client:
         opts = fm.RunOptions(recording=False)
         whole = run_batch(items, tmp_path / "whole", client, opts)
-        chunked = run_batch(items, tmp_path / "chunked", client, opts, chunk_pairs=4)
+        chunked = run_batch(items, tmp_path / "chunked", client, opts, BatchSettings(chunk_pairs=4))
         # A re-run skips what is complete.
-        again = run_batch(items, tmp_path / "chunked", client, opts, chunk_pairs=4)
+        again = run_batch(items, tmp_path / "chunked", client, opts, BatchSettings(chunk_pairs=4))
     for res in (whole, chunked):
         assert [r["status"] for r in res.rows] == ["completed"] * 3
         for item, (name, _) in zip(items, clips.items()):
@@ -109,7 +109,7 @@ def test_a_cut_input_is_truncated_in_chunks_as_in_run(tmp_path):
         # Chunk boundaries at, before and after the break: the same pairs every time.
         for chunk in (2, 3, 4, 5):
             out = tmp_path / f"out{chunk}"
-            res = run_batch(items, out, client, fm.RunOptions(recording=False), chunk_pairs=chunk)
+            res = run_batch(items, out, client, fm.RunOptions(recording=False), BatchSettings(chunk_pairs=chunk))
             assert [r["status"] for r in res.rows] == ["truncated", "completed"], [r["message"] for r in res.rows]
             assert res.rows[0]["pairs"] == len((tmp_path / "run" / "motion.csv").read_text().splitlines()) - 1 > 5
             assert json.loads((out / "cut" / "summary.json").read_text())["status"] == "truncated"
@@ -140,7 +140,7 @@ def test_footage_in_chunks_equals_run_and_the_manifest_says_the_orientation(tmp_
     assert [i.settings.get("orientation") for i in items] == [None, "display"]
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
             Client(cluster) as client:
-        res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), chunk_pairs=4)
+        res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), BatchSettings(chunk_pairs=4))
     assert [r["status"] for r in res.rows] == ["completed", "completed"], [r["message"] for r in res.rows]
     same_outputs(tmp_path / "out" / items[0].name, tmp_path / "run_vfr")
     same_outputs(tmp_path / "out" / items[1].name, tmp_path / "run_tagged")
@@ -189,8 +189,8 @@ def test_real_scheduler_and_workers_survive_a_killed_worker(clips, runs, tmp_pat
 
             # Small chunks, so that the killed worker holds work when it dies.
             items = collect_inputs([str(p["video"]) for p in clips.values()])
-            res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), chunk_pairs=2,
-                            progress=kill_once)
+            res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False),
+                            BatchSettings(chunk_pairs=2), progress=kill_once)
         assert killed, "the worker was never killed"
         assert [r["status"] for r in res.rows] == ["completed"] * 3
         for item, (name, _) in zip(items, clips.items()):
@@ -217,7 +217,7 @@ def test_batch_passes_smoothing_through(clips, tmp_path):
     items = collect_inputs([str(paths["video"])])
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
             Client(cluster) as client:
-        res = run_batch(items, tmp_path / "batch", client, opts, chunk_pairs=4)
+        res = run_batch(items, tmp_path / "batch", client, opts, BatchSettings(chunk_pairs=4))
     assert [r["status"] for r in res.rows] == ["completed"]
     for f in OUTPUTS + ("trajectory_smoothed.tum",):
         assert (tmp_path / "batch" / items[0].name / f).read_bytes() == (tmp_path / "run" / f).read_bytes(), f
@@ -380,7 +380,7 @@ def test_tasks_are_submitted_to_free_workers_only(clips, runs, tmp_path):
             Client(cluster, set_as_default=False) as client:  # the batch uses the client it is given
         plugin = MostProcessing(cluster.scheduler)
         cluster.scheduler.add_plugin(plugin, name="most-processing")
-        res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), chunk_pairs=3)
+        res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), BatchSettings(chunk_pairs=3))
     assert len(res.chunk_sizes) >= 10 and plugin.most == 1
     for item, (name, _) in zip(items, clips.items()):
         same_outputs(res.out_dir / item.name, runs / name)
@@ -530,8 +530,12 @@ def test_a_failed_head_chunk_is_raised_before_its_input_s_next_chunk_is_submitte
     client.submitted[0][2].finish("cancelled")
     with pytest.raises(EngineError, match="cancelled a chunk .scheduler-connection-lost."):
         next(stream)
-    with pytest.raises(ValueError, match="window"):
-        run_batch([], "unused", client, window=0)
+    with pytest.raises(ValueError, match="window must be a positive integer"):
+        BatchSettings(window=0)
+    with pytest.raises(ValueError, match="hfov must be a field of view"):
+        BatchSettings(hfov=180.0)
+    with pytest.raises(TypeError, match="settings must be a flowmotion.batch.BatchSettings"):
+        run_batch([], "unused", client, settings={"window": 10})
 
 
 def test_a_batch_waits_for_workers_that_join_after_it_starts(clips, runs, tmp_path):

@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 import flowmotion as fm
-from flowmotion.batch import collect_inputs, read_manifest, run_batch
+from flowmotion.batch import BatchSettings, collect_inputs, read_manifest, run_batch
 from flowmotion.io.camera import load_camera
 from flowmotion_cli.main import app
 
@@ -142,7 +142,7 @@ def test_a_manifest_says_auto_and_batch_estimates_each_input(clips, tmp_path):
         summary = json.loads((tmp_path / "out" / res.rows[0]["name"] / "summary.json").read_text())
         assert summary["camera"]["calibration"]["focal_px"] == pytest.approx(clips["focal"], rel=0.02)
         fallback = run_batch(items, tmp_path / "out2", client, fm.RunOptions(recording=False, max_samples=500),
-                             auto_fallback_hfov=60.0)
+                             BatchSettings(auto_fallback_hfov=60.0))
         assert [r["status"] for r in fallback.rows] == ["completed", "completed"]
 
 

@@ -19,7 +19,8 @@ from flowmotion.core.evaluation import (
     relative_pose_error,
     umeyama,
 )
-from flowmotion.evaluate import evaluate_run, parse_axes
+from flowmotion.evaluate import GroundTruthReference, GyroReference, evaluate_run, parse_axes
+from flowmotion.errors import OptionsError
 from flowmotion.io.camera import load_camera
 from flowmotion.io.groundtruth import GroundTruthError, read_ground_truth
 from flowmotion.pipeline import RunOptions
@@ -120,7 +121,7 @@ def test_eval_on_a_synthetic_run_with_gyro(synth_clips, tmp_path):
     assert measured["significant"], measured
     assert np.all(np.abs(np.array(measured["rad_s"]) - bias) <= 3 * np.array(measured["sigma_rad_s"])), measured
     assert any("a gyroscope bias?" in w and "deg/s more than the estimates" in w for w in biased["warnings"]), biased["warnings"]
-    removed = evaluate_run(out, gyro=str(tmp_path / "biased.csv"), gyro_bias="auto", plots=False)
+    removed = evaluate_run(out, gyro=GyroReference(str(tmp_path / "biased.csv"), bias="auto"), plots=False)
     clean = res["gyroscope"]["omega_error_deg_per_frame"]["all"]["median"]
     leaning = biased["gyroscope"]["omega_error_deg_per_frame"]["all"]["median"]
     assert leaning > 1.3 * clean  # 0.5 deg/s at 30 fps: 0.0167 deg/frame on every pair
@@ -219,7 +220,7 @@ def test_eval_refuses_ground_truth_on_another_clock(synth_clips, tmp_path):
     np.savetxt(shifted, rows, fmt="%.9f")
     with pytest.raises(GroundTruthError, match=r"do not overlap: another clock\? Give --gt-match index"):
         evaluate_run(run_dir, gt=str(shifted), plots=False)
-    by_index = evaluate_run(run_dir, gt=str(shifted), match="index", plots=False)
+    by_index = evaluate_run(run_dir, gt=GroundTruthReference(str(shifted), match="index"), plots=False)
     assert by_index["ground_truth"]["match"] == "index" and by_index["ground_truth"]["matched"] > 0
 
 
@@ -262,7 +263,7 @@ def test_run_gt_and_eval_match_a_60_hz_ground_truth_by_time(synth_clips, tmp_pat
     # ... said (review: 0.42 deg/frame with no hint), by run and by eval
     said = "the ground truth's poses are 0.01667 s apart and the frames 0.03333 s: pose k is probably not frame k"
     assert any(said in n for n in indexed.summary["notices"]), indexed.summary["notices"]
-    assert any(said in w for w in evaluate_run(tmp_path / "index", gt=str(fast), match="index", plots=False)["warnings"])
+    assert any(said in w for w in evaluate_run(tmp_path / "index", gt=GroundTruthReference(str(fast), match="index"), plots=False)["warnings"])
     assert by_index["omega_error_median_deg_per_frame"] > 5 * acc["omega_error_median_deg_per_frame"]
 
 
@@ -295,7 +296,7 @@ def test_run_gt_on_another_clock_is_refused_before_any_output(synth_clips, tmp_p
         acc = json.loads((tmp_path / name / "summary.json").read_text())["accuracy"]
         assert acc["matched_by"] == how and acc["pairs_compared"] == reference["pairs_compared"]
         assert acc["omega_error_median_deg_per_frame"] == pytest.approx(reference["omega_error_median_deg_per_frame"])
-    evaluated = evaluate_run(tmp_path / "offset", gt=str(shifted), gt_offset=-100.0, plots=False)
+    evaluated = evaluate_run(tmp_path / "offset", gt=GroundTruthReference(str(shifted), offset=-100.0), plots=False)
     assert evaluated["ground_truth"]["match"] == "timestamp" and evaluated["ground_truth_offset_s"] == -100.0
 
 
@@ -375,7 +376,7 @@ def test_eval_of_a_strided_run_pairs_frame_k_plus_stride_and_says_per_pair(synth
     assert res.exit_code == 0, res.output
     acc = json.loads((tmp_path / "s3" / "summary.json").read_text())["accuracy"]
     for gt, fmt in ((paths["groundtruth"], "tum"), (kitti, "kitti")):
-        evaluated = evaluate_run(tmp_path / "s3", gt=str(gt), gt_format=fmt, match="index", plots=False)
+        evaluated = evaluate_run(tmp_path / "s3", gt=GroundTruthReference(str(gt), fmt, match="index"), plots=False)
         assert evaluated["frames_per_pair"] == 3
         ok = evaluated["ground_truth"]["omega_error_deg_per_frame"]["all"]
         assert ok["n"] == acc["pairs_compared"] and ok["median"] == pytest.approx(acc["omega_error_median_deg_per_frame"])
@@ -384,7 +385,7 @@ def test_eval_of_a_strided_run_pairs_frame_k_plus_stride_and_says_per_pair(synth
     # Without its summary.json (deleted, cut) the stride is read from motion.csv's frames (0, 3, 6):
     # review: 2.58 deg/frame reported against 0.0213.
     (tmp_path / "s3" / "summary.json").write_text("{")
-    blind = evaluate_run(tmp_path / "s3", gt=str(kitti), gt_format="kitti", match="index", plots=False)
+    blind = evaluate_run(tmp_path / "s3", gt=GroundTruthReference(str(kitti), "kitti", match="index"), plots=False)
     assert blind["frames_per_pair"] == 3
     assert blind["ground_truth"]["omega_error_deg_per_frame"]["all"]["median"] == pytest.approx(
         acc["omega_error_median_deg_per_frame"])
@@ -451,7 +452,7 @@ def test_eval_says_when_shifted_times_fit_far_better_and_when_summary_is_unreada
     short = tmp_path / "short"  # a short run whose overlap with the late file is a few pairs (review)
     fm.run(paths["video"], short, load_camera(paths["camera"]), RunOptions(recording=False, jobs=1, end=6))
     assert any("shifted by -0.100 s" in w for w in evaluate_run(short, gt=str(late), plots=False)["warnings"])
-    right = evaluate_run(run_dir, gt=str(late), gt_offset=-0.1, plots=False)
+    right = evaluate_run(run_dir, gt=GroundTruthReference(str(late), offset=-0.1), plots=False)
     assert not [w for w in right["warnings"] if "better" in w]
     assert not [w for w in evaluate_run(run_dir, gt=paths["groundtruth"], plots=False)["warnings"]]
     (run_dir / "summary.json").write_text('{"status": "comp')
@@ -510,3 +511,12 @@ def test_a_closed_output_pipe_ends_eval_as_it_ends_cat(synth_clips, tmp_path):
     code = int(proc.stdout.split()[-1])
     assert code == 141, (proc.stdout, proc.stderr)  # killed by SIGPIPE at its first line, as cat is
     assert "Traceback" not in proc.stderr and "Error" not in proc.stderr, proc.stderr
+
+
+def test_the_references_are_checked_before_the_run_is_read(tmp_path):
+    with pytest.raises(TypeError, match="GroundTruthReference, got dict"):
+        evaluate_run(tmp_path, gt={"path": "gt.tum"})
+    with pytest.raises(OptionsError, match="--tolerance must be a non-negative"):
+        GroundTruthReference("gt.tum", tolerance=-1.0)
+    with pytest.raises(OptionsError, match="gyroscope log's path"):
+        GyroReference("")

@@ -106,12 +106,7 @@ def _functions():
 LONG_FUNCTIONS: dict[str, str] = {
     "flowmotion.synth._scene_definition": "a table of the scenes' definitions, one branch per scene",
 }
-WIDE_FUNCTIONS: dict[str, str] = {
-    "flowmotion.batch.run_batch": "a command's library entry point, its options the command's: not yet narrowed (issue 26)",
-    "flowmotion.core.self_calibration._compiled_refine": "the compiled kernel's flat arguments",
-    "flowmotion.core.self_calibration._numpy_refine": "the reference of _compiled_refine, with its signature",
-    "flowmotion.evaluate.evaluate_run": "a command's library entry point, its options the command's: not yet narrowed (issue 26)",
-}
+WIDE_FUNCTIONS: dict[str, str] = {}
 
 
 # The compiled kernels (flowmotion.core.kernels, numba @njit) are exempt: they take flat arrays

@@ -47,7 +47,7 @@ trade against ``f``; docs/cameras.md).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -415,7 +415,18 @@ def initial_motions(pair: CalibrationPair, focal_px: np.ndarray) -> list[tuple[n
     return candidates
 
 
-def _padded(pairs: Sequence[CalibrationPair]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+class _PaddedPairs(NamedTuple):
+    """The pairs' points padded to one length (B, N, 2), which are real (B, N), each pair's
+    Cauchy scale (B,) and whether it is fitted by the pure-rotation model (B,)."""
+
+    first: np.ndarray
+    second: np.ndarray
+    valid: np.ndarray
+    noise: np.ndarray
+    rotation_only: np.ndarray
+
+
+def _padded(pairs: Sequence[CalibrationPair], rotation_only: np.ndarray) -> _PaddedPairs:
     n = max(len(p.first_px) for p in pairs)
     first = np.zeros((len(pairs), n, 2))
     second = np.zeros((len(pairs), n, 2))
@@ -424,21 +435,22 @@ def _padded(pairs: Sequence[CalibrationPair]) -> tuple[np.ndarray, np.ndarray, n
         first[i, :len(p.first_px)] = p.first_px
         second[i, :len(p.second_px)] = p.second_px
         valid[i, :len(p.first_px)] = True
-    return first, second, valid
+    return _PaddedPairs(first, second, valid, np.array([p.noise_px for p in pairs]), rotation_only)
 
 
-def _compiled_refine(rotation, translation, focal, first, second, valid, noise, only, pair_index):
+def _compiled_refine(rotation, translation, focal, pairs: _PaddedPairs, pair_index):
     from .kernels import ray_refine
 
     return ray_refine(np.ascontiguousarray(rotation, dtype=float), np.ascontiguousarray(translation, dtype=float),
-                      np.ascontiguousarray(focal, dtype=float), first, second, valid.sum(axis=1).astype(np.int64),
-                      np.ascontiguousarray(noise, dtype=float), np.ascontiguousarray(only, dtype=np.bool_),
-                      pair_index.astype(np.int64), _LM_ITERATIONS)
+                      np.ascontiguousarray(focal, dtype=float), pairs.first, pairs.second,
+                      pairs.valid.sum(axis=1).astype(np.int64), np.ascontiguousarray(pairs.noise, dtype=float),
+                      np.ascontiguousarray(pairs.rotation_only, dtype=np.bool_), pair_index.astype(np.int64),
+                      _LM_ITERATIONS)
 
 
-def _numpy_refine(rotation, translation, focal, first, second, valid, noise, only, pair_index):
-    return refine_pair_motions(rotation, translation, focal, first[pair_index], second[pair_index], valid[pair_index],
-                               noise[pair_index], only[pair_index])
+def _numpy_refine(rotation, translation, focal, pairs: _PaddedPairs, pair_index):
+    return refine_pair_motions(rotation, translation, focal, pairs.first[pair_index], pairs.second[pair_index],
+                               pairs.valid[pair_index], pairs.noise[pair_index], pairs.rotation_only[pair_index])
 
 
 def focal_profiles(pairs: Sequence[CalibrationPair], focal_px, start: Optional[FocalProfile] = None,
@@ -479,9 +491,8 @@ def focal_profiles(pairs: Sequence[CalibrationPair], focal_px, start: Optional[F
         raise ValueError(f"focal_px must be a 1-D array of positive focal lengths, got shape {grid.shape}")
     refine = _compiled_refine if compiled else _numpy_refine
     P, G = len(pairs), len(grid)
-    first, second, valid = _padded(pairs)
-    noise = np.array([p.noise_px for p in pairs])
     only = np.zeros(P, dtype=bool) if rotation_only is None else np.asarray(rotation_only, dtype=bool)
+    padded = _padded(pairs, only)
     if start is None:  # fresh starts: E's decomposition (two views) and H's rotation (pure rotations: only it)
         inits = [initial_motions(p, grid)[-1:] if o and p.homography is not None else initial_motions(p, grid)
                  for p, o in zip(pairs, only)]
@@ -499,7 +510,7 @@ def focal_profiles(pairs: Sequence[CalibrationPair], focal_px, start: Optional[F
         rot0 = np.concatenate([c[0] for c in candidates])
         trans0 = np.concatenate([c[1] for c in candidates])
         index = np.tile(pair_ids, len(candidates))
-        r, t, c = refine(rot0, trans0, np.full(len(index), grid[g]), first, second, valid, noise, only, index)
+        r, t, c = refine(rot0, trans0, np.full(len(index), grid[g]), padded, index)
         c = c.reshape(len(candidates), P)
         best = np.argmin(c, axis=0)
         take = c[best, pair_ids] < cost[:, g]
