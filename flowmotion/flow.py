@@ -29,7 +29,8 @@ from typing import Callable, Optional
 from .core.flow_error import FlowErrorModel
 from .errors import OptionsError
 
-__all__ = ["FlowMethod", "FLOW_METHODS", "DEFAULT_FLOW", "register_flow_method", "create_flow", "flow_error_model",
+__all__ = ["FlowMethod", "FLOW_METHODS", "DEFAULT_FLOW", "register_flow_method", "added_flow_method", "install_flow_method",
+           "create_flow", "flow_error_model",
            "stretch_contrast",
            "MIN_FLOW_SIZE"]
 
@@ -77,6 +78,23 @@ def register_flow_method(name: str, kind: str, factory: Callable[[], Callable], 
     if kind not in ("dense", "sparse"):
         raise ValueError(f"kind must be 'dense' or 'sparse', got {kind!r}")
     FLOW_METHODS[name] = FlowMethod(name, kind, factory, description, error_model)
+
+
+def added_flow_method(name: str) -> Optional[FlowMethod]:
+    """The registry's entry ``name`` when it was registered after flowmotion was imported (a
+    new method, or one that replaces a built-in): what a worker process, which imports
+    flowmotion afresh, does not have. None for a built-in method (or an unknown name)."""
+    method = FLOW_METHODS.get(name)
+    return None if method is None or _BUILT_IN.get(name) is method else method
+
+
+def install_flow_method(method: FlowMethod) -> None:
+    """Put ``method`` (from :func:`added_flow_method` in another process) into this process's
+    registry under its name."""
+    if not isinstance(method, FlowMethod):
+        raise TypeError(f"method must be a FlowMethod, got {type(method).__name__}")
+    if FLOW_METHODS.get(method.name) is not method:
+        FLOW_METHODS[method.name] = method
 
 
 def flow_error_model(name: str) -> FlowErrorModel:
@@ -248,3 +266,4 @@ register_flow_method("pcaflow", "dense", _optflow("createOptFlow_PCAFlow"), "PCA
 register_flow_method("rlof", "dense", _rlof, "dense robust local optical flow")
 register_flow_method("lk", "sparse", _lk_tracker("gftt"), "Shi-Tomasi corners + pyramidal Lucas-Kanade")
 register_flow_method("lk-fast", "sparse", _lk_tracker("fast"), "FAST corners + pyramidal Lucas-Kanade")
+_BUILT_IN = dict(FLOW_METHODS)  # the methods every process has once flowmotion.flow is imported

@@ -41,7 +41,8 @@ from .core.status_policy import DEFAULT_POLICY, StatusPolicy
 from .core.lie import exp_so3
 from .core.scale import (BRIDGE_MAX_DEPTH_CHANGE, PairStructure, StructureSolution, cell_centres_px, pair_structure,
                          rotation_transport)
-from .flow import FLOW_METHODS, create_flow, flow_error_model, grey_statistics, stretch_contrast
+from .flow import (FLOW_METHODS, FlowMethod, added_flow_method, create_flow, flow_error_model, grey_statistics,
+                   install_flow_method, stretch_contrast)
 from .io.camera import Camera
 from .io.video import Frame
 from .regions import RegionAnalysis, analyse_regions
@@ -107,9 +108,19 @@ ESTIMATORS: dict[str, Callable] = {"flowmotion": _flowmotion, "linear": _linear,
                                    "opencv": _opencv}
 
 
+_BUILT_IN_ESTIMATORS = dict(ESTIMATORS)  # the estimators every process has once flowmotion.measure is imported
+
+
 def register_estimator(name: str, estimator: Callable) -> None:
     """Add an estimator ``f(x, u, dt, weights, focal_px, settings, seed, start=None) -> Egomotion``."""
     ESTIMATORS[name] = estimator
+
+
+def _added_estimator(name: str) -> Optional[tuple]:
+    """``(name, estimator)`` when ``name`` was registered after flowmotion was imported (what a
+    worker process does not have), else None."""
+    estimator = ESTIMATORS.get(name)
+    return None if estimator is None or _BUILT_IN_ESTIMATORS.get(name) is estimator else (name, estimator)
 
 
 # --------------------------------------------------------------------------- settings and result
@@ -146,6 +157,14 @@ class MeasureSettings:
         Encode the second frame for the recording at this quality (None: no image).
     jpeg_every, jpeg_origin : int
         Only frames whose index is ``jpeg_origin`` plus a multiple of ``jpeg_every``.
+    added_flow, added_estimator
+        Not given: the flow method's and the estimator's registry entries when they were
+        registered in this process after flowmotion was imported
+        (:func:`flowmotion.flow.register_flow_method`, :func:`register_estimator`), so that a
+        worker process (``--jobs N``, a Dask worker) that unpickles these settings measures with
+        them too (:func:`measure_pair` installs them there). Their functions must pickle: a
+        function defined at the top level of an importable module does (for ``--jobs N``; Dask
+        pickles others by value).
     """
 
     camera: Camera
@@ -164,10 +183,33 @@ class MeasureSettings:
     jpeg_quality: Optional[int] = None
     jpeg_every: int = 1
     jpeg_origin: int = 0
+    added_flow: Optional[FlowMethod] = field(default=None, init=False, repr=False, compare=False)
+    added_estimator: Optional[tuple] = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.flow not in FLOW_METHODS:
             raise OptionsError(f"unknown flow method {self.flow!r}; choose from {', '.join(FLOW_METHODS)}")
+        object.__setattr__(self, "added_flow", added_flow_method(self.flow))
+        object.__setattr__(self, "added_estimator", _added_estimator(self.estimator))
+
+    def check_worker_processes(self) -> None:
+        """Raise :class:`~flowmotion.errors.OptionsError` unless worker processes started from
+        flowmotion's fork server (``--jobs N``) can load the added flow method and estimator:
+        they unpickle a function by its module and name, so it must be defined at the top
+        level of an importable module - not in the script run as ``__main__`` (which the
+        workers do not run), nor inside a function, nor a lambda. (Dask pickles such
+        functions by value: ``flowmotion batch`` needs none of this.)"""
+        added = []
+        if self.added_flow is not None:
+            added.append((f"flow method {self.flow!r}", self.added_flow.factory))
+        if self.added_estimator is not None:
+            added.append((f"estimator {self.estimator!r}", self.added_estimator[1]))
+        for what, function in added:
+            module, name = getattr(function, "__module__", None), getattr(function, "__qualname__", "")
+            if module in (None, "__main__") or "<" in name:
+                where = "the script run as __main__" if module == "__main__" else f"{module}: {name or function!r}"
+                raise OptionsError(f"the {what} is defined in {where}: --jobs N worker processes cannot load it; "
+                                   f"define it at the top level of an importable module, or measure with --jobs 1")
         backward_field_method(self.fb_check, self.flow)  # raises for an unknown check
         if self.estimator not in ESTIMATORS:
             raise OptionsError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
@@ -535,6 +577,15 @@ def grey_levels(gray: np.ndarray) -> float:
     return float(hi - lo)
 
 
+def _install_additions(settings: MeasureSettings) -> None:
+    """In a worker process: the flow method and estimator registered where the settings were made
+    (no-ops where they are already the registry's)."""
+    if settings.added_flow is not None:
+        install_flow_method(settings.added_flow)
+    if settings.added_estimator is not None and ESTIMATORS.get(settings.added_estimator[0]) is not settings.added_estimator[1]:
+        ESTIMATORS[settings.added_estimator[0]] = settings.added_estimator[1]
+
+
 def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMeasurement:
     """Measure one frame pair (pure: the result depends only on the arguments).
 
@@ -556,6 +607,7 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     import cv2
 
     cv2.setNumThreads(1)  # parallelism is across pairs; a measurement must not depend on thread counts
+    _install_additions(settings)
     dt = frame.time - prev.time
     if not dt > 0:
         raise TimestampsError(f"frame {frame.index}: time does not increase ({prev.time} -> {frame.time})")

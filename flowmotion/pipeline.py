@@ -746,9 +746,12 @@ def measure_video(input_path, camera: Camera, options: Optional[RunOptions] = No
     the first stage of :func:`run` for a notebook or a custom tracker."""
     opts = options or RunOptions()
     plan = plan_run(input_path, camera, opts)
+    jobs = int(opts.jobs or default_jobs())
+    if jobs > 1:
+        plan.settings.check_worker_processes()
     timing = {"decode": 0.0}
     with single_threaded_numerics():
-        yield from _measurements(plan, lambda f: None, timing, int(opts.jobs or default_jobs()))
+        yield from _measurements(plan, lambda f: None, timing, jobs)
 
 
 def _measurements(plan: "RunPlan", first_seen, timing: dict, jobs: int) -> Iterator[PairMeasurement]:
@@ -831,6 +834,8 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
              f"--jobs {cores} (each worker is single-threaded)")
     if plan.n_pairs is not None:
         jobs = max(1, min(jobs, plan.n_pairs))  # no more workers than pairs (the rows do not depend on it)
+    if jobs > 1:
+        plan.settings.check_worker_processes()  # before any output exists
 
     def stream(timing: dict):
         first: list = []

@@ -10,6 +10,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -681,3 +682,29 @@ def test_a_manifest_row_is_checked_as_a_whole_before_any_work(tmp_path, columns,
         check_items(collect_inputs([str(manifest)]), fm.RunOptions())
     manifest.write_text("input,smooth,smooth_lag,end\nclip.mkv,true,5,9\n")  # each with what it needs: fine
     check_items(collect_inputs([str(manifest)]), fm.RunOptions(start=2))
+
+
+def test_a_flow_method_and_estimator_registered_here_measure_on_dask_workers(clips, tmp_path):
+    """Dask workers are processes of their own: the flow method and estimator registered in the
+    client's process travel with the settings (docs/extending.md)."""
+    from distributed import Client, LocalCluster
+
+    from flowmotion.flow import FLOW_METHODS
+    from flowmotion.measure import ESTIMATORS
+    from tests import extension_example
+
+    saved = dict(FLOW_METHODS), dict(ESTIMATORS)
+    extension_example.register()
+    try:
+        opts = fm.RunOptions(recording=False, flow=extension_example.FLOW_NAME,
+                             estimator=extension_example.ESTIMATOR_NAME)
+        video = clips["walk"]["video"]
+        fm.run(video, tmp_path / "run", load_camera(clips["walk"]["camera"]), replace(opts, jobs=1))
+        with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+                Client(cluster) as client:
+            res = run_batch(collect_inputs([str(video)]), tmp_path / "batch", client, opts)
+    finally:
+        FLOW_METHODS.clear(), FLOW_METHODS.update(saved[0])
+        ESTIMATORS.clear(), ESTIMATORS.update(saved[1])
+    assert [r["status"] for r in res.rows] == ["completed"], res.rows
+    same_outputs(tmp_path / "run", tmp_path / "batch" / res.rows[0]["name"])

@@ -4,6 +4,8 @@ import os
 import re
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -86,3 +88,64 @@ def test_a_sink_that_cannot_close_leaves_a_summary_that_says_so(tmp_path):
         register_sink("bad", type("Bad", (Sink,), {"filename": "../outside.csv"}))
     with pytest.raises(ValueError, match="already written by 'motion'"):
         register_sink("bad", type("Bad", (Sink,), {"filename": "motion.csv"}))
+
+
+@pytest.fixture
+def registered():
+    """tests/extension_example's flow method and estimator in the registries, for one test."""
+    from flowmotion.flow import FLOW_METHODS
+    from flowmotion.measure import ESTIMATORS
+    from tests import extension_example
+
+    saved = dict(FLOW_METHODS), dict(ESTIMATORS)
+    extension_example.register()
+    yield extension_example
+    FLOW_METHODS.clear(), FLOW_METHODS.update(saved[0])
+    ESTIMATORS.clear(), ESTIMATORS.update(saved[1])
+
+
+def test_a_registered_flow_method_and_estimator_travel_with_the_settings(registered, tmp_path):
+    """A worker process (--jobs N, a Dask worker) imports flowmotion afresh and unpickles the
+    settings: the flow method and estimator registered here must come with them (before, such a
+    worker said 'unknown flow method')."""
+    import pickle
+    import subprocess
+    import sys
+
+    from flowmotion.io.camera import load_camera
+    from flowmotion.io.video import open_source
+    from flowmotion.measure import MeasureSettings
+    from flowmotion.synth import render_scene, write_scene
+
+    paths = write_scene(render_scene("corridor", n_frames=2, size=(160, 120)), tmp_path / "sc")
+    _, frames = open_source(paths["video"])
+    settings = MeasureSettings(camera=load_camera(paths["camera"]), flow=registered.FLOW_NAME,
+                               estimator=registered.ESTIMATOR_NAME)
+    (tmp_path / "task.pickle").write_bytes(pickle.dumps((settings, *frames)))
+    worker = ("import pickle, sys; from flowmotion.measure import measure_pair; "
+              "settings, prev, frame = pickle.load(open(sys.argv[1], 'rb')); "
+              "print(measure_pair(prev, frame, settings).estimate.method)")
+    done = subprocess.run([sys.executable, "-c", worker, str(tmp_path / "task.pickle")], capture_output=True,
+                          text=True, cwd=ROOT, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "linear"  # egomotion_linear's method name: the registered estimator ran
+
+
+def test_a_method_worker_processes_cannot_load_is_refused_before_any_output(registered, tmp_path):
+    """--jobs N workers load a function by module and name: one defined inside a function (or
+    in the script run as __main__) is refused in one line, not a 'worker died' after the start."""
+    import flowmotion as fm
+    from flowmotion.errors import OptionsError
+    from flowmotion.flow import FLOW_METHODS, register_flow_method
+    from flowmotion.io.camera import load_camera
+    from flowmotion.synth import render_scene, write_scene
+
+    paths = write_scene(render_scene("corridor", n_frames=4, size=(160, 120)), tmp_path / "sc")
+    register_flow_method("local-farneback", "dense", lambda: FLOW_METHODS["farneback"].factory())
+    with pytest.raises(OptionsError, match="flow method 'local-farneback' is defined in .*--jobs 1"):
+        fm.run(paths["video"], tmp_path / "out", load_camera(paths["camera"]),
+               fm.RunOptions(flow="local-farneback", recording=False, jobs=2))
+    assert not (tmp_path / "out").exists()
+    result = fm.run(paths["video"], tmp_path / "one", load_camera(paths["camera"]),
+                    fm.RunOptions(flow="local-farneback", recording=False, jobs=1))
+    assert result.summary["status"] == "completed"
