@@ -11,7 +11,7 @@ Runs flowmotion's default settings on every sequence of ../shared/data (each who
 rendered once into a cache), measures per sequence the omega error (|omega - omega_gt| dt,
 deg/frame) and the heading error (deg) - median and RMS over the pairs that have one -, the
 trajectory's ATE after Sim(3) as a share of the path (sequences with translation:
-benchmarks/trajectory_scale.py) and the status counts, prints the table and compares it with the baseline. It fails (exit 1)
+benchmarks/trajectory_numbers.py) and the status counts, prints the table and compares it with the baseline. It fails (exit 1)
 when any median, RMS or ATE share grows by more than ``--tolerance`` (5 %), when the pairs with a usable
 answer (``ok`` or ``pure_rotation``) fall by more than that share, or when a sequence of the
 baseline is missing (exit 2 when ../shared/data is absent: nothing to gate). A change that
@@ -113,7 +113,7 @@ def statistics(run_dir: Path, gt: Path, times) -> dict:
     def rms(a):
         return float(np.sqrt(np.mean(a * a))) if len(a) else None
 
-    from trajectory_scale import trajectory_statistics
+    from trajectory_numbers import trajectory_statistics
 
     counts = {s: statuses.count(s) for s in sorted(set(statuses))}
     trajectory = trajectory_statistics(run_dir, gt)  # None without translation

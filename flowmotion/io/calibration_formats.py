@@ -24,7 +24,7 @@ from typing import Optional, Sequence, Union
 import numpy as np
 
 from ..errors import CameraError
-from .camera import MAX_SIZE_PX, Camera, looks_opencv_yaml
+from .camera_model import MAX_SIZE_PX, Camera
 
 __all__ = ["detect_format", "read_yaml", "read_kalibr", "read_ros", "read_colmap", "to_kalibr", "to_colmap",
            "to_ros", "to_opencv_yaml", "to_json", "COLMAP_MODELS", "COLMAP_PIXEL_OFFSET", "KALIBR_DISTORTIONS",
@@ -52,6 +52,12 @@ _PLAIN_SCALAR = re.compile(r"[A-Za-z0-9_/][A-Za-z0-9_./-]*\Z")
 
 
 # ---------------------------------------------------------------- detection
+
+
+def looks_opencv_yaml(text: str) -> bool:
+    """Whether ``text`` is OpenCV FileStorage YAML: the ``%YAML:1.0`` header OpenCV writes or
+    an ``!!opencv-matrix`` node (a ROS camera_info file has ``camera_matrix`` too, but neither)."""
+    return text.lstrip().startswith("%YAML:") or "!!opencv-matrix" in text
 
 
 def detect_format(text: str, name: str = "") -> str:
