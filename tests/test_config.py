@@ -64,11 +64,12 @@ def test_the_library_takes_its_defaults_from_the_schema():
     for name in ("flow", "fb_check", "estimator", "max_samples", "threshold_px", "flow_precision_px",
                  "prewarp", "prewarp_min_px", "seed"):
         assert measure_fields[name] == DEFAULTS[name], name
-    core = inspect.signature(fm.estimate_egomotion).parameters
-    for name in ("threshold_px", "flow_precision_px"):
-        assert core[name].default == DEFAULTS[name], name
+    core = fm.EstimatorConfig()  # estimate_egomotion's settings
+    assert inspect.signature(fm.estimate_egomotion).parameters["config"].default == core
+    for name in ("threshold_px", "flow_precision_px", "seed"):
+        assert getattr(core, name) == DEFAULTS[name], name
     # The status rules' settings are fields of the one policy the stages share.
-    assert measure_fields["policy"] is core["policy"].default is DEFAULT_POLICY
+    assert measure_fields["policy"] is core.policy is DEFAULT_POLICY
     assert (DEFAULT_FB_CHECK, DEFAULT_LAG, DEFAULT_MODEL, DEFAULT_OMEGA_NOISE, DEFAULT_HEADING_NOISE) == \
         (DEFAULTS["fb_check"], DEFAULTS["smooth_lag"], DEFAULTS["smooth_model"], DEFAULTS["smooth_omega_noise"],
          DEFAULTS["smooth_heading_noise"])
