@@ -189,6 +189,13 @@ class MeasureSettings:
     def __post_init__(self):
         if self.flow not in FLOW_METHODS:
             raise OptionsError(f"unknown flow method {self.flow!r}; choose from {', '.join(FLOW_METHODS)}")
+        backward_field_method(self.fb_check, self.flow)  # raises for an unknown check
+        if self.estimator not in ESTIMATORS:
+            raise OptionsError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
+        if self.prewarp not in PREWARP_MODES:
+            raise OptionsError(f"prewarp must be one of {', '.join(PREWARP_MODES)}, got {self.prewarp!r}")
+        if not isinstance(self.policy, StatusPolicy):
+            raise OptionsError(f"policy must be a StatusPolicy, got {type(self.policy).__name__}")
         object.__setattr__(self, "added_flow", added_flow_method(self.flow))
         object.__setattr__(self, "added_estimator", _added_estimator(self.estimator))
 
@@ -210,13 +217,6 @@ class MeasureSettings:
                 where = "the script run as __main__" if module == "__main__" else f"{module}: {name or function!r}"
                 raise OptionsError(f"the {what} is defined in {where}: --jobs N worker processes cannot load it; "
                                    f"define it at the top level of an importable module, or measure with --jobs 1")
-        backward_field_method(self.fb_check, self.flow)  # raises for an unknown check
-        if self.estimator not in ESTIMATORS:
-            raise OptionsError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
-        if self.prewarp not in PREWARP_MODES:
-            raise OptionsError(f"prewarp must be one of {', '.join(PREWARP_MODES)}, got {self.prewarp!r}")
-        if not isinstance(self.policy, StatusPolicy):
-            raise OptionsError(f"policy must be a StatusPolicy, got {type(self.policy).__name__}")
 
 
 @dataclass(frozen=True)

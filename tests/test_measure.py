@@ -1,5 +1,6 @@
 """The pure per-pair stage and the ordered parallel map around it."""
 
+import dataclasses
 import threading
 import time
 
@@ -47,7 +48,7 @@ def test_a_pair_measurement_depends_only_on_its_frames(corridor_pairs):
     t.join()
     same_measurement(out["m"], forward[2])
     # Another seed draws other samples.
-    other = measure_pair(*pairs[2], MeasureSettings(**{**settings.__dict__, "seed": 7}))
+    other = measure_pair(*pairs[2], dataclasses.replace(settings, seed=7))
     assert not np.array_equal(other.samples.points, forward[2].samples.points)
 
 

@@ -338,7 +338,7 @@ def fit_planar_flows(x, y, u, v, groups, n_groups: Optional[int] = None, weights
     Examples
     --------
     >>> import numpy as np
-    >>> from flowmotion import PlanarFlow, planar_flow_field, fit_planar_flows
+    >>> from flowmotion import PlanarFlow, planar_flow_field  # this module's fit_planar_flows: the reference
     >>> truth = [PlanarFlow(0.1, -0.2, 0.01, 0.02, -0.03, 0.04, 0.05, -0.06),
     ...          PlanarFlow(-0.3, 0.1, 0.0, 0.01, 0.02, -0.01, 0.0, 0.02)]
     >>> x, y = np.meshgrid(np.linspace(-0.5, 0.5, 8), np.linspace(-0.4, 0.4, 6))
