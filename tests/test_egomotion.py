@@ -178,3 +178,32 @@ def test_bad_input():
         fm.estimate_egomotion(x, u, projection="fisheye")
     with pytest.raises(ValueError, match="unit"):
         fm.estimate_egomotion(np.column_stack([x, np.ones(30)]), np.zeros((30, 3)), projection="spherical")
+
+
+def test_every_setting_of_the_estimator_is_checked_where_it_is_made():
+    import dataclasses
+
+    from flowmotion.core.egomotion.types import _CONFIG_RULES
+
+    fields = {f.name for f in dataclasses.fields(fm.EstimatorConfig)}
+    assert fields - set(_CONFIG_RULES) == {"seed", "policy", "flow_error"} and set(_CONFIG_RULES) <= fields
+    for change, error, message in ((dict(select_model="no"), TypeError, "select_model must be True or False"),
+                                   (dict(select_model=None), TypeError, "select_model"),
+                                   (dict(threshold_px=True), TypeError, "threshold_px must be a number"),
+                                   (dict(threshold_px=float("inf")), ValueError, "threshold_px must be a finite"),
+                                   (dict(max_hypotheses="256"), TypeError, "max_hypotheses must be an integer"),
+                                   (dict(max_hypotheses=0), ValueError, "max_hypotheses must be an integer >= 1"),
+                                   (dict(rotation_iterations=2.0), TypeError, "rotation_iterations"),
+                                   (dict(seed="3"), TypeError, "seed must be an integer or None"),
+                                   (dict(seed=-1), ValueError, "seed must be an integer >= 0"),
+                                   (dict(confidence=1.0), ValueError, "confidence must be a finite number > 0 and < 1"),
+                                   (dict(cauchy_c=float("nan")), ValueError, "cauchy_c"),
+                                   (dict(warm_start="no"), TypeError, "warm_start")):
+        with pytest.raises(error, match=message):
+            fm.EstimatorConfig(**change)
+    assert fm.EstimatorConfig(max_hypotheses=np.int64(64), threshold_px=np.float32(1.5)).max_hypotheses == 64
+    x = np.random.default_rng(0).uniform(-0.5, 0.5, (50, 2))
+    with pytest.raises(TypeError, match="start must be an Egomotion"):
+        fm.estimate_egomotion(x, 0.01 * x, dt=1 / 30, start="x")
+    with pytest.raises(TypeError, match="focal_px must be a number"):
+        fm.estimate_egomotion(x, 0.01 * x, focal_px=True)

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import math
+import numbers
+from typing import Optional
+
 import numpy as np
 
 
@@ -35,3 +39,58 @@ def check_rotation(R, name: str = "R", atol: float = 1e-6) -> np.ndarray:
     if orth > atol or np.any(np.linalg.det(R) < 0):
         raise ValueError(f"{name} must be a proper rotation matrix (R^T R = I, det R = +1)")
     return R
+
+
+def _is_integer(value) -> bool:
+    return isinstance(value, (numbers.Integral, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, (numbers.Real, np.floating, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _bounds(minimum, maximum, lower_open: bool, upper_open: bool) -> str:
+    low = "" if minimum is None else f"{'>' if lower_open else '>='} {minimum:g}"
+    high = "" if maximum is None else f"{'<' if upper_open else '<='} {maximum:g}"
+    return " and ".join(p for p in (low, high) if p)
+
+
+def check_integer(value, name: str, minimum=None, maximum=None, *, optional: bool = False,
+                  error: type = ValueError) -> Optional[int]:
+    """``value`` as an int: an integer (Python or numpy, not a bool) within the bounds, or None
+    when ``optional``. TypeError for another type, ``error`` for a value out of bounds; both
+    name ``name``."""
+    if value is None and optional:
+        return None
+    if not _is_integer(value):
+        raise TypeError(f"{name} must be an integer{' or None' if optional else ''}, got {value!r} "
+                        f"({type(value).__name__})")
+    if (minimum is not None and value < minimum) or (maximum is not None and value > maximum):
+        raise error(f"{name} must be an integer {_bounds(minimum, maximum, False, False)}, got {value!r}")
+    return int(value)
+
+
+def check_real(value, name: str, minimum=None, maximum=None, *, lower_open: bool = False,
+               upper_open: bool = False, optional: bool = False, error: type = ValueError) -> Optional[float]:
+    """``value`` as a float: a finite real number (Python or numpy, not a bool) within the
+    bounds (open or closed), or None when ``optional``. TypeError for another type, ``error``
+    for NaN, infinity or a value out of bounds; both name ``name``."""
+    if value is None and optional:
+        return None
+    if not _is_real(value):
+        raise TypeError(f"{name} must be a number{' or None' if optional else ''}, got {value!r} "
+                        f"({type(value).__name__})")
+    v = float(value)
+    low_bad = minimum is not None and (v <= minimum if lower_open else v < minimum)
+    high_bad = maximum is not None and (v >= maximum if upper_open else v > maximum)
+    if not math.isfinite(v) or low_bad or high_bad:
+        bounds = _bounds(minimum, maximum, lower_open, upper_open)
+        raise error(f"{name} must be a finite number{' ' + bounds if bounds else ''}, got {value!r}")
+    return v
+
+
+def check_bool(value, name: str) -> bool:
+    """``value`` as a bool: True or False (Python or numpy), never a truthy string or number."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {value!r} ({type(value).__name__})")
+    return bool(value)

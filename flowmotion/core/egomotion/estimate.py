@@ -10,7 +10,7 @@ from typing import Optional
 import numpy as np
 
 from .. import kernels
-from .._checks import as_float_array
+from .._checks import as_float_array, check_real
 from ..epipolar import to_rays
 from ..planar_fit import PLANAR_MOMENT_MAPS
 from ..robust import MAD_GAUSS
@@ -106,6 +106,9 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     """
     if not isinstance(config, EstimatorConfig):
         raise TypeError(f"config must be a flowmotion.EstimatorConfig, got {type(config).__name__}")
+    if start is not None and not isinstance(start, Egomotion):
+        raise TypeError(f"start must be an Egomotion (a first pass's estimate) or None, got {type(start).__name__}")
+    check_real(focal_px, "focal_px", 0.0, lower_open=True, optional=True)
     cfg, policy, flow_error = config, config.policy, config.flow_error
     q, uu = to_rays(x, u, projection)
     n = len(q)

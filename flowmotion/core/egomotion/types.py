@@ -11,6 +11,7 @@ from typing import Optional
 
 import numpy as np
 
+from .._checks import check_bool, check_integer, check_real
 from ..defaults import FLOW_PRECISION_PX, THRESHOLD_PX
 from ..flow_error import FlowErrorModel
 from ..robust import M_ESTIMATORS
@@ -216,7 +217,8 @@ class EstimatorConfig:
         correlated over the image, so a residual below this precision is not evidence for
         the more complex model.
     seed : int or None
-        Random seed of the sampler (reproducible by default).
+        Random seed of the sampler (reproducible by default; None: fresh entropy, a different
+        draw each call).
     policy : StatusPolicy
         The status rules (:mod:`flowmotion.core.status_policy`): the model tests' level and
         parallax, and ``ambiguity_px`` - a general-motion estimate is ``ambiguous`` when
@@ -350,13 +352,37 @@ class EstimatorConfig:
             raise TypeError(f"policy must be a flowmotion.core.status_policy.StatusPolicy, got {type(self.policy).__name__}")
         if self.flow_error is not None and not isinstance(self.flow_error, FlowErrorModel):
             raise TypeError(f"flow_error must be a flowmotion.FlowErrorModel or None, got {type(self.flow_error).__name__}")
-        if not 0.0 < self.confidence < 1.0:
-            raise ValueError(f"confidence must be in (0, 1), got {self.confidence}")
-        for name in ("threshold_px", "flow_precision_px"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if int(self.max_hypotheses) < 1 or int(self.rotation_iterations) < 0:
-            raise ValueError("max_hypotheses must be at least 1 and rotation_iterations at least 0")
+        check_integer(self.seed, "seed", 0, optional=True)
+        for name, (kind, low, high, low_open, high_open) in _CONFIG_RULES.items():
+            value = getattr(self, name)
+            if kind == "bool":
+                check_bool(value, name)
+            elif kind == "int":
+                check_integer(value, name, low, high)
+            else:
+                check_real(value, name, low, high, lower_open=low_open, upper_open=high_open)
+
+
+# EstimatorConfig's numbers and switches: kind, bounds and whether each bound is open
+# (tests/test_egomotion.py checks that every field but seed, policy and flow_error has a rule).
+_COUNTS = ("max_hypotheses", "ransac_batch", "ransac_score_samples", "basin_samples", "global_samples",
+           "global_directions", "small_sample", "coarse_samples", "diagnostic_samples")
+_ITERATIONS = ("basin_iterations", "global_iterations", "scale_iterations", "final_iterations",
+               "small_final_iterations", "small_cleanup_iterations", "basin_seed_iterations", "rotation_iterations",
+               "coarse_iterations", "start_iterations", "local_optimization")
+_CONFIG_RULES = {
+    **{name: ("int", 1, None, False, False) for name in _COUNTS},
+    **{name: ("int", 0, None, False, False) for name in _ITERATIONS},
+    **{name: ("bool", None, None, False, False) for name in ("select_model", "light_first_pass", "warm_start",
+                                                             "reuse_decision")},
+    **{name: ("real", 0.0, None, True, False) for name in ("threshold_px", "flow_precision_px", "inlier_sigmas",
+                                                           "cauchy_c", "marginal_planar_ratio", "planar_tol")},
+    **{name: ("real", 0.0, None, False, False) for name in ("noise_floor_px", "inlier_floor_px", "derotation_tol",
+                                                            "derotation_noise_fraction")},
+    **{name: ("real", 0.0, 1.0, False, False) for name in ("behind_fraction", "behind_drop_fraction")},
+    "confidence": ("real", 0.0, 1.0, True, True),
+    "basin_cost_ratio": ("real", 1.0, None, False, False),
+}
 
 
 DEFAULT_CONFIG = EstimatorConfig()
