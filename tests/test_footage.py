@@ -340,3 +340,29 @@ def test_duplicated_frames_are_what_they_are(corridor, tmp_path, codec):
     assert errors["max"] < 5 * errors["median"] + 0.05, errors
     summary = _run(str(video), camera, tmp_path / "o2", gt=str(gt_path))
     assert abs(summary["accuracy"]["omega_error_median_deg_per_frame"] - errors["median"]) < 1e-6
+
+
+def test_a_source_spec_is_checked_where_it_is_made():
+    """Every field named in one line: before, fps=0 fell back to the container's rate, a float
+    stride read every third frame and a fractional resize was truncated, all without a word."""
+    from flowmotion.errors import OptionsError, TimestampsError
+
+    for change, error, message in ((dict(fps=0), OptionsError, "fps must be a finite number > 0"),
+                                   (dict(fps=float("nan")), OptionsError, "fps"),
+                                   (dict(fps=True), TypeError, "fps must be a number"),
+                                   (dict(start=2.5), TypeError, "start must be an integer"),
+                                   (dict(start=3, end=3), OptionsError, "end must be an integer >= 4"),
+                                   (dict(stride=1.5), TypeError, "stride must be an integer"),
+                                   (dict(stride=0), OptionsError, "stride must be an integer >= 1"),
+                                   (dict(resize=(160.5, 120)), TypeError, "resize width must be an integer"),
+                                   (dict(resize="160x120"), OptionsError, "resize must be .width, height."),
+                                   (dict(resize=(8, 8)), OptionsError, "resize width must be an integer >= 32"),
+                                   (dict(keep_color="no"), TypeError, "keep_color must be True or False"),
+                                   (dict(decode_threads=-2), OptionsError, "decode_threads"),
+                                   (dict(orientation="up"), OptionsError, "orientation must be one of"),
+                                   (dict(timestamps=["a", "b"]), TimestampsError, "timestamps must be numbers")):
+        with pytest.raises(error, match=message):
+            SourceSpec(**change)
+    spec = SourceSpec(timestamps=np.arange(5) / 30.0, resize=(np.int64(160), 120), worker_threads_by_host={"h": 2})
+    assert spec.timestamps == tuple(np.arange(5) / 30.0) and spec.resize == (160, 120)
+    assert hash(spec) == hash(SourceSpec(timestamps=np.arange(5) / 30.0, resize=(160, 120)))

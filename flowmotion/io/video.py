@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import glob
 import re
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterator, Optional
 
 import numpy as np
 
 from ..config import DEFAULTS
-from ..errors import SourceError, TimestampsError, TruncatedInputError
+from ..core._checks import check_bool, check_integer, check_real
+from ..errors import OptionsError, SourceError, TimestampsError, TruncatedInputError
 
 __all__ = ["Frame", "SourceInfo", "SourceSpec", "SourceError", "TruncatedInputError", "open_source", "probe_source",
            "IMAGE_SUFFIXES", "MIN_SIZE_PX", "ORIENTATIONS", "read_timestamps", "truncation_tolerance",
@@ -372,7 +373,32 @@ class SourceSpec:
     orientation: str = DEFAULTS["orientation"]
     keep_color: bool = False
     decode_threads: Optional[int] = None
-    worker_threads_by_host: Optional[dict] = None
+    worker_threads_by_host: Optional[dict] = field(default=None, compare=False)
+
+    def __post_init__(self):
+        """Each field checked where the spec is made, named in the message (OptionsError; a
+        wrong type TypeError)."""
+        check_real(self.fps, "fps", 0.0, lower_open=True, optional=True, error=OptionsError)
+        check_real(self.fallback_fps, "fallback_fps", 0.0, lower_open=True, optional=True, error=OptionsError)
+        check_integer(self.start, "start", 0, error=OptionsError)
+        check_integer(self.end, "end", self.start + 1, optional=True, error=OptionsError)
+        check_integer(self.stride, "stride", 1, error=OptionsError)
+        check_integer(self.decode_threads, "decode_threads", 1, optional=True, error=OptionsError)
+        check_bool(self.keep_color, "keep_color")
+        if self.orientation not in ORIENTATIONS:
+            raise OptionsError(f"orientation must be one of {', '.join(ORIENTATIONS)}, got {self.orientation!r}")
+        if self.resize is not None:
+            if not isinstance(self.resize, (tuple, list)) or len(self.resize) != 2:
+                raise OptionsError(f"resize must be (width, height) in pixels, got {self.resize!r}")
+            for name, value in zip(("resize width", "resize height"), self.resize):
+                check_integer(value, name, MIN_SIZE_PX, 100_000, error=OptionsError)
+            object.__setattr__(self, "resize", (int(self.resize[0]), int(self.resize[1])))
+        if self.timestamps is not None:
+            try:
+                times = np.asarray(self.timestamps, dtype=float).ravel()
+            except (TypeError, ValueError):
+                raise TimestampsError("timestamps must be numbers (seconds)") from None
+            object.__setattr__(self, "timestamps", tuple(times.tolist()))
 
     def open_pairs(self, path, first_pair: int, end_pair: int, decode_threads: Optional[int] = None):
         """:func:`open_source` for pairs ``[first_pair, end_pair)`` of the run: frames
