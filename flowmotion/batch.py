@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterator, Optional
 
-from .calibrate import AUTO_CAMERA, fallback_camera
+from .calibrate import AUTO_CAMERA, FALLBACK_NOTE, fallback_camera
 from .config import SETTINGS, manifest_columns, parse_text
 from .io.camera import assumed_camera, load_camera
 from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted, NotObservableError, OptionsError,
@@ -864,7 +864,7 @@ class _Batch:
             opts = replace(self.options, **item.settings, gt=item.gt or self.options.gt,
                            timestamps=read_timestamps(item.timestamps) if item.timestamps else self.options.timestamps,
                            overwrite=True)
-            if not settings.overwrite and _skipped(row, item, opts, run_dir):
+            if not settings.overwrite and _skipped(row, item, opts, run_dir, settings.hfov):
                 self.state["skipped"] += 1
                 self.plans.append(None)
                 return
@@ -990,7 +990,23 @@ class _Batch:
         self.save()
 
 
-def _skipped(row: dict, item: BatchItem, opts, run_dir: Path) -> bool:
+def _other_camera(before: dict, item: BatchItem, hfov: float) -> str:
+    """What differs between a completed run's camera (summary.json's ``camera``) and the one this
+    input would run with ("" when nothing does): its file, ``auto``, or the field of view assumed
+    for an input without a camera (``--hfov``)."""
+    source = str(before.get("source", ""))
+    if item.camera == AUTO_CAMERA:
+        same = "calibration" in before or source.startswith(FALLBACK_NOTE)
+        return "" if same else f"the same input with another camera ({source!r} -> 'auto')"
+    if item.camera:
+        resolved = before.get("resolved") or (os.path.realpath(source.split("#", 1)[0]) if source else "")
+        same = not before.get("assumed") and resolved == os.path.realpath(str(item.camera).split("#", 1)[0])
+        return "" if same else f"the same input with another camera ({source!r} -> {item.camera!r})"
+    assumed = assumed_camera(2, 2, hfov).source  # the source names the field of view, not the size
+    return "" if source == assumed else f"the same input with another camera ({source!r} -> {assumed!r})"
+
+
+def _skipped(row: dict, item: BatchItem, opts, run_dir: Path, hfov: float) -> bool:
     """Whether input ``item`` already completed in ``run_dir`` (its row then says so); a
     completed run of another input there is refused."""
     summary_path = run_dir / "summary.json"
@@ -1002,7 +1018,7 @@ def _skipped(row: dict, item: BatchItem, opts, run_dir: Path) -> bool:
         previous = {}
     if previous.get("status") != "completed":
         return False
-    other = _other_run(previous, item, opts)
+    other = _other_run(previous, item, opts) or _other_camera(previous.get("camera", {}), item, hfov)
     if other:
         raise OutputExistsError(f"{run_dir} holds a completed run of {other}: --overwrite to replace it, or another "
                                 "--out")

@@ -1168,6 +1168,15 @@ class _RunWriter:
         return RunResult(self.out_dir, self.summary, {k: str(v) for k, v in self.files.items()})
 
 
+def _camera_file(camera: Camera) -> dict:
+    """``{"resolved": path}``: the camera file a run read, resolved (batch compares it from any
+    current folder); {} for an assumed or estimated camera."""
+    source = str(camera.source or "").split("#", 1)[0]
+    if camera.assumed or not source or not os.path.isfile(source):
+        return {}
+    return {"resolved": os.path.realpath(source)}
+
+
 def _initial_summary(plan: "RunPlan", input_path, opts: RunOptions, jobs: int, notices: list, files: dict,
                      smoother) -> dict:
     """summary.json as a run starts (status "running" until it ends; a run killed stays so)."""
@@ -1177,7 +1186,7 @@ def _initial_summary(plan: "RunPlan", input_path, opts: RunOptions, jobs: int, n
         "versions": _versions(),
         "input": {**plan.info.to_dict(), "resolved": os.path.realpath(str(input_path)), "start": opts.start,
                   "end": opts.end, "stride": opts.stride},
-        "camera": {**plan.camera.to_dict(),
+        "camera": {**plan.camera.to_dict(), **_camera_file(plan.camera),
                    **({"calibration": plan.calibration.to_dict()} if plan.calibration is not None else {})},
         "orientation": orientation_summary(plan),
         "time": time_summary(plan.info, []),

@@ -245,12 +245,25 @@ def test_a_rerun_skips_only_the_same_input_with_the_same_settings(clips, tmp_pat
         moved = run_batch(collect_inputs([str(other)]), tmp_path / "out", client, opts)
         flow = run_batch(collect_inputs([str(clips["walk"]["video"])]), tmp_path / "out", client,
                          fm.RunOptions(recording=False, flow="dis-fast"))
+        # the camera too: another file, or another field of view for an input without one
+        walk = collect_inputs([str(clips["walk"]["video"])])[0]
+        copy = tmp_path / "copy.json"
+        shutil.copy(walk.camera, copy)
+        recamera = run_batch([replace(walk, camera=str(copy))], tmp_path / "out", client, opts)
+        bare = [replace(walk, camera=None)]
+        wide = run_batch(bare, tmp_path / "bare", client, opts, BatchSettings(hfov=90.0))
+        wide_again = run_batch(bare, tmp_path / "bare", client, opts, BatchSettings(hfov=90.0))
+        narrow = run_batch(bare, tmp_path / "bare", client, opts, BatchSettings(hfov=60.0))
     assert first.rows[0]["status"] == "completed" and same.rows[0]["status"] == "skipped"
     assert first.rows[0]["pairs_per_s"] > 0
     assert math.isnan(same.rows[0]["pairs_per_s"])  # nothing measured by that batch: null, not another run's rate
     assert moved.rows[0]["status"] == "failed" and "another input" in moved.rows[0]["message"]
     assert flow.rows[0]["status"] == "failed" and "flow 'dis-medium' -> 'dis-fast'" in flow.rows[0]["message"]
+    assert recamera.rows[0]["status"] == "failed" and "another camera" in recamera.rows[0]["message"]
     assert (tmp_path / "out" / "corridor" / "motion.csv").read_bytes() == kept
+    assert [r["status"] for r in (wide.rows + wide_again.rows)] == ["completed", "skipped"]
+    assert narrow.rows[0]["status"] == "failed" and "assumed 90 deg" in narrow.rows[0]["message"] \
+        and "assumed 60 deg" in narrow.rows[0]["message"]
 
 
 def test_inputs_are_named_and_found_as_a_user_means_them(tmp_path):
