@@ -112,7 +112,7 @@ def test_nan_samples_are_ignored_and_bad_arguments_raise():
         fm.fit_planar_flows(np.column_stack([x, y]), np.column_stack([u, v])[:-1], np.zeros(x.size, int))
     with pytest.raises(TypeError, match="PlanarFitOptions"):
         fm.fit_planar_flow(x, y, u, v, options={"tol": 1e-3})
-    with pytest.raises(ValueError, match="max_condition positive"):
+    with pytest.raises(ValueError, match="max_condition must be a finite number > 0"):
         fm.PlanarFitOptions(max_condition=0)
 
 

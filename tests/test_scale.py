@@ -160,7 +160,7 @@ def test_bad_input_is_refused_with_a_reason():
     ok = dict(points_px=pts, displacement_px=pts * 0, x1=x, x2=x - [0.01, 0.0], solution=StructureSolution(np.eye(3), [1.0, 0, 0]),
               focal_px=F, image_size=(W, H))
     for change, message in (({"image_size": (0, 0)}, "image_size"), ({"x2": np.zeros((4, 2))}, "x2"),
-                            ({"solution": StructureSolution(np.eye(3), [1.0, 0, 0], np.ones(3, bool))}, "usable"),
+                            ({"solution": StructureSolution(np.eye(3), [1.0, 0, 0], np.ones(3, bool))}, "solution.inliers must have shape"),
                             ({"focal_px": 0.0}, "focal_px")):
         with pytest.raises(ValueError, match=message):
             pair_structure(**{**ok, **change})
@@ -168,6 +168,16 @@ def test_bad_input_is_refused_with_a_reason():
         StructureOptions(cells=0)
     with pytest.raises(ValueError, match="rotation_sigma_px"):
         StructureSolution(np.eye(3), [1.0, 0, 0], rotation_sigma_px=-1.0)
+    for rotation, heading, inliers, error, message in (
+            (np.full((3, 3), np.nan), [1.0, 0, 0], None, ValueError, "rotation must be a finite 3x3"),
+            (np.eye(3), [0.0, 0, 0], None, ValueError, "heading must be a unit 3-vector"),
+            (np.eye(3), [1.0, 0, 0], np.ones(5), TypeError, "inliers must be a 1-D boolean")):
+        with pytest.raises(error, match=message):
+            StructureSolution(rotation, heading, inliers)
+    with pytest.raises(TypeError, match="cells must be an integer"):
+        StructureOptions(cells=2.9)
+    with pytest.raises(TypeError, match="image_size must be"):
+        pair_structure(**{**ok, "image_size": 320})
     with pytest.raises(TypeError, match="StructureSolution"):
         pair_structure(**{**ok, "solution": (np.eye(3), [1.0, 0, 0])})
     # samples outside the image give no depth, and are not counted as if they did

@@ -21,7 +21,7 @@ from typing import Optional
 import numpy as np
 
 from . import kernels
-from ._checks import as_float_array, check_focal
+from ._checks import as_float_array, check_focal, check_integer, check_real
 from .planar_flow import PlanarFlow
 from .robust import M_ESTIMATORS, RAYLEIGH_MEDIAN
 
@@ -202,11 +202,10 @@ class PlanarFitOptions:
     min_scale: float = 0.0
 
     def __post_init__(self):
-        if int(self.max_iter) < 0:
-            raise ValueError(f"max_iter must be non-negative, got {self.max_iter}")
-        if not (self.tol >= 0 and self.max_condition > 0 and self.min_scale >= 0):
-            raise ValueError("tol and min_scale must be non-negative and max_condition positive, got "
-                             f"{self.tol}, {self.min_scale}, {self.max_condition}")
+        check_integer(self.max_iter, "max_iter", 0)
+        check_real(self.tol, "tol", 0.0)
+        check_real(self.max_condition, "max_condition", 0.0, lower_open=True)
+        check_real(self.min_scale, "min_scale", 0.0)
 
 
 DEFAULT_FIT_OPTIONS = PlanarFitOptions()
@@ -264,7 +263,7 @@ def fit_planar_flows(points, flow, groups, n_groups: Optional[int] = None, weigh
     if groups.shape[0] != n or (n and not np.issubdtype(groups.dtype, np.integer)):
         raise ValueError(f"groups must be {n} integers")
     groups = groups.astype(np.int64)
-    n_groups = int(groups.max(initial=-1) + 1) if n_groups is None else int(n_groups)
+    n_groups = int(groups.max(initial=-1) + 1) if n_groups is None else check_integer(n_groups, "n_groups", 0)
     if n and (groups.min() < -1 or groups.max() >= n_groups):
         raise ValueError(f"groups must lie in [-1, {n_groups})")
     prior = np.ones(n) if weights is None else as_float_array(weights, "weights").ravel()

@@ -35,7 +35,7 @@ from typing import Optional
 
 import numpy as np
 
-from ._checks import as_float_array, check_last_dims
+from ._checks import as_float_array, check_integer, check_last_dims, check_real, check_rotation
 
 __all__ = ["PairStructure", "StepRatio", "RotationTransport", "rotation_transport", "transported", "cell_centres_px",
            "BRIDGE_MAX_DEPTH_CHANGE", "triangulate_depths", "cell_log_medians", "pair_structure", "StructureSolution",
@@ -266,10 +266,20 @@ class StructureSolution:
     heading_sigma: float = 0.0
 
     def __post_init__(self):
-        for name in ("rotation_sigma_px", "heading_sigma"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be finite and non-negative, got {value}")
+        check_real(self.rotation_sigma_px, "rotation_sigma_px", 0.0)
+        check_real(self.heading_sigma, "heading_sigma", 0.0)
+        rotation = as_float_array(self.rotation, "rotation")
+        if rotation.shape != (3, 3) or not np.all(np.isfinite(rotation)):
+            raise ValueError(f"rotation must be a finite 3x3 rotation matrix, got {self.rotation!r}"[:200])
+        object.__setattr__(self, "rotation", check_rotation(rotation, "rotation"))
+        heading = check_last_dims(as_float_array(self.heading, "heading"), (3,), "heading")
+        if heading.shape != (3,) or not abs(float(np.linalg.norm(heading)) - 1.0) < 1e-6:  # NaN too
+            raise ValueError(f"heading must be a unit 3-vector, got {self.heading!r}")
+        object.__setattr__(self, "heading", heading)
+        if self.inliers is not None:
+            inliers = np.asarray(self.inliers)
+            if inliers.ndim != 1 or inliers.dtype != bool:
+                raise TypeError(f"inliers must be a 1-D boolean array or None, got {self.inliers!r}"[:200])
 
 
 @dataclass(frozen=True)
@@ -288,10 +298,8 @@ class StructureOptions:
     min_parallax_px: float = MIN_PARALLAX_PX
 
     def __post_init__(self):
-        if int(self.cells) < 1:
-            raise ValueError(f"cells must be at least 1, got {self.cells}")
-        if not (np.isfinite(self.min_parallax_px) and self.min_parallax_px >= 0):
-            raise ValueError(f"min_parallax_px must be finite and non-negative, got {self.min_parallax_px}")
+        check_integer(self.cells, "cells", 1)
+        check_real(self.min_parallax_px, "min_parallax_px", 0.0)
 
 
 DEFAULT_STRUCTURE = StructureOptions()
@@ -326,12 +334,11 @@ def pair_structure(points_px, displacement_px, x1, x2, solution: StructureSoluti
             raise ValueError(f"{name} must have the shape of points_px {(n, 2)}, got {a.shape}")
     usable, R, t = solution.inliers, solution.rotation, solution.heading
     if usable is not None and np.shape(usable) != (n,):
-        raise ValueError(f"usable must have shape {(n,)}, got {np.shape(usable)}")
-    width, height = (int(v) for v in image_size)
-    if width < 1 or height < 1:
-        raise ValueError(f"image_size must be positive, got {image_size}")
-    if not (np.isfinite(focal_px) and focal_px > 0):
-        raise ValueError(f"focal_px must be finite and positive, got {focal_px}")
+        raise ValueError(f"solution.inliers must have shape {(n,)}, got {np.shape(usable)}")
+    if not isinstance(image_size, (tuple, list)) or len(image_size) != 2:
+        raise TypeError(f"image_size must be (width, height), got {image_size!r}")
+    width, height = (check_integer(v, "image_size", 1) for v in image_size)
+    check_real(focal_px, "focal_px", 0.0, lower_open=True)
     cells, min_parallax_px = options.cells, options.min_parallax_px
     rotation_sigma_px, heading_sigma = solution.rotation_sigma_px, solution.heading_sigma
     ends_px = points_px + displacement_px
