@@ -274,6 +274,10 @@ def check_items(items: list, options) -> None:
             raise SourceError(f"{where}: {exc}") from None
 
 
+# The notice of an input run without the groundtruth.tum found beside it (_plan_item, _other_run)
+_GT_LEFT_OUT = "(found beside the input) is not used"
+
+
 def _plan_item(item: BatchItem, cam, opts, say: Callable[[str], None]) -> tuple:
     """``plan_run`` of an input, and the options it ran with: a groundtruth.tum found beside
     the input (nobody named it) that cannot be matched to its frames (another clock: TUM's
@@ -286,7 +290,7 @@ def _plan_item(item: BatchItem, cam, opts, say: Callable[[str], None]) -> tuple:
     except GroundTruthError as exc:
         if not item.gt_found or opts.gt is None:
             raise
-        say(f"{item.gt} (found beside the input) is not used: {exc}; name it in a manifest's gt column to match "
+        say(f"{item.gt} {_GT_LEFT_OUT}: {exc}; name it in a manifest's gt column to match "
             f"it otherwise (--gt-offset, --gt-match)")
         opts = replace(opts, gt=None)
         return plan_run(item.input, cam, opts, say), opts
@@ -328,11 +332,29 @@ def _other_run(previous: dict, item: "BatchItem", opts) -> str:
     now.update({f"status_policy.{k}": v for k, v in asdict(policy).items()})
     before.update({f"status_policy.{k}": v for k, v in (previous.get("status_policy")
                                                          or asdict(DEFAULT_POLICY)).items()})
+    _resolve_paths(now, before, previous)
+    if item.gt_found and before.get("gt") is None and any(
+            _GT_LEFT_OUT in str(n) for n in previous.get("notices", [])):
+        now["gt"] = None  # found beside the input and left out (another clock) then, as it would be now
     changed = sorted(k for k, v in now.items() if k in before and before[k] != v)
     if changed:
         return "the same input with other settings (" + ", ".join(
             f"{k} {before[k]!r} -> {now[k]!r}" for k in changed[:3]) + (", ..." if len(changed) > 3 else "") + ")"
     return ""
+
+
+def _resolve_paths(now: dict, before: dict, previous: dict) -> None:
+    """The settings that name a file (``gt``) as the file they name, in both: a relative path
+    means another file from another current folder, and the same file given another way (a
+    manifest read from elsewhere, ``./``, a link) is the same setting. The completed run's is
+    its summary.json's ``ground_truth.resolved`` (a summary written before that field: its
+    path as given, resolved from the current folder)."""
+    if now.get("gt") is not None:
+        now["gt"] = os.path.realpath(str(now["gt"]))
+    if before.get("gt") is not None:
+        recorded = previous.get("ground_truth")
+        resolved = recorded.get("resolved") if isinstance(recorded, dict) else None
+        before["gt"] = resolved or os.path.realpath(str(before["gt"]))
 
 
 def _rate(pairs: int, seconds: float) -> float:

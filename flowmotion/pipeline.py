@@ -1175,7 +1175,8 @@ def _initial_summary(plan: "RunPlan", input_path, opts: RunOptions, jobs: int, n
         "settings_origin": {"preset": None, "config": None, **(opts.origin or {})},
         "covariance": _covariance_summary(opts),
         "scale": {"policy": plan.scale.policy, "meaning": plan.scale.meaning},
-        **({"ground_truth": {"path": str(opts.gt), "format": opts.gt_format, "matched_by": gt.how,
+        **({"ground_truth": {"path": str(opts.gt), "resolved": os.path.realpath(str(opts.gt)),
+                             "format": opts.gt_format, "matched_by": gt.how,
                              "offset_s": float(opts.gt_offset), "tolerance_s": gt.tolerance}} if gt is not None else {}),
         "notices": notices,
         "status": "running",  # until the run ends; a run killed (SIGKILL, power) stays "running"

@@ -252,6 +252,37 @@ def test_a_rerun_skips_only_the_same_input_with_the_same_settings(clips, tmp_pat
     assert (tmp_path / "out" / "corridor" / "motion.csv").read_bytes() == kept
 
 
+def test_a_completed_run_is_skipped_from_any_current_folder(clips, tmp_path, monkeypatch):
+    """Review: a manifest with relative paths, batched again from another current folder
+    (``A/inputs.csv`` instead of ``inputs.csv``), refused its own completed run as "the same
+    input with other settings (gt 'scene/groundtruth.tum' -> 'A/scene/groundtruth.tum')": the
+    ground truth's path was compared as a string. The files named are compared."""
+    from distributed import Client, LocalCluster
+
+    scene = tmp_path / "A" / "scene"
+    shutil.copytree(Path(clips["pan"]["video"]).parent, scene)
+    (tmp_path / "A" / "inputs.csv").write_text("input,camera,gt\nscene/pan.mkv,scene/camera.json,"
+                                               "scene/groundtruth.tum\n")
+    opts = fm.RunOptions(recording=False)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        monkeypatch.chdir(tmp_path / "A")
+        first = run_batch(collect_inputs(["inputs.csv"]), "../out", client, opts)
+        monkeypatch.chdir(tmp_path)
+        again = run_batch(collect_inputs(["A/inputs.csv"]), "out", client, opts)
+        (tmp_path / "elsewhere").mkdir()
+        shutil.copy(scene / "groundtruth.tum", tmp_path / "elsewhere" / "groundtruth.tum")
+        (tmp_path / "A" / "inputs.csv").write_text("input,camera,gt\nscene/pan.mkv,scene/camera.json,"
+                                                   "../elsewhere/groundtruth.tum\n")
+        other = run_batch(collect_inputs(["A/inputs.csv"]), "out", client, opts)
+    assert first.rows[0]["status"] == "completed", first.rows[0]
+    assert again.rows[0]["status"] == "skipped", again.rows[0]["message"]
+    summary = json.loads((tmp_path / "out" / "pan" / "summary.json").read_text())
+    assert summary["ground_truth"]["resolved"] == str((scene / "groundtruth.tum").resolve())
+    # another file (the same contents) is another ground truth: refused, named by the files
+    assert other.rows[0]["status"] == "failed" and "elsewhere/groundtruth.tum" in other.rows[0]["message"]
+
+
 def test_inputs_are_named_and_found_as_a_user_means_them(tmp_path):
     """An image glob is named after its folder (never after the pattern) and finds the camera
     beside that folder, as the folder itself does; an input given twice is measured once."""
@@ -593,6 +624,8 @@ def test_a_ground_truth_found_beside_an_input_on_another_clock_does_not_fail_it(
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
             Client(cluster) as client:
         res = run_batch(items + named, tmp_path / "out", client, fm.RunOptions(recording=False))
+        again = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False))
+    assert again.rows[0]["status"] == "skipped", again.rows[0]["message"]  # it was refused: "gt None -> ..."
     found, refused = res.rows
     assert found["status"] == "completed" and found["pairs"] == 9, found
     summary = json.loads((tmp_path / "out" / found["name"] / "summary.json").read_text())
