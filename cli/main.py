@@ -901,7 +901,7 @@ def eval_(
     match: Annotated[MatchChoice, typer.Option("--gt-match", "--match", metavar="BY", help=one_of(GT_MATCH_HELP + " The rule run --gt follows.", MATCH_NAMES))] = MatchChoice.auto,
     gt_offset: Annotated[float, typer.Option(metavar="S", help=GT_OFFSET_HELP)] = 0.0,
     tolerance: Annotated[float, typer.Option(min=0.0, metavar="S", help="Timestamp matching tolerance.")] = 0.02,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Write the files, print nothing.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Write the files; print only the warnings (the numbers may be wrong).")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", metavar="", help="Tracebacks on errors.")] = False,
 ) -> None:
     """Compare a run with ground truth and/or a gyroscope: eval.json, eval.md and plots in RUN_DIR."""
@@ -943,15 +943,6 @@ def eval_(
         _err(f"warning: {message}")
     if not quiet:
         from flowmotion.evaluate import scale_summary, statistics_table
-
-        if res.get("run_process") == "gone":
-            _err(f"warning: the run was killed (its summary.json says 'running' but its process is gone: SIGKILL, "
-                 f"a crash or a power loss): {res['pairs']} pairs evaluated, not the whole input")
-        elif res.get("run_process") == "alive":
-            _err(f"warning: the run is still running: {res['pairs']} pairs evaluated so far, not the whole input")
-        elif res.get("run_status") not in (None, "completed"):
-            _err(f"warning: the run's summary.json says {res['run_status']!r}: {res['pairs']} pairs evaluated, "
-                 f"not the whole input")
 
         typer.echo(statistics_table(res))
         if scale_summary(res):

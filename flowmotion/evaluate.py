@@ -246,6 +246,20 @@ def _run_stride(summary: dict, frames: np.ndarray) -> int:
     return max(int(values[np.argmax(counts)]), 1)
 
 
+def _run_ending_warning(result: dict) -> Optional[str]:
+    """The warning about a run that did not complete (its summary.json's ``status``, and for
+    ``running`` whether its process lives: ``run_process``): it covers part of the input."""
+    status, pairs = result.get("run_status"), result["pairs"]
+    if status in (None, "completed"):
+        return None
+    if result.get("run_process") == "gone":
+        return (f"the run was killed (its summary.json says 'running' but its process is gone: SIGKILL, a crash or "
+                f"a power loss): {pairs} pairs evaluated, not the whole input")
+    if result.get("run_process") == "alive":
+        return f"the run is still running: {pairs} pairs evaluated so far, not the whole input"
+    return f"the run's summary.json says {status!r}: {pairs} pairs evaluated, not the whole input"
+
+
 def _process_state(pid) -> str:
     """``alive``, ``gone`` or ``unknown``: whether the process that wrote a "running" summary
     still exists (this machine's process table; a pid reused since is counted alive)."""
@@ -349,6 +363,9 @@ class _Evaluation:
         result["frames_per_pair"] = self.stride
         if result["run_status"] == "running":  # still running, or killed (SIGKILL, a crash: it could not say)
             result["run_process"] = _process_state(run_summary.get("pid"))
+        ending = _run_ending_warning(result)
+        if ending:
+            warnings.append(ending)
         self.no_answer = ~np.all(np.isfinite(self.omega), axis=1)
         result["no_omega_share"] = float(self.no_answer.mean())
         self.references: dict = {}

@@ -510,3 +510,29 @@ def test_a_closed_output_pipe_ends_eval_as_it_ends_cat(synth_clips, tmp_path):
     code = int(proc.stdout.split()[-1])
     assert code == 141, (proc.stdout, proc.stderr)  # killed by SIGPIPE at its first line, as cat is
     assert "Traceback" not in proc.stderr and "Error" not in proc.stderr, proc.stderr
+
+
+def test_eval_json_keeps_the_warning_that_the_run_did_not_complete(synth_clips, tmp_path):
+    """Review: eval said on stderr that the run was interrupted (or killed, or still running)
+    but eval.json's warnings had nothing of it, and -q said nothing at all: the file read later
+    gave numbers of part of the input without a word."""
+    from typer.testing import CliRunner
+
+    from flowmotion_cli.main import app
+
+    paths = synth_clips["pan"]
+    run_dir = tmp_path / "run"
+    fm.run(paths["video"], run_dir, load_camera(paths["camera"]), RunOptions(recording=False, jobs=1, end=6))
+    summary = json.loads((run_dir / "summary.json").read_text())
+    cases = (("interrupted", None, "summary.json says 'interrupted': 5 pairs evaluated, not the whole input"),
+             ("running", 2 ** 22 + 1, "the run was killed"),  # a pid above Linux's pid_max: gone
+             ("running", None, "the run is still running"))  # pid None: this process's, alive
+    for status, pid, said in cases:
+        (run_dir / "summary.json").write_text(json.dumps({**summary, "status": status, "pid": pid or summary["pid"]}))
+        res = CliRunner().invoke(app, ["eval", str(run_dir), "--gt", str(paths["groundtruth"]), "-q"])
+        assert res.exit_code == 0, res.stderr
+        warnings = json.loads((run_dir / "eval.json").read_text())["warnings"]
+        assert [w for w in warnings if said in w], (status, warnings)
+        assert said in res.stderr  # also with -q: the numbers are of part of the input
+    (run_dir / "summary.json").write_text(json.dumps(summary))
+    assert evaluate_run(run_dir, gt=paths["groundtruth"], plots=False)["warnings"] == []
