@@ -958,25 +958,32 @@ class _Batch:
             self.not_run(exc)
             self.save()
             raise
+        except TruncatedInputError as exc:  # as `flowmotion run`: the pairs before the break written, its summary says so
+            win.drop(i)
+            self.say(f"{item.name}: truncated: {exc}")
+            self.done(i, {"status": "truncated", **_summary_of(run_dir)}, worker_s[0], str(exc))
+            return
         except Exception as exc:  # noqa: BLE001 - this input failed; the batch goes on
             win.drop(i)
-            truncated = isinstance(exc, TruncatedInputError)
-            row.update(status="truncated" if truncated else "failed",
-                       message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}",
-                       **(_written(run_dir, worker_s[0]) if truncated else
-                          {"pairs": 0, "counts": {}, "pairs_per_s": 0.0}))
+            row.update(status="failed", pairs=0, counts={}, pairs_per_s=0.0,
+                       message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}")
             self.state["failed"] += 1
             self.say(f"{item.name}: failed: {exc}")
             self.save()
             return
-        s = result.summary
-        row.update(status=s["status"], pairs=s["frames_processed"], counts=s["counts"],
-                   # per worker thread: the input's chunks' own times (chunks measured ahead
-                   # of their turn would make the client's writing time meaningless)
-                   pairs_per_s=_rate(s["frames_processed"], worker_s[0]),
-                   omega_error_median_deg_per_frame=_omega_error(s))
+        self.done(i, result.summary, worker_s[0])
+
+    def done(self, i: int, summary: dict, worker_s: float, message: str = "") -> None:
+        """Input ``i`` ran to its end (``completed``, or ``truncated`` where its stream ended
+        early): its row is its run's ``summary`` (status, pairs, statuses counted, accuracy)."""
+        pairs = summary.get("frames_processed", 0)
+        self.rows[i].update(status=summary.get("status", "error"), pairs=pairs, counts=summary.get("counts", {}),
+                            message=message,
+                            # per worker thread: the input's chunks' own times (chunks measured ahead
+                            # of their turn would make the client's writing time meaningless)
+                            pairs_per_s=_rate(pairs, worker_s), omega_error_median_deg_per_frame=_omega_error(summary))
         self.state["inputs_done"] += 1
-        self.report(current=item.name)
+        self.report(current=self.items[i].name)
         self.save()
 
 

@@ -101,19 +101,31 @@ def test_a_cut_input_is_truncated_in_chunks_as_in_run(tmp_path):
     cut.parent.mkdir()
     cut.write_bytes(data[: len(data) // 2])
     shutil.copy(paths["camera"], cut.parent / "camera.json")
+    shutil.copy(paths["groundtruth"], cut.parent / "groundtruth.tum")
     with pytest.raises(TruncatedInputError):
-        fm.run(cut, tmp_path / "run", load_camera(paths["camera"]), fm.RunOptions(recording=False, jobs=1))
+        fm.run(cut, tmp_path / "run", load_camera(paths["camera"]), fm.RunOptions(recording=False, jobs=1,
+                                                                                  gt=paths["groundtruth"]))
+    run_summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     items = collect_inputs([str(cut), str(paths["video"])])
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
             Client(cluster) as client:
         # Chunk boundaries at, before and after the break: the same pairs every time.
         for chunk in (2, 3, 4, 5):
-            out = tmp_path / f"out{chunk}"
-            res = run_batch(items, out, client, fm.RunOptions(recording=False), chunk_pairs=chunk)
+            out, said = tmp_path / f"out{chunk}", []
+            res = run_batch(items, out, client, fm.RunOptions(recording=False), chunk_pairs=chunk, notice=said.append)
             assert [r["status"] for r in res.rows] == ["truncated", "completed"], [r["message"] for r in res.rows]
             assert res.rows[0]["pairs"] == len((tmp_path / "run" / "motion.csv").read_text().splitlines()) - 1 > 5
             assert json.loads((out / "cut" / "summary.json").read_text())["status"] == "truncated"
             same_outputs(out / "cut", tmp_path / "run")
+            # Review: said "cut: failed: ..." and counted as failed, its accuracy left out. As run: it
+            # ended early with its pairs written, its row is its summary's.
+            assert [m for m in said if m.startswith("cut: truncated: ") and "the stream ended" in m], said
+            assert not [m for m in said if "failed" in m], said
+            counters = json.loads((out / "batch_summary.json").read_text())["counters"]
+            assert counters["failed"] == 0 and counters["inputs_done"] == 2, counters
+            assert res.rows[0]["counts"] == run_summary["counts"]
+            assert res.rows[0]["omega_error_median_deg_per_frame"] == pytest.approx(
+                run_summary["accuracy"]["omega_error_median_deg_per_frame"])
 
 
 def test_footage_in_chunks_equals_run_and_the_manifest_says_the_orientation(tmp_path):
