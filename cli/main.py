@@ -19,6 +19,7 @@ from __future__ import annotations
 from contextlib import contextmanager
 import json
 import math
+import os
 import re
 import sys
 import traceback
@@ -192,19 +193,35 @@ def _say_if_compiling(quiet: bool) -> None:
              "(numba, once: one to two minutes); the first pairs are slow")
 
 
+def _what_was_written(exc: BaseException, out_dir) -> tuple[str, str]:
+    """What an error's line says of the run's outputs: for a bug (`` (outputs so far in DIR)``)
+    and for a signal (``; 120 frame pairs written to DIR``). The pairs are this run's (the
+    exception says them: a run interrupted before its first pair with --overwrite has put the
+    previous outputs back, and their summary.json counts the previous run's)."""
+    if out_dir is None:
+        return "", ""
+    from flowmotion.pipeline import run_ending
+
+    pairs, restored = run_ending(exc)
+    if pairs is None:  # not told (the run had not opened its files, or ended again while closing them)
+        try:
+            summary = json.loads((Path(out_dir) / "summary.json").read_text())
+            mine = summary.get("pid") == os.getpid()  # else a previous run's, the folder as it was
+            pairs, restored = (int(summary.get("frames_processed", 0)), False) if mine else (0, True)
+        except (OSError, ValueError, TypeError, AttributeError):
+            return f" (outputs so far in {out_dir})", f"; outputs so far are in {out_dir}"
+    if restored:
+        kept = f"the previous outputs in {out_dir} are kept as they were"
+        return f" (no frame pair written; {kept})", f"; 0 frame pairs written, {kept}"
+    return f" (outputs so far in {out_dir})", f"; {_count(pairs, 'frame pair')} written to {out_dir}"
+
+
 def _exit_for(exc: BaseException, verbose: bool, out_dir=None) -> None:
     """The one-line message and exit code of an error (flowmotion.errors types by their
     ``exit_code``; a path the OS refused by :func:`path_refused`; anything else is a bug, exit 1)."""
     from flowmotion.errors import FlowmotionError, Interrupted, Terminated
 
-    where = f" (outputs so far in {out_dir})" if out_dir is not None else ""
-    so_far = ""
-    if out_dir is not None:
-        try:
-            pairs = int(json.loads((Path(out_dir) / "summary.json").read_text()).get("frames_processed", 0))
-            so_far = f"; {_count(pairs, 'frame pair')} written to {out_dir}"
-        except (OSError, ValueError, TypeError):
-            so_far = f"; outputs so far are in {out_dir}"
+    where, so_far = _what_was_written(exc, out_dir)
     if isinstance(exc, Terminated):
         _fail(EXIT_TERMINATED, f"terminated (SIGTERM){so_far}")
     if isinstance(exc, (Interrupted, KeyboardInterrupt)):
@@ -569,8 +586,6 @@ def batch(
     import time as _time
 
     if not verbose:  # Dask's own warnings (cancelled tasks on Ctrl-C) are not the user's business
-        import os
-
         os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "critical")  # e.g. a lost scheduler: said in one line
         import warnings
 

@@ -362,9 +362,15 @@ def _rate(pairs: int, seconds: float) -> float:
     return round(pairs / seconds, 2) if seconds > 0 else 0.0
 
 
-def _written(run_dir: Path, worker_s: float) -> dict:
-    """What an input that stopped early has written (from its summary.json): pairs, statuses
-    counted, and pairs per second of its chunks' worker time."""
+def _written(run_dir: Path, worker_s: float, exc: BaseException) -> dict:
+    """What an input that ``exc`` stopped early has written (from its summary.json): pairs,
+    statuses counted, and pairs per second of its chunks' worker time; nothing where it
+    stopped before its first pair and the previous outputs there were put back (their
+    summary.json counts an earlier run's pairs)."""
+    from .pipeline import run_ending
+
+    if run_ending(exc).previous_restored:
+        return {"pairs": 0, "counts": {}, "pairs_per_s": 0.0}
     done = _summary_of(run_dir)
     pairs = done.get("frames_processed", 0)
     return {"pairs": pairs, "counts": done.get("counts", {}), "pairs_per_s": _rate(pairs, worker_s)}
@@ -950,10 +956,10 @@ class _Batch:
                                notices=messages, hooks=RunHooks(progress=pair_progress))
         except KeyboardInterrupt as exc:
             row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
-            row.update(_written(run_dir, worker_s[0]))
+            row.update(_written(run_dir, worker_s[0], exc))
             raise
         except EngineError as exc:  # the cluster, not this input: the batch cannot go on
-            row.update(status="failed", message=str(exc), **_written(run_dir, worker_s[0]))
+            row.update(status="failed", message=str(exc), **_written(run_dir, worker_s[0], exc))
             win.cancel_all()
             self.not_run(exc)
             self.save()

@@ -61,7 +61,7 @@ from .track import ScalePolicy, Tracker
 
 __all__ = ["RunOptions", "RunResult", "RunPlan", "OutputExistsError", "OWN_OUTPUTS", "own_outputs", "SUMMARY_FILE",
            "validate_options", "run", "plan_run", "write_run", "RunHooks", "run_policy", "measure_video",
-           "ground_truth_rates", "rotation_prewarp", "ESTIMATORS", "check_run_arguments"]
+           "ground_truth_rates", "rotation_prewarp", "ESTIMATORS", "check_run_arguments", "run_ending", "RunEnding"]
 
 JPEG_QUALITY = 80
 MAX_RECORDED_IMAGES = 300  # inputs with more frames log every n-th image (unless image_every is given)
@@ -968,6 +968,7 @@ class _RunWriter:
         self.pending: deque = deque()  # pairs ready to write: what an interruption leaves here is written in the end
         self.gt_said = False  # the matching's notice is said once, at the first frame whose line is not its index
         self.close_failure: Optional[BaseException] = None  # a sink that could not close (raised after the summary)
+        self.restored = False  # the run ended before its first pair and --overwrite's previous outputs are back
         self.t_start = time.perf_counter()
         self.tracker = plan.tracker()
 
@@ -1124,37 +1125,54 @@ class _RunWriter:
         if self.smoother is not None:
             summary["smoothing"] = self.smoother.summary()
         # nothing new: the previous results are back
-        if self.out_dir.is_dir() and not (account.written == 0 and self.outdir.restore()):
+        self.restored = account.written == 0 and self.outdir.restore()
+        if self.out_dir.is_dir() and not self.restored:
             write_json_atomic(self.files["summary"], summary)
 
     def run(self, stream) -> RunResult:
         """Write the run: summary.json first, the sinks' rows as the pairs come, the final
-        summary however the run ends (and the error re-raised)."""
+        summary however the run ends (and the error re-raised, told what this run wrote:
+        :func:`run_ending`)."""
         self.write_first_summary()
-        end_status, error_message = "error", None
         try:
             self.open_sinks()
             self.consume(stream)
             if self.account.written < 1:
                 raise SourceError(f"{self.input_path}: fewer than two frames in the selected range")
-            end_status = "completed"
-        except KeyboardInterrupt as exc:
-            end_status = exc.status if isinstance(exc, Interrupted) else "interrupted"
+        except BaseException as exc:
+            self.finish(*self.close_sinks(*_ending(exc)))
+            exc.pairs_written, exc.previous_restored = self.account.written, self.restored
             raise
-        except TruncatedInputError as exc:
-            end_status, error_message = "truncated", str(exc)
-            raise
-        except FlowmotionError as exc:
-            error_message = str(exc)
-            raise
-        except Exception as exc:  # noqa: BLE001 - recorded, then re-raised
-            error_message = f"{type(exc).__name__}: {exc}"
-            raise
-        finally:
-            self.finish(*self.close_sinks(end_status, error_message))
+        self.finish(*self.close_sinks("completed", None))
         if self.close_failure is not None:
             raise self.close_failure
         return RunResult(self.out_dir, self.summary, {k: str(v) for k, v in self.files.items()})
+
+
+def _ending(exc: BaseException) -> tuple:
+    """summary.json's ``status`` and ``error`` message of a run that ``exc`` ended."""
+    if isinstance(exc, KeyboardInterrupt):
+        return (exc.status if isinstance(exc, Interrupted) else "interrupted"), None
+    if isinstance(exc, TruncatedInputError):
+        return "truncated", str(exc)
+    if isinstance(exc, FlowmotionError):
+        return "error", str(exc)
+    return "error", f"{type(exc).__name__}: {exc}"
+
+
+class RunEnding(NamedTuple):
+    """What a run that ended with an exception wrote (:func:`run_ending`)."""
+
+    pairs_written: Optional[int]  # pairs this run wrote (None: the exception came before its files were opened)
+    previous_restored: bool  # --overwrite: the run wrote no pair, and the previous outputs were put back
+
+
+def run_ending(exc: BaseException) -> RunEnding:
+    """What the run that raised ``exc`` (from :func:`run` or :func:`write_run`) wrote: its
+    pairs, and whether ``--overwrite``'s previous outputs were put back (a run that ends
+    before its first pair leaves them as they were). The folder's summary.json is then the
+    previous run's, whose counts are not this run's."""
+    return RunEnding(getattr(exc, "pairs_written", None), bool(getattr(exc, "previous_restored", False)))
 
 
 def _initial_summary(plan: "RunPlan", input_path, opts: RunOptions, jobs: int, notices: list, files: dict,

@@ -295,6 +295,31 @@ def test_a_completed_run_is_skipped_from_any_current_folder(clips, tmp_path, mon
     assert other.rows[0]["status"] == "failed" and "elsewhere/groundtruth.tum" in other.rows[0]["message"]
 
 
+def test_an_input_interrupted_before_its_first_pair_counts_no_pairs(clips, tmp_path):
+    """A batch writes each input's folder as `run --overwrite` does: one interrupted before its
+    first pair puts back what an earlier batch left there, and its row counted that batch's
+    pairs (read from the summary.json put back) as this one's."""
+    from distributed import Client, LocalCluster
+    from flowmotion.errors import Interrupted
+
+    def stop_after(pairs):
+        def progress(state):
+            if state.get("current") and state["pairs_done"] >= pairs:  # while an input is written
+                raise Interrupted()
+        return progress
+
+    items = collect_inputs([str(clips["walk"]["video"])])
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        for pairs in (3, 0):
+            with pytest.raises(Interrupted):
+                run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), progress=stop_after(pairs))
+            row = json.loads((tmp_path / "out" / "batch_summary.json").read_text())["inputs"][0]
+            assert row["status"] == "interrupted" and row["pairs"] == pairs, row
+    summary = json.loads((tmp_path / "out" / "corridor" / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["frames_processed"] == 3  # the first batch's, kept
+
+
 def test_inputs_are_named_and_found_as_a_user_means_them(tmp_path):
     """An image glob is named after its folder (never after the pattern) and finds the camera
     beside that folder, as the folder itself does; an input given twice is measured once."""

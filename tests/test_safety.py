@@ -91,6 +91,26 @@ def test_failing_overwrite_keeps_previous_results(clip, tmp_path):
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 
+def test_an_overwrite_interrupted_before_its_first_pair_says_its_own_pairs(clip, tmp_path, monkeypatch):
+    """Review: `run --overwrite` stopped by Ctrl-C before its first pair said "interrupted; 11
+    frame pairs written to DIR": the previous run's count, read from its summary.json put back.
+    This run wrote none, and the previous outputs are there as they were."""
+    from flowmotion.errors import Interrupted
+
+    out = tmp_path / "out"
+    assert run_clip(clip, out).exit_code == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    def ctrl_c(*args, **kwargs):  # a Ctrl-C while the first pair is measured (--jobs 1: in this process)
+        raise Interrupted()
+
+    monkeypatch.setattr("flowmotion.pipeline.measure_pair", ctrl_c)
+    res = run_clip(clip, out, "--overwrite", "--jobs", 1)
+    line = one_line_error(res, 130)
+    assert "interrupted; 0 frame pairs written, the previous outputs in" in line and "11 frame" not in line, line
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
 def test_overwrite_removes_stale_outputs_only(clip, tmp_path):
     out = tmp_path / "out"
     res = invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "-q", "--samples", 400)
