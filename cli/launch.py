@@ -6,8 +6,9 @@ OpenCV; options parsed; inputs checked) ends it at once with one line and its ex
 flowmotion's code; a signal in the interpreter's own start-up before it (20-50 ms) meets Python's
 defaults (SIGINT: a KeyboardInterrupt; SIGTERM: killed by the signal, exit status -15). A run replaces these handlers with its own
 (flowmotion.interrupts.stop_on_signals: stop between pairs, files closed) and puts them
-back when it ends. FFmpeg's own messages (``moov atom not found``) are silenced unless
-``--verbose``: flowmotion says what went wrong in its own words.
+back when it ends. FFmpeg's own messages (``moov atom not found``) and the Rerun SDK's
+(``ERROR re_log_encoding::rrd::file_sink: Failed to write ...``) are silenced unless
+``--verbose`` (or ``RUST_LOG`` is set): flowmotion says what went wrong in its own words.
 """
 
 import os
@@ -33,6 +34,9 @@ def entry() -> None:
     verbose = any(a == "--verbose" or (a.startswith("-v") and set(a[1:]) == {"v"}) for a in sys.argv[1:])
     if not verbose:
         os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+        # Rerun's own log lines (read when rerun is imported): on a full disk its file writer
+        # printed three timestamped ERROR/WARN lines; flowmotion says it in one (OutputError).
+        os.environ.setdefault("RUST_LOG", "off")
     signal.signal(signal.SIGINT, _early)
     signal.signal(signal.SIGTERM, _early)
     # `flowmotion eval RUN | head -1`: a closed output pipe ends the reporting commands as it ends

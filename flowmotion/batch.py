@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import glob
+import io
 import itertools
 import json
 import math
@@ -36,7 +37,7 @@ from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted
                      OutputExistsError, TruncatedInputError)
 from .interrupts import raise_if_stopped
 from .io.video import IMAGE_SUFFIXES, Frame, SourceError, SourceSpec, frame_pairs, probe_source, read_timestamps
-from .io.writers import write_json_atomic
+from .io.writers import write_json_atomic, write_text_atomic
 from .measure import MeasureSettings, measure_pair
 
 __all__ = ["BatchItem", "ChunkResult", "collect_inputs", "read_manifest", "check_items", "measure_chunk", "run_batch",
@@ -912,13 +913,12 @@ class _Batch:
         write_json_atomic(self.files["json"], {"inputs": finite, "counters": {k: v for k, v in self.state.items()
                                                                               if k != "started"},
                                                "wall_s": round(time.perf_counter() - self.state["started"], 3)})
-        tmp = self.files["csv"].with_suffix(".csv.tmp")
-        with open(tmp, "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(SUMMARY_COLUMNS)
-            for r in self.rows:
-                w.writerow([json.dumps(r[c]) if c == "counts" else r[c] for c in SUMMARY_COLUMNS])
-        tmp.replace(self.files["csv"])
+        text = io.StringIO()
+        w = csv.writer(text)
+        w.writerow(SUMMARY_COLUMNS)
+        for r in self.rows:
+            w.writerow([json.dumps(r[c]) if c == "counts" else r[c] for c in SUMMARY_COLUMNS])
+        write_text_atomic(self.files["csv"], text.getvalue())
 
     def not_run(self, exc) -> None:
         """The engine stopped the batch: what it did not reach failed with the reason."""

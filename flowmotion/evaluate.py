@@ -34,7 +34,7 @@ from .config import DEFAULTS
 from .errors import GroundTruthError, OptionsError, RunFileError
 from .io.groundtruth import (GT_MIN_COVERAGE, GT_TIME_TOLERANCE_S, choose_match, index_rate_notice,
                              match_ground_truth, read_ground_truth, read_gyro)
-from .io.writers import read_tum, write_json_atomic
+from .io.writers import read_tum, write_json_atomic, write_text_atomic
 
 # What eval writes into a run directory (flowmotion.pipeline.own_outputs counts them as the run's own)
 EVAL_JSON, EVAL_MD = "eval.json", "eval.md"
@@ -325,7 +325,7 @@ def evaluate_run(run_dir, gt: Optional[str] = None, gt_format: str = DEFAULTS["g
     per_pair = ev.omega_errors()
     aligned = ev.trajectory_errors(tolerance)
     write_json_atomic(ev.run_dir / EVAL_JSON, ev.result)
-    _write_text_atomic(ev.run_dir / EVAL_MD, _markdown(ev.result))
+    write_text_atomic(ev.run_dir / EVAL_MD, _markdown(ev.result))
     if plots:
         heading = angle_between(ev.v, ev.references["ground truth"][1]) if "ground truth" in ev.references else None
         _plots(ev.run_dir, ev.t, ev.omega, per_pair, ev.status, aligned, heading)
@@ -570,21 +570,6 @@ def _scale_statistics(est_positions, gt_positions, ate: dict, sources, reference
                               "median_abs": float(np.median(np.abs(finite))) if len(finite) else float("nan"),
                               "mean": float(np.mean(finite)) if len(finite) else float("nan")}
     return out
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    import os
-
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        if tmp.is_symlink() or tmp.exists():
-            tmp.unlink()
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    except OSError as exc:
-        from .errors import OutputError
-
-        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
 def _savefig(fig, path: Path) -> None:

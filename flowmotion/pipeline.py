@@ -969,6 +969,9 @@ class _RunWriter:
         self.gt_said = False  # the matching's notice is said once, at the first frame whose line is not its index
         self.close_failure: Optional[BaseException] = None  # a sink that could not close (raised after the summary)
         self.restored = False  # the run ended before its first pair and --overwrite's previous outputs are back
+        self.summary_failure: Optional[OutputError] = None  # the final summary.json could not be written
+        self.written_summary_status = "running"  # what the summary.json on disk says
+        self.write_failure: Optional[OutputError] = None  # a file refused a row: nothing more is written
         self.t_start = time.perf_counter()
         self.tracker = plan.tracker()
 
@@ -1023,13 +1026,21 @@ class _RunWriter:
             self.pending.clear()
             raise OutputError(f"output directory {self.out_dir} was removed while the run wrote to it "
                               f"(after {self.account.written} pairs)")
+        if self.write_failure is not None:  # the rows that waited (held by the tracker) cannot go either
+            self.pending.clear()
+            return
         while self.pending:
             pair = self.pending.popleft()
             self._check_ground_truth_times(pair.measurement)
             counted = False
             for name, sink in self.sinks:
                 with stage(self.timing, "recording" if name == "recording" else "write"):
-                    sink.write(pair)
+                    try:
+                        sink.write(pair)
+                    except OutputError as exc:  # a full disk: the files keep their whole rows
+                        self.pending.clear()
+                        self.write_failure = exc
+                        raise
                 if not counted and getattr(sink, "counts_rows", False):
                     self.account.add(pair)  # with its motion.csv row (the summary never disagrees), once
                     counted = True
@@ -1097,7 +1108,8 @@ class _RunWriter:
             except Exception as exc:  # noqa: BLE001 - every other sink still closes, the summary is written
                 self.close_failure = self.close_failure or exc
                 if end_status == "completed":
-                    end_status, error_message = "error", f"{type(exc).__name__} closing {name}: {exc}"
+                    end_status, error_message = "error", (str(exc) if isinstance(exc, FlowmotionError) else
+                                                          f"{type(exc).__name__} closing {name}: {exc}")
         return end_status, error_message
 
     def finish(self, end_status: str, error_message: Optional[str]) -> None:
@@ -1127,7 +1139,12 @@ class _RunWriter:
         # nothing new: the previous results are back
         self.restored = account.written == 0 and self.outdir.restore()
         if self.out_dir.is_dir() and not self.restored:
-            write_json_atomic(self.files["summary"], summary)
+            try:
+                write_json_atomic(self.files["summary"], summary)
+            except OutputError as exc:  # the last one written stays (a full disk); raised by run()
+                self.summary_failure = exc
+            else:
+                self.written_summary_status = end_status
 
     def run(self, stream) -> RunResult:
         """Write the run: summary.json first, the sinks' rows as the pairs come, the final
@@ -1141,12 +1158,26 @@ class _RunWriter:
                 raise SourceError(f"{self.input_path}: fewer than two frames in the selected range")
         except BaseException as exc:
             self.finish(*self.close_sinks(*_ending(exc)))
-            exc.pairs_written, exc.previous_restored = self.account.written, self.restored
-            raise
+            ended = self.with_summary_failure(exc)
+            ended.pairs_written, ended.previous_restored = self.account.written, self.restored
+            if ended is exc:
+                raise
+            raise ended from None
         self.finish(*self.close_sinks("completed", None))
-        if self.close_failure is not None:
-            raise self.close_failure
+        if self.close_failure is not None:  # a sink could not close (the recording on a full disk)
+            raise self.with_summary_failure(self.close_failure) from None
+        if self.summary_failure is not None:
+            raise self.summary_failure
         return RunResult(self.out_dir, self.summary, {k: str(v) for k, v in self.files.items()})
+
+    def with_summary_failure(self, exc: BaseException) -> BaseException:
+        """The error a run ends with: ``exc``, which a summary.json that could not be written
+        after it does not hide (the cause, not its echo: a full disk refused a row, then the
+        summary); an output error says that too, in its one line."""
+        if self.summary_failure is None or not isinstance(exc, OutputError):
+            return exc
+        return type(exc)(f"{exc} ({SUMMARY_FILE} could not be updated either: it still says the run is "
+                         f"{self.written_summary_status!r})")
 
 
 def _ending(exc: BaseException) -> tuple:

@@ -4,6 +4,7 @@ Each case of docs/pipeline.md's failure table: the exit code, a one-line message
 traceback, and what is left on disk. Signals are sent to a real ``flowmotion`` process.
 """
 
+import errno
 import json
 import re
 import os
@@ -675,6 +676,140 @@ def test_permission_denied_on_the_way_is_said_by_area():
     assert path_refused(PermissionError(errno.EACCES, "Permission denied", "/data/runs/a"), ["synth", "x", "--out=/data/runs/a"])[0] == 4
     assert path_refused(ValueError("not a path"), argv) is None
     assert path_refused(FileNotFoundError(errno.ENOENT, "No such file", "x"), argv) is None  # the commands say it
+
+
+class _FullDisk:
+    """flowmotion's output files on a disk with ``free`` bytes left: a write beyond them writes
+    what fits and then fails with ENOSPC, as the system's write does on a full disk."""
+
+    def __init__(self, create_new, free: int):
+        self.create_new, self.free = create_new, free
+
+    def __call__(self, *args, **kwargs):
+        return _OnFullDisk(self.create_new(*args, **kwargs), self)
+
+
+class _OnFullDisk:
+    def __init__(self, fh, disk: _FullDisk):
+        self._fh, self._disk = fh, disk
+
+    def write(self, data):
+        fits = min(len(data), self._disk.free)
+        if not fits and len(data):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self._disk.free -= fits
+        return self._fh.write(data[:fits])
+
+    def __getattr__(self, name):
+        return getattr(self._fh, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self._fh.close()
+
+
+def _whole_rows(out: Path) -> None:
+    for name in ("motion.csv", "covariance.csv", "regions.csv"):
+        lines = (out / name).read_bytes().split(b"\n")
+        assert lines[-1] == b"", f"{name} ends inside a row"
+        assert {len(line.split(b",")) for line in lines[:-1]} == {len(lines[0].split(b","))}, name
+    for line in (out / "trajectory.tum").read_text().splitlines()[1:]:
+        assert len(line.split()) == 8 and line.endswith(tuple("0123456789")), line
+
+
+def test_a_full_disk_is_one_line_and_leaves_whole_rows(clip, tmp_path, monkeypatch):
+    """Review: a full disk (ENOSPC) mid-run left a summary.json saying "running", a 0-byte
+    summary.json.tmp and a row cut in half in regions.csv. Now: one line naming the file the
+    disk refused (exit 4), every file with whole rows, the summary.json as it was last written
+    (the disk had no room for the new one: the line says so), no temporary file."""
+    import flowmotion.io.writers
+
+    disk = _FullDisk(flowmotion.io.writers.create_new, free=20_000)  # the first summary and a few pairs
+    monkeypatch.setattr(flowmotion.io.writers, "create_new", disk)
+    out = tmp_path / "out"
+    res = run_clip(clip, out, "--jobs", 1)
+    line = one_line_error(res, 4)
+    assert re.search(r"cannot write \S+/(motion|covariance|regions)\.csv: No space left on device", line), line
+    assert "summary.json could not be updated either: it still says the run is 'running'" in line, line
+    assert not list(out.glob("*.tmp")), sorted(p.name for p in out.iterdir())
+    assert json.loads((out / "summary.json").read_text())["status"] == "running"
+    _whole_rows(out)
+    assert 0 < len(rows(out / "motion.csv")) < 11
+    # Room for the summary but not for the rows: it says how the run ended.
+    disk.free = 10 ** 9
+    res = run_clip(clip, out, "--jobs", 1, "--overwrite")
+    assert res.exit_code == 0, res.stderr
+    disk.free = len((out / "summary.json").read_bytes()) + len((out / "motion.csv").read_bytes()) + 60_000
+    res = run_clip(clip, out, "--jobs", 1, "--overwrite")
+    line = one_line_error(res, 4)
+    summary = json.loads((out / "summary.json").read_text())
+    if "could not be updated" not in line:
+        assert summary["status"] == "error" and "No space left on device" in summary["error"], summary
+    assert not list(out.glob("*.tmp"))
+    _whole_rows(out)
+
+
+def test_a_recording_whose_writer_stops_is_one_line_not_a_wait_for_ever(clip, tmp_path, monkeypatch):
+    """Rerun's file writer on a full disk logs its error on its own thread, stops, and Rerun's
+    flush then waits for ever (measured with rerun-sdk 0.47: a run stuck after the disk filled).
+    The recording's flush is waited for in steps: a writer behind on a disk without space is
+    an OutputError naming recording.rrd, exit 4, the other files with whole rows."""
+    import rerun
+
+    import flowmotion.io.recording as recording
+
+    real = rerun.RecordingStream.flush
+    calls = []
+
+    def flush(self, *, timeout_sec=1e38):
+        calls.append(timeout_sec)
+        if len(calls) > 1:  # the writer stopped after the recording's start
+            raise RuntimeError("Flush timed out - not all log messages were sent")
+        return real(self, timeout_sec=timeout_sec)
+
+    monkeypatch.setattr(rerun.RecordingStream, "flush", flush)
+    monkeypatch.setattr(recording, "free_bytes", lambda path: 0, raising=False)
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    res = invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "-q", "--samples", 400,
+                 "--jobs", 1)
+    line = one_line_error(res, 4)
+    assert f"cannot write {out / 'recording.rrd'}: No space left on device" in line, line
+    assert time.monotonic() - t0 < 60 and all(t <= recording.FLUSH_STEP_S for t in calls), calls
+    summary = json.loads((out / "summary.json").read_text())  # the disk had room for it here
+    assert summary["status"] == "error" and "recording.rrd: No space left on device" in summary["error"]
+    assert summary["frames_processed"] == len(rows(out / "motion.csv"))
+    _whole_rows(out)
+
+
+def test_a_real_full_disk_is_one_line_without_rerun_s_own_messages(clip, tmp_path):
+    """The same on a real full file system (a 300 KB tmpfs, mounted in a user namespace where
+    the system allows one): one line from the `flowmotion` command, no multi-line ERROR/WARN
+    output of the Rerun SDK's file writer, no temporary file, whole rows."""
+    if not shutil.which("unshare") or subprocess.run(["unshare", "-rm", "true"], capture_output=True).returncode:
+        pytest.skip("no user namespaces here (unshare -rm): the monkeypatched tests cover it")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    script = (f'mount -t tmpfs -o size=300k tmpfs "{disk}" || exit 99; "{FLOWMOTION}" run "{clip["video"]}" '
+              f'--camera "{clip["camera"]}" --out "{disk}/out" --jobs 1 --samples 400; echo "exit $?"; '
+              f'ls -a "{disk}/out"; cat "{disk}/out/motion.csv" > "{tmp_path}/motion.csv"; '
+              f'cat "{disk}/out/regions.csv" > "{tmp_path}/regions.csv"; '
+              f'cat "{disk}/out/summary.json" > "{tmp_path}/summary.json"')
+    done = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True, timeout=300)
+    if done.returncode == 99:
+        pytest.skip("tmpfs cannot be mounted here")
+    assert "exit 4" in done.stdout, (done.stdout, done.stderr)
+    lines = [line for line in done.stderr.splitlines() if line.strip() and "frame pairs" not in line.split(":")[1]]
+    assert len(lines) == 1 and "No space left on device" in lines[0], done.stderr
+    assert "ERROR" not in done.stderr and "WARN" not in done.stderr and "Traceback" not in done.stderr
+    assert ".tmp" not in done.stdout, done.stdout
+    summary = json.loads((tmp_path / "summary.json").read_text())  # as written last: said so if not updated
+    assert summary["status"] == "error" or f"it still says the run is {summary['status']!r}" in lines[0], lines
+    for name in ("motion.csv", "regions.csv"):
+        text = (tmp_path / name).read_bytes()
+        assert text.endswith(b"\n") and len({len(r.split(b",")) for r in text.splitlines()}) == 1, name
 
 
 def test_a_worker_forked_for_a_stopped_run_says_nothing(capsys, monkeypatch):

@@ -29,10 +29,17 @@ and at ``close()`` (an interrupted run keeps every block it wrote); what needs t
 
 from __future__ import annotations
 
+import errno
 import math
+import os
+import shutil
+import time
+from pathlib import Path
 from typing import Optional
 
 import numpy as np
+
+from ..errors import OutputError
 
 __all__ = ["RecordingWriter", "VIDEO_ASSET_CODECS", "BLOCK_PAIRS", "STATUS_COLORS", "FLOW_CLASSES", "arrow_scale",
            "INVARIANT_NAMES"]
@@ -52,6 +59,39 @@ SIGMA_LINE_MAX_PX = 20.0  # omega +-sigma lines are drawn where sigma moves the 
 REGION_RESIDUAL_SCALE_PX = 0.5  # region boxes: green at 0, red at this planar-fit residual (px per frame)
 ESTIMATE_COLOR = [255, 200, 0]
 GT_COLOR = [60, 200, 90]
+# Rerun's flush waits for ever for a file writer that has stopped (a full disk: it logs the
+# error on its own thread and writes nothing more): it is waited for in steps this long, and
+# the writer taken as stopped when it says so, the disk is full or the file has not grown.
+FLUSH_STEP_S = 1.0
+FLUSH_STALLED_S = 60.0
+LOW_SPACE_BYTES = 1 << 20  # a writer that falls behind with less free than this: the disk is full
+
+
+def free_bytes(path: Path) -> Optional[int]:
+    """Bytes free for files in ``path``'s folder (None where the system does not say)."""
+    try:
+        return shutil.disk_usage(path.parent).free
+    except OSError:
+        return None
+
+
+def _writer_stopped(path: Path, message: str, stalled_s: float) -> Optional[str]:
+    """Why Rerun's file writer for ``path`` has stopped, after a flush that did not end
+    (``message``: Rerun's) and ``stalled_s`` seconds without the file growing; None: it
+    may only be behind (a busy machine, a slow disk)."""
+    free = free_bytes(path)
+    if free is not None and free < LOW_SPACE_BYTES:
+        return os.strerror(errno.ENOSPC)
+    if "shut down" in message or stalled_s >= FLUSH_STALLED_S:
+        return f"Rerun's file writer stopped ({message})"
+    return None
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return -1
 
 
 def arrow_scale(displacements: np.ndarray, target_px: float = 20.0) -> float:
@@ -132,9 +172,11 @@ class RecordingWriter:
         self._blueprint_sent = False
         self.video_asset = False
         self._frame_ns = None
+        self.path = Path(path)
+        self._failed: Optional[str] = None  # the writer stopped (OutputError's message): nothing more is sent
         self.rec.save(str(path))  # the blueprint follows with the first pair (its arrow scale in a view's name)
         self._static_setup(video_path, codec)
-        self.rec.flush()
+        self._flush()
         self._columns: dict[str, _Column] = {}
         self._gt_speed_scale: Optional[float] = None  # the run's speed over the ground truth's at the first moving pair
         self._invariant_entities: dict[int, list] = {}  # region id -> its invariants' entity paths
@@ -505,7 +547,26 @@ class RecordingWriter:
         # The SDK holds what was sent until its writer has written it: a writer that falls
         # behind (a busy machine; measured with images logged faster than it writes: memory
         # grew by their size, 10-20 KB per frame) is waited for once per block.
-        self.rec.flush()
+        self._flush()
+
+    def _flush(self) -> None:
+        """Wait until Rerun's file writer has written what was sent. One that has stopped (a
+        full disk) is an OutputError naming the recording (``cannot write DIR/recording.rrd:
+        No space left on device``), here and at every later flush, instead of a wait for ever."""
+        if self._failed is not None:
+            raise OutputError(self._failed)
+        size, since = _size(self.path), time.monotonic()
+        while True:
+            try:
+                self.rec.flush(timeout_sec=FLUSH_STEP_S)
+                return
+            except RuntimeError as exc:  # not written within the step (or the writer has ended)
+                if _size(self.path) != size:
+                    size, since = _size(self.path), time.monotonic()
+                why = _writer_stopped(self.path, str(exc), time.monotonic() - since)
+                if why is not None:
+                    self._failed = f"cannot write {self.path}: {why}"
+                    raise OutputError(self._failed) from None
 
     def _whole_run(self) -> None:
         """What needs every pose: the whole path (faint, static: the 3-D view frames it from
@@ -552,14 +613,16 @@ class RecordingWriter:
             col.add(int(f), float(tt), translation=p, mat3x3=Rg)
 
     def close(self) -> None:
-        if not self._blueprint_sent:
-            self._send_blueprint()
-        self.flush_block()
+        """The blueprint (if the run had no pair), the last block and what needs the whole run;
+        the recording's footer. A recording whose writer stopped is only disconnected."""
         try:
-            self._whole_run()
-            self.flush_block()
+            if self._failed is None:
+                if not self._blueprint_sent:
+                    self._send_blueprint()
+                self.flush_block()
+                self._whole_run()
+                self.flush_block()
         finally:
-            self.rec.flush()
             self.rec.disconnect()
 
 

@@ -3,17 +3,19 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
 from ..errors import GroundTruthError, OutputError
 
-__all__ = ["MOTION_COLUMNS", "MOTION_AXES", "COVARIANCE_COLUMNS", "SMOOTH_COLUMNS", "CsvWriter", "TumWriter", "write_json_atomic", "read_tum", "create_new"]
+__all__ = ["MOTION_COLUMNS", "MOTION_AXES", "COVARIANCE_COLUMNS", "SMOOTH_COLUMNS", "CsvWriter", "TumWriter", "LineFile",
+           "write_json_atomic", "write_text_atomic", "read_tum", "create_new"]
 
 MOTION_COLUMNS = [
     "frame", "t", "dt", "wx", "wy", "wz", "vx", "vy", "vz", "px", "py", "pz", "qx", "qy", "qz", "qw",
@@ -34,9 +36,10 @@ SMOOTH_COLUMNS = [
 ]
 
 
-def create_new(path, mode: str = "w", newline=None):
+def create_new(path, mode: str = "w", newline=None, buffering: int = -1):
     """Open a new file for writing, never through a link: a file or link already at ``path``
-    is refused (the run directory was prepared for this run, see flowmotion.pipeline)."""
+    is refused (the run directory was prepared for this run, see flowmotion.pipeline).
+    ``buffering`` as :func:`open`'s (0: unbuffered, binary modes only)."""
     path = Path(path)
     flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
     try:
@@ -45,7 +48,7 @@ def create_new(path, mode: str = "w", newline=None):
         raise OutputError(f"{path} appeared while the run was starting (another run in the same folder?)") from None
     except OSError as exc:
         raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
-    return os.fdopen(fd, mode, newline=newline)
+    return os.fdopen(fd, mode, buffering=buffering, newline=newline)
 
 
 def _fmt(value) -> str:
@@ -56,48 +59,86 @@ def _fmt(value) -> str:
     return str(value)
 
 
+class LineFile:
+    """A new file written in whole lines, never left with part of one.
+
+    Each :meth:`write` goes to the operating system at once (nothing waits in a buffer for a
+    later flush or close to write, or to fail), and one it refuses part-way (a full disk, a
+    quota) is cut back to the file's size before it: the file keeps its whole lines so far.
+    The refusal is an :class:`~flowmotion.errors.OutputError` naming the file (``cannot write
+    DIR/regions.csv: No space left on device``), and so is every later write.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self._fh = create_new(self.path, "wb", buffering=0)
+        self._size = 0  # bytes of whole lines written
+        self._failed: Optional[str] = None
+
+    def write(self, text: str) -> None:
+        """Append ``text`` (whole lines)."""
+        if self._failed is not None:
+            raise OutputError(self._failed)
+        data = text.encode("utf-8")
+        view = memoryview(data)
+        try:
+            while view:
+                view = view[self._fh.write(view):]
+        except OSError as exc:
+            self._failed = f"cannot write {self.path}: {exc.strerror or exc}"
+            try:
+                os.ftruncate(self._fh.fileno(), self._size)  # shrinking needs no space
+            except OSError:
+                pass
+            raise OutputError(self._failed) from None
+        self._size += len(data)
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+
 class CsvWriter:
-    """A CSV file with a fixed header, one flushed line per row (valid after any interruption)."""
+    """A CSV file with a fixed header, each row written as it comes (:class:`LineFile`: whole
+    rows after any interruption, and after a write the disk refused)."""
 
     def __init__(self, path, columns: Sequence[str]):
         self.path = Path(path)
         self.columns = list(columns)
-        self._fh = create_new(self.path, "w", newline="")
-        self._writer = csv.writer(self._fh)
-        self._writer.writerow(self.columns)
-        self._fh.flush()
+        self._file = LineFile(self.path)
+        self._write([self.columns])
+
+    def _write(self, rows) -> None:
+        text = io.StringIO()
+        csv.writer(text).writerows(rows)
+        self._file.write(text.getvalue())
 
     def write(self, row: dict) -> None:
-        self._writer.writerow([_fmt(row.get(c, "")) for c in self.columns])
-        self._fh.flush()
+        self._write([[_fmt(row.get(c, "")) for c in self.columns]])
 
     def write_many(self, rows) -> None:
-        """Several rows, flushed once."""
-        self._writer.writerows([[_fmt(row.get(c, "")) for c in self.columns] for row in rows])
-        self._fh.flush()
+        """Several rows, written at once."""
+        self._write([[_fmt(row.get(c, "")) for c in self.columns] for row in rows])
 
     def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
+        self._file.close()
 
 
 class TumWriter:
-    """``t tx ty tz qx qy qz qw`` lines (TUM RGB-D format, read by evo), flushed per pose."""
+    """``t tx ty tz qx qy qz qw`` lines (TUM RGB-D format, read by evo), written per pose
+    (:class:`LineFile`)."""
 
     def __init__(self, path, comment: str = ""):
-        self._fh = create_new(path, "w")
+        self._file = LineFile(path)
         if comment:
-            self._fh.write(f"# {comment}\n")
-        self._fh.flush()
+            self._file.write(f"# {comment}\n")
 
     def write(self, t: float, position, quaternion_xyzw) -> None:
         p, q = np.asarray(position, float), np.asarray(quaternion_xyzw, float)
-        self._fh.write(f"{t:.6f} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
-        self._fh.flush()
+        self._file.write(f"{t:.6f} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
 
     def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
+        self._file.close()
 
 
 def _json_default(obj):
@@ -111,17 +152,31 @@ def _json_default(obj):
 
 
 def write_json_atomic(path, data: dict) -> None:
-    """Write JSON to a temporary file and rename it over ``path`` (never half-written)."""
+    """Write JSON to a temporary file and rename it over ``path`` (never half-written:
+    :func:`write_text_atomic`)."""
+    write_text_atomic(path, json.dumps(data, indent=2, default=_json_default, allow_nan=True))
+
+
+def write_text_atomic(path, text: str) -> None:
+    """Write ``text`` to ``PATH.tmp`` and rename it over ``path``: ``path`` is the old file or
+    the new one, never part of either. A write that fails (a full disk) leaves ``path`` as it
+    was and removes its temporary file. Raises OutputError naming ``path``."""
     path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    text = json.dumps(data, indent=2, default=_json_default, allow_nan=True)
+    tmp = path.with_name(path.name + ".tmp")
+    created = False
     try:
         if tmp.is_symlink() or tmp.exists():
             tmp.unlink()
-        with create_new(tmp) as fh:
+        with create_new(tmp, "w", newline="") as fh:  # the text as it is (a CSV's own line ends)
+            created = True
             fh.write(text)
         os.replace(tmp, path)  # replaces a link at ``path`` itself, never its target
     except OSError as exc:
+        if created:  # ours, however much of it was written
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
         if isinstance(exc, OutputError):
             raise
         raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
