@@ -796,6 +796,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
     With ``overwrite``, flowmotion's previous outputs in ``out_dir`` are replaced only once
     the new run has written its first pair (until then they wait in
     ``.flowmotion-previous/``); a run that ends before that leaves them as they were.
+    :func:`run_ending` of the exception a run raised says which, and the pairs it wrote.
 
     Notes
     -----
