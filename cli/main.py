@@ -19,6 +19,7 @@ from __future__ import annotations
 from contextlib import contextmanager
 import json
 import math
+import os
 import re
 import sys
 import traceback
@@ -192,19 +193,35 @@ def _say_if_compiling(quiet: bool) -> None:
              "(numba, once: one to two minutes); the first pairs are slow")
 
 
+def _what_was_written(exc: BaseException, out_dir) -> tuple[str, str]:
+    """What an error's line says of the run's outputs: for a bug (`` (outputs so far in DIR)``)
+    and for a signal (``; 120 frame pairs written to DIR``). The pairs are this run's (the
+    exception says them: a run interrupted before its first pair with --overwrite has put the
+    previous outputs back, and their summary.json counts the previous run's)."""
+    if out_dir is None:
+        return "", ""
+    from flowmotion.pipeline import run_ending
+
+    pairs, restored = run_ending(exc)
+    if pairs is None:  # not told (the run had not opened its files, or ended again while closing them)
+        try:
+            summary = json.loads((Path(out_dir) / "summary.json").read_text())
+            mine = summary.get("pid") == os.getpid()  # else a previous run's, the folder as it was
+            pairs, restored = (int(summary.get("frames_processed", 0)), False) if mine else (0, True)
+        except (OSError, ValueError, TypeError, AttributeError):
+            return f" (outputs so far in {out_dir})", f"; outputs so far are in {out_dir}"
+    if restored:
+        kept = f"the previous outputs in {out_dir} are kept as they were"
+        return f" (no frame pair written; {kept})", f"; 0 frame pairs written, {kept}"
+    return f" (outputs so far in {out_dir})", f"; {_count(pairs, 'frame pair')} written to {out_dir}"
+
+
 def _exit_for(exc: BaseException, verbose: bool, out_dir=None) -> None:
     """The one-line message and exit code of an error (flowmotion.errors types by their
     ``exit_code``; a path the OS refused by :func:`path_refused`; anything else is a bug, exit 1)."""
     from flowmotion.errors import FlowmotionError, Interrupted, Terminated
 
-    where = f" (outputs so far in {out_dir})" if out_dir is not None else ""
-    so_far = ""
-    if out_dir is not None:
-        try:
-            pairs = int(json.loads((Path(out_dir) / "summary.json").read_text()).get("frames_processed", 0))
-            so_far = f"; {_count(pairs, 'frame pair')} written to {out_dir}"
-        except (OSError, ValueError, TypeError):
-            so_far = f"; outputs so far are in {out_dir}"
+    where, so_far = _what_was_written(exc, out_dir)
     if isinstance(exc, Terminated):
         _fail(EXIT_TERMINATED, f"terminated (SIGTERM){so_far}")
     if isinstance(exc, (Interrupted, KeyboardInterrupt)):
@@ -569,8 +586,6 @@ def batch(
     import time as _time
 
     if not verbose:  # Dask's own warnings (cancelled tasks on Ctrl-C) are not the user's business
-        import os
-
         os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "critical")  # e.g. a lost scheduler: said in one line
         import warnings
 
@@ -901,7 +916,7 @@ def eval_(
     match: Annotated[MatchChoice, typer.Option("--gt-match", "--match", metavar="BY", help=one_of(GT_MATCH_HELP + " The rule run --gt follows.", MATCH_NAMES))] = MatchChoice.auto,
     gt_offset: Annotated[float, typer.Option(metavar="S", help=GT_OFFSET_HELP)] = 0.0,
     tolerance: Annotated[float, typer.Option(min=0.0, metavar="S", help="Timestamp matching tolerance.")] = 0.02,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Write the files, print nothing.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Write the files; print only the warnings (the numbers may be wrong).")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", metavar="", help="Tracebacks on errors.")] = False,
 ) -> None:
     """Compare a run with ground truth and/or a gyroscope: eval.json, eval.md and plots in RUN_DIR."""
@@ -943,15 +958,6 @@ def eval_(
         _err(f"warning: {message}")
     if not quiet:
         from flowmotion.evaluate import scale_summary, statistics_table
-
-        if res.get("run_process") == "gone":
-            _err(f"warning: the run was killed (its summary.json says 'running' but its process is gone: SIGKILL, "
-                 f"a crash or a power loss): {res['pairs']} pairs evaluated, not the whole input")
-        elif res.get("run_process") == "alive":
-            _err(f"warning: the run is still running: {res['pairs']} pairs evaluated so far, not the whole input")
-        elif res.get("run_status") not in (None, "completed"):
-            _err(f"warning: the run's summary.json says {res['run_status']!r}: {res['pairs']} pairs evaluated, "
-                 f"not the whole input")
 
         typer.echo(statistics_table(res))
         if scale_summary(res):

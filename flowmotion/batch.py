@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import glob
+import io
 import itertools
 import json
 import math
@@ -36,7 +37,7 @@ from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted
                      OutputExistsError, TruncatedInputError)
 from .interrupts import raise_if_stopped
 from .io.video import IMAGE_SUFFIXES, Frame, SourceError, SourceSpec, frame_pairs, probe_source, read_timestamps
-from .io.writers import write_json_atomic
+from .io.writers import write_json_atomic, write_text_atomic
 from .measure import MeasureSettings, measure_pair
 
 __all__ = ["BatchItem", "BatchSettings", "DEFAULT_BATCH", "ChunkResult", "collect_inputs", "read_manifest", "check_items", "measure_chunk", "run_batch",
@@ -274,6 +275,10 @@ def check_items(items: list, options) -> None:
             raise SourceError(f"{where}: {exc}") from None
 
 
+# The notice of an input run without the groundtruth.tum found beside it (_plan_item, _other_run)
+_GT_LEFT_OUT = "(found beside the input) is not used"
+
+
 def _plan_item(item: BatchItem, cam, opts, say: Callable[[str], None]) -> tuple:
     """``plan_run`` of an input, and the options it ran with: a groundtruth.tum found beside
     the input (nobody named it) that cannot be matched to its frames (another clock: TUM's
@@ -286,7 +291,7 @@ def _plan_item(item: BatchItem, cam, opts, say: Callable[[str], None]) -> tuple:
     except GroundTruthError as exc:
         if not item.gt_found or opts.gt is None:
             raise
-        say(f"{item.gt} (found beside the input) is not used: {exc}; name it in a manifest's gt column to match "
+        say(f"{item.gt} {_GT_LEFT_OUT}: {exc}; name it in a manifest's gt column to match "
             f"it otherwise (--gt-offset, --gt-match)")
         opts = replace(opts, gt=None)
         return plan_run(item.input, cam, opts, say), opts
@@ -328,6 +333,10 @@ def _other_run(previous: dict, item: "BatchItem", opts) -> str:
     now.update({f"status_policy.{k}": v for k, v in asdict(policy).items()})
     before.update({f"status_policy.{k}": v for k, v in (previous.get("status_policy")
                                                          or asdict(DEFAULT_POLICY)).items()})
+    _resolve_paths(now, before, previous)
+    if item.gt_found and before.get("gt") is None and any(
+            _GT_LEFT_OUT in str(n) for n in previous.get("notices", [])):
+        now["gt"] = None  # found beside the input and left out (another clock) then, as it would be now
     changed = sorted(k for k, v in now.items() if k in before and before[k] != v)
     if changed:
         return "the same input with other settings (" + ", ".join(
@@ -335,14 +344,34 @@ def _other_run(previous: dict, item: "BatchItem", opts) -> str:
     return ""
 
 
+def _resolve_paths(now: dict, before: dict, previous: dict) -> None:
+    """The settings that name a file (``gt``) as the file they name, in both: a relative path
+    means another file from another current folder, and the same file given another way (a
+    manifest read from elsewhere, ``./``, a link) is the same setting. The completed run's is
+    its summary.json's ``ground_truth.resolved`` (a summary written before that field: its
+    path as given, resolved from the current folder)."""
+    if now.get("gt") is not None:
+        now["gt"] = os.path.realpath(str(now["gt"]))
+    if before.get("gt") is not None:
+        recorded = previous.get("ground_truth")
+        resolved = recorded.get("resolved") if isinstance(recorded, dict) else None
+        before["gt"] = resolved or os.path.realpath(str(before["gt"]))
+
+
 def _rate(pairs: int, seconds: float) -> float:
     """Pairs per second of worker time (0 without any)."""
     return round(pairs / seconds, 2) if seconds > 0 else 0.0
 
 
-def _written(run_dir: Path, worker_s: float) -> dict:
-    """What an input that stopped early has written (from its summary.json): pairs, statuses
-    counted, and pairs per second of its chunks' worker time."""
+def _written(run_dir: Path, worker_s: float, exc: BaseException) -> dict:
+    """What an input that ``exc`` stopped early has written (from its summary.json): pairs,
+    statuses counted, and pairs per second of its chunks' worker time; nothing where it
+    stopped before its first pair and the previous outputs there were put back (their
+    summary.json counts an earlier run's pairs)."""
+    from .pipeline import run_ending
+
+    if run_ending(exc).previous_restored:
+        return {"pairs": 0, "counts": {}, "pairs_per_s": 0.0}
     done = _summary_of(run_dir)
     pairs = done.get("frames_processed", 0)
     return {"pairs": pairs, "counts": done.get("counts", {}), "pairs_per_s": _rate(pairs, worker_s)}
@@ -916,13 +945,12 @@ class _Batch:
         write_json_atomic(self.files["json"], {"inputs": finite, "counters": {k: v for k, v in self.state.items()
                                                                               if k != "started"},
                                                "wall_s": round(time.perf_counter() - self.state["started"], 3)})
-        tmp = self.files["csv"].with_suffix(".csv.tmp")
-        with open(tmp, "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(SUMMARY_COLUMNS)
-            for r in self.rows:
-                w.writerow([json.dumps(r[c]) if c == "counts" else r[c] for c in SUMMARY_COLUMNS])
-        tmp.replace(self.files["csv"])
+        text = io.StringIO()
+        w = csv.writer(text)
+        w.writerow(SUMMARY_COLUMNS)
+        for r in self.rows:
+            w.writerow([json.dumps(r[c]) if c == "counts" else r[c] for c in SUMMARY_COLUMNS])
+        write_text_atomic(self.files["csv"], text.getvalue())
 
     def not_run(self, exc) -> None:
         """The engine stopped the batch: what it did not reach failed with the reason."""
@@ -960,33 +988,40 @@ class _Batch:
                                notices=messages, hooks=RunHooks(progress=pair_progress))
         except KeyboardInterrupt as exc:
             row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
-            row.update(_written(run_dir, worker_s[0]))
+            row.update(_written(run_dir, worker_s[0], exc))
             raise
         except EngineError as exc:  # the cluster, not this input: the batch cannot go on
-            row.update(status="failed", message=str(exc), **_written(run_dir, worker_s[0]))
+            row.update(status="failed", message=str(exc), **_written(run_dir, worker_s[0], exc))
             win.cancel_all()
             self.not_run(exc)
             self.save()
             raise
+        except TruncatedInputError as exc:  # as `flowmotion run`: the pairs before the break written, its summary says so
+            win.drop(i)
+            self.say(f"{item.name}: truncated: {exc}")
+            self.done(i, {"status": "truncated", **_summary_of(run_dir)}, worker_s[0], str(exc))
+            return
         except Exception as exc:  # noqa: BLE001 - this input failed; the batch goes on
             win.drop(i)
-            truncated = isinstance(exc, TruncatedInputError)
-            row.update(status="truncated" if truncated else "failed",
-                       message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}",
-                       **(_written(run_dir, worker_s[0]) if truncated else
-                          {"pairs": 0, "counts": {}, "pairs_per_s": 0.0}))
+            row.update(status="failed", pairs=0, counts={}, pairs_per_s=0.0,
+                       message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}")
             self.state["failed"] += 1
             self.say(f"{item.name}: failed: {exc}")
             self.save()
             return
-        s = result.summary
-        row.update(status=s["status"], pairs=s["frames_processed"], counts=s["counts"],
-                   # per worker thread: the input's chunks' own times (chunks measured ahead
-                   # of their turn would make the client's writing time meaningless)
-                   pairs_per_s=_rate(s["frames_processed"], worker_s[0]),
-                   omega_error_median_deg_per_frame=_omega_error(s))
+        self.done(i, result.summary, worker_s[0])
+
+    def done(self, i: int, summary: dict, worker_s: float, message: str = "") -> None:
+        """Input ``i`` ran to its end (``completed``, or ``truncated`` where its stream ended
+        early): its row is its run's ``summary`` (status, pairs, statuses counted, accuracy)."""
+        pairs = summary.get("frames_processed", 0)
+        self.rows[i].update(status=summary.get("status", "error"), pairs=pairs, counts=summary.get("counts", {}),
+                            message=message,
+                            # per worker thread: the input's chunks' own times (chunks measured ahead
+                            # of their turn would make the client's writing time meaningless)
+                            pairs_per_s=_rate(pairs, worker_s), omega_error_median_deg_per_frame=_omega_error(summary))
         self.state["inputs_done"] += 1
-        self.report(current=item.name)
+        self.report(current=self.items[i].name)
         self.save()
 
 

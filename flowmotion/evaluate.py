@@ -34,7 +34,7 @@ from .config import DEFAULTS
 from .errors import GroundTruthError, OptionsError, RunFileError
 from .io.groundtruth import (GT_MIN_COVERAGE, GT_TIME_TOLERANCE_S, choose_match, index_rate_notice,
                              match_ground_truth, read_ground_truth, read_gyro)
-from .io.writers import read_tum, write_json_atomic
+from .io.writers import read_tum, write_json_atomic, write_text_atomic
 
 # What eval writes into a run directory (flowmotion.pipeline.own_outputs counts them as the run's own)
 EVAL_JSON, EVAL_MD = "eval.json", "eval.md"
@@ -246,6 +246,20 @@ def _run_stride(summary: dict, frames: np.ndarray) -> int:
     return max(int(values[np.argmax(counts)]), 1)
 
 
+def _run_ending_warning(result: dict) -> Optional[str]:
+    """The warning about a run that did not complete (its summary.json's ``status``, and for
+    ``running`` whether its process lives: ``run_process``): it covers part of the input."""
+    status, pairs = result.get("run_status"), result["pairs"]
+    if status in (None, "completed"):
+        return None
+    if result.get("run_process") == "gone":
+        return (f"the run was killed (its summary.json says 'running' but its process is gone: SIGKILL, a crash or "
+                f"a power loss): {pairs} pairs evaluated, not the whole input")
+    if result.get("run_process") == "alive":
+        return f"the run is still running: {pairs} pairs evaluated so far, not the whole input"
+    return f"the run's summary.json says {status!r}: {pairs} pairs evaluated, not the whole input"
+
+
 def _process_state(pid) -> str:
     """``alive``, ``gone`` or ``unknown``: whether the process that wrote a "running" summary
     still exists (this machine's process table; a pid reused since is counted alive)."""
@@ -373,7 +387,7 @@ def evaluate_run(run_dir, gt=None, gyro=None, plots: bool = True) -> dict:
     per_pair = ev.omega_errors()
     aligned = ev.trajectory_errors(gt.tolerance if gt is not None else GT_TIME_TOLERANCE_S)
     write_json_atomic(ev.run_dir / EVAL_JSON, ev.result)
-    _write_text_atomic(ev.run_dir / EVAL_MD, _markdown(ev.result))
+    write_text_atomic(ev.run_dir / EVAL_MD, _markdown(ev.result))
     if plots:
         heading = angle_between(ev.v, ev.references["ground truth"][1]) if "ground truth" in ev.references else None
         _plots(ev.run_dir, ev.t, ev.omega, per_pair, ev.status, aligned, heading)
@@ -411,6 +425,9 @@ class _Evaluation:
         result["frames_per_pair"] = self.stride
         if result["run_status"] == "running":  # still running, or killed (SIGKILL, a crash: it could not say)
             result["run_process"] = _process_state(run_summary.get("pid"))
+        ending = _run_ending_warning(result)
+        if ending:
+            warnings.append(ending)
         self.no_answer = ~np.all(np.isfinite(self.omega), axis=1)
         result["no_omega_share"] = float(self.no_answer.mean())
         self.references: dict = {}
@@ -619,21 +636,6 @@ def _scale_statistics(est_positions, gt_positions, ate: dict, sources, reference
                               "median_abs": float(np.median(np.abs(finite))) if len(finite) else float("nan"),
                               "mean": float(np.mean(finite)) if len(finite) else float("nan")}
     return out
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    import os
-
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        if tmp.is_symlink() or tmp.exists():
-            tmp.unlink()
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    except OSError as exc:
-        from .errors import OutputError
-
-        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
 def _savefig(fig, path: Path) -> None:

@@ -61,7 +61,7 @@ from .track import ScalePolicy, Tracker
 
 __all__ = ["RunOptions", "RunResult", "RunPlan", "OutputExistsError", "OWN_OUTPUTS", "own_outputs", "SUMMARY_FILE",
            "validate_options", "run", "plan_run", "write_run", "RunHooks", "run_policy", "measure_video",
-           "ground_truth_rates", "rotation_prewarp", "ESTIMATORS", "check_run_arguments"]
+           "ground_truth_rates", "rotation_prewarp", "ESTIMATORS", "check_run_arguments", "run_ending", "RunEnding"]
 
 JPEG_QUALITY = 80
 MAX_RECORDED_IMAGES = 300  # inputs with more frames log every n-th image (unless image_every is given)
@@ -805,6 +805,7 @@ def run(input_path, out_dir, camera: Camera, options: Optional[RunOptions] = Non
     With ``overwrite``, flowmotion's previous outputs in ``out_dir`` are replaced only once
     the new run has written its first pair (until then they wait in
     ``.flowmotion-previous/``); a run that ends before that leaves them as they were.
+    :func:`run_ending` of the exception a run raised says which, and the pairs it wrote.
 
     Notes
     -----
@@ -979,6 +980,10 @@ class _RunWriter:
         self.pending: deque = deque()  # pairs ready to write: what an interruption leaves here is written in the end
         self.gt_said = False  # the matching's notice is said once, at the first frame whose line is not its index
         self.close_failure: Optional[BaseException] = None  # a sink that could not close (raised after the summary)
+        self.restored = False  # the run ended before its first pair and --overwrite's previous outputs are back
+        self.summary_failure: Optional[OutputError] = None  # the final summary.json could not be written
+        self.written_summary_status = "running"  # what the summary.json on disk says
+        self.write_failure: Optional[OutputError] = None  # a file refused a row: nothing more is written
         self.t_start = time.perf_counter()
         self.tracker = plan.tracker()
 
@@ -1033,13 +1038,21 @@ class _RunWriter:
             self.pending.clear()
             raise OutputError(f"output directory {self.out_dir} was removed while the run wrote to it "
                               f"(after {self.account.written} pairs)")
+        if self.write_failure is not None:  # the rows that waited (held by the tracker) cannot go either
+            self.pending.clear()
+            return
         while self.pending:
             pair = self.pending.popleft()
             self._check_ground_truth_times(pair.measurement)
             counted = False
             for name, sink in self.sinks:
                 with stage(self.timing, "recording" if name == "recording" else "write"):
-                    sink.write(pair)
+                    try:
+                        sink.write(pair)
+                    except OutputError as exc:  # a full disk: the files keep their whole rows
+                        self.pending.clear()
+                        self.write_failure = exc
+                        raise
                 if not counted and getattr(sink, "counts_rows", False):
                     self.account.add(pair)  # with its motion.csv row (the summary never disagrees), once
                     counted = True
@@ -1107,7 +1120,8 @@ class _RunWriter:
             except Exception as exc:  # noqa: BLE001 - every other sink still closes, the summary is written
                 self.close_failure = self.close_failure or exc
                 if end_status == "completed":
-                    end_status, error_message = "error", f"{type(exc).__name__} closing {name}: {exc}"
+                    end_status, error_message = "error", (str(exc) if isinstance(exc, FlowmotionError) else
+                                                          f"{type(exc).__name__} closing {name}: {exc}")
         return end_status, error_message
 
     def finish(self, end_status: str, error_message: Optional[str]) -> None:
@@ -1135,37 +1149,73 @@ class _RunWriter:
         if self.smoother is not None:
             summary["smoothing"] = self.smoother.summary()
         # nothing new: the previous results are back
-        if self.out_dir.is_dir() and not (account.written == 0 and self.outdir.restore()):
-            write_json_atomic(self.files["summary"], summary)
+        self.restored = account.written == 0 and self.outdir.restore()
+        if self.out_dir.is_dir() and not self.restored:
+            try:
+                write_json_atomic(self.files["summary"], summary)
+            except OutputError as exc:  # the last one written stays (a full disk); raised by run()
+                self.summary_failure = exc
+            else:
+                self.written_summary_status = end_status
 
     def run(self, stream) -> RunResult:
         """Write the run: summary.json first, the sinks' rows as the pairs come, the final
-        summary however the run ends (and the error re-raised)."""
+        summary however the run ends (and the error re-raised, told what this run wrote:
+        :func:`run_ending`)."""
         self.write_first_summary()
-        end_status, error_message = "error", None
         try:
             self.open_sinks()
             self.consume(stream)
             if self.account.written < 1:
                 raise SourceError(f"{self.input_path}: fewer than two frames in the selected range")
-            end_status = "completed"
-        except KeyboardInterrupt as exc:
-            end_status = exc.status if isinstance(exc, Interrupted) else "interrupted"
-            raise
-        except TruncatedInputError as exc:
-            end_status, error_message = "truncated", str(exc)
-            raise
-        except FlowmotionError as exc:
-            error_message = str(exc)
-            raise
-        except Exception as exc:  # noqa: BLE001 - recorded, then re-raised
-            error_message = f"{type(exc).__name__}: {exc}"
-            raise
-        finally:
-            self.finish(*self.close_sinks(end_status, error_message))
-        if self.close_failure is not None:
-            raise self.close_failure
+        except BaseException as exc:
+            self.finish(*self.close_sinks(*_ending(exc)))
+            ended = self.with_summary_failure(exc)
+            ended.pairs_written, ended.previous_restored = self.account.written, self.restored
+            if ended is exc:
+                raise
+            raise ended from None
+        self.finish(*self.close_sinks("completed", None))
+        if self.close_failure is not None:  # a sink could not close (the recording on a full disk)
+            raise self.with_summary_failure(self.close_failure) from None
+        if self.summary_failure is not None:
+            raise self.summary_failure
         return RunResult(self.out_dir, self.summary, {k: str(v) for k, v in self.files.items()})
+
+    def with_summary_failure(self, exc: BaseException) -> BaseException:
+        """The error a run ends with: ``exc``, which a summary.json that could not be written
+        after it does not hide (the cause, not its echo: a full disk refused a row, then the
+        summary); an output error says that too, in its one line."""
+        if self.summary_failure is None or not isinstance(exc, OutputError):
+            return exc
+        return type(exc)(f"{exc} ({SUMMARY_FILE} could not be updated either: it still says the run is "
+                         f"{self.written_summary_status!r})")
+
+
+def _ending(exc: BaseException) -> tuple:
+    """summary.json's ``status`` and ``error`` message of a run that ``exc`` ended."""
+    if isinstance(exc, KeyboardInterrupt):
+        return (exc.status if isinstance(exc, Interrupted) else "interrupted"), None
+    if isinstance(exc, TruncatedInputError):
+        return "truncated", str(exc)
+    if isinstance(exc, FlowmotionError):
+        return "error", str(exc)
+    return "error", f"{type(exc).__name__}: {exc}"
+
+
+class RunEnding(NamedTuple):
+    """What a run that ended with an exception wrote (:func:`run_ending`)."""
+
+    pairs_written: Optional[int]  # pairs this run wrote (None: the exception came before its files were opened)
+    previous_restored: bool  # --overwrite: the run wrote no pair, and the previous outputs were put back
+
+
+def run_ending(exc: BaseException) -> RunEnding:
+    """What the run that raised ``exc`` (from :func:`run` or :func:`write_run`) wrote: its
+    pairs, and whether ``--overwrite``'s previous outputs were put back (a run that ends
+    before its first pair leaves them as they were). The folder's summary.json is then the
+    previous run's, whose counts are not this run's."""
+    return RunEnding(getattr(exc, "pairs_written", None), bool(getattr(exc, "previous_restored", False)))
 
 
 def _camera_file(camera: Camera) -> dict:
@@ -1195,7 +1245,8 @@ def _initial_summary(plan: "RunPlan", input_path, opts: RunOptions, jobs: int, n
         "settings_origin": {"preset": None, "config": None, **(opts.origin or {})},
         "covariance": _covariance_summary(opts),
         "scale": {"policy": plan.scale.policy, "meaning": plan.scale.meaning},
-        **({"ground_truth": {"path": str(opts.gt), "format": opts.gt_format, "matched_by": gt.how,
+        **({"ground_truth": {"path": str(opts.gt), "resolved": os.path.realpath(str(opts.gt)),
+                             "format": opts.gt_format, "matched_by": gt.how,
                              "offset_s": float(opts.gt_offset), "tolerance_s": gt.tolerance}} if gt is not None else {}),
         "notices": notices,
         "status": "running",  # until the run ends; a run killed (SIGKILL, power) stays "running"

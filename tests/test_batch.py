@@ -102,19 +102,32 @@ def test_a_cut_input_is_truncated_in_chunks_as_in_run(tmp_path):
     cut.parent.mkdir()
     cut.write_bytes(data[: len(data) // 2])
     shutil.copy(paths["camera"], cut.parent / "camera.json")
+    shutil.copy(paths["groundtruth"], cut.parent / "groundtruth.tum")
     with pytest.raises(TruncatedInputError):
-        fm.run(cut, tmp_path / "run", load_camera(paths["camera"]), fm.RunOptions(recording=False, jobs=1))
+        fm.run(cut, tmp_path / "run", load_camera(paths["camera"]), fm.RunOptions(recording=False, jobs=1,
+                                                                                  gt=paths["groundtruth"]))
+    run_summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     items = collect_inputs([str(cut), str(paths["video"])])
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
             Client(cluster) as client:
         # Chunk boundaries at, before and after the break: the same pairs every time.
         for chunk in (2, 3, 4, 5):
-            out = tmp_path / f"out{chunk}"
-            res = run_batch(items, out, client, fm.RunOptions(recording=False), BatchSettings(chunk_pairs=chunk))
+            out, said = tmp_path / f"out{chunk}", []
+            res = run_batch(items, out, client, fm.RunOptions(recording=False), BatchSettings(chunk_pairs=chunk),
+                            notice=said.append)
             assert [r["status"] for r in res.rows] == ["truncated", "completed"], [r["message"] for r in res.rows]
             assert res.rows[0]["pairs"] == len((tmp_path / "run" / "motion.csv").read_text().splitlines()) - 1 > 5
             assert json.loads((out / "cut" / "summary.json").read_text())["status"] == "truncated"
             same_outputs(out / "cut", tmp_path / "run")
+            # Review: said "cut: failed: ..." and counted as failed, its accuracy left out. As run: it
+            # ended early with its pairs written, its row is its summary's.
+            assert [m for m in said if m.startswith("cut: truncated: ") and "the stream ended" in m], said
+            assert not [m for m in said if "failed" in m], said
+            counters = json.loads((out / "batch_summary.json").read_text())["counters"]
+            assert counters["failed"] == 0 and counters["inputs_done"] == 2, counters
+            assert res.rows[0]["counts"] == run_summary["counts"]
+            assert res.rows[0]["omega_error_median_deg_per_frame"] == pytest.approx(
+                run_summary["accuracy"]["omega_error_median_deg_per_frame"])
 
 
 def test_footage_in_chunks_equals_run_and_the_manifest_says_the_orientation(tmp_path):
@@ -264,6 +277,62 @@ def test_a_rerun_skips_only_the_same_input_with_the_same_settings(clips, tmp_pat
     assert [r["status"] for r in (wide.rows + wide_again.rows)] == ["completed", "skipped"]
     assert narrow.rows[0]["status"] == "failed" and "assumed 90 deg" in narrow.rows[0]["message"] \
         and "assumed 60 deg" in narrow.rows[0]["message"]
+
+
+def test_a_completed_run_is_skipped_from_any_current_folder(clips, tmp_path, monkeypatch):
+    """Review: a manifest with relative paths, batched again from another current folder
+    (``A/inputs.csv`` instead of ``inputs.csv``), refused its own completed run as "the same
+    input with other settings (gt 'scene/groundtruth.tum' -> 'A/scene/groundtruth.tum')": the
+    ground truth's path was compared as a string. The files named are compared."""
+    from distributed import Client, LocalCluster
+
+    scene = tmp_path / "A" / "scene"
+    shutil.copytree(Path(clips["pan"]["video"]).parent, scene)
+    (tmp_path / "A" / "inputs.csv").write_text("input,camera,gt\nscene/pan.mkv,scene/camera.json,"
+                                               "scene/groundtruth.tum\n")
+    opts = fm.RunOptions(recording=False)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        monkeypatch.chdir(tmp_path / "A")
+        first = run_batch(collect_inputs(["inputs.csv"]), "../out", client, opts)
+        monkeypatch.chdir(tmp_path)
+        again = run_batch(collect_inputs(["A/inputs.csv"]), "out", client, opts)
+        (tmp_path / "elsewhere").mkdir()
+        shutil.copy(scene / "groundtruth.tum", tmp_path / "elsewhere" / "groundtruth.tum")
+        (tmp_path / "A" / "inputs.csv").write_text("input,camera,gt\nscene/pan.mkv,scene/camera.json,"
+                                                   "../elsewhere/groundtruth.tum\n")
+        other = run_batch(collect_inputs(["A/inputs.csv"]), "out", client, opts)
+    assert first.rows[0]["status"] == "completed", first.rows[0]
+    assert again.rows[0]["status"] == "skipped", again.rows[0]["message"]
+    summary = json.loads((tmp_path / "out" / "pan" / "summary.json").read_text())
+    assert summary["ground_truth"]["resolved"] == str((scene / "groundtruth.tum").resolve())
+    # another file (the same contents) is another ground truth: refused, named by the files
+    assert other.rows[0]["status"] == "failed" and "elsewhere/groundtruth.tum" in other.rows[0]["message"]
+
+
+def test_an_input_interrupted_before_its_first_pair_counts_no_pairs(clips, tmp_path):
+    """A batch writes each input's folder as `run --overwrite` does: one interrupted before its
+    first pair puts back what an earlier batch left there, and its row counted that batch's
+    pairs (read from the summary.json put back) as this one's."""
+    from distributed import Client, LocalCluster
+    from flowmotion.errors import Interrupted
+
+    def stop_after(pairs):
+        def progress(state):
+            if state.get("current") and state["pairs_done"] >= pairs:  # while an input is written
+                raise Interrupted()
+        return progress
+
+    items = collect_inputs([str(clips["walk"]["video"])])
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        for pairs in (3, 0):
+            with pytest.raises(Interrupted):
+                run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), progress=stop_after(pairs))
+            row = json.loads((tmp_path / "out" / "batch_summary.json").read_text())["inputs"][0]
+            assert row["status"] == "interrupted" and row["pairs"] == pairs, row
+    summary = json.loads((tmp_path / "out" / "corridor" / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["frames_processed"] == 3  # the first batch's, kept
 
 
 def test_inputs_are_named_and_found_as_a_user_means_them(tmp_path):
@@ -611,6 +680,8 @@ def test_a_ground_truth_found_beside_an_input_on_another_clock_does_not_fail_it(
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
             Client(cluster) as client:
         res = run_batch(items + named, tmp_path / "out", client, fm.RunOptions(recording=False))
+        again = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False))
+    assert again.rows[0]["status"] == "skipped", again.rows[0]["message"]  # it was refused: "gt None -> ..."
     found, refused = res.rows
     assert found["status"] == "completed" and found["pairs"] == 9, found
     summary = json.loads((tmp_path / "out" / found["name"] / "summary.json").read_text())
