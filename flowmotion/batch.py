@@ -35,6 +35,7 @@ from .config import SETTINGS, manifest_columns, parse_text
 from .io.camera import assumed_camera, load_camera
 from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted, NotObservableError, OptionsError,
                      OutputExistsError, TruncatedInputError)
+from .core._checks import check_bool, check_integer, check_real
 from .interrupts import raise_if_stopped
 from .io.video import IMAGE_SUFFIXES, Frame, SourceError, SourceSpec, frame_pairs, probe_source, read_timestamps
 from .io.writers import write_json_atomic, write_text_atomic
@@ -779,13 +780,12 @@ class BatchSettings:
 
     def __post_init__(self):
         for name in ("chunk_pairs", "window", "decode_threads"):
-            value = getattr(self, name)
-            if value is not None and not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
-                raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
-        for name in ("hfov", "auto_fallback_hfov"):
-            value = getattr(self, name)
-            if value is not None and not (isinstance(value, (int, float)) and 0.0 < value < 180.0):
-                raise ValueError(f"{name} must be a field of view in (0, 180) degrees, got {value!r}")
+            check_integer(getattr(self, name), name, 1, optional=True, error=OptionsError)
+        check_bool(self.overwrite, "overwrite")
+        check_real(self.hfov, "hfov (a field of view, degrees)", 0.0, 180.0, lower_open=True, upper_open=True,
+                   error=OptionsError)
+        check_real(self.auto_fallback_hfov, "auto_fallback_hfov (a field of view, degrees)", 0.0, 180.0,
+                   lower_open=True, upper_open=True, optional=True, error=OptionsError)
 
 
 DEFAULT_BATCH = BatchSettings()
@@ -821,6 +821,10 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, settings: B
 
     if not isinstance(settings, BatchSettings):
         raise TypeError(f"settings must be a flowmotion.batch.BatchSettings, got {type(settings).__name__}")
+    if not isinstance(items, (list, tuple)) or not all(isinstance(i, BatchItem) for i in items):
+        raise TypeError("items must be a list of flowmotion.batch.BatchItem (collect_inputs, read_manifest)")
+    if not hasattr(client, "submit"):
+        raise TypeError(f"client must be a dask.distributed Client, got {type(client).__name__}")
     options = options or RunOptions()
     run_policy(options)  # the batch's own options (a policy that disagrees with them) before any row's
     out_dir = Path(out_dir)

@@ -31,8 +31,9 @@ from .core.evaluation import (
 from .core.egomotion import OMEGA_STATUSES
 from .core.trajectory import rotation_from_quaternion
 from .config import DEFAULTS
+from .core._checks import check_real, check_rotation
 from .errors import GroundTruthError, OptionsError, RunFileError
-from .io.groundtruth import (GT_MIN_COVERAGE, GT_TIME_TOLERANCE_S, choose_match, index_rate_notice,
+from .io.groundtruth import (GT_FORMATS, GT_MATCHES, GT_MIN_COVERAGE, GT_TIME_TOLERANCE_S, choose_match, index_rate_notice,
                              match_ground_truth, read_ground_truth, read_gyro)
 from .io.writers import read_tum, write_json_atomic, write_text_atomic
 
@@ -306,8 +307,10 @@ class GroundTruthReference:
     offset : float
         Seconds added to the ground truth's times to put them on the run's clock (run time =
         ground-truth time + offset), as ``run --gt-offset``.
-    camera_from_body : array_like (4, 4), optional
-        The camera's pose in the ground truth's body frame (poses of a body, not the camera).
+    camera_from_body : array_like (3, 3), optional
+        The rotation from the ground truth's body frame to the camera's (poses of a body, not the
+        camera): ``R_world_camera = R_world_body camera_from_body^T``
+        (:func:`flowmotion.io.groundtruth.read_ground_truth`).
     """
 
     path: str
@@ -315,15 +318,23 @@ class GroundTruthReference:
     match: str = DEFAULTS["gt_match"]
     tolerance: float = GT_TIME_TOLERANCE_S
     offset: float = DEFAULTS["gt_offset"]
-    camera_from_body: Optional[object] = None
+    camera_from_body: Optional[tuple] = None
 
     def __post_init__(self):
         if not isinstance(self.path, (str, os.PathLike)) or not str(self.path):
             raise OptionsError(f"the ground truth's path must be a file name, got {self.path!r}")
-        if not (isinstance(self.tolerance, (int, float)) and np.isfinite(self.tolerance) and self.tolerance >= 0):
-            raise OptionsError(f"--tolerance must be a non-negative number of seconds, got {self.tolerance!r}")
-        if not (isinstance(self.offset, (int, float)) and np.isfinite(self.offset)):
-            raise OptionsError(f"--gt-offset must be a finite number of seconds, got {self.offset!r}")
+        if self.format not in GT_FORMATS:
+            raise OptionsError(f"format must be one of {', '.join(GT_FORMATS)} (--gt-format), got {self.format!r}")
+        if self.match not in GT_MATCHES:
+            raise OptionsError(f"match must be one of {', '.join(GT_MATCHES)} (--gt-match), got {self.match!r}")
+        check_real(self.tolerance, "tolerance (--tolerance, s)", 0.0, error=OptionsError)
+        check_real(self.offset, "offset (--gt-offset, s)", error=OptionsError)
+        if self.camera_from_body is not None:
+            rotation = np.asarray(self.camera_from_body, dtype=float)
+            if rotation.shape != (3, 3):
+                raise OptionsError(f"camera_from_body must be a 3x3 rotation, got shape {rotation.shape}")
+            check_rotation(rotation, "camera_from_body")
+            object.__setattr__(self, "camera_from_body", tuple(map(tuple, rotation.tolist())))
 
 
 @dataclass(frozen=True)
@@ -352,6 +363,21 @@ class GyroReference:
     def __post_init__(self):
         if not isinstance(self.path, (str, os.PathLike)) or not str(self.path):
             raise OptionsError(f"the gyroscope log's path must be a file name, got {self.path!r}")
+        if not isinstance(self.axes, str):
+            raise TypeError(f"axes must be 'auto' or a mapping like 'x,-y,-z' (--gyro-axes), got {self.axes!r}")
+        if self.offset != "auto":
+            check_real(self.offset, "offset (--gyro-offset, s; or 'auto')", error=OptionsError)
+        if isinstance(self.bias, str):
+            if self.bias not in ("none", "auto"):
+                raise OptionsError(f"bias must be 'none', 'auto' or three numbers (rad/s), got {self.bias!r}")
+        else:
+            try:
+                values = [check_real(b, "bias (rad/s)", error=OptionsError) for b in self.bias]
+            except TypeError:
+                raise OptionsError(f"bias must be 'none', 'auto' or three numbers (rad/s), got {self.bias!r}") from None
+            if len(values) != 3:
+                raise OptionsError(f"bias must be three numbers (rad/s, camera axes), got {len(values)}")
+            object.__setattr__(self, "bias", tuple(values))
 
 
 def evaluate_run(run_dir, gt=None, gyro=None, plots: bool = True) -> dict:

@@ -35,6 +35,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from .core._checks import check_integer, check_real
 from .core.lie import exp_so3
 from .errors import OptionsError
 
@@ -424,10 +425,12 @@ def render_scene(name: str, n_frames: int = 60, size: tuple[int, int] = (320, 24
     ``progress(i)`` after frame i; ``supersample`` n: n x n rays per pixel (on a regular grid
     inside it), their radiance averaged (antialiasing); default the scene's own
     (:data:`SUPERSAMPLE`, else 1)."""
-    try:
-        width, height = (int(v) for v in size)
-    except (TypeError, ValueError):
-        raise OptionsError(f"size must be (width, height) in pixels, got {size!r}") from None
+    if not isinstance(size, (tuple, list)) or len(size) != 2:
+        raise OptionsError(f"size must be (width, height) in pixels, got {size!r}")
+    width, height = (check_integer(v, "size", 16, 8192, error=OptionsError) for v in size)
+    n_frames = check_integer(n_frames, "n_frames", 1, error=OptionsError)
+    fps = check_real(fps, "fps", 0.0, lower_open=True, error=OptionsError)
+    hfov_deg = check_real(hfov_deg, "hfov_deg", 0.0, lower_open=True, error=OptionsError)
     planes, moving, path, description = _scene_definition(name)
     n_sub = SUPERSAMPLE.get(name, 1) if supersample is None else int(supersample)
     if not 1 <= n_sub <= 8:

@@ -13,6 +13,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 distributed = pytest.importorskip("distributed", reason="batch needs the 'batch' extra (dask, distributed)")
@@ -613,10 +614,19 @@ def test_a_failed_head_chunk_is_raised_before_its_input_s_next_chunk_is_submitte
     client.submitted[0][2].finish("cancelled")
     with pytest.raises(EngineError, match="cancelled a chunk .scheduler-connection-lost."):
         next(stream)
-    with pytest.raises(ValueError, match="window must be a positive integer"):
+    with pytest.raises(ValueError, match="window must be an integer >= 1"):
         BatchSettings(window=0)
-    with pytest.raises(ValueError, match="hfov must be a field of view"):
+    with pytest.raises(ValueError, match=r"hfov \(a field of view, degrees\) must be a finite number > 0 and < 180"):
         BatchSettings(hfov=180.0)
+    with pytest.raises(TypeError, match="overwrite must be True or False"):
+        BatchSettings(overwrite="no")
+    with pytest.raises(TypeError, match="hfov"):
+        BatchSettings(hfov=True)
+    assert BatchSettings(chunk_pairs=np.int64(10)).chunk_pairs == 10
+    with pytest.raises(TypeError, match="client must be a dask.distributed Client"):
+        run_batch([], "unused", None)
+    with pytest.raises(TypeError, match="items must be a list of flowmotion.batch.BatchItem"):
+        run_batch("a.mp4", "unused", client)
     with pytest.raises(TypeError, match="settings must be a flowmotion.batch.BatchSettings"):
         run_batch([], "unused", client, settings={"window": 10})
 

@@ -516,10 +516,27 @@ def test_a_closed_output_pipe_ends_eval_as_it_ends_cat(synth_clips, tmp_path):
 def test_the_references_are_checked_before_the_run_is_read(tmp_path):
     with pytest.raises(TypeError, match="GroundTruthReference, got dict"):
         evaluate_run(tmp_path, gt={"path": "gt.tum"})
-    with pytest.raises(OptionsError, match="--tolerance must be a non-negative"):
+    with pytest.raises(OptionsError, match=r"tolerance \(--tolerance, s\) must be a finite number >= 0"):
         GroundTruthReference("gt.tum", tolerance=-1.0)
+    with pytest.raises(TypeError, match="tolerance"):
+        GroundTruthReference("gt.tum", tolerance=True)
+    with pytest.raises(OptionsError, match="format must be one of tum, kitti, euroc"):
+        GroundTruthReference("gt.tum", "csv")
+    with pytest.raises(OptionsError, match="match must be one of"):
+        GroundTruthReference("gt.tum", match="nearest")
+    with pytest.raises(OptionsError, match="camera_from_body must be a 3x3 rotation"):
+        GroundTruthReference("gt.tum", camera_from_body=np.eye(4))
+    assert GroundTruthReference("gt.tum", camera_from_body=np.eye(3)) == GroundTruthReference("gt.tum",
+                                                                                             camera_from_body=np.eye(3))
     with pytest.raises(OptionsError, match="gyroscope log's path"):
         GyroReference("")
+    for change, message in ((dict(offset="abc"), "offset"), (dict(offset=float("nan")), "offset"),
+                            (dict(bias="foo"), "bias must be 'none', 'auto' or three numbers"),
+                            (dict(bias=[0.0, 0.0]), "bias must be three numbers"),
+                            (dict(bias=[float("nan"), 0, 0]), "bias")):
+        with pytest.raises((OptionsError, TypeError), match=message):
+            GyroReference("gyro.csv", **change)
+    assert GyroReference("gyro.csv", bias=np.zeros(3)).bias == (0.0, 0.0, 0.0)
 
 
 def test_eval_json_keeps_the_warning_that_the_run_did_not_complete(synth_clips, tmp_path):

@@ -127,3 +127,18 @@ def test_supersample_is_checked():
 
     with pytest.raises(OptionsError, match="supersample"):
         render_scene("rotation_planes", n_frames=2, size=(32, 32), supersample=0)
+
+
+def test_a_scene_s_size_and_timing_are_checked_naming_them():
+    from flowmotion.errors import OptionsError
+
+    for change, error, message in ((dict(size=(64.5, 48)), TypeError, "size must be an integer"),
+                                   (dict(size=(True, 48)), TypeError, "size"),
+                                   (dict(size=(0, 48)), OptionsError, "size must be an integer >= 16"),
+                                   (dict(size="64x48"), OptionsError, "size must be .width, height."),
+                                   (dict(n_frames=0), OptionsError, "n_frames must be an integer >= 1"),
+                                   (dict(n_frames=2.5), TypeError, "n_frames"),
+                                   (dict(fps=0), OptionsError, "fps must be a finite number > 0"),
+                                   (dict(fps=float("nan")), OptionsError, "fps")):
+        with pytest.raises(error, match=message):
+            render_scene("pan", **{"n_frames": 2, "size": (32, 24), **change})
