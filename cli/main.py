@@ -910,7 +910,7 @@ def eval_(
     gt: Annotated[Optional[Path], typer.Option(metavar="FILE", help="Ground-truth trajectory.")] = None,
     gt_format: Annotated[GtFormatChoice, typer.Option(metavar="FORMAT", help=one_of("Format of --gt.", GT_FORMAT_NAMES))] = GtFormatChoice.tum,
     gyro: Annotated[Optional[Path], typer.Option(metavar="CSV", help="Gyroscope CSV: t, wx, wy, wz (s, rad/s).")] = None,
-    gyro_axes: Annotated[str, typer.Option(metavar="AXES", help="'auto' or camera-from-gyro axes like 'x,-y,z'.")] = "auto",
+    gyro_axes: Annotated[str, typer.Option(metavar="AXES", help="'auto' or camera-from-gyro axes like 'x,-y,-z'.")] = "auto",
     gyro_offset: Annotated[str, typer.Option(metavar="S", help="'auto' or seconds (gyro time = camera time - offset).")] = "auto",
     gyro_bias: Annotated[str, typer.Option(metavar="B", help="'none' (measured and reported, not removed), 'auto' (the measured constant bias subtracted from the gyroscope) or 'bx,by,bz' (rad/s, camera axes).")] = "none",
     match: Annotated[MatchChoice, typer.Option("--gt-match", "--match", metavar="BY", help=one_of(GT_MATCH_HELP + " The rule run --gt follows.", MATCH_NAMES))] = MatchChoice.auto,
@@ -951,7 +951,7 @@ def eval_(
     try:
         reference = GroundTruthReference(str(gt), gt_format, match, tolerance, gt_offset) if gt else None
         gyroscope = GyroReference(str(gyro), gyro_axes, offset, bias) if gyro else None
-        res = evaluate_run(run_dir, reference, gyroscope)
+        res = evaluate_run(run_dir, gt=reference, gyro=gyroscope)
     except (FlowmotionError, KeyboardInterrupt) as exc:
         _exit_for(exc, verbose)
     for message in res.get("warnings", []):  # said even with --quiet: the numbers may be wrong

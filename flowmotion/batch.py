@@ -36,6 +36,7 @@ from .io.camera import assumed_camera, load_camera
 from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted, NotObservableError, OptionsError,
                      OutputExistsError, TruncatedInputError)
 from .core._checks import check_bool, check_integer, check_real
+from .core._moved import into, moved_keywords
 from .interrupts import raise_if_stopped
 from .io.video import IMAGE_SUFFIXES, Frame, SourceError, SourceSpec, frame_pairs, probe_source, read_timestamps
 from .io.writers import write_json_atomic, write_text_atomic
@@ -791,6 +792,8 @@ class BatchSettings:
 DEFAULT_BATCH = BatchSettings()
 
 
+@moved_keywords(into("BatchSettings", ("chunk_pairs", "overwrite", "hfov", "auto_fallback_hfov", "window",
+                                        "decode_threads"), "settings"))
 def run_batch(items: list[BatchItem], out_dir, client, options=None, settings: BatchSettings = DEFAULT_BATCH,
               progress: Optional[Callable[[dict], None]] = None, notice: Optional[Callable[[str], None]] = None
               ) -> BatchResult:

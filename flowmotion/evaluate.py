@@ -32,6 +32,7 @@ from .core.egomotion import OMEGA_STATUSES
 from .core.trajectory import rotation_from_quaternion
 from .config import DEFAULTS
 from .core._checks import check_real, check_rotation
+from .core._moved import moved_keywords
 from .errors import GroundTruthError, OptionsError, RunFileError
 from .io.groundtruth import (GT_FORMATS, GT_MATCHES, GT_MIN_COVERAGE, GT_TIME_TOLERANCE_S, choose_match, index_rate_notice,
                              match_ground_truth, read_ground_truth, read_gyro)
@@ -46,10 +47,10 @@ __all__ = ["evaluate_run", "GroundTruthReference", "GyroReference", "parse_axes"
 
 
 def parse_axes(text: str) -> np.ndarray:
-    """``"x,-y,z"``-style mapping: camera axis i is the given signed gyro axis (a rotation)."""
+    """``"x,-y,-z"``-style mapping: camera axis i is the given signed gyro axis (a rotation)."""
     parts = [p.strip().lower() for p in text.split(",")]
     if len(parts) != 3:
-        raise OptionsError(f"axis mapping needs three entries like 'x,-y,z', got {text!r}")
+        raise OptionsError(f"axis mapping needs three entries like 'x,-y,-z', got {text!r}")
     M = np.zeros((3, 3))
     for row, p in enumerate(parts):
         sign = -1.0 if p.startswith("-") else 1.0
@@ -346,7 +347,7 @@ class GyroReference:
     path : str
         CSV ``t, wx, wy, wz`` (s, rad/s).
     axes : str
-        ``"auto"`` or a mapping like ``"x,-y,z"`` (camera axis from gyro axis).
+        ``"auto"`` or a mapping like ``"x,-y,-z"`` (camera axis from gyro axis).
     offset : "auto" or float
         Seconds (gyro time = camera time - offset), or found by correlation.
     bias : "none", "auto" or three numbers
@@ -380,7 +381,12 @@ class GyroReference:
             object.__setattr__(self, "bias", tuple(values))
 
 
-def evaluate_run(run_dir, gt=None, gyro=None, plots: bool = True) -> dict:
+@moved_keywords({**{k: f"gt=GroundTruthReference(path, {v}=...)" for k, v in (
+    ("gt_format", "format"), ("match", "match"), ("tolerance", "tolerance"), ("gt_offset", "offset"),
+    ("camera_from_body", "camera_from_body"))},
+    **{k: f"gyro=GyroReference(path, {v}=...)" for k, v in (("gyro_axes", "axes"), ("gyro_offset", "offset"),
+                                                             ("gyro_bias", "bias"))}})
+def evaluate_run(run_dir, *, gt=None, gyro=None, plots: bool = True) -> dict:
     """Compare a run with ground-truth poses and/or a gyroscope log; write eval.json/md and plots.
 
     Parameters

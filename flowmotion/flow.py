@@ -74,9 +74,18 @@ FLOW_METHODS: dict[str, FlowMethod] = {}
 
 def register_flow_method(name: str, kind: str, factory: Callable[[], Callable], description: str = "",
                          error_model: Optional[FlowErrorModel] = None) -> None:
-    """Add (or replace) a flow method under ``name`` (``kind``: ``"dense"`` or ``"sparse"``)."""
+    """Add (or replace) a flow method under ``name`` (``kind``: ``"dense"`` or ``"sparse"``;
+    ``factory()`` returns the method, see :class:`FlowMethod`). A run's summary.json names a
+    method registered after import (``registered``), so one that replaces a built-in
+    name is not mistaken for it."""
+    if not isinstance(name, str) or not name.strip():
+        raise TypeError(f"name must be a non-empty string, got {name!r}")
     if kind not in ("dense", "sparse"):
         raise ValueError(f"kind must be 'dense' or 'sparse', got {kind!r}")
+    if not callable(factory):
+        raise TypeError(f"factory must be a callable that returns the flow method, got {factory!r}")
+    if error_model is not None and not isinstance(error_model, FlowErrorModel):
+        raise TypeError(f"error_model must be a flowmotion.FlowErrorModel or None, got {type(error_model).__name__}")
     FLOW_METHODS[name] = FlowMethod(name, kind, factory, description, error_model)
 
 

@@ -113,6 +113,10 @@ _BUILT_IN_ESTIMATORS = dict(ESTIMATORS)  # the estimators every process has once
 
 def register_estimator(name: str, estimator: Callable) -> None:
     """Add an estimator ``f(x, u, dt, weights, focal_px, settings, seed, start=None) -> Egomotion``."""
+    if not isinstance(name, str) or not name.strip():
+        raise TypeError(f"name must be a non-empty string, got {name!r}")
+    if not callable(estimator):
+        raise TypeError(f"estimator must be a callable, got {estimator!r}")
     ESTIMATORS[name] = estimator
 
 
@@ -163,8 +167,8 @@ class MeasureSettings:
         (:func:`flowmotion.flow.register_flow_method`, :func:`register_estimator`), so that a
         worker process (``--jobs N``, a Dask worker) that unpickles these settings measures with
         them too (:func:`measure_pair` installs them there). Their functions must pickle: a
-        function defined at the top level of an importable module does (for ``--jobs N``; Dask
-        pickles others by value).
+        function defined at the top level of an importable module does, by reference (the
+        workers import that module); Dask pickles a ``__main__`` function or a closure by value.
     """
 
     camera: Camera
@@ -199,13 +203,25 @@ class MeasureSettings:
         object.__setattr__(self, "added_flow", added_flow_method(self.flow))
         object.__setattr__(self, "added_estimator", _added_estimator(self.estimator))
 
+    @property
+    def registered(self) -> dict:
+        """The flow method and estimator registered after import, as ``module.name`` of their
+        functions (summary.json's ``registered``): {} with the built-in ones."""
+        out = {}
+        for key, function in (("flow", self.added_flow.factory if self.added_flow else None),
+                              ("estimator", self.added_estimator[1] if self.added_estimator else None)):
+            if function is not None:
+                out[key] = f"{getattr(function, '__module__', '?')}.{getattr(function, '__qualname__', repr(function))}"
+        return out
+
     def check_worker_processes(self) -> None:
         """Raise :class:`~flowmotion.errors.OptionsError` unless worker processes started from
         flowmotion's fork server (``--jobs N``) can load the added flow method and estimator:
         they unpickle a function by its module and name, so it must be defined at the top
         level of an importable module - not in the script run as ``__main__`` (which the
         workers do not run), nor inside a function, nor a lambda. (Dask pickles such
-        functions by value: ``flowmotion batch`` needs none of this.)"""
+        functions by value; a function of a module by reference: a cluster's workers must
+        import that module, docs/extending.md.)"""
         added = []
         if self.added_flow is not None:
             added.append((f"flow method {self.flow!r}", self.added_flow.factory))
@@ -216,7 +232,8 @@ class MeasureSettings:
             if module in (None, "__main__") or "<" in name:
                 where = "the script run as __main__" if module == "__main__" else f"{module}: {name or function!r}"
                 raise OptionsError(f"the {what} is defined in {where}: --jobs N worker processes cannot load it; "
-                                   f"define it at the top level of an importable module, or measure with --jobs 1")
+                                   f"define it at the top level of an importable module, or measure with --jobs 1 "
+                                   f"(RunOptions(jobs=1))")
 
 
 @dataclass(frozen=True)
@@ -577,6 +594,17 @@ def grey_levels(gray: np.ndarray) -> float:
     return float(hi - lo)
 
 
+def _dense_field(field, shape: tuple, method: str) -> np.ndarray:
+    """A dense flow method's output as float32 (H, W, 2), refused in one line otherwise (a user's
+    method returning another shape gave a numba typing error of forty lines)."""
+    array = np.asarray(field, dtype=np.float32) if isinstance(field, np.ndarray) else None
+    if array is None or array.shape != (*shape[:2], 2):
+        got = f"shape {np.shape(field)}" if isinstance(field, np.ndarray) else type(field).__name__
+        raise OptionsError(f"flow method {method!r} returned {got}; a dense method returns the displacement of "
+                           f"every pixel, float32 of shape {(*shape[:2], 2)} (docs/extending.md)")
+    return array
+
+
 def _install_additions(settings: MeasureSettings) -> None:
     """In a worker process: the flow method and estimator registered where the settings were made
     (no-ops where they are already the registry's)."""
@@ -731,8 +759,8 @@ class _PairPasses:
         # Each check draws the same samples from the same random stream.
         rng = np.random.default_rng((settings.seed, self.prev.index, 1))
         with stage(self.timings, "flow"):
-            backward = np.asarray(check["backward"](b, a), dtype=np.float32) if check["backward"] is not None \
-                else None
+            backward = _dense_field(check["backward"](b, a), a.shape, check["backward_name"]) \
+                if check["backward"] is not None else None
         # 3. the pre-warp: from the pilot estimate (pilot), or from a first pass (auto)
         H = None
         pilot_omega = np.full(3, np.nan)
@@ -800,11 +828,12 @@ class _PairPasses:
             if H is not None:
                 target, valid = self.warped(H)
                 if check["backward"] is not None:  # the check sees the same small residual motion
-                    back = np.asarray(check["backward"](target, a), dtype=np.float32)
+                    back = _dense_field(check["backward"](target, a), a.shape, check["backward_name"])
             key = None if H is None else H.tobytes()
             if key not in self.forward_of:
                 flow = self.state["flow"]
-                self.forward_of[key] = flow(a, target) if self.dense else flow(a, target, settings.max_samples)
+                self.forward_of[key] = _dense_field(flow(a, target), a.shape, settings.flow) if self.dense \
+                    else flow(a, target, settings.max_samples)
             forward = self.forward_of[key]
         with stage(self.timings, "samples"):
             if self.dense:

@@ -1241,6 +1241,7 @@ def _initial_summary(plan: "RunPlan", input_path, opts: RunOptions, jobs: int, n
         "orientation": orientation_summary(plan),
         "time": time_summary(plan.info, []),
         "settings": summary_settings(opts, plan.settings.policy),
+        **({"registered": plan.settings.registered} if plan.settings.registered else {}),
         "status_policy": asdict(plan.settings.policy),
         "settings_origin": {"preset": None, "config": None, **(opts.origin or {})},
         "covariance": _covariance_summary(opts),

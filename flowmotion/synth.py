@@ -36,6 +36,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .core._checks import check_integer, check_real
+from .core._moved import moved_keywords
 from .core.lie import exp_so3
 from .errors import OptionsError
 
@@ -417,6 +418,7 @@ def _pixel_rays(camera, offset=(0.0, 0.0)) -> np.ndarray:
     return np.concatenate([xn, np.ones((len(xn), 1))], axis=1).reshape(camera.height, camera.width, 3)
 
 
+@moved_keywords({"width": "size=(width, height)", "height": "size=(width, height)"})
 def render_scene(name: str, n_frames: int = 60, size: tuple[int, int] = (320, 240), fps: float = 30.0,
                  hfov_deg: float = 70.0, progress: Optional[Callable[[int], None]] = None,
                  lens: str = "pinhole", supersample: Optional[int] = None) -> SyntheticClip:

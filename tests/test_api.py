@@ -1,6 +1,7 @@
 """The pieces of the pipeline as a notebook uses them: measure, track, write - and the registries."""
 
 import csv
+import re
 
 import numpy as np
 import pytest
@@ -96,3 +97,26 @@ def test_the_api_names_a_wrong_type_and_a_wrong_name():
     with pytest.raises(OptionsError, match="unknown flow method 'dis-mediun'; choose from"):
         flow_error_model("dis-mediun")
     assert flow_error_model("dis-medium").calibrated_on
+
+
+def test_a_keyword_that_moved_into_an_options_object_says_where_it_went():
+    """The API change of issue 26 (no function over 8 parameters): an old call gets a TypeError
+    naming the options object its keyword is now a field of."""
+    from flowmotion.batch import run_batch
+    from flowmotion.core.scale import pair_structure
+    from flowmotion.evaluate import evaluate_run
+    from flowmotion.io.video import open_source
+    from flowmotion.synth import render_scene
+
+    x = np.zeros((20, 2))
+    for call, said in ((lambda: fm.estimate_egomotion(x, x, threshold_px=1.0), "config=EstimatorConfig(threshold_px=...)"),
+                       (lambda: fm.fit_planar_flow(x[:, 0], x[:, 1], x[:, 0], x[:, 1], tol=1e-3),
+                        "options=PlanarFitOptions(tol=...)"),
+                       (lambda: pair_structure(x, x, x, x, cells=10), "options=StructureOptions(cells=...)"),
+                       (lambda: open_source("clip.mp4", start=3), "spec=SourceSpec(start=...)"),
+                       (lambda: render_scene("pan", width=64, height=48), "size=(width, height)"),
+                       (lambda: run_batch([], "out", None, chunk_pairs=4), "settings=BatchSettings(chunk_pairs=...)"),
+                       (lambda: evaluate_run("run", gt="gt.tum", gt_format="kitti"),
+                        "gt=GroundTruthReference(path, format=...)")):
+        with pytest.raises(TypeError, match=re.escape(said)):
+            call()

@@ -149,3 +149,34 @@ def test_a_method_worker_processes_cannot_load_is_refused_before_any_output(regi
     result = fm.run(paths["video"], tmp_path / "one", load_camera(paths["camera"]),
                     fm.RunOptions(flow="local-farneback", recording=False, jobs=1))
     assert result.summary["status"] == "completed"
+
+
+def test_a_registration_is_checked_and_named_in_the_summary(registered, tmp_path):
+    """A method registered under a built-in's name is named in summary.json (its numbers are
+    not the built-in's); a bad registration or a method returning the wrong shape is refused in
+    one line."""
+    import numpy as np
+
+    import flowmotion as fm
+    from flowmotion.errors import OptionsError
+    from flowmotion.flow import register_flow_method
+    from flowmotion.io.camera import load_camera
+    from flowmotion.measure import register_estimator
+    from flowmotion.synth import render_scene, write_scene
+
+    with pytest.raises(TypeError, match="name must be a non-empty string"):
+        register_flow_method(None, "dense", registered.coarse_farneback)
+    with pytest.raises(TypeError, match="factory must be a callable"):
+        register_flow_method("x", "dense", None)
+    with pytest.raises(TypeError, match="error_model must be a flowmotion.FlowErrorModel"):
+        register_flow_method("x", "dense", registered.coarse_farneback, error_model={})
+    with pytest.raises(TypeError, match="estimator must be a callable"):
+        register_estimator("x", "linear")
+    paths = write_scene(render_scene("corridor", n_frames=4, size=(160, 120)), tmp_path / "sc")
+    camera = load_camera(paths["camera"])
+    register_flow_method("dis-medium", "dense", registered.coarse_farneback)
+    result = fm.run(paths["video"], tmp_path / "replaced", camera, fm.RunOptions(recording=False, jobs=1))
+    assert result.summary["registered"] == {"flow": "tests.extension_example.coarse_farneback"}
+    register_flow_method("tiny", "dense", lambda: (lambda a, b: np.zeros((3, 3), np.float32)))
+    with pytest.raises(OptionsError, match=r"flow method 'tiny' returned shape \(3, 3\); a dense method returns"):
+        fm.run(paths["video"], tmp_path / "tiny", camera, fm.RunOptions(flow="tiny", recording=False, jobs=1))

@@ -155,7 +155,7 @@ def test_kitti_trajectory_carries_its_scale(shared_data, tmp_path):
     out = tmp_path / "kitti"
     fm.run(seq / "frames_000-079.mkv", out, load_camera(seq / "camera.json"),
            RunOptions(timestamps=times, recording=False, regions="none"))
-    res = evaluate_run(out, str(seq / "groundtruth.tum"), plots=False)
+    res = evaluate_run(out, gt=str(seq / "groundtruth.tum"), plots=False)
     scale = res["scale"]
     assert scale["ate_rmse_share_of_path"] < 0.01, scale
     assert scale["sources"].get("ratio", 0) >= 0.9 * res["pairs"], scale["sources"]

@@ -22,6 +22,7 @@ import numpy as np
 
 from . import kernels
 from ._checks import as_float_array, check_focal, check_integer, check_real
+from ._moved import into, moved_keywords
 from .planar_flow import PlanarFlow
 from .robust import M_ESTIMATORS, RAYLEIGH_MEDIAN
 
@@ -211,6 +212,10 @@ class PlanarFitOptions:
 DEFAULT_FIT_OPTIONS = PlanarFitOptions()
 
 
+_MOVED_FIT = into("PlanarFitOptions", ("max_iter", "tol", "max_condition", "min_scale"), "options")
+
+
+@moved_keywords(_MOVED_FIT)
 def fit_planar_flows(points, flow, groups, n_groups: Optional[int] = None, weights=None, f: float = 1.0,
                      robust: Optional[str] = None, *, options: PlanarFitOptions = DEFAULT_FIT_OPTIONS) -> PlanarFits:
     """Fit the eight planar-flow parameters (Kanatani eq. 3.1) to each group of samples, batched.
@@ -256,7 +261,8 @@ def fit_planar_flows(points, flow, groups, n_groups: Optional[int] = None, weigh
         raise TypeError(f"options must be a PlanarFitOptions, got {type(options).__name__}")
     points, flow = as_float_array(points, "points"), as_float_array(flow, "flow")
     if points.ndim != 2 or points.shape[1] != 2 or flow.shape != points.shape:
-        raise ValueError(f"points and flow must both have shape (N, 2), got {points.shape} and {flow.shape}")
+        raise ValueError(f"points and flow must both have shape (N, 2), got {points.shape} and {flow.shape} (the "
+                         "batched fit takes the samples as (N, 2) arrays; fit_planar_flow takes x, y, u, v)")
     x, y, u, v = points[:, 0], points[:, 1], flow[:, 0], flow[:, 1]
     n = x.shape[0]
     groups = np.asarray(groups).ravel()
@@ -327,6 +333,7 @@ def _statuses(code: np.ndarray, n_used: np.ndarray, condition: np.ndarray, max_c
     return status, tuple(messages)
 
 
+@moved_keywords(_MOVED_FIT)
 def fit_planar_flow(x, y, u, v, weights=None, f: float = 1.0, robust: Optional[str] = None, *,
                     options: PlanarFitOptions = DEFAULT_FIT_OPTIONS) -> PlanarFit:
     """Fit the eight planar-flow parameters (Kanatani eq. 3.1) to flow samples.

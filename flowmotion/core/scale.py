@@ -36,6 +36,7 @@ from typing import Optional
 import numpy as np
 
 from ._checks import as_float_array, check_integer, check_last_dims, check_real, check_rotation
+from ._moved import into, moved_keywords
 
 __all__ = ["PairStructure", "StepRatio", "RotationTransport", "rotation_transport", "transported", "cell_centres_px",
            "BRIDGE_MAX_DEPTH_CHANGE", "triangulate_depths", "cell_log_medians", "pair_structure", "StructureSolution",
@@ -305,6 +306,10 @@ class StructureOptions:
 DEFAULT_STRUCTURE = StructureOptions()
 
 
+@moved_keywords({**{k: f"solution=StructureSolution(rotation, heading, {k}=...)"
+                    for k in ("usable", "rotation_sigma_px", "heading_sigma")},
+                 "R": "solution=StructureSolution(rotation=R, heading=t)", "t": "solution=StructureSolution(rotation=R, heading=t)",
+                 **into("StructureOptions", ("cells", "min_parallax_px"), "options")})
 def pair_structure(points_px, displacement_px, x1, x2, solution: StructureSolution, focal_px: float,
                    image_size: tuple, options: StructureOptions = DEFAULT_STRUCTURE) -> PairStructure:
     """The :class:`PairStructure` of one solution of a pair's flow samples.

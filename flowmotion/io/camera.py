@@ -17,11 +17,12 @@ import numpy as np
 
 from ..errors import CameraError
 from .calibration_formats import detect_format, looks_opencv_yaml, read_colmap, read_yaml
-from .camera_model import (CAMERA_MODELS, FISHEYE_DIST_SIZES, MAX_SIZE_PX, PINHOLE_DIST_SIZES, Camera, camera_model,
-                           quarter_turn_matrix)
+from .camera_model import (CAMERA_MODELS, FISHEYE_DIST_SIZES, MAX_DISTORTION, MAX_FOCAL_PX, MAX_FPS, MAX_SIZE_PX,
+                           MODEL_ALIASES, PINHOLE_DIST_SIZES, Camera, camera_model, quarter_turn_matrix)
 
 __all__ = ["Camera", "CameraError", "load_camera", "camera_from_flags", "assumed_camera", "DEFAULT_HFOV_DEG",
-           "CAMERA_MODELS", "quarter_turn_matrix", "looks_opencv_yaml"]
+           "CAMERA_MODELS", "quarter_turn_matrix", "looks_opencv_yaml", "camera_model", "MODEL_ALIASES", "MAX_SIZE_PX",
+           "MAX_FPS", "MAX_FOCAL_PX", "MAX_DISTORTION", "PINHOLE_DIST_SIZES", "FISHEYE_DIST_SIZES"]
 
 DEFAULT_HFOV_DEG = 60.0  # horizontal field of view assumed when no camera is given
 

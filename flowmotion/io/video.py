@@ -24,6 +24,7 @@ import numpy as np
 
 from ..config import DEFAULTS
 from ..core._checks import check_bool, check_integer, check_real
+from ..core._moved import into, moved_keywords
 from ..errors import OptionsError, SourceError, TimestampsError, TruncatedInputError
 
 __all__ = ["Frame", "SourceInfo", "SourceSpec", "SourceError", "TruncatedInputError", "open_source", "probe_source",
@@ -413,6 +414,8 @@ class SourceSpec:
 DEFAULT_SOURCE = SourceSpec()
 
 
+@moved_keywords(into("SourceSpec", ("fps", "start", "end", "stride", "resize", "timestamps", "keep_color", "fallback_fps",
+                                     "orientation", "decode_threads"), "spec"))
 def open_source(path, spec: SourceSpec = DEFAULT_SOURCE) -> tuple[SourceInfo, Iterator[Frame]]:
     """Open a video or image sequence; return its info and an iterator of frames.
 

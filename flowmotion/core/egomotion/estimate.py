@@ -11,6 +11,7 @@ import numpy as np
 
 from .. import kernels
 from .._checks import as_float_array, check_real
+from .._moved import into, moved_keywords
 from ..epipolar import to_rays
 from ..planar_fit import PLANAR_MOMENT_MAPS
 from ..robust import MAD_GAUSS
@@ -29,6 +30,9 @@ METHOD = "estimate_egomotion"  # Egomotion.method of this estimator's results
 
 
 # --------------------------------------------------------------------------- default estimator
+@moved_keywords(into("EstimatorConfig", ("threshold_px", "confidence", "max_hypotheses", "select_model",
+                                          "flow_precision_px", "seed", "rotation_iterations", "policy", "flow_error"),
+                      "config"))
 def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, dt: Optional[float] = None,
                        focal_px: Optional[float] = None, config: EstimatorConfig = DEFAULT_CONFIG,
                        start: Optional[Egomotion] = None) -> Egomotion:
