@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Callable, Iterator, Optional
 
 from .calibrate import AUTO_CAMERA, FALLBACK_NOTE, fallback_camera
-from .config import SETTINGS, manifest_columns, parse_text
+from .config import SETTINGS, flag_of, manifest_columns, parse_text
 from .io.camera import assumed_camera, load_camera
 from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted, NotObservableError, OptionsError,
                      OutputExistsError, TruncatedInputError)
@@ -342,7 +342,8 @@ def _other_run(previous: dict, item: "BatchItem", opts) -> str:
     changed = sorted(k for k, v in now.items() if k in before and before[k] != v)
     if changed:
         return "the same input with other settings (" + ", ".join(
-            f"{k} {before[k]!r} -> {now[k]!r}" for k in changed[:3]) + (", ..." if len(changed) > 3 else "") + ")"
+            f"{_setting_name(k)} {before[k]!r} -> {now[k]!r}" for k in changed[:3]) \
+            + (", ..." if len(changed) > 3 else "") + ")"
     return ""
 
 
@@ -358,6 +359,12 @@ def _resolve_paths(now: dict, before: dict, previous: dict) -> None:
         recorded = previous.get("ground_truth")
         resolved = recorded.get("resolved") if isinstance(recorded, dict) else None
         before["gt"] = resolved or os.path.realpath(str(before["gt"]))
+
+
+def _setting_name(key: str) -> str:
+    """A setting as a message names it: its flag (``--samples``, not ``max_samples``); a status
+    policy's field as ``status_policy.NAME``; what is not a flag (``gt``) as it is."""
+    return flag_of(key) if key in {s.name for s in SETTINGS} else key
 
 
 def _rate(pairs: int, seconds: float) -> float:

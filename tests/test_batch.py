@@ -272,7 +272,7 @@ def test_a_rerun_skips_only_the_same_input_with_the_same_settings(clips, tmp_pat
     assert first.rows[0]["pairs_per_s"] > 0
     assert math.isnan(same.rows[0]["pairs_per_s"])  # nothing measured by that batch: null, not another run's rate
     assert moved.rows[0]["status"] == "failed" and "another input" in moved.rows[0]["message"]
-    assert flow.rows[0]["status"] == "failed" and "flow 'dis-medium' -> 'dis-fast'" in flow.rows[0]["message"]
+    assert flow.rows[0]["status"] == "failed" and "--flow 'dis-medium' -> 'dis-fast'" in flow.rows[0]["message"]
     assert recamera.rows[0]["status"] == "failed" and "another camera" in recamera.rows[0]["message"]
     assert (tmp_path / "out" / "corridor" / "motion.csv").read_bytes() == kept
     assert [r["status"] for r in (wide.rows + wide_again.rows)] == ["completed", "skipped"]
