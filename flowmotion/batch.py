@@ -849,6 +849,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, settings: B
             _wait_for_workers(client, notice)
         threads = sum(_nthreads(client).values()) or 1
         by_host = _worker_threads_by_host(client)
+        batch.check_imports(client)
     except EngineError as exc:
         batch.not_run(exc)
         batch.save()
@@ -932,6 +933,28 @@ class _Batch:
         self.pending.append((i, (item.input, plan.settings, source, item.name), n_pairs))
         self.state["pairs_total"] += n_pairs
         self.plans.append((plan, opts, messages, n_pairs))
+
+    def check_imports(self, client) -> None:
+        """Fail, in one line each, the inputs whose registered flow method or estimator the
+        workers cannot import (Dask pickles a module's function by reference; without this the
+        input's chunks failed with Dask's multi-line deserialization error)."""
+        cannot: dict = {}
+        for i, (path, settings, source, name), n in list(self.pending):
+            for what, module, qualname in settings.imported_functions():
+                if (module, qualname) not in cannot:
+                    answers = client.run(_import_error, module, qualname)
+                    cannot[(module, qualname)] = next((f"{w}: {e}" for w, e in answers.items() if e), "")
+                why = cannot[(module, qualname)]
+                if why:
+                    self.pending = [p for p in self.pending if p[0] != i]
+                    self.plans[i] = None
+                    self.state["pairs_total"] -= n
+                    self.state["failed"] += 1
+                    message = (f"the Dask workers cannot import {module}.{qualname}, the {what} ({why}): install "
+                               f"the module there, put it on their PYTHONPATH or client.upload_file it")
+                    self.rows[i].update(status="failed", run_dir="", message=message)
+                    self.say(f"{name}: failed: {message}")
+                    break
 
     def tasks(self, threads: int, by_host: dict, chunk_pairs: Optional[int], decode_threads: Optional[int]) -> list:
         """The chunks to measure, ``(item index, chunk, (path, settings, source, first, end, name))``:
@@ -1037,6 +1060,19 @@ class _Batch:
         self.state["inputs_done"] += 1
         self.report(current=self.items[i].name)
         self.save()
+
+
+def _import_error(module: str, qualname: str) -> str:
+    """On a worker: "" when ``module.qualname`` imports, else why not (one line)."""
+    import importlib
+
+    try:
+        target = importlib.import_module(module)
+        for part in qualname.split("."):
+            target = getattr(target, part)
+    except Exception as exc:  # noqa: BLE001 - said, in one line
+        return f"{type(exc).__name__}: {exc}"
+    return ""
 
 
 def _other_camera(before: dict, item: BatchItem, hfov: float) -> str:

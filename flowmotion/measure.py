@@ -203,16 +203,30 @@ class MeasureSettings:
         object.__setattr__(self, "added_flow", added_flow_method(self.flow))
         object.__setattr__(self, "added_estimator", _added_estimator(self.estimator))
 
+    def _added_functions(self) -> list:
+        """``(key, what, function, module, qualname)`` of the added flow method's factory and
+        estimator (none for built-in ones)."""
+        out = []
+        for key, what, function in (("flow", f"flow method {self.flow!r}", self.added_flow.factory if self.added_flow else None),
+                                    ("estimator", f"estimator {self.estimator!r}",
+                                     self.added_estimator[1] if self.added_estimator else None)):
+            if function is not None:
+                out.append((key, what, function, getattr(function, "__module__", None),
+                            getattr(function, "__qualname__", "")))
+        return out
+
     @property
     def registered(self) -> dict:
         """The flow method and estimator registered after import, as ``module.name`` of their
         functions (summary.json's ``registered``): {} with the built-in ones."""
-        out = {}
-        for key, function in (("flow", self.added_flow.factory if self.added_flow else None),
-                              ("estimator", self.added_estimator[1] if self.added_estimator else None)):
-            if function is not None:
-                out[key] = f"{getattr(function, '__module__', '?')}.{getattr(function, '__qualname__', repr(function))}"
-        return out
+        return {key: f"{module}.{name or repr(function)}" for key, _, function, module, name in self._added_functions()}
+
+    def imported_functions(self) -> list:
+        """``(what, module, qualname)`` of the added functions that pickle by reference (defined
+        at the top level of a module, not ``__main__``): what a Dask worker must be able to
+        import (:func:`flowmotion.batch.run_batch` checks it)."""
+        return [(what, module, name) for _, what, _, module, name in self._added_functions()
+                if _by_reference(module, name)]
 
     def check_worker_processes(self) -> None:
         """Raise :class:`~flowmotion.errors.OptionsError` unless worker processes started from
@@ -222,18 +236,18 @@ class MeasureSettings:
         workers do not run), nor inside a function, nor a lambda. (Dask pickles such
         functions by value; a function of a module by reference: a cluster's workers must
         import that module, docs/extending.md.)"""
-        added = []
-        if self.added_flow is not None:
-            added.append((f"flow method {self.flow!r}", self.added_flow.factory))
-        if self.added_estimator is not None:
-            added.append((f"estimator {self.estimator!r}", self.added_estimator[1]))
-        for what, function in added:
-            module, name = getattr(function, "__module__", None), getattr(function, "__qualname__", "")
-            if module in (None, "__main__") or "<" in name:
+        for _, what, function, module, name in self._added_functions():
+            if not _by_reference(module, name):
                 where = "the script run as __main__" if module == "__main__" else f"{module}: {name or function!r}"
                 raise OptionsError(f"the {what} is defined in {where}: --jobs N worker processes cannot load it; "
                                    f"define it at the top level of an importable module, or measure with --jobs 1 "
                                    f"(RunOptions(jobs=1))")
+
+
+def _by_reference(module: Optional[str], qualname: str) -> bool:
+    """Whether a function of ``module`` named ``qualname`` pickles by its name (a top-level
+    function of an importable module) rather than not at all or by value."""
+    return module not in (None, "__main__") and bool(qualname) and "<" not in qualname
 
 
 @dataclass(frozen=True)

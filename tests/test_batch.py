@@ -802,3 +802,37 @@ def test_a_flow_method_and_estimator_registered_here_measure_on_dask_workers(cli
         ESTIMATORS.clear(), ESTIMATORS.update(saved[1])
     assert [r["status"] for r in res.rows] == ["completed"], res.rows
     same_outputs(tmp_path / "run", tmp_path / "batch" / res.rows[0]["name"])
+
+
+def test_a_registered_method_the_workers_cannot_import_fails_its_input_in_one_line(clips, tmp_path):
+    """Dask pickles a module's function by reference: a method from a module the workers do not
+    have failed every chunk with Dask's multi-line deserialization error; now the input fails
+    before any chunk, in one line naming the module, and the others run."""
+    import types
+
+    from distributed import Client, LocalCluster
+
+    from flowmotion.flow import FLOW_METHODS, register_flow_method
+    from tests import extension_example
+
+    module = types.ModuleType("flowmotion_test_client_only")  # in this process only
+    module.coarse_farneback = extension_example.coarse_farneback
+    exec("def coarse_farneback():\n    from tests.extension_example import coarse_farneback as f\n    return f()\n",
+         module.__dict__)
+    sys.modules[module.__name__] = module
+    saved = dict(FLOW_METHODS)
+    register_flow_method("client-only", "dense", module.coarse_farneback)
+    try:
+        items = collect_inputs([str(clips["walk"]["video"]), str(clips["pan"]["video"])])
+        items = [replace(items[0], settings={"flow": "client-only"}), items[1]]
+        with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+                Client(cluster) as client:
+            said = []
+            res = run_batch(items, tmp_path / "out", client, fm.RunOptions(recording=False), notice=said.append)
+    finally:
+        FLOW_METHODS.clear(), FLOW_METHODS.update(saved)
+        del sys.modules[module.__name__]
+    assert [r["status"] for r in res.rows] == ["failed", "completed"], res.rows
+    message = res.rows[0]["message"]
+    assert "cannot import flowmotion_test_client_only.coarse_farneback, the flow method 'client-only'" in message
+    assert "\n" not in message and any("cannot import" in s for s in said)
