@@ -1041,6 +1041,10 @@ class _RunWriter:
         if self.write_failure is not None:  # the rows that waited (held by the tracker) cannot go either
             self.pending.clear()
             return
+        if self.pending and self.account.written == 0 and self.outdir.previous is not None:
+            # A stop asked for before the first row (Ctrl-C while it was measured): the previous
+            # outputs are put back, not replaced by one pair (the check after each write came late).
+            raise_if_stopped()
         while self.pending:
             pair = self.pending.popleft()
             self._check_ground_truth_times(pair.measurement)

@@ -112,6 +112,31 @@ def test_an_overwrite_interrupted_before_its_first_pair_says_its_own_pairs(clip,
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 
+def test_an_overwrite_stopped_while_its_first_pair_is_measured_keeps_the_previous_outputs(clip, tmp_path, monkeypatch):
+    """Review: a Ctrl-C that came while the first pair was measured was only taken after that
+    pair was written, and the previous outputs were gone ("1 frame pair written"); on a first
+    run after install the first pair waits a minute or two for the kernels to compile."""
+    import os
+    import signal
+
+    from flowmotion import pipeline
+
+    out = tmp_path / "out"
+    assert run_clip(clip, out).exit_code == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    measure = pipeline.measure_pair
+
+    def measured_then_ctrl_c(prev, frame, settings):
+        m = measure(prev, frame, settings)
+        os.kill(os.getpid(), signal.SIGINT)  # taken by the run's handler: a stop request, not an exception
+        return m
+
+    monkeypatch.setattr("flowmotion.pipeline.measure_pair", measured_then_ctrl_c)
+    line = one_line_error(run_clip(clip, out, "--overwrite", "--jobs", 1), 130)
+    assert "0 frame pairs written, the previous outputs in" in line, line
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
 def test_overwrite_removes_stale_outputs_only(clip, tmp_path):
     out = tmp_path / "out"
     res = invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "-q", "--samples", 400)
