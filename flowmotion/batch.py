@@ -321,6 +321,7 @@ def _other_run(previous: dict, item: "BatchItem", opts) -> str:
     from dataclasses import asdict
 
     from .core.status_policy import DEFAULT_POLICY
+    from .measure import registered_names
     from .pipeline import run_policy, summary_settings
 
     given = previous.get("input", {})
@@ -339,6 +340,7 @@ def _other_run(previous: dict, item: "BatchItem", opts) -> str:
     if item.gt_found and before.get("gt") is None and any(
             _GT_LEFT_OUT in str(n) for n in previous.get("notices", [])):
         now["gt"] = None  # found beside the input and left out (another clock) then, as it would be now
+    now["registered"], before["registered"] = registered_names(opts.flow, opts.estimator), previous.get("registered", {})
     changed = sorted(k for k, v in now.items() if k in before and before[k] != v)
     if changed:
         return "the same input with other settings (" + ", ".join(
@@ -1040,7 +1042,12 @@ class _Batch:
             return
         except Exception as exc:  # noqa: BLE001 - this input failed; the batch goes on
             win.drop(i)
-            row.update(status="failed", pairs=0, counts={}, pairs_per_s=0.0,
+            from .pipeline import run_ending
+
+            # what the run wrote before it failed (a full disk after 89 pairs: 89, not 0)
+            wrote = _written(run_dir, worker_s[0], exc) if run_ending(exc).pairs_written else \
+                {"pairs": 0, "counts": {}, "pairs_per_s": 0.0}
+            row.update(status="failed", **wrote,
                        message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}")
             self.state["failed"] += 1
             self.say(f"{item.name}: failed: {exc}")
@@ -1084,9 +1091,18 @@ def _other_camera(before: dict, item: BatchItem, hfov: float) -> str:
         same = "calibration" in before or source.startswith(FALLBACK_NOTE)
         return "" if same else f"the same input with another camera ({source!r} -> 'auto')"
     if item.camera:
-        resolved = before.get("resolved") or (os.path.realpath(source.split("#", 1)[0]) if source else "")
-        same = not before.get("assumed") and resolved == os.path.realpath(str(item.camera).split("#", 1)[0])
-        return "" if same else f"the same input with another camera ({source!r} -> {item.camera!r})"
+        from .pipeline import camera_file_identity
+
+        now = camera_file_identity(item.camera)
+        path, _, name = source.partition("#")
+        resolved = before.get("resolved") or (os.path.realpath(path) + (f"#{name}" if name else "") if path else "")
+        same = not before.get("assumed") and resolved == now.get("resolved") \
+            and before.get("sha256", now.get("sha256")) == now.get("sha256")
+        if same:
+            return ""
+        if resolved == now.get("resolved"):
+            return f"the same input with another camera ({resolved} was edited since that run)"
+        return f"the same input with another camera ({resolved or source!r} -> {now.get('resolved')!r})"
     assumed = assumed_camera(2, 2, hfov).source  # the source names the field of view, not the size
     return "" if source == assumed else f"the same input with another camera ({source!r} -> {assumed!r})"
 

@@ -219,7 +219,7 @@ class MeasureSettings:
     def registered(self) -> dict:
         """The flow method and estimator registered after import, as ``module.name`` of their
         functions (summary.json's ``registered``): {} with the built-in ones."""
-        return {key: f"{module}.{name or repr(function)}" for key, _, function, module, name in self._added_functions()}
+        return {key: _function_name(function) for key, _, function, _, _ in self._added_functions()}
 
     def imported_functions(self) -> list:
         """``(what, module, qualname)`` of the added functions that pickle by reference (defined
@@ -242,6 +242,19 @@ class MeasureSettings:
                 raise OptionsError(f"the {what} is defined in {where}: --jobs N worker processes cannot load it; "
                                    f"define it at the top level of an importable module, or measure with --jobs 1 "
                                    f"(RunOptions(jobs=1))")
+
+
+def registered_names(flow: str, estimator: str) -> dict:
+    """What a run with flow method ``flow`` and estimator ``estimator`` records as summary.json's
+    ``registered`` in this process now (:attr:`MeasureSettings.registered`): batch compares it
+    with a completed run's before skipping it (the same name may be another function)."""
+    method, added = added_flow_method(flow), _added_estimator(estimator)
+    out = {"flow": _function_name(method.factory)} if method is not None else {}
+    return {**out, **({"estimator": _function_name(added[1])} if added is not None else {})}
+
+
+def _function_name(function) -> str:
+    return f"{getattr(function, '__module__', None)}.{getattr(function, '__qualname__', '') or repr(function)}"
 
 
 def _by_reference(module: Optional[str], qualname: str) -> bool:

@@ -19,6 +19,7 @@ motion, and whatever it holds is written when the run ends, however it ends.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -1223,12 +1224,24 @@ def run_ending(exc: BaseException) -> RunEnding:
 
 
 def _camera_file(camera: Camera) -> dict:
-    """``{"resolved": path}``: the camera file a run read, resolved (batch compares it from any
-    current folder); {} for an assumed or estimated camera."""
-    source = str(camera.source or "").split("#", 1)[0]
-    if camera.assumed or not source or not os.path.isfile(source):
+    """``{"resolved": path[#name], "sha256": ...}``: the camera file a run read, resolved (with
+    the camera selected in it), and its content's hash - what batch compares before skipping a
+    completed run, from any current folder; {} for an assumed or estimated camera."""
+    return camera_file_identity(camera.source) if not camera.assumed else {}
+
+
+def camera_file_identity(source) -> dict:
+    """A camera file named ``source`` (``path`` or ``path#name``) as summary.json records it:
+    ``resolved`` (the absolute path and the selection) and ``sha256`` of its bytes; {} when it
+    is not a readable file."""
+    path, _, name = str(source or "").partition("#")
+    try:
+        digest = hashlib.sha256(Path(path).read_bytes()).hexdigest() if path and os.path.isfile(path) else None
+    except OSError:
+        digest = None
+    if digest is None:
         return {}
-    return {"resolved": os.path.realpath(source)}
+    return {"resolved": os.path.realpath(path) + (f"#{name}" if name else ""), "sha256": digest}
 
 
 def _initial_summary(plan: "RunPlan", input_path, opts: RunOptions, jobs: int, notices: list, files: dict,

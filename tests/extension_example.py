@@ -15,6 +15,12 @@ def coarse_farneback():
     return flow
 
 
+def fine_farneback():
+    def flow(a, b):
+        return cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 3, 9, 3, 5, 1.1, 0)
+    return flow
+
+
 def linear_unweighted(x, u, dt, weights, focal_px, settings, seed, start=None):
     return egomotion_linear(x, u)
 

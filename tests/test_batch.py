@@ -264,6 +264,11 @@ def test_a_rerun_skips_only_the_same_input_with_the_same_settings(clips, tmp_pat
         copy = tmp_path / "copy.json"
         shutil.copy(walk.camera, copy)
         recamera = run_batch([replace(walk, camera=str(copy))], tmp_path / "out", client, opts)
+        copied = run_batch([replace(walk, camera=str(copy))], tmp_path / "copied", client, opts)
+        edit = json.loads(copy.read_text())
+        edit["K"][0][0] *= 1.01  # the same file, another focal length
+        copy.write_text(json.dumps(edit))
+        edited = run_batch([replace(walk, camera=str(copy))], tmp_path / "copied", client, opts)
         bare = [replace(walk, camera=None)]
         wide = run_batch(bare, tmp_path / "bare", client, opts, BatchSettings(hfov=90.0))
         wide_again = run_batch(bare, tmp_path / "bare", client, opts, BatchSettings(hfov=90.0))
@@ -274,6 +279,8 @@ def test_a_rerun_skips_only_the_same_input_with_the_same_settings(clips, tmp_pat
     assert moved.rows[0]["status"] == "failed" and "another input" in moved.rows[0]["message"]
     assert flow.rows[0]["status"] == "failed" and "--flow 'dis-medium' -> 'dis-fast'" in flow.rows[0]["message"]
     assert recamera.rows[0]["status"] == "failed" and "another camera" in recamera.rows[0]["message"]
+    assert copied.rows[0]["status"] == "completed" and edited.rows[0]["status"] == "failed"
+    assert "was edited since that run" in edited.rows[0]["message"]
     assert (tmp_path / "out" / "corridor" / "motion.csv").read_bytes() == kept
     assert [r["status"] for r in (wide.rows + wide_again.rows)] == ["completed", "skipped"]
     assert narrow.rows[0]["status"] == "failed" and "assumed 90 deg" in narrow.rows[0]["message"] \
@@ -797,11 +804,19 @@ def test_a_flow_method_and_estimator_registered_here_measure_on_dask_workers(cli
         with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
                 Client(cluster) as client:
             res = run_batch(collect_inputs([str(video)]), tmp_path / "batch", client, opts)
+            again = run_batch(collect_inputs([str(video)]), tmp_path / "batch", client, opts)
+            from flowmotion.flow import register_flow_method
+
+            register_flow_method(extension_example.FLOW_NAME, "dense", extension_example.fine_farneback)
+            other = run_batch(collect_inputs([str(video)]), tmp_path / "batch", client, opts)
     finally:
         FLOW_METHODS.clear(), FLOW_METHODS.update(saved[0])
         ESTIMATORS.clear(), ESTIMATORS.update(saved[1])
     assert [r["status"] for r in res.rows] == ["completed"], res.rows
     same_outputs(tmp_path / "run", tmp_path / "batch" / res.rows[0]["name"])
+    assert again.rows[0]["status"] == "skipped"
+    # the same name registered to another function: not the completed run's method
+    assert other.rows[0]["status"] == "failed" and "fine_farneback" in other.rows[0]["message"], other.rows
 
 
 def test_a_registered_method_the_workers_cannot_import_fails_its_input_in_one_line(clips, tmp_path):
@@ -836,3 +851,31 @@ def test_a_registered_method_the_workers_cannot_import_fails_its_input_in_one_li
     message = res.rows[0]["message"]
     assert "cannot import flowmotion_test_client_only.coarse_farneback, the flow method 'client-only'" in message
     assert "\n" not in message and any("cannot import" in s for s in said)
+
+
+def test_an_input_that_fails_after_writing_pairs_counts_them(clips, tmp_path, monkeypatch):
+    """Review: a full disk after 89 pairs left 89 whole rows in the folder but a row saying
+    'failed, pairs 0'; the row says what the folder holds."""
+    from distributed import Client, LocalCluster
+
+    from flowmotion.errors import OutputError
+    from flowmotion.sinks import RegionsSink
+
+    write = RegionsSink.write
+    calls = []
+
+    def full_after_four(self, pair):
+        calls.append(1)
+        if len(calls) > 4:
+            raise OutputError("cannot write regions.csv: No space left on device")
+        write(self, pair)
+
+    monkeypatch.setattr(RegionsSink, "write", full_after_four)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        res = run_batch(collect_inputs([str(clips["walk"]["video"])]), tmp_path / "out", client,
+                        fm.RunOptions(recording=False))
+    row = res.rows[0]
+    assert row["status"] == "failed" and "No space left" in row["message"]
+    rows = (tmp_path / "out" / row["name"] / "motion.csv").read_text().splitlines()[1:]
+    assert row["pairs"] == len(rows) >= 4 and sum(row["counts"].values()) == row["pairs"]
