@@ -262,9 +262,15 @@ def _run_ending_warning(result: dict) -> Optional[str]:
     return f"the run's summary.json says {status!r}: {pairs} pairs evaluated, not the whole input"
 
 
-def _process_state(pid) -> str:
+def _process_state(pid, run_dir: Path) -> str:
     """``alive``, ``gone`` or ``unknown``: whether the process that wrote a "running" summary
-    still exists (this machine's process table; a pid reused since is counted alive)."""
+    still runs. A run holds its folder's lock (``flock``, docs/pipeline.md) while it writes: a
+    lock nobody holds proves the run gone whatever its pid (a pid reused since, a folder copied
+    from another machine); where the file system has no ``flock``, this machine's process table
+    (a pid reused since is counted alive)."""
+    held = _folder_locked(run_dir)
+    if held is not None:
+        return "alive" if held else "gone"
     if not isinstance(pid, int) or pid <= 0:
         return "unknown"
     try:
@@ -274,6 +280,25 @@ def _process_state(pid) -> str:
     except (PermissionError, OSError):
         return "alive"  # someone else's process has that pid now, or ours: not provably gone
     return "alive"
+
+
+def _folder_locked(run_dir: Path) -> Optional[bool]:
+    """Whether a process holds ``run_dir``'s writer lock (None: no ``flock`` there)."""
+    import errno
+    import fcntl
+
+    try:
+        fd = os.open(run_dir, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)  # released at once: a run starting now is not kept out
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    except OSError as exc:
+        return True if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES) else None
+    finally:
+        os.close(fd)
 
 
 GYRO_MAX_OFFSET_S = 0.5  # the automatic time offset's search: +- this
@@ -456,7 +481,7 @@ class _Evaluation:
         self.stride = _run_stride(run_summary, self.frames)
         result["frames_per_pair"] = self.stride
         if result["run_status"] == "running":  # still running, or killed (SIGKILL, a crash: it could not say)
-            result["run_process"] = _process_state(run_summary.get("pid"))
+            result["run_process"] = _process_state(run_summary.get("pid"), run_dir)
         ending = _run_ending_warning(result)
         if ending:
             warnings.append(ending)

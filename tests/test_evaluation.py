@@ -1,6 +1,8 @@
 """Evaluation metrics and flowmotion eval against constructed ground truth."""
 
+import fcntl
 import json
+import os
 import re
 
 import numpy as np
@@ -551,12 +553,19 @@ def test_eval_json_keeps_the_warning_that_the_run_did_not_complete(synth_clips, 
     run_dir = tmp_path / "run"
     fm.run(paths["video"], run_dir, load_camera(paths["camera"]), RunOptions(recording=False, jobs=1, end=6))
     summary = json.loads((run_dir / "summary.json").read_text())
-    cases = (("interrupted", None, "summary.json says 'interrupted': 5 pairs evaluated, not the whole input"),
-             ("running", 2 ** 22 + 1, "the run was killed"),  # a pid above Linux's pid_max: gone
-             ("running", None, "the run is still running"))  # pid None: this process's, alive
-    for status, pid, said in cases:
+    cases = (("interrupted", None, False, "summary.json says 'interrupted': 5 pairs evaluated, not the whole input"),
+             ("running", 2 ** 22 + 1, False, "the run was killed"),  # a pid above Linux's pid_max: gone
+             ("running", None, False, "the run was killed"),  # this process's pid, but the folder's lock is free
+             ("running", None, True, "the run is still running"))  # the folder locked, as a running run holds it
+    for status, pid, locked, said in cases:
         (run_dir / "summary.json").write_text(json.dumps({**summary, "status": status, "pid": pid or summary["pid"]}))
-        res = CliRunner().invoke(app, ["eval", str(run_dir), "--gt", str(paths["groundtruth"]), "-q"])
+        holder = os.open(run_dir, os.O_RDONLY)
+        if locked:
+            fcntl.flock(holder, fcntl.LOCK_EX)  # another open file description: eval's own lock attempt fails
+        try:
+            res = CliRunner().invoke(app, ["eval", str(run_dir), "--gt", str(paths["groundtruth"]), "-q"])
+        finally:
+            os.close(holder)
         assert res.exit_code == 0, res.stderr
         warnings = json.loads((run_dir / "eval.json").read_text())["warnings"]
         assert [w for w in warnings if said in w], (status, warnings)
