@@ -327,7 +327,7 @@ def _other_run(previous: dict, item: "BatchItem", opts) -> str:
     given = previous.get("input", {})
     resolved = given.get("resolved") or (os.path.realpath(given["path"]) if given.get("path") else "")
     if resolved != os.path.realpath(item.input):
-        return f"another input ({given.get('path', '?')})"
+        return f"another input ({resolved or given.get('path', '?')}; this one is {os.path.realpath(item.input)})"
     policy = run_policy(opts)
     neutral = set(_RESULT_NEUTRAL_SETTINGS) | (set() if opts.smooth else set(_SMOOTHING_SETTINGS))
     now = json.loads(json.dumps({k: v for k, v in summary_settings(opts, policy).items() if k not in neutral},
