@@ -14,7 +14,7 @@ import numpy as np
 GENERAL = ("ok", "uncertain", "ambiguous")
 
 
-def _integrate(omega, v, dt, steps):
+def integrate_positions(omega, v, dt, steps):
     """Positions (N + 1, 3) from per-pair omega (rad/s), unit headings and step lengths."""
     from flowmotion.core.trajectory import integrate_step
 
@@ -51,8 +51,8 @@ def trajectory_statistics(run_dir: Path, gt_path: Path) -> dict | None:
     def ate(positions):
         return absolute_trajectory_error(positions, gt, with_scale=True)["rmse"] / path
 
-    constant = _integrate(np.where(np.isfinite(omega), omega, np.nan), v, dt, dt)  # unit speed
-    bound = _integrate(omega, v, dt, gt_steps)
+    constant = integrate_positions(np.where(np.isfinite(omega), omega, np.nan), v, dt, dt)  # unit speed
+    bound = integrate_positions(omega, v, dt, gt_steps)
     reference = reference_rows([int(r["frame"]) for r in rows], [int(r["scale_reference"]) for r in rows])
     errors = step_ratio_errors(step_lengths(est), gt_steps, reference)
     measured = errors[(source[1:] == "ratio")]
