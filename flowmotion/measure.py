@@ -71,11 +71,16 @@ PILOT_CONFIG = EstimatorConfig(max_hypotheses=128, local_optimization=2, rotatio
 
 
 # --------------------------------------------------------------------------- estimators
-def estimator_config(s: "MeasureSettings", seed: int, base: EstimatorConfig = DEFAULT_CONFIG,
-                     covariance: bool = True) -> EstimatorConfig:
-    """``base`` with the run's estimator settings and status policy, a pair's ``seed`` and, with
-    ``covariance``, the flow method's error model (:func:`flowmotion.flow.flow_error_model`)."""
-    return replace(base, threshold_px=s.threshold_px, flow_precision_px=s.flow_precision_px, seed=seed,
+def estimator_config(s: "MeasureSettings", seed: int, pilot: bool = False) -> EstimatorConfig:
+    """The run's estimator configuration (:attr:`MeasureSettings.estimator_base`, or the pilot's)
+    with a pair's ``seed``."""
+    return (s.pilot_base if pilot else s.estimator_base).with_seed(seed)
+
+
+def _run_estimator_config(s: "MeasureSettings", base: EstimatorConfig, covariance: bool) -> EstimatorConfig:
+    """``base`` with the run's estimator settings and status policy and, with ``covariance``, the
+    flow method's error model (:func:`flowmotion.flow.flow_error_model`)."""
+    return replace(base, threshold_px=s.threshold_px, flow_precision_px=s.flow_precision_px, seed=s.seed,
                    policy=s.policy, flow_error=flow_error_model(s.flow) if covariance else None)
 
 
@@ -161,6 +166,9 @@ class MeasureSettings:
         Encode the second frame for the recording at this quality (None: no image).
     jpeg_every, jpeg_origin : int
         Only frames whose index is ``jpeg_origin`` plus a multiple of ``jpeg_every``.
+    estimator_base, pilot_base
+        Not given: the estimator's configuration for this run's settings (:func:`estimator_config`
+        adds a pair's seed), and the pilot estimate's.
     added_flow, added_estimator
         Not given: the flow method's and the estimator's registry entries when they were
         registered in this process after flowmotion was imported
@@ -189,6 +197,8 @@ class MeasureSettings:
     jpeg_origin: int = 0
     added_flow: Optional[FlowMethod] = field(default=None, init=False, repr=False, compare=False)
     added_estimator: Optional[tuple] = field(default=None, init=False, repr=False, compare=False)
+    estimator_base: Optional[EstimatorConfig] = field(default=None, init=False, repr=False, compare=False)
+    pilot_base: Optional[EstimatorConfig] = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.flow not in FLOW_METHODS:
@@ -202,6 +212,9 @@ class MeasureSettings:
             raise OptionsError(f"policy must be a StatusPolicy, got {type(self.policy).__name__}")
         object.__setattr__(self, "added_flow", added_flow_method(self.flow))
         object.__setattr__(self, "added_estimator", _added_estimator(self.estimator))
+        # made once per run, not per pair (each EstimatorConfig checks its fields)
+        object.__setattr__(self, "estimator_base", _run_estimator_config(self, DEFAULT_CONFIG, covariance=True))
+        object.__setattr__(self, "pilot_base", _run_estimator_config(self, PILOT_CONFIG, covariance=False))
 
     def _added_functions(self) -> list:
         """``(key, what, function, module, qualname)`` of the added flow method's factory and
@@ -839,7 +852,7 @@ class _PairPasses:
                 seen = np.isfinite(x1p).all(axis=1) & np.isfinite(x2p).all(axis=1)
                 x1p, x2p = x1p[seen], x2p[seen]
                 pilot = estimate_egomotion(x1p, (x2p - x1p) / dt, dt=dt, focal_px=cam.focal_px,
-                                           config=estimator_config(settings, seed, PILOT_CONFIG, covariance=False))
+                                           config=estimator_config(settings, seed, pilot=True))
                 if pilot.ok:
                     pilot_omega = pilot.omega
                     H = derotation_warp(cam, pilot, dt, settings.prewarp_min_px, PREWARP_AGREEMENT_PX)

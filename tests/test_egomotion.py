@@ -202,6 +202,9 @@ def test_every_setting_of_the_estimator_is_checked_where_it_is_made():
         with pytest.raises(error, match=message):
             fm.EstimatorConfig(**change)
     assert fm.EstimatorConfig(max_hypotheses=np.int64(64), threshold_px=np.float32(1.5)).max_hypotheses == 64
+    assert fm.EstimatorConfig(threshold_px=1.5).with_seed(7) == fm.EstimatorConfig(threshold_px=1.5, seed=7)
+    with pytest.raises(TypeError, match="seed must be an integer or None"):
+        fm.EstimatorConfig().with_seed("7")
     x = np.random.default_rng(0).uniform(-0.5, 0.5, (50, 2))
     with pytest.raises(TypeError, match="start must be an Egomotion"):
         fm.estimate_egomotion(x, 0.01 * x, dt=1 / 30, start="x")

@@ -42,10 +42,14 @@ def check_rotation(R, name: str = "R", atol: float = 1e-6) -> np.ndarray:
 
 
 def _is_integer(value) -> bool:
+    if type(value) is int:  # the common case first: the ABC checks below cost microseconds each
+        return True
     return isinstance(value, (numbers.Integral, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
 def _is_real(value) -> bool:
+    if type(value) in (float, int):
+        return True
     return isinstance(value, (numbers.Real, np.floating, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Optional
@@ -361,6 +362,16 @@ class EstimatorConfig:
                 check_integer(value, name, low, high)
             else:
                 check_real(value, name, low, high, lower_open=low_open, upper_open=high_open)
+
+
+    def with_seed(self, seed: Optional[int]) -> "EstimatorConfig":
+        """This configuration with another ``seed`` (checked); the other fields, checked when it
+        was made, are not checked again (the pipeline's per-pair copy: ``replace`` re-checks
+        every field, about 50 us)."""
+        check_integer(seed, "seed", 0, optional=True)
+        out = copy.copy(self)
+        object.__setattr__(out, "seed", seed)
+        return out
 
 
 # EstimatorConfig's numbers and switches: kind, bounds and whether each bound is open
