@@ -34,9 +34,18 @@ def check_focal(f) -> float:
 def check_rotation(R, name: str = "R", atol: float = 1e-6) -> np.ndarray:
     """Return ``R`` (..., 3, 3) after checking that it is a proper rotation."""
     R = check_last_dims(as_float_array(R, name), (3, 3), name)
-    eye = np.eye(3)
-    orth = np.abs(np.swapaxes(R, -1, -2) @ R - eye).max() if R.size else 0.0
-    if orth > atol or np.any(np.linalg.det(R) < 0):
+    if R.shape == (3, 3):  # one matrix (the per-pair case): in floats, without numpy's per-call cost
+        a, b, c = R.tolist()  # rows; (R^T R)_ij is column i . column j
+        orth = 0.0
+        for i in range(3):
+            for j in range(i, 3):
+                orth = max(orth, abs(a[i] * a[j] + b[i] * b[j] + c[i] * c[j] - (1.0 if i == j else 0.0)))
+        det = a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])
+        proper = orth <= atol and det > 0  # NaN fails both
+    else:
+        orth = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max() if R.size else 0.0
+        proper = not (orth > atol or np.any(np.linalg.det(R) < 0))
+    if not proper:
         raise ValueError(f"{name} must be a proper rotation matrix (R^T R = I, det R = +1)")
     return R
 

@@ -270,11 +270,12 @@ class StructureSolution:
         check_real(self.rotation_sigma_px, "rotation_sigma_px", 0.0)
         check_real(self.heading_sigma, "heading_sigma", 0.0)
         rotation = as_float_array(self.rotation, "rotation")
-        if rotation.shape != (3, 3) or not np.all(np.isfinite(rotation)):
+        if rotation.shape != (3, 3) or not np.isfinite(rotation).all():
             raise ValueError(f"rotation must be a finite 3x3 rotation matrix, got {self.rotation!r}"[:200])
         object.__setattr__(self, "rotation", check_rotation(rotation, "rotation"))
-        heading = check_last_dims(as_float_array(self.heading, "heading"), (3,), "heading")
-        if heading.shape != (3,) or not abs(float(np.linalg.norm(heading)) - 1.0) < 1e-6:  # NaN too
+        heading = as_float_array(self.heading, "heading")
+        x, y, z = heading.tolist() if heading.shape == (3,) else (np.nan,) * 3
+        if not abs(x * x + y * y + z * z - 1.0) < 2e-6:  # NaN too
             raise ValueError(f"heading must be a unit 3-vector, got {self.heading!r}")
         object.__setattr__(self, "heading", heading)
         if self.inliers is not None:
