@@ -63,6 +63,7 @@ PREWARP_MODES = ("auto", "pilot", "off")
 WEAK_PARALLAX_PX = 0.5
 WEAK_PARALLAX_MIN_ROTATION_PX = 1.0
 PILOT_SAMPLES = 400  # correspondences of the pilot estimate (from the backward field)
+PILOT_FLOW = "dis-ultrafast"  # the pilot estimate's flow method (its backward field)
 # The pilot only predicts the rotation to warp by (a few pixels of error are the flow's to
 # find) and whether competing minima disagree: fewer hypotheses and passes than a pair's
 # own estimate.
@@ -217,16 +218,7 @@ class MeasureSettings:
         object.__setattr__(self, "pilot_base", _run_estimator_config(self, PILOT_CONFIG, covariance=False))
 
     def _added_functions(self) -> list:
-        """``(key, what, function, module, qualname)`` of the added flow method's factory and
-        estimator (none for built-in ones)."""
-        out = []
-        for key, what, function in (("flow", f"flow method {self.flow!r}", self.added_flow.factory if self.added_flow else None),
-                                    ("estimator", f"estimator {self.estimator!r}",
-                                     self.added_estimator[1] if self.added_estimator else None)):
-            if function is not None:
-                out.append((key, what, function, getattr(function, "__module__", None),
-                            getattr(function, "__qualname__", "")))
-        return out
+        return _added_functions(self.flow, self.estimator, self.added_flow, self.added_estimator)
 
     @property
     def registered(self) -> dict:
@@ -261,9 +253,19 @@ def registered_names(flow: str, estimator: str) -> dict:
     """What a run with flow method ``flow`` and estimator ``estimator`` records as summary.json's
     ``registered`` in this process now (:attr:`MeasureSettings.registered`): batch compares it
     with a completed run's before skipping it (the same name may be another function)."""
-    method, added = added_flow_method(flow), _added_estimator(estimator)
-    out = {"flow": _function_name(method.factory)} if method is not None else {}
-    return {**out, **({"estimator": _function_name(added[1])} if added is not None else {})}
+    added = _added_functions(flow, estimator, added_flow_method(flow), _added_estimator(estimator))
+    return {key: _function_name(function) for key, _, function, _, _ in added}
+
+
+def _added_functions(flow: str, estimator: str, added_flow: Optional[FlowMethod], added_estimator: Optional[tuple]) -> list:
+    """``(key, what, function, module, qualname)`` of an added flow method's factory and an added
+    estimator (none for built-in ones)."""
+    out = []
+    for key, what, function in (("flow", f"flow method {flow!r}", added_flow.factory if added_flow else None),
+                                ("estimator", f"estimator {estimator!r}", added_estimator[1] if added_estimator else None)):
+        if function is not None:
+            out.append((key, what, function, getattr(function, "__module__", None), getattr(function, "__qualname__", "")))
+    return out
 
 
 def _function_name(function) -> str:
@@ -419,14 +421,25 @@ def _cpu() -> float:
 _local = threading.local()
 
 
+def _flow_methods_used(settings: MeasureSettings) -> tuple:
+    """The flow methods a pair's measurement may call: its own, its check's backward field (and
+    the escalation's), the pilot's."""
+    checks = (settings.fb_check, FB_CHECKS[settings.fb_check].escalate)
+    backward = tuple(backward_field_method(c, settings.flow) for c in checks if c is not None)
+    return (settings.flow, PILOT_FLOW) + backward
+
+
 def _state(settings: MeasureSettings, width: int, height: int) -> dict:
     """Flow method instances, the sampler and the normalized sampling grid, per thread."""
     cache = getattr(_local, "cache", None)
     if cache is None:
         cache = _local.cache = {}
     cam = settings.camera
+    # the registry's entries too, not only their names: a method registered again under a name
+    # (a built-in's replaced) must not find the instances made by the one before
     key = (settings.flow, settings.fb_check, width, height, settings.max_samples, settings.fb_threshold_px,
-           cam.model, cam.K.tobytes(), cam.dist.tobytes())
+           cam.model, cam.K.tobytes(), cam.dist.tobytes(),
+           tuple(FLOW_METHODS.get(name) for name in _flow_methods_used(settings)))
     state = cache.get(key)
     if state is None:
         if len(cache) > 8:
@@ -450,7 +463,7 @@ def _state(settings: MeasureSettings, width: int, height: int) -> dict:
             "flow": flows[settings.flow],
             "check": primary,
             "escalation": None if escalate is None else check_state(escalate),
-            "pilot": create_flow("dis-ultrafast"),
+            "pilot": create_flow(PILOT_FLOW),
             "grid_normalized": cam.normalize(primary["sampler"].grid)
             if FLOW_METHODS[settings.flow].kind == "dense" else None,
             "cell_centres_normalized": cam.normalize(cell_centres_px(width, height)),

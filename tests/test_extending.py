@@ -174,9 +174,12 @@ def test_a_registration_is_checked_and_named_in_the_summary(registered, tmp_path
         register_estimator("x", "linear")
     paths = write_scene(render_scene("corridor", n_frames=4, size=(160, 120)), tmp_path / "sc")
     camera = load_camera(paths["camera"])
+    fm.run(paths["video"], tmp_path / "built-in", camera, fm.RunOptions(recording=False, jobs=1))
     register_flow_method("dis-medium", "dense", registered.coarse_farneback)
     result = fm.run(paths["video"], tmp_path / "replaced", camera, fm.RunOptions(recording=False, jobs=1))
     assert result.summary["registered"] == {"flow": "tests.extension_example.coarse_farneback"}
+    # measured with the method registered now, not with instances of the one before (cached per thread by name)
+    assert (tmp_path / "replaced" / "motion.csv").read_bytes() != (tmp_path / "built-in" / "motion.csv").read_bytes()
     register_flow_method("tiny", "dense", lambda: (lambda a, b: np.zeros((3, 3), np.float32)))
     with pytest.raises(OptionsError, match=r"flow method 'tiny' returned shape \(3, 3\); a dense method returns"):
         fm.run(paths["video"], tmp_path / "tiny", camera, fm.RunOptions(flow="tiny", recording=False, jobs=1))
