@@ -112,7 +112,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
         raise TypeError(f"config must be a flowmotion.EstimatorConfig, got {type(config).__name__}")
     if start is not None and not isinstance(start, Egomotion):
         raise TypeError(f"start must be an Egomotion (a first pass's estimate) or None, got {type(start).__name__}")
-    check_real(focal_px, "focal_px", 0.0, lower_open=True, optional=True)
+    focal_given = check_real(focal_px, "focal_px", 0.0, lower_open=True, optional=True)
     cfg, policy, flow_error = config, config.policy, config.flow_error
     q, uu = to_rays(x, u, projection)
     n = len(q)
@@ -127,9 +127,7 @@ def estimate_egomotion(x, u, *, projection: str = "perspective", weights=None, d
     uu = np.where(finite[:, None], uu, 0.0)
     if np.count_nonzero(w) < MIN_GENERAL_SAMPLES:
         return egomotion_failure("degenerate", n, method, f"{np.count_nonzero(w)} usable flows; at least 8 are needed")
-    focal = DEFAULT_FOCAL_PX if focal_px is None else float(focal_px)
-    if not focal > 0:
-        raise ValueError("focal_px must be positive")
+    focal = DEFAULT_FOCAL_PX if focal_given is None else focal_given
     if dt is not None and not (np.isfinite(dt) and dt > 0):
         raise ValueError("dt must be positive")
     rng = np.random.default_rng(cfg.seed)
