@@ -437,11 +437,7 @@ def open_source(path, spec: SourceSpec = DEFAULT_SOURCE) -> tuple[SourceInfo, It
     """
     if not isinstance(spec, SourceSpec):
         raise TypeError(f"spec must be a flowmotion.io.video.SourceSpec, got {type(spec).__name__}")
-    fps, fallback_fps, start, end, stride = spec.fps, spec.fallback_fps, spec.start, spec.end, spec.stride
-    if stride < 1:
-        raise SourceError("stride must be >= 1")
-    if start < 0 or (end is not None and end <= start):
-        raise SourceError("need 0 <= start < end")
+    fps, fallback_fps, start, end, stride = spec.fps, spec.fallback_fps, spec.start, spec.end, spec.stride  # checked
     info = probe_source(path, fps, spec.orientation)
     times = None
     if spec.timestamps is not None:
