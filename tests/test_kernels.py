@@ -384,3 +384,72 @@ def test_a_cut_cache_file_is_compiled_again(tmp_path):
         again = call()
         assert again.returncode == 0 and again.stdout == first.stdout, again.stderr[-2000:]
         assert call().stdout == first.stdout  # rewritten: the next process loads it
+
+
+def test_segment_sum_is_numpy_reduceat():
+    """The cells' mean parallax sums their values in np.add.reduceat's order (its first value,
+    then numpy's pairwise sum of the rest), so the kernel's sums are numpy's bit for bit."""
+    rng = np.random.default_rng(11)
+    for n in list(range(1, 300)) + [511, 512, 513, 1000, 4097]:
+        a = rng.lognormal(0, 2, n + 3)
+        assert K.segment_sum(a, 3, n) == np.add.reduceat(a[3:], [0])[0], n
+
+
+def structure_problem(seed, n=3000):
+    """A pair's samples from a random scene seen by a moving camera (640x480, f = 320 px):
+    positions, displacements, both ends' normalized coordinates, the motion and inliers;
+    with NaN flows, ends leaving the image and far points (no parallax)."""
+    rng = np.random.default_rng(seed)
+    width, height, focal = 640, 480, 320.0
+    px = np.column_stack([rng.uniform(0, width, n), rng.uniform(0, height, n)])
+    x1 = (px - [width / 2, height / 2]) / focal
+    depth = rng.uniform(1.5, 12, n)
+    depth[rng.random(n) < 0.05] = 1e6  # no parallax
+    R = exp_so3(rng.normal(0, 0.02, 3))
+    t = rng.normal(0, 1, 3)
+    t /= np.linalg.norm(t)
+    X = np.column_stack([x1, np.ones(n)]) * depth[:, None]
+    X2 = (X - 0.2 * t) @ R  # second camera at 0.2 t, rotated by R (columns: its axes)
+    x2 = X2[:, :2] / X2[:, 2:] + rng.normal(0, 2e-4, (n, 2))
+    displacement = x2 * focal + [width / 2, height / 2] - px
+    displacement[rng.random(n) < 0.02] = np.nan
+    inliers = rng.random(n) < 0.9
+    return px, displacement, x1, x2, R, t, inliers, focal, (width, height)
+
+
+def test_pair_structure_cells_are_the_numpy_code():
+    """pair_structure's cells (log inverse depth medians, counts, mean parallax, kept samples,
+    their median parallax and inverse depth): bit for bit what its numpy code gave, dtypes
+    too, with and without inliers, on scenes with NaN flows, ends outside the image, points
+    without parallax; cell_log_medians alone likewise, with tied values of different parallax
+    in a cell (their order, lexsort's, decides the parallax sum's)."""
+    from flowmotion.core.scale import StructureOptions, StructureSolution, cell_log_medians, pair_structure
+    from tests.reference import scale_numpy as scale_ref
+
+    for seed in range(6):
+        px, displacement, x1, x2, R, t, inliers, focal, size = structure_problem(seed)
+        for usable in (inliers, None):
+            for cells in (48, 300):
+                got = pair_structure(px, displacement, x1, x2, StructureSolution(R, t, usable, 0.3, 0.01), focal, size,
+                                     StructureOptions(cells=cells))
+                want = scale_ref.pair_structure(px, displacement, x1, x2, R, t, usable, 0.3, 0.01, focal, *size,
+                                                cells, StructureOptions().min_parallax_px)
+                assert got.n_samples > 100
+                for field in ("cell_px", "columns", "n_samples", "parallax_px", "rotation_log_sigma",
+                              "median_inverse_depth"):
+                    assert getattr(got, field) == getattr(want, field), field
+                for field in ("first_cells", "first_log_inverse_depth", "second_cells", "second_log_inverse_depth",
+                              "first_weights", "second_weights"):
+                    a, b = getattr(got, field), getattr(want, field)
+                    assert a.dtype == b.dtype and np.array_equal(a, b), field
+        values = np.where(np.random.default_rng(seed).random(len(px)) < 0.1, np.nan, 1 / (1 + np.floor(px[:, 0] / 8)))
+        values[:50] = -1.0
+        points = px.copy()
+        points[50:60] = np.nan
+        for parallax in (None, np.random.default_rng(seed).uniform(0, 9, len(px))):
+            got = cell_log_medians(points, values, 37, 17, parallax)
+            want = scale_ref.cell_log_medians(points, values, 37, 17, parallax)
+            for a, b in zip(got, want):
+                assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
+    empty = cell_log_medians(np.zeros((0, 2)), np.zeros(0), 10, 4)
+    assert [a.dtype for a in empty] == [np.int32, np.float32, np.int32, np.float32] and all(len(a) == 0 for a in empty)

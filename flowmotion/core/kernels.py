@@ -2254,6 +2254,165 @@ def dense_candidates(field, grid_x, grid_y, texture, valid, use_valid):
     return idx[:k].copy(), end[:k].copy()
 
 
+# --------------------------------------------------------------------------- scale: depths per cell
+# flowmotion.core.scale's cells, exactly (bit for bit) as its numpy code computed them: the same
+# logarithms, the medians of the same sorted values, and numpy's own summation order for the
+# cells' mean parallax (tests/reference/scale_numpy.py; tests/test_kernels.py).
+@njit(**_JIT_EXACT)
+def _pairwise_sum(a, lo, n):
+    """numpy's pairwise sum of ``a[lo:lo + n]`` (numpy/_core/src/umath/loops_utils.h.src:
+    sequential below 8 values, eight accumulators up to 128, halves above)."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    if n <= 128:
+        r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+        r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+        i = 8
+        while i < n - (n % 8):
+            r0 += a[lo + i]
+            r1 += a[lo + i + 1]
+            r2 += a[lo + i + 2]
+            r3 += a[lo + i + 3]
+            r4 += a[lo + i + 4]
+            r5 += a[lo + i + 5]
+            r6 += a[lo + i + 6]
+            r7 += a[lo + i + 7]
+            i += 8
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        while i < n:
+            res += a[lo + i]
+            i += 1
+        return res
+    half = n // 2
+    half -= half % 8
+    return _pairwise_sum(a, lo, half) + _pairwise_sum(a, lo + half, n - half)
+
+
+@njit(**_JIT_EXACT)
+def segment_sum(a, lo, n):
+    """``np.add.reduceat``'s sum of the segment ``a[lo:lo + n]`` (n >= 1): its first value plus
+    the pairwise sum of the others."""
+    return a[lo] + _pairwise_sum(a, lo + 1, n - 1)
+
+
+@njit(**_JIT_EXACT)
+def median_of(values):
+    """``np.median`` of a non-empty 1-D array (the mean of the two middle values for an even count)."""
+    s = np.sort(values)
+    n = len(s)
+    if n % 2:
+        return s[n // 2]
+    return (s[n // 2 - 1] + s[n // 2]) / 2
+
+
+@njit(**_JIT_EXACT)
+def cell_log_medians(px, py, values, parallax, cell_px, columns):
+    """:func:`flowmotion.core.scale.cell_log_medians`: per square cell of side ``cell_px``
+    (``columns`` across) that holds a finite positive value at a finite non-negative position,
+    the median of ``log(values)``, the count and the mean ``parallax``; cells in increasing
+    index ``row * columns + column``. Values sorted by cell, then value, ties in input order
+    (``np.lexsort``'s order), by a counting sort and an insertion sort of each cell's few."""
+    n = len(values)
+    cell = np.empty(n, np.int64)
+    logs = np.empty(n)
+    par = np.empty(n)
+    m = 0
+    for i in range(n):
+        v, x, y = values[i], px[i], py[i]
+        if not (np.isfinite(v) and v > 0 and np.isfinite(x) and np.isfinite(y) and x >= 0 and y >= 0):
+            continue
+        col = int(x // cell_px)
+        if col >= columns:
+            continue
+        cell[m] = int(y // cell_px) * columns + col
+        logs[m] = np.log(v)
+        par[m] = parallax[i]
+        m += 1
+    n_cells = 0
+    for i in range(m):
+        n_cells = max(n_cells, cell[i] + 1)
+    start = np.zeros(n_cells + 1, np.int64)
+    for i in range(m):
+        start[cell[i] + 1] += 1
+    for c in range(n_cells):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    order = np.empty(m, np.int64)
+    for i in range(m):
+        order[fill[cell[i]]] = i
+        fill[cell[i]] += 1
+    cells = np.empty(m, np.int32)
+    medians = np.empty(m, np.float32)
+    counts = np.empty(m, np.int32)
+    mean_parallax = np.empty(m, np.float32)
+    sorted_logs = np.empty(m)
+    sorted_parallax = np.empty(m)
+    g = 0
+    for c in range(n_cells):
+        lo, hi = start[c], start[c + 1]
+        count = hi - lo
+        if count == 0:
+            continue
+        for a in range(lo + 1, hi):
+            key = order[a]
+            b = a - 1
+            while b >= lo and logs[order[b]] > logs[key]:
+                order[b + 1] = order[b]
+                b -= 1
+            order[b + 1] = key
+        for a in range(lo, hi):
+            sorted_logs[a] = logs[order[a]]
+            sorted_parallax[a] = par[order[a]]
+        cells[g] = c
+        medians[g] = (sorted_logs[lo + (count - 1) // 2] + sorted_logs[lo + count // 2]) / 2
+        counts[g] = count
+        mean_parallax[g] = segment_sum(sorted_parallax, lo, count) / count
+        g += 1
+    return cells[:g], medians[:g], counts[:g], mean_parallax[:g]
+
+
+@njit(**_JIT_EXACT)
+def structure_cells(points, ends, depth1, depth2, parallax, focal, min_parallax, usable, width, height, cell_px,
+                    columns):
+    """The cells of :func:`flowmotion.core.scale.pair_structure`: samples kept (a depth,
+    ``parallax * focal >= min_parallax``, ``usable``, both ends inside the ``width`` x
+    ``height`` image), the log inverse depths of the first frame's cells (at ``points``) and
+    the second's (at ``ends``), which samples were kept, how many, their median parallax
+    (pixels) and median inverse depth (NaN without any)."""
+    n = len(depth1)
+    keep = np.zeros(n, np.bool_)
+    inverse1 = np.full(n, np.nan)
+    inverse2 = np.full(n, np.nan)
+    parallax_px = np.empty(n)
+    used = 0
+    for i in range(n):
+        parallax_px[i] = parallax[i] * focal
+        x0, y0, x1, y1 = points[i, 0], points[i, 1], ends[i, 0], ends[i, 1]
+        inside = (np.isfinite(x0) and np.isfinite(y0) and x0 >= 0 and y0 >= 0 and x0 < width and y0 < height
+                  and np.isfinite(x1) and np.isfinite(y1) and x1 >= 0 and y1 >= 0 and x1 < width and y1 < height)
+        if inside and usable[i] and np.isfinite(depth1[i]) and parallax_px[i] >= min_parallax:
+            keep[i] = True
+            inverse1[i] = 1.0 / depth1[i]
+            inverse2[i] = 1.0 / depth2[i]
+            used += 1
+    first = cell_log_medians(points[:, 0].copy(), points[:, 1].copy(), inverse1, parallax_px, cell_px, columns)
+    second = cell_log_medians(ends[:, 0].copy(), ends[:, 1].copy(), inverse2, parallax_px, cell_px, columns)
+    kept_parallax = np.empty(used)
+    kept_inverse = np.empty(used)
+    j = 0
+    for i in range(n):
+        if keep[i]:
+            kept_parallax[j] = parallax_px[i]
+            kept_inverse[j] = inverse1[i]
+            j += 1
+    median_parallax = median_of(kept_parallax) if used else np.nan
+    median_inverse = median_of(kept_inverse) if used else np.nan
+    return first, second, keep, used, median_parallax, median_inverse
+
+
 # --------------------------------------------------------------------------- self-calibration
 # flowmotion.core.self_calibration.refine_pair_motions (the numpy reference) as one loop per fit:
 # a focal-length profile re-fits every pair's motion at dozens of focal lengths, a few thousand

@@ -35,6 +35,7 @@ from typing import Optional
 
 import numpy as np
 
+from . import kernels
 from ._checks import as_float_array, check_integer, check_last_dims, check_real, check_rotation
 from ._moved import into, moved_keywords
 
@@ -160,27 +161,22 @@ def cell_log_medians(points_px, values, cell_px: int, columns: int, parallax_px=
     """
     points_px = check_last_dims(np.asarray(points_px, dtype=float), (2,), "points_px")
     values = np.asarray(values, dtype=float)
-    keep = np.isfinite(values) & (values > 0) & np.isfinite(points_px).all(axis=1) & (points_px >= 0).all(axis=1)
-    col = (points_px[keep, 0] // cell_px).astype(np.int64)
-    keep_idx = np.flatnonzero(keep)
-    inside = col < columns
-    col, keep_idx = col[inside], keep_idx[inside]
-    cell = (points_px[keep_idx, 1] // cell_px).astype(np.int64) * columns + col
-    logs = np.log(values[keep_idx])
-    if not len(cell):
-        return np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, np.int32), np.zeros(0, np.float32)
-    order = np.lexsort((logs, cell))
-    cell, logs = cell[order], logs[order]
-    starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]])
-    counts = np.diff(np.r_[starts, len(cell)])
-    lower = logs[starts + (counts - 1) // 2]
-    upper = logs[starts + counts // 2]
+    if values.shape != (len(points_px),):
+        raise ValueError(f"values must have shape {(len(points_px),)}, got {values.shape}")
+    cell_px = check_integer(cell_px, "cell_px", 1)
+    columns = check_integer(columns, "columns", 1)
     if parallax_px is None:
-        parallax = np.full(len(starts), np.nan)
+        parallax = np.zeros(len(values))
     else:
-        parallax = np.add.reduceat(np.asarray(parallax_px, dtype=float)[keep_idx][order], starts) / counts
-    return (cell[starts].astype(np.int32), ((lower + upper) / 2).astype(np.float32), counts.astype(np.int32),
-            parallax.astype(np.float32))
+        parallax = np.asarray(parallax_px, dtype=float)
+        if parallax.shape != values.shape:
+            raise ValueError(f"parallax_px must have the shape of values {values.shape}, got {parallax.shape}")
+    cells, log_medians, counts, mean_parallax = kernels.cell_log_medians(
+        np.ascontiguousarray(points_px[:, 0]), np.ascontiguousarray(points_px[:, 1]), np.ascontiguousarray(values),
+        np.ascontiguousarray(parallax), cell_px, columns)
+    if parallax_px is None:
+        mean_parallax = np.full(len(cells), np.nan, np.float32)
+    return cells, log_medians, counts, mean_parallax
 
 
 @dataclass(frozen=True)
@@ -350,21 +346,11 @@ def pair_structure(points_px, displacement_px, x1, x2, solution: StructureSoluti
     ends_px = points_px + displacement_px
     depth1, depth2, parallax = triangulate_depths(x1, x2, R, t)
 
-    def inside(p):
-        return np.isfinite(p).all(axis=1) & (p >= 0).all(axis=1) & (p[:, 0] < width) & (p[:, 1] < height)
-
-    keep = np.isfinite(depth1) & (parallax * focal_px >= min_parallax_px) & inside(points_px) & inside(ends_px)
-    if usable is not None:
-        keep &= np.asarray(usable, dtype=bool)
     cell_px, columns, _ = cell_grid(width, height, cells)
-    with np.errstate(divide="ignore"):
-        inverse1 = np.where(keep, 1.0 / depth1, np.nan)
-        inverse2 = np.where(keep, 1.0 / depth2, np.nan)
-    parallax_px = parallax * focal_px
-    c1, l1, n1, p1 = cell_log_medians(points_px, inverse1, cell_px, columns, parallax_px)
-    c2, l2, n2, p2 = cell_log_medians(ends_px, inverse2, cell_px, columns, parallax_px)
-    used = int(np.count_nonzero(keep))
-    median_parallax = float(np.median(parallax_px[keep])) if used else float("nan")
+    usable = np.ones(n, bool) if usable is None else np.ascontiguousarray(usable, dtype=bool)
+    (c1, l1, n1, p1), (c2, l2, n2, p2), keep, used, median_parallax, median_inverse = kernels.structure_cells(
+        np.ascontiguousarray(points_px), np.ascontiguousarray(ends_px), depth1, depth2, parallax, float(focal_px),
+        float(min_parallax_px), usable, width, height, cell_px, columns)
     if used:
         rays = np.column_stack([np.asarray(x1, dtype=float)[keep], np.ones(used)])
         cos = np.abs(rays @ np.asarray(t, dtype=float)) / np.linalg.norm(rays, axis=1)
@@ -374,8 +360,7 @@ def pair_structure(points_px, displacement_px, x1, x2, solution: StructureSoluti
         rotation = float("inf")
     return PairStructure(cell_px, columns, c1, l1, c2, l2, (n1 * p1 * p1).astype(np.float32),
                          (n2 * p2 * p2).astype(np.float32), used, median_parallax,
-                         rotation if np.isfinite(rotation) else float("inf"),
-                         float(np.median(1.0 / depth1[keep])) if used else float("nan"))
+                         rotation if np.isfinite(rotation) else float("inf"), float(median_inverse))
 
 
 @dataclass(frozen=True)
