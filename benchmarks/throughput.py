@@ -252,7 +252,8 @@ def per_pair_cpu(r: dict, pairs: int) -> dict:
     pt = r["summary"].get("pair_timings_ms", {})
     t = r["summary"]["timings_s"]
     main_ms = {k: 1000 * t.get(k, 0.0) / max(pairs, 1) for k in ("track", "write", "recording")}
-    out = {k: pt[k]["median"] for k in ("flow", "samples", "egomotion", "regions", "encode", "all_but_flow") if k in pt}
+    out = {k: pt[k]["median"] for k in ("flow", "samples", "egomotion", "structure", "regions", "encode", "all_but_flow")
+           if k in pt}
     out.update({f"{k} (main)": v for k, v in main_ms.items()})
     out["all but decode and flow"] = out.get("all_but_flow", float("nan")) + sum(main_ms.values())
     return out
@@ -325,11 +326,13 @@ def main():
     # CPU per pair, from the jobs-1 runs (every stage in turn, nothing competing within the run).
     lines += ["## CPU per pair (ms), `--jobs 1`", "",
               "Workers' stages: the median over pairs of each stage's CPU time (the measuring thread's); "
+              "`egomotion`: the estimate and its photometric check; `structure`: the depths each solution "
+              "implies (the trajectory's scale; counted in both `egomotion` and `regions` before 2026-12-25); "
               "`all_but_flow`: a pair's measurement but its flow calls. Main process: its stages' CPU time "
               "over the pairs (the Rerun SDK's own thread not counted). Flow includes the derotated pass's "
               "resampling and, on escalated pairs, the full check's passes.", ""]
-    keys = ["flow", "samples", "egomotion", "regions", "encode", "all_but_flow", "track (main)", "write (main)",
-            "recording (main)", "all but decode and flow"]
+    keys = ["flow", "samples", "egomotion", "structure", "regions", "encode", "all_but_flow", "track (main)",
+            "write (main)", "recording (main)", "all but decode and flow"]
     lines += ["| clip | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
     cpu = {}
     for name, pairs, t_plain, r1, r2, same in main_rows:

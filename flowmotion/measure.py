@@ -701,13 +701,13 @@ def measure_pair(prev: Frame, frame: Frame, settings: MeasureSettings) -> PairMe
     pair = _PairPasses(prev, frame, settings, dt)
     samples, x1, u, est, flow_pass_no, pilot_omega, check_used = pair.measure()
     timings, policy, cam = pair.timings, settings.policy, settings.camera
-    t4 = _cpu()
-    est = _judged_by_images(est, samples, pair, difference, policy)
-    with stage(timings, "egomotion"):  # the scene's depths each solution implies (the tracker's relative scale)
+    with stage(timings, "egomotion"):  # the estimate's status the images give (the photometric check)
+        est = _judged_by_images(est, samples, pair, difference, policy)
+    with stage(timings, "structure"):  # the scene's depths each solution implies (the tracker's relative scale)
         est = with_structure(est, samples, x1, u, dt, cam, pair.size, pair.state["cell_centres_normalized"])
-    regions = analyse_regions(settings.regions, samples.points, x1, u, samples.weights, dt, cam.focal_px,
-                              policy.min_region_samples) if settings.regions else RegionAnalysis.empty()
-    timings["regions"] += _cpu() - t4
+    with stage(timings, "regions"):
+        regions = analyse_regions(settings.regions, samples.points, x1, u, samples.weights, dt, cam.focal_px,
+                                  policy.min_region_samples) if settings.regions else RegionAnalysis.empty()
     with stage(timings, "encode"):  # the image for the recording
         image = _recording_image(frame, settings)
     return PairMeasurement(prev.index, frame.index, prev.time, dt, samples, est, regions, flow_pass_no,
@@ -760,7 +760,7 @@ class _PairPasses:
         h, w = prev.gray.shape
         self.prev, self.frame, self.settings, self.dt, self.size = prev, frame, settings, dt, (w, h)
         self.state = _state(settings, w, h)
-        self.timings = dict.fromkeys(("flow", "samples", "egomotion", "regions", "encode"), 0.0)
+        self.timings = dict.fromkeys(("flow", "samples", "egomotion", "structure", "regions", "encode"), 0.0)
         self.seed = settings.seed + frame.index
         with stage(self.timings, "flow"):
             # One histogram per frame, before any stretch: the evidence for the status and the stretch's range.

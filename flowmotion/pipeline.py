@@ -973,7 +973,7 @@ class _RunWriter:
                 replace(opts, smooth_omega_noise=parse_noise(opts.smooth_omega_noise),
                         smooth_heading_noise=parse_noise(opts.smooth_heading_noise))))
         self.summary = _initial_summary(plan, input_path, opts, jobs, notices, self.files, self.smoother)
-        self.timing = dict.fromkeys(("decode", "flow", "samples", "egomotion", "regions", "encode", "track",
+        self.timing = dict.fromkeys(("decode", "flow", "samples", "egomotion", "structure", "regions", "encode", "track",
                                      "write", "recording"), 0.0)
         self.per_pair: dict = {}  # stage -> seconds of every pair (a few floats per pair)
         self.account = _Account(plan.ground_truth)

@@ -61,9 +61,32 @@ def test_measurement_fields(corridor_pairs):
     assert np.all((m.samples.weights > 0) & (m.samples.weights <= 1))
     assert m.estimate.ok and m.estimate.inliers.shape == (len(m.samples),)
     assert len(m.regions) == 16 and m.regions.status.tolist().count("ok") >= 12
-    assert set(m.timings) == {"flow", "samples", "egomotion", "regions", "encode"}
+    assert set(m.timings) == {"flow", "samples", "egomotion", "structure", "regions", "encode"}
     # A gentle walk: no flow beyond prewarp_min_px, so no pilot estimate and no pre-warp.
     assert np.all(np.isnan(m.pilot_omega)) and m.flow_pass == 1
+
+
+def test_each_stage_is_counted_once(corridor_pairs, monkeypatch):
+    """The stages' CPU times add up to no more than the measurement's: the structure (the
+    depths each solution implies) was counted in both ``egomotion`` and ``regions``, which
+    inflated ``all_but_flow`` and the regions' cost in docs/performance.md."""
+    import flowmotion.measure as measure_module
+
+    frames, settings = corridor_pairs
+    real = measure_module.with_structure
+
+    def slow_structure(*args, **kwargs):
+        t0 = time.thread_time()
+        while time.thread_time() - t0 < 0.2:  # 0.2 s of this thread's CPU
+            pass
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(measure_module, "with_structure", slow_structure)
+    t0 = time.thread_time()
+    m = measure_pair(frames[0], frames[1], settings)
+    elapsed = time.thread_time() - t0
+    assert m.timings["structure"] >= 0.2 and m.timings["regions"] < 0.2 and m.timings["egomotion"] < 0.2
+    assert sum(m.timings.values()) <= elapsed + 1e-3
 
 
 def test_fast_turn_pilot_and_prewarp(tmp_path):
