@@ -456,3 +456,24 @@ def test_a_still_start_does_not_multiply_the_given_speed(tmp_path):
     np.testing.assert_allclose(speeds, 2.0 * true / true[0], rtol=0.2)
     assert all(r["scale_source"] == "ratio" for r in moving[2:]), [r["scale_source"] for r in moving]
     assert int(moving[2]["scale_reference"]) == int(moving[1]["frame"])
+
+
+def test_csv_cells_are_shortest_round_trip_floats():
+    """Every kind of value a row holds is written as before the fast path for floats: Python and
+    numpy floats as their shortest repr (read back exactly), NaN and infinities as "nan",
+    integers and strings as they print."""
+    import math
+
+    from flowmotion.io.writers import _fmt
+
+    cases = [(0.1, "0.1"), (-0.0, "-0.0"), (1e300, "1e+300"), (5e-324, "5e-324"), (float("nan"), "nan"),
+             (float("inf"), "nan"), (-float("inf"), "nan"), (np.float64(2.5), "2.5"), (np.float64("nan"), "nan"),
+             (np.float32(0.1), repr(float(np.float32(0.1)))), (np.float16(np.inf), "nan"), (3, "3"),
+             (np.int64(-4), "-4"), (np.int32(7), "7"), ("ok", "ok"), (True, "True"), (None, "None"),
+             (np.bool_(False), "False")]  # a list: -0.0, False and np.bool_(False) are one dict key
+    for value, text in cases:
+        assert _fmt(value) == text, value
+    rng = np.random.default_rng(3)
+    for x in np.concatenate([rng.normal(0, 1, 500), rng.lognormal(0, 30, 500)]):
+        assert float(_fmt(x)) == x and float(_fmt(float(x))) == x and _fmt(x) == repr(float(x))
+    assert math.isnan(float(_fmt(np.float64("nan"))))

@@ -52,6 +52,14 @@ def create_new(path, mode: str = "w", newline=None, buffering: int = -1):
 
 
 def _fmt(value) -> str:
+    """A CSV cell: floats as their shortest round-trip repr ("nan" for NaN and infinities),
+    integers and strings as they print."""
+    kind = type(value)
+    if kind is float or kind is np.float64:  # most cells: the checks below cost more than the repr
+        value = float(value)
+        return repr(value) if value - value == 0.0 else "nan"
+    if kind is int or kind is str:
+        return str(value)
     if isinstance(value, (float, np.floating)):
         return "nan" if not math.isfinite(float(value)) else repr(float(value))
     if isinstance(value, (np.integer,)):
