@@ -254,6 +254,10 @@ def _run_ending_warning(result: dict) -> Optional[str]:
     status, pairs = result.get("run_status"), result["pairs"]
     if status in (None, "completed"):
         return None
+    ended = result.get("run_ended")
+    if ended:  # it ended, but could not update its summary.json (a full disk): its lock record says how
+        return (f"the run failed on a write ({ended.get('error') or ended.get('status')}); its summary.json could "
+                f"not be updated and still says 'running': {pairs} pairs evaluated, not the whole input")
     if result.get("run_process") == "gone":
         return (f"the run was killed (its summary.json says 'running' but its process is gone: SIGKILL, a crash or "
                 f"a power loss): {pairs} pairs evaluated, not the whole input")
@@ -482,6 +486,11 @@ class _Evaluation:
         result["frames_per_pair"] = self.stride
         if result["run_status"] == "running":  # still running, or killed (SIGKILL, a crash: it could not say)
             result["run_process"] = _process_state(run_summary.get("pid"), run_dir)
+            from .pipeline import recorded_ending  # (pipeline imports this module)
+
+            ended = recorded_ending(run_dir) if result["run_process"] != "alive" else None
+            if ended is not None and ended.get("pid") == run_summary.get("pid"):  # that run's own ending
+                result["run_ended"] = {"status": ended.get("ended"), "error": ended.get("error", "")}
         ending = _run_ending_warning(result)
         if ending:
             warnings.append(ending)

@@ -48,7 +48,7 @@ from .io.camera import Camera, quarter_turn_matrix
 from .io.groundtruth import (GT_MIN_COVERAGE, GT_OFFSET_MAX_S, GroundTruthPoses, choose_match,
                               index_rate_notice, read_ground_truth)
 from .io.video import MIN_SIZE_PX, Frame, SourceSpec, frame_pairs, open_source
-from .io.writers import read_tum, write_json_atomic
+from .io.writers import read_tum, write_json_atomic, write_text_atomic
 from .measure import (ESTIMATORS, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
                       rotation_prewarp, use_settings)
 from .parallel import default_jobs, ordered_map, prestart_workers, single_threaded_numerics
@@ -83,6 +83,9 @@ OWN_OUTPUTS = own_outputs()  # as at import; own_outputs() also counts sinks reg
 PREVIOUS_DIR = ".flowmotion-previous"  # the outputs --overwrite replaces, kept until the new run's first pair
 STASH_MARKER = ".flowmotion-stash"  # inside PREVIOUS_DIR: it is flowmotion's (never a user's folder)
 LOCK_INFO = ".flowmotion-lock"  # who writes the folder (pid, start, command) while the folder's lock is held
+# The lock record's size: written padded to it, so that a run whose summary.json cannot be written
+# (a full disk) can still write its ending over the record in place, in blocks it already has.
+LOCK_RECORD_BYTES = 4096
 
 
 @dataclass
@@ -228,10 +231,16 @@ class _OutputDir:
             raise
 
     def release(self) -> None:
-        """The run has ended: its lock record removed, the folder's lock released."""
+        """The run has ended: its lock record removed (kept where it holds the run's ending,
+        :meth:`record_ending`), the folder's lock released."""
         if self._lock is not None:
             self._lock.release()
             self._lock = None
+
+    def record_ending(self, status: str, error: Optional[str]) -> bool:
+        """summary.json could not say how the run ended (a full disk): the lock record says it
+        instead, and stays (:func:`recorded_ending`). Whether it could be written."""
+        return self._lock is not None and self._lock.record_ending(status, error)
 
     def commit(self) -> None:
         """The new run has a pair: the previous outputs go."""
@@ -276,6 +285,8 @@ class _FolderLock:
         self.fd: Optional[int] = None
         self.stale: Optional[dict] = None
         self.written = False  # the record is this run's (a refused run leaves a dead run's record)
+        self.keep = False  # the record holds the run's ending (summary.json could not): left for eval
+        self.info: dict = {}  # this run's record: pid, start, command
         try:
             import fcntl
         except ImportError:  # pragma: no cover - not POSIX
@@ -320,21 +331,65 @@ class _FolderLock:
     def write_record(self) -> None:
         if self.fd is None:
             return
-        record = {"pid": os.getpid(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                  "command": " ".join([os.path.basename(sys.argv[0])] + sys.argv[1:]) if sys.argv else ""}
-        write_json_atomic(self.record, record)
+        self.info = {"pid": os.getpid(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                     "command": " ".join([os.path.basename(sys.argv[0])] + sys.argv[1:]) if sys.argv else ""}
+        write_text_atomic(self.record, _padded_record(self.info))
         self.written = True
+
+    def record_ending(self, status: str, error: Optional[str]) -> bool:
+        """Write the run's ending (``status``, ``error``) over this run's record, in place: the
+        record's blocks are already the file's, so a full disk takes it (where the file system
+        does not copy on write). The record then stays when the lock is released."""
+        if self.fd is None or not self.written:
+            return False
+        text = _padded_record({**self.info, "ended": status, "error": error or ""})
+        try:
+            fd = os.open(self.record, os.O_WRONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
+        except OSError:
+            return False
+        try:
+            data, offset = memoryview(text.encode("utf-8")), 0
+            while offset < len(data):
+                offset += os.pwrite(fd, data[offset:], offset)
+        except OSError:
+            return False
+        finally:
+            os.close(fd)
+        self.keep = True
+        return True
 
     def release(self) -> None:
         if self.fd is None:
             return
         try:
-            if self.written:
+            if self.written and not self.keep:
                 self.record.unlink(missing_ok=True)
         except OSError:  # the folder is gone or read-only now: the record goes with the lock's release
             pass
         os.close(self.fd)
         self.fd = None
+
+
+def _padded_record(record: dict) -> str:
+    """A lock record as JSON (ASCII) padded with spaces to :data:`LOCK_RECORD_BYTES`, its error
+    message and command cut to fit."""
+    record = dict(record)
+    for key in ("error", "command"):
+        while len(json.dumps(record)) > LOCK_RECORD_BYTES - 1 and len(record.get(key) or "") > 3:
+            over = len(json.dumps(record)) - (LOCK_RECORD_BYTES - 1)
+            record[key] = record[key][:max(len(record[key]) - over - 3, 0)] + "..."
+    text = json.dumps(record)
+    return text + " " * max(LOCK_RECORD_BYTES - 1 - len(text), 0) + "\n"
+
+
+def recorded_ending(out_dir) -> Optional[dict]:
+    """The ending a run left in its folder's lock record where its summary.json could not be
+    updated (a full disk: ``{"pid", "started", "command", "ended", "error"}``), or None."""
+    try:
+        data = json.loads((Path(out_dir) / LOCK_INFO).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) and data.get("ended") else None
 
 
 def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] = None) -> None:
@@ -909,8 +964,13 @@ def write_run(plan: "RunPlan", input_path, out_dir, opts: RunOptions, stream: Ca
         writer = _RunWriter(plan, input_path, opts, outdir, names, jobs, notices, hooks)
         if outdir.taken_over is not None:
             held = outdir.taken_over
-            writer.say(f"{out_dir}: a run that ended without finishing held this folder (pid {held.get('pid', '?')}, "
-                       f"started {held.get('started', '?')}: killed?); this run takes it over")
+            if held.get("ended"):
+                writer.say(f"{out_dir}: the last run into this folder (pid {held.get('pid', '?')}, started "
+                           f"{held.get('started', '?')}) ended '{held['ended']}' without updating its summary.json "
+                           f"({held.get('error') or 'a failed write'}); this run takes the folder over")
+            else:
+                writer.say(f"{out_dir}: a run that ended without finishing held this folder (pid "
+                           f"{held.get('pid', '?')}, started {held.get('started', '?')}: killed?); this run takes it over")
         return writer.run(stream)
     finally:
         outdir.release()
@@ -1160,6 +1220,8 @@ class _RunWriter:
                 write_json_atomic(self.files["summary"], summary)
             except OutputError as exc:  # the last one written stays (a full disk); raised by run()
                 self.summary_failure = exc
+                # eval and the next run read how it ended from the lock record instead (not "killed")
+                self.outdir.record_ending(end_status, error_message or str(exc))
             else:
                 self.written_summary_status = end_status
 

@@ -809,6 +809,44 @@ def test_a_recording_whose_writer_stops_is_one_line_not_a_wait_for_ever(clip, tm
     _whole_rows(out)
 
 
+def test_a_disk_full_at_the_end_names_the_recording_it_cut_and_eval_says_a_write_failed(clip, tmp_path, monkeypatch):
+    """Review: the disk filled as the run ended. Rerun's file writer could not write the
+    recording's last blocks and its footer (it says so only in its own log, and its flush
+    returned), then summary.json could not be written: the line named summary.json, and
+    `flowmotion eval` on the folder said the run was killed. Now the line names recording.rrd
+    (cut first), and eval says the run failed on a write, with that message."""
+    import rerun
+
+    import flowmotion.io.recording as recording
+    import flowmotion.io.writers
+
+    disk = _FullDisk(flowmotion.io.writers.create_new, free=10 ** 9)
+    monkeypatch.setattr(flowmotion.io.writers, "create_new", disk)
+    real_disconnect = rerun.RecordingStream.disconnect
+
+    def disconnect(self):  # the disk fills while the writer ends the file: its end is missing
+        real_disconnect(self)
+        path = out / "recording.rrd"
+        with open(path, "r+b") as fh:
+            fh.truncate(max(path.stat().st_size - 4096, 0))
+        disk.free = 0
+        monkeypatch.setattr(recording, "free_bytes", lambda path: 0, raising=False)
+
+    monkeypatch.setattr(rerun.RecordingStream, "disconnect", disconnect)
+    out = tmp_path / "out"
+    res = invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "-q", "--samples", 400, "--jobs", 1)
+    line = one_line_error(res, 4)
+    assert line.startswith(f"flowmotion: cannot write {out / 'recording.rrd'}: No space left on device"), line
+    assert "summary.json could not be updated either" in line, line
+    monkeypatch.undo()
+    res = invoke("eval", out, "--gt", clip["gt"], "-q")
+    assert res.exit_code == 0, res.stderr
+    assert "killed" not in res.stderr, res.stderr
+    assert "failed on a write" in res.stderr and "recording.rrd: No space left on device" in res.stderr, res.stderr
+    said = json.loads((out / "eval.json").read_text())
+    assert said["run_ended"]["status"] == "error" and "recording.rrd" in said["run_ended"]["error"], said
+
+
 def test_a_real_full_disk_is_one_line_without_rerun_s_own_messages(clip, tmp_path):
     """The same on a real full file system (a 300 KB tmpfs, mounted in a user namespace where
     the system allows one): one line from the `flowmotion` command, no multi-line ERROR/WARN

@@ -65,6 +65,10 @@ GT_COLOR = [60, 200, 90]
 FLUSH_STEP_S = 1.0
 FLUSH_STALLED_S = 60.0
 LOW_SPACE_BYTES = 1 << 20  # a writer that falls behind with less free than this: the disk is full
+# A recording Rerun's file writer ended ends with its footer: these 8 bytes, then a u32 version.
+# A writer that could not end it (a disk that filled as the run ended) says so only in its own
+# log, and its flush and disconnect return as usual: the file's end tells.
+RRD_FOOTER_MAGIC = b"RRF2FOOT"
 
 
 def free_bytes(path: Path) -> Optional[int]:
@@ -85,6 +89,20 @@ def _writer_stopped(path: Path, message: str, stalled_s: float) -> Optional[str]
     if "shut down" in message or stalled_s >= FLUSH_STALLED_S:
         return f"Rerun's file writer stopped ({message})"
     return None
+
+
+def has_footer(path: Path) -> bool:
+    """Whether the recording at ``path`` ends with Rerun's footer (a whole file)."""
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(0, os.SEEK_END)
+            size = fh.tell()
+            if size < 12:
+                return False
+            fh.seek(size - 12)
+            return fh.read(8) == RRD_FOOTER_MAGIC
+    except OSError:
+        return False
 
 
 def _size(path: Path) -> int:
@@ -614,7 +632,9 @@ class RecordingWriter:
 
     def close(self) -> None:
         """The blueprint (if the run had no pair), the last block and what needs the whole run;
-        the recording's footer. A recording whose writer stopped is only disconnected."""
+        the recording's footer. A recording whose writer stopped is only disconnected. One that
+        does not end with its footer then (the writer could not write its last blocks: a disk
+        that filled as the run ended) is an OutputError naming the recording."""
         try:
             if self._failed is None:
                 if not self._blueprint_sent:
@@ -624,6 +644,25 @@ class RecordingWriter:
                 self.flush_block()
         finally:
             self.rec.disconnect()
+        if self._failed is None and not self._ended_whole():
+            free = free_bytes(self.path)
+            why = (os.strerror(errno.ENOSPC) if free is not None and free < LOW_SPACE_BYTES else
+                   "Rerun's file writer did not end it (the file has no footer)")
+            self._failed = f"cannot write {self.path}: {why}"
+            raise OutputError(self._failed)
+
+    def _ended_whole(self) -> bool:
+        """The recording ends with its footer (waited for up to FLUSH_STEP_S while the file
+        still grows and the disk has room: the writer's last write may come after disconnect)."""
+        deadline, size = time.monotonic() + FLUSH_STEP_S, _size(self.path)
+        while not has_footer(self.path):
+            free = free_bytes(self.path)
+            if time.monotonic() > deadline or (free is not None and free < LOW_SPACE_BYTES):
+                return False
+            time.sleep(0.05)
+            if _size(self.path) != size:
+                size, deadline = _size(self.path), time.monotonic() + FLUSH_STEP_S
+        return True
 
 
 def _cat(rows, key, width, dtype=float):
