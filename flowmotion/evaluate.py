@@ -437,7 +437,15 @@ def evaluate_run(run_dir, *, gt=None, gyro=None, plots: bool = True) -> dict:
     for given, kind in ((gt, GroundTruthReference), (gyro, GyroReference)):
         if given is not None and not isinstance(given, kind):
             raise TypeError(f"expected a path or a flowmotion.evaluate.{kind.__name__}, got {type(given).__name__}")
-    ev = _Evaluation(Path(run_dir))
+    try:
+        ev = _Evaluation(Path(run_dir))
+    except RunFileError as exc:  # no rows: a --overwrite run killed before its first pair? Say where the previous are
+        from .pipeline import previous_outputs_note
+
+        note = previous_outputs_note(run_dir) if Path(run_dir).is_dir() and not _folder_locked(Path(run_dir)) else None
+        if note is None:
+            raise
+        raise RunFileError(f"{exc}; {note}") from None
     if gt is not None:
         ev.against_ground_truth(gt)
     if gyro is not None:
@@ -494,6 +502,11 @@ class _Evaluation:
         ending = _run_ending_warning(result)
         if ending:
             warnings.append(ending)
+        from .pipeline import previous_outputs_note
+
+        note = previous_outputs_note(run_dir) if result.get("run_process") != "alive" else None
+        if note:  # these rows are a --overwrite run's that was killed; the ones before it are aside
+            warnings.append(note)
         self.no_answer = ~np.all(np.isfinite(self.omega), axis=1)
         result["no_omega_share"] = float(self.no_answer.mean())
         self.references: dict = {}

@@ -189,6 +189,7 @@ class _OutputDir:
         self.path = Path(out_dir)
         self.extra = tuple(extra_names)
         self.previous: Optional[Path] = None
+        self.reclaimed: Optional[Path] = None  # a killed --overwrite run's stash, taken as this run's previous outputs
         self.taken_over: Optional[dict] = None  # the lock record of a run that died holding the folder
         self._lock = None
         try:
@@ -201,7 +202,9 @@ class _OutputDir:
             self._lock = _FolderLock(self.path)  # one writer per folder, before anything there is judged
             self.taken_over = self._lock.stale
             if existed and any(p.name != LOCK_INFO for p in self.path.iterdir()) and not overwrite:
-                raise OutputExistsError(f"output directory {self.path} is not empty (use --overwrite)")
+                note = previous_outputs_note(self.path)
+                raise OutputExistsError(f"output directory {self.path} is not empty (use --overwrite)"
+                                        + (f"; {note}" if note else ""))
             if not os.access(self.path, os.W_OK | os.X_OK):
                 raise OutputError(f"output directory {self.path} is not writable")
             self._lock.write_record()
@@ -213,6 +216,7 @@ class _OutputDir:
                 for p in own:
                     p.unlink()
                 self.previous = stash
+                self.reclaimed = stash
             elif own:
                 if stash.exists() or stash.is_symlink():  # the user's, not flowmotion's
                     raise OutputError(f"{stash} is in the way: flowmotion keeps the previous outputs there while "
@@ -368,6 +372,32 @@ class _FolderLock:
             pass
         os.close(self.fd)
         self.fd = None
+
+
+def stashed_outputs(out_dir) -> Optional[Path]:
+    """``out_dir``'s ``.flowmotion-previous/`` where it is flowmotion's (its marker inside): the
+    outputs a ``--overwrite`` run moved aside and, ended before its first pair without putting
+    them back (killed), left there; None otherwise."""
+    stash = Path(out_dir) / PREVIOUS_DIR
+    try:
+        return stash if stash.is_dir() and not stash.is_symlink() and (stash / STASH_MARKER).is_file() else None
+    except OSError:
+        return None
+
+
+def previous_outputs_note(out_dir) -> Optional[str]:
+    """Where the previous outputs of ``out_dir`` are when a ``--overwrite`` run left them in
+    ``.flowmotion-previous/`` (:func:`stashed_outputs`), how to put them back and what a run
+    with ``--overwrite`` does with them; None when there are none."""
+    import shlex
+
+    stash = stashed_outputs(out_dir)
+    if stash is None:
+        return None
+    restore = f"mv {shlex.quote(str(stash))}/* {shlex.quote(str(Path(out_dir)))}/ && rm -r {shlex.quote(str(stash))}"
+    return (f"the previous outputs are in {stash} (a --overwrite run ended before its first pair without putting them "
+            f"back: killed?; the files beside it are that run's, without pairs): to restore them, `{restore}`; a run "
+            f"with --overwrite deletes them once it has its first pair")
 
 
 def _padded_record(record: dict) -> str:
@@ -971,6 +1001,10 @@ def write_run(plan: "RunPlan", input_path, out_dir, opts: RunOptions, stream: Ca
             else:
                 writer.say(f"{out_dir}: a run that ended without finishing held this folder (pid "
                            f"{held.get('pid', '?')}, started {held.get('started', '?')}: killed?); this run takes it over")
+        if outdir.reclaimed is not None:
+            writer.say(f"{outdir.reclaimed} holds the previous outputs, left there by a --overwrite run that ended "
+                       f"before its first pair (killed?): this run deletes them once it has its first pair (until "
+                       f"then they stay there, and an ending before it puts them back)")
         return writer.run(stream)
     finally:
         outdir.release()

@@ -137,6 +137,53 @@ def test_an_overwrite_stopped_while_its_first_pair_is_measured_keeps_the_previou
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 
+KILLED_BEFORE_FIRST_PAIR = """
+import os, signal, sys
+import flowmotion as fm
+from flowmotion import pipeline
+from flowmotion.io.camera import load_camera
+
+write = pipeline._RunWriter.write
+
+def killed(self, pairs):  # SIGKILL as the first pair is about to be written
+    if pairs:
+        os.kill(os.getpid(), signal.SIGKILL)
+    write(self, pairs)
+
+pipeline._RunWriter.write = killed
+video, camera, out = sys.argv[1:4]
+fm.run(video, out, load_camera(camera), fm.RunOptions(overwrite=True, recording=False, jobs=1, max_samples=400))
+"""
+
+
+def test_outputs_an_overwrite_killed_before_its_first_pair_left_aside_are_said_where_they_are(clip, tmp_path):
+    """Review: `run --overwrite` killed (SIGKILL) after it had moved the previous outputs into
+    .flowmotion-previous/ and before its first pair: nothing told the user where they were. The
+    next run, refused, says where they are and how to put them back; eval says it too; the next
+    --overwrite run says it deletes them once it has its first pair."""
+    out = tmp_path / "out"
+    assert run_clip(clip, out).exit_code == 0
+    before = (out / "motion.csv").read_bytes()
+    killed = subprocess.run([sys.executable, "-c", KILLED_BEFORE_FIRST_PAIR, str(clip["video"]), str(clip["camera"]),
+                             str(out)], capture_output=True, text=True, timeout=300)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    stash = out / ".flowmotion-previous"
+    assert (stash / "motion.csv").read_bytes() == before and not rows(out / "motion.csv")
+
+    line = one_line_error(run_clip(clip, out), 4)
+    assert f"the previous outputs are in {stash}" in line, line
+    assert f"mv {stash}/* {out}/ && rm -r {stash}" in line and "--overwrite deletes them" in line, line
+    res = invoke("eval", out, "--gt", clip["gt"])
+    line = one_line_error(res, 3)
+    assert f"the previous outputs are in {stash}" in line and "mv " in line, line
+    res = invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "--no-recording", "--samples", 400,
+                 "--overwrite")
+    assert res.exit_code == 0, res.stderr
+    assert f"{stash} holds the previous outputs" in res.stderr and "deletes them once it has its first pair" \
+        in res.stderr, res.stderr
+    assert not stash.exists() and rows(out / "motion.csv")
+
+
 def test_overwrite_removes_stale_outputs_only(clip, tmp_path):
     out = tmp_path / "out"
     res = invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "-q", "--samples", 400)
