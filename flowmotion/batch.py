@@ -211,7 +211,7 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
                 entries += [{"input": v} for v in videos]
         else:
             entries.append({"input": arg})
-    items, names, seen = [], set(), {}
+    unique, seen = [], {}  # (entry, its identity, its folder's base name), in the arguments' order
     for e in entries:
         key = (e["input"] if "folder" in e else os.path.realpath(e["input"]),
                *(e.get(c) for c in INPUT_COLUMNS[1:]), tuple(sorted(e.get("settings", {}).items())))
@@ -219,16 +219,31 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
             if notice:
                 notice(f"{e['input']} is given more than once (as {seen[key]}): measured once")
             continue
+        seen[key] = e["input"]
         src = Path(e["folder"]) if "folder" in e else Path(e["input"].rstrip("/*"))
         base = (src.stem if src.suffix and "folder" not in e else src.name) or "input"
         if base in ("images", "rgb", "frames") and src.parent.name:  # a dataset's image folder
             base = src.parent.name
         base = re.sub(r"[^\w.+-]", "_", base) or "input"  # a directory name, never a pattern
-        name, k = base, 2
-        while name in names:
-            name, k = f"{base}-{k}", k + 1
-        names.add(name)
-        seen[key] = e["input"]
+        unique.append((e, key, base))
+    # The same name again gets -2, -3 in the order of the inputs' resolved paths (then their
+    # manifest values), not of the arguments: the same inputs in another order keep their folders.
+    def order(k: int) -> tuple:
+        e, key, base = unique[k]
+        return base, os.path.realpath(e["input"]), repr(key[1:])
+
+    names, taken = {}, set()
+    for k in sorted(range(len(unique)), key=order):
+        base = unique[k][2]
+        name, n = base, 2
+        while name in taken:
+            name, n = f"{base}-{n}", n + 1
+        taken.add(name)
+        names[k] = name
+    items = []
+    for k, (e, key, base) in enumerate(unique):
+        name = names[k]
+        src = Path(e["folder"]) if "folder" in e else Path(e["input"].rstrip("/*"))
         folders = [src if src.is_dir() else src.parent, src.parent]
         cam = e.get("camera") or camera or _beside(folders, "camera.json")
         gt = e.get("gt") or _beside(folders, "groundtruth.tum")

@@ -359,11 +359,36 @@ def test_inputs_are_named_and_found_as_a_user_means_them(tmp_path):
     said = []
     items = collect_inputs([str(images / "*.png"), str(images / "000[0-1].png"), str(images), str(video),
                             str(tmp_path / "v" / ".." / "v" / "clip.mkv")], notice=said.append)
-    assert [i.name for i in items] == ["seq1", "seq1-2", "seq1-3", "clip"]
+    # the same name again numbered in the order of the inputs' paths: .../images, .../images/*.png, .../000[0-1].png
+    assert [i.name for i in items] == ["seq1-2", "seq1-3", "seq1", "clip"]
     assert all(i.camera == str(tmp_path / "seq1" / "camera.json") for i in items[:3])
     assert len(said) == 1 and "more than once" in said[0]
     with pytest.raises(SourceError, match="none a video or an image"):
         collect_inputs([str(tmp_path / "seq1" / "*.json")])
+
+
+def test_run_directory_names_do_not_depend_on_the_order_of_the_inputs(tmp_path):
+    """Review: inputs of the same name got -2, -3 in the order of the arguments, so the same
+    inputs given in another order were written to each other's folders (and a re-run found
+    another input's completed run in them). The suffixes follow the inputs' resolved paths."""
+    paths = []
+    for folder in ("b", "a", "c"):
+        video = tmp_path / folder / "clip.mkv"
+        video.parent.mkdir()
+        video.write_bytes(b"")
+        paths.append(str(video))
+    (tmp_path / "clip-2").mkdir()  # an input whose own name is a suffixed one
+    (tmp_path / "clip-2" / "clip-2.mkv").write_bytes(b"")
+    paths.append(str(tmp_path / "clip-2" / "clip-2.mkv"))
+
+    def names(args):
+        return {i.input: i.name for i in collect_inputs(args)}
+
+    first = names(paths)
+    assert sorted(first.values()) == ["clip", "clip-2", "clip-2-2", "clip-3"], first
+    assert first[str(tmp_path / "a" / "clip.mkv")] == "clip" and first[str(tmp_path / "c" / "clip.mkv")] == "clip-3"
+    for order in (paths[::-1], paths[1:] + paths[:1], [paths[2], paths[0], paths[3], paths[1]]):
+        assert names(order) == first, order
 
 
 @pytest.mark.parametrize("text, message", [
