@@ -33,7 +33,7 @@ from .core.trajectory import rotation_from_quaternion
 from .config import DEFAULTS
 from .core._checks import check_real, check_rotation
 from .core._moved import moved_keywords
-from .errors import GroundTruthError, OptionsError, RunFileError
+from .errors import GroundTruthError, OptionsError, OutputExistsError, RunFileError
 from .io.groundtruth import (GT_FORMATS, GT_MATCHES, GT_MIN_COVERAGE, GT_TIME_TOLERANCE_S, choose_match, index_rate_notice,
                              match_ground_truth, read_ground_truth, read_gyro)
 from .io.writers import read_tum, write_json_atomic, write_text_atomic
@@ -437,37 +437,83 @@ def evaluate_run(run_dir, *, gt=None, gyro=None, plots: bool = True) -> dict:
     for given, kind in ((gt, GroundTruthReference), (gyro, GyroReference)):
         if given is not None and not isinstance(given, kind):
             raise TypeError(f"expected a path or a flowmotion.evaluate.{kind.__name__}, got {type(given).__name__}")
+    run_dir = Path(run_dir)
+    lock = _EvalLock(run_dir)  # a live run's folder is refused: its eval.* would be stale when it ends
     try:
-        ev = _Evaluation(Path(run_dir))
-    except RunFileError as exc:  # no rows: a --overwrite run killed before its first pair? Say where the previous are
-        from .pipeline import previous_outputs_note
+        try:
+            ev = _Evaluation(run_dir, locked=lock.held)
+        except RunFileError as exc:  # no rows: a --overwrite run killed before its first pair? Say where the previous are
+            from .pipeline import previous_outputs_note
 
-        note = previous_outputs_note(run_dir) if Path(run_dir).is_dir() and not _folder_locked(Path(run_dir)) else None
-        if note is None:
-            raise
-        raise RunFileError(f"{exc}; {note}") from None
-    if gt is not None:
-        ev.against_ground_truth(gt)
-    if gyro is not None:
-        ev.against_gyroscope(gyro)
-    if not ev.references:
-        raise OptionsError("nothing to compare with: give --gt and/or --gyro")
-    ev.check_coverage()
-    per_pair = ev.omega_errors()
-    aligned = ev.trajectory_errors(gt.tolerance if gt is not None else GT_TIME_TOLERANCE_S)
-    write_json_atomic(ev.run_dir / EVAL_JSON, ev.result)
-    write_text_atomic(ev.run_dir / EVAL_MD, _markdown(ev.result))
-    if plots:
-        heading = angle_between(ev.v, ev.references["ground truth"][1]) if "ground truth" in ev.references else None
-        _plots(ev.run_dir, ev.t, ev.omega, per_pair, ev.status, aligned, heading)
+            note = previous_outputs_note(run_dir) if run_dir.is_dir() else None
+            if note is None:
+                raise
+            raise RunFileError(f"{exc}; {note}") from None
+        if gt is not None:
+            ev.against_ground_truth(gt)
+        if gyro is not None:
+            ev.against_gyroscope(gyro)
+        if not ev.references:
+            raise OptionsError("nothing to compare with: give --gt and/or --gyro")
+        ev.check_coverage()
+        per_pair = ev.omega_errors()
+        aligned = ev.trajectory_errors(gt.tolerance if gt is not None else GT_TIME_TOLERANCE_S)
+        write_json_atomic(ev.run_dir / EVAL_JSON, ev.result)
+        write_text_atomic(ev.run_dir / EVAL_MD, _markdown(ev.result))
+        if plots:
+            heading = angle_between(ev.v, ev.references["ground truth"][1]) if "ground truth" in ev.references else None
+            _plots(ev.run_dir, ev.t, ev.omega, per_pair, ev.status, aligned, heading)
+    finally:
+        lock.release()
     return ev.result
+
+
+class _EvalLock:
+    """eval holds the run folder's writer lock (``flock``, the one a run holds while it writes:
+    docs/pipeline.md) while it reads the run and writes eval.*: a folder a live run holds is
+    refused, and no run starts writing there meanwhile. ``held``: the lock is eval's (None: no
+    ``flock`` on this file system, or no folder: unlocked, as before).
+
+    Raises
+    ------
+    OutputExistsError
+        A live run (or another eval) holds the folder (exit 4).
+    """
+
+    def __init__(self, run_dir: Path):
+        import fcntl
+
+        self.fd: Optional[int] = None
+        self.held: Optional[bool] = None
+        try:
+            fd = os.open(run_dir, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | getattr(os, "O_CLOEXEC", 0))
+        except OSError:
+            return  # not a folder: _Evaluation says so
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            from .pipeline import lock_holder
+
+            raise OutputExistsError(f"{run_dir} is being written by a live run ({lock_holder(run_dir)}): evaluate it "
+                                    f"when the run has ended (eval.* of a run still being written would be stale "
+                                    f"when it ends)") from None
+        except OSError:  # no flock here: unlocked, the run's pid decides (_process_state)
+            os.close(fd)
+            return
+        self.fd, self.held = fd, True
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
 
 
 class _Evaluation:
     """One run's rows and what :func:`evaluate_run` compares them with: the references (name ->
     (omega, v or None) per pair), the result as eval.json will hold it, and its warnings."""
 
-    def __init__(self, run_dir: Path):
+    def __init__(self, run_dir: Path, locked: Optional[bool] = None):
         self.run_dir = run_dir
         self.motion = motion = _read_motion(run_dir)
         self.frames, self.t, self.dt, self.omega, self.v, self.status = (
@@ -493,7 +539,8 @@ class _Evaluation:
         self.stride = _run_stride(run_summary, self.frames)
         result["frames_per_pair"] = self.stride
         if result["run_status"] == "running":  # still running, or killed (SIGKILL, a crash: it could not say)
-            result["run_process"] = _process_state(run_summary.get("pid"), run_dir)
+            # eval holds the folder's lock (locked): no run holds it, the one that wrote this is gone
+            result["run_process"] = "gone" if locked else _process_state(run_summary.get("pid"), run_dir)
             from .pipeline import recorded_ending  # (pipeline imports this module)
 
             ended = recorded_ending(run_dir) if result["run_process"] != "alive" else None

@@ -300,9 +300,7 @@ class _FolderLock:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            holder = self._read()
-            who = (f"flowmotion pid {holder.get('pid')}, started {holder.get('started')}: "
-                   f"{holder.get('command', '')}".rstrip(": ")) if holder else "another process"
+            who = lock_holder(path)
             raise OutputExistsError(f"output directory {path} is being written by another run ({who}); wait for "
                                     f"it to end or choose another output directory") from None
         except OSError:  # no flock here (ENOLCK, EOPNOTSUPP): unlocked, as before
@@ -372,6 +370,19 @@ class _FolderLock:
             pass
         os.close(self.fd)
         self.fd = None
+
+
+def lock_holder(out_dir) -> str:
+    """Who holds ``out_dir``'s writer lock, as its record says (``flowmotion pid N, started T:
+    COMMAND``; ``another process`` without a record)."""
+    try:
+        holder = json.loads((Path(out_dir) / LOCK_INFO).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        holder = None
+    if not isinstance(holder, dict) or not holder:
+        return "another process"
+    return (f"flowmotion pid {holder.get('pid')}, started {holder.get('started')}: "
+            f"{holder.get('command', '')}").rstrip(": ")
 
 
 def stashed_outputs(out_dir) -> Optional[Path]:

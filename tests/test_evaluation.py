@@ -556,7 +556,7 @@ def test_eval_json_keeps_the_warning_that_the_run_did_not_complete(synth_clips, 
     cases = (("interrupted", None, False, "summary.json says 'interrupted': 5 pairs evaluated, not the whole input"),
              ("running", 2 ** 22 + 1, False, "the run was killed"),  # a pid above Linux's pid_max: gone
              ("running", None, False, "the run was killed"),  # this process's pid, but the folder's lock is free
-             ("running", None, True, "the run is still running"))  # the folder locked, as a running run holds it
+             ("running", None, True, None))  # the folder locked, as a running run holds it: refused, nothing written
     for status, pid, locked, said in cases:
         (run_dir / "summary.json").write_text(json.dumps({**summary, "status": status, "pid": pid or summary["pid"]}))
         holder = os.open(run_dir, os.O_RDONLY)
@@ -566,6 +566,10 @@ def test_eval_json_keeps_the_warning_that_the_run_did_not_complete(synth_clips, 
             res = CliRunner().invoke(app, ["eval", str(run_dir), "--gt", str(paths["groundtruth"]), "-q"])
         finally:
             os.close(holder)
+        if said is None:  # a live run's folder: its eval.* would be stale when it ends
+            assert res.exit_code == 4 and "is being written by a live run" in res.stderr, res.stderr
+            assert json.loads((run_dir / "eval.json").read_text())["run_process"] == "gone"  # the last eval's, kept
+            continue
         assert res.exit_code == 0, res.stderr
         warnings = json.loads((run_dir / "eval.json").read_text())["warnings"]
         assert [w for w in warnings if said in w], (status, warnings)

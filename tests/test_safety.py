@@ -652,6 +652,28 @@ def test_a_second_run_into_a_folder_being_written_is_refused(long_clip, tmp_path
     assert not (out / ".flowmotion-lock").exists()
 
 
+def test_eval_of_a_run_still_being_written_is_refused_and_leaves_no_eval_files(long_clip, tmp_path):
+    """Review: `flowmotion eval` on a folder a live run was writing wrote eval.json, eval.md and
+    the plots of the pairs so far, which stayed beside the finished run, stale. The folder is
+    the run's while it holds its lock: eval refuses (exit 4), naming the run, and writes nothing."""
+    out = tmp_path / "out"
+    gt = long_clip["dir"] / "groundtruth.tum"
+    proc = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--jobs", 1,
+                   "--samples", 500, "--no-recording", "-q"], tmp_path)
+    try:
+        _wait_for_rows(out / "motion.csv", 3, proc)
+        res = invoke("eval", out, "--gt", gt)
+        line = one_line_error(res, 4)
+        assert f"{out} is being written by a live run (flowmotion pid {proc.pid}" in line, line
+        assert not [p.name for p in out.iterdir() if p.name.startswith("eval")], sorted(p.name for p in out.iterdir())
+    finally:
+        proc.kill()
+        proc.communicate(timeout=30)
+    res = invoke("eval", out, "--gt", gt, "-q")  # killed now: evaluated, and said so
+    assert res.exit_code == 0 and "the run was killed" in res.stderr, res.stderr
+    assert (out / "eval.json").is_file()
+
+
 def test_a_killed_runs_folder_is_taken_over_with_a_notice(long_clip, tmp_path):
     """SIGKILL leaves the lock record but not the lock (the kernel releases it): the next run
     with --overwrite takes the folder over and says whose it was; without, the folder is not empty."""
