@@ -675,7 +675,8 @@ def batch(
     except KeyboardInterrupt as exc:
         code = getattr(exc, "exit_code", EXIT_INTERRUPTED)
         done = (f" after {counters['pairs_done']}/{counters['pairs_total']} pairs" if counters else "")
-        kept = (f"; finished runs and batch_summary.json are in {out}" if (out / "batch_summary.json").is_file()
+        kept = (f"; finished runs and batch_summary.json (what each input's folder holds) are in {out}: run the "
+                f"same batch again to go on (completed inputs are skipped)" if (out / "batch_summary.json").is_file()
                 else " while the inputs were planned (their cameras estimated): nothing written")
         _fail(code, f"{'terminated' if code == EXIT_TERMINATED else 'interrupted'}{done}{kept}")
     except FlowmotionError as exc:

@@ -34,7 +34,7 @@ from .calibrate import AUTO_CAMERA, FALLBACK_NOTE, fallback_camera
 from .config import SETTINGS, flag_of, manifest_columns, parse_text
 from .io.camera import assumed_camera, load_camera
 from .errors import (EngineError, FlowmotionError, GroundTruthError, Interrupted, NotObservableError, OptionsError,
-                     OutputExistsError, TruncatedInputError)
+                     OutputExistsError, Terminated, TruncatedInputError)
 from .core._checks import check_bool, check_integer, check_real
 from .core._moved import into, moved_keywords
 from .interrupts import raise_if_stopped
@@ -401,6 +401,27 @@ def _written(run_dir: Path, worker_s: float, exc: BaseException) -> dict:
     done = _summary_of(run_dir)
     pairs = done.get("frames_processed", 0)
     return {"pairs": pairs, "counts": done.get("counts", {}), "pairs_per_s": _rate(pairs, worker_s)}
+
+
+def _signal_name(exc: BaseException) -> str:
+    return "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
+
+
+def _stopped_message(exc: BaseException, run_dir: Path, pairs: int, n_pairs: int) -> str:
+    """The row message of the input a signal stopped while it was written: what its folder
+    holds now (this batch's pairs, or the earlier run's outputs put back) and how to go on."""
+    from .pipeline import run_ending
+
+    how = f"{exc.status} ({_signal_name(exc)})" if isinstance(exc, Interrupted) else "interrupted (SIGINT)"
+    again = "run the same batch again to measure this input again from its start (completed inputs are skipped)"
+    if run_ending(exc).previous_restored:
+        before = _summary_of(run_dir)
+        held = (f" ({before.get('status', '?')!r}, {before.get('frames_processed', 0)} frame pairs)"
+                if before else "")
+        return (f"{how} before its first frame pair: {run_dir} holds the earlier run's outputs{held}, put back as "
+                f"they were; {again}")
+    return (f"{how} after {pairs} of its {n_pairs} frame pairs: {run_dir} holds them (its summary.json says "
+            f"{(exc.status if isinstance(exc, Interrupted) else 'interrupted')!r}); {again}")
 
 
 def _summary_of(run_dir: Path) -> dict:
@@ -880,8 +901,13 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, settings: B
             raise_if_stopped()
             if batch.plans[i] is not None:
                 batch.write(i, item, win, client)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         win.cancel_all()
+        how = f"{exc.status} ({_signal_name(exc)})" if isinstance(exc, Interrupted) else "interrupted (SIGINT)"
+        for row in batch.rows:
+            if row["status"] == "pending":
+                row["message"] = (f"not started: the batch was {how} first; run the same batch again to measure it "
+                                  f"(completed inputs are skipped)")
         batch.save()
         raise
     batch.save()
@@ -1043,6 +1069,7 @@ class _Batch:
         except KeyboardInterrupt as exc:
             row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
             row.update(_written(run_dir, worker_s[0], exc))
+            row["message"] = _stopped_message(exc, run_dir, row["pairs"], n_pairs)
             raise
         except EngineError as exc:  # the cluster, not this input: the batch cannot go on
             row.update(status="failed", message=str(exc), **_written(run_dir, worker_s[0], exc))

@@ -343,6 +343,41 @@ def test_an_input_interrupted_before_its_first_pair_counts_no_pairs(clips, tmp_p
     assert summary["status"] == "interrupted" and summary["frames_processed"] == 3  # the first batch's, kept
 
 
+def test_the_row_of_an_input_a_signal_stopped_says_what_its_folder_holds_and_what_to_do(clips, tmp_path):
+    """Review: the row of the input being written when a batch was terminated said only
+    'terminated', also where its folder had the earlier batch's outputs put back: nothing said
+    which run the folder holds, what was written, or how to go on. The row's message says it,
+    and the inputs the batch did not reach say they were not started."""
+    from distributed import Client, LocalCluster
+    from flowmotion.errors import Terminated
+
+    def stop_after(pairs):
+        def progress(state):
+            if state.get("current") and state["pairs_done"] >= pairs:  # while an input is written
+                raise Terminated()
+        return progress
+
+    items = collect_inputs([str(clips["walk"]["video"]), str(clips["pan"]["video"])])
+    out = tmp_path / "out"
+    run_dir = out / items[0].name
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        for pairs in (3, 0):
+            with pytest.raises(Terminated):
+                run_batch(items, out, client, fm.RunOptions(recording=False), progress=stop_after(pairs))
+            walk, pan = json.loads((out / "batch_summary.json").read_text())["inputs"]
+            assert walk["status"] == "terminated" and walk["pairs"] == pairs, walk
+            message = walk["message"]
+            assert message.startswith("terminated (SIGTERM)") and str(run_dir) in message, message
+            assert "run the same batch again" in message and "completed inputs are skipped" in message, message
+            if pairs:
+                assert "after 3 of its 13 frame pairs" in message and "summary.json says 'terminated'" in message
+            else:  # the earlier batch's 3 pairs put back
+                assert "before its first frame pair" in message and "put back as they were" in message, message
+                assert "'terminated', 3 frame pairs" in message, message
+            assert pan["status"] == "pending" and "not started" in pan["message"], pan
+
+
 def test_inputs_are_named_and_found_as_a_user_means_them(tmp_path):
     """An image glob is named after its folder (never after the pattern) and finds the camera
     beside that folder, as the folder itself does; an input given twice is measured once."""
