@@ -554,6 +554,25 @@ def _refused(address: str) -> None:
         pass  # unreachable or slow: the client's own timeout says so
 
 
+def _missing_folders(path: Path) -> list:
+    """``path`` and its parents that do not exist yet, ``path`` first (what a mkdir(parents=True) makes)."""
+    missing = []
+    while not path.exists() and not path.is_symlink() and path != path.parent:
+        missing.append(path)
+        path = path.parent
+    return missing
+
+
+def _remove_empty(folders: list) -> None:
+    """Remove the folders a command made (``path`` first, then up) while they are empty: a
+    command stopped before it wrote anything leaves nothing."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:
+            return
+
+
 @contextmanager
 def _sigint_ignored():
     import signal
@@ -623,6 +642,7 @@ def batch(
         check_items(items, options)  # a manifest's rows with the batch's settings: refused before any work
         if out.exists() and not out.is_dir():
             _fail(EXIT_OUTPUT, f"output path {out} exists and is not a directory")
+        made = _missing_folders(out)  # removed again if the batch is stopped before it writes anything
         out.mkdir(parents=True, exist_ok=True)
     except (FlowmotionError, KeyboardInterrupt) as exc:
         _exit_for(exc, verbose)
@@ -678,6 +698,7 @@ def batch(
         kept = (f"; finished runs and batch_summary.json (what each input's folder holds) are in {out}: run the "
                 f"same batch again to go on (completed inputs are skipped)" if (out / "batch_summary.json").is_file()
                 else " while the inputs were planned (their cameras estimated): nothing written")
+        _remove_empty(made)
         _fail(code, f"{'terminated' if code == EXIT_TERMINATED else 'interrupted'}{done}{kept}")
     except FlowmotionError as exc:
         _exit_for(exc, verbose)

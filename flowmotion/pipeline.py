@@ -190,6 +190,7 @@ class _OutputDir:
         self.extra = tuple(extra_names)
         self.previous: Optional[Path] = None
         self.reclaimed: Optional[Path] = None  # a killed --overwrite run's stash, taken as this run's previous outputs
+        self.created: list[Path] = []  # the folders this run made (the output folder, then its parents made)
         self.taken_over: Optional[dict] = None  # the lock record of a run that died holding the folder
         self._lock = None
         try:
@@ -198,7 +199,12 @@ class _OutputDir:
             if self.path.exists() and not self.path.is_dir():
                 raise OutputExistsError(f"output path {self.path} exists and is not a directory")
             existed = self.path.exists()
+            missing, folder = [], self.path
+            while not folder.exists() and not folder.is_symlink() and folder != folder.parent:
+                missing.append(folder)
+                folder = folder.parent
             self.path.mkdir(parents=True, exist_ok=True)
+            self.created = missing
             self._lock = _FolderLock(self.path)  # one writer per folder, before anything there is judged
             self.taken_over = self._lock.stale
             if existed and any(p.name != LOCK_INFO for p in self.path.iterdir()) and not overwrite:
@@ -240,6 +246,23 @@ class _OutputDir:
         if self._lock is not None:
             self._lock.release()
             self._lock = None
+        self._remove_if_empty()
+
+    def _remove_if_empty(self) -> None:
+        """The folders this run made and wrote nothing into (a stop as it started: a signal
+        before its first file) go, the output folder and the parents made for it: a run that
+        wrote nothing leaves nothing. A folder the user made, or one with anything in it, stays."""
+        try:
+            if not self.created or any(self.path.iterdir()):
+                return
+        except OSError:
+            return
+        for folder in self.created:  # the output folder first, then up
+            try:
+                folder.rmdir()  # only while empty: a file put there meanwhile keeps it
+            except OSError:
+                return
+        self.created = []
 
     def record_ending(self, status: str, error: Optional[str]) -> bool:
         """summary.json could not say how the run ended (a full disk): the lock record says it

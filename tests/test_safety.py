@@ -497,6 +497,54 @@ def test_early_signal_ends_cleanly(long_clip, tmp_path, delay):
         assert (out / "summary.json").is_file()
 
 
+def test_a_stop_at_startup_removes_the_output_folders_the_run_created_and_left_empty(clip, tmp_path, monkeypatch):
+    """Review: a SIGTERM as `run --jobs 2` started left the --out folder it had created, empty
+    (the signal taken after the folder was made, before its first file). A folder the run (or
+    batch) created and wrote nothing into is removed, with the parents it created; one the user
+    made is kept."""
+    import signal as signals
+
+    from flowmotion import pipeline
+
+    start = pipeline._RunWriter.__init__
+
+    def terminated_as_it_starts(self, *args, **kwargs):  # two SIGTERMs once the folder is made, before
+        os.kill(os.getpid(), signals.SIGTERM)  # its first file: the second raises Terminated at once
+        os.kill(os.getpid(), signals.SIGTERM)
+        time.sleep(1)  # the handler runs here
+        start(self, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline._RunWriter, "__init__", terminated_as_it_starts)
+    out = tmp_path / "new" / "runs" / "out"
+    res = run_clip(clip, out, "--jobs", 2)
+    line = one_line_error(res, 143)
+    assert line.strip() == "flowmotion: terminated (SIGTERM)", line
+    assert not (tmp_path / "new").exists(), sorted(str(p) for p in tmp_path.rglob("*"))
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    one_line_error(run_clip(clip, mine, "--jobs", 2), 143)
+    assert mine.is_dir() and not list(mine.iterdir())
+
+    from flowmotion import batch
+    from flowmotion.errors import Terminated
+
+    def terminated(self, *args, **kwargs):
+        raise Terminated()
+
+    monkeypatch.setattr(batch._Batch, "plan", terminated)
+    monkeypatch.setattr(batch, "local_cluster", lambda n: distributed_local_cluster())
+    out = tmp_path / "batch" / "out"
+    res = invoke("batch", clip["video"], "--out", out, "-q")
+    line = one_line_error(res, 143)
+    assert "nothing written" in line and not (tmp_path / "batch").exists(), line
+
+
+def distributed_local_cluster():
+    from distributed import LocalCluster
+
+    return LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None)
+
+
 def test_every_expected_failure_maps_to_its_code(clip, tmp_path):
     """Errors raised deep in the library (regions, masks, ground truth) reach the user as
     their own exit code, not as 'a bug' (exit 1)."""
