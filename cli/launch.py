@@ -6,7 +6,8 @@ OpenCV; options parsed; inputs checked) ends it at once with one line and its ex
 flowmotion's code; a signal in the interpreter's own start-up before it (20-50 ms) meets Python's
 defaults (SIGINT: a KeyboardInterrupt; SIGTERM: killed by the signal, exit status -15). A run replaces these handlers with its own
 (flowmotion.interrupts.stop_on_signals: stop between pairs, files closed) and puts them
-back when it ends. FFmpeg's own messages (``moov atom not found``) and the Rerun SDK's
+back when it ends. A signal ignored when the command starts (SIG_IGN from its parent: a background
+job, ``nohup``) stays ignored throughout. FFmpeg's own messages (``moov atom not found``) and the Rerun SDK's
 (``ERROR re_log_encoding::rrd::file_sink: Failed to write ...``) are silenced unless
 ``--verbose`` (or ``RUST_LOG`` is set): flowmotion says what went wrong in its own words.
 """
@@ -37,8 +38,11 @@ def entry() -> None:
         # Rerun's own log lines (read when rerun is imported): on a full disk its file writer
         # printed three timestamped ERROR/WARN lines; flowmotion says it in one (OutputError).
         os.environ.setdefault("RUST_LOG", "off")
-    signal.signal(signal.SIGINT, _early)
-    signal.signal(signal.SIGTERM, _early)
+    # A signal the parent ignored stays ignored (a background job of a non-interactive shell, nohup
+    # and the like start their children with SIGINT ignored: a Ctrl-C meant for the foreground).
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(sig) is not signal.SIG_IGN:
+            signal.signal(sig, _early)
     # `flowmotion eval RUN | head -1`: a closed output pipe ends the reporting commands as it ends
     # cat or grep (SIGPIPE, exit status 141 in the shell, no message), not with click's silent
     # exit 1 (which is "a bug" here); they have written their files when they print. The commands

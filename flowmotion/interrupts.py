@@ -101,7 +101,8 @@ def _force_exit_watch(grace_s: float):
 
 @contextmanager
 def stop_on_signals(force_exit_after: Optional[float] = None):
-    """SIGINT and SIGTERM become stop requests while the block runs (main thread only).
+    """SIGINT and SIGTERM become stop requests while the block runs (main thread only); one
+    that is ignored (``SIG_IGN``, as a parent hands SIGINT to a background job) stays ignored.
 
     With ``force_exit_after`` (seconds; the command line's choice), a second signal that is
     not taken within that time (the main thread in a long C call) ends the process
@@ -119,7 +120,10 @@ def stop_on_signals(force_exit_after: Optional[float] = None):
             raise kind(f"stopped by {signal.Signals(signum).name}")
         request_stop(kind)
 
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    # A signal ignored (SIG_IGN: by the parent, a background job's SIGINT) stays ignored: handled, it
+    # would stop the run for a Ctrl-C meant for another program.
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)
+                if signal.getsignal(s) is not signal.SIG_IGN}
     try:
         yield
     finally:

@@ -634,6 +634,40 @@ def test_signal_while_starting_says_so(long_clip, tmp_path, sig, code, word, del
     assert "Traceback" not in stderr and word in stderr, stderr
 
 
+def _signal_mask(pid: int, field: str) -> int:
+    line = next(line for line in Path(f"/proc/{pid}/status").read_text().splitlines() if line.startswith(field + ":"))
+    return int(line.split()[1], 16)
+
+
+def test_sigint_ignored_by_the_parent_stays_ignored(long_clip, tmp_path):
+    """Review: started with SIGINT ignored (a background job of a non-interactive shell, nohup
+    and the like hand it on so), flowmotion installed its own handler over it, and a Ctrl-C meant
+    for the foreground stopped it. A signal ignored at start stays ignored (SIGTERM still stops
+    the run), from the launcher's first line to the run's end."""
+    if not Path("/proc/self/status").exists():
+        pytest.skip("no /proc here to read a process's signal dispositions")
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([str(FLOWMOTION), "run", str(long_clip["video"]), "--camera", str(long_clip["camera"]),
+                             "--out", str(out), "--jobs", "1", "--samples", "300", "--no-recording", "--end", "40",
+                             "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        _wait_for_handlers(proc)  # the launcher's SIGTERM handler is in place
+        bit = 1 << (signal.SIGINT - 1)
+        assert _signal_mask(proc.pid, "SigIgn") & bit and not _signal_mask(proc.pid, "SigCgt") & bit
+        _wait_for_rows(out / "motion.csv", 3, proc)  # the run's own handlers are in place
+        assert _signal_mask(proc.pid, "SigIgn") & bit and not _signal_mask(proc.pid, "SigCgt") & bit
+        assert _signal_mask(proc.pid, "SigCgt") & (1 << (signal.SIGTERM - 1))
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert json.loads((out / "summary.json").read_text())["status"] == "completed"
+
+
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_terminal_ctrl_c_stops_a_batch_once_and_cleanly(long_clip, tmp_path, sig, code):
     """A terminal sends Ctrl-C to the whole process group, so the local cluster's workers get it
