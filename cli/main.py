@@ -236,6 +236,32 @@ def _exit_for(exc: BaseException, verbose: bool, out_dir=None) -> None:
     _fail(EXIT_FAILURE, f"{type(exc).__name__}: {exc}{where}; --verbose for details", verbose)
 
 
+def _in_range(lo: Optional[float] = None, hi: Optional[float] = None, lo_open: bool = False):
+    """A float option's check (a typer callback): finite and within ``lo`` .. ``hi`` (``lo_open``:
+    above ``lo``), else one line naming the flag and exit 2, as the settings' checks say it
+    (``--hfov must be a number in [1, 179], got nan``). typer's own min/max are not used: with
+    click's ranges a NaN passed (every comparison is false) and reached the library, and with
+    typer's pydantic ranges it was said as 'Input should be less than or equal to 179'."""
+    if lo is not None and hi is not None:
+        words = f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+    elif lo is not None:
+        words = f"a finite number {'>' if lo_open else '>='} {lo:g}"
+    else:
+        words = "a finite number"
+
+    def check(param: typer.CallbackParam, value: Optional[float]) -> Optional[float]:
+        if value is None:
+            return value
+        v = float(value)
+        ok = math.isfinite(v) and (lo is None or (v > lo if lo_open else v >= lo)) and (hi is None or v <= hi)
+        if not ok:
+            flag = max(param.opts, key=len) if param.opts else f"--{param.name}"
+            _fail(EXIT_USAGE, f"{flag} must be {words}, got {v!r}")
+        return value
+
+    return check
+
+
 def _parse_size(text: Optional[str], name: str) -> Optional[tuple[int, int]]:
     if text is None:
         return None
@@ -422,12 +448,12 @@ def run(
     ctx: typer.Context,
     input: Annotated[Path, typer.Argument(metavar="INPUT", help="Video file, image folder or glob ('frames/*.png').", show_default=False)],
     camera: Annotated[Optional[str], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration: camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info (FILE#NAME: one camera of several; docs/cameras.md); auto: the focal length estimated from the clip (exit 6 where it is not observable; with --hfov that field of view instead, with a warning).")] = None,
-    fx: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Focal length x, pixels (instead of --camera).")] = None,
-    fy: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Focal length y, pixels (default: fx).")] = None,
-    cx: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Principal point x, pixels (default: image centre).")] = None,
-    cy: Annotated[Optional[float], typer.Option(metavar="PX", rich_help_panel=CAMERA, help="Principal point y, pixels (default: image centre).")] = None,
+    fx: Annotated[Optional[float], typer.Option(callback=_in_range(0, lo_open=True), metavar="PX", rich_help_panel=CAMERA, help="Focal length x, pixels (instead of --camera).")] = None,
+    fy: Annotated[Optional[float], typer.Option(callback=_in_range(0, lo_open=True), metavar="PX", rich_help_panel=CAMERA, help="Focal length y, pixels (default: fx).")] = None,
+    cx: Annotated[Optional[float], typer.Option(callback=_in_range(), metavar="PX", rich_help_panel=CAMERA, help="Principal point x, pixels (default: image centre).")] = None,
+    cy: Annotated[Optional[float], typer.Option(callback=_in_range(), metavar="PX", rich_help_panel=CAMERA, help="Principal point y, pixels (default: image centre).")] = None,
     dist: Annotated[Optional[str], typer.Option(metavar="K1,K2,P1,P2[,K3..]", rich_help_panel=CAMERA, help="Distortion (OpenCV order), with --fx.")] = None,
-    hfov: Annotated[float, typer.Option(min=1.0, max=179.0, metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed without a camera (with --camera auto: where f is not observable).")] = 60.0,
+    hfov: Annotated[float, typer.Option(callback=_in_range(1, 179), metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed without a camera (with --camera auto: where f is not observable); 1 to 179.")] = 60.0,
     timestamps: Annotated[Optional[Path], typer.Option(metavar="FILE", rich_help_panel=INPUT, help="One time (s) per input frame (last column); overrides the video's times and --fps.")] = None,
     mask: Annotated[Optional[list[Path]], typer.Option(metavar="IMAGE", rich_help_panel=ESTIMATION, help="Region mask (non-zero = inside); repeat for several; replaces the grid.")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="Output directory (default: INPUT-STEM.flowmotion).")] = None,
@@ -591,7 +617,7 @@ def batch(
     inputs: Annotated[list[str], typer.Argument(metavar="INPUT...", help="Video files, image folders, globs or manifest CSVs (columns input, camera, gt, timestamps, and any setting by its option's name with underscores: fps, samples, no_recording, ...; docs/cli.md).", show_default=False)],
     out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", rich_help_panel=OUTPUTS, help="One run directory per input, and the batch's summary (JSON and CSV).")],
     camera: Annotated[Optional[str], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration for inputs without their own (else camera.json beside the input, else --hfov); auto: each input's focal length estimated from its clip (a manifest's camera column may say auto too).")] = None,
-    hfov: Annotated[float, typer.Option(min=1.0, max=179.0, metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed for inputs without a camera (and, given with --camera auto, where f is not observable).")] = 60.0,
+    hfov: Annotated[float, typer.Option(callback=_in_range(1, 179), metavar="DEG", rich_help_panel=CAMERA, help="Horizontal field of view assumed for inputs without a camera (and, given with --camera auto, where f is not observable); 1 to 179.")] = 60.0,
     workers: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Workers of the local Dask cluster (default: every core), one thread each.")] = None,
     scheduler: Annotated[Optional[str], typer.Option(metavar="tcp://HOST:PORT", rich_help_panel="Engine", help="A running Dask scheduler instead of a local cluster.")] = None,
     chunk_pairs: Annotated[Optional[int], typer.Option(min=1, metavar="N", rich_help_panel="Engine", help="Frame pairs per task (long inputs split into equal chunks); default: guided, long tasks first and short ones at the end, 10 to 100 pairs each.")] = None,
@@ -730,8 +756,8 @@ def synth(
     out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", help="Output directory: the video, groundtruth.tum and camera.json.")],
     frames: Annotated[int, typer.Option(min=2, metavar="N", help="Number of frames.")] = 60,
     size: Annotated[str, typer.Option(metavar="WxH", help="Frame size.")] = "320x240",
-    fps: Annotated[float, typer.Option(min=1.0, metavar="HZ", help="Frame rate.")] = 30.0,
-    hfov: Annotated[float, typer.Option(min=10.0, max=170.0, metavar="DEG", help="Horizontal field of view.")] = 70.0,
+    fps: Annotated[float, typer.Option(callback=_in_range(1), metavar="HZ", help="Frame rate; at least 1.")] = 30.0,
+    hfov: Annotated[float, typer.Option(callback=_in_range(10, 170), metavar="DEG", help="Horizontal field of view; 10 to 170.")] = 70.0,
     lens: Annotated[LensChoice, typer.Option(metavar="LENS", help=one_of("fisheye: Kannala-Brandt k1..k4 (cv2.fisheye); camera.json says which.", LENS_NAMES))] = LensChoice.pinhole,
     supersample: Annotated[Optional[int], typer.Option(min=1, max=8, metavar="N", help="Antialiasing: NxN rays per pixel, averaged (default: 3 for rotation_planes, 1 for the others).")] = None,
     codec: Annotated[CodecChoice, typer.Option(metavar="CODEC", help=one_of("ffv1 (.mkv, lossless), vp9 (.mp4, small), mjpg (.avi), mp4v (.mp4, MPEG-4).", CODEC_NAMES))] = CodecChoice.ffv1,
@@ -784,7 +810,7 @@ def synth(
 @app.command()
 def info(
     input: Annotated[Path, typer.Argument(metavar="INPUT", help="Video file, image folder or glob.", show_default=False)],
-    fps: Annotated[Optional[float], typer.Option(metavar="HZ", help="Frame rate for image sequences.")] = None,
+    fps: Annotated[Optional[float], typer.Option(callback=_in_range(0, 100000, lo_open=True), metavar="HZ", help="Frame rate for image sequences.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.", metavar="")] = False,
 ) -> None:
     """What flowmotion sees in a video or image sequence: size, frame rate, frames, codec, rotation tag, time source."""
@@ -828,7 +854,7 @@ def calibrate(
     input: Annotated[str, typer.Argument(metavar="INPUT", help="Video file, image folder or glob.", show_default=False)],
     out: Annotated[Optional[Path], typer.Option("--out", "-o", metavar="FILE", help="Write the camera to this file (refused if it exists) instead of stdout.")] = None,
     to: Annotated[str, typer.Option("--to", metavar="FORMAT", help="Format written: " + ", ".join(CAMERA_FORMATS) + " (camera.json also carries f_sigma_px, which readers ignore).")] = "json",
-    fps: Annotated[Optional[float], typer.Option(min=0.001, max=100000.0, metavar="HZ", help="Frame rate written into camera.json (default: a video's own; an image sequence has none).")] = None,
+    fps: Annotated[Optional[float], typer.Option(callback=_in_range(0.001, 100000), metavar="HZ", help="Frame rate written into camera.json (default: a video's own; an image sequence has none); 0.001 to 100000.")] = None,
     start: Annotated[int, typer.Option(min=0, metavar="N", help="First frame (input numbering).")] = 0,
     end: Annotated[Optional[int], typer.Option(min=1, metavar="N", help="Stop before this frame.")] = None,
     orientation: Annotated[OrientationChoice, typer.Option(metavar="SIDE", help=one_of("sensor: frames as stored; display: turned as the video's rotation tag says (the camera of those frames).", ORIENTATION_NAMES))] = OrientationChoice.sensor,
@@ -937,7 +963,7 @@ def eval_(
     gyro_bias: Annotated[str, typer.Option(metavar="B", help="'none' (measured and reported, not removed), 'auto' (the measured constant bias subtracted from the gyroscope) or 'bx,by,bz' (rad/s, camera axes).")] = "none",
     match: Annotated[MatchChoice, typer.Option("--gt-match", "--match", metavar="BY", help=one_of(GT_MATCH_HELP + " The rule run --gt follows.", MATCH_NAMES))] = MatchChoice.auto,
     gt_offset: Annotated[float, typer.Option(metavar="S", help=GT_OFFSET_HELP)] = 0.0,
-    tolerance: Annotated[float, typer.Option(min=0.0, metavar="S", help="Timestamp matching tolerance.")] = 0.02,
+    tolerance: Annotated[float, typer.Option(callback=_in_range(0), metavar="S", help="Timestamp matching tolerance (s, at least 0).")] = 0.02,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", metavar="", help="Write the files; print only the warnings (the numbers may be wrong).")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", metavar="", help="Tracebacks on errors.")] = False,
 ) -> None:

@@ -255,3 +255,27 @@ def test_eval_refuses_gyroscope_options_without_a_gyroscope_and_values_that_are_
                           (["--gt", "gt.tum", "--tolerance", "inf"], "--tolerance must be a finite number")):
         res = invoke("eval", run_dir, *args)
         assert res.exit_code == 2 and message in res.stderr, (args, res.exit_code, res.stderr)
+
+
+@pytest.mark.parametrize("args, said", [
+    (["run", "in.mp4", "--hfov", "nan"], "--hfov must be a number in [1, 179], got nan"),
+    (["run", "in.mp4", "--hfov", "1e400"], "--hfov must be a number in [1, 179], got inf"),
+    (["run", "in.mp4", "--fx", "nan"], "--fx must be a finite number > 0, got nan"),
+    (["run", "in.mp4", "--fx", "100", "--cy", "nan"], "--cy must be a finite number, got nan"),
+    (["batch", "in.mp4", "--out", "o", "--hfov", "nan"], "--hfov must be a number in [1, 179], got nan"),
+    (["synth", "pan", "--out", "o", "--fps", "nan"], "--fps must be a finite number >= 1, got nan"),
+    (["synth", "pan", "--out", "o", "--hfov", "nan"], "--hfov must be a number in [10, 170], got nan"),
+    (["calibrate", "in.mp4", "--fps", "nan"], "--fps must be a number in [0.001, 100000], got nan"),
+    (["info", "in.mp4", "--fps", "nan"], "--fps must be a number in (0, 100000], got nan"),
+    (["eval", "run", "--gt", "gt.tum", "--tolerance", "nan"], "--tolerance must be a finite number >= 0, got nan"),
+])
+def test_nan_in_a_float_option_is_one_line_naming_the_flag(tmp_path, monkeypatch, args, said):
+    """Review: a NaN in the commands' own float options was taken (info --fps nan printed fps nan),
+    reached the library (--fx nan: 'flags: camera matrix K must be ...'), or met typer's range
+    check, which let it through (click) or said 'Input should be less than or equal to 179' of
+    it (pydantic). Now one line naming the flag and its range, exit 2, before anything is read."""
+    monkeypatch.chdir(tmp_path)  # nothing is read or written: the values are refused first
+    res = invoke(*args)
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert res.exit_code == 2 and lines == [f"flowmotion: {said}"], (res.exit_code, res.stderr)
+    assert not list(tmp_path.iterdir())
