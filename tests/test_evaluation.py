@@ -210,6 +210,45 @@ def test_ground_truth_of_another_format_or_order_is_refused_by_name(tmp_path):
         read_ground_truth(tmp_path / "euroc_back.csv", "euroc")
 
 
+def test_a_ground_truth_given_as_another_format_names_the_format_it_looks_like(synth_clips, tmp_path):
+    """Review: `--gt-format euroc` on a TUM file read its seconds as nanoseconds and said the
+    clocks did not overlap; `--gt-format kitti` on EuRoC's state CSV said only '17 numbers';
+    `--gt-format euroc` on KITTI poses read a rotation entry as the time. A file that is clearly
+    another format (or a gyroscope log) is refused naming that format, run --gt and eval alike."""
+    from flowmotion.io.writers import read_tum
+
+    paths = synth_clips["pan"]
+    tum = paths["groundtruth"]
+    rows = read_tum(tum)
+    R = Rotation.from_quat(rows[:, 4:8]).as_matrix()
+    kitti = tmp_path / "poses.txt"
+    np.savetxt(kitti, np.concatenate([R, rows[:, 1:4, None]], axis=2).reshape(len(rows), 12), fmt="%.9f")
+    euroc = tmp_path / "data.csv"
+    euroc.write_text("#timestamp,p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m],q_RS_w [],q_RS_x [],q_RS_y [],q_RS_z [],"
+                     "v_x,v_y,v_z,bw_x,bw_y,bw_z,ba_x,ba_y,ba_z\n" + "".join(
+                         f"{int(round(r[0] * 1e9))},{r[1]},{r[2]},{r[3]},{r[7]},{r[4]},{r[5]},{r[6]},0,0,0,0,0,0,0,0,0\n"
+                         for r in rows))
+    gyro = tmp_path / "gyro.csv"
+    gyro.write_text("t,wx,wy,wz\n" + "".join(f"{0.01 * k},0.1,0.0,-0.1\n" for k in range(20)))
+    for path, fmt in ((tum, "tum"), (kitti, "kitti"), (euroc, "euroc")):  # each read as what it is
+        assert len(read_ground_truth(path, fmt)) == len(rows)
+    cases = ((tum, "euroc", "looks like TUM (t tx ty tz qx qy qz qw, times in seconds): use --gt-format tum"),
+             (kitti, "euroc", "looks like KITTI poses (12 numbers a line, a 3x4 [R|t]): use --gt-format kitti"),
+             (euroc, "kitti", "looks like EuRoC's state CSV (a nanosecond timestamp, the position, the quaternion "
+                              "w x y z): use --gt-format euroc"),
+             (gyro, "tum", "a gyroscope log (t, wx, wy, wz)? give it as --gyro"),
+             (gyro, "kitti", "a gyroscope log (t, wx, wy, wz)? give it as --gyro"),
+             (gyro, "euroc", "a gyroscope log (t, wx, wy, wz)? give it as --gyro"))
+    for path, fmt, said in cases:
+        with pytest.raises(GroundTruthError, match=re.escape(said)):
+            read_ground_truth(path, fmt)
+    run_dir = tmp_path / "run"
+    fm.run(paths["video"], run_dir, load_camera(paths["camera"]), RunOptions(recording=False, jobs=1, end=6))
+    res = _cli(["eval", run_dir, "--gt", tum, "--gt-format", "euroc"])
+    assert res.exit_code == 3 and "use --gt-format tum" in res.stderr and "Traceback" not in res.stderr, res.stderr
+    assert res.stderr.count("\n") == 1 and not (run_dir / "eval.json").exists()
+
+
 def test_eval_refuses_ground_truth_on_another_clock(synth_clips, tmp_path):
     """Times that do not overlap the run's (a +100 s offset) were matched by index without a
     word (0.33 deg/frame reported against a true 0.012): refused, unless --match index."""

@@ -175,6 +175,55 @@ def _numbers(path: Path, delimiter=None) -> np.ndarray:
     return np.array(rows)
 
 
+def _commas(path: Path) -> bool:
+    """Whether the file's first data line separates its numbers by commas (a CSV)."""
+    from .textfile import read_text
+
+    for line in read_text(path, GroundTruthError, "numbers per line").splitlines():
+        s = line.strip()
+        if s and not s.startswith("#") and not s[0].isalpha():
+            return "," in s
+    return False
+
+
+def _nanoseconds(times: np.ndarray) -> bool:
+    """Times that read as EuRoC's nanoseconds: whole numbers, consecutive ones at least 1 us apart."""
+    if not np.all(times == np.round(times)):
+        return False
+    steps = np.diff(times)
+    return len(steps) == 0 or float(np.median(steps)) >= 1e3
+
+
+def _unit_rows(q: np.ndarray) -> bool:
+    return bool(len(q)) and bool(np.all(np.abs(np.linalg.norm(q, axis=1) - 1.0) < 1e-3))
+
+
+def _rotations(data: np.ndarray) -> bool:
+    """12 numbers a line whose 3x3 part is a rotation on every line (KITTI's [R|t])."""
+    if data.shape[1] != 12:
+        return False
+    R = data[:, :12].reshape(-1, 3, 4)[:, :, :3]
+    return bool(np.all(np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2)) < 1e-3)
+                and np.all(np.linalg.det(R) > 0))
+
+
+def _looks_like(data: np.ndarray, commas: bool, fmt: str) -> str:
+    """What a file that is not ``fmt`` looks like, said for its refusal (a file read as
+    another format gave wrong poses or a misleading message): "" when nothing clear."""
+    width = data.shape[1]
+    if width == 4:
+        return "4 numbers a line: a gyroscope log (t, wx, wy, wz)? give it as --gyro"
+    if fmt != "euroc" and commas and width >= 8 and _nanoseconds(data[:, 0]) and _unit_rows(data[:, 4:8]):
+        return ("looks like EuRoC's state CSV (a nanosecond timestamp, the position, the quaternion w x y z): use "
+                "--gt-format euroc")
+    if fmt != "kitti" and _rotations(data) and not (fmt == "euroc" and _nanoseconds(data[:, 0])):
+        return "looks like KITTI poses (12 numbers a line, a 3x4 [R|t]): use --gt-format kitti"
+    if fmt != "tum" and width == 8 and not commas and not _nanoseconds(data[:, 0]) and _unit_rows(data[:, 4:8]) \
+            and (len(data) < 2 or np.all(np.diff(data[:, 0]) > 0)):
+        return "looks like TUM (t tx ty tz qx qy qz qw, times in seconds): use --gt-format tum"
+    return ""
+
+
 def _check_quaternions(path: Path, q: np.ndarray) -> None:
     scale = np.max(np.abs(q), axis=1)  # the largest component first: a huge quaternion's norm overflows
     norms = scale * np.linalg.norm(q / np.where(scale > 0, scale, 1.0)[:, None], axis=1)
@@ -218,9 +267,11 @@ def read_ground_truth(path, fmt: str = "tum", camera_from_body: Optional[np.ndar
             R = R @ np.asarray(camera_from_body, float).T
         return Trajectory(R, t, times, fmt)
     data = _numbers(path)
+    looks = _looks_like(data, _commas(path), fmt)
     if fmt == "kitti":
         if data.shape[1] != 12:
-            hint = ("; 8, a TUM line (t tx ty tz qx qy qz qw): use --gt-format tum" if data.shape[1] == 8 else
+            hint = (f"; {looks}" if looks else
+                    "; 8, a TUM line (t tx ty tz qx qy qz qw): use --gt-format tum" if data.shape[1] == 8 else
                     "; 13, a time and a pose? KITTI's times are in their own times.txt (--timestamps)"
                     if data.shape[1] == 13 else "")
             raise GroundTruthError(f"{path}: KITTI lines have exactly 12 numbers (3x4 [R|t]), these have "
@@ -233,7 +284,11 @@ def read_ground_truth(path, fmt: str = "tum", camera_from_body: Optional[np.ndar
             raise GroundTruthError(f"{path}: pose {k} is not a rotation and translation (KITTI: 3x4 [R|t] per line)")
     else:
         if data.shape[1] < 8:
-            raise GroundTruthError(f"{path}: EuRoC state lines have at least 8 numbers")
+            raise GroundTruthError(f"{path}: EuRoC state lines have at least 8 numbers" + (f"; {looks}" if looks else ""))
+        if looks:  # TUM's seconds or KITTI's matrices are no EuRoC states (read as such: wrong times and poses)
+            raise GroundTruthError(f"{path}: not EuRoC's state CSV (a nanosecond timestamp, then the position and "
+                                   f"the quaternion w x y z, by commas): it {looks}" if looks.startswith("looks")
+                                   else f"{path}: {looks}")
         times = data[:, 0] * 1e-9
         if np.any(np.diff(data[:, 0]) <= 0):
             k = int(np.argmax(np.diff(data[:, 0]) <= 0)) + 1

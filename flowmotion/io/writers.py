@@ -186,6 +186,8 @@ def _not_tum(path, number: int, parts: list, commas: bool) -> str:
     """Why a line is not TUM, naming the format it looks like (a KITTI or EuRoC file passed
     as TUM was read, and gave heading errors of 160 degrees)."""
     where = f"{path}, line {number}"
+    if len(parts) == 4:
+        return f"{where}: 4 fields: a gyroscope log (t, wx, wy, wz)? give it as --gyro (TUM: t tx ty tz qx qy qz qw)"
     if commas:
         looks = " (EuRoC's state CSV? use --gt-format euroc)" if len(parts) >= 8 else ""
         return f"{where}: TUM lines are numbers separated by spaces, this one by commas{looks}"
