@@ -48,7 +48,7 @@ from .io.camera import Camera, quarter_turn_matrix
 from .io.groundtruth import (GT_MIN_COVERAGE, GT_OFFSET_MAX_S, GroundTruthPoses, choose_match,
                               index_rate_notice, read_ground_truth)
 from .io.video import MIN_SIZE_PX, Frame, SourceSpec, frame_pairs, open_source
-from .io.writers import read_tum, write_json_atomic
+from .io.writers import read_tum, write_json_atomic, write_text_atomic
 from .measure import (ESTIMATORS, MeasureSettings, PairMeasurement, measure_pair, measure_with_settings,
                       rotation_prewarp, use_settings)
 from .parallel import default_jobs, ordered_map, prestart_workers, single_threaded_numerics
@@ -83,6 +83,9 @@ OWN_OUTPUTS = own_outputs()  # as at import; own_outputs() also counts sinks reg
 PREVIOUS_DIR = ".flowmotion-previous"  # the outputs --overwrite replaces, kept until the new run's first pair
 STASH_MARKER = ".flowmotion-stash"  # inside PREVIOUS_DIR: it is flowmotion's (never a user's folder)
 LOCK_INFO = ".flowmotion-lock"  # who writes the folder (pid, start, command) while the folder's lock is held
+# The lock record's size: written padded to it, so that a run whose summary.json cannot be written
+# (a full disk) can still write its ending over the record in place, in blocks it already has.
+LOCK_RECORD_BYTES = 4096
 
 
 @dataclass
@@ -186,6 +189,8 @@ class _OutputDir:
         self.path = Path(out_dir)
         self.extra = tuple(extra_names)
         self.previous: Optional[Path] = None
+        self.reclaimed: Optional[Path] = None  # a killed --overwrite run's stash, taken as this run's previous outputs
+        self.created: list[Path] = []  # the folders this run made (the output folder, then its parents made)
         self.taken_over: Optional[dict] = None  # the lock record of a run that died holding the folder
         self._lock = None
         try:
@@ -194,11 +199,18 @@ class _OutputDir:
             if self.path.exists() and not self.path.is_dir():
                 raise OutputExistsError(f"output path {self.path} exists and is not a directory")
             existed = self.path.exists()
+            missing, folder = [], self.path
+            while not folder.exists() and not folder.is_symlink() and folder != folder.parent:
+                missing.append(folder)
+                folder = folder.parent
             self.path.mkdir(parents=True, exist_ok=True)
+            self.created = missing
             self._lock = _FolderLock(self.path)  # one writer per folder, before anything there is judged
             self.taken_over = self._lock.stale
             if existed and any(p.name != LOCK_INFO for p in self.path.iterdir()) and not overwrite:
-                raise OutputExistsError(f"output directory {self.path} is not empty (use --overwrite)")
+                note = previous_outputs_note(self.path)
+                raise OutputExistsError(f"output directory {self.path} is not empty (use --overwrite)"
+                                        + (f"; {note}" if note else ""))
             if not os.access(self.path, os.W_OK | os.X_OK):
                 raise OutputError(f"output directory {self.path} is not writable")
             self._lock.write_record()
@@ -210,6 +222,7 @@ class _OutputDir:
                 for p in own:
                     p.unlink()
                 self.previous = stash
+                self.reclaimed = stash
             elif own:
                 if stash.exists() or stash.is_symlink():  # the user's, not flowmotion's
                     raise OutputError(f"{stash} is in the way: flowmotion keeps the previous outputs there while "
@@ -228,10 +241,33 @@ class _OutputDir:
             raise
 
     def release(self) -> None:
-        """The run has ended: its lock record removed, the folder's lock released."""
+        """The run has ended: its lock record removed (kept where it holds the run's ending,
+        :meth:`record_ending`), the folder's lock released."""
         if self._lock is not None:
             self._lock.release()
             self._lock = None
+        self._remove_if_empty()
+
+    def _remove_if_empty(self) -> None:
+        """The folders this run made and wrote nothing into (a stop as it started: a signal
+        before its first file) go, the output folder and the parents made for it: a run that
+        wrote nothing leaves nothing. A folder the user made, or one with anything in it, stays."""
+        try:
+            if not self.created or any(self.path.iterdir()):
+                return
+        except OSError:
+            return
+        for folder in self.created:  # the output folder first, then up
+            try:
+                folder.rmdir()  # only while empty: a file put there meanwhile keeps it
+            except OSError:
+                return
+        self.created = []
+
+    def record_ending(self, status: str, error: Optional[str]) -> bool:
+        """summary.json could not say how the run ended (a full disk): the lock record says it
+        instead, and stays (:func:`recorded_ending`). Whether it could be written."""
+        return self._lock is not None and self._lock.record_ending(status, error)
 
     def commit(self) -> None:
         """The new run has a pair: the previous outputs go."""
@@ -276,6 +312,8 @@ class _FolderLock:
         self.fd: Optional[int] = None
         self.stale: Optional[dict] = None
         self.written = False  # the record is this run's (a refused run leaves a dead run's record)
+        self.keep = False  # the record holds the run's ending (summary.json could not): left for eval
+        self.info: dict = {}  # this run's record: pid, start, command
         try:
             import fcntl
         except ImportError:  # pragma: no cover - not POSIX
@@ -285,9 +323,7 @@ class _FolderLock:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            holder = self._read()
-            who = (f"flowmotion pid {holder.get('pid')}, started {holder.get('started')}: "
-                   f"{holder.get('command', '')}".rstrip(": ")) if holder else "another process"
+            who = lock_holder(path)
             raise OutputExistsError(f"output directory {path} is being written by another run ({who}); wait for "
                                     f"it to end or choose another output directory") from None
         except OSError:  # no flock here (ENOLCK, EOPNOTSUPP): unlocked, as before
@@ -320,21 +356,104 @@ class _FolderLock:
     def write_record(self) -> None:
         if self.fd is None:
             return
-        record = {"pid": os.getpid(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                  "command": " ".join([os.path.basename(sys.argv[0])] + sys.argv[1:]) if sys.argv else ""}
-        write_json_atomic(self.record, record)
+        self.info = {"pid": os.getpid(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                     "command": " ".join([os.path.basename(sys.argv[0])] + sys.argv[1:]) if sys.argv else ""}
+        write_text_atomic(self.record, _padded_record(self.info))
         self.written = True
+
+    def record_ending(self, status: str, error: Optional[str]) -> bool:
+        """Write the run's ending (``status``, ``error``) over this run's record, in place: the
+        record's blocks are already the file's, so a full disk takes it (where the file system
+        does not copy on write). The record then stays when the lock is released."""
+        if self.fd is None or not self.written:
+            return False
+        text = _padded_record({**self.info, "ended": status, "error": error or ""})
+        try:
+            fd = os.open(self.record, os.O_WRONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
+        except OSError:
+            return False
+        try:
+            data, offset = memoryview(text.encode("utf-8")), 0
+            while offset < len(data):
+                offset += os.pwrite(fd, data[offset:], offset)
+        except OSError:
+            return False
+        finally:
+            os.close(fd)
+        self.keep = True
+        return True
 
     def release(self) -> None:
         if self.fd is None:
             return
         try:
-            if self.written:
+            if self.written and not self.keep:
                 self.record.unlink(missing_ok=True)
         except OSError:  # the folder is gone or read-only now: the record goes with the lock's release
             pass
         os.close(self.fd)
         self.fd = None
+
+
+def lock_holder(out_dir) -> str:
+    """Who holds ``out_dir``'s writer lock, as its record says (``flowmotion pid N, started T:
+    COMMAND``; ``another process`` without a record)."""
+    try:
+        holder = json.loads((Path(out_dir) / LOCK_INFO).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        holder = None
+    if not isinstance(holder, dict) or not holder:
+        return "another process"
+    return (f"flowmotion pid {holder.get('pid')}, started {holder.get('started')}: "
+            f"{holder.get('command', '')}").rstrip(": ")
+
+
+def stashed_outputs(out_dir) -> Optional[Path]:
+    """``out_dir``'s ``.flowmotion-previous/`` where it is flowmotion's (its marker inside): the
+    outputs a ``--overwrite`` run moved aside and, ended before its first pair without putting
+    them back (killed), left there; None otherwise."""
+    stash = Path(out_dir) / PREVIOUS_DIR
+    try:
+        return stash if stash.is_dir() and not stash.is_symlink() and (stash / STASH_MARKER).is_file() else None
+    except OSError:
+        return None
+
+
+def previous_outputs_note(out_dir) -> Optional[str]:
+    """Where the previous outputs of ``out_dir`` are when a ``--overwrite`` run left them in
+    ``.flowmotion-previous/`` (:func:`stashed_outputs`), how to put them back and what a run
+    with ``--overwrite`` does with them; None when there are none."""
+    import shlex
+
+    stash = stashed_outputs(out_dir)
+    if stash is None:
+        return None
+    restore = f"mv {shlex.quote(str(stash))}/* {shlex.quote(str(Path(out_dir)))}/ && rm -r {shlex.quote(str(stash))}"
+    return (f"the previous outputs are in {stash} (a --overwrite run ended before its first pair without putting them "
+            f"back: killed?; the files beside it are that run's, without pairs): to restore them, `{restore}`; a run "
+            f"with --overwrite deletes them once it has its first pair")
+
+
+def _padded_record(record: dict) -> str:
+    """A lock record as JSON (ASCII) padded with spaces to :data:`LOCK_RECORD_BYTES`, its error
+    message and command cut to fit."""
+    record = dict(record)
+    for key in ("error", "command"):
+        while len(json.dumps(record)) > LOCK_RECORD_BYTES - 1 and len(record.get(key) or "") > 3:
+            over = len(json.dumps(record)) - (LOCK_RECORD_BYTES - 1)
+            record[key] = record[key][:max(len(record[key]) - over - 3, 0)] + "..."
+    text = json.dumps(record)
+    return text + " " * max(LOCK_RECORD_BYTES - 1 - len(text), 0) + "\n"
+
+
+def recorded_ending(out_dir) -> Optional[dict]:
+    """The ending a run left in its folder's lock record where its summary.json could not be
+    updated (a full disk: ``{"pid", "started", "command", "ended", "error"}``), or None."""
+    try:
+        data = json.loads((Path(out_dir) / LOCK_INFO).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) and data.get("ended") else None
 
 
 def validate_options(opts: "RunOptions", called: Optional[Callable[[str], str]] = None) -> None:
@@ -909,8 +1028,17 @@ def write_run(plan: "RunPlan", input_path, out_dir, opts: RunOptions, stream: Ca
         writer = _RunWriter(plan, input_path, opts, outdir, names, jobs, notices, hooks)
         if outdir.taken_over is not None:
             held = outdir.taken_over
-            writer.say(f"{out_dir}: a run that ended without finishing held this folder (pid {held.get('pid', '?')}, "
-                       f"started {held.get('started', '?')}: killed?); this run takes it over")
+            if held.get("ended"):
+                writer.say(f"{out_dir}: the last run into this folder (pid {held.get('pid', '?')}, started "
+                           f"{held.get('started', '?')}) ended '{held['ended']}' without updating its summary.json "
+                           f"({held.get('error') or 'a failed write'}); this run takes the folder over")
+            else:
+                writer.say(f"{out_dir}: a run that ended without finishing held this folder (pid "
+                           f"{held.get('pid', '?')}, started {held.get('started', '?')}: killed?); this run takes it over")
+        if outdir.reclaimed is not None:
+            writer.say(f"{outdir.reclaimed} holds the previous outputs, left there by a --overwrite run that ended "
+                       f"before its first pair (killed?): this run deletes them once it has its first pair (until "
+                       f"then they stay there, and an ending before it puts them back)")
         return writer.run(stream)
     finally:
         outdir.release()
@@ -1160,6 +1288,8 @@ class _RunWriter:
                 write_json_atomic(self.files["summary"], summary)
             except OutputError as exc:  # the last one written stays (a full disk); raised by run()
                 self.summary_failure = exc
+                # eval and the next run read how it ended from the lock record instead (not "killed")
+                self.outdir.record_ending(end_status, error_message or str(exc))
             else:
                 self.written_summary_status = end_status
 

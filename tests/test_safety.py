@@ -137,6 +137,53 @@ def test_an_overwrite_stopped_while_its_first_pair_is_measured_keeps_the_previou
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 
+KILLED_BEFORE_FIRST_PAIR = """
+import os, signal, sys
+import flowmotion as fm
+from flowmotion import pipeline
+from flowmotion.io.camera import load_camera
+
+write = pipeline._RunWriter.write
+
+def killed(self, pairs):  # SIGKILL as the first pair is about to be written
+    if pairs:
+        os.kill(os.getpid(), signal.SIGKILL)
+    write(self, pairs)
+
+pipeline._RunWriter.write = killed
+video, camera, out = sys.argv[1:4]
+fm.run(video, out, load_camera(camera), fm.RunOptions(overwrite=True, recording=False, jobs=1, max_samples=400))
+"""
+
+
+def test_outputs_an_overwrite_killed_before_its_first_pair_left_aside_are_said_where_they_are(clip, tmp_path):
+    """Review: `run --overwrite` killed (SIGKILL) after it had moved the previous outputs into
+    .flowmotion-previous/ and before its first pair: nothing told the user where they were. The
+    next run, refused, says where they are and how to put them back; eval says it too; the next
+    --overwrite run says it deletes them once it has its first pair."""
+    out = tmp_path / "out"
+    assert run_clip(clip, out).exit_code == 0
+    before = (out / "motion.csv").read_bytes()
+    killed = subprocess.run([sys.executable, "-c", KILLED_BEFORE_FIRST_PAIR, str(clip["video"]), str(clip["camera"]),
+                             str(out)], capture_output=True, text=True, timeout=300)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    stash = out / ".flowmotion-previous"
+    assert (stash / "motion.csv").read_bytes() == before and not rows(out / "motion.csv")
+
+    line = one_line_error(run_clip(clip, out), 4)
+    assert f"the previous outputs are in {stash}" in line, line
+    assert f"mv {stash}/* {out}/ && rm -r {stash}" in line and "--overwrite deletes them" in line, line
+    res = invoke("eval", out, "--gt", clip["gt"])
+    line = one_line_error(res, 3)
+    assert f"the previous outputs are in {stash}" in line and "mv " in line, line
+    res = invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "--no-recording", "--samples", 400,
+                 "--overwrite")
+    assert res.exit_code == 0, res.stderr
+    assert f"{stash} holds the previous outputs" in res.stderr and "deletes them once it has its first pair" \
+        in res.stderr, res.stderr
+    assert not stash.exists() and rows(out / "motion.csv")
+
+
 def test_overwrite_removes_stale_outputs_only(clip, tmp_path):
     out = tmp_path / "out"
     res = invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "-q", "--samples", 400)
@@ -450,6 +497,54 @@ def test_early_signal_ends_cleanly(long_clip, tmp_path, delay):
         assert (out / "summary.json").is_file()
 
 
+def test_a_stop_at_startup_removes_the_output_folders_the_run_created_and_left_empty(clip, tmp_path, monkeypatch):
+    """Review: a SIGTERM as `run --jobs 2` started left the --out folder it had created, empty
+    (the signal taken after the folder was made, before its first file). A folder the run (or
+    batch) created and wrote nothing into is removed, with the parents it created; one the user
+    made is kept."""
+    import signal as signals
+
+    from flowmotion import pipeline
+
+    start = pipeline._RunWriter.__init__
+
+    def terminated_as_it_starts(self, *args, **kwargs):  # two SIGTERMs once the folder is made, before
+        os.kill(os.getpid(), signals.SIGTERM)  # its first file: the second raises Terminated at once
+        os.kill(os.getpid(), signals.SIGTERM)
+        time.sleep(1)  # the handler runs here
+        start(self, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline._RunWriter, "__init__", terminated_as_it_starts)
+    out = tmp_path / "new" / "runs" / "out"
+    res = run_clip(clip, out, "--jobs", 2)
+    line = one_line_error(res, 143)
+    assert line.strip() == "flowmotion: terminated (SIGTERM)", line
+    assert not (tmp_path / "new").exists(), sorted(str(p) for p in tmp_path.rglob("*"))
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    one_line_error(run_clip(clip, mine, "--jobs", 2), 143)
+    assert mine.is_dir() and not list(mine.iterdir())
+
+    from flowmotion import batch
+    from flowmotion.errors import Terminated
+
+    def terminated(self, *args, **kwargs):
+        raise Terminated()
+
+    monkeypatch.setattr(batch._Batch, "plan", terminated)
+    monkeypatch.setattr(batch, "local_cluster", lambda n: distributed_local_cluster())
+    out = tmp_path / "batch" / "out"
+    res = invoke("batch", clip["video"], "--out", out, "-q")
+    line = one_line_error(res, 143)
+    assert "nothing written" in line and not (tmp_path / "batch").exists(), line
+
+
+def distributed_local_cluster():
+    from distributed import LocalCluster
+
+    return LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None)
+
+
 def test_every_expected_failure_maps_to_its_code(clip, tmp_path):
     """Errors raised deep in the library (regions, masks, ground truth) reach the user as
     their own exit code, not as 'a bug' (exit 1)."""
@@ -539,6 +634,40 @@ def test_signal_while_starting_says_so(long_clip, tmp_path, sig, code, word, del
     assert "Traceback" not in stderr and word in stderr, stderr
 
 
+def _signal_mask(pid: int, field: str) -> int:
+    line = next(line for line in Path(f"/proc/{pid}/status").read_text().splitlines() if line.startswith(field + ":"))
+    return int(line.split()[1], 16)
+
+
+def test_sigint_ignored_by_the_parent_stays_ignored(long_clip, tmp_path):
+    """Review: started with SIGINT ignored (a background job of a non-interactive shell, nohup
+    and the like hand it on so), flowmotion installed its own handler over it, and a Ctrl-C meant
+    for the foreground stopped it. A signal ignored at start stays ignored (SIGTERM still stops
+    the run), from the launcher's first line to the run's end."""
+    if not Path("/proc/self/status").exists():
+        pytest.skip("no /proc here to read a process's signal dispositions")
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([str(FLOWMOTION), "run", str(long_clip["video"]), "--camera", str(long_clip["camera"]),
+                             "--out", str(out), "--jobs", "1", "--samples", "300", "--no-recording", "--end", "40",
+                             "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        _wait_for_handlers(proc)  # the launcher's SIGTERM handler is in place
+        bit = 1 << (signal.SIGINT - 1)
+        assert _signal_mask(proc.pid, "SigIgn") & bit and not _signal_mask(proc.pid, "SigCgt") & bit
+        _wait_for_rows(out / "motion.csv", 3, proc)  # the run's own handlers are in place
+        assert _signal_mask(proc.pid, "SigIgn") & bit and not _signal_mask(proc.pid, "SigCgt") & bit
+        assert _signal_mask(proc.pid, "SigCgt") & (1 << (signal.SIGTERM - 1))
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert json.loads((out / "summary.json").read_text())["status"] == "completed"
+
+
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_terminal_ctrl_c_stops_a_batch_once_and_cleanly(long_clip, tmp_path, sig, code):
     """A terminal sends Ctrl-C to the whole process group, so the local cluster's workers get it
@@ -603,6 +732,28 @@ def test_a_second_run_into_a_folder_being_written_is_refused(long_clip, tmp_path
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["frames_processed"] == len(rows(out / "motion.csv")) == 149
     assert not (out / ".flowmotion-lock").exists()
+
+
+def test_eval_of_a_run_still_being_written_is_refused_and_leaves_no_eval_files(long_clip, tmp_path):
+    """Review: `flowmotion eval` on a folder a live run was writing wrote eval.json, eval.md and
+    the plots of the pairs so far, which stayed beside the finished run, stale. The folder is
+    the run's while it holds its lock: eval refuses (exit 4), naming the run, and writes nothing."""
+    out = tmp_path / "out"
+    gt = long_clip["dir"] / "groundtruth.tum"
+    proc = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--jobs", 1,
+                   "--samples", 500, "--no-recording", "-q"], tmp_path)
+    try:
+        _wait_for_rows(out / "motion.csv", 3, proc)
+        res = invoke("eval", out, "--gt", gt)
+        line = one_line_error(res, 4)
+        assert f"{out} is being written by a live run (flowmotion pid {proc.pid}" in line, line
+        assert not [p.name for p in out.iterdir() if p.name.startswith("eval")], sorted(p.name for p in out.iterdir())
+    finally:
+        proc.kill()
+        proc.communicate(timeout=30)
+    res = invoke("eval", out, "--gt", gt, "-q")  # killed now: evaluated, and said so
+    assert res.exit_code == 0 and "the run was killed" in res.stderr, res.stderr
+    assert (out / "eval.json").is_file()
 
 
 def test_a_killed_runs_folder_is_taken_over_with_a_notice(long_clip, tmp_path):
@@ -807,6 +958,44 @@ def test_a_recording_whose_writer_stops_is_one_line_not_a_wait_for_ever(clip, tm
     assert summary["status"] == "error" and "recording.rrd: No space left on device" in summary["error"]
     assert summary["frames_processed"] == len(rows(out / "motion.csv"))
     _whole_rows(out)
+
+
+def test_a_disk_full_at_the_end_names_the_recording_it_cut_and_eval_says_a_write_failed(clip, tmp_path, monkeypatch):
+    """Review: the disk filled as the run ended. Rerun's file writer could not write the
+    recording's last blocks and its footer (it says so only in its own log, and its flush
+    returned), then summary.json could not be written: the line named summary.json, and
+    `flowmotion eval` on the folder said the run was killed. Now the line names recording.rrd
+    (cut first), and eval says the run failed on a write, with that message."""
+    import rerun
+
+    import flowmotion.io.recording as recording
+    import flowmotion.io.writers
+
+    disk = _FullDisk(flowmotion.io.writers.create_new, free=10 ** 9)
+    monkeypatch.setattr(flowmotion.io.writers, "create_new", disk)
+    real_disconnect = rerun.RecordingStream.disconnect
+
+    def disconnect(self):  # the disk fills while the writer ends the file: its end is missing
+        real_disconnect(self)
+        path = out / "recording.rrd"
+        with open(path, "r+b") as fh:
+            fh.truncate(max(path.stat().st_size - 4096, 0))
+        disk.free = 0
+        monkeypatch.setattr(recording, "free_bytes", lambda path: 0, raising=False)
+
+    monkeypatch.setattr(rerun.RecordingStream, "disconnect", disconnect)
+    out = tmp_path / "out"
+    res = invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "-q", "--samples", 400, "--jobs", 1)
+    line = one_line_error(res, 4)
+    assert line.startswith(f"flowmotion: cannot write {out / 'recording.rrd'}: No space left on device"), line
+    assert "summary.json could not be updated either" in line, line
+    monkeypatch.undo()
+    res = invoke("eval", out, "--gt", clip["gt"], "-q")
+    assert res.exit_code == 0, res.stderr
+    assert "killed" not in res.stderr, res.stderr
+    assert "failed on a write" in res.stderr and "recording.rrd: No space left on device" in res.stderr, res.stderr
+    said = json.loads((out / "eval.json").read_text())
+    assert said["run_ended"]["status"] == "error" and "recording.rrd" in said["run_ended"]["error"], said
 
 
 def test_a_real_full_disk_is_one_line_without_rerun_s_own_messages(clip, tmp_path):
