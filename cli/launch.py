@@ -57,8 +57,10 @@ def entry() -> None:
     if text is not None:
         print(text)
         return
+    import flowmotion_cli.main as main
     from flowmotion_cli.main import app, path_refused
 
+    main.OWN_PROCESS = True
     try:
         app()
     except OSError as exc:  # a path the OS refused where no command's own handler saw it

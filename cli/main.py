@@ -142,6 +142,10 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
+# True when the command line owns the process (cli/launch.py's entry sets it): only then may a
+# command change what the process does with a signal for good; called in-process (typer's
+# CliRunner, a Python caller) every handler is put back as the caller had it.
+OWN_PROCESS = False
 SECOND_SIGNAL_GRACE_S = 5.0  # a second Ctrl-C not taken in this time (a kernel compiling) ends the process
 OUTPUT_FLAGS = ("--out", "-o", "--output")  # the options that name what a command writes
 
@@ -908,8 +912,9 @@ def calibrate(
             _echo_or_fail(text.rstrip("\n"), verbose)
         else:
             _write_new_file(out, text, verbose)
-    for sig in (signal.SIGINT, signal.SIGTERM):  # the camera is written: the command has succeeded
-        signal.signal(sig, signal.SIG_IGN)
+    if OWN_PROCESS:  # the camera is written: the command has succeeded, a signal now changes nothing
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
 
 
 def _echo_or_fail(text: str, verbose: bool) -> None:

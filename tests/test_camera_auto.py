@@ -192,6 +192,19 @@ def test_a_cut_stream_is_estimated_from_the_frames_before_the_cut(clips, tmp_pat
     assert summary["camera"]["calibration"]["focal_px"] == pytest.approx(clips["focal"], rel=0.03)
 
 
+def test_calibrate_called_in_process_gives_the_callers_signal_handlers_back(clips, tmp_path):
+    """The command line's calibrate ignores a signal once its file is written (the process is
+    ending); called in-process it left SIGINT and SIGTERM ignored in the caller for good: every
+    flowmotion started from that caller afterwards (tests/test_safety.py after this file) then
+    kept them ignored and could not be stopped."""
+    import signal
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    res = invoke("calibrate", clips["pan"]["video"], "-o", tmp_path / "c.json", "-q")
+    assert res.exit_code == 0 and (tmp_path / "c.json").is_file()
+    assert {s: signal.getsignal(s) for s in before} == before
+
+
 def test_calibrate_output_errors_and_a_one_frame_clip(clips, tmp_path):
     res = invoke("calibrate", clips["pan"]["video"], "-o", tmp_path / "no" / "such" / "c.json")
     assert res.exit_code == 4 and "is not a folder" in res.stderr
