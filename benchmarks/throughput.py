@@ -145,6 +145,25 @@ def ping_pong(frames: list, n: int) -> list:
 BATCH_HEADING = "## Many inputs: `flowmotion batch` (from [batch.md](batch.md), `python benchmarks/batch.py`)"
 
 
+PRESETS_HEADING = "## Presets ("  # written by hand from docs/presets.md (benchmarks/presets.py): carried over
+
+
+def kept_section(path: Path, heading: str) -> list:
+    """The section of the existing ``path`` that starts with ``heading`` (up to the next "## "
+    heading), as lines: what another benchmark measured, kept when this one rewrites the file."""
+    if not path.is_file():
+        return []
+    old = path.read_text().splitlines()
+    start = next((i for i, line in enumerate(old) if line.startswith(heading)), None)
+    if start is None:
+        return []
+    end = next((i for i in range(start + 1, len(old)) if old[i].startswith("## ")), len(old))
+    section = old[start:end]
+    while section and not section[-1].strip():
+        section.pop()
+    return [""] + section
+
+
 def batch_section(batch_md: str) -> list:
     """docs/batch.md as the last section of docs/performance.md (its headings one level down)."""
     return ["", BATCH_HEADING, ""] + [line.replace("# ", "### ", 1) if line.startswith("## ") else line
@@ -217,6 +236,18 @@ FINDINGS = """### Reading it
   time), and in the main process the recording's columns (the Rerun SDK's own conversions) and
   the CSV formatting. The sampler's texture test and candidate nodes are compiled
   (`kernels.node_gradients`, `kernels.dense_candidates`).
+- **Between runs.** The same code's CPU per pair moved by up to 1.5x between this run and the one
+  before it on this shared machine (samples 1.95 -> 2.90 ms, a stage no change touched; the
+  corridor's wall ratio 1.31 -> 1.64; `--jobs 2`'s speed-up 1.36 / 1.44 -> 1.68 / 1.60): a target
+  met in one run and missed in another is not met. Read the ratios within a run, the stage table
+  as shares.
+- **The estimation's floor.** On 99 TartanAir pairs (154 estimates: a derotated pair is estimated
+  twice) the compiled kernels alone take 4.1 of the estimator's 6.5 ms per pair (their own times
+  in a profile: `general_pass` 0.87, `ransac_batch` 0.72, `general_sandwich` 0.65, `refine` 0.61,
+  `spatial_meat` 0.43, `linear_motion` 0.34 ms, the rest below 0.15), the Python orchestration the
+  other 2.4 ms. Without any Python the estimation would still take about 4 ms, above its 3 ms
+  target: that needs fewer or cheaper kernel passes (the second estimate of a derotated pair, the
+  sandwich of each alternative), each a change of the estimates the accuracy gate must show free.
 - **Workers** start from a fork server that is started when the run starts and loads the compiled
   kernels once (`flowmotion._worker_warmup`); until they are up, the main process measures the first
   pairs itself, so a short clip does not wait for them.
@@ -396,6 +427,7 @@ def main():
               "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {'yes' if d else '**no**'} |" for a, b, c, d in rows]
     lines += ["", FINDINGS]
+    lines += kept_section(args.out / "performance.md", PRESETS_HEADING)
     batch = args.out / "batch.md"
     if batch.is_file():
         lines += batch_section(batch.read_text())
