@@ -1164,3 +1164,26 @@ def test_a_worker_killed_mid_run_ends_the_run_in_one_line(tmp_path):
     assert proc.returncode == 1 and err.strip().count("\n") == 0, err
     assert "a measuring worker process died" in err
     assert json.loads((out / "summary.json").read_text())["status"] == "error"
+
+
+def test_a_recording_without_its_footer_on_a_disk_with_room_is_waited_for_then_named(clip, tmp_path, monkeypatch):
+    """Rerun's writer may write the footer a moment after disconnect (a starved thread): a
+    recording without it is waited for (FOOTER_WAIT_S), and one that never gets it is an
+    OutputError naming recording.rrd and why, exit 4, not a completed run with a cut file. A
+    whole recording ends with the footer (no wait)."""
+    import flowmotion.io.recording as recording
+
+    out = tmp_path / "whole"
+    res = invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "-q", "--samples", 400, "--jobs", 1)
+    assert res.exit_code == 0 and recording.has_footer(out / "recording.rrd")
+    looked = []
+    monkeypatch.setattr(recording, "has_footer", lambda path: looked.append(time.monotonic()) and False)
+    monkeypatch.setattr(recording, "FOOTER_WAIT_S", 0.5)
+    out = tmp_path / "cut"
+    res = invoke("run", clip["video"], "--camera", clip["camera"], "--out", out, "-q", "--samples", 400, "--jobs", 1)
+    line = one_line_error(res, 4)
+    assert f"cannot write {out / 'recording.rrd'}: Rerun's file writer did not end it (the file has no footer)" in line
+    assert looked[-1] - looked[0] >= 0.45  # it waited, then gave up
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "error" and "no footer" in summary["error"]
+    _whole_rows(out)

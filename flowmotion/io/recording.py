@@ -69,6 +69,10 @@ LOW_SPACE_BYTES = 1 << 20  # a writer that falls behind with less free than this
 # A writer that could not end it (a disk that filled as the run ended) says so only in its own
 # log, and its flush and disconnect return as usual: the file's end tells.
 RRD_FOOTER_MAGIC = b"RRF2FOOT"
+# How long a recording without its footer yet, on a disk with room, is waited for after the
+# writer disconnected before the run is failed: its writer thread may be starved on a loaded
+# machine (a whole file normally has it when disconnect returns: no wait).
+FOOTER_WAIT_S = 10.0
 
 
 def free_bytes(path: Path) -> Optional[int]:
@@ -652,16 +656,17 @@ class RecordingWriter:
             raise OutputError(self._failed)
 
     def _ended_whole(self) -> bool:
-        """The recording ends with its footer (waited for up to FLUSH_STEP_S while the file
-        still grows and the disk has room: the writer's last write may come after disconnect)."""
-        deadline, size = time.monotonic() + FLUSH_STEP_S, _size(self.path)
+        """The recording ends with its footer (waited for up to FOOTER_WAIT_S, longer while the
+        file still grows, as long as the disk has room: the writer's last write may come after
+        disconnect)."""
+        deadline, size = time.monotonic() + FOOTER_WAIT_S, _size(self.path)
         while not has_footer(self.path):
             free = free_bytes(self.path)
             if time.monotonic() > deadline or (free is not None and free < LOW_SPACE_BYTES):
                 return False
             time.sleep(0.05)
             if _size(self.path) != size:
-                size, deadline = _size(self.path), time.monotonic() + FLUSH_STEP_S
+                size, deadline = _size(self.path), time.monotonic() + FOOTER_WAIT_S
         return True
 
 
