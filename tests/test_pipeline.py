@@ -477,3 +477,27 @@ def test_csv_cells_are_shortest_round_trip_floats():
     for x in np.concatenate([rng.normal(0, 1, 500), rng.lognormal(0, 30, 500)]):
         assert float(_fmt(x)) == x and float(_fmt(float(x))) == x and _fmt(x) == repr(float(x))
     assert math.isnan(float(_fmt(np.float64("nan"))))
+
+
+def test_a_refused_atomic_write_names_the_file_not_its_temporary(tmp_path, monkeypatch):
+    """A folder the OS will not write into (a read-only mount) refuses the temporary file an
+    atomic write makes first: the message names the file meant (eval.json), as every other
+    refusal does, not ``eval.json.tmp`` (found by review: `eval` on a read-only bind mount)."""
+    import errno
+    import os
+
+    from flowmotion.errors import OutputError
+    from flowmotion.io.writers import write_json_atomic
+
+    real_open = os.open
+
+    def read_only(path, flags, *args):
+        if str(path).endswith(".tmp") and flags & os.O_CREAT:
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
+        return real_open(path, flags, *args)
+
+    monkeypatch.setattr(os, "open", read_only)
+    with pytest.raises(OutputError) as info:
+        write_json_atomic(tmp_path / "eval.json", {"a": 1})
+    assert str(info.value) == f"cannot write {tmp_path / 'eval.json'}: Read-only file system"
+    assert not list(tmp_path.iterdir())

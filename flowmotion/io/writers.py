@@ -185,8 +185,8 @@ def write_text_atomic(path, text: str) -> None:
                 tmp.unlink()
             except OSError:
                 pass
-        if isinstance(exc, OutputError):
-            raise
+        if isinstance(exc, OutputError):  # the temporary file refused: the file meant is ``path``
+            raise OutputError(str(exc).replace(f"cannot write {tmp}:", f"cannot write {path}:", 1)) from None
         raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
