@@ -940,7 +940,7 @@ class _Batch:
     def plan(self, i: int, item: BatchItem, settings: BatchSettings) -> None:
         """Plan input ``i``: its row, and its chunks pending (or the row says why not: skipped, failed)."""
         run_dir = self.out_dir / item.name
-        row = {"name": item.name, "input": item.input, "status": "pending", "pairs": 0, "pairs_per_s": 0.0,
+        row = {"name": item.name, "input": item.input, "status": "pending", "pairs": 0, "pairs_per_s": float("nan"),
                "omega_error_median_deg_per_frame": float("nan"), "counts": {}, "message": "", "run_dir": str(run_dir)}
         self.rows.append(row)
         try:

@@ -376,6 +376,7 @@ def test_the_row_of_an_input_a_signal_stopped_says_what_its_folder_holds_and_wha
                 assert "before its first frame pair" in message and "put back as they were" in message, message
                 assert "'terminated', 3 frame pairs" in message, message
             assert pan["status"] == "pending" and "not started" in pan["message"], pan
+            assert pan["pairs_per_s"] is None and pan["pairs"] == 0, pan  # nothing measured: null, not a rate of 0
 
 
 def test_inputs_are_named_and_found_as_a_user_means_them(tmp_path):
