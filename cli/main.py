@@ -16,7 +16,7 @@ them by type (never by catching ValueError).
 
 from __future__ import annotations
 
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 import json
 import math
 import os
@@ -604,14 +604,56 @@ def _remove_empty(folders: list) -> None:
 
 
 @contextmanager
-def _sigint_ignored():
+def _signals_held_while_workers_start():
+    """SIGINT and SIGTERM held, not lost, while the local cluster's worker processes start;
+    yields the list of those that came (the caller acts on them once the workers are up). A
+    signal the parent ignored stays ignored.
+
+    SIGINT used to be ignored here so that the workers inherited it (see
+    :func:`_workers_ignore_ctrl_c`, which does that now): a Ctrl-C in those 0.2-0.5 s was lost
+    and the batch ran to its end (found by review)."""
     import signal
 
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    came: list = []
+
+    def hold(signum, frame):
+        if signum not in came:
+            came.append(signum)
+
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: h for s, h in previous.items() if h is not signal.SIG_IGN}
+    for sig in previous:
+        signal.signal(sig, hold)
+    try:
+        yield came
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+@contextmanager
+def _workers_ignore_ctrl_c():
+    """Worker processes spawned in the block (multiprocessing's spawn: Dask's Nanny) start with
+    SIGINT ignored from their first instruction: a terminal sends Ctrl-C to the whole process
+    group, and it is the client's to act on (cancel, write, exit 130); workers that took it died
+    with tracebacks while the client waited. They are started through a two-line sh wrapper that
+    ignores SIGINT and executes this Python, so this process need not ignore it meanwhile."""
+    import multiprocessing.spawn as spawn
+    import shlex
+    import shutil
+    import tempfile
+
+    python = os.fsdecode(spawn.get_executable())
+    folder = Path(tempfile.mkdtemp(prefix="flowmotion-workers-"))
+    wrapper = folder / "python"
+    wrapper.write_text(f"#!/bin/sh\ntrap '' INT\nexec {shlex.quote(python)} \"$@\"\n")
+    wrapper.chmod(0o700)
+    spawn.set_executable(str(wrapper))
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        spawn.set_executable(python)
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 @app.command()
@@ -683,6 +725,7 @@ def batch(
     if not items:
         _fail(EXIT_USAGE, "no inputs")
     cluster = None
+    cleanup = ExitStack()
     cores = default_jobs()
     if workers is not None and workers > cores and not quiet:
         _err(f"warning: --workers {workers} on {cores} cores: the workers share them, which is slower "
@@ -692,12 +735,23 @@ def batch(
             _refused(scheduler)
             client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
         else:
-            # The workers start with SIGINT ignored (they inherit it): a terminal's Ctrl-C goes to the
-            # whole process group, and it is the client's to act on (cancel, write, exit 130).
-            with _sigint_ignored():
+            with _signals_held_while_workers_start() as came:
+                cleanup.enter_context(_workers_ignore_ctrl_c())  # for the cluster's life (a restarted worker too)
                 cluster = local_cluster(workers or cores)
-            client = Client(cluster)
+                client = Client(cluster)
+            if came:  # a stop asked for while the workers started: taken now, nothing written
+                import signal
+
+                client.close()
+                cluster.close()
+                cleanup.close()
+                _remove_empty(made)
+                terminated = signal.SIGTERM in came
+                _fail(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED,
+                      f"{'terminated (SIGTERM)' if terminated else 'interrupted (SIGINT)'} while the workers "
+                      f"started: nothing written")
     except (OSError, TimeoutError, ValueError) as exc:
+        cleanup.close()
         _fail(EXIT_INPUT, f"cannot reach the Dask scheduler {scheduler}: {exc}", verbose)
     if not quiet:
         threads = sum(client.nthreads().values())
@@ -736,6 +790,7 @@ def batch(
         client.close()
         if cluster is not None:
             cluster.close()
+        cleanup.close()
     for r in res.rows:  # failures are said even with --quiet
         if r["status"] in ("failed", "truncated") and quiet:
             _err(f"{r['name']}: {r['status']}: {r['message']}")

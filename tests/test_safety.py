@@ -1187,3 +1187,32 @@ def test_a_recording_without_its_footer_on_a_disk_with_room_is_waited_for_then_n
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "error" and "no footer" in summary["error"]
     _whole_rows(out)
+
+
+@pytest.mark.parametrize("sig,code,word", [(signal.SIGINT, 130, "interrupted (SIGINT)"),
+                                           (signal.SIGTERM, 143, "terminated (SIGTERM)")])
+def test_a_batch_stopped_while_its_workers_start_stops_and_leaves_nothing(long_clip, tmp_path, sig, code, word):
+    """Review: a Ctrl-C in the first 0.2-0.5 s after batch made its --out folder was lost (SIGINT
+    was ignored while the local cluster's workers started, so that they inherit it) and the
+    batch ran to its end with exit 0; a SIGTERM then ended it at once and left the empty
+    folders it made. Now either is held while the workers start and taken once they are up:
+    one line, the signal's exit code, the folders it made removed."""
+    pytest.importorskip("distributed", reason="batch needs the 'batch' extra")
+    out = tmp_path / "made" / "deep"
+    proc = subprocess.Popen([str(FLOWMOTION), "batch", str(long_clip["video"]), "--camera", str(long_clip["camera"]),
+                             "--out", str(out), "--workers", "1", "--end", "30", "-q"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        t0 = time.time()
+        while not out.exists() and proc.poll() is None and time.time() - t0 < 120:
+            time.sleep(0.0005)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(sig)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert proc.returncode == code and len(lines) == 1, stderr
+    assert word in lines[0] and "Traceback" not in stderr, stderr
+    assert not (tmp_path / "made").exists(), list((tmp_path / "made").rglob("*"))
