@@ -1052,8 +1052,9 @@ class RunHooks(NamedTuple):
 
 
 class _Account:
-    """What summary.json counts of the written pairs, counted with motion.csv's rows (the sink
-    whose ``counts_rows`` is set: the summary never disagrees with that file)."""
+    """What summary.json counts of the written pairs: each once every sink has written it (a pair
+    a sink could not write is taken back from the others: the summary never disagrees with
+    motion.csv)."""
 
     def __init__(self, ground_truth):
         self.ground_truth = ground_truth
@@ -1177,20 +1178,21 @@ class _RunWriter:
         while self.pending:
             pair = self.pending.popleft()
             self._check_ground_truth_times(pair.measurement)
-            counted = False
+            marks = []  # where each sink's file ended before this pair
             for name, sink in self.sinks:
                 with stage(self.timing, "recording" if name == "recording" else "write"):
+                    marks.append(sink.mark() if hasattr(sink, "mark") else None)  # a sink of its own may lack it
                     try:
                         sink.write(pair)
                     except OutputError as exc:  # a full disk: the files keep their whole rows
+                        # and end at the same pair: the sinks before this one give this pair back
+                        for (_, written), mark in zip(self.sinks, marks[:-1]):
+                            if mark is not None and hasattr(written, "cut_back"):
+                                written.cut_back(mark)
                         self.pending.clear()
                         self.write_failure = exc
                         raise
-                if not counted and getattr(sink, "counts_rows", False):
-                    self.account.add(pair)  # with its motion.csv row (the summary never disagrees), once
-                    counted = True
-            if not counted:  # no sink declares it (a replaced motion sink): once every sink has the pair
-                self.account.add(pair)
+            self.account.add(pair)  # once every sink has it (the summary counts motion.csv's rows)
             if self.account.written == 1:
                 self.outdir.commit()
             self.summary["frames_processed"] = self.account.written

@@ -82,8 +82,8 @@ class Sink:
     content : str
         What the file holds, one line (the README's outputs table has it at length).
     counts_rows : bool
-        summary.json's ``frames_processed`` and ``counts`` are counted as this sink writes each
-        pair (motion.csv's; one sink is enough: the summary never disagrees with its file).
+        Kept for sinks written before 2026-12-25 (summary.json then counted the pairs as the
+        sink with it set wrote them); summary.json now counts a pair once every sink has it.
     """
 
     filename: str = ""
@@ -108,6 +108,19 @@ class Sink:
 
     def write(self, pair: TrackedPair) -> None:
         """One tracked pair, in frame order."""
+
+    def mark(self):
+        """Where this sink's output ends before a pair is written (None: it cannot take a pair
+        back). A pair that a later sink could not write (a full disk) is taken back to it
+        (:meth:`cut_back`): every file ends at the same pair."""
+        writer = getattr(self, "_w", None)
+        return writer.mark() if hasattr(writer, "mark") else None
+
+    def cut_back(self, mark) -> None:
+        """Take back what :meth:`write` wrote since ``mark`` (:meth:`mark`'s value)."""
+        writer = getattr(self, "_w", None)
+        if mark is not None and hasattr(writer, "cut_back"):
+            writer.cut_back(mark)
 
     def close(self) -> None:
         """End of the run (also after an interruption or an error)."""

@@ -887,12 +887,21 @@ class _OnFullDisk:
 
 
 def _whole_rows(out: Path) -> None:
+    """Every file with whole rows, and all ending at the same pair (review: after a write the
+    disk refused, motion.csv, covariance.csv and trajectory.tum kept the pair whose regions.csv
+    rows failed: one pair more than regions.csv)."""
+    last = {}
     for name in ("motion.csv", "covariance.csv", "regions.csv"):
         lines = (out / name).read_bytes().split(b"\n")
         assert lines[-1] == b"", f"{name} ends inside a row"
         assert {len(line.split(b",")) for line in lines[:-1]} == {len(lines[0].split(b","))}, name
-    for line in (out / "trajectory.tum").read_text().splitlines()[1:]:
+        last[name] = [int(line.split(b",")[0]) for line in lines[1:-1]]
+    poses = (out / "trajectory.tum").read_text().splitlines()[1:]
+    for line in poses:
         assert len(line.split()) == 8 and line.endswith(tuple("0123456789")), line
+    pairs = last["motion.csv"]
+    assert last["covariance.csv"] == pairs and sorted(set(last["regions.csv"])) == pairs, last
+    assert len(poses) == len(pairs) + 1 or (not pairs and len(poses) <= 1), (len(poses), len(pairs))
 
 
 def test_a_full_disk_is_one_line_and_leaves_whole_rows(clip, tmp_path, monkeypatch):

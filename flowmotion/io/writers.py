@@ -101,6 +101,21 @@ class LineFile:
             raise OutputError(self._failed) from None
         self._size += len(data)
 
+    def mark(self) -> int:
+        """Where the file ends now (bytes of whole lines), for :meth:`cut_back`."""
+        return self._size
+
+    def cut_back(self, mark: int) -> None:
+        """Shrink the file back to ``mark`` (a :meth:`mark` of it): the lines since then go
+        (shrinking needs no space; an error here is ignored, the file keeps whole lines)."""
+        if self._fh.closed or mark >= self._size:
+            return
+        try:
+            os.ftruncate(self._fh.fileno(), mark)
+            self._size = mark
+        except OSError:
+            pass
+
     def close(self) -> None:
         if not self._fh.closed:
             self._fh.close()
@@ -128,6 +143,12 @@ class CsvWriter:
         """Several rows, written at once."""
         self._write([[_fmt(row.get(c, "")) for c in self.columns] for row in rows])
 
+    def mark(self) -> int:
+        return self._file.mark()
+
+    def cut_back(self, mark: int) -> None:
+        self._file.cut_back(mark)
+
     def close(self) -> None:
         self._file.close()
 
@@ -144,6 +165,12 @@ class TumWriter:
     def write(self, t: float, position, quaternion_xyzw) -> None:
         p, q = np.asarray(position, float), np.asarray(quaternion_xyzw, float)
         self._file.write(f"{t:.6f} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
+
+    def mark(self) -> int:
+        return self._file.mark()
+
+    def cut_back(self, mark: int) -> None:
+        self._file.cut_back(mark)
 
     def close(self) -> None:
         self._file.close()
