@@ -304,6 +304,28 @@ OrientationChoice = choices_enum("OrientationChoice", ORIENTATION_NAMES)
 CONTROL = CONTROL_PANEL
 
 
+def _distortion_flag(dist: Optional[str]) -> Optional[list]:
+    """``--dist``'s OpenCV coefficients (None when not given), refused in the flag's own words:
+    comma-separated finite numbers, 4, 5, 8, 12 or 14 of them, each at most MAX_DISTORTION."""
+    from flowmotion.errors import OptionsError
+    from flowmotion.io.camera_model import MAX_DISTORTION, PINHOLE_DIST_SIZES
+
+    if not dist:
+        return None
+    sizes = ", ".join(map(str, PINHOLE_DIST_SIZES[:-1])) + f" or {PINHOLE_DIST_SIZES[-1]}"
+    try:
+        coeffs = [float(v) for v in dist.split(",")]
+    except ValueError:
+        raise OptionsError(f"--dist must be comma-separated numbers (k1,k2,p1,p2[,k3,...]), got {dist!r}") from None
+    if len(coeffs) not in PINHOLE_DIST_SIZES:
+        raise OptionsError(f"--dist takes {sizes} OpenCV coefficients (k1,k2,p1,p2[,k3,...]), got {len(coeffs)}: "
+                           f"{dist!r}")
+    if not all(math.isfinite(c) and abs(c) <= MAX_DISTORTION for c in coeffs):
+        raise OptionsError(f"--dist coefficients must be finite numbers of at most {MAX_DISTORTION:g} in size, "
+                           f"got {dist!r}")
+    return coeffs
+
+
 def _needs_gt(ctx: typer.Context, gt, from_file=frozenset()) -> None:
     """--gt-match, --gt-offset and --gt-format say how to read a ground truth: without --gt they
     would be silently ignored (given as flags, or set by --config: ``from_file``)."""
@@ -499,6 +521,7 @@ def run(
     try:
         options = RunOptions(**fields, jobs=jobs, gt=str(gt) if gt else None, overwrite=overwrite)
         validate_options(options, flag_of)  # choices and ranges first: nothing is read for a typo
+        coeffs = _distortion_flag(dist) if fx is not None else None
         info = probe_source(input, options.fps, options.orientation)
         if auto:
             cam = AUTO_CAMERA  # estimated by the run from the frames (flowmotion.calibrate)
@@ -506,15 +529,11 @@ def run(
             cam = load_camera(camera)
         elif fx is not None:
             try:
-                coeffs = [float(v) for v in dist.split(",")] if dist else None
-            except ValueError:
-                raise OptionsError(f"--dist must be comma-separated numbers, got {dist!r}") from None
-            try:
                 cam = camera_from_flags(fx, fy, info.width / 2 - 0.5 if cx is None else cx,
                                         info.height / 2 - 0.5 if cy is None else cy, coeffs, info.width,
                                         info.height)
             except CameraError as exc:  # the values came from options: bad usage
-                raise OptionsError(f"--fx/--fy/--cx/--cy/--dist: {exc}") from None
+                raise OptionsError(f"--fx/--fy/--cx/--cy: {str(exc).removeprefix('flags: ')}") from None
         else:
             cam = assumed_camera(info.width, info.height, hfov)
         options.timestamps = read_timestamps(timestamps) if timestamps else None
@@ -708,7 +727,7 @@ def batch(
         if camera is not None and not camera.strip():
             _fail(EXIT_USAGE, "--camera needs a calibration file or auto, got an empty value")
         items = collect_inputs(inputs, str(camera) if camera else None,
-                               notice=None if quiet else (lambda m: _err(f"warning: {m}")))
+                               notice=None if quiet else (lambda m: _err(f"warning: {m}")), out_dir=out)
         _check_smoothing_used(settings, given, options.smooth or any(i.settings.get("smooth") for i in items),
                               manifest=True)
         check_items(items, options)  # a manifest's rows with the batch's settings: refused before any work

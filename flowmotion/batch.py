@@ -174,9 +174,17 @@ def _glob_folder(pattern: str) -> str:
     return str(Path(*fixed)) if fixed else "."
 
 
-def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable[[str], None]] = None) -> list[BatchItem]:
+def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable[[str], None]] = None,
+                   out_dir=None) -> list[BatchItem]:
     """Batch items from command-line inputs: video files, image folders, globs (of videos:
     one item each; of images: one image sequence) and manifest CSVs.
+
+    An item's name (its folder under the batch's output directory) is its file's stem (an image
+    folder's name; ``images``/``rgb``/``frames``: their parent's); the same name again gets -2,
+    -3 in the order of the inputs' resolved paths. With ``out_dir``, a folder there whose
+    summary.json is a run of one of the inputs keeps that input (adding an input of the same name
+    to a batch does not move the others: a re-run skips what it completed), and a folder holding
+    another input's run is not given to a new one.
 
     The camera of an item is its manifest's ``camera``, else ``camera``, else a
     ``camera.json`` beside the input (the layout of ``flowmotion synth`` and of
@@ -233,7 +241,19 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
         return base, os.path.realpath(e["input"]), repr(key[1:])
 
     names, taken = {}, set()
+    held = _folders_held(out_dir) if out_dir is not None else {}
+    by_input: dict = {}
+    for k, (e, key, base) in enumerate(unique):
+        by_input.setdefault(os.path.realpath(e["input"]), []).append(k)
+    for resolved, ks in by_input.items():  # a folder that holds an input's run keeps it (one item of that input)
+        kept = [n for n in held.get(resolved, ()) if re.fullmatch(re.escape(unique[ks[0]][2]) + r"(-\d+)?", n)]
+        if len(ks) == 1 and kept:
+            names[ks[0]] = min(kept, key=lambda n: (len(n), n))
+            taken.add(names[ks[0]])
+    taken |= {n for resolved, folders in held.items() if resolved not in by_input for n in folders}
     for k in sorted(range(len(unique)), key=order):
+        if k in names:
+            continue
         base = unique[k][2]
         name, n = base, 2
         while name in taken:
@@ -250,6 +270,26 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
         items.append(BatchItem(name, e["input"], cam, gt, e.get("timestamps"), dict(e.get("settings", {})),
                                gt_found=bool(gt) and not e.get("gt"), origin=e.get("origin", "")))
     return items
+
+
+def _folders_held(out_dir) -> dict:
+    """The resolved input of every run folder under ``out_dir`` (its summary.json's
+    ``input.resolved``): ``{resolved input: [folder names]}``; empty where there are none."""
+    held: dict = {}
+    try:
+        folders = sorted(p for p in Path(out_dir).iterdir() if p.is_dir() and not p.is_symlink())
+    except OSError:
+        return held
+    for folder in folders:
+        try:
+            summary = json.loads((folder / "summary.json").read_text())
+            given = summary.get("input", {}) if isinstance(summary, dict) else {}
+            resolved = given.get("resolved") or (os.path.realpath(given["path"]) if given.get("path") else "")
+        except (OSError, ValueError, AttributeError, TypeError):
+            continue
+        if isinstance(resolved, str) and resolved:
+            held.setdefault(resolved, []).append(folder.name)
+    return held
 
 
 # Settings that only mean something with another: what a manifest row gives without it is refused
@@ -941,7 +981,7 @@ class _Batch:
         """Plan input ``i``: its row, and its chunks pending (or the row says why not: skipped, failed)."""
         run_dir = self.out_dir / item.name
         row = {"name": item.name, "input": item.input, "status": "pending", "pairs": 0, "pairs_per_s": float("nan"),
-               "omega_error_median_deg_per_frame": float("nan"), "counts": {}, "message": "", "run_dir": str(run_dir)}
+               "omega_error_median_deg_per_frame": float("nan"), "counts": {}, "message": "", "run_dir": ""}  # named once it holds this input's outputs
         self.rows.append(row)
         try:
             if item.camera == AUTO_CAMERA:
@@ -1045,9 +1085,9 @@ class _Batch:
 
         plan, opts, messages, n_pairs = self.plans[i]
         row = self.rows[i]
-        row["status"] = "running"
-        worker_s = [0.0]
         run_dir = self.out_dir / item.name
+        row.update(status="running", run_dir=str(run_dir))
+        worker_s = [0.0]
 
         def stream(timing):
             for chunk in win.results(i):
@@ -1165,7 +1205,7 @@ def _skipped(row: dict, item: BatchItem, opts, run_dir: Path, hfov: float) -> bo
     if other:
         raise OutputExistsError(f"{run_dir} holds a completed run of {other}: --overwrite to replace it, or another "
                                 "--out")
-    row.update(status="skipped", pairs=previous.get("frames_processed", 0), counts=previous.get("counts", {}),
+    row.update(status="skipped", run_dir=str(run_dir), pairs=previous.get("frames_processed", 0), counts=previous.get("counts", {}),
                message="completed before (use --overwrite)", pairs_per_s=float("nan"),  # not measured by this batch
                omega_error_median_deg_per_frame=_omega_error(previous))
     return True

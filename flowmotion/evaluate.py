@@ -258,12 +258,50 @@ def _run_ending_warning(result: dict) -> Optional[str]:
     if ended:  # it ended, but could not update its summary.json (a full disk): its lock record says how
         return (f"the run failed on a write ({ended.get('error') or ended.get('status')}); its summary.json could "
                 f"not be updated and still says 'running': {pairs} pairs evaluated, not the whole input")
+    if result.get("run_process") == "copy":  # the folder is a copy; its run writes the original still
+        original = result.get("run_original")
+        where = f"{original}, which" if original else "a folder"
+        return (f"this folder looks like a copy of {where} the run that wrote it (pid {result.get('run_pid')}) is "
+                f"still writing (no run holds this folder's lock; that process is alive): {pairs} pairs evaluated, "
+                f"the copy's, not the whole input" + (f"; evaluate {original} when its run ends" if original else ""))
     if result.get("run_process") == "gone":
         return (f"the run was killed (its summary.json says 'running' but its process is gone: SIGKILL, a crash or "
                 f"a power loss): {pairs} pairs evaluated, not the whole input")
     if result.get("run_process") == "alive":
         return f"the run is still running: {pairs} pairs evaluated so far, not the whole input"
-    return f"the run's summary.json says {status!r}: {pairs} pairs evaluated, not the whole input"
+    error = result.get("run_error")
+    said = f" ({error})" if error else ""
+    return f"the run's summary.json says {status!r}{said}: {pairs} pairs evaluated, not the whole input"
+
+
+def _writer_elsewhere(pid, files, run_dir: Path) -> Optional[str]:
+    """Where a "running" summary's folder looks like a copy of one its run still writes: the
+    original folder (its ``files``' folder, resolved against the process's working directory,
+    where /proc tells it) when that process is a live flowmotion run holding the original's
+    lock; ``""`` when the process is a live flowmotion run but its folder cannot be found; None
+    when neither (the run is gone: killed)."""
+    if not isinstance(pid, int) or pid <= 0 or pid == os.getpid():
+        return None
+    try:
+        os.kill(pid, 0)
+        command = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except (OSError, ValueError):
+        return None
+    if "flowmotion" not in command:
+        return None  # the pid belongs to another program now
+    summary = (files or {}).get("summary") if isinstance(files, dict) else None
+    if not isinstance(summary, str) or not summary:
+        return ""
+    try:
+        original = (Path(f"/proc/{pid}/cwd").resolve(strict=True) / summary).parent.resolve()
+    except (OSError, RuntimeError):
+        return ""
+    try:
+        if original == run_dir.resolve():
+            return None
+    except OSError:
+        return None
+    return str(original) if _folder_locked(original) else ""
 
 
 def _process_state(pid, run_dir: Path) -> str:
@@ -528,6 +566,8 @@ class _Evaluation:
             if not isinstance(run_summary, dict):
                 raise ValueError("not a JSON object")
             result["run_status"] = run_summary.get("status")
+            if isinstance(run_summary.get("error"), str) and run_summary["error"]:
+                result["run_error"] = run_summary["error"]
         except (OSError, ValueError) as exc:
             run_summary, result["run_status"] = {}, None
             why = ("is missing" if isinstance(exc, FileNotFoundError)
@@ -541,6 +581,10 @@ class _Evaluation:
         if result["run_status"] == "running":  # still running, or killed (SIGKILL, a crash: it could not say)
             # eval holds the folder's lock (locked): no run holds it, the one that wrote this is gone
             result["run_process"] = "gone" if locked else _process_state(run_summary.get("pid"), run_dir)
+            original = _writer_elsewhere(run_summary.get("pid"), run_summary.get("files"), run_dir) \
+                if result["run_process"] == "gone" else None
+            if original is not None:  # a copy of a folder its run writes still (review: it said "killed")
+                result.update(run_process="copy", run_pid=run_summary.get("pid"), run_original=original or None)
             from .pipeline import recorded_ending  # (pipeline imports this module)
 
             ended = recorded_ending(run_dir) if result["run_process"] != "alive" else None

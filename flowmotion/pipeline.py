@@ -428,7 +428,9 @@ def previous_outputs_note(out_dir) -> Optional[str]:
     stash = stashed_outputs(out_dir)
     if stash is None:
         return None
-    restore = f"mv {shlex.quote(str(stash))}/* {shlex.quote(str(Path(out_dir)))}/ && rm -r {shlex.quote(str(stash))}"
+    folder = shlex.quote(str(Path(out_dir)))
+    restore = (f"mv {shlex.quote(str(stash))}/* {folder}/ && rm -r {shlex.quote(str(stash))} "
+               f"{shlex.quote(str(Path(out_dir) / LOCK_INFO))}")  # and the killed run's record of its lock
     return (f"the previous outputs are in {stash} (a --overwrite run ended before its first pair without putting them "
             f"back: killed?; the files beside it are that run's, without pairs): to restore them, `{restore}`; a run "
             f"with --overwrite deletes them once it has its first pair")

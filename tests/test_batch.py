@@ -377,6 +377,9 @@ def test_the_row_of_an_input_a_signal_stopped_says_what_its_folder_holds_and_wha
                 assert "'terminated', 3 frame pairs" in message, message
             assert pan["status"] == "pending" and "not started" in pan["message"], pan
             assert pan["pairs_per_s"] is None and pan["pairs"] == 0, pan  # nothing measured: null, not a rate of 0
+            # no folder named that does not hold it (review: it named out/pan, never made)
+            assert pan["run_dir"] == "" and not (out / items[1].name).exists(), pan
+            assert walk["run_dir"] == str(run_dir), walk
 
 
 def test_inputs_are_named_and_found_as_a_user_means_them(tmp_path):
@@ -425,6 +428,37 @@ def test_run_directory_names_do_not_depend_on_the_order_of_the_inputs(tmp_path):
     assert first[str(tmp_path / "a" / "clip.mkv")] == "clip" and first[str(tmp_path / "c" / "clip.mkv")] == "clip-3"
     for order in (paths[::-1], paths[1:] + paths[:1], [paths[2], paths[0], paths[3], paths[1]]):
         assert names(order) == first, order
+
+
+def test_adding_an_input_of_the_same_name_does_not_move_the_others(tmp_path):
+    """Second review: names depended on the set of inputs: a batch of a/clip.mkv wrote out/clip;
+    adding 0/clip.mkv (its path sorts first) took out/clip and moved a/clip.mkv to out/clip-2,
+    so the re-run refused ('holds a completed run of another input') instead of skipping the
+    completed one. A folder of the output directory that holds an input's run keeps it, and a
+    folder holding another input's run is not given to a new one."""
+    paths = {}
+    for folder in ("a", "0", "z"):
+        video = tmp_path / folder / "clip.mkv"
+        video.parent.mkdir()
+        video.write_bytes(b"")
+        paths[folder] = str(video)
+    out = tmp_path / "out"
+
+    def ran(name, folder):  # what a run of that input leaves in out/name
+        (out / name).mkdir(parents=True)
+        (out / name / "summary.json").write_text(json.dumps(
+            {"status": "completed", "input": {"path": paths[folder], "resolved": os.path.realpath(paths[folder])}}))
+
+    def names(args):
+        return {Path(i.input).parent.name: i.name for i in collect_inputs(args, out_dir=out)}
+
+    assert names([paths["a"]]) == {"a": "clip"}
+    ran("clip", "a")
+    assert names([paths["a"], paths["0"]]) == {"a": "clip", "0": "clip-2"}  # was {"0": "clip", "a": "clip-2"}
+    assert {i.input: i.name for i in collect_inputs([paths["a"], paths["0"]])}[paths["0"]] == "clip"  # no out_dir
+    ran("clip-2", "z")  # another input's run (an earlier batch's) is not taken over by a new one
+    assert names([paths["0"], paths["a"]]) == {"a": "clip", "0": "clip-3"}
+    assert names([paths["0"], paths["a"], paths["z"]]) == {"a": "clip", "0": "clip-3", "z": "clip-2"}
 
 
 @pytest.mark.parametrize("text, message", [

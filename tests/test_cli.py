@@ -262,6 +262,12 @@ def test_eval_refuses_gyroscope_options_without_a_gyroscope_and_values_that_are_
     (["run", "in.mp4", "--hfov", "1e400"], "--hfov must be a number in [1, 179], got inf"),
     (["run", "in.mp4", "--fx", "nan"], "--fx must be a finite number > 0, got nan"),
     (["run", "in.mp4", "--fx", "100", "--cy", "nan"], "--cy must be a finite number, got nan"),
+    (["run", "in.mp4", "--fx", "100", "--dist", "nan,0,0,0"],
+     "--dist coefficients must be finite numbers of at most 10000 in size, got 'nan,0,0,0'"),
+    (["run", "in.mp4", "--fx", "100", "--dist", "0.1"],
+     "--dist takes 4, 5, 8, 12 or 14 OpenCV coefficients (k1,k2,p1,p2[,k3,...]), got 1: '0.1'"),
+    (["run", "in.mp4", "--fx", "100", "--dist", "0.1,x,0,0"],
+     "--dist must be comma-separated numbers (k1,k2,p1,p2[,k3,...]), got '0.1,x,0,0'"),
     (["batch", "in.mp4", "--out", "o", "--hfov", "nan"], "--hfov must be a number in [1, 179], got nan"),
     (["synth", "pan", "--out", "o", "--fps", "nan"], "--fps must be a finite number >= 1, got nan"),
     (["synth", "pan", "--out", "o", "--hfov", "nan"], "--hfov must be a number in [10, 170], got nan"),
@@ -271,7 +277,8 @@ def test_eval_refuses_gyroscope_options_without_a_gyroscope_and_values_that_are_
 ])
 def test_nan_in_a_float_option_is_one_line_naming_the_flag(tmp_path, monkeypatch, args, said):
     """Review: a NaN in the commands' own float options was taken (info --fps nan printed fps nan),
-    reached the library (--fx nan: 'flags: camera matrix K must be ...'), or met typer's range
+    reached the library (--fx nan: 'flags: camera matrix K must be ...'; --dist nan,0,0,0: 'flags:
+    distortion must have ...', after the input was read), or met typer's range
     check, which let it through (click) or said 'Input should be less than or equal to 179' of
     it (pydantic). Now one line naming the flag and its range, exit 2, before anything is read."""
     monkeypatch.chdir(tmp_path)  # nothing is read or written: the values are refused first

@@ -593,11 +593,15 @@ def test_eval_json_keeps_the_warning_that_the_run_did_not_complete(synth_clips, 
     fm.run(paths["video"], run_dir, load_camera(paths["camera"]), RunOptions(recording=False, jobs=1, end=6))
     summary = json.loads((run_dir / "summary.json").read_text())
     cases = (("interrupted", None, False, "summary.json says 'interrupted': 5 pairs evaluated, not the whole input"),
+             ("error", None, False, "summary.json says 'error' (cannot write run/recording.rrd: disk full): 5 pairs "
+              "evaluated, not the whole input"),  # the run's own error said (second review: only 'error')
              ("running", 2 ** 22 + 1, False, "the run was killed"),  # a pid above Linux's pid_max: gone
              ("running", None, False, "the run was killed"),  # this process's pid, but the folder's lock is free
              ("running", None, True, None))  # the folder locked, as a running run holds it: refused, nothing written
     for status, pid, locked, said in cases:
-        (run_dir / "summary.json").write_text(json.dumps({**summary, "status": status, "pid": pid or summary["pid"]}))
+        error = "cannot write run/recording.rrd: disk full" if status == "error" else None
+        (run_dir / "summary.json").write_text(json.dumps({**summary, "status": status, "pid": pid or summary["pid"],
+                                                          "error": error}))
         holder = os.open(run_dir, os.O_RDONLY)
         if locked:
             fcntl.flock(holder, fcntl.LOCK_EX)  # another open file description: eval's own lock attempt fails

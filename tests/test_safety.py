@@ -164,6 +164,7 @@ def test_outputs_an_overwrite_killed_before_its_first_pair_left_aside_are_said_w
     out = tmp_path / "out"
     assert run_clip(clip, out).exit_code == 0
     before = (out / "motion.csv").read_bytes()
+    names_before = sorted(p.name for p in out.iterdir())
     killed = subprocess.run([sys.executable, "-c", KILLED_BEFORE_FIRST_PAIR, str(clip["video"]), str(clip["camera"]),
                              str(out)], capture_output=True, text=True, timeout=300)
     assert killed.returncode == -signal.SIGKILL, killed.stderr
@@ -172,7 +173,16 @@ def test_outputs_an_overwrite_killed_before_its_first_pair_left_aside_are_said_w
 
     line = one_line_error(run_clip(clip, out), 4)
     assert f"the previous outputs are in {stash}" in line, line
-    assert f"mv {stash}/* {out}/ && rm -r {stash}" in line and "--overwrite deletes them" in line, line
+    assert f"mv {stash}/* {out}/ && rm -r {stash} {out / '.flowmotion-lock'}" in line, line
+    assert "--overwrite deletes them" in line, line
+    # the command it gives, run on a copy, puts the folder back as it was: nothing of the killed run left
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    restore = line.split("`")[1].replace(str(out), str(copy))
+    subprocess.run(["sh", "-c", restore], check=True, timeout=60)
+    assert sorted(p.name for p in copy.iterdir()) == names_before, sorted(p.name for p in copy.iterdir())
+    assert (copy / "motion.csv").read_bytes() == before
+    assert invoke("eval", copy, "--gt", clip["gt"], "-q").exit_code == 0
     res = invoke("eval", out, "--gt", clip["gt"])
     line = one_line_error(res, 3)
     assert f"the previous outputs are in {stash}" in line and "mv " in line, line
@@ -737,17 +747,27 @@ def test_a_second_run_into_a_folder_being_written_is_refused(long_clip, tmp_path
 def test_eval_of_a_run_still_being_written_is_refused_and_leaves_no_eval_files(long_clip, tmp_path):
     """Review: `flowmotion eval` on a folder a live run was writing wrote eval.json, eval.md and
     the plots of the pairs so far, which stayed beside the finished run, stale. The folder is
-    the run's while it holds its lock: eval refuses (exit 4), naming the run, and writes nothing."""
+    the run's while it holds its lock: eval refuses (exit 4), naming the run, and writes nothing.
+    A copy of the folder (no lock held there) is evaluated, and said to be a copy of the folder the
+    live run writes (second review: it said 'the run was killed')."""
     out = tmp_path / "out"
     gt = long_clip["dir"] / "groundtruth.tum"
-    proc = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", out, "--jobs", 1,
-                   "--samples", 500, "--no-recording", "-q"], tmp_path)
+    proc = _start(["run", long_clip["video"], "--camera", long_clip["camera"], "--out", "out", "--jobs", 1,
+                   "--samples", 500, "--no-recording", "-q"], tmp_path)  # relative: found through the run's cwd
     try:
         _wait_for_rows(out / "motion.csv", 3, proc)
         res = invoke("eval", out, "--gt", gt)
         line = one_line_error(res, 4)
         assert f"{out} is being written by a live run (flowmotion pid {proc.pid}" in line, line
         assert not [p.name for p in out.iterdir() if p.name.startswith("eval")], sorted(p.name for p in out.iterdir())
+        copy = tmp_path / "copy"
+        shutil.copytree(out, copy)
+        res = invoke("eval", copy, "--gt", gt, "-q")
+        assert res.exit_code == 0, res.stderr
+        said = f"this folder looks like a copy of {out}, which the run that wrote it (pid {proc.pid}) is still writing"
+        assert said in res.stderr and "the run was killed" not in res.stderr, res.stderr
+        evaluated = json.loads((copy / "eval.json").read_text())
+        assert evaluated["run_process"] == "copy" and any(said in w for w in evaluated["warnings"]), evaluated
     finally:
         proc.kill()
         proc.communicate(timeout=30)
