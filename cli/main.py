@@ -29,7 +29,7 @@ from typing import Annotated, Optional
 import typer
 
 from flowmotion_cli.options import CONTROL_PANEL, RawSettings, choices_enum, one_of, with_settings
-from flowmotion.config import CAMERA, ESTIMATION, INPUT, OUTPUTS, flag_of, setting
+from flowmotion.config import CAMERA, ESTIMATION, INPUT, MAX_FOCAL_PX, OUTPUTS, flag_of, setting
 
 SCHEDULER_TIMEOUT_S = 10  # --scheduler: how long to try to reach it
 
@@ -304,16 +304,34 @@ OrientationChoice = choices_enum("OrientationChoice", ORIENTATION_NAMES)
 CONTROL = CONTROL_PANEL
 
 
+def _pinhole_view(fx: float, fy: Optional[float], width: int, height: int) -> None:
+    """Refuse --fx (--fy) that make the processed frame's view wider than a pinhole's 179 deg
+    (--hfov's range): fx of 0.001 px is no camera, and every pair would be nonsense."""
+    from flowmotion.errors import OptionsError
+
+    for flag, focal, size, side in (("--fx", fx, width, "wide"), ("--fy", fy if fy is not None else fx, height, "high")):
+        view = math.degrees(2 * math.atan2(size / 2, focal))
+        if view > 179:
+            raise OptionsError(f"{flag} {focal:g} px on a frame {size} px {side} is a {view:.1f} deg field of view, "
+                               f"wider than a pinhole camera's (at most 179 deg, as --hfov); the focal length is in "
+                               f"pixels of the processed frame")
+
+
 def _distortion_flag(dist: Optional[str]) -> Optional[list]:
     """``--dist``'s OpenCV coefficients (None when not given), refused in the flag's own words:
     comma-separated finite numbers, 4, 5, 8, 12 or 14 of them, each at most MAX_DISTORTION."""
     from flowmotion.errors import OptionsError
     from flowmotion.io.camera_model import MAX_DISTORTION, PINHOLE_DIST_SIZES
 
-    if not dist:
+    if dist is None:
         return None
     sizes = ", ".join(map(str, PINHOLE_DIST_SIZES[:-1])) + f" or {PINHOLE_DIST_SIZES[-1]}"
+    if not dist.strip():  # an unset shell variable: not 'no distortion' by accident
+        raise OptionsError("--dist needs its coefficients (k1,k2,p1,p2[,k3,...]), got an empty value; leave the flag "
+                           "out for none")
     try:
+        if "_" in dist:  # float() takes 1_0 as 10: a typo, not a number
+            raise ValueError(dist)
         coeffs = [float(v) for v in dist.split(",")]
     except ValueError:
         raise OptionsError(f"--dist must be comma-separated numbers (k1,k2,p1,p2[,k3,...]), got {dist!r}") from None
@@ -474,8 +492,8 @@ def run(
     ctx: typer.Context,
     input: Annotated[Path, typer.Argument(metavar="INPUT", help="Video file, image folder or glob ('frames/*.png').", show_default=False)],
     camera: Annotated[Optional[str], typer.Option("--camera", "-c", metavar="FILE", rich_help_panel=CAMERA, help="Calibration: camera.json, OpenCV YAML/XML, Kalibr camchain, COLMAP cameras.txt, ROS camera_info (FILE#NAME: one camera of several; docs/cameras.md); auto: the focal length estimated from the clip (exit 6 where it is not observable; with --hfov that field of view instead, with a warning).")] = None,
-    fx: Annotated[Optional[float], typer.Option(callback=_in_range(0, lo_open=True), metavar="PX", rich_help_panel=CAMERA, help="Focal length x, pixels (instead of --camera).")] = None,
-    fy: Annotated[Optional[float], typer.Option(callback=_in_range(0, lo_open=True), metavar="PX", rich_help_panel=CAMERA, help="Focal length y, pixels (default: fx).")] = None,
+    fx: Annotated[Optional[float], typer.Option(callback=_in_range(0, MAX_FOCAL_PX, lo_open=True), metavar="PX", rich_help_panel=CAMERA, help="Focal length x, pixels (instead of --camera).")] = None,
+    fy: Annotated[Optional[float], typer.Option(callback=_in_range(0, MAX_FOCAL_PX, lo_open=True), metavar="PX", rich_help_panel=CAMERA, help="Focal length y, pixels (default: fx).")] = None,
     cx: Annotated[Optional[float], typer.Option(callback=_in_range(), metavar="PX", rich_help_panel=CAMERA, help="Principal point x, pixels (default: image centre).")] = None,
     cy: Annotated[Optional[float], typer.Option(callback=_in_range(), metavar="PX", rich_help_panel=CAMERA, help="Principal point y, pixels (default: image centre).")] = None,
     dist: Annotated[Optional[str], typer.Option(metavar="K1,K2,P1,P2[,K3..]", rich_help_panel=CAMERA, help="Distortion (OpenCV order), with --fx.")] = None,
@@ -528,6 +546,7 @@ def run(
         elif camera is not None:
             cam = load_camera(camera)
         elif fx is not None:
+            _pinhole_view(fx, fy, info.width, info.height)
             try:
                 cam = camera_from_flags(fx, fy, info.width / 2 - 0.5 if cx is None else cx,
                                         info.height / 2 - 0.5 if cy is None else cy, coeffs, info.width,

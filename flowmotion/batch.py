@@ -241,16 +241,27 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
         return base, os.path.realpath(e["input"]), repr(key[1:])
 
     names, taken = {}, set()
-    held = _folders_held(out_dir) if out_dir is not None else {}
+    held, kept_out = _folders_held(out_dir) if out_dir is not None else ({}, {})
     by_input: dict = {}
     for k, (e, key, base) in enumerate(unique):
         by_input.setdefault(os.path.realpath(e["input"]), []).append(k)
-    for resolved, ks in by_input.items():  # a folder that holds an input's run keeps it (one item of that input)
-        kept = [n for n in held.get(resolved, ()) if re.fullmatch(re.escape(unique[ks[0]][2]) + r"(-\d+)?", n)]
-        if len(ks) == 1 and kept:
-            names[ks[0]] = min(kept, key=lambda n: (len(n), n))
-            taken.add(names[ks[0]])
-    taken |= {n for resolved, folders in held.items() if resolved not in by_input for n in folders}
+    for resolved, ks in by_input.items():  # a folder that holds an input's run keeps it
+        pattern = re.escape(unique[ks[0]][2]) + r"(-\d+)?"
+        folders = sorted((f for f in held.get(resolved, ()) if re.fullmatch(pattern, f[0])),
+                         key=lambda f: (len(f[0]), f[0]))
+        if len(ks) == 1 and folders:
+            names[ks[0]] = folders[0][0]
+            continue
+        for name, settings in folders:  # one input in several rows: a folder goes to the one row it matches
+            rows = [k for k in ks if k not in names and _same_settings(unique[k][0].get("settings", {}), settings)]
+            if len(rows) == 1 and sum(_same_settings(unique[k][0].get("settings", {}), settings) for k in ks) == 1:
+                names[rows[0]] = name
+    taken = set(names.values()) | {name for folders in held.values() for name, _ in folders} | set(kept_out)
+    for k in sorted(range(len(unique)), key=order):  # said where a name is not given: whose folder it is
+        name = unique[k][2]
+        if k not in names and name in kept_out and notice:
+            notice(f"{Path(out_dir) / name} {kept_out[name]}: left alone (the input {unique[k][0]['input']} gets "
+                   f"another folder)")
     for k in sorted(range(len(unique)), key=order):
         if k in names:
             continue
@@ -272,24 +283,57 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
     return items
 
 
-def _folders_held(out_dir) -> dict:
-    """The resolved input of every run folder under ``out_dir`` (its summary.json's
-    ``input.resolved``): ``{resolved input: [folder names]}``; empty where there are none."""
+def _folders_held(out_dir) -> tuple:
+    """What the folders under ``out_dir`` hold: ``{resolved input: [(folder name, its run's
+    settings)]}`` from each one's summary.json (or, where a killed ``--overwrite`` run left none,
+    its ``.flowmotion-previous/``'s), and ``{folder name: why it is not a run's}`` of the folders
+    a batch must not write into: a link, a summary.json that is a link, cannot be read or is not
+    a run's, or files without one (a user's folder)."""
     held: dict = {}
+    kept_out: dict = {}
     try:
-        folders = sorted(p for p in Path(out_dir).iterdir() if p.is_dir() and not p.is_symlink())
+        entries = sorted(Path(out_dir).iterdir())
     except OSError:
-        return held
-    for folder in folders:
+        return held, kept_out
+    for folder in entries:
         try:
-            summary = json.loads((folder / "summary.json").read_text())
-            given = summary.get("input", {}) if isinstance(summary, dict) else {}
-            resolved = given.get("resolved") or (os.path.realpath(given["path"]) if given.get("path") else "")
-        except (OSError, ValueError, AttributeError, TypeError):
+            if folder.is_symlink():
+                if folder.is_dir():
+                    kept_out[folder.name] = "is a link to another folder"
+                continue
+            if not folder.is_dir():
+                continue
+            path = next((p for p in (folder / "summary.json", folder / ".flowmotion-previous" / "summary.json")
+                         if p.exists() or p.is_symlink()), None)
+            if path is None:
+                if any(p.name not in (".flowmotion-lock", ".flowmotion-previous") for p in folder.iterdir()):
+                    kept_out[folder.name] = "holds files but no summary.json of a run"
+                continue
+            if path.is_symlink():
+                kept_out[folder.name] = "has a summary.json that is a link"
+                continue
+            summary = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            kept_out[folder.name] = "has a summary.json that cannot be read"
             continue
-        if isinstance(resolved, str) and resolved:
-            held.setdefault(resolved, []).append(folder.name)
-    return held
+        given = summary.get("input") if isinstance(summary, dict) else None
+        resolved = given.get("resolved") or (os.path.realpath(given["path"]) if isinstance(given.get("path"), str)
+                                             else "") if isinstance(given, dict) else ""
+        if not isinstance(resolved, str) or not resolved:
+            kept_out[folder.name] = "has a summary.json that is not a run's"
+            continue
+        settings = summary.get("settings")
+        held.setdefault(resolved, []).append((folder.name, settings if isinstance(settings, dict) else {}))
+    return held, kept_out
+
+
+def _same_settings(given: dict, recorded: dict) -> bool:
+    """Whether a manifest row's own settings (``given``) are what a run recorded (its
+    summary.json's ``settings``), compared as JSON."""
+    def as_json(value):
+        return json.loads(json.dumps(value, default=str))
+
+    return all(key in recorded and as_json(value) == as_json(recorded[key]) for key, value in given.items())
 
 
 # Settings that only mean something with another: what a manifest row gives without it is refused
@@ -379,8 +423,8 @@ def _other_run(previous: dict, item: "BatchItem", opts) -> str:
     from .measure import registered_names
     from .pipeline import run_policy, summary_settings
 
-    given = previous.get("input", {})
-    resolved = given.get("resolved") or (os.path.realpath(given["path"]) if given.get("path") else "")
+    given = previous.get("input") if isinstance(previous.get("input"), dict) else {}
+    resolved = given.get("resolved") or (os.path.realpath(given["path"]) if isinstance(given.get("path"), str) else "")
     if resolved != os.path.realpath(item.input):
         return f"another input ({resolved or given.get('path', '?')}; this one is {os.path.realpath(item.input)})"
     policy = run_policy(opts)
@@ -425,8 +469,18 @@ def _setting_name(key: str) -> str:
 
 
 def _rate(pairs: int, seconds: float) -> float:
-    """Pairs per second of worker time (0 without any)."""
-    return round(pairs / seconds, 2) if seconds > 0 else 0.0
+    """Pairs per second of worker time (NaN, null in batch_summary.json, without a pair or any time:
+    nothing measured, not a rate of 0)."""
+    return round(pairs / seconds, 2) if seconds > 0 and pairs > 0 else float("nan")
+
+
+def _again(overwrite: bool, what: str) -> str:
+    """How to go on after a stopped batch: run it again (what that measures differs with
+    ``--overwrite``)."""
+    if overwrite:
+        return (f"run the same batch again to measure {what} (with --overwrite every input is measured again; without "
+                f"it, an input whose folder holds a completed run is skipped, also one completed before this batch)")
+    return f"run the same batch again to measure {what} (completed inputs are skipped)"
 
 
 def _written(run_dir: Path, worker_s: float, exc: BaseException) -> dict:
@@ -437,7 +491,7 @@ def _written(run_dir: Path, worker_s: float, exc: BaseException) -> dict:
     from .pipeline import run_ending
 
     if run_ending(exc).previous_restored:
-        return {"pairs": 0, "counts": {}, "pairs_per_s": 0.0}
+        return {"pairs": 0, "counts": {}, "pairs_per_s": float("nan")}
     done = _summary_of(run_dir)
     pairs = done.get("frames_processed", 0)
     return {"pairs": pairs, "counts": done.get("counts", {}), "pairs_per_s": _rate(pairs, worker_s)}
@@ -447,21 +501,25 @@ def _signal_name(exc: BaseException) -> str:
     return "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
 
 
-def _stopped_message(exc: BaseException, run_dir: Path, pairs: int, n_pairs: int) -> str:
+def _stopped_message(exc: BaseException, run_dir: Path, pairs: int, n_pairs: int, overwrite: bool = False) -> str:
     """The row message of the input a signal stopped while it was written: what its folder
     holds now (this batch's pairs, or the earlier run's outputs put back) and how to go on."""
     from .pipeline import run_ending
 
     how = f"{exc.status} ({_signal_name(exc)})" if isinstance(exc, Interrupted) else "interrupted (SIGINT)"
-    again = "run the same batch again to measure this input again from its start (completed inputs are skipped)"
+    again = _again(overwrite, "this input again from its start")
     if run_ending(exc).previous_restored:
         before = _summary_of(run_dir)
         held = (f" ({before.get('status', '?')!r}, {before.get('frames_processed', 0)} frame pairs)"
                 if before else "")
         return (f"{how} before its first frame pair: {run_dir} holds the earlier run's outputs{held}, put back as "
                 f"they were; {again}")
+    said = (exc.status if isinstance(exc, Interrupted) else "interrupted")
+    if not pairs:
+        return (f"{how} before its first frame pair: {run_dir} holds no pairs (its summary.json says {said!r}); "
+                f"{again}")
     return (f"{how} after {pairs} of its {n_pairs} frame pairs: {run_dir} holds them (its summary.json says "
-            f"{(exc.status if isinstance(exc, Interrupted) else 'interrupted')!r}); {again}")
+            f"{said!r}); {again}")
 
 
 def _summary_of(run_dir: Path) -> dict:
@@ -917,7 +975,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, settings: B
     run_policy(options)  # the batch's own options (a policy that disagrees with them) before any row's
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    batch = _Batch(items, out_dir, options, progress, notice)
+    batch = _Batch(items, out_dir, options, progress, notice, overwrite=settings.overwrite)
     check_items(items, options)  # a manifest's rows as a whole, before anything is planned
     # Plan every input on the client first: bad input is reported before any work.
     for i, item in enumerate(items):
@@ -946,8 +1004,7 @@ def run_batch(items: list[BatchItem], out_dir, client, options=None, settings: B
         how = f"{exc.status} ({_signal_name(exc)})" if isinstance(exc, Interrupted) else "interrupted (SIGINT)"
         for row in batch.rows:
             if row["status"] == "pending":
-                row["message"] = (f"not started: the batch was {how} first; run the same batch again to measure it "
-                                  f"(completed inputs are skipped)")
+                row["message"] = f"not started: the batch was {how} first; {_again(settings.overwrite, 'it')}"
         batch.save()
         raise
     batch.save()
@@ -959,8 +1016,9 @@ class _Batch:
     """A batch's inputs as it runs them: their rows of batch_summary.json, their plans, the
     chunks to measure and the counters (:func:`run_batch` drives it)."""
 
-    def __init__(self, items: list, out_dir: Path, options, progress, notice):
+    def __init__(self, items: list, out_dir: Path, options, progress, notice, overwrite: bool = False):
         self.items, self.out_dir, self.options, self.progress, self.notice = items, out_dir, options, progress, notice
+        self.overwrite = overwrite  # --overwrite: a stopped row's advice says what a re-run then measures
         self.state = {"inputs": len(items), "inputs_done": 0, "failed": 0, "skipped": 0, "pairs_done": 0,
                       "pairs_total": 0, "started": time.perf_counter()}
         self.rows: list = []
@@ -1109,7 +1167,7 @@ class _Batch:
         except KeyboardInterrupt as exc:
             row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
             row.update(_written(run_dir, worker_s[0], exc))
-            row["message"] = _stopped_message(exc, run_dir, row["pairs"], n_pairs)
+            row["message"] = _stopped_message(exc, run_dir, row["pairs"], n_pairs, self.overwrite)
             raise
         except EngineError as exc:  # the cluster, not this input: the batch cannot go on
             row.update(status="failed", message=str(exc), **_written(run_dir, worker_s[0], exc))
@@ -1128,7 +1186,7 @@ class _Batch:
 
             # what the run wrote before it failed (a full disk after 89 pairs: 89, not 0)
             wrote = _written(run_dir, worker_s[0], exc) if run_ending(exc).pairs_written else \
-                {"pairs": 0, "counts": {}, "pairs_per_s": 0.0}
+                {"pairs": 0, "counts": {}, "pairs_per_s": float("nan")}
             row.update(status="failed", **wrote,
                        message=str(exc) if isinstance(exc, FlowmotionError) else f"{type(exc).__name__}: {exc}")
             self.state["failed"] += 1
@@ -1199,7 +1257,7 @@ def _skipped(row: dict, item: BatchItem, opts, run_dir: Path, hfov: float) -> bo
         previous = json.loads(summary_path.read_text())
     except (OSError, ValueError):
         previous = {}
-    if previous.get("status") != "completed":
+    if not isinstance(previous, dict) or previous.get("status") != "completed":
         return False
     other = _other_run(previous, item, opts) or _other_camera(previous.get("camera", {}), item, hfov)
     if other:

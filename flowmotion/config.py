@@ -319,6 +319,7 @@ def _is_number(value) -> bool:
     return not isinstance(value, (str, bytes))
 
 
+MAX_FOCAL_PX = 1e6  # a camera's focal length (px) at most: beyond a 100 MP sensor behind a 1 deg lens
 SIZE_RANGE_PX = (32, 16384)  # a processed frame's side (flowmotion.io.video.MIN_SIZE_PX: tests/test_config.py)
 
 

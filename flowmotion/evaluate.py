@@ -251,57 +251,68 @@ def _run_stride(summary: dict, frames: np.ndarray) -> int:
 def _run_ending_warning(result: dict) -> Optional[str]:
     """The warning about a run that did not complete (its summary.json's ``status``, and for
     ``running`` whether its process lives: ``run_process``): it covers part of the input."""
-    status, pairs = result.get("run_status"), result["pairs"]
+    status, n = result.get("run_status"), result["pairs"]
+    pairs = f"{n} pair" if n == 1 else f"{n} pairs"
     if status in (None, "completed"):
         return None
     ended = result.get("run_ended")
     if ended:  # it ended, but could not update its summary.json (a full disk): its lock record says how
         return (f"the run failed on a write ({ended.get('error') or ended.get('status')}); its summary.json could "
-                f"not be updated and still says 'running': {pairs} pairs evaluated, not the whole input")
-    if result.get("run_process") == "copy":  # the folder is a copy; its run writes the original still
-        original = result.get("run_original")
-        where = f"{original}, which" if original else "a folder"
-        return (f"this folder looks like a copy of {where} the run that wrote it (pid {result.get('run_pid')}) is "
-                f"still writing (no run holds this folder's lock; that process is alive): {pairs} pairs evaluated, "
-                f"the copy's, not the whole input" + (f"; evaluate {original} when its run ends" if original else ""))
+                f"not be updated and still says 'running': {pairs} evaluated, not the whole input")
+    if result.get("run_process") == "copy":  # a copy of a folder, taken while its run wrote there
+        original, pid, ended = result.get("run_original"), result.get("run_pid"), result.get("run_original_status")
+        if ended is None:
+            return (f"this folder is a copy of {original}, which the run that wrote it (pid {pid}) is still writing "
+                    f"(no run holds this folder's lock; that one holds the original's): {pairs} evaluated, "
+                    f"the copy's, not the whole input; evaluate {original} when its run ends")
+        return (f"this folder is a copy of {original} taken while its run (pid {pid}) wrote there; that run has "
+                f"ended since ({ended!r}): {pairs} evaluated, the copy's, not the whole input; evaluate "
+                f"{original}")
     if result.get("run_process") == "gone":
         return (f"the run was killed (its summary.json says 'running' but its process is gone: SIGKILL, a crash or "
-                f"a power loss): {pairs} pairs evaluated, not the whole input")
+                f"a power loss): {pairs} evaluated, not the whole input")
     if result.get("run_process") == "alive":
-        return f"the run is still running: {pairs} pairs evaluated so far, not the whole input"
+        return f"the run is still running: {pairs} evaluated so far, not the whole input"
     error = result.get("run_error")
     said = f" ({error})" if error else ""
-    return f"the run's summary.json says {status!r}{said}: {pairs} pairs evaluated, not the whole input"
+    return f"the run's summary.json says {status!r}{said}: {pairs} evaluated, not the whole input"
 
 
-def _writer_elsewhere(pid, files, run_dir: Path) -> Optional[str]:
-    """Where a "running" summary's folder looks like a copy of one its run still writes: the
-    original folder (its ``files``' folder, resolved against the process's working directory,
-    where /proc tells it) when that process is a live flowmotion run holding the original's
-    lock; ``""`` when the process is a live flowmotion run but its folder cannot be found; None
-    when neither (the run is gone: killed)."""
-    if not isinstance(pid, int) or pid <= 0 or pid == os.getpid():
+def _copied_from(summary: dict, run_dir: Path) -> Optional[dict]:
+    """The folder a "running" ``summary`` (of ``run_dir``) was copied from, where it can be
+    found and is that run's own: its summary.json has the same ``pid`` and ``started`` (a pid
+    reused since by another program, or another run, is not taken for it). Its ``files`` name
+    it: as given (absolute), or relative to the run's working directory (``/proc/PID/cwd`` while
+    the process lives), to eval's, or beside the copy. ``{"original", "pid", "status"}`` with
+    ``status`` None while the original's lock is held (its run writes it), else the status its
+    summary ended with; None when no such folder is found, or it says ``running`` with no lock
+    held (killed too)."""
+    pid, started, files = summary.get("pid"), summary.get("started"), summary.get("files")
+    written = files.get("summary") if isinstance(files, dict) else None
+    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0 or not isinstance(written, str) or not written:
         return None
+    bases = [Path("/")] if Path(written).is_absolute() else [Path(f"/proc/{pid}/cwd"), Path.cwd(), run_dir.parent]
     try:
-        os.kill(pid, 0)
-        command = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-    except (OSError, ValueError):
-        return None
-    if "flowmotion" not in command:
-        return None  # the pid belongs to another program now
-    summary = (files or {}).get("summary") if isinstance(files, dict) else None
-    if not isinstance(summary, str) or not summary:
-        return ""
-    try:
-        original = (Path(f"/proc/{pid}/cwd").resolve(strict=True) / summary).parent.resolve()
+        own = (run_dir / "summary.json").resolve()
     except (OSError, RuntimeError):
-        return ""
-    try:
-        if original == run_dir.resolve():
-            return None
-    except OSError:
         return None
-    return str(original) if _folder_locked(original) else ""
+    for base in bases:
+        try:
+            path = (base / written).resolve(strict=True)
+            if path == own or path.is_symlink():
+                continue
+            other = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, RuntimeError, ValueError):
+            continue
+        if not isinstance(other, dict) or other.get("pid") != pid or other.get("started") != started:
+            continue
+        locked = _folder_locked(path.parent)
+        if locked:
+            return {"original": str(path.parent), "pid": pid, "status": None}
+        if other.get("status") == "running":
+            return None  # no lock held there either: that run was killed, as the copy says
+        return {"original": str(path.parent), "pid": pid, "status": other.get("status")}
+    return None
 
 
 def _process_state(pid, run_dir: Path) -> str:
@@ -317,7 +328,7 @@ def _process_state(pid, run_dir: Path) -> str:
         return "unknown"
     try:
         os.kill(pid, 0)
-    except ProcessLookupError:
+    except (ProcessLookupError, OverflowError):  # OverflowError: no pid that large (a damaged summary)
         return "gone"
     except (PermissionError, OSError):
         return "alive"  # someone else's process has that pid now, or ours: not provably gone
@@ -581,10 +592,10 @@ class _Evaluation:
         if result["run_status"] == "running":  # still running, or killed (SIGKILL, a crash: it could not say)
             # eval holds the folder's lock (locked): no run holds it, the one that wrote this is gone
             result["run_process"] = "gone" if locked else _process_state(run_summary.get("pid"), run_dir)
-            original = _writer_elsewhere(run_summary.get("pid"), run_summary.get("files"), run_dir) \
-                if result["run_process"] == "gone" else None
-            if original is not None:  # a copy of a folder its run writes still (review: it said "killed")
-                result.update(run_process="copy", run_pid=run_summary.get("pid"), run_original=original or None)
+            copied = _copied_from(run_summary, run_dir) if result["run_process"] == "gone" else None
+            if copied is not None:  # a copy of a folder its run wrote (review: it said "killed")
+                result.update(run_process="copy", run_pid=copied["pid"], run_original=copied["original"],
+                              run_original_status=copied["status"])
             from .pipeline import recorded_ending  # (pipeline imports this module)
 
             ended = recorded_ending(run_dir) if result["run_process"] != "alive" else None

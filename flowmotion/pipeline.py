@@ -428,9 +428,17 @@ def previous_outputs_note(out_dir) -> Optional[str]:
     stash = stashed_outputs(out_dir)
     if stash is None:
         return None
-    folder = shlex.quote(str(Path(out_dir)))
-    restore = (f"mv {shlex.quote(str(stash))}/* {folder}/ && rm -r {shlex.quote(str(stash))} "
-               f"{shlex.quote(str(Path(out_dir) / LOCK_INFO))}")  # and the killed run's record of its lock
+    def arg(path) -> str:  # a shell word, never taken for an option (a relative path may start with '-')
+        text = str(path)
+        return shlex.quote(f"./{text}" if text.startswith("-") else text)
+
+    try:  # the killed run's own files (without pairs): removed first, so that none of them is left beside
+        theirs = sorted(p for p in _own_outputs(Path(out_dir)) if not (stash / p.name).exists())
+    except OSError:
+        theirs = []
+    removed = f"rm -f {' '.join(arg(p) for p in theirs)} && " if theirs else ""
+    restore = (f"{removed}mv {arg(stash)}/* {arg(Path(out_dir))}/ && rm -r {arg(stash)} && rm -f "
+               f"{arg(Path(out_dir) / LOCK_INFO)}")  # and the killed run's record of its lock
     return (f"the previous outputs are in {stash} (a --overwrite run ended before its first pair without putting them "
             f"back: killed?; the files beside it are that run's, without pairs): to restore them, `{restore}`; a run "
             f"with --overwrite deletes them once it has its first pair")

@@ -461,6 +461,54 @@ def test_adding_an_input_of_the_same_name_does_not_move_the_others(tmp_path):
     assert names([paths["0"], paths["a"], paths["z"]]) == {"a": "clip", "0": "clip-3", "z": "clip-2"}
 
 
+def test_a_batch_never_writes_into_a_folder_that_is_not_one_of_its_inputs_runs(tmp_path):
+    """Third review: a folder whose summary.json was damaged ('{', a list, null, a link) or
+    missing beside a user's files was given to a new input and written into (another input's
+    results replaced, a user's folder filled) or failed the input with 'AttributeError'; a
+    folder that is a link was written through. Those folders are left alone, with a notice,
+    and the input gets another folder. One input in two manifest rows with other settings: each
+    row keeps the folder whose run has its settings (the row of 300 samples was given the
+    folder of 400 and refused on every re-run)."""
+    video = tmp_path / "a" / "clip.mkv"
+    video.parent.mkdir()
+    video.write_bytes(b"")
+    out = tmp_path / "out"
+    said = []
+
+    def names(args):
+        return [i.name for i in collect_inputs(args, out_dir=out, notice=said.append)]
+
+    for damage in ("{", "[1, 2]", "null", '{"input": null}', '{"input": {"path": ["x"]}}'):
+        shutil.rmtree(out, ignore_errors=True)
+        (out / "clip").mkdir(parents=True)
+        (out / "clip" / "summary.json").write_text(damage)
+        said.clear()
+        assert names([str(video)]) == ["clip-2"], damage
+        assert len(said) == 1 and f"{out / 'clip'} has a summary.json that" in said[0] and "left alone" in said[0]
+    shutil.rmtree(out)
+    (out / "clip").mkdir(parents=True)
+    (out / "clip" / "notes.txt").write_text("mine")  # a user's folder
+    assert names([str(video)]) == ["clip-2"] and "holds files but no summary.json of a run" in said[-1]
+    (out / "elsewhere").mkdir()
+    (out / "clip").rename(out / "user")
+    (out / "clip").symlink_to(out / "elsewhere")
+    assert names([str(video)]) == ["clip-2"] and "is a link to another folder" in said[-1]
+    (out / "clip").unlink()
+    (out / "clip").mkdir()  # an empty folder is for the taking
+    assert names([str(video)]) == ["clip"]
+
+    shutil.rmtree(out)
+    for name, samples in (("clip", 400), ("clip-2", 300)):
+        (out / name).mkdir(parents=True)
+        (out / name / "summary.json").write_text(json.dumps(
+            {"status": "completed", "input": {"path": str(video), "resolved": os.path.realpath(video)},
+             "settings": {"max_samples": samples}}))
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(f"input,samples\n{video},300\n{video},400\n{video},500\n")
+    rows = {i.settings["max_samples"]: i.name for i in collect_inputs([str(manifest)], out_dir=out)}
+    assert rows == {300: "clip-2", 400: "clip", 500: "clip-3"}, rows
+
+
 @pytest.mark.parametrize("text, message", [
     ("\ufeffinput,camera\r\nclip.mkv,\r\n", None),  # a spreadsheet's UTF-8 CSV: its byte-order mark
     ("input,camera\n", "header but no inputs"),

@@ -230,6 +230,12 @@ def test_messages_name_the_flags(tmp_path):
         res = invoke("run", video, "--camera", camera, "--out", tmp_path / "o", *extra)
         assert res.exit_code == 2 and said in res.stderr, (extra, res.stderr)
         assert not (tmp_path / "o").exists()
+    # third review: --fx 0.001 ran (every pair nonsense): a pinhole's view is at most 179 deg, as --hfov's
+    for extra, said in ((["--fx", "0.001"], "--fx 0.001 px on a frame 160 px wide is a 180.0 deg field of view"),
+                        (["--fx", "100", "--fy", "0.01"], "--fy 0.01 px on a frame 120 px high is a 180.0 deg field")):
+        res = invoke("run", video, "--out", tmp_path / "o", *extra)
+        assert res.exit_code == 2 and said in res.stderr and "flags:" not in res.stderr, (extra, res.stderr)
+        assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
 
 
 def test_camera_conversion_says_what_it_drops(tmp_path):
@@ -260,7 +266,12 @@ def test_eval_refuses_gyroscope_options_without_a_gyroscope_and_values_that_are_
 @pytest.mark.parametrize("args, said", [
     (["run", "in.mp4", "--hfov", "nan"], "--hfov must be a number in [1, 179], got nan"),
     (["run", "in.mp4", "--hfov", "1e400"], "--hfov must be a number in [1, 179], got inf"),
-    (["run", "in.mp4", "--fx", "nan"], "--fx must be a finite number > 0, got nan"),
+    (["run", "in.mp4", "--fx", "nan"], "--fx must be a number in (0, 1e+06], got nan"),
+    (["run", "in.mp4", "--fx", "1e9"], "--fx must be a number in (0, 1e+06], got 1000000000.0"),
+    (["run", "in.mp4", "--fx", "100", "--dist", ""],
+     "--dist needs its coefficients (k1,k2,p1,p2[,k3,...]), got an empty value; leave the flag out for none"),
+    (["run", "in.mp4", "--fx", "100", "--dist", "1_0,0,0,0"],
+     "--dist must be comma-separated numbers (k1,k2,p1,p2[,k3,...]), got '1_0,0,0,0'"),
     (["run", "in.mp4", "--fx", "100", "--cy", "nan"], "--cy must be a finite number, got nan"),
     (["run", "in.mp4", "--fx", "100", "--dist", "nan,0,0,0"],
      "--dist coefficients must be finite numbers of at most 10000 in size, got 'nan,0,0,0'"),

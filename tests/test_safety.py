@@ -152,7 +152,8 @@ def killed(self, pairs):  # SIGKILL as the first pair is about to be written
 
 pipeline._RunWriter.write = killed
 video, camera, out = sys.argv[1:4]
-fm.run(video, out, load_camera(camera), fm.RunOptions(overwrite=True, recording=False, jobs=1, max_samples=400))
+fm.run(video, out, load_camera(camera), fm.RunOptions(overwrite=True, recording=False, jobs=1, max_samples=400,
+                                                     smooth=True))  # a file the run before had not: smoothed
 """
 
 
@@ -173,7 +174,8 @@ def test_outputs_an_overwrite_killed_before_its_first_pair_left_aside_are_said_w
 
     line = one_line_error(run_clip(clip, out), 4)
     assert f"the previous outputs are in {stash}" in line, line
-    assert f"mv {stash}/* {out}/ && rm -r {stash} {out / '.flowmotion-lock'}" in line, line
+    assert f"rm -f {out / 'trajectory_smoothed.tum'} && mv {stash}/* {out}/ && rm -r {stash} && rm -f " \
+        f"{out / '.flowmotion-lock'}" in line, line  # the killed run's own file too (third review: it was left)
     assert "--overwrite deletes them" in line, line
     # the command it gives, run on a copy, puts the folder back as it was: nothing of the killed run left
     copy = tmp_path / "copy"
@@ -192,6 +194,27 @@ def test_outputs_an_overwrite_killed_before_its_first_pair_left_aside_are_said_w
     assert f"{stash} holds the previous outputs" in res.stderr and "deletes them once it has its first pair" \
         in res.stderr, res.stderr
     assert not stash.exists() and rows(out / "motion.csv")
+
+
+def test_the_restore_command_works_for_a_folder_named_like_an_option(tmp_path, monkeypatch):
+    """Third review: for `--out=-reldash` the printed restore command was `mv -reldash/...`, which
+    mv took for options (nothing restored). Paths starting with '-' are given as ./-reldash."""
+    from flowmotion.pipeline import PREVIOUS_DIR, STASH_MARKER, previous_outputs_note
+
+    monkeypatch.chdir(tmp_path)
+    folder = Path("-reldash")
+    (folder / PREVIOUS_DIR).mkdir(parents=True)
+    (folder / PREVIOUS_DIR / STASH_MARKER).write_text("")
+    (folder / PREVIOUS_DIR / "motion.csv").write_text("the previous run's\n")
+    (folder / "motion.csv").write_text("the killed run's header\n")
+    (folder / "trajectory_smoothed.tum").write_text("# the killed run's\n")
+    (folder / "notes.txt").write_text("mine")
+    note = previous_outputs_note(folder)
+    restore = note.split("`")[1]
+    assert "./-reldash/" in restore, restore
+    subprocess.run(["sh", "-c", restore], check=True, timeout=60)
+    assert sorted(p.name for p in folder.iterdir()) == ["motion.csv", "notes.txt"]
+    assert (folder / "motion.csv").read_text() == "the previous run's\n"
 
 
 def test_overwrite_removes_stale_outputs_only(clip, tmp_path):
@@ -756,6 +779,7 @@ def test_eval_of_a_run_still_being_written_is_refused_and_leaves_no_eval_files(l
                    "--samples", 500, "--no-recording", "-q"], tmp_path)  # relative: found through the run's cwd
     try:
         _wait_for_rows(out / "motion.csv", 3, proc)
+        proc.send_signal(signal.SIGSTOP)  # held mid-run (its lock with it) while its folder is looked at
         res = invoke("eval", out, "--gt", gt)
         line = one_line_error(res, 4)
         assert f"{out} is being written by a live run (flowmotion pid {proc.pid}" in line, line
@@ -764,16 +788,54 @@ def test_eval_of_a_run_still_being_written_is_refused_and_leaves_no_eval_files(l
         shutil.copytree(out, copy)
         res = invoke("eval", copy, "--gt", gt, "-q")
         assert res.exit_code == 0, res.stderr
-        said = f"this folder looks like a copy of {out}, which the run that wrote it (pid {proc.pid}) is still writing"
+        said = f"this folder is a copy of {out}, which the run that wrote it (pid {proc.pid}) is still writing"
         assert said in res.stderr and "the run was killed" not in res.stderr, res.stderr
         evaluated = json.loads((copy / "eval.json").read_text())
         assert evaluated["run_process"] == "copy" and any(said in w for w in evaluated["warnings"]), evaluated
+        # a pid reused by another program that names a .flowmotion folder is not taken for the run
+        # (third review: `tail -f x.flowmotion.txt` made a killed run's folder "a copy")
+        other = subprocess.Popen(["sh", "-c", "exec sleep 60 # flowmotion"])
+        try:
+            summary = json.loads((copy / "summary.json").read_text())
+            (copy / "summary.json").write_text(json.dumps({**summary, "pid": other.pid}))
+            res = invoke("eval", copy, "--gt", gt, "-q")
+            assert res.exit_code == 0 and "the run was killed" in res.stderr, res.stderr
+            (copy / "summary.json").write_text(json.dumps({**summary, "pid": 2 ** 31}))  # no pid that large
+            res = invoke("eval", copy, "--gt", gt, "-q")
+            assert res.exit_code == 0 and "the run was killed" in res.stderr, res.stderr
+            (copy / "summary.json").write_text(json.dumps(summary))
+        finally:
+            other.kill()
+            other.wait(timeout=30)
     finally:
         proc.kill()
         proc.communicate(timeout=30)
     res = invoke("eval", out, "--gt", gt, "-q")  # killed now: evaluated, and said so
     assert res.exit_code == 0 and "the run was killed" in res.stderr, res.stderr
     assert (out / "eval.json").is_file()
+
+
+def test_a_copy_taken_while_its_run_wrote_says_the_original_has_ended_since(clip, tmp_path):
+    """Third review: a copy taken mid-run, evaluated after its run completed, was called killed;
+    while a batch went on to its next input it was 'still being written'. The copy names the
+    original, which its summary (the same pid and start) says has ended, and what to evaluate."""
+    out = tmp_path / "out"
+    assert run_clip(clip, out).exit_code == 0
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    summary = json.loads((out / "summary.json").read_text())
+    (copy / "summary.json").write_text(json.dumps({**summary, "status": "running"}))  # as it was mid-run
+    res = invoke("eval", copy, "--gt", clip["gt"], "-q")
+    assert res.exit_code == 0, res.stderr
+    said = (f"this folder is a copy of {out} taken while its run (pid {summary['pid']}) wrote there; that run has "
+            f"ended since ('completed')")
+    assert said in res.stderr and f"evaluate {out}" in res.stderr and "killed" not in res.stderr, res.stderr
+    evaluated = json.loads((copy / "eval.json").read_text())
+    assert evaluated["run_process"] == "copy" and evaluated["run_original_status"] == "completed", evaluated
+    # another run's folder at that path (another start) is not taken for the original: killed
+    (out / "summary.json").write_text(json.dumps({**summary, "started": "2000-01-01T00:00:00+0000"}))
+    res = invoke("eval", copy, "--gt", clip["gt"], "-q")
+    assert res.exit_code == 0 and "the run was killed" in res.stderr, res.stderr
 
 
 def test_a_killed_runs_folder_is_taken_over_with_a_notice(long_clip, tmp_path):

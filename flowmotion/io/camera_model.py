@@ -12,7 +12,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..config import setting
+from ..config import MAX_FOCAL_PX, setting  # MAX_FOCAL_PX: also the --fx/--fy range
 from ..errors import CameraError
 
 __all__ = ["Camera", "CAMERA_MODELS", "MODEL_ALIASES", "MAX_SIZE_PX", "MAX_FPS", "MAX_FOCAL_PX", "MAX_DISTORTION",
@@ -20,7 +20,6 @@ __all__ = ["Camera", "CAMERA_MODELS", "MODEL_ALIASES", "MAX_SIZE_PX", "MAX_FPS",
 
 MAX_SIZE_PX = 100_000  # image sides beyond this are a mistake (and overflow OpenCV)
 MAX_FPS = float(setting("fps").maximum)  # flowmotion.config: --fps and a camera's fps alike
-MAX_FOCAL_PX = 1e6  # beyond a 100 MP sensor behind a 1 deg lens
 MAX_DISTORTION = 1e4  # |coefficient|; real calibrations stay well below 1e3
 CAMERA_MODELS = ("pinhole", "fisheye")
 PINHOLE_DIST_SIZES = (4, 5, 8, 12, 14)  # OpenCV's k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4 [tx ty]]]]
@@ -89,7 +88,7 @@ class Camera:
             raise CameraError(f"{where}K must be upper triangular with last row [0, 0, 1] "
                               f"(fx s cx; 0 fy cy; 0 0 1), got {np.asarray(self.K).tolist()}")
         if max(K[0, 0], K[1, 1]) > MAX_FOCAL_PX:
-            raise CameraError(f"{where}fx = {K[0, 0]:g}, fy = {K[1, 1]:g}: focal lengths above {MAX_FOCAL_PX:g} px "
+            raise CameraError(f"{where}fx = {K[0, 0]:.12g}, fy = {K[1, 1]:.12g}: focal lengths above {MAX_FOCAL_PX:.12g} px "
                               f"are not a camera")
         size = max(int(self.width or 0), int(self.height or 0), 1) if isinstance(self.width, (int, np.integer)) \
             and isinstance(self.height, (int, np.integer)) else 1
