@@ -234,13 +234,29 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
             base = src.parent.name
         base = re.sub(r"[^\w.+-]", "_", base) or "input"  # a directory name, never a pattern
         unique.append((e, key, base))
+    names = _folder_names(unique, out_dir, notice)
+    items = []
+    for k, (e, key, base) in enumerate(unique):
+        name = names[k]
+        src = Path(e["folder"]) if "folder" in e else Path(e["input"].rstrip("/*"))
+        folders = [src if src.is_dir() else src.parent, src.parent]
+        cam = e.get("camera") or camera or _beside(folders, "camera.json")
+        gt = e.get("gt") or _beside(folders, "groundtruth.tum")
+        items.append(BatchItem(name, e["input"], cam, gt, e.get("timestamps"), dict(e.get("settings", {})),
+                               gt_found=bool(gt) and not e.get("gt"), origin=e.get("origin", "")))
+    return items
+
+
+def _folder_names(unique: list, out_dir, notice) -> dict:
+    """The folder name of every input (``unique``: (entry, identity, base name)), by index: its
+    base name, the same name again numbered; with ``out_dir``, the folders its runs hold kept."""
     # The same name again gets -2, -3 in the order of the inputs' resolved paths (then their
     # manifest values), not of the arguments: the same inputs in another order keep their folders.
     def order(k: int) -> tuple:
         e, key, base = unique[k]
         return base, os.path.realpath(e["input"]), repr(key[1:])
 
-    names, taken = {}, set()
+    names: dict = {}
     held, kept_out = _folders_held(out_dir) if out_dir is not None else ({}, {})
     by_input: dict = {}
     for k, (e, key, base) in enumerate(unique):
@@ -271,16 +287,7 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
             name, n = f"{base}-{n}", n + 1
         taken.add(name)
         names[k] = name
-    items = []
-    for k, (e, key, base) in enumerate(unique):
-        name = names[k]
-        src = Path(e["folder"]) if "folder" in e else Path(e["input"].rstrip("/*"))
-        folders = [src if src.is_dir() else src.parent, src.parent]
-        cam = e.get("camera") or camera or _beside(folders, "camera.json")
-        gt = e.get("gt") or _beside(folders, "groundtruth.tum")
-        items.append(BatchItem(name, e["input"], cam, gt, e.get("timestamps"), dict(e.get("settings", {})),
-                               gt_found=bool(gt) and not e.get("gt"), origin=e.get("origin", "")))
-    return items
+    return names
 
 
 def _folders_held(out_dir) -> tuple:
