@@ -312,7 +312,7 @@ def _pinhole_view(fx: float, fy: Optional[float], width: int, height: int) -> No
     for flag, focal, size, side in (("--fx", fx, width, "wide"), ("--fy", fy if fy is not None else fx, height, "high")):
         view = math.degrees(2 * math.atan2(size / 2, focal))
         if view > 179:
-            raise OptionsError(f"{flag} {focal:g} px on a frame {size} px {side} is a {view:.1f} deg field of view, "
+            raise OptionsError(f"{flag} {focal:g} px on a frame {size} px {side} is a {view:.3f} deg field of view, "
                                f"wider than a pinhole camera's (at most 179 deg, as --hfov); the focal length is in "
                                f"pixels of the processed frame")
 
@@ -746,7 +746,8 @@ def batch(
         if camera is not None and not camera.strip():
             _fail(EXIT_USAGE, "--camera needs a calibration file or auto, got an empty value")
         items = collect_inputs(inputs, str(camera) if camera else None,
-                               notice=None if quiet else (lambda m: _err(f"warning: {m}")), out_dir=out)
+                               notice=None if quiet else (lambda m: _err(f"warning: {m}")), out_dir=out,
+                               options=options)
         _check_smoothing_used(settings, given, options.smooth or any(i.settings.get("smooth") for i in items),
                               manifest=True)
         check_items(items, options)  # a manifest's rows with the batch's settings: refused before any work

@@ -175,7 +175,7 @@ def _glob_folder(pattern: str) -> str:
 
 
 def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable[[str], None]] = None,
-                   out_dir=None) -> list[BatchItem]:
+                   out_dir=None, options=None) -> list[BatchItem]:
     """Batch items from command-line inputs: video files, image folders, globs (of videos:
     one item each; of images: one image sequence) and manifest CSVs.
 
@@ -184,7 +184,10 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
     -3 in the order of the inputs' resolved paths. With ``out_dir``, a folder there whose
     summary.json is a run of one of the inputs keeps that input (adding an input of the same name
     to a batch does not move the others: a re-run skips what it completed), and a folder holding
-    another input's run is not given to a new one.
+    another input's run is not given to a new one; one input in several manifest rows keeps, per
+    row, the folder whose run has the row's settings (a row without a value: the batch's
+    ``options``), and a folder that is not a run's (a link, a damaged summary.json, a user's
+    files) is left alone.
 
     The camera of an item is its manifest's ``camera``, else ``camera``, else a
     ``camera.json`` beside the input (the layout of ``flowmotion synth`` and of
@@ -234,7 +237,7 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
             base = src.parent.name
         base = re.sub(r"[^\w.+-]", "_", base) or "input"  # a directory name, never a pattern
         unique.append((e, key, base))
-    names = _folder_names(unique, out_dir, notice)
+    names = _folder_names(unique, out_dir, notice, options)
     items = []
     for k, (e, key, base) in enumerate(unique):
         name = names[k]
@@ -247,7 +250,7 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
     return items
 
 
-def _folder_names(unique: list, out_dir, notice) -> dict:
+def _folder_names(unique: list, out_dir, notice, options=None) -> dict:
     """The folder name of every input (``unique``: (entry, identity, base name)), by index: its
     base name, the same name again numbered; with ``out_dir``, the folders its runs hold kept."""
     # The same name again gets -2, -3 in the order of the inputs' resolved paths (then their
@@ -268,10 +271,13 @@ def _folder_names(unique: list, out_dir, notice) -> dict:
         if len(ks) == 1 and folders:
             names[ks[0]] = folders[0][0]
             continue
+        differ = sorted({key for k in ks for key in unique[k][0].get("settings", {})})
+        own = {k: {key: unique[k][0].get("settings", {}).get(key, getattr(options, key, None)) for key in differ
+                   if key in unique[k][0].get("settings", {}) or options is not None} for k in ks}
         for name, settings in folders:  # one input in several rows: a folder goes to the one row it matches
-            rows = [k for k in ks if k not in names and _same_settings(unique[k][0].get("settings", {}), settings)]
-            if len(rows) == 1 and sum(_same_settings(unique[k][0].get("settings", {}), settings) for k in ks) == 1:
-                names[rows[0]] = name
+            matching = [k for k in ks if _same_settings(own[k], settings)]
+            if len(matching) == 1 and matching[0] not in names:
+                names[matching[0]] = name
     taken = set(names.values()) | {name for folders in held.values() for name, _ in folders} | set(kept_out)
     for k in sorted(range(len(unique)), key=order):  # said where a name is not given: whose folder it is
         name = unique[k][2]
@@ -296,6 +302,8 @@ def _folders_held(out_dir) -> tuple:
     its ``.flowmotion-previous/``'s), and ``{folder name: why it is not a run's}`` of the folders
     a batch must not write into: a link, a summary.json that is a link, cannot be read or is not
     a run's, or files without one (a user's folder)."""
+    from .pipeline import LOCK_INFO, PREVIOUS_DIR, STASH_MARKER
+
     held: dict = {}
     kept_out: dict = {}
     try:
@@ -310,10 +318,15 @@ def _folders_held(out_dir) -> tuple:
                 continue
             if not folder.is_dir():
                 continue
-            path = next((p for p in (folder / "summary.json", folder / ".flowmotion-previous" / "summary.json")
+            stash = folder / PREVIOUS_DIR
+            if (stash.exists() or stash.is_symlink()) and not (stash.is_dir() and not stash.is_symlink()
+                                                                and (stash / STASH_MARKER).is_file()):
+                kept_out[folder.name] = f"holds a {PREVIOUS_DIR} that is not flowmotion's"
+                continue
+            path = next((p for p in (folder / "summary.json", stash / "summary.json")
                          if p.exists() or p.is_symlink()), None)
             if path is None:
-                if any(p.name not in (".flowmotion-lock", ".flowmotion-previous") for p in folder.iterdir()):
+                if any(p.name not in (LOCK_INFO, PREVIOUS_DIR) for p in folder.iterdir()):
                     kept_out[folder.name] = "holds files but no summary.json of a run"
                 continue
             if path.is_symlink():
@@ -1056,6 +1069,11 @@ class _Batch:
             opts = replace(self.options, **item.settings, gt=item.gt or self.options.gt,
                            timestamps=read_timestamps(item.timestamps) if item.timestamps else self.options.timestamps,
                            overwrite=True)
+            from .pipeline import previous_outputs_note
+
+            note = previous_outputs_note(run_dir) if not settings.overwrite else None
+            if note:  # as `run` refuses the folder (fourth review: the batch deleted them without a word)
+                raise OutputExistsError(f"{run_dir} is not empty (use --overwrite); {note}")
             if not settings.overwrite and _skipped(row, item, opts, run_dir, settings.hfov):
                 self.state["skipped"] += 1
                 self.plans.append(None)

@@ -268,6 +268,10 @@ def _run_ending_warning(result: dict) -> Optional[str]:
         return (f"this folder is a copy of {original} taken while its run (pid {pid}) wrote there; that run has "
                 f"ended since ({ended!r}): {pairs} evaluated, the copy's, not the whole input; evaluate "
                 f"{original}")
+    if result.get("run_process") == "moved":
+        return (f"this folder is a copy (or a move) of {result.get('run_original')}, taken while its run wrote there, "
+                f"and that folder is gone or holds another run now: how the run ended is unknown: {pairs} evaluated, "
+                f"not the whole input")
     if result.get("run_process") == "gone":
         return (f"the run was killed (its summary.json says 'running' but its process is gone: SIGKILL, a crash or "
                 f"a power loss): {pairs} evaluated, not the whole input")
@@ -278,6 +282,24 @@ def _run_ending_warning(result: dict) -> Optional[str]:
     return f"the run's summary.json says {status!r}{said}: {pairs} evaluated, not the whole input"
 
 
+def _recorded_out_dir(summary: dict) -> Optional[str]:
+    """The folder a run wrote, resolved, as its summary.json records it (None in summaries from
+    before it did)."""
+    out_dir = summary.get("out_dir")
+    resolved = out_dir.get("resolved") if isinstance(out_dir, dict) else None
+    return resolved if isinstance(resolved, str) and os.path.isabs(resolved) else None
+
+
+def _moved_from(summary: dict, run_dir: Path) -> Optional[str]:
+    """Where the run wrote, where that is not ``run_dir`` (a copy, or the folder moved): its
+    summary's recorded folder; None where it is ``run_dir`` or not recorded."""
+    recorded = _recorded_out_dir(summary)
+    try:
+        return recorded if recorded is not None and Path(recorded) != run_dir.resolve() else None
+    except (OSError, RuntimeError):
+        return None
+
+
 def _copied_from(summary: dict, run_dir: Path) -> Optional[dict]:
     """The folder a "running" ``summary`` (of ``run_dir``) was copied from, where it can be
     found and is that run's own: its summary.json has the same ``pid`` and ``started`` (a pid
@@ -285,12 +307,15 @@ def _copied_from(summary: dict, run_dir: Path) -> Optional[dict]:
     it: as given (absolute), or relative to the run's working directory (``/proc/PID/cwd`` while
     the process lives), to eval's, or beside the copy. ``{"original", "pid", "status"}`` with
     ``status`` None while the original's lock is held (its run writes it), else the status its
-    summary ended with; None when no such folder is found, or it says ``running`` with no lock
-    held (killed too)."""
+    summary ended with (``running`` with no lock held there: killed too); None when no such
+    folder is found."""
     pid, started, files = summary.get("pid"), summary.get("started"), summary.get("files")
     written = files.get("summary") if isinstance(files, dict) else None
     if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0 or not isinstance(written, str) or not written:
         return None
+    recorded = _recorded_out_dir(summary)
+    if recorded is not None:  # the run said where it wrote (since 2026-12-25)
+        written = str(Path(recorded) / "summary.json")
     bases = [Path("/")] if Path(written).is_absolute() else [Path(f"/proc/{pid}/cwd"), Path.cwd(), run_dir.parent]
     try:
         own = (run_dir / "summary.json").resolve()
@@ -309,8 +334,8 @@ def _copied_from(summary: dict, run_dir: Path) -> Optional[dict]:
         locked = _folder_locked(path.parent)
         if locked:
             return {"original": str(path.parent), "pid": pid, "status": None}
-        if other.get("status") == "running":
-            return None  # no lock held there either: that run was killed, as the copy says
+        if other.get("status") == "running":  # no lock held there either: that run was killed, as the copy says
+            return {"original": str(path.parent), "pid": pid, "status": "running"}
         return {"original": str(path.parent), "pid": pid, "status": other.get("status")}
     return None
 
@@ -593,9 +618,14 @@ class _Evaluation:
             # eval holds the folder's lock (locked): no run holds it, the one that wrote this is gone
             result["run_process"] = "gone" if locked else _process_state(run_summary.get("pid"), run_dir)
             copied = _copied_from(run_summary, run_dir) if result["run_process"] == "gone" else None
-            if copied is not None:  # a copy of a folder its run wrote (review: it said "killed")
+            if copied is not None and copied["status"] == "running":
+                pass  # a copy of a folder whose run was killed: killed, as the copy's own summary says
+            elif copied is not None:  # a copy of a folder its run wrote (review: it said "killed")
                 result.update(run_process="copy", run_pid=copied["pid"], run_original=copied["original"],
                               run_original_status=copied["status"])
+            elif result["run_process"] == "gone" and _moved_from(run_summary, run_dir):
+                # not the folder the run wrote, and that one is gone or another run's: its end is unknown
+                result.update(run_process="moved", run_original=_moved_from(run_summary, run_dir))
             from .pipeline import recorded_ending  # (pipeline imports this module)
 
             ended = recorded_ending(run_dir) if result["run_process"] != "alive" else None

@@ -1417,6 +1417,9 @@ def _initial_summary(plan: "RunPlan", input_path, opts: RunOptions, jobs: int, n
         "jobs": jobs,
         "timings_s": {},
         "files": {k: str(v) for k, v in files.items()},
+        # where the run wrote, resolved: eval tells a copy or a moved folder from the run's own by it
+        "out_dir": {"path": str(Path(files["summary"]).parent),
+                    "resolved": os.path.realpath(Path(files["summary"]).parent)},
     }
     if smoother is not None:
         summary["smoothing"] = smoother.summary()

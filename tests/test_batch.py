@@ -507,6 +507,51 @@ def test_a_batch_never_writes_into_a_folder_that_is_not_one_of_its_inputs_runs(t
     manifest.write_text(f"input,samples\n{video},300\n{video},400\n{video},500\n")
     rows = {i.settings["max_samples"]: i.name for i in collect_inputs([str(manifest)], out_dir=out)}
     assert rows == {300: "clip-2", 400: "clip", 500: "clip-3"}, rows
+    # a row without a value has the batch's (fourth review: such a manifest re-measured its other rows,
+    # every re-run, in new folders)
+    (out / "clip-3").mkdir()
+    (out / "clip-3" / "summary.json").write_text(json.dumps(
+        {"status": "completed", "input": {"path": str(video), "resolved": os.path.realpath(video)},
+         "settings": {"max_samples": 450}}))
+    manifest.write_text(f"input,samples\n{video},400\n{video},300\n{video},\n")
+    rows = {i.settings.get("max_samples"): i.name
+            for i in collect_inputs([str(manifest)], out_dir=out, options=fm.RunOptions(max_samples=450))}
+    assert rows == {400: "clip", 300: "clip-2", None: "clip-3"}, rows
+    # a .flowmotion-previous that is not flowmotion's (no marker inside): `run` refuses such a folder
+    (out / "user" / ".flowmotion-previous").mkdir(parents=True)
+    said.clear()
+    assert names([str(video)]) == ["clip"]  # "user" is no input's name: nothing said of it
+    assert not any(".flowmotion-previous" in m for m in said), said
+    (out / "clip-4" / ".flowmotion-previous").mkdir(parents=True)
+    video2 = tmp_path / "b" / "clip-4.mkv"
+    video2.parent.mkdir()
+    video2.write_bytes(b"")
+    assert names([str(video2)]) == ["clip-4-2"] and "holds a .flowmotion-previous that is not flowmotion's" \
+        in said[-1], said
+
+
+def test_a_batch_refuses_a_folder_holding_the_outputs_a_killed_overwrite_run_left_aside(clips, tmp_path):
+    """Fourth review: a batch without --overwrite re-ran an input in a folder where a killed
+    `run --overwrite` had left the previous, completed, outputs in .flowmotion-previous/, and
+    deleted them without a word; `run` refuses such a folder, with the command that restores
+    them. So does batch now, for that input."""
+    from distributed import Client, LocalCluster
+
+    from flowmotion.pipeline import PREVIOUS_DIR, STASH_MARKER
+
+    items = collect_inputs([str(clips["pan"]["video"])])
+    out = tmp_path / "out"
+    stash = out / items[0].name / PREVIOUS_DIR
+    stash.mkdir(parents=True)
+    (stash / STASH_MARKER).write_text("")
+    (stash / "motion.csv").write_text("kept\n")
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        result = run_batch(items, out, client, fm.RunOptions(recording=False))
+    row = result.rows[0]
+    assert row["status"] == "failed" and "is not empty (use --overwrite)" in row["message"], row
+    assert f"the previous outputs are in {stash}" in row["message"] and "to restore them" in row["message"], row
+    assert (stash / "motion.csv").read_text() == "kept\n"
 
 
 @pytest.mark.parametrize("text, message", [

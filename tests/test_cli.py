@@ -231,8 +231,8 @@ def test_messages_name_the_flags(tmp_path):
         assert res.exit_code == 2 and said in res.stderr, (extra, res.stderr)
         assert not (tmp_path / "o").exists()
     # third review: --fx 0.001 ran (every pair nonsense): a pinhole's view is at most 179 deg, as --hfov's
-    for extra, said in ((["--fx", "0.001"], "--fx 0.001 px on a frame 160 px wide is a 180.0 deg field of view"),
-                        (["--fx", "100", "--fy", "0.01"], "--fy 0.01 px on a frame 120 px high is a 180.0 deg field")):
+    for extra, said in ((["--fx", "0.001"], "--fx 0.001 px on a frame 160 px wide is a 179.999 deg field of view"),
+                        (["--fx", "100", "--fy", "0.01"], "--fy 0.01 px on a frame 120 px high is a 179.981 deg field")):
         res = invoke("run", video, "--out", tmp_path / "o", *extra)
         assert res.exit_code == 2 and said in res.stderr and "flags:" not in res.stderr, (extra, res.stderr)
         assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()

@@ -792,35 +792,42 @@ def test_eval_of_a_run_still_being_written_is_refused_and_leaves_no_eval_files(l
         assert said in res.stderr and "the run was killed" not in res.stderr, res.stderr
         evaluated = json.loads((copy / "eval.json").read_text())
         assert evaluated["run_process"] == "copy" and any(said in w for w in evaluated["warnings"]), evaluated
-        # a pid reused by another program that names a .flowmotion folder is not taken for the run
-        # (third review: `tail -f x.flowmotion.txt` made a killed run's folder "a copy")
-        other = subprocess.Popen(["sh", "-c", "exec sleep 60 # flowmotion"])
-        try:
-            summary = json.loads((copy / "summary.json").read_text())
-            (copy / "summary.json").write_text(json.dumps({**summary, "pid": other.pid}))
-            res = invoke("eval", copy, "--gt", gt, "-q")
-            assert res.exit_code == 0 and "the run was killed" in res.stderr, res.stderr
-            (copy / "summary.json").write_text(json.dumps({**summary, "pid": 2 ** 31}))  # no pid that large
-            res = invoke("eval", copy, "--gt", gt, "-q")
-            assert res.exit_code == 0 and "the run was killed" in res.stderr, res.stderr
-            (copy / "summary.json").write_text(json.dumps(summary))
-        finally:
-            other.kill()
-            other.wait(timeout=30)
     finally:
         proc.kill()
         proc.communicate(timeout=30)
+    # its pid reused by another program that names a .flowmotion folder is not taken for the run
+    # (third review: `tail -f x.flowmotion.txt` made a killed run's folder "a copy"), nor a pid too
+    # large for the OS (a traceback): the run's folder and its copy say killed
+    other = subprocess.Popen(["sh", "-c", "exec sleep 60 # flowmotion"])
+    try:
+        for pid in (other.pid, 2 ** 31):
+            for folder in (out, copy):
+                summary = json.loads((folder / "summary.json").read_text())
+                (folder / "summary.json").write_text(json.dumps({**summary, "pid": pid}))
+            for folder in (copy, out):
+                res = invoke("eval", folder, "--gt", gt, "-q")
+                assert res.exit_code == 0 and "the run was killed" in res.stderr, (pid, folder, res.stderr)
+        for folder in (out, copy):
+            summary = json.loads((folder / "summary.json").read_text())
+            (folder / "summary.json").write_text(json.dumps({**summary, "pid": proc.pid}))
+    finally:
+        other.kill()
+        other.wait(timeout=30)
     res = invoke("eval", out, "--gt", gt, "-q")  # killed now: evaluated, and said so
     assert res.exit_code == 0 and "the run was killed" in res.stderr, res.stderr
     assert (out / "eval.json").is_file()
 
 
-def test_a_copy_taken_while_its_run_wrote_says_the_original_has_ended_since(clip, tmp_path):
+def test_a_copy_taken_while_its_run_wrote_says_the_original_has_ended_since(clip, tmp_path, monkeypatch):
     """Third review: a copy taken mid-run, evaluated after its run completed, was called killed;
     while a batch went on to its next input it was 'still being written'. The copy names the
-    original, which its summary (the same pid and start) says has ended, and what to evaluate."""
+    original, which its summary (the same pid and start) says has ended, and what to evaluate,
+    from any current folder (fourth review: with a relative --out only from the run's own), and
+    a copy whose original is gone says its run's end is unknown (it said 'killed')."""
     out = tmp_path / "out"
-    assert run_clip(clip, out).exit_code == 0
+    monkeypatch.chdir(tmp_path)
+    assert run_clip(clip, Path("out")).exit_code == 0  # relative: summary.json's files are too
+    monkeypatch.chdir("/")
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
     summary = json.loads((out / "summary.json").read_text())
@@ -832,9 +839,17 @@ def test_a_copy_taken_while_its_run_wrote_says_the_original_has_ended_since(clip
     assert said in res.stderr and f"evaluate {out}" in res.stderr and "killed" not in res.stderr, res.stderr
     evaluated = json.loads((copy / "eval.json").read_text())
     assert evaluated["run_process"] == "copy" and evaluated["run_original_status"] == "completed", evaluated
-    # another run's folder at that path (another start) is not taken for the original: killed
+    # another run's folder at that path (another start), or none: the copy's run ended unknown
     (out / "summary.json").write_text(json.dumps({**summary, "started": "2000-01-01T00:00:00+0000"}))
-    res = invoke("eval", copy, "--gt", clip["gt"], "-q")
+    for moved in (False, True):
+        if moved:
+            out.rename(tmp_path / "moved")
+        res = invoke("eval", copy, "--gt", clip["gt"], "-q")
+        assert res.exit_code == 0 and f"this folder is a copy (or a move) of {out}" in res.stderr, res.stderr
+        assert "how the run ended is unknown" in res.stderr and "killed" not in res.stderr, res.stderr
+    (copy / "summary.json").write_text(json.dumps({**summary, "status": "running",
+                                                   "out_dir": {"path": str(copy), "resolved": str(copy)}}))
+    res = invoke("eval", copy, "--gt", clip["gt"], "-q")  # the run's own folder, no lock held: killed
     assert res.exit_code == 0 and "the run was killed" in res.stderr, res.stderr
 
 

@@ -92,9 +92,10 @@ class Camera:
                               f"are not a camera")
         size = max(int(self.width or 0), int(self.height or 0), 1) if isinstance(self.width, (int, np.integer)) \
             and isinstance(self.height, (int, np.integer)) else 1
-        if abs(K[0, 2]) > 10 * max(size, 100) or abs(K[1, 2]) > 10 * max(size, 100) or abs(K[0, 1]) > K[0, 0]:
-            raise CameraError(f"{where}principal point ({K[0, 2]:g}, {K[1, 2]:g}) or skew {K[0, 1]:g} is far outside "
-                              f"the image")
+        if abs(K[0, 2]) > 10 * max(size, 100) or abs(K[1, 2]) > 10 * max(size, 100):
+            raise CameraError(f"{where}principal point ({K[0, 2]:g}, {K[1, 2]:g}) is far outside the image")
+        if abs(K[0, 1]) > K[0, 0]:
+            raise CameraError(f"{where}skew {K[0, 1]:g} is larger than fx = {K[0, 0]:g}: not a camera")
         if max(K[0, 0], K[1, 1]) > 100 * min(K[0, 0], K[1, 1]):
             raise CameraError(f"{where}fx = {K[0, 0]:g} and fy = {K[1, 1]:g} differ by more than 100x")
         if self.model not in CAMERA_MODELS:
