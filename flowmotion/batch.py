@@ -237,6 +237,7 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
             base = src.parent.name
         base = re.sub(r"[^\w.+-]", "_", base) or "input"  # a directory name, never a pattern
         unique.append((e, key, base))
+    unique = _rows_once(unique, options, notice)
     names = _folder_names(unique, out_dir, notice, options)
     items = []
     for k, (e, key, base) in enumerate(unique):
@@ -248,6 +249,40 @@ def collect_inputs(args, camera: Optional[str] = None, notice: Optional[Callable
         items.append(BatchItem(name, e["input"], cam, gt, e.get("timestamps"), dict(e.get("settings", {})),
                                gt_found=bool(gt) and not e.get("gt"), origin=e.get("origin", "")))
     return items
+
+
+def _row_settings(unique: list, ks: list, options) -> dict:
+    """Per row ``k`` of one input (``ks``): its values of the settings any of those rows sets,
+    a row without one having the batch's ``options``' (without ``options``: its own only)."""
+    differ = sorted({key for k in ks for key in unique[k][0].get("settings", {})})
+    return {k: {key: unique[k][0].get("settings", {}).get(key, getattr(options, key, None)) for key in differ
+                if key in unique[k][0].get("settings", {}) or options is not None} for k in ks}
+
+
+def _rows_once(unique: list, options, notice) -> list:
+    """``unique`` without the rows of an input that, with the batch's ``options`` for the values
+    they leave out, are an earlier row of it again (a row of 300 samples and an empty one under
+    ``--samples 300``: measured once, as a row given twice is)."""
+    if options is None:
+        return unique
+    by_input: dict = {}
+    for k, (e, key, base) in enumerate(unique):
+        by_input.setdefault(key[:len(INPUT_COLUMNS)], []).append(k)
+    dropped = set()
+    for ks in by_input.values():
+        if len(ks) < 2:
+            continue
+        own, first = _row_settings(unique, ks, options), {}
+        for k in ks:
+            same = json.dumps(own[k], sort_keys=True, default=str)
+            if same in first:
+                dropped.add(k)
+                if notice:
+                    notice(f"{unique[k][0]['input']} is given more than once (as {unique[first[same]][0]['input']}: "
+                           f"the same settings, the batch's where a row leaves them out): measured once")
+            else:
+                first[same] = k
+    return [u for k, u in enumerate(unique) if k not in dropped]
 
 
 def _folder_names(unique: list, out_dir, notice, options=None) -> dict:
@@ -271,13 +306,17 @@ def _folder_names(unique: list, out_dir, notice, options=None) -> dict:
         if len(ks) == 1 and folders:
             names[ks[0]] = folders[0][0]
             continue
-        differ = sorted({key for k in ks for key in unique[k][0].get("settings", {})})
-        own = {k: {key: unique[k][0].get("settings", {}).get(key, getattr(options, key, None)) for key in differ
-                   if key in unique[k][0].get("settings", {}) or options is not None} for k in ks}
+        own = _row_settings(unique, ks, options)
         for name, settings in folders:  # one input in several rows: a folder goes to the one row it matches
             matching = [k for k in ks if _same_settings(own[k], settings)]
             if len(matching) == 1 and matching[0] not in names:
                 names[matching[0]] = name
+        mine = {names[k] for k in ks if k in names}
+        left = [name for name, _ in folders if name not in mine]
+        if left and any(k not in names for k in ks) and notice:  # said, not done silently (fifth review)
+            notice(f"{', '.join(str(Path(out_dir) / n) for n in left)} hold{'s' if len(left) == 1 else ''} runs of "
+                   f"{unique[ks[0]][0]['input']} with settings no row of this batch has: left as they are (the rows "
+                   f"without a folder of their settings get new ones)")
     taken = set(names.values()) | {name for folders in held.values() for name, _ in folders} | set(kept_out)
     for k in sorted(range(len(unique)), key=order):  # said where a name is not given: whose folder it is
         name = unique[k][2]
@@ -1069,8 +1108,9 @@ class _Batch:
             opts = replace(self.options, **item.settings, gt=item.gt or self.options.gt,
                            timestamps=read_timestamps(item.timestamps) if item.timestamps else self.options.timestamps,
                            overwrite=True)
-            from .pipeline import previous_outputs_note
+            from .pipeline import previous_outputs_note, refuse_if_written
 
+            refuse_if_written(run_dir)  # a live run's folder: its stash is not left over (fifth review)
             note = previous_outputs_note(run_dir) if not settings.overwrite else None
             if note:  # as `run` refuses the folder (fourth review: the batch deleted them without a word)
                 raise OutputExistsError(f"{run_dir} is not empty (use --overwrite); {note}")
@@ -1188,7 +1228,8 @@ class _Batch:
 
         try:
             result = write_run(plan, item.input, run_dir, opts, stream, jobs=sum(_nthreads(client).values()),
-                               notices=messages, hooks=RunHooks(progress=pair_progress))
+                               notices=messages, hooks=RunHooks(progress=pair_progress,  # its notices said, as run's
+                                                                notice=lambda m: self.say(f"{item.name}: warning: {m}")))
         except KeyboardInterrupt as exc:
             row["status"] = exc.status if isinstance(exc, Interrupted) else "interrupted"
             row.update(_written(run_dir, worker_s[0], exc))

@@ -269,9 +269,11 @@ def _run_ending_warning(result: dict) -> Optional[str]:
                 f"ended since ({ended!r}): {pairs} evaluated, the copy's, not the whole input; evaluate "
                 f"{original}")
     if result.get("run_process") == "moved":
+        alive = (f"; its process (pid {result.get('run_pid')}) is alive: it may still be writing that folder where it "
+                 f"was moved" if result.get("run_pid_alive") else "")
         return (f"this folder is a copy (or a move) of {result.get('run_original')}, taken while its run wrote there, "
-                f"and that folder is gone or holds another run now: how the run ended is unknown: {pairs} evaluated, "
-                f"not the whole input")
+                f"and that folder is gone or holds another run now{alive}: how the run ended is unknown: {pairs} "
+                f"evaluated, not the whole input")
     if result.get("run_process") == "gone":
         return (f"the run was killed (its summary.json says 'running' but its process is gone: SIGKILL, a crash or "
                 f"a power loss): {pairs} evaluated, not the whole input")
@@ -280,6 +282,19 @@ def _run_ending_warning(result: dict) -> Optional[str]:
     error = result.get("run_error")
     said = f" ({error})" if error else ""
     return f"the run's summary.json says {status!r}{said}: {pairs} evaluated, not the whole input"
+
+
+def _pid_alive(pid) -> bool:
+    """Whether a process of that pid lives here (someone's: a pid reused since counts)."""
+    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except (ProcessLookupError, OverflowError):
+        return False
+    except OSError:
+        return True  # someone else's process
+    return True
 
 
 def _recorded_out_dir(summary: dict) -> Optional[str]:
@@ -625,7 +640,8 @@ class _Evaluation:
                               run_original_status=copied["status"])
             elif result["run_process"] == "gone" and _moved_from(run_summary, run_dir):
                 # not the folder the run wrote, and that one is gone or another run's: its end is unknown
-                result.update(run_process="moved", run_original=_moved_from(run_summary, run_dir))
+                result.update(run_process="moved", run_original=_moved_from(run_summary, run_dir),
+                              run_pid=run_summary.get("pid"), run_pid_alive=_pid_alive(run_summary.get("pid")))
             from .pipeline import recorded_ending  # (pipeline imports this module)
 
             ended = recorded_ending(run_dir) if result["run_process"] != "alive" else None

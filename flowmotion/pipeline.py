@@ -167,6 +167,14 @@ def ground_truth_rates(path, frames: list[int], times: list[float]) -> dict:
     return {int(k): (w, d) for k, w, d in zip(a, omega, v)}
 
 
+def _own_outputs_quiet(out_dir: Path) -> list[Path]:
+    """:func:`_own_outputs`, empty where the folder cannot be read."""
+    try:
+        return _own_outputs(out_dir)
+    except OSError:
+        return []
+
+
 def _own_outputs(out_dir: Path, extra: tuple = ()) -> list[Path]:
     names = set(own_outputs()) | set(extra)
     return [p for p in out_dir.iterdir()
@@ -278,6 +286,9 @@ class _OutputDir:
     def restore(self) -> bool:
         """The new run has nothing: remove its files and put the previous outputs back."""
         if self.previous is None:
+            return False
+        if not self.previous.is_dir():  # removed under the run (by hand): nothing to put back, nothing deleted
+            self.previous = None
             return False
         for p in _own_outputs(self.path, self.extra):
             p.unlink()
@@ -395,6 +406,13 @@ class _FolderLock:
         self.fd = None
 
 
+def refuse_if_written(out_dir) -> None:
+    """Raise :class:`OutputExistsError` (exit code 4) where a live run holds ``out_dir``'s writer
+    lock now: the folder is that run's, whatever it holds (a folder that does not exist, or
+    cannot be opened, is for the run's own lock to judge)."""
+    _FolderLock.refuse_if_held(Path(out_dir))
+
+
 def lock_holder(out_dir) -> str:
     """Who holds ``out_dir``'s writer lock, as its record says (``flowmotion pid N, started T:
     COMMAND``; ``another process`` without a record)."""
@@ -432,16 +450,15 @@ def previous_outputs_note(out_dir) -> Optional[str]:
         text = str(path)
         return shlex.quote(f"./{text}" if text.startswith("-") else text)
 
-    try:  # the killed run's own files (without pairs): removed first, so that none of them is left beside
-        theirs = sorted(p for p in _own_outputs(Path(out_dir)) if not (stash / p.name).exists())
-    except OSError:
-        theirs = []
+    # the killed run's own files (without pairs): removed first, so that none of them is left beside
+    theirs = sorted(p for p in _own_outputs_quiet(Path(out_dir)) if not (stash / p.name).exists())
     removed = f"rm -f {' '.join(arg(p) for p in theirs)} && " if theirs else ""
     restore = (f"{removed}mv {arg(stash)}/* {arg(Path(out_dir))}/ && rm -r {arg(stash)} && rm -f "
                f"{arg(Path(out_dir) / LOCK_INFO)}")  # and the killed run's record of its lock
+    beside = "; the files beside it are that run's, without pairs" if _own_outputs_quiet(Path(out_dir)) else ""
     return (f"the previous outputs are in {stash} (a --overwrite run ended before its first pair without putting them "
-            f"back: killed?; the files beside it are that run's, without pairs): to restore them, `{restore}`; a run "
-            f"with --overwrite deletes them once it has its first pair")
+            f"back: killed?{beside}): to restore them, `{restore}`; a run with --overwrite deletes them once it has "
+            f"its first pair")
 
 
 def _padded_record(record: dict) -> str:

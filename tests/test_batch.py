@@ -1,6 +1,7 @@
 """`flowmotion batch` on Dask distributed: a LocalCluster, chunks of pairs, and real
 `dask scheduler` / `dask worker` processes with one worker killed mid-batch."""
 
+import fcntl
 import json
 import math
 import os
@@ -551,7 +552,53 @@ def test_a_batch_refuses_a_folder_holding_the_outputs_a_killed_overwrite_run_lef
     row = result.rows[0]
     assert row["status"] == "failed" and "is not empty (use --overwrite)" in row["message"], row
     assert f"the previous outputs are in {stash}" in row["message"] and "to restore them" in row["message"], row
+    assert "the files beside it" not in row["message"], row  # none are: only the stash (fifth review)
     assert (stash / "motion.csv").read_text() == "kept\n"
+    # a live run's folder (its lock held: it moved its previous outputs aside a moment ago) is that run's:
+    # refused as such, with no restore command to run under it (fifth review: running it lost them)
+    holder = os.open(out / items[0].name, os.O_RDONLY)
+    try:
+        fcntl.flock(holder, fcntl.LOCK_EX)
+        with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+                Client(cluster) as client:
+            row = run_batch(items, out, client, fm.RunOptions(recording=False)).rows[0]
+    finally:
+        os.close(holder)
+    assert row["status"] == "failed" and "is being written by another run" in row["message"], row
+    assert "to restore them" not in row["message"], row
+    # --overwrite measures it and says that it deletes them, as run --overwrite does
+    said = []
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        row = run_batch(items, out, client, fm.RunOptions(recording=False), BatchSettings(overwrite=True),
+                        notice=said.append).rows[0]
+    assert row["status"] == "completed" and not stash.exists(), row
+    assert any(f"{stash} holds the previous outputs" in m and "deletes them" in m for m in said), said
+
+
+def test_rows_of_one_input_that_are_the_same_with_the_batchs_settings_are_measured_once(tmp_path):
+    """Fifth review: rows of 300 samples and an empty cell under --samples 300 were measured twice
+    and, matching the same folders, re-measured into new ones on every re-run. They are one row.
+    Folders of the input with settings no row has are said, not passed over silently."""
+    video = tmp_path / "a" / "clip.mkv"
+    video.parent.mkdir()
+    video.write_bytes(b"")
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(f"input,samples\n{video},300\n{video},\n{video},500\n")
+    said = []
+    items = collect_inputs([str(manifest)], notice=said.append, options=fm.RunOptions(max_samples=300))
+    assert [i.settings.get("max_samples") for i in items] == [300, 500], items
+    assert len(said) == 1 and "given more than once" in said[0] and "the batch's where a row leaves them out" in said[0]
+    out = tmp_path / "out"
+    for name, samples in (("clip", 300), ("clip-2", 400)):
+        (out / name).mkdir(parents=True)
+        (out / name / "summary.json").write_text(json.dumps(
+            {"status": "completed", "input": {"path": str(video), "resolved": os.path.realpath(video)},
+             "settings": {"max_samples": samples}}))
+    said.clear()
+    items = collect_inputs([str(manifest)], out_dir=out, notice=said.append, options=fm.RunOptions(max_samples=300))
+    assert {i.settings.get("max_samples"): i.name for i in items} == {300: "clip", 500: "clip-3"}
+    assert any(f"{out / 'clip-2'} holds runs of {video} with settings no row of this batch has" in m for m in said), said
 
 
 @pytest.mark.parametrize("text, message", [

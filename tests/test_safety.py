@@ -196,6 +196,29 @@ def test_outputs_an_overwrite_killed_before_its_first_pair_left_aside_are_said_w
     assert not stash.exists() and rows(out / "motion.csv")
 
 
+def test_a_stash_removed_under_the_run_is_not_restored_over_the_folders_files(tmp_path):
+    """Fifth review: the previous outputs put back by hand while an --overwrite run was stopped
+    before its first pair (the restore command batch gave for a live run's folder): the run, ending
+    without a pair, deleted the folder's outputs (those put back) and failed with a FileNotFoundError
+    on the missing .flowmotion-previous. With the stash gone there is nothing to put back: the
+    folder's files stay as they are."""
+    from flowmotion.pipeline import PREVIOUS_DIR, _OutputDir
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "motion.csv").write_text("previous\n")
+    outdir = _OutputDir(out, overwrite=True)
+    try:
+        assert (out / PREVIOUS_DIR / "motion.csv").read_text() == "previous\n"
+        (out / "motion.csv").write_text("the new run's header\n")
+        os.replace(out / PREVIOUS_DIR / "motion.csv", out / "motion.csv")  # put back by hand
+        shutil.rmtree(out / PREVIOUS_DIR)
+        assert outdir.restore() is False
+    finally:
+        outdir.release()
+    assert (out / "motion.csv").read_text() == "previous\n"
+
+
 def test_the_restore_command_works_for_a_folder_named_like_an_option(tmp_path, monkeypatch):
     """Third review: for `--out=-reldash` the printed restore command was `mv -reldash/...`, which
     mv took for options (nothing restored). Paths starting with '-' are given as ./-reldash."""
