@@ -741,6 +741,7 @@ def batch(
         _fail(EXIT_USAGE, f"--scheduler must look like tcp://HOST:PORT, got {scheduler!r}")
     if scheduler and workers is not None:
         _fail(EXIT_USAGE, "give --workers (a local cluster) or --scheduler (a running one), not both")
+    holding = ExitStack()  # SIGINT/SIGTERM held while the output folder is made and the workers start
     try:
         validate_options(options, flag_of)
         if camera is not None and not camera.strip():
@@ -754,6 +755,9 @@ def batch(
         if out.exists() and not out.is_dir():
             _fail(EXIT_OUTPUT, f"output path {out} exists and is not a directory")
         made = _missing_folders(out)  # removed again if the batch is stopped before it writes anything
+        # SIGINT/SIGTERM held from here until the workers are up, and taken then: a stop between the
+        # folder's making and the cluster's start left it behind (seen by the test under load)
+        came = holding.enter_context(_signals_held_while_workers_start())
         out.mkdir(parents=True, exist_ok=True)
     except (FlowmotionError, KeyboardInterrupt) as exc:
         _exit_for(exc, verbose)
@@ -762,6 +766,8 @@ def batch(
             _exit_for(exc, verbose)
         _fail(EXIT_OUTPUT, f"cannot write to {out}: {exc.strerror or exc}")
     if not items:
+        holding.close()
+        _remove_empty(made)
         _fail(EXIT_USAGE, "no inputs")
     cluster = None
     cleanup = ExitStack()
@@ -774,24 +780,27 @@ def batch(
             _refused(scheduler)
             client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
         else:
-            with _signals_held_while_workers_start() as came:
-                cleanup.enter_context(_workers_ignore_ctrl_c())  # for the cluster's life (a restarted worker too)
-                cluster = local_cluster(workers or cores)
-                client = Client(cluster)
-            if came:  # a stop asked for while the workers started: taken now, nothing written
-                import signal
-
-                client.close()
-                cluster.close()
-                cleanup.close()
-                _remove_empty(made)
-                terminated = signal.SIGTERM in came
-                _fail(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED,
-                      f"{'terminated (SIGTERM)' if terminated else 'interrupted (SIGINT)'} while the workers "
-                      f"started: nothing written")
+            cleanup.enter_context(_workers_ignore_ctrl_c())  # for the cluster's life (a restarted worker too)
+            cluster = local_cluster(workers or cores)
+            client = Client(cluster)
     except (OSError, TimeoutError, ValueError) as exc:
+        holding.close()
         cleanup.close()
+        _remove_empty(made)
         _fail(EXIT_INPUT, f"cannot reach the Dask scheduler {scheduler}: {exc}", verbose)
+    holding.close()  # the handlers as before; what came meanwhile is taken now
+    if came:  # a stop asked for while the folder was made and the workers started: nothing written
+        import signal
+
+        client.close()
+        if cluster is not None:
+            cluster.close()
+        cleanup.close()
+        _remove_empty(made)
+        terminated = signal.SIGTERM in came
+        _fail(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED,
+              f"{'terminated (SIGTERM)' if terminated else 'interrupted (SIGINT)'} while the workers "
+              f"started: nothing written")
     if not quiet:
         threads = sum(client.nthreads().values())
         _err(f"{_count(len(items), 'input')} on {_count(threads, 'worker thread')}; dashboard: {client.dashboard_link}")
