@@ -341,7 +341,7 @@ def _folders_held(out_dir) -> tuple:
     its ``.flowmotion-previous/``'s), and ``{folder name: why it is not a run's}`` of the folders
     a batch must not write into: a link, a summary.json that is a link, cannot be read or is not
     a run's, or files without one (a user's folder)."""
-    from .pipeline import LOCK_INFO, PREVIOUS_DIR, STASH_MARKER
+    from .pipeline import LOCK_INFO, PREVIOUS_DIR, stashed_outputs
 
     held: dict = {}
     kept_out: dict = {}
@@ -358,8 +358,7 @@ def _folders_held(out_dir) -> tuple:
             if not folder.is_dir():
                 continue
             stash = folder / PREVIOUS_DIR
-            if (stash.exists() or stash.is_symlink()) and not (stash.is_dir() and not stash.is_symlink()
-                                                                and (stash / STASH_MARKER).is_file()):
+            if (stash.exists() or stash.is_symlink()) and stashed_outputs(folder) is None:
                 kept_out[folder.name] = f"holds a {PREVIOUS_DIR} that is not flowmotion's"
                 continue
             path = next((p for p in (folder / "summary.json", stash / "summary.json")

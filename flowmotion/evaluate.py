@@ -290,10 +290,10 @@ def _pid_alive(pid) -> bool:
         return False
     try:
         os.kill(pid, 0)
-    except (ProcessLookupError, OverflowError):
+    except (ProcessLookupError, OverflowError):  # OverflowError: no pid that large (a damaged summary)
         return False
     except OSError:
-        return True  # someone else's process
+        return True  # someone else's process (PermissionError)
     return True
 
 
@@ -364,15 +364,9 @@ def _process_state(pid, run_dir: Path) -> str:
     held = _folder_locked(run_dir)
     if held is not None:
         return "alive" if held else "gone"
-    if not isinstance(pid, int) or pid <= 0:
+    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0:
         return "unknown"
-    try:
-        os.kill(pid, 0)
-    except (ProcessLookupError, OverflowError):  # OverflowError: no pid that large (a damaged summary)
-        return "gone"
-    except (PermissionError, OSError):
-        return "alive"  # someone else's process has that pid now, or ours: not provably gone
-    return "alive"
+    return "alive" if _pid_alive(pid) else "gone"  # someone else's process with that pid: not provably gone
 
 
 def _folder_locked(run_dir: Path) -> Optional[bool]:
@@ -638,10 +632,10 @@ class _Evaluation:
             elif copied is not None:  # a copy of a folder its run wrote (review: it said "killed")
                 result.update(run_process="copy", run_pid=copied["pid"], run_original=copied["original"],
                               run_original_status=copied["status"])
-            elif result["run_process"] == "gone" and _moved_from(run_summary, run_dir):
+            elif result["run_process"] == "gone" and (moved := _moved_from(run_summary, run_dir)):
                 # not the folder the run wrote, and that one is gone or another run's: its end is unknown
-                result.update(run_process="moved", run_original=_moved_from(run_summary, run_dir),
-                              run_pid=run_summary.get("pid"), run_pid_alive=_pid_alive(run_summary.get("pid")))
+                result.update(run_process="moved", run_original=moved, run_pid=run_summary.get("pid"),
+                              run_pid_alive=_pid_alive(run_summary.get("pid")))
             from .pipeline import recorded_ending  # (pipeline imports this module)
 
             ended = recorded_ending(run_dir) if result["run_process"] != "alive" else None

@@ -451,11 +451,12 @@ def previous_outputs_note(out_dir) -> Optional[str]:
         return shlex.quote(f"./{text}" if text.startswith("-") else text)
 
     # the killed run's own files (without pairs): removed first, so that none of them is left beside
-    theirs = sorted(p for p in _own_outputs_quiet(Path(out_dir)) if not (stash / p.name).exists())
+    files_beside = _own_outputs_quiet(Path(out_dir))
+    theirs = sorted(p for p in files_beside if not (stash / p.name).exists())
     removed = f"rm -f {' '.join(arg(p) for p in theirs)} && " if theirs else ""
     restore = (f"{removed}mv {arg(stash)}/* {arg(Path(out_dir))}/ && rm -r {arg(stash)} && rm -f "
                f"{arg(Path(out_dir) / LOCK_INFO)}")  # and the killed run's record of its lock
-    beside = "; the files beside it are that run's, without pairs" if _own_outputs_quiet(Path(out_dir)) else ""
+    beside = "; the files beside it are that run's, without pairs" if files_beside else ""
     return (f"the previous outputs are in {stash} (a --overwrite run ended before its first pair without putting them "
             f"back: killed?{beside}): to restore them, `{restore}`; a run with --overwrite deletes them once it has "
             f"its first pair")
